@@ -1,0 +1,126 @@
+"""Deformable aggregation (spec §7) in torch.
+
+Two implementations with one signature family:
+
+* `deformable_aggregation`: the registered op `sparse4d::deformable_aggregation`, with the
+  official CUDA kernel's semantics (§7.3) written in vectorised torch. This is what the
+  ONNX export maps to the custom node `sparse4d::DeformableAggregation`.
+* `grid_sample_aggregation`: `F.grid_sample` per level with the cameras batched, like the
+  official pure-torch path (`feature_sampling` + `multi_view_level_fusion`). With
+  `strict_border=True` a sample outside the open interval (0, 1) is dropped, which gives the
+  kernel's semantics with standard ONNX ops only; with False it is the official pure path.
+
+Layouts (§7.1, §7.2):
+  mc_ms_feat:        [bs, F, C]  camera-major, then level, then row-major (h, w)
+  spatial_shape:     [K, L, 2]   (H, W) per camera and level, integer
+  scale_start_index: [K, L]      row offset of (camera, level) inside F
+  sampling_location: [bs, A, P, K, 2]  (u, v) = (x / W_img, y / H_img)
+  weights:           [bs, A, P, K, L, G]
+  output:            [bs, A, C]
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+def feature_layout(num_cams: int, feature_shapes) -> tuple[Tensor, Tensor]:
+    """spatial_shape [K, L, 2] int32 and scale_start_index [K, L] int32 for uniform cameras."""
+    shapes = torch.tensor([list(s) for s in feature_shapes] * num_cams, dtype=torch.int32)
+    sizes = shapes[:, 0] * shapes[:, 1]
+    start = torch.cumsum(sizes, 0) - sizes
+    L = len(feature_shapes)
+    return shapes.reshape(num_cams, L, 2), start.reshape(num_cams, L).to(torch.int32)
+
+
+@torch.library.custom_op("sparse4d::deformable_aggregation", mutates_args=())
+def deformable_aggregation(
+    mc_ms_feat: Tensor,
+    spatial_shape: Tensor,
+    scale_start_index: Tensor,
+    sampling_location: Tensor,
+    weights: Tensor,
+) -> Tensor:
+    """Official-kernel deformable aggregation: [bs, F, C] features -> [bs, A, C]."""
+    bs, n_rows, C = mc_ms_feat.shape
+    _, A, P, K, _ = sampling_location.shape
+    L, G = weights.shape[4], weights.shape[5]
+    D = C // G
+    feat = mc_ms_feat.reshape(bs * n_rows, C).float()
+    loc = sampling_location.float()
+    w = weights.float()
+    out = mc_ms_feat.new_zeros(bs * A, C, dtype=torch.float32)
+    shapes = spatial_shape.tolist()
+    starts = scale_start_index.tolist()
+    # Row offset of each batch element, and the output row of every (b, a, p) sample.
+    batch_row = (torch.arange(bs) * n_rows).view(bs, 1, 1).expand(bs, A, P).reshape(-1)
+    out_row = torch.arange(bs * A).view(bs, A, 1).expand(bs, A, P).reshape(-1)
+    for cam in range(K):
+        u = loc[:, :, :, cam, 0].reshape(-1)
+        v = loc[:, :, :, cam, 1].reshape(-1)
+        # Strict open interval; NaN fails every comparison and so is dropped too.
+        valid = torch.nonzero((u > 0) & (u < 1) & (v > 0) & (v < 1)).squeeze(1)
+        if valid.numel() == 0:
+            continue
+        uv, vv = u[valid], v[valid]
+        for lvl in range(L):
+            H, W = shapes[cam][lvl]
+            x = uv * W - 0.5
+            y = vv * H - 0.5
+            x0 = torch.floor(x)
+            y0 = torch.floor(y)
+            lx, ly = x - x0, y - y0
+            x0, y0 = x0.long(), y0.long()
+            sampled = torch.zeros(valid.numel(), G, D)
+            for dy, dx, cw in ((0, 0, (1 - ly) * (1 - lx)), (0, 1, (1 - ly) * lx),
+                               (1, 0, ly * (1 - lx)), (1, 1, ly * lx)):
+                xi, yi = x0 + dx, y0 + dy
+                inside = (xi >= 0) & (xi < W) & (yi >= 0) & (yi < H)
+                rows = batch_row[valid] + starts[cam][lvl] + (yi.clamp(0, H - 1) * W + xi.clamp(0, W - 1))
+                corner = feat[rows] * (cw * inside).unsqueeze(1)
+                sampled += corner.view(-1, G, D)
+            wl = w[:, :, :, cam, lvl, :].reshape(-1, G)[valid]
+            out.index_add_(0, out_row[valid], (sampled * wl.unsqueeze(2)).view(-1, C))
+    return out.view(bs, A, C)
+
+
+@deformable_aggregation.register_fake
+def _(mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights):
+    bs, _, C = mc_ms_feat.shape
+    return mc_ms_feat.new_empty(bs, sampling_location.shape[1], C)
+
+
+def grid_sample_aggregation(
+    mc_ms_feat: Tensor,
+    feature_shapes,
+    sampling_location: Tensor,
+    weights: Tensor,
+    strict_border: bool = True,
+) -> Tensor:
+    """Deformable aggregation with F.grid_sample, all cameras sharing `feature_shapes`.
+
+    mc_ms_feat [bs, F, C]; feature_shapes: L python (h, w) pairs;
+    sampling_location [bs, A, P, K, 2]; weights [bs, A, P, K, L, G] -> [bs, A, C].
+    """
+    bs, _, C = mc_ms_feat.shape
+    _, A, P, K, _ = sampling_location.shape
+    G = weights.shape[-1]
+    grid = (sampling_location * 2 - 1).permute(0, 3, 1, 2, 4).reshape(bs * K, A, P, 2)
+    if strict_border:
+        u, v = sampling_location[..., 0], sampling_location[..., 1]
+        valid = ((u > 0) & (u < 1) & (v > 0) & (v < 1)).to(weights.dtype)  # [bs, A, P, K]
+        weights = weights * valid[..., None, None]
+    sizes = [h * w for h, w in feature_shapes]
+    per_cam = mc_ms_feat.reshape(bs, K, sum(sizes), C)
+    out = None
+    offset = 0
+    for lvl, (h, w) in enumerate(feature_shapes):
+        fmap = per_cam[:, :, offset:offset + h * w].reshape(bs * K, h, w, C).permute(0, 3, 1, 2)
+        offset += h * w
+        s = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        s = s.reshape(bs, K, G, C // G, A, P)                      # [bs, K, G, D, A, P]
+        wl = weights[:, :, :, :, lvl, :].permute(0, 3, 4, 1, 2)      # [bs, K, G, A, P]
+        term = (s * wl.unsqueeze(3)).sum(dim=(1, 5))                 # [bs, G, D, A]
+        out = term if out is None else out + term
+    return out.reshape(bs, C, A).transpose(1, 2)
