@@ -1,0 +1,323 @@
+"""Camera rig: intrinsics, extrinsics and the lidar -> network-input projection (spec §3.2).
+
+Frames
+------
+- *lidar*: the frame the boxes live in (nuScenes LIDAR_TOP: x right, y forward, z up).
+- *camera*: OpenCV convention, x right, y down, z along the optical axis.
+- *ego*: the vehicle body frame (nuScenes: x forward, y left, z up).
+Lengths are metres, image coordinates pixels. Matrices are float64, row-major, and act
+on column vectors: ``p_lidar = cam2lidar @ p_cam``.
+
+Rig JSON schema, version 1
+--------------------------
+One JSON object::
+
+    {
+      "format": "sparse4d-edge/rig",      // fixed string
+      "version": 1,                        // this schema
+      "input_size": [256, 704],            // network input [H, W], pixels
+      "crop_policy": {"bot_pct_lim": [0.0, 0.0]},
+                                           // test-time crop: fractions of the resized
+                                           // height cut from the bottom (official: 0, 0)
+      "lidar2ego": [[...4...], x4],        // 4x4 rigid, lidar -> ego
+      "cameras": [                         // network camera order; Sparse4Dv3 was trained on
+        {                                  // CAM_FRONT, CAM_FRONT_RIGHT, CAM_FRONT_LEFT,
+                                           // CAM_BACK, CAM_BACK_LEFT, CAM_BACK_RIGHT
+          "name": "CAM_FRONT",             // unique, non-empty
+          "image_size": [900, 1600],       // source image [H, W], pixels
+          "intrinsics": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+                                           // 3x3 pinhole, source-image pixels
+          "cam2lidar": [[...4...], x4]     // 4x4 rigid, camera -> lidar
+        }
+      ]
+    }
+
+All keys are required and no other key is accepted (a misspelt key is an error, not
+ignored). Numbers are written with Python's shortest round-trip repr, so
+``Rig.from_json(p)`` after ``rig.to_json(p)`` gives back the same float64 values.
+Validation: intrinsics finite with positive focal lengths and last row (0, 0, 1);
+transforms finite and rigid (|RᵀR − I| ≤ 1e-6, det R > 0, last row 0 0 0 1); sizes
+positive ints; names unique. Errors name the field, e.g.
+``cameras[2].cam2lidar: rotation is not orthonormal (|RᵀR − I| = 0.03)``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from runtime.preprocess import CropPolicy, Preprocessor, augmentation_matrix, resize_crop_params
+
+RIG_FORMAT = "sparse4d-edge/rig"
+RIG_VERSION = 1
+ORTHONORMAL_TOL = 1e-6
+
+NUSCENES_CAMERAS = (
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_FRONT_LEFT",
+    "CAM_BACK",
+    "CAM_BACK_LEFT",
+    "CAM_BACK_RIGHT",
+)
+
+
+def _matrix(field_name: str, value, shape: tuple[int, int]) -> np.ndarray:
+    """value as a float64 array of `shape`, finite; ValueError naming the field otherwise."""
+    try:
+        m = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{field_name}: expected a {shape[0]}x{shape[1]} array of numbers, got {value!r}") from None
+    if m.shape != shape:
+        raise ValueError(f"{field_name}: expected shape {list(shape)}, got {list(m.shape)}")
+    if not np.isfinite(m).all():
+        raise ValueError(f"{field_name}: expected finite values, got {m.tolist()}")
+    return m
+
+
+def check_rigid(field_name: str, value) -> np.ndarray:
+    """[4, 4] float64 rigid transform, validated: finite, R orthonormal, det R > 0, last row 0 0 0 1."""
+    m = _matrix(field_name, value, (4, 4))
+    if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError(f"{field_name}: expected last row [0, 0, 0, 1], got {m[3].tolist()}")
+    r = m[:3, :3]
+    err = float(np.abs(r.T @ r - np.eye(3)).max())
+    if err > ORTHONORMAL_TOL:
+        raise ValueError(
+            f"{field_name}: rotation is not orthonormal (|RᵀR − I| = {err:.3g}, expected <= {ORTHONORMAL_TOL:g})"
+        )
+    det = float(np.linalg.det(r))
+    if det < 0:
+        raise ValueError(f"{field_name}: rotation is a reflection (det R = {det:.6g}, expected +1)")
+    return m
+
+
+def check_intrinsics(field_name: str, value) -> np.ndarray:
+    """[3, 3] float64 pinhole matrix, validated: finite, fx > 0, fy > 0, last row 0 0 1."""
+    k = _matrix(field_name, value, (3, 3))
+    if k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise ValueError(f"{field_name}: expected positive focal lengths, got fx = {k[0, 0]:g}, fy = {k[1, 1]:g}")
+    if not np.array_equal(k[2], [0.0, 0.0, 1.0]) or k[1, 0] != 0.0:
+        raise ValueError(
+            f"{field_name}: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {k.tolist()}"
+        )
+    return k
+
+
+def _check_image_size(field_name: str, value) -> tuple[int, int]:
+    ok = (
+        isinstance(value, (tuple, list))
+        and len(value) == 2
+        and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in value)
+    )
+    if not ok:
+        raise ValueError(f"{field_name}: expected (H, W) as two positive ints, got {value!r}")
+    return int(value[0]), int(value[1])
+
+
+def rigid_inverse(m: np.ndarray) -> np.ndarray:
+    """[4, 4] inverse of a rigid transform: [[Rᵀ, −Rᵀ t], [0, 1]] (spec §3.2)."""
+    r, t = m[:3, :3], m[:3, 3]
+    out = np.eye(4, dtype=np.float64)
+    out[:3, :3] = r.T
+    out[:3, 3] = -r.T @ t
+    return out
+
+
+@dataclass
+class Camera:
+    """One camera. intrinsics [3, 3], cam2lidar [4, 4] (float64), image_size (H, W) of its images.
+
+    The fields are converted to float64 arrays and int tuples here; they are validated
+    when the camera goes into a ``Rig``, so that errors can name ``cameras[i]``.
+    """
+
+    name: str
+    intrinsics: np.ndarray
+    cam2lidar: np.ndarray
+    image_size: tuple[int, int]
+
+    def __post_init__(self):
+        self.intrinsics = np.asarray(self.intrinsics, dtype=np.float64)
+        self.cam2lidar = np.asarray(self.cam2lidar, dtype=np.float64)
+        if isinstance(self.image_size, list):
+            self.image_size = tuple(self.image_size)
+
+    @classmethod
+    def from_ego(cls, name, intrinsics, cam2ego, lidar2ego, image_size) -> "Camera":
+        """Camera from ego-frame calibration: cam2lidar = inv(lidar2ego) · cam2ego, all [4, 4]."""
+        cam2ego = check_rigid(f"{name}.cam2ego", cam2ego)
+        lidar2ego = check_rigid(f"{name}.lidar2ego", lidar2ego)
+        return cls(name, intrinsics, rigid_inverse(lidar2ego) @ cam2ego, image_size)
+
+    def validate(self, field_name: str) -> None:
+        """Raise ValueError naming `field_name`.<field> if any field is invalid."""
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"{field_name}.name: expected a non-empty string, got {self.name!r}")
+        self.intrinsics = check_intrinsics(f"{field_name}.intrinsics", self.intrinsics)
+        self.cam2lidar = check_rigid(f"{field_name}.cam2lidar", self.cam2lidar)
+        self.image_size = _check_image_size(f"{field_name}.image_size", self.image_size)
+
+    @property
+    def lidar2cam(self) -> np.ndarray:
+        """[4, 4] float64, the rigid inverse of cam2lidar."""
+        return rigid_inverse(self.cam2lidar)
+
+
+@dataclass
+class Rig:
+    """K cameras feeding one network input of size input_size (H, W).
+
+    lidar2ego [4, 4] float64 maps the box (lidar) frame into the ego frame; it is used
+    when results are written in the nuScenes ego/global frames. policy: the test-time crop.
+    """
+
+    cameras: list[Camera]
+    input_size: tuple[int, int] = (256, 704)
+    lidar2ego: np.ndarray = field(default_factory=lambda: np.eye(4))
+    policy: CropPolicy = field(default_factory=CropPolicy)
+
+    def __post_init__(self):
+        if not isinstance(self.cameras, (list, tuple)) or not self.cameras:
+            raise ValueError(f"cameras: expected a non-empty list of Camera, got {self.cameras!r}")
+        self.cameras = list(self.cameras)
+        seen = {}
+        for i, cam in enumerate(self.cameras):
+            if not isinstance(cam, Camera):
+                raise ValueError(f"cameras[{i}]: expected a Camera, got {type(cam).__name__}")
+            cam.validate(f"cameras[{i}]")
+            if cam.name in seen:
+                raise ValueError(f"cameras[{i}].name: {cam.name!r} is already the name of cameras[{seen[cam.name]}]")
+            seen[cam.name] = i
+        self.input_size = _check_image_size("input_size", tuple(self.input_size))
+        self.lidar2ego = check_rigid("lidar2ego", self.lidar2ego)
+        if not isinstance(self.policy, CropPolicy):
+            raise ValueError(f"policy: expected a CropPolicy, got {type(self.policy).__name__}")
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.cameras]
+
+    def augmentation_matrices(self) -> np.ndarray:
+        """[K, 4, 4] float64: each camera's resize/crop matrix A onto the network input."""
+        mats = []
+        for cam in self.cameras:
+            scale, (crop_x, crop_y, _, _) = resize_crop_params(cam.image_size, self.input_size, self.policy)
+            mats.append(augmentation_matrix(scale, crop_x, crop_y))
+        return np.stack(mats)
+
+    def lidar2img(self) -> np.ndarray:
+        """[K, 4, 4] float64: A · K4 · lidar2cam, lidar points to network-input pixels (u·d, v·d, d, 1)."""
+        out = []
+        for cam, a in zip(self.cameras, self.augmentation_matrices()):
+            k4 = np.eye(4)
+            k4[:3, :3] = cam.intrinsics
+            out.append(a @ (k4 @ cam.lidar2cam))
+        return np.stack(out)
+
+    def preprocessor(self) -> Preprocessor:
+        """A Preprocessor for this rig's cameras, sizes and crop policy."""
+        return Preprocessor(len(self.cameras), self.input_size, [c.image_size for c in self.cameras], self.policy)
+
+    # --- JSON (schema in the module docstring) ---
+
+    def to_dict(self) -> dict:
+        return {
+            "format": RIG_FORMAT,
+            "version": RIG_VERSION,
+            "input_size": list(self.input_size),
+            "crop_policy": {"bot_pct_lim": list(self.policy.bot_pct_lim)},
+            "lidar2ego": self.lidar2ego.tolist(),
+            "cameras": [
+                {
+                    "name": c.name,
+                    "image_size": list(c.image_size),
+                    "intrinsics": c.intrinsics.tolist(),
+                    "cam2lidar": c.cam2lidar.tolist(),
+                }
+                for c in self.cameras
+            ],
+        }
+
+    def to_json(self, path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Rig":
+        _keys("rig", d, {"format", "version", "input_size", "crop_policy", "lidar2ego", "cameras"})
+        if d["format"] != RIG_FORMAT:
+            raise ValueError(f"format: expected {RIG_FORMAT!r}, got {d['format']!r}")
+        if d["version"] != RIG_VERSION:
+            raise ValueError(f"version: expected {RIG_VERSION}, got {d['version']!r}")
+        _keys("crop_policy", d["crop_policy"], {"bot_pct_lim"})
+        if not isinstance(d["cameras"], list):
+            raise ValueError(f"cameras: expected a list, got {type(d['cameras']).__name__}")
+        cams = []
+        for i, c in enumerate(d["cameras"]):
+            _keys(f"cameras[{i}]", c, {"name", "image_size", "intrinsics", "cam2lidar"})
+            intr = _matrix(f"cameras[{i}].intrinsics", c["intrinsics"], (3, 3))
+            c2l = _matrix(f"cameras[{i}].cam2lidar", c["cam2lidar"], (4, 4))
+            cams.append(Camera(c["name"], intr, c2l, c["image_size"]))
+        return cls(
+            cams,
+            input_size=d["input_size"],
+            lidar2ego=d["lidar2ego"],
+            policy=CropPolicy(bot_pct_lim=tuple(d["crop_policy"]["bot_pct_lim"])),
+        )
+
+    @classmethod
+    def from_json(cls, path) -> "Rig":
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def _keys(field_name: str, d, expected: set[str]) -> None:
+    if not isinstance(d, dict):
+        raise ValueError(f"{field_name}: expected an object, got {type(d).__name__}")
+    missing, extra = expected - d.keys(), d.keys() - expected
+    if missing:
+        raise ValueError(f"{field_name}: missing key(s) {sorted(missing)}")
+    if extra:
+        raise ValueError(f"{field_name}: unknown key(s) {sorted(extra)}, expected only {sorted(expected)}")
+
+
+def rz(yaw_deg: float) -> np.ndarray:
+    """[3, 3] rotation about +z by yaw_deg degrees."""
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _pose(r: np.ndarray, t) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = r
+    m[:3, 3] = t
+    return m
+
+
+def nuscenes_default_rig(input_size: tuple[int, int] = (256, 704)) -> Rig:
+    """A nuScenes-like 6-camera rig, 1600x900 images, in the Sparse4Dv3 camera order.
+
+    Round numbers of our own, not a calibration: cameras level, looking along ego yaw
+    0, −55, +55, 180, +110, −110 degrees; focal 1266 px (CAM_BACK 809 px), principal
+    point (816, 491); mounted about 1.5 m high; lidar2ego = Rz(−90°) at (0.985, 0, 1.84).
+    """
+    # Camera axes in a level camera looking along ego +x: x_cam = −y_ego, y_cam = −z_ego, z_cam = +x_ego.
+    cam_forward = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    mounts = {  # name: (yaw deg, ego translation m, focal px)
+        "CAM_FRONT": (0.0, (1.70, 0.00, 1.50), 1266.0),
+        "CAM_FRONT_RIGHT": (-55.0, (1.55, -0.50, 1.50), 1266.0),
+        "CAM_FRONT_LEFT": (55.0, (1.50, 0.50, 1.50), 1266.0),
+        "CAM_BACK": (180.0, (0.00, 0.00, 1.55), 809.0),
+        "CAM_BACK_LEFT": (110.0, (1.05, 0.50, 1.55), 1266.0),
+        "CAM_BACK_RIGHT": (-110.0, (1.05, -0.50, 1.55), 1266.0),
+    }
+    lidar2ego = _pose(rz(-90.0), (0.985, 0.0, 1.84))
+    cams = []
+    for name in NUSCENES_CAMERAS:
+        yaw, t, f = mounts[name]
+        intr = np.array([[f, 0.0, 816.0], [0.0, f, 491.0], [0.0, 0.0, 1.0]])
+        cam2ego = _pose(rz(yaw) @ cam_forward, t)
+        cams.append(Camera.from_ego(name, intr, cam2ego, lidar2ego, (900, 1600)))
+    return Rig(cams, input_size=input_size, lidar2ego=lidar2ego)
