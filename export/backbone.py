@@ -1,0 +1,96 @@
+"""Image encoder: mmdet ResNet-50 and FPN (spec §2.1, §2.2).
+
+Module attribute names are the checkpoint keys (`img_backbone.layer1.0.downsample.0`,
+`img_neck.lateral_convs.0.conv`), so loading needs no renaming table.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+class Bottleneck(nn.Module):
+    """ResNet bottleneck, "pytorch" style: the stride sits in the 3x3 conv."""
+
+    expansion = 4
+
+    def __init__(self, in_ch: int, planes: int, stride: int):
+        super().__init__()
+        out_ch = planes * self.expansion
+        self.conv1 = nn.Conv2d(in_ch, planes, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, stride=stride, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.conv3 = nn.Conv2d(planes, out_ch, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(out_ch)
+        self.downsample = None
+        if stride != 1 or in_ch != out_ch:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_ch, out_ch, 1, stride=stride, bias=False), nn.BatchNorm2d(out_ch)
+            )
+
+    def forward(self, x: Tensor) -> Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = F.relu(self.bn1(self.conv1(x)))
+        out = F.relu(self.bn2(self.conv2(out)))
+        out = self.bn3(self.conv3(out))
+        return F.relu(out + identity)
+
+
+class ResNet50(nn.Module):
+    """[N, 3, H, W] -> C2..C5 with 256/512/1024/2048 channels at strides 4/8/16/32."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        in_ch = 64
+        for i, (blocks, planes, stride) in enumerate(((3, 64, 1), (4, 128, 2), (6, 256, 2), (3, 512, 2))):
+            layers = []
+            for b in range(blocks):
+                layers.append(Bottleneck(in_ch, planes, stride if b == 0 else 1))
+                in_ch = planes * Bottleneck.expansion
+            setattr(self, f"layer{i + 1}", nn.Sequential(*layers))
+
+    def forward(self, x: Tensor) -> list[Tensor]:
+        x = F.relu(self.bn1(self.conv1(x)))
+        x = F.max_pool2d(x, 3, stride=2, padding=1)
+        outs = []
+        for layer in (self.layer1, self.layer2, self.layer3, self.layer4):
+            x = layer(x)
+            outs.append(x)
+        return outs
+
+
+class ConvModule(nn.Module):
+    """mmcv ConvModule with bias and no norm or activation: the key is `<name>.conv`."""
+
+    def __init__(self, in_ch: int, out_ch: int, kernel: int):
+        super().__init__()
+        self.conv = nn.Conv2d(in_ch, out_ch, kernel, padding=kernel // 2, bias=True)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.conv(x)
+
+
+class FPN(nn.Module):
+    """mmdet FPN, num_outs == number of inputs, so no extra convs (spec §2.2)."""
+
+    def __init__(self, in_channels=(256, 512, 1024, 2048), out_channels: int = 256):
+        super().__init__()
+        self.lateral_convs = nn.ModuleList(ConvModule(c, out_channels, 1) for c in in_channels)
+        self.fpn_convs = nn.ModuleList(ConvModule(out_channels, out_channels, 3) for _ in in_channels)
+
+    def forward(self, inputs: list[Tensor]) -> list[Tensor]:
+        lat = [conv(x) for conv, x in zip(self.lateral_convs, inputs)]
+        for i in range(len(lat) - 1, 0, -1):
+            lat[i - 1] = lat[i - 1] + F.interpolate(lat[i], size=lat[i - 1].shape[2:], mode="nearest")
+        return [conv(x) for conv, x in zip(self.fpn_convs, lat)]
+
+
+def flatten_feature_maps(feature_maps: list[Tensor]) -> Tensor:
+    """`feature_maps_format` (spec §7.1): L maps [bs, K, C, h, w] -> mc_ms_feat [bs, K*sum(h*w), C]."""
+    bs, K, C = feature_maps[0].shape[:3]
+    flat = torch.cat([fm.reshape(bs, K, C, -1) for fm in feature_maps], dim=-1)   # [bs, K, C, sum hw]
+    return flat.permute(0, 1, 3, 2).reshape(bs, -1, C)

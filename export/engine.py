@@ -1,0 +1,61 @@
+"""TorchEngine: the torch backend with the same interface as `runtime.Engine`.
+
+Inputs and outputs are numpy arrays, so `runtime.Session` runs unchanged on either.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .model import HEAD_OUTPUTS, HeadFirst, HeadTemporal, Sparse4D
+
+
+class TorchEngine:
+    """Runs the encoder and the two head variants (first frame, temporal) eagerly."""
+
+    def __init__(self, model: Sparse4D, threads: int | None = None):
+        self.model = model.eval()
+        self.config = model.cfg
+        if threads is not None:
+            torch.set_num_threads(threads)
+        self._head_first = HeadFirst(model)
+        self._head_temporal = HeadTemporal(model)
+
+    @property
+    def num_cams(self) -> int:
+        return self.config.num_cams
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.config.image_size
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        return self.config.class_names
+
+    @property
+    def num_anchor(self) -> int:
+        return self.config.num_anchor
+
+    @property
+    def num_temp_instances(self) -> int:
+        return self.config.num_temp_instances
+
+    @torch.inference_mode()
+    def encode(self, img: np.ndarray) -> np.ndarray:
+        """img [1, K, 3, H, W] float32 -> feature [1, F, 256] float32."""
+        return self.model.encode(torch.from_numpy(img)).numpy()
+
+    @torch.inference_mode()
+    def head_first(self, feature, projection_mat, image_wh) -> dict[str, np.ndarray]:
+        """-> instance_feature [1, 900, 256], anchor [1, 900, 11], classification [1, 900, 10], quality [1, 900, 2]."""
+        out = self._head_first(*(torch.from_numpy(np.asarray(x)) for x in (feature, projection_mat, image_wh)))
+        return {k: v.numpy() for k, v in zip(HEAD_OUTPUTS, out)}
+
+    @torch.inference_mode()
+    def head_temporal(self, feature, projection_mat, image_wh, cached_feature, cached_anchor, mask,
+                      time_interval) -> dict[str, np.ndarray]:
+        """As head_first, plus cached_feature [1, 600, 256], cached_anchor [1, 600, 11], mask [1] bool, time_interval [1]."""
+        args = (feature, projection_mat, image_wh, cached_feature, cached_anchor, mask, time_interval)
+        out = self._head_temporal(*(torch.from_numpy(np.asarray(x)) for x in args))
+        return {k: v.numpy() for k, v in zip(HEAD_OUTPUTS, out)}

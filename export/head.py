@@ -1,0 +1,323 @@
+"""The Sparse4Dv3 head (spec §4): anchor encoder, decoupled attention, AsymmetricFFN,
+deformable feature aggregation, refinement with quality estimation, and the 39-op loop.
+
+Anchors are `[bs, N, 11] (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz)` in the
+current lidar frame. The instance bank is host state and lives in `runtime/`; the head only
+receives what the bank hands it (cached features, projected anchors, mask, Δt) and does the
+in-graph top-k `update` of spec §5.2.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .config import Sparse4DConfig
+from .ops import deformable_aggregation, feature_layout, grid_sample_aggregation
+
+X, Y, Z, W, L, H, SIN_YAW, COS_YAW, VX, VY, VZ = range(11)
+
+
+def linear_relu_ln(dims: int, in_loops: int, out_loops: int, input_dims: int | None = None) -> list[nn.Module]:
+    """out_loops x [in_loops x (Linear, ReLU), LayerNorm], the official MLP building block."""
+    layers: list[nn.Module] = []
+    in_dims = dims if input_dims is None else input_dims
+    for _ in range(out_loops):
+        for _ in range(in_loops):
+            layers += [nn.Linear(in_dims, dims), nn.ReLU(inplace=False)]
+            in_dims = dims
+        layers.append(nn.LayerNorm(dims))
+    return layers
+
+
+class AnchorEncoder(nn.Module):
+    """SparseBox3DEncoder (spec §4.1): anchor [bs, N, 11] -> embedding [bs, N, 256]."""
+
+    def __init__(self, dims=(128, 32, 32, 64)):
+        super().__init__()
+        self.pos_fc = nn.Sequential(*linear_relu_ln(dims[0], 1, 4, 3))
+        self.size_fc = nn.Sequential(*linear_relu_ln(dims[1], 1, 4, 3))
+        self.yaw_fc = nn.Sequential(*linear_relu_ln(dims[2], 1, 4, 2))
+        self.vel_fc = nn.Sequential(*linear_relu_ln(dims[3], 1, 4, 3))
+
+    def forward(self, anchor: Tensor) -> Tensor:
+        return torch.cat([
+            self.pos_fc(anchor[..., X:Z + 1]),
+            self.size_fc(anchor[..., W:H + 1]),
+            self.yaw_fc(anchor[..., SIN_YAW:COS_YAW + 1]),
+            self.vel_fc(anchor[..., VX:VZ + 1]),
+        ], dim=-1)
+
+
+class MultiheadAttention(nn.Module):
+    """mmcv MultiheadAttention around nn.MultiheadAttention(512, 8): returns query + MHA(q, k, v).
+
+    The math is written out (no fused kernel), so it exports to plain ONNX MatMul/Softmax.
+    """
+
+    def __init__(self, embed_dims: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.attn = nn.MultiheadAttention(embed_dims, num_heads, batch_first=True)
+
+    def forward(self, query: Tensor, key: Tensor, value: Tensor) -> Tensor:
+        """query [bs, Nq, D], key and value [bs, Nk, D] -> [bs, Nq, D]."""
+        bs, nq, d = query.shape
+        nk = key.shape[1]
+        hd = d // self.num_heads
+        w, b = self.attn.in_proj_weight, self.attn.in_proj_bias
+        q = F.linear(query, w[:d], b[:d]).reshape(bs, nq, self.num_heads, hd).transpose(1, 2)
+        k = F.linear(key, w[d:2 * d], b[d:2 * d]).reshape(bs, nk, self.num_heads, hd).transpose(1, 2)
+        v = F.linear(value, w[2 * d:], b[2 * d:]).reshape(bs, nk, self.num_heads, hd).transpose(1, 2)
+        attn = torch.softmax(torch.matmul(q * (1.0 / math.sqrt(hd)), k.transpose(-1, -2)), dim=-1)
+        out = torch.matmul(attn, v).transpose(1, 2).reshape(bs, nq, d)
+        return query + self.attn.out_proj(out)
+
+
+class AsymmetricFFN(nn.Module):
+    """Spec §4.3: x [bs, N, 512] -> identity_fc(LN(x)) + MLP(LN(x)) [bs, N, 256]."""
+
+    def __init__(self, in_channels: int, embed_dims: int, ffn_dims: int):
+        super().__init__()
+        self.pre_norm = nn.LayerNorm(in_channels)
+        self.layers = nn.Sequential(
+            nn.Sequential(nn.Linear(in_channels, ffn_dims), nn.ReLU(inplace=False), nn.Dropout(0.0)),
+            nn.Linear(ffn_dims, embed_dims),
+            nn.Dropout(0.0),
+        )
+        self.identity_fc = nn.Linear(in_channels, embed_dims)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = self.pre_norm(x)
+        return self.identity_fc(x) + self.layers(x)
+
+
+class KeyPointsGenerator(nn.Module):
+    """SparseBox3DKeyPointsGenerator (spec §4.5): 7 fixed + 6 learnable key points per anchor."""
+
+    def __init__(self, embed_dims: int, fix_scale, num_learnable_pts: int):
+        super().__init__()
+        # An nn.Parameter as in v3: the checkpoint's values are used (spec §9.2).
+        self.fix_scale = nn.Parameter(torch.tensor(fix_scale, dtype=torch.float32), requires_grad=False)
+        self.num_learnable_pts = num_learnable_pts
+        self.learnable_fc = nn.Linear(embed_dims, num_learnable_pts * 3)
+
+    def forward(self, anchor: Tensor, instance_feature: Tensor) -> Tensor:
+        """anchor [bs, N, 11], instance_feature [bs, N, 256] -> key points [bs, N, P, 3] (lidar)."""
+        bs, n = anchor.shape[:2]
+        size = anchor[..., None, W:H + 1].exp()                                  # [bs, N, 1, 3]
+        fixed = self.fix_scale * size
+        learn = (self.learnable_fc(instance_feature).reshape(bs, n, self.num_learnable_pts, 3).sigmoid() - 0.5) * size
+        kp = torch.cat([fixed, learn], dim=-2)                                   # [bs, N, P, 3]
+        s, c = anchor[..., None, SIN_YAW], anchor[..., None, COS_YAW]            # raw, not normalised
+        kx, ky, kz = kp[..., 0], kp[..., 1], kp[..., 2]
+        rotated = torch.stack([c * kx - s * ky, s * kx + c * ky, kz], dim=-1)
+        return rotated + anchor[..., None, X:Z + 1]
+
+
+class DeformableFeatureAggregation(nn.Module):
+    """Spec §4.5: f [bs, N, 256] -> concat(output_proj(DFA), f) [bs, N, 512]."""
+
+    def __init__(self, cfg: Sparse4DConfig):
+        super().__init__()
+        C = cfg.embed_dims
+        self.num_cams, self.num_levels, self.num_pts, self.num_groups = cfg.num_cams, cfg.num_levels, cfg.num_pts, cfg.num_groups
+        self.feature_shapes = cfg.feature_shapes
+        self.impl, self.strict_border = cfg.deformable_impl, cfg.strict_border
+        self.kps_generator = KeyPointsGenerator(C, cfg.fix_scale, cfg.num_learnable_pts)
+        self.output_proj = nn.Linear(C, C)
+        self.camera_encoder = nn.Sequential(*linear_relu_ln(C, 1, 2, 12))
+        self.weights_fc = nn.Linear(C, self.num_groups * self.num_levels * self.num_pts)
+        spatial_shape, start = feature_layout(cfg.num_cams, cfg.feature_shapes)
+        self.register_buffer("spatial_shape", spatial_shape, persistent=False)
+        self.register_buffer("scale_start_index", start, persistent=False)
+
+    def weights(self, f: Tensor, e: Tensor, projection_mat: Tensor) -> Tensor:
+        """Joint softmax over (cam, level, point) per group -> [bs, N, P, K, L, G]."""
+        bs, n = f.shape[:2]
+        K, Lv, P, G = self.num_cams, self.num_levels, self.num_pts, self.num_groups
+        cam_embed = self.camera_encoder(projection_mat[:, :, :3].reshape(bs, K, 12))   # [bs, K, 256]
+        h = (f + e)[:, :, None] + cam_embed[:, None]                                   # [bs, N, K, 256]
+        w = self.weights_fc(h).reshape(bs, n, K * Lv * P, G).softmax(dim=-2)
+        return w.reshape(bs, n, K, Lv, P, G).permute(0, 1, 4, 2, 3, 5)
+
+    @staticmethod
+    def project(key_points: Tensor, projection_mat: Tensor, image_wh: Tensor) -> Tensor:
+        """key points [bs, N, P, 3] -> normalised (u, v) [bs, N, P, K, 2]."""
+        pts = torch.cat([key_points, torch.ones_like(key_points[..., :1])], dim=-1)
+        p2d = torch.matmul(projection_mat[:, :, None, None], pts[:, None, ..., None]).squeeze(-1)   # [bs, K, N, P, 4]
+        uv = p2d[..., :2] / torch.clamp(p2d[..., 2:3], min=1e-5)
+        uv = uv / image_wh[:, :, None, None]
+        return uv.permute(0, 2, 3, 1, 4)
+
+    def forward(self, f: Tensor, anchor: Tensor, e: Tensor, feat: Tensor, projection_mat: Tensor, image_wh: Tensor) -> Tensor:
+        key_points = self.kps_generator(anchor, f)
+        weights = self.weights(f, e, projection_mat)
+        loc = self.project(key_points, projection_mat, image_wh)
+        if self.impl == "op":
+            sampled = deformable_aggregation(feat, self.spatial_shape, self.scale_start_index, loc, weights)
+        else:
+            sampled = grid_sample_aggregation(feat, self.feature_shapes, loc, weights, self.strict_border)
+        return torch.cat([self.output_proj(sampled), f], dim=-1)
+
+
+class Scale(nn.Module):
+    """mmcv Scale: element-wise multiplier."""
+
+    def __init__(self, n: int):
+        super().__init__()
+        self.scale = nn.Parameter(torch.ones(n))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x * self.scale
+
+
+class Refinement(nn.Module):
+    """SparseBox3DRefinementModule (spec §4.6) with quality estimation (centerness, yawness)."""
+
+    def __init__(self, embed_dims: int, num_classes: int):
+        super().__init__()
+        self.layers = nn.Sequential(*linear_relu_ln(embed_dims, 2, 2), nn.Linear(embed_dims, 11), Scale(11))
+        self.cls_layers = nn.Sequential(*linear_relu_ln(embed_dims, 1, 2), nn.Linear(embed_dims, num_classes))
+        self.quality_layers = nn.Sequential(*linear_relu_ln(embed_dims, 1, 2), nn.Linear(embed_dims, 2))
+
+    def forward(self, f: Tensor, anchor: Tensor, e: Tensor, time_interval: Tensor, return_cls: bool):
+        """-> refined anchor [bs, N, 11], cls logits [bs, N, 10] | None, quality [bs, N, 2] | None."""
+        h = f + e
+        o = self.layers(h)
+        box = o[..., :VX] + anchor[..., :VX]
+        vel = o[..., VX:] / time_interval[:, None, None] + anchor[..., VX:]
+        refined = torch.cat([box, vel], dim=-1)
+        if not return_cls:
+            return refined, None, None
+        return refined, self.cls_layers(f), self.quality_layers(h)
+
+
+def operation_order(cfg: Sparse4DConfig) -> list[str]:
+    """The official 39-op order (spec §1): one single-frame layer, then temporal layers."""
+    single = ["gnn", "norm", "deformable", "ffn", "norm", "refine"] * cfg.num_single_frame_decoder
+    temporal = ["temp_gnn", "gnn", "norm", "deformable", "ffn", "norm", "refine"] * (cfg.num_decoder - cfg.num_single_frame_decoder)
+    return (single + temporal)[2:]
+
+
+@dataclass
+class TemporalInputs:
+    """What the instance bank hands the head on a temporal frame (spec §5.1).
+
+    cached_feature [bs, Nt, 256]; cached_anchor [bs, Nt, 11] already projected into the
+    current frame; mask [bs] bool (|Δt| <= max_time_interval).
+    """
+
+    cached_feature: Tensor
+    cached_anchor: Tensor
+    mask: Tensor
+
+
+class Sparse4DHead(nn.Module):
+    """The decoder. Submodules at `layers.<i>` follow `operation_order`; keys are the checkpoint's."""
+
+    def __init__(self, cfg: Sparse4DConfig):
+        super().__init__()
+        self.cfg = cfg
+        C = cfg.embed_dims
+        self.instance_bank = InstanceBankParams(cfg)
+        self.anchor_encoder = AnchorEncoder(cfg.anchor_encoder_dims)
+        self.fc_before = nn.Linear(C, 2 * C, bias=False)
+        self.fc_after = nn.Linear(2 * C, C, bias=False)
+        self.order = operation_order(cfg)
+        build = {
+            "temp_gnn": lambda: MultiheadAttention(2 * C, cfg.num_heads),
+            "gnn": lambda: MultiheadAttention(2 * C, cfg.num_heads),
+            "norm": lambda: nn.LayerNorm(C),
+            "ffn": lambda: AsymmetricFFN(2 * C, C, cfg.ffn_dims),
+            "deformable": lambda: DeformableFeatureAggregation(cfg),
+            "refine": lambda: Refinement(C, cfg.num_classes),
+        }
+        self.layers = nn.ModuleList(build[op]() for op in self.order)
+
+    def attention(self, i: int, f: Tensor, e: Tensor, f_k: Tensor | None = None, e_k: Tensor | None = None,
+                  value: Tensor | None = None) -> Tensor:
+        """Decoupled attention (spec §4.2): fc_after(q + MHA(q, k, v)) with q = cat(f, e)."""
+        q = torch.cat([f, e], dim=-1)
+        k = q if f_k is None else torch.cat([f_k, e_k], dim=-1)
+        v = k if value is None else self.fc_before(value)
+        return self.fc_after(self.layers[i](q, k, v))
+
+    def forward(self, feat: Tensor, projection_mat: Tensor, image_wh: Tensor, time_interval: Tensor,
+                temporal: TemporalInputs | None = None) -> dict[str, Tensor]:
+        """One frame of the decoder.
+
+        feat [bs, F, 256] (mc_ms_feat); projection_mat [bs, K, 4, 4]; image_wh [bs, K, 2];
+        time_interval [bs]. Returns the final `instance_feature` [bs, 900, 256], `anchor`
+        [bs, 900, 11], `classification` [bs, 900, 10] and `quality` [bs, 900, 2], plus every
+        layer's `prediction` [6, bs, 900, 11] and `classification_L0` [bs, 900, 10].
+        """
+        bs = feat.shape[0]
+        cfg = self.cfg
+        f = self.instance_bank.instance_feature[None].expand(bs, -1, -1)
+        a = self.instance_bank.anchor[None].expand(bs, -1, -1)
+        e = self.anchor_encoder(a)
+        f_tmp = e_tmp = None
+        if temporal is not None:
+            f_tmp = temporal.cached_feature
+            e_tmp = self.anchor_encoder(temporal.cached_anchor)
+        predictions, classifications, qualities = [], [], []
+        last = len(self.order) - 1
+        for i, op in enumerate(self.order):
+            layer = self.layers[i]
+            if op == "temp_gnn":
+                f = self.attention(i, f, e, f_tmp, e_tmp, value=f_tmp)
+            elif op == "gnn":
+                f = self.attention(i, f, e, value=f)
+            elif op in ("norm", "ffn"):
+                f = layer(f)
+            elif op == "deformable":
+                f = layer(f, a, e, feat, projection_mat, image_wh)
+            elif op == "refine":
+                first = len(predictions) == cfg.num_single_frame_decoder - 1
+                a, cls, qt = layer(f, a, e, time_interval, return_cls=first or i == last)
+                predictions.append(a)
+                classifications.append(cls)
+                qualities.append(qt)
+                if len(predictions) == cfg.num_single_frame_decoder and temporal is not None:
+                    f, a = self.update(f, a, cls, temporal)
+                if i != last:
+                    e = self.anchor_encoder(a)
+                if len(predictions) > cfg.num_single_frame_decoder and e_tmp is not None:
+                    e_tmp = e[:, :cfg.num_temp_instances]
+        return {
+            "instance_feature": f,
+            "anchor": a,
+            "classification": classifications[-1],
+            "quality": qualities[-1],
+            "prediction": torch.stack(predictions),
+            "classification_L0": classifications[0],
+        }
+
+    def update(self, f: Tensor, a: Tensor, cls: Tensor, temporal: TemporalInputs) -> tuple[Tensor, Tensor]:
+        """InstanceBank.update (spec §5.2): cached instances in slots 0..Nt-1, then the top
+        (N - Nt) fresh ones by layer-1 max logit; fresh instances unchanged where mask is False."""
+        n_new = self.cfg.num_anchor - self.cfg.num_temp_instances
+        conf = cls.max(dim=-1).values
+        idx = torch.topk(conf, n_new, dim=1).indices
+        f_sel = torch.cat([temporal.cached_feature, torch.gather(f, 1, idx[..., None].expand(-1, -1, f.shape[-1]))], dim=1)
+        a_sel = torch.cat([temporal.cached_anchor, torch.gather(a, 1, idx[..., None].expand(-1, -1, a.shape[-1]))], dim=1)
+        m = temporal.mask[:, None, None]
+        return torch.where(m, f_sel, f), torch.where(m, a_sel, a)
+
+
+class InstanceBankParams(nn.Module):
+    """The instance bank's learned parameters (`head.instance_bank.*`); its state is host-side.
+
+    anchor [900, 11]; instance_feature [900, 256] (zeros in official checkpoints).
+    """
+
+    def __init__(self, cfg: Sparse4DConfig):
+        super().__init__()
+        self.anchor = nn.Parameter(torch.zeros(cfg.num_anchor, 11))
+        self.instance_feature = nn.Parameter(torch.zeros(cfg.num_anchor, cfg.embed_dims), requires_grad=False)
+        self.anchor_handler = nn.Module()
+        self.anchor_handler.fix_scale = nn.Parameter(torch.zeros(1, 3), requires_grad=False)

@@ -1,0 +1,75 @@
+"""The Sparse4Dv3 detector: `img_backbone` (ResNet-50), `img_neck` (FPN) and `head`."""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .backbone import FPN, ResNet50, flatten_feature_maps
+from .config import Sparse4DConfig
+from .head import Sparse4DHead, TemporalInputs
+
+
+class Sparse4D(nn.Module):
+    def __init__(self, cfg: Sparse4DConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.img_backbone = ResNet50()
+        self.img_neck = FPN((256, 512, 1024, 2048), cfg.embed_dims)
+        self.head = Sparse4DHead(cfg)
+
+    def feature_maps(self, img: Tensor) -> list[Tensor]:
+        """img [bs, K, 3, H, W] (normalised) -> L maps [bs, K, 256, h, w]."""
+        bs, K = img.shape[:2]
+        maps = self.img_neck(self.img_backbone(img.flatten(0, 1)))
+        return [m.reshape(bs, K, *m.shape[1:]) for m in maps]
+
+    def encode(self, img: Tensor) -> Tensor:
+        """img [bs, K, 3, H, W] -> mc_ms_feat [bs, F, 256] (spec §7.1 layout)."""
+        return flatten_feature_maps(self.feature_maps(img))
+
+
+class Encoder(nn.Module):
+    """The `encoder.onnx` graph: img [1, K, 3, H, W] -> feature [1, F, 256]."""
+
+    def __init__(self, model: Sparse4D):
+        super().__init__()
+        self.model = model
+
+    def forward(self, img: Tensor) -> Tensor:
+        return self.model.encode(img)
+
+
+HEAD_OUTPUTS = ("instance_feature", "anchor", "classification", "quality")
+
+
+class HeadFirst(nn.Module):
+    """The `head_first.onnx` graph: no temporal inputs, Δt = default_time_interval."""
+
+    def __init__(self, model: Sparse4D):
+        super().__init__()
+        self.head = model.head
+
+    def forward(self, feature: Tensor, projection_mat: Tensor, image_wh: Tensor):
+        dt = torch.full((feature.shape[0],), self.head.cfg.default_time_interval, dtype=feature.dtype)
+        out = self.head(feature, projection_mat, image_wh, dt)
+        return tuple(out[k] for k in HEAD_OUTPUTS)
+
+
+class HeadTemporal(nn.Module):
+    """The `head_temporal.onnx` graph: 600 cached instances, projected anchors, mask, Δt."""
+
+    def __init__(self, model: Sparse4D):
+        super().__init__()
+        self.head = model.head
+
+    def forward(self, feature: Tensor, projection_mat: Tensor, image_wh: Tensor, cached_feature: Tensor,
+                cached_anchor: Tensor, mask: Tensor, time_interval: Tensor):
+        out = self.head(feature, projection_mat, image_wh, time_interval,
+                        TemporalInputs(cached_feature, cached_anchor, mask))
+        return tuple(out[k] for k in HEAD_OUTPUTS)
+
+
+def build_model(config: Sparse4DConfig | None = None) -> Sparse4D:
+    """The model in eval mode, with zero parameters until `load_checkpoint`."""
+    model = Sparse4D(config or Sparse4DConfig())
+    return model.eval()
