@@ -1,0 +1,168 @@
+"""Box decoding of the Sparse4Dv3 head outputs (spec §6, the official ``SparseBox3DDecoder``).
+
+This module is the one home of the anchor layout (spec §4.0) and of box decoding.
+
+Anchor layout, 11 values per instance, in the current frame's lidar coordinates::
+
+    anchor: [N, 11] (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz)
+
+Box layout of the decoded output, 10 values per detection::
+
+    boxes_3d: [M, 10] (x, y, z, w, l, h, yaw, vx, vy, vz)   w, l, h = exp(log size), yaw = atan2(sin, cos)
+
+Top-k tie rule (used here and in ``runtime.instance_bank``): every selection sorts with
+``np.argsort(-score, kind="stable")``, i.e. by descending score, and among equal scores the
+lower slot index comes first. ``torch.topk`` leaves the order of ties unspecified, so on exact
+ties the official code may pick differently; the golden data have no tie at any boundary.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Anchor index constants (spec §4.0). Index 3 is the extent along the heading (nuScenes
+# length) although the official code calls it W; the names follow the official code.
+X, Y, Z, W, L, H, SIN_YAW, COS_YAW, VX, VY, VZ = range(11)
+ANCHOR_DIM = 11
+BOX_DIM = 10
+# Quality channels (spec §9.10): centerness is used at inference, yawness is not.
+CNS, YNS = 0, 1
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    """Logistic function of a float32 array, evaluated in float64 and rounded once to float32.
+
+    The result is within 1 ulp of torch's float32 ``sigmoid`` (which rounds its ``exp``), so
+    scores can differ from the official ones by about 3e-8. Never overflows.
+    """
+    x64 = np.asarray(x, dtype=np.float64)
+    e = np.exp(-np.abs(x64))  # in (0, 1]
+    out = np.where(x64 >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+    return out.astype(np.float32)
+
+
+def descending_order(score: np.ndarray) -> np.ndarray:
+    """Indices that sort ``score`` [N] by descending value; ties keep the lower index first."""
+    return np.argsort(-score, kind="stable")
+
+
+def topk_indices(score: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the ``k`` largest entries of ``score`` [N], sorted descending (stable ties)."""
+    return descending_order(score)[:k]
+
+
+def _shape_str(shape: tuple) -> str:
+    parts = ["N" if d is None else str(d) for d in shape]
+    return "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
+
+
+def check_array(name: str, array, shape: tuple, dtype) -> np.ndarray:
+    """Validate ``array`` against ``shape`` (None = any size) and ``dtype``.
+
+    One leading batch axis of size 1 is accepted and dropped (the engine outputs are
+    [1, N, ...]). Raises ``ValueError`` naming the field, what was expected and what came, e.g.
+    ``quality: expected shape (900, 2) or (1, 900, 2) float32, got (900, 3) float32``.
+    """
+    a = np.asarray(array)
+    b = a[0] if a.ndim == len(shape) + 1 and a.shape[0] == 1 else a
+    fits = b.ndim == len(shape) and all(d is None or d == n for d, n in zip(shape, b.shape))
+    if not fits or b.dtype != np.dtype(dtype):
+        raise ValueError(
+            f"{name}: expected shape {_shape_str(shape)} or {_shape_str((1, *shape))} "
+            f"{np.dtype(dtype).name}, got {a.shape} {a.dtype}"
+        )
+    return b
+
+
+def decode_boxes(anchor: np.ndarray) -> np.ndarray:
+    """Decode anchors into boxes (spec §6 ``decode_box``).
+
+    anchor: [M, 11] (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz) float32
+    returns: [M, 10] (x, y, z, w, l, h, yaw, vx, vy, vz) float32, yaw = atan2(sin, cos) of the
+    raw (unnormalised) values, in (-pi, pi].
+    """
+    a = check_array("anchor", anchor, (None, ANCHOR_DIM), np.float32)
+    yaw = np.arctan2(a[:, SIN_YAW], a[:, COS_YAW])
+    return np.concatenate(
+        [a[:, [X, Y, Z]], np.exp(a[:, [W, L, H]]), yaw[:, None], a[:, [VX, VY, VZ]]], axis=1
+    ).astype(np.float32, copy=False)
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Decoded detections of one frame, sorted by ``scores_3d`` descending.
+
+    boxes_3d:     [M, 10] float32 (x, y, z, w, l, h, yaw, vx, vy, vz), lidar frame
+    scores_3d:    [M] float32, sigmoid(max_c cls) * sigmoid(centerness)
+    cls_scores:   [M] float32, sigmoid(max_c cls); in official order (``aligned=False``) the
+                  i-th value belongs to the i-th best instance by class score, not to box i
+                  (the official misalignment, spec §9.5)
+    labels_3d:    [M] int64, argmax class
+    instance_ids: [M] int64, track id per detection (-1 = none)
+    slot_index:   [M] int64, which of the N head slots each detection came from
+    """
+
+    boxes_3d: np.ndarray
+    scores_3d: np.ndarray
+    cls_scores: np.ndarray
+    labels_3d: np.ndarray
+    instance_ids: np.ndarray
+    slot_index: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.scores_3d.shape[0])
+
+
+def decode(
+    classification: np.ndarray,
+    quality: np.ndarray,
+    anchor: np.ndarray,
+    instance_id: np.ndarray,
+    *,
+    num_output: int = 300,
+    cls_threshold: float | None = None,
+    aligned_cls_scores: bool = False,
+) -> Detections:
+    """Official squeeze-mode decoding (spec §6), with two opt-in changes.
+
+    classification: [N, num_classes] float32 logits of the final layer ([1, N, ...] accepted)
+    quality:        [N, 2] float32 logits (centerness, yawness) of the final layer
+    anchor:         [N, 11] float32 final anchors (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz)
+    instance_id:    [N] int64 id per slot (-1 = none)
+    num_output:     how many instances to keep by class score (official 300)
+    cls_threshold:  if set, drop the kept instances whose sigmoid(max_c cls) < threshold
+                    (official: None)
+    aligned_cls_scores: reorder ``cls_scores`` together with the boxes (official: False)
+
+    Steps: s, label = max / argmax of sigmoid(cls); keep the top ``num_output`` by s (sorted,
+    stable ties); score = s * sigmoid(centerness); sort by score descending (stable); gather
+    boxes, labels and ids in that order.
+    """
+    cls = check_array("classification", classification, (None, None), np.float32)
+    n = cls.shape[0]
+    qual = check_array("quality", quality, (n, 2), np.float32)
+    anc = check_array("anchor", anchor, (n, ANCHOR_DIM), np.float32)
+    ids = check_array("instance_id", instance_id, (n,), np.int64)
+    if not 0 < num_output <= n:
+        raise ValueError(f"num_output: expected 1..{n}, got {num_output}")
+
+    prob = sigmoid(cls)
+    s = prob.max(axis=1)
+    label = prob.argmax(axis=1).astype(np.int64)
+    keep = topk_indices(s, num_output)
+    if cls_threshold is not None:
+        keep = keep[s[keep] >= np.float32(cls_threshold)]
+    s_keep = s[keep]
+    score = s_keep * sigmoid(qual[keep, CNS])
+    order = descending_order(score)
+    slots = keep[order]
+    return Detections(
+        boxes_3d=decode_boxes(anc[slots]),
+        scores_3d=score[order],
+        cls_scores=s_keep[order] if aligned_cls_scores else s_keep,
+        labels_3d=label[slots],
+        instance_ids=ids[slots],
+        slot_index=slots.astype(np.int64),
+    )

@@ -1,0 +1,489 @@
+"""Host-side instance bank and tracking of Sparse4Dv3 (spec §5, §9.1, §9.3-9.6).
+
+The bank holds the state that links frames: the 600 cached instances of the previous frame
+(features, anchors, decayed confidences), the previous timestamp and pose, the ids carried by
+the cached instances and the id counter. It is numpy only and lives outside the head graphs.
+
+Per frame::
+
+    temporal = bank.get(timestamp, lidar2global)   # pure; None -> run head_first
+    out = head_first(...) if temporal is None else head_temporal(..., temporal.cached_feature,
+                                                    temporal.cached_anchor, temporal.mask,
+                                                    temporal.time_interval)
+    result = bank.commit(timestamp, lidar2global, temporal, instance_feature=..., anchor=...,
+                         classification=..., quality=...)   # the only state change
+
+``get`` never changes the bank, and ``commit`` validates everything and computes the new state
+before it replaces the old one in a single assignment, so a frame that fails anywhere leaves
+the bank exactly as it was.
+
+Two tracking policies (``InstanceBankConfig.tracking``), which differ only in which slots
+receive a new id:
+
+* ``"official"``: the released code (§5.5). Every slot without an id gets one, in ascending
+  slot order, from the counter (``prev_id`` in the official code): 900 ids on the first frame,
+  about 300 per frame after. Decoding keeps all ``num_output`` detections and, by default,
+  the official misaligned ``cls_scores`` (§9.5).
+* ``"paper"`` (default): Algorithm 1 of the paper (§9.6). A slot gets a new id only when it has
+  none and its undecayed confidence is >= ``tracking_threshold`` (T = 0.25); ids are compact
+  (0, 1, 2, ... per issued track, from 0 after ``reset``). Cached slots keep their id, or stay
+  empty (-1). The result holds only the detections with confidence >= T, sorted by the fused
+  score, with aligned ``cls_scores``. Slots >= ``num_temp_instances`` never carry an id, so
+  "i > N_t or id empty" of Algorithm 1 is "id empty" here.
+
+In both policies the confidence decay and the top-k propagation are those of the official
+``cache`` (§5.4, with S = ``confidence_decay``), and the carried ids are dropped when the mask
+is False (gap > ``max_time_interval``, §5.2.5). Because an id is attached to one propagation
+chain either way, both policies split the detections above T into the same tracks; only the
+numbers differ.
+
+Tie rule of every top-k: see ``runtime.decode`` (stable descending sort, lower slot first).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from .decode import (
+    ANCHOR_DIM,
+    COS_YAW,
+    H,
+    SIN_YAW,
+    VX,
+    VZ,
+    W,
+    X,
+    Z,
+    Detections,
+    check_array,
+    decode,
+    sigmoid,
+    topk_indices,
+)
+
+TRACKING_POLICIES = ("paper", "official")
+
+
+@dataclass(frozen=True)
+class InstanceBankConfig:
+    """Sizes and constants of the bank (official values from the v3 config, spec §1).
+
+    num_anchor:            N, instance slots of the head (900)
+    num_temp_instances:    N_t, instances cached and propagated to the next frame (600)
+    embed_dims:            C, feature width (256)
+    confidence_decay:      S, decay of a propagated instance's confidence per frame (0.6)
+    max_time_interval:     |dt| above this (seconds) sets mask False (2.0)
+    default_time_interval: the interval the head uses with no cache, dt == 0 or mask False (0.5)
+    num_output:            instances kept by the decoder, by class score (300)
+    tracking:              "paper" (Algorithm 1) or "official" (the released code's ids)
+    tracking_threshold:    T of Algorithm 1 (0.25), used by the "paper" policy only
+    aligned_cls_scores:    reorder the decoder's cls_scores with its boxes; None means True
+                           for "paper" and False (the official misalignment) for "official"
+    """
+
+    num_anchor: int = 900
+    num_temp_instances: int = 600
+    embed_dims: int = 256
+    confidence_decay: float = 0.6
+    max_time_interval: float = 2.0
+    default_time_interval: float = 0.5
+    num_output: int = 300
+    tracking: str = "paper"
+    tracking_threshold: float = 0.25
+    aligned_cls_scores: bool | None = None
+
+    def __post_init__(self):
+        def fail(field, expected):
+            raise ValueError(f"InstanceBankConfig.{field}: expected {expected}, got {getattr(self, field)!r}")
+
+        if not (isinstance(self.num_anchor, int) and self.num_anchor > 0):
+            fail("num_anchor", "a positive int")
+        if not (isinstance(self.num_temp_instances, int) and 0 < self.num_temp_instances <= self.num_anchor):
+            fail("num_temp_instances", f"an int in 1..num_anchor={self.num_anchor}")
+        if not (isinstance(self.embed_dims, int) and self.embed_dims > 0):
+            fail("embed_dims", "a positive int")
+        if not (isinstance(self.num_output, int) and 0 < self.num_output <= self.num_anchor):
+            fail("num_output", f"an int in 1..num_anchor={self.num_anchor}")
+        if not 0.0 <= self.confidence_decay <= 1.0:
+            fail("confidence_decay", "a value in [0, 1]")
+        if not self.max_time_interval > 0:
+            fail("max_time_interval", "a positive number of seconds")
+        if not self.default_time_interval > 0:
+            fail("default_time_interval", "a positive number of seconds")
+        if self.tracking not in TRACKING_POLICIES:
+            fail("tracking", f"one of {TRACKING_POLICIES}")
+        if not 0.0 <= self.tracking_threshold <= 1.0:
+            fail("tracking_threshold", "a value in [0, 1]")
+
+    @property
+    def id_threshold(self) -> float | None:
+        """Confidence a slot needs to receive a new id: T for "paper", None (any) for "official"."""
+        return self.tracking_threshold if self.tracking == "paper" else None
+
+    @property
+    def aligned(self) -> bool:
+        """Whether the decoder's cls_scores are reordered with its boxes."""
+        if self.aligned_cls_scores is None:
+            return self.tracking == "paper"
+        return bool(self.aligned_cls_scores)
+
+
+@dataclass(frozen=True)
+class TemporalInputs:
+    """What ``head_temporal`` needs from the bank (arrays are read-only).
+
+    cached_feature: [1, N_t, C] float32, the previous frame's final features of the cached instances
+    cached_anchor:  [1, N_t, 11] float32, their anchors projected into the current frame (§5.1,
+                    with the official sin/cos swap of §9.1)
+    mask:           [1] bool, |dt| <= max_time_interval
+    time_interval:  [1] float32, dt if dt != 0 and mask, else default_time_interval
+    """
+
+    cached_feature: np.ndarray
+    cached_anchor: np.ndarray
+    mask: np.ndarray
+    time_interval: np.ndarray
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """Outcome of ``InstanceBank.commit``.
+
+    detections:  the decoded detections (all ``num_output`` for "official", those with
+                 confidence >= T for "paper")
+    instance_id: [N] int64, id of every head slot after assignment (-1 = none, "paper" only)
+    cache_index: [N_t] int64, the slots cached for the next frame, by descending decayed
+                 confidence (the official ``topk_cache_index``)
+    """
+
+    detections: Detections
+    instance_id: np.ndarray
+    cache_index: np.ndarray
+
+
+@dataclass(frozen=True)
+class _BankState:
+    timestamp: float  # seconds, float64
+    lidar2global: np.ndarray  # [4, 4] float64
+    cached_feature: np.ndarray  # [N_t, C] float32
+    cached_anchor: np.ndarray  # [N_t, 11] float32, previous frame's lidar coordinates
+    confidence: np.ndarray  # [N_t] float32, decayed, sorted descending
+    temp_confidence: np.ndarray  # [N] float32
+    instance_id: np.ndarray  # [N] int64, ids of the cached instances padded with -1
+    next_id: int  # the next id to issue (official prev_id)
+
+
+def check_timestamp(timestamp) -> float:
+    """Validate a timestamp in seconds: a Python number or a float64 array of shape () or (1,).
+
+    float32 is refused: at 1.5e9 s it cannot resolve a 0.5 s step.
+    """
+    if isinstance(timestamp, (int, float)) and not isinstance(timestamp, bool):
+        t = float(timestamp)
+    else:
+        a = np.asarray(timestamp)
+        if a.dtype != np.float64 or a.size != 1 or a.ndim > 1:
+            raise ValueError(
+                f"timestamp: expected seconds as a float or a float64 array of shape () or (1,), "
+                f"got shape {a.shape} {a.dtype}"
+            )
+        t = float(a.reshape(()))
+    if not np.isfinite(t):
+        raise ValueError(f"timestamp: expected a finite number of seconds, got {t}")
+    return t
+
+
+def check_pose(name: str, pose) -> np.ndarray:
+    """Validate a rigid 4x4 float64 transform (last row 0, 0, 0, 1); returns a float64 copy."""
+    a = np.asarray(pose)
+    if a.shape != (4, 4) or a.dtype != np.float64:
+        raise ValueError(f"{name}: expected shape (4, 4) float64, got {a.shape} {a.dtype}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: expected finite values, got {a.tolist()}")
+    if not np.allclose(a[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise ValueError(f"{name}: expected last row (0, 0, 0, 1), got {tuple(a[3].tolist())}")
+    if abs(np.linalg.det(a[:3, :3])) < 1e-6:
+        raise ValueError(f"{name}: expected an invertible rotation, got det {np.linalg.det(a[:3, :3])}")
+    return np.array(a, dtype=np.float64)
+
+
+def time_delta(timestamp_cur: float, timestamp_prev: float) -> np.float32:
+    """dt = t_cur - t_prev, subtracted in float64 and then rounded to float32 (§5.1.1)."""
+    return np.float32(np.float64(timestamp_cur) - np.float64(timestamp_prev))
+
+
+def relative_pose(lidar2global_cur: np.ndarray, lidar2global_prev: np.ndarray) -> np.ndarray:
+    """T_prev2cur = inv(T_global_cur) @ T_global_prev, in float64, then float32 [4, 4] (§5.1.3)."""
+    return (np.linalg.inv(lidar2global_cur) @ lidar2global_prev).astype(np.float32)
+
+
+def project_anchors(anchor: np.ndarray, prev2cur: np.ndarray, dt: np.float32) -> np.ndarray:
+    """Move anchors of the previous frame into the current one, as the official code does (§5.1).
+
+    anchor:   [M, 11] float32 (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz), previous frame
+    prev2cur: [4, 4] float32, previous lidar frame -> current lidar frame (R = [:3, :3], t = [:3, 3])
+    dt:       float32 seconds, t_cur - t_prev (the official code passes -dt and subtracts)
+
+    returns [M, 11] float32: c' = R (c + vel dt) + t; sizes unchanged; vel' = R vel; and
+    T[:2, :2] @ (cos, sin) written into slots (6, 7), i.e. slot SIN_YAW receives cos' and
+    slot COS_YAW receives sin'. That swap is the official quirk of §9.1 ("TODO: Fix bug"): the
+    released checkpoint was trained with it, so it is kept.
+    """
+    a = check_array("anchor", anchor, (None, ANCHOR_DIM), np.float32)
+    T = check_array("prev2cur", prev2cur, (4, 4), np.float32)
+    dt = np.float32(dt)
+    rot, trans = T[:3, :3], T[:3, 3]
+    vel = a[:, VX : VZ + 1]
+    center = (a[:, X : Z + 1] + vel * dt) @ rot.T + trans
+    heading = a[:, [COS_YAW, SIN_YAW]] @ T[:2, :2].T  # (cos', sin')
+    return np.concatenate([center, a[:, W : H + 1], heading, vel @ rot.T], axis=1)
+
+
+def assign_instance_ids(
+    carried_id: np.ndarray, confidence: np.ndarray, next_id: int, threshold: float | None
+) -> tuple[np.ndarray, int]:
+    """Give a new id to every slot without one (and, with a threshold, confidence >= threshold).
+
+    carried_id: [N] int64, ids carried into the slots (-1 = none)
+    confidence: [N] float32, undecayed sigmoid(max_c cls) of the final layer
+    next_id:    first id to issue
+    threshold:  None (official, §5.5) or T (Algorithm 1, §9.6)
+
+    New ids are issued in ascending slot order. Returns (ids [N] int64, next free id).
+    """
+    ids = np.array(carried_id, dtype=np.int64)
+    new = ids < 0
+    if threshold is not None:
+        new &= confidence >= np.float32(threshold)
+    count = int(np.count_nonzero(new))
+    ids[new] = np.arange(next_id, next_id + count, dtype=np.int64)
+    return ids, next_id + count
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+class InstanceBank:
+    """Temporal state of one camera rig (batch size 1). See the module docstring."""
+
+    def __init__(self, config: InstanceBankConfig | None = None):
+        self._config = config if config is not None else InstanceBankConfig()
+        self._state: _BankState | None = None
+
+    @property
+    def config(self) -> InstanceBankConfig:
+        return self._config
+
+    @property
+    def has_cache(self) -> bool:
+        """False before the first frame and after ``reset()``: the next frame runs head_first."""
+        return self._state is not None
+
+    @property
+    def next_id(self) -> int:
+        """The next track id to issue (the official ``prev_id``)."""
+        return 0 if self._state is None else self._state.next_id
+
+    def reset(self) -> None:
+        """Forget everything, including the id counter (official ``reset``: prev_id = 0)."""
+        self._state = None
+
+    def _timing(self, st: _BankState, timestamp: float) -> tuple[np.float32, bool, np.float32]:
+        dt = time_delta(timestamp, st.timestamp)
+        mask = bool(abs(dt) <= np.float32(self._config.max_time_interval))
+        interval = dt if (dt != 0 and mask) else np.float32(self._config.default_time_interval)
+        return dt, mask, interval
+
+    def get(self, timestamp, lidar2global) -> TemporalInputs | None:
+        """Temporal inputs of the frame at ``timestamp`` (§5.1), without changing the bank.
+
+        timestamp:    seconds, float (float64)
+        lidar2global: [4, 4] float64, this frame's lidar -> global transform
+        returns None when there is no cache (first frame, after ``reset``): run head_first,
+        whose graph uses time_interval = default_time_interval. The projection is done
+        whatever the mask, as in the official code (§9.3).
+        """
+        t = check_timestamp(timestamp)
+        pose = check_pose("lidar2global", lidar2global)
+        st = self._state
+        if st is None:
+            return None
+        dt, mask, interval = self._timing(st, t)
+        anchors = project_anchors(st.cached_anchor, relative_pose(pose, st.lidar2global), dt)
+        return TemporalInputs(
+            cached_feature=st.cached_feature[None],
+            cached_anchor=_read_only(anchors[None]),
+            mask=_read_only(np.array([mask], dtype=bool)),
+            time_interval=_read_only(np.array([interval], dtype=np.float32)),
+        )
+
+    def commit(
+        self,
+        timestamp,
+        lidar2global,
+        temporal: TemporalInputs | None,
+        *,
+        instance_feature: np.ndarray,
+        anchor: np.ndarray,
+        classification: np.ndarray,
+        quality: np.ndarray,
+    ) -> FrameResult:
+        """Cache the frame (§5.4), assign ids (§5.5 or Algorithm 1) and decode (§6).
+
+        timestamp, lidar2global: the same values that were given to ``get`` for this frame
+        temporal:         what ``get`` returned for this frame (None: the frame ran head_first)
+        instance_feature: [1, N, C] float32, final features ([N, C] accepted)
+        anchor:           [1, N, 11] float32, final anchors
+        classification:   [1, N, num_classes] float32, final class logits
+        quality:          [1, N, 2] float32, final quality logits (centerness, yawness)
+
+        All inputs are validated before anything changes; on any error the bank is unchanged.
+        """
+        cfg = self._config
+        n, nt = cfg.num_anchor, cfg.num_temp_instances
+        t = check_timestamp(timestamp)
+        pose = check_pose("lidar2global", lidar2global)
+        feat = check_array("instance_feature", instance_feature, (n, cfg.embed_dims), np.float32)
+        anc = check_array("anchor", anchor, (n, ANCHOR_DIM), np.float32)
+        cls = check_array("classification", classification, (n, None), np.float32)
+        qual = check_array("quality", quality, (n, 2), np.float32)
+        st = self._state
+        mask = self._check_temporal(st, t, temporal)
+
+        confidence = sigmoid(cls.max(axis=1))  # [N], undecayed
+        temp_confidence = confidence.copy()
+        if st is not None:  # decay by slot position, even when mask is False (§9.4)
+            decayed = st.confidence * np.float32(cfg.confidence_decay)
+            temp_confidence[:nt] = np.maximum(decayed, temp_confidence[:nt])
+        cache_index = topk_indices(temp_confidence, nt)
+
+        carried = st.instance_id if (st is not None and mask) else np.full(n, -1, dtype=np.int64)
+        ids, next_id = assign_instance_ids(carried, confidence, self.next_id, cfg.id_threshold)
+        detections = decode(
+            cls, qual, anc, ids,
+            num_output=cfg.num_output,
+            cls_threshold=cfg.id_threshold,
+            aligned_cls_scores=cfg.aligned,
+        )
+        carried_next = np.full(n, -1, dtype=np.int64)
+        carried_next[:nt] = ids[cache_index]
+        new_state = _BankState(
+            timestamp=t,
+            lidar2global=_read_only(pose),
+            cached_feature=_read_only(feat[cache_index]),
+            cached_anchor=_read_only(anc[cache_index]),
+            confidence=_read_only(temp_confidence[cache_index]),
+            temp_confidence=_read_only(temp_confidence),
+            instance_id=_read_only(carried_next),
+            next_id=next_id,
+        )
+        self._state = new_state
+        return FrameResult(detections=detections, instance_id=ids, cache_index=cache_index)
+
+    def _check_temporal(self, st: _BankState | None, t: float, temporal: TemporalInputs | None) -> bool | None:
+        """The frame's mask (None on a first frame); refuses temporal inputs that don't fit the bank."""
+        if st is None:
+            if temporal is not None:
+                raise ValueError("temporal: expected None (the bank has no cache, the frame runs head_first), got TemporalInputs")
+            return None
+        if temporal is None:
+            raise ValueError(
+                f"temporal: expected the TemporalInputs of bank.get() (the bank holds a cache from "
+                f"t={st.timestamp!r}), got None; call reset() first to run head_first"
+            )
+        _, mask, interval = self._timing(st, t)
+        got_mask = np.asarray(temporal.mask).reshape(-1)
+        got_interval = np.asarray(temporal.time_interval).reshape(-1)
+        if got_mask.tolist() != [mask] or got_interval.tolist() != [float(interval)]:
+            raise ValueError(
+                f"temporal: expected mask [{mask}] and time_interval [{interval}] for timestamp {t!r}, "
+                f"got mask {got_mask.tolist()} and time_interval {got_interval.tolist()} "
+                f"(was get() called with another timestamp?)"
+            )
+        return mask
+
+    # -- persistence ---------------------------------------------------------------------------
+
+    def _state_shapes(self) -> dict[str, tuple[tuple, np.dtype]]:
+        c = self._config
+        return {
+            "has_cache": ((), np.dtype(bool)),
+            "timestamp": ((), np.dtype(np.float64)),
+            "lidar2global": ((4, 4), np.dtype(np.float64)),
+            "cached_feature": ((c.num_temp_instances, c.embed_dims), np.dtype(np.float32)),
+            "cached_anchor": ((c.num_temp_instances, ANCHOR_DIM), np.dtype(np.float32)),
+            "confidence": ((c.num_temp_instances,), np.dtype(np.float32)),
+            "temp_confidence": ((c.num_anchor,), np.dtype(np.float32)),
+            "instance_id": ((c.num_anchor,), np.dtype(np.int64)),
+            "next_id": ((), np.dtype(np.int64)),
+        }
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The bank state as numpy arrays (scalars as 0-d arrays), for ``np.savez``.
+
+        has_cache [] bool; timestamp [] float64; lidar2global [4, 4] float64;
+        cached_feature [N_t, C] float32; cached_anchor [N_t, 11] float32 (previous frame's
+        lidar coordinates, unprojected); confidence [N_t] float32; temp_confidence [N] float32;
+        instance_id [N] int64 (carried ids, -1 padded); next_id [] int64.
+        Without a cache every array has its usual shape, filled with zeros (ids with -1).
+        """
+        st = self._state
+        if st is None:
+            out = {k: np.zeros(shape, dtype) for k, (shape, dtype) in self._state_shapes().items()}
+            out["instance_id"][:] = -1
+            return out
+        return {
+            "has_cache": np.array(True),
+            "timestamp": np.array(st.timestamp, dtype=np.float64),
+            "lidar2global": st.lidar2global.copy(),
+            "cached_feature": st.cached_feature.copy(),
+            "cached_anchor": st.cached_anchor.copy(),
+            "confidence": st.confidence.copy(),
+            "temp_confidence": st.temp_confidence.copy(),
+            "instance_id": st.instance_id.copy(),
+            "next_id": np.array(st.next_id, dtype=np.int64),
+        }
+
+    def load_state_dict(self, state: Mapping[str, np.ndarray]) -> None:
+        """Restore a state from ``state_dict()`` (or ``np.load`` of its ``np.savez``).
+
+        Raises ``ValueError`` naming the key for missing or unexpected keys and wrong shapes or
+        dtypes; the bank is unchanged then.
+        """
+        shapes = self._state_shapes()
+        keys = set(state.keys())
+        if keys != set(shapes):
+            missing, extra = sorted(set(shapes) - keys), sorted(keys - set(shapes))
+            raise ValueError(f"state_dict: expected keys {sorted(shapes)}, missing {missing}, unexpected {extra}")
+        arrays = {}
+        for key, (shape, dtype) in shapes.items():
+            a = np.asarray(state[key])
+            if a.shape != shape or a.dtype != dtype:
+                raise ValueError(f"state_dict[{key!r}]: expected shape {shape} {dtype.name}, got {a.shape} {a.dtype}")
+            arrays[key] = a
+        if not bool(arrays["has_cache"]):
+            self._state = None
+            return
+        next_id = int(arrays["next_id"])
+        ids = arrays["instance_id"]
+        nt = self._config.num_temp_instances
+        if next_id < 0 or np.any(ids < -1) or np.any(ids >= next_id) or np.any(ids[nt:] != -1):
+            raise ValueError(
+                f"state_dict['instance_id']: expected ids in -1..next_id-1={next_id - 1} with -1 "
+                f"from slot {nt} on, got range {ids.min()}..{ids.max()} (next_id {next_id})"
+            )
+        self._state = _BankState(
+            timestamp=check_timestamp(arrays["timestamp"]),
+            lidar2global=_read_only(check_pose("state_dict['lidar2global']", arrays["lidar2global"])),
+            cached_feature=_read_only(arrays["cached_feature"].copy()),
+            cached_anchor=_read_only(arrays["cached_anchor"].copy()),
+            confidence=_read_only(arrays["confidence"].copy()),
+            temp_confidence=_read_only(arrays["temp_confidence"].copy()),
+            instance_id=_read_only(ids.copy()),
+            next_id=next_id,
+        )
