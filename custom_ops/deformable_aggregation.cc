@@ -1,0 +1,392 @@
+// sparse4d::DeformableAggregation (since_version 1): the Sparse4D multi-view,
+// multi-scale deformable feature aggregation, with the official CUDA kernel's forward
+// semantics (spec §7.3) and a deterministic summation order.
+//
+// Inputs
+//   0 mc_ms_feat         f32        [bs, F, C]           rows: camera-major, level, (h, w)
+//   1 spatial_shape      i32 | i64  [K, L, 2]            (H, W) per camera and level
+//   2 scale_start_index  i32 | i64  [K, L]               row offset of (camera, level) in F
+//   3 sampling_location  f32        [bs, A, P, K, 2]     (u, v) normalised to the image
+//   4 weights            f32        [bs, A, P, K, L, G]
+// Output
+//   0 output             f32        [bs, A, C]
+//
+// out[b, a, c] = sum over p, then camera, then level of
+//     weights[b, a, p, cam, l, c / (C / G)] * bilinear(map(b, cam, l), u, v)[c]
+// A (p, cam) sample counts only if 0 < u < 1 and 0 < v < 1 (NaN and Inf fail the test
+// and are skipped before any feature read). x = u * W - 0.5, y = v * H - 0.5; corners
+// outside the map read as zero.
+//
+// Every (b, a) output row is computed by one task of onnxruntime's intra-op thread pool
+// in a fixed order, so results are bitwise identical for any thread count.
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <exception>
+#include <string>
+#include <vector>
+
+#include "sparse4d_ops.h"
+
+namespace sparse4d {
+namespace {
+
+#define S4D_RETURN_IF_ERROR(expr)            \
+  do {                                       \
+    if (OrtStatus* s4d_status_ = (expr)) {   \
+      return s4d_status_;                    \
+    }                                        \
+  } while (0)
+
+constexpr const char* kOpName = "DeformableAggregation";
+constexpr size_t kNumInputs = 5;
+constexpr const char* kInputNames[kNumInputs] = {"mc_ms_feat", "spatial_shape", "scale_start_index",
+                                                 "sampling_location", "weights"};
+// spatial_shape values must fit the 32-bit index math of the official kernel; this also
+// keeps every float -> int64 corner conversion in range.
+constexpr int64_t kMaxSide = INT32_MAX;
+
+struct OpDef {
+  OrtCustomOp base;  // first member: onnxruntime hands back &base as const OrtCustomOp*
+  const OrtApi* api;
+};
+
+const OrtApi* ApiOf(const OrtCustomOp* op) { return reinterpret_cast<const OpDef*>(op)->api; }
+
+OrtStatus* Invalid(const OrtApi* api, const std::string& message) {
+  return api->CreateStatus(ORT_INVALID_ARGUMENT, (std::string(kOpName) + ": " + message).c_str());
+}
+
+std::string DimsToString(const std::vector<int64_t>& dims) {
+  std::string s = "[";
+  for (size_t i = 0; i < dims.size(); ++i) s += (i ? ", " : "") + std::to_string(dims[i]);
+  return s + "]";
+}
+
+// One dimension of an expected shape: a fixed value, or free (value < 0) and shown by name.
+struct Dim {
+  int64_t value;
+  const char* name;
+};
+
+struct Input {
+  ONNXTensorElementDataType type = ONNX_TENSOR_ELEMENT_DATA_TYPE_UNDEFINED;
+  std::vector<int64_t> dims;
+  const void* data = nullptr;
+};
+
+OrtStatus* ReadInput(const OrtApi* api, OrtKernelContext* context, size_t index, Input* in) {
+  const OrtValue* value = nullptr;
+  S4D_RETURN_IF_ERROR(api->KernelContext_GetInput(context, index, &value));
+  if (value == nullptr) return Invalid(api, std::string("input '") + kInputNames[index] + "' is missing");
+  OrtTensorTypeAndShapeInfo* info = nullptr;
+  S4D_RETURN_IF_ERROR(api->GetTensorTypeAndShape(value, &info));
+  size_t rank = 0;
+  OrtStatus* status = api->GetTensorElementType(info, &in->type);
+  if (status == nullptr) status = api->GetDimensionsCount(info, &rank);
+  if (status == nullptr) {
+    in->dims.resize(rank);
+    status = api->GetDimensions(info, in->dims.data(), rank);
+  }
+  api->ReleaseTensorTypeAndShapeInfo(info);
+  if (status != nullptr) return status;
+  void* data = nullptr;
+  // The 1.21 C API has no const accessor; the data is only read.
+  S4D_RETURN_IF_ERROR(api->GetTensorMutableData(const_cast<OrtValue*>(value), &data));
+  in->data = data;
+  return nullptr;
+}
+
+OrtStatus* CheckType(const OrtApi* api, size_t index, const Input& in, bool integer) {
+  const bool ok = integer ? (in.type == ONNX_TENSOR_ELEMENT_DATA_TYPE_INT32 ||
+                             in.type == ONNX_TENSOR_ELEMENT_DATA_TYPE_INT64)
+                          : in.type == ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT;
+  if (ok) return nullptr;
+  return Invalid(api, std::string("input '") + kInputNames[index] + "' must be " +
+                          (integer ? "int32 or int64" : "float32") + ", got ONNX element type " +
+                          std::to_string(static_cast<int>(in.type)));
+}
+
+OrtStatus* CheckShape(const OrtApi* api, size_t index, const Input& in, const std::vector<Dim>& expected) {
+  bool ok = in.dims.size() == expected.size();
+  for (size_t i = 0; ok && i < expected.size(); ++i) ok = expected[i].value < 0 || in.dims[i] == expected[i].value;
+  if (ok) return nullptr;
+  std::string layout = "[", want = "[";
+  for (size_t i = 0; i < expected.size(); ++i) {
+    layout += (i ? ", " : "") + std::string(expected[i].name);
+    want += (i ? ", " : "") + (expected[i].value < 0 ? std::string(expected[i].name) : std::to_string(expected[i].value));
+  }
+  return Invalid(api, std::string("input '") + kInputNames[index] + "' must have shape " + layout + "] = " + want +
+                          "], got " + DimsToString(in.dims));
+}
+
+int64_t IndexAt(const Input& in, int64_t i) {
+  return in.type == ONNX_TENSOR_ELEMENT_DATA_TYPE_INT32 ? static_cast<const int32_t*>(in.data)[i]
+                                                        : static_cast<const int64_t*>(in.data)[i];
+}
+
+// One feature map (camera, level), validated to lie inside mc_ms_feat.
+struct Level {
+  int64_t H, W, row0;
+  float Hf, Wf;
+};
+
+struct Job {
+  const float* feat;
+  const float* loc;
+  const float* weights;
+  float* out;
+  const Level* levels;
+  const float* zeros;  // C zeros: the "row" of an outside corner
+  int64_t A, P, K, L, G, C, D, F;
+};
+
+// out[c] += a00 r00[c] + a01 r01[c] + a10 r10[c] + a11 r11[c] over one group's channels.
+inline void AccumulateCorners(float* __restrict out, const float* __restrict r00, const float* __restrict r01,
+                              const float* __restrict r10, const float* __restrict r11, float a00, float a01,
+                              float a10, float a11, int64_t n) {
+  for (int64_t c = 0; c < n; ++c) out[c] += a00 * r00[c] + a01 * r01[c] + a10 * r10[c] + a11 * r11[c];
+}
+
+// Computes output row `row` = b * A + a.
+void ComputeRow(void* user_data, size_t row_index) {
+  const Job& j = *static_cast<const Job*>(user_data);
+  const int64_t row = static_cast<int64_t>(row_index);
+  const int64_t b = row / j.A;
+  const int64_t C = j.C, D = j.D, G = j.G, L = j.L, K = j.K;
+  float* out = j.out + row * C;
+  std::fill(out, out + C, 0.0f);
+  const float* feat_b = j.feat + b * j.F * C;
+  const float* loc_row = j.loc + row * j.P * K * 2;
+  const float* w_row = j.weights + row * j.P * K * L * G;
+
+  for (int64_t p = 0; p < j.P; ++p) {
+    for (int64_t cam = 0; cam < K; ++cam) {
+      const float u = loc_row[(p * K + cam) * 2];
+      const float v = loc_row[(p * K + cam) * 2 + 1];
+      // Strict open interval; written so that NaN fails it.
+      if (!(u > 0.0f && u < 1.0f && v > 0.0f && v < 1.0f)) continue;
+      const float* w_pc = w_row + (p * K + cam) * L * G;
+      for (int64_t l = 0; l < L; ++l) {
+        const Level& lv = j.levels[cam * L + l];
+        const float x = u * lv.Wf - 0.5f;
+        const float y = v * lv.Hf - 0.5f;
+        const float xf = std::floor(x), yf = std::floor(y);
+        const float lx = x - xf, ly = y - yf;
+        const float hx = 1.0f - lx, hy = 1.0f - ly;
+        // u, v in (0, 1) and H, W < 2^31 keep xf, yf in [-1, 2^31], so these casts are exact.
+        const int64_t x0 = static_cast<int64_t>(xf), y0 = static_cast<int64_t>(yf);
+        const bool in_x0 = x0 >= 0 && x0 < lv.W, in_x1 = x0 + 1 >= 0 && x0 + 1 < lv.W;
+        const bool in_y0 = y0 >= 0 && y0 < lv.H, in_y1 = y0 + 1 >= 0 && y0 + 1 < lv.H;
+        const bool in00 = in_y0 && in_x0, in01 = in_y0 && in_x1, in10 = in_y1 && in_x0, in11 = in_y1 && in_x1;
+        const float* map = feat_b + lv.row0 * C;
+        const float* r00 = in00 ? map + (y0 * lv.W + x0) * C : j.zeros;
+        const float* r01 = in01 ? map + (y0 * lv.W + x0 + 1) * C : j.zeros;
+        const float* r10 = in10 ? map + ((y0 + 1) * lv.W + x0) * C : j.zeros;
+        const float* r11 = in11 ? map + ((y0 + 1) * lv.W + x0 + 1) * C : j.zeros;
+        const float* w_l = w_pc + l * G;
+        for (int64_t g = 0; g < G; ++g) {
+          const float w = w_l[g];
+          const int64_t off = g * D;
+          AccumulateCorners(out + off, r00 + off, r01 + off, r10 + off, r11 + off, in00 ? w * hy * hx : 0.0f,
+                            in01 ? w * hy * lx : 0.0f, in10 ? w * ly * hx : 0.0f, in11 ? w * ly * lx : 0.0f, D);
+        }
+      }
+    }
+  }
+}
+
+OrtStatus* Compute(const OrtApi* api, OrtKernelContext* context) {
+  // ---- Validation: types, shapes, then the index values. ----
+  Input in[kNumInputs];
+  for (size_t i = 0; i < kNumInputs; ++i) S4D_RETURN_IF_ERROR(ReadInput(api, context, i, &in[i]));
+  const Input &feat = in[0], &shape = in[1], &start = in[2], &loc = in[3], &weights = in[4];
+  S4D_RETURN_IF_ERROR(CheckType(api, 0, feat, false));
+  S4D_RETURN_IF_ERROR(CheckType(api, 1, shape, true));
+  S4D_RETURN_IF_ERROR(CheckType(api, 2, start, true));
+  S4D_RETURN_IF_ERROR(CheckType(api, 3, loc, false));
+  S4D_RETURN_IF_ERROR(CheckType(api, 4, weights, false));
+
+  constexpr int64_t kAny = -1;
+  S4D_RETURN_IF_ERROR(CheckShape(api, 0, feat, {{kAny, "bs"}, {kAny, "F"}, {kAny, "C"}}));
+  const int64_t bs = feat.dims[0], F = feat.dims[1], C = feat.dims[2];
+  S4D_RETURN_IF_ERROR(CheckShape(api, 1, shape, {{kAny, "K"}, {kAny, "L"}, {2, "2"}}));
+  const int64_t K = shape.dims[0], L = shape.dims[1];
+  S4D_RETURN_IF_ERROR(CheckShape(api, 2, start, {{K, "K"}, {L, "L"}}));
+  S4D_RETURN_IF_ERROR(CheckShape(api, 3, loc, {{bs, "bs"}, {kAny, "A"}, {kAny, "P"}, {K, "K"}, {2, "2"}}));
+  const int64_t A = loc.dims[1], P = loc.dims[2];
+  S4D_RETURN_IF_ERROR(
+      CheckShape(api, 4, weights, {{bs, "bs"}, {A, "A"}, {P, "P"}, {K, "K"}, {L, "L"}, {kAny, "G"}}));
+  const int64_t G = weights.dims[5];
+  if (G <= 0) return Invalid(api, "input 'weights' must have a group count G (last dim) > 0, got 0");
+  if (C % G != 0) {
+    return Invalid(api, "input 'mc_ms_feat' channel count C must be divisible by the group count G of 'weights', got C=" +
+                            std::to_string(C) + " and G=" + std::to_string(G));
+  }
+
+  std::vector<Level> levels(static_cast<size_t>(K * L));
+  for (int64_t cam = 0; cam < K; ++cam) {
+    for (int64_t l = 0; l < L; ++l) {
+      const int64_t i = cam * L + l;
+      const int64_t H = IndexAt(shape, 2 * i), W = IndexAt(shape, 2 * i + 1), row0 = IndexAt(start, i);
+      const std::string at = "[" + std::to_string(cam) + ", " + std::to_string(l) + "]";
+      if (H < 1 || W < 1 || H > kMaxSide || W > kMaxSide) {
+        return Invalid(api, "input 'spatial_shape' " + at + " must hold (H, W) with 1 <= H, W <= " +
+                                std::to_string(kMaxSide) + ", got (" + std::to_string(H) + ", " + std::to_string(W) +
+                                ")");
+      }
+      // row0 + H * W <= F, written so that nothing overflows.
+      if (row0 < 0 || row0 > F || H > (F - row0) / W) {
+        return Invalid(api, "input 'scale_start_index' " + at + " must satisfy 0 <= start and start + H*W <= F = " +
+                                std::to_string(F) + " (rows of 'mc_ms_feat'), got start = " + std::to_string(row0) +
+                                " with (H, W) = (" + std::to_string(H) + ", " + std::to_string(W) + ")");
+      }
+      levels[static_cast<size_t>(i)] = {H, W, row0, static_cast<float>(H), static_cast<float>(W)};
+    }
+  }
+
+  // ---- Output and the loop nest over (b, a) rows. ----
+  const int64_t out_dims[3] = {bs, A, C};
+  OrtValue* out_value = nullptr;
+  S4D_RETURN_IF_ERROR(api->KernelContext_GetOutput(context, 0, out_dims, 3, &out_value));
+  const int64_t rows = bs * A;
+  if (rows == 0 || C == 0) return nullptr;
+  void* out_data = nullptr;
+  S4D_RETURN_IF_ERROR(api->GetTensorMutableData(out_value, &out_data));
+
+  const std::vector<float> zeros(static_cast<size_t>(C), 0.0f);
+  Job job{static_cast<const float*>(feat.data),
+          static_cast<const float*>(loc.data),
+          static_cast<const float*>(weights.data),
+          static_cast<float*>(out_data),
+          levels.data(),
+          zeros.data(),
+          A, P, K, L, G, C, C / G, F};
+  return api->KernelContext_ParallelFor(context, ComputeRow, static_cast<size_t>(rows), 0, &job);
+}
+
+// ---- Shape inference: output [bs, A, C] from mc_ms_feat and sampling_location. ----
+// Best effort: mismatches are reported by Compute, with the values seen at run time.
+OrtStatus* ORT_API_CALL InferOutputShape(const OrtCustomOp* op, OrtShapeInferContext* context) {
+  const OrtApi* api = ApiOf(op);
+  auto ignore = [api](OrtStatus* status) {
+    if (status != nullptr) api->ReleaseStatus(status);
+    return status != nullptr;
+  };
+  size_t num_inputs = 0;
+  if (ignore(api->ShapeInferContext_GetInputCount(context, &num_inputs)) || num_inputs != kNumInputs) return nullptr;
+  int64_t dims[3];
+  const char* names[3];
+  const size_t sources[3][2] = {{0, 0}, {3, 1}, {0, 2}};  // (input, axis) of bs, A, C
+  for (int k = 0; k < 3; ++k) {
+    const size_t input = sources[k][0], axis = sources[k][1], rank = input == 0 ? 3 : 5;
+    OrtTensorTypeAndShapeInfo* info = nullptr;  // owned by the context
+    size_t got_rank = 0;
+    if (ignore(api->ShapeInferContext_GetInputTypeShape(context, input, &info)) || info == nullptr) return nullptr;
+    if (ignore(api->GetDimensionsCount(info, &got_rank)) || got_rank != rank) return nullptr;
+    int64_t all_dims[5];
+    const char* all_names[5];
+    if (ignore(api->GetDimensions(info, all_dims, rank)) ||
+        ignore(api->GetSymbolicDimensions(info, all_names, rank))) {
+      return nullptr;
+    }
+    dims[k] = all_dims[axis];
+    names[k] = all_names[axis] != nullptr ? all_names[axis] : "";
+    if (dims[k] < 0 && names[k][0] == '\0') return nullptr;  // unknown and unnamed: leave the shape open
+  }
+  OrtTensorTypeAndShapeInfo* out = nullptr;
+  if (ignore(api->CreateTensorTypeAndShapeInfo(&out))) return nullptr;
+  if (!ignore(api->SetTensorElementType(out, ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT)) &&
+      !ignore(api->SetDimensions(out, dims, 3)) && !ignore(api->SetSymbolicDimensions(out, names, 3))) {
+    ignore(api->ShapeInferContext_SetOutputTypeShape(context, 0, out));
+  }
+  api->ReleaseTensorTypeAndShapeInfo(out);
+  return nullptr;
+}
+
+// ---- OrtCustomOp callbacks. ----
+struct Kernel {
+  const OrtApi* api;
+};
+
+OrtStatus* ORT_API_CALL CreateKernel(const OrtCustomOp* op, const OrtApi*, const OrtKernelInfo*, void** kernel) {
+  *kernel = new Kernel{ApiOf(op)};
+  return nullptr;
+}
+
+OrtStatus* ORT_API_CALL KernelCompute(void* kernel, OrtKernelContext* context) {
+  const OrtApi* api = static_cast<Kernel*>(kernel)->api;
+  try {
+    return Compute(api, context);
+  } catch (const std::exception& e) {  // std::bad_alloc from the small vectors above
+    return api->CreateStatus(ORT_RUNTIME_EXCEPTION, (std::string(kOpName) + ": " + e.what()).c_str());
+  }
+}
+
+void ORT_API_CALL KernelDestroy(void* kernel) { delete static_cast<Kernel*>(kernel); }
+
+const char* ORT_API_CALL GetName(const OrtCustomOp*) { return kOpName; }
+const char* ORT_API_CALL GetExecutionProviderType(const OrtCustomOp*) { return "CPUExecutionProvider"; }
+size_t ORT_API_CALL GetInputTypeCount(const OrtCustomOp*) { return kNumInputs; }
+size_t ORT_API_CALL GetOutputTypeCount(const OrtCustomOp*) { return 1; }
+ONNXTensorElementDataType ORT_API_CALL GetInputType(const OrtCustomOp*, size_t index) {
+  // Indices accept int32 or int64: left open here and checked in Compute.
+  return (index == 1 || index == 2) ? ONNX_TENSOR_ELEMENT_DATA_TYPE_UNDEFINED : ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT;
+}
+ONNXTensorElementDataType ORT_API_CALL GetOutputType(const OrtCustomOp*, size_t) {
+  return ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT;
+}
+OrtCustomOpInputOutputCharacteristic ORT_API_CALL Required(const OrtCustomOp*, size_t) {
+  return INPUT_OUTPUT_REQUIRED;
+}
+OrtMemType ORT_API_CALL GetInputMemoryType(const OrtCustomOp*, size_t) { return OrtMemTypeDefault; }
+int ORT_API_CALL VariadicMinArity(const OrtCustomOp*) { return 1; }
+int ORT_API_CALL VariadicHomogeneity(const OrtCustomOp*) { return 1; }
+int ORT_API_CALL GetStartVersion(const OrtCustomOp*) { return 1; }
+int ORT_API_CALL GetEndVersion(const OrtCustomOp*) { return INT32_MAX; }
+size_t ORT_API_CALL NoAliases(int** input_index, int** output_index) {
+  *input_index = nullptr;
+  *output_index = nullptr;
+  return 0;
+}
+void ORT_API_CALL ReleaseNoAliases(int*, int*) {}
+
+OpDef MakeOpDef(const OrtApi* api) {
+  OpDef def{};
+  OrtCustomOp& op = def.base;
+  op.version = kOrtApiVersion;
+  op.GetName = GetName;
+  op.GetExecutionProviderType = GetExecutionProviderType;
+  op.GetInputType = GetInputType;
+  op.GetInputTypeCount = GetInputTypeCount;
+  op.GetOutputType = GetOutputType;
+  op.GetOutputTypeCount = GetOutputTypeCount;
+  op.KernelDestroy = KernelDestroy;
+  op.GetInputCharacteristic = Required;
+  op.GetOutputCharacteristic = Required;
+  op.GetInputMemoryType = GetInputMemoryType;
+  op.GetVariadicInputMinArity = VariadicMinArity;
+  op.GetVariadicInputHomogeneity = VariadicHomogeneity;
+  op.GetVariadicOutputMinArity = VariadicMinArity;
+  op.GetVariadicOutputHomogeneity = VariadicHomogeneity;
+  op.CreateKernelV2 = CreateKernel;
+  op.KernelComputeV2 = KernelCompute;
+  op.InferOutputShapeFn = InferOutputShape;
+  op.GetStartVersion = GetStartVersion;
+  op.GetEndVersion = GetEndVersion;
+  op.GetMayInplace = NoAliases;
+  op.ReleaseMayInplace = ReleaseNoAliases;
+  op.GetAliasMap = NoAliases;
+  op.ReleaseAliasMap = ReleaseNoAliases;
+  def.api = api;
+  return def;
+}
+
+}  // namespace
+
+const OrtCustomOp* DeformableAggregationOp(const OrtApi* api) {
+  static const OpDef def = MakeOpDef(api);
+  return &def.base;
+}
+
+}  // namespace sparse4d

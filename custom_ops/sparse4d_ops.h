@@ -1,0 +1,36 @@
+// Shared declarations of the sparse4d custom-op library.
+//
+// The library speaks only the onnxruntime C API (onnxruntime_c_api.h) and never links
+// libonnxruntime: every call goes through the OrtApi table that onnxruntime hands to
+// RegisterCustomOps. It asks for API version 21 (onnxruntime 1.21) and fills its
+// OrtCustomOp structs at that version, so it loads in every onnxruntime >= 1.21 even
+// when it was compiled against newer headers.
+#pragma once
+
+#include <onnxruntime_c_api.h>
+
+#include <cstdint>
+
+// onnxruntime's ORT_EXPORT is empty on Linux; the library is built with hidden
+// visibility, so its one entry point is exported explicitly.
+#if defined(_WIN32)
+#define SPARSE4D_EXPORT __declspec(dllexport)
+#else
+#define SPARSE4D_EXPORT __attribute__((visibility("default")))
+#endif
+
+static_assert(ORT_API_VERSION >= 21, "the onnxruntime headers must be version 1.21 or newer");
+
+namespace sparse4d {
+
+// The OrtApi / OrtCustomOp version this library is written against.
+constexpr uint32_t kOrtApiVersion = 21;
+
+// Custom-op domain of every op in this library.
+constexpr const char* kDomain = "sparse4d";
+
+// sparse4d::DeformableAggregation (since_version 1); see deformable_aggregation.cc.
+// Returns a process-wide op description bound to `api`, which must outlive it.
+const OrtCustomOp* DeformableAggregationOp(const OrtApi* api);
+
+}  // namespace sparse4d
