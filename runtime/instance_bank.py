@@ -13,6 +13,10 @@ Per frame::
     result = bank.commit(timestamp, lidar2global, temporal, instance_feature=..., anchor=...,
                          classification=..., quality=...)   # the only state change
 
+A caller that runs head_first although the bank has a cache (to start afresh after a gap, say)
+passes ``temporal=None, restart=True``: the commit then acts as ``reset()`` plus a first
+frame, still atomically.
+
 ``get`` never changes the bank, and ``commit`` validates everything and computes the new state
 before it replaces the old one in a single assignment, so a frame that fails anywhere leaves
 the bank exactly as it was.
@@ -285,6 +289,11 @@ class InstanceBank:
         return self._state is not None
 
     @property
+    def timestamp(self) -> float | None:
+        """Timestamp (seconds, float64) of the cached frame; None without a cache."""
+        return None if self._state is None else self._state.timestamp
+
+    @property
     def next_id(self) -> int:
         """The next track id to issue (the official ``prev_id``)."""
         return 0 if self._state is None else self._state.next_id
@@ -332,6 +341,7 @@ class InstanceBank:
         anchor: np.ndarray,
         classification: np.ndarray,
         quality: np.ndarray,
+        restart: bool = False,
     ) -> FrameResult:
         """Cache the frame (§5.4), assign ids (§5.5 or Algorithm 1) and decode (§6).
 
@@ -341,6 +351,10 @@ class InstanceBank:
         anchor:           [1, N, 11] float32, final anchors
         classification:   [1, N, num_classes] float32, final class logits
         quality:          [1, N, 2] float32, final quality logits (centerness, yawness)
+        restart:          True when the frame ran head_first although the bank had a cache
+                          (the caller chose to start afresh, e.g. after a gap): the commit then
+                          acts as ``reset()`` followed by a first frame, ids from 0. ``temporal``
+                          must be None.
 
         All inputs are validated before anything changes; on any error the bank is unchanged.
         """
@@ -352,8 +366,11 @@ class InstanceBank:
         anc = check_array("anchor", anchor, (n, ANCHOR_DIM), np.float32)
         cls = check_array("classification", classification, (n, None), np.float32)
         qual = check_array("quality", quality, (n, 2), np.float32)
-        st = self._state
+        if restart and temporal is not None:
+            raise ValueError("temporal: expected None with restart=True (the frame ran head_first), got TemporalInputs")
+        st = None if restart else self._state
         mask = self._check_temporal(st, t, temporal)
+        next_id = 0 if st is None else st.next_id
 
         confidence = sigmoid(cls.max(axis=1))  # [N], undecayed
         temp_confidence = confidence.copy()
@@ -363,7 +380,7 @@ class InstanceBank:
         cache_index = topk_indices(temp_confidence, nt)
 
         carried = st.instance_id if (st is not None and mask) else np.full(n, -1, dtype=np.int64)
-        ids, next_id = assign_instance_ids(carried, confidence, self.next_id, cfg.id_threshold)
+        ids, next_id = assign_instance_ids(carried, confidence, next_id, cfg.id_threshold)
         detections = decode(
             cls, qual, anc, ids,
             num_output=cfg.num_output,
@@ -394,7 +411,7 @@ class InstanceBank:
         if temporal is None:
             raise ValueError(
                 f"temporal: expected the TemporalInputs of bank.get() (the bank holds a cache from "
-                f"t={st.timestamp!r}), got None; call reset() first to run head_first"
+                f"t={st.timestamp!r}), got None; pass restart=True (or call reset() first) to run head_first"
             )
         _, mask, interval = self._timing(st, t)
         got_mask = np.asarray(temporal.mask).reshape(-1)
