@@ -26,7 +26,6 @@ import numpy as np
 # length) although the official code calls it W; the names follow the official code.
 X, Y, Z, W, L, H, SIN_YAW, COS_YAW, VX, VY, VZ = range(11)
 ANCHOR_DIM = 11
-BOX_DIM = 10
 # Quality channels (spec §9.10): centerness is used at inference, yawness is not.
 CNS, YNS = 0, 1
 

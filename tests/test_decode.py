@@ -112,3 +112,10 @@ def test_sigmoid_saturates_without_overflow_warnings():
         out = sigmoid(np.array([-1000.0, -20.0, 0.0, 20.0, 1000.0], np.float32))
     assert out.dtype == np.float32
     np.testing.assert_allclose(out, [0.0, 2.0611537e-09, 0.5, 1.0, 1.0], rtol=1e-6)
+
+
+def test_a_threshold_nobody_reaches_gives_empty_arrays_of_the_right_shape():
+    f = golden.frame("A", 0)
+    det = decode_golden(f, cls_threshold=0.99)
+    assert len(det) == 0
+    assert det.boxes_3d.shape == (0, 10) and det.instance_ids.shape == (0,) and det.slot_index.dtype == np.int64

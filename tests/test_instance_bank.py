@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import golden
-from runtime.decode import COS_YAW, SIN_YAW, VX, VY, X, Y
+from runtime.decode import COS_YAW, SIN_YAW
 from runtime.instance_bank import (
     InstanceBank,
     InstanceBankConfig,
