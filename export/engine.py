@@ -10,6 +10,12 @@ import torch
 from .model import HEAD_OUTPUTS, HeadFirst, HeadTemporal, Sparse4D
 
 
+def _tensor(x) -> torch.Tensor:
+    """numpy -> tensor without a copy, unless the array is read-only."""
+    x = np.asarray(x)
+    return torch.from_numpy(x if x.flags.writeable else x.copy())
+
+
 class TorchEngine:
     """Runs the encoder and the two head variants (first frame, temporal) eagerly."""
 
@@ -44,12 +50,12 @@ class TorchEngine:
     @torch.inference_mode()
     def encode(self, img: np.ndarray) -> np.ndarray:
         """img [1, K, 3, H, W] float32 -> feature [1, F, 256] float32."""
-        return self.model.encode(torch.from_numpy(img)).numpy()
+        return self.model.encode(_tensor(img)).numpy()
 
     @torch.inference_mode()
     def head_first(self, feature, projection_mat, image_wh) -> dict[str, np.ndarray]:
         """-> instance_feature [1, 900, 256], anchor [1, 900, 11], classification [1, 900, 10], quality [1, 900, 2]."""
-        out = self._head_first(*(torch.from_numpy(np.asarray(x)) for x in (feature, projection_mat, image_wh)))
+        out = self._head_first(*(_tensor(x) for x in (feature, projection_mat, image_wh)))
         return {k: v.numpy() for k, v in zip(HEAD_OUTPUTS, out)}
 
     @torch.inference_mode()
@@ -57,5 +63,5 @@ class TorchEngine:
                       time_interval) -> dict[str, np.ndarray]:
         """As head_first, plus cached_feature [1, 600, 256], cached_anchor [1, 600, 11], mask [1] bool, time_interval [1]."""
         args = (feature, projection_mat, image_wh, cached_feature, cached_anchor, mask, time_interval)
-        out = self._head_temporal(*(torch.from_numpy(np.asarray(x)) for x in args))
+        out = self._head_temporal(*(_tensor(x) for x in args))
         return {k: v.numpy() for k, v in zip(HEAD_OUTPUTS, out)}
