@@ -1,0 +1,252 @@
+"""nuScenes detection and tracking submission files (spec §6.3).
+
+The conversion follows the official result formatter of Sparse4Dv3:
+- the box centre is the gravity centre; nuScenes ``size`` = wlh = (box[4], box[3], box[5])
+  (box index 3 is the extent along the heading, nuScenes length, spec §4.0);
+- ``rotation`` is the quaternion [w, x, y, z] of lidar->ego->global composed with a
+  rotation about z by yaw (q and -q are the same rotation; the sign may differ from the
+  official file, the nuScenes evaluator reads only the yaw);
+- ``velocity`` = (vx, vy, 0) rotated into the global frame, first two components;
+- boxes whose ego-frame centre is farther (in x, y) than the class range of the nuScenes
+  ``detection_cvpr_2019`` config are dropped, in detection and tracking alike;
+- the attribute is a heuristic on the class and the global speed (> 0.2 m/s);
+- tracking keeps the slots whose ``cls_scores`` >= 0.2 (spec §9.5: in effect the top-M
+  by fused score), drops barrier, traffic_cone and construction_vehicle, and writes
+  tracking_score = fused score and tracking_id = str(track id).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from runtime.rig import check_rigid
+
+# Sparse4Dv3 classifier order (spec §1).
+CLASS_NAMES = (
+    "car",
+    "truck",
+    "construction_vehicle",
+    "bus",
+    "trailer",
+    "barrier",
+    "motorcycle",
+    "bicycle",
+    "pedestrian",
+    "traffic_cone",
+)
+# nuScenes detection_cvpr_2019 class_range, metres from the ego origin in x, y.
+CLASS_RANGE = {
+    "car": 50.0,
+    "truck": 50.0,
+    "bus": 50.0,
+    "trailer": 50.0,
+    "construction_vehicle": 50.0,
+    "pedestrian": 40.0,
+    "motorcycle": 40.0,
+    "bicycle": 40.0,
+    "traffic_cone": 30.0,
+    "barrier": 30.0,
+}
+TRACKING_THRESHOLD = 0.2
+TRACKING_DROPPED = ("barrier", "traffic_cone", "construction_vehicle")
+MOVING_SPEED = 0.2  # m/s
+# Submission "meta" of a camera-only method.
+CAMERA_META = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": False}
+
+_VEHICLES = ("car", "construction_vehicle", "bus", "truck", "trailer")
+_CYCLES = ("bicycle", "motorcycle")
+
+
+def attribute_name(class_name: str, speed: float) -> str:
+    """nuScenes attribute of a detection from its class and global speed (m/s), as the official formatter."""
+    if class_name not in CLASS_RANGE:
+        raise ValueError(f"class_name: expected one of {list(CLASS_NAMES)}, got {class_name!r}")
+    if class_name in ("barrier", "traffic_cone"):
+        return ""
+    if speed > MOVING_SPEED:
+        if class_name in _VEHICLES:
+            return "vehicle.moving"
+        return "cycle.with_rider" if class_name in _CYCLES else "pedestrian.moving"
+    if class_name == "pedestrian":
+        return "pedestrian.standing"
+    if class_name == "bus":
+        return "vehicle.stopped"
+    return "cycle.without_rider" if class_name in _CYCLES else "vehicle.parked"
+
+
+@dataclass
+class FrameResults:
+    """One frame's decoded output in the lidar frame (the fields a Session result has).
+
+    boxes: [N, 10] (x, y, z, size along heading, size across, height, yaw, vx, vy, vz)
+    scores: [N] fused score; cls_scores: [N] as the decoder gives them (spec §9.5);
+    labels: [N] int64 into CLASS_NAMES; track_ids: [N] int64.
+    """
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    cls_scores: np.ndarray
+    labels: np.ndarray
+    track_ids: np.ndarray
+
+
+@dataclass
+class Sample:
+    """What a submission needs of one keyframe: the results and where the lidar was.
+
+    results: any object with the FrameResults fields. lidar2ego, ego2global: [4, 4] float64.
+    """
+
+    results: object
+    lidar2ego: np.ndarray
+    ego2global: np.ndarray
+
+
+def _rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
+    """[4] unit quaternion (w, x, y, z), w >= 0, of a [3, 3] rotation."""
+    m = r
+    tr = np.trace(m)
+    if tr > 0:
+        s = 2.0 * np.sqrt(1.0 + tr)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] >= m[1, 1] and m[0, 0] >= m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] >= m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = np.array(q, dtype=np.float64)
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def _field(results, name: str, where: str, dtype_kind: str, n: int | None, width: int | None = None):
+    try:
+        value = np.asarray(getattr(results, name))
+    except AttributeError:
+        raise ValueError(f"{where}.{name}: missing (results need boxes, scores, cls_scores, labels, track_ids)") from None
+    shape = [n if n is not None else "N"] + ([width] if width else [])
+    if value.ndim != len(shape) or (width and value.shape[1] != width) or (n is not None and value.shape[0] != n):
+        raise ValueError(f"{where}.{name}: expected shape {shape}, got {list(value.shape)}")
+    if value.dtype.kind not in dtype_kind:
+        raise ValueError(f"{where}.{name}: expected a {'integer' if dtype_kind == 'iu' else 'float'} array, got {value.dtype}")
+    if dtype_kind == "f" and not np.isfinite(value).all():
+        raise ValueError(f"{where}.{name}: expected finite values")
+    return value
+
+
+def _global_boxes(results, lidar2ego, ego2global, where: str):
+    """Per-box nuScenes fields of one frame, arrays of N; and the keep mask of the class range."""
+    boxes = _field(results, "boxes", where, "f", None, 10).astype(np.float64)
+    n = len(boxes)
+    scores = _field(results, "scores", where, "f", n).astype(np.float64)
+    labels = _field(results, "labels", where, "iu", n).astype(np.int64)
+    if n and (labels.min() < 0 or labels.max() >= len(CLASS_NAMES)):
+        raise ValueError(f"{where}.labels: expected values in [0, {len(CLASS_NAMES)}), got {labels.min()}..{labels.max()}")
+    lidar2ego = check_rigid(f"{where}.lidar2ego", lidar2ego)
+    ego2global = check_rigid(f"{where}.ego2global", ego2global)
+
+    centre_h = np.concatenate([boxes[:, :3], np.ones((n, 1))], axis=1)
+    centre_ego = centre_h @ lidar2ego.T
+    translation = (centre_ego @ ego2global.T)[:, :3]
+    size = boxes[:, [4, 3, 5]]
+    r_pose = ego2global[:3, :3] @ lidar2ego[:3, :3]
+    vel3 = np.concatenate([boxes[:, 7:9], np.zeros((n, 1))], axis=1)
+    velocity = (vel3 @ r_pose.T)[:, :2]
+    # q_pose ⊗ q_z(yaw), q_z = (cos(yaw/2), 0, 0, sin(yaw/2)).
+    w0, x0, y0, z0 = _rotation_to_quaternion(r_pose)
+    c, s = np.cos(boxes[:, 6] / 2), np.sin(boxes[:, 6] / 2)
+    rotation = np.stack([w0 * c - z0 * s, x0 * c + y0 * s, y0 * c - x0 * s, z0 * c + w0 * s], axis=1)
+
+    names = [CLASS_NAMES[k] for k in labels]
+    max_range = np.array([CLASS_RANGE[name] for name in names]).reshape(n)
+    in_range = np.hypot(centre_ego[:, 0], centre_ego[:, 1]) <= max_range
+    speed = np.hypot(velocity[:, 0], velocity[:, 1])
+    fields = dict(translation=translation, size=size, rotation=rotation, velocity=velocity)
+    return names, scores, speed, fields, in_range
+
+
+def to_nuscenes_box(box10, label: int, score: float, lidar2ego, ego2global) -> dict:
+    """One lidar-frame box [10] as a nuScenes detection dict (no sample_token, no range filter).
+
+    Keys: translation [3] (global), size [3] wlh, rotation [4] (w, x, y, z), velocity [2]
+    (global), detection_name, detection_score, attribute_name.
+    """
+    one = FrameResults(
+        boxes=np.asarray(box10, dtype=np.float64).reshape(1, -1),
+        scores=np.array([score], dtype=np.float64),
+        cls_scores=np.array([score], dtype=np.float64),
+        labels=np.array([label], dtype=np.int64),
+        track_ids=np.zeros(1, dtype=np.int64),
+    )
+    names, scores, speed, fields, _ = _global_boxes(one, lidar2ego, ego2global, "box")
+    return _entry(fields, 0, names[0], float(scores[0]), float(speed[0]))
+
+
+def _entry(fields: dict, i: int, name: str, score: float, speed: float) -> dict:
+    out = {k: v[i].tolist() for k, v in fields.items()}
+    out.update(detection_name=name, detection_score=score, attribute_name=attribute_name(name, speed))
+    return out
+
+
+def detection_entries(sample_token: str, sample: Sample) -> list[dict]:
+    """nuScenes detection entries of one keyframe: every box inside its class range."""
+    where = f"results_by_token[{sample_token!r}]"
+    names, scores, speed, fields, in_range = _global_boxes(sample.results, sample.lidar2ego, sample.ego2global, where)
+    return [
+        {"sample_token": sample_token, **_entry(fields, i, names[i], float(scores[i]), float(speed[i]))}
+        for i in np.flatnonzero(in_range)
+    ]
+
+
+def tracking_entries(sample_token: str, sample: Sample, threshold: float = TRACKING_THRESHOLD) -> list[dict]:
+    """nuScenes tracking entries of one keyframe (see the module docstring for the filters)."""
+    where = f"results_by_token[{sample_token!r}]"
+    results = sample.results
+    names, scores, speed, fields, in_range = _global_boxes(results, sample.lidar2ego, sample.ego2global, where)
+    n = len(names)
+    cls_scores = _field(results, "cls_scores", where, "f", n)
+    track_ids = _field(results, "track_ids", where, "iu", n)
+    out = []
+    for i in np.flatnonzero(in_range & (cls_scores >= threshold)):
+        if names[i] in TRACKING_DROPPED:
+            continue
+        entry = {"sample_token": sample_token, **{k: v[i].tolist() for k, v in fields.items()}}
+        entry.update(
+            tracking_name=names[i],
+            tracking_score=float(scores[i]),
+            tracking_id=str(int(track_ids[i])),
+        )
+        out.append(entry)
+    return out
+
+
+def _write(path, results_by_token: Mapping[str, Sample], meta, to_entries) -> dict:
+    if not isinstance(results_by_token, Mapping):
+        raise ValueError(f"results_by_token: expected a mapping sample_token -> Sample, got {type(results_by_token).__name__}")
+    submission = {
+        "meta": dict(CAMERA_META if meta is None else meta),
+        "results": {token: to_entries(token, sample) for token, sample in results_by_token.items()},
+    }
+    Path(path).write_text(json.dumps(submission, allow_nan=False))
+    return submission
+
+
+def write_detection_json(path, results_by_token: Mapping[str, Sample], meta: dict | None = None) -> dict:
+    """Write a nuScenes detection submission; meta defaults to CAMERA_META. Returns what was written."""
+    return _write(path, results_by_token, meta, detection_entries)
+
+
+def write_tracking_json(
+    path, results_by_token: Mapping[str, Sample], meta: dict | None = None, threshold: float = TRACKING_THRESHOLD
+) -> dict:
+    """Write a nuScenes tracking submission; meta defaults to CAMERA_META. Returns what was written."""
+    return _write(path, results_by_token, meta, lambda token, sample: tracking_entries(token, sample, threshold))
