@@ -11,10 +11,13 @@ Resampling: the official pipeline resizes with PIL's default filter (BICUBIC,
 Pillow >= 7). PIL is not a dependency here; we resize with ``cv2.resize`` and
 ``INTER_CUBIC``. The two are not the same filter: PIL widens its cubic kernel by
 1/scale when it downsamples (an antialiasing filter), while OpenCV's INTER_CUBIC
-always samples a fixed 4x4 neighbourhood. On a downscale by 0.44 the pixels can
-differ by a few grey levels, most on sharp edges, and that is the only place
-where this preprocessing departs from the official numerics. A source that already
-has the network size is only normalised, and that is bit-exact with mmcv.
+always samples a fixed 4x4 neighbourhood. Measured on the six 1600x900 demo
+keyframe images resized to 704x396 and cropped (Pillow 13, OpenCV 4.11): mean
+|cv2 - PIL| 0.9-1.2 grey levels, max 22-38, 1-4 % of values off by more than 4;
+on sharp edges mostly. (INTER_AREA would be closer: mean 0.35-0.5, max 7-10.)
+That is the only place where this preprocessing departs from the official
+numerics. A source that already has the network size is only normalised, and
+that is bit-exact with mmcv.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)
 # mmcv multiplies by the reciprocal, computed in float64 and applied in float32.
 STDINV = (1.0 / STD.astype(np.float64)).astype(np.float32)
+# cv2 stand-in for PIL's BICUBIC (see the module docstring).
+INTERPOLATION = cv2.INTER_CUBIC
 
 
 @dataclass(frozen=True)
@@ -171,7 +176,7 @@ class Preprocessor:
             scratch = self._resized.get(new_hw)
             if scratch is None:
                 scratch = self._resized[new_hw] = np.empty((*new_hw, 3), dtype=np.uint8)
-            cv2.resize(img, (new_hw[1], new_hw[0]), dst=scratch, interpolation=cv2.INTER_CUBIC)
+            cv2.resize(img, (new_hw[1], new_hw[0]), dst=scratch, interpolation=INTERPOLATION)
             resized = scratch
         new_h, new_w = new_hw
         if x0 >= 0 and y0 >= 0 and x1 <= new_w and y1 <= new_h:
