@@ -209,14 +209,18 @@ class Rig:
             mats.append(augmentation_matrix(scale, crop_x, crop_y))
         return np.stack(mats)
 
-    def lidar2img(self) -> np.ndarray:
-        """[K, 4, 4] float64: A · K4 · lidar2cam, lidar points to network-input pixels (u·d, v·d, d, 1)."""
+    def source_lidar2img(self) -> np.ndarray:
+        """[K, 4, 4] float64: K4 · lidar2cam, lidar points to source-image pixels (u·d, v·d, d, 1)."""
         out = []
-        for cam, a in zip(self.cameras, self.augmentation_matrices()):
+        for cam in self.cameras:
             k4 = np.eye(4)
             k4[:3, :3] = cam.intrinsics
-            out.append(a @ (k4 @ cam.lidar2cam))
+            out.append(k4 @ cam.lidar2cam)
         return np.stack(out)
+
+    def lidar2img(self) -> np.ndarray:
+        """[K, 4, 4] float64: A · K4 · lidar2cam, lidar points to network-input pixels (u·d, v·d, d, 1)."""
+        return self.augmentation_matrices() @ self.source_lidar2img()
 
     def preprocessor(self) -> Preprocessor:
         """A Preprocessor for this rig's cameras, sizes and crop policy."""

@@ -72,9 +72,11 @@ def test_from_ego_is_the_static_calibration(frame):
     assert 0.05 < np.abs(static_l2c[:3, 3] - info_l2c[:3, 3]).max() < 1.0
 
 
-def test_gt_centres_project_onto_cam_instances_center_2d(frame):
+@pytest.mark.parametrize("image", ["network_input", "source"])
+def test_gt_centres_project_onto_cam_instances_center_2d(frame, image):
     rig = demo_rig(frame)
-    l2i = rig.lidar2img()
+    l2i = rig.lidar2img() if image == "network_input" else rig.source_lidar2img()
+    scale, shift = (0.44, 140.0) if image == "network_input" else (1.0, 0.0)
     centres = np.array([inst["bbox_3d"][:3] for inst in frame["instances"]])
     labels = np.array([inst["bbox_label_3d"] for inst in frame["instances"]])
     hom = np.concatenate([centres, np.ones((len(centres), 1))], axis=1)
@@ -84,7 +86,7 @@ def test_gt_centres_project_onto_cam_instances_center_2d(frame):
         depth = p[:, 2]
         uv = p[:, :2] / depth[:, None]
         for ci in frame["cam_instances"][name]:
-            expected = np.array(ci["center_2d"]) * 0.44 - [0.0, 140.0]
+            expected = np.array(ci["center_2d"]) * scale - [0.0, shift]
             cand = (labels == ci["bbox_label_3d"]) & (np.abs(depth - ci["depth"]) < 1e-3)
             assert cand.any(), (name, ci)
             err = np.linalg.norm(uv[cand] - expected, axis=1).min()
