@@ -137,7 +137,7 @@ class InstanceBankConfig:
 
 @dataclass(frozen=True)
 class TemporalInputs:
-    """What ``head_temporal`` needs from the bank (arrays are read-only).
+    """What ``head_temporal`` needs from the bank (fresh arrays the caller owns).
 
     cached_feature: [1, N_t, C] float32, the previous frame's final features of the cached instances
     cached_anchor:  [1, N_t, 11] float32, their anchors projected into the current frame (§5.1,
@@ -324,11 +324,11 @@ class InstanceBank:
             return None
         dt, mask, interval = self._timing(st, t)
         anchors = project_anchors(st.cached_anchor, relative_pose(pose, st.lidar2global), dt)
-        return TemporalInputs(
-            cached_feature=st.cached_feature[None],
-            cached_anchor=_read_only(anchors[None]),
-            mask=_read_only(np.array([mask], dtype=bool)),
-            time_interval=_read_only(np.array([interval], dtype=np.float32)),
+        return TemporalInputs(  # copies: writing into them cannot reach the bank
+            cached_feature=st.cached_feature[None].copy(),
+            cached_anchor=anchors[None],
+            mask=np.array([mask], dtype=bool),
+            time_interval=np.array([interval], dtype=np.float32),
         )
 
     def commit(

@@ -147,11 +147,16 @@ def test_get_does_not_change_the_bank():
     assert_states_equal(before, bank.state_dict())
 
 
-def test_temporal_inputs_are_read_only():
+def test_writing_into_temporal_inputs_cannot_change_the_bank():
     f = golden.frame("A", 1)
-    temporal = bank_after("A", 0).get(f["timestamp"], f["T_global"])
-    with pytest.raises(ValueError):
-        temporal.cached_feature[0, 0, 0] = 1.0
+    bank = bank_after("A", 0, cached_feature=random_features(5, 600)[0])
+    before = bank.state_dict()
+    temporal = bank.get(f["timestamp"], f["T_global"])
+    for a in (temporal.cached_feature, temporal.cached_anchor, temporal.time_interval):
+        a[...] = 7.0
+    assert_states_equal(before, bank.state_dict())
+    again = bank.get(f["timestamp"], f["T_global"])
+    np.testing.assert_array_equal(again.cached_feature[0], before["cached_feature"])
 
 
 # -- commit: cache and ids ---------------------------------------------------------------------
