@@ -1,0 +1,303 @@
+"""Drawing of 3D boxes: camera wireframes, a bird's-eye view, one PNG mosaic per frame, videos.
+
+Boxes are [N, 10] in the lidar frame, as the decoder gives them:
+(x, y, z) gravity centre, size along the heading, size across, height, yaw, vx, vy, vz.
+Colours come from the track ID (a stable hash, the same in every run), or from the class.
+
+CLI::
+
+    python -m runtime.visualize render --rig RIG.json --images CAM0.jpg ... --boxes BOXES.npz --out FRAME.png
+    python -m runtime.visualize video --out OUT.mp4 [--fps 2] FRAME0.png FRAME1.png ...
+
+BOXES.npz holds ``boxes`` [N, 10] and optionally ``track_ids`` [N] and ``labels`` [N].
+"""
+
+from __future__ import annotations
+
+import argparse
+import colorsys
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import cv2
+import numpy as np
+
+NEAR = 0.1  # metres in front of the camera where edges are clipped
+# Corners in the box frame, in units of the half sizes: 0-3 bottom, 4-7 top; 0, 1, 4, 5 are the front.
+_UNIT_CORNERS = np.array(
+    [[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1], [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]],
+    dtype=np.float64,
+)
+# 12 box edges and a cross on the front face (the heading).
+EDGES = (
+    (0, 1), (1, 2), (2, 3), (3, 0),
+    (4, 5), (5, 6), (6, 7), (7, 4),
+    (0, 4), (1, 5), (2, 6), (3, 7),
+    (0, 5), (1, 4),
+)
+# Mosaic layout of the nuScenes camera order (F, FR, FL, B, BL, BR): left-to-right continuous rows.
+NUSCENES_LAYOUT = ((2, 0, 1), (5, 3, 4))
+
+
+def track_color(track_id: int) -> tuple[int, int, int]:
+    """Stable BGR colour of an ID: golden-ratio hue steps, so neighbouring IDs differ."""
+    hue = (int(track_id) * 0.6180339887498949) % 1.0
+    r, g, b = colorsys.hsv_to_rgb(hue, 0.85, 1.0)
+    return int(b * 255), int(g * 255), int(r * 255)
+
+
+def box_colors(n: int, track_ids=None, labels=None) -> list[tuple[int, int, int]]:
+    """N BGR colours: by track ID if given, else by label, else one colour."""
+    if track_ids is not None:
+        return [track_color(t) for t in np.asarray(track_ids).reshape(n)]
+    if labels is not None:
+        return [track_color(1000 + int(k)) for k in np.asarray(labels).reshape(n)]
+    return [(0, 255, 255)] * n
+
+
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+    """boxes [N, >=7] -> corners [N, 8, 3] in the same frame (see the corner order above)."""
+    boxes = np.asarray(boxes, dtype=np.float64)
+    half = boxes[:, None, 3:6] / 2 * _UNIT_CORNERS[None]
+    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
+    x = c * half[..., 0] - s * half[..., 1]
+    y = s * half[..., 0] + c * half[..., 1]
+    return np.stack([x, y, half[..., 2]], axis=-1) + boxes[:, None, :3]
+
+
+def _check_colors(colors, n: int) -> list[tuple[int, int, int]]:
+    if len(colors) != n:
+        raise ValueError(f"colors: expected {n} BGR colours (one per box), got {len(colors)}")
+    return [tuple(int(c) for c in color) for color in colors]
+
+
+def _check_boxes(boxes) -> np.ndarray:
+    boxes = np.asarray(boxes, dtype=np.float64)
+    if boxes.ndim != 2 or boxes.shape[1] < 7:
+        raise ValueError(f"boxes: expected [N, 10] (at least 7 columns), got {list(boxes.shape)}")
+    return boxes
+
+
+def project_edges(corners: np.ndarray, lidar2img: np.ndarray) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """corners [8, 3], lidar2img [4, 4] -> per edge of EDGES the two pixel end points, or None.
+
+    Edges are clipped at NEAR metres in front of the camera; an edge wholly behind is None.
+    """
+    hom = np.concatenate([corners, np.ones((8, 1))], axis=1) @ np.asarray(lidar2img, dtype=np.float64).T
+    out = []
+    for a, b in EDGES:
+        pa, pb = hom[a, :3], hom[b, :3]
+        da, db = pa[2], pb[2]
+        if da < NEAR and db < NEAR:
+            out.append(None)
+            continue
+        if da < NEAR:
+            pa = pa + (pb - pa) * (NEAR - da) / (db - da)
+        elif db < NEAR:
+            pb = pb + (pa - pb) * (NEAR - db) / (da - db)
+        out.append((pa[:2] / pa[2], pb[:2] / pb[2]))
+    return out
+
+
+def _line(img, p, q, color, thickness):
+    h, w = img.shape[:2]
+    # Clip in float first: a near-plane end point can be far outside the int range cv2 draws in.
+    big = 4.0 * max(h, w)
+    p, q = np.clip(p, -big, big), np.clip(q, -big, big)
+    ok, p2, q2 = cv2.clipLine((0, 0, w, h), (int(round(p[0])), int(round(p[1]))), (int(round(q[0])), int(round(q[1]))))
+    if ok:
+        cv2.line(img, p2, q2, color, thickness, cv2.LINE_AA)
+
+
+def draw_cameras(
+    images: Sequence[np.ndarray | None],
+    lidar2img: np.ndarray,
+    boxes: np.ndarray,
+    colors: Sequence[tuple[int, int, int]],
+    thickness: int = 2,
+) -> list[np.ndarray]:
+    """Box wireframes drawn on copies of K BGR images.
+
+    images: K uint8 [H, W, 3] (None: a grey placeholder of 900x1600); lidar2img: [K, 4, 4]
+    mapping lidar points to pixels of *these* images (Rig.source_lidar2img for the camera
+    images, Rig.lidar2img for the network input); boxes: [N, 10]; colors: N BGR tuples.
+    """
+    boxes = _check_boxes(boxes)
+    colors = _check_colors(colors, len(boxes))
+    lidar2img = np.asarray(lidar2img, dtype=np.float64)
+    if lidar2img.shape != (len(images), 4, 4):
+        raise ValueError(f"lidar2img: expected [{len(images)}, 4, 4] (one per image), got {list(lidar2img.shape)}")
+    corners = box_corners(boxes)
+    out = []
+    for img, l2i in zip(images, lidar2img):
+        canvas = np.full((900, 1600, 3), 64, np.uint8) if img is None else img.copy()
+        for corner, color in zip(corners, colors):
+            for edge in project_edges(corner, l2i):
+                if edge is not None:
+                    _line(canvas, edge[0], edge[1], color, thickness)
+        out.append(canvas)
+    return out
+
+
+def draw_bev(
+    boxes: np.ndarray,
+    colors: Sequence[tuple[int, int, int]],
+    size_px: int = 800,
+    range_m: float = 60.0,
+    track_ids=None,
+) -> np.ndarray:
+    """Bird's-eye view [size_px, size_px, 3] uint8 of the lidar frame, lidar y (forward) up.
+
+    The lidar sits at the centre; rings every 10 m out to range_m; each box is its footprint
+    with a line from the centre to the front; track IDs are written beside the boxes.
+    """
+    boxes = _check_boxes(boxes)
+    colors = _check_colors(colors, len(boxes))
+    img = np.full((size_px, size_px, 3), 24, np.uint8)
+    ppm = size_px / (2.0 * range_m)
+    centre = size_px / 2.0
+
+    def px(xy):
+        xy = np.asarray(xy, dtype=np.float64)
+        return np.stack([centre + xy[..., 0] * ppm, centre - xy[..., 1] * ppm], axis=-1)
+
+    for r in range(10, int(range_m) + 1, 10):
+        cv2.circle(img, (int(centre), int(centre)), int(r * ppm), (70, 70, 70), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{r} m", (int(centre + r * ppm * 0.71) + 2, int(centre - r * ppm * 0.71)),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.35, (110, 110, 110), 1, cv2.LINE_AA)
+    ego = px([[0.0, 2.0], [-0.9, -1.5], [0.9, -1.5]]).astype(np.int32)
+    cv2.fillPoly(img, [ego], (200, 200, 200), cv2.LINE_AA)
+    corners = box_corners(boxes)
+    for i, (corner, color) in enumerate(zip(corners, colors)):
+        foot = px(corner[:4, :2])
+        cv2.polylines(img, [np.round(foot).astype(np.int32)], True, color, 2, cv2.LINE_AA)
+        c = px(boxes[i, :2])
+        front = px(corner[[0, 1], :2].mean(axis=0))
+        cv2.line(img, tuple(np.round(c).astype(int)), tuple(np.round(front).astype(int)), color, 2, cv2.LINE_AA)
+        if track_ids is not None:
+            cv2.putText(img, str(int(track_ids[i])), (int(c[0]) + 6, int(c[1]) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, color, 1,
+                        cv2.LINE_AA)
+    cv2.putText(img, "BEV (lidar frame, forward up)", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (200, 200, 200), 1, cv2.LINE_AA)
+    return img
+
+
+def _caption(img, text):
+    cv2.rectangle(img, (0, 0), (12 + 11 * len(text), 28), (255, 255, 255), -1)
+    cv2.putText(img, text, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+
+
+def mosaic(camera_images: Sequence[np.ndarray], bev: np.ndarray, names: Sequence[str] | None = None,
+           tile_width: int = 640) -> np.ndarray:
+    """Camera tiles in rows (the nuScenes layout for 6 cameras, else 3 a row) with the BEV at the right."""
+    k = len(camera_images)
+    layout = NUSCENES_LAYOUT if k == 6 else tuple(tuple(range(r, min(r + 3, k))) for r in range(0, k, 3))
+    tile_h = max(int(round(im.shape[0] * tile_width / im.shape[1])) for im in camera_images)
+    rows = []
+    for row in layout:
+        tiles = []
+        for i in row:
+            im = camera_images[i]
+            t = np.zeros((tile_h, tile_width, 3), np.uint8)
+            h = int(round(im.shape[0] * tile_width / im.shape[1]))
+            t[:h] = cv2.resize(im, (tile_width, h), interpolation=cv2.INTER_AREA)
+            if names is not None:
+                _caption(t, names[i])
+            tiles.append(t)
+        tiles += [np.zeros((tile_h, tile_width, 3), np.uint8)] * (3 - len(tiles))
+        rows.append(np.concatenate(tiles, axis=1))
+    grid = np.concatenate(rows, axis=0)
+    side = grid.shape[0]
+    return np.concatenate([grid, cv2.resize(bev, (side, side), interpolation=cv2.INTER_AREA)], axis=1)
+
+
+def render_frame(
+    images: Sequence[np.ndarray | None],
+    lidar2img: np.ndarray,
+    boxes: np.ndarray,
+    track_ids=None,
+    labels=None,
+    out_png=None,
+    names: Sequence[str] | None = None,
+) -> np.ndarray:
+    """One frame's mosaic: K camera images with box wireframes, and the BEV.
+
+    images: K uint8 BGR; lidar2img: [K, 4, 4] to pixels of these images; boxes: [N, 10] lidar;
+    track_ids, labels: [N] or None (colours by ID, else by label). Writes out_png if given.
+    Returns the mosaic, uint8 [H, W, 3].
+    """
+    boxes = _check_boxes(boxes)
+    colors = box_colors(len(boxes), track_ids, labels)
+    thickness = max(2, int(round(max((im.shape[1] for im in images if im is not None), default=1600) / 500)))
+    cams = draw_cameras(images, lidar2img, boxes, colors, thickness)
+    bev = draw_bev(boxes, colors, track_ids=track_ids)
+    out = mosaic(cams, bev, names)
+    if out_png is not None and not cv2.imwrite(str(out_png), out):
+        raise ValueError(f"out_png: could not write {out_png}")
+    return out
+
+
+def write_video(frames: Iterable, path, fps: float = 2.0) -> int:
+    """Write frames (uint8 BGR arrays or image paths) as an mp4v video; returns the frame count.
+
+    Every frame must have the size of the first.
+    """
+    writer, size, count = None, None, 0
+    try:
+        for i, frame in enumerate(frames):
+            img = cv2.imread(str(frame), cv2.IMREAD_COLOR) if isinstance(frame, (str, Path)) else np.asarray(frame)
+            if img is None:
+                raise ValueError(f"frames[{i}]: could not read {frame}")
+            if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+                raise ValueError(f"frames[{i}]: expected uint8 [H, W, 3], got {img.dtype} {list(img.shape)}")
+            if writer is None:
+                size = (img.shape[1], img.shape[0])
+                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size)
+                if not writer.isOpened():
+                    raise ValueError(f"path: OpenCV cannot open an mp4v writer for {path}")
+            if (img.shape[1], img.shape[0]) != size:
+                raise ValueError(f"frames[{i}]: expected size (W, H) = {size} as frames[0], got {(img.shape[1], img.shape[0])}")
+            writer.write(np.ascontiguousarray(img))
+            count += 1
+    finally:
+        if writer is not None:
+            writer.release()
+    if count == 0:
+        raise ValueError("frames: expected at least one frame, got none")
+    return count
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m runtime.visualize", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("render", help="draw boxes on a rig's camera images and a BEV into one PNG")
+    r.add_argument("--rig", required=True, help="rig JSON (runtime.rig schema)")
+    r.add_argument("--images", nargs="+", required=True, help="one image per rig camera, in rig order")
+    r.add_argument("--boxes", required=True, help="npz with boxes [N, 10], optional track_ids [N], labels [N]")
+    r.add_argument("--out", required=True, help="output PNG")
+    v = sub.add_parser("video", help="join PNG frames into an mp4 (mp4v)")
+    v.add_argument("--out", required=True, help="output .mp4")
+    v.add_argument("--fps", type=float, default=2.0)
+    v.add_argument("frames", nargs="+", help="frame images, in order")
+    args = parser.parse_args(argv)
+
+    if args.command == "video":
+        n = write_video(args.frames, args.out, args.fps)
+        print(f"wrote {n} frames to {args.out}")
+        return 0
+    from runtime.rig import Rig
+
+    rig = Rig.from_json(args.rig)
+    if len(args.images) != len(rig.cameras):
+        parser.error(f"--images: expected {len(rig.cameras)} images (one per rig camera), got {len(args.images)}")
+    images = [cv2.imread(p, cv2.IMREAD_COLOR) for p in args.images]
+    for p, im in zip(args.images, images):
+        if im is None:
+            parser.error(f"--images: cannot read {p}")
+    data = np.load(args.boxes)
+    render_frame(images, rig.source_lidar2img(), data["boxes"], data.get("track_ids"), data.get("labels"), args.out, rig.names)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
