@@ -18,7 +18,10 @@
 // outside the map read as zero.
 //
 // Every (b, a) output row is computed by one task of onnxruntime's intra-op thread pool
-// in a fixed order, so results are bitwise identical for any thread count.
+// in a fixed order, so results are bitwise identical for any thread count. Within a row,
+// the valid samples are gathered into small blocks of "taps" (corner rows, bilinear
+// weights) whose feature rows are prefetched, and each block is then summed in order by
+// a channel loop over the four corner rows that the compiler vectorises.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -141,32 +144,71 @@ struct Job {
   int64_t A, P, K, L, G, C, D, F;
 };
 
-// out[c] += a00 r00[c] + a01 r01[c] + a10 r10[c] + a11 r11[c] over one group's channels.
-inline void AccumulateCorners(float* __restrict out, const float* __restrict r00, const float* __restrict r01,
-                              const float* __restrict r10, const float* __restrict r11, float a00, float a01,
-                              float a10, float a11, int64_t n) {
-  for (int64_t c = 0; c < n; ++c) out[c] += a00 * r00[c] + a01 * r01[c] + a10 * r10[c] + a11 * r11[c];
+// One bilinear sample of one feature map: its four corner rows (top-left, top-right,
+// bottom-left, bottom-right), their bilinear weights, and the G weights of the sample.
+// A corner outside the map has inside = false and points at the zero row.
+struct Tap {
+  const float* row[4];
+  float k[4];
+  bool inside[4];
+  const float* w;
+};
+
+// Taps are gathered (and their rows prefetched) in blocks of this many, then summed in
+// gather order, so the block size never changes the result.
+constexpr int kTapBlock = 16;
+
+inline void PrefetchRow(const float* row, int64_t C) {
+#if defined(__GNUC__)
+  for (int64_t c = 0; c < C; c += 16) __builtin_prefetch(row + c, 0, 1);  // 16 floats: one cache line
+#else
+  (void)row;
+  (void)C;
+#endif
 }
 
-// Computes output row `row` = b * A + a.
+// out[c] += a0 r0[c] + a1 r1[c] + a2 r2[c] + a3 r3[c] over one group's channels.
+inline void AccumulateCorners(float* __restrict out, const float* __restrict r0, const float* __restrict r1,
+                              const float* __restrict r2, const float* __restrict r3, float a0, float a1, float a2,
+                              float a3, int64_t n) {
+  for (int64_t c = 0; c < n; ++c) out[c] += a0 * r0[c] + a1 * r1[c] + a2 * r2[c] + a3 * r3[c];
+}
+
+inline void AccumulateTaps(const Tap* taps, int n, int64_t G, int64_t D, float* out) {
+  for (int i = 0; i < n; ++i) {
+    const Tap& t = taps[i];
+    for (int64_t g = 0; g < G; ++g) {
+      const float w = t.w[g];
+      const int64_t off = g * D;
+      AccumulateCorners(out + off, t.row[0] + off, t.row[1] + off, t.row[2] + off, t.row[3] + off,
+                        t.inside[0] ? w * t.k[0] : 0.0f, t.inside[1] ? w * t.k[1] : 0.0f,
+                        t.inside[2] ? w * t.k[2] : 0.0f, t.inside[3] ? w * t.k[3] : 0.0f, D);
+    }
+  }
+}
+
+// Computes output row `row_index` = b * A + a: the sum over p, then camera, then level.
+// The loop is memory bound at the target sizes (4 KiB of feature rows per sample), so
+// it is built for the baseline ISA; an AVX2 build measured within 5% of it.
 void ComputeRow(void* user_data, size_t row_index) {
   const Job& j = *static_cast<const Job*>(user_data);
   const int64_t row = static_cast<int64_t>(row_index);
   const int64_t b = row / j.A;
-  const int64_t C = j.C, D = j.D, G = j.G, L = j.L, K = j.K;
+  const int64_t C = j.C, G = j.G, L = j.L, K = j.K;
   float* out = j.out + row * C;
   std::fill(out, out + C, 0.0f);
   const float* feat_b = j.feat + b * j.F * C;
   const float* loc_row = j.loc + row * j.P * K * 2;
   const float* w_row = j.weights + row * j.P * K * L * G;
 
+  Tap taps[kTapBlock];
+  int n = 0;
   for (int64_t p = 0; p < j.P; ++p) {
     for (int64_t cam = 0; cam < K; ++cam) {
       const float u = loc_row[(p * K + cam) * 2];
       const float v = loc_row[(p * K + cam) * 2 + 1];
       // Strict open interval; written so that NaN fails it.
       if (!(u > 0.0f && u < 1.0f && v > 0.0f && v < 1.0f)) continue;
-      const float* w_pc = w_row + (p * K + cam) * L * G;
       for (int64_t l = 0; l < L; ++l) {
         const Level& lv = j.levels[cam * L + l];
         const float x = u * lv.Wf - 0.5f;
@@ -178,22 +220,30 @@ void ComputeRow(void* user_data, size_t row_index) {
         const int64_t x0 = static_cast<int64_t>(xf), y0 = static_cast<int64_t>(yf);
         const bool in_x0 = x0 >= 0 && x0 < lv.W, in_x1 = x0 + 1 >= 0 && x0 + 1 < lv.W;
         const bool in_y0 = y0 >= 0 && y0 < lv.H, in_y1 = y0 + 1 >= 0 && y0 + 1 < lv.H;
-        const bool in00 = in_y0 && in_x0, in01 = in_y0 && in_x1, in10 = in_y1 && in_x0, in11 = in_y1 && in_x1;
         const float* map = feat_b + lv.row0 * C;
-        const float* r00 = in00 ? map + (y0 * lv.W + x0) * C : j.zeros;
-        const float* r01 = in01 ? map + (y0 * lv.W + x0 + 1) * C : j.zeros;
-        const float* r10 = in10 ? map + ((y0 + 1) * lv.W + x0) * C : j.zeros;
-        const float* r11 = in11 ? map + ((y0 + 1) * lv.W + x0 + 1) * C : j.zeros;
-        const float* w_l = w_pc + l * G;
-        for (int64_t g = 0; g < G; ++g) {
-          const float w = w_l[g];
-          const int64_t off = g * D;
-          AccumulateCorners(out + off, r00 + off, r01 + off, r10 + off, r11 + off, in00 ? w * hy * hx : 0.0f,
-                            in01 ? w * hy * lx : 0.0f, in10 ? w * ly * hx : 0.0f, in11 ? w * ly * lx : 0.0f, D);
+        Tap& t = taps[n++];
+        t.inside[0] = in_y0 && in_x0;
+        t.inside[1] = in_y0 && in_x1;
+        t.inside[2] = in_y1 && in_x0;
+        t.inside[3] = in_y1 && in_x1;
+        t.row[0] = t.inside[0] ? map + (y0 * lv.W + x0) * C : j.zeros;
+        t.row[1] = t.inside[1] ? map + (y0 * lv.W + x0 + 1) * C : j.zeros;
+        t.row[2] = t.inside[2] ? map + ((y0 + 1) * lv.W + x0) * C : j.zeros;
+        t.row[3] = t.inside[3] ? map + ((y0 + 1) * lv.W + x0 + 1) * C : j.zeros;
+        t.k[0] = hy * hx;
+        t.k[1] = hy * lx;
+        t.k[2] = ly * hx;
+        t.k[3] = ly * lx;
+        t.w = w_row + ((p * K + cam) * L + l) * G;
+        for (int q = 0; q < 4; ++q) PrefetchRow(t.row[q], C);
+        if (n == kTapBlock) {
+          AccumulateTaps(taps, n, G, j.D, out);
+          n = 0;
         }
       }
     }
   }
+  AccumulateTaps(taps, n, G, j.D, out);
 }
 
 OrtStatus* Compute(const OrtApi* api, OrtKernelContext* context) {

@@ -1,0 +1,362 @@
+"""The C++ onnxruntime op sparse4d::DeformableAggregation (custom_ops/, spec §7).
+
+Each test builds a one-node ONNX model, runs it with onnxruntime and the library from
+`runtime._custom_ops.custom_op_library()`, and checks it against a float64 numpy loop
+written here from spec §7.3 (and, where it exists, the torch op in export/ops.py).
+"""
+from __future__ import annotations
+
+import functools
+import math
+import os
+import zlib
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+from onnx import TensorProto, helper
+from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument
+
+from runtime import _custom_ops
+
+try:
+    LIBRARY = _custom_ops.custom_op_library()
+except FileNotFoundError as exc:  # a source checkout without `pip install .`
+    pytest.skip(f"custom-op library not built: {exc}", allow_module_level=True)
+
+INPUT_NAMES = ("mc_ms_feat", "spatial_shape", "scale_start_index", "sampling_location", "weights")
+ONNX_TYPES = {np.float32: TensorProto.FLOAT, np.float64: TensorProto.DOUBLE,
+              np.int32: TensorProto.INT32, np.int64: TensorProto.INT64}
+
+
+# ---------------------------------------------------------------------------- helpers
+
+def make_model(types, symbolic=False):
+    """One DeformableAggregation node; `types` are the numpy dtypes of the five inputs."""
+    shapes = ([["bs", "F", "C"], None, None, ["bs", "A", "P", "K", 2], None] if symbolic else [None] * 5)
+    inputs = [helper.make_tensor_value_info(n, ONNX_TYPES[t], s) for n, t, s in zip(INPUT_NAMES, types, shapes)]
+    output = helper.make_tensor_value_info("output", TensorProto.FLOAT, None)
+    node = helper.make_node("DeformableAggregation", list(INPUT_NAMES), ["output"], domain="sparse4d")
+    graph = helper.make_graph([node], "deformable_aggregation", inputs, [output])
+    return helper.make_model(graph, ir_version=8, opset_imports=[helper.make_opsetid("", 17),
+                                                                 helper.make_opsetid("sparse4d", 1)])
+
+
+@functools.lru_cache(maxsize=None)
+def session(types=(np.float32, np.int32, np.int32, np.float32, np.float32), threads=1, symbolic=False):
+    options = ort.SessionOptions()
+    options.register_custom_ops_library(LIBRARY)
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    model = make_model(types, symbolic).SerializeToString()
+    return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+
+
+def run_op(inputs, threads=1):
+    types = tuple(x.dtype.type for x in inputs)
+    sess = session(types, threads)
+    return sess.run(None, dict(zip(INPUT_NAMES, inputs)))[0]
+
+
+def reference(feat, spatial_shape, start, loc, weights):
+    """Spec §7.3, one (b, a, p, cam, l) sample at a time, in float64."""
+    feat = feat.astype(np.float64)
+    bs, _, C = feat.shape
+    _, A, P, K, _ = loc.shape
+    L, G = weights.shape[4], weights.shape[5]
+    out = np.zeros((bs, A, C))
+    for b in range(bs):
+        for a in range(A):
+            for p in range(P):
+                for cam in range(K):
+                    u, v = float(loc[b, a, p, cam, 0]), float(loc[b, a, p, cam, 1])
+                    if not (0.0 < u < 1.0 and 0.0 < v < 1.0):  # NaN fails too
+                        continue
+                    for lvl in range(L):
+                        H, W = int(spatial_shape[cam, lvl, 0]), int(spatial_shape[cam, lvl, 1])
+                        x, y = u * W - 0.5, v * H - 0.5
+                        x0, y0 = math.floor(x), math.floor(y)
+                        lx, ly = x - x0, y - y0
+                        val = np.zeros(C)
+                        for yi, xi, cw in ((y0, x0, (1 - ly) * (1 - lx)), (y0, x0 + 1, (1 - ly) * lx),
+                                           (y0 + 1, x0, ly * (1 - lx)), (y0 + 1, x0 + 1, ly * lx)):
+                            if 0 <= xi < W and 0 <= yi < H:
+                                val += cw * feat[b, int(start[cam, lvl]) + yi * W + xi]
+                        out[b, a] += np.repeat(weights[b, a, p, cam, lvl].astype(np.float64), C // G) * val
+    return out
+
+
+def torch_reference(inputs):
+    """export.ops.deformable_aggregation on the same inputs, or a skip if it is not there."""
+    ops = pytest.importorskip("export.ops")
+    fn = getattr(ops, "deformable_aggregation", None)
+    if fn is None:
+        pytest.skip("export.ops has no deformable_aggregation yet")
+    torch = pytest.importorskip("torch")
+    return fn(*(torch.from_numpy(np.ascontiguousarray(x)) for x in inputs)).numpy()
+
+
+def make_inputs(rng, bs=1, K=2, L=2, C=64, G=8, A=6, P=4, level_shapes=None, index_dtype=np.int32,
+                lo=-0.25, hi=1.25, shuffled_layout=False):
+    """Random op inputs. level_shapes: [K][L] (H, W); default random per camera and level.
+
+    With shuffled_layout the (camera, level) blocks of mc_ms_feat are stored in a random
+    order with unused rows between them, so only scale_start_index says where each is.
+    """
+    if level_shapes is None:
+        level_shapes = [[(int(rng.integers(1, 9)), int(rng.integers(1, 13))) for _ in range(L)] for _ in range(K)]
+    spatial_shape = np.array(level_shapes, dtype=np.int64).reshape(K, L, 2)
+    sizes = spatial_shape[..., 0] * spatial_shape[..., 1]
+    order = rng.permutation(K * L) if shuffled_layout else np.arange(K * L)
+    start = np.zeros(K * L, dtype=np.int64)
+    row = 0
+    for i in order:
+        row += int(rng.integers(0, 5)) if shuffled_layout else 0
+        start[i] = row
+        row += sizes.reshape(-1)[i]
+    F = row + (3 if shuffled_layout else 0)
+    feat = rng.standard_normal((bs, F, C)).astype(np.float32)
+    loc = rng.uniform(lo, hi, (bs, A, P, K, 2)).astype(np.float32)
+    logits = rng.standard_normal((bs, A, P, K, L, G))
+    weights = np.exp(logits) / np.exp(logits).sum(axis=(2, 3, 4), keepdims=True)  # softmax as in §4.5
+    return [feat, spatial_shape.astype(index_dtype), start.reshape(K, L).astype(index_dtype), loc,
+            weights.astype(np.float32)]
+
+
+# ------------------------------------------------------------------------ correctness
+
+CASES = {
+    "target_layout_small_maps": dict(bs=1, K=6, L=4, C=256, G=8, A=5, P=13,
+                                     level_shapes=[[(8, 22), (4, 11), (2, 6), (1, 3)]] * 6),
+    "C64_K3_bs2_per_camera_levels": dict(bs=2, K=3, L=2, C=64, G=4, A=7, P=3),
+    "C96_K1_G3": dict(bs=1, K=1, L=3, C=96, G=3, A=9, P=5),
+    "C96_G12_bs2_K1_L1": dict(bs=2, K=1, L=1, C=96, G=12, A=4, P=2),
+    "one_pixel_maps": dict(bs=1, K=2, L=2, C=16, G=2, A=6, P=3, level_shapes=[[(1, 1), (1, 2)], [(2, 1), (1, 1)]]),
+    "shuffled_layout_with_gaps": dict(bs=2, K=3, L=3, C=32, G=4, A=5, P=3, shuffled_layout=True),
+}
+
+
+@pytest.mark.parametrize("index_dtype", [np.int32, np.int64])
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_matches_float64_reference(case, index_dtype):
+    rng = np.random.default_rng(zlib.crc32(case.encode()))
+    inputs = make_inputs(rng, index_dtype=index_dtype, **CASES[case])
+    out = run_op(inputs)
+    assert out.shape == (inputs[0].shape[0], inputs[3].shape[1], inputs[0].shape[2])
+    assert out.dtype == np.float32
+    expected = reference(*inputs)
+    assert np.abs(expected).max() > 0.1  # the case exercises real samples
+    np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_matches_torch_op(case):
+    rng = np.random.default_rng(zlib.crc32(case.encode()) + 1)
+    inputs = make_inputs(rng, **CASES[case])
+    expected = torch_reference(inputs)
+    np.testing.assert_allclose(run_op(inputs), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_mixed_int32_shape_and_int64_start_index():
+    rng = np.random.default_rng(3)
+    inputs = make_inputs(rng, K=2, L=3, C=32, G=4)
+    inputs[2] = inputs[2].astype(np.int64)
+    np.testing.assert_allclose(run_op(inputs), reference(*inputs), rtol=1e-5, atol=1e-5)
+
+
+BORDER = np.array([
+    0.0, -0.0, 1.0,                                            # on the border: dropped
+    np.nextafter(np.float32(0), np.float32(-1)),              # just outside
+    np.nextafter(np.float32(1), np.float32(2)),
+    np.nextafter(np.float32(0), np.float32(1)),               # just inside: kept
+    np.nextafter(np.float32(1), np.float32(0)),
+    0.5, 1e-3, 1 - 1e-3,
+], dtype=np.float32)
+
+
+def test_border_locations_follow_the_strict_open_interval():
+    rng = np.random.default_rng(5)
+    K, L = 2, 2
+    inputs = make_inputs(rng, K=K, L=L, C=32, G=4, A=len(BORDER), P=len(BORDER))
+    loc = np.empty_like(inputs[3])
+    loc[..., 0] = BORDER[None, :, None, None]   # u varies over anchors
+    loc[..., 1] = BORDER[None, None, :, None]   # v varies over points
+    inputs[3] = loc
+    out = run_op(inputs)
+    np.testing.assert_allclose(out, reference(*inputs), rtol=1e-5, atol=1e-5)
+    # anchors 0..4 have u on or outside the border: nothing counts
+    assert np.all(out[0, :5] == 0.0)
+    # anchors 5, 6 (u just inside 0 / 1) keep the points whose v is inside
+    assert np.all(np.abs(out[0, 5:7]) > 0)
+
+
+def test_only_border_or_outside_samples_give_exact_zeros():
+    rng = np.random.default_rng(6)
+    inputs = make_inputs(rng, K=3, L=2, C=16, G=2, A=4, P=5)
+    outside = BORDER[:5]
+    inputs[3] = rng.choice(outside, size=inputs[3].shape).astype(np.float32)
+    out = run_op(inputs)
+    assert np.array_equal(out, np.zeros_like(out))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_nan_and_inf_locations_contribute_nothing(bad):
+    rng = np.random.default_rng(7)
+    inputs = make_inputs(rng, bs=2, K=3, L=2, C=32, G=4, A=10, P=6, lo=0.05, hi=0.95)
+    loc = inputs[3].copy()
+    hit = rng.random(loc.shape[:-1]) < 0.3
+    which = rng.integers(0, 2, size=hit.shape)      # poison u or v
+    loc[..., 0][hit & (which == 0)] = bad
+    loc[..., 1][hit & (which == 1)] = bad
+    dropped = loc.copy()
+    dropped[hit] = -1.0                             # the same samples, plainly outside
+    out = run_op([inputs[0], inputs[1], inputs[2], loc, inputs[4]])
+    assert np.all(np.isfinite(out))
+    assert np.array_equal(out, run_op([inputs[0], inputs[1], inputs[2], dropped, inputs[4]]))
+    np.testing.assert_allclose(out, reference(inputs[0], inputs[1], inputs[2], loc, inputs[4]),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_huge_finite_locations_are_outside_and_read_nothing():
+    rng = np.random.default_rng(8)
+    inputs = make_inputs(rng, K=2, L=2, C=16, G=2, A=3, P=4)
+    inputs[3][...] = np.float32(3e38)
+    inputs[3][0, 0, 0, 0] = (np.float32(1e-30), np.float32(-3e38))
+    assert np.array_equal(run_op(inputs), np.zeros((1, 3, 16), np.float32))
+
+
+def test_mostly_outside_samples_match_reference():
+    rng = np.random.default_rng(9)
+    inputs = make_inputs(rng, bs=1, K=6, L=4, C=64, G=8, A=40, P=13,
+                         level_shapes=[[(8, 22), (4, 11), (2, 6), (1, 3)]] * 6, lo=1.0, hi=40.0)
+    loc = inputs[3]
+    inside = rng.random(loc.shape[:-1]) < 0.005
+    loc[inside] = rng.uniform(0.01, 0.99, (int(inside.sum()), 2)).astype(np.float32)
+    assert 0 < inside.mean() <= 0.01
+    out = run_op(inputs)
+    np.testing.assert_allclose(out, reference(*inputs), rtol=1e-5, atol=1e-5)
+    assert np.count_nonzero(np.abs(out).sum(axis=-1)) == np.count_nonzero(inside.any(axis=(2, 3))[0])
+
+
+def test_empty_anchor_and_camera_axes():
+    rng = np.random.default_rng(10)
+    feat, shape, start, loc, weights = make_inputs(rng, bs=2, K=2, L=2, C=16, G=4, A=3, P=2)
+    out = run_op([feat, shape, start, loc[:, :0], weights[:, :0]])
+    assert out.shape == (2, 0, 16)
+    out = run_op([feat, shape[:0], start[:0], loc[:, :, :, :0], weights[:, :, :, :0]])
+    assert out.shape == (2, 3, 16) and np.array_equal(out, np.zeros_like(out))
+
+
+def test_output_row_is_zeroed_by_the_kernel_between_runs():
+    rng = np.random.default_rng(11)
+    inputs = make_inputs(rng, K=2, L=2, C=16, G=2, A=5, P=3)
+    first = run_op(inputs)
+    inputs_outside = list(inputs)
+    inputs_outside[3] = np.full_like(inputs[3], 2.0)
+    assert np.array_equal(run_op(inputs_outside), np.zeros_like(first))
+    assert np.array_equal(run_op(inputs), first)
+
+
+def test_bitwise_identical_for_1_and_2_threads_at_target_sizes():
+    rng = np.random.default_rng(12)
+    # A=900, P=13, K=6, L=4, C=256, G=8 with maps a quarter of the 256x704 input's.
+    inputs = make_inputs(rng, bs=1, K=6, L=4, C=256, G=8, A=900, P=13,
+                         level_shapes=[[(16, 44), (8, 22), (4, 11), (2, 6)]] * 6, lo=-0.5, hi=1.5)
+    one = run_op(inputs, threads=1)
+    two = run_op(inputs, threads=2)
+    assert np.abs(one).max() > 0
+    assert one.tobytes() == two.tobytes()
+    assert run_op(inputs, threads=2).tobytes() == two.tobytes()
+
+
+def test_output_shape_is_inferred_from_symbolic_inputs():
+    sess = session(symbolic=True)
+    assert sess.get_outputs()[0].shape == ["bs", "A", "C"]
+
+
+# ---------------------------------------------------------------- malformed inputs
+
+def _valid(index_dtype=np.int32):
+    return make_inputs(np.random.default_rng(13), bs=1, K=2, L=2, C=16, G=4, A=3, P=2,
+                       level_shapes=[[(4, 5), (2, 3)], [(4, 5), (2, 3)]], index_dtype=index_dtype)
+
+
+def _with(i, value, index_dtype=np.int32):
+    inputs = _valid(index_dtype)
+    inputs[i] = value(inputs[i]) if callable(value) else value
+    return inputs
+
+
+BIG = np.iinfo(np.int64).max // 2
+MALFORMED = {
+    "feat_rank_2": (lambda: _with(0, lambda x: x[0]), r"'mc_ms_feat' must have shape \[bs, F, C\].*got \[52, 16\]"),
+    "spatial_shape_rank_2": (lambda: _with(1, lambda x: x[:, :, 0]), r"'spatial_shape' must have shape \[K, L, 2\]"),
+    "spatial_shape_last_dim_3": (lambda: _with(1, lambda x: np.concatenate([x, x[..., :1]], -1)),
+                                 r"'spatial_shape' must have shape \[K, L, 2\] = \[K, L, 2\], got \[2, 2, 3\]"),
+    "start_index_wrong_L": (lambda: _with(2, lambda x: x[:, :1]),
+                            r"'scale_start_index' must have shape \[K, L\] = \[2, 2\], got \[2, 1\]"),
+    "location_rank_4": (lambda: _with(3, lambda x: x[0]), r"'sampling_location' must have shape \[bs, A, P, K, 2\]"),
+    "location_wrong_K": (lambda: _with(3, lambda x: x[:, :, :, :1]),
+                         r"'sampling_location' must have shape .* = \[1, A, P, 2, 2\], got \[1, 3, 2, 1, 2\]"),
+    "location_bs_mismatch": (lambda: _with(3, lambda x: np.concatenate([x, x])),
+                             r"'sampling_location' .* = \[1, A, P, 2, 2\], got \[2, 3, 2, 2, 2\]"),
+    "weights_bs_mismatch": (lambda: _with(4, lambda x: np.concatenate([x, x])),
+                            r"'weights' must have shape \[bs, A, P, K, L, G\] = \[1, 3, 2, 2, 2, G\], got \[2, "),
+    "weights_wrong_A": (lambda: _with(4, lambda x: x[:, :2]), r"'weights' .* got \[1, 2, 2, 2, 2, 4\]"),
+    "weights_wrong_P": (lambda: _with(4, lambda x: x[:, :, :1]), r"'weights' .* got \[1, 3, 1, 2, 2, 4\]"),
+    "weights_wrong_L": (lambda: _with(4, lambda x: x[:, :, :, :, :1]), r"'weights' .* got \[1, 3, 2, 2, 1, 4\]"),
+    "weights_rank_5": (lambda: _with(4, lambda x: x[..., 0]), r"'weights' must have shape"),
+    "C_not_divisible_by_G": (lambda: _with(4, lambda x: np.concatenate([x, x[..., :1]], -1)),
+                             r"C must be divisible by the group count G .* got C=16 and G=5"),
+    "G_zero": (lambda: _with(4, lambda x: x[..., :0]), r"group count G \(last dim\) > 0"),
+    "start_index_one_row_past_end": (lambda: _with(2, lambda x: x + np.array([[0, 0], [0, 1]], x.dtype)),
+                                     r"'scale_start_index' \[1, 1\] must satisfy 0 <= start and start \+ H\*W <= F = 52 "
+                                     r"\(rows of 'mc_ms_feat'\), got start = 47 with \(H, W\) = \(2, 3\)"),
+    "start_index_negative": (lambda: _with(2, lambda x: x - 1), r"'scale_start_index' \[0, 0\] .* got start = -1"),
+    "start_index_huge_int64": (lambda: _with(2, lambda x: x + BIG, np.int64), r"'scale_start_index' \[0, 0\]"),
+    "shape_zero": (lambda: _with(1, lambda x: x * np.array([1, 0], x.dtype)),
+                   r"'spatial_shape' \[0, 0\] must hold \(H, W\) with 1 <= H, W <= 2147483647, got \(4, 0\)"),
+    "shape_negative": (lambda: _with(1, lambda x: np.where(np.arange(4).reshape(2, 2, 1) == 3, -x, x)),
+                       r"'spatial_shape' \[1, 1\] must hold \(H, W\) .* got \(-2, -3\)"),
+    "shape_overflowing_int64": (lambda: _with(1, lambda x: np.full_like(x, 2**33), np.int64),
+                                r"'spatial_shape' \[0, 0\] must hold \(H, W\)"),
+    "shape_product_past_end": (lambda: _with(1, lambda x: np.full_like(x, 2**31 - 1), np.int64),
+                               r"'scale_start_index' \[0, 0\] must satisfy"),
+    "index_as_float": (lambda: _with(2, lambda x: x.astype(np.float32)),
+                       r"'scale_start_index' must be int32 or int64, got ONNX element type 1"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MALFORMED))
+def test_malformed_inputs_raise_invalid_argument(name):
+    make, message = MALFORMED[name]
+    with pytest.raises(InvalidArgument, match=message):
+        run_op(make())
+
+
+def test_float64_features_are_rejected_by_the_type_constraint():
+    with pytest.raises(Exception, match="(?i)type"):
+        session((np.float64, np.int32, np.int32, np.float32, np.float32))
+
+
+# ---------------------------------------------------------------------- the locator
+
+def test_custom_op_library_is_an_absolute_existing_path():
+    path = _custom_ops.custom_op_library()
+    assert path == LIBRARY
+    assert os.path.isabs(path) and os.path.isfile(path)
+    assert os.path.basename(path) == _custom_ops.LIBRARY_NAME
+
+
+def test_missing_library_error_names_the_paths_looked_for(monkeypatch, tmp_path):
+    missing = tmp_path / "lib" / _custom_ops.LIBRARY_NAME
+    monkeypatch.delenv(_custom_ops.ENV_OVERRIDE, raising=False)
+    monkeypatch.setattr(_custom_ops, "_candidates", lambda: [missing])
+    with pytest.raises(FileNotFoundError, match=str(missing)):
+        _custom_ops.custom_op_library()
+
+
+def test_env_override_pointing_nowhere_raises(monkeypatch, tmp_path):
+    monkeypatch.setenv(_custom_ops.ENV_OVERRIDE, str(tmp_path / "nope.so"))
+    with pytest.raises(FileNotFoundError, match="nope.so"):
+        _custom_ops.custom_op_library()
