@@ -137,7 +137,7 @@ def _field(results, name: str, where: str, dtype_kind: str, n: int | None, width
     if value.ndim != len(shape) or (width and value.shape[1] != width) or (n is not None and value.shape[0] != n):
         raise ValueError(f"{where}.{name}: expected shape {shape}, got {list(value.shape)}")
     if value.dtype.kind not in dtype_kind:
-        raise ValueError(f"{where}.{name}: expected a {'integer' if dtype_kind == 'iu' else 'float'} array, got {value.dtype}")
+        raise ValueError(f"{where}.{name}: expected an {'integer' if dtype_kind == 'iu' else 'floating-point'} array, got {value.dtype}")
     if dtype_kind == "f" and not np.isfinite(value).all():
         raise ValueError(f"{where}.{name}: expected finite values")
     return value

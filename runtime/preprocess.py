@@ -56,7 +56,8 @@ class CropPolicy:
         object.__setattr__(self, "bot_pct_lim", lim)
 
 
-def _check_size(field: str, size) -> tuple[int, int]:
+def check_size(field: str, size) -> tuple[int, int]:
+    """(H, W) as two positive ints; ValueError naming `field` otherwise."""
     try:
         h, w = size
     except (TypeError, ValueError):
@@ -78,10 +79,10 @@ def resize_crop_params(
     to (int(W_src * scale), int(H_src * scale)) and then cropped to that box, in
     resized-image pixels. For 900x1600 -> 256x704: (0.44, (0, 140, 704, 396)).
     """
-    h_src, w_src = _check_size("source_size", source_size)
-    h_net, w_net = _check_size("input_size", input_size)
+    h_src, w_src = check_size("source_size", source_size)
+    h_net, w_net = check_size("input_size", input_size)
     scale = max(h_net / h_src, w_net / w_src)
-    new_w, new_h = int(w_src * scale), int(h_src * scale)
+    new_h, new_w = resized_size((h_src, w_src), scale)
     crop_y = int((1.0 - float(np.mean(policy.bot_pct_lim))) * new_h) - h_net
     crop_x = int(max(0, new_w - w_net) / 2)
     return scale, (crop_x, crop_y, crop_x + w_net, crop_y + h_net)
@@ -144,14 +145,14 @@ class Preprocessor:
         if not isinstance(num_cams, (int, np.integer)) or isinstance(num_cams, bool) or num_cams <= 0:
             raise ValueError(f"num_cams: expected a positive int, got {num_cams!r}")
         self.num_cams = int(num_cams)
-        self.input_size = _check_size("input_size", input_size)
+        self.input_size = check_size("input_size", input_size)
         if source_sizes is None:
             source_sizes = [self.input_size] * self.num_cams
         if len(source_sizes) != self.num_cams:
             raise ValueError(
                 f"source_sizes: expected {self.num_cams} entries (one per camera), got {len(source_sizes)}"
             )
-        self.source_sizes = [_check_size(f"source_sizes[{i}]", s) for i, s in enumerate(source_sizes)]
+        self.source_sizes = [check_size(f"source_sizes[{i}]", s) for i, s in enumerate(source_sizes)]
         self.policy = policy
         h, w = self.input_size
         self.buffer = np.zeros((1, self.num_cams, 3, h, w), dtype=np.float32)

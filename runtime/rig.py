@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.preprocess import CropPolicy, Preprocessor, augmentation_matrix, resize_crop_params
+from runtime.preprocess import CropPolicy, Preprocessor, augmentation_matrix, check_size, resize_crop_params
 
 RIG_FORMAT = "sparse4d-edge/rig"
 RIG_VERSION = 1
@@ -107,17 +107,6 @@ def check_intrinsics(field_name: str, value) -> np.ndarray:
     return k
 
 
-def _check_image_size(field_name: str, value) -> tuple[int, int]:
-    ok = (
-        isinstance(value, (tuple, list))
-        and len(value) == 2
-        and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in value)
-    )
-    if not ok:
-        raise ValueError(f"{field_name}: expected (H, W) as two positive ints, got {value!r}")
-    return int(value[0]), int(value[1])
-
-
 def rigid_inverse(m: np.ndarray) -> np.ndarray:
     """[4, 4] inverse of a rigid transform: [[Rᵀ, −Rᵀ t], [0, 1]] (spec §3.2)."""
     r, t = m[:3, :3], m[:3, 3]
@@ -159,7 +148,7 @@ class Camera:
             raise ValueError(f"{field_name}.name: expected a non-empty string, got {self.name!r}")
         self.intrinsics = check_intrinsics(f"{field_name}.intrinsics", self.intrinsics)
         self.cam2lidar = check_rigid(f"{field_name}.cam2lidar", self.cam2lidar)
-        self.image_size = _check_image_size(f"{field_name}.image_size", self.image_size)
+        self.image_size = check_size(f"{field_name}.image_size", self.image_size)
 
     @property
     def lidar2cam(self) -> np.ndarray:
@@ -192,7 +181,7 @@ class Rig:
             if cam.name in seen:
                 raise ValueError(f"cameras[{i}].name: {cam.name!r} is already the name of cameras[{seen[cam.name]}]")
             seen[cam.name] = i
-        self.input_size = _check_image_size("input_size", tuple(self.input_size))
+        self.input_size = check_size("input_size", self.input_size)
         self.lidar2ego = check_rigid("lidar2ego", self.lidar2ego)
         if not isinstance(self.policy, CropPolicy):
             raise ValueError(f"policy: expected a CropPolicy, got {type(self.policy).__name__}")

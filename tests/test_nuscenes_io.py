@@ -156,7 +156,7 @@ def test_written_json_is_a_submission_with_camera_meta(tmp_path):
     [
         (lambda: results([[0.0] * 9], [0]), "results_by_token['t'].boxes: expected shape ['N', 10], got [1, 9]"),
         (lambda: results([car(1, 1)], [10]), "results_by_token['t'].labels: expected values in [0, 10), got 10..10"),
-        (lambda: results([car(1, 1)], [0.0]), "results_by_token['t'].labels: expected a integer array, got float64"),
+        (lambda: results([car(1, 1)], [0.0]), "results_by_token['t'].labels: expected an integer array, got float64"),
         (lambda: results([car(np.nan, 1)], [0]), "results_by_token['t'].boxes: expected finite values"),
         (lambda: results([car(1, 1)], [0], scores=[0.1, 0.2]), "results_by_token['t'].scores: expected shape [1], got [2]"),
         (lambda: object(), "results_by_token['t'].boxes: missing"),
