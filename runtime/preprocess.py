@@ -177,8 +177,9 @@ class Preprocessor:
             scratch = self._resized.get(new_hw)
             if scratch is None:
                 scratch = self._resized[new_hw] = np.empty((*new_hw, 3), dtype=np.uint8)
-            cv2.resize(img, (new_hw[1], new_hw[0]), dst=scratch, interpolation=INTERPOLATION)
-            resized = scratch
+            resized = cv2.resize(
+                np.ascontiguousarray(img), (new_hw[1], new_hw[0]), dst=scratch, interpolation=INTERPOLATION
+            )
         new_h, new_w = new_hw
         if x0 >= 0 and y0 >= 0 and x1 <= new_w and y1 <= new_h:
             return resized[y0:y1, x0:x1]

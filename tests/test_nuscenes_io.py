@@ -18,6 +18,7 @@ import pytest
 
 from runtime.nuscenes_io import (
     CLASS_NAMES,
+    CLASS_RANGE,
     FrameResults,
     Sample,
     attribute_name,
@@ -291,7 +292,7 @@ def test_keyframe_submission_loads_with_nuscenes_devkit(tmp_path, devkit_python,
     assert got["det_count"] == [len(det)] * 2 and 0 < len(det) < len(names)
     assert got["track_count"] == [len(track)] * 2 and 0 < len(track) < len(det)
     assert got["det_meta"]["use_camera"] is True
-    assert got["class_range"] == {k: int(v) for k, v in __import__("runtime.nuscenes_io").nuscenes_io.CLASS_RANGE.items()}
+    assert got["class_range"] == CLASS_RANGE
 
     # Our entries equal the official conversion done with the devkit's Box.
     official = got["official"]
