@@ -12,7 +12,9 @@ The conversion follows the official result formatter of Sparse4Dv3:
 - the attribute is a heuristic on the class and the global speed (> 0.2 m/s);
 - tracking keeps the slots whose ``cls_scores`` >= 0.2 (spec §9.5: in effect the top-M
   by fused score), drops barrier, traffic_cone and construction_vehicle, and writes
-  tracking_score = fused score and tracking_id = str(track id).
+  tracking_score = fused score and tracking_id = str(track id). Slots without a track
+  (track id -1, which only the paper-mode tracker gives) are left out: one shared "-1"
+  would read as a single track.
 """
 
 from __future__ import annotations
@@ -216,7 +218,7 @@ def tracking_entries(sample_token: str, sample: Sample, threshold: float = TRACK
     cls_scores = _field(results, "cls_scores", where, "f", n)
     track_ids = _field(results, "track_ids", where, "iu", n)
     out = []
-    for i in np.flatnonzero(in_range & (cls_scores >= threshold)):
+    for i in np.flatnonzero(in_range & (cls_scores >= threshold) & (track_ids >= 0)):
         if names[i] in TRACKING_DROPPED:
             continue
         entry = {"sample_token": sample_token, **{k: v[i].tolist() for k, v in fields.items()}}

@@ -141,6 +141,12 @@ def test_tracking_keeps_cls_scores_above_threshold_and_drops_static_classes():
     assert set(kept[0]) == {"sample_token", "translation", "size", "rotation", "velocity", "tracking_name", "tracking_score", "tracking_id"}
 
 
+def test_tracking_leaves_out_slots_without_a_track():
+    sample = Sample(results([car(1, 0), car(2, 0)], [0, 0], track_ids=[-1, 4]), np.eye(4), np.eye(4))
+    assert [e["tracking_id"] for e in tracking_entries("tok", sample)] == ["4"]
+    assert len(detection_entries("tok", sample)) == 2
+
+
 def test_written_json_is_a_submission_with_camera_meta(tmp_path):
     samples = {"a": Sample(results([car(1, 2)], [0]), np.eye(4), np.eye(4)), "b": Sample(results([], []), np.eye(4), np.eye(4))}
     path = tmp_path / "det.json"
