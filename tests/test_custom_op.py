@@ -15,7 +15,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper
-from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument
+from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, InvalidGraph
 
 from runtime import _custom_ops
 
@@ -335,7 +335,7 @@ def test_malformed_inputs_raise_invalid_argument(name):
 
 
 def test_float64_features_are_rejected_by_the_type_constraint():
-    with pytest.raises(Exception, match="(?i)type"):
+    with pytest.raises(InvalidGraph, match=r"tensor\(double\).*mc_ms_feat.*DeformableAggregation"):
         session((np.float64, np.int32, np.int32, np.float32, np.float32))
 
 
