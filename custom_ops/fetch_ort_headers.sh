@@ -94,7 +94,7 @@ done
 for f in /etc/apt/sources.list /etc/apt/sources.list.d/*.list; do
     [ -f "$f" ] && candidates+="$(parse_one_line "$f")"$'\n'
 done
-first="$(printf '%s' "$candidates" | awk 'NF { print; exit }')"
+first="$(printf '%s' "$candidates" | awk 'NF && !done { print; done = 1 }')"
 [ -n "$first" ] || die "no Debian main-archive entry found in /etc/apt sources; set ORT_INCLUDE_DIR to a directory holding onnxruntime_c_api.h"
 MIRROR="${first%%$'\t'*}"
 KEYRING="${first#*$'\t'}"
@@ -131,7 +131,10 @@ apt-get "${APT_OPTS[@]}" update >&2 || die "apt-get update (private state, suite
 (cd "$APT_DIR/deb" && apt-get "${APT_OPTS[@]}" download "$PACKAGE" >&2) \
     || die "apt-get download $PACKAGE failed"
 
-deb="$(ls "$APT_DIR"/deb/"$PACKAGE"_*.deb 2>/dev/null | head -n 1)"
+deb=""
+for f in "$APT_DIR"/deb/"$PACKAGE"_*.deb; do
+    [ -f "$f" ] && deb="$f" && break
+done
 [ -n "$deb" ] || die "no $PACKAGE .deb was downloaded"
 
 EXTRACT="$APT_DIR/extract"
