@@ -44,3 +44,24 @@ def load_frame(set_name: str, k: int, variant: str = "") -> dict:
     require_golden()
     with np.load(GOLDEN / set_name / f"frame_{k}{variant}.npz") as z:
         return {key: z[key] for key in z.files}
+
+
+_EXPORTS: dict = {}
+
+
+def exported_model_dir(tmp_root, set_name: str, deformable: str):
+    """Export the golden weights (saved as an mmcv-style .pth) with the sparse4d-export CLI; cached."""
+    key = (set_name, deformable)
+    if key not in _EXPORTS:
+        from export.cli import main
+
+        ckpt = tmp_root / "golden_checkpoint.pth"
+        if not ckpt.exists():
+            torch.save({"meta": {}, "state_dict": {k: torch.from_numpy(v) for k, v in golden_state_dict().items()}}, ckpt)
+        out = tmp_root / f"onnx_{set_name}_{deformable}"
+        h, w = image_size(set_name)
+        rc = main(["--checkpoint", str(ckpt), "--image-size", f"{h}x{w}", "--out", str(out),
+                   "--deformable", deformable])
+        assert rc == 0, "sparse4d-export failed"
+        _EXPORTS[key] = out
+    return _EXPORTS[key]

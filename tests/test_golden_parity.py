@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from golden import NUM_FRAMES
-from model_fixtures import golden_model, load_frame, torch
+from model_fixtures import exported_model_dir, golden_model, load_frame, torch
 
 import export
 import runtime
@@ -40,9 +40,30 @@ def compare_by_instance_id(result: runtime.Result, ref: dict, atol_box: float, a
     return len(common), float(diff.max())
 
 
+ENGINES = ["torch", "onnx-custom", "onnx-gridsample"]
+
+
+def make_engine(kind: str, set_name: str, tmp_root):
+    if kind == "torch":
+        return export.TorchEngine(golden_model(set_name))
+    from runtime.engine import Engine
+
+    deformable = kind.split("-")[1]
+    engine = Engine(exported_model_dir(tmp_root, set_name, deformable), threads=1)
+    uses_op = [g["uses_custom_op"] for g in engine.manifest["graphs"].values()]
+    assert any(uses_op) == (deformable == "custom")   # the fallback runs without the library
+    return engine
+
+
+@pytest.fixture(scope="session")
+def export_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("golden_exports")
+
+
+@pytest.mark.parametrize("engine_kind", ENGINES)
 @pytest.mark.parametrize("set_name", ["A", "B"])
-def test_official_session_matches_cuda_semantics_golden_free_running(set_name):
-    session = runtime.Session(export.TorchEngine(golden_model(set_name)), tracking="official")
+def test_official_session_matches_cuda_semantics_golden_free_running(set_name, engine_kind, export_root):
+    session = runtime.Session(make_engine(engine_kind, set_name, export_root), tracking="official")
     for k in range(NUM_FRAMES[set_name]):
         result = session.step(golden_frame_input(load_frame(set_name, k)))
         ref = load_frame(set_name, k, "_cudasem")

@@ -1,0 +1,233 @@
+"""ONNX export: encoder.onnx, head_first.onnx, head_temporal.onnx and manifest.json.
+
+Exporter: the torch.export-based `torch.onnx.export(dynamo=True)`, with a translation table
+that maps `sparse4d::deformable_aggregation` to the custom node `sparse4d::DeformableAggregation`
+(or, with deformable="gridsample", the head is traced through `grid_sample_aggregation` with
+the strict border mask, which needs no custom op). The custom op's schema is registered with
+`onnx.defs` so that onnx.checker and shape inference type its output.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from onnx import TensorProto, TypeProto
+from onnx.defs import OpSchema
+
+from .config import Sparse4DConfig
+from .head import DeformableFeatureAggregation
+from .model import HEAD_OUTPUTS, Encoder, HeadFirst, HeadTemporal, Sparse4D
+
+OP_DOMAIN, OP_TYPE, OP_VERSION = "sparse4d", "DeformableAggregation", 1
+MANIFEST_FORMAT, MANIFEST_VERSION = "sparse4d-edge-model", 1
+DEFORMABLE_CHOICES = ("custom", "gridsample")
+
+GRAPH_INPUTS = {
+    "encoder": ("img",),
+    "head_first": ("feature", "projection_mat", "image_wh"),
+    "head_temporal": ("feature", "projection_mat", "image_wh", "cached_feature", "cached_anchor", "mask",
+                      "time_interval"),
+}
+GRAPH_OUTPUTS = {"encoder": ("feature",), "head_first": HEAD_OUTPUTS, "head_temporal": HEAD_OUTPUTS}
+
+
+def _infer_deformable_aggregation(ctx) -> None:
+    """Output [bs, A, C] float32 from mc_ms_feat [bs, F, C] and sampling_location [bs, A, P, K, 2]."""
+    feat, loc = ctx.get_input_type(0), ctx.get_input_type(3)
+    out = TypeProto()
+    out.tensor_type.elem_type = TensorProto.FLOAT
+    fd, ld = feat.tensor_type.shape.dim, loc.tensor_type.shape.dim
+    if len(fd) == 3 and len(ld) == 5:
+        for d in (fd[0], ld[1], fd[2]):
+            out.tensor_type.shape.dim.add().CopyFrom(d)
+    ctx.set_output_type(0, out)
+
+
+def register_onnx_schema() -> None:
+    """Make `sparse4d::DeformableAggregation` known to onnx (checker, shape inference, onnxscript)."""
+    try:
+        onnx.defs.get_schema(OP_TYPE, OP_VERSION, OP_DOMAIN)
+        return
+    except onnx.defs.SchemaError:
+        pass
+    P = OpSchema.FormalParameter
+    schema = OpSchema(
+        OP_TYPE, OP_DOMAIN, OP_VERSION,
+        doc="Sparse4D deformable aggregation with the official CUDA kernel's semantics (spec §7).",
+        inputs=[P("mc_ms_feat", "T"), P("spatial_shape", "I"), P("scale_start_index", "J"),
+                P("sampling_location", "T"), P("weights", "T")],
+        outputs=[P("output", "T")],
+        type_constraints=[("T", ["tensor(float)"], "features and weights"),
+                          ("I", ["tensor(int32)", "tensor(int64)"], "spatial shapes"),
+                          ("J", ["tensor(int32)", "tensor(int64)"], "start indices")],
+    )
+    schema.set_type_and_shape_inference_function(_infer_deformable_aggregation)
+    onnx.defs.register_schema(schema)
+
+
+def _translation_table() -> dict:
+    import onnxscript
+
+    register_onnx_schema()
+    sparse4d = onnxscript.values.Opset(OP_DOMAIN, OP_VERSION)
+
+    def deformable_aggregation(mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights):
+        return sparse4d.DeformableAggregation(mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights)
+
+    return {torch.ops.sparse4d.deformable_aggregation.default: deformable_aggregation}
+
+
+@contextlib.contextmanager
+def deformable_mode(model: Sparse4D, deformable: str):
+    """Temporarily switch every DFA layer to the op (custom) or to strict grid_sample (gridsample)."""
+    layers = [m for m in model.modules() if isinstance(m, DeformableFeatureAggregation)]
+    saved = [(m.impl, m.strict_border) for m in layers]
+    for m in layers:
+        m.impl, m.strict_border = ("op", True) if deformable == "custom" else ("grid_sample", True)
+    try:
+        yield
+    finally:
+        for m, (impl, strict) in zip(layers, saved):
+            m.impl, m.strict_border = impl, strict
+
+
+def example_inputs(cfg: Sparse4DConfig, seed: int = 0) -> dict[str, np.ndarray]:
+    """Plausible inputs for every graph input name: a nuScenes-like rig, anchors in view."""
+    from runtime.rig import nuscenes_default_rig
+
+    rng = np.random.default_rng(seed)
+    h, w = cfg.image_size
+    K = cfg.num_cams
+    rig = nuscenes_default_rig(input_size=(h, w))
+    l2i = rig.lidar2img()
+    proj = np.stack([l2i[i % len(l2i)] for i in range(K)]).astype(np.float32)[None]
+    anchor = np.concatenate([
+        rng.uniform(-40, 40, (cfg.num_temp_instances, 2)), rng.uniform(-2, 1, (cfg.num_temp_instances, 1)),
+        np.log([1.9, 4.5, 1.7]) + rng.normal(0, 0.2, (cfg.num_temp_instances, 3)),
+        np.sin(t := rng.uniform(-np.pi, np.pi, (cfg.num_temp_instances, 1))), np.cos(t),
+        rng.normal(0, 1, (cfg.num_temp_instances, 3)),
+    ], 1).astype(np.float32)[None]
+    return {
+        "img": rng.normal(0, 1, (1, K, 3, h, w)).astype(np.float32),
+        "feature": rng.normal(0, 1, (1, cfg.num_feature_rows, cfg.embed_dims)).astype(np.float32),
+        "projection_mat": proj,
+        "image_wh": np.tile(np.array([[[w, h]]], np.float32), (1, K, 1)),
+        "cached_feature": rng.normal(0, 1, (1, cfg.num_temp_instances, cfg.embed_dims)).astype(np.float32),
+        "cached_anchor": anchor,
+        "mask": np.array([True]),
+        "time_interval": np.array([0.5], np.float32),
+    }
+
+
+def _value_info(vi) -> dict:
+    t = vi.type.tensor_type
+    shape = [d.dim_value if d.HasField("dim_value") else d.dim_param for d in t.shape.dim]
+    return {"shape": shape, "dtype": onnx.helper.tensor_dtype_to_np_dtype(t.elem_type).name}
+
+
+def check_graph(path: Path) -> onnx.ModelProto:
+    """onnx.checker, then strict shape inference with the custom op typed."""
+    register_onnx_schema()
+    onnx.checker.check_model(str(path))
+    model = onnx.load(str(path))
+    return onnx.shape_inference.infer_shapes(model, strict_mode=True)
+
+
+def sha256_of(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def export_model(model: Sparse4D, out_dir, deformable: str = "custom", opset: int = 18,
+                 checkpoint: dict | None = None, progress=print) -> dict:
+    """Write the three graphs and manifest.json into out_dir; returns the manifest."""
+    if deformable not in DEFORMABLE_CHOICES:
+        raise ValueError(f"deformable: expected one of {DEFORMABLE_CHOICES}, got {deformable!r}")
+    cfg = model.cfg
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    x = {k: torch.from_numpy(v) for k, v in example_inputs(cfg).items()}
+    modules = {"encoder": Encoder(model).eval(), "head_first": HeadFirst(model).eval(),
+               "head_temporal": HeadTemporal(model).eval()}
+    table = _translation_table() if deformable == "custom" else {}
+    graphs = {}
+    model.eval()
+    with deformable_mode(model, deformable), torch.no_grad():
+        for name, module in modules.items():
+            t0 = time.perf_counter()
+            progress(f"[export] {name}.onnx ...")
+            path = out / f"{name}.onnx"
+            torch.onnx.export(module, tuple(x[k] for k in GRAPH_INPUTS[name]), str(path), dynamo=True,
+                              input_names=list(GRAPH_INPUTS[name]), output_names=list(GRAPH_OUTPUTS[name]),
+                              custom_translation_table=table, opset_version=opset, verbose=False)
+            inferred = check_graph(path)
+            uses_op = any(n.domain == OP_DOMAIN for n in inferred.graph.node)
+            data = path.with_name(path.name + ".data")
+            graphs[name] = {
+                "file": path.name,
+                "external_data": data.name if data.exists() else None,
+                "sha256": sha256_of(path),
+                "inputs": {vi.name: _value_info(vi) for vi in inferred.graph.input},
+                "outputs": {vi.name: _value_info(vi) for vi in inferred.graph.output},
+                "uses_custom_op": uses_op,
+            }
+            progress(f"[export] {name}.onnx written and checked in {time.perf_counter() - t0:.1f} s"
+                     f" ({len(inferred.graph.node)} nodes{', custom op' if uses_op else ''})")
+    import onnxruntime
+
+    manifest = {
+        "format": MANIFEST_FORMAT,
+        "version": MANIFEST_VERSION,
+        "config": cfg.to_dict(),
+        "image_size": list(cfg.image_size),
+        "num_cams": cfg.num_cams,
+        "strides": list(cfg.strides),
+        "feature_shapes": [list(s) for s in cfg.feature_shapes],
+        "num_feature_rows": cfg.num_feature_rows,
+        "class_names": list(cfg.class_names),
+        "num_anchor": cfg.num_anchor,
+        "num_temp_instances": cfg.num_temp_instances,
+        "deformable": deformable,
+        "custom_op": {"domain": OP_DOMAIN, "op_type": OP_TYPE, "version": OP_VERSION} if deformable == "custom" else None,
+        "opset": opset,
+        "graphs": graphs,
+        "versions": {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__},
+        "checkpoint": checkpoint or {},
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return manifest
+
+
+def verify_export(model: Sparse4D, out_dir, threads: int | None = None, progress=print) -> dict[str, float]:
+    """Run each graph in onnxruntime (runtime.Engine) and torch eager on example inputs;
+    returns the max abs error per graph and output."""
+    from runtime.engine import Engine
+
+    from .engine import TorchEngine
+
+    engine = Engine(out_dir, threads=threads)
+    ref = TorchEngine(model)
+    manifest = engine.manifest
+    x = example_inputs(model.cfg, seed=1)
+    errors = {}
+    with deformable_mode(model, manifest["deformable"]):
+        pairs = {
+            "encoder": ({"feature": engine.encode(x["img"])}, {"feature": ref.encode(x["img"])}),
+            "head_first": tuple(e.head_first(x["feature"], x["projection_mat"], x["image_wh"]) for e in (engine, ref)),
+            "head_temporal": tuple(e.head_temporal(*(x[k] for k in GRAPH_INPUTS["head_temporal"])) for e in (engine, ref)),
+        }
+    for name, (got, want) in pairs.items():
+        for key in want:
+            errors[f"{name}.{key}"] = float(np.abs(got[key] - want[key]).max())
+        worst = max((k for k in errors if k.startswith(name + ".")), key=errors.get)
+        progress(f"[verify] {name}: max |onnxruntime - torch| = {errors[worst]:.3g} ({worst.split('.', 1)[1]})")
+    return errors
