@@ -52,16 +52,24 @@ class TorchEngine:
         """img [1, K, 3, H, W] float32 -> feature [1, F, 256] float32."""
         return self.model.encode(_tensor(img)).numpy()
 
+    def _camera_mask(self, camera_mask) -> np.ndarray:
+        return np.ones((1, self.num_cams), np.float32) if camera_mask is None else camera_mask
+
     @torch.inference_mode()
-    def head_first(self, feature, projection_mat, image_wh) -> dict[str, np.ndarray]:
-        """-> instance_feature [1, 900, 256], anchor [1, 900, 11], classification [1, 900, 10], quality [1, 900, 2]."""
-        out = self._head_first(*(_tensor(x) for x in (feature, projection_mat, image_wh)))
+    def head_first(self, feature, projection_mat, image_wh, camera_mask=None) -> dict[str, np.ndarray]:
+        """-> instance_feature [1, 900, 256], anchor [1, 900, 11], classification [1, 900, 10], quality [1, 900, 2].
+
+        camera_mask [1, K] float32 (None: every camera present).
+        """
+        args = (feature, projection_mat, image_wh, self._camera_mask(camera_mask))
+        out = self._head_first(*(_tensor(x) for x in args))
         return {k: v.numpy() for k, v in zip(HEAD_OUTPUTS, out)}
 
     @torch.inference_mode()
     def head_temporal(self, feature, projection_mat, image_wh, cached_feature, cached_anchor, mask,
-                      time_interval) -> dict[str, np.ndarray]:
+                      time_interval, camera_mask=None) -> dict[str, np.ndarray]:
         """As head_first, plus cached_feature [1, 600, 256], cached_anchor [1, 600, 11], mask [1] bool, time_interval [1]."""
-        args = (feature, projection_mat, image_wh, cached_feature, cached_anchor, mask, time_interval)
+        args = (feature, projection_mat, image_wh, cached_feature, cached_anchor, mask, time_interval,
+                self._camera_mask(camera_mask))
         out = self._head_temporal(*(_tensor(x) for x in args))
         return {k: v.numpy() for k, v in zip(HEAD_OUTPUTS, out)}

@@ -153,9 +153,13 @@ class DeformableFeatureAggregation(nn.Module):
         uv = uv / image_wh[:, :, None, None]
         return uv.permute(0, 2, 3, 1, 4)
 
-    def forward(self, f: Tensor, anchor: Tensor, e: Tensor, feat: Tensor, projection_mat: Tensor, image_wh: Tensor) -> Tensor:
+    def forward(self, f: Tensor, anchor: Tensor, e: Tensor, feat: Tensor, projection_mat: Tensor, image_wh: Tensor,
+                camera_mask: Tensor | None = None) -> Tensor:
+        """camera_mask [bs, K] (1 = camera present, 0 = missing: its samples contribute nothing)."""
         key_points = self.kps_generator(anchor, f)
         weights = self.weights(f, e, projection_mat)
+        if camera_mask is not None:
+            weights = weights * camera_mask[:, None, None, :, None, None]
         loc = self.project(key_points, projection_mat, image_wh)
         if self.impl == "op":
             sampled = deformable_aggregation(feat, self.spatial_shape, self.scale_start_index, loc, weights)
@@ -247,11 +251,11 @@ class Sparse4DHead(nn.Module):
         return self.fc_after(self.layers[i](q, k, v))
 
     def forward(self, feat: Tensor, projection_mat: Tensor, image_wh: Tensor, time_interval: Tensor,
-                temporal: TemporalInputs | None = None) -> dict[str, Tensor]:
+                temporal: TemporalInputs | None = None, camera_mask: Tensor | None = None) -> dict[str, Tensor]:
         """One frame of the decoder.
 
         feat [bs, F, 256] (mc_ms_feat); projection_mat [bs, K, 4, 4]; image_wh [bs, K, 2];
-        time_interval [bs]. Returns the final `instance_feature` [bs, 900, 256], `anchor`
+        time_interval [bs]; camera_mask [bs, K] or None (all present). Returns the final `instance_feature` [bs, 900, 256], `anchor`
         [bs, 900, 11], `classification` [bs, 900, 10] and `quality` [bs, 900, 2], plus every
         layer's `prediction` [6, bs, 900, 11] and `classification_L0` [bs, 900, 10].
         """
@@ -275,7 +279,7 @@ class Sparse4DHead(nn.Module):
             elif op in ("norm", "ffn"):
                 f = layer(f)
             elif op == "deformable":
-                f = layer(f, a, e, feat, projection_mat, image_wh)
+                f = layer(f, a, e, feat, projection_mat, image_wh, camera_mask)
             elif op == "refine":
                 first = len(predictions) == cfg.num_single_frame_decoder - 1
                 a, cls, qt = layer(f, a, e, time_interval, return_cls=first or i == last)

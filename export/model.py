@@ -43,15 +43,18 @@ HEAD_OUTPUTS = ("instance_feature", "anchor", "classification", "quality")
 
 
 class HeadFirst(nn.Module):
-    """The `head_first.onnx` graph: no temporal inputs, Δt = default_time_interval."""
+    """The `head_first.onnx` graph: no temporal inputs, Δt = default_time_interval.
+
+    camera_mask [1, K] float32: 1 for a camera with an image, 0 for a missing one.
+    """
 
     def __init__(self, model: Sparse4D):
         super().__init__()
         self.head = model.head
 
-    def forward(self, feature: Tensor, projection_mat: Tensor, image_wh: Tensor):
+    def forward(self, feature: Tensor, projection_mat: Tensor, image_wh: Tensor, camera_mask: Tensor):
         dt = torch.full((feature.shape[0],), self.head.cfg.default_time_interval, dtype=feature.dtype)
-        out = self.head(feature, projection_mat, image_wh, dt)
+        out = self.head(feature, projection_mat, image_wh, dt, camera_mask=camera_mask)
         return tuple(out[k] for k in HEAD_OUTPUTS)
 
 
@@ -63,9 +66,9 @@ class HeadTemporal(nn.Module):
         self.head = model.head
 
     def forward(self, feature: Tensor, projection_mat: Tensor, image_wh: Tensor, cached_feature: Tensor,
-                cached_anchor: Tensor, mask: Tensor, time_interval: Tensor):
+                cached_anchor: Tensor, mask: Tensor, time_interval: Tensor, camera_mask: Tensor):
         out = self.head(feature, projection_mat, image_wh, time_interval,
-                        TemporalInputs(cached_feature, cached_anchor, mask))
+                        TemporalInputs(cached_feature, cached_anchor, mask), camera_mask=camera_mask)
         return tuple(out[k] for k in HEAD_OUTPUTS)
 
 

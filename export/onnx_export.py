@@ -30,9 +30,9 @@ DEFORMABLE_CHOICES = ("custom", "gridsample")
 
 GRAPH_INPUTS = {
     "encoder": ("img",),
-    "head_first": ("feature", "projection_mat", "image_wh"),
+    "head_first": ("feature", "projection_mat", "image_wh", "camera_mask"),
     "head_temporal": ("feature", "projection_mat", "image_wh", "cached_feature", "cached_anchor", "mask",
-                      "time_interval"),
+                      "time_interval", "camera_mask"),
 }
 GRAPH_OUTPUTS = {"encoder": ("feature",), "head_first": HEAD_OUTPUTS, "head_temporal": HEAD_OUTPUTS}
 
@@ -122,6 +122,7 @@ def example_inputs(cfg: Sparse4DConfig, seed: int = 0) -> dict[str, np.ndarray]:
         "cached_anchor": anchor,
         "mask": np.array([True]),
         "time_interval": np.array([0.5], np.float32),
+        "camera_mask": np.ones((1, K), np.float32),
     }
 
 
@@ -222,7 +223,7 @@ def verify_export(model: Sparse4D, out_dir, threads: int | None = None, progress
     with deformable_mode(model, manifest["deformable"]):
         pairs = {
             "encoder": ({"feature": engine.encode(x["img"])}, {"feature": ref.encode(x["img"])}),
-            "head_first": tuple(e.head_first(x["feature"], x["projection_mat"], x["image_wh"]) for e in (engine, ref)),
+            "head_first": tuple(e.head_first(*(x[k] for k in GRAPH_INPUTS["head_first"])) for e in (engine, ref)),
             "head_temporal": tuple(e.head_temporal(*(x[k] for k in GRAPH_INPUTS["head_temporal"])) for e in (engine, ref)),
         }
     for name, (got, want) in pairs.items():

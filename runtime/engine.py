@@ -86,17 +86,24 @@ class Engine:
         """img [1, K, 3, H, W] float32 -> feature [1, F, 256] float32."""
         return self._run("encoder", {"img": img})[0]
 
-    def head_first(self, feature, projection_mat, image_wh) -> dict[str, np.ndarray]:
-        """-> instance_feature [1, 900, 256], anchor [1, 900, 11], classification [1, 900, 10], quality [1, 900, 2]."""
-        out = self._run("head_first", {"feature": feature, "projection_mat": projection_mat, "image_wh": image_wh})
+    def _camera_mask(self, camera_mask) -> np.ndarray:
+        return np.ones((1, self.num_cams), np.float32) if camera_mask is None else camera_mask
+
+    def head_first(self, feature, projection_mat, image_wh, camera_mask=None) -> dict[str, np.ndarray]:
+        """-> instance_feature [1, 900, 256], anchor [1, 900, 11], classification [1, 900, 10], quality [1, 900, 2].
+
+        camera_mask [1, K] float32 (None: every camera present).
+        """
+        out = self._run("head_first", {"feature": feature, "projection_mat": projection_mat, "image_wh": image_wh,
+                                       "camera_mask": self._camera_mask(camera_mask)})
         return dict(zip(HEAD_OUTPUTS, out))
 
     def head_temporal(self, feature, projection_mat, image_wh, cached_feature, cached_anchor, mask,
-                      time_interval) -> dict[str, np.ndarray]:
+                      time_interval, camera_mask=None) -> dict[str, np.ndarray]:
         """As head_first, plus cached_feature [1, 600, 256], cached_anchor [1, 600, 11], mask [1] bool, time_interval [1]."""
         out = self._run("head_temporal", {
             "feature": feature, "projection_mat": projection_mat, "image_wh": image_wh,
             "cached_feature": cached_feature, "cached_anchor": cached_anchor, "mask": mask,
-            "time_interval": time_interval,
+            "time_interval": time_interval, "camera_mask": self._camera_mask(camera_mask),
         })
         return dict(zip(HEAD_OUTPUTS, out))

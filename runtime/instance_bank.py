@@ -51,6 +51,7 @@ from typing import Mapping
 
 import numpy as np
 
+from .rig import check_rigid
 from .decode import (
     ANCHOR_DIM,
     COS_YAW,
@@ -201,17 +202,12 @@ def check_timestamp(timestamp) -> float:
 
 
 def check_pose(name: str, pose) -> np.ndarray:
-    """Validate a rigid 4x4 float64 transform (last row 0, 0, 0, 1); returns a float64 copy."""
+    """Validate a rigid [4, 4] float64 transform (finite, orthonormal R, det +1, last row 0 0 0 1);
+    returns a float64 copy."""
     a = np.asarray(pose)
     if a.shape != (4, 4) or a.dtype != np.float64:
         raise ValueError(f"{name}: expected shape (4, 4) float64, got {a.shape} {a.dtype}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name}: expected finite values, got {a.tolist()}")
-    if not np.allclose(a[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise ValueError(f"{name}: expected last row (0, 0, 0, 1), got {tuple(a[3].tolist())}")
-    if abs(np.linalg.det(a[:3, :3])) < 1e-6:
-        raise ValueError(f"{name}: expected an invertible rotation, got det {np.linalg.det(a[:3, :3])}")
-    return np.array(a, dtype=np.float64)
+    return check_rigid(name, a)
 
 
 def time_delta(timestamp_cur: float, timestamp_prev: float) -> np.float32:
