@@ -55,11 +55,6 @@ def make_engine(kind: str, set_name: str, tmp_root):
     return engine
 
 
-@pytest.fixture(scope="session")
-def export_root(tmp_path_factory):
-    return tmp_path_factory.mktemp("golden_exports")
-
-
 @pytest.mark.parametrize("engine_kind", ENGINES)
 @pytest.mark.parametrize("set_name", ["A", "B"])
 def test_official_session_matches_cuda_semantics_golden_free_running(set_name, engine_kind, export_root):
