@@ -1,0 +1,107 @@
+"""sparse4d-export and runtime.Engine: graphs, manifest, CLI errors, thread-count determinism."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="export tests need the export extra (torch)")
+
+import runtime
+from export.cli import main
+from export.onnx_export import GRAPH_INPUTS, GRAPH_OUTPUTS, check_graph, example_inputs
+from runtime.engine import Engine
+
+
+def test_manifest_records_config_io_op_versions_and_checkpoint(small_model_dir):
+    m = json.loads((small_model_dir / "manifest.json").read_text())
+    assert m["image_size"] == [64, 192] and m["num_cams"] == 6 and m["strides"] == [4, 8, 16, 32]
+    assert m["feature_shapes"] == [[16, 48], [8, 24], [4, 12], [2, 6]]
+    assert m["num_feature_rows"] == 6 * (16 * 48 + 8 * 24 + 4 * 12 + 2 * 6)
+    assert m["class_names"][0] == "car" and len(m["class_names"]) == 10
+    assert m["custom_op"] == {"domain": "sparse4d", "op_type": "DeformableAggregation", "version": 1}
+    assert set(m["versions"]) == {"torch", "onnx", "onnxruntime"}
+    assert m["checkpoint"] == {"random_init": True, "seed": 0}
+    for name in ("encoder", "head_first", "head_temporal"):
+        g = m["graphs"][name]
+        assert list(g["inputs"]) == list(GRAPH_INPUTS[name]) and list(g["outputs"]) == list(GRAPH_OUTPUTS[name])
+    assert m["graphs"]["head_temporal"]["inputs"]["cached_feature"]["shape"] == [1, 600, 256]
+    assert m["graphs"]["head_first"]["outputs"]["anchor"]["shape"] == [1, 900, 11]
+    assert m["graphs"]["head_first"]["uses_custom_op"] and not m["graphs"]["encoder"]["uses_custom_op"]
+
+
+@pytest.mark.parametrize("name", ["encoder", "head_first", "head_temporal"])
+def test_graphs_pass_the_checker_and_strict_shape_inference(small_model_dir, name):
+    inferred = check_graph(small_model_dir / f"{name}.onnx")
+    custom = [n for n in inferred.graph.node if n.domain == "sparse4d"]
+    assert len(custom) == (0 if name == "encoder" else 6)
+    typed = {vi.name: vi for vi in inferred.graph.value_info}
+    for node in custom:   # the custom op's output is typed [1, 900, 256]
+        dims = [d.dim_value for d in typed[node.output[0]].type.tensor_type.shape.dim]
+        assert dims == [1, 900, 256]
+
+
+def test_engine_outputs_are_bitwise_identical_for_1_and_2_threads(small_model_dir):
+    import export
+
+    x = example_inputs(export.Sparse4DConfig(image_size=(64, 192)))
+    outs = []
+    for threads in (1, 2):
+        e = Engine(small_model_dir, threads=threads)
+        feat = e.encode(x["img"])
+        first = e.head_first(feat, x["projection_mat"], x["image_wh"])
+        temporal = e.head_temporal(feat, x["projection_mat"], x["image_wh"], x["cached_feature"], x["cached_anchor"],
+                                   x["mask"], x["time_interval"])
+        outs.append((feat, first, temporal))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    for i in (1, 2):
+        for k in outs[0][i]:
+            np.testing.assert_array_equal(outs[0][i][k], outs[1][i][k], err_msg=k)
+
+
+def test_engine_refuses_inputs_of_the_wrong_shape(small_model_dir):
+    e = Engine(small_model_dir, threads=1)
+    with pytest.raises(ValueError, match=r"encoder.img: expected shape \(1, 6, 3, 64, 192\) float32, got \(1, 6, 3, 64, 64\)"):
+        e.encode(np.zeros((1, 6, 3, 64, 64), np.float32))
+
+
+def test_engine_without_manifest_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no manifest.json"):
+        Engine(tmp_path)
+
+
+def test_cli_help_exits_zero(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0 and "--deformable" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--checkpoint", "/nonexistent/ckpt.pth"], "--checkpoint: no such file '/nonexistent/ckpt.pth'"),
+    (["--random-init", "--image-size", "65x192"], "image_size: H and W must be divisible by 32"),
+    (["--random-init", "--num-cams", "0"], "num_cams: expected >= 1, got 0"),
+    (["--random-init", "--opset", "11"], "--opset: expected >= 18"),
+])
+def test_cli_bad_input_exits_nonzero_with_one_line(tmp_path, capsys, args, message):
+    assert main(args + ["--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+
+
+def test_cli_checkpoint_with_a_wrong_key_names_it(tmp_path, capsys):
+    import export
+
+    model = export.build_model(export.Sparse4DConfig(image_size=(64, 192)))
+    sd = dict(model.state_dict())
+    del sd["head.fc_before.weight"]
+    torch.save({"state_dict": sd}, tmp_path / "bad.pth")
+    assert main(["--checkpoint", str(tmp_path / "bad.pth"), "--image-size", "64x192", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "missing key 'head.fc_before.weight'" in err
+
+
+def test_cli_bad_image_size_format_is_an_argparse_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--random-init", "--image-size", "256by704"])
+    assert exc.value.code == 2 and "expected HxW" in capsys.readouterr().err
