@@ -47,10 +47,9 @@ class Sparse4DConfig:
     anchor_encoder_dims: tuple[int, int, int, int] = (128, 32, 32, 64)  # pos, size, yaw, vel
     ffn_dims: int = 1024
     num_heads: int = 8
+    # Δt of the first-frame head (baked into head_first.onnx). The host-side constants of the
+    # instance bank (decay, max interval, outputs) live in runtime.InstanceBankConfig only.
     default_time_interval: float = 0.5
-    max_time_interval: float = 2.0
-    confidence_decay: float = 0.6
-    num_output: int = 300
     # Deformable aggregation: which implementation, and the border rule. strict_border=True
     # is the official CUDA kernel (a sample counts only if 0 < u < 1 and 0 < v < 1), which the
     # released checkpoint was trained with; False is the official pure-torch grid_sample path.

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from golden import NUM_FRAMES
+from golden import NUM_FRAMES, bank_state
 from model_fixtures import exported_model_dir, golden_model, load_frame, torch
 
 import export
@@ -69,21 +69,6 @@ def test_official_session_matches_cuda_semantics_golden_free_running(set_name, e
                                min_common=295)
 
 
-def _bank_state_from_golden(prev: dict) -> dict:
-    """The instance-bank state after a golden frame, as `InstanceBank.load_state_dict` takes it."""
-    return {
-        "has_cache": np.array(True),
-        "timestamp": np.array(prev["timestamp"][0], dtype=np.float64),
-        "lidar2global": prev["T_global"],
-        "cached_feature": prev["bank_cached_feature"][0],
-        "cached_anchor": prev["bank_cached_anchor"][0],
-        "confidence": prev["bank_confidence"][0],
-        "temp_confidence": prev["bank_temp_confidence"][0],
-        "instance_id": prev["bank_instance_id"][0],
-        "next_id": np.array(prev["bank_prev_id"], dtype=np.int64),
-    }
-
-
 @pytest.mark.parametrize("k", [0, 1, 2, 3])
 def test_teacher_forced_head_matches_official_pure_path(k):
     """Set A, from the stored FPN maps and the stored bank state of frame k-1 (README §7.3)."""
@@ -93,7 +78,8 @@ def test_teacher_forced_head_matches_official_pure_path(k):
     f = load_frame("A", k)
     bank = runtime.InstanceBank(runtime.InstanceBankConfig(tracking="official"))
     if k > 0:
-        bank.load_state_dict(_bank_state_from_golden(load_frame("A", k - 1)))
+        prev = load_frame("A", k - 1)
+        bank.load_state_dict(bank_state(prev, prev["bank_cached_feature"][0]))
     temporal = bank.get(float(f["timestamp"][0]), f["T_global"])
     feat = flatten_feature_maps([torch.from_numpy(f[f"fpn_{l}"]) for l in range(4)])
     args = (feat, torch.from_numpy(f["projection_mat"]), torch.from_numpy(f["image_wh"]))
