@@ -1,0 +1,270 @@
+"""sparse4d-demo end to end, in process, at a tiny network size (64x192, 2 frames).
+
+One export (about a minute on 2 cores) is shared by the module; every other run reuses it.
+"""
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("torch", reason="the demo's export needs the export extra (torch)")
+
+from export.demo import STAGES, main, manifest_mismatch, model_spec  # noqa: E402
+from runtime.rig import NUSCENES_CAMERAS, Rig, nuscenes_default_rig  # noqa: E402
+from runtime.synthetic import synthetic_sequence  # noqa: E402
+from runtime.visualize import track_color  # noqa: E402
+
+SIZE = "64x192"
+DETECTION_KEYS = {"sample_token", "translation", "size", "rotation", "velocity", "detection_name",
+                  "detection_score", "attribute_name"}
+TRACKING_KEYS = {"sample_token", "translation", "size", "rotation", "velocity", "tracking_name",
+                 "tracking_score", "tracking_id"}
+
+
+def run_demo(*argv):
+    """(exit code, stdout, stderr) of main(argv)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main([str(a) for a in argv])
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache") / "model"
+
+
+@pytest.fixture(scope="module")
+def first(tmp_path_factory, cache):
+    out = tmp_path_factory.mktemp("first")
+    rc, stdout, stderr = run_demo("--image-size", SIZE, "--frames", 2, "--cache-dir", cache, "--out", out, "--video")
+    assert rc == 0, stderr
+    return out, stdout
+
+
+@pytest.fixture(scope="module")
+def second(tmp_path_factory, cache, first):
+    out = tmp_path_factory.mktemp("second")
+    rc, stdout, stderr = run_demo("--image-size", SIZE, "--frames", 2, "--cache-dir", cache, "--out", out,
+                                  "--tracking", "official", "--save-inputs")
+    assert rc == 0, stderr
+    return out, stdout
+
+
+def load(path):
+    return json.loads(Path(path).read_text())
+
+
+def test_first_run_exports_with_progress_and_says_untrained_at_start_and_end(first):
+    _, stdout = first
+    lines = stdout.strip().splitlines()
+    assert any(line.startswith("[export] encoder.onnx") for line in lines)
+    assert "UNTRAINED" in lines[1] and "--checkpoint" in lines[1]
+    assert "UNTRAINED" in lines[-1]
+
+
+def test_second_run_reuses_the_cache_without_exporting(second, cache):
+    _, stdout = second
+    assert "[export]" not in stdout
+    assert f"[cache] reusing the exported model in {cache}" in stdout
+
+
+def test_json_files_have_every_synthetic_frame_token(first):
+    out, _ = first
+    for name in ("results_nusc_tracking.json", "results_nusc_detection.json"):
+        doc = load(out / name)
+        assert set(doc["results"]) == {"synthetic-000", "synthetic-001"}
+        assert doc["meta"]["use_camera"] is True and doc["meta"]["use_lidar"] is False
+
+
+def test_official_mode_json_entries_carry_the_nuscenes_keys(second):
+    out, _ = second
+    det = load(out / "results_nusc_detection.json")["results"]
+    trk = load(out / "results_nusc_tracking.json")["results"]
+    assert set(det) == set(trk) == {"synthetic-000", "synthetic-001"}
+    for token, entries in det.items():
+        assert entries, f"no detections for {token} (official mode keeps 300 before the range filter)"
+        for e in entries:
+            assert set(e) == DETECTION_KEYS and e["sample_token"] == token
+            assert len(e["translation"]) == 3 and len(e["rotation"]) == 4 and len(e["velocity"]) == 2
+    entries = [e for v in trk.values() for e in v]
+    assert entries, "official mode: some class scores pass the tracking file's 0.2"
+    for e in entries:
+        assert set(e) == TRACKING_KEYS and isinstance(e["tracking_id"], str)
+
+
+@pytest.mark.parametrize("name", ["frame_000.png", "frame_001.png", "frame_000_gt.png"])
+def test_pictures_are_written_and_not_blank(first, name):
+    img = cv2.imread(str(first[0] / name), cv2.IMREAD_COLOR)
+    assert img is not None
+    assert img.shape[0] > 300 and img.shape[1] > img.shape[0]
+    assert img.reshape(-1, 3).std(axis=0).min() > 10
+
+
+def test_gt_overlay_draws_the_lead_car_in_the_front_camera_tile(first):
+    # Object 0 is the lead car in the ego lane; the GT picture colours it track_color(0). Mosaic
+    # row 0 is (FRONT_LEFT, FRONT, FRONT_RIGHT) in 640 px tiles, so CAM_FRONT is x in [640, 1280).
+    gt = cv2.imread(str(first[0] / "frame_000_gt.png")).astype(int)
+    pred = cv2.imread(str(first[0] / "frame_000.png")).astype(int)
+    colour = np.array(track_color(0))
+
+    def hits(img):
+        tile = img[:360, 640:1280]
+        return int((np.abs(tile - colour).max(axis=-1) < 40).sum())
+
+    assert hits(gt) > 100
+    assert hits(gt) > 5 * hits(pred) + 10
+
+
+def test_video_has_one_frame_per_png(first):
+    cap = cv2.VideoCapture(str(first[0] / "demo.mp4"))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    cap.release()
+    assert n == 2
+
+
+def test_rig_json_is_the_default_rig_at_the_requested_size(first):
+    rig = Rig.from_json(first[0] / "rig.json")
+    assert rig.names == list(NUSCENES_CAMERAS)
+    assert rig.input_size == (64, 192)
+    assert all(c.image_size == (900, 1600) for c in rig.cameras)
+    np.testing.assert_array_equal(rig.lidar2img(), nuscenes_default_rig((64, 192)).lidar2img())
+
+
+def test_timing_table_lists_every_stage_and_fps(first):
+    out, stdout = first
+    for _, label in STAGES:
+        assert any(line.strip().startswith(label) for line in stdout.splitlines()), label
+    assert "FPS" in stdout and "sparse4d-fps" in stdout
+    summary = load(out / "summary.json")
+    for f in summary["per_frame_ms"]:
+        parts = f["preprocess"] + f["encoder"] + f.get("head_first", 0) + f.get("head_temporal", 0)
+        assert 0 < parts <= f["step"]
+        assert f["host"] == pytest.approx(f["step"] - parts)
+    assert summary["per_frame_ms"][0].keys() >= {"head_first"} and "head_temporal" in summary["per_frame_ms"][1]
+    assert summary["timing"]["fps"] == pytest.approx(1000 / summary["timing"]["step"]["median_ms"])
+    assert summary["untrained"] is True
+
+
+def test_manifest_match_tells_seed_checkpoint_and_size_apart(first, cache, tmp_path):
+    assert manifest_mismatch(cache, model_spec(6, (64, 192), weights_seed=0)) is None
+    assert manifest_mismatch(cache, model_spec(6, (64, 192), weights_seed=1)) == "other weights"
+    assert manifest_mismatch(cache, model_spec(6, (128, 384))) == "another model configuration"
+    ckpt = tmp_path / "fake.pth"
+    ckpt.write_bytes(b"not a real checkpoint")
+    assert manifest_mismatch(cache, model_spec(6, (64, 192), checkpoint=str(ckpt))) == "another checkpoint"
+    assert model_spec(6, (64, 192)).key != model_spec(6, (64, 192), weights_seed=1).key
+
+
+def write_frames_dir(root: Path, rig: Rig) -> list:
+    """Two synthetic captures as JPEGs plus frames.json: one pose as lidar2global, one as ego2global."""
+    seq = synthetic_sequence(rig, 2, dt=0.5, seed=5)
+    entries = []
+    for i, f in enumerate(seq):
+        images = {}
+        for name, img in zip(rig.names, f.images):
+            rel = f"cap{i}/{name.lower()}.jpg"
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            assert cv2.imwrite(str(root / rel), img)
+            images[name] = rel
+        pose = {"lidar2global": f.lidar2global.tolist()} if i == 0 else {"ego2global": f.ego2global.tolist()}
+        entries.append({"timestamp": f.timestamp, **pose, "images": images, "sample_token": f"my-scene-{i}"})
+    (root / "frames.json").write_text(json.dumps({"frames": entries}))
+    return entries
+
+
+def test_rig_and_images_run_on_a_recorded_frames_dir(tmp_path, cache, first):
+    rig = nuscenes_default_rig((64, 192))
+    rig.to_json(tmp_path / "rig.json")
+    write_frames_dir(tmp_path / "rec", rig)
+    out = tmp_path / "out"
+    rc, stdout, stderr = run_demo("--rig", tmp_path / "rig.json", "--images", tmp_path / "rec", "--model-dir", cache,
+                                  "--out", out, "--threads", 1)
+    assert rc == 0, stderr
+    assert "[export]" not in stdout and "UNTRAINED" in stdout.splitlines()[-1]
+    for name in ("results_nusc_tracking.json", "results_nusc_detection.json"):
+        assert set(load(out / name)["results"]) == {"my-scene-0", "my-scene-1"}
+    for i in range(2):
+        assert cv2.imread(str(out / f"frame_{i:03d}.png")) is not None
+    assert not (out / "frame_000_gt.png").exists()        # no ground truth for recorded frames
+
+
+def test_saved_inputs_replay_through_rig_and_images(second, cache, tmp_path):
+    out, _ = second
+    frames = load(out / "inputs" / "frames.json")["frames"]
+    assert [f["sample_token"] for f in frames] == ["synthetic-000", "synthetic-001"]
+    assert all(cv2.imread(str(out / "inputs" / rel)) is not None for rel in frames[0]["images"].values())
+    rc, stdout, stderr = run_demo("--rig", out / "rig.json", "--images", out / "inputs", "--model-dir", cache,
+                                  "--out", tmp_path, "--frames", 1)
+    assert rc == 0, stderr
+    assert set(load(tmp_path / "results_nusc_detection.json")["results"]) == {"synthetic-000"}
+
+
+def _bad_rig(tmp_path):
+    d = nuscenes_default_rig((64, 192)).to_dict()
+    d["cameras"][2]["cam2lidar"][0][0] += 0.05
+    (tmp_path / "bad_rig.json").write_text(json.dumps(d))
+    return ["--rig", tmp_path / "bad_rig.json"]
+
+
+def _frames_with(tmp_path, edit):
+    rig = nuscenes_default_rig((64, 192))
+    rig.to_json(tmp_path / "rig.json")
+    entries = write_frames_dir(tmp_path / "rec", rig)
+    edit(entries)
+    (tmp_path / "rec" / "frames.json").write_text(json.dumps({"frames": entries}))
+    return ["--rig", tmp_path / "rig.json", "--images", tmp_path / "rec"]
+
+
+BAD = {
+    "missing checkpoint": (lambda t: ["--checkpoint", t / "nope.pth"], "--checkpoint: no such file"),
+    "missing images dir": (lambda t: ["--rig", t / "rig.json", "--images", t / "nope"], "--images: no such directory"),
+    "images without rig": (lambda t: ["--images", t], "--images: needs --rig"),
+    "missing model dir": (lambda t: ["--model-dir", t / "nope"], "--model-dir: no manifest.json"),
+    "bad rig": (_bad_rig, "cameras[2].cam2lidar: rotation is not orthonormal"),
+    "unknown camera": (lambda t: _frames_with(t, lambda e: e[1]["images"].update(CAM_ROOF="x.jpg")),
+                       "frames[1].images: expected the rig's cameras"),
+    "time goes back": (lambda t: _frames_with(t, lambda e: e[1].update(timestamp=e[0]["timestamp"] - 1)),
+                       "frames[1].timestamp: expected >"),
+    "missing image": (lambda t: _frames_with(t, lambda e: e[0]["images"].update(CAM_BACK="cap0/gone.jpg")),
+                      "frames[0].images.CAM_BACK: no such file"),
+    "bad size": (lambda t: ["--image-size", "100x200"], "argument --image-size: expected H and W positive multiples of 32"),
+    "bad tracking": (lambda t: ["--tracking", "sort"], "argument --tracking: invalid choice"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_arguments_exit_non_zero_with_one_line(tmp_path, case):
+    make_args, expected = BAD[case]
+    if case == "missing images dir":
+        nuscenes_default_rig().to_json(tmp_path / "rig.json")
+    rc, _, stderr = run_demo(*make_args(tmp_path), "--out", tmp_path / "out", "--cache-dir", tmp_path / "cache")
+    assert rc == 2
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sparse4d-demo: error: "), stderr
+    assert expected in lines[0]
+    assert not (tmp_path / "cache").exists()               # nothing was exported
+
+
+def test_model_dir_of_another_size_than_the_rig_is_refused(tmp_path, cache, first):
+    rc, _, stderr = run_demo("--model-dir", cache, "--image-size", "128x384", "--out", tmp_path / "out")
+    assert rc == 2 and "--model-dir: the model takes 6 cameras at 64x192" in stderr
+
+
+def test_cache_dir_holding_other_files_is_not_replaced(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    rc, _, stderr = run_demo("--image-size", SIZE, "--frames", 1, "--cache-dir", tmp_path, "--out", tmp_path / "out")
+    assert rc == 2 and "is not a model directory this demo may replace" in stderr
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_help_documents_the_frames_layout(capsys):
+    assert main(["--help"]) == 0
+    text = capsys.readouterr().out
+    assert "frames.json" in text and "--checkpoint" in text and "UNTRAINED" in text
