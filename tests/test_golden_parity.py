@@ -119,3 +119,25 @@ def test_encoder_matches_golden_fpn_features():
         maps = model.feature_maps(torch.from_numpy(img))
     for l in range(4):
         np.testing.assert_allclose(maps[l].numpy(), f[f"fpn_{l}"], atol=1e-4)
+
+
+def test_paper_tracking_gives_the_official_track_partition_on_set_a(export_root):
+    """Algorithm 1 ("paper") and the released code ("official") split the detections with
+    confidence >= T into the same tracks over golden set A; only the id numbers differ."""
+    engine = make_engine("onnx-custom", "A", export_root)
+    official = runtime.Session(engine, tracking="official")
+    paper = runtime.Session(engine, tracking="paper", tracking_threshold=0.25)
+    pairs = set()
+    for k in range(NUM_FRAMES["A"]):
+        frame = golden_frame_input(load_frame("A", k))
+        r_off, r_pap = official.step(frame), paper.step(frame)
+        assert (r_pap.cls_scores >= 0.25).all() and (r_pap.track_ids >= 0).all()
+        for box, pid in zip(r_pap.boxes, r_pap.track_ids):
+            j = np.flatnonzero((r_off.boxes == box).all(axis=1))
+            assert len(j) == 1, "the paper detection is not among the official outputs"
+            pairs.add((int(pid), int(r_off.track_ids[j[0]])))
+    paper_ids = [p for p, _ in pairs]
+    official_ids = [o for _, o in pairs]
+    assert len(pairs) >= 20
+    assert len(set(paper_ids)) == len(pairs) and len(set(official_ids)) == len(pairs)   # a bijection
+    assert sorted(set(paper_ids)) == list(range(len(pairs)))                             # compact ids
