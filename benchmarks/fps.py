@@ -1,0 +1,662 @@
+"""sparse4d-fps: frames per second of the whole Sparse4Dv3 pipeline, stage by stage.
+
+    sparse4d-fps [--threads N] [--frames N] [--warmup N] [--reset-every N] [--image-size HxW]
+                 [--contenders torch,ort-custom,ort-gridsample] [--cache-dir DIR]
+                 [--json OUT] [--plot OUT.png] [--dfa]
+    python benchmarks/fps.py ...          (the same, from a checkout)
+
+Defaults: the official R50 config at 6 x 256x704, deterministic untrained weights (seed
+0), the nuScenes-like default rig with 1600x900 uint8 BGR source images. The images come
+from `runtime.synthetic` (a rendered street) when it is there, else random noise. With
+the anchors spread like nuScenes, the share of key points that land inside the images,
+and so the deformable aggregation's work, is that of a real frame.
+
+Contenders, all in this one process, same thread count (torch.set_num_threads and the
+onnxruntime intra-op pool):
+
+* torch:          `export.TorchEngine`, the reference pipeline in torch eager with the
+                  registered torch op `sparse4d::deformable_aggregation`;
+* ort-custom:     `runtime.Engine` on the export with the C++ custom op;
+* ort-gridsample: `runtime.Engine` on the pure-ONNX export (GridSample), no library.
+
+Each contender runs in a `runtime.Session`, and `Session.step` itself is what is timed:
+the Session's engine, preprocessor and instance bank are wrapped in thin proxies that
+clock each call and pass everything else through (runtime/ is not modified). Stages:
+
+* preprocess:    resize, crop and normalise the 6 source images (the Session's Preprocessor);
+* encoder:       ResNet-50 + FPN;
+* head first:    the first-frame head (no temporal instances);
+* head temporal: the temporal head (600 cached instances);
+* host:          `InstanceBank.get` + `InstanceBank.commit` (projection of the cache,
+                 Algorithm 1, top-k caching, decoding);
+* glue:          the rest of `Session.step` (validation, poses, projection matrices, the
+                 ego/global box transforms of the Result);
+* frame:         `Session.step` end to end.
+
+After a warm-up (each contender alone: load, then --warmup frames, with the memory read
+around it), the timed frames are interleaved frame by frame, the order of the contenders
+rotating from frame to frame. Every --reset-every frames all Sessions are reset, so
+that frame runs the first-frame head: the same frames are first frames for everyone.
+Frames per second are those of temporal frames (the steady state).
+
+Speedups are the median over frames of the paired ratio t_other / t_ort-custom. Targets:
+temporal head ort-custom vs torch >= 3x, whole frame ort-custom vs torch >= 1.5x, host
+work <= 5% of the ort-custom frame.
+
+Exports are cached under --cache-dir (default ~/.cache/sparse4d-edge/bench/<key>, the
+key hashing the config, the seed, the exporter versions and the export/ sources).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # `python benchmarks/fps.py` from a checkout: use the checkout
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np
+
+from benchmarks import (CpuMeter, Target, contention_note, environment, max_rss_mb, ms, rss_mb, speedup, summarize,
+                        table, times)
+
+CONTENDERS = ("torch", "ort-custom", "ort-gridsample")
+OURS = "ort-custom"
+EXPORT_OF = {"ort-custom": "custom", "ort-gridsample": "gridsample"}
+# The per-frame stages (seconds), in report order; "frame" is Session.step end to end.
+STAGES = ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame")
+STAGE_LABELS = {
+    "preprocess": "preprocess (1600x900 uint8 -> input)",
+    "encoder": "encoder (ResNet-50 + FPN)",
+    "head_first": "head, first frame",
+    "head_temporal": "head, temporal",
+    "host": "host (bank get + commit)",
+    "glue": "Session glue",
+    "frame_first": "frame, first (end to end)",
+    "frame_temporal": "frame, temporal (end to end)",
+}
+TEMPORAL_HEAD_TARGET = 3.0
+FRAME_TARGET = 1.5
+HOST_SHARE_TARGET = 0.05
+SOURCE_SIZE = (900, 1600)
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW such as 256x704, got {text!r}") from None
+    return h, w
+
+
+def parse_contenders(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in CONTENDERS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"expected a comma list of {list(CONTENDERS)}, got {text!r}")
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from benchmarks import dfa
+
+    p = argparse.ArgumentParser(
+        prog="sparse4d-fps",
+        description="Frames per second of Sparse4Dv3, stage by stage: torch eager, onnxruntime with the C++ "
+                    "custom op and onnxruntime with the pure-ONNX GridSample fallback, interleaved in one process.")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="intra-op threads of torch and onnxruntime, the same for every contender "
+                        "(default: all logical CPUs)")
+    p.add_argument("--frames", type=int, default=8, metavar="N", help="timed frames per contender (default 8)")
+    p.add_argument("--warmup", type=int, default=2, metavar="N",
+                   help="warm-up frames per contender, untimed (default 2: a first and a temporal frame)")
+    p.add_argument("--reset-every", type=int, default=4, metavar="N",
+                   help="reset the Sessions every N timed frames; those frames run the first-frame head (default 4)")
+    p.add_argument("--image-size", type=parse_size, default=(256, 704), metavar="HxW",
+                   help="network input size (default 256x704); sources stay 1600x900")
+    p.add_argument("--contenders", type=parse_contenders, default=CONTENDERS, metavar="LIST",
+                   help=f"comma list from {','.join(CONTENDERS)} (default all)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the untrained weights and the scene (default 0)")
+    p.add_argument("--cache-dir", metavar="DIR",
+                   help="where the ONNX exports are kept, in DIR/custom and DIR/gridsample, made again when stale "
+                        "(default ~/.cache/sparse4d-edge/bench/<hash of config, seed, exporter and export code>)")
+    p.add_argument("--json", metavar="OUT", help="write the results as JSON")
+    p.add_argument("--plot", metavar="OUT.png", help="draw the stage breakdown (OpenCV)")
+    p.add_argument("--dfa", action="store_true", help="also run the DeformableAggregation micro-benchmark")
+    dfa.add_arguments(p, prefix="dfa-")
+    return p
+
+
+# ------------------------------------------------------------------------ timing proxies
+
+class StageClock:
+    """Accumulates the seconds spent in each stage of the current frame."""
+
+    def __init__(self):
+        self.current: dict[str, float] = {}
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.current[stage] = self.current.get(stage, 0.0) + seconds
+
+    def take(self) -> dict[str, float]:
+        out, self.current = self.current, {}
+        return out
+
+
+def _clocked(clock: StageClock, stage: str, fn):
+    def call(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            clock.add(stage, time.perf_counter() - t0)
+
+    return call
+
+
+class _Clocked:
+    """Proxy: the methods in `stages` (name -> stage) are clocked; any other attribute is the inner object's."""
+
+    def __init__(self, inner, clock: StageClock, stages: dict[str, str]):
+        self._inner = inner
+        for name, stage in stages.items():
+            setattr(self, name, _clocked(clock, stage, getattr(inner, name)))
+
+    def __getattr__(self, name):
+        if name == "_inner":               # not set yet (copy, pickle): no recursion
+            raise AttributeError(name)
+        return getattr(self._inner, name)
+
+
+class _ClockedPreprocessor(_Clocked):
+    """Proxy of a runtime.preprocess.Preprocessor: calling it is the "preprocess" stage."""
+
+    def __init__(self, inner, clock: StageClock):
+        super().__init__(inner, clock, {})
+        self._call = _clocked(clock, "preprocess", inner)
+
+    def __call__(self, images):
+        return self._call(images)
+
+
+class TimedSession:
+    """A runtime.Session whose engine, preprocessor and instance bank clock their calls.
+
+    step(frame) runs the Session's own `step` and returns (Result, {stage: seconds}), with
+    the stages of STAGES present that ran: "glue" is the rest of step, "frame" all of it.
+    """
+
+    def __init__(self, engine, rig, tracking: str = "paper"):
+        from runtime import Session
+
+        self.clock = StageClock()
+        engine = _Clocked(engine, self.clock, {"encode": "encoder", "head_first": "head_first",
+                                               "head_temporal": "head_temporal"})
+        self.session = Session(engine, rig=rig, tracking=tracking)
+        self.session.preprocess = _ClockedPreprocessor(self.session.preprocess, self.clock)
+        self.session.bank = _Clocked(self.session.bank, self.clock, {"get": "host", "commit": "host"})
+
+    def reset(self) -> None:
+        self.session.reset()
+
+    def step(self, frame):
+        self.clock.take()
+        t0 = time.perf_counter()
+        result = self.session.step(frame)
+        total = time.perf_counter() - t0
+        stages = self.clock.take()
+        stages["glue"] = max(0.0, total - sum(stages.values()))
+        stages["frame"] = total
+        return result, stages
+
+
+# ---------------------------------------------------------------------------- exports
+
+def cache_key(cfg, seed: int) -> str:
+    """Hex key of an export: config, weights seed, exporter versions and the export/ sources."""
+    import onnx
+    import onnxscript
+    import torch
+
+    from export.demo import export_code_digest
+
+    blob = json.dumps({"config": cfg.to_dict(), "seed": seed, "torch": torch.__version__, "onnx": onnx.__version__,
+                       "onnxscript": onnxscript.__version__, "sources": export_code_digest()}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def default_cache_dir(key: str) -> Path:
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "sparse4d-edge" / "bench" / key
+
+
+def _is_cached(target: Path, key: str) -> bool:
+    """target holds a finished export stamped with `key`, whose graph files match the manifest."""
+    from export.onnx_export import sha256_of
+
+    stamp = target / "bench-key.txt"
+    if not ((target / "manifest.json").is_file() and stamp.is_file() and stamp.read_text().strip() == key):
+        return False
+    try:
+        graphs = json.loads((target / "manifest.json").read_text())["graphs"]
+        return all((target / g["file"]).is_file() and sha256_of(target / g["file"]) == g["sha256"]
+                   and (not g.get("external_data") or (target / g["external_data"]).is_file())
+                   for g in graphs.values())
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def ensure_exports(cfg, seed: int, variants, cache_dir: Path, key: str, progress=print) -> dict:
+    """Make sure cache_dir/<variant> holds a finished export for `key`, for each variant.
+
+    Returns {variant: {"dir", "cached", ...}}. A missing or stale export (another key, a
+    graph file changed) is made again, replacing that variant's folder, in a child process,
+    so that the exporter's memory stays out of this process's RSS readings."""
+    import multiprocessing
+
+    out, missing = {}, []
+    for variant in variants:
+        target = cache_dir / variant
+        if _is_cached(target, key):
+            progress(f"[export] {variant}: cached in {target}")
+            out[variant] = {"dir": str(target), "cached": True}
+        else:
+            missing.append(variant)
+    if missing:
+        t0 = time.perf_counter()
+        child = multiprocessing.get_context("spawn").Process(
+            target=_export_worker, args=(cfg.to_dict(), seed, missing, str(cache_dir), key))
+        child.start()
+        child.join()
+        if child.exitcode != 0:
+            raise RuntimeError(f"exporting {missing} into {cache_dir} failed (exit code {child.exitcode})")
+        for variant in missing:
+            if not _is_cached(cache_dir / variant, key):
+                raise RuntimeError(f"the export of {variant} left no finished model in {cache_dir / variant}")
+            out[variant] = {"dir": str(cache_dir / variant), "cached": False,
+                            "export_process_s": time.perf_counter() - t0, "exported_together": missing}
+    return out
+
+
+def _export_worker(cfg_dict: dict, seed: int, variants, cache_dir: str, key: str) -> None:
+    """Child process of ensure_exports: export each variant; a scratch folder is moved into
+    place when done, so an interrupted run leaves no half export behind."""
+    import torch
+
+    import export
+    from benchmarks.dfa import quiet_export
+    from export.onnx_export import export_model
+    from export.weights import deterministic_state_dict
+
+    progress = lambda m: print(m, flush=True)  # noqa: E731
+    cfg = export.Sparse4DConfig.from_dict(cfg_dict)
+    cache_dir = Path(cache_dir)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    model = None
+    for variant in variants:
+        target = cache_dir / variant
+        if model is None:
+            model = export.build_model(cfg)
+            export.load_checkpoint(model, deterministic_state_dict(model, seed))
+        progress(f"[export] {variant}: exporting to {target} (about a minute or two at 256x704) ...")
+        t0 = time.perf_counter()
+        scratch = cache_dir / f".{variant}.partial-{os.getpid()}"
+        shutil.rmtree(scratch, ignore_errors=True)
+        torch.set_num_threads(max(1, os.cpu_count() or 1))
+        try:
+            with quiet_export():
+                export_model(model, scratch, deformable=variant,
+                             checkpoint={"random_init": True, "seed": seed, "by": "sparse4d-fps"},
+                             progress=lambda m: progress(f"  {m}"))
+            (scratch / "bench-key.txt").write_text(key + "\n")
+            shutil.rmtree(target, ignore_errors=True)
+            scratch.rename(target)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+        progress(f"[export] {variant}: done in {time.perf_counter() - t0:.0f} s")
+
+
+# ----------------------------------------------------------------------------- frames
+
+def make_frames(rig, num_frames: int, seed: int, progress=print):
+    """num_frames runtime.Frames 0.5 s apart: runtime.synthetic's street when the module is
+    there, else random-noise images at the rig's source sizes on a straight drive."""
+    from runtime import Frame
+
+    t0 = time.perf_counter()
+    try:
+        from runtime.synthetic import synthetic_sequence
+    except ImportError:
+        synthetic_sequence = None
+    if synthetic_sequence is not None:
+        frames = [f.to_frame() for f in synthetic_sequence(rig, num_frames=num_frames, dt=0.5, seed=seed)]
+        source = "runtime.synthetic"
+    else:
+        rng = np.random.default_rng(seed)
+        frames = []
+        for i in range(num_frames):
+            pose = np.eye(4)
+            pose[0, 3] = 2.5 * i
+            images = [rng.integers(0, 256, (*cam.image_size, 3), dtype=np.uint8) for cam in rig.cameras]
+            frames.append(Frame(images=images, timestamp=1.53e9 + 0.5 * i, lidar2global=pose))
+        source = "random-noise"
+    progress(f"[frames] {num_frames} frames from {source} in {time.perf_counter() - t0:.1f} s")
+    return frames, source
+
+
+# -------------------------------------------------------------------------------- run
+
+def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
+    """The engine of contender `name`."""
+    if name == "torch":
+        import export
+        from export.weights import deterministic_state_dict
+
+        model = export.build_model(cfg)
+        export.load_checkpoint(model, deterministic_state_dict(model, seed))
+        return export.TorchEngine(model, threads=threads)
+    from runtime.engine import Engine
+
+    return Engine(exports[EXPORT_OF[name]]["dir"], threads=threads)
+
+
+def _stage_samples(per_frame: list[dict]) -> dict[str, list[float]]:
+    """The per-frame records -> samples of every reported stage, in frame order."""
+    s = {k: [] for k in ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame",
+                         "frame_first", "frame_temporal", "host_share")}
+    for r in per_frame:
+        for k in ("preprocess", "encoder", "host", "glue", "frame"):
+            s[k].append(r.get(k, 0.0))
+        first = "head_first" in r
+        s["head_first" if first else "head_temporal"].append(r["head_first" if first else "head_temporal"])
+        s["frame_first" if first else "frame_temporal"].append(r["frame"])
+        if not first:
+            s["host_share"].append(r.get("host", 0.0) / r["frame"])
+    return s
+
+
+def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256, 704), contenders=CONTENDERS,
+        threads: int | None = None, seed: int = 0, cache_dir=None, progress=print) -> dict:
+    """The benchmark; returns the JSON-ready results."""
+    import torch
+
+    import export
+    from runtime.rig import nuscenes_default_rig
+
+    for name, value, low in (("--frames", frames, 1), ("--warmup", warmup, 0), ("--reset-every", reset_every, 1)):
+        if value < low:
+            raise ValueError(f"{name}: expected >= {low}, got {value}")
+    if threads is not None and threads < 1:
+        raise ValueError(f"--threads: expected >= 1, got {threads}")
+    threads = threads or os.cpu_count() or 1
+    t_start = time.perf_counter()
+    names = [n for n in CONTENDERS if n in contenders]
+    cfg = export.Sparse4DConfig(image_size=tuple(image_size), num_cams=6, deformable_impl="op", strict_border=True)
+    torch.set_num_threads(threads)
+
+    key = cache_key(cfg, seed)
+    cache = Path(cache_dir).expanduser() if cache_dir else default_cache_dir(key)
+    variants = [EXPORT_OF[n] for n in names if n in EXPORT_OF]
+    exports = ensure_exports(cfg, seed, variants, cache, key, progress) if variants else {}
+
+    rig = nuscenes_default_rig(input_size=cfg.image_size)
+    sequence, source = make_frames(rig, warmup + frames, seed, progress)
+
+    sessions, memory = {}, {}
+    for name in names:
+        before, peak_before = rss_mb(), max_rss_mb()
+        t0 = time.perf_counter()
+        engine = load_contender(name, cfg, seed, threads, exports)
+        sessions[name] = TimedSession(engine, rig)
+        loaded = rss_mb()
+        progress(f"[warm-up] {name}: loaded in {time.perf_counter() - t0:.1f} s (+{loaded - before:.0f} MiB)")
+        for i in range(warmup):
+            t1 = time.perf_counter()
+            _, st = sessions[name].step(sequence[i])
+            kind = "first-frame head" if "head_first" in st else "temporal head"
+            progress(f"[warm-up] {name}: frame {i + 1}/{warmup} ({kind}) {time.perf_counter() - t1:.1f} s")
+        sessions[name].reset()
+        memory[name] = {"rss_before_mb": before, "rss_after_load_mb": loaded, "rss_after_warmup_mb": rss_mb(),
+                        "load_delta_mb": loaded - before, "warmup_delta_mb": rss_mb() - loaded,
+                        "rss_delta_mb": rss_mb() - before, "maxrss_before_mb": peak_before,
+                        "maxrss_after_warmup_mb": max_rss_mb(), "maxrss_delta_mb": max_rss_mb() - peak_before}
+
+    per_frame = {n: [] for n in names}
+    progress(f"[timing] {frames} frames, contenders interleaved, reset every {reset_every}")
+    meter = CpuMeter()
+    for j in range(frames):
+        frame = sequence[warmup + j]
+        first = j % reset_every == 0
+        order = names[j % len(names):] + names[:j % len(names)]
+        line = []
+        for name in order:
+            if first:
+                sessions[name].reset()
+            result, st = sessions[name].step(frame)
+            if ("head_first" in st) != first:
+                raise RuntimeError(f"{name}: frame {j} ran the {'temporal' if first else 'first-frame'} head, "
+                                   f"expected the {'first-frame' if first else 'temporal'} one")
+            st["detections"] = len(result)
+            per_frame[name].append(st)
+            line.append(f"{name} {st['frame']:.2f} s")
+        progress(f"[timing] frame {j + 1}/{frames} ({'first' if first else 'temporal'}): " + ", ".join(line))
+    contention = meter.stop()
+
+    results = {}
+    for name in names:
+        s = _stage_samples(per_frame[name])
+        frame_t = summarize(s["frame_temporal"])
+        results[name] = {
+            "stages": {k: summarize(v) for k, v in s.items() if k != "host_share"},
+            "fps": 1e3 / frame_t["median_ms"] if frame_t["n"] else None,
+            "fps_all_frames": len(s["frame"]) / sum(s["frame"]),
+            "host_share": float(np.median(s["host_share"])) if s["host_share"] else None,
+            "memory": memory[name],
+            "per_frame": [{k: (round(v * 1e3, 4) if isinstance(v, float) else v) for k, v in r.items()}
+                          for r in per_frame[name]],
+        }
+    speedups = {}
+    if OURS in names:
+        ours = _stage_samples(per_frame[OURS])
+        for other in names:
+            if other == OURS:
+                continue
+            theirs = _stage_samples(per_frame[other])
+            speedups[f"{OURS}_vs_{other}"] = {k: speedup(theirs[k], ours[k]) for k in ours if k != "host_share"}
+    targets = make_targets(names, speedups, results)
+    return {
+        "benchmark": "fps",
+        "environment": environment(threads),
+        "config": {"model": cfg.to_dict(), "image_size": list(cfg.image_size), "num_cams": cfg.num_cams,
+                   "source_image_size": list(SOURCE_SIZE), "frames_source": source, "seed": seed,
+                   "frames": frames, "warmup": warmup, "reset_every": reset_every, "threads": threads,
+                   "contenders": names, "tracking": "paper", "cache_dir": str(cache), "cache_key": key},
+        "exports": exports,
+        "contenders": results,
+        "speedups": speedups,
+        "targets": [t.to_dict() for t in targets],
+        "contention": contention,
+        "peak_rss_mb": max_rss_mb(),
+        "wall_s": time.perf_counter() - t_start,
+    }
+
+
+def make_targets(names, speedups: dict, results: dict) -> list[Target]:
+    vs_torch = speedups.get(f"{OURS}_vs_torch", {})
+    share = results.get(OURS, {}).get("host_share")
+    return [
+        Target(f"temporal head, {OURS} vs torch", vs_torch.get("head_temporal", {}).get("paired_median"),
+               TEMPORAL_HEAD_TARGET, ">="),
+        Target(f"full frame (temporal, end to end), {OURS} vs torch",
+               vs_torch.get("frame_temporal", {}).get("paired_median"), FRAME_TARGET, ">="),
+        Target(f"host work (bank get + commit) share of the {OURS} frame",
+               None if share is None else 100 * share, 100 * HOST_SHARE_TARGET, "<=", "%"),
+    ]
+
+
+# ---------------------------------------------------------------------------- report
+
+def report(res: dict) -> str:
+    """The human-readable tables of `run`'s results."""
+    env, cfg = res["environment"], res["config"]
+    names = cfg["contenders"]
+    h, w = cfg["image_size"]
+    lines = [f"Sparse4Dv3 R50, {cfg['num_cams']} x {h}x{w} from {SOURCE_SIZE[1]}x{SOURCE_SIZE[0]} uint8 "
+             f"({cfg['frames_source']}), untrained weights seed {cfg['seed']}",
+             f"{env['cpu_model']}, {env['logical_cpus']} logical CPUs, {cfg['threads']} thread(s); "
+             f"{cfg['frames']} timed frames (+{cfg['warmup']} warm-up), reset every {cfg['reset_every']}", ""]
+    pairs = [k for k in res["speedups"]]
+    headers = ["stage, ms median / p90"] + names + [f"{OURS} speedup vs {k.split('_vs_')[1]}" for k in pairs]
+    rows = []
+    for stage in ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame_first",
+                  "frame_temporal"):
+        n = res["contenders"][names[0]]["stages"][stage]["n"]
+        row = [f"{STAGE_LABELS[stage]} (n={n})"]
+        for name in names:
+            st = res["contenders"][name]["stages"][stage]
+            row.append(f"{ms(st['median_ms'])} / {ms(st['p90_ms'])}")
+        row += [times(res["speedups"][k][stage]["paired_median"]) for k in pairs]
+        rows.append(row)
+    row = ["FPS (temporal frames)"] + [f"{res['contenders'][n]['fps']:.3f}" if res["contenders"][n]["fps"] else "-"
+                                       for n in names]
+    rows.append(row + [times(res["speedups"][k]["frame_temporal"]["paired_median"]) for k in pairs])
+    rows.append(["host share of the temporal frame"]
+                + [f"{100 * res['contenders'][n]['host_share']:.2f}%" if res["contenders"][n]["host_share"] is not None
+                   else "-" for n in names] + [""] * len(pairs))
+    lines.append(table(headers, rows))
+    lines.append(f"(speedup = t_other / t_{OURS}, the median of per-frame paired ratios)")
+    lines += ["", table(["memory, MiB", "load +RSS", "warm-up +RSS", "ru_maxrss +", "RSS after warm-up"],
+                        [[n, f"{m['load_delta_mb']:.0f}", f"{m['warmup_delta_mb']:.0f}", f"{m['maxrss_delta_mb']:.0f}",
+                          f"{m['rss_after_warmup_mb']:.0f}"]
+                         for n, m in ((n, res["contenders"][n]["memory"]) for n in names)]),
+              f"peak RSS of the process (ru_maxrss): {res['peak_rss_mb']:.0f} MiB", "",
+              contention_note(res["contention"], "the timed frames"), "", "targets:"]
+    lines += [Target(t["name"], t["value"], t["threshold"], t["op"], t["unit"]).line() for t in res["targets"]]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ plot
+
+PLOT_STAGES = ("preprocess", "encoder", "head", "host", "glue")
+PLOT_COLORS = {"preprocess": (80, 175, 76), "encoder": (201, 137, 33), "head": (54, 67, 244),
+               "host": (7, 193, 255), "glue": (158, 158, 158)}   # BGR
+
+
+def draw_plot(res: dict, path) -> None:
+    """Horizontal stacked bars of the median stage times, a temporal and a first frame per
+    contender, with the frame total and FPS; written as PNG with OpenCV."""
+    import cv2
+
+    names = res["config"]["contenders"]
+    bars = []
+    for name in names:
+        st = res["contenders"][name]["stages"]
+        for kind, head in (("temporal", "head_temporal"), ("first", "head_first")):
+            if st[head]["n"] == 0:
+                continue
+            parts = {"preprocess": st["preprocess"]["median_ms"], "encoder": st["encoder"]["median_ms"],
+                     "head": st[head]["median_ms"], "host": st["host"]["median_ms"], "glue": st["glue"]["median_ms"]}
+            bars.append((f"{name}, {kind}", parts, st[f"frame_{kind}"]["median_ms"]))
+    width, left, right, top, bar_h, gap = 1400, 250, 170, 90, 34, 16
+    height = top + len(bars) * (bar_h + gap) + 110
+    img = np.full((height, width, 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cfg = res["config"]
+    title = (f"Sparse4Dv3 stage breakdown, median ms per frame ({cfg['num_cams']} x "
+             f"{cfg['image_size'][0]}x{cfg['image_size'][1]}, {cfg['threads']} threads, {cfg['frames']} frames)")
+    cv2.putText(img, title, (20, 35), font, 0.7, (0, 0, 0), 2, cv2.LINE_AA)
+    cv2.putText(img, res["environment"]["cpu_model"][:90], (20, 62), font, 0.5, (90, 90, 90), 1, cv2.LINE_AA)
+    longest = max((max(sum(p.values()), total) for _, p, total in bars), default=1.0) or 1.0
+    scale = (width - left - right) / longest
+    axis_y = top + len(bars) * (bar_h + gap)
+    step = _nice_step(longest / 6)
+    t = 0.0
+    while t <= longest * 1.0001:
+        x = int(left + t * scale)
+        cv2.line(img, (x, top - 8), (x, axis_y), (225, 225, 225), 1)
+        cv2.putText(img, f"{t:g}", (x - 15, axis_y + 20), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+        t += step
+    cv2.putText(img, "ms", (width - right + 60, axis_y + 20), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    for i, (label, parts, total) in enumerate(bars):
+        y = top + i * (bar_h + gap)
+        cv2.putText(img, label, (20, y + bar_h // 2 + 6), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        x = float(left)
+        for stage in PLOT_STAGES:
+            wpx = parts[stage] * scale
+            x0, x1 = int(round(x)), int(round(x + wpx))
+            if x1 > x0:
+                cv2.rectangle(img, (x0, y), (x1, y + bar_h), PLOT_COLORS[stage], -1)
+            text = ms(parts[stage])
+            (tw, _), _ = cv2.getTextSize(text, font, 0.42, 1)
+            if x1 - x0 > tw + 6:
+                cv2.putText(img, text, (x0 + (x1 - x0 - tw) // 2, y + bar_h // 2 + 5), font, 0.42, (255, 255, 255),
+                            1, cv2.LINE_AA)
+            x += wpx
+        fps = 1e3 / total if total else 0.0
+        cv2.putText(img, f"{ms(total)} ms = {fps:.2f} FPS", (int(x) + 8, y + bar_h // 2 + 6), font, 0.5,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+    lx = left
+    for stage in PLOT_STAGES:
+        ly = axis_y + 50
+        cv2.rectangle(img, (lx, ly), (lx + 18, ly + 18), PLOT_COLORS[stage], -1)
+        name = {"host": "host (bank get + commit)", "glue": "Session glue"}.get(stage, stage)
+        cv2.putText(img, name, (lx + 24, ly + 14), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        (tw, _), _ = cv2.getTextSize(name, font, 0.5, 1)
+        lx += tw + 60
+    if not cv2.imwrite(str(path), img):
+        raise ValueError(f"--plot: OpenCV could not write {path!r} (expected a .png path in a writable folder)")
+
+
+def _nice_step(raw: float) -> float:
+    """1, 2 or 5 times a power of ten, at least raw."""
+    if raw <= 0:
+        return 1.0
+    p = 10 ** np.floor(np.log10(raw))
+    return float(next(m * p for m in (1, 2, 5, 10) if m * p >= raw))
+
+
+# ------------------------------------------------------------------------------ main
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    progress = lambda m: print(m, flush=True)  # noqa: E731
+    try:
+        res = run(frames=args.frames, warmup=args.warmup, reset_every=args.reset_every, image_size=args.image_size,
+                  contenders=args.contenders, threads=args.threads, seed=args.seed, cache_dir=args.cache_dir,
+                  progress=progress)
+        if args.dfa:
+            from benchmarks import dfa
+
+            progress("")
+            res["dfa"] = dfa.run(iters=args.dfa_iters, warmup=args.dfa_warmup, anchors=args.dfa_anchors,
+                                 contenders=args.dfa_contenders, threads=res["config"]["threads"],
+                                 image_size=args.image_size, seed=args.seed, spinning=args.dfa_ort_spinning,
+                                 progress=progress)
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"sparse4d-fps: error: {exc}", file=sys.stderr)
+        return 2
+    print()
+    print(report(res), flush=True)
+    if "dfa" in res:
+        from benchmarks import dfa
+
+        print()
+        print(dfa.report(res["dfa"]), flush=True)
+    if args.plot:
+        draw_plot(res, args.plot)
+        print(f"\n[fps] wrote {args.plot}", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+        print(f"[fps] wrote {args.json}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    with contextlib.suppress(BrokenPipeError):
+        sys.exit(main())

@@ -1,0 +1,272 @@
+"""The benchmarks (benchmarks/fps.py, benchmarks/dfa.py) run in-process at a tiny config.
+
+What is pinned: every field of the JSON is there with a sane value (positive latencies,
+finite ratios, versions), the timing proxies do not change what a Session computes, the
+export cache is reused, and bad options fail before any work. Nothing here asserts a
+timing: the machines are shared and noisy.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch", reason="the benchmarks need the export extra (torch)")
+from runtime import _custom_ops  # noqa: E402
+
+try:
+    _custom_ops.custom_op_library()
+except FileNotFoundError as exc:  # a source checkout without `pip install .`
+    pytest.skip(f"custom-op library not built: {exc}", allow_module_level=True)
+
+from benchmarks import dfa, fps  # noqa: E402
+
+SIZE = "64x192"
+FRAMES, WARMUP, RESET_EVERY = 3, 1, 2          # timed frames 0 and 2 are first frames, 1 is temporal
+TIMED_STAGES = ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame",
+                "frame_first", "frame_temporal")
+STAT_KEYS = ("median_ms", "p90_ms", "mean_ms", "min_ms", "max_ms", "n", "samples_ms")
+
+
+def positive(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+@pytest.fixture(scope="module")
+def bench_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("bench")
+
+
+@pytest.fixture(scope="module")
+def fps_run(bench_dir):
+    """One sparse4d-fps run of all three contenders (plus a small --dfa), its JSON and plot."""
+    out, png = bench_dir / "fps.json", bench_dir / "fps.png"
+    rc = fps.main(["--image-size", SIZE, "--frames", str(FRAMES), "--warmup", str(WARMUP),
+                   "--reset-every", str(RESET_EVERY), "--threads", "2", "--cache-dir", str(bench_dir / "cache"),
+                   "--json", str(out), "--plot", str(png),
+                   "--dfa", "--dfa-anchors", "40", "--dfa-iters", "2", "--dfa-warmup", "1",
+                   "--dfa-contenders", "ort-kernel,torch-op"])
+    assert rc == 0
+    return json.loads(out.read_text()), png
+
+
+@pytest.fixture(scope="module")
+def dfa_run(bench_dir):
+    out = bench_dir / "dfa.json"
+    assert dfa.main(["--anchors", "50", "--iters", "3", "--warmup", "1", "--threads", "2", "--json", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+# ------------------------------------------------------------------------------- fps
+
+def test_fps_json_has_every_stage_of_every_contender_with_positive_latencies(fps_run):
+    res, _ = fps_run
+    assert res["config"]["contenders"] == list(fps.CONTENDERS)
+    for name in fps.CONTENDERS:
+        stages = res["contenders"][name]["stages"]
+        assert set(TIMED_STAGES) <= set(stages)
+        for stage in TIMED_STAGES:
+            assert set(STAT_KEYS) <= set(stages[stage]), (name, stage)
+            assert positive(stages[stage]["median_ms"]) and positive(stages[stage]["p90_ms"]), (name, stage)
+            assert stages[stage]["p90_ms"] >= stages[stage]["median_ms"] - 1e-9
+        assert stages["frame"]["n"] == FRAMES
+        assert stages["head_first"]["n"] == 2 and stages["head_temporal"]["n"] == 1
+        assert positive(res["contenders"][name]["fps"]) and positive(res["contenders"][name]["fps_all_frames"])
+        assert 0 < res["contenders"][name]["host_share"] < 1
+
+
+def test_fps_stage_times_never_exceed_the_frame_they_belong_to(fps_run):
+    res, _ = fps_run
+    for name in fps.CONTENDERS:
+        records = res["contenders"][name]["per_frame"]
+        assert len(records) == FRAMES
+        for i, r in enumerate(records):
+            assert ("head_first" in r) == (i % RESET_EVERY == 0)
+            parts = sum(r[k] for k in ("preprocess", "encoder", "head_first", "head_temporal", "host") if k in r)
+            assert parts <= r["frame"] + 1e-6
+            assert r["glue"] == pytest.approx(r["frame"] - parts, abs=1e-3)
+            assert r["detections"] >= 0
+
+
+def test_fps_json_has_finite_speedups_of_ort_custom_over_both_others(fps_run):
+    res, _ = fps_run
+    assert set(res["speedups"]) == {"ort-custom_vs_torch", "ort-custom_vs_ort-gridsample"}
+    for pair in res["speedups"].values():
+        for stage in TIMED_STAGES:
+            assert positive(pair[stage]["paired_median"]) and positive(pair[stage]["ratio_of_medians"]), stage
+
+
+def test_fps_json_has_memory_readings_per_contender_and_the_peak(fps_run):
+    res, _ = fps_run
+    for name in fps.CONTENDERS:
+        mem = res["contenders"][name]["memory"]
+        for key in ("rss_before_mb", "rss_after_load_mb", "rss_after_warmup_mb", "maxrss_after_warmup_mb"):
+            assert positive(mem[key]), key
+        for key in ("load_delta_mb", "warmup_delta_mb", "rss_delta_mb", "maxrss_delta_mb"):
+            assert math.isfinite(mem[key]), key
+        assert mem["maxrss_delta_mb"] >= 0
+    assert res["peak_rss_mb"] >= max(res["contenders"][n]["memory"]["rss_after_warmup_mb"] for n in fps.CONTENDERS)
+
+
+def test_fps_json_records_cpu_threads_versions_and_config(fps_run):
+    res, _ = fps_run
+    env = res["environment"]
+    assert env["cpu_model"] and env["threads"] == 2 and env["python"]
+    for lib in ("torch", "onnxruntime", "numpy", "opencv"):
+        assert env["versions"][lib], lib
+    cfg = res["config"]
+    assert cfg["image_size"] == [64, 192] and cfg["num_cams"] == 6 and cfg["source_image_size"] == [900, 1600]
+    assert cfg["frames"] == FRAMES and cfg["warmup"] == WARMUP and cfg["threads"] == 2
+    assert cfg["model"]["deformable_impl"] == "op" and cfg["model"]["strict_border"] is True
+    assert cfg["frames_source"] in ("runtime.synthetic", "random-noise")
+    assert res["contention"]["wall_s"] > 0 and res["contention"]["self_cpus"] > 0
+
+
+def test_fps_prints_each_target_with_a_verdict(fps_run, capsys):
+    res, _ = fps_run
+    assert [t["threshold"] for t in res["targets"]] == [3.0, 1.5, 5.0]
+    for t in res["targets"]:
+        assert t["verdict"] in ("PASS", "MISS") and math.isfinite(t["value"])
+    text = fps.report(res)
+    assert text.count("[PASS]") + text.count("[MISS]") == 3
+    assert "ort-custom speedup vs torch" in text and "ort-custom speedup vs ort-gridsample" in text
+
+
+def test_fps_plot_is_a_png_of_the_breakdown(fps_run):
+    import cv2
+
+    _, png = fps_run
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[2] == 3 and img.shape[1] == 1400
+    assert (img < 250).any()                    # something was drawn on the white canvas
+
+
+def test_fps_with_dfa_embeds_the_micro_benchmark(fps_run):
+    res, _ = fps_run
+    assert set(res["dfa"]["contenders"]) == {"ort-kernel", "torch-op"}
+    assert res["dfa"]["config"]["anchors"] == 40 and res["dfa"]["environment"]["threads"] == 2
+
+
+def test_fps_second_run_reuses_the_cached_exports(fps_run, bench_dir):
+    out = bench_dir / "fps_again.json"
+    rc = fps.main(["--image-size", SIZE, "--frames", "1", "--warmup", "0", "--threads", "2",
+                   "--contenders", "ort-custom,ort-gridsample", "--cache-dir", str(bench_dir / "cache"),
+                   "--json", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert res["exports"]["custom"]["cached"] is True and res["exports"]["gridsample"]["cached"] is True
+    assert res["targets"][0]["verdict"] == "n/a"     # no torch contender: no ratio against it
+
+
+def test_timed_session_computes_what_a_plain_session_computes(fps_run, bench_dir):
+    from runtime import Session
+    from runtime.engine import Engine
+    from runtime.rig import nuscenes_default_rig
+
+    rig = nuscenes_default_rig(input_size=(64, 192))
+    engine = Engine(bench_dir / "cache" / "custom", threads=1)
+    frames, _ = fps.make_frames(rig, 3, seed=1, progress=lambda m: None)
+    timed, plain = fps.TimedSession(engine, rig), Session(engine, rig=rig)
+    for frame in frames:
+        got, stages = timed.step(frame)
+        want = plain.step(frame)
+        for field in ("boxes", "scores", "labels", "track_ids"):
+            np.testing.assert_array_equal(getattr(got, field), getattr(want, field))
+        assert {"preprocess", "encoder", "host", "glue", "frame"} <= set(stages)
+    assert timed.session.bank.state_dict().keys() == plain.bank.state_dict().keys()
+    for key, value in plain.bank.state_dict().items():
+        np.testing.assert_array_equal(timed.session.bank.state_dict()[key], value)
+
+
+def test_frames_fall_back_to_noise_at_the_source_size_without_the_synthetic_module(monkeypatch):
+    import sys
+
+    from runtime.rig import nuscenes_default_rig
+
+    monkeypatch.setitem(sys.modules, "runtime.synthetic", None)      # the import now fails
+    frames, source = fps.make_frames(nuscenes_default_rig(input_size=(64, 192)), 2, seed=0, progress=lambda m: None)
+    assert source == "random-noise" and len(frames) == 2
+    assert all(im.shape == (900, 1600, 3) and im.dtype == np.uint8 for im in frames[0].images)
+    assert frames[1].timestamp - frames[0].timestamp == pytest.approx(0.5)
+
+
+def test_fps_rejects_bad_options_before_any_work(tmp_path, capsys):
+    assert fps.main(["--frames", "0", "--cache-dir", str(tmp_path / "c")]) == 2
+    assert "--frames: expected >= 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+    with pytest.raises(SystemExit):
+        fps.main(["--contenders", "torch,tensorrt"])
+
+
+# ------------------------------------------------------------------------------- dfa
+
+def test_dfa_json_has_every_contender_with_positive_latencies_and_small_differences(dfa_run):
+    res = dfa_run
+    assert list(res["contenders"]) == list(dfa.CONTENDERS)
+    for name, r in res["contenders"].items():
+        assert set(STAT_KEYS) <= set(r)
+        assert positive(r["median_ms"]) and positive(r["p90_ms"]) and r["n"] == 3, name
+        assert math.isfinite(r["max_abs_diff_vs_kernel"]), name
+    assert res["contenders"]["ort-kernel"]["max_abs_diff_vs_kernel"] == 0.0
+    # Same semantics as the kernel: agreement to float rounding.
+    assert res["contenders"]["torch-op"]["max_abs_diff_vs_kernel"] < 1e-4
+    assert res["contenders"]["ort-gridsample"]["max_abs_diff_vs_kernel"] < 1e-4
+    assert res["contenders"]["torch-official"]["max_abs_diff_vs_kernel_strict_border"] < 1e-4
+
+
+def test_dfa_json_has_finite_speedups_and_two_targets(dfa_run):
+    res = dfa_run
+    assert set(res["speedup_of_kernel"]) == {"torch-official", "torch-op", "ort-gridsample"}
+    for r in res["speedup_of_kernel"].values():
+        assert positive(r["paired_median"]) and positive(r["ratio_of_medians"]) and r["n"] == 3
+    assert [t["threshold"] for t in res["targets"]] == [20.0, 30.0]
+    assert all(t["verdict"] in ("PASS", "MISS") for t in res["targets"])
+
+
+def test_dfa_json_has_realistic_locations_and_the_kernel_traffic(dfa_run):
+    res = dfa_run
+    c = res["config"]
+    assert (c["anchors"], c["points"], c["cams"], c["levels"], c["channels"], c["groups"]) == (50, 13, 6, 4, 256, 8)
+    assert c["feature_shapes"] == [[64, 176], [32, 88], [16, 44], [8, 22]]
+    assert c["ort_spinning"] is False and res["contention"]["wall_s"] > 0
+    assert 0.02 < res["inside_share"] < 0.9         # the rig sees some, never all, key points
+    b = res["bandwidth"]
+    valid = round(res["inside_share"] * 50 * 13 * 6)
+    assert b["valid_samples"] == valid
+    assert b["feature_bytes"] == valid * 4 * 4 * 256 * 4
+    assert b["total_bytes"] == b["feature_bytes"] + b["weight_bytes"] + b["location_bytes"] + b["output_bytes"]
+    assert positive(b["implied_gbps"]) and positive(b["memcpy"]["traffic_gbps"]) and positive(b["memcpy"]["copy_gbps"])
+    env = res["environment"]
+    assert env["cpu_model"] and env["threads"] == 2
+    assert all(env["versions"][k] for k in ("torch", "onnxruntime", "numpy", "opencv"))
+
+
+def test_dfa_official_loop_matches_the_torch_op_inside_the_image():
+    import torch
+
+    from export.ops import deformable_aggregation, feature_layout
+
+    rng = np.random.default_rng(3)
+    shapes = ((8, 12), (4, 6))
+    K, A, P, G, C = 2, 5, 3, 2, 8
+    feat = rng.standard_normal((1, K * sum(h * w for h, w in shapes), C), dtype=np.float32)
+    loc = rng.uniform(0.05, 0.95, (1, A, P, K, 2)).astype(np.float32)   # inside: no border difference
+    w = rng.uniform(0, 1, (1, A, P, K, len(shapes), G)).astype(np.float32)
+    spatial, start = feature_layout(K, shapes)
+    want = deformable_aggregation(torch.from_numpy(feat), spatial, start, torch.from_numpy(loc), torch.from_numpy(w))
+    per_cam = torch.from_numpy(feat).reshape(1, K, -1, C)
+    maps, offset = [[] for _ in range(K)], 0
+    for h, wd in shapes:
+        for cam in range(K):
+            maps[cam].append(per_cam[:, cam, offset:offset + h * wd].reshape(1, h, wd, C).permute(0, 3, 1, 2))
+        offset += h * wd
+    got = dfa.official_torch_aggregation(maps, torch.from_numpy(loc),
+                                         torch.from_numpy(np.ascontiguousarray(w.transpose(0, 1, 3, 4, 2, 5))))
+    np.testing.assert_allclose(got.numpy(), want.numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_dfa_requires_the_kernel_among_the_contenders():
+    with pytest.raises(SystemExit):
+        dfa.main(["--contenders", "torch-op,ort-gridsample"])
