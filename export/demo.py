@@ -62,6 +62,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .onnx_export import sha256_of
+
 PROG = "sparse4d-demo"
 DEFAULT_OUT = "sparse4d_demo_out"
 DEFAULT_FRAMES = 6
@@ -161,14 +163,6 @@ def export_code_digest() -> str:
     return h.hexdigest()
 
 
-def _file_sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 @dataclass
 class ModelSpec:
     """What an exported model must be: config (Sparse4DConfig.to_dict()) and weights origin."""
@@ -214,7 +208,7 @@ def manifest_mismatch(model_dir: Path, spec: ModelSpec) -> str | None:
         return "another checkpoint"
     for name, g in (m.get("graphs") or {}).items():
         f = model_dir / str(g.get("file"))
-        if not f.is_file() or _file_sha256(f) != g.get("sha256"):
+        if not f.is_file() or sha256_of(f) != g.get("sha256"):
             return f"{name} graph missing or changed"
         if g.get("external_data") and not (model_dir / g["external_data"]).is_file():
             return f"{name} weights file missing"
@@ -280,7 +274,7 @@ def model_spec(num_cams: int, image_size: tuple[int, int], checkpoint: str | Non
 
     cfg = Sparse4DConfig(image_size=tuple(image_size), num_cams=num_cams)
     if checkpoint:
-        weights = {"sha256": _file_sha256(checkpoint), "path": os.path.abspath(checkpoint)}
+        weights = {"sha256": sha256_of(checkpoint), "path": os.path.abspath(checkpoint)}
     else:
         weights = {"random_init": True, "seed": weights_seed}
     return ModelSpec(config=json.loads(json.dumps(cfg.to_dict())), weights=weights, code=export_code_digest())
