@@ -1,7 +1,8 @@
 """DeformableAggregation micro-benchmark (spec §7) at the real Sparse4Dv3 shapes.
 
     python -m benchmarks.dfa [--threads N] [--iters N] [--warmup N] [--anchors N]
-                             [--image-size HxW] [--contenders ...] [--json OUT]
+                             [--image-size HxW] [--contenders ...] [--ort-spinning] [--json OUT]
+    sparse4d-fps --dfa [--dfa-iters N] [--dfa-anchors N] ...   (after the FPS benchmark)
 
 Shapes (defaults): 900 anchors x 13 key points x 6 cameras x 4 levels x 256 channels x 8
 groups on the FPN maps of a 256x704 input (64x176, 32x88, 16x44, 8x22).
@@ -34,7 +35,8 @@ Reported: median and p90 ms, the kernel's speedup over each (paired per iteratio
 at the image edges: its difference with strict-border weights is reported too), and the
 kernel's memory traffic: bytes of feature rows it touches (valid samples x levels x 4
 corners x C x 4 B) plus the weights and locations it reads and the output it writes, the
-implied GB/s, and the same machine's memcpy bandwidth (numpy copy of 256 MiB, best of 5).
+implied GB/s, and the same machine's memcpy bandwidth (numpy copy of 256 MiB, best of 5);
+also the distinct feature rows among those corners, the least that must come from memory.
 """
 from __future__ import annotations
 
@@ -178,7 +180,8 @@ def kernel_traffic(x: dict) -> dict:
     loc, w, feat = x["sampling_location"], x["weights"], x["mc_ms_feat"]
     bs, A, P, K, L, G = w.shape
     C = feat.shape[2]
-    valid = int(inside_mask(loc).sum())
+    inside = inside_mask(loc)
+    valid = int(inside.sum())
     out = {
         "valid_samples": valid,
         "feature_bytes": valid * L * 4 * C * 4,
@@ -187,6 +190,22 @@ def kernel_traffic(x: dict) -> dict:
         "output_bytes": bs * A * C * 4,
     }
     out["total_bytes"] = sum(v for k, v in out.items() if k.endswith("_bytes"))
+    # Distinct feature rows among those corners (inside their map): what must come from memory at least once.
+    b, _, _, cam = np.nonzero(inside)
+    uv = loc[inside]                                                        # [valid, 2]
+    rows = []
+    for lvl in range(L):
+        h, w = x["spatial_shape"][cam, lvl, 0], x["spatial_shape"][cam, lvl, 1]
+        x0 = np.floor(uv[:, 0] * w - 0.5).astype(np.int64)
+        y0 = np.floor(uv[:, 1] * h - 0.5).astype(np.int64)
+        for dy in (0, 1):
+            for dx in (0, 1):
+                xi, yi = x0 + dx, y0 + dy
+                ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+                base = b * feat.shape[1] + x["scale_start_index"][cam, lvl]
+                rows.append((base + yi * w + xi)[ok])
+    out["unique_feature_rows"] = int(np.unique(np.concatenate(rows)).size)
+    out["unique_feature_bytes"] = out["unique_feature_rows"] * C * 4
     return out
 
 
@@ -408,6 +427,7 @@ def run(iters: int = 20, warmup: int = 3, anchors: int = 900, contenders=CONTEND
     memcpy = memcpy_bandwidth()
     kernel_s = results[BASELINE]["median_ms"] / 1e3
     implied = traffic["total_bytes"] / kernel_s / 1e9
+    implied_unique = traffic["unique_feature_bytes"] / kernel_s / 1e9
     return {
         "benchmark": "dfa",
         "environment": environment(threads),
@@ -421,6 +441,7 @@ def run(iters: int = 20, warmup: int = 3, anchors: int = 900, contenders=CONTEND
         "targets": [t.to_dict() for t in targets],
         "contention": contention,
         "bandwidth": {**traffic, "kernel_median_s": kernel_s, "implied_gbps": implied,
+                      "implied_unique_gbps": implied_unique,
                       "memcpy": memcpy, "fraction_of_memcpy_traffic": implied / memcpy["traffic_gbps"]},
         "wall_s": time.perf_counter() - t_start,
     }
@@ -454,9 +475,13 @@ def report(res: dict) -> str:
               f"implied {b['implied_gbps']:.1f} GB/s vs memcpy {b['memcpy']['traffic_gbps']:.1f} GB/s "
               f"(read + write of a 256 MiB numpy copy, 1 thread; {b['memcpy']['copy_gbps']:.1f} GB/s copied) "
               f"= {100 * b['fraction_of_memcpy_traffic']:.0f}%",
-              "(bytes touched, not unique bytes: rows shared by nearby samples come from cache)",
+              "(bytes touched, not unique bytes: rows shared by nearby samples come from cache; the "
+              f"{b['unique_feature_rows']} distinct feature rows are {b['unique_feature_bytes'] / 1e6:.1f} MB, "
+              f"{b['implied_unique_gbps']:.1f} GB/s)",
               "", contention_note(res["contention"], "the timed iterations"), "", "targets:"]
     lines += [Target(t["name"], t["value"], t["threshold"], t["op"], t["unit"]).line() for t in res["targets"]]
+    if not res["targets"]:
+        lines.append("  (none: the targets compare the kernel with torch-official and ort-gridsample)")
     return "\n".join(lines)
 
 

@@ -2,7 +2,7 @@
 
     sparse4d-fps [--threads N] [--frames N] [--warmup N] [--reset-every N] [--image-size HxW]
                  [--contenders torch,ort-custom,ort-gridsample] [--cache-dir DIR]
-                 [--json OUT] [--plot OUT.png] [--dfa]
+                 [--json OUT] [--plot OUT.png] [--dfa [--dfa-iters N] [--dfa-anchors N] ...]
     python benchmarks/fps.py ...          (the same, from a checkout)
 
 Defaults: the official R50 config at 6 x 256x704, deterministic untrained weights (seed
@@ -571,7 +571,8 @@ def draw_plot(res: dict, path) -> None:
     title = (f"Sparse4Dv3 stage breakdown, median ms per frame ({cfg['num_cams']} x "
              f"{cfg['image_size'][0]}x{cfg['image_size'][1]}, {cfg['threads']} threads, {cfg['frames']} frames)")
     cv2.putText(img, title, (20, 35), font, 0.7, (0, 0, 0), 2, cv2.LINE_AA)
-    cv2.putText(img, res["environment"]["cpu_model"][:90], (20, 62), font, 0.5, (90, 90, 90), 1, cv2.LINE_AA)
+    cv2.putText(img, f"{res['environment']['cpu_model'][:60]}; bars: stage medians, right: the frame median",
+                (20, 62), font, 0.5, (90, 90, 90), 1, cv2.LINE_AA)
     longest = max((max(sum(p.values()), total) for _, p, total in bars), default=1.0) or 1.0
     scale = (width - left - right) / longest
     axis_y = top + len(bars) * (bar_h + gap)

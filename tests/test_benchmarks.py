@@ -237,6 +237,7 @@ def test_dfa_json_has_realistic_locations_and_the_kernel_traffic(dfa_run):
     assert b["valid_samples"] == valid
     assert b["feature_bytes"] == valid * 4 * 4 * 256 * 4
     assert b["total_bytes"] == b["feature_bytes"] + b["weight_bytes"] + b["location_bytes"] + b["output_bytes"]
+    assert 0 < b["unique_feature_rows"] <= valid * 4 * 4 and b["unique_feature_bytes"] == b["unique_feature_rows"] * 1024
     assert positive(b["implied_gbps"]) and positive(b["memcpy"]["traffic_gbps"]) and positive(b["memcpy"]["copy_gbps"])
     env = res["environment"]
     assert env["cpu_model"] and env["threads"] == 2
