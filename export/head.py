@@ -140,27 +140,33 @@ class DeformableFeatureAggregation(nn.Module):
         bs, n = f.shape[:2]
         K, Lv, P, G = self.num_cams, self.num_levels, self.num_pts, self.num_groups
         cam_embed = self.camera_encoder(projection_mat[:, :, :3].reshape(bs, K, 12))   # [bs, K, 256]
-        h = (f + e)[:, :, None] + cam_embed[:, None]                                   # [bs, N, K, 256]
-        w = self.weights_fc(h).reshape(bs, n, K * Lv * P, G).softmax(dim=-2)
+        # weights_fc((f + e) + cam_embed), split by linearity: one [N, 256] and one [K, 256]
+        # product instead of an [N*K, 256] one.
+        fc = self.weights_fc
+        logits = F.linear(f + e, fc.weight, fc.bias)[:, :, None] + F.linear(cam_embed, fc.weight)[:, None]
+        w = logits.reshape(bs, n, K * Lv * P, G).softmax(dim=-2)
         return w.reshape(bs, n, K, Lv, P, G).permute(0, 1, 4, 2, 3, 5)
 
     @staticmethod
     def project(key_points: Tensor, projection_mat: Tensor, image_wh: Tensor) -> Tensor:
         """key points [bs, N, P, 3] -> normalised (u, v) [bs, N, P, K, 2]."""
-        pts = torch.cat([key_points, torch.ones_like(key_points[..., :1])], dim=-1)
-        p2d = torch.matmul(projection_mat[:, :, None, None], pts[:, None, ..., None]).squeeze(-1)   # [bs, K, N, P, 4]
+        bs, n, p = key_points.shape[:3]
+        k = projection_mat.shape[1]
+        pts = torch.cat([key_points, torch.ones_like(key_points[..., :1])], dim=-1).reshape(bs, n * p, 4)
+        rows = projection_mat[:, :, :3].permute(0, 3, 1, 2).reshape(bs, 4, k * 3)     # (u·d, v·d, d) rows
+        p2d = torch.matmul(pts, rows).reshape(bs, n, p, k, 3)                             # one GEMM
         uv = p2d[..., :2] / torch.clamp(p2d[..., 2:3], min=1e-5)
-        uv = uv / image_wh[:, :, None, None]
-        return uv.permute(0, 2, 3, 1, 4)
+        return uv / image_wh[:, None, None]
 
     def forward(self, f: Tensor, anchor: Tensor, e: Tensor, feat: Tensor, projection_mat: Tensor, image_wh: Tensor,
                 camera_mask: Tensor | None = None) -> Tensor:
-        """camera_mask [bs, K] (1 = camera present, 0 = missing: its samples contribute nothing)."""
+        """camera_mask [bs, K] (1 = camera present, 0 = missing: its samples contribute nothing,
+        as if they fell outside its image, which is the same as zeroing its weights)."""
         key_points = self.kps_generator(anchor, f)
         weights = self.weights(f, e, projection_mat)
-        if camera_mask is not None:
-            weights = weights * camera_mask[:, None, None, :, None, None]
         loc = self.project(key_points, projection_mat, image_wh)
+        if camera_mask is not None:
+            loc = torch.where(camera_mask[:, None, None, :, None] > 0, loc, torch.full_like(loc, -1.0))
         if self.impl == "op":
             sampled = deformable_aggregation(feat, self.spatial_shape, self.scale_start_index, loc, weights)
         else:
