@@ -56,6 +56,7 @@ if __package__ in (None, ""):  # `python benchmarks/dfa.py` from a checkout: use
 
 import numpy as np
 
+from export.cli import parse_size
 from benchmarks import CpuMeter, Target, contention_note, environment, ms, speedup, summarize, table, times
 
 CONTENDERS = ("ort-kernel", "torch-official", "torch-op", "ort-gridsample")
@@ -63,14 +64,6 @@ BASELINE = "ort-kernel"
 INPUT_NAMES = ("mc_ms_feat", "spatial_shape", "scale_start_index", "sampling_location", "weights")
 TARGETS = {"torch-official": 20.0, "ort-gridsample": 30.0}   # kernel speedup wanted over each
 MEMCPY_BYTES = 256 << 20
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HxW such as 256x704, got {text!r}") from None
-    return h, w
 
 
 def parse_contenders(text: str) -> tuple[str, ...]:

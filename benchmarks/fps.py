@@ -63,6 +63,7 @@ if __package__ in (None, ""):  # `python benchmarks/fps.py` from a checkout: use
 
 import numpy as np
 
+from export.cli import parse_size
 from benchmarks import (CpuMeter, Target, contention_note, environment, max_rss_mb, ms, rss_mb, speedup, summarize,
                         table, times)
 
@@ -85,14 +86,6 @@ TEMPORAL_HEAD_TARGET = 3.0
 FRAME_TARGET = 1.5
 HOST_SHARE_TARGET = 0.05
 SOURCE_SIZE = (900, 1600)
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HxW such as 256x704, got {text!r}") from None
-    return h, w
 
 
 def parse_contenders(text: str) -> tuple[str, ...]:
