@@ -309,17 +309,7 @@ def make_contenders(x: dict, names, threads: int, workdir, spinning: bool = Fals
             sess = kernel_session(threads, spinning)
             fns[name] = lambda s=sess: s.run(None, feeds)[0]
         elif name == "torch-official":
-            feat = torch.from_numpy(x["mc_ms_feat"])
-            bs, _, C = feat.shape
-            K = x["spatial_shape"].shape[0]
-            sizes = [h * w for h, w in x["feature_shapes"]]
-            per_cam = feat.reshape(bs, K, sum(sizes), C)
-            maps, offset = [[] for _ in range(K)], 0
-            for h, w in x["feature_shapes"]:                 # NCHW maps, as the FPN hands them over
-                for cam in range(K):
-                    maps[cam].append(per_cam[:, cam, offset:offset + h * w].reshape(bs, h, w, C)
-                                     .permute(0, 3, 1, 2).contiguous())
-                offset += h * w
+            maps = camera_maps(x)
             loc = torch.from_numpy(x["sampling_location"])
             w_official = torch.from_numpy(np.ascontiguousarray(x["weights"].transpose(0, 1, 3, 4, 2, 5)))
 
@@ -345,21 +335,28 @@ def make_contenders(x: dict, names, threads: int, workdir, spinning: bool = Fals
     return fns
 
 
+def camera_maps(x: dict) -> list:
+    """mc_ms_feat [bs, F, C] -> per camera, per level, contiguous NCHW maps [bs, C, h, w], as the FPN hands them over."""
+    import torch
+
+    feat = torch.from_numpy(x["mc_ms_feat"])
+    bs, _, C = feat.shape
+    K = x["spatial_shape"].shape[0]
+    per_cam = feat.reshape(bs, K, sum(h * w for h, w in x["feature_shapes"]), C)
+    maps, offset = [[] for _ in range(K)], 0
+    for h, w in x["feature_shapes"]:
+        for cam in range(K):
+            maps[cam].append(per_cam[:, cam, offset:offset + h * w].reshape(bs, h, w, C).permute(0, 3, 1, 2).contiguous())
+        offset += h * w
+    return maps
+
+
 def strict_official_difference(x: dict, kernel_out: np.ndarray) -> float:
     """max |official path - kernel| with the weights of outside samples zeroed (the kernel's border)."""
     import torch
 
     w = x["weights"] * inside_mask(x["sampling_location"])[..., None, None]
-    feat = torch.from_numpy(x["mc_ms_feat"])
-    bs, _, C = feat.shape
-    K = x["spatial_shape"].shape[0]
-    sizes = [h * w_ for h, w_ in x["feature_shapes"]]
-    per_cam = feat.reshape(bs, K, sum(sizes), C)
-    maps, offset = [[] for _ in range(K)], 0
-    for h, w_ in x["feature_shapes"]:
-        for cam in range(K):
-            maps[cam].append(per_cam[:, cam, offset:offset + h * w_].reshape(bs, h, w_, C).permute(0, 3, 1, 2))
-        offset += h * w_
+    maps = camera_maps(x)
     with torch.inference_mode():
         out = official_torch_aggregation(maps, torch.from_numpy(x["sampling_location"]),
                                          torch.from_numpy(np.ascontiguousarray(w.transpose(0, 1, 3, 4, 2, 5))))
