@@ -12,6 +12,7 @@ readings, the environment record and the plain-text table.
 """
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import platform
@@ -60,6 +61,17 @@ def speedup(slow, fast) -> dict:
     s, f = np.array(pairs).T
     return {"paired_median": float(np.median(s / f)), "ratio_of_medians": float(np.median(s) / np.median(f)),
             "n": len(pairs)}
+
+
+def contender_list(text: str, choices, required: str | None = None) -> tuple[str, ...]:
+    """A --contenders value: a comma list of names from `choices` (which must include `required`)."""
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in choices]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"expected a comma list of {list(choices)}, got {text!r}")
+    if required is not None and required not in names:
+        raise argparse.ArgumentTypeError(f"the contenders must include {required} (every ratio is against it)")
+    return names
 
 
 @dataclass(frozen=True)

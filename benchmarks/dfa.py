@@ -57,7 +57,7 @@ if __package__ in (None, ""):  # `python benchmarks/dfa.py` from a checkout: use
 import numpy as np
 
 from export.cli import parse_size
-from benchmarks import CpuMeter, Target, contention_note, environment, ms, speedup, summarize, table, times
+from benchmarks import CpuMeter, contender_list, Target, contention_note, environment, ms, speedup, summarize, table, times
 
 CONTENDERS = ("ort-kernel", "torch-official", "torch-op", "ort-gridsample")
 BASELINE = "ort-kernel"
@@ -67,13 +67,7 @@ MEMCPY_BYTES = 256 << 20
 
 
 def parse_contenders(text: str) -> tuple[str, ...]:
-    names = tuple(n.strip() for n in text.split(",") if n.strip())
-    bad = [n for n in names if n not in CONTENDERS]
-    if bad:
-        raise argparse.ArgumentTypeError(f"unknown contender(s) {bad}, expected a comma list of {list(CONTENDERS)}")
-    if BASELINE not in names:
-        raise argparse.ArgumentTypeError(f"the contenders must include {BASELINE} (every ratio is against it)")
-    return names
+    return contender_list(text, CONTENDERS, BASELINE)
 
 
 def build_parser() -> argparse.ArgumentParser:

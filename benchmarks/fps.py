@@ -64,7 +64,7 @@ if __package__ in (None, ""):  # `python benchmarks/fps.py` from a checkout: use
 import numpy as np
 
 from export.cli import parse_size
-from benchmarks import (CpuMeter, Target, contention_note, environment, max_rss_mb, ms, rss_mb, speedup, summarize,
+from benchmarks import (CpuMeter, contender_list, Target, contention_note, environment, max_rss_mb, ms, rss_mb, speedup, summarize,
                         table, times)
 
 CONTENDERS = ("torch", "ort-custom", "ort-gridsample")
@@ -89,11 +89,7 @@ SOURCE_SIZE = (900, 1600)
 
 
 def parse_contenders(text: str) -> tuple[str, ...]:
-    names = tuple(n.strip() for n in text.split(",") if n.strip())
-    bad = [n for n in names if n not in CONTENDERS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"expected a comma list of {list(CONTENDERS)}, got {text!r}")
-    return names
+    return contender_list(text, CONTENDERS)
 
 
 def build_parser() -> argparse.ArgumentParser:
