@@ -8,7 +8,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="export tests need the export extra (torch)")
 
-import runtime
+import export
 from export.cli import main
 from export.onnx_export import GRAPH_INPUTS, GRAPH_OUTPUTS, check_graph, example_inputs
 from runtime.engine import Engine
@@ -43,8 +43,6 @@ def test_graphs_pass_the_checker_and_strict_shape_inference(small_model_dir, nam
 
 
 def test_engine_outputs_are_bitwise_identical_for_1_and_2_threads(small_model_dir):
-    import export
-
     x = example_inputs(export.Sparse4DConfig(image_size=(64, 192)))
     outs = []
     for threads in (1, 2):
@@ -90,8 +88,6 @@ def test_cli_bad_input_exits_nonzero_with_one_line(tmp_path, capsys, args, messa
 
 
 def test_cli_checkpoint_with_a_wrong_key_names_it(tmp_path, capsys):
-    import export
-
     model = export.build_model(export.Sparse4DConfig(image_size=(64, 192)))
     sd = dict(model.state_dict())
     del sd["head.fc_before.weight"]
