@@ -7,7 +7,7 @@
 
 Defaults: the official R50 config at 6 x 256x704, deterministic untrained weights (seed
 0), the nuScenes-like default rig with 1600x900 uint8 BGR source images. The images come
-from `runtime.synthetic` (a rendered street) when it is there, else random noise. With
+from `runtime.sim.world` (a rendered street) when it is there, else random noise. With
 the anchors spread like nuScenes, the share of key points that land inside the images,
 and so the deformable aggregation's work, is that of a real frame.
 
@@ -314,18 +314,18 @@ def _export_worker(cfg_dict: dict, seed: int, variants, cache_dir: str, key: str
 # ----------------------------------------------------------------------------- frames
 
 def make_frames(rig, num_frames: int, seed: int, progress=print):
-    """num_frames runtime.Frames 0.5 s apart: runtime.synthetic's street when the module is
+    """num_frames runtime.Frames 0.5 s apart: runtime.sim.world's street when the module is
     there, else random-noise images at the rig's source sizes on a straight drive."""
     from runtime import Frame
 
     t0 = time.perf_counter()
     try:
-        from runtime.synthetic import synthetic_sequence
+        from runtime.sim.world import synthetic_sequence
     except ImportError:
         synthetic_sequence = None
     if synthetic_sequence is not None:
         frames = [f.to_frame() for f in synthetic_sequence(rig, num_frames=num_frames, dt=0.5, seed=seed)]
-        source = "runtime.synthetic"
+        source = "runtime.sim.world"
     else:
         rng = np.random.default_rng(seed)
         frames = []

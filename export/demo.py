@@ -1,7 +1,7 @@
 """sparse4d-demo: export, run and draw Sparse4Dv3 end to end, with no download.
 
 With no arguments it builds the nuScenes-like 6-camera rig (1600x900 sources, 256x704 network
-input), renders a 6-frame synthetic street with `runtime.synthetic`, exports the model with
+input), renders a 6-frame synthetic street with `runtime.sim.world`, exports the model with
 deterministic UNTRAINED weights into a cache directory (once; later runs reuse it), runs
 `runtime.Session` over the frames and writes, into --out (default ./sparse4d_demo_out):
 
@@ -459,7 +459,7 @@ def write_frames_json(directory, frames: list[InputFrame], images: list[dict]) -
 
 
 def synthetic_frames(rig, num_frames: int, seed: int) -> list[InputFrame]:
-    from runtime.synthetic import synthetic_sequence
+    from runtime.sim.world import synthetic_sequence
 
     seq = synthetic_sequence(rig, num_frames, dt=DT, seed=seed)
     return [InputFrame(f"synthetic-{i:03d}", f.timestamp, f.lidar2global, f.ego2global, images=f.images,

@@ -120,7 +120,7 @@ def test_fps_json_records_cpu_threads_versions_and_config(fps_run):
     assert cfg["image_size"] == [64, 192] and cfg["num_cams"] == 6 and cfg["source_image_size"] == [900, 1600]
     assert cfg["frames"] == FRAMES and cfg["warmup"] == WARMUP and cfg["threads"] == 2
     assert cfg["model"]["deformable_impl"] == "op" and cfg["model"]["strict_border"] is True
-    assert cfg["frames_source"] in ("runtime.synthetic", "random-noise")
+    assert cfg["frames_source"] in ("runtime.sim.world", "random-noise")
     assert res["contention"]["wall_s"] > 0 and res["contention"]["self_cpus"] > 0
 
 
@@ -185,7 +185,7 @@ def test_frames_fall_back_to_noise_at_the_source_size_without_the_synthetic_modu
 
     from runtime.rig import nuscenes_default_rig
 
-    monkeypatch.setitem(sys.modules, "runtime.synthetic", None)      # the import now fails
+    monkeypatch.setitem(sys.modules, "runtime.sim.world", None)      # the import now fails
     frames, source = fps.make_frames(nuscenes_default_rig(input_size=(64, 192)), 2, seed=0, progress=lambda m: None)
     assert source == "random-noise" and len(frames) == 2
     assert all(im.shape == (900, 1600, 3) and im.dtype == np.uint8 for im in frames[0].images)

@@ -15,7 +15,7 @@ pytest.importorskip("torch", reason="the demo's export needs the export extra (t
 
 from export.demo import STAGES, main, manifest_mismatch, model_spec  # noqa: E402
 from runtime.rig import NUSCENES_CAMERAS, Rig, nuscenes_default_rig  # noqa: E402
-from runtime.synthetic import synthetic_sequence  # noqa: E402
+from runtime.sim.world import synthetic_sequence  # noqa: E402
 from runtime.visualize import track_color  # noqa: E402
 
 SIZE = "64x192"

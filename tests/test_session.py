@@ -17,7 +17,7 @@ import pytest
 import runtime
 from runtime.engine import Engine
 from runtime.rig import nuscenes_default_rig
-from runtime.synthetic import synthetic_sequence
+from runtime.sim.world import synthetic_sequence
 
 SIZE = (64, 192)
 

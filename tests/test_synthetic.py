@@ -7,7 +7,7 @@ from runtime.instance_bank import check_pose, check_timestamp
 from runtime.nuscenes_io import CLASS_NAMES
 from runtime.rig import Camera, Rig, nuscenes_default_rig, rigid_inverse
 from runtime.session import Frame
-from runtime.synthetic import (
+from runtime.sim.world import (
     ASPHALT,
     CLASS_LWH,
     EGO_SPEED,
