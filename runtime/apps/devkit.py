@@ -1,0 +1,117 @@
+"""nuscenes-devkit in its own cached venv, and running Python code in it with JSON in and out.
+
+The devkit pins numpy < 2 and pulls in matplotlib, shapely, pycocotools..., so it never
+enters the runtime's environment. It is installed once into
+
+    $SPARSE4D_TEST_CACHE (default ~/.cache/sparse4d-edge)/nuscenes-devkit-1.2.0-py<major><minor>
+
+built in a temporary folder and moved into place with an atomic rename, so that an
+interrupted install is never taken for a finished one (about 50 s cold, instant after).
+
+    python = devkit_python()                       # DevkitUnavailable (with the pip error) if it cannot be made
+    out = run_in_devkit(SCRIPT, {"dataroot": ...})  # SCRIPT reads INPUT (a dict), sets OUTPUT (JSON-able)
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+DEVKIT_REQUIREMENT = "nuscenes-devkit==1.2.0"
+
+# Wraps a script: INPUT from the JSON file argv[1], OUTPUT written to the JSON file argv[2].
+_PRELUDE = "import json as _json, sys as _sys\nINPUT = _json.load(open(_sys.argv[1]))\nOUTPUT = None\n"
+_EPILOGUE = "\nwith open(_sys.argv[2], 'w') as _f:\n    _json.dump(OUTPUT, _f)\n"
+
+
+class DevkitUnavailable(RuntimeError):
+    """The devkit venv cannot be made (no package index, no venv module...); the message has the pip error."""
+
+
+class DevkitError(RuntimeError):
+    """Code run inside the devkit venv failed; the message has the tail of its stderr."""
+
+
+def cache_dir() -> Path:
+    """Where the venv lives: $SPARSE4D_TEST_CACHE, default ~/.cache/sparse4d-edge."""
+    return Path(os.environ.get("SPARSE4D_TEST_CACHE", Path.home() / ".cache" / "sparse4d-edge"))
+
+
+def _venv_python(venv: Path) -> Path:
+    return venv / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
+
+
+def venv_dir() -> Path:
+    name = f"{DEVKIT_REQUIREMENT.replace('==', '-')}-py{sys.version_info.major}{sys.version_info.minor}"
+    return cache_dir() / name
+
+
+def devkit_python(progress=None) -> Path:
+    """Path of the cached venv's python with nuscenes-devkit==1.2.0, making the venv on first use.
+
+    progress: optional callable(str) told when a cold install starts. Raises DevkitUnavailable.
+    """
+    venv = venv_dir()
+    if (venv / "READY").is_file():
+        return _venv_python(venv)
+    cache = venv.parent
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = cache / f"{venv.name}.tmp{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    if progress is not None:
+        progress(f"installing {DEVKIT_REQUIREMENT} into {venv} (once, about a minute)")
+    try:
+        subprocess.run([sys.executable, "-m", "venv", str(tmp)], check=True, capture_output=True, timeout=120)
+        pip = [str(_venv_python(tmp)), "-m", "pip", "install", "-q", "--disable-pip-version-check"]
+        done = subprocess.run(pip + ["--retries", "1", "--timeout", "20", DEVKIT_REQUIREMENT],
+                              capture_output=True, text=True, timeout=900)
+    except (subprocess.SubprocessError, OSError) as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DevkitUnavailable(f"cannot make a venv for {DEVKIT_REQUIREMENT}: {exc}") from None
+    if done.returncode != 0:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tail = done.stderr.strip()[-300:].replace("\n", " | ")
+        raise DevkitUnavailable(f"cannot pip install {DEVKIT_REQUIREMENT} (no package index?): {tail}")
+    (tmp / "READY").write_text(DEVKIT_REQUIREMENT + "\n")
+    try:
+        os.replace(tmp, venv)
+    except OSError:  # another process finished first: use its venv
+        shutil.rmtree(tmp, ignore_errors=True)
+    return _venv_python(venv)
+
+
+def run_in_devkit(script: str, inputs: dict, timeout: float = 1800, echo=None) -> object:
+    """Run `script` in the devkit venv; it reads the dict INPUT and sets OUTPUT (JSON-able), returned here.
+
+    echo: optional callable(str) given each line the script prints (the devkit prints progress);
+    without it the output is kept and shown only on failure. Raises DevkitUnavailable, DevkitError.
+    """
+    python = devkit_python(progress=echo)
+    with tempfile.TemporaryDirectory(prefix="sparse4d-devkit-") as tmp:
+        src, inp, out = Path(tmp, "job.py"), Path(tmp, "input.json"), Path(tmp, "output.json")
+        src.write_text(_PRELUDE + script + _EPILOGUE)
+        inp.write_text(json.dumps(inputs))
+        env = dict(os.environ, MPLBACKEND="Agg", PYTHONUNBUFFERED="1")
+        env.pop("PYTHONPATH", None)
+        proc = subprocess.Popen([str(python), str(src), str(inp), str(out)], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp)
+        lines = []
+        try:
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                lines.append(line)
+                if echo is not None:
+                    echo(line.rstrip("\n"))
+            proc.wait(timeout=timeout)
+        except BaseException:
+            proc.kill()
+            proc.wait()
+            raise
+        if proc.returncode != 0 or not out.is_file():
+            tail = "".join(lines)[-3000:]
+            raise DevkitError(f"nuscenes-devkit job failed (exit {proc.returncode}):\n{tail}")
+        return json.loads(out.read_text())
