@@ -1,0 +1,561 @@
+"""The Ray path of `sparse4d-run --ray [ADDRESS]`: the scenes of a dataset over a pool of Ray actors.
+
+    sparse4d-run MODEL DATAROOT --out OUT --ray                 # a local Ray instance sized to the machine
+    sparse4d-run MODEL DATAROOT --out OUT --ray auto            # join the cluster this node belongs to
+    sparse4d-run MODEL DATAROOT --out OUT --ray ray://HEAD:10001 --workers 16 --threads-per-worker 4
+
+Sparse4D is temporal, so the unit of work is a scene. Each actor (`SceneWorker`) loads one
+`runtime.Engine` once and runs whole scenes with `run.run_scene` (a fresh Session per scene, in
+temporal order). The driver writes each returned scene with `run.write_scene_result` (atomic),
+skips the scenes `run.finished_scenes` lists, and ends with `run.merge_results`: outputs and
+resumption are those of the single-process path, and so are the bytes.
+
+- The model folder travels through the object store (one object per file of the manifest), is
+  written once per node under the node's temp dir, keyed by the manifest's sha256, and each
+  file is checked against the manifest's sha256. Worker nodes need no shared filesystem for it.
+- The dataset is read by the workers from DATAROOT, a path every node must see.
+- Faults: a worker that dies (killed, out of memory, node lost) costs the scene it was running;
+  the scene goes back to the queue for another actor, up to `max_retries` retries, and the dead
+  actor is replaced. An exception raised by the scene itself (a corrupt image) is deterministic:
+  it is not retried but reported by name in OUT/failures.json and the summary; the rest of the
+  run completes and the exit code is 1.
+- Exit codes: 0 all scenes done, 1 some scene failed, 2 bad input found before any work
+  (the address, the model folder, the dataset path on a worker).
+
+Ray is imported only here, only when `--ray` is given (`pip install "sparse4d-edge[fleet]"`).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import socket
+import sys
+import tempfile
+import time
+from collections import deque
+from collections.abc import Callable
+from contextlib import suppress
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from . import run as run_app
+
+PROG = "sparse4d-run"
+FAILURES_FILE = "failures.json"
+SUMMARY_FILE = "fleet_summary.json"
+READY_TIMEOUT_S = 300.0          # how long the driver waits for the first worker to start
+MODEL_CACHE = "sparse4d-fleet"   # under the node's temp dir: <tmp>/sparse4d-fleet/model-<sha256[:16]>
+
+
+class FleetInputError(ValueError):
+    """Bad input found before any work started (exit code 2)."""
+
+
+# -- model shipping ------------------------------------------------------------------------------
+
+def model_files(model_dir) -> tuple[dict[str, Path], str]:
+    """The files of an exported model folder -> ({relative name: path}, key).
+
+    The names are manifest.json and every file its "files" table lists; key is the sha256 of
+    manifest.json (which records the sha256 of every other file), so equal keys mean equal models.
+    """
+    model_dir = Path(model_dir)
+    manifest_path = model_dir / "manifest.json"
+    if not manifest_path.is_file():
+        raise FleetInputError(f"model_dir: no manifest.json in {model_dir} (run sparse4d-export first)")
+    raw = manifest_path.read_bytes()
+    try:
+        manifest = json.loads(raw)
+    except json.JSONDecodeError as e:
+        raise FleetInputError(f"{manifest_path}: expected JSON, got a parse error ({e})") from None
+    listed = manifest.get("files") if isinstance(manifest, dict) else None
+    if not isinstance(listed, dict) or not listed:
+        raise FleetInputError(f"{manifest_path}: expected a 'files' table {{name: sha256}}, got {listed!r}")
+    files = {"manifest.json": manifest_path}
+    for name in listed:
+        path = model_dir / name
+        if Path(name).is_absolute() or ".." in Path(name).parts:
+            raise FleetInputError(f"{manifest_path}: files: expected names inside the folder, got {name!r}")
+        if not path.is_file():
+            raise FleetInputError(f"model_dir: {name} listed in manifest.json is missing from {model_dir}")
+        files[name] = path
+    return files, hashlib.sha256(raw).hexdigest()
+
+
+def _sha256_bytes(data) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def materialise_model(key: str, fetch: Callable[[str], bytes], names: list[str], root=None) -> Path:
+    """Write the shipped model once per node: <root>/model-<key[:16]>/ (root: the node's temp dir).
+
+    fetch(name) returns the bytes of one file. Every file but manifest.json is checked against
+    the sha256 the manifest lists (ValueError naming the file on mismatch). The folder appears
+    atomically (written beside it, then renamed), so concurrent actors on one node are safe.
+    """
+    root = Path(root or tempfile.gettempdir()) / MODEL_CACHE
+    target = root / f"model-{key[:16]}"
+    if (target / "manifest.json").is_file():
+        return target
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".model-{key[:16]}-", dir=root))
+    try:
+        manifest_bytes = fetch("manifest.json")
+        if _sha256_bytes(manifest_bytes) != key:
+            raise ValueError(f"manifest.json: expected sha256 {key}, got {_sha256_bytes(manifest_bytes)} after transfer")
+        expected = json.loads(manifest_bytes)["files"]
+        for name in names:
+            if name == "manifest.json":
+                continue
+            data = fetch(name)
+            got = _sha256_bytes(data)
+            if got != expected[name]:
+                raise ValueError(f"model_dir: {name}: expected sha256 {expected[name]} (manifest.json), got {got}")
+            (tmp / name).parent.mkdir(parents=True, exist_ok=True)
+            (tmp / name).write_bytes(data)
+            del data
+        (tmp / "manifest.json").write_bytes(manifest_bytes)   # last: its presence marks a complete folder
+        try:
+            os.rename(tmp, target)
+        except OSError:
+            if not (target / "manifest.json").is_file():      # lost the race to a half-made folder? never: rename is atomic
+                raise
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+# -- the actor -----------------------------------------------------------------------------------
+
+class SceneWorker:
+    """One Ray actor: one Engine, whole scenes. Wrapped with ray.remote by `run_on_ray`.
+
+    Construction never raises: an error (model that does not load, dataset path missing on this
+    node) is kept and returned by `ready()`, so the driver can report it in one line.
+    """
+
+    def __init__(self, model_key: str, model_refs: list, dataroot: str, version: str | None,
+                 split: str | None, threads: int, tracking: str):
+        import ray
+
+        self.pid = os.getpid()
+        self.node = ray.get_runtime_context().get_node_id()
+        self.host = socket.gethostname()
+        self.tracking = tracking
+        self.error = None
+        try:
+            refs = dict(model_refs[0])            # wrapped in a list so Ray does not resolve them all at once
+            model_dir = materialise_model(model_key, lambda name: ray.get(refs[name]), list(refs))
+            try:
+                import cv2
+
+                cv2.setNumThreads(threads)
+            except ImportError:
+                pass
+            import runtime
+
+            self.engine = runtime.Engine(model_dir, threads=threads)
+        except Exception as e:  # noqa: BLE001 - reported to the driver as one line
+            self.error = f"model_dir: does not load on node {self.host}: {type(e).__name__}: {e}"
+            return
+        try:
+            if not Path(dataroot).is_dir():
+                raise FileNotFoundError(f"no such directory {dataroot!r}")
+            from runtime.dataset import NuScenesDataset
+
+            self.dataset = NuScenesDataset(dataroot, version=version, split=split)
+        except Exception as e:  # noqa: BLE001
+            self.error = f"dataroot: cannot open {dataroot} on node {self.host}: {type(e).__name__}: {e}"
+            return
+        if self.engine.num_cams != len(self.dataset.camera_channels):
+            self.error = (f"--model: the model takes {self.engine.num_cams} cameras, the dataset has "
+                          f"{len(self.dataset.camera_channels)} ({self.dataset.camera_channels})")
+
+    def ready(self) -> dict:
+        """{pid, node, host, error (None when the worker can run scenes)}."""
+        return {"pid": self.pid, "node": self.node, "host": self.host, "error": self.error}
+
+    def run(self, scene_name: str) -> dict:
+        """Run one whole scene -> {result (run.SceneResult), frames, busy_s, pid}."""
+        if self.error is not None:
+            raise RuntimeError(self.error)
+        t0 = time.perf_counter()
+        result = run_app.run_scene(self.engine, self.dataset, scene_name, tracking=self.tracking)
+        return {"result": result, "busy_s": time.perf_counter() - t0, "pid": self.pid}
+
+
+# -- accounting ----------------------------------------------------------------------------------
+
+@dataclass
+class WorkerStats:
+    """What one pool slot did; a slot whose actor died is refilled by a new actor (restarts)."""
+
+    slot: int
+    host: str = ""
+    node: str = ""
+    pids: list = field(default_factory=list)
+    scenes: int = 0
+    frames: int = 0
+    busy_s: float = 0.0
+    restarts: int = 0
+
+
+@dataclass
+class FleetSummary:
+    """The run as the summary and OUT/fleet_summary.json report it."""
+
+    scenes_total: int
+    scenes_skipped: int                 # finished by an earlier run
+    scenes_done: int = 0
+    frames_done: int = 0
+    wall_s: float = 0.0
+    startup_s: float = 0.0              # connecting to Ray and starting the actors (model shipped and loaded)
+    retries: int = 0
+    workers: list = field(default_factory=list)          # [WorkerStats]
+    failures: list = field(default_factory=list)         # [{scene, error, attempts}]
+    overhead_s_per_scene: float | None = None            # driver round trip minus the actor's busy time, mean
+    threads_per_worker: int = 1
+    address: str | None = None
+
+    @property
+    def fps(self) -> float:
+        return self.frames_done / self.wall_s if self.wall_s > 0 else 0.0
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["fps"] = self.fps
+        return d
+
+    def lines(self) -> list[str]:
+        head = (f"[fleet] {self.scenes_done} scenes, {self.frames_done} frames in {self.wall_s:.1f} s "
+                f"({self.fps:.2f} frames/s over {len(self.workers)} workers x {self.threads_per_worker} threads); "
+                f"{self.scenes_skipped} skipped (done before), {self.retries} retries, {len(self.failures)} failed; "
+                f"{self.startup_s:.1f} s of it starting Ray and the workers")
+        out = [head]
+        for w in self.workers:
+            w = w if isinstance(w, WorkerStats) else WorkerStats(**w)
+            fps = w.frames / w.busy_s if w.busy_s > 0 else 0.0
+            out.append(f"[fleet]   worker {w.slot} on {w.host or '?'}: {w.scenes} scenes, {w.frames} frames, "
+                       f"busy {w.busy_s:.1f} s ({fps:.2f} frames/s busy), restarts {w.restarts}")
+        if self.overhead_s_per_scene is not None:
+            out.append(f"[fleet] Ray overhead per scene (round trip minus busy time, mean): "
+                       f"{1000 * self.overhead_s_per_scene:.1f} ms")
+        for f in self.failures:
+            out.append(f"[fleet] FAILED {f['scene']} after {f['attempts']} attempt(s): {f['error']}")
+        return out
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+# -- connecting ----------------------------------------------------------------------------------
+
+def _probe(address: str, timeout: float = 5.0) -> None:
+    """TCP-connect to host:port of `address` (ray://host:port or host:port); FleetInputError if it fails."""
+    hostport = address.removeprefix("ray://")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        raise FleetInputError(f"--ray: expected auto, HOST:PORT or ray://HOST:PORT, got {address!r}")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except OSError as e:
+        raise FleetInputError(f"--ray: cannot reach a Ray cluster at {address} ({e})") from None
+
+
+def connect(address: str | None, num_cpus: int | None = None) -> bool:
+    """Start or join Ray -> True when this call started it (and must shut it down).
+
+    address None: a local instance sized to the machine; "auto": the cluster of this node;
+    "HOST:PORT" / "ray://HOST:PORT": that cluster (probed first, so a wrong address fails fast).
+    """
+    import ray
+
+    if ray.is_initialized():
+        return False
+    kwargs = {"include_dashboard": False, "log_to_driver": True, "configure_logging": False}
+    if address is None:
+        ray.init(num_cpus=num_cpus, **kwargs)
+        return True
+    try:
+        ray.init(address=address, **kwargs)
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise FleetInputError(f"--ray: cannot join the Ray cluster at {address} ({first})") from None
+    return True
+
+
+# -- the driver ----------------------------------------------------------------------------------
+
+def _is_worker_loss(err) -> bool:
+    """True for failures of the worker rather than of the scene (retry them elsewhere)."""
+    import ray.exceptions as rex
+
+    if isinstance(err, rex.RayTaskError) and not isinstance(err, rex.RayActorError):
+        return False                       # the scene's own code raised: deterministic
+    return isinstance(err, rex.RayError)
+
+
+def _error_line(err) -> str:
+    """The last line of a Ray task error (the scene's own exception), or the error's first line."""
+    import ray.exceptions as rex
+
+    cause = getattr(err, "cause", None) if isinstance(err, rex.RayTaskError) else None
+    if cause is not None:
+        return f"{type(cause).__name__}: {cause}".splitlines()[0]
+    text = str(err).strip().splitlines()
+    return text[-1] if text else type(err).__name__
+
+
+class _Progress:
+    """One bar for the whole run: frames (with frames/s over the pool), scenes, retries, failures.
+
+    bar False (or no tqdm): one line per finished scene instead.
+    """
+
+    def __init__(self, total_frames: int, total_scenes: int, bar: bool):
+        self.total_scenes, self.scenes, self.frames, self.t0 = total_scenes, 0, 0, time.perf_counter()
+        self.bar = None
+        if bar:
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=total_frames, unit="frame", desc=f"scenes 0/{total_scenes}",
+                                dynamic_ncols=True, file=sys.stderr)
+            except ImportError:
+                pass
+
+    def update(self, frames: int, retries: int, failed: int) -> None:
+        self.scenes += 1
+        self.frames += frames
+        if self.bar is not None:
+            self.bar.set_description(f"scenes {self.scenes}/{self.total_scenes}", refresh=False)
+            self.bar.set_postfix(retries=retries, failed=failed, refresh=False)
+            self.bar.update(frames)
+        else:
+            dt = time.perf_counter() - self.t0
+            print(f"[fleet] scenes {self.scenes}/{self.total_scenes}, {self.frames} frames, "
+                  f"{self.frames / max(dt, 1e-9):.2f} frames/s, retries {retries}, failed {failed}", file=sys.stderr)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_on_ray(model_dir, dataroot, out_dir, *, version: str | None = None, split: str | None = None,
+               tracking: str = "paper", address: str | None = None, workers: int | None = None,
+               threads_per_worker: int = 1, max_retries: int = 2, scenes: list[str] | None = None,
+               progress: bool = True, monitor: Callable[[dict], None] | None = None,
+               log=print) -> int:
+    """Run the scenes of DATAROOT not yet in OUT over a pool of Ray actors -> exit code (0, 1 or 2).
+
+    workers: pool size (default: the cluster's CPUs // threads_per_worker); max_retries: how many
+    times a scene whose worker died is run again; scenes: restrict to these names; progress: a
+    tqdm bar (False: one line per scene). monitor(info)
+    is called about every 0.2 s from the driver loop with {slot: {pid, host, scene}} of the busy
+    workers (the tests kill workers from it). Writes OUT/scenes/*.json (run.write_scene_result),
+    the merged submissions (run.merge_results), OUT/failures.json and OUT/fleet_summary.json.
+    """
+    try:
+        return _run(model_dir, dataroot, out_dir, version=version, split=split, tracking=tracking,
+                    address=address, workers=workers, threads=threads_per_worker, max_retries=max_retries,
+                    only=scenes, progress=progress, monitor=monitor, log=log)
+    except FleetInputError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(model_dir, dataroot, out_dir, *, version, split, tracking, address, workers, threads, max_retries,
+         only, progress, monitor, log) -> int:
+    t_start = time.perf_counter()
+    try:
+        import ray
+    except ImportError:
+        raise FleetInputError('--ray: Ray is not installed (pip install "sparse4d-edge[fleet]")') from None
+    if not isinstance(threads, int) or threads < 1:
+        raise FleetInputError(f"--threads-per-worker: expected a positive int, got {threads!r}")
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise FleetInputError(f"--workers: expected a positive int, got {workers!r}")
+    if not isinstance(max_retries, int) or max_retries < 0:
+        raise FleetInputError(f"--max-retries: expected an int >= 0, got {max_retries!r}")
+    if address is not None and address != "auto" and not ray.is_initialized():
+        _probe(address)                                    # a wrong address fails before anything is read
+    files, model_key = model_files(model_dir)
+    dataroot = str(Path(dataroot).resolve())
+    out_dir = Path(out_dir)
+
+    from runtime.dataset import NuScenesDataset
+
+    try:
+        dataset = NuScenesDataset(dataroot, version=version, split=split)
+    except (FileNotFoundError, ValueError) as e:
+        raise FleetInputError(f"dataroot: {e}") from None
+    frames_of = {s.name: len(s.sample_tokens) for s in dataset.scenes}
+    names = [s.name for s in dataset.scenes]
+    if only is not None:
+        unknown = sorted(set(only) - set(names))
+        if unknown:
+            raise FleetInputError(f"--scenes: not in the dataset: {', '.join(unknown)}")
+        names = [n for n in names if n in set(only)]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    done_before = run_app.finished_scenes(out_dir)
+    todo = [n for n in names if n not in done_before]
+    summary = FleetSummary(scenes_total=len(names), scenes_skipped=len(names) - len(todo),
+                           threads_per_worker=threads, address=address)
+    failures: list[dict] = []
+
+    started = False
+    if todo:
+        started = connect(address)
+        try:
+            _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, tracking, address, workers,
+                  threads, max_retries, out_dir, summary, failures, progress, monitor, log, t_start)
+        finally:
+            if started:
+                ray.shutdown()
+    run_app.merge_results(out_dir, dataset)
+    summary.failures = failures
+    summary.wall_s = time.perf_counter() - t_start
+    _write_json_atomic(out_dir / FAILURES_FILE, failures)
+    _write_json_atomic(out_dir / SUMMARY_FILE, summary.to_json())
+    for line in summary.lines():
+        log(line)
+    return 1 if failures else 0
+
+
+def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, tracking, address, workers, threads,
+          max_retries, out_dir, summary, failures, progress, monitor, log, t_start) -> None:
+    """Start the actors, feed them scenes until every scene is written or failed."""
+    cpus = int(ray.cluster_resources().get("CPU", 0))
+    n = workers if workers is not None else max(1, cpus // threads)
+    if address is None and n * threads > cpus:
+        raise FleetInputError(f"--workers {n} x --threads-per-worker {threads}: needs {n * threads} CPUs, "
+                              f"the local Ray instance has {cpus}")
+    n = min(n, len(todo))
+    log(f"[fleet] {len(todo)} scenes ({sum(frames_of[s] for s in todo)} frames) over {n} workers x {threads} threads "
+        f"on {'a local Ray instance' if address is None else address} ({cpus} CPUs)")
+
+    # One object per file, so a worker holds one file at a time; the list keeps Ray from resolving them.
+    refs = {name: ray.put(path.read_bytes()) for name, path in files.items()}
+    Actor = ray.remote(SceneWorker).options(num_cpus=threads, max_restarts=0, max_task_retries=0,
+                                            scheduling_strategy="SPREAD")
+
+    def start_actor():
+        a = Actor.remote(model_key, [refs], dataroot, version, split, threads, tracking)
+        return a, a.ready.remote()
+
+    stats = [WorkerStats(slot=i) for i in range(n)]
+    actors: dict[int, object] = {}
+    starting: dict = {}          # ready ref -> slot
+    for i in range(n):
+        actors[i], ref = start_actor()
+        starting[ref] = i
+
+    # Up front: every worker must start (or report why it cannot) before any scene is sent.
+    deadline = time.perf_counter() + READY_TIMEOUT_S
+    idle: list[int] = []
+    while starting:
+        done, _ = ray.wait(list(starting), num_returns=1, timeout=max(0.0, deadline - time.perf_counter()))
+        if not done:
+            break
+        slot = starting.pop(done[0])
+        try:
+            info = ray.get(done[0])
+        except ray.exceptions.RayError as e:
+            raise FleetInputError(f"worker {slot} did not start: {_error_line(e)}") from None
+        if info["error"]:
+            raise FleetInputError(info["error"])
+        stats[slot].host, stats[slot].node = info["host"], info["node"]
+        stats[slot].pids.append(info["pid"])
+        idle.append(slot)
+    if not idle:
+        raise FleetInputError(f"no worker started within {READY_TIMEOUT_S:.0f} s (the cluster has {cpus} CPUs, "
+                              f"each worker asks for {threads})")
+    if starting:
+        log(f"[fleet] {len(starting)} of {n} workers still pending after {READY_TIMEOUT_S:.0f} s; going on with {len(idle)}")
+
+    summary.startup_s = time.perf_counter() - t_start
+    queue = deque(todo)
+    attempts = {s: 0 for s in todo}
+    inflight: dict = {}          # run ref -> (slot, scene, t_submit)
+    overheads: list[float] = []
+    bar = _Progress(sum(frames_of[s] for s in todo), len(todo), progress)
+    try:
+        while queue or inflight:
+            while queue and idle:
+                slot, scene = idle.pop(0), queue.popleft()
+                attempts[scene] += 1
+                inflight[actors[slot].run.remote(scene)] = (slot, scene, time.perf_counter())
+            if not inflight and not starting:
+                for scene in queue:
+                    failures.append({"scene": scene, "error": "no live worker left to run it",
+                                     "attempts": attempts[scene]})
+                break
+            if monitor is not None:
+                monitor({slot: {"pid": stats[slot].pids[-1], "host": stats[slot].host, "scene": scene}
+                         for slot, scene, _ in inflight.values()})
+            done, _ = ray.wait(list(inflight) + list(starting), num_returns=1, timeout=0.2)
+            for ref in done:
+                if ref in starting:                                   # a replacement actor came up (or did not)
+                    slot = starting.pop(ref)
+                    try:
+                        info = ray.get(ref)
+                    except ray.exceptions.RayError as e:
+                        log(f"[fleet] worker {slot} could not be restarted: {_error_line(e)}")
+                        continue
+                    if info["error"]:
+                        log(f"[fleet] worker {slot} could not be restarted: {info['error']}")
+                        continue
+                    stats[slot].host, stats[slot].node = info["host"], info["node"]
+                    stats[slot].pids.append(info["pid"])
+                    idle.append(slot)
+                    continue
+                slot, scene, t_submit = inflight.pop(ref)
+                try:
+                    payload = ray.get(ref)
+                except ray.exceptions.RayError as e:
+                    if not _is_worker_loss(e):
+                        failures.append({"scene": scene, "error": _error_line(e), "attempts": attempts[scene]})
+                        idle.append(slot)
+                        bar.update(0, summary.retries, len(failures))
+                        continue
+                    # The worker is gone: retry the scene elsewhere, refill the slot with a new actor.
+                    why = _error_line(e)
+                    if attempts[scene] <= max_retries:
+                        summary.retries += 1
+                        queue.appendleft(scene)
+                        log(f"[fleet] worker {slot} (pid {stats[slot].pids[-1]}) lost during {scene}; "
+                            f"retrying it (attempt {attempts[scene] + 1} of {max_retries + 1})")
+                    else:
+                        failures.append({"scene": scene, "attempts": attempts[scene],
+                                         "error": f"its worker died on each of {attempts[scene]} attempts "
+                                                  f"(last: {why})"})
+                        bar.update(0, summary.retries, len(failures))
+                    with suppress(Exception):                     # already dead
+                        ray.kill(actors[slot])
+                    stats[slot].restarts += 1
+                    actors[slot], ready_ref = start_actor()
+                    starting[ready_ref] = slot
+                    continue
+                run_app.write_scene_result(out_dir, scene, payload["result"])
+                frames = frames_of[scene]
+                w = stats[slot]
+                w.scenes, w.frames, w.busy_s = w.scenes + 1, w.frames + frames, w.busy_s + payload["busy_s"]
+                overheads.append(time.perf_counter() - t_submit - payload["busy_s"])
+                summary.scenes_done += 1
+                summary.frames_done += frames
+                idle.append(slot)
+                bar.update(frames, summary.retries, len(failures))
+    finally:
+        bar.close()
+        summary.workers = stats
+        summary.overhead_s_per_scene = sum(overheads) / len(overheads) if overheads else None
+        for a in actors.values():
+            with suppress(Exception):
+                ray.kill(a)
