@@ -128,6 +128,14 @@ def _check_gt(name: str, gt_labels: Tensor, gt_code: Tensor, num_classes: int) -
 
 
 @torch.no_grad()
+def box_cost(box_pred: Tensor, gt_code: Tensor, weight: Tensor) -> Tensor:
+    """0.25 * sum_d weight_jd |pred_id - code_jd| (§4.2, §3.3): box_pred [N, >= 10], gt_code
+    [Ng, 10], weight [Ng, 10] or [10] -> [N, Ng]. NaN codes count as 0."""
+    diff = (box_pred[:, None, :CODE_DIM] - torch.nan_to_num(gt_code)[None]).abs()    # [N, Ng, 10]
+    return BOX_COST_WEIGHT * (diff * weight).sum(-1)
+
+
+@torch.no_grad()
 def match_cost(cls_logits: Tensor, box_pred: Tensor, gt_labels: Tensor, gt_code: Tensor,
                rules: ClassRules = DEFAULT_RULES) -> Tensor:
     """The matching cost C = cls_cost + box_cost (§4.2) of one sample, detached.
@@ -142,9 +150,7 @@ def match_cost(cls_logits: Tensor, box_pred: Tensor, gt_labels: Tensor, gt_code:
     cls_cost = CLS_COST_WEIGHT * (pos - neg)
     code = gt_code.float()
     u = instance_weights(gt_labels, code, rules) * code.new_tensor(REG_COST_WEIGHTS)  # [Ng, 10]
-    diff = (box_pred[:, None, :CODE_DIM].float() - torch.nan_to_num(code)[None]).abs()  # [N, Ng, 10]
-    box_cost = BOX_COST_WEIGHT * (diff * u[None]).sum(-1)
-    cost = cls_cost + box_cost
+    cost = cls_cost + box_cost(box_pred.float(), code, u)
     return torch.where(torch.isfinite(cost), cost, torch.full_like(cost, INFEASIBLE_COST))
 
 
