@@ -25,13 +25,22 @@ VERSION = "v1.0-tiny"
 IMAGE_HW = (90, 160)
 SCALE = 0.1  # of the 1600x900 default rig
 CAMERA_DELAY_US = 8000  # camera k fires k * 8 ms after the lidar
-# instance name: (category, per-sample global (x, y) or None (absent), num_lidar_pts)
+ORIGIN = np.array([100.0, 200.0])  # the ego starts here; objects are placed around it
+# instance name: (category, per-sample (x, y) from ORIGIN or None (absent), num_lidar_pts); every
+# one of the 10 classes (a GT-as-submission then scores mAP 1), one outside them.
 INSTANCES = {
     "car": ("vehicle.car", [(12.0, 2.0), (14.0, 2.5), (16.0, 3.0)], 40),
     "ped": ("human.pedestrian.adult", [(8.0, -3.0), (8.5, -3.0), None], 5),
-    "bus": ("vehicle.bus.rigid", [None, (25.0, -6.0), None], 0),          # one annotation: no velocity
+    "bus": ("vehicle.bus.rigid", [None, (25.0, -6.0), None], 12),          # one annotation: no velocity
     "dog": ("animal", [(6.0, 4.0), (6.0, 4.0), (6.0, 4.0)], 3),            # outside the 10 classes
     "cone": ("movable_object.trafficcone", [(-5.0, 1.0), (-5.0, 1.0), (-5.0, 1.0)], 9),
+    "truck": ("vehicle.truck", [(20.0, 8.0)] * 3, 30),
+    "digger": ("vehicle.construction", [(-12.0, -8.0)] * 3, 15),
+    "trailer": ("vehicle.trailer", [(22.0, -12.0)] * 3, 20),
+    "barrier": ("movable_object.barrier", [(5.0, -6.0)] * 3, 7),
+    "moto": ("vehicle.motorcycle", [(10.0, 6.0), (11.0, 6.0), (12.0, 6.0)], 6),
+    "bike": ("vehicle.bicycle", [(-8.0, 5.0), (-8.0, 5.5), (-8.0, 6.0)], 4),
+    "ghost": ("vehicle.car", [(9.0, -9.0)] * 3, 0),                        # no lidar points: the eval drops it
 }
 
 
@@ -122,7 +131,7 @@ def write_tiny_dataset(root: Path, version: str = VERSION) -> dict:
             for name, (cat, track, pts) in INSTANCES.items():
                 if track[i] is None:
                     continue
-                x, y = track[i]
+                x, y = ORIGIN + track[i]
                 yaw = 0.4 + 0.1 * i
                 ann = dict(token=f"ann-{tok}-{name}", sample_token=tok, instance_token=f"inst-{scene_name}-{name}",
                            visibility_token="4", attribute_tokens=["attr_moving"] if name == "car" else [],
@@ -245,16 +254,17 @@ def test_ground_truth_in_the_lidar_frame_with_devkit_names_and_velocity(tiny):
     kfs = list(ds.keyframes("scene-b"))
     gt = kfs[1].gt
     by_inst = {t.rsplit("-", 1)[1]: i for i, t in enumerate(gt.instance_tokens)}
-    assert sorted(by_inst) == ["bus", "car", "cone", "dog", "ped"]
+    assert sorted(by_inst) == sorted(INSTANCES)
     names = {k: gt.names[i] for k, i in by_inst.items()}
-    assert names == {"car": "car", "ped": "pedestrian", "bus": "bus", "dog": "", "cone": "traffic_cone"}
+    assert names == {"car": "car", "ped": "pedestrian", "bus": "bus", "dog": "", "cone": "traffic_cone",
+                     "truck": "truck", "digger": "construction_vehicle", "trailer": "trailer", "barrier": "barrier",
+                     "moto": "motorcycle", "bike": "bicycle", "ghost": "car"}
     assert {k: int(gt.labels[i]) for k, i in by_inst.items()} == {
-        "car": CLASS_NAMES.index("car"), "ped": CLASS_NAMES.index("pedestrian"), "bus": CLASS_NAMES.index("bus"),
-        "dog": -1, "cone": CLASS_NAMES.index("traffic_cone")}
+        k: -1 if v == "" else CLASS_NAMES.index(v) for k, v in names.items()}
     assert gt.num_lidar_pts[by_inst["car"]] == 40 and gt.attributes[by_inst["car"]] == "vehicle.moving"
     car = gt.boxes[by_inst["car"]]
     l2g = kfs[1].lidar2global
-    np.testing.assert_allclose(l2g[:3, :3] @ car[:3] + l2g[:3, 3], [14.0, 2.5, 0.9], atol=1e-9)
+    np.testing.assert_allclose(l2g[:3, :3] @ car[:3] + l2g[:3, 3], [114.0, 202.5, 0.9], atol=1e-9)
     np.testing.assert_allclose(car[3:6], [4.5, 1.9, 1.6])  # [l, w, h]: index 3 along the heading
     heading = l2g[:3, :3] @ [np.cos(car[6]), np.sin(car[6]), 0.0]
     assert abs(np.arctan2(heading[1], heading[0]) - 0.5) < 0.02  # global yaw 0.5, lidar frame slightly tilted
@@ -264,7 +274,7 @@ def test_ground_truth_in_the_lidar_frame_with_devkit_names_and_velocity(tiny):
     # Last keyframe of the pedestrian is the middle one: one-sided difference over 0.5 s.
     ped = gt.boxes[by_inst["ped"]]
     np.testing.assert_allclose(l2g[:3, :3] @ ped[7:10], [1.0, 0.0, 0.0], atol=1e-9)
-    assert len(gt.subset(gt.labels >= 0)) == 4
+    assert len(gt.subset(gt.labels >= 0)) == len(INSTANCES) - 1
 
 
 def test_category_mapping_follows_the_devkit_rules():
@@ -417,14 +427,10 @@ def test_reader_matches_nuscenes_devkit_samples_gt_and_pixels(tiny):
     assert_reader_agrees_with_devkit(ds, devkit_read(root, VERSION, ds.camera_channels), min_pixels=20)
 
 
-SYNTH = Path("/tmp/coord/syn_small")
-
-
 @pytest.mark.network
 def test_reader_matches_nuscenes_devkit_on_a_sparse4d_synth_dataset(tmp_path):
-    synth = pytest.importorskip("runtime.sim.dataset", reason="sparse4d-synth (runtime.sim.dataset) is not there yet")
+    synth = pytest.importorskip("runtime.sim.dataset", reason="sparse4d-synth (runtime.sim.dataset) is not there")
     root = tmp_path / "syn"
-    synth.main(["--out", str(root), "--scenes", "2", "--frames-per-scene", "3", "--seed", "3", "--val-scenes", "1",
-                "--image-size", "90x160"])
+    synth.write_dataset(root, scenes=2, frames_per_scene=3, seed=3, val_scenes=1, image_size=(90, 160), progress=False)
     ds = NuScenesDataset(root)
     assert_reader_agrees_with_devkit(ds, devkit_read(root, ds.version, ds.camera_channels), min_pixels=10)

@@ -1,9 +1,9 @@
-"""nuscenes-devkit in its own cached venv, and running Python code in it with JSON in and out.
+"""nuscenes-devkit (with motmetrics for its tracking metrics) in its own cached venv, and running Python code in it with JSON in and out.
 
 The devkit pins numpy < 2 and pulls in matplotlib, shapely, pycocotools..., so it never
 enters the runtime's environment. It is installed once into
 
-    $SPARSE4D_TEST_CACHE (default ~/.cache/sparse4d-edge)/nuscenes-devkit-1.2.0-py<major><minor>
+    $SPARSE4D_TEST_CACHE (default ~/.cache/sparse4d-edge)/nuscenes-devkit-1.2.0-<hash>-py<major><minor>
 
 built in a temporary folder and moved into place with an atomic rename, so that an
 interrupted install is never taken for a finished one (about 50 s cold, instant after).
@@ -13,6 +13,7 @@ interrupted install is never taken for a finished one (about 50 s cold, instant 
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -22,6 +23,9 @@ import tempfile
 from pathlib import Path
 
 DEVKIT_REQUIREMENT = "nuscenes-devkit==1.2.0"
+# The devkit's tracking evaluation needs these too (not in its install requirements); 1.2.0's
+# nuscenes/eval/tracking/mot.py is written for motmetrics 1.4.0.
+DEVKIT_EXTRAS = ("motmetrics==1.4.0", "pandas<2.3")
 
 # Wraps a script: INPUT from the JSON file argv[1], OUTPUT written to the JSON file argv[2].
 _PRELUDE = "import json as _json, sys as _sys\nINPUT = _json.load(open(_sys.argv[1]))\nOUTPUT = None\n"
@@ -46,7 +50,8 @@ def _venv_python(venv: Path) -> Path:
 
 
 def venv_dir() -> Path:
-    name = f"{DEVKIT_REQUIREMENT.replace('==', '-')}-py{sys.version_info.major}{sys.version_info.minor}"
+    tag = hashlib.sha256(" ".join((DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS)).encode()).hexdigest()[:8]
+    name = f"{DEVKIT_REQUIREMENT.replace('==', '-')}-{tag}-py{sys.version_info.major}{sys.version_info.minor}"
     return cache_dir() / name
 
 
@@ -67,7 +72,7 @@ def devkit_python(progress=None) -> Path:
     try:
         subprocess.run([sys.executable, "-m", "venv", str(tmp)], check=True, capture_output=True, timeout=120)
         pip = [str(_venv_python(tmp)), "-m", "pip", "install", "-q", "--disable-pip-version-check"]
-        done = subprocess.run(pip + ["--retries", "1", "--timeout", "20", DEVKIT_REQUIREMENT],
+        done = subprocess.run(pip + ["--retries", "1", "--timeout", "20", DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS],
                               capture_output=True, text=True, timeout=900)
     except (subprocess.SubprocessError, OSError) as exc:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -76,7 +81,7 @@ def devkit_python(progress=None) -> Path:
         shutil.rmtree(tmp, ignore_errors=True)
         tail = done.stderr.strip()[-300:].replace("\n", " | ")
         raise DevkitUnavailable(f"cannot pip install {DEVKIT_REQUIREMENT} (no package index?): {tail}")
-    (tmp / "READY").write_text(DEVKIT_REQUIREMENT + "\n")
+    (tmp / "READY").write_text("\n".join((DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS)) + "\n")
     try:
         os.replace(tmp, venv)
     except OSError:  # another process finished first: use its venv

@@ -1,0 +1,216 @@
+"""sparse4d-eval: the nuScenes detection and tracking metrics of a submission, by nuscenes-devkit itself.
+
+    sparse4d-eval --data DIR --split val --results OUT/results_nusc.json [--tracking OUT/tracking_nusc.json] --out METRICS
+
+The numbers are computed by nuscenes-devkit 1.2.0's own evaluation classes, run in the cached
+venv of runtime.apps.devkit (the devkit pins numpy < 2): ``DetectionEval`` with the
+``detection_cvpr_2019`` config (its loaders, add_center_dist, filter_eval_boxes, accumulate,
+calc_ap, calc_tp, DetectionMetrics, NDS and the PR/TP plots) and ``TrackingEval`` with
+``tracking_nips_2019`` (create_tracks, TrackingEvaluation on motmetrics: AMOTA, AMOTP, MOTA,
+IDS...). Nothing of the metrics is written here.
+
+The devkit maps the names train/val/mini_val... to the official nuScenes scenes. For any other
+dataset it reads custom splits from DIR/<version>/splits.json (``get_scenes_of_custom_split``).
+So that every split goes the same way, the job runs the devkit under a split name of its own
+(EVAL_SPLIT) and points the devkit's custom-split lookup (``nuscenes.utils.splits.
+_get_custom_splits_file_path``, the hook its unit tests mock) at a file listing the scenes of the
+requested split, as runtime.dataset resolves it. The devkit then loads the GT of exactly those
+samples (``load_gt_of_sample_tokens``) and creates the tracks of exactly those scenes.
+
+Before the devkit runs, the submission is checked here against the split: an entry for a
+sample outside the split, or a split sample without an entry, is one line naming the sample
+(exit 2).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+PROG = "sparse4d-eval"
+EVAL_SPLIT = "sparse4d_eval"
+DETECTION_CONFIG = "detection_cvpr_2019"
+TRACKING_CONFIG = "tracking_nips_2019"
+TP_NAMES = {"trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel_err": "mAVE", "attr_err": "mAAE"}
+TRACKING_KEYS = ("amota", "amotp", "recall", "motar", "mota", "motp", "ids", "frag", "tp", "fp", "fn", "faf")
+
+# Runs inside the devkit venv (INPUT in, OUTPUT out: runtime.apps.devkit.run_in_devkit).
+DEVKIT_EVAL = r"""
+import json, os
+import nuscenes.utils.splits as devkit_splits
+
+split_file = os.path.join(INPUT["out"], "devkit_split.json")
+with open(split_file, "w") as f:
+    json.dump({INPUT["eval_set"]: INPUT["scenes"]}, f)
+assert not devkit_splits.is_predefined_split(INPUT["eval_set"])
+devkit_splits._get_custom_splits_file_path = lambda nusc: split_file
+
+from nuscenes import NuScenes
+from nuscenes.eval.common.config import config_factory
+from nuscenes.eval.detection.evaluate import DetectionEval
+
+OUTPUT = {}
+nusc = NuScenes(version=INPUT["version"], dataroot=INPUT["dataroot"], verbose=True)
+det = DetectionEval(nusc, config_factory(INPUT["detection_config"]), INPUT["results"], INPUT["eval_set"],
+                    output_dir=os.path.join(INPUT["out"], "detection"), verbose=True)
+OUTPUT["detection"] = det.main(plot_examples=0, render_curves=INPUT["plots"])
+if INPUT["tracking"]:
+    from nuscenes.eval.tracking.evaluate import TrackingEval
+    trk = TrackingEval(config_factory(INPUT["tracking_config"]), INPUT["tracking"], INPUT["eval_set"],
+                       os.path.join(INPUT["out"], "tracking"), INPUT["version"], INPUT["dataroot"], verbose=True)
+    OUTPUT["tracking"] = trk.main(render_curves=INPUT["plots"])
+"""
+
+
+class InputError(ValueError):
+    """Bad input: one line, exit code 2."""
+
+
+def check_submission(path, dataset, kind: str = "results") -> dict:
+    """Load a submission JSON and check its samples against the dataset split (InputError naming the sample)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise InputError(f"--{kind}: cannot read {path} ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("results"), dict) or not isinstance(data.get("meta"), dict):
+        raise InputError(f"{path}: expected a nuScenes submission {{'meta': {{...}}, 'results': {{sample_token: [...]}}}}")
+    split_tokens = dataset.sample_tokens
+    wanted = set(split_tokens)
+    split_name = dataset.split or "all"
+    for token in data["results"]:
+        if token not in wanted:
+            scene = _scene_of(dataset, token)
+            where = f"scene {scene!r}, not in split {split_name!r}" if scene else "not a sample of the dataset"
+            raise InputError(f"{path}: sample {token!r} is not in split {split_name!r} ({where})")
+    missing = [t for t in split_tokens if t not in data["results"]]
+    if missing:
+        raise InputError(f"{path}: no entry for sample {missing[0]!r} of split {split_name!r} "
+                         f"({len(missing)} of {len(split_tokens)} samples missing)")
+    return data
+
+
+def _scene_of(dataset, token: str) -> str | None:
+    sample = dataset.sample.get(token)
+    if sample is None:
+        return None
+    scene = dataset.scene.get(sample.get("scene_token"))
+    return None if scene is None else scene.get("name")
+
+
+def evaluate(dataset, results_path, tracking_path=None, out_dir="metrics", plots: bool = True, echo=None) -> dict:
+    """Run the devkit's detection (and tracking) evaluation on the dataset's split -> metrics dict.
+
+    Writes the devkit's metrics_summary.json, metrics_details.json and plots/ under
+    out_dir/detection and out_dir/tracking, and out_dir/metrics.json (returned).
+    """
+    from runtime.apps.devkit import DEVKIT_EXTRAS, DEVKIT_REQUIREMENT, run_in_devkit
+
+    out_dir = Path(out_dir).resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    inputs = {
+        "dataroot": str(dataset.dataroot.resolve()), "version": dataset.version,
+        "scenes": [s.name for s in dataset.scenes], "eval_set": EVAL_SPLIT,
+        "results": str(Path(results_path).resolve()),
+        "tracking": str(Path(tracking_path).resolve()) if tracking_path else None,
+        "out": str(out_dir), "plots": bool(plots),
+        "detection_config": DETECTION_CONFIG, "tracking_config": TRACKING_CONFIG,
+    }
+    raw = run_in_devkit(DEVKIT_EVAL, inputs, echo=echo)
+    d = raw["detection"]
+    metrics = {
+        "devkit": [DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS],
+        "dataset": str(dataset.dataroot), "version": dataset.version, "split": dataset.split,
+        "scenes": inputs["scenes"], "samples": len(dataset.sample_tokens),
+        "detection": {
+            "config": DETECTION_CONFIG, "results": inputs["results"],
+            "mAP": d["mean_ap"], "NDS": d["nd_score"],
+            **{TP_NAMES[k]: v for k, v in d["tp_errors"].items()},
+            "per_class_AP": d["mean_dist_aps"], "per_class_tp_errors": d["label_tp_errors"],
+            "AP_by_distance": d["label_aps"],
+        },
+    }
+    if "tracking" in raw:
+        t = raw["tracking"]
+        metrics["tracking"] = {"config": TRACKING_CONFIG, "results": inputs["tracking"],
+                               **{k.upper(): t.get(k) for k in TRACKING_KEYS},
+                               "per_class": t.get("label_metrics", {})}
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=True))
+    return metrics
+
+
+def _f(value, digits=4) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "nan"
+    return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
+
+
+def summary_lines(metrics: dict) -> list[str]:
+    d = metrics["detection"]
+    out = [f"detection ({d['config']}, {metrics['samples']} samples, split {metrics['split']}):",
+           f"  mAP  {_f(d['mAP'])}    NDS  {_f(d['NDS'])}",
+           "  " + "   ".join(f"{n} {_f(d[n])}" for n in TP_NAMES.values()),
+           "  per-class AP:"]
+    for name, ap in d["per_class_AP"].items():
+        out.append(f"    {name:<22} {_f(ap)}")
+    if "tracking" in metrics:
+        t = metrics["tracking"]
+        out += [f"tracking ({t['config']}):",
+                f"  AMOTA {_f(t['AMOTA'])}   AMOTP {_f(t['AMOTP'])}   MOTA {_f(t['MOTA'])}   IDS {_f(t['IDS'])}"]
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="nuScenes detection (mAP, NDS, TP errors) and tracking (AMOTA, AMOTP, MOTA, IDS) metrics of a "
+                    "submission on a dataset split, computed by nuscenes-devkit 1.2.0 in its own cached venv.",
+    )
+    p.add_argument("--data", required=True, help="dataset root in the nuScenes layout")
+    p.add_argument("--version", default=None, help="table folder (default: the single v1.0-* in DIR)")
+    p.add_argument("--split", required=True, help="a split of DIR/<version>/splits.json, or a JSON file of scene names")
+    p.add_argument("--results", required=True, help="detection submission (sparse4d-run's OUT/results_nusc.json)")
+    p.add_argument("--tracking", default=None, help="tracking submission (OUT/tracking_nusc.json); optional")
+    p.add_argument("--out", required=True, help="folder for metrics.json, the devkit's summaries and the plots")
+    p.add_argument("--no-plots", action="store_true", help="skip the PR/TP curve plots")
+    p.add_argument("--quiet", action="store_true", help="do not echo the devkit's own output")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from runtime.apps.devkit import DevkitError, DevkitUnavailable
+    from runtime.dataset import DatasetError, NuScenesDataset
+
+    try:
+        dataset = NuScenesDataset(args.data, version=args.version, split=args.split)
+        check_submission(args.results, dataset, "results")
+        if args.tracking:
+            check_submission(args.tracking, dataset, "tracking")
+    except (InputError, DatasetError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"[{PROG}] {len(dataset.scenes)} scenes, {len(dataset.sample_tokens)} samples of split {args.split!r}; "
+          f"running nuscenes-devkit", file=sys.stderr, flush=True)
+    echo = None if args.quiet else (lambda line: print(f"  [devkit] {line}", file=sys.stderr, flush=True))
+    try:
+        metrics = evaluate(dataset, args.results, args.tracking, args.out, plots=not args.no_plots, echo=echo)
+    except DevkitUnavailable as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except DevkitError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 1
+    for line in summary_lines(metrics):
+        print(line)
+    print(f"[{PROG}] wrote {Path(args.out) / 'metrics.json'} and the devkit's plots under {args.out}/detection/plots"
+          + (f" and {args.out}/tracking/plots" if args.tracking else ""), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

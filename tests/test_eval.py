@@ -1,0 +1,117 @@
+"""sparse4d-eval: submissions checked against the split here, metrics by nuscenes-devkit in its venv.
+
+Sanity of the whole chain (reader -> nuscenes_io writers -> devkit): the ground truth written as a
+submission scores mAP > 0.99 and a perfect AMOTA; with 1 m of noise on the centres it scores clearly less.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_dataset import write_tiny_dataset
+
+from runtime.apps.eval import main
+from runtime.dataset import NuScenesDataset
+from runtime.nuscenes_io import FrameDetections, Sample, write_detection_json, write_tracking_json
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    write_tiny_dataset(root)
+    return root
+
+
+def gt_submission(root, split: str, out_dir, noise_m: float = 0.0, seed: int = 0):
+    """The split's GT (10 classes, boxes with lidar points) as detection and tracking submissions."""
+    ds = NuScenesDataset(root, split=split)
+    rng = np.random.default_rng(seed)
+    samples, ids = {}, {}
+    for scene in ds.scenes:
+        for kf in ds.keyframes(scene):
+            gt = kf.gt.subset((kf.gt.labels >= 0) & (kf.gt.num_lidar_pts > 0))
+            boxes = gt.boxes.copy()
+            boxes[np.isnan(boxes)] = 0.0
+            if noise_m:
+                angle = rng.uniform(0, 2 * np.pi, len(boxes))
+                boxes[:, 0] += noise_m * np.cos(angle)
+                boxes[:, 1] += noise_m * np.sin(angle)
+            n = len(boxes)
+            track = np.array([ids.setdefault(t, len(ids)) for t in gt.instance_tokens], dtype=np.int64)
+            res = FrameDetections(boxes, np.linspace(0.9, 0.5, n), np.full(n, 0.9), gt.labels, track)
+            samples[kf.token] = Sample(res, kf.lidar2ego, kf.ego2global)
+    det, trk = out_dir / "det.json", out_dir / "trk.json"
+    write_detection_json(det, samples)
+    write_tracking_json(trk, samples)
+    return det, trk
+
+
+def run_eval(capsys, *argv):
+    rc = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+# --- bad input, found before the devkit runs ---
+
+
+def test_submission_for_a_sample_outside_the_split_is_named(tiny, tmp_path, capsys):
+    det, _ = gt_submission(tiny, "train", tmp_path)   # scene-a's samples
+    rc, _, err = run_eval(capsys, "--data", tiny, "--split", "val", "--results", det, "--out", tmp_path / "m")
+    assert rc == 2
+    assert err.strip().splitlines()[-1].startswith(
+        f"sparse4d-eval: error: {det}: sample 'scene-a-s0' is not in split 'val' (scene 'scene-a', not in split 'val')")
+    assert not (tmp_path / "m").exists()
+
+
+def test_submission_missing_split_samples_is_named(tiny, tmp_path, capsys):
+    det, _ = gt_submission(tiny, "val", tmp_path)
+    data = json.loads(det.read_text())
+    del data["results"]["scene-b-s2"]
+    det.write_text(json.dumps(data))
+    rc, _, err = run_eval(capsys, "--data", tiny, "--split", "val", "--results", det, "--out", tmp_path / "m")
+    assert rc == 2 and "no entry for sample 'scene-b-s2' of split 'val' (1 of 3 samples missing)" in err
+
+
+def test_unknown_split_exits_2_listing_the_splits(tiny, tmp_path, capsys):
+    det, _ = gt_submission(tiny, "val", tmp_path)
+    rc, _, err = run_eval(capsys, "--data", tiny, "--split", "test", "--results", det, "--out", tmp_path / "m")
+    assert rc == 2 and "available splits: ['train', 'val']" in err
+
+
+# --- the devkit's numbers ---
+
+
+@pytest.mark.network
+def test_ground_truth_as_submission_scores_full_marks_and_noise_scores_less(tiny, tmp_path, capsys):
+    from runtime.apps.devkit import DevkitUnavailable, devkit_python
+
+    try:
+        devkit_python()
+    except DevkitUnavailable as exc:
+        pytest.skip(str(exc))
+    det, trk = gt_submission(tiny, "val", tmp_path)
+    rc, out, err = run_eval(capsys, "--data", tiny, "--split", "val", "--results", det, "--tracking", trk,
+                            "--out", tmp_path / "exact", "--quiet")
+    assert rc == 0, err[-3000:]
+    exact = json.loads((tmp_path / "exact" / "metrics.json").read_text())
+    assert exact["detection"]["mAP"] > 0.99
+    assert set(exact["detection"]["per_class_AP"]) == {
+        "car", "truck", "bus", "trailer", "construction_vehicle", "pedestrian", "motorcycle", "bicycle",
+        "traffic_cone", "barrier"}
+    assert exact["detection"]["mATE"] < 1e-6
+    assert exact["tracking"]["AMOTA"] > 0.99 and exact["tracking"]["IDS"] == 0
+    assert "mAP" in out and "NDS" in out and "AMOTA" in out
+    assert (tmp_path / "exact" / "detection" / "plots" / "car_pr.pdf").is_file()
+    assert (tmp_path / "exact" / "detection" / "metrics_summary.json").is_file()
+
+    det, trk = gt_submission(tiny, "val", tmp_path, noise_m=1.0)
+    rc, _, err = run_eval(capsys, "--data", tiny, "--split", "val", "--results", det, "--out", tmp_path / "noisy",
+                          "--quiet", "--no-plots")
+    assert rc == 0, err[-3000:]
+    noisy = json.loads((tmp_path / "noisy" / "metrics.json").read_text())
+    # 1 m off: a miss at the 0.5 m threshold, a hit at 2 and 4 m; the 1 m threshold is a coin toss.
+    assert 0.4 < noisy["detection"]["mAP"] < 0.8
+    assert abs(noisy["detection"]["mATE"] - 1.0) < 1e-3  # noise in the (slightly tilted) lidar x-y plane
+    assert "tracking" not in noisy
