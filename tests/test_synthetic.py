@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -11,12 +12,16 @@ from runtime.sim.world import (
     ASPHALT,
     CLASS_LWH,
     EGO_SPEED,
+    EXPOSURE,
     MAX_RANGE,
+    PALETTE,
+    SUN_ELEVATION_DEG,
     Road,
     SyntheticFrame,
     SyntheticObject,
     SyntheticScene,
     iter_synthetic_sequence,
+    make_scene,
     render_views,
     synthetic_sequence,
 )
@@ -184,20 +189,45 @@ def test_boxes_sit_on_the_ground_with_length_at_index_3(frames):
             assert box[3] > box[4]
 
 
-def test_labels_are_class_indices_and_objects_are_coloured_distinctly(frames):
+def test_labels_are_class_indices_and_colours_come_from_a_shared_palette(frames):
     f = frames[0]
     assert ((f.labels >= 0) & (f.labels < len(CLASS_NAMES))).all()
     np.testing.assert_array_equal(f.labels, [o.label for o in f.objects])
     colors = [o.color_bgr for o in f.objects]
-    assert len(set(colors)) == len(colors)
+    assert set(colors) <= set(PALETTE)
+    assert len(set(colors)) < len(colors)  # 12 objects, 10 colours: colour does not identify an object
+    assert len(set(colors)) >= 3
     assert all(max(c) - min(c) > 120 for c in colors)  # saturated: never the grey of road or sky
 
 
-def test_objects_start_within_range_and_clear_of_the_ego(frames):
-    f = frames[0]
-    xy = f.boxes_lidar[:, :2]  # the lidar sits about 1 m ahead of the ego origin
-    d = np.linalg.norm(xy, axis=1)
-    assert d.max() <= MAX_RANGE + 2.0
+def test_ten_or_more_objects_cover_all_ten_classes(frames):
+    assert sorted(set(frames[0].labels.tolist())) == list(range(len(CLASS_NAMES)))
+
+
+def test_seed_draws_the_sun_and_exposure_of_the_scene():
+    times = np.arange(2) * DT
+    looks = {(make_scene(seed, 3, times).light, make_scene(seed, 3, times).exposure) for seed in range(4)}
+    assert len(looks) == 4
+    for light, exposure in looks:
+        assert abs(np.linalg.norm(light) - 1.0) < 1e-9
+        assert math.radians(SUN_ELEVATION_DEG[0]) - 1e-9 <= math.asin(light[2]) <= math.radians(SUN_ELEVATION_DEG[1]) + 1e-9
+        assert EXPOSURE[0] <= exposure <= EXPOSURE[1]
+
+
+def test_exposure_scales_every_pixel(rig):
+    times = np.arange(1) * DT
+    scene = dataclasses.replace(make_scene(2, 4, times), exposure=1.0)
+    pose = np.eye(4)
+    pose[:3, 3] = [*scene.road.origin_xy, 1.84]
+    bright = render_views(rig, scene, pose, 0.0)[0].astype(np.float64)
+    dark = render_views(rig, dataclasses.replace(scene, exposure=0.5), pose, 0.0)[0].astype(np.float64)
+    assert np.abs(dark - 0.5 * bright).max() <= 1.0
+
+
+def test_objects_start_within_range_of_the_middle_of_the_path_and_clear_of_the_ego(frames):
+    mid = 0.5 * (frames[0].ego2global[:2, 3] + frames[-1].ego2global[:2, 3])
+    d = np.linalg.norm(_centres_global(frames[0])[:, :2] - mid, axis=1)
+    assert d.max() <= MAX_RANGE + 1.0
     for frame in frames:
         ego = rigid_inverse(frame.ego2global) @ np.vstack([_centres_global(frame).T, np.ones(len(frame.objects))])
         half = np.array([o.size_lwh[:2] for o in frame.objects]).max(axis=1) / 2
@@ -219,11 +249,14 @@ def test_empty_street_has_no_boxes_but_is_still_drawn(rig):
     assert f.images[0].std() > 10
 
 
-def test_front_view_has_sky_above_and_asphalt_below_the_horizon(frames):
+def test_front_view_has_sky_above_and_asphalt_below_the_horizon(rig, frames):
+    scene = make_scene(0, 12, np.arange(6) * DT)  # the scene of `frames`
     img = frames[0].images[0].astype(int)
     top = img[5, 800]
     assert top[0] > top[2] + 60  # blue sky (BGR)
-    assert tuple(img[880, 800]) == ASPHALT  # the ego lane just ahead of the car
+    # The ego lane just ahead of the car: asphalt at the scene's exposure.
+    assert np.abs(img[880, 800] - np.array(ASPHALT) * scene.exposure).max() <= 1.0
+    assert scene.exposure < 0.99  # the check above is not the unscaled colour
     # The sky brightens towards the horizon.
     assert img[400, 800].sum() > img[5, 800].sum()
 

@@ -52,10 +52,9 @@ Rendering
 
 from __future__ import annotations
 
-import colorsys
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -87,6 +86,8 @@ SUBPIXEL_SHIFT = 4             # cv2 fixed-point bits for polygon and line verti
 SHADE_MIN = 0.55               # Lambert factor of a face turned away from the light
 OUTLINE_SHADE = 0.6            # outline colour = face colour times this
 LIGHT = np.array([-0.45, 0.35, 0.82]) / np.linalg.norm([-0.45, 0.35, 0.82])  # towards the sun, road frame (s, l, z)
+SUN_ELEVATION_DEG = (25.0, 70.0)   # range of the seeded sun elevation of a scene
+EXPOSURE = (0.7, 1.0)              # range of the seeded exposure of a scene (every pixel is scaled by it)
 
 # BGR colours of the scenery.
 SKY_HORIZON = np.array([236.0, 226.0, 214.0])
@@ -102,6 +103,9 @@ YELLOW = (60, 196, 230)
 SHADOW = (36, 36, 40)
 BUILDING_BGR = ((168, 184, 200), (150, 160, 178), (128, 140, 162), (182, 186, 184), (140, 150, 152), (110, 122, 146))
 WINDOW = (92, 70, 52)
+# Lit BGR colours the objects draw from (shared: two objects may have the same colour).
+PALETTE = ((40, 40, 200), (200, 60, 30), (30, 170, 230), (60, 175, 40), (160, 30, 160), (20, 110, 210),
+           (170, 150, 20), (90, 30, 160), (40, 200, 150), (210, 70, 170))
 
 # --- object classes -------------------------------------------------------------------
 
@@ -229,6 +233,8 @@ class SyntheticScene:
     road: Road
     objects: tuple[SyntheticObject, ...]
     buildings: tuple[Building, ...] = ()
+    light: tuple[float, float, float] = tuple(float(x) for x in LIGHT)   # unit vector towards the sun, road frame (s, l, z)
+    exposure: float = 1.0                                                  # every pixel of the views is scaled by it
 
 
 # --- ego motion ---------------------------------------------------------------------------
@@ -267,14 +273,6 @@ def boxes_in_lidar(objects, t: float, lidar2global: np.ndarray) -> np.ndarray:
 
 # --- the scene ----------------------------------------------------------------------------
 
-def _object_color(i: int, hue0: float) -> tuple[int, int, int]:
-    """Saturated BGR colour of object i: golden-ratio hue steps, so neighbours differ, and two
-    saturations in turn, so that objects of close hues still differ."""
-    hue = (hue0 + i * 0.6180339887498949) % 1.0
-    r, g, b = colorsys.hsv_to_rgb(hue, (0.85, 0.6)[i % 2], 0.95)
-    return int(round(b * 255)), int(round(g * 255)), int(round(r * 255))
-
-
 def _propose(rng: np.random.Generator, name: str, s_range: tuple[float, float]):
     """(s, l, yaw relative to the road, speed) of a random placement of a `name` object."""
     s = rng.uniform(*s_range)
@@ -312,12 +310,19 @@ def _footprints(sl0, rel_yaw: float, speed: float, lwh, times: np.ndarray):
 
 
 def _make_objects(rng: np.random.Generator, road: Road, num_objects: int, times: np.ndarray):
-    """num_objects SyntheticObjects whose footprints never overlap each other or the ego's."""
+    """num_objects SyntheticObjects whose footprints never overlap each other or the ego's.
+
+    Object 0 is the lead car; objects 1 to 9 (as many as there are) take the nine other
+    classes in a seeded order, so that a scene of 10 or more objects has all 10 classes;
+    the rest are drawn by CLASS_WEIGHT. They are placed within MAX_RANGE of the middle of
+    the ego's path.
+    """
     ego = np.array([ego_road_pose(t)[:2] for t in times]) + [EGO_CENTRE_AHEAD, 0.0]
     placed = [(ego, _half_extent(EGO_LWH, 0.0) + [0.6, 0.3])]   # ego with a safety margin
-    hue0 = rng.random()
+    s_mid = 0.5 * (ego[0, 0] + ego[-1, 0]) - EGO_CENTRE_AHEAD
     names = list(CLASS_WEIGHT)
     weights = np.array([CLASS_WEIGHT[n] for n in names])
+    others = [names[k] for k in rng.permutation(len(names)) if names[k] != "car"]
     objects = []
     for i in range(num_objects):
         for attempt in range(2000):
@@ -325,9 +330,9 @@ def _make_objects(rng: np.random.Generator, road: Road, num_objects: int, times:
                 name, (s, l, rel, speed) = "car", (rng.uniform(12.0, 20.0), 0.0, 0.0, rng.uniform(5.0, 6.5))
             else:
                 reach = MAX_RANGE + 10.0 * (attempt // 200)   # widen if the street is crowded
-                name = names[rng.choice(len(names), p=weights / weights.sum())]
-                s, l, rel, speed = _propose(rng, name, (-reach, reach))
-                if math.hypot(s, l) > reach:
+                name = others[i - 1] if i <= len(others) else names[rng.choice(len(names), p=weights / weights.sum())]
+                s, l, rel, speed = _propose(rng, name, (s_mid - reach, s_mid + reach))
+                if math.hypot(s - s_mid, l) > reach:
                     continue
             lwh = tuple(float(x) for x in np.asarray(CLASS_LWH[name]) * rng.uniform(0.92, 1.08))
             centres, half = _footprints((s, l), rel, speed, lwh, times)
@@ -341,7 +346,7 @@ def _make_objects(rng: np.random.Generator, road: Road, num_objects: int, times:
         placed.append((centres, half))
         xy = road.to_global(np.array([s, l]))[:2]
         objects.append(SyntheticObject(
-            label=LABEL[name], size_lwh=lwh, color_bgr=_object_color(i, hue0),
+            label=LABEL[name], size_lwh=lwh, color_bgr=PALETTE[rng.integers(len(PALETTE))],
             start_xy=(float(xy[0]), float(xy[1])), yaw=float(road.heading + rel), speed=float(speed),
         ))
     return objects
@@ -571,44 +576,62 @@ def _draw_windows(view: _View, faces: np.ndarray, normals: np.ndarray) -> None:
         view.fill(np.array(bands), WINDOW)
 
 
-def render_views(rig: Rig, scene: SyntheticScene, lidar2global: np.ndarray, t: float) -> list[np.ndarray]:
-    """Draw `scene` at time t (s after the first frame) for every camera of `rig`.
+def object_boxes(objects, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centres [M, 3], sizes [M, 3] (l, w, h), yaws [M]) of `objects` at time t, global, float64."""
+    centres = np.array([o.center(t) for o in objects], dtype=np.float64).reshape(-1, 3)
+    sizes = np.array([o.size_lwh for o in objects], dtype=np.float64).reshape(-1, 3)
+    return centres, sizes, np.array([o.yaw for o in objects], dtype=np.float64)
 
-    lidar2global: [4, 4] float64 pose of the rig at t. Returns K uint8 BGR images
-    [H_k, W_k, 3], each at its camera's image_size.
+
+def building_boxes(scene: SyntheticScene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centres [B, 3], sizes [B, 3] (along s, along l, height), yaws [B]) of the buildings, global."""
+    if not scene.buildings:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+    b_sl = np.array([b.sl for b in scene.buildings])
+    b_size = np.array([b.size for b in scene.buildings], dtype=np.float64)
+    return (scene.road.to_global(b_sl, b_size[:, 2] / 2), b_size,
+            np.full(len(scene.buildings), scene.road.heading))
+
+
+def render_views(rig: Rig, scene: SyntheticScene, lidar2global: np.ndarray, t) -> list[np.ndarray]:
+    """Draw `scene` for every camera of `rig`.
+
+    lidar2global: [4, 4] float64 pose of the rig, or [K, 4, 4], one per camera (a camera
+    that fires at its own time sees the rig where it is then); t: seconds after the first
+    frame, a float or [K] per camera. Returns K uint8 BGR images [H_k, W_k, 3], each at its
+    camera's image_size, scaled by the scene's exposure.
     """
-    lidar2global = np.asarray(lidar2global, dtype=np.float64)
-    global2lidar = rigid_inverse(lidar2global)
-    road, objects, buildings = scene.road, list(scene.objects), list(scene.buildings)
-    s_ego = float(road.to_road(lidar2global[:2, 3])[0])
-    light = np.array([*road.rotation @ LIGHT[:2], LIGHT[2]])
+    k_cams = len(rig.cameras)
+    poses = np.broadcast_to(np.asarray(lidar2global, dtype=np.float64), (k_cams, 4, 4))
+    times = np.broadcast_to(np.asarray(t, dtype=np.float64), (k_cams,))
+    road, objects = scene.road, list(scene.objects)
+    light = np.array([*road.rotation @ np.asarray(scene.light[:2]), scene.light[2]])
     if objects:
-        centres = np.array([o.center(t) for o in objects])
         sizes = np.array([o.size_lwh for o in objects], dtype=np.float64)
-        yaws = np.array([o.yaw for o in objects])
-        obj_corners, obj_normals = _boxes_world(centres, sizes, yaws)
         obj_colors = np.array([o.color_bgr for o in objects], dtype=np.float64)
-        grown, _ = _boxes_world(centres, sizes + [0.3, 0.3, 0.0], yaws)   # shadows a little larger than the box
-        shadows = grown[:, :4] * [1.0, 1.0, 0.0] + [0.0, 0.0, 0.01]
-    if buildings:
-        b_sl = np.array([b.sl for b in buildings])
-        b_size = np.array([b.size for b in buildings])
-        b_corners, b_normals = _boxes_world(road.to_global(b_sl, b_size[:, 2] / 2), b_size,
-                                            np.full(len(buildings), road.heading))
-        b_colors = np.array([b.color_bgr for b in buildings], dtype=np.float64)
+    if scene.buildings:
+        b_corners, b_normals = _boxes_world(*building_boxes(scene))
+        b_colors = np.array([b.color_bgr for b in scene.buildings], dtype=np.float64)
     images = []
-    for cam, l2i in zip(rig.cameras, rig.source_lidar2img()):
-        cam_centre = (lidar2global @ cam.cam2lidar)[:3, 3]
-        view = _View(cam.image_size, l2i @ global2lidar, cam_centre, float(cam.intrinsics[1, 1]))
+    for cam, l2i, l2g, tk in zip(rig.cameras, rig.source_lidar2img(), poses, times):
+        s_ego = float(road.to_road(l2g[:2, 3])[0])
+        cam_centre = (l2g @ cam.cam2lidar)[:3, 3]
+        view = _View(cam.image_size, l2i @ rigid_inverse(l2g), cam_centre, float(cam.intrinsics[1, 1]))
         view.sky()
         _draw_ground(view, road, s_ego)
         if objects:
-            view.fill(shadows, SHADOW)
-        if buildings:
+            centres, _, yaws = object_boxes(objects, float(tk))
+            grown, _ = _boxes_world(centres, sizes + [0.3, 0.3, 0.0], yaws)   # shadows a little larger than the box
+            view.fill(grown[:, :4] * [1.0, 1.0, 0.0] + [0.0, 0.0, 0.01], SHADOW)
+        if scene.buildings:
             _draw_boxes(view, b_corners, b_normals, b_colors, light, windows=True)
         if objects:
+            obj_corners, obj_normals = _boxes_world(centres, sizes, yaws)
             _draw_boxes(view, obj_corners, obj_normals, obj_colors, light)
-        images.append(view.image)
+        image = view.image
+        if scene.exposure != 1.0:
+            image = cv2.convertScaleAbs(image, alpha=float(scene.exposure))
+        images.append(image)
     return images
 
 
@@ -616,13 +639,16 @@ def render_views(rig: Rig, scene: SyntheticScene, lidar2global: np.ndarray, t: f
 
 def make_scene(seed: int, num_objects: int, times: np.ndarray) -> SyntheticScene:
     """The scene of a seed: the road (start pose), num_objects objects that never overlap
-    each other or the ego at any of `times` [T] (s), and the buildings along the ego's way."""
+    each other or the ego at any of `times` [T] (s), the buildings along the ego's way, and
+    the sun direction (elevation in SUN_ELEVATION_DEG) and exposure (in EXPOSURE)."""
     rng = np.random.default_rng(seed)
     start = (START_XY[0] + rng.uniform(-200.0, 200.0), START_XY[1] + rng.uniform(-200.0, 200.0))
     road = Road(origin_xy=start, heading=float(rng.uniform(-math.pi, math.pi)))
     objects = tuple(_make_objects(rng, road, num_objects, np.asarray(times, dtype=np.float64)))
     buildings = tuple(_make_buildings(rng, (-250.0, 250.0 + EGO_SPEED * float(np.max(times)))))
-    return SyntheticScene(road, objects, buildings)
+    azimuth, elevation = rng.uniform(-math.pi, math.pi), math.radians(rng.uniform(*SUN_ELEVATION_DEG))
+    light = (math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation))
+    return SyntheticScene(road, objects, buildings, light=light, exposure=float(rng.uniform(*EXPOSURE)))
 
 
 def iter_synthetic_sequence(rig: Rig, num_frames: int = 8, dt: float = 0.5, seed: int = 0,

@@ -1,0 +1,93 @@
+"""`sparse4d-synth`: write the synthetic world as a dataset in the nuScenes v1.0 layout.
+
+    sparse4d-synth --out syn --scenes 6 --frames-per-scene 10 --seed 1 --val-scenes 2
+
+The layout and conventions are in runtime.sim.dataset. Exit code 2 with one line on bad
+arguments or an output folder that cannot be written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from runtime.sim.dataset import IMAGE_SIZE, JPEG_QUALITY, VERSION, write_dataset
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW, e.g. 900x1600, got {text!r}") from None
+    if h < 16 or w < 16:
+        raise argparse.ArgumentTypeError(f"expected H, W >= 16, got {text!r}")
+    return h, w
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sparse4d-synth", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", required=True, type=Path, help="dataset root (the nuScenes dataroot)")
+    p.add_argument("--scenes", type=int, default=6, help="number of scenes")
+    p.add_argument("--frames-per-scene", type=int, default=10, help="keyframes per scene (2 Hz)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the whole dataset (scene i draws from (seed, i))")
+    p.add_argument("--val-scenes", type=int, default=None,
+                   help="the last V scenes form the val split (default: a fifth, at least 1 of 2 or more)")
+    p.add_argument("--version", default=VERSION, help="table folder name, v1.0-<name>")
+    p.add_argument("--image-size", type=_size, default=IMAGE_SIZE, metavar="HxW",
+                   help="camera image size; the rig's intrinsics are scaled to it")
+    p.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY, help="JPEG quality, 1..100")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _check_writable(out: Path) -> str | None:
+    """None if out can hold a dataset, else a one-line reason."""
+    if out.exists() and not out.is_dir():
+        return f"--out: {out} exists and is not a folder"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".sparse4d-synth-probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        return f"--out: cannot write to {out} ({e.strerror or e})"
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    for name, value, low in (("--scenes", args.scenes, 1), ("--frames-per-scene", args.frames_per_scene, 1),
+                             ("--seed", args.seed, 0)):
+        if value < low:
+            print(f"sparse4d-synth: error: {name}: expected an int >= {low}, got {value}", file=sys.stderr)
+            return 2
+    if args.val_scenes is not None and not 0 <= args.val_scenes <= args.scenes:
+        print(f"sparse4d-synth: error: --val-scenes: expected an int in [0, {args.scenes}] (--scenes), "
+              f"got {args.val_scenes}", file=sys.stderr)
+        return 2
+    reason = _check_writable(args.out)
+    if reason is not None:
+        print(f"sparse4d-synth: error: {reason}", file=sys.stderr)
+        return 2
+    try:
+        summary = write_dataset(args.out, args.scenes, args.frames_per_scene, seed=args.seed,
+                                val_scenes=args.val_scenes, version=args.version, image_size=args.image_size,
+                                jpeg_quality=args.jpeg_quality, progress=not args.quiet)
+    except ValueError as e:
+        print(f"sparse4d-synth: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"sparse4d-synth: error: --out: cannot write {e.filename or args.out} ({e.strerror or e})",
+              file=sys.stderr)
+        return 2
+    print(f"wrote {summary.version_dir}: {len(summary.train) + len(summary.val)} scenes "
+          f"({len(summary.train)} train, {len(summary.val)} val), {summary.num_samples} samples, "
+          f"{summary.num_annotations} annotations in {summary.seconds:.1f} s "
+          f"({summary.seconds_per_frame:.3f} s/frame)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
