@@ -274,3 +274,48 @@ def test_constructor_rejects_bad_group_counts():
     with pytest.raises(ValueError, match="max_dn_gt"):
         DenoisingSampler(max_dn_gt=0)
     assert DenoisingSampler(5, -1, 32).num_temp_groups == 0     # the official "disabled" value
+
+
+@pytest.mark.parametrize("groups, temp_groups, max_gt", [(3, 2, 16), (5, 3, 32)])
+def test_three_frames_of_dn_with_changing_gt_count_train_end_to_end(groups, temp_groups, max_gt):
+    # Random head outputs around the real glue: get -> update -> losses -> backward -> cache ->
+    # project, over frames with 3, 1 and 40 GT (M changes, so R' != R), one sample without a
+    # previous frame.
+    from export.train.losses import sparse4d_losses
+    from export.train.targets import encode_box_target
+    B, N, C, L = 2, 6, 4, 3
+    g = gen(3)
+    s = DenoisingSampler(groups, temp_groups, max_gt)
+    counts = [(3, 2), (1, 0), (40, 5)]
+    for frame, (n0, n1) in enumerate(counts):
+        labels, codes, ids = [], [], []
+        for n in (n0, n1):
+            boxes = torch.rand(n, 9, generator=g) * 10 + 0.5
+            labels.append(torch.randint(0, 10, (n,), generator=g))
+            codes.append(encode_box_target(boxes))
+            ids.append(torch.arange(n) + (100 if frame == 2 else 0))   # frame 2: every object is new
+        if frame:
+            T = np.eye(4, dtype=np.float32)
+            T[0, 3] = 1.0
+            s.project_cache([T, None], [np.float32(0.5), None])
+        dn = s.get_dn_anchors(labels, codes, ids, g)
+        M = min(max(n0, n1), max_gt)
+        assert dn.num_rows == groups * 2 * M
+        D = dn.num_rows
+        base_f = torch.randn(B, N + D, C, requires_grad=True)
+        base_a = torch.cat([torch.randn(B, N, 11), dn.anchor], dim=1).requires_grad_(True)
+        f, a, temporal = s.update_dn(base_f * 1.0, base_a * 1.0, dn, torch.tensor([True, frame != 1]))
+        preds = [a + 0.1 * i for i in range(L)]
+        cls = [f.sum(-1, keepdim=True).expand(-1, -1, 10) * 0.1 + i for i in range(L)]
+        qual = [f[..., :2] for _ in range(L)]
+        out = sparse4d_losses(preds, cls, qual, labels, codes, N, dn=dn.targets, dn_temporal=temporal)
+        assert len(out) == 6 * L and all(torch.isfinite(v) for v in out.values())
+        if frame == 2:
+            # sample 0's temporal groups only hold vanished ids: no valid positive row is left
+            rows = temp_groups * 2 * M
+            assert not (temporal.valid & (temporal.cls_target >= 0))[0, :rows].any()
+            assert (dn.targets.valid & (dn.targets.cls_target >= 0))[0, :rows].any()
+        sum(out.values()).backward()
+        assert torch.isfinite(base_f.grad).all() and base_a.grad[:, N:].abs().sum() > 0
+        s.cache_dn(dn, temporal, f[:, N:], a[:, N:], g)
+        assert s.cache.feature.shape == (B, temp_groups, 2 * M, C)

@@ -255,10 +255,13 @@ class DenoisingSampler:
         t = dn.targets
         cur_ids = t.ids.reshape(B, G, R)[:, :Gt]                                # [B, Gt, R]
         cur_box = t.box_target.reshape(B, G, R, CODE_DIM)[:, :Gt]
-        hit = (cache.ids[..., :, None] == cur_ids[..., None, :]).to(cur_box.dtype)   # [B, Gt, R', R]
+        hit = (cache.ids.to(cur_ids.device)[..., :, None] == cur_ids[..., None, :]).to(cur_box.dtype)   # [B, Gt, R', R]
         box_tmp = torch.einsum("bgij,bgjd->bgid", hit, cur_box)                   # sum of matched targets
-        cls_tmp = torch.where(hit.sum(-1) > 0, cache.cls_target, torch.full_like(cache.cls_target, LABEL_PAD))
-        temporal = [cache.feature.to(feature), cache.anchor.to(anchor), cls_tmp, box_tmp, cache.valid, cache.ids]
+        cached_cls = cache.cls_target.to(cur_ids.device)
+        cls_tmp = torch.where(hit.sum(-1) > 0, cached_cls, torch.full_like(cached_cls, LABEL_PAD))
+        dev = feature.device
+        temporal = [cache.feature.to(feature), cache.anchor.to(anchor), cls_tmp.to(dev), box_tmp.to(dev),
+                    cache.valid.to(dev), cache.ids.to(dev)]
         temporal = [_fit_rows(x, R) for x in temporal]                          # R' -> R
         m = mask.to(device=feature.device, dtype=torch.bool)
         fresh = [feature[:, N:].reshape(B, G, R, C), anchor[:, N:].reshape(B, G, R, ANCHOR_DIM),
