@@ -22,13 +22,10 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
+from .boxes import Boxes3D
+
 NEAR = 0.1  # metres in front of the camera where edges are clipped
-# Corners in the box frame, in units of the half sizes: 0-3 bottom, 4-7 top; 0, 1, 4, 5 are the front.
-_UNIT_CORNERS = np.array(
-    [[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1], [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]],
-    dtype=np.float64,
-)
-# 12 box edges and a cross on the front face (the heading).
+# 12 box edges and a cross on the front face (the heading), over the corner order of runtime.boxes.UNIT_CORNERS.
 EDGES = (
     (0, 1), (1, 2), (2, 3), (3, 0),
     (4, 5), (5, 6), (6, 7), (7, 4),
@@ -56,13 +53,8 @@ def box_colors(n: int, track_ids=None, labels=None) -> list[tuple[int, int, int]
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
-    """boxes [N, >=7] -> corners [N, 8, 3] in the same frame (see the corner order above)."""
-    boxes = np.asarray(boxes, dtype=np.float64)
-    half = boxes[:, None, 3:6] / 2 * _UNIT_CORNERS[None]
-    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
-    x = c * half[..., 0] - s * half[..., 1]
-    y = s * half[..., 0] + c * half[..., 1]
-    return np.stack([x, y, half[..., 2]], axis=-1) + boxes[:, None, :3]
+    """boxes [N, >=7] -> corners [N, 8, 3] in the same frame (runtime.boxes.Boxes3D.corners)."""
+    return Boxes3D(boxes, min_columns=7).corners()
 
 
 def _check_colors(colors, n: int) -> list[tuple[int, int, int]]:
@@ -72,10 +64,7 @@ def _check_colors(colors, n: int) -> list[tuple[int, int, int]]:
 
 
 def _check_boxes(boxes) -> np.ndarray:
-    boxes = np.asarray(boxes, dtype=np.float64)
-    if boxes.ndim != 2 or boxes.shape[1] < 7:
-        raise ValueError(f"boxes: expected [N, 10] (at least 7 columns), got {list(boxes.shape)}")
-    return boxes
+    return Boxes3D(boxes, min_columns=7).array.astype(np.float64, copy=False)
 
 
 def project_edges(corners: np.ndarray, lidar2img: np.ndarray) -> list[tuple[np.ndarray, np.ndarray] | None]:

@@ -1,20 +1,96 @@
-"""Shared fixtures: one tmp directory for every exported model of the test session."""
+"""Shared fixtures and the two markers of the suite.
+
+Markers (registered in pyproject.toml):
+
+    slow      exports a model or runs the network at full size. Every test whose fixtures include
+              one of SLOW_FIXTURES is marked automatically; a test that exports by other means
+              carries @pytest.mark.slow itself (the `exported_model` factory refuses otherwise).
+    network   needs the cached nuScenes-devkit venv (pip downloads it on first use).
+
+The fast loop is `python -m pytest -q -m "not slow and not network"`; the full suite is
+`python -m pytest -q`.
+
+Exports are cached for one test session: `exported_model(*cli_args)` runs `sparse4d-export`
+once per distinct argument list and hands every later caller the same directory.
+"""
 from __future__ import annotations
+
+import hashlib
+from pathlib import Path
 
 import pytest
 
+# Fixtures that export a model (or run something that does): a test using any of them is slow.
+SLOW_FIXTURES = {"small_model_dir", "exported_model", "model_cache"}
+
+# Fixtures that need the nuScenes-devkit venv (pip installs it on first use): a test using one is `network`.
+NETWORK_FIXTURES = {"devkit_python"}
+
+SMALL_MODEL_ARGS = ("--random-init", "--seed", "0", "--image-size", "64x192", "--no-verify")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        names = set(getattr(item, "fixturenames", ()))
+        if SLOW_FIXTURES & names:
+            item.add_marker(pytest.mark.slow)
+        if NETWORK_FIXTURES & names:
+            item.add_marker(pytest.mark.network)
+
+
+class ExportCache:
+    """One `sparse4d-export` run per distinct argument list, kept under `root` for the test session."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self.dirs: dict[tuple[str, ...], Path] = {}
+
+    def get(self, *args) -> Path:
+        """The model directory exported with these CLI arguments (without --out)."""
+        key = tuple(str(a) for a in args)
+        if key not in self.dirs:
+            pytest.importorskip("torch", reason="exporting needs the export extra (torch)")
+            from export.cli import main
+
+            out = self.root / ("model-" + hashlib.sha256("\0".join(key).encode()).hexdigest()[:12])
+            rc = main([*key, "--out", str(out)])
+            assert rc == 0, f"sparse4d-export {' '.join(key)} failed (exit {rc})"
+            self.dirs[key] = out
+        return self.dirs[key]
+
+    __call__ = get
+
 
 @pytest.fixture(scope="session")
-def export_root(tmp_path_factory):
+def export_root(tmp_path_factory) -> Path:
+    """The session's scratch directory for exported models and the checkpoints they come from."""
     return tmp_path_factory.mktemp("exports")
 
 
 @pytest.fixture(scope="session")
-def small_model_dir(export_root):
-    """A 6-camera 64x192 model with deterministic untrained weights, exported by the CLI (custom op)."""
-    pytest.importorskip("torch", reason="exporting needs the export extra (torch)")
-    from export.cli import main
+def export_cache(export_root) -> ExportCache:
+    return ExportCache(export_root)
 
-    out = export_root / "small_random"
-    assert main(["--random-init", "--seed", "0", "--image-size", "64x192", "--out", str(out), "--no-verify"]) == 0
-    return out
+
+@pytest.fixture
+def exported_model(export_cache, request) -> ExportCache:
+    """exported_model(*cli_args) -> model dir; one export per argument list per test session.
+
+    Only for tests marked slow (the marker is added automatically when a test requests this
+    fixture; a test that reaches it through request.getfixturevalue must carry the mark).
+    """
+    if request.node.get_closest_marker("slow") is None:
+        raise pytest.UsageError(f"{request.node.nodeid} exports a model: mark it @pytest.mark.slow")
+    return export_cache
+
+
+@pytest.fixture(scope="session")
+def small_model_dir(export_cache) -> Path:
+    """A 6-camera 64x192 model with deterministic untrained weights, exported by the CLI (custom op)."""
+    return export_cache.get(*SMALL_MODEL_ARGS)
+
+
+@pytest.fixture(scope="session")
+def model_cache(tmp_path_factory) -> Path:
+    """The cache root that the demo and the benchmark tests export into (one per test session)."""
+    return tmp_path_factory.mktemp("model_cache")

@@ -29,7 +29,7 @@ def image_size(set_name: str) -> tuple[int, int]:
 
 
 @functools.lru_cache(maxsize=None)
-def golden_model(set_name: str, deformable_impl: str = "op", strict_border: bool = True):
+def golden_model(set_name: str, deformable_impl: str = "custom", strict_border: bool = True):
     import export
 
     torch.set_num_threads(1)
@@ -46,22 +46,13 @@ def load_frame(set_name: str, k: int, variant: str = "") -> dict:
         return {key: z[key] for key in z.files}
 
 
-_EXPORTS: dict = {}
+def exported_model_dir(exported_model, set_name: str, deformable: str):
+    """The golden weights (saved once as an mmcv-style .pth) exported by the sparse4d-export CLI.
 
-
-def exported_model_dir(tmp_root, set_name: str, deformable: str):
-    """Export the golden weights (saved as an mmcv-style .pth) with the sparse4d-export CLI; cached."""
-    key = (set_name, deformable)
-    if key not in _EXPORTS:
-        from export.cli import main
-
-        ckpt = tmp_root / "golden_checkpoint.pth"
-        if not ckpt.exists():
-            torch.save({"meta": {}, "state_dict": {k: torch.from_numpy(v) for k, v in golden_state_dict().items()}}, ckpt)
-        out = tmp_root / f"onnx_{set_name}_{deformable}"
-        h, w = image_size(set_name)
-        rc = main(["--checkpoint", str(ckpt), "--image-size", f"{h}x{w}", "--out", str(out),
-                   "--deformable", deformable])
-        assert rc == 0, "sparse4d-export failed"
-        _EXPORTS[key] = out
-    return _EXPORTS[key]
+    exported_model: the conftest fixture (one export per argument list per test session).
+    """
+    ckpt = exported_model.root / "golden_checkpoint.pth"
+    if not ckpt.exists():
+        torch.save({"meta": {}, "state_dict": {k: torch.from_numpy(v) for k, v in golden_state_dict().items()}}, ckpt)
+    h, w = image_size(set_name)
+    return exported_model("--checkpoint", ckpt, "--image-size", f"{h}x{w}", "--deformable", deformable)

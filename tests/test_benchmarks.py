@@ -40,11 +40,17 @@ def bench_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def fps_run(bench_dir):
+def fps_cache(model_cache):
+    """sparse4d-fps's --cache-dir, inside the session's shared model cache (so: slow)."""
+    return model_cache / "fps"
+
+
+@pytest.fixture(scope="module")
+def fps_run(bench_dir, fps_cache):
     """One sparse4d-fps run of all three contenders (plus a small --dfa), its JSON and plot."""
     out, png = bench_dir / "fps.json", bench_dir / "fps.png"
     rc = fps.main(["--image-size", SIZE, "--frames", str(FRAMES), "--warmup", str(WARMUP),
-                   "--reset-every", str(RESET_EVERY), "--threads", "2", "--cache-dir", str(bench_dir / "cache"),
+                   "--reset-every", str(RESET_EVERY), "--threads", "2", "--cache-dir", str(fps_cache),
                    "--json", str(out), "--plot", str(png),
                    "--dfa", "--dfa-anchors", "40", "--dfa-iters", "2", "--dfa-warmup", "1",
                    "--dfa-contenders", "ort-kernel,torch-op"])
@@ -119,7 +125,7 @@ def test_fps_json_records_cpu_threads_versions_and_config(fps_run):
     cfg = res["config"]
     assert cfg["image_size"] == [64, 192] and cfg["num_cams"] == 6 and cfg["source_image_size"] == [900, 1600]
     assert cfg["frames"] == FRAMES and cfg["warmup"] == WARMUP and cfg["threads"] == 2
-    assert cfg["model"]["deformable_impl"] == "op" and cfg["model"]["strict_border"] is True
+    assert cfg["model"]["deformable_impl"] == "custom" and cfg["model"]["strict_border"] is True
     assert cfg["frames_source"] in ("runtime.sim.world", "random-noise")
     assert res["contention"]["wall_s"] > 0 and res["contention"]["self_cpus"] > 0
 
@@ -149,10 +155,10 @@ def test_fps_with_dfa_embeds_the_micro_benchmark(fps_run):
     assert res["dfa"]["config"]["anchors"] == 40 and res["dfa"]["environment"]["threads"] == 2
 
 
-def test_fps_second_run_reuses_the_cached_exports(fps_run, bench_dir):
+def test_fps_second_run_reuses_the_cached_exports(fps_run, bench_dir, fps_cache):
     out = bench_dir / "fps_again.json"
     rc = fps.main(["--image-size", SIZE, "--frames", "1", "--warmup", "0", "--threads", "2",
-                   "--contenders", "ort-custom,ort-gridsample", "--cache-dir", str(bench_dir / "cache"),
+                   "--contenders", "ort-custom,ort-gridsample", "--cache-dir", str(fps_cache),
                    "--json", str(out)])
     assert rc == 0
     res = json.loads(out.read_text())
@@ -160,13 +166,13 @@ def test_fps_second_run_reuses_the_cached_exports(fps_run, bench_dir):
     assert res["targets"][0]["verdict"] == "n/a"     # no torch contender: no ratio against it
 
 
-def test_timed_session_computes_what_a_plain_session_computes(fps_run, bench_dir):
+def test_timed_session_computes_what_a_plain_session_computes(fps_run, fps_cache):
     from runtime import Session
     from runtime.engine import Engine
     from runtime.rig import nuscenes_default_rig
 
     rig = nuscenes_default_rig(input_size=(64, 192))
-    engine = Engine(bench_dir / "cache" / "custom", threads=1)
+    engine = Engine(fps_cache / "custom", threads=1)
     frames, _ = fps.make_frames(rig, 3, seed=1, progress=lambda m: None)
     timed, plain = fps.TimedSession(engine, rig), Session(engine, rig=rig)
     for frame in frames:

@@ -34,8 +34,9 @@ def run_demo(*argv):
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("cache") / "model"
+def cache(model_cache):
+    """The demo's model directory, inside the session's shared model cache (so: slow)."""
+    return model_cache / "demo"
 
 
 @pytest.fixture(scope="module")

@@ -40,16 +40,19 @@ def compare_by_instance_id(result: runtime.Result, ref: dict, atol_box: float, a
     return len(common), float(diff.max())
 
 
-ENGINES = ["torch", "onnx-custom", "onnx-gridsample"]
+# The onnx engines need an export (slow); torch eager runs the golden model directly.
+ENGINES = ["torch", pytest.param("onnx-custom", marks=pytest.mark.slow),
+           pytest.param("onnx-gridsample", marks=pytest.mark.slow)]
 
 
-def make_engine(kind: str, set_name: str, tmp_root):
+def make_engine(kind: str, set_name: str, request):
+    """The engine of `kind` on the golden weights; the onnx kinds export through the session cache."""
     if kind == "torch":
         return export.TorchEngine(golden_model(set_name))
     from runtime.engine import Engine
 
     deformable = kind.split("-")[1]
-    engine = Engine(exported_model_dir(tmp_root, set_name, deformable), threads=1)
+    engine = Engine(exported_model_dir(request.getfixturevalue("exported_model"), set_name, deformable), threads=1)
     uses_op = [g["uses_custom_op"] for g in engine.manifest["graphs"].values()]
     assert any(uses_op) == (deformable == "custom")   # the fallback runs without the library
     return engine
@@ -57,8 +60,8 @@ def make_engine(kind: str, set_name: str, tmp_root):
 
 @pytest.mark.parametrize("engine_kind", ENGINES)
 @pytest.mark.parametrize("set_name", ["A", "B"])
-def test_official_session_matches_cuda_semantics_golden_free_running(set_name, engine_kind, export_root):
-    session = runtime.Session(make_engine(engine_kind, set_name, export_root), tracking="official")
+def test_official_session_matches_cuda_semantics_golden_free_running(set_name, engine_kind, request):
+    session = runtime.Session(make_engine(engine_kind, set_name, request), tracking="official")
     for k in range(NUM_FRAMES[set_name]):
         result = session.step(golden_frame_input(load_frame(set_name, k)))
         ref = load_frame(set_name, k, "_cudasem")
@@ -74,7 +77,7 @@ def test_teacher_forced_head_matches_official_pure_path(k):
     """Set A, from the stored FPN maps and the stored bank state of frame k-1 (README §7.3)."""
     from export.backbone import flatten_feature_maps
 
-    model = golden_model("A", deformable_impl="grid_sample", strict_border=False)
+    model = golden_model("A", deformable_impl="gridsample", strict_border=False)
     f = load_frame("A", k)
     bank = runtime.InstanceBank(runtime.InstanceBankConfig(tracking="official"))
     if k > 0:
@@ -121,10 +124,10 @@ def test_encoder_matches_golden_fpn_features():
         np.testing.assert_allclose(maps[l].numpy(), f[f"fpn_{l}"], atol=1e-4)
 
 
-def test_paper_tracking_gives_the_official_track_partition_on_set_a(export_root):
+def test_paper_tracking_gives_the_official_track_partition_on_set_a(exported_model, request):
     """Algorithm 1 ("paper") and the released code ("official") split the detections with
     confidence >= T into the same tracks over golden set A; only the id numbers differ."""
-    engine = make_engine("onnx-custom", "A", export_root)
+    engine = make_engine("onnx-custom", "A", request)
     official = runtime.Session(engine, tracking="official")
     paper = runtime.Session(engine, tracking="paper", tracking_threshold=0.25)
     pairs = set()

@@ -57,6 +57,7 @@ def test_gt_centres_through_the_session_matrices_land_on_center_2d(keyframe, ses
     assert n > 50 and worst <= 0.01
 
 
+@pytest.mark.slow   # the network at full size (256x704, 6 cameras) on torch eager
 def test_keyframe_runs_through_the_session_and_renders(keyframe, session_and_rig, tmp_path):
     session, rig = session_and_rig
     root = FRAME.parent
