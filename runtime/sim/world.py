@@ -1,7 +1,8 @@
 """A procedural synthetic driving sequence, drawn with OpenCV: images, poses and ground truth.
 
 The `sparse4d-demo` job and the FPS benchmark run on it, so they need no data download.
-It is a test card, not a simulator. A trained network sees flat-shaded boxes on a
+It is a test card, not a simulator (`sparse4d-synth`, runtime.sim.dataset, writes it as a
+nuScenes-layout dataset with a ray-cast lidar). A trained network sees flat-shaded boxes on a
 street. It is not expected to detect them well. The images, poses and GT are consistent
 with the rig to the pixel.
 
@@ -23,18 +24,25 @@ The world
   path. The pose is float64, flat on the ground, and starts near nuScenes-like
   global coordinates (x ~ 600, y ~ 1600). The first timestamp is T0 (1.53e9 s).
 - Objects: one to a `SyntheticObject`. Each is a box on the ground that moves at a
-  constant global velocity (speed along its yaw; zero when static). It has its own
-  saturated colour. Object 0 is always a car ahead in the ego's lane, so every frame
-  has at least one object in view. The others are drawn per class:
+  constant global velocity (speed along its yaw; zero when static). Its colour is drawn
+  from PALETTE, shared by all objects (colour does not identify an object). Object 0 is
+  always a car ahead in the ego's lane, so every frame has at least one object in view.
+  Objects 1 to 9 take the nine other classes (a scene of 10 or more objects has all 10);
+  the rest are drawn by CLASS_WEIGHT. They are placed within MAX_RANGE of the middle of
+  the ego's path, per class:
   - vehicles in lanes, moving along them, or parked on the shoulders;
   - pedestrians on the sidewalks;
   - barriers and cones on the shoulders, static.
-  No two footprints (ego included) overlap at any frame of the sequence.
+  No two footprints (ego included) overlap at any frame of the sequence; nearer objects
+  do hide farther ones.
+- Look: the seed draws the sun's direction (elevation in SUN_ELEVATION_DEG), which
+  shades the box faces, and an exposure (EXPOSURE) that scales every pixel.
 
 Rendering
 ---------
 - Each camera is drawn at its source size (`Camera.image_size`). Global points go to
-  pixels through `rig.source_lidar2img()[k] · inv(lidar2global)`.
+  pixels through `rig.source_lidar2img()[k] · inv(lidar2global)`. render_views takes one
+  pose and time for all cameras, or one per camera (cameras that fire at their own time).
 - Every polygon is clipped in homogeneous pixel coordinates (u·d, v·d, d) before its
   perspective divide. The clip keeps the near plane d ≥ NEAR and a frustum a few pixels
   larger than the image. A point behind a camera therefore never reaches the divide,
@@ -46,8 +54,9 @@ Rendering
   4. the buildings, far to near;
   5. the objects, far to near (painter's algorithm on box-centre distance).
 - Box faces are back-face culled. Each face is the object colour times a Lambert
-  factor in [SHADE_MIN, 1]. Its outline is darker, the face colour times
-  OUTLINE_SHADE. So every pixel of an object is its colour scaled by a factor.
+  factor in [SHADE_MIN, 1] (towards the scene's sun). Its outline is darker, the face
+  colour times OUTLINE_SHADE. Then the whole image is scaled by the scene's exposure. So
+  every pixel of an object is its colour scaled by a factor.
 """
 
 from __future__ import annotations
