@@ -68,6 +68,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from runtime.boxes import Boxes3D
 from runtime.nuscenes_io import CLASS_NAMES
 from runtime.rig import Rig, rigid_inverse
 from runtime.session import Frame
@@ -268,16 +269,10 @@ def ego2global_at(road: Road, t: float) -> np.ndarray:
 
 def boxes_in_lidar(objects, t: float, lidar2global: np.ndarray) -> np.ndarray:
     """[M, 10] float64 GT boxes of `objects` at time t in the lidar frame of lidar2global [4, 4]."""
-    g2l = rigid_inverse(np.asarray(lidar2global, dtype=np.float64))
-    r = g2l[:3, :3]
-    out = np.zeros((len(objects), 10))
-    for i, obj in enumerate(objects):
-        heading = r @ np.array([math.cos(obj.yaw), math.sin(obj.yaw), 0.0])
-        out[i, :3] = r @ obj.center(t) + g2l[:3, 3]
-        out[i, 3:6] = obj.size_lwh
-        out[i, 6] = math.atan2(heading[1], heading[0])
-        out[i, 7:10] = r @ obj.velocity
-    return out
+    centres, sizes, yaws = object_boxes(objects, t)
+    velocity = np.array([o.velocity for o in objects], dtype=np.float64).reshape(-1, 3)
+    glob = Boxes3D.from_parts(centres, sizes, yaws, velocity)
+    return glob.transform(rigid_inverse(np.asarray(lidar2global, dtype=np.float64))).array
 
 
 # --- the scene ----------------------------------------------------------------------------
@@ -528,20 +523,20 @@ def _draw_ground(view: _View, road: Road, s_ego: float) -> None:
         view.fill(_rect(road, s, s + 4.0, stripes, stripes + 0.6), WHITE)
 
 
-# Box corners in units of the half sizes, and the 5 faces that can face a camera above the ground.
-_UNIT = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
-                  [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=np.float64)
-_FACES = np.array([[4, 5, 6, 7], [1, 2, 6, 5], [0, 4, 7, 3], [3, 7, 6, 2], [0, 1, 5, 4]])
+# The 5 faces of a box that can face a camera above the ground, as cycles of corner indices
+# (runtime.boxes.UNIT_CORNERS order: 0-3 bottom, 4-7 top), and their normals in the box frame.
+_FACES = np.array([[4, 5, 6, 7], [0, 1, 5, 4], [3, 2, 6, 7], [0, 3, 7, 4], [1, 2, 6, 5]])
 _NORMALS = np.array([[0, 0, 1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], float)
 
 
 def _boxes_world(centres: np.ndarray, sizes: np.ndarray, yaws: np.ndarray):
     """(corners [B, 8, 3], face normals [B, 5, 3]) of boxes: centres [B, 3], sizes [B, 3] (l, w, h), yaws [B]."""
-    c, s = np.cos(yaws), np.sin(yaws)
-    rot = np.zeros((len(yaws), 3, 3))
-    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
-    corners = (_UNIT[None] * (sizes[:, None] / 2)) @ rot.transpose(0, 2, 1) + centres[:, None]
-    return corners, _NORMALS[None] @ rot.transpose(0, 2, 1)
+    corners = Boxes3D.from_parts(centres, sizes, yaws).corners()
+    c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
+    n = _NORMALS[None]
+    normals = np.stack([c * n[..., 0] - s * n[..., 1], s * n[..., 0] + c * n[..., 1],
+                        np.broadcast_to(n[..., 2], (len(yaws), len(_NORMALS)))], axis=-1)
+    return corners, normals
 
 
 def _draw_boxes(view: _View, corners: np.ndarray, normals: np.ndarray, colors: np.ndarray, light: np.ndarray,
