@@ -1,8 +1,8 @@
 """nuScenes detection and tracking submission files (spec §6.3).
 
 The conversion follows the official result formatter of Sparse4Dv3:
-- the box centre is the gravity centre; nuScenes ``size`` = wlh = (box[4], box[3], box[5])
-  (box index 3 is the extent along the heading, nuScenes length, spec §4.0);
+- the box centre is the gravity centre; nuScenes ``size`` = wlh = ``Boxes3D.nuscenes_wlh``
+  (box index 3 is the extent along the heading, nuScenes length, spec §4.0; runtime.boxes);
 - ``rotation`` is the quaternion [w, x, y, z] of lidar->ego->global composed with a
   rotation about z by yaw (q and -q are the same rotation; the sign may differ from the
   official file, the nuScenes evaluator reads only the yaw);
@@ -20,12 +20,14 @@ The conversion follows the official result formatter of Sparse4Dv3:
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
+from runtime.boxes import Boxes3D
 from runtime.rig import check_rigid
 
 # Sparse4Dv3 classifier order (spec §1).
@@ -82,12 +84,16 @@ def attribute_name(class_name: str, speed: float) -> str:
 
 
 @dataclass
-class FrameResults:
-    """One frame's decoded output in the lidar frame (the fields a Session result has).
+class FrameDetections:
+    """The detections of one frame in the lidar frame: what a submission needs of a frame.
 
-    boxes: [N, 10] (x, y, z, size along heading, size across, height, yaw, vx, vy, vz)
-    scores: [N] fused score; cls_scores: [N] as the decoder gives them (spec §9.5);
-    labels: [N] int64 into CLASS_NAMES; track_ids: [N] int64.
+    `runtime.Result` (the Session's output) is one, with the poses and timestamp added.
+
+    boxes:      [N, 10] (x, y, z, w, l, h, yaw, vx, vy, vz), the runtime.boxes layout
+    scores:     [N] fused score, sigmoid(max_c cls) * sigmoid(centerness)
+    cls_scores: [N] sigmoid(max_c cls), as the decoder gives them (spec §9.5)
+    labels:     [N] int64 into CLASS_NAMES
+    track_ids:  [N] int64 (-1: no track)
     """
 
     boxes: np.ndarray
@@ -101,7 +107,7 @@ class FrameResults:
 class Sample:
     """What a submission needs of one keyframe: the results and where the lidar was.
 
-    results: any object with the FrameResults fields. lidar2ego, ego2global: [4, 4] float64.
+    results: a FrameDetections (e.g. a runtime.Result) or any object with its fields. lidar2ego, ego2global: [4, 4] float64.
     """
 
     results: object
@@ -156,16 +162,17 @@ def _global_boxes(results, lidar2ego, ego2global, where: str):
     lidar2ego = check_rigid(f"{where}.lidar2ego", lidar2ego)
     ego2global = check_rigid(f"{where}.ego2global", ego2global)
 
-    centre_h = np.concatenate([boxes[:, :3], np.ones((n, 1))], axis=1)
-    centre_ego = centre_h @ lidar2ego.T
-    translation = (centre_ego @ ego2global.T)[:, :3]
-    size = boxes[:, [4, 3, 5]]
+    lidar_boxes = Boxes3D(boxes)
+    ego_boxes = lidar_boxes.transform(lidar2ego)
+    centre_ego = ego_boxes.center
+    translation = ego_boxes.transform(ego2global).center
+    size = lidar_boxes.nuscenes_wlh
     r_pose = ego2global[:3, :3] @ lidar2ego[:3, :3]
-    vel3 = np.concatenate([boxes[:, 7:9], np.zeros((n, 1))], axis=1)
+    vel3 = np.concatenate([lidar_boxes.velocity[:, :2], np.zeros((n, 1))], axis=1)   # vz is not written
     velocity = (vel3 @ r_pose.T)[:, :2]
-    # q_pose ⊗ q_z(yaw), q_z = (cos(yaw/2), 0, 0, sin(yaw/2)).
+    # q_pose ⊗ q_z(yaw), q_z = (cos(yaw/2), 0, 0, sin(yaw/2)): the full rotation, not only its yaw.
     w0, x0, y0, z0 = _rotation_to_quaternion(r_pose)
-    c, s = np.cos(boxes[:, 6] / 2), np.sin(boxes[:, 6] / 2)
+    c, s = np.cos(lidar_boxes.yaw / 2), np.sin(lidar_boxes.yaw / 2)
     rotation = np.stack([w0 * c - z0 * s, x0 * c + y0 * s, y0 * c - x0 * s, z0 * c + w0 * s], axis=1)
 
     names = [CLASS_NAMES[k] for k in labels]
@@ -182,7 +189,7 @@ def to_nuscenes_box(box10, label: int, score: float, lidar2ego, ego2global) -> d
     Keys: translation [3] (global), size [3] wlh, rotation [4] (w, x, y, z), velocity [2]
     (global), detection_name, detection_score, attribute_name.
     """
-    one = FrameResults(
+    one = FrameDetections(
         boxes=np.asarray(box10, dtype=np.float64).reshape(1, -1),
         scores=np.array([score], dtype=np.float64),
         cls_scores=np.array([score], dtype=np.float64),
@@ -238,8 +245,25 @@ def _write(path, results_by_token: Mapping[str, Sample], meta, to_entries) -> di
         "meta": dict(CAMERA_META if meta is None else meta),
         "results": {token: to_entries(token, sample) for token, sample in results_by_token.items()},
     }
-    Path(path).write_text(json.dumps(submission, allow_nan=False))
+    write_json_atomic(path, submission)
     return submission
+
+
+def write_json_atomic(path, obj) -> None:
+    """Write obj as JSON (no NaN) to `path` via a temporary file in the same folder, fsync and
+    os.replace: a reader never sees a half-written file, whatever kills the writer."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "w") as f:
+            f.write(json.dumps(obj, allow_nan=False))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def write_detection_json(path, results_by_token: Mapping[str, Sample], meta: dict | None = None) -> dict:

@@ -1,16 +1,13 @@
 """nuScenes submission writers.
 
 The devkit tests load the written files with nuscenes-devkit's own loaders. The devkit
-pins numpy < 2, so it lives in its own venv, made once and cached under
+pins numpy < 2, so it lives in its own venv (runtime.apps.devkit), made once and cached under
 $SPARSE4D_TEST_CACHE (default ~/.cache/sparse4d-edge); the tests skip when it cannot
 be installed (no package index).
 """
 
 import json
-import os
-import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +16,7 @@ import pytest
 from runtime.nuscenes_io import (
     CLASS_NAMES,
     CLASS_RANGE,
-    FrameResults,
+    FrameDetections,
     Sample,
     attribute_name,
     detection_entries,
@@ -32,7 +29,6 @@ from runtime.rig import rz
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 FRAME = SHARED / "data" / "nuscenes_demo" / "frame.json"
-DEVKIT = "nuscenes-devkit==1.2.0"
 
 
 def pose(yaw_deg, t):
@@ -46,7 +42,7 @@ def results(boxes, labels, scores=None, cls_scores=None, track_ids=None):
     boxes = np.asarray(boxes, dtype=np.float32)
     boxes = boxes.reshape(0, 10) if boxes.size == 0 else boxes
     n = len(boxes)
-    return FrameResults(
+    return FrameDetections(
         boxes=boxes,
         scores=np.full(n, 0.5, np.float32) if scores is None else np.asarray(scores, np.float32),
         cls_scores=np.full(n, 0.5, np.float32) if cls_scores is None else np.asarray(cls_scores, np.float32),
@@ -183,36 +179,16 @@ def test_bad_pose_raises_naming_the_field(tmp_path):
 # --- the real keyframe through nuscenes-devkit's loaders ---
 
 
-def _venv_python(venv: Path) -> Path:
-    return venv / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
-
-
 @pytest.fixture(scope="module")
 def devkit_python():
-    """Python of a cached venv with nuscenes-devkit; skip if it cannot be installed."""
-    cache = Path(os.environ.get("SPARSE4D_TEST_CACHE", Path.home() / ".cache" / "sparse4d-edge"))
-    venv = cache / f"{DEVKIT.replace('==', '-')}-py{sys.version_info.major}{sys.version_info.minor}"
-    if (venv / "READY").is_file():
-        return _venv_python(venv)
-    cache.mkdir(parents=True, exist_ok=True)
-    tmp = cache / f"{venv.name}.tmp{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
+    """Python of the cached nuscenes-devkit venv (runtime.apps.devkit); skip if it cannot be made."""
+    from runtime.apps.devkit import DevkitUnavailable
+    from runtime.apps.devkit import devkit_python as cached_devkit_python
+
     try:
-        subprocess.run([sys.executable, "-m", "venv", str(tmp)], check=True, capture_output=True, timeout=120)
-        pip = [str(_venv_python(tmp)), "-m", "pip", "install", "-q", "--disable-pip-version-check"]
-        done = subprocess.run(pip + ["--retries", "1", "--timeout", "20", DEVKIT], capture_output=True, text=True, timeout=600)
-    except (subprocess.SubprocessError, OSError) as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        pytest.skip(f"cannot make a venv for {DEVKIT}: {exc}")
-    if done.returncode != 0:
-        shutil.rmtree(tmp, ignore_errors=True)
-        pytest.skip(f"cannot pip install {DEVKIT} (no package index?): {done.stderr.strip()[-300:]}")
-    (tmp / "READY").write_text(DEVKIT + "\n")
-    try:
-        os.replace(tmp, venv)
-    except OSError:  # another run finished first
-        shutil.rmtree(tmp, ignore_errors=True)
-    return _venv_python(venv)
+        return cached_devkit_python()
+    except DevkitUnavailable as exc:
+        pytest.skip(str(exc))
 
 
 # Runs inside the devkit venv: loads both files with the devkit's loaders, and converts the
@@ -276,7 +252,7 @@ def keyframe_samples():
     boxes[np.isnan(boxes)] = 0.0  # GT velocity is NaN where it is unknown
     labels = np.array([CLASS_NAMES.index(mmdet_names[i["bbox_label_3d"]]) for i in insts])
     rng = np.random.default_rng(0)
-    res = FrameResults(boxes, rng.uniform(0.05, 1, len(insts)), rng.uniform(0.05, 1, len(insts)), labels, np.arange(100, 100 + len(insts)))
+    res = FrameDetections(boxes, rng.uniform(0.05, 1, len(insts)), rng.uniform(0.05, 1, len(insts)), labels, np.arange(100, 100 + len(insts)))
     return frame, Sample(res, np.array(frame["lidar2ego"]), np.array(frame["ego2global"]))
 
 
