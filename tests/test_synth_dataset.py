@@ -100,10 +100,11 @@ def _annotation_box(ann) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.array(ann["translation"]), _quat_matrix(ann["rotation"]), np.array([l, w, h]) / 2
 
 
-def test_same_arguments_give_byte_identical_tables_and_files(tmp_path):
+def test_same_arguments_give_byte_identical_tables_and_files_in_one_process_or_two(tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
-    for root, seed in ((a, 5), (b, 5), (c, 6)):
-        ds.write_dataset(root, scenes=2, frames_per_scene=2, seed=seed, val_scenes=1, image_size=SMALL, progress=False)
+    for root, seed, jobs in ((a, 5, 1), (b, 5, 2), (c, 6, 1)):
+        ds.write_dataset(root, scenes=2, frames_per_scene=2, seed=seed, val_scenes=1, image_size=SMALL, progress=False,
+                         jobs=jobs)
     files = sorted(str(p.relative_to(a)) for p in a.rglob("*") if p.is_file())
     assert len(files) == 14 + 2 * 2 * 7  # 13 tables and splits.json; 6 images and a sweep per sample
     assert files == sorted(str(p.relative_to(b)) for p in b.rglob("*") if p.is_file())
@@ -372,6 +373,7 @@ def test_cli_writes_a_dataset_and_reports(tmp_path, capsys):
     (["--frames-per-scene", "0"], "--frames-per-scene"),
     (["--scenes", "2", "--val-scenes", "3"], "--val-scenes"),
     (["--seed", "-1"], "--seed"),
+    (["--jobs", "0"], "--jobs"),
     (["--version", "synth"], "version"),
 ])
 def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys, args, field):

@@ -38,6 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=_size, default=IMAGE_SIZE, metavar="HxW",
                    help="camera image size; the rig's intrinsics are scaled to it")
     p.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY, help="JPEG quality, 1..100")
+    p.add_argument("--jobs", type=int, default=1, help="scenes drawn in parallel processes (same output for any value)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -59,7 +60,7 @@ def _check_writable(out: Path) -> str | None:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     for name, value, low in (("--scenes", args.scenes, 1), ("--frames-per-scene", args.frames_per_scene, 1),
-                             ("--seed", args.seed, 0)):
+                             ("--seed", args.seed, 0), ("--jobs", args.jobs, 1)):
         if value < low:
             print(f"sparse4d-synth: error: {name}: expected an int >= {low}, got {value}", file=sys.stderr)
             return 2
@@ -74,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = write_dataset(args.out, args.scenes, args.frames_per_scene, seed=args.seed,
                                 val_scenes=args.val_scenes, version=args.version, image_size=args.image_size,
-                                jpeg_quality=args.jpeg_quality, progress=not args.quiet)
+                                jpeg_quality=args.jpeg_quality, progress=not args.quiet, jobs=args.jobs)
     except ValueError as e:
         print(f"sparse4d-synth: error: {e}", file=sys.stderr)
         return 2

@@ -359,6 +359,18 @@ def _write_scene(w: _Writer, rig: Rig, sensors: dict[str, str], index: int, num_
     return name, sum(len(a) for a in annotations)
 
 
+def _scene_job(root: Path, seed: int, rig: Rig, sensors: dict[str, str], index: int, num_frames: int,
+               jpeg_quality: int, on_frame: Callable[[], None] = lambda: None) -> tuple[str, int, dict[str, list[dict]]]:
+    """Scene `index` drawn into a writer of its own: (name, annotations, its records per table)."""
+    w = _Writer(root, seed)
+    name, n = _write_scene(w, rig, sensors, index, num_frames, jpeg_quality, on_frame)
+    return name, n, w.tables
+
+
+def _scene_star(job: tuple) -> tuple[str, int, dict[str, list[dict]]]:
+    return _scene_job(*job)
+
+
 def _progress(total: int):
     """A callable ticking one frame: tqdm's bar if tqdm is installed, else a line per 10 %."""
     try:
@@ -380,13 +392,14 @@ def _progress(total: int):
 
 def write_dataset(out_dir, scenes: int, frames_per_scene: int, seed: int = 0, val_scenes: int | None = None,
                   version: str = VERSION, image_size: tuple[int, int] = IMAGE_SIZE,
-                  jpeg_quality: int = JPEG_QUALITY, progress: bool = True) -> Summary:
+                  jpeg_quality: int = JPEG_QUALITY, progress: bool = True, jobs: int = 1) -> Summary:
     """Write `scenes` scenes of `frames_per_scene` keyframes as a nuScenes-layout dataset under out_dir.
 
     val_scenes: the last that many scenes are the val split (default: a fifth, at least 1 when
     there are 2 or more scenes). image_size: (H, W) of the camera images (the rig's intrinsics
-    are scaled to it). Existing files of the same names are overwritten; the tables are
-    written last, each atomically.
+    are scaled to it). jobs: scenes drawn in that many processes at once (the output does not
+    depend on it). Existing files of the same names are overwritten; the tables are written
+    last, each atomically.
     """
     for field_name, value, low in (("scenes", scenes, 1), ("frames_per_scene", frames_per_scene, 1), ("seed", seed, 0)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -397,6 +410,8 @@ def write_dataset(out_dir, scenes: int, frames_per_scene: int, seed: int = 0, va
         raise ValueError(f"val_scenes: expected an int in [0, {scenes}], got {val_scenes!r}")
     if not isinstance(version, str) or not version.startswith("v1.0-") or "/" in version or len(version) <= 5:
         raise ValueError(f"version: expected a folder name 'v1.0-<name>', got {version!r}")
+    if isinstance(jobs, bool) or not isinstance(jobs, (int, np.integer)) or jobs < 1:
+        raise ValueError(f"jobs: expected an int >= 1, got {jobs!r}")
     if not (isinstance(jpeg_quality, int) and 1 <= jpeg_quality <= 100):
         raise ValueError(f"jpeg_quality: expected an int in [1, 100], got {jpeg_quality!r}")
     rig = synth_rig(tuple(image_size))
@@ -409,12 +424,30 @@ def write_dataset(out_dir, scenes: int, frames_per_scene: int, seed: int = 0, va
     sensors = _static_tables(w, rig)
     tick, close = _progress(scenes * frames_per_scene) if progress else ((lambda *_: None), (lambda: None))
     names, num_annotations = [], 0
+    work = [(root, int(seed), rig, sensors, i, frames_per_scene, jpeg_quality) for i in range(scenes)]
+    pool = None
     try:
-        for i in range(scenes):
-            name, n = _write_scene(w, rig, sensors, i, frames_per_scene, jpeg_quality, tick)
+        if jobs == 1:
+            results = (_scene_job(*job, on_frame=tick) for job in work)
+        else:
+            import multiprocessing
+
+            pool = multiprocessing.get_context("spawn").Pool(min(jobs, scenes))
+            results = pool.imap(_scene_star, work)   # in scene order, whatever finishes first
+        for name, n, tables in results:
+            for table, records in tables.items():
+                w.tables[table].extend(records)
             names.append(name)
             num_annotations += n
+            if pool is not None:
+                for _ in range(frames_per_scene):
+                    tick()
+        if pool is not None:
+            pool.close()
+            pool.join()
     finally:
+        if pool is not None:
+            pool.terminate()
         close()
     w.add("map", {"token": w.token("map", "synth-street"), "log_tokens": [r["token"] for r in w.tables["log"]],
                   "category": "semantic_prior", "filename": ""})
