@@ -40,6 +40,9 @@ from contextlib import suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from runtime.engine import sha256_of
+from runtime.nuscenes_io import write_json_atomic
+
 from . import run as run_app
 
 PROG = "sparse4d-run"
@@ -55,11 +58,12 @@ class FleetInputError(ValueError):
 
 # -- model shipping ------------------------------------------------------------------------------
 
-def model_files(model_dir) -> tuple[dict[str, Path], str]:
+def model_files(model_dir, check: bool = True) -> tuple[dict[str, Path], str]:
     """The files of an exported model folder -> ({relative name: path}, key).
 
     The names are manifest.json and every file its "files" table lists; key is the sha256 of
     manifest.json (which records the sha256 of every other file), so equal keys mean equal models.
+    check: verify each file against its sha256 (FleetInputError naming the file).
     """
     model_dir = Path(model_dir)
     manifest_path = model_dir / "manifest.json"
@@ -74,12 +78,16 @@ def model_files(model_dir) -> tuple[dict[str, Path], str]:
     if not isinstance(listed, dict) or not listed:
         raise FleetInputError(f"{manifest_path}: expected a 'files' table {{name: sha256}}, got {listed!r}")
     files = {"manifest.json": manifest_path}
-    for name in listed:
+    for name, want in listed.items():
         path = model_dir / name
         if Path(name).is_absolute() or ".." in Path(name).parts:
             raise FleetInputError(f"{manifest_path}: files: expected names inside the folder, got {name!r}")
         if not path.is_file():
             raise FleetInputError(f"model_dir: {name} listed in manifest.json is missing from {model_dir}")
+        if check:
+            got = sha256_of(path)
+            if got != want:
+                raise FleetInputError(f"model_dir: {name}: expected sha256 {want} (manifest.json), got {got}")
         files[name] = path
     return files, hashlib.sha256(raw).hexdigest()
 
@@ -213,6 +221,7 @@ class FleetSummary:
     frames_done: int = 0
     wall_s: float = 0.0
     startup_s: float = 0.0              # connecting to Ray and starting the actors (model shipped and loaded)
+    pool_s: float = 0.0                 # first scene sent -> last result in: the pool's working time
     retries: int = 0
     workers: list = field(default_factory=list)          # [WorkerStats]
     failures: list = field(default_factory=list)         # [{scene, error, attempts}]
@@ -222,7 +231,8 @@ class FleetSummary:
 
     @property
     def fps(self) -> float:
-        return self.frames_done / self.wall_s if self.wall_s > 0 else 0.0
+        """Frames per second over the pool while it worked (startup and merging excluded)."""
+        return self.frames_done / self.pool_s if self.pool_s > 0 else 0.0
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -231,9 +241,9 @@ class FleetSummary:
 
     def lines(self) -> list[str]:
         head = (f"[fleet] {self.scenes_done} scenes, {self.frames_done} frames in {self.wall_s:.1f} s "
-                f"({self.fps:.2f} frames/s over {len(self.workers)} workers x {self.threads_per_worker} threads); "
-                f"{self.scenes_skipped} skipped (done before), {self.retries} retries, {len(self.failures)} failed; "
-                f"{self.startup_s:.1f} s of it starting Ray and the workers")
+                f"({self.startup_s:.1f} s starting Ray and the workers, then {self.fps:.2f} frames/s over "
+                f"{len(self.workers)} workers x {self.threads_per_worker} threads); "
+                f"{self.scenes_skipped} skipped (done before), {self.retries} retries, {len(self.failures)} failed")
         out = [head]
         for w in self.workers:
             w = w if isinstance(w, WorkerStats) else WorkerStats(**w)
@@ -246,12 +256,6 @@ class FleetSummary:
         for f in self.failures:
             out.append(f"[fleet] FAILED {f['scene']} after {f['attempts']} attempt(s): {f['error']}")
         return out
-
-
-def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    os.replace(tmp, path)
 
 
 # -- connecting ----------------------------------------------------------------------------------
@@ -366,7 +370,7 @@ def run_on_ray(model_dir, dataroot, out_dir, *, version: str | None = None, spli
         return _run(model_dir, dataroot, out_dir, version=version, split=split, tracking=tracking,
                     address=address, workers=workers, threads=threads_per_worker, max_retries=max_retries,
                     only=scenes, progress=progress, monitor=monitor, log=log)
-    except FleetInputError as e:
+    except (FleetInputError, run_app.InputError) as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
 
@@ -403,8 +407,7 @@ def _run(model_dir, dataroot, out_dir, *, version, split, tracking, address, wor
         if unknown:
             raise FleetInputError(f"--scenes: not in the dataset: {', '.join(unknown)}")
         names = [n for n in names if n in set(only)]
-    out_dir.mkdir(parents=True, exist_ok=True)
-    done_before = run_app.finished_scenes(out_dir)
+    done_before = run_app.prepare_out(out_dir, model_dir, dataset, tracking, names)   # as the single-process path
     todo = [n for n in names if n not in done_before]
     summary = FleetSummary(scenes_total=len(names), scenes_skipped=len(names) - len(todo),
                            threads_per_worker=threads, address=address)
@@ -422,8 +425,8 @@ def _run(model_dir, dataroot, out_dir, *, version, split, tracking, address, wor
     run_app.merge_results(out_dir, dataset)
     summary.failures = failures
     summary.wall_s = time.perf_counter() - t_start
-    _write_json_atomic(out_dir / FAILURES_FILE, failures)
-    _write_json_atomic(out_dir / SUMMARY_FILE, summary.to_json())
+    write_json_atomic(out_dir / FAILURES_FILE, failures)
+    write_json_atomic(out_dir / SUMMARY_FILE, summary.to_json())
     for line in summary.lines():
         log(line)
     return 1 if failures else 0
@@ -480,7 +483,8 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
     if starting:
         log(f"[fleet] {len(starting)} of {n} workers still pending after {READY_TIMEOUT_S:.0f} s; going on with {len(idle)}")
 
-    summary.startup_s = time.perf_counter() - t_start
+    t_pool = time.perf_counter()
+    summary.startup_s = t_pool - t_start
     queue = deque(todo)
     attempts = {s: 0 for s in todo}
     inflight: dict = {}          # run ref -> (slot, scene, t_submit)
@@ -554,6 +558,7 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
                 bar.update(frames, summary.retries, len(failures))
     finally:
         bar.close()
+        summary.pool_s = time.perf_counter() - t_pool
         summary.workers = stats
         summary.overhead_s_per_scene = sum(overheads) / len(overheads) if overheads else None
         for a in actors.values():

@@ -1,0 +1,269 @@
+"""sparse4d-run --ray (runtime.apps.fleet): a Ray pool over the scenes of a synthetic dataset.
+
+The reference is the single-process `sparse4d-run` over the same dataset and model; every Ray
+run here must reproduce its merged submissions byte for byte. The Ray runs go to one small
+cluster of three 1-CPU nodes on this machine (ray.cluster_utils.Cluster), started once for the
+module. The dataset is tiny (8 scenes x 2 keyframes, 90x160 JPEGs) and the model is the
+session's 64x192 export.
+"""
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from runtime.apps import fleet
+from runtime.apps import run as run_app
+
+SCENES, FRAMES = 8, 2
+OUTPUTS = (run_app.DETECTION_FILE, run_app.TRACKING_FILE)
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_cli(*args) -> tuple[int, str]:
+    """sparse4d-run in a subprocess -> (exit code, stderr)."""
+    p = subprocess.run([sys.executable, "-m", "runtime.apps.run", *map(str, args)], cwd=REPO,
+                       capture_output=True, text=True, timeout=300, check=False)
+    return p.returncode, p.stderr
+
+
+def scene_files(out: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted((out / "scenes").glob("*.json"))}
+
+
+def summary_of(out: Path) -> dict:
+    return json.loads((out / fleet.SUMMARY_FILE).read_text())
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory) -> Path:
+    from runtime.sim.dataset import write_dataset
+
+    root = tmp_path_factory.mktemp("fleet") / "syn"
+    write_dataset(root, scenes=SCENES, frames_per_scene=FRAMES, seed=0, image_size=(90, 160), progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def fake_model_dir(tmp_path_factory) -> Path:
+    """A folder with a manifest only: enough for the checks that come before the model is read."""
+    d = tmp_path_factory.mktemp("fake_model")
+    (d / "manifest.json").write_text(json.dumps({"format": "sparse4d-edge-model", "files": {"x.onnx": "0" * 64}}))
+    return d
+
+
+@pytest.fixture(scope="module")
+def reference(small_model_dir, dataset_dir, tmp_path_factory) -> Path:
+    """The single-process run (no Ray import) over the dataset: the expected bytes."""
+    out = tmp_path_factory.mktemp("fleet_ref")
+    rc, err = run_cli("--data", dataset_dir, "--model", small_model_dir, "--out", out, "--threads", "1", "--no-bar")
+    assert rc == 0, err
+    assert "ray" not in err.lower()
+    return out
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """Three 1-CPU Ray nodes on this machine; the test process is connected as the driver."""
+    ray = pytest.importorskip("ray", reason="the fleet tests need the fleet extra (pip install '.[fleet]')")
+    from ray.cluster_utils import Cluster
+
+    store = 400 * 1024 * 1024     # the 64x192 model is ~280 MB; each node holds its copy once
+    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "object_store_memory": store})
+    try:
+        for _ in range(2):
+            c.add_node(num_cpus=1, object_store_memory=store)
+        c.wait_for_nodes()
+        ray.init(address=c.address, include_dashboard=False, configure_logging=False)
+        yield c
+    finally:
+        ray.shutdown()
+        c.shutdown()
+
+
+def assert_same_outputs(out: Path, ref: Path, scenes=None) -> None:
+    got, want = scene_files(out), scene_files(ref)
+    if scenes is not None:
+        want = {k: v for k, v in want.items() if k[: -len(".json")] in scenes}
+    assert sorted(got) == sorted(want)
+    for name in want:
+        assert got[name] == want[name], f"scenes/{name} differs from the single-process run"
+    if scenes is None:
+        for name in OUTPUTS:
+            assert (out / name).read_bytes() == (ref / name).read_bytes(), f"{name} differs from the single-process run"
+
+
+# -- bad input: one line, exit 2, before any work -------------------------------------------------
+
+def test_unreachable_address_is_one_line_and_exit_2(dataset_dir, fake_model_dir, tmp_path):
+    with socket.socket() as s:             # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.perf_counter()
+    rc, err = run_cli("--data", dataset_dir, "--model", fake_model_dir, "--out", tmp_path / "out",
+                      "--ray", f"127.0.0.1:{port}")
+    assert rc == 2
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and f"cannot reach a Ray cluster at 127.0.0.1:{port}" in lines[0], err
+    assert time.perf_counter() - t0 < 60
+    assert not (tmp_path / "out" / "scenes").exists()
+
+
+def test_malformed_address_is_refused(dataset_dir, fake_model_dir, tmp_path):
+    rc, err = run_cli("--data", dataset_dir, "--model", fake_model_dir, "--out", tmp_path / "out", "--ray", "nohost")
+    assert rc == 2 and "expected auto, HOST:PORT or ray://HOST:PORT, got 'nohost'" in err
+
+
+@pytest.mark.slow
+def test_model_file_that_does_not_match_its_manifest_is_refused_before_ray_starts(small_model_dir, dataset_dir,
+                                                                                  tmp_path):
+    bad = tmp_path / "model"
+    shutil.copytree(small_model_dir, bad)
+    data = bytearray((bad / "head_first.onnx.data").read_bytes())
+    data[1000] ^= 0xFF
+    (bad / "head_first.onnx.data").write_bytes(bytes(data))
+    rc, err = run_cli("--data", dataset_dir, "--model", bad, "--out", tmp_path / "out", "--ray")
+    assert rc == 2
+    assert "model_dir: head_first.onnx.data: expected sha256" in err, err
+    assert "Started a local Ray instance" not in err
+
+
+# -- the pool on a three-node cluster -------------------------------------------------------------
+
+@pytest.mark.slow
+def test_ray_run_on_three_nodes_equals_single_process_run(cluster, small_model_dir, dataset_dir, reference,
+                                                          tmp_path):
+    out = tmp_path / "out"
+    rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=2,
+                          progress=False)
+    assert rc == 0
+    assert_same_outputs(out, reference)
+    s = summary_of(out)
+    assert s["scenes_done"] == SCENES and s["frames_done"] == SCENES * FRAMES and s["failures"] == []
+    assert sum(w["frames"] for w in s["workers"]) == SCENES * FRAMES
+    assert len({w["node"] for w in s["workers"]}) == 2, "SPREAD should put the two workers on two nodes"
+    assert json.loads((out / fleet.FAILURES_FILE).read_text()) == []
+    # A rerun finds every scene finished: nothing is run and nothing is rewritten.
+    before = {p: p.stat().st_mtime_ns for p in (out / "scenes").glob("*.json")}
+    assert fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, progress=False) == 0
+    assert {p: p.stat().st_mtime_ns for p in (out / "scenes").glob("*.json")} == before
+    assert summary_of(out)["scenes_skipped"] == SCENES and summary_of(out)["scenes_done"] == 0
+    assert_same_outputs(out, reference)
+
+
+class KillAtRandom:
+    """The fault injector: SIGKILL a busy worker process at seeded random moments."""
+
+    def __init__(self, seed: int, kills: int, gap_s: tuple[float, float]):
+        self.rng, self.left, self.gap_s = random.Random(seed), kills, gap_s
+        self.next_t = None
+        self.killed: list[tuple[str, int]] = []
+
+    def __call__(self, busy: dict) -> None:
+        now = time.monotonic()
+        if self.next_t is None:
+            self.next_t = now + self.rng.uniform(*self.gap_s)
+        if not self.left or not busy or now < self.next_t:
+            return
+        slot = self.rng.choice(sorted(busy))
+        os.kill(busy[slot]["pid"], signal.SIGKILL)
+        self.killed.append((busy[slot]["scene"], busy[slot]["pid"]))
+        self.left -= 1
+        self.next_t = now + self.rng.uniform(*self.gap_s)
+
+
+@pytest.mark.slow
+def test_workers_killed_at_random_moments_still_give_the_single_process_output(cluster, small_model_dir,
+                                                                               dataset_dir, reference, tmp_path):
+    out = tmp_path / "out"
+    chaos = KillAtRandom(seed=10, kills=3, gap_s=(1.0, 4.0))
+    rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=3, max_retries=3,
+                          progress=False, monitor=chaos)
+    assert rc == 0
+    assert chaos.killed, "the injector never found a busy worker"
+    s = summary_of(out)
+    assert 1 <= s["retries"] <= len(chaos.killed)
+    assert sum(w["restarts"] for w in s["workers"]) == s["retries"]
+    assert s["failures"] == [] and s["scenes_done"] == SCENES
+    assert_same_outputs(out, reference)
+
+
+@pytest.mark.slow
+def test_driver_kill_9_then_rerun_equals_an_uninterrupted_run(cluster, small_model_dir, dataset_dir, reference,
+                                                              tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "runtime.apps.run", "--data", str(dataset_dir), "--model",
+                             str(small_model_dir), "--out", str(out), "--ray", cluster.address, "--workers", "2",
+                             "--no-bar"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 240
+        while len(run_app.finished_scenes(out)) < 3 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert proc.poll() is None, "the driver ended before it could be killed half-way"
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+    first = run_app.finished_scenes(out)
+    assert 3 <= len(first) < SCENES
+    for p in (out / "scenes").glob("*.json"):
+        run_app.read_scene_result(p)          # every scene file the kill left is complete
+    assert not (out / run_app.DETECTION_FILE).exists()
+    rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=2, progress=False)
+    assert rc == 0
+    s = summary_of(out)
+    assert s["scenes_skipped"] == len(first) and s["scenes_done"] == SCENES - len(first)
+    assert not list((out / "scenes").glob(".*")), "a temporary file survived the rerun"
+    assert_same_outputs(out, reference)
+    merged = json.loads((out / run_app.TRACKING_FILE).read_text())["results"]
+    assert len(merged) == SCENES * FRAMES
+
+
+@pytest.mark.slow
+def test_scene_with_a_corrupt_image_is_reported_and_the_rest_completes(cluster, small_model_dir, dataset_dir,
+                                                                       reference, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(dataset_dir, data)
+    from runtime.dataset import NuScenesDataset
+
+    ds = NuScenesDataset(data)
+    bad_scene = ds.scenes[3].name
+    kf = list(ds.keyframes(bad_scene))[1]
+    Path(kf.image_paths[2]).write_bytes(b"this is not a JPEG")
+    out = tmp_path / "out"
+    logged = []
+    rc = fleet.run_on_ray(small_model_dir, data, out, address=cluster.address, workers=2, progress=False,
+                          log=logged.append)
+    assert rc == 1
+    failures = json.loads((out / fleet.FAILURES_FILE).read_text())
+    assert [f["scene"] for f in failures] == [bad_scene]
+    assert failures[0]["attempts"] == 1, "a deterministic failure is not retried"
+    assert Path(kf.image_paths[2]).name in failures[0]["error"]
+    assert any(bad_scene in line and "FAILED" in line for line in logged)
+    good = {s.name for s in ds.scenes} - {bad_scene}
+    assert run_app.finished_scenes(out) == good
+    assert_same_outputs(out, reference, scenes=good)
+
+
+@pytest.mark.slow
+def test_worker_that_cannot_see_the_dataset_says_so(cluster, small_model_dir, tmp_path):
+    import ray
+
+    files, key = fleet.model_files(small_model_dir, check=False)
+    refs = {name: ray.put(path.read_bytes()) for name, path in files.items()}
+    worker = ray.remote(fleet.SceneWorker).options(num_cpus=1).remote(key, [refs], str(tmp_path / "nowhere"),
+                                                                     None, None, 1, "paper")
+    try:
+        info = ray.get(worker.ready.remote(), timeout=120)
+    finally:
+        ray.kill(worker)
+    assert info["error"].startswith(f"dataroot: cannot open {tmp_path / 'nowhere'} on node ")
