@@ -191,7 +191,8 @@ def test_every_token_resolves_and_the_linked_lists_are_complete(written):
 
 def test_cameras_fire_within_one_lidar_turn_at_their_own_pose(written):
     _, tab = written
-    sample = tab.t["sample"][1]
+    sample = tab.t["sample"][1]   # scene 0
+    assert ds.scene_of(SEED, 0, 3).ego_speed > 1.0
     cams = [d for d in tab.t["sample_data"] if d["sample_token"] == sample["token"] and d["fileformat"] == "jpg"]
     offsets = sorted(d["timestamp"] - sample["timestamp"] for d in cams)
     assert offsets[0] == 0 and offsets[-1] < 50_000 and len(set(offsets)) == 6
@@ -200,7 +201,23 @@ def test_cameras_fire_within_one_lidar_turn_at_their_own_pose(written):
         pose = _pose(tab.get("ego_pose", d["ego_pose_token"]))
         moved = np.linalg.norm(pose[:3, 3] - lidar_pose[:3, 3])
         dt = (d["timestamp"] - sample["timestamp"]) / 1e6
-        assert abs(moved - world.EGO_SPEED * dt) < 0.01 * world.EGO_SPEED * dt + 1e-9
+        speed = ds.scene_of(SEED, 0, 3).ego_speed
+        assert abs(moved - speed * dt) < 0.01 * speed * dt + 1e-9
+
+
+def test_scenes_vary_in_ego_speed_objects_and_look():
+    scenes = [ds.scene_of(0, i, 4) for i in range(30)]
+    speeds = np.array([s.ego_speed for s in scenes])
+    assert (speeds == 0).any() and speeds.max() > 8.0 and len(set(speeds.tolist())) > 20
+    assert ((speeds == 0) | ((speeds >= ds.EGO_SPEED[0]) & (speeds <= ds.EGO_SPEED[1]))).all()
+    counts = [len(s.objects) for s in scenes]
+    assert min(counts) >= ds.OBJECTS_PER_SCENE[0] and max(counts) <= ds.MAX_OBJECTS and len(set(counts)) > 5
+    assert len({s.exposure for s in scenes}) == 30 and len({s.light for s in scenes}) == 30
+    stopped = scenes[int(np.flatnonzero(speeds == 0)[0])]
+    np.testing.assert_array_equal(stopped.ego2global(0.0), stopped.ego2global(1.5))   # a stopped ego stands still
+    fast = scenes[int(np.argmax(speeds))]
+    moved = np.linalg.norm(fast.ego2global(1.0)[:2, 3] - fast.ego2global(0.0)[:2, 3])
+    assert abs(moved - fast.ego_speed) < 0.01 * fast.ego_speed
 
 
 def test_calibration_is_the_nuscenes_like_rig(written):
@@ -233,7 +250,7 @@ def test_gt_boxes_from_the_tables_equal_the_worlds_lidar_frame_boxes(written):
             t = f * ds.KEYFRAME_DT
             lidar2ego, ego2global = tab.lidar2global(tab.lidar_data(sample["token"]))
             lidar2global = ego2global @ lidar2ego
-            np.testing.assert_allclose(lidar2global, world.ego2global_at(scene.road, t) @ rig.lidar2ego, atol=1e-9)
+            np.testing.assert_allclose(lidar2global, scene.ego2global(t) @ rig.lidar2ego, atol=1e-9)
             expected = world.boxes_in_lidar(scene.objects, t, lidar2global)
             by_instance = {a["instance_token"]: a for a in tab.t["sample_annotation"] if a["sample_token"] == sample["token"]}
             assert len(by_instance) == len(scene.objects)
@@ -428,7 +445,7 @@ def test_nuscenes_devkit_loads_the_dataset_and_agrees_on_boxes_and_velocity(writ
         scene = ds.scene_of(SEED, index, scene_rec["nbr_samples"])
         for f, sample in enumerate(tab.chain("sample", scene_rec["first_sample_token"])):
             t = f * ds.KEYFRAME_DT
-            expected = world.boxes_in_lidar(scene.objects, t, world.ego2global_at(scene.road, t) @ rig.lidar2ego)
+            expected = world.boxes_in_lidar(scene.objects, t, scene.ego2global(t) @ rig.lidar2ego)
             boxes = np.array([b[1:] for b in got["boxes"][sample["token"]]])
             assert len(boxes) == len(expected)   # get_sample_data keeps every box (no visibility filter)
             np.testing.assert_allclose(boxes[:, :3], expected[:, :3], atol=1e-6)
@@ -438,3 +455,10 @@ def test_nuscenes_devkit_loads_the_dataset_and_agrees_on_boxes_and_velocity(writ
             for b, obj in zip(got["boxes"][sample["token"]], scene.objects):
                 v = np.array(got["velocity"][b[0]])
                 np.testing.assert_allclose(v[:2], obj.velocity[:2], atol=1e-6)
+
+
+def test_progress_is_plain_lines_without_tqdm(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(__import__("sys").modules, "tqdm", None)   # `from tqdm import tqdm` now fails
+    ds.write_dataset(tmp_path, scenes=1, frames_per_scene=2, seed=0, image_size=SMALL, progress=True)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[-1].startswith("sparse4d-synth: 2/2 frames") and "s/frame" in lines[-1]

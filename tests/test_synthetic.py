@@ -1,4 +1,5 @@
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -160,7 +161,7 @@ def test_objects_move_by_velocity_times_dt_in_global_coordinates(frames):
     velocity = np.array([o.velocity for o in objects])
     moving = np.linalg.norm(velocity, axis=1) > 0
     assert moving.any() and not moving.all()  # some move, some are static
-    for a, b in zip(frames, frames[1:]):
+    for a, b in itertools.pairwise(frames):
         np.testing.assert_allclose(_centres_global(b) - _centres_global(a), velocity * DT, atol=1e-9)
     np.testing.assert_allclose(_centres_global(frames[0])[:, :2], [o.start_xy for o in objects], atol=1e-9)
 
@@ -224,10 +225,13 @@ def test_exposure_scales_every_pixel(rig):
     assert np.abs(dark - 0.5 * bright).max() <= 1.0
 
 
-def test_objects_start_within_range_of_the_middle_of_the_path_and_clear_of_the_ego(frames):
-    mid = 0.5 * (frames[0].ego2global[:2, 3] + frames[-1].ego2global[:2, 3])
-    d = np.linalg.norm(_centres_global(frames[0])[:, :2] - mid, axis=1)
+def test_objects_start_within_range_of_the_egos_path_and_clear_of_the_ego(frames):
+    a, b = frames[0].ego2global[:2, 3], frames[-1].ego2global[:2, 3]
+    p = _centres_global(frames[0])[:, :2]
+    along = np.clip((p - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+    d = np.linalg.norm(p - (a + along[:, None] * (b - a)), axis=1)   # distance to the path's segment
     assert d.max() <= MAX_RANGE + 1.0
+    assert np.linalg.norm(p - a, axis=1).max() > MAX_RANGE * 0.8   # spread out, not all at the start
     for frame in frames:
         ego = rigid_inverse(frame.ego2global) @ np.vstack([_centres_global(frame).T, np.ones(len(frame.objects))])
         half = np.array([o.size_lwh[:2] for o in frame.objects]).max(axis=1) / 2

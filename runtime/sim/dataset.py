@@ -54,7 +54,11 @@ VERSION = "v1.0-synth"
 KEYFRAME_DT = 0.5                  # s between keyframes (2 Hz)
 LIDAR_TURN_S = 0.05                # s per lidar turn (20 Hz); the cameras fire within one turn
 SCENE_SPACING_US = 3_600_000_000   # scene i starts i hours after world.T0
-OBJECTS_PER_SCENE = (16, 32)       # inclusive range of the seeded number of objects of a scene
+OBJECTS_PER_SCENE = (16, 32)       # inclusive range of the seeded number of objects of a scene, for a
+                                   # stationary ego; it grows with the ego's path (the same density along it)
+MAX_OBJECTS = 64
+EGO_SPEED = (2.0, 11.0)            # m/s, range of the seeded ego speed of a scene ...
+EGO_STOPPED = 0.1                  # ... or, with this probability, a scene where the ego stands still
 IMAGE_SIZE = (900, 1600)           # source image (H, W) of the nuScenes cameras
 JPEG_QUALITY = 90
 LIDAR_CHANNEL = "LIDAR_TOP"
@@ -182,8 +186,12 @@ def visible_fraction(objects: tuple[np.ndarray, np.ndarray, np.ndarray],
 def scene_of(seed: int, index: int, num_frames: int) -> world.SyntheticScene:
     """The world of scene `index` of a dataset of `seed` (keyframes at t = 0, KEYFRAME_DT, ...)."""
     scene_seed = int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
-    num_objects = int(np.random.default_rng([seed, index, 1]).integers(OBJECTS_PER_SCENE[0], OBJECTS_PER_SCENE[1] + 1))
-    return world.make_scene(scene_seed, num_objects, np.arange(num_frames) * KEYFRAME_DT)
+    rng = np.random.default_rng([seed, index, 1])
+    num_objects = int(rng.integers(OBJECTS_PER_SCENE[0], OBJECTS_PER_SCENE[1] + 1))
+    speed = 0.0 if rng.random() < EGO_STOPPED else float(rng.uniform(*EGO_SPEED))
+    path = speed * (num_frames - 1) * KEYFRAME_DT
+    num_objects = min(MAX_OBJECTS, round(num_objects * (1.0 + path / (2.0 * world.MAX_RANGE))))
+    return world.make_scene(scene_seed, num_objects, np.arange(num_frames) * KEYFRAME_DT, ego_speed=speed)
 
 
 # --- records -------------------------------------------------------------------------------
@@ -306,7 +314,7 @@ def _write_scene(w: _Writer, rig: Rig, sensors: dict[str, str], index: int, num_
 
         # Cameras, each at its own firing time.
         cam_times = [t + off / 1e6 for off in offsets]
-        cam_poses = [world.ego2global_at(scene.road, tk) for tk in cam_times]
+        cam_poses = [scene.ego2global(tk) for tk in cam_times]
         images = world.render_views(rig, scene, np.stack([p @ rig.lidar2ego for p in cam_poses]), np.array(cam_times))
         views = []
         for cam, image, pose, off, l2i in zip(rig.cameras, images, cam_poses, offsets, rig.source_lidar2img()):
@@ -320,7 +328,7 @@ def _write_scene(w: _Writer, rig: Rig, sensors: dict[str, str], index: int, num_
             views.append(((l2i @ rigid_inverse(l2g))[:3], (l2g @ cam.cam2lidar)[:3, 3], cam.image_size))
 
         # The lidar turn, at the sample's timestamp.
-        ego2global = world.ego2global_at(scene.road, t)
+        ego2global = scene.ego2global(t)
         lidar2global = ego2global @ rig.lidar2ego
         boxes = world.object_boxes(scene.objects, t)
         turn = lidar_sim.sweep(lidar2global, boxes, buildings)
@@ -355,7 +363,8 @@ def _write_scene(w: _Writer, rig: Rig, sensors: dict[str, str], index: int, num_
                     "first_sample_token": samples[0]["token"], "last_sample_token": samples[-1]["token"],
                     "name": name,
                     "description": f"synthetic street, seed ({w.seed}, {index}), {num_objects} objects, "
-                                   f"sun {sun:.0f} deg high, exposure {scene.exposure:.2f}"})
+                                   f"ego at {scene.ego_speed:.1f} m/s, sun {sun:.0f} deg high, "
+                                   f"exposure {scene.exposure:.2f}"})
     return name, sum(len(a) for a in annotations)
 
 

@@ -19,8 +19,9 @@ The world
   - two oncoming lanes at l = 3.5 and l = 7.0;
   - parking shoulders, curbs, sidewalks and buildings on both sides;
   - a zebra crossing every 150 m, with a faint 5 m grid on the ground beyond.
-- Ego: it drives along the road at EGO_SPEED (5 m/s). It weaves gently inside its lane,
-  with l(t) = EGO_WEAVE_M · sin(2π t / EGO_WEAVE_PERIOD_S) and a heading along its
+- Ego: it drives along the road at the scene's ego_speed (EGO_SPEED, 5 m/s, in
+  synthetic_sequence). It weaves gently inside its lane, with
+  l(t) = EGO_WEAVE_M · (speed / EGO_SPEED) · sin(2π t / EGO_WEAVE_PERIOD_S) and a heading along its
   path. The pose is float64, flat on the ground, and starts near nuScenes-like
   global coordinates (x ~ 600, y ~ 1600). The first timestamp is T0 (1.53e9 s).
 - Objects: one to a `SyntheticObject`. Each is a box on the ground that moves at a
@@ -28,8 +29,8 @@ The world
   from PALETTE, shared by all objects (colour does not identify an object). Object 0 is
   always a car ahead in the ego's lane, so every frame has at least one object in view.
   Objects 1 to 9 take the nine other classes (a scene of 10 or more objects has all 10);
-  the rest are drawn by CLASS_WEIGHT. They are placed within MAX_RANGE of the middle of
-  the ego's path, per class:
+  the rest are drawn by CLASS_WEIGHT. They are placed within MAX_RANGE of the ego's
+  path, per class:
   - vehicles in lanes, moving along them, or parked on the shoulders;
   - pedestrians on the sidewalks;
   - barriers and cones on the shoulders, static.
@@ -245,21 +246,30 @@ class SyntheticScene:
     buildings: tuple[Building, ...] = ()
     light: tuple[float, float, float] = tuple(float(x) for x in LIGHT)   # unit vector towards the sun, road frame (s, l, z)
     exposure: float = 1.0                                                  # every pixel of the views is scaled by it
+    ego_speed: float = EGO_SPEED                                           # m/s of the ego along the road
+
+    def ego2global(self, t: float) -> np.ndarray:
+        """[4, 4] float64 ego2global at t seconds after the first frame."""
+        return ego2global_at(self.road, t, self.ego_speed)
 
 
 # --- ego motion ---------------------------------------------------------------------------
 
-def ego_road_pose(t: float) -> tuple[float, float, float]:
-    """(s, l, heading relative to the road) of the ego origin at t seconds after the first frame."""
+def ego_road_pose(t: float, speed: float = EGO_SPEED) -> tuple[float, float, float]:
+    """(s, l, heading relative to the road) of the ego origin at t seconds after the first frame.
+
+    The weave's amplitude scales with the speed (EGO_WEAVE_M at EGO_SPEED): a stopped ego stands still.
+    """
     w = 2.0 * math.pi / EGO_WEAVE_PERIOD_S
-    s = EGO_SPEED * t
-    l = EGO_WEAVE_M * math.sin(w * t)
-    return s, l, math.atan2(EGO_WEAVE_M * w * math.cos(w * t), EGO_SPEED)
+    amplitude = EGO_WEAVE_M * speed / EGO_SPEED
+    s = speed * t
+    l = amplitude * math.sin(w * t)
+    return s, l, math.atan2(amplitude * w * math.cos(w * t), speed) if speed > 0 else 0.0
 
 
-def ego2global_at(road: Road, t: float) -> np.ndarray:
+def ego2global_at(road: Road, t: float, speed: float = EGO_SPEED) -> np.ndarray:
     """[4, 4] float64 ego2global at t seconds after the first frame (flat on the ground, z = 0)."""
-    s, l, rel = ego_road_pose(t)
+    s, l, rel = ego_road_pose(t, speed)
     yaw = road.heading + rel
     m = np.eye(4)
     m[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
@@ -313,17 +323,18 @@ def _footprints(sl0, rel_yaw: float, speed: float, lwh, times: np.ndarray):
     return np.asarray(sl0)[None] + times[:, None] * d[None], _half_extent(lwh, rel_yaw)
 
 
-def _make_objects(rng: np.random.Generator, road: Road, num_objects: int, times: np.ndarray):
+def _make_objects(rng: np.random.Generator, road: Road, num_objects: int, times: np.ndarray, ego_speed: float):
     """num_objects SyntheticObjects whose footprints never overlap each other or the ego's.
 
     Object 0 is the lead car; objects 1 to 9 (as many as there are) take the nine other
     classes in a seeded order, so that a scene of 10 or more objects has all 10 classes;
-    the rest are drawn by CLASS_WEIGHT. They are placed within MAX_RANGE of the middle of
-    the ego's path.
+    the rest are drawn by CLASS_WEIGHT. They are placed within MAX_RANGE of the ego's path
+    (of its origin, from the first to the last of `times`).
     """
-    ego = np.array([ego_road_pose(t)[:2] for t in times]) + [EGO_CENTRE_AHEAD, 0.0]
+    ego = np.array([ego_road_pose(t, ego_speed)[:2] for t in times]) + [EGO_CENTRE_AHEAD, 0.0]
     placed = [(ego, _half_extent(EGO_LWH, 0.0) + [0.6, 0.3])]   # ego with a safety margin
     s_mid = 0.5 * (ego[0, 0] + ego[-1, 0]) - EGO_CENTRE_AHEAD
+    half_path = 0.5 * (ego[-1, 0] - ego[0, 0])
     names = list(CLASS_WEIGHT)
     weights = np.array([CLASS_WEIGHT[n] for n in names])
     others = [names[k] for k in rng.permutation(len(names)) if names[k] != "car"]
@@ -331,12 +342,12 @@ def _make_objects(rng: np.random.Generator, road: Road, num_objects: int, times:
     for i in range(num_objects):
         for attempt in range(2000):
             if i == 0:   # a lead car in the ego lane, never slower than the ego
-                name, (s, l, rel, speed) = "car", (rng.uniform(12.0, 20.0), 0.0, 0.0, rng.uniform(5.0, 6.5))
+                name, (s, l, rel, speed) = "car", (rng.uniform(12.0, 20.0), 0.0, 0.0, ego_speed + rng.uniform(0.0, 1.5))
             else:
                 reach = MAX_RANGE + 10.0 * (attempt // 200)   # widen if the street is crowded
                 name = others[i - 1] if i <= len(others) else names[rng.choice(len(names), p=weights / weights.sum())]
-                s, l, rel, speed = _propose(rng, name, (s_mid - reach, s_mid + reach))
-                if math.hypot(s - s_mid, l) > reach:
+                s, l, rel, speed = _propose(rng, name, (s_mid - half_path - reach, s_mid + half_path + reach))
+                if math.hypot(max(abs(s - s_mid) - half_path, 0.0), l) > reach:
                     continue
             lwh = tuple(float(x) for x in np.asarray(CLASS_LWH[name]) * rng.uniform(0.92, 1.08))
             centres, half = _footprints((s, l), rel, speed, lwh, times)
@@ -641,18 +652,20 @@ def render_views(rig: Rig, scene: SyntheticScene, lidar2global: np.ndarray, t) -
 
 # --- the sequence -------------------------------------------------------------------------
 
-def make_scene(seed: int, num_objects: int, times: np.ndarray) -> SyntheticScene:
+def make_scene(seed: int, num_objects: int, times: np.ndarray, ego_speed: float = EGO_SPEED) -> SyntheticScene:
     """The scene of a seed: the road (start pose), num_objects objects that never overlap
-    each other or the ego at any of `times` [T] (s), the buildings along the ego's way, and
-    the sun direction (elevation in SUN_ELEVATION_DEG) and exposure (in EXPOSURE)."""
+    each other or the ego (driving at ego_speed m/s) at any of `times` [T] (s), the buildings
+    along the ego's way, and the sun direction (elevation in SUN_ELEVATION_DEG) and exposure
+    (in EXPOSURE)."""
     rng = np.random.default_rng(seed)
     start = (START_XY[0] + rng.uniform(-200.0, 200.0), START_XY[1] + rng.uniform(-200.0, 200.0))
     road = Road(origin_xy=start, heading=float(rng.uniform(-math.pi, math.pi)))
-    objects = tuple(_make_objects(rng, road, num_objects, np.asarray(times, dtype=np.float64)))
-    buildings = tuple(_make_buildings(rng, (-250.0, 250.0 + EGO_SPEED * float(np.max(times)))))
+    objects = tuple(_make_objects(rng, road, num_objects, np.asarray(times, dtype=np.float64), float(ego_speed)))
+    buildings = tuple(_make_buildings(rng, (-250.0, 250.0 + ego_speed * float(np.max(times)))))
     azimuth, elevation = rng.uniform(-math.pi, math.pi), math.radians(rng.uniform(*SUN_ELEVATION_DEG))
     light = (math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation))
-    return SyntheticScene(road, objects, buildings, light=light, exposure=float(rng.uniform(*EXPOSURE)))
+    return SyntheticScene(road, objects, buildings, light=light, exposure=float(rng.uniform(*EXPOSURE)),
+                          ego_speed=float(ego_speed))
 
 
 def iter_synthetic_sequence(rig: Rig, num_frames: int = 8, dt: float = 0.5, seed: int = 0,
@@ -676,7 +689,7 @@ def iter_synthetic_sequence(rig: Rig, num_frames: int = 8, dt: float = 0.5, seed
 def _frames(rig: Rig, scene: SyntheticScene, times: np.ndarray) -> Iterator[SyntheticFrame]:
     labels = np.array([o.label for o in scene.objects], dtype=np.int64)
     for t in times:
-        ego2global = ego2global_at(scene.road, float(t))
+        ego2global = scene.ego2global(float(t))
         lidar2global = ego2global @ rig.lidar2ego
         yield SyntheticFrame(
             images=render_views(rig, scene, lidar2global, float(t)),
