@@ -413,6 +413,9 @@ def write_dataset(out_dir, scenes: int, frames_per_scene: int, seed: int = 0, va
     for field_name, value, low in (("scenes", scenes, 1), ("frames_per_scene", frames_per_scene, 1), ("seed", seed, 0)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ValueError(f"{field_name}: expected an int >= {low}, got {value!r}")
+    if frames_per_scene * KEYFRAME_DT * 1e6 >= SCENE_SPACING_US:
+        raise ValueError(f"frames_per_scene: expected < {round(SCENE_SPACING_US / 1e6 / KEYFRAME_DT)} "
+                         f"(scenes start {SCENE_SPACING_US / 3.6e9:g} h apart), got {frames_per_scene}")
     if val_scenes is None:
         val_scenes = max(1, round(scenes / 5)) if scenes >= 2 else 0
     if isinstance(val_scenes, bool) or not isinstance(val_scenes, (int, np.integer)) or not 0 <= val_scenes <= scenes:
