@@ -9,6 +9,15 @@
 #   2. the system /usr/include/onnxruntime (Debian's libonnxruntime-dev);
 #   3. libonnxruntime-dev downloaded from Debian trixie into the build tree by
 #      fetch_ort_headers.sh (private apt state; nothing is installed).
+#
+# -DSPARSE4D_SANITIZE=ON builds with AddressSanitizer and UBSan (GCC or Clang; any UB
+# aborts). The library is then loaded into a Python that was not built with ASan, so the
+# ASan runtime must come first:
+#   cmake -S custom_ops -B /tmp/s4d-asan -DSPARSE4D_SANITIZE=ON -DCMAKE_BUILD_TYPE=RelWithDebInfo
+#   cmake --build /tmp/s4d-asan
+#   SPARSE4D_CUSTOM_OP_LIBRARY=/tmp/s4d-asan/libsparse4d_ops.so ASAN_OPTIONS=detect_leaks=0 \
+#     LD_PRELOAD="$(gcc -print-file-name=libasan.so) $(gcc -print-file-name=libubsan.so)" \
+#     python -m pytest -q tests/test_kernel_fuzz.py tests/test_custom_op.py
 cmake_minimum_required(VERSION 3.18)
 project(sparse4d_ops LANGUAGES CXX)
 
@@ -60,8 +69,16 @@ if(NOT _ort_api_version OR _ort_api_version LESS 21)
 endif()
 message(STATUS "onnxruntime headers: ${_ort_headers} (ORT_API_VERSION ${_ort_api_version}; the library targets 21)")
 
+option(SPARSE4D_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer (tests only)" OFF)
+
 # ---- the library ----
 add_library(sparse4d_ops MODULE deformable_aggregation.cc register.cc)
+if(SPARSE4D_SANITIZE)
+  set(_sanitize -fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-frame-pointer)
+  target_compile_options(sparse4d_ops PRIVATE ${_sanitize})
+  target_link_options(sparse4d_ops PRIVATE ${_sanitize})
+  message(STATUS "sparse4d_ops: AddressSanitizer + UBSan build (load it with the ASan runtime in LD_PRELOAD)")
+endif()
 target_include_directories(sparse4d_ops PRIVATE "${_ort_headers}" "${CMAKE_CURRENT_SOURCE_DIR}")
 set_target_properties(sparse4d_ops PROPERTIES
   CXX_VISIBILITY_PRESET hidden

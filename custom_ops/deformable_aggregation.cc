@@ -26,6 +26,7 @@
 #include <cmath>
 #include <cstdint>
 #include <exception>
+#include <initializer_list>
 #include <string>
 #include <vector>
 
@@ -48,6 +49,14 @@ constexpr const char* kInputNames[kNumInputs] = {"mc_ms_feat", "spatial_shape", 
 // spatial_shape values must fit the 32-bit index math of the official kernel; this also
 // keeps every float -> int64 corner conversion in range.
 constexpr int64_t kMaxSide = INT32_MAX;
+// Work bounds, checked before any loop. A zero-size tensor may carry any other dims (a
+// [1, 900, 2^40, 0, 2] location tensor holds no bytes), so the loop bounds are limited
+// by these, not by the input sizes. Sparse4Dv3 uses P = 13, K = 6, L = 4 and about 2^26
+// multiply-adds of bs * A * P * K * L * C; the limits leave orders of magnitude.
+constexpr int64_t kMaxPoints = 1024;      // P, key points per anchor
+constexpr int64_t kMaxCameras = 64;       // K
+constexpr int64_t kMaxLevels = 16;        // L
+constexpr int64_t kMaxWork = int64_t{1} << 36;  // bs * A * P * K * L * C
 
 struct OpDef {
   OrtCustomOp base;  // first member: onnxruntime hands back &base as const OrtCustomOp*
@@ -121,6 +130,19 @@ OrtStatus* CheckShape(const OrtApi* api, size_t index, const Input& in, const st
   }
   return Invalid(api, std::string("input '") + kInputNames[index] + "' must have shape " + layout + "] = " + want +
                           "], got " + DimsToString(in.dims));
+}
+
+// The product of non-negative factors, or kMaxWork + 1 once it passes kMaxWork (never overflows).
+int64_t BoundedProduct(std::initializer_list<int64_t> factors) {
+  for (int64_t f : factors) {
+    if (f == 0) return 0;
+  }
+  int64_t product = 1;
+  for (int64_t f : factors) {
+    if (product > kMaxWork / f) return kMaxWork + 1;
+    product *= f;
+  }
+  return product;
 }
 
 int64_t IndexAt(const Input& in, int64_t i) {
@@ -273,6 +295,16 @@ OrtStatus* Compute(const OrtApi* api, OrtKernelContext* context) {
     return Invalid(api, "input 'mc_ms_feat' channel count C must be divisible by the group count G of 'weights', got C=" +
                             std::to_string(C) + " and G=" + std::to_string(G));
   }
+  if (P > kMaxPoints || K > kMaxCameras || L > kMaxLevels) {
+    return Invalid(api, "inputs 'sampling_location' and 'weights' must have P <= " + std::to_string(kMaxPoints) +
+                            " points per anchor, K <= " + std::to_string(kMaxCameras) + " cameras and L <= " +
+                            std::to_string(kMaxLevels) + " levels, got P=" + std::to_string(P) +
+                            ", K=" + std::to_string(K) + ", L=" + std::to_string(L));
+  }
+  if (BoundedProduct({bs, A, P, K, L, C}) > kMaxWork) {
+    return Invalid(api, "the work bs*A*P*K*L*C exceeds " + std::to_string(kMaxWork) + " multiply-adds, got " +
+                            DimsToString({bs, A, P, K, L, C}) + " for [bs, A, P, K, L, C]");
+  }
 
   std::vector<Level> levels(static_cast<size_t>(K * L));
   for (int64_t cam = 0; cam < K; ++cam) {
@@ -295,12 +327,12 @@ OrtStatus* Compute(const OrtApi* api, OrtKernelContext* context) {
     }
   }
 
-  // ---- Output and the loop nest over (b, a) rows. ----
+  // ---- Output (an empty one returns at once) and the loop nest over (b, a) rows. ----
   const int64_t out_dims[3] = {bs, A, C};
   OrtValue* out_value = nullptr;
   S4D_RETURN_IF_ERROR(api->KernelContext_GetOutput(context, 0, out_dims, 3, &out_value));
-  const int64_t rows = bs * A;
-  if (rows == 0 || C == 0) return nullptr;
+  if (bs == 0 || A == 0 || C == 0) return nullptr;
+  const int64_t rows = bs * A;  // onnxruntime allocated bs * A * C floats: no overflow
   void* out_data = nullptr;
   S4D_RETURN_IF_ERROR(api->GetTensorMutableData(out_value, &out_data));
 

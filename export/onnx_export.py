@@ -9,7 +9,6 @@ the strict border mask, which needs no custom op). The custom op's schema is reg
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -20,13 +19,17 @@ import torch
 from onnx import TensorProto, TypeProto
 from onnx.defs import OpSchema
 
-from .config import Sparse4DConfig
+from runtime.engine import MANIFEST_FORMAT, MANIFEST_VERSIONS
+from runtime.engine import sha256_of  # noqa: F401 - the one file hasher (also export.cli's, export.demo's)
+
+from .config import DEFORMABLE_IMPLS, Sparse4DConfig
 from .head import DeformableFeatureAggregation
 from .model import HEAD_OUTPUTS, Encoder, HeadFirst, HeadTemporal, Sparse4D
 
 OP_DOMAIN, OP_TYPE, OP_VERSION = "sparse4d", "DeformableAggregation", 1
-MANIFEST_FORMAT, MANIFEST_VERSION = "sparse4d-edge-model", 1
-DEFORMABLE_CHOICES = ("custom", "gridsample")
+# Version 2: "files" holds the SHA-256 of every file written (the .onnx and .data files);
+# runtime.Engine checks them at load and refuses version 1 (its .data files had no hash).
+MANIFEST_VERSION = MANIFEST_VERSIONS[-1]      # the format and versions live with their reader, runtime.engine
 
 GRAPH_INPUTS = {
     "encoder": ("img",),
@@ -85,11 +88,11 @@ def _translation_table() -> dict:
 
 @contextlib.contextmanager
 def deformable_mode(model: Sparse4D, deformable: str):
-    """Temporarily switch every DFA layer to the op (custom) or to strict grid_sample (gridsample)."""
+    """Temporarily switch every DFA layer to `deformable` ("custom": the op, "gridsample": strict grid_sample)."""
     layers = [m for m in model.modules() if isinstance(m, DeformableFeatureAggregation)]
     saved = [(m.impl, m.strict_border) for m in layers]
     for m in layers:
-        m.impl, m.strict_border = ("op", True) if deformable == "custom" else ("grid_sample", True)
+        m.impl, m.strict_border = deformable, True
     try:
         yield
     finally:
@@ -140,19 +143,11 @@ def check_graph(path: Path) -> onnx.ModelProto:
     return onnx.shape_inference.infer_shapes(model, strict_mode=True)
 
 
-def sha256_of(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def export_model(model: Sparse4D, out_dir, deformable: str = "custom", opset: int = 18,
                  checkpoint: dict | None = None, progress=print) -> dict:
     """Write the three graphs and manifest.json into out_dir; returns the manifest."""
-    if deformable not in DEFORMABLE_CHOICES:
-        raise ValueError(f"deformable: expected one of {DEFORMABLE_CHOICES}, got {deformable!r}")
+    if deformable not in DEFORMABLE_IMPLS:
+        raise ValueError(f"deformable: expected one of {DEFORMABLE_IMPLS}, got {deformable!r}")
     cfg = model.cfg
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -203,6 +198,8 @@ def export_model(model: Sparse4D, out_dir, deformable: str = "custom", opset: in
         "graphs": graphs,
         "versions": {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__},
         "checkpoint": checkpoint or {},
+        "files": {f: sha256_of(out / f) for g in graphs.values()
+                  for f in (g["file"], g["external_data"]) if f is not None},
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return manifest

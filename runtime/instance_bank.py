@@ -51,6 +51,7 @@ from typing import Mapping
 
 import numpy as np
 
+from .errors import InputError
 from .rig import check_rigid
 from .decode import (
     ANCHOR_DIM,
@@ -70,6 +71,9 @@ from .decode import (
 )
 
 TRACKING_POLICIES = ("paper", "official")
+# The largest id counter a loaded state may hold: far beyond any drive (900 new ids a frame at
+# 100 Hz for 10^7 years), and far enough below 2^63 that issuing ids can never overflow int64.
+MAX_NEXT_ID = 2**62
 
 
 @dataclass(frozen=True)
@@ -154,7 +158,7 @@ class TemporalInputs:
 
 
 @dataclass(frozen=True)
-class FrameResult:
+class BankCommit:
     """Outcome of ``InstanceBank.commit``.
 
     detections:  the decoded detections (all ``num_output`` for "official", those with
@@ -338,7 +342,7 @@ class InstanceBank:
         classification: np.ndarray,
         quality: np.ndarray,
         restart: bool = False,
-    ) -> FrameResult:
+    ) -> BankCommit:
         """Cache the frame (§5.4), assign ids (§5.5 or Algorithm 1) and decode (§6).
 
         timestamp, lidar2global: the same values that were given to ``get`` for this frame
@@ -396,7 +400,7 @@ class InstanceBank:
             next_id=next_id,
         )
         self._state = new_state
-        return FrameResult(detections=detections, instance_id=ids, cache_index=cache_index)
+        return BankCommit(detections=detections, instance_id=ids, cache_index=cache_index)
 
     def _check_temporal(self, st: _BankState | None, t: float, temporal: TemporalInputs | None) -> bool | None:
         """The frame's mask (None on a first frame); refuses temporal inputs that don't fit the bank."""
@@ -465,34 +469,69 @@ class InstanceBank:
     def load_state_dict(self, state: Mapping[str, np.ndarray]) -> None:
         """Restore a state from ``state_dict()`` (or ``np.load`` of its ``np.savez``).
 
-        Raises ``ValueError`` naming the key for missing or unexpected keys and wrong shapes or
-        dtypes; the bank is unchanged then.
+        Every array is checked before anything changes (on any error the bank is unchanged):
+        the exact key set; dtype and shape; with has_cache False, the empty state; with a cache,
+        a finite timestamp, a rigid lidar2global, finite features and anchors, confidences in
+        [0, 1] (the cached ones non-increasing, as the top-k leaves them), carried ids unique,
+        in -1..next_id-1 and -1 from slot N_t on, and 0 <= next_id <= MAX_NEXT_ID.
+        Raises ``runtime.InputError`` naming the key.
         """
+        if not isinstance(state, Mapping):
+            raise InputError(None, f"expected a mapping of arrays (state_dict()), got {type(state).__name__}")
         shapes = self._state_shapes()
         keys = set(state.keys())
         if keys != set(shapes):
-            missing, extra = sorted(set(shapes) - keys), sorted(keys - set(shapes))
-            raise ValueError(f"state_dict: expected keys {sorted(shapes)}, missing {missing}, unexpected {extra}")
+            missing, extra = sorted(set(shapes) - keys), sorted(map(str, keys - set(shapes)))
+            raise InputError(str((missing or extra)[0]), f"expected keys {sorted(shapes)}, missing {missing}, "
+                                                         f"unexpected {extra}")
         arrays = {}
         for key, (shape, dtype) in shapes.items():
-            a = np.asarray(state[key])
+            a = _as_array(key, state[key])
             if a.shape != shape or a.dtype != dtype:
-                raise ValueError(f"state_dict[{key!r}]: expected shape {shape} {dtype.name}, got {a.shape} {a.dtype}")
+                raise InputError(key, f"expected shape {shape} {dtype.name}, got {a.shape} {a.dtype}")
             arrays[key] = a
         if not bool(arrays["has_cache"]):
+            empty = InstanceBank(self._config).state_dict()
+            for key, a in arrays.items():
+                if not np.array_equal(a, empty[key]):
+                    raise InputError(key, "expected the empty state's value (zeros, ids -1) with has_cache False")
             self._state = None
             return
+        for key in ("cached_feature", "cached_anchor", "confidence", "temp_confidence"):
+            _check_finite(key, arrays[key])
+        for key in ("confidence", "temp_confidence"):
+            a = arrays[key]
+            if not ((a >= 0) & (a <= 1)).all():
+                i = int(np.flatnonzero(~((a >= 0) & (a <= 1)))[0])
+                raise InputError(key, f"expected confidences in [0, 1], got {a[i]!r} at [{i}]")
+        conf = arrays["confidence"]
+        if (np.diff(conf) > 0).any():
+            i = int(np.flatnonzero(np.diff(conf) > 0)[0])
+            raise InputError("confidence", f"expected non-increasing values (the cache is sorted), got "
+                                           f"{conf[i]!r} then {conf[i + 1]!r} at [{i}], [{i + 1}]")
         next_id = int(arrays["next_id"])
+        if not 0 <= next_id <= MAX_NEXT_ID:
+            raise InputError("next_id", f"expected an int in 0..{MAX_NEXT_ID}, got {next_id}")
         ids = arrays["instance_id"]
         nt = self._config.num_temp_instances
-        if next_id < 0 or np.any(ids < -1) or np.any(ids >= next_id) or np.any(ids[nt:] != -1):
-            raise ValueError(
-                f"state_dict['instance_id']: expected ids in -1..next_id-1={next_id - 1} with -1 "
-                f"from slot {nt} on, got range {ids.min()}..{ids.max()} (next_id {next_id})"
+        if np.any(ids < -1) or np.any(ids >= next_id) or np.any(ids[nt:] != -1):
+            raise InputError(
+                "instance_id", f"expected ids in -1..next_id-1={next_id - 1} with -1 "
+                               f"from slot {nt} on, got range {ids.min()}..{ids.max()} (next_id {next_id})"
             )
+        carried = ids[ids >= 0]
+        if np.unique(carried).size != carried.size:
+            values, counts = np.unique(carried, return_counts=True)
+            raise InputError("instance_id", f"expected unique carried ids, got id {int(values[counts > 1][0])} "
+                                            f"{int(counts.max())} times")
+        try:
+            timestamp = check_timestamp(arrays["timestamp"])
+        except ValueError as exc:
+            raise InputError("timestamp", str(exc).split(": ", 1)[-1]) from None
+        pose = check_pose("lidar2global", arrays["lidar2global"])
         self._state = _BankState(
-            timestamp=check_timestamp(arrays["timestamp"]),
-            lidar2global=_read_only(check_pose("state_dict['lidar2global']", arrays["lidar2global"])),
+            timestamp=timestamp,
+            lidar2global=_read_only(pose),
             cached_feature=_read_only(arrays["cached_feature"].copy()),
             cached_anchor=_read_only(arrays["cached_anchor"].copy()),
             confidence=_read_only(arrays["confidence"].copy()),
@@ -500,3 +539,20 @@ class InstanceBank:
             instance_id=_read_only(ids.copy()),
             next_id=next_id,
         )
+
+
+def _as_array(key: str, value) -> np.ndarray:
+    """np.asarray(value), refusing what numpy cannot make into a plain array."""
+    try:
+        a = np.asarray(value)
+    except Exception as exc:  # noqa: BLE001 - ragged lists, objects whose __array__ raises
+        raise InputError(key, f"expected an array, got {type(value).__name__} ({exc.__class__.__name__})") from None
+    return a
+
+
+def _check_finite(key: str, a: np.ndarray) -> None:
+    bad = ~np.isfinite(a)
+    if bad.any():
+        where = [int(i) for i in np.argwhere(bad)[0]]
+        raise InputError(key, f"expected finite values, got {a[tuple(where)]!r} at {where} "
+                              f"({int(bad.sum())} of {a.size} not finite)")

@@ -10,7 +10,9 @@ on column vectors: ``p_lidar = cam2lidar @ p_cam``.
 
 Rig JSON schema, version 1
 --------------------------
-One JSON object::
+The schema is written once, in ``runtime/schemas/rig.schema.json``: ``Rig.from_json``
+applies it (``runtime.schema``: types, ranges, required and unknown keys), then checks what
+a schema cannot say (rigid transforms, the pinhole form, unique names). One JSON object::
 
     {
       "format": "sparse4d-edge/rig",      // fixed string
@@ -35,10 +37,14 @@ One JSON object::
 All keys are required and no other key is accepted (a misspelt key is an error, not
 ignored). Numbers are written with Python's shortest round-trip repr, so
 ``Rig.from_json(p)`` after ``rig.to_json(p)`` gives back the same float64 values.
-Validation: intrinsics finite with positive focal lengths and last row (0, 0, 1);
-transforms finite and rigid (|RᵀR − I| ≤ 1e-6, det R > 0, last row 0 0 0 1); sizes
-positive ints; names unique. Errors name the field, e.g.
-``cameras[2].cam2lidar: rotation is not orthonormal (|RᵀR − I| = 0.03)``.
+Validation: numbers are JSON numbers (never booleans or strings), finite, with matrix
+entries within ±1e5 (transforms, metres) and ±1e6 (intrinsics, pixels); sizes are
+integers in 1..16384; bot_pct_lim is two fractions in [0, 1); intrinsics have positive
+focal lengths and last row (0, 0, 1); transforms are rigid (|RᵀR − I| ≤ 1e-6, det R > 0,
+last row 0 0 0 1); names are unique, 1..128 characters. Every error is a
+``runtime.InputError`` naming the file and the field, e.g.
+``rig.json: cameras[2].cam2lidar: rotation is not orthonormal (|RᵀR − I| = 0.03)`` or
+``rig.json: cameras[1].cam2lidar[1][0]: expected a number, got True``.
 """
 
 from __future__ import annotations
@@ -49,11 +55,14 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.errors import InputError
 from runtime.preprocess import CropPolicy, Preprocessor, augmentation_matrix, check_size, resize_crop_params
+from runtime.schema import check, load_schema, read_json
 
 RIG_FORMAT = "sparse4d-edge/rig"
 RIG_VERSION = 1
 ORTHONORMAL_TOL = 1e-6
+MAX_RIG_BYTES = 4 << 20      # a 64-camera rig is ~60 KB
 
 NUSCENES_CAMERAS = (
     "CAM_FRONT",
@@ -66,15 +75,15 @@ NUSCENES_CAMERAS = (
 
 
 def _matrix(field_name: str, value, shape: tuple[int, int]) -> np.ndarray:
-    """value as a float64 array of `shape`, finite; ValueError naming the field otherwise."""
+    """value as a float64 array of `shape`, finite; InputError naming the field otherwise."""
     try:
         m = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{field_name}: expected a {shape[0]}x{shape[1]} array of numbers, got {value!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(field_name, f"expected a {shape[0]}x{shape[1]} array of numbers, got {value!r}") from None
     if m.shape != shape:
-        raise ValueError(f"{field_name}: expected shape {list(shape)}, got {list(m.shape)}")
+        raise InputError(field_name, f"expected shape {list(shape)}, got {list(m.shape)}")
     if not np.isfinite(m).all():
-        raise ValueError(f"{field_name}: expected finite values, got {m.tolist()}")
+        raise InputError(field_name, f"expected finite values, got {m.tolist()}")
     return m
 
 
@@ -82,16 +91,17 @@ def check_rigid(field_name: str, value) -> np.ndarray:
     """[4, 4] float64 rigid transform, validated: finite, R orthonormal, det R > 0, last row 0 0 0 1."""
     m = _matrix(field_name, value, (4, 4))
     if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
-        raise ValueError(f"{field_name}: expected last row [0, 0, 0, 1], got {m[3].tolist()}")
+        raise InputError(field_name, f"expected last row [0, 0, 0, 1], got {m[3].tolist()}")
     r = m[:3, :3]
-    err = float(np.abs(r.T @ r - np.eye(3)).max())
-    if err > ORTHONORMAL_TOL:
-        raise ValueError(
-            f"{field_name}: rotation is not orthonormal (|RᵀR − I| = {err:.3g}, expected <= {ORTHONORMAL_TOL:g})"
+    with np.errstate(all="ignore"):   # huge finite entries overflow RᵀR to inf: not orthonormal
+        err = float(np.abs(r.T @ r - np.eye(3)).max())
+    if not err <= ORTHONORMAL_TOL:
+        raise InputError(
+            field_name, f"rotation is not orthonormal (|RᵀR − I| = {err:.3g}, expected <= {ORTHONORMAL_TOL:g})"
         )
     det = float(np.linalg.det(r))
     if det < 0:
-        raise ValueError(f"{field_name}: rotation is a reflection (det R = {det:.6g}, expected +1)")
+        raise InputError(field_name, f"rotation is a reflection (det R = {det:.6g}, expected +1)")
     return m
 
 
@@ -99,11 +109,9 @@ def check_intrinsics(field_name: str, value) -> np.ndarray:
     """[3, 3] float64 pinhole matrix, validated: finite, fx > 0, fy > 0, last row 0 0 1."""
     k = _matrix(field_name, value, (3, 3))
     if k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise ValueError(f"{field_name}: expected positive focal lengths, got fx = {k[0, 0]:g}, fy = {k[1, 1]:g}")
+        raise InputError(field_name, f"expected positive focal lengths, got fx = {k[0, 0]:g}, fy = {k[1, 1]:g}")
     if not np.array_equal(k[2], [0.0, 0.0, 1.0]) or k[1, 0] != 0.0:
-        raise ValueError(
-            f"{field_name}: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {k.tolist()}"
-        )
+        raise InputError(field_name, f"expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {k.tolist()}")
     return k
 
 
@@ -143,12 +151,12 @@ class Camera:
         return cls(name, intrinsics, rigid_inverse(lidar2ego) @ cam2ego, image_size)
 
     def validate(self, field_name: str) -> None:
-        """Raise ValueError naming `field_name`.<field> if any field is invalid."""
+        """Raise InputError naming `field_name`.<field> if any field is invalid."""
         if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"{field_name}.name: expected a non-empty string, got {self.name!r}")
+            raise InputError(f"{field_name}.name", f"expected a non-empty string, got {self.name!r}")
         self.intrinsics = check_intrinsics(f"{field_name}.intrinsics", self.intrinsics)
         self.cam2lidar = check_rigid(f"{field_name}.cam2lidar", self.cam2lidar)
-        self.image_size = check_size(f"{field_name}.image_size", self.image_size)
+        self.image_size = _size(f"{field_name}.image_size", self.image_size)
 
     @property
     def lidar2cam(self) -> np.ndarray:
@@ -171,20 +179,20 @@ class Rig:
 
     def __post_init__(self):
         if not isinstance(self.cameras, (list, tuple)) or not self.cameras:
-            raise ValueError(f"cameras: expected a non-empty list of Camera, got {self.cameras!r}")
+            raise InputError("cameras", f"expected a non-empty list of Camera, got {self.cameras!r}")
         self.cameras = list(self.cameras)
         seen = {}
         for i, cam in enumerate(self.cameras):
             if not isinstance(cam, Camera):
-                raise ValueError(f"cameras[{i}]: expected a Camera, got {type(cam).__name__}")
+                raise InputError(f"cameras[{i}]", f"expected a Camera, got {type(cam).__name__}")
             cam.validate(f"cameras[{i}]")
             if cam.name in seen:
-                raise ValueError(f"cameras[{i}].name: {cam.name!r} is already the name of cameras[{seen[cam.name]}]")
+                raise InputError(f"cameras[{i}].name", f"{cam.name!r} is already the name of cameras[{seen[cam.name]}]")
             seen[cam.name] = i
-        self.input_size = check_size("input_size", self.input_size)
+        self.input_size = _size("input_size", self.input_size)
         self.lidar2ego = check_rigid("lidar2ego", self.lidar2ego)
         if not isinstance(self.policy, CropPolicy):
-            raise ValueError(f"policy: expected a CropPolicy, got {type(self.policy).__name__}")
+            raise InputError("policy", f"expected a CropPolicy, got {type(self.policy).__name__}")
 
     @property
     def names(self) -> list[str]:
@@ -239,21 +247,10 @@ class Rig:
         Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Rig":
-        _keys("rig", d, {"format", "version", "input_size", "crop_policy", "lidar2ego", "cameras"})
-        if d["format"] != RIG_FORMAT:
-            raise ValueError(f"format: expected {RIG_FORMAT!r}, got {d['format']!r}")
-        if d["version"] != RIG_VERSION:
-            raise ValueError(f"version: expected {RIG_VERSION}, got {d['version']!r}")
-        _keys("crop_policy", d["crop_policy"], {"bot_pct_lim"})
-        if not isinstance(d["cameras"], list):
-            raise ValueError(f"cameras: expected a list, got {type(d['cameras']).__name__}")
-        cams = []
-        for i, c in enumerate(d["cameras"]):
-            _keys(f"cameras[{i}]", c, {"name", "image_size", "intrinsics", "cam2lidar"})
-            intr = _matrix(f"cameras[{i}].intrinsics", c["intrinsics"], (3, 3))
-            c2l = _matrix(f"cameras[{i}].cam2lidar", c["cam2lidar"], (4, 4))
-            cams.append(Camera(c["name"], intr, c2l, c["image_size"]))
+    def from_dict(cls, d) -> "Rig":
+        """The rig of a parsed rig JSON document; InputError naming the field (see rig.schema.json)."""
+        check(d, load_schema("rig"))
+        cams = [Camera(c["name"], c["intrinsics"], c["cam2lidar"], c["image_size"]) for c in d["cameras"]]
         return cls(
             cams,
             input_size=d["input_size"],
@@ -263,17 +260,23 @@ class Rig:
 
     @classmethod
     def from_json(cls, path) -> "Rig":
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """Read a rig JSON file; runtime.InputError naming the file and the field for any bad content
+        (FileNotFoundError when there is no file)."""
+        doc = read_json(path, MAX_RIG_BYTES)
+        try:
+            return cls.from_dict(doc)
+        except InputError as exc:
+            raise exc.within(file=path) from None
 
 
-def _keys(field_name: str, d, expected: set[str]) -> None:
-    if not isinstance(d, dict):
-        raise ValueError(f"{field_name}: expected an object, got {type(d).__name__}")
-    missing, extra = expected - d.keys(), d.keys() - expected
-    if missing:
-        raise ValueError(f"{field_name}: missing key(s) {sorted(missing)}")
-    if extra:
-        raise ValueError(f"{field_name}: unknown key(s) {sorted(extra)}, expected only {sorted(expected)}")
+def _size(field_name: str, size) -> tuple[int, int]:
+    """preprocess.check_size, raising InputError."""
+    try:
+        return check_size(field_name, size)
+    except InputError:
+        raise
+    except ValueError as exc:
+        raise InputError(field_name, str(exc).split(": ", 1)[-1]) from None
 
 
 def rz(yaw_deg: float) -> np.ndarray:

@@ -4,8 +4,8 @@ Algorithm 1 and decoding, frame after frame.
     session = Session(engine, rig=rig)                 # or Session(engine) with per-frame lidar2img
     result = session.step(Frame(images, timestamp=t, lidar2global=pose))
 
-`engine` is a `runtime.Engine` (ONNX Runtime) or an `export.TorchEngine`; both offer
-`encode`, `head_first` and `head_temporal` on numpy arrays.
+`engine` is any `runtime.protocols.InferenceEngine`: a `runtime.Engine` (ONNX Runtime) or an
+`export.TorchEngine`; both offer `encode`, `head_first` and `head_temporal` on numpy arrays.
 
 Faults, and what the Session does:
 - a missing camera (its image is None): the camera's samples are masked out of the
@@ -19,15 +19,22 @@ A rejected frame leaves the Session's state (`state_dict()`) exactly as it was.
 """
 from __future__ import annotations
 
+import os
 import warnings
-from dataclasses import dataclass
-from typing import Sequence
+from time import perf_counter
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
 
 import numpy as np
 
-from .decode import transform_boxes
-from .instance_bank import InstanceBank, InstanceBankConfig, check_pose, check_timestamp
+from .boxes import Boxes3D
+from .errors import InputError
+from .instance_bank import InstanceBank, InstanceBankConfig, _as_array, check_pose, check_timestamp
+from .nuscenes_io import FrameDetections
 from .preprocess import Preprocessor
+from .protocols import InferenceEngine
 from .rig import Rig, rigid_inverse
 
 STATE_FORMAT = "sparse4d-edge-session"
@@ -53,24 +60,23 @@ class Frame:
 
 
 @dataclass
-class Result:
-    """Detections of one frame, sorted by score (descending).
+class Result(FrameDetections):
+    """The Session's output for one frame: its detections, sorted by score (descending), and poses.
 
-    boxes:        [N, 10] float32 (x, y, z, w, l, h, yaw, vx, vy, vz), lidar frame, box centre
+    boxes:        [N, 10] float32 (x, y, z, w, l, h, yaw, vx, vy, vz), lidar frame (runtime.boxes layout)
     scores:       [N] float32, sigmoid(max_c cls) * sigmoid(centerness)
     cls_scores:   [N] float32, sigmoid(max_c cls) (official mode: the official misaligned order)
     labels:       [N] int64, index into class_names
     track_ids:    [N] int64 (-1: no track)
+    (those five are runtime.nuscenes_io.FrameDetections, what the submission writers take)
+    timestamp:    float64 seconds; class_names: the model's classes; first_frame: ran the first-frame head
     boxes_ego:    [N, 10] float64 in the ego frame (None when lidar2ego is unknown)
     boxes_global: [N, 10] float64 in the global frame
     lidar2global, lidar2ego: [4, 4] float64 poses of this frame (lidar2ego may be None)
+    timings:      seconds spent in each stage of this step: "preprocess", "encoder", "head_first" or
+                  "head_temporal", "host" (instance bank and decoding) and "step" (all of Session.step)
     """
 
-    boxes: np.ndarray
-    scores: np.ndarray
-    cls_scores: np.ndarray
-    labels: np.ndarray
-    track_ids: np.ndarray
     timestamp: float
     class_names: tuple[str, ...]
     lidar2global: np.ndarray
@@ -78,6 +84,7 @@ class Result:
     boxes_ego: np.ndarray | None
     boxes_global: np.ndarray
     first_frame: bool
+    timings: dict[str, float] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
@@ -85,6 +92,62 @@ class Result:
     @property
     def names(self) -> list[str]:
         return [self.class_names[i] for i in self.labels]
+
+
+def read_npz(path, limits: dict[str, int]) -> dict[str, np.ndarray]:
+    """The arrays of the .npz archive `path`, whose members must be exactly the keys of `limits`
+    (each at most limits[key] bytes uncompressed); runtime.InputError naming the file and the key
+    for anything else: not a zip, a damaged member (CRC), an object array (no pickles), extra or
+    missing members, a member larger than its limit (checked before it is read)."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+            members = {}
+            for info in infos:
+                key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                if key not in limits or key in members:
+                    raise InputError(key, f"expected only the members {sorted(limits)} once each, got "
+                                          f"{sorted(i.filename for i in infos)[:12]}")
+                if info.file_size > limits[key]:
+                    raise InputError(key, f"expected at most {limits[key]} bytes, got {info.file_size}")
+                members[key] = info
+            missing = sorted(set(limits) - set(members))
+            if missing:
+                raise InputError(missing[0], f"expected this member, missing (members {sorted(members)})")
+            out = {}
+            for key, info in members.items():
+                try:
+                    with zf.open(info) as f:
+                        out[key] = _read_npy(key, f, limits[key])
+                except InputError:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - whatever the bytes: CRC, header, pickle, EOF
+                    raise InputError(key, f"unreadable array ({exc.__class__.__name__}: {str(exc)[:120]})") from None
+            return out
+    except InputError as exc:
+        raise exc.within(file=path) from None
+    except Exception as exc:  # noqa: BLE001 - BadZipFile, EOFError, OSError, zlib/struct errors of a damaged archive
+        raise InputError(None, f"expected an .npz archive written by Session.save, got an unreadable file "
+                               f"({exc.__class__.__name__}: {str(exc)[:120]})", path) from None
+
+
+def _read_npy(key: str, f, limit: int) -> np.ndarray:
+    """One .npy member: its header is checked (no object dtype, data size <= limit) before any data is read."""
+    fmt = np.lib.format
+    version = fmt.read_magic(f)
+    readers = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}
+    if version not in readers:
+        raise InputError(key, f"expected .npy format 1.0 or 2.0, got {version}")
+    shape, fortran, dtype = readers[version](f)
+    if dtype.hasobject:
+        raise InputError(key, f"expected a plain array, got dtype {dtype} (object arrays are never loaded)")
+    nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if nbytes > limit:
+        raise InputError(key, f"expected at most {limit} bytes of data, got a header for shape {shape} {dtype}")
+    data = f.read(nbytes + 1)
+    if len(data) != nbytes:
+        raise InputError(key, f"expected {nbytes} bytes of data for shape {shape} {dtype}, got {len(data)}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C").copy()
 
 
 def _check_lidar2img(value, num_cams: int) -> np.ndarray:
@@ -107,7 +170,7 @@ class Session:
     one engine and be stepped from different threads.
     """
 
-    def __init__(self, engine, rig: Rig | None = None, tracking: str = "paper",
+    def __init__(self, engine: InferenceEngine, rig: Rig | None = None, tracking: str = "paper",
                  tracking_threshold: float = 0.25, confidence_decay: float = 0.6,
                  max_time_interval: float = 2.0):
         self.engine = engine
@@ -117,6 +180,7 @@ class Session:
         self.rig = rig
         self.bank = InstanceBank(InstanceBankConfig(
             num_anchor=int(engine.num_anchor), num_temp_instances=int(engine.num_temp_instances),
+            embed_dims=int(getattr(engine, "embed_dims", 256)), num_output=min(300, int(engine.num_anchor)),
             confidence_decay=confidence_decay, max_time_interval=max_time_interval,
             tracking=tracking, tracking_threshold=tracking_threshold,
         ))
@@ -153,24 +217,63 @@ class Session:
         state["tracking"] = np.array(self.tracking)
         return state
 
+    def _state_keys(self) -> dict[str, tuple[tuple, str]]:
+        """Every key of state_dict() -> (shape, dtype kind); the bank's keys are checked by the bank."""
+        keys = {"format": ((), "U"), "version": ((), "i"), "tracking": ((), "U")}
+        keys.update({f"bank.{k}": (shape, dtype.kind) for k, (shape, dtype) in self.bank._state_shapes().items()})
+        return keys
+
     def load_state_dict(self, state) -> None:
-        """Restore `state_dict()` (or np.load of `save()`); ValueError naming the key on mismatch."""
+        """Restore `state_dict()`; runtime.InputError naming the key (e.g. ``bank.cached_feature``)
+        for a missing or unknown key or any value that fails the checks (see InstanceBank.load_state_dict).
+        A refused state leaves the Session as it was."""
+        if not isinstance(state, Mapping):
+            raise InputError(None, f"expected a mapping of arrays (Session.state_dict()), got {type(state).__name__}")
+        expected = self._state_keys()
+        names = [k for k in state.keys()]
+        unknown = sorted(str(k) for k in names if k not in expected)
+        missing = sorted(k for k in expected if k not in state)
+        if unknown or missing:
+            raise InputError((unknown or missing)[0], f"expected exactly the keys of Session.state_dict(), "
+                                                      f"missing {missing}, unknown {unknown}")
         for key, want in (("format", STATE_FORMAT), ("version", STATE_VERSION), ("tracking", self.tracking)):
-            if key not in state:
-                raise ValueError(f"state_dict: missing key {key!r}")
-            got = np.asarray(state[key]).item()
-            if got != want:
-                raise ValueError(f"state_dict[{key!r}]: expected {want!r}, got {got!r}")
-        self.bank.load_state_dict({k[5:]: v for k, v in state.items() if k.startswith("bank.")})
+            a = _as_array(key, state[key])
+            kind = "U" if isinstance(want, str) else "i"
+            if a.shape != () or a.dtype.kind != kind or a.item() != want:
+                got = repr(a.item()) if a.shape == () and a.dtype.kind in "UiufbS" else f"shape {a.shape} {a.dtype}"
+                raise InputError(key, f"expected {want!r}, got {got}")
+        try:
+            self.bank.load_state_dict({k[5:]: v for k, v in state.items() if k.startswith("bank.")})
+        except InputError as exc:
+            raise exc.within("bank") from None
 
     def save(self, path) -> None:
-        """Write `state_dict()` to an .npz file."""
-        np.savez(path, **self.state_dict())
+        """Write `state_dict()` to the .npz file `path` (exactly that name), atomically (tmp + rename)."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            with open(tmp, "wb") as f:
+                np.savez(f, **self.state_dict())
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     def load(self, path) -> None:
-        """Restore the state written by `save(path)`."""
-        with np.load(path, allow_pickle=False) as z:
-            self.load_state_dict({k: z[k] for k in z.files})
+        """Restore the state written by `save(path)`.
+
+        runtime.InputError naming the file and the key for any content that is not such a
+        state (a damaged or foreign archive, an .npy, wrong arrays); FileNotFoundError when
+        there is no file. A refused file leaves the Session as it was.
+        """
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: no such file")
+        limits = {k: 4096 + int(np.prod(shape)) * 8 for k, (shape, _) in self._state_keys().items()}
+        state = read_npz(path, limits)
+        try:
+            self.load_state_dict(state)
+        except InputError as exc:
+            raise exc.within(file=path) from None
 
     # -- one frame ---------------------------------------------------------------------------
 
@@ -207,6 +310,7 @@ class Session:
 
     def step(self, frame: Frame) -> Result:
         """Run one frame. Nothing in the Session changes unless the frame succeeds."""
+        started = perf_counter()
         if not isinstance(frame, Frame):
             raise TypeError(f"frame: expected runtime.Frame, got {type(frame).__name__}")
         if not isinstance(frame.images, (list, tuple)):
@@ -219,11 +323,15 @@ class Session:
         timestamp = check_timestamp(frame.timestamp)
         lidar2global, lidar2ego = self._pose(frame)
         projection_mat, pre = self._projection(frame, images)
+        clock = perf_counter()
         img = pre(images)                                        # validates every image first
+        timings = {"preprocess": perf_counter() - clock}
         camera_mask = pre.camera_valid.astype(np.float32)[None]  # [1, K]
 
         bank = self.bank
+        clock = perf_counter()
         temporal = bank.get(timestamp, lidar2global)
+        host = perf_counter() - clock
         if temporal is not None:
             if timestamp <= bank.timestamp:
                 warnings.warn(f"timestamp {timestamp!r} is not after the previous frame's {bank.timestamp!r}: "
@@ -231,20 +339,28 @@ class Session:
                 temporal = None
             elif self.tracking == "paper" and not bool(temporal.mask[0]):
                 temporal = None                                  # gap > max_time_interval: restart tracks
+        clock = perf_counter()
         feature = self.engine.encode(img)
+        timings["encoder"] = perf_counter() - clock
+        clock = perf_counter()
         if temporal is None:
             out = self.engine.head_first(feature, projection_mat, self.image_wh, camera_mask)
         else:
             out = self.engine.head_temporal(feature, projection_mat, self.image_wh, temporal.cached_feature,
                                             temporal.cached_anchor, temporal.mask, temporal.time_interval,
                                             camera_mask)
+        timings["head_first" if temporal is None else "head_temporal"] = perf_counter() - clock
+        clock = perf_counter()
         committed = bank.commit(timestamp, lidar2global, temporal, restart=temporal is None, **out)
+        timings["host"] = host + perf_counter() - clock
         self.preprocess = pre
         det = committed.detections
+        boxes = Boxes3D(det.boxes_3d)
         return Result(
             boxes=det.boxes_3d, scores=det.scores_3d, cls_scores=det.cls_scores, labels=det.labels_3d,
             track_ids=det.instance_ids, timestamp=timestamp, class_names=self.class_names,
             lidar2global=lidar2global, lidar2ego=lidar2ego,
-            boxes_ego=None if lidar2ego is None else transform_boxes(det.boxes_3d, lidar2ego),
-            boxes_global=transform_boxes(det.boxes_3d, lidar2global), first_frame=temporal is None,
+            boxes_ego=None if lidar2ego is None else boxes.transform(lidar2ego).array,
+            boxes_global=boxes.transform(lidar2global).array, first_frame=temporal is None,
+            timings={**timings, "step": perf_counter() - started},
         )

@@ -368,11 +368,11 @@ def test_load_state_dict_names_missing_keys_and_wrong_shapes():
     bank = InstanceBank(OFFICIAL)
     with pytest.raises(ValueError, match=r"missing \['next_id'\]"):
         bank.load_state_dict({k: v for k, v in state.items() if k != "next_id"})
-    with pytest.raises(ValueError, match=r"state_dict\['cached_anchor'\]: expected shape \(600, 11\) float32, got \(600, 10\)"):
+    with pytest.raises(ValueError, match=r"^cached_anchor: expected shape \(600, 11\) float32, got \(600, 10\)"):
         bank.load_state_dict(dict(state, cached_anchor=state["cached_anchor"][:, :10]))
-    with pytest.raises(ValueError, match=r"state_dict\['timestamp'\]: expected shape \(\) float64"):
+    with pytest.raises(ValueError, match=r"^timestamp: expected shape \(\) float64"):
         bank.load_state_dict(dict(state, timestamp=state["timestamp"].astype(np.float32)))
-    with pytest.raises(ValueError, match=r"state_dict\['instance_id'\]"):
+    with pytest.raises(ValueError, match=r"^instance_id: expected ids in -1\.\.next_id-1=4"):
         bank.load_state_dict(dict(state, next_id=np.array(5, np.int64)))
     assert not bank.has_cache  # nothing was half-loaded
 

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, nuscenes_default_rig, rigid_inverse, rz
+from runtime.errors import InputError
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 FRAME = SHARED / "data" / "nuscenes_demo" / "frame.json"
@@ -192,13 +193,16 @@ def test_bad_rig_raises_naming_the_field(make, message):
 
 
 BAD_JSON = [
-    (lambda d: d.pop("lidar2ego"), "rig: missing key(s) ['lidar2ego']"),
+    (lambda d: d.pop("lidar2ego"), "lidar2ego: expected this key, missing"),
     (lambda d: d.update(version=2), "version: expected 1, got 2"),
-    (lambda d: d.update(format="other"), "format: expected 'sparse4d-edge/rig', got 'other'"),
-    (lambda d: d["cameras"][3].update(intrinsic=[]), "cameras[3]: unknown key(s) ['intrinsic']"),
-    (lambda d: d["cameras"][4].update(cam2lidar=[[1, 0], [0, 1]]), "cameras[4].cam2lidar: expected shape [4, 4], got [2, 2]"),
-    (lambda d: d["cameras"][5].update(intrinsics="K"), "cameras[5].intrinsics: expected a 3x3 array of numbers, got 'K'"),
-    (lambda d: d["crop_policy"].update(bot_pct_lim=[0.0, 2.0]), "CropPolicy.bot_pct_lim: expected two fractions in [0, 1)"),
+    (lambda d: d.update(format="other"), "format: expected \"sparse4d-edge/rig\", got 'other'"),
+    (lambda d: d["cameras"][3].update(intrinsic=[]),
+     "cameras[3].intrinsic: unknown key (expected only ['cam2lidar', 'image_size', 'intrinsics', 'name'])"),
+    (lambda d: d["cameras"][4].update(cam2lidar=[[1, 0], [0, 1]]),
+     "cameras[4].cam2lidar: expected a list of 4 items (4x4 rigid transform, rows, metres), got 2 items"),
+    (lambda d: d["cameras"][5].update(intrinsics="K"), "cameras[5].intrinsics: expected a list, got 'K'"),
+    (lambda d: d["crop_policy"].update(bot_pct_lim=[0.0, 2.0]),
+     "crop_policy.bot_pct_lim[1]: expected a number < 1 (a fraction in [0, 1)), got 2.0"),
 ]
 
 
@@ -208,6 +212,6 @@ def test_bad_rig_json_raises_naming_the_field(tmp_path, corrupt, message):
     corrupt(d)
     path = tmp_path / "rig.json"
     path.write_text(json.dumps(d))
-    with pytest.raises(ValueError) as err:
+    with pytest.raises(InputError) as err:   # file and field named (runtime/schemas/rig.schema.json)
         Rig.from_json(path)
-    assert str(err.value).startswith(message), str(err.value)
+    assert str(err.value) == f"{path}: {message}" and err.value.file == str(path)

@@ -256,11 +256,11 @@ np.savez(sys.argv[3], **out)
 """
 
 
-def test_snapshot_restore_in_a_new_process_continues_bit_identically(export_root, tmp_path):
+def test_snapshot_restore_in_a_new_process_continues_bit_identically(exported_model, tmp_path):
     from model_fixtures import exported_model_dir, load_frame
     from test_golden_parity import golden_frame_input
 
-    model_dir = exported_model_dir(export_root, "A", "custom")
+    model_dir = exported_model_dir(exported_model, "A", "custom")
     session = runtime.Session(Engine(model_dir, threads=1), tracking="official")
     for k in (0, 1):
         session.step(golden_frame_input(load_frame("A", k)))
@@ -277,5 +277,5 @@ def test_snapshot_restore_in_a_new_process_continues_bit_identically(export_root
 
 def test_state_dict_of_another_tracking_mode_is_refused(stepped, engine, rig):
     other = runtime.Session(engine, rig=rig, tracking="paper")
-    with pytest.raises(ValueError, match=r"state_dict\['tracking'\]: expected 'paper', got 'official'"):
+    with pytest.raises(ValueError, match=r"^tracking: expected 'paper', got 'official'"):
         other.load_state_dict(stepped.state_dict())
