@@ -47,7 +47,7 @@ def small_rig(input_size: tuple[int, int]):
     for c in base.cameras:
         k = c.intrinsics.copy()
         k[:2] *= s
-        cams.append(Camera(c.name, k, c.cam2lidar, (int(round(900 * s)), int(round(1600 * s)))))
+        cams.append(Camera(c.name, k, c.cam2lidar, (round(900 * s), round(1600 * s))))
     return Rig(cams, input_size=input_size, lidar2ego=base.lidar2ego)
 
 
@@ -89,7 +89,7 @@ def soak(model_dir, frames: int = 3000, threads: int | None = None, snapshot_eve
             images = list(pool[i % len(pool)])
             if drop_camera_every and i % drop_camera_every == drop_camera_every - 1:
                 images[i % len(images)] = None
-            prev_ids = set(int(v) for v in session.bank.state_dict()["instance_id"] if v >= 0)
+            prev_ids = {int(v) for v in session.bank.state_dict()["instance_id"] if v >= 0}
             prev_next = session.bank.next_id
             r = session.step(runtime.Frame(images=images, timestamp=1.7e9 + 0.5 * i, lidar2global=pose_at(i)))
             detections += len(r)
@@ -97,7 +97,7 @@ def soak(model_dir, frames: int = 3000, threads: int | None = None, snapshot_eve
                 fail("nan", f"frame {i}: NaN/Inf in the result")
             ids = r.track_ids
             new_ids = ids[ids >= prev_next] if not r.first_frame else ids
-            reused = sorted(set(int(v) for v in ids) - prev_ids - set(int(v) for v in new_ids))
+            reused = sorted({int(v) for v in ids} - prev_ids - {int(v) for v in new_ids})
             if (ids < 0).any() or len(set(ids.tolist())) != len(ids) or reused or (ids >= session.bank.next_id).any():
                 fail("ids", f"frame {i}: ids {sorted(ids.tolist())[:8]}... not unique/carried/new "
                             f"(reused {reused[:5]}, next_id {prev_next} -> {session.bank.next_id})")

@@ -25,7 +25,7 @@ class InputError(ValueError):
     def __reduce__(self):  # pickles (Ray, multiprocessing) with its fields
         return (InputError, (self.field, self.detail, self.file))
 
-    def within(self, prefix: str | None = None, file=None) -> "InputError":
+    def within(self, prefix: str | None = None, file=None) -> InputError:
         """The same error with `prefix` put before the field (``bank`` + ``next_id`` -> ``bank.next_id``)
         and `file` as the file (kept when None)."""
         field = self.field

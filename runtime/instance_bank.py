@@ -46,29 +46,29 @@ Tie rule of every top-k: see ``runtime.decode`` (stable descending sort, lower s
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 
-from .errors import InputError
-from .rig import check_rigid
 from .decode import (
     ANCHOR_DIM,
     COS_YAW,
-    H,
     SIN_YAW,
     VX,
     VZ,
+    Detections,
+    H,
     W,
     X,
     Z,
-    Detections,
     check_array,
     decode,
     sigmoid,
     topk_indices,
 )
+from .errors import InputError
+from .rig import check_rigid
 
 TRACKING_POLICIES = ("paper", "official")
 # The largest id counter a loaded state may hold: far beyond any drive (900 new ids a frame at
@@ -545,7 +545,7 @@ def _as_array(key: str, value) -> np.ndarray:
     """np.asarray(value), refusing what numpy cannot make into a plain array."""
     try:
         a = np.asarray(value)
-    except Exception as exc:  # noqa: BLE001 - ragged lists, objects whose __array__ raises
+    except Exception as exc:  # noqa: BLE001 (ragged lists, objects whose __array__ raises)
         raise InputError(key, f"expected an array, got {type(value).__name__} ({exc.__class__.__name__})") from None
     return a
 

@@ -56,7 +56,13 @@ from pathlib import Path
 import numpy as np
 
 from runtime.errors import InputError
-from runtime.preprocess import CropPolicy, Preprocessor, augmentation_matrix, check_size, resize_crop_params
+from runtime.preprocess import (
+    CropPolicy,
+    Preprocessor,
+    augmentation_matrix,
+    check_size,
+    resize_crop_params,
+)
 from runtime.schema import check, load_schema, read_json
 
 RIG_FORMAT = "sparse4d-edge/rig"
@@ -144,7 +150,7 @@ class Camera:
             self.image_size = tuple(self.image_size)
 
     @classmethod
-    def from_ego(cls, name, intrinsics, cam2ego, lidar2ego, image_size) -> "Camera":
+    def from_ego(cls, name, intrinsics, cam2ego, lidar2ego, image_size) -> Camera:
         """Camera from ego-frame calibration: cam2lidar = inv(lidar2ego) · cam2ego, all [4, 4]."""
         cam2ego = check_rigid(f"{name}.cam2ego", cam2ego)
         lidar2ego = check_rigid(f"{name}.lidar2ego", lidar2ego)
@@ -247,7 +253,7 @@ class Rig:
         Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
 
     @classmethod
-    def from_dict(cls, d) -> "Rig":
+    def from_dict(cls, d) -> Rig:
         """The rig of a parsed rig JSON document; InputError naming the field (see rig.schema.json)."""
         check(d, load_schema("rig"))
         cams = [Camera(c["name"], c["intrinsics"], c["cam2lidar"], c["image_size"]) for c in d["cameras"]]
@@ -259,7 +265,7 @@ class Rig:
         )
 
     @classmethod
-    def from_json(cls, path) -> "Rig":
+    def from_json(cls, path) -> Rig:
         """Read a rig JSON file; runtime.InputError naming the file and the field for any bad content
         (FileNotFoundError when there is no file)."""
         doc = read_json(path, MAX_RIG_BYTES)

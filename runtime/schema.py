@@ -46,7 +46,7 @@ TYPE_WORDS = {"object": "an object", "array": "a list", "string": "a string", "i
               "number": "a number", "boolean": "true or false", "null": "null"}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_schema(name: str) -> dict:
     """runtime/schemas/<name>.schema.json, with every keyword checked to be one this module applies."""
     schema = json.loads((SCHEMA_DIR / f"{name}.schema.json").read_text())

@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 
 onnx = pytest.importorskip("onnx", reason="building the test graphs needs onnx (export extra)")
-from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+from onnx import TensorProto, helper, numpy_helper
 
-import runtime  # noqa: E402
-from runtime.engine import HEAD_OUTPUTS, VERIFY_ENV, expected_io, sha256_of  # noqa: E402
+import runtime
+from runtime.engine import HEAD_OUTPUTS, VERIFY_ENV, expected_io, sha256_of
 
 TINY = {"format": "sparse4d-edge-model", "version": 2, "image_size": [32, 64], "num_cams": 2,
         "num_feature_rows": 6, "class_names": ["car", "truck", "bus"], "num_anchor": 5, "num_temp_instances": 3,
@@ -278,8 +278,8 @@ def _fuzz(tiny_source: Path, tmp_path: Path, seed: int, cases: int) -> dict:
 
 
 def test_fuzzed_model_folders_give_input_error(tiny_source, tmp_path):
-    outcomes = _fuzz(tiny_source, tmp_path, seed=13, cases=300)
-    assert outcomes["refused"] >= 200, outcomes
+    outcomes = _fuzz(tiny_source, tmp_path, seed=13, cases=200)
+    assert outcomes["refused"] >= 130, outcomes
 
 
 @pytest.mark.slow

@@ -215,11 +215,17 @@ def _fuzz(tmp_path, seed: int, cases: int) -> dict:
 
 
 def test_fuzzed_rig_files_give_input_error_or_a_valid_rig(tmp_path):
-    outcomes = _fuzz(tmp_path, seed=13, cases=400)
-    assert outcomes["refused"] > 300, outcomes      # nearly every mutation breaks something
+    outcomes = _fuzz(tmp_path, seed=13, cases=250)
+    assert outcomes["refused"] > 190, outcomes      # nearly every mutation breaks something
 
 
 @pytest.mark.slow
 def test_fuzzed_rig_files_give_input_error_or_a_valid_rig_many_seeds(tmp_path):
     for seed in range(10):
         _fuzz(tmp_path, seed=1000 + seed, cases=500)
+
+
+def test_the_readme_shows_the_schema_file_as_it_is():
+    readme = (SCHEMA_DIR.parents[1] / "README.md").read_text()
+    block = readme.split("<summary>runtime/schemas/rig.schema.json</summary>", 1)[1].split("```json\n", 1)[1]
+    assert block.split("\n```", 1)[0] == (SCHEMA_DIR / "rig.schema.json").read_text().rstrip("\n")

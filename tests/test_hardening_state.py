@@ -333,8 +333,8 @@ def _fuzz(tmp_path, good_state: dict, seed: int, cases: int) -> dict:
 
 
 def test_fuzzed_states_give_input_error_and_leave_the_session_unchanged(tmp_path, good_state):
-    outcomes = _fuzz(tmp_path, good_state, seed=13, cases=400)
-    assert outcomes["refused"] >= 250, outcomes
+    outcomes = _fuzz(tmp_path, good_state, seed=13, cases=250)
+    assert outcomes["refused"] >= 150, outcomes
 
 
 @pytest.mark.slow

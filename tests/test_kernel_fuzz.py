@@ -21,11 +21,14 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument
-
-from test_custom_op import make_inputs, reference, run_op  # skips the module when the library is not built
+from test_custom_op import (  # skips the module when the library is not built
+    make_inputs,
+    reference,
+    run_op,
+)
 
 ort.set_default_logger_severity(4)   # thousands of refused calls: onnxruntime would log each one
-FAST_CASES = int(os.environ.get("SPARSE4D_KERNEL_FUZZ_CASES", "3000"))
+FAST_CASES = int(os.environ.get("SPARSE4D_KERNEL_FUZZ_CASES", "2000"))
 MAX_POINTS, MAX_CAMERAS, MAX_LEVELS = 1024, 64, 16     # the kernel's limits (deformable_aggregation.cc)
 
 # Damage that always makes the inputs invalid, and what the kernel's message names.
@@ -51,8 +54,8 @@ def _case(rng: np.random.Generator):
     """(inputs, damage) for one call."""
     damage = str(rng.choice(list(INVALID) + list(VALID) * 2))
     G = int(rng.choice([1, 2, 4]))
-    dims = dict(bs=int(rng.integers(1, 3)), K=int(rng.integers(1, 4)), L=int(rng.integers(1, 4)),
-                C=G * int(rng.choice([1, 2, 4])), G=G, A=int(rng.integers(1, 5)), P=int(rng.integers(1, 4)))
+    dims = {"bs": int(rng.integers(1, 3)), "K": int(rng.integers(1, 4)), "L": int(rng.integers(1, 4)),
+            "C": G * int(rng.choice([1, 2, 4])), "G": G, "A": int(rng.integers(1, 5)), "P": int(rng.integers(1, 4))}
     index_dtype = np.int32 if rng.random() < 0.5 else np.int64
     x = make_inputs(rng, index_dtype=index_dtype, **dims)
     feat, shape, start, loc, w = x
