@@ -34,9 +34,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -138,7 +138,7 @@ class GroundTruth:
     def __len__(self) -> int:
         return int(self.labels.shape[0])
 
-    def subset(self, mask) -> "GroundTruth":
+    def subset(self, mask) -> GroundTruth:
         """The boxes where `mask` ([N] bool or an index array) selects."""
         return GroundTruth(**{k: getattr(self, k)[mask] for k in self.__dataclass_fields__})
 

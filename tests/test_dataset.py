@@ -8,6 +8,7 @@ and the pixels of the projected box centres.
 """
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 from pathlib import Path
@@ -143,7 +144,7 @@ def write_tiny_dataset(root: Path, version: str = VERSION) -> dict:
             expected["samples"][tok] = dict(poses=poses, boxes=boxes, timestamp=ts, scene=scene_name)
         expected["scenes"].append((scene_name, tokens))
     for inst_token, anns in ann_by_instance.items():
-        for a, b in zip(anns, anns[1:]):
+        for a, b in itertools.pairwise(anns):
             a["next"], b["prev"] = b["token"], a["token"]
         name = inst_token.rsplit("-", 1)[1]
         tables["instance"].append(dict(token=inst_token, category_token=f"cat_{INSTANCES[name][0]}",
@@ -249,7 +250,7 @@ def test_rig_comes_from_calibrated_sensor(tiny):
 
 
 def test_ground_truth_in_the_lidar_frame_with_devkit_names_and_velocity(tiny):
-    root, exp = tiny
+    root, _ = tiny
     ds = NuScenesDataset(root)
     kfs = list(ds.keyframes("scene-b"))
     gt = kfs[1].gt
@@ -286,7 +287,7 @@ def test_category_mapping_follows_the_devkit_rules():
 
 
 def test_frame_loads_the_images_only_when_asked(tiny):
-    root, exp = tiny
+    root, _ = tiny
     kf = next(NuScenesDataset(root).keyframes("scene-a"))
     frame = kf.frame()
     assert len(frame.images) == 6 and frame.images[3].shape == (*IMAGE_HW, 3) and frame.images[3].dtype == np.uint8

@@ -13,7 +13,12 @@ from test_dataset import write_tiny_dataset
 
 from runtime.apps.eval import main
 from runtime.dataset import NuScenesDataset
-from runtime.nuscenes_io import FrameDetections, Sample, write_detection_json, write_tracking_json
+from runtime.nuscenes_io import (
+    FrameDetections,
+    Sample,
+    write_detection_json,
+    write_tracking_json,
+)
 
 
 @pytest.fixture(scope="module")

@@ -73,7 +73,7 @@ def devkit_python(progress=None) -> Path:
         subprocess.run([sys.executable, "-m", "venv", str(tmp)], check=True, capture_output=True, timeout=120)
         pip = [str(_venv_python(tmp)), "-m", "pip", "install", "-q", "--disable-pip-version-check"]
         done = subprocess.run(pip + ["--retries", "1", "--timeout", "20", DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS],
-                              capture_output=True, text=True, timeout=900)
+                              capture_output=True, text=True, timeout=900, check=False)
     except (subprocess.SubprocessError, OSError) as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         raise DevkitUnavailable(f"cannot make a venv for {DEVKIT_REQUIREMENT}: {exc}") from None

@@ -207,8 +207,9 @@ def main(argv=None) -> int:
         return 1
     for line in summary_lines(metrics):
         print(line)
-    print(f"[{PROG}] wrote {Path(args.out) / 'metrics.json'} and the devkit's plots under {args.out}/detection/plots"
-          + (f" and {args.out}/tracking/plots" if args.tracking else ""), file=sys.stderr)
+    plots = "" if args.no_plots else (f", plots under {args.out}/detection/plots"
+                                      + (f" and {args.out}/tracking/plots" if args.tracking else ""))
+    print(f"[{PROG}] wrote {Path(args.out) / 'metrics.json'}{plots}", file=sys.stderr)
     return 0
 
 

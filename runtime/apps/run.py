@@ -1,0 +1,382 @@
+"""sparse4d-run: runtime.Session over the scenes of a nuScenes-layout dataset -> nuScenes submissions.
+
+    sparse4d-run --data DIR --split val --model MODEL_DIR --out OUT [--tracking paper|official] [--threads T]
+
+One fresh Session per scene (rig from calibrated_sensor, per-keyframe lidar2img with each
+camera's own ego pose, as nuScenes needs), scenes and keyframes in temporal order. Each scene is
+written atomically (temporary file + os.replace) to OUT/scenes/<scene>.json as soon as it ends;
+a rerun skips the scenes already there, so an interrupt (Ctrl-C, kill -9) loses at most the
+scene in progress and never leaves a half-written file that a rerun would trust. At the end the
+scenes are merged, in dataset order, into OUT/results_nusc.json (detection) and
+OUT/tracking_nusc.json (tracking) by the runtime.nuscenes_io writers.
+
+The pieces are reused by the Ray path (runtime.apps.fleet, `--ray [ADDRESS]`):
+run_scene -> SceneResult, write_scene_result, finished_scenes, merge_results.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from runtime.nuscenes_io import (
+    FrameDetections,
+    Sample,
+    write_detection_json,
+    write_json_atomic,
+    write_tracking_json,
+)
+
+PROG = "sparse4d-run"
+SCENE_FORMAT = "sparse4d-edge/scene-result"
+SCENE_VERSION = 1
+RUN_FILE = "run.json"
+DETECTION_FILE = "results_nusc.json"
+TRACKING_FILE = "tracking_nusc.json"
+TRACKING_MODES = ("paper", "official")
+
+
+@dataclass
+class SceneResult:
+    """The Session's output over one scene, JSON-able.
+
+    samples: one dict per keyframe in temporal order: token, timestamp, lidar2ego and ego2global
+    ([4, 4] lists), boxes [N, 10], scores [N], cls_scores [N], labels [N], track_ids [N] (lists;
+    the Result fields, lidar frame). step_s: seconds in Session.step per frame; load_s: image reading.
+    """
+
+    scene: str
+    tracking: str
+    samples: list[dict]
+    step_s: list[float] = field(default_factory=list)
+    load_s: list[float] = field(default_factory=list)
+
+    @property
+    def frames(self) -> int:
+        return len(self.samples)
+
+
+def run_scene(engine, dataset, scene_name: str, tracking: str = "paper", on_frame=None) -> SceneResult:
+    """Run one scene with a fresh runtime.Session, keyframes in temporal order.
+
+    engine: runtime.Engine; dataset: runtime.dataset.NuScenesDataset; on_frame: optional
+    callable(frame_index, seconds) after each frame (progress).
+    """
+    import runtime
+
+    if tracking not in TRACKING_MODES:
+        raise ValueError(f"tracking: expected one of {list(TRACKING_MODES)}, got {tracking!r}")
+    rig = dataset.rig(scene_name, input_size=tuple(engine.image_size))
+    session = runtime.Session(engine, rig=rig, tracking=tracking)
+    result = SceneResult(scene=dataset.scene_named(scene_name).name, tracking=tracking, samples=[])
+    for kf in dataset.keyframes(scene_name):
+        t0 = time.perf_counter()
+        frame = kf.frame()
+        t1 = time.perf_counter()
+        r = session.step(frame)
+        t2 = time.perf_counter()
+        result.samples.append({
+            "token": kf.token,
+            "timestamp": kf.timestamp,
+            "lidar2ego": kf.lidar2ego.tolist(),
+            "ego2global": kf.ego2global.tolist(),
+            "boxes": np.asarray(r.boxes, np.float64).tolist(),
+            "scores": np.asarray(r.scores, np.float64).tolist(),
+            "cls_scores": np.asarray(r.cls_scores, np.float64).tolist(),
+            "labels": np.asarray(r.labels, np.int64).tolist(),
+            "track_ids": np.asarray(r.track_ids, np.int64).tolist(),
+        })
+        result.load_s.append(t1 - t0)
+        result.step_s.append(t2 - t1)
+        if on_frame is not None:
+            on_frame(len(result.samples) - 1, t2 - t0)
+    return result
+
+
+def _scene_path(out_dir, scene_name: str) -> Path:
+    if not scene_name or "/" in scene_name or "\\" in scene_name or scene_name.startswith("."):
+        raise ValueError(f"scene_name: expected a plain file name, got {scene_name!r}")
+    return Path(out_dir) / "scenes" / f"{scene_name}.json"
+
+
+def write_scene_result(out_dir, scene_name: str, result: SceneResult) -> Path:
+    """Write OUT/scenes/<scene>.json atomically; returns the path. Timings are not written."""
+    path = _scene_path(out_dir, scene_name)
+    write_json_atomic(path, {"format": SCENE_FORMAT, "version": SCENE_VERSION, "scene": scene_name,
+                             "tracking": result.tracking, "samples": result.samples})
+    return path
+
+
+def read_scene_result(path) -> dict:
+    """The JSON of a scene file; ValueError naming the file if it is not one."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a readable scene result ({exc})") from None
+    if not isinstance(data, dict) or data.get("format") != SCENE_FORMAT or data.get("version") != SCENE_VERSION:
+        raise ValueError(f"{path}: expected format {SCENE_FORMAT!r} version {SCENE_VERSION}")
+    return data
+
+
+def finished_scenes(out_dir) -> set[str]:
+    """Names of the scenes with a complete OUT/scenes/<scene>.json (temporary files are ignored)."""
+    folder = Path(out_dir) / "scenes"
+    if not folder.is_dir():
+        return set()
+    return {p.stem for p in folder.glob("*.json") if not p.name.startswith(".")}
+
+
+def merge_results(out_dir, dataset) -> dict:
+    """Merge the finished scenes of `dataset` (in its order) into OUT/results_nusc.json and
+    OUT/tracking_nusc.json with the runtime.nuscenes_io writers (atomic).
+
+    Returns {"scenes": merged names, "missing": names without a scene file, "samples": count}.
+    ValueError naming the file when a scene file does not hold that scene's keyframes.
+    """
+    out_dir = Path(out_dir)
+    done = finished_scenes(out_dir)
+    samples: dict[str, Sample] = {}
+    merged, missing = [], []
+    for scene in dataset.scenes:
+        if scene.name not in done:
+            missing.append(scene.name)
+            continue
+        path = _scene_path(out_dir, scene.name)
+        data = read_scene_result(path)
+        tokens = [s["token"] for s in data["samples"]]
+        if tokens != scene.sample_tokens:
+            raise ValueError(f"{path}: holds keyframes {tokens[:2]}... but scene {scene.name!r} of the dataset has "
+                             f"{scene.sample_tokens[:2]}... ({len(tokens)} vs {len(scene.sample_tokens)}): "
+                             "another dataset's run in the same --out?")
+        for s in data["samples"]:
+            res = FrameDetections(
+                boxes=np.asarray(s["boxes"], np.float64).reshape(-1, 10),
+                scores=np.asarray(s["scores"], np.float64),
+                cls_scores=np.asarray(s["cls_scores"], np.float64),
+                labels=np.asarray(s["labels"], np.int64),
+                track_ids=np.asarray(s["track_ids"], np.int64),
+            )
+            samples[s["token"]] = Sample(res, np.asarray(s["lidar2ego"]), np.asarray(s["ego2global"]))
+        merged.append(scene.name)
+    write_detection_json(out_dir / DETECTION_FILE, samples)
+    write_tracking_json(out_dir / TRACKING_FILE, samples)
+    return {"scenes": merged, "missing": missing, "samples": len(samples)}
+
+
+# -- the CLI -----------------------------------------------------------------------------------
+
+
+class InputError(ValueError):
+    """Bad command-line input: printed as one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Run runtime.Session over the scenes of a nuScenes-layout dataset (one fresh Session per "
+                    "scene, temporal order) and write the nuScenes detection and tracking submissions.",
+    )
+    p.add_argument("--data", required=True, help="dataset root (DIR/<version>/*.json, DIR/samples/...)")
+    p.add_argument("--version", default=None, help="table folder, e.g. v1.0-mini (default: the single v1.0-* in DIR)")
+    p.add_argument("--split", default=None,
+                   help="a split of DIR/<version>/splits.json (e.g. val) or a JSON file of scene names "
+                        "(default: every scene)")
+    p.add_argument("--model", required=True, help="model folder written by sparse4d-export")
+    p.add_argument("--out", required=True, help="output folder: scenes/<scene>.json, results_nusc.json, tracking_nusc.json")
+    p.add_argument("--tracking", choices=TRACKING_MODES, default="paper",
+                   help="paper: Algorithm 1 as printed (default); official: the released code's ids")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: its choice)")
+    p.add_argument("--scenes", nargs="+", default=None, metavar="NAME", help="only these scenes of the split")
+    p.add_argument("--no-bar", action="store_true", help="plain progress lines even when tqdm is installed")
+    ray = p.add_argument_group("Ray (pip install 'sparse4d-edge[fleet]')")
+    ray.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                     help="run the scenes on a Ray pool: no ADDRESS = a local instance, 'auto' = this node's "
+                          "cluster, or ray://HEAD:10001")
+    ray.add_argument("--workers", type=int, default=None, help="Ray actors (default: CPUs // --threads-per-worker)")
+    ray.add_argument("--threads-per-worker", type=int, default=1, help="onnxruntime threads per Ray actor")
+    ray.add_argument("--max-retries", type=int, default=2, help="reruns of a scene whose Ray worker died")
+    return p
+
+
+def _model_key(model_dir: Path) -> str:
+    path = model_dir / "manifest.json"
+    if not path.is_file():
+        raise InputError(f"--model: no manifest.json in {model_dir} (run sparse4d-export first)")
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def prepare_out(out_dir, model_dir, dataset, tracking: str, names) -> set[str]:
+    """Make OUT ready for a run of scenes `names` and return the scenes already finished there.
+
+    Removes the temporary files a killed run left (never trusted), and records what makes the
+    scene files in OUT/run.json (model manifest sha256, tracking mode, dataset, version). A
+    rerun with other settings over finished scenes raises InputError instead of mixing them.
+    """
+    out_dir = Path(out_dir)
+    config = {"format": "sparse4d-edge/run", "model_manifest_sha256": _model_key(Path(model_dir)),
+              "tracking": tracking, "data": str(Path(dataset.dataroot).resolve()), "version": dataset.version}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scenes_dir = out_dir / "scenes"
+    if scenes_dir.is_dir():
+        for stale in scenes_dir.glob(".*.tmp*"):
+            stale.unlink()
+    done = finished_scenes(out_dir)
+    ours = done & set(names)
+    path = out_dir / RUN_FILE
+    if path.is_file() and ours:
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            old = {}
+        diff = [k for k in config if old.get(k) != config[k]]
+        if diff:
+            k = diff[0]
+            raise InputError(f"--out: {out_dir} holds {len(ours)} scenes made with {k} = {old.get(k)!r}, not "
+                             f"{config[k]!r}; use another --out (or delete {scenes_dir})")
+    write_json_atomic(path, config)
+    return done
+
+
+class _Progress:
+    """tqdm over the frames when tqdm is installed (and wanted), else one line per scene."""
+
+    def __init__(self, total_frames: int, total_scenes: int, bar: bool):
+        self.total_scenes, self.bar = total_scenes, None
+        self.frames, self.seconds = 0, 0.0
+        if bar:
+            try:
+                from tqdm import tqdm
+            except ImportError:
+                tqdm = None
+            if tqdm is not None:
+                self.bar = tqdm(total=total_frames, unit="frame", desc=f"scene 0/{total_scenes}", file=sys.stderr)
+
+    def scene_started(self, index: int, name: str, frames: int) -> None:
+        if self.bar is not None:
+            self.bar.set_description(f"scene {index}/{self.total_scenes} {name}")
+        else:
+            print(f"[{PROG}] scene {index}/{self.total_scenes} {name}: {frames} frames", file=sys.stderr, flush=True)
+
+    def frame_done(self, seconds: float) -> None:
+        self.frames += 1
+        self.seconds += seconds
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(fps=f"{self.fps:.2f}")
+
+    def scene_done(self, name: str, result: SceneResult) -> None:
+        wall = sum(result.step_s) + sum(result.load_s)
+        line = (f"[{PROG}] {name}: {result.frames} frames in {wall:.1f} s "
+                f"({result.frames / wall if wall else 0:.2f} FPS; running {self.fps:.2f} FPS)")
+        if self.bar is not None:
+            self.bar.write(line, file=sys.stderr)
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _run_ray(args) -> int:
+    try:
+        from runtime.apps import fleet
+    except ImportError as exc:
+        raise InputError(f"--ray: the Ray path (runtime.apps.fleet) is not available: {exc}") from None
+    return fleet.run_on_ray(args.model, args.data, args.out, version=args.version, split=args.split,
+                            tracking=args.tracking, address=None if args.ray == "local" else args.ray,
+                            workers=args.workers, threads_per_worker=args.threads_per_worker,
+                            max_retries=args.max_retries, scenes=args.scenes, progress=not args.no_bar)
+
+
+def _run(args) -> int:
+    from runtime.dataset import NuScenesDataset
+
+    if args.threads is not None and args.threads < 1:
+        raise InputError(f"--threads: expected a positive int, got {args.threads}")
+    model_dir, out_dir = Path(args.model), Path(args.out)
+    _model_key(model_dir)  # a model folder, before the dataset is read
+    dataset = NuScenesDataset(args.data, version=args.version, split=args.split)
+    names = [s.name for s in dataset.scenes]
+    if args.scenes is not None:
+        unknown = [n for n in args.scenes if n not in names]
+        if unknown:
+            raise InputError(f"--scenes: {unknown[0]!r} is not a scene of the split (scenes: {names})")
+        names = [n for n in names if n in set(args.scenes)]
+    if not names:
+        raise InputError(f"--split: no scenes in split {args.split!r} of {args.data}")
+    done = prepare_out(out_dir, model_dir, dataset, args.tracking, names)
+    if args.ray is not None:
+        return _run_ray(args)
+
+    import runtime
+
+    engine = runtime.Engine(model_dir, threads=args.threads)
+    if engine.num_cams != len(dataset.camera_channels):
+        raise InputError(f"--model: the model takes {engine.num_cams} cameras, the dataset has "
+                         f"{len(dataset.camera_channels)} ({dataset.camera_channels})")
+    todo = [n for n in names if n not in done]
+    frames_of = {s.name: len(s.sample_tokens) for s in dataset.scenes}
+    print(f"[{PROG}] {dataset.dataroot} {dataset.version} split {args.split or 'all'}: {len(names)} scenes, "
+          f"{sum(frames_of[n] for n in names)} frames; {len(names) - len(todo)} done before; model {model_dir} "
+          f"({engine.image_size[0]}x{engine.image_size[1]}, {args.tracking} tracking)", file=sys.stderr, flush=True)
+    progress = _Progress(sum(frames_of[n] for n in todo), len(todo), bar=not args.no_bar)
+    step_s, load_s = [], []
+    try:
+        for i, name in enumerate(todo, 1):
+            progress.scene_started(i, name, frames_of[name])
+            result = run_scene(engine, dataset, name, tracking=args.tracking,
+                               on_frame=lambda _i, s: progress.frame_done(s))
+            write_scene_result(out_dir, name, result)
+            step_s += result.step_s
+            load_s += result.load_s
+            progress.scene_done(name, result)
+    except KeyboardInterrupt:
+        progress.close()
+        print(f"[{PROG}] interrupted: {len(finished_scenes(out_dir) & set(names))}/{len(names)} scenes are in "
+              f"{out_dir / 'scenes'}; rerun the same command to continue", file=sys.stderr)
+        return 130
+    progress.close()
+    merged = merge_results(out_dir, dataset)
+    frames = len(step_s)
+    summary = {
+        "scenes_run": len(todo), "frames_run": frames, "scenes_merged": len(merged["scenes"]),
+        "missing_scenes": merged["missing"],
+        "fps_end_to_end": frames / (sum(step_s) + sum(load_s)) if frames else None,
+        "fps_session_step": frames / sum(step_s) if frames else None,
+        "step_ms_median": 1000 * float(np.median(step_s)) if frames else None,
+        "threads": args.threads,
+    }
+    write_json_atomic(out_dir / "run_summary.json", summary)
+    if frames:
+        print(f"[{PROG}] {frames} frames: {summary['fps_end_to_end']:.2f} FPS end to end (image reading + "
+              f"Session.step), {summary['fps_session_step']:.2f} FPS in Session.step "
+              f"(median {summary['step_ms_median']:.0f} ms)", file=sys.stderr)
+    print(f"[{PROG}] wrote {out_dir / DETECTION_FILE} and {out_dir / TRACKING_FILE} "
+          f"({merged['samples']} samples, {len(merged['scenes'])} scenes)")
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from runtime.dataset import DatasetError
+
+    try:
+        return _run(args)
+    except (InputError, DatasetError, FileNotFoundError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,180 @@
+"""sparse4d-run over the tiny nuScenes-layout dataset of test_dataset (2 scenes x 3 keyframes).
+
+The model is the session's 64x192 untrained export (slow). The unit pieces that the Ray path
+reuses (run_scene, write_scene_result, finished_scenes, merge_results) are tested here too.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_dataset import write_tiny_dataset
+
+from runtime.apps.run import (
+    SceneResult,
+    finished_scenes,
+    main,
+    merge_results,
+    run_scene,
+    write_scene_result,
+)
+from runtime.dataset import NuScenesDataset
+from runtime.nuscenes_io import Sample, write_detection_json
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    write_tiny_dataset(root)
+    return root
+
+
+def run_cli(capsys, *argv):
+    rc = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+# --- bad input: one line, exit 2, nothing trusted under OUT ---
+
+
+def test_model_without_manifest_exits_2(tiny, tmp_path, capsys):
+    rc, _, err = run_cli(capsys, "--data", tiny, "--model", tmp_path, "--out", tmp_path / "o")
+    assert rc == 2 and err.strip() == f"sparse4d-run: error: --model: no manifest.json in {tmp_path} (run sparse4d-export first)"
+
+
+def test_unknown_split_exits_2_listing_the_splits(tiny, tmp_path, capsys):
+    (tmp_path / "manifest.json").write_text("{}")
+    rc, _, err = run_cli(capsys, "--data", tiny, "--split", "mini_val", "--model", tmp_path, "--out", tmp_path / "o")
+    assert rc == 2 and "split 'mini_val'" in err and "available splits: ['train', 'val']" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_scene_files_are_atomic_and_temporaries_are_never_trusted(tmp_path):
+    result = SceneResult(scene="scene-x", tracking="paper", samples=[{"token": "t"}])
+    path = write_scene_result(tmp_path, "scene-x", result)
+    assert path == tmp_path / "scenes" / "scene-x.json"
+    assert json.loads(path.read_text())["samples"] == [{"token": "t"}]
+    (tmp_path / "scenes" / ".scene-y.json.tmp123").write_text('{"format": "sparse4d-edge/scene-res')  # killed writer
+    assert finished_scenes(tmp_path) == {"scene-x"}
+    assert list((tmp_path / "scenes").glob(".*")) != []
+    assert not [p for p in (tmp_path / "scenes").iterdir() if p.name.startswith(".scene-x")]
+
+
+# --- running ---
+
+
+def test_run_writes_scene_files_and_the_merged_submissions_in_order(tiny, small_model_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc, _, err = run_cli(capsys, "--data", tiny, "--model", small_model_dir, "--out", out, "--threads", "1",
+                         "--no-bar")
+    assert rc == 0, err
+    assert finished_scenes(out) == {"scene-a", "scene-b"}
+    det = json.loads((out / "results_nusc.json").read_text())
+    trk = json.loads((out / "tracking_nusc.json").read_text())
+    ds = NuScenesDataset(tiny)
+    assert list(det["results"]) == ds.sample_tokens == list(trk["results"])
+    assert det["meta"]["use_camera"] is True
+    assert "scene 2/2 scene-b: 3 frames" in err and "FPS" in err
+    summary = json.loads((out / "run_summary.json").read_text())
+    assert summary["frames_run"] == 6 and summary["fps_end_to_end"] > 0
+
+    # A rerun skips every finished scene and rewrites byte-identical submissions.
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in (out / "scenes").iterdir()}
+    det_bytes = (out / "results_nusc.json").read_bytes()
+    rc, _, err = run_cli(capsys, "--data", tiny, "--model", small_model_dir, "--out", out, "--no-bar")
+    assert rc == 0 and "2 done before" in err
+    assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in (out / "scenes").iterdir()} == before
+    assert (out / "results_nusc.json").read_bytes() == det_bytes
+
+    # Other settings into the same --out are refused rather than mixed.
+    rc, _, err = run_cli(capsys, "--data", tiny, "--model", small_model_dir, "--out", out, "--tracking", "official")
+    assert rc == 2 and "made with tracking = 'paper', not 'official'" in err
+
+
+def test_run_scene_feeds_the_session_the_per_frame_projection(tiny, small_model_dir, tmp_path):
+    import runtime
+
+    # Official tracking: the untrained model's 300 outputs every frame (paper mode keeps none of them).
+    engine = runtime.Engine(small_model_dir, threads=1)
+    ds = NuScenesDataset(tiny, split="val")
+    result = run_scene(engine, ds, "scene-b", tracking="official")
+    assert [s["token"] for s in result.samples] == ds.scenes[0].sample_tokens
+    assert all(len(s["boxes"]) > 0 for s in result.samples)
+
+    def fresh():
+        return runtime.Session(engine, rig=ds.rig("scene-b", input_size=engine.image_size), tracking="official")
+
+    # The same Session driven by hand with the keyframes' own lidar2img gives the same boxes ...
+    session = fresh()
+    for s, kf in zip(result.samples, ds.keyframes("scene-b")):
+        r = session.step(kf.frame())
+        np.testing.assert_array_equal(np.asarray(s["boxes"], np.float32).reshape(-1, 10), r.boxes)
+        np.testing.assert_array_equal(s["track_ids"], r.track_ids)
+    # ... and the rig-only projection (one ego pose for all cameras) does not.
+    frame = next(iter(ds.keyframes("scene-b"))).frame()
+    frame.lidar2img = None
+    r = fresh().step(frame)
+    assert not np.array_equal(np.asarray(result.samples[0]["boxes"], np.float32).reshape(-1, 10), r.boxes)
+
+    # merge_results gives what the writer gives from the Session's results directly.
+    write_scene_result(tmp_path, "scene-b", result)
+    merged = merge_results(tmp_path, ds)
+    assert merged == {"scenes": ["scene-b"], "missing": [], "samples": 3}
+    session = fresh()
+    direct = {kf.token: Sample(session.step(kf.frame()), kf.lidar2ego, kf.ego2global) for kf in ds.keyframes("scene-b")}
+    written = write_detection_json(tmp_path / "direct.json", direct)
+    assert sum(len(v) for v in written["results"].values()) > 0
+    assert (tmp_path / "results_nusc.json").read_bytes() == (tmp_path / "direct.json").read_bytes()
+
+
+def test_kill_9_loses_at_most_the_scene_in_progress(tiny, small_model_dir, tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "runtime.apps.run", "--data", str(tiny), "--model", str(small_model_dir),
+           "--out", str(out), "--threads", "1", "--no-bar"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while not (out / "scenes" / "scene-a.json").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = finished_scenes(out)
+    assert "scene-a" in done
+    for name in done:  # whatever the moment of the kill, every trusted file is whole
+        assert json.loads((out / "scenes" / f"{name}.json").read_text())["scene"] == name
+    rc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600, check=False)
+    assert rc.returncode == 0, rc.stderr[-2000:]
+    assert finished_scenes(out) == {"scene-a", "scene-b"}
+    assert not list((out / "scenes").glob(".*"))
+    clean = tmp_path / "clean"
+    rc = subprocess.run([*cmd[:-5], "--out", str(clean), "--threads", "1", "--no-bar"], cwd=REPO, capture_output=True,
+                        text=True, timeout=600, check=False)
+    assert rc.returncode == 0, rc.stderr[-2000:]
+    assert (out / "results_nusc.json").read_bytes() == (clean / "results_nusc.json").read_bytes()
+    assert (out / "tracking_nusc.json").read_bytes() == (clean / "tracking_nusc.json").read_bytes()
+
+
+def test_missing_image_exits_2_naming_it_and_keeps_finished_scenes(tiny, small_model_dir, tmp_path, capsys):
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny, data)
+    (data / "samples" / "CAM_FRONT" / "scene-b-s1.jpg").unlink()
+    out = tmp_path / "out"
+    rc, _, err = run_cli(capsys, "--data", data, "--model", small_model_dir, "--out", out, "--no-bar")
+    assert rc == 2
+    assert err.strip().splitlines()[-1] == (
+        f"sparse4d-run: error: {data / 'samples/CAM_FRONT/scene-b-s1.jpg'}: missing image of sample_data "
+        "'sd-scene-b-s1-CAM_FRONT' (CAM_FRONT, sample 'scene-b-s1')")
+    assert finished_scenes(out) == {"scene-a"}
+    assert not (out / "results_nusc.json").exists()
