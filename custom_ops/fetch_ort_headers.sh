@@ -1,16 +1,23 @@
 #!/usr/bin/env bash
-# Fetch the onnxruntime C/C++ API headers from Debian's libonnxruntime-dev package.
+# Why this exists: the custom-op library (custom_ops/) is compiled against the onnxruntime C API
+# headers (onnxruntime_c_api.h and friends), but the onnxruntime wheel on PyPI ships no headers.
+# Debian packages them, so the build takes them from one pinned, hashed Debian package instead of
+# an unpinned download. ORT_INCLUDE_DIR (CMake variable or environment variable) always wins:
+# set it to a directory holding onnxruntime_c_api.h and this script is never run.
 #
 #   fetch_ort_headers.sh DEST
 #
 # Result: DEST/include/onnxruntime/onnxruntime_c_api.h (and the other headers).
 #
-# Debian 13 ("trixie") ships libonnxruntime-dev 1.21. Older Debian releases do not
-# list it, so this script runs apt-get with a private state (its own sources list,
-# package lists, cache and an empty dpkg status, all under DEST) pointed at suite
-# "trixie" of the Debian mirror this machine's apt is already configured with. The
-# host's apt state is never touched and nothing is installed: the .deb is only
-# unpacked with `dpkg -x`.
+# The pin: libonnxruntime-dev version 1.21.0+dfsg-1, architecture amd64 (the headers do not
+# depend on the architecture, so every host takes the amd64 package), SHA-256 below; a .deb with
+# another hash is refused. Debian 13 ("trixie") ships it; older releases do not list it, so this
+# script runs apt-get with a private state (its own sources list, package lists, cache and an
+# empty dpkg status, all under DEST) pointed at suite "trixie" of the Debian mirror this
+# machine's apt is already configured with. The host's apt state is never touched and nothing
+# is installed: the .deb is only unpacked with `dpkg -x`. ORT_HEADERS_DEB=FILE uses a local copy
+# of that .deb instead (for example one from snapshot.debian.org, once the mirror has moved on);
+# it must have the same SHA-256.
 #
 # The CMake build calls this only when neither ORT_INCLUDE_DIR nor a system
 # /usr/include/onnxruntime provides the headers.
@@ -18,6 +25,9 @@ set -euo pipefail
 
 SUITE="${ORT_HEADERS_SUITE:-trixie}"
 PACKAGE="libonnxruntime-dev"
+VERSION="1.21.0+dfsg-1"
+ARCH="amd64"
+SHA256="14f7d959d5deacbcf1504830d4189f91fc67382b399ed9ae9d3aa9c4050ced08"
 
 die() { echo "fetch_ort_headers: $*" >&2; exit 1; }
 
@@ -31,8 +41,30 @@ if [ -f "$DEST/include/onnxruntime/onnxruntime_c_api.h" ]; then
     exit 0
 fi
 
-command -v apt-get >/dev/null || die "apt-get not found; set ORT_INCLUDE_DIR to a directory holding onnxruntime_c_api.h"
 command -v dpkg >/dev/null || die "dpkg not found; set ORT_INCLUDE_DIR to a directory holding onnxruntime_c_api.h"
+
+unpack() {  # DEB: check the pinned SHA-256, unpack, copy the headers into DEST/include/onnxruntime
+    local deb="$1" got extract="$DEST/extract"
+    got="$(sha256sum "$deb" | awk '{print $1}')"
+    [ "$got" = "$SHA256" ] || die "$deb: SHA-256 $got, expected $SHA256 ($PACKAGE $VERSION $ARCH); refusing it"
+    rm -rf "$extract"
+    dpkg -x "$deb" "$extract"
+    [ -f "$extract/usr/include/onnxruntime/onnxruntime_c_api.h" ] \
+        || die "$deb does not contain usr/include/onnxruntime/onnxruntime_c_api.h"
+    mkdir -p "$DEST/include"
+    rm -rf "$DEST/include/onnxruntime"
+    cp -r "$extract/usr/include/onnxruntime" "$DEST/include/onnxruntime"
+    rm -rf "$extract"
+    echo "fetch_ort_headers: headers from $(basename "$deb") (sha256 $SHA256) in $DEST/include/onnxruntime"
+}
+
+if [ -n "${ORT_HEADERS_DEB:-}" ]; then
+    [ -f "$ORT_HEADERS_DEB" ] || die "ORT_HEADERS_DEB=$ORT_HEADERS_DEB: no such file"
+    unpack "$ORT_HEADERS_DEB"
+    exit 0
+fi
+
+command -v apt-get >/dev/null || die "apt-get not found; set ORT_INCLUDE_DIR to a directory holding onnxruntime_c_api.h"
 
 # --- Find the Debian mirror URI and its keyring in the host's apt configuration. ---
 # A "main archive" entry is a deb entry whose URI path ends in /debian (not
@@ -123,27 +155,20 @@ APT_OPTS=(
     -o "Acquire::Languages=none"
     -o "APT::Sandbox::User=root"
     -o "Debug::NoLocking=true"
+    -o "APT::Architecture=$ARCH"
+    -o "APT::Architectures::=$ARCH"
     -q
 )
 
-echo "fetch_ort_headers: downloading $PACKAGE from suite $SUITE of the configured Debian mirror"
+echo "fetch_ort_headers: downloading $PACKAGE $VERSION ($ARCH) from suite $SUITE of the configured Debian mirror"
 apt-get "${APT_OPTS[@]}" update >&2 || die "apt-get update (private state, suite $SUITE) failed"
-(cd "$APT_DIR/deb" && apt-get "${APT_OPTS[@]}" download "$PACKAGE" >&2) \
-    || die "apt-get download $PACKAGE failed"
+(cd "$APT_DIR/deb" && apt-get "${APT_OPTS[@]}" download "$PACKAGE:$ARCH=$VERSION" >&2) \
+    || die "apt-get download $PACKAGE=$VERSION failed (the mirror may have moved on: fetch that .deb from snapshot.debian.org and set ORT_HEADERS_DEB, or set ORT_INCLUDE_DIR)"
 
 deb=""
 for f in "$APT_DIR"/deb/"$PACKAGE"_*.deb; do
     [ -f "$f" ] && deb="$f" && break
 done
 [ -n "$deb" ] || die "no $PACKAGE .deb was downloaded"
-
-EXTRACT="$APT_DIR/extract"
-dpkg -x "$deb" "$EXTRACT"
-[ -f "$EXTRACT/usr/include/onnxruntime/onnxruntime_c_api.h" ] \
-    || die "$deb does not contain usr/include/onnxruntime/onnxruntime_c_api.h"
-
-mkdir -p "$DEST/include"
-rm -rf "$DEST/include/onnxruntime"
-cp -r "$EXTRACT/usr/include/onnxruntime" "$DEST/include/onnxruntime"
+unpack "$deb"
 rm -rf "$APT_DIR"
-echo "fetch_ort_headers: headers from $(basename "$deb") in $DEST/include/onnxruntime"
