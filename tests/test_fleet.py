@@ -187,7 +187,7 @@ def test_workers_killed_at_random_moments_still_give_the_single_process_output(c
     out = tmp_path / "out"
     chaos = KillAtRandom(seed=10, kills=3, gap_s=(1.0, 4.0))
     rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=3, max_retries=3,
-                          progress=False, monitor=chaos)
+                          progress=True, monitor=chaos)        # the bar also polls the workers' progress
     assert rc == 0
     assert chaos.killed, "the injector never found a busy worker"
     s = summary_of(out)

@@ -136,6 +136,16 @@ def materialise_model(key: str, fetch: Callable[[str], bytes], names: list[str],
     return target
 
 
+def _peak_rss_mb() -> float | None:
+    """Peak resident memory of this process in MiB (None where the platform does not say)."""
+    try:
+        import resource
+    except ImportError:
+        return None
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return kb / (1 << 20) if sys.platform == "darwin" else kb / 1024      # bytes on macOS, KiB on Linux
+
+
 # -- the actor -----------------------------------------------------------------------------------
 
 class SceneWorker:
@@ -187,12 +197,21 @@ class SceneWorker:
         return {"pid": self.pid, "node": self.node, "host": self.host, "error": self.error}
 
     def run(self, scene_name: str) -> dict:
-        """Run one whole scene -> {result (run.SceneResult), frames, busy_s, pid}."""
+        """Run one whole scene -> {result (run.SceneResult), busy_s, pid, peak_rss_mb}."""
         if self.error is not None:
             raise RuntimeError(self.error)
         t0 = time.perf_counter()
-        result = run_app.run_scene(self.engine, self.dataset, scene_name, tracking=self.tracking)
-        return {"result": result, "busy_s": time.perf_counter() - t0, "pid": self.pid}
+        self.current = (scene_name, 0)
+
+        def on_frame(i, _seconds):
+            self.current = (scene_name, i + 1)
+
+        result = run_app.run_scene(self.engine, self.dataset, scene_name, tracking=self.tracking, on_frame=on_frame)
+        return {"result": result, "busy_s": time.perf_counter() - t0, "pid": self.pid, "peak_rss_mb": _peak_rss_mb()}
+
+    def progress(self) -> tuple[str, int] | None:
+        """(scene, frames done in it) of the scene being run; answered while `run` works (2 threads)."""
+        return getattr(self, "current", None)
 
 
 # -- accounting ----------------------------------------------------------------------------------
@@ -209,6 +228,7 @@ class WorkerStats:
     frames: int = 0
     busy_s: float = 0.0
     restarts: int = 0
+    peak_rss_mb: float | None = None     # the largest of its actors' peak resident memory
 
 
 @dataclass
@@ -244,12 +264,15 @@ class FleetSummary:
                 f"({self.startup_s:.1f} s starting Ray and the workers, then {self.fps:.2f} frames/s over "
                 f"{len(self.workers)} workers x {self.threads_per_worker} threads); "
                 f"{self.scenes_skipped} skipped (done before), {self.retries} retries, {len(self.failures)} failed")
+        if self.scenes_done == 0 and not self.failures and self.scenes_skipped == self.scenes_total:
+            head = f"[fleet] all {self.scenes_total} scenes were finished by an earlier run; merged them"
         out = [head]
         for w in self.workers:
             w = w if isinstance(w, WorkerStats) else WorkerStats(**w)
             fps = w.frames / w.busy_s if w.busy_s > 0 else 0.0
             out.append(f"[fleet]   worker {w.slot} on {w.host or '?'}: {w.scenes} scenes, {w.frames} frames, "
-                       f"busy {w.busy_s:.1f} s ({fps:.2f} frames/s busy), restarts {w.restarts}")
+                       f"busy {w.busy_s:.1f} s ({fps:.2f} frames/s busy), restarts {w.restarts}"
+                       + (f", peak RSS {w.peak_rss_mb:.0f} MiB" if w.peak_rss_mb else ""))
         if self.overhead_s_per_scene is not None:
             out.append(f"[fleet] Ray overhead per scene (round trip minus busy time, mean): "
                        f"{1000 * self.overhead_s_per_scene:.1f} ms")
@@ -320,11 +343,14 @@ def _error_line(err) -> str:
 class _Progress:
     """One bar for the whole run: frames (with frames/s over the pool), scenes, retries, failures.
 
-    bar False (or no tqdm): one line per finished scene instead.
+    The frames of running scenes are counted as the workers report them (`frames_seen`) and taken
+    off again when a scene's worker dies (`scene_lost`). bar False (or no tqdm): one line per
+    ended scene instead.
     """
 
     def __init__(self, total_frames: int, total_scenes: int, bar: bool):
         self.total_scenes, self.scenes, self.frames, self.t0 = total_scenes, 0, 0, time.perf_counter()
+        self.credited: dict[str, int] = {}       # scene -> frames of it on the bar so far
         self.bar = None
         if bar:
             try:
@@ -335,13 +361,28 @@ class _Progress:
             except ImportError:
                 pass
 
-    def update(self, frames: int, retries: int, failed: int) -> None:
+    def frames_seen(self, scene: str, n: int) -> None:
+        delta = n - self.credited.get(scene, 0)
+        if self.bar is not None and delta > 0:
+            self.credited[scene] = n
+            self.bar.update(delta)
+
+    def scene_lost(self, scene: str) -> None:
+        n = self.credited.pop(scene, 0)
+        if self.bar is not None and n:
+            self.bar.update(-n)
+
+    def update(self, scene: str, frames: int, retries: int, failed: int, ok: bool = True) -> None:
+        """A scene ended: `frames` frames written (ok) or the scene failed (its frames leave the total)."""
         self.scenes += 1
-        self.frames += frames
+        self.frames += frames if ok else 0
+        credited = self.credited.pop(scene, 0)
         if self.bar is not None:
             self.bar.set_description(f"scenes {self.scenes}/{self.total_scenes}", refresh=False)
             self.bar.set_postfix(retries=retries, failed=failed, refresh=False)
-            self.bar.update(frames)
+            if not ok:
+                self.bar.total -= frames
+            self.bar.update((frames if ok else 0) - credited)
         else:
             dt = time.perf_counter() - self.t0
             print(f"[fleet] scenes {self.scenes}/{self.total_scenes}, {self.frames} frames, "
@@ -446,8 +487,9 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
 
     # One object per file, so a worker holds one file at a time; the list keeps Ray from resolving them.
     refs = {name: ray.put(path.read_bytes()) for name, path in files.items()}
+    # max_concurrency 2: `progress` is answered while `run` works (the driver sends one scene at a time).
     Actor = ray.remote(SceneWorker).options(num_cpus=threads, max_restarts=0, max_task_retries=0,
-                                            scheduling_strategy="SPREAD")
+                                            max_concurrency=2, scheduling_strategy="SPREAD")
 
     def start_actor():
         a = Actor.remote(model_key, [refs], dataroot, version, split, threads, tracking)
@@ -490,6 +532,24 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
     inflight: dict = {}          # run ref -> (slot, scene, t_submit)
     overheads: list[float] = []
     bar = _Progress(sum(frames_of[s] for s in todo), len(todo), progress)
+    asked: dict = {}             # progress ref -> slot
+    last_ask = [0.0]
+
+    def poll_progress():
+        """Ask the busy workers, about once a second, how far their scenes are (never blocks)."""
+        if asked:
+            answered, _ = ray.wait(list(asked), num_returns=len(asked), timeout=0)
+            for ref in answered:
+                asked.pop(ref)
+                with suppress(ray.exceptions.RayError):
+                    got = ray.get(ref)
+                    if got is not None and got[0] in {sc for _s, sc, _t in inflight.values()}:
+                        bar.frames_seen(*got)
+        if time.perf_counter() - last_ask[0] >= 1.0 and not asked:
+            last_ask[0] = time.perf_counter()
+            for slot, _scene, _t in inflight.values():
+                asked[actors[slot].progress.remote()] = slot
+
     try:
         while queue or inflight:
             while queue and idle:
@@ -500,10 +560,13 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
                 for scene in queue:
                     failures.append({"scene": scene, "error": "no live worker left to run it",
                                      "attempts": attempts[scene]})
+                    bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
                 break
             if monitor is not None:
                 monitor({slot: {"pid": stats[slot].pids[-1], "host": stats[slot].host, "scene": scene}
                          for slot, scene, _ in inflight.values()})
+            if bar.bar is not None:
+                poll_progress()
             done, _ = ray.wait(list(inflight) + list(starting), num_returns=1, timeout=0.2)
             for ref in done:
                 if ref in starting:                                   # a replacement actor came up (or did not)
@@ -527,10 +590,11 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
                     if not _is_worker_loss(e):
                         failures.append({"scene": scene, "error": _error_line(e), "attempts": attempts[scene]})
                         idle.append(slot)
-                        bar.update(0, summary.retries, len(failures))
+                        bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
                         continue
                     # The worker is gone: retry the scene elsewhere, refill the slot with a new actor.
                     why = _error_line(e)
+                    bar.scene_lost(scene)
                     if attempts[scene] <= max_retries:
                         summary.retries += 1
                         queue.appendleft(scene)
@@ -540,7 +604,7 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
                         failures.append({"scene": scene, "attempts": attempts[scene],
                                          "error": f"its worker died on each of {attempts[scene]} attempts "
                                                   f"(last: {why})"})
-                        bar.update(0, summary.retries, len(failures))
+                        bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
                     with suppress(Exception):                     # already dead
                         ray.kill(actors[slot])
                     stats[slot].restarts += 1
@@ -551,11 +615,13 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
                 frames = frames_of[scene]
                 w = stats[slot]
                 w.scenes, w.frames, w.busy_s = w.scenes + 1, w.frames + frames, w.busy_s + payload["busy_s"]
+                if payload["peak_rss_mb"] is not None:
+                    w.peak_rss_mb = max(w.peak_rss_mb or 0.0, payload["peak_rss_mb"])
                 overheads.append(time.perf_counter() - t_submit - payload["busy_s"])
                 summary.scenes_done += 1
                 summary.frames_done += frames
                 idle.append(slot)
-                bar.update(frames, summary.retries, len(failures))
+                bar.update(scene, frames, summary.retries, len(failures))
     finally:
         bar.close()
         summary.pool_s = time.perf_counter() - t_pool
