@@ -1,4 +1,4 @@
-"""Image encoder: mmdet ResNet-50 and FPN (spec §2.1, §2.2).
+"""Image encoder: mmdet ResNet (ResNet-50 Bottlenecks or ResNet-18-style BasicBlocks) and FPN (spec §2.1, §2.2).
 
 Module attribute names are the checkpoint keys (`img_backbone.layer1.0.downsample.0`,
 `img_neck.lateral_convs.0.conv`), so loading needs no renaming table.
@@ -38,29 +38,70 @@ class Bottleneck(nn.Module):
         return F.relu(out + identity)
 
 
-class ResNet50(nn.Module):
-    """[N, 3, H, W] -> C2..C5 with 256/512/1024/2048 channels at strides 4/8/16/32."""
+class BasicBlock(nn.Module):
+    """ResNet-18/34 basic block: two 3x3 convs, the stride in the first."""
 
-    def __init__(self):
+    expansion = 1
+
+    def __init__(self, in_ch: int, planes: int, stride: int):
         super().__init__()
-        self.conv1 = nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
-        in_ch = 64
-        for i, (blocks, planes, stride) in enumerate(((3, 64, 1), (4, 128, 2), (6, 256, 2), (3, 512, 2))):
-            layers = []
-            for b in range(blocks):
-                layers.append(Bottleneck(in_ch, planes, stride if b == 0 else 1))
-                in_ch = planes * Bottleneck.expansion
-            setattr(self, f"layer{i + 1}", nn.Sequential(*layers))
+        self.conv1 = nn.Conv2d(in_ch, planes, 3, stride=stride, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.downsample = None
+        if stride != 1 or in_ch != planes:
+            self.downsample = nn.Sequential(nn.Conv2d(in_ch, planes, 1, stride=stride, bias=False), nn.BatchNorm2d(planes))
+
+    def forward(self, x: Tensor) -> Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = F.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return F.relu(out + identity)
+
+
+BLOCKS = {"bottleneck": Bottleneck, "basic": BasicBlock}
+
+
+class ResNet(nn.Module):
+    """[N, 3, H, W] -> the outputs of the stages in `out_stages` (stage i at stride 4 * 2**i).
+
+    block "bottleneck", layers (3, 4, 6, 3), widths (64, 128, 256, 512) is ResNet-50 (C2..C5 with
+    256/512/1024/2048 channels); "basic" with (2, 2, 2, 2) is ResNet-18. The stem has widths[0]
+    channels. Stages after the last one in `out_stages` are not built.
+    """
+
+    def __init__(self, block: str = "bottleneck", layers=(3, 4, 6, 3), widths=(64, 128, 256, 512),
+                 out_stages=(0, 1, 2, 3)):
+        super().__init__()
+        cls = BLOCKS[block]
+        self.out_stages = tuple(out_stages)
+        self.conv1 = nn.Conv2d(3, widths[0], 7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(widths[0])
+        in_ch = widths[0]
+        self.num_stages = max(self.out_stages) + 1
+        for i in range(self.num_stages):
+            stride = 1 if i == 0 else 2
+            blocks = []
+            for b in range(layers[i]):
+                blocks.append(cls(in_ch, widths[i], stride if b == 0 else 1))
+                in_ch = widths[i] * cls.expansion
+            setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
 
     def forward(self, x: Tensor) -> list[Tensor]:
         x = F.relu(self.bn1(self.conv1(x)))
         x = F.max_pool2d(x, 3, stride=2, padding=1)
         outs = []
-        for layer in (self.layer1, self.layer2, self.layer3, self.layer4):
-            x = layer(x)
-            outs.append(x)
+        for i in range(self.num_stages):
+            x = getattr(self, f"layer{i + 1}")(x)
+            if i in self.out_stages:
+                outs.append(x)
         return outs
+
+
+def ResNet50() -> ResNet:
+    """mmdet ResNet-50 (style "pytorch"): C2..C5 with 256/512/1024/2048 channels at strides 4/8/16/32."""
+    return ResNet("bottleneck", (3, 4, 6, 3), (64, 128, 256, 512), (0, 1, 2, 3))
 
 
 class ConvModule(nn.Module):

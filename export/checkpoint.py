@@ -71,6 +71,19 @@ def read_state_dict(source) -> dict[str, torch.Tensor]:
     return out
 
 
+def read_checkpoint_config(path) -> dict | None:
+    """The model config recorded in a checkpoint (`sparse4d-train` writes `config`), or None."""
+    path = os.fspath(path)
+    if path.endswith(".npz") or not os.path.isfile(path):
+        return None
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - read_state_dict reports unreadable files
+        return None
+    cfg = ckpt.get("config") if isinstance(ckpt, dict) else None
+    return cfg if isinstance(cfg, dict) else None
+
+
 def load_checkpoint(model: nn.Module, path_or_state_dict, strict: bool = True) -> LoadReport:
     """Copy the checkpoint into `model` (a `build_model` result). Returns a LoadReport.
 

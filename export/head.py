@@ -15,10 +15,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from runtime.decode import COS_YAW, H, SIN_YAW, VX, VZ, W, X, Z  # the anchor layout (spec §4.0) lives with the decoder
+
 from .config import Sparse4DConfig
 from .ops import deformable_aggregation, feature_layout, grid_sample_aggregation
-
-X, Y, Z, W, L, H, SIN_YAW, COS_YAW, VX, VY, VZ = range(11)
 
 
 def linear_relu_ln(dims: int, in_loops: int, out_loops: int, input_dims: int | None = None) -> list[nn.Module]:
@@ -63,8 +63,11 @@ class MultiheadAttention(nn.Module):
         self.num_heads = num_heads
         self.attn = nn.MultiheadAttention(embed_dims, num_heads, batch_first=True)
 
-    def forward(self, query: Tensor, key: Tensor, value: Tensor) -> Tensor:
-        """query [bs, Nq, D], key and value [bs, Nk, D] -> [bs, Nq, D]."""
+    def forward(self, query: Tensor, key: Tensor, value: Tensor, attn_mask: Tensor | None = None) -> Tensor:
+        """query [bs, Nq, D], key and value [bs, Nk, D] -> [bs, Nq, D].
+
+        attn_mask [Nq, Nk] bool or None: True = the query may NOT attend to that key (training, dn groups).
+        """
         bs, nq, d = query.shape
         nk = key.shape[1]
         hd = d // self.num_heads
@@ -72,7 +75,10 @@ class MultiheadAttention(nn.Module):
         q = F.linear(query, w[:d], b[:d]).reshape(bs, nq, self.num_heads, hd).transpose(1, 2)
         k = F.linear(key, w[d:2 * d], b[d:2 * d]).reshape(bs, nk, self.num_heads, hd).transpose(1, 2)
         v = F.linear(value, w[2 * d:], b[2 * d:]).reshape(bs, nk, self.num_heads, hd).transpose(1, 2)
-        attn = torch.softmax(torch.matmul(q * (1.0 / math.sqrt(hd)), k.transpose(-1, -2)), dim=-1)
+        scores = torch.matmul(q * (1.0 / math.sqrt(hd)), k.transpose(-1, -2))
+        if attn_mask is not None:
+            scores = scores.masked_fill(attn_mask, float("-inf"))
+        attn = torch.softmax(scores, dim=-1)
         out = torch.matmul(attn, v).transpose(1, 2).reshape(bs, nq, d)
         return query + self.attn.out_proj(out)
 
@@ -167,7 +173,7 @@ class DeformableFeatureAggregation(nn.Module):
         loc = self.project(key_points, projection_mat, image_wh)
         if camera_mask is not None:
             loc = torch.where(camera_mask[:, None, None, :, None] > 0, loc, torch.full_like(loc, -1.0))
-        if self.impl == "op":
+        if self.impl == "custom":
             sampled = deformable_aggregation(feat, self.spatial_shape, self.scale_start_index, loc, weights)
         else:
             sampled = grid_sample_aggregation(feat, self.feature_shapes, loc, weights, self.strict_border)
@@ -249,26 +255,41 @@ class Sparse4DHead(nn.Module):
         self.layers = nn.ModuleList(build[op]() for op in self.order)
 
     def attention(self, i: int, f: Tensor, e: Tensor, f_k: Tensor | None = None, e_k: Tensor | None = None,
-                  value: Tensor | None = None) -> Tensor:
+                  value: Tensor | None = None, attn_mask: Tensor | None = None) -> Tensor:
         """Decoupled attention (spec §4.2): fc_after(q + MHA(q, k, v)) with q = cat(f, e)."""
         q = torch.cat([f, e], dim=-1)
         k = q if f_k is None else torch.cat([f_k, e_k], dim=-1)
         v = k if value is None else self.fc_before(value)
-        return self.fc_after(self.layers[i](q, k, v))
+        return self.fc_after(self.layers[i](q, k, v, attn_mask))
 
     def forward(self, feat: Tensor, projection_mat: Tensor, image_wh: Tensor, time_interval: Tensor,
-                temporal: TemporalInputs | None = None, camera_mask: Tensor | None = None) -> dict[str, Tensor]:
+                temporal: TemporalInputs | None = None, camera_mask: Tensor | None = None,
+                dn_anchor: Tensor | None = None, attn_mask: Tensor | None = None,
+                after_first_refine=None, all_layers: bool = False) -> dict:
         """One frame of the decoder.
 
         feat [bs, F, 256] (mc_ms_feat); projection_mat [bs, K, 4, 4]; image_wh [bs, K, 2];
         time_interval [bs]; camera_mask [bs, K] or None (all present). Returns the final `instance_feature` [bs, 900, 256], `anchor`
         [bs, 900, 11], `classification` [bs, 900, 10] and `quality` [bs, 900, 2], plus every
         layer's `prediction` [6, bs, 900, 11] and `classification_L0` [bs, 900, 10].
+
+        Training (spec §2.2; all None/False at inference, where the graphs are unchanged):
+          dn_anchor [bs, D, 11]: denoising anchors appended after the N learnable ones (zero features);
+          attn_mask [N+D, N+D] bool (True = may not attend): used by every `gnn`, and by `temp_gnn`
+            when there is no temporal cache (then it is self-attention);
+          after_first_refine(f, a) -> (f, a): called on all N+D rows right after the bank update of
+            the first refine (temporal denoising plugs in there); the bank update sees the N rows only;
+          all_layers: every layer returns cls and quality; the outputs then also hold per-layer
+            lists `predictions`, `classifications`, `qualities` of [bs, N+D, .] and all N+D rows.
         """
         bs = feat.shape[0]
         cfg = self.cfg
+        n = cfg.num_anchor
         f = self.instance_bank.instance_feature[None].expand(bs, -1, -1)
         a = self.instance_bank.anchor[None].expand(bs, -1, -1)
+        if dn_anchor is not None:
+            a = torch.cat([a, dn_anchor], dim=1)
+            f = torch.cat([f, f.new_zeros(bs, dn_anchor.shape[1], f.shape[-1])], dim=1)
         e = self.anchor_encoder(a)
         f_tmp = e_tmp = None
         if temporal is not None:
@@ -279,26 +300,33 @@ class Sparse4DHead(nn.Module):
         for i, op in enumerate(self.order):
             layer = self.layers[i]
             if op == "temp_gnn":
-                f = self.attention(i, f, e, f_tmp, e_tmp, value=f_tmp)
+                f = self.attention(i, f, e, f_tmp, e_tmp, value=f_tmp, attn_mask=attn_mask if f_tmp is None else None)
             elif op == "gnn":
-                f = self.attention(i, f, e, value=f)
+                f = self.attention(i, f, e, value=f, attn_mask=attn_mask)
             elif op in ("norm", "ffn"):
                 f = layer(f)
             elif op == "deformable":
                 f = layer(f, a, e, feat, projection_mat, image_wh, camera_mask)
             elif op == "refine":
                 first = len(predictions) == cfg.num_single_frame_decoder - 1
-                a, cls, qt = layer(f, a, e, time_interval, return_cls=first or i == last)
+                a, cls, qt = layer(f, a, e, time_interval, return_cls=first or i == last or all_layers)
                 predictions.append(a)
                 classifications.append(cls)
                 qualities.append(qt)
-                if len(predictions) == cfg.num_single_frame_decoder and temporal is not None:
-                    f, a = self.update(f, a, cls, temporal)
+                if len(predictions) == cfg.num_single_frame_decoder:
+                    if temporal is not None:
+                        if a.shape[1] == n:
+                            f, a = self.update(f, a, cls, temporal)
+                        else:   # dn rows pass through the bank update untouched
+                            fn, an = self.update(f[:, :n], a[:, :n], cls[:, :n], temporal)
+                            f, a = torch.cat([fn, f[:, n:]], dim=1), torch.cat([an, a[:, n:]], dim=1)
+                    if after_first_refine is not None:
+                        f, a = after_first_refine(f, a)
                 if i != last:
                     e = self.anchor_encoder(a)
                 if len(predictions) > cfg.num_single_frame_decoder and e_tmp is not None:
                     e_tmp = e[:, :cfg.num_temp_instances]
-        return {
+        out = {
             "instance_feature": f,
             "anchor": a,
             "classification": classifications[-1],
@@ -306,6 +334,9 @@ class Sparse4DHead(nn.Module):
             "prediction": torch.stack(predictions),
             "classification_L0": classifications[0],
         }
+        if all_layers:
+            out.update(predictions=predictions, classifications=classifications, qualities=qualities)
+        return out
 
     def update(self, f: Tensor, a: Tensor, cls: Tensor, temporal: TemporalInputs) -> tuple[Tensor, Tensor]:
         """InstanceBank.update (spec §5.2): cached instances in slots 0..Nt-1, then the top

@@ -1,10 +1,12 @@
-"""The Sparse4Dv3 detector: `img_backbone` (ResNet-50), `img_neck` (FPN) and `head`."""
+"""The Sparse4Dv3 detector: `img_backbone` (ResNet), `img_neck` (FPN) and `head`."""
 from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
 
-from .backbone import FPN, ResNet50, flatten_feature_maps
+from runtime.engine import HEAD_OUTPUTS  # noqa: F401 - the head graphs' output names (export.engine uses them too)
+
+from .backbone import FPN, ResNet, flatten_feature_maps
 from .config import Sparse4DConfig
 from .head import Sparse4DHead, TemporalInputs
 
@@ -13,12 +15,12 @@ class Sparse4D(nn.Module):
     def __init__(self, cfg: Sparse4DConfig):
         super().__init__()
         self.cfg = cfg
-        self.img_backbone = ResNet50()
-        self.img_neck = FPN((256, 512, 1024, 2048), cfg.embed_dims)
+        self.img_backbone = ResNet(cfg.backbone_block, cfg.backbone_layers, cfg.backbone_widths, cfg.backbone_out_stages)
+        self.img_neck = FPN(cfg.backbone_channels, cfg.embed_dims)
         self.head = Sparse4DHead(cfg)
 
     def feature_maps(self, img: Tensor) -> list[Tensor]:
-        """img [bs, K, 3, H, W] (normalised) -> L maps [bs, K, 256, h, w]."""
+        """img [bs, K, 3, H, W] (normalised) -> L maps [bs, K, C, h, w]."""
         bs, K = img.shape[:2]
         maps = self.img_neck(self.img_backbone(img.flatten(0, 1)))
         return [m.reshape(bs, K, *m.shape[1:]) for m in maps]
@@ -38,8 +40,6 @@ class Encoder(nn.Module):
     def forward(self, img: Tensor) -> Tensor:
         return self.model.encode(img)
 
-
-HEAD_OUTPUTS = ("instance_feature", "anchor", "classification", "quality")
 
 
 class HeadFirst(nn.Module):

@@ -1,0 +1,238 @@
+"""sparse4d-train: sampler, anchors, schedule, augmentation geometry, and a smoke training of the
+micro preset on a tiny synthetic dataset (losses fall, --resume is bit for bit, bad input exits 2,
+the checkpoint exports and runs in runtime.Engine)."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="training needs the train extra (torch)")
+pytest.importorskip("scipy", reason="training needs the train extra (scipy)")
+
+from export.train import cli as train_cli  # noqa: E402
+from export.train.anchors import kmeans, kmeans_anchors  # noqa: E402
+from export.train.data import NO_AUG, TrainDataset, image_aug_matrix  # noqa: E402
+from export.train.sampler import SequentialSlotSampler, split_groups  # noqa: E402
+from export.train.trainer import TrainConfig, grid_mask, lr_at  # noqa: E402
+
+ITERS = 8
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    from runtime.sim.dataset import write_dataset
+
+    root = tmp_path_factory.mktemp("syn")
+    write_dataset(root, scenes=3, frames_per_scene=4, seed=1, val_scenes=1, image_size=(90, 160), progress=False)
+    return root
+
+
+def _train(*args) -> int:
+    return train_cli.main([*map(str, args), "--quiet"])
+
+
+@pytest.fixture(scope="module")
+def run_dir(tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "full"
+    assert _train("--data", tiny_dataset, "--config", "micro", "--out", out, "--iters", ITERS, "--seed", 3,
+                  "--checkpoint-every", 4) == 0
+    return out
+
+
+def _log(run) -> list[dict]:
+    with open(run / "log.csv") as f:
+        return list(csv.DictReader(f))
+
+
+# -- pieces ------------------------------------------------------------------------------------
+
+def test_groups_split_each_scene_in_two_contiguous_halves():
+    assert split_groups([5, 2, 1]) == [[0, 1, 2], [3, 4], [5], [6], [7]]
+
+
+def test_slot_g_takes_every_s_th_group_of_the_stream_and_frames_run_in_order():
+    groups = split_groups([10] * 4)                       # 8 groups of 5
+    s = SequentialSlotSampler(groups, num_slots=3, seed=0, skip_prob=0.5, reverse_prob=0.5)
+    last = [None] * 3
+    taken = [[] for _ in range(3)]
+    for _ in range(60):
+        picks = s.step()
+        for g, p in enumerate(picks):
+            assert p.index in groups[p.group]
+            if p.new_group:
+                taken[g].append(p.group)
+            else:                                         # one or two frames on (a skip), either direction
+                assert abs(p.index - last[g]) in (1, 2)
+            last[g] = p.index
+    assert len({t[0] for t in taken}) == 3                # the first groups differ
+    for g in range(3):
+        assert taken[g] == [s.stream[g + 3 * k] for k in range(len(taken[g]))]
+    assert sorted(s.stream[:8]) == list(range(8))         # a permutation of all groups
+
+
+def test_sampler_state_round_trip_continues_the_same_sequence():
+    groups = split_groups([7] * 4)
+    a = SequentialSlotSampler(groups, 2, seed=5, augment=lambda rng: {"r": float(rng.random())})
+    for _ in range(5):
+        a.step()
+    b = SequentialSlotSampler(groups, 2, seed=99, augment=lambda rng: {"r": float(rng.random())})
+    b.load_state_dict(a.state_dict())
+    assert [a.step() for _ in range(10)] == [b.step() for _ in range(10)]
+
+
+def test_sampler_refuses_fewer_groups_than_slots():
+    with pytest.raises(ValueError, match="at least num_slots=4"):
+        SequentialSlotSampler([[0], [1]], 4)
+
+
+def test_kmeans_finds_two_separated_clusters():
+    pts = np.array([[0, 0, 0], [0, 1, 0], [10, 0, 0], [10, 1, 0]], float)
+    c = kmeans(pts, 2, seed=0)
+    assert sorted(map(tuple, np.round(c, 6))) == [(0.0, 0.5, 0.0), (10.0, 0.5, 0.0)]
+
+
+def test_kmeans_anchors_use_the_log_mean_size_and_zero_yaw():
+    boxes = np.zeros((4, 10))
+    boxes[:, 0] = [1, 2, 3, 100]                          # the last is out of range
+    boxes[:, 3:6] = [[4, 2, 1], [2, 2, 1], [3, 2, 3], [50, 50, 50]]
+    a = kmeans_anchors(boxes, 3, seed=0, max_range=55)
+    assert a.shape == (3, 11) and a.dtype == np.float32
+    np.testing.assert_allclose(a[:, 3:6], np.log([[3, 2, 5 / 3]] * 3), rtol=1e-6)
+    assert (a[:, 6] == 0).all() and (a[:, 7] == 1).all() and (a[:, 8:] == 0).all()
+    assert sorted(a[:, 0].tolist()) == [1, 2, 3]
+
+
+def test_lr_warms_up_linearly_from_a_third_then_follows_the_cosine():
+    tc = TrainConfig(iters=1000, warmup_iters=100, lr=6e-4, min_lr_ratio=1e-3)
+    cos = lambda k: 6e-7 + 0.5 * (6e-4 - 6e-7) * (1 + math.cos(math.pi * k / 1000))  # noqa: E731
+    assert lr_at(0, 6e-4, tc) == pytest.approx(6e-4 / 3)
+    assert lr_at(50, 6e-4, tc) == pytest.approx(cos(50) * (1 - 0.5 * 2 / 3))
+    assert lr_at(100, 6e-4, tc) == pytest.approx(cos(100))
+    assert lr_at(1000, 6e-4, tc) == pytest.approx(6e-7)
+
+
+def test_gridmask_zeroes_squares_and_keeps_stripes():
+    img = torch.ones(1, 2, 3, 64, 192)
+    out = grid_mask(img, np.random.default_rng(0), prob=1.0)
+    kept = float(out.mean())
+    assert 0.4 < kept < 0.99
+    assert torch.equal(out[0, 0], out[0, 1])              # one mask for the batch and channels
+    assert torch.equal(grid_mask(img, np.random.default_rng(0), prob=0.0), img)
+
+
+def test_flip_matrix_mirrors_the_column():
+    a = image_aug_matrix(0.5, 10, 20, flip=True, rot_deg=0.0, size=(64, 192))
+    u, v, _, _ = a @ np.array([100.0, 200.0, 1.0, 1.0])
+    assert (u, v) == (192 - (0.5 * 100 - 10), 0.5 * 200 - 20)
+
+
+def test_unaugmented_sample_is_what_the_session_feeds(tiny_dataset):
+    data = TrainDataset(tiny_dataset, "train", (64, 192), depth_strides=(8, 16))
+    scene, _ = data.frames[0]
+    rig = data.ds.rig(scene, input_size=(64, 192))
+    kf = next(data.ds.keyframes(scene))
+    s = data.load(0, NO_AUG)
+    want_img = rig.preprocessor()(kf.load_images())[0]
+    np.testing.assert_array_equal(s.img, want_img)
+    np.testing.assert_allclose(s.projection_mat, (rig.augmentation_matrices() @ kf.lidar2img).astype(np.float32))
+    assert (s.gt_ids >= 0).all() and len(s.gt_boxes) == len(s.gt_labels) > 0
+    assert [d.shape for d in s.depth] == [(6, 8, 24), (6, 4, 12)] and (s.depth[0] > 0).any()
+
+
+def test_bev_rotation_moves_boxes_and_projection_together(tiny_dataset):
+    data = TrainDataset(tiny_dataset, "train", (64, 192), depth_strides=())
+    plain = data.load(1, NO_AUG)
+    rot = data.load(1, {**NO_AUG, "bev": 0.3})
+    assert len(plain.gt_boxes) == len(rot.gt_boxes)
+    c, s = math.cos(0.3), math.sin(0.3)
+    np.testing.assert_allclose(rot.gt_boxes[:, 0], c * plain.gt_boxes[:, 0] - s * plain.gt_boxes[:, 1], atol=1e-4)
+    # a rotated box centre projects to the same pixel as the original one
+    p = np.append(plain.gt_boxes[0, :3], 1.0)
+    q = np.append(rot.gt_boxes[0, :3], 1.0)
+    np.testing.assert_allclose(rot.projection_mat @ q, plain.projection_mat @ p, rtol=1e-4, atol=1e-2)
+    # the pose follows: the same global point
+    np.testing.assert_allclose(rot.lidar2global @ q, plain.lidar2global @ p, atol=1e-4)
+
+
+# -- the smoke training ------------------------------------------------------------------------
+
+def test_smoke_training_losses_fall(run_dir):
+    rows = _log(run_dir)
+    assert [int(r["iteration"]) for r in rows] == list(range(1, ITERS + 1))
+    cls = [float(r["cls"]) for r in rows]
+    cls_dn = [float(r["cls_dn"]) for r in rows]
+    assert np.mean(cls[-3:]) < np.mean(cls[:3])
+    assert np.mean(cls_dn[-3:]) < np.mean(cls_dn[:3])
+    assert all(math.isfinite(float(r["total"])) for r in rows)
+    assert (run_dir / "losses.png").stat().st_size > 0
+    info = json.loads((run_dir / "run.json").read_text())
+    assert info["config"]["name"] == "micro" and info["sessions"][-1]["end_iteration"] == ITERS
+
+
+def test_resume_continues_bit_for_bit(run_dir, tiny_dataset, tmp_path):
+    out = tmp_path / "resumed"
+    args = ("--data", tiny_dataset, "--config", "micro", "--out", out, "--iters", ITERS, "--seed", 3,
+            "--checkpoint-every", 4)
+    assert _train(*args, "--stop-after", 3) == 0              # interrupted between checkpoints
+    assert _train("--data", tiny_dataset, "--config", "micro", "--out", out, "--resume") == 0
+    a = torch.load(run_dir / "latest.pth", weights_only=True)
+    b = torch.load(out / "latest.pth", weights_only=True)
+    assert a["iteration"] == b["iteration"] == ITERS
+    for k in a["state_dict"]:
+        assert torch.equal(a["state_dict"][k], b["state_dict"][k]), k
+    drop = ("data_s", "step_s")
+    assert [{k: v for k, v in r.items() if k not in drop} for r in _log(run_dir)] == \
+           [{k: v for k, v in r.items() if k not in drop} for r in _log(out)]
+
+
+def test_dataset_without_annotations_exits_2(tiny_dataset, tmp_path, capsys):
+    bare = tmp_path / "bare"
+    shutil.copytree(tiny_dataset, bare)
+    (bare / "v1.0-synth" / "sample_annotation.json").write_text("[]")
+    assert _train("--data", bare, "--config", "micro", "--out", tmp_path / "r") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "annotations" in err[0]
+
+
+def test_resume_with_another_config_exits_2(run_dir, tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "other"
+    out.mkdir()
+    shutil.copy(run_dir / "latest.pth", out / "latest.pth")
+    assert _train("--data", tiny_dataset, "--config", "tiny", "--out", out, "--resume") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'micro' does not match 'tiny'" in err[0]
+
+
+def test_unwritable_run_dir_exits_2(tiny_dataset, tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert _train("--data", tiny_dataset, "--config", "micro", "--out", blocker / "run") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--out" in err[0]
+
+
+def test_existing_run_without_resume_exits_2(run_dir, tiny_dataset, capsys):
+    assert _train("--data", tiny_dataset, "--config", "micro", "--out", run_dir) == 2
+    assert "--resume" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_checkpoint_exports_and_runs_in_the_engine(run_dir, tiny_dataset, exported_model):
+    from runtime.dataset import NuScenesDataset
+    from runtime.engine import Engine
+    from runtime.session import Session
+
+    model_dir = exported_model("--checkpoint", run_dir / "latest.pth")     # no --config: the checkpoint's
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    assert manifest["config"]["name"] == "micro" and manifest["num_anchor"] == 48
+    engine = Engine(model_dir)
+    ds = NuScenesDataset(tiny_dataset, split="val")
+    scene = ds.scenes[0]
+    session = Session(engine, ds.rig(scene, input_size=engine.image_size))
+    firsts = [session.step(kf.frame()).first_frame for kf in ds.keyframes(scene)]
+    assert firsts == [True] + [False] * (len(firsts) - 1)
