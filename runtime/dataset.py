@@ -18,12 +18,12 @@ Frames and conventions (as the nuScenes devkit):
 - quaternions are [w, x, y, z]; calibrated_sensor maps sensor -> ego, ego_pose ego -> global;
 - per keyframe, lidar2img[k] = K4 · inv(cam2ego) · inv(ego2global at the camera's own timestamp)
   · ego2global at the lidar's timestamp · lidar2ego (the cameras fire up to ~40 ms apart);
-- GT boxes are in the keyframe's lidar frame: [x, y, z, l, w, h, yaw, vx, vy, vz], centre = the
+- GT boxes are in the keyframe's lidar frame, in the runtime.boxes layout [N, 10]: centre = the
   annotation's translation (gravity centre), index 3 = nuScenes length (along the heading),
-  index 4 = width (the layout of runtime.nuscenes_io, spec §4.0), yaw about lidar z of the
-  box's x axis; velocity = the devkit's ``box_velocity`` (centred difference of the previous and
-  next annotation in global coordinates, NaN where it has none or the gap is too long) rotated
-  into the lidar frame;
+  index 4 = nuScenes width (spec §4.0), yaw = the heading of the box's x axis; velocity = the
+  devkit's ``box_velocity`` (centred difference of the previous and next annotation in global
+  coordinates, NaN where it has none or the gap is too long), rotated into the lidar frame;
+  the global -> lidar step is ``Boxes3D.transform``;
 - labels follow ``nuscenes.eval.detection.utils.category_to_detection_name``, -1 for the rest.
 
 Bad input (a missing table, a dangling token, a missing image, another version's folder, an
@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.boxes import Boxes3D
 from runtime.nuscenes_io import CLASS_NAMES
 from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, rigid_inverse
 from runtime.session import Frame
@@ -113,7 +114,7 @@ class SceneRecord:
 class GroundTruth:
     """The annotations of one keyframe, in its lidar frame (N boxes).
 
-    boxes:           [N, 10] float64 (x, y, z, l, w, h, yaw, vx, vy, vz), see the module docstring;
+    boxes:           [N, 10] float64, runtime.boxes layout (index 3 along the heading), lidar frame;
                      velocity NaN where the devkit has none
     labels:          [N] int64 index into runtime.nuscenes_io.CLASS_NAMES, -1 outside the 10 classes
     names:           [N] str detection names ("" where label is -1)
@@ -479,7 +480,6 @@ class NuScenesDataset:
         """The annotations of a sample in the lidar frame whose pose is lidar2global [4, 4]."""
         tokens = self._anns_by_sample.get(sample_token, [])
         global2lidar = rigid_inverse(lidar2global)
-        r_g2l = global2lidar[:3, :3]
         class_index = {n: i for i, n in enumerate(CLASS_NAMES)}
         rows, labels, names, cats, insts, lidar_pts, radar_pts, vis, attrs = [], [], [], [], [], [], [], [], []
         for tok in tokens:
@@ -492,12 +492,10 @@ class NuScenesDataset:
             attr = ""
             if attr_tokens:
                 attr = self._get("attribute", attr_tokens[0], "sample_annotation", tok, "attribute_tokens")["name"]
-            centre = global2lidar @ np.append(np.asarray(self._field("sample_annotation", ann, "translation"), np.float64), 1.0)
-            rot = r_g2l @ quaternion_to_matrix(self._field("sample_annotation", ann, "rotation"))
+            rot = quaternion_to_matrix(self._field("sample_annotation", ann, "rotation"))
             w, l, h = (float(v) for v in self._field("sample_annotation", ann, "size"))
-            vel = r_g2l @ self.box_velocity(tok)
-            yaw = math.atan2(rot[1, 0], rot[0, 0])
-            rows.append([*centre[:3], l, w, h, yaw, *vel])
+            rows.append([*self._field("sample_annotation", ann, "translation"), l, w, h,
+                         math.atan2(rot[1, 0], rot[0, 0]), *self.box_velocity(tok)])
             name = category_to_detection_name(cat)
             labels.append(class_index[name] if name is not None else -1)
             names.append(name or "")
@@ -507,8 +505,9 @@ class NuScenesDataset:
             radar_pts.append(int(ann.get("num_radar_pts", 0)))
             vis.append(str(ann.get("visibility_token", "")))
             attrs.append(attr)
+        global_boxes = Boxes3D(np.asarray(rows, dtype=np.float64).reshape(-1, 10))
         return GroundTruth(
-            boxes=np.asarray(rows, dtype=np.float64).reshape(-1, 10),
+            boxes=global_boxes.transform(global2lidar).array,
             labels=np.asarray(labels, dtype=np.int64),
             names=np.asarray(names, dtype=str), categories=np.asarray(cats, dtype=str),
             tokens=np.asarray(tokens, dtype=str), instance_tokens=np.asarray(insts, dtype=str),
