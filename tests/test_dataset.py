@@ -129,7 +129,7 @@ def write_tiny_dataset(root: Path, version: str = VERSION) -> dict:
                 calibrated_sensor_token="cs_LIDAR_TOP", timestamp=ts + 50_000, fileformat="pcd", is_key_frame=False,
                 height=0, width=0, filename="sweeps/none.pcd.bin", prev="", next=""))
             boxes = {}
-            for name, (cat, track, pts) in INSTANCES.items():
+            for name, (_cat, track, pts) in INSTANCES.items():
                 if track[i] is None:
                     continue
                 x, y = ORIGIN + track[i]

@@ -9,7 +9,6 @@ import json
 
 import numpy as np
 import pytest
-from test_dataset import write_tiny_dataset
 
 from runtime.apps.eval import main
 from runtime.dataset import NuScenesDataset
@@ -19,6 +18,7 @@ from runtime.nuscenes_io import (
     write_detection_json,
     write_tracking_json,
 )
+from test_dataset import write_tiny_dataset
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_dataset import write_tiny_dataset
 
 from runtime.apps.run import (
     SceneResult,
@@ -27,6 +26,7 @@ from runtime.apps.run import (
 )
 from runtime.dataset import NuScenesDataset
 from runtime.nuscenes_io import Sample, write_detection_json
+from test_dataset import write_tiny_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -21,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 DEVKIT_REQUIREMENT = "nuscenes-devkit==1.2.0"
 # The devkit's tracking evaluation needs these too (not in its install requirements); 1.2.0's
@@ -89,7 +90,7 @@ def devkit_python(progress=None) -> Path:
     return _venv_python(venv)
 
 
-def run_in_devkit(script: str, inputs: dict, timeout: float = 1800, echo=None) -> object:
+def run_in_devkit(script: str, inputs: dict, timeout: float = 1800, echo=None) -> Any:
     """Run `script` in the devkit venv; it reads the dict INPUT and sets OUTPUT (JSON-able), returned here.
 
     echo: optional callable(str) given each line the script prints (the devkit prints progress);
