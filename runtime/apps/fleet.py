@@ -498,135 +498,140 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
     stats = [WorkerStats(slot=i) for i in range(n)]
     actors: dict[int, object] = {}
     starting: dict = {}          # ready ref -> slot
-    for i in range(n):
-        actors[i], ref = start_actor()
-        starting[ref] = i
-
-    # Up front: every worker must start (or report why it cannot) before any scene is sent.
-    deadline = time.perf_counter() + READY_TIMEOUT_S
-    idle: list[int] = []
-    while starting:
-        done, _ = ray.wait(list(starting), num_returns=1, timeout=max(0.0, deadline - time.perf_counter()))
-        if not done:
-            break
-        slot = starting.pop(done[0])
-        try:
-            info = ray.get(done[0])
-        except ray.exceptions.RayError as e:
-            raise FleetInputError(f"worker {slot} did not start: {_error_line(e)}") from None
-        if info["error"]:
-            raise FleetInputError(info["error"])
-        stats[slot].host, stats[slot].node = info["host"], info["node"]
-        stats[slot].pids.append(info["pid"])
-        idle.append(slot)
-    if not idle:
-        raise FleetInputError(f"no worker started within {READY_TIMEOUT_S:.0f} s (the cluster has {cpus} CPUs, "
-                              f"each worker asks for {threads})")
-    if starting:
-        log(f"[fleet] {len(starting)} of {n} workers still pending after {READY_TIMEOUT_S:.0f} s; going on with {len(idle)}")
-
-    t_pool = time.perf_counter()
-    summary.startup_s = t_pool - t_start
-    queue = deque(todo)
-    attempts = {s: 0 for s in todo}
-    inflight: dict = {}          # run ref -> (slot, scene, t_submit)
-    overheads: list[float] = []
-    bar = _Progress(sum(frames_of[s] for s in todo), len(todo), progress)
-    asked: dict = {}             # progress ref -> slot
-    last_ask = [0.0]
-
-    def poll_progress():
-        """Ask the busy workers, about once a second, how far their scenes are (never blocks)."""
-        if asked:
-            answered, _ = ray.wait(list(asked), num_returns=len(asked), timeout=0)
-            for ref in answered:
-                asked.pop(ref)
-                with suppress(ray.exceptions.RayError):
-                    got = ray.get(ref)
-                    if got is not None and got[0] in {sc for _s, sc, _t in inflight.values()}:
-                        bar.frames_seen(*got)
-        if time.perf_counter() - last_ask[0] >= 1.0 and not asked:
-            last_ask[0] = time.perf_counter()
-            for slot, _scene, _t in inflight.values():
-                asked[actors[slot].progress.remote()] = slot
-
     try:
-        while queue or inflight:
-            while queue and idle:
-                slot, scene = idle.pop(0), queue.popleft()
-                attempts[scene] += 1
-                inflight[actors[slot].run.remote(scene)] = (slot, scene, time.perf_counter())
-            if not inflight and not starting:
-                for scene in queue:
-                    failures.append({"scene": scene, "error": "no live worker left to run it",
-                                     "attempts": attempts[scene]})
-                    bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
+        for i in range(n):
+            actors[i], ref = start_actor()
+            starting[ref] = i
+
+        # Up front: the workers the cluster can place now must start (or say why they cannot) before
+        # any scene is sent; the others (an autoscaling cluster) join the pool when they come up.
+        deadline = time.perf_counter() + READY_TIMEOUT_S
+        idle: list[int] = []
+        placeable = max(1, min(n, cpus // threads))
+        while starting and len(idle) < placeable:
+            done, _ = ray.wait(list(starting), num_returns=1, timeout=max(0.0, deadline - time.perf_counter()))
+            if not done:
                 break
-            if monitor is not None:
-                monitor({slot: {"pid": stats[slot].pids[-1], "host": stats[slot].host, "scene": scene}
-                         for slot, scene, _ in inflight.values()})
-            if bar.bar is not None:
-                poll_progress()
-            done, _ = ray.wait(list(inflight) + list(starting), num_returns=1, timeout=0.2)
-            for ref in done:
-                if ref in starting:                                   # a replacement actor came up (or did not)
-                    slot = starting.pop(ref)
-                    try:
-                        info = ray.get(ref)
-                    except ray.exceptions.RayError as e:
-                        log(f"[fleet] worker {slot} could not be restarted: {_error_line(e)}")
-                        continue
-                    if info["error"]:
-                        log(f"[fleet] worker {slot} could not be restarted: {info['error']}")
-                        continue
-                    stats[slot].host, stats[slot].node = info["host"], info["node"]
-                    stats[slot].pids.append(info["pid"])
-                    idle.append(slot)
-                    continue
-                slot, scene, t_submit = inflight.pop(ref)
-                try:
-                    payload = ray.get(ref)
-                except ray.exceptions.RayError as e:
-                    if not _is_worker_loss(e):
-                        failures.append({"scene": scene, "error": _error_line(e), "attempts": attempts[scene]})
+            slot = starting.pop(done[0])
+            try:
+                info = ray.get(done[0])
+            except ray.exceptions.RayError as e:
+                raise FleetInputError(f"worker {slot} did not start: {_error_line(e)}") from None
+            if info["error"]:
+                raise FleetInputError(info["error"])
+            stats[slot].host, stats[slot].node = info["host"], info["node"]
+            stats[slot].pids.append(info["pid"])
+            idle.append(slot)
+        if not idle:
+            raise FleetInputError(f"no worker started within {READY_TIMEOUT_S:.0f} s (the cluster has {cpus} CPUs, "
+                                  f"each worker asks for {threads})")
+        if starting:
+            log(f"[fleet] {len(starting)} of {n} workers not started yet (the cluster has {cpus} CPUs); "
+                f"going on with {len(idle)}, the others join when they start")
+
+        t_pool = time.perf_counter()
+        summary.startup_s = t_pool - t_start
+        queue = deque(todo)
+        attempts = {s: 0 for s in todo}
+        inflight: dict = {}          # run ref -> (slot, scene, t_submit)
+        overheads: list[float] = []
+        bar = _Progress(sum(frames_of[s] for s in todo), len(todo), progress)
+        asked: dict = {}             # progress ref -> slot
+        last_ask = [0.0]
+
+        def poll_progress():
+            """Ask the busy workers, about once a second, how far their scenes are (never blocks)."""
+            if asked:
+                answered, _ = ray.wait(list(asked), num_returns=len(asked), timeout=0)
+                for ref in answered:
+                    asked.pop(ref)
+                    with suppress(ray.exceptions.RayError):
+                        got = ray.get(ref)
+                        if got is not None and got[0] in {sc for _s, sc, _t in inflight.values()}:
+                            bar.frames_seen(*got)
+            if time.perf_counter() - last_ask[0] >= 1.0 and not asked:
+                last_ask[0] = time.perf_counter()
+                for slot, _scene, _t in inflight.values():
+                    asked[actors[slot].progress.remote()] = slot
+
+        try:
+            while queue or inflight:
+                while queue and idle:
+                    slot, scene = idle.pop(0), queue.popleft()
+                    attempts[scene] += 1
+                    inflight[actors[slot].run.remote(scene)] = (slot, scene, time.perf_counter())
+                if not inflight and not starting:
+                    for scene in queue:
+                        failures.append({"scene": scene, "error": "no live worker left to run it",
+                                         "attempts": attempts[scene]})
+                        bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
+                    break
+                if monitor is not None:
+                    monitor({slot: {"pid": stats[slot].pids[-1], "host": stats[slot].host, "scene": scene}
+                             for slot, scene, _ in inflight.values()})
+                if bar.bar is not None:
+                    poll_progress()
+                done, _ = ray.wait(list(inflight) + list(starting), num_returns=1, timeout=0.2)
+                for ref in done:
+                    if ref in starting:                                   # a replacement actor came up (or did not)
+                        slot = starting.pop(ref)
+                        try:
+                            info = ray.get(ref)
+                        except ray.exceptions.RayError as e:
+                            log(f"[fleet] worker {slot} could not start: {_error_line(e)}")
+                            continue
+                        if info["error"]:
+                            log(f"[fleet] worker {slot} could not start: {info['error']}")
+                            continue
+                        stats[slot].host, stats[slot].node = info["host"], info["node"]
+                        stats[slot].pids.append(info["pid"])
                         idle.append(slot)
-                        bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
                         continue
-                    # The worker is gone: retry the scene elsewhere, refill the slot with a new actor.
-                    why = _error_line(e)
-                    bar.scene_lost(scene)
-                    if attempts[scene] <= max_retries:
-                        summary.retries += 1
-                        queue.appendleft(scene)
-                        log(f"[fleet] worker {slot} (pid {stats[slot].pids[-1]}) lost during {scene}; "
-                            f"retrying it (attempt {attempts[scene] + 1} of {max_retries + 1})")
-                    else:
-                        failures.append({"scene": scene, "attempts": attempts[scene],
-                                         "error": f"its worker died on each of {attempts[scene]} attempts "
-                                                  f"(last: {why})"})
-                        bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
-                    with suppress(Exception):                     # already dead
-                        ray.kill(actors[slot])
-                    stats[slot].restarts += 1
-                    actors[slot], ready_ref = start_actor()
-                    starting[ready_ref] = slot
-                    continue
-                run_app.write_scene_result(out_dir, scene, payload["result"])
-                frames = frames_of[scene]
-                w = stats[slot]
-                w.scenes, w.frames, w.busy_s = w.scenes + 1, w.frames + frames, w.busy_s + payload["busy_s"]
-                if payload["peak_rss_mb"] is not None:
-                    w.peak_rss_mb = max(w.peak_rss_mb or 0.0, payload["peak_rss_mb"])
-                overheads.append(time.perf_counter() - t_submit - payload["busy_s"])
-                summary.scenes_done += 1
-                summary.frames_done += frames
-                idle.append(slot)
-                bar.update(scene, frames, summary.retries, len(failures))
+                    slot, scene, t_submit = inflight.pop(ref)
+                    try:
+                        payload = ray.get(ref)
+                    except ray.exceptions.RayError as e:
+                        if not _is_worker_loss(e):
+                            failures.append({"scene": scene, "error": _error_line(e), "attempts": attempts[scene]})
+                            idle.append(slot)
+                            bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
+                            continue
+                        # The worker is gone: retry the scene elsewhere, refill the slot with a new actor.
+                        why = _error_line(e)
+                        bar.scene_lost(scene)
+                        if attempts[scene] <= max_retries:
+                            summary.retries += 1
+                            queue.appendleft(scene)
+                            log(f"[fleet] worker {slot} (pid {stats[slot].pids[-1]}) lost during {scene}; "
+                                f"retrying it (attempt {attempts[scene] + 1} of {max_retries + 1})")
+                        else:
+                            failures.append({"scene": scene, "attempts": attempts[scene],
+                                             "error": f"its worker died on each of {attempts[scene]} attempts "
+                                                      f"(last: {why})"})
+                            bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
+                        with suppress(Exception):                     # already dead
+                            ray.kill(actors[slot])
+                        stats[slot].restarts += 1
+                        actors[slot], ready_ref = start_actor()
+                        starting[ready_ref] = slot
+                        continue
+                    run_app.write_scene_result(out_dir, scene, payload["result"])
+                    frames = frames_of[scene]
+                    w = stats[slot]
+                    w.scenes, w.frames, w.busy_s = w.scenes + 1, w.frames + frames, w.busy_s + payload["busy_s"]
+                    if payload["peak_rss_mb"] is not None:
+                        w.peak_rss_mb = max(w.peak_rss_mb or 0.0, payload["peak_rss_mb"])
+                    overheads.append(time.perf_counter() - t_submit - payload["busy_s"])
+                    summary.scenes_done += 1
+                    summary.frames_done += frames
+                    idle.append(slot)
+                    bar.update(scene, frames, summary.retries, len(failures))
+        finally:
+            bar.close()
+            summary.pool_s = time.perf_counter() - t_pool
+            summary.workers = stats
+            summary.overhead_s_per_scene = sum(overheads) / len(overheads) if overheads else None
     finally:
-        bar.close()
-        summary.pool_s = time.perf_counter() - t_pool
-        summary.workers = stats
-        summary.overhead_s_per_scene = sum(overheads) / len(overheads) if overheads else None
         for a in actors.values():
             with suppress(Exception):
                 ray.kill(a)
