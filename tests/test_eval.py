@@ -120,3 +120,24 @@ def test_ground_truth_as_submission_scores_full_marks_and_noise_scores_less(tiny
     assert 0.4 < noisy["detection"]["mAP"] < 0.8
     assert abs(noisy["detection"]["mATE"] - 1.0) < 1e-3  # noise in the (slightly tilted) lidar x-y plane
     assert "tracking" not in noisy
+
+
+@pytest.mark.network
+def test_a_submission_without_boxes_is_reported_not_scored(tiny, tmp_path, capsys):
+    from runtime.apps.devkit import DevkitUnavailable, devkit_python
+
+    try:
+        devkit_python()
+    except DevkitUnavailable as exc:
+        pytest.skip(str(exc))
+    det, trk = gt_submission(tiny, "val", tmp_path)
+    data = json.loads(trk.read_text())
+    data["results"] = {token: [] for token in data["results"]}  # an untrained model under paper tracking
+    trk.write_text(json.dumps(data))
+    rc, out, err = run_eval(capsys, "--data", tiny, "--split", "val", "--results", det, "--tracking", trk,
+                            "--out", tmp_path / "m", "--quiet", "--no-plots")
+    assert rc == 0, err[-3000:]
+    metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
+    assert metrics["detection"]["mAP"] > 0.99
+    assert metrics["tracking"]["skipped"].startswith("the submission has no box at all")
+    assert f"tracking: not scored: the submission has no box at all; nuscenes-devkit cannot evaluate it ({trk})" in out

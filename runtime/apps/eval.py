@@ -19,7 +19,8 @@ samples (``load_gt_of_sample_tokens``) and creates the tracks of exactly those s
 
 Before the devkit runs, the submission is checked here against the split: an entry for a
 sample outside the split, or a split sample without an entry, is one line naming the sample
-(exit 2).
+(exit 2). A submission without a single box (an untrained model under paper tracking may keep
+none) is reported as not scored: the devkit raises on it (filter_eval_boxes: "Invalid box type").
 """
 from __future__ import annotations
 
@@ -52,10 +53,11 @@ from nuscenes.eval.common.config import config_factory
 from nuscenes.eval.detection.evaluate import DetectionEval
 
 OUTPUT = {}
-nusc = NuScenes(version=INPUT["version"], dataroot=INPUT["dataroot"], verbose=True)
-det = DetectionEval(nusc, config_factory(INPUT["detection_config"]), INPUT["results"], INPUT["eval_set"],
-                    output_dir=os.path.join(INPUT["out"], "detection"), verbose=True)
-OUTPUT["detection"] = det.main(plot_examples=0, render_curves=INPUT["plots"])
+if INPUT["results"]:
+    nusc = NuScenes(version=INPUT["version"], dataroot=INPUT["dataroot"], verbose=True)
+    det = DetectionEval(nusc, config_factory(INPUT["detection_config"]), INPUT["results"], INPUT["eval_set"],
+                        output_dir=os.path.join(INPUT["out"], "detection"), verbose=True)
+    OUTPUT["detection"] = det.main(plot_examples=0, render_curves=INPUT["plots"])
 if INPUT["tracking"]:
     from nuscenes.eval.tracking.evaluate import TrackingEval
     trk = TrackingEval(config_factory(INPUT["tracking_config"]), INPUT["tracking"], INPUT["eval_set"],
@@ -120,20 +122,30 @@ def evaluate(dataset, results_path, tracking_path=None, out_dir="metrics", plots
         "out": str(out_dir), "plots": bool(plots),
         "detection_config": DETECTION_CONFIG, "tracking_config": TRACKING_CONFIG,
     }
-    raw = run_in_devkit(DEVKIT_EVAL, inputs, echo=echo)
-    d = raw["detection"]
+    # The devkit cannot score a submission without a single box (filter_eval_boxes raises
+    # "Invalid box type: None"), so such a part is skipped and says why.
+    skipped = {}
+    for part, key in (("detection", "results"), ("tracking", "tracking")):
+        if inputs[key] and count_boxes(inputs[key]) == 0:
+            skipped[part] = {"skipped": "the submission has no box at all; nuscenes-devkit cannot evaluate it",
+                             "results": inputs[key]}
+            inputs[key] = None
+    raw = run_in_devkit(DEVKIT_EVAL, inputs, echo=echo) if inputs["results"] or inputs["tracking"] else {}
     metrics = {
         "devkit": [DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS],
         "dataset": str(dataset.dataroot), "version": dataset.version, "split": dataset.split,
         "scenes": inputs["scenes"], "samples": len(dataset.sample_tokens),
-        "detection": {
+        **skipped,
+    }
+    if "detection" in raw:
+        d = raw["detection"]
+        metrics["detection"] = {
             "config": DETECTION_CONFIG, "results": inputs["results"],
             "mAP": d["mean_ap"], "NDS": d["nd_score"],
             **{TP_NAMES[k]: v for k, v in d["tp_errors"].items()},
             "per_class_AP": d["mean_dist_aps"], "per_class_tp_errors": d["label_tp_errors"],
             "AP_by_distance": d["label_aps"],
-        },
-    }
+        }
     if "tracking" in raw:
         t = raw["tracking"]
         metrics["tracking"] = {"config": TRACKING_CONFIG, "results": inputs["tracking"],
@@ -143,6 +155,11 @@ def evaluate(dataset, results_path, tracking_path=None, out_dir="metrics", plots
     return metrics
 
 
+def count_boxes(path) -> int:
+    """Number of boxes in a submission file."""
+    return sum(len(v) for v in json.loads(Path(path).read_text())["results"].values())
+
+
 def _f(value, digits=4) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "nan"
@@ -150,15 +167,21 @@ def _f(value, digits=4) -> str:
 
 
 def summary_lines(metrics: dict) -> list[str]:
-    d = metrics["detection"]
-    out = [f"detection ({d['config']}, {metrics['samples']} samples, split {metrics['split']}):",
-           f"  mAP  {_f(d['mAP'])}    NDS  {_f(d['NDS'])}",
-           "  " + "   ".join(f"{n} {_f(d[n])}" for n in TP_NAMES.values()),
-           "  per-class AP:"]
-    for name, ap in d["per_class_AP"].items():
-        out.append(f"    {name:<22} {_f(ap)}")
-    if "tracking" in metrics:
-        t = metrics["tracking"]
+    out = []
+    d = metrics.get("detection")
+    if d is not None and "skipped" in d:
+        out.append(f"detection: not scored: {d['skipped']} ({d['results']})")
+    elif d is not None:
+        out += [f"detection ({d['config']}, {metrics['samples']} samples, split {metrics['split']}):",
+                f"  mAP  {_f(d['mAP'])}    NDS  {_f(d['NDS'])}",
+                "  " + "   ".join(f"{n} {_f(d[n])}" for n in TP_NAMES.values()),
+                "  per-class AP:"]
+        for name, ap in d["per_class_AP"].items():
+            out.append(f"    {name:<22} {_f(ap)}")
+    t = metrics.get("tracking")
+    if t is not None and "skipped" in t:
+        out.append(f"tracking: not scored: {t['skipped']} ({t['results']})")
+    elif t is not None:
         out += [f"tracking ({t['config']}):",
                 f"  AMOTA {_f(t['AMOTA'])}   AMOTP {_f(t['AMOTP'])}   MOTA {_f(t['MOTA'])}   IDS {_f(t['IDS'])}"]
     return out
@@ -207,8 +230,8 @@ def main(argv=None) -> int:
         return 1
     for line in summary_lines(metrics):
         print(line)
-    plots = "" if args.no_plots else (f", plots under {args.out}/detection/plots"
-                                      + (f" and {args.out}/tracking/plots" if args.tracking else ""))
+    scored = [part for part in ("detection", "tracking") if part in metrics and "skipped" not in metrics[part]]
+    plots = "" if args.no_plots or not scored else ", plots under " + " and ".join(f"{args.out}/{p}/plots" for p in scored)
     print(f"[{PROG}] wrote {Path(args.out) / 'metrics.json'}{plots}", file=sys.stderr)
     return 0
 
