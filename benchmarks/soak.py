@@ -86,14 +86,15 @@ def soak(model_dir, frames: int = 3000, threads: int | None = None, snapshot_eve
     with tempfile.TemporaryDirectory(prefix="sparse4d-soak-") as tmp:
         snapshot = Path(tmp) / "state.npz"
         for i in range(frames):
-            images = list(pool[i % len(pool)])
+            images: list[np.ndarray | None] = list(pool[i % len(pool)])
             if drop_camera_every and i % drop_camera_every == drop_camera_every - 1:
                 images[i % len(images)] = None
             prev_ids = {int(v) for v in session.bank.state_dict()["instance_id"] if v >= 0}
             prev_next = session.bank.next_id
             r = session.step(runtime.Frame(images=images, timestamp=1.7e9 + 0.5 * i, lidar2global=pose_at(i)))
             detections += len(r)
-            if not all(np.isfinite(a).all() for a in (r.boxes, r.scores, r.cls_scores, r.boxes_global, r.boxes_ego)):
+            arrays = (r.boxes, r.scores, r.cls_scores, r.boxes_global, r.boxes_ego)
+            if not all(np.isfinite(a).all() for a in arrays if a is not None):
                 fail("nan", f"frame {i}: NaN/Inf in the result")
             ids = r.track_ids
             new_ids = ids[ids >= prev_next] if not r.first_frame else ids

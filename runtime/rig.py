@@ -187,7 +187,7 @@ class Rig:
         if not isinstance(self.cameras, (list, tuple)) or not self.cameras:
             raise InputError("cameras", f"expected a non-empty list of Camera, got {self.cameras!r}")
         self.cameras = list(self.cameras)
-        seen = {}
+        seen: dict[str, int] = {}
         for i, cam in enumerate(self.cameras):
             if not isinstance(cam, Camera):
                 raise InputError(f"cameras[{i}]", f"expected a Camera, got {type(cam).__name__}")

@@ -25,7 +25,7 @@ from time import perf_counter
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -104,7 +104,7 @@ def read_npz(path, limits: dict[str, int]) -> dict[str, np.ndarray]:
             infos = zf.infolist()
             members = {}
             for info in infos:
-                key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                key = info.filename.removesuffix(".npy")
                 if key not in limits or key in members:
                     raise InputError(key, f"expected only the members {sorted(limits)} once each, got "
                                           f"{sorted(i.filename for i in infos)[:12]}")
@@ -230,8 +230,7 @@ class Session:
         if not isinstance(state, Mapping):
             raise InputError(None, f"expected a mapping of arrays (Session.state_dict()), got {type(state).__name__}")
         expected = self._state_keys()
-        names = [k for k in state.keys()]
-        unknown = sorted(str(k) for k in names if k not in expected)
+        unknown = sorted(str(k) for k in state if k not in expected)
         missing = sorted(k for k in expected if k not in state)
         if unknown or missing:
             raise InputError((unknown or missing)[0], f"expected exactly the keys of Session.state_dict(), "
@@ -252,8 +251,9 @@ class Session:
         path = Path(path)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
+            state: dict[str, Any] = self.state_dict()
             with open(tmp, "wb") as f:
-                np.savez(f, **self.state_dict())
+                np.savez(f, **state)
             os.replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
