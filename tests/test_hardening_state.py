@@ -341,3 +341,22 @@ def test_fuzzed_states_give_input_error_and_leave_the_session_unchanged(tmp_path
 def test_fuzzed_states_many_seeds(tmp_path, good_state):
     for seed in range(8):
         _fuzz(tmp_path, good_state, seed=2000 + seed, cases=500)
+
+
+def _duplicate_id(a):
+    carried = np.flatnonzero(a >= 0)
+    a[carried[1]] = a[carried[0]]
+    return a
+
+
+@pytest.mark.parametrize("key, fn, words", [
+    ("bank.cached_feature", _set((3, 17), np.nan), "expected finite values"),
+    ("bank.cached_anchor", lambda a: np.full_like(a, np.nan), "expected finite values"),
+    ("bank.confidence", _set(0, np.inf), "expected finite values"),
+    ("bank.instance_id", _duplicate_id, "expected unique carried ids"),
+    ("bank.next_id", lambda a: np.array(2**63 - 1, np.int64), "expected an int in 0.."),
+    ("format", lambda a: np.array(["sparse4d-edge-session"] * 2), "got shape (2,)"),
+])
+def test_every_reproducer_in_a_saved_file_names_the_file_and_the_key(tmp_path, good_state, key, fn, words):
+    np.savez(tmp_path / "bad.npz", **_edit(good_state, key, fn))
+    _refused_file(tmp_path / "bad.npz", key, words)
