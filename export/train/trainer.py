@@ -388,7 +388,7 @@ class Trainer:
         fam["temporal"] = float(mask.float().mean())
         fam["data_s"] = t_data
         fam["step_s"] = time.perf_counter() - t0
-        self.last_losses = {k: float(v) for k, v in losses.items()}
+        self.last_losses = {k: float(v.detach()) for k, v in losses.items()}
         return fam
 
     # -- checkpoints -------------------------------------------------------------------------
