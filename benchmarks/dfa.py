@@ -41,14 +41,11 @@ also the distinct feature rows among those corners, the least that must come fro
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import logging
 import os
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 if __package__ in (None, ""):  # `python benchmarks/dfa.py` from a checkout: use the checkout
@@ -56,8 +53,19 @@ if __package__ in (None, ""):  # `python benchmarks/dfa.py` from a checkout: use
 
 import numpy as np
 
-from export.cli import parse_size
-from benchmarks import CpuMeter, contender_list, Target, contention_note, environment, ms, speedup, summarize, table, times
+from benchmarks import (
+    CpuMeter,
+    Target,
+    contender_list,
+    contention_note,
+    environment,
+    ms,
+    speedup,
+    summarize,
+    table,
+    times,
+)
+from runtime.apps import parse_size
 
 CONTENDERS = ("ort-kernel", "torch-official", "torch-op", "ort-gridsample")
 BASELINE = "ort-kernel"
@@ -98,22 +106,6 @@ def add_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
                         "next, which slows a short kernel far more than a long graph")
     p.add_argument(f"--{prefix}contenders", type=parse_contenders, default=CONTENDERS, metavar="LIST",
                    help=f"comma list from {','.join(CONTENDERS)} (default all; {BASELINE} is required)")
-
-
-@contextlib.contextmanager
-def quiet_export():
-    """Silence the exporter's warnings and log lines (torchvision missing, deprecations)."""
-    loggers = [logging.getLogger(n) for n in ("torch.onnx", "torch.export", "torch._dynamo", "onnxscript")]
-    levels = [lg.level for lg in loggers]
-    for lg in loggers:
-        lg.setLevel(logging.ERROR)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            yield
-        finally:
-            for lg, lv in zip(loggers, levels):
-                lg.setLevel(lv)
 
 
 # ------------------------------------------------------------------------------- inputs
@@ -260,6 +252,7 @@ def gridsample_session(x: dict, threads: int, workdir, spinning: bool = False):
     import onnxruntime as ort
     import torch
 
+    from export.cache import quiet_exporter
     from export.ops import grid_sample_aggregation
 
     shapes = tuple(tuple(s) for s in x["feature_shapes"])
@@ -270,7 +263,7 @@ def gridsample_session(x: dict, threads: int, workdir, spinning: bool = False):
 
     path = Path(workdir) / "grid_sample_aggregation.onnx"
     args = tuple(torch.from_numpy(x[k]) for k in ("mc_ms_feat", "sampling_location", "weights"))
-    with quiet_export(), torch.no_grad():
+    with quiet_exporter(), torch.no_grad():
         torch.onnx.export(GridSampleAggregation(), args, str(path), dynamo=True, opset_version=18,
                           input_names=["mc_ms_feat", "sampling_location", "weights"], output_names=["output"],
                           verbose=False)
@@ -324,7 +317,7 @@ def make_contenders(x: dict, names, threads: int, workdir, spinning: bool = Fals
             progress("[dfa] exporting the GridSample graph (torch.onnx.export, dynamo) ...")
             sess = gridsample_session(x, threads, workdir, spinning)
             gs_feeds = {k: x[k] for k in ("mc_ms_feat", "sampling_location", "weights")}
-            fns[name] = lambda s=sess: s.run(None, gs_feeds)[0]
+            fns[name] = lambda s=sess, feeds=gs_feeds: s.run(None, feeds)[0]
         progress(f"[dfa] {name} ready in {time.perf_counter() - t0:.1f} s")
     return fns
 
@@ -337,7 +330,8 @@ def camera_maps(x: dict) -> list:
     bs, _, C = feat.shape
     K = x["spatial_shape"].shape[0]
     per_cam = feat.reshape(bs, K, sum(h * w for h, w in x["feature_shapes"]), C)
-    maps, offset = [[] for _ in range(K)], 0
+    maps: list[list] = [[] for _ in range(K)]
+    offset = 0
     for h, w in x["feature_shapes"]:
         for cam in range(K):
             maps[cam].append(per_cam[:, cam, offset:offset + h * w].reshape(bs, h, w, C).permute(0, 3, 1, 2).contiguous())
@@ -386,7 +380,7 @@ def run(iters: int = 20, warmup: int = 3, anchors: int = 900, contenders=CONTEND
         for _ in range(warmup):
             for name in names:
                 outputs[name] = fns[name]()
-        samples = {n: [] for n in names}
+        samples: dict[str, list[float]] = {n: [] for n in names}
         progress(f"[dfa] timing {iters} interleaved iterations ...")
         meter = CpuMeter()
         for i in range(iters):

@@ -43,17 +43,17 @@ Speedups are the median over frames of the paired ratio t_other / t_ort-custom. 
 temporal head ort-custom vs torch >= 3x, whole frame ort-custom vs torch >= 1.5x, host
 work <= 5% of the ort-custom frame.
 
-Exports are cached under --cache-dir (default ~/.cache/sparse4d-edge/bench/<key>, the
-key hashing the config, the seed, the exporter versions and the export/ sources).
+Exports come from the export cache (export.cache) under --cache-dir (default
+~/.cache/sparse4d-edge/models/<key>, shared with sparse4d-demo; the key hashes the config,
+the seed, the deformable mode, the exporter versions and the export/ sources). The stage
+times are the Session's own (runtime.Result.timings); nothing wraps the Session.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
-import hashlib
 import json
 import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -63,13 +63,31 @@ if __package__ in (None, ""):  # `python benchmarks/fps.py` from a checkout: use
 
 import numpy as np
 
-from export.cli import parse_size
-from benchmarks import (CpuMeter, contender_list, Target, contention_note, environment, max_rss_mb, ms, rss_mb, speedup, summarize,
-                        table, times)
+from benchmarks import (
+    CpuMeter,
+    Target,
+    contender_list,
+    contention_note,
+    environment,
+    max_rss_mb,
+    ms,
+    rss_mb,
+    speedup,
+    summarize,
+    table,
+    times,
+)
+from runtime.apps import parse_size
 
 CONTENDERS = ("torch", "ort-custom", "ort-gridsample")
 OURS = "ort-custom"
 EXPORT_OF = {"ort-custom": "custom", "ort-gridsample": "gridsample"}
+# Backend/precision contenders (issue 11; not in the default list): the custom-op export with its encoder on
+# another backend or precision (runtime.backends); the int8 one is the export's calibrated twin (export.precision).
+PRECISION_CONTENDERS = {"ov-fp32": ("openvino", "fp32"), "ov-bf16": ("openvino", "bf16"),
+                        "ort-int8": ("onnxruntime", "int8"), "ov-int8": ("openvino", "int8")}
+EXPORT_OF.update({n: "custom" for n in PRECISION_CONTENDERS})
+ALL_CONTENDERS = CONTENDERS + tuple(PRECISION_CONTENDERS)
 # The per-frame stages (seconds), in report order; "frame" is Session.step end to end.
 STAGES = ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame")
 STAGE_LABELS = {
@@ -89,7 +107,7 @@ SOURCE_SIZE = (900, 1600)
 
 
 def parse_contenders(text: str) -> tuple[str, ...]:
-    return contender_list(text, CONTENDERS)
+    return contender_list(text, ALL_CONTENDERS)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -110,11 +128,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=parse_size, default=(256, 704), metavar="HxW",
                    help="network input size (default 256x704); sources stay 1600x900")
     p.add_argument("--contenders", type=parse_contenders, default=CONTENDERS, metavar="LIST",
-                   help=f"comma list from {','.join(CONTENDERS)} (default all)")
+                   help=f"comma list from {','.join(ALL_CONTENDERS)} (default {','.join(CONTENDERS)})")
     p.add_argument("--seed", type=int, default=0, help="seed of the untrained weights and the scene (default 0)")
     p.add_argument("--cache-dir", metavar="DIR",
-                   help="where the ONNX exports are kept, in DIR/custom and DIR/gridsample, made again when stale "
-                        "(default ~/.cache/sparse4d-edge/bench/<hash of config, seed, exporter and export code>)")
+                   help="root of the export cache (export.cache): each export in DIR/<key>, made again when stale "
+                        "(default ~/.cache/sparse4d-edge/models, shared with sparse4d-demo)")
     p.add_argument("--json", metavar="OUT", help="write the results as JSON")
     p.add_argument("--plot", metavar="OUT.png", help="draw the stage breakdown (OpenCV)")
     p.add_argument("--dfa", action="store_true", help="also run the DeformableAggregation micro-benchmark")
@@ -122,193 +140,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-# ------------------------------------------------------------------------ timing proxies
+# ------------------------------------------------------------------------------ stages
 
-class StageClock:
-    """Accumulates the seconds spent in each stage of the current frame."""
-
-    def __init__(self):
-        self.current: dict[str, float] = {}
-
-    def add(self, stage: str, seconds: float) -> None:
-        self.current[stage] = self.current.get(stage, 0.0) + seconds
-
-    def take(self) -> dict[str, float]:
-        out, self.current = self.current, {}
-        return out
-
-
-def _clocked(clock: StageClock, stage: str, fn):
-    def call(*args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            clock.add(stage, time.perf_counter() - t0)
-
-    return call
-
-
-class _Clocked:
-    """Proxy: the methods in `stages` (name -> stage) are clocked; any other attribute is the inner object's."""
-
-    def __init__(self, inner, clock: StageClock, stages: dict[str, str]):
-        self._inner = inner
-        for name, stage in stages.items():
-            setattr(self, name, _clocked(clock, stage, getattr(inner, name)))
-
-    def __getattr__(self, name):
-        if name == "_inner":               # not set yet (copy, pickle): no recursion
-            raise AttributeError(name)
-        return getattr(self._inner, name)
-
-
-class _ClockedPreprocessor(_Clocked):
-    """Proxy of a runtime.preprocess.Preprocessor: calling it is the "preprocess" stage."""
-
-    def __init__(self, inner, clock: StageClock):
-        super().__init__(inner, clock, {})
-        self._call = _clocked(clock, "preprocess", inner)
-
-    def __call__(self, images):
-        return self._call(images)
-
-
-class TimedSession:
-    """A runtime.Session whose engine, preprocessor and instance bank clock their calls.
-
-    step(frame) runs the Session's own `step` and returns (Result, {stage: seconds}), with
-    the stages of STAGES present that ran: "glue" is the rest of step, "frame" all of it.
-    """
-
-    def __init__(self, engine, rig, tracking: str = "paper"):
-        from runtime import Session
-
-        self.clock = StageClock()
-        engine = _Clocked(engine, self.clock, {"encode": "encoder", "head_first": "head_first",
-                                               "head_temporal": "head_temporal"})
-        self.session = Session(engine, rig=rig, tracking=tracking)
-        self.session.preprocess = _ClockedPreprocessor(self.session.preprocess, self.clock)
-        self.session.bank = _Clocked(self.session.bank, self.clock, {"get": "host", "commit": "host"})
-
-    def reset(self) -> None:
-        self.session.reset()
-
-    def step(self, frame):
-        self.clock.take()
-        t0 = time.perf_counter()
-        result = self.session.step(frame)
-        total = time.perf_counter() - t0
-        stages = self.clock.take()
-        stages["glue"] = max(0.0, total - sum(stages.values()))
-        stages["frame"] = total
-        return result, stages
+def frame_stages(result) -> dict[str, float]:
+    """{stage: seconds} of one Session.step from its runtime.Result.timings: the Session's own
+    stages, "glue" (the rest of step: input checks, poses, boxes in other frames) and "frame"
+    (all of step)."""
+    t = result.timings
+    stages = {k: t[k] for k in ("preprocess", "encoder", "head_first", "head_temporal", "host") if k in t}
+    stages["glue"] = max(0.0, t["step"] - sum(stages.values()))
+    stages["frame"] = t["step"]
+    return stages
 
 
 # ---------------------------------------------------------------------------- exports
 
-def cache_key(cfg, seed: int) -> str:
-    """Hex key of an export: config, weights seed, exporter versions and the export/ sources."""
-    import onnx
-    import onnxscript
-    import torch
+def ensure_exports(cfg, seed: int, variants, cache_root: Path, progress=print) -> dict:
+    """{variant: {"dir", "cached", "key", ...}}: the export cache's model of (cfg, seed, variant)
+    for each deformable variant, reused or exported now. Exports run in a child process, so that
+    the exporter's memory stays out of this process's RSS readings."""
+    from export.cache import ModelSpec, ensure_model_in_subprocess
 
-    from export.demo import export_code_digest
-
-    blob = json.dumps({"config": cfg.to_dict(), "seed": seed, "torch": torch.__version__, "onnx": onnx.__version__,
-                       "onnxscript": onnxscript.__version__, "sources": export_code_digest()}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def default_cache_dir(key: str) -> Path:
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "sparse4d-edge" / "bench" / key
-
-
-def _is_cached(target: Path, key: str) -> bool:
-    """target holds a finished export stamped with `key`, whose graph files match the manifest."""
-    from export.onnx_export import sha256_of
-
-    stamp = target / "bench-key.txt"
-    if not ((target / "manifest.json").is_file() and stamp.is_file() and stamp.read_text().strip() == key):
-        return False
-    try:
-        graphs = json.loads((target / "manifest.json").read_text())["graphs"]
-        return all((target / g["file"]).is_file() and sha256_of(target / g["file"]) == g["sha256"]
-                   and (not g.get("external_data") or (target / g["external_data"]).is_file())
-                   for g in graphs.values())
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
-
-
-def ensure_exports(cfg, seed: int, variants, cache_dir: Path, key: str, progress=print) -> dict:
-    """Make sure cache_dir/<variant> holds a finished export for `key`, for each variant.
-
-    Returns {variant: {"dir", "cached", ...}}. A missing or stale export (another key, a
-    graph file changed) is made again, replacing that variant's folder, in a child process,
-    so that the exporter's memory stays out of this process's RSS readings."""
-    import multiprocessing
-
-    out, missing = {}, []
+    out = {}
     for variant in variants:
-        target = cache_dir / variant
-        if _is_cached(target, key):
-            progress(f"[export] {variant}: cached in {target}")
-            out[variant] = {"dir": str(target), "cached": True}
-        else:
-            missing.append(variant)
-    if missing:
+        spec = ModelSpec.untrained(cfg, seed=seed, deformable=variant)
         t0 = time.perf_counter()
-        child = multiprocessing.get_context("spawn").Process(
-            target=_export_worker, args=(cfg.to_dict(), seed, missing, str(cache_dir), key))
-        child.start()
-        child.join()
-        if child.exitcode != 0:
-            raise RuntimeError(f"exporting {missing} into {cache_dir} failed (exit code {child.exitcode})")
-        for variant in missing:
-            if not _is_cached(cache_dir / variant, key):
-                raise RuntimeError(f"the export of {variant} left no finished model in {cache_dir / variant}")
-            out[variant] = {"dir": str(cache_dir / variant), "cached": False,
-                            "export_process_s": time.perf_counter() - t0, "exported_together": missing}
+        model_dir, exported = ensure_model_in_subprocess(spec, cache_root / spec.key, exported_by="sparse4d-fps",
+                                                         progress=progress)
+        out[variant] = {"dir": str(model_dir), "cached": not exported, "key": spec.key}
+        if exported:
+            out[variant]["export_process_s"] = time.perf_counter() - t0
     return out
-
-
-def _export_worker(cfg_dict: dict, seed: int, variants, cache_dir: str, key: str) -> None:
-    """Child process of ensure_exports: export each variant; a scratch folder is moved into
-    place when done, so an interrupted run leaves no half export behind."""
-    import torch
-
-    import export
-    from benchmarks.dfa import quiet_export
-    from export.onnx_export import export_model
-    from export.weights import deterministic_state_dict
-
-    progress = lambda m: print(m, flush=True)  # noqa: E731
-    cfg = export.Sparse4DConfig.from_dict(cfg_dict)
-    cache_dir = Path(cache_dir)
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    model = None
-    for variant in variants:
-        target = cache_dir / variant
-        if model is None:
-            model = export.build_model(cfg)
-            export.load_checkpoint(model, deterministic_state_dict(model, seed))
-        progress(f"[export] {variant}: exporting to {target} (about a minute or two at 256x704) ...")
-        t0 = time.perf_counter()
-        scratch = cache_dir / f".{variant}.partial-{os.getpid()}"
-        shutil.rmtree(scratch, ignore_errors=True)
-        torch.set_num_threads(max(1, os.cpu_count() or 1))
-        try:
-            with quiet_export():
-                export_model(model, scratch, deformable=variant,
-                             checkpoint={"random_init": True, "seed": seed, "by": "sparse4d-fps"},
-                             progress=lambda m: progress(f"  {m}"))
-            (scratch / "bench-key.txt").write_text(key + "\n")
-            shutil.rmtree(target, ignore_errors=True)
-            scratch.rename(target)
-        finally:
-            shutil.rmtree(scratch, ignore_errors=True)
-        progress(f"[export] {variant}: done in {time.perf_counter() - t0:.0f} s")
 
 
 # ----------------------------------------------------------------------------- frames
@@ -321,9 +183,10 @@ def make_frames(rig, num_frames: int, seed: int, progress=print):
     t0 = time.perf_counter()
     try:
         from runtime.sim.world import synthetic_sequence
+        have_world = True
     except ImportError:
-        synthetic_sequence = None
-    if synthetic_sequence is not None:
+        have_world = False
+    if have_world:
         frames = [f.to_frame() for f in synthetic_sequence(rig, num_frames=num_frames, dt=0.5, seed=seed)]
         source = "runtime.sim.world"
     else:
@@ -352,12 +215,20 @@ def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
         return export.TorchEngine(model, threads=threads)
     from runtime.engine import Engine
 
+    if name in PRECISION_CONTENDERS:
+        backend, precision = PRECISION_CONTENDERS[name]
+        model_dir = Path(exports["custom"]["dir"])
+        if precision == "int8":
+            from benchmarks.precision import int8_folder
+
+            model_dir = int8_folder(model_dir, None, 8)
+        return Engine(model_dir, threads=threads, backend=backend, precision=precision)
     return Engine(exports[EXPORT_OF[name]]["dir"], threads=threads)
 
 
 def _stage_samples(per_frame: list[dict]) -> dict[str, list[float]]:
     """The per-frame records -> samples of every reported stage, in frame order."""
-    s = {k: [] for k in ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame",
+    s: dict[str, list[float]] = {k: [] for k in ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame",
                          "frame_first", "frame_temporal", "host_share")}
     for r in per_frame:
         for k in ("preprocess", "encoder", "host", "glue", "frame"):
@@ -376,6 +247,7 @@ def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256,
     import torch
 
     import export
+    from runtime import Session
     from runtime.rig import nuscenes_default_rig
 
     for name, value, low in (("--frames", frames, 1), ("--warmup", warmup, 0), ("--reset-every", reset_every, 1)):
@@ -385,14 +257,15 @@ def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256,
         raise ValueError(f"--threads: expected >= 1, got {threads}")
     threads = threads or os.cpu_count() or 1
     t_start = time.perf_counter()
-    names = [n for n in CONTENDERS if n in contenders]
-    cfg = export.Sparse4DConfig(image_size=tuple(image_size), num_cams=6, deformable_impl="op", strict_border=True)
+    names = [n for n in ALL_CONTENDERS if n in contenders]
+    cfg = export.Sparse4DConfig(image_size=tuple(image_size), num_cams=6, deformable_impl="custom", strict_border=True)
     torch.set_num_threads(threads)
 
-    key = cache_key(cfg, seed)
-    cache = Path(cache_dir).expanduser() if cache_dir else default_cache_dir(key)
-    variants = [EXPORT_OF[n] for n in names if n in EXPORT_OF]
-    exports = ensure_exports(cfg, seed, variants, cache, key, progress) if variants else {}
+    from export.cache import cache_root
+
+    cache = Path(cache_dir).expanduser() if cache_dir else cache_root()
+    variants = list(dict.fromkeys(EXPORT_OF[n] for n in names if n in EXPORT_OF))
+    exports = ensure_exports(cfg, seed, variants, cache, progress) if variants else {}
 
     rig = nuscenes_default_rig(input_size=cfg.image_size)
     sequence, source = make_frames(rig, warmup + frames, seed, progress)
@@ -402,12 +275,12 @@ def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256,
         before, peak_before = rss_mb(), max_rss_mb()
         t0 = time.perf_counter()
         engine = load_contender(name, cfg, seed, threads, exports)
-        sessions[name] = TimedSession(engine, rig)
+        sessions[name] = Session(engine, rig=rig)
         loaded = rss_mb()
         progress(f"[warm-up] {name}: loaded in {time.perf_counter() - t0:.1f} s (+{loaded - before:.0f} MiB)")
         for i in range(warmup):
             t1 = time.perf_counter()
-            _, st = sessions[name].step(sequence[i])
+            st = frame_stages(sessions[name].step(sequence[i]))
             kind = "first-frame head" if "head_first" in st else "temporal head"
             progress(f"[warm-up] {name}: frame {i + 1}/{warmup} ({kind}) {time.perf_counter() - t1:.1f} s")
         sessions[name].reset()
@@ -416,7 +289,7 @@ def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256,
                         "rss_delta_mb": rss_mb() - before, "maxrss_before_mb": peak_before,
                         "maxrss_after_warmup_mb": max_rss_mb(), "maxrss_delta_mb": max_rss_mb() - peak_before}
 
-    per_frame = {n: [] for n in names}
+    per_frame: dict[str, list[dict]] = {n: [] for n in names}
     progress(f"[timing] {frames} frames, contenders interleaved, reset every {reset_every}")
     meter = CpuMeter()
     for j in range(frames):
@@ -427,7 +300,8 @@ def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256,
         for name in order:
             if first:
                 sessions[name].reset()
-            result, st = sessions[name].step(frame)
+            result = sessions[name].step(frame)
+            st = frame_stages(result)
             if ("head_first" in st) != first:
                 raise RuntimeError(f"{name}: frame {j} ran the {'temporal' if first else 'first-frame'} head, "
                                    f"expected the {'first-frame' if first else 'temporal'} one")
@@ -465,7 +339,7 @@ def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256,
         "config": {"model": cfg.to_dict(), "image_size": list(cfg.image_size), "num_cams": cfg.num_cams,
                    "source_image_size": list(SOURCE_SIZE), "frames_source": source, "seed": seed,
                    "frames": frames, "warmup": warmup, "reset_every": reset_every, "threads": threads,
-                   "contenders": names, "tracking": "paper", "cache_dir": str(cache), "cache_key": key},
+                   "contenders": names, "tracking": "paper", "cache_dir": str(cache)},
         "exports": exports,
         "contenders": results,
         "speedups": speedups,
@@ -568,9 +442,9 @@ def draw_plot(res: dict, path) -> None:
     step = _nice_step(longest / 6)
     t = 0.0
     while t <= longest * 1.0001:
-        x = int(left + t * scale)
-        cv2.line(img, (x, top - 8), (x, axis_y), (225, 225, 225), 1)
-        cv2.putText(img, f"{t:g}", (x - 15, axis_y + 20), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+        tick = int(left + t * scale)
+        cv2.line(img, (tick, top - 8), (tick, axis_y), (225, 225, 225), 1)
+        cv2.putText(img, f"{t:g}", (tick - 15, axis_y + 20), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
         t += step
     cv2.putText(img, "ms", (width - right + 60, axis_y + 20), font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
     for i, (label, parts, total) in enumerate(bars):

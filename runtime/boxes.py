@@ -15,6 +15,7 @@ Everything that reads or writes boxes (the decoder, the Session's ego/global box
 nuScenes writer, the pictures, the synthetic world) asks `Boxes3D` rather than indexing
 columns or rebuilding corners itself.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -53,7 +54,7 @@ class Boxes3D:
         self.array = a
 
     @classmethod
-    def from_parts(cls, center, size, yaw, velocity=None) -> "Boxes3D":
+    def from_parts(cls, center, size, yaw, velocity=None) -> Boxes3D:
         """Boxes from center [N, 3], size [N, 3] (along the heading, across, height), yaw [N] and
         velocity [N, 3] (zeros when None). float64."""
         center = np.asarray(center, dtype=np.float64).reshape(-1, 3)
@@ -66,7 +67,7 @@ class Boxes3D:
     def __len__(self) -> int:
         return int(self.array.shape[0])
 
-    def __getitem__(self, index) -> "Boxes3D":
+    def __getitem__(self, index) -> Boxes3D:
         return Boxes3D(self.array[index].reshape(-1, self.array.shape[1]), min_columns=self.array.shape[1])
 
     def __repr__(self) -> str:
@@ -108,7 +109,7 @@ class Boxes3D:
         y = s * half[..., 0] + c * half[..., 1]
         return np.stack([x, y, half[..., 2]], axis=-1) + b[:, None, CENTER]
 
-    def transform(self, matrix) -> "Boxes3D":
+    def transform(self, matrix) -> Boxes3D:
         """The same boxes in another frame: `matrix` [4, 4] rigid maps this frame to the new one.
 
         Centres are transformed, velocities rotated; the yaw becomes the heading of the rotated

@@ -6,7 +6,7 @@ Anchor layout, 11 values per instance, in the current frame's lidar coordinates:
 
     anchor: [N, 11] (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz)
 
-Box layout of the decoded output, 10 values per detection::
+Box layout of the decoded output, 10 values per detection (owned by ``runtime.boxes``)::
 
     boxes_3d: [M, 10] (x, y, z, w, l, h, yaw, vx, vy, vz)   w, l, h = exp(log size), yaw = atan2(sin, cos)
 
@@ -166,18 +166,3 @@ def decode(
         slot_index=slots.astype(np.int64),
     )
 
-
-def transform_boxes(boxes: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """Boxes [N, 10] (x, y, z, w, l, h, yaw, vx, vy, vz) into another frame by a rigid [4, 4].
-
-    Centres are transformed, velocities rotated, and yaw offset by the transform's rotation
-    about z (the frames here differ from z-up by small roll/pitch only). float64 out.
-    """
-    b = np.asarray(boxes, dtype=np.float64)
-    t = np.asarray(transform, dtype=np.float64)
-    out = b.copy()
-    out[:, :3] = b[:, :3] @ t[:3, :3].T + t[:3, 3]
-    out[:, 7:10] = b[:, 7:10] @ t[:3, :3].T
-    yaw = b[:, 6] + np.arctan2(t[1, 0], t[0, 0])
-    out[:, 6] = np.arctan2(np.sin(yaw), np.cos(yaw))
-    return out

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import argparse
 import colorsys
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -60,7 +60,7 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
 def _check_colors(colors, n: int) -> list[tuple[int, int, int]]:
     if len(colors) != n:
         raise ValueError(f"colors: expected {n} BGR colours (one per box), got {len(colors)}")
-    return [tuple(int(c) for c in color) for color in colors]
+    return [(int(color[0]), int(color[1]), int(color[2])) for color in colors]
 
 
 def _check_boxes(boxes) -> np.ndarray:
@@ -73,7 +73,7 @@ def project_edges(corners: np.ndarray, lidar2img: np.ndarray) -> list[tuple[np.n
     Edges are clipped at NEAR metres in front of the camera; an edge wholly behind is None.
     """
     hom = np.concatenate([corners, np.ones((8, 1))], axis=1) @ np.asarray(lidar2img, dtype=np.float64).T
-    out = []
+    out: list[tuple[np.ndarray, np.ndarray] | None] = []
     for a, b in EDGES:
         pa, pb = hom[a, :3], hom[b, :3]
         da, db = pa[2], pb[2]
@@ -225,6 +225,13 @@ def render_frame(
     return out
 
 
+def with_caption_bar(picture: np.ndarray, caption: str, warn: bool = False) -> np.ndarray:
+    """picture uint8 [H, W, 3] with a 40-pixel caption bar below it (red when warn): [H + 40, W, 3]."""
+    bar = np.full((40, picture.shape[1], 3), (40, 40, 200) if warn else (40, 40, 40), np.uint8)
+    cv2.putText(bar, caption, (10, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2, cv2.LINE_AA)
+    return np.concatenate([picture, bar], axis=0)
+
+
 def write_video(frames: Iterable, path, fps: float = 2.0) -> int:
     """Write frames (uint8 BGR arrays or image paths) as an mp4v video; returns the frame count.
 
@@ -240,7 +247,7 @@ def write_video(frames: Iterable, path, fps: float = 2.0) -> int:
                 raise ValueError(f"frames[{i}]: expected uint8 [H, W, 3], got {img.dtype} {list(img.shape)}")
             if writer is None:
                 size = (img.shape[1], img.shape[0])
-                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size)
+                writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), float(fps), size)
                 if not writer.isOpened():
                     raise ValueError(f"path: OpenCV cannot open an mp4v writer for {path}")
             if (img.shape[1], img.shape[0]) != size:

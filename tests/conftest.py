@@ -13,9 +13,11 @@ The fast loop is `python -m pytest -q -m "not slow and not network"`; the full s
 Exports are cached for one test session: `exported_model(*cli_args)` runs `sparse4d-export`
 once per distinct argument list and hands every later caller the same directory.
 """
+
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 
 import pytest
@@ -25,8 +27,6 @@ SLOW_FIXTURES = {"small_model_dir", "exported_model", "model_cache"}
 
 # Fixtures that need the nuScenes-devkit venv (pip installs it on first use): a test using one is `network`.
 NETWORK_FIXTURES = {"devkit_python"}
-
-SMALL_MODEL_ARGS = ("--random-init", "--seed", "0", "--image-size", "64x192", "--no-verify")
 
 
 def pytest_collection_modifyitems(config, items):
@@ -85,12 +85,33 @@ def exported_model(export_cache, request) -> ExportCache:
 
 
 @pytest.fixture(scope="session")
-def small_model_dir(export_cache) -> Path:
-    """A 6-camera 64x192 model with deterministic untrained weights, exported by the CLI (custom op)."""
-    return export_cache.get(*SMALL_MODEL_ARGS)
+def model_cache(tmp_path_factory) -> Path:
+    """The export.cache root of this test session: sparse4d-demo and sparse4d-fps runs in the
+    tests pass it as --cache-dir, so they reuse `small_model_dir` instead of exporting again.
+
+    $SPARSE4D_TEST_MODEL_CACHE=DIR keeps it between runs (the cache re-exports whatever no longer
+    matches the export code)."""
+    keep = os.environ.get(MODEL_CACHE_ENV)
+    if keep:
+        Path(keep).mkdir(parents=True, exist_ok=True)
+        return Path(keep)
+    return tmp_path_factory.mktemp("model_cache")
+
+
+MODEL_CACHE_ENV = "SPARSE4D_TEST_MODEL_CACHE"
+SMALL_MODEL_LOG: list[str] = []  # the progress lines of the export that made small_model_dir
+SMALL_MODEL_SPEC: list = []  # [the export.cache.ModelSpec of small_model_dir]
 
 
 @pytest.fixture(scope="session")
-def model_cache(tmp_path_factory) -> Path:
-    """The cache root that the demo and the benchmark tests export into (one per test session)."""
-    return tmp_path_factory.mktemp("model_cache")
+def small_model_dir(model_cache) -> Path:
+    """A 6-camera 64x192 model with deterministic untrained weights (seed 0, custom op), in the
+    session's export cache: model_cache / <its export.cache key>."""
+    pytest.importorskip("torch", reason="exporting needs the export extra (torch)")
+    from export.cache import ModelSpec, ensure_model
+    from export.config import Sparse4DConfig
+
+    spec = ModelSpec.untrained(Sparse4DConfig(image_size=(64, 192)), seed=0)
+    SMALL_MODEL_SPEC[:] = [spec]
+    model_dir, _ = ensure_model(spec, model_cache / spec.key, exported_by="tests", progress=SMALL_MODEL_LOG.append)
+    return model_dir

@@ -28,7 +28,7 @@ def image_size(set_name: str) -> tuple[int, int]:
     return tuple(meta["sets"][set_name]["final_dim"])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def golden_model(set_name: str, deformable_impl: str = "custom", strict_border: bool = True):
     import export
 

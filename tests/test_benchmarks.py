@@ -40,9 +40,10 @@ def bench_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def fps_cache(model_cache):
-    """sparse4d-fps's --cache-dir, inside the session's shared model cache (so: slow)."""
-    return model_cache / "fps"
+def fps_cache(model_cache, small_model_dir):
+    """sparse4d-fps's --cache-dir: the session's export cache, which already holds the custom-op
+    model (small_model_dir), so the benchmark exports only the GridSample one (so: slow)."""
+    return model_cache
 
 
 @pytest.fixture(scope="module")
@@ -166,24 +167,30 @@ def test_fps_second_run_reuses_the_cached_exports(fps_run, bench_dir, fps_cache)
     assert res["targets"][0]["verdict"] == "n/a"     # no torch contender: no ratio against it
 
 
-def test_timed_session_computes_what_a_plain_session_computes(fps_run, fps_cache):
+def test_fps_reused_the_custom_export_and_made_the_gridsample_one(fps_run, small_model_dir):
+    res, _ = fps_run
+    assert res["exports"]["custom"] == {"dir": str(small_model_dir), "cached": True, "key": small_model_dir.name}
+    assert res["exports"]["gridsample"]["cached"] is False and res["exports"]["gridsample"]["export_process_s"] > 0
+
+
+def test_frame_stages_are_the_session_timings_plus_glue(small_model_dir):
     from runtime import Session
     from runtime.engine import Engine
     from runtime.rig import nuscenes_default_rig
 
     rig = nuscenes_default_rig(input_size=(64, 192))
-    engine = Engine(fps_cache / "custom", threads=1)
-    frames, _ = fps.make_frames(rig, 3, seed=1, progress=lambda m: None)
-    timed, plain = fps.TimedSession(engine, rig), Session(engine, rig=rig)
-    for frame in frames:
-        got, stages = timed.step(frame)
-        want = plain.step(frame)
-        for field in ("boxes", "scores", "labels", "track_ids"):
-            np.testing.assert_array_equal(getattr(got, field), getattr(want, field))
-        assert {"preprocess", "encoder", "host", "glue", "frame"} <= set(stages)
-    assert timed.session.bank.state_dict().keys() == plain.bank.state_dict().keys()
-    for key, value in plain.bank.state_dict().items():
-        np.testing.assert_array_equal(timed.session.bank.state_dict()[key], value)
+    frames, _ = fps.make_frames(rig, 2, seed=1, progress=lambda m: None)
+    session = Session(Engine(small_model_dir, threads=1), rig=rig)
+    for k, frame in enumerate(frames):
+        result = session.step(frame)
+        head = "head_first" if k == 0 else "head_temporal"
+        assert set(result.timings) == {"preprocess", "encoder", head, "host", "step"}
+        stages = fps.frame_stages(result)
+        assert stages["frame"] == result.timings["step"]
+        assert all(stages[s] == result.timings[s] for s in ("preprocess", "encoder", head, "host"))
+        assert stages["glue"] == pytest.approx(stages["frame"] - sum(result.timings[s] for s in
+                                                                   ("preprocess", "encoder", head, "host")))
+        assert all(v > 0 for v in stages.values())
 
 
 def test_frames_fall_back_to_noise_at_the_source_size_without_the_synthetic_module(monkeypatch):

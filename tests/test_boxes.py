@@ -1,4 +1,5 @@
 """runtime.boxes: the layout (x, y, z, w, l, h, yaw, vx, vy, vz), corners and frame transforms."""
+
 import math
 
 import numpy as np
@@ -6,7 +7,7 @@ import pytest
 
 from runtime.boxes import UNIT_CORNERS, Boxes3D
 
-CAR = [10.0, -2.0, 0.75, 4.0, 2.0, 1.5, 0.0, 3.0, 0.0, 0.0]   # 4 m along the heading, 2 m across
+CAR = [10.0, -2.0, 0.75, 4.0, 2.0, 1.5, 0.0, 3.0, 0.0, 0.0]  # 4 m along the heading, 2 m across
 
 
 def rot_z(deg: float, t=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -21,26 +22,26 @@ def test_fields_follow_the_official_order_with_w_along_the_heading():
     b = Boxes3D([CAR])
     np.testing.assert_array_equal(b.center, [[10.0, -2.0, 0.75]])
     np.testing.assert_array_equal(b.size, [[4.0, 2.0, 1.5]])
-    np.testing.assert_array_equal(b.nuscenes_wlh, [[2.0, 4.0, 1.5]])      # nuScenes: width across, length along
+    np.testing.assert_array_equal(b.nuscenes_wlh, [[2.0, 4.0, 1.5]])  # nuScenes: width across, length along
     np.testing.assert_array_equal(b.yaw, [0.0])
     np.testing.assert_array_equal(b.velocity, [[3.0, 0.0, 0.0]])
 
 
 def test_corners_of_an_unrotated_box_are_the_centre_plus_half_sizes():
     c = Boxes3D([CAR]).corners()[0]
-    np.testing.assert_allclose(c[0], [12.0, -1.0, 0.0])      # front, left, bottom
-    np.testing.assert_allclose(c[2], [8.0, -3.0, 0.0])       # back, right, bottom
-    np.testing.assert_allclose(c[4], [12.0, -1.0, 1.5])      # above corner 0
+    np.testing.assert_allclose(c[0], [12.0, -1.0, 0.0])  # front, left, bottom
+    np.testing.assert_allclose(c[2], [8.0, -3.0, 0.0])  # back, right, bottom
+    np.testing.assert_allclose(c[4], [12.0, -1.0, 1.5])  # above corner 0
     np.testing.assert_allclose(c.mean(axis=0), [10.0, -2.0, 0.75])
-    assert (c[[0, 1, 4, 5], 0] == 12.0).all()                # 0, 1, 4, 5 are the front face
+    assert (c[[0, 1, 4, 5], 0] == 12.0).all()  # 0, 1, 4, 5 are the front face
 
 
 def test_corners_turn_with_the_yaw():
     box = list(CAR)
-    box[6] = math.pi / 2                                      # heading +y
+    box[6] = math.pi / 2  # heading +y
     c = Boxes3D([box]).corners()[0]
-    np.testing.assert_allclose(c[0], [9.0, 0.0, 0.0], atol=1e-12)   # 2 m ahead along +y, 1 m to the left (-x)
-    np.testing.assert_allclose(np.ptp(c[:, 1]), 4.0)                 # the 4 m extent now lies along y
+    np.testing.assert_allclose(c[0], [9.0, 0.0, 0.0], atol=1e-12)  # 2 m ahead along +y, 1 m to the left (-x)
+    np.testing.assert_allclose(np.ptp(c[:, 1]), 4.0)  # the 4 m extent now lies along y
 
 
 def test_transform_moves_centres_rotates_velocities_and_offsets_yaw():
@@ -63,7 +64,9 @@ def test_transform_keeps_yaw_in_minus_pi_to_pi():
 
 def test_transform_and_its_inverse_give_the_boxes_back():
     rng = np.random.default_rng(0)
-    boxes = np.c_[rng.normal(size=(5, 3)) * 20, rng.uniform(0.5, 5, (5, 3)), rng.uniform(-3, 3, 5), rng.normal(size=(5, 3))]
+    boxes = np.c_[
+        rng.normal(size=(5, 3)) * 20, rng.uniform(0.5, 5, (5, 3)), rng.uniform(-3, 3, 5), rng.normal(size=(5, 3))
+    ]
     t = rot_z(37.0, t=(5.0, -7.0, 0.3))
     back = Boxes3D(boxes).transform(t).transform(np.linalg.inv(t))
     np.testing.assert_allclose(back.array, boxes, atol=1e-9)
@@ -84,7 +87,9 @@ def test_from_parts_builds_the_same_layout():
 def test_seven_columns_are_enough_for_corners_only_where_asked():
     seven = np.array([CAR[:7]])
     assert Boxes3D(seven, min_columns=7).corners().shape == (1, 8, 3)
-    with pytest.raises(ValueError, match=r"boxes: expected \[N, 10\] \(x, y, z, w, l, h, yaw, vx, vy, vz\), got \[1, 7\]"):
+    with pytest.raises(
+        ValueError, match=r"boxes: expected \[N, 10\] \(x, y, z, w, l, h, yaw, vx, vy, vz\), got \[1, 7\]"
+    ):
         Boxes3D(seven)
 
 

@@ -14,7 +14,9 @@ import zlib
 import numpy as np
 import onnxruntime as ort
 import pytest
-from onnx import TensorProto, helper
+
+pytest.importorskip("onnx", reason="the op tests build their graphs with onnx (the test extra)")
+from onnx import TensorProto, helper  # noqa: E402
 from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument, InvalidGraph
 
 from runtime import _custom_ops

@@ -1,22 +1,23 @@
-"""sparse4d-demo end to end, in process, at a tiny network size (64x192, 2 frames).
+"""sparse4d-demo (runtime.apps.demo) end to end, in process, at a tiny network size (64x192, 2 frames).
 
-One export (about a minute on 2 cores) is shared by the module; every other run reuses it.
+The model comes from the session's export cache (conftest `small_model_dir`, exported once per
+test run into `model_cache`); the demo runs point --cache-dir at that root and reuse it.
 """
 import contextlib
 import io
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-pytest.importorskip("torch", reason="the demo's export needs the export extra (torch)")
-
-from export.demo import STAGES, main, manifest_mismatch, model_spec  # noqa: E402
-from runtime.rig import NUSCENES_CAMERAS, Rig, nuscenes_default_rig  # noqa: E402
-from runtime.sim.world import synthetic_sequence  # noqa: E402
-from runtime.visualize import track_color  # noqa: E402
+from runtime.apps.demo import STAGES, main
+from runtime.rig import NUSCENES_CAMERAS, Rig, nuscenes_default_rig
+from runtime.sim.world import synthetic_sequence
+from runtime.visualize import track_color
 
 SIZE = "64x192"
 DETECTION_KEYS = {"sample_token", "translation", "size", "rotation", "velocity", "detection_name",
@@ -34,9 +35,9 @@ def run_demo(*argv):
 
 
 @pytest.fixture(scope="module")
-def cache(model_cache):
-    """The demo's model directory, inside the session's shared model cache (so: slow)."""
-    return model_cache / "demo"
+def cache(model_cache, small_model_dir):
+    """The export cache root holding the 64x192 untrained model (so: slow)."""
+    return model_cache
 
 
 @pytest.fixture(scope="module")
@@ -60,18 +61,27 @@ def load(path):
     return json.loads(Path(path).read_text())
 
 
-def test_first_run_exports_with_progress_and_says_untrained_at_start_and_end(first):
+def test_run_says_untrained_at_start_and_end(first):
     _, stdout = first
     lines = stdout.strip().splitlines()
-    assert any(line.startswith("[export] encoder.onnx") for line in lines)
     assert "UNTRAINED" in lines[1] and "--checkpoint" in lines[1]
     assert "UNTRAINED" in lines[-1]
 
 
-def test_second_run_reuses_the_cache_without_exporting(second, cache):
-    _, stdout = second
-    assert "[export]" not in stdout
-    assert f"[cache] reusing the exported model in {cache}" in stdout
+def test_runs_reuse_the_cached_export_of_the_same_spec(first, second, small_model_dir):
+    for out, stdout in (first, second):
+        assert "[export]" not in stdout
+        assert f"[cache] reusing the exported model in {small_model_dir}" in stdout
+        assert load(out / "summary.json")["model_dir"] == str(small_model_dir)
+
+
+def test_model_dir_run_imports_no_torch(small_model_dir, tmp_path):
+    code = ("import sys; sys.modules['torch'] = None\n"          # any torch import now fails
+            "from runtime.apps.demo import main\n"
+            f"sys.exit(main(['--model-dir', {str(small_model_dir)!r}, '--frames', '1', '--out', {str(tmp_path)!r}]))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "results_nusc_detection.json").is_file()
 
 
 def test_json_files_have_every_synthetic_frame_token(first):
@@ -153,16 +163,6 @@ def test_timing_table_lists_every_stage_and_fps(first):
     assert summary["untrained"] is True
 
 
-def test_manifest_match_tells_seed_checkpoint_and_size_apart(first, cache, tmp_path):
-    assert manifest_mismatch(cache, model_spec(6, (64, 192), weights_seed=0)) is None
-    assert manifest_mismatch(cache, model_spec(6, (64, 192), weights_seed=1)) == "other weights"
-    assert manifest_mismatch(cache, model_spec(6, (128, 384))) == "another model configuration"
-    ckpt = tmp_path / "fake.pth"
-    ckpt.write_bytes(b"not a real checkpoint")
-    assert manifest_mismatch(cache, model_spec(6, (64, 192), checkpoint=str(ckpt))) == "another checkpoint"
-    assert model_spec(6, (64, 192)).key != model_spec(6, (64, 192), weights_seed=1).key
-
-
 def write_frames_dir(root: Path, rig: Rig) -> list:
     """Two synthetic captures as JPEGs plus frames.json: one pose as lidar2global, one as ego2global."""
     seq = synthetic_sequence(rig, 2, dt=0.5, seed=5)
@@ -180,12 +180,12 @@ def write_frames_dir(root: Path, rig: Rig) -> list:
     return entries
 
 
-def test_rig_and_images_run_on_a_recorded_frames_dir(tmp_path, cache, first):
+def test_rig_and_images_run_on_a_recorded_frames_dir(tmp_path, small_model_dir):
     rig = nuscenes_default_rig((64, 192))
     rig.to_json(tmp_path / "rig.json")
     write_frames_dir(tmp_path / "rec", rig)
     out = tmp_path / "out"
-    rc, stdout, stderr = run_demo("--rig", tmp_path / "rig.json", "--images", tmp_path / "rec", "--model-dir", cache,
+    rc, stdout, stderr = run_demo("--rig", tmp_path / "rig.json", "--images", tmp_path / "rec", "--model-dir", small_model_dir,
                                   "--out", out, "--threads", 1)
     assert rc == 0, stderr
     assert "[export]" not in stdout and "UNTRAINED" in stdout.splitlines()[-1]
@@ -196,12 +196,12 @@ def test_rig_and_images_run_on_a_recorded_frames_dir(tmp_path, cache, first):
     assert not (out / "frame_000_gt.png").exists()        # no ground truth for recorded frames
 
 
-def test_saved_inputs_replay_through_rig_and_images(second, cache, tmp_path):
+def test_saved_inputs_replay_through_rig_and_images(second, small_model_dir, tmp_path):
     out, _ = second
     frames = load(out / "inputs" / "frames.json")["frames"]
     assert [f["sample_token"] for f in frames] == ["synthetic-000", "synthetic-001"]
     assert all(cv2.imread(str(out / "inputs" / rel)) is not None for rel in frames[0]["images"].values())
-    rc, stdout, stderr = run_demo("--rig", out / "rig.json", "--images", out / "inputs", "--model-dir", cache,
+    rc, stdout, stderr = run_demo("--rig", out / "rig.json", "--images", out / "inputs", "--model-dir", small_model_dir,
                                   "--out", tmp_path, "--frames", 1)
     assert rc == 0, stderr
     assert set(load(tmp_path / "results_nusc_detection.json")["results"]) == {"synthetic-000"}
@@ -253,16 +253,21 @@ def test_bad_arguments_exit_non_zero_with_one_line(tmp_path, case):
     assert not (tmp_path / "cache").exists()               # nothing was exported
 
 
-def test_model_dir_of_another_size_than_the_rig_is_refused(tmp_path, cache, first):
-    rc, _, stderr = run_demo("--model-dir", cache, "--image-size", "128x384", "--out", tmp_path / "out")
+def test_model_dir_of_another_size_than_the_rig_is_refused(tmp_path, small_model_dir):
+    rc, _, stderr = run_demo("--model-dir", small_model_dir, "--image-size", "128x384", "--out", tmp_path / "out")
     assert rc == 2 and "--model-dir: the model takes 6 cameras at 64x192" in stderr
 
 
 def test_cache_dir_holding_other_files_is_not_replaced(tmp_path):
-    (tmp_path / "notes.txt").write_text("mine")
+    from export.cache import ModelSpec
+    from export.config import Sparse4DConfig
+
+    folder = tmp_path / ModelSpec.untrained(Sparse4DConfig(image_size=(64, 192)), seed=0).key
+    folder.mkdir()
+    (folder / "notes.txt").write_text("mine")
     rc, _, stderr = run_demo("--image-size", SIZE, "--frames", 1, "--cache-dir", tmp_path, "--out", tmp_path / "out")
-    assert rc == 2 and "is not a model directory this demo may replace" in stderr
-    assert (tmp_path / "notes.txt").read_text() == "mine"
+    assert rc == 2 and "is not a model folder the cache may replace" in stderr
+    assert (folder / "notes.txt").read_text() == "mine"
 
 
 def test_help_documents_the_frames_layout(capsys):

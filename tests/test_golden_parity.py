@@ -10,11 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from golden import NUM_FRAMES, bank_state
-from model_fixtures import exported_model_dir, golden_model, load_frame, torch
-
 import export
 import runtime
+from golden import NUM_FRAMES, bank_state
+from model_fixtures import exported_model_dir, golden_model, load_frame, torch
 
 
 def golden_frame_input(f: dict) -> runtime.Frame:

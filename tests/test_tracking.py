@@ -11,7 +11,7 @@ FEATURES = np.zeros((1, 900, 256), np.float32)  # the final features are not sto
 
 
 def run(set_name, config, frames=None):
-    """Feed the golden head outputs of a set through a bank; returns the FrameResults."""
+    """Feed the golden head outputs of a set through a bank; returns the FrameDetections."""
     bank = InstanceBank(config)
     results = []
     for k in frames if frames is not None else range(golden.NUM_FRAMES[set_name]):

@@ -1,0 +1,447 @@
+"""sparse4d-demo: export, run and draw Sparse4Dv3 end to end, with no download.
+
+With no arguments it builds the nuScenes-like 6-camera rig (1600x900 sources, 256x704 network
+input), renders a 6-frame synthetic street with `runtime.sim.world`, exports the model with
+deterministic UNTRAINED weights into the export cache (export.cache; once, later runs reuse it), runs
+`runtime.Session` over the frames and writes, into --out (default ./sparse4d_demo_out):
+
+    results_nusc_tracking.json    nuScenes tracking submission (sample tokens synthetic-000, ...)
+    results_nusc_detection.json   nuScenes detection submission
+    frame_000.png ...             camera mosaic + bird's-eye view, predictions coloured by track id
+    frame_000_gt.png              frame 0 with the renderer's ground-truth boxes (synthetic runs)
+    demo.mp4                      the frame PNGs as a video (with --video)
+    rig.json                      the rig (runtime.rig schema, version 1)
+    summary.json                  what ran, the model directory and the per-stage timings
+
+and prints the median time of each stage. Untrained weights give meaningless boxes; pass
+--checkpoint PATH (an official Sparse4Dv3 .pth) for real ones.
+
+Your own recordings: --rig RIG.json --images DIR, with DIR/frames.json as described in
+runtime.apps.frames. `--save-inputs` writes the synthetic frames in that layout (OUT/inputs),
+so `sparse4d-demo --rig OUT/rig.json --images OUT/inputs` replays a synthetic run.
+
+--model-dir DIR runs an already exported model (sparse4d-export): nothing is exported and no
+torch is imported. Without it the model comes from the export cache (export.cache, shared with
+sparse4d-fps); finding a cached model imports no torch either, exporting one does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from runtime.apps import first_line, parse_size, positive_int
+from runtime.apps.frames import FramesError, InputFrame, load_rig, read_frames_dir, save_frame_images, write_frames_json
+from runtime.engine import Engine
+from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
+from runtime.rig import nuscenes_default_rig
+from runtime.session import Frame, Session
+from runtime.visualize import render_frame, with_caption_bar, write_video
+
+PROG = "sparse4d-demo"
+DEFAULT_OUT = "sparse4d_demo_out"
+DEFAULT_FRAMES = 6
+DT = 0.5  # s between synthetic frames
+
+
+class DemoError(Exception):
+    """A failure the user can fix: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise DemoError(message)
+
+
+def network_size(text: str) -> tuple[int, int]:
+    """argparse type of --image-size: HxW, both positive multiples of 32."""
+    h, w = parse_size(text)
+    if h <= 0 or w <= 0 or h % 32 or w % 32:
+        raise argparse.ArgumentTypeError(f"expected H and W positive multiples of 32, got {text!r}")
+    return h, w
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog=PROG,
+        description="Sparse4Dv3 end to end: export (cached), run the torch-free runtime over a synthetic "
+        "6-camera sequence or your own frames, write nuScenes JSON, pictures and timings. "
+        "Without --checkpoint the weights are UNTRAINED and the boxes meaningless.",
+        epilog='Frames directory for --images: DIR/frames.json = {"frames": [{"timestamp": s, '
+        '"lidar2global" or "ego2global": 4x4, "images": {camera name: path relative to DIR or null}, '
+        '"sample_token": optional}, ...]} (see the module docstring of runtime.apps.frames). '
+        "For the full side-by-side speed benchmark run sparse4d-fps.",
+    )
+    model = p.add_mutually_exclusive_group()
+    model.add_argument("--checkpoint", metavar="PATH", help="official Sparse4Dv3 .pth (or state dict / .npz) to export")
+    model.add_argument(
+        "--model-dir",
+        metavar="DIR",
+        help="an already exported model (sparse4d-export): nothing is exported, no torch is loaded",
+    )
+    p.add_argument(
+        "--cache-dir",
+        metavar="DIR",
+        help="root of the export cache: the model is kept in DIR/<key> (a hash of config, weights, "
+        "export code and exporter versions) and reused while its manifest matches "
+        "(default ~/.cache/sparse4d-edge/models, shared with sparse4d-fps)",
+    )
+    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output directory (default ./{DEFAULT_OUT})")
+    p.add_argument("--rig", metavar="RIG.json", help="camera rig (runtime.rig schema); default: the nuScenes-like rig")
+    p.add_argument("--images", metavar="DIR", help="your own frames: DIR/frames.json (needs --rig); default: synthetic")
+    p.add_argument(
+        "--frames",
+        type=positive_int,
+        metavar="N",
+        help=f"number of frames (synthetic default {DEFAULT_FRAMES}; with --images: the first N)",
+    )
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the synthetic scene (default 0)")
+    p.add_argument("--weights-seed", type=int, default=0, metavar="N", help="seed of the untrained weights (default 0)")
+    p.add_argument(
+        "--image-size",
+        type=network_size,
+        metavar="HxW",
+        help="network input size of the default rig (default 256x704; a --rig or --model-dir sets its own)",
+    )
+    p.add_argument(
+        "--threads", type=positive_int, metavar="N", help="onnxruntime intra-op threads (default: its choice)"
+    )
+    p.add_argument(
+        "--tracking",
+        choices=("paper", "official"),
+        default="paper",
+        help="paper: Algorithm 1, compact ids (default); official: the released code's ids, 300 outputs",
+    )
+    p.add_argument(
+        "--draw-threshold",
+        type=float,
+        default=0.2,
+        metavar="S",
+        help="draw the detections with a track id and class score >= S (default 0.2, the tracking "
+        "file's threshold; paper mode returns only those >= 0.25)",
+    )
+    p.add_argument("--video", action="store_true", help="also write OUT/demo.mp4")
+    p.add_argument(
+        "--save-inputs",
+        action="store_true",
+        help="also write the synthetic frames as OUT/inputs (the --images layout), to replay them",
+    )
+    return p
+
+
+def say(message: str) -> None:
+    print(message, flush=True)
+
+
+# --- the model: the export cache (export.cache), imported only when no --model-dir is given ---
+
+
+def cached_model(args, num_cams: int, image_size: tuple[int, int]) -> Path:
+    """The export cache's folder for (config, weights): reused if its manifest matches, else exported.
+
+    Finding a cached model reads no torch; exporting one needs the export extra.
+    """
+    from export.cache import CacheError, ModelSpec, cache_root, ensure_model
+    from export.config import Sparse4DConfig
+
+    cfg = Sparse4DConfig(image_size=(int(image_size[0]), int(image_size[1])), num_cams=num_cams)
+    if args.checkpoint:
+        say(f"[model] hashing checkpoint {args.checkpoint} ...")
+        spec = ModelSpec.from_checkpoint(cfg, args.checkpoint)
+    else:
+        spec = ModelSpec.untrained(cfg, seed=args.weights_seed)
+    root = Path(args.cache_dir).expanduser() if args.cache_dir else cache_root()
+    try:
+        model_dir, _ = ensure_model(spec, root / spec.key, checkpoint=args.checkpoint, exported_by=PROG, progress=say)
+    except CacheError as exc:
+        raise DemoError(f"--cache-dir: {exc}") from None
+    except ModuleNotFoundError as exc:
+        raise DemoError(
+            f"exporting the model needs the export extra ({exc.name} is not installed: "
+            "pip install torch==2.13.0 '.[export]'), or pass --model-dir DIR of an exported model"
+        ) from None
+    return model_dir
+
+
+# --- inputs ----------------------------------------------------------------------------------
+
+
+def synthetic_frames(rig, num_frames: int, seed: int) -> list[InputFrame]:
+    from runtime.sim.world import synthetic_sequence
+
+    seq = synthetic_sequence(rig, num_frames, dt=DT, seed=seed)
+    return [
+        InputFrame(
+            f"synthetic-{i:03d}",
+            f.timestamp,
+            f.lidar2global,
+            f.ego2global,
+            images=f.images,
+            gt_boxes=f.boxes_lidar,
+            gt_labels=f.labels,
+        )
+        for i, f in enumerate(seq)
+    ]
+
+
+# --- timing --------------------------------------------------------------------------------
+
+STAGES = (
+    ("preprocess", "preprocess (resize, crop, normalise)"),
+    ("encoder", "encoder (ResNet-50 + FPN)"),
+    ("head_first", "head, first frame"),
+    ("head_temporal", "head, temporal"),
+    ("host", "host work (bank, decode, checks)"),
+    ("step", "Session.step total"),
+)
+
+
+def stage_times(timings: dict) -> dict:
+    """A frame's {stage: seconds} for the table from runtime.Result.timings: "host" here is all of
+    Session.step outside preprocessing and the graphs (the bank, decoding and the input checks)."""
+    times = {k: timings[k] for k in ("step", "preprocess", "encoder", "head_first", "head_temporal") if k in timings}
+    times["host"] = times["step"] - sum(v for k, v in times.items() if k != "step")
+    return times
+
+
+def timing_table(per_frame: list[dict]) -> tuple[str, dict]:
+    """The printed table and {stage: {"median_ms", "n"}} from per-frame stage seconds."""
+    stats: dict[str, dict] = {}
+    for key, _ in STAGES:
+        values = [f[key] for f in per_frame if key in f]
+        if values:
+            stats[key] = {"median_ms": 1000.0 * statistics.median(values), "n": len(values)}
+    lines = [f"  {'stage':<38}{'median ms':>10}{'frames':>8}"]
+    for key, label in STAGES:
+        if key in stats:
+            lines.append(f"  {label:<38}{stats[key]['median_ms']:>10.1f}{stats[key]['n']:>8}")
+    step = stats["step"]["median_ms"]
+    fps = 1000.0 / step if step > 0 else float("inf")
+    lines.append(f"  {'FPS (1 / median step)':<38}{fps:>10.2f}")
+    return "\n".join(lines), {**stats, "fps": fps}
+
+
+# --- the run ---------------------------------------------------------------------------------
+
+
+def write_png(path: Path, picture: np.ndarray, caption: str, warn: bool) -> Path:
+    """picture with a caption bar below it (red when warn), written as PNG."""
+    import cv2
+
+    if not cv2.imwrite(str(path), with_caption_bar(picture, caption, warn)):
+        raise DemoError(f"--out: could not write {path}")
+    return path
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
+def untrained_notice(untrained: bool, seed, checkpoint: str | None) -> str:
+    if untrained:
+        return (
+            f"NOTE: the weights are UNTRAINED (deterministic random init, seed {seed}): the boxes are "
+            "meaningless. Pass --checkpoint PATH (an official Sparse4Dv3 .pth) for real detections."
+        )
+    return f"NOTE: trained weights from {checkpoint or 'a checkpoint'}."
+
+
+def _check_args(args) -> None:
+    """Cheap checks before anything slow runs."""
+    if args.images and not args.rig:
+        raise DemoError("--images: needs --rig RIG.json (the calibration of those cameras)")
+    if args.rig and not os.path.isfile(args.rig):
+        raise DemoError(f"--rig: no such file {args.rig!r}")
+    if args.images and not os.path.isdir(args.images):
+        raise DemoError(f"--images: no such directory {args.images!r}")
+    if args.checkpoint and not os.path.isfile(args.checkpoint):
+        raise DemoError(f"--checkpoint: no such file {args.checkpoint!r}")
+    if args.model_dir and not (Path(args.model_dir) / "manifest.json").is_file():
+        raise DemoError(f"--model-dir: no manifest.json in {args.model_dir!r} (export one with sparse4d-export)")
+    if args.model_dir and args.cache_dir:
+        raise DemoError("--cache-dir: not used with --model-dir (nothing is exported)")
+    if not 0.0 <= args.draw_threshold <= 1.0:
+        raise DemoError(f"--draw-threshold: expected a score in [0, 1], got {args.draw_threshold}")
+
+
+def run(args) -> int:
+    _check_args(args)
+
+    t_start = time.perf_counter()
+    manifest = None
+    if args.model_dir:
+        manifest = json.loads((Path(args.model_dir) / "manifest.json").read_text())
+        origin = manifest.get("checkpoint") or {}
+        untrained, weights_seed, checkpoint = bool(origin.get("random_init")), origin.get("seed"), origin.get("path")
+    else:
+        untrained, weights_seed, checkpoint = not args.checkpoint, args.weights_seed, args.checkpoint
+
+    # 1. the rig
+    if args.rig:
+        rig = load_rig(args.rig)
+        if args.image_size and tuple(args.image_size) != tuple(rig.input_size):
+            raise DemoError(
+                f"--image-size: {args.image_size[0]}x{args.image_size[1]} differs from the rig's "
+                f"input_size {rig.input_size[0]}x{rig.input_size[1]}; edit the rig or drop --image-size"
+            )
+        rig_what = f"{args.rig}"
+    else:
+        size = args.image_size or (tuple(manifest["image_size"]) if manifest else (256, 704))
+        rig = nuscenes_default_rig(input_size=tuple(size))
+        rig_what = "the nuScenes-like default rig"
+    if manifest and (
+        tuple(manifest["image_size"]) != tuple(rig.input_size) or manifest["num_cams"] != len(rig.cameras)
+    ):
+        raise DemoError(
+            f"--model-dir: the model takes {manifest['num_cams']} cameras at "
+            f"{manifest['image_size'][0]}x{manifest['image_size'][1]}, the rig has {len(rig.cameras)} "
+            f"cameras at {rig.input_size[0]}x{rig.input_size[1]}"
+        )
+    source = "your frames in " + args.images if args.images else "a synthetic sequence"
+    say(
+        f"{PROG}: Sparse4Dv3 on {source}, {rig_what}: {len(rig.cameras)} cameras, "
+        f"network input {rig.input_size[0]}x{rig.input_size[1]}, tracking {args.tracking}"
+    )
+    say(untrained_notice(untrained, weights_seed, checkpoint))
+
+    # 2. the frames (validated before the slow export)
+    t0 = time.perf_counter()
+    if args.images:
+        frames = read_frames_dir(args.images, rig, args.frames)
+        say(f"[data] {_count(len(frames), 'frame')} listed in {Path(args.images) / 'frames.json'}")
+    else:
+        frames = synthetic_frames(rig, args.frames or DEFAULT_FRAMES, args.seed)
+        say(
+            f"[data] synthetic sequence: {_count(len(frames), 'frame')}, dt {DT} s, seed {args.seed}, "
+            f"{len(frames[0].gt_boxes if frames[0].gt_boxes is not None else [])} objects, rendered in {time.perf_counter() - t0:.1f} s"
+        )
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DemoError(f"--out: cannot create {args.out!r} ({exc.strerror or exc})") from None
+
+    # 3. the model
+    model_dir = Path(args.model_dir) if args.model_dir else cached_model(args, len(rig.cameras), rig.input_size)
+    try:
+        engine = Engine(model_dir, threads=args.threads)
+    except (FileNotFoundError, ValueError) as exc:
+        raise DemoError(f"model {model_dir}: {first_line(exc)}") from None
+    session = Session(engine, rig=rig, tracking=args.tracking)
+    say(f"[engine] onnxruntime on {model_dir} (threads: {args.threads or 'default'})")
+
+    # 4. the run
+    source_l2i = rig.source_lidar2img()
+    samples, per_frame, pngs, saved = {}, [], [], []
+    save_inputs = args.save_inputs and not args.images
+    for i, fr in enumerate(frames):
+        images = fr.load_images(rig)
+        result = session.step(Frame(images=images, timestamp=fr.timestamp, lidar2global=fr.lidar2global))
+        times = stage_times(result.timings)
+        step = times["step"]
+        per_frame.append(times)
+        samples[fr.token] = Sample(results=result, lidar2ego=rig.lidar2ego, ego2global=fr.ego2global)
+
+        keep = (result.track_ids >= 0) & (result.cls_scores >= args.draw_threshold)
+        picture = render_frame(
+            images,
+            source_l2i,
+            result.boxes[keep],
+            track_ids=result.track_ids[keep],
+            labels=result.labels[keep],
+            names=rig.names,
+        )
+        caption = f"{fr.token}  predictions, colour = track id" + (
+            "  |  UNTRAINED WEIGHTS: boxes are meaningless" if untrained else ""
+        )
+        pngs.append(write_png(out / f"frame_{i:03d}.png", picture, caption, warn=untrained))
+        if i == 0 and fr.gt_boxes is not None:
+            picture = render_frame(
+                images, source_l2i, fr.gt_boxes, track_ids=np.arange(len(fr.gt_boxes)), names=rig.names
+            )
+            write_png(
+                out / "frame_000_gt.png",
+                picture,
+                f"{fr.token}  GROUND TRUTH of the synthetic renderer, colour = object index",
+                warn=False,
+            )
+        tracks = len(set(result.track_ids[result.track_ids >= 0].tolist()))
+        say(
+            f"[run] frame {i + 1}/{len(frames)} {fr.token}: {_count(len(result), 'detection')}, {tracks} with a track id, "
+            f"{int(keep.sum())} drawn, step {1000 * step:.0f} ms"
+        )
+        if save_inputs:
+            saved.append(save_frame_images(out / "inputs", i, rig.names, images))
+        fr.images = None  # the pictures are written; free the frame's images
+
+    # 5. the files
+    write_tracking_json(out / "results_nusc_tracking.json", samples)
+    write_detection_json(out / "results_nusc_detection.json", samples)
+    rig.to_json(out / "rig.json")
+    written = [
+        "results_nusc_tracking.json",
+        "results_nusc_detection.json",
+        "rig.json",
+        f"frame_000.png .. frame_{len(frames) - 1:03d}.png",
+    ]
+    if frames[0].gt_boxes is not None:
+        written.append("frame_000_gt.png (ground truth of frame 0)")
+    if args.video:
+        gaps = np.diff([fr.timestamp for fr in frames])
+        write_video(pngs, out / "demo.mp4", fps=float(np.clip(1.0 / np.median(gaps), 0.5, 30.0)) if len(gaps) else 2.0)
+        written.append("demo.mp4")
+    if save_inputs:
+        write_frames_json(out / "inputs", frames, saved)
+        written.append("inputs/frames.json (+ JPEGs; replay with --rig OUT/rig.json --images OUT/inputs)")
+    table, stats = timing_table(per_frame)
+    summary = {
+        "model_dir": str(model_dir),
+        "untrained": untrained,
+        "tracking": args.tracking,
+        "frames": [fr.token for fr in frames],
+        "input_size": list(rig.input_size),
+        "threads": args.threads,
+        "timing": stats,
+        "per_frame_ms": [{k: 1000 * v for k, v in f.items()} for f in per_frame],
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    written.append("summary.json")
+    say(f"[write] {out}: " + ", ".join(written))
+
+    say(
+        f"\ntiming over {_count(len(frames), 'frame')} (onnxruntime CPU, threads {args.threads or 'default'}, "
+        f"{rig.input_size[0]}x{rig.input_size[1]}, {len(rig.cameras)} cameras):"
+    )
+    say(table)
+    say("For the full side-by-side benchmark (backends, deformable modes, threads) run: sparse4d-fps")
+    say(f"[done] in {time.perf_counter() - t_start:.1f} s")
+    say(untrained_notice(untrained, weights_seed, checkpoint))
+    return 0
+
+
+def main(argv=None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return run(args)
+    except SystemExit as exc:  # --help
+        return exc.code if isinstance(exc.code, int) else 0
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except (DemoError, FramesError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # noqa: BLE001 - one line for the user, non-zero exit
+        print(f"{PROG}: error: {exc.__class__.__name__}: {first_line(exc)}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,214 @@
+"""The frames folder format of sparse4d-demo --images: recorded captures of a rig, on disk.
+
+A frames folder DIR (used with a rig JSON, runtime.rig) is laid out as
+
+    DIR/frames.json
+    DIR/<any relative paths named in frames.json>
+
+    frames.json = {
+      "frames": [                                   // in time order, one per synchronised capture
+        {
+          "timestamp": 1533151603.548,              // seconds (float64), strictly increasing
+          "lidar2global": [[...4...], x4],          // 4x4 rigid, lidar (box frame) -> global;
+                                                    // or "ego2global" instead (the rig's lidar2ego completes it)
+          "images": {"CAM_FRONT": "000/CAM_FRONT.jpg", ...},
+                                                    // one entry per rig camera: a path relative to DIR
+                                                    // (read with cv2.imread, the camera's image_size) or
+                                                    // null for a camera missing from this capture
+          "sample_token": "scene-0001-000"          // optional; default frame-000, frame-001, ...
+        }
+      ]
+    }
+
+Optional top-level keys: "format": "sparse4d-edge/frames" and "version": 1. Any other key is
+an error. `--save-inputs` writes the synthetic frames in this layout (OUT/inputs), so
+`sparse4d-demo --rig OUT/rig.json --images OUT/inputs` replays a synthetic run.
+
+`write_frames_json` and `save_frame_images` write this layout; `read_frames_dir` reads and
+validates it against the rig (every error is a FramesError naming the file and the field).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from runtime.apps import first_line
+
+FRAMES_FORMAT, FRAMES_VERSION = "sparse4d-edge/frames", 1
+
+
+class FramesError(ValueError):
+    """A frames folder, rig file or image that cannot be used (one line naming the file and field)."""
+
+
+@dataclass
+class InputFrame:
+    """One capture: images are read lazily (user frames) or held (synthetic)."""
+
+    token: str
+    timestamp: float
+    lidar2global: np.ndarray
+    ego2global: np.ndarray
+    image_paths: list[str | None] | None = None
+    images: list | None = None
+    gt_boxes: np.ndarray | None = None  # [M, 10] lidar frame (synthetic only)
+    gt_labels: np.ndarray | None = None
+
+    def load_images(self, rig) -> list:
+        if self.images is not None:
+            return self.images
+        import cv2
+
+        out: list[np.ndarray | None] = []
+        for cam, path in zip(rig.cameras, self.image_paths or []):
+            if path is None:
+                out.append(None)
+                continue
+            img = cv2.imread(path, cv2.IMREAD_COLOR)
+            if img is None:
+                raise FramesError(f"{self.token}: cannot read image {path} of {cam.name}")
+            if tuple(img.shape[:2]) != tuple(cam.image_size):
+                raise FramesError(
+                    f"{self.token}: {path} is {img.shape[0]}x{img.shape[1]} (HxW), expected "
+                    f"{cam.image_size[0]}x{cam.image_size[1]} ({cam.name}.image_size in the rig)"
+                )
+            out.append(img)
+        return out
+
+
+def load_rig(path: str):
+    from runtime.rig import Rig
+
+    if not os.path.isfile(path):
+        raise FramesError(f"--rig: no such file {path!r}")
+    try:
+        return Rig.from_json(path)
+    except ValueError as exc:  # json.JSONDecodeError is a ValueError
+        raise FramesError(f"--rig {path}: {first_line(exc)}") from None
+
+
+def read_frames_dir(directory: str, rig, limit: int | None) -> list[InputFrame]:
+    """Validate DIR/frames.json against the rig (layout in the module docstring); images not read yet."""
+    from runtime.rig import check_rigid, rigid_inverse
+
+    root = Path(directory)
+    if not root.is_dir():
+        raise FramesError(f"--images: no such directory {directory!r}")
+    index = root / "frames.json"
+    if not index.is_file():
+        raise FramesError(f"--images: {directory} has no frames.json (see sparse4d-demo --help for the layout)")
+    try:
+        doc = json.loads(index.read_text())
+    except ValueError as exc:
+        raise FramesError(f"{index}: not valid JSON ({first_line(exc)})") from None
+    where = str(index)
+    if not isinstance(doc, dict):
+        raise FramesError(f'{where}: expected an object with key "frames", got {type(doc).__name__}')
+    unknown = set(doc) - {"frames", "format", "version"}
+    if unknown:
+        raise FramesError(
+            f"{where}: unknown key(s) {sorted(unknown)}, expected frames (and optionally format, version)"
+        )
+    if doc.get("format", FRAMES_FORMAT) != FRAMES_FORMAT or doc.get("version", FRAMES_VERSION) != FRAMES_VERSION:
+        raise FramesError(
+            f"{where}: expected format {FRAMES_FORMAT!r} version {FRAMES_VERSION}, "
+            f"got {doc.get('format')!r} version {doc.get('version')!r}"
+        )
+    frames = doc.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise FramesError(f"{where}: frames: expected a non-empty list, got {frames!r:.60}")
+    names = rig.names
+    lidar2ego = rig.lidar2ego
+    out: list[InputFrame] = []
+    tokens: set[str] = set()
+    for i, f in enumerate(frames[:limit] if limit else frames):
+        at = f"{where}: frames[{i}]"
+        if not isinstance(f, dict):
+            raise FramesError(f"{at}: expected an object, got {type(f).__name__}")
+        allowed = {"timestamp", "lidar2global", "ego2global", "images", "sample_token"}
+        if set(f) - allowed:
+            raise FramesError(f"{at}: unknown key(s) {sorted(set(f) - allowed)}, expected {sorted(allowed)}")
+        t = f.get("timestamp")
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not np.isfinite(t):
+            raise FramesError(f"{at}.timestamp: expected seconds (a finite number), got {t!r}")
+        if out and not float(t) > out[-1].timestamp:
+            raise FramesError(
+                f"{at}.timestamp: expected > frames[{i - 1}].timestamp = {out[-1].timestamp!r}, got {t!r}"
+            )
+        if ("lidar2global" in f) == ("ego2global" in f):
+            raise FramesError(f"{at}: expected exactly one of lidar2global, ego2global")
+        try:
+            if "lidar2global" in f:
+                l2g = check_rigid(f"{at}.lidar2global", f["lidar2global"])
+                e2g = l2g @ rigid_inverse(lidar2ego)
+            else:
+                e2g = check_rigid(f"{at}.ego2global", f["ego2global"])
+                l2g = e2g @ lidar2ego
+        except ValueError as exc:
+            raise FramesError(first_line(exc)) from None
+        images = f.get("images")
+        if not isinstance(images, dict):
+            raise FramesError(f"{at}.images: expected an object camera name -> path, got {images!r:.60}")
+        missing, extra = [n for n in names if n not in images], sorted(set(images) - set(names))
+        if missing or extra:
+            raise FramesError(
+                f"{at}.images: expected the rig's cameras {names}"
+                + (f", missing {missing}" if missing else "")
+                + (f", unknown {extra}" if extra else "")
+            )
+        paths: list[str | None] = []
+        for name in names:
+            rel = images[name]
+            if rel is None:
+                paths.append(None)
+                continue
+            if not isinstance(rel, str) or not rel:
+                raise FramesError(f"{at}.images.{name}: expected a path relative to {directory} or null, got {rel!r}")
+            p = root / rel
+            if not p.is_file():
+                raise FramesError(f"{at}.images.{name}: no such file {str(p)!r}")
+            paths.append(str(p))
+        if all(p is None for p in paths):
+            raise FramesError(f"{at}.images: every camera is null")
+        token = f.get("sample_token", f"frame-{i:03d}")
+        if not isinstance(token, str) or not token or token in tokens:
+            raise FramesError(f"{at}.sample_token: expected a unique non-empty string, got {token!r}")
+        tokens.add(token)
+        out.append(InputFrame(token, float(t), l2g, e2g, image_paths=paths))
+    return out
+
+
+def save_frame_images(directory, index: int, names, images) -> dict:
+    """Write one capture as DIR/NNN/<camera>.jpg; returns its "images" entry of frames.json."""
+    import cv2
+
+    root = Path(directory)
+    (root / f"{index:03d}").mkdir(parents=True, exist_ok=True)
+    entry: dict[str, str | None] = {}
+    for name, img in zip(names, images):
+        rel = f"{index:03d}/{name}.jpg"
+        if img is None:
+            entry[name] = None
+        elif cv2.imwrite(str(root / rel), img, [cv2.IMWRITE_JPEG_QUALITY, 95]):
+            entry[name] = rel
+        else:
+            raise FramesError(f"could not write {root / rel}")
+    return entry
+
+
+def write_frames_json(directory, frames: list[InputFrame], images: list[dict]) -> Path:
+    """DIR/frames.json (the --images layout) for frames and their "images" entries."""
+    entries = [
+        {"timestamp": fr.timestamp, "lidar2global": fr.lidar2global.tolist(), "images": im, "sample_token": fr.token}
+        for fr, im in zip(frames, images)
+    ]
+    path = Path(directory) / "frames.json"
+    path.write_text(
+        json.dumps({"format": FRAMES_FORMAT, "version": FRAMES_VERSION, "frames": entries}, indent=1) + "\n"
+    )
+    return path
