@@ -178,10 +178,13 @@ class Engine:
 
     providers: onnxruntime execution providers (default: CPU). threads: intra-op threads
     per session (default: onnxruntime's choice). Outputs are bitwise identical for any
-    thread count on the CPU provider.
+    thread count on the CPU provider. backend: "onnxruntime" | "openvino" | "auto";
+    precision: None (the manifest's per-graph modes) | "fp32" | "bf16" | "int8" (see
+    runtime.backends; fp32 on onnxruntime is the exact path).
     """
 
-    def __init__(self, model_dir, providers=None, threads: int | None = None, verify: bool | None = None):
+    def __init__(self, model_dir, providers=None, threads: int | None = None, verify: bool | None = None,
+                 backend: str = "onnxruntime", precision: str | None = None):
         self.model_dir = Path(model_dir)
         path = self.model_dir / "manifest.json"
         if not path.exists():
@@ -202,9 +205,36 @@ class Engine:
         if any(g.get("uses_custom_op") for g in manifest["graphs"].values()):
             so.register_custom_ops_library(custom_op_library())
         providers = providers or ["CPUExecutionProvider"]
+        # backend / precision per graph (runtime.backends: "auto" picks a reduced mode only within the accuracy bounds)
+        from .backends import plan_graphs
+
+        try:
+            self.plan = plan_graphs(manifest, backend, precision)
+        except ValueError as exc:
+            raise InputError(None, str(exc), path) from None
         self.sessions = {}
         for name in GRAPHS:
-            self.sessions[name] = _open_graph(self.model_dir, name, manifest["graphs"][name], so, providers)
+            plan = self.plan[name]
+            if plan.backend == "openvino":
+                from .backends.openvino import OpenVINOGraph
+
+                self.sessions[name] = OpenVINOGraph(self.model_dir / plan.spec["file"], plan.mode, threads, plan.spec)
+            else:
+                self.sessions[name] = _open_graph(self.model_dir, name, plan.spec, so, providers)
+
+    @property
+    def precision(self) -> dict[str, str]:
+        """graph -> the precision it runs in ("fp32" | "bf16" | "int8")."""
+        return {g: p.mode for g, p in self.plan.items()}
+
+    @property
+    def backends(self) -> dict[str, str]:
+        """graph -> the backend that runs it ("onnxruntime" | "openvino")."""
+        return {g: p.backend for g, p in self.plan.items()}
+
+    def describe(self) -> str:
+        """One line: each graph's precision and backend, e.g. "encoder int8 (openvino), head_first fp32 (onnxruntime), ..."."""
+        return ", ".join(f"{g} {p.mode} ({p.backend})" + (f" [{p.note}]" if p.note else "") for g, p in self.plan.items())
 
     @property
     def num_cams(self) -> int:

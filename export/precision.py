@@ -1,0 +1,178 @@
+"""Reduced-precision steps of sparse4d-export (--precision fp32|bf16|int8).
+
+They run on an exported fp32 folder and never change its fp32 graphs:
+
+* ``int8``: static post-training quantization of the encoder (onnxruntime.quantization, QDQ
+  format, uint8 activations / int8 per-channel weights, MinMax calibration) on frames of a
+  nuScenes-layout dataset passed through the Session's own preprocessing (the rig's
+  Preprocessor). It writes ``encoder.int8.onnx``; both onnxruntime and OpenVINO run that file
+  (OpenVINO turns its QDQ pairs into int8 kernels). The heads stay fp32: their dense layers lose
+  too much (see the README's precision section).
+* ``bf16``: no new file. The manifest marks the encoder as bf16, which the OpenVINO backend runs
+  with its inference-precision hint set to bf16 (AMX / AVX-512 BF16 CPUs); onnxruntime, which
+  has no bf16 CPU kernels, runs the same file in fp32.
+
+The manifest gains a top-level ``"precision"`` entry (informational for the schema, read by
+runtime.Engine): per graph ``{"mode": ..., "fp32": <the fp32 graph entry> (int8 only),
+"accuracy": {...}}``, and the int8 file is added to ``"files"`` with its SHA-256.
+"""
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from runtime.backends import PRECISIONS
+from runtime.engine import GRAPHS, sha256_of
+
+CALIBRATION_FRAMES = 8           # default number of keyframes the int8 calibration reads
+SYNTH_CALIBRATION = {"scenes": 2, "frames_per_scene": 4, "seed": 11}   # the default calibration data
+
+
+def calibration_inputs(dataroot, image_size: tuple[int, int], num_cams: int, max_frames: int = CALIBRATION_FRAMES,
+                       progress=print) -> list[np.ndarray]:
+    """Up to max_frames network inputs [1, K, 3, H, W] float32 from a nuScenes-layout dataset,
+    each through the Session's preprocessing (the scene rig's Preprocessor); frames are taken
+    evenly across the scenes. dataroot None: a small synthetic dataset (runtime.sim) is drawn
+    into a temporary folder first."""
+    from runtime.dataset import NuScenesDataset
+
+    if max_frames < 1:
+        raise ValueError(f"max_frames: expected >= 1, got {max_frames}")
+    if dataroot is None:
+        from runtime.sim.dataset import write_dataset
+
+        with tempfile.TemporaryDirectory(prefix="sparse4d-calib-") as tmp:
+            progress(f"[precision] no --calibration: drawing a synthetic dataset ({SYNTH_CALIBRATION})")
+            write_dataset(tmp, val_scenes=0, progress=False, **SYNTH_CALIBRATION)
+            return calibration_inputs(tmp, image_size, num_cams, max_frames, progress)
+    if not Path(dataroot).is_dir():
+        raise FileNotFoundError(f"--calibration: no such dataset folder {str(dataroot)!r}")
+    ds = NuScenesDataset(dataroot)
+    if not ds.scenes:
+        raise ValueError(f"--calibration: the dataset {dataroot} has no scenes")
+    per_scene = max(1, -(-max_frames // len(ds.scenes)))
+    out: list[np.ndarray] = []
+    for scene in ds.scenes:
+        rig = ds.rig(scene.name, input_size=tuple(image_size))
+        if len(rig.cameras) != num_cams:
+            raise ValueError(f"--calibration: the dataset has {len(rig.cameras)} cameras, the model {num_cams}")
+        pre = rig.preprocessor()
+        frames = list(ds.keyframes(scene.name))
+        for kf in frames[:: max(1, len(frames) // per_scene)][:per_scene]:
+            out.append(pre(kf.load_images()).copy())
+            if len(out) == max_frames:
+                break
+        if len(out) == max_frames:
+            break
+    progress(f"[precision] {len(out)} calibration frames from {dataroot}")
+    return out
+
+
+class _Reader:
+    """onnxruntime.quantization.CalibrationDataReader over a list of network inputs."""
+
+    def __init__(self, inputs: list[np.ndarray]):
+        self._it = iter(inputs)
+
+    def get_next(self):
+        x = next(self._it, None)
+        return None if x is None else {"img": x}
+
+
+def quantize_int8(fp32_path: Path, int8_path: Path, inputs: list[np.ndarray]) -> None:
+    """Static QDQ int8 of one standard-op graph: uint8 activations, int8 per-channel weights,
+    MinMax calibration on `inputs` (the graph's single input "img")."""
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    with tempfile.TemporaryDirectory(prefix="sparse4d-quant-") as tmp:
+        whole, pre = Path(tmp) / "fp32.onnx", Path(tmp) / "pre.onnx"
+        onnx.save(onnx.load(str(fp32_path)), str(whole))      # external .data inlined (the tools want one file)
+        quant_pre_process(str(whole), str(pre), skip_symbolic_shape=True)
+        quantize_static(str(pre), str(int8_path), _Reader(inputs), quant_format=QuantFormat.QDQ,
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+                        calibrate_method=CalibrationMethod.MinMax, use_external_data_format=False)
+
+
+def relative_error(got: np.ndarray, want: np.ndarray) -> float:
+    """||got - want||_2 / ||want||_2 (float64)."""
+    want64 = np.asarray(want, np.float64)
+    return float(np.linalg.norm(np.asarray(got, np.float64) - want64) / max(np.linalg.norm(want64), 1e-30))
+
+
+def apply_precision(out_dir, precision: str, calibration=None, max_frames: int = CALIBRATION_FRAMES,
+                    progress=print) -> dict:
+    """Turn the fp32 export in out_dir into a `precision` one (see the module docstring);
+    returns the manifest's "precision" entry. The encoder's accuracy against fp32 (relative L2
+    error of the feature maps on one calibration frame left out of the calibration) is measured
+    with the backend that runs the mode and recorded."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"--precision: expected one of {list(PRECISIONS)}, got {precision!r}")
+    out = Path(out_dir)
+    path = out / "manifest.json"
+    manifest = json.loads(path.read_text())
+    entry = {g: {"mode": "fp32"} for g in GRAPHS}
+    if precision != "fp32":
+        if manifest["graphs"]["encoder"]["uses_custom_op"]:
+            raise ValueError("--precision: the encoder graph uses the custom op; only standard-op graphs are reduced")
+        K, (H, W) = manifest["num_cams"], manifest["image_size"]
+        inputs = calibration_inputs(calibration, (H, W), K, max_frames + 1, progress)
+        held_out, calib = inputs[-1], inputs[:-1] or inputs
+        fp32 = manifest["graphs"]["encoder"]
+        want = _run_onnxruntime(out / fp32["file"], held_out)
+        enc = {"mode": precision, "calibration": {"dataset": str(calibration) if calibration else "synthetic",
+                                                   "frames": len(calib)}}
+        if precision == "int8":
+            progress(f"[precision] int8: calibrating the encoder on {len(calib)} frames ...")
+            int8 = out / "encoder.int8.onnx"
+            quantize_int8(out / fp32["file"], int8, calib)
+            enc["fp32"] = dict(fp32)
+            manifest["graphs"]["encoder"] = {**fp32, "file": int8.name, "external_data": None,
+                                             "sha256": sha256_of(int8)}
+            manifest["files"][int8.name] = manifest["graphs"]["encoder"]["sha256"]
+            err = {"onnxruntime": relative_error(_run_onnxruntime(int8, held_out), want)}
+            if _openvino_available():
+                err["openvino"] = relative_error(_run_openvino(int8, held_out, "int8"), want)
+        else:
+            enc["calibration"] = None
+            err = {}
+            if _openvino_available():
+                from runtime.backends.openvino import bf16_support
+
+                ok, why = bf16_support()
+                if ok:
+                    err["openvino"] = relative_error(_run_openvino(out / fp32["file"], held_out, "bf16"), want)
+                else:
+                    progress(f"[precision] bf16 accuracy not measured: {why}")
+            else:
+                progress("[precision] bf16 accuracy not measured: openvino is not installed")
+        enc["accuracy"] = {"feature_rel_l2": err, "frames": 1}
+        for backend, e in err.items():
+            progress(f"[precision] encoder {precision} on {backend}: relative L2 error of the feature maps "
+                     f"{e:.3%} vs fp32")
+        entry["encoder"] = enc
+    manifest["precision"] = entry
+    path.write_text(json.dumps(manifest, indent=2))
+    return entry
+
+
+def _run_onnxruntime(path: Path, img: np.ndarray) -> np.ndarray:
+    import onnxruntime as ort
+
+    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"img": img})[0]
+
+
+def _openvino_available() -> bool:
+    from runtime.backends import openvino_available
+
+    return openvino_available()
+
+
+def _run_openvino(path: Path, img: np.ndarray, precision: str) -> np.ndarray:
+    from runtime.backends.openvino import OpenVINOGraph
+
+    return OpenVINOGraph(path, precision).run(None, {"img": img})[0]

@@ -1,0 +1,103 @@
+"""Which backend and precision runs each graph (optional extras imported lazily).
+
+Backends: "onnxruntime" (always there), "openvino" (pip install "sparse4d-edge[openvino]";
+runtime.backends.openvino runs the graphs with only standard ops: the encoder, and the heads
+of a --deformable gridsample export), "auto". Precisions: "fp32" (the exact path), "bf16"
+(OpenVINO on AMX / AVX-512 BF16 CPUs; the fp32 file with a bf16 inference hint), "int8" (the
+QDQ file that `sparse4d-export --precision int8` writes; both backends run it).
+
+The rule of "auto": a reduced mode is chosen only when the manifest records its measured
+metric loss within ACCURACY_BOUNDS (manifest["precision"][graph]["metrics"] = {"map_loss",
+"amota_loss"}, see export.precision.record_metrics); otherwise every graph runs fp32 on
+onnxruntime (OpenVINO fp32 was measured 0.8x onnxruntime's speed on the encoder). A
+reduced mode is then run by OpenVINO where it is installed (faster for bf16 and int8),
+else int8 by onnxruntime and bf16 not at all.
+"""
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import dataclass
+
+BACKENDS = ("onnxruntime", "openvino", "auto")
+PRECISIONS = ("fp32", "bf16", "int8")
+ACCURACY_BOUNDS = {"map_loss": 0.01, "amota_loss": 0.01}   # largest metric loss vs fp32 that "auto" accepts
+
+
+def openvino_available() -> bool:
+    """True when the `openvino` package can be imported."""
+    return importlib.util.find_spec("openvino") is not None
+
+
+@dataclass(frozen=True)
+class GraphPlan:
+    """How one graph runs: backend ("onnxruntime" | "openvino"), mode (fp32 | bf16 | int8),
+    spec (the manifest graph entry of the file to open), note (why, when it differs from the ask)."""
+
+    backend: str
+    mode: str
+    spec: dict
+    note: str = ""
+
+
+def within_bounds(entry: dict) -> bool:
+    """True when a manifest precision entry records metric losses within ACCURACY_BOUNDS."""
+    metrics = entry.get("metrics") or {}
+    return all(isinstance(metrics.get(k), (int, float)) and metrics[k] <= bound for k, bound in ACCURACY_BOUNDS.items())
+
+
+def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | None = None) -> dict[str, GraphPlan]:
+    """graph name -> GraphPlan for a validated manifest.
+
+    precision None: each graph's recorded mode (manifest["precision"], fp32 where absent);
+    "fp32": every graph fp32 (the fp32 file of an int8 graph); "int8": the graphs the export
+    quantized in int8, the others fp32; "bf16": every standard-op graph in bf16 (the encoder;
+    the heads too of a --deformable gridsample export), the custom-op graphs fp32. ValueError naming
+    the argument when the folder or the backend cannot give what is asked.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {list(BACKENDS)}, got {backend!r}")
+    if precision is not None and precision not in PRECISIONS:
+        raise ValueError(f"precision: expected one of {list(PRECISIONS)} or None, got {precision!r}")
+    recorded = manifest.get("precision") or {}
+    have_ov = openvino_available()
+    if backend == "openvino" and not have_ov:
+        raise ValueError("backend: 'openvino' needs the openvino package: pip install \"sparse4d-edge[openvino]\"")
+    plans = {}
+    for graph, spec in manifest["graphs"].items():
+        entry = recorded.get(graph) or {"mode": "fp32"}
+        rec_mode = entry.get("mode", "fp32")
+        if rec_mode not in PRECISIONS:
+            raise ValueError(f"manifest.json: precision.{graph}.mode: expected one of {list(PRECISIONS)}, got {rec_mode!r}")
+        fp32_spec = entry.get("fp32") or spec if rec_mode == "int8" else spec
+        standard = not spec["uses_custom_op"]
+        if precision is None:
+            want = rec_mode
+            if backend == "auto" and want != "fp32" and not within_bounds(entry):
+                plans[graph] = GraphPlan("onnxruntime", "fp32", fp32_spec,
+                                         f"auto: {want} has no measured metric loss within {ACCURACY_BOUNDS}")
+                continue
+        elif precision == "fp32":
+            want = "fp32"
+        elif precision == "int8":
+            want = "int8" if rec_mode == "int8" else "fp32"
+            if graph == "encoder" and rec_mode != "int8":
+                raise ValueError("precision: 'int8' needs an int8 export (sparse4d-export --precision int8), "
+                                 f"this folder's encoder is {rec_mode}")
+        else:  # bf16
+            want = "bf16" if standard else "fp32"
+        if want == "fp32":
+            be = "openvino" if backend == "openvino" and standard else "onnxruntime"
+            plans[graph] = GraphPlan(be, "fp32", fp32_spec)
+        elif want == "int8":
+            be = "openvino" if backend in ("openvino", "auto") and have_ov else "onnxruntime"
+            plans[graph] = GraphPlan(be, "int8", spec)
+        else:  # bf16: OpenVINO only
+            if backend == "openvino" or (backend == "auto" and have_ov):
+                plans[graph] = GraphPlan("openvino", "bf16", fp32_spec)
+            elif precision == "bf16":
+                raise ValueError("precision: 'bf16' runs on backend 'openvino' (onnxruntime has no bf16 CPU "
+                                 f"kernels), got backend {backend!r}" + ("" if have_ov else " and openvino is not installed"))
+            else:
+                plans[graph] = GraphPlan("onnxruntime", "fp32", fp32_spec,
+                                         "bf16 recorded, but onnxruntime has no bf16 CPU kernels: running fp32")
+    return plans

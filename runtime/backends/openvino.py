@@ -1,0 +1,101 @@
+"""OpenVINO runner for the exported ONNX graphs with only standard ops (imports openvino lazily).
+
+OpenVINOGraph(path, precision) reads the same .onnx file as onnxruntime and has the one method
+runtime.Engine calls, run(None, feeds) -> list of outputs. precision:
+
+* "fp32": inference precision hint f32. (OpenVINO's own default on AMX CPUs is bf16, so the
+  hint is always set explicitly.)
+* "bf16": hint bf16; refused with a clear message on a CPU without AMX or AVX-512 BF16.
+* "int8": a QDQ graph (export.precision writes encoder.int8.onnx); OpenVINO runs its quantized
+  convolutions in int8 and the rest in f32.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")   # /proc/cpuinfo flags of the CPUs that run bf16 natively
+
+
+def _core():
+    try:
+        import openvino as ov
+    except ImportError as exc:
+        raise RuntimeError("backend='openvino' needs the openvino package: pip install \"sparse4d-edge[openvino]\" "
+                           f"({exc})") from None
+    return ov, ov.Core()
+
+
+def cpu_flags() -> set[str]:
+    """The CPU flags of /proc/cpuinfo (empty where it does not exist)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def bf16_support() -> tuple[bool, str]:
+    """(True, which ISA) where this CPU runs bf16 natively (AMX or AVX-512 BF16), else (False, why)."""
+    flags = cpu_flags()
+    have = [f for f in BF16_FLAGS if f in flags]
+    if have:
+        return True, "+".join(have)
+    _, core = _core()
+    caps = core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    if not flags and "BF16" in caps:
+        return True, "OpenVINO reports BF16"
+    return False, ("bf16 needs a CPU with AMX (amx_bf16) or AVX-512 BF16 (avx512_bf16); this one has neither "
+                   "(it would emulate bf16, slower than fp32): use precision fp32 or int8")
+
+
+def _ov_dtype(t) -> str:
+    return {"f32": "float32", "f16": "float16", "f64": "float64", "i32": "int32", "i64": "int64",
+            "boolean": "bool", "u8": "uint8", "i8": "int8"}.get(t.get_type_name(), t.get_type_name())
+
+
+class OpenVINOGraph:
+    """One ONNX graph compiled by OpenVINO for the CPU.
+
+    path: the .onnx file (external .data beside it). precision: "fp32" | "bf16" | "int8".
+    threads: inference threads (None: OpenVINO's choice). spec: the manifest entry of the graph
+    ({"inputs": {name: {"shape", "dtype"}}, "outputs": ...}); when given, the graph's inputs and
+    outputs are checked against it (ValueError naming the file).
+    """
+
+    def __init__(self, path, precision: str = "fp32", threads: int | None = None, spec: dict | None = None):
+        if precision not in ("fp32", "bf16", "int8"):
+            raise ValueError(f"precision: expected fp32, bf16 or int8, got {precision!r}")
+        if precision == "bf16":
+            ok, why = bf16_support()
+            if not ok:
+                raise RuntimeError(f"precision bf16: {why}")
+        ov, core = _core()
+        self.path, self.precision = Path(path), precision
+        model = core.read_model(str(self.path))
+        config = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
+                  "PERFORMANCE_HINT": "LATENCY"}
+        if threads is not None:
+            config["INFERENCE_NUM_THREADS"] = int(threads)
+        self.compiled = core.compile_model(model, "CPU", config)
+        self.request = self.compiled.create_infer_request()
+        self.input_names = [p.get_any_name() for p in self.compiled.inputs]
+        self.output_names = [p.get_any_name() for p in self.compiled.outputs]
+        if spec is not None:
+            for kind, ports in (("inputs", self.compiled.inputs), ("outputs", self.compiled.outputs)):
+                got = [(p.get_any_name(), [int(d) for d in p.get_shape()], _ov_dtype(p.get_element_type()))
+                       for p in ports]
+                want = [(n, t["shape"], t["dtype"]) for n, t in spec[kind].items()]
+                if got != want:
+                    raise ValueError(f"{self.path}: expected the graph to have {kind} {want}, got {got}")
+
+    def run(self, output_names, feeds: dict) -> list[np.ndarray]:
+        """As onnxruntime's InferenceSession.run: the outputs (all, in order) as new arrays."""
+        result = self.request.infer({k: np.ascontiguousarray(v) for k, v in feeds.items()})
+        names = self.output_names if output_names is None else list(output_names)
+        by_name = {p.get_any_name(): result[p] for p in self.compiled.outputs}
+        return [np.array(by_name[n], copy=True) for n in names]

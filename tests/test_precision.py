@@ -1,0 +1,200 @@
+"""Precision modes (fp32 / bf16 / int8) and backends (onnxruntime / openvino / auto).
+
+Fast tests: the plan rules of runtime.backends on hand-made manifests. Slow tests: the
+64x192 small model reduced by export.precision.apply_precision (int8 calibrated on a tiny
+synthetic nuScenes-layout dataset), loaded by runtime.Engine and compared with fp32. The
+bounds are the stated accuracy of each mode (README, "Precision"): relative L2 error of the
+encoder's feature maps on a real (calibration-distribution) frame.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from runtime.backends import ACCURACY_BOUNDS, openvino_available, plan_graphs
+
+needs_openvino = pytest.mark.skipif(not openvino_available(), reason="openvino is not installed "
+                                    "(pip install \"sparse4d-edge[openvino]\")")
+BOUNDS = {"int8": 0.10, "bf16": 0.02, "openvino-fp32": 1e-5}   # relative L2 of the feature maps vs onnxruntime fp32
+
+
+def _manifest(encoder_mode: str = "fp32", metrics: dict | None = None, custom_heads: bool = True) -> dict:
+    graph = {"file": "x.onnx", "external_data": None, "sha256": "0" * 64, "inputs": {}, "outputs": {},
+             "uses_custom_op": False}
+    m = {"graphs": {"encoder": dict(graph, file="encoder.onnx"),
+                    "head_first": dict(graph, file="head_first.onnx", uses_custom_op=custom_heads),
+                    "head_temporal": dict(graph, file="head_temporal.onnx", uses_custom_op=custom_heads)}}
+    if encoder_mode != "fp32":
+        enc = {"mode": encoder_mode}
+        if encoder_mode == "int8":
+            m["graphs"]["encoder"]["file"] = "encoder.int8.onnx"
+            enc["fp32"] = dict(graph, file="encoder.onnx")
+        if metrics is not None:
+            enc["metrics"] = metrics
+        m["precision"] = {"encoder": enc}
+    return m
+
+
+def test_plan_defaults_to_the_exact_path():
+    plan = plan_graphs(_manifest())
+    assert {g: (p.backend, p.mode, p.spec["file"]) for g, p in plan.items()} == {
+        "encoder": ("onnxruntime", "fp32", "encoder.onnx"),
+        "head_first": ("onnxruntime", "fp32", "head_first.onnx"),
+        "head_temporal": ("onnxruntime", "fp32", "head_temporal.onnx")}
+
+
+def test_auto_never_picks_a_mode_without_metrics_within_bounds():
+    for metrics in (None, {"map_loss": 0.02, "amota_loss": 0.0}, {"map_loss": 0.0, "amota_loss": 0.011},
+                    {"map_loss": 0.005}):
+        plan = plan_graphs(_manifest("int8", metrics), backend="auto")["encoder"]
+        assert (plan.mode, plan.backend, plan.spec["file"]) == ("fp32", "onnxruntime", "encoder.onnx"), metrics
+        assert "auto" in plan.note
+
+
+def test_auto_picks_a_mode_measured_within_bounds():
+    within = {k: v / 2 for k, v in ACCURACY_BOUNDS.items()}
+    plan = plan_graphs(_manifest("int8", within), backend="auto")["encoder"]
+    assert (plan.mode, plan.spec["file"]) == ("int8", "encoder.int8.onnx")
+    assert plan.backend == ("openvino" if openvino_available() else "onnxruntime")
+
+
+def test_int8_folder_runs_int8_and_fp32_on_request():
+    m = _manifest("int8")
+    assert plan_graphs(m)["encoder"].spec["file"] == "encoder.int8.onnx"
+    assert plan_graphs(m, precision="fp32")["encoder"].spec["file"] == "encoder.onnx"
+    assert plan_graphs(m, precision="int8")["head_first"].mode == "fp32"    # the heads have no int8 graph
+
+
+def test_bad_requests_name_the_argument():
+    with pytest.raises(ValueError, match=r"^precision: 'int8' needs an int8 export"):
+        plan_graphs(_manifest(), precision="int8")
+    with pytest.raises(ValueError, match=r"^precision: 'bf16' runs on backend 'openvino'"):
+        plan_graphs(_manifest(), backend="onnxruntime", precision="bf16")
+    with pytest.raises(ValueError, match=r"^backend: expected one of"):
+        plan_graphs(_manifest(), backend="tensorrt")
+    with pytest.raises(ValueError, match=r"^precision: expected one of"):
+        plan_graphs(_manifest(), precision="fp16")
+    # a bf16 folder on onnxruntime runs fp32 (no bf16 CPU kernels there) and says so
+    plan = plan_graphs(_manifest("bf16"), backend="onnxruntime")["encoder"]
+    assert plan.mode == "fp32" and "no bf16" in plan.note
+
+
+@needs_openvino
+def test_custom_op_graphs_stay_on_onnxruntime_under_openvino():
+    plan = plan_graphs(_manifest(), backend="openvino", precision="bf16")
+    assert (plan["encoder"].backend, plan["encoder"].mode) == ("openvino", "bf16")
+    assert (plan["head_first"].backend, plan["head_first"].mode) == ("onnxruntime", "fp32")
+    gs = plan_graphs(_manifest(custom_heads=False), backend="openvino", precision="bf16")
+    assert (gs["head_first"].backend, gs["head_first"].mode) == ("openvino", "bf16")
+
+
+@needs_openvino
+def test_bf16_refused_with_a_clear_message_without_amx(monkeypatch):
+    from runtime.backends import openvino as ovb
+
+    monkeypatch.setattr(ovb, "cpu_flags", lambda: {"fpu", "avx2", "avx512f"})
+    ok, why = ovb.bf16_support()
+    assert not ok and "AMX" in why and "AVX-512 BF16" in why
+    with pytest.raises(RuntimeError, match="precision bf16: bf16 needs a CPU with AMX"):
+        ovb.OpenVINOGraph("unused.onnx", "bf16")
+
+
+# ----------------------------------------------------------------------------- slow: real graphs
+
+@pytest.fixture(scope="module")
+def calib_dataset(tmp_path_factory):
+    from runtime.sim.dataset import write_dataset
+
+    root = tmp_path_factory.mktemp("calib")
+    write_dataset(root, scenes=1, frames_per_scene=4, seed=3, val_scenes=0, image_size=(90, 160), progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def real_frame(calib_dataset):
+    """One network input [1, 6, 3, 64, 192] of the calibration distribution (a later scene seed)."""
+    from export.precision import calibration_inputs
+    from runtime.sim.dataset import write_dataset
+
+    root = calib_dataset.parent / "held_out"
+    write_dataset(root, scenes=1, frames_per_scene=1, seed=4, val_scenes=0, image_size=(90, 160), progress=False)
+    return calibration_inputs(root, (64, 192), 6, 1, progress=lambda m: None)[0]
+
+
+def _reduced(small_model_dir, tmp_path, mode, calib_dataset):
+    from export.precision import apply_precision
+
+    out = tmp_path / mode
+    shutil.copytree(small_model_dir, out)
+    entry = apply_precision(out, mode, calib_dataset, 3, progress=lambda m: None)
+    return out, entry
+
+
+def _rel(a, b):
+    return float(np.linalg.norm(a.astype(np.float64) - b) / np.linalg.norm(b.astype(np.float64)))
+
+
+def test_int8_export_loads_runs_and_stays_within_its_bound(small_model_dir, tmp_path, calib_dataset, real_frame):
+    from runtime import Engine
+    from runtime.engine import sha256_of
+
+    out, entry = _reduced(small_model_dir, tmp_path, "int8", calib_dataset)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["graphs"]["encoder"]["file"] == "encoder.int8.onnx"
+    assert m["files"]["encoder.int8.onnx"] == sha256_of(out / "encoder.int8.onnx")
+    assert entry["encoder"]["calibration"]["frames"] == 3
+    assert 0 < entry["encoder"]["accuracy"]["feature_rel_l2"]["onnxruntime"] < BOUNDS["int8"]
+    ref = Engine(small_model_dir, threads=1).encode(real_frame)
+    engine = Engine(out, threads=1)                      # verify=True: the new file's SHA-256 is checked
+    assert engine.precision == {"encoder": "int8", "head_first": "fp32", "head_temporal": "fp32"}
+    got = engine.encode(real_frame)
+    assert 0 < _rel(got, ref) < BOUNDS["int8"]
+    # the quantized graph is smaller (int8 weights) and really holds QDQ nodes
+    assert (out / "encoder.int8.onnx").stat().st_size < 0.5 * (small_model_dir / "encoder.onnx.data").stat().st_size
+    assert np.array_equal(Engine(out, threads=1, precision="fp32").encode(real_frame), ref)
+    assert "encoder fp32 (onnxruntime)" in Engine(out, threads=1, backend="auto").describe()
+    # the fp32 heads run on the int8 features
+    from export.config import Sparse4DConfig
+    from export.onnx_export import example_inputs
+
+    x = example_inputs(Sparse4DConfig(image_size=(64, 192)))
+    heads = engine.head_first(got, x["projection_mat"], x["image_wh"])
+    assert all(np.isfinite(v).all() for v in heads.values())
+    if openvino_available():
+        ov = Engine(out, threads=1, backend="openvino")
+        assert ov.backends["encoder"] == "openvino"
+        assert 0 < _rel(ov.encode(real_frame), ref) < BOUNDS["int8"]
+
+
+@needs_openvino
+def test_bf16_and_openvino_fp32_within_their_bounds(small_model_dir, tmp_path, calib_dataset, real_frame):
+    from runtime import Engine
+    from runtime.backends.openvino import bf16_support
+
+    ref = Engine(small_model_dir, threads=1).encode(real_frame)
+    assert _rel(Engine(small_model_dir, threads=1, backend="openvino").encode(real_frame), ref) < BOUNDS["openvino-fp32"]
+    if not bf16_support()[0]:
+        pytest.skip(f"bf16: {bf16_support()[1]}")
+    out, entry = _reduced(small_model_dir, tmp_path, "bf16", calib_dataset)
+    assert entry["encoder"]["mode"] == "bf16"
+    assert 0 < entry["encoder"]["accuracy"]["feature_rel_l2"]["openvino"] < BOUNDS["bf16"]
+    engine = Engine(out, threads=1, backend="openvino")
+    assert engine.precision["encoder"] == "bf16" and engine.backends["head_first"] == "onnxruntime"
+    assert 0 < _rel(engine.encode(real_frame), ref) < BOUNDS["bf16"]
+    # the same folder on onnxruntime is the exact fp32 path
+    assert np.array_equal(Engine(out, threads=1).encode(real_frame), ref)
+
+
+def test_export_cli_refuses_bad_calibration_arguments(tmp_path, capsys):
+    pytest.importorskip("torch", reason="the export CLI needs the export extra (torch)")
+    from export.cli import main
+
+    assert main(["--random-init", "--out", str(tmp_path / "m"), "--precision", "int8",
+                 "--calibration", str(tmp_path / "none")]) == 2
+    assert "--calibration: no such dataset folder" in capsys.readouterr().err
+    assert main(["--random-init", "--out", str(tmp_path / "m"), "--precision", "int8",
+                 "--calibration-frames", "0"]) == 2
+    assert "--calibration-frames: expected >= 1, got 0" in capsys.readouterr().err
