@@ -278,12 +278,12 @@ def test_model_that_does_not_load_on_the_workers_is_one_line_and_exit_2(cluster,
     shutil.copytree(small_model_dir, bad)
     (bad / "encoder.onnx").write_bytes(b"not an ONNX graph")      # consistent with its manifest, unloadable
     manifest = json.loads((bad / "manifest.json").read_text())
-    manifest["files"]["encoder.onnx"] = fleet.sha256_of(bad / "encoder.onnx")
+    manifest["files"]["encoder.onnx"] = manifest["graphs"]["encoder"]["sha256"] = fleet.sha256_of(bad / "encoder.onnx")
     (bad / "manifest.json").write_text(json.dumps(manifest))
     rc = fleet.run_on_ray(bad, dataset_dir, tmp_path / "out", address=cluster.address, workers=2, progress=False)
     assert rc == 2
-    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith(fleet.PROG)]
-    assert len(err) == 1 and "model_dir: does not load on node" in err[0], err
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip() and not ln.startswith("(")]  # "(pid=..)": Ray's worker logs
+    assert len(err) == 1 and err[0].startswith(f"{fleet.PROG}: error: model_dir: does not load on node"), err
     assert not run_app.finished_scenes(tmp_path / "out")
     deadline = time.monotonic() + 30            # the pool's actors are gone: every CPU is free again
     while ray.available_resources().get("CPU", 0) < 3 and time.monotonic() < deadline:

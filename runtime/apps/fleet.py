@@ -136,6 +136,11 @@ def materialise_model(key: str, fetch: Callable[[str], bytes], names: list[str],
     return target
 
 
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0] if text else ''}"
+
+
 def _peak_rss_mb() -> float | None:
     """Peak resident memory of this process in MiB (None where the platform does not say)."""
     try:
@@ -177,7 +182,7 @@ class SceneWorker:
 
             self.engine = runtime.Engine(model_dir, threads=threads)
         except Exception as e:  # noqa: BLE001 - reported to the driver as one line
-            self.error = f"model_dir: does not load on node {self.host}: {type(e).__name__}: {e}"
+            self.error = f"model_dir: does not load on node {self.host}: {_first_line(e)}"
             return
         try:
             if not Path(dataroot).is_dir():
@@ -186,7 +191,7 @@ class SceneWorker:
 
             self.dataset = NuScenesDataset(dataroot, version=version, split=split)
         except Exception as e:  # noqa: BLE001
-            self.error = f"dataroot: cannot open {dataroot} on node {self.host}: {type(e).__name__}: {e}"
+            self.error = f"dataroot: cannot open {dataroot} on node {self.host}: {_first_line(e)}"
             return
         if self.engine.num_cams != len(self.dataset.camera_channels):
             self.error = (f"--model: the model takes {self.engine.num_cams} cameras, the dataset has "
@@ -433,6 +438,8 @@ def _run(model_dir, dataroot, out_dir, *, version, split, tracking, address, wor
         _probe(address)                                    # a wrong address fails before anything is read
     files, model_key = model_files(model_dir)
     dataroot = str(Path(dataroot).resolve())
+    if split is not None and split.endswith(".json") and Path(split).is_file():
+        split = str(Path(split).resolve())                 # a scene-list file: the workers open it too
     out_dir = Path(out_dir)
 
     from runtime.dataset import NuScenesDataset
