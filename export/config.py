@@ -15,7 +15,7 @@ Presets:
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 from runtime.nuscenes_io import CLASS_NAMES  # noqa: F401 - the classifier order lives in the runtime (spec §1)
 
@@ -135,7 +135,7 @@ class Sparse4DConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Sparse4DConfig":
+    def from_dict(cls, d: dict) -> Sparse4DConfig:
         d = dict(d)
         for k in ("image_size", "class_names", "strides", "anchor_encoder_dims", "backbone_layers",
                   "backbone_widths", "backbone_out_stages"):

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from runtime.decode import COS_YAW, H, SIN_YAW, VX, VZ, W, X, Z  # the anchor layout (spec §4.0) lives with the decoder
+from runtime.decode import COS_YAW, SIN_YAW, VX, VZ, H, W, X, Z  # the anchor layout (spec §4.0) lives with the decoder
 
 from .config import Sparse4DConfig
 from .ops import deformable_aggregation, feature_layout, grid_sample_aggregation

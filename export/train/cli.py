@@ -143,10 +143,9 @@ def main(argv=None) -> int:
     try:
         import torch
 
-        from ..checkpoint import CheckpointError
         from ..config import preset
-        from .data import TrainDataError, TrainDataset
-        from .trainer import TRAIN_PRESETS, TrainError, Trainer, check_same_config, read_checkpoint
+        from .data import TrainDataset
+        from .trainer import TRAIN_PRESETS, Trainer, TrainError, check_same_config, read_checkpoint
 
         for name in ("iters", "slots", "checkpoint_every", "threads", "stop_after"):
             v = getattr(args, name)

@@ -16,7 +16,6 @@ cls bias -4.595, anchors by k-means over the training GT. fix_scale policy: see 
 """
 from __future__ import annotations
 
-import csv
 import math
 import os
 import time
@@ -24,14 +23,12 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from runtime.instance_bank import InstanceBank, InstanceBankConfig, TemporalInputs as BankTemporal
-from runtime.instance_bank import project_anchors, relative_pose, time_delta
+from runtime.instance_bank import InstanceBank, InstanceBankConfig, relative_pose, time_delta
 
 from ..backbone import flatten_feature_maps
-from ..config import Sparse4DConfig, preset
+from ..config import Sparse4DConfig
 from ..head import TemporalInputs
 from ..model import Sparse4D
 from .anchors import kmeans_anchors
@@ -83,7 +80,7 @@ class TrainConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
+    def from_dict(cls, d: dict) -> TrainConfig:
         d = dict(d)
         aug = d.pop("augment", None)
         if aug is not None:
@@ -330,7 +327,7 @@ class Trainer:
         picks = self.sampler.step()
         samples = [self.data.load(p.index, p.aug) for p in picks]
         t_data = time.perf_counter() - t0
-        B, K = len(samples), cfg.num_cams
+        B = len(samples)
         img = torch.from_numpy(np.stack([s.img for s in samples]))
         img = grid_mask(img, self.np_rng, tc.gridmask_prob)
         proj = torch.from_numpy(np.stack([s.projection_mat for s in samples]))
@@ -445,7 +442,7 @@ class Trainer:
 
     # -- denoising glue ----------------------------------------------------------------------
 
-    def dn_queries(self, gt_labels, gt_code, gt_ids, samples, raw, mask) -> "_DnFrame | None":
+    def dn_queries(self, gt_labels, gt_code, gt_ids, samples, raw, mask) -> _DnFrame | None:
         """This frame's dn groups (§3): the cache projected into each slot's frame first (the
         runtime's relative_pose / time_delta / project_anchors), then fresh noisy groups."""
         if self.dn is None:
@@ -465,7 +462,7 @@ class Trainer:
             return None
         return _DnFrame(self.dn, batch, self.cfg.num_anchor, None if all(r is None for r in raw) else mask)
 
-    def dn_cache(self, f_dn: Tensor, a_dn: Tensor, frame: "_DnFrame", samples) -> None:
+    def dn_cache(self, f_dn: Tensor, a_dn: Tensor, frame: _DnFrame, samples) -> None:
         self.dn.cache_dn(frame.batch, frame.temporal_targets, f_dn, a_dn, self.generator)
 
 
