@@ -72,22 +72,28 @@ def reference(small_model_dir, dataset_dir, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def cluster():
-    """Three 1-CPU Ray nodes on this machine; the test process is connected as the driver."""
+def cluster(tmp_path_factory):
+    """Three 1-CPU Ray nodes on this machine; the test process is connected as the driver.
+
+    The nodes keep the shipped models in a temporary folder of this test session (the
+    environment of the processes the Cluster starts), not in the machine's temp dir.
+    """
     ray = pytest.importorskip("ray", reason="the fleet tests need the fleet extra (pip install '.[fleet]')")
     from ray.cluster_utils import Cluster
 
     store = 400 * 1024 * 1024     # the 64x192 model is ~280 MB; each node holds its copy once
-    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "object_store_memory": store})
-    try:
-        for _ in range(2):
-            c.add_node(num_cpus=1, object_store_memory=store)
-        c.wait_for_nodes()
-        ray.init(address=c.address, include_dashboard=False, configure_logging=False)
-        yield c
-    finally:
-        ray.shutdown()
-        c.shutdown()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(fleet.MODEL_CACHE_ENV, str(tmp_path_factory.mktemp("fleet_model_cache")))
+        c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "object_store_memory": store})
+        try:
+            for _ in range(2):
+                c.add_node(num_cpus=1, object_store_memory=store)
+            c.wait_for_nodes()
+            ray.init(address=c.address, include_dashboard=False, configure_logging=False)
+            yield c
+        finally:
+            ray.shutdown()
+            c.shutdown()
 
 
 def assert_same_outputs(out: Path, ref: Path, scenes=None) -> None:
@@ -137,6 +143,29 @@ def test_model_file_that_does_not_match_its_manifest_is_refused_before_ray_start
     assert "Started a local Ray instance" not in err
 
 
+def test_shipped_model_is_checked_against_its_manifest_and_appears_whole(tmp_path):
+    import hashlib
+
+    blobs = {"a.onnx": b"graph", "a.onnx.data": b"weights" * 100}
+    manifest = json.dumps({"files": {k: hashlib.sha256(v).hexdigest() for k, v in blobs.items()}}).encode()
+    key = hashlib.sha256(manifest).hexdigest()
+    files = {"manifest.json": manifest, **blobs}
+    corrupt = {**files, "a.onnx.data": b"weights" * 99}
+    with pytest.raises(ValueError, match=r"model_dir: a.onnx.data: expected sha256"):
+        fleet.materialise_model(key, corrupt.__getitem__, list(files), root=tmp_path)
+    assert list(tmp_path.iterdir()) == [], "a failed transfer leaves nothing behind"
+    with pytest.raises(ValueError, match=r"manifest.json: expected sha256"):
+        fleet.materialise_model("0" * 64, files.__getitem__, list(files), root=tmp_path)
+    fetched = []
+    folder = fleet.materialise_model(key, lambda n: fetched.append(n) or files[n], list(files), root=tmp_path)
+    assert folder == tmp_path / f"model-{key[:16]}"
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == files
+    fetched.clear()
+    assert fleet.materialise_model(key, lambda n: fetched.append(n) or files[n], list(files), root=tmp_path) == folder
+    assert fetched == [], "a node that has the model fetches nothing"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [folder.name]
+
+
 # -- the pool on a three-node cluster -------------------------------------------------------------
 
 @pytest.mark.slow
@@ -152,6 +181,10 @@ def test_ray_run_on_three_nodes_equals_single_process_run(cluster, small_model_d
     assert sum(w["frames"] for w in s["workers"]) == SCENES * FRAMES
     assert len({w["node"] for w in s["workers"]}) == 2, "SPREAD should put the two workers on two nodes"
     assert json.loads((out / fleet.FAILURES_FILE).read_text()) == []
+    # The workers loaded the model that came through the object store, written into the nodes' cache.
+    _, key = fleet.model_files(small_model_dir, check=False)
+    shipped = Path(os.environ[fleet.MODEL_CACHE_ENV]) / f"model-{key[:16]}"
+    assert (shipped / "manifest.json").read_bytes() == (small_model_dir / "manifest.json").read_bytes()
     # A rerun finds every scene finished: nothing is run and nothing is rewritten.
     before = {p: p.stat().st_mtime_ns for p in (out / "scenes").glob("*.json")}
     assert fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, progress=False) == 0

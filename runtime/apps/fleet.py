@@ -1,18 +1,20 @@
 """The Ray path of `sparse4d-run --ray [ADDRESS]`: the scenes of a dataset over a pool of Ray actors.
 
-    sparse4d-run MODEL DATAROOT --out OUT --ray                 # a local Ray instance sized to the machine
-    sparse4d-run MODEL DATAROOT --out OUT --ray auto            # join the cluster this node belongs to
-    sparse4d-run MODEL DATAROOT --out OUT --ray ray://HEAD:10001 --workers 16 --threads-per-worker 4
+    sparse4d-run --data DIR --model MODEL --out OUT --ray              # a local Ray instance sized to the machine
+    sparse4d-run --data DIR --model MODEL --out OUT --ray auto         # join the cluster this node belongs to
+    sparse4d-run --data DIR --model MODEL --out OUT --ray ray://HEAD:10001 --workers 16 --threads-per-worker 2
 
 Sparse4D is temporal, so the unit of work is a scene. Each actor (`SceneWorker`) loads one
 `runtime.Engine` once and runs whole scenes with `run.run_scene` (a fresh Session per scene, in
-temporal order). The driver writes each returned scene with `run.write_scene_result` (atomic),
-skips the scenes `run.finished_scenes` lists, and ends with `run.merge_results`: outputs and
-resumption are those of the single-process path, and so are the bytes.
+temporal order). The driver prepares OUT with `run.prepare_out` (which also lists the finished
+scenes, skipped), writes each returned scene with `run.write_scene_result` (atomic) and ends
+with `run.merge_results`: outputs and resumption are those of the single-process path, and so
+are the bytes.
 
 - The model folder travels through the object store (one object per file of the manifest), is
-  written once per node under the node's temp dir, keyed by the manifest's sha256, and each
-  file is checked against the manifest's sha256. Worker nodes need no shared filesystem for it.
+  written once per node under $SPARSE4D_FLEET_CACHE (default: <node temp dir>/sparse4d-fleet),
+  keyed by the manifest's sha256, and each file is checked against the manifest's sha256.
+  Worker nodes need no shared filesystem for it. The cache may be deleted when no run starts.
 - The dataset is read by the workers from DATAROOT, a path every node must see.
 - Faults: a worker that dies (killed, out of memory, node lost) costs the scene it was running;
   the scene goes back to the queue for another actor, up to `max_retries` retries, and the dead
@@ -49,7 +51,8 @@ PROG = "sparse4d-run"
 FAILURES_FILE = "failures.json"
 SUMMARY_FILE = "fleet_summary.json"
 READY_TIMEOUT_S = 300.0          # how long the driver waits for the first worker to start
-MODEL_CACHE = "sparse4d-fleet"   # under the node's temp dir: <tmp>/sparse4d-fleet/model-<sha256[:16]>
+MODEL_CACHE_ENV = "SPARSE4D_FLEET_CACHE"   # where a node keeps shipped models: <root>/model-<sha256[:16]>
+MODEL_CACHE = "sparse4d-fleet"             # the default root, under the node's temp dir
 
 
 class FleetInputError(ValueError):
@@ -97,13 +100,15 @@ def _sha256_bytes(data) -> str:
 
 
 def materialise_model(key: str, fetch: Callable[[str], bytes], names: list[str], root=None) -> Path:
-    """Write the shipped model once per node: <root>/model-<key[:16]>/ (root: the node's temp dir).
+    """Write the shipped model once per node: <root>/model-<key[:16]>/.
+
+    root: default $SPARSE4D_FLEET_CACHE, else <the node's temp dir>/sparse4d-fleet.
 
     fetch(name) returns the bytes of one file. Every file but manifest.json is checked against
     the sha256 the manifest lists (ValueError naming the file on mismatch). The folder appears
     atomically (written beside it, then renamed), so concurrent actors on one node are safe.
     """
-    root = Path(root or tempfile.gettempdir()) / MODEL_CACHE
+    root = Path(root or os.environ.get(MODEL_CACHE_ENV) or Path(tempfile.gettempdir()) / MODEL_CACHE)
     target = root / f"model-{key[:16]}"
     if (target / "manifest.json").is_file():
         return target
@@ -127,8 +132,8 @@ def materialise_model(key: str, fetch: Callable[[str], bytes], names: list[str],
         (tmp / "manifest.json").write_bytes(manifest_bytes)   # last: its presence marks a complete folder
         try:
             os.rename(tmp, target)
-        except OSError:
-            if not (target / "manifest.json").is_file():      # lost the race to a half-made folder? never: rename is atomic
+        except OSError:                                       # another actor of this node renamed first
+            if not (target / "manifest.json").is_file():
                 raise
     finally:
         if tmp.exists():
