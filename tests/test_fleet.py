@@ -124,6 +124,21 @@ def test_unreachable_address_is_one_line_and_exit_2(dataset_dir, fake_model_dir,
     assert not (tmp_path / "out" / "scenes").exists()
 
 
+def test_single_process_path_and_the_fleet_module_do_not_import_ray():
+    code = "import sys, runtime.apps.run, runtime.apps.fleet; sys.exit('ray' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], cwd=REPO, timeout=120, check=False).returncode == 0
+
+
+def test_ray_flag_without_ray_installed_is_one_line_and_exit_2(dataset_dir, fake_model_dir, tmp_path):
+    code = ("import sys; sys.modules['ray'] = None; from runtime.apps import run; "
+            f"sys.exit(run.main(['--data', {str(dataset_dir)!r}, '--model', {str(fake_model_dir)!r}, "
+            f"'--out', {str(tmp_path / 'out')!r}, '--ray']))")
+    p = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120,
+                       check=False)
+    assert p.returncode == 2
+    assert p.stderr.strip() == 'sparse4d-run: error: --ray: Ray is not installed (pip install "sparse4d-edge[fleet]")'
+
+
 def test_malformed_address_is_refused(dataset_dir, fake_model_dir, tmp_path):
     rc, err = run_cli("--data", dataset_dir, "--model", fake_model_dir, "--out", tmp_path / "out", "--ray", "nohost")
     assert rc == 2 and "expected auto, HOST:PORT or ray://HOST:PORT, got 'nohost'" in err
