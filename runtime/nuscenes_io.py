@@ -19,14 +19,12 @@ The conversion follows the official result formatter of Sparse4Dv3:
 
 from __future__ import annotations
 
-import json
-import os
+from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 
+from runtime.atomic import write_json_atomic
 from runtime.boxes import Boxes3D
 from runtime.rig import check_rigid
 
@@ -247,23 +245,6 @@ def _write(path, results_by_token: Mapping[str, Sample], meta, to_entries) -> di
     }
     write_json_atomic(path, submission)
     return submission
-
-
-def write_json_atomic(path, obj) -> None:
-    """Write obj as JSON (no NaN) to `path` via a temporary file in the same folder, fsync and
-    os.replace: a reader never sees a half-written file, whatever kills the writer."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "w") as f:
-            f.write(json.dumps(obj, allow_nan=False))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def write_detection_json(path, results_by_token: Mapping[str, Sample], meta: dict | None = None) -> dict:

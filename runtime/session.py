@@ -19,16 +19,17 @@ A rejected frame leaves the Session's state (`state_dict()`) exactly as it was.
 """
 from __future__ import annotations
 
-import os
 import warnings
-from time import perf_counter
 import zipfile
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from time import perf_counter
+from typing import Any
 
 import numpy as np
 
+from .atomic import atomic_path
 from .boxes import Boxes3D
 from .errors import InputError
 from .instance_bank import InstanceBank, InstanceBankConfig, _as_array, check_pose, check_timestamp
@@ -248,15 +249,9 @@ class Session:
 
     def save(self, path) -> None:
         """Write `state_dict()` to the .npz file `path` (exactly that name), atomically (tmp + rename)."""
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            state: dict[str, Any] = self.state_dict()
-            with open(tmp, "wb") as f:
-                np.savez(f, **state)
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        state: dict[str, Any] = self.state_dict()
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **state)
 
     def load(self, path) -> None:
         """Restore the state written by `save(path)`.

@@ -20,6 +20,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from runtime.atomic import atomic_path, write_text_atomic
+
 FAMILIES = ("cls", "box", "cns", "yns", "cls_dn", "box_dn", "depth")
 COLUMNS = ("iteration", "total", *FAMILIES, "lr", "grad_norm", "num_gt", "temporal", "data_s", "step_s")
 
@@ -80,12 +82,10 @@ def _read_log(path: Path, upto: int) -> list[dict]:
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as f:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
-    os.replace(tmp, path)
 
 
 def plot_losses(rows: list[dict], path: Path, width: int = 900, height: int = 500) -> None:
@@ -123,9 +123,8 @@ def plot_losses(rows: list[dict], path: Path, width: int = 900, height: int = 50
         cv2.putText(img, f"{k} {v[-1]:.3f}", (width - right + 8, top + 18 * i + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                     colors[i % len(colors)], 1)
     cv2.putText(img, "sparse4d-train losses (moving average 20)", (left, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    cv2.imwrite(str(tmp), img)
-    os.replace(tmp, path)
+    with atomic_path(path, keep_suffix=True) as tmp:
+        cv2.imwrite(str(tmp), img)
 
 
 def _cpu_name() -> str:
@@ -235,9 +234,7 @@ def _loop(trainer, tc, out: Path, rows: list[dict], info: dict, session: dict, q
         plot_losses(rows, out / "losses.png")
         session.update(end_iteration=k, wall_s=round(time.perf_counter() - t0, 1))
         info["wall_s_total"] = round(sum(s.get("wall_s", 0.0) for s in info["sessions"]), 1)
-        tmp = out / "run.json.tmp"
-        tmp.write_text(json.dumps(info, indent=1))
-        os.replace(tmp, out / "run.json")
+        write_text_atomic(out / "run.json", json.dumps(info, indent=1))
 
     end = tc.iters if stop_after is None else min(tc.iters, start + stop_after)
     while trainer.iteration < end:

@@ -35,7 +35,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Callable
@@ -45,6 +44,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from runtime.atomic import write_text_atomic
 from runtime.nuscenes_io import CLASS_NAMES, _rotation_to_quaternion, attribute_name
 from runtime.rig import Camera, Rig, nuscenes_default_rig, rigid_inverse
 from runtime.sim import lidar as lidar_sim
@@ -464,14 +464,8 @@ def write_dataset(out_dir, scenes: int, frames_per_scene: int, seed: int = 0, va
     w.add("map", {"token": w.token("map", "synth-street"), "log_tokens": [r["token"] for r in w.tables["log"]],
                   "category": "semantic_prior", "filename": ""})
     for table, records in w.tables.items():
-        _atomic_write(version_dir / f"{table}.json", json.dumps(records, indent=1) + "\n")
+        write_text_atomic(version_dir / f"{table}.json", json.dumps(records, indent=1) + "\n")
     split = {"train": names[: scenes - val_scenes], "val": names[scenes - val_scenes:]}
-    _atomic_write(version_dir / "splits.json", json.dumps(split, indent=1) + "\n")
+    write_text_atomic(version_dir / "splits.json", json.dumps(split, indent=1) + "\n")
     return Summary(version_dir, split["train"], split["val"], len(w.tables["sample"]), num_annotations,
                    time.perf_counter() - t0)
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
