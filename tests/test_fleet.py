@@ -337,3 +337,19 @@ def test_model_that_does_not_load_on_the_workers_is_one_line_and_exit_2(cluster,
     while ray.available_resources().get("CPU", 0) < 3 and time.monotonic() < deadline:
         time.sleep(0.2)
     assert ray.available_resources().get("CPU", 0) == 3
+
+
+@pytest.mark.slow
+def test_a_run_begun_in_one_process_is_finished_on_ray(cluster, small_model_dir, dataset_dir, reference, tmp_path):
+    out = tmp_path / "out"
+    from runtime.dataset import NuScenesDataset
+
+    first = [s.name for s in NuScenesDataset(dataset_dir).scenes[:3]]
+    rc, err = run_cli("--data", dataset_dir, "--model", small_model_dir, "--out", out, "--threads", "1", "--no-bar",
+                      "--scenes", *first)
+    assert rc == 0, err
+    rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=2, progress=False)
+    assert rc == 0
+    s = summary_of(out)
+    assert s["scenes_skipped"] == 3 and s["scenes_done"] == SCENES - 3
+    assert_same_outputs(out, reference)
