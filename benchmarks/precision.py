@@ -1,0 +1,218 @@
+"""Accuracy and speed of each backend/precision mode, side by side in one process.
+
+    python benchmarks/precision.py [--work DIR] [--threads N] [--modes LIST] [--calibration DATA_DIR]
+                                   [--timing-model DIR] [--frames N] [--json OUT]
+
+Modes (backend + precision; the heads always run fp32 on onnxruntime with the custom op):
+
+    ort-fp32   onnxruntime fp32 (the exact path, the reference of every ratio and error)
+    ov-fp32    OpenVINO fp32 encoder (inference precision hint f32)
+    ov-bf16    OpenVINO bf16 encoder (AMX / AVX-512 BF16)
+    ort-int8   onnxruntime on the static QDQ int8 encoder (export.precision, calibrated)
+    ov-int8    OpenVINO on the same int8 file
+
+1. Accuracy, on the golden weights (official R50 layout, ../shared/golden set A, 64x192,
+   exported once into --work): per frame, the relative L2 error of the encoder's feature maps
+   (all FPN levels) and of the first-frame head outputs against ort-fp32, and the golden
+   parity criteria of tests/test_golden_parity.py for an official-tracking Session run free
+   over the 4 frames (instance ids in common with the official CUDA-semantics outputs of 300,
+   largest box and score error over them).
+2. Speed (with --timing-model DIR, an fp32 export, e.g. the R50 6x256x704 one): the encoder
+   alone and Session.step on synthetic frames, every mode loaded in this process with the same
+   thread count, the modes interleaved rep by rep (order rotating); ratios are medians of the
+   paired per-rep ratios t_ort-fp32 / t_mode.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # `python benchmarks/precision.py` from a checkout
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np
+
+MODES = {"ort-fp32": ("onnxruntime", "fp32"), "ov-fp32": ("openvino", "fp32"), "ov-bf16": ("openvino", "bf16"),
+         "ort-int8": ("onnxruntime", "int8"), "ov-int8": ("openvino", "int8")}
+REFERENCE = "ort-fp32"
+GOLDEN = Path(__file__).resolve().parents[2] / "shared" / "golden"
+
+
+def rel(a, b) -> float:
+    b64 = np.asarray(b, np.float64)
+    return float(np.linalg.norm(np.asarray(a, np.float64) - b64) / max(np.linalg.norm(b64), 1e-30))
+
+
+def golden_export(work: Path, progress=print) -> Path:
+    """The golden weights (set A, 64x192, custom op) exported by sparse4d-export into work/golden_A."""
+    out = work / "golden_A"
+    if (out / "manifest.json").exists():
+        return out
+    import torch
+
+    from export.cli import main as export_main
+
+    spec = importlib.util.spec_from_file_location("golden_weights", GOLDEN / "golden_weights.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ckpt = work / "golden_checkpoint.pth"
+    torch.save({"meta": {}, "state_dict": {k: torch.from_numpy(v) for k, v in mod.golden_state_dict().items()}}, ckpt)
+    meta = json.loads((GOLDEN / "A" / "meta.json").read_text())
+    h, w = meta["sets"]["A"]["final_dim"]
+    progress(f"[golden] exporting the golden weights at {h}x{w} into {out}")
+    if export_main(["--checkpoint", str(ckpt), "--image-size", f"{h}x{w}", "--out", str(out), "--no-verify"]) != 0:
+        raise RuntimeError("sparse4d-export of the golden weights failed")
+    return out
+
+
+def int8_folder(fp32_dir: Path, calibration, frames: int, progress=print) -> Path:
+    """fp32_dir's int8 twin (fp32_dir + "-int8"), made by export.precision once."""
+    from export.precision import apply_precision
+
+    out = fp32_dir.parent / (fp32_dir.name + "-int8")
+    if (out / "encoder.int8.onnx").exists():
+        return out
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(fp32_dir, out)
+    apply_precision(out, "int8", calibration, frames, progress=progress)
+    return out
+
+
+def load_modes(fp32_dir: Path, int8_dir: Path, names, threads: int) -> dict:
+    from runtime import Engine
+
+    return {n: Engine(int8_dir if MODES[n][1] == "int8" else fp32_dir, threads=threads, backend=MODES[n][0],
+                      precision=MODES[n][1], verify=False) for n in names}
+
+
+def accuracy(engines: dict, progress=print) -> dict:
+    """Per mode: FPN / head relative errors vs ort-fp32 and the golden parity criteria (set A)."""
+    import runtime
+    from runtime.preprocess import Preprocessor
+
+    frames = []
+    for k in range(4):
+        with np.load(GOLDEN / "A" / f"frame_{k}.npz") as z, np.load(GOLDEN / "A" / f"frame_{k}_cudasem.npz") as c:
+            frames.append(({key: z[key] for key in ("img_uint8", "projection_mat", "image_wh", "timestamp", "T_global")},
+                           {key: c[key] for key in ("res_instance_ids", "res_boxes_3d", "res_scores_3d")}))
+    ref = engines[REFERENCE]
+    out = {}
+    for name, engine in engines.items():
+        fpn, head, parity = [], {}, []
+        session = runtime.Session(engine, tracking="official")
+        for k, (f, cuda) in enumerate(frames):
+            img = Preprocessor(6, tuple(f["img_uint8"].shape[1:3]))(list(f["img_uint8"])).copy()
+            feat, feat_ref = engine.encode(img), ref.encode(img)
+            fpn.append(rel(feat, feat_ref))
+            if k == 0:
+                got = engine.head_first(feat, f["projection_mat"], f["image_wh"])
+                want = ref.head_first(feat_ref, f["projection_mat"], f["image_wh"])
+                head = {key: rel(got[key], want[key]) for key in want}
+            r = session.step(runtime.Frame(images=list(f["img_uint8"]), lidar2img=f["projection_mat"][0].astype(np.float64),
+                                           timestamp=float(f["timestamp"][0]), lidar2global=f["T_global"]))
+            common, ia, ib = np.intersect1d(r.track_ids, cuda["res_instance_ids"], return_indices=True)
+            d = np.abs(r.boxes[ia] - cuda["res_boxes_3d"][ib])
+            dyaw = d[:, 6]
+            d[:, 6] = np.minimum(dyaw, 2 * np.pi - dyaw)
+            parity.append({"ids_in_common": int(len(common)), "of": int(len(cuda["res_instance_ids"])),
+                           "max_box_err": float(d.max()) if len(common) else None,
+                           "max_score_err": float(np.abs(r.scores[ia] - cuda["res_scores_3d"][ib]).max())
+                           if len(common) else None})
+        out[name] = {"fpn_rel_l2": fpn, "head_first_rel_l2": head, "parity": parity}
+        progress(f"[accuracy] {name:9s} FPN rel L2 max {max(fpn):.3%}, head classification {head['classification']:.3%}, "
+                 f"ids in common (min over frames) {min(p['ids_in_common'] for p in parity)}/300, "
+                 f"max box err {max(p['max_box_err'] or 0 for p in parity):.3g}, "
+                 f"max score err {max(p['max_score_err'] or 0 for p in parity):.3g}")
+    return out
+
+
+def speed(engines: dict, reps: int, progress=print) -> dict:
+    """Encoder alone and Session.step, modes interleaved; median paired ratios vs ort-fp32."""
+    import runtime
+    from runtime.rig import nuscenes_default_rig
+    from runtime.sim.world import synthetic_sequence
+
+    e0 = engines[REFERENCE]
+    rig = nuscenes_default_rig(input_size=e0.image_size)
+    seq = [f.to_frame() for f in synthetic_sequence(rig, num_frames=reps + 2, dt=0.5, seed=0)]
+    img = rig.preprocessor()(seq[0].images).copy()
+    names = list(engines)
+    sessions = {n: runtime.Session(e, rig=rig) for n, e in engines.items()}
+    for n in names:  # warm-up: one encoder call, a first and a temporal frame
+        engines[n].encode(img)
+        sessions[n].step(seq[0])
+        sessions[n].step(seq[1])
+    enc = {n: [] for n in names}
+    frame = {n: [] for n in names}
+    for i in range(reps):
+        order = names[i % len(names):] + names[:i % len(names)]
+        for n in order:
+            t = time.perf_counter()
+            engines[n].encode(img)
+            enc[n].append(time.perf_counter() - t)
+        for n in order:
+            t = time.perf_counter()
+            sessions[n].step(seq[2 + i])
+            frame[n].append(time.perf_counter() - t)
+        progress(f"[speed] rep {i + 1}/{reps}: " + ", ".join(f"{n} enc {enc[n][-1]:.3f} s frame {frame[n][-1]:.3f} s"
+                                                                for n in names))
+    out = {}
+    for n in names:
+        out[n] = {"encoder_s": float(np.median(enc[n])), "frame_s": float(np.median(frame[n])),
+                  "encoder_speedup": float(np.median(np.array(enc[REFERENCE]) / np.array(enc[n]))),
+                  "frame_speedup": float(np.median(np.array(frame[REFERENCE]) / np.array(frame[n])))}
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="benchmarks/precision.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--work", default="precision_work", metavar="DIR", help="exports and int8 twins (default ./precision_work)")
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="threads of every mode (default all cores)")
+    p.add_argument("--modes", default=",".join(MODES), help=f"comma list from {','.join(MODES)} (default all)")
+    p.add_argument("--calibration", default=None, metavar="DATA_DIR",
+                   help="nuScenes-layout dataset for the int8 calibration (default: a small synthetic one)")
+    p.add_argument("--calibration-frames", type=int, default=8, metavar="N")
+    p.add_argument("--no-accuracy", action="store_true", help="skip the golden-weight accuracy part")
+    p.add_argument("--timing-model", default=None, metavar="DIR", help="fp32 export to time (default: no timing)")
+    p.add_argument("--frames", type=int, default=4, metavar="N", help="timed reps per mode (default 4)")
+    p.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON")
+    args = p.parse_args(argv)
+    names = [n.strip() for n in args.modes.split(",") if n.strip()]
+    bad = [n for n in names if n not in MODES]
+    if bad or REFERENCE not in names:
+        print(f"benchmarks/precision.py: error: --modes: expected names from {list(MODES)} including {REFERENCE}, "
+              f"got {args.modes!r}", file=sys.stderr)
+        return 2
+    from runtime.backends import openvino_available
+
+    if not openvino_available():
+        names = [n for n in names if MODES[n][0] != "openvino"]
+        print("[modes] openvino is not installed: OpenVINO modes left out", flush=True)
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    progress = lambda m: print(m, flush=True)  # noqa: E731
+    res = {"threads": args.threads, "modes": names, "command": " ".join(sys.argv)}
+    if not args.no_accuracy:
+        g = golden_export(work, progress)
+        g8 = int8_folder(g, args.calibration, args.calibration_frames, progress)
+        res["accuracy"] = accuracy(load_modes(g, g8, names, args.threads), progress)
+    if args.timing_model:
+        t = Path(args.timing_model)
+        t8 = int8_folder(t, args.calibration, args.calibration_frames, progress)
+        res["speed"] = speed(load_modes(t, t8, names, args.threads), args.frames, progress)
+        for n, s in res["speed"].items():
+            progress(f"[speed] {n:9s} encoder {s['encoder_s']:.3f} s ({s['encoder_speedup']:.2f}x), "
+                     f"frame {s['frame_s']:.3f} s ({s['frame_speedup']:.2f}x)")
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
