@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from runtime.decode import COS_YAW, SIN_YAW, VX, VZ, H, W, X, Z  # the anchor layout (spec §4.0) lives with the decoder
 
 from .config import Sparse4DConfig
-from .ops import deformable_aggregation, feature_layout, grid_sample_aggregation
+from .ops import deformable_aggregation, feature_layout, grid_sample_aggregation, sparse_grid_sample_aggregation
 
 
 def linear_relu_ln(dims: int, in_loops: int, out_loops: int, input_dims: int | None = None) -> list[nn.Module]:
@@ -133,6 +133,8 @@ class DeformableFeatureAggregation(nn.Module):
         self.num_cams, self.num_levels, self.num_pts, self.num_groups = cfg.num_cams, cfg.num_levels, cfg.num_pts, cfg.num_groups
         self.feature_shapes = cfg.feature_shapes
         self.impl, self.strict_border = cfg.deformable_impl, cfg.strict_border
+        # Training only: sample just the valid (camera, point) pairs (same result, ~K x less work).
+        self.sparse_sampling = False
         self.kps_generator = KeyPointsGenerator(C, cfg.fix_scale, cfg.num_learnable_pts)
         self.output_proj = nn.Linear(C, C)
         self.camera_encoder = nn.Sequential(*linear_relu_ln(C, 1, 2, 12))
@@ -175,6 +177,8 @@ class DeformableFeatureAggregation(nn.Module):
             loc = torch.where(camera_mask[:, None, None, :, None] > 0, loc, torch.full_like(loc, -1.0))
         if self.impl == "custom":
             sampled = deformable_aggregation(feat, self.spatial_shape, self.scale_start_index, loc, weights)
+        elif self.sparse_sampling and self.strict_border:
+            sampled = sparse_grid_sample_aggregation(feat, self.feature_shapes, loc, weights)
         else:
             sampled = grid_sample_aggregation(feat, self.feature_shapes, loc, weights, self.strict_border)
         return torch.cat([self.output_proj(sampled), f], dim=-1)

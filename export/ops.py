@@ -124,3 +124,44 @@ def grid_sample_aggregation(
         term = (s * wl.unsqueeze(3)).sum(dim=(1, 5))                 # [bs, G, D, A]
         out = term if out is None else out + term
     return out.reshape(bs, C, A).transpose(1, 2)
+
+
+def sparse_grid_sample_aggregation(
+    mc_ms_feat: Tensor,
+    feature_shapes,
+    sampling_location: Tensor,
+    weights: Tensor,
+) -> Tensor:
+    """`grid_sample_aggregation(strict_border=True)` that samples only the valid (camera, point)
+    pairs: a key point usually falls inside one or two of the K images, so this does about K
+    times less sampling and weighting. Same values up to summation order, and the same
+    gradients; for training (dynamic shapes, not exportable).
+
+    mc_ms_feat [bs, F, C]; sampling_location [bs, A, P, K, 2]; weights [bs, A, P, K, L, G] -> [bs, A, C].
+    """
+    bs, _, C = mc_ms_feat.shape
+    _, A, P, K, _ = sampling_location.shape
+    G = weights.shape[-1]
+    u, v = sampling_location[..., 0], sampling_location[..., 1]
+    valid = (u > 0) & (u < 1) & (v > 0) & (v < 1)                       # [bs, A, P, K]
+    sizes = [h * w for h, w in feature_shapes]
+    per_cam = mc_ms_feat.reshape(bs, K, sum(sizes), C)
+    out = mc_ms_feat.new_zeros(bs * A, C)
+    for b in range(bs):
+        for k in range(K):
+            idx = torch.nonzero(valid[b, :, :, k].reshape(-1)).squeeze(1)  # flat (a, p) indices
+            if idx.numel() == 0:
+                continue
+            grid = (sampling_location[b, :, :, k].reshape(-1, 2)[idx] * 2 - 1).reshape(1, -1, 1, 2)
+            acc = None
+            offset = 0
+            for lvl, (h, w) in enumerate(feature_shapes):
+                fmap = per_cam[b, k, offset:offset + h * w].reshape(h, w, C).permute(2, 0, 1)[None]
+                offset += h * w
+                s = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+                s = s[0, :, :, 0].t().reshape(-1, G, C // G)                 # [n, G, D]
+                wl = weights[b, :, :, k, lvl, :].reshape(-1, G)[idx]         # [n, G]
+                term = s * wl[..., None]
+                acc = term if acc is None else acc + term
+            out = out.index_add(0, b * A + torch.div(idx, P, rounding_mode="floor"), acc.reshape(-1, C))
+    return out.reshape(bs, A, C)

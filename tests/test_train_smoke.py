@@ -125,6 +125,26 @@ def test_gridmask_zeroes_squares_and_keeps_stripes():
     assert torch.equal(grid_mask(img, np.random.default_rng(0), prob=0.0), img)
 
 
+def test_sparse_sampling_equals_the_strict_grid_sample_path_with_gradients():
+    from export.ops import grid_sample_aggregation, sparse_grid_sample_aggregation
+
+    g = torch.Generator().manual_seed(0)
+    shapes = [(4, 6), (2, 3)]
+    bs, A, P, K, L, G, C = 2, 5, 3, 3, 2, 2, 8
+    feat = torch.randn(bs, K * sum(h * w for h, w in shapes), C, generator=g)
+    loc = torch.rand(bs, A, P, K, 2, generator=g) * 1.6 - 0.3          # about half the samples outside
+    w = torch.rand(bs, A, P, K, L, G, generator=g)
+    outs = []
+    for fn in (lambda *a: grid_sample_aggregation(*a, strict_border=True), sparse_grid_sample_aggregation):
+        x = [t.clone().requires_grad_(True) for t in (feat, loc, w)]
+        out = fn(x[0], shapes, x[1], x[2])
+        (out * torch.arange(C)).sum().backward()
+        outs.append([out.detach()] + [t.grad for t in x])
+    for a, b in zip(*outs):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    assert outs[0][2].abs().sum() > 0                                   # locations do get a gradient
+
+
 def test_flip_matrix_mirrors_the_column():
     a = image_aug_matrix(0.5, 10, 20, flip=True, rot_deg=0.0, size=(64, 192))
     u, v, _, _ = a @ np.array([100.0, 200.0, 1.0, 1.0])

@@ -25,11 +25,12 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from runtime.atomic import atomic_path
 from runtime.instance_bank import InstanceBank, InstanceBankConfig, relative_pose, time_delta
 
 from ..backbone import flatten_feature_maps
 from ..config import Sparse4DConfig
-from ..head import TemporalInputs
+from ..head import DeformableFeatureAggregation, TemporalInputs
 from ..model import Sparse4D
 from .anchors import kmeans_anchors
 from .data import AugmentConfig, TrainDataset, TrainSample
@@ -264,6 +265,9 @@ class Trainer:
         self.cfg, self.tc, self.data, self.seed = cfg, tc, data, seed
         torch.manual_seed(seed)
         self.model = Sparse4D(cfg)
+        for m in self.model.modules():       # the strict-border grid_sample path, valid samples only
+            if isinstance(m, DeformableFeatureAggregation):
+                m.sparse_sampling = True
         self.depth = DenseDepthNet(cfg.embed_dims, min(tc.depth_levels, cfg.num_levels))
         if anchors is None:
             anchors = kmeans_anchors(data.all_gt_boxes(), cfg.num_anchor, seed=seed, max_range=tc.gt_range)
@@ -416,11 +420,9 @@ class Trainer:
         }
 
     def save(self, path) -> None:
-        """Atomic write (tmp file + os.replace)."""
-        path = os.fspath(path)
-        tmp = f"{path}.tmp{os.getpid()}"
-        torch.save(self.checkpoint(), tmp)
-        os.replace(tmp, path)
+        """Atomic write (runtime.atomic: tmp file + os.replace)."""
+        with atomic_path(path) as tmp:
+            torch.save(self.checkpoint(), tmp)
 
     def load(self, ckpt: dict) -> None:
         """Restore a `checkpoint()` of the same config (TrainError naming the field otherwise)."""
