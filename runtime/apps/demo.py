@@ -39,6 +39,7 @@ import numpy as np
 
 from runtime.apps import first_line, parse_size, positive_int
 from runtime.apps.frames import FramesError, InputFrame, load_rig, read_frames_dir, save_frame_images, write_frames_json
+from runtime.backends import add_backend_arguments
 from runtime.engine import Engine
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
 from runtime.rig import nuscenes_default_rig
@@ -113,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--threads", type=positive_int, metavar="N", help="onnxruntime intra-op threads (default: its choice)"
     )
+    add_backend_arguments(p)
     p.add_argument(
         "--tracking",
         choices=("paper", "official"),
@@ -331,11 +333,11 @@ def run(args) -> int:
     # 3. the model
     model_dir = Path(args.model_dir) if args.model_dir else cached_model(args, len(rig.cameras), rig.input_size)
     try:
-        engine = Engine(model_dir, threads=args.threads)
+        engine = Engine(model_dir, threads=args.threads, backend=args.backend, precision=args.precision)
     except (FileNotFoundError, ValueError) as exc:
         raise DemoError(f"model {model_dir}: {first_line(exc)}") from None
     session = Session(engine, rig=rig, tracking=args.tracking)
-    say(f"[engine] onnxruntime on {model_dir} (threads: {args.threads or 'default'})")
+    say(f"[engine] {engine.describe()} on {model_dir} (threads: {args.threads or 'default'})")
 
     # 4. the run
     source_l2i = rig.source_lidar2img()

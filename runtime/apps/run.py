@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.backends import add_backend_arguments
 from runtime.nuscenes_io import (
     FrameDetections,
     Sample,
@@ -192,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracking", choices=TRACKING_MODES, default="paper",
                    help="paper: Algorithm 1 as printed (default); official: the released code's ids")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: its choice)")
+    add_backend_arguments(p)
     p.add_argument("--scenes", nargs="+", default=None, metavar="NAME", help="only these scenes of the split")
     p.add_argument("--no-bar", action="store_true", help="plain progress lines even when tqdm is installed")
     ray = p.add_argument_group("Ray (pip install 'sparse4d-edge[fleet]')")
@@ -321,7 +323,8 @@ def _run(args) -> int:
 
     import runtime
 
-    engine = runtime.Engine(model_dir, threads=args.threads)
+    engine = runtime.Engine(model_dir, threads=args.threads, backend=args.backend, precision=args.precision)
+    print(f"[{PROG}] engine: {engine.describe()}", flush=True)
     if engine.num_cams != len(dataset.camera_channels):
         raise InputError(f"--model: the model takes {engine.num_cams} cameras, the dataset has "
                          f"{len(dataset.camera_channels)} ({dataset.camera_channels})")

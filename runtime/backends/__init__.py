@@ -101,3 +101,14 @@ def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | N
                 plans[graph] = GraphPlan("onnxruntime", "fp32", fp32_spec,
                                          "bf16 recorded, but onnxruntime has no bf16 CPU kernels: running fp32")
     return plans
+
+
+def add_backend_arguments(parser) -> None:
+    """--backend and --precision of the CLIs that run a model (sparse4d-run, sparse4d-demo)."""
+    parser.add_argument("--backend", choices=BACKENDS, default="onnxruntime",
+                        help="onnxruntime (default), openvino (standard-op graphs; pip install "
+                             "\"sparse4d-edge[openvino]\"), auto (a reduced mode only where its measured metric "
+                             "loss is within 0.01 mAP/AMOTA, else fp32)")
+    parser.add_argument("--precision", choices=PRECISIONS, default=None,
+                        help="fp32 | bf16 (openvino, AMX / AVX-512 BF16 CPUs) | int8 (a --precision int8 export); "
+                             "default: what the model folder records")
