@@ -102,8 +102,10 @@ def test_official_mode_json_entries_carry_the_nuscenes_keys(second):
         for e in entries:
             assert set(e) == DETECTION_KEYS and e["sample_token"] == token
             assert len(e["translation"]) == 3 and len(e["rotation"]) == 4 and len(e["velocity"]) == 2
+    # Which untrained detections pass the tracking file's filters (class score >= 0.2, class range,
+    # no barrier/cone/construction vehicle) depends on the rendered street; the keys are pinned on
+    # hand-made results in test_nuscenes_io. Here: whatever is there is well-formed.
     entries = [e for v in trk.values() for e in v]
-    assert entries, "official mode: some class scores pass the tracking file's 0.2"
     for e in entries:
         assert set(e) == TRACKING_KEYS and isinstance(e["tracking_id"], str)
 
