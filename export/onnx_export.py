@@ -19,8 +19,11 @@ import torch
 from onnx import TensorProto, TypeProto
 from onnx.defs import OpSchema
 
-from runtime.engine import MANIFEST_FORMAT, MANIFEST_VERSIONS
-from runtime.engine import sha256_of  # noqa: F401 - the one file hasher (also export.cli's, export.demo's)
+from runtime.engine import (
+    MANIFEST_FORMAT,
+    MANIFEST_VERSIONS,
+    sha256_of,
+)
 
 from .config import DEFORMABLE_IMPLS, Sparse4DConfig
 from .head import DeformableFeatureAggregation
@@ -229,3 +232,21 @@ def verify_export(model: Sparse4D, out_dir, threads: int | None = None, progress
         worst = max((k for k in errors if k.startswith(name + ".")), key=errors.get)
         progress(f"[verify] {name}: max |onnxruntime - torch| = {errors[worst]:.3g} ({worst.split('.', 1)[1]})")
     return errors
+
+
+VERIFY_TOLERANCE = 1e-2   # default max |onnxruntime - torch| per output on the example inputs
+
+
+def record_verification(out_dir, errors: dict[str, float], tolerance: float = VERIFY_TOLERANCE) -> list[str]:
+    """Write the verify result into out_dir/manifest.json ("verify": tolerance, max_abs_diff per
+    graph.output, passed) and return the outputs over the tolerance, worst first, as
+    "graph.output: difference" lines (empty when the export passed)."""
+    if not tolerance > 0:
+        raise ValueError(f"tolerance: expected > 0, got {tolerance}")
+    over = sorted((k for k, v in errors.items() if not v <= tolerance), key=lambda k: -errors[k])
+    path = Path(out_dir) / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["verify"] = {"tolerance": tolerance, "max_abs_diff": dict(sorted(errors.items())), "passed": not over,
+                          "inputs": "example_inputs(seed=1)"}
+    path.write_text(json.dumps(manifest, indent=2))
+    return [f"{k}: {errors[k]:.3g}" for k in over]
