@@ -103,11 +103,19 @@ class Boxes3D:
     def corners(self) -> np.ndarray:
         """[N, 8, 3] float64 corners in the boxes' frame, in the UNIT_CORNERS order."""
         b = self.array.astype(np.float64, copy=False)
-        half = b[:, None, SIZE] / 2 * UNIT_CORNERS[None]
+        return self.local_to_frame(b[:, None, SIZE] / 2 * UNIT_CORNERS[None])
+
+    def local_to_frame(self, local) -> np.ndarray:
+        """Points given in each box's own frame (origin at its centre, x along the heading, y across,
+        z up) -> the boxes' frame. local: [N, S, 3] (S points per box) -> [N, S, 3] float64."""
+        b = self.array.astype(np.float64, copy=False)
+        local = np.asarray(local, dtype=np.float64)
+        if local.ndim != 3 or local.shape[0] != len(b) or local.shape[2] != 3:
+            raise ValueError(f"local: expected [{len(b)}, S, 3] (points per box), got {list(local.shape)}")
         c, s = np.cos(b[:, YAW])[:, None], np.sin(b[:, YAW])[:, None]
-        x = c * half[..., 0] - s * half[..., 1]
-        y = s * half[..., 0] + c * half[..., 1]
-        return np.stack([x, y, half[..., 2]], axis=-1) + b[:, None, CENTER]
+        x = c * local[..., 0] - s * local[..., 1]
+        y = s * local[..., 0] + c * local[..., 1]
+        return np.stack([x, y, local[..., 2]], axis=-1) + b[:, None, CENTER]
 
     def transform(self, matrix) -> Boxes3D:
         """The same boxes in another frame: `matrix` [4, 4] rigid maps this frame to the new one.

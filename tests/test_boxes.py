@@ -96,3 +96,12 @@ def test_seven_columns_are_enough_for_corners_only_where_asked():
 def test_unit_corners_bottom_then_top_face():
     assert (UNIT_CORNERS[:4, 2] == -1).all() and (UNIT_CORNERS[4:, 2] == 1).all()
     np.testing.assert_array_equal(UNIT_CORNERS[4:, :2], UNIT_CORNERS[:4, :2])
+
+
+def test_local_points_follow_the_box_heading_and_centre():
+    box = list(CAR)
+    box[6] = math.pi / 2
+    pts = Boxes3D([box]).local_to_frame([[[2.0, 0.0, 0.0], [0.0, 1.0, 0.75], [0.0, 0.0, 0.0]]])[0]
+    np.testing.assert_allclose(pts, [[10.0, 0.0, 0.75], [9.0, -2.0, 1.5], [10.0, -2.0, 0.75]], atol=1e-12)
+    with pytest.raises(ValueError, match=r"local: expected \[1, S, 3\] \(points per box\), got \[2, 3\]"):
+        Boxes3D([box]).local_to_frame(np.zeros((2, 3)))

@@ -45,6 +45,7 @@ import cv2
 import numpy as np
 
 from runtime.atomic import write_text_atomic
+from runtime.boxes import Boxes3D
 from runtime.nuscenes_io import CLASS_NAMES, _rotation_to_quaternion, attribute_name
 from runtime.rig import Camera, Rig, nuscenes_default_rig, rigid_inverse
 from runtime.sim import lidar as lidar_sim
@@ -161,10 +162,8 @@ def visible_fraction(objects: tuple[np.ndarray, np.ndarray, np.ndarray],
         return np.zeros(0)
     g = np.array(VISIBILITY_GRID)
     unit = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)        # [S, 3]
-    c, s = np.cos(yaws), np.sin(yaws)
     local = unit[None] * (sizes[:, None] / 2)                                             # [M, S, 3]
-    pts = np.stack([c[:, None] * local[..., 0] - s[:, None] * local[..., 1],
-                    s[:, None] * local[..., 0] + c[:, None] * local[..., 1], local[..., 2]], -1) + centres[:, None]
+    pts = Boxes3D.from_parts(centres, sizes, yaws).local_to_frame(local)                  # [M, S, 3]
     flat = pts.reshape(-1, 3)
     owner = np.repeat(np.arange(m), len(unit))
     all_boxes = tuple(np.concatenate([a, b]) for a, b in zip(objects, occluders))
