@@ -129,9 +129,9 @@ def _rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
     else:
         s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
         q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.array(q, dtype=np.float64)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
+    quat = np.array(q, dtype=np.float64)
+    quat /= np.linalg.norm(quat)
+    return quat if quat[0] >= 0 else -quat
 
 
 def _field(results, name: str, where: str, dtype_kind: str, n: int | None, width: int | None = None):
@@ -209,7 +209,7 @@ def detection_entries(sample_token: str, sample: Sample) -> list[dict]:
     where = f"results_by_token[{sample_token!r}]"
     names, scores, speed, fields, in_range = _global_boxes(sample.results, sample.lidar2ego, sample.ego2global, where)
     return [
-        {"sample_token": sample_token, **_entry(fields, i, names[i], float(scores[i]), float(speed[i]))}
+        {"sample_token": sample_token, **_entry(fields, int(i), names[i], float(scores[i]), float(speed[i]))}
         for i in np.flatnonzero(in_range)
     ]
 

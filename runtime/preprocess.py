@@ -159,7 +159,7 @@ class Preprocessor:
         self.camera_valid = np.zeros(self.num_cams, dtype=bool)
         # Per camera: (scale, crop box) and a reusable uint8 image of the network size.
         self.params = [resize_crop_params(s, self.input_size, policy) for s in self.source_sizes]
-        self._resized = {}  # resized (H, W) -> uint8 scratch, shared by cameras of one size
+        self._resized: dict[tuple[int, int], np.ndarray] = {}  # resized (H, W) -> uint8 scratch, shared by cameras of one size
         self._cropped = np.zeros((h, w, 3), dtype=np.uint8)
 
     def augmentation_matrices(self) -> np.ndarray:

@@ -176,7 +176,7 @@ class Session:
                  max_time_interval: float = 2.0):
         self.engine = engine
         self.num_cams = int(engine.num_cams)
-        self.input_size = tuple(engine.image_size)
+        self.input_size: tuple[int, int] = (int(engine.image_size[0]), int(engine.image_size[1]))
         self.class_names = tuple(engine.class_names)
         self.rig = rig
         self.bank = InstanceBank(InstanceBankConfig(
@@ -195,7 +195,7 @@ class Session:
             if tuple(rig.input_size) != self.input_size:
                 raise ValueError(f"rig.input_size: expected {self.input_size} (the engine's), got {tuple(rig.input_size)}")
             self.preprocess = rig.preprocessor()
-            self.lidar2img = rig.lidar2img()          # [K, 4, 4] float64 for the network input
+            self.lidar2img: np.ndarray | None = rig.lidar2img()   # [K, 4, 4] float64 for the network input
         else:
             self.preprocess = Preprocessor(self.num_cams, self.input_size)
             self.lidar2img = None
@@ -328,7 +328,7 @@ class Session:
         temporal = bank.get(timestamp, lidar2global)
         host = perf_counter() - clock
         if temporal is not None:
-            if timestamp <= bank.timestamp:
+            if bank.timestamp is not None and timestamp <= bank.timestamp:
                 warnings.warn(f"timestamp {timestamp!r} is not after the previous frame's {bank.timestamp!r}: "
                               "the instance bank is reset", RuntimeWarning, stacklevel=2)
                 temporal = None
