@@ -132,6 +132,48 @@ def accuracy(engines: dict, progress=print) -> dict:
     return out
 
 
+def head_accuracy(gs_dir: Path, threads: int, progress=print) -> dict:
+    """The heads' dense layers in reduced precision: a --deformable gridsample export of the golden
+    weights (only standard ops, so OpenVINO runs the heads too) with its encoder fp32 and its heads
+    in OpenVINO bf16 and fp32, against the same graphs on onnxruntime fp32, on golden frame 0 and
+    (temporal head) frame 1 fed with the fp32 bank: relative errors and the share of fp32's top-100
+    instances (by score) kept in the mode's top 100."""
+    import runtime
+    from runtime.preprocess import Preprocessor
+
+    ref = runtime.Engine(gs_dir, threads=threads, verify=False)
+    out = {}
+    for name, precision in (("ov-fp32-heads", "fp32"), ("ov-bf16-heads", "bf16")):
+        engine = runtime.Engine(gs_dir, threads=threads, backend="openvino", precision=precision, verify=False)
+        engine.sessions["encoder"] = ref.sessions["encoder"]            # heads alone: the same fp32 features
+        res = {}
+        session_ref = runtime.Session(ref, tracking="official")
+        for k in range(2):
+            with np.load(GOLDEN / "A" / f"frame_{k}.npz") as z:
+                f = {key: z[key] for key in ("img_uint8", "projection_mat", "image_wh", "timestamp", "T_global")}
+            img = Preprocessor(6, tuple(f["img_uint8"].shape[1:3]))(list(f["img_uint8"])).copy()
+            feat = ref.encode(img)
+            if k == 0:
+                got = engine.head_first(feat, f["projection_mat"], f["image_wh"])
+                want = ref.head_first(feat, f["projection_mat"], f["image_wh"])
+            else:
+                t = session_ref.bank.get(float(f["timestamp"][0]), f["T_global"])
+                args = (feat, f["projection_mat"], f["image_wh"], t.cached_feature, t.cached_anchor, t.mask,
+                        t.time_interval)
+                got, want = engine.head_temporal(*args), ref.head_temporal(*args)
+            graph = "head_first" if k == 0 else "head_temporal"
+            top_w = np.argsort(-want["classification"][0].max(-1))[:100]
+            top_g = np.argsort(-got["classification"][0].max(-1))[:100]
+            res[graph] = {**{key: rel(got[key], want[key]) for key in want},
+                          "top100_kept": len(np.intersect1d(top_w, top_g)) / 100}
+            session_ref.step(runtime.Frame(images=list(f["img_uint8"]), lidar2img=f["projection_mat"][0].astype(np.float64),
+                                           timestamp=float(f["timestamp"][0]), lidar2global=f["T_global"]))
+            progress(f"[heads] {name} {graph}: classification {res[graph]['classification']:.3%}, "
+                     f"anchor {res[graph]['anchor']:.3%}, top-100 kept {res[graph]['top100_kept']:.0%}")
+        out[name] = res
+    return out
+
+
 def speed(engines: dict, reps: int, progress=print) -> dict:
     """Encoder alone and Session.step, modes interleaved; median paired ratios vs ort-fp32."""
     import runtime
@@ -179,6 +221,9 @@ def main(argv=None) -> int:
                    help="nuScenes-layout dataset for the int8 calibration (default: a small synthetic one)")
     p.add_argument("--calibration-frames", type=int, default=8, metavar="N")
     p.add_argument("--no-accuracy", action="store_true", help="skip the golden-weight accuracy part")
+    p.add_argument("--heads-gridsample", default=None, metavar="DIR",
+                   help="a --deformable gridsample export of the golden weights (set A): measure the heads in "
+                        "OpenVINO bf16/fp32")
     p.add_argument("--timing-model", default=None, metavar="DIR", help="fp32 export to time (default: no timing)")
     p.add_argument("--frames", type=int, default=4, metavar="N", help="timed reps per mode (default 4)")
     p.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON")
@@ -202,6 +247,8 @@ def main(argv=None) -> int:
         g = golden_export(work, progress)
         g8 = int8_folder(g, args.calibration, args.calibration_frames, progress)
         res["accuracy"] = accuracy(load_modes(g, g8, names, args.threads), progress)
+    if args.heads_gridsample:
+        res["heads"] = head_accuracy(Path(args.heads_gridsample), args.threads, progress)
     if args.timing_model:
         t = Path(args.timing_model)
         t8 = int8_folder(t, args.calibration, args.calibration_frames, progress)
