@@ -208,9 +208,11 @@ def export_model(model: Sparse4D, out_dir, deformable: str = "custom", opset: in
     return manifest
 
 
-def verify_export(model: Sparse4D, out_dir, threads: int | None = None, progress=print) -> dict[str, float]:
-    """Run each graph in onnxruntime (runtime.Engine) and torch eager on example inputs;
-    returns the max abs error per graph and output."""
+def verify_export(model: Sparse4D, out_dir, threads: int | None = None, progress=print) -> dict[str, np.ndarray]:
+    """Run each graph in onnxruntime (runtime.Engine) and torch eager on example inputs.
+
+    Returns, per "graph.output", the max |onnxruntime - torch| of each row along axis 1 (the
+    instance slots of the heads [N], the feature rows of the encoder [F]), float64."""
     from runtime.engine import Engine
 
     from .engine import TorchEngine
@@ -219,7 +221,7 @@ def verify_export(model: Sparse4D, out_dir, threads: int | None = None, progress
     ref = TorchEngine(model)
     manifest = engine.manifest
     x = example_inputs(model.cfg, seed=1)
-    errors = {}
+    diffs: dict[str, np.ndarray] = {}
     with deformable_mode(model, manifest["deformable"]):
         pairs = {
             "encoder": ({"feature": engine.encode(x["img"])}, {"feature": ref.encode(x["img"])}),
@@ -228,25 +230,47 @@ def verify_export(model: Sparse4D, out_dir, threads: int | None = None, progress
         }
     for name, (got, want) in pairs.items():
         for key in want:
-            errors[f"{name}.{key}"] = float(np.abs(got[key] - want[key]).max())
-        worst = max((k for k in errors if k.startswith(name + ".")), key=errors.get)
-        progress(f"[verify] {name}: max |onnxruntime - torch| = {errors[worst]:.3g} ({worst.split('.', 1)[1]})")
-    return errors
+            d = np.abs(np.asarray(got[key], np.float64) - np.asarray(want[key], np.float64))
+            diffs[f"{name}.{key}"] = d.reshape(d.shape[0] * d.shape[1], -1).max(axis=1)
+        worst = max((k for k in diffs if k.startswith(name + ".")), key=lambda k: float(diffs[k].max()))
+        progress(f"[verify] {name}: max |onnxruntime - torch| = {diffs[worst].max():.3g} ({worst.split('.', 1)[1]})")
+    return diffs
 
 
 VERIFY_TOLERANCE = 1e-2   # default max |onnxruntime - torch| per output on the example inputs
+# The temporal graph picks the top (N - N_t) fresh instances by layer-1 confidence (InstanceBank.update,
+# spec §5.2): where two confidences are closer than float rounding the two engines may pick different
+# instances, and those few slots then differ entirely. Up to this share of its slots may be over the
+# tolerance (a swap at the top-k boundary); every other slot and every other graph must be within it.
+TOPK_SWAP_SHARE = 0.01
 
 
-def record_verification(out_dir, errors: dict[str, float], tolerance: float = VERIFY_TOLERANCE) -> list[str]:
-    """Write the verify result into out_dir/manifest.json ("verify": tolerance, max_abs_diff per
-    graph.output, passed) and return the outputs over the tolerance, worst first, as
-    "graph.output: difference" lines (empty when the export passed)."""
+def record_verification(out_dir, diffs: dict[str, np.ndarray], tolerance: float = VERIFY_TOLERANCE) -> list[str]:
+    """Write the verify result into out_dir/manifest.json and return the failures, worst first, as
+    one phrase each (empty when the export passed).
+
+    diffs: verify_export's per-row differences. "verify" in the manifest: tolerance, max_abs_diff and
+    rows_over_tolerance per output, max_swapped_slots (head_temporal), passed.
+    """
     if not tolerance > 0:
         raise ValueError(f"tolerance: expected > 0, got {tolerance}")
-    over = sorted((k for k, v in errors.items() if not v <= tolerance), key=lambda k: -errors[k])
+    rows = {k: np.asarray(v, np.float64).reshape(-1) for k, v in diffs.items()}
+    worst = {k: float(v.max()) if v.size else 0.0 for k, v in rows.items()}
+    over = {k: int((~(v <= tolerance)).sum()) for k, v in rows.items()}
+    temporal = [k for k in rows if k.startswith("head_temporal.")]
+    allowed = int(TOPK_SWAP_SHARE * max((len(rows[k]) for k in temporal), default=0))
+    failures = []
+    for k in sorted(rows, key=lambda k: -worst[k]):
+        if k in temporal and over[k] <= allowed:
+            continue
+        if over[k]:
+            what = f"{over[k]} of {len(rows[k])} slots over the tolerance, at most {allowed} may be" if k in temporal \
+                else "over the tolerance"
+            failures.append(f"{k} differs by {worst[k]:.3g} > {tolerance:g} ({what})")
     path = Path(out_dir) / "manifest.json"
     manifest = json.loads(path.read_text())
-    manifest["verify"] = {"tolerance": tolerance, "max_abs_diff": dict(sorted(errors.items())), "passed": not over,
-                          "inputs": "example_inputs(seed=1)"}
+    manifest["verify"] = {"tolerance": tolerance, "max_abs_diff": dict(sorted(worst.items())),
+                          "rows_over_tolerance": dict(sorted(over.items())), "max_swapped_slots": allowed,
+                          "passed": not failures, "inputs": "example_inputs(seed=1)"}
     path.write_text(json.dumps(manifest, indent=2))
-    return [f"{k}: {errors[k]:.3g}" for k in over]
+    return failures
