@@ -180,11 +180,14 @@ class Engine:
     per session (default: onnxruntime's choice). Outputs are bitwise identical for any
     thread count on the CPU provider. backend: "onnxruntime" | "openvino" | "auto";
     precision: None (the manifest's per-graph modes) | "fp32" | "bf16" | "int8" (see
-    runtime.backends; fp32 on onnxruntime is the exact path).
+    runtime.backends; fp32 on onnxruntime is the exact path). memory_arena=False: onnxruntime's
+    CPU arena off - the same outputs bit for bit; measured at R50 6x256x704 (2 threads, one
+    process, interleaved): peak RSS 1018 instead of 1296 MiB (int8 encoder: 700 instead of
+    963 MiB) for frames about 4% slower.
     """
 
     def __init__(self, model_dir, providers=None, threads: int | None = None, verify: bool | None = None,
-                 backend: str = "onnxruntime", precision: str | None = None):
+                 backend: str = "onnxruntime", precision: str | None = None, memory_arena: bool = True):
         self.model_dir = Path(model_dir)
         path = self.model_dir / "manifest.json"
         if not path.exists():
@@ -197,6 +200,7 @@ class Engine:
         self.manifest = manifest
         so = ort.SessionOptions()
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.enable_cpu_mem_arena = bool(memory_arena)
         if threads is not None:
             if not isinstance(threads, int) or threads < 1:
                 raise ValueError(f"threads: expected a positive int, got {threads!r}")

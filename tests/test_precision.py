@@ -198,3 +198,17 @@ def test_export_cli_refuses_bad_calibration_arguments(tmp_path, capsys):
     assert main(["--random-init", "--out", str(tmp_path / "m"), "--precision", "int8",
                  "--calibration-frames", "0"]) == 2
     assert "--calibration-frames: expected >= 1, got 0" in capsys.readouterr().err
+
+
+def test_memory_arena_off_gives_the_same_outputs_bit_for_bit(small_model_dir, real_frame):
+    from runtime import Engine
+
+    on, off = Engine(small_model_dir, threads=1), Engine(small_model_dir, threads=1, memory_arena=False)
+    a, b = on.encode(real_frame), off.encode(real_frame)
+    assert np.array_equal(a, b)
+    from export.config import Sparse4DConfig
+    from export.onnx_export import example_inputs
+
+    x = example_inputs(Sparse4DConfig(image_size=(64, 192)))
+    ha, hb = (e.head_first(a, x["projection_mat"], x["image_wh"]) for e in (on, off))
+    assert all(np.array_equal(ha[k], hb[k]) for k in ha)
