@@ -6,13 +6,9 @@ import os
 import sys
 import time
 
+from runtime.apps import parse_size
 
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HxW such as 256x704, got {text!r}") from None
-    return h, w
+from .config import DEFORMABLE_IMPLS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,17 +20,39 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--checkpoint", metavar="PATH", help="official .pth (mmcv format), bare state dict or .npz")
     src.add_argument("--random-init", action="store_true", help="deterministic untrained weights (testing, benchmarks)")
     p.add_argument("--seed", type=int, default=0, help="seed of --random-init (default 0)")
-    p.add_argument("--image-size", type=parse_size, default=(256, 704), metavar="HxW",
-                   help="network input size (default 256x704)")
-    p.add_argument("--num-cams", type=int, default=6, help="number of cameras (default 6)")
+    p.add_argument("--config", default=None, metavar="NAME",
+                   help="model preset: r50-256x704 (official), tiny, micro (default: the config recorded in "
+                        "--checkpoint, else r50-256x704)")
+    p.add_argument("--image-size", type=parse_size, default=None, metavar="HxW",
+                   help="network input size (default: the config's, 256x704 for r50-256x704)")
+    p.add_argument("--num-cams", type=int, default=None, help="number of cameras (default: the config's, 6)")
     p.add_argument("--out", default="sparse4d_onnx", metavar="DIR", help="output directory (default ./sparse4d_onnx)")
-    p.add_argument("--deformable", choices=("custom", "gridsample"), default="custom",
+    p.add_argument("--deformable", choices=DEFORMABLE_IMPLS, default="custom",
                    help="custom: the sparse4d::DeformableAggregation op (needs runtime.custom_op_library); "
                         "gridsample: standard ONNX ops only (default custom)")
     p.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check")
+    p.add_argument("--tolerance", type=float, default=None, metavar="T",
+                   help="largest |onnxruntime - torch| allowed per graph output in the check (default 1e-2); "
+                        "it is recorded in manifest.json, and a larger difference exits 1")
+    p.add_argument("--precision", choices=("fp32", "bf16", "int8"), default="fp32",
+                   help="fp32 (exact); bf16: the encoder runs bf16 on the OpenVINO backend (AMX / AVX-512 BF16 CPUs); "
+                        "int8: the encoder statically quantized (QDQ, calibrated; onnxruntime and OpenVINO). "
+                        "The heads stay fp32. Default fp32")
+    p.add_argument("--calibration", default=None, metavar="DATA_DIR",
+                   help="nuScenes-layout dataset whose keyframes calibrate --precision int8 (default: a small "
+                        "synthetic one drawn by runtime.sim)")
+    p.add_argument("--calibration-frames", type=int, default=8, metavar="N",
+                   help="keyframes used for the int8 calibration (default 8)")
     p.add_argument("--non-strict", action="store_true", help="load a checkpoint with missing/unexpected keys (reported)")
     return p
+
+
+def select_config(args, recorded: dict | None):
+    """--config / --image-size / --num-cams and the checkpoint's recorded config -> the model config."""
+    from .config import resolve_config
+
+    return resolve_config(args.config, recorded, args.image_size, args.num_cams)
 
 
 def main(argv=None) -> int:
@@ -42,15 +60,23 @@ def main(argv=None) -> int:
     try:
         import torch
 
-        from .checkpoint import load_checkpoint, read_state_dict
-        from .config import Sparse4DConfig
+        from .checkpoint import load_checkpoint, read_checkpoint_config, read_state_dict
         from .model import build_model
-        from .onnx_export import export_model, sha256_of, verify_export
+        from .onnx_export import VERIFY_TOLERANCE, export_model, record_verification, sha256_of, verify_export
         from .weights import deterministic_state_dict
 
         if args.opset < 18:
             raise ValueError(f"--opset: expected >= 18 (GridSample and the exporter need it), got {args.opset}")
-        cfg = Sparse4DConfig(image_size=args.image_size, num_cams=args.num_cams)
+        tolerance = VERIFY_TOLERANCE if args.tolerance is None else args.tolerance
+        if not tolerance > 0:
+            raise ValueError(f"--tolerance: expected > 0, got {args.tolerance}")
+        if args.calibration_frames < 1:
+            raise ValueError(f"--calibration-frames: expected >= 1, got {args.calibration_frames}")
+        if args.calibration is not None and not os.path.isdir(args.calibration):
+            raise FileNotFoundError(f"--calibration: no such dataset folder {args.calibration!r}")
+        cfg = select_config(args, read_checkpoint_config(args.checkpoint) if args.checkpoint else None)
+        print(f"[config] {cfg.name} {cfg.image_size[0]}x{cfg.image_size[1]}, {cfg.num_cams} cameras, "
+              f"{cfg.num_anchor} anchors", flush=True)
         model = build_model(cfg)
         t0 = time.perf_counter()
         if args.checkpoint:
@@ -70,7 +96,18 @@ def main(argv=None) -> int:
         export_model(model, args.out, deformable=args.deformable, opset=args.opset, checkpoint=origin,
                      progress=lambda m: print(m, flush=True))
         if not args.no_verify:
-            verify_export(model, args.out, progress=lambda m: print(m, flush=True))
+            diffs = verify_export(model, args.out, progress=lambda m: print(m, flush=True))
+            failures = record_verification(args.out, diffs, tolerance)
+            if failures:
+                print(f"sparse4d-export: error: verify failed (onnxruntime vs torch eager): {failures[0]}"
+                      f"{f' (and {len(failures) - 1} more output(s))' if len(failures) > 1 else ''}. The export in "
+                      f"{args.out} is kept for inspection; its manifest records verify.passed = false", file=sys.stderr)
+                return 1
+        if args.precision != "fp32":
+            from .precision import apply_precision
+
+            apply_precision(args.out, args.precision, args.calibration, args.calibration_frames,
+                            progress=lambda m: print(m, flush=True))
         print(f"[done] {args.out} in {time.perf_counter() - t0:.0f} s", flush=True)
         return 0
     except KeyboardInterrupt:

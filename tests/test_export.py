@@ -22,7 +22,8 @@ def test_manifest_records_config_io_op_versions_and_checkpoint(small_model_dir):
     assert m["class_names"][0] == "car" and len(m["class_names"]) == 10
     assert m["custom_op"] == {"domain": "sparse4d", "op_type": "DeformableAggregation", "version": 1}
     assert set(m["versions"]) == {"torch", "onnx", "onnxruntime"}
-    assert m["checkpoint"] == {"random_init": True, "seed": 0}
+    assert m["checkpoint"]["random_init"] is True and m["checkpoint"]["seed"] == 0
+    assert m["checkpoint"]["exported_by"] == "tests" and len(m["checkpoint"]["export_code_sha256"]) == 64
     for name in ("encoder", "head_first", "head_temporal"):
         g = m["graphs"][name]
         assert list(g["inputs"]) == list(GRAPH_INPUTS[name]) and list(g["outputs"]) == list(GRAPH_OUTPUTS[name])
@@ -101,3 +102,54 @@ def test_cli_bad_image_size_format_is_an_argparse_error(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--random-init", "--image-size", "256by704"])
     assert exc.value.code == 2 and "expected HxW" in capsys.readouterr().err
+
+
+def _fake_export(model, out_dir, **kw):
+    """Stands in for export_model in the CLI tests of the verify step: a manifest and nothing else."""
+    from pathlib import Path
+
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    (Path(out_dir) / "manifest.json").write_text(json.dumps({"format": "sparse4d-edge-model"}))
+    return {}
+
+
+def _diffs(head_first_bad: int = 0, temporal_bad: int = 0) -> dict:
+    """verify_export-shaped per-row differences: 1e-5 everywhere, 0.5 / 5.99 in the given number of rows."""
+    d = {"encoder.feature": np.full(4080, 2e-5), "head_first.anchor": np.full(900, 1e-5),
+         "head_temporal.anchor": np.full(900, 1e-5)}
+    d["head_first.anchor"][:head_first_bad] = 0.5
+    d["head_temporal.anchor"][100:100 + temporal_bad] = 5.99
+    return d
+
+
+@pytest.mark.parametrize("diffs, rc, message", [
+    (_diffs(), 0, None),
+    (_diffs(temporal_bad=3), 0, None),       # instances swapped at the temporal graph's top-k boundary
+    (_diffs(head_first_bad=1), 1, "verify failed (onnxruntime vs torch eager): head_first.anchor differs by 0.5 > "
+                                  "0.001 (over the tolerance)"),
+    (_diffs(temporal_bad=20), 1, "head_temporal.anchor differs by 5.99 > 0.001 (20 of 900 slots over the tolerance, "
+                                 "at most 9 may be)"),
+], ids=["within", "topk-swap", "first-head-over", "temporal-over"])
+def test_cli_exits_1_naming_the_graph_when_verify_exceeds_the_tolerance(tmp_path, capsys, monkeypatch, diffs, rc,
+                                                                         message):
+    import export.onnx_export as ox
+
+    monkeypatch.setattr(ox, "export_model", _fake_export)
+    monkeypatch.setattr(ox, "verify_export", lambda model, out, progress=print: diffs)
+    out = tmp_path / "o"
+    assert main(["--random-init", "--image-size", "64x192", "--out", str(out), "--tolerance", "1e-3"]) == rc
+    err = capsys.readouterr().err.strip()
+    verify = json.loads((out / "manifest.json").read_text())["verify"]
+    assert verify["tolerance"] == 1e-3 and verify["passed"] is (rc == 0) and verify["max_swapped_slots"] == 9
+    assert verify["max_abs_diff"] == {k: float(v.max()) for k, v in diffs.items()}
+    assert verify["rows_over_tolerance"]["head_temporal.anchor"] == int((diffs["head_temporal.anchor"] > 1e-3).sum())
+    if rc:
+        assert len(err.splitlines()) == 1 and message in err and str(out) in err
+    else:
+        assert err == ""
+
+
+def test_cli_refuses_a_non_positive_tolerance(tmp_path, capsys):
+    assert main(["--random-init", "--image-size", "64x192", "--out", str(tmp_path / "o"), "--tolerance", "0"]) == 2
+    assert "--tolerance: expected > 0, got 0.0" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
