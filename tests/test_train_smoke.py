@@ -256,3 +256,38 @@ def test_checkpoint_exports_and_runs_in_the_engine(run_dir, tiny_dataset, export
     session = Session(engine, ds.rig(scene, input_size=engine.image_size))
     firsts = [session.step(kf.frame()).first_frame for kf in ds.keyframes(scene)]
     assert firsts == [True] + [False] * (len(firsts) - 1)
+
+
+@pytest.mark.slow
+def test_overfitting_one_scene_drives_the_losses_down(tiny_dataset, tmp_path):
+    """§9 sanity check: one scene, one slot, no augmentation: cls and box losses fall steadily."""
+    from dataclasses import replace
+
+    from export.config import preset
+    from export.train.data import AugmentConfig
+    from export.train.trainer import TRAIN_PRESETS, Trainer
+
+    split = tmp_path / "one.json"
+    split.write_text('["synth-0000"]')
+    cfg = preset("micro")
+    tc = replace(TRAIN_PRESETS["micro"], iters=200, warmup_iters=10, gridmask_prob=0.0, skip_prob=0.0, reverse_prob=0.0,
+                 num_slots=1, augment=AugmentConfig(resize_lim=(1, 1), flip=False, rot_lim_deg=(0, 0), bev_rot_lim=(0, 0)))
+    trainer = Trainer(cfg, tc, TrainDataset(tiny_dataset, str(split), cfg.image_size, depth_strides=(8, 16)), seed=0)
+    hist = []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)                      # as sparse4d-train's default (2 threads are slower on a busy box)
+    try:
+        for _ in range(tc.iters):
+            trainer.step()
+            hist.append(trainer.last_losses)
+    finally:
+        torch.set_num_threads(threads)
+
+    def mean(key, part):
+        return float(np.mean([h[key] for h in part if key in h]))
+
+    # the box loss first grows while more matched queries pass the 0.05 score gate; compare after that
+    first, middle, last = hist[:20], hist[40:60], hist[-20:]
+    assert mean("loss_cls_2", last) < 0.5 * mean("loss_cls_2", first)
+    assert mean("loss_box_2", last) < 0.8 * mean("loss_box_2", middle)
+    assert mean("loss_box_dn_2", last) < mean("loss_box_dn_2", first)
