@@ -176,3 +176,22 @@ def _run_openvino(path: Path, img: np.ndarray, precision: str) -> np.ndarray:
     from runtime.backends.openvino import OpenVINOGraph
 
     return OpenVINOGraph(path, precision).run(None, {"img": img})[0]
+
+
+def record_metrics(model_dir, graph: str, map_loss: float, amota_loss: float, source: str = "") -> dict:
+    """Record the measured metric loss of a graph's reduced mode against fp32 (mAP and AMOTA by
+    sparse4d-eval on the same split: fp32 minus this mode) in manifest.json's "precision"
+    entry; runtime.Engine(backend="auto") uses a mode only when both are within
+    runtime.backends.ACCURACY_BOUNDS. Returns the graph's precision entry."""
+    path = Path(model_dir) / "manifest.json"
+    manifest = json.loads(path.read_text())
+    entry = (manifest.get("precision") or {}).get(graph)
+    if entry is None or entry.get("mode", "fp32") == "fp32":
+        raise ValueError(f"{path}: precision.{graph}: expected a reduced mode (export with --precision), got "
+                         f"{'none' if entry is None else entry.get('mode')!r}")
+    for name, value in (("map_loss", map_loss), ("amota_loss", amota_loss)):
+        if not isinstance(value, (int, float)) or not np.isfinite(value):
+            raise ValueError(f"{name}: expected a finite number (fp32 metric minus this mode's), got {value!r}")
+    entry["metrics"] = {"map_loss": float(map_loss), "amota_loss": float(amota_loss), "source": source}
+    path.write_text(json.dumps(manifest, indent=2))
+    return entry

@@ -212,3 +212,20 @@ def test_memory_arena_off_gives_the_same_outputs_bit_for_bit(small_model_dir, re
     x = example_inputs(Sparse4DConfig(image_size=(64, 192)))
     ha, hb = (e.head_first(a, x["projection_mat"], x["image_wh"]) for e in (on, off))
     assert all(np.array_equal(ha[k], hb[k]) for k in ha)
+
+
+def test_recorded_metrics_decide_what_auto_runs(tmp_path):
+    from export.precision import record_metrics
+
+    m = _manifest("int8")
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    record_metrics(tmp_path, "encoder", 0.004, 0.02, source="sparse4d-eval val")     # AMOTA over the bound
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert plan_graphs(m, backend="auto")["encoder"].mode == "fp32"
+    record_metrics(tmp_path, "encoder", 0.004, 0.009)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert plan_graphs(m, backend="auto")["encoder"].mode == "int8"
+    with pytest.raises(ValueError, match=r"precision.head_first: expected a reduced mode"):
+        record_metrics(tmp_path, "head_first", 0.0, 0.0)
+    with pytest.raises(ValueError, match=r"^map_loss: expected a finite number"):
+        record_metrics(tmp_path, "encoder", float("nan"), 0.0)
