@@ -59,6 +59,7 @@ def golden_export(work: Path, progress=print) -> Path:
     from export.cli import main as export_main
 
     spec = importlib.util.spec_from_file_location("golden_weights", GOLDEN / "golden_weights.py")
+    assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     ckpt = work / "golden_checkpoint.pth"
@@ -104,7 +105,9 @@ def accuracy(engines: dict, progress=print) -> dict:
     ref = engines[REFERENCE]
     out = {}
     for name, engine in engines.items():
-        fpn, head, parity = [], {}, []
+        fpn: list[float] = []
+        head: dict[str, float] = {}
+        parity: list[dict] = []
         session = runtime.Session(engine, tracking="official")
         for k, (f, cuda) in enumerate(frames):
             img = Preprocessor(6, tuple(f["img_uint8"].shape[1:3]))(list(f["img_uint8"])).copy()
@@ -158,6 +161,7 @@ def head_accuracy(gs_dir: Path, threads: int, progress=print) -> dict:
                 want = ref.head_first(feat, f["projection_mat"], f["image_wh"])
             else:
                 t = session_ref.bank.get(float(f["timestamp"][0]), f["T_global"])
+                assert t is not None, "the bank has a cache after frame 0"
                 args = (feat, f["projection_mat"], f["image_wh"], t.cached_feature, t.cached_anchor, t.mask,
                         t.time_interval)
                 got, want = engine.head_temporal(*args), ref.head_temporal(*args)
@@ -183,15 +187,15 @@ def speed(engines: dict, reps: int, progress=print) -> dict:
     e0 = engines[REFERENCE]
     rig = nuscenes_default_rig(input_size=e0.image_size)
     seq = [f.to_frame() for f in synthetic_sequence(rig, num_frames=reps + 2, dt=0.5, seed=0)]
-    img = rig.preprocessor()(seq[0].images).copy()
+    img = rig.preprocessor()(list(seq[0].images)).copy()
     names = list(engines)
     sessions = {n: runtime.Session(e, rig=rig) for n, e in engines.items()}
     for n in names:  # warm-up: one encoder call, a first and a temporal frame
         engines[n].encode(img)
         sessions[n].step(seq[0])
         sessions[n].step(seq[1])
-    enc = {n: [] for n in names}
-    frame = {n: [] for n in names}
+    enc: dict[str, list[float]] = {n: [] for n in names}
+    frame: dict[str, list[float]] = {n: [] for n in names}
     for i in range(reps):
         order = names[i % len(names):] + names[:i % len(names)]
         for n in order:

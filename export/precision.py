@@ -46,7 +46,8 @@ def calibration_inputs(dataroot, image_size: tuple[int, int], num_cams: int, max
 
         with tempfile.TemporaryDirectory(prefix="sparse4d-calib-") as tmp:
             progress(f"[precision] no --calibration: drawing a synthetic dataset ({SYNTH_CALIBRATION})")
-            write_dataset(tmp, val_scenes=0, progress=False, **SYNTH_CALIBRATION)
+            write_dataset(tmp, SYNTH_CALIBRATION["scenes"], SYNTH_CALIBRATION["frames_per_scene"],
+                          seed=SYNTH_CALIBRATION["seed"], val_scenes=0, progress=False)
             return calibration_inputs(tmp, image_size, num_cams, max_frames, progress)
     if not Path(dataroot).is_dir():
         raise FileNotFoundError(f"--calibration: no such dataset folder {str(dataroot)!r}")
@@ -115,7 +116,7 @@ def apply_precision(out_dir, precision: str, calibration=None, max_frames: int =
     out = Path(out_dir)
     path = out / "manifest.json"
     manifest = json.loads(path.read_text())
-    entry = {g: {"mode": "fp32"} for g in GRAPHS}
+    entry: dict[str, dict] = {g: {"mode": "fp32"} for g in GRAPHS}
     if precision != "fp32":
         if manifest["graphs"]["encoder"]["uses_custom_op"]:
             raise ValueError("--precision: the encoder graph uses the custom op; only standard-op graphs are reduced")
@@ -124,7 +125,7 @@ def apply_precision(out_dir, precision: str, calibration=None, max_frames: int =
         held_out, calib = inputs[-1], inputs[:-1] or inputs
         fp32 = manifest["graphs"]["encoder"]
         want = _run_onnxruntime(out / fp32["file"], held_out)
-        enc = {"mode": precision, "calibration": {"dataset": str(calibration) if calibration else "synthetic",
+        enc: dict = {"mode": precision, "calibration": {"dataset": str(calibration) if calibration else "synthetic",
                                                    "frames": len(calib)}}
         if precision == "int8":
             progress(f"[precision] int8: calibrating the encoder on {len(calib)} frames ...")
@@ -134,7 +135,7 @@ def apply_precision(out_dir, precision: str, calibration=None, max_frames: int =
             manifest["graphs"]["encoder"] = {**fp32, "file": int8.name, "external_data": None,
                                              "sha256": sha256_of(int8)}
             manifest["files"][int8.name] = manifest["graphs"]["encoder"]["sha256"]
-            err = {"onnxruntime": relative_error(_run_onnxruntime(int8, held_out), want)}
+            err: dict[str, float] = {"onnxruntime": relative_error(_run_onnxruntime(int8, held_out), want)}
             if _openvino_available():
                 err["openvino"] = relative_error(_run_openvino(int8, held_out, "int8"), want)
         else:

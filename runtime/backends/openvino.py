@@ -77,7 +77,7 @@ class OpenVINOGraph:
         ov, core = _core()
         self.path, self.precision = Path(path), precision
         model = core.read_model(str(self.path))
-        config = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
+        config: dict[str, str | int] = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
                   "PERFORMANCE_HINT": "LATENCY"}
         if threads is not None:
             config["INFERENCE_NUM_THREADS"] = int(threads)
