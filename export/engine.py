@@ -47,6 +47,10 @@ class TorchEngine:
     def num_temp_instances(self) -> int:
         return self.config.num_temp_instances
 
+    @property
+    def embed_dims(self) -> int:
+        return self.config.embed_dims
+
     @torch.inference_mode()
     def encode(self, img: np.ndarray) -> np.ndarray:
         """img [1, K, 3, H, W] float32 -> feature [1, F, 256] float32."""
