@@ -142,13 +142,16 @@ def head_accuracy(gs_dir: Path, threads: int, progress=print) -> dict:
     (temporal head) frame 1 fed with the fp32 bank: relative errors and the share of fp32's top-100
     instances (by score) kept in the mode's top 100."""
     import runtime
+    from runtime.backends.openvino import OpenVINOGraph
     from runtime.preprocess import Preprocessor
 
     ref = runtime.Engine(gs_dir, threads=threads, verify=False)
     out = {}
     for name, precision in (("ov-fp32-heads", "fp32"), ("ov-bf16-heads", "bf16")):
-        engine = runtime.Engine(gs_dir, threads=threads, backend="openvino", precision=precision, verify=False)
-        engine.sessions["encoder"] = ref.sessions["encoder"]            # heads alone: the same fp32 features
+        engine = runtime.Engine(gs_dir, threads=threads, verify=False)    # the fp32 encoder: heads alone differ
+        for graph in ("head_first", "head_temporal"):                     # Engine keeps heads on onnxruntime
+            spec = engine.manifest["graphs"][graph]
+            engine.sessions[graph] = OpenVINOGraph(Path(gs_dir) / spec["file"], precision, threads, spec)
         res = {}
         session_ref = runtime.Session(ref, tracking="official")
         for k in range(2):

@@ -88,7 +88,7 @@ def test_custom_op_graphs_stay_on_onnxruntime_under_openvino():
     assert (plan["encoder"].backend, plan["encoder"].mode) == ("openvino", "bf16")
     assert (plan["head_first"].backend, plan["head_first"].mode) == ("onnxruntime", "fp32")
     gs = plan_graphs(_manifest(custom_heads=False), backend="openvino", precision="bf16")
-    assert (gs["head_first"].backend, gs["head_first"].mode) == ("openvino", "bf16")
+    assert (gs["head_first"].backend, gs["head_first"].mode) == ("onnxruntime", "fp32")   # heads: never OpenVINO
 
 
 @needs_openvino

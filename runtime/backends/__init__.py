@@ -1,8 +1,8 @@
 """Which backend and precision runs each graph (optional extras imported lazily).
 
 Backends: "onnxruntime" (always there), "openvino" (pip install "sparse4d-edge[openvino]";
-runtime.backends.openvino runs the graphs with only standard ops: the encoder, and the heads
-of a --deformable gridsample export), "auto". Precisions: "fp32" (the exact path), "bf16"
+runtime.backends.openvino runs the encoder; the heads stay on onnxruntime, see OPENVINO_GRAPHS),
+"auto". Precisions: "fp32" (the exact path), "bf16"
 (OpenVINO on AMX / AVX-512 BF16 CPUs; the fp32 file with a bf16 inference hint), "int8" (the
 QDQ file that `sparse4d-export --precision int8` writes; both backends run it).
 
@@ -21,6 +21,9 @@ from dataclasses import dataclass
 BACKENDS = ("onnxruntime", "openvino", "auto")
 PRECISIONS = ("fp32", "bf16", "int8")
 ACCURACY_BOUNDS = {"map_loss": 0.01, "amota_loss": 0.01}   # largest metric loss vs fp32 that "auto" accepts
+# The graphs OpenVINO may run. Not the heads, even a gridsample export's: measured on the golden weights, its
+# fp32 temporal head differs from onnxruntime's by 3.5% (anchor), and bf16 keeps 64% of fp32's top-100.
+OPENVINO_GRAPHS = ("encoder",)
 
 
 def openvino_available() -> bool:
@@ -50,8 +53,7 @@ def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | N
 
     precision None: each graph's recorded mode (manifest["precision"], fp32 where absent);
     "fp32": every graph fp32 (the fp32 file of an int8 graph); "int8": the graphs the export
-    quantized in int8, the others fp32; "bf16": every standard-op graph in bf16 (the encoder;
-    the heads too of a --deformable gridsample export), the custom-op graphs fp32. ValueError naming
+    quantized in int8, the others fp32; "bf16": the encoder in bf16, the heads fp32. ValueError naming
     the argument when the folder or the backend cannot give what is asked.
     """
     if backend not in BACKENDS:
@@ -69,7 +71,7 @@ def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | N
         if rec_mode not in PRECISIONS:
             raise ValueError(f"manifest.json: precision.{graph}.mode: expected one of {list(PRECISIONS)}, got {rec_mode!r}")
         fp32_spec = entry.get("fp32") or spec if rec_mode == "int8" else spec
-        standard = not spec["uses_custom_op"]
+        standard = not spec["uses_custom_op"] and graph in OPENVINO_GRAPHS
         if precision is None:
             want = rec_mode
             if backend == "auto" and want != "fp32" and not within_bounds(entry):
@@ -106,7 +108,7 @@ def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | N
 def add_backend_arguments(parser) -> None:
     """--backend and --precision of the CLIs that run a model (sparse4d-run, sparse4d-demo)."""
     parser.add_argument("--backend", choices=BACKENDS, default="onnxruntime",
-                        help="onnxruntime (default), openvino (standard-op graphs; pip install "
+                        help="onnxruntime (default), openvino (the encoder; pip install "
                              "\"sparse4d-edge[openvino]\"), auto (a reduced mode only where its measured metric "
                              "loss is within 0.01 mAP/AMOTA, else fp32)")
     parser.add_argument("--precision", choices=PRECISIONS, default=None,
