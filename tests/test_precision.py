@@ -229,3 +229,26 @@ def test_recorded_metrics_decide_what_auto_runs(tmp_path):
         record_metrics(tmp_path, "head_first", 0.0, 0.0)
     with pytest.raises(ValueError, match=r"^map_loss: expected a finite number"):
         record_metrics(tmp_path, "encoder", float("nan"), 0.0)
+
+
+@needs_openvino
+@pytest.mark.slow
+@pytest.mark.parametrize("set_name", ["A", "B"])
+def test_openvino_fp32_encoder_meets_the_golden_parity_criteria(set_name, exported_model):
+    """The OpenVINO fp32 encoder (custom-op heads on onnxruntime) passes the same golden check as
+    onnxruntime fp32 (tests/test_golden_parity.py: official tracking, CUDA-semantics outputs)."""
+    pytest.importorskip("torch", reason="the golden export needs the export extra (torch)")
+    import runtime
+    from golden import NUM_FRAMES
+    from model_fixtures import exported_model_dir, load_frame
+    from test_golden_parity import compare_by_instance_id, golden_frame_input
+
+    engine = runtime.Engine(exported_model_dir(exported_model, set_name, "custom"), threads=1, backend="openvino",
+                            precision="fp32")
+    assert engine.backends["encoder"] == "openvino" and engine.precision["encoder"] == "fp32"
+    session = runtime.Session(engine, tracking="official")
+    for k in range(NUM_FRAMES[set_name]):
+        result = session.step(golden_frame_input(load_frame(set_name, k)))
+        gap = set_name == "B" and k == 2
+        compare_by_instance_id(result, load_frame(set_name, k, "_cudasem"), atol_box=1e-2 if gap else 1e-3,
+                               atol_score=1e-2 if gap else 1e-4, min_common=295)
