@@ -10,6 +10,7 @@ milliseconds are printed too, as context, never as a target.
 This module holds what both benchmarks share: summary statistics, paired ratios, memory
 readings, the environment record and the plain-text table.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,8 +33,15 @@ def summarize(seconds) -> dict:
     """
     ms = [1e3 * float(s) for s in seconds]
     if not ms:
-        return {"median_ms": None, "p90_ms": None, "mean_ms": None, "min_ms": None, "max_ms": None, "n": 0,
-                "samples_ms": []}
+        return {
+            "median_ms": None,
+            "p90_ms": None,
+            "mean_ms": None,
+            "min_ms": None,
+            "max_ms": None,
+            "n": 0,
+            "samples_ms": [],
+        }
     a = np.asarray(ms)
     return {
         "median_ms": float(np.median(a)),
@@ -59,8 +67,11 @@ def speedup(slow, fast) -> dict:
     if not pairs:
         return {"paired_median": None, "ratio_of_medians": None, "n": 0}
     s, f = np.array(pairs).T
-    return {"paired_median": float(np.median(s / f)), "ratio_of_medians": float(np.median(s) / np.median(f)),
-            "n": len(pairs)}
+    return {
+        "paired_median": float(np.median(s / f)),
+        "ratio_of_medians": float(np.median(s) / np.median(f)),
+        "n": len(pairs),
+    }
 
 
 def contender_list(text: str, choices, required: str | None = None) -> tuple[str, ...]:
@@ -99,8 +110,15 @@ class Target:
         return f"  [{self.verdict}] {self.name}: {got} (target {self.op} {self.threshold:g}{self.unit})"
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "value": self.value, "threshold": self.threshold, "op": self.op,
-                "unit": self.unit, "passed": self.passed, "verdict": self.verdict}
+        return {
+            "name": self.name,
+            "value": self.value,
+            "threshold": self.threshold,
+            "op": self.op,
+            "unit": self.unit,
+            "passed": self.passed,
+            "verdict": self.verdict,
+        }
 
 
 class CpuMeter:
@@ -113,7 +131,7 @@ class CpuMeter:
     machine readings are None.
     """
 
-    BUSY_FIELDS = (0, 1, 2, 5, 6, 7)   # user nice system (idle iowait) irq softirq steal
+    BUSY_FIELDS = (0, 1, 2, 5, 6, 7)  # user nice system (idle iowait) irq softirq steal
 
     def __init__(self):
         self.start()
@@ -141,19 +159,28 @@ class CpuMeter:
         self_cpus = (self._self_s() - self._s0) / wall
         machine = None if m1 is None or self._m0 is None else (m1 - self._m0) / wall
         others = None if machine is None else max(0.0, machine - self_cpus)
-        return {"wall_s": wall, "machine_cpus": machine, "self_cpus": self_cpus, "others_cpus": others,
-                "logical_cpus": os.cpu_count()}
+        return {
+            "wall_s": wall,
+            "machine_cpus": machine,
+            "self_cpus": self_cpus,
+            "others_cpus": others,
+            "logical_cpus": os.cpu_count(),
+        }
 
 
 def contention_note(meter: dict, what: str) -> str:
     """One line on how busy the machine was; a warning when others used over a quarter CPU."""
     if meter["others_cpus"] is None:
         return f"(machine load during {what} not available on this platform)"
-    line = (f"other processes kept {meter['others_cpus']:.2f} of {meter['logical_cpus']} CPUs busy during {what} "
-            f"(this process {meter['self_cpus']:.2f})")
+    line = (
+        f"other processes kept {meter['others_cpus']:.2f} of {meter['logical_cpus']} CPUs busy during {what} "
+        f"(this process {meter['self_cpus']:.2f})"
+    )
     if meter["others_cpus"] > 0.25:
-        line = ("WARNING: " + line + ". The machine was shared: absolute times are inflated, and so are ratios "
-                "against work made of many short multi-threaded ops (torch eager), which wait for a descheduled thread.")
+        line = (
+            "WARNING: " + line + ". The machine was shared: absolute times are inflated, and so are ratios "
+            "against work made of many short multi-threaded ops (torch eager), which wait for a descheduled thread."
+        )
     return line
 
 
@@ -203,9 +230,16 @@ def environment(threads: int) -> dict:
         "threads": threads,
         "platform": platform.platform(),
         "python": platform.python_version(),
-        "versions": {name: _version(module) for name, module in
-                     (("torch", "torch"), ("onnxruntime", "onnxruntime"), ("numpy", "numpy"),
-                      ("opencv", "cv2"), ("onnx", "onnx"))},
+        "versions": {
+            name: _version(module)
+            for name, module in (
+                ("torch", "torch"),
+                ("onnxruntime", "onnxruntime"),
+                ("numpy", "numpy"),
+                ("opencv", "cv2"),
+                ("onnx", "onnx"),
+            )
+        },
     }
 
 

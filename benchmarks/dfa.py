@@ -38,6 +38,7 @@ corners x C x 4 B) plus the weights and locations it reads and the output it wri
 implied GB/s, and the same machine's memcpy bandwidth (numpy copy of 256 MiB, best of 5);
 also the distinct feature rows among those corners, the least that must come from memory.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,6 +47,7 @@ import os
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 if __package__ in (None, ""):  # `python benchmarks/dfa.py` from a checkout: use the checkout
@@ -70,7 +72,7 @@ from runtime.apps import parse_size
 CONTENDERS = ("ort-kernel", "torch-official", "torch-op", "ort-gridsample")
 BASELINE = "ort-kernel"
 INPUT_NAMES = ("mc_ms_feat", "spatial_shape", "scale_start_index", "sampling_location", "weights")
-TARGETS = {"torch-official": 20.0, "ort-gridsample": 30.0}   # kernel speedup wanted over each
+TARGETS = {"torch-official": 20.0, "ort-gridsample": 30.0}  # kernel speedup wanted over each
 MEMCPY_BYTES = 256 << 20
 
 
@@ -82,7 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m benchmarks.dfa",
         description="DeformableAggregation micro-benchmark: the C++ kernel in onnxruntime against the official "
-                    "pure-torch path, our torch op and the pure-ONNX GridSample graph, interleaved.")
+        "pure-torch path, our torch op and the pure-ONNX GridSample graph, interleaved.",
+    )
     add_arguments(p)
     return p
 
@@ -91,24 +94,48 @@ def add_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
     """The options (with `prefix`, e.g. "dfa-", when they join another tool's parser)."""
     p.add_argument(f"--{prefix}iters", type=int, default=20, metavar="N", help="timed iterations (default 20)")
     p.add_argument(f"--{prefix}warmup", type=int, default=3, metavar="N", help="untimed iterations first (default 3)")
-    p.add_argument(f"--{prefix}anchors", type=int, default=900, metavar="N",
-                   help="anchors, the first N of the model's 900 (default 900)")
+    p.add_argument(
+        f"--{prefix}anchors",
+        type=int,
+        default=900,
+        metavar="N",
+        help="anchors, the first N of the model's 900 (default 900)",
+    )
     if not prefix:
-        p.add_argument("--threads", type=int, default=None, metavar="N",
-                       help="torch and onnxruntime intra-op threads (default: all logical CPUs)")
-        p.add_argument("--image-size", type=parse_size, default=(256, 704), metavar="HxW",
-                       help="network input size; the maps are its strides 4, 8, 16, 32 (default 256x704)")
+        p.add_argument(
+            "--threads",
+            type=int,
+            default=None,
+            metavar="N",
+            help="torch and onnxruntime intra-op threads (default: all logical CPUs)",
+        )
+        p.add_argument(
+            "--image-size",
+            type=parse_size,
+            default=(256, 704),
+            metavar="HxW",
+            help="network input size; the maps are its strides 4, 8, 16, 32 (default 256x704)",
+        )
         p.add_argument("--seed", type=int, default=0, help="weights and feature seed (default 0)")
         p.add_argument("--json", metavar="OUT", help="write the results as JSON")
-    p.add_argument(f"--{prefix}ort-spinning", action="store_true",
-                   help="keep onnxruntime's spinning intra-op pools (runtime.Engine's setting). Default off: an "
-                        "idle pool spins for tens of ms after its run and takes a CPU from the contender that runs "
-                        "next, which slows a short kernel far more than a long graph")
-    p.add_argument(f"--{prefix}contenders", type=parse_contenders, default=CONTENDERS, metavar="LIST",
-                   help=f"comma list from {','.join(CONTENDERS)} (default all; {BASELINE} is required)")
+    p.add_argument(
+        f"--{prefix}ort-spinning",
+        action="store_true",
+        help="keep onnxruntime's spinning intra-op pools (runtime.Engine's setting). Default off: an "
+        "idle pool spins for tens of ms after its run and takes a CPU from the contender that runs "
+        "next, which slows a short kernel far more than a long graph",
+    )
+    p.add_argument(
+        f"--{prefix}contenders",
+        type=parse_contenders,
+        default=CONTENDERS,
+        metavar="LIST",
+        help=f"comma list from {','.join(CONTENDERS)} (default all; {BASELINE} is required)",
+    )
 
 
 # ------------------------------------------------------------------------------- inputs
+
 
 def realistic_inputs(image_size=(256, 704), num_anchors: int = 900, seed: int = 0) -> dict:
     """The first deformable layer's sampling locations and weights, and random features.
@@ -136,15 +163,21 @@ def realistic_inputs(image_size=(256, 704), num_anchors: int = 900, seed: int = 
     image_wh = torch.tensor([[[w, h]] * cfg.num_cams], dtype=torch.float32)
     with torch.inference_mode():
         anchor = head.instance_bank.anchor[None, :num_anchors]
-        f = head.instance_bank.instance_feature[None, :num_anchors]      # zeros at the first frame (spec §9.9)
+        f = head.instance_bank.instance_feature[None, :num_anchors]  # zeros at the first frame (spec §9.9)
         e = head.anchor_encoder(anchor)
         loc = layer.project(layer.kps_generator(anchor, f), proj, image_wh).contiguous().numpy()
         weights = layer.weights(f, e, proj).contiguous().numpy()
     rng = np.random.default_rng(seed)
     feat = rng.standard_normal((1, cfg.num_feature_rows, cfg.embed_dims), dtype=np.float32)
     shape, start = export.ops.feature_layout(cfg.num_cams, cfg.feature_shapes)
-    return {"mc_ms_feat": feat, "spatial_shape": shape.numpy(), "scale_start_index": start.numpy(),
-            "sampling_location": loc, "weights": weights, "feature_shapes": cfg.feature_shapes}
+    return {
+        "mc_ms_feat": feat,
+        "spatial_shape": shape.numpy(),
+        "scale_start_index": start.numpy(),
+        "sampling_location": loc,
+        "weights": weights,
+        "feature_shapes": cfg.feature_shapes,
+    }
 
 
 def inside_mask(loc: np.ndarray) -> np.ndarray:
@@ -171,7 +204,7 @@ def kernel_traffic(x: dict) -> dict:
     out["total_bytes"] = sum(v for k, v in out.items() if k.endswith("_bytes"))
     # Distinct feature rows among those corners (inside their map): what must come from memory at least once.
     b, _, _, cam = np.nonzero(inside)
-    uv = loc[inside]                                                        # [valid, 2]
+    uv = loc[inside]  # [valid, 2]
     rows = []
     for lvl in range(L):
         h, w = x["spatial_shape"][cam, lvl, 0], x["spatial_shape"][cam, lvl, 1]
@@ -192,7 +225,7 @@ def memcpy_bandwidth(nbytes: int = MEMCPY_BYTES, repeats: int = 5) -> dict:
     """numpy copy of an nbytes array, best of `repeats`: GB/s copied and GB/s moved (read + write)."""
     src = np.ones(nbytes // 4, dtype=np.float32)
     dst = np.empty_like(src)
-    np.copyto(dst, src)                                   # fault the pages in first
+    np.copyto(dst, src)  # fault the pages in first
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -202,6 +235,7 @@ def memcpy_bandwidth(nbytes: int = MEMCPY_BYTES, repeats: int = 5) -> dict:
 
 
 # --------------------------------------------------------------------------- contenders
+
 
 def official_torch_aggregation(feature_maps, sampling_location, weights):
     """The official pure-torch deformable aggregation, one grid_sample per camera and level.
@@ -218,11 +252,13 @@ def official_torch_aggregation(feature_maps, sampling_location, weights):
     grid = sampling_location * 2 - 1
     per_cam = []
     for cam in range(K):
-        g = grid[:, :, :, cam]                                                   # [bs, A, P, 2]
-        per_level = [F.grid_sample(feature_maps[cam][lvl], g, mode="bilinear", padding_mode="zeros",
-                                   align_corners=False) for lvl in range(L)]      # L x [bs, C, A, P]
-        per_cam.append(torch.stack(per_level, dim=1))                            # [bs, L, C, A, P]
-    features = torch.stack(per_cam, dim=1).permute(0, 4, 1, 2, 5, 3)             # [bs, A, K, L, P, C]
+        g = grid[:, :, :, cam]  # [bs, A, P, 2]
+        per_level = [
+            F.grid_sample(feature_maps[cam][lvl], g, mode="bilinear", padding_mode="zeros", align_corners=False)
+            for lvl in range(L)
+        ]  # L x [bs, C, A, P]
+        per_cam.append(torch.stack(per_level, dim=1))  # [bs, L, C, A, P]
+    features = torch.stack(per_cam, dim=1).permute(0, 4, 1, 2, 5, 3)  # [bs, A, K, L, P, C]
     # multi_view_level_fusion: weight each group's channels, sum cameras and levels, then points.
     fused = (weights[..., None] * features.reshape(bs, A, K, L, P, G, C // G)).sum(dim=(2, 3))
     return fused.reshape(bs, A, P, C).sum(dim=2)
@@ -240,8 +276,9 @@ def kernel_session(threads: int, spinning: bool = False):
     output = helper.make_tensor_value_info("output", TensorProto.FLOAT, None)
     node = helper.make_node("DeformableAggregation", list(INPUT_NAMES), ["output"], domain="sparse4d")
     graph = helper.make_graph([node], "deformable_aggregation", inputs, [output])
-    model = helper.make_model(graph, ir_version=8, opset_imports=[helper.make_opsetid("", 17),
-                                                                 helper.make_opsetid("sparse4d", 1)])
+    model = helper.make_model(
+        graph, ir_version=8, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("sparse4d", 1)]
+    )
     so = _session_options(threads, spinning)
     so.register_custom_ops_library(custom_op_library())
     return ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
@@ -264,9 +301,16 @@ def gridsample_session(x: dict, threads: int, workdir, spinning: bool = False):
     path = Path(workdir) / "grid_sample_aggregation.onnx"
     args = tuple(torch.from_numpy(x[k]) for k in ("mc_ms_feat", "sampling_location", "weights"))
     with quiet_exporter(), torch.no_grad():
-        torch.onnx.export(GridSampleAggregation(), args, str(path), dynamo=True, opset_version=18,
-                          input_names=["mc_ms_feat", "sampling_location", "weights"], output_names=["output"],
-                          verbose=False)
+        torch.onnx.export(
+            GridSampleAggregation(),
+            args,
+            str(path),
+            dynamo=True,
+            opset_version=18,
+            input_names=["mc_ms_feat", "sampling_location", "weights"],
+            output_names=["output"],
+            verbose=False,
+        )
     return ort.InferenceSession(str(path), _session_options(threads, spinning), providers=["CPUExecutionProvider"])
 
 
@@ -289,12 +333,16 @@ def make_contenders(x: dict, names, threads: int, workdir, spinning: bool = Fals
     from export.ops import deformable_aggregation
 
     feeds = {k: x[k] for k in INPUT_NAMES}
-    fns = {}
+    fns: dict[str, Callable[[], np.ndarray]] = {}
     for name in names:
         t0 = time.perf_counter()
         if name == "ort-kernel":
             sess = kernel_session(threads, spinning)
-            fns[name] = lambda s=sess: s.run(None, feeds)[0]
+
+            def kernel(s=sess) -> np.ndarray:
+                return s.run(None, feeds)[0]
+
+            fns[name] = kernel
         elif name == "torch-official":
             maps = camera_maps(x)
             loc = torch.from_numpy(x["sampling_location"])
@@ -317,7 +365,11 @@ def make_contenders(x: dict, names, threads: int, workdir, spinning: bool = Fals
             progress("[dfa] exporting the GridSample graph (torch.onnx.export, dynamo) ...")
             sess = gridsample_session(x, threads, workdir, spinning)
             gs_feeds = {k: x[k] for k in ("mc_ms_feat", "sampling_location", "weights")}
-            fns[name] = lambda s=sess, feeds=gs_feeds: s.run(None, feeds)[0]
+
+            def gridsample(s=sess, feeds=gs_feeds) -> np.ndarray:
+                return s.run(None, feeds)[0]
+
+            fns[name] = gridsample
         progress(f"[dfa] {name} ready in {time.perf_counter() - t0:.1f} s")
     return fns
 
@@ -334,7 +386,9 @@ def camera_maps(x: dict) -> list:
     offset = 0
     for h, w in x["feature_shapes"]:
         for cam in range(K):
-            maps[cam].append(per_cam[:, cam, offset:offset + h * w].reshape(bs, h, w, C).permute(0, 3, 1, 2).contiguous())
+            maps[cam].append(
+                per_cam[:, cam, offset : offset + h * w].reshape(bs, h, w, C).permute(0, 3, 1, 2).contiguous()
+            )
         offset += h * w
     return maps
 
@@ -346,15 +400,28 @@ def strict_official_difference(x: dict, kernel_out: np.ndarray) -> float:
     w = x["weights"] * inside_mask(x["sampling_location"])[..., None, None]
     maps = camera_maps(x)
     with torch.inference_mode():
-        out = official_torch_aggregation(maps, torch.from_numpy(x["sampling_location"]),
-                                         torch.from_numpy(np.ascontiguousarray(w.transpose(0, 1, 3, 4, 2, 5))))
+        out = official_torch_aggregation(
+            maps,
+            torch.from_numpy(x["sampling_location"]),
+            torch.from_numpy(np.ascontiguousarray(w.transpose(0, 1, 3, 4, 2, 5))),
+        )
     return float(np.abs(out.numpy() - kernel_out).max())
 
 
 # --------------------------------------------------------------------------------- run
 
-def run(iters: int = 20, warmup: int = 3, anchors: int = 900, contenders=CONTENDERS, threads: int | None = None,
-        image_size=(256, 704), seed: int = 0, spinning: bool = False, progress=print) -> dict:
+
+def run(
+    iters: int = 20,
+    warmup: int = 3,
+    anchors: int = 900,
+    contenders=CONTENDERS,
+    threads: int | None = None,
+    image_size=(256, 704),
+    seed: int = 0,
+    spinning: bool = False,
+    progress=print,
+) -> dict:
     """The whole benchmark; returns the JSON-ready results."""
     import torch
 
@@ -369,9 +436,11 @@ def run(iters: int = 20, warmup: int = 3, anchors: int = 900, contenders=CONTEND
     bs, A, P, K, L, G = x["weights"].shape
     C = x["mc_ms_feat"].shape[2]
     inside = inside_mask(x["sampling_location"])
-    progress(f"[dfa] {A} anchors x {P} points x {K} cams x {L} levels x {C} channels x {G} groups, "
-             f"maps {' '.join(f'{h}x{w}' for h, w in x['feature_shapes'])}; "
-             f"{100 * inside.mean():.1f}% of (anchor, point, camera) samples inside (0,1)^2")
+    progress(
+        f"[dfa] {A} anchors x {P} points x {K} cams x {L} levels x {C} channels x {G} groups, "
+        f"maps {' '.join(f'{h}x{w}' for h, w in x['feature_shapes'])}; "
+        f"{100 * inside.mean():.1f}% of (anchor, point, camera) samples inside (0,1)^2"
+    )
     names = [n for n in CONTENDERS if n in contenders]
     with tempfile.TemporaryDirectory(prefix="sparse4d-dfa-") as workdir:
         fns = make_contenders(x, names, threads, workdir, spinning, progress)
@@ -384,7 +453,7 @@ def run(iters: int = 20, warmup: int = 3, anchors: int = 900, contenders=CONTEND
         progress(f"[dfa] timing {iters} interleaved iterations ...")
         meter = CpuMeter()
         for i in range(iters):
-            order = names[i % len(names):] + names[:i % len(names)]   # rotate who goes first
+            order = names[i % len(names) :] + names[: i % len(names)]  # rotate who goes first
             for name in order:
                 t0 = time.perf_counter()
                 out = fns[name]()
@@ -399,8 +468,11 @@ def run(iters: int = 20, warmup: int = 3, anchors: int = 900, contenders=CONTEND
     if "torch-official" in results:
         results["torch-official"]["max_abs_diff_vs_kernel_strict_border"] = strict_official_difference(x, kernel_out)
     ratios = {n: speedup(samples[n], samples[BASELINE]) for n in names if n != BASELINE}
-    targets = [Target(f"kernel speedup over {n} (paired median)", ratios[n]["paired_median"], t, ">=")
-               for n, t in TARGETS.items() if n in ratios]
+    targets = [
+        Target(f"kernel speedup over {n} (paired median)", ratios[n]["paired_median"], t, ">=")
+        for n, t in TARGETS.items()
+        if n in ratios
+    ]
     traffic = kernel_traffic(x)
     memcpy = memcpy_bandwidth()
     kernel_s = results[BASELINE]["median_ms"] / 1e3
@@ -409,18 +481,35 @@ def run(iters: int = 20, warmup: int = 3, anchors: int = 900, contenders=CONTEND
     return {
         "benchmark": "dfa",
         "environment": environment(threads),
-        "config": {"anchors": A, "points": P, "cams": K, "levels": L, "channels": C, "groups": G,
-                   "image_size": list(image_size), "feature_shapes": [list(s) for s in x["feature_shapes"]],
-                   "iters": iters, "warmup": warmup, "seed": seed, "contenders": names, "ort_spinning": spinning},
+        "config": {
+            "anchors": A,
+            "points": P,
+            "cams": K,
+            "levels": L,
+            "channels": C,
+            "groups": G,
+            "image_size": list(image_size),
+            "feature_shapes": [list(s) for s in x["feature_shapes"]],
+            "iters": iters,
+            "warmup": warmup,
+            "seed": seed,
+            "contenders": names,
+            "ort_spinning": spinning,
+        },
         "inside_share": float(inside.mean()),
         "cameras_per_point": float(inside.sum(axis=-1).mean()),
         "contenders": results,
         "speedup_of_kernel": ratios,
         "targets": [t.to_dict() for t in targets],
         "contention": contention,
-        "bandwidth": {**traffic, "kernel_median_s": kernel_s, "implied_gbps": implied,
-                      "implied_unique_gbps": implied_unique,
-                      "memcpy": memcpy, "fraction_of_memcpy_traffic": implied / memcpy["traffic_gbps"]},
+        "bandwidth": {
+            **traffic,
+            "kernel_median_s": kernel_s,
+            "implied_gbps": implied,
+            "implied_unique_gbps": implied_unique,
+            "memcpy": memcpy,
+            "fraction_of_memcpy_traffic": implied / memcpy["traffic_gbps"],
+        },
         "wall_s": time.perf_counter() - t_start,
     }
 
@@ -428,35 +517,53 @@ def run(iters: int = 20, warmup: int = 3, anchors: int = 900, contenders=CONTEND
 def report(res: dict) -> str:
     """The human-readable summary of `run`'s results."""
     c = res["config"]
-    lines = [f"DeformableAggregation, {c['anchors']} anchors x {c['points']} pts x {c['cams']} cams x "
-             f"{c['levels']} levels x {c['channels']} ch x {c['groups']} groups, maps "
-             + " ".join(f"{h}x{w}" for h, w in c["feature_shapes"]),
-             f"{res['environment']['cpu_model']}, {res['environment']['threads']} thread(s)"
-             f", onnxruntime spinning {'on' if c['ort_spinning'] else 'off'}; "
-             f"{100 * res['inside_share']:.1f}% of samples inside (0,1)^2, "
-             f"{res['cameras_per_point']:.2f} cameras per key point", ""]
+    lines = [
+        f"DeformableAggregation, {c['anchors']} anchors x {c['points']} pts x {c['cams']} cams x "
+        f"{c['levels']} levels x {c['channels']} ch x {c['groups']} groups, maps "
+        + " ".join(f"{h}x{w}" for h, w in c["feature_shapes"]),
+        f"{res['environment']['cpu_model']}, {res['environment']['threads']} thread(s)"
+        f", onnxruntime spinning {'on' if c['ort_spinning'] else 'off'}; "
+        f"{100 * res['inside_share']:.1f}% of samples inside (0,1)^2, "
+        f"{res['cameras_per_point']:.2f} cameras per key point",
+        "",
+    ]
     rows = []
     for name, r in res["contenders"].items():
         sp = res["speedup_of_kernel"].get(name)
-        rows.append([name, ms(r["median_ms"]), ms(r["p90_ms"]), r["n"],
-                     "1.00x" if name == BASELINE else times(sp["paired_median"]),
-                     f"{r['max_abs_diff_vs_kernel']:.2e}"])
+        rows.append(
+            [
+                name,
+                ms(r["median_ms"]),
+                ms(r["p90_ms"]),
+                r["n"],
+                "1.00x" if name == BASELINE else times(sp["paired_median"]),
+                f"{r['max_abs_diff_vs_kernel']:.2e}",
+            ]
+        )
     lines.append(table(["contender", "median ms", "p90 ms", "n", "kernel speedup", "max|diff| vs kernel"], rows))
     if "torch-official" in res["contenders"]:
-        lines.append(f"(torch-official uses the official non-strict border; with the kernel's strict border its "
-                     f"max|diff| is {res['contenders']['torch-official']['max_abs_diff_vs_kernel_strict_border']:.2e})")
+        lines.append(
+            f"(torch-official uses the official non-strict border; with the kernel's strict border its "
+            f"max|diff| is {res['contenders']['torch-official']['max_abs_diff_vs_kernel_strict_border']:.2e})"
+        )
     b = res["bandwidth"]
-    lines += ["", f"kernel memory traffic: {b['valid_samples']} valid samples x {c['levels']} levels; "
-                  f"features {b['feature_bytes'] / 1e6:.1f} MB + weights {b['weight_bytes'] / 1e6:.2f} MB + "
-                  f"locations {b['location_bytes'] / 1e6:.2f} MB + output {b['output_bytes'] / 1e6:.2f} MB "
-                  f"= {b['total_bytes'] / 1e6:.1f} MB per call",
-              f"implied {b['implied_gbps']:.1f} GB/s vs memcpy {b['memcpy']['traffic_gbps']:.1f} GB/s "
-              f"(read + write of a 256 MiB numpy copy, 1 thread; {b['memcpy']['copy_gbps']:.1f} GB/s copied) "
-              f"= {100 * b['fraction_of_memcpy_traffic']:.0f}%",
-              "(bytes touched, not unique bytes: rows shared by nearby samples come from cache; the "
-              f"{b['unique_feature_rows']} distinct feature rows are {b['unique_feature_bytes'] / 1e6:.1f} MB, "
-              f"{b['implied_unique_gbps']:.1f} GB/s)",
-              "", contention_note(res["contention"], "the timed iterations"), "", "targets:"]
+    lines += [
+        "",
+        f"kernel memory traffic: {b['valid_samples']} valid samples x {c['levels']} levels; "
+        f"features {b['feature_bytes'] / 1e6:.1f} MB + weights {b['weight_bytes'] / 1e6:.2f} MB + "
+        f"locations {b['location_bytes'] / 1e6:.2f} MB + output {b['output_bytes'] / 1e6:.2f} MB "
+        f"= {b['total_bytes'] / 1e6:.1f} MB per call",
+        f"implied {b['implied_gbps']:.1f} GB/s vs memcpy {b['memcpy']['traffic_gbps']:.1f} GB/s "
+        f"(read + write of a 256 MiB numpy copy, 1 thread; {b['memcpy']['copy_gbps']:.1f} GB/s copied) "
+        f"= {100 * b['fraction_of_memcpy_traffic']:.0f}%",
+        "(bytes touched, not unique bytes: rows shared by nearby samples come from cache; the "
+        f"{b['unique_feature_rows']} distinct feature rows are {b['unique_feature_bytes'] / 1e6:.1f} MB, "
+        f"{b['implied_unique_gbps']:.1f} GB/s)",
+        "",
+        contention_note(res["contention"], "the timed iterations"),
+        "",
+        "targets:",
+    ]
     lines += [Target(t["name"], t["value"], t["threshold"], t["op"], t["unit"]).line() for t in res["targets"]]
     if not res["targets"]:
         lines.append("  (none: the targets compare the kernel with torch-official and ort-gridsample)")
@@ -466,9 +573,17 @@ def report(res: dict) -> str:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        res = run(iters=args.iters, warmup=args.warmup, anchors=args.anchors, contenders=args.contenders,
-                  threads=args.threads, image_size=args.image_size, seed=args.seed, spinning=args.ort_spinning,
-                  progress=lambda m: print(m, flush=True))
+        res = run(
+            iters=args.iters,
+            warmup=args.warmup,
+            anchors=args.anchors,
+            contenders=args.contenders,
+            threads=args.threads,
+            image_size=args.image_size,
+            seed=args.seed,
+            spinning=args.ort_spinning,
+            progress=lambda m: print(m, flush=True),
+        )
     except (ValueError, FileNotFoundError) as exc:
         print(f"dfa: error: {exc}", file=sys.stderr)
         return 2

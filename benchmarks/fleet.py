@@ -11,6 +11,7 @@ pool it reports, from OUT/fleet_summary.json:
 - startup: connecting, shipping the model and loading one Engine per worker;
 - Ray overhead per scene: the driver's round trip of a scene minus the worker's busy time for it.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -59,31 +60,50 @@ def main(argv=None) -> int:
             for r in range(args.rounds):
                 for workers, threads in configs:
                     out = Path(tmp) / f"r{r}-{workers}x{threads}"
-                    rc = fleet.run_on_ray(args.model, args.data, out, workers=workers, threads_per_worker=threads,
-                                          progress=False, log=lambda _line: None)
+                    rc = fleet.run_on_ray(
+                        args.model,
+                        args.data,
+                        out,
+                        workers=workers,
+                        threads_per_worker=threads,
+                        progress=False,
+                        log=lambda _line: None,
+                    )
                     if rc != 0:
                         print(f"benchmarks.fleet: error: the {workers}x{threads} run exited {rc}", file=sys.stderr)
                         return rc
                     s = json.loads((out / fleet.SUMMARY_FILE).read_text())
-                    row = {"round": r, "workers": workers, "threads": threads, "frames": s["frames_done"],
-                           "scenes": s["scenes_done"], "pool_s": s["pool_s"], "startup_s": s["startup_s"],
-                           "pool_fps": s["frames_done"] / s["pool_s"],
-                           "busy_s_per_frame": sum(w["busy_s"] for w in s["workers"]) / s["frames_done"],
-                           "overhead_ms_per_scene": 1000 * s["overhead_s_per_scene"]}
+                    row = {
+                        "round": r,
+                        "workers": workers,
+                        "threads": threads,
+                        "frames": s["frames_done"],
+                        "scenes": s["scenes_done"],
+                        "pool_s": s["pool_s"],
+                        "startup_s": s["startup_s"],
+                        "pool_fps": s["frames_done"] / s["pool_s"],
+                        "busy_s_per_frame": sum(w["busy_s"] for w in s["workers"]) / s["frames_done"],
+                        "overhead_ms_per_scene": 1000 * s["overhead_s_per_scene"],
+                    }
                     rows.append(row)
-                    print(f"round {r} {workers}x{threads}: {row['pool_fps']:.3f} frames/s over the pool "
-                          f"({row['frames']} frames in {row['pool_s']:.1f} s), startup {row['startup_s']:.1f} s, "
-                          f"busy {row['busy_s_per_frame']:.2f} s/frame/worker, "
-                          f"Ray overhead {row['overhead_ms_per_scene']:.1f} ms/scene", flush=True)
+                    print(
+                        f"round {r} {workers}x{threads}: {row['pool_fps']:.3f} frames/s over the pool "
+                        f"({row['frames']} frames in {row['pool_s']:.1f} s), startup {row['startup_s']:.1f} s, "
+                        f"busy {row['busy_s_per_frame']:.2f} s/frame/worker, "
+                        f"Ray overhead {row['overhead_ms_per_scene']:.1f} ms/scene",
+                        flush=True,
+                    )
     finally:
         ray.shutdown()
     print(f"\n{'pool':>6} | {'frames/s (mean of rounds)':>26} | {'s/frame per worker':>18} | {'overhead ms/scene':>17}")
     for workers, threads in configs:
         mine = [row for row in rows if (row["workers"], row["threads"]) == (workers, threads)]
         n = len(mine)
-        print(f"{workers}x{threads:<4} | {sum(x['pool_fps'] for x in mine) / n:26.3f} | "
-              f"{sum(x['busy_s_per_frame'] for x in mine) / n:18.2f} | "
-              f"{sum(x['overhead_ms_per_scene'] for x in mine) / n:17.1f}")
+        print(
+            f"{workers}x{threads:<4} | {sum(x['pool_fps'] for x in mine) / n:26.3f} | "
+            f"{sum(x['busy_s_per_frame'] for x in mine) / n:18.2f} | "
+            f"{sum(x['overhead_ms_per_scene'] for x in mine) / n:17.1f}"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps({"cpus": cpus, "rows": rows}, indent=1) + "\n")
     return 0

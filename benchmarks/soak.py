@@ -20,6 +20,7 @@ Checked on every frame (a failure is counted and the first few are printed):
 RSS (VmRSS) is read every 50 frames; growth is reported from frame 100 (after warm-up) to
 the end, with the peak. Exit status 1 when any check failed, 2 on bad input.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -61,9 +62,17 @@ def pose_at(i: int) -> np.ndarray:
     return m
 
 
-def soak(model_dir, frames: int = 3000, threads: int | None = None, snapshot_every: int = 500,
-         drop_camera_every: int = 97, seed: int = 0, tracking: str = "paper", tracking_threshold: float = 0.25,
-         progress=print) -> dict:
+def soak(
+    model_dir,
+    frames: int = 3000,
+    threads: int | None = None,
+    snapshot_every: int = 500,
+    drop_camera_every: int = 97,
+    seed: int = 0,
+    tracking: str = "paper",
+    tracking_threshold: float = 0.25,
+    progress=print,
+) -> dict:
     import runtime
 
     engine = runtime.Engine(model_dir, threads=threads)
@@ -73,7 +82,7 @@ def soak(model_dir, frames: int = 3000, threads: int | None = None, snapshot_eve
     pool = [[rng.integers(0, 256, (*c.image_size, 3), dtype=np.uint8) for c in rig.cameras] for _ in range(4)]
     failures = {"nan": 0, "ids": 0, "snapshot": 0}
     first_failures: list[str] = []
-    rss = []            # (frame, MiB)
+    rss = []  # (frame, MiB)
     detections = 0
     t0 = time.perf_counter()
 
@@ -100,8 +109,11 @@ def soak(model_dir, frames: int = 3000, threads: int | None = None, snapshot_eve
             new_ids = ids[ids >= prev_next] if not r.first_frame else ids
             reused = sorted({int(v) for v in ids} - prev_ids - {int(v) for v in new_ids})
             if (ids < 0).any() or len(set(ids.tolist())) != len(ids) or reused or (ids >= session.bank.next_id).any():
-                fail("ids", f"frame {i}: ids {sorted(ids.tolist())[:8]}... not unique/carried/new "
-                            f"(reused {reused[:5]}, next_id {prev_next} -> {session.bank.next_id})")
+                fail(
+                    "ids",
+                    f"frame {i}: ids {sorted(ids.tolist())[:8]}... not unique/carried/new "
+                    f"(reused {reused[:5]}, next_id {prev_next} -> {session.bank.next_id})",
+                )
             if snapshot_every and i % snapshot_every == snapshot_every - 1:
                 before = session.state_dict()
                 session.save(snapshot)
@@ -113,33 +125,55 @@ def soak(model_dir, frames: int = 3000, threads: int | None = None, snapshot_eve
                 rss.append((i, rss_mb()))
             if (i + 1) % 100 == 0 or i == frames - 1:
                 el = time.perf_counter() - t0
-                progress(f"[soak] frame {i + 1}/{frames}  {el / (i + 1) * 1e3:.0f} ms/frame  RSS {rss[-1][1]:.1f} MiB  "
-                         f"detections/frame {detections / (i + 1):.1f}  next_id {session.bank.next_id}")
+                progress(
+                    f"[soak] frame {i + 1}/{frames}  {el / (i + 1) * 1e3:.0f} ms/frame  RSS {rss[-1][1]:.1f} MiB  "
+                    f"detections/frame {detections / (i + 1):.1f}  next_id {session.bank.next_id}"
+                )
     base = [m for f, m in rss if f >= WARMUP_FRAMES] or [m for _, m in rss]
     return {
-        "model_dir": str(model_dir), "frames": frames, "image_size": list(engine.image_size),
-        "tracking": tracking, "tracking_threshold": tracking_threshold, "threads": threads,
+        "model_dir": str(model_dir),
+        "frames": frames,
+        "image_size": list(engine.image_size),
+        "tracking": tracking,
+        "tracking_threshold": tracking_threshold,
+        "threads": threads,
         "seconds": time.perf_counter() - t0,
-        "rss_mib": {"first": rss[0][1], "after_warmup": base[0], "end": rss[-1][1], "peak": max(m for _, m in rss),
-                    "growth_after_warmup": rss[-1][1] - base[0]},
+        "rss_mib": {
+            "first": rss[0][1],
+            "after_warmup": base[0],
+            "end": rss[-1][1],
+            "peak": max(m for _, m in rss),
+            "growth_after_warmup": rss[-1][1] - base[0],
+        },
         "rss_samples": rss,
         "detections_per_frame": detections / max(frames, 1),
         "next_id_at_end": session.bank.next_id,
-        "failures": failures, "first_failures": first_failures,
+        "failures": failures,
+        "first_failures": first_failures,
     }
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m benchmarks.soak", description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", required=True, metavar="DIR", help="an export of sparse4d-export (e.g. --image-size 64x192)")
+    p.add_argument(
+        "--model", required=True, metavar="DIR", help="an export of sparse4d-export (e.g. --image-size 64x192)"
+    )
     p.add_argument("--frames", type=int, default=3000, metavar="N", help="frames to run (default 3000)")
     p.add_argument("--threads", type=int, default=None, metavar="N", help="onnxruntime intra-op threads")
     p.add_argument("--snapshot-every", type=int, default=500, metavar="N", help="save + load every N frames (0: never)")
-    p.add_argument("--drop-camera-every", type=int, default=97, metavar="N",
-                   help="one camera missing every N frames (0: never)")
-    p.add_argument("--tracking", choices=("paper", "official"), default="paper", help="Session tracking (default paper)")
-    p.add_argument("--tracking-threshold", type=float, default=0.25, metavar="T",
-                   help="T of Algorithm 1 (default 0.25; untrained weights may need less to issue ids)")
+    p.add_argument(
+        "--drop-camera-every", type=int, default=97, metavar="N", help="one camera missing every N frames (0: never)"
+    )
+    p.add_argument(
+        "--tracking", choices=("paper", "official"), default="paper", help="Session tracking (default paper)"
+    )
+    p.add_argument(
+        "--tracking-threshold",
+        type=float,
+        default=0.25,
+        metavar="T",
+        help="T of Algorithm 1 (default 0.25; untrained weights may need less to issue ids)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the image pool (default 0)")
     p.add_argument("--json", metavar="OUT", help="write the summary as JSON")
     return p
@@ -151,15 +185,26 @@ def main(argv=None) -> int:
         print("soak: error: --frames must be >= 1 and --snapshot-every/--drop-camera-every >= 0", file=sys.stderr)
         return 2
     try:
-        res = soak(args.model, args.frames, args.threads, args.snapshot_every, args.drop_camera_every, args.seed,
-                   args.tracking, args.tracking_threshold, progress=lambda m: print(m, flush=True))
-    except (FileNotFoundError, ValueError) as exc:   # runtime.InputError is a ValueError
+        res = soak(
+            args.model,
+            args.frames,
+            args.threads,
+            args.snapshot_every,
+            args.drop_camera_every,
+            args.seed,
+            args.tracking,
+            args.tracking_threshold,
+            progress=lambda m: print(m, flush=True),
+        )
+    except (FileNotFoundError, ValueError) as exc:  # runtime.InputError is a ValueError
         print(f"soak: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 2
     r = res["rss_mib"]
-    print(f"[soak] {res['frames']} frames in {res['seconds']:.0f} s; RSS {r['first']:.1f} MiB at frame 0, "
-          f"{r['after_warmup']:.1f} at frame {WARMUP_FRAMES}, {r['end']:.1f} at the end (growth after warm-up "
-          f"{r['growth_after_warmup']:+.1f} MiB, peak {r['peak']:.1f}); failures {res['failures']}")
+    print(
+        f"[soak] {res['frames']} frames in {res['seconds']:.0f} s; RSS {r['first']:.1f} MiB at frame 0, "
+        f"{r['after_warmup']:.1f} at frame {WARMUP_FRAMES}, {r['end']:.1f} at the end (growth after warm-up "
+        f"{r['growth_after_warmup']:+.1f} MiB, peak {r['peak']:.1f}); failures {res['failures']}"
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
     return 1 if any(res["failures"].values()) else 0

@@ -3,6 +3,7 @@
 Module attribute names are the checkpoint keys (`img_backbone.layer1.0.downsample.0`,
 `img_neck.lateral_convs.0.conv`), so loading needs no renaming table.
 """
+
 from __future__ import annotations
 
 import torch
@@ -51,7 +52,9 @@ class BasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(planes)
         self.downsample = None
         if stride != 1 or in_ch != planes:
-            self.downsample = nn.Sequential(nn.Conv2d(in_ch, planes, 1, stride=stride, bias=False), nn.BatchNorm2d(planes))
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_ch, planes, 1, stride=stride, bias=False), nn.BatchNorm2d(planes)
+            )
 
     def forward(self, x: Tensor) -> Tensor:
         identity = x if self.downsample is None else self.downsample(x)
@@ -60,7 +63,7 @@ class BasicBlock(nn.Module):
         return F.relu(out + identity)
 
 
-BLOCKS = {"bottleneck": Bottleneck, "basic": BasicBlock}
+BLOCKS: dict[str, type[Bottleneck] | type[BasicBlock]] = {"bottleneck": Bottleneck, "basic": BasicBlock}
 
 
 class ResNet(nn.Module):
@@ -71,8 +74,9 @@ class ResNet(nn.Module):
     channels. Stages after the last one in `out_stages` are not built.
     """
 
-    def __init__(self, block: str = "bottleneck", layers=(3, 4, 6, 3), widths=(64, 128, 256, 512),
-                 out_stages=(0, 1, 2, 3)):
+    def __init__(
+        self, block: str = "bottleneck", layers=(3, 4, 6, 3), widths=(64, 128, 256, 512), out_stages=(0, 1, 2, 3)
+    ):
         super().__init__()
         cls = BLOCKS[block]
         self.out_stages = tuple(out_stages)
@@ -133,5 +137,5 @@ class FPN(nn.Module):
 def flatten_feature_maps(feature_maps: list[Tensor]) -> Tensor:
     """`feature_maps_format` (spec §7.1): L maps [bs, K, C, h, w] -> mc_ms_feat [bs, K*sum(h*w), C]."""
     bs, K, C = feature_maps[0].shape[:3]
-    flat = torch.cat([fm.reshape(bs, K, C, -1) for fm in feature_maps], dim=-1)   # [bs, K, C, sum hw]
+    flat = torch.cat([fm.reshape(bs, K, C, -1) for fm in feature_maps], dim=-1)  # [bs, K, C, sum hw]
     return flat.permute(0, 1, 3, 2).reshape(bs, -1, C)

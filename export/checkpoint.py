@@ -5,6 +5,7 @@ dict of numpy arrays / tensors. Key names are the official ones. `depth_branch.*
 training-only and ignored. `fix_scale` and `instance_feature` come from the checkpoint and
 are never re-initialised.
 """
+
 from __future__ import annotations
 
 import logging
@@ -28,8 +29,8 @@ class CheckpointError(ValueError):
 class LoadReport:
     missing: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
-    mismatched: list[str] = field(default_factory=list)   # "key: expected (..), got (..)"
-    ignored: list[str] = field(default_factory=list)      # training-only keys
+    mismatched: list[str] = field(default_factory=list)  # "key: expected (..), got (..)"
+    ignored: list[str] = field(default_factory=list)  # training-only keys
     fix_scale: dict[str, list] = field(default_factory=dict)
 
     @property
@@ -37,9 +38,11 @@ class LoadReport:
         return not (self.missing or self.unexpected or self.mismatched)
 
     def problems(self) -> list[str]:
-        return ([f"missing key {k!r}" for k in self.missing]
-                + [f"unexpected key {k!r}" for k in self.unexpected]
-                + [f"shape mismatch for {m}" for m in self.mismatched])
+        return (
+            [f"missing key {k!r}" for k in self.missing]
+            + [f"unexpected key {k!r}" for k in self.unexpected]
+            + [f"shape mismatch for {m}" for m in self.mismatched]
+        )
 
 
 def read_state_dict(source) -> dict[str, torch.Tensor]:
@@ -55,8 +58,10 @@ def read_state_dict(source) -> dict[str, torch.Tensor]:
             try:
                 source = torch.load(path, map_location="cpu", weights_only=True)
             except Exception as exc:  # noqa: BLE001 - re-raised with the path
-                raise CheckpointError(f"checkpoint: cannot read {path!r} as a torch checkpoint ({exc.__class__.__name__}: "
-                                      f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc
+                raise CheckpointError(
+                    f"checkpoint: cannot read {path!r} as a torch checkpoint ({exc.__class__.__name__}: "
+                    f"{str(exc).splitlines()[0] if str(exc) else ''})"
+                ) from exc
     if not isinstance(source, dict):
         raise CheckpointError(f"checkpoint: expected a dict or a path, got {type(source).__name__}")
     if "state_dict" in source and isinstance(source["state_dict"], dict):

@@ -13,6 +13,7 @@ Presets:
   "micro"        the smoke-test model: 64x192, one BasicBlock per stage (16..128 ch), embed 64,
                  48 anchors / 32 temporal, 1 + 2 decoders.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -21,8 +22,13 @@ from runtime.nuscenes_io import CLASS_NAMES  # noqa: F401 - the classifier order
 
 # The 7 fixed key points of SparseBox3DKeyPointsGenerator, as fractions of (w, l, h).
 FIX_SCALE = (
-    (0.0, 0.0, 0.0), (0.45, 0.0, 0.0), (-0.45, 0.0, 0.0),
-    (0.0, 0.45, 0.0), (0.0, -0.45, 0.0), (0.0, 0.0, 0.45), (0.0, 0.0, -0.45),
+    (0.0, 0.0, 0.0),
+    (0.45, 0.0, 0.0),
+    (-0.45, 0.0, 0.0),
+    (0.0, 0.45, 0.0),
+    (0.0, -0.45, 0.0),
+    (0.0, 0.0, 0.45),
+    (0.0, 0.0, -0.45),
 )
 
 # The deformable-aggregation implementations the head can use (spec §4.5, §7); the same words
@@ -46,7 +52,7 @@ class Sparse4DConfig:
     """
 
     name: str = "r50-256x704"
-    image_size: tuple[int, int] = (256, 704)   # network input (H, W)
+    image_size: tuple[int, int] = (256, 704)  # network input (H, W)
     num_cams: int = 6
     num_classes: int = 10
     class_names: tuple[str, ...] = CLASS_NAMES
@@ -87,7 +93,9 @@ class Sparse4DConfig:
         if len(self.class_names) != self.num_classes:
             raise ValueError(f"class_names: expected {self.num_classes} names, got {len(self.class_names)}")
         if not 0 < self.num_temp_instances < self.num_anchor:
-            raise ValueError(f"num_temp_instances: expected in (0, num_anchor={self.num_anchor}), got {self.num_temp_instances}")
+            raise ValueError(
+                f"num_temp_instances: expected in (0, num_anchor={self.num_anchor}), got {self.num_temp_instances}"
+            )
         if self.embed_dims % self.num_groups:
             raise ValueError(f"embed_dims={self.embed_dims} must be divisible by num_groups={self.num_groups}")
         if self.deformable_impl not in DEFORMABLE_IMPLS:
@@ -95,16 +103,24 @@ class Sparse4DConfig:
         if self.backbone_block not in BACKBONE_BLOCKS:
             raise ValueError(f"backbone_block: expected one of {BACKBONE_BLOCKS}, got {self.backbone_block!r}")
         if len(self.backbone_layers) != 4 or len(self.backbone_widths) != 4:
-            raise ValueError(f"backbone_layers/backbone_widths: expected 4 stages each, got "
-                             f"{self.backbone_layers!r} / {self.backbone_widths!r}")
-        want = tuple(4 * 2 ** i for i in self.backbone_out_stages)
+            raise ValueError(
+                f"backbone_layers/backbone_widths: expected 4 stages each, got "
+                f"{self.backbone_layers!r} / {self.backbone_widths!r}"
+            )
+        want = tuple(4 * 2**i for i in self.backbone_out_stages)
         if tuple(self.strides) != want:
-            raise ValueError(f"strides: expected {want} for backbone_out_stages={self.backbone_out_stages}, got {self.strides}")
+            raise ValueError(
+                f"strides: expected {want} for backbone_out_stages={self.backbone_out_stages}, got {self.strides}"
+            )
         if sum(self.anchor_encoder_dims) != self.embed_dims:
-            raise ValueError(f"anchor_encoder_dims: expected a sum of embed_dims={self.embed_dims}, got {self.anchor_encoder_dims}")
+            raise ValueError(
+                f"anchor_encoder_dims: expected a sum of embed_dims={self.embed_dims}, got {self.anchor_encoder_dims}"
+            )
         if not 1 <= self.num_single_frame_decoder < self.num_decoder:
-            raise ValueError(f"num_single_frame_decoder: expected in 1..num_decoder-1={self.num_decoder - 1}, "
-                             f"got {self.num_single_frame_decoder}")
+            raise ValueError(
+                f"num_single_frame_decoder: expected in 1..num_decoder-1={self.num_decoder - 1}, "
+                f"got {self.num_single_frame_decoder}"
+            )
 
     @property
     def backbone_channels(self) -> tuple[int, ...]:
@@ -137,8 +153,15 @@ class Sparse4DConfig:
     @classmethod
     def from_dict(cls, d: dict) -> Sparse4DConfig:
         d = dict(d)
-        for k in ("image_size", "class_names", "strides", "anchor_encoder_dims", "backbone_layers",
-                  "backbone_widths", "backbone_out_stages"):
+        for k in (
+            "image_size",
+            "class_names",
+            "strides",
+            "anchor_encoder_dims",
+            "backbone_layers",
+            "backbone_widths",
+            "backbone_out_stages",
+        ):
             if k in d:
                 d[k] = tuple(d[k])
         if "fix_scale" in d:
@@ -148,20 +171,44 @@ class Sparse4DConfig:
 
 def _tiny() -> Sparse4DConfig:
     return Sparse4DConfig(
-        name="tiny", image_size=(128, 352), embed_dims=128, num_groups=4, strides=(8, 16, 32),
-        num_anchor=240, num_temp_instances=160, num_decoder=3, num_single_frame_decoder=1,
-        anchor_encoder_dims=(64, 16, 16, 32), ffn_dims=512, num_heads=8,
-        backbone_block="basic", backbone_layers=(2, 2, 2, 2), backbone_widths=(32, 64, 128, 256),
-        backbone_out_stages=(1, 2, 3))
+        name="tiny",
+        image_size=(128, 352),
+        embed_dims=128,
+        num_groups=4,
+        strides=(8, 16, 32),
+        num_anchor=240,
+        num_temp_instances=160,
+        num_decoder=3,
+        num_single_frame_decoder=1,
+        anchor_encoder_dims=(64, 16, 16, 32),
+        ffn_dims=512,
+        num_heads=8,
+        backbone_block="basic",
+        backbone_layers=(2, 2, 2, 2),
+        backbone_widths=(32, 64, 128, 256),
+        backbone_out_stages=(1, 2, 3),
+    )
 
 
 def _micro() -> Sparse4DConfig:
     return Sparse4DConfig(
-        name="micro", image_size=(64, 192), embed_dims=64, num_groups=4, strides=(8, 16, 32),
-        num_anchor=48, num_temp_instances=32, num_decoder=3, num_single_frame_decoder=1,
-        anchor_encoder_dims=(32, 8, 8, 16), ffn_dims=128, num_heads=4,
-        backbone_block="basic", backbone_layers=(1, 1, 1, 1), backbone_widths=(16, 32, 64, 128),
-        backbone_out_stages=(1, 2, 3))
+        name="micro",
+        image_size=(64, 192),
+        embed_dims=64,
+        num_groups=4,
+        strides=(8, 16, 32),
+        num_anchor=48,
+        num_temp_instances=32,
+        num_decoder=3,
+        num_single_frame_decoder=1,
+        anchor_encoder_dims=(32, 8, 8, 16),
+        ffn_dims=128,
+        num_heads=4,
+        backbone_block="basic",
+        backbone_layers=(1, 1, 1, 1),
+        backbone_widths=(16, 32, 64, 128),
+        backbone_out_stages=(1, 2, 3),
+    )
 
 
 PRESETS = {"r50-256x704": Sparse4DConfig, "tiny": _tiny, "micro": _micro}
@@ -183,8 +230,9 @@ def preset(name: str, **overrides) -> Sparse4DConfig:
     return cfg
 
 
-def resolve_config(name: str | None = None, recorded: dict | None = None, image_size=None,
-                   num_cams: int | None = None) -> Sparse4DConfig:
+def resolve_config(
+    name: str | None = None, recorded: dict | None = None, image_size=None, num_cams: int | None = None
+) -> Sparse4DConfig:
     """The model config of an export: the checkpoint's `recorded` config (a sparse4d-train
     checkpoint's), else the preset `name`, else the official default; image_size / num_cams
     override. A `name` that contradicts the recorded config is an error."""

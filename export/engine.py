@@ -2,6 +2,7 @@
 
 Inputs and outputs are numpy arrays, so `runtime.Session` runs unchanged on either.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -70,10 +71,19 @@ class TorchEngine:
         return {k: v.numpy() for k, v in zip(HEAD_OUTPUTS, out)}
 
     @torch.inference_mode()
-    def head_temporal(self, feature, projection_mat, image_wh, cached_feature, cached_anchor, mask,
-                      time_interval, camera_mask=None) -> dict[str, np.ndarray]:
+    def head_temporal(
+        self, feature, projection_mat, image_wh, cached_feature, cached_anchor, mask, time_interval, camera_mask=None
+    ) -> dict[str, np.ndarray]:
         """As head_first, plus cached_feature [1, 600, 256], cached_anchor [1, 600, 11], mask [1] bool, time_interval [1]."""
-        args = (feature, projection_mat, image_wh, cached_feature, cached_anchor, mask, time_interval,
-                self._camera_mask(camera_mask))
+        args = (
+            feature,
+            projection_mat,
+            image_wh,
+            cached_feature,
+            cached_anchor,
+            mask,
+            time_interval,
+            self._camera_mask(camera_mask),
+        )
         out = self._head_temporal(*(_tensor(x) for x in args))
         return {k: v.numpy() for k, v in zip(HEAD_OUTPUTS, out)}

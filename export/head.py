@@ -6,10 +6,12 @@ current lidar frame. The instance bank is host state and lives in `runtime/`; th
 receives what the bank hands it (cached features, projected anchors, mask, Δt) and does the
 in-graph top-k `update` of spec §5.2.
 """
+
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -44,12 +46,15 @@ class AnchorEncoder(nn.Module):
         self.vel_fc = nn.Sequential(*linear_relu_ln(dims[3], 1, 4, 3))
 
     def forward(self, anchor: Tensor) -> Tensor:
-        return torch.cat([
-            self.pos_fc(anchor[..., X:Z + 1]),
-            self.size_fc(anchor[..., W:H + 1]),
-            self.yaw_fc(anchor[..., SIN_YAW:COS_YAW + 1]),
-            self.vel_fc(anchor[..., VX:VZ + 1]),
-        ], dim=-1)
+        return torch.cat(
+            [
+                self.pos_fc(anchor[..., X : Z + 1]),
+                self.size_fc(anchor[..., W : H + 1]),
+                self.yaw_fc(anchor[..., SIN_YAW : COS_YAW + 1]),
+                self.vel_fc(anchor[..., VX : VZ + 1]),
+            ],
+            dim=-1,
+        )
 
 
 class MultiheadAttention(nn.Module):
@@ -73,8 +78,8 @@ class MultiheadAttention(nn.Module):
         hd = d // self.num_heads
         w, b = self.attn.in_proj_weight, self.attn.in_proj_bias
         q = F.linear(query, w[:d], b[:d]).reshape(bs, nq, self.num_heads, hd).transpose(1, 2)
-        k = F.linear(key, w[d:2 * d], b[d:2 * d]).reshape(bs, nk, self.num_heads, hd).transpose(1, 2)
-        v = F.linear(value, w[2 * d:], b[2 * d:]).reshape(bs, nk, self.num_heads, hd).transpose(1, 2)
+        k = F.linear(key, w[d : 2 * d], b[d : 2 * d]).reshape(bs, nk, self.num_heads, hd).transpose(1, 2)
+        v = F.linear(value, w[2 * d :], b[2 * d :]).reshape(bs, nk, self.num_heads, hd).transpose(1, 2)
         scores = torch.matmul(q * (1.0 / math.sqrt(hd)), k.transpose(-1, -2))
         if attn_mask is not None:
             scores = scores.masked_fill(attn_mask, float("-inf"))
@@ -114,14 +119,14 @@ class KeyPointsGenerator(nn.Module):
     def forward(self, anchor: Tensor, instance_feature: Tensor) -> Tensor:
         """anchor [bs, N, 11], instance_feature [bs, N, 256] -> key points [bs, N, P, 3] (lidar)."""
         bs, n = anchor.shape[:2]
-        size = anchor[..., None, W:H + 1].exp()                                  # [bs, N, 1, 3]
+        size = anchor[..., None, W : H + 1].exp()  # [bs, N, 1, 3]
         fixed = self.fix_scale * size
         learn = (self.learnable_fc(instance_feature).reshape(bs, n, self.num_learnable_pts, 3).sigmoid() - 0.5) * size
-        kp = torch.cat([fixed, learn], dim=-2)                                   # [bs, N, P, 3]
-        s, c = anchor[..., None, SIN_YAW], anchor[..., None, COS_YAW]            # raw, not normalised
+        kp = torch.cat([fixed, learn], dim=-2)  # [bs, N, P, 3]
+        s, c = anchor[..., None, SIN_YAW], anchor[..., None, COS_YAW]  # raw, not normalised
         kx, ky, kz = kp[..., 0], kp[..., 1], kp[..., 2]
         rotated = torch.stack([c * kx - s * ky, s * kx + c * ky, kz], dim=-1)
-        return rotated + anchor[..., None, X:Z + 1]
+        return rotated + anchor[..., None, X : Z + 1]
 
 
 class DeformableFeatureAggregation(nn.Module):
@@ -130,7 +135,12 @@ class DeformableFeatureAggregation(nn.Module):
     def __init__(self, cfg: Sparse4DConfig):
         super().__init__()
         C = cfg.embed_dims
-        self.num_cams, self.num_levels, self.num_pts, self.num_groups = cfg.num_cams, cfg.num_levels, cfg.num_pts, cfg.num_groups
+        self.num_cams, self.num_levels, self.num_pts, self.num_groups = (
+            cfg.num_cams,
+            cfg.num_levels,
+            cfg.num_pts,
+            cfg.num_groups,
+        )
         self.feature_shapes = cfg.feature_shapes
         self.impl, self.strict_border = cfg.deformable_impl, cfg.strict_border
         # Training only: sample just the valid (camera, point) pairs (same result, ~K x less work).
@@ -147,7 +157,7 @@ class DeformableFeatureAggregation(nn.Module):
         """Joint softmax over (cam, level, point) per group -> [bs, N, P, K, L, G]."""
         bs, n = f.shape[:2]
         K, Lv, P, G = self.num_cams, self.num_levels, self.num_pts, self.num_groups
-        cam_embed = self.camera_encoder(projection_mat[:, :, :3].reshape(bs, K, 12))   # [bs, K, 256]
+        cam_embed = self.camera_encoder(projection_mat[:, :, :3].reshape(bs, K, 12))  # [bs, K, 256]
         # weights_fc((f + e) + cam_embed), split by linearity: one [N, 256] and one [K, 256]
         # product instead of an [N*K, 256] one.
         fc = self.weights_fc
@@ -161,13 +171,21 @@ class DeformableFeatureAggregation(nn.Module):
         bs, n, p = key_points.shape[:3]
         k = projection_mat.shape[1]
         pts = torch.cat([key_points, torch.ones_like(key_points[..., :1])], dim=-1).reshape(bs, n * p, 4)
-        rows = projection_mat[:, :, :3].permute(0, 3, 1, 2).reshape(bs, 4, k * 3)     # (u·d, v·d, d) rows
-        p2d = torch.matmul(pts, rows).reshape(bs, n, p, k, 3)                             # one GEMM
+        rows = projection_mat[:, :, :3].permute(0, 3, 1, 2).reshape(bs, 4, k * 3)  # (u·d, v·d, d) rows
+        p2d = torch.matmul(pts, rows).reshape(bs, n, p, k, 3)  # one GEMM
         uv = p2d[..., :2] / torch.clamp(p2d[..., 2:3], min=1e-5)
         return uv / image_wh[:, None, None]
 
-    def forward(self, f: Tensor, anchor: Tensor, e: Tensor, feat: Tensor, projection_mat: Tensor, image_wh: Tensor,
-                camera_mask: Tensor | None = None) -> Tensor:
+    def forward(
+        self,
+        f: Tensor,
+        anchor: Tensor,
+        e: Tensor,
+        feat: Tensor,
+        projection_mat: Tensor,
+        image_wh: Tensor,
+        camera_mask: Tensor | None = None,
+    ) -> Tensor:
         """camera_mask [bs, K] (1 = camera present, 0 = missing: its samples contribute nothing,
         as if they fell outside its image, which is the same as zeroing its weights)."""
         key_points = self.kps_generator(anchor, f)
@@ -219,7 +237,9 @@ class Refinement(nn.Module):
 def operation_order(cfg: Sparse4DConfig) -> list[str]:
     """The official 39-op order (spec §1): one single-frame layer, then temporal layers."""
     single = ["gnn", "norm", "deformable", "ffn", "norm", "refine"] * cfg.num_single_frame_decoder
-    temporal = ["temp_gnn", "gnn", "norm", "deformable", "ffn", "norm", "refine"] * (cfg.num_decoder - cfg.num_single_frame_decoder)
+    temporal = ["temp_gnn", "gnn", "norm", "deformable", "ffn", "norm", "refine"] * (
+        cfg.num_decoder - cfg.num_single_frame_decoder
+    )
     return (single + temporal)[2:]
 
 
@@ -258,18 +278,35 @@ class Sparse4DHead(nn.Module):
         }
         self.layers = nn.ModuleList(build[op]() for op in self.order)
 
-    def attention(self, i: int, f: Tensor, e: Tensor, f_k: Tensor | None = None, e_k: Tensor | None = None,
-                  value: Tensor | None = None, attn_mask: Tensor | None = None) -> Tensor:
+    def attention(
+        self,
+        i: int,
+        f: Tensor,
+        e: Tensor,
+        f_k: Tensor | None = None,
+        e_k: Tensor | None = None,
+        value: Tensor | None = None,
+        attn_mask: Tensor | None = None,
+    ) -> Tensor:
         """Decoupled attention (spec §4.2): fc_after(q + MHA(q, k, v)) with q = cat(f, e)."""
         q = torch.cat([f, e], dim=-1)
-        k = q if f_k is None else torch.cat([f_k, e_k], dim=-1)
+        k = q if f_k is None else torch.cat([f_k, cast(Tensor, e_k)], dim=-1)  # e_k comes with f_k
         v = k if value is None else self.fc_before(value)
         return self.fc_after(self.layers[i](q, k, v, attn_mask))
 
-    def forward(self, feat: Tensor, projection_mat: Tensor, image_wh: Tensor, time_interval: Tensor,
-                temporal: TemporalInputs | None = None, camera_mask: Tensor | None = None,
-                dn_anchor: Tensor | None = None, attn_mask: Tensor | None = None,
-                after_first_refine=None, all_layers: bool = False) -> dict:
+    def forward(
+        self,
+        feat: Tensor,
+        projection_mat: Tensor,
+        image_wh: Tensor,
+        time_interval: Tensor,
+        temporal: TemporalInputs | None = None,
+        camera_mask: Tensor | None = None,
+        dn_anchor: Tensor | None = None,
+        attn_mask: Tensor | None = None,
+        after_first_refine=None,
+        all_layers: bool = False,
+    ) -> dict:
         """One frame of the decoder.
 
         feat [bs, F, 256] (mc_ms_feat); projection_mat [bs, K, 4, 4]; image_wh [bs, K, 2];
@@ -299,7 +336,9 @@ class Sparse4DHead(nn.Module):
         if temporal is not None:
             f_tmp = temporal.cached_feature
             e_tmp = self.anchor_encoder(temporal.cached_anchor)
-        predictions, classifications, qualities = [], [], []
+        predictions: list[Tensor] = []
+        classifications: list[Tensor] = []
+        qualities: list[Tensor] = []
         last = len(self.order) - 1
         for i, op in enumerate(self.order):
             layer = self.layers[i]
@@ -321,7 +360,7 @@ class Sparse4DHead(nn.Module):
                     if temporal is not None:
                         if a.shape[1] == n:
                             f, a = self.update(f, a, cls, temporal)
-                        else:   # dn rows pass through the bank update untouched
+                        else:  # dn rows pass through the bank update untouched
                             fn, an = self.update(f[:, :n], a[:, :n], cls[:, :n], temporal)
                             f, a = torch.cat([fn, f[:, n:]], dim=1), torch.cat([an, a[:, n:]], dim=1)
                     if after_first_refine is not None:
@@ -329,8 +368,8 @@ class Sparse4DHead(nn.Module):
                 if i != last:
                     e = self.anchor_encoder(a)
                 if len(predictions) > cfg.num_single_frame_decoder and e_tmp is not None:
-                    e_tmp = e[:, :cfg.num_temp_instances]
-        out = {
+                    e_tmp = e[:, : cfg.num_temp_instances]
+        out: dict[str, Tensor | list[Tensor]] = {
             "instance_feature": f,
             "anchor": a,
             "classification": classifications[-1],
@@ -348,8 +387,12 @@ class Sparse4DHead(nn.Module):
         n_new = self.cfg.num_anchor - self.cfg.num_temp_instances
         conf = cls.max(dim=-1).values
         idx = torch.topk(conf, n_new, dim=1).indices
-        f_sel = torch.cat([temporal.cached_feature, torch.gather(f, 1, idx[..., None].expand(-1, -1, f.shape[-1]))], dim=1)
-        a_sel = torch.cat([temporal.cached_anchor, torch.gather(a, 1, idx[..., None].expand(-1, -1, a.shape[-1]))], dim=1)
+        f_sel = torch.cat(
+            [temporal.cached_feature, torch.gather(f, 1, idx[..., None].expand(-1, -1, f.shape[-1]))], dim=1
+        )
+        a_sel = torch.cat(
+            [temporal.cached_anchor, torch.gather(a, 1, idx[..., None].expand(-1, -1, a.shape[-1]))], dim=1
+        )
         m = temporal.mask[:, None, None]
         return torch.where(m, f_sel, f), torch.where(m, a_sel, a)
 

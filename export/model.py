@@ -1,4 +1,5 @@
 """The Sparse4Dv3 detector: `img_backbone` (ResNet), `img_neck` (FPN) and `head`."""
+
 from __future__ import annotations
 
 import torch
@@ -15,7 +16,9 @@ class Sparse4D(nn.Module):
     def __init__(self, cfg: Sparse4DConfig):
         super().__init__()
         self.cfg = cfg
-        self.img_backbone = ResNet(cfg.backbone_block, cfg.backbone_layers, cfg.backbone_widths, cfg.backbone_out_stages)
+        self.img_backbone = ResNet(
+            cfg.backbone_block, cfg.backbone_layers, cfg.backbone_widths, cfg.backbone_out_stages
+        )
         self.img_neck = FPN(cfg.backbone_channels, cfg.embed_dims)
         self.head = Sparse4DHead(cfg)
 
@@ -41,7 +44,6 @@ class Encoder(nn.Module):
         return self.model.encode(img)
 
 
-
 class HeadFirst(nn.Module):
     """The `head_first.onnx` graph: no temporal inputs, Δt = default_time_interval.
 
@@ -65,10 +67,25 @@ class HeadTemporal(nn.Module):
         super().__init__()
         self.head = model.head
 
-    def forward(self, feature: Tensor, projection_mat: Tensor, image_wh: Tensor, cached_feature: Tensor,
-                cached_anchor: Tensor, mask: Tensor, time_interval: Tensor, camera_mask: Tensor):
-        out = self.head(feature, projection_mat, image_wh, time_interval,
-                        TemporalInputs(cached_feature, cached_anchor, mask), camera_mask=camera_mask)
+    def forward(
+        self,
+        feature: Tensor,
+        projection_mat: Tensor,
+        image_wh: Tensor,
+        cached_feature: Tensor,
+        cached_anchor: Tensor,
+        mask: Tensor,
+        time_interval: Tensor,
+        camera_mask: Tensor,
+    ):
+        out = self.head(
+            feature,
+            projection_mat,
+            image_wh,
+            time_interval,
+            TemporalInputs(cached_feature, cached_anchor, mask),
+            camera_mask=camera_mask,
+        )
         return tuple(out[k] for k in HEAD_OUTPUTS)
 
 

@@ -6,12 +6,14 @@ that maps `sparse4d::deformable_aggregation` to the custom node `sparse4d::Defor
 the strict border mask, which needs no custom op). The custom op's schema is registered with
 `onnx.defs` so that onnx.checker and shape inference type its output.
 """
+
 from __future__ import annotations
 
 import contextlib
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnx
@@ -32,13 +34,21 @@ from .model import HEAD_OUTPUTS, Encoder, HeadFirst, HeadTemporal, Sparse4D
 OP_DOMAIN, OP_TYPE, OP_VERSION = "sparse4d", "DeformableAggregation", 1
 # Version 2: "files" holds the SHA-256 of every file written (the .onnx and .data files);
 # runtime.Engine checks them at load and refuses version 1 (its .data files had no hash).
-MANIFEST_VERSION = MANIFEST_VERSIONS[-1]      # the format and versions live with their reader, runtime.engine
+MANIFEST_VERSION = MANIFEST_VERSIONS[-1]  # the format and versions live with their reader, runtime.engine
 
 GRAPH_INPUTS = {
     "encoder": ("img",),
     "head_first": ("feature", "projection_mat", "image_wh", "camera_mask"),
-    "head_temporal": ("feature", "projection_mat", "image_wh", "cached_feature", "cached_anchor", "mask",
-                      "time_interval", "camera_mask"),
+    "head_temporal": (
+        "feature",
+        "projection_mat",
+        "image_wh",
+        "cached_feature",
+        "cached_anchor",
+        "mask",
+        "time_interval",
+        "camera_mask",
+    ),
 }
 GRAPH_OUTPUTS = {"encoder": ("feature",), "head_first": HEAD_OUTPUTS, "head_temporal": HEAD_OUTPUTS}
 
@@ -64,14 +74,23 @@ def register_onnx_schema() -> None:
         pass
     P = OpSchema.FormalParameter
     schema = OpSchema(
-        OP_TYPE, OP_DOMAIN, OP_VERSION,
+        OP_TYPE,
+        OP_DOMAIN,
+        OP_VERSION,
         doc="Sparse4D deformable aggregation with the official CUDA kernel's semantics (spec §7).",
-        inputs=[P("mc_ms_feat", "T"), P("spatial_shape", "I"), P("scale_start_index", "J"),
-                P("sampling_location", "T"), P("weights", "T")],
+        inputs=[
+            P("mc_ms_feat", "T"),
+            P("spatial_shape", "I"),
+            P("scale_start_index", "J"),
+            P("sampling_location", "T"),
+            P("weights", "T"),
+        ],
         outputs=[P("output", "T")],
-        type_constraints=[("T", ["tensor(float)"], "features and weights"),
-                          ("I", ["tensor(int32)", "tensor(int64)"], "spatial shapes"),
-                          ("J", ["tensor(int32)", "tensor(int64)"], "start indices")],
+        type_constraints=[
+            ("T", ["tensor(float)"], "features and weights"),
+            ("I", ["tensor(int32)", "tensor(int64)"], "spatial shapes"),
+            ("J", ["tensor(int32)", "tensor(int64)"], "start indices"),
+        ],
     )
     schema.set_type_and_shape_inference_function(_infer_deformable_aggregation)
     onnx.defs.register_schema(schema)
@@ -113,12 +132,17 @@ def example_inputs(cfg: Sparse4DConfig, seed: int = 0) -> dict[str, np.ndarray]:
     rig = nuscenes_default_rig(input_size=(h, w))
     l2i = rig.lidar2img()
     proj = np.stack([l2i[i % len(l2i)] for i in range(K)]).astype(np.float32)[None]
-    anchor = np.concatenate([
-        rng.uniform(-40, 40, (cfg.num_temp_instances, 2)), rng.uniform(-2, 1, (cfg.num_temp_instances, 1)),
-        np.log([1.9, 4.5, 1.7]) + rng.normal(0, 0.2, (cfg.num_temp_instances, 3)),
-        np.sin(t := rng.uniform(-np.pi, np.pi, (cfg.num_temp_instances, 1))), np.cos(t),
-        rng.normal(0, 1, (cfg.num_temp_instances, 3)),
-    ], 1).astype(np.float32)[None]
+    anchor = np.concatenate(
+        [
+            rng.uniform(-40, 40, (cfg.num_temp_instances, 2)),
+            rng.uniform(-2, 1, (cfg.num_temp_instances, 1)),
+            np.log([1.9, 4.5, 1.7]) + rng.normal(0, 0.2, (cfg.num_temp_instances, 3)),
+            np.sin(t := rng.uniform(-np.pi, np.pi, (cfg.num_temp_instances, 1))),
+            np.cos(t),
+            rng.normal(0, 1, (cfg.num_temp_instances, 3)),
+        ],
+        1,
+    ).astype(np.float32)[None]
     return {
         "img": rng.normal(0, 1, (1, K, 3, h, w)).astype(np.float32),
         "feature": rng.normal(0, 1, (1, cfg.num_feature_rows, cfg.embed_dims)).astype(np.float32),
@@ -146,8 +170,14 @@ def check_graph(path: Path) -> onnx.ModelProto:
     return onnx.shape_inference.infer_shapes(model, strict_mode=True)
 
 
-def export_model(model: Sparse4D, out_dir, deformable: str = "custom", opset: int = 18,
-                 checkpoint: dict | None = None, progress=print) -> dict:
+def export_model(
+    model: Sparse4D,
+    out_dir,
+    deformable: str = "custom",
+    opset: int = 18,
+    checkpoint: dict | None = None,
+    progress=print,
+) -> dict:
     """Write the three graphs and manifest.json into out_dir; returns the manifest."""
     if deformable not in DEFORMABLE_IMPLS:
         raise ValueError(f"deformable: expected one of {DEFORMABLE_IMPLS}, got {deformable!r}")
@@ -155,19 +185,30 @@ def export_model(model: Sparse4D, out_dir, deformable: str = "custom", opset: in
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     x = {k: torch.from_numpy(v) for k, v in example_inputs(cfg).items()}
-    modules = {"encoder": Encoder(model).eval(), "head_first": HeadFirst(model).eval(),
-               "head_temporal": HeadTemporal(model).eval()}
+    modules = {
+        "encoder": Encoder(model).eval(),
+        "head_first": HeadFirst(model).eval(),
+        "head_temporal": HeadTemporal(model).eval(),
+    }
     table = _translation_table() if deformable == "custom" else {}
-    graphs = {}
+    graphs: dict[str, dict[str, Any]] = {}
     model.eval()
     with deformable_mode(model, deformable), torch.no_grad():
         for name, module in modules.items():
             t0 = time.perf_counter()
             progress(f"[export] {name}.onnx ...")
             path = out / f"{name}.onnx"
-            torch.onnx.export(module, tuple(x[k] for k in GRAPH_INPUTS[name]), str(path), dynamo=True,
-                              input_names=list(GRAPH_INPUTS[name]), output_names=list(GRAPH_OUTPUTS[name]),
-                              custom_translation_table=table, opset_version=opset, verbose=False)
+            torch.onnx.export(
+                module,
+                tuple(x[k] for k in GRAPH_INPUTS[name]),
+                str(path),
+                dynamo=True,
+                input_names=list(GRAPH_INPUTS[name]),
+                output_names=list(GRAPH_OUTPUTS[name]),
+                custom_translation_table=table,
+                opset_version=opset,
+                verbose=False,
+            )
             inferred = check_graph(path)
             uses_op = any(n.domain == OP_DOMAIN for n in inferred.graph.node)
             data = path.with_name(path.name + ".data")
@@ -179,8 +220,10 @@ def export_model(model: Sparse4D, out_dir, deformable: str = "custom", opset: in
                 "outputs": {vi.name: _value_info(vi) for vi in inferred.graph.output},
                 "uses_custom_op": uses_op,
             }
-            progress(f"[export] {name}.onnx written and checked in {time.perf_counter() - t0:.1f} s"
-                     f" ({len(inferred.graph.node)} nodes{', custom op' if uses_op else ''})")
+            progress(
+                f"[export] {name}.onnx written and checked in {time.perf_counter() - t0:.1f} s"
+                f" ({len(inferred.graph.node)} nodes{', custom op' if uses_op else ''})"
+            )
     import onnxruntime
 
     manifest = {
@@ -196,13 +239,16 @@ def export_model(model: Sparse4D, out_dir, deformable: str = "custom", opset: in
         "num_anchor": cfg.num_anchor,
         "num_temp_instances": cfg.num_temp_instances,
         "deformable": deformable,
-        "custom_op": {"domain": OP_DOMAIN, "op_type": OP_TYPE, "version": OP_VERSION} if deformable == "custom" else None,
+        "custom_op": {"domain": OP_DOMAIN, "op_type": OP_TYPE, "version": OP_VERSION}
+        if deformable == "custom"
+        else None,
         "opset": opset,
         "graphs": graphs,
         "versions": {"torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__},
         "checkpoint": checkpoint or {},
-        "files": {f: sha256_of(out / f) for g in graphs.values()
-                  for f in (g["file"], g["external_data"]) if f is not None},
+        "files": {
+            f: sha256_of(out / f) for g in graphs.values() for f in (g["file"], g["external_data"]) if f is not None
+        },
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return manifest
@@ -226,7 +272,9 @@ def verify_export(model: Sparse4D, out_dir, threads: int | None = None, progress
         pairs = {
             "encoder": ({"feature": engine.encode(x["img"])}, {"feature": ref.encode(x["img"])}),
             "head_first": tuple(e.head_first(*(x[k] for k in GRAPH_INPUTS["head_first"])) for e in (engine, ref)),
-            "head_temporal": tuple(e.head_temporal(*(x[k] for k in GRAPH_INPUTS["head_temporal"])) for e in (engine, ref)),
+            "head_temporal": tuple(
+                e.head_temporal(*(x[k] for k in GRAPH_INPUTS["head_temporal"])) for e in (engine, ref)
+            ),
         }
     for name, (got, want) in pairs.items():
         for key in want:
@@ -237,7 +285,7 @@ def verify_export(model: Sparse4D, out_dir, threads: int | None = None, progress
     return diffs
 
 
-VERIFY_TOLERANCE = 1e-2   # default max |onnxruntime - torch| per output on the example inputs
+VERIFY_TOLERANCE = 1e-2  # default max |onnxruntime - torch| per output on the example inputs
 # The temporal graph picks the top (N - N_t) fresh instances by layer-1 confidence (InstanceBank.update,
 # spec §5.2): where two confidences are closer than float rounding the two engines may pick different
 # instances, and those few slots then differ entirely. Up to this share of its slots may be over the
@@ -264,13 +312,21 @@ def record_verification(out_dir, diffs: dict[str, np.ndarray], tolerance: float 
         if k in temporal and over[k] <= allowed:
             continue
         if over[k]:
-            what = f"{over[k]} of {len(rows[k])} slots over the tolerance, at most {allowed} may be" if k in temporal \
+            what = (
+                f"{over[k]} of {len(rows[k])} slots over the tolerance, at most {allowed} may be"
+                if k in temporal
                 else "over the tolerance"
+            )
             failures.append(f"{k} differs by {worst[k]:.3g} > {tolerance:g} ({what})")
     path = Path(out_dir) / "manifest.json"
     manifest = json.loads(path.read_text())
-    manifest["verify"] = {"tolerance": tolerance, "max_abs_diff": dict(sorted(worst.items())),
-                          "rows_over_tolerance": dict(sorted(over.items())), "max_swapped_slots": allowed,
-                          "passed": not failures, "inputs": "example_inputs(seed=1)"}
+    manifest["verify"] = {
+        "tolerance": tolerance,
+        "max_abs_diff": dict(sorted(worst.items())),
+        "rows_over_tolerance": dict(sorted(over.items())),
+        "max_swapped_slots": allowed,
+        "passed": not failures,
+        "inputs": "example_inputs(seed=1)",
+    }
     path.write_text(json.dumps(manifest, indent=2))
     return failures

@@ -18,6 +18,7 @@ Layouts (§7.1, §7.2):
   weights:           [bs, A, P, K, L, G]
   output:            [bs, A, C]
 """
+
 from __future__ import annotations
 
 import torch
@@ -73,8 +74,12 @@ def deformable_aggregation(
             lx, ly = x - x0, y - y0
             x0, y0 = x0.long(), y0.long()
             sampled = torch.zeros(valid.numel(), G, D)
-            for dy, dx, cw in ((0, 0, (1 - ly) * (1 - lx)), (0, 1, (1 - ly) * lx),
-                               (1, 0, ly * (1 - lx)), (1, 1, ly * lx)):
+            for dy, dx, cw in (
+                (0, 0, (1 - ly) * (1 - lx)),
+                (0, 1, (1 - ly) * lx),
+                (1, 0, ly * (1 - lx)),
+                (1, 1, ly * lx),
+            ):
                 xi, yi = x0 + dx, y0 + dy
                 inside = (xi >= 0) & (xi < W) & (yi >= 0) & (yi < H)
                 rows = batch_row[valid] + starts[cam][lvl] + (yi.clamp(0, H - 1) * W + xi.clamp(0, W - 1))
@@ -113,16 +118,17 @@ def grid_sample_aggregation(
         weights = weights * valid[..., None, None]
     sizes = [h * w for h, w in feature_shapes]
     per_cam = mc_ms_feat.reshape(bs, K, sum(sizes), C)
-    out = None
+    out: Tensor | None = None
     offset = 0
     for lvl, (h, w) in enumerate(feature_shapes):
-        fmap = per_cam[:, :, offset:offset + h * w].reshape(bs * K, h, w, C).permute(0, 3, 1, 2)
+        fmap = per_cam[:, :, offset : offset + h * w].reshape(bs * K, h, w, C).permute(0, 3, 1, 2)
         offset += h * w
         s = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        s = s.reshape(bs, K, G, C // G, A, P)                      # [bs, K, G, D, A, P]
-        wl = weights[:, :, :, :, lvl, :].permute(0, 3, 4, 1, 2)      # [bs, K, G, A, P]
-        term = (s * wl.unsqueeze(3)).sum(dim=(1, 5))                 # [bs, G, D, A]
+        s = s.reshape(bs, K, G, C // G, A, P)  # [bs, K, G, D, A, P]
+        wl = weights[:, :, :, :, lvl, :].permute(0, 3, 4, 1, 2)  # [bs, K, G, A, P]
+        term = (s * wl.unsqueeze(3)).sum(dim=(1, 5))  # [bs, G, D, A]
         out = term if out is None else out + term
+    assert out is not None, "feature_shapes: expected at least one level"
     return out.reshape(bs, C, A).transpose(1, 2)
 
 
@@ -143,7 +149,7 @@ def sparse_grid_sample_aggregation(
     _, A, P, K, _ = sampling_location.shape
     G = weights.shape[-1]
     u, v = sampling_location[..., 0], sampling_location[..., 1]
-    valid = (u > 0) & (u < 1) & (v > 0) & (v < 1)                       # [bs, A, P, K]
+    valid = (u > 0) & (u < 1) & (v > 0) & (v < 1)  # [bs, A, P, K]
     sizes = [h * w for h, w in feature_shapes]
     per_cam = mc_ms_feat.reshape(bs, K, sum(sizes), C)
     out = mc_ms_feat.new_zeros(bs * A, C)
@@ -153,15 +159,16 @@ def sparse_grid_sample_aggregation(
             if idx.numel() == 0:
                 continue
             grid = (sampling_location[b, :, :, k].reshape(-1, 2)[idx] * 2 - 1).reshape(1, -1, 1, 2)
-            acc = None
+            acc: Tensor | None = None
             offset = 0
             for lvl, (h, w) in enumerate(feature_shapes):
-                fmap = per_cam[b, k, offset:offset + h * w].reshape(h, w, C).permute(2, 0, 1)[None]
+                fmap = per_cam[b, k, offset : offset + h * w].reshape(h, w, C).permute(2, 0, 1)[None]
                 offset += h * w
                 s = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-                s = s[0, :, :, 0].t().reshape(-1, G, C // G)                 # [n, G, D]
-                wl = weights[b, :, :, k, lvl, :].reshape(-1, G)[idx]         # [n, G]
+                s = s[0, :, :, 0].t().reshape(-1, G, C // G)  # [n, G, D]
+                wl = weights[b, :, :, k, lvl, :].reshape(-1, G)[idx]  # [n, G]
                 term = s * wl[..., None]
                 acc = term if acc is None else acc + term
+            assert acc is not None, "feature_shapes: expected at least one level"
             out = out.index_add(0, b * A + torch.div(idx, P, rounding_mode="floor"), acc.reshape(-1, C))
     return out.reshape(bs, A, C)

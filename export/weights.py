@@ -4,6 +4,7 @@ Speed does not depend on weight values, but the share of key points that land in
 images does, so anchors are spread like nuScenes k-means anchors (x, y within ±50 m,
 car-like sizes) and the refine scale is kept small so boxes stay near their anchors.
 """
+
 from __future__ import annotations
 
 import zlib
@@ -30,7 +31,7 @@ def _value(key: str, shape: tuple, seed: int, num_classes: int) -> np.ndarray:
     elif len(shape) == 1 and key.endswith(".weight"):
         v = 1.0 + rng.normal(0.0, 0.1, shape)
     elif key.endswith("instance_feature"):
-        v = np.zeros(shape)                                   # as in official checkpoints
+        v = np.zeros(shape)  # as in official checkpoints
     else:
         fan_in = int(np.prod(shape[1:])) if len(shape) > 1 else shape[-1]
         v = rng.normal(0.0, 1.0, shape) / np.sqrt(fan_in)

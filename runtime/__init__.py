@@ -1,4 +1,5 @@
 """The torch-free Sparse4D-edge runtime: numpy, onnxruntime and OpenCV only."""
+
 from ._custom_ops import custom_op_library
 from .engine import Engine
 from .errors import InputError
@@ -7,5 +8,16 @@ from .protocols import InferenceEngine
 from .rig import Camera, Rig
 from .session import Frame, Result, Session
 
-__all__ = ["Camera", "Engine", "Frame", "InferenceEngine", "InputError", "InstanceBank", "InstanceBankConfig",
-           "Result", "Rig", "Session", "custom_op_library"]
+__all__ = [
+    "Camera",
+    "Engine",
+    "Frame",
+    "InferenceEngine",
+    "InputError",
+    "InstanceBank",
+    "InstanceBankConfig",
+    "Result",
+    "Rig",
+    "Session",
+    "custom_op_library",
+]

@@ -9,6 +9,7 @@ with onnxruntime like this:
 
 It provides the domain "sparse4d", op "DeformableAggregation" (since_version 1).
 """
+
 from __future__ import annotations
 
 import os

@@ -7,6 +7,7 @@ A reader never sees a half-written file, whatever kills the writer: the temporar
 hidden name beside the target, unique per process) replaces the target with os.replace only
 when the block succeeds, and is removed when it fails.
 """
+
 from __future__ import annotations
 
 import json

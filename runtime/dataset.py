@@ -30,6 +30,7 @@ Bad input (a missing table, a dangling token, a missing image, another version's
 unknown split) raises DatasetError, a ValueError with one line naming the file and the record.
 Lookups by token are dicts (O(1)); images are read only when asked for.
 """
+
 from __future__ import annotations
 
 import json
@@ -46,8 +47,19 @@ from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, rigid_inverse
 from runtime.session import Frame
 
 TABLES = (
-    "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
-    "sample_annotation", "sample_data", "scene", "sensor", "visibility",
+    "attribute",
+    "calibrated_sensor",
+    "category",
+    "ego_pose",
+    "instance",
+    "log",
+    "map",
+    "sample",
+    "sample_annotation",
+    "sample_data",
+    "scene",
+    "sensor",
+    "visibility",
 )
 LIDAR_CHANNEL = "LIDAR_TOP"
 
@@ -85,11 +97,13 @@ def category_to_detection_name(category_name: str) -> str | None:
 def quaternion_to_matrix(q) -> np.ndarray:
     """[3, 3] float64 rotation of a quaternion [w, x, y, z] (normalised first)."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(np.asarray(q, dtype=np.float64))
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def pose_matrix(record: dict) -> np.ndarray:
@@ -182,8 +196,13 @@ class KeyFrame:
 
     def frame(self) -> Frame:
         """A runtime.Frame of this keyframe (images read now, per-frame lidar2img, both poses)."""
-        return Frame(images=self.load_images(), lidar2img=self.lidar2img, timestamp=self.timestamp,
-                     lidar2global=self.lidar2global, ego2global=self.ego2global)
+        return Frame(
+            images=self.load_images(),
+            lidar2img=self.lidar2img,
+            timestamp=self.timestamp,
+            lidar2global=self.lidar2global,
+            ego2global=self.ego2global,
+        )
 
 
 class NuScenesDataset:
@@ -203,8 +222,10 @@ class NuScenesDataset:
         self.table_dir = self.dataroot / self.version
         missing = [t for t in TABLES if not (self.table_dir / f"{t}.json").is_file()]
         if missing:
-            raise DatasetError(f"{self.table_dir / (missing[0] + '.json')}: missing table "
-                               f"(the v1.0 schema has {len(TABLES)} tables; missing: {', '.join(missing)})")
+            raise DatasetError(
+                f"{self.table_dir / (missing[0] + '.json')}: missing table "
+                f"(the v1.0 schema has {len(TABLES)} tables; missing: {', '.join(missing)})"
+            )
         load = self._load_table
         self.scene = load("scene")
         self.sample = load("sample")
@@ -234,8 +255,9 @@ class NuScenesDataset:
         found = sorted(p.name for p in self.dataroot.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
         if version is None:
             if len(found) != 1:
-                raise DatasetError(f"{self.dataroot}: expected one v1.0-* table folder (or give the version), "
-                                   f"found {found or 'none'}")
+                raise DatasetError(
+                    f"{self.dataroot}: expected one v1.0-* table folder (or give the version), found {found or 'none'}"
+                )
             return found[0]
         if not (self.dataroot / version).is_dir():
             raise DatasetError(f"{self.dataroot / version}: no such version folder (found {found or 'none'})")
@@ -258,7 +280,9 @@ class NuScenesDataset:
 
     def _field(self, table: str, rec: dict, key: str):
         if key not in rec:
-            raise DatasetError(f"{self.table_dir / (table + '.json')}: record {rec.get('token')!r} has no field {key!r}")
+            raise DatasetError(
+                f"{self.table_dir / (table + '.json')}: record {rec.get('token')!r} has no field {key!r}"
+            )
         return rec[key]
 
     def _get(self, table: str, token: str, from_table: str, from_token: str, key: str) -> dict:
@@ -266,8 +290,10 @@ class NuScenesDataset:
         records = getattr(self, table) if table != "sample_data" else self._sample_data
         rec = records.get(token)
         if rec is None:
-            raise DatasetError(f"{self.table_dir / (from_table + '.json')}: record {from_token!r} field {key!r} = "
-                               f"{token!r} is not a token of {table}.json")
+            raise DatasetError(
+                f"{self.table_dir / (from_table + '.json')}: record {from_token!r} field {key!r} = "
+                f"{token!r} is not a token of {table}.json"
+            )
         return rec
 
     def _index_sample_data(self) -> None:
@@ -280,19 +306,33 @@ class NuScenesDataset:
         for tok, sd in raw.items():
             if not self._field("sample_data", sd, "is_key_frame"):
                 continue
-            calib = self._get("calibrated_sensor", self._field("sample_data", sd, "calibrated_sensor_token"),
-                              "sample_data", tok, "calibrated_sensor_token")
-            sensor = self._get("sensor", self._field("calibrated_sensor", calib, "sensor_token"),
-                               "calibrated_sensor", calib["token"], "sensor_token")
-            self._get("ego_pose", self._field("sample_data", sd, "ego_pose_token"), "sample_data", tok, "ego_pose_token")
+            calib = self._get(
+                "calibrated_sensor",
+                self._field("sample_data", sd, "calibrated_sensor_token"),
+                "sample_data",
+                tok,
+                "calibrated_sensor_token",
+            )
+            sensor = self._get(
+                "sensor",
+                self._field("calibrated_sensor", calib, "sensor_token"),
+                "calibrated_sensor",
+                calib["token"],
+                "sensor_token",
+            )
+            self._get(
+                "ego_pose", self._field("sample_data", sd, "ego_pose_token"), "sample_data", tok, "ego_pose_token"
+            )
             sample_token = self._field("sample_data", sd, "sample_token")
             self._get("sample", sample_token, "sample_data", tok, "sample_token")
             channel = sensor["channel"]
             self._channel_modality[channel] = sensor.get("modality", "")
             per = self._sd_by_sample.setdefault(sample_token, {})
             if channel in per:
-                raise DatasetError(f"{path}: record {tok!r} is a second keyframe of {channel} for sample "
-                                   f"{sample_token!r} (first: {per[channel]!r})")
+                raise DatasetError(
+                    f"{path}: record {tok!r} is a second keyframe of {channel} for sample "
+                    f"{sample_token!r} (first: {per[channel]!r})"
+                )
             per[channel] = tok
             self._sample_data[tok] = sd
 
@@ -301,8 +341,9 @@ class NuScenesDataset:
         if cameras is not None:
             unknown = [c for c in cameras if c not in present]
             if unknown:
-                raise DatasetError(f"{self.table_dir / 'sensor.json'}: no keyframe camera {unknown[0]!r} "
-                                   f"(cameras: {present})")
+                raise DatasetError(
+                    f"{self.table_dir / 'sensor.json'}: no keyframe camera {unknown[0]!r} (cameras: {present})"
+                )
             return list(cameras)
         if all(c in present for c in NUSCENES_CAMERAS):
             return list(NUSCENES_CAMERAS)
@@ -320,11 +361,15 @@ class NuScenesDataset:
         while True:
             sample = self._get("sample", tok, ref_table, ref_token, ref_key)
             if sample.get("scene_token") != token:
-                raise DatasetError(f"{self.table_dir / 'sample.json'}: record {tok!r} is linked from scene {name!r} "
-                                   f"but has scene_token {sample.get('scene_token')!r}")
+                raise DatasetError(
+                    f"{self.table_dir / 'sample.json'}: record {tok!r} is linked from scene {name!r} "
+                    f"but has scene_token {sample.get('scene_token')!r}"
+                )
             if tok in seen:
-                raise DatasetError(f"{self.table_dir / 'sample.json'}: record {tok!r} closes a loop in the next links "
-                                   f"of scene {name!r}")
+                raise DatasetError(
+                    f"{self.table_dir / 'sample.json'}: record {tok!r} closes a loop in the next links "
+                    f"of scene {name!r}"
+                )
             seen.add(tok)
             tokens.append(tok)
             if tok == last or not sample.get("next"):
@@ -332,8 +377,10 @@ class NuScenesDataset:
             ref_table, ref_token, ref_key = "sample", tok, "next"
             tok = sample["next"]
         if tokens[-1] != last:
-            raise DatasetError(f"{self.table_dir / 'scene.json'}: record {token!r} ({name}) last_sample_token {last!r} "
-                               f"is not reached from first_sample_token (ends at {tokens[-1]!r})")
+            raise DatasetError(
+                f"{self.table_dir / 'scene.json'}: record {token!r} ({name}) last_sample_token {last!r} "
+                f"is not reached from first_sample_token (ends at {tokens[-1]!r})"
+            )
         return SceneRecord(name=name, token=token, sample_tokens=tokens, description=rec.get("description", ""))
 
     def splits(self) -> dict[str, list[str]]:
@@ -365,12 +412,15 @@ class NuScenesDataset:
                 raise DatasetError(f"{where}: expected a JSON list of scene names")
         else:
             known = sorted(available) if available else f"none: no {self.table_dir / 'splits.json'}"
-            raise DatasetError(f"split {split!r}: not a split of {self.table_dir / 'splits.json'} nor a JSON file "
-                               f"of scene names (available splits: {known})")
+            raise DatasetError(
+                f"split {split!r}: not a split of {self.table_dir / 'splits.json'} nor a JSON file "
+                f"of scene names (available splits: {known})"
+            )
         unknown = [n for n in names if n not in self._scene_by_name]
         if unknown:
-            raise DatasetError(f"{where}: split {split!r} names scene {unknown[0]!r}, which is not in "
-                               f"{self.table_dir / 'scene.json'}")
+            raise DatasetError(
+                f"{where}: split {split!r} names scene {unknown[0]!r}, which is not in {self.table_dir / 'scene.json'}"
+            )
         wanted = set(names)
         return [s for s in all_scenes if s.name in wanted]
 
@@ -393,8 +443,9 @@ class NuScenesDataset:
     def _sample_data_of(self, sample_token: str, channel: str) -> dict:
         tok = self._sd_by_sample.get(sample_token, {}).get(channel)
         if tok is None:
-            raise DatasetError(f"{self.table_dir / 'sample_data.json'}: no keyframe {channel} record for sample "
-                               f"{sample_token!r}")
+            raise DatasetError(
+                f"{self.table_dir / 'sample_data.json'}: no keyframe {channel} record for sample {sample_token!r}"
+            )
         return self._sample_data[tok]
 
     def _calib(self, sd: dict) -> dict:
@@ -413,8 +464,10 @@ class NuScenesDataset:
             calib = self._calib(sd)
             intr = calib.get("camera_intrinsic")
             if not intr:
-                raise DatasetError(f"{self.table_dir / 'calibrated_sensor.json'}: record {calib['token']!r} ({ch}) "
-                                   f"has no camera_intrinsic")
+                raise DatasetError(
+                    f"{self.table_dir / 'calibrated_sensor.json'}: record {calib['token']!r} ({ch}) "
+                    f"has no camera_intrinsic"
+                )
             size = (int(self._field("sample_data", sd, "height")), int(self._field("sample_data", sd, "width")))
             cams.append(Camera.from_ego(ch, np.asarray(intr, dtype=np.float64), pose_matrix(calib), lidar2ego, size))
         return Rig(cams, input_size=tuple(input_size), lidar2ego=lidar2ego)
@@ -444,17 +497,26 @@ class NuScenesDataset:
             l2i.append(k4 @ global2cam @ lidar2global)
             path = self.dataroot / self._field("sample_data", sd, "filename")
             if not path.is_file():
-                raise DatasetError(f"{path}: missing image of sample_data {sd['token']!r} ({ch}, sample {sample_token!r})")
+                raise DatasetError(
+                    f"{path}: missing image of sample_data {sd['token']!r} ({ch}, sample {sample_token!r})"
+                )
             paths.append(str(path))
             img_tokens.append(sd["token"])
         lidar_path = self.dataroot / lidar_sd.get("filename", "")
         return KeyFrame(
-            token=sample_token, scene_name=scene_name, index=index,
+            token=sample_token,
+            scene_name=scene_name,
+            index=index,
             timestamp=float(np.float64(self._field("sample", sample, "timestamp")) * 1e-6),
-            lidar2ego=lidar2ego, ego2global=ego2global, lidar2global=lidar2global, lidar2img=np.stack(l2i),
-            camera_names=list(self.camera_channels), image_paths=paths,
+            lidar2ego=lidar2ego,
+            ego2global=ego2global,
+            lidar2global=lidar2global,
+            lidar2img=np.stack(l2i),
+            camera_names=list(self.camera_channels),
+            image_paths=paths,
             lidar_path=str(lidar_path) if lidar_path.is_file() else None,
-            gt=self.ground_truth(sample_token, lidar2global), image_tokens=img_tokens,
+            gt=self.ground_truth(sample_token, lidar2global),
+            image_tokens=img_tokens,
         )
 
     # -- annotations ---------------------------------------------------------------------------
@@ -468,8 +530,16 @@ class NuScenesDataset:
         first = self._get("sample_annotation", cur["prev"], "sample_annotation", ann_token, "prev") if has_prev else cur
         last = self._get("sample_annotation", cur["next"], "sample_annotation", ann_token, "next") if has_next else cur
         diff = np.asarray(last["translation"], np.float64) - np.asarray(first["translation"], np.float64)
-        t_last = 1e-6 * self._get("sample", last["sample_token"], "sample_annotation", last["token"], "sample_token")["timestamp"]
-        t_first = 1e-6 * self._get("sample", first["sample_token"], "sample_annotation", first["token"], "sample_token")["timestamp"]
+        t_last = (
+            1e-6
+            * self._get("sample", last["sample_token"], "sample_annotation", last["token"], "sample_token")["timestamp"]
+        )
+        t_first = (
+            1e-6
+            * self._get("sample", first["sample_token"], "sample_annotation", first["token"], "sample_token")[
+                "timestamp"
+            ]
+        )
         dt = t_last - t_first
         max_dt = VELOCITY_MAX_TIME_DIFF * (2 if has_prev and has_next else 1)
         if dt > max_dt:
@@ -484,18 +554,32 @@ class NuScenesDataset:
         rows, labels, names, cats, insts, lidar_pts, radar_pts, vis, attrs = [], [], [], [], [], [], [], [], []
         for tok in tokens:
             ann = self.sample_annotation[tok]
-            inst = self._get("instance", self._field("sample_annotation", ann, "instance_token"),
-                             "sample_annotation", tok, "instance_token")
-            cat = self._get("category", self._field("instance", inst, "category_token"),
-                            "instance", inst["token"], "category_token")["name"]
+            inst = self._get(
+                "instance",
+                self._field("sample_annotation", ann, "instance_token"),
+                "sample_annotation",
+                tok,
+                "instance_token",
+            )
+            cat = self._get(
+                "category", self._field("instance", inst, "category_token"), "instance", inst["token"], "category_token"
+            )["name"]
             attr_tokens = ann.get("attribute_tokens", [])
             attr = ""
             if attr_tokens:
                 attr = self._get("attribute", attr_tokens[0], "sample_annotation", tok, "attribute_tokens")["name"]
             rot = quaternion_to_matrix(self._field("sample_annotation", ann, "rotation"))
             w, l, h = (float(v) for v in self._field("sample_annotation", ann, "size"))
-            rows.append([*self._field("sample_annotation", ann, "translation"), l, w, h,
-                         math.atan2(rot[1, 0], rot[0, 0]), *self.box_velocity(tok)])
+            rows.append(
+                [
+                    *self._field("sample_annotation", ann, "translation"),
+                    l,
+                    w,
+                    h,
+                    math.atan2(rot[1, 0], rot[0, 0]),
+                    *self.box_velocity(tok),
+                ]
+            )
             name = category_to_detection_name(cat)
             labels.append(class_index[name] if name is not None else -1)
             names.append(name or "")
@@ -509,8 +593,12 @@ class NuScenesDataset:
         return GroundTruth(
             boxes=global_boxes.transform(global2lidar).array,
             labels=np.asarray(labels, dtype=np.int64),
-            names=np.asarray(names, dtype=str), categories=np.asarray(cats, dtype=str),
-            tokens=np.asarray(tokens, dtype=str), instance_tokens=np.asarray(insts, dtype=str),
-            num_lidar_pts=np.asarray(lidar_pts, dtype=np.int64), num_radar_pts=np.asarray(radar_pts, dtype=np.int64),
-            visibility=np.asarray(vis, dtype=str), attributes=np.asarray(attrs, dtype=str),
+            names=np.asarray(names, dtype=str),
+            categories=np.asarray(cats, dtype=str),
+            tokens=np.asarray(tokens, dtype=str),
+            instance_tokens=np.asarray(insts, dtype=str),
+            num_lidar_pts=np.asarray(lidar_pts, dtype=np.int64),
+            num_radar_pts=np.asarray(radar_pts, dtype=np.int64),
+            visibility=np.asarray(vis, dtype=str),
+            attributes=np.asarray(attrs, dtype=str),
         )

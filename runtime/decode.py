@@ -84,9 +84,9 @@ def decode_boxes(anchor: np.ndarray) -> np.ndarray:
     """
     a = check_array("anchor", anchor, (None, ANCHOR_DIM), np.float32)
     yaw = np.arctan2(a[:, SIN_YAW], a[:, COS_YAW])
-    return np.concatenate(
-        [a[:, [X, Y, Z]], np.exp(a[:, [W, L, H]]), yaw[:, None], a[:, [VX, VY, VZ]]], axis=1
-    ).astype(np.float32, copy=False)
+    return np.concatenate([a[:, [X, Y, Z]], np.exp(a[:, [W, L, H]]), yaw[:, None], a[:, [VX, VY, VZ]]], axis=1).astype(
+        np.float32, copy=False
+    )
 
 
 @dataclass(frozen=True)
@@ -165,4 +165,3 @@ def decode(
         instance_ids=ids[slots],
         slot_index=slots.astype(np.int64),
     )
-

@@ -10,6 +10,7 @@ str(exc) is one line, "<file>: <field>: <what was expected, what came>", where t
 the field (a dotted path such as ``cameras[1].cam2lidar[1][0]`` or ``bank.cached_feature``)
 are left out when unknown. It is a ValueError, so code that catches ValueError keeps working.
 """
+
 from __future__ import annotations
 
 
@@ -39,12 +40,12 @@ def describe(value, limit: int = 60) -> str:
     if isinstance(value, bool) or value is None:
         return repr(value)
     if isinstance(value, int):
-        if abs(value) >= 10**20:   # str() of a huge int is slow, or refused past 4300 digits
+        if abs(value) >= 10**20:  # str() of a huge int is slow, or refused past 4300 digits
             return f"an integer of about {int(abs(value).bit_length() * 0.30103) + 1} digits"
         return repr(value)
     try:
         text = repr(value)
-    except (ValueError, RecursionError):   # e.g. an integer past Python's digit limit inside a list
+    except (ValueError, RecursionError):  # e.g. an integer past Python's digit limit inside a list
         text = None
     if isinstance(value, (list, tuple)) and (text is None or len(text) > limit):
         return f"a list of {len(value)}"

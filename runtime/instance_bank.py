@@ -382,7 +382,10 @@ class InstanceBank:
         carried = st.instance_id if (st is not None and mask) else np.full(n, -1, dtype=np.int64)
         ids, next_id = assign_instance_ids(carried, confidence, next_id, cfg.id_threshold)
         detections = decode(
-            cls, qual, anc, ids,
+            cls,
+            qual,
+            anc,
+            ids,
             num_output=cfg.num_output,
             cls_threshold=cfg.id_threshold,
             aligned_cls_scores=cfg.aligned,
@@ -406,7 +409,9 @@ class InstanceBank:
         """The frame's mask (None on a first frame); refuses temporal inputs that don't fit the bank."""
         if st is None:
             if temporal is not None:
-                raise ValueError("temporal: expected None (the bank has no cache, the frame runs head_first), got TemporalInputs")
+                raise ValueError(
+                    "temporal: expected None (the bank has no cache, the frame runs head_first), got TemporalInputs"
+                )
             return None
         if temporal is None:
             raise ValueError(
@@ -482,8 +487,9 @@ class InstanceBank:
         keys = set(state.keys())
         if keys != set(shapes):
             missing, extra = sorted(set(shapes) - keys), sorted(map(str, keys - set(shapes)))
-            raise InputError(str((missing or extra)[0]), f"expected keys {sorted(shapes)}, missing {missing}, "
-                                                         f"unexpected {extra}")
+            raise InputError(
+                str((missing or extra)[0]), f"expected keys {sorted(shapes)}, missing {missing}, unexpected {extra}"
+            )
         arrays = {}
         for key, (shape, dtype) in shapes.items():
             a = _as_array(key, state[key])
@@ -507,8 +513,11 @@ class InstanceBank:
         conf = arrays["confidence"]
         if (np.diff(conf) > 0).any():
             i = int(np.flatnonzero(np.diff(conf) > 0)[0])
-            raise InputError("confidence", f"expected non-increasing values (the cache is sorted), got "
-                                           f"{conf[i]!r} then {conf[i + 1]!r} at [{i}], [{i + 1}]")
+            raise InputError(
+                "confidence",
+                f"expected non-increasing values (the cache is sorted), got "
+                f"{conf[i]!r} then {conf[i + 1]!r} at [{i}], [{i + 1}]",
+            )
         next_id = int(arrays["next_id"])
         if not 0 <= next_id <= MAX_NEXT_ID:
             raise InputError("next_id", f"expected an int in 0..{MAX_NEXT_ID}, got {next_id}")
@@ -516,14 +525,17 @@ class InstanceBank:
         nt = self._config.num_temp_instances
         if np.any(ids < -1) or np.any(ids >= next_id) or np.any(ids[nt:] != -1):
             raise InputError(
-                "instance_id", f"expected ids in -1..next_id-1={next_id - 1} with -1 "
-                               f"from slot {nt} on, got range {ids.min()}..{ids.max()} (next_id {next_id})"
+                "instance_id",
+                f"expected ids in -1..next_id-1={next_id - 1} with -1 "
+                f"from slot {nt} on, got range {ids.min()}..{ids.max()} (next_id {next_id})",
             )
         carried = ids[ids >= 0]
         if np.unique(carried).size != carried.size:
             values, counts = np.unique(carried, return_counts=True)
-            raise InputError("instance_id", f"expected unique carried ids, got id {int(values[counts > 1][0])} "
-                                            f"{int(counts.max())} times")
+            raise InputError(
+                "instance_id",
+                f"expected unique carried ids, got id {int(values[counts > 1][0])} {int(counts.max())} times",
+            )
         try:
             timestamp = check_timestamp(arrays["timestamp"])
         except ValueError as exc:
@@ -554,5 +566,6 @@ def _check_finite(key: str, a: np.ndarray) -> None:
     bad = ~np.isfinite(a)
     if bad.any():
         where = [int(i) for i in np.argwhere(bad)[0]]
-        raise InputError(key, f"expected finite values, got {a[tuple(where)]!r} at {where} "
-                              f"({int(bad.sum())} of {a.size} not finite)")
+        raise InputError(
+            key, f"expected finite values, got {a[tuple(where)]!r} at {where} ({int(bad.sum())} of {a.size} not finite)"
+        )

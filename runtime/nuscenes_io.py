@@ -138,12 +138,16 @@ def _field(results, name: str, where: str, dtype_kind: str, n: int | None, width
     try:
         value = np.asarray(getattr(results, name))
     except AttributeError:
-        raise ValueError(f"{where}.{name}: missing (results need boxes, scores, cls_scores, labels, track_ids)") from None
+        raise ValueError(
+            f"{where}.{name}: missing (results need boxes, scores, cls_scores, labels, track_ids)"
+        ) from None
     shape = [n if n is not None else "N"] + ([width] if width else [])
     if value.ndim != len(shape) or (width and value.shape[1] != width) or (n is not None and value.shape[0] != n):
         raise ValueError(f"{where}.{name}: expected shape {shape}, got {list(value.shape)}")
     if value.dtype.kind not in dtype_kind:
-        raise ValueError(f"{where}.{name}: expected an {'integer' if dtype_kind == 'iu' else 'floating-point'} array, got {value.dtype}")
+        raise ValueError(
+            f"{where}.{name}: expected an {'integer' if dtype_kind == 'iu' else 'floating-point'} array, got {value.dtype}"
+        )
     if dtype_kind == "f" and not np.isfinite(value).all():
         raise ValueError(f"{where}.{name}: expected finite values")
     return value
@@ -156,7 +160,9 @@ def _global_boxes(results, lidar2ego, ego2global, where: str):
     scores = _field(results, "scores", where, "f", n).astype(np.float64)
     labels = _field(results, "labels", where, "iu", n).astype(np.int64)
     if n and (labels.min() < 0 or labels.max() >= len(CLASS_NAMES)):
-        raise ValueError(f"{where}.labels: expected values in [0, {len(CLASS_NAMES)}), got {labels.min()}..{labels.max()}")
+        raise ValueError(
+            f"{where}.labels: expected values in [0, {len(CLASS_NAMES)}), got {labels.min()}..{labels.max()}"
+        )
     lidar2ego = check_rigid(f"{where}.lidar2ego", lidar2ego)
     ego2global = check_rigid(f"{where}.ego2global", ego2global)
 
@@ -166,7 +172,7 @@ def _global_boxes(results, lidar2ego, ego2global, where: str):
     translation = ego_boxes.transform(ego2global).center
     size = lidar_boxes.nuscenes_wlh
     r_pose = ego2global[:3, :3] @ lidar2ego[:3, :3]
-    vel3 = np.concatenate([lidar_boxes.velocity[:, :2], np.zeros((n, 1))], axis=1)   # vz is not written
+    vel3 = np.concatenate([lidar_boxes.velocity[:, :2], np.zeros((n, 1))], axis=1)  # vz is not written
     velocity = (vel3 @ r_pose.T)[:, :2]
     # q_pose ⊗ q_z(yaw), q_z = (cos(yaw/2), 0, 0, sin(yaw/2)): the full rotation, not only its yaw.
     w0, x0, y0, z0 = _rotation_to_quaternion(r_pose)
@@ -238,7 +244,9 @@ def tracking_entries(sample_token: str, sample: Sample, threshold: float = TRACK
 
 def _write(path, results_by_token: Mapping[str, Sample], meta, to_entries) -> dict:
     if not isinstance(results_by_token, Mapping):
-        raise ValueError(f"results_by_token: expected a mapping sample_token -> Sample, got {type(results_by_token).__name__}")
+        raise ValueError(
+            f"results_by_token: expected a mapping sample_token -> Sample, got {type(results_by_token).__name__}"
+        )
     submission = {
         "meta": dict(CAMERA_META if meta is None else meta),
         "results": {token: to_entries(token, sample) for token, sample in results_by_token.items()},

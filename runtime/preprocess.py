@@ -50,9 +50,7 @@ class CropPolicy:
     def __post_init__(self):
         lim = tuple(float(v) for v in self.bot_pct_lim)
         if len(lim) != 2 or not all(0.0 <= v < 1.0 for v in lim):
-            raise ValueError(
-                f"CropPolicy.bot_pct_lim: expected two fractions in [0, 1), got {self.bot_pct_lim!r}"
-            )
+            raise ValueError(f"CropPolicy.bot_pct_lim: expected two fractions in [0, 1), got {self.bot_pct_lim!r}")
         object.__setattr__(self, "bot_pct_lim", lim)
 
 
@@ -159,7 +157,9 @@ class Preprocessor:
         self.camera_valid = np.zeros(self.num_cams, dtype=bool)
         # Per camera: (scale, crop box) and a reusable uint8 image of the network size.
         self.params = [resize_crop_params(s, self.input_size, policy) for s in self.source_sizes]
-        self._resized: dict[tuple[int, int], np.ndarray] = {}  # resized (H, W) -> uint8 scratch, shared by cameras of one size
+        self._resized: dict[
+            tuple[int, int], np.ndarray
+        ] = {}  # resized (H, W) -> uint8 scratch, shared by cameras of one size
         self._cropped = np.zeros((h, w, 3), dtype=np.uint8)
 
     def augmentation_matrices(self) -> np.ndarray:
@@ -208,9 +208,7 @@ class Preprocessor:
             if img.ndim != 3 or img.shape[2] != 3:
                 raise ValueError(f"images[{i}]: expected shape [H, W, 3] (BGR), got {list(img.shape)}")
             if img.shape[:2] != self.source_sizes[i]:
-                raise ValueError(
-                    f"images[{i}]: expected size (H, W) = {self.source_sizes[i]}, got {img.shape[:2]}"
-                )
+                raise ValueError(f"images[{i}]: expected size (H, W) = {self.source_sizes[i]}, got {img.shape[:2]}")
         for i, img in enumerate(images):
             slot = self.buffer[0, i]
             self.camera_valid[i] = img is not None

@@ -68,7 +68,7 @@ from runtime.schema import check, load_schema, read_json
 RIG_FORMAT = "sparse4d-edge/rig"
 RIG_VERSION = 1
 ORTHONORMAL_TOL = 1e-6
-MAX_RIG_BYTES = 4 << 20      # a 64-camera rig is ~60 KB
+MAX_RIG_BYTES = 4 << 20  # a 64-camera rig is ~60 KB
 
 NUSCENES_CAMERAS = (
     "CAM_FRONT",
@@ -99,7 +99,7 @@ def check_rigid(field_name: str, value) -> np.ndarray:
     if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
         raise InputError(field_name, f"expected last row [0, 0, 0, 1], got {m[3].tolist()}")
     r = m[:3, :3]
-    with np.errstate(all="ignore"):   # huge finite entries overflow RᵀR to inf: not orthonormal
+    with np.errstate(all="ignore"):  # huge finite entries overflow RᵀR to inf: not orthonormal
         err = float(np.abs(r.T @ r - np.eye(3)).max())
     if not err <= ORTHONORMAL_TOL:
         raise InputError(

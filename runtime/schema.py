@@ -19,6 +19,7 @@ is an int (1.0 is a number, not an integer), a number is finite (a 400-digit int
 number), const/enum compare types too (true is not 1). read_json refuses NaN/Infinity,
 numbers that overflow a float, duplicate keys, invalid UTF-8 and files over a size limit.
 """
+
 from __future__ import annotations
 
 import functools
@@ -30,9 +31,30 @@ from pathlib import Path
 from .errors import InputError, describe
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
-KEYWORDS = {"type", "const", "enum", "properties", "required", "additionalProperties", "items", "minItems",
-            "maxItems", "minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum", "minLength", "maxLength",
-            "pattern", "$ref", "$defs", "$schema", "$id", "title", "description"}
+KEYWORDS = {
+    "type",
+    "const",
+    "enum",
+    "properties",
+    "required",
+    "additionalProperties",
+    "items",
+    "minItems",
+    "maxItems",
+    "minimum",
+    "maximum",
+    "exclusiveMinimum",
+    "exclusiveMaximum",
+    "minLength",
+    "maxLength",
+    "pattern",
+    "$ref",
+    "$defs",
+    "$schema",
+    "$id",
+    "title",
+    "description",
+}
 TYPES = {
     "object": lambda v: isinstance(v, dict),
     "array": lambda v: isinstance(v, list),
@@ -42,8 +64,15 @@ TYPES = {
     "boolean": lambda v: isinstance(v, bool),
     "null": lambda v: v is None,
 }
-TYPE_WORDS = {"object": "an object", "array": "a list", "string": "a string", "integer": "an integer",
-              "number": "a number", "boolean": "true or false", "null": "null"}
+TYPE_WORDS = {
+    "object": "an object",
+    "array": "a list",
+    "string": "a string",
+    "integer": "an integer",
+    "number": "a number",
+    "boolean": "true or false",
+    "null": "null",
+}
 
 
 @functools.cache
@@ -108,14 +137,16 @@ def read_json(path, max_bytes: int) -> object:
         raise exc.within(file=path) from None
     try:
         text = data.decode("utf-8")
-        return json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float,
-                          object_pairs_hook=_no_duplicates)
+        return json.loads(
+            text, parse_constant=_reject_constant, parse_float=_finite_float, object_pairs_hook=_no_duplicates
+        )
     except InputError as exc:
         raise exc.within(file=path) from None
     except json.JSONDecodeError as exc:
-        raise InputError(None, f"expected JSON, got invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})",
-                         path) from None
-    except (ValueError, RecursionError) as exc:   # invalid UTF-8, integers past Python's digit limit, deep nesting
+        raise InputError(
+            None, f"expected JSON, got invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})", path
+        ) from None
+    except (ValueError, RecursionError) as exc:  # invalid UTF-8, integers past Python's digit limit, deep nesting
         raise InputError(None, f"expected UTF-8 JSON, got {exc.__class__.__name__}: {str(exc)[:100]}", path) from None
 
 
@@ -150,7 +181,7 @@ def check(value, schema: dict, path: str = "", root: dict | None = None) -> None
         ref = schema["$ref"]
         if not ref.startswith("#/$defs/"):
             raise RuntimeError(f"schema: unsupported $ref {ref!r}")
-        check(value, root["$defs"][ref[len("#/$defs/"):]], path, root)
+        check(value, root["$defs"][ref[len("#/$defs/") :]], path, root)
     desc = schema.get("description", "")
     if "type" in schema:
         types = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
@@ -166,24 +197,30 @@ def check(value, schema: dict, path: str = "", root: dict | None = None) -> None
     if "enum" in schema and not any(_same(value, e) for e in schema["enum"]):
         raise _fail(path, "one of " + ", ".join(json.dumps(e) for e in schema["enum"]), value)
     if isinstance(value, (int, float)) and not isinstance(value, bool):
-        for key, ok, word in (("minimum", lambda v, b: v >= b, ">="), ("maximum", lambda v, b: v <= b, "<="),
-                              ("exclusiveMinimum", lambda v, b: v > b, ">"),
-                              ("exclusiveMaximum", lambda v, b: v < b, "<")):
+        for key, ok, word in (
+            ("minimum", lambda v, b: v >= b, ">="),
+            ("maximum", lambda v, b: v <= b, "<="),
+            ("exclusiveMinimum", lambda v, b: v > b, ">"),
+            ("exclusiveMaximum", lambda v, b: v < b, "<"),
+        ):
             if key in schema and not ok(value, schema[key]):
                 what = "an integer" if isinstance(value, int) and "integer" in str(schema.get("type")) else "a number"
                 raise _fail(path, f"{what} {word} {schema[key]:g}" + (f" ({desc})" if desc else ""), value)
     if isinstance(value, str):
         if len(value) < schema.get("minLength", 0) or len(value) > schema.get("maxLength", math.inf):
-            raise _fail(path, f"a string of {schema.get('minLength', 0)} to {schema.get('maxLength', 'any')} "
-                              "characters", value)
+            raise _fail(
+                path, f"a string of {schema.get('minLength', 0)} to {schema.get('maxLength', 'any')} characters", value
+            )
         if "pattern" in schema and not re.search(schema["pattern"], value):
             raise _fail(path, f"a string matching {schema['pattern']}" + (f" ({desc})" if desc else ""), value)
     if isinstance(value, list):
         lo, hi = schema.get("minItems", 0), schema.get("maxItems", math.inf)
         if not lo <= len(value) <= hi:
             count = str(lo) if lo == hi else f"{lo} to {hi}"
-            raise InputError(path or "(document)", f"expected a list of {count} items"
-                                                   + (f" ({desc})" if desc else "") + f", got {len(value)} items")
+            raise InputError(
+                path or "(document)",
+                f"expected a list of {count} items" + (f" ({desc})" if desc else "") + f", got {len(value)} items",
+            )
         if "items" in schema:
             for i, item in enumerate(value):
                 check(item, schema["items"], _join(path, i), root)

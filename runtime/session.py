@@ -17,6 +17,7 @@ Faults, and what the Session does:
 - NaN/Inf, wrong shapes or dtypes, a non-rigid pose: ValueError naming the field.
 A rejected frame leaves the Session's state (`state_dict()`) exactly as it was.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -107,8 +108,11 @@ def read_npz(path, limits: dict[str, int]) -> dict[str, np.ndarray]:
             for info in infos:
                 key = info.filename.removesuffix(".npy")
                 if key not in limits or key in members:
-                    raise InputError(key, f"expected only the members {sorted(limits)} once each, got "
-                                          f"{sorted(i.filename for i in infos)[:12]}")
+                    raise InputError(
+                        key,
+                        f"expected only the members {sorted(limits)} once each, got "
+                        f"{sorted(i.filename for i in infos)[:12]}",
+                    )
                 if info.file_size > limits[key]:
                     raise InputError(key, f"expected at most {limits[key]} bytes, got {info.file_size}")
                 members[key] = info
@@ -128,8 +132,12 @@ def read_npz(path, limits: dict[str, int]) -> dict[str, np.ndarray]:
     except InputError as exc:
         raise exc.within(file=path) from None
     except Exception as exc:  # noqa: BLE001 - BadZipFile, EOFError, OSError, zlib/struct errors of a damaged archive
-        raise InputError(None, f"expected an .npz archive written by Session.save, got an unreadable file "
-                               f"({exc.__class__.__name__}: {str(exc)[:120]})", path) from None
+        raise InputError(
+            None,
+            f"expected an .npz archive written by Session.save, got an unreadable file "
+            f"({exc.__class__.__name__}: {str(exc)[:120]})",
+            path,
+        ) from None
 
 
 def _read_npy(key: str, f, limit: int) -> np.ndarray:
@@ -171,31 +179,47 @@ class Session:
     one engine and be stepped from different threads.
     """
 
-    def __init__(self, engine: InferenceEngine, rig: Rig | None = None, tracking: str = "paper",
-                 tracking_threshold: float = 0.25, confidence_decay: float = 0.6,
-                 max_time_interval: float = 2.0):
+    def __init__(
+        self,
+        engine: InferenceEngine,
+        rig: Rig | None = None,
+        tracking: str = "paper",
+        tracking_threshold: float = 0.25,
+        confidence_decay: float = 0.6,
+        max_time_interval: float = 2.0,
+    ):
         self.engine = engine
         self.num_cams = int(engine.num_cams)
         self.input_size: tuple[int, int] = (int(engine.image_size[0]), int(engine.image_size[1]))
         self.class_names = tuple(engine.class_names)
         self.rig = rig
-        self.bank = InstanceBank(InstanceBankConfig(
-            num_anchor=int(engine.num_anchor), num_temp_instances=int(engine.num_temp_instances),
-            embed_dims=int(getattr(engine, "embed_dims", 256)), num_output=min(300, int(engine.num_anchor)),
-            confidence_decay=confidence_decay, max_time_interval=max_time_interval,
-            tracking=tracking, tracking_threshold=tracking_threshold,
-        ))
+        self.bank = InstanceBank(
+            InstanceBankConfig(
+                num_anchor=int(engine.num_anchor),
+                num_temp_instances=int(engine.num_temp_instances),
+                embed_dims=int(getattr(engine, "embed_dims", 256)),
+                num_output=min(300, int(engine.num_anchor)),
+                confidence_decay=confidence_decay,
+                max_time_interval=max_time_interval,
+                tracking=tracking,
+                tracking_threshold=tracking_threshold,
+            )
+        )
         h, w = self.input_size
         self.image_wh = np.tile(np.array([[[w, h]]], dtype=np.float32), (1, self.num_cams, 1))
         if rig is not None:
             if not isinstance(rig, Rig):
                 raise TypeError(f"rig: expected a runtime.Rig, got {type(rig).__name__}")
             if len(rig.cameras) != self.num_cams:
-                raise ValueError(f"rig.cameras: expected {self.num_cams} cameras (the engine's), got {len(rig.cameras)}")
+                raise ValueError(
+                    f"rig.cameras: expected {self.num_cams} cameras (the engine's), got {len(rig.cameras)}"
+                )
             if tuple(rig.input_size) != self.input_size:
-                raise ValueError(f"rig.input_size: expected {self.input_size} (the engine's), got {tuple(rig.input_size)}")
+                raise ValueError(
+                    f"rig.input_size: expected {self.input_size} (the engine's), got {tuple(rig.input_size)}"
+                )
             self.preprocess = rig.preprocessor()
-            self.lidar2img: np.ndarray | None = rig.lidar2img()   # [K, 4, 4] float64 for the network input
+            self.lidar2img: np.ndarray | None = rig.lidar2img()  # [K, 4, 4] float64 for the network input
         else:
             self.preprocess = Preprocessor(self.num_cams, self.input_size)
             self.lidar2img = None
@@ -234,8 +258,10 @@ class Session:
         unknown = sorted(str(k) for k in state if k not in expected)
         missing = sorted(k for k in expected if k not in state)
         if unknown or missing:
-            raise InputError((unknown or missing)[0], f"expected exactly the keys of Session.state_dict(), "
-                                                      f"missing {missing}, unknown {unknown}")
+            raise InputError(
+                (unknown or missing)[0],
+                f"expected exactly the keys of Session.state_dict(), missing {missing}, unknown {unknown}",
+            )
         for key, want in (("format", STATE_FORMAT), ("version", STATE_VERSION), ("tracking", self.tracking)):
             a = _as_array(key, state[key])
             kind = "U" if isinstance(want, str) else "i"
@@ -293,12 +319,16 @@ class Session:
         pre = self.preprocess
         if frame.lidar2img is None:
             if self.lidar2img is None:
-                raise ValueError(f"lidar2img: expected [{self.num_cams}, 4, 4] float64 (the Session has no rig), got None")
+                raise ValueError(
+                    f"lidar2img: expected [{self.num_cams}, 4, 4] float64 (the Session has no rig), got None"
+                )
             return self.lidar2img.astype(np.float32)[None], pre
         l2i = _check_lidar2img(frame.lidar2img, self.num_cams)
         if self.rig is None:
-            sizes = [tuple(im.shape[:2]) if isinstance(im, np.ndarray) and im.ndim == 3 else pre.source_sizes[i]
-                     for i, im in enumerate(images)]
+            sizes = [
+                tuple(im.shape[:2]) if isinstance(im, np.ndarray) and im.ndim == 3 else pre.source_sizes[i]
+                for i, im in enumerate(images)
+            ]
             if sizes != pre.source_sizes:
                 pre = Preprocessor(self.num_cams, self.input_size, sizes)
         return (pre.augmentation_matrices() @ l2i).astype(np.float32)[None], pre
@@ -309,7 +339,9 @@ class Session:
         if not isinstance(frame, Frame):
             raise TypeError(f"frame: expected runtime.Frame, got {type(frame).__name__}")
         if not isinstance(frame.images, (list, tuple)):
-            raise ValueError(f"images: expected a list of {self.num_cams} uint8 BGR arrays, got {type(frame.images).__name__}")
+            raise ValueError(
+                f"images: expected a list of {self.num_cams} uint8 BGR arrays, got {type(frame.images).__name__}"
+            )
         images = list(frame.images)
         if len(images) != self.num_cams:
             raise ValueError(f"images: expected {self.num_cams} images (one per camera), got {len(images)}")
@@ -319,7 +351,7 @@ class Session:
         lidar2global, lidar2ego = self._pose(frame)
         projection_mat, pre = self._projection(frame, images)
         clock = perf_counter()
-        img = pre(images)                                        # validates every image first
+        img = pre(images)  # validates every image first
         timings = {"preprocess": perf_counter() - clock}
         camera_mask = pre.camera_valid.astype(np.float32)[None]  # [1, K]
 
@@ -329,11 +361,15 @@ class Session:
         host = perf_counter() - clock
         if temporal is not None:
             if bank.timestamp is not None and timestamp <= bank.timestamp:
-                warnings.warn(f"timestamp {timestamp!r} is not after the previous frame's {bank.timestamp!r}: "
-                              "the instance bank is reset", RuntimeWarning, stacklevel=2)
+                warnings.warn(
+                    f"timestamp {timestamp!r} is not after the previous frame's {bank.timestamp!r}: "
+                    "the instance bank is reset",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
                 temporal = None
             elif self.tracking == "paper" and not bool(temporal.mask[0]):
-                temporal = None                                  # gap > max_time_interval: restart tracks
+                temporal = None  # gap > max_time_interval: restart tracks
         clock = perf_counter()
         feature = self.engine.encode(img)
         timings["encoder"] = perf_counter() - clock
@@ -341,9 +377,16 @@ class Session:
         if temporal is None:
             out = self.engine.head_first(feature, projection_mat, self.image_wh, camera_mask)
         else:
-            out = self.engine.head_temporal(feature, projection_mat, self.image_wh, temporal.cached_feature,
-                                            temporal.cached_anchor, temporal.mask, temporal.time_interval,
-                                            camera_mask)
+            out = self.engine.head_temporal(
+                feature,
+                projection_mat,
+                self.image_wh,
+                temporal.cached_feature,
+                temporal.cached_anchor,
+                temporal.mask,
+                temporal.time_interval,
+                camera_mask,
+            )
         timings["head_first" if temporal is None else "head_temporal"] = perf_counter() - clock
         clock = perf_counter()
         committed = bank.commit(timestamp, lidar2global, temporal, restart=temporal is None, **out)
@@ -352,10 +395,17 @@ class Session:
         det = committed.detections
         boxes = Boxes3D(det.boxes_3d)
         return Result(
-            boxes=det.boxes_3d, scores=det.scores_3d, cls_scores=det.cls_scores, labels=det.labels_3d,
-            track_ids=det.instance_ids, timestamp=timestamp, class_names=self.class_names,
-            lidar2global=lidar2global, lidar2ego=lidar2ego,
+            boxes=det.boxes_3d,
+            scores=det.scores_3d,
+            cls_scores=det.cls_scores,
+            labels=det.labels_3d,
+            track_ids=det.instance_ids,
+            timestamp=timestamp,
+            class_names=self.class_names,
+            lidar2global=lidar2global,
+            lidar2ego=lidar2ego,
             boxes_ego=None if lidar2ego is None else boxes.transform(lidar2ego).array,
-            boxes_global=boxes.transform(lidar2global).array, first_frame=temporal is None,
+            boxes_global=boxes.transform(lidar2global).array,
+            first_frame=temporal is None,
             timings={**timings, "step": perf_counter() - started},
         )

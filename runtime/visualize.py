@@ -27,10 +27,20 @@ from .boxes import Boxes3D
 NEAR = 0.1  # metres in front of the camera where edges are clipped
 # 12 box edges and a cross on the front face (the heading), over the corner order of runtime.boxes.UNIT_CORNERS.
 EDGES = (
-    (0, 1), (1, 2), (2, 3), (3, 0),
-    (4, 5), (5, 6), (6, 7), (7, 4),
-    (0, 4), (1, 5), (2, 6), (3, 7),
-    (0, 5), (1, 4),
+    (0, 1),
+    (1, 2),
+    (2, 3),
+    (3, 0),
+    (4, 5),
+    (5, 6),
+    (6, 7),
+    (7, 4),
+    (0, 4),
+    (1, 5),
+    (2, 6),
+    (3, 7),
+    (0, 5),
+    (1, 4),
 )
 # Mosaic layout of the nuScenes camera order (F, FR, FL, B, BL, BR): left-to-right continuous rows.
 NUSCENES_LAYOUT = ((2, 0, 1), (5, 3, 4))
@@ -152,8 +162,16 @@ def draw_bev(
 
     for r in range(10, int(range_m) + 1, 10):
         cv2.circle(img, (int(centre), int(centre)), int(r * ppm), (70, 70, 70), 1, cv2.LINE_AA)
-        cv2.putText(img, f"{r} m", (int(centre + r * ppm * 0.71) + 2, int(centre - r * ppm * 0.71)),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.35, (110, 110, 110), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            f"{r} m",
+            (int(centre + r * ppm * 0.71) + 2, int(centre - r * ppm * 0.71)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.35,
+            (110, 110, 110),
+            1,
+            cv2.LINE_AA,
+        )
     ego = px([[0.0, 2.0], [-0.9, -1.5], [0.9, -1.5]]).astype(np.int32)
     cv2.fillPoly(img, [ego], (200, 200, 200), cv2.LINE_AA)
     corners = box_corners(boxes)
@@ -164,9 +182,19 @@ def draw_bev(
         front = px(corner[[0, 1], :2].mean(axis=0))
         cv2.line(img, tuple(np.round(c).astype(int)), tuple(np.round(front).astype(int)), color, 2, cv2.LINE_AA)
         if track_ids is not None:
-            cv2.putText(img, str(int(track_ids[i])), (int(c[0]) + 6, int(c[1]) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, color, 1,
-                        cv2.LINE_AA)
-    cv2.putText(img, "BEV (lidar frame, forward up)", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (200, 200, 200), 1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                str(int(track_ids[i])),
+                (int(c[0]) + 6, int(c[1]) - 6),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.4,
+                color,
+                1,
+                cv2.LINE_AA,
+            )
+    cv2.putText(
+        img, "BEV (lidar frame, forward up)", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (200, 200, 200), 1, cv2.LINE_AA
+    )
     return img
 
 
@@ -175,8 +203,9 @@ def _caption(img, text):
     cv2.putText(img, text, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
 
 
-def mosaic(camera_images: Sequence[np.ndarray], bev: np.ndarray, names: Sequence[str] | None = None,
-           tile_width: int = 640) -> np.ndarray:
+def mosaic(
+    camera_images: Sequence[np.ndarray], bev: np.ndarray, names: Sequence[str] | None = None, tile_width: int = 640
+) -> np.ndarray:
     """Camera tiles in rows (the nuScenes layout for 6 cameras, else 3 a row) with the BEV at the right."""
     k = len(camera_images)
     layout = NUSCENES_LAYOUT if k == 6 else tuple(tuple(range(r, min(r + 3, k))) for r in range(0, k, 3))
@@ -251,7 +280,9 @@ def write_video(frames: Iterable, path, fps: float = 2.0) -> int:
                 if not writer.isOpened():
                     raise ValueError(f"path: OpenCV cannot open an mp4v writer for {path}")
             if (img.shape[1], img.shape[0]) != size:
-                raise ValueError(f"frames[{i}]: expected size (W, H) = {size} as frames[0], got {(img.shape[1], img.shape[0])}")
+                raise ValueError(
+                    f"frames[{i}]: expected size (W, H) = {size} as frames[0], got {(img.shape[1], img.shape[0])}"
+                )
             writer.write(np.ascontiguousarray(img))
             count += 1
     finally:
@@ -290,7 +321,9 @@ def main(argv=None) -> int:
         if im is None:
             parser.error(f"--images: cannot read {p}")
     data = np.load(args.boxes)
-    render_frame(images, rig.source_lidar2img(), data["boxes"], data.get("track_ids"), data.get("labels"), args.out, rig.names)
+    render_frame(
+        images, rig.source_lidar2img(), data["boxes"], data.get("track_ids"), data.get("labels"), args.out, rig.names
+    )
     print(f"wrote {args.out}")
     return 0
 

@@ -17,10 +17,25 @@ NUM_FRAMES = {"A": 4, "B": 3}
 
 # The keys the host-side tests need; the FPN maps and images are never decompressed.
 _KEYS = (
-    "timestamp", "T_global", "bank_get_temp_anchor", "bank_get_mask", "bank_get_time_interval",
-    "prediction", "classification_L5", "quality_L5", "instance_id", "topk_cache_index",
-    "bank_cached_anchor", "bank_confidence", "bank_temp_confidence", "bank_instance_id",
-    "bank_prev_id", "res_boxes_3d", "res_scores_3d", "res_cls_scores", "res_labels_3d",
+    "timestamp",
+    "T_global",
+    "bank_get_temp_anchor",
+    "bank_get_mask",
+    "bank_get_time_interval",
+    "prediction",
+    "classification_L5",
+    "quality_L5",
+    "instance_id",
+    "topk_cache_index",
+    "bank_cached_anchor",
+    "bank_confidence",
+    "bank_temp_confidence",
+    "bank_instance_id",
+    "bank_prev_id",
+    "res_boxes_3d",
+    "res_scores_3d",
+    "res_cls_scores",
+    "res_labels_3d",
     "res_instance_ids",
 )
 
@@ -31,7 +46,7 @@ def require_golden() -> Path:
     return GOLDEN
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _load(set_name: str, k: int) -> dict:
     with np.load(GOLDEN / set_name / f"frame_{k}.npz") as z:
         arrays = {key: z[key] for key in _KEYS if key in z.files}

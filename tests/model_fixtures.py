@@ -1,4 +1,5 @@
 """Golden weights and models for the model-level tests (read from ../shared in place)."""
+
 from __future__ import annotations
 
 import functools
@@ -33,8 +34,9 @@ def golden_model(set_name: str, deformable_impl: str = "custom", strict_border: 
     import export
 
     torch.set_num_threads(1)
-    cfg = export.Sparse4DConfig(image_size=image_size(set_name), deformable_impl=deformable_impl,
-                                strict_border=strict_border)
+    cfg = export.Sparse4DConfig(
+        image_size=image_size(set_name), deformable_impl=deformable_impl, strict_border=strict_border
+    )
     model = export.build_model(cfg)
     export.load_checkpoint(model, golden_state_dict())
     return model

@@ -1,4 +1,5 @@
 """runtime.atomic: a file is replaced whole or not at all."""
+
 import json
 
 import pytest
@@ -12,7 +13,7 @@ def test_block_that_succeeds_replaces_the_file_and_leaves_no_temporary(tmp_path)
     with atomic_path(target) as tmp:
         assert tmp.parent == target.parent and tmp.name.startswith(".out.json.tmp")
         tmp.write_text("new")
-        assert target.read_text() == "old"          # not yet replaced inside the block
+        assert target.read_text() == "old"  # not yet replaced inside the block
     assert target.read_text() == "new"
     assert sorted(p.name for p in target.parent.iterdir()) == ["out.json"]
 

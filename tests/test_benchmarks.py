@@ -5,6 +5,7 @@ finite ratios, versions), the timing proxies do not change what a Session comput
 export cache is reused, and bad options fail before any work. Nothing here asserts a
 timing: the machines are shared and noisy.
 """
+
 from __future__ import annotations
 
 import json
@@ -24,9 +25,18 @@ except FileNotFoundError as exc:  # a source checkout without `pip install .`
 from benchmarks import dfa, fps  # noqa: E402
 
 SIZE = "64x192"
-FRAMES, WARMUP, RESET_EVERY = 3, 1, 2          # timed frames 0 and 2 are first frames, 1 is temporal
-TIMED_STAGES = ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame",
-                "frame_first", "frame_temporal")
+FRAMES, WARMUP, RESET_EVERY = 3, 1, 2  # timed frames 0 and 2 are first frames, 1 is temporal
+TIMED_STAGES = (
+    "preprocess",
+    "encoder",
+    "head_first",
+    "head_temporal",
+    "host",
+    "glue",
+    "frame",
+    "frame_first",
+    "frame_temporal",
+)
 STAT_KEYS = ("median_ms", "p90_ms", "mean_ms", "min_ms", "max_ms", "n", "samples_ms")
 
 
@@ -50,11 +60,35 @@ def fps_cache(model_cache, small_model_dir):
 def fps_run(bench_dir, fps_cache):
     """One sparse4d-fps run of all three contenders (plus a small --dfa), its JSON and plot."""
     out, png = bench_dir / "fps.json", bench_dir / "fps.png"
-    rc = fps.main(["--image-size", SIZE, "--frames", str(FRAMES), "--warmup", str(WARMUP),
-                   "--reset-every", str(RESET_EVERY), "--threads", "2", "--cache-dir", str(fps_cache),
-                   "--json", str(out), "--plot", str(png),
-                   "--dfa", "--dfa-anchors", "40", "--dfa-iters", "2", "--dfa-warmup", "1",
-                   "--dfa-contenders", "ort-kernel,torch-op"])
+    rc = fps.main(
+        [
+            "--image-size",
+            SIZE,
+            "--frames",
+            str(FRAMES),
+            "--warmup",
+            str(WARMUP),
+            "--reset-every",
+            str(RESET_EVERY),
+            "--threads",
+            "2",
+            "--cache-dir",
+            str(fps_cache),
+            "--json",
+            str(out),
+            "--plot",
+            str(png),
+            "--dfa",
+            "--dfa-anchors",
+            "40",
+            "--dfa-iters",
+            "2",
+            "--dfa-warmup",
+            "1",
+            "--dfa-contenders",
+            "ort-kernel,torch-op",
+        ]
+    )
     assert rc == 0
     return json.loads(out.read_text()), png
 
@@ -67,6 +101,7 @@ def dfa_run(bench_dir):
 
 
 # ------------------------------------------------------------------------------- fps
+
 
 def test_fps_json_has_every_stage_of_every_contender_with_positive_latencies(fps_run):
     res, _ = fps_run
@@ -147,7 +182,7 @@ def test_fps_plot_is_a_png_of_the_breakdown(fps_run):
     _, png = fps_run
     img = cv2.imread(str(png))
     assert img is not None and img.shape[2] == 3 and img.shape[1] == 1400
-    assert (img < 250).any()                    # something was drawn on the white canvas
+    assert (img < 250).any()  # something was drawn on the white canvas
 
 
 def test_fps_with_dfa_embeds_the_micro_benchmark(fps_run):
@@ -158,13 +193,28 @@ def test_fps_with_dfa_embeds_the_micro_benchmark(fps_run):
 
 def test_fps_second_run_reuses_the_cached_exports(fps_run, bench_dir, fps_cache):
     out = bench_dir / "fps_again.json"
-    rc = fps.main(["--image-size", SIZE, "--frames", "1", "--warmup", "0", "--threads", "2",
-                   "--contenders", "ort-custom,ort-gridsample", "--cache-dir", str(fps_cache),
-                   "--json", str(out)])
+    rc = fps.main(
+        [
+            "--image-size",
+            SIZE,
+            "--frames",
+            "1",
+            "--warmup",
+            "0",
+            "--threads",
+            "2",
+            "--contenders",
+            "ort-custom,ort-gridsample",
+            "--cache-dir",
+            str(fps_cache),
+            "--json",
+            str(out),
+        ]
+    )
     assert rc == 0
     res = json.loads(out.read_text())
     assert res["exports"]["custom"]["cached"] is True and res["exports"]["gridsample"]["cached"] is True
-    assert res["targets"][0]["verdict"] == "n/a"     # no torch contender: no ratio against it
+    assert res["targets"][0]["verdict"] == "n/a"  # no torch contender: no ratio against it
 
 
 def test_fps_reused_the_custom_export_and_made_the_gridsample_one(fps_run, small_model_dir):
@@ -188,8 +238,9 @@ def test_frame_stages_are_the_session_timings_plus_glue(small_model_dir):
         stages = fps.frame_stages(result)
         assert stages["frame"] == result.timings["step"]
         assert all(stages[s] == result.timings[s] for s in ("preprocess", "encoder", head, "host"))
-        assert stages["glue"] == pytest.approx(stages["frame"] - sum(result.timings[s] for s in
-                                                                   ("preprocess", "encoder", head, "host")))
+        assert stages["glue"] == pytest.approx(
+            stages["frame"] - sum(result.timings[s] for s in ("preprocess", "encoder", head, "host"))
+        )
         assert all(v > 0 for v in stages.values())
 
 
@@ -198,7 +249,7 @@ def test_frames_fall_back_to_noise_at_the_source_size_without_the_synthetic_modu
 
     from runtime.rig import nuscenes_default_rig
 
-    monkeypatch.setitem(sys.modules, "runtime.sim.world", None)      # the import now fails
+    monkeypatch.setitem(sys.modules, "runtime.sim.world", None)  # the import now fails
     frames, source = fps.make_frames(nuscenes_default_rig(input_size=(64, 192)), 2, seed=0, progress=lambda m: None)
     assert source == "random-noise" and len(frames) == 2
     assert all(im.shape == (900, 1600, 3) and im.dtype == np.uint8 for im in frames[0].images)
@@ -214,6 +265,7 @@ def test_fps_rejects_bad_options_before_any_work(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------- dfa
+
 
 def test_dfa_json_has_every_contender_with_positive_latencies_and_small_differences(dfa_run):
     res = dfa_run
@@ -244,13 +296,15 @@ def test_dfa_json_has_realistic_locations_and_the_kernel_traffic(dfa_run):
     assert (c["anchors"], c["points"], c["cams"], c["levels"], c["channels"], c["groups"]) == (50, 13, 6, 4, 256, 8)
     assert c["feature_shapes"] == [[64, 176], [32, 88], [16, 44], [8, 22]]
     assert c["ort_spinning"] is False and res["contention"]["wall_s"] > 0
-    assert 0.02 < res["inside_share"] < 0.9         # the rig sees some, never all, key points
+    assert 0.02 < res["inside_share"] < 0.9  # the rig sees some, never all, key points
     b = res["bandwidth"]
     valid = round(res["inside_share"] * 50 * 13 * 6)
     assert b["valid_samples"] == valid
     assert b["feature_bytes"] == valid * 4 * 4 * 256 * 4
     assert b["total_bytes"] == b["feature_bytes"] + b["weight_bytes"] + b["location_bytes"] + b["output_bytes"]
-    assert 0 < b["unique_feature_rows"] <= valid * 4 * 4 and b["unique_feature_bytes"] == b["unique_feature_rows"] * 1024
+    assert (
+        0 < b["unique_feature_rows"] <= valid * 4 * 4 and b["unique_feature_bytes"] == b["unique_feature_rows"] * 1024
+    )
     assert positive(b["implied_gbps"]) and positive(b["memcpy"]["traffic_gbps"]) and positive(b["memcpy"]["copy_gbps"])
     env = res["environment"]
     assert env["cpu_model"] and env["threads"] == 2
@@ -266,7 +320,7 @@ def test_dfa_official_loop_matches_the_torch_op_inside_the_image():
     shapes = ((8, 12), (4, 6))
     K, A, P, G, C = 2, 5, 3, 2, 8
     feat = rng.standard_normal((1, K * sum(h * w for h, w in shapes), C), dtype=np.float32)
-    loc = rng.uniform(0.05, 0.95, (1, A, P, K, 2)).astype(np.float32)   # inside: no border difference
+    loc = rng.uniform(0.05, 0.95, (1, A, P, K, 2)).astype(np.float32)  # inside: no border difference
     w = rng.uniform(0, 1, (1, A, P, K, len(shapes), G)).astype(np.float32)
     spatial, start = feature_layout(K, shapes)
     want = deformable_aggregation(torch.from_numpy(feat), spatial, start, torch.from_numpy(loc), torch.from_numpy(w))
@@ -274,10 +328,11 @@ def test_dfa_official_loop_matches_the_torch_op_inside_the_image():
     maps, offset = [[] for _ in range(K)], 0
     for h, wd in shapes:
         for cam in range(K):
-            maps[cam].append(per_cam[:, cam, offset:offset + h * wd].reshape(1, h, wd, C).permute(0, 3, 1, 2))
+            maps[cam].append(per_cam[:, cam, offset : offset + h * wd].reshape(1, h, wd, C).permute(0, 3, 1, 2))
         offset += h * wd
-    got = dfa.official_torch_aggregation(maps, torch.from_numpy(loc),
-                                         torch.from_numpy(np.ascontiguousarray(w.transpose(0, 1, 3, 4, 2, 5))))
+    got = dfa.official_torch_aggregation(
+        maps, torch.from_numpy(loc), torch.from_numpy(np.ascontiguousarray(w.transpose(0, 1, 3, 4, 2, 5)))
+    )
     np.testing.assert_allclose(got.numpy(), want.numpy(), rtol=1e-5, atol=1e-5)
 
 

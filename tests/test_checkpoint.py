@@ -1,7 +1,7 @@
 """Checkpoint loading: official key names, clear errors naming the key, training-only keys ignored."""
+
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch", reason="checkpoint loading needs the export extra (torch)")
@@ -14,8 +14,10 @@ SMALL = export.Sparse4DConfig(image_size=(64, 192))
 
 def random_state_dict(model) -> dict:
     g = torch.Generator().manual_seed(0)
-    return {k: (torch.randn(v.shape, generator=g) if v.is_floating_point() else v.clone())
-            for k, v in model.state_dict().items()}
+    return {
+        k: (torch.randn(v.shape, generator=g) if v.is_floating_point() else v.clone())
+        for k, v in model.state_dict().items()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -55,11 +57,14 @@ def test_loads_dict_of_numpy_arrays(model_and_sd):
     torch.testing.assert_close(model.head.fc_after.weight, sd["head.fc_after.weight"])
 
 
-@pytest.mark.parametrize("change, pattern", [
-    ("remove", r"missing key 'head.layers.7.weights_fc.bias'"),
-    ("extra", r"unexpected key 'head.layers.99.foo'"),
-    ("shape", r"shape mismatch for 'head.anchor_encoder.pos_fc.0.weight': expected \(128, 3\), got \(128, 4\)"),
-])
+@pytest.mark.parametrize(
+    "change, pattern",
+    [
+        ("remove", r"missing key 'head.layers.7.weights_fc.bias'"),
+        ("extra", r"unexpected key 'head.layers.99.foo'"),
+        ("shape", r"shape mismatch for 'head.anchor_encoder.pos_fc.0.weight': expected \(128, 3\), got \(128, 4\)"),
+    ],
+)
 def test_bad_checkpoint_names_the_key(model_and_sd, change, pattern):
     model, sd = model_and_sd
     sd = dict(sd)

@@ -1,4 +1,5 @@
 """Model presets (export.config) and how sparse4d-export picks its config."""
+
 from __future__ import annotations
 
 import pytest
@@ -12,8 +13,13 @@ from export.config import PRESETS, Sparse4DConfig, preset, resolve_config  # noq
 def test_official_preset_is_the_dataclass_default():
     assert preset("r50-256x704") == Sparse4DConfig()
     cfg = Sparse4DConfig()
-    assert (cfg.name, cfg.image_size, cfg.embed_dims, cfg.num_anchor, cfg.num_temp_instances) == \
-        ("r50-256x704", (256, 704), 256, 900, 600)
+    assert (cfg.name, cfg.image_size, cfg.embed_dims, cfg.num_anchor, cfg.num_temp_instances) == (
+        "r50-256x704",
+        (256, 704),
+        256,
+        900,
+        600,
+    )
     assert cfg.backbone_channels == (256, 512, 1024, 2048)
 
 
@@ -21,7 +27,7 @@ def test_tiny_preset_values():
     cfg = preset("tiny")
     assert cfg.image_size == (128, 352) and cfg.strides == (8, 16, 32)
     assert cfg.embed_dims == 128 and cfg.num_groups == 4
-    assert (cfg.num_anchor, cfg.num_temp_instances) == (240, 160)       # 2:1 as the official 600:300
+    assert (cfg.num_anchor, cfg.num_temp_instances) == (240, 160)  # 2:1 as the official 600:300
     assert (cfg.num_decoder, cfg.num_single_frame_decoder) == (3, 1)
     assert cfg.backbone_block == "basic" and cfg.backbone_channels == (64, 128, 256)
     assert cfg.feature_shapes == ((16, 44), (8, 22), (4, 11))
@@ -43,8 +49,9 @@ def test_every_preset_builds_and_runs_a_frame(name):
         feat = model.encode(torch.zeros(1, cfg.num_cams, 3, h, w))
         assert feat.shape == (1, cfg.num_feature_rows, cfg.embed_dims)
         pm = torch.eye(4).expand(1, cfg.num_cams, 4, 4)
-        out = model.head(feat, pm, torch.tensor([w, h], dtype=torch.float32).expand(1, cfg.num_cams, 2),
-                         torch.tensor([0.5]))
+        out = model.head(
+            feat, pm, torch.tensor([w, h], dtype=torch.float32).expand(1, cfg.num_cams, 2), torch.tensor([0.5])
+        )
     assert out["anchor"].shape == (1, cfg.num_anchor, 11)
     assert out["instance_feature"].shape == (1, cfg.num_anchor, cfg.embed_dims)
 

@@ -4,6 +4,7 @@ Each test builds a one-node ONNX model, runs it with onnxruntime and the library
 `runtime._custom_ops.custom_op_library()`, and checks it against a float64 numpy loop
 written here from spec §7.3 (and, where it exists, the torch op in export/ops.py).
 """
+
 from __future__ import annotations
 
 import functools
@@ -27,24 +28,30 @@ except FileNotFoundError as exc:  # a source checkout without `pip install .`
     pytest.skip(f"custom-op library not built: {exc}", allow_module_level=True)
 
 INPUT_NAMES = ("mc_ms_feat", "spatial_shape", "scale_start_index", "sampling_location", "weights")
-ONNX_TYPES = {np.float32: TensorProto.FLOAT, np.float64: TensorProto.DOUBLE,
-              np.int32: TensorProto.INT32, np.int64: TensorProto.INT64}
+ONNX_TYPES = {
+    np.float32: TensorProto.FLOAT,
+    np.float64: TensorProto.DOUBLE,
+    np.int32: TensorProto.INT32,
+    np.int64: TensorProto.INT64,
+}
 
 
 # ---------------------------------------------------------------------------- helpers
 
+
 def make_model(types, symbolic=False):
     """One DeformableAggregation node; `types` are the numpy dtypes of the five inputs."""
-    shapes = ([["bs", "F", "C"], None, None, ["bs", "A", "P", "K", 2], None] if symbolic else [None] * 5)
+    shapes = [["bs", "F", "C"], None, None, ["bs", "A", "P", "K", 2], None] if symbolic else [None] * 5
     inputs = [helper.make_tensor_value_info(n, ONNX_TYPES[t], s) for n, t, s in zip(INPUT_NAMES, types, shapes)]
     output = helper.make_tensor_value_info("output", TensorProto.FLOAT, None)
     node = helper.make_node("DeformableAggregation", list(INPUT_NAMES), ["output"], domain="sparse4d")
     graph = helper.make_graph([node], "deformable_aggregation", inputs, [output])
-    return helper.make_model(graph, ir_version=8, opset_imports=[helper.make_opsetid("", 17),
-                                                                 helper.make_opsetid("sparse4d", 1)])
+    return helper.make_model(
+        graph, ir_version=8, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("sparse4d", 1)]
+    )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def session(types=(np.float32, np.int32, np.int32, np.float32, np.float32), threads=1, symbolic=False):
     options = ort.SessionOptions()
     options.register_custom_ops_library(LIBRARY)
@@ -80,8 +87,12 @@ def reference(feat, spatial_shape, start, loc, weights):
                         x0, y0 = math.floor(x), math.floor(y)
                         lx, ly = x - x0, y - y0
                         val = np.zeros(C)
-                        for yi, xi, cw in ((y0, x0, (1 - ly) * (1 - lx)), (y0, x0 + 1, (1 - ly) * lx),
-                                           (y0 + 1, x0, ly * (1 - lx)), (y0 + 1, x0 + 1, ly * lx)):
+                        for yi, xi, cw in (
+                            (y0, x0, (1 - ly) * (1 - lx)),
+                            (y0, x0 + 1, (1 - ly) * lx),
+                            (y0 + 1, x0, ly * (1 - lx)),
+                            (y0 + 1, x0 + 1, ly * lx),
+                        ):
                             if 0 <= xi < W and 0 <= yi < H:
                                 val += cw * feat[b, int(start[cam, lvl]) + yi * W + xi]
                         out[b, a] += np.repeat(weights[b, a, p, cam, lvl].astype(np.float64), C // G) * val
@@ -98,8 +109,21 @@ def torch_reference(inputs):
     return fn(*(torch.from_numpy(np.ascontiguousarray(x)) for x in inputs)).numpy()
 
 
-def make_inputs(rng, bs=1, K=2, L=2, C=64, G=8, A=6, P=4, level_shapes=None, index_dtype=np.int32,
-                lo=-0.25, hi=1.25, shuffled_layout=False):
+def make_inputs(
+    rng,
+    bs=1,
+    K=2,
+    L=2,
+    C=64,
+    G=8,
+    A=6,
+    P=4,
+    level_shapes=None,
+    index_dtype=np.int32,
+    lo=-0.25,
+    hi=1.25,
+    shuffled_layout=False,
+):
     """Random op inputs. level_shapes: [K][L] (H, W); default random per camera and level.
 
     With shuffled_layout the (camera, level) blocks of mc_ms_feat are stored in a random
@@ -121,15 +145,21 @@ def make_inputs(rng, bs=1, K=2, L=2, C=64, G=8, A=6, P=4, level_shapes=None, ind
     loc = rng.uniform(lo, hi, (bs, A, P, K, 2)).astype(np.float32)
     logits = rng.standard_normal((bs, A, P, K, L, G))
     weights = np.exp(logits) / np.exp(logits).sum(axis=(2, 3, 4), keepdims=True)  # softmax as in §4.5
-    return [feat, spatial_shape.astype(index_dtype), start.reshape(K, L).astype(index_dtype), loc,
-            weights.astype(np.float32)]
+    return [
+        feat,
+        spatial_shape.astype(index_dtype),
+        start.reshape(K, L).astype(index_dtype),
+        loc,
+        weights.astype(np.float32),
+    ]
 
 
 # ------------------------------------------------------------------------ correctness
 
 CASES = {
-    "target_layout_small_maps": dict(bs=1, K=6, L=4, C=256, G=8, A=5, P=13,
-                                     level_shapes=[[(8, 22), (4, 11), (2, 6), (1, 3)]] * 6),
+    "target_layout_small_maps": dict(
+        bs=1, K=6, L=4, C=256, G=8, A=5, P=13, level_shapes=[[(8, 22), (4, 11), (2, 6), (1, 3)]] * 6
+    ),
     "C64_K3_bs2_per_camera_levels": dict(bs=2, K=3, L=2, C=64, G=4, A=7, P=3),
     "C96_K1_G3": dict(bs=1, K=1, L=3, C=96, G=3, A=9, P=5),
     "C96_G12_bs2_K1_L1": dict(bs=2, K=1, L=1, C=96, G=12, A=4, P=2),
@@ -166,14 +196,21 @@ def test_mixed_int32_shape_and_int64_start_index():
     np.testing.assert_allclose(run_op(inputs), reference(*inputs), rtol=1e-5, atol=1e-5)
 
 
-BORDER = np.array([
-    0.0, -0.0, 1.0,                                            # on the border: dropped
-    np.nextafter(np.float32(0), np.float32(-1)),              # just outside
-    np.nextafter(np.float32(1), np.float32(2)),
-    np.nextafter(np.float32(0), np.float32(1)),               # just inside: kept
-    np.nextafter(np.float32(1), np.float32(0)),
-    0.5, 1e-3, 1 - 1e-3,
-], dtype=np.float32)
+BORDER = np.array(
+    [
+        0.0,
+        -0.0,
+        1.0,  # on the border: dropped
+        np.nextafter(np.float32(0), np.float32(-1)),  # just outside
+        np.nextafter(np.float32(1), np.float32(2)),
+        np.nextafter(np.float32(0), np.float32(1)),  # just inside: kept
+        np.nextafter(np.float32(1), np.float32(0)),
+        0.5,
+        1e-3,
+        1 - 1e-3,
+    ],
+    dtype=np.float32,
+)
 
 
 def test_border_locations_follow_the_strict_open_interval():
@@ -181,8 +218,8 @@ def test_border_locations_follow_the_strict_open_interval():
     K, L = 2, 2
     inputs = make_inputs(rng, K=K, L=L, C=32, G=4, A=len(BORDER), P=len(BORDER))
     loc = np.empty_like(inputs[3])
-    loc[..., 0] = BORDER[None, :, None, None]   # u varies over anchors
-    loc[..., 1] = BORDER[None, None, :, None]   # v varies over points
+    loc[..., 0] = BORDER[None, :, None, None]  # u varies over anchors
+    loc[..., 1] = BORDER[None, None, :, None]  # v varies over points
     inputs[3] = loc
     out = run_op(inputs)
     np.testing.assert_allclose(out, reference(*inputs), rtol=1e-5, atol=1e-5)
@@ -207,16 +244,15 @@ def test_nan_and_inf_locations_contribute_nothing(bad):
     inputs = make_inputs(rng, bs=2, K=3, L=2, C=32, G=4, A=10, P=6, lo=0.05, hi=0.95)
     loc = inputs[3].copy()
     hit = rng.random(loc.shape[:-1]) < 0.3
-    which = rng.integers(0, 2, size=hit.shape)      # poison u or v
+    which = rng.integers(0, 2, size=hit.shape)  # poison u or v
     loc[..., 0][hit & (which == 0)] = bad
     loc[..., 1][hit & (which == 1)] = bad
     dropped = loc.copy()
-    dropped[hit] = -1.0                             # the same samples, plainly outside
+    dropped[hit] = -1.0  # the same samples, plainly outside
     out = run_op([inputs[0], inputs[1], inputs[2], loc, inputs[4]])
     assert np.all(np.isfinite(out))
     assert np.array_equal(out, run_op([inputs[0], inputs[1], inputs[2], dropped, inputs[4]]))
-    np.testing.assert_allclose(out, reference(inputs[0], inputs[1], inputs[2], loc, inputs[4]),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out, reference(inputs[0], inputs[1], inputs[2], loc, inputs[4]), rtol=1e-5, atol=1e-5)
 
 
 def test_huge_finite_locations_are_outside_and_read_nothing():
@@ -229,8 +265,19 @@ def test_huge_finite_locations_are_outside_and_read_nothing():
 
 def test_mostly_outside_samples_match_reference():
     rng = np.random.default_rng(9)
-    inputs = make_inputs(rng, bs=1, K=6, L=4, C=64, G=8, A=40, P=13,
-                         level_shapes=[[(8, 22), (4, 11), (2, 6), (1, 3)]] * 6, lo=1.0, hi=40.0)
+    inputs = make_inputs(
+        rng,
+        bs=1,
+        K=6,
+        L=4,
+        C=64,
+        G=8,
+        A=40,
+        P=13,
+        level_shapes=[[(8, 22), (4, 11), (2, 6), (1, 3)]] * 6,
+        lo=1.0,
+        hi=40.0,
+    )
     loc = inputs[3]
     inside = rng.random(loc.shape[:-1]) < 0.005
     loc[inside] = rng.uniform(0.01, 0.99, (int(inside.sum()), 2)).astype(np.float32)
@@ -262,8 +309,19 @@ def test_output_row_is_zeroed_by_the_kernel_between_runs():
 def test_bitwise_identical_for_1_and_2_threads_at_target_sizes():
     rng = np.random.default_rng(12)
     # A=900, P=13, K=6, L=4, C=256, G=8 with maps a quarter of the 256x704 input's.
-    inputs = make_inputs(rng, bs=1, K=6, L=4, C=256, G=8, A=900, P=13,
-                         level_shapes=[[(16, 44), (8, 22), (4, 11), (2, 6)]] * 6, lo=-0.5, hi=1.5)
+    inputs = make_inputs(
+        rng,
+        bs=1,
+        K=6,
+        L=4,
+        C=256,
+        G=8,
+        A=900,
+        P=13,
+        level_shapes=[[(16, 44), (8, 22), (4, 11), (2, 6)]] * 6,
+        lo=-0.5,
+        hi=1.5,
+    )
     one = run_op(inputs, threads=1)
     two = run_op(inputs, threads=2)
     assert np.abs(one).max() > 0
@@ -278,9 +336,20 @@ def test_output_shape_is_inferred_from_symbolic_inputs():
 
 # ---------------------------------------------------------------- malformed inputs
 
+
 def _valid(index_dtype=np.int32):
-    return make_inputs(np.random.default_rng(13), bs=1, K=2, L=2, C=16, G=4, A=3, P=2,
-                       level_shapes=[[(4, 5), (2, 3)], [(4, 5), (2, 3)]], index_dtype=index_dtype)
+    return make_inputs(
+        np.random.default_rng(13),
+        bs=1,
+        K=2,
+        L=2,
+        C=16,
+        G=4,
+        A=3,
+        P=2,
+        level_shapes=[[(4, 5), (2, 3)], [(4, 5), (2, 3)]],
+        index_dtype=index_dtype,
+    )
 
 
 def _with(i, value, index_dtype=np.int32):
@@ -293,39 +362,63 @@ BIG = np.iinfo(np.int64).max // 2
 MALFORMED = {
     "feat_rank_2": (lambda: _with(0, lambda x: x[0]), r"'mc_ms_feat' must have shape \[bs, F, C\].*got \[52, 16\]"),
     "spatial_shape_rank_2": (lambda: _with(1, lambda x: x[:, :, 0]), r"'spatial_shape' must have shape \[K, L, 2\]"),
-    "spatial_shape_last_dim_3": (lambda: _with(1, lambda x: np.concatenate([x, x[..., :1]], -1)),
-                                 r"'spatial_shape' must have shape \[K, L, 2\] = \[K, L, 2\], got \[2, 2, 3\]"),
-    "start_index_wrong_L": (lambda: _with(2, lambda x: x[:, :1]),
-                            r"'scale_start_index' must have shape \[K, L\] = \[2, 2\], got \[2, 1\]"),
+    "spatial_shape_last_dim_3": (
+        lambda: _with(1, lambda x: np.concatenate([x, x[..., :1]], -1)),
+        r"'spatial_shape' must have shape \[K, L, 2\] = \[K, L, 2\], got \[2, 2, 3\]",
+    ),
+    "start_index_wrong_L": (
+        lambda: _with(2, lambda x: x[:, :1]),
+        r"'scale_start_index' must have shape \[K, L\] = \[2, 2\], got \[2, 1\]",
+    ),
     "location_rank_4": (lambda: _with(3, lambda x: x[0]), r"'sampling_location' must have shape \[bs, A, P, K, 2\]"),
-    "location_wrong_K": (lambda: _with(3, lambda x: x[:, :, :, :1]),
-                         r"'sampling_location' must have shape .* = \[1, A, P, 2, 2\], got \[1, 3, 2, 1, 2\]"),
-    "location_bs_mismatch": (lambda: _with(3, lambda x: np.concatenate([x, x])),
-                             r"'sampling_location' .* = \[1, A, P, 2, 2\], got \[2, 3, 2, 2, 2\]"),
-    "weights_bs_mismatch": (lambda: _with(4, lambda x: np.concatenate([x, x])),
-                            r"'weights' must have shape \[bs, A, P, K, L, G\] = \[1, 3, 2, 2, 2, G\], got \[2, "),
+    "location_wrong_K": (
+        lambda: _with(3, lambda x: x[:, :, :, :1]),
+        r"'sampling_location' must have shape .* = \[1, A, P, 2, 2\], got \[1, 3, 2, 1, 2\]",
+    ),
+    "location_bs_mismatch": (
+        lambda: _with(3, lambda x: np.concatenate([x, x])),
+        r"'sampling_location' .* = \[1, A, P, 2, 2\], got \[2, 3, 2, 2, 2\]",
+    ),
+    "weights_bs_mismatch": (
+        lambda: _with(4, lambda x: np.concatenate([x, x])),
+        r"'weights' must have shape \[bs, A, P, K, L, G\] = \[1, 3, 2, 2, 2, G\], got \[2, ",
+    ),
     "weights_wrong_A": (lambda: _with(4, lambda x: x[:, :2]), r"'weights' .* got \[1, 2, 2, 2, 2, 4\]"),
     "weights_wrong_P": (lambda: _with(4, lambda x: x[:, :, :1]), r"'weights' .* got \[1, 3, 1, 2, 2, 4\]"),
     "weights_wrong_L": (lambda: _with(4, lambda x: x[:, :, :, :, :1]), r"'weights' .* got \[1, 3, 2, 2, 1, 4\]"),
     "weights_rank_5": (lambda: _with(4, lambda x: x[..., 0]), r"'weights' must have shape"),
-    "C_not_divisible_by_G": (lambda: _with(4, lambda x: np.concatenate([x, x[..., :1]], -1)),
-                             r"C must be divisible by the group count G .* got C=16 and G=5"),
+    "C_not_divisible_by_G": (
+        lambda: _with(4, lambda x: np.concatenate([x, x[..., :1]], -1)),
+        r"C must be divisible by the group count G .* got C=16 and G=5",
+    ),
     "G_zero": (lambda: _with(4, lambda x: x[..., :0]), r"group count G \(last dim\) > 0"),
-    "start_index_one_row_past_end": (lambda: _with(2, lambda x: x + np.array([[0, 0], [0, 1]], x.dtype)),
-                                     r"'scale_start_index' \[1, 1\] must satisfy 0 <= start and start \+ H\*W <= F = 52 "
-                                     r"\(rows of 'mc_ms_feat'\), got start = 47 with \(H, W\) = \(2, 3\)"),
+    "start_index_one_row_past_end": (
+        lambda: _with(2, lambda x: x + np.array([[0, 0], [0, 1]], x.dtype)),
+        r"'scale_start_index' \[1, 1\] must satisfy 0 <= start and start \+ H\*W <= F = 52 "
+        r"\(rows of 'mc_ms_feat'\), got start = 47 with \(H, W\) = \(2, 3\)",
+    ),
     "start_index_negative": (lambda: _with(2, lambda x: x - 1), r"'scale_start_index' \[0, 0\] .* got start = -1"),
     "start_index_huge_int64": (lambda: _with(2, lambda x: x + BIG, np.int64), r"'scale_start_index' \[0, 0\]"),
-    "shape_zero": (lambda: _with(1, lambda x: x * np.array([1, 0], x.dtype)),
-                   r"'spatial_shape' \[0, 0\] must hold \(H, W\) with 1 <= H, W <= 2147483647, got \(4, 0\)"),
-    "shape_negative": (lambda: _with(1, lambda x: np.where(np.arange(4).reshape(2, 2, 1) == 3, -x, x)),
-                       r"'spatial_shape' \[1, 1\] must hold \(H, W\) .* got \(-2, -3\)"),
-    "shape_overflowing_int64": (lambda: _with(1, lambda x: np.full_like(x, 2**33), np.int64),
-                                r"'spatial_shape' \[0, 0\] must hold \(H, W\)"),
-    "shape_product_past_end": (lambda: _with(1, lambda x: np.full_like(x, 2**31 - 1), np.int64),
-                               r"'scale_start_index' \[0, 0\] must satisfy"),
-    "index_as_float": (lambda: _with(2, lambda x: x.astype(np.float32)),
-                       r"'scale_start_index' must be int32 or int64, got ONNX element type 1"),
+    "shape_zero": (
+        lambda: _with(1, lambda x: x * np.array([1, 0], x.dtype)),
+        r"'spatial_shape' \[0, 0\] must hold \(H, W\) with 1 <= H, W <= 2147483647, got \(4, 0\)",
+    ),
+    "shape_negative": (
+        lambda: _with(1, lambda x: np.where(np.arange(4).reshape(2, 2, 1) == 3, -x, x)),
+        r"'spatial_shape' \[1, 1\] must hold \(H, W\) .* got \(-2, -3\)",
+    ),
+    "shape_overflowing_int64": (
+        lambda: _with(1, lambda x: np.full_like(x, 2**33), np.int64),
+        r"'spatial_shape' \[0, 0\] must hold \(H, W\)",
+    ),
+    "shape_product_past_end": (
+        lambda: _with(1, lambda x: np.full_like(x, 2**31 - 1), np.int64),
+        r"'scale_start_index' \[0, 0\] must satisfy",
+    ),
+    "index_as_float": (
+        lambda: _with(2, lambda x: x.astype(np.float32)),
+        r"'scale_start_index' must be int32 or int64, got ONNX element type 1",
+    ),
 }
 
 
@@ -342,6 +435,7 @@ def test_float64_features_are_rejected_by_the_type_constraint():
 
 
 # ---------------------------------------------------------------------- the locator
+
 
 def test_custom_op_library_is_an_absolute_existing_path():
     path = _custom_ops.custom_op_library()

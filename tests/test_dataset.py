@@ -6,6 +6,7 @@ here with scipy's rotations, independently of the reader. The devkit test loads 
 dataset with nuscenes-devkit's NuScenes class in its venv and compares samples, GT, velocities
 and the pixels of the projected box centres.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -32,8 +33,8 @@ ORIGIN = np.array([100.0, 200.0])  # the ego starts here; objects are placed aro
 INSTANCES = {
     "car": ("vehicle.car", [(12.0, 2.0), (14.0, 2.5), (16.0, 3.0)], 40),
     "ped": ("human.pedestrian.adult", [(8.0, -3.0), (8.5, -3.0), None], 5),
-    "bus": ("vehicle.bus.rigid", [None, (25.0, -6.0), None], 12),          # one annotation: no velocity
-    "dog": ("animal", [(6.0, 4.0), (6.0, 4.0), (6.0, 4.0)], 3),            # outside the 10 classes
+    "bus": ("vehicle.bus.rigid", [None, (25.0, -6.0), None], 12),  # one annotation: no velocity
+    "dog": ("animal", [(6.0, 4.0), (6.0, 4.0), (6.0, 4.0)], 3),  # outside the 10 classes
     "cone": ("movable_object.trafficcone", [(-5.0, 1.0), (-5.0, 1.0), (-5.0, 1.0)], 9),
     "truck": ("vehicle.truck", [(20.0, 8.0)] * 3, 30),
     "digger": ("vehicle.construction", [(-12.0, -8.0)] * 3, 15),
@@ -41,7 +42,7 @@ INSTANCES = {
     "barrier": ("movable_object.barrier", [(5.0, -6.0)] * 3, 7),
     "moto": ("vehicle.motorcycle", [(10.0, 6.0), (11.0, 6.0), (12.0, 6.0)], 6),
     "bike": ("vehicle.bicycle", [(-8.0, 5.0), (-8.0, 5.5), (-8.0, 6.0)], 4),
-    "ghost": ("vehicle.car", [(9.0, -9.0)] * 3, 0),                        # no lidar points: the eval drops it
+    "ghost": ("vehicle.car", [(9.0, -9.0)] * 3, 0),  # no lidar points: the eval drops it
 }
 
 
@@ -62,28 +63,57 @@ def ego_pose(t_s: float) -> np.ndarray:
 def write_tiny_dataset(root: Path, version: str = VERSION) -> dict:
     """Write the tiny dataset under root; returns what the tests compare with."""
     rig = nuscenes_default_rig()
-    tables: dict[str, list] = {t: [] for t in (
-        "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
-        "sample_annotation", "sample_data", "scene", "sensor", "visibility")}
+    tables: dict[str, list] = {
+        t: []
+        for t in (
+            "attribute",
+            "calibrated_sensor",
+            "category",
+            "ego_pose",
+            "instance",
+            "log",
+            "map",
+            "sample",
+            "sample_annotation",
+            "sample_data",
+            "scene",
+            "sensor",
+            "visibility",
+        )
+    }
     tables["log"].append(dict(token="log0", logfile="tiny", vehicle="v", date_captured="2026-01-01", location="here"))
     tables["map"].append(dict(token="map0", log_tokens=["log0"], category="semantic_prior", filename=""))
     tables["visibility"].append(dict(token="4", level="v80-100", description="visible"))
     tables["attribute"].append(dict(token="attr_moving", name="vehicle.moving", description=""))
     channels = [*NUSCENES_CAMERAS, "LIDAR_TOP"]
     for ch in channels:
-        tables["sensor"].append(dict(token=f"sensor_{ch}", channel=ch, modality="lidar" if ch == "LIDAR_TOP" else "camera"))
-    tables["calibrated_sensor"].append(dict(token="cs_LIDAR_TOP", sensor_token="sensor_LIDAR_TOP",
-                                            translation=rig.lidar2ego[:3, 3].tolist(), rotation=quat(rig.lidar2ego[:3, :3]),
-                                            camera_intrinsic=[]))
+        tables["sensor"].append(
+            dict(token=f"sensor_{ch}", channel=ch, modality="lidar" if ch == "LIDAR_TOP" else "camera")
+        )
+    tables["calibrated_sensor"].append(
+        dict(
+            token="cs_LIDAR_TOP",
+            sensor_token="sensor_LIDAR_TOP",
+            translation=rig.lidar2ego[:3, 3].tolist(),
+            rotation=quat(rig.lidar2ego[:3, :3]),
+            camera_intrinsic=[],
+        )
+    )
     intrinsics = {}
     for cam in rig.cameras:
         cam2ego = rig.lidar2ego @ cam.cam2lidar
         k = cam.intrinsics.copy()
         k[:2] *= SCALE
         intrinsics[cam.name] = k
-        tables["calibrated_sensor"].append(dict(token=f"cs_{cam.name}", sensor_token=f"sensor_{cam.name}",
-                                                translation=cam2ego[:3, 3].tolist(), rotation=quat(cam2ego[:3, :3]),
-                                                camera_intrinsic=k.tolist()))
+        tables["calibrated_sensor"].append(
+            dict(
+                token=f"cs_{cam.name}",
+                sensor_token=f"sensor_{cam.name}",
+                translation=cam2ego[:3, 3].tolist(),
+                rotation=quat(cam2ego[:3, :3]),
+                camera_intrinsic=k.tolist(),
+            )
+        )
     cats = sorted({c for c, _, _ in INSTANCES.values()})
     for c in cats:
         tables["category"].append(dict(token=f"cat_{c}", name=c, description=""))
@@ -94,20 +124,37 @@ def write_tiny_dataset(root: Path, version: str = VERSION) -> dict:
     ann_by_instance: dict[str, list[dict]] = {}
     for scene_name, t0 in scene_defs:
         tokens = [f"{scene_name}-s{i}" for i in range(3)]
-        tables["scene"].append(dict(token=f"tok-{scene_name}", log_token="log0", nbr_samples=3, name=scene_name,
-                                    description="tiny", first_sample_token=tokens[0], last_sample_token=tokens[-1]))
+        tables["scene"].append(
+            dict(
+                token=f"tok-{scene_name}",
+                log_token="log0",
+                nbr_samples=3,
+                name=scene_name,
+                description="tiny",
+                first_sample_token=tokens[0],
+                last_sample_token=tokens[-1],
+            )
+        )
         for i, tok in enumerate(tokens):
             ts = t0 + 500_000 * i
-            tables["sample"].append(dict(token=tok, timestamp=ts, scene_token=f"tok-{scene_name}",
-                                         prev=tokens[i - 1] if i else "", next=tokens[i + 1] if i < 2 else ""))
+            tables["sample"].append(
+                dict(
+                    token=tok,
+                    timestamp=ts,
+                    scene_token=f"tok-{scene_name}",
+                    prev=tokens[i - 1] if i else "",
+                    next=tokens[i + 1] if i < 2 else "",
+                )
+            )
             poses = {}
             for k, ch in enumerate(channels):
                 t_ch = ts + (0 if ch == "LIDAR_TOP" else CAMERA_DELAY_US * (k + 1))
                 pose = ego_pose((t_ch - t0) * 1e-6)
                 poses[ch] = pose
                 ep = f"ep-{tok}-{ch}"
-                tables["ego_pose"].append(dict(token=ep, timestamp=t_ch, rotation=quat(pose[:3, :3]),
-                                               translation=pose[:3, 3].tolist()))
+                tables["ego_pose"].append(
+                    dict(token=ep, timestamp=t_ch, rotation=quat(pose[:3, :3]), translation=pose[:3, 3].tolist())
+                )
                 if ch == "LIDAR_TOP":
                     fname = f"samples/LIDAR_TOP/{tok}.pcd.bin"
                     (root / fname).parent.mkdir(parents=True, exist_ok=True)
@@ -119,25 +166,59 @@ def write_tiny_dataset(root: Path, version: str = VERSION) -> dict:
                     img = np.full((*IMAGE_HW, 3), 40 * k, np.uint8)
                     cv2.imwrite(str(root / fname), img)
                     h, w = IMAGE_HW
-                tables["sample_data"].append(dict(
-                    token=f"sd-{tok}-{ch}", sample_token=tok, ego_pose_token=ep, calibrated_sensor_token=f"cs_{ch}",
-                    timestamp=t_ch, fileformat="pcd" if ch == "LIDAR_TOP" else "jpg", is_key_frame=True,
-                    height=h, width=w, filename=fname, prev="", next=""))
+                tables["sample_data"].append(
+                    dict(
+                        token=f"sd-{tok}-{ch}",
+                        sample_token=tok,
+                        ego_pose_token=ep,
+                        calibrated_sensor_token=f"cs_{ch}",
+                        timestamp=t_ch,
+                        fileformat="pcd" if ch == "LIDAR_TOP" else "jpg",
+                        is_key_frame=True,
+                        height=h,
+                        width=w,
+                        filename=fname,
+                        prev="",
+                        next="",
+                    )
+                )
             # A non-keyframe sweep, which the reader ignores.
-            tables["sample_data"].append(dict(
-                token=f"sweep-{tok}", sample_token=tok, ego_pose_token=f"ep-{tok}-LIDAR_TOP",
-                calibrated_sensor_token="cs_LIDAR_TOP", timestamp=ts + 50_000, fileformat="pcd", is_key_frame=False,
-                height=0, width=0, filename="sweeps/none.pcd.bin", prev="", next=""))
+            tables["sample_data"].append(
+                dict(
+                    token=f"sweep-{tok}",
+                    sample_token=tok,
+                    ego_pose_token=f"ep-{tok}-LIDAR_TOP",
+                    calibrated_sensor_token="cs_LIDAR_TOP",
+                    timestamp=ts + 50_000,
+                    fileformat="pcd",
+                    is_key_frame=False,
+                    height=0,
+                    width=0,
+                    filename="sweeps/none.pcd.bin",
+                    prev="",
+                    next="",
+                )
+            )
             boxes = {}
             for name, (_cat, track, pts) in INSTANCES.items():
                 if track[i] is None:
                     continue
                 x, y = ORIGIN + track[i]
                 yaw = 0.4 + 0.1 * i
-                ann = dict(token=f"ann-{tok}-{name}", sample_token=tok, instance_token=f"inst-{scene_name}-{name}",
-                           visibility_token="4", attribute_tokens=["attr_moving"] if name == "car" else [],
-                           translation=[x, y, 0.9], size=[1.9, 4.5, 1.6], rotation=quat(Rotation.from_euler("z", yaw).as_matrix()),
-                           num_lidar_pts=pts, num_radar_pts=0, prev="", next="")
+                ann = dict(
+                    token=f"ann-{tok}-{name}",
+                    sample_token=tok,
+                    instance_token=f"inst-{scene_name}-{name}",
+                    visibility_token="4",
+                    attribute_tokens=["attr_moving"] if name == "car" else [],
+                    translation=[x, y, 0.9],
+                    size=[1.9, 4.5, 1.6],
+                    rotation=quat(Rotation.from_euler("z", yaw).as_matrix()),
+                    num_lidar_pts=pts,
+                    num_radar_pts=0,
+                    prev="",
+                    next="",
+                )
                 ann_by_instance.setdefault(ann["instance_token"], []).append(ann)
                 tables["sample_annotation"].append(ann)
                 boxes[name] = dict(centre=np.array([x, y, 0.9]), yaw=yaw, token=ann["token"])
@@ -147,9 +228,15 @@ def write_tiny_dataset(root: Path, version: str = VERSION) -> dict:
         for a, b in itertools.pairwise(anns):
             a["next"], b["prev"] = b["token"], a["token"]
         name = inst_token.rsplit("-", 1)[1]
-        tables["instance"].append(dict(token=inst_token, category_token=f"cat_{INSTANCES[name][0]}",
-                                       nbr_annotations=len(anns), first_annotation_token=anns[0]["token"],
-                                       last_annotation_token=anns[-1]["token"]))
+        tables["instance"].append(
+            dict(
+                token=inst_token,
+                category_token=f"cat_{INSTANCES[name][0]}",
+                nbr_annotations=len(anns),
+                first_annotation_token=anns[0]["token"],
+                last_annotation_token=anns[-1]["token"],
+            )
+        )
     (root / version).mkdir(parents=True, exist_ok=True)
     for name, records in tables.items():
         (root / version / f"{name}.json").write_text(json.dumps(records, indent=1))
@@ -257,11 +344,23 @@ def test_ground_truth_in_the_lidar_frame_with_devkit_names_and_velocity(tiny):
     by_inst = {t.rsplit("-", 1)[1]: i for i, t in enumerate(gt.instance_tokens)}
     assert sorted(by_inst) == sorted(INSTANCES)
     names = {k: gt.names[i] for k, i in by_inst.items()}
-    assert names == {"car": "car", "ped": "pedestrian", "bus": "bus", "dog": "", "cone": "traffic_cone",
-                     "truck": "truck", "digger": "construction_vehicle", "trailer": "trailer", "barrier": "barrier",
-                     "moto": "motorcycle", "bike": "bicycle", "ghost": "car"}
+    assert names == {
+        "car": "car",
+        "ped": "pedestrian",
+        "bus": "bus",
+        "dog": "",
+        "cone": "traffic_cone",
+        "truck": "truck",
+        "digger": "construction_vehicle",
+        "trailer": "trailer",
+        "barrier": "barrier",
+        "moto": "motorcycle",
+        "bike": "bicycle",
+        "ghost": "car",
+    }
     assert {k: int(gt.labels[i]) for k, i in by_inst.items()} == {
-        k: -1 if v == "" else CLASS_NAMES.index(v) for k, v in names.items()}
+        k: -1 if v == "" else CLASS_NAMES.index(v) for k, v in names.items()
+    }
     assert gt.num_lidar_pts[by_inst["car"]] == 40 and gt.attributes[by_inst["car"]] == "vehicle.moving"
     car = gt.boxes[by_inst["car"]]
     l2g = kfs[1].lidar2global
@@ -322,23 +421,31 @@ def test_missing_table_is_named(tiny_copy):
 def test_dangling_token_names_the_file_record_and_field(tiny_copy):
     def break_link(records):
         records[1]["next"] = "nope"
+
     _edit(tiny_copy, "sample", break_link)
-    with pytest.raises(DatasetError, match=r"sample\.json: record 'scene-b-s1' field 'next' = 'nope' is not a token of sample\.json"):
+    with pytest.raises(
+        DatasetError, match=r"sample\.json: record 'scene-b-s1' field 'next' = 'nope' is not a token of sample\.json"
+    ):
         NuScenesDataset(tiny_copy)
 
 
 def test_dangling_ego_pose_names_the_sample_data_record(tiny_copy):
     def break_pose(records):
         records[0]["ego_pose_token"] = "gone"
+
     _edit(tiny_copy, "sample_data", break_pose)
-    with pytest.raises(DatasetError, match=r"sample_data\.json: record 'sd-scene-b-s0-CAM_FRONT' field 'ego_pose_token'"):
+    with pytest.raises(
+        DatasetError, match=r"sample_data\.json: record 'sd-scene-b-s0-CAM_FRONT' field 'ego_pose_token'"
+    ):
         NuScenesDataset(tiny_copy)
 
 
 def test_missing_image_names_the_file_and_the_sample_data(tiny_copy):
     (tiny_copy / "samples" / "CAM_BACK" / "scene-a-s1.jpg").unlink()
     ds = NuScenesDataset(tiny_copy)
-    with pytest.raises(DatasetError, match=r"CAM_BACK/scene-a-s1\.jpg: missing image of sample_data 'sd-scene-a-s1-CAM_BACK'"):
+    with pytest.raises(
+        DatasetError, match=r"CAM_BACK/scene-a-s1\.jpg: missing image of sample_data 'sd-scene-a-s1-CAM_BACK'"
+    ):
         list(ds.keyframes("scene-a"))
 
 

@@ -98,7 +98,9 @@ def test_equal_scores_keep_the_lower_slot_first():
 
 def test_decode_errors_name_the_field_and_shapes():
     f = golden.frame("A", 0)
-    with pytest.raises(ValueError, match=r"quality: expected shape \(900, 2\) or \(1, 900, 2\) float32, got \(1, 900, 3\)"):
+    with pytest.raises(
+        ValueError, match=r"quality: expected shape \(900, 2\) or \(1, 900, 2\) float32, got \(1, 900, 3\)"
+    ):
         decode(f["classification_L5"], np.zeros((1, 900, 3), np.float32), f["prediction"][-1], f["instance_id"])
     with pytest.raises(ValueError, match=r"instance_id: expected shape \(900,\) .*int64, got \(1, 900\) int32"):
         decode(f["classification_L5"], f["quality_L5"], f["prediction"][-1], f["instance_id"].astype(np.int32))

@@ -3,6 +3,7 @@
 The model comes from the session's export cache (conftest `small_model_dir`, exported once per
 test run into `model_cache`); the demo runs point --cache-dir at that root and reuse it.
 """
+
 import contextlib
 import io
 import json
@@ -20,10 +21,26 @@ from runtime.sim.world import synthetic_sequence
 from runtime.visualize import track_color
 
 SIZE = "64x192"
-DETECTION_KEYS = {"sample_token", "translation", "size", "rotation", "velocity", "detection_name",
-                  "detection_score", "attribute_name"}
-TRACKING_KEYS = {"sample_token", "translation", "size", "rotation", "velocity", "tracking_name",
-                 "tracking_score", "tracking_id"}
+DETECTION_KEYS = {
+    "sample_token",
+    "translation",
+    "size",
+    "rotation",
+    "velocity",
+    "detection_name",
+    "detection_score",
+    "attribute_name",
+}
+TRACKING_KEYS = {
+    "sample_token",
+    "translation",
+    "size",
+    "rotation",
+    "velocity",
+    "tracking_name",
+    "tracking_score",
+    "tracking_id",
+}
 
 
 def run_demo(*argv):
@@ -51,8 +68,19 @@ def first(tmp_path_factory, cache):
 @pytest.fixture(scope="module")
 def second(tmp_path_factory, cache, first):
     out = tmp_path_factory.mktemp("second")
-    rc, stdout, stderr = run_demo("--image-size", SIZE, "--frames", 2, "--cache-dir", cache, "--out", out,
-                                  "--tracking", "official", "--save-inputs")
+    rc, stdout, stderr = run_demo(
+        "--image-size",
+        SIZE,
+        "--frames",
+        2,
+        "--cache-dir",
+        cache,
+        "--out",
+        out,
+        "--tracking",
+        "official",
+        "--save-inputs",
+    )
     assert rc == 0, stderr
     return out, stdout
 
@@ -76,9 +104,11 @@ def test_runs_reuse_the_cached_export_of_the_same_spec(first, second, small_mode
 
 
 def test_model_dir_run_imports_no_torch(small_model_dir, tmp_path):
-    code = ("import sys; sys.modules['torch'] = None\n"          # any torch import now fails
-            "from runtime.apps.demo import main\n"
-            f"sys.exit(main(['--model-dir', {str(small_model_dir)!r}, '--frames', '1', '--out', {str(tmp_path)!r}]))")
+    code = (
+        "import sys; sys.modules['torch'] = None\n"  # any torch import now fails
+        "from runtime.apps.demo import main\n"
+        f"sys.exit(main(['--model-dir', {str(small_model_dir)!r}, '--frames', '1', '--out', {str(tmp_path)!r}]))"
+    )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "results_nusc_detection.json").is_file()
@@ -187,15 +217,25 @@ def test_rig_and_images_run_on_a_recorded_frames_dir(tmp_path, small_model_dir):
     rig.to_json(tmp_path / "rig.json")
     write_frames_dir(tmp_path / "rec", rig)
     out = tmp_path / "out"
-    rc, stdout, stderr = run_demo("--rig", tmp_path / "rig.json", "--images", tmp_path / "rec", "--model-dir", small_model_dir,
-                                  "--out", out, "--threads", 1)
+    rc, stdout, stderr = run_demo(
+        "--rig",
+        tmp_path / "rig.json",
+        "--images",
+        tmp_path / "rec",
+        "--model-dir",
+        small_model_dir,
+        "--out",
+        out,
+        "--threads",
+        1,
+    )
     assert rc == 0, stderr
     assert "[export]" not in stdout and "UNTRAINED" in stdout.splitlines()[-1]
     for name in ("results_nusc_tracking.json", "results_nusc_detection.json"):
         assert set(load(out / name)["results"]) == {"my-scene-0", "my-scene-1"}
     for i in range(2):
         assert cv2.imread(str(out / f"frame_{i:03d}.png")) is not None
-    assert not (out / "frame_000_gt.png").exists()        # no ground truth for recorded frames
+    assert not (out / "frame_000_gt.png").exists()  # no ground truth for recorded frames
 
 
 def test_saved_inputs_replay_through_rig_and_images(second, small_model_dir, tmp_path):
@@ -203,8 +243,18 @@ def test_saved_inputs_replay_through_rig_and_images(second, small_model_dir, tmp
     frames = load(out / "inputs" / "frames.json")["frames"]
     assert [f["sample_token"] for f in frames] == ["synthetic-000", "synthetic-001"]
     assert all(cv2.imread(str(out / "inputs" / rel)) is not None for rel in frames[0]["images"].values())
-    rc, stdout, stderr = run_demo("--rig", out / "rig.json", "--images", out / "inputs", "--model-dir", small_model_dir,
-                                  "--out", tmp_path, "--frames", 1)
+    rc, stdout, stderr = run_demo(
+        "--rig",
+        out / "rig.json",
+        "--images",
+        out / "inputs",
+        "--model-dir",
+        small_model_dir,
+        "--out",
+        tmp_path,
+        "--frames",
+        1,
+    )
     assert rc == 0, stderr
     assert set(load(tmp_path / "results_nusc_detection.json")["results"]) == {"synthetic-000"}
 
@@ -231,13 +281,22 @@ BAD = {
     "images without rig": (lambda t: ["--images", t], "--images: needs --rig"),
     "missing model dir": (lambda t: ["--model-dir", t / "nope"], "--model-dir: no manifest.json"),
     "bad rig": (_bad_rig, "cameras[2].cam2lidar: rotation is not orthonormal"),
-    "unknown camera": (lambda t: _frames_with(t, lambda e: e[1]["images"].update(CAM_ROOF="x.jpg")),
-                       "frames[1].images: expected the rig's cameras"),
-    "time goes back": (lambda t: _frames_with(t, lambda e: e[1].update(timestamp=e[0]["timestamp"] - 1)),
-                       "frames[1].timestamp: expected >"),
-    "missing image": (lambda t: _frames_with(t, lambda e: e[0]["images"].update(CAM_BACK="cap0/gone.jpg")),
-                      "frames[0].images.CAM_BACK: no such file"),
-    "bad size": (lambda t: ["--image-size", "100x200"], "argument --image-size: expected H and W positive multiples of 32"),
+    "unknown camera": (
+        lambda t: _frames_with(t, lambda e: e[1]["images"].update(CAM_ROOF="x.jpg")),
+        "frames[1].images: expected the rig's cameras",
+    ),
+    "time goes back": (
+        lambda t: _frames_with(t, lambda e: e[1].update(timestamp=e[0]["timestamp"] - 1)),
+        "frames[1].timestamp: expected >",
+    ),
+    "missing image": (
+        lambda t: _frames_with(t, lambda e: e[0]["images"].update(CAM_BACK="cap0/gone.jpg")),
+        "frames[0].images.CAM_BACK: no such file",
+    ),
+    "bad size": (
+        lambda t: ["--image-size", "100x200"],
+        "argument --image-size: expected H and W positive multiples of 32",
+    ),
     "bad tracking": (lambda t: ["--tracking", "sort"], "argument --tracking: invalid choice"),
 }
 
@@ -252,7 +311,7 @@ def test_bad_arguments_exit_non_zero_with_one_line(tmp_path, case):
     lines = stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("sparse4d-demo: error: "), stderr
     assert expected in lines[0]
-    assert not (tmp_path / "cache").exists()               # nothing was exported
+    assert not (tmp_path / "cache").exists()  # nothing was exported
 
 
 def test_model_dir_of_another_size_than_the_rig_is_refused(tmp_path, small_model_dir):

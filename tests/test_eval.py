@@ -3,6 +3,7 @@
 Sanity of the whole chain (reader -> nuscenes_io writers -> devkit): the ground truth written as a
 submission scores mAP > 0.99 and a perfect AMOTA; with 1 m of noise on the centres it scores clearly less.
 """
+
 from __future__ import annotations
 
 import json
@@ -62,11 +63,16 @@ def run_eval(capsys, *argv):
 
 
 def test_submission_for_a_sample_outside_the_split_is_named(tiny, tmp_path, capsys):
-    det, _ = gt_submission(tiny, "train", tmp_path)   # scene-a's samples
+    det, _ = gt_submission(tiny, "train", tmp_path)  # scene-a's samples
     rc, _, err = run_eval(capsys, "--data", tiny, "--split", "val", "--results", det, "--out", tmp_path / "m")
     assert rc == 2
-    assert err.strip().splitlines()[-1].startswith(
-        f"sparse4d-eval: error: {det}: sample 'scene-a-s0' is not in split 'val' (scene 'scene-a', not in split 'val')")
+    assert (
+        err.strip()
+        .splitlines()[-1]
+        .startswith(
+            f"sparse4d-eval: error: {det}: sample 'scene-a-s0' is not in split 'val' (scene 'scene-a', not in split 'val')"
+        )
+    )
     assert not (tmp_path / "m").exists()
 
 
@@ -97,14 +103,35 @@ def test_ground_truth_as_submission_scores_full_marks_and_noise_scores_less(tiny
     except DevkitUnavailable as exc:
         pytest.skip(str(exc))
     det, trk = gt_submission(tiny, "val", tmp_path)
-    rc, out, err = run_eval(capsys, "--data", tiny, "--split", "val", "--results", det, "--tracking", trk,
-                            "--out", tmp_path / "exact", "--quiet")
+    rc, out, err = run_eval(
+        capsys,
+        "--data",
+        tiny,
+        "--split",
+        "val",
+        "--results",
+        det,
+        "--tracking",
+        trk,
+        "--out",
+        tmp_path / "exact",
+        "--quiet",
+    )
     assert rc == 0, err[-3000:]
     exact = json.loads((tmp_path / "exact" / "metrics.json").read_text())
     assert exact["detection"]["mAP"] > 0.99
     assert set(exact["detection"]["per_class_AP"]) == {
-        "car", "truck", "bus", "trailer", "construction_vehicle", "pedestrian", "motorcycle", "bicycle",
-        "traffic_cone", "barrier"}
+        "car",
+        "truck",
+        "bus",
+        "trailer",
+        "construction_vehicle",
+        "pedestrian",
+        "motorcycle",
+        "bicycle",
+        "traffic_cone",
+        "barrier",
+    }
     assert exact["detection"]["mATE"] < 1e-6
     assert exact["tracking"]["AMOTA"] > 0.99 and exact["tracking"]["IDS"] == 0
     assert "mAP" in out and "NDS" in out and "AMOTA" in out
@@ -112,8 +139,9 @@ def test_ground_truth_as_submission_scores_full_marks_and_noise_scores_less(tiny
     assert (tmp_path / "exact" / "detection" / "metrics_summary.json").is_file()
 
     det, trk = gt_submission(tiny, "val", tmp_path, noise_m=1.0)
-    rc, _, err = run_eval(capsys, "--data", tiny, "--split", "val", "--results", det, "--out", tmp_path / "noisy",
-                          "--quiet", "--no-plots")
+    rc, _, err = run_eval(
+        capsys, "--data", tiny, "--split", "val", "--results", det, "--out", tmp_path / "noisy", "--quiet", "--no-plots"
+    )
     assert rc == 0, err[-3000:]
     noisy = json.loads((tmp_path / "noisy" / "metrics.json").read_text())
     # 1 m off: a miss at the 0.5 m threshold, a hit at 2 and 4 m; the 1 m threshold is a coin toss.
@@ -134,8 +162,21 @@ def test_a_submission_without_boxes_is_reported_not_scored(tiny, tmp_path, capsy
     data = json.loads(trk.read_text())
     data["results"] = {token: [] for token in data["results"]}  # an untrained model under paper tracking
     trk.write_text(json.dumps(data))
-    rc, out, err = run_eval(capsys, "--data", tiny, "--split", "val", "--results", det, "--tracking", trk,
-                            "--out", tmp_path / "m", "--quiet", "--no-plots")
+    rc, out, err = run_eval(
+        capsys,
+        "--data",
+        tiny,
+        "--split",
+        "val",
+        "--results",
+        det,
+        "--tracking",
+        trk,
+        "--out",
+        tmp_path / "m",
+        "--quiet",
+        "--no-plots",
+    )
     assert rc == 0, err[-3000:]
     metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
     assert metrics["detection"]["mAP"] > 0.99

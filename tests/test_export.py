@@ -1,4 +1,5 @@
 """sparse4d-export and runtime.Engine: graphs, manifest, CLI errors, thread-count determinism."""
+
 from __future__ import annotations
 
 import json
@@ -38,7 +39,7 @@ def test_graphs_pass_the_checker_and_strict_shape_inference(small_model_dir, nam
     custom = [n for n in inferred.graph.node if n.domain == "sparse4d"]
     assert len(custom) == (0 if name == "encoder" else 6)
     typed = {vi.name: vi for vi in inferred.graph.value_info}
-    for node in custom:   # the custom op's output is typed [1, 900, 256]
+    for node in custom:  # the custom op's output is typed [1, 900, 256]
         dims = [d.dim_value for d in typed[node.output[0]].type.tensor_type.shape.dim]
         assert dims == [1, 900, 256]
 
@@ -50,8 +51,15 @@ def test_engine_outputs_are_bitwise_identical_for_1_and_2_threads(small_model_di
         e = Engine(small_model_dir, threads=threads)
         feat = e.encode(x["img"])
         first = e.head_first(feat, x["projection_mat"], x["image_wh"])
-        temporal = e.head_temporal(feat, x["projection_mat"], x["image_wh"], x["cached_feature"], x["cached_anchor"],
-                                   x["mask"], x["time_interval"])
+        temporal = e.head_temporal(
+            feat,
+            x["projection_mat"],
+            x["image_wh"],
+            x["cached_feature"],
+            x["cached_anchor"],
+            x["mask"],
+            x["time_interval"],
+        )
         outs.append((feat, first, temporal))
     np.testing.assert_array_equal(outs[0][0], outs[1][0])
     for i in (1, 2):
@@ -61,7 +69,9 @@ def test_engine_outputs_are_bitwise_identical_for_1_and_2_threads(small_model_di
 
 def test_engine_refuses_inputs_of_the_wrong_shape(small_model_dir):
     e = Engine(small_model_dir, threads=1)
-    with pytest.raises(ValueError, match=r"encoder.img: expected shape \(1, 6, 3, 64, 192\) float32, got \(1, 6, 3, 64, 64\)"):
+    with pytest.raises(
+        ValueError, match=r"encoder.img: expected shape \(1, 6, 3, 64, 192\) float32, got \(1, 6, 3, 64, 64\)"
+    ):
         e.encode(np.zeros((1, 6, 3, 64, 64), np.float32))
 
 
@@ -76,12 +86,15 @@ def test_cli_help_exits_zero(capsys):
     assert exc.value.code == 0 and "--deformable" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--checkpoint", "/nonexistent/ckpt.pth"], "--checkpoint: no such file '/nonexistent/ckpt.pth'"),
-    (["--random-init", "--image-size", "65x192"], "image_size: H and W must be divisible by 32"),
-    (["--random-init", "--num-cams", "0"], "num_cams: expected >= 1, got 0"),
-    (["--random-init", "--opset", "11"], "--opset: expected >= 18"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--checkpoint", "/nonexistent/ckpt.pth"], "--checkpoint: no such file '/nonexistent/ckpt.pth'"),
+        (["--random-init", "--image-size", "65x192"], "image_size: H and W must be divisible by 32"),
+        (["--random-init", "--num-cams", "0"], "num_cams: expected >= 1, got 0"),
+        (["--random-init", "--opset", "11"], "--opset: expected >= 18"),
+    ],
+)
 def test_cli_bad_input_exits_nonzero_with_one_line(tmp_path, capsys, args, message):
     assert main(args + ["--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
@@ -93,7 +106,9 @@ def test_cli_checkpoint_with_a_wrong_key_names_it(tmp_path, capsys):
     sd = dict(model.state_dict())
     del sd["head.fc_before.weight"]
     torch.save({"state_dict": sd}, tmp_path / "bad.pth")
-    assert main(["--checkpoint", str(tmp_path / "bad.pth"), "--image-size", "64x192", "--out", str(tmp_path / "o")]) == 2
+    assert (
+        main(["--checkpoint", str(tmp_path / "bad.pth"), "--image-size", "64x192", "--out", str(tmp_path / "o")]) == 2
+    )
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "missing key 'head.fc_before.weight'" in err
 
@@ -115,23 +130,37 @@ def _fake_export(model, out_dir, **kw):
 
 def _diffs(head_first_bad: int = 0, temporal_bad: int = 0) -> dict:
     """verify_export-shaped per-row differences: 1e-5 everywhere, 0.5 / 5.99 in the given number of rows."""
-    d = {"encoder.feature": np.full(4080, 2e-5), "head_first.anchor": np.full(900, 1e-5),
-         "head_temporal.anchor": np.full(900, 1e-5)}
+    d = {
+        "encoder.feature": np.full(4080, 2e-5),
+        "head_first.anchor": np.full(900, 1e-5),
+        "head_temporal.anchor": np.full(900, 1e-5),
+    }
     d["head_first.anchor"][:head_first_bad] = 0.5
-    d["head_temporal.anchor"][100:100 + temporal_bad] = 5.99
+    d["head_temporal.anchor"][100 : 100 + temporal_bad] = 5.99
     return d
 
 
-@pytest.mark.parametrize("diffs, rc, message", [
-    (_diffs(), 0, None),
-    (_diffs(temporal_bad=3), 0, None),       # instances swapped at the temporal graph's top-k boundary
-    (_diffs(head_first_bad=1), 1, "verify failed (onnxruntime vs torch eager): head_first.anchor differs by 0.5 > "
-                                  "0.001 (over the tolerance)"),
-    (_diffs(temporal_bad=20), 1, "head_temporal.anchor differs by 5.99 > 0.001 (20 of 900 slots over the tolerance, "
-                                 "at most 9 may be)"),
-], ids=["within", "topk-swap", "first-head-over", "temporal-over"])
-def test_cli_exits_1_naming_the_graph_when_verify_exceeds_the_tolerance(tmp_path, capsys, monkeypatch, diffs, rc,
-                                                                         message):
+@pytest.mark.parametrize(
+    "diffs, rc, message",
+    [
+        (_diffs(), 0, None),
+        (_diffs(temporal_bad=3), 0, None),  # instances swapped at the temporal graph's top-k boundary
+        (
+            _diffs(head_first_bad=1),
+            1,
+            "verify failed (onnxruntime vs torch eager): head_first.anchor differs by 0.5 > 0.001 (over the tolerance)",
+        ),
+        (
+            _diffs(temporal_bad=20),
+            1,
+            "head_temporal.anchor differs by 5.99 > 0.001 (20 of 900 slots over the tolerance, at most 9 may be)",
+        ),
+    ],
+    ids=["within", "topk-swap", "first-head-over", "temporal-over"],
+)
+def test_cli_exits_1_naming_the_graph_when_verify_exceeds_the_tolerance(
+    tmp_path, capsys, monkeypatch, diffs, rc, message
+):
     import export.onnx_export as ox
 
     monkeypatch.setattr(ox, "export_model", _fake_export)

@@ -6,6 +6,7 @@ cluster of three 1-CPU nodes on this machine (ray.cluster_utils.Cluster), starte
 module. The dataset is tiny (8 scenes x 2 keyframes, 90x160 JPEGs) and the model is the
 session's 64x192 export.
 """
+
 from __future__ import annotations
 
 import json
@@ -31,8 +32,14 @@ REPO = Path(__file__).resolve().parents[1]
 
 def run_cli(*args) -> tuple[int, str]:
     """sparse4d-run in a subprocess -> (exit code, stderr)."""
-    p = subprocess.run([sys.executable, "-m", "runtime.apps.run", *map(str, args)], cwd=REPO,
-                       capture_output=True, text=True, timeout=300, check=False)
+    p = subprocess.run(
+        [sys.executable, "-m", "runtime.apps.run", *map(str, args)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     return p.returncode, p.stderr
 
 
@@ -81,7 +88,7 @@ def cluster(tmp_path_factory):
     ray = pytest.importorskip("ray", reason="the fleet tests need the fleet extra (pip install '.[fleet]')")
     from ray.cluster_utils import Cluster
 
-    store = 400 * 1024 * 1024     # the 64x192 model is ~280 MB; each node holds its copy once
+    store = 400 * 1024 * 1024  # the 64x192 model is ~280 MB; each node holds its copy once
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv(fleet.MODEL_CACHE_ENV, str(tmp_path_factory.mktemp("fleet_model_cache")))
         c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "object_store_memory": store})
@@ -110,13 +117,15 @@ def assert_same_outputs(out: Path, ref: Path, scenes=None) -> None:
 
 # -- bad input: one line, exit 2, before any work -------------------------------------------------
 
+
 def test_unreachable_address_is_one_line_and_exit_2(dataset_dir, fake_model_dir, tmp_path):
-    with socket.socket() as s:             # a port nobody listens on
+    with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     t0 = time.perf_counter()
-    rc, err = run_cli("--data", dataset_dir, "--model", fake_model_dir, "--out", tmp_path / "out",
-                      "--ray", f"127.0.0.1:{port}")
+    rc, err = run_cli(
+        "--data", dataset_dir, "--model", fake_model_dir, "--out", tmp_path / "out", "--ray", f"127.0.0.1:{port}"
+    )
     assert rc == 2
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1 and f"cannot reach a Ray cluster at 127.0.0.1:{port}" in lines[0], err
@@ -130,11 +139,12 @@ def test_single_process_path_and_the_fleet_module_do_not_import_ray():
 
 
 def test_ray_flag_without_ray_installed_is_one_line_and_exit_2(dataset_dir, fake_model_dir, tmp_path):
-    code = ("import sys; sys.modules['ray'] = None; from runtime.apps import run; "
-            f"sys.exit(run.main(['--data', {str(dataset_dir)!r}, '--model', {str(fake_model_dir)!r}, "
-            f"'--out', {str(tmp_path / 'out')!r}, '--ray']))")
-    p = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120,
-                       check=False)
+    code = (
+        "import sys; sys.modules['ray'] = None; from runtime.apps import run; "
+        f"sys.exit(run.main(['--data', {str(dataset_dir)!r}, '--model', {str(fake_model_dir)!r}, "
+        f"'--out', {str(tmp_path / 'out')!r}, '--ray']))"
+    )
+    p = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120, check=False)
     assert p.returncode == 2
     assert p.stderr.strip() == 'sparse4d-run: error: --ray: Ray is not installed (pip install "sparse4d-edge[fleet]")'
 
@@ -145,8 +155,9 @@ def test_malformed_address_is_refused(dataset_dir, fake_model_dir, tmp_path):
 
 
 @pytest.mark.slow
-def test_model_file_that_does_not_match_its_manifest_is_refused_before_ray_starts(small_model_dir, dataset_dir,
-                                                                                  tmp_path):
+def test_model_file_that_does_not_match_its_manifest_is_refused_before_ray_starts(
+    small_model_dir, dataset_dir, tmp_path
+):
     bad = tmp_path / "model"
     shutil.copytree(small_model_dir, bad)
     data = bytearray((bad / "head_first.onnx.data").read_bytes())
@@ -183,12 +194,11 @@ def test_shipped_model_is_checked_against_its_manifest_and_appears_whole(tmp_pat
 
 # -- the pool on a three-node cluster -------------------------------------------------------------
 
+
 @pytest.mark.slow
-def test_ray_run_on_three_nodes_equals_single_process_run(cluster, small_model_dir, dataset_dir, reference,
-                                                          tmp_path):
+def test_ray_run_on_three_nodes_equals_single_process_run(cluster, small_model_dir, dataset_dir, reference, tmp_path):
     out = tmp_path / "out"
-    rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=2,
-                          progress=False)
+    rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=2, progress=False)
     assert rc == 0
     assert_same_outputs(out, reference)
     s = summary_of(out)
@@ -230,12 +240,21 @@ class KillAtRandom:
 
 
 @pytest.mark.slow
-def test_workers_killed_at_random_moments_still_give_the_single_process_output(cluster, small_model_dir,
-                                                                               dataset_dir, reference, tmp_path):
+def test_workers_killed_at_random_moments_still_give_the_single_process_output(
+    cluster, small_model_dir, dataset_dir, reference, tmp_path
+):
     out = tmp_path / "out"
     chaos = KillAtRandom(seed=10, kills=3, gap_s=(1.0, 4.0))
-    rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=3, max_retries=3,
-                          progress=True, monitor=chaos)        # the bar also polls the workers' progress
+    rc = fleet.run_on_ray(
+        small_model_dir,
+        dataset_dir,
+        out,
+        address=cluster.address,
+        workers=3,
+        max_retries=3,
+        progress=True,
+        monitor=chaos,
+    )  # the bar also polls the workers' progress
     assert rc == 0
     assert chaos.killed, "the injector never found a busy worker"
     s = summary_of(out)
@@ -246,12 +265,31 @@ def test_workers_killed_at_random_moments_still_give_the_single_process_output(c
 
 
 @pytest.mark.slow
-def test_driver_kill_9_then_rerun_equals_an_uninterrupted_run(cluster, small_model_dir, dataset_dir, reference,
-                                                              tmp_path):
+def test_driver_kill_9_then_rerun_equals_an_uninterrupted_run(
+    cluster, small_model_dir, dataset_dir, reference, tmp_path
+):
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "runtime.apps.run", "--data", str(dataset_dir), "--model",
-                             str(small_model_dir), "--out", str(out), "--ray", cluster.address, "--workers", "2",
-                             "--no-bar"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "runtime.apps.run",
+            "--data",
+            str(dataset_dir),
+            "--model",
+            str(small_model_dir),
+            "--out",
+            str(out),
+            "--ray",
+            cluster.address,
+            "--workers",
+            "2",
+            "--no-bar",
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + 240
         while len(run_app.finished_scenes(out)) < 3 and proc.poll() is None and time.monotonic() < deadline:
@@ -264,7 +302,7 @@ def test_driver_kill_9_then_rerun_equals_an_uninterrupted_run(cluster, small_mod
     first = run_app.finished_scenes(out)
     assert 3 <= len(first) < SCENES
     for p in (out / "scenes").glob("*.json"):
-        run_app.read_scene_result(p)          # every scene file the kill left is complete
+        run_app.read_scene_result(p)  # every scene file the kill left is complete
     assert not (out / run_app.DETECTION_FILE).exists()
     rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=2, progress=False)
     assert rc == 0
@@ -277,8 +315,9 @@ def test_driver_kill_9_then_rerun_equals_an_uninterrupted_run(cluster, small_mod
 
 
 @pytest.mark.slow
-def test_scene_with_a_corrupt_image_is_reported_and_the_rest_completes(cluster, small_model_dir, dataset_dir,
-                                                                       reference, tmp_path):
+def test_scene_with_a_corrupt_image_is_reported_and_the_rest_completes(
+    cluster, small_model_dir, dataset_dir, reference, tmp_path
+):
     data = tmp_path / "data"
     shutil.copytree(dataset_dir, data)
     from runtime.dataset import NuScenesDataset
@@ -289,8 +328,9 @@ def test_scene_with_a_corrupt_image_is_reported_and_the_rest_completes(cluster, 
     Path(kf.image_paths[2]).write_bytes(b"this is not a JPEG")
     out = tmp_path / "out"
     logged = []
-    rc = fleet.run_on_ray(small_model_dir, data, out, address=cluster.address, workers=2, progress=False,
-                          log=logged.append)
+    rc = fleet.run_on_ray(
+        small_model_dir, data, out, address=cluster.address, workers=2, progress=False, log=logged.append
+    )
     assert rc == 1
     failures = json.loads((out / fleet.FAILURES_FILE).read_text())
     assert [f["scene"] for f in failures] == [bad_scene]
@@ -308,8 +348,11 @@ def test_worker_that_cannot_see_the_dataset_says_so(cluster, small_model_dir, tm
 
     files, key = fleet.model_files(small_model_dir, check=False)
     refs = {name: ray.put(path.read_bytes()) for name, path in files.items()}
-    worker = ray.remote(fleet.SceneWorker).options(num_cpus=1).remote(key, [refs], str(tmp_path / "nowhere"),
-                                                                     None, None, 1, "paper")
+    worker = (
+        ray.remote(fleet.SceneWorker)
+        .options(num_cpus=1)
+        .remote(key, [refs], str(tmp_path / "nowhere"), None, None, 1, "paper")
+    )
     try:
         info = ray.get(worker.ready.remote(), timeout=120)
     finally:
@@ -318,22 +361,25 @@ def test_worker_that_cannot_see_the_dataset_says_so(cluster, small_model_dir, tm
 
 
 @pytest.mark.slow
-def test_model_that_does_not_load_on_the_workers_is_one_line_and_exit_2(cluster, small_model_dir, dataset_dir,
-                                                                        tmp_path, capsys):
+def test_model_that_does_not_load_on_the_workers_is_one_line_and_exit_2(
+    cluster, small_model_dir, dataset_dir, tmp_path, capsys
+):
     import ray
 
     bad = tmp_path / "model"
     shutil.copytree(small_model_dir, bad)
-    (bad / "encoder.onnx").write_bytes(b"not an ONNX graph")      # consistent with its manifest, unloadable
+    (bad / "encoder.onnx").write_bytes(b"not an ONNX graph")  # consistent with its manifest, unloadable
     manifest = json.loads((bad / "manifest.json").read_text())
     manifest["files"]["encoder.onnx"] = manifest["graphs"]["encoder"]["sha256"] = fleet.sha256_of(bad / "encoder.onnx")
     (bad / "manifest.json").write_text(json.dumps(manifest))
     rc = fleet.run_on_ray(bad, dataset_dir, tmp_path / "out", address=cluster.address, workers=2, progress=False)
     assert rc == 2
-    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip() and not ln.startswith("(")]  # "(pid=..)": Ray's worker logs
+    err = [
+        ln for ln in capsys.readouterr().err.splitlines() if ln.strip() and not ln.startswith("(")
+    ]  # "(pid=..)": Ray's worker logs
     assert len(err) == 1 and err[0].startswith(f"{fleet.PROG}: error: model_dir: does not load on node"), err
     assert not run_app.finished_scenes(tmp_path / "out")
-    deadline = time.monotonic() + 30            # the pool's actors are gone: every CPU is free again
+    deadline = time.monotonic() + 30  # the pool's actors are gone: every CPU is free again
     while ray.available_resources().get("CPU", 0) < 3 and time.monotonic() < deadline:
         time.sleep(0.2)
     assert ray.available_resources().get("CPU", 0) == 3
@@ -345,8 +391,19 @@ def test_a_run_begun_in_one_process_is_finished_on_ray(cluster, small_model_dir,
     from runtime.dataset import NuScenesDataset
 
     first = [s.name for s in NuScenesDataset(dataset_dir).scenes[:3]]
-    rc, err = run_cli("--data", dataset_dir, "--model", small_model_dir, "--out", out, "--threads", "1", "--no-bar",
-                      "--scenes", *first)
+    rc, err = run_cli(
+        "--data",
+        dataset_dir,
+        "--model",
+        small_model_dir,
+        "--out",
+        out,
+        "--threads",
+        "1",
+        "--no-bar",
+        "--scenes",
+        *first,
+    )
     assert rc == 0, err
     rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=2, progress=False)
     assert rc == 0

@@ -5,6 +5,7 @@ across the frames of each set, and is compared with the CUDA-semantics golden ou
 (`frame_k_cudasem.npz`). A teacher-forced head test compares the official pure path
 (grid_sample border) with `frame_k.npz` slot by slot (golden README §7.3).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -33,15 +34,20 @@ def compare_by_instance_id(result: runtime.Result, ref: dict, atol_box: float, a
     diff = np.abs(box - ref_box)
     dyaw = np.abs(box[:, 6] - ref_box[:, 6])
     diff[:, 6] = np.minimum(dyaw, 2 * np.pi - dyaw)
-    assert diff.max() <= atol_box, f"boxes differ by {diff.max():.3g} (dim {np.unravel_index(diff.argmax(), diff.shape)[1]})"
+    assert diff.max() <= atol_box, (
+        f"boxes differ by {diff.max():.3g} (dim {np.unravel_index(diff.argmax(), diff.shape)[1]})"
+    )
     assert np.abs(result.scores[ia] - ref["res_scores_3d"][ib]).max() <= atol_score
     np.testing.assert_array_equal(result.labels[ia], ref["res_labels_3d"][ib])
     return len(common), float(diff.max())
 
 
 # The onnx engines need an export (slow); torch eager runs the golden model directly.
-ENGINES = ["torch", pytest.param("onnx-custom", marks=pytest.mark.slow),
-           pytest.param("onnx-gridsample", marks=pytest.mark.slow)]
+ENGINES = [
+    "torch",
+    pytest.param("onnx-custom", marks=pytest.mark.slow),
+    pytest.param("onnx-gridsample", marks=pytest.mark.slow),
+]
 
 
 def make_engine(kind: str, set_name: str, request):
@@ -53,7 +59,7 @@ def make_engine(kind: str, set_name: str, request):
     deformable = kind.split("-")[1]
     engine = Engine(exported_model_dir(request.getfixturevalue("exported_model"), set_name, deformable), threads=1)
     uses_op = [g["uses_custom_op"] for g in engine.manifest["graphs"].values()]
-    assert any(uses_op) == (deformable == "custom")   # the fallback runs without the library
+    assert any(uses_op) == (deformable == "custom")  # the fallback runs without the library
     return engine
 
 
@@ -67,8 +73,9 @@ def test_official_session_matches_cuda_semantics_golden_free_running(set_name, e
         assert len(result) == 300
         after_unmatched_gap = set_name == "B" and k == 2
         tol = 1e-2 if after_unmatched_gap else 1e-3
-        compare_by_instance_id(result, ref, atol_box=tol, atol_score=tol if after_unmatched_gap else 1e-4,
-                               min_common=295)
+        compare_by_instance_id(
+            result, ref, atol_box=tol, atol_score=tol if after_unmatched_gap else 1e-4, min_common=295
+        )
 
 
 @pytest.mark.parametrize("k", [0, 1, 2, 3])
@@ -90,9 +97,15 @@ def test_teacher_forced_head_matches_official_pure_path(k):
             out = model.head(*args, torch.tensor([0.5]))
         else:
             np.testing.assert_allclose(temporal.cached_anchor, f["bank_get_temp_anchor"], atol=1e-4)
-            out = model.head(*args, torch.from_numpy(temporal.time_interval.copy()), export.head.TemporalInputs(
-                torch.from_numpy(temporal.cached_feature.copy()), torch.from_numpy(temporal.cached_anchor.copy()),
-                torch.from_numpy(temporal.mask.copy())))
+            out = model.head(
+                *args,
+                torch.from_numpy(temporal.time_interval.copy()),
+                export.head.TemporalInputs(
+                    torch.from_numpy(temporal.cached_feature.copy()),
+                    torch.from_numpy(temporal.cached_anchor.copy()),
+                    torch.from_numpy(temporal.mask.copy()),
+                ),
+            )
     out = {key: v.numpy() for key, v in out.items()}
     # Slots whose lineage differs (a swapped pick at the update's top-300 boundary) are excluded.
     keep = np.ones(900, dtype=bool)
@@ -105,8 +118,15 @@ def test_teacher_forced_head_matches_official_pure_path(k):
         np.testing.assert_allclose(out["prediction"][layer][0][keep], f["prediction"][layer][0][keep], atol=1e-3)
     np.testing.assert_allclose(out["classification"][0][keep], f["classification_L5"][0][keep], atol=1e-3)
     np.testing.assert_allclose(out["quality"][0][keep], f["quality_L5"][0][keep], atol=1e-3)
-    result = bank.commit(float(f["timestamp"][0]), f["T_global"], temporal, instance_feature=out["instance_feature"],
-                         anchor=out["anchor"], classification=out["classification"], quality=out["quality"])
+    result = bank.commit(
+        float(f["timestamp"][0]),
+        f["T_global"],
+        temporal,
+        instance_feature=out["instance_feature"],
+        anchor=out["anchor"],
+        classification=out["classification"],
+        quality=out["quality"],
+    )
     assert bank.next_id == int(f["bank_prev_id"])
     common = np.intersect1d(result.detections.instance_ids, f["res_instance_ids"])
     assert len(common) >= 299  # README §7.2: float32 noise may swap one near-tie at the top-300 boundary
@@ -141,5 +161,5 @@ def test_paper_tracking_gives_the_official_track_partition_on_set_a(exported_mod
     paper_ids = [p for p, _ in pairs]
     official_ids = [o for _, o in pairs]
     assert len(pairs) >= 20
-    assert len(set(paper_ids)) == len(pairs) and len(set(official_ids)) == len(pairs)   # a bijection
-    assert sorted(set(paper_ids)) == list(range(len(pairs)))                             # compact ids
+    assert len(set(paper_ids)) == len(pairs) and len(set(official_ids)) == len(pairs)  # a bijection
+    assert sorted(set(paper_ids)) == list(range(len(pairs)))  # compact ids

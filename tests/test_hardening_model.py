@@ -7,6 +7,7 @@ The fast tests use a tiny hand-made folder (graphs of Identity nodes on initiali
 external .data like a real export, with the real graph input/output names at tiny sizes); the
 slow ones use the real 64x192 export.
 """
+
 from __future__ import annotations
 
 import json
@@ -24,9 +25,19 @@ from onnx import TensorProto, helper, numpy_helper
 import runtime
 from runtime.engine import HEAD_OUTPUTS, VERIFY_ENV, expected_io, sha256_of
 
-TINY = {"format": "sparse4d-edge-model", "version": 2, "image_size": [32, 64], "num_cams": 2,
-        "num_feature_rows": 6, "class_names": ["car", "truck", "bus"], "num_anchor": 5, "num_temp_instances": 3,
-        "deformable": "gridsample", "config": {"embed_dims": 8}, "opset": 18}
+TINY = {
+    "format": "sparse4d-edge-model",
+    "version": 2,
+    "image_size": [32, 64],
+    "num_cams": 2,
+    "num_feature_rows": 6,
+    "class_names": ["car", "truck", "bus"],
+    "num_anchor": 5,
+    "num_temp_instances": 3,
+    "deformable": "gridsample",
+    "config": {"embed_dims": 8},
+    "opset": 18,
+}
 TYPES = {"float32": TensorProto.FLOAT, "bool": TensorProto.BOOL}
 
 
@@ -35,8 +46,10 @@ def _graph(name: str, io: dict, seed: int) -> onnx.ModelProto:
     rng = np.random.default_rng(seed)
     inputs = [helper.make_tensor_value_info(n, TYPES[d], s) for n, (s, d) in io["inputs"].items()]
     outputs = [helper.make_tensor_value_info(n, TYPES[d], s) for n, (s, d) in io["outputs"].items()]
-    inits = [numpy_helper.from_array(rng.standard_normal(s).astype(np.float32), f"{n}_value")
-             for n, (s, _) in io["outputs"].items()]
+    inits = [
+        numpy_helper.from_array(rng.standard_normal(s).astype(np.float32), f"{n}_value")
+        for n, (s, _) in io["outputs"].items()
+    ]
     nodes = [helper.make_node("Identity", [f"{n}_value"], [n]) for n in io["outputs"]]
     g = helper.make_graph(nodes, name, inputs, outputs, initializer=inits)
     return helper.make_model(g, ir_version=8, opset_imports=[helper.make_opsetid("", 18)])
@@ -46,20 +59,32 @@ def write_tiny_model(out: Path) -> Path:
     """A complete version-2 model folder at tiny sizes, hashes and all."""
     out.mkdir(parents=True, exist_ok=True)
     m = json.loads(json.dumps(TINY))
-    m["graphs"] = {name: {"outputs": {"feature": {"shape": [1, 6, 8], "dtype": "float32"}}} for name in
-                   ("encoder", "head_first", "head_temporal")}
+    m["graphs"] = {
+        name: {"outputs": {"feature": {"shape": [1, 6, 8], "dtype": "float32"}}}
+        for name in ("encoder", "head_first", "head_temporal")
+    }
     io = expected_io(m)
     graphs, files = {}, {}
     for i, (name, spec) in enumerate(io.items()):
         path = out / f"{name}.onnx"
-        onnx.save_model(_graph(name, spec, i), str(path), save_as_external_data=True, all_tensors_to_one_file=True,
-                        location=f"{name}.onnx.data", size_threshold=0)
+        onnx.save_model(
+            _graph(name, spec, i),
+            str(path),
+            save_as_external_data=True,
+            all_tensors_to_one_file=True,
+            location=f"{name}.onnx.data",
+            size_threshold=0,
+        )
         for f in (path.name, path.name + ".data"):
             files[f] = sha256_of(out / f)
-        graphs[name] = {"file": path.name, "external_data": path.name + ".data", "sha256": files[path.name],
-                        "inputs": {n: {"shape": s, "dtype": d} for n, (s, d) in spec["inputs"].items()},
-                        "outputs": {n: {"shape": s, "dtype": d} for n, (s, d) in spec["outputs"].items()},
-                        "uses_custom_op": False}
+        graphs[name] = {
+            "file": path.name,
+            "external_data": path.name + ".data",
+            "sha256": files[path.name],
+            "inputs": {n: {"shape": s, "dtype": d} for n, (s, d) in spec["inputs"].items()},
+            "outputs": {n: {"shape": s, "dtype": d} for n, (s, d) in spec["outputs"].items()},
+            "uses_custom_op": False,
+        }
     m.update(graphs=graphs, files=files)
     (out / "manifest.json").write_text(json.dumps(m, indent=1))
     return out
@@ -97,37 +122,48 @@ def refused(d: Path, file: str, field: str | None, words: str, **kw) -> runtime.
 def test_the_tiny_folder_loads_and_runs(tiny):
     e = runtime.Engine(tiny)
     assert (e.num_cams, e.num_anchor, e.embed_dims) == (2, 5, 8)
-    out = e.head_first(np.zeros((1, 6, 8), np.float32), np.zeros((1, 2, 4, 4), np.float32),
-                       np.zeros((1, 2, 2), np.float32))
+    out = e.head_first(
+        np.zeros((1, 6, 8), np.float32), np.zeros((1, 2, 4, 4), np.float32), np.zeros((1, 2, 2), np.float32)
+    )
     assert list(out) == list(HEAD_OUTPUTS) and out["classification"].shape == (1, 5, 3)
 
 
 # --------------------------------------------------------------- the reproducers of issue 13
 
-@pytest.mark.parametrize("edit, field, words", [
-    (lambda m: [m], None, "expected a JSON object, got list"),
-    (lambda m: {k: v for k, v in m.items() if k != "graphs"}, "graphs", "expected this key, missing"),
-    (lambda m: m["graphs"]["encoder"].update(file=7) or m, "graphs.encoder.file", "expected a string, got 7"),
-    (lambda m: m["graphs"]["encoder"].update(file=None) or m, "graphs.encoder.file", "expected a string, got None"),
-    (lambda m: m.update(version=1) or m, "version", "re-export it"),
-    (lambda m: m.update(version=True) or m, "version", "expected one of [2]"),
-    (lambda m: m.update(version=3) or m, "version", "expected one of [2]"),
-    (lambda m: m.update(format="other") or m, "format", "expected 'sparse4d-edge-model'"),
-    (lambda m: m.pop("files") and m, "files", "expected this key, missing"),
-    (lambda m: m["files"].update({"encoder.onnx": "x" * 64}) or m, "files['encoder.onnx']", "64 lowercase hex"),
-    (lambda m: m.update(num_cams=3) or m, "graphs.encoder.inputs.img", "expected shape [1, 3, 3, 32, 64] float32"),
-    (lambda m: m.update(class_names=["car"]) or m, "graphs.head_first.outputs.classification", "[1, 5, 1]"),
-    (lambda m: m.update(num_temp_instances=9) or m, "num_temp_instances", "expected <= num_anchor = 5"),
-    (lambda m: m["graphs"]["head_first"]["outputs"].pop("quality") and m, "graphs.head_first.outputs",
-     "expected ['instance_feature', 'anchor', 'classification', 'quality']"),
-    (lambda m: m["graphs"]["head_first"].update(uses_custom_op=True) or m, "graphs.head_first.uses_custom_op",
-     "expected false with deformable = 'gridsample'"),
-    (lambda m: m["graphs"].update(extra={}) or m, "graphs.extra", "unknown key"),
-    (lambda m: m.update(image_size=[32, True]) or m, "image_size[1]", "expected an integer, got True"),
-])
+
+@pytest.mark.parametrize(
+    "edit, field, words",
+    [
+        (lambda m: [m], None, "expected a JSON object, got list"),
+        (lambda m: {k: v for k, v in m.items() if k != "graphs"}, "graphs", "expected this key, missing"),
+        (lambda m: m["graphs"]["encoder"].update(file=7) or m, "graphs.encoder.file", "expected a string, got 7"),
+        (lambda m: m["graphs"]["encoder"].update(file=None) or m, "graphs.encoder.file", "expected a string, got None"),
+        (lambda m: m.update(version=1) or m, "version", "re-export it"),
+        (lambda m: m.update(version=True) or m, "version", "expected one of [2]"),
+        (lambda m: m.update(version=3) or m, "version", "expected one of [2]"),
+        (lambda m: m.update(format="other") or m, "format", "expected 'sparse4d-edge-model'"),
+        (lambda m: m.pop("files") and m, "files", "expected this key, missing"),
+        (lambda m: m["files"].update({"encoder.onnx": "x" * 64}) or m, "files['encoder.onnx']", "64 lowercase hex"),
+        (lambda m: m.update(num_cams=3) or m, "graphs.encoder.inputs.img", "expected shape [1, 3, 3, 32, 64] float32"),
+        (lambda m: m.update(class_names=["car"]) or m, "graphs.head_first.outputs.classification", "[1, 5, 1]"),
+        (lambda m: m.update(num_temp_instances=9) or m, "num_temp_instances", "expected <= num_anchor = 5"),
+        (
+            lambda m: m["graphs"]["head_first"]["outputs"].pop("quality") and m,
+            "graphs.head_first.outputs",
+            "expected ['instance_feature', 'anchor', 'classification', 'quality']",
+        ),
+        (
+            lambda m: m["graphs"]["head_first"].update(uses_custom_op=True) or m,
+            "graphs.head_first.uses_custom_op",
+            "expected false with deformable = 'gridsample'",
+        ),
+        (lambda m: m["graphs"].update(extra={}) or m, "graphs.extra", "unknown key"),
+        (lambda m: m.update(image_size=[32, True]) or m, "image_size[1]", "expected an integer, got True"),
+    ],
+)
 def test_bad_manifests_are_refused_before_any_graph_opens(tiny, edit, field, words):
     write_manifest(tiny, edit(manifest(tiny)))
-    (tiny / "encoder.onnx").write_bytes(b"not onnx")   # never opened: the manifest is refused first
+    (tiny / "encoder.onnx").write_bytes(b"not onnx")  # never opened: the manifest is refused first
     refused(tiny, "manifest.json", field, words)
 
 
@@ -171,7 +207,7 @@ def test_the_integrity_check_can_be_turned_off(tiny, monkeypatch):
     data = bytearray((tiny / "head_first.onnx.data").read_bytes())
     data[len(data) // 2] ^= 0x01
     (tiny / "head_first.onnx.data").write_bytes(bytes(data))
-    runtime.Engine(tiny, verify=False)             # the weights changed, the graph is still well formed
+    runtime.Engine(tiny, verify=False)  # the weights changed, the graph is still well formed
     monkeypatch.setenv(VERIFY_ENV, "0")
     runtime.Engine(tiny)
     monkeypatch.setenv(VERIFY_ENV, "1")
@@ -185,8 +221,13 @@ def test_truncated_or_empty_files_are_refused(tiny, what, file):
     data = (tiny / file).read_bytes()
     (tiny / file).write_bytes(b"" if what == "empty" else data[: len(data) // 2])
     refused(tiny, file, f"files[{file!r}]", "differs")
-    e = refused(tiny, file if file.endswith(".onnx") else "encoder.onnx", "graphs.encoder.file",
-                "onnxruntime could not load it", verify=False)
+    e = refused(
+        tiny,
+        file if file.endswith(".onnx") else "encoder.onnx",
+        "graphs.encoder.file",
+        "onnxruntime could not load it",
+        verify=False,
+    )
     assert "\n" not in str(e)
 
 
@@ -223,7 +264,7 @@ def _mutate_manifest(rng: random.Random, m: dict) -> bytes:
                 yield from paths(v, prefix + (i,))
 
     m = json.loads(json.dumps(m))
-    if rng.random() < 0.25:      # bytes of the JSON text
+    if rng.random() < 0.25:  # bytes of the JSON text
         data = bytearray(json.dumps(m).encode())
         for _ in range(rng.randint(1, 3)):
             i = rng.randrange(len(data))
@@ -250,7 +291,7 @@ def _fuzz(tiny_source: Path, tmp_path: Path, seed: int, cases: int) -> dict:
         verify = True
         if case % 3 < 2:
             (d / "manifest.json").write_bytes(_mutate_manifest(rng, good))
-        else:                    # the bytes of a graph or weights file, with or without the hash check
+        else:  # the bytes of a graph or weights file, with or without the hash check
             f = d / rng.choice(sorted(good["files"]))
             data = bytearray(f.read_bytes())
             for _ in range(rng.randint(1, 4)):
@@ -289,6 +330,7 @@ def test_fuzzed_model_folders_many_seeds(tiny_source, tmp_path):
 
 
 # ------------------------------------------------------------------ the real export (slow)
+
 
 def _linked_copy(src: Path, dst: Path) -> Path:
     """A copy of the export made of hard links (the big files are not copied); a file is replaced,

@@ -1,5 +1,6 @@
 """Rig JSON files: every damaged or invalid file is a runtime.InputError naming the file and
 the field (dotted path), whatever its bytes; the schema file is the one description of the fields."""
+
 from __future__ import annotations
 
 import copy
@@ -42,7 +43,12 @@ def _with(path: str, value):
 
 # The reproducers of issue 13, each with the field the error must name.
 REPRODUCERS = {
-    "400-digit int in a matrix": (["cameras", 1, "cam2lidar", 1, 0], HUGE, "cameras[1].cam2lidar[1][0]", "finite number"),
+    "400-digit int in a matrix": (
+        ["cameras", 1, "cam2lidar", 1, 0],
+        HUGE,
+        "cameras[1].cam2lidar[1][0]",
+        "finite number",
+    ),
     "400-digit int as bot_pct_lim": (["crop_policy", "bot_pct_lim"], HUGE, "crop_policy.bot_pct_lim", "a list"),
     "bot_pct_lim 0.1": (["crop_policy", "bot_pct_lim"], 0.1, "crop_policy.bot_pct_lim", "a list"),
     "bot_pct_lim null": (["crop_policy", "bot_pct_lim"], None, "crop_policy.bot_pct_lim", "a list"),
@@ -53,8 +59,12 @@ REPRODUCERS = {
     "version true": (["version"], True, "version", "an integer"),
     "version 1.0": (["version"], 1.0, "version", "an integer"),
     "boolean in cam2lidar": (["cameras", 1, "cam2lidar", 1, 0], True, "cameras[1].cam2lidar[1][0]", "a number"),
-    "numeric string in intrinsics": (["cameras", 0, "intrinsics", 0, 0], "1266", "cameras[0].intrinsics[0][0]",
-                                     "a number"),
+    "numeric string in intrinsics": (
+        ["cameras", 0, "intrinsics", 0, 0],
+        "1266",
+        "cameras[0].intrinsics[0][0]",
+        "a number",
+    ),
     "image_size of 10^30": (["cameras", 2, "image_size", 1], 10**30, "cameras[2].image_size[1]", "<= 16384"),
     "image_size 1.5": (["cameras", 2, "image_size", 0], 1.5, "cameras[2].image_size[0]", "an integer"),
     "input_size 0": (["input_size", 0], 0, "input_size[0]", ">= 1"),
@@ -76,17 +86,20 @@ def test_reproducer_is_refused_naming_file_and_field(tmp_path, name):
     assert err.field == field and words in str(err), str(err)
 
 
-@pytest.mark.parametrize("raw, words", [
-    (b'{"format": "sparse4d-edge/rig", "format": "x"}', "unique keys"),
-    (b'{"version": NaN}', "finite numbers, got NaN"),
-    (b'{"version": -Infinity}', "finite numbers, got -Infinity"),
-    (b'{"version": 1e999}', "overflows a float64"),
-    (b"\xff\xfe{}", "UTF-8"),
-    (b"", "invalid JSON"),
-    (b'{"a": [' * 20 + b"1" + b"]}" * 20, "format: expected this key, missing"),   # valid JSON, not a rig
-    (b"[" * 100000, "RecursionError"),
-    (b'{"x": ' + b"9" * 5000 + b"}", "UTF-8 JSON"),       # past Python's int digit limit
-])
+@pytest.mark.parametrize(
+    "raw, words",
+    [
+        (b'{"format": "sparse4d-edge/rig", "format": "x"}', "unique keys"),
+        (b'{"version": NaN}', "finite numbers, got NaN"),
+        (b'{"version": -Infinity}', "finite numbers, got -Infinity"),
+        (b'{"version": 1e999}', "overflows a float64"),
+        (b"\xff\xfe{}", "UTF-8"),
+        (b"", "invalid JSON"),
+        (b'{"a": [' * 20 + b"1" + b"]}" * 20, "format: expected this key, missing"),  # valid JSON, not a rig
+        (b"[" * 100000, "RecursionError"),
+        (b'{"x": ' + b"9" * 5000 + b"}", "UTF-8 JSON"),  # past Python's int digit limit
+    ],
+)
 def test_bytes_that_are_not_strict_json_are_refused_naming_the_file(tmp_path, raw, words):
     err = _refused(tmp_path, raw=raw)
     assert words in str(err), str(err)
@@ -140,8 +153,34 @@ def test_input_error_is_a_value_error_that_pickles_with_its_fields():
 
 # ----------------------------------------------------------------------------- fuzz
 
-ODD_VALUES = [None, True, False, 0, -1, 1, 2**31, 2**63, HUGE, -HUGE, 0.5, -0.0, 1e308, -1e308, 5e-324, "", "x",
-              "1", "NaN", [], [0], [[]], {}, {"a": 1}, [1, 2, 3, 4], [[1, 0, 0], [0, 1, 0], [0, 0, 1]]]
+ODD_VALUES = [
+    None,
+    True,
+    False,
+    0,
+    -1,
+    1,
+    2**31,
+    2**63,
+    HUGE,
+    -HUGE,
+    0.5,
+    -0.0,
+    1e308,
+    -1e308,
+    5e-324,
+    "",
+    "x",
+    "1",
+    "NaN",
+    [],
+    [0],
+    [[]],
+    {},
+    {"a": 1},
+    [1, 2, 3, 4],
+    [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+]
 
 
 def _paths(node, prefix=()):
@@ -183,7 +222,7 @@ def _mutate_bytes(rng: random.Random) -> bytes:
         if op < 0.4:
             data[i] ^= 1 << rng.randrange(8)
         elif op < 0.6:
-            del data[i:i + rng.randint(1, 50)]
+            del data[i : i + rng.randint(1, 50)]
         elif op < 0.8:
             data[i:i] = bytes(rng.choice(b'0123456789.eE-+[]{},:"tfn \\\xff') for _ in range(rng.randint(1, 8)))
         else:
@@ -216,7 +255,7 @@ def _fuzz(tmp_path, seed: int, cases: int) -> dict:
 
 def test_fuzzed_rig_files_give_input_error_or_a_valid_rig(tmp_path):
     outcomes = _fuzz(tmp_path, seed=13, cases=250)
-    assert outcomes["refused"] > 190, outcomes      # nearly every mutation breaks something
+    assert outcomes["refused"] > 190, outcomes  # nearly every mutation breaks something
 
 
 @pytest.mark.slow

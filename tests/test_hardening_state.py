@@ -5,6 +5,7 @@ the Session exactly as it was.
 No model is needed: the Session's loader only uses the engine's sizes, and the bank is filled by
 committing random head outputs (the bank's own commit, as a frame would).
 """
+
 from __future__ import annotations
 
 import io
@@ -35,10 +36,12 @@ def _pose(x: float) -> np.ndarray:
 
 
 def _outputs(rng) -> dict:
-    return {"instance_feature": rng.standard_normal((1, N, C)).astype(np.float32),
-            "anchor": rng.standard_normal((1, N, 11)).astype(np.float32),
-            "classification": rng.standard_normal((1, N, CLASSES)).astype(np.float32),
-            "quality": rng.standard_normal((1, N, 2)).astype(np.float32)}
+    return {
+        "instance_feature": rng.standard_normal((1, N, C)).astype(np.float32),
+        "anchor": rng.standard_normal((1, N, 11)).astype(np.float32),
+        "classification": rng.standard_normal((1, N, CLASSES)).astype(np.float32),
+        "quality": rng.standard_normal((1, N, 2)).astype(np.float32),
+    }
 
 
 def stepped_session(frames: int = 3, seed: int = 0) -> runtime.Session:
@@ -58,8 +61,10 @@ def good_state() -> dict:
 
 
 def same_state(a: dict, b: dict) -> bool:
-    return a.keys() == b.keys() and all(np.asarray(a[k]).tobytes() == np.asarray(b[k]).tobytes() and
-                                        np.asarray(a[k]).dtype == np.asarray(b[k]).dtype for k in a)
+    return a.keys() == b.keys() and all(
+        np.asarray(a[k]).tobytes() == np.asarray(b[k]).tobytes() and np.asarray(a[k]).dtype == np.asarray(b[k]).dtype
+        for k in a
+    )
 
 
 def _refused_dict(state: dict, field: str, words: str) -> None:
@@ -81,19 +86,27 @@ def _set(index, value):
     def fn(a):
         a[index] = value
         return a
+
     return fn
 
 
 # --------------------------------------------------------------- the reproducers of issue 13
 
+
 def test_one_nan_in_cached_feature_is_refused(good_state):
-    _refused_dict(_edit(good_state, "bank.cached_feature", _set((3, 17), np.nan)), "bank.cached_feature",
-                  "expected finite values, got np.float32(nan) at [3, 17] (1 of 153600 not finite)")
+    _refused_dict(
+        _edit(good_state, "bank.cached_feature", _set((3, 17), np.nan)),
+        "bank.cached_feature",
+        "expected finite values, got np.float32(nan) at [3, 17] (1 of 153600 not finite)",
+    )
 
 
 def test_all_nan_cached_anchor_is_refused(good_state):
-    _refused_dict(_edit(good_state, "bank.cached_anchor", lambda a: np.full_like(a, np.nan)), "bank.cached_anchor",
-                  f"({NT * 11} of {NT * 11} not finite)")
+    _refused_dict(
+        _edit(good_state, "bank.cached_anchor", lambda a: np.full_like(a, np.nan)),
+        "bank.cached_anchor",
+        f"({NT * 11} of {NT * 11} not finite)",
+    )
 
 
 @pytest.mark.parametrize("key", ["bank.confidence", "bank.temp_confidence"])
@@ -104,22 +117,27 @@ def test_inf_or_out_of_range_confidence_is_refused(good_state, key):
 
 
 def test_unsorted_cached_confidence_is_refused(good_state):
-    _refused_dict(_edit(good_state, "bank.confidence", lambda a: a[::-1].copy()), "bank.confidence",
-                  "non-increasing")
+    _refused_dict(_edit(good_state, "bank.confidence", lambda a: a[::-1].copy()), "bank.confidence", "non-increasing")
 
 
 def test_duplicate_carried_ids_are_refused(good_state):
     ids = good_state["bank.instance_id"]
     carried = np.flatnonzero(ids >= 0)
     assert carried.size >= 2
-    _refused_dict(_edit(good_state, "bank.instance_id", _set(carried[1], ids[carried[0]])), "bank.instance_id",
-                  f"expected unique carried ids, got id {ids[carried[0]]} 2 times")
+    _refused_dict(
+        _edit(good_state, "bank.instance_id", _set(carried[1], ids[carried[0]])),
+        "bank.instance_id",
+        f"expected unique carried ids, got id {ids[carried[0]]} 2 times",
+    )
 
 
 @pytest.mark.parametrize("next_id", [2**63 - 1, MAX_NEXT_ID + 1, -1])
 def test_next_id_out_of_range_is_refused(good_state, next_id):
-    _refused_dict(_edit(good_state, "bank.next_id", lambda a: np.array(next_id, np.int64)), "bank.next_id",
-                  f"expected an int in 0..{MAX_NEXT_ID}, got {next_id}")
+    _refused_dict(
+        _edit(good_state, "bank.next_id", lambda a: np.array(next_id, np.int64)),
+        "bank.next_id",
+        f"expected an int in 0..{MAX_NEXT_ID}, got {next_id}",
+    )
 
 
 def test_a_state_near_the_id_limit_loads_and_keeps_issuing_ids(good_state):
@@ -127,7 +145,7 @@ def test_a_state_near_the_id_limit_loads_and_keeps_issuing_ids(good_state):
     s.load_state_dict(_edit(good_state, "bank.next_id", lambda a: np.array(MAX_NEXT_ID, np.int64)))
     rng = np.random.default_rng(5)
     t, pose = 102.0, _pose(3)
-    s.bank.commit(t, pose, s.bank.get(t, pose), **_outputs(rng))   # no OverflowError
+    s.bank.commit(t, pose, s.bank.get(t, pose), **_outputs(rng))  # no OverflowError
     assert MAX_NEXT_ID <= s.bank.next_id < 2**63 - N
 
 
@@ -140,24 +158,33 @@ def test_non_rigid_pose_is_refused(good_state):
     _refused_dict(_edit(good_state, "bank.lidar2global", _set((0, 0), 2.0)), "bank.lidar2global", "not orthonormal")
 
 
-@pytest.mark.parametrize("key, value, field, words", [
-    ("format", np.array(["sparse4d-edge-session"] * 2), "format", "got shape (2,)"),
-    ("format", np.array(b"sparse4d-edge-session"), "format", "expected 'sparse4d-edge-session'"),
-    ("version", np.array(2), "version", "expected 1, got 2"),
-    ("version", np.array(1.0), "version", "expected 1"),
-    ("tracking", np.array("official"), "tracking", "expected 'paper', got 'official'"),
-    ("bank.cached_feature", np.zeros((NT, C), np.float64), "bank.cached_feature", "float32, got (600, 256) float64"),
-    ("bank.instance_id", np.zeros(N, np.int32), "bank.instance_id", "int64, got (900,) int32"),
-    ("bank.has_cache", [[1, 2], [3]], "bank.has_cache", "expected an array"),
-])
+@pytest.mark.parametrize(
+    "key, value, field, words",
+    [
+        ("format", np.array(["sparse4d-edge-session"] * 2), "format", "got shape (2,)"),
+        ("format", np.array(b"sparse4d-edge-session"), "format", "expected 'sparse4d-edge-session'"),
+        ("version", np.array(2), "version", "expected 1, got 2"),
+        ("version", np.array(1.0), "version", "expected 1"),
+        ("tracking", np.array("official"), "tracking", "expected 'paper', got 'official'"),
+        (
+            "bank.cached_feature",
+            np.zeros((NT, C), np.float64),
+            "bank.cached_feature",
+            "float32, got (600, 256) float64",
+        ),
+        ("bank.instance_id", np.zeros(N, np.int32), "bank.instance_id", "int64, got (900,) int32"),
+        ("bank.has_cache", [[1, 2], [3]], "bank.has_cache", "expected an array"),
+    ],
+)
 def test_wrong_typed_entries_are_refused(good_state, key, value, field, words):
     _refused_dict(dict(good_state, **{key: value}), field, words)
 
 
 def test_unknown_and_missing_keys_are_refused(good_state):
     _refused_dict(dict(good_state, extra=np.array(1)), "extra", "unknown ['extra']")
-    _refused_dict({k: v for k, v in good_state.items() if k != "bank.next_id"}, "bank.next_id",
-                  "missing ['bank.next_id']")
+    _refused_dict(
+        {k: v for k, v in good_state.items() if k != "bank.next_id"}, "bank.next_id", "missing ['bank.next_id']"
+    )
     _refused_dict([1, 2], None, "expected a mapping")
 
 
@@ -201,7 +228,7 @@ def test_damaged_files_are_refused_naming_the_file(tmp_path, good_state):
     (tmp_path / "noise.npz").write_bytes(np.random.default_rng(0).bytes(5000))
     _refused_file(tmp_path / "noise.npz", None, "unreadable file")
     flipped = bytearray(data)
-    offset = data.index(b"bank.cached_feature.npy") + 200     # inside that member's data
+    offset = data.index(b"bank.cached_feature.npy") + 200  # inside that member's data
     flipped[offset] ^= 0x10
     (tmp_path / "flipped.npz").write_bytes(bytes(flipped))
     _refused_file(tmp_path / "flipped.npz", "bank.cached_feature", "unreadable array (BadZipFile: Bad CRC-32")
@@ -224,13 +251,17 @@ def test_pickled_objects_and_oversized_members_are_refused_before_reading(tmp_pa
         return b.getvalue()
 
     entries = {k: npy(np.asarray(v)) for k, v in good_state.items()}
-    _refused_file(write("pickle.npz", dict(entries, format=npy(np.array([{"x": 1}], dtype=object)))), "format",
-                  "object arrays are never loaded")
+    _refused_file(
+        write("pickle.npz", dict(entries, format=npy(np.array([{"x": 1}], dtype=object)))),
+        "format",
+        "object arrays are never loaded",
+    )
     _refused_file(write("big.npz", dict(entries, version=npy(np.zeros(10_000)))), "version", "expected at most")
     header = io.BytesIO()
     np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (10**12,)})
-    _refused_file(write("claims.npz", dict(entries, version=header.getvalue())),
-                  "version", "header for shape (1000000000000,)")
+    _refused_file(
+        write("claims.npz", dict(entries, version=header.getvalue())), "version", "header for shape (1000000000000,)"
+    )
     _refused_file(write("extra.npz", dict(entries, evil=npy(np.zeros(1)))), "evil", "expected only the members")
     del entries["bank.next_id"]
     _refused_file(write("missing.npz", entries), "bank.next_id", "missing")
@@ -240,7 +271,7 @@ def test_pickled_objects_and_oversized_members_are_refused_before_reading(tmp_pa
 def test_save_writes_exactly_the_path_and_round_trips(tmp_path, good_state):
     s = runtime.Session(SizesOnly())
     s.load_state_dict(good_state)
-    s.save(tmp_path / "snapshot.state")            # no ".npz" appended
+    s.save(tmp_path / "snapshot.state")  # no ".npz" appended
     assert sorted(p.name for p in tmp_path.iterdir()) == ["snapshot.state"]
     other = runtime.Session(SizesOnly())
     other.load(tmp_path / "snapshot.state")
@@ -250,6 +281,7 @@ def test_save_writes_exactly_the_path_and_round_trips(tmp_path, good_state):
 
 
 # ----------------------------------------------------------------------------- fuzz
+
 
 def _mutate_array(rng: random.Random, nprng, state: dict) -> dict:
     out = {k: np.array(v, copy=True) for k, v in state.items()}
@@ -286,7 +318,7 @@ def _mutate_file(rng: random.Random, data: bytes) -> bytes:
         if op < 0.5:
             b[i] ^= 1 << rng.randrange(8)
         elif op < 0.7:
-            del b[i:i + rng.randint(1, 64)]
+            del b[i : i + rng.randint(1, 64)]
         elif op < 0.85:
             b[i:i] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 16)))
         else:
@@ -349,14 +381,17 @@ def _duplicate_id(a):
     return a
 
 
-@pytest.mark.parametrize("key, fn, words", [
-    ("bank.cached_feature", _set((3, 17), np.nan), "expected finite values"),
-    ("bank.cached_anchor", lambda a: np.full_like(a, np.nan), "expected finite values"),
-    ("bank.confidence", _set(0, np.inf), "expected finite values"),
-    ("bank.instance_id", _duplicate_id, "expected unique carried ids"),
-    ("bank.next_id", lambda a: np.array(2**63 - 1, np.int64), "expected an int in 0.."),
-    ("format", lambda a: np.array(["sparse4d-edge-session"] * 2), "got shape (2,)"),
-])
+@pytest.mark.parametrize(
+    "key, fn, words",
+    [
+        ("bank.cached_feature", _set((3, 17), np.nan), "expected finite values"),
+        ("bank.cached_anchor", lambda a: np.full_like(a, np.nan), "expected finite values"),
+        ("bank.confidence", _set(0, np.inf), "expected finite values"),
+        ("bank.instance_id", _duplicate_id, "expected unique carried ids"),
+        ("bank.next_id", lambda a: np.array(2**63 - 1, np.int64), "expected an int in 0.."),
+        ("format", lambda a: np.array(["sparse4d-edge-session"] * 2), "got shape (2,)"),
+    ],
+)
 def test_every_reproducer_in_a_saved_file_names_the_file_and_the_key(tmp_path, good_state, key, fn, words):
     np.savez(tmp_path / "bad.npz", **_edit(good_state, key, fn))
     _refused_file(tmp_path / "bad.npz", key, words)

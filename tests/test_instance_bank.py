@@ -215,8 +215,11 @@ def test_confidence_decay_is_applied_by_slot_position_even_when_mask_false():
     cfg = InstanceBankConfig(num_anchor=6, num_temp_instances=4, embed_dims=3, num_output=3, tracking="official")
     bank = InstanceBank(cfg)
     pose = np.eye(4)
-    zeros = dict(instance_feature=np.zeros((1, 6, 3), np.float32), anchor=np.zeros((1, 6, 11), np.float32),
-                 quality=np.zeros((1, 6, 2), np.float32))
+    zeros = dict(
+        instance_feature=np.zeros((1, 6, 3), np.float32),
+        anchor=np.zeros((1, 6, 11), np.float32),
+        quality=np.zeros((1, 6, 2), np.float32),
+    )
     logits0 = np.array([4.0, 3.0, 2.0, 1.0, 0.0, -1.0], np.float32)[None, :, None]
     bank.commit(0.0, pose, None, classification=logits0, **zeros)
     prev_conf = bank.state_dict()["confidence"]  # sigmoid(4, 3, 2, 1)
@@ -235,9 +238,15 @@ def test_top_k_ties_keep_the_lower_slot_first():
     cfg = InstanceBankConfig(num_anchor=6, num_temp_instances=3, embed_dims=2, num_output=2, tracking="official")
     bank = InstanceBank(cfg)
     cls = np.array([0.0, 1.0, 0.0, 1.0, 0.0, 1.0], np.float32)[None, :, None]
-    result = bank.commit(0.0, np.eye(4), None, instance_feature=np.zeros((1, 6, 2), np.float32),
-                         anchor=np.zeros((1, 6, 11), np.float32), classification=cls,
-                         quality=np.zeros((1, 6, 2), np.float32))
+    result = bank.commit(
+        0.0,
+        np.eye(4),
+        None,
+        instance_feature=np.zeros((1, 6, 2), np.float32),
+        anchor=np.zeros((1, 6, 11), np.float32),
+        classification=cls,
+        quality=np.zeros((1, 6, 2), np.float32),
+    )
     np.testing.assert_array_equal(result.cache_index, [1, 3, 5])
     np.testing.assert_array_equal(result.detections.slot_index, [1, 3])
 
@@ -251,11 +260,15 @@ def test_sizes_come_from_the_config():
         temporal = bank.get(t, np.eye(4))
         if k:
             assert temporal.cached_feature.shape == (1, 4, 8) and temporal.cached_anchor.shape == (1, 4, 11)
-        result = bank.commit(t, np.eye(4), temporal,
-                             instance_feature=rng.standard_normal((1, 10, 8)).astype(np.float32),
-                             anchor=rng.standard_normal((1, 10, 11)).astype(np.float32),
-                             classification=rng.standard_normal((1, 10, 3)).astype(np.float32),
-                             quality=rng.standard_normal((1, 10, 2)).astype(np.float32))
+        result = bank.commit(
+            t,
+            np.eye(4),
+            temporal,
+            instance_feature=rng.standard_normal((1, 10, 8)).astype(np.float32),
+            anchor=rng.standard_normal((1, 10, 11)).astype(np.float32),
+            classification=rng.standard_normal((1, 10, 3)).astype(np.float32),
+            quality=rng.standard_normal((1, 10, 2)).astype(np.float32),
+        )
         assert len(result.detections) == 5 and result.cache_index.shape == (4,)
     assert bank.next_id == 10 + 6 + 6
 
@@ -286,7 +299,12 @@ def test_failed_commit_leaves_the_bank_unchanged():
     with pytest.raises(ValueError, match="temporal: expected the TemporalInputs"):
         bank.commit(f["timestamp"], f["T_global"], None, **outs)
     with pytest.raises(ValueError, match="classification"):
-        bank.commit(f["timestamp"], f["T_global"], temporal, **dict(outs, classification=outs["classification"].astype(np.float64)))
+        bank.commit(
+            f["timestamp"],
+            f["T_global"],
+            temporal,
+            **dict(outs, classification=outs["classification"].astype(np.float64)),
+        )
     assert_states_equal(before, bank.state_dict())
 
 
@@ -302,7 +320,9 @@ def test_commit_refuses_temporal_inputs_without_a_cache():
     f = golden.frame("A", 1)
     temporal = bank_after("A", 0).get(f["timestamp"], f["T_global"])
     with pytest.raises(ValueError, match="temporal: expected None"):
-        InstanceBank(OFFICIAL).commit(f["timestamp"], f["T_global"], temporal, **golden.head_outputs(f, random_features(0)))
+        InstanceBank(OFFICIAL).commit(
+            f["timestamp"], f["T_global"], temporal, **golden.head_outputs(f, random_features(0))
+        )
 
 
 def test_pose_of_the_wrong_shape_is_refused_naming_the_field():
@@ -324,8 +344,16 @@ def test_non_rigid_pose_is_refused():
         InstanceBank().get(0.0, pose)
 
 
-@pytest.mark.parametrize("field,value", [("num_temp_instances", 901), ("num_output", 0), ("tracking", "sort"),
-                                         ("confidence_decay", 1.5), ("default_time_interval", 0.0)])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("num_temp_instances", 901),
+        ("num_output", 0),
+        ("tracking", "sort"),
+        ("confidence_decay", 1.5),
+        ("default_time_interval", 0.0),
+    ],
+)
 def test_config_rejects_bad_values_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"InstanceBankConfig.{field}"):
         InstanceBankConfig(**{field: value})
@@ -380,7 +408,9 @@ def test_load_state_dict_names_missing_keys_and_wrong_shapes():
 def test_restart_commit_acts_as_reset_plus_first_frame():
     f = golden.frame("A", 3)
     bank = bank_after("A", 2)
-    result = bank.commit(f["timestamp"], f["T_global"], None, restart=True, **golden.head_outputs(f, random_features(0)))
+    result = bank.commit(
+        f["timestamp"], f["T_global"], None, restart=True, **golden.head_outputs(f, random_features(0))
+    )
     np.testing.assert_array_equal(result.instance_id, np.arange(900))
     assert bank.next_id == 900
     conf = 1 / (1 + np.exp(-f["classification_L5"][0].max(-1).astype(np.float64)))

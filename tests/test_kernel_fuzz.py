@@ -12,6 +12,7 @@ test shows that no call reads or writes out of bounds or hits undefined behaviou
       LD_PRELOAD="$(gcc -print-file-name=libasan.so) $(gcc -print-file-name=libubsan.so)" \\
       python -m pytest -q tests/test_kernel_fuzz.py
 """
+
 from __future__ import annotations
 
 import os
@@ -21,15 +22,16 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument
+
 from test_custom_op import (  # skips the module when the library is not built
     make_inputs,
     reference,
     run_op,
 )
 
-ort.set_default_logger_severity(4)   # thousands of refused calls: onnxruntime would log each one
+ort.set_default_logger_severity(4)  # thousands of refused calls: onnxruntime would log each one
 FAST_CASES = int(os.environ.get("SPARSE4D_KERNEL_FUZZ_CASES", "2000"))
-MAX_POINTS, MAX_CAMERAS, MAX_LEVELS = 1024, 64, 16     # the kernel's limits (deformable_aggregation.cc)
+MAX_POINTS, MAX_CAMERAS, MAX_LEVELS = 1024, 64, 16  # the kernel's limits (deformable_aggregation.cc)
 
 # Damage that always makes the inputs invalid, and what the kernel's message names.
 INVALID = {
@@ -46,16 +48,34 @@ INVALID = {
     "K_past_limit_empty": "points per anchor",
 }
 # Damage that keeps the inputs valid: the result must still equal the reference.
-VALID = ("none", "nan_locations", "inf_locations", "border_locations", "huge_locations", "nan_weights",
-         "empty_A", "empty_bs", "empty_P", "empty_K", "empty_C")
+VALID = (
+    "none",
+    "nan_locations",
+    "inf_locations",
+    "border_locations",
+    "huge_locations",
+    "nan_weights",
+    "empty_A",
+    "empty_bs",
+    "empty_P",
+    "empty_K",
+    "empty_C",
+)
 
 
 def _case(rng: np.random.Generator):
     """(inputs, damage) for one call."""
     damage = str(rng.choice(list(INVALID) + list(VALID) * 2))
     G = int(rng.choice([1, 2, 4]))
-    dims = {"bs": int(rng.integers(1, 3)), "K": int(rng.integers(1, 4)), "L": int(rng.integers(1, 4)),
-            "C": G * int(rng.choice([1, 2, 4])), "G": G, "A": int(rng.integers(1, 5)), "P": int(rng.integers(1, 4))}
+    dims = {
+        "bs": int(rng.integers(1, 3)),
+        "K": int(rng.integers(1, 4)),
+        "L": int(rng.integers(1, 4)),
+        "C": G * int(rng.choice([1, 2, 4])),
+        "G": G,
+        "A": int(rng.integers(1, 5)),
+        "P": int(rng.integers(1, 4)),
+    }
     index_dtype = np.int32 if rng.random() < 0.5 else np.int64
     x = make_inputs(rng, index_dtype=index_dtype, **dims)
     feat, shape, start, loc, w = x
@@ -98,12 +118,15 @@ def _case(rng: np.random.Generator):
     elif damage == "weights_wrong_P":
         w = np.concatenate([w, w[:, :, :1]], axis=2)
     elif damage == "G_not_dividing_C":
-        w = np.repeat(w[..., :1], dims["C"] + 1, axis=-1)      # C % (C + 1) = C != 0
-    elif damage == "P_past_limit_empty":     # a zero-size location tensor carrying P = 2^40
+        w = np.repeat(w[..., :1], dims["C"] + 1, axis=-1)  # C % (C + 1) = C != 0
+    elif damage == "P_past_limit_empty":  # a zero-size location tensor carrying P = 2^40
         P = 2**40
-        loc, w = np.zeros((dims["bs"], dims["A"], P, 0, 2), np.float32), np.zeros((dims["bs"], dims["A"], P, 0, 1, G), np.float32)
+        loc, w = (
+            np.zeros((dims["bs"], dims["A"], P, 0, 2), np.float32),
+            np.zeros((dims["bs"], dims["A"], P, 0, 1, G), np.float32),
+        )
         shape, start = shape[:0, :1], start[:0, :1]
-    elif damage == "K_past_limit_empty":     # 2^35 cameras, no anchors and no levels
+    elif damage == "K_past_limit_empty":  # 2^35 cameras, no anchors and no levels
         K = 2**35
         shape, start = np.zeros((K, 0, 2), index_dtype), np.zeros((K, 0), index_dtype)
         loc, w = np.zeros((dims["bs"], 0, 1, K, 2), np.float32), np.zeros((dims["bs"], 0, 1, K, 0, G), np.float32)
@@ -123,8 +146,7 @@ def _check_one(inputs, damage, compare: bool) -> str:
         feat, _, _, loc, _ = inputs
         assert out.shape == (feat.shape[0], loc.shape[1], feat.shape[2]), (damage, out.shape)
         if compare and out.size:
-            np.testing.assert_allclose(out, reference(*inputs), rtol=1e-4, atol=1e-4, equal_nan=True,
-                                       err_msg=damage)
+            np.testing.assert_allclose(out, reference(*inputs), rtol=1e-4, atol=1e-4, equal_nan=True, err_msg=damage)
         if damage != "nan_weights":
             assert np.isfinite(out).all(), damage
         outcome = "ok"
@@ -171,8 +193,13 @@ def test_limits_are_inclusive():
 def test_work_past_the_bound_is_refused_before_any_loop():
     # Each dim within its limit, 2^37 multiply-adds in all (A=2^11, P=2^6, C=2^20), ~6 MB of input.
     A, P, C = 2**11, 2**6, 2**20
-    x = [np.zeros((1, 1, C), np.float32), np.ones((1, 1, 2), np.int32), np.zeros((1, 1), np.int32),
-         np.full((1, A, P, 1, 2), 0.5, np.float32), np.zeros((1, A, P, 1, 1, 1), np.float32)]
+    x = [
+        np.zeros((1, 1, C), np.float32),
+        np.ones((1, 1, 2), np.int32),
+        np.zeros((1, 1), np.int32),
+        np.full((1, A, P, 1, 2), 0.5, np.float32),
+        np.zeros((1, A, P, 1, 1, 1), np.float32),
+    ]
     t0 = time.perf_counter()
     with pytest.raises(InvalidArgument, match=r"the work bs\*A\*P\*K\*L\*C exceeds 68719476736"):
         run_op(x)

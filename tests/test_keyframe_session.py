@@ -1,4 +1,5 @@
 """The real nuScenes keyframe (../shared/data/nuscenes_demo) through rig JSON, Session and a picture."""
+
 from __future__ import annotations
 
 import json
@@ -57,19 +58,26 @@ def test_gt_centres_through_the_session_matrices_land_on_center_2d(keyframe, ses
     assert n > 50 and worst <= 0.01
 
 
-@pytest.mark.slow   # the network at full size (256x704, 6 cameras) on torch eager
+@pytest.mark.slow  # the network at full size (256x704, 6 cameras) on torch eager
 def test_keyframe_runs_through_the_session_and_renders(keyframe, session_and_rig, tmp_path):
     session, rig = session_and_rig
     root = FRAME.parent
     images = [cv2.imread(str(root / keyframe["cameras"][n]["img_path"].split("/")[-1])) for n in NUSCENES_CAMERAS]
     lidar2global = np.array(keyframe["ego2global"]) @ np.array(keyframe["lidar2ego"])
-    result = session.step(runtime.Frame(images=images, timestamp=float(keyframe["timestamp"]), lidar2global=lidar2global))
+    result = session.step(
+        runtime.Frame(images=images, timestamp=float(keyframe["timestamp"]), lidar2global=lidar2global)
+    )
     assert np.isfinite(result.boxes).all() and result.boxes_ego is not None
     gt = np.array([inst["bbox_3d"] for inst in keyframe["instances"]])
     boxes = np.zeros((len(gt), 10))
-    boxes[:, :7] = gt[:, [0, 1, 2, 3, 4, 5, 6]]          # (x, y, z, l, w, h, yaw): index 3 is the length
+    boxes[:, :7] = gt[:, [0, 1, 2, 3, 4, 5, 6]]  # (x, y, z, l, w, h, yaw): index 3 is the length
     out = tmp_path / "keyframe_gt.png"  # see it: pytest --basetemp=/tmp/kf
-    render_frame([cv2.resize(im, (704, 396))[140:] for im in images], session.lidar2img, boxes,
-                 track_ids=np.arange(len(gt)), out_png=str(out))
+    render_frame(
+        [cv2.resize(im, (704, 396))[140:] for im in images],
+        session.lidar2img,
+        boxes,
+        track_ids=np.arange(len(gt)),
+        out_png=str(out),
+    )
     png = cv2.imread(str(out))
     assert png is not None and png.std() > 10

@@ -134,7 +134,16 @@ def test_tracking_keeps_cls_scores_above_threshold_and_drops_static_classes():
     kept = tracking_entries("tok", sample)
     assert [(e["tracking_name"], e["tracking_id"]) for e in kept] == [("car", "7"), ("bus", "12")]
     np.testing.assert_allclose([e["tracking_score"] for e in kept], [0.11, 0.16], rtol=1e-6)
-    assert set(kept[0]) == {"sample_token", "translation", "size", "rotation", "velocity", "tracking_name", "tracking_score", "tracking_id"}
+    assert set(kept[0]) == {
+        "sample_token",
+        "translation",
+        "size",
+        "rotation",
+        "velocity",
+        "tracking_name",
+        "tracking_score",
+        "tracking_id",
+    }
 
 
 def test_tracking_leaves_out_slots_without_a_track():
@@ -144,12 +153,21 @@ def test_tracking_leaves_out_slots_without_a_track():
 
 
 def test_written_json_is_a_submission_with_camera_meta(tmp_path):
-    samples = {"a": Sample(results([car(1, 2)], [0]), np.eye(4), np.eye(4)), "b": Sample(results([], []), np.eye(4), np.eye(4))}
+    samples = {
+        "a": Sample(results([car(1, 2)], [0]), np.eye(4), np.eye(4)),
+        "b": Sample(results([], []), np.eye(4), np.eye(4)),
+    }
     path = tmp_path / "det.json"
     written = write_detection_json(path, samples)
     on_disk = json.loads(path.read_text())
     assert on_disk == written
-    assert on_disk["meta"] == {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": False}
+    assert on_disk["meta"] == {
+        "use_camera": True,
+        "use_lidar": False,
+        "use_radar": False,
+        "use_map": False,
+        "use_external": False,
+    }
     assert list(on_disk["results"]) == ["a", "b"] and on_disk["results"]["b"] == []
     assert on_disk["results"]["a"][0]["attribute_name"] == "vehicle.parked"
 
@@ -161,7 +179,10 @@ def test_written_json_is_a_submission_with_camera_meta(tmp_path):
         (lambda: results([car(1, 1)], [10]), "results_by_token['t'].labels: expected values in [0, 10), got 10..10"),
         (lambda: results([car(1, 1)], [0.0]), "results_by_token['t'].labels: expected an integer array, got float64"),
         (lambda: results([car(np.nan, 1)], [0]), "results_by_token['t'].boxes: expected finite values"),
-        (lambda: results([car(1, 1)], [0], scores=[0.1, 0.2]), "results_by_token['t'].scores: expected shape [1], got [2]"),
+        (
+            lambda: results([car(1, 1)], [0], scores=[0.1, 0.2]),
+            "results_by_token['t'].scores: expected shape [1], got [2]",
+        ),
         (lambda: object(), "results_by_token['t'].boxes: missing"),
     ],
 )
@@ -173,7 +194,9 @@ def test_bad_results_raise_naming_the_field(tmp_path, make, message):
 
 def test_bad_pose_raises_naming_the_field(tmp_path):
     with pytest.raises(ValueError, match=r"results_by_token\['t'\].ego2global: rotation is not orthonormal"):
-        write_detection_json(tmp_path / "x.json", {"t": Sample(results([car(1, 1)], [0]), np.eye(4), np.diag([2.0, 1, 1, 1]))})
+        write_detection_json(
+            tmp_path / "x.json", {"t": Sample(results([car(1, 1)], [0]), np.eye(4), np.diag([2.0, 1, 1, 1]))}
+        )
 
 
 # --- the real keyframe through nuscenes-devkit's loaders ---
@@ -252,7 +275,13 @@ def keyframe_samples():
     boxes[np.isnan(boxes)] = 0.0  # GT velocity is NaN where it is unknown
     labels = np.array([CLASS_NAMES.index(mmdet_names[i["bbox_label_3d"]]) for i in insts])
     rng = np.random.default_rng(0)
-    res = FrameDetections(boxes, rng.uniform(0.05, 1, len(insts)), rng.uniform(0.05, 1, len(insts)), labels, np.arange(100, 100 + len(insts)))
+    res = FrameDetections(
+        boxes,
+        rng.uniform(0.05, 1, len(insts)),
+        rng.uniform(0.05, 1, len(insts)),
+        labels,
+        np.arange(100, 100 + len(insts)),
+    )
     return frame, Sample(res, np.array(frame["lidar2ego"]), np.array(frame["ego2global"]))
 
 
@@ -263,10 +292,23 @@ def test_keyframe_submission_loads_with_nuscenes_devkit(tmp_path, devkit_python,
     det = write_detection_json(det_path, {token: sample})["results"][token]
     track = write_tracking_json(track_path, {token: sample})["results"][token]
     names = [CLASS_NAMES[k] for k in sample.results.labels]
-    inputs_path.write_text(json.dumps(dict(token=token, boxes=sample.results.boxes.tolist(), names=names,
-                                           lidar2ego=frame["lidar2ego"], ego2global=frame["ego2global"])))
-    run = subprocess.run([str(devkit_python), "-c", DEVKIT_CHECK, str(det_path), str(track_path), str(inputs_path)],
-                         capture_output=True, text=True, timeout=300)
+    inputs_path.write_text(
+        json.dumps(
+            dict(
+                token=token,
+                boxes=sample.results.boxes.tolist(),
+                names=names,
+                lidar2ego=frame["lidar2ego"],
+                ego2global=frame["ego2global"],
+            )
+        )
+    )
+    run = subprocess.run(
+        [str(devkit_python), "-c", DEVKIT_CHECK, str(det_path), str(track_path), str(inputs_path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     got = json.loads(run.stdout)
 

@@ -42,7 +42,9 @@ def test_network_size_input_is_normalised_bit_exactly():
     assert out.shape == (1, 6, 3, 256, 704) and out.dtype == np.float32
     for i, img in enumerate(imgs):
         np.testing.assert_array_equal(out[0, i], reference_normalize(img))
-    assert out[0].view(np.uint32).tobytes() == np.stack([reference_normalize(x) for x in imgs]).view(np.uint32).tobytes()
+    assert (
+        out[0].view(np.uint32).tobytes() == np.stack([reference_normalize(x) for x in imgs]).view(np.uint32).tobytes()
+    )
 
 
 def test_full_uint8_range_is_normalised_bit_exactly():
@@ -132,7 +134,10 @@ def test_crop_box_outside_the_resized_image_is_black_like_pil():
     "images, message",
     [
         ([np.zeros((8, 16, 3), np.uint8)], "images: expected 2 images (one per camera), got 1"),
-        ([np.zeros((8, 16, 3), np.uint8), np.zeros((8, 16, 3), np.float32)], "images[1]: expected dtype uint8, got float32"),
+        (
+            [np.zeros((8, 16, 3), np.uint8), np.zeros((8, 16, 3), np.float32)],
+            "images[1]: expected dtype uint8, got float32",
+        ),
         ([np.zeros((8, 16), np.uint8), None], "images[0]: expected shape [H, W, 3] (BGR), got [8, 16]"),
         ([np.zeros((8, 16, 4), np.uint8), None], "images[0]: expected shape [H, W, 3] (BGR), got [8, 16, 4]"),
         ([None, np.zeros((9, 16, 3), np.uint8)], "images[1]: expected size (H, W) = (8, 16), got (9, 16)"),
@@ -152,7 +157,10 @@ def test_bad_images_raise_naming_the_field(images, message):
         (dict(num_cams=0), "num_cams: expected a positive int, got 0"),
         (dict(num_cams=2, input_size=(256,)), "input_size: expected (H, W), got (256,)"),
         (dict(num_cams=2, source_sizes=[(900, 1600)]), "source_sizes: expected 2 entries (one per camera), got 1"),
-        (dict(num_cams=1, source_sizes=[(900, -1)]), "source_sizes[0]: expected two positive ints (H, W), got (900, -1)"),
+        (
+            dict(num_cams=1, source_sizes=[(900, -1)]),
+            "source_sizes[0]: expected two positive ints (H, W), got (900, -1)",
+        ),
     ],
 )
 def test_bad_preprocessor_arguments_raise_naming_the_field(kwargs, message):

@@ -4,8 +4,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, nuscenes_default_rig, rigid_inverse, rz
 from runtime.errors import InputError
+from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, nuscenes_default_rig, rigid_inverse, rz
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 FRAME = SHARED / "data" / "nuscenes_demo" / "frame.json"
@@ -25,7 +25,9 @@ def demo_rig(frame) -> Rig:
     so it is not inv(lidar2ego) · cam2ego; see test_from_ego_is_the_static_calibration.
     """
     cams = [
-        Camera(n, frame["cameras"][n]["cam2img"], rigid_inverse(np.array(frame["cameras"][n]["lidar2cam"])), (900, 1600))
+        Camera(
+            n, frame["cameras"][n]["cam2img"], rigid_inverse(np.array(frame["cameras"][n]["lidar2cam"])), (900, 1600)
+        )
         for n in NUSCENES_CAMERAS
     ]
     return Rig(cams, input_size=(256, 704), lidar2ego=np.array(frame["lidar2ego"]))
@@ -34,7 +36,9 @@ def demo_rig(frame) -> Rig:
 def static_rig(frame) -> Rig:
     """The keyframe's rig from its ego-frame calibration (no ego-motion compensation)."""
     cams = [
-        Camera.from_ego(n, frame["cameras"][n]["cam2img"], frame["cameras"][n]["cam2ego"], frame["lidar2ego"], (900, 1600))
+        Camera.from_ego(
+            n, frame["cameras"][n]["cam2img"], frame["cameras"][n]["cam2ego"], frame["lidar2ego"], (900, 1600)
+        )
         for n in NUSCENES_CAMERAS
     ]
     return Rig(cams, input_size=(256, 704), lidar2ego=np.array(frame["lidar2ego"]))
@@ -128,7 +132,14 @@ def test_default_rig_resembles_the_real_nuscenes_rig(frame):
 
 def test_default_rig_cameras_look_along_their_yaws():
     rig = nuscenes_default_rig()
-    ego_yaw = {"CAM_FRONT": 0, "CAM_FRONT_RIGHT": -55, "CAM_FRONT_LEFT": 55, "CAM_BACK": 180, "CAM_BACK_LEFT": 110, "CAM_BACK_RIGHT": -110}
+    ego_yaw = {
+        "CAM_FRONT": 0,
+        "CAM_FRONT_RIGHT": -55,
+        "CAM_FRONT_LEFT": 55,
+        "CAM_BACK": 180,
+        "CAM_BACK_LEFT": 110,
+        "CAM_BACK_RIGHT": -110,
+    }
     for cam in rig.cameras:
         axis = (rig.lidar2ego @ cam.cam2lidar)[:3, 2]
         np.testing.assert_allclose(axis, rz(ego_yaw[cam.name]) @ [1, 0, 0], atol=1e-12)
@@ -145,7 +156,12 @@ def test_preprocessor_of_the_rig_uses_its_sizes_and_policy():
 
 
 def _camera(**over):
-    base = dict(name="CAM", intrinsics=np.array([[1000.0, 0, 800], [0, 1000, 450], [0, 0, 1]]), cam2lidar=np.eye(4), image_size=(900, 1600))
+    base = dict(
+        name="CAM",
+        intrinsics=np.array([[1000.0, 0, 800], [0, 1000, 450], [0, 0, 1]]),
+        cam2lidar=np.eye(4),
+        image_size=(900, 1600),
+    )
     base.update(over)
     return Camera(**base)
 
@@ -165,23 +181,51 @@ def _reflection():
 BAD_RIGS = [
     (lambda: Rig([]), "cameras: expected a non-empty list of Camera, got []"),
     (lambda: Rig([_camera(), "CAM"]), "cameras[1]: expected a Camera, got str"),
-    (lambda: Rig([_camera(), _camera(name="B"), _camera(name="C", cam2lidar=_tilted(0.03))]),
-     "cameras[2].cam2lidar: rotation is not orthonormal (|RᵀR − I| = 0.0609, expected <= 1e-06)"),
-    (lambda: Rig([_camera(cam2lidar=_reflection())]), "cameras[0].cam2lidar: rotation is a reflection (det R = -1, expected +1)"),
+    (
+        lambda: Rig([_camera(), _camera(name="B"), _camera(name="C", cam2lidar=_tilted(0.03))]),
+        "cameras[2].cam2lidar: rotation is not orthonormal (|RᵀR − I| = 0.0609, expected <= 1e-06)",
+    ),
+    (
+        lambda: Rig([_camera(cam2lidar=_reflection())]),
+        "cameras[0].cam2lidar: rotation is a reflection (det R = -1, expected +1)",
+    ),
     (lambda: Rig([_camera(cam2lidar=np.eye(3))]), "cameras[0].cam2lidar: expected shape [4, 4], got [3, 3]"),
-    (lambda: Rig([_camera(cam2lidar=np.diag([1, 1, 1, 2.0]))]), "cameras[0].cam2lidar: expected last row [0, 0, 0, 1], got [0.0, 0.0, 0.0, 2.0]"),
+    (
+        lambda: Rig([_camera(cam2lidar=np.diag([1, 1, 1, 2.0]))]),
+        "cameras[0].cam2lidar: expected last row [0, 0, 0, 1], got [0.0, 0.0, 0.0, 2.0]",
+    ),
     (lambda: Rig([_camera(cam2lidar=np.full((4, 4), np.nan))]), "cameras[0].cam2lidar: expected finite values"),
-    (lambda: Rig([_camera(intrinsics=np.diag([1000.0, -1000.0, 1.0]))]),
-     "cameras[0].intrinsics: expected positive focal lengths, got fx = 1000, fy = -1000"),
-    (lambda: Rig([_camera(intrinsics=np.diag([1000.0, 1000.0, 2.0]))]), "cameras[0].intrinsics: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"),
+    (
+        lambda: Rig([_camera(intrinsics=np.diag([1000.0, -1000.0, 1.0]))]),
+        "cameras[0].intrinsics: expected positive focal lengths, got fx = 1000, fy = -1000",
+    ),
+    (
+        lambda: Rig([_camera(intrinsics=np.diag([1000.0, 1000.0, 2.0]))]),
+        "cameras[0].intrinsics: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]]",
+    ),
     (lambda: Rig([_camera(intrinsics=[[1, 2], [3, 4]])]), "cameras[0].intrinsics: expected shape [3, 3], got [2, 2]"),
-    (lambda: Rig([_camera(image_size=(900, 0))]), "cameras[0].image_size: expected two positive ints (H, W), got (900, 0)"),
-    (lambda: Rig([_camera(image_size=(900.0, 1600))]), "cameras[0].image_size: expected two positive ints (H, W), got (900.0, 1600)"),
+    (
+        lambda: Rig([_camera(image_size=(900, 0))]),
+        "cameras[0].image_size: expected two positive ints (H, W), got (900, 0)",
+    ),
+    (
+        lambda: Rig([_camera(image_size=(900.0, 1600))]),
+        "cameras[0].image_size: expected two positive ints (H, W), got (900.0, 1600)",
+    ),
     (lambda: Rig([_camera(name="")]), "cameras[0].name: expected a non-empty string, got ''"),
-    (lambda: Rig([_camera(name="A"), _camera(name="B"), _camera(name="A")]), "cameras[2].name: 'A' is already the name of cameras[0]"),
-    (lambda: Rig([_camera()], input_size=(256, -704)), "input_size: expected two positive ints (H, W), got (256, -704)"),
+    (
+        lambda: Rig([_camera(name="A"), _camera(name="B"), _camera(name="A")]),
+        "cameras[2].name: 'A' is already the name of cameras[0]",
+    ),
+    (
+        lambda: Rig([_camera()], input_size=(256, -704)),
+        "input_size: expected two positive ints (H, W), got (256, -704)",
+    ),
     (lambda: Rig([_camera()], lidar2ego=_tilted(0.5)), "lidar2ego: rotation is not orthonormal"),
-    (lambda: Camera.from_ego("CAM_X", np.eye(3), _reflection(), np.eye(4), (9, 16)), "CAM_X.cam2ego: rotation is a reflection"),
+    (
+        lambda: Camera.from_ego("CAM_X", np.eye(3), _reflection(), np.eye(4), (9, 16)),
+        "CAM_X.cam2ego: rotation is a reflection",
+    ),
 ]
 
 
@@ -196,13 +240,19 @@ BAD_JSON = [
     (lambda d: d.pop("lidar2ego"), "lidar2ego: expected this key, missing"),
     (lambda d: d.update(version=2), "version: expected 1, got 2"),
     (lambda d: d.update(format="other"), "format: expected \"sparse4d-edge/rig\", got 'other'"),
-    (lambda d: d["cameras"][3].update(intrinsic=[]),
-     "cameras[3].intrinsic: unknown key (expected only ['cam2lidar', 'image_size', 'intrinsics', 'name'])"),
-    (lambda d: d["cameras"][4].update(cam2lidar=[[1, 0], [0, 1]]),
-     "cameras[4].cam2lidar: expected a list of 4 items (4x4 rigid transform, rows, metres), got 2 items"),
+    (
+        lambda d: d["cameras"][3].update(intrinsic=[]),
+        "cameras[3].intrinsic: unknown key (expected only ['cam2lidar', 'image_size', 'intrinsics', 'name'])",
+    ),
+    (
+        lambda d: d["cameras"][4].update(cam2lidar=[[1, 0], [0, 1]]),
+        "cameras[4].cam2lidar: expected a list of 4 items (4x4 rigid transform, rows, metres), got 2 items",
+    ),
     (lambda d: d["cameras"][5].update(intrinsics="K"), "cameras[5].intrinsics: expected a list, got 'K'"),
-    (lambda d: d["crop_policy"].update(bot_pct_lim=[0.0, 2.0]),
-     "crop_policy.bot_pct_lim[1]: expected a number < 1 (a fraction in [0, 1)), got 2.0"),
+    (
+        lambda d: d["crop_policy"].update(bot_pct_lim=[0.0, 2.0]),
+        "crop_policy.bot_pct_lim[1]: expected a number < 1 (a fraction in [0, 1)), got 2.0",
+    ),
 ]
 
 
@@ -212,6 +262,6 @@ def test_bad_rig_json_raises_naming_the_field(tmp_path, corrupt, message):
     corrupt(d)
     path = tmp_path / "rig.json"
     path.write_text(json.dumps(d))
-    with pytest.raises(InputError) as err:   # file and field named (runtime/schemas/rig.schema.json)
+    with pytest.raises(InputError) as err:  # file and field named (runtime/schemas/rig.schema.json)
         Rig.from_json(path)
     assert str(err.value) == f"{path}: {message}" and err.value.file == str(path)

@@ -3,6 +3,7 @@
 The model is the session's 64x192 untrained export (slow). The unit pieces that the Ray path
 reuses (run_scene, write_scene_result, finished_scenes, merge_results) are tested here too.
 """
+
 from __future__ import annotations
 
 import json
@@ -49,7 +50,10 @@ def run_cli(capsys, *argv):
 
 def test_model_without_manifest_exits_2(tiny, tmp_path, capsys):
     rc, _, err = run_cli(capsys, "--data", tiny, "--model", tmp_path, "--out", tmp_path / "o")
-    assert rc == 2 and err.strip() == f"sparse4d-run: error: --model: no manifest.json in {tmp_path} (run sparse4d-export first)"
+    assert (
+        rc == 2
+        and err.strip() == f"sparse4d-run: error: --model: no manifest.json in {tmp_path} (run sparse4d-export first)"
+    )
 
 
 def test_unknown_split_exits_2_listing_the_splits(tiny, tmp_path, capsys):
@@ -76,8 +80,7 @@ def test_scene_files_are_atomic_and_temporaries_are_never_trusted(tmp_path):
 
 def test_run_writes_scene_files_and_the_merged_submissions_in_order(tiny, small_model_dir, tmp_path, capsys):
     out = tmp_path / "out"
-    rc, _, err = run_cli(capsys, "--data", tiny, "--model", small_model_dir, "--out", out, "--threads", "1",
-                         "--no-bar")
+    rc, _, err = run_cli(capsys, "--data", tiny, "--model", small_model_dir, "--out", out, "--threads", "1", "--no-bar")
     assert rc == 0, err
     assert finished_scenes(out) == {"scene-a", "scene-b"}
     det = json.loads((out / "results_nusc.json").read_text())
@@ -140,8 +143,20 @@ def test_run_scene_feeds_the_session_the_per_frame_projection(tiny, small_model_
 
 def test_kill_9_loses_at_most_the_scene_in_progress(tiny, small_model_dir, tmp_path):
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "runtime.apps.run", "--data", str(tiny), "--model", str(small_model_dir),
-           "--out", str(out), "--threads", "1", "--no-bar"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "runtime.apps.run",
+        "--data",
+        str(tiny),
+        "--model",
+        str(small_model_dir),
+        "--out",
+        str(out),
+        "--threads",
+        "1",
+        "--no-bar",
+    ]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
     while not (out / "scenes" / "scene-a.json").exists() and proc.poll() is None and time.time() < deadline:
@@ -157,8 +172,14 @@ def test_kill_9_loses_at_most_the_scene_in_progress(tiny, small_model_dir, tmp_p
     assert finished_scenes(out) == {"scene-a", "scene-b"}
     assert not list((out / "scenes").glob(".*"))
     clean = tmp_path / "clean"
-    rc = subprocess.run([*cmd[:-5], "--out", str(clean), "--threads", "1", "--no-bar"], cwd=REPO, capture_output=True,
-                        text=True, timeout=600, check=False)
+    rc = subprocess.run(
+        [*cmd[:-5], "--out", str(clean), "--threads", "1", "--no-bar"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
     assert rc.returncode == 0, rc.stderr[-2000:]
     assert (out / "results_nusc.json").read_bytes() == (clean / "results_nusc.json").read_bytes()
     assert (out / "tracking_nusc.json").read_bytes() == (clean / "tracking_nusc.json").read_bytes()
@@ -175,6 +196,7 @@ def test_missing_image_exits_2_naming_it_and_keeps_finished_scenes(tiny, small_m
     assert rc == 2
     assert err.strip().splitlines()[-1] == (
         f"sparse4d-run: error: {data / 'samples/CAM_FRONT/scene-b-s1.jpg'}: missing image of sample_data "
-        "'sd-scene-b-s1-CAM_FRONT' (CAM_FRONT, sample 'scene-b-s1')")
+        "'sd-scene-b-s1-CAM_FRONT' (CAM_FRONT, sample 'scene-b-s1')"
+    )
     assert finished_scenes(out) == {"scene-a"}
     assert not (out / "results_nusc.json").exists()

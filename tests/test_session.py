@@ -3,13 +3,12 @@
 Runs on a 64x192 model with deterministic untrained weights, exported by the CLI; the
 nuScenes keyframe test runs the 256x704 TorchEngine on the real images.
 """
+
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 import threading
-import warnings
 
 import numpy as np
 import pytest
@@ -57,8 +56,13 @@ def assert_same_result(r1: runtime.Result, r2: runtime.Result):
 
 
 def _replace(frame: runtime.Frame, **kw) -> runtime.Frame:
-    d = dict(images=frame.images, lidar2img=frame.lidar2img, timestamp=frame.timestamp,
-             lidar2global=frame.lidar2global, ego2global=frame.ego2global)
+    d = dict(
+        images=frame.images,
+        lidar2img=frame.lidar2img,
+        timestamp=frame.timestamp,
+        lidar2global=frame.lidar2global,
+        ego2global=frame.ego2global,
+    )
     d.update(kw)
     return runtime.Frame(**d)
 
@@ -68,6 +72,7 @@ def _image(i, value):
         images = list(f.images)
         images[i] = value
         return _replace(f, images=images)
+
     return edit
 
 
@@ -77,36 +82,124 @@ def _pose(value):
 
 SCALED = np.diag([1.1, 1.0, 1.0, 1.0])
 REFLECTED = np.diag([1.0, 1.0, -1.0, 1.0])
-NAN_POSE = np.eye(4); NAN_POSE[0, 3] = np.nan
-BAD_ROW = np.eye(4); BAD_ROW[3, 0] = 0.5
-NAN_L2I = np.tile(np.eye(4), (6, 1, 1)); NAN_L2I[2, 0, 0] = np.inf
+NAN_POSE = np.eye(4)
+NAN_POSE[0, 3] = np.nan
+BAD_ROW = np.eye(4)
+BAD_ROW[3, 0] = 0.5
+NAN_L2I = np.tile(np.eye(4), (6, 1, 1))
+NAN_L2I[2, 0, 0] = np.inf
 
 BAD_INPUTS = [
     ("not a frame", lambda f: {"images": f.images}, TypeError, r"frame: expected runtime.Frame"),
-    ("images not a list", lambda f: _replace(f, images=np.zeros((6, 900, 1600, 3), np.uint8)), ValueError, r"images: expected a list of 6"),
-    ("five images", lambda f: _replace(f, images=list(f.images)[:5]), ValueError, r"images: expected 6 images .* got 5"),
-    ("seven images", lambda f: _replace(f, images=list(f.images) + [f.images[0]]), ValueError, r"images: expected 6 images .* got 7"),
-    ("every camera missing", lambda f: _replace(f, images=[None] * 6), ValueError, r"images: every one of the 6 cameras is missing"),
-    ("float32 image", _image(2, np.zeros((900, 1600, 3), np.float32)), ValueError, r"images\[2\]: expected dtype uint8, got float32"),
-    ("grayscale image", _image(1, np.zeros((900, 1600), np.uint8)), ValueError, r"images\[1\]: expected shape \[H, W, 3\]"),
-    ("four channels", _image(4, np.zeros((900, 1600, 4), np.uint8)), ValueError, r"images\[4\]: expected shape \[H, W, 3\] \(BGR\), got \[900, 1600, 4\]"),
-    ("wrong image size", _image(0, np.zeros((720, 1280, 3), np.uint8)), ValueError, r"images\[0\]: expected size \(H, W\) = \(900, 1600\), got \(720, 1280\)"),
-    ("image is a list", _image(3, [[0, 0, 0]]), ValueError, r"images\[3\]: expected a numpy uint8 array or None, got list"),
+    (
+        "images not a list",
+        lambda f: _replace(f, images=np.zeros((6, 900, 1600, 3), np.uint8)),
+        ValueError,
+        r"images: expected a list of 6",
+    ),
+    (
+        "five images",
+        lambda f: _replace(f, images=list(f.images)[:5]),
+        ValueError,
+        r"images: expected 6 images .* got 5",
+    ),
+    (
+        "seven images",
+        lambda f: _replace(f, images=list(f.images) + [f.images[0]]),
+        ValueError,
+        r"images: expected 6 images .* got 7",
+    ),
+    (
+        "every camera missing",
+        lambda f: _replace(f, images=[None] * 6),
+        ValueError,
+        r"images: every one of the 6 cameras is missing",
+    ),
+    (
+        "float32 image",
+        _image(2, np.zeros((900, 1600, 3), np.float32)),
+        ValueError,
+        r"images\[2\]: expected dtype uint8, got float32",
+    ),
+    (
+        "grayscale image",
+        _image(1, np.zeros((900, 1600), np.uint8)),
+        ValueError,
+        r"images\[1\]: expected shape \[H, W, 3\]",
+    ),
+    (
+        "four channels",
+        _image(4, np.zeros((900, 1600, 4), np.uint8)),
+        ValueError,
+        r"images\[4\]: expected shape \[H, W, 3\] \(BGR\), got \[900, 1600, 4\]",
+    ),
+    (
+        "wrong image size",
+        _image(0, np.zeros((720, 1280, 3), np.uint8)),
+        ValueError,
+        r"images\[0\]: expected size \(H, W\) = \(900, 1600\), got \(720, 1280\)",
+    ),
+    (
+        "image is a list",
+        _image(3, [[0, 0, 0]]),
+        ValueError,
+        r"images\[3\]: expected a numpy uint8 array or None, got list",
+    ),
     ("timestamp missing", lambda f: _replace(f, timestamp=None), ValueError, r"timestamp: expected seconds"),
     ("timestamp string", lambda f: _replace(f, timestamp="1533151603.5"), ValueError, r"timestamp: expected seconds"),
-    ("timestamp float32", lambda f: _replace(f, timestamp=np.float32(f.timestamp)), ValueError, r"timestamp: .* got shape \(\) float32"),
-    ("timestamp NaN", lambda f: _replace(f, timestamp=float("nan")), ValueError, r"timestamp: expected a finite number"),
+    (
+        "timestamp float32",
+        lambda f: _replace(f, timestamp=np.float32(f.timestamp)),
+        ValueError,
+        r"timestamp: .* got shape \(\) float32",
+    ),
+    (
+        "timestamp NaN",
+        lambda f: _replace(f, timestamp=float("nan")),
+        ValueError,
+        r"timestamp: expected a finite number",
+    ),
     ("no pose", _pose(None), ValueError, r"lidar2global: expected \[4, 4\] float64"),
-    ("pose 3x4", lambda f: _replace(f, lidar2global=f.lidar2global[:3]), ValueError, r"lidar2global: expected shape \(4, 4\) float64, got \(3, 4\)"),
-    ("pose float32", lambda f: _replace(f, lidar2global=f.lidar2global.astype(np.float32)), ValueError, r"lidar2global: expected shape \(4, 4\) float64, got \(4, 4\) float32"),
+    (
+        "pose 3x4",
+        lambda f: _replace(f, lidar2global=f.lidar2global[:3]),
+        ValueError,
+        r"lidar2global: expected shape \(4, 4\) float64, got \(3, 4\)",
+    ),
+    (
+        "pose float32",
+        lambda f: _replace(f, lidar2global=f.lidar2global.astype(np.float32)),
+        ValueError,
+        r"lidar2global: expected shape \(4, 4\) float64, got \(4, 4\) float32",
+    ),
     ("pose NaN", _pose(NAN_POSE), ValueError, r"lidar2global: expected finite values"),
     ("pose scaled", _pose(SCALED), ValueError, r"lidar2global: rotation is not orthonormal"),
     ("pose reflection", _pose(REFLECTED), ValueError, r"lidar2global: rotation is a reflection"),
     ("pose last row", _pose(BAD_ROW), ValueError, r"lidar2global: expected last row \[0, 0, 0, 1\]"),
-    ("ego2global scaled", lambda f: _replace(f, lidar2global=None, ego2global=SCALED), ValueError, r"ego2global: rotation is not orthonormal"),
-    ("lidar2img shape", lambda f: _replace(f, lidar2img=np.zeros((6, 3, 4))), ValueError, r"lidar2img: expected shape \(6, 4, 4\) float64, got \(6, 3, 4\)"),
-    ("lidar2img Inf", lambda f: _replace(f, lidar2img=NAN_L2I), ValueError, r"lidar2img: expected finite values, got NaN/Inf for cameras \[2\]"),
-    ("lidar2img integer", lambda f: _replace(f, lidar2img=np.zeros((6, 4, 4), np.int64)), ValueError, r"lidar2img: expected float64 values, got dtype int64"),
+    (
+        "ego2global scaled",
+        lambda f: _replace(f, lidar2global=None, ego2global=SCALED),
+        ValueError,
+        r"ego2global: rotation is not orthonormal",
+    ),
+    (
+        "lidar2img shape",
+        lambda f: _replace(f, lidar2img=np.zeros((6, 3, 4))),
+        ValueError,
+        r"lidar2img: expected shape \(6, 4, 4\) float64, got \(6, 3, 4\)",
+    ),
+    (
+        "lidar2img Inf",
+        lambda f: _replace(f, lidar2img=NAN_L2I),
+        ValueError,
+        r"lidar2img: expected finite values, got NaN/Inf for cameras \[2\]",
+    ),
+    (
+        "lidar2img integer",
+        lambda f: _replace(f, lidar2img=np.zeros((6, 4, 4), np.int64)),
+        ValueError,
+        r"lidar2img: expected float64 values, got dtype int64",
+    ),
 ]
 
 
@@ -180,9 +273,9 @@ def test_gap_over_max_time_interval_resets_tracks_in_paper_mode(engine, rig, fra
     first = session.step(frames[0].to_frame())
     second = session.step(frames[1].to_frame())
     assert first.first_frame and not second.first_frame
-    late = session.step(_shifted(frames[2].to_frame(), 3.0))      # 3.5 s after frame 1
+    late = session.step(_shifted(frames[2].to_frame(), 3.0))  # 3.5 s after frame 1
     assert late.first_frame
-    assert session.bank.next_id == 900                              # ids restarted from 0 (T = 0: every slot)
+    assert session.bank.next_id == 900  # ids restarted from 0 (T = 0: every slot)
     assert late.track_ids.min() == 0
 
 
@@ -192,8 +285,8 @@ def test_gap_over_max_time_interval_keeps_official_behaviour(engine, rig, frames
     session.step(frames[1].to_frame())
     before_ids = session.bank.next_id
     late = session.step(_shifted(frames[2].to_frame(), 3.0))
-    assert not late.first_frame                                       # the temporal graph ran, mask False
-    assert late.track_ids.min() >= before_ids                         # every id is new (spec §5.2.5)
+    assert not late.first_frame  # the temporal graph ran, mask False
+    assert late.track_ids.min() >= before_ids  # every id is new (spec §5.2.5)
     assert session.bank.next_id == before_ids + 900
 
 
@@ -267,8 +360,19 @@ def test_snapshot_restore_in_a_new_process_continues_bit_identically(exported_mo
     session.save(tmp_path / "state.npz")
     expected = {k: session.step(golden_frame_input(load_frame("A", k))) for k in (2, 3)}
     tests_dir = str(__import__("pathlib").Path(__file__).parent)
-    subprocess.run([sys.executable, "-c", RESTORE_SCRIPT, str(model_dir), str(tmp_path / "state.npz"),
-                    str(tmp_path / "restored.npz"), tests_dir], check=True, cwd=tests_dir + "/..")
+    subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            RESTORE_SCRIPT,
+            str(model_dir),
+            str(tmp_path / "state.npz"),
+            str(tmp_path / "restored.npz"),
+            tests_dir,
+        ],
+        check=True,
+        cwd=tests_dir + "/..",
+    )
     got = np.load(tmp_path / "restored.npz")
     for k, r in expected.items():
         for f in ("boxes", "scores", "cls_scores", "labels", "track_ids"):

@@ -25,21 +25,53 @@ FIELDS = {
     "log": {"token", "logfile", "vehicle", "date_captured", "location"},
     "map": {"token", "log_tokens", "category", "filename"},
     "sample": {"token", "timestamp", "prev", "next", "scene_token"},
-    "sample_annotation": {"token", "sample_token", "instance_token", "visibility_token", "attribute_tokens",
-                          "translation", "size", "rotation", "prev", "next", "num_lidar_pts", "num_radar_pts"},
-    "sample_data": {"token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "timestamp", "fileformat",
-                    "is_key_frame", "height", "width", "filename", "prev", "next"},
+    "sample_annotation": {
+        "token",
+        "sample_token",
+        "instance_token",
+        "visibility_token",
+        "attribute_tokens",
+        "translation",
+        "size",
+        "rotation",
+        "prev",
+        "next",
+        "num_lidar_pts",
+        "num_radar_pts",
+    },
+    "sample_data": {
+        "token",
+        "sample_token",
+        "ego_pose_token",
+        "calibrated_sensor_token",
+        "timestamp",
+        "fileformat",
+        "is_key_frame",
+        "height",
+        "width",
+        "filename",
+        "prev",
+        "next",
+    },
     "scene": {"token", "log_token", "nbr_samples", "first_sample_token", "last_sample_token", "name", "description"},
     "sensor": {"token", "channel", "modality"},
     "visibility": {"token", "level", "description"},
 }
 # The devkit's category -> detection class mapping, for the categories that exist in nuScenes.
 DETECTION_NAME = {
-    "vehicle.car": "car", "vehicle.truck": "truck", "vehicle.construction": "construction_vehicle",
-    "vehicle.bus.rigid": "bus", "vehicle.bus.bendy": "bus", "vehicle.trailer": "trailer",
-    "movable_object.barrier": "barrier", "vehicle.motorcycle": "motorcycle", "vehicle.bicycle": "bicycle",
-    "human.pedestrian.adult": "pedestrian", "human.pedestrian.child": "pedestrian",
-    "human.pedestrian.construction_worker": "pedestrian", "human.pedestrian.police_officer": "pedestrian",
+    "vehicle.car": "car",
+    "vehicle.truck": "truck",
+    "vehicle.construction": "construction_vehicle",
+    "vehicle.bus.rigid": "bus",
+    "vehicle.bus.bendy": "bus",
+    "vehicle.trailer": "trailer",
+    "movable_object.barrier": "barrier",
+    "vehicle.motorcycle": "motorcycle",
+    "vehicle.bicycle": "bicycle",
+    "human.pedestrian.adult": "pedestrian",
+    "human.pedestrian.child": "pedestrian",
+    "human.pedestrian.construction_worker": "pedestrian",
+    "human.pedestrian.police_officer": "pedestrian",
     "movable_object.trafficcone": "traffic_cone",
 }
 
@@ -47,9 +79,13 @@ DETECTION_NAME = {
 def _quat_matrix(q) -> np.ndarray:
     """[3, 3] rotation of a (w, x, y, z) quaternion (written here, independent of the writer)."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _pose(record) -> np.ndarray:
@@ -82,15 +118,17 @@ class Tables:
 
     def lidar2global(self, lidar_sd) -> tuple[np.ndarray, np.ndarray]:
         """(lidar2ego, ego2global) [4, 4] of a LIDAR_TOP sample_data record."""
-        return _pose(self.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"])), \
-            _pose(self.get("ego_pose", lidar_sd["ego_pose_token"]))
+        return _pose(self.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"])), _pose(
+            self.get("ego_pose", lidar_sd["ego_pose_token"])
+        )
 
 
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
     root = tmp_path_factory.mktemp("syn")
-    summary = ds.write_dataset(root, scenes=3, frames_per_scene=3, seed=SEED, val_scenes=1, image_size=SMALL,
-                               progress=False)
+    summary = ds.write_dataset(
+        root, scenes=3, frames_per_scene=3, seed=SEED, val_scenes=1, image_size=SMALL, progress=False
+    )
     return summary, Tables(root)
 
 
@@ -103,8 +141,9 @@ def _annotation_box(ann) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def test_same_arguments_give_byte_identical_tables_and_files_in_one_process_or_two(tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
     for root, seed, jobs in ((a, 5, 1), (b, 5, 2), (c, 6, 1)):
-        ds.write_dataset(root, scenes=2, frames_per_scene=2, seed=seed, val_scenes=1, image_size=SMALL, progress=False,
-                         jobs=jobs)
+        ds.write_dataset(
+            root, scenes=2, frames_per_scene=2, seed=seed, val_scenes=1, image_size=SMALL, progress=False, jobs=jobs
+        )
     files = sorted(str(p.relative_to(a)) for p in a.rglob("*") if p.is_file())
     assert len(files) == 14 + 2 * 2 * 7  # 13 tables and splits.json; 6 images and a sweep per sample
     assert files == sorted(str(p.relative_to(b)) for p in b.rglob("*") if p.is_file())
@@ -112,7 +151,9 @@ def test_same_arguments_give_byte_identical_tables_and_files_in_one_process_or_t
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
     # Another seed: other tokens, other scenes.
     assert (a / ds.VERSION / "sample.json").read_bytes() != (c / ds.VERSION / "sample.json").read_bytes()
-    assert (a / ds.VERSION / "sample_annotation.json").read_bytes() != (c / ds.VERSION / "sample_annotation.json").read_bytes()
+    assert (a / ds.VERSION / "sample_annotation.json").read_bytes() != (
+        c / ds.VERSION / "sample_annotation.json"
+    ).read_bytes()
 
 
 def test_all_13_tables_have_the_official_fields(written):
@@ -127,24 +168,51 @@ def test_all_13_tables_have_the_official_fields(written):
         if name != "visibility":
             assert all(len(r["token"]) == 32 and int(r["token"], 16) >= 0 for r in tab.t[name])
     assert [(v["token"], v["level"]) for v in tab.t["visibility"]] == [
-        ("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100")]
+        ("1", "v0-40"),
+        ("2", "v40-60"),
+        ("3", "v60-80"),
+        ("4", "v80-100"),
+    ]
     assert {s["channel"]: s["modality"] for s in tab.t["sensor"]} == {
-        "CAM_FRONT": "camera", "CAM_FRONT_RIGHT": "camera", "CAM_FRONT_LEFT": "camera", "CAM_BACK": "camera",
-        "CAM_BACK_LEFT": "camera", "CAM_BACK_RIGHT": "camera", "LIDAR_TOP": "lidar"}
+        "CAM_FRONT": "camera",
+        "CAM_FRONT_RIGHT": "camera",
+        "CAM_FRONT_LEFT": "camera",
+        "CAM_BACK": "camera",
+        "CAM_BACK_LEFT": "camera",
+        "CAM_BACK_RIGHT": "camera",
+        "LIDAR_TOP": "lidar",
+    }
     assert {a["name"] for a in tab.t["attribute"]} == {
-        "vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
-        "pedestrian.sitting_lying_down", "pedestrian.standing", "pedestrian.moving"}
+        "vehicle.moving",
+        "vehicle.stopped",
+        "vehicle.parked",
+        "cycle.with_rider",
+        "cycle.without_rider",
+        "pedestrian.sitting_lying_down",
+        "pedestrian.standing",
+        "pedestrian.moving",
+    }
     assert {c["name"] for c in tab.t["category"]} <= set(DETECTION_NAME)
     assert tab.t["map"][0]["log_tokens"] == [r["token"] for r in tab.t["log"]]
 
 
 def test_every_token_resolves_and_the_linked_lists_are_complete(written):
     _, tab = written
-    refs = {"sensor_token": "sensor", "sample_token": "sample", "ego_pose_token": "ego_pose",
-            "calibrated_sensor_token": "calibrated_sensor", "scene_token": "scene", "instance_token": "instance",
-            "visibility_token": "visibility", "category_token": "category", "log_token": "log",
-            "first_sample_token": "sample", "last_sample_token": "sample",
-            "first_annotation_token": "sample_annotation", "last_annotation_token": "sample_annotation"}
+    refs = {
+        "sensor_token": "sensor",
+        "sample_token": "sample",
+        "ego_pose_token": "ego_pose",
+        "calibrated_sensor_token": "calibrated_sensor",
+        "scene_token": "scene",
+        "instance_token": "instance",
+        "visibility_token": "visibility",
+        "category_token": "category",
+        "log_token": "log",
+        "first_sample_token": "sample",
+        "last_sample_token": "sample",
+        "first_annotation_token": "sample_annotation",
+        "last_annotation_token": "sample_annotation",
+    }
     for name, recs in tab.t.items():
         for r in recs:
             for key, target in refs.items():
@@ -173,7 +241,9 @@ def test_every_token_resolves_and_the_linked_lists_are_complete(written):
     for sd in tab.t["sample_data"]:
         assert sd["is_key_frame"] is True
         assert (tab.root / sd["filename"]).is_file()
-        channel = tab.get("sensor", tab.get("calibrated_sensor", sd["calibrated_sensor_token"])["sensor_token"])["channel"]
+        channel = tab.get("sensor", tab.get("calibrated_sensor", sd["calibrated_sensor_token"])["sensor_token"])[
+            "channel"
+        ]
         assert sd["filename"].startswith(f"samples/{channel}/")
         assert tab.get("ego_pose", sd["ego_pose_token"])["timestamp"] == sd["timestamp"]
         if sd["next"]:
@@ -191,7 +261,7 @@ def test_every_token_resolves_and_the_linked_lists_are_complete(written):
 
 def test_cameras_fire_within_one_lidar_turn_at_their_own_pose(written):
     _, tab = written
-    sample = tab.t["sample"][1]   # scene 0
+    sample = tab.t["sample"][1]  # scene 0
     assert ds.scene_of(SEED, 0, 3).ego_speed > 1.0
     cams = [d for d in tab.t["sample_data"] if d["sample_token"] == sample["token"] and d["fileformat"] == "jpg"]
     offsets = sorted(d["timestamp"] - sample["timestamp"] for d in cams)
@@ -214,7 +284,7 @@ def test_scenes_vary_in_ego_speed_objects_and_look():
     assert min(counts) >= ds.OBJECTS_PER_SCENE[0] and max(counts) <= ds.MAX_OBJECTS and len(set(counts)) > 5
     assert len({s.exposure for s in scenes}) == 30 and len({s.light for s in scenes}) == 30
     stopped = scenes[int(np.flatnonzero(speeds == 0)[0])]
-    np.testing.assert_array_equal(stopped.ego2global(0.0), stopped.ego2global(1.5))   # a stopped ego stands still
+    np.testing.assert_array_equal(stopped.ego2global(0.0), stopped.ego2global(1.5))  # a stopped ego stands still
     fast = scenes[int(np.argmax(speeds))]
     moved = np.linalg.norm(fast.ego2global(1.0)[:2, 3] - fast.ego2global(0.0)[:2, 3])
     assert abs(moved - fast.ego_speed) < 0.01 * fast.ego_speed
@@ -227,8 +297,9 @@ def test_calibration_is_the_nuscenes_like_rig(written):
     np.testing.assert_allclose(_pose(lidar_calib), rig.lidar2ego, atol=1e-12)
     assert abs(lidar_calib["translation"][2] - 1.84) < 1e-9
     for cam in rig.cameras:
-        calib = next(c for c in tab.t["calibrated_sensor"]
-                     if tab.get("sensor", c["sensor_token"])["channel"] == cam.name)
+        calib = next(
+            c for c in tab.t["calibrated_sensor"] if tab.get("sensor", c["sensor_token"])["channel"] == cam.name
+        )
         np.testing.assert_allclose(_pose(calib), rig.lidar2ego @ cam.cam2lidar, atol=1e-12)
         np.testing.assert_allclose(calib["camera_intrinsic"], cam.intrinsics)
     # 160 px wide images: the 1266 px focal length of the 1600 px rig scaled by 0.1.
@@ -243,8 +314,11 @@ def test_gt_boxes_from_the_tables_equal_the_worlds_lidar_frame_boxes(written):
         scene = ds.scene_of(SEED, index, scene_rec["nbr_samples"])
         # Instance k of a scene (in the instance table's order) is the world's object k.
         first = tab.get("sample", scene_rec["first_sample_token"])["token"]
-        scene_instances = [i["token"] for i in tab.t["instance"]
-                           if tab.get("sample_annotation", i["first_annotation_token"])["sample_token"] == first]
+        scene_instances = [
+            i["token"]
+            for i in tab.t["instance"]
+            if tab.get("sample_annotation", i["first_annotation_token"])["sample_token"] == first
+        ]
         assert len(scene_instances) == len(scene.objects)
         for f, sample in enumerate(tab.chain("sample", scene_rec["first_sample_token"])):
             t = f * ds.KEYFRAME_DT
@@ -252,7 +326,9 @@ def test_gt_boxes_from_the_tables_equal_the_worlds_lidar_frame_boxes(written):
             lidar2global = ego2global @ lidar2ego
             np.testing.assert_allclose(lidar2global, scene.ego2global(t) @ rig.lidar2ego, atol=1e-9)
             expected = world.boxes_in_lidar(scene.objects, t, lidar2global)
-            by_instance = {a["instance_token"]: a for a in tab.t["sample_annotation"] if a["sample_token"] == sample["token"]}
+            by_instance = {
+                a["instance_token"]: a for a in tab.t["sample_annotation"] if a["sample_token"] == sample["token"]
+            }
             assert len(by_instance) == len(scene.objects)
             anns = [by_instance[i] for i in scene_instances]
             g2l = np.linalg.inv(lidar2global)
@@ -261,7 +337,7 @@ def test_gt_boxes_from_the_tables_equal_the_worlds_lidar_frame_boxes(written):
                 c_l = g2l[:3, :3] @ centre + g2l[:3, 3]
                 heading = g2l[:3, :3] @ rot[:, 0]
                 np.testing.assert_allclose(c_l, box[:3], atol=1e-6)
-                np.testing.assert_allclose(2 * half, box[3:6], atol=1e-12)   # (l, w, h): l along the heading
+                np.testing.assert_allclose(2 * half, box[3:6], atol=1e-12)  # (l, w, h): l along the heading
                 yaw = math.atan2(heading[1], heading[0])
                 assert abs(math.remainder(yaw - box[6], 2 * math.pi)) < 1e-9
                 checked += 1
@@ -269,8 +345,10 @@ def test_gt_boxes_from_the_tables_equal_the_worlds_lidar_frame_boxes(written):
             for ann, box in zip(anns, expected):
                 if ann["prev"] and ann["next"]:
                     a, b = tab.get("sample_annotation", ann["prev"]), tab.get("sample_annotation", ann["next"])
-                    dt = (tab.get("sample", b["sample_token"])["timestamp"]
-                          - tab.get("sample", a["sample_token"])["timestamp"]) / 1e6
+                    dt = (
+                        tab.get("sample", b["sample_token"])["timestamp"]
+                        - tab.get("sample", a["sample_token"])["timestamp"]
+                    ) / 1e6
                     v = (np.array(b["translation"]) - np.array(a["translation"])) / dt
                     np.testing.assert_allclose(g2l[:3, :3] @ v, box[7:10], atol=1e-6)
     assert checked == summary.num_annotations
@@ -306,10 +384,13 @@ def test_all_ten_classes_are_annotated_with_nuscenes_categories(written):
     _, tab = written
     names = {DETECTION_NAME[tab.get("category", i["category_token"])["name"]] for i in tab.t["instance"]}
     assert names == set(CLASS_NAMES)
-    for scene in tab.t["scene"]:   # every scene has 16 or more objects, hence all 10 classes
+    for scene in tab.t["scene"]:  # every scene has 16 or more objects, hence all 10 classes
         first = tab.get("sample", scene["first_sample_token"])["token"]
-        cats = {DETECTION_NAME[tab.get("category", tab.get("instance", a["instance_token"])["category_token"])["name"]]
-                for a in tab.t["sample_annotation"] if a["sample_token"] == first}
+        cats = {
+            DETECTION_NAME[tab.get("category", tab.get("instance", a["instance_token"])["category_token"])["name"]]
+            for a in tab.t["sample_annotation"]
+            if a["sample_token"] == first
+        }
         assert cats == set(CLASS_NAMES)
 
 
@@ -321,20 +402,31 @@ def test_attributes_follow_class_and_motion(written):
         if name in ("barrier", "traffic_cone"):
             assert attrs == []
         else:
-            assert len(attrs) == 1 and attrs[0].split(".")[0] == {"pedestrian": "pedestrian", "bicycle": "cycle",
-                                                                   "motorcycle": "cycle"}.get(name, "vehicle")
+            assert len(attrs) == 1 and attrs[0].split(".")[0] == {
+                "pedestrian": "pedestrian",
+                "bicycle": "cycle",
+                "motorcycle": "cycle",
+            }.get(name, "vehicle")
 
 
 def test_visibility_uses_all_levels_and_occlusion_lowers_it(written):
     _, tab = written
     levels = [a["visibility_token"] for a in tab.t["sample_annotation"]]
     assert set(levels) <= {"1", "2", "3", "4"} and "4" in levels and "1" in levels
-    assert [ds.visibility_token(x) for x in (0.0, 0.39, 0.41, 0.59, 0.61, 0.79, 0.81, 1.0)] == \
-        ["1", "1", "2", "2", "3", "3", "4", "4"]
+    assert [ds.visibility_token(x) for x in (0.0, 0.39, 0.41, 0.59, 0.61, 0.79, 0.81, 1.0)] == [
+        "1",
+        "1",
+        "2",
+        "2",
+        "3",
+        "3",
+        "4",
+        "4",
+    ]
     # One camera at the origin looking along +x; a box 20 m ahead, and one 10 m ahead that hides its lower part.
     k = np.array([[100.0, 0, 80], [0, 100, 45], [0, 0, 1]])
     cam2global = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1.0]])
-    g2i = (k @ np.linalg.inv(cam2global)[:3])
+    g2i = k @ np.linalg.inv(cam2global)[:3]
     view = [(g2i, cam2global[:3, 3], (90, 160))]
     far = (np.array([[20.0, 0, 1.0]]), np.array([[2.0, 2.0, 2.0]]), np.zeros(1))
     none = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
@@ -356,7 +448,7 @@ def test_sweep_sees_a_box_and_counts_its_returns():
     n = turn.counts(1)[0]
     hit = turn.points[turn.box_index == 0]
     assert n == len(hit) > 50
-    assert (np.abs(hit[:, 0] - 10.0) <= 2.0).all() and (hit[:, 0] >= 8.0 - 1e-4).all()   # its near face, x >= 8
+    assert (np.abs(hit[:, 0] - 10.0) <= 2.0).all() and (hit[:, 0] >= 8.0 - 1e-4).all()  # its near face, x >= 8
     assert (hit[:, 3] == lidar.INTENSITY_OBJECT).all()
     ground = turn.points[turn.box_index < 0]
     np.testing.assert_allclose(ground[:, 2], -1.84, atol=1e-5)
@@ -373,26 +465,44 @@ def test_splits_put_the_last_scenes_in_val(written, tmp_path):
     assert len(set(names)) == 3
     ds.write_dataset(tmp_path, scenes=5, frames_per_scene=1, seed=0, image_size=SMALL, progress=False)
     five = json.loads((tmp_path / ds.VERSION / "splits.json").read_text())
-    assert (len(five["train"]), len(five["val"])) == (4, 1)   # the default: a fifth
+    assert (len(five["train"]), len(five["val"])) == (4, 1)  # the default: a fifth
 
 
 def test_cli_writes_a_dataset_and_reports(tmp_path, capsys):
-    rc = synth.main(["--out", str(tmp_path / "d"), "--scenes", "1", "--frames-per-scene", "2", "--seed", "4",
-                     "--image-size", "90x160", "--version", "v1.0-tiny", "--quiet"])
+    rc = synth.main(
+        [
+            "--out",
+            str(tmp_path / "d"),
+            "--scenes",
+            "1",
+            "--frames-per-scene",
+            "2",
+            "--seed",
+            "4",
+            "--image-size",
+            "90x160",
+            "--version",
+            "v1.0-tiny",
+            "--quiet",
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "1 scenes" in out and "2 samples" in out and "s/frame" in out
     assert len(json.loads((tmp_path / "d" / "v1.0-tiny" / "sample.json").read_text())) == 2
 
 
-@pytest.mark.parametrize("args, field", [
-    (["--scenes", "0"], "--scenes"),
-    (["--frames-per-scene", "0"], "--frames-per-scene"),
-    (["--scenes", "2", "--val-scenes", "3"], "--val-scenes"),
-    (["--seed", "-1"], "--seed"),
-    (["--jobs", "0"], "--jobs"),
-    (["--version", "synth"], "version"),
-])
+@pytest.mark.parametrize(
+    "args, field",
+    [
+        (["--scenes", "0"], "--scenes"),
+        (["--frames-per-scene", "0"], "--frames-per-scene"),
+        (["--scenes", "2", "--val-scenes", "3"], "--val-scenes"),
+        (["--seed", "-1"], "--seed"),
+        (["--jobs", "0"], "--jobs"),
+        (["--version", "synth"], "version"),
+    ],
+)
 def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys, args, field):
     rc = synth.main(["--out", str(tmp_path / "d"), "--quiet", "--image-size", "90x160"] + args)
     err = capsys.readouterr().err.strip()
@@ -434,6 +544,7 @@ OUTPUT = out
 def test_nuscenes_devkit_loads_the_dataset_and_agrees_on_boxes_and_velocity(written):
     pytest.importorskip("runtime.apps.devkit")
     from runtime.apps import devkit
+
     _, tab = written
     try:
         got = devkit.run_in_devkit(DEVKIT_SCRIPT, {"version": ds.VERSION, "dataroot": str(tab.root)}, timeout=600)
@@ -447,18 +558,19 @@ def test_nuscenes_devkit_loads_the_dataset_and_agrees_on_boxes_and_velocity(writ
             t = f * ds.KEYFRAME_DT
             expected = world.boxes_in_lidar(scene.objects, t, scene.ego2global(t) @ rig.lidar2ego)
             boxes = np.array([b[1:] for b in got["boxes"][sample["token"]]])
-            assert len(boxes) == len(expected)   # get_sample_data keeps every box (no visibility filter)
+            assert len(boxes) == len(expected)  # get_sample_data keeps every box (no visibility filter)
             np.testing.assert_allclose(boxes[:, :3], expected[:, :3], atol=1e-6)
-            np.testing.assert_allclose(boxes[:, [4, 3, 5]], expected[:, 3:6], atol=1e-9)   # devkit wlh
-            np.testing.assert_allclose(np.remainder(boxes[:, 6] - expected[:, 6] + np.pi, 2 * np.pi) - np.pi, 0,
-                                       atol=1e-6)
+            np.testing.assert_allclose(boxes[:, [4, 3, 5]], expected[:, 3:6], atol=1e-9)  # devkit wlh
+            np.testing.assert_allclose(
+                np.remainder(boxes[:, 6] - expected[:, 6] + np.pi, 2 * np.pi) - np.pi, 0, atol=1e-6
+            )
             for b, obj in zip(got["boxes"][sample["token"]], scene.objects):
                 v = np.array(got["velocity"][b[0]])
                 np.testing.assert_allclose(v[:2], obj.velocity[:2], atol=1e-6)
 
 
 def test_progress_is_plain_lines_without_tqdm(tmp_path, capsys, monkeypatch):
-    monkeypatch.setitem(__import__("sys").modules, "tqdm", None)   # `from tqdm import tqdm` now fails
+    monkeypatch.setitem(__import__("sys").modules, "tqdm", None)  # `from tqdm import tqdm` now fails
     ds.write_dataset(tmp_path, scenes=1, frames_per_scene=2, seed=0, image_size=SMALL, progress=True)
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines[-1].startswith("sparse4d-synth: 2/2 frames") and "s/frame" in lines[-1]

@@ -88,8 +88,10 @@ def test_images_are_uint8_bgr_at_each_cameras_source_size():
     small = base.cameras[0]
     intr = small.intrinsics.copy()
     intr[:2] *= 0.4
-    cams = [Camera("BIG", base.cameras[0].intrinsics, small.cam2lidar, (900, 1600)),
-            Camera("SMALL", intr, base.cameras[3].cam2lidar, (360, 640))]
+    cams = [
+        Camera("BIG", base.cameras[0].intrinsics, small.cam2lidar, (900, 1600)),
+        Camera("SMALL", intr, base.cameras[3].cam2lidar, (360, 640)),
+    ]
     custom = Rig(cams, input_size=(256, 704), lidar2ego=base.lidar2ego)
     f = synthetic_sequence(custom, num_frames=1, num_objects=4)[0]
     assert [im.shape for im in f.images] == [(900, 1600, 3), (360, 640, 3)]
@@ -211,7 +213,11 @@ def test_seed_draws_the_sun_and_exposure_of_the_scene():
     assert len(looks) == 4
     for light, exposure in looks:
         assert abs(np.linalg.norm(light) - 1.0) < 1e-9
-        assert math.radians(SUN_ELEVATION_DEG[0]) - 1e-9 <= math.asin(light[2]) <= math.radians(SUN_ELEVATION_DEG[1]) + 1e-9
+        assert (
+            math.radians(SUN_ELEVATION_DEG[0]) - 1e-9
+            <= math.asin(light[2])
+            <= math.radians(SUN_ELEVATION_DEG[1]) + 1e-9
+        )
         assert EXPOSURE[0] <= exposure <= EXPOSURE[1]
 
 
@@ -229,9 +235,9 @@ def test_objects_start_within_range_of_the_egos_path_and_clear_of_the_ego(frames
     a, b = frames[0].ego2global[:2, 3], frames[-1].ego2global[:2, 3]
     p = _centres_global(frames[0])[:, :2]
     along = np.clip((p - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
-    d = np.linalg.norm(p - (a + along[:, None] * (b - a)), axis=1)   # distance to the path's segment
+    d = np.linalg.norm(p - (a + along[:, None] * (b - a)), axis=1)  # distance to the path's segment
     assert d.max() <= MAX_RANGE + 1.0
-    assert np.linalg.norm(p - a, axis=1).max() > MAX_RANGE * 0.8   # spread out, not all at the start
+    assert np.linalg.norm(p - a, axis=1).max() > MAX_RANGE * 0.8  # spread out, not all at the start
     for frame in frames:
         ego = rigid_inverse(frame.ego2global) @ np.vstack([_centres_global(frame).T, np.ones(len(frame.objects))])
         half = np.array([o.size_lwh[:2] for o in frame.objects]).max(axis=1) / 2
@@ -280,8 +286,9 @@ def test_box_straddling_the_camera_is_clipped_at_the_near_plane_not_mirrored():
     color = (0, 40, 230)
     # From 3 m behind the camera to 3 m ahead, 0.5 to 2.5 m to its right. Unclipped, its rear
     # corners would project to u = 320 - 400 x / 3 < 260, on the left.
-    box = SyntheticObject(label=1, size_lwh=(6.0, 2.0, 2.0), color_bgr=color, start_xy=(1.5, 0.0),
-                          yaw=math.pi / 2, speed=0.0)
+    box = SyntheticObject(
+        label=1, size_lwh=(6.0, 2.0, 2.0), color_bgr=color, start_xy=(1.5, 0.0), yaw=math.pi / 2, speed=0.0
+    )
     road = Road(origin_xy=(0.0, -10.0), heading=math.pi / 2)
     img = render_views(rig, SyntheticScene(road, (box,)), lidar2global, 0.0)[0].astype(np.float64)
     c = np.array(color, dtype=np.float64)

@@ -77,8 +77,9 @@ def test_paper_ids_are_issued_only_to_confident_instances_and_kept_by_cached_one
     carried = np.full(900, -1, np.int64)
     for k in range(4):
         f = golden.frame("A", k)
-        result = bank.commit(f["timestamp"], f["T_global"], bank.get(f["timestamp"], f["T_global"]),
-                             **golden.head_outputs(f, FEATURES))
+        result = bank.commit(
+            f["timestamp"], f["T_global"], bank.get(f["timestamp"], f["T_global"]), **golden.head_outputs(f, FEATURES)
+        )
         conf, ids = confidence("A", k), result.instance_id
         kept = carried >= 0
         np.testing.assert_array_equal(ids[kept], carried[kept])

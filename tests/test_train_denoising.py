@@ -1,4 +1,5 @@
 """Temporal instance denoising (training spec §3) against hand-worked small cases."""
+
 import math
 
 import numpy as np
@@ -63,12 +64,12 @@ def test_noise_bounds_positive_within_sigma_negative_between_one_and_two_sigma()
     for b, codes in enumerate(GT_CODE):
         gt = torch.zeros(2, 10)
         gt[: len(codes)] = codes
-        pos = (a[b, :, :2, :10] - gt) / sigma                  # [G, M, 10]
+        pos = (a[b, :, :2, :10] - gt) / sigma  # [G, M, 10]
         neg = (a[b, :, 2:, :10] - gt) / sigma
         assert pos.abs().max() <= 1.0
         assert neg.abs().min() >= 1.0 - 1e-5 and neg.abs().max() <= 2.0 + 1e-5
-        assert (neg > 0).any() and (neg < 0).any()            # random signs
-    assert a[..., 10].abs().sum() == 0                         # vz never noised
+        assert (neg > 0).any() and (neg < 0).any()  # random signs
+    assert a[..., 10].abs().sum() == 0  # vz never noised
 
 
 def test_same_generator_state_gives_same_groups():
@@ -115,6 +116,7 @@ def test_attention_mask_pattern():
 
 # --- temporal groups, on hand-built caches ----------------------------------------------------
 
+
 def fresh_batch(B, G, R, ids, cls, valid, box):
     """A DnBatch with given targets (tensors [B, G*R, ...]) and anchors = 0."""
     t = DnTargets(torch.tensor(cls), torch.tensor(box, dtype=torch.float32), torch.tensor(valid), torch.tensor(ids))
@@ -126,8 +128,9 @@ def test_update_dn_retargets_by_id_and_vanished_object_becomes_background():
     # current frame GT: id 11 (code x = 5) and id 13 (code x = 9);
     # current rows per group: [id 11 matched, id -1 unmatched] in g0 and g1, [13, -1] in g2.
     cur_box = [[code_at(5.0), [0.0] * 10, code_at(5.0), [0.0] * 10, code_at(9.0), [0.0] * 10]]
-    dn = fresh_batch(1, 3, 2, ids=[[11, -1, 11, -1, 13, -1]], cls=[[1, -3, 1, -3, 2, -3]],
-                     valid=[[True] * 6], box=cur_box)
+    dn = fresh_batch(
+        1, 3, 2, ids=[[11, -1, 11, -1, 13, -1]], cls=[[1, -3, 1, -3, 2, -3]], valid=[[True] * 6], box=cur_box
+    )
     s = DenoisingSampler(num_groups=3, num_temp_groups=2, max_dn_gt=4)
     # cached g0: [id 11 (class 1), id 12 (class 4, vanished now)]; cached g1: [-1 (class -3), 11]
     s.cache = DnCache(
@@ -156,38 +159,64 @@ def test_update_dn_retargets_by_id_and_vanished_object_becomes_background():
 
 
 def test_update_dn_keeps_fresh_groups_where_mask_false_and_drops_cache_without_mask():
-    dn = fresh_batch(2, 2, 2, ids=[[3, -1, 3, -1]] * 2, cls=[[0, -3, 0, -3]] * 2, valid=[[True] * 4] * 2,
-                     box=[[code_at(1.0), [0.0] * 10] * 2] * 2)
+    dn = fresh_batch(
+        2,
+        2,
+        2,
+        ids=[[3, -1, 3, -1]] * 2,
+        cls=[[0, -3, 0, -3]] * 2,
+        valid=[[True] * 4] * 2,
+        box=[[code_at(1.0), [0.0] * 10] * 2] * 2,
+    )
     s = DenoisingSampler(num_groups=2, num_temp_groups=1, max_dn_gt=4)
-    cache = DnCache(torch.full((2, 1, 2, 1), 9.0), torch.zeros(2, 1, 2, 11), torch.tensor([[[5, 5]]] * 2),
-                    torch.ones(2, 1, 2, dtype=torch.bool), torch.tensor([[[8, 8]]] * 2))
+    cache = DnCache(
+        torch.full((2, 1, 2, 1), 9.0),
+        torch.zeros(2, 1, 2, 11),
+        torch.tensor([[[5, 5]]] * 2),
+        torch.ones(2, 1, 2, dtype=torch.bool),
+        torch.tensor([[[8, 8]]] * 2),
+    )
     s.cache = cache
     f = torch.zeros(2, 4, 1)
     f2, _, t = s.update_dn(f, torch.zeros(2, 4, 11), dn, mask=torch.tensor([False, True]))
-    assert f2[0].flatten().tolist() == [0.0] * 4                     # sample 0: fresh
-    assert f2[1].flatten().tolist() == [9.0, 9.0, 0.0, 0.0]          # sample 1: group 0 from the cache
-    assert t.cls_target.tolist() == [[0, -3, 0, -3], [-1, -1, 0, -3]]   # id 8 is gone: background
+    assert f2[0].flatten().tolist() == [0.0] * 4  # sample 0: fresh
+    assert f2[1].flatten().tolist() == [9.0, 9.0, 0.0, 0.0]  # sample 1: group 0 from the cache
+    assert t.cls_target.tolist() == [[0, -3, 0, -3], [-1, -1, 0, -3]]  # id 8 is gone: background
     s.cache = cache
     f3, _, t3 = s.update_dn(f, torch.zeros(2, 4, 11), dn, mask=None)  # bank just reset
     assert s.cache is None and f3 is f and t3 is dn.targets
 
 
-@pytest.mark.parametrize("cached_rows, expected_ids, expected_valid, expected_cls", [
-    # R' = 2 < R = 4: padded with feature 0, class 0, valid False, id 0
-    (2, [30, -1, 0, 0], [True, True, False, False], [6, -3, 0, 0]),
-    # R' = 6 > R = 4: the first 4 rows
-    (6, [30, -1, 31, -1], [True, True, True, True], [6, -3, -1, -3]),
-])
-def test_update_dn_aligns_cached_rows_to_current_group_length(cached_rows, expected_ids, expected_valid,
-                                                             expected_cls):
+@pytest.mark.parametrize(
+    "cached_rows, expected_ids, expected_valid, expected_cls",
+    [
+        # R' = 2 < R = 4: padded with feature 0, class 0, valid False, id 0
+        (2, [30, -1, 0, 0], [True, True, False, False], [6, -3, 0, 0]),
+        # R' = 6 > R = 4: the first 4 rows
+        (6, [30, -1, 31, -1], [True, True, True, True], [6, -3, -1, -3]),
+    ],
+)
+def test_update_dn_aligns_cached_rows_to_current_group_length(cached_rows, expected_ids, expected_valid, expected_cls):
     ids = [30, -1, 31, -1, -1, -1][:cached_rows]
     cls = [6, -3, 6, -3, -3, -3][:cached_rows]
     s = DenoisingSampler(num_groups=1, num_temp_groups=1, max_dn_gt=8)
-    s.cache = DnCache(torch.ones(1, 1, cached_rows, 2), torch.ones(1, 1, cached_rows, 11),
-                      torch.tensor([[cls]]), torch.ones(1, 1, cached_rows, dtype=torch.bool), torch.tensor([[ids]]))
+    s.cache = DnCache(
+        torch.ones(1, 1, cached_rows, 2),
+        torch.ones(1, 1, cached_rows, 11),
+        torch.tensor([[cls]]),
+        torch.ones(1, 1, cached_rows, dtype=torch.bool),
+        torch.tensor([[ids]]),
+    )
     # current frame (M = 2, R = 4): ids 30 and 40 are present, 31 is not
-    dn = fresh_batch(1, 1, 4, ids=[[30, 40, -1, -1]], cls=[[6, 6, -3, -3]], valid=[[True] * 4],
-                     box=[[code_at(1.0), code_at(2.0), [0.0] * 10, [0.0] * 10]])
+    dn = fresh_batch(
+        1,
+        1,
+        4,
+        ids=[[30, 40, -1, -1]],
+        cls=[[6, 6, -3, -3]],
+        valid=[[True] * 4],
+        box=[[code_at(1.0), code_at(2.0), [0.0] * 10, [0.0] * 10]],
+    )
     f2, a2, t = s.update_dn(torch.zeros(1, 4, 2), torch.zeros(1, 4, 11), dn, mask=torch.tensor([True]))
     assert t.ids[0].tolist() == expected_ids
     assert t.valid[0].tolist() == expected_valid
@@ -202,8 +231,12 @@ def test_cache_dn_keeps_temp_groups_in_ascending_order_detached():
     group_of_row = torch.arange(G).repeat_interleave(R).float()
     feature = group_of_row.reshape(1, G * R, 1).expand(B, -1, 4).clone().requires_grad_(True)
     anchor = group_of_row.reshape(1, G * R, 1).expand(B, -1, 11).clone()
-    t = DnTargets(torch.zeros(B, G * R, dtype=torch.int64), torch.zeros(B, G * R, 10),
-                  torch.ones(B, G * R, dtype=torch.bool), (10 * group_of_row).long().expand(B, -1).clone())
+    t = DnTargets(
+        torch.zeros(B, G * R, dtype=torch.int64),
+        torch.zeros(B, G * R, 10),
+        torch.ones(B, G * R, dtype=torch.bool),
+        (10 * group_of_row).long().expand(B, -1).clone(),
+    )
     dn = DnBatch(anchor, t, G, 1, True)
     seen = set()
     for seed in range(12):
@@ -223,8 +256,13 @@ def test_project_cache_is_the_runtime_projection_with_the_sin_cos_swap():
     anchor = torch.zeros(2, 1, 1, 11)
     # x = 1, sizes 0.1 0.2 0.3, heading yaw 0 (sin 0, cos 1), v = (1, 0, 0)
     anchor[:, 0, 0] = torch.tensor([1.0, 0.0, 0.0, 0.1, 0.2, 0.3, 0.0, 1.0, 1.0, 0.0, 0.0])
-    s.cache = DnCache(torch.zeros(2, 1, 1, 4), anchor, torch.zeros(2, 1, 1, dtype=torch.int64),
-                      torch.ones(2, 1, 1, dtype=torch.bool), torch.zeros(2, 1, 1, dtype=torch.int64))
+    s.cache = DnCache(
+        torch.zeros(2, 1, 1, 4),
+        anchor,
+        torch.zeros(2, 1, 1, dtype=torch.int64),
+        torch.ones(2, 1, 1, dtype=torch.bool),
+        torch.zeros(2, 1, 1, dtype=torch.int64),
+    )
     # previous -> current: +90 deg about z, then +10 m in x; dt = 0.5 s
     T = np.eye(4, dtype=np.float32)
     T[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
@@ -234,7 +272,7 @@ def test_project_cache_is_the_runtime_projection_with_the_sin_cos_swap():
     # (cos', sin') = (0, 1) written into slots (6, 7) = (0, 1); v' = (0, 1, 0)
     expected = [10.0, 1.5, 0.0, 0.1, 0.2, 0.3, 0.0, 1.0, 0.0, 1.0, 0.0]
     np.testing.assert_allclose(s.cache.anchor[0, 0, 0].numpy(), expected, atol=1e-6)
-    torch.testing.assert_close(s.cache.anchor[1], anchor[1])          # no previous frame: untouched
+    torch.testing.assert_close(s.cache.anchor[1], anchor[1])  # no previous frame: untouched
     # the swap: a heading of 30 deg under the identity lands as (cos, sin) in (sin, cos) slots
     s.cache.anchor = torch.zeros(2, 1, 1, 11)
     s.cache.anchor[:, 0, 0, 6:8] = torch.tensor([0.5, math.sqrt(3) / 2])
@@ -244,8 +282,13 @@ def test_project_cache_is_the_runtime_projection_with_the_sin_cos_swap():
 
 def test_batch_size_change_drops_the_cache():
     s = DenoisingSampler(1, 1, 1)
-    s.cache = DnCache(torch.zeros(2, 1, 2, 1), torch.zeros(2, 1, 2, 11), torch.zeros(2, 1, 2, dtype=torch.int64),
-                      torch.ones(2, 1, 2, dtype=torch.bool), torch.zeros(2, 1, 2, dtype=torch.int64))
+    s.cache = DnCache(
+        torch.zeros(2, 1, 2, 1),
+        torch.zeros(2, 1, 2, 11),
+        torch.zeros(2, 1, 2, dtype=torch.int64),
+        torch.ones(2, 1, 2, dtype=torch.bool),
+        torch.zeros(2, 1, 2, dtype=torch.int64),
+    )
     s.project_cache([None] * 3, [None] * 3)
     assert s.cache is None
 
@@ -273,7 +316,7 @@ def test_constructor_rejects_bad_group_counts():
         DenoisingSampler(num_groups=2, num_temp_groups=3)
     with pytest.raises(ValueError, match="max_dn_gt"):
         DenoisingSampler(max_dn_gt=0)
-    assert DenoisingSampler(5, -1, 32).num_temp_groups == 0     # the official "disabled" value
+    assert DenoisingSampler(5, -1, 32).num_temp_groups == 0  # the official "disabled" value
 
 
 @pytest.mark.parametrize("groups, temp_groups, max_gt", [(3, 2, 16), (5, 3, 32)])
@@ -283,6 +326,7 @@ def test_three_frames_of_dn_with_changing_gt_count_train_end_to_end(groups, temp
     # previous frame.
     from export.train.losses import sparse4d_losses
     from export.train.targets import encode_box_target
+
     B, N, C, L = 2, 6, 4, 3
     g = gen(3)
     s = DenoisingSampler(groups, temp_groups, max_gt)
@@ -293,7 +337,7 @@ def test_three_frames_of_dn_with_changing_gt_count_train_end_to_end(groups, temp
             boxes = torch.rand(n, 9, generator=g) * 10 + 0.5
             labels.append(torch.randint(0, 10, (n,), generator=g))
             codes.append(encode_box_target(boxes))
-            ids.append(torch.arange(n) + (100 if frame == 2 else 0))   # frame 2: every object is new
+            ids.append(torch.arange(n) + (100 if frame == 2 else 0))  # frame 2: every object is new
         if frame:
             T = np.eye(4, dtype=np.float32)
             T[0, 3] = 1.0

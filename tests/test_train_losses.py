@@ -1,4 +1,5 @@
 """Training losses (training spec §5) against hand-worked small cases."""
+
 import math
 
 import pytest
@@ -26,12 +27,12 @@ RULES3 = ClassRules(num_classes=3, cls_wise_reg_weights=((2, CONE),), allow_reve
 
 
 def test_focal_loss_labels_background_and_dn_negatives_equal_all_negative():
-    logits = torch.zeros(3, 10)                       # p = 0.5 everywhere
+    logits = torch.zeros(3, 10)  # p = 0.5 everywhere
     # all-negative element: (1 - 0.25) * 0.5^2 * ln 2; 30 elements; weight 2; avg_factor 1
     hand = 2.0 * 30 * 0.75 * 0.25 * LN2 / (1.0 + EPS32)
     got = focal_loss(logits, torch.tensor([10, -1, -3]), avg_factor=1.0)
     assert got.item() == pytest.approx(hand, rel=1e-6)
-    assert hand == pytest.approx(7.79790, abs=1e-4)   # 11.25 ln 2
+    assert hand == pytest.approx(7.79790, abs=1e-4)  # 11.25 ln 2
 
 
 def test_focal_loss_positive_element_and_avg_factor():
@@ -42,12 +43,13 @@ def test_focal_loss_positive_element_and_avg_factor():
     # a confident correct logit costs little: p = 0.75 -> 0.25 * 0.0625 * -ln 0.75 per positive
     one = torch.full((1, 1), math.log(3.0))
     assert focal_loss(one, torch.tensor([0]), 1.0).item() == pytest.approx(
-        2.0 * 0.25 * 0.0625 * -math.log(0.75) / (1 + EPS32), rel=1e-5)
+        2.0 * 0.25 * 0.0625 * -math.log(0.75) / (1 + EPS32), rel=1e-5
+    )
 
 
 def test_centerness_target_is_exp_minus_distance_and_keeps_gradient():
     pred = torch.zeros(1, 3, requires_grad=True)
-    target = torch.tensor([[3.0, 4.0, 0.0]])         # distance 5 -> C = e^-5
+    target = torch.tensor([[3.0, 4.0, 0.0]])  # distance 5 -> C = e^-5
     logit = torch.ones(1, requires_grad=True)
     loss = centerness_loss(logit, pred, target, avg_factor=2.0)
     c = math.exp(-5.0)
@@ -65,9 +67,9 @@ def test_yawness_target_is_binary_cos_sim_sign(pred_heading, y):
     box_pred = torch.zeros(1, 10)
     box_pred[0, 6:8] = torch.tensor(pred_heading)
     box_target = torch.zeros(1, 10)
-    box_target[0, 7] = 1.0                            # yaw 0: (sin, cos) = (0, 1)
-    logit = torch.full((1,), math.log(3.0))          # y_hat = 0.75
-    hand = -math.log(0.75) * 0.25 ** 2 if y else -math.log(0.25) * 0.75 ** 2
+    box_target[0, 7] = 1.0  # yaw 0: (sin, cos) = (0, 1)
+    logit = torch.full((1,), math.log(3.0))  # y_hat = 0.75
+    hand = -math.log(0.75) * 0.25**2 if y else -math.log(0.25) * 0.75**2
     assert yawness_loss(logit, box_pred, box_target, 1.0).item() == pytest.approx(hand / (1 + EPS32), rel=1e-5)
 
 
@@ -100,19 +102,21 @@ def test_box_loss_cone_weights_ignore_heading_and_double_xyz():
     # cone: u = (2, 2, 2, 1, 1, 1, 0, 0, 1, 1) x (2, 2, 2, 1, ...) on |diff| = 2 in x, 0.5 in
     # log l, 2 in cos, 1 in vx: 0.25 * (4 * 2 + 1 * 0.5 + 0 * 2 + 1 * 1) = 2.375
     # (without the cone rule it would be 0.25 * (2 * 2 + 0.5 + 2 + 1) = 1.875)
-    cls, pred, q, t = one_query_case(2, [2, 0, 0, 0.5, 0, 0, 0, -1, 1, 0], [0, 0, 0, 0, 0, 0, 0, 1, 0, 0],
-                                     inst_weight=CONE)
+    cls, pred, q, t = one_query_case(
+        2, [2, 0, 0, 0.5, 0, 0, 0, -1, 1, 0], [0, 0, 0, 0, 0, 0, 0, 1, 0, 0], inst_weight=CONE
+    )
     assert detection_losses(cls, pred, q, t, RULES3)["box"].item() == pytest.approx(2.375 / (1 + EPS32), rel=1e-6)
     # heading alone: the cone pays nothing
-    cls, pred, q, t = one_query_case(2, [0, 0, 0, 0, 0, 0, 0, -1, 0, 0], [0, 0, 0, 0, 0, 0, 0, 1, 0, 0],
-                                     inst_weight=CONE)
+    cls, pred, q, t = one_query_case(
+        2, [0, 0, 0, 0, 0, 0, 0, -1, 0, 0], [0, 0, 0, 0, 0, 0, 0, 1, 0, 0], inst_weight=CONE
+    )
     assert detection_losses(cls, pred, q, t, RULES3)["box"].item() == 0.0
 
 
 def test_barrier_heading_flip_removes_yaw_loss_and_sets_yawness_one():
     # pred heading (0, -1) opposes target (0, 1): the barrier target flips to (0, -1).
     row_p, row_t = [0, 0, 0, 0, 0, 0, 0, -1, 0, 0], [0, 0, 0, 0, 0, 0, 0, 1, 0, 0]
-    ql = math.log(3.0)                               # yawness y_hat = 0.75
+    ql = math.log(3.0)  # yawness y_hat = 0.75
     cls, pred, q, t = one_query_case(1, row_p, row_t, quality=(0.0, ql))
     out = detection_losses(cls, pred, q, t, RULES3)
     assert out["box"].item() == 0.0
@@ -166,7 +170,7 @@ def test_dn_losses_count_negatives_in_normaliser_and_skip_invalid_rows():
     B, D, C = 1, 4, 3
     logits = torch.zeros(B, D, C)
     pred = torch.zeros(B, D, 11)
-    pred[0, :, 7] = -1.0                            # heading (0, -1)
+    pred[0, :, 7] = -1.0  # heading (0, -1)
     pred[0, :, 0] = 1.0
     box_t = torch.zeros(B, D, 10)
     box_t[0, :, 7] = 1.0
@@ -183,16 +187,19 @@ def test_dn_losses_count_negatives_in_normaliser_and_skip_invalid_rows():
 
 def test_sparse4d_losses_names_every_layer_and_uses_temporal_dn_after_layer_0():
     from types import SimpleNamespace
+
     B, N, D, C, L = 1, 3, 2, 3, 3
     pred = [torch.zeros(B, N + D, 11) for _ in range(L)]
     cls = [torch.zeros(B, N + D, C) for _ in range(L)]
     qual = [torch.zeros(B, N + D, 2) for _ in range(L)]
     gt_l = [torch.tensor([0])]
     gt_c = [torch.zeros(1, 10)]
-    fresh = SimpleNamespace(cls_target=torch.tensor([[0, -3]]), box_target=torch.zeros(B, D, 10),
-                            valid=torch.tensor([[True, True]]))
-    temporal = SimpleNamespace(cls_target=torch.tensor([[-1, -3]]), box_target=torch.zeros(B, D, 10),
-                               valid=torch.tensor([[True, False]]))
+    fresh = SimpleNamespace(
+        cls_target=torch.tensor([[0, -3]]), box_target=torch.zeros(B, D, 10), valid=torch.tensor([[True, True]])
+    )
+    temporal = SimpleNamespace(
+        cls_target=torch.tensor([[-1, -3]]), box_target=torch.zeros(B, D, 10), valid=torch.tensor([[True, False]])
+    )
     out = sparse4d_losses(pred, cls, qual, gt_l, gt_c, N, dn=fresh, dn_temporal=temporal, rules=RULES3)
     names = {f"loss_{k}_{i}" for i in range(L) for k in ("cls", "box", "cns", "yns", "cls_dn", "box_dn")}
     assert set(out) == names
@@ -215,7 +222,7 @@ def test_dense_depth_loss_masks_empty_cells_and_clamps_far_predictions():
     assert dense_depth_loss([p0, p1], [g0, g1]).item() == pytest.approx(1.2, rel=1e-6)
     p1.requires_grad_(True)
     dense_depth_loss([p0, p1], [g0, g1]).backward()
-    assert p1.grad.abs().sum().item() == 0.0          # clamped above 60: no gradient
+    assert p1.grad.abs().sum().item() == 0.0  # clamped above 60: no gradient
 
 
 def test_official_weights():

@@ -1,6 +1,7 @@
 """sparse4d-train: sampler, anchors, schedule, augmentation geometry, and a smoke training of the
 micro preset on a tiny synthetic dataset (losses fall, --resume is bit for bit, bad input exits 2,
 the checkpoint exports and runs in runtime.Engine)."""
+
 from __future__ import annotations
 
 import csv
@@ -39,8 +40,23 @@ def _train(*args) -> int:
 @pytest.fixture(scope="module")
 def run_dir(tiny_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "full"
-    assert _train("--data", tiny_dataset, "--config", "micro", "--out", out, "--iters", ITERS, "--seed", 3,
-                  "--checkpoint-every", 4) == 0
+    assert (
+        _train(
+            "--data",
+            tiny_dataset,
+            "--config",
+            "micro",
+            "--out",
+            out,
+            "--iters",
+            ITERS,
+            "--seed",
+            3,
+            "--checkpoint-every",
+            4,
+        )
+        == 0
+    )
     return out
 
 
@@ -51,12 +67,13 @@ def _log(run) -> list[dict]:
 
 # -- pieces ------------------------------------------------------------------------------------
 
+
 def test_groups_split_each_scene_in_two_contiguous_halves():
     assert split_groups([5, 2, 1]) == [[0, 1, 2], [3, 4], [5], [6], [7]]
 
 
 def test_slot_g_takes_every_s_th_group_of_the_stream_and_frames_run_in_order():
-    groups = split_groups([10] * 4)                       # 8 groups of 5
+    groups = split_groups([10] * 4)  # 8 groups of 5
     s = SequentialSlotSampler(groups, num_slots=3, seed=0, skip_prob=0.5, reverse_prob=0.5)
     last = [None] * 3
     taken = [[] for _ in range(3)]
@@ -66,13 +83,13 @@ def test_slot_g_takes_every_s_th_group_of_the_stream_and_frames_run_in_order():
             assert p.index in groups[p.group]
             if p.new_group:
                 taken[g].append(p.group)
-            else:                                         # one or two frames on (a skip), either direction
+            else:  # one or two frames on (a skip), either direction
                 assert abs(p.index - last[g]) in (1, 2)
             last[g] = p.index
-    assert len({t[0] for t in taken}) == 3                # the first groups differ
+    assert len({t[0] for t in taken}) == 3  # the first groups differ
     for g in range(3):
         assert taken[g] == [s.stream[g + 3 * k] for k in range(len(taken[g]))]
-    assert sorted(s.stream[:8]) == list(range(8))         # a permutation of all groups
+    assert sorted(s.stream[:8]) == list(range(8))  # a permutation of all groups
 
 
 def test_sampler_state_round_trip_continues_the_same_sequence():
@@ -98,7 +115,7 @@ def test_kmeans_finds_two_separated_clusters():
 
 def test_kmeans_anchors_use_the_log_mean_size_and_zero_yaw():
     boxes = np.zeros((4, 10))
-    boxes[:, 0] = [1, 2, 3, 100]                          # the last is out of range
+    boxes[:, 0] = [1, 2, 3, 100]  # the last is out of range
     boxes[:, 3:6] = [[4, 2, 1], [2, 2, 1], [3, 2, 3], [50, 50, 50]]
     a = kmeans_anchors(boxes, 3, seed=0, max_range=55)
     assert a.shape == (3, 11) and a.dtype == np.float32
@@ -121,7 +138,7 @@ def test_gridmask_zeroes_squares_and_keeps_stripes():
     out = grid_mask(img, np.random.default_rng(0), prob=1.0)
     kept = float(out.mean())
     assert 0.4 < kept < 0.99
-    assert torch.equal(out[0, 0], out[0, 1])              # one mask for the batch and channels
+    assert torch.equal(out[0, 0], out[0, 1])  # one mask for the batch and channels
     assert torch.equal(grid_mask(img, np.random.default_rng(0), prob=0.0), img)
 
 
@@ -132,7 +149,7 @@ def test_sparse_sampling_equals_the_strict_grid_sample_path_with_gradients():
     shapes = [(4, 6), (2, 3)]
     bs, A, P, K, L, G, C = 2, 5, 3, 3, 2, 2, 8
     feat = torch.randn(bs, K * sum(h * w for h, w in shapes), C, generator=g)
-    loc = torch.rand(bs, A, P, K, 2, generator=g) * 1.6 - 0.3          # about half the samples outside
+    loc = torch.rand(bs, A, P, K, 2, generator=g) * 1.6 - 0.3  # about half the samples outside
     w = torch.rand(bs, A, P, K, L, G, generator=g)
     outs = []
     for fn in (lambda *a: grid_sample_aggregation(*a, strict_border=True), sparse_grid_sample_aggregation):
@@ -142,7 +159,7 @@ def test_sparse_sampling_equals_the_strict_grid_sample_path_with_gradients():
         outs.append([out.detach()] + [t.grad for t in x])
     for a, b in zip(*outs):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
-    assert outs[0][2].abs().sum() > 0                                   # locations do get a gradient
+    assert outs[0][2].abs().sum() > 0  # locations do get a gradient
 
 
 def test_flip_matrix_mirrors_the_column():
@@ -181,6 +198,7 @@ def test_bev_rotation_moves_boxes_and_projection_together(tiny_dataset):
 
 # -- the smoke training ------------------------------------------------------------------------
 
+
 def test_smoke_training_losses_fall(run_dir):
     rows = _log(run_dir)
     assert [int(r["iteration"]) for r in rows] == list(range(1, ITERS + 1))
@@ -196,9 +214,21 @@ def test_smoke_training_losses_fall(run_dir):
 
 def test_resume_continues_bit_for_bit(run_dir, tiny_dataset, tmp_path):
     out = tmp_path / "resumed"
-    args = ("--data", tiny_dataset, "--config", "micro", "--out", out, "--iters", ITERS, "--seed", 3,
-            "--checkpoint-every", 4)
-    assert _train(*args, "--stop-after", 3) == 0              # interrupted between checkpoints
+    args = (
+        "--data",
+        tiny_dataset,
+        "--config",
+        "micro",
+        "--out",
+        out,
+        "--iters",
+        ITERS,
+        "--seed",
+        3,
+        "--checkpoint-every",
+        4,
+    )
+    assert _train(*args, "--stop-after", 3) == 0  # interrupted between checkpoints
     assert _train("--data", tiny_dataset, "--config", "micro", "--out", out, "--resume") == 0
     a = torch.load(run_dir / "latest.pth", weights_only=True)
     b = torch.load(out / "latest.pth", weights_only=True)
@@ -206,8 +236,9 @@ def test_resume_continues_bit_for_bit(run_dir, tiny_dataset, tmp_path):
     for k in a["state_dict"]:
         assert torch.equal(a["state_dict"][k], b["state_dict"][k]), k
     drop = ("data_s", "step_s")
-    assert [{k: v for k, v in r.items() if k not in drop} for r in _log(run_dir)] == \
-           [{k: v for k, v in r.items() if k not in drop} for r in _log(out)]
+    assert [{k: v for k, v in r.items() if k not in drop} for r in _log(run_dir)] == [
+        {k: v for k, v in r.items() if k not in drop} for r in _log(out)
+    ]
 
 
 def test_dataset_without_annotations_exits_2(tiny_dataset, tmp_path, capsys):
@@ -247,7 +278,7 @@ def test_checkpoint_exports_and_runs_in_the_engine(run_dir, tiny_dataset, export
     from runtime.engine import Engine
     from runtime.session import Session
 
-    model_dir = exported_model("--checkpoint", run_dir / "latest.pth")     # no --config: the checkpoint's
+    model_dir = exported_model("--checkpoint", run_dir / "latest.pth")  # no --config: the checkpoint's
     manifest = json.loads((model_dir / "manifest.json").read_text())
     assert manifest["config"]["name"] == "micro" and manifest["num_anchor"] == 48
     engine = Engine(model_dir)
@@ -270,12 +301,20 @@ def test_overfitting_one_scene_drives_the_losses_down(tiny_dataset, tmp_path):
     split = tmp_path / "one.json"
     split.write_text('["synth-0000"]')
     cfg = preset("micro")
-    tc = replace(TRAIN_PRESETS["micro"], iters=200, warmup_iters=10, gridmask_prob=0.0, skip_prob=0.0, reverse_prob=0.0,
-                 num_slots=1, augment=AugmentConfig(resize_lim=(1, 1), flip=False, rot_lim_deg=(0, 0), bev_rot_lim=(0, 0)))
+    tc = replace(
+        TRAIN_PRESETS["micro"],
+        iters=200,
+        warmup_iters=10,
+        gridmask_prob=0.0,
+        skip_prob=0.0,
+        reverse_prob=0.0,
+        num_slots=1,
+        augment=AugmentConfig(resize_lim=(1, 1), flip=False, rot_lim_deg=(0, 0), bev_rot_lim=(0, 0)),
+    )
     trainer = Trainer(cfg, tc, TrainDataset(tiny_dataset, str(split), cfg.image_size, depth_strides=(8, 16)), seed=0)
     hist = []
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)                      # as sparse4d-train's default (2 threads are slower on a busy box)
+    torch.set_num_threads(1)  # as sparse4d-train's default (2 threads are slower on a busy box)
     try:
         for _ in range(tc.iters):
             trainer.step()

@@ -1,5 +1,6 @@
 """Box target code and Hungarian assignment of the learnable queries (training spec §4),
 against hand-worked small cases."""
+
 import math
 
 import numpy as np
@@ -37,11 +38,14 @@ def test_encode_box_target_zeroes_nan_velocity_and_drops_vz():
     assert code[0, 8].item() == 0.0 and code[0, 9].item() == 0.0
 
 
-@pytest.mark.parametrize("bad, needle", [
-    (torch.zeros(3, 7), "gt_boxes: expected a tensor [Ng, 9]"),
-    (torch.tensor([[0.0, 0, 0, 0.0, 1, 1, 0, 0, 0]]), "sizes > 0"),
-    (torch.zeros(2, 9, dtype=torch.int64), "floating-point"),
-])
+@pytest.mark.parametrize(
+    "bad, needle",
+    [
+        (torch.zeros(3, 7), "gt_boxes: expected a tensor [Ng, 9]"),
+        (torch.tensor([[0.0, 0, 0, 0.0, 1, 1, 0, 0, 0]]), "sizes > 0"),
+        (torch.zeros(2, 9, dtype=torch.int64), "floating-point"),
+    ],
+)
 def test_encode_box_target_rejects_bad_boxes(bad, needle):
     with pytest.raises(ValueError) as e:
         encode_box_target(bad)
@@ -50,7 +54,7 @@ def test_encode_box_target_rejects_bad_boxes(bad, needle):
 
 def focal_cost(p, alpha=0.25, gamma=2.0, eps=1e-12):
     """Independent float64 re-statement of the spec §4.2 cls cost."""
-    return 2.0 * (alpha * (1 - p) ** gamma * -math.log(p + eps) - (1 - alpha) * p ** gamma * -math.log(1 - p + eps))
+    return 2.0 * (alpha * (1 - p) ** gamma * -math.log(p + eps) - (1 - alpha) * p**gamma * -math.log(1 - p + eps))
 
 
 def test_cls_cost_at_p_three_quarters_is_hand_value():
@@ -72,10 +76,10 @@ def test_box_cost_uses_xyz_and_log_size_only_and_cone_weights():
     # in heading and velocity (which must not count).
     pred = torch.tensor([[0.0, 0, 0, 0, 0, 0, 0, 1, 0, 0, 5]])
     code = torch.tensor([[1.0, 2.0, 0.0, 0.5, 0.0, 0.0, 1.0, 0.0, 3.0, 3.0]] * 2)
-    logits = torch.zeros(1, 3)          # p = 0.5 for every class
-    labels = torch.tensor([0, 2])       # an ordinary class and the cone
+    logits = torch.zeros(1, 3)  # p = 0.5 for every class
+    labels = torch.tensor([0, 2])  # an ordinary class and the cone
     cost = match_cost(logits, pred, labels, code, RULES3)
-    cls_half = focal_cost(0.5)          # = -0.25 ln 2
+    cls_half = focal_cost(0.5)  # = -0.25 ln 2
     # ordinary: 0.25 * (2 * (1 + 2 + 0) + 0.5 * 0.5) = 1.5625
     # cone:     0.25 * (4 * (1 + 2 + 0) + 0.5 * 0.5) = 3.0625 (xyz weight 2 x 2)
     assert cost[0, 0].item() == pytest.approx(cls_half + 1.5625, abs=1e-6)
@@ -133,9 +137,10 @@ def test_assign_fills_background_labels_codes_and_instance_weights():
     code0[:, 0] = torch.tensor([10.2, 0.1])
     code0[:, 3:6] = 0.3
     code0[:, 7] = 1.0
-    labels0 = torch.tensor([2, 0])       # cone at x = 10.2 -> query 2; class 0 at 0.1 -> query 0
-    t = assign(torch.zeros(B, N, 3), pred, [labels0, torch.zeros(0, dtype=torch.int64)],
-               [code0, torch.zeros(0, 10)], RULES3)
+    labels0 = torch.tensor([2, 0])  # cone at x = 10.2 -> query 2; class 0 at 0.1 -> query 0
+    t = assign(
+        torch.zeros(B, N, 3), pred, [labels0, torch.zeros(0, dtype=torch.int64)], [code0, torch.zeros(0, 10)], RULES3
+    )
     assert t.cls_target.tolist() == [[0, 3, 2, 3], [3, 3, 3, 3]]
     assert t.pos.tolist() == [[True, False, True, False], [False] * 4]
     assert t.num_pos == 2
@@ -157,6 +162,7 @@ def test_assign_rejects_out_of_range_labels_and_class_count():
 
 def test_rules_from_official_class_names():
     from export.config import CLASS_NAMES
+
     r = ClassRules.from_class_names(CLASS_NAMES)
     assert r == targets.DEFAULT_RULES
     assert r.cls_wise_reg_weights == ((9, CONE),) and r.allow_reverse == (5,)

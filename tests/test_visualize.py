@@ -11,7 +11,6 @@ from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, nuscenes_default_rig, rig
 from runtime.visualize import (
     EDGES,
     NUSCENES_LAYOUT,
-    box_colors,
     box_corners,
     draw_bev,
     draw_cameras,
@@ -109,12 +108,16 @@ def test_video_round_trip(tmp_path):
 
 
 def test_video_rejects_frames_of_another_size(tmp_path):
-    with pytest.raises(ValueError, match=r"frames\[1\]: expected size \(W, H\) = \(96, 64\) as frames\[0\], got \(64, 64\)"):
+    with pytest.raises(
+        ValueError, match=r"frames\[1\]: expected size \(W, H\) = \(96, 64\) as frames\[0\], got \(64, 64\)"
+    ):
         write_video([np.zeros((64, 96, 3), np.uint8), np.zeros((64, 64, 3), np.uint8)], tmp_path / "x.mp4")
 
 
 def test_cli_help_and_render_and_video(tmp_path):
-    help_ = subprocess.run([sys.executable, "-m", "runtime.visualize", "--help"], cwd=REPO, capture_output=True, text=True)
+    help_ = subprocess.run(
+        [sys.executable, "-m", "runtime.visualize", "--help"], cwd=REPO, capture_output=True, text=True
+    )
     assert help_.returncode == 0 and "render" in help_.stdout and "video" in help_.stdout
     rig = nuscenes_default_rig()
     rig.to_json(tmp_path / "rig.json")
@@ -123,15 +126,35 @@ def test_cli_help_and_render_and_video(tmp_path):
         p = tmp_path / f"cam{i}.png"
         cv2.imwrite(str(p), np.full((900, 1600, 3), 40 * i, np.uint8))
         images.append(str(p))
-    np.savez(tmp_path / "boxes.npz", boxes=np.array([[0.0, 12.0, 0.0, 4.0, 2.0, 1.5, 1.57, 0, 0, 0]]), track_ids=np.array([3]))
+    np.savez(
+        tmp_path / "boxes.npz",
+        boxes=np.array([[0.0, 12.0, 0.0, 4.0, 2.0, 1.5, 1.57, 0, 0, 0]]),
+        track_ids=np.array([3]),
+    )
     out = tmp_path / "frame.png"
-    cmd = [sys.executable, "-m", "runtime.visualize", "render", "--rig", str(tmp_path / "rig.json"), "--images", *images,
-           "--boxes", str(tmp_path / "boxes.npz"), "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "runtime.visualize",
+        "render",
+        "--rig",
+        str(tmp_path / "rig.json"),
+        "--images",
+        *images,
+        "--boxes",
+        str(tmp_path / "boxes.npz"),
+        "--out",
+        str(out),
+    ]
     run = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert cv2.imread(str(out)).shape == (720, 1920 + 720, 3)
-    run = subprocess.run([sys.executable, "-m", "runtime.visualize", "video", "--out", str(tmp_path / "v.mp4"), str(out), str(out)],
-                         cwd=REPO, capture_output=True, text=True)
+    run = subprocess.run(
+        [sys.executable, "-m", "runtime.visualize", "video", "--out", str(tmp_path / "v.mp4"), str(out), str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 0 and "wrote 2 frames" in run.stdout, run.stderr
 
 
@@ -143,8 +166,17 @@ def keyframe():
     if not DEMO.is_dir():
         pytest.skip(f"shared demo keyframe absent: {DEMO}")
     frame = json.loads((DEMO / "frame.json").read_text())
-    rig = Rig([Camera(n, frame["cameras"][n]["cam2img"], rigid_inverse(np.array(frame["cameras"][n]["lidar2cam"])), (900, 1600))
-               for n in NUSCENES_CAMERAS])
+    rig = Rig(
+        [
+            Camera(
+                n,
+                frame["cameras"][n]["cam2img"],
+                rigid_inverse(np.array(frame["cameras"][n]["lidar2cam"])),
+                (900, 1600),
+            )
+            for n in NUSCENES_CAMERAS
+        ]
+    )
     images = [cv2.imread(str(DEMO / frame["cameras"][n]["img_path"]), cv2.IMREAD_COLOR) for n in NUSCENES_CAMERAS]
     boxes = np.array([i["bbox_3d"] + [0.0, 0.0, 0.0] for i in frame["instances"]])
     labels = np.array([i["bbox_label_3d"] for i in frame["instances"]])

@@ -6,6 +6,7 @@ along the heading, nuScenes length; slot 4 = width; the layout of runtime.datase
 yaw 0 (sin 0, cos 1), velocity 0.
 The official code uses sklearn KMeans without a seed; here a seeded k-means++ / Lloyd in numpy.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -44,7 +45,9 @@ def kmeans(points: np.ndarray, k: int, seed: int = 0, iters: int = 100) -> np.nd
 
 
 def _chunked_dist(pts: np.ndarray, centres: np.ndarray, chunk: int = 100000) -> np.ndarray:
-    return np.concatenate([((pts[i:i + chunk, None, :] - centres[None]) ** 2).sum(-1) for i in range(0, len(pts), chunk)])
+    return np.concatenate(
+        [((pts[i : i + chunk, None, :] - centres[None]) ** 2).sum(-1) for i in range(0, len(pts), chunk)]
+    )
 
 
 def kmeans_anchors(boxes: np.ndarray, num_anchor: int, seed: int = 0, max_range: float = 55.0) -> np.ndarray:
@@ -58,6 +61,6 @@ def kmeans_anchors(boxes: np.ndarray, num_anchor: int, seed: int = 0, max_range:
     centres = kmeans(b[:, :3], num_anchor, seed=seed)
     anchors = np.zeros((num_anchor, 11), dtype=np.float64)
     anchors[:, :3] = centres
-    anchors[:, 3:6] = np.log(b[:, 3:6].mean(0))   # log of the mean (l, w, h)
-    anchors[:, 7] = 1.0                   # cos yaw
+    anchors[:, 3:6] = np.log(b[:, 3:6].mean(0))  # log of the mean (l, w, h)
+    anchors[:, 7] = 1.0  # cos yaw
     return anchors.astype(np.float32)

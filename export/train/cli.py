@@ -8,6 +8,7 @@ machine, wall time), checkpoints/iter_XXXXXX.pth (the last few) and latest.pth. 
 checkpoint records its model config, so `sparse4d-export --checkpoint RUN_DIR/latest.pth` needs
 no other flag. --resume continues from latest.pth bit for bit (same data order, RNG, banks).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,9 +30,14 @@ COLUMNS = ("iteration", "total", *FAMILIES, "lr", "grad_norm", "num_gt", "tempor
 def build_parser() -> argparse.ArgumentParser:
     from ..config import PRESETS
 
-    p = argparse.ArgumentParser(prog="sparse4d-train", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", required=True, metavar="DIR", help="dataset in the nuScenes layout (e.g. from sparse4d-synth)")
+    p = argparse.ArgumentParser(
+        prog="sparse4d-train",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--data", required=True, metavar="DIR", help="dataset in the nuScenes layout (e.g. from sparse4d-synth)"
+    )
     p.add_argument("--split", default="train", help="split of DIR/<version>/splits.json, or 'all' (default train)")
     p.add_argument("--version", default=None, help="table folder (default: the single v1.0-* folder)")
     p.add_argument("--config", default="tiny", choices=sorted(PRESETS), help="model preset (default tiny)")
@@ -39,13 +45,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iters", type=int, default=None, help="total iterations (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="seed of init, k-means, sampler and augmentation (default 0)")
     p.add_argument("--resume", action="store_true", help="continue RUN_DIR/latest.pth bit for bit")
-    p.add_argument("--init", metavar="CKPT", help="start from these weights (a sparse4d-train checkpoint of the same config)")
-    p.add_argument("--stop-after", type=int, default=None, metavar="N",
-                   help="run at most N iterations in this session, then checkpoint and exit (resume later)")
+    p.add_argument(
+        "--init", metavar="CKPT", help="start from these weights (a sparse4d-train checkpoint of the same config)"
+    )
+    p.add_argument(
+        "--stop-after",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run at most N iterations in this session, then checkpoint and exit (resume later)",
+    )
     p.add_argument("--slots", type=int, default=None, help="sequence slots = batch size (default: the preset's)")
     p.add_argument("--checkpoint-every", type=int, default=None, metavar="K", help="iterations between checkpoints")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch threads (default 1: faster than 2 on a busy 2-core machine)")
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch threads (default 1: faster than 2 on a busy 2-core machine)"
+    )
     p.add_argument("--no-dn", action="store_true", help="ablation: no denoising groups")
     p.add_argument("--no-quality", action="store_true", help="ablation: no quality-estimation losses")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -104,25 +118,49 @@ def plot_losses(rows: list[dict], path: Path, width: int = 900, height: int = 50
         if np.isfinite(v).any():
             kernel = min(20, len(v))
             v = np.convolve(np.nan_to_num(v), np.ones(kernel) / kernel, mode="valid")
-            series[k] = (it[kernel - 1:], v)
+            series[k] = (it[kernel - 1 :], v)
     left, right, top, bottom = 70, 150, 30, 40
     ymax = max(float(np.nanmax(v)) for _, v in series.values()) * 1.05 or 1.0
     x0, x1 = it[0], max(it[-1], it[0] + 1)
+
     def px(x, y):
-        return (int(left + (x - x0) / (x1 - x0) * (width - left - right)),
-                int(height - bottom - y / ymax * (height - top - bottom)))
+        return (
+            int(left + (x - x0) / (x1 - x0) * (width - left - right)),
+            int(height - bottom - y / ymax * (height - top - bottom)),
+        )
+
     cv2.rectangle(img, (left, top), (width - right, height - bottom), (0, 0, 0), 1)
     for frac in (0, 0.25, 0.5, 0.75, 1.0):
         _, y = px(x0, frac * ymax)
         cv2.putText(img, f"{frac * ymax:.2f}", (5, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    cv2.putText(img, f"iteration {int(x0)} .. {int(x1)}", (left, height - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    colors = [(0, 0, 0), (200, 0, 0), (0, 140, 0), (0, 0, 220), (200, 0, 200), (0, 160, 200), (120, 120, 0), (90, 90, 90)]
+    cv2.putText(
+        img, f"iteration {int(x0)} .. {int(x1)}", (left, height - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1
+    )
+    colors = [
+        (0, 0, 0),
+        (200, 0, 0),
+        (0, 140, 0),
+        (0, 0, 220),
+        (200, 0, 200),
+        (0, 160, 200),
+        (120, 120, 0),
+        (90, 90, 90),
+    ]
     for i, (k, (x, v)) in enumerate(series.items()):
         pts = np.array([px(a, b) for a, b in zip(x, v)], np.int32)
         cv2.polylines(img, [pts], False, colors[i % len(colors)], 2 if k == "total" else 1, cv2.LINE_AA)
-        cv2.putText(img, f"{k} {v[-1]:.3f}", (width - right + 8, top + 18 * i + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    colors[i % len(colors)], 1)
-    cv2.putText(img, "sparse4d-train losses (moving average 20)", (left, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+        cv2.putText(
+            img,
+            f"{k} {v[-1]:.3f}",
+            (width - right + 8, top + 18 * i + 12),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.45,
+            colors[i % len(colors)],
+            1,
+        )
+    cv2.putText(
+        img, "sparse4d-train losses (moving average 20)", (left, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1
+    )
     with atomic_path(path, keep_suffix=True) as tmp:
         cv2.imwrite(str(tmp), img)
 
@@ -158,14 +196,22 @@ def main(argv=None) -> int:
         if ckpt is not None:
             check_same_config(ckpt, cfg)
             from .trainer import TrainConfig
+
             tc = TrainConfig.from_dict(ckpt["train_config"])
             seed = int(ckpt["seed"])
             if args.iters is not None and args.iters != tc.iters:
-                tc = replace(tc, iters=args.iters)   # extend/shorten: the cosine follows the new length
+                tc = replace(tc, iters=args.iters)  # extend/shorten: the cosine follows the new length
         else:
             tc = TRAIN_PRESETS[args.config]
-            overrides = {k: v for k, v in (("iters", args.iters), ("num_slots", args.slots),
-                                           ("checkpoint_every", args.checkpoint_every)) if v is not None}
+            overrides = {
+                k: v
+                for k, v in (
+                    ("iters", args.iters),
+                    ("num_slots", args.slots),
+                    ("checkpoint_every", args.checkpoint_every),
+                )
+                if v is not None
+            }
             if args.no_dn:
                 overrides["num_dn_groups"] = 0
             if args.no_quality:
@@ -174,15 +220,32 @@ def main(argv=None) -> int:
             seed = args.seed
         split = None if args.split == "all" else args.split
         t_load = time.perf_counter()
-        data = TrainDataset(args.data, split=split, input_size=cfg.image_size, version=args.version,
-                            depth_strides=cfg.strides[:min(tc.depth_levels, cfg.num_levels)], gt_range=tc.gt_range)
-        print(f"[data] {args.data} split {args.split}: {len(data.scene_lengths)} scenes, {len(data)} keyframes "
-              f"({time.perf_counter() - t_load:.1f} s)", flush=True)
-        trainer = Trainer(cfg, tc, data, seed=seed,
-                          anchors=None if ckpt is None else ckpt["state_dict"]["head.instance_bank.anchor"].numpy())
-        print(f"[model] {cfg.name}: {sum(p.numel() for p in trainer.model.parameters()) / 1e6:.2f} M parameters, "
-              f"{tc.num_slots} slots, {tc.iters} iterations, dn {tc.num_dn_groups} groups, "
-              f"fix_scale policy {tc.fix_scale_policy!r}", flush=True)
+        data = TrainDataset(
+            args.data,
+            split=split,
+            input_size=cfg.image_size,
+            version=args.version,
+            depth_strides=cfg.strides[: min(tc.depth_levels, cfg.num_levels)],
+            gt_range=tc.gt_range,
+        )
+        print(
+            f"[data] {args.data} split {args.split}: {len(data.scene_lengths)} scenes, {len(data)} keyframes "
+            f"({time.perf_counter() - t_load:.1f} s)",
+            flush=True,
+        )
+        trainer = Trainer(
+            cfg,
+            tc,
+            data,
+            seed=seed,
+            anchors=None if ckpt is None else ckpt["state_dict"]["head.instance_bank.anchor"].numpy(),
+        )
+        print(
+            f"[model] {cfg.name}: {sum(p.numel() for p in trainer.model.parameters()) / 1e6:.2f} M parameters, "
+            f"{tc.num_slots} slots, {tc.iters} iterations, dn {tc.num_dn_groups} groups, "
+            f"fix_scale policy {tc.fix_scale_policy!r}",
+            flush=True,
+        )
         if ckpt is not None:
             trainer.load(ckpt)
             print(f"[resume] {out / 'latest.pth'} at iteration {trainer.iteration}", flush=True)
@@ -194,11 +257,21 @@ def main(argv=None) -> int:
             trainer.depth.load_state_dict({k[13:]: v for k, v in sd.items() if k.startswith("depth_branch.")})
             print(f"[init] weights from {args.init}", flush=True)
         run_json = out / "run.json"
-        info = json.loads(run_json.read_text()) if (args.resume and run_json.is_file()) else {
-            "command": " ".join(["sparse4d-train", *(argv if argv is not None else sys.argv[1:])]),
-            "data": os.path.abspath(args.data), "split": args.split, "seed": seed, "config": cfg.to_dict(),
-            "train_config": tc.to_dict(), "cpu": _cpu_name(), "threads": args.threads, "sessions": [],
-        }
+        info = (
+            json.loads(run_json.read_text())
+            if (args.resume and run_json.is_file())
+            else {
+                "command": " ".join(["sparse4d-train", *(argv if argv is not None else sys.argv[1:])]),
+                "data": os.path.abspath(args.data),
+                "split": args.split,
+                "seed": seed,
+                "config": cfg.to_dict(),
+                "train_config": tc.to_dict(),
+                "cpu": _cpu_name(),
+                "threads": args.threads,
+                "sessions": [],
+            }
+        )
         info["train_config"] = tc.to_dict()
         session = {"start_iteration": trainer.iteration, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         info["sessions"].append(session)
@@ -213,13 +286,15 @@ def main(argv=None) -> int:
         return _fail(message)
 
 
-def _loop(trainer, tc, out: Path, rows: list[dict], info: dict, session: dict, quiet: bool,
-          stop_after: int | None = None) -> int:
+def _loop(
+    trainer, tc, out: Path, rows: list[dict], info: dict, session: dict, quiet: bool, stop_after: int | None = None
+) -> int:
     t0 = time.perf_counter()
     start = trainer.iteration
     bar = None
     if not quiet:
         from tqdm import tqdm
+
         bar = tqdm(total=tc.iters, initial=start, unit="it", dynamic_ncols=True, desc="train")
 
     def save(final: bool = False) -> None:
@@ -228,7 +303,7 @@ def _loop(trainer, tc, out: Path, rows: list[dict], info: dict, session: dict, q
         trainer.save(path)
         trainer.save(out / "latest.pth")
         kept = sorted((out / "checkpoints").glob("iter_*.pth"))
-        for old in kept[:-tc.keep_checkpoints]:
+        for old in kept[: -tc.keep_checkpoints]:
             old.unlink()
         _write_log(out / "log.csv", rows)
         plot_losses(rows, out / "losses.png")
@@ -246,16 +321,21 @@ def _loop(trainer, tc, out: Path, rows: list[dict], info: dict, session: dict, q
             bar.update(1)
         else:
             if trainer.iteration % 10 == 0:
-                print(f"[train] {trainer.iteration}/{tc.iters} total {fam['total']:.3f} "
-                      f"({fam['step_s']:.2f} s/it)", flush=True)
+                print(
+                    f"[train] {trainer.iteration}/{tc.iters} total {fam['total']:.3f} ({fam['step_s']:.2f} s/it)",
+                    flush=True,
+                )
         if trainer.iteration % tc.checkpoint_every == 0 or trainer.iteration == end:
             save()
     if bar is not None:
         bar.close()
     if trainer.iteration == start:
         save()
-    print(f"[done] {trainer.iteration} iterations; {out / 'latest.pth'}; "
-          f"{(trainer.iteration - start) / max(time.perf_counter() - t0, 1e-9):.3f} it/s", flush=True)
+    print(
+        f"[done] {trainer.iteration} iterations; {out / 'latest.pth'}; "
+        f"{(trainer.iteration - start) / max(time.perf_counter() - t0, 1e-9):.3f} it/s",
+        flush=True,
+    )
     return 0
 
 

@@ -13,6 +13,7 @@ Augmentation (§1.4), one config per sequence group (drawn by the sampler's RNG)
   crop_x: U(0, 1) fraction of the free width, flip: bool, rot: image rotation (degrees),
   bev: BEV z-rotation (radians). Photometric distortion is not implemented (optional, CPU cost).
 """
+
 from __future__ import annotations
 
 import math
@@ -82,8 +83,9 @@ def rz4(phi: float) -> np.ndarray:
     return m
 
 
-def image_aug_matrix(scale: float, crop_x: float, crop_y: float, flip: bool, rot_deg: float,
-                     size: tuple[int, int]) -> np.ndarray:
+def image_aug_matrix(
+    scale: float, crop_x: float, crop_y: float, flip: bool, rot_deg: float, size: tuple[int, int]
+) -> np.ndarray:
     """A = R_theta · F · S (spec §1.4) as [4, 4] float64; size = (H, W) of the network input."""
     h, w = size
     a = augmentation_matrix(scale, crop_x, crop_y)
@@ -116,7 +118,7 @@ def depth_maps(points: np.ndarray, lidar2img: np.ndarray, size: tuple[int, int],
         order = np.argsort(-d, kind="stable")
         u, v, d = u[order], v[order], d[order]
         for level, s in enumerate(strides):
-            out[level][k, v // s, u // s] = d     # later (nearer) writes win
+            out[level][k, v // s, u // s] = d  # later (nearer) writes win
     return out
 
 
@@ -128,8 +130,16 @@ class TrainDataset:
     int id in order of first appearance.
     """
 
-    def __init__(self, dataroot, split: str | None = "train", input_size=(256, 704), depth_strides=(4, 8, 16),
-                 gt_range: float = 55.0, version: str | None = None, load_lidar: bool = True):
+    def __init__(
+        self,
+        dataroot,
+        split: str | None = "train",
+        input_size=(256, 704),
+        depth_strides=(4, 8, 16),
+        gt_range: float = 55.0,
+        version: str | None = None,
+        load_lidar: bool = True,
+    ):
         try:
             self.ds = NuScenesDataset(dataroot, version=version, split=split)
         except DatasetError as exc:
@@ -137,8 +147,9 @@ class TrainDataset:
         if not self.ds.scenes:
             raise TrainDataError(f"{dataroot}: split {split!r} has no scenes")
         if not self.ds.sample_annotation:
-            raise TrainDataError(f"{dataroot}: sample_annotation.json has no annotations (a test split?); "
-                                 f"training needs GT boxes")
+            raise TrainDataError(
+                f"{dataroot}: sample_annotation.json has no annotations (a test split?); training needs GT boxes"
+            )
         self.input_size = tuple(input_size)
         self.depth_strides = tuple(depth_strides)
         self.gt_range = float(gt_range)
@@ -149,7 +160,7 @@ class TrainDataset:
             self.frames += [(scene.name, tok) for tok in scene.sample_tokens]
             self.scene_lengths.append(len(scene.sample_tokens))
         self.instance_ids: dict[str, int] = {}
-        for inst in self.ds.instance:   # table order: deterministic
+        for inst in self.ds.instance:  # table order: deterministic
             self.instance_ids.setdefault(inst, len(self.instance_ids))
         self._rigs: dict[str, object] = {}
         self._pre: dict[tuple, Preprocessor] = {}
@@ -185,7 +196,7 @@ class TrainDataset:
             scale = scale0 * aug["resize"]
             new_h, new_w = resized_size(size, scale)
             x0 = int(aug["crop_x"] * max(0, new_w - w))
-            y0 = new_h - h                             # bottom crop (bot_pct_lim = (0, 0))
+            y0 = new_h - h  # bottom crop (bot_pct_lim = (0, 0))
             params.append((scale, (x0, y0, x0 + w, y0 + h)))
             mats.append(image_aug_matrix(scale, x0, y0, aug["flip"], aug["rot"], self.input_size))
         pre = self._pre.get(key)
@@ -205,19 +216,25 @@ class TrainDataset:
         images = kf.load_images()
         sizes = [tuple(im.shape[:2]) for im in images]
         pre, mats = self._preprocessor(sizes, aug)
-        img = pre(images)[0].copy()                   # [K, 3, H, W], the Session's preprocessing
+        img = pre(images)[0].copy()  # [K, 3, H, W], the Session's preprocessing
         h, w = self.input_size
         if aug["flip"]:
             img = np.ascontiguousarray(img[..., ::-1])
         if aug["rot"]:
             t = aug["rot"]
-            m = cv2.getRotationMatrix2D((w / 2, h / 2), t, 1.0)   # same map as R_theta
-            black = (0.0 - MEAN) * STDINV                          # a black pixel, normalised (RGB)
+            m = cv2.getRotationMatrix2D((w / 2, h / 2), t, 1.0)  # same map as R_theta
+            black = (0.0 - MEAN) * STDINV  # a black pixel, normalised (RGB)
             for k in range(len(img)):
                 for c in range(3):
-                    img[k, c] = cv2.warpAffine(img[k, c], m, (w, h), flags=cv2.INTER_NEAREST,
-                                               borderMode=cv2.BORDER_CONSTANT, borderValue=float(black[c]))
-        lidar2img = np.stack(mats) @ kf.lidar2img                   # [K, 4, 4] network pixels
+                    img[k, c] = cv2.warpAffine(
+                        img[k, c],
+                        m,
+                        (w, h),
+                        flags=cv2.INTER_NEAREST,
+                        borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=float(black[c]),
+                    )
+        lidar2img = np.stack(mats) @ kf.lidar2img  # [K, 4, 4] network pixels
         rig = self.rig(scene)
         focal = np.array([c.intrinsics[0, 0] * p[0] for c, p in zip(rig.cameras, pre.params)], dtype=np.float32)
         depth = []

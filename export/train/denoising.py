@@ -26,6 +26,7 @@ w = (2, 2, 2, 0.5, 0.5, 0.5, 0, 0, 0, 0), padded GT columns included (§3.3).
 
 All randomness comes from the ``torch.Generator`` passed in (CPU), so a run is reproducible.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -42,8 +43,8 @@ from .targets import CODE_DIM, REG_COST_WEIGHTS, box_cost
 
 ANCHOR_DIM = 11
 DN_NOISE_SCALE = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
-LABEL_PAD = -1          # padding GT / vanished object: a valid-or-not background target
-LABEL_UNMATCHED = -3    # a dn row the per-group matching left unmatched: a negative
+LABEL_PAD = -1  # padding GT / vanished object: a valid-or-not background target
+LABEL_UNMATCHED = -3  # a dn row the per-group matching left unmatched: a negative
 
 
 @dataclass
@@ -87,8 +88,12 @@ class DnBatch:
 
 def attention_mask(num_queries: int, num_groups: int, rows_per_group: int, device=None) -> Tensor:
     """The §3.5 mask for N = ``num_queries`` normal queries followed by G groups of R rows."""
-    group = torch.cat([torch.full((num_queries,), -1, dtype=torch.int64, device=device),
-                       torch.arange(num_groups, device=device).repeat_interleave(rows_per_group)])
+    group = torch.cat(
+        [
+            torch.full((num_queries,), -1, dtype=torch.int64, device=device),
+            torch.arange(num_groups, device=device).repeat_interleave(rows_per_group),
+        ]
+    )
     return group[:, None] != group[None, :]
 
 
@@ -120,8 +125,13 @@ class DenoisingSampler:
     noise_scale: σ, 10 values in the box code space.
     """
 
-    def __init__(self, num_groups: int = 5, num_temp_groups: int = 3, max_dn_gt: int = 32,
-                 noise_scale: Sequence[float] = DN_NOISE_SCALE):
+    def __init__(
+        self,
+        num_groups: int = 5,
+        num_temp_groups: int = 3,
+        max_dn_gt: int = 32,
+        noise_scale: Sequence[float] = DN_NOISE_SCALE,
+    ):
         num_temp_groups = max(num_temp_groups, 0)
         if num_groups < 1:
             raise ValueError(f"num_groups: expected >= 1, got {num_groups}")
@@ -138,8 +148,13 @@ class DenoisingSampler:
         self.cache: DnCache | None = None
 
     # -- fresh groups ---------------------------------------------------------------------
-    def get_dn_anchors(self, gt_labels: Sequence[Tensor], gt_code: Sequence[Tensor],
-                       gt_ids: Sequence[Tensor] | None, generator: torch.Generator) -> DnBatch | None:
+    def get_dn_anchors(
+        self,
+        gt_labels: Sequence[Tensor],
+        gt_code: Sequence[Tensor],
+        gt_ids: Sequence[Tensor] | None,
+        generator: torch.Generator,
+    ) -> DnBatch | None:
         """Noisy GT groups and their targets (§3.1-3.4).
 
         gt_labels: B tensors [Ng_b] int64; gt_code: B tensors [Ng_b, 10] (``encode_box_target``);
@@ -148,15 +163,22 @@ class DenoisingSampler:
         """
         B = len(gt_labels)
         if len(gt_code) != B or (gt_ids is not None and len(gt_ids) != B):
-            raise ValueError(f"get_dn_anchors: expected {B} per-sample gt_code and gt_ids, got {len(gt_code)} and "
-                             f"{None if gt_ids is None else len(gt_ids)}")
+            raise ValueError(
+                f"get_dn_anchors: expected {B} per-sample gt_code and gt_ids, got {len(gt_code)} and "
+                f"{None if gt_ids is None else len(gt_ids)}"
+            )
         for b in range(B):
             n = gt_labels[b].shape[0]
-            if gt_labels[b].ndim != 1 or gt_code[b].shape != (n, CODE_DIM) or \
-                    (gt_ids is not None and gt_ids[b].shape != (n,)):
-                raise ValueError(f"gt[{b}]: expected labels [Ng], code [Ng, {CODE_DIM}], ids [Ng], got "
-                                 f"{tuple(gt_labels[b].shape)}, {tuple(gt_code[b].shape)}, "
-                                 f"{None if gt_ids is None else tuple(gt_ids[b].shape)}")
+            if (
+                gt_labels[b].ndim != 1
+                or gt_code[b].shape != (n, CODE_DIM)
+                or (gt_ids is not None and gt_ids[b].shape != (n,))
+            ):
+                raise ValueError(
+                    f"gt[{b}]: expected labels [Ng], code [Ng, {CODE_DIM}], ids [Ng], got "
+                    f"{tuple(gt_labels[b].shape)}, {tuple(gt_code[b].shape)}, "
+                    f"{None if gt_ids is None else tuple(gt_ids[b].shape)}"
+                )
         kept = [min(int(gt_labels[b].shape[0]), self.max_dn_gt) for b in range(B)]
         M = max(kept, default=0)
         if M == 0:
@@ -180,7 +202,7 @@ class DenoisingSampler:
         magnitude = torch.rand(G, B, M, CODE_DIM, generator=generator) + 1
         sign = torch.where(torch.rand(G, B, M, CODE_DIM, generator=generator) > 0.5, 1.0, -1.0)
         neg = gt + sigma * sign * magnitude
-        anchor = torch.cat([pos, neg], dim=2)                                   # [G, B, R, 10]
+        anchor = torch.cat([pos, neg], dim=2)  # [G, B, R, 10]
 
         cls_t = torch.full((G, B, R), LABEL_UNMATCHED, dtype=torch.int64)
         box_t = torch.zeros(G, B, R, CODE_DIM)
@@ -188,15 +210,15 @@ class DenoisingSampler:
         w = torch.tensor(REG_COST_WEIGHTS)
         for g in range(G):
             for b in range(B):
-                cost = box_cost(anchor[g, b], code[b], w).double().numpy()      # [R, M], pads included
+                cost = box_cost(anchor[g, b], code[b], w).double().numpy()  # [R, M], pads included
                 rows, cols = (torch.from_numpy(x.astype(np.int64)) for x in linear_sum_assignment(cost))
                 cls_t[g, b, rows] = labels[b, cols]
                 box_t[g, b, rows] = code[b, cols]
                 id_t[g, b, rows] = ids[b, cols]
-        source_real = real.repeat(1, 2)[None]                                   # row k and M+k <- GT k
+        source_real = real.repeat(1, 2)[None]  # row k and M+k <- GT k
         valid = (cls_t >= 0) | ((cls_t == LABEL_UNMATCHED) & source_real)
 
-        def per_sample(x: Tensor) -> Tensor:                                   # [G, B, R, ...] -> [B, G*R, ...]
+        def per_sample(x: Tensor) -> Tensor:  # [G, B, R, ...] -> [B, G*R, ...]
             return x.transpose(0, 1).reshape(B, G * R, *x.shape[3:]).to(device)
 
         anchor11 = torch.cat([anchor, torch.zeros(G, B, R, ANCHOR_DIM - CODE_DIM)], dim=-1)
@@ -206,7 +228,7 @@ class DenoisingSampler:
     # -- temporal groups ------------------------------------------------------------------
     def _check_cache(self, batch_size: int) -> DnCache | None:
         if self.cache is not None and self.cache.batch_size != batch_size:
-            self.cache = None                                                   # batch size changed: drop
+            self.cache = None  # batch size changed: drop
         return self.cache
 
     def project_cache(self, prev2cur: Sequence[np.ndarray | None], dt: Sequence[float | None]) -> None:
@@ -226,14 +248,18 @@ class DenoisingSampler:
         for b in range(B):
             a = cache.anchor[b]
             if prev2cur[b] is not None:
-                moved = project_anchors(a.reshape(Gt * Rc, ANCHOR_DIM).cpu().numpy().astype(np.float32),
-                                        np.asarray(prev2cur[b], dtype=np.float32), np.float32(dt[b]))
+                moved = project_anchors(
+                    a.reshape(Gt * Rc, ANCHOR_DIM).cpu().numpy().astype(np.float32),
+                    np.asarray(prev2cur[b], dtype=np.float32),
+                    np.float32(dt[b]),
+                )
                 a = torch.from_numpy(moved).reshape(Gt, Rc, ANCHOR_DIM).to(a)
             rows.append(a)
         cache.anchor = torch.stack(rows)
 
-    def update_dn(self, feature: Tensor, anchor: Tensor, dn: DnBatch, mask: Tensor | None
-                  ) -> tuple[Tensor, Tensor, DnTargets]:
+    def update_dn(
+        self, feature: Tensor, anchor: Tensor, dn: DnBatch, mask: Tensor | None
+    ) -> tuple[Tensor, Tensor, DnTargets]:
         """Substitute the cached groups for fresh groups 0..Gt-1 after layer 1 (§3.6).
 
         feature [B, N+D, C], anchor [B, N+D, 11] after the first refine (and the bank update);
@@ -244,39 +270,57 @@ class DenoisingSampler:
         B, total, C = feature.shape
         D, G, R, Gt = dn.num_rows, dn.num_groups, dn.rows_per_group, self.num_temp_groups
         if anchor.shape != (B, total, ANCHOR_DIM) or total < D:
-            raise ValueError(f"update_dn: expected anchor [{B}, {total}, {ANCHOR_DIM}] with >= {D} dn rows, "
-                             f"got {tuple(anchor.shape)}")
+            raise ValueError(
+                f"update_dn: expected anchor [{B}, {total}, {ANCHOR_DIM}] with >= {D} dn rows, "
+                f"got {tuple(anchor.shape)}"
+            )
         if mask is None:
             self.cache = None
         cache = self._check_cache(B)
         if cache is None or Gt == 0 or not dn.has_ids:
             return feature, anchor, dn.targets
         N = total - D
+        assert mask is not None  # a None mask dropped the cache above
         t = dn.targets
-        cur_ids = t.ids.reshape(B, G, R)[:, :Gt]                                # [B, Gt, R]
+        cur_ids = t.ids.reshape(B, G, R)[:, :Gt]  # [B, Gt, R]
         cur_box = t.box_target.reshape(B, G, R, CODE_DIM)[:, :Gt]
-        hit = (cache.ids.to(cur_ids.device)[..., :, None] == cur_ids[..., None, :]).to(cur_box.dtype)   # [B, Gt, R', R]
-        box_tmp = torch.einsum("bgij,bgjd->bgid", hit, cur_box)                   # sum of matched targets
+        hit = (cache.ids.to(cur_ids.device)[..., :, None] == cur_ids[..., None, :]).to(cur_box.dtype)  # [B, Gt, R', R]
+        box_tmp = torch.einsum("bgij,bgjd->bgid", hit, cur_box)  # sum of matched targets
         cached_cls = cache.cls_target.to(cur_ids.device)
         cls_tmp = torch.where(hit.sum(-1) > 0, cached_cls, torch.full_like(cached_cls, LABEL_PAD))
         dev = feature.device
-        temporal = [cache.feature.to(feature), cache.anchor.to(anchor), cls_tmp.to(dev), box_tmp.to(dev),
-                    cache.valid.to(dev), cache.ids.to(dev)]
-        temporal = [_fit_rows(x, R) for x in temporal]                          # R' -> R
+        temporal = [
+            cache.feature.to(feature),
+            cache.anchor.to(anchor),
+            cls_tmp.to(dev),
+            box_tmp.to(dev),
+            cache.valid.to(dev),
+            cache.ids.to(dev),
+        ]
+        temporal = [_fit_rows(x, R) for x in temporal]  # R' -> R
         m = mask.to(device=feature.device, dtype=torch.bool)
-        fresh = [feature[:, N:].reshape(B, G, R, C), anchor[:, N:].reshape(B, G, R, ANCHOR_DIM),
-                 t.cls_target.reshape(B, G, R), t.box_target.reshape(B, G, R, CODE_DIM),
-                 t.valid.reshape(B, G, R), t.ids.reshape(B, G, R)]
+        fresh = [
+            feature[:, N:].reshape(B, G, R, C),
+            anchor[:, N:].reshape(B, G, R, ANCHOR_DIM),
+            t.cls_target.reshape(B, G, R),
+            t.box_target.reshape(B, G, R, CODE_DIM),
+            t.valid.reshape(B, G, R),
+            t.ids.reshape(B, G, R),
+        ]
         merged = []
         for new, old in zip(temporal, fresh):
             sel = torch.where(m.reshape(B, *([1] * (new.ndim - 1))), new, old[:, :Gt])
             merged.append(torch.cat([sel, old[:, Gt:]], dim=1).reshape(B, D, *old.shape[3:]))
         f_dn, a_dn, cls_m, box_m, valid_m, ids_m = merged
-        return (torch.cat([feature[:, :N], f_dn], dim=1), torch.cat([anchor[:, :N], a_dn], dim=1),
-                DnTargets(cls_m, box_m, valid_m, ids_m))
+        return (
+            torch.cat([feature[:, :N], f_dn], dim=1),
+            torch.cat([anchor[:, :N], a_dn], dim=1),
+            DnTargets(cls_m, box_m, valid_m, ids_m),
+        )
 
-    def cache_dn(self, dn: DnBatch, targets: DnTargets, feature_dn: Tensor, anchor_dn: Tensor,
-                 generator: torch.Generator) -> None:
+    def cache_dn(
+        self, dn: DnBatch, targets: DnTargets, feature_dn: Tensor, anchor_dn: Tensor, generator: torch.Generator
+    ) -> None:
         """Keep Gt random groups (ascending order) of this frame's final dn rows for the next
         frame (§3.6): feature_dn [B, D, C] and anchor_dn [B, D, 11] after the last refine,
         detached; ``targets`` the temporal targets (``update_dn``'s), whose class, valid and id
@@ -287,16 +331,19 @@ class DenoisingSampler:
             return
         B, D = feature_dn.shape[:2]
         if D != dn.num_rows or anchor_dn.shape != (B, D, ANCHOR_DIM):
-            raise ValueError(f"cache_dn: expected feature_dn [B, {dn.num_rows}, C] and anchor_dn [B, {dn.num_rows}, "
-                             f"{ANCHOR_DIM}], got {tuple(feature_dn.shape)} and {tuple(anchor_dn.shape)}")
+            raise ValueError(
+                f"cache_dn: expected feature_dn [B, {dn.num_rows}, C] and anchor_dn [B, {dn.num_rows}, "
+                f"{ANCHOR_DIM}], got {tuple(feature_dn.shape)} and {tuple(anchor_dn.shape)}"
+            )
         keep = torch.randperm(G, generator=generator) < Gt
-        groups = torch.nonzero(keep).flatten().to(feature_dn.device)               # ascending
+        groups = torch.nonzero(keep).flatten().to(feature_dn.device)  # ascending
 
         def pick(x: Tensor) -> Tensor:
             return x.detach().reshape(B, G, R, *x.shape[2:]).index_select(1, groups.to(x.device)).clone()
 
-        self.cache = DnCache(pick(feature_dn), pick(anchor_dn), pick(targets.cls_target), pick(targets.valid),
-                             pick(targets.ids))
+        self.cache = DnCache(
+            pick(feature_dn), pick(anchor_dn), pick(targets.cls_target), pick(targets.valid), pick(targets.ids)
+        )
 
     # -- state ----------------------------------------------------------------------------
     def reset(self) -> None:

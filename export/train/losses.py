@@ -21,6 +21,7 @@ mean absolute error.
 Every loss divides by ``avg_factor + FLT_EPSILON``, as mmdet's ``weight_reduce_loss``. A single
 process computes num_pos over its own batch (the official code averages it over GPUs).
 """
+
 from __future__ import annotations
 
 import math
@@ -54,7 +55,7 @@ BOX_LOSS_WEIGHT = 0.25
 REG_WEIGHTS = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 CNS_LOSS_WEIGHT = 1.0
 YNS_LOSS_WEIGHT = 1.0
-YNS_ALPHA = 2.0        # GaussianFocalLoss alpha (power of the prediction)
+YNS_ALPHA = 2.0  # GaussianFocalLoss alpha (power of the prediction)
 YNS_EPS = 1e-12
 CLS_THRESHOLD_TO_REG = 0.05
 DEPTH_LOSS_WEIGHT = 0.2
@@ -69,16 +70,23 @@ _FLIP_SIGN = tuple(-1.0 if d in (SIN_YAW, COS_YAW) else 1.0 for d in range(CODE_
 CNS, YNS = 0, 1
 
 
-def focal_loss(logits: Tensor, labels: Tensor, avg_factor: float, weight: float = CLS_LOSS_WEIGHT,
-               alpha: float = FOCAL_ALPHA, gamma: float = FOCAL_GAMMA) -> Tensor:
+def focal_loss(
+    logits: Tensor,
+    labels: Tensor,
+    avg_factor: float,
+    weight: float = CLS_LOSS_WEIGHT,
+    alpha: float = FOCAL_ALPHA,
+    gamma: float = FOCAL_GAMMA,
+) -> Tensor:
     """Sigmoid focal loss (§5.1): weight * sum_ic l_ic / (avg_factor + eps).
 
     logits [n, C]; labels [n] int, where any value outside [0, C) (background C, dn -1, -3)
     makes the whole row a negative. l_ic = -alpha t (1-p)^g ln p - (1-alpha) (1-t) p^g ln(1-p).
     """
     if logits.ndim != 2 or labels.shape != logits.shape[:1]:
-        raise ValueError(f"focal_loss: expected logits [n, C] and labels [n], got {tuple(logits.shape)} "
-                         f"and {tuple(labels.shape)}")
+        raise ValueError(
+            f"focal_loss: expected logits [n, C] and labels [n], got {tuple(logits.shape)} and {tuple(labels.shape)}"
+        )
     C = logits.shape[1]
     t = (labels[:, None] == torch.arange(C, device=labels.device)[None]).to(logits.dtype)
     p = logits.sigmoid()
@@ -88,8 +96,9 @@ def focal_loss(logits: Tensor, labels: Tensor, avg_factor: float, weight: float 
     return weight * loss.sum() / (avg_factor + AVG_EPS)
 
 
-def box_l1_loss(pred: Tensor, target: Tensor, weight: Tensor, avg_factor: float,
-                loss_weight: float = BOX_LOSS_WEIGHT) -> Tensor:
+def box_l1_loss(
+    pred: Tensor, target: Tensor, weight: Tensor, avg_factor: float, loss_weight: float = BOX_LOSS_WEIGHT
+) -> Tensor:
     """loss_weight * sum weight ⊙ |pred - target| / (avg_factor + eps); pred, target, weight [n, 10].
     NaN targets count as 0."""
     diff = (pred - torch.nan_to_num(target)).abs()
@@ -101,8 +110,9 @@ def heading_cos_sim(target: Tensor, pred: Tensor) -> Tensor:
     return F.cosine_similarity(target[:, [SIN_YAW, COS_YAW]], pred[:, [SIN_YAW, COS_YAW]], dim=-1)
 
 
-def flip_symmetric_heading(box_target: Tensor, box_pred: Tensor, labels: Tensor,
-                           allow_reverse: Sequence[int]) -> Tensor:
+def flip_symmetric_heading(
+    box_target: Tensor, box_pred: Tensor, labels: Tensor, allow_reverse: Sequence[int]
+) -> Tensor:
     """Barrier rule (§5.3.1): where the label is in ``allow_reverse`` and the target heading
     opposes the prediction (cos_sim < 0), negate the target's sin and cos. [n, 10] -> [n, 10]."""
     if not allow_reverse:
@@ -112,8 +122,9 @@ def flip_symmetric_heading(box_target: Tensor, box_pred: Tensor, labels: Tensor,
     return torch.where(flip[:, None], box_target * box_target.new_tensor(_FLIP_SIGN), box_target)
 
 
-def centerness_loss(cns_logit: Tensor, pred_xyz: Tensor, target_xyz: Tensor, avg_factor: float,
-                    loss_weight: float = CNS_LOSS_WEIGHT) -> Tensor:
+def centerness_loss(
+    cns_logit: Tensor, pred_xyz: Tensor, target_xyz: Tensor, avg_factor: float, loss_weight: float = CNS_LOSS_WEIGHT
+) -> Tensor:
     """Centerness (§5.3.3): sum BCE-with-logits(cns_logit [n], exp(-||pred_xyz - target_xyz||)) /
     (avg_factor + eps). The soft target keeps its gradient (official behaviour)."""
     soft = torch.exp(-torch.linalg.vector_norm(target_xyz - pred_xyz, ord=2, dim=-1))
@@ -121,8 +132,9 @@ def centerness_loss(cns_logit: Tensor, pred_xyz: Tensor, target_xyz: Tensor, avg
     return loss_weight * loss.sum() / (avg_factor + AVG_EPS)
 
 
-def yawness_loss(yns_logit: Tensor, box_pred: Tensor, box_target: Tensor, avg_factor: float,
-                 loss_weight: float = YNS_LOSS_WEIGHT) -> Tensor:
+def yawness_loss(
+    yns_logit: Tensor, box_pred: Tensor, box_target: Tensor, avg_factor: float, loss_weight: float = YNS_LOSS_WEIGHT
+) -> Tensor:
     """Yawness (§5.3.4): Gaussian focal loss (alpha 2, binary target) of sigmoid(yns_logit [n])
     against Y = 1[cos_sim(target heading, pred heading) > 0] (no gradient through Y)."""
     with torch.no_grad():
@@ -133,8 +145,9 @@ def yawness_loss(yns_logit: Tensor, box_pred: Tensor, box_target: Tensor, avg_fa
     return loss_weight * (pos + neg).sum() / (avg_factor + AVG_EPS)
 
 
-def detection_losses(cls_logits: Tensor, box_pred: Tensor, quality: Tensor, targets: Targets,
-                     rules: ClassRules = DEFAULT_RULES) -> dict[str, Tensor]:
+def detection_losses(
+    cls_logits: Tensor, box_pred: Tensor, quality: Tensor, targets: Targets, rules: ClassRules = DEFAULT_RULES
+) -> dict[str, Tensor]:
     """The four losses of one layer on the N learnable queries (§5.2-5.3).
 
     cls_logits [B, N, C]; box_pred [B, N, 11] (refined anchors); quality [B, N, 2] logits
@@ -143,9 +156,11 @@ def detection_losses(cls_logits: Tensor, box_pred: Tensor, quality: Tensor, targ
     """
     B, N, C = cls_logits.shape
     if box_pred.shape[:2] != (B, N) or quality.shape != (B, N, 2) or targets.cls_target.shape != (B, N):
-        raise ValueError(f"detection_losses: expected box_pred [{B}, {N}, 11], quality [{B}, {N}, 2] and targets "
-                         f"for [{B}, {N}], got {tuple(box_pred.shape)}, {tuple(quality.shape)}, "
-                         f"{tuple(targets.cls_target.shape)}")
+        raise ValueError(
+            f"detection_losses: expected box_pred [{B}, {N}, 11], quality [{B}, {N}, 2] and targets "
+            f"for [{B}, {N}], got {tuple(box_pred.shape)}, {tuple(quality.shape)}, "
+            f"{tuple(targets.cls_target.shape)}"
+        )
     num_pos = max(float(targets.num_pos), 1.0)
     loss_cls = focal_loss(cls_logits.reshape(B * N, C), targets.cls_target.reshape(-1), num_pos)
     with torch.no_grad():
@@ -158,24 +173,31 @@ def detection_losses(cls_logits: Tensor, box_pred: Tensor, quality: Tensor, targ
     return {
         "cls": loss_cls,
         "box": box_l1_loss(pred, target, weight, num_pos),
-        "cns": centerness_loss(q[:, CNS], pred[:, X:Z + 1], target[:, X:Z + 1], num_pos),
+        "cns": centerness_loss(q[:, CNS], pred[:, X : Z + 1], target[:, X : Z + 1], num_pos),
         "yns": yawness_loss(q[:, YNS], pred, target, num_pos),
     }
 
 
-def dn_losses(cls_logits: Tensor, box_pred: Tensor, cls_target: Tensor, box_target: Tensor,
-              valid: Tensor) -> dict[str, Tensor]:
+def dn_losses(
+    cls_logits: Tensor, box_pred: Tensor, cls_target: Tensor, box_target: Tensor, valid: Tensor
+) -> dict[str, Tensor]:
     """The two dn losses of one layer (§5.5).
 
     cls_logits [B, D, C]; box_pred [B, D, 11]; cls_target [B, D] int64 (labels, -1, -3);
     box_target [B, D, 10]; valid [B, D] bool. Returns {"cls_dn", "box_dn"} scalars.
     """
     B, D = cls_logits.shape[:2]
-    if box_pred.shape[:2] != (B, D) or cls_target.shape != (B, D) or box_target.shape != (B, D, CODE_DIM) \
-            or valid.shape != (B, D):
-        raise ValueError(f"dn_losses: expected box_pred [{B}, {D}, 11], cls_target and valid [{B}, {D}], "
-                         f"box_target [{B}, {D}, {CODE_DIM}], got {tuple(box_pred.shape)}, {tuple(cls_target.shape)}, "
-                         f"{tuple(valid.shape)}, {tuple(box_target.shape)}")
+    if (
+        box_pred.shape[:2] != (B, D)
+        or cls_target.shape != (B, D)
+        or box_target.shape != (B, D, CODE_DIM)
+        or valid.shape != (B, D)
+    ):
+        raise ValueError(
+            f"dn_losses: expected box_pred [{B}, {D}, 11], cls_target and valid [{B}, {D}], "
+            f"box_target [{B}, {D}, {CODE_DIM}], got {tuple(box_pred.shape)}, {tuple(cls_target.shape)}, "
+            f"{tuple(valid.shape)}, {tuple(box_target.shape)}"
+        )
     num_dn = max(float(valid.sum()), 1.0)
     labels = cls_target[valid]
     loss_cls = focal_loss(cls_logits[valid], labels, num_dn)
@@ -185,10 +207,17 @@ def dn_losses(cls_logits: Tensor, box_pred: Tensor, cls_target: Tensor, box_targ
     return {"cls_dn": loss_cls, "box_dn": loss_box}
 
 
-def sparse4d_losses(predictions: Sequence[Tensor], classifications: Sequence[Tensor], qualities: Sequence[Tensor],
-                    gt_labels: Sequence[Tensor], gt_code: Sequence[Tensor], num_queries: int,
-                    dn: DnTargets | None = None, dn_temporal: DnTargets | None = None,
-                    rules: ClassRules = DEFAULT_RULES) -> dict[str, Tensor]:
+def sparse4d_losses(
+    predictions: Sequence[Tensor],
+    classifications: Sequence[Tensor],
+    qualities: Sequence[Tensor],
+    gt_labels: Sequence[Tensor],
+    gt_code: Sequence[Tensor],
+    num_queries: int,
+    dn: DnTargets | None = None,
+    dn_temporal: DnTargets | None = None,
+    rules: ClassRules = DEFAULT_RULES,
+) -> dict[str, Tensor]:
     """All head losses of one frame (§5.4, §5.5, §3.7), keyed as the official dictionary.
 
     predictions, classifications, qualities: one entry per decoder layer (all of them), each
@@ -201,8 +230,10 @@ def sparse4d_losses(predictions: Sequence[Tensor], classifications: Sequence[Ten
     loss_box_dn_i for every layer i. Each layer is matched separately.
     """
     if not (len(predictions) == len(classifications) == len(qualities)) or not predictions:
-        raise ValueError(f"sparse4d_losses: expected one prediction, classification and quality per layer, "
-                         f"got {len(predictions)}, {len(classifications)}, {len(qualities)}")
+        raise ValueError(
+            f"sparse4d_losses: expected one prediction, classification and quality per layer, "
+            f"got {len(predictions)}, {len(classifications)}, {len(qualities)}"
+        )
     out: dict[str, Tensor] = {}
     N = num_queries
     for i, (a, c, q) in enumerate(zip(predictions, classifications, qualities)):
@@ -220,8 +251,9 @@ def sparse4d_losses(predictions: Sequence[Tensor], classifications: Sequence[Ten
     return out
 
 
-def dense_depth_loss(preds: Sequence[Tensor], gts: Sequence[Tensor], loss_weight: float = DEPTH_LOSS_WEIGHT,
-                     max_depth: float = MAX_DEPTH) -> Tensor:
+def dense_depth_loss(
+    preds: Sequence[Tensor], gts: Sequence[Tensor], loss_weight: float = DEPTH_LOSS_WEIGHT, max_depth: float = MAX_DEPTH
+) -> Tensor:
     """Auxiliary dense depth L1 (§5.6).
 
     preds: per level [B*K, 1, h, w] (or any shape with the same element order as the GT);
@@ -234,8 +266,10 @@ def dense_depth_loss(preds: Sequence[Tensor], gts: Sequence[Tensor], loss_weight
     total = preds[0].new_zeros(())
     for lvl, (p, g) in enumerate(zip(preds, gts)):
         if p.numel() != g.numel():
-            raise ValueError(f"gt_depth[{lvl}]: expected {p.numel()} cells like the prediction {tuple(p.shape)}, "
-                             f"got {tuple(g.shape)}")
+            raise ValueError(
+                f"gt_depth[{lvl}]: expected {p.numel()} cells like the prediction {tuple(p.shape)}, "
+                f"got {tuple(g.shape)}"
+            )
         p, g = p.reshape(-1), g.reshape(-1).to(p.dtype)
         valid = (g > 0) & ~torch.isnan(p)
         err = (p[valid].clamp(0.0, max_depth) - g[valid]).abs().sum()

@@ -12,6 +12,7 @@ elements g, g + S, g + 2S, ... Per step and slot:
 All draws come from one numpy Generator owned by the sampler, so `state_dict()` /
 `load_state_dict()` resume the exact sequence.
 """
+
 from __future__ import annotations
 
 import copy
@@ -56,19 +57,28 @@ class SequentialSlotSampler:
     augment(rng) -> dict draws one augmentation config (None: an empty dict).
     """
 
-    def __init__(self, groups: list[list[int]], num_slots: int, seed: int = 0, skip_prob: float = 0.5,
-                 reverse_prob: float = 0.1, augment=None):
+    def __init__(
+        self,
+        groups: list[list[int]],
+        num_slots: int,
+        seed: int = 0,
+        skip_prob: float = 0.5,
+        reverse_prob: float = 0.1,
+        augment=None,
+    ):
         if num_slots < 1:
             raise ValueError(f"num_slots: expected >= 1, got {num_slots}")
         if len(groups) < num_slots:
-            raise ValueError(f"groups: expected at least num_slots={num_slots} groups (sub-sequences), got {len(groups)}")
+            raise ValueError(
+                f"groups: expected at least num_slots={num_slots} groups (sub-sequences), got {len(groups)}"
+            )
         self.groups = [list(g) for g in groups]
         self.num_slots = num_slots
         self.skip_prob, self.reverse_prob = skip_prob, reverse_prob
         self.augment = augment
         self.rng = np.random.default_rng(seed)
         self.stream: list[int] = []
-        self.taken = [0] * num_slots           # stream elements consumed per slot
+        self.taken = [0] * num_slots  # stream elements consumed per slot
         self.buffers: list[list[int]] = [[] for _ in range(num_slots)]
         self.augs: list[dict] = [{} for _ in range(num_slots)]
         self.current_group = [-1] * num_slots
@@ -100,9 +110,14 @@ class SequentialSlotSampler:
         return out
 
     def state_dict(self) -> dict:
-        return {"rng": copy.deepcopy(self.rng.bit_generator.state), "stream": list(self.stream), "taken": list(self.taken),
-                "buffers": [list(b) for b in self.buffers], "augs": copy.deepcopy(self.augs),
-                "current_group": list(self.current_group)}
+        return {
+            "rng": copy.deepcopy(self.rng.bit_generator.state),
+            "stream": list(self.stream),
+            "taken": list(self.taken),
+            "buffers": [list(b) for b in self.buffers],
+            "augs": copy.deepcopy(self.augs),
+            "current_group": list(self.current_group),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         if len(state["buffers"]) != self.num_slots:

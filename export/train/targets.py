@@ -16,6 +16,7 @@ with a = 0.25, g = 2, and the instance weights u_j = 1 (finite target entries), 
 whole by (2, 2, 2, 1, 1, 1, 0, 0, 1, 1) for traffic cones. Non-finite costs become 1e8; scipy's
 ``linear_sum_assignment`` gives min(N, Ng) pairs. All costs are computed without gradient.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -64,8 +65,10 @@ class ClassRules:
             raise ValueError(f"num_classes: expected >= 1, got {self.num_classes}")
         for c, w in self.cls_wise_reg_weights:
             if not 0 <= c < self.num_classes or len(w) != CODE_DIM:
-                raise ValueError(f"cls_wise_reg_weights: expected (class in [0, {self.num_classes}), "
-                                 f"{CODE_DIM} weights), got ({c}, {len(w)} weights)")
+                raise ValueError(
+                    f"cls_wise_reg_weights: expected (class in [0, {self.num_classes}), "
+                    f"{CODE_DIM} weights), got ({c}, {len(w)} weights)"
+                )
         for c in self.allow_reverse:
             if not 0 <= c < self.num_classes:
                 raise ValueError(f"allow_reverse: expected classes in [0, {self.num_classes}), got {c}")
@@ -118,33 +121,38 @@ def instance_weights(gt_labels: Tensor, gt_code: Tensor, rules: ClassRules = DEF
 
 def _check_gt(name: str, gt_labels: Tensor, gt_code: Tensor, num_classes: int) -> None:
     if gt_labels.ndim != 1 or gt_code.ndim != 2 or gt_code.shape != (gt_labels.shape[0], CODE_DIM):
-        raise ValueError(f"{name}: expected gt_labels [Ng] and gt_code [Ng, {CODE_DIM}], "
-                         f"got {tuple(gt_labels.shape)} and {tuple(gt_code.shape)}")
+        raise ValueError(
+            f"{name}: expected gt_labels [Ng] and gt_code [Ng, {CODE_DIM}], "
+            f"got {tuple(gt_labels.shape)} and {tuple(gt_code.shape)}"
+        )
     if gt_labels.dtype not in (torch.int64, torch.int32):
         raise ValueError(f"{name}: expected integer gt_labels, got {gt_labels.dtype}")
     if gt_labels.numel() and (int(gt_labels.min()) < 0 or int(gt_labels.max()) >= num_classes):
-        raise ValueError(f"{name}: expected gt_labels in [0, {num_classes}), got "
-                         f"[{int(gt_labels.min())}, {int(gt_labels.max())}] (filter unmapped classes first)")
+        raise ValueError(
+            f"{name}: expected gt_labels in [0, {num_classes}), got "
+            f"[{int(gt_labels.min())}, {int(gt_labels.max())}] (filter unmapped classes first)"
+        )
 
 
 @torch.no_grad()
 def box_cost(box_pred: Tensor, gt_code: Tensor, weight: Tensor) -> Tensor:
     """0.25 * sum_d weight_jd |pred_id - code_jd| (§4.2, §3.3): box_pred [N, >= 10], gt_code
     [Ng, 10], weight [Ng, 10] or [10] -> [N, Ng]. NaN codes count as 0."""
-    diff = (box_pred[:, None, :CODE_DIM] - torch.nan_to_num(gt_code)[None]).abs()    # [N, Ng, 10]
+    diff = (box_pred[:, None, :CODE_DIM] - torch.nan_to_num(gt_code)[None]).abs()  # [N, Ng, 10]
     return BOX_COST_WEIGHT * (diff * weight).sum(-1)
 
 
 @torch.no_grad()
-def match_cost(cls_logits: Tensor, box_pred: Tensor, gt_labels: Tensor, gt_code: Tensor,
-               rules: ClassRules = DEFAULT_RULES) -> Tensor:
+def match_cost(
+    cls_logits: Tensor, box_pred: Tensor, gt_labels: Tensor, gt_code: Tensor, rules: ClassRules = DEFAULT_RULES
+) -> Tensor:
     """The matching cost C = cls_cost + box_cost (§4.2) of one sample, detached.
 
     cls_logits [N, C]; box_pred [N, >= 10] (anchor layout, only the first 10 slots are read);
     gt_labels [Ng] in [0, C); gt_code [Ng, 10] -> [N, Ng] float32, non-finite entries = 1e8.
     """
     _check_gt("match_cost", gt_labels, gt_code, cls_logits.shape[-1])
-    p = cls_logits.float().sigmoid()[:, gt_labels]                                  # [N, Ng]
+    p = cls_logits.float().sigmoid()[:, gt_labels]  # [N, Ng]
     pos = FOCAL_ALPHA * (1 - p).pow(FOCAL_GAMMA) * -(p + COST_EPS).log()
     neg = (1 - FOCAL_ALPHA) * p.pow(FOCAL_GAMMA) * -(1 - p + COST_EPS).log()
     cls_cost = CLS_COST_WEIGHT * (pos - neg)
@@ -154,8 +162,9 @@ def match_cost(cls_logits: Tensor, box_pred: Tensor, gt_labels: Tensor, gt_code:
     return torch.where(torch.isfinite(cost), cost, torch.full_like(cost, INFEASIBLE_COST))
 
 
-def match(cls_logits: Tensor, box_pred: Tensor, gt_labels: Tensor, gt_code: Tensor,
-          rules: ClassRules = DEFAULT_RULES) -> tuple[np.ndarray, np.ndarray]:
+def match(
+    cls_logits: Tensor, box_pred: Tensor, gt_labels: Tensor, gt_code: Tensor, rules: ClassRules = DEFAULT_RULES
+) -> tuple[np.ndarray, np.ndarray]:
     """Hungarian matching of one sample (§4.2) -> (pred_idx, gt_idx), int64 [min(N, Ng)] each,
     sorted by pred_idx (scipy's order)."""
     if gt_labels.numel() == 0:
@@ -184,23 +193,36 @@ class Targets:
         return int(self.pos.sum())
 
 
-def assign(cls_logits: Tensor, box_pred: Tensor, gt_labels: Sequence[Tensor], gt_code: Sequence[Tensor],
-           rules: ClassRules = DEFAULT_RULES) -> Targets:
+def assign(
+    cls_logits: Tensor,
+    box_pred: Tensor,
+    gt_labels: Sequence[Tensor],
+    gt_code: Sequence[Tensor],
+    rules: ClassRules = DEFAULT_RULES,
+) -> Targets:
     """Per-sample Hungarian assignment of one layer (TGT ``sample``, §4).
 
     cls_logits [B, N, C]; box_pred [B, N, >= 10] (this layer's refined anchors);
     gt_labels: B tensors [Ng_b] int64 in [0, C); gt_code: B tensors [Ng_b, 10]
     (``encode_box_target``). A sample without GT is all background.
     """
-    if cls_logits.ndim != 3 or box_pred.ndim != 3 or box_pred.shape[:2] != cls_logits.shape[:2] \
-            or box_pred.shape[2] < CODE_DIM:
-        raise ValueError(f"assign: expected cls_logits [B, N, C] and box_pred [B, N, >= {CODE_DIM}], "
-                         f"got {tuple(cls_logits.shape)} and {tuple(box_pred.shape)}")
+    if (
+        cls_logits.ndim != 3
+        or box_pred.ndim != 3
+        or box_pred.shape[:2] != cls_logits.shape[:2]
+        or box_pred.shape[2] < CODE_DIM
+    ):
+        raise ValueError(
+            f"assign: expected cls_logits [B, N, C] and box_pred [B, N, >= {CODE_DIM}], "
+            f"got {tuple(cls_logits.shape)} and {tuple(box_pred.shape)}"
+        )
     B, N, C = cls_logits.shape
     if C != rules.num_classes:
         raise ValueError(f"cls_logits: expected {rules.num_classes} classes (rules.num_classes), got {C}")
     if len(gt_labels) != B or len(gt_code) != B:
-        raise ValueError(f"assign: expected {B} per-sample gt_labels and gt_code, got {len(gt_labels)} and {len(gt_code)}")
+        raise ValueError(
+            f"assign: expected {B} per-sample gt_labels and gt_code, got {len(gt_labels)} and {len(gt_code)}"
+        )
     dev, dt = box_pred.device, box_pred.dtype
     cls_target = torch.full((B, N), C, dtype=torch.int64, device=dev)
     box_target = torch.zeros((B, N, CODE_DIM), dtype=dt, device=dev)

@@ -14,12 +14,14 @@ Initialisation (§6.1): kaiming (torchvision) for the backbone convs (no ImageNe
 Xavier for the FPN, Xavier for every >1-dim head parameter except refine, DFA weights_fc = 0,
 cls bias -4.595, anchors by k-means over the training GT. fix_scale policy: see TrainConfig.
 """
+
 from __future__ import annotations
 
 import math
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -27,10 +29,11 @@ from torch import Tensor, nn
 
 from runtime.atomic import atomic_path
 from runtime.instance_bank import InstanceBank, InstanceBankConfig, relative_pose, time_delta
+from runtime.instance_bank import TemporalInputs as BankInputs
 
 from ..backbone import flatten_feature_maps
 from ..config import Sparse4DConfig
-from ..head import DeformableFeatureAggregation, TemporalInputs
+from ..head import DeformableFeatureAggregation, MultiheadAttention, Refinement, Scale, TemporalInputs
 from ..model import Sparse4D
 from .anchors import kmeans_anchors
 from .data import AugmentConfig, TrainDataset, TrainSample
@@ -85,17 +88,36 @@ class TrainConfig:
         d = dict(d)
         aug = d.pop("augment", None)
         if aug is not None:
-            d["augment"] = AugmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in aug.items()})
+            kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in aug.items()}
+            d["augment"] = AugmentConfig(**kwargs)
         return cls(**d)
 
 
 TRAIN_PRESETS = {
     "r50-256x704": TrainConfig(),
     # §9 CPU recipe: 2 slots, dn 3 groups / 2 temporal / 16 GT, depth on the first 2 levels (strides 8, 16).
-    "tiny": TrainConfig(preset="tiny", num_slots=2, iters=3000, warmup_iters=100, num_dn_groups=3,
-                        num_temp_dn_groups=2, max_dn_gt=16, depth_levels=2, checkpoint_every=100),
-    "micro": TrainConfig(preset="micro", num_slots=2, iters=20, warmup_iters=2, num_dn_groups=3,
-                         num_temp_dn_groups=2, max_dn_gt=8, depth_levels=2, checkpoint_every=5),
+    "tiny": TrainConfig(
+        preset="tiny",
+        num_slots=2,
+        iters=3000,
+        warmup_iters=100,
+        num_dn_groups=3,
+        num_temp_dn_groups=2,
+        max_dn_gt=16,
+        depth_levels=2,
+        checkpoint_every=100,
+    ),
+    "micro": TrainConfig(
+        preset="micro",
+        num_slots=2,
+        iters=20,
+        warmup_iters=2,
+        num_dn_groups=3,
+        num_temp_dn_groups=2,
+        max_dn_gt=8,
+        depth_levels=2,
+        checkpoint_every=5,
+    ),
 }
 
 
@@ -108,8 +130,9 @@ class DenseDepthNet(nn.Module):
 
     def forward(self, feature_maps: list[Tensor], focal: Tensor) -> list[Tensor]:
         """feature_maps: levels of [B*K, C, h, w]; focal [B*K] -> depths [B*K, 1, h, w]."""
-        return [layer(x).exp() * focal[:, None, None, None] / 100.0
-                for layer, x in zip(self.depth_layers, feature_maps)]
+        return [
+            layer(x).exp() * focal[:, None, None, None] / 100.0 for layer, x in zip(self.depth_layers, feature_maps)
+        ]
 
 
 def lr_at(k: int, base: float, tc: TrainConfig) -> float:
@@ -137,11 +160,11 @@ def grid_mask(img: Tensor, rng: np.random.Generator, prob: float) -> Tensor:
     st_h, st_w = int(rng.integers(d)), int(rng.integers(d))
     for i in range(hh // d):
         s = d * i + st_h
-        mask[s:min(s + length, hh), :] = 0
+        mask[s : min(s + length, hh), :] = 0
     for i in range(ww // d):
         s = d * i + st_w
-        mask[:, s:min(s + length, ww)] = 0
-    mask = 1 - mask[(hh - h) // 2:(hh - h) // 2 + h, (ww - w) // 2:(ww - w) // 2 + w]
+        mask[:, s : min(s + length, ww)] = 0
+    mask = 1 - mask[(hh - h) // 2 : (hh - h) // 2 + h, (ww - w) // 2 : (ww - w) // 2 + w]
     return img * torch.from_numpy(np.ascontiguousarray(mask))
 
 
@@ -158,13 +181,15 @@ def init_weights(model: Sparse4D, depth: DenseDepthNet, anchors: np.ndarray, tc:
         for m in model.img_neck.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.xavier_uniform_(m.weight, generator=g)
+                assert m.bias is not None
                 m.bias.zero_()
         for m in depth.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_uniform_(m.weight, a=math.sqrt(5), generator=g)
+                assert m.bias is not None
                 m.bias.zero_()
         head = model.head
-        for m in head.modules():   # torch-default init of the remaining Linears, from the seeded generator
+        for m in head.modules():  # torch-default init of the remaining Linears, from the seeded generator
             if isinstance(m, nn.Linear):
                 nn.init.kaiming_uniform_(m.weight, a=math.sqrt(5), generator=g)
                 if m.bias is not None:
@@ -180,19 +205,22 @@ def init_weights(model: Sparse4D, depth: DenseDepthNet, anchors: np.ndarray, tc:
                 if p.dim() > 1 and not (name.endswith("fix_scale") and tc.fix_scale_policy == "config"):
                     nn.init.xavier_uniform_(p, generator=g)
             if op in ("temp_gnn", "gnn"):
-                layer.attn.in_proj_bias.zero_()
-                layer.attn.out_proj.bias.zero_()
+                attn = cast(MultiheadAttention, layer).attn
+                cast(Tensor, attn.in_proj_bias).zero_()
+                attn.out_proj.bias.zero_()
             if op == "deformable":
-                layer.weights_fc.weight.zero_()
-                layer.weights_fc.bias.zero_()
-                nn.init.xavier_uniform_(layer.output_proj.weight, generator=g)
-                layer.output_proj.bias.zero_()
-                nn.init.xavier_uniform_(layer.kps_generator.learnable_fc.weight, generator=g)
-                layer.kps_generator.learnable_fc.bias.zero_()
+                dfa = cast(DeformableFeatureAggregation, layer)
+                dfa.weights_fc.weight.zero_()
+                dfa.weights_fc.bias.zero_()
+                nn.init.xavier_uniform_(dfa.output_proj.weight, generator=g)
+                dfa.output_proj.bias.zero_()
+                nn.init.xavier_uniform_(dfa.kps_generator.learnable_fc.weight, generator=g)
+                dfa.kps_generator.learnable_fc.bias.zero_()
         for op, layer in zip(head.order, head.layers):
             if op == "refine":
-                layer.cls_layers[-1].bias.fill_(-math.log((1 - 0.01) / 0.01))
-                layer.layers[-1].scale.fill_(1.0)
+                refine = cast(Refinement, layer)
+                cast(nn.Linear, refine.cls_layers[-1]).bias.fill_(-math.log((1 - 0.01) / 0.01))
+                cast(Scale, refine.layers[-1]).scale.fill_(1.0)
         head.instance_bank.anchor.copy_(torch.from_numpy(anchors))
         head.instance_bank.instance_feature.zero_()
 
@@ -202,15 +230,17 @@ def param_groups(model: Sparse4D, depth: DenseDepthNet, tc: TrainConfig) -> list
     backbone = [p for p in model.img_backbone.parameters() if p.requires_grad]
     ids = {id(p) for p in backbone}
     rest = [p for p in list(model.parameters()) + list(depth.parameters()) if p.requires_grad and id(p) not in ids]
-    return [{"params": backbone, "lr": tc.lr * tc.backbone_lr_mult, "base_lr": tc.lr * tc.backbone_lr_mult},
-            {"params": rest, "lr": tc.lr, "base_lr": tc.lr}]
+    return [
+        {"params": backbone, "lr": tc.lr * tc.backbone_lr_mult, "base_lr": tc.lr * tc.backbone_lr_mult},
+        {"params": rest, "lr": tc.lr, "base_lr": tc.lr},
+    ]
 
 
 def loss_families(losses: dict[str, Tensor]) -> dict[str, float]:
     """Sum of the per-layer terms by family: cls, box, cns, yns, cls_dn, box_dn, depth."""
     out: dict[str, float] = {}
     for k, v in losses.items():
-        fam = k[len("loss_"):]
+        fam = k[len("loss_") :]
         fam = fam.rsplit("_", 1)[0] if fam[-1].isdigit() else fam
         fam = {"dense_depth": "depth"}.get(fam, fam)
         out[fam] = out.get(fam, 0.0) + float(v.detach())
@@ -256,16 +286,17 @@ class Trainer:
     training randomness.
     """
 
-    def __init__(self, cfg: Sparse4DConfig, tc: TrainConfig, data: TrainDataset, seed: int = 0,
-                 anchors: np.ndarray | None = None):
+    def __init__(
+        self, cfg: Sparse4DConfig, tc: TrainConfig, data: TrainDataset, seed: int = 0, anchors: np.ndarray | None = None
+    ):
         from .targets import ClassRules
 
         if cfg.deformable_impl != "gridsample":
-            cfg = replace(cfg, deformable_impl="gridsample")   # differentiable pure-torch path (§9)
+            cfg = replace(cfg, deformable_impl="gridsample")  # differentiable pure-torch path (§9)
         self.cfg, self.tc, self.data, self.seed = cfg, tc, data, seed
         torch.manual_seed(seed)
         self.model = Sparse4D(cfg)
-        for m in self.model.modules():       # the strict-border grid_sample path, valid samples only
+        for m in self.model.modules():  # the strict-border grid_sample path, valid samples only
             if isinstance(m, DeformableFeatureAggregation):
                 m.sparse_sampling = True
         self.depth = DenseDepthNet(cfg.embed_dims, min(tc.depth_levels, cfg.num_levels))
@@ -274,24 +305,41 @@ class Trainer:
         init_weights(self.model, self.depth, anchors, tc, seed)
         self.model.train()
         self.depth.train()
-        self.optimizer = torch.optim.AdamW(param_groups(self.model, self.depth, tc), lr=tc.lr,
-                                           betas=(0.9, 0.999), eps=1e-8, weight_decay=tc.weight_decay,
-                                           foreach=True)
+        self.optimizer = torch.optim.AdamW(
+            param_groups(self.model, self.depth, tc),
+            lr=tc.lr,
+            betas=(0.9, 0.999),
+            eps=1e-8,
+            weight_decay=tc.weight_decay,
+            foreach=True,
+        )
         groups = split_groups(data.scene_lengths, tc.split_num)
-        self.sampler = SequentialSlotSampler(groups, tc.num_slots, seed=seed, skip_prob=tc.skip_prob,
-                                             reverse_prob=tc.reverse_prob, augment=tc.augment.draw)
-        bank_cfg = InstanceBankConfig(num_anchor=cfg.num_anchor, num_temp_instances=cfg.num_temp_instances,
-                                      embed_dims=cfg.embed_dims, num_output=min(300, cfg.num_anchor),
-                                      tracking="official")
+        self.sampler = SequentialSlotSampler(
+            groups,
+            tc.num_slots,
+            seed=seed,
+            skip_prob=tc.skip_prob,
+            reverse_prob=tc.reverse_prob,
+            augment=tc.augment.draw,
+        )
+        bank_cfg = InstanceBankConfig(
+            num_anchor=cfg.num_anchor,
+            num_temp_instances=cfg.num_temp_instances,
+            embed_dims=cfg.embed_dims,
+            num_output=min(300, cfg.num_anchor),
+            tracking="official",
+        )
         self.banks = [InstanceBank(bank_cfg) for _ in range(tc.num_slots)]
         self.rules = ClassRules.from_class_names(cfg.class_names)
         self.dn = None
         if tc.num_dn_groups > 0:
             from .denoising import DenoisingSampler  # H7's module
-            self.dn = DenoisingSampler(num_groups=tc.num_dn_groups, num_temp_groups=tc.num_temp_dn_groups,
-                                       max_dn_gt=tc.max_dn_gt)
-        self.generator = torch.Generator().manual_seed(seed + 1)      # dn noise and group draws
-        self.np_rng = np.random.default_rng(seed + 2)                 # GridMask
+
+            self.dn = DenoisingSampler(
+                num_groups=tc.num_dn_groups, num_temp_groups=tc.num_temp_dn_groups, max_dn_gt=tc.max_dn_gt
+            )
+        self.generator = torch.Generator().manual_seed(seed + 1)  # dn noise and group draws
+        self.np_rng = np.random.default_rng(seed + 2)  # GridMask
         self.iteration = 0
         h, w = cfg.image_size
         self.image_wh = torch.tensor([w, h], dtype=torch.float32).expand(tc.num_slots, cfg.num_cams, 2).contiguous()
@@ -306,19 +354,22 @@ class Trainer:
     def _temporal(self, samples: list[TrainSample], new_group: list[bool]):
         """Per-slot bank.get, batched: TemporalInputs (torch) or None on the very first iteration,
         the raw per-slot bank outputs, the time intervals [B] and the masks [B] bool."""
-        raw = [bank.get(s.timestamp, s.lidar2global) if bank.has_cache else None
-               for bank, s in zip(self.banks, samples)]
+        raw = [
+            bank.get(s.timestamp, s.lidar2global) if bank.has_cache else None for bank, s in zip(self.banks, samples)
+        ]
         dflt = np.float32(self.cfg.default_time_interval)
         if all(r is None for r in raw):
             return None, raw, torch.full((len(samples),), float(dflt)), torch.zeros(len(samples), dtype=torch.bool)
         if any(r is None for r in raw):
             raise RuntimeError("instance banks out of step: some slots have a cache and others not")
-        mask = np.array([bool(r.mask[0]) and not ng for r, ng in zip(raw, new_group)])
-        interval = np.array([r.time_interval[0] if m else dflt for r, m in zip(raw, mask)], np.float32)
+        got = cast(list[BankInputs], raw)
+        mask = np.array([bool(r.mask[0]) and not ng for r, ng in zip(got, new_group)])
+        interval = np.array([r.time_interval[0] if m else dflt for r, m in zip(got, mask)], np.float32)
         temporal = TemporalInputs(
-            cached_feature=torch.from_numpy(np.concatenate([r.cached_feature for r in raw])),
-            cached_anchor=torch.from_numpy(np.concatenate([r.cached_anchor for r in raw])),
-            mask=torch.from_numpy(mask))
+            cached_feature=torch.from_numpy(np.concatenate([r.cached_feature for r in got])),
+            cached_anchor=torch.from_numpy(np.concatenate([r.cached_anchor for r in got])),
+            mask=torch.from_numpy(mask),
+        )
         return temporal, raw, torch.from_numpy(interval), torch.from_numpy(mask)
 
     def step(self) -> dict[str, float]:
@@ -341,27 +392,41 @@ class Trainer:
         gt_code = [encode_box_target(b) for b in gt_boxes]
 
         temporal, raw, interval, mask = self._temporal(samples, [p.new_group for p in picks])
-        maps = self.model.feature_maps(img)                               # L x [B, K, C, h, w]
+        maps = self.model.feature_maps(img)  # L x [B, K, C, h, w]
         feat = flatten_feature_maps(maps)
         nd = len(self.depth.depth_layers)
         focal = torch.from_numpy(np.stack([s.focal for s in samples])).reshape(-1)
         depth_pred = self.depth([m.flatten(0, 1) for m in maps[:nd]], focal)
 
         dn = self.dn_queries(gt_labels, gt_code, gt_ids, samples, raw, mask)
-        out = self.model.head(feat, proj, self.image_wh[:B], interval, temporal,
-                              dn_anchor=None if dn is None else dn.anchor,
-                              attn_mask=None if dn is None else dn.attn_mask,
-                              after_first_refine=None if dn is None else dn.after_first_refine,
-                              all_layers=True)
-        losses = sparse4d_losses(out["predictions"], out["classifications"], out["qualities"], gt_labels, gt_code,
-                                 num_queries=cfg.num_anchor, dn=None if dn is None else dn.targets,
-                                 dn_temporal=None if dn is None else dn.temporal_targets, rules=self.rules)
-        if not tc.quality_losses:   # ablation: no centerness / yawness supervision
+        out = self.model.head(
+            feat,
+            proj,
+            self.image_wh[:B],
+            interval,
+            temporal,
+            dn_anchor=None if dn is None else dn.anchor,
+            attn_mask=None if dn is None else dn.attn_mask,
+            after_first_refine=None if dn is None else dn.after_first_refine,
+            all_layers=True,
+        )
+        losses = sparse4d_losses(
+            out["predictions"],
+            out["classifications"],
+            out["qualities"],
+            gt_labels,
+            gt_code,
+            num_queries=cfg.num_anchor,
+            dn=None if dn is None else dn.targets,
+            dn_temporal=None if dn is None else dn.temporal_targets,
+            rules=self.rules,
+        )
+        if not tc.quality_losses:  # ablation: no centerness / yawness supervision
             losses = {k: v for k, v in losses.items() if not k.startswith(("loss_cns_", "loss_yns_"))}
         if nd and samples[0].depth:
             gts = [torch.from_numpy(np.stack([s.depth[i] for s in samples])) for i in range(nd)]
             losses["loss_dense_depth"] = dense_depth_loss(depth_pred, gts)
-        total = sum(losses.values())
+        total = cast(Tensor, sum(losses.values()))  # losses is never empty
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         params = [p for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
@@ -374,9 +439,15 @@ class Trainer:
             f_all, a_all = out["instance_feature"].detach(), out["anchor"].detach()
             cls_last, q_last = out["classifications"][-1].detach(), out["qualities"][-1].detach()
             for b, (bank, s) in enumerate(zip(self.banks, samples)):
-                bank.commit(s.timestamp, s.lidar2global, raw[b],
-                            instance_feature=f_all[b:b + 1, :n].numpy(), anchor=a_all[b:b + 1, :n].numpy(),
-                            classification=cls_last[b:b + 1, :n].numpy(), quality=q_last[b:b + 1, :n].numpy())
+                bank.commit(
+                    s.timestamp,
+                    s.lidar2global,
+                    raw[b],
+                    instance_feature=f_all[b : b + 1, :n].numpy(),
+                    anchor=a_all[b : b + 1, :n].numpy(),
+                    classification=cls_last[b : b + 1, :n].numpy(),
+                    quality=q_last[b : b + 1, :n].numpy(),
+                )
             if dn is not None:
                 self.dn_cache(f_all[:, n:], a_all[:, n:], dn, samples)
         self.iteration += 1
@@ -412,8 +483,11 @@ class Trainer:
             "iteration": self.iteration,
             "state_dict": self.model_state_dict(),
             "optimizer": self.optimizer.state_dict(),
-            "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state(),
-                    "numpy": _np_to_torch(self.np_rng.bit_generator.state)},
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "generator": self.generator.get_state(),
+                "numpy": _np_to_torch(self.np_rng.bit_generator.state),
+            },
             "sampler": _np_to_torch(self.sampler.state_dict()),
             "banks": [_np_to_torch(b.state_dict()) for b in self.banks],
             "dn": None if self.dn is None else _np_to_torch(self.dn.state_dict()),
@@ -429,7 +503,9 @@ class Trainer:
         check_same_config(ckpt, self.cfg)
         sd = ckpt["state_dict"]
         self.model.load_state_dict({k: v for k, v in sd.items() if not k.startswith("depth_branch.")})
-        self.depth.load_state_dict({k[len("depth_branch."):]: v for k, v in sd.items() if k.startswith("depth_branch.")})
+        self.depth.load_state_dict(
+            {k[len("depth_branch.") :]: v for k, v in sd.items() if k.startswith("depth_branch.")}
+        )
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.iteration = int(ckpt["iteration"])
         torch.set_rng_state(ckpt["rng"]["torch"])
@@ -449,12 +525,13 @@ class Trainer:
         runtime's relative_pose / time_delta / project_anchors), then fresh noisy groups."""
         if self.dn is None:
             return None
-        prev2cur, dts = [], []
+        prev2cur: list[np.ndarray | None] = []
+        dts: list[float | None] = []
         for bank, s in zip(self.banks, samples):
             if bank.has_cache:
                 st = bank.state_dict()
                 prev2cur.append(relative_pose(s.lidar2global, st["lidar2global"]))
-                dts.append(time_delta(s.timestamp, float(st["timestamp"])))
+                dts.append(float(time_delta(s.timestamp, float(st["timestamp"]))))  # float32-exact
             else:
                 prev2cur.append(None)
                 dts.append(None)
@@ -465,6 +542,7 @@ class Trainer:
         return _DnFrame(self.dn, batch, self.cfg.num_anchor, None if all(r is None for r in raw) else mask)
 
     def dn_cache(self, f_dn: Tensor, a_dn: Tensor, frame: _DnFrame, samples) -> None:
+        assert self.dn is not None  # a _DnFrame exists only with a sampler
         self.dn.cache_dn(frame.batch, frame.temporal_targets, f_dn, a_dn, self.generator)
 
 
@@ -493,8 +571,10 @@ def check_same_config(ckpt: dict, cfg: Sparse4DConfig) -> None:
     diff = [k for k in want if want[k] != got.get(k)]
     if diff:
         k = diff[0]
-        raise TrainError(f"checkpoint: config {got.get('name')!r} does not match {cfg.name!r}: "
-                         f"{k} expected {want[k]!r}, got {got.get(k)!r}")
+        raise TrainError(
+            f"checkpoint: config {got.get('name')!r} does not match {cfg.name!r}: "
+            f"{k} expected {want[k]!r}, got {got.get(k)!r}"
+        )
 
 
 def read_checkpoint(path) -> dict:

@@ -11,6 +11,7 @@ interrupted install is never taken for a finished one (about 50 s cold, instant 
     python = devkit_python()                       # DevkitUnavailable (with the pip error) if it cannot be made
     out = run_in_devkit(SCRIPT, {"dataroot": ...})  # SCRIPT reads INPUT (a dict), sets OUTPUT (JSON-able)
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -73,8 +74,13 @@ def devkit_python(progress=None) -> Path:
     try:
         subprocess.run([sys.executable, "-m", "venv", str(tmp)], check=True, capture_output=True, timeout=120)
         pip = [str(_venv_python(tmp)), "-m", "pip", "install", "-q", "--disable-pip-version-check"]
-        done = subprocess.run(pip + ["--retries", "1", "--timeout", "20", DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS],
-                              capture_output=True, text=True, timeout=900, check=False)
+        done = subprocess.run(
+            pip + ["--retries", "1", "--timeout", "20", DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS],
+            capture_output=True,
+            text=True,
+            timeout=900,
+            check=False,
+        )
     except (subprocess.SubprocessError, OSError) as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         raise DevkitUnavailable(f"cannot make a venv for {DEVKIT_REQUIREMENT}: {exc}") from None
@@ -103,8 +109,14 @@ def run_in_devkit(script: str, inputs: dict, timeout: float = 1800, echo=None) -
         inp.write_text(json.dumps(inputs))
         env = dict(os.environ, MPLBACKEND="Agg", PYTHONUNBUFFERED="1")
         env.pop("PYTHONPATH", None)
-        proc = subprocess.Popen([str(python), str(src), str(inp), str(out)], stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True, env=env, cwd=tmp)
+        proc = subprocess.Popen(
+            [str(python), str(src), str(inp), str(out)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+            cwd=tmp,
+        )
         lines = []
         try:
             assert proc.stdout is not None

@@ -22,6 +22,7 @@ sample outside the split, or a split sample without an entry, is one line naming
 (exit 2). A submission without a single box (an untrained model under paper tracking may keep
 none) is reported as not scored: the devkit raises on it (filter_eval_boxes: "Invalid box type").
 """
+
 from __future__ import annotations
 
 import argparse
@@ -79,8 +80,14 @@ def check_submission(path, dataset, kind: str = "results") -> dict:
         raise InputError(f"--{kind}: cannot read {path} ({exc.strerror})") from None
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(data, dict) or not isinstance(data.get("results"), dict) or not isinstance(data.get("meta"), dict):
-        raise InputError(f"{path}: expected a nuScenes submission {{'meta': {{...}}, 'results': {{sample_token: [...]}}}}")
+    if (
+        not isinstance(data, dict)
+        or not isinstance(data.get("results"), dict)
+        or not isinstance(data.get("meta"), dict)
+    ):
+        raise InputError(
+            f"{path}: expected a nuScenes submission {{'meta': {{...}}, 'results': {{sample_token: [...]}}}}"
+        )
     split_tokens = dataset.sample_tokens
     wanted = set(split_tokens)
     split_name = dataset.split or "all"
@@ -91,8 +98,10 @@ def check_submission(path, dataset, kind: str = "results") -> dict:
             raise InputError(f"{path}: sample {token!r} is not in split {split_name!r} ({where})")
     missing = [t for t in split_tokens if t not in data["results"]]
     if missing:
-        raise InputError(f"{path}: no entry for sample {missing[0]!r} of split {split_name!r} "
-                         f"({len(missing)} of {len(split_tokens)} samples missing)")
+        raise InputError(
+            f"{path}: no entry for sample {missing[0]!r} of split {split_name!r} "
+            f"({len(missing)} of {len(split_tokens)} samples missing)"
+        )
     return data
 
 
@@ -115,42 +124,57 @@ def evaluate(dataset, results_path, tracking_path=None, out_dir="metrics", plots
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     inputs = {
-        "dataroot": str(dataset.dataroot.resolve()), "version": dataset.version,
-        "scenes": [s.name for s in dataset.scenes], "eval_set": EVAL_SPLIT,
+        "dataroot": str(dataset.dataroot.resolve()),
+        "version": dataset.version,
+        "scenes": [s.name for s in dataset.scenes],
+        "eval_set": EVAL_SPLIT,
         "results": str(Path(results_path).resolve()),
         "tracking": str(Path(tracking_path).resolve()) if tracking_path else None,
-        "out": str(out_dir), "plots": bool(plots),
-        "detection_config": DETECTION_CONFIG, "tracking_config": TRACKING_CONFIG,
+        "out": str(out_dir),
+        "plots": bool(plots),
+        "detection_config": DETECTION_CONFIG,
+        "tracking_config": TRACKING_CONFIG,
     }
     # The devkit cannot score a submission without a single box (filter_eval_boxes raises
     # "Invalid box type: None"), so such a part is skipped and says why.
     skipped = {}
     for part, key in (("detection", "results"), ("tracking", "tracking")):
         if inputs[key] and count_boxes(inputs[key]) == 0:
-            skipped[part] = {"skipped": "the submission has no box at all; nuscenes-devkit cannot evaluate it",
-                             "results": inputs[key]}
+            skipped[part] = {
+                "skipped": "the submission has no box at all; nuscenes-devkit cannot evaluate it",
+                "results": inputs[key],
+            }
             inputs[key] = None
     raw = run_in_devkit(DEVKIT_EVAL, inputs, echo=echo) if inputs["results"] or inputs["tracking"] else {}
     metrics = {
         "devkit": [DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS],
-        "dataset": str(dataset.dataroot), "version": dataset.version, "split": dataset.split,
-        "scenes": inputs["scenes"], "samples": len(dataset.sample_tokens),
+        "dataset": str(dataset.dataroot),
+        "version": dataset.version,
+        "split": dataset.split,
+        "scenes": inputs["scenes"],
+        "samples": len(dataset.sample_tokens),
         **skipped,
     }
     if "detection" in raw:
         d = raw["detection"]
         metrics["detection"] = {
-            "config": DETECTION_CONFIG, "results": inputs["results"],
-            "mAP": d["mean_ap"], "NDS": d["nd_score"],
+            "config": DETECTION_CONFIG,
+            "results": inputs["results"],
+            "mAP": d["mean_ap"],
+            "NDS": d["nd_score"],
             **{TP_NAMES[k]: v for k, v in d["tp_errors"].items()},
-            "per_class_AP": d["mean_dist_aps"], "per_class_tp_errors": d["label_tp_errors"],
+            "per_class_AP": d["mean_dist_aps"],
+            "per_class_tp_errors": d["label_tp_errors"],
             "AP_by_distance": d["label_aps"],
         }
     if "tracking" in raw:
         t = raw["tracking"]
-        metrics["tracking"] = {"config": TRACKING_CONFIG, "results": inputs["tracking"],
-                               **{k.upper(): t.get(k) for k in TRACKING_KEYS},
-                               "per_class": t.get("label_metrics", {})}
+        metrics["tracking"] = {
+            "config": TRACKING_CONFIG,
+            "results": inputs["tracking"],
+            **{k.upper(): t.get(k) for k in TRACKING_KEYS},
+            "per_class": t.get("label_metrics", {}),
+        }
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=True))
     return metrics
 
@@ -172,18 +196,22 @@ def summary_lines(metrics: dict) -> list[str]:
     if d is not None and "skipped" in d:
         out.append(f"detection: not scored: {d['skipped']} ({d['results']})")
     elif d is not None:
-        out += [f"detection ({d['config']}, {metrics['samples']} samples, split {metrics['split']}):",
-                f"  mAP  {_f(d['mAP'])}    NDS  {_f(d['NDS'])}",
-                "  " + "   ".join(f"{n} {_f(d[n])}" for n in TP_NAMES.values()),
-                "  per-class AP:"]
+        out += [
+            f"detection ({d['config']}, {metrics['samples']} samples, split {metrics['split']}):",
+            f"  mAP  {_f(d['mAP'])}    NDS  {_f(d['NDS'])}",
+            "  " + "   ".join(f"{n} {_f(d[n])}" for n in TP_NAMES.values()),
+            "  per-class AP:",
+        ]
         for name, ap in d["per_class_AP"].items():
             out.append(f"    {name:<22} {_f(ap)}")
     t = metrics.get("tracking")
     if t is not None and "skipped" in t:
         out.append(f"tracking: not scored: {t['skipped']} ({t['results']})")
     elif t is not None:
-        out += [f"tracking ({t['config']}):",
-                f"  AMOTA {_f(t['AMOTA'])}   AMOTP {_f(t['AMOTP'])}   MOTA {_f(t['MOTA'])}   IDS {_f(t['IDS'])}"]
+        out += [
+            f"tracking ({t['config']}):",
+            f"  AMOTA {_f(t['AMOTA'])}   AMOTP {_f(t['AMOTP'])}   MOTA {_f(t['MOTA'])}   IDS {_f(t['IDS'])}",
+        ]
     return out
 
 
@@ -191,7 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG,
         description="nuScenes detection (mAP, NDS, TP errors) and tracking (AMOTA, AMOTP, MOTA, IDS) metrics of a "
-                    "submission on a dataset split, computed by nuscenes-devkit 1.2.0 in its own cached venv.",
+        "submission on a dataset split, computed by nuscenes-devkit 1.2.0 in its own cached venv.",
     )
     p.add_argument("--data", required=True, help="dataset root in the nuScenes layout")
     p.add_argument("--version", default=None, help="table folder (default: the single v1.0-* in DIR)")
@@ -217,8 +245,12 @@ def main(argv=None) -> int:
     except (InputError, DatasetError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
-    print(f"[{PROG}] {len(dataset.scenes)} scenes, {len(dataset.sample_tokens)} samples of split {args.split!r}; "
-          f"running nuscenes-devkit", file=sys.stderr, flush=True)
+    print(
+        f"[{PROG}] {len(dataset.scenes)} scenes, {len(dataset.sample_tokens)} samples of split {args.split!r}; "
+        f"running nuscenes-devkit",
+        file=sys.stderr,
+        flush=True,
+    )
     echo = None if args.quiet else (lambda line: print(f"  [devkit] {line}", file=sys.stderr, flush=True))
     try:
         metrics = evaluate(dataset, args.results, args.tracking, args.out, plots=not args.no_plots, echo=echo)
@@ -231,7 +263,9 @@ def main(argv=None) -> int:
     for line in summary_lines(metrics):
         print(line)
     scored = [part for part in ("detection", "tracking") if part in metrics and "skipped" not in metrics[part]]
-    plots = "" if args.no_plots or not scored else ", plots under " + " and ".join(f"{args.out}/{p}/plots" for p in scored)
+    plots = (
+        "" if args.no_plots or not scored else ", plots under " + " and ".join(f"{args.out}/{p}/plots" for p in scored)
+    )
     print(f"[{PROG}] wrote {Path(args.out) / 'metrics.json'}{plots}", file=sys.stderr)
     return 0
 

@@ -26,6 +26,7 @@ are the bytes.
 
 Ray is imported only here, only when `--ray` is given (`pip install "sparse4d-edge[fleet]"`).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -41,6 +42,7 @@ from collections.abc import Callable
 from contextlib import suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, cast
 
 from runtime.engine import sha256_of
 from runtime.nuscenes_io import write_json_atomic
@@ -50,9 +52,9 @@ from . import run as run_app
 PROG = "sparse4d-run"
 FAILURES_FILE = "failures.json"
 SUMMARY_FILE = "fleet_summary.json"
-READY_TIMEOUT_S = 300.0          # how long the driver waits for the first worker to start
-MODEL_CACHE_ENV = "SPARSE4D_FLEET_CACHE"   # where a node keeps shipped models: <root>/model-<sha256[:16]>
-MODEL_CACHE = "sparse4d-fleet"             # the default root, under the node's temp dir
+READY_TIMEOUT_S = 300.0  # how long the driver waits for the first worker to start
+MODEL_CACHE_ENV = "SPARSE4D_FLEET_CACHE"  # where a node keeps shipped models: <root>/model-<sha256[:16]>
+MODEL_CACHE = "sparse4d-fleet"  # the default root, under the node's temp dir
 
 
 class FleetInputError(ValueError):
@@ -60,6 +62,7 @@ class FleetInputError(ValueError):
 
 
 # -- model shipping ------------------------------------------------------------------------------
+
 
 def model_files(model_dir, check: bool = True) -> tuple[dict[str, Path], str]:
     """The files of an exported model folder -> ({relative name: path}, key).
@@ -117,7 +120,9 @@ def materialise_model(key: str, fetch: Callable[[str], bytes], names: list[str],
     try:
         manifest_bytes = fetch("manifest.json")
         if _sha256_bytes(manifest_bytes) != key:
-            raise ValueError(f"manifest.json: expected sha256 {key}, got {_sha256_bytes(manifest_bytes)} after transfer")
+            raise ValueError(
+                f"manifest.json: expected sha256 {key}, got {_sha256_bytes(manifest_bytes)} after transfer"
+            )
         expected = json.loads(manifest_bytes)["files"]
         for name in names:
             if name == "manifest.json":
@@ -129,10 +134,10 @@ def materialise_model(key: str, fetch: Callable[[str], bytes], names: list[str],
             (tmp / name).parent.mkdir(parents=True, exist_ok=True)
             (tmp / name).write_bytes(data)
             del data
-        (tmp / "manifest.json").write_bytes(manifest_bytes)   # last: its presence marks a complete folder
+        (tmp / "manifest.json").write_bytes(manifest_bytes)  # last: its presence marks a complete folder
         try:
             os.rename(tmp, target)
-        except OSError:                                       # another actor of this node renamed first
+        except OSError:  # another actor of this node renamed first
             if not (target / "manifest.json").is_file():
                 raise
     finally:
@@ -153,10 +158,11 @@ def _peak_rss_mb() -> float | None:
     except ImportError:
         return None
     kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return kb / (1 << 20) if sys.platform == "darwin" else kb / 1024      # bytes on macOS, KiB on Linux
+    return kb / (1 << 20) if sys.platform == "darwin" else kb / 1024  # bytes on macOS, KiB on Linux
 
 
 # -- the actor -----------------------------------------------------------------------------------
+
 
 class SceneWorker:
     """One Ray actor: one Engine, whole scenes. Wrapped with ray.remote by `run_on_ray`.
@@ -165,8 +171,16 @@ class SceneWorker:
     node) is kept and returned by `ready()`, so the driver can report it in one line.
     """
 
-    def __init__(self, model_key: str, model_refs: list, dataroot: str, version: str | None,
-                 split: str | None, threads: int, tracking: str):
+    def __init__(
+        self,
+        model_key: str,
+        model_refs: list,
+        dataroot: str,
+        version: str | None,
+        split: str | None,
+        threads: int,
+        tracking: str,
+    ):
         import ray
 
         self.pid = os.getpid()
@@ -175,8 +189,8 @@ class SceneWorker:
         self.tracking = tracking
         self.error = None
         try:
-            refs = dict(model_refs[0])            # wrapped in a list so Ray does not resolve them all at once
-            model_dir = materialise_model(model_key, lambda name: ray.get(refs[name]), list(refs))
+            refs = dict(model_refs[0])  # wrapped in a list so Ray does not resolve them all at once
+            model_dir = materialise_model(model_key, lambda name: cast(bytes, ray.get(refs[name])), list(refs))
             try:
                 import cv2
 
@@ -199,8 +213,10 @@ class SceneWorker:
             self.error = f"dataroot: cannot open {dataroot} on node {self.host}: {_first_line(e)}"
             return
         if self.engine.num_cams != len(self.dataset.camera_channels):
-            self.error = (f"--model: the model takes {self.engine.num_cams} cameras, the dataset has "
-                          f"{len(self.dataset.camera_channels)} ({self.dataset.camera_channels})")
+            self.error = (
+                f"--model: the model takes {self.engine.num_cams} cameras, the dataset has "
+                f"{len(self.dataset.camera_channels)} ({self.dataset.camera_channels})"
+            )
 
     def ready(self) -> dict:
         """{pid, node, host, error (None when the worker can run scenes)}."""
@@ -226,6 +242,7 @@ class SceneWorker:
 
 # -- accounting ----------------------------------------------------------------------------------
 
+
 @dataclass
 class WorkerStats:
     """What one pool slot did; a slot whose actor died is refilled by a new actor (restarts)."""
@@ -238,7 +255,7 @@ class WorkerStats:
     frames: int = 0
     busy_s: float = 0.0
     restarts: int = 0
-    peak_rss_mb: float | None = None     # the largest of its actors' peak resident memory
+    peak_rss_mb: float | None = None  # the largest of its actors' peak resident memory
 
 
 @dataclass
@@ -246,16 +263,16 @@ class FleetSummary:
     """The run as the summary and OUT/fleet_summary.json report it."""
 
     scenes_total: int
-    scenes_skipped: int                 # finished by an earlier run
+    scenes_skipped: int  # finished by an earlier run
     scenes_done: int = 0
     frames_done: int = 0
     wall_s: float = 0.0
-    startup_s: float = 0.0              # connecting to Ray and starting the actors (model shipped and loaded)
-    pool_s: float = 0.0                 # first scene sent -> last result in: the pool's working time
+    startup_s: float = 0.0  # connecting to Ray and starting the actors (model shipped and loaded)
+    pool_s: float = 0.0  # first scene sent -> last result in: the pool's working time
     retries: int = 0
-    workers: list = field(default_factory=list)          # [WorkerStats]
-    failures: list = field(default_factory=list)         # [{scene, error, attempts}]
-    overhead_s_per_scene: float | None = None            # driver round trip minus the actor's busy time, mean
+    workers: list = field(default_factory=list)  # [WorkerStats]
+    failures: list = field(default_factory=list)  # [{scene, error, attempts}]
+    overhead_s_per_scene: float | None = None  # driver round trip minus the actor's busy time, mean
     threads_per_worker: int = 1
     address: str | None = None
 
@@ -270,28 +287,35 @@ class FleetSummary:
         return d
 
     def lines(self) -> list[str]:
-        head = (f"[fleet] {self.scenes_done} scenes, {self.frames_done} frames in {self.wall_s:.1f} s "
-                f"({self.startup_s:.1f} s starting Ray and the workers, then {self.fps:.2f} frames/s over "
-                f"{len(self.workers)} workers x {self.threads_per_worker} threads); "
-                f"{self.scenes_skipped} skipped (done before), {self.retries} retries, {len(self.failures)} failed")
+        head = (
+            f"[fleet] {self.scenes_done} scenes, {self.frames_done} frames in {self.wall_s:.1f} s "
+            f"({self.startup_s:.1f} s starting Ray and the workers, then {self.fps:.2f} frames/s over "
+            f"{len(self.workers)} workers x {self.threads_per_worker} threads); "
+            f"{self.scenes_skipped} skipped (done before), {self.retries} retries, {len(self.failures)} failed"
+        )
         if self.scenes_done == 0 and not self.failures and self.scenes_skipped == self.scenes_total:
             head = f"[fleet] all {self.scenes_total} scenes were finished by an earlier run; merged them"
         out = [head]
         for w in self.workers:
             w = w if isinstance(w, WorkerStats) else WorkerStats(**w)
             fps = w.frames / w.busy_s if w.busy_s > 0 else 0.0
-            out.append(f"[fleet]   worker {w.slot} on {w.host or '?'}: {w.scenes} scenes, {w.frames} frames, "
-                       f"busy {w.busy_s:.1f} s ({fps:.2f} frames/s busy), restarts {w.restarts}"
-                       + (f", peak RSS {w.peak_rss_mb:.0f} MiB" if w.peak_rss_mb else ""))
+            out.append(
+                f"[fleet]   worker {w.slot} on {w.host or '?'}: {w.scenes} scenes, {w.frames} frames, "
+                f"busy {w.busy_s:.1f} s ({fps:.2f} frames/s busy), restarts {w.restarts}"
+                + (f", peak RSS {w.peak_rss_mb:.0f} MiB" if w.peak_rss_mb else "")
+            )
         if self.overhead_s_per_scene is not None:
-            out.append(f"[fleet] Ray overhead per scene (round trip minus busy time, mean): "
-                       f"{1000 * self.overhead_s_per_scene:.1f} ms")
+            out.append(
+                f"[fleet] Ray overhead per scene (round trip minus busy time, mean): "
+                f"{1000 * self.overhead_s_per_scene:.1f} ms"
+            )
         for f in self.failures:
             out.append(f"[fleet] FAILED {f['scene']} after {f['attempts']} attempt(s): {f['error']}")
         return out
 
 
 # -- connecting ----------------------------------------------------------------------------------
+
 
 def _probe(address: str, timeout: float = 5.0) -> None:
     """TCP-connect to host:port of `address` (ray://host:port or host:port); FleetInputError if it fails."""
@@ -316,7 +340,7 @@ def connect(address: str | None, num_cpus: int | None = None) -> bool:
 
     if ray.is_initialized():
         return False
-    kwargs = {"include_dashboard": False, "log_to_driver": True, "configure_logging": False}
+    kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True, "configure_logging": False}
     if address is None:
         ray.init(num_cpus=num_cpus, **kwargs)
         return True
@@ -330,12 +354,13 @@ def connect(address: str | None, num_cpus: int | None = None) -> bool:
 
 # -- the driver ----------------------------------------------------------------------------------
 
+
 def _is_worker_loss(err) -> bool:
     """True for failures of the worker rather than of the scene (retry them elsewhere)."""
     import ray.exceptions as rex
 
     if isinstance(err, rex.RayTaskError) and not isinstance(err, rex.RayActorError):
-        return False                       # the scene's own code raised: deterministic
+        return False  # the scene's own code raised: deterministic
     return isinstance(err, rex.RayError)
 
 
@@ -360,14 +385,19 @@ class _Progress:
 
     def __init__(self, total_frames: int, total_scenes: int, bar: bool):
         self.total_scenes, self.scenes, self.frames, self.t0 = total_scenes, 0, 0, time.perf_counter()
-        self.credited: dict[str, int] = {}       # scene -> frames of it on the bar so far
+        self.credited: dict[str, int] = {}  # scene -> frames of it on the bar so far
         self.bar = None
         if bar:
             try:
                 from tqdm import tqdm
 
-                self.bar = tqdm(total=total_frames, unit="frame", desc=f"scenes 0/{total_scenes}",
-                                dynamic_ncols=True, file=sys.stderr)
+                self.bar = tqdm(
+                    total=total_frames,
+                    unit="frame",
+                    desc=f"scenes 0/{total_scenes}",
+                    dynamic_ncols=True,
+                    file=sys.stderr,
+                )
             except ImportError:
                 pass
 
@@ -395,19 +425,34 @@ class _Progress:
             self.bar.update((frames if ok else 0) - credited)
         else:
             dt = time.perf_counter() - self.t0
-            print(f"[fleet] scenes {self.scenes}/{self.total_scenes}, {self.frames} frames, "
-                  f"{self.frames / max(dt, 1e-9):.2f} frames/s, retries {retries}, failed {failed}", file=sys.stderr)
+            print(
+                f"[fleet] scenes {self.scenes}/{self.total_scenes}, {self.frames} frames, "
+                f"{self.frames / max(dt, 1e-9):.2f} frames/s, retries {retries}, failed {failed}",
+                file=sys.stderr,
+            )
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
 
 
-def run_on_ray(model_dir, dataroot, out_dir, *, version: str | None = None, split: str | None = None,
-               tracking: str = "paper", address: str | None = None, workers: int | None = None,
-               threads_per_worker: int = 1, max_retries: int = 2, scenes: list[str] | None = None,
-               progress: bool = True, monitor: Callable[[dict], None] | None = None,
-               log=print) -> int:
+def run_on_ray(
+    model_dir,
+    dataroot,
+    out_dir,
+    *,
+    version: str | None = None,
+    split: str | None = None,
+    tracking: str = "paper",
+    address: str | None = None,
+    workers: int | None = None,
+    threads_per_worker: int = 1,
+    max_retries: int = 2,
+    scenes: list[str] | None = None,
+    progress: bool = True,
+    monitor: Callable[[dict], None] | None = None,
+    log=print,
+) -> int:
     """Run the scenes of DATAROOT not yet in OUT over a pool of Ray actors -> exit code (0, 1 or 2).
 
     workers: pool size (default: the cluster's CPUs // threads_per_worker); max_retries: how many
@@ -418,16 +463,44 @@ def run_on_ray(model_dir, dataroot, out_dir, *, version: str | None = None, spli
     the merged submissions (run.merge_results), OUT/failures.json and OUT/fleet_summary.json.
     """
     try:
-        return _run(model_dir, dataroot, out_dir, version=version, split=split, tracking=tracking,
-                    address=address, workers=workers, threads=threads_per_worker, max_retries=max_retries,
-                    only=scenes, progress=progress, monitor=monitor, log=log)
+        return _run(
+            model_dir,
+            dataroot,
+            out_dir,
+            version=version,
+            split=split,
+            tracking=tracking,
+            address=address,
+            workers=workers,
+            threads=threads_per_worker,
+            max_retries=max_retries,
+            only=scenes,
+            progress=progress,
+            monitor=monitor,
+            log=log,
+        )
     except (FleetInputError, run_app.InputError) as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
 
 
-def _run(model_dir, dataroot, out_dir, *, version, split, tracking, address, workers, threads, max_retries,
-         only, progress, monitor, log) -> int:
+def _run(
+    model_dir,
+    dataroot,
+    out_dir,
+    *,
+    version,
+    split,
+    tracking,
+    address,
+    workers,
+    threads,
+    max_retries,
+    only,
+    progress,
+    monitor,
+    log,
+) -> int:
     t_start = time.perf_counter()
     try:
         import ray
@@ -440,11 +513,11 @@ def _run(model_dir, dataroot, out_dir, *, version, split, tracking, address, wor
     if not isinstance(max_retries, int) or max_retries < 0:
         raise FleetInputError(f"--max-retries: expected an int >= 0, got {max_retries!r}")
     if address is not None and address != "auto" and not ray.is_initialized():
-        _probe(address)                                    # a wrong address fails before anything is read
+        _probe(address)  # a wrong address fails before anything is read
     files, model_key = model_files(model_dir)
     dataroot = str(Path(dataroot).resolve())
     if split is not None and split.endswith(".json") and Path(split).is_file():
-        split = str(Path(split).resolve())                 # a scene-list file: the workers open it too
+        split = str(Path(split).resolve())  # a scene-list file: the workers open it too
     out_dir = Path(out_dir)
 
     from runtime.dataset import NuScenesDataset
@@ -460,18 +533,39 @@ def _run(model_dir, dataroot, out_dir, *, version, split, tracking, address, wor
         if unknown:
             raise FleetInputError(f"--scenes: not in the dataset: {', '.join(unknown)}")
         names = [n for n in names if n in set(only)]
-    done_before = run_app.prepare_out(out_dir, model_dir, dataset, tracking, names)   # as the single-process path
+    done_before = run_app.prepare_out(out_dir, model_dir, dataset, tracking, names)  # as the single-process path
     todo = [n for n in names if n not in done_before]
-    summary = FleetSummary(scenes_total=len(names), scenes_skipped=len(names) - len(todo),
-                           threads_per_worker=threads, address=address)
+    summary = FleetSummary(
+        scenes_total=len(names), scenes_skipped=len(names) - len(todo), threads_per_worker=threads, address=address
+    )
     failures: list[dict] = []
 
     started = False
     if todo:
         started = connect(address)
         try:
-            _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, tracking, address, workers,
-                  threads, max_retries, out_dir, summary, failures, progress, monitor, log, t_start)
+            _pool(
+                ray,
+                todo,
+                frames_of,
+                files,
+                model_key,
+                dataroot,
+                version,
+                split,
+                tracking,
+                address,
+                workers,
+                threads,
+                max_retries,
+                out_dir,
+                summary,
+                failures,
+                progress,
+                monitor,
+                log,
+                t_start,
+            )
         finally:
             if started:
                 ray.shutdown()
@@ -485,31 +579,56 @@ def _run(model_dir, dataroot, out_dir, *, version, split, tracking, address, wor
     return 1 if failures else 0
 
 
-def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, tracking, address, workers, threads,
-          max_retries, out_dir, summary, failures, progress, monitor, log, t_start) -> None:
+def _pool(
+    ray,
+    todo,
+    frames_of,
+    files,
+    model_key,
+    dataroot,
+    version,
+    split,
+    tracking,
+    address,
+    workers,
+    threads,
+    max_retries,
+    out_dir,
+    summary,
+    failures,
+    progress,
+    monitor,
+    log,
+    t_start,
+) -> None:
     """Start the actors, feed them scenes until every scene is written or failed."""
     cpus = int(ray.cluster_resources().get("CPU", 0))
     n = workers if workers is not None else max(1, cpus // threads)
     if address is None and n * threads > cpus:
-        raise FleetInputError(f"--workers {n} x --threads-per-worker {threads}: needs {n * threads} CPUs, "
-                              f"the local Ray instance has {cpus}")
+        raise FleetInputError(
+            f"--workers {n} x --threads-per-worker {threads}: needs {n * threads} CPUs, "
+            f"the local Ray instance has {cpus}"
+        )
     n = min(n, len(todo))
-    log(f"[fleet] {len(todo)} scenes ({sum(frames_of[s] for s in todo)} frames) over {n} workers x {threads} threads "
-        f"on {'a local Ray instance' if address is None else address} ({cpus} CPUs)")
+    log(
+        f"[fleet] {len(todo)} scenes ({sum(frames_of[s] for s in todo)} frames) over {n} workers x {threads} threads "
+        f"on {'a local Ray instance' if address is None else address} ({cpus} CPUs)"
+    )
 
     # One object per file, so a worker holds one file at a time; the list keeps Ray from resolving them.
     refs = {name: ray.put(path.read_bytes()) for name, path in files.items()}
     # max_concurrency 2: `progress` is answered while `run` works (the driver sends one scene at a time).
-    Actor = ray.remote(SceneWorker).options(num_cpus=threads, max_restarts=0, max_task_retries=0,
-                                            max_concurrency=2, scheduling_strategy="SPREAD")
+    Actor = ray.remote(SceneWorker).options(
+        num_cpus=threads, max_restarts=0, max_task_retries=0, max_concurrency=2, scheduling_strategy="SPREAD"
+    )
 
     def start_actor():
         a = Actor.remote(model_key, [refs], dataroot, version, split, threads, tracking)
         return a, a.ready.remote()
 
     stats = [WorkerStats(slot=i) for i in range(n)]
-    actors: dict[int, object] = {}
-    starting: dict = {}          # ready ref -> slot
+    actors: dict[int, Any] = {}  # Ray actor handles (their methods are resolved at run time)
+    starting: dict = {}  # ready ref -> slot
     try:
         for i in range(n):
             actors[i], ref = start_actor()
@@ -535,20 +654,24 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
             stats[slot].pids.append(info["pid"])
             idle.append(slot)
         if not idle:
-            raise FleetInputError(f"no worker started within {READY_TIMEOUT_S:.0f} s (the cluster has {cpus} CPUs, "
-                                  f"each worker asks for {threads})")
+            raise FleetInputError(
+                f"no worker started within {READY_TIMEOUT_S:.0f} s (the cluster has {cpus} CPUs, "
+                f"each worker asks for {threads})"
+            )
         if starting:
-            log(f"[fleet] {len(starting)} of {n} workers not started yet (the cluster has {cpus} CPUs); "
-                f"going on with {len(idle)}, the others join when they start")
+            log(
+                f"[fleet] {len(starting)} of {n} workers not started yet (the cluster has {cpus} CPUs); "
+                f"going on with {len(idle)}, the others join when they start"
+            )
 
         t_pool = time.perf_counter()
         summary.startup_s = t_pool - t_start
         queue = deque(todo)
         attempts = {s: 0 for s in todo}
-        inflight: dict = {}          # run ref -> (slot, scene, t_submit)
+        inflight: dict = {}  # run ref -> (slot, scene, t_submit)
         overheads: list[float] = []
         bar = _Progress(sum(frames_of[s] for s in todo), len(todo), progress)
-        asked: dict = {}             # progress ref -> slot
+        asked: dict = {}  # progress ref -> slot
         last_ask = [0.0]
 
         def poll_progress():
@@ -574,18 +697,23 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
                     inflight[actors[slot].run.remote(scene)] = (slot, scene, time.perf_counter())
                 if not inflight and not starting:
                     for scene in queue:
-                        failures.append({"scene": scene, "error": "no live worker left to run it",
-                                         "attempts": attempts[scene]})
+                        failures.append(
+                            {"scene": scene, "error": "no live worker left to run it", "attempts": attempts[scene]}
+                        )
                         bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
                     break
                 if monitor is not None:
-                    monitor({slot: {"pid": stats[slot].pids[-1], "host": stats[slot].host, "scene": scene}
-                             for slot, scene, _ in inflight.values()})
+                    monitor(
+                        {
+                            slot: {"pid": stats[slot].pids[-1], "host": stats[slot].host, "scene": scene}
+                            for slot, scene, _ in inflight.values()
+                        }
+                    )
                 if bar.bar is not None:
                     poll_progress()
                 done, _ = ray.wait(list(inflight) + list(starting), num_returns=1, timeout=0.2)
                 for ref in done:
-                    if ref in starting:                                   # a replacement actor came up (or did not)
+                    if ref in starting:  # a replacement actor came up (or did not)
                         slot = starting.pop(ref)
                         try:
                             info = ray.get(ref)
@@ -614,14 +742,20 @@ def _pool(ray, todo, frames_of, files, model_key, dataroot, version, split, trac
                         if attempts[scene] <= max_retries:
                             summary.retries += 1
                             queue.appendleft(scene)
-                            log(f"[fleet] worker {slot} (pid {stats[slot].pids[-1]}) lost during {scene}; "
-                                f"retrying it (attempt {attempts[scene] + 1} of {max_retries + 1})")
+                            log(
+                                f"[fleet] worker {slot} (pid {stats[slot].pids[-1]}) lost during {scene}; "
+                                f"retrying it (attempt {attempts[scene] + 1} of {max_retries + 1})"
+                            )
                         else:
-                            failures.append({"scene": scene, "attempts": attempts[scene],
-                                             "error": f"its worker died on each of {attempts[scene]} attempts "
-                                                      f"(last: {why})"})
+                            failures.append(
+                                {
+                                    "scene": scene,
+                                    "attempts": attempts[scene],
+                                    "error": f"its worker died on each of {attempts[scene]} attempts (last: {why})",
+                                }
+                            )
                             bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
-                        with suppress(Exception):                     # already dead
+                        with suppress(Exception):  # already dead
                             ray.kill(actors[slot])
                         stats[slot].restarts += 1
                         actors[slot], ready_ref = start_actor()

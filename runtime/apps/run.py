@@ -13,6 +13,7 @@ OUT/tracking_nusc.json (tracking) by the runtime.nuscenes_io writers.
 The pieces are reused by the Ray path (runtime.apps.fleet, `--ray [ADDRESS]`):
 run_scene -> SceneResult, write_scene_result, finished_scenes, merge_results.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -82,17 +83,19 @@ def run_scene(engine, dataset, scene_name: str, tracking: str = "paper", on_fram
         t1 = time.perf_counter()
         r = session.step(frame)
         t2 = time.perf_counter()
-        result.samples.append({
-            "token": kf.token,
-            "timestamp": kf.timestamp,
-            "lidar2ego": kf.lidar2ego.tolist(),
-            "ego2global": kf.ego2global.tolist(),
-            "boxes": np.asarray(r.boxes, np.float64).tolist(),
-            "scores": np.asarray(r.scores, np.float64).tolist(),
-            "cls_scores": np.asarray(r.cls_scores, np.float64).tolist(),
-            "labels": np.asarray(r.labels, np.int64).tolist(),
-            "track_ids": np.asarray(r.track_ids, np.int64).tolist(),
-        })
+        result.samples.append(
+            {
+                "token": kf.token,
+                "timestamp": kf.timestamp,
+                "lidar2ego": kf.lidar2ego.tolist(),
+                "ego2global": kf.ego2global.tolist(),
+                "boxes": np.asarray(r.boxes, np.float64).tolist(),
+                "scores": np.asarray(r.scores, np.float64).tolist(),
+                "cls_scores": np.asarray(r.cls_scores, np.float64).tolist(),
+                "labels": np.asarray(r.labels, np.int64).tolist(),
+                "track_ids": np.asarray(r.track_ids, np.int64).tolist(),
+            }
+        )
         result.load_s.append(t1 - t0)
         result.step_s.append(t2 - t1)
         if on_frame is not None:
@@ -109,8 +112,16 @@ def _scene_path(out_dir, scene_name: str) -> Path:
 def write_scene_result(out_dir, scene_name: str, result: SceneResult) -> Path:
     """Write OUT/scenes/<scene>.json atomically; returns the path. Timings are not written."""
     path = _scene_path(out_dir, scene_name)
-    write_json_atomic(path, {"format": SCENE_FORMAT, "version": SCENE_VERSION, "scene": scene_name,
-                             "tracking": result.tracking, "samples": result.samples})
+    write_json_atomic(
+        path,
+        {
+            "format": SCENE_FORMAT,
+            "version": SCENE_VERSION,
+            "scene": scene_name,
+            "tracking": result.tracking,
+            "samples": result.samples,
+        },
+    )
     return path
 
 
@@ -152,9 +163,11 @@ def merge_results(out_dir, dataset) -> dict:
         data = read_scene_result(path)
         tokens = [s["token"] for s in data["samples"]]
         if tokens != scene.sample_tokens:
-            raise ValueError(f"{path}: holds keyframes {tokens[:2]}... but scene {scene.name!r} of the dataset has "
-                             f"{scene.sample_tokens[:2]}... ({len(tokens)} vs {len(scene.sample_tokens)}): "
-                             "another dataset's run in the same --out?")
+            raise ValueError(
+                f"{path}: holds keyframes {tokens[:2]}... but scene {scene.name!r} of the dataset has "
+                f"{scene.sample_tokens[:2]}... ({len(tokens)} vs {len(scene.sample_tokens)}): "
+                "another dataset's run in the same --out?"
+            )
         for s in data["samples"]:
             res = FrameDetections(
                 boxes=np.asarray(s["boxes"], np.float64).reshape(-1, 10),
@@ -181,25 +194,39 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG,
         description="Run runtime.Session over the scenes of a nuScenes-layout dataset (one fresh Session per "
-                    "scene, temporal order) and write the nuScenes detection and tracking submissions.",
+        "scene, temporal order) and write the nuScenes detection and tracking submissions.",
     )
     p.add_argument("--data", required=True, help="dataset root (DIR/<version>/*.json, DIR/samples/...)")
     p.add_argument("--version", default=None, help="table folder, e.g. v1.0-mini (default: the single v1.0-* in DIR)")
-    p.add_argument("--split", default=None,
-                   help="a split of DIR/<version>/splits.json (e.g. val) or a JSON file of scene names "
-                        "(default: every scene)")
+    p.add_argument(
+        "--split",
+        default=None,
+        help="a split of DIR/<version>/splits.json (e.g. val) or a JSON file of scene names (default: every scene)",
+    )
     p.add_argument("--model", required=True, help="model folder written by sparse4d-export")
-    p.add_argument("--out", required=True, help="output folder: scenes/<scene>.json, results_nusc.json, tracking_nusc.json")
-    p.add_argument("--tracking", choices=TRACKING_MODES, default="paper",
-                   help="paper: Algorithm 1 as printed (default); official: the released code's ids")
+    p.add_argument(
+        "--out", required=True, help="output folder: scenes/<scene>.json, results_nusc.json, tracking_nusc.json"
+    )
+    p.add_argument(
+        "--tracking",
+        choices=TRACKING_MODES,
+        default="paper",
+        help="paper: Algorithm 1 as printed (default); official: the released code's ids",
+    )
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: its choice)")
     add_backend_arguments(p)
     p.add_argument("--scenes", nargs="+", default=None, metavar="NAME", help="only these scenes of the split")
     p.add_argument("--no-bar", action="store_true", help="plain progress lines even when tqdm is installed")
     ray = p.add_argument_group("Ray (pip install 'sparse4d-edge[fleet]')")
-    ray.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
-                     help="run the scenes on a Ray pool: no ADDRESS = a local instance, 'auto' = this node's "
-                          "cluster, or ray://HEAD:10001")
+    ray.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="run the scenes on a Ray pool: no ADDRESS = a local instance, 'auto' = this node's "
+        "cluster, or ray://HEAD:10001",
+    )
     ray.add_argument("--workers", type=int, default=None, help="Ray actors (default: CPUs // --threads-per-worker)")
     ray.add_argument("--threads-per-worker", type=int, default=1, help="onnxruntime threads per Ray actor")
     ray.add_argument("--max-retries", type=int, default=2, help="reruns of a scene whose Ray worker died")
@@ -221,8 +248,13 @@ def prepare_out(out_dir, model_dir, dataset, tracking: str, names) -> set[str]:
     rerun with other settings over finished scenes raises InputError instead of mixing them.
     """
     out_dir = Path(out_dir)
-    config = {"format": "sparse4d-edge/run", "model_manifest_sha256": _model_key(Path(model_dir)),
-              "tracking": tracking, "data": str(Path(dataset.dataroot).resolve()), "version": dataset.version}
+    config = {
+        "format": "sparse4d-edge/run",
+        "model_manifest_sha256": _model_key(Path(model_dir)),
+        "tracking": tracking,
+        "data": str(Path(dataset.dataroot).resolve()),
+        "version": dataset.version,
+    }
     out_dir.mkdir(parents=True, exist_ok=True)
     scenes_dir = out_dir / "scenes"
     if scenes_dir.is_dir():
@@ -239,8 +271,10 @@ def prepare_out(out_dir, model_dir, dataset, tracking: str, names) -> set[str]:
         diff = [k for k in config if old.get(k) != config[k]]
         if diff:
             k = diff[0]
-            raise InputError(f"--out: {out_dir} holds {len(ours)} scenes made with {k} = {old.get(k)!r}, not "
-                             f"{config[k]!r}; use another --out (or delete {scenes_dir})")
+            raise InputError(
+                f"--out: {out_dir} holds {len(ours)} scenes made with {k} = {old.get(k)!r}, not "
+                f"{config[k]!r}; use another --out (or delete {scenes_dir})"
+            )
     write_json_atomic(path, config)
     return done
 
@@ -274,8 +308,10 @@ class _Progress:
 
     def scene_done(self, name: str, result: SceneResult) -> None:
         wall = sum(result.step_s) + sum(result.load_s)
-        line = (f"[{PROG}] {name}: {result.frames} frames in {wall:.1f} s "
-                f"({result.frames / wall if wall else 0:.2f} FPS; running {self.fps:.2f} FPS)")
+        line = (
+            f"[{PROG}] {name}: {result.frames} frames in {wall:.1f} s "
+            f"({result.frames / wall if wall else 0:.2f} FPS; running {self.fps:.2f} FPS)"
+        )
         if self.bar is not None:
             self.bar.write(line, file=sys.stderr)
         else:
@@ -295,10 +331,20 @@ def _run_ray(args) -> int:
         from runtime.apps import fleet
     except ImportError as exc:
         raise InputError(f"--ray: the Ray path (runtime.apps.fleet) is not available: {exc}") from None
-    return fleet.run_on_ray(args.model, args.data, args.out, version=args.version, split=args.split,
-                            tracking=args.tracking, address=None if args.ray == "local" else args.ray,
-                            workers=args.workers, threads_per_worker=args.threads_per_worker,
-                            max_retries=args.max_retries, scenes=args.scenes, progress=not args.no_bar)
+    return fleet.run_on_ray(
+        args.model,
+        args.data,
+        args.out,
+        version=args.version,
+        split=args.split,
+        tracking=args.tracking,
+        address=None if args.ray == "local" else args.ray,
+        workers=args.workers,
+        threads_per_worker=args.threads_per_worker,
+        max_retries=args.max_retries,
+        scenes=args.scenes,
+        progress=not args.no_bar,
+    )
 
 
 def _run(args) -> int:
@@ -326,34 +372,46 @@ def _run(args) -> int:
     engine = runtime.Engine(model_dir, threads=args.threads, backend=args.backend, precision=args.precision)
     print(f"[{PROG}] engine: {engine.describe()}", flush=True)
     if engine.num_cams != len(dataset.camera_channels):
-        raise InputError(f"--model: the model takes {engine.num_cams} cameras, the dataset has "
-                         f"{len(dataset.camera_channels)} ({dataset.camera_channels})")
+        raise InputError(
+            f"--model: the model takes {engine.num_cams} cameras, the dataset has "
+            f"{len(dataset.camera_channels)} ({dataset.camera_channels})"
+        )
     todo = [n for n in names if n not in done]
     frames_of = {s.name: len(s.sample_tokens) for s in dataset.scenes}
-    print(f"[{PROG}] {dataset.dataroot} {dataset.version} split {args.split or 'all'}: {len(names)} scenes, "
-          f"{sum(frames_of[n] for n in names)} frames; {len(names) - len(todo)} done before; model {model_dir} "
-          f"({engine.image_size[0]}x{engine.image_size[1]}, {args.tracking} tracking)", file=sys.stderr, flush=True)
+    print(
+        f"[{PROG}] {dataset.dataroot} {dataset.version} split {args.split or 'all'}: {len(names)} scenes, "
+        f"{sum(frames_of[n] for n in names)} frames; {len(names) - len(todo)} done before; model {model_dir} "
+        f"({engine.image_size[0]}x{engine.image_size[1]}, {args.tracking} tracking)",
+        file=sys.stderr,
+        flush=True,
+    )
     progress = _Progress(sum(frames_of[n] for n in todo), len(todo), bar=not args.no_bar)
     step_s, load_s = [], []
     try:
         for i, name in enumerate(todo, 1):
             progress.scene_started(i, name, frames_of[name])
-            result = run_scene(engine, dataset, name, tracking=args.tracking,
-                               on_frame=lambda _i, s: progress.frame_done(s))
+            result = run_scene(
+                engine, dataset, name, tracking=args.tracking, on_frame=lambda _i, s: progress.frame_done(s)
+            )
             write_scene_result(out_dir, name, result)
             step_s += result.step_s
             load_s += result.load_s
             progress.scene_done(name, result)
     except KeyboardInterrupt:
         progress.close()
-        print(f"[{PROG}] interrupted: {len(finished_scenes(out_dir) & set(names))}/{len(names)} scenes are in "
-              f"{out_dir / 'scenes'}; rerun the same command to continue", file=sys.stderr)
+        print(
+            f"[{PROG}] interrupted: {len(finished_scenes(out_dir) & set(names))}/{len(names)} scenes are in "
+            f"{out_dir / 'scenes'}; rerun the same command to continue",
+            file=sys.stderr,
+        )
         return 130
     progress.close()
     merged = merge_results(out_dir, dataset)
     frames = len(step_s)
     summary = {
-        "scenes_run": len(todo), "frames_run": frames, "scenes_merged": len(merged["scenes"]),
+        "scenes_run": len(todo),
+        "frames_run": frames,
+        "scenes_merged": len(merged["scenes"]),
         "missing_scenes": merged["missing"],
         "fps_end_to_end": frames / (sum(step_s) + sum(load_s)) if frames else None,
         "fps_session_step": frames / sum(step_s) if frames else None,
@@ -362,11 +420,16 @@ def _run(args) -> int:
     }
     write_json_atomic(out_dir / "run_summary.json", summary)
     if frames:
-        print(f"[{PROG}] {frames} frames: {summary['fps_end_to_end']:.2f} FPS end to end (image reading + "
-              f"Session.step), {summary['fps_session_step']:.2f} FPS in Session.step "
-              f"(median {summary['step_ms_median']:.0f} ms)", file=sys.stderr)
-    print(f"[{PROG}] wrote {out_dir / DETECTION_FILE} and {out_dir / TRACKING_FILE} "
-          f"({merged['samples']} samples, {len(merged['scenes'])} scenes)")
+        print(
+            f"[{PROG}] {frames} frames: {summary['fps_end_to_end']:.2f} FPS end to end (image reading + "
+            f"Session.step), {summary['fps_session_step']:.2f} FPS in Session.step "
+            f"(median {summary['step_ms_median']:.0f} ms)",
+            file=sys.stderr,
+        )
+    print(
+        f"[{PROG}] wrote {out_dir / DETECTION_FILE} and {out_dir / TRACKING_FILE} "
+        f"({merged['samples']} samples, {len(merged['scenes'])} scenes)"
+    )
     return 0
 
 

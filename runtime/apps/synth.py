@@ -26,17 +26,29 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="sparse4d-synth", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="sparse4d-synth",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     p.add_argument("--out", required=True, type=Path, help="dataset root (the nuScenes dataroot)")
     p.add_argument("--scenes", type=int, default=6, help="number of scenes")
     p.add_argument("--frames-per-scene", type=int, default=10, help="keyframes per scene (2 Hz)")
     p.add_argument("--seed", type=int, default=0, help="seed of the whole dataset (scene i draws from (seed, i))")
-    p.add_argument("--val-scenes", type=int, default=None,
-                   help="the last V scenes form the val split (default: a fifth, at least 1 of 2 or more)")
+    p.add_argument(
+        "--val-scenes",
+        type=int,
+        default=None,
+        help="the last V scenes form the val split (default: a fifth, at least 1 of 2 or more)",
+    )
     p.add_argument("--version", default=VERSION, help="table folder name, v1.0-<name>")
-    p.add_argument("--image-size", type=_size, default=IMAGE_SIZE, metavar="HxW",
-                   help="camera image size; the rig's intrinsics are scaled to it")
+    p.add_argument(
+        "--image-size",
+        type=_size,
+        default=IMAGE_SIZE,
+        metavar="HxW",
+        help="camera image size; the rig's intrinsics are scaled to it",
+    )
     p.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY, help="JPEG quality, 1..100")
     p.add_argument("--jobs", type=int, default=1, help="scenes drawn in parallel processes (same output for any value)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -59,34 +71,53 @@ def _check_writable(out: Path) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    for name, value, low in (("--scenes", args.scenes, 1), ("--frames-per-scene", args.frames_per_scene, 1),
-                             ("--seed", args.seed, 0), ("--jobs", args.jobs, 1)):
+    for name, value, low in (
+        ("--scenes", args.scenes, 1),
+        ("--frames-per-scene", args.frames_per_scene, 1),
+        ("--seed", args.seed, 0),
+        ("--jobs", args.jobs, 1),
+    ):
         if value < low:
             print(f"sparse4d-synth: error: {name}: expected an int >= {low}, got {value}", file=sys.stderr)
             return 2
     if args.val_scenes is not None and not 0 <= args.val_scenes <= args.scenes:
-        print(f"sparse4d-synth: error: --val-scenes: expected an int in [0, {args.scenes}] (--scenes), "
-              f"got {args.val_scenes}", file=sys.stderr)
+        print(
+            f"sparse4d-synth: error: --val-scenes: expected an int in [0, {args.scenes}] (--scenes), "
+            f"got {args.val_scenes}",
+            file=sys.stderr,
+        )
         return 2
     reason = _check_writable(args.out)
     if reason is not None:
         print(f"sparse4d-synth: error: {reason}", file=sys.stderr)
         return 2
     try:
-        summary = write_dataset(args.out, args.scenes, args.frames_per_scene, seed=args.seed,
-                                val_scenes=args.val_scenes, version=args.version, image_size=args.image_size,
-                                jpeg_quality=args.jpeg_quality, progress=not args.quiet, jobs=args.jobs)
+        summary = write_dataset(
+            args.out,
+            args.scenes,
+            args.frames_per_scene,
+            seed=args.seed,
+            val_scenes=args.val_scenes,
+            version=args.version,
+            image_size=args.image_size,
+            jpeg_quality=args.jpeg_quality,
+            progress=not args.quiet,
+            jobs=args.jobs,
+        )
     except ValueError as e:
         print(f"sparse4d-synth: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
-        print(f"sparse4d-synth: error: --out: cannot write {e.filename or args.out} ({e.strerror or e})",
-              file=sys.stderr)
+        print(
+            f"sparse4d-synth: error: --out: cannot write {e.filename or args.out} ({e.strerror or e})", file=sys.stderr
+        )
         return 2
-    print(f"wrote {summary.version_dir}: {len(summary.train) + len(summary.val)} scenes "
-          f"({len(summary.train)} train, {len(summary.val)} val), {summary.num_samples} samples, "
-          f"{summary.num_annotations} annotations in {summary.seconds:.1f} s "
-          f"({summary.seconds_per_frame:.3f} s/frame)")
+    print(
+        f"wrote {summary.version_dir}: {len(summary.train) + len(summary.val)} scenes "
+        f"({len(summary.train)} train, {len(summary.val)} val), {summary.num_samples} samples, "
+        f"{summary.num_annotations} annotations in {summary.seconds:.1f} s "
+        f"({summary.seconds_per_frame:.3f} s/frame)"
+    )
     return 0
 
 

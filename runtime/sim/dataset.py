@@ -37,9 +37,10 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
@@ -52,19 +53,32 @@ from runtime.sim import lidar as lidar_sim
 from runtime.sim import world
 
 VERSION = "v1.0-synth"
-KEYFRAME_DT = 0.5                  # s between keyframes (2 Hz)
-LIDAR_TURN_S = 0.05                # s per lidar turn (20 Hz); the cameras fire within one turn
-SCENE_SPACING_US = 3_600_000_000   # scene i starts i hours after world.T0
-OBJECTS_PER_SCENE = (16, 32)       # inclusive range of the seeded number of objects of a scene, for a
-                                   # stationary ego; it grows with the ego's path (the same density along it)
+KEYFRAME_DT = 0.5  # s between keyframes (2 Hz)
+LIDAR_TURN_S = 0.05  # s per lidar turn (20 Hz); the cameras fire within one turn
+SCENE_SPACING_US = 3_600_000_000  # scene i starts i hours after world.T0
+OBJECTS_PER_SCENE = (16, 32)  # inclusive range of the seeded number of objects of a scene, for a
+# stationary ego; it grows with the ego's path (the same density along it)
 MAX_OBJECTS = 64
-EGO_SPEED = (2.0, 11.0)            # m/s, range of the seeded ego speed of a scene ...
-EGO_STOPPED = 0.1                  # ... or, with this probability, a scene where the ego stands still
-IMAGE_SIZE = (900, 1600)           # source image (H, W) of the nuScenes cameras
+EGO_SPEED = (2.0, 11.0)  # m/s, range of the seeded ego speed of a scene ...
+EGO_STOPPED = 0.1  # ... or, with this probability, a scene where the ego stands still
+IMAGE_SIZE = (900, 1600)  # source image (H, W) of the nuScenes cameras
 JPEG_QUALITY = 90
 LIDAR_CHANNEL = "LIDAR_TOP"
-TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
-          "sample_annotation", "sample_data", "scene", "sensor", "visibility")
+TABLES = (
+    "attribute",
+    "calibrated_sensor",
+    "category",
+    "ego_pose",
+    "instance",
+    "log",
+    "map",
+    "sample",
+    "sample_annotation",
+    "sample_data",
+    "scene",
+    "sensor",
+    "visibility",
+)
 
 # nuScenes category of each detection class (the devkit maps it back to the class).
 CATEGORY_OF_CLASS = {
@@ -108,7 +122,7 @@ ATTRIBUTES = {
 }
 # (token, level, upper bound of the visible fraction of the bin).
 VISIBILITY = (("1", "v0-40", 0.4), ("2", "v40-60", 0.6), ("3", "v60-80", 0.8), ("4", "v80-100", 1.0))
-VISIBILITY_GRID = (-0.8, 0.0, 0.8)   # sample points per box axis, in units of the half size
+VISIBILITY_GRID = (-0.8, 0.0, 0.8)  # sample points per box axis, in units of the half size
 
 
 def synth_rig(image_size: tuple[int, int] = IMAGE_SIZE) -> Rig:
@@ -119,7 +133,7 @@ def synth_rig(image_size: tuple[int, int] = IMAGE_SIZE) -> Rig:
         k = cam.intrinsics.copy()
         k[0] *= image_size[1] / cam.image_size[1]
         k[1] *= image_size[0] / cam.image_size[0]
-        cams.append(Camera(cam.name, k, cam.cam2lidar, tuple(image_size)))
+        cams.append(Camera(cam.name, k, cam.cam2lidar, cast(tuple[int, int], tuple(image_size))))
     return Rig(cams, input_size=base.input_size, lidar2ego=base.lidar2ego)
 
 
@@ -131,7 +145,7 @@ def camera_offsets_us(rig: Rig) -> list[int]:
     """
     out = []
     for cam in rig.cameras:
-        axis = (rig.lidar2ego @ cam.cam2lidar)[:3, 2]           # optical axis in the ego frame
+        axis = (rig.lidar2ego @ cam.cam2lidar)[:3, 2]  # optical axis in the ego frame
         psi = math.atan2(axis[1], axis[0])
         out.append(round(((-psi) % (2 * math.pi)) / (2 * math.pi) * LIDAR_TURN_S * 1e6))
     return out
@@ -145,9 +159,11 @@ def visibility_token(fraction: float) -> str:
     return VISIBILITY[-1][0]
 
 
-def visible_fraction(objects: tuple[np.ndarray, np.ndarray, np.ndarray],
-                     occluders: tuple[np.ndarray, np.ndarray, np.ndarray],
-                     views: list[tuple[np.ndarray, np.ndarray, tuple[int, int]]]) -> np.ndarray:
+def visible_fraction(
+    objects: tuple[np.ndarray, np.ndarray, np.ndarray],
+    occluders: tuple[np.ndarray, np.ndarray, np.ndarray],
+    views: list[tuple[np.ndarray, np.ndarray, tuple[int, int]]],
+) -> np.ndarray:
     """[M] fraction of each object box the cameras see.
 
     objects: (centres [M, 3], sizes [M, 3] (l, w, h), yaws [M]) global; occluders: boxes that
@@ -161,9 +177,9 @@ def visible_fraction(objects: tuple[np.ndarray, np.ndarray, np.ndarray],
     if m == 0:
         return np.zeros(0)
     g = np.array(VISIBILITY_GRID)
-    unit = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)        # [S, 3]
-    local = unit[None] * (sizes[:, None] / 2)                                             # [M, S, 3]
-    pts = Boxes3D.from_parts(centres, sizes, yaws).local_to_frame(local)                  # [M, S, 3]
+    unit = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)  # [S, 3]
+    local = unit[None] * (sizes[:, None] / 2)  # [M, S, 3]
+    pts = Boxes3D.from_parts(centres, sizes, yaws).local_to_frame(local)  # [M, S, 3]
     flat = pts.reshape(-1, 3)
     owner = np.repeat(np.arange(m), len(unit))
     all_boxes = tuple(np.concatenate([a, b]) for a, b in zip(objects, occluders))
@@ -177,7 +193,9 @@ def visible_fraction(objects: tuple[np.ndarray, np.ndarray, np.ndarray],
         if not in_view.any():
             continue
         idx = np.flatnonzero(in_view)
-        _, _, hit = lidar_sim.ray_box_entry(centre, flat[idx] - centre, *all_boxes, max_t=1.0)
+        _, _, hit = lidar_sim.ray_box_entry(
+            centre, flat[idx] - centre, all_boxes[0], all_boxes[1], all_boxes[2], max_t=1.0
+        )
         seen[idx[(hit < 0) | (hit == owner[idx])]] = True
     return seen.reshape(m, -1).mean(axis=1)
 
@@ -194,6 +212,7 @@ def scene_of(seed: int, index: int, num_frames: int) -> world.SyntheticScene:
 
 
 # --- records -------------------------------------------------------------------------------
+
 
 def _quaternion(r: np.ndarray) -> list[float]:
     return [float(x) for x in _rotation_to_quaternion(np.asarray(r, dtype=np.float64))]
@@ -250,21 +269,35 @@ def _static_tables(w: _Writer, rig: Rig) -> dict[str, str]:
     """sensor, category, attribute and visibility; returns the sensor token of each channel."""
     sensors = {}
     for channel, modality in [(c.name, "camera") for c in rig.cameras] + [(LIDAR_CHANNEL, "lidar")]:
-        sensors[channel] = w.add("sensor", {"token": w.token("sensor", channel), "channel": channel,
-                                            "modality": modality})["token"]
+        sensors[channel] = w.add(
+            "sensor", {"token": w.token("sensor", channel), "channel": channel, "modality": modality}
+        )["token"]
     for name, description in CATEGORIES.items():
         w.add("category", {"token": w.token("category", name), "name": name, "description": description})
     for name, description in ATTRIBUTES.items():
         w.add("attribute", {"token": w.token("attribute", name), "name": name, "description": description})
     for token, level, upper in VISIBILITY:
         low = {"1": 0, "2": 40, "3": 60, "4": 80}[token]
-        w.add("visibility", {"token": token, "level": level,
-                             "description": f"visibility of the whole object is between {low} and {int(upper * 100)} %"})
+        w.add(
+            "visibility",
+            {
+                "token": token,
+                "level": level,
+                "description": f"visibility of the whole object is between {low} and {int(upper * 100)} %",
+            },
+        )
     return sensors
 
 
-def _write_scene(w: _Writer, rig: Rig, sensors: dict[str, str], index: int, num_frames: int,
-                 jpeg_quality: int, on_frame: Callable[[], None]) -> tuple[str, int]:
+def _write_scene(
+    w: _Writer,
+    rig: Rig,
+    sensors: dict[str, str],
+    index: int,
+    num_frames: int,
+    jpeg_quality: int,
+    on_frame: Callable[[], None],
+) -> tuple[str, int]:
     """Draw scene `index` and append its records; returns (scene name, number of annotations)."""
     name = f"synth-{index:04d}"
     log_name = f"synth-s{w.seed}-{index:04d}"
@@ -275,25 +308,47 @@ def _write_scene(w: _Writer, rig: Rig, sensors: dict[str, str], index: int, num_
     offsets = camera_offsets_us(rig)
     buildings = world.building_boxes(scene)
 
-    log = w.add("log", {"token": w.token("log", index), "logfile": log_name, "vehicle": "synth-ego",
-                        "date_captured": "2018-08-01", "location": "synth-street"})
+    log = w.add(
+        "log",
+        {
+            "token": w.token("log", index),
+            "logfile": log_name,
+            "vehicle": "synth-ego",
+            "date_captured": "2018-08-01",
+            "location": "synth-street",
+        },
+    )
     calib = {}
     for cam in rig.cameras:
         cam2ego = rig.lidar2ego @ cam.cam2lidar
-        calib[cam.name] = w.add("calibrated_sensor", {
-            "token": w.token("calibrated_sensor", index, cam.name), "sensor_token": sensors[cam.name],
-            "translation": _floats(cam2ego[:3, 3]), "rotation": _quaternion(cam2ego[:3, :3]),
-            "camera_intrinsic": cam.intrinsics.tolist()})["token"]
-    calib[LIDAR_CHANNEL] = w.add("calibrated_sensor", {
-        "token": w.token("calibrated_sensor", index, LIDAR_CHANNEL), "sensor_token": sensors[LIDAR_CHANNEL],
-        "translation": _floats(rig.lidar2ego[:3, 3]), "rotation": _quaternion(rig.lidar2ego[:3, :3]),
-        "camera_intrinsic": []})["token"]
+        calib[cam.name] = w.add(
+            "calibrated_sensor",
+            {
+                "token": w.token("calibrated_sensor", index, cam.name),
+                "sensor_token": sensors[cam.name],
+                "translation": _floats(cam2ego[:3, 3]),
+                "rotation": _quaternion(cam2ego[:3, :3]),
+                "camera_intrinsic": cam.intrinsics.tolist(),
+            },
+        )["token"]
+    calib[LIDAR_CHANNEL] = w.add(
+        "calibrated_sensor",
+        {
+            "token": w.token("calibrated_sensor", index, LIDAR_CHANNEL),
+            "sensor_token": sensors[LIDAR_CHANNEL],
+            "translation": _floats(rig.lidar2ego[:3, 3]),
+            "rotation": _quaternion(rig.lidar2ego[:3, :3]),
+            "camera_intrinsic": [],
+        },
+    )["token"]
     categories = {c: w.token("category", CATEGORY_OF_CLASS[c]) for c in CLASS_NAMES}
-    instances = [w.add("instance", {"token": w.token("instance", index, i),
-                                    "category_token": categories[CLASS_NAMES[o.label]]})
-                 for i, o in enumerate(scene.objects)]
+    instances = [
+        w.add("instance", {"token": w.token("instance", index, i), "category_token": categories[CLASS_NAMES[o.label]]})
+        for i, o in enumerate(scene.objects)
+    ]
     scene_token = w.token("scene", index)
-    samples, data = [], {ch: [] for ch in [c.name for c in rig.cameras] + [LIDAR_CHANNEL]}
+    samples = []
+    data: dict[str, list[dict]] = {ch: [] for ch in [c.name for c in rig.cameras] + [LIDAR_CHANNEL]}
     annotations: list[list[dict]] = [[] for _ in scene.objects]
     for f in range(num_frames):
         t_us = start_us + round(times_s[f] * 1e6)
@@ -302,14 +357,32 @@ def _write_scene(w: _Writer, rig: Rig, sensors: dict[str, str], index: int, num_
         samples.append(sample)
 
         def sample_data(channel, ts_us, ego2global, filename, fileformat, size, f=f, sample=sample):
-            pose = w.add("ego_pose", {"token": w.token("ego_pose", index, f, channel), "timestamp": ts_us,
-                                      "rotation": _quaternion(ego2global[:3, :3]),
-                                      "translation": _floats(ego2global[:3, 3])})
-            data[channel].append(w.add("sample_data", {
-                "token": w.token("sample_data", index, f, channel), "sample_token": sample["token"],
-                "ego_pose_token": pose["token"], "calibrated_sensor_token": calib[channel], "timestamp": ts_us,
-                "fileformat": fileformat, "is_key_frame": True, "height": size[0], "width": size[1],
-                "filename": filename}))
+            pose = w.add(
+                "ego_pose",
+                {
+                    "token": w.token("ego_pose", index, f, channel),
+                    "timestamp": ts_us,
+                    "rotation": _quaternion(ego2global[:3, :3]),
+                    "translation": _floats(ego2global[:3, 3]),
+                },
+            )
+            data[channel].append(
+                w.add(
+                    "sample_data",
+                    {
+                        "token": w.token("sample_data", index, f, channel),
+                        "sample_token": sample["token"],
+                        "ego_pose_token": pose["token"],
+                        "calibrated_sensor_token": calib[channel],
+                        "timestamp": ts_us,
+                        "fileformat": fileformat,
+                        "is_key_frame": True,
+                        "height": size[0],
+                        "width": size[1],
+                        "filename": filename,
+                    },
+                )
+            )
 
         # Cameras, each at its own firing time.
         cam_times = [t + off / 1e6 for off in offsets]
@@ -340,14 +413,23 @@ def _write_scene(w: _Writer, rig: Rig, sensors: dict[str, str], index: int, num_
         fraction = visible_fraction(boxes, tuple(b[near] for b in buildings), views)
         for i, obj in enumerate(scene.objects):
             attr = attribute_name(CLASS_NAMES[obj.label], obj.speed)
-            annotations[i].append(w.add("sample_annotation", {
-                "token": w.token("sample_annotation", index, f, i), "sample_token": sample["token"],
-                "instance_token": instances[i]["token"], "visibility_token": visibility_token(float(fraction[i])),
-                "attribute_tokens": [w.token("attribute", attr)] if attr else [],
-                "translation": _floats(boxes[0][i]),
-                "size": [float(obj.size_lwh[1]), float(obj.size_lwh[0]), float(obj.size_lwh[2])],
-                "rotation": _yaw_quaternion(obj.yaw),
-                "num_lidar_pts": int(counts[i]), "num_radar_pts": 0}))
+            annotations[i].append(
+                w.add(
+                    "sample_annotation",
+                    {
+                        "token": w.token("sample_annotation", index, f, i),
+                        "sample_token": sample["token"],
+                        "instance_token": instances[i]["token"],
+                        "visibility_token": visibility_token(float(fraction[i])),
+                        "attribute_tokens": [w.token("attribute", attr)] if attr else [],
+                        "translation": _floats(boxes[0][i]),
+                        "size": [float(obj.size_lwh[1]), float(obj.size_lwh[0]), float(obj.size_lwh[2])],
+                        "rotation": _yaw_quaternion(obj.yaw),
+                        "num_lidar_pts": int(counts[i]),
+                        "num_radar_pts": 0,
+                    },
+                )
+            )
         on_frame()
 
     _link(samples)
@@ -355,20 +437,37 @@ def _write_scene(w: _Writer, rig: Rig, sensors: dict[str, str], index: int, num_
         _link(channel_records)
     for inst, anns in zip(instances, annotations):
         _link(anns)
-        inst.update(nbr_annotations=len(anns), first_annotation_token=anns[0]["token"],
-                    last_annotation_token=anns[-1]["token"])
+        inst.update(
+            nbr_annotations=len(anns), first_annotation_token=anns[0]["token"], last_annotation_token=anns[-1]["token"]
+        )
     sun = math.degrees(math.asin(scene.light[2]))
-    w.add("scene", {"token": scene_token, "log_token": log["token"], "nbr_samples": len(samples),
-                    "first_sample_token": samples[0]["token"], "last_sample_token": samples[-1]["token"],
-                    "name": name,
-                    "description": f"synthetic street, seed ({w.seed}, {index}), {num_objects} objects, "
-                                   f"ego at {scene.ego_speed:.1f} m/s, sun {sun:.0f} deg high, "
-                                   f"exposure {scene.exposure:.2f}"})
+    w.add(
+        "scene",
+        {
+            "token": scene_token,
+            "log_token": log["token"],
+            "nbr_samples": len(samples),
+            "first_sample_token": samples[0]["token"],
+            "last_sample_token": samples[-1]["token"],
+            "name": name,
+            "description": f"synthetic street, seed ({w.seed}, {index}), {num_objects} objects, "
+            f"ego at {scene.ego_speed:.1f} m/s, sun {sun:.0f} deg high, "
+            f"exposure {scene.exposure:.2f}",
+        },
+    )
     return name, sum(len(a) for a in annotations)
 
 
-def _scene_job(root: Path, seed: int, rig: Rig, sensors: dict[str, str], index: int, num_frames: int,
-               jpeg_quality: int, on_frame: Callable[[], None] = lambda: None) -> tuple[str, int, dict[str, list[dict]]]:
+def _scene_job(
+    root: Path,
+    seed: int,
+    rig: Rig,
+    sensors: dict[str, str],
+    index: int,
+    num_frames: int,
+    jpeg_quality: int,
+    on_frame: Callable[[], None] = lambda: None,
+) -> tuple[str, int, dict[str, list[dict]]]:
     """Scene `index` drawn into a writer of its own: (name, annotations, its records per table)."""
     w = _Writer(root, seed)
     name, n = _write_scene(w, rig, sensors, index, num_frames, jpeg_quality, on_frame)
@@ -395,12 +494,22 @@ def _progress(total: int):
         if state["n"] == total or state["n"] % max(1, total // 10) == 0:
             dt = time.perf_counter() - state["t0"]
             print(f"sparse4d-synth: {state['n']}/{total} frames, {dt / state['n']:.2f} s/frame", file=sys.stderr)
+
     return tick, lambda: None
 
 
-def write_dataset(out_dir, scenes: int, frames_per_scene: int, seed: int = 0, val_scenes: int | None = None,
-                  version: str = VERSION, image_size: tuple[int, int] = IMAGE_SIZE,
-                  jpeg_quality: int = JPEG_QUALITY, progress: bool = True, jobs: int = 1) -> Summary:
+def write_dataset(
+    out_dir,
+    scenes: int,
+    frames_per_scene: int,
+    seed: int = 0,
+    val_scenes: int | None = None,
+    version: str = VERSION,
+    image_size: tuple[int, int] = IMAGE_SIZE,
+    jpeg_quality: int = JPEG_QUALITY,
+    progress: bool = True,
+    jobs: int = 1,
+) -> Summary:
     """Write `scenes` scenes of `frames_per_scene` keyframes as a nuScenes-layout dataset under out_dir.
 
     val_scenes: the last that many scenes are the val split (default: a fifth, at least 1 when
@@ -413,8 +522,10 @@ def write_dataset(out_dir, scenes: int, frames_per_scene: int, seed: int = 0, va
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ValueError(f"{field_name}: expected an int >= {low}, got {value!r}")
     if frames_per_scene * KEYFRAME_DT * 1e6 >= SCENE_SPACING_US:
-        raise ValueError(f"frames_per_scene: expected < {round(SCENE_SPACING_US / 1e6 / KEYFRAME_DT)} "
-                         f"(scenes start {SCENE_SPACING_US / 3.6e9:g} h apart), got {frames_per_scene}")
+        raise ValueError(
+            f"frames_per_scene: expected < {round(SCENE_SPACING_US / 1e6 / KEYFRAME_DT)} "
+            f"(scenes start {SCENE_SPACING_US / 3.6e9:g} h apart), got {frames_per_scene}"
+        )
     if val_scenes is None:
         val_scenes = max(1, round(scenes / 5)) if scenes >= 2 else 0
     if isinstance(val_scenes, bool) or not isinstance(val_scenes, (int, np.integer)) or not 0 <= val_scenes <= scenes:
@@ -425,7 +536,7 @@ def write_dataset(out_dir, scenes: int, frames_per_scene: int, seed: int = 0, va
         raise ValueError(f"jobs: expected an int >= 1, got {jobs!r}")
     if not (isinstance(jpeg_quality, int) and 1 <= jpeg_quality <= 100):
         raise ValueError(f"jpeg_quality: expected an int in [1, 100], got {jpeg_quality!r}")
-    rig = synth_rig(tuple(image_size))
+    rig = synth_rig(cast(tuple[int, int], tuple(image_size)))
     root = Path(out_dir)
     version_dir = root / version
     for d in [version_dir] + [root / "samples" / ch for ch in rig.names + [LIDAR_CHANNEL]]:
@@ -438,13 +549,14 @@ def write_dataset(out_dir, scenes: int, frames_per_scene: int, seed: int = 0, va
     work = [(root, int(seed), rig, sensors, i, frames_per_scene, jpeg_quality) for i in range(scenes)]
     pool = None
     try:
+        results: Iterator[tuple[str, int, dict[str, list[dict]]]]
         if jobs == 1:
             results = (_scene_job(*job, on_frame=tick) for job in work)
         else:
             import multiprocessing
 
             pool = multiprocessing.get_context("spawn").Pool(min(jobs, scenes))
-            results = pool.imap(_scene_star, work)   # in scene order, whatever finishes first
+            results = pool.imap(_scene_star, work)  # in scene order, whatever finishes first
         for name, n, tables in results:
             for table, records in tables.items():
                 w.tables[table].extend(records)
@@ -460,11 +572,19 @@ def write_dataset(out_dir, scenes: int, frames_per_scene: int, seed: int = 0, va
         if pool is not None:
             pool.terminate()
         close()
-    w.add("map", {"token": w.token("map", "synth-street"), "log_tokens": [r["token"] for r in w.tables["log"]],
-                  "category": "semantic_prior", "filename": ""})
+    w.add(
+        "map",
+        {
+            "token": w.token("map", "synth-street"),
+            "log_tokens": [r["token"] for r in w.tables["log"]],
+            "category": "semantic_prior",
+            "filename": "",
+        },
+    )
     for table, records in w.tables.items():
         write_text_atomic(version_dir / f"{table}.json", json.dumps(records, indent=1) + "\n")
-    split = {"train": names[: scenes - val_scenes], "val": names[scenes - val_scenes:]}
+    split = {"train": names[: scenes - val_scenes], "val": names[scenes - val_scenes :]}
     write_text_atomic(version_dir / "splits.json", json.dumps(split, indent=1) + "\n")
-    return Summary(version_dir, split["train"], split["val"], len(w.tables["sample"]), num_annotations,
-                   time.perf_counter() - t0)
+    return Summary(
+        version_dir, split["train"], split["val"], len(w.tables["sample"]), num_annotations, time.perf_counter() - t0
+    )

@@ -22,10 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 BEAMS = 32
-ELEVATION_DEG = (-30.67, 10.67)    # lowest and highest beam, degrees above the lidar's horizontal
-AZIMUTH_STEPS = 1080               # rays per turn (1/3 degree)
-MAX_RANGE = 70.0                   # m
-INSIDE_M = 0.01                    # m a box return is moved inside the surface it hit
+ELEVATION_DEG = (-30.67, 10.67)  # lowest and highest beam, degrees above the lidar's horizontal
+AZIMUTH_STEPS = 1080  # rays per turn (1/3 degree)
+MAX_RANGE = 70.0  # m
+INSIDE_M = 0.01  # m a box return is moved inside the surface it hit
 # Intensity (0..255, as nuScenes stores it) of a return on each kind of surface.
 INTENSITY_GROUND, INTENSITY_BUILDING, INTENSITY_OBJECT = 12.0, 40.0, 90.0
 
@@ -34,14 +34,20 @@ def beam_directions() -> tuple[np.ndarray, np.ndarray]:
     """(unit directions [R, 3] in the lidar frame, ring [R] int) of one turn, R = BEAMS x AZIMUTH_STEPS."""
     elevation = np.radians(np.linspace(ELEVATION_DEG[0], ELEVATION_DEG[1], BEAMS))
     azimuth = np.arange(AZIMUTH_STEPS) * (2.0 * np.pi / AZIMUTH_STEPS)
-    el, az = np.meshgrid(elevation, azimuth, indexing="ij")           # [BEAMS, AZIMUTH_STEPS]
+    el, az = np.meshgrid(elevation, azimuth, indexing="ij")  # [BEAMS, AZIMUTH_STEPS]
     dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
     ring = np.broadcast_to(np.arange(BEAMS)[:, None], el.shape)
     return dirs.reshape(-1, 3), ring.reshape(-1).copy()
 
 
-def ray_box_entry(origins: np.ndarray, dirs: np.ndarray, centres: np.ndarray, sizes: np.ndarray,
-                  yaws: np.ndarray, max_t: float | np.ndarray = np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ray_box_entry(
+    origins: np.ndarray,
+    dirs: np.ndarray,
+    centres: np.ndarray,
+    sizes: np.ndarray,
+    yaws: np.ndarray,
+    max_t: float | np.ndarray = np.inf,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest box each ray enters: (t_enter [R], t_exit [R], box index [R], -1 for none).
 
     origins [R, 3] or [3], dirs [R, 3] (need not be unit: t is in units of |dir|); boxes:
@@ -64,7 +70,11 @@ def ray_box_entry(origins: np.ndarray, dirs: np.ndarray, centres: np.ndarray, si
             dx, dy = c * dirs[:, 0] + s * dirs[:, 1], -s * dirs[:, 0] + c * dirs[:, 1]
             t0 = np.full(r, -np.inf)
             t1 = np.full(r, np.inf)
-            for oa, da, half in ((ox, dx, sizes[b, 0] / 2), (oy, dy, sizes[b, 1] / 2), (o[:, 2], dirs[:, 2], sizes[b, 2] / 2)):
+            for oa, da, half in (
+                (ox, dx, sizes[b, 0] / 2),
+                (oy, dy, sizes[b, 1] / 2),
+                (o[:, 2], dirs[:, 2], sizes[b, 2] / 2),
+            ):
                 lo, hi = (-half - oa) / da, (half - oa) / da
                 t0 = np.fmax(t0, np.fmin(lo, hi))
                 t1 = np.fmin(t1, np.fmax(lo, hi))
@@ -90,8 +100,11 @@ class Sweep:
         return np.bincount(hit, minlength=num_boxes).astype(np.int64)
 
 
-def sweep(lidar2global: np.ndarray, objects: tuple[np.ndarray, np.ndarray, np.ndarray],
-          buildings: tuple[np.ndarray, np.ndarray, np.ndarray]) -> Sweep:
+def sweep(
+    lidar2global: np.ndarray,
+    objects: tuple[np.ndarray, np.ndarray, np.ndarray],
+    buildings: tuple[np.ndarray, np.ndarray, np.ndarray],
+) -> Sweep:
     """Cast one turn from the lidar at lidar2global [4, 4] (float64) into the world.
 
     objects, buildings: (centres [B, 3], sizes [B, 3], yaws [B]) global boxes, as
@@ -105,7 +118,7 @@ def sweep(lidar2global: np.ndarray, objects: tuple[np.ndarray, np.ndarray, np.nd
     with np.errstate(divide="ignore"):
         t_ground = np.where(dirs[:, 2] < 0, -origin[2] / dirs[:, 2], np.inf)
     t = np.minimum(t_ground, MAX_RANGE)
-    kind = np.where(t_ground <= MAX_RANGE, 0, -1)                # 0 ground, 1 building, 2 object, -1 none
+    kind = np.where(t_ground <= MAX_RANGE, 0, -1)  # 0 ground, 1 building, 2 object, -1 none
     box_index = np.full(len(dirs), -1, dtype=np.int64)
     # Each box is tested only against the rays in its azimuth sector (rays sorted by azimuth).
     azimuth = np.arctan2(dirs[:, 1], dirs[:, 0])
@@ -116,8 +129,9 @@ def sweep(lidar2global: np.ndarray, objects: tuple[np.ndarray, np.ndarray, np.nd
             rays = _sector(order, sorted_az, origin, centres[b], sizes[b], yaws[b])
             if len(rays) == 0:
                 continue
-            t_in, t_out, idx = ray_box_entry(origin, dirs[rays], centres[b:b + 1], sizes[b:b + 1], yaws[b:b + 1],
-                                             max_t=t[rays])
+            t_in, t_out, idx = ray_box_entry(
+                origin, dirs[rays], centres[b : b + 1], sizes[b : b + 1], yaws[b : b + 1], max_t=t[rays]
+            )
             hit = idx >= 0
             rays, t_in, t_out = rays[hit], t_in[hit], t_out[hit]
             t[rays] = t_in + np.minimum(INSIDE_M, 0.5 * (t_out - t_in))
@@ -129,14 +143,15 @@ def sweep(lidar2global: np.ndarray, objects: tuple[np.ndarray, np.ndarray, np.nd
     return Sweep(points=pts.astype(np.float32), box_index=box_index[keep])
 
 
-def _sector(order: np.ndarray, sorted_az: np.ndarray, origin: np.ndarray, centre: np.ndarray, size: np.ndarray,
-            yaw: float) -> np.ndarray:
+def _sector(
+    order: np.ndarray, sorted_az: np.ndarray, origin: np.ndarray, centre: np.ndarray, size: np.ndarray, yaw: float
+) -> np.ndarray:
     """Indices of the rays whose azimuth lies within the azimuth range of a box's corners (seen from origin)."""
     c, s = np.cos(yaw), np.sin(yaw)
     corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]]) * (size[:2] / 2)
     xy = corners @ np.array([[c, s], [-s, c]]) + centre[:2] - origin[:2]
     rel = centre[:2] - origin[:2]
-    if np.linalg.norm(rel) <= 0.5 * np.linalg.norm(size[:2]) + 1e-6:     # origin over the footprint: all rays
+    if np.linalg.norm(rel) <= 0.5 * np.linalg.norm(size[:2]) + 1e-6:  # origin over the footprint: all rays
         return order
     mid = np.arctan2(rel[1], rel[0])
     delta = np.remainder(np.arctan2(xy[:, 1], xy[:, 0]) - mid + np.pi, 2 * np.pi) - np.pi

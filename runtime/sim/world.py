@@ -65,6 +65,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import cast
 
 import cv2
 import numpy as np
@@ -76,35 +77,35 @@ from runtime.session import Frame
 
 # --- constants of the world -------------------------------------------------------------
 
-T0 = 1533151603.54759          # s, first timestamp (a nuScenes-like epoch time, float64)
-START_XY = (600.0, 1600.0)     # m, global, centre of the seed-jittered start position
-EGO_SPEED = 5.0                # m/s along the road
-EGO_WEAVE_M = 0.45             # m, amplitude of the in-lane weave
-EGO_WEAVE_PERIOD_S = 16.0      # s
-EGO_LWH = (4.6, 1.9, 1.7)      # m; the body centre is EGO_CENTRE_AHEAD in front of the ego origin
-EGO_CENTRE_AHEAD = 1.4         # m
-LANE_WIDTH = 3.5               # m
+T0 = 1533151603.54759  # s, first timestamp (a nuScenes-like epoch time, float64)
+START_XY = (600.0, 1600.0)  # m, global, centre of the seed-jittered start position
+EGO_SPEED = 5.0  # m/s along the road
+EGO_WEAVE_M = 0.45  # m, amplitude of the in-lane weave
+EGO_WEAVE_PERIOD_S = 16.0  # s
+EGO_LWH = (4.6, 1.9, 1.7)  # m; the body centre is EGO_CENTRE_AHEAD in front of the ego origin
+EGO_CENTRE_AHEAD = 1.4  # m
+LANE_WIDTH = 3.5  # m
 LANES = (-3.5, 0.0, 3.5, 7.0)  # l of the lane centres; the first two run along +s
-SHOULDER = ((-7.75, -5.25), (8.75, 11.25))   # l ranges of the parking shoulders (asphalt)
+SHOULDER = ((-7.75, -5.25), (8.75, 11.25))  # l ranges of the parking shoulders (asphalt)
 SIDEWALK = ((-11.25, -7.75), (11.25, 14.75))  # l ranges of the sidewalks
-BUILDING_SETBACK = (6.0, 14.0) # m of grass verge between a sidewalk and the buildings
-CROSSWALK_EVERY = 150.0        # m, zebra crossings at s = CROSSWALK_FIRST + k · CROSSWALK_EVERY
-CROSSWALK_FIRST = 55.0         # m
+BUILDING_SETBACK = (6.0, 14.0)  # m of grass verge between a sidewalk and the buildings
+CROSSWALK_EVERY = 150.0  # m, zebra crossings at s = CROSSWALK_FIRST + k · CROSSWALK_EVERY
+CROSSWALK_FIRST = 55.0  # m
 
-NEAR = 0.1                     # m, near clipping plane in front of each camera
-FRUSTUM_MARGIN = 8.0           # px the clip frustum extends beyond each image border
-SUBPIXEL_SHIFT = 4             # cv2 fixed-point bits for polygon and line vertices
-SHADE_MIN = 0.55               # Lambert factor of a face turned away from the light
-OUTLINE_SHADE = 0.6            # outline colour = face colour times this
+NEAR = 0.1  # m, near clipping plane in front of each camera
+FRUSTUM_MARGIN = 8.0  # px the clip frustum extends beyond each image border
+SUBPIXEL_SHIFT = 4  # cv2 fixed-point bits for polygon and line vertices
+SHADE_MIN = 0.55  # Lambert factor of a face turned away from the light
+OUTLINE_SHADE = 0.6  # outline colour = face colour times this
 LIGHT = np.array([-0.45, 0.35, 0.82]) / np.linalg.norm([-0.45, 0.35, 0.82])  # towards the sun, road frame (s, l, z)
-SUN_ELEVATION_DEG = (25.0, 70.0)   # range of the seeded sun elevation of a scene
-EXPOSURE = (0.7, 1.0)              # range of the seeded exposure of a scene (every pixel is scaled by it)
+SUN_ELEVATION_DEG = (25.0, 70.0)  # range of the seeded sun elevation of a scene
+EXPOSURE = (0.7, 1.0)  # range of the seeded exposure of a scene (every pixel is scaled by it)
 
 # BGR colours of the scenery.
 SKY_HORIZON = np.array([236.0, 226.0, 214.0])
 SKY_ZENITH = np.array([196.0, 128.0, 70.0])
-HAZE = (172, 176, 170)         # below the horizon, beyond the drawn ground
-GROUND = (92, 128, 104)        # verge beyond the sidewalks
+HAZE = (172, 176, 170)  # below the horizon, beyond the drawn ground
+GROUND = (92, 128, 104)  # verge beyond the sidewalks
 GROUND_GRID = (126, 166, 138)
 ASPHALT = (72, 72, 76)
 SIDEWALK_BGR = (150, 154, 158)
@@ -115,8 +116,18 @@ SHADOW = (36, 36, 40)
 BUILDING_BGR = ((168, 184, 200), (150, 160, 178), (128, 140, 162), (182, 186, 184), (140, 150, 152), (110, 122, 146))
 WINDOW = (92, 70, 52)
 # Lit BGR colours the objects draw from (shared: two objects may have the same colour).
-PALETTE = ((40, 40, 200), (200, 60, 30), (30, 170, 230), (60, 175, 40), (160, 30, 160), (20, 110, 210),
-           (170, 150, 20), (90, 30, 160), (40, 200, 150), (210, 70, 170))
+PALETTE = (
+    (40, 40, 200),
+    (200, 60, 30),
+    (30, 170, 230),
+    (60, 175, 40),
+    (160, 30, 160),
+    (20, 110, 210),
+    (170, 150, 20),
+    (90, 30, 160),
+    (40, 200, 150),
+    (210, 70, 170),
+)
 
 # --- object classes -------------------------------------------------------------------
 
@@ -136,10 +147,18 @@ CLASS_LWH = {
 }
 # Relative frequency of each class among the objects after the first.
 CLASS_WEIGHT = {
-    "car": 0.34, "truck": 0.08, "construction_vehicle": 0.04, "bus": 0.05, "trailer": 0.03,
-    "barrier": 0.08, "motorcycle": 0.05, "bicycle": 0.06, "pedestrian": 0.19, "traffic_cone": 0.08,
+    "car": 0.34,
+    "truck": 0.08,
+    "construction_vehicle": 0.04,
+    "bus": 0.05,
+    "trailer": 0.03,
+    "barrier": 0.08,
+    "motorcycle": 0.05,
+    "bicycle": 0.06,
+    "pedestrian": 0.19,
+    "traffic_cone": 0.08,
 }
-MAX_RANGE = 40.0               # m from the ego's start within which objects are placed
+MAX_RANGE = 40.0  # m from the ego's start within which objects are placed
 
 
 @dataclass(frozen=True)
@@ -244,9 +263,13 @@ class SyntheticScene:
     road: Road
     objects: tuple[SyntheticObject, ...]
     buildings: tuple[Building, ...] = ()
-    light: tuple[float, float, float] = tuple(float(x) for x in LIGHT)   # unit vector towards the sun, road frame (s, l, z)
-    exposure: float = 1.0                                                  # every pixel of the views is scaled by it
-    ego_speed: float = EGO_SPEED                                           # m/s of the ego along the road
+    light: tuple[float, float, float] = (
+        float(LIGHT[0]),
+        float(LIGHT[1]),
+        float(LIGHT[2]),
+    )  # unit vector towards the sun, road frame (s, l, z)
+    exposure: float = 1.0  # every pixel of the views is scaled by it
+    ego_speed: float = EGO_SPEED  # m/s of the ego along the road
 
     def ego2global(self, t: float) -> np.ndarray:
         """[4, 4] float64 ego2global at t seconds after the first frame."""
@@ -254,6 +277,7 @@ class SyntheticScene:
 
 
 # --- ego motion ---------------------------------------------------------------------------
+
 
 def ego_road_pose(t: float, speed: float = EGO_SPEED) -> tuple[float, float, float]:
     """(s, l, heading relative to the road) of the ego origin at t seconds after the first frame.
@@ -287,6 +311,7 @@ def boxes_in_lidar(objects, t: float, lidar2global: np.ndarray) -> np.ndarray:
 
 # --- the scene ----------------------------------------------------------------------------
 
+
 def _propose(rng: np.random.Generator, name: str, s_range: tuple[float, float]):
     """(s, l, yaw relative to the road, speed) of a random placement of a `name` object."""
     s = rng.uniform(*s_range)
@@ -303,8 +328,8 @@ def _propose(rng: np.random.Generator, name: str, s_range: tuple[float, float]):
         return s, lane, 0.0 if lane < 0 else math.pi, rng.uniform(2.0, 5.0)
     if name == "pedestrian":
         walk = SIDEWALK[rng.integers(2)]
-        speed = 0.0 if rng.random() < 0.25 else rng.uniform(0.8, 1.6)
-        return s, rng.uniform(walk[0] + 0.6, walk[1] - 0.6), flip, speed
+        walk_speed = 0.0 if rng.random() < 0.25 else rng.uniform(0.8, 1.6)
+        return s, rng.uniform(walk[0] + 0.6, walk[1] - 0.6), flip, walk_speed
     if name in ("barrier", "traffic_cone"):
         return s, rng.uniform(shoulder[0] + 0.5, shoulder[1] - 0.5), flip + rng.uniform(-0.1, 0.1), 0.0
     # Parked vehicles: cars, trucks and motorcycles out of a lane, construction vehicles, trailers.
@@ -332,7 +357,7 @@ def _make_objects(rng: np.random.Generator, road: Road, num_objects: int, times:
     (of its origin, from the first to the last of `times`).
     """
     ego = np.array([ego_road_pose(t, ego_speed)[:2] for t in times]) + [EGO_CENTRE_AHEAD, 0.0]
-    placed = [(ego, _half_extent(EGO_LWH, 0.0) + [0.6, 0.3])]   # ego with a safety margin
+    placed = [(ego, _half_extent(EGO_LWH, 0.0) + [0.6, 0.3])]  # ego with a safety margin
     s_mid = 0.5 * (ego[0, 0] + ego[-1, 0]) - EGO_CENTRE_AHEAD
     half_path = 0.5 * (ego[-1, 0] - ego[0, 0])
     names = list(CLASS_WEIGHT)
@@ -341,29 +366,36 @@ def _make_objects(rng: np.random.Generator, road: Road, num_objects: int, times:
     objects = []
     for i in range(num_objects):
         for attempt in range(2000):
-            if i == 0:   # a lead car in the ego lane, never slower than the ego
+            if i == 0:  # a lead car in the ego lane, never slower than the ego
                 name, (s, l, rel, speed) = "car", (rng.uniform(12.0, 20.0), 0.0, 0.0, ego_speed + rng.uniform(0.0, 1.5))
             else:
-                reach = MAX_RANGE + 10.0 * (attempt // 200)   # widen if the street is crowded
+                reach = MAX_RANGE + 10.0 * (attempt // 200)  # widen if the street is crowded
                 name = others[i - 1] if i <= len(others) else names[rng.choice(len(names), p=weights / weights.sum())]
                 s, l, rel, speed = _propose(rng, name, (s_mid - half_path - reach, s_mid + half_path + reach))
                 if math.hypot(max(abs(s - s_mid) - half_path, 0.0), l) > reach:
                     continue
-            lwh = tuple(float(x) for x in np.asarray(CLASS_LWH[name]) * rng.uniform(0.92, 1.08))
+            lwh = cast(
+                tuple[float, float, float],
+                tuple(float(x) for x in np.asarray(CLASS_LWH[name]) * rng.uniform(0.92, 1.08)),
+            )
             centres, half = _footprints((s, l), rel, speed, lwh, times)
-            half = half + [0.5, 0.15]   # keep a little street between neighbours
-            if all(
-                (np.abs(centres - c) < half + h).all(axis=1).sum() == 0 for c, h in placed
-            ):
+            half = half + [0.5, 0.15]  # keep a little street between neighbours
+            if all((np.abs(centres - c) < half + h).all(axis=1).sum() == 0 for c, h in placed):
                 break
         else:
             raise RuntimeError(f"num_objects: could not place object {i} of {num_objects} without overlaps")
         placed.append((centres, half))
         xy = road.to_global(np.array([s, l]))[:2]
-        objects.append(SyntheticObject(
-            label=LABEL[name], size_lwh=lwh, color_bgr=PALETTE[rng.integers(len(PALETTE))],
-            start_xy=(float(xy[0]), float(xy[1])), yaw=float(road.heading + rel), speed=float(speed),
-        ))
+        objects.append(
+            SyntheticObject(
+                label=LABEL[name],
+                size_lwh=lwh,
+                color_bgr=PALETTE[rng.integers(len(PALETTE))],
+                start_xy=(float(xy[0]), float(xy[1])),
+                yaw=float(road.heading + rel),
+                speed=float(speed),
+            )
+        )
     return objects
 
 
@@ -383,17 +415,20 @@ def _make_buildings(rng: np.random.Generator, s_range: tuple[float, float]) -> l
 
 # --- clipping and drawing -----------------------------------------------------------------
 
+
 def _clip_planes(image_size: tuple[int, int]) -> np.ndarray:
     """[5, 3] planes p with p · (u·d, v·d, d) ≥ 0 inside: near plane and a frustum FRUSTUM_MARGIN larger."""
     h, w = image_size
     m = FRUSTUM_MARGIN
-    return np.array([
-        [0.0, 0.0, 1.0],          # d ≥ NEAR (the offset is applied in _clip)
-        [1.0, 0.0, m],            # u ≥ -m
-        [-1.0, 0.0, w + m],       # u ≤ w + m
-        [0.0, 1.0, m],            # v ≥ -m
-        [0.0, -1.0, h + m],       # v ≤ h + m
-    ])
+    return np.array(
+        [
+            [0.0, 0.0, 1.0],  # d ≥ NEAR (the offset is applied in _clip)
+            [1.0, 0.0, m],  # u ≥ -m
+            [-1.0, 0.0, w + m],  # u ≤ w + m
+            [0.0, 1.0, m],  # v ≥ -m
+            [0.0, -1.0, h + m],  # v ≤ h + m
+        ]
+    )
 
 
 _NEAR_OFFSET = np.array([-NEAR, 0.0, 0.0, 0.0, 0.0])
@@ -412,7 +447,7 @@ def _clip(poly: np.ndarray, planes: np.ndarray) -> np.ndarray | None:
         crosses = inside != (d_next >= 0)
         t = np.where(crosses, d / np.where(crosses, d - d_next, 1.0), 0.0)
         cut = poly + (nxt - poly) * t[:, None]
-        pts = np.stack([poly, cut], axis=1).reshape(-1, 3)     # vertex i, then edge i's crossing
+        pts = np.stack([poly, cut], axis=1).reshape(-1, 3)  # vertex i, then edge i's crossing
         keep = np.stack([inside, crosses], axis=1).reshape(-1)
         poly = pts[keep]
         if len(poly) < 3:
@@ -429,7 +464,7 @@ class _View:
     """One camera's canvas and its projection of global points: h = P · (x, y, z, 1) = (u·d, v·d, d)."""
 
     def __init__(self, image_size: tuple[int, int], global2img: np.ndarray, cam_centre: np.ndarray, fy: float):
-        self.image = np.empty((image_size[0], image_size[1], 3), np.uint8)
+        self.image: np.ndarray = np.empty((image_size[0], image_size[1], 3), np.uint8)
         self.fy = fy
         self.p = global2img[:3]
         self.planes = _clip_planes(image_size)
@@ -445,7 +480,7 @@ class _View:
         if len(polys) == 0:
             return
         h = self.project(polys)
-        d = h @ self.planes.T + _NEAR_OFFSET                     # [N, V, 5]
+        d = h @ self.planes.T + _NEAR_OFFSET  # [N, V, 5]
         inside = (d >= 0).all(axis=(1, 2))
         outside = (d < 0).all(axis=1).any(axis=1)
         single = not isinstance(colors, (list, np.ndarray))
@@ -461,8 +496,15 @@ class _View:
         for i in range(len(h)):
             poly = _clip(h[i], self.planes)
             if poly is not None:
-                cv2.polylines(self.image, [_fixed_point(poly)], True, tuple(int(c) for c in colors[i]),
-                              thickness, cv2.LINE_AA, SUBPIXEL_SHIFT)
+                cv2.polylines(
+                    self.image,
+                    [_fixed_point(poly)],
+                    True,
+                    tuple(int(c) for c in colors[i]),
+                    thickness,
+                    cv2.LINE_AA,
+                    SUBPIXEL_SHIFT,
+                )
 
     def lines(self, a: np.ndarray, b: np.ndarray, color, thickness: int = 1) -> None:
         """Segments from a [N, 3] to b [N, 3] (global), clipped to the frustum, in one colour."""
@@ -476,20 +518,27 @@ class _View:
             ha = np.where((da < 0)[:, None], cut, ha)
             hb = np.where((db < 0)[:, None], cut, hb)
         for pa, pb in zip(_fixed_point(ha[keep]), _fixed_point(hb[keep])):
-            cv2.line(self.image, tuple(int(x) for x in pa), tuple(int(x) for x in pb), color, thickness,
-                     cv2.LINE_AA, SUBPIXEL_SHIFT)
+            cv2.line(
+                self.image,
+                tuple(int(x) for x in pa),
+                tuple(int(x) for x in pb),
+                color,
+                thickness,
+                cv2.LINE_AA,
+                SUBPIXEL_SHIFT,
+            )
 
     def sky(self) -> None:
         """Sky gradient above the ground plane's vanishing line (taken at the centre column), haze below."""
         h, w = self.image.shape[:2]
-        line = np.cross(self.p[:, 0], self.p[:, 1])              # vanishing line of z = 0
+        line = np.cross(self.p[:, 0], self.p[:, 1])  # vanishing line of z = 0
         horizon = -(line[0] * w / 2 + line[2]) / line[1] if abs(line[1]) > 1e-9 * np.abs(line).max() else h / 2
         rows = np.arange(h, dtype=np.float64)
-        a = np.clip(np.arctan((horizon - rows) / self.fy) / 0.6, 0.0, 1.0) ** 0.7   # 0 at the horizon, 1 at 34°
+        a = np.clip(np.arctan((horizon - rows) / self.fy) / 0.6, 0.0, 1.0) ** 0.7  # 0 at the horizon, 1 at 34°
         col = SKY_HORIZON[None] * (1 - a[:, None]) + SKY_ZENITH[None] * a[:, None]
         col[rows >= horizon] = HAZE
         column = np.round(col).astype(np.uint8)[:, None, :]
-        self.image = cv2.resize(column, (w, h), interpolation=cv2.INTER_NEAREST)   # repeats the column, fast
+        self.image = cv2.resize(column, (w, h), interpolation=cv2.INTER_NEAREST)  # repeats the column, fast
 
 
 def _rect(road: Road, s0, s1, l0, l1, z: float = 0.0) -> np.ndarray:
@@ -507,16 +556,20 @@ def _draw_ground(view: _View, road: Road, s_ego: float) -> None:
     grid = 5.0
     ks = np.arange(math.floor((s_ego - 120) / grid), math.ceil((s_ego + 120) / grid) + 1) * grid
     kl = np.arange(-24, 25) * grid
-    a = np.concatenate([np.stack([ks, np.full_like(ks, -120.0)], 1),         # lines across the road,
-                        np.stack([np.full_like(kl, s_ego - 120), kl], 1)])  # then along it
-    b = np.concatenate([np.stack([ks, np.full_like(ks, 120.0)], 1),
-                        np.stack([np.full_like(kl, s_ego + 120), kl], 1)])
+    a = np.concatenate(
+        [
+            np.stack([ks, np.full_like(ks, -120.0)], 1),  # lines across the road,
+            np.stack([np.full_like(kl, s_ego - 120), kl], 1),
+        ]
+    )  # then along it
+    b = np.concatenate([np.stack([ks, np.full_like(ks, 120.0)], 1), np.stack([np.full_like(kl, s_ego + 120), kl], 1)])
     view.lines(road.to_global(a), road.to_global(b), GROUND_GRID, 1)
     view.fill(_rect(road, lo, hi, [SIDEWALK[0][0], SIDEWALK[1][0]], [SIDEWALK[0][1], SIDEWALK[1][1]]), SIDEWALK_BGR)
     view.fill(_rect(road, lo, hi, SHOULDER[0][0], SHOULDER[1][1]), ASPHALT)
     curb = 0.2
-    view.fill(_rect(road, lo, hi, [SHOULDER[0][0] - curb, SHOULDER[1][1]],
-                    [SHOULDER[0][0], SHOULDER[1][1] + curb]), CURB)
+    view.fill(
+        _rect(road, lo, hi, [SHOULDER[0][0] - curb, SHOULDER[1][1]], [SHOULDER[0][0], SHOULDER[1][1] + curb]), CURB
+    )
     ms, me = s_ego - near_far, s_ego + near_far
     half = 0.075
     edges = [LANES[0] - LANE_WIDTH / 2, LANES[3] + LANE_WIDTH / 2]
@@ -527,8 +580,9 @@ def _draw_ground(view: _View, road: Road, s_ego: float) -> None:
     starts = np.arange(math.floor(ms / (dash + gap)), math.ceil(me / (dash + gap))) * (dash + gap)
     for l in ((LANES[0] + LANES[1]) / 2, (LANES[2] + LANES[3]) / 2):
         view.fill(_rect(road, starts, starts + dash, l - half, l + half), WHITE)
-    k = np.arange(math.floor((ms - CROSSWALK_FIRST) / CROSSWALK_EVERY),
-                  math.ceil((me - CROSSWALK_FIRST) / CROSSWALK_EVERY) + 1)
+    k = np.arange(
+        math.floor((ms - CROSSWALK_FIRST) / CROSSWALK_EVERY), math.ceil((me - CROSSWALK_FIRST) / CROSSWALK_EVERY) + 1
+    )
     stripes = np.arange(edges[0] + 0.3, edges[1] - 0.3, 1.2)
     for s in CROSSWALK_FIRST + k * CROSSWALK_EVERY:
         view.fill(_rect(road, s, s + 4.0, stripes, stripes + 0.6), WHITE)
@@ -545,18 +599,25 @@ def _boxes_world(centres: np.ndarray, sizes: np.ndarray, yaws: np.ndarray):
     corners = Boxes3D.from_parts(centres, sizes, yaws).corners()
     c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
     n = _NORMALS[None]
-    normals = np.stack([c * n[..., 0] - s * n[..., 1], s * n[..., 0] + c * n[..., 1],
-                        np.broadcast_to(n[..., 2], (len(yaws), len(_NORMALS)))], axis=-1)
+    normals = np.stack(
+        [
+            c * n[..., 0] - s * n[..., 1],
+            s * n[..., 0] + c * n[..., 1],
+            np.broadcast_to(n[..., 2], (len(yaws), len(_NORMALS))),
+        ],
+        axis=-1,
+    )
     return corners, normals
 
 
-def _draw_boxes(view: _View, corners: np.ndarray, normals: np.ndarray, colors: np.ndarray, light: np.ndarray,
-                windows: bool = False) -> None:
+def _draw_boxes(
+    view: _View, corners: np.ndarray, normals: np.ndarray, colors: np.ndarray, light: np.ndarray, windows: bool = False
+) -> None:
     """Front faces of boxes far to near, flat-shaded (colour · Lambert), with darker outlines."""
-    faces = corners[:, _FACES]                                        # [B, 5, 4, 3]
+    faces = corners[:, _FACES]  # [B, 5, 4, 3]
     face_centres = faces.mean(axis=2)
     visible = np.einsum("bfk,bfk->bf", normals, view.centre - face_centres) > 0
-    shade = SHADE_MIN + (1 - SHADE_MIN) * np.clip(normals @ light, 0.0, None)   # [B, 5]
+    shade = SHADE_MIN + (1 - SHADE_MIN) * np.clip(normals @ light, 0.0, None)  # [B, 5]
     order = np.argsort(-np.linalg.norm(corners.mean(axis=1) - view.centre, axis=1), kind="stable")
     for b in order:
         f = np.flatnonzero(visible[b])
@@ -604,8 +665,7 @@ def building_boxes(scene: SyntheticScene) -> tuple[np.ndarray, np.ndarray, np.nd
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
     b_sl = np.array([b.sl for b in scene.buildings])
     b_size = np.array([b.size for b in scene.buildings], dtype=np.float64)
-    return (scene.road.to_global(b_sl, b_size[:, 2] / 2), b_size,
-            np.full(len(scene.buildings), scene.road.heading))
+    return (scene.road.to_global(b_sl, b_size[:, 2] / 2), b_size, np.full(len(scene.buildings), scene.road.heading))
 
 
 def render_views(rig: Rig, scene: SyntheticScene, lidar2global: np.ndarray, t) -> list[np.ndarray]:
@@ -636,14 +696,14 @@ def render_views(rig: Rig, scene: SyntheticScene, lidar2global: np.ndarray, t) -
         _draw_ground(view, road, s_ego)
         if objects:
             centres, _, yaws = object_boxes(objects, float(tk))
-            grown, _ = _boxes_world(centres, sizes + [0.3, 0.3, 0.0], yaws)   # shadows a little larger than the box
+            grown, _ = _boxes_world(centres, sizes + [0.3, 0.3, 0.0], yaws)  # shadows a little larger than the box
             view.fill(grown[:, :4] * [1.0, 1.0, 0.0] + [0.0, 0.0, 0.01], SHADOW)
         if scene.buildings:
             _draw_boxes(view, b_corners, b_normals, b_colors, light, windows=True)
         if objects:
             obj_corners, obj_normals = _boxes_world(centres, sizes, yaws)
             _draw_boxes(view, obj_corners, obj_normals, obj_colors, light)
-        image = view.image
+        image: np.ndarray = view.image
         if scene.exposure != 1.0:
             image = cv2.convertScaleAbs(image, alpha=float(scene.exposure))
         images.append(image)
@@ -651,6 +711,7 @@ def render_views(rig: Rig, scene: SyntheticScene, lidar2global: np.ndarray, t) -
 
 
 # --- the sequence -------------------------------------------------------------------------
+
 
 def make_scene(seed: int, num_objects: int, times: np.ndarray, ego_speed: float = EGO_SPEED) -> SyntheticScene:
     """The scene of a seed: the road (start pose), num_objects objects that never overlap
@@ -664,12 +725,14 @@ def make_scene(seed: int, num_objects: int, times: np.ndarray, ego_speed: float 
     buildings = tuple(_make_buildings(rng, (-250.0, 250.0 + ego_speed * float(np.max(times)))))
     azimuth, elevation = rng.uniform(-math.pi, math.pi), math.radians(rng.uniform(*SUN_ELEVATION_DEG))
     light = (math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation))
-    return SyntheticScene(road, objects, buildings, light=light, exposure=float(rng.uniform(*EXPOSURE)),
-                          ego_speed=float(ego_speed))
+    return SyntheticScene(
+        road, objects, buildings, light=light, exposure=float(rng.uniform(*EXPOSURE)), ego_speed=float(ego_speed)
+    )
 
 
-def iter_synthetic_sequence(rig: Rig, num_frames: int = 8, dt: float = 0.5, seed: int = 0,
-                            num_objects: int = 12) -> Iterator[SyntheticFrame]:
+def iter_synthetic_sequence(
+    rig: Rig, num_frames: int = 8, dt: float = 0.5, seed: int = 0, num_objects: int = 12
+) -> Iterator[SyntheticFrame]:
     """The frames of synthetic_sequence, drawn one at a time as they are consumed (long benchmark runs).
 
     The arguments are checked here, before the first frame is asked for.
@@ -702,8 +765,9 @@ def _frames(rig: Rig, scene: SyntheticScene, times: np.ndarray) -> Iterator[Synt
         )
 
 
-def synthetic_sequence(rig: Rig, num_frames: int = 8, dt: float = 0.5, seed: int = 0,
-                       num_objects: int = 12) -> list[SyntheticFrame]:
+def synthetic_sequence(
+    rig: Rig, num_frames: int = 8, dt: float = 0.5, seed: int = 0, num_objects: int = 12
+) -> list[SyntheticFrame]:
     """num_frames SyntheticFrames, dt seconds apart, drawn for every camera of `rig`.
 
     The same (rig, num_frames, dt, seed, num_objects) give bit-identical frames. The seed
