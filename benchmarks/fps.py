@@ -48,6 +48,7 @@ Exports come from the export cache (export.cache) under --cache-dir (default
 the seed, the deformable mode, the exporter versions and the export/ sources). The stage
 times are the Session's own (runtime.Result.timings); nothing wraps the Session.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -84,8 +85,12 @@ OURS = "ort-custom"
 EXPORT_OF = {"ort-custom": "custom", "ort-gridsample": "gridsample"}
 # Backend/precision contenders (issue 11; not in the default list): the custom-op export with its encoder on
 # another backend or precision (runtime.backends); the int8 one is the export's calibrated twin (export.precision).
-PRECISION_CONTENDERS = {"ov-fp32": ("openvino", "fp32"), "ov-bf16": ("openvino", "bf16"),
-                        "ort-int8": ("onnxruntime", "int8"), "ov-int8": ("openvino", "int8")}
+PRECISION_CONTENDERS = {
+    "ov-fp32": ("openvino", "fp32"),
+    "ov-bf16": ("openvino", "bf16"),
+    "ort-int8": ("onnxruntime", "int8"),
+    "ov-int8": ("openvino", "int8"),
+}
 EXPORT_OF.update({n: "custom" for n in PRECISION_CONTENDERS})
 ALL_CONTENDERS = CONTENDERS + tuple(PRECISION_CONTENDERS)
 # The per-frame stages (seconds), in report order; "frame" is Session.step end to end.
@@ -116,23 +121,51 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sparse4d-fps",
         description="Frames per second of Sparse4Dv3, stage by stage: torch eager, onnxruntime with the C++ "
-                    "custom op and onnxruntime with the pure-ONNX GridSample fallback, interleaved in one process.")
-    p.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="intra-op threads of torch and onnxruntime, the same for every contender "
-                        "(default: all logical CPUs)")
+        "custom op and onnxruntime with the pure-ONNX GridSample fallback, interleaved in one process.",
+    )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        metavar="N",
+        help="intra-op threads of torch and onnxruntime, the same for every contender (default: all logical CPUs)",
+    )
     p.add_argument("--frames", type=int, default=8, metavar="N", help="timed frames per contender (default 8)")
-    p.add_argument("--warmup", type=int, default=2, metavar="N",
-                   help="warm-up frames per contender, untimed (default 2: a first and a temporal frame)")
-    p.add_argument("--reset-every", type=int, default=4, metavar="N",
-                   help="reset the Sessions every N timed frames; those frames run the first-frame head (default 4)")
-    p.add_argument("--image-size", type=parse_size, default=(256, 704), metavar="HxW",
-                   help="network input size (default 256x704); sources stay 1600x900")
-    p.add_argument("--contenders", type=parse_contenders, default=CONTENDERS, metavar="LIST",
-                   help=f"comma list from {','.join(ALL_CONTENDERS)} (default {','.join(CONTENDERS)})")
+    p.add_argument(
+        "--warmup",
+        type=int,
+        default=2,
+        metavar="N",
+        help="warm-up frames per contender, untimed (default 2: a first and a temporal frame)",
+    )
+    p.add_argument(
+        "--reset-every",
+        type=int,
+        default=4,
+        metavar="N",
+        help="reset the Sessions every N timed frames; those frames run the first-frame head (default 4)",
+    )
+    p.add_argument(
+        "--image-size",
+        type=parse_size,
+        default=(256, 704),
+        metavar="HxW",
+        help="network input size (default 256x704); sources stay 1600x900",
+    )
+    p.add_argument(
+        "--contenders",
+        type=parse_contenders,
+        default=CONTENDERS,
+        metavar="LIST",
+        help=f"comma list from {','.join(ALL_CONTENDERS)} (default {','.join(CONTENDERS)})",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the untrained weights and the scene (default 0)")
-    p.add_argument("--cache-dir", metavar="DIR",
-                   help="root of the export cache (export.cache): each export in DIR/<key>, made again when stale "
-                        "(default ~/.cache/sparse4d-edge/models, shared with sparse4d-demo)")
+    p.add_argument(
+        "--cache-dir",
+        metavar="DIR",
+        help="root of the export cache (export.cache): each export in DIR/<key>, made again when stale "
+        "(default ~/.cache/sparse4d-edge/models, shared with sparse4d-demo)",
+    )
     p.add_argument("--json", metavar="OUT", help="write the results as JSON")
     p.add_argument("--plot", metavar="OUT.png", help="draw the stage breakdown (OpenCV)")
     p.add_argument("--dfa", action="store_true", help="also run the DeformableAggregation micro-benchmark")
@@ -141,6 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ------------------------------------------------------------------------------ stages
+
 
 def frame_stages(result) -> dict[str, float]:
     """{stage: seconds} of one Session.step from its runtime.Result.timings: the Session's own
@@ -155,6 +189,7 @@ def frame_stages(result) -> dict[str, float]:
 
 # ---------------------------------------------------------------------------- exports
 
+
 def ensure_exports(cfg, seed: int, variants, cache_root: Path, progress=print) -> dict:
     """{variant: {"dir", "cached", "key", ...}}: the export cache's model of (cfg, seed, variant)
     for each deformable variant, reused or exported now. Exports run in a child process, so that
@@ -165,8 +200,9 @@ def ensure_exports(cfg, seed: int, variants, cache_root: Path, progress=print) -
     for variant in variants:
         spec = ModelSpec.untrained(cfg, seed=seed, deformable=variant)
         t0 = time.perf_counter()
-        model_dir, exported = ensure_model_in_subprocess(spec, cache_root / spec.key, exported_by="sparse4d-fps",
-                                                         progress=progress)
+        model_dir, exported = ensure_model_in_subprocess(
+            spec, cache_root / spec.key, exported_by="sparse4d-fps", progress=progress
+        )
         out[variant] = {"dir": str(model_dir), "cached": not exported, "key": spec.key}
         if exported:
             out[variant]["export_process_s"] = time.perf_counter() - t0
@@ -174,6 +210,7 @@ def ensure_exports(cfg, seed: int, variants, cache_root: Path, progress=print) -
 
 
 # ----------------------------------------------------------------------------- frames
+
 
 def make_frames(rig, num_frames: int, seed: int, progress=print):
     """num_frames runtime.Frames 0.5 s apart: runtime.sim.world's street when the module is
@@ -183,6 +220,7 @@ def make_frames(rig, num_frames: int, seed: int, progress=print):
     t0 = time.perf_counter()
     try:
         from runtime.sim.world import synthetic_sequence
+
         have_world = True
     except ImportError:
         have_world = False
@@ -203,6 +241,7 @@ def make_frames(rig, num_frames: int, seed: int, progress=print):
 
 
 # -------------------------------------------------------------------------------- run
+
 
 def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
     """The engine of contender `name`."""
@@ -228,8 +267,21 @@ def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
 
 def _stage_samples(per_frame: list[dict]) -> dict[str, list[float]]:
     """The per-frame records -> samples of every reported stage, in frame order."""
-    s: dict[str, list[float]] = {k: [] for k in ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame",
-                         "frame_first", "frame_temporal", "host_share")}
+    s: dict[str, list[float]] = {
+        k: []
+        for k in (
+            "preprocess",
+            "encoder",
+            "head_first",
+            "head_temporal",
+            "host",
+            "glue",
+            "frame",
+            "frame_first",
+            "frame_temporal",
+            "host_share",
+        )
+    }
     for r in per_frame:
         for k in ("preprocess", "encoder", "host", "glue", "frame"):
             s[k].append(r.get(k, 0.0))
@@ -241,8 +293,17 @@ def _stage_samples(per_frame: list[dict]) -> dict[str, list[float]]:
     return s
 
 
-def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256, 704), contenders=CONTENDERS,
-        threads: int | None = None, seed: int = 0, cache_dir=None, progress=print) -> dict:
+def run(
+    frames: int = 8,
+    warmup: int = 2,
+    reset_every: int = 4,
+    image_size=(256, 704),
+    contenders=CONTENDERS,
+    threads: int | None = None,
+    seed: int = 0,
+    cache_dir=None,
+    progress=print,
+) -> dict:
     """The benchmark; returns the JSON-ready results."""
     import torch
 
@@ -284,10 +345,17 @@ def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256,
             kind = "first-frame head" if "head_first" in st else "temporal head"
             progress(f"[warm-up] {name}: frame {i + 1}/{warmup} ({kind}) {time.perf_counter() - t1:.1f} s")
         sessions[name].reset()
-        memory[name] = {"rss_before_mb": before, "rss_after_load_mb": loaded, "rss_after_warmup_mb": rss_mb(),
-                        "load_delta_mb": loaded - before, "warmup_delta_mb": rss_mb() - loaded,
-                        "rss_delta_mb": rss_mb() - before, "maxrss_before_mb": peak_before,
-                        "maxrss_after_warmup_mb": max_rss_mb(), "maxrss_delta_mb": max_rss_mb() - peak_before}
+        memory[name] = {
+            "rss_before_mb": before,
+            "rss_after_load_mb": loaded,
+            "rss_after_warmup_mb": rss_mb(),
+            "load_delta_mb": loaded - before,
+            "warmup_delta_mb": rss_mb() - loaded,
+            "rss_delta_mb": rss_mb() - before,
+            "maxrss_before_mb": peak_before,
+            "maxrss_after_warmup_mb": max_rss_mb(),
+            "maxrss_delta_mb": max_rss_mb() - peak_before,
+        }
 
     per_frame: dict[str, list[dict]] = {n: [] for n in names}
     progress(f"[timing] {frames} frames, contenders interleaved, reset every {reset_every}")
@@ -295,7 +363,7 @@ def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256,
     for j in range(frames):
         frame = sequence[warmup + j]
         first = j % reset_every == 0
-        order = names[j % len(names):] + names[:j % len(names)]
+        order = names[j % len(names) :] + names[: j % len(names)]
         line = []
         for name in order:
             if first:
@@ -303,8 +371,10 @@ def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256,
             result = sessions[name].step(frame)
             st = frame_stages(result)
             if ("head_first" in st) != first:
-                raise RuntimeError(f"{name}: frame {j} ran the {'temporal' if first else 'first-frame'} head, "
-                                   f"expected the {'first-frame' if first else 'temporal'} one")
+                raise RuntimeError(
+                    f"{name}: frame {j} ran the {'temporal' if first else 'first-frame'} head, "
+                    f"expected the {'first-frame' if first else 'temporal'} one"
+                )
             st["detections"] = len(result)
             per_frame[name].append(st)
             line.append(f"{name} {st['frame']:.2f} s")
@@ -321,8 +391,9 @@ def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256,
             "fps_all_frames": len(s["frame"]) / sum(s["frame"]),
             "host_share": float(np.median(s["host_share"])) if s["host_share"] else None,
             "memory": memory[name],
-            "per_frame": [{k: (round(v * 1e3, 4) if isinstance(v, float) else v) for k, v in r.items()}
-                          for r in per_frame[name]],
+            "per_frame": [
+                {k: (round(v * 1e3, 4) if isinstance(v, float) else v) for k, v in r.items()} for r in per_frame[name]
+            ],
         }
     speedups = {}
     if OURS in names:
@@ -336,10 +407,21 @@ def run(frames: int = 8, warmup: int = 2, reset_every: int = 4, image_size=(256,
     return {
         "benchmark": "fps",
         "environment": environment(threads),
-        "config": {"model": cfg.to_dict(), "image_size": list(cfg.image_size), "num_cams": cfg.num_cams,
-                   "source_image_size": list(SOURCE_SIZE), "frames_source": source, "seed": seed,
-                   "frames": frames, "warmup": warmup, "reset_every": reset_every, "threads": threads,
-                   "contenders": names, "tracking": "paper", "cache_dir": str(cache)},
+        "config": {
+            "model": cfg.to_dict(),
+            "image_size": list(cfg.image_size),
+            "num_cams": cfg.num_cams,
+            "source_image_size": list(SOURCE_SIZE),
+            "frames_source": source,
+            "seed": seed,
+            "frames": frames,
+            "warmup": warmup,
+            "reset_every": reset_every,
+            "threads": threads,
+            "contenders": names,
+            "tracking": "paper",
+            "cache_dir": str(cache),
+        },
         "exports": exports,
         "contenders": results,
         "speedups": speedups,
@@ -354,31 +436,56 @@ def make_targets(names, speedups: dict, results: dict) -> list[Target]:
     vs_torch = speedups.get(f"{OURS}_vs_torch", {})
     share = results.get(OURS, {}).get("host_share")
     return [
-        Target(f"temporal head, {OURS} vs torch", vs_torch.get("head_temporal", {}).get("paired_median"),
-               TEMPORAL_HEAD_TARGET, ">="),
-        Target(f"full frame (temporal, end to end), {OURS} vs torch",
-               vs_torch.get("frame_temporal", {}).get("paired_median"), FRAME_TARGET, ">="),
-        Target(f"host work (bank get + commit) share of the {OURS} frame",
-               None if share is None else 100 * share, 100 * HOST_SHARE_TARGET, "<=", "%"),
+        Target(
+            f"temporal head, {OURS} vs torch",
+            vs_torch.get("head_temporal", {}).get("paired_median"),
+            TEMPORAL_HEAD_TARGET,
+            ">=",
+        ),
+        Target(
+            f"full frame (temporal, end to end), {OURS} vs torch",
+            vs_torch.get("frame_temporal", {}).get("paired_median"),
+            FRAME_TARGET,
+            ">=",
+        ),
+        Target(
+            f"host work (bank get + commit) share of the {OURS} frame",
+            None if share is None else 100 * share,
+            100 * HOST_SHARE_TARGET,
+            "<=",
+            "%",
+        ),
     ]
 
 
 # ---------------------------------------------------------------------------- report
+
 
 def report(res: dict) -> str:
     """The human-readable tables of `run`'s results."""
     env, cfg = res["environment"], res["config"]
     names = cfg["contenders"]
     h, w = cfg["image_size"]
-    lines = [f"Sparse4Dv3 R50, {cfg['num_cams']} x {h}x{w} from {SOURCE_SIZE[1]}x{SOURCE_SIZE[0]} uint8 "
-             f"({cfg['frames_source']}), untrained weights seed {cfg['seed']}",
-             f"{env['cpu_model']}, {env['logical_cpus']} logical CPUs, {cfg['threads']} thread(s); "
-             f"{cfg['frames']} timed frames (+{cfg['warmup']} warm-up), reset every {cfg['reset_every']}", ""]
+    lines = [
+        f"Sparse4Dv3 R50, {cfg['num_cams']} x {h}x{w} from {SOURCE_SIZE[1]}x{SOURCE_SIZE[0]} uint8 "
+        f"({cfg['frames_source']}), untrained weights seed {cfg['seed']}",
+        f"{env['cpu_model']}, {env['logical_cpus']} logical CPUs, {cfg['threads']} thread(s); "
+        f"{cfg['frames']} timed frames (+{cfg['warmup']} warm-up), reset every {cfg['reset_every']}",
+        "",
+    ]
     pairs = [k for k in res["speedups"]]
     headers = ["stage, ms median / p90"] + names + [f"{OURS} speedup vs {k.split('_vs_')[1]}" for k in pairs]
     rows = []
-    for stage in ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame_first",
-                  "frame_temporal"):
+    for stage in (
+        "preprocess",
+        "encoder",
+        "head_first",
+        "head_temporal",
+        "host",
+        "glue",
+        "frame_first",
+        "frame_temporal",
+    ):
         n = res["contenders"][names[0]]["stages"][stage]["n"]
         row = [f"{STAGE_LABELS[stage]} (n={n})"]
         for name in names:
@@ -386,20 +493,43 @@ def report(res: dict) -> str:
             row.append(f"{ms(st['median_ms'])} / {ms(st['p90_ms'])}")
         row += [times(res["speedups"][k][stage]["paired_median"]) for k in pairs]
         rows.append(row)
-    row = ["FPS (temporal frames)"] + [f"{res['contenders'][n]['fps']:.3f}" if res["contenders"][n]["fps"] else "-"
-                                       for n in names]
+    row = ["FPS (temporal frames)"] + [
+        f"{res['contenders'][n]['fps']:.3f}" if res["contenders"][n]["fps"] else "-" for n in names
+    ]
     rows.append(row + [times(res["speedups"][k]["frame_temporal"]["paired_median"]) for k in pairs])
-    rows.append(["host share of the temporal frame"]
-                + [f"{100 * res['contenders'][n]['host_share']:.2f}%" if res["contenders"][n]["host_share"] is not None
-                   else "-" for n in names] + [""] * len(pairs))
+    rows.append(
+        ["host share of the temporal frame"]
+        + [
+            f"{100 * res['contenders'][n]['host_share']:.2f}%"
+            if res["contenders"][n]["host_share"] is not None
+            else "-"
+            for n in names
+        ]
+        + [""] * len(pairs)
+    )
     lines.append(table(headers, rows))
     lines.append(f"(speedup = t_other / t_{OURS}, the median of per-frame paired ratios)")
-    lines += ["", table(["memory, MiB", "load +RSS", "warm-up +RSS", "ru_maxrss +", "RSS after warm-up"],
-                        [[n, f"{m['load_delta_mb']:.0f}", f"{m['warmup_delta_mb']:.0f}", f"{m['maxrss_delta_mb']:.0f}",
-                          f"{m['rss_after_warmup_mb']:.0f}"]
-                         for n, m in ((n, res["contenders"][n]["memory"]) for n in names)]),
-              f"peak RSS of the process (ru_maxrss): {res['peak_rss_mb']:.0f} MiB", "",
-              contention_note(res["contention"], "the timed frames"), "", "targets:"]
+    lines += [
+        "",
+        table(
+            ["memory, MiB", "load +RSS", "warm-up +RSS", "ru_maxrss +", "RSS after warm-up"],
+            [
+                [
+                    n,
+                    f"{m['load_delta_mb']:.0f}",
+                    f"{m['warmup_delta_mb']:.0f}",
+                    f"{m['maxrss_delta_mb']:.0f}",
+                    f"{m['rss_after_warmup_mb']:.0f}",
+                ]
+                for n, m in ((n, res["contenders"][n]["memory"]) for n in names)
+            ],
+        ),
+        f"peak RSS of the process (ru_maxrss): {res['peak_rss_mb']:.0f} MiB",
+        "",
+        contention_note(res["contention"], "the timed frames"),
+        "",
+        "targets:",
+    ]
     lines += [Target(t["name"], t["value"], t["threshold"], t["op"], t["unit"]).line() for t in res["targets"]]
     return "\n".join(lines)
 
@@ -407,8 +537,13 @@ def report(res: dict) -> str:
 # ------------------------------------------------------------------------------ plot
 
 PLOT_STAGES = ("preprocess", "encoder", "head", "host", "glue")
-PLOT_COLORS = {"preprocess": (80, 175, 76), "encoder": (201, 137, 33), "head": (54, 67, 244),
-               "host": (7, 193, 255), "glue": (158, 158, 158)}   # BGR
+PLOT_COLORS = {
+    "preprocess": (80, 175, 76),
+    "encoder": (201, 137, 33),
+    "head": (54, 67, 244),
+    "host": (7, 193, 255),
+    "glue": (158, 158, 158),
+}  # BGR
 
 
 def draw_plot(res: dict, path) -> None:
@@ -423,19 +558,34 @@ def draw_plot(res: dict, path) -> None:
         for kind, head in (("temporal", "head_temporal"), ("first", "head_first")):
             if st[head]["n"] == 0:
                 continue
-            parts = {"preprocess": st["preprocess"]["median_ms"], "encoder": st["encoder"]["median_ms"],
-                     "head": st[head]["median_ms"], "host": st["host"]["median_ms"], "glue": st["glue"]["median_ms"]}
+            parts = {
+                "preprocess": st["preprocess"]["median_ms"],
+                "encoder": st["encoder"]["median_ms"],
+                "head": st[head]["median_ms"],
+                "host": st["host"]["median_ms"],
+                "glue": st["glue"]["median_ms"],
+            }
             bars.append((f"{name}, {kind}", parts, st[f"frame_{kind}"]["median_ms"]))
     width, left, right, top, bar_h, gap = 1400, 250, 170, 90, 34, 16
     height = top + len(bars) * (bar_h + gap) + 110
     img = np.full((height, width, 3), 255, np.uint8)
     font = cv2.FONT_HERSHEY_SIMPLEX
     cfg = res["config"]
-    title = (f"Sparse4Dv3 stage breakdown, median ms per frame ({cfg['num_cams']} x "
-             f"{cfg['image_size'][0]}x{cfg['image_size'][1]}, {cfg['threads']} threads, {cfg['frames']} frames)")
+    title = (
+        f"Sparse4Dv3 stage breakdown, median ms per frame ({cfg['num_cams']} x "
+        f"{cfg['image_size'][0]}x{cfg['image_size'][1]}, {cfg['threads']} threads, {cfg['frames']} frames)"
+    )
     cv2.putText(img, title, (20, 35), font, 0.7, (0, 0, 0), 2, cv2.LINE_AA)
-    cv2.putText(img, f"{res['environment']['cpu_model'][:60]}; bars: stage medians, right: the frame median",
-                (20, 62), font, 0.5, (90, 90, 90), 1, cv2.LINE_AA)
+    cv2.putText(
+        img,
+        f"{res['environment']['cpu_model'][:60]}; bars: stage medians, right: the frame median",
+        (20, 62),
+        font,
+        0.5,
+        (90, 90, 90),
+        1,
+        cv2.LINE_AA,
+    )
     longest = max((max(sum(p.values()), total) for _, p, total in bars), default=1.0) or 1.0
     scale = (width - left - right) / longest
     axis_y = top + len(bars) * (bar_h + gap)
@@ -459,12 +609,28 @@ def draw_plot(res: dict, path) -> None:
             text = ms(parts[stage])
             (tw, _), _ = cv2.getTextSize(text, font, 0.42, 1)
             if x1 - x0 > tw + 6:
-                cv2.putText(img, text, (x0 + (x1 - x0 - tw) // 2, y + bar_h // 2 + 5), font, 0.42, (255, 255, 255),
-                            1, cv2.LINE_AA)
+                cv2.putText(
+                    img,
+                    text,
+                    (x0 + (x1 - x0 - tw) // 2, y + bar_h // 2 + 5),
+                    font,
+                    0.42,
+                    (255, 255, 255),
+                    1,
+                    cv2.LINE_AA,
+                )
             x += wpx
         fps = 1e3 / total if total else 0.0
-        cv2.putText(img, f"{ms(total)} ms = {fps:.2f} FPS", (int(x) + 8, y + bar_h // 2 + 6), font, 0.5,
-                    (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            f"{ms(total)} ms = {fps:.2f} FPS",
+            (int(x) + 8, y + bar_h // 2 + 6),
+            font,
+            0.5,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
     lx = left
     for stage in PLOT_STAGES:
         ly = axis_y + 50
@@ -487,21 +653,37 @@ def _nice_step(raw: float) -> float:
 
 # ------------------------------------------------------------------------------ main
 
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     progress = lambda m: print(m, flush=True)  # noqa: E731
     try:
-        res = run(frames=args.frames, warmup=args.warmup, reset_every=args.reset_every, image_size=args.image_size,
-                  contenders=args.contenders, threads=args.threads, seed=args.seed, cache_dir=args.cache_dir,
-                  progress=progress)
+        res = run(
+            frames=args.frames,
+            warmup=args.warmup,
+            reset_every=args.reset_every,
+            image_size=args.image_size,
+            contenders=args.contenders,
+            threads=args.threads,
+            seed=args.seed,
+            cache_dir=args.cache_dir,
+            progress=progress,
+        )
         if args.dfa:
             from benchmarks import dfa
 
             progress("")
-            res["dfa"] = dfa.run(iters=args.dfa_iters, warmup=args.dfa_warmup, anchors=args.dfa_anchors,
-                                 contenders=args.dfa_contenders, threads=res["config"]["threads"],
-                                 image_size=args.image_size, seed=args.seed, spinning=args.dfa_ort_spinning,
-                                 progress=progress)
+            res["dfa"] = dfa.run(
+                iters=args.dfa_iters,
+                warmup=args.dfa_warmup,
+                anchors=args.dfa_anchors,
+                contenders=args.dfa_contenders,
+                threads=res["config"]["threads"],
+                image_size=args.image_size,
+                seed=args.seed,
+                spinning=args.dfa_ort_spinning,
+                progress=progress,
+            )
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"sparse4d-fps: error: {exc}", file=sys.stderr)
         return 2

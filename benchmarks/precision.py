@@ -22,6 +22,7 @@ Modes (backend + precision; the heads always run fp32 on onnxruntime with the cu
    thread count, the modes interleaved rep by rep (order rotating); ratios are medians of the
    paired per-rep ratios t_ort-fp32 / t_mode.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,13 @@ if __package__ in (None, ""):  # `python benchmarks/precision.py` from a checkou
 
 import numpy as np
 
-MODES = {"ort-fp32": ("onnxruntime", "fp32"), "ov-fp32": ("openvino", "fp32"), "ov-bf16": ("openvino", "bf16"),
-         "ort-int8": ("onnxruntime", "int8"), "ov-int8": ("openvino", "int8")}
+MODES = {
+    "ort-fp32": ("onnxruntime", "fp32"),
+    "ov-fp32": ("openvino", "fp32"),
+    "ov-bf16": ("openvino", "bf16"),
+    "ort-int8": ("onnxruntime", "int8"),
+    "ov-int8": ("openvino", "int8"),
+}
 REFERENCE = "ort-fp32"
 GOLDEN = Path(__file__).resolve().parents[2] / "shared" / "golden"
 
@@ -88,8 +94,16 @@ def int8_folder(fp32_dir: Path, calibration, frames: int, progress=print) -> Pat
 def load_modes(fp32_dir: Path, int8_dir: Path, names, threads: int) -> dict:
     from runtime import Engine
 
-    return {n: Engine(int8_dir if MODES[n][1] == "int8" else fp32_dir, threads=threads, backend=MODES[n][0],
-                      precision=MODES[n][1], verify=False) for n in names}
+    return {
+        n: Engine(
+            int8_dir if MODES[n][1] == "int8" else fp32_dir,
+            threads=threads,
+            backend=MODES[n][0],
+            precision=MODES[n][1],
+            verify=False,
+        )
+        for n in names
+    }
 
 
 def accuracy(engines: dict, progress=print) -> dict:
@@ -100,8 +114,12 @@ def accuracy(engines: dict, progress=print) -> dict:
     frames = []
     for k in range(4):
         with np.load(GOLDEN / "A" / f"frame_{k}.npz") as z, np.load(GOLDEN / "A" / f"frame_{k}_cudasem.npz") as c:
-            frames.append(({key: z[key] for key in ("img_uint8", "projection_mat", "image_wh", "timestamp", "T_global")},
-                           {key: c[key] for key in ("res_instance_ids", "res_boxes_3d", "res_scores_3d")}))
+            frames.append(
+                (
+                    {key: z[key] for key in ("img_uint8", "projection_mat", "image_wh", "timestamp", "T_global")},
+                    {key: c[key] for key in ("res_instance_ids", "res_boxes_3d", "res_scores_3d")},
+                )
+            )
     ref = engines[REFERENCE]
     out = {}
     for name, engine in engines.items():
@@ -117,21 +135,35 @@ def accuracy(engines: dict, progress=print) -> dict:
                 got = engine.head_first(feat, f["projection_mat"], f["image_wh"])
                 want = ref.head_first(feat_ref, f["projection_mat"], f["image_wh"])
                 head = {key: rel(got[key], want[key]) for key in want}
-            r = session.step(runtime.Frame(images=list(f["img_uint8"]), lidar2img=f["projection_mat"][0].astype(np.float64),
-                                           timestamp=float(f["timestamp"][0]), lidar2global=f["T_global"]))
+            r = session.step(
+                runtime.Frame(
+                    images=list(f["img_uint8"]),
+                    lidar2img=f["projection_mat"][0].astype(np.float64),
+                    timestamp=float(f["timestamp"][0]),
+                    lidar2global=f["T_global"],
+                )
+            )
             common, ia, ib = np.intersect1d(r.track_ids, cuda["res_instance_ids"], return_indices=True)
             d = np.abs(r.boxes[ia] - cuda["res_boxes_3d"][ib])
             dyaw = d[:, 6]
             d[:, 6] = np.minimum(dyaw, 2 * np.pi - dyaw)
-            parity.append({"ids_in_common": int(len(common)), "of": int(len(cuda["res_instance_ids"])),
-                           "max_box_err": float(d.max()) if len(common) else None,
-                           "max_score_err": float(np.abs(r.scores[ia] - cuda["res_scores_3d"][ib]).max())
-                           if len(common) else None})
+            parity.append(
+                {
+                    "ids_in_common": int(len(common)),
+                    "of": int(len(cuda["res_instance_ids"])),
+                    "max_box_err": float(d.max()) if len(common) else None,
+                    "max_score_err": float(np.abs(r.scores[ia] - cuda["res_scores_3d"][ib]).max())
+                    if len(common)
+                    else None,
+                }
+            )
         out[name] = {"fpn_rel_l2": fpn, "head_first_rel_l2": head, "parity": parity}
-        progress(f"[accuracy] {name:9s} FPN rel L2 max {max(fpn):.3%}, head classification {head['classification']:.3%}, "
-                 f"ids in common (min over frames) {min(p['ids_in_common'] for p in parity)}/300, "
-                 f"max box err {max(p['max_box_err'] or 0 for p in parity):.3g}, "
-                 f"max score err {max(p['max_score_err'] or 0 for p in parity):.3g}")
+        progress(
+            f"[accuracy] {name:9s} FPN rel L2 max {max(fpn):.3%}, head classification {head['classification']:.3%}, "
+            f"ids in common (min over frames) {min(p['ids_in_common'] for p in parity)}/300, "
+            f"max box err {max(p['max_box_err'] or 0 for p in parity):.3g}, "
+            f"max score err {max(p['max_score_err'] or 0 for p in parity):.3g}"
+        )
     return out
 
 
@@ -148,8 +180,8 @@ def head_accuracy(gs_dir: Path, threads: int, progress=print) -> dict:
     ref = runtime.Engine(gs_dir, threads=threads, verify=False)
     out = {}
     for name, precision in (("ov-fp32-heads", "fp32"), ("ov-bf16-heads", "bf16")):
-        engine = runtime.Engine(gs_dir, threads=threads, verify=False)    # the fp32 encoder: heads alone differ
-        for graph in ("head_first", "head_temporal"):                     # Engine keeps heads on onnxruntime
+        engine = runtime.Engine(gs_dir, threads=threads, verify=False)  # the fp32 encoder: heads alone differ
+        for graph in ("head_first", "head_temporal"):  # Engine keeps heads on onnxruntime
             spec = engine.manifest["graphs"][graph]
             engine.sessions[graph] = OpenVINOGraph(Path(gs_dir) / spec["file"], precision, threads, spec)
         res = {}
@@ -165,18 +197,35 @@ def head_accuracy(gs_dir: Path, threads: int, progress=print) -> dict:
             else:
                 t = session_ref.bank.get(float(f["timestamp"][0]), f["T_global"])
                 assert t is not None, "the bank has a cache after frame 0"
-                args = (feat, f["projection_mat"], f["image_wh"], t.cached_feature, t.cached_anchor, t.mask,
-                        t.time_interval)
+                args = (
+                    feat,
+                    f["projection_mat"],
+                    f["image_wh"],
+                    t.cached_feature,
+                    t.cached_anchor,
+                    t.mask,
+                    t.time_interval,
+                )
                 got, want = engine.head_temporal(*args), ref.head_temporal(*args)
             graph = "head_first" if k == 0 else "head_temporal"
             top_w = np.argsort(-want["classification"][0].max(-1))[:100]
             top_g = np.argsort(-got["classification"][0].max(-1))[:100]
-            res[graph] = {**{key: rel(got[key], want[key]) for key in want},
-                          "top100_kept": len(np.intersect1d(top_w, top_g)) / 100}
-            session_ref.step(runtime.Frame(images=list(f["img_uint8"]), lidar2img=f["projection_mat"][0].astype(np.float64),
-                                           timestamp=float(f["timestamp"][0]), lidar2global=f["T_global"]))
-            progress(f"[heads] {name} {graph}: classification {res[graph]['classification']:.3%}, "
-                     f"anchor {res[graph]['anchor']:.3%}, top-100 kept {res[graph]['top100_kept']:.0%}")
+            res[graph] = {
+                **{key: rel(got[key], want[key]) for key in want},
+                "top100_kept": len(np.intersect1d(top_w, top_g)) / 100,
+            }
+            session_ref.step(
+                runtime.Frame(
+                    images=list(f["img_uint8"]),
+                    lidar2img=f["projection_mat"][0].astype(np.float64),
+                    timestamp=float(f["timestamp"][0]),
+                    lidar2global=f["T_global"],
+                )
+            )
+            progress(
+                f"[heads] {name} {graph}: classification {res[graph]['classification']:.3%}, "
+                f"anchor {res[graph]['anchor']:.3%}, top-100 kept {res[graph]['top100_kept']:.0%}"
+            )
         out[name] = res
     return out
 
@@ -200,7 +249,7 @@ def speed(engines: dict, reps: int, progress=print) -> dict:
     enc: dict[str, list[float]] = {n: [] for n in names}
     frame: dict[str, list[float]] = {n: [] for n in names}
     for i in range(reps):
-        order = names[i % len(names):] + names[:i % len(names)]
+        order = names[i % len(names) :] + names[: i % len(names)]
         for n in order:
             t = time.perf_counter()
             engines[n].encode(img)
@@ -209,28 +258,42 @@ def speed(engines: dict, reps: int, progress=print) -> dict:
             t = time.perf_counter()
             sessions[n].step(seq[2 + i])
             frame[n].append(time.perf_counter() - t)
-        progress(f"[speed] rep {i + 1}/{reps}: " + ", ".join(f"{n} enc {enc[n][-1]:.3f} s frame {frame[n][-1]:.3f} s"
-                                                                for n in names))
+        progress(
+            f"[speed] rep {i + 1}/{reps}: "
+            + ", ".join(f"{n} enc {enc[n][-1]:.3f} s frame {frame[n][-1]:.3f} s" for n in names)
+        )
     out = {}
     for n in names:
-        out[n] = {"encoder_s": float(np.median(enc[n])), "frame_s": float(np.median(frame[n])),
-                  "encoder_speedup": float(np.median(np.array(enc[REFERENCE]) / np.array(enc[n]))),
-                  "frame_speedup": float(np.median(np.array(frame[REFERENCE]) / np.array(frame[n])))}
+        out[n] = {
+            "encoder_s": float(np.median(enc[n])),
+            "frame_s": float(np.median(frame[n])),
+            "encoder_speedup": float(np.median(np.array(enc[REFERENCE]) / np.array(enc[n]))),
+            "frame_speedup": float(np.median(np.array(frame[REFERENCE]) / np.array(frame[n]))),
+        }
     return out
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="benchmarks/precision.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("--work", default="precision_work", metavar="DIR", help="exports and int8 twins (default ./precision_work)")
+    p.add_argument(
+        "--work", default="precision_work", metavar="DIR", help="exports and int8 twins (default ./precision_work)"
+    )
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="threads of every mode (default all cores)")
     p.add_argument("--modes", default=",".join(MODES), help=f"comma list from {','.join(MODES)} (default all)")
-    p.add_argument("--calibration", default=None, metavar="DATA_DIR",
-                   help="nuScenes-layout dataset for the int8 calibration (default: a small synthetic one)")
+    p.add_argument(
+        "--calibration",
+        default=None,
+        metavar="DATA_DIR",
+        help="nuScenes-layout dataset for the int8 calibration (default: a small synthetic one)",
+    )
     p.add_argument("--calibration-frames", type=int, default=8, metavar="N")
     p.add_argument("--no-accuracy", action="store_true", help="skip the golden-weight accuracy part")
-    p.add_argument("--heads-gridsample", default=None, metavar="DIR",
-                   help="a --deformable gridsample export of the golden weights (set A): measure the heads in "
-                        "OpenVINO bf16/fp32")
+    p.add_argument(
+        "--heads-gridsample",
+        default=None,
+        metavar="DIR",
+        help="a --deformable gridsample export of the golden weights (set A): measure the heads in OpenVINO bf16/fp32",
+    )
     p.add_argument("--timing-model", default=None, metavar="DIR", help="fp32 export to time (default: no timing)")
     p.add_argument("--frames", type=int, default=4, metavar="N", help="timed reps per mode (default 4)")
     p.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON")
@@ -238,8 +301,11 @@ def main(argv=None) -> int:
     names = [n.strip() for n in args.modes.split(",") if n.strip()]
     bad = [n for n in names if n not in MODES]
     if bad or REFERENCE not in names:
-        print(f"benchmarks/precision.py: error: --modes: expected names from {list(MODES)} including {REFERENCE}, "
-              f"got {args.modes!r}", file=sys.stderr)
+        print(
+            f"benchmarks/precision.py: error: --modes: expected names from {list(MODES)} including {REFERENCE}, "
+            f"got {args.modes!r}",
+            file=sys.stderr,
+        )
         return 2
     from runtime.backends import openvino_available
 
@@ -261,8 +327,10 @@ def main(argv=None) -> int:
         t8 = int8_folder(t, args.calibration, args.calibration_frames, progress)
         res["speed"] = speed(load_modes(t, t8, names, args.threads), args.frames, progress)
         for n, s in res["speed"].items():
-            progress(f"[speed] {n:9s} encoder {s['encoder_s']:.3f} s ({s['encoder_speedup']:.2f}x), "
-                     f"frame {s['frame_s']:.3f} s ({s['frame_speedup']:.2f}x)")
+            progress(
+                f"[speed] {n:9s} encoder {s['encoder_s']:.3f} s ({s['encoder_speedup']:.2f}x), "
+                f"frame {s['frame_s']:.3f} s ({s['frame_speedup']:.2f}x)"
+            )
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
     return 0

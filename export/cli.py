@@ -1,4 +1,5 @@
 """sparse4d-export: checkpoint -> encoder.onnx, head_first.onnx, head_temporal.onnx, manifest.json."""
+
 from __future__ import annotations
 
 import argparse
@@ -15,36 +16,70 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sparse4d-export",
         description="Export a Sparse4Dv3 checkpoint to ONNX graphs for runtime.Engine, then verify "
-                    "each graph against torch eager.")
+        "each graph against torch eager.",
+    )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", metavar="PATH", help="official .pth (mmcv format), bare state dict or .npz")
     src.add_argument("--random-init", action="store_true", help="deterministic untrained weights (testing, benchmarks)")
     p.add_argument("--seed", type=int, default=0, help="seed of --random-init (default 0)")
-    p.add_argument("--config", default=None, metavar="NAME",
-                   help="model preset: r50-256x704 (official), tiny, micro (default: the config recorded in "
-                        "--checkpoint, else r50-256x704)")
-    p.add_argument("--image-size", type=parse_size, default=None, metavar="HxW",
-                   help="network input size (default: the config's, 256x704 for r50-256x704)")
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="NAME",
+        help="model preset: r50-256x704 (official), tiny, micro (default: the config recorded in "
+        "--checkpoint, else r50-256x704)",
+    )
+    p.add_argument(
+        "--image-size",
+        type=parse_size,
+        default=None,
+        metavar="HxW",
+        help="network input size (default: the config's, 256x704 for r50-256x704)",
+    )
     p.add_argument("--num-cams", type=int, default=None, help="number of cameras (default: the config's, 6)")
     p.add_argument("--out", default="sparse4d_onnx", metavar="DIR", help="output directory (default ./sparse4d_onnx)")
-    p.add_argument("--deformable", choices=DEFORMABLE_IMPLS, default="custom",
-                   help="custom: the sparse4d::DeformableAggregation op (needs runtime.custom_op_library); "
-                        "gridsample: standard ONNX ops only (default custom)")
+    p.add_argument(
+        "--deformable",
+        choices=DEFORMABLE_IMPLS,
+        default="custom",
+        help="custom: the sparse4d::DeformableAggregation op (needs runtime.custom_op_library); "
+        "gridsample: standard ONNX ops only (default custom)",
+    )
     p.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check")
-    p.add_argument("--tolerance", type=float, default=None, metavar="T",
-                   help="largest |onnxruntime - torch| allowed per graph output in the check (default 1e-2); "
-                        "it is recorded in manifest.json, and a larger difference exits 1")
-    p.add_argument("--precision", choices=("fp32", "bf16", "int8"), default="fp32",
-                   help="fp32 (exact); bf16: the encoder runs bf16 on the OpenVINO backend (AMX / AVX-512 BF16 CPUs); "
-                        "int8: the encoder statically quantized (QDQ, calibrated; onnxruntime and OpenVINO). "
-                        "The heads stay fp32. Default fp32")
-    p.add_argument("--calibration", default=None, metavar="DATA_DIR",
-                   help="nuScenes-layout dataset whose keyframes calibrate --precision int8 (default: a small "
-                        "synthetic one drawn by runtime.sim)")
-    p.add_argument("--calibration-frames", type=int, default=8, metavar="N",
-                   help="keyframes used for the int8 calibration (default 8)")
-    p.add_argument("--non-strict", action="store_true", help="load a checkpoint with missing/unexpected keys (reported)")
+    p.add_argument(
+        "--tolerance",
+        type=float,
+        default=None,
+        metavar="T",
+        help="largest |onnxruntime - torch| allowed per graph output in the check (default 1e-2); "
+        "it is recorded in manifest.json, and a larger difference exits 1",
+    )
+    p.add_argument(
+        "--precision",
+        choices=("fp32", "bf16", "int8"),
+        default="fp32",
+        help="fp32 (exact); bf16: the encoder runs bf16 on the OpenVINO backend (AMX / AVX-512 BF16 CPUs); "
+        "int8: the encoder statically quantized (QDQ, calibrated; onnxruntime and OpenVINO). "
+        "The heads stay fp32. Default fp32",
+    )
+    p.add_argument(
+        "--calibration",
+        default=None,
+        metavar="DATA_DIR",
+        help="nuScenes-layout dataset whose keyframes calibrate --precision int8 (default: a small "
+        "synthetic one drawn by runtime.sim)",
+    )
+    p.add_argument(
+        "--calibration-frames",
+        type=int,
+        default=8,
+        metavar="N",
+        help="keyframes used for the int8 calibration (default 8)",
+    )
+    p.add_argument(
+        "--non-strict", action="store_true", help="load a checkpoint with missing/unexpected keys (reported)"
+    )
     return p
 
 
@@ -75,8 +110,11 @@ def main(argv=None) -> int:
         if args.calibration is not None and not os.path.isdir(args.calibration):
             raise FileNotFoundError(f"--calibration: no such dataset folder {args.calibration!r}")
         cfg = select_config(args, read_checkpoint_config(args.checkpoint) if args.checkpoint else None)
-        print(f"[config] {cfg.name} {cfg.image_size[0]}x{cfg.image_size[1]}, {cfg.num_cams} cameras, "
-              f"{cfg.num_anchor} anchors", flush=True)
+        print(
+            f"[config] {cfg.name} {cfg.image_size[0]}x{cfg.image_size[1]}, {cfg.num_cams} cameras, "
+            f"{cfg.num_anchor} anchors",
+            flush=True,
+        )
         model = build_model(cfg)
         t0 = time.perf_counter()
         if args.checkpoint:
@@ -86,28 +124,45 @@ def main(argv=None) -> int:
             report = load_checkpoint(model, read_state_dict(args.checkpoint), strict=not args.non_strict)
             for problem in report.problems():
                 print(f"[load] warning: {problem}", flush=True)
-            origin = {"path": os.path.abspath(args.checkpoint), "sha256": sha256_of(args.checkpoint),
-                      "ignored_keys": report.ignored}
+            origin = {
+                "path": os.path.abspath(args.checkpoint),
+                "sha256": sha256_of(args.checkpoint),
+                "ignored_keys": report.ignored,
+            }
         else:
             load_checkpoint(model, deterministic_state_dict(model, args.seed))
             origin = {"random_init": True, "seed": args.seed}
             print(f"[load] deterministic untrained weights, seed {args.seed}", flush=True)
         torch.set_num_threads(max(1, os.cpu_count() or 1))
-        export_model(model, args.out, deformable=args.deformable, opset=args.opset, checkpoint=origin,
-                     progress=lambda m: print(m, flush=True))
+        export_model(
+            model,
+            args.out,
+            deformable=args.deformable,
+            opset=args.opset,
+            checkpoint=origin,
+            progress=lambda m: print(m, flush=True),
+        )
         if not args.no_verify:
             diffs = verify_export(model, args.out, progress=lambda m: print(m, flush=True))
             failures = record_verification(args.out, diffs, tolerance)
             if failures:
-                print(f"sparse4d-export: error: verify failed (onnxruntime vs torch eager): {failures[0]}"
-                      f"{f' (and {len(failures) - 1} more output(s))' if len(failures) > 1 else ''}. The export in "
-                      f"{args.out} is kept for inspection; its manifest records verify.passed = false", file=sys.stderr)
+                print(
+                    f"sparse4d-export: error: verify failed (onnxruntime vs torch eager): {failures[0]}"
+                    f"{f' (and {len(failures) - 1} more output(s))' if len(failures) > 1 else ''}. The export in "
+                    f"{args.out} is kept for inspection; its manifest records verify.passed = false",
+                    file=sys.stderr,
+                )
                 return 1
         if args.precision != "fp32":
             from .precision import apply_precision
 
-            apply_precision(args.out, args.precision, args.calibration, args.calibration_frames,
-                            progress=lambda m: print(m, flush=True))
+            apply_precision(
+                args.out,
+                args.precision,
+                args.calibration,
+                args.calibration_frames,
+                progress=lambda m: print(m, flush=True),
+            )
         print(f"[done] {args.out} in {time.perf_counter() - t0:.0f} s", flush=True)
         return 0
     except KeyboardInterrupt:

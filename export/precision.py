@@ -16,6 +16,7 @@ The manifest gains a top-level ``"precision"`` entry (informational for the sche
 runtime.Engine): per graph ``{"mode": ..., "fp32": <the fp32 graph entry> (int8 only),
 "accuracy": {...}}``, and the int8 file is added to ``"files"`` with its SHA-256.
 """
+
 from __future__ import annotations
 
 import json
@@ -27,12 +28,13 @@ import numpy as np
 from runtime.backends import PRECISIONS
 from runtime.engine import GRAPHS, sha256_of
 
-CALIBRATION_FRAMES = 8           # default number of keyframes the int8 calibration reads
-SYNTH_CALIBRATION = {"scenes": 2, "frames_per_scene": 4, "seed": 11}   # the default calibration data
+CALIBRATION_FRAMES = 8  # default number of keyframes the int8 calibration reads
+SYNTH_CALIBRATION = {"scenes": 2, "frames_per_scene": 4, "seed": 11}  # the default calibration data
 
 
-def calibration_inputs(dataroot, image_size: tuple[int, int], num_cams: int, max_frames: int = CALIBRATION_FRAMES,
-                       progress=print) -> list[np.ndarray]:
+def calibration_inputs(
+    dataroot, image_size: tuple[int, int], num_cams: int, max_frames: int = CALIBRATION_FRAMES, progress=print
+) -> list[np.ndarray]:
     """Up to max_frames network inputs [1, K, 3, H, W] float32 from a nuScenes-layout dataset,
     each through the Session's preprocessing (the scene rig's Preprocessor); frames are taken
     evenly across the scenes. dataroot None: a small synthetic dataset (runtime.sim) is drawn
@@ -46,8 +48,14 @@ def calibration_inputs(dataroot, image_size: tuple[int, int], num_cams: int, max
 
         with tempfile.TemporaryDirectory(prefix="sparse4d-calib-") as tmp:
             progress(f"[precision] no --calibration: drawing a synthetic dataset ({SYNTH_CALIBRATION})")
-            write_dataset(tmp, SYNTH_CALIBRATION["scenes"], SYNTH_CALIBRATION["frames_per_scene"],
-                          seed=SYNTH_CALIBRATION["seed"], val_scenes=0, progress=False)
+            write_dataset(
+                tmp,
+                SYNTH_CALIBRATION["scenes"],
+                SYNTH_CALIBRATION["frames_per_scene"],
+                seed=SYNTH_CALIBRATION["seed"],
+                val_scenes=0,
+                progress=False,
+            )
             return calibration_inputs(tmp, image_size, num_cams, max_frames, progress)
     if not Path(dataroot).is_dir():
         raise FileNotFoundError(f"--calibration: no such dataset folder {str(dataroot)!r}")
@@ -92,11 +100,19 @@ def quantize_int8(fp32_path: Path, int8_path: Path, inputs: list[np.ndarray]) ->
 
     with tempfile.TemporaryDirectory(prefix="sparse4d-quant-") as tmp:
         whole, pre = Path(tmp) / "fp32.onnx", Path(tmp) / "pre.onnx"
-        onnx.save(onnx.load(str(fp32_path)), str(whole))      # external .data inlined (the tools want one file)
+        onnx.save(onnx.load(str(fp32_path)), str(whole))  # external .data inlined (the tools want one file)
         quant_pre_process(str(whole), str(pre), skip_symbolic_shape=True)
-        quantize_static(str(pre), str(int8_path), _Reader(inputs), quant_format=QuantFormat.QDQ,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-                        calibrate_method=CalibrationMethod.MinMax, use_external_data_format=False)
+        quantize_static(
+            str(pre),
+            str(int8_path),
+            _Reader(inputs),
+            quant_format=QuantFormat.QDQ,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            per_channel=True,
+            calibrate_method=CalibrationMethod.MinMax,
+            use_external_data_format=False,
+        )
 
 
 def relative_error(got: np.ndarray, want: np.ndarray) -> float:
@@ -105,8 +121,9 @@ def relative_error(got: np.ndarray, want: np.ndarray) -> float:
     return float(np.linalg.norm(np.asarray(got, np.float64) - want64) / max(np.linalg.norm(want64), 1e-30))
 
 
-def apply_precision(out_dir, precision: str, calibration=None, max_frames: int = CALIBRATION_FRAMES,
-                    progress=print) -> dict:
+def apply_precision(
+    out_dir, precision: str, calibration=None, max_frames: int = CALIBRATION_FRAMES, progress=print
+) -> dict:
     """Turn the fp32 export in out_dir into a `precision` one (see the module docstring);
     returns the manifest's "precision" entry. The encoder's accuracy against fp32 (relative L2
     error of the feature maps on one calibration frame left out of the calibration) is measured
@@ -125,15 +142,21 @@ def apply_precision(out_dir, precision: str, calibration=None, max_frames: int =
         held_out, calib = inputs[-1], inputs[:-1] or inputs
         fp32 = manifest["graphs"]["encoder"]
         want = _run_onnxruntime(out / fp32["file"], held_out)
-        enc: dict = {"mode": precision, "calibration": {"dataset": str(calibration) if calibration else "synthetic",
-                                                   "frames": len(calib)}}
+        enc: dict = {
+            "mode": precision,
+            "calibration": {"dataset": str(calibration) if calibration else "synthetic", "frames": len(calib)},
+        }
         if precision == "int8":
             progress(f"[precision] int8: calibrating the encoder on {len(calib)} frames ...")
             int8 = out / "encoder.int8.onnx"
             quantize_int8(out / fp32["file"], int8, calib)
             enc["fp32"] = dict(fp32)
-            manifest["graphs"]["encoder"] = {**fp32, "file": int8.name, "external_data": None,
-                                             "sha256": sha256_of(int8)}
+            manifest["graphs"]["encoder"] = {
+                **fp32,
+                "file": int8.name,
+                "external_data": None,
+                "sha256": sha256_of(int8),
+            }
             manifest["files"][int8.name] = manifest["graphs"]["encoder"]["sha256"]
             err: dict[str, float] = {"onnxruntime": relative_error(_run_onnxruntime(int8, held_out), want)}
             if _openvino_available():
@@ -153,8 +176,9 @@ def apply_precision(out_dir, precision: str, calibration=None, max_frames: int =
                 progress("[precision] bf16 accuracy not measured: openvino is not installed")
         enc["accuracy"] = {"feature_rel_l2": err, "frames": 1}
         for backend, e in err.items():
-            progress(f"[precision] encoder {precision} on {backend}: relative L2 error of the feature maps "
-                     f"{e:.3%} vs fp32")
+            progress(
+                f"[precision] encoder {precision} on {backend}: relative L2 error of the feature maps {e:.3%} vs fp32"
+            )
         entry["encoder"] = enc
     manifest["precision"] = entry
     path.write_text(json.dumps(manifest, indent=2))
@@ -188,8 +212,10 @@ def record_metrics(model_dir, graph: str, map_loss: float, amota_loss: float, so
     manifest = json.loads(path.read_text())
     entry = (manifest.get("precision") or {}).get(graph)
     if entry is None or entry.get("mode", "fp32") == "fp32":
-        raise ValueError(f"{path}: precision.{graph}: expected a reduced mode (export with --precision), got "
-                         f"{'none' if entry is None else entry.get('mode')!r}")
+        raise ValueError(
+            f"{path}: precision.{graph}: expected a reduced mode (export with --precision), got "
+            f"{'none' if entry is None else entry.get('mode')!r}"
+        )
     for name, value in (("map_loss", map_loss), ("amota_loss", amota_loss)):
         if not isinstance(value, (int, float)) or not np.isfinite(value):
             raise ValueError(f"{name}: expected a finite number (fp32 metric minus this mode's), got {value!r}")

@@ -1,6 +1,7 @@
 """The torch-free Sparse4D-edge runtime: numpy, onnxruntime and OpenCV only."""
 
 from ._custom_ops import custom_op_library
+from .default_model import default_model_dir
 from .engine import Engine
 from .errors import InputError
 from .instance_bank import InstanceBank, InstanceBankConfig
@@ -20,4 +21,5 @@ __all__ = [
     "Rig",
     "Session",
     "custom_op_library",
+    "default_model_dir",
 ]

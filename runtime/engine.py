@@ -17,6 +17,7 @@ file and the field; a missing manifest.json is FileNotFoundError):
 4. each graph loads in onnxruntime (its errors are wrapped, naming the file) and takes and
    gives exactly the inputs and outputs its manifest entry says, so a swapped graph fails here.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -31,14 +32,21 @@ from .errors import InputError
 from .schema import check, load_schema, read_json
 
 MANIFEST_FORMAT = "sparse4d-edge-model"
-MANIFEST_VERSIONS = (2,)          # the manifest versions this runtime reads
+MANIFEST_VERSIONS = (2,)  # the manifest versions this runtime reads
 MAX_MANIFEST_BYTES = 16 << 20
 VERIFY_ENV = "SPARSE4D_VERIFY_MODEL"  # "0": skip the SHA-256 check (Engine(verify=None) reads it)
 HEAD_OUTPUTS = ("instance_feature", "anchor", "classification", "quality")
 GRAPHS = ("encoder", "head_first", "head_temporal")
-ORT_TYPES = {"tensor(float)": "float32", "tensor(float16)": "float16", "tensor(double)": "float64",
-             "tensor(int32)": "int32", "tensor(int64)": "int64", "tensor(bool)": "bool", "tensor(uint8)": "uint8",
-             "tensor(int8)": "int8"}
+ORT_TYPES = {
+    "tensor(float)": "float32",
+    "tensor(float16)": "float16",
+    "tensor(double)": "float64",
+    "tensor(int32)": "int32",
+    "tensor(int64)": "int64",
+    "tensor(bool)": "bool",
+    "tensor(uint8)": "uint8",
+    "tensor(int8)": "int8",
+}
 
 
 def sha256_of(path) -> str:
@@ -58,13 +66,28 @@ def expected_io(m: dict) -> dict[str, dict[str, dict[str, tuple[list, str]]]]:
     feature = m["graphs"]["encoder"]["outputs"].get("feature", {}).get("shape", [None] * 3)
     C = feature[2] if len(feature) == 3 and isinstance(feature[2], int) and feature[2] > 0 else "C >= 1"
     f32 = "float32"
-    head_in = {"feature": ([1, rows, C], f32), "projection_mat": ([1, K, 4, 4], f32), "image_wh": ([1, K, 2], f32),
-               "camera_mask": ([1, K], f32)}
-    head_out = {"instance_feature": ([1, N, C], f32), "anchor": ([1, N, 11], f32),
-                "classification": ([1, N, classes], f32), "quality": ([1, N, 2], f32)}
+    head_in = {
+        "feature": ([1, rows, C], f32),
+        "projection_mat": ([1, K, 4, 4], f32),
+        "image_wh": ([1, K, 2], f32),
+        "camera_mask": ([1, K], f32),
+    }
+    head_out = {
+        "instance_feature": ([1, N, C], f32),
+        "anchor": ([1, N, 11], f32),
+        "classification": ([1, N, classes], f32),
+        "quality": ([1, N, 2], f32),
+    }
     temporal_in = dict(list(head_in.items())[:3])
-    temporal_in.update({"cached_feature": ([1, Nt, C], f32), "cached_anchor": ([1, Nt, 11], f32),
-                        "mask": ([1], "bool"), "time_interval": ([1], f32), "camera_mask": ([1, K], f32)})
+    temporal_in.update(
+        {
+            "cached_feature": ([1, Nt, C], f32),
+            "cached_anchor": ([1, Nt, 11], f32),
+            "mask": ([1], "bool"),
+            "time_interval": ([1], f32),
+            "camera_mask": ([1, K], f32),
+        }
+    )
     return {
         "encoder": {"inputs": {"img": ([1, K, 3, H, W], f32)}, "outputs": {"feature": ([1, rows, C], f32)}},
         "head_first": {"inputs": head_in, "outputs": head_out},
@@ -102,16 +125,22 @@ def read_manifest(model_dir) -> dict:
             raise InputError("format", f"expected {MANIFEST_FORMAT!r}, got {m.get('format')!r}")
         version = m.get("version")
         if type(version) is int and version == 1:
-            raise InputError("version", "expected 2, got 1: this folder was written by an older sparse4d-export "
-                                        "whose manifest has no SHA-256 of the .data files; re-export it "
-                                        "(sparse4d-export ... --out DIR)")
+            raise InputError(
+                "version",
+                "expected 2, got 1: this folder was written by an older sparse4d-export "
+                "whose manifest has no SHA-256 of the .data files; re-export it "
+                "(sparse4d-export ... --out DIR)",
+            )
         if type(version) is not int or version not in MANIFEST_VERSIONS:
-            raise InputError("version", f"expected one of {list(MANIFEST_VERSIONS)} (the versions this runtime "
-                                        f"reads), got {version!r}")
+            raise InputError(
+                "version",
+                f"expected one of {list(MANIFEST_VERSIONS)} (the versions this runtime reads), got {version!r}",
+            )
         check(m, load_schema("manifest"))
         if m["num_temp_instances"] > m["num_anchor"]:
-            raise InputError("num_temp_instances", f"expected <= num_anchor = {m['num_anchor']}, "
-                                                   f"got {m['num_temp_instances']}")
+            raise InputError(
+                "num_temp_instances", f"expected <= num_anchor = {m['num_anchor']}, got {m['num_temp_instances']}"
+            )
         for graph, io in expected_io(m).items():
             for kind, want in io.items():
                 got = m["graphs"][graph][kind]
@@ -120,20 +149,21 @@ def read_manifest(model_dir) -> dict:
                 for name, (shape, dtype) in want.items():
                     field = f"graphs.{graph}.{kind}.{name}"
                     if got[name]["shape"] != shape or got[name]["dtype"] != dtype:
-                        raise InputError(field, f"expected shape {shape} {dtype}, got {got[name]['shape']} "
-                                                f"{got[name]['dtype']}")
+                        raise InputError(
+                            field, f"expected shape {shape} {dtype}, got {got[name]['shape']} {got[name]['dtype']}"
+                        )
             g = m["graphs"][graph]
             if g["uses_custom_op"] and m["deformable"] != "custom":
-                raise InputError(f"graphs.{graph}.uses_custom_op", f"expected false with deformable = "
-                                                                   f"{m['deformable']!r}, got true")
+                raise InputError(
+                    f"graphs.{graph}.uses_custom_op", f"expected false with deformable = {m['deformable']!r}, got true"
+                )
             for key in ("file", "external_data"):
                 if g[key] is not None:
                     _safe_file(model_dir, f"graphs.{graph}.{key}", g[key])
                 if g[key] is not None and g[key] not in m["files"]:
-                    raise InputError(f"graphs.{graph}.{key}", f"expected a file listed in \"files\", got {g[key]!r}")
+                    raise InputError(f"graphs.{graph}.{key}", f'expected a file listed in "files", got {g[key]!r}')
             if m["files"][g["file"]] != g["sha256"]:
-                raise InputError(f"graphs.{graph}.sha256", f"expected the SHA-256 of files[{g['file']!r}], "
-                                                           "got another")
+                raise InputError(f"graphs.{graph}.sha256", f"expected the SHA-256 of files[{g['file']!r}], got another")
         for name in m["files"]:
             _safe_file(model_dir, f"files[{name!r}]", name)
     except InputError as exc:
@@ -147,10 +177,13 @@ def verify_files(model_dir, manifest: dict) -> None:
     for name, want in manifest["files"].items():
         got = sha256_of(model_dir / name)
         if got != want:
-            raise InputError(f"files[{name!r}]", f"SHA-256 {got[:16]}... differs from manifest.json's {want[:16]}... "
-                                              f"(the file changed after export: copy it again or re-export; "
-                                              f"Engine(verify=False) or {VERIFY_ENV}=0 skips this check)",
-                             model_dir / name)
+            raise InputError(
+                f"files[{name!r}]",
+                f"SHA-256 {got[:16]}... differs from manifest.json's {want[:16]}... "
+                f"(the file changed after export: copy it again or re-export; "
+                f"Engine(verify=False) or {VERIFY_ENV}=0 skips this check)",
+                model_dir / name,
+            )
 
 
 def _open_graph(model_dir: Path, graph: str, spec: dict, so, providers) -> ort.InferenceSession:
@@ -161,15 +194,22 @@ def _open_graph(model_dir: Path, graph: str, spec: dict, so, providers) -> ort.I
         sess = ort.InferenceSession(str(file), so, providers=providers)
     except Exception as exc:  # noqa: BLE001 - onnxruntime's Fail/InvalidGraph/InvalidProtobuf/... and RuntimeError
         first = (str(exc).strip().splitlines() or [exc.__class__.__name__])[0][:300]
-        raise InputError(f"graphs.{graph}.file", f"onnxruntime could not load it ({exc.__class__.__name__}: {first})",
-                         file) from None
+        raise InputError(
+            f"graphs.{graph}.file", f"onnxruntime could not load it ({exc.__class__.__name__}: {first})", file
+        ) from None
     for kind, args in (("inputs", sess.get_inputs()), ("outputs", sess.get_outputs())):
-        got = [(a.name, [d if isinstance(d, int) else str(d) for d in a.shape], ORT_TYPES.get(a.type, a.type))
-               for a in args]
+        got = [
+            (a.name, [d if isinstance(d, int) else str(d) for d in a.shape], ORT_TYPES.get(a.type, a.type))
+            for a in args
+        ]
         want = [(n, t["shape"], t["dtype"]) for n, t in spec[kind].items()]
         if got != want:
-            raise InputError(f"graphs.{graph}.{kind}", f"expected the graph to have {kind} {want}, got {got} "
-                                                       f"(is {spec['file']} another graph or another export?)", file)
+            raise InputError(
+                f"graphs.{graph}.{kind}",
+                f"expected the graph to have {kind} {want}, got {got} "
+                f"(is {spec['file']} another graph or another export?)",
+                file,
+            )
     return sess
 
 
@@ -186,8 +226,16 @@ class Engine:
     963 MiB) for frames about 4% slower.
     """
 
-    def __init__(self, model_dir, providers=None, threads: int | None = None, verify: bool | None = None,
-                 backend: str = "onnxruntime", precision: str | None = None, memory_arena: bool = True):
+    def __init__(
+        self,
+        model_dir,
+        providers=None,
+        threads: int | None = None,
+        verify: bool | None = None,
+        backend: str = "onnxruntime",
+        precision: str | None = None,
+        memory_arena: bool = True,
+    ):
         self.model_dir = Path(model_dir)
         path = self.model_dir / "manifest.json"
         if not path.exists():
@@ -238,7 +286,9 @@ class Engine:
 
     def describe(self) -> str:
         """One line: each graph's precision and backend, e.g. "encoder int8 (openvino), head_first fp32 (onnxruntime), ..."."""
-        return ", ".join(f"{g} {p.mode} ({p.backend})" + (f" [{p.note}]" if p.note else "") for g, p in self.plan.items())
+        return ", ".join(
+            f"{g} {p.mode} ({p.backend})" + (f" [{p.note}]" if p.note else "") for g, p in self.plan.items()
+        )
 
     @property
     def num_cams(self) -> int:
@@ -270,8 +320,10 @@ class Engine:
         for name, value in feeds.items():
             want = spec[name]
             if list(np.shape(value)) != want["shape"] or np.asarray(value).dtype.name != want["dtype"]:
-                raise ValueError(f"{graph}.{name}: expected shape {tuple(want['shape'])} {want['dtype']}, "
-                                 f"got {tuple(np.shape(value))} {np.asarray(value).dtype}")
+                raise ValueError(
+                    f"{graph}.{name}: expected shape {tuple(want['shape'])} {want['dtype']}, "
+                    f"got {tuple(np.shape(value))} {np.asarray(value).dtype}"
+                )
         return self.sessions[graph].run(None, feeds)
 
     def encode(self, img: np.ndarray) -> np.ndarray:
@@ -286,16 +338,32 @@ class Engine:
 
         camera_mask [1, K] float32 (None: every camera present).
         """
-        out = self._run("head_first", {"feature": feature, "projection_mat": projection_mat, "image_wh": image_wh,
-                                       "camera_mask": self._camera_mask(camera_mask)})
+        out = self._run(
+            "head_first",
+            {
+                "feature": feature,
+                "projection_mat": projection_mat,
+                "image_wh": image_wh,
+                "camera_mask": self._camera_mask(camera_mask),
+            },
+        )
         return dict(zip(HEAD_OUTPUTS, out))
 
-    def head_temporal(self, feature, projection_mat, image_wh, cached_feature, cached_anchor, mask,
-                      time_interval, camera_mask=None) -> dict[str, np.ndarray]:
+    def head_temporal(
+        self, feature, projection_mat, image_wh, cached_feature, cached_anchor, mask, time_interval, camera_mask=None
+    ) -> dict[str, np.ndarray]:
         """As head_first, plus cached_feature [1, 600, 256], cached_anchor [1, 600, 11], mask [1] bool, time_interval [1]."""
-        out = self._run("head_temporal", {
-            "feature": feature, "projection_mat": projection_mat, "image_wh": image_wh,
-            "cached_feature": cached_feature, "cached_anchor": cached_anchor, "mask": mask,
-            "time_interval": time_interval, "camera_mask": self._camera_mask(camera_mask),
-        })
+        out = self._run(
+            "head_temporal",
+            {
+                "feature": feature,
+                "projection_mat": projection_mat,
+                "image_wh": image_wh,
+                "cached_feature": cached_feature,
+                "cached_anchor": cached_anchor,
+                "mask": mask,
+                "time_interval": time_interval,
+                "camera_mask": self._camera_mask(camera_mask),
+            },
+        )
         return dict(zip(HEAD_OUTPUTS, out))

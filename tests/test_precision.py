@@ -6,6 +6,7 @@ synthetic nuScenes-layout dataset), loaded by runtime.Engine and compared with f
 bounds are the stated accuracy of each mode (README, "Precision"): relative L2 error of the
 encoder's feature maps on a real (calibration-distribution) frame.
 """
+
 from __future__ import annotations
 
 import json
@@ -16,17 +17,28 @@ import pytest
 
 from runtime.backends import ACCURACY_BOUNDS, openvino_available, plan_graphs
 
-needs_openvino = pytest.mark.skipif(not openvino_available(), reason="openvino is not installed "
-                                    "(pip install \"sparse4d-edge[openvino]\")")
-BOUNDS = {"int8": 0.10, "bf16": 0.02, "openvino-fp32": 1e-5}   # relative L2 of the feature maps vs onnxruntime fp32
+needs_openvino = pytest.mark.skipif(
+    not openvino_available(), reason='openvino is not installed (pip install "sparse4d-edge[openvino]")'
+)
+BOUNDS = {"int8": 0.10, "bf16": 0.02, "openvino-fp32": 1e-5}  # relative L2 of the feature maps vs onnxruntime fp32
 
 
 def _manifest(encoder_mode: str = "fp32", metrics: dict | None = None, custom_heads: bool = True) -> dict:
-    graph = {"file": "x.onnx", "external_data": None, "sha256": "0" * 64, "inputs": {}, "outputs": {},
-             "uses_custom_op": False}
-    m = {"graphs": {"encoder": dict(graph, file="encoder.onnx"),
-                    "head_first": dict(graph, file="head_first.onnx", uses_custom_op=custom_heads),
-                    "head_temporal": dict(graph, file="head_temporal.onnx", uses_custom_op=custom_heads)}}
+    graph = {
+        "file": "x.onnx",
+        "external_data": None,
+        "sha256": "0" * 64,
+        "inputs": {},
+        "outputs": {},
+        "uses_custom_op": False,
+    }
+    m = {
+        "graphs": {
+            "encoder": dict(graph, file="encoder.onnx"),
+            "head_first": dict(graph, file="head_first.onnx", uses_custom_op=custom_heads),
+            "head_temporal": dict(graph, file="head_temporal.onnx", uses_custom_op=custom_heads),
+        }
+    }
     if encoder_mode != "fp32":
         enc = {"mode": encoder_mode}
         if encoder_mode == "int8":
@@ -43,12 +55,17 @@ def test_plan_defaults_to_the_exact_path():
     assert {g: (p.backend, p.mode, p.spec["file"]) for g, p in plan.items()} == {
         "encoder": ("onnxruntime", "fp32", "encoder.onnx"),
         "head_first": ("onnxruntime", "fp32", "head_first.onnx"),
-        "head_temporal": ("onnxruntime", "fp32", "head_temporal.onnx")}
+        "head_temporal": ("onnxruntime", "fp32", "head_temporal.onnx"),
+    }
 
 
 def test_auto_never_picks_a_mode_without_metrics_within_bounds():
-    for metrics in (None, {"map_loss": 0.02, "amota_loss": 0.0}, {"map_loss": 0.0, "amota_loss": 0.011},
-                    {"map_loss": 0.005}):
+    for metrics in (
+        None,
+        {"map_loss": 0.02, "amota_loss": 0.0},
+        {"map_loss": 0.0, "amota_loss": 0.011},
+        {"map_loss": 0.005},
+    ):
         plan = plan_graphs(_manifest("int8", metrics), backend="auto")["encoder"]
         assert (plan.mode, plan.backend, plan.spec["file"]) == ("fp32", "onnxruntime", "encoder.onnx"), metrics
         assert "auto" in plan.note
@@ -65,7 +82,7 @@ def test_int8_folder_runs_int8_and_fp32_on_request():
     m = _manifest("int8")
     assert plan_graphs(m)["encoder"].spec["file"] == "encoder.int8.onnx"
     assert plan_graphs(m, precision="fp32")["encoder"].spec["file"] == "encoder.onnx"
-    assert plan_graphs(m, precision="int8")["head_first"].mode == "fp32"    # the heads have no int8 graph
+    assert plan_graphs(m, precision="int8")["head_first"].mode == "fp32"  # the heads have no int8 graph
 
 
 def test_bad_requests_name_the_argument():
@@ -88,7 +105,7 @@ def test_custom_op_graphs_stay_on_onnxruntime_under_openvino():
     assert (plan["encoder"].backend, plan["encoder"].mode) == ("openvino", "bf16")
     assert (plan["head_first"].backend, plan["head_first"].mode) == ("onnxruntime", "fp32")
     gs = plan_graphs(_manifest(custom_heads=False), backend="openvino", precision="bf16")
-    assert (gs["head_first"].backend, gs["head_first"].mode) == ("onnxruntime", "fp32")   # heads: never OpenVINO
+    assert (gs["head_first"].backend, gs["head_first"].mode) == ("onnxruntime", "fp32")  # heads: never OpenVINO
 
 
 @needs_openvino
@@ -103,6 +120,7 @@ def test_bf16_refused_with_a_clear_message_without_amx(monkeypatch):
 
 
 # ----------------------------------------------------------------------------- slow: real graphs
+
 
 @pytest.fixture(scope="module")
 def calib_dataset(tmp_path_factory):
@@ -148,7 +166,7 @@ def test_int8_export_loads_runs_and_stays_within_its_bound(small_model_dir, tmp_
     assert entry["encoder"]["calibration"]["frames"] == 3
     assert 0 < entry["encoder"]["accuracy"]["feature_rel_l2"]["onnxruntime"] < BOUNDS["int8"]
     ref = Engine(small_model_dir, threads=1).encode(real_frame)
-    engine = Engine(out, threads=1)                      # verify=True: the new file's SHA-256 is checked
+    engine = Engine(out, threads=1)  # verify=True: the new file's SHA-256 is checked
     assert engine.precision == {"encoder": "int8", "head_first": "fp32", "head_temporal": "fp32"}
     got = engine.encode(real_frame)
     assert 0 < _rel(got, ref) < BOUNDS["int8"]
@@ -175,7 +193,9 @@ def test_bf16_and_openvino_fp32_within_their_bounds(small_model_dir, tmp_path, c
     from runtime.backends.openvino import bf16_support
 
     ref = Engine(small_model_dir, threads=1).encode(real_frame)
-    assert _rel(Engine(small_model_dir, threads=1, backend="openvino").encode(real_frame), ref) < BOUNDS["openvino-fp32"]
+    assert (
+        _rel(Engine(small_model_dir, threads=1, backend="openvino").encode(real_frame), ref) < BOUNDS["openvino-fp32"]
+    )
     if not bf16_support()[0]:
         pytest.skip(f"bf16: {bf16_support()[1]}")
     out, entry = _reduced(small_model_dir, tmp_path, "bf16", calib_dataset)
@@ -192,11 +212,24 @@ def test_export_cli_refuses_bad_calibration_arguments(tmp_path, capsys):
     pytest.importorskip("torch", reason="the export CLI needs the export extra (torch)")
     from export.cli import main
 
-    assert main(["--random-init", "--out", str(tmp_path / "m"), "--precision", "int8",
-                 "--calibration", str(tmp_path / "none")]) == 2
+    assert (
+        main(
+            [
+                "--random-init",
+                "--out",
+                str(tmp_path / "m"),
+                "--precision",
+                "int8",
+                "--calibration",
+                str(tmp_path / "none"),
+            ]
+        )
+        == 2
+    )
     assert "--calibration: no such dataset folder" in capsys.readouterr().err
-    assert main(["--random-init", "--out", str(tmp_path / "m"), "--precision", "int8",
-                 "--calibration-frames", "0"]) == 2
+    assert (
+        main(["--random-init", "--out", str(tmp_path / "m"), "--precision", "int8", "--calibration-frames", "0"]) == 2
+    )
     assert "--calibration-frames: expected >= 1, got 0" in capsys.readouterr().err
 
 
@@ -219,7 +252,7 @@ def test_recorded_metrics_decide_what_auto_runs(tmp_path):
 
     m = _manifest("int8")
     (tmp_path / "manifest.json").write_text(json.dumps(m))
-    record_metrics(tmp_path, "encoder", 0.004, 0.02, source="sparse4d-eval val")     # AMOTA over the bound
+    record_metrics(tmp_path, "encoder", 0.004, 0.02, source="sparse4d-eval val")  # AMOTA over the bound
     m = json.loads((tmp_path / "manifest.json").read_text())
     assert plan_graphs(m, backend="auto")["encoder"].mode == "fp32"
     record_metrics(tmp_path, "encoder", 0.004, 0.009)
@@ -243,12 +276,18 @@ def test_openvino_fp32_encoder_meets_the_golden_parity_criteria(set_name, export
     from model_fixtures import exported_model_dir, load_frame
     from test_golden_parity import compare_by_instance_id, golden_frame_input
 
-    engine = runtime.Engine(exported_model_dir(exported_model, set_name, "custom"), threads=1, backend="openvino",
-                            precision="fp32")
+    engine = runtime.Engine(
+        exported_model_dir(exported_model, set_name, "custom"), threads=1, backend="openvino", precision="fp32"
+    )
     assert engine.backends["encoder"] == "openvino" and engine.precision["encoder"] == "fp32"
     session = runtime.Session(engine, tracking="official")
     for k in range(NUM_FRAMES[set_name]):
         result = session.step(golden_frame_input(load_frame(set_name, k)))
         gap = set_name == "B" and k == 2
-        compare_by_instance_id(result, load_frame(set_name, k, "_cudasem"), atol_box=1e-2 if gap else 1e-3,
-                               atol_score=1e-2 if gap else 1e-4, min_common=295)
+        compare_by_instance_id(
+            result,
+            load_frame(set_name, k, "_cudasem"),
+            atol_box=1e-2 if gap else 1e-3,
+            atol_score=1e-2 if gap else 1e-4,
+            min_common=295,
+        )

@@ -13,8 +13,16 @@ deterministic UNTRAINED weights into the export cache (export.cache; once, later
     rig.json                      the rig (runtime.rig schema, version 1)
     summary.json                  what ran, the model directory and the per-stage timings
 
-and prints the median time of each stage. Untrained weights give meaningless boxes; pass
---checkpoint PATH (an official Sparse4Dv3 .pth) for real ones.
+and prints the median time of each stage.
+
+The model, in this order: --model-dir DIR; --checkpoint PATH (exported into the cache);
+--untrained (deterministic random weights, exported into the cache: meaningless boxes); and with
+none of them the embedded default (runtime.default_model_dir(), a trained `tiny` model) when this
+install ships one, else the untrained export. The default runs torch-free on the first
+validation scene of its training data (the manifest's "training" record names the sparse4d-synth
+seed and the val scenes; runtime.sim.dataset.scene_of draws that scene's world, never seen in
+training, every camera at the keyframe time), and each picture shows the predictions beside the
+ground truth. An explicit --seed draws the demo's own street instead (runtime.sim.world).
 
 Your own recordings: --rig RIG.json --images DIR, with DIR/frames.json as described in
 runtime.apps.frames. `--save-inputs` writes the synthetic frames in that layout (OUT/inputs),
@@ -40,6 +48,7 @@ import numpy as np
 from runtime.apps import first_line, parse_size, positive_int
 from runtime.apps.frames import FramesError, InputFrame, load_rig, read_frames_dir, save_frame_images, write_frames_json
 from runtime.backends import add_backend_arguments
+from runtime.default_model import default_model_dir, trained_caption, training_record
 from runtime.engine import Engine
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
 from runtime.rig import nuscenes_default_rig
@@ -87,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="an already exported model (sparse4d-export): nothing is exported, no torch is loaded",
     )
+    model.add_argument(
+        "--untrained",
+        action="store_true",
+        help="export and run deterministic UNTRAINED weights (--weights-seed) even when a trained default "
+        "model is shipped (the behaviour when none is)",
+    )
     p.add_argument(
         "--cache-dir",
         metavar="DIR",
@@ -103,7 +118,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help=f"number of frames (synthetic default {DEFAULT_FRAMES}; with --images: the first N)",
     )
-    p.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the synthetic scene (default 0)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        metavar="N",
+        help="seed of the demo's synthetic street (default 0; with the shipped default model and no --seed: "
+        "the first validation scene of its training data)",
+    )
     p.add_argument("--weights-seed", type=int, default=0, metavar="N", help="seed of the untrained weights (default 0)")
     p.add_argument(
         "--image-size",
@@ -178,10 +200,51 @@ def cached_model(args, num_cams: int, image_size: tuple[int, int]) -> Path:
 def synthetic_frames(rig, num_frames: int, seed: int) -> list[InputFrame]:
     from runtime.sim.world import synthetic_sequence
 
-    seq = synthetic_sequence(rig, num_frames, dt=DT, seed=seed)
+    return _input_frames(synthetic_sequence(rig, num_frames, dt=DT, seed=seed), "synthetic")
+
+
+VAL_SCENE_NAME = "synth-"  # runtime.sim.dataset scene names: synth-<index:04d>
+
+
+def validation_scene(record: dict) -> tuple[int, int, str, int] | None:
+    """(data seed, scene index, scene name, frames per scene) of the first val scene of a training
+    record, or None when the record names no synthetic val scene."""
+    data = record.get("data") or {}
+    val = data.get("val_scenes") or []
+    if data.get("seed") is None or not val or not str(val[0]).startswith(VAL_SCENE_NAME):
+        return None
+    try:
+        index = int(str(val[0])[len(VAL_SCENE_NAME) :])
+    except ValueError:
+        return None
+    return int(data["seed"]), index, str(val[0]), int(data.get("frames_per_scene") or DEFAULT_FRAMES)
+
+
+def validation_rig(record: dict, input_size) -> Rig:
+    """The rig of the training data (runtime.sim.dataset.synth_rig at its image size) at input_size."""
+    from runtime.sim.dataset import IMAGE_SIZE, synth_rig
+
+    size = (record.get("data") or {}).get("image_size") or IMAGE_SIZE
+    base = synth_rig((int(size[0]), int(size[1])))
+    return Rig(base.cameras, input_size=(int(input_size[0]), int(input_size[1])), lidar2ego=base.lidar2ego)
+
+
+def validation_frames(rig, num_frames: int, scene: tuple[int, int, str, int]) -> list[InputFrame]:
+    """The first num_frames keyframes of val scene `index` of data seed `seed`, as sparse4d-synth draws
+    its world (runtime.sim.dataset.scene_of), every camera at the keyframe time."""
+    from runtime.sim.dataset import KEYFRAME_DT, scene_of
+    from runtime.sim.world import scene_frames
+
+    seed, index, name, frames_per_scene = scene
+    world = scene_of(seed, index, frames_per_scene)
+    times = np.arange(min(num_frames, frames_per_scene)) * KEYFRAME_DT
+    return _input_frames(scene_frames(rig, world, times), name)
+
+
+def _input_frames(seq, prefix: str) -> list[InputFrame]:
     return [
         InputFrame(
-            f"synthetic-{i:03d}",
+            f"{prefix}-{i:03d}",
             f.timestamp,
             f.lidar2global,
             f.ego2global,
@@ -246,7 +309,9 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
-def untrained_notice(untrained: bool, seed, checkpoint: str | None) -> str:
+def untrained_notice(untrained: bool, seed, checkpoint: str | None, trained: str | None = None) -> str:
+    if trained is not None:
+        return f"NOTE: the embedded default model, {trained}: {checkpoint}."
     if untrained:
         return (
             f"NOTE: the weights are UNTRAINED (deterministic random init, seed {seed}): the boxes are "

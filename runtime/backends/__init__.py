@@ -13,6 +13,7 @@ onnxruntime (OpenVINO fp32 was measured 0.8x onnxruntime's speed on the encoder)
 reduced mode is then run by OpenVINO where it is installed (faster for bf16 and int8),
 else int8 by onnxruntime and bf16 not at all.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 
 BACKENDS = ("onnxruntime", "openvino", "auto")
 PRECISIONS = ("fp32", "bf16", "int8")
-ACCURACY_BOUNDS = {"map_loss": 0.01, "amota_loss": 0.01}   # largest metric loss vs fp32 that "auto" accepts
+ACCURACY_BOUNDS = {"map_loss": 0.01, "amota_loss": 0.01}  # largest metric loss vs fp32 that "auto" accepts
 # The graphs OpenVINO may run. Not the heads, even a gridsample export's: measured on the golden weights, its
 # fp32 temporal head differs from onnxruntime's by 3.5% (anchor), and bf16 keeps 64% of fp32's top-100.
 OPENVINO_GRAPHS = ("encoder",)
@@ -69,22 +70,30 @@ def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | N
         entry = recorded.get(graph) or {"mode": "fp32"}
         rec_mode = entry.get("mode", "fp32")
         if rec_mode not in PRECISIONS:
-            raise ValueError(f"manifest.json: precision.{graph}.mode: expected one of {list(PRECISIONS)}, got {rec_mode!r}")
+            raise ValueError(
+                f"manifest.json: precision.{graph}.mode: expected one of {list(PRECISIONS)}, got {rec_mode!r}"
+            )
         fp32_spec = entry.get("fp32") or spec if rec_mode == "int8" else spec
         standard = not spec["uses_custom_op"] and graph in OPENVINO_GRAPHS
         if precision is None:
             want = rec_mode
             if backend == "auto" and want != "fp32" and not within_bounds(entry):
-                plans[graph] = GraphPlan("onnxruntime", "fp32", fp32_spec,
-                                         f"auto: {want} has no measured metric loss within {ACCURACY_BOUNDS}")
+                plans[graph] = GraphPlan(
+                    "onnxruntime",
+                    "fp32",
+                    fp32_spec,
+                    f"auto: {want} has no measured metric loss within {ACCURACY_BOUNDS}",
+                )
                 continue
         elif precision == "fp32":
             want = "fp32"
         elif precision == "int8":
             want = "int8" if rec_mode == "int8" else "fp32"
             if graph == "encoder" and rec_mode != "int8":
-                raise ValueError("precision: 'int8' needs an int8 export (sparse4d-export --precision int8), "
-                                 f"this folder's encoder is {rec_mode}")
+                raise ValueError(
+                    "precision: 'int8' needs an int8 export (sparse4d-export --precision int8), "
+                    f"this folder's encoder is {rec_mode}"
+                )
         else:  # bf16
             want = "bf16" if standard else "fp32"
         if want == "fp32":
@@ -97,20 +106,34 @@ def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | N
             if backend == "openvino" or (backend == "auto" and have_ov):
                 plans[graph] = GraphPlan("openvino", "bf16", fp32_spec)
             elif precision == "bf16":
-                raise ValueError("precision: 'bf16' runs on backend 'openvino' (onnxruntime has no bf16 CPU "
-                                 f"kernels), got backend {backend!r}" + ("" if have_ov else " and openvino is not installed"))
+                raise ValueError(
+                    "precision: 'bf16' runs on backend 'openvino' (onnxruntime has no bf16 CPU "
+                    f"kernels), got backend {backend!r}" + ("" if have_ov else " and openvino is not installed")
+                )
             else:
-                plans[graph] = GraphPlan("onnxruntime", "fp32", fp32_spec,
-                                         "bf16 recorded, but onnxruntime has no bf16 CPU kernels: running fp32")
+                plans[graph] = GraphPlan(
+                    "onnxruntime",
+                    "fp32",
+                    fp32_spec,
+                    "bf16 recorded, but onnxruntime has no bf16 CPU kernels: running fp32",
+                )
     return plans
 
 
 def add_backend_arguments(parser) -> None:
     """--backend and --precision of the CLIs that run a model (sparse4d-run, sparse4d-demo)."""
-    parser.add_argument("--backend", choices=BACKENDS, default="onnxruntime",
-                        help="onnxruntime (default), openvino (the encoder; pip install "
-                             "\"sparse4d-edge[openvino]\"), auto (a reduced mode only where its measured metric "
-                             "loss is within 0.01 mAP/AMOTA, else fp32)")
-    parser.add_argument("--precision", choices=PRECISIONS, default=None,
-                        help="fp32 | bf16 (openvino, AMX / AVX-512 BF16 CPUs) | int8 (a --precision int8 export); "
-                             "default: what the model folder records")
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="onnxruntime",
+        help="onnxruntime (default), openvino (the encoder; pip install "
+        '"sparse4d-edge[openvino]"), auto (a reduced mode only where its measured metric '
+        "loss is within 0.01 mAP/AMOTA, else fp32)",
+    )
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=None,
+        help="fp32 | bf16 (openvino, AMX / AVX-512 BF16 CPUs) | int8 (a --precision int8 export); "
+        "default: what the model folder records",
+    )

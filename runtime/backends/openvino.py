@@ -9,21 +9,23 @@ runtime.Engine calls, run(None, feeds) -> list of outputs. precision:
 * "int8": a QDQ graph (export.precision writes encoder.int8.onnx); OpenVINO runs its quantized
   convolutions in int8 and the rest in f32.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 
-BF16_FLAGS = ("amx_bf16", "avx512_bf16")   # /proc/cpuinfo flags of the CPUs that run bf16 natively
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of the CPUs that run bf16 natively
 
 
 def _core():
     try:
         import openvino as ov
     except ImportError as exc:
-        raise RuntimeError("backend='openvino' needs the openvino package: pip install \"sparse4d-edge[openvino]\" "
-                           f"({exc})") from None
+        raise RuntimeError(
+            f"backend='openvino' needs the openvino package: pip install \"sparse4d-edge[openvino]\" ({exc})"
+        ) from None
     return ov, ov.Core()
 
 
@@ -49,13 +51,23 @@ def bf16_support() -> tuple[bool, str]:
     caps = core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
     if not flags and "BF16" in caps:
         return True, "OpenVINO reports BF16"
-    return False, ("bf16 needs a CPU with AMX (amx_bf16) or AVX-512 BF16 (avx512_bf16); this one has neither "
-                   "(it would emulate bf16, slower than fp32): use precision fp32 or int8")
+    return False, (
+        "bf16 needs a CPU with AMX (amx_bf16) or AVX-512 BF16 (avx512_bf16); this one has neither "
+        "(it would emulate bf16, slower than fp32): use precision fp32 or int8"
+    )
 
 
 def _ov_dtype(t) -> str:
-    return {"f32": "float32", "f16": "float16", "f64": "float64", "i32": "int32", "i64": "int64",
-            "boolean": "bool", "u8": "uint8", "i8": "int8"}.get(t.get_type_name(), t.get_type_name())
+    return {
+        "f32": "float32",
+        "f16": "float16",
+        "f64": "float64",
+        "i32": "int32",
+        "i64": "int64",
+        "boolean": "bool",
+        "u8": "uint8",
+        "i8": "int8",
+    }.get(t.get_type_name(), t.get_type_name())
 
 
 class OpenVINOGraph:
@@ -77,8 +89,10 @@ class OpenVINOGraph:
         ov, core = _core()
         self.path, self.precision = Path(path), precision
         model = core.read_model(str(self.path))
-        config: dict[str, str | int] = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
-                  "PERFORMANCE_HINT": "LATENCY"}
+        config: dict[str, str | int] = {
+            "INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
+            "PERFORMANCE_HINT": "LATENCY",
+        }
         if threads is not None:
             config["INFERENCE_NUM_THREADS"] = int(threads)
         self.compiled = core.compile_model(model, "CPU", config)
@@ -87,8 +101,9 @@ class OpenVINOGraph:
         self.output_names = [p.get_any_name() for p in self.compiled.outputs]
         if spec is not None:
             for kind, ports in (("inputs", self.compiled.inputs), ("outputs", self.compiled.outputs)):
-                got = [(p.get_any_name(), [int(d) for d in p.get_shape()], _ov_dtype(p.get_element_type()))
-                       for p in ports]
+                got = [
+                    (p.get_any_name(), [int(d) for d in p.get_shape()], _ov_dtype(p.get_element_type())) for p in ports
+                ]
                 want = [(n, t["shape"], t["dtype"]) for n, t in spec[kind].items()]
                 if got != want:
                     raise ValueError(f"{self.path}: expected the graph to have {kind} {want}, got {got}")

@@ -749,6 +749,12 @@ def iter_synthetic_sequence(
     return _frames(rig, make_scene(seed, int(num_objects), times), times)
 
 
+def scene_frames(rig: Rig, scene: SyntheticScene, times) -> Iterator[SyntheticFrame]:
+    """The frames of an already made scene (e.g. runtime.sim.dataset.scene_of) at `times` (s after
+    its start), every camera drawn at the frame's own time (a synchronised capture)."""
+    return _frames(rig, scene, np.asarray(times, dtype=np.float64))
+
+
 def _frames(rig: Rig, scene: SyntheticScene, times: np.ndarray) -> Iterator[SyntheticFrame]:
     labels = np.array([o.label for o in scene.objects], dtype=np.int64)
     for t in times:
