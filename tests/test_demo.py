@@ -60,7 +60,9 @@ def cache(model_cache, small_model_dir):
 @pytest.fixture(scope="module")
 def first(tmp_path_factory, cache):
     out = tmp_path_factory.mktemp("first")
-    rc, stdout, stderr = run_demo("--image-size", SIZE, "--frames", 2, "--cache-dir", cache, "--out", out, "--video")
+    rc, stdout, stderr = run_demo(
+        "--untrained", "--image-size", SIZE, "--frames", 2, "--cache-dir", cache, "--out", out, "--video"
+    )
     assert rc == 0, stderr
     return out, stdout
 
@@ -69,6 +71,7 @@ def first(tmp_path_factory, cache):
 def second(tmp_path_factory, cache, first):
     out = tmp_path_factory.mktemp("second")
     rc, stdout, stderr = run_demo(
+        "--untrained",
         "--image-size",
         SIZE,
         "--frames",
@@ -306,7 +309,10 @@ def test_bad_arguments_exit_non_zero_with_one_line(tmp_path, case):
     make_args, expected = BAD[case]
     if case == "missing images dir":
         nuscenes_default_rig().to_json(tmp_path / "rig.json")
-    rc, _, stderr = run_demo(*make_args(tmp_path), "--out", tmp_path / "out", "--cache-dir", tmp_path / "cache")
+    args = make_args(tmp_path)
+    if not {"--model-dir", "--checkpoint"} & set(map(str, args)):  # untrained, whether or not a default is shipped
+        args = ["--untrained", *args]
+    rc, _, stderr = run_demo(*args, "--out", tmp_path / "out", "--cache-dir", tmp_path / "cache")
     assert rc == 2
     lines = stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("sparse4d-demo: error: "), stderr
@@ -326,7 +332,9 @@ def test_cache_dir_holding_other_files_is_not_replaced(tmp_path):
     folder = tmp_path / ModelSpec.untrained(Sparse4DConfig(image_size=(64, 192)), seed=0).key
     folder.mkdir()
     (folder / "notes.txt").write_text("mine")
-    rc, _, stderr = run_demo("--image-size", SIZE, "--frames", 1, "--cache-dir", tmp_path, "--out", tmp_path / "out")
+    rc, _, stderr = run_demo(
+        "--untrained", "--image-size", SIZE, "--frames", 1, "--cache-dir", tmp_path, "--out", tmp_path / "out"
+    )
     assert rc == 2 and "is not a model folder the cache may replace" in stderr
     assert (folder / "notes.txt").read_text() == "mine"
 

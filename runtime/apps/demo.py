@@ -51,7 +51,7 @@ from runtime.backends import add_backend_arguments
 from runtime.default_model import default_model_dir, trained_caption, training_record
 from runtime.engine import Engine
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
-from runtime.rig import nuscenes_default_rig
+from runtime.rig import Rig, nuscenes_default_rig
 from runtime.session import Frame, Session
 from runtime.visualize import render_frame, with_caption_bar, write_video
 
@@ -311,7 +311,7 @@ def _count(n: int, noun: str) -> str:
 
 def untrained_notice(untrained: bool, seed, checkpoint: str | None, trained: str | None = None) -> str:
     if trained is not None:
-        return f"NOTE: the embedded default model, {trained}: {checkpoint}."
+        return f"NOTE: {trained} weights from {checkpoint or 'a checkpoint'}."
     if untrained:
         return (
             f"NOTE: the weights are UNTRAINED (deterministic random init, seed {seed}): the boxes are "
@@ -343,12 +343,23 @@ def run(args) -> int:
 
     t_start = time.perf_counter()
     manifest = None
-    if args.model_dir:
-        manifest = json.loads((Path(args.model_dir) / "manifest.json").read_text())
+    shipped = None if (args.model_dir or args.checkpoint or args.untrained) else default_model_dir()
+    given_dir = args.model_dir or (str(shipped) if shipped else None)
+    if given_dir:
+        manifest = json.loads((Path(given_dir) / "manifest.json").read_text())
         origin = manifest.get("checkpoint") or {}
         untrained, weights_seed, checkpoint = bool(origin.get("random_init")), origin.get("seed"), origin.get("path")
     else:
         untrained, weights_seed, checkpoint = not args.checkpoint, args.weights_seed, args.checkpoint
+    record = training_record(manifest) if manifest else None
+    trained = trained_caption(manifest) if record else None  # "TRAINED (tiny, 2000 iterations)"
+    val_scene = None
+    if shipped and record and args.seed is None and not (args.rig or args.images):
+        val_scene = validation_scene(record)
+    if shipped:
+        checkpoint = f"the embedded default model {shipped}" + (
+            f" (trained from {record['checkpoint']})" if record and "checkpoint" in record else ""
+        )
 
     # 1. the rig
     if args.rig:
@@ -359,6 +370,9 @@ def run(args) -> int:
                 f"input_size {rig.input_size[0]}x{rig.input_size[1]}; edit the rig or drop --image-size"
             )
         rig_what = f"{args.rig}"
+    elif val_scene is not None and record is not None and manifest is not None:
+        rig = validation_rig(record, args.image_size or manifest["image_size"])
+        rig_what = "the rig of its training data"
     else:
         size = args.image_size or (tuple(manifest["image_size"]) if manifest else (256, 704))
         rig = nuscenes_default_rig(input_size=tuple(size))
@@ -367,26 +381,40 @@ def run(args) -> int:
         tuple(manifest["image_size"]) != tuple(rig.input_size) or manifest["num_cams"] != len(rig.cameras)
     ):
         raise DemoError(
-            f"--model-dir: the model takes {manifest['num_cams']} cameras at "
+            f"{'--model-dir' if args.model_dir else 'the embedded default model'}: the model takes "
+            f"{manifest['num_cams']} cameras at "
             f"{manifest['image_size'][0]}x{manifest['image_size'][1]}, the rig has {len(rig.cameras)} "
-            f"cameras at {rig.input_size[0]}x{rig.input_size[1]}"
+            f"cameras at {rig.input_size[0]}x{rig.input_size[1]}" + ("" if args.model_dir else " (or pass --untrained)")
         )
-    source = "your frames in " + args.images if args.images else "a synthetic sequence"
+    if args.images:
+        source = "your frames in " + args.images
+    elif val_scene is not None:
+        source = f"validation scene {val_scene[2]} of its training data (seed {val_scene[0]}, never trained on)"
+    else:
+        source = "a synthetic sequence"
     say(
         f"{PROG}: Sparse4Dv3 on {source}, {rig_what}: {len(rig.cameras)} cameras, "
         f"network input {rig.input_size[0]}x{rig.input_size[1]}, tracking {args.tracking}"
     )
-    say(untrained_notice(untrained, weights_seed, checkpoint))
+    say(untrained_notice(untrained, weights_seed, checkpoint, trained))
 
     # 2. the frames (validated before the slow export)
     t0 = time.perf_counter()
     if args.images:
         frames = read_frames_dir(args.images, rig, args.frames)
         say(f"[data] {_count(len(frames), 'frame')} listed in {Path(args.images) / 'frames.json'}")
-    else:
-        frames = synthetic_frames(rig, args.frames or DEFAULT_FRAMES, args.seed)
+    elif val_scene is not None:
+        frames = validation_frames(rig, args.frames or DEFAULT_FRAMES, val_scene)
         say(
-            f"[data] synthetic sequence: {_count(len(frames), 'frame')}, dt {DT} s, seed {args.seed}, "
+            f"[data] validation scene {val_scene[2]} (data seed {val_scene[0]}): {_count(len(frames), 'frame')}, "
+            f"{len(frames[0].gt_boxes if frames[0].gt_boxes is not None else [])} objects, rendered in "
+            f"{time.perf_counter() - t0:.1f} s"
+        )
+    else:
+        seed = 0 if args.seed is None else args.seed
+        frames = synthetic_frames(rig, args.frames or DEFAULT_FRAMES, seed)
+        say(
+            f"[data] synthetic sequence: {_count(len(frames), 'frame')}, dt {DT} s, seed {seed}, "
             f"{len(frames[0].gt_boxes if frames[0].gt_boxes is not None else [])} objects, rendered in {time.perf_counter() - t0:.1f} s"
         )
     out = Path(args.out)
@@ -396,7 +424,7 @@ def run(args) -> int:
         raise DemoError(f"--out: cannot create {args.out!r} ({exc.strerror or exc})") from None
 
     # 3. the model
-    model_dir = Path(args.model_dir) if args.model_dir else cached_model(args, len(rig.cameras), rig.input_size)
+    model_dir = Path(given_dir) if given_dir else cached_model(args, len(rig.cameras), rig.input_size)
     try:
         engine = Engine(model_dir, threads=args.threads, backend=args.backend, precision=args.precision)
     except (FileNotFoundError, ValueError) as exc:
@@ -426,8 +454,14 @@ def run(args) -> int:
             names=rig.names,
         )
         caption = f"{fr.token}  predictions, colour = track id" + (
-            "  |  UNTRAINED WEIGHTS: boxes are meaningless" if untrained else ""
+            "  |  UNTRAINED WEIGHTS: boxes are meaningless"
+            if untrained
+            else f"  |  {trained or 'TRAINED (checkpoint)'}"
         )
+        if not untrained and fr.gt_boxes is not None:  # a trained model: predictions beside the ground truth
+            truth = render_frame(images, source_l2i, fr.gt_boxes, labels=fr.gt_labels, names=rig.names)
+            picture = np.concatenate([picture, truth], axis=1)
+            caption += "  |  left: predictions, right: ground truth (colour = class)"
         pngs.append(write_png(out / f"frame_{i:03d}.png", picture, caption, warn=untrained))
         if i == 0 and fr.gt_boxes is not None:
             picture = render_frame(
@@ -471,6 +505,9 @@ def run(args) -> int:
     summary = {
         "model_dir": str(model_dir),
         "untrained": untrained,
+        "trained": trained,
+        "default_model": shipped is not None,
+        "scene": val_scene[2] if val_scene is not None else None,
         "tracking": args.tracking,
         "frames": [fr.token for fr in frames],
         "input_size": list(rig.input_size),
@@ -489,7 +526,7 @@ def run(args) -> int:
     say(table)
     say("For the full side-by-side benchmark (backends, deformable modes, threads) run: sparse4d-fps")
     say(f"[done] in {time.perf_counter() - t_start:.1f} s")
-    say(untrained_notice(untrained, weights_seed, checkpoint))
+    say(untrained_notice(untrained, weights_seed, checkpoint, trained))
     return 0
 
 
