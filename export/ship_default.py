@@ -1,0 +1,210 @@
+"""Install a sparse4d-train checkpoint as the embedded default model (runtime.default_model_dir()).
+
+    python -m export.ship_default --checkpoint RUN_DIR/latest.pth --run-dir RUN_DIR \\
+        --metrics EVAL_OUT/metrics.json [--out runtime/models/default] [--max-mb 40]
+
+Exports the checkpoint with sparse4d-export (custom op, verified against torch) into a scratch
+folder next to --out, refuses a folder over --max-mb (all files together), adds the manifest's
+"training" record and only then replaces --out. The record (runtime/schemas/manifest.schema.json):
+preset, the training command, train seed, iterations (the checkpoint's), wall time and CPU (from
+RUN_DIR/run.json, written by sparse4d-train), the data set's sparse4d-synth seed, split and scene
+names (from the data folder that run.json names: sparse4d-demo renders the first val scene
+from them), and the validation metrics of sparse4d-eval (per-class tables dropped, NaN -> null).
+Bad input: one line, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+from runtime.default_model import DEFAULT_MODEL_DIR, MAX_SHIPPED_BYTES
+from runtime.engine import read_manifest
+
+PROG = "python -m export.ship_default"
+SYNTH_LOG = re.compile(r"^synth-s(\d+)-\d+$")  # runtime.sim.dataset's log names: synth-s<seed>-<index>
+METRIC_PARTS = {
+    "detection": ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE"),
+    "tracking": ("AMOTA", "AMOTP", "RECALL", "MOTA", "IDS"),
+}
+
+
+class ShipError(Exception):
+    """Bad input: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise ShipError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="Export a sparse4d-train checkpoint as the runtime's embedded default model.")
+    p.add_argument("--checkpoint", required=True, metavar="CKPT", help="a sparse4d-train checkpoint (.pth)")
+    p.add_argument("--run-dir", required=True, metavar="RUN_DIR", help="its sparse4d-train folder (run.json)")
+    p.add_argument("--metrics", metavar="METRICS_JSON", help="sparse4d-eval metrics.json of the model on the val split")
+    p.add_argument("--out", default=str(DEFAULT_MODEL_DIR), metavar="DIR", help=f"default {DEFAULT_MODEL_DIR}")
+    p.add_argument(
+        "--max-mb",
+        type=float,
+        default=MAX_SHIPPED_BYTES / 1e6,
+        help=f"refuse a model folder over this many MB (default {MAX_SHIPPED_BYTES / 1e6:g})",
+    )
+    return p
+
+
+def _json(path: Path, what: str) -> dict:
+    try:
+        value = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ShipError(f"{what}: no such file {str(path)!r}") from None
+    except (OSError, ValueError) as exc:
+        raise ShipError(f"{what}: cannot read {str(path)!r} ({exc})") from None
+    if not isinstance(value, dict):
+        raise ShipError(f"{what}: expected a JSON object in {str(path)!r}, got {type(value).__name__}")
+    return value
+
+
+def data_record(data_dir: str, split: str) -> dict:
+    """The data set's sparse4d-synth seed, split scene names, frames per scene and image size."""
+    root = Path(data_dir)
+    versions = sorted(p for p in root.glob("v1.0-*") if p.is_dir())
+    if len(versions) != 1:
+        raise ShipError(f"run.json data: expected one v1.0-* folder in {data_dir!r}, got {len(versions)}")
+    version = versions[0]
+    splits = _json(version / "splits.json", "run.json data")
+    seeds = {m.group(1) for r in _table(version, "log") if (m := SYNTH_LOG.match(str(r.get("logfile", ""))))}
+    scenes = {r["name"]: r for r in _table(version, "scene")}
+    val = [str(s) for s in splits.get("val", [])]
+    camera = next((r for r in _table(version, "sample_data") if r.get("fileformat") == "jpg"), None)
+    return {
+        "path": str(root.resolve()),
+        "seed": int(seeds.pop()) if len(seeds) == 1 else None,
+        "split": split,
+        "train_scenes": [str(s) for s in splits.get(split, [])],
+        "val_scenes": val,
+        "frames_per_scene": int(scenes[val[0]]["nbr_samples"]) if val and val[0] in scenes else None,
+        "image_size": [int(camera["height"]), int(camera["width"])] if camera else None,
+    }
+
+
+def _table(version: Path, name: str) -> list:
+    path = version / f"{name}.json"
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ShipError(f"run.json data: cannot read {str(path)!r} ({exc})") from None
+    if not isinstance(value, list):
+        raise ShipError(f"run.json data: expected a JSON list in {str(path)!r}")
+    return value
+
+
+def _finite(v):
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def metrics_record(path: str | None) -> dict | None:
+    """The headline numbers of a sparse4d-eval metrics.json (None without --metrics)."""
+    if path is None:
+        return None
+    m = _json(Path(path), "--metrics")
+    if "detection" not in m and "tracking" not in m:
+        raise ShipError(f"--metrics: {path!r} has neither 'detection' nor 'tracking' (a sparse4d-eval metrics.json?)")
+    out: dict = {k: m[k] for k in ("split", "scenes", "samples") if k in m}
+    for part, keys in METRIC_PARTS.items():
+        if isinstance(m.get(part), dict):
+            out[part] = {k: _finite(m[part][k]) for k in keys if k in m[part]}
+    return out
+
+
+def training_record(checkpoint: str, run_dir: str, metrics: str | None) -> dict:
+    """The manifest's "training" record from the checkpoint, RUN_DIR/run.json and metrics.json."""
+    run = _json(Path(run_dir) / "run.json", "--run-dir")
+    for key in ("command", "data", "split", "config", "cpu"):
+        if key not in run:
+            raise ShipError(f"--run-dir: run.json lacks {key!r} (not a sparse4d-train folder?)")
+    from export.train.trainer import TrainError, read_checkpoint
+
+    try:
+        ckpt = read_checkpoint(checkpoint)
+    except TrainError as exc:
+        raise ShipError(f"--checkpoint: {exc}") from None
+    preset = run["config"].get("name")
+    recorded = (ckpt.get("config") or {}).get("name") if isinstance(ckpt.get("config"), dict) else None
+    if recorded is not None and recorded != preset:
+        raise ShipError(f"--checkpoint: config {recorded!r} differs from run.json's {preset!r}")
+    return {
+        "preset": str(preset),
+        "command": str(run["command"]),
+        "train_seed": run.get("seed"),
+        "iterations": int(ckpt["iteration"]),
+        "wall_s": float(run.get("wall_s_total", 0.0)),
+        "cpu": str(run["cpu"]),
+        "threads": run.get("threads"),
+        "checkpoint": str(Path(checkpoint).resolve()),
+        "data": data_record(run["data"], str(run["split"])),
+        "metrics": metrics_record(metrics),
+    }
+
+
+def folder_bytes(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+
+
+def ship(checkpoint: str, run_dir: str, metrics: str | None, out: str, max_bytes: float) -> Path:
+    """Export, check the size, write the record, replace `out`; returns out."""
+    from export import cli as export_cli
+
+    record = training_record(checkpoint, run_dir, metrics)  # all input checks before the slow export
+    out_dir = Path(out)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=".ship-", dir=out_dir.parent))
+    try:
+        staged = scratch / "model"
+        print(f"[ship] exporting {checkpoint} ({record['preset']}, {record['iterations']} iterations)", flush=True)
+        rc = export_cli.main(["--checkpoint", checkpoint, "--out", str(staged), "--deformable", "custom"])
+        if rc != 0:
+            raise ShipError(f"--checkpoint: sparse4d-export failed (exit {rc}), see above")
+        size = folder_bytes(staged)
+        if size > max_bytes:
+            raise ShipError(
+                f"--max-mb: the exported model is {size / 1e6:.2f} MB, over the {max_bytes / 1e6:g} MB limit; "
+                "nothing was written"
+            )
+        manifest_path = staged / "manifest.json"
+        manifest = json.loads(manifest_path.read_text())
+        manifest["training"] = record
+        manifest_path.write_text(json.dumps(manifest, indent=1, allow_nan=False) + "\n")
+        read_manifest(staged)  # the schema of the record, as the runtime reads it
+        old = scratch / "old"
+        if out_dir.exists():
+            out_dir.rename(old)
+        staged.rename(out_dir)
+        print(f"[ship] {out_dir}: {size / 1e6:.2f} MB, training record written", flush=True)
+        return out_dir
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def main(argv=None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        if not args.max_mb > 0:
+            raise ShipError(f"--max-mb: expected > 0, got {args.max_mb}")
+        ship(args.checkpoint, args.run_dir, args.metrics, args.out, args.max_mb * 1e6)
+        return 0
+    except SystemExit as exc:  # --help
+        return exc.code if isinstance(exc.code, int) else 0
+    except ShipError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

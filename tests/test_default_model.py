@@ -1,0 +1,333 @@
+"""The embedded default model: runtime.default_model_dir(), the manifest's "training" record,
+export.ship_default (a micro checkpoint of a 2-iteration training), and sparse4d-demo choosing
+the default (torch-free, on a validation scene of the training data) unless --untrained."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import runtime
+import runtime.default_model as default_model
+from runtime.apps import demo
+from runtime.default_model import default_model_dir, trained_caption
+from runtime.engine import read_manifest
+from runtime.errors import InputError
+
+DATA_SEED = 5
+
+
+def _record(**over) -> dict:
+    """A training record written by hand (the values are arbitrary, the layout is the schema's)."""
+    rec = {
+        "preset": "micro",
+        "command": "sparse4d-train --data D --config micro --out R",
+        "train_seed": 0,
+        "iterations": 7,
+        "wall_s": 12.5,
+        "cpu": "Some CPU",
+        "threads": 1,
+        "checkpoint": "/x/latest.pth",
+        "data": {
+            "path": "/d",
+            "seed": DATA_SEED,
+            "split": "train",
+            "train_scenes": ["synth-0000", "synth-0001"],
+            "val_scenes": ["synth-0002"],
+            "frames_per_scene": 3,
+            "image_size": [90, 160],
+        },
+        "metrics": {"detection": {"mAP": 0.1, "NDS": None}},
+    }
+    rec.update(over)
+    return rec
+
+
+# -- default_model_dir --------------------------------------------------------------------------
+
+
+def test_default_model_dir_is_none_when_no_default_is_shipped(monkeypatch, tmp_path):
+    monkeypatch.setattr(default_model, "DEFAULT_MODEL_DIR", tmp_path / "models" / "default")
+    assert runtime.default_model_dir() is None
+    (tmp_path / "models" / "default").mkdir(parents=True)  # an empty folder is not a model either
+    assert default_model_dir() is None
+
+
+def test_default_model_dir_is_the_folder_once_it_has_a_manifest(monkeypatch, tmp_path):
+    folder = tmp_path / "default"
+    folder.mkdir()
+    (folder / "manifest.json").write_text("{}")
+    monkeypatch.setattr(default_model, "DEFAULT_MODEL_DIR", folder)
+    assert default_model_dir() == folder
+
+
+def test_the_default_folder_lives_inside_the_runtime_package():
+    assert default_model.DEFAULT_MODEL_DIR == Path(runtime.__file__).resolve().parent / "models" / "default"
+
+
+def test_captions_say_trained_with_preset_and_iterations_or_untrained():
+    assert trained_caption({"training": _record()}) == "TRAINED (micro, 7 iterations)"
+    assert trained_caption({"checkpoint": {"random_init": True}}) == "UNTRAINED"
+    assert trained_caption(None) == "UNTRAINED"
+
+
+def test_validation_scene_comes_from_the_record_and_needs_a_synthetic_seed():
+    assert demo.validation_scene(_record()) == (DATA_SEED, 2, "synth-0002", 3)
+    assert demo.validation_scene(_record(data={**_record()["data"], "seed": None})) is None
+    assert demo.validation_scene(_record(data={**_record()["data"], "val_scenes": ["my-scene"]})) is None
+
+
+def test_validation_frames_are_the_val_scene_that_sparse4d_synth_writes(tmp_path):
+    """The demo's scene = the data set's val scene: same objects at the same places (lidar frame)."""
+    from runtime.dataset import NuScenesDataset
+    from runtime.sim.dataset import write_dataset
+
+    write_dataset(
+        tmp_path, scenes=3, frames_per_scene=3, seed=DATA_SEED, val_scenes=1, image_size=(90, 160), progress=False
+    )
+    rig = demo.validation_rig(_record(), (64, 192))
+    assert rig.input_size == (64, 192) and rig.cameras[0].image_size == (90, 160)
+    frames = demo.validation_frames(rig, 2, demo.validation_scene(_record()))
+    ds = NuScenesDataset(tmp_path, split="val")
+    assert [s.name for s in ds.scenes] == ["synth-0002"]
+    keyframes = list(ds.keyframes("synth-0002"))[:2]
+    assert len(frames) == 2 and [f.token for f in frames] == ["synth-0002-000", "synth-0002-001"]
+    for fr, kf in zip(frames, keyframes):
+        assert fr.gt_boxes.shape == kf.gt.boxes.shape
+        np.testing.assert_allclose(fr.gt_boxes[:, :6], kf.gt.boxes[:, :6], atol=1e-3)
+        dyaw = np.angle(np.exp(1j * (fr.gt_boxes[:, 6] - kf.gt.boxes[:, 6])))
+        assert np.abs(dyaw).max() < 1e-3
+        np.testing.assert_array_equal(fr.gt_labels, kf.gt.labels)
+        np.testing.assert_allclose(fr.lidar2global, kf.lidar2global, atol=1e-6)
+        assert all(img.shape == (90, 160, 3) for img in fr.images)
+
+
+# -- the manifest's "training" record (strict schema) -----------------------------------------------
+
+
+@pytest.fixture
+def micro_model(exported_model) -> Path:
+    return exported_model("--config", "micro", "--random-init")
+
+
+def _with_record(src: Path, dst: Path, record) -> Path:
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "manifest.json").read_text())
+    m["training"] = record
+    (dst / "manifest.json").write_text(json.dumps(m))
+    return dst
+
+
+def test_manifest_with_a_training_record_is_read(micro_model, tmp_path):
+    m = read_manifest(_with_record(micro_model, tmp_path / "m", _record()))
+    assert m["training"]["data"]["seed"] == DATA_SEED
+
+
+@pytest.mark.parametrize(
+    "record, field",
+    [
+        ({k: v for k, v in _record().items() if k != "cpu"}, "training"),
+        (_record(iterations="7"), "training.iterations"),
+        (_record(extra=1), "training"),
+        (_record(data={**_record()["data"], "seed": -1}), "training.data.seed"),
+        ("trained", "training"),
+    ],
+    ids=["missing cpu", "iterations not int", "unknown key", "negative seed", "not an object"],
+)
+def test_manifest_with_a_bad_training_record_is_refused_naming_the_field(micro_model, tmp_path, record, field):
+    with pytest.raises(InputError) as err:
+        read_manifest(_with_record(micro_model, tmp_path / "m", record))
+    assert field in str(err.value)
+
+
+# -- export.ship_default on a micro checkpoint ---------------------------------------------------
+
+
+def _quiet(fn, *argv):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = fn([str(a) for a in argv])
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """(dataset, run dir, metrics.json) of a 2-iteration micro training on 3 tiny scenes."""
+    pytest.importorskip("torch", reason="training needs the train extra (torch)")
+    pytest.importorskip("scipy", reason="training needs the train extra (scipy)")
+    from export.train import cli as train_cli
+    from runtime.sim.dataset import write_dataset
+
+    root = tmp_path_factory.mktemp("ship")
+    data = root / "syn"
+    write_dataset(
+        data, scenes=3, frames_per_scene=3, seed=DATA_SEED, val_scenes=1, image_size=(90, 160), progress=False
+    )
+    run = root / "run"
+    argv = ["--data", data, "--config", "micro", "--out", run, "--iters", 2, "--seed", 1, "--quiet"]
+    assert train_cli.main([str(a) for a in argv]) == 0
+    metrics = root / "metrics.json"  # the layout of sparse4d-eval's metrics.json, values by hand
+    metrics.write_text(
+        json.dumps(
+            {
+                "split": "val",
+                "scenes": ["synth-0002"],
+                "samples": 3,
+                "detection": {"mAP": 0.25, "NDS": float("nan"), "mATE": 0.5, "per_class_AP": {"car": 0.3}},
+                "tracking": {"AMOTA": 0.125, "AMOTP": 1.5, "per_class": {}},
+            },
+            allow_nan=True,
+        )
+    )
+    return data, run, metrics
+
+
+@pytest.fixture(scope="module")
+def shipped(trained_run, tmp_path_factory) -> Path:
+    from export.ship_default import main
+
+    data, run, metrics = trained_run
+    out = tmp_path_factory.mktemp("shipped") / "default"
+    rc, _, stderr = _quiet(
+        main, "--checkpoint", run / "latest.pth", "--run-dir", run, "--metrics", metrics, "--out", out
+    )
+    assert rc == 0, stderr
+    return out
+
+
+@pytest.mark.slow
+def test_ship_writes_the_training_record_from_run_json_and_the_metrics(shipped, trained_run):
+    data, run, _ = trained_run
+    run_json = json.loads((run / "run.json").read_text())
+    m = read_manifest(shipped)
+    rec = m["training"]
+    assert rec["preset"] == "micro" and m["config"]["name"] == "micro"
+    assert rec["command"] == run_json["command"] and "--iters 2" in rec["command"]
+    assert rec["iterations"] == 2 and rec["cpu"] == run_json["cpu"] and rec["wall_s"] == run_json["wall_s_total"]
+    assert rec["data"]["seed"] == DATA_SEED and rec["data"]["split"] == "train"
+    assert rec["data"]["train_scenes"] == ["synth-0000", "synth-0001"] and rec["data"]["val_scenes"] == ["synth-0002"]
+    assert rec["data"]["frames_per_scene"] == 3 and rec["data"]["image_size"] == [90, 160]
+    assert rec["metrics"]["detection"] == {"mAP": 0.25, "NDS": None, "mATE": 0.5}  # per-class dropped, NaN -> null
+    assert rec["metrics"]["tracking"] == {"AMOTA": 0.125, "AMOTP": 1.5}
+    assert m["deformable"] == "custom"
+    assert not [p for p in shipped.parent.iterdir() if p.name.startswith(".ship-")]  # no scratch left
+    runtime.Engine(shipped)  # hashes and graphs check out
+
+
+@pytest.mark.slow
+def test_ship_refuses_a_model_over_the_size_limit_and_leaves_out_alone(trained_run, tmp_path):
+    from export.ship_default import main
+
+    _, run, metrics = trained_run
+    out = tmp_path / "default"
+    out.mkdir()
+    (out / "keep.txt").write_text("old")
+    rc, _, stderr = _quiet(
+        main, "--checkpoint", run / "latest.pth", "--run-dir", run, "--metrics", metrics, "--out", out, "--max-mb", 0.01
+    )
+    assert rc == 2
+    line = stderr.strip().splitlines()[-1]
+    assert line.startswith("python -m export.ship_default: error: --max-mb: the exported model is")
+    assert "over the 0.01 MB limit" in line
+    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["default"]
+
+
+def test_ship_rejects_a_run_dir_without_run_json_before_exporting(tmp_path):
+    pytest.importorskip("torch", reason="the ship script is on the torch side")
+    from export.ship_default import main
+
+    rc, stdout, stderr = _quiet(
+        main, "--checkpoint", tmp_path / "x.pth", "--run-dir", tmp_path, "--out", tmp_path / "o"
+    )
+    assert rc == 2 and "--run-dir: no such file" in stderr and "run.json" in stderr
+    assert "[ship] exporting" not in stdout and not (tmp_path / "o").exists()
+
+
+# -- sparse4d-demo picks the default -------------------------------------------------------------
+
+
+def _demo_torch_free(default_dir: Path, out: Path, *argv) -> subprocess.CompletedProcess:
+    code = (
+        "import sys; from pathlib import Path; sys.modules['torch'] = None\n"  # any torch import fails
+        "import runtime.default_model as d\n"
+        f"d.DEFAULT_MODEL_DIR = Path({str(default_dir)!r})\n"
+        "from runtime.apps.demo import main\n"
+        f"sys.exit(main({['--frames', '2', '--out', str(out), *map(str, argv)]!r}))"
+    )
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.slow
+def test_demo_runs_the_shipped_default_torch_free_on_the_val_scene(shipped, tmp_path):
+    done = _demo_torch_free(shipped, tmp_path / "out")
+    assert done.returncode == 0, done.stderr
+    assert "TRAINED (micro, 2 iterations)" in done.stdout
+    assert f"validation scene synth-0002 (data seed {DATA_SEED})" in done.stdout
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["default_model"] is True and summary["model_dir"] == str(shipped)
+    assert summary["trained"] == "TRAINED (micro, 2 iterations)" and summary["untrained"] is False
+    assert summary["frames"] == ["synth-0002-000", "synth-0002-001"] and summary["input_size"] == [64, 192]
+    import cv2
+
+    side_by_side = cv2.imread(str(tmp_path / "out" / "frame_000.png"))
+    gt_only = cv2.imread(str(tmp_path / "out" / "frame_000_gt.png"))
+    assert side_by_side.shape[1] == 2 * gt_only.shape[1]  # predictions | ground truth
+
+
+@pytest.mark.slow
+def test_untrained_flag_ignores_the_shipped_default(shipped, small_model_dir, model_cache, tmp_path):
+    done = _demo_torch_free(
+        shipped, tmp_path / "out", "--untrained", "--image-size", "64x192", "--cache-dir", model_cache
+    )
+    assert done.returncode == 0, done.stderr
+    assert "UNTRAINED" in done.stdout and "TRAINED (micro" not in done.stdout
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["default_model"] is False and summary["model_dir"] == str(small_model_dir)
+    assert summary["frames"][0] == "synthetic-000"
+
+
+def test_untrained_flag_excludes_a_model_dir(tmp_path):
+    rc, _, stderr = _quiet(demo.main, "--untrained", "--model-dir", tmp_path, "--out", tmp_path / "o")
+    assert rc == 2 and "not allowed with argument" in stderr
+
+
+def test_without_a_shipped_default_the_demo_keeps_the_untrained_export(monkeypatch, tmp_path):
+    """No default shipped: the run goes to the export cache (here refused, since the cache folder is
+    not one the cache may replace), as with --untrained."""
+    monkeypatch.setattr(default_model, "DEFAULT_MODEL_DIR", tmp_path / "absent")
+    pytest.importorskip("torch", reason="the cache key of an untrained model comes from export.cache")
+    from export.cache import ModelSpec
+    from export.config import Sparse4DConfig
+
+    folder = tmp_path / "cache" / ModelSpec.untrained(Sparse4DConfig(image_size=(64, 192)), seed=0).key
+    folder.mkdir(parents=True)
+    (folder / "notes.txt").write_text("mine")
+    rc, stdout, stderr = _quiet(
+        demo.main, "--image-size", "64x192", "--frames", "1", "--cache-dir", tmp_path / "cache", "--out", tmp_path / "o"
+    )
+    assert rc == 2 and "is not a model folder the cache may replace" in stderr
+    assert "UNTRAINED" in stdout
+
+
+def test_the_runtime_package_data_includes_the_models_folder():
+    """scikit-build-core puts every file under wheel.packages into the wheel (none is excluded for
+    runtime/models), and the folder is not git-ignored, so a shipped default travels with the wheel."""
+    tomllib = pytest.importorskip("tomllib", reason="Python 3.11+ reads pyproject.toml")
+    root = Path(__file__).resolve().parents[1]
+    project = tomllib.loads((root / "pyproject.toml").read_text())
+    skb = project["tool"]["scikit-build"]
+    assert "runtime" in skb["wheel"]["packages"]
+    assert not any("models" in p for p in skb.get("wheel", {}).get("exclude", []))
+    ignored = subprocess.run(
+        ["git", "check-ignore", "-q", "runtime/models/default/manifest.json"], cwd=root, capture_output=True
+    )
+    assert ignored.returncode == 1, "runtime/models/default is git-ignored (scikit-build-core would leave it out)"
