@@ -260,7 +260,7 @@ def _input_frames(seq, prefix: str) -> list[InputFrame]:
 
 STAGES = (
     ("preprocess", "preprocess (resize, crop, normalise)"),
-    ("encoder", "encoder (ResNet-50 + FPN)"),
+    ("encoder", "encoder (backbone + FPN)"),
     ("head_first", "head, first frame"),
     ("head_temporal", "head, temporal"),
     ("host", "host work (bank, decode, checks)"),
