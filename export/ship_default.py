@@ -6,8 +6,8 @@
 Exports the checkpoint with sparse4d-export (custom op, verified against torch) into a scratch
 folder next to --out, refuses a folder over --max-mb (all files together), adds the manifest's
 "training" record and only then replaces --out. The record (runtime/schemas/manifest.schema.json):
-preset, the training command, train seed, iterations (the checkpoint's), wall time and CPU (from
-RUN_DIR/run.json, written by sparse4d-train), the data set's sparse4d-synth seed, split and scene
+preset, the training command, train seed, iterations (the checkpoint's), wall time up to them and
+the CPU (from RUN_DIR/run.json, written by sparse4d-train), the data set's sparse4d-synth seed, split and scene
 names (from the data folder that run.json names: sparse4d-demo renders the first val scene
 from them), and the validation metrics of sparse4d-eval (per-class tables dropped, NaN -> null).
 Bad input: one line, exit 2.
@@ -144,13 +144,30 @@ def training_record(checkpoint: str, run_dir: str, metrics: str | None) -> dict:
         "command": str(run["command"]),
         "train_seed": run.get("seed"),
         "iterations": int(ckpt["iteration"]),
-        "wall_s": float(run.get("wall_s_total", 0.0)),
+        "wall_s": wall_seconds(run, int(ckpt["iteration"])),
         "cpu": str(run["cpu"]),
         "threads": run.get("threads"),
         "checkpoint": str(Path(checkpoint).resolve()),
         "data": data_record(run["data"], str(run["split"])),
         "metrics": metrics_record(metrics),
     }
+
+
+def wall_seconds(run: dict, iteration: int) -> float:
+    """Training wall time up to `iteration` from run.json's sessions (a session that ran past the
+    checkpoint counts pro rata, with a note; without sessions: wall_s_total)."""
+    sessions = run.get("sessions") or []
+    if not sessions:
+        return float(run.get("wall_s_total", 0.0))
+    total = 0.0
+    for sess in sessions:
+        start, end, wall = int(sess["start_iteration"]), int(sess["end_iteration"]), float(sess["wall_s"])
+        if end <= iteration:
+            total += wall
+        elif start < iteration:
+            total += wall * (iteration - start) / (end - start)
+            print(f"[ship] note: a training session ran on to iteration {end}; wall time pro rata to {iteration}")
+    return round(total, 1)
 
 
 def folder_bytes(folder: Path) -> int:

@@ -241,6 +241,23 @@ def test_ship_refuses_a_model_over_the_size_limit_and_leaves_out_alone(trained_r
     assert [p.name for p in tmp_path.iterdir()] == ["default"]
 
 
+def test_wall_time_counts_the_sessions_up_to_the_checkpoint():
+    pytest.importorskip("torch", reason="the ship script is on the torch side")
+    from export.ship_default import wall_seconds
+
+    run = {
+        "wall_s_total": 400.0,
+        "sessions": [
+            {"start_iteration": 0, "end_iteration": 500, "wall_s": 300.0},
+            {"start_iteration": 500, "end_iteration": 900, "wall_s": 100.0},
+        ],
+    }
+    assert wall_seconds(run, 900) == 400.0
+    assert wall_seconds(run, 500) == 300.0
+    assert wall_seconds(run, 700) == 350.0  # half of the second session
+    assert wall_seconds({"wall_s_total": 12.0}, 5) == 12.0
+
+
 def test_ship_rejects_a_run_dir_without_run_json_before_exporting(tmp_path):
     pytest.importorskip("torch", reason="the ship script is on the torch side")
     from export.ship_default import main
