@@ -113,7 +113,7 @@ class Sample:
     ego2global: np.ndarray
 
 
-def _rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
+def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
     """[4] unit quaternion (w, x, y, z), w >= 0, of a [3, 3] rotation."""
     m = r
     tr = np.trace(m)
@@ -175,7 +175,7 @@ def _global_boxes(results, lidar2ego, ego2global, where: str):
     vel3 = np.concatenate([lidar_boxes.velocity[:, :2], np.zeros((n, 1))], axis=1)  # vz is not written
     velocity = (vel3 @ r_pose.T)[:, :2]
     # q_pose ⊗ q_z(yaw), q_z = (cos(yaw/2), 0, 0, sin(yaw/2)): the full rotation, not only its yaw.
-    w0, x0, y0, z0 = _rotation_to_quaternion(r_pose)
+    w0, x0, y0, z0 = rotation_to_quaternion(r_pose)
     c, s = np.cos(lidar_boxes.yaw / 2), np.sin(lidar_boxes.yaw / 2)
     rotation = np.stack([w0 * c - z0 * s, x0 * c + y0 * s, y0 * c - x0 * s, z0 * c + w0 * s], axis=1)
 

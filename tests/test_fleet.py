@@ -24,6 +24,7 @@ import pytest
 
 from runtime.apps import fleet
 from runtime.apps import run as run_app
+from runtime.engine import sha256_of
 
 SCENES, FRAMES = 8, 2
 OUTPUTS = (run_app.DETECTION_FILE, run_app.TRACKING_FILE)
@@ -165,7 +166,7 @@ def test_model_file_that_does_not_match_its_manifest_is_refused_before_ray_start
     (bad / "head_first.onnx.data").write_bytes(bytes(data))
     rc, err = run_cli("--data", dataset_dir, "--model", bad, "--out", tmp_path / "out", "--ray")
     assert rc == 2
-    assert "model_dir: head_first.onnx.data: expected sha256" in err, err
+    assert "files['head_first.onnx.data']: SHA-256" in err and "differs from manifest.json's" in err, err
     assert "Started a local Ray instance" not in err
 
 
@@ -370,7 +371,7 @@ def test_model_that_does_not_load_on_the_workers_is_one_line_and_exit_2(
     shutil.copytree(small_model_dir, bad)
     (bad / "encoder.onnx").write_bytes(b"not an ONNX graph")  # consistent with its manifest, unloadable
     manifest = json.loads((bad / "manifest.json").read_text())
-    manifest["files"]["encoder.onnx"] = manifest["graphs"]["encoder"]["sha256"] = fleet.sha256_of(bad / "encoder.onnx")
+    manifest["files"]["encoder.onnx"] = manifest["graphs"]["encoder"]["sha256"] = sha256_of(bad / "encoder.onnx")
     (bad / "manifest.json").write_text(json.dumps(manifest))
     rc = fleet.run_on_ray(bad, dataset_dir, tmp_path / "out", address=cluster.address, workers=2, progress=False)
     assert rc == 2

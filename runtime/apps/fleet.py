@@ -44,9 +44,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
-from runtime.engine import sha256_of
+from runtime.engine import read_manifest, verify_files
 from runtime.nuscenes_io import write_json_atomic
 
+from . import first_line
 from . import run as run_app
 
 PROG = "sparse4d-run"
@@ -69,33 +70,19 @@ def model_files(model_dir, check: bool = True) -> tuple[dict[str, Path], str]:
 
     The names are manifest.json and every file its "files" table lists; key is the sha256 of
     manifest.json (which records the sha256 of every other file), so equal keys mean equal models.
-    check: verify each file against its sha256 (FleetInputError naming the file).
+    The manifest is validated by the runtime's own `read_manifest` (names inside the folder, the
+    files present); check: also verify each file against its sha256 (`verify_files`), so a damaged
+    file is refused before Ray starts (InputError naming the file).
     """
     model_dir = Path(model_dir)
     manifest_path = model_dir / "manifest.json"
     if not manifest_path.is_file():
         raise FleetInputError(f"model_dir: no manifest.json in {model_dir} (run sparse4d-export first)")
-    raw = manifest_path.read_bytes()
-    try:
-        manifest = json.loads(raw)
-    except json.JSONDecodeError as e:
-        raise FleetInputError(f"{manifest_path}: expected JSON, got a parse error ({e})") from None
-    listed = manifest.get("files") if isinstance(manifest, dict) else None
-    if not isinstance(listed, dict) or not listed:
-        raise FleetInputError(f"{manifest_path}: expected a 'files' table {{name: sha256}}, got {listed!r}")
-    files = {"manifest.json": manifest_path}
-    for name, want in listed.items():
-        path = model_dir / name
-        if Path(name).is_absolute() or ".." in Path(name).parts:
-            raise FleetInputError(f"{manifest_path}: files: expected names inside the folder, got {name!r}")
-        if not path.is_file():
-            raise FleetInputError(f"model_dir: {name} listed in manifest.json is missing from {model_dir}")
-        if check:
-            got = sha256_of(path)
-            if got != want:
-                raise FleetInputError(f"model_dir: {name}: expected sha256 {want} (manifest.json), got {got}")
-        files[name] = path
-    return files, hashlib.sha256(raw).hexdigest()
+    manifest = read_manifest(model_dir)
+    if check:
+        verify_files(model_dir, manifest)
+    files = {"manifest.json": manifest_path, **{name: model_dir / name for name in manifest["files"]}}
+    return files, hashlib.sha256(manifest_path.read_bytes()).hexdigest()
 
 
 def _sha256_bytes(data) -> str:
@@ -144,11 +131,6 @@ def materialise_model(key: str, fetch: Callable[[str], bytes], names: list[str],
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return target
-
-
-def _first_line(e: BaseException) -> str:
-    text = str(e).strip()
-    return f"{type(e).__name__}: {text.splitlines()[0] if text else ''}"
 
 
 def _peak_rss_mb() -> float | None:
@@ -201,7 +183,7 @@ class SceneWorker:
 
             self.engine = runtime.Engine(model_dir, threads=threads)
         except Exception as e:  # noqa: BLE001 - reported to the driver as one line
-            self.error = f"model_dir: does not load on node {self.host}: {_first_line(e)}"
+            self.error = f"model_dir: does not load on node {self.host}: {type(e).__name__}: {first_line(e)}"
             return
         try:
             if not Path(dataroot).is_dir():
@@ -210,7 +192,7 @@ class SceneWorker:
 
             self.dataset = NuScenesDataset(dataroot, version=version, split=split)
         except Exception as e:  # noqa: BLE001
-            self.error = f"dataroot: cannot open {dataroot} on node {self.host}: {_first_line(e)}"
+            self.error = f"dataroot: cannot open {dataroot} on node {self.host}: {type(e).__name__}: {first_line(e)}"
             return
         if self.engine.num_cams != len(self.dataset.camera_channels):
             self.error = (

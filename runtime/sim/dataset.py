@@ -47,7 +47,8 @@ import numpy as np
 
 from runtime.atomic import write_text_atomic
 from runtime.boxes import Boxes3D
-from runtime.nuscenes_io import CLASS_NAMES, _rotation_to_quaternion, attribute_name
+from runtime.dataset import LIDAR_CHANNEL, TABLES
+from runtime.nuscenes_io import CLASS_NAMES, attribute_name, rotation_to_quaternion
 from runtime.rig import Camera, Rig, nuscenes_default_rig, rigid_inverse
 from runtime.sim import lidar as lidar_sim
 from runtime.sim import world
@@ -63,22 +64,6 @@ EGO_SPEED = (2.0, 11.0)  # m/s, range of the seeded ego speed of a scene ...
 EGO_STOPPED = 0.1  # ... or, with this probability, a scene where the ego stands still
 IMAGE_SIZE = (900, 1600)  # source image (H, W) of the nuScenes cameras
 JPEG_QUALITY = 90
-LIDAR_CHANNEL = "LIDAR_TOP"
-TABLES = (
-    "attribute",
-    "calibrated_sensor",
-    "category",
-    "ego_pose",
-    "instance",
-    "log",
-    "map",
-    "sample",
-    "sample_annotation",
-    "sample_data",
-    "scene",
-    "sensor",
-    "visibility",
-)
 
 # nuScenes category of each detection class (the devkit maps it back to the class).
 CATEGORY_OF_CLASS = {
@@ -215,7 +200,7 @@ def scene_of(seed: int, index: int, num_frames: int) -> world.SyntheticScene:
 
 
 def _quaternion(r: np.ndarray) -> list[float]:
-    return [float(x) for x in _rotation_to_quaternion(np.asarray(r, dtype=np.float64))]
+    return [float(x) for x in rotation_to_quaternion(np.asarray(r, dtype=np.float64))]
 
 
 def _yaw_quaternion(yaw: float) -> list[float]:
