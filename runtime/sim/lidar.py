@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.boxes import Boxes3D
+
 BEAMS = 32
 ELEVATION_DEG = (-30.67, 10.67)  # lowest and highest beam, degrees above the lidar's horizontal
 AZIMUTH_STEPS = 1080  # rays per turn (1/3 degree)
@@ -147,9 +149,7 @@ def _sector(
     order: np.ndarray, sorted_az: np.ndarray, origin: np.ndarray, centre: np.ndarray, size: np.ndarray, yaw: float
 ) -> np.ndarray:
     """Indices of the rays whose azimuth lies within the azimuth range of a box's corners (seen from origin)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]]) * (size[:2] / 2)
-    xy = corners @ np.array([[c, s], [-s, c]]) + centre[:2] - origin[:2]
+    xy = Boxes3D.from_parts(centre, size, yaw).corners()[0, :4, :2] - origin[:2]  # the footprint (bottom face)
     rel = centre[:2] - origin[:2]
     if np.linalg.norm(rel) <= 0.5 * np.linalg.norm(size[:2]) + 1e-6:  # origin over the footprint: all rays
         return order
