@@ -120,6 +120,7 @@ def assert_same_outputs(out: Path, ref: Path, scenes=None) -> None:
 
 
 def test_unreachable_address_is_one_line_and_exit_2(dataset_dir, fake_model_dir, tmp_path):
+    pytest.importorskip("ray", reason="the address checks run inside the Ray path (pip install '.[fleet]')")
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -151,6 +152,7 @@ def test_ray_flag_without_ray_installed_is_one_line_and_exit_2(dataset_dir, fake
 
 
 def test_malformed_address_is_refused(dataset_dir, fake_model_dir, tmp_path):
+    pytest.importorskip("ray", reason="the address checks run inside the Ray path (pip install '.[fleet]')")
     rc, err = run_cli("--data", dataset_dir, "--model", fake_model_dir, "--out", tmp_path / "out", "--ray", "nohost")
     assert rc == 2 and "expected auto, HOST:PORT or ray://HOST:PORT, got 'nohost'" in err
 

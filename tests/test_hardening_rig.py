@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import json
 import random
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -265,6 +266,6 @@ def test_fuzzed_rig_files_give_input_error_or_a_valid_rig_many_seeds(tmp_path):
 
 
 def test_the_readme_shows_the_schema_file_as_it_is():
-    readme = (SCHEMA_DIR.parents[1] / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()  # the checkout's README
     block = readme.split("<summary>runtime/schemas/rig.schema.json</summary>", 1)[1].split("```json\n", 1)[1]
     assert block.split("\n```", 1)[0] == (SCHEMA_DIR / "rig.schema.json").read_text().rstrip("\n")
