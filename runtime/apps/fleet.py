@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any, cast
 
 from runtime.engine import read_manifest, verify_files
+from runtime.errors import InputError
 from runtime.nuscenes_io import write_json_atomic
 
 from . import first_line
@@ -78,9 +79,12 @@ def model_files(model_dir, check: bool = True) -> tuple[dict[str, Path], str]:
     manifest_path = model_dir / "manifest.json"
     if not manifest_path.is_file():
         raise FleetInputError(f"model_dir: no manifest.json in {model_dir} (run sparse4d-export first)")
-    manifest = read_manifest(model_dir)
-    if check:
-        verify_files(model_dir, manifest)
+    try:
+        manifest = read_manifest(model_dir)
+        if check:
+            verify_files(model_dir, manifest)
+    except InputError as e:
+        raise FleetInputError(f"model_dir: {e}") from None
     files = {"manifest.json": manifest_path, **{name: model_dir / name for name in manifest["files"]}}
     return files, hashlib.sha256(manifest_path.read_bytes()).hexdigest()
 
