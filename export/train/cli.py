@@ -293,9 +293,12 @@ def _loop(
     start = trainer.iteration
     bar = None
     if not quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(total=tc.iters, initial=start, unit="it", dynamic_ncols=True, desc="train")
+        try:
+            from tqdm import tqdm
+        except ImportError:  # the train extra brings tqdm; without it, a line per 10 iterations
+            tqdm = None
+        if tqdm is not None:
+            bar = tqdm(total=tc.iters, initial=start, unit="it", dynamic_ncols=True, desc="train")
 
     def save(final: bool = False) -> None:
         k = trainer.iteration
