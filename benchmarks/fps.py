@@ -1,7 +1,7 @@
 """sparse4d-fps: frames per second of the whole Sparse4Dv3 pipeline, stage by stage.
 
     sparse4d-fps [--threads N] [--frames N] [--warmup N] [--reset-every N] [--image-size HxW]
-                 [--contenders torch,ort-custom,ort-gridsample] [--cache-dir DIR]
+                 [--contenders torch,ort-custom,ort-gridsample] [--cache-dir DIR] [--model DIR|default]
                  [--json OUT] [--plot OUT.png] [--dfa [--dfa-iters N] [--dfa-anchors N] ...]
     python benchmarks/fps.py ...          (the same, from a checkout)
 
@@ -38,6 +38,13 @@ around it), the timed frames are interleaved frame by frame, the order of the co
 rotating from frame to frame. Every --reset-every frames all Sessions are reset, so
 that frame runs the first-frame head: the same frames are first frames for everyone.
 Frames per second are those of temporal frames (the steady state).
+
+With --model DIR (a sparse4d-export folder; `default` is the shipped model,
+runtime.default_model_dir()) the runtime contenders run that folder, trained weights
+included, and the config and input size are its manifest's. The torch contender runs the
+same config with deterministic weights (the folder holds no torch weights; speed does not
+depend on the values). ort-gridsample needs its own export and is not offered there. One
+more target applies: >= 5 FPS end to end on the temporal frames (issue 9's for the default).
 
 Speedups are the median over frames of the paired ratio t_other / t_ort-custom. Targets:
 temporal head ort-custom vs torch >= 3x, whole frame ort-custom vs torch >= 1.5x, host
@@ -93,6 +100,7 @@ PRECISION_CONTENDERS = {
 }
 EXPORT_OF.update({n: "custom" for n in PRECISION_CONTENDERS})
 ALL_CONTENDERS = CONTENDERS + tuple(PRECISION_CONTENDERS)
+MODEL_CONTENDERS = ("torch", "ort-custom")  # the default list with --model
 # The per-frame stages (seconds), in report order; "frame" is Session.step end to end.
 STAGES = ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame")
 STAGE_LABELS = {
@@ -106,6 +114,7 @@ STAGE_LABELS = {
     "frame_temporal": "frame, temporal (end to end)",
 }
 TEMPORAL_HEAD_TARGET = 3.0
+MODEL_FPS_TARGET = 5.0  # --model: frames per second of the ort-custom temporal frame
 FRAME_TARGET = 1.5
 HOST_SHARE_TARGET = 0.05
 SOURCE_SIZE = (900, 1600)
@@ -148,16 +157,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--image-size",
         type=parse_size,
-        default=(256, 704),
+        default=None,
         metavar="HxW",
-        help="network input size (default 256x704); sources stay 1600x900",
+        help="network input size (default 256x704; with --model, the model's); sources stay 1600x900",
     )
     p.add_argument(
         "--contenders",
         type=parse_contenders,
-        default=CONTENDERS,
+        default=None,
         metavar="LIST",
-        help=f"comma list from {','.join(ALL_CONTENDERS)} (default {','.join(CONTENDERS)})",
+        help=f"comma list from {','.join(ALL_CONTENDERS)} (default {','.join(CONTENDERS)}; "
+        f"with --model, {','.join(MODEL_CONTENDERS)})",
+    )
+    p.add_argument(
+        "--model",
+        metavar="DIR|default",
+        help="time this model folder (sparse4d-export's) instead of the official config with untrained weights; "
+        "'default' is the shipped trained model",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the untrained weights and the scene (default 0)")
     p.add_argument(
@@ -243,6 +259,28 @@ def make_frames(rig, num_frames: int, seed: int, progress=print):
 # -------------------------------------------------------------------------------- run
 
 
+def model_config(model: str):
+    """(model folder, its Sparse4DConfig) of --model DIR|default; ValueError when it is no model folder."""
+    import export
+    from runtime import default_model_dir
+    from runtime.engine import read_manifest
+    from runtime.errors import InputError
+
+    if model == "default":
+        model_dir = default_model_dir()
+        if model_dir is None:
+            raise ValueError("--model default: this install ships no default model (runtime/models/default)")
+    else:
+        model_dir = Path(model)
+    try:
+        manifest = read_manifest(model_dir)
+    except (InputError, OSError, ValueError) as exc:
+        raise ValueError(f"--model: {exc}") from None
+    if "config" not in manifest:
+        raise ValueError(f"--model: {model_dir}/manifest.json records no model config")
+    return model_dir, export.Sparse4DConfig.from_dict({**manifest["config"], "deformable_impl": "custom"})
+
+
 def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
     """The engine of contender `name`."""
     if name == "torch":
@@ -297,14 +335,16 @@ def run(
     frames: int = 8,
     warmup: int = 2,
     reset_every: int = 4,
-    image_size=(256, 704),
-    contenders=CONTENDERS,
+    image_size=None,
+    contenders=None,
     threads: int | None = None,
     seed: int = 0,
     cache_dir=None,
+    model=None,
     progress=print,
 ) -> dict:
-    """The benchmark; returns the JSON-ready results."""
+    """The benchmark; returns the JSON-ready results. `model`: a model folder or "default" (see
+    the module docstring); None times the official config with untrained weights."""
     import torch
 
     import export
@@ -318,15 +358,33 @@ def run(
         raise ValueError(f"--threads: expected >= 1, got {threads}")
     threads = threads or os.cpu_count() or 1
     t_start = time.perf_counter()
-    names = [n for n in ALL_CONTENDERS if n in contenders]
-    cfg = export.Sparse4DConfig(image_size=tuple(image_size), num_cams=6, deformable_impl="custom", strict_border=True)
-    torch.set_num_threads(threads)
-
     from export.cache import cache_root
 
     cache = Path(cache_dir).expanduser() if cache_dir else cache_root()
-    variants = list(dict.fromkeys(EXPORT_OF[n] for n in names if n in EXPORT_OF))
-    exports = ensure_exports(cfg, seed, variants, cache, progress) if variants else {}
+    if model is not None:
+        model_dir, cfg = model_config(model)
+        if image_size is not None and tuple(image_size) != cfg.image_size:
+            raise ValueError(
+                f"--image-size: the model takes {cfg.image_size[0]}x{cfg.image_size[1]}, got "
+                f"{image_size[0]}x{image_size[1]}"
+            )
+        contenders = MODEL_CONTENDERS if contenders is None else contenders
+        if "ort-gridsample" in contenders:
+            raise ValueError(
+                "--contenders: ort-gridsample needs its own export; with --model, choose from "
+                + ",".join(n for n in ALL_CONTENDERS if n != "ort-gridsample")
+            )
+        exports = {"custom": {"dir": str(model_dir), "cached": True, "key": "--model"}}
+    else:
+        cfg = export.Sparse4DConfig(
+            image_size=tuple(image_size or (256, 704)), num_cams=6, deformable_impl="custom", strict_border=True
+        )
+        contenders = CONTENDERS if contenders is None else contenders
+    names = [n for n in ALL_CONTENDERS if n in contenders]
+    torch.set_num_threads(threads)
+    if model is None:
+        variants = list(dict.fromkeys(EXPORT_OF[n] for n in names if n in EXPORT_OF))
+        exports = ensure_exports(cfg, seed, variants, cache, progress) if variants else {}
 
     rig = nuscenes_default_rig(input_size=cfg.image_size)
     sequence, source = make_frames(rig, warmup + frames, seed, progress)
@@ -403,12 +461,13 @@ def run(
                 continue
             theirs = _stage_samples(per_frame[other])
             speedups[f"{OURS}_vs_{other}"] = {k: speedup(theirs[k], ours[k]) for k in ours if k != "host_share"}
-    targets = make_targets(names, speedups, results)
+    targets = make_targets(names, speedups, results, model_fps=model is not None)
     return {
         "benchmark": "fps",
         "environment": environment(threads),
         "config": {
             "model": cfg.to_dict(),
+            "model_dir": exports["custom"]["dir"] if model is not None else None,
             "image_size": list(cfg.image_size),
             "num_cams": cfg.num_cams,
             "source_image_size": list(SOURCE_SIZE),
@@ -432,10 +491,23 @@ def run(
     }
 
 
-def make_targets(names, speedups: dict, results: dict) -> list[Target]:
+def make_targets(names, speedups: dict, results: dict, model_fps: bool = False) -> list[Target]:
     vs_torch = speedups.get(f"{OURS}_vs_torch", {})
     share = results.get(OURS, {}).get("host_share")
-    return [
+    extra = (
+        [
+            Target(
+                f"frames per second, {OURS}, temporal frames",
+                results.get(OURS, {}).get("fps"),
+                MODEL_FPS_TARGET,
+                ">=",
+                " FPS",
+            )
+        ]
+        if model_fps
+        else []
+    )
+    return extra + [
         Target(
             f"temporal head, {OURS} vs torch",
             vs_torch.get("head_temporal", {}).get("paired_median"),
@@ -467,8 +539,9 @@ def report(res: dict) -> str:
     names = cfg["contenders"]
     h, w = cfg["image_size"]
     lines = [
-        f"Sparse4Dv3 R50, {cfg['num_cams']} x {h}x{w} from {SOURCE_SIZE[1]}x{SOURCE_SIZE[0]} uint8 "
-        f"({cfg['frames_source']}), untrained weights seed {cfg['seed']}",
+        f"Sparse4Dv3 {cfg['model']['name']}, {cfg['num_cams']} x {h}x{w} from {SOURCE_SIZE[1]}x{SOURCE_SIZE[0]} "
+        f"uint8 ({cfg['frames_source']}), "
+        + (f"model {cfg['model_dir']}" if cfg.get("model_dir") else f"untrained weights seed {cfg['seed']}"),
         f"{env['cpu_model']}, {env['logical_cpus']} logical CPUs, {cfg['threads']} thread(s); "
         f"{cfg['frames']} timed frames (+{cfg['warmup']} warm-up), reset every {cfg['reset_every']}",
         "",
@@ -667,6 +740,7 @@ def main(argv=None) -> int:
             threads=args.threads,
             seed=args.seed,
             cache_dir=args.cache_dir,
+            model=args.model,
             progress=progress,
         )
         if args.dfa:
@@ -679,7 +753,7 @@ def main(argv=None) -> int:
                 anchors=args.dfa_anchors,
                 contenders=args.dfa_contenders,
                 threads=res["config"]["threads"],
-                image_size=args.image_size,
+                image_size=args.image_size or (256, 704),
                 seed=args.seed,
                 spinning=args.dfa_ort_spinning,
                 progress=progress,

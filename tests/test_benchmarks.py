@@ -339,3 +339,31 @@ def test_dfa_official_loop_matches_the_torch_op_inside_the_image():
 def test_dfa_requires_the_kernel_among_the_contenders():
     with pytest.raises(SystemExit):
         dfa.main(["--contenders", "torch-op,ort-gridsample"])
+
+
+# ------------------------------------------------------------------------- --model
+
+
+def test_fps_times_a_model_folder_with_its_own_config_and_the_fps_target(small_model_dir, tmp_path):
+    """--model DIR: the folder's config (not --image-size's default) and files are what runs, and
+    the >= 5 FPS target of a shipped model is reported."""
+    out = tmp_path / "fps_model.json"
+    args = ["--model", str(small_model_dir), "--contenders", "ort-custom", "--frames", "2", "--warmup", "1"]
+    assert fps.main([*args, "--reset-every", "2", "--threads", "1", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["config"]["model_dir"] == str(small_model_dir)
+    assert res["config"]["image_size"] == [64, 192]
+    assert res["config"]["contenders"] == ["ort-custom"]
+    assert res["exports"]["custom"]["dir"] == str(small_model_dir)
+    fps_target = [t for t in res["targets"] if t["name"].startswith("frames per second")]
+    assert len(fps_target) == 1 and fps_target[0]["threshold"] == fps.MODEL_FPS_TARGET
+    assert fps_target[0]["value"] == pytest.approx(res["contenders"]["ort-custom"]["fps"])
+
+
+def test_fps_model_rejects_a_folder_without_manifest_a_wrong_size_and_gridsample(small_model_dir, tmp_path, capsys):
+    assert fps.main(["--model", str(tmp_path)]) == 2
+    assert "--model" in capsys.readouterr().err
+    assert fps.main(["--model", str(small_model_dir), "--image-size", "128x352"]) == 2
+    assert "the model takes 64x192" in capsys.readouterr().err
+    assert fps.main(["--model", str(small_model_dir), "--contenders", "ort-gridsample"]) == 2
+    assert "ort-gridsample needs its own export" in capsys.readouterr().err
