@@ -221,6 +221,21 @@ def test_ray_run_on_three_nodes_equals_single_process_run(cluster, small_model_d
     assert_same_outputs(out, reference)
 
 
+@pytest.mark.slow
+def test_workers_run_the_requested_backend_and_precision(cluster, small_model_dir, dataset_dir, tmp_path, capsys):
+    """--backend/--precision reach each worker's Engine: a combination the Engine refuses (bf16 on
+    onnxruntime) stops the run up front with the Engine's own message, and OUT/run.json records them."""
+    out = tmp_path / "out"
+    rc = fleet.run_on_ray(
+        small_model_dir, dataset_dir, out, address=cluster.address, workers=1, precision="bf16", progress=False
+    )
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "precision: 'bf16' runs on backend 'openvino'" in err and "does not load on node" in err
+    recorded = json.loads((out / "run.json").read_text())
+    assert recorded["backend"] == "onnxruntime" and recorded["precision"] == "bf16"
+
+
 class KillAtRandom:
     """The fault injector: SIGKILL a busy worker process at seeded random moments."""
 

@@ -103,6 +103,10 @@ def test_run_writes_scene_files_and_the_merged_submissions_in_order(tiny, small_
     # Other settings into the same --out are refused rather than mixed.
     rc, _, err = run_cli(capsys, "--data", tiny, "--model", small_model_dir, "--out", out, "--tracking", "official")
     assert rc == 2 and "made with tracking = 'paper', not 'official'" in err
+    rc, _, err = run_cli(capsys, "--data", tiny, "--model", small_model_dir, "--out", out, "--backend", "openvino")
+    assert rc == 2 and "made with backend = 'onnxruntime', not 'openvino'" in err
+    rc, _, err = run_cli(capsys, "--data", tiny, "--model", small_model_dir, "--out", out, "--precision", "int8")
+    assert rc == 2 and "made with precision = \"the model's\", not 'int8'" in err
 
 
 def test_run_scene_feeds_the_session_the_per_frame_projection(tiny, small_model_dir, tmp_path):

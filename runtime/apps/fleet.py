@@ -166,6 +166,8 @@ class SceneWorker:
         split: str | None,
         threads: int,
         tracking: str,
+        backend: str = "onnxruntime",
+        precision: str | None = None,
     ):
         import ray
 
@@ -185,7 +187,7 @@ class SceneWorker:
                 pass
             import runtime
 
-            self.engine = runtime.Engine(model_dir, threads=threads)
+            self.engine = runtime.Engine(model_dir, threads=threads, backend=backend, precision=precision)
         except Exception as e:  # noqa: BLE001 - reported to the driver as one line
             self.error = f"model_dir: does not load on node {self.host}: {type(e).__name__}: {first_line(e)}"
             return
@@ -430,6 +432,8 @@ def run_on_ray(
     version: str | None = None,
     split: str | None = None,
     tracking: str = "paper",
+    backend: str = "onnxruntime",
+    precision: str | None = None,
     address: str | None = None,
     workers: int | None = None,
     threads_per_worker: int = 1,
@@ -442,74 +446,93 @@ def run_on_ray(
     """Run the scenes of DATAROOT not yet in OUT over a pool of Ray actors -> exit code (0, 1 or 2).
 
     workers: pool size (default: the cluster's CPUs // threads_per_worker); max_retries: how many
-    times a scene whose worker died is run again; scenes: restrict to these names; progress: a
+    times a scene whose worker died is run again; backend/precision: each worker's runtime.Engine
+    (the model folder's precision when None); scenes: restrict to these names; progress: a
     tqdm bar (False: one line per scene). monitor(info)
     is called about every 0.2 s from the driver loop with {slot: {pid, host, scene}} of the busy
     workers (the tests kill workers from it). Writes OUT/scenes/*.json (run.write_scene_result),
     the merged submissions (run.merge_results), OUT/failures.json and OUT/fleet_summary.json.
     """
     try:
-        return _run(
-            model_dir,
-            dataroot,
-            out_dir,
+        job = FleetJob(
+            model_dir=Path(model_dir),
+            dataroot=str(dataroot),
+            out_dir=Path(out_dir),
             version=version,
             split=split,
             tracking=tracking,
+            backend=backend,
+            precision=precision,
             address=address,
             workers=workers,
             threads=threads_per_worker,
             max_retries=max_retries,
-            only=scenes,
-            progress=progress,
-            monitor=monitor,
-            log=log,
         )
+        return _run(job, only=scenes, progress=progress, monitor=monitor, log=log)
     except (FleetInputError, run_app.InputError) as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
 
 
-def _run(
-    model_dir,
-    dataroot,
-    out_dir,
-    *,
-    version,
-    split,
-    tracking,
-    address,
-    workers,
-    threads,
-    max_retries,
-    only,
-    progress,
-    monitor,
-    log,
-) -> int:
+@dataclass
+class FleetJob:
+    """The settings of one fleet run: what every worker is started with, and the driver's pool."""
+
+    model_dir: Path
+    dataroot: str  # a path every node sees (made absolute by `_run`)
+    out_dir: Path
+    version: str | None
+    split: str | None  # a split name or a JSON file of scene names (made absolute by `_run`)
+    tracking: str
+    backend: str
+    precision: str | None
+    address: str | None
+    workers: int | None
+    threads: int  # onnxruntime threads per worker
+    max_retries: int
+
+    def check(self) -> None:
+        """FleetInputError naming the first bad pool setting."""
+        if not isinstance(self.threads, int) or self.threads < 1:
+            raise FleetInputError(f"--threads-per-worker: expected a positive int, got {self.threads!r}")
+        if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
+            raise FleetInputError(f"--workers: expected a positive int, got {self.workers!r}")
+        if not isinstance(self.max_retries, int) or self.max_retries < 0:
+            raise FleetInputError(f"--max-retries: expected an int >= 0, got {self.max_retries!r}")
+
+    def worker_args(self, model_key: str, model_refs: dict) -> tuple:
+        """The arguments of `SceneWorker`."""
+        return (
+            model_key,
+            [model_refs],
+            self.dataroot,
+            self.version,
+            self.split,
+            self.threads,
+            self.tracking,
+            self.backend,
+            self.precision,
+        )
+
+
+def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
     t_start = time.perf_counter()
     try:
         import ray
     except ImportError:
         raise FleetInputError('--ray: Ray is not installed (pip install "sparse4d-edge[fleet]")') from None
-    if not isinstance(threads, int) or threads < 1:
-        raise FleetInputError(f"--threads-per-worker: expected a positive int, got {threads!r}")
-    if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise FleetInputError(f"--workers: expected a positive int, got {workers!r}")
-    if not isinstance(max_retries, int) or max_retries < 0:
-        raise FleetInputError(f"--max-retries: expected an int >= 0, got {max_retries!r}")
-    if address is not None and address != "auto" and not ray.is_initialized():
-        _probe(address)  # a wrong address fails before anything is read
-    files, model_key = model_files(model_dir)
-    dataroot = str(Path(dataroot).resolve())
-    if split is not None and split.endswith(".json") and Path(split).is_file():
-        split = str(Path(split).resolve())  # a scene-list file: the workers open it too
-    out_dir = Path(out_dir)
+    job.check()
+    if job.address is not None and job.address != "auto" and not ray.is_initialized():
+        _probe(job.address)  # a wrong address fails before anything is read
+    files, model_key = model_files(job.model_dir)
+    job.dataroot = str(Path(job.dataroot).resolve())
+    if job.split is not None and job.split.endswith(".json") and Path(job.split).is_file():
+        job.split = str(Path(job.split).resolve())  # a scene-list file: the workers open it too
 
     from runtime.dataset import NuScenesDataset
 
     try:
-        dataset = NuScenesDataset(dataroot, version=version, split=split)
+        dataset = NuScenesDataset(job.dataroot, version=job.version, split=job.split)
     except (FileNotFoundError, ValueError) as e:
         raise FleetInputError(f"dataroot: {e}") from None
     frames_of = {s.name: len(s.sample_tokens) for s in dataset.scenes}
@@ -519,42 +542,28 @@ def _run(
         if unknown:
             raise FleetInputError(f"--scenes: not in the dataset: {', '.join(unknown)}")
         names = [n for n in names if n in set(only)]
-    done_before = run_app.prepare_out(out_dir, model_dir, dataset, tracking, names)  # as the single-process path
+    # as the single-process path
+    done_before = run_app.prepare_out(
+        job.out_dir, job.model_dir, dataset, job.tracking, names, backend=job.backend, precision=job.precision
+    )
     todo = [n for n in names if n not in done_before]
     summary = FleetSummary(
-        scenes_total=len(names), scenes_skipped=len(names) - len(todo), threads_per_worker=threads, address=address
+        scenes_total=len(names),
+        scenes_skipped=len(names) - len(todo),
+        threads_per_worker=job.threads,
+        address=job.address,
     )
     failures: list[dict] = []
 
     started = False
     if todo:
-        started = connect(address)
+        started = connect(job.address)
         try:
-            _pool(
-                ray,
-                todo,
-                frames_of,
-                files,
-                model_key,
-                dataroot,
-                version,
-                split,
-                tracking,
-                address,
-                workers,
-                threads,
-                max_retries,
-                out_dir,
-                summary,
-                failures,
-                progress,
-                monitor,
-                log,
-                t_start,
-            )
+            _pool(ray, job, todo, frames_of, files, model_key, summary, failures, progress, monitor, log, t_start)
         finally:
             if started:
                 ray.shutdown()
+    out_dir = job.out_dir
     run_app.merge_results(out_dir, dataset)
     summary.failures = failures
     summary.wall_s = time.perf_counter() - t_start
@@ -565,29 +574,15 @@ def _run(
     return 1 if failures else 0
 
 
-def _pool(
-    ray,
-    todo,
-    frames_of,
-    files,
-    model_key,
-    dataroot,
-    version,
-    split,
-    tracking,
-    address,
-    workers,
-    threads,
-    max_retries,
-    out_dir,
-    summary,
-    failures,
-    progress,
-    monitor,
-    log,
-    t_start,
-) -> None:
+def _pool(ray, job: FleetJob, todo, frames_of, files, model_key, summary, failures, progress, monitor, log, t_start):
     """Start the actors, feed them scenes until every scene is written or failed."""
+    address, workers, threads, max_retries, out_dir = (
+        job.address,
+        job.workers,
+        job.threads,
+        job.max_retries,
+        job.out_dir,
+    )
     cpus = int(ray.cluster_resources().get("CPU", 0))
     n = workers if workers is not None else max(1, cpus // threads)
     if address is None and n * threads > cpus:
@@ -609,7 +604,7 @@ def _pool(
     )
 
     def start_actor():
-        a = Actor.remote(model_key, [refs], dataroot, version, split, threads, tracking)
+        a = Actor.remote(*job.worker_args(model_key, refs))
         return a, a.ready.remote()
 
     stats = [WorkerStats(slot=i) for i in range(n)]

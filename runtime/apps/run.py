@@ -240,11 +240,14 @@ def _model_key(model_dir: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def prepare_out(out_dir, model_dir, dataset, tracking: str, names) -> set[str]:
+def prepare_out(
+    out_dir, model_dir, dataset, tracking: str, names, backend: str = "onnxruntime", precision: str | None = None
+) -> set[str]:
     """Make OUT ready for a run of scenes `names` and return the scenes already finished there.
 
     Removes the temporary files a killed run left (never trusted), and records what makes the
-    scene files in OUT/run.json (model manifest sha256, tracking mode, dataset, version). A
+    scene files in OUT/run.json (model manifest sha256, tracking mode, backend and precision,
+    dataset, version). A
     rerun with other settings over finished scenes raises InputError instead of mixing them.
     """
     out_dir = Path(out_dir)
@@ -252,6 +255,8 @@ def prepare_out(out_dir, model_dir, dataset, tracking: str, names) -> set[str]:
         "format": "sparse4d-edge/run",
         "model_manifest_sha256": _model_key(Path(model_dir)),
         "tracking": tracking,
+        "backend": backend,
+        "precision": precision or "the model's",
         "data": str(Path(dataset.dataroot).resolve()),
         "version": dataset.version,
     }
@@ -338,6 +343,8 @@ def _run_ray(args) -> int:
         version=args.version,
         split=args.split,
         tracking=args.tracking,
+        backend=args.backend,
+        precision=args.precision,
         address=None if args.ray == "local" else args.ray,
         workers=args.workers,
         threads_per_worker=args.threads_per_worker,
@@ -363,7 +370,9 @@ def _run(args) -> int:
         names = [n for n in names if n in set(args.scenes)]
     if not names:
         raise InputError(f"--split: no scenes in split {args.split!r} of {args.data}")
-    done = prepare_out(out_dir, model_dir, dataset, args.tracking, names)
+    done = prepare_out(
+        out_dir, model_dir, dataset, args.tracking, names, backend=args.backend, precision=args.precision
+    )
     if args.ray is not None:
         return _run_ray(args)
 
