@@ -1,12 +1,17 @@
 """The torch-free applications on top of the runtime: one module per command-line tool.
 
 The small argument helpers every tool shares live here (one HxW parser, one positive-int
-parser, one way to shorten an exception to the line a user sees).
+parser, one way to shorten an exception to the line a user sees, one error type for bad input).
 """
 
 from __future__ import annotations
 
 import argparse
+
+
+class UsageError(ValueError):
+    """Bad command-line input, or a file a tool refuses before any work: the tool prints it as one
+    line and exits with code 2 (sparse4d-run, its Ray path, sparse4d-eval)."""
 
 
 def parse_size(text: str) -> tuple[int, int]:

@@ -31,6 +31,8 @@ import math
 import sys
 from pathlib import Path
 
+from runtime.apps import UsageError
+
 PROG = "sparse4d-eval"
 EVAL_SPLIT = "sparse4d_eval"
 DETECTION_CONFIG = "detection_cvpr_2019"
@@ -67,25 +69,21 @@ if INPUT["tracking"]:
 """
 
 
-class InputError(ValueError):
-    """Bad input: one line, exit code 2."""
-
-
 def check_submission(path, dataset, kind: str = "results") -> dict:
-    """Load a submission JSON and check its samples against the dataset split (InputError naming the sample)."""
+    """Load a submission JSON and check its samples against the dataset split (UsageError naming the sample)."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
     except OSError as exc:
-        raise InputError(f"--{kind}: cannot read {path} ({exc.strerror})") from None
+        raise UsageError(f"--{kind}: cannot read {path} ({exc.strerror})") from None
     except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
+        raise UsageError(f"{path}: not valid JSON ({exc})") from None
     if (
         not isinstance(data, dict)
         or not isinstance(data.get("results"), dict)
         or not isinstance(data.get("meta"), dict)
     ):
-        raise InputError(
+        raise UsageError(
             f"{path}: expected a nuScenes submission {{'meta': {{...}}, 'results': {{sample_token: [...]}}}}"
         )
     split_tokens = dataset.sample_tokens
@@ -95,10 +93,10 @@ def check_submission(path, dataset, kind: str = "results") -> dict:
         if token not in wanted:
             scene = _scene_of(dataset, token)
             where = f"scene {scene!r}, not in split {split_name!r}" if scene else "not a sample of the dataset"
-            raise InputError(f"{path}: sample {token!r} is not in split {split_name!r} ({where})")
+            raise UsageError(f"{path}: sample {token!r} is not in split {split_name!r} ({where})")
     missing = [t for t in split_tokens if t not in data["results"]]
     if missing:
-        raise InputError(
+        raise UsageError(
             f"{path}: no entry for sample {missing[0]!r} of split {split_name!r} "
             f"({len(missing)} of {len(split_tokens)} samples missing)"
         )
@@ -242,7 +240,7 @@ def main(argv=None) -> int:
         check_submission(args.results, dataset, "results")
         if args.tracking:
             check_submission(args.tracking, dataset, "tracking")
-    except (InputError, DatasetError) as exc:
+    except (UsageError, DatasetError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     print(

@@ -48,7 +48,7 @@ from runtime.engine import read_manifest, verify_files
 from runtime.errors import InputError
 from runtime.nuscenes_io import write_json_atomic
 
-from . import first_line
+from . import UsageError, first_line
 from . import run as run_app
 
 PROG = "sparse4d-run"
@@ -57,10 +57,6 @@ SUMMARY_FILE = "fleet_summary.json"
 READY_TIMEOUT_S = 300.0  # how long the driver waits for the first worker to start
 MODEL_CACHE_ENV = "SPARSE4D_FLEET_CACHE"  # where a node keeps shipped models: <root>/model-<sha256[:16]>
 MODEL_CACHE = "sparse4d-fleet"  # the default root, under the node's temp dir
-
-
-class FleetInputError(ValueError):
-    """Bad input found before any work started (exit code 2)."""
 
 
 # -- model shipping ------------------------------------------------------------------------------
@@ -78,13 +74,13 @@ def model_files(model_dir, check: bool = True) -> tuple[dict[str, Path], str]:
     model_dir = Path(model_dir)
     manifest_path = model_dir / "manifest.json"
     if not manifest_path.is_file():
-        raise FleetInputError(f"model_dir: no manifest.json in {model_dir} (run sparse4d-export first)")
+        raise UsageError(f"model_dir: no manifest.json in {model_dir} (run sparse4d-export first)")
     try:
         manifest = read_manifest(model_dir)
         if check:
             verify_files(model_dir, manifest)
     except InputError as e:
-        raise FleetInputError(f"model_dir: {e}") from None
+        raise UsageError(f"model_dir: {e}") from None
     files = {"manifest.json": manifest_path, **{name: model_dir / name for name in manifest["files"]}}
     return files, hashlib.sha256(manifest_path.read_bytes()).hexdigest()
 
@@ -306,16 +302,16 @@ class FleetSummary:
 
 
 def _probe(address: str, timeout: float = 5.0) -> None:
-    """TCP-connect to host:port of `address` (ray://host:port or host:port); FleetInputError if it fails."""
+    """TCP-connect to host:port of `address` (ray://host:port or host:port); UsageError if it fails."""
     hostport = address.removeprefix("ray://")
     host, sep, port = hostport.rpartition(":")
     if not sep or not port.isdigit():
-        raise FleetInputError(f"--ray: expected auto, HOST:PORT or ray://HOST:PORT, got {address!r}")
+        raise UsageError(f"--ray: expected auto, HOST:PORT or ray://HOST:PORT, got {address!r}")
     try:
         with socket.create_connection((host, int(port)), timeout=timeout):
             pass
     except OSError as e:
-        raise FleetInputError(f"--ray: cannot reach a Ray cluster at {address} ({e})") from None
+        raise UsageError(f"--ray: cannot reach a Ray cluster at {address} ({e})") from None
 
 
 def connect(address: str | None, num_cpus: int | None = None) -> bool:
@@ -336,7 +332,7 @@ def connect(address: str | None, num_cpus: int | None = None) -> bool:
         ray.init(address=address, **kwargs)
     except (ConnectionError, RuntimeError, ValueError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise FleetInputError(f"--ray: cannot join the Ray cluster at {address} ({first})") from None
+        raise UsageError(f"--ray: cannot join the Ray cluster at {address} ({first})") from None
     return True
 
 
@@ -469,7 +465,7 @@ def run_on_ray(
             max_retries=max_retries,
         )
         return _run(job, only=scenes, progress=progress, monitor=monitor, log=log)
-    except (FleetInputError, run_app.InputError) as e:
+    except UsageError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
 
@@ -492,13 +488,13 @@ class FleetJob:
     max_retries: int
 
     def check(self) -> None:
-        """FleetInputError naming the first bad pool setting."""
+        """UsageError naming the first bad pool setting."""
         if not isinstance(self.threads, int) or self.threads < 1:
-            raise FleetInputError(f"--threads-per-worker: expected a positive int, got {self.threads!r}")
+            raise UsageError(f"--threads-per-worker: expected a positive int, got {self.threads!r}")
         if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
-            raise FleetInputError(f"--workers: expected a positive int, got {self.workers!r}")
+            raise UsageError(f"--workers: expected a positive int, got {self.workers!r}")
         if not isinstance(self.max_retries, int) or self.max_retries < 0:
-            raise FleetInputError(f"--max-retries: expected an int >= 0, got {self.max_retries!r}")
+            raise UsageError(f"--max-retries: expected an int >= 0, got {self.max_retries!r}")
 
     def worker_args(self, model_key: str, model_refs: dict) -> tuple:
         """The arguments of `SceneWorker`."""
@@ -520,7 +516,7 @@ def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
     try:
         import ray
     except ImportError:
-        raise FleetInputError('--ray: Ray is not installed (pip install "sparse4d-edge[fleet]")') from None
+        raise UsageError('--ray: Ray is not installed (pip install "sparse4d-edge[fleet]")') from None
     job.check()
     if job.address is not None and job.address != "auto" and not ray.is_initialized():
         _probe(job.address)  # a wrong address fails before anything is read
@@ -534,13 +530,13 @@ def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
     try:
         dataset = NuScenesDataset(job.dataroot, version=job.version, split=job.split)
     except (FileNotFoundError, ValueError) as e:
-        raise FleetInputError(f"dataroot: {e}") from None
+        raise UsageError(f"dataroot: {e}") from None
     frames_of = {s.name: len(s.sample_tokens) for s in dataset.scenes}
     names = [s.name for s in dataset.scenes]
     if only is not None:
         unknown = sorted(set(only) - set(names))
         if unknown:
-            raise FleetInputError(f"--scenes: not in the dataset: {', '.join(unknown)}")
+            raise UsageError(f"--scenes: not in the dataset: {', '.join(unknown)}")
         names = [n for n in names if n in set(only)]
     # as the single-process path
     done_before = run_app.prepare_out(
@@ -586,7 +582,7 @@ def _pool(ray, job: FleetJob, todo, frames_of, files, model_key, summary, failur
     cpus = int(ray.cluster_resources().get("CPU", 0))
     n = workers if workers is not None else max(1, cpus // threads)
     if address is None and n * threads > cpus:
-        raise FleetInputError(
+        raise UsageError(
             f"--workers {n} x --threads-per-worker {threads}: needs {n * threads} CPUs, "
             f"the local Ray instance has {cpus}"
         )
@@ -628,14 +624,14 @@ def _pool(ray, job: FleetJob, todo, frames_of, files, model_key, summary, failur
             try:
                 info = ray.get(done[0])
             except ray.exceptions.RayError as e:
-                raise FleetInputError(f"worker {slot} did not start: {_error_line(e)}") from None
+                raise UsageError(f"worker {slot} did not start: {_error_line(e)}") from None
             if info["error"]:
-                raise FleetInputError(info["error"])
+                raise UsageError(info["error"])
             stats[slot].host, stats[slot].node = info["host"], info["node"]
             stats[slot].pids.append(info["pid"])
             idle.append(slot)
         if not idle:
-            raise FleetInputError(
+            raise UsageError(
                 f"no worker started within {READY_TIMEOUT_S:.0f} s (the cluster has {cpus} CPUs, "
                 f"each worker asks for {threads})"
             )

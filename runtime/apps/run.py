@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.apps import UsageError
 from runtime.backends import add_backend_arguments
 from runtime.nuscenes_io import (
     FrameDetections,
@@ -186,10 +187,6 @@ def merge_results(out_dir, dataset) -> dict:
 # -- the CLI -----------------------------------------------------------------------------------
 
 
-class InputError(ValueError):
-    """Bad command-line input: printed as one line, exit code 2."""
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG,
@@ -236,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _model_key(model_dir: Path) -> str:
     path = model_dir / "manifest.json"
     if not path.is_file():
-        raise InputError(f"--model: no manifest.json in {model_dir} (run sparse4d-export first)")
+        raise UsageError(f"--model: no manifest.json in {model_dir} (run sparse4d-export first)")
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
@@ -248,7 +245,7 @@ def prepare_out(
     Removes the temporary files a killed run left (never trusted), and records what makes the
     scene files in OUT/run.json (model manifest sha256, tracking mode, backend and precision,
     dataset, version). A
-    rerun with other settings over finished scenes raises InputError instead of mixing them.
+    rerun with other settings over finished scenes raises UsageError instead of mixing them.
     """
     out_dir = Path(out_dir)
     config = {
@@ -276,7 +273,7 @@ def prepare_out(
         diff = [k for k in config if old.get(k) != config[k]]
         if diff:
             k = diff[0]
-            raise InputError(
+            raise UsageError(
                 f"--out: {out_dir} holds {len(ours)} scenes made with {k} = {old.get(k)!r}, not "
                 f"{config[k]!r}; use another --out (or delete {scenes_dir})"
             )
@@ -335,7 +332,7 @@ def _run_ray(args) -> int:
     try:
         from runtime.apps import fleet
     except ImportError as exc:
-        raise InputError(f"--ray: the Ray path (runtime.apps.fleet) is not available: {exc}") from None
+        raise UsageError(f"--ray: the Ray path (runtime.apps.fleet) is not available: {exc}") from None
     return fleet.run_on_ray(
         args.model,
         args.data,
@@ -358,7 +355,7 @@ def _run(args) -> int:
     from runtime.dataset import NuScenesDataset
 
     if args.threads is not None and args.threads < 1:
-        raise InputError(f"--threads: expected a positive int, got {args.threads}")
+        raise UsageError(f"--threads: expected a positive int, got {args.threads}")
     model_dir, out_dir = Path(args.model), Path(args.out)
     _model_key(model_dir)  # a model folder, before the dataset is read
     dataset = NuScenesDataset(args.data, version=args.version, split=args.split)
@@ -366,10 +363,10 @@ def _run(args) -> int:
     if args.scenes is not None:
         unknown = [n for n in args.scenes if n not in names]
         if unknown:
-            raise InputError(f"--scenes: {unknown[0]!r} is not a scene of the split (scenes: {names})")
+            raise UsageError(f"--scenes: {unknown[0]!r} is not a scene of the split (scenes: {names})")
         names = [n for n in names if n in set(args.scenes)]
     if not names:
-        raise InputError(f"--split: no scenes in split {args.split!r} of {args.data}")
+        raise UsageError(f"--split: no scenes in split {args.split!r} of {args.data}")
     done = prepare_out(
         out_dir, model_dir, dataset, args.tracking, names, backend=args.backend, precision=args.precision
     )
@@ -381,7 +378,7 @@ def _run(args) -> int:
     engine = runtime.Engine(model_dir, threads=args.threads, backend=args.backend, precision=args.precision)
     print(f"[{PROG}] engine: {engine.describe()}", flush=True)
     if engine.num_cams != len(dataset.camera_channels):
-        raise InputError(
+        raise UsageError(
             f"--model: the model takes {engine.num_cams} cameras, the dataset has "
             f"{len(dataset.camera_channels)} ({dataset.camera_channels})"
         )
@@ -448,7 +445,7 @@ def main(argv=None) -> int:
 
     try:
         return _run(args)
-    except (InputError, DatasetError, FileNotFoundError) as exc:
+    except (UsageError, DatasetError, FileNotFoundError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
 
