@@ -29,6 +29,8 @@ from runtime.backends import PRECISIONS
 from runtime.engine import GRAPHS, sha256_of
 
 CALIBRATION_FRAMES = 8  # default number of keyframes the int8 calibration reads
+# The reduced candidates "auto" may choose among, as benchmarks/precision.py and sparse4d-fps name them.
+CANDIDATES = {"ov-bf16": ("openvino", "bf16"), "ort-int8": ("onnxruntime", "int8"), "ov-int8": ("openvino", "int8")}
 SYNTH_CALIBRATION = {"scenes": 2, "frames_per_scene": 4, "seed": 11}  # the default calibration data
 
 
@@ -203,22 +205,52 @@ def _run_openvino(path: Path, img: np.ndarray, precision: str) -> np.ndarray:
     return OpenVINOGraph(path, precision).run(None, {"img": img})[0]
 
 
-def record_metrics(model_dir, graph: str, map_loss: float, amota_loss: float, source: str = "") -> dict:
+def record_metrics(
+    model_dir,
+    graph: str,
+    map_loss: float,
+    amota_loss: float,
+    source: str = "",
+    candidate: str | None = None,
+    frame_speedup: float | None = None,
+) -> dict:
     """Record the measured metric loss of a graph's reduced mode against fp32 (mAP and AMOTA by
-    sparse4d-eval on the same split: fp32 minus this mode) in manifest.json's "precision"
-    entry; runtime.Engine(backend="auto") uses a mode only when both are within
-    runtime.backends.ACCURACY_BOUNDS. Returns the graph's precision entry."""
+    sparse4d-eval on the same split: fp32 minus this mode) in manifest.json's "precision" entry;
+    runtime.Engine(backend="auto") uses a mode only when both are within
+    runtime.backends.ACCURACY_BOUNDS. Returns the graph's precision entry.
+
+    candidate None: the folder's recorded reduced mode ("metrics"). candidate "ov-bf16",
+    "ort-int8" or "ov-int8" (backend-precision, as benchmarks/precision.py names them): that
+    measured candidate, with its frame_speedup over fp32 ("measured"; "auto" runs the fastest
+    candidate within the bounds)."""
     path = Path(model_dir) / "manifest.json"
     manifest = json.loads(path.read_text())
-    entry = (manifest.get("precision") or {}).get(graph)
-    if entry is None or entry.get("mode", "fp32") == "fp32":
-        raise ValueError(
-            f"{path}: precision.{graph}: expected a reduced mode (export with --precision), got "
-            f"{'none' if entry is None else entry.get('mode')!r}"
-        )
+    precision = manifest.setdefault("precision", {g: {"mode": "fp32"} for g in manifest["graphs"]})
+    entry = precision.get(graph)
     for name, value in (("map_loss", map_loss), ("amota_loss", amota_loss)):
         if not isinstance(value, (int, float)) or not np.isfinite(value):
             raise ValueError(f"{name}: expected a finite number (fp32 metric minus this mode's), got {value!r}")
-    entry["metrics"] = {"map_loss": float(map_loss), "amota_loss": float(amota_loss), "source": source}
+    record = {"map_loss": float(map_loss), "amota_loss": float(amota_loss), "source": source}
+    if candidate is None:
+        if entry is None or entry.get("mode", "fp32") == "fp32":
+            raise ValueError(
+                f"{path}: precision.{graph}: expected a reduced mode (export with --precision), got "
+                f"{'none' if entry is None else entry.get('mode')!r}"
+            )
+        entry["metrics"] = record
+    else:
+        if candidate not in CANDIDATES:
+            raise ValueError(f"candidate: expected one of {list(CANDIDATES)}, got {candidate!r}")
+        backend, mode = CANDIDATES[candidate]
+        if entry is None:
+            raise ValueError(f"{path}: precision.{graph}: not a graph of this model")
+        if mode == "int8" and entry.get("mode") != "int8":
+            raise ValueError(
+                f"{path}: precision.{graph}: {candidate} needs an int8 export, this one is {entry.get('mode')!r}"
+            )
+        if not isinstance(frame_speedup, (int, float)) or not np.isfinite(frame_speedup) or frame_speedup <= 0:
+            raise ValueError(f"frame_speedup: expected a positive number (t_fp32 / t_mode), got {frame_speedup!r}")
+        record.update(backend=backend, precision=mode, frame_speedup=float(frame_speedup))
+        entry.setdefault("measured", {})[candidate] = record
     path.write_text(json.dumps(manifest, indent=2))
     return entry

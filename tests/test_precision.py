@@ -264,6 +264,54 @@ def test_recorded_metrics_decide_what_auto_runs(tmp_path):
         record_metrics(tmp_path, "encoder", float("nan"), 0.0)
 
 
+def _bf16_here() -> bool:
+    if not openvino_available():
+        return False
+    from runtime.backends.openvino import bf16_support
+
+    return bf16_support()[0]
+
+
+def test_auto_runs_the_fastest_measured_candidate_within_bounds(tmp_path):
+    """Candidates measured per backend: auto takes the largest frame speedup among those within the
+    bounds and runnable here; one over the bounds is never taken, however fast."""
+    from export.precision import record_metrics
+
+    (tmp_path / "manifest.json").write_text(json.dumps(_manifest("int8")))
+    record_metrics(tmp_path, "encoder", 0.02, 0.0, candidate="ov-int8", frame_speedup=9.0)  # mAP over the bound
+    record_metrics(tmp_path, "encoder", 0.001, 0.005, candidate="ov-bf16", frame_speedup=2.2)
+    record_metrics(tmp_path, "encoder", 0.004, 0.0, candidate="ort-int8", frame_speedup=1.9)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert set(m["precision"]["encoder"]["measured"]) == {"ov-int8", "ov-bf16", "ort-int8"}
+    plan = plan_graphs(m, backend="auto")["encoder"]
+    if _bf16_here():
+        assert (plan.backend, plan.mode, plan.spec["file"]) == ("openvino", "bf16", "encoder.onnx")
+        assert "ov-bf16" in plan.note and "2.20x" in plan.note
+    else:  # no OpenVINO or no bf16 CPU: the onnxruntime int8 candidate is the fastest runnable one
+        assert (plan.backend, plan.mode, plan.spec["file"]) == ("onnxruntime", "int8", "encoder.int8.onnx")
+    # The heads are never reduced, and an explicit backend ignores the candidates.
+    assert plan_graphs(m, backend="auto")["head_temporal"].mode == "fp32"
+    assert plan_graphs(m, backend="onnxruntime")["encoder"].mode == "int8"  # the folder's recorded mode
+    # Only the over-bound candidate left: auto falls back to the recorded mode's rule (no metrics: fp32).
+    for name in ("ov-bf16", "ort-int8"):
+        del m["precision"]["encoder"]["measured"][name]
+    assert plan_graphs(m, backend="auto")["encoder"].mode == "fp32"
+
+
+def test_candidate_records_are_checked(tmp_path):
+    from export.precision import record_metrics
+
+    (tmp_path / "manifest.json").write_text(json.dumps(_manifest("fp32")))
+    with pytest.raises(ValueError, match=r"ort-int8 needs an int8 export"):
+        record_metrics(tmp_path, "encoder", 0.0, 0.0, candidate="ort-int8", frame_speedup=2.0)
+    with pytest.raises(ValueError, match=r"^candidate: expected one of"):
+        record_metrics(tmp_path, "encoder", 0.0, 0.0, candidate="tensorrt-fp8", frame_speedup=2.0)
+    with pytest.raises(ValueError, match=r"^frame_speedup: expected a positive number"):
+        record_metrics(tmp_path, "encoder", 0.0, 0.0, candidate="ov-bf16", frame_speedup=0.0)
+    entry = record_metrics(tmp_path, "encoder", 0.0, 0.001, candidate="ov-bf16", frame_speedup=2.0)
+    assert entry["mode"] == "fp32" and entry["measured"]["ov-bf16"]["precision"] == "bf16"
+
+
 @needs_openvino
 @pytest.mark.slow
 @pytest.mark.parametrize("set_name", ["A", "B"])

@@ -7,11 +7,18 @@ runtime.backends.openvino runs the encoder; the heads stay on onnxruntime, see O
 QDQ file that `sparse4d-export --precision int8` writes; both backends run it).
 
 The rule of "auto": a reduced mode is chosen only when the manifest records its measured
-metric loss within ACCURACY_BOUNDS (manifest["precision"][graph]["metrics"] = {"map_loss",
-"amota_loss"}, see export.precision.record_metrics); otherwise every graph runs fp32 on
-onnxruntime (OpenVINO fp32 was measured 0.8x onnxruntime's speed on the encoder). A
-reduced mode is then run by OpenVINO where it is installed (faster for bf16 and int8),
-else int8 by onnxruntime and bf16 not at all.
+metric loss within ACCURACY_BOUNDS (see export.precision.record_metrics):
+
+1. manifest["precision"][graph]["measured"] = {"ov-bf16": {"backend", "precision", "map_loss",
+   "amota_loss", "frame_speedup"}, ...}: the candidates measured per backend on this model
+   (benchmarks/precision.py --metrics-model). Among those within the bounds that this machine
+   can run (the backend installed, bf16 on a bf16 CPU, int8 where the folder has the int8
+   file), the one with the largest measured frame speedup runs.
+2. Else manifest["precision"][graph]["metrics"] = {"map_loss", "amota_loss"}: the folder's
+   recorded mode, run by OpenVINO where it is installed (faster for bf16 and int8), else int8
+   by onnxruntime and bf16 not at all.
+3. Else every graph runs fp32 on onnxruntime (OpenVINO fp32 was measured 0.8x onnxruntime's
+   speed on the encoder).
 """
 
 from __future__ import annotations
@@ -49,6 +56,39 @@ def within_bounds(entry: dict) -> bool:
     return all(isinstance(metrics.get(k), (int, float)) and metrics[k] <= bound for k, bound in ACCURACY_BOUNDS.items())
 
 
+def _bf16_cpu() -> bool:
+    from runtime.backends.openvino import bf16_support
+
+    try:
+        return bf16_support()[0]
+    except Exception:  # noqa: BLE001 - no answer from OpenVINO: not a bf16 machine for "auto"
+        return False
+
+
+def auto_candidate(entry: dict, rec_mode: str, standard: bool, have_ov: bool) -> tuple[str, dict] | None:
+    """(name, record) of the measured candidate mode "auto" runs for one graph (rule 1 of the module
+    docstring), or None when no candidate is within ACCURACY_BOUNDS and runnable here."""
+    best = None
+    for name, c in sorted((entry.get("measured") or {}).items()):
+        if not isinstance(c, dict) or not within_bounds({"metrics": c}):
+            continue
+        speedup = c.get("frame_speedup")
+        if not isinstance(speedup, (int, float)) or not speedup > 0:
+            continue
+        be, mode = c.get("backend"), c.get("precision")
+        if be == "openvino" and not (have_ov and standard):
+            continue
+        if mode == "int8" and rec_mode != "int8":
+            continue
+        if mode == "bf16" and (be != "openvino" or not _bf16_cpu()):
+            continue
+        if be not in ("onnxruntime", "openvino") or mode not in ("bf16", "int8"):
+            continue
+        if best is None or speedup > best[1]["frame_speedup"]:
+            best = (name, c)
+    return best
+
+
 def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | None = None) -> dict[str, GraphPlan]:
     """graph name -> GraphPlan for a validated manifest.
 
@@ -77,6 +117,17 @@ def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | N
         standard = not spec["uses_custom_op"] and graph in OPENVINO_GRAPHS
         if precision is None:
             want = rec_mode
+            pick = auto_candidate(entry, rec_mode, standard, have_ov) if backend == "auto" else None
+            if pick is not None:
+                name, c = pick
+                plans[graph] = GraphPlan(
+                    c["backend"],
+                    c["precision"],
+                    spec if c["precision"] == "int8" else fp32_spec,
+                    f"auto: {name}, measured {c['frame_speedup']:.2f}x the fp32 frame, mAP loss "
+                    f"{c['map_loss']:.4f}, AMOTA loss {c['amota_loss']:.4f}",
+                )
+                continue
             if backend == "auto" and want != "fp32" and not within_bounds(entry):
                 plans[graph] = GraphPlan(
                     "onnxruntime",
