@@ -2,6 +2,7 @@
 
     python benchmarks/precision.py [--work DIR] [--threads N] [--modes LIST] [--calibration DATA_DIR]
                                    [--timing-model DIR] [--frames N] [--json OUT]
+                                   [--metrics-model DIR --data DATA_DIR [--split val] [--record]]
 
 Modes (backend + precision; the heads always run fp32 on onnxruntime with the custom op):
 
@@ -21,6 +22,15 @@ Modes (backend + precision; the heads always run fp32 on onnxruntime with the cu
    alone and Session.step on synthetic frames, every mode loaded in this process with the same
    thread count, the modes interleaved rep by rep (order rotating); ratios are medians of the
    paired per-rep ratios t_ort-fp32 / t_mode.
+3. Metrics (with --metrics-model DIR, a trained model such as runtime.default_model_dir(), and
+   --data, a nuScenes-layout dataset with a held-out split): per mode, sparse4d-run over the
+   split (paper tracking) and sparse4d-eval: mAP, NDS and AMOTA, and their losses against
+   ort-fp32. The same model is timed as in 2 (--frames reps). With --record, each reduced
+   mode's losses and frame speedup are written into the model's manifest
+   (export.precision.record_metrics, candidate=<mode>), where runtime.Engine(backend="auto")
+   reads them: the fastest mode within runtime.backends.ACCURACY_BOUNDS runs. An int8 mode
+   needs an int8 folder: the model itself when its encoder is int8, else its int8 twin in
+   --work (then nothing int8 is recorded into the model, which has no int8 file).
 """
 
 from __future__ import annotations
@@ -48,6 +58,73 @@ MODES = {
 }
 REFERENCE = "ort-fp32"
 GOLDEN = Path(__file__).resolve().parents[2] / "shared" / "golden"
+
+
+def model_metrics(
+    model_dir: Path, data: str, split: str, names, threads: int, work: Path, calibration=None, progress=print
+) -> dict:
+    """Per mode: mAP, NDS, AMOTA of sparse4d-run + sparse4d-eval on (data, split), the losses against
+    ort-fp32 (fp32 metric minus the mode's), and the model folder each mode ran."""
+    from runtime.apps import eval as eval_app
+    from runtime.apps import run as run_app
+    from runtime.dataset import NuScenesDataset
+    from runtime.engine import read_manifest
+
+    int8_here = ((read_manifest(model_dir).get("precision") or {}).get("encoder") or {}).get("mode") == "int8"
+    int8_dir = model_dir if int8_here else None
+    dataset = NuScenesDataset(data, split=split)
+    out: dict[str, dict] = {}
+    for n in [REFERENCE] + [m for m in names if m != REFERENCE]:
+        backend, precision = MODES[n]
+        folder = model_dir
+        if precision == "int8":
+            int8_dir = int8_dir or int8_folder(work / "metrics_fp32", calibration, 8, progress, source=model_dir)
+            folder = int8_dir
+        run_dir = work / "metrics" / n
+        progress(f"[metrics] {n}: sparse4d-run over {data} split {split} -> {run_dir}")
+        argv = ["--data", data, "--split", split, "--model", str(folder), "--out", str(run_dir), "--no-bar"]
+        argv += ["--threads", str(threads), "--backend", backend, "--precision", precision]
+        if run_app.main(argv) != 0:
+            raise RuntimeError(f"sparse4d-run failed for mode {n}")
+        m = eval_app.evaluate(
+            dataset, run_dir / "results_nusc.json", run_dir / "tracking_nusc.json", run_dir / "eval", plots=False
+        )
+        out[n] = {
+            "model_dir": str(folder),
+            "mAP": m.get("detection", {}).get("mAP"),
+            "NDS": m.get("detection", {}).get("NDS"),
+            "AMOTA": m.get("tracking", {}).get("AMOTA"),
+        }
+        progress(f"[metrics] {n}: mAP {out[n]['mAP']:.4f} NDS {out[n]['NDS']:.4f} AMOTA {out[n]['AMOTA']}")
+    ref = out[REFERENCE]
+    for r in out.values():
+        r["map_loss"] = ref["mAP"] - r["mAP"]
+        amota = [v if isinstance(v, (int, float)) and np.isfinite(v) else 0.0 for v in (ref["AMOTA"], r["AMOTA"])]
+        r["amota_loss"] = amota[0] - amota[1]
+    return out
+
+
+def record_candidates(model_dir: Path, metrics: dict, speed_res: dict, source: str, progress=print) -> list[str]:
+    """Write each reduced mode's measured losses and frame speedup into model_dir's manifest; the int8
+    modes only when they ran model_dir itself. Returns the recorded names."""
+    from export.precision import CANDIDATES, record_metrics
+
+    done = []
+    for n, r in metrics.items():
+        if n not in CANDIDATES or n not in speed_res or Path(r["model_dir"]) != model_dir:
+            continue
+        record_metrics(
+            model_dir,
+            "encoder",
+            r["map_loss"],
+            r["amota_loss"],
+            source=source,
+            candidate=n,
+            frame_speedup=speed_res[n]["frame_speedup"],
+        )
+        done.append(n)
+        progress(f"[record] {model_dir}/manifest.json: encoder {n} measured")
+    return done
 
 
 def rel(a, b) -> float:
@@ -78,13 +155,16 @@ def golden_export(work: Path, progress=print) -> Path:
     return out
 
 
-def int8_folder(fp32_dir: Path, calibration, frames: int, progress=print) -> Path:
-    """fp32_dir's int8 twin (fp32_dir + "-int8"), made by export.precision once."""
+def int8_folder(fp32_dir: Path, calibration, frames: int, progress=print, source: Path | None = None) -> Path:
+    """fp32_dir's int8 twin (fp32_dir + "-int8"), made by export.precision once; `source`: copy that
+    fp32 folder to fp32_dir first (when fp32_dir is not there yet)."""
     from export.precision import apply_precision
 
     out = fp32_dir.parent / (fp32_dir.name + "-int8")
     if (out / "encoder.int8.onnx").exists():
         return out
+    if source is not None and not (fp32_dir / "manifest.json").exists():
+        shutil.copytree(source, fp32_dir)
     shutil.rmtree(out, ignore_errors=True)
     shutil.copytree(fp32_dir, out)
     apply_precision(out, "int8", calibration, frames, progress=progress)
@@ -297,7 +377,20 @@ def main(argv=None) -> int:
     p.add_argument("--timing-model", default=None, metavar="DIR", help="fp32 export to time (default: no timing)")
     p.add_argument("--frames", type=int, default=4, metavar="N", help="timed reps per mode (default 4)")
     p.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON")
+    p.add_argument(
+        "--metrics-model", default=None, metavar="DIR", help="trained model: mAP/NDS/AMOTA per mode on --data --split"
+    )
+    p.add_argument("--data", default=None, metavar="DATA_DIR", help="dataset of --metrics-model (nuScenes layout)")
+    p.add_argument("--split", default="val", help="held-out split of --data (default val)")
+    p.add_argument(
+        "--record",
+        action="store_true",
+        help="write each mode's measured losses and speedup into --metrics-model's manifest (for backend auto)",
+    )
     args = p.parse_args(argv)
+    if args.metrics_model and not args.data:
+        print("benchmarks/precision.py: error: --metrics-model needs --data DATA_DIR", file=sys.stderr)
+        return 2
     names = [n.strip() for n in args.modes.split(",") if n.strip()]
     bad = [n for n in names if n not in MODES]
     if bad or REFERENCE not in names:
@@ -331,6 +424,23 @@ def main(argv=None) -> int:
                 f"[speed] {n:9s} encoder {s['encoder_s']:.3f} s ({s['encoder_speedup']:.2f}x), "
                 f"frame {s['frame_s']:.3f} s ({s['frame_speedup']:.2f}x)"
             )
+    if args.metrics_model:
+        mdir = Path(args.metrics_model).resolve()
+        res["metrics"] = model_metrics(
+            mdir, args.data, args.split, names, args.threads, work, args.calibration, progress
+        )
+        m8 = Path(res["metrics"].get("ort-int8", res["metrics"].get("ov-int8", {})).get("model_dir", mdir))
+        res["metrics_speed"] = speed(load_modes(mdir, m8, names, args.threads), args.frames, progress)
+        for n, r in res["metrics"].items():
+            sp = res["metrics_speed"][n]
+            progress(
+                f"[metrics] {n:9s} mAP {r['mAP']:.4f} (loss {r['map_loss']:+.4f}) NDS {r['NDS']:.4f} "
+                f"AMOTA {r['AMOTA']} (loss {r['amota_loss']:+.4f}); encoder {sp['encoder_speedup']:.2f}x, "
+                f"frame {sp['frame_speedup']:.2f}x"
+            )
+        if args.record:
+            source = f"benchmarks/precision.py --metrics-model: sparse4d-eval on {args.data} split {args.split}"
+            res["recorded"] = record_candidates(mdir, res["metrics"], res["metrics_speed"], source, progress)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
     return 0

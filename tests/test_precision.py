@@ -339,3 +339,43 @@ def test_openvino_fp32_encoder_meets_the_golden_parity_criteria(set_name, export
             atol_score=1e-2 if gap else 1e-4,
             min_common=295,
         )
+
+
+@pytest.mark.slow
+def test_metrics_per_mode_run_each_mode_and_record_the_candidates(exported_model, tmp_path, monkeypatch):
+    """benchmarks/precision.py --metrics-model: sparse4d-run runs once per mode with that mode's
+    backend and precision, the losses are fp32's metric minus the mode's, and --record writes
+    the candidates that ran the model folder itself (the int8 one ran a twin: not recorded)."""
+    pytest.importorskip("torch", reason="the int8 twin is made by export.precision (export extra)")
+    from benchmarks import precision as bench
+    from runtime.apps import eval as eval_app
+    from runtime.sim.dataset import write_dataset
+
+    model = tmp_path / "model"
+    shutil.copytree(exported_model("--config", "micro", "--random-init"), model)
+    data = tmp_path / "syn"
+    write_dataset(data, scenes=2, frames_per_scene=2, seed=5, val_scenes=1, image_size=(90, 160), progress=False)
+    fake = {"ort-fp32": (0.30, 0.20), "ort-int8": (0.295, 0.19), "ov-bf16": (0.299, 0.20)}
+
+    def evaluate(dataset, results, tracking, out_dir, plots=True):  # the devkit is not what is tested here
+        mode = out_dir.parent.name
+        assert results.is_file() and tracking.is_file()
+        return {"detection": {"mAP": fake[mode][0], "NDS": 0.4}, "tracking": {"AMOTA": fake[mode][1]}}
+
+    monkeypatch.setattr(eval_app, "evaluate", evaluate)
+    modes = "ort-fp32,ort-int8" + (",ov-bf16" if _bf16_here() else "")
+    out = tmp_path / "res.json"
+    argv = ["--work", str(tmp_path / "w"), "--threads", "1", "--modes", modes, "--no-accuracy", "--frames", "1"]
+    argv += ["--metrics-model", str(model), "--data", str(data), "--split", "val", "--record", "--json", str(out)]
+    assert bench.main(argv) == 0
+    res = json.loads(out.read_text())
+    for mode in modes.split(","):
+        run_json = json.loads((tmp_path / "w" / "metrics" / mode / "run.json").read_text())
+        assert (run_json["backend"], run_json["precision"]) == bench.MODES[mode]
+        r = res["metrics"][mode]
+        assert r["map_loss"] == pytest.approx(fake["ort-fp32"][0] - fake[mode][0])
+        assert r["amota_loss"] == pytest.approx(fake["ort-fp32"][1] - fake[mode][1])
+    assert res["metrics"]["ort-int8"]["model_dir"] != str(model.resolve())
+    measured = (json.loads((model / "manifest.json").read_text()).get("precision") or {}).get("encoder", {})
+    assert set(measured.get("measured", {})) == ({"ov-bf16"} if _bf16_here() else set())
+    assert res["recorded"] == sorted(measured.get("measured", {}))
