@@ -78,6 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="keyframes used for the int8 calibration (default 8)",
     )
     p.add_argument(
+        "--calibration-split",
+        default=None,
+        metavar="SPLIT",
+        help="calibrate on this split of --calibration's splits.json, e.g. train (default: every scene)",
+    )
+    p.add_argument(
         "--non-strict", action="store_true", help="load a checkpoint with missing/unexpected keys (reported)"
     )
     return p
@@ -162,6 +168,7 @@ def main(argv=None) -> int:
                 args.calibration,
                 args.calibration_frames,
                 progress=lambda m: print(m, flush=True),
+                calibration_split=args.calibration_split,
             )
         print(f"[done] {args.out} in {time.perf_counter() - t0:.0f} s", flush=True)
         return 0

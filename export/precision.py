@@ -35,12 +35,17 @@ SYNTH_CALIBRATION = {"scenes": 2, "frames_per_scene": 4, "seed": 11}  # the defa
 
 
 def calibration_inputs(
-    dataroot, image_size: tuple[int, int], num_cams: int, max_frames: int = CALIBRATION_FRAMES, progress=print
+    dataroot,
+    image_size: tuple[int, int],
+    num_cams: int,
+    max_frames: int = CALIBRATION_FRAMES,
+    progress=print,
+    split: str | None = None,
 ) -> list[np.ndarray]:
     """Up to max_frames network inputs [1, K, 3, H, W] float32 from a nuScenes-layout dataset,
     each through the Session's preprocessing (the scene rig's Preprocessor); frames are taken
-    evenly across the scenes. dataroot None: a small synthetic dataset (runtime.sim) is drawn
-    into a temporary folder first."""
+    evenly across the scenes (of `split`, a split of the dataset's splits.json, or all). dataroot
+    None: a small synthetic dataset (runtime.sim) is drawn into a temporary folder first."""
     from runtime.dataset import NuScenesDataset
 
     if max_frames < 1:
@@ -61,9 +66,9 @@ def calibration_inputs(
             return calibration_inputs(tmp, image_size, num_cams, max_frames, progress)
     if not Path(dataroot).is_dir():
         raise FileNotFoundError(f"--calibration: no such dataset folder {str(dataroot)!r}")
-    ds = NuScenesDataset(dataroot)
+    ds = NuScenesDataset(dataroot, split=split)
     if not ds.scenes:
-        raise ValueError(f"--calibration: the dataset {dataroot} has no scenes")
+        raise ValueError(f"--calibration: the dataset {dataroot} has no scenes (split {split or 'all'})")
     per_scene = max(1, -(-max_frames // len(ds.scenes)))
     out: list[np.ndarray] = []
     for scene in ds.scenes:
@@ -124,7 +129,12 @@ def relative_error(got: np.ndarray, want: np.ndarray) -> float:
 
 
 def apply_precision(
-    out_dir, precision: str, calibration=None, max_frames: int = CALIBRATION_FRAMES, progress=print
+    out_dir,
+    precision: str,
+    calibration=None,
+    max_frames: int = CALIBRATION_FRAMES,
+    progress=print,
+    calibration_split: str | None = None,
 ) -> dict:
     """Turn the fp32 export in out_dir into a `precision` one (see the module docstring);
     returns the manifest's "precision" entry. The encoder's accuracy against fp32 (relative L2
@@ -140,13 +150,17 @@ def apply_precision(
         if manifest["graphs"]["encoder"]["uses_custom_op"]:
             raise ValueError("--precision: the encoder graph uses the custom op; only standard-op graphs are reduced")
         K, (H, W) = manifest["num_cams"], manifest["image_size"]
-        inputs = calibration_inputs(calibration, (H, W), K, max_frames + 1, progress)
+        inputs = calibration_inputs(calibration, (H, W), K, max_frames + 1, progress, split=calibration_split)
         held_out, calib = inputs[-1], inputs[:-1] or inputs
         fp32 = manifest["graphs"]["encoder"]
         want = _run_onnxruntime(out / fp32["file"], held_out)
         enc: dict = {
             "mode": precision,
-            "calibration": {"dataset": str(calibration) if calibration else "synthetic", "frames": len(calib)},
+            "calibration": {
+                "dataset": str(calibration) if calibration else "synthetic",
+                "split": calibration_split,
+                "frames": len(calib),
+            },
         }
         if precision == "int8":
             progress(f"[precision] int8: calibrating the encoder on {len(calib)} frames ...")

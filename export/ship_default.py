@@ -1,10 +1,11 @@
 """Install a sparse4d-train checkpoint as the embedded default model (runtime.default_model_dir()).
 
     python -m export.ship_default --checkpoint RUN_DIR/latest.pth --run-dir RUN_DIR \\
-        --metrics EVAL_OUT/metrics.json [--out runtime/models/default] [--max-mb 40]
+        --metrics EVAL_OUT/metrics.json [--int8] [--out runtime/models/default] [--max-mb 40]
 
 Exports the checkpoint with sparse4d-export (custom op, verified against torch) into a scratch
-folder next to --out, refuses a folder over --max-mb (all files together), adds the manifest's
+folder next to --out (with --int8, its encoder's int8 twin too, calibrated on the training split
+of the run's data set), refuses a folder over --max-mb (all files together), adds the manifest's
 "training" record and only then replaces --out. The record (runtime/schemas/manifest.schema.json):
 preset, the training command, train seed, iterations (the checkpoint's), wall time up to them and
 the CPU (from RUN_DIR/run.json, written by sparse4d-train), the data set's sparse4d-synth seed, split and scene
@@ -49,6 +50,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", required=True, metavar="CKPT", help="a sparse4d-train checkpoint (.pth)")
     p.add_argument("--run-dir", required=True, metavar="RUN_DIR", help="its sparse4d-train folder (run.json)")
     p.add_argument("--metrics", metavar="METRICS_JSON", help="sparse4d-eval metrics.json of the model on the val split")
+    p.add_argument(
+        "--int8",
+        action="store_true",
+        help="also ship the int8 encoder (sparse4d-export --precision int8, calibrated on the run's training split)",
+    )
     p.add_argument("--out", default=str(DEFAULT_MODEL_DIR), metavar="DIR", help=f"default {DEFAULT_MODEL_DIR}")
     p.add_argument(
         "--max-mb",
@@ -174,7 +180,7 @@ def folder_bytes(folder: Path) -> int:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
 
-def ship(checkpoint: str, run_dir: str, metrics: str | None, out: str, max_bytes: float) -> Path:
+def ship(checkpoint: str, run_dir: str, metrics: str | None, out: str, max_bytes: float, int8: bool = False) -> Path:
     """Export, check the size, write the record, replace `out`; returns out."""
     from export import cli as export_cli
 
@@ -185,7 +191,11 @@ def ship(checkpoint: str, run_dir: str, metrics: str | None, out: str, max_bytes
     try:
         staged = scratch / "model"
         print(f"[ship] exporting {checkpoint} ({record['preset']}, {record['iterations']} iterations)", flush=True)
-        rc = export_cli.main(["--checkpoint", checkpoint, "--out", str(staged), "--deformable", "custom"])
+        argv = ["--checkpoint", checkpoint, "--out", str(staged), "--deformable", "custom"]
+        if int8:
+            argv += ["--precision", "int8", "--calibration", record["data"]["path"]]
+            argv += ["--calibration-split", record["data"]["split"]]
+        rc = export_cli.main(argv)
         if rc != 0:
             raise ShipError(f"--checkpoint: sparse4d-export failed (exit {rc}), see above")
         size = folder_bytes(staged)
@@ -214,7 +224,7 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
         if not args.max_mb > 0:
             raise ShipError(f"--max-mb: expected > 0, got {args.max_mb}")
-        ship(args.checkpoint, args.run_dir, args.metrics, args.out, args.max_mb * 1e6)
+        ship(args.checkpoint, args.run_dir, args.metrics, args.out, args.max_mb * 1e6, int8=args.int8)
         return 0
     except SystemExit as exc:  # --help
         return exc.code if isinstance(exc.code, int) else 0

@@ -241,6 +241,25 @@ def test_ship_refuses_a_model_over_the_size_limit_and_leaves_out_alone(trained_r
     assert [p.name for p in tmp_path.iterdir()] == ["default"]
 
 
+@pytest.mark.slow
+def test_ship_int8_adds_the_encoder_twin_calibrated_on_the_training_split(trained_run, tmp_path):
+    from export.ship_default import main
+
+    _, run, metrics = trained_run
+    out = tmp_path / "default"
+    rc, _, stderr = _quiet(
+        main, "--checkpoint", run / "latest.pth", "--run-dir", run, "--metrics", metrics, "--out", out, "--int8"
+    )
+    assert rc == 0, stderr
+    m = read_manifest(out)
+    enc = m["precision"]["encoder"]
+    assert enc["mode"] == "int8" and enc["calibration"]["split"] == "train"
+    assert enc["calibration"]["dataset"] == m["training"]["data"]["path"]
+    assert (out / "encoder.int8.onnx").is_file() and (out / enc["fp32"]["file"]).is_file()
+    assert runtime.Engine(out, precision="fp32").precision["encoder"] == "fp32"
+    assert runtime.Engine(out).precision["encoder"] == "int8"
+
+
 def test_wall_time_counts_the_sessions_up_to_the_checkpoint():
     pytest.importorskip("torch", reason="the ship script is on the torch side")
     from export.ship_default import wall_seconds
