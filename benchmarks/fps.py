@@ -103,9 +103,10 @@ ALL_CONTENDERS = CONTENDERS + tuple(PRECISION_CONTENDERS)
 MODEL_CONTENDERS = ("torch", "ort-custom")  # the default list with --model
 # The per-frame stages (seconds), in report order; "frame" is Session.step end to end.
 STAGES = ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame")
+# The report's rows, in order: the stages with the frame split into first and temporal frames.
 STAGE_LABELS = {
     "preprocess": "preprocess (1600x900 uint8 -> input)",
-    "encoder": "encoder (ResNet-50 + FPN)",
+    "encoder": "encoder (backbone + FPN)",
     "head_first": "head, first frame",
     "head_temporal": "head, temporal",
     "host": "host (bank get + commit)",
@@ -305,21 +306,7 @@ def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
 
 def _stage_samples(per_frame: list[dict]) -> dict[str, list[float]]:
     """The per-frame records -> samples of every reported stage, in frame order."""
-    s: dict[str, list[float]] = {
-        k: []
-        for k in (
-            "preprocess",
-            "encoder",
-            "head_first",
-            "head_temporal",
-            "host",
-            "glue",
-            "frame",
-            "frame_first",
-            "frame_temporal",
-            "host_share",
-        )
-    }
+    s: dict[str, list[float]] = {k: [] for k in (*STAGES, "frame_first", "frame_temporal", "host_share")}
     for r in per_frame:
         for k in ("preprocess", "encoder", "host", "glue", "frame"):
             s[k].append(r.get(k, 0.0))
@@ -549,16 +536,7 @@ def report(res: dict) -> str:
     pairs = [k for k in res["speedups"]]
     headers = ["stage, ms median / p90"] + names + [f"{OURS} speedup vs {k.split('_vs_')[1]}" for k in pairs]
     rows = []
-    for stage in (
-        "preprocess",
-        "encoder",
-        "head_first",
-        "head_temporal",
-        "host",
-        "glue",
-        "frame_first",
-        "frame_temporal",
-    ):
+    for stage in STAGE_LABELS:  # the report's rows, in order
         n = res["contenders"][names[0]]["stages"][stage]["n"]
         row = [f"{STAGE_LABELS[stage]} (n={n})"]
         for name in names:
