@@ -296,7 +296,16 @@ def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
     if name in PRECISION_CONTENDERS:
         backend, precision = PRECISION_CONTENDERS[name]
         model_dir = Path(exports["custom"]["dir"])
-        if precision == "int8":
+        if precision == "int8" and exports["custom"].get("key") == "--model":
+            from runtime.engine import read_manifest
+
+            enc = (read_manifest(model_dir).get("precision") or {}).get("encoder") or {}
+            if enc.get("mode") != "int8":
+                raise ValueError(
+                    f"--contenders: {name} needs an int8 export (sparse4d-export --precision int8); "
+                    f"the encoder of --model {model_dir} is {enc.get('mode', 'fp32')}"
+                )
+        elif precision == "int8":  # the cache's untrained export: its int8 twin next to it
             from benchmarks.precision import int8_folder
 
             model_dir = int8_folder(model_dir, None, 8)

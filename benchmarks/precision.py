@@ -61,7 +61,15 @@ GOLDEN = Path(__file__).resolve().parents[2] / "shared" / "golden"
 
 
 def model_metrics(
-    model_dir: Path, data: str, split: str, names, threads: int, work: Path, calibration=None, progress=print
+    model_dir: Path,
+    data: str,
+    split: str,
+    names,
+    threads: int,
+    work: Path,
+    calibration=None,
+    progress=print,
+    calibration_split: str | None = None,
 ) -> dict:
     """Per mode: mAP, NDS, AMOTA of sparse4d-run + sparse4d-eval on (data, split), the losses against
     ort-fp32 (fp32 metric minus the mode's), and the model folder each mode ran."""
@@ -78,7 +86,9 @@ def model_metrics(
         backend, precision = MODES[n]
         folder = model_dir
         if precision == "int8":
-            int8_dir = int8_dir or int8_folder(work / "metrics_fp32", calibration, 8, progress, source=model_dir)
+            int8_dir = int8_dir or int8_folder(
+                work / "metrics_fp32", calibration, 8, progress, source=model_dir, split=calibration_split
+            )
             folder = int8_dir
         run_dir = work / "metrics" / n
         progress(f"[metrics] {n}: sparse4d-run over {data} split {split} -> {run_dir}")
@@ -155,9 +165,12 @@ def golden_export(work: Path, progress=print) -> Path:
     return out
 
 
-def int8_folder(fp32_dir: Path, calibration, frames: int, progress=print, source: Path | None = None) -> Path:
-    """fp32_dir's int8 twin (fp32_dir + "-int8"), made by export.precision once; `source`: copy that
-    fp32 folder to fp32_dir first (when fp32_dir is not there yet)."""
+def int8_folder(
+    fp32_dir: Path, calibration, frames: int, progress=print, source: Path | None = None, split: str | None = None
+) -> Path:
+    """fp32_dir's int8 twin (fp32_dir + "-int8"), made by export.precision once (calibrated on `split`
+    of the calibration dataset, or all of it); `source`: copy that fp32 folder to fp32_dir first
+    (when fp32_dir is not there yet)."""
     from export.precision import apply_precision
 
     out = fp32_dir.parent / (fp32_dir.name + "-int8")
@@ -167,7 +180,7 @@ def int8_folder(fp32_dir: Path, calibration, frames: int, progress=print, source
         shutil.copytree(source, fp32_dir)
     shutil.rmtree(out, ignore_errors=True)
     shutil.copytree(fp32_dir, out)
-    apply_precision(out, "int8", calibration, frames, progress=progress)
+    apply_precision(out, "int8", calibration, frames, progress=progress, calibration_split=split)
     return out
 
 
@@ -367,6 +380,12 @@ def main(argv=None) -> int:
         help="nuScenes-layout dataset for the int8 calibration (default: a small synthetic one)",
     )
     p.add_argument("--calibration-frames", type=int, default=8, metavar="N")
+    p.add_argument(
+        "--calibration-split",
+        default=None,
+        metavar="SPLIT",
+        help="calibrate on this split of --calibration (e.g. train; default every scene)",
+    )
     p.add_argument("--no-accuracy", action="store_true", help="skip the golden-weight accuracy part")
     p.add_argument(
         "--heads-gridsample",
@@ -411,13 +430,13 @@ def main(argv=None) -> int:
     res = {"threads": args.threads, "modes": names, "command": " ".join(sys.argv)}
     if not args.no_accuracy:
         g = golden_export(work, progress)
-        g8 = int8_folder(g, args.calibration, args.calibration_frames, progress)
+        g8 = int8_folder(g, args.calibration, args.calibration_frames, progress, split=args.calibration_split)
         res["accuracy"] = accuracy(load_modes(g, g8, names, args.threads), progress)
     if args.heads_gridsample:
         res["heads"] = head_accuracy(Path(args.heads_gridsample), args.threads, progress)
     if args.timing_model:
         t = Path(args.timing_model)
-        t8 = int8_folder(t, args.calibration, args.calibration_frames, progress)
+        t8 = int8_folder(t, args.calibration, args.calibration_frames, progress, split=args.calibration_split)
         res["speed"] = speed(load_modes(t, t8, names, args.threads), args.frames, progress)
         for n, s in res["speed"].items():
             progress(
@@ -427,7 +446,7 @@ def main(argv=None) -> int:
     if args.metrics_model:
         mdir = Path(args.metrics_model).resolve()
         res["metrics"] = model_metrics(
-            mdir, args.data, args.split, names, args.threads, work, args.calibration, progress
+            mdir, args.data, args.split, names, args.threads, work, args.calibration, progress, args.calibration_split
         )
         m8 = Path(res["metrics"].get("ort-int8", res["metrics"].get("ov-int8", {})).get("model_dir", mdir))
         res["metrics_speed"] = speed(load_modes(mdir, m8, names, args.threads), args.frames, progress)

@@ -367,3 +367,13 @@ def test_fps_model_rejects_a_folder_without_manifest_a_wrong_size_and_gridsample
     assert "the model takes 64x192" in capsys.readouterr().err
     assert fps.main(["--model", str(small_model_dir), "--contenders", "ort-gridsample"]) == 2
     assert "ort-gridsample needs its own export" in capsys.readouterr().err
+
+
+def test_fps_model_int8_contender_needs_an_int8_folder_and_writes_nothing_beside_it(small_model_dir, capsys):
+    """An int8 contender on an fp32 --model folder is refused, and no twin is written next to the
+    user's folder (for `--model default`, that would be inside the installed package)."""
+    before = sorted(p.name for p in small_model_dir.parent.iterdir())
+    argv = ["--model", str(small_model_dir), "--contenders", "ort-custom,ort-int8", "--frames", "1", "--warmup", "0"]
+    assert fps.main(argv) == 2
+    assert "ort-int8 needs an int8 export" in capsys.readouterr().err
+    assert sorted(p.name for p in small_model_dir.parent.iterdir()) == before
