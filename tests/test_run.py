@@ -22,6 +22,7 @@ from runtime.apps.run import (
     finished_scenes,
     main,
     merge_results,
+    read_scene_result,
     run_scene,
     write_scene_result,
 )
@@ -80,7 +81,9 @@ def test_scene_files_are_atomic_and_temporaries_are_never_trusted(tmp_path):
 
 def test_run_writes_scene_files_and_the_merged_submissions_in_order(tiny, small_model_dir, tmp_path, capsys):
     out = tmp_path / "out"
-    rc, _, err = run_cli(capsys, "--data", tiny, "--model", small_model_dir, "--out", out, "--threads", "1", "--no-bar")
+    rc, stdout, err = run_cli(
+        capsys, "--data", tiny, "--model", small_model_dir, "--out", out, "--threads", "1", "--no-bar"
+    )
     assert rc == 0, err
     assert finished_scenes(out) == {"scene-a", "scene-b"}
     det = json.loads((out / "results_nusc.json").read_text())
@@ -91,6 +94,9 @@ def test_run_writes_scene_files_and_the_merged_submissions_in_order(tiny, small_
     assert "scene 2/2 scene-b: 3 frames" in err and "FPS" in err
     summary = json.loads((out / "run_summary.json").read_text())
     assert summary["frames_run"] == 6 and summary["fps_end_to_end"] > 0
+    boxes = sum(len(f["scores"]) for p in (out / "scenes").glob("*.json") for f in read_scene_result(p)["samples"])
+    assert f"2 scenes, {boxes} boxes)" in stdout
+    assert ("note: no box in any sample" in err) == (boxes == 0)  # paper tracking: why a submission is empty
 
     # A rerun skips every finished scene and rewrites byte-identical submissions.
     before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in (out / "scenes").iterdir()}
@@ -137,7 +143,8 @@ def test_run_scene_feeds_the_session_the_per_frame_projection(tiny, small_model_
     # merge_results gives what the writer gives from the Session's results directly.
     write_scene_result(tmp_path, "scene-b", result)
     merged = merge_results(tmp_path, ds)
-    assert merged == {"scenes": ["scene-b"], "missing": [], "samples": 3}
+    boxes = sum(len(s["scores"]) for s in result.samples)
+    assert merged == {"scenes": ["scene-b"], "missing": [], "samples": 3, "boxes": boxes}
     session = fresh()
     direct = {kf.token: Sample(session.step(kf.frame()), kf.lidar2ego, kf.ego2global) for kf in ds.keyframes("scene-b")}
     written = write_detection_json(tmp_path / "direct.json", direct)

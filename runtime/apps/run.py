@@ -149,13 +149,14 @@ def merge_results(out_dir, dataset) -> dict:
     """Merge the finished scenes of `dataset` (in its order) into OUT/results_nusc.json and
     OUT/tracking_nusc.json with the runtime.nuscenes_io writers (atomic).
 
-    Returns {"scenes": merged names, "missing": names without a scene file, "samples": count}.
+    Returns {"scenes": merged names, "missing": names without a scene file, "samples": count,
+    "boxes": the detections in all merged samples}.
     ValueError naming the file when a scene file does not hold that scene's keyframes.
     """
     out_dir = Path(out_dir)
     done = finished_scenes(out_dir)
     samples: dict[str, Sample] = {}
-    merged, missing = [], []
+    merged, missing, boxes = [], [], 0
     for scene in dataset.scenes:
         if scene.name not in done:
             missing.append(scene.name)
@@ -178,10 +179,11 @@ def merge_results(out_dir, dataset) -> dict:
                 track_ids=np.asarray(s["track_ids"], np.int64),
             )
             samples[s["token"]] = Sample(res, np.asarray(s["lidar2ego"]), np.asarray(s["ego2global"]))
+            boxes += len(res.scores)
         merged.append(scene.name)
     write_detection_json(out_dir / DETECTION_FILE, samples)
     write_tracking_json(out_dir / TRACKING_FILE, samples)
-    return {"scenes": merged, "missing": missing, "samples": len(samples)}
+    return {"scenes": merged, "missing": missing, "samples": len(samples), "boxes": boxes}
 
 
 # -- the CLI -----------------------------------------------------------------------------------
@@ -434,8 +436,15 @@ def _run(args) -> int:
         )
     print(
         f"[{PROG}] wrote {out_dir / DETECTION_FILE} and {out_dir / TRACKING_FILE} "
-        f"({merged['samples']} samples, {len(merged['scenes'])} scenes)"
+        f"({merged['samples']} samples, {len(merged['scenes'])} scenes, {merged['boxes']} boxes)"
     )
+    if merged["samples"] and not merged["boxes"] and args.tracking == "paper":
+        print(
+            f"[{PROG}] note: no box in any sample. With --tracking paper (Algorithm 1) a frame's result holds "
+            "only the instances whose confidence reaches T = 0.25; a weakly trained model may have none "
+            "(sparse4d-eval then scores nothing). --tracking official writes every decoded instance.",
+            file=sys.stderr,
+        )
     return 0
 
 
