@@ -86,18 +86,15 @@ from benchmarks import (
     times,
 )
 from runtime.apps import parse_size
+from runtime.backends import MODES, recorded_mode
+from runtime.engine import read_manifest
 
 CONTENDERS = ("torch", "ort-custom", "ort-gridsample")
 OURS = "ort-custom"
 EXPORT_OF = {"ort-custom": "custom", "ort-gridsample": "gridsample"}
 # Backend/precision contenders (issue 11; not in the default list): the custom-op export with its encoder on
 # another backend or precision (runtime.backends); the int8 one is the export's calibrated twin (export.precision).
-PRECISION_CONTENDERS = {
-    "ov-fp32": ("openvino", "fp32"),
-    "ov-bf16": ("openvino", "bf16"),
-    "ort-int8": ("onnxruntime", "int8"),
-    "ov-int8": ("openvino", "int8"),
-}
+PRECISION_CONTENDERS = {name: mode for name, mode in MODES.items() if name != "ort-fp32"}  # ort-fp32 is ort-custom
 EXPORT_OF.update({n: "custom" for n in PRECISION_CONTENDERS})
 ALL_CONTENDERS = CONTENDERS + tuple(PRECISION_CONTENDERS)
 MODEL_CONTENDERS = ("torch", "ort-custom")  # the default list with --model
@@ -261,10 +258,10 @@ def make_frames(rig, num_frames: int, seed: int, progress=print):
 
 
 def model_config(model: str):
-    """(model folder, its Sparse4DConfig) of --model DIR|default; ValueError when it is no model folder."""
+    """(model folder, its manifest, its Sparse4DConfig) of --model DIR|default; ValueError when it is no
+    model folder."""
     import export
     from runtime import default_model_dir
-    from runtime.engine import read_manifest
     from runtime.errors import InputError
 
     if model == "default":
@@ -279,7 +276,7 @@ def model_config(model: str):
         raise ValueError(f"--model: {exc}") from None
     if "config" not in manifest:
         raise ValueError(f"--model: {model_dir}/manifest.json records no model config")
-    return model_dir, export.Sparse4DConfig.from_dict({**manifest["config"], "deformable_impl": "custom"})
+    return model_dir, manifest, export.Sparse4DConfig.from_dict({**manifest["config"], "deformable_impl": "custom"})
 
 
 def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
@@ -296,19 +293,10 @@ def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
     if name in PRECISION_CONTENDERS:
         backend, precision = PRECISION_CONTENDERS[name]
         model_dir = Path(exports["custom"]["dir"])
-        if precision == "int8" and exports["custom"].get("key") == "--model":
-            from runtime.engine import read_manifest
-
-            enc = (read_manifest(model_dir).get("precision") or {}).get("encoder") or {}
-            if enc.get("mode") != "int8":
-                raise ValueError(
-                    f"--contenders: {name} needs an int8 export (sparse4d-export --precision int8); "
-                    f"the encoder of --model {model_dir} is {enc.get('mode', 'fp32')}"
-                )
-        elif precision == "int8":  # the cache's untrained export: its int8 twin next to it
+        if precision == "int8" and recorded_mode(read_manifest(model_dir), "encoder") != "int8":
             from benchmarks.precision import int8_folder
 
-            model_dir = int8_folder(model_dir, None, 8)
+            model_dir = int8_folder(model_dir, None, 8)  # the cache's fp32 export: its int8 twin next to it
         return Engine(model_dir, threads=threads, backend=backend, precision=precision)
     return Engine(exports[EXPORT_OF[name]]["dir"], threads=threads)
 
@@ -358,7 +346,7 @@ def run(
 
     cache = Path(cache_dir).expanduser() if cache_dir else cache_root()
     if model is not None:
-        model_dir, cfg = model_config(model)
+        model_dir, manifest, cfg = model_config(model)
         if image_size is not None and tuple(image_size) != cfg.image_size:
             raise ValueError(
                 f"--image-size: the model takes {cfg.image_size[0]}x{cfg.image_size[1]}, got "
@@ -370,17 +358,23 @@ def run(
                 "--contenders: ort-gridsample needs its own export; with --model, choose from "
                 + ",".join(n for n in ALL_CONTENDERS if n != "ort-gridsample")
             )
+        int8 = [n for n in contenders if n in PRECISION_CONTENDERS and PRECISION_CONTENDERS[n][1] == "int8"]
+        encoder_mode = recorded_mode(manifest, "encoder")
+        if int8 and encoder_mode != "int8":
+            raise ValueError(
+                f"--contenders: {int8[0]} needs an int8 export (sparse4d-export --precision int8); the encoder "
+                f"of --model {model_dir} is {encoder_mode}"
+            )
         exports = {"custom": {"dir": str(model_dir), "cached": True, "key": "--model"}}
     else:
         cfg = export.Sparse4DConfig(
             image_size=tuple(image_size or (256, 704)), num_cams=6, deformable_impl="custom", strict_border=True
         )
         contenders = CONTENDERS if contenders is None else contenders
+        variants = list(dict.fromkeys(EXPORT_OF[n] for n in ALL_CONTENDERS if n in contenders and n in EXPORT_OF))
+        exports = ensure_exports(cfg, seed, variants, cache, progress) if variants else {}
     names = [n for n in ALL_CONTENDERS if n in contenders]
     torch.set_num_threads(threads)
-    if model is None:
-        variants = list(dict.fromkeys(EXPORT_OF[n] for n in names if n in EXPORT_OF))
-        exports = ensure_exports(cfg, seed, variants, cache, progress) if variants else {}
 
     rig = nuscenes_default_rig(input_size=cfg.image_size)
     sequence, source = make_frames(rig, warmup + frames, seed, progress)

@@ -49,13 +49,8 @@ if __package__ in (None, ""):  # `python benchmarks/precision.py` from a checkou
 
 import numpy as np
 
-MODES = {
-    "ort-fp32": ("onnxruntime", "fp32"),
-    "ov-fp32": ("openvino", "fp32"),
-    "ov-bf16": ("openvino", "bf16"),
-    "ort-int8": ("onnxruntime", "int8"),
-    "ov-int8": ("openvino", "int8"),
-}
+from runtime.backends import CANDIDATES, MODES, recorded_mode
+
 REFERENCE = "ort-fp32"
 GOLDEN = Path(__file__).resolve().parents[2] / "shared" / "golden"
 
@@ -78,8 +73,7 @@ def model_metrics(
     from runtime.dataset import NuScenesDataset
     from runtime.engine import read_manifest
 
-    int8_here = ((read_manifest(model_dir).get("precision") or {}).get("encoder") or {}).get("mode") == "int8"
-    int8_dir = model_dir if int8_here else None
+    int8_dir = model_dir if recorded_mode(read_manifest(model_dir), "encoder") == "int8" else None
     dataset = NuScenesDataset(data, split=split)
     out: dict[str, dict] = {}
     for n in [REFERENCE] + [m for m in names if m != REFERENCE]:
@@ -117,7 +111,7 @@ def model_metrics(
 def record_candidates(model_dir: Path, metrics: dict, speed_res: dict, source: str, progress=print) -> list[str]:
     """Write each reduced mode's measured losses and frame speedup into model_dir's manifest; the int8
     modes only when they ran model_dir itself. Returns the recorded names."""
-    from export.precision import CANDIDATES, record_metrics
+    from export.precision import record_metrics
 
     done = []
     for n, r in metrics.items():

@@ -25,12 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.backends import PRECISIONS
+from runtime.backends import CANDIDATES, PRECISIONS
 from runtime.engine import GRAPHS, sha256_of
 
 CALIBRATION_FRAMES = 8  # default number of keyframes the int8 calibration reads
-# The reduced candidates "auto" may choose among, as benchmarks/precision.py and sparse4d-fps name them.
-CANDIDATES = {"ov-bf16": ("openvino", "bf16"), "ort-int8": ("onnxruntime", "int8"), "ov-int8": ("openvino", "int8")}
 SYNTH_CALIBRATION = {"scenes": 2, "frames_per_scene": 4, "seed": 11}  # the default calibration data
 
 

@@ -29,6 +29,16 @@ from dataclasses import dataclass
 BACKENDS = ("onnxruntime", "openvino", "auto")
 PRECISIONS = ("fp32", "bf16", "int8")
 ACCURACY_BOUNDS = {"map_loss": 0.01, "amota_loss": 0.01}  # largest metric loss vs fp32 that "auto" accepts
+# The named (backend, precision) modes of the encoder, as benchmarks/precision.py, sparse4d-fps and the
+# manifest's measured candidates call them; CANDIDATES are the reduced ones "auto" may choose among.
+MODES = {
+    "ort-fp32": ("onnxruntime", "fp32"),
+    "ov-fp32": ("openvino", "fp32"),
+    "ov-bf16": ("openvino", "bf16"),
+    "ort-int8": ("onnxruntime", "int8"),
+    "ov-int8": ("openvino", "int8"),
+}
+CANDIDATES = {name: mode for name, mode in MODES.items() if mode[1] != "fp32"}
 # The graphs OpenVINO may run. Not the heads, even a gridsample export's: measured on the golden weights, its
 # fp32 temporal head differs from onnxruntime's by 3.5% (anchor), and bf16 keeps 64% of fp32's top-100.
 OPENVINO_GRAPHS = ("encoder",)
@@ -56,6 +66,11 @@ def within_bounds(entry: dict) -> bool:
     return all(isinstance(metrics.get(k), (int, float)) and metrics[k] <= bound for k, bound in ACCURACY_BOUNDS.items())
 
 
+def recorded_mode(manifest: dict, graph: str) -> str:
+    """The precision a model folder records for one graph (manifest["precision"]; "fp32" where absent)."""
+    return ((manifest.get("precision") or {}).get(graph) or {}).get("mode", "fp32")
+
+
 def _bf16_cpu() -> bool:
     from runtime.backends.openvino import bf16_support
 
@@ -70,7 +85,9 @@ def auto_candidate(entry: dict, rec_mode: str, standard: bool, have_ov: bool) ->
     docstring), or None when no candidate is within ACCURACY_BOUNDS and runnable here."""
     best = None
     for name, c in sorted((entry.get("measured") or {}).items()):
-        if not isinstance(c, dict) or not within_bounds({"metrics": c}):
+        if not isinstance(c, dict) or CANDIDATES.get(name) != (c.get("backend"), c.get("precision")):
+            continue
+        if not within_bounds({"metrics": c}):
             continue
         speedup = c.get("frame_speedup")
         if not isinstance(speedup, (int, float)) or not speedup > 0:
@@ -80,9 +97,7 @@ def auto_candidate(entry: dict, rec_mode: str, standard: bool, have_ov: bool) ->
             continue
         if mode == "int8" and rec_mode != "int8":
             continue
-        if mode == "bf16" and (be != "openvino" or not _bf16_cpu()):
-            continue
-        if be not in ("onnxruntime", "openvino") or mode not in ("bf16", "int8"):
+        if mode == "bf16" and not _bf16_cpu():  # bf16 candidates are OpenVINO's (CANDIDATES)
             continue
         if best is None or speedup > best[1]["frame_speedup"]:
             best = (name, c)
@@ -108,7 +123,7 @@ def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | N
     plans = {}
     for graph, spec in manifest["graphs"].items():
         entry = recorded.get(graph) or {"mode": "fp32"}
-        rec_mode = entry.get("mode", "fp32")
+        rec_mode = recorded_mode(manifest, graph)
         if rec_mode not in PRECISIONS:
             raise ValueError(
                 f"manifest.json: precision.{graph}.mode: expected one of {list(PRECISIONS)}, got {rec_mode!r}"
