@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from runtime.dataset import DatasetError, NuScenesDataset, category_to_detection_name
+from runtime.dataset import TABLES, DatasetError, NuScenesDataset, category_to_detection_name
 from runtime.nuscenes_io import CLASS_NAMES
 from runtime.rig import NUSCENES_CAMERAS, nuscenes_default_rig
 
@@ -63,24 +63,7 @@ def ego_pose(t_s: float) -> np.ndarray:
 def write_tiny_dataset(root: Path, version: str = VERSION) -> dict:
     """Write the tiny dataset under root; returns what the tests compare with."""
     rig = nuscenes_default_rig()
-    tables: dict[str, list] = {
-        t: []
-        for t in (
-            "attribute",
-            "calibrated_sensor",
-            "category",
-            "ego_pose",
-            "instance",
-            "log",
-            "map",
-            "sample",
-            "sample_annotation",
-            "sample_data",
-            "scene",
-            "sensor",
-            "visibility",
-        )
-    }
+    tables: dict[str, list] = {t: [] for t in TABLES}  # the 13 tables of nuScenes v1.0
     tables["log"].append(dict(token="log0", logfile="tiny", vehicle="v", date_captured="2026-01-01", location="here"))
     tables["map"].append(dict(token="map0", log_tokens=["log0"], category="semantic_prior", filename=""))
     tables["visibility"].append(dict(token="4", level="v80-100", description="visible"))

@@ -37,26 +37,15 @@ def _train(*args) -> int:
     return train_cli.main([*map(str, args), "--quiet"])
 
 
+def _reference_args(data, out) -> tuple:
+    """The run of `run_dir`; the resume test repeats it exactly."""
+    return ("--data", data, "--config", "micro", "--out", out, "--iters", ITERS, "--seed", 3, "--checkpoint-every", 4)
+
+
 @pytest.fixture(scope="module")
 def run_dir(tiny_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "full"
-    assert (
-        _train(
-            "--data",
-            tiny_dataset,
-            "--config",
-            "micro",
-            "--out",
-            out,
-            "--iters",
-            ITERS,
-            "--seed",
-            3,
-            "--checkpoint-every",
-            4,
-        )
-        == 0
-    )
+    assert _train(*_reference_args(tiny_dataset, out)) == 0
     return out
 
 
@@ -214,21 +203,7 @@ def test_smoke_training_losses_fall(run_dir):
 
 def test_resume_continues_bit_for_bit(run_dir, tiny_dataset, tmp_path):
     out = tmp_path / "resumed"
-    args = (
-        "--data",
-        tiny_dataset,
-        "--config",
-        "micro",
-        "--out",
-        out,
-        "--iters",
-        ITERS,
-        "--seed",
-        3,
-        "--checkpoint-every",
-        4,
-    )
-    assert _train(*args, "--stop-after", 3) == 0  # interrupted between checkpoints
+    assert _train(*_reference_args(tiny_dataset, out), "--stop-after", 3) == 0  # interrupted between checkpoints
     assert _train("--data", tiny_dataset, "--config", "micro", "--out", out, "--resume") == 0
     a = torch.load(run_dir / "latest.pth", weights_only=True)
     b = torch.load(out / "latest.pth", weights_only=True)
