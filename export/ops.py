@@ -151,23 +151,28 @@ def sparse_grid_sample_aggregation(
     u, v = sampling_location[..., 0], sampling_location[..., 1]
     valid = (u > 0) & (u < 1) & (v > 0) & (v < 1)  # [bs, A, P, K]
     sizes = [h * w for h, w in feature_shapes]
-    per_cam = mc_ms_feat.reshape(bs, K, sum(sizes), C)
+    L = len(sizes)
+    # One unbind/split per tensor instead of an index per (sample, camera, level): the backward
+    # of each index would allocate and add a zero tensor the size of the whole input.
+    cam_maps = mc_ms_feat.reshape(bs * K, sum(sizes), C).unbind(0)  # bs*K x [F, C]
+    cam_locs = sampling_location.permute(0, 3, 1, 2, 4).reshape(bs * K, A * P, 2).unbind(0)
+    cam_weights = weights.permute(0, 3, 4, 1, 2, 5).reshape(bs * K, L, A * P, G).unbind(0)
+    cam_valid = valid.permute(0, 3, 1, 2).reshape(bs * K, A * P)
     out = mc_ms_feat.new_zeros(bs * A, C)
     for b in range(bs):
         for k in range(K):
-            idx = torch.nonzero(valid[b, :, :, k].reshape(-1)).squeeze(1)  # flat (a, p) indices
+            i = b * K + k
+            idx = torch.nonzero(cam_valid[i]).squeeze(1)  # flat (a, p) indices
             if idx.numel() == 0:
                 continue
-            grid = (sampling_location[b, :, :, k].reshape(-1, 2)[idx] * 2 - 1).reshape(1, -1, 1, 2)
+            grid = (cam_locs[i][idx] * 2 - 1).reshape(1, -1, 1, 2)
+            wl_all = cam_weights[i][:, idx]  # [L, n, G]
             acc: Tensor | None = None
-            offset = 0
-            for lvl, (h, w) in enumerate(feature_shapes):
-                fmap = per_cam[b, k, offset : offset + h * w].reshape(h, w, C).permute(2, 0, 1)[None]
-                offset += h * w
+            for lvl, (fmap, (h, w)) in enumerate(zip(torch.split(cam_maps[i], sizes), feature_shapes)):
+                fmap = fmap.reshape(h, w, C).permute(2, 0, 1)[None]
                 s = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
                 s = s[0, :, :, 0].t().reshape(-1, G, C // G)  # [n, G, D]
-                wl = weights[b, :, :, k, lvl, :].reshape(-1, G)[idx]  # [n, G]
-                term = s * wl[..., None]
+                term = s * wl_all[lvl][..., None]
                 acc = term if acc is None else acc + term
             assert acc is not None, "feature_shapes: expected at least one level"
             out = out.index_add(0, b * A + torch.div(idx, P, rounding_mode="floor"), acc.reshape(-1, C))
