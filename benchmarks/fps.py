@@ -17,7 +17,9 @@ onnxruntime intra-op pool):
 * torch:          `export.TorchEngine`, the reference pipeline in torch eager with the
                   registered torch op `sparse4d::deformable_aggregation`;
 * ort-custom:     `runtime.Engine` on the export with the C++ custom op;
-* ort-gridsample: `runtime.Engine` on the pure-ONNX export (GridSample), no library.
+* ort-gridsample: `runtime.Engine` on the pure-ONNX export (GridSample), no library;
+* ort-fused:      the custom-op export with onnxruntime's fused com.microsoft.MultiHeadAttention
+                  in its heads (`sparse4d-export --attention fused`; not in the default list).
 
 Each contender runs in a `runtime.Session`, and `Session.step` itself is what is timed:
 the Session's engine, preprocessor and instance bank are wrapped in thin proxies that
@@ -43,7 +45,7 @@ With --model DIR (a sparse4d-export folder; `default` is the shipped model,
 runtime.default_model_dir()) the runtime contenders run that folder, trained weights
 included, and the config and input size are its manifest's. The torch contender runs the
 same config with deterministic weights (the folder holds no torch weights; speed does not
-depend on the values). ort-gridsample needs its own export and is not offered there. One
+depend on the values). ort-gridsample and ort-fused need their own export and are not offered there. One
 more target applies: >= 5 FPS end to end on the temporal frames (issue 9's for the default).
 
 Speedups are the median over frames of the paired ratio t_other / t_ort-custom. Targets:
@@ -91,12 +93,16 @@ from runtime.engine import read_manifest
 
 CONTENDERS = ("torch", "ort-custom", "ort-gridsample")
 OURS = "ort-custom"
-EXPORT_OF = {"ort-custom": "custom", "ort-gridsample": "gridsample"}
+EXPORT_OF = {"ort-custom": "custom", "ort-gridsample": "gridsample", "ort-fused": "fused"}
+# Export variant -> (deformable, attention) of its ModelSpec.
+VARIANTS = {"custom": ("custom", "plain"), "gridsample": ("gridsample", "plain"), "fused": ("custom", "fused")}
+# The custom-op export with onnxruntime's fused com.microsoft.MultiHeadAttention in its heads (not in the default list).
+FUSED_CONTENDERS = ("ort-fused",)
 # Backend/precision contenders (issue 11; not in the default list): the custom-op export with its encoder on
 # another backend or precision (runtime.backends); the int8 one is the export's calibrated twin (export.precision).
 PRECISION_CONTENDERS = {name: mode for name, mode in MODES.items() if name != "ort-fp32"}  # ort-fp32 is ort-custom
 EXPORT_OF.update({n: "custom" for n in PRECISION_CONTENDERS})
-ALL_CONTENDERS = CONTENDERS + tuple(PRECISION_CONTENDERS)
+ALL_CONTENDERS = CONTENDERS + FUSED_CONTENDERS + tuple(PRECISION_CONTENDERS)
 MODEL_CONTENDERS = ("torch", "ort-custom")  # the default list with --model
 # The per-frame stages (seconds), in report order; "frame" is Session.step end to end.
 STAGES = ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame")
@@ -212,7 +218,8 @@ def ensure_exports(cfg, seed: int, variants, cache_root: Path, progress=print) -
 
     out = {}
     for variant in variants:
-        spec = ModelSpec.untrained(cfg, seed=seed, deformable=variant)
+        deformable, attention = VARIANTS[variant]
+        spec = ModelSpec.untrained(cfg, seed=seed, deformable=deformable, attention=attention)
         t0 = time.perf_counter()
         model_dir, exported = ensure_model_in_subprocess(
             spec, cache_root / spec.key, exported_by="sparse4d-fps", progress=progress
@@ -353,10 +360,11 @@ def run(
                 f"{image_size[0]}x{image_size[1]}"
             )
         contenders = MODEL_CONTENDERS if contenders is None else contenders
-        if "ort-gridsample" in contenders:
+        own = [n for n in ("ort-gridsample", *FUSED_CONTENDERS) if n in contenders]
+        if own:
             raise ValueError(
-                "--contenders: ort-gridsample needs its own export; with --model, choose from "
-                + ",".join(n for n in ALL_CONTENDERS if n != "ort-gridsample")
+                f"--contenders: {own[0]} needs its own export; with --model, choose from "
+                + ",".join(n for n in ALL_CONTENDERS if n not in ("ort-gridsample", *FUSED_CONTENDERS))
             )
         int8 = [n for n in contenders if n in PRECISION_CONTENDERS and PRECISION_CONTENDERS[n][1] == "int8"]
         encoder_mode = recorded_mode(manifest, "encoder")

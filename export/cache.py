@@ -89,6 +89,7 @@ class ModelSpec:
     deformable: "custom" | "gridsample" (export.config.DEFORMABLE_IMPLS)
     opset:      ONNX opset
     code:       export_code_digest()
+    attention:  "plain" | "fused" (export.config.ATTENTION_IMPLS)
     """
 
     config: dict
@@ -96,9 +97,12 @@ class ModelSpec:
     deformable: str = "custom"
     opset: int = OPSET
     code: str = ""
+    attention: str = "plain"
 
     @classmethod
-    def untrained(cls, cfg, seed: int = 0, deformable: str = "custom", opset: int = OPSET) -> ModelSpec:
+    def untrained(
+        cls, cfg, seed: int = 0, deformable: str = "custom", opset: int = OPSET, attention: str = "plain"
+    ) -> ModelSpec:
         """Deterministic untrained weights (export.weights.deterministic_state_dict with `seed`)."""
         return cls(
             _normalised(cfg.to_dict()),
@@ -106,6 +110,7 @@ class ModelSpec:
             deformable,
             opset,
             export_code_digest(),
+            attention,
         )
 
     @classmethod
@@ -125,6 +130,7 @@ class ModelSpec:
                 "deformable": self.deformable,
                 "opset": self.opset,
                 "code": self.code,
+                **({"attention": self.attention} if self.attention != "plain" else {}),
             },
             sort_keys=True,
         )
@@ -158,6 +164,8 @@ def manifest_mismatch(model_dir, spec: ModelSpec) -> str | None:
         return "another model configuration"
     if m.get("deformable") != spec.deformable or m.get("opset") != spec.opset:
         return "another deformable mode or opset"
+    if m.get("attention", "plain") != spec.attention:
+        return "another attention core"
     ck = m.get("checkpoint") or {}
     if ck.get("export_code_sha256") != spec.code:
         return "exported by other export code"
@@ -232,6 +240,7 @@ def export_into(
                 tmp,
                 deformable=spec.deformable,
                 opset=spec.opset,
+                attention=spec.attention,
                 checkpoint=spec.origin(exported_by),
                 progress=progress,
             )

@@ -9,7 +9,7 @@ import time
 
 from runtime.apps import parse_size
 
-from .config import DEFORMABLE_IMPLS
+from .config import ATTENTION_IMPLS, DEFORMABLE_IMPLS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,6 +44,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="custom",
         help="custom: the sparse4d::DeformableAggregation op (needs runtime.custom_op_library); "
         "gridsample: standard ONNX ops only (default custom)",
+    )
+    p.add_argument(
+        "--attention",
+        choices=ATTENTION_IMPLS,
+        default="plain",
+        help="the heads' attention core: plain MatMul/Softmax (the exact path), or fused: onnxruntime's "
+        "com.microsoft.MultiHeadAttention, 1.04-1.14x faster heads at R50, within 1e-4 (default plain)",
     )
     p.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check")
@@ -146,6 +153,7 @@ def main(argv=None) -> int:
             deformable=args.deformable,
             opset=args.opset,
             checkpoint=origin,
+            attention=args.attention,
             progress=lambda m: print(m, flush=True),
         )
         if not args.no_verify:

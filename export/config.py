@@ -38,6 +38,9 @@ FIX_SCALE = (
 #   "gridsample": F.grid_sample per level, as the official pure-torch path, which
 #                 exports to standard ONNX ops.
 DEFORMABLE_IMPLS = ("custom", "gridsample")
+# The attention cores the head can export with (`sparse4d-export --attention`, the manifest's
+# "attention"): "plain" MatMul/Softmax, or "fused" onnxruntime com.microsoft.MultiHeadAttention.
+ATTENTION_IMPLS = ("plain", "fused")
 BACKBONE_BLOCKS = ("bottleneck", "basic")
 
 

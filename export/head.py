@@ -9,7 +9,6 @@ in-graph top-k `update` of spec §5.2.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import cast
 
@@ -20,7 +19,14 @@ from torch import Tensor, nn
 from runtime.decode import COS_YAW, SIN_YAW, VX, VZ, H, W, X, Z  # the anchor layout (spec §4.0) lives with the decoder
 
 from .config import Sparse4DConfig
-from .ops import deformable_aggregation, feature_layout, grid_sample_aggregation, sparse_grid_sample_aggregation
+from .ops import (
+    deformable_aggregation,
+    feature_layout,
+    grid_sample_aggregation,
+    multi_head_attention,
+    scaled_dot_product_attention,
+    sparse_grid_sample_aggregation,
+)
 
 
 def linear_relu_ln(dims: int, in_loops: int, out_loops: int, input_dims: int | None = None) -> list[nn.Module]:
@@ -60,12 +66,15 @@ class AnchorEncoder(nn.Module):
 class MultiheadAttention(nn.Module):
     """mmcv MultiheadAttention around nn.MultiheadAttention(512, 8): returns query + MHA(q, k, v).
 
-    The math is written out (no fused kernel), so it exports to plain ONNX MatMul/Softmax.
+    The math is written out (`scaled_dot_product_attention`), so it exports to plain ONNX
+    MatMul/Softmax; with `fused` True (export only, no mask) the core is the op
+    `sparse4d::multi_head_attention`, exported as onnxruntime's `com.microsoft.MultiHeadAttention`.
     """
 
     def __init__(self, embed_dims: int, num_heads: int):
         super().__init__()
         self.num_heads = num_heads
+        self.fused = False
         self.attn = nn.MultiheadAttention(embed_dims, num_heads, batch_first=True)
 
     def forward(self, query: Tensor, key: Tensor, value: Tensor, attn_mask: Tensor | None = None) -> Tensor:
@@ -73,18 +82,17 @@ class MultiheadAttention(nn.Module):
 
         attn_mask [Nq, Nk] bool or None: True = the query may NOT attend to that key (training, dn groups).
         """
-        bs, nq, d = query.shape
-        nk = key.shape[1]
-        hd = d // self.num_heads
+        d = query.shape[2]
         w, b = self.attn.in_proj_weight, self.attn.in_proj_bias
-        q = F.linear(query, w[:d], b[:d]).reshape(bs, nq, self.num_heads, hd).transpose(1, 2)
-        k = F.linear(key, w[d : 2 * d], b[d : 2 * d]).reshape(bs, nk, self.num_heads, hd).transpose(1, 2)
-        v = F.linear(value, w[2 * d :], b[2 * d :]).reshape(bs, nk, self.num_heads, hd).transpose(1, 2)
-        scores = torch.matmul(q * (1.0 / math.sqrt(hd)), k.transpose(-1, -2))
-        if attn_mask is not None:
-            scores = scores.masked_fill(attn_mask, float("-inf"))
-        attn = torch.softmax(scores, dim=-1)
-        out = torch.matmul(attn, v).transpose(1, 2).reshape(bs, nq, d)
+        q = F.linear(query, w[:d], b[:d])
+        k = F.linear(key, w[d : 2 * d], b[d : 2 * d])
+        v = F.linear(value, w[2 * d :], b[2 * d :])
+        if self.fused:
+            if attn_mask is not None:
+                raise ValueError("attn_mask: the fused attention takes no mask (export only); got a mask")
+            out = multi_head_attention(q, k, v, self.num_heads)
+        else:
+            out = scaled_dot_product_attention(q, k, v, self.num_heads, attn_mask)
         return query + self.attn.out_proj(out)
 
 

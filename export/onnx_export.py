@@ -27,8 +27,8 @@ from runtime.engine import (
     sha256_of,
 )
 
-from .config import DEFORMABLE_IMPLS, Sparse4DConfig
-from .head import DeformableFeatureAggregation
+from .config import ATTENTION_IMPLS, DEFORMABLE_IMPLS, Sparse4DConfig
+from .head import DeformableFeatureAggregation, MultiheadAttention
 from .model import HEAD_OUTPUTS, Encoder, HeadFirst, HeadTemporal, Sparse4D
 
 OP_DOMAIN, OP_TYPE, OP_VERSION = "sparse4d", "DeformableAggregation", 1
@@ -96,16 +96,53 @@ def register_onnx_schema() -> None:
     onnx.defs.register_schema(schema)
 
 
+def _infer_multi_head_attention(ctx) -> None:
+    """Output: the query's type and shape [bs, Nq, D]."""
+    ctx.set_output_type(0, ctx.get_input_type(0))
+
+
+def register_attention_schema() -> None:
+    """The part of onnxruntime's com.microsoft.MultiHeadAttention (v1) the fused export uses
+    (query, key, value; num_heads), so that onnx.checker and shape inference accept it."""
+    try:
+        onnx.defs.get_schema("MultiHeadAttention", 1, "com.microsoft")
+        return
+    except onnx.defs.SchemaError:
+        pass
+    P = OpSchema.FormalParameter
+    schema = OpSchema(
+        "MultiHeadAttention",
+        "com.microsoft",
+        1,
+        doc="onnxruntime's fused multi-head attention (contrib op); only query, key and value are used here.",
+        inputs=[P("query", "T"), P("key", "T"), P("value", "T")],
+        outputs=[P("output", "T")],
+        type_constraints=[("T", ["tensor(float)"], "projected query, key and value")],
+        attributes=[OpSchema.Attribute("num_heads", OpSchema.AttrType.INT, "number of heads")],
+    )
+    schema.set_type_and_shape_inference_function(_infer_multi_head_attention)
+    onnx.defs.register_schema(schema)
+
+
 def _translation_table() -> dict:
     import onnxscript
 
     register_onnx_schema()
+    register_attention_schema()
     sparse4d = onnxscript.values.Opset(OP_DOMAIN, OP_VERSION)
 
     def deformable_aggregation(mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights):
         return sparse4d.DeformableAggregation(mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights)
 
-    return {torch.ops.sparse4d.deformable_aggregation.default: deformable_aggregation}
+    msft = onnxscript.values.Opset("com.microsoft", 1)
+
+    def multi_head_attention(q, k, v, num_heads: int):
+        return msft.MultiHeadAttention(q, k, v, num_heads=num_heads)
+
+    return {
+        torch.ops.sparse4d.deformable_aggregation.default: deformable_aggregation,
+        torch.ops.sparse4d.multi_head_attention.default: multi_head_attention,
+    }
 
 
 @contextlib.contextmanager
@@ -120,6 +157,21 @@ def deformable_mode(model: Sparse4D, deformable: str):
     finally:
         for m, (impl, strict) in zip(layers, saved):
             m.impl, m.strict_border = impl, strict
+
+
+@contextlib.contextmanager
+def attention_mode(model: Sparse4D, attention: str):
+    """Temporarily set every attention layer's core to `attention` ("plain": MatMul/Softmax,
+    "fused": onnxruntime's com.microsoft.MultiHeadAttention)."""
+    layers = [m for m in model.modules() if isinstance(m, MultiheadAttention)]
+    saved = [m.fused for m in layers]
+    for m in layers:
+        m.fused = attention == "fused"
+    try:
+        yield
+    finally:
+        for m, fused in zip(layers, saved):
+            m.fused = fused
 
 
 def example_inputs(cfg: Sparse4DConfig, seed: int = 0) -> dict[str, np.ndarray]:
@@ -165,6 +217,7 @@ def _value_info(vi) -> dict:
 def check_graph(path: Path) -> onnx.ModelProto:
     """onnx.checker, then strict shape inference with the custom op typed."""
     register_onnx_schema()
+    register_attention_schema()
     onnx.checker.check_model(str(path))
     model = onnx.load(str(path))
     return onnx.shape_inference.infer_shapes(model, strict_mode=True)
@@ -177,10 +230,17 @@ def export_model(
     opset: int = 18,
     checkpoint: dict | None = None,
     progress=print,
+    attention: str = "plain",
 ) -> dict:
-    """Write the three graphs and manifest.json into out_dir; returns the manifest."""
+    """Write the three graphs and manifest.json into out_dir; returns the manifest.
+
+    attention: "plain" (MatMul/Softmax, the exact path) or "fused" (onnxruntime's
+    com.microsoft.MultiHeadAttention in both heads).
+    """
     if deformable not in DEFORMABLE_IMPLS:
         raise ValueError(f"deformable: expected one of {DEFORMABLE_IMPLS}, got {deformable!r}")
+    if attention not in ATTENTION_IMPLS:
+        raise ValueError(f"attention: expected one of {ATTENTION_IMPLS}, got {attention!r}")
     cfg = model.cfg
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -190,10 +250,10 @@ def export_model(
         "head_first": HeadFirst(model).eval(),
         "head_temporal": HeadTemporal(model).eval(),
     }
-    table = _translation_table() if deformable == "custom" else {}
+    table = _translation_table()
     graphs: dict[str, dict[str, Any]] = {}
     model.eval()
-    with deformable_mode(model, deformable), torch.no_grad():
+    with deformable_mode(model, deformable), attention_mode(model, attention), torch.no_grad():
         for name, module in modules.items():
             t0 = time.perf_counter()
             progress(f"[export] {name}.onnx ...")
@@ -239,6 +299,7 @@ def export_model(
         "num_anchor": cfg.num_anchor,
         "num_temp_instances": cfg.num_temp_instances,
         "deformable": deformable,
+        "attention": attention,
         "custom_op": {"domain": OP_DOMAIN, "op_type": OP_TYPE, "version": OP_VERSION}
         if deformable == "custom"
         else None,

@@ -1,4 +1,4 @@
-"""Deformable aggregation (spec §7) in torch.
+"""Deformable aggregation (spec §7) and the attention core in torch.
 
 Two implementations with one signature family:
 
@@ -17,9 +17,15 @@ Layouts (§7.1, §7.2):
   sampling_location: [bs, A, P, K, 2]  (u, v) = (x / W_img, y / H_img)
   weights:           [bs, A, P, K, L, G]
   output:            [bs, A, C]
+
+The head's attention core is here too: `scaled_dot_product_attention` (plain MatMul/Softmax)
+and the op `sparse4d::multi_head_attention` that exports to onnxruntime's fused
+`com.microsoft.MultiHeadAttention`.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -94,6 +100,40 @@ def deformable_aggregation(
 def _(mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights):
     bs, _, C = mc_ms_feat.shape
     return mc_ms_feat.new_empty(bs, sampling_location.shape[1], C)
+
+
+def scaled_dot_product_attention(
+    q: Tensor, k: Tensor, v: Tensor, num_heads: int, attn_mask: Tensor | None = None
+) -> Tensor:
+    """Attention of projected q [bs, Nq, D], k and v [bs, Nk, D] over `num_heads` heads ->
+    [bs, Nq, D] (before the output projection), written out so it exports to MatMul/Softmax.
+
+    attn_mask [Nq, Nk] bool or None: True = the query may NOT attend to that key (training, dn groups).
+    """
+    bs, nq, d = q.shape
+    nk = k.shape[1]
+    hd = d // num_heads
+    qh = q.reshape(bs, nq, num_heads, hd).transpose(1, 2)
+    kh = k.reshape(bs, nk, num_heads, hd).transpose(1, 2)
+    vh = v.reshape(bs, nk, num_heads, hd).transpose(1, 2)
+    scores = torch.matmul(qh * (1.0 / math.sqrt(hd)), kh.transpose(-1, -2))
+    if attn_mask is not None:
+        scores = scores.masked_fill(attn_mask, float("-inf"))
+    attn = torch.softmax(scores, dim=-1)
+    return torch.matmul(attn, vh).transpose(1, 2).reshape(bs, nq, d)
+
+
+@torch.library.custom_op("sparse4d::multi_head_attention", mutates_args=())
+def multi_head_attention(q: Tensor, k: Tensor, v: Tensor, num_heads: int) -> Tensor:
+    """`scaled_dot_product_attention` without a mask, as one op: the ONNX export maps it to
+    onnxruntime's fused `com.microsoft.MultiHeadAttention` (`sparse4d-export --attention fused`).
+    Inference only (no autograd)."""
+    return scaled_dot_product_attention(q, k, v, num_heads)
+
+
+@multi_head_attention.register_fake
+def _(q, k, v, num_heads):
+    return q.new_empty(q.shape)
 
 
 def grid_sample_aggregation(

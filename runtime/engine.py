@@ -285,10 +285,14 @@ class Engine:
         return {g: p.backend for g, p in self.plan.items()}
 
     def describe(self) -> str:
-        """One line: each graph's precision and backend, e.g. "encoder int8 (openvino), head_first fp32 (onnxruntime), ..."."""
-        return ", ".join(
+        """One line: each graph's precision and backend, e.g. "encoder int8 (openvino), head_first fp32 (onnxruntime), ...",
+        and the heads' attention core when it is the fused one."""
+        line = ", ".join(
             f"{g} {p.mode} ({p.backend})" + (f" [{p.note}]" if p.note else "") for g, p in self.plan.items()
         )
+        if self.manifest.get("attention", "plain") == "fused":
+            line += "; heads with fused attention (com.microsoft.MultiHeadAttention)"
+        return line
 
     @property
     def num_cams(self) -> int:

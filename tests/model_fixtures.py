@@ -48,7 +48,7 @@ def load_frame(set_name: str, k: int, variant: str = "") -> dict:
         return {key: z[key] for key in z.files}
 
 
-def exported_model_dir(exported_model, set_name: str, deformable: str):
+def exported_model_dir(exported_model, set_name: str, deformable: str, attention: str = "plain"):
     """The golden weights (saved once as an mmcv-style .pth) exported by the sparse4d-export CLI.
 
     exported_model: the conftest fixture (one export per argument list per test session).
@@ -57,4 +57,5 @@ def exported_model_dir(exported_model, set_name: str, deformable: str):
     if not ckpt.exists():
         torch.save({"meta": {}, "state_dict": {k: torch.from_numpy(v) for k, v in golden_state_dict().items()}}, ckpt)
     h, w = image_size(set_name)
-    return exported_model("--checkpoint", ckpt, "--image-size", f"{h}x{w}", "--deformable", deformable)
+    extra = ("--attention", attention) if attention != "plain" else ()
+    return exported_model("--checkpoint", ckpt, "--image-size", f"{h}x{w}", "--deformable", deformable, *extra)

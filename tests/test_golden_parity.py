@@ -47,6 +47,7 @@ ENGINES = [
     "torch",
     pytest.param("onnx-custom", marks=pytest.mark.slow),
     pytest.param("onnx-gridsample", marks=pytest.mark.slow),
+    pytest.param("onnx-custom-fused", marks=pytest.mark.slow),  # com.microsoft.MultiHeadAttention heads
 ]
 
 
@@ -57,7 +58,11 @@ def make_engine(kind: str, set_name: str, request):
     from runtime.engine import Engine
 
     deformable = kind.split("-")[1]
-    engine = Engine(exported_model_dir(request.getfixturevalue("exported_model"), set_name, deformable), threads=1)
+    attention = "fused" if kind.endswith("-fused") else "plain"
+    engine = Engine(
+        exported_model_dir(request.getfixturevalue("exported_model"), set_name, deformable, attention), threads=1
+    )
+    assert engine.manifest.get("attention", "plain") == attention
     uses_op = [g["uses_custom_op"] for g in engine.manifest["graphs"].values()]
     assert any(uses_op) == (deformable == "custom")  # the fallback runs without the library
     return engine

@@ -304,8 +304,8 @@ class Trainer:
             anchors = kmeans_anchors(data.all_gt_boxes(), cfg.num_anchor, seed=seed, max_range=tc.gt_range)
         init_weights(self.model, self.depth, anchors, tc, seed)
         # Channels-last convolutions: oneDNN runs the backbone and FPN steps ~15% faster on CPU.
-        self.model.img_backbone.to(memory_format=torch.channels_last)
-        self.model.img_neck.to(memory_format=torch.channels_last)
+        self.model.img_backbone.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self.model.img_neck.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.model.train()
         self.depth.train()
         self.optimizer = torch.optim.AdamW(
