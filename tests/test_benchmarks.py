@@ -367,6 +367,16 @@ def test_fps_model_rejects_a_folder_without_manifest_a_wrong_size_and_gridsample
     assert "the model takes 64x192" in capsys.readouterr().err
     assert fps.main(["--model", str(small_model_dir), "--contenders", "ort-gridsample"]) == 2
     assert "ort-gridsample needs its own export" in capsys.readouterr().err
+    assert fps.main(["--model", str(small_model_dir), "--contenders", "ort-custom,ort-fused"]) == 2
+    assert "ort-fused needs its own export" in capsys.readouterr().err
+
+
+def test_fps_ort_fused_contender_exports_the_fused_attention_variant():
+    """ort-fused is offered, off the default list, and maps to the custom-op export with fused attention."""
+    assert "ort-fused" in fps.ALL_CONTENDERS and "ort-fused" not in fps.CONTENDERS
+    assert fps.VARIANTS[fps.EXPORT_OF["ort-fused"]] == ("custom", "fused")
+    assert fps.VARIANTS[fps.EXPORT_OF["ort-custom"]] == ("custom", "plain")
+    assert fps.parse_contenders("ort-custom,ort-fused") == ("ort-custom", "ort-fused")
 
 
 def test_fps_model_int8_contender_needs_an_int8_folder_and_writes_nothing_beside_it(small_model_dir, capsys):
