@@ -343,3 +343,22 @@ def test_help_documents_the_frames_layout(capsys):
     assert main(["--help"]) == 0
     text = capsys.readouterr().out
     assert "frames.json" in text and "--checkpoint" in text and "UNTRAINED" in text
+
+
+def test_track_continuity_hand_worked():
+    from runtime.apps.demo import track_continuity
+
+    # frame 0 draws {1, 2}; frame 1 draws {2, 3}: 1 of 2 carried; frame 2 draws {2, 3, 4}: 2 of 2 carried.
+    c = track_continuity([{1, 2}, {2, 3}, {2, 3, 4}])
+    assert c["carried_to_next_frame"] == pytest.approx((0.5 + 1.0) / 2)
+    assert c["frames_per_track"] == pytest.approx((1 + 3 + 2 + 1) / 4)
+    assert c["tracks"] == 4
+    assert track_continuity([set(), {5}]) == {"carried_to_next_frame": None, "frames_per_track": 1.0, "tracks": 1}
+    assert track_continuity([]) == {"carried_to_next_frame": None, "frames_per_track": None, "tracks": 0}
+
+
+def test_summary_reports_track_continuity_and_the_frame_lines_count_carried_ids(first):
+    out, stdout = first
+    c = load(out / "summary.json")["track_continuity"]
+    assert set(c) == {"carried_to_next_frame", "frames_per_track", "tracks"}
+    assert "drawn in the previous frame too" in stdout

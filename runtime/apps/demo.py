@@ -11,7 +11,8 @@ deterministic UNTRAINED weights into the export cache (export.cache; once, later
     frame_000_gt.png              frame 0 with the renderer's ground-truth boxes (synthetic runs)
     demo.mp4                      the frame PNGs as a video (with --video)
     rig.json                      the rig (runtime.rig schema, version 1)
-    summary.json                  what ran, the model directory and the per-stage timings
+    summary.json                  what ran, the model directory, the per-stage timings and the
+                                  continuity of the drawn track ids
 
 and prints the median time of each stage.
 
@@ -76,6 +77,21 @@ def network_size(text: str) -> tuple[int, int]:
     if h <= 0 or w <= 0 or h % 32 or w % 32:
         raise argparse.ArgumentTypeError(f"expected H and W positive multiples of 32, got {text!r}")
     return h, w
+
+
+def track_continuity(drawn_ids: list[set[int]]) -> dict:
+    """How stable the drawn track ids are: of the ids drawn in a frame, the share drawn again in the
+    next one (mean over frame pairs), and the mean number of frames an id is drawn."""
+    pairs = [len(a & b) / len(a) for a, b in zip(drawn_ids, drawn_ids[1:]) if a]
+    frames_per_id: dict[int, int] = {}
+    for ids in drawn_ids:
+        for t in ids:
+            frames_per_id[t] = frames_per_id.get(t, 0) + 1
+    return {
+        "carried_to_next_frame": float(np.mean(pairs)) if pairs else None,
+        "frames_per_track": float(np.mean(list(frames_per_id.values()))) if frames_per_id else None,
+        "tracks": len(frames_per_id),
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -435,6 +451,7 @@ def run(args) -> int:
     # 4. the run
     source_l2i = rig.source_lidar2img()
     samples, per_frame, pngs, saved = {}, [], [], []
+    drawn_ids: list[set[int]] = []  # the track ids drawn in each frame
     save_inputs = args.save_inputs and not args.images
     for i, fr in enumerate(frames):
         images = fr.load_images(rig)
@@ -474,9 +491,11 @@ def run(args) -> int:
                 warn=False,
             )
         tracks = len(set(result.track_ids[result.track_ids >= 0].tolist()))
+        drawn_ids.append(set(result.track_ids[keep].tolist()))
+        kept = f" ({len(drawn_ids[-1] & drawn_ids[-2])} of them drawn in the previous frame too)" if i else ""
         say(
             f"[run] frame {i + 1}/{len(frames)} {fr.token}: {_count(len(result), 'detection')}, {tracks} with a track id, "
-            f"{int(keep.sum())} drawn, step {1000 * step:.0f} ms"
+            f"{int(keep.sum())} drawn{kept}, step {1000 * step:.0f} ms"
         )
         if save_inputs:
             saved.append(save_frame_images(out / "inputs", i, rig.names, images))
@@ -513,6 +532,7 @@ def run(args) -> int:
         "input_size": list(rig.input_size),
         "threads": args.threads,
         "timing": stats,
+        "track_continuity": track_continuity(drawn_ids),
         "per_frame_ms": [{k: 1000 * v for k, v in f.items()} for f in per_frame],
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
