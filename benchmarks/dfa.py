@@ -121,7 +121,7 @@ def add_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
     p.add_argument(
         f"--{prefix}ort-spinning",
         action="store_true",
-        help="keep onnxruntime's spinning intra-op pools (runtime.Engine's setting). Default off: an "
+        help="keep onnxruntime's spinning intra-op pools (runtime.Engine spins during a run and stops after it). Default off: an "
         "idle pool spins for tens of ms after its run and takes a CPU from the contender that runs "
         "next, which slows a short kernel far more than a long graph",
     )

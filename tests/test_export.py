@@ -182,3 +182,11 @@ def test_cli_refuses_a_non_positive_tolerance(tmp_path, capsys):
     assert main(["--random-init", "--image-size", "64x192", "--out", str(tmp_path / "o"), "--tolerance", "0"]) == 2
     assert "--tolerance: expected > 0, got 0.0" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_engine_pools_stop_spinning_after_each_run(small_model_dir):
+    """Each onnxruntime session stops its pool's spinning when a Run ends (session.force_spinning_stop),
+    so an idle encoder pool does not spin on a core while the head runs."""
+    e = Engine(small_model_dir, threads=2)
+    for name, s in e.sessions.items():
+        assert s.get_session_options().get_session_config_entry("session.force_spinning_stop") == "1", name
