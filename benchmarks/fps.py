@@ -102,6 +102,8 @@ FUSED_CONTENDERS = ("ort-fused",)
 # another backend or precision (runtime.backends); the int8 one is the export's calibrated twin (export.precision).
 PRECISION_CONTENDERS = {name: mode for name, mode in MODES.items() if name != "ort-fp32"}  # ort-fp32 is ort-custom
 EXPORT_OF.update({n: "custom" for n in PRECISION_CONTENDERS})
+# Contenders that need an export of their own (not the custom-op folder): not offered with --model.
+OWN_EXPORT = tuple(n for n, variant in EXPORT_OF.items() if variant != "custom")
 ALL_CONTENDERS = CONTENDERS + FUSED_CONTENDERS + tuple(PRECISION_CONTENDERS)
 MODEL_CONTENDERS = ("torch", "ort-custom")  # the default list with --model
 # The per-frame stages (seconds), in report order; "frame" is Session.step end to end.
@@ -360,11 +362,11 @@ def run(
                 f"{image_size[0]}x{image_size[1]}"
             )
         contenders = MODEL_CONTENDERS if contenders is None else contenders
-        own = [n for n in ("ort-gridsample", *FUSED_CONTENDERS) if n in contenders]
+        own = [n for n in OWN_EXPORT if n in contenders]
         if own:
             raise ValueError(
                 f"--contenders: {own[0]} needs its own export; with --model, choose from "
-                + ",".join(n for n in ALL_CONTENDERS if n not in ("ort-gridsample", *FUSED_CONTENDERS))
+                + ",".join(n for n in ALL_CONTENDERS if n not in OWN_EXPORT)
             )
         int8 = [n for n in contenders if n in PRECISION_CONTENDERS and PRECISION_CONTENDERS[n][1] == "int8"]
         encoder_mode = recorded_mode(manifest, "encoder")

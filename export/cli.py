@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=ATTENTION_IMPLS,
         default="plain",
         help="the heads' attention core: plain MatMul/Softmax (the exact path), or fused: onnxruntime's "
-        "com.microsoft.MultiHeadAttention, 1.04-1.14x faster heads at R50, within 1e-4 (default plain)",
+        "com.microsoft.MultiHeadAttention, 1.04-1.13x faster heads at R50, within 2e-4 of plain (default plain)",
     )
     p.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check")

@@ -146,32 +146,30 @@ def _translation_table() -> dict:
 
 
 @contextlib.contextmanager
-def deformable_mode(model: Sparse4D, deformable: str):
-    """Temporarily switch every DFA layer to `deformable` ("custom": the op, "gridsample": strict grid_sample)."""
-    layers = [m for m in model.modules() if isinstance(m, DeformableFeatureAggregation)]
-    saved = [(m.impl, m.strict_border) for m in layers]
+def _layers_set(model: Sparse4D, kind: type, **values):
+    """Temporarily set attributes `values` on every `kind` layer of the model."""
+    layers = [m for m in model.modules() if isinstance(m, kind)]
+    saved = [{k: getattr(m, k) for k in values} for m in layers]
     for m in layers:
-        m.impl, m.strict_border = deformable, True
+        for k, v in values.items():
+            setattr(m, k, v)
     try:
         yield
     finally:
-        for m, (impl, strict) in zip(layers, saved):
-            m.impl, m.strict_border = impl, strict
+        for m, old in zip(layers, saved):
+            for k, v in old.items():
+                setattr(m, k, v)
 
 
-@contextlib.contextmanager
+def deformable_mode(model: Sparse4D, deformable: str):
+    """Temporarily switch every DFA layer to `deformable` ("custom": the op, "gridsample": strict grid_sample)."""
+    return _layers_set(model, DeformableFeatureAggregation, impl=deformable, strict_border=True)
+
+
 def attention_mode(model: Sparse4D, attention: str):
     """Temporarily set every attention layer's core to `attention` ("plain": MatMul/Softmax,
     "fused": onnxruntime's com.microsoft.MultiHeadAttention)."""
-    layers = [m for m in model.modules() if isinstance(m, MultiheadAttention)]
-    saved = [m.fused for m in layers]
-    for m in layers:
-        m.fused = attention == "fused"
-    try:
-        yield
-    finally:
-        for m, fused in zip(layers, saved):
-            m.fused = fused
+    return _layers_set(model, MultiheadAttention, fused=attention == "fused")
 
 
 def example_inputs(cfg: Sparse4DConfig, seed: int = 0) -> dict[str, np.ndarray]:
