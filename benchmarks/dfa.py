@@ -21,7 +21,10 @@ for some 30-40 ms after its run, and in an interleaved loop that CPU is taken fr
 next contender, which made the 5 ms kernel measure 50% slower next to the GridSample graph.
 
 * ort-kernel:     the C++ kernel (custom_ops/), a one-node ONNX graph
-                  sparse4d::DeformableAggregation v1 in onnxruntime, the library registered;
+                  sparse4d::DeformableAggregation v1 in onnxruntime, the library registered,
+                  with the best instruction-set variant of the CPU (AVX-512F on this one);
+* ort-kernel-avx2, ort-kernel-baseline: the same kernel forced to its AVX2 or baseline
+                  x86-64 variant (SPARSE4D_KERNEL_ISA); outputs must be bitwise equal;
 * torch-official: the official pure-torch path as the ONNX ports write it: one
                   F.grid_sample per camera and level (24 calls, bilinear, zeros padding,
                   align_corners=False) into a [bs, A, K, L, P, C] tensor, then the weighted
@@ -69,7 +72,10 @@ from benchmarks import (
 )
 from runtime.apps import parse_size
 
-CONTENDERS = ("ort-kernel", "torch-official", "torch-op", "ort-gridsample")
+CONTENDERS = ("ort-kernel", "ort-kernel-avx2", "ort-kernel-baseline", "torch-official", "torch-op", "ort-gridsample")
+# The kernel forced to one of its instruction-set variants (SPARSE4D_KERNEL_ISA while the
+# session is created); plain "ort-kernel" runs the best one the CPU supports.
+KERNEL_ISA = {"ort-kernel-avx2": "avx2", "ort-kernel-baseline": "baseline"}
 BASELINE = "ort-kernel"
 INPUT_NAMES = ("mc_ms_feat", "spatial_shape", "scale_start_index", "sampling_location", "weights")
 TARGETS = {"torch-official": 20.0, "ort-gridsample": 30.0}  # kernel speedup wanted over each
@@ -264,8 +270,12 @@ def official_torch_aggregation(feature_maps, sampling_location, weights):
     return fused.reshape(bs, A, P, C).sum(dim=2)
 
 
-def kernel_session(threads: int, spinning: bool = False):
-    """An onnxruntime session of the one-node sparse4d::DeformableAggregation graph."""
+def kernel_session(threads: int, spinning: bool = False, isa: str | None = None):
+    """An onnxruntime session of the one-node sparse4d::DeformableAggregation graph.
+
+    isa: None (the kernel picks the best variant) or a SPARSE4D_KERNEL_ISA value
+    ("avx512", "avx2", "baseline"), set while the session creates its kernel.
+    """
     import onnxruntime as ort
     from onnx import TensorProto, helper
 
@@ -281,7 +291,16 @@ def kernel_session(threads: int, spinning: bool = False):
     )
     so = _session_options(threads, spinning)
     so.register_custom_ops_library(custom_op_library())
-    return ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    saved = os.environ.get("SPARSE4D_KERNEL_ISA")
+    if isa is not None:
+        os.environ["SPARSE4D_KERNEL_ISA"] = isa
+    try:
+        return ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    finally:
+        if saved is None:
+            os.environ.pop("SPARSE4D_KERNEL_ISA", None)
+        else:
+            os.environ["SPARSE4D_KERNEL_ISA"] = saved
 
 
 def gridsample_session(x: dict, threads: int, workdir, spinning: bool = False):
@@ -326,8 +345,13 @@ def _session_options(threads: int, spinning: bool = False):
     return so
 
 
-def make_contenders(x: dict, names, threads: int, workdir, spinning: bool = False, progress=print) -> dict:
-    """name -> a no-argument callable returning the [bs, A, C] numpy output."""
+def make_contenders(
+    x: dict, names, threads: int, workdir, spinning: bool = False, progress=print, skipped: dict | None = None
+) -> dict:
+    """name -> a no-argument callable returning the [bs, A, C] numpy output.
+
+    A kernel variant that this CPU or build lacks is left out, its reason put in `skipped`.
+    """
     import torch
 
     from export.ops import deformable_aggregation
@@ -336,8 +360,17 @@ def make_contenders(x: dict, names, threads: int, workdir, spinning: bool = Fals
     fns: dict[str, Callable[[], np.ndarray]] = {}
     for name in names:
         t0 = time.perf_counter()
-        if name == "ort-kernel":
-            sess = kernel_session(threads, spinning)
+        if name == "ort-kernel" or name in KERNEL_ISA:
+            try:
+                sess = kernel_session(threads, spinning, KERNEL_ISA.get(name))
+            except Exception as e:  # a variant this CPU or build lacks: the others still run
+                if name not in KERNEL_ISA:
+                    raise
+                reason = str(e).splitlines()[-1]
+                progress(f"[dfa] {name} skipped: {reason}")
+                if skipped is not None:
+                    skipped[name] = reason
+                continue
 
             def kernel(s=sess) -> np.ndarray:
                 return s.run(None, feeds)[0]
@@ -443,7 +476,9 @@ def run(
     )
     names = [n for n in CONTENDERS if n in contenders]
     with tempfile.TemporaryDirectory(prefix="sparse4d-dfa-") as workdir:
-        fns = make_contenders(x, names, threads, workdir, spinning, progress)
+        skipped: dict[str, str] = {}
+        fns = make_contenders(x, names, threads, workdir, spinning, progress, skipped)
+        names = [n for n in names if n in fns]
         outputs = {}
         progress(f"[dfa] warm-up: {warmup} iteration(s) of each")
         for _ in range(warmup):
@@ -499,6 +534,7 @@ def run(
         "inside_share": float(inside.mean()),
         "cameras_per_point": float(inside.sum(axis=-1).mean()),
         "contenders": results,
+        "skipped": skipped,
         "speedup_of_kernel": ratios,
         "targets": [t.to_dict() for t in targets],
         "contention": contention,
@@ -541,6 +577,8 @@ def report(res: dict) -> str:
             ]
         )
     lines.append(table(["contender", "median ms", "p90 ms", "n", "kernel speedup", "max|diff| vs kernel"], rows))
+    for name, reason in res.get("skipped", {}).items():
+        lines.append(f"{name}: skipped ({reason})")
     if "torch-official" in res["contenders"]:
         lines.append(
             f"(torch-official uses the official non-strict border; with the kernel's strict border its "

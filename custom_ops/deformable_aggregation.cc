@@ -22,9 +22,18 @@
 // the valid samples are gathered into small blocks of "taps" (corner rows, bilinear
 // weights) whose feature rows are prefetched, and each block is then summed in order by
 // a channel loop over the four corner rows that the compiler vectorises.
+//
+// The row loop is compiled three times on x86-64 (GCC or Clang): for AVX-512F, for AVX2
+// and for the baseline ISA, and the best one the CPU supports is chosen when the kernel
+// is created. SPARSE4D_KERNEL_ISA=avx512|avx2|baseline forces one (tests, benchmarks).
+// Vectorisation runs across channels only and a*b+c is never fused (-ffp-contract=off),
+// so every variant performs the same float operations in the same order: the outputs are
+// bitwise identical across instruction sets, as well as across thread counts.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <exception>
 #include <initializer_list>
 #include <string>
@@ -41,6 +50,17 @@ namespace {
       return s4d_status_;                    \
     }                                        \
   } while (0)
+
+#if defined(__GNUC__)
+#define S4D_INLINE inline __attribute__((always_inline))
+#else
+#define S4D_INLINE inline
+#endif
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define S4D_X86_DISPATCH 1
+#else
+#define S4D_X86_DISPATCH 0
+#endif
 
 constexpr const char* kOpName = "DeformableAggregation";
 constexpr size_t kNumInputs = 5;
@@ -180,7 +200,7 @@ struct Tap {
 // gather order, so the block size never changes the result.
 constexpr int kTapBlock = 16;
 
-inline void PrefetchRow(const float* row, int64_t C) {
+S4D_INLINE void PrefetchRow(const float* row, int64_t C) {
 #if defined(__GNUC__)
   for (int64_t c = 0; c < C; c += 16) __builtin_prefetch(row + c, 0, 1);  // 16 floats: one cache line
 #else
@@ -190,13 +210,13 @@ inline void PrefetchRow(const float* row, int64_t C) {
 }
 
 // out[c] += a0 r0[c] + a1 r1[c] + a2 r2[c] + a3 r3[c] over one group's channels.
-inline void AccumulateCorners(float* __restrict out, const float* __restrict r0, const float* __restrict r1,
+S4D_INLINE void AccumulateCorners(float* __restrict out, const float* __restrict r0, const float* __restrict r1,
                               const float* __restrict r2, const float* __restrict r3, float a0, float a1, float a2,
                               float a3, int64_t n) {
   for (int64_t c = 0; c < n; ++c) out[c] += a0 * r0[c] + a1 * r1[c] + a2 * r2[c] + a3 * r3[c];
 }
 
-inline void AccumulateTaps(const Tap* taps, int n, int64_t G, int64_t D, float* out) {
+S4D_INLINE void AccumulateTaps(const Tap* taps, int n, int64_t G, int64_t D, float* out) {
   for (int i = 0; i < n; ++i) {
     const Tap& t = taps[i];
     for (int64_t g = 0; g < G; ++g) {
@@ -210,9 +230,8 @@ inline void AccumulateTaps(const Tap* taps, int n, int64_t G, int64_t D, float* 
 }
 
 // Computes output row `row_index` = b * A + a: the sum over p, then camera, then level.
-// The loop is memory bound at the target sizes (4 KiB of feature rows per sample), so
-// it is built for the baseline ISA; an AVX2 build measured within 5% of it.
-void ComputeRow(void* user_data, size_t row_index) {
+// Inlined into one function per instruction set (below).
+S4D_INLINE void ComputeRowBody(void* user_data, size_t row_index) {
   const Job& j = *static_cast<const Job*>(user_data);
   const int64_t row = static_cast<int64_t>(row_index);
   const int64_t b = row / j.A;
@@ -268,7 +287,70 @@ void ComputeRow(void* user_data, size_t row_index) {
   AccumulateTaps(taps, n, G, j.D, out);
 }
 
-OrtStatus* Compute(const OrtApi* api, OrtKernelContext* context) {
+// ---- One row function per instruction set, and the choice between them. ----
+using RowFn = void (*)(void*, size_t);
+
+void ComputeRowBaseline(void* user_data, size_t row_index) { ComputeRowBody(user_data, row_index); }
+#if S4D_X86_DISPATCH
+__attribute__((target("avx2"))) void ComputeRowAvx2(void* user_data, size_t row_index) {
+  ComputeRowBody(user_data, row_index);
+}
+__attribute__((target("avx512f"))) void ComputeRowAvx512(void* user_data, size_t row_index) {
+  ComputeRowBody(user_data, row_index);
+}
+#endif
+
+struct IsaVariant {
+  const char* name;
+  RowFn fn;
+  bool supported;
+};
+
+std::vector<IsaVariant> IsaVariants() {  // best first
+  std::vector<IsaVariant> v;
+#if S4D_X86_DISPATCH
+  __builtin_cpu_init();
+  v.push_back({"avx512", ComputeRowAvx512, __builtin_cpu_supports("avx512f") != 0});
+  v.push_back({"avx2", ComputeRowAvx2, __builtin_cpu_supports("avx2") != 0});
+#endif
+  v.push_back({"baseline", ComputeRowBaseline, true});
+  return v;
+}
+
+constexpr const char* kIsaEnv = "SPARSE4D_KERNEL_ISA";
+
+// The best supported variant, or the one SPARSE4D_KERNEL_ISA names (an error if this
+// build or CPU lacks it).
+OrtStatus* ChooseRowFn(const OrtApi* api, RowFn* fn) {
+  const std::vector<IsaVariant> variants = IsaVariants();
+  const char* want = std::getenv(kIsaEnv);
+  if (want == nullptr || want[0] == '\0') {
+    for (const IsaVariant& v : variants) {
+      if (v.supported) {
+        *fn = v.fn;
+        return nullptr;
+      }
+    }
+  }
+  std::string known;
+  for (const IsaVariant& v : variants) {
+    known += std::string(known.empty() ? "" : ", ") + v.name;
+    if (want != nullptr && std::strcmp(want, v.name) == 0) {
+      if (!v.supported) {
+        return api->CreateStatus(ORT_FAIL, (std::string(kOpName) + ": " + kIsaEnv + "=" + want +
+                                            ", but this CPU does not support that instruction set")
+                                               .c_str());
+      }
+      *fn = v.fn;
+      return nullptr;
+    }
+  }
+  return api->CreateStatus(ORT_INVALID_ARGUMENT, (std::string(kOpName) + ": " + kIsaEnv + " must be one of " + known +
+                                                  " in this build, got '" + (want ? want : "") + "'")
+                                                     .c_str());
+}
+
+OrtStatus* Compute(const OrtApi* api, RowFn row_fn, OrtKernelContext* context) {
   // ---- Validation: types, shapes, then the index values. ----
   Input in[kNumInputs];
   for (size_t i = 0; i < kNumInputs; ++i) S4D_RETURN_IF_ERROR(ReadInput(api, context, i, &in[i]));
@@ -344,7 +426,7 @@ OrtStatus* Compute(const OrtApi* api, OrtKernelContext* context) {
           levels.data(),
           zeros.data(),
           A, P, K, L, G, C, C / G, F};
-  return api->KernelContext_ParallelFor(context, ComputeRow, static_cast<size_t>(rows), 0, &job);
+  return api->KernelContext_ParallelFor(context, row_fn, static_cast<size_t>(rows), 0, &job);
 }
 
 // ---- Shape inference: output [bs, A, C] from mc_ms_feat and sampling_location. ----
@@ -389,17 +471,26 @@ OrtStatus* ORT_API_CALL InferOutputShape(const OrtCustomOp* op, OrtShapeInferCon
 // ---- OrtCustomOp callbacks. ----
 struct Kernel {
   const OrtApi* api;
+  RowFn row_fn;
 };
 
 OrtStatus* ORT_API_CALL CreateKernel(const OrtCustomOp* op, const OrtApi*, const OrtKernelInfo*, void** kernel) {
-  *kernel = new Kernel{ApiOf(op)};
+  const OrtApi* api = ApiOf(op);
+  RowFn row_fn = nullptr;
+  try {
+    S4D_RETURN_IF_ERROR(ChooseRowFn(api, &row_fn));
+    *kernel = new Kernel{api, row_fn};
+  } catch (const std::exception& e) {
+    return api->CreateStatus(ORT_RUNTIME_EXCEPTION, (std::string(kOpName) + ": " + e.what()).c_str());
+  }
   return nullptr;
 }
 
 OrtStatus* ORT_API_CALL KernelCompute(void* kernel, OrtKernelContext* context) {
-  const OrtApi* api = static_cast<Kernel*>(kernel)->api;
+  const Kernel& k = *static_cast<Kernel*>(kernel);
+  const OrtApi* api = k.api;
   try {
-    return Compute(api, context);
+    return Compute(api, k.row_fn, context);
   } catch (const std::exception& e) {  // std::bad_alloc from the small vectors above
     return api->CreateStatus(ORT_RUNTIME_EXCEPTION, (std::string(kOpName) + ": " + e.what()).c_str());
   }

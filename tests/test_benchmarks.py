@@ -269,12 +269,15 @@ def test_fps_rejects_bad_options_before_any_work(tmp_path, capsys):
 
 def test_dfa_json_has_every_contender_with_positive_latencies_and_small_differences(dfa_run):
     res = dfa_run
-    assert list(res["contenders"]) == list(dfa.CONTENDERS)
+    assert sorted([*res["contenders"], *res["skipped"]]) == sorted(dfa.CONTENDERS)
+    assert set(res["skipped"]) <= set(dfa.KERNEL_ISA)  # only a variant this CPU lacks may be missing
     for name, r in res["contenders"].items():
         assert set(STAT_KEYS) <= set(r)
         assert positive(r["median_ms"]) and positive(r["p90_ms"]) and r["n"] == 3, name
         assert math.isfinite(r["max_abs_diff_vs_kernel"]), name
     assert res["contenders"]["ort-kernel"]["max_abs_diff_vs_kernel"] == 0.0
+    for name in set(dfa.KERNEL_ISA) & set(res["contenders"]):  # every instruction set: bitwise the same
+        assert res["contenders"][name]["max_abs_diff_vs_kernel"] == 0.0, name
     # Same semantics as the kernel: agreement to float rounding.
     assert res["contenders"]["torch-op"]["max_abs_diff_vs_kernel"] < 1e-4
     assert res["contenders"]["ort-gridsample"]["max_abs_diff_vs_kernel"] < 1e-4
@@ -283,7 +286,9 @@ def test_dfa_json_has_every_contender_with_positive_latencies_and_small_differen
 
 def test_dfa_json_has_finite_speedups_and_two_targets(dfa_run):
     res = dfa_run
-    assert set(res["speedup_of_kernel"]) == {"torch-official", "torch-op", "ort-gridsample"}
+    assert set(res["speedup_of_kernel"]) == {"torch-official", "torch-op", "ort-gridsample"} | (
+        set(dfa.KERNEL_ISA) & set(res["contenders"])
+    )
     for r in res["speedup_of_kernel"].values():
         assert positive(r["paired_median"]) and positive(r["ratio_of_medians"]) and r["n"] == 3
     assert [t["threshold"] for t in res["targets"]] == [20.0, 30.0]

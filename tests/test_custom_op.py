@@ -329,6 +329,62 @@ def test_bitwise_identical_for_1_and_2_threads_at_target_sizes():
     assert run_op(inputs, threads=2).tobytes() == two.tobytes()
 
 
+# ------------------------------------------------------------ instruction-set variants
+
+ISA_ENV = "SPARSE4D_KERNEL_ISA"
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((set(line.split(":", 1)[1].split()) for line in f if line.startswith("flags")), set())
+    except OSError:
+        return set()
+
+
+def _isa_session(monkeypatch, isa):
+    """A fresh session (not the cached ones) whose kernel was created under SPARSE4D_KERNEL_ISA=isa."""
+    monkeypatch.setenv(ISA_ENV, isa)
+    options = ort.SessionOptions()
+    options.register_custom_ops_library(LIBRARY)
+    options.intra_op_num_threads = 2
+    model = make_model((np.float32, np.int32, np.int32, np.float32, np.float32)).SerializeToString()
+    return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+
+
+@pytest.mark.parametrize("isa", ["avx512", "avx2"])
+def test_instruction_set_variants_are_bitwise_identical_to_baseline(isa, monkeypatch):
+    import platform
+
+    if platform.machine() not in ("x86_64", "AMD64"):
+        pytest.skip(f"the {isa} variant is built on x86-64 only, this is {platform.machine()}")
+    flag = {"avx512": "avx512f", "avx2": "avx2"}[isa]
+    if flag not in _cpu_flags():
+        pytest.skip(f"this CPU lacks {flag}, so the {isa} variant cannot run here")
+    rng = np.random.default_rng(21)
+    cases = [
+        # the target layout, and group widths that leave vector tails (D = 12, 3, 40)
+        make_inputs(rng, K=6, L=4, C=256, G=8, A=40, P=13, level_shapes=[[(16, 44), (8, 22), (4, 11), (2, 6)]] * 6),
+        make_inputs(rng, bs=2, K=3, L=2, C=24, G=2, A=9, P=5),
+        make_inputs(rng, K=2, L=3, C=12, G=4, A=7, P=3),
+        make_inputs(rng, K=1, L=2, C=120, G=3, A=5, P=4, lo=-0.5, hi=1.5),
+    ]
+    baseline = _isa_session(monkeypatch, "baseline")
+    variant = _isa_session(monkeypatch, isa)
+    for inputs in cases:
+        feeds = dict(zip(INPUT_NAMES, inputs))
+        ref = baseline.run(None, feeds)[0]
+        out = variant.run(None, feeds)[0]
+        assert np.abs(ref).max() > 0
+        assert out.tobytes() == ref.tobytes()
+        np.testing.assert_allclose(out, reference(*inputs), rtol=1e-5, atol=1e-5)
+
+
+def test_unknown_instruction_set_is_a_clear_error(monkeypatch):
+    with pytest.raises(Exception, match=r"SPARSE4D_KERNEL_ISA must be one of .*baseline.* got 'sse9'"):
+        _isa_session(monkeypatch, "sse9")
+
+
 def test_output_shape_is_inferred_from_symbolic_inputs():
     sess = session(symbolic=True)
     assert sess.get_outputs()[0].shape == ["bs", "A", "C"]
