@@ -216,6 +216,42 @@ def test_resume_continues_bit_for_bit(run_dir, tiny_dataset, tmp_path):
     ]
 
 
+def test_track_pairs_pair_each_cached_instance_with_the_gt_of_its_previous_match():
+    from types import SimpleNamespace
+
+    from export.train.trainer import Trainer
+
+    # Slot 0: cached instances 0 and 2 tracked GT instances 7 and 9; 9 left the frame, 7 is now GT 1.
+    # Slot 1: no temporal input (a new group), so no pairs.
+    fake = SimpleNamespace(track_ids=[np.array([7, -1, 9, -1]), np.array([5, 5, -1, -1])])
+    samples = [SimpleNamespace(gt_ids=np.array([4, 7, 8])), SimpleNamespace(gt_ids=np.array([5]))]
+    pairs = Trainer.track_pairs(fake, samples, torch.tensor([True, False]))
+    assert pairs[1] is None
+    assert pairs[0][0].tolist() == [0] and pairs[0][1].tolist() == [1]
+
+
+def test_track_assignment_run_tracks_instances_and_resumes_bit_for_bit(tiny_dataset, tmp_path):
+    args = ("--data", tiny_dataset, "--config", "micro", "--out", tmp_path / "full", "--iters", 6, "--seed", 3)
+    assert _train(*args, "--checkpoint-every", 3, "--track-assignment") == 0
+    full = torch.load(tmp_path / "full" / "latest.pth", weights_only=True)
+    assert full["train_config"]["track_assignment"] is True
+    # The last layer matched some GT, and the cached instances remember which.
+    assert any((t >= 0).any() for t in full["track_ids"])
+    resumed = tmp_path / "resumed"
+    args_r = (*args[:5], resumed, *args[6:])
+    assert _train(*args_r, "--checkpoint-every", 3, "--track-assignment", "--stop-after", 4) == 0
+    assert _train("--data", tiny_dataset, "--config", "micro", "--out", resumed, "--resume") == 0
+    again = torch.load(resumed / "latest.pth", weights_only=True)
+    for k in full["state_dict"]:
+        assert torch.equal(full["state_dict"][k], again["state_dict"][k]), k
+    assert all(torch.equal(a, b) for a, b in zip(full["track_ids"], again["track_ids"]))
+    # Track assignment changes the training: the same run without it ends elsewhere.
+    assert _train(*(*args[:5], tmp_path / "plain", *args[6:]), "--checkpoint-every", 3) == 0
+    plain = torch.load(tmp_path / "plain" / "latest.pth", weights_only=True)
+    assert plain["train_config"]["track_assignment"] is False
+    assert any(not torch.equal(full["state_dict"][k], plain["state_dict"][k]) for k in full["state_dict"])
+
+
 def test_dataset_without_annotations_exits_2(tiny_dataset, tmp_path, capsys):
     bare = tmp_path / "bare"
     shutil.copytree(tiny_dataset, bare)

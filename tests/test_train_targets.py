@@ -167,3 +167,53 @@ def test_rules_from_official_class_names():
     assert r == targets.DEFAULT_RULES
     assert r.cls_wise_reg_weights == ((9, CONE),) and r.allow_reverse == (5,)
     assert ClassRules.from_class_names(["car", "pedestrian"]) == ClassRules(2, (), ())
+
+
+# -- track assignment: pairs fixed before the Hungarian step ------------------------------------
+
+
+def test_fixed_pair_is_kept_and_the_rest_is_matched_optimally():
+    # The costs of test_hungarian_takes_global_optimum_not_greedy: alone, p0-g1 + p1-g0.
+    # Fixing p2-g0 (a propagated instance that tracked g0, although it is far) leaves g1,
+    # whose cheapest query is p0 (0.2 against 0.6 for p1).
+    labels, code = gt_1d([0.0, 0.6])
+    pred = torch.zeros(3, 11)
+    pred[:, 0] = torch.tensor([0.2, -0.6, -2.0])
+    pred[:, 7] = 1.0
+    fixed = (np.array([2]), np.array([0]))
+    rows, cols = match(torch.zeros(3, 3), pred, labels, code, RULES3, fixed)
+    assert rows.tolist() == [0, 2] and cols.tolist() == [1, 0]
+    # Fixing every GT leaves nothing to the Hungarian step.
+    rows, cols = match(torch.zeros(3, 3), pred, labels, code, RULES3, (np.array([2, 1]), np.array([1, 0])))
+    assert rows.tolist() == [1, 2] and cols.tolist() == [0, 1]
+    # No pairs: the plain Hungarian result.
+    rows, cols = match(torch.zeros(3, 3), pred, labels, code, RULES3, (np.zeros(0, int), np.zeros(0, int)))
+    assert dict(zip(rows.tolist(), cols.tolist())) == {0: 1, 1: 0}
+
+
+@pytest.mark.parametrize(
+    "fixed",
+    [
+        (np.array([0, 0]), np.array([0, 1])),  # one query twice
+        (np.array([0, 1]), np.array([1, 1])),  # one GT twice
+        (np.array([3]), np.array([0])),  # query out of range
+        (np.array([0]), np.array([2])),  # GT out of range
+        (np.array([0, 1]), np.array([0])),  # unequal lengths
+    ],
+)
+def test_bad_fixed_pairs_are_rejected(fixed):
+    labels, code = gt_1d([0.0, 0.6])
+    with pytest.raises(ValueError, match="fixed pairs must be distinct predictions in"):
+        match(torch.zeros(3, 3), torch.zeros(3, 11), labels, code, RULES3, fixed)
+
+
+def test_assign_applies_fixed_pairs_per_sample_and_records_the_gt_index():
+    labels, code = gt_1d([0.0, 0.6])
+    pred = torch.zeros(2, 3, 11)
+    pred[..., 0] = torch.tensor([0.2, -0.6, -2.0])
+    pred[..., 7] = 1.0
+    t = assign(
+        torch.zeros(2, 3, 3), pred, [labels, labels], [code, code], RULES3, [(np.array([2]), np.array([0])), None]
+    )
+    assert t.gt_index.tolist() == [[1, -1, 0], [1, 0, -1]]
+    assert t.pos.tolist() == [[True, False, True], [True, True, False]]

@@ -62,6 +62,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-dn", action="store_true", help="ablation: no denoising groups")
     p.add_argument("--no-quality", action="store_true", help="ablation: no quality-estimation losses")
+    p.add_argument(
+        "--track-assignment",
+        action="store_true",
+        help="not in the official recipe: a propagated instance stays matched to the GT instance it was "
+        "matched to at the previous frame (tracklet-aware assignment); off by default",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -216,6 +222,8 @@ def main(argv=None) -> int:
                 overrides["num_dn_groups"] = 0
             if args.no_quality:
                 overrides["quality_losses"] = False
+            if args.track_assignment:
+                overrides["track_assignment"] = True
             tc = replace(tc, **overrides)
             seed = args.seed
         split = None if args.split == "all" else args.split

@@ -28,6 +28,7 @@ import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -217,6 +218,9 @@ def sparse4d_losses(
     dn: DnTargets | None = None,
     dn_temporal: DnTargets | None = None,
     rules: ClassRules = DEFAULT_RULES,
+    track_pairs: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None,
+    first_temporal_layer: int = 1,
+    targets_out: list[Targets] | None = None,
 ) -> dict[str, Tensor]:
     """All head losses of one frame (§5.4, §5.5, §3.7), keyed as the official dictionary.
 
@@ -228,6 +232,9 @@ def sparse4d_losses(
     the fresh ones when None.
     Returns loss_cls_i, loss_box_i, loss_cns_i, loss_yns_i and, with dn, loss_cls_dn_i,
     loss_box_dn_i for every layer i. Each layer is matched separately.
+    track_pairs: per sample, (query, GT) pairs fixed before the Hungarian step of the layers
+    from ``first_temporal_layer`` on (track assignment, ``targets.match``), or None;
+    targets_out: if given, each layer's Targets is appended to it.
     """
     if not (len(predictions) == len(classifications) == len(qualities)) or not predictions:
         raise ValueError(
@@ -239,7 +246,9 @@ def sparse4d_losses(
     for i, (a, c, q) in enumerate(zip(predictions, classifications, qualities)):
         if c is None or q is None:
             raise ValueError(f"classifications[{i}]/qualities[{i}]: training needs them at every layer (return_cls)")
-        tgt = assign(c[:, :N], a[:, :N], gt_labels, gt_code, rules)
+        tgt = assign(c[:, :N], a[:, :N], gt_labels, gt_code, rules, track_pairs if i >= first_temporal_layer else None)
+        if targets_out is not None:
+            targets_out.append(tgt)
         for k, v in detection_losses(c[:, :N], a[:, :N], q[:, :N], tgt, rules).items():
             out[f"loss_{k}_{i}"] = v
         if dn is not None:

@@ -15,6 +15,12 @@ Per sample, the cost between the N predictions of one layer and all Ng GT is (§
 with a = 0.25, g = 2, and the instance weights u_j = 1 (finite target entries), replaced as a
 whole by (2, 2, 2, 1, 1, 1, 0, 0, 1, 1) for traffic cones. Non-finite costs become 1e8; scipy's
 ``linear_sum_assignment`` gives min(N, Ng) pairs. All costs are computed without gradient.
+
+Track assignment (not in the official recipe; ``TrainConfig.track_assignment``): pairs fixed
+before the Hungarian step, as the tracklet-aware label assignment of query-based trackers
+(MOTR). A propagated instance that was matched to GT instance k at the previous frame stays
+matched to k while k is in the frame; the Hungarian step then matches the remaining queries
+to the remaining GT.
 """
 
 from __future__ import annotations
@@ -163,15 +169,44 @@ def match_cost(
 
 
 def match(
-    cls_logits: Tensor, box_pred: Tensor, gt_labels: Tensor, gt_code: Tensor, rules: ClassRules = DEFAULT_RULES
+    cls_logits: Tensor,
+    box_pred: Tensor,
+    gt_labels: Tensor,
+    gt_code: Tensor,
+    rules: ClassRules = DEFAULT_RULES,
+    fixed: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Hungarian matching of one sample (§4.2) -> (pred_idx, gt_idx), int64 [min(N, Ng)] each,
-    sorted by pred_idx (scipy's order)."""
-    if gt_labels.numel() == 0:
+    sorted by pred_idx.
+
+    fixed: (pred_idx, gt_idx) pairs decided beforehand (track assignment), each index at most
+    once; the Hungarian step matches the other predictions to the other GT.
+    """
+    N, Ng = cls_logits.shape[0], gt_labels.numel()
+    fr, fc = (np.zeros(0, np.int64), np.zeros(0, np.int64)) if fixed is None else fixed
+    fr, fc = np.asarray(fr, np.int64), np.asarray(fc, np.int64)
+    if (
+        fr.shape != fc.shape
+        or fr.ndim != 1
+        or np.unique(fr).size != fr.size
+        or np.unique(fc).size != fc.size
+        or (fr.size and (fr.min() < 0 or fr.max() >= N or fc.min() < 0 or fc.max() >= Ng))
+    ):
+        raise ValueError(
+            f"match: fixed pairs must be distinct predictions in [0, {N}) and distinct GT in [0, {Ng}), "
+            f"got {fr.tolist()} and {fc.tolist()}"
+        )
+    if Ng == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    cost = match_cost(cls_logits, box_pred, gt_labels, gt_code, rules).cpu().double().numpy()
-    rows, cols = linear_sum_assignment(cost)
-    return rows.astype(np.int64), cols.astype(np.int64)
+    free_r = np.setdiff1d(np.arange(N), fr)
+    free_c = np.setdiff1d(np.arange(Ng), fc)
+    rows, cols = fr, fc
+    if free_r.size and free_c.size:
+        cost = match_cost(cls_logits, box_pred, gt_labels, gt_code, rules).cpu().double().numpy()
+        r, c = linear_sum_assignment(cost[np.ix_(free_r, free_c)])
+        rows, cols = np.concatenate([fr, free_r[r]]), np.concatenate([fc, free_c[c]])
+    order = np.argsort(rows, kind="stable")
+    return rows[order].astype(np.int64), cols[order].astype(np.int64)
 
 
 @dataclass
@@ -180,13 +215,15 @@ class Targets:
 
     cls_target [B, N] int64 (C = background, else the matched GT label);
     box_target [B, N, 10] (0 where unmatched); inst_weight [B, N, 10] (u_j, 0 where unmatched);
-    pos [B, N] bool (matched). All without gradient.
+    pos [B, N] bool (matched); gt_index [B, N] int64 (the matched GT's index in the sample's
+    GT, -1 where unmatched). All without gradient.
     """
 
     cls_target: Tensor
     box_target: Tensor
     inst_weight: Tensor
     pos: Tensor = field(repr=False)
+    gt_index: Tensor | None = field(default=None, repr=False)
 
     @property
     def num_pos(self) -> int:
@@ -199,12 +236,14 @@ def assign(
     gt_labels: Sequence[Tensor],
     gt_code: Sequence[Tensor],
     rules: ClassRules = DEFAULT_RULES,
+    fixed: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None,
 ) -> Targets:
     """Per-sample Hungarian assignment of one layer (TGT ``sample``, §4).
 
     cls_logits [B, N, C]; box_pred [B, N, >= 10] (this layer's refined anchors);
     gt_labels: B tensors [Ng_b] int64 in [0, C); gt_code: B tensors [Ng_b, 10]
     (``encode_box_target``). A sample without GT is all background.
+    fixed: per sample, pairs decided before the Hungarian step (see ``match``), or None.
     """
     if (
         cls_logits.ndim != 3
@@ -227,13 +266,18 @@ def assign(
     cls_target = torch.full((B, N), C, dtype=torch.int64, device=dev)
     box_target = torch.zeros((B, N, CODE_DIM), dtype=dt, device=dev)
     inst_weight = torch.zeros((B, N, CODE_DIM), dtype=dt, device=dev)
+    gt_index = torch.full((B, N), -1, dtype=torch.int64, device=dev)
+    if fixed is not None and len(fixed) != B:
+        raise ValueError(f"assign: expected {B} per-sample fixed pairs (or None), got {len(fixed)}")
     for b in range(B):
         labels, code = gt_labels[b].to(dev), gt_code[b].to(device=dev, dtype=dt)
-        rows, cols = match(cls_logits[b].detach(), box_pred[b].detach(), labels, code, rules)
+        pairs = None if fixed is None else fixed[b]
+        rows, cols = match(cls_logits[b].detach(), box_pred[b].detach(), labels, code, rules, pairs)
         if rows.size == 0:
             continue
         r, c = torch.from_numpy(rows).to(dev), torch.from_numpy(cols).to(dev)
         cls_target[b, r] = labels[c]
         box_target[b, r] = torch.nan_to_num(code[c])
         inst_weight[b, r] = instance_weights(labels, code, rules)[c]
-    return Targets(cls_target, box_target, inst_weight, pos=cls_target < C)
+        gt_index[b, r] = c
+    return Targets(cls_target, box_target, inst_weight, pos=cls_target < C, gt_index=gt_index)

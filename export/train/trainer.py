@@ -50,6 +50,10 @@ class TrainConfig:
 
     fix_scale_policy: "config" keeps the 7 fixed key points of the config (the design intent,
     inference spec §9.2); "xavier" reproduces the official init bug (random, frozen).
+    track_assignment: not in the official recipe (off by default). On a temporal frame, a
+    propagated instance that the last layer matched to GT instance k at the previous frame is
+    matched to k again in the temporal layers while k is in the frame, before the Hungarian
+    step (``targets.match``), so the instance that tracks an object stays its positive.
     """
 
     preset: str = "r50-256x704"
@@ -72,6 +76,7 @@ class TrainConfig:
     gt_range: float = 55.0
     fix_scale_policy: str = "config"
     quality_losses: bool = True
+    track_assignment: bool = False
     checkpoint_every: int = 500
     keep_checkpoints: int = 3
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -333,6 +338,9 @@ class Trainer:
             tracking="official",
         )
         self.banks = [InstanceBank(bank_cfg) for _ in range(tc.num_slots)]
+        # Track assignment: per slot, the GT instance id each cached instance was matched to
+        # at the last layer of the previous frame (-1: none) [num_temp_instances].
+        self.track_ids = [np.full(cfg.num_temp_instances, -1, np.int64) for _ in range(tc.num_slots)]
         self.rules = ClassRules.from_class_names(cfg.class_names)
         self.dn = None
         if tc.num_dn_groups > 0:
@@ -375,6 +383,21 @@ class Trainer:
         )
         return temporal, raw, torch.from_numpy(interval), torch.from_numpy(mask)
 
+    def track_pairs(self, samples: list[TrainSample], mask: Tensor) -> list[tuple[np.ndarray, np.ndarray] | None]:
+        """Per slot, the (query, GT) pairs of the track assignment: cached instance s (query s of
+        the temporal layers) with the GT whose instance id it was matched to at the previous
+        frame, if that GT is in this frame; None where the slot has no temporal input."""
+        pairs: list[tuple[np.ndarray, np.ndarray] | None] = []
+        for b, s in enumerate(samples):
+            if not bool(mask[b]):
+                pairs.append(None)
+                continue
+            ids = self.track_ids[b]
+            where = {int(k): j for j, k in enumerate(s.gt_ids)}
+            q = [i for i, k in enumerate(ids) if k >= 0 and int(k) in where]
+            pairs.append((np.array(q, np.int64), np.array([where[int(ids[i])] for i in q], np.int64)))
+        return pairs
+
     def step(self) -> dict[str, float]:
         """Run one iteration; returns the loss families, the total and the LR."""
         from .losses import dense_depth_loss, sparse4d_losses
@@ -413,6 +436,7 @@ class Trainer:
             after_first_refine=None if dn is None else dn.after_first_refine,
             all_layers=True,
         )
+        layer_targets: list = []
         losses = sparse4d_losses(
             out["predictions"],
             out["classifications"],
@@ -423,6 +447,9 @@ class Trainer:
             dn=None if dn is None else dn.targets,
             dn_temporal=None if dn is None else dn.temporal_targets,
             rules=self.rules,
+            track_pairs=self.track_pairs(samples, mask) if tc.track_assignment else None,
+            first_temporal_layer=cfg.num_single_frame_decoder,
+            targets_out=layer_targets,
         )
         if not tc.quality_losses:  # ablation: no centerness / yawness supervision
             losses = {k: v for k, v in losses.items() if not k.startswith(("loss_cns_", "loss_yns_"))}
@@ -441,8 +468,9 @@ class Trainer:
         with torch.no_grad():
             f_all, a_all = out["instance_feature"].detach(), out["anchor"].detach()
             cls_last, q_last = out["classifications"][-1].detach(), out["qualities"][-1].detach()
+            last_gt = layer_targets[-1].gt_index
             for b, (bank, s) in enumerate(zip(self.banks, samples)):
-                bank.commit(
+                committed = bank.commit(
                     s.timestamp,
                     s.lidar2global,
                     raw[b],
@@ -451,6 +479,9 @@ class Trainer:
                     classification=cls_last[b : b + 1, :n].numpy(),
                     quality=q_last[b : b + 1, :n].numpy(),
                 )
+                gi = last_gt[b].numpy()
+                matched_id = np.where(gi >= 0, s.gt_ids[np.maximum(gi, 0)] if s.gt_ids.size else -1, -1)
+                self.track_ids[b] = matched_id[committed.cache_index].astype(np.int64)
             if dn is not None:
                 self.dn_cache(f_all[:, n:], a_all[:, n:], dn, samples)
         self.iteration += 1
@@ -493,6 +524,7 @@ class Trainer:
             },
             "sampler": _np_to_torch(self.sampler.state_dict()),
             "banks": [_np_to_torch(b.state_dict()) for b in self.banks],
+            "track_ids": [torch.from_numpy(t.copy()) for t in self.track_ids],
             "dn": None if self.dn is None else _np_to_torch(self.dn.state_dict()),
         }
 
@@ -517,6 +549,8 @@ class Trainer:
         self.sampler.load_state_dict(_torch_to_np(ckpt["sampler"]))
         for bank, st in zip(self.banks, ckpt["banks"]):
             bank.load_state_dict(_torch_to_np(st))
+        for b, t in enumerate(ckpt.get("track_ids", [])):  # absent in checkpoints of older runs
+            self.track_ids[b] = t.numpy().astype(np.int64).copy()
         if self.dn is not None and ckpt.get("dn") is not None:
             self.dn.load_state_dict(_torch_to_np(ckpt["dn"]))
         self._set_lr()
