@@ -1,9 +1,10 @@
 """sparse4d-demo: export, run and draw Sparse4Dv3 end to end, with no download.
 
-With no arguments it builds the nuScenes-like 6-camera rig (1600x900 sources, 256x704 network
-input), renders a 6-frame synthetic street with `runtime.sim.world`, exports the model with
-deterministic UNTRAINED weights into the export cache (export.cache; once, later runs reuse it), runs
-`runtime.Session` over the frames and writes, into --out (default ./sparse4d_demo_out):
+With no arguments it runs the embedded default model (a trained `tiny`, see below) on a synthetic
+validation scene of the 6-camera nuScenes-like rig; with --untrained it renders a 6-frame synthetic
+street with `runtime.sim.world` and exports deterministic UNTRAINED weights into the export cache
+(export.cache; once, later runs reuse it). Either way it runs `runtime.Session` over the frames and
+writes, into --out (default ./sparse4d_demo_out):
 
     results_nusc_tracking.json    nuScenes tracking submission (sample tokens synthetic-000, ...)
     results_nusc_detection.json   nuScenes detection submission
@@ -99,7 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Sparse4Dv3 end to end: export (cached), run the torch-free runtime over a synthetic "
         "6-camera sequence or your own frames, write nuScenes JSON, pictures and timings. "
-        "Without --checkpoint the weights are UNTRAINED and the boxes meaningless.",
+        "Without a model argument it runs the shipped trained default on a synthetic validation scene "
+        "(or, in an install without one, UNTRAINED weights whose boxes are meaningless).",
         epilog='Frames directory for --images: DIR/frames.json = {"frames": [{"timestamp": s, '
         '"lidar2global" or "ego2global": 4x4, "images": {camera name: path relative to DIR or null}, '
         '"sample_token": optional}, ...]} (see the module docstring of runtime.apps.frames). '
