@@ -52,6 +52,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="the heads' attention core: plain MatMul/Softmax (the exact path), or fused: onnxruntime's "
         "com.microsoft.MultiHeadAttention, 1.04-1.13x faster heads at R50, within 2e-4 of plain (default plain)",
     )
+    p.add_argument(
+        "--encoder-cameras",
+        type=int,
+        default=None,
+        metavar="N",
+        help="cameras per encoder run, a divisor of the camera count (default: all at once). With 1 the "
+        "Engine runs the encoder once per camera: the same features bit for bit, fewer activations alive "
+        "at a time, so a lower peak memory",
+    )
     p.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check")
     p.add_argument(
@@ -154,6 +163,7 @@ def main(argv=None) -> int:
             opset=args.opset,
             checkpoint=origin,
             attention=args.attention,
+            encoder_cameras=args.encoder_cameras,
             progress=lambda m: print(m, flush=True),
         )
         if not args.no_verify:

@@ -229,20 +229,28 @@ def export_model(
     checkpoint: dict | None = None,
     progress=print,
     attention: str = "plain",
+    encoder_cameras: int | None = None,
 ) -> dict:
     """Write the three graphs and manifest.json into out_dir; returns the manifest.
 
     attention: "plain" (MatMul/Softmax, the exact path) or "fused" (onnxruntime's
     com.microsoft.MultiHeadAttention in both heads).
+    encoder_cameras: cameras per encoder run (a divisor of num_cams; None: all of them). The
+    Engine runs a smaller encoder once per group of cameras: the same features, bit for bit,
+    with the activations of fewer images alive at a time.
     """
     if deformable not in DEFORMABLE_IMPLS:
         raise ValueError(f"deformable: expected one of {DEFORMABLE_IMPLS}, got {deformable!r}")
     if attention not in ATTENTION_IMPLS:
         raise ValueError(f"attention: expected one of {ATTENTION_IMPLS}, got {attention!r}")
     cfg = model.cfg
+    Ke = cfg.num_cams if encoder_cameras is None else encoder_cameras
+    if not isinstance(Ke, int) or Ke < 1 or cfg.num_cams % Ke != 0:
+        raise ValueError(f"encoder_cameras: expected a divisor of num_cams = {cfg.num_cams}, got {encoder_cameras!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     x = {k: torch.from_numpy(v) for k, v in example_inputs(cfg).items()}
+    x["img"] = x["img"][:, :Ke].contiguous()
     modules = {
         "encoder": Encoder(model).eval(),
         "head_first": HeadFirst(model).eval(),
@@ -298,6 +306,7 @@ def export_model(
         "num_temp_instances": cfg.num_temp_instances,
         "deformable": deformable,
         "attention": attention,
+        **({"encoder_cameras": Ke} if Ke != cfg.num_cams else {}),
         "custom_op": {"domain": OP_DOMAIN, "op_type": OP_TYPE, "version": OP_VERSION}
         if deformable == "custom"
         else None,

@@ -150,8 +150,10 @@ def apply_precision(
         K, (H, W) = manifest["num_cams"], manifest["image_size"]
         inputs = calibration_inputs(calibration, (H, W), K, max_frames + 1, progress, split=calibration_split)
         held_out, calib = inputs[-1], inputs[:-1] or inputs
+        Ke = int(manifest.get("encoder_cameras", K))  # an encoder exported per camera group sees the groups
+        calib = [x[:, k : k + Ke] for x in calib for k in range(0, K, Ke)]
         fp32 = manifest["graphs"]["encoder"]
-        want = _run_onnxruntime(out / fp32["file"], held_out)
+        want = _encode(_run_onnxruntime, held_out, Ke, out / fp32["file"])
         enc: dict = {
             "mode": precision,
             "calibration": {
@@ -172,9 +174,9 @@ def apply_precision(
                 "sha256": sha256_of(int8),
             }
             manifest["files"][int8.name] = manifest["graphs"]["encoder"]["sha256"]
-            err: dict[str, float] = {"onnxruntime": relative_error(_run_onnxruntime(int8, held_out), want)}
+            err: dict[str, float] = {"onnxruntime": relative_error(_encode(_run_onnxruntime, held_out, Ke, int8), want)}
             if _openvino_available():
-                err["openvino"] = relative_error(_run_openvino(int8, held_out, "int8"), want)
+                err["openvino"] = relative_error(_encode(_run_openvino, held_out, Ke, int8, "int8"), want)
         else:
             enc["calibration"] = None
             err = {}
@@ -183,7 +185,9 @@ def apply_precision(
 
                 ok, why = bf16_support()
                 if ok:
-                    err["openvino"] = relative_error(_run_openvino(out / fp32["file"], held_out, "bf16"), want)
+                    err["openvino"] = relative_error(
+                        _encode(_run_openvino, held_out, Ke, out / fp32["file"], "bf16"), want
+                    )
                 else:
                     progress(f"[precision] bf16 accuracy not measured: {why}")
             else:
@@ -197,6 +201,14 @@ def apply_precision(
     manifest["precision"] = entry
     path.write_text(json.dumps(manifest, indent=2))
     return entry
+
+
+def _encode(run, img: np.ndarray, Ke: int, path: Path, *args) -> np.ndarray:
+    """run(path, img_group, *args) over the groups of Ke cameras of img [1, K, 3, H, W], the
+    feature rows concatenated (camera-major, as runtime.Engine.encode)."""
+    return np.concatenate(
+        [run(path, np.ascontiguousarray(img[:, k : k + Ke]), *args) for k in range(0, img.shape[1], Ke)], axis=1
+    )
 
 
 def _run_onnxruntime(path: Path, img: np.ndarray) -> np.ndarray:

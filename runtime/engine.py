@@ -58,10 +58,16 @@ def sha256_of(path) -> str:
     return h.hexdigest()
 
 
+def encoder_cameras(m: dict) -> int:
+    """Cameras per encoder run: the manifest's "encoder_cameras" (absent: all num_cams at once)."""
+    return int(m.get("encoder_cameras", m["num_cams"]))
+
+
 def expected_io(m: dict) -> dict[str, dict[str, dict[str, tuple[list, str]]]]:
     """graph -> "inputs"/"outputs" -> name -> (shape, dtype) that the runtime feeds and reads,
     from the manifest's sizes (C, the feature width, from the encoder's output)."""
     K, (H, W), rows = m["num_cams"], m["image_size"], m["num_feature_rows"]
+    Ke = encoder_cameras(m)
     N, Nt, classes = m["num_anchor"], m["num_temp_instances"], len(m["class_names"])
     feature = m["graphs"]["encoder"]["outputs"].get("feature", {}).get("shape", [None] * 3)
     C = feature[2] if len(feature) == 3 and isinstance(feature[2], int) and feature[2] > 0 else "C >= 1"
@@ -89,7 +95,7 @@ def expected_io(m: dict) -> dict[str, dict[str, dict[str, tuple[list, str]]]]:
         }
     )
     return {
-        "encoder": {"inputs": {"img": ([1, K, 3, H, W], f32)}, "outputs": {"feature": ([1, rows, C], f32)}},
+        "encoder": {"inputs": {"img": ([1, Ke, 3, H, W], f32)}, "outputs": {"feature": ([1, rows // K * Ke, C], f32)}},
         "head_first": {"inputs": head_in, "outputs": head_out},
         "head_temporal": {"inputs": temporal_in, "outputs": head_out},
     }
@@ -137,6 +143,13 @@ def read_manifest(model_dir) -> dict:
                 f"expected one of {list(MANIFEST_VERSIONS)} (the versions this runtime reads), got {version!r}",
             )
         check(m, load_schema("manifest"))
+        Ke = encoder_cameras(m)
+        if m["num_cams"] % Ke != 0 or m["num_feature_rows"] % m["num_cams"] != 0:
+            raise InputError(
+                "encoder_cameras",
+                f"expected a divisor of num_cams = {m['num_cams']} (and num_feature_rows = {m['num_feature_rows']} "
+                f"divisible by num_cams), got {Ke}",
+            )
         if m["num_temp_instances"] > m["num_anchor"]:
             raise InputError(
                 "num_temp_instances", f"expected <= num_anchor = {m['num_anchor']}, got {m['num_temp_instances']}"
@@ -292,12 +305,14 @@ class Engine:
 
     def describe(self) -> str:
         """One line: each graph's precision and backend, e.g. "encoder int8 (openvino), head_first fp32 (onnxruntime), ...",
-        and the heads' attention core when it is the fused one."""
+        the heads' attention core when it is the fused one, and the encoder's camera groups when it runs per group."""
         line = ", ".join(
             f"{g} {p.mode} ({p.backend})" + (f" [{p.note}]" if p.note else "") for g, p in self.plan.items()
         )
         if self.manifest.get("attention", "plain") == "fused":
             line += "; heads with fused attention (com.microsoft.MultiHeadAttention)"
+        if self.encoder_cameras != self.num_cams:
+            line += f"; encoder run per {self.encoder_cameras} camera(s)"
         return line
 
     @property
@@ -336,9 +351,32 @@ class Engine:
                 )
         return self.sessions[graph].run(None, feeds)
 
+    @property
+    def encoder_cameras(self) -> int:
+        """Cameras per encoder run (the manifest's "encoder_cameras"; num_cams unless exported per camera)."""
+        return encoder_cameras(self.manifest)
+
     def encode(self, img: np.ndarray) -> np.ndarray:
-        """img [1, K, 3, H, W] float32 -> feature [1, F, 256] float32."""
-        return self._run("encoder", {"img": img})[0]
+        """img [1, K, 3, H, W] float32 -> feature [1, F, 256] float32.
+
+        An encoder exported for fewer cameras (``sparse4d-export --encoder-cameras``) runs once per
+        group of them; the feature rows are camera-major, so the groups' rows follow each other.
+        """
+        K, Ke = self.num_cams, self.encoder_cameras
+        if Ke == K:
+            return self._run("encoder", {"img": img})[0]
+        want = [1, K, 3, *self.image_size]
+        if list(np.shape(img)) != want or np.asarray(img).dtype != np.float32:
+            raise ValueError(
+                f"encoder.img: expected shape {tuple(want)} float32, got {tuple(np.shape(img))} {np.asarray(img).dtype}"
+            )
+        rows = int(self.manifest["num_feature_rows"]) // K * Ke
+        out = np.empty((1, rows * (K // Ke), self.embed_dims), np.float32)
+        for i, k in enumerate(range(0, K, Ke)):
+            out[:, i * rows : (i + 1) * rows] = self._run("encoder", {"img": np.ascontiguousarray(img[:, k : k + Ke])})[
+                0
+            ]
+        return out
 
     def _camera_mask(self, camera_mask) -> np.ndarray:
         return np.ones((1, self.num_cams), np.float32) if camera_mask is None else camera_mask

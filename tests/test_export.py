@@ -190,3 +190,44 @@ def test_engine_pools_stop_spinning_after_each_run(small_model_dir):
     e = Engine(small_model_dir, threads=2)
     for name, s in e.sessions.items():
         assert s.get_session_options().get_session_config_entry("session.force_spinning_stop") == "1", name
+
+
+def test_export_refuses_encoder_cameras_that_do_not_divide_the_cameras(tmp_path):
+    from export.config import preset
+    from export.model import Sparse4D
+    from export.onnx_export import export_model
+
+    for bad in (4, 0, 7):
+        with pytest.raises(ValueError, match="encoder_cameras: expected a divisor of num_cams = 6"):
+            export_model(Sparse4D(preset("micro")), tmp_path, encoder_cameras=bad)
+
+
+@pytest.mark.slow
+def test_per_camera_encoder_gives_the_same_features_bit_for_bit(exported_model):
+    from export.config import preset
+
+    args = ("--random-init", "--config", "micro", "--seed", "3")
+    whole_dir = exported_model(*args)
+    per_dir = exported_model(*args, "--encoder-cameras", "1")
+    pair_dir = exported_model(*args, "--encoder-cameras", "2", "--precision", "int8")
+    manifest = json.loads((per_dir / "manifest.json").read_text())
+    assert manifest["encoder_cameras"] == 1 and "encoder_cameras" not in json.loads(
+        (whole_dir / "manifest.json").read_text()
+    )
+    assert manifest["graphs"]["encoder"]["inputs"]["img"]["shape"] == [1, 1, 3, 64, 192]
+    assert manifest["verify"]["passed"] is True
+    img = example_inputs(preset("micro"), seed=5)["img"]
+    whole = Engine(whole_dir, threads=1).encode(img)
+    for threads in (1, 2):
+        per = Engine(per_dir, threads=threads)
+        assert per.encoder_cameras == 1 and "encoder run per 1 camera(s)" in per.describe()
+        assert per.encode(img).tobytes() == whole.tobytes()
+    with pytest.raises(ValueError, match=r"encoder.img: expected shape \(1, 6, 3, 64, 192\) float32"):
+        Engine(per_dir).encode(img[:, :1])
+    # int8 calibrates on camera pairs and records its accuracy against the fp32 pairs.
+    pair = Engine(pair_dir, threads=1)
+    assert pair.encoder_cameras == 2 and pair.precision["encoder"] == "int8"
+    err = json.loads((pair_dir / "manifest.json").read_text())["precision"]["encoder"]["accuracy"]["feature_rel_l2"]
+    assert 0 < err["onnxruntime"] < 0.2
+    got = pair.encode(img)
+    assert got.shape == whole.shape and np.linalg.norm(got - whole) / np.linalg.norm(whole) < 0.2

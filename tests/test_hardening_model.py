@@ -159,6 +159,9 @@ def test_the_tiny_folder_loads_and_runs(tiny):
         ),
         (lambda m: m["graphs"].update(extra={}) or m, "graphs.extra", "unknown key"),
         (lambda m: m.update(image_size=[32, True]) or m, "image_size[1]", "expected an integer, got True"),
+        (lambda m: m.update(encoder_cameras=3) or m, "encoder_cameras", "expected a divisor of num_cams = 2"),
+        (lambda m: m.update(encoder_cameras=0) or m, "encoder_cameras", ">= 1"),
+        (lambda m: m.update(encoder_cameras=1) or m, "graphs.encoder.inputs.img", "expected shape [1, 1, 3, 32, 64]"),
     ],
 )
 def test_bad_manifests_are_refused_before_any_graph_opens(tiny, edit, field, words):
