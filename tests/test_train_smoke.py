@@ -232,14 +232,17 @@ def test_track_pairs_pair_each_cached_instance_with_the_gt_of_its_previous_match
 
 def test_track_assignment_run_tracks_instances_and_resumes_bit_for_bit(tiny_dataset, tmp_path):
     args = ("--data", tiny_dataset, "--config", "micro", "--out", tmp_path / "full", "--iters", 6, "--seed", 3)
-    assert _train(*args, "--checkpoint-every", 3, "--track-assignment") == 0
+    # Threshold 0: every match carries (a 6-iteration micro model is never confident).
+    assert _train(*args, "--checkpoint-every", 3, "--track-assignment", "--track-threshold", 0) == 0
     full = torch.load(tmp_path / "full" / "latest.pth", weights_only=True)
     assert full["train_config"]["track_assignment"] is True
     # The last layer matched some GT, and the cached instances remember which.
     assert any((t >= 0).any() for t in full["track_ids"])
     resumed = tmp_path / "resumed"
     args_r = (*args[:5], resumed, *args[6:])
-    assert _train(*args_r, "--checkpoint-every", 3, "--track-assignment", "--stop-after", 4) == 0
+    assert (
+        _train(*args_r, "--checkpoint-every", 3, "--track-assignment", "--track-threshold", 0, "--stop-after", 4) == 0
+    )
     assert _train("--data", tiny_dataset, "--config", "micro", "--out", resumed, "--resume") == 0
     again = torch.load(resumed / "latest.pth", weights_only=True)
     for k in full["state_dict"]:

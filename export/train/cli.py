@@ -66,7 +66,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--track-assignment",
         action="store_true",
         help="not in the official recipe: a propagated instance stays matched to the GT instance it was "
-        "matched to at the previous frame (tracklet-aware assignment); off by default",
+        "matched to at the previous frame with a confidence >= --track-threshold (tracklet-aware "
+        "assignment); off by default",
+    )
+    p.add_argument(
+        "--track-threshold",
+        type=float,
+        default=None,
+        metavar="T",
+        help="with --track-assignment: the confidence a matched instance needs for its match to carry to "
+        "the next frame (default 0.25, the tracking threshold T of Algorithm 1)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -224,6 +233,10 @@ def main(argv=None) -> int:
                 overrides["quality_losses"] = False
             if args.track_assignment:
                 overrides["track_assignment"] = True
+            if args.track_threshold is not None:
+                if not 0.0 <= args.track_threshold <= 1.0:
+                    return _fail(f"--track-threshold: expected a confidence in [0, 1], got {args.track_threshold}")
+                overrides["track_threshold"] = args.track_threshold
             tc = replace(tc, **overrides)
             seed = args.seed
         split = None if args.split == "all" else args.split

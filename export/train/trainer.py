@@ -51,7 +51,8 @@ class TrainConfig:
     fix_scale_policy: "config" keeps the 7 fixed key points of the config (the design intent,
     inference spec §9.2); "xavier" reproduces the official init bug (random, frozen).
     track_assignment: not in the official recipe (off by default). On a temporal frame, a
-    propagated instance that the last layer matched to GT instance k at the previous frame is
+    propagated instance that the last layer matched to GT instance k at the previous frame, with
+    a confidence >= track_threshold there (a detection that Algorithm 1 would give an id), is
     matched to k again in the temporal layers while k is in the frame, before the Hungarian
     step (``targets.match``), so the instance that tracks an object stays its positive.
     """
@@ -77,6 +78,7 @@ class TrainConfig:
     fix_scale_policy: str = "config"
     quality_losses: bool = True
     track_assignment: bool = False
+    track_threshold: float = 0.25
     checkpoint_every: int = 500
     keep_checkpoints: int = 3
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -480,7 +482,8 @@ class Trainer:
                     quality=q_last[b : b + 1, :n].numpy(),
                 )
                 gi = last_gt[b].numpy()
-                matched_id = np.where(gi >= 0, s.gt_ids[np.maximum(gi, 0)] if s.gt_ids.size else -1, -1)
+                tracked = (gi >= 0) & (torch.sigmoid(cls_last[b, :n].max(-1).values).numpy() >= tc.track_threshold)
+                matched_id = np.where(tracked, s.gt_ids[np.maximum(gi, 0)] if s.gt_ids.size else -1, -1)
                 self.track_ids[b] = matched_id[committed.cache_index].astype(np.int64)
             if dn is not None:
                 self.dn_cache(f_all[:, n:], a_all[:, n:], dn, samples)
