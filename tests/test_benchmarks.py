@@ -392,3 +392,31 @@ def test_fps_model_int8_contender_needs_an_int8_folder_and_writes_nothing_beside
     assert fps.main(argv) == 2
     assert "ort-int8 needs an int8 export" in capsys.readouterr().err
     assert sorted(p.name for p in small_model_dir.parent.iterdir()) == before
+
+
+# ---------------------------------------------------------------------------- memory
+
+
+def test_memory_benchmark_reports_peak_rss_per_model_and_arena(small_model_dir, tmp_path):
+    from benchmarks import memory
+
+    out = tmp_path / "memory.json"
+    assert memory.main(["--model", str(small_model_dir), "--threads", "1", "--frames", "2", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert [r["memory_arena"] for r in res["results"]] == [True, False]
+    for r in res["results"]:
+        assert 0 < r["peak_rss_before_mib"] <= r["peak_rss_loaded_mib"] <= r["peak_rss_mib"]
+        assert len(r["frame_s"]) == 2 and all(t > 0 for t in r["frame_s"])
+        assert "encoder fp32 (onnxruntime)" in r["describe"]
+
+
+def test_memory_benchmark_bad_input_exits_2_with_one_line(tmp_path, capsys):
+    from benchmarks import memory
+
+    assert memory.main([]) == 2
+    assert memory.main(["--model", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "benchmarks.memory: error: --model: give at least one exported model folder",
+        f"benchmarks.memory: error: --model: no manifest.json in {tmp_path}",
+    ]
