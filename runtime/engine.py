@@ -370,12 +370,11 @@ class Engine:
             raise ValueError(
                 f"encoder.img: expected shape {tuple(want)} float32, got {tuple(np.shape(img))} {np.asarray(img).dtype}"
             )
-        rows = int(self.manifest["num_feature_rows"]) // K * Ke
-        out = np.empty((1, rows * (K // Ke), self.embed_dims), np.float32)
-        for i, k in enumerate(range(0, K, Ke)):
-            out[:, i * rows : (i + 1) * rows] = self._run("encoder", {"img": np.ascontiguousarray(img[:, k : k + Ke])})[
-                0
-            ]
+        rows = int(self.manifest["num_feature_rows"]) // K * Ke  # feature rows of one group
+        out = np.empty((1, int(self.manifest["num_feature_rows"]), self.embed_dims), np.float32)
+        for k in range(0, K, Ke):
+            group = self._run("encoder", {"img": np.ascontiguousarray(img[:, k : k + Ke])})[0]
+            out[:, k // Ke * rows : (k // Ke + 1) * rows] = group
         return out
 
     def _camera_mask(self, camera_mask) -> np.ndarray:

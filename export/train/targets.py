@@ -18,9 +18,9 @@ whole by (2, 2, 2, 1, 1, 1, 0, 0, 1, 1) for traffic cones. Non-finite costs beco
 
 Track assignment (not in the official recipe; ``TrainConfig.track_assignment``): pairs fixed
 before the Hungarian step, as the tracklet-aware label assignment of query-based trackers
-(MOTR). A propagated instance that was matched to GT instance k at the previous frame stays
-matched to k while k is in the frame; the Hungarian step then matches the remaining queries
-to the remaining GT.
+(MOTR). A propagated instance that was matched to GT instance k at the previous frame (with a
+confidence >= ``TrainConfig.track_threshold`` there) stays matched to k while k is in the frame;
+the Hungarian step then matches the remaining queries to the remaining GT.
 """
 
 from __future__ import annotations

@@ -78,7 +78,7 @@ class TrainConfig:
     fix_scale_policy: str = "config"
     quality_losses: bool = True
     track_assignment: bool = False
-    track_threshold: float = 0.25
+    track_threshold: float = InstanceBankConfig.tracking_threshold  # T of Algorithm 1, the runtime's default
     checkpoint_every: int = 500
     keep_checkpoints: int = 3
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -470,7 +470,7 @@ class Trainer:
         with torch.no_grad():
             f_all, a_all = out["instance_feature"].detach(), out["anchor"].detach()
             cls_last, q_last = out["classifications"][-1].detach(), out["qualities"][-1].detach()
-            last_gt = layer_targets[-1].gt_index
+            last_gt = layer_targets[-1].gt_index  # [B, N], the last layer's matches
             for b, (bank, s) in enumerate(zip(self.banks, samples)):
                 committed = bank.commit(
                     s.timestamp,
@@ -481,10 +481,12 @@ class Trainer:
                     classification=cls_last[b : b + 1, :n].numpy(),
                     quality=q_last[b : b + 1, :n].numpy(),
                 )
-                gi = last_gt[b].numpy()
-                tracked = (gi >= 0) & (torch.sigmoid(cls_last[b, :n].max(-1).values).numpy() >= tc.track_threshold)
-                matched_id = np.where(tracked, s.gt_ids[np.maximum(gi, 0)] if s.gt_ids.size else -1, -1)
-                self.track_ids[b] = matched_id[committed.cache_index].astype(np.int64)
+                if tc.track_assignment:
+                    gi = last_gt[b].numpy()
+                    confident = torch.sigmoid(cls_last[b, :n].max(-1).values).numpy() >= tc.track_threshold
+                    tracked = (gi >= 0) & confident
+                    matched_id = np.where(tracked, s.gt_ids[np.maximum(gi, 0)] if s.gt_ids.size else -1, -1)
+                    self.track_ids[b] = matched_id[committed.cache_index].astype(np.int64)
             if dn is not None:
                 self.dn_cache(f_all[:, n:], a_all[:, n:], dn, samples)
         self.iteration += 1
