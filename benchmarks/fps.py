@@ -99,7 +99,8 @@ VARIANTS = {"custom": ("custom", "plain"), "gridsample": ("gridsample", "plain")
 # The custom-op export with onnxruntime's fused com.microsoft.MultiHeadAttention in its heads (not in the default list).
 FUSED_CONTENDERS = ("ort-fused",)
 # Backend/precision contenders (issue 11; not in the default list): the custom-op export with its encoder on
-# another backend or precision (runtime.backends); the int8 one is the export's calibrated twin (export.precision).
+# another backend or precision, and its heads in bf16 on OpenVINO for the "+bf16heads" ones (runtime.backends);
+# the int8 ones run the export's calibrated twin (export.precision).
 PRECISION_CONTENDERS = {name: mode for name, mode in MODES.items() if name != "ort-fp32"}  # ort-fp32 is ort-custom
 EXPORT_OF.update({n: "custom" for n in PRECISION_CONTENDERS})
 # Contenders that need an export of their own (not the custom-op folder): not offered with --model.
@@ -300,13 +301,13 @@ def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
     from runtime.engine import Engine
 
     if name in PRECISION_CONTENDERS:
-        backend, precision = PRECISION_CONTENDERS[name]
+        backend, precision, heads = PRECISION_CONTENDERS[name]
         model_dir = Path(exports["custom"]["dir"])
         if precision == "int8" and recorded_mode(read_manifest(model_dir), "encoder") != "int8":
             from benchmarks.precision import int8_folder
 
             model_dir = int8_folder(model_dir, None, 8)  # the cache's fp32 export: its int8 twin next to it
-        return Engine(model_dir, threads=threads, backend=backend, precision=precision)
+        return Engine(model_dir, threads=threads, backend=backend, precision=precision, head_precision=heads)
     return Engine(exports[EXPORT_OF[name]]["dir"], threads=threads)
 
 

@@ -4,20 +4,25 @@
                                    [--timing-model DIR] [--frames N] [--json OUT]
                                    [--metrics-model DIR --data DATA_DIR [--split val] [--record]]
 
-Modes (backend + precision; the heads always run fp32 on onnxruntime with the custom op):
+Modes (runtime.backends.MODES: the encoder's backend + precision; the heads run fp32 on
+onnxruntime with the custom op, except in the "+bf16heads" modes):
 
-    ort-fp32   onnxruntime fp32 (the exact path, the reference of every ratio and error)
-    ov-fp32    OpenVINO fp32 encoder (inference precision hint f32)
-    ov-bf16    OpenVINO bf16 encoder (AMX / AVX-512 BF16)
-    ort-int8   onnxruntime on the static QDQ int8 encoder (export.precision, calibrated)
-    ov-int8    OpenVINO on the same int8 file
+    ort-fp32           onnxruntime fp32 (the exact path, the reference of every ratio and error)
+    ov-fp32            OpenVINO fp32 encoder (inference precision hint f32)
+    ov-bf16            OpenVINO bf16 encoder (AMX / AVX-512 BF16)
+    ort-int8           onnxruntime on the static QDQ int8 encoder (export.precision, calibrated)
+    ov-int8            OpenVINO on the same int8 file
+    ov-bf16+bf16heads  ov-bf16, and both heads in bf16 on OpenVINO (the deformable aggregation fp32,
+                       through the same kernel as an OpenVINO custom op)
+    ov-int8+bf16heads  ov-int8, and the heads as above
 
 1. Accuracy, on the golden weights (official R50 layout, ../shared/golden set A, 64x192,
    exported once into --work): per frame, the relative L2 error of the encoder's feature maps
    (all FPN levels) and of the first-frame head outputs against ort-fp32, and the golden
    parity criteria of tests/test_golden_parity.py for an official-tracking Session run free
    over the 4 frames (instance ids in common with the official CUDA-semantics outputs of 300,
-   largest box and score error over them).
+   largest box and score error over them). With a "+bf16heads" mode, also the bf16 heads alone
+   (fp32 features and bank): their relative errors and the share of fp32's top-100 kept.
 2. Speed (with --timing-model DIR, an fp32 export, e.g. the R50 6x256x704 one): the encoder
    alone and Session.step on synthetic frames, every mode loaded in this process with the same
    thread count, the modes interleaved rep by rep (order rotating); ratios are medians of the
@@ -77,7 +82,7 @@ def model_metrics(
     dataset = NuScenesDataset(data, split=split)
     out: dict[str, dict] = {}
     for n in [REFERENCE] + [m for m in names if m != REFERENCE]:
-        backend, precision = MODES[n]
+        backend, precision, heads = MODES[n]
         folder = model_dir
         if precision == "int8":
             int8_dir = int8_dir or int8_folder(
@@ -87,7 +92,7 @@ def model_metrics(
         run_dir = work / "metrics" / n
         progress(f"[metrics] {n}: sparse4d-run over {data} split {split} -> {run_dir}")
         argv = ["--data", data, "--split", split, "--model", str(folder), "--out", str(run_dir), "--no-bar"]
-        argv += ["--threads", str(threads), "--backend", backend, "--precision", precision]
+        argv += ["--threads", str(threads), "--backend", backend, "--precision", precision, "--head-precision", heads]
         if run_app.main(argv) != 0:
             raise RuntimeError(f"sparse4d-run failed for mode {n}")
         m = eval_app.evaluate(
@@ -183,10 +188,11 @@ def load_modes(fp32_dir: Path, int8_dir: Path, names, threads: int) -> dict:
 
     return {
         n: Engine(
-            int8_dir if MODES[n][1] == "int8" else fp32_dir,
+            int8_dir if MODES[n].precision == "int8" else fp32_dir,
             threads=threads,
-            backend=MODES[n][0],
-            precision=MODES[n][1],
+            backend=MODES[n].backend,
+            precision=MODES[n].precision,
+            head_precision=MODES[n].heads,
             verify=False,
         )
         for n in names
@@ -246,7 +252,7 @@ def accuracy(engines: dict, progress=print) -> dict:
             )
         out[name] = {"fpn_rel_l2": fpn, "head_first_rel_l2": head, "parity": parity}
         progress(
-            f"[accuracy] {name:9s} FPN rel L2 max {max(fpn):.3%}, head classification {head['classification']:.3%}, "
+            f"[accuracy] {name:17s} FPN rel L2 max {max(fpn):.3%}, head classification {head['classification']:.3%}, "
             f"ids in common (min over frames) {min(p['ids_in_common'] for p in parity)}/300, "
             f"max box err {max(p['max_box_err'] or 0 for p in parity):.3g}, "
             f"max score err {max(p['max_score_err'] or 0 for p in parity):.3g}"
@@ -254,67 +260,59 @@ def accuracy(engines: dict, progress=print) -> dict:
     return out
 
 
-def head_accuracy(gs_dir: Path, threads: int, progress=print) -> dict:
-    """The heads' dense layers in reduced precision: a --deformable gridsample export of the golden
-    weights (only standard ops, so OpenVINO runs the heads too) with its encoder fp32 and its heads
-    in OpenVINO bf16 and fp32, against the same graphs on onnxruntime fp32, on golden frame 0 and
-    (temporal head) frame 1 fed with the fp32 bank: relative errors and the share of fp32's top-100
-    instances (by score) kept in the mode's top 100."""
+def head_accuracy(model_dir: Path, threads: int, progress=print) -> dict:
+    """The heads alone in bf16 on OpenVINO (Engine(head_precision="bf16"), the deformable aggregation
+    fp32), against onnxruntime fp32, on golden frame 0 and (temporal head) frame 1, both fed with the
+    fp32 features and the fp32 bank: relative errors and the share of fp32's top-100 instances (by
+    score) kept in the mode's top 100."""
     import runtime
-    from runtime.backends.openvino import OpenVINOGraph
     from runtime.preprocess import Preprocessor
 
-    ref = runtime.Engine(gs_dir, threads=threads, verify=False)
-    out = {}
-    for name, precision in (("ov-fp32-heads", "fp32"), ("ov-bf16-heads", "bf16")):
-        engine = runtime.Engine(gs_dir, threads=threads, verify=False)  # the fp32 encoder: heads alone differ
-        for graph in ("head_first", "head_temporal"):  # Engine keeps heads on onnxruntime
-            spec = engine.manifest["graphs"][graph]
-            engine.sessions[graph] = OpenVINOGraph(Path(gs_dir) / spec["file"], precision, threads, spec)
-        res = {}
-        session_ref = runtime.Session(ref, tracking="official")
-        for k in range(2):
-            with np.load(GOLDEN / "A" / f"frame_{k}.npz") as z:
-                f = {key: z[key] for key in ("img_uint8", "projection_mat", "image_wh", "timestamp", "T_global")}
-            img = Preprocessor(6, tuple(f["img_uint8"].shape[1:3]))(list(f["img_uint8"])).copy()
-            feat = ref.encode(img)
-            if k == 0:
-                got = engine.head_first(feat, f["projection_mat"], f["image_wh"])
-                want = ref.head_first(feat, f["projection_mat"], f["image_wh"])
-            else:
-                t = session_ref.bank.get(float(f["timestamp"][0]), f["T_global"])
-                assert t is not None, "the bank has a cache after frame 0"
-                args = (
-                    feat,
-                    f["projection_mat"],
-                    f["image_wh"],
-                    t.cached_feature,
-                    t.cached_anchor,
-                    t.mask,
-                    t.time_interval,
-                )
-                got, want = engine.head_temporal(*args), ref.head_temporal(*args)
-            graph = "head_first" if k == 0 else "head_temporal"
-            top_w = np.argsort(-want["classification"][0].max(-1))[:100]
-            top_g = np.argsort(-got["classification"][0].max(-1))[:100]
-            res[graph] = {
-                **{key: rel(got[key], want[key]) for key in want},
-                "top100_kept": len(np.intersect1d(top_w, top_g)) / 100,
-            }
-            session_ref.step(
-                runtime.Frame(
-                    images=list(f["img_uint8"]),
-                    lidar2img=f["projection_mat"][0].astype(np.float64),
-                    timestamp=float(f["timestamp"][0]),
-                    lidar2global=f["T_global"],
-                )
+    ref = runtime.Engine(model_dir, threads=threads, verify=False)
+    engine = runtime.Engine(model_dir, threads=threads, verify=False, head_precision="bf16")
+    res = {}
+    session_ref = runtime.Session(ref, tracking="official")
+    for k in range(2):
+        with np.load(GOLDEN / "A" / f"frame_{k}.npz") as z:
+            f = {key: z[key] for key in ("img_uint8", "projection_mat", "image_wh", "timestamp", "T_global")}
+        img = Preprocessor(6, tuple(f["img_uint8"].shape[1:3]))(list(f["img_uint8"])).copy()
+        feat = ref.encode(img)
+        if k == 0:
+            got = engine.head_first(feat, f["projection_mat"], f["image_wh"])
+            want = ref.head_first(feat, f["projection_mat"], f["image_wh"])
+        else:
+            t = session_ref.bank.get(float(f["timestamp"][0]), f["T_global"])
+            assert t is not None, "the bank has a cache after frame 0"
+            args = (
+                feat,
+                f["projection_mat"],
+                f["image_wh"],
+                t.cached_feature,
+                t.cached_anchor,
+                t.mask,
+                t.time_interval,
             )
-            progress(
-                f"[heads] {name} {graph}: classification {res[graph]['classification']:.3%}, "
-                f"anchor {res[graph]['anchor']:.3%}, top-100 kept {res[graph]['top100_kept']:.0%}"
+            got, want = engine.head_temporal(*args), ref.head_temporal(*args)
+        graph = "head_first" if k == 0 else "head_temporal"
+        top_w = np.argsort(-want["classification"][0].max(-1))[:100]
+        top_g = np.argsort(-got["classification"][0].max(-1))[:100]
+        res[graph] = {
+            **{key: rel(got[key], want[key]) for key in want},
+            "top100_kept": len(np.intersect1d(top_w, top_g)) / 100,
+        }
+        session_ref.step(
+            runtime.Frame(
+                images=list(f["img_uint8"]),
+                lidar2img=f["projection_mat"][0].astype(np.float64),
+                timestamp=float(f["timestamp"][0]),
+                lidar2global=f["T_global"],
             )
-        out[name] = res
-    return out
+        )
+        progress(
+            f"[heads] bf16 {graph}: classification {res[graph]['classification']:.3%}, "
+            f"anchor {res[graph]['anchor']:.3%}, top-100 kept {res[graph]['top100_kept']:.0%}"
+        )
+    return res
 
 
 def speed(engines: dict, reps: int, progress=print) -> dict:
@@ -381,12 +379,6 @@ def main(argv=None) -> int:
         help="calibrate on this split of --calibration (e.g. train; default every scene)",
     )
     p.add_argument("--no-accuracy", action="store_true", help="skip the golden-weight accuracy part")
-    p.add_argument(
-        "--heads-gridsample",
-        default=None,
-        metavar="DIR",
-        help="a --deformable gridsample export of the golden weights (set A): measure the heads in OpenVINO bf16/fp32",
-    )
     p.add_argument("--timing-model", default=None, metavar="DIR", help="fp32 export to time (default: no timing)")
     p.add_argument("--frames", type=int, default=4, metavar="N", help="timed reps per mode (default 4)")
     p.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON")
@@ -416,7 +408,7 @@ def main(argv=None) -> int:
     from runtime.backends import openvino_available
 
     if not openvino_available():
-        names = [n for n in names if MODES[n][0] != "openvino"]
+        names = [n for n in names if MODES[n].backend != "openvino" and MODES[n].heads == "fp32"]
         print("[modes] openvino is not installed: OpenVINO modes left out", flush=True)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -426,15 +418,15 @@ def main(argv=None) -> int:
         g = golden_export(work, progress)
         g8 = int8_folder(g, args.calibration, args.calibration_frames, progress, split=args.calibration_split)
         res["accuracy"] = accuracy(load_modes(g, g8, names, args.threads), progress)
-    if args.heads_gridsample:
-        res["heads"] = head_accuracy(Path(args.heads_gridsample), args.threads, progress)
+        if any(MODES[n].heads == "bf16" for n in names):
+            res["heads_bf16"] = head_accuracy(g, args.threads, progress)
     if args.timing_model:
         t = Path(args.timing_model)
         t8 = int8_folder(t, args.calibration, args.calibration_frames, progress, split=args.calibration_split)
         res["speed"] = speed(load_modes(t, t8, names, args.threads), args.frames, progress)
         for n, s in res["speed"].items():
             progress(
-                f"[speed] {n:9s} encoder {s['encoder_s']:.3f} s ({s['encoder_speedup']:.2f}x), "
+                f"[speed] {n:17s} encoder {s['encoder_s']:.3f} s ({s['encoder_speedup']:.2f}x), "
                 f"frame {s['frame_s']:.3f} s ({s['frame_speedup']:.2f}x)"
             )
     if args.metrics_model:
@@ -447,7 +439,7 @@ def main(argv=None) -> int:
         for n, r in res["metrics"].items():
             sp = res["metrics_speed"][n]
             progress(
-                f"[metrics] {n:9s} mAP {r['mAP']:.4f} (loss {r['map_loss']:+.4f}) NDS {r['NDS']:.4f} "
+                f"[metrics] {n:17s} mAP {r['mAP']:.4f} (loss {r['map_loss']:+.4f}) NDS {r['NDS']:.4f} "
                 f"AMOTA {r['AMOTA']} (loss {r['amota_loss']:+.4f}); encoder {sp['encoder_speedup']:.2f}x, "
                 f"frame {sp['frame_speedup']:.2f}x"
             )

@@ -91,9 +91,10 @@ if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
   if(NOT APPLE)
     # Every symbol must resolve inside the library or libc/libstdc++: this fails the
     # link if anything from libonnxruntime were used directly.
-    # The version script exports RegisterCustomOps alone (no stray template instances).
+    # The version script exports RegisterCustomOps and the C entry point
+    # sparse4d_deformable_aggregation alone (no stray template instances).
     set(_exports "${CMAKE_CURRENT_BINARY_DIR}/sparse4d_ops.map")
-    file(WRITE "${_exports}" "{\n  global: RegisterCustomOps;\n  local: *;\n};\n")
+    file(WRITE "${_exports}" "{\n  global: RegisterCustomOps; sparse4d_deformable_aggregation;\n  local: *;\n};\n")
     target_link_options(sparse4d_ops PRIVATE -Wl,-z,defs "-Wl,--version-script=${_exports}")
     set_property(TARGET sparse4d_ops APPEND PROPERTY LINK_DEPENDS "${_exports}")
   endif()

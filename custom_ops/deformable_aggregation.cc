@@ -29,6 +29,10 @@
 // Vectorisation runs across channels only and a*b+c is never fused (-ffp-contract=off),
 // so every variant performs the same float operations in the same order: the outputs are
 // bitwise identical across instruction sets, as well as across thread counts.
+//
+// The same validation and row loop also serve a plain C entry point,
+// sparse4d_deformable_aggregation (see sparse4d_ops.h), which splits the rows over its own
+// threads: OpenVINO's custom op (runtime.backends.openvino) calls it through ctypes.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -37,6 +41,8 @@
 #include <exception>
 #include <initializer_list>
 #include <string>
+#include <system_error>
+#include <thread>
 #include <vector>
 
 #include "sparse4d_ops.h"
@@ -101,8 +107,12 @@ struct Dim {
   const char* name;
 };
 
+// ONNX element types (onnxruntime's enum has the same values).
+constexpr int32_t kFloat = ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT, kInt32 = ONNX_TENSOR_ELEMENT_DATA_TYPE_INT32,
+                  kInt64 = ONNX_TENSOR_ELEMENT_DATA_TYPE_INT64;
+
 struct Input {
-  ONNXTensorElementDataType type = ONNX_TENSOR_ELEMENT_DATA_TYPE_UNDEFINED;
+  int32_t type = ONNX_TENSOR_ELEMENT_DATA_TYPE_UNDEFINED;
   std::vector<int64_t> dims;
   const void* data = nullptr;
 };
@@ -114,7 +124,9 @@ OrtStatus* ReadInput(const OrtApi* api, OrtKernelContext* context, size_t index,
   OrtTensorTypeAndShapeInfo* info = nullptr;
   S4D_RETURN_IF_ERROR(api->GetTensorTypeAndShape(value, &info));
   size_t rank = 0;
-  OrtStatus* status = api->GetTensorElementType(info, &in->type);
+  ONNXTensorElementDataType type = ONNX_TENSOR_ELEMENT_DATA_TYPE_UNDEFINED;
+  OrtStatus* status = api->GetTensorElementType(info, &type);
+  in->type = type;
   if (status == nullptr) status = api->GetDimensionsCount(info, &rank);
   if (status == nullptr) {
     in->dims.resize(rank);
@@ -129,27 +141,26 @@ OrtStatus* ReadInput(const OrtApi* api, OrtKernelContext* context, size_t index,
   return nullptr;
 }
 
-OrtStatus* CheckType(const OrtApi* api, size_t index, const Input& in, bool integer) {
-  const bool ok = integer ? (in.type == ONNX_TENSOR_ELEMENT_DATA_TYPE_INT32 ||
-                             in.type == ONNX_TENSOR_ELEMENT_DATA_TYPE_INT64)
-                          : in.type == ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT;
-  if (ok) return nullptr;
-  return Invalid(api, std::string("input '") + kInputNames[index] + "' must be " +
-                          (integer ? "int32 or int64" : "float32") + ", got ONNX element type " +
-                          std::to_string(static_cast<int>(in.type)));
+// ---- Validation, shared by the onnxruntime kernel and the C entry point: each check returns
+// the message of the first problem, or "" when the input is fine. ----
+std::string CheckType(size_t index, const Input& in, bool integer) {
+  const bool ok = integer ? (in.type == kInt32 || in.type == kInt64) : in.type == kFloat;
+  if (ok) return "";
+  return std::string("input '") + kInputNames[index] + "' must be " + (integer ? "int32 or int64" : "float32") +
+         ", got ONNX element type " + std::to_string(in.type);
 }
 
-OrtStatus* CheckShape(const OrtApi* api, size_t index, const Input& in, const std::vector<Dim>& expected) {
+std::string CheckShape(size_t index, const Input& in, const std::vector<Dim>& expected) {
   bool ok = in.dims.size() == expected.size();
   for (size_t i = 0; ok && i < expected.size(); ++i) ok = expected[i].value < 0 || in.dims[i] == expected[i].value;
-  if (ok) return nullptr;
+  if (ok) return "";
   std::string layout = "[", want = "[";
   for (size_t i = 0; i < expected.size(); ++i) {
     layout += (i ? ", " : "") + std::string(expected[i].name);
     want += (i ? ", " : "") + (expected[i].value < 0 ? std::string(expected[i].name) : std::to_string(expected[i].value));
   }
-  return Invalid(api, std::string("input '") + kInputNames[index] + "' must have shape " + layout + "] = " + want +
-                          "], got " + DimsToString(in.dims));
+  return std::string("input '") + kInputNames[index] + "' must have shape " + layout + "] = " + want + "], got " +
+         DimsToString(in.dims);
 }
 
 // The product of non-negative factors, or kMaxWork + 1 once it passes kMaxWork (never overflows).
@@ -166,8 +177,7 @@ int64_t BoundedProduct(std::initializer_list<int64_t> factors) {
 }
 
 int64_t IndexAt(const Input& in, int64_t i) {
-  return in.type == ONNX_TENSOR_ELEMENT_DATA_TYPE_INT32 ? static_cast<const int32_t*>(in.data)[i]
-                                                        : static_cast<const int64_t*>(in.data)[i];
+  return in.type == kInt32 ? static_cast<const int32_t*>(in.data)[i] : static_cast<const int64_t*>(in.data)[i];
 }
 
 // One feature map (camera, level), validated to lie inside mc_ms_feat.
@@ -319,16 +329,17 @@ std::vector<IsaVariant> IsaVariants() {  // best first
 
 constexpr const char* kIsaEnv = "SPARSE4D_KERNEL_ISA";
 
-// The best supported variant, or the one SPARSE4D_KERNEL_ISA names (an error if this
-// build or CPU lacks it).
-OrtStatus* ChooseRowFn(const OrtApi* api, RowFn* fn) {
+// The best supported variant, or the one SPARSE4D_KERNEL_ISA names. Returns "" or why it
+// cannot (this build or CPU lacks the variant); *unsupported tells the two failures apart.
+std::string ChooseRowFn(RowFn* fn, bool* unsupported) {
+  *unsupported = false;
   const std::vector<IsaVariant> variants = IsaVariants();
   const char* want = std::getenv(kIsaEnv);
   if (want == nullptr || want[0] == '\0') {
     for (const IsaVariant& v : variants) {
       if (v.supported) {
         *fn = v.fn;
-        return nullptr;
+        return "";
       }
     }
   }
@@ -337,96 +348,109 @@ OrtStatus* ChooseRowFn(const OrtApi* api, RowFn* fn) {
     known += std::string(known.empty() ? "" : ", ") + v.name;
     if (want != nullptr && std::strcmp(want, v.name) == 0) {
       if (!v.supported) {
-        return api->CreateStatus(ORT_FAIL, (std::string(kOpName) + ": " + kIsaEnv + "=" + want +
-                                            ", but this CPU does not support that instruction set")
-                                               .c_str());
+        *unsupported = true;
+        return std::string(kIsaEnv) + "=" + want + ", but this CPU does not support that instruction set";
       }
       *fn = v.fn;
-      return nullptr;
+      return "";
     }
   }
-  return api->CreateStatus(ORT_INVALID_ARGUMENT, (std::string(kOpName) + ": " + kIsaEnv + " must be one of " + known +
-                                                  " in this build, got '" + (want ? want : "") + "'")
-                                                     .c_str());
+  return std::string(kIsaEnv) + " must be one of " + known + " in this build, got '" + (want ? want : "") + "'";
 }
 
-OrtStatus* Compute(const OrtApi* api, RowFn row_fn, OrtKernelContext* context) {
-  // ---- Validation: types, shapes, then the index values. ----
-  Input in[kNumInputs];
-  for (size_t i = 0; i < kNumInputs; ++i) S4D_RETURN_IF_ERROR(ReadInput(api, context, i, &in[i]));
+// A validated call: the output shape [bs, A, C], the feature maps, and the zero row. job()
+// binds them to the output buffer.
+struct Problem {
+  int64_t bs = 0, A = 0, P = 0, K = 0, L = 0, G = 0, C = 0, F = 0;
+  std::vector<Level> levels;
+  std::vector<float> zeros;
+  const float *feat = nullptr, *loc = nullptr, *weights = nullptr;
+
+  int64_t rows() const { return bs * A; }
+  Job job(float* out) const {
+    return Job{feat, loc, weights, out, levels.data(), zeros.data(), A, P, K, L, G, C, C / G, F};
+  }
+};
+
+// Validates types, shapes, then the index values. Returns "" (and fills *pb) or the message.
+std::string Prepare(const Input (&in)[kNumInputs], Problem* pb) {
   const Input &feat = in[0], &shape = in[1], &start = in[2], &loc = in[3], &weights = in[4];
-  S4D_RETURN_IF_ERROR(CheckType(api, 0, feat, false));
-  S4D_RETURN_IF_ERROR(CheckType(api, 1, shape, true));
-  S4D_RETURN_IF_ERROR(CheckType(api, 2, start, true));
-  S4D_RETURN_IF_ERROR(CheckType(api, 3, loc, false));
-  S4D_RETURN_IF_ERROR(CheckType(api, 4, weights, false));
+  std::string err;
+  const bool integer[kNumInputs] = {false, true, true, false, false};
+  for (size_t i = 0; i < kNumInputs && err.empty(); ++i) err = CheckType(i, in[i], integer[i]);
+  if (!err.empty()) return err;
 
   constexpr int64_t kAny = -1;
-  S4D_RETURN_IF_ERROR(CheckShape(api, 0, feat, {{kAny, "bs"}, {kAny, "F"}, {kAny, "C"}}));
+  if (!(err = CheckShape(0, feat, {{kAny, "bs"}, {kAny, "F"}, {kAny, "C"}})).empty()) return err;
   const int64_t bs = feat.dims[0], F = feat.dims[1], C = feat.dims[2];
-  S4D_RETURN_IF_ERROR(CheckShape(api, 1, shape, {{kAny, "K"}, {kAny, "L"}, {2, "2"}}));
+  if (!(err = CheckShape(1, shape, {{kAny, "K"}, {kAny, "L"}, {2, "2"}})).empty()) return err;
   const int64_t K = shape.dims[0], L = shape.dims[1];
-  S4D_RETURN_IF_ERROR(CheckShape(api, 2, start, {{K, "K"}, {L, "L"}}));
-  S4D_RETURN_IF_ERROR(CheckShape(api, 3, loc, {{bs, "bs"}, {kAny, "A"}, {kAny, "P"}, {K, "K"}, {2, "2"}}));
+  if (!(err = CheckShape(2, start, {{K, "K"}, {L, "L"}})).empty()) return err;
+  if (!(err = CheckShape(3, loc, {{bs, "bs"}, {kAny, "A"}, {kAny, "P"}, {K, "K"}, {2, "2"}})).empty()) return err;
   const int64_t A = loc.dims[1], P = loc.dims[2];
-  S4D_RETURN_IF_ERROR(
-      CheckShape(api, 4, weights, {{bs, "bs"}, {A, "A"}, {P, "P"}, {K, "K"}, {L, "L"}, {kAny, "G"}}));
+  if (!(err = CheckShape(4, weights, {{bs, "bs"}, {A, "A"}, {P, "P"}, {K, "K"}, {L, "L"}, {kAny, "G"}})).empty()) {
+    return err;
+  }
   const int64_t G = weights.dims[5];
-  if (G <= 0) return Invalid(api, "input 'weights' must have a group count G (last dim) > 0, got 0");
+  if (G <= 0) return "input 'weights' must have a group count G (last dim) > 0, got 0";
   if (C % G != 0) {
-    return Invalid(api, "input 'mc_ms_feat' channel count C must be divisible by the group count G of 'weights', got C=" +
-                            std::to_string(C) + " and G=" + std::to_string(G));
+    return "input 'mc_ms_feat' channel count C must be divisible by the group count G of 'weights', got C=" +
+           std::to_string(C) + " and G=" + std::to_string(G);
   }
   if (P > kMaxPoints || K > kMaxCameras || L > kMaxLevels) {
-    return Invalid(api, "inputs 'sampling_location' and 'weights' must have P <= " + std::to_string(kMaxPoints) +
-                            " points per anchor, K <= " + std::to_string(kMaxCameras) + " cameras and L <= " +
-                            std::to_string(kMaxLevels) + " levels, got P=" + std::to_string(P) +
-                            ", K=" + std::to_string(K) + ", L=" + std::to_string(L));
+    return "inputs 'sampling_location' and 'weights' must have P <= " + std::to_string(kMaxPoints) +
+           " points per anchor, K <= " + std::to_string(kMaxCameras) + " cameras and L <= " +
+           std::to_string(kMaxLevels) + " levels, got P=" + std::to_string(P) + ", K=" + std::to_string(K) +
+           ", L=" + std::to_string(L);
   }
   if (BoundedProduct({bs, A, P, K, L, C}) > kMaxWork) {
-    return Invalid(api, "the work bs*A*P*K*L*C exceeds " + std::to_string(kMaxWork) + " multiply-adds, got " +
-                            DimsToString({bs, A, P, K, L, C}) + " for [bs, A, P, K, L, C]");
+    return "the work bs*A*P*K*L*C exceeds " + std::to_string(kMaxWork) + " multiply-adds, got " +
+           DimsToString({bs, A, P, K, L, C}) + " for [bs, A, P, K, L, C]";
   }
 
-  std::vector<Level> levels(static_cast<size_t>(K * L));
+  pb->levels.resize(static_cast<size_t>(K * L));
   for (int64_t cam = 0; cam < K; ++cam) {
     for (int64_t l = 0; l < L; ++l) {
       const int64_t i = cam * L + l;
       const int64_t H = IndexAt(shape, 2 * i), W = IndexAt(shape, 2 * i + 1), row0 = IndexAt(start, i);
       const std::string at = "[" + std::to_string(cam) + ", " + std::to_string(l) + "]";
       if (H < 1 || W < 1 || H > kMaxSide || W > kMaxSide) {
-        return Invalid(api, "input 'spatial_shape' " + at + " must hold (H, W) with 1 <= H, W <= " +
-                                std::to_string(kMaxSide) + ", got (" + std::to_string(H) + ", " + std::to_string(W) +
-                                ")");
+        return "input 'spatial_shape' " + at + " must hold (H, W) with 1 <= H, W <= " + std::to_string(kMaxSide) +
+               ", got (" + std::to_string(H) + ", " + std::to_string(W) + ")";
       }
       // row0 + H * W <= F, written so that nothing overflows.
       if (row0 < 0 || row0 > F || H > (F - row0) / W) {
-        return Invalid(api, "input 'scale_start_index' " + at + " must satisfy 0 <= start and start + H*W <= F = " +
-                                std::to_string(F) + " (rows of 'mc_ms_feat'), got start = " + std::to_string(row0) +
-                                " with (H, W) = (" + std::to_string(H) + ", " + std::to_string(W) + ")");
+        return "input 'scale_start_index' " + at + " must satisfy 0 <= start and start + H*W <= F = " +
+               std::to_string(F) + " (rows of 'mc_ms_feat'), got start = " + std::to_string(row0) +
+               " with (H, W) = (" + std::to_string(H) + ", " + std::to_string(W) + ")";
       }
-      levels[static_cast<size_t>(i)] = {H, W, row0, static_cast<float>(H), static_cast<float>(W)};
+      pb->levels[static_cast<size_t>(i)] = {H, W, row0, static_cast<float>(H), static_cast<float>(W)};
     }
   }
+  pb->bs = bs, pb->A = A, pb->P = P, pb->K = K, pb->L = L, pb->G = G, pb->C = C, pb->F = F;
+  pb->zeros.assign(static_cast<size_t>(C), 0.0f);
+  pb->feat = static_cast<const float*>(feat.data);
+  pb->loc = static_cast<const float*>(loc.data);
+  pb->weights = static_cast<const float*>(weights.data);
+  return "";
+}
+
+OrtStatus* Compute(const OrtApi* api, RowFn row_fn, OrtKernelContext* context) {
+  Input in[kNumInputs];
+  for (size_t i = 0; i < kNumInputs; ++i) S4D_RETURN_IF_ERROR(ReadInput(api, context, i, &in[i]));
+  Problem pb;
+  const std::string err = Prepare(in, &pb);
+  if (!err.empty()) return Invalid(api, err);
 
   // ---- Output (an empty one returns at once) and the loop nest over (b, a) rows. ----
-  const int64_t out_dims[3] = {bs, A, C};
+  const int64_t out_dims[3] = {pb.bs, pb.A, pb.C};
   OrtValue* out_value = nullptr;
   S4D_RETURN_IF_ERROR(api->KernelContext_GetOutput(context, 0, out_dims, 3, &out_value));
-  if (bs == 0 || A == 0 || C == 0) return nullptr;
-  const int64_t rows = bs * A;  // onnxruntime allocated bs * A * C floats: no overflow
-  void* out_data = nullptr;
+  if (pb.rows() == 0 || pb.C == 0) return nullptr;
+  void* out_data = nullptr;  // onnxruntime allocated bs * A * C floats: no overflow
   S4D_RETURN_IF_ERROR(api->GetTensorMutableData(out_value, &out_data));
-
-  const std::vector<float> zeros(static_cast<size_t>(C), 0.0f);
-  Job job{static_cast<const float*>(feat.data),
-          static_cast<const float*>(loc.data),
-          static_cast<const float*>(weights.data),
-          static_cast<float*>(out_data),
-          levels.data(),
-          zeros.data(),
-          A, P, K, L, G, C, C / G, F};
-  return api->KernelContext_ParallelFor(context, row_fn, static_cast<size_t>(rows), 0, &job);
+  Job job = pb.job(static_cast<float*>(out_data));
+  return api->KernelContext_ParallelFor(context, row_fn, static_cast<size_t>(pb.rows()), 0, &job);
 }
 
 // ---- Shape inference: output [bs, A, C] from mc_ms_feat and sampling_location. ----
@@ -478,7 +502,11 @@ OrtStatus* ORT_API_CALL CreateKernel(const OrtCustomOp* op, const OrtApi*, const
   const OrtApi* api = ApiOf(op);
   RowFn row_fn = nullptr;
   try {
-    S4D_RETURN_IF_ERROR(ChooseRowFn(api, &row_fn));
+    bool unsupported = false;
+    const std::string err = ChooseRowFn(&row_fn, &unsupported);
+    if (!err.empty()) {
+      return api->CreateStatus(unsupported ? ORT_FAIL : ORT_INVALID_ARGUMENT, (std::string(kOpName) + ": " + err).c_str());
+    }
     *kernel = new Kernel{api, row_fn};
   } catch (const std::exception& e) {
     return api->CreateStatus(ORT_RUNTIME_EXCEPTION, (std::string(kOpName) + ": " + e.what()).c_str());
@@ -563,3 +591,101 @@ const OrtCustomOp* DeformableAggregationOp(const OrtApi* api) {
 }
 
 }  // namespace sparse4d
+
+// ---- The C entry point (declared in sparse4d_ops.h): the same validation and row loop, the
+// rows split into contiguous blocks over num_threads threads, so the result does not depend
+// on the thread count. ----
+namespace {
+
+constexpr size_t kMaxRank = 8;
+constexpr int32_t kMaxThreads = 1024;
+
+int Fail(int code, const std::string& message, char* error, size_t error_size) {
+  if (error != nullptr && error_size > 0) {
+    const std::string text = std::string(sparse4d::kOpName) + ": " + message;
+    const size_t n = std::min(text.size(), error_size - 1);
+    std::memcpy(error, text.data(), n);
+    error[n] = '\0';
+  }
+  return code;
+}
+
+}  // namespace
+
+extern "C" SPARSE4D_EXPORT int sparse4d_deformable_aggregation(const int32_t* types, const int64_t* const* dims,
+                                                              const int64_t* ranks, const void* const* data,
+                                                              float* out, int64_t out_size, int32_t num_threads,
+                                                              char* error, size_t error_size) {
+  using namespace sparse4d;
+  try {
+    if (types == nullptr || dims == nullptr || ranks == nullptr || data == nullptr) {
+      return Fail(1, "types, dims, ranks and data must each point to 5 entries, got a null pointer", error,
+                  error_size);
+    }
+    Input in[kNumInputs];
+    for (size_t i = 0; i < kNumInputs; ++i) {
+      if (ranks[i] < 0 || static_cast<size_t>(ranks[i]) > kMaxRank || (ranks[i] > 0 && dims[i] == nullptr)) {
+        return Fail(1, std::string("input '") + kInputNames[i] + "' must have a rank in [0, 8] and its dims, got rank " +
+                           std::to_string(ranks[i]),
+                    error, error_size);
+      }
+      in[i].type = types[i];
+      in[i].dims.assign(dims[i], dims[i] + ranks[i]);
+      in[i].data = data[i];
+      bool empty = false;
+      for (int64_t d : in[i].dims) {
+        if (d < 0) {
+          return Fail(1, std::string("input '") + kInputNames[i] + "' has a negative dim: " + DimsToString(in[i].dims),
+                      error, error_size);
+        }
+        empty = empty || d == 0;
+      }
+      if (!empty && data[i] == nullptr) {
+        return Fail(1, std::string("input '") + kInputNames[i] + "' holds elements but its data pointer is null", error,
+                    error_size);
+      }
+    }
+    Problem pb;
+    const std::string err = Prepare(in, &pb);
+    if (!err.empty()) return Fail(1, err, error, error_size);
+    const int64_t want = pb.rows() * pb.C;  // bounded by kMaxWork in Prepare: no overflow
+    if (out_size != want || (want > 0 && out == nullptr)) {
+      return Fail(1, "output must hold bs*A*C = " + std::to_string(want) + " floats for " +
+                         DimsToString({pb.bs, pb.A, pb.C}) + ", got " + std::to_string(out_size) +
+                         (out == nullptr ? " at a null pointer" : ""),
+                  error, error_size);
+    }
+    if (num_threads < 1 || num_threads > kMaxThreads) {
+      return Fail(1, "num_threads must be in [1, " + std::to_string(kMaxThreads) + "], got " +
+                         std::to_string(num_threads),
+                  error, error_size);
+    }
+    RowFn row_fn = nullptr;
+    bool unsupported = false;
+    const std::string isa = ChooseRowFn(&row_fn, &unsupported);
+    if (!isa.empty()) return Fail(unsupported ? 2 : 1, isa, error, error_size);
+    if (want == 0) return 0;
+
+    Job job = pb.job(out);
+    const int64_t rows = pb.rows();
+    const int64_t T = std::min<int64_t>(num_threads, rows);
+    auto block = [&job, row_fn, rows, T](int64_t t) {
+      for (int64_t r = rows * t / T; r < rows * (t + 1) / T; ++r) row_fn(&job, static_cast<size_t>(r));
+    };
+    std::vector<std::thread> workers;
+    workers.reserve(static_cast<size_t>(T - 1));
+    for (int64_t t = 1; t < T; ++t) {
+      try {
+        workers.emplace_back(block, t);
+      } catch (const std::system_error&) {
+        block(t);  // no thread to be had: this block runs here (the sum per row is the same)
+      }
+    }
+    block(0);
+    for (std::thread& w : workers) w.join();
+    return 0;
+  } catch (const std::exception& e) {  // std::bad_alloc from the small vectors
+    return Fail(2, e.what(), error, error_size);
+  }
+}
+

@@ -9,6 +9,7 @@
 
 #include <onnxruntime_c_api.h>
 
+#include <cstddef>
 #include <cstdint>
 
 // onnxruntime's ORT_EXPORT is empty on Linux; the library is built with hidden
@@ -34,3 +35,17 @@ constexpr const char* kDomain = "sparse4d";
 const OrtCustomOp* DeformableAggregationOp(const OrtApi* api);
 
 }  // namespace sparse4d
+
+// The same op without onnxruntime, for callers that bring their own runtime (OpenVINO's
+// custom op in runtime.backends.openvino calls it through ctypes). Input i (0..4, in the
+// order above) has ONNX element type types[i] (1 float, 6 int32, 7 int64), rank ranks[i],
+// dims dims[i] and dense row-major data data[i]. out must hold out_size = bs * A * C floats.
+// The rows are split over num_threads threads (1..1024); the result is bitwise the same for
+// every count. Returns 0, or 1 for invalid input and 2 for a failure of the machine (an
+// instruction set forced by SPARSE4D_KERNEL_ISA that the CPU lacks, memory), with a
+// NUL-terminated message in error[0 .. error_size).
+extern "C" SPARSE4D_EXPORT int sparse4d_deformable_aggregation(const int32_t* types, const int64_t* const* dims,
+                                                              const int64_t* ranks, const void* const* data,
+                                                              float* out, int64_t out_size, int32_t num_threads,
+                                                              char* error, size_t error_size);
+

@@ -244,9 +244,9 @@ def record_metrics(
     runtime.backends.ACCURACY_BOUNDS. Returns the graph's precision entry.
 
     candidate None: the folder's recorded reduced mode ("metrics"). candidate "ov-bf16",
-    "ort-int8" or "ov-int8" (backend-precision, as benchmarks/precision.py names them): that
-    measured candidate, with its frame_speedup over fp32 ("measured"; "auto" runs the fastest
-    candidate within the bounds)."""
+    "ort-int8", "ov-int8", "ov-bf16+bf16heads" or "ov-int8+bf16heads" (runtime.backends.CANDIDATES, as
+    benchmarks/precision.py names them): that measured frame mode, with its frame_speedup over fp32
+    ("measured"; "auto" runs the fastest candidate within the bounds)."""
     path = Path(model_dir) / "manifest.json"
     manifest = json.loads(path.read_text())
     precision = manifest.setdefault("precision", {g: {"mode": "fp32"} for g in manifest["graphs"]})
@@ -265,7 +265,7 @@ def record_metrics(
     else:
         if candidate not in CANDIDATES:
             raise ValueError(f"candidate: expected one of {list(CANDIDATES)}, got {candidate!r}")
-        backend, mode = CANDIDATES[candidate]
+        backend, mode, heads = CANDIDATES[candidate]
         if entry is None:
             raise ValueError(f"{path}: precision.{graph}: not a graph of this model")
         if mode == "int8" and entry.get("mode") != "int8":
@@ -274,7 +274,7 @@ def record_metrics(
             )
         if not isinstance(frame_speedup, (int, float)) or not np.isfinite(frame_speedup) or frame_speedup <= 0:
             raise ValueError(f"frame_speedup: expected a positive number (t_fp32 / t_mode), got {frame_speedup!r}")
-        record.update(backend=backend, precision=mode, frame_speedup=float(frame_speedup))
+        record.update(backend=backend, precision=mode, heads=heads, frame_speedup=float(frame_speedup))
         entry.setdefault("measured", {})[candidate] = record
     path.write_text(json.dumps(manifest, indent=2))
     return entry

@@ -65,3 +65,97 @@ def custom_op_library() -> str:
         f"build and install it with `pip install .` from the repository root, "
         f"or point {ENV_OVERRIDE} at a library built with CMake from custom_ops/"
     )
+
+
+# ONNX element type codes, so that the kernel's type check names what it was given (it takes
+# float32, int32 and int64; any dtype not listed is passed as "undefined", 0).
+_ONNX_TYPES = {
+    "float32": 1,
+    "uint8": 2,
+    "int8": 3,
+    "uint16": 4,
+    "int16": 5,
+    "int32": 6,
+    "int64": 7,
+    "bool": 9,
+    "float16": 10,
+    "float64": 11,
+    "uint32": 12,
+    "uint64": 13,
+}
+_INPUT_NAMES = ("mc_ms_feat", "spatial_shape", "scale_start_index", "sampling_location", "weights")
+_direct = None
+
+
+def _direct_function():
+    """The library's C entry point sparse4d_deformable_aggregation (ctypes, loaded once)."""
+    global _direct
+    if _direct is None:
+        import ctypes
+
+        lib = ctypes.CDLL(custom_op_library())
+        fn = lib.sparse4d_deformable_aggregation
+        i64p = ctypes.POINTER(ctypes.c_int64)
+        fn.argtypes = [
+            ctypes.POINTER(ctypes.c_int32),
+            ctypes.POINTER(i64p),
+            i64p,
+            ctypes.POINTER(ctypes.c_void_p),
+            ctypes.c_void_p,
+            ctypes.c_int64,
+            ctypes.c_int32,
+            ctypes.c_char_p,
+            ctypes.c_size_t,
+        ]
+        fn.restype = ctypes.c_int
+        _direct = fn
+    return _direct
+
+
+def deformable_aggregation(
+    mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights, threads=1, out=None
+):
+    """The custom op's kernel called directly, without onnxruntime (OpenVINO's custom op uses it).
+
+    mc_ms_feat [bs, F, C] float32, spatial_shape [K, L, 2] and scale_start_index [K, L] int32 or
+    int64, sampling_location [bs, A, P, K, 2] and weights [bs, A, P, K, L, G] float32 ->
+    [bs, A, C] float32, bitwise what the onnxruntime op gives, for any `threads` (1..1024).
+    `out`: a C-contiguous float32 array of bs * A * C elements to write into (else a new one).
+    ValueError with the kernel's message for invalid input; RuntimeError for a machine failure.
+    """
+    import ctypes
+
+    import numpy as np
+
+    arrays = [
+        np.ascontiguousarray(a) for a in (mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights)
+    ]
+    for name, a in zip(_INPUT_NAMES, arrays):
+        if a.ndim > 8:
+            raise ValueError(f"DeformableAggregation: input '{name}' must have a rank <= 8, got {a.ndim}")
+    feat, loc = arrays[0], arrays[3]
+    if out is None:
+        shape = (
+            (feat.shape[0], loc.shape[1], feat.shape[2])
+            if feat.ndim == 3 and loc.ndim == 5 and feat.shape[0] == loc.shape[0]
+            else (0,)
+        )
+        out = np.empty(shape, np.float32)
+    elif out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError(
+            f"out: expected a C-contiguous float32 array, got {out.dtype} (contiguous: {out.flags.c_contiguous})"
+        )
+    n = len(arrays)
+    types = (ctypes.c_int32 * n)(*[_ONNX_TYPES.get(a.dtype.name, 0) for a in arrays])
+    dims_arrays = [(ctypes.c_int64 * max(a.ndim, 1))(*a.shape) for a in arrays]
+    dims = (ctypes.POINTER(ctypes.c_int64) * n)(*[ctypes.cast(d, ctypes.POINTER(ctypes.c_int64)) for d in dims_arrays])
+    ranks = (ctypes.c_int64 * n)(*[a.ndim for a in arrays])
+    data = (ctypes.c_void_p * n)(*[a.ctypes.data if a.size else None for a in arrays])
+    error = ctypes.create_string_buffer(1024)
+    code = _direct_function()(
+        types, dims, ranks, data, out.ctypes.data if out.size else None, out.size, int(threads), error, len(error)
+    )
+    if code != 0:
+        message = error.value.decode("utf-8", "replace")
+        raise (ValueError if code == 1 else RuntimeError)(message)
+    return out

@@ -232,8 +232,10 @@ class Engine:
     providers: onnxruntime execution providers (default: CPU). threads: intra-op threads
     per session (default: onnxruntime's choice). Outputs are bitwise identical for any
     thread count on the CPU provider. backend: "onnxruntime" | "openvino" | "auto";
-    precision: None (the manifest's per-graph modes) | "fp32" | "bf16" | "int8" (see
-    runtime.backends; fp32 on onnxruntime is the exact path). memory_arena=False: onnxruntime's
+    precision (the encoder): None (the manifest's mode) | "fp32" | "bf16" | "int8";
+    head_precision (both heads): None (fp32, or what backend "auto" picks) | "fp32" (onnxruntime)
+    | "bf16" (OpenVINO; the deformable aggregation stays fp32) - see runtime.backends; fp32 on
+    onnxruntime is the exact path. memory_arena=False: onnxruntime's
     CPU arena off - the same outputs bit for bit; measured at R50 6x256x704 (2 threads, one
     process, interleaved): peak RSS 1018 instead of 1296 MiB (int8 encoder: 700 instead of
     963 MiB) for frames about 4% slower.
@@ -248,6 +250,7 @@ class Engine:
         backend: str = "onnxruntime",
         precision: str | None = None,
         memory_arena: bool = True,
+        head_precision: str | None = None,
     ):
         self.model_dir = Path(model_dir)
         path = self.model_dir / "manifest.json"
@@ -280,7 +283,7 @@ class Engine:
         from .backends import plan_graphs
 
         try:
-            self.plan = plan_graphs(manifest, backend, precision)
+            self.plan = plan_graphs(manifest, backend, precision, head_precision)
         except ValueError as exc:
             raise InputError(None, str(exc), path) from None
         self.sessions = {}
@@ -289,7 +292,13 @@ class Engine:
             if plan.backend == "openvino":
                 from .backends.openvino import OpenVINOGraph
 
-                self.sessions[name] = OpenVINOGraph(self.model_dir / plan.spec["file"], plan.mode, threads, plan.spec)
+                self.sessions[name] = OpenVINOGraph(
+                    self.model_dir / plan.spec["file"],
+                    plan.mode,
+                    threads,
+                    plan.spec,
+                    custom_op=plan.spec["uses_custom_op"],
+                )
             else:
                 self.sessions[name] = _open_graph(self.model_dir, name, plan.spec, so, providers)
 

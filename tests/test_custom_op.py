@@ -490,6 +490,60 @@ def test_float64_features_are_rejected_by_the_type_constraint():
         session((np.float64, np.int32, np.int32, np.float32, np.float32))
 
 
+# ---------------------------------------------- the C entry point (no onnxruntime)
+
+
+def test_direct_entry_matches_the_onnxruntime_op_bitwise_for_any_thread_count():
+    """sparse4d_deformable_aggregation (what OpenVINO's custom op calls) runs the same rows as the
+    onnxruntime kernel, split over its own threads: the same bits for every thread count."""
+    rng = np.random.default_rng(14)
+    inputs = make_inputs(
+        rng, K=6, L=4, C=256, G=8, A=301, P=13, level_shapes=[[(16, 44), (8, 22), (4, 11), (2, 6)]] * 6, lo=-0.5, hi=1.5
+    )
+    ref = run_op(inputs, threads=2)
+    assert np.abs(ref).max() > 0
+    for threads in (1, 2, 3, 7):
+        assert _custom_ops.deformable_aggregation(*inputs, threads=threads).tobytes() == ref.tobytes(), threads
+    out = np.full(ref.shape, np.nan, np.float32)  # written in place, every element
+    assert _custom_ops.deformable_aggregation(*inputs, threads=2, out=out) is out
+    assert out.tobytes() == ref.tobytes()
+
+
+@pytest.mark.parametrize("name", sorted(MALFORMED))
+def test_direct_entry_refuses_malformed_inputs_with_the_same_message(name):
+    make, message = MALFORMED[name]
+    with pytest.raises(ValueError, match="DeformableAggregation: .*" + message):
+        _custom_ops.deformable_aggregation(*make())
+
+
+def test_direct_entry_checks_its_own_arguments():
+    inputs = _valid()
+    with pytest.raises(ValueError, match=r"'mc_ms_feat' must be float32, got ONNX element type 11"):
+        _custom_ops.deformable_aggregation(inputs[0].astype(np.float64), *inputs[1:])
+    with pytest.raises(ValueError, match=r"num_threads must be in \[1, 1024\], got 0"):
+        _custom_ops.deformable_aggregation(*inputs, threads=0)
+    with pytest.raises(ValueError, match=r"output must hold bs\*A\*C = 48 floats for \[1, 3, 16\], got 47"):
+        _custom_ops.deformable_aggregation(*inputs, out=np.zeros(47, np.float32))
+    with pytest.raises(ValueError, match=r"out: expected a C-contiguous float32 array"):
+        _custom_ops.deformable_aggregation(*inputs, out=np.zeros(48, np.float64))
+    with pytest.raises(ValueError, match=r"'weights' must have a rank <= 8, got 9"):
+        _custom_ops.deformable_aggregation(*inputs[:4], inputs[4].reshape(inputs[4].shape + (1, 1, 1)))
+    # Null pointers and bad ranks straight through ctypes: refused, never dereferenced.
+    import ctypes
+
+    fn = _custom_ops._direct_function()
+    error = ctypes.create_string_buffer(256)
+    assert fn(None, None, None, None, None, 0, 1, error, len(error)) == 1
+    assert b"null pointer" in error.value
+    types = (ctypes.c_int32 * 5)(1, 6, 6, 1, 1)
+    ranks = (ctypes.c_int64 * 5)(3, 3, 2, 5, 9)
+    dims = (ctypes.POINTER(ctypes.c_int64) * 5)()
+    data = (ctypes.c_void_p * 5)()
+    assert fn(types, dims, ranks, data, None, 0, 1, error, len(error)) == 1
+    assert b"'mc_ms_feat' must have a rank in [0, 8] and its dims" in error.value  # rank 3, dims null
+    assert fn(types, dims, ranks, data, None, 0, 1, None, 0) == 1  # no error buffer: still refused
+
+
 # ---------------------------------------------------------------------- the locator
 
 

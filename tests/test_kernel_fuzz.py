@@ -2,7 +2,9 @@
 calls with random shapes (empty axes included), index values, locations (NaN, Inf, borders)
 and one kind of damage at a time. Every call must either give the float64 reference of spec
 §7.3 (tests/test_custom_op.py), or be refused with INVALID_ARGUMENT when the damage makes the
-inputs invalid; nothing else (no crash, no other error, no spin over an empty axis).
+inputs invalid; nothing else (no crash, no other error, no spin over an empty axis). Each call
+also goes through the library's C entry point (runtime._custom_ops.deformable_aggregation, what
+OpenVINO's custom op calls), which must give the same bits or refuse with the same message.
 
 Under AddressSanitizer + UBSan (custom_ops/CMakeLists.txt, -DSPARSE4D_SANITIZE=ON) the same
 test shows that no call reads or writes out of bounds or hits undefined behaviour:
@@ -23,6 +25,7 @@ import onnxruntime as ort
 import pytest
 from onnxruntime.capi.onnxruntime_pybind11_state import InvalidArgument
 
+from runtime._custom_ops import deformable_aggregation
 from test_custom_op import (  # skips the module when the library is not built
     make_inputs,
     reference,
@@ -136,12 +139,19 @@ def _case(rng: np.random.Generator):
 def _check_one(inputs, damage, compare: bool) -> str:
     t0 = time.perf_counter()
     try:
+        direct = deformable_aggregation(*inputs, threads=2)
+    except ValueError as exc:
+        direct = exc
+    try:
         out = run_op(inputs)
     except InvalidArgument as exc:
         assert damage in INVALID, f"valid inputs ({damage}) refused: {exc}"
         assert INVALID[damage] in str(exc), (damage, str(exc))
+        assert isinstance(direct, ValueError) and str(direct) in str(exc), (damage, str(direct))
         outcome = "refused"
     else:
+        assert isinstance(direct, np.ndarray), (damage, direct)
+        assert direct.shape == out.shape and direct.tobytes() == out.tobytes(), damage
         assert damage not in INVALID, f"invalid inputs ({damage}) accepted"
         feat, _, _, loc, _ = inputs
         assert out.shape == (feat.shape[0], loc.shape[1], feat.shape[2]), (damage, out.shape)

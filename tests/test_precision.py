@@ -21,6 +21,8 @@ needs_openvino = pytest.mark.skipif(
     not openvino_available(), reason='openvino is not installed (pip install "sparse4d-edge[openvino]")'
 )
 BOUNDS = {"int8": 0.10, "bf16": 0.02, "openvino-fp32": 1e-5}  # relative L2 of the feature maps vs onnxruntime fp32
+# bf16 heads on OpenVINO: relative L2 of the head outputs vs onnxruntime fp32, same fp32 inputs (README, "Precision")
+HEAD_BOUNDS = {"anchor": 0.01, "classification": 0.05}
 
 
 def _manifest(encoder_mode: str = "fp32", metrics: dict | None = None, custom_heads: bool = True) -> dict:
@@ -106,6 +108,30 @@ def test_custom_op_graphs_stay_on_onnxruntime_under_openvino():
     assert (plan["head_first"].backend, plan["head_first"].mode) == ("onnxruntime", "fp32")
     gs = plan_graphs(_manifest(custom_heads=False), backend="openvino", precision="bf16")
     assert (gs["head_first"].backend, gs["head_first"].mode) == ("onnxruntime", "fp32")  # heads: never OpenVINO
+
+
+@needs_openvino
+def test_bf16_heads_run_on_openvino_whatever_the_encoder_does():
+    plan = plan_graphs(_manifest(), head_precision="bf16")
+    assert (plan["encoder"].backend, plan["encoder"].mode) == ("onnxruntime", "fp32")
+    for g in ("head_first", "head_temporal"):
+        assert (plan[g].backend, plan[g].mode, plan[g].spec["file"]) == ("openvino", "bf16", f"{g}.onnx")
+    plan = plan_graphs(_manifest("int8"), backend="openvino", head_precision="bf16")
+    assert (plan["encoder"].backend, plan["encoder"].mode) == ("openvino", "int8")
+    assert (plan["head_temporal"].backend, plan["head_temporal"].mode) == ("openvino", "bf16")
+    plan = plan_graphs(_manifest(), backend="openvino", precision="bf16", head_precision="fp32")
+    assert (plan["head_first"].backend, plan["head_first"].mode) == ("onnxruntime", "fp32")
+
+
+def test_bad_head_precision_requests_name_the_argument(monkeypatch):
+    import runtime.backends as backends
+
+    with pytest.raises(ValueError, match=r"^head_precision: expected one of \['fp32', 'bf16'\] or None, got 'int8'"):
+        plan_graphs(_manifest(), head_precision="int8")
+    monkeypatch.setattr(backends, "openvino_available", lambda: False)
+    with pytest.raises(ValueError, match=r"^head_precision: 'bf16' runs the heads on OpenVINO, which is not installed"):
+        plan_graphs(_manifest(), head_precision="bf16")
+    assert plan_graphs(_manifest(), head_precision="fp32")["head_first"].backend == "onnxruntime"
 
 
 @needs_openvino
@@ -208,6 +234,80 @@ def test_bf16_and_openvino_fp32_within_their_bounds(small_model_dir, tmp_path, c
     assert np.array_equal(Engine(out, threads=1).encode(real_frame), ref)
 
 
+@needs_openvino
+def test_bf16_heads_within_their_bound_deterministic_and_torch_free_kernel(small_model_dir, real_frame):
+    """Engine(head_precision="bf16"): both heads on OpenVINO in bf16, their deformable aggregation in
+    fp32 through the library's kernel (an OpenVINO custom op); the same fp32 inputs give outputs within
+    HEAD_BOUNDS of onnxruntime fp32, bitwise the same for 1 and 2 threads."""
+    from runtime import Engine
+    from runtime.backends.openvino import bf16_support
+
+    if not bf16_support()[0]:
+        pytest.skip(f"bf16: {bf16_support()[1]}")
+    from export.config import Sparse4DConfig
+    from export.onnx_export import example_inputs
+
+    ref = Engine(small_model_dir, threads=1)
+    one, two = (Engine(small_model_dir, threads=t, head_precision="bf16") for t in (1, 2))
+    assert one.backends == {"encoder": "onnxruntime", "head_first": "openvino", "head_temporal": "openvino"}
+    assert "head_first bf16 (openvino)" in one.describe()
+    x = example_inputs(Sparse4DConfig(image_size=(64, 192)))
+    feat = ref.encode(real_frame)
+    first = [e.head_first(feat, x["projection_mat"], x["image_wh"]) for e in (ref, one, two)]
+    cached = (
+        first[0]["instance_feature"][:, : ref.num_temp_instances],
+        first[0]["anchor"][:, : ref.num_temp_instances],
+    )
+    args = (feat, x["projection_mat"], x["image_wh"], *cached, x["mask"], x["time_interval"])
+    temporal = [e.head_temporal(*args) for e in (ref, one, two)]
+    for want, got, got2 in (first, temporal):
+        # The temporal head's first num_temp_instances rows are the cached instances, slot for slot; the
+        # rest are the fresh anchors it selects by score, which an untrained model ranks in near-ties.
+        rows = slice(None) if want is first[0] else slice(0, ref.num_temp_instances)
+        for key, bound in HEAD_BOUNDS.items():
+            err = _rel(got[key][:, rows], want[key][:, rows])
+            assert 0 < err < bound, key
+        assert all(np.array_equal(got[k], got2[k]) for k in got)
+
+
+@needs_openvino
+def test_custom_op_on_openvino_refuses_bad_inputs_with_the_kernel_message(tmp_path):
+    """A one-node graph of sparse4d::DeformableAggregation on OpenVINO: the kernel's result for valid
+    inputs, and the kernel's own refusal (a ValueError naming the input) for invalid ones."""
+    onnx = pytest.importorskip("onnx", reason="the graph is built with onnx (the test extra)")
+    from onnx import TensorProto, helper
+
+    from runtime._custom_ops import deformable_aggregation
+    from runtime.backends.openvino import OpenVINOGraph
+
+    rng = np.random.default_rng(5)
+    K, L, C, G, A, P = 2, 2, 16, 4, 3, 2
+    shape = np.array([[[4, 5], [2, 3]]] * K, np.int32)
+    start = np.array([[0, 20], [26, 46]], np.int32)
+    x = [
+        rng.standard_normal((1, 52, C), np.float32),
+        shape,
+        start,
+        rng.uniform(0, 1, (1, A, P, K, 2)).astype(np.float32),
+        rng.standard_normal((1, A, P, K, L, G)).astype(np.float32),
+    ]
+    names = ("mc_ms_feat", "spatial_shape", "scale_start_index", "sampling_location", "weights")
+    types = (TensorProto.FLOAT, TensorProto.INT32, TensorProto.INT32, TensorProto.FLOAT, TensorProto.FLOAT)
+    inputs = [helper.make_tensor_value_info(n, t, list(a.shape)) for n, t, a in zip(names, types, x)]
+    node = helper.make_node("DeformableAggregation", list(names), ["output"], domain="sparse4d")
+    out = helper.make_tensor_value_info("output", TensorProto.FLOAT, None)
+    graph = helper.make_graph([node], "g", inputs, [out])
+    opsets = [helper.make_opsetid("", 17), helper.make_opsetid("sparse4d", 1)]
+    onnx.save(helper.make_model(graph, ir_version=8, opset_imports=opsets), tmp_path / "op.onnx")
+    g = OpenVINOGraph(tmp_path / "op.onnx", "fp32", 2, custom_op=True)
+    got = g.run(None, dict(zip(names, x)))[0]
+    assert got.shape == (1, A, C) and np.abs(got).max() > 0
+    assert got.tobytes() == deformable_aggregation(*x).tobytes()
+    x[2] = start + np.array([[0, 0], [0, 1]], np.int32)  # the last map one row past the end
+    with pytest.raises(ValueError, match=r"op.onnx: DeformableAggregation: input 'scale_start_index' \[1, 1\] must"):
+        g.run(None, dict(zip(names, x)))
+
+
 def test_export_cli_refuses_bad_calibration_arguments(tmp_path, capsys):
     pytest.importorskip("torch", reason="the export CLI needs the export extra (torch)")
     from export.cli import main
@@ -298,6 +398,35 @@ def test_auto_runs_the_fastest_measured_candidate_within_bounds(tmp_path):
     assert plan_graphs(m, backend="auto")["encoder"].mode == "fp32"
 
 
+def test_auto_takes_bf16_heads_only_from_a_measured_frame_mode(tmp_path):
+    """A "+bf16heads" candidate runs the heads in bf16 on OpenVINO when it is the fastest within the
+    bounds; over the bounds it is never taken, and an explicit head_precision overrides it."""
+    from export.precision import record_metrics
+
+    (tmp_path / "manifest.json").write_text(json.dumps(_manifest("fp32")))
+    record_metrics(tmp_path, "encoder", 0.001, 0.002, candidate="ov-bf16", frame_speedup=1.8)
+    record_metrics(tmp_path, "encoder", 0.003, 0.004, candidate="ov-bf16+bf16heads", frame_speedup=2.6)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert m["precision"]["encoder"]["measured"]["ov-bf16+bf16heads"]["heads"] == "bf16"
+    assert m["precision"]["encoder"]["measured"]["ov-bf16"]["heads"] == "fp32"
+    plan = plan_graphs(m, backend="auto")
+    if _bf16_here():
+        assert {g: (p.backend, p.mode) for g, p in plan.items()} == {
+            "encoder": ("openvino", "bf16"),
+            "head_first": ("openvino", "bf16"),
+            "head_temporal": ("openvino", "bf16"),
+        }
+        assert "ov-bf16+bf16heads" in plan["encoder"].note and "ov-bf16+bf16heads" in plan["head_first"].note
+        forced = plan_graphs(m, backend="auto", head_precision="fp32")
+        assert (forced["head_first"].backend, forced["head_first"].mode) == ("onnxruntime", "fp32")
+    else:  # no bf16 here: neither candidate runs, and the heads stay fp32
+        assert all((p.backend, p.mode) == ("onnxruntime", "fp32") for p in plan.values())
+    m["precision"]["encoder"]["measured"]["ov-bf16+bf16heads"]["map_loss"] = 0.011  # now over the bound
+    plan = plan_graphs(m, backend="auto")
+    assert (plan["head_first"].backend, plan["head_first"].mode) == ("onnxruntime", "fp32")
+    assert plan["encoder"].mode == ("bf16" if _bf16_here() else "fp32")
+
+
 def test_candidate_records_are_checked(tmp_path):
     from export.precision import record_metrics
 
@@ -371,7 +500,8 @@ def test_metrics_per_mode_run_each_mode_and_record_the_candidates(exported_model
     res = json.loads(out.read_text())
     for mode in modes.split(","):
         run_json = json.loads((tmp_path / "w" / "metrics" / mode / "run.json").read_text())
-        assert (run_json["backend"], run_json["precision"]) == bench.MODES[mode]
+        assert (run_json["backend"], run_json["precision"]) == bench.MODES[mode][:2]
+        assert run_json["head_precision"] == bench.MODES[mode].heads
         r = res["metrics"][mode]
         assert r["map_loss"] == pytest.approx(fake["ort-fp32"][0] - fake[mode][0])
         assert r["amota_loss"] == pytest.approx(fake["ort-fp32"][1] - fake[mode][1])

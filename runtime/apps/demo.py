@@ -444,7 +444,13 @@ def run(args) -> int:
     # 3. the model
     model_dir = Path(given_dir) if given_dir else cached_model(args, len(rig.cameras), rig.input_size)
     try:
-        engine = Engine(model_dir, threads=args.threads, backend=args.backend, precision=args.precision)
+        engine = Engine(
+            model_dir,
+            threads=args.threads,
+            backend=args.backend,
+            precision=args.precision,
+            head_precision=args.head_precision,
+        )
     except (FileNotFoundError, ValueError) as exc:
         raise DemoError(f"model {model_dir}: {first_line(exc)}") from None
     session = Session(engine, rig=rig, tracking=args.tracking)

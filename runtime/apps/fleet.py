@@ -164,6 +164,7 @@ class SceneWorker:
         tracking: str,
         backend: str = "onnxruntime",
         precision: str | None = None,
+        head_precision: str | None = None,
     ):
         import ray
 
@@ -183,7 +184,9 @@ class SceneWorker:
                 pass
             import runtime
 
-            self.engine = runtime.Engine(model_dir, threads=threads, backend=backend, precision=precision)
+            self.engine = runtime.Engine(
+                model_dir, threads=threads, backend=backend, precision=precision, head_precision=head_precision
+            )
         except Exception as e:  # noqa: BLE001 - reported to the driver as one line
             self.error = f"model_dir: does not load on node {self.host}: {type(e).__name__}: {first_line(e)}"
             return
@@ -430,6 +433,7 @@ def run_on_ray(
     tracking: str = "paper",
     backend: str = "onnxruntime",
     precision: str | None = None,
+    head_precision: str | None = None,
     address: str | None = None,
     workers: int | None = None,
     threads_per_worker: int = 1,
@@ -442,7 +446,7 @@ def run_on_ray(
     """Run the scenes of DATAROOT not yet in OUT over a pool of Ray actors -> exit code (0, 1 or 2).
 
     workers: pool size (default: the cluster's CPUs // threads_per_worker); max_retries: how many
-    times a scene whose worker died is run again; backend/precision: each worker's runtime.Engine
+    times a scene whose worker died is run again; backend/precision/head_precision: each worker's runtime.Engine
     (the model folder's precision when None); scenes: restrict to these names; progress: a
     tqdm bar (False: one line per scene). monitor(info)
     is called about every 0.2 s from the driver loop with {slot: {pid, host, scene}} of the busy
@@ -459,6 +463,7 @@ def run_on_ray(
             tracking=tracking,
             backend=backend,
             precision=precision,
+            head_precision=head_precision,
             address=address,
             workers=workers,
             threads=threads_per_worker,
@@ -482,6 +487,7 @@ class FleetJob:
     tracking: str
     backend: str
     precision: str | None
+    head_precision: str | None
     address: str | None
     workers: int | None
     threads: int  # onnxruntime threads per worker
@@ -508,6 +514,7 @@ class FleetJob:
             self.tracking,
             self.backend,
             self.precision,
+            self.head_precision,
         )
 
 
@@ -540,7 +547,14 @@ def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
         names = [n for n in names if n in set(only)]
     # as the single-process path
     done_before = run_app.prepare_out(
-        job.out_dir, job.model_dir, dataset, job.tracking, names, backend=job.backend, precision=job.precision
+        job.out_dir,
+        job.model_dir,
+        dataset,
+        job.tracking,
+        names,
+        backend=job.backend,
+        precision=job.precision,
+        head_precision=job.head_precision,
     )
     todo = [n for n in names if n not in done_before]
     summary = FleetSummary(

@@ -240,13 +240,20 @@ def _model_key(model_dir: Path) -> str:
 
 
 def prepare_out(
-    out_dir, model_dir, dataset, tracking: str, names, backend: str = "onnxruntime", precision: str | None = None
+    out_dir,
+    model_dir,
+    dataset,
+    tracking: str,
+    names,
+    backend: str = "onnxruntime",
+    precision: str | None = None,
+    head_precision: str | None = None,
 ) -> set[str]:
     """Make OUT ready for a run of scenes `names` and return the scenes already finished there.
 
     Removes the temporary files a killed run left (never trusted), and records what makes the
-    scene files in OUT/run.json (model manifest sha256, tracking mode, backend and precision,
-    dataset, version). A
+    scene files in OUT/run.json (model manifest sha256, tracking mode, backend, precision and head
+    precision, dataset, version). A
     rerun with other settings over finished scenes raises UsageError instead of mixing them.
     """
     out_dir = Path(out_dir)
@@ -256,6 +263,7 @@ def prepare_out(
         "tracking": tracking,
         "backend": backend,
         "precision": precision or "the model's",
+        "head_precision": head_precision or "default",
         "data": str(Path(dataset.dataroot).resolve()),
         "version": dataset.version,
     }
@@ -272,6 +280,7 @@ def prepare_out(
             old = json.loads(path.read_text())
         except json.JSONDecodeError:
             old = {}
+        old.setdefault("head_precision", "default")  # run.json files written before the setting existed
         diff = [k for k in config if old.get(k) != config[k]]
         if diff:
             k = diff[0]
@@ -344,6 +353,7 @@ def _run_ray(args) -> int:
         tracking=args.tracking,
         backend=args.backend,
         precision=args.precision,
+        head_precision=args.head_precision,
         address=None if args.ray == "local" else args.ray,
         workers=args.workers,
         threads_per_worker=args.threads_per_worker,
@@ -370,14 +380,27 @@ def _run(args) -> int:
     if not names:
         raise UsageError(f"--split: no scenes in split {args.split!r} of {args.data}")
     done = prepare_out(
-        out_dir, model_dir, dataset, args.tracking, names, backend=args.backend, precision=args.precision
+        out_dir,
+        model_dir,
+        dataset,
+        args.tracking,
+        names,
+        backend=args.backend,
+        precision=args.precision,
+        head_precision=args.head_precision,
     )
     if args.ray is not None:
         return _run_ray(args)
 
     import runtime
 
-    engine = runtime.Engine(model_dir, threads=args.threads, backend=args.backend, precision=args.precision)
+    engine = runtime.Engine(
+        model_dir,
+        threads=args.threads,
+        backend=args.backend,
+        precision=args.precision,
+        head_precision=args.head_precision,
+    )
     print(f"[{PROG}] engine: {engine.describe()}", flush=True)
     if engine.num_cams != len(dataset.camera_channels):
         raise UsageError(

@@ -1,16 +1,21 @@
 """Which backend and precision runs each graph (optional extras imported lazily).
 
 Backends: "onnxruntime" (always there), "openvino" (pip install "sparse4d-edge[openvino]";
-runtime.backends.openvino runs the encoder; the heads stay on onnxruntime, see OPENVINO_GRAPHS),
-"auto". Precisions: "fp32" (the exact path), "bf16"
-(OpenVINO on AMX / AVX-512 BF16 CPUs; the fp32 file with a bf16 inference hint), "int8" (the
-QDQ file that `sparse4d-export --precision int8` writes; both backends run it).
+runtime.backends.openvino), "auto". `backend` and `precision` choose how the encoder runs.
+Precisions: "fp32" (the exact path), "bf16" (OpenVINO on AMX / AVX-512 BF16 CPUs; the fp32 file
+with a bf16 inference hint), "int8" (the QDQ file that `sparse4d-export --precision int8` writes;
+both backends run it).
+
+`head_precision` chooses how the two heads run: "fp32" on onnxruntime (the exact path, the
+default), or "bf16" on OpenVINO, whatever the encoder's backend: the dense layers (Linear,
+attention, FFN) in bf16, the deformable aggregation in fp32 through the same C++ kernel
+(runtime.backends.openvino wraps it as an OpenVINO custom op).
 
 The rule of "auto": a reduced mode is chosen only when the manifest records its measured
 metric loss within ACCURACY_BOUNDS (see export.precision.record_metrics):
 
-1. manifest["precision"][graph]["measured"] = {"ov-bf16": {"backend", "precision", "map_loss",
-   "amota_loss", "frame_speedup"}, ...}: the candidates measured per backend on this model
+1. manifest["precision"]["encoder"]["measured"] = {"ov-bf16": {"backend", "precision", "heads",
+   "map_loss", "amota_loss", "frame_speedup"}, ...}: the frame modes measured on this model
    (benchmarks/precision.py --metrics-model). Among those within the bounds that this machine
    can run (the backend installed, bf16 on a bf16 CPU, int8 where the folder has the int8
    file), the one with the largest measured frame speedup runs.
@@ -25,23 +30,36 @@ from __future__ import annotations
 
 import importlib.util
 from dataclasses import dataclass
+from typing import NamedTuple
 
 BACKENDS = ("onnxruntime", "openvino", "auto")
 PRECISIONS = ("fp32", "bf16", "int8")
+HEAD_PRECISIONS = ("fp32", "bf16")
+HEAD_GRAPHS = ("head_first", "head_temporal")
 ACCURACY_BOUNDS = {"map_loss": 0.01, "amota_loss": 0.01}  # largest metric loss vs fp32 that "auto" accepts
-# The named (backend, precision) modes of the encoder, as benchmarks/precision.py, sparse4d-fps and the
-# manifest's measured candidates call them; CANDIDATES are the reduced ones "auto" may choose among.
+
+
+class Mode(NamedTuple):
+    """A frame mode: the encoder's backend and precision, and the heads' precision (bf16 heads run
+    on OpenVINO, fp32 heads on onnxruntime)."""
+
+    backend: str
+    precision: str
+    heads: str = "fp32"
+
+
+# The named frame modes, as benchmarks/precision.py, sparse4d-fps and the manifest's measured
+# candidates call them; CANDIDATES are the reduced ones "auto" may choose among.
 MODES = {
-    "ort-fp32": ("onnxruntime", "fp32"),
-    "ov-fp32": ("openvino", "fp32"),
-    "ov-bf16": ("openvino", "bf16"),
-    "ort-int8": ("onnxruntime", "int8"),
-    "ov-int8": ("openvino", "int8"),
+    "ort-fp32": Mode("onnxruntime", "fp32"),
+    "ov-fp32": Mode("openvino", "fp32"),
+    "ov-bf16": Mode("openvino", "bf16"),
+    "ort-int8": Mode("onnxruntime", "int8"),
+    "ov-int8": Mode("openvino", "int8"),
+    "ov-bf16+bf16heads": Mode("openvino", "bf16", "bf16"),
+    "ov-int8+bf16heads": Mode("openvino", "int8", "bf16"),
 }
-CANDIDATES = {name: mode for name, mode in MODES.items() if mode[1] != "fp32"}
-# The graphs OpenVINO may run. Not the heads, even a gridsample export's: measured on the golden weights, its
-# fp32 temporal head differs from onnxruntime's by 3.5% (anchor), and bf16 keeps 64% of fp32's top-100.
-OPENVINO_GRAPHS = ("encoder",)
+CANDIDATES = {name: mode for name, mode in MODES.items() if mode != MODES["ort-fp32"] and mode != MODES["ov-fp32"]}
 
 
 def openvino_available() -> bool:
@@ -81,11 +99,14 @@ def _bf16_cpu() -> bool:
 
 
 def auto_candidate(entry: dict, rec_mode: str, standard: bool, have_ov: bool) -> tuple[str, dict] | None:
-    """(name, record) of the measured candidate mode "auto" runs for one graph (rule 1 of the module
-    docstring), or None when no candidate is within ACCURACY_BOUNDS and runnable here."""
+    """(name, record) of the measured candidate mode "auto" runs (rule 1 of the module docstring;
+    entry: the encoder's precision entry), or None when no candidate is within ACCURACY_BOUNDS and
+    runnable here."""
     best = None
     for name, c in sorted((entry.get("measured") or {}).items()):
-        if not isinstance(c, dict) or CANDIDATES.get(name) != (c.get("backend"), c.get("precision")):
+        if not isinstance(c, dict):
+            continue
+        if CANDIDATES.get(name) != (c.get("backend"), c.get("precision"), c.get("heads", "fp32")):
             continue
         if not within_bounds({"metrics": c}):
             continue
@@ -97,31 +118,39 @@ def auto_candidate(entry: dict, rec_mode: str, standard: bool, have_ov: bool) ->
             continue
         if mode == "int8" and rec_mode != "int8":
             continue
-        if mode == "bf16" and not _bf16_cpu():  # bf16 candidates are OpenVINO's (CANDIDATES)
+        if "bf16" in (mode, c.get("heads", "fp32")) and not (have_ov and _bf16_cpu()):  # bf16 is OpenVINO's
             continue
         if best is None or speedup > best[1]["frame_speedup"]:
             best = (name, c)
     return best
 
 
-def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | None = None) -> dict[str, GraphPlan]:
+def plan_graphs(
+    manifest: dict, backend: str = "onnxruntime", precision: str | None = None, head_precision: str | None = None
+) -> dict[str, GraphPlan]:
     """graph name -> GraphPlan for a validated manifest.
 
-    precision None: each graph's recorded mode (manifest["precision"], fp32 where absent);
-    "fp32": every graph fp32 (the fp32 file of an int8 graph); "int8": the graphs the export
-    quantized in int8, the others fp32; "bf16": the encoder in bf16, the heads fp32. ValueError naming
-    the argument when the folder or the backend cannot give what is asked.
+    precision (the encoder) None: its recorded mode (manifest["precision"], fp32 where absent);
+    "fp32": fp32 (the fp32 file of an int8 export); "int8": the int8 file of an int8 export; "bf16":
+    bf16 on OpenVINO. head_precision None: fp32 on onnxruntime, or what "auto" picks; "fp32": fp32 on
+    onnxruntime; "bf16": bf16 on OpenVINO. ValueError naming the argument when the folder or the
+    backend cannot give what is asked.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {list(BACKENDS)}, got {backend!r}")
     if precision is not None and precision not in PRECISIONS:
         raise ValueError(f"precision: expected one of {list(PRECISIONS)} or None, got {precision!r}")
+    if head_precision is not None and head_precision not in HEAD_PRECISIONS:
+        raise ValueError(f"head_precision: expected one of {list(HEAD_PRECISIONS)} or None, got {head_precision!r}")
     recorded = manifest.get("precision") or {}
     have_ov = openvino_available()
     if backend == "openvino" and not have_ov:
         raise ValueError("backend: 'openvino' needs the openvino package: pip install \"sparse4d-edge[openvino]\"")
     plans = {}
+    heads, heads_note = head_precision or "fp32", ""
     for graph, spec in manifest["graphs"].items():
+        if graph in HEAD_GRAPHS:
+            continue  # below, once the encoder's plan (and what "auto" picked) is known
         entry = recorded.get(graph) or {"mode": "fp32"}
         rec_mode = recorded_mode(manifest, graph)
         if rec_mode not in PRECISIONS:
@@ -129,12 +158,14 @@ def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | N
                 f"manifest.json: precision.{graph}.mode: expected one of {list(PRECISIONS)}, got {rec_mode!r}"
             )
         fp32_spec = entry.get("fp32") or spec if rec_mode == "int8" else spec
-        standard = not spec["uses_custom_op"] and graph in OPENVINO_GRAPHS
+        standard = not spec["uses_custom_op"]
         if precision is None:
             want = rec_mode
             pick = auto_candidate(entry, rec_mode, standard, have_ov) if backend == "auto" else None
             if pick is not None:
                 name, c = pick
+                if head_precision is None and c.get("heads", "fp32") == "bf16":
+                    heads, heads_note = "bf16", f"auto: {name}"
                 plans[graph] = GraphPlan(
                     c["backend"],
                     c["precision"],
@@ -183,11 +214,23 @@ def plan_graphs(manifest: dict, backend: str = "onnxruntime", precision: str | N
                     fp32_spec,
                     "bf16 recorded, but onnxruntime has no bf16 CPU kernels: running fp32",
                 )
+    if heads == "bf16" and not have_ov:
+        raise ValueError(
+            "head_precision: 'bf16' runs the heads on OpenVINO, which is not installed: "
+            'pip install "sparse4d-edge[openvino]"'
+        )
+    for graph in HEAD_GRAPHS:
+        spec = manifest["graphs"][graph]
+        plans[graph] = (
+            GraphPlan("openvino", "bf16", spec, heads_note)
+            if heads == "bf16"
+            else GraphPlan("onnxruntime", "fp32", spec)
+        )
     return plans
 
 
 def add_backend_arguments(parser) -> None:
-    """--backend and --precision of the CLIs that run a model (sparse4d-run, sparse4d-demo)."""
+    """--backend, --precision and --head-precision of the CLIs that run a model (sparse4d-run, sparse4d-demo)."""
     parser.add_argument(
         "--backend",
         choices=BACKENDS,
@@ -200,6 +243,13 @@ def add_backend_arguments(parser) -> None:
         "--precision",
         choices=PRECISIONS,
         default=None,
-        help="fp32 | bf16 (openvino, AMX / AVX-512 BF16 CPUs) | int8 (a --precision int8 export); "
-        "default: what the model folder records",
+        help="the encoder's precision: fp32 | bf16 (openvino, AMX / AVX-512 BF16 CPUs) | int8 (a "
+        "--precision int8 export); default: what the model folder records",
+    )
+    parser.add_argument(
+        "--head-precision",
+        choices=HEAD_PRECISIONS,
+        default=None,
+        help="the heads' precision: fp32 (onnxruntime, exact) | bf16 (openvino, AMX / AVX-512 BF16 CPUs; "
+        "the deformable aggregation stays fp32); default fp32, or what --backend auto picks",
     )

@@ -1,7 +1,10 @@
-"""OpenVINO runner for the exported ONNX graphs with only standard ops (imports openvino lazily).
+"""OpenVINO runner for the exported ONNX graphs (imports openvino lazily).
 
 OpenVINOGraph(path, precision) reads the same .onnx file as onnxruntime and has the one method
-runtime.Engine calls, run(None, feeds) -> list of outputs. precision:
+runtime.Engine calls, run(None, feeds) -> list of outputs. A head graph's
+sparse4d::DeformableAggregation nodes become an OpenVINO custom op (DeformableAggregation below)
+whose evaluate() calls the same C++ kernel as onnxruntime's op, through the library's C entry
+point, always in fp32: OpenVINO converts its inputs and output around it. precision:
 
 * "fp32": inference precision hint f32. (OpenVINO's own default on AMX CPUs is bf16, so the
   hint is always set explicitly.)
@@ -12,9 +15,12 @@ runtime.Engine calls, run(None, feeds) -> list of outputs. precision:
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
+
+from runtime._custom_ops import deformable_aggregation
 
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of the CPUs that run bf16 natively
 
@@ -70,16 +76,72 @@ def _ov_dtype(t) -> str:
     }.get(t.get_type_name(), t.get_type_name())
 
 
+def _custom_op_extension(ov, threads: int):
+    """The ONNX frontend extension that maps sparse4d::DeformableAggregation to the custom op."""
+    from openvino.frontend.onnx import ConversionExtension
+
+    class DeformableAggregation(ov.Op):
+        """OpenVINO's view of sparse4d::DeformableAggregation: the five inputs of the onnxruntime op,
+        output [bs, A, C] float32; evaluate() runs the C++ kernel on `threads` threads."""
+
+        def __init__(self, inputs=None):
+            super().__init__(self)
+            if inputs is not None:
+                self.set_arguments(inputs)
+                self.constructor_validate_and_infer_types()
+
+        def validate_and_infer_types(self):
+            feat, loc = self.get_input_partial_shape(0), self.get_input_partial_shape(3)
+            if feat.rank.is_static and loc.rank.is_static and len(feat) == 3 and len(loc) == 5:
+                shape = ov.PartialShape([feat[0], loc[1], feat[2]])
+            else:  # the kernel reports the bad shape when it runs
+                shape = ov.PartialShape.dynamic()
+            self.set_output_type(0, ov.Type.f32, shape)
+
+        def clone_with_new_inputs(self, new_inputs):
+            return DeformableAggregation(new_inputs)
+
+        def visit_attributes(self, visitor):
+            return True
+
+        def has_evaluate(self):
+            return True
+
+        def evaluate(self, outputs, inputs):
+            feat, shape, start, loc, weights = (np.asarray(t.data) for t in inputs)
+            if feat.ndim == 3 and loc.ndim == 5:
+                outputs[0].shape = [feat.shape[0], loc.shape[1], feat.shape[2]]
+                out = np.asarray(outputs[0].data)
+            else:
+                out = np.empty((0,), np.float32)  # the kernel refuses the shapes, naming them
+            deformable_aggregation(feat, shape, start, loc, weights, threads=threads, out=out)
+            return True
+
+    def convert(node):
+        return DeformableAggregation([node.get_input(i) for i in range(5)]).outputs()
+
+    return ConversionExtension("DeformableAggregation", "sparse4d", convert)
+
+
 class OpenVINOGraph:
     """One ONNX graph compiled by OpenVINO for the CPU.
 
     path: the .onnx file (external .data beside it). precision: "fp32" | "bf16" | "int8".
-    threads: inference threads (None: OpenVINO's choice). spec: the manifest entry of the graph
+    threads: inference threads (None: OpenVINO's choice; the custom op then uses os.cpu_count()).
+    custom_op: register the sparse4d::DeformableAggregation extension (the head graphs). spec: the
+    manifest entry of the graph
     ({"inputs": {name: {"shape", "dtype"}}, "outputs": ...}); when given, the graph's inputs and
     outputs are checked against it (ValueError naming the file).
     """
 
-    def __init__(self, path, precision: str = "fp32", threads: int | None = None, spec: dict | None = None):
+    def __init__(
+        self,
+        path,
+        precision: str = "fp32",
+        threads: int | None = None,
+        spec: dict | None = None,
+        custom_op: bool = False,
+    ):
         if precision not in ("fp32", "bf16", "int8"):
             raise ValueError(f"precision: expected fp32, bf16 or int8, got {precision!r}")
         if precision == "bf16":
@@ -88,6 +150,8 @@ class OpenVINOGraph:
                 raise RuntimeError(f"precision bf16: {why}")
         ov, core = _core()
         self.path, self.precision = Path(path), precision
+        if custom_op:
+            core.add_extension(_custom_op_extension(ov, threads or os.cpu_count() or 1))
         model = core.read_model(str(self.path))
         config: dict[str, str | int] = {
             "INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
@@ -110,7 +174,13 @@ class OpenVINOGraph:
 
     def run(self, output_names, feeds: dict) -> list[np.ndarray]:
         """As onnxruntime's InferenceSession.run: the outputs (all, in order) as new arrays."""
-        result = self.request.infer({k: np.ascontiguousarray(v) for k, v in feeds.items()})
+        try:
+            result = self.request.infer({k: np.ascontiguousarray(v) for k, v in feeds.items()})
+        except RuntimeError as exc:  # the custom op's refusal comes back wrapped in OpenVINO's trace
+            refused = [ln for ln in str(exc).splitlines() if ln.startswith("ValueError: DeformableAggregation:")]
+            if refused:
+                raise ValueError(f"{self.path.name}: {refused[0][len('ValueError: ') :]}") from None
+            raise
         names = self.output_names if output_names is None else list(output_names)
         by_name = {p.get_any_name(): result[p] for p in self.compiled.outputs}
         return [np.array(by_name[n], copy=True) for n in names]
