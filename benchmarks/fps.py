@@ -121,6 +121,7 @@ STAGE_LABELS = {
     "frame_temporal": "frame, temporal (end to end)",
 }
 TEMPORAL_HEAD_TARGET = 3.0
+REDUCED_FRAME_TARGET = 3.0  # a backend/precision contender's temporal frame vs ort-custom (issue 11)
 MODEL_FPS_TARGET = 5.0  # --model: frames per second of the ort-custom temporal frame
 FRAME_TARGET = 1.5
 HOST_SHARE_TARGET = 0.05
@@ -462,7 +463,20 @@ def run(
                 continue
             theirs = _stage_samples(per_frame[other])
             speedups[f"{OURS}_vs_{other}"] = {k: speedup(theirs[k], ours[k]) for k in ours if k != "host_share"}
-    targets = make_targets(names, speedups, results, model_fps=model is not None)
+    # The backend/precision contenders against ort-custom (their frame) and torch (their temporal head).
+    modes = {}
+    for other in (n for n in names if n in PRECISION_CONTENDERS and OURS in names):
+        theirs = _stage_samples(per_frame[other])
+        modes[other] = {
+            "frame_temporal_vs_ort": speedup(
+                _stage_samples(per_frame[OURS])["frame_temporal"], theirs["frame_temporal"]
+            )
+        }
+        if "torch" in names:
+            modes[other]["head_temporal_vs_torch"] = speedup(
+                _stage_samples(per_frame["torch"])["head_temporal"], theirs["head_temporal"]
+            )
+    targets = make_targets(names, speedups, results, model_fps=model is not None, modes=modes)
     return {
         "benchmark": "fps",
         "environment": environment(threads),
@@ -485,6 +499,7 @@ def run(
         "exports": exports,
         "contenders": results,
         "speedups": speedups,
+        "mode_speedups": modes,
         "targets": [t.to_dict() for t in targets],
         "contention": contention,
         "peak_rss_mb": max_rss_mb(),
@@ -492,7 +507,9 @@ def run(
     }
 
 
-def make_targets(names, speedups: dict, results: dict, model_fps: bool = False) -> list[Target]:
+def make_targets(
+    names, speedups: dict, results: dict, model_fps: bool = False, modes: dict | None = None
+) -> list[Target]:
     vs_torch = speedups.get(f"{OURS}_vs_torch", {})
     share = results.get(OURS, {}).get("host_share")
     extra = (
@@ -508,7 +525,7 @@ def make_targets(names, speedups: dict, results: dict, model_fps: bool = False) 
         if model_fps
         else []
     )
-    return extra + [
+    targets = extra + [
         Target(
             f"temporal head, {OURS} vs torch",
             vs_torch.get("head_temporal", {}).get("paired_median"),
@@ -529,6 +546,26 @@ def make_targets(names, speedups: dict, results: dict, model_fps: bool = False) 
             "%",
         ),
     ]
+    for name, m in (modes or {}).items():  # the backend/precision contenders
+        if not model_fps:  # the 3x frame target is the official R50 config's, not a --model folder's
+            targets.append(
+                Target(
+                    f"full frame (temporal), {name} vs {OURS}",
+                    m["frame_temporal_vs_ort"]["paired_median"],
+                    REDUCED_FRAME_TARGET,
+                    ">=",
+                )
+            )
+        if "head_temporal_vs_torch" in m and PRECISION_CONTENDERS[name].heads != "fp32":
+            targets.append(
+                Target(
+                    f"temporal head, {name} vs torch",
+                    m["head_temporal_vs_torch"]["paired_median"],
+                    TEMPORAL_HEAD_TARGET,
+                    ">=",
+                )
+            )
+    return targets
 
 
 # ---------------------------------------------------------------------------- report

@@ -1,10 +1,11 @@
 """Peak memory of the runtime: one fresh process per exported model, Engine + Session over the frames
 of the synthetic street, with onnxruntime's CPU arena on and off.
 
-    python -m benchmarks.memory --model DIR [--model DIR ...] [--threads N] [--frames N] [--json OUT]
+    python -m benchmarks.memory --model DIR [--model DIR ...] [--modes LIST] [--threads N] [--frames N] [--json OUT]
 
-Each (model, arena) pair runs in its own child process, because a peak RSS (ru_maxrss) only
-grows: the child loads `runtime.Engine(DIR, threads, memory_arena)` and a `runtime.Session`
+Each (model, mode, arena) runs in its own child process, because a peak RSS (ru_maxrss) only
+grows: the child loads `runtime.Engine(DIR, threads, memory_arena)` in that frame mode
+(runtime.backends.MODES: backend, precision, head precision) and a `runtime.Session`
 with the nuScenes-like default rig at the model's input size, steps through the frames and
 reports its peak RSS before loading, after loading and at the end, and the time of each frame.
 The children run one after the other, so the frame times are comparable only roughly; the
@@ -26,16 +27,25 @@ if __package__ in (None, ""):  # `python benchmarks/memory.py` from a checkout: 
 from benchmarks import environment, max_rss_mb, table
 
 
-def measure(model_dir: str, arena: bool, threads: int, frames: int) -> dict:
+def measure(model_dir: str, arena: bool, threads: int, frames: int, mode: str = "ort-fp32") -> dict:
     """In this process: peak RSS (MiB) and frame times of Engine + Session on `frames` frames."""
     import numpy as np
 
     import runtime
+    from runtime.backends import MODES
     from runtime.rig import nuscenes_default_rig
     from runtime.sim.world import synthetic_sequence
 
     before = max_rss_mb()
-    engine = runtime.Engine(model_dir, threads=threads, memory_arena=arena)
+    backend, precision, heads = MODES[mode]
+    engine = runtime.Engine(
+        model_dir,
+        threads=threads,
+        memory_arena=arena,
+        backend=backend,
+        precision=precision,
+        head_precision=heads,
+    )
     rig = nuscenes_default_rig(input_size=engine.image_size)
     if len(rig.cameras) != engine.num_cams:
         raise ValueError(f"--model: the benchmark's rig has {len(rig.cameras)} cameras, the model {engine.num_cams}")
@@ -48,6 +58,7 @@ def measure(model_dir: str, arena: bool, threads: int, frames: int) -> dict:
         seconds.append(time.perf_counter() - t0)
     return {
         "model": str(model_dir),
+        "mode": mode,
         "describe": engine.describe(),
         "memory_arena": arena,
         "peak_rss_before_mib": before,
@@ -58,19 +69,20 @@ def measure(model_dir: str, arena: bool, threads: int, frames: int) -> dict:
     }
 
 
-def run(models, threads: int = 2, frames: int = 4, arenas=(True, False), progress=print) -> dict:
+def run(models, threads: int = 2, frames: int = 4, arenas=(True, False), progress=print, modes=("ort-fp32",)) -> dict:
     results = []
     for model in models:
-        for arena in arenas:
-            progress(f"[memory] {model}, memory_arena={arena} ...")
-            cmd = [sys.executable, "-m", "benchmarks.memory", "--child", str(model), str(int(arena))]
-            cmd += ["--threads", str(threads), "--frames", str(frames)]
-            root = Path(__file__).resolve().parent.parent
-            done = subprocess.run(cmd, capture_output=True, text=True, cwd=root)
-            if done.returncode != 0:
-                last = (done.stderr.strip().splitlines() or ["no output"])[-1]
-                raise RuntimeError(f"the child for {model} (memory_arena={arena}) failed: {last}")
-            results.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        for mode in modes:
+            for arena in arenas:
+                progress(f"[memory] {model}, {mode}, memory_arena={arena} ...")
+                cmd = [sys.executable, "-m", "benchmarks.memory", "--child", str(model), str(int(arena))]
+                cmd += ["--threads", str(threads), "--frames", str(frames), "--modes", mode]
+                root = Path(__file__).resolve().parent.parent
+                done = subprocess.run(cmd, capture_output=True, text=True, cwd=root)
+                if done.returncode != 0:
+                    last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+                    raise RuntimeError(f"the child for {model} ({mode}, memory_arena={arena}) failed: {last}")
+                results.append(json.loads(done.stdout.strip().splitlines()[-1]))
     return {"benchmark": "memory", "environment": environment(threads), "frames": frames, "results": results}
 
 
@@ -78,6 +90,7 @@ def report(res: dict) -> str:
     rows = [
         [
             r["model"],
+            r.get("mode", "ort-fp32"),
             "on" if r["memory_arena"] else "off",
             f"{r['peak_rss_loaded_mib']:.0f}",
             f"{r['peak_rss_mib']:.0f}",
@@ -85,7 +98,7 @@ def report(res: dict) -> str:
         ]
         for r in res["results"]
     ]
-    head = ["model", "arena", "peak RSS after load (MiB)", "peak RSS (MiB)", "median frame ms"]
+    head = ["model", "mode", "arena", "peak RSS after load (MiB)", "peak RSS (MiB)", "median frame ms"]
     return table(head, rows)
 
 
@@ -96,6 +109,12 @@ def main(argv=None) -> int:
         "each in a fresh process.",
     )
     p.add_argument("--model", action="append", default=[], metavar="DIR", help="an exported model (repeatable)")
+    p.add_argument(
+        "--modes",
+        default="ort-fp32",
+        metavar="LIST",
+        help="comma list of frame modes (runtime.backends.MODES, e.g. ov-bf16+bf16heads; default ort-fp32)",
+    )
     p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
     p.add_argument("--frames", type=int, default=4, help="frames per run (default 4)")
     p.add_argument("--json", metavar="OUT", help="write the results as JSON")
@@ -104,15 +123,21 @@ def main(argv=None) -> int:
     try:
         if args.threads < 1 or args.frames < 1:
             raise ValueError(f"--threads and --frames: expected >= 1, got {args.threads} and {args.frames}")
+        from runtime.backends import MODES
+
+        modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+        bad = [m for m in modes if m not in MODES]
+        if bad or not modes:
+            raise ValueError(f"--modes: expected names from {list(MODES)}, got {args.modes!r}")
         if args.child:
-            print(json.dumps(measure(args.child[0], args.child[1] == "1", args.threads, args.frames)))
+            print(json.dumps(measure(args.child[0], args.child[1] == "1", args.threads, args.frames, modes[0])))
             return 0
         if not args.model:
             raise ValueError("--model: give at least one exported model folder")
         for m in args.model:
             if not (Path(m) / "manifest.json").is_file():
                 raise FileNotFoundError(f"--model: no manifest.json in {m}")
-        res = run(args.model, args.threads, args.frames, progress=lambda m: print(m, flush=True))
+        res = run(args.model, args.threads, args.frames, progress=lambda m: print(m, flush=True), modes=modes)
     except Exception as exc:  # noqa: BLE001 - one line for the user, non-zero exit
         message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
         print(f"benchmarks.memory: error: {message}", file=sys.stderr)

@@ -263,8 +263,8 @@ def accuracy(engines: dict, progress=print) -> dict:
 def head_accuracy(model_dir: Path, threads: int, progress=print) -> dict:
     """The heads alone in bf16 on OpenVINO (Engine(head_precision="bf16"), the deformable aggregation
     fp32), against onnxruntime fp32, on golden frame 0 and (temporal head) frame 1, both fed with the
-    fp32 features and the fp32 bank: relative errors and the share of fp32's top-100 instances (by
-    score) kept in the mode's top 100."""
+    fp32 features and the fp32 bank: relative errors, the share of fp32's top-100 instances (by score)
+    kept in the mode's top 100, and for the temporal head the errors of its cached-instance rows alone."""
     import runtime
     from runtime.preprocess import Preprocessor
 
@@ -300,6 +300,9 @@ def head_accuracy(model_dir: Path, threads: int, progress=print) -> dict:
             **{key: rel(got[key], want[key]) for key in want},
             "top100_kept": len(np.intersect1d(top_w, top_g)) / 100,
         }
+        if k > 0:  # the temporal head's first rows are the cached instances, slot for slot (the rest: selected)
+            rows = slice(0, ref.num_temp_instances)
+            res[graph]["cached_rows"] = {key: rel(got[key][:, rows], want[key][:, rows]) for key in want}
         session_ref.step(
             runtime.Frame(
                 images=list(f["img_uint8"]),
@@ -308,9 +311,15 @@ def head_accuracy(model_dir: Path, threads: int, progress=print) -> dict:
                 lidar2global=f["T_global"],
             )
         )
+        cached = res[graph].get("cached_rows")
         progress(
             f"[heads] bf16 {graph}: classification {res[graph]['classification']:.3%}, "
             f"anchor {res[graph]['anchor']:.3%}, top-100 kept {res[graph]['top100_kept']:.0%}"
+            + (
+                f"; cached rows: classification {cached['classification']:.3%}, anchor {cached['anchor']:.3%}"
+                if cached
+                else ""
+            )
         )
     return res
 

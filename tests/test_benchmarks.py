@@ -415,8 +415,34 @@ def test_memory_benchmark_bad_input_exits_2_with_one_line(tmp_path, capsys):
 
     assert memory.main([]) == 2
     assert memory.main(["--model", str(tmp_path)]) == 2
+    assert memory.main(["--model", str(tmp_path), "--modes", "ort-fp16"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [
+    assert err[:2] == [
         "benchmarks.memory: error: --model: give at least one exported model folder",
         f"benchmarks.memory: error: --model: no manifest.json in {tmp_path}",
     ]
+    assert err[2].startswith("benchmarks.memory: error: --modes: expected names from ['ort-fp32', ") and len(err) == 3
+
+
+def test_fps_targets_of_the_backend_precision_contenders():
+    """Each backend/precision contender is held to the issue's 3x over ort-custom's temporal frame, and
+    the ones with bf16 heads to 3x over torch's temporal head."""
+    from benchmarks import fps
+
+    modes = {
+        "ov-bf16": {"frame_temporal_vs_ort": {"paired_median": 2.0}, "head_temporal_vs_torch": {"paired_median": 2.2}},
+        "ov-int8+bf16heads": {
+            "frame_temporal_vs_ort": {"paired_median": 3.8},
+            "head_temporal_vs_torch": {"paired_median": 2.9},
+        },
+    }
+    names = ["torch", "ort-custom", *modes]
+    targets = fps.make_targets(names, {}, {}, modes=modes)[3:]
+    assert [(t.name, t.value, t.threshold, t.line().split()[0]) for t in targets] == [
+        ("full frame (temporal), ov-bf16 vs ort-custom", 2.0, 3.0, "[MISS]"),
+        ("full frame (temporal), ov-int8+bf16heads vs ort-custom", 3.8, 3.0, "[PASS]"),
+        ("temporal head, ov-int8+bf16heads vs torch", 2.9, 3.0, "[MISS]"),
+    ]
+    # --model (not the official R50 config): the frame target is not held, the head one is
+    targets = fps.make_targets(names, {}, {}, model_fps=True, modes=modes)[4:]
+    assert [t.name for t in targets] == ["temporal head, ov-int8+bf16heads vs torch"]

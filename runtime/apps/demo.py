@@ -548,7 +548,8 @@ def run(args) -> int:
     say(f"[write] {out}: " + ", ".join(written))
 
     say(
-        f"\ntiming over {_count(len(frames), 'frame')} (onnxruntime CPU, threads {args.threads or 'default'}, "
+        f"\ntiming over {_count(len(frames), 'frame')} ({'/'.join(sorted(set(engine.backends.values())))} CPU, "
+        f"threads {args.threads or 'default'}, "
         f"{rig.input_size[0]}x{rig.input_size[1]}, {len(rig.cameras)} cameras):"
     )
     say(table)

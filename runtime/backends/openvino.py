@@ -175,7 +175,11 @@ class OpenVINOGraph:
     def run(self, output_names, feeds: dict) -> list[np.ndarray]:
         """As onnxruntime's InferenceSession.run: the outputs (all, in order) as new arrays."""
         try:
-            result = self.request.infer({k: np.ascontiguousarray(v) for k, v in feeds.items()})
+            # share_inputs / share_outputs: OpenVINO reads the arrays and hands its own buffers back without
+            # copying (the head's 88 MiB feature input at R50); the outputs are copied once below.
+            result = self.request.infer(
+                {k: np.ascontiguousarray(v) for k, v in feeds.items()}, share_inputs=True, share_outputs=True
+            )
         except RuntimeError as exc:  # the custom op's refusal comes back wrapped in OpenVINO's trace
             refused = [ln for ln in str(exc).splitlines() if ln.startswith("ValueError: DeformableAggregation:")]
             if refused:
