@@ -296,13 +296,12 @@ def head_accuracy(model_dir: Path, threads: int, progress=print) -> dict:
         graph = "head_first" if k == 0 else "head_temporal"
         top_w = np.argsort(-want["classification"][0].max(-1))[:100]
         top_g = np.argsort(-got["classification"][0].max(-1))[:100]
-        res[graph] = {
-            **{key: rel(got[key], want[key]) for key in want},
-            "top100_kept": len(np.intersect1d(top_w, top_g)) / 100,
-        }
+        entry: dict = {key: rel(got[key], want[key]) for key in want}
+        entry["top100_kept"] = len(np.intersect1d(top_w, top_g)) / 100
         if k > 0:  # the temporal head's first rows are the cached instances, slot for slot (the rest: selected)
             rows = slice(0, ref.num_temp_instances)
-            res[graph]["cached_rows"] = {key: rel(got[key][:, rows], want[key][:, rows]) for key in want}
+            entry["cached_rows"] = {key: rel(got[key][:, rows], want[key][:, rows]) for key in want}
+        res[graph] = entry
         session_ref.step(
             runtime.Frame(
                 images=list(f["img_uint8"]),

@@ -21,7 +21,10 @@
 // in a fixed order, so results are bitwise identical for any thread count. Within a row,
 // the valid samples are gathered into small blocks of "taps" (corner rows, bilinear
 // weights) whose feature rows are prefetched, and each block is then summed in order by
-// a channel loop over the four corner rows that the compiler vectorises.
+// a channel loop over the four corner rows that the compiler vectorises. The rows are
+// taken in an order that keeps anchors looking at the same part of an image together
+// (RowOrder), so the feature rows they share stay in the caches; a row's own sum does not
+// depend on when it runs.
 //
 // The row loop is compiled three times on x86-64 (GCC or Clang): for AVX-512F, for AVX2
 // and for the baseline ISA, and the best one the CPU supports is chosen when the kernel
@@ -194,6 +197,7 @@ struct Job {
   const Level* levels;
   const float* zeros;  // C zeros: the "row" of an outside corner
   int64_t A, P, K, L, G, C, D, F;
+  const uint32_t* order;  // task i computes row order[i] (nullptr: row i); see RowOrder
 };
 
 // One bilinear sample of one feature map: its four corner rows (top-left, top-right,
@@ -243,7 +247,7 @@ S4D_INLINE void AccumulateTaps(const Tap* taps, int n, int64_t G, int64_t D, flo
 // Inlined into one function per instruction set (below).
 S4D_INLINE void ComputeRowBody(void* user_data, size_t row_index) {
   const Job& j = *static_cast<const Job*>(user_data);
-  const int64_t row = static_cast<int64_t>(row_index);
+  const int64_t row = j.order != nullptr ? j.order[row_index] : static_cast<int64_t>(row_index);
   const int64_t b = row / j.A;
   const int64_t C = j.C, G = j.G, L = j.L, K = j.K;
   float* out = j.out + row * C;
@@ -364,13 +368,55 @@ struct Problem {
   int64_t bs = 0, A = 0, P = 0, K = 0, L = 0, G = 0, C = 0, F = 0;
   std::vector<Level> levels;
   std::vector<float> zeros;
+  std::vector<uint32_t> order;
   const float *feat = nullptr, *loc = nullptr, *weights = nullptr;
 
   int64_t rows() const { return bs * A; }
   Job job(float* out) const {
-    return Job{feat, loc, weights, out, levels.data(), zeros.data(), A, P, K, L, G, C, C / G, F};
+    return Job{feat, loc,   weights, out, levels.data(), zeros.data(), A, P, K, L, G, C, C / G, F,
+               order.empty() ? nullptr : order.data()};
   }
 };
+
+// Rows are reordered (up to this many) so that rows reading nearby feature rows run one after the other.
+constexpr int64_t kMaxOrderedRows = int64_t{1} << 20;
+
+// Z-order (Morton) code of two 10-bit coordinates.
+uint32_t Morton10(uint32_t x, uint32_t y) {
+  uint32_t m = 0;
+  for (int bit = 0; bit < 10; ++bit) m |= ((x >> bit) & 1u) << (2 * bit) | ((y >> bit) & 1u) << (2 * bit + 1);
+  return m;
+}
+
+// The order in which the rows are computed: by batch, then by the camera and the Z-order of the image
+// point of the row's first sample inside an image (rows with none last), ties by index. Anchors that
+// look at the same part of an image then share the caches (1.16x at 900 anchors, 1 thread). Each row
+// is summed on its own, so the order never changes a result. Empty when not worth it (L == 0: every
+// row is zeros) or the rows are too many.
+std::vector<uint32_t> RowOrder(const Problem& pb) {
+  std::vector<uint32_t> order;
+  const int64_t rows = pb.rows();
+  if (pb.L == 0 || rows < 2 || rows > kMaxOrderedRows) return order;
+  std::vector<uint64_t> key(static_cast<size_t>(rows));
+  for (int64_t r = 0; r < rows; ++r) {
+    const uint64_t b = static_cast<uint64_t>(r / pb.A);
+    uint64_t k = (b << 26) | (uint64_t{63} << 20) | 0xFFFFFu;  // no sample inside an image
+    const float* loc_row = pb.loc + r * pb.P * pb.K * 2;
+    for (int64_t i = 0; i < pb.P * pb.K; ++i) {
+      const float u = loc_row[2 * i], v = loc_row[2 * i + 1];
+      if (!(u > 0.0f && u < 1.0f && v > 0.0f && v < 1.0f)) continue;
+      const uint64_t cam = static_cast<uint64_t>(i % pb.K);
+      const uint32_t x = static_cast<uint32_t>(u * 1024.0f), y = static_cast<uint32_t>(v * 1024.0f);
+      k = (b << 26) | (cam << 20) | Morton10(std::min(x, 1023u), std::min(y, 1023u));
+      break;
+    }
+    key[static_cast<size_t>(r)] = k;
+  }
+  order.resize(static_cast<size_t>(rows));
+  for (int64_t r = 0; r < rows; ++r) order[static_cast<size_t>(r)] = static_cast<uint32_t>(r);
+  std::stable_sort(order.begin(), order.end(), [&key](uint32_t a, uint32_t b) { return key[a] < key[b]; });
+  return order;
+}
 
 // Validates types, shapes, then the index values. Returns "" (and fills *pb) or the message.
 std::string Prepare(const Input (&in)[kNumInputs], Problem* pb) {
@@ -449,6 +495,7 @@ OrtStatus* Compute(const OrtApi* api, RowFn row_fn, OrtKernelContext* context) {
   if (pb.rows() == 0 || pb.C == 0) return nullptr;
   void* out_data = nullptr;  // onnxruntime allocated bs * A * C floats: no overflow
   S4D_RETURN_IF_ERROR(api->GetTensorMutableData(out_value, &out_data));
+  pb.order = RowOrder(pb);
   Job job = pb.job(static_cast<float*>(out_data));
   return api->KernelContext_ParallelFor(context, row_fn, static_cast<size_t>(pb.rows()), 0, &job);
 }
@@ -666,6 +713,7 @@ extern "C" SPARSE4D_EXPORT int sparse4d_deformable_aggregation(const int32_t* ty
     if (!isa.empty()) return Fail(unsupported ? 2 : 1, isa, error, error_size);
     if (want == 0) return 0;
 
+    pb.order = RowOrder(pb);
     Job job = pb.job(out);
     const int64_t rows = pb.rows();
     const int64_t T = std::min<int64_t>(num_threads, rows);

@@ -329,6 +329,20 @@ def test_bitwise_identical_for_1_and_2_threads_at_target_sizes():
     assert run_op(inputs, threads=2).tobytes() == two.tobytes()
 
 
+def test_rows_do_not_depend_on_the_order_the_kernel_takes_them_in():
+    """The kernel computes the rows in a locality order of its own (RowOrder): permuting the anchors
+    permutes the output rows, bit for bit, in both batches, through onnxruntime and the C entry."""
+    rng = np.random.default_rng(15)
+    inputs = make_inputs(rng, bs=2, K=3, L=2, C=32, G=4, A=57, P=5, lo=-0.3, hi=1.3)
+    perm = rng.permutation(57)
+    permuted = list(inputs)
+    permuted[3], permuted[4] = inputs[3][:, perm], inputs[4][:, perm]
+    out = run_op(inputs, threads=2)
+    assert np.abs(out).max() > 0
+    assert run_op(permuted, threads=2).tobytes() == np.ascontiguousarray(out[:, perm]).tobytes()
+    assert _custom_ops.deformable_aggregation(*permuted, threads=3).tobytes() == out[:, perm].tobytes()
+
+
 # ------------------------------------------------------------ instruction-set variants
 
 ISA_ENV = "SPARSE4D_KERNEL_ISA"
