@@ -121,6 +121,9 @@ def test_bf16_heads_run_on_openvino_whatever_the_encoder_does():
     assert (plan["head_temporal"].backend, plan["head_temporal"].mode) == ("openvino", "bf16")
     plan = plan_graphs(_manifest(), backend="openvino", precision="bf16", head_precision="fp32")
     assert (plan["head_first"].backend, plan["head_first"].mode) == ("onnxruntime", "fp32")
+    gs = plan_graphs(_manifest(custom_heads=False), head_precision="bf16")  # runs, and says it is the slow path
+    assert gs["head_first"].mode == "bf16" and "gridsample export" in gs["head_first"].note
+    assert plan_graphs(_manifest(), head_precision="bf16")["head_first"].note == ""
 
 
 def test_bad_head_precision_requests_name_the_argument(monkeypatch):

@@ -221,11 +221,17 @@ def plan_graphs(
         )
     for graph in HEAD_GRAPHS:
         spec = manifest["graphs"][graph]
-        plans[graph] = (
-            GraphPlan("openvino", "bf16", spec, heads_note)
-            if heads == "bf16"
-            else GraphPlan("onnxruntime", "fp32", spec)
-        )
+        if heads != "bf16":
+            plans[graph] = GraphPlan("onnxruntime", "fp32", spec)
+            continue
+        note = heads_note
+        if not spec["uses_custom_op"]:  # measured: R50 temporal head 1.79 s in OpenVINO bf16, 0.93 s onnxruntime fp32
+            note = "; ".join(
+                n
+                for n in (heads_note, "a gridsample export: OpenVINO runs its GridSample heads slower than onnxruntime")
+                if n
+            )
+        plans[graph] = GraphPlan("openvino", "bf16", spec, note)
     return plans
 
 
