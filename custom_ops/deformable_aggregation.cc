@@ -210,13 +210,14 @@ struct Tap {
   const float* w;
 };
 
-// Taps are gathered (and their rows prefetched) in blocks of this many, then summed in
-// gather order, so the block size never changes the result.
-constexpr int kTapBlock = 16;
+// Taps are gathered (and their rows prefetched into L1) in blocks of this many, then summed in
+// gather order, so the block size never changes the result. Measured against 16 taps prefetched
+// into L2 only: 1.12x at 1 thread, 1.05-1.08x at 2 threads (benchmarks/dfa.py's inputs).
+constexpr int kTapBlock = 4;
 
 S4D_INLINE void PrefetchRow(const float* row, int64_t C) {
 #if defined(__GNUC__)
-  for (int64_t c = 0; c < C; c += 16) __builtin_prefetch(row + c, 0, 1);  // 16 floats: one cache line
+  for (int64_t c = 0; c < C; c += 16) __builtin_prefetch(row + c, 0, 3);  // 16 floats: one cache line
 #else
   (void)row;
   (void)C;
