@@ -456,26 +456,21 @@ def run(
             ],
         }
     speedups = {}
+    modes = {}  # the backend/precision contenders against ort-custom (their frame) and torch (their temporal head)
     if OURS in names:
-        ours = _stage_samples(per_frame[OURS])
+        samples = {n: _stage_samples(per_frame[n]) for n in names}
+        ours = samples[OURS]
         for other in names:
             if other == OURS:
                 continue
-            theirs = _stage_samples(per_frame[other])
+            theirs = samples[other]
             speedups[f"{OURS}_vs_{other}"] = {k: speedup(theirs[k], ours[k]) for k in ours if k != "host_share"}
-    # The backend/precision contenders against ort-custom (their frame) and torch (their temporal head).
-    modes = {}
-    for other in (n for n in names if n in PRECISION_CONTENDERS and OURS in names):
-        theirs = _stage_samples(per_frame[other])
-        modes[other] = {
-            "frame_temporal_vs_ort": speedup(
-                _stage_samples(per_frame[OURS])["frame_temporal"], theirs["frame_temporal"]
-            )
-        }
-        if "torch" in names:
-            modes[other]["head_temporal_vs_torch"] = speedup(
-                _stage_samples(per_frame["torch"])["head_temporal"], theirs["head_temporal"]
-            )
+            if other in PRECISION_CONTENDERS:
+                modes[other] = {"frame_temporal_vs_ort": speedup(ours["frame_temporal"], theirs["frame_temporal"])}
+                if "torch" in samples:
+                    modes[other]["head_temporal_vs_torch"] = speedup(
+                        samples["torch"]["head_temporal"], theirs["head_temporal"]
+                    )
     targets = make_targets(names, speedups, results, model_fps=model is not None, modes=modes)
     return {
         "benchmark": "fps",

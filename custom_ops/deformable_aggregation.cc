@@ -224,6 +224,10 @@ S4D_INLINE void PrefetchRow(const float* row, int64_t C) {
 #endif
 }
 
+// Whether a sample (u, v) lies in the image: the strict open interval (0, 1)^2, written so that
+// NaN fails it.
+S4D_INLINE bool Inside(float u, float v) { return u > 0.0f && u < 1.0f && v > 0.0f && v < 1.0f; }
+
 // out[c] += a0 r0[c] + a1 r1[c] + a2 r2[c] + a3 r3[c] over one group's channels.
 S4D_INLINE void AccumulateCorners(float* __restrict out, const float* __restrict r0, const float* __restrict r1,
                               const float* __restrict r2, const float* __restrict r3, float a0, float a1, float a2,
@@ -263,8 +267,7 @@ S4D_INLINE void ComputeRowBody(void* user_data, size_t row_index) {
     for (int64_t cam = 0; cam < K; ++cam) {
       const float u = loc_row[(p * K + cam) * 2];
       const float v = loc_row[(p * K + cam) * 2 + 1];
-      // Strict open interval; written so that NaN fails it.
-      if (!(u > 0.0f && u < 1.0f && v > 0.0f && v < 1.0f)) continue;
+      if (!Inside(u, v)) continue;
       for (int64_t l = 0; l < L; ++l) {
         const Level& lv = j.levels[cam * L + l];
         const float x = u * lv.Wf - 0.5f;
@@ -391,7 +394,7 @@ uint32_t Morton10(uint32_t x, uint32_t y) {
 
 // The order in which the rows are computed: by batch, then by the camera and the Z-order of the image
 // point of the row's first sample inside an image (rows with none last), ties by index. Anchors that
-// look at the same part of an image then share the caches (1.16x at 900 anchors, 1 thread). Each row
+// look at the same part of an image then share the caches (1.02-1.13x at 900 anchors). Each row
 // is summed on its own, so the order never changes a result. Empty when not worth it (L == 0: every
 // row is zeros) or the rows are too many.
 std::vector<uint32_t> RowOrder(const Problem& pb) {
@@ -405,7 +408,7 @@ std::vector<uint32_t> RowOrder(const Problem& pb) {
     const float* loc_row = pb.loc + r * pb.P * pb.K * 2;
     for (int64_t i = 0; i < pb.P * pb.K; ++i) {
       const float u = loc_row[2 * i], v = loc_row[2 * i + 1];
-      if (!(u > 0.0f && u < 1.0f && v > 0.0f && v < 1.0f)) continue;
+      if (!Inside(u, v)) continue;
       const uint64_t cam = static_cast<uint64_t>(i % pb.K);
       const uint32_t x = static_cast<uint32_t>(u * 1024.0f), y = static_cast<uint32_t>(v * 1024.0f);
       k = (b << 26) | (cam << 20) | Morton10(std::min(x, 1023u), std::min(y, 1023u));

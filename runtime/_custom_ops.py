@@ -83,7 +83,6 @@ _ONNX_TYPES = {
     "uint32": 12,
     "uint64": 13,
 }
-_INPUT_NAMES = ("mc_ms_feat", "spatial_shape", "scale_start_index", "sampling_location", "weights")
 _direct = None
 
 
@@ -112,6 +111,15 @@ def _direct_function():
     return _direct
 
 
+def output_shape(mc_ms_feat, sampling_location) -> tuple[int, ...] | None:
+    """[bs, A, C] of the op's output from mc_ms_feat [bs, F, C] and sampling_location [bs, A, P, K, 2],
+    or None when their ranks or batch sizes do not fit (the kernel then says what is wrong)."""
+    feat, loc = mc_ms_feat.shape, sampling_location.shape
+    if len(feat) == 3 and len(loc) == 5 and feat[0] == loc[0]:
+        return (feat[0], loc[1], feat[2])
+    return None
+
+
 def deformable_aggregation(
     mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights, threads=1, out=None
 ):
@@ -130,17 +138,8 @@ def deformable_aggregation(
     arrays = [
         np.ascontiguousarray(a) for a in (mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights)
     ]
-    for name, a in zip(_INPUT_NAMES, arrays):
-        if a.ndim > 8:
-            raise ValueError(f"DeformableAggregation: input '{name}' must have a rank <= 8, got {a.ndim}")
-    feat, loc = arrays[0], arrays[3]
     if out is None:
-        shape = (
-            (feat.shape[0], loc.shape[1], feat.shape[2])
-            if feat.ndim == 3 and loc.ndim == 5 and feat.shape[0] == loc.shape[0]
-            else (0,)
-        )
-        out = np.empty(shape, np.float32)
+        out = np.empty(output_shape(arrays[0], arrays[3]) or (0,), np.float32)
     elif out.dtype != np.float32 or not out.flags.c_contiguous:
         raise ValueError(
             f"out: expected a C-contiguous float32 array, got {out.dtype} (contiguous: {out.flags.c_contiguous})"

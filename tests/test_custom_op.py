@@ -540,7 +540,7 @@ def test_direct_entry_checks_its_own_arguments():
         _custom_ops.deformable_aggregation(*inputs, out=np.zeros(47, np.float32))
     with pytest.raises(ValueError, match=r"out: expected a C-contiguous float32 array"):
         _custom_ops.deformable_aggregation(*inputs, out=np.zeros(48, np.float64))
-    with pytest.raises(ValueError, match=r"'weights' must have a rank <= 8, got 9"):
+    with pytest.raises(ValueError, match=r"'weights' must have a rank in \[0, 8\] and its dims, got rank 9"):
         _custom_ops.deformable_aggregation(*inputs[:4], inputs[4].reshape(inputs[4].shape + (1, 1, 1)))
     # Null pointers and bad ranks straight through ctypes: refused, never dereferenced.
     import ctypes

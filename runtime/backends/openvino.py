@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime._custom_ops import deformable_aggregation
+from runtime._custom_ops import deformable_aggregation, output_shape
 
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of the CPUs that run bf16 natively
 
@@ -109,8 +109,9 @@ def _custom_op_extension(ov, threads: int):
 
         def evaluate(self, outputs, inputs):
             feat, shape, start, loc, weights = (np.asarray(t.data) for t in inputs)
-            if feat.ndim == 3 and loc.ndim == 5:
-                outputs[0].shape = [feat.shape[0], loc.shape[1], feat.shape[2]]
+            out_shape = output_shape(feat, loc)
+            if out_shape is not None:
+                outputs[0].shape = list(out_shape)
                 out = np.asarray(outputs[0].data)
             else:
                 out = np.empty((0,), np.float32)  # the kernel refuses the shapes, naming them
