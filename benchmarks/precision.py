@@ -199,19 +199,32 @@ def load_modes(fp32_dir: Path, int8_dir: Path, names, threads: int) -> dict:
     }
 
 
-def accuracy(engines: dict, progress=print) -> dict:
-    """Per mode: FPN / head relative errors vs ort-fp32 and the golden parity criteria (set A)."""
+def golden_frame(k: int):
+    """Golden set A frame k: (its arrays, the network input [1, 6, 3, H, W], the runtime.Frame)."""
     import runtime
     from runtime.preprocess import Preprocessor
 
+    with np.load(GOLDEN / "A" / f"frame_{k}.npz") as z:
+        f = {key: z[key] for key in ("img_uint8", "projection_mat", "image_wh", "timestamp", "T_global")}
+    img = Preprocessor(6, tuple(f["img_uint8"].shape[1:3]))(list(f["img_uint8"])).copy()
+    frame = runtime.Frame(
+        images=list(f["img_uint8"]),
+        lidar2img=f["projection_mat"][0].astype(np.float64),
+        timestamp=float(f["timestamp"][0]),
+        lidar2global=f["T_global"],
+    )
+    return f, img, frame
+
+
+def accuracy(engines: dict, progress=print) -> dict:
+    """Per mode: FPN / head relative errors vs ort-fp32 and the golden parity criteria (set A)."""
+    import runtime
+
     frames = []
     for k in range(4):
-        with np.load(GOLDEN / "A" / f"frame_{k}.npz") as z, np.load(GOLDEN / "A" / f"frame_{k}_cudasem.npz") as c:
+        with np.load(GOLDEN / "A" / f"frame_{k}_cudasem.npz") as c:
             frames.append(
-                (
-                    {key: z[key] for key in ("img_uint8", "projection_mat", "image_wh", "timestamp", "T_global")},
-                    {key: c[key] for key in ("res_instance_ids", "res_boxes_3d", "res_scores_3d")},
-                )
+                (*golden_frame(k), {key: c[key] for key in ("res_instance_ids", "res_boxes_3d", "res_scores_3d")})
             )
     ref = engines[REFERENCE]
     out = {}
@@ -220,22 +233,14 @@ def accuracy(engines: dict, progress=print) -> dict:
         head: dict[str, float] = {}
         parity: list[dict] = []
         session = runtime.Session(engine, tracking="official")
-        for k, (f, cuda) in enumerate(frames):
-            img = Preprocessor(6, tuple(f["img_uint8"].shape[1:3]))(list(f["img_uint8"])).copy()
+        for k, (f, img, frame, cuda) in enumerate(frames):
             feat, feat_ref = engine.encode(img), ref.encode(img)
             fpn.append(rel(feat, feat_ref))
             if k == 0:
                 got = engine.head_first(feat, f["projection_mat"], f["image_wh"])
                 want = ref.head_first(feat_ref, f["projection_mat"], f["image_wh"])
                 head = {key: rel(got[key], want[key]) for key in want}
-            r = session.step(
-                runtime.Frame(
-                    images=list(f["img_uint8"]),
-                    lidar2img=f["projection_mat"][0].astype(np.float64),
-                    timestamp=float(f["timestamp"][0]),
-                    lidar2global=f["T_global"],
-                )
-            )
+            r = session.step(frame)
             common, ia, ib = np.intersect1d(r.track_ids, cuda["res_instance_ids"], return_indices=True)
             d = np.abs(r.boxes[ia] - cuda["res_boxes_3d"][ib])
             dyaw = d[:, 6]
@@ -266,16 +271,13 @@ def head_accuracy(model_dir: Path, threads: int, progress=print) -> dict:
     fp32 features and the fp32 bank: relative errors, the share of fp32's top-100 instances (by score)
     kept in the mode's top 100, and for the temporal head the errors of its cached-instance rows alone."""
     import runtime
-    from runtime.preprocess import Preprocessor
 
     ref = runtime.Engine(model_dir, threads=threads, verify=False)
     engine = runtime.Engine(model_dir, threads=threads, verify=False, head_precision="bf16")
     res = {}
     session_ref = runtime.Session(ref, tracking="official")
     for k in range(2):
-        with np.load(GOLDEN / "A" / f"frame_{k}.npz") as z:
-            f = {key: z[key] for key in ("img_uint8", "projection_mat", "image_wh", "timestamp", "T_global")}
-        img = Preprocessor(6, tuple(f["img_uint8"].shape[1:3]))(list(f["img_uint8"])).copy()
+        f, img, frame = golden_frame(k)
         feat = ref.encode(img)
         if k == 0:
             got = engine.head_first(feat, f["projection_mat"], f["image_wh"])
@@ -302,14 +304,7 @@ def head_accuracy(model_dir: Path, threads: int, progress=print) -> dict:
             rows = slice(0, ref.num_temp_instances)
             entry["cached_rows"] = {key: rel(got[key][:, rows], want[key][:, rows]) for key in want}
         res[graph] = entry
-        session_ref.step(
-            runtime.Frame(
-                images=list(f["img_uint8"]),
-                lidar2img=f["projection_mat"][0].astype(np.float64),
-                timestamp=float(f["timestamp"][0]),
-                lidar2global=f["T_global"],
-            )
-        )
+        session_ref.step(frame)
         cached = res[graph].get("cached_rows")
         progress(
             f"[heads] bf16 {graph}: classification {res[graph]['classification']:.3%}, "
