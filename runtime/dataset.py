@@ -448,6 +448,15 @@ class NuScenesDataset:
             )
         return self._sample_data[tok]
 
+    def sensor_records(self, sample_token: str, channel: str) -> tuple[dict, dict, dict]:
+        """The (sample_data, calibrated_sensor, ego_pose) records of one channel of a keyframe, as stored
+        (timestamps in microseconds, rotations as (w, x, y, z) quaternions); DatasetError if absent."""
+        sd = self._sample_data_of(sample_token, channel)
+        pose = self.ego_pose.get(sd["ego_pose_token"])
+        if pose is None:
+            raise DatasetError(f"{self.table_dir / 'ego_pose.json'}: no ego_pose {sd['ego_pose_token']!r} ({channel})")
+        return sd, self._calib(sd), pose
+
     def _calib(self, sd: dict) -> dict:
         return self.calibrated_sensor[sd["calibrated_sensor_token"]]
 

@@ -1,0 +1,637 @@
+"""ROS recordings in: rosbag2 (MCAP or sqlite3) and ROS 1 bags as runtime.Frames, with no ROS install.
+
+    bag_rig = BagRig.from_json("bag_rig.json")
+    with BagReader("drive.mcap", bag_rig, input_size=engine.image_size) as reader:
+        session = runtime.Session(engine, rig=reader.rig)
+        for bf in reader.frames():                         # one BagFrame per anchor-camera message
+            result = session.step(bf.frame)
+    print(reader.stats)                                     # skipped frames, missing cameras, damage
+
+It needs the `bags` extra (rosbags, pure Python), imported when a reader opens. The *bag rig*
+JSON (``runtime/schemas/bag_rig.schema.json``) names, per network camera, its image topic and
+encoding (sensor_msgs/CompressedImage jpeg/png, sensor_msgs/Image bgr8/rgb8/mono8) and its
+CameraInfo topic; the tf frames (fixed, vehicle, model, or a given lidar2ego); the anchor camera
+and the largest stamp difference between cameras; optionally a nav_msgs/Odometry topic in place
+of /tf.
+
+Reading is two passes over the bag. The first reads only the small topics (CameraInfo, /tf_static,
+/tf or odometry) and builds the `Rig` (intrinsics and image size from CameraInfo, extrinsics from
+/tf_static) and the pose history (runtime.tf). The second streams the image topics through the
+frame assembler (runtime.sync, the same one a live source uses) and decodes only the images of
+the frames it hands out, so memory stays bounded on bags larger than RAM. Each camera's ego pose
+is taken at its own image's header stamp, so its lidar2img uses its own pose, as the nuScenes
+reader does; the frame's pose and stamp are the anchor image's. Distorted cameras (plumb_bob,
+equidistant) are undistorted with OpenCV to the pinhole matrix K; the maps are made once per camera.
+
+Errors are one line naming the file, the topic or the frame: a topic the bag lacks (the line lists
+the bag's image topics), an unsupported encoding, a CameraInfo with a zero focal length or an
+image size that disagrees with it, a tf chain that does not connect (both frames named). A frame
+whose pose lies outside the recorded tf range is skipped and counted (``stats.skipped_no_pose``).
+A damaged bag ends the stream early: the frames read so far are kept and ``stats.damaged`` names
+the file.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+from .preprocess import CropPolicy
+from .rig import Camera, Rig, check_rigid, rigid_inverse
+from .schema import check, load_schema, read_json
+from .session import Frame
+from .sync import FrameAssembler, SyncedSet
+from .tf import PoseOutOfRange, TfError, TransformBuffer
+
+BAG_RIG_FORMAT = "sparse4d-edge/bag-rig"
+BAG_RIG_VERSION = 1
+MAX_BAG_RIG_BYTES = 4 << 20
+COMPRESSED = ("jpeg", "png")
+RAW = ("bgr8", "rgb8", "mono8")
+IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
+CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+TF_TYPE = "tf2_msgs/msg/TFMessage"
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+EXTRA_HINT = "pip install 'sparse4d-edge[bags]'"
+
+
+class BagError(ValueError):
+    """A recording that cannot be read as the bag rig says; the message is one line naming the
+    file, the topic or the frame."""
+
+
+def stamp_seconds(stamp_ns: int) -> float:
+    """float64 seconds of an integer-nanosecond stamp, formed as the nuScenes readers form theirs
+    (microseconds x 1e-6) plus the sub-microsecond rest, so a bag written from a nuScenes-layout
+    dataset gives that reader's timestamps bit for bit."""
+    return (stamp_ns // 1000) * 1e-6 + (stamp_ns % 1000) * 1e-9
+
+
+def _ns(stamp) -> int:
+    """Integer nanoseconds of a builtin_interfaces/Time (ROS 1 and 2 alike in rosbags)."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+# -- the bag rig ---------------------------------------------------------------------------------
+
+
+@dataclass
+class BagCamera:
+    """One network camera of a recording: its topics and image encoding."""
+
+    name: str
+    image_topic: str
+    encoding: str
+    camera_info_topic: str
+    frame_id: str | None = None  # its optical tf frame; None: CameraInfo's header.frame_id
+
+
+@dataclass
+class BagRig:
+    """How a recording feeds the network (fields as in bag_rig.schema.json)."""
+
+    cameras: list[BagCamera]
+    anchor_camera: str
+    max_stamp_diff_s: float
+    fixed_frame: str
+    vehicle_frame: str
+    model_frame: str
+    lidar2ego: np.ndarray | None = None
+    tf_topic: str = "/tf"
+    tf_static_topic: str = "/tf_static"
+    odometry_topic: str | None = None
+    policy: CropPolicy = field(default_factory=CropPolicy)
+
+    def __post_init__(self):
+        names = [c.name for c in self.cameras]
+        for i, name in enumerate(names):
+            if name in names[:i]:
+                raise InputError(f"cameras[{i}].name", f"{name!r} is already the name of cameras[{names.index(name)}]")
+        topics = [c.image_topic for c in self.cameras]
+        for i, topic in enumerate(topics):
+            if topic in topics[:i]:
+                raise InputError(f"cameras[{i}].image_topic", f"{topic!r} is already the topic of another camera")
+        if self.anchor_camera not in names:
+            raise InputError("anchor_camera", f"expected one of the cameras {names}, got {self.anchor_camera!r}")
+        if self.lidar2ego is not None:
+            self.lidar2ego = check_rigid("lidar2ego", self.lidar2ego)
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.cameras]
+
+    def to_dict(self) -> dict:
+        d: dict[str, Any] = {
+            "format": BAG_RIG_FORMAT,
+            "version": BAG_RIG_VERSION,
+            "cameras": [
+                {
+                    "name": c.name,
+                    "image_topic": c.image_topic,
+                    "encoding": c.encoding,
+                    "camera_info_topic": c.camera_info_topic,
+                    **({"frame_id": c.frame_id} if c.frame_id else {}),
+                }
+                for c in self.cameras
+            ],
+            "anchor_camera": self.anchor_camera,
+            "max_stamp_diff_s": self.max_stamp_diff_s,
+            "fixed_frame": self.fixed_frame,
+            "vehicle_frame": self.vehicle_frame,
+            "model_frame": self.model_frame,
+            "tf_topic": self.tf_topic,
+            "tf_static_topic": self.tf_static_topic,
+            "crop_policy": {"bot_pct_lim": list(self.policy.bot_pct_lim)},
+        }
+        if self.lidar2ego is not None:
+            d["lidar2ego"] = self.lidar2ego.tolist()
+        if self.odometry_topic:
+            d["odometry_topic"] = self.odometry_topic
+        return d
+
+    def to_json(self, path) -> None:
+        """Write the bag rig JSON to `path` atomically."""
+        import json
+
+        from .atomic import write_text_atomic
+
+        write_text_atomic(path, json.dumps(self.to_dict(), indent=1) + "\n")
+
+    @classmethod
+    def from_dict(cls, d) -> BagRig:
+        """The bag rig of a parsed JSON document; InputError naming the field."""
+        check(d, load_schema("bag_rig"))
+        return cls(
+            cameras=[
+                BagCamera(c["name"], c["image_topic"], c["encoding"], c["camera_info_topic"], c.get("frame_id"))
+                for c in d["cameras"]
+            ],
+            anchor_camera=d["anchor_camera"],
+            max_stamp_diff_s=float(d["max_stamp_diff_s"]),
+            fixed_frame=d["fixed_frame"],
+            vehicle_frame=d["vehicle_frame"],
+            model_frame=d["model_frame"],
+            lidar2ego=None if "lidar2ego" not in d else np.asarray(d["lidar2ego"], dtype=np.float64),
+            tf_topic=d.get("tf_topic", "/tf"),
+            tf_static_topic=d.get("tf_static_topic", "/tf_static"),
+            odometry_topic=d.get("odometry_topic"),
+            policy=CropPolicy(tuple(d.get("crop_policy", {}).get("bot_pct_lim", (0.0, 0.0)))),
+        )
+
+    @classmethod
+    def from_json(cls, path) -> BagRig:
+        """Read and validate a bag rig JSON file; InputError naming the file and the field."""
+        doc = read_json(path, MAX_BAG_RIG_BYTES)
+        try:
+            return cls.from_dict(doc)
+        except InputError as exc:
+            raise exc.within(file=path) from None
+
+
+# -- the reader ----------------------------------------------------------------------------------
+
+
+@dataclass
+class CameraModel:
+    """What CameraInfo says of one camera: K [3, 3], image size (H, W), its tf frame and the
+    undistortion maps (None for a pinhole camera)."""
+
+    intrinsics: np.ndarray
+    image_size: tuple[int, int]
+    frame_id: str
+    distortion_model: str
+    maps: tuple[np.ndarray, np.ndarray] | None = None
+
+
+@dataclass
+class BagFrame:
+    """One frame of a recording.
+
+    index: the anchor message's position (0, 1, ...; skipped frames keep their index);
+    stamp_ns: the anchor image's header stamp; frame: the runtime.Frame (images decoded, undistorted,
+    per-camera lidar2img, poses); camera_stamps_ns: each camera's image stamp (None: missing);
+    compressed: each camera's original bytes when its topic is a CompressedImage (else None).
+    """
+
+    index: int
+    stamp_ns: int
+    frame: Frame
+    camera_stamps_ns: list[int | None]
+    compressed: list[bytes | None]
+
+
+@dataclass
+class BagStats:
+    """What a read met. frames: handed out; skipped_no_pose: stamps (ns) of anchors whose pose lay
+    outside the recorded tf range; undecodable: per camera, images that failed to decode; sync: the
+    assembler's counts (missing cameras, late messages); damaged: 'FILE: reason' when the bag ended
+    in damage; anchors: anchor messages in the bag (its metadata)."""
+
+    anchors: int = 0
+    frames: int = 0
+    skipped_no_pose: list[int] = field(default_factory=list)
+    undecodable: dict[str, int] = field(default_factory=dict)
+    damaged: str | None = None
+    sync: Any = None
+
+    def to_json(self) -> dict:
+        s = self.sync
+        return {
+            "anchors": self.anchors,
+            "frames": self.frames,
+            "skipped_no_pose": len(self.skipped_no_pose),
+            "skipped_no_pose_stamps_ns": self.skipped_no_pose[:100],
+            "undecodable": self.undecodable,
+            "missing_cameras": {} if s is None else dict(s.missing),
+            "late_messages": 0 if s is None else s.late,
+            "dropped": 0 if s is None else s.dropped,
+            "stamp_resets": 0 if s is None else s.stamp_resets,
+            "damaged": self.damaged,
+        }
+
+
+def _import_rosbags():
+    try:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError:
+        raise ImportError(f"reading ROS bags needs the bags extra: {EXTRA_HINT}") from None
+    return AnyReader, Stores, get_typestore
+
+
+def bag_paths(path) -> list[Path]:
+    """The paths rosbags opens for `path`: a rosbag2 folder (metadata.yaml), a single .mcap or .db3
+    file, or a ROS 1 .bag; BagError naming the path for anything else."""
+    p = Path(path)
+    if not p.exists():
+        raise BagError(f"{p}: no such bag")
+    if p.is_dir():
+        if not (p / "metadata.yaml").is_file():
+            raise BagError(f"{p}: a folder without metadata.yaml is not a rosbag2 bag")
+    elif p.suffix not in (".mcap", ".db3", ".bag"):
+        raise BagError(f"{p}: expected a rosbag2 folder, a .mcap or .db3 file, or a ROS 1 .bag, got {p.suffix!r}")
+    return [p]
+
+
+def _field(msg, *names):
+    """The first of the fields `names` the message has (ROS 2 'k' vs ROS 1 'K')."""
+    for n in names:
+        if hasattr(msg, n):
+            return getattr(msg, n)
+    raise AttributeError(names[0])
+
+
+class BagReader:
+    """A recording read as runtime.Frames (see the module docstring). Use as a context manager."""
+
+    def __init__(self, path, bag_rig: BagRig, input_size=(256, 704), undistort_interpolation: int | None = None):
+        self.path = Path(path)
+        self.bag_rig = bag_rig
+        self.input_size = (int(input_size[0]), int(input_size[1]))
+        self.stats = BagStats(undecodable=dict.fromkeys(bag_rig.names, 0))
+        self.tf = TransformBuffer()
+        self.cameras: list[CameraModel] = []
+        self.rig: Rig
+        self.lidar2ego: np.ndarray
+        self._interp = undistort_interpolation
+        self._cam2ego: list[np.ndarray] = []
+        AnyReader, Stores, get_typestore = _import_rosbags()
+        paths = bag_paths(self.path)
+        is_ros1 = paths[0].suffix == ".bag"
+        typestore = get_typestore(Stores.ROS1_NOETIC if is_ros1 else Stores.ROS2_HUMBLE)
+        try:
+            self._reader = AnyReader(paths, default_typestore=typestore)
+            self._reader.open()
+        except Exception as exc:  # noqa: BLE001 - rosbags raises many kinds for a bad file
+            raise BagError(f"{self.path}: not a readable bag ({exc.__class__.__name__}: {str(exc)[:160]})") from None
+        try:
+            self._connections()
+            self._first_pass()
+            self._build_rig()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        reader = getattr(self, "_reader", None)
+        if reader is not None:
+            try:
+                reader.close()
+            except Exception:  # noqa: BLE001 - closing a damaged bag
+                pass
+            self._reader = None
+
+    def __enter__(self) -> BagReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- pass 1: topics, CameraInfo, tf --------------------------------------------------------
+
+    def _connections(self) -> None:
+        by_topic: dict[str, list] = {}
+        for c in self._reader.connections:
+            by_topic.setdefault(c.topic, []).append(c)
+        self._by_topic = by_topic
+        image_topics = sorted(t for t, cs in by_topic.items() if cs[0].msgtype in IMAGE_TYPES)
+        rig = self.bag_rig
+        for i, cam in enumerate(rig.cameras):
+            for key, topic, types in (
+                ("image_topic", cam.image_topic, IMAGE_TYPES),
+                ("camera_info_topic", cam.camera_info_topic, (CAMERA_INFO_TYPE,)),
+            ):
+                if topic not in by_topic:
+                    listed = (
+                        image_topics
+                        if key == "image_topic"
+                        else sorted(t for t, cs in by_topic.items() if cs[0].msgtype == CAMERA_INFO_TYPE)
+                    )
+                    raise BagError(
+                        f"{self.path}: cameras[{i}].{key} {topic!r} ({cam.name}) is not in the bag; its "
+                        f"{'image' if key == 'image_topic' else 'CameraInfo'} topics are {listed}"
+                    )
+                msgtype = by_topic[topic][0].msgtype
+                if msgtype not in types:
+                    raise BagError(
+                        f"{self.path}: topic {topic!r} ({cam.name}) is a {msgtype}, expected {' or '.join(types)}"
+                    )
+            want = "sensor_msgs/msg/CompressedImage" if cam.encoding in COMPRESSED else "sensor_msgs/msg/Image"
+            got = by_topic[cam.image_topic][0].msgtype
+            if got != want:
+                raise BagError(
+                    f"{self.path}: topic {cam.image_topic!r} ({cam.name}) is a {got}, but the bag rig's encoding "
+                    f"{cam.encoding!r} needs a {want}"
+                )
+        if rig.odometry_topic is not None:
+            if rig.odometry_topic not in by_topic:
+                raise BagError(f"{self.path}: odometry_topic {rig.odometry_topic!r} is not in the bag")
+            if by_topic[rig.odometry_topic][0].msgtype != ODOMETRY_TYPE:
+                raise BagError(f"{self.path}: topic {rig.odometry_topic!r} is not a {ODOMETRY_TYPE}")
+        self.stats.anchors = sum(
+            c.msgcount for c in by_topic[rig.cameras[rig.names.index(rig.anchor_camera)].image_topic]
+        )
+
+    def _first_pass(self) -> None:
+        rig = self.bag_rig
+        info_topics = {c.camera_info_topic: i for i, c in enumerate(rig.cameras)}
+        tf_topics = {rig.tf_static_topic: True}
+        if rig.odometry_topic is None:
+            tf_topics[rig.tf_topic] = False
+        wanted = [
+            c for t in (*info_topics, *tf_topics, rig.odometry_topic) if t in self._by_topic for c in self._by_topic[t]
+        ]
+        infos: dict[int, Any] = {}
+        try:
+            for conn, _t, raw in self._reader.messages(connections=wanted):
+                msg = self._reader.deserialize(raw, conn.msgtype)
+                if conn.topic in info_topics:
+                    infos.setdefault(info_topics[conn.topic], msg)  # the first CameraInfo of each camera
+                elif conn.topic in tf_topics:
+                    static = tf_topics[conn.topic]
+                    for ts in msg.transforms:
+                        r, t = ts.transform.rotation, ts.transform.translation
+                        self.tf.add(
+                            ts.header.frame_id.lstrip("/"),
+                            ts.child_frame_id.lstrip("/"),
+                            (r.w, r.x, r.y, r.z),
+                            (t.x, t.y, t.z),
+                            None if static else _ns(ts.header.stamp),
+                        )
+                else:  # odometry: the vehicle frame in the fixed frame
+                    p = msg.pose.pose
+                    self.tf.add(
+                        rig.fixed_frame,
+                        rig.vehicle_frame,
+                        (p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z),
+                        (p.position.x, p.position.y, p.position.z),
+                        _ns(msg.header.stamp),
+                    )
+        except TfError as exc:
+            raise BagError(f"{self.path}: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - a damaged bag: keep what was read
+            self.stats.damaged = f"{self.path}: {exc.__class__.__name__}: {str(exc)[:160]}"
+        for i, cam in enumerate(rig.cameras):
+            if i not in infos:
+                raise BagError(f"{self.path}: no CameraInfo message on {cam.camera_info_topic!r} ({cam.name})")
+            self.cameras.append(self._camera_model(i, infos[i]))
+
+    def _camera_model(self, i: int, info) -> CameraModel:
+        cam = self.bag_rig.cameras[i]
+        where = f"{self.path}: {cam.camera_info_topic} ({cam.name})"
+        k = np.asarray(_field(info, "k", "K"), dtype=np.float64).reshape(3, 3)
+        h, w = int(info.height), int(info.width)
+        if not (np.isfinite(k).all() and k[0, 0] > 0 and k[1, 1] > 0):
+            raise BagError(f"{where}: expected positive focal lengths in K, got fx = {k[0, 0]:g}, fy = {k[1, 1]:g}")
+        if not (0 < h <= 16384 and 0 < w <= 16384):
+            raise BagError(f"{where}: expected an image size in 1..16384, got {h}x{w}")
+        if not (0 <= k[0, 2] <= w and 0 <= k[1, 2] <= h):
+            raise BagError(
+                f"{where}: the principal point ({k[0, 2]:g}, {k[1, 2]:g}) lies outside its {w}x{h} image size"
+            )
+        model = str(info.distortion_model or "")
+        d = np.asarray(_field(info, "d", "D"), dtype=np.float64).ravel()
+        frame_id = cam.frame_id or info.header.frame_id.lstrip("/")
+        if not frame_id:
+            raise BagError(f"{where}: CameraInfo has no header.frame_id; give cameras[{i}].frame_id in the bag rig")
+        maps = None
+        if d.size and np.any(d != 0):
+            import cv2
+
+            if model in ("plumb_bob", "rational_polynomial"):
+                maps = cv2.initUndistortRectifyMap(k, d, None, k, (w, h), cv2.CV_16SC2)
+            elif model == "equidistant":
+                if d.size != 4:
+                    raise BagError(f"{where}: equidistant distortion needs 4 coefficients, got {d.size}")
+                maps = cv2.fisheye.initUndistortRectifyMap(k, d, np.eye(3), k, (w, h), cv2.CV_16SC2)
+            else:
+                raise BagError(
+                    f"{where}: unsupported distortion_model {model!r} with non-zero coefficients "
+                    "(expected plumb_bob, rational_polynomial or equidistant)"
+                )
+        return CameraModel(k, (h, w), frame_id, model, maps)
+
+    def _build_rig(self) -> None:
+        rig = self.bag_rig
+        tf = self.tf
+        try:
+            if rig.lidar2ego is not None:
+                lidar2ego = rig.lidar2ego
+            else:
+                if rig.model_frame not in tf.frames:
+                    raise TfError(
+                        f"model_frame {rig.model_frame!r} is not a tf frame of the bag (frames: {tf.frames[:12]}); "
+                        "give lidar2ego in the bag rig instead"
+                    )
+                lidar2ego = tf.lookup(rig.vehicle_frame, rig.model_frame)
+            cams = []
+            for cam, model in zip(rig.cameras, self.cameras):
+                if model.frame_id not in tf.frames:
+                    raise TfError(
+                        f"camera frame {model.frame_id!r} ({cam.name}) is not in /tf_static (frames: {tf.frames[:12]})"
+                    )
+                cam2ego = tf.lookup(rig.vehicle_frame, model.frame_id)
+                cams.append(Camera.from_ego(cam.name, model.intrinsics, cam2ego, lidar2ego, model.image_size))
+            if rig.fixed_frame not in tf.frames or rig.vehicle_frame not in tf.frames:
+                missing = rig.fixed_frame if rig.fixed_frame not in tf.frames else rig.vehicle_frame
+                source = rig.odometry_topic or rig.tf_topic
+                raise TfError(f"frame {missing!r} has no pose on {source!r} (frames: {tf.frames[:12]})")
+            span = tf.moving_range(rig.fixed_frame, rig.vehicle_frame)
+            tf.lookup(rig.fixed_frame, rig.vehicle_frame, None if span is None else span[0])  # the chain connects
+        except TfError as exc:
+            raise BagError(f"{self.path}: {exc}") from None
+        self._cam2ego = [tf.lookup(rig.vehicle_frame, m.frame_id) for m in self.cameras]
+        self.lidar2ego = lidar2ego
+        self.rig = Rig(cams, input_size=self.input_size, lidar2ego=lidar2ego, policy=rig.policy)
+
+    # -- pass 2: the images ----------------------------------------------------------------------
+
+    def _decode(self, i: int, msg, topic: str) -> np.ndarray | None:
+        import cv2
+
+        cam, model = self.bag_rig.cameras[i], self.cameras[i]
+        where = f"{self.path}: {topic} ({cam.name})"
+        if cam.encoding in COMPRESSED:
+            fmt = str(msg.format).lower()
+            if cam.encoding not in fmt and not (cam.encoding == "jpeg" and "jpg" in fmt):
+                raise BagError(
+                    f"{where}: unsupported encoding: CompressedImage format {msg.format!r}, the bag rig says {cam.encoding!r}"
+                )
+            image = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
+            if image is None:
+                self.stats.undecodable[cam.name] += 1
+                return None
+        else:
+            enc = str(msg.encoding)
+            if enc != cam.encoding:
+                raise BagError(
+                    f"{where}: unsupported encoding {enc!r} (the bag rig says {cam.encoding!r}; supported: {list(RAW)})"
+                )
+            channels = 1 if enc == "mono8" else 3
+            h, w, step = int(msg.height), int(msg.width), int(msg.step)
+            data = np.frombuffer(msg.data, np.uint8)
+            if step < w * channels or data.size < step * h:
+                raise BagError(
+                    f"{where}: Image data of {data.size} bytes does not hold {h}x{w} {enc} rows of step {step}"
+                )
+            image = data[: step * h].reshape(h, step)[:, : w * channels].reshape(h, w, channels)
+            if enc == "rgb8":
+                image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+            elif enc == "mono8":
+                image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+            else:
+                image = np.ascontiguousarray(image)
+        if tuple(image.shape[:2]) != model.image_size:
+            raise BagError(
+                f"{where}: an image of {image.shape[0]}x{image.shape[1]} disagrees with its CameraInfo "
+                f"({model.image_size[0]}x{model.image_size[1]})"
+            )
+        if model.maps is not None:
+            image = cv2.remap(image, model.maps[0], model.maps[1], self._interp or cv2.INTER_LINEAR)
+        return image
+
+    def _frame(self, index: int, synced: SyncedSet, topics: list[str]) -> BagFrame | None:
+        """The BagFrame of a synchronised set, or None when a pose lies outside the tf range."""
+        rig, tf = self.bag_rig, self.tf
+        ta = synced.stamp_ns
+        try:
+            ego2global = tf.lookup(rig.fixed_frame, rig.vehicle_frame, ta)
+            lidar2global = ego2global @ self.lidar2ego
+            poses = [
+                None if m is None else tf.lookup(rig.fixed_frame, rig.vehicle_frame, m.stamp_ns)
+                for m in synced.messages
+            ]
+        except PoseOutOfRange:
+            self.stats.skipped_no_pose.append(ta)
+            return None
+        images: list[np.ndarray | None] = []
+        compressed: list[bytes | None] = []
+        l2i = []
+        for i, (m, pose) in enumerate(zip(synced.messages, poses)):
+            cam = self.rig.cameras[i]
+            k4 = np.eye(4)
+            k4[:3, :3] = cam.intrinsics
+            if m is None or pose is None:
+                images.append(None)
+                compressed.append(None)
+                # a missing camera's projection is never used (its samples are masked): the anchor's pose
+                l2i.append(k4 @ rigid_inverse(self._cam2ego[i]) @ rigid_inverse(ego2global) @ lidar2global)
+                continue
+            msg = m.payload
+            image = self._decode(i, msg, topics[i])
+            images.append(image)
+            compressed.append(
+                bytes(msg.data) if self.bag_rig.cameras[i].encoding in COMPRESSED and image is not None else None
+            )
+            global2cam = rigid_inverse(self._cam2ego[i]) @ rigid_inverse(pose)
+            l2i.append(k4 @ global2cam @ lidar2global)
+        if all(im is None for im in images):
+            return None
+        frame = Frame(
+            images=images,
+            lidar2img=np.stack(l2i),
+            timestamp=stamp_seconds(ta),
+            lidar2global=lidar2global,
+            ego2global=ego2global,
+        )
+        stamps = [None if m is None else m.stamp_ns for m in synced.messages]
+        return BagFrame(index, ta, frame, stamps, compressed)
+
+    def frames(self, max_frames: int | None = None, progress: bool = False) -> Iterator[BagFrame]:
+        """The frames of the bag in anchor order (pass 2). Stops early, keeping what was read, at damage."""
+        rig = self.bag_rig
+        topics = [c.image_topic for c in rig.cameras]
+        topic_camera = {c.image_topic: c.name for c in rig.cameras}
+        sync = FrameAssembler(rig.names, rig.anchor_camera, rig.max_stamp_diff_s, max_queue=1 << 30)
+        self.stats.sync = sync.stats
+        conns = [c for t in topics for c in self._by_topic[t]]
+        bar = _bar(self.stats.anchors, progress)
+        index = 0
+
+        def drain() -> Iterator[BagFrame]:
+            nonlocal index
+            while len(sync):
+                synced = sync.pop(timeout=0)
+                if synced is None:
+                    break
+                bf = self._frame(index, synced, topics)
+                index += 1
+                if bar is not None:
+                    bar.update(1)
+                if bf is not None:
+                    self.stats.frames += 1
+                    yield bf
+
+        try:
+            try:
+                for conn, _t, raw in self._reader.messages(connections=conns):
+                    msg = self._reader.deserialize(raw, conn.msgtype)
+                    sync.push(topic_camera[conn.topic], _ns(msg.header.stamp), msg)
+                    yield from drain()
+                    if max_frames is not None and self.stats.frames >= max_frames:
+                        return
+            except BagError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - a damaged bag: keep what was read
+                self.stats.damaged = f"{self.path}: {exc.__class__.__name__}: {str(exc)[:160]}"
+            sync.close()
+            yield from drain()
+        finally:
+            if bar is not None:
+                bar.close()
+
+
+def _bar(total: int, wanted: bool):
+    if not wanted:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, unit="frame", desc="bag", file=sys.stderr)
