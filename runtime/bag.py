@@ -309,11 +309,19 @@ class BagReader:
             self._reader = AnyReader(paths, default_typestore=typestore)
             self._reader.open()
         except Exception as exc:  # noqa: BLE001 - rosbags raises many kinds for a bad file
-            raise BagError(f"{self.path}: not a readable bag ({exc.__class__.__name__}: {str(exc)[:160]})") from None
+            why = f"{exc.__class__.__name__}: {str(exc)[:160]}"
+            if self.path.suffix != ".mcap":
+                raise BagError(f"{self.path}: not a readable bag ({why})") from None
+            # An MCAP cut short (a recorder that died) has no summary: read its records in file order.
+            self._reader = McapSalvage(self.path, typestore)
+            if not self._reader.connections:
+                raise BagError(f"{self.path}: not a readable bag ({why}; no channel before the damage)") from None
+            self.stats.damaged = f"{self.path}: {why} (read in file order up to the damage)"
         try:
             self._connections()
             self._first_pass()
             self._build_rig()
+            self._check_images()
         except BaseException:
             self.close()
             raise
@@ -416,7 +424,7 @@ class BagReader:
         except TfError as exc:
             raise BagError(f"{self.path}: {exc}") from None
         except Exception as exc:  # noqa: BLE001 - a damaged bag: keep what was read
-            self.stats.damaged = f"{self.path}: {exc.__class__.__name__}: {str(exc)[:160]}"
+            self.stats.damaged = self.stats.damaged or f"{self.path}: {exc.__class__.__name__}: {str(exc)[:160]}"
         for i, cam in enumerate(rig.cameras):
             if i not in infos:
                 raise BagError(f"{self.path}: no CameraInfo message on {cam.camera_info_topic!r} ({cam.name})")
@@ -489,6 +497,19 @@ class BagReader:
         self._cam2ego = [tf.lookup(rig.vehicle_frame, m.frame_id) for m in self.cameras]
         self.lidar2ego = lidar2ego
         self.rig = Rig(cams, input_size=self.input_size, lidar2ego=lidar2ego, policy=rig.policy)
+
+    def _check_images(self) -> None:
+        """Decode the first image of each camera, so that an unsupported encoding or an image size
+        that disagrees with CameraInfo is refused before any frame runs."""
+        for i, cam in enumerate(self.bag_rig.cameras):
+            try:
+                first = next(iter(self._reader.messages(connections=self._by_topic[cam.image_topic])), None)
+            except Exception:  # noqa: BLE001 - damage: pass 2 meets it and keeps what came before
+                continue
+            if first is not None:
+                conn, _t, raw = first
+                self._decode(i, self._reader.deserialize(raw, conn.msgtype), cam.image_topic)
+        self.stats.undecodable = dict.fromkeys(self.bag_rig.names, 0)  # pass 2 counts them
 
     # -- pass 2: the images ----------------------------------------------------------------------
 
@@ -619,12 +640,60 @@ class BagReader:
             except BagError:
                 raise
             except Exception as exc:  # noqa: BLE001 - a damaged bag: keep what was read
-                self.stats.damaged = f"{self.path}: {exc.__class__.__name__}: {str(exc)[:160]}"
+                self.stats.damaged = self.stats.damaged or f"{self.path}: {exc.__class__.__name__}: {str(exc)[:160]}"
             sync.close()
             yield from drain()
         finally:
             if bar is not None:
                 bar.close()
+
+
+@dataclass
+class _Channel:
+    """The part of a rosbags Connection the reader uses."""
+
+    id: int
+    topic: str
+    msgtype: str
+    msgcount: int
+
+
+class McapSalvage:
+    """A damaged MCAP file (no summary, cut short, a bad chunk CRC) read record by record in file
+    order with the `mcap` package, up to the damage; the few AnyReader members BagReader uses.
+    Messages are CDR (rosbag2), deserialised with the ROS 2 typestore."""
+
+    def __init__(self, path: Path, typestore):
+        self.path, self.typestore = path, typestore
+        counts: dict[int, int] = {}
+        channels: dict[int, tuple[str, str]] = {}
+        try:
+            for schema, channel, _message in self._iter():
+                channels.setdefault(channel.id, (channel.topic, schema.name if schema is not None else ""))
+                counts[channel.id] = counts.get(channel.id, 0) + 1
+        except Exception:  # noqa: BLE001 - the damage: what came before it is what there is
+            pass
+        self.connections = [_Channel(i, t, m, counts.get(i, 0)) for i, (t, m) in channels.items()]
+
+    def _iter(self):
+        try:
+            from mcap.reader import NonSeekingReader
+        except ImportError:
+            raise ImportError(f"reading a damaged MCAP needs the mcap package: {EXTRA_HINT}") from None
+        with open(self.path, "rb") as f:
+            yield from NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False)
+
+    def messages(self, connections=()):
+        by_id = {c.id: c for c in connections}
+        for _schema, channel, message in self._iter():
+            if channel.id in by_id:
+                yield by_id[channel.id], message.log_time, message.data
+
+    def deserialize(self, raw, msgtype: str):
+        return self.typestore.deserialize_cdr(raw, msgtype)
+
+    def close(self) -> None:
+        pass
 
 
 def _bar(total: int, wanted: bool):

@@ -24,6 +24,7 @@ import argparse
 import shutil
 import sys
 import tempfile
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -292,6 +293,139 @@ def from_nuscenes(
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return out, bag_rig_path
+
+
+# -- sparse4d-run --bag: a recording through runtime.Session -------------------------------------
+
+TRACKS_FILE = "tracks.jsonl"
+BAG_SUMMARY_FILE = "summary.json"
+TRACK_FORMAT = "sparse4d-edge/track-frame"
+
+
+def _rows(a) -> list:
+    return np.asarray(a, dtype=np.float64).tolist()
+
+
+def track_line(bf, result, camera_names: list[str], counts: dict) -> dict:
+    """One line of tracks.jsonl: the frame's stamp, its boxes in the model, ego and global frames
+    ([N, 10] x, y, z, w, l, h, yaw, vx, vy, vz), labels, scores and track ids, which cameras were
+    present (their image stamps in ns, null when missing) and the running counts of what was dropped."""
+    return {
+        "format": TRACK_FORMAT,
+        "frame": bf.index,
+        "stamp_ns": bf.stamp_ns,
+        "stamp": result.timestamp,
+        "cameras": dict(zip(camera_names, bf.camera_stamps_ns)),
+        "first_frame": bool(result.first_frame),
+        "boxes": _rows(result.boxes),
+        "boxes_ego": None if result.boxes_ego is None else _rows(result.boxes_ego),
+        "boxes_global": _rows(result.boxes_global),
+        "labels": result.names,
+        "label_ids": np.asarray(result.labels, np.int64).tolist(),
+        "scores": _rows(result.scores),
+        "cls_scores": _rows(result.cls_scores),
+        "track_ids": np.asarray(result.track_ids, np.int64).tolist(),
+        "lidar2ego": None if result.lidar2ego is None else _rows(result.lidar2ego),
+        "ego2global": _rows(bf.frame.ego2global),
+        "drops": dict(counts),
+    }
+
+
+@dataclass
+class BagRun:
+    """What run_bag did: frames run, the reader's counts (BagStats.to_json), per-frame seconds
+    (read: reading, decoding, synchronisation, undistortion and poses; step: Session.step), the
+    bank resets from stamps that went backwards, and the boxes written."""
+
+    bag: str
+    frames: int = 0
+    stats: dict = field(default_factory=dict)
+    read_s: list[float] = field(default_factory=list)
+    step_s: list[float] = field(default_factory=list)
+    resets: int = 0
+    boxes: int = 0
+
+    def to_json(self) -> dict:
+        n = self.frames
+        read, step = sum(self.read_s), sum(self.step_s)
+        return {
+            "bag": self.bag,
+            "frames": n,
+            "boxes": self.boxes,
+            "resets": self.resets,
+            **self.stats,
+            "fps_end_to_end": n / (read + step) if n and read + step > 0 else None,
+            "fps_session_step": n / step if n and step > 0 else None,
+            "read_ms_mean": 1000 * read / n if n else None,
+            "step_ms_mean": 1000 * step / n if n else None,
+        }
+
+
+def run_bag(engine, bag_path, bag_rig, out_dir, tracking: str = "paper", on_frame=None, progress=False, viewers=()):
+    """Run one recording through a fresh runtime.Session and write OUT/tracks.jsonl (one line per
+    frame, see track_line) and OUT/summary.json; returns the BagRun.
+
+    bag_rig: a runtime.bag.BagRig; on_frame(i, seconds) after each frame; viewers: objects with
+    add(bag_frame, result, reader) and close() (the viewer extra's recorders). The tracks file
+    appears whole: it is written beside OUT and renamed at the end, also when the bag ends in
+    damage (the frames read before it are kept; the summary names the file). A configuration error
+    (a missing topic, a broken tf chain, ...) raises runtime.bag.BagError before anything is written.
+    """
+    import json
+    import time
+    import warnings
+
+    import runtime
+    from runtime.atomic import write_json_atomic
+    from runtime.bag import BagReader
+
+    out_dir = Path(out_dir)
+    run = BagRun(bag=str(bag_path))
+    with BagReader(bag_path, bag_rig, input_size=engine.image_size) as reader:
+        session = runtime.Session(engine, rig=reader.rig, tracking=tracking)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tmp = out_dir / f".{TRACKS_FILE}.tmp"
+        last_stamp = None
+        frames = reader.frames(progress=progress)
+        with open(tmp, "w") as f:
+            try:
+                while True:
+                    t0 = time.perf_counter()
+                    bf = next(frames, None)
+                    t1 = time.perf_counter()
+                    if bf is None:
+                        break
+                    if last_stamp is not None and bf.stamp_ns <= last_stamp:
+                        run.resets += 1  # the Session resets its bank (and would warn)
+                    last_stamp = bf.stamp_ns
+                    with warnings.catch_warnings():
+                        warnings.filterwarnings("ignore", "timestamp .* is not after", RuntimeWarning)
+                        result = session.step(bf.frame)
+                    t2 = time.perf_counter()
+                    sync = reader.stats.sync
+                    counts = {
+                        "skipped_no_pose": len(reader.stats.skipped_no_pose),
+                        "dropped": sync.dropped,
+                        "missing_cameras": sum(sync.missing.values()),
+                        "resets": run.resets,
+                    }
+                    f.write(json.dumps(track_line(bf, result, reader.bag_rig.names, counts)) + "\n")
+                    for v in viewers:
+                        v.add(bf, result, reader)
+                    run.frames += 1
+                    run.boxes += len(result)
+                    run.read_s.append(t1 - t0)
+                    run.step_s.append(t2 - t1)
+                    if on_frame is not None:
+                        on_frame(run.frames - 1, t2 - t0)
+            except BaseException:
+                f.close()
+                tmp.unlink(missing_ok=True)
+                raise
+        tmp.replace(out_dir / TRACKS_FILE)
+        run.stats = reader.stats.to_json()
+    write_json_atomic(out_dir / BAG_SUMMARY_FILE, run.to_json())
+    return run
 
 
 def _floats(text: str) -> tuple[float, ...]:

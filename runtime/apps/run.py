@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.apps import UsageError
+from runtime.apps import UsageError, first_line
 from runtime.backends import add_backend_arguments
 from runtime.nuscenes_io import (
     FrameDetections,
@@ -195,7 +195,17 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run runtime.Session over the scenes of a nuScenes-layout dataset (one fresh Session per "
         "scene, temporal order) and write the nuScenes detection and tracking submissions.",
     )
-    p.add_argument("--data", required=True, help="dataset root (DIR/<version>/*.json, DIR/samples/...)")
+    p.add_argument("--data", default=None, help="dataset root (DIR/<version>/*.json, DIR/samples/...)")
+    bags = p.add_argument_group("ROS recordings (pip install 'sparse4d-edge[bags]'), in place of --data")
+    bags.add_argument(
+        "--bag",
+        nargs="+",
+        default=None,
+        metavar="PATH",
+        help="rosbag2 folders, .mcap or .db3 files, or ROS 1 .bag files: one bag writes OUT/tracks.jsonl and "
+        "OUT/summary.json, several write OUT/<bag name>/...",
+    )
+    bags.add_argument("--bag-rig", default=None, metavar="JSON", help="the bag rig (topics, tf frames, anchor camera)")
     p.add_argument("--version", default=None, help="table folder, e.g. v1.0-mini (default: the single v1.0-* in DIR)")
     p.add_argument(
         "--split",
@@ -363,9 +373,78 @@ def _run_ray(args) -> int:
     )
 
 
+def _run_bags(args) -> int:
+    """sparse4d-run --bag: each recording through a fresh Session (runtime.apps.bag.run_bag)."""
+    import runtime
+    from runtime.apps.bag import BAG_SUMMARY_FILE, run_bag
+    from runtime.bag import BagRig
+
+    if args.bag_rig is None:
+        raise UsageError("--bag-rig: required with --bag (the bag rig JSON: topics, tf frames, anchor camera)")
+    if args.data is not None:
+        raise UsageError("--data: give either --data (a dataset) or --bag (recordings), not both")
+    if args.ray is not None:
+        raise UsageError("--ray: the Ray path takes datasets (--data); run recordings one process each for now")
+    bag_rig = BagRig.from_json(args.bag_rig)
+    paths = [Path(b) for b in args.bag]
+    names = [p.name.removesuffix(p.suffix) if p.suffix else p.name for p in paths]
+    if len(set(names)) != len(names):
+        raise UsageError(f"--bag: two recordings share a name ({names}); each writes OUT/<name>/")
+    model_dir, out_dir = Path(args.model), Path(args.out)
+    _model_key(model_dir)
+    engine = runtime.Engine(
+        model_dir,
+        threads=args.threads,
+        backend=args.backend,
+        precision=args.precision,
+        head_precision=args.head_precision,
+    )
+    print(f"[{PROG}] engine: {engine.describe()}", flush=True)
+    if engine.num_cams != len(bag_rig.cameras):
+        raise UsageError(
+            f"--bag-rig: the model takes {engine.num_cams} cameras, the bag rig names {len(bag_rig.cameras)} "
+            f"({bag_rig.names})"
+        )
+    runs, damaged = [], []
+    for path, name in zip(paths, names):
+        out = out_dir if len(paths) == 1 else out_dir / name
+        run = run_bag(engine, path, bag_rig, out, tracking=args.tracking, progress=not args.no_bar)
+        info = run.to_json()
+        runs.append(info)
+        fps = info["fps_end_to_end"]
+        print(
+            f"[{PROG}] {path}: {run.frames} frames ({fps or 0:.2f} FPS end to end; reading + decoding "
+            f"{info['read_ms_mean'] or 0:.1f} ms, Session.step {info['step_ms_mean'] or 0:.1f} ms a frame), "
+            f"{run.boxes} boxes -> {out / 'tracks.jsonl'}",
+            file=sys.stderr,
+        )
+        skipped = info["skipped_no_pose"]
+        if skipped or info["resets"] or any(info["missing_cameras"].values()):
+            print(
+                f"[{PROG}] {path}: {skipped} frames skipped (pose outside the recorded tf range), "
+                f"{info['resets']} bank resets (stamps going backwards), missing cameras {info['missing_cameras']}",
+                file=sys.stderr,
+            )
+        if info["damaged"]:
+            damaged.append(info["damaged"])
+            print(
+                f"[{PROG}] error: damaged bag {info['damaged']}; the {run.frames} frames before it are kept",
+                file=sys.stderr,
+            )
+    if len(paths) > 1:
+        write_json_atomic(out_dir / BAG_SUMMARY_FILE, {"bags": runs, "threads": args.threads})
+    return 1 if damaged else 0
+
+
 def _run(args) -> int:
     from runtime.dataset import NuScenesDataset
 
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads: expected a positive int, got {args.threads}")
+    if args.bag is not None:
+        return _run_bags(args)
+    if args.data is None:
+        raise UsageError("--data: required (a nuScenes-layout dataset), or --bag with --bag-rig for recordings")
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads: expected a positive int, got {args.threads}")
     model_dir, out_dir = Path(args.model), Path(args.out)
@@ -473,12 +552,14 @@ def _run(args) -> int:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from runtime.bag import BagError
     from runtime.dataset import DatasetError
+    from runtime.errors import InputError
 
     try:
         return _run(args)
-    except (UsageError, DatasetError, FileNotFoundError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+    except (UsageError, DatasetError, FileNotFoundError, BagError, InputError, ImportError) as exc:
+        print(f"{PROG}: error: {first_line(exc)}", file=sys.stderr)
         return 2
 
 

@@ -1,0 +1,131 @@
+"""runtime.sync.FrameAssembler: the policy (anchor, nearest within the limit, missing cameras),
+the bounded queue that drops the oldest set, silent cameras, stamps going backwards, threads."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from runtime.sync import FrameAssembler
+
+MS = 1_000_000
+
+
+def stamps(synced):
+    return [None if m is None else m.stamp_ns for m in synced.messages]
+
+
+def test_each_anchor_takes_the_nearest_message_within_the_limit():
+    sync = FrameAssembler(["A", "B", "C"], anchor="A", max_skew_s=0.02)
+    for cam, t in [("B", 95), ("A", 100), ("B", 104), ("C", 130), ("B", 125), ("C", 140)]:
+        sync.push(cam, t * MS, f"{cam}{t}")
+    s = sync.pop(timeout=0)
+    # B: 104 is nearer than 95; C: 130 is 30 ms away, over the 20 ms limit -> missing
+    assert s.stamp_ns == 100 * MS and stamps(s) == [100 * MS, 104 * MS, None]
+    assert [m.payload for m in s.messages if m] == ["A100", "B104"]
+    assert sync.stats.missing == {"A": 0, "B": 0, "C": 1}
+    assert sync.pop(timeout=0) is None  # nothing else is complete
+
+
+def test_a_set_waits_until_no_nearer_message_can_come():
+    sync = FrameAssembler(["A", "B"], anchor="A", max_skew_s=0.02)
+    sync.push("A", 100 * MS, None)
+    sync.push("B", 110 * MS, None)  # 10 ms away, but one at 101 ms could still come
+    assert len(sync) == 0 and sync.open_sets == 1
+    sync.push("B", 101 * MS, None)  # stamps going backwards on B: it restarts
+    sync.push("B", 121 * MS, None)  # B is past 100 + 20 ms: the set is complete
+    s = sync.pop(timeout=0)
+    assert stamps(s) == [100 * MS, 101 * MS]
+    assert sync.stats.stamp_resets == 1
+
+
+def test_ties_go_to_the_earlier_message():
+    sync = FrameAssembler(["A", "B"], anchor="A", max_skew_s=0.05)
+    sync.push("B", 90 * MS, None)
+    sync.push("B", 110 * MS, None)
+    sync.push("A", 100 * MS, None)
+    sync.close()
+    assert stamps(sync.pop(timeout=0)) == [100 * MS, 90 * MS]
+
+
+def test_a_silent_camera_does_not_stall_the_stream():
+    sync = FrameAssembler(["A", "B"], anchor="A", max_skew_s=0.02, max_wait_s=0.2, max_queue=10)
+    for k in range(5):
+        sync.push("A", (100 + 100 * k) * MS, k)
+    # B never speaks: each set completes once the stream is 0.2 s past its anchor
+    got = []
+    while (s := sync.pop(timeout=0)) is not None:
+        got.append(s.stamp_ns // MS)
+    assert got == [100, 200, 300]
+    sync.close()
+    while (s := sync.pop(timeout=0)) is not None:
+        got.append(s.stamp_ns // MS)
+    assert got == [100, 200, 300, 400, 500] and sync.stats.missing["B"] == 5
+
+
+def test_a_full_queue_drops_the_oldest_set_and_counts_it():
+    sync = FrameAssembler(["A"], anchor="A", max_skew_s=0.0, max_queue=2)
+    for k in range(6):
+        sync.push("A", k * 100 * MS, k)
+    assert len(sync) == 2 and sync.stats.dropped == 4 and sync.stats.max_queue_seen == 2
+    assert [sync.pop(timeout=0).messages[0].payload for _ in range(2)] == [4, 5]
+
+
+def test_anchor_stamps_going_backwards_complete_the_open_sets_and_restart():
+    sync = FrameAssembler(["A", "B"], anchor="A", max_skew_s=0.02)
+    sync.push("A", 1000 * MS, "old")
+    sync.push("B", 1001 * MS, "old")
+    sync.push("A", 10 * MS, "new")  # a replayed source
+    s = sync.pop(timeout=0)
+    assert s.stamp_ns == 1000 * MS and stamps(s) == [1000 * MS, 1001 * MS]
+    sync.push("B", 11 * MS, "new")
+    sync.close()
+    s = sync.pop(timeout=0)
+    assert stamps(s) == [10 * MS, 11 * MS] and sync.stats.anchor_resets == 1
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="anchor: expected one of the cameras"):
+        FrameAssembler(["A"], anchor="B", max_skew_s=0.01)
+    with pytest.raises(ValueError, match="max_skew_s"):
+        FrameAssembler(["A"], anchor="A", max_skew_s=-1)
+    sync = FrameAssembler(["A"], anchor="A", max_skew_s=0.01)
+    with pytest.raises(ValueError, match="camera: expected one of"):
+        sync.push("Z", 0, None)
+    sync.close()
+    with pytest.raises(ValueError, match="closed"):
+        sync.push("A", 0, None)
+
+
+def test_a_12hz_stream_into_a_slow_consumer_keeps_queue_and_latency_bounded():
+    """A producer thread pushes 3 cameras at 12 Hz in real time; the consumer takes 0.2 s a frame
+    (2.4x slower than the stream). The queue never holds more than max_queue sets, every set the
+    consumer takes is at most about max_queue frame times old, and the drops are counted."""
+    cams, period, work, max_queue = ["A", "B", "C"], 1 / 12, 0.2, 2
+    sync = FrameAssembler(cams, anchor="A", max_skew_s=0.01, max_queue=max_queue)
+    n = 30
+
+    def produce():
+        t0 = time.monotonic()
+        for k in range(n):
+            for i, c in enumerate(cams):
+                sync.push(c, k * round(period * 1e9) + i * MS, k)
+            time.sleep(max(0.0, t0 + (k + 1) * period - time.monotonic()))
+        sync.close()
+
+    producer = threading.Thread(target=produce)
+    producer.start()
+    latencies, taken = [], 0
+    while (s := sync.pop(timeout=5.0)) is not None:
+        latencies.append(time.monotonic() - s.arrived)
+        taken += 1
+        time.sleep(work)
+    producer.join(timeout=10)
+    assert not producer.is_alive()
+    st = sync.stats
+    assert st.max_queue_seen <= max_queue
+    assert st.dropped > 0 and taken + st.dropped == n  # every anchor either ran or was counted as dropped
+    # a set waits for at most the queue ahead of it plus the frame in progress (and one period to complete)
+    assert max(latencies) < (max_queue + 1) * work + period + 0.5, latencies
