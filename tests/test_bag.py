@@ -544,3 +544,79 @@ def test_bag_tools_help_and_writer_refusals(syn, scene, tmp_path, capsys):
     assert not (tmp_path / "y.mcap").exists() and not (tmp_path / "y.bag_rig.json").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
     shutil.rmtree(tmp_path)
+
+
+# -- several bags: here and on Ray -------------------------------------------------------------------
+
+
+def read_tracks(path):
+    return [json.loads(x) for x in Path(path).read_text().splitlines()]
+
+
+def test_several_bags_write_one_folder_each_and_a_rerun_skips_them(bags, reference, tmp_path, capsys):
+    other = shutil.copy(bags["ros1"][0], tmp_path / "other.bag")
+    out = tmp_path / "out"
+    model = runtime.default_model_dir()
+    argv = ["--bag", bags["mcap"][0], other, "--bag-rig", bags["mcap"][1], "--model", model, "--out", out, "--no-bar"]
+    rc, _, err = cli(capsys, *argv)
+    assert rc == 0, err
+    assert sorted(p.name for p in out.iterdir()) == ["other", "run.json", "scene", "summary.json"]
+    ref = reference["paper"].samples
+    for name in ("scene", "other"):
+        got = read_tracks(out / name / "tracks.jsonl")
+        assert [x["track_ids"] for x in got] == [s["track_ids"] for s in ref]
+    assert [b["frames"] for b in json.loads((out / "summary.json").read_text())["bags"]] == [FRAMES, FRAMES]
+    before = (out / "scene" / "tracks.jsonl").stat().st_mtime_ns
+    rc, _, err = cli(capsys, *argv)
+    assert rc == 0 and err.count("done before") == 2
+    assert (out / "scene" / "tracks.jsonl").stat().st_mtime_ns == before
+    # two recordings with one name would write one folder: refused before anything runs
+    rc, _, err = cli(
+        capsys,
+        "--bag",
+        bags["mcap"][0],
+        bags["ros1"][0],
+        "--bag-rig",
+        bags["mcap"][1],
+        "--model",
+        model,
+        "--out",
+        tmp_path / "o3",
+    )
+    assert rc == 2 and "share the name 'scene'" in err and not (tmp_path / "o3").exists()
+
+
+def test_the_ray_path_runs_each_bag_as_one_unit_and_matches_the_single_process_run(syn, scene, bags, tmp_path, capsys):
+    pytest.importorskip("ray", reason="--ray needs the fleet extra (pip install 'sparse4d-edge[fleet]')")
+    second = shutil.copy(bags["ros1"][0], tmp_path / "second.bag")
+    model = runtime.default_model_dir()
+    single = tmp_path / "single"
+    rc, _, err = cli(
+        capsys, "--bag", bags["mcap"][0], "--bag-rig", bags["mcap"][1], "--model", model, "--out", single, "--no-bar"
+    )
+    assert rc == 0, err
+    fleet = tmp_path / "fleet"
+    argv = [
+        "--bag",
+        bags["mcap"][0],
+        second,
+        "--bag-rig",
+        bags["mcap"][1],
+        "--model",
+        model,
+        "--out",
+        fleet,
+        "--no-bar",
+    ]
+    rc, _, err = cli(capsys, *argv, "--ray", "--workers", "2")
+    assert rc == 0, err
+    ref = read_tracks(single / "tracks.jsonl")
+    for name in ("scene", "second"):
+        got = read_tracks(fleet / name / "tracks.jsonl")
+        assert [x["track_ids"] for x in got] == [x["track_ids"] for x in ref]
+        assert [x["boxes"] for x in got] == [x["boxes"] for x in ref]
+        assert json.loads((fleet / name / "summary.json").read_text())["frames"] == FRAMES
+    assert json.loads((fleet / "failures.json").read_text()) == []
+    # a rerun finds both finished and runs nothing
+    rc, out, err = cli(capsys, *argv, "--ray", "--workers", "2")
+    assert rc == 0 and json.loads((fleet / "fleet_summary.json").read_text())["scenes_skipped"] == 2

@@ -361,11 +361,58 @@ class BagRun:
         }
 
 
-def run_bag(engine, bag_path, bag_rig, out_dir, tracking: str = "paper", on_frame=None, progress=False, viewers=()):
+class BagSet:
+    """The recordings of one `sparse4d-run --bag`: their names (file or folder name without the
+    suffix, unique), paths, the bag rig, and where each one's output goes (OUT itself for a single
+    bag, OUT/<name>/ for several). `dataroot` and `version` are what OUT/run.json records."""
+
+    def __init__(self, bag_rig_path, paths, single: bool):
+        from runtime.bag import BagRig, bag_paths
+
+        self.bag_rig_path = Path(bag_rig_path).resolve()
+        self.bag_rig = BagRig.from_json(bag_rig_path)
+        self.dataroot, self.version, self.single = str(self.bag_rig_path), "bag-rig", single
+        self.paths: dict[str, str] = {}
+        for p in paths:
+            path = bag_paths(p)[0].resolve()
+            name = path.name.removesuffix(path.suffix) if path.suffix else path.name
+            if name in self.paths:
+                raise UsageError(
+                    f"--bag: {self.paths[name]} and {path} share the name {name!r}; each writes OUT/{name}/"
+                )
+            self.paths[name] = str(path)
+        self.names = list(self.paths)
+
+    def out_of(self, out_dir, name: str) -> Path:
+        return Path(out_dir) if self.single else Path(out_dir) / name
+
+    def finished(self, out_dir) -> set[str]:
+        """The bags whose tracks.jsonl is in OUT (it appears only when complete)."""
+        return {n for n in self.names if (self.out_of(out_dir, n) / TRACKS_FILE).is_file()}
+
+    def anchors(self, name: str) -> int:
+        """Anchor-camera messages in the bag, from its metadata (the frames to expect)."""
+        from runtime.bag import BagError, _import_rosbags, bag_paths
+
+        AnyReader, _, _ = _import_rosbags()
+        topic = self.bag_rig.cameras[self.bag_rig.names.index(self.bag_rig.anchor_camera)].image_topic
+        try:
+            with AnyReader(bag_paths(self.paths[name])) as reader:
+                return sum(c.msgcount for c in reader.connections if c.topic == topic)
+        except Exception as exc:  # noqa: BLE001 - a damaged bag: its run reports it
+            if isinstance(exc, BagError):
+                raise
+            return 0
+
+
+def run_bag(
+    engine, bag_path, bag_rig, out_dir, tracking: str = "paper", on_frame=None, progress=False, viewers=(), on_open=None
+):
     """Run one recording through a fresh runtime.Session and write OUT/tracks.jsonl (one line per
     frame, see track_line) and OUT/summary.json; returns the BagRun.
 
-    bag_rig: a runtime.bag.BagRig; on_frame(i, seconds) after each frame; viewers: objects with
+    bag_rig: a runtime.bag.BagRig; on_frame(i, seconds) after each frame; on_open(reader) once the bag
+    opened and passed its checks, before anything is written (sparse4d-run writes OUT/run.json there); viewers: objects with
     add(bag_frame, result, reader) and close() (the viewer extra's recorders). The tracks file
     appears whole: it is written beside OUT and renamed at the end, also when the bag ends in
     damage (the frames read before it are kept; the summary names the file). A configuration error
@@ -383,6 +430,8 @@ def run_bag(engine, bag_path, bag_rig, out_dir, tracking: str = "paper", on_fram
     run = BagRun(bag=str(bag_path))
     with BagReader(bag_path, bag_rig, input_size=engine.image_size) as reader:
         session = runtime.Session(engine, rig=reader.rig, tracking=tracking)
+        if on_open is not None:
+            on_open(reader)
         out_dir.mkdir(parents=True, exist_ok=True)
         tmp = out_dir / f".{TRACKS_FILE}.tmp"
         last_stamp = None

@@ -165,6 +165,7 @@ class SceneWorker:
         backend: str = "onnxruntime",
         precision: str | None = None,
         head_precision: str | None = None,
+        bag_rig: dict | None = None,
     ):
         import ray
 
@@ -190,6 +191,17 @@ class SceneWorker:
         except Exception as e:  # noqa: BLE001 - reported to the driver as one line
             self.error = f"model_dir: does not load on node {self.host}: {type(e).__name__}: {first_line(e)}"
             return
+        if bag_rig is not None:  # recordings: each unit of work names its bag
+            from runtime.bag import BagRig
+
+            self.bag_rig: BagRig | None = BagRig.from_dict(bag_rig)
+            if self.engine.num_cams != len(self.bag_rig.cameras):
+                self.error = (
+                    f"--bag-rig: the model takes {self.engine.num_cams} cameras, the bag rig names "
+                    f"{len(self.bag_rig.cameras)}"
+                )
+            return
+        self.bag_rig = None
         try:
             if not Path(dataroot).is_dir():
                 raise FileNotFoundError(f"no such directory {dataroot!r}")
@@ -209,17 +221,30 @@ class SceneWorker:
         """{pid, node, host, error (None when the worker can run scenes)}."""
         return {"pid": self.pid, "node": self.node, "host": self.host, "error": self.error}
 
-    def run(self, scene_name: str) -> dict:
-        """Run one whole scene -> {result (run.SceneResult), busy_s, pid, peak_rss_mb}."""
+    def run(self, unit) -> dict:
+        """Run one whole scene (unit: its name) or recording (unit: (name, bag path)) ->
+        {result (run.SceneResult, or the bag's {tracks, summary}), busy_s, pid, peak_rss_mb}."""
         if self.error is not None:
             raise RuntimeError(self.error)
         t0 = time.perf_counter()
+        scene_name = unit[0] if isinstance(unit, (tuple, list)) else unit
         self.current = (scene_name, 0)
 
         def on_frame(i, _seconds):
             self.current = (scene_name, i + 1)
 
-        result = run_app.run_scene(self.engine, self.dataset, scene_name, tracking=self.tracking, on_frame=on_frame)
+        result: Any
+        if self.bag_rig is not None:
+            from runtime.apps.bag import BAG_SUMMARY_FILE, TRACKS_FILE, run_bag
+
+            with tempfile.TemporaryDirectory(prefix="sparse4d-bag-") as tmp:
+                run_bag(self.engine, unit[1], self.bag_rig, tmp, tracking=self.tracking, on_frame=on_frame)
+                result = {
+                    "tracks": (Path(tmp) / TRACKS_FILE).read_text(),
+                    "summary": json.loads((Path(tmp) / BAG_SUMMARY_FILE).read_text()),
+                }
+        else:
+            result = run_app.run_scene(self.engine, self.dataset, scene_name, tracking=self.tracking, on_frame=on_frame)
         return {"result": result, "busy_s": time.perf_counter() - t0, "pid": self.pid, "peak_rss_mb": _peak_rss_mb()}
 
     def progress(self) -> tuple[str, int] | None:
@@ -442,6 +467,7 @@ def run_on_ray(
     progress: bool = True,
     monitor: Callable[[dict], None] | None = None,
     log=print,
+    bags=None,
 ) -> int:
     """Run the scenes of DATAROOT not yet in OUT over a pool of Ray actors -> exit code (0, 1 or 2).
 
@@ -452,6 +478,8 @@ def run_on_ray(
     is called about every 0.2 s from the driver loop with {slot: {pid, host, scene}} of the busy
     workers (the tests kill workers from it). Writes OUT/scenes/*.json (run.write_scene_result),
     the merged submissions (run.merge_results), OUT/failures.json and OUT/fleet_summary.json.
+    bags: a runtime.apps.bag.BagSet in place of the dataset: each recording is one unit of work and
+    writes OUT/<name>/tracks.jsonl and summary.json (a damaged bag counts as failed, its frames kept).
     """
     try:
         job = FleetJob(
@@ -468,6 +496,7 @@ def run_on_ray(
             workers=workers,
             threads=threads_per_worker,
             max_retries=max_retries,
+            bags=bags,
         )
         return _run(job, only=scenes, progress=progress, monitor=monitor, log=log)
     except UsageError as e:
@@ -492,6 +521,7 @@ class FleetJob:
     workers: int | None
     threads: int  # onnxruntime threads per worker
     max_retries: int
+    bags: Any = None  # a runtime.apps.bag.BagSet: recordings in place of the dataset
 
     def check(self) -> None:
         """UsageError naming the first bad pool setting."""
@@ -515,7 +545,26 @@ class FleetJob:
             self.backend,
             self.precision,
             self.head_precision,
+            None if self.bags is None else self.bags.bag_rig.to_dict(),
         )
+
+    def unit(self, name: str):
+        """What a worker's run() takes for the unit `name`: the scene name, or (name, bag path)."""
+        return name if self.bags is None else (name, self.bags.paths[name])
+
+    def write(self, name: str, result) -> str | None:
+        """Write a finished unit into OUT (atomically); returns the damage of a bag, if any."""
+        if self.bags is None:
+            run_app.write_scene_result(self.out_dir, name, result)
+            return None
+        from runtime.apps.bag import BAG_SUMMARY_FILE, TRACKS_FILE
+        from runtime.atomic import write_text_atomic
+
+        out = self.bags.out_of(self.out_dir, name)
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out / BAG_SUMMARY_FILE, result["summary"])
+        write_text_atomic(out / TRACKS_FILE, result["tracks"])
+        return result["summary"].get("damaged")
 
 
 def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
@@ -528,6 +577,10 @@ def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
     if job.address is not None and job.address != "auto" and not ray.is_initialized():
         _probe(job.address)  # a wrong address fails before anything is read
     files, model_key = model_files(job.model_dir)
+    if job.bags is not None:
+        return _run_bags(
+            ray, job, files, model_key, only=only, progress=progress, monitor=monitor, log=log, t_start=t_start
+        )
     job.dataroot = str(Path(job.dataroot).resolve())
     if job.split is not None and job.split.endswith(".json") and Path(job.split).is_file():
         job.split = str(Path(job.split).resolve())  # a scene-list file: the workers open it too
@@ -584,15 +637,49 @@ def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
     return 1 if failures else 0
 
 
+def _run_bags(ray, job: FleetJob, files, model_key, *, only, progress, monitor, log, t_start) -> int:
+    """The recordings of job.bags over the pool (as _run does for the scenes of a dataset)."""
+    bags = job.bags
+    names = [n for n in bags.names if only is None or n in set(only)]
+    frames_of = {n: bags.anchors(n) for n in names}
+    done_before = run_app.prepare_out(
+        job.out_dir,
+        job.model_dir,
+        bags,
+        job.tracking,
+        names,
+        backend=job.backend,
+        precision=job.precision,
+        head_precision=job.head_precision,
+        finished=bags.finished,
+    )
+    todo = [n for n in names if n not in done_before]
+    summary = FleetSummary(
+        scenes_total=len(names),
+        scenes_skipped=len(names) - len(todo),
+        threads_per_worker=job.threads,
+        address=job.address,
+    )
+    failures: list[dict] = []
+    if todo:
+        started = connect(job.address)
+        try:
+            _pool(ray, job, todo, frames_of, files, model_key, summary, failures, progress, monitor, log, t_start)
+        finally:
+            if started:
+                ray.shutdown()
+    summary.failures = failures
+    summary.wall_s = time.perf_counter() - t_start
+    write_json_atomic(job.out_dir / FAILURES_FILE, failures)
+    write_json_atomic(job.out_dir / SUMMARY_FILE, summary.to_json())
+    for line in summary.lines():
+        log(line)
+    return 1 if failures else 0
+
+
 def _pool(ray, job: FleetJob, todo, frames_of, files, model_key, summary, failures, progress, monitor, log, t_start):
     """Start the actors, feed them scenes until every scene is written or failed."""
-    address, workers, threads, max_retries, out_dir = (
-        job.address,
-        job.workers,
-        job.threads,
-        job.max_retries,
-        job.out_dir,
-    )
+    address, workers, threads, max_retries = job.address, job.workers, job.threads, job.max_retries
     cpus = int(ray.cluster_resources().get("CPU", 0))
     n = workers if workers is not None else max(1, cpus // threads)
     if address is None and n * threads > cpus:
@@ -685,7 +772,7 @@ def _pool(ray, job: FleetJob, todo, frames_of, files, model_key, summary, failur
                 while queue and idle:
                     slot, scene = idle.pop(0), queue.popleft()
                     attempts[scene] += 1
-                    inflight[actors[slot].run.remote(scene)] = (slot, scene, time.perf_counter())
+                    inflight[actors[slot].run.remote(job.unit(scene))] = (slot, scene, time.perf_counter())
                 if not inflight and not starting:
                     for scene in queue:
                         failures.append(
@@ -752,7 +839,15 @@ def _pool(ray, job: FleetJob, todo, frames_of, files, model_key, summary, failur
                         actors[slot], ready_ref = start_actor()
                         starting[ready_ref] = slot
                         continue
-                    run_app.write_scene_result(out_dir, scene, payload["result"])
+                    damage = job.write(scene, payload["result"])
+                    if damage is not None:
+                        failures.append(
+                            {
+                                "scene": scene,
+                                "error": f"damaged bag {damage}; the frames before it are kept",
+                                "attempts": 1,
+                            }
+                        )
                     frames = frames_of[scene]
                     w = stats[slot]
                     w.scenes, w.frames, w.busy_s = w.scenes + 1, w.frames + frames, w.busy_s + payload["busy_s"]

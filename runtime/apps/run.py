@@ -258,8 +258,12 @@ def prepare_out(
     backend: str = "onnxruntime",
     precision: str | None = None,
     head_precision: str | None = None,
+    finished=finished_scenes,
 ) -> set[str]:
     """Make OUT ready for a run of scenes `names` and return the scenes already finished there.
+
+    dataset: the NuScenesDataset, or any source with `dataroot` and `version` (runtime.apps.bag.BagSet);
+    finished(out_dir) -> the names already done (default: finished_scenes).
 
     Removes the temporary files a killed run left (never trusted), and records what makes the
     scene files in OUT/run.json (model manifest sha256, tracking mode, backend, precision and head
@@ -282,7 +286,7 @@ def prepare_out(
     if scenes_dir.is_dir():
         for stale in scenes_dir.glob(".*.tmp*"):
             stale.unlink()
-    done = finished_scenes(out_dir)
+    done = finished(out_dir)
     ours = done & set(names)
     path = out_dir / RUN_FILE
     if path.is_file() and ours:
@@ -349,7 +353,7 @@ class _Progress:
             self.bar.close()
 
 
-def _run_ray(args) -> int:
+def _run_ray(args, bags=None) -> int:
     try:
         from runtime.apps import fleet
     except ImportError as exc:
@@ -358,6 +362,7 @@ def _run_ray(args) -> int:
         args.model,
         args.data,
         args.out,
+        bags=bags,
         version=args.version,
         split=args.split,
         tracking=args.tracking,
@@ -374,24 +379,45 @@ def _run_ray(args) -> int:
 
 
 def _run_bags(args) -> int:
-    """sparse4d-run --bag: each recording through a fresh Session (runtime.apps.bag.run_bag)."""
+    """sparse4d-run --bag: each recording through a fresh Session (runtime.apps.bag.run_bag), here or
+    on a Ray pool (one bag a unit of work). Bags already finished in OUT are skipped, as scenes are."""
     import runtime
-    from runtime.apps.bag import BAG_SUMMARY_FILE, run_bag
-    from runtime.bag import BagRig
+    from runtime.apps.bag import BAG_SUMMARY_FILE, BagSet, run_bag
 
     if args.bag_rig is None:
         raise UsageError("--bag-rig: required with --bag (the bag rig JSON: topics, tf frames, anchor camera)")
     if args.data is not None:
         raise UsageError("--data: give either --data (a dataset) or --bag (recordings), not both")
-    if args.ray is not None:
-        raise UsageError("--ray: the Ray path takes datasets (--data); run recordings one process each for now")
-    bag_rig = BagRig.from_json(args.bag_rig)
-    paths = [Path(b) for b in args.bag]
-    names = [p.name.removesuffix(p.suffix) if p.suffix else p.name for p in paths]
-    if len(set(names)) != len(names):
-        raise UsageError(f"--bag: two recordings share a name ({names}); each writes OUT/<name>/")
     model_dir, out_dir = Path(args.model), Path(args.out)
     _model_key(model_dir)
+    bags = BagSet(args.bag_rig, args.bag, single=len(args.bag) == 1 and args.ray is None)
+
+    def prepare() -> set[str]:
+        return prepare_out(
+            out_dir,
+            model_dir,
+            bags,
+            args.tracking,
+            bags.names,
+            backend=args.backend,
+            precision=args.precision,
+            head_precision=args.head_precision,
+            finished=bags.finished,
+        )
+
+    if args.ray is not None:
+        prepare()
+        return _run_ray(args, bags=bags)
+    done = bags.finished(out_dir)
+    prepared = [bool(done)]
+    if done:
+        prepare()  # refuses other settings over the finished bags
+
+    def on_open(_reader) -> None:  # OUT/run.json once the first bag has passed its checks
+        if not prepared[0]:
+            prepare()
+            prepared[0] = True
+
     engine = runtime.Engine(
         model_dir,
         threads=args.threads,
@@ -400,40 +426,47 @@ def _run_bags(args) -> int:
         head_precision=args.head_precision,
     )
     print(f"[{PROG}] engine: {engine.describe()}", flush=True)
-    if engine.num_cams != len(bag_rig.cameras):
+    if engine.num_cams != len(bags.bag_rig.cameras):
         raise UsageError(
-            f"--bag-rig: the model takes {engine.num_cams} cameras, the bag rig names {len(bag_rig.cameras)} "
-            f"({bag_rig.names})"
+            f"--bag-rig: the model takes {engine.num_cams} cameras, the bag rig names {len(bags.bag_rig.cameras)} "
+            f"({bags.bag_rig.names})"
         )
     runs, damaged = [], []
-    for path, name in zip(paths, names):
-        out = out_dir if len(paths) == 1 else out_dir / name
-        run = run_bag(engine, path, bag_rig, out, tracking=args.tracking, progress=not args.no_bar)
+    for name in bags.names:
+        path, out = bags.paths[name], bags.out_of(out_dir, name)
+        if name in done:
+            print(f"[{PROG}] {path}: done before ({out / 'tracks.jsonl'}), skipped", file=sys.stderr)
+            continue
+        run = run_bag(
+            engine, path, bags.bag_rig, out, tracking=args.tracking, progress=not args.no_bar, on_open=on_open
+        )
         info = run.to_json()
         runs.append(info)
-        fps = info["fps_end_to_end"]
-        print(
-            f"[{PROG}] {path}: {run.frames} frames ({fps or 0:.2f} FPS end to end; reading + decoding "
-            f"{info['read_ms_mean'] or 0:.1f} ms, Session.step {info['step_ms_mean'] or 0:.1f} ms a frame), "
-            f"{run.boxes} boxes -> {out / 'tracks.jsonl'}",
-            file=sys.stderr,
-        )
-        skipped = info["skipped_no_pose"]
-        if skipped or info["resets"] or any(info["missing_cameras"].values()):
-            print(
-                f"[{PROG}] {path}: {skipped} frames skipped (pose outside the recorded tf range), "
-                f"{info['resets']} bank resets (stamps going backwards), missing cameras {info['missing_cameras']}",
-                file=sys.stderr,
-            )
+        for line in bag_lines(info, out):
+            print(f"[{PROG}] {line}", file=sys.stderr)
         if info["damaged"]:
             damaged.append(info["damaged"])
-            print(
-                f"[{PROG}] error: damaged bag {info['damaged']}; the {run.frames} frames before it are kept",
-                file=sys.stderr,
-            )
-    if len(paths) > 1:
+    if not bags.single:
         write_json_atomic(out_dir / BAG_SUMMARY_FILE, {"bags": runs, "threads": args.threads})
     return 1 if damaged else 0
+
+
+def bag_lines(info: dict, out: Path) -> list[str]:
+    """The console lines of one bag's run (its summary.json)."""
+    lines = [
+        f"{info['bag']}: {info['frames']} frames ({info['fps_end_to_end'] or 0:.2f} FPS end to end; reading + "
+        f"decoding {info['read_ms_mean'] or 0:.1f} ms, Session.step {info['step_ms_mean'] or 0:.1f} ms a frame), "
+        f"{info['boxes']} boxes -> {out / 'tracks.jsonl'}"
+    ]
+    missing = {k: v for k, v in info["missing_cameras"].items() if v}
+    if info["skipped_no_pose"] or info["resets"] or missing:
+        lines.append(
+            f"{info['bag']}: {info['skipped_no_pose']} frames skipped (pose outside the recorded tf range), "
+            f"{info['resets']} bank resets (stamps going backwards), frames missing a camera {missing}"
+        )
+    if info["damaged"]:
+        lines.append(f"error: damaged bag {info['damaged']}; the {info['frames']} frames before it are kept")
+    return lines
 
 
 def _run(args) -> int:
