@@ -33,10 +33,12 @@ the file.
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from time import perf_counter
 from typing import Any
 
 import numpy as np
@@ -53,6 +55,7 @@ BAG_RIG_FORMAT = "sparse4d-edge/bag-rig"
 BAG_RIG_VERSION = 1
 MAX_BAG_RIG_BYTES = 4 << 20
 COMPRESSED = ("jpeg", "png")
+REDUCED = {1: "IMREAD_COLOR", 2: "IMREAD_REDUCED_COLOR_2", 4: "IMREAD_REDUCED_COLOR_4", 8: "IMREAD_REDUCED_COLOR_8"}
 RAW = ("bgr8", "rgb8", "mono8")
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
@@ -239,10 +242,15 @@ class BagStats:
     undecodable: dict[str, int] = field(default_factory=dict)
     damaged: str | None = None
     sync: Any = None
+    seconds: dict[str, float] = field(
+        default_factory=lambda: dict.fromkeys(("read", "decode", "undistort", "pose"), 0.0)
+    )
 
     def to_json(self) -> dict:
         s = self.sync
+        n = max(self.frames, 1)
         return {
+            "stage_ms_per_frame": {k: 1000 * v / n for k, v in self.seconds.items()},
             "anchors": self.anchors,
             "frames": self.frames,
             "skipped_no_pose": len(self.skipped_no_pose),
@@ -290,7 +298,23 @@ def _field(msg, *names):
 class BagReader:
     """A recording read as runtime.Frames (see the module docstring). Use as a context manager."""
 
-    def __init__(self, path, bag_rig: BagRig, input_size=(256, 704), undistort_interpolation: int | None = None):
+    def __init__(
+        self,
+        path,
+        bag_rig: BagRig,
+        input_size=(256, 704),
+        undistort_interpolation: int | None = None,
+        decode_reduce: int = 1,
+        decode_threads: int | None = None,
+    ):
+        """decode_threads: the cameras of a frame are decoded (and undistorted) on this many threads
+        (default: the CPUs, at most one per camera). decode_reduce: decode compressed images at 1/1, 1/2, 1/4 or 1/8 of their size (OpenCV's
+        IMREAD_REDUCED_*, JPEG's DCT scaling): the rig's intrinsics and image sizes are scaled to
+        match, as the network input's resize is. Worth it when the network input is much smaller
+        than the camera images (the accuracy cost is measured by benchmarks/bag.py)."""
+        if decode_reduce not in REDUCED:
+            raise ValueError(f"decode_reduce: expected one of {sorted(REDUCED)}, got {decode_reduce!r}")
+        self.reduce = decode_reduce
         self.path = Path(path)
         self.bag_rig = bag_rig
         self.input_size = (int(input_size[0]), int(input_size[1]))
@@ -301,6 +325,8 @@ class BagReader:
         self.lidar2ego: np.ndarray
         self._interp = undistort_interpolation
         self._cam2ego: list[np.ndarray] = []
+        self._decoder: Any = None
+        self.decode_threads = max(1, min(len(bag_rig.cameras), decode_threads or os.cpu_count() or 1))
         AnyReader, Stores, get_typestore = _import_rosbags()
         paths = bag_paths(self.path)
         is_ros1 = paths[0].suffix == ".bag"
@@ -327,6 +353,9 @@ class BagReader:
             raise
 
     def close(self) -> None:
+        if getattr(self, "_decoder", None) is not None:
+            self._decoder.shutdown()
+            self._decoder = None
         reader = getattr(self, "_reader", None)
         if reader is not None:
             try:
@@ -398,10 +427,12 @@ class BagReader:
         infos: dict[int, Any] = {}
         try:
             for conn, _t, raw in self._reader.messages(connections=wanted):
+                if conn.topic in info_topics:  # the first CameraInfo of each camera
+                    if info_topics[conn.topic] not in infos:
+                        infos[info_topics[conn.topic]] = self._reader.deserialize(raw, conn.msgtype)
+                    continue
                 msg = self._reader.deserialize(raw, conn.msgtype)
-                if conn.topic in info_topics:
-                    infos.setdefault(info_topics[conn.topic], msg)  # the first CameraInfo of each camera
-                elif conn.topic in tf_topics:
+                if conn.topic in tf_topics:
                     static = tf_topics[conn.topic]
                     for ts in msg.transforms:
                         r, t = ts.transform.rotation, ts.transform.translation
@@ -445,6 +476,9 @@ class BagReader:
             )
         model = str(info.distortion_model or "")
         d = np.asarray(_field(info, "d", "D"), dtype=np.float64).ravel()
+        if self.reduce != 1 and cam.encoding in COMPRESSED:  # images come decoded at 1/reduce of the size
+            k = np.diag([1.0 / self.reduce, 1.0 / self.reduce, 1.0]) @ k
+            h, w = -(-h // self.reduce), -(-w // self.reduce)
         frame_id = cam.frame_id or info.header.frame_id.lstrip("/")
         if not frame_id:
             raise BagError(f"{where}: CameraInfo has no header.frame_id; give cameras[{i}].frame_id in the bag rig")
@@ -513,7 +547,9 @@ class BagReader:
 
     # -- pass 2: the images ----------------------------------------------------------------------
 
-    def _decode(self, i: int, msg, topic: str) -> np.ndarray | None:
+    def _decode(self, i: int, msg, topic: str) -> tuple[np.ndarray | None, float]:
+        """(BGR image [H, W, 3] or None when the bytes do not decode, seconds spent undistorting).
+        Thread-safe: it changes nothing of the reader."""
         import cv2
 
         cam, model = self.bag_rig.cameras[i], self.cameras[i]
@@ -524,10 +560,9 @@ class BagReader:
                 raise BagError(
                     f"{where}: unsupported encoding: CompressedImage format {msg.format!r}, the bag rig says {cam.encoding!r}"
                 )
-            image = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
+            image = cv2.imdecode(np.frombuffer(msg.data, np.uint8), getattr(cv2, REDUCED[self.reduce]))
             if image is None:
-                self.stats.undecodable[cam.name] += 1
-                return None
+                return None, 0.0
         else:
             enc = str(msg.encoding)
             if enc != cam.encoding:
@@ -553,14 +588,25 @@ class BagReader:
                 f"{where}: an image of {image.shape[0]}x{image.shape[1]} disagrees with its CameraInfo "
                 f"({model.image_size[0]}x{model.image_size[1]})"
             )
-        if model.maps is not None:
-            image = cv2.remap(image, model.maps[0], model.maps[1], self._interp or cv2.INTER_LINEAR)
-        return image
+        if model.maps is None:
+            return image, 0.0
+        clock = perf_counter()
+        image = cv2.remap(image, model.maps[0], model.maps[1], self._interp or cv2.INTER_LINEAR)
+        return image, perf_counter() - clock
+
+    def _pool(self):
+        """The threads that decode a frame's cameras in parallel (cv2 releases the GIL)."""
+        if self._decoder is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._decoder = ThreadPoolExecutor(self.decode_threads, thread_name_prefix="sparse4d-decode")
+        return self._decoder
 
     def _frame(self, index: int, synced: SyncedSet, topics: list[str]) -> BagFrame | None:
         """The BagFrame of a synchronised set, or None when a pose lies outside the tf range."""
         rig, tf = self.bag_rig, self.tf
         ta = synced.stamp_ns
+        clock = perf_counter()
         try:
             ego2global = tf.lookup(rig.fixed_frame, rig.vehicle_frame, ta)
             lidar2global = ego2global @ self.lidar2ego
@@ -571,27 +617,29 @@ class BagReader:
         except PoseOutOfRange:
             self.stats.skipped_no_pose.append(ta)
             return None
-        images: list[np.ndarray | None] = []
-        compressed: list[bytes | None] = []
         l2i = []
         for i, (m, pose) in enumerate(zip(synced.messages, poses)):
-            cam = self.rig.cameras[i]
             k4 = np.eye(4)
-            k4[:3, :3] = cam.intrinsics
-            if m is None or pose is None:
-                images.append(None)
-                compressed.append(None)
-                # a missing camera's projection is never used (its samples are masked): the anchor's pose
-                l2i.append(k4 @ rigid_inverse(self._cam2ego[i]) @ rigid_inverse(ego2global) @ lidar2global)
-                continue
-            msg = m.payload
-            image = self._decode(i, msg, topics[i])
-            images.append(image)
-            compressed.append(
-                bytes(msg.data) if self.bag_rig.cameras[i].encoding in COMPRESSED and image is not None else None
-            )
-            global2cam = rigid_inverse(self._cam2ego[i]) @ rigid_inverse(pose)
-            l2i.append(k4 @ global2cam @ lidar2global)
+            k4[:3, :3] = self.rig.cameras[i].intrinsics
+            # a missing camera's projection is never used (its samples are masked): the anchor's pose
+            cam_pose = ego2global if m is None or pose is None else pose
+            l2i.append(k4 @ rigid_inverse(self._cam2ego[i]) @ rigid_inverse(cam_pose) @ lidar2global)
+        pose_s = perf_counter() - clock
+        clock = perf_counter()
+        todo = [i for i, (m, pose) in enumerate(zip(synced.messages, poses)) if m is not None and pose is not None]
+        decoded = list(self._pool().map(lambda i: self._decode(i, synced.messages[i].payload, topics[i]), todo))  # type: ignore[union-attr]
+        images: list[np.ndarray | None] = [None] * len(poses)
+        compressed: list[bytes | None] = [None] * len(poses)
+        undistort_s = 0.0
+        for i, (image, seconds) in zip(todo, decoded):
+            images[i], undistort_s = image, undistort_s + seconds
+            if image is None:
+                self.stats.undecodable[rig.cameras[i].name] += 1
+            elif rig.cameras[i].encoding in COMPRESSED:
+                compressed[i] = bytes(synced.messages[i].payload.data)  # type: ignore[union-attr]
+        self.stats.seconds["pose"] += pose_s
+        self.stats.seconds["decode"] += perf_counter() - clock  # wall time, cameras in parallel, undistortion included
+        self.stats.seconds["undistort"] += undistort_s  # of which remap, summed over the cameras (thread time)
         if all(im is None for im in images):
             return None
         frame = Frame(
@@ -631,10 +679,13 @@ class BagReader:
 
         try:
             try:
+                clock = perf_counter()
                 for conn, _t, raw in self._reader.messages(connections=conns):
                     msg = self._reader.deserialize(raw, conn.msgtype)
                     sync.push(topic_camera[conn.topic], _ns(msg.header.stamp), msg)
+                    self.stats.seconds["read"] += perf_counter() - clock
                     yield from drain()
+                    clock = perf_counter()
                     if max_frames is not None and self.stats.frames >= max_frames:
                         return
             except BagError:

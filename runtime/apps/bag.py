@@ -366,9 +366,10 @@ class BagSet:
     suffix, unique), paths, the bag rig, and where each one's output goes (OUT itself for a single
     bag, OUT/<name>/ for several). `dataroot` and `version` are what OUT/run.json records."""
 
-    def __init__(self, bag_rig_path, paths, single: bool):
+    def __init__(self, bag_rig_path, paths, single: bool, decode_reduce: int = 1):
         from runtime.bag import BagRig, bag_paths
 
+        self.decode_reduce = decode_reduce
         self.bag_rig_path = Path(bag_rig_path).resolve()
         self.bag_rig = BagRig.from_json(bag_rig_path)
         self.dataroot, self.version, self.single = str(self.bag_rig_path), "bag-rig", single
@@ -406,7 +407,16 @@ class BagSet:
 
 
 def run_bag(
-    engine, bag_path, bag_rig, out_dir, tracking: str = "paper", on_frame=None, progress=False, viewers=(), on_open=None
+    engine,
+    bag_path,
+    bag_rig,
+    out_dir,
+    tracking: str = "paper",
+    on_frame=None,
+    progress=False,
+    viewers=(),
+    on_open=None,
+    decode_reduce: int = 1,
 ):
     """Run one recording through a fresh runtime.Session and write OUT/tracks.jsonl (one line per
     frame, see track_line) and OUT/summary.json; returns the BagRun.
@@ -428,7 +438,7 @@ def run_bag(
 
     out_dir = Path(out_dir)
     run = BagRun(bag=str(bag_path))
-    with BagReader(bag_path, bag_rig, input_size=engine.image_size) as reader:
+    with BagReader(bag_path, bag_rig, input_size=engine.image_size, decode_reduce=decode_reduce) as reader:
         session = runtime.Session(engine, rig=reader.rig, tracking=tracking)
         if on_open is not None:
             on_open(reader)

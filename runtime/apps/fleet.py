@@ -222,7 +222,7 @@ class SceneWorker:
         return {"pid": self.pid, "node": self.node, "host": self.host, "error": self.error}
 
     def run(self, unit) -> dict:
-        """Run one whole scene (unit: its name) or recording (unit: (name, bag path)) ->
+        """Run one whole scene (unit: its name) or recording (unit: (name, bag path, decode_reduce)) ->
         {result (run.SceneResult, or the bag's {tracks, summary}), busy_s, pid, peak_rss_mb}."""
         if self.error is not None:
             raise RuntimeError(self.error)
@@ -238,7 +238,15 @@ class SceneWorker:
             from runtime.apps.bag import BAG_SUMMARY_FILE, TRACKS_FILE, run_bag
 
             with tempfile.TemporaryDirectory(prefix="sparse4d-bag-") as tmp:
-                run_bag(self.engine, unit[1], self.bag_rig, tmp, tracking=self.tracking, on_frame=on_frame)
+                run_bag(
+                    self.engine,
+                    unit[1],
+                    self.bag_rig,
+                    tmp,
+                    tracking=self.tracking,
+                    on_frame=on_frame,
+                    decode_reduce=unit[2],
+                )
                 result = {
                     "tracks": (Path(tmp) / TRACKS_FILE).read_text(),
                     "summary": json.loads((Path(tmp) / BAG_SUMMARY_FILE).read_text()),
@@ -549,8 +557,8 @@ class FleetJob:
         )
 
     def unit(self, name: str):
-        """What a worker's run() takes for the unit `name`: the scene name, or (name, bag path)."""
-        return name if self.bags is None else (name, self.bags.paths[name])
+        """What a worker's run() takes for the unit `name`: the scene name, or (name, bag path, decode_reduce)."""
+        return name if self.bags is None else (name, self.bags.paths[name], self.bags.decode_reduce)
 
     def write(self, name: str, result) -> str | None:
         """Write a finished unit into OUT (atomically); returns the damage of a bag, if any."""

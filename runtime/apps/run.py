@@ -206,6 +206,13 @@ def build_parser() -> argparse.ArgumentParser:
         "OUT/summary.json, several write OUT/<bag name>/...",
     )
     bags.add_argument("--bag-rig", default=None, metavar="JSON", help="the bag rig (topics, tf frames, anchor camera)")
+    bags.add_argument(
+        "--decode-reduce",
+        type=int,
+        choices=(1, 2, 4, 8),
+        default=1,
+        help="decode JPEG/PNG images at 1/N of their size (OpenCV IMREAD_REDUCED_*); the rig is scaled to match",
+    )
     p.add_argument("--version", default=None, help="table folder, e.g. v1.0-mini (default: the single v1.0-* in DIR)")
     p.add_argument(
         "--split",
@@ -390,7 +397,9 @@ def _run_bags(args) -> int:
         raise UsageError("--data: give either --data (a dataset) or --bag (recordings), not both")
     model_dir, out_dir = Path(args.model), Path(args.out)
     _model_key(model_dir)
-    bags = BagSet(args.bag_rig, args.bag, single=len(args.bag) == 1 and args.ray is None)
+    bags = BagSet(
+        args.bag_rig, args.bag, single=len(args.bag) == 1 and args.ray is None, decode_reduce=args.decode_reduce
+    )
 
     def prepare() -> set[str]:
         return prepare_out(

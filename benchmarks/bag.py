@@ -1,0 +1,209 @@
+"""The bag path against the dataset path, side by side in one process (a benchmark, never a test).
+
+    python -m benchmarks.bag --model default --threads 2 --frames 20 --repeats 3 [--json OUT.json]
+
+On one scene (a synthetic one written here at the default's training size, 900x1600, unless --data
+and --scene name another), each repeat runs, interleaved, with a fresh Session each:
+- dataset: runtime.dataset keyframes, cv2.imread of each JPEG, then Session.step;
+- bag: the same scene as an MCAP (sparse4d-bag from-nuscenes), runtime.bag.BagReader (read,
+  deserialise, synchronise, decode, poses), then Session.step;
+- bag-reduce-N: the same with JPEGs decoded at 1/N (IMREAD_REDUCED_COLOR_N), N the largest power
+  of two that keeps the images at least as large as the network input;
+- bag-distorted: raw sensor_msgs/Image bgr8 with a plumb_bob distortion, undistorted by the reader.
+It reports per contender the median input cost (everything before Session.step) and Session.step
+per frame, the bag reader's own stages, the input cost as a share of the shipped default's frame
+(the target: decoding, synchronisation and undistortion <= 10% of it), and, for the reduced decode,
+its agreement with the full decode (confident detections matched within 0.5 m, same class).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks import CpuMeter, contention_note, environment, ms, table
+
+DISTORTION = (-0.12, 0.03, 0.0, 0.0, 0.0)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.bag", description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", default="default", help="model folder, or 'default' (the shipped model)")
+    p.add_argument("--data", default=None, help="a nuScenes-layout dataset (default: a synthetic scene made here)")
+    p.add_argument("--scene", default=None, help="scene of --data")
+    p.add_argument("--frames", type=int, default=20, help="keyframes of the synthetic scene")
+    p.add_argument("--image-size", default="900x1600", help="HxW of the synthetic scene's images")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    p.add_argument("--repeats", type=int, default=3, help="passes over the scene per contender (interleaved)")
+    p.add_argument("--no-distorted", action="store_true", help="leave out the raw-image undistortion contender")
+    p.add_argument("--json", default=None, help="write the results here")
+    return p
+
+
+def _pass_dataset(engine, dataset, scene):
+    import runtime
+
+    rig = dataset.rig(scene, input_size=tuple(engine.image_size))
+    session = runtime.Session(engine, rig=rig, tracking="official")
+    load, step, results = [], [], []
+    for kf in dataset.keyframes(scene):
+        t0 = time.perf_counter()
+        frame = kf.frame()
+        t1 = time.perf_counter()
+        results.append(session.step(frame))
+        load.append(t1 - t0)
+        step.append(time.perf_counter() - t1)
+    return load, step, results, None
+
+
+def _pass_bag(engine, bag, bag_rig, reduce=1):
+    import runtime
+    from runtime.bag import BagReader
+
+    load, step, results = [], [], []
+    t_open = time.perf_counter()
+    with BagReader(bag, bag_rig, input_size=engine.image_size, decode_reduce=reduce) as reader:
+        open_s = time.perf_counter() - t_open  # pass 1: CameraInfo, tf, the first images
+        session = runtime.Session(engine, rig=reader.rig, tracking="official")
+        frames = reader.frames()
+        while True:
+            t0 = time.perf_counter()
+            bf = next(frames, None)
+            t1 = time.perf_counter()
+            if bf is None:
+                break
+            results.append(session.step(bf.frame))
+            load.append(t1 - t0)
+            step.append(time.perf_counter() - t1)
+    stages = {k: 1000 * v / max(len(load), 1) for k, v in reader.stats.seconds.items()}
+    stages["open (pass 1, per frame)"] = 1000 * open_s / max(len(load), 1)
+    return load, step, results, stages
+
+
+def agreement(full, reduced, min_score=0.3, radius=0.5) -> dict:
+    """Confident detections (score >= min_score) of `full` with a same-class detection of `reduced`
+    within `radius` m, and the median |score difference| of those pairs."""
+    matched, total, dscore = 0, 0, []
+    for a, b in zip(full, reduced):
+        for box, label, score in zip(a.boxes, a.labels, a.scores):
+            if score < min_score:
+                continue
+            total += 1
+            same = np.flatnonzero(b.labels == label)
+            if same.size:
+                d = np.linalg.norm(b.boxes[same, :3] - box[:3], axis=1)
+                if d.min() < radius:
+                    matched += 1
+                    dscore.append(abs(float(b.scores[same[d.argmin()]]) - float(score)))
+    return {
+        "confident": total,
+        "matched": matched,
+        "share": matched / total if total else None,
+        "median_score_diff": float(np.median(dscore)) if dscore else None,
+    }
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    import runtime
+    from runtime.apps.bag import from_nuscenes
+    from runtime.bag import REDUCED, BagRig
+    from runtime.dataset import NuScenesDataset
+
+    model = runtime.default_model_dir() if args.model == "default" else Path(args.model)
+    engine = runtime.Engine(model, threads=args.threads)
+    work = Path(tempfile.mkdtemp(prefix="sparse4d-bag-bench-"))
+    try:
+        if args.data is None:
+            from runtime.sim.dataset import write_dataset
+
+            h, w = (int(v) for v in args.image_size.lower().split("x"))
+            print(f"[bag-bench] writing a synthetic scene: {args.frames} frames, {h}x{w}", file=sys.stderr)
+            write_dataset(work / "syn", 1, args.frames, seed=7, val_scenes=0, image_size=(h, w), progress=False)
+            data = work / "syn"
+        else:
+            data = Path(args.data)
+        dataset = NuScenesDataset(data)
+        scene = args.scene or dataset.scenes[0].name
+        bag, rig_path = from_nuscenes(data, scene, work / "scene.mcap")
+        bag_rig = BagRig.from_json(rig_path)
+        cam = dataset.rig(scene).cameras[0]
+        reduce = max(
+            r
+            for r in REDUCED
+            if -(-cam.image_size[0] // r) >= engine.image_size[0] and -(-cam.image_size[1] // r) >= engine.image_size[1]
+        )
+        contenders = {
+            "dataset": lambda: _pass_dataset(engine, dataset, scene),
+            "bag": lambda: _pass_bag(engine, bag, bag_rig),
+        }
+        if reduce > 1:
+            contenders[f"bag-reduce-{reduce}"] = lambda: _pass_bag(engine, bag, bag_rig, reduce)
+        if not args.no_distorted:
+            raw, raw_rig = from_nuscenes(data, scene, work / "raw.mcap", raw=True, distort=DISTORTION)
+            raw_bag_rig = BagRig.from_json(raw_rig)
+            contenders["bag-distorted"] = lambda: _pass_bag(engine, raw, raw_bag_rig)
+        samples: dict[str, dict[str, list]] = {k: {"load": [], "step": [], "stages": []} for k in contenders}
+        last = {}
+        meter = CpuMeter()
+        for rep in range(args.repeats):
+            for name, fn in contenders.items():
+                load, step, results, stages = fn()
+                samples[name]["load"] += load
+                samples[name]["step"] += step
+                if stages is not None:
+                    samples[name]["stages"].append(stages)
+                last[name] = results
+            print(f"[bag-bench] repeat {rep + 1}/{args.repeats} done", file=sys.stderr)
+        load_meter = meter.stop()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+    frame_ms = 1000 * float(np.median(samples["dataset"]["step"]))  # the shipped default's frame (Session.step)
+    rows: list[list] = []
+    report: dict[str, Any] = {"environment": environment(args.threads), "contenders": {}, "frame_ms": frame_ms}
+    for name, s in samples.items():
+        load_ms, step_ms = 1000 * float(np.median(s["load"])), 1000 * float(np.median(s["step"]))
+        stages = {k: float(np.median([st[k] for st in s["stages"]])) for k in s["stages"][0]} if s["stages"] else {}
+        report["contenders"][name] = {
+            "input_ms": load_ms,
+            "step_ms": step_ms,
+            "input_share_of_frame": load_ms / frame_ms,
+            "fps_end_to_end": 1000 / (load_ms + step_ms),
+            "stages_ms": stages,
+        }
+        rows.append(
+            [name, ms(load_ms), ms(step_ms), f"{100 * load_ms / frame_ms:.1f}%", f"{1000 / (load_ms + step_ms):.2f}"]
+        )
+    print(table(["contender", "input ms", "Session.step ms", "input / frame", "FPS end to end"], rows))
+    for name, c in report["contenders"].items():
+        if c["stages_ms"]:
+            print(f"  {name}: " + ", ".join(f"{k} {v:.2f} ms" for k, v in c["stages_ms"].items()))
+    if reduce > 1:
+        agree = agreement(last["bag"], last[f"bag-reduce-{reduce}"])
+        report["reduce_agreement"] = {"reduce": reduce, **agree}
+        print(
+            f"  decode at 1/{reduce}: {agree['matched']}/{agree['confident']} confident detections (score >= 0.3) "
+            f"of the full decode matched within 0.5 m, median |score diff| {agree['median_score_diff']}"
+        )
+    bag_share = report["contenders"]["bag"]["input_share_of_frame"]
+    print(
+        f"  [{'PASS' if bag_share <= 0.10 else 'MISS'}] bag input cost {100 * bag_share:.1f}% of the frame (target <= 10%)"
+    )
+    print(f"  {contention_note(load_meter, 'the run')}")
+    print(f"  CPU: {report['environment']['cpu_model']}, {args.threads} threads")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
