@@ -47,6 +47,9 @@ included, and the config and input size are its manifest's. The torch contender 
 same config with deterministic weights (the folder holds no torch weights; speed does not
 depend on the values). ort-gridsample and ort-fused need their own export and are not offered there. One
 more target applies: >= 5 FPS end to end on the temporal frames (issue 9's for the default).
+Only the torch contender and the exports import torch: on a runtime-only install,
+`sparse4d-fps --model DIR|default --contenders ort-custom` runs, and the rest end in one line that
+names the export extra.
 
 Speedups are the median over frames of the paired ratio t_other / t_ort-custom. Targets:
 temporal head ort-custom vs torch >= 3x, whole frame ort-custom vs torch >= 1.5x, host
@@ -87,7 +90,7 @@ from benchmarks import (
     table,
     times,
 )
-from runtime.apps import parse_size
+from runtime.apps import add_version_argument, missing_extra, model_folder, parse_size
 from runtime.backends import MODES, recorded_mode
 from runtime.engine import read_manifest
 
@@ -194,6 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="OUT.png", help="draw the stage breakdown (OpenCV)")
     p.add_argument("--dfa", action="store_true", help="also run the DeformableAggregation micro-benchmark")
     dfa.add_arguments(p, prefix="dfa-")
+    add_version_argument(p)
     return p
 
 
@@ -270,24 +274,30 @@ def make_frames(rig, num_frames: int, seed: int, progress=print):
 
 def model_config(model: str):
     """(model folder, its manifest, its Sparse4DConfig) of --model DIR|default; ValueError when it is no
-    model folder."""
-    import export
-    from runtime import default_model_dir
+    model folder. Reads no torch."""
+    from export.config import Sparse4DConfig
     from runtime.errors import InputError
 
-    if model == "default":
-        model_dir = default_model_dir()
-        if model_dir is None:
-            raise ValueError("--model default: this install ships no default model (runtime/models/default)")
-    else:
-        model_dir = Path(model)
+    model_dir = model_folder(model)  # UsageError (a ValueError) for `default` in an install without one
     try:
         manifest = read_manifest(model_dir)
     except (InputError, OSError, ValueError) as exc:
         raise ValueError(f"--model: {exc}") from None
     if "config" not in manifest:
         raise ValueError(f"--model: {model_dir}/manifest.json records no model config")
-    return model_dir, manifest, export.Sparse4DConfig.from_dict({**manifest["config"], "deformable_impl": "custom"})
+    return model_dir, manifest, Sparse4DConfig.from_dict({**manifest["config"], "deformable_impl": "custom"})
+
+
+def import_torch(what: str):
+    """The torch module; without it, ValueError with the one line naming the export extra (exit 2)."""
+    try:
+        import torch
+    except ModuleNotFoundError as exc:
+        line = missing_extra(exc, "export", what)
+        if line is None:
+            raise
+        raise ValueError(f"{line}; without torch, --model DIR|default --contenders ort-custom runs") from None
+    return torch
 
 
 def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
@@ -339,10 +349,9 @@ def run(
     progress=print,
 ) -> dict:
     """The benchmark; returns the JSON-ready results. `model`: a model folder or "default" (see
-    the module docstring); None times the official config with untrained weights."""
-    import torch
-
-    import export
+    the module docstring); None times the official config with untrained weights. Torch is imported
+    only for the torch contender and for exports (so `--model DIR --contenders ort-custom` needs none)."""
+    from export.config import Sparse4DConfig
     from runtime import Session
     from runtime.rig import nuscenes_default_rig
 
@@ -379,14 +388,16 @@ def run(
             )
         exports = {"custom": {"dir": str(model_dir), "cached": True, "key": "--model"}}
     else:
-        cfg = export.Sparse4DConfig(
+        cfg = Sparse4DConfig(
             image_size=tuple(image_size or (256, 704)), num_cams=6, deformable_impl="custom", strict_border=True
         )
         contenders = CONTENDERS if contenders is None else contenders
+        import_torch("exporting the benchmark's untrained models")
         variants = list(dict.fromkeys(EXPORT_OF[n] for n in ALL_CONTENDERS if n in contenders and n in EXPORT_OF))
         exports = ensure_exports(cfg, seed, variants, cache, progress) if variants else {}
     names = [n for n in ALL_CONTENDERS if n in contenders]
-    torch.set_num_threads(threads)
+    if "torch" in names:
+        import_torch("the torch contender").set_num_threads(threads)
 
     rig = nuscenes_default_rig(input_size=cfg.image_size)
     sequence, source = make_frames(rig, warmup + frames, seed, progress)
@@ -784,6 +795,12 @@ def main(argv=None) -> int:
             )
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"sparse4d-fps: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:  # --dfa's torch contenders
+        line = missing_extra(exc, "export", "this benchmark")
+        if line is None:
+            raise
+        print(f"sparse4d-fps: error: {line}", file=sys.stderr)
         return 2
     print()
     print(report(res), flush=True)

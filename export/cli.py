@@ -7,7 +7,7 @@ import os
 import sys
 import time
 
-from runtime.apps import parse_size
+from runtime.apps import add_version_argument, missing_extra, parse_size
 
 from .config import ATTENTION_IMPLS, DEFORMABLE_IMPLS
 
@@ -102,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--non-strict", action="store_true", help="load a checkpoint with missing/unexpected keys (reported)"
     )
+    add_version_argument(p)
     return p
 
 
@@ -168,7 +169,8 @@ def main(argv=None) -> int:
         )
         if not args.no_verify:
             diffs = verify_export(model, args.out, progress=lambda m: print(m, flush=True))
-            failures = record_verification(args.out, diffs, tolerance)
+            verification = record_verification(args.out, diffs, tolerance)
+            failures = verification.failures
             if failures:
                 print(
                     f"sparse4d-export: error: verify failed (onnxruntime vs torch eager): {failures[0]}"
@@ -177,6 +179,7 @@ def main(argv=None) -> int:
                     file=sys.stderr,
                 )
                 return 1
+            print(verification.verdict(), flush=True)
         if args.precision != "fp32":
             from .precision import apply_precision
 
@@ -194,7 +197,8 @@ def main(argv=None) -> int:
         print("sparse4d-export: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 - one line for the user, non-zero exit
-        message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
+        line = missing_extra(exc, "export", "exporting") if isinstance(exc, ModuleNotFoundError) else None
+        message = line or (str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__)
         print(f"sparse4d-export: error: {message}", file=sys.stderr)
         return 2
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -361,40 +362,85 @@ VERIFY_TOLERANCE = 1e-2  # default max |onnxruntime - torch| per output on the e
 TOPK_SWAP_SHARE = 0.01
 
 
-def record_verification(out_dir, diffs: dict[str, np.ndarray], tolerance: float = VERIFY_TOLERANCE) -> list[str]:
-    """Write the verify result into out_dir/manifest.json and return the failures, worst first, as
-    one phrase each (empty when the export passed).
+@dataclass
+class Verification:
+    """The verify step's outcome against one tolerance.
+
+    worst, over, slots: per "graph.output", the largest difference, the rows over the tolerance and the
+    rows in all; allowed: how many head_temporal slots may be over it (top-k swaps); failures: one
+    phrase per failing output, worst first (empty when the export passed).
+    """
+
+    tolerance: float
+    worst: dict[str, float]
+    over: dict[str, int]
+    slots: dict[str, int]
+    allowed: int
+    failures: list[str]
+
+    @property
+    def passed(self) -> bool:
+        return not self.failures
+
+    @classmethod
+    def of(cls, diffs: dict[str, np.ndarray], tolerance: float = VERIFY_TOLERANCE) -> Verification:
+        """diffs: verify_export's per-row differences."""
+        if not tolerance > 0:
+            raise ValueError(f"tolerance: expected > 0, got {tolerance}")
+        rows = {k: np.asarray(v, np.float64).reshape(-1) for k, v in diffs.items()}
+        worst = {k: float(v.max()) if v.size else 0.0 for k, v in rows.items()}
+        over = {k: int((~(v <= tolerance)).sum()) for k, v in rows.items()}
+        temporal = [k for k in rows if k.startswith("head_temporal.")]
+        allowed = int(TOPK_SWAP_SHARE * max((len(rows[k]) for k in temporal), default=0))
+        failures = []
+        for k in sorted(rows, key=lambda k: -worst[k]):
+            if k in temporal and over[k] <= allowed:
+                continue
+            if over[k]:
+                what = (
+                    f"{over[k]} of {len(rows[k])} slots over the tolerance, at most {allowed} may be"
+                    if k in temporal
+                    else "over the tolerance"
+                )
+                failures.append(f"{k} differs by {worst[k]:.3g} > {tolerance:g} ({what})")
+        return cls(tolerance, worst, over, {k: len(v) for k, v in rows.items()}, allowed, failures)
+
+    def verdict(self) -> str:
+        """The console line of a passed verify: within the tolerance, and why any output over it still passes."""
+        swapped = {k: n for k, n in self.over.items() if n}
+        within = [k for k in self.worst if k not in swapped]
+        largest = max(within, key=lambda k: self.worst[k], default=None)
+        line = f"[verify] passed: onnxruntime matches torch eager within {self.tolerance:g}"
+        if not swapped:
+            return line + (f" (largest difference {self.worst[largest]:.3g}, {largest})" if largest else "")
+        parts = [
+            f"{k} differs by {self.worst[k]:.3g} in {n} of {self.slots[k]} slots" for k, n in sorted(swapped.items())
+        ]
+        return (
+            f"{line} in every other slot and output"
+            + (f" (largest {self.worst[largest]:.3g}, {largest})" if largest else "")
+            + f"; {', '.join(parts)}: instances swapped at the top-k boundary (near-tied confidences pick "
+            f"different instances), within the allowance of {self.allowed} slots"
+        )
+
+
+def record_verification(out_dir, diffs: dict[str, np.ndarray], tolerance: float = VERIFY_TOLERANCE) -> Verification:
+    """Write the verify result into out_dir/manifest.json and return it (Verification.failures is empty
+    when the export passed).
 
     diffs: verify_export's per-row differences. "verify" in the manifest: tolerance, max_abs_diff and
     rows_over_tolerance per output, max_swapped_slots (head_temporal), passed.
     """
-    if not tolerance > 0:
-        raise ValueError(f"tolerance: expected > 0, got {tolerance}")
-    rows = {k: np.asarray(v, np.float64).reshape(-1) for k, v in diffs.items()}
-    worst = {k: float(v.max()) if v.size else 0.0 for k, v in rows.items()}
-    over = {k: int((~(v <= tolerance)).sum()) for k, v in rows.items()}
-    temporal = [k for k in rows if k.startswith("head_temporal.")]
-    allowed = int(TOPK_SWAP_SHARE * max((len(rows[k]) for k in temporal), default=0))
-    failures = []
-    for k in sorted(rows, key=lambda k: -worst[k]):
-        if k in temporal and over[k] <= allowed:
-            continue
-        if over[k]:
-            what = (
-                f"{over[k]} of {len(rows[k])} slots over the tolerance, at most {allowed} may be"
-                if k in temporal
-                else "over the tolerance"
-            )
-            failures.append(f"{k} differs by {worst[k]:.3g} > {tolerance:g} ({what})")
+    result = Verification.of(diffs, tolerance)
     path = Path(out_dir) / "manifest.json"
     manifest = json.loads(path.read_text())
     manifest["verify"] = {
         "tolerance": tolerance,
-        "max_abs_diff": dict(sorted(worst.items())),
-        "rows_over_tolerance": dict(sorted(over.items())),
-        "max_swapped_slots": allowed,
-        "passed": not failures,
+        "max_abs_diff": dict(sorted(result.worst.items())),
+        "rows_over_tolerance": dict(sorted(result.over.items())),
+        "max_swapped_slots": result.allowed,
+        "passed": result.passed,
         "inputs": "example_inputs(seed=1)",
     }
     path.write_text(json.dumps(manifest, indent=2))
-    return failures
+    return result

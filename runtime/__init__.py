@@ -1,6 +1,7 @@
 """The torch-free Sparse4D-edge runtime: numpy, onnxruntime and OpenCV only."""
 
 from ._custom_ops import custom_op_library
+from ._version import __version__ as __version__
 from .default_model import default_model_dir
 from .engine import Engine
 from .errors import InputError

@@ -143,8 +143,18 @@ def _diffs(head_first_bad: int = 0, temporal_bad: int = 0) -> dict:
 @pytest.mark.parametrize(
     "diffs, rc, message",
     [
-        (_diffs(), 0, None),
-        (_diffs(temporal_bad=3), 0, None),  # instances swapped at the temporal graph's top-k boundary
+        (
+            _diffs(),
+            0,
+            "[verify] passed: onnxruntime matches torch eager within 0.001 (largest difference 2e-05, encoder.feature)",
+        ),
+        (  # instances swapped at the temporal graph's top-k boundary
+            _diffs(temporal_bad=3),
+            0,
+            "[verify] passed: onnxruntime matches torch eager within 0.001 in every other slot and output (largest "
+            "2e-05, encoder.feature); head_temporal.anchor differs by 5.99 in 3 of 900 slots: instances swapped at "
+            "the top-k boundary (near-tied confidences pick different instances), within the allowance of 9 slots",
+        ),
         (
             _diffs(head_first_bad=1),
             1,
@@ -167,15 +177,17 @@ def test_cli_exits_1_naming_the_graph_when_verify_exceeds_the_tolerance(
     monkeypatch.setattr(ox, "verify_export", lambda model, out, progress=print: diffs)
     out = tmp_path / "o"
     assert main(["--random-init", "--image-size", "64x192", "--out", str(out), "--tolerance", "1e-3"]) == rc
-    err = capsys.readouterr().err.strip()
+    captured = capsys.readouterr()
+    err, stdout = captured.err.strip(), captured.out
     verify = json.loads((out / "manifest.json").read_text())["verify"]
     assert verify["tolerance"] == 1e-3 and verify["passed"] is (rc == 0) and verify["max_swapped_slots"] == 9
     assert verify["max_abs_diff"] == {k: float(v.max()) for k, v in diffs.items()}
     assert verify["rows_over_tolerance"]["head_temporal.anchor"] == int((diffs["head_temporal.anchor"] > 1e-3).sum())
     if rc:
         assert len(err.splitlines()) == 1 and message in err and str(out) in err
+        assert "[verify] passed" not in stdout
     else:
-        assert err == ""
+        assert err == "" and message in stdout.splitlines()
 
 
 def test_cli_refuses_a_non_positive_tolerance(tmp_path, capsys):

@@ -161,6 +161,7 @@ def test_malformed_address_is_refused(dataset_dir, fake_model_dir, tmp_path):
 def test_model_file_that_does_not_match_its_manifest_is_refused_before_ray_starts(
     small_model_dir, dataset_dir, tmp_path
 ):
+    pytest.importorskip("ray", reason="the check runs inside the Ray path (pip install '.[fleet]')")
     bad = tmp_path / "model"
     shutil.copytree(small_model_dir, bad)
     data = bytearray((bad / "head_first.onnx.data").read_bytes())

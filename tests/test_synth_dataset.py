@@ -481,7 +481,7 @@ def test_cli_writes_a_dataset_and_reports(tmp_path, capsys):
             "4",
             "--image-size",
             "90x160",
-            "--version",
+            "--table-version",
             "v1.0-tiny",
             "--quiet",
         ]
@@ -500,7 +500,7 @@ def test_cli_writes_a_dataset_and_reports(tmp_path, capsys):
         (["--scenes", "2", "--val-scenes", "3"], "--val-scenes"),
         (["--seed", "-1"], "--seed"),
         (["--jobs", "0"], "--jobs"),
-        (["--version", "synth"], "version"),
+        (["--table-version", "synth"], "version"),
     ],
 )
 def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys, args, field):

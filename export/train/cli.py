@@ -21,6 +21,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from runtime.apps import add_version_argument, missing_extra
 from runtime.atomic import atomic_path, write_text_atomic
 
 FAMILIES = ("cls", "box", "cns", "yns", "cls_dn", "box_dn", "depth")
@@ -39,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--data", required=True, metavar="DIR", help="dataset in the nuScenes layout (e.g. from sparse4d-synth)"
     )
     p.add_argument("--split", default="train", help="split of DIR/<version>/splits.json, or 'all' (default train)")
-    p.add_argument("--version", default=None, help="table folder (default: the single v1.0-* folder)")
+    p.add_argument("--table-version", default=None, help="table folder (default: the single v1.0-* folder)")
     p.add_argument("--config", default="tiny", choices=sorted(PRESETS), help="model preset (default tiny)")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder (log, plot, checkpoints)")
     p.add_argument("--iters", type=int, default=None, help="total iterations (default: the preset's)")
@@ -78,6 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
         "the next frame (default 0.25, the tracking threshold T of Algorithm 1)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_version_argument(p)
     return p
 
 
@@ -245,7 +247,7 @@ def main(argv=None) -> int:
             args.data,
             split=split,
             input_size=cfg.image_size,
-            version=args.version,
+            version=args.table_version,
             depth_strides=cfg.strides[: min(tc.depth_levels, cfg.num_levels)],
             gt_range=tc.gt_range,
         )
@@ -305,6 +307,11 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as exc:
         message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
         return _fail(message)
+    except ModuleNotFoundError as exc:
+        line = missing_extra(exc, "train", "training")
+        if line is None:
+            raise
+        return _fail(line)
 
 
 def _loop(

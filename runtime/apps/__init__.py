@@ -1,12 +1,22 @@
 """The torch-free applications on top of the runtime: one module per command-line tool.
 
 The small argument helpers every tool shares live here (one HxW parser, one positive-int
-parser, one way to shorten an exception to the line a user sees, one error type for bad input).
+parser, one way to shorten an exception to the line a user sees, one error type for bad input,
+`--version`, the `default` model folder, the line that names a missing extra).
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+# The torch-side extras of pyproject.toml: the pip command that brings each (a CPU torch first: an unpinned
+# one is a multi-GB CUDA build) and the top-level modules it brings.
+EXTRAS = {
+    "export": ("pip install torch==2.13.0 '.[export]'", ("torch", "onnx", "onnxscript")),
+    "train": ("pip install torch==2.13.0 '.[train]'", ("torch", "onnx", "onnxscript", "scipy", "tqdm")),
+}
+DEFAULT_MODEL = "default"  # the model-folder argument that means runtime.default_model_dir()
 
 
 class UsageError(ValueError):
@@ -38,3 +48,35 @@ def first_line(exc: BaseException) -> str:
     """The first line of an exception's message (its class name when empty)."""
     text = str(exc).strip()
     return text.splitlines()[0] if text else exc.__class__.__name__
+
+
+def add_version_argument(parser: argparse.ArgumentParser) -> None:
+    """`--version`: prints "PROG VERSION" (runtime.__version__, the sparse4d-edge distribution) and exits 0."""
+    from runtime import __version__
+
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+
+
+def model_folder(text: str, flag: str = "--model") -> Path:
+    """A model-folder argument: `default` is the shipped model (runtime.default_model_dir()), anything
+    else a path. UsageError naming the flag when `default` is asked of an install that ships none."""
+    if text != DEFAULT_MODEL:
+        return Path(text)
+    from runtime.default_model import default_model_dir
+
+    folder = default_model_dir()
+    if folder is None:
+        raise UsageError(f"{flag} default: this install ships no default model (runtime/models/default)")
+    return folder
+
+
+def missing_extra(exc: ModuleNotFoundError, extra: str, what: str) -> str | None:
+    """The one line for a module of `extra` that is not installed: what needs it, which module, and the
+    pip command of the extra, e.g. "exporting needs the export extra (torch is not installed: pip install
+    torch==2.13.0 '.[export]')". None when the missing module is not one the extra brings (a bug, not a
+    missing install: the caller re-raises)."""
+    command, modules = EXTRAS[extra]
+    module = (exc.name or "").split(".")[0]
+    if module not in modules:
+        return None
+    return f"{what} needs the {extra} extra ({module} is not installed: {command})"

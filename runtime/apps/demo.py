@@ -30,8 +30,8 @@ Your own recordings: --rig RIG.json --images DIR, with DIR/frames.json as descri
 runtime.apps.frames. `--save-inputs` writes the synthetic frames in that layout (OUT/inputs),
 so `sparse4d-demo --rig OUT/rig.json --images OUT/inputs` replays a synthetic run.
 
---model-dir DIR runs an already exported model (sparse4d-export): nothing is exported and no
-torch is imported. Without it the model comes from the export cache (export.cache, shared with
+--model-dir DIR runs an already exported model (sparse4d-export; `--model-dir default` is the
+shipped one, on the demo's own street): nothing is exported and no torch is imported. Without it the model comes from the export cache (export.cache, shared with
 sparse4d-fps); finding a cached model imports no torch either, exporting one does.
 """
 
@@ -47,7 +47,15 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.apps import first_line, parse_size, positive_int
+from runtime.apps import (
+    UsageError,
+    add_version_argument,
+    first_line,
+    missing_extra,
+    model_folder,
+    parse_size,
+    positive_int,
+)
 from runtime.apps.frames import FramesError, InputFrame, load_rig, read_frames_dir, save_frame_images, write_frames_json
 from runtime.backends import add_backend_arguments
 from runtime.default_model import default_model_dir, trained_caption, training_record
@@ -112,7 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument(
         "--model-dir",
         metavar="DIR",
-        help="an already exported model (sparse4d-export): nothing is exported, no torch is loaded",
+        help="an already exported model (sparse4d-export), or 'default' for the shipped one: nothing is "
+        "exported, no torch is loaded",
     )
     model.add_argument(
         "--untrained",
@@ -175,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also write the synthetic frames as OUT/inputs (the --images layout), to replay them",
     )
+    add_version_argument(p)
     return p
 
 
@@ -205,10 +215,10 @@ def cached_model(args, num_cams: int, image_size: tuple[int, int]) -> Path:
     except CacheError as exc:
         raise DemoError(f"--cache-dir: {exc}") from None
     except ModuleNotFoundError as exc:
-        raise DemoError(
-            f"exporting the model needs the export extra ({exc.name} is not installed: "
-            "pip install torch==2.13.0 '.[export]'), or pass --model-dir DIR of an exported model"
-        ) from None
+        line = missing_extra(exc, "export", "exporting the model")
+        if line is None:
+            raise
+        raise DemoError(f"{line}, or pass --model-dir DIR of an exported model") from None
     return model_dir
 
 
@@ -346,6 +356,8 @@ def _check_args(args) -> None:
         raise DemoError(f"--rig: no such file {args.rig!r}")
     if args.images and not os.path.isdir(args.images):
         raise DemoError(f"--images: no such directory {args.images!r}")
+    if args.model_dir:
+        args.model_dir = str(model_folder(args.model_dir, "--model-dir"))  # `default`: the shipped model
     if args.checkpoint and not os.path.isfile(args.checkpoint):
         raise DemoError(f"--checkpoint: no such file {args.checkpoint!r}")
     if args.model_dir and not (Path(args.model_dir) / "manifest.json").is_file():
@@ -568,7 +580,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
-    except (DemoError, FramesError) as exc:
+    except (DemoError, FramesError, UsageError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # noqa: BLE001 - one line for the user, non-zero exit

@@ -31,7 +31,7 @@ import math
 import sys
 from pathlib import Path
 
-from runtime.apps import UsageError
+from runtime.apps import UsageError, add_version_argument
 
 PROG = "sparse4d-eval"
 EVAL_SPLIT = "sparse4d_eval"
@@ -220,13 +220,14 @@ def build_parser() -> argparse.ArgumentParser:
         "submission on a dataset split, computed by nuscenes-devkit 1.2.0 in its own cached venv.",
     )
     p.add_argument("--data", required=True, help="dataset root in the nuScenes layout")
-    p.add_argument("--version", default=None, help="table folder (default: the single v1.0-* in DIR)")
+    p.add_argument("--table-version", default=None, help="table folder (default: the single v1.0-* in DIR)")
     p.add_argument("--split", required=True, help="a split of DIR/<version>/splits.json, or a JSON file of scene names")
     p.add_argument("--results", required=True, help="detection submission (sparse4d-run's OUT/results_nusc.json)")
     p.add_argument("--tracking", default=None, help="tracking submission (OUT/tracking_nusc.json); optional")
     p.add_argument("--out", required=True, help="folder for metrics.json, the devkit's summaries and the plots")
     p.add_argument("--no-plots", action="store_true", help="skip the PR/TP curve plots")
     p.add_argument("--quiet", action="store_true", help="do not echo the devkit's own output")
+    add_version_argument(p)
     return p
 
 
@@ -236,7 +237,7 @@ def main(argv=None) -> int:
     from runtime.dataset import DatasetError, NuScenesDataset
 
     try:
-        dataset = NuScenesDataset(args.data, version=args.version, split=args.split)
+        dataset = NuScenesDataset(args.data, version=args.table_version, split=args.split)
         check_submission(args.results, dataset, "results")
         if args.tracking:
             check_submission(args.tracking, dataset, "tracking")

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.apps import UsageError
+from runtime.apps import UsageError, add_version_argument, model_folder
 from runtime.backends import add_backend_arguments
 from runtime.nuscenes_io import (
     FrameDetections,
@@ -196,13 +196,17 @@ def build_parser() -> argparse.ArgumentParser:
         "scene, temporal order) and write the nuScenes detection and tracking submissions.",
     )
     p.add_argument("--data", required=True, help="dataset root (DIR/<version>/*.json, DIR/samples/...)")
-    p.add_argument("--version", default=None, help="table folder, e.g. v1.0-mini (default: the single v1.0-* in DIR)")
+    p.add_argument(
+        "--table-version", default=None, help="table folder, e.g. v1.0-mini (default: the single v1.0-* in DIR)"
+    )
     p.add_argument(
         "--split",
         default=None,
         help="a split of DIR/<version>/splits.json (e.g. val) or a JSON file of scene names (default: every scene)",
     )
-    p.add_argument("--model", required=True, help="model folder written by sparse4d-export")
+    p.add_argument(
+        "--model", required=True, help="model folder written by sparse4d-export, or 'default' for the shipped one"
+    )
     p.add_argument(
         "--out", required=True, help="output folder: scenes/<scene>.json, results_nusc.json, tracking_nusc.json"
     )
@@ -229,6 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     ray.add_argument("--workers", type=int, default=None, help="Ray actors (default: CPUs // --threads-per-worker)")
     ray.add_argument("--threads-per-worker", type=int, default=1, help="onnxruntime threads per Ray actor")
     ray.add_argument("--max-retries", type=int, default=2, help="reruns of a scene whose Ray worker died")
+    add_version_argument(p)
     return p
 
 
@@ -348,7 +353,7 @@ def _run_ray(args) -> int:
         args.model,
         args.data,
         args.out,
-        version=args.version,
+        version=args.table_version,
         split=args.split,
         tracking=args.tracking,
         backend=args.backend,
@@ -368,9 +373,10 @@ def _run(args) -> int:
 
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads: expected a positive int, got {args.threads}")
+    args.model = str(model_folder(args.model))  # `default`: the shipped model
     model_dir, out_dir = Path(args.model), Path(args.out)
     _model_key(model_dir)  # a model folder, before the dataset is read
-    dataset = NuScenesDataset(args.data, version=args.version, split=args.split)
+    dataset = NuScenesDataset(args.data, version=args.table_version, split=args.split)
     names = [s.name for s in dataset.scenes]
     if args.scenes is not None:
         unknown = [n for n in args.scenes if n not in names]

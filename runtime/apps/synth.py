@@ -12,6 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from runtime.apps import add_version_argument
 from runtime.sim.dataset import IMAGE_SIZE, JPEG_QUALITY, VERSION, write_dataset
 
 
@@ -41,7 +42,7 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="the last V scenes form the val split (default: a fifth, at least 1 of 2 or more)",
     )
-    p.add_argument("--version", default=VERSION, help="table folder name, v1.0-<name>")
+    p.add_argument("--table-version", default=VERSION, help="table folder name, v1.0-<name>")
     p.add_argument(
         "--image-size",
         type=_size,
@@ -52,6 +53,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY, help="JPEG quality, 1..100")
     p.add_argument("--jobs", type=int, default=1, help="scenes drawn in parallel processes (same output for any value)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_version_argument(p)
     return p
 
 
@@ -98,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             args.frames_per_scene,
             seed=args.seed,
             val_scenes=args.val_scenes,
-            version=args.version,
+            version=args.table_version,
             image_size=args.image_size,
             jpeg_quality=args.jpeg_quality,
             progress=not args.quiet,
