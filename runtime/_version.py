@@ -11,10 +11,11 @@ PYPROJECT = Path(__file__).resolve().parent.parent / "pyproject.toml"
 UNKNOWN = "unknown"
 
 
-def pyproject_version(path=PYPROJECT) -> str:
-    """The `version` of the [project] table of a pyproject.toml; "unknown" when the file or the key is missing."""
+def pyproject_version(path=None) -> str:
+    """The `version` of the [project] table of a pyproject.toml (default: the checkout's, PYPROJECT);
+    "unknown" when the file or the key is missing."""
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        text = Path(PYPROJECT if path is None else path).read_text(encoding="utf-8")
     except OSError:
         return UNKNOWN
     table = None

@@ -21,7 +21,7 @@ from pathlib import Path
 def atomic_path(path, fsync: bool = False, keep_suffix: bool = False) -> Iterator[Path]:
     """A temporary path beside `path`, os.replace'd onto `path` when the block ends without an
     exception. fsync: flush the file to disk before the rename (for files that must survive a
-    power cut). The temporary name is ".<name>.tmp<pid>", which no "*.json"-style listing takes
+    power cut). The temporary name is `.<name>.tmp<pid>`, which no `*.json`-style listing takes
     for a finished file; keep_suffix=True ends it with the target's suffix instead, for writers
     that choose the format by the extension (cv2.imwrite)."""
     path = Path(path)

@@ -209,7 +209,7 @@ class NuScenesDataset:
     """A nuScenes-layout dataset at `dataroot`.
 
     version: the folder of the tables (default: the single v1.0-* folder in dataroot).
-    split: None (every scene), a name in <version>/splits.json, or the path of a JSON file
+    split: None (every scene), a name in `<version>/splits.json`, or the path of a JSON file
     holding a list of scene names. cameras: camera channels in network order (default: the
     Sparse4Dv3 order of the six nuScenes cameras when present, else every camera, sorted).
     """
@@ -384,7 +384,7 @@ class NuScenesDataset:
         return SceneRecord(name=name, token=token, sample_tokens=tokens, description=rec.get("description", ""))
 
     def splits(self) -> dict[str, list[str]]:
-        """The splits of <version>/splits.json ({} when there is none)."""
+        """The splits of `<version>/splits.json` ({} when there is none)."""
         path = self.table_dir / "splits.json"
         if not path.is_file():
             return {}

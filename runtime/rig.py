@@ -157,7 +157,7 @@ class Camera:
         return cls(name, intrinsics, rigid_inverse(lidar2ego) @ cam2ego, image_size)
 
     def validate(self, field_name: str) -> None:
-        """Raise InputError naming `field_name`.<field> if any field is invalid."""
+        """Raise InputError naming `field_name.<field>` if any field is invalid."""
         if not isinstance(self.name, str) or not self.name:
             raise InputError(f"{field_name}.name", f"expected a non-empty string, got {self.name!r}")
         self.intrinsics = check_intrinsics(f"{field_name}.intrinsics", self.intrinsics)

@@ -57,6 +57,8 @@ def six_camera_dataset(tmp_path_factory) -> Path:
 
 def test_runtime_version_is_the_distribution_version_from_pyproject():
     assert runtime.__version__ == PYPROJECT["project"]["version"]
+    if _version.PYPROJECT.is_file():  # a checkout (an installed runtime has no pyproject.toml beside it)
+        assert _version.pyproject_version() == PYPROJECT["project"]["version"]
 
 
 def test_version_falls_back_to_pyproject_when_the_package_is_not_installed(monkeypatch, tmp_path):
@@ -64,9 +66,10 @@ def test_version_falls_back_to_pyproject_when_the_package_is_not_installed(monke
         raise importlib.metadata.PackageNotFoundError(name)
 
     monkeypatch.setattr(importlib.metadata, "version", not_installed)
-    assert _version.package_version() == PYPROJECT["project"]["version"]
     toml = tmp_path / "pyproject.toml"
     toml.write_text('[tool.x]\nversion = "9.9"\n\n[project]\nname = "p"\nversion = "1.2.3"\n[tool.y]\nversion = "7"\n')
+    monkeypatch.setattr(_version, "PYPROJECT", toml)
+    assert _version.package_version() == "1.2.3"
     assert _version.pyproject_version(toml) == "1.2.3"
     toml.write_text('[tool.x]\nversion = "9.9"\n')
     assert _version.pyproject_version(toml) == "unknown"

@@ -265,7 +265,10 @@ def test_fuzzed_rig_files_give_input_error_or_a_valid_rig_many_seeds(tmp_path):
         _fuzz(tmp_path, seed=1000 + seed, cases=500)
 
 
-def test_the_readme_shows_the_schema_file_as_it_is():
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()  # the checkout's README
-    block = readme.split("<summary>runtime/schemas/rig.schema.json</summary>", 1)[1].split("```json\n", 1)[1]
-    assert block.split("\n```", 1)[0] == (SCHEMA_DIR / "rig.schema.json").read_text().rstrip("\n")
+def test_the_docs_show_the_schema_file_itself():
+    """docs/runtime.md includes the schema file (pymdownx.snippets), so the page cannot drift from it;
+    tests/test_readme.py builds the site and finds every line of the file on the page."""
+    page = (Path(__file__).resolve().parents[1] / "docs" / "runtime.md").read_text()  # the checkout's docs
+    block = page.split('??? note "runtime/schemas/rig.schema.json"', 1)[1].split("```json\n", 1)[1]
+    assert block.split("\n", 1)[0].strip() == '--8<-- "runtime/schemas/rig.schema.json"'
+    assert (SCHEMA_DIR / "rig.schema.json").is_file()
