@@ -13,7 +13,7 @@ file and the field; a missing manifest.json is FileNotFoundError):
 2. every file it names is a plain name inside the folder (no absolute path, no "..", no
    symlink that leads out) and a regular file, listed in "files";
 3. the SHA-256 of every file in "files" (.onnx and .data) - on by default; Engine(verify=False)
-   or SPARSE4D_VERIFY_MODEL=0 skips it (about 1 s per GB);
+   or SPARSE4D_VERIFY_MODEL=0 skips it (about 2 s per GB: 0.6 s for 280 MB on a shared 2-core Xeon);
 4. each graph loads in onnxruntime (its errors are wrapped, naming the file) and takes and
    gives exactly the inputs and outputs its manifest entry says, so a swapped graph fails here.
 """
