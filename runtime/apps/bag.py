@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.apps import UsageError, first_line
+from runtime.apps import UsageError, add_version_argument, first_line
 
 PROG = "sparse4d-bag"
 FIXED_FRAME = "map"
@@ -496,6 +496,7 @@ def _floats(text: str) -> tuple[float, ...]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="ROS recordings for the bag path (sparse4d-run --bag).")
+    add_version_argument(p)
     sub = p.add_subparsers(dest="command", required=True)
     f = sub.add_parser(
         "from-nuscenes",
@@ -504,7 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     f.add_argument("--data", required=True, help="dataset root (DIR/<version>/*.json, DIR/samples/...)")
-    f.add_argument("--table-version", dest="version", default=None, help="table folder (default: the single v1.0-*)")
+    f.add_argument("--table-version", default=None, help="table folder (default: the single v1.0-*)")
     f.add_argument("--scene", required=True, help="scene name (e.g. synth-0006 or scene-0103)")
     f.add_argument("--out", required=True, help="x.mcap, x.db3, x.bag, or a rosbag2 folder name")
     f.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="rosbag2 storage of a folder")
@@ -541,7 +542,7 @@ def main(argv=None) -> int:
             distort=args.distort,
             bag_rig_path=args.bag_rig,
             max_stamp_diff=args.max_stamp_diff,
-            version=args.version,
+            version=args.table_version,
             progress=not args.no_bar,
         )
     except (UsageError, DatasetError, InputError, FileNotFoundError) as exc:
