@@ -77,35 +77,66 @@ def _check_boxes(boxes) -> np.ndarray:
     return Boxes3D(boxes, min_columns=7).array.astype(np.float64, copy=False)
 
 
+def project_box_edges(corners: np.ndarray, lidar2img: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """corners [..., 8, 3], lidar2img [..., 4, 4] (leading dims broadcast: [N, 8, 3] with one [4, 4], or
+    box i with camera i) -> (start [..., E, 2], end [..., E, 2], visible [..., E]), E = len(EDGES).
+
+    The two pixel end points of every edge of EDGES, clipped at NEAR metres in front of the camera;
+    visible is False for an edge wholly behind it (its end points are then meaningless).
+    """
+    corners = np.asarray(corners, dtype=np.float64)
+    l2i = np.asarray(lidar2img, dtype=np.float64)
+    points = np.concatenate([corners, np.ones((*corners.shape[:-1], 1))], axis=-1)  # [..., 8, 4]
+    hom = points @ np.swapaxes(l2i, -1, -2)
+    a, b = (np.array(ends) for ends in zip(*EDGES))
+    pa, pb = hom[..., a, :3], hom[..., b, :3]  # [(K,) N, E, 3]
+    da, db = pa[..., 2:], pb[..., 2:]
+    visible = ~((da < NEAR) & (db < NEAR))[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pa_clip = np.where(da < NEAR, pa + (pb - pa) * (NEAR - da) / (db - da), pa)
+        pb_clip = np.where((da >= NEAR) & (db < NEAR), pb + (pa - pb) * (NEAR - db) / (da - db), pb)
+        start, end = pa_clip[..., :2] / pa_clip[..., 2:], pb_clip[..., :2] / pb_clip[..., 2:]
+    return start, end, visible
+
+
 def project_edges(corners: np.ndarray, lidar2img: np.ndarray) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """corners [8, 3], lidar2img [4, 4] -> per edge of EDGES the two pixel end points, or None.
 
     Edges are clipped at NEAR metres in front of the camera; an edge wholly behind is None.
     """
-    hom = np.concatenate([corners, np.ones((8, 1))], axis=1) @ np.asarray(lidar2img, dtype=np.float64).T
-    out: list[tuple[np.ndarray, np.ndarray] | None] = []
-    for a, b in EDGES:
-        pa, pb = hom[a, :3], hom[b, :3]
-        da, db = pa[2], pb[2]
-        if da < NEAR and db < NEAR:
-            out.append(None)
-            continue
-        if da < NEAR:
-            pa = pa + (pb - pa) * (NEAR - da) / (db - da)
-        elif db < NEAR:
-            pb = pb + (pa - pb) * (NEAR - db) / (da - db)
-        out.append((pa[:2] / pa[2], pb[:2] / pb[2]))
-    return out
+    start, end, visible = project_box_edges(np.asarray(corners)[None], lidar2img)
+    return [(p, q) if ok else None for p, q, ok in zip(start[0], end[0], visible[0])]
+
+
+def clip_segments(start, end, width, height) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Segments start-end ([..., 2] float pixels) clipped to the pixels of a width x height image
+    (Liang-Barsky; width and height may be arrays broadcasting against start[..., 0], one image size per
+    camera): (start [..., 2], end [..., 2], inside [...]); inside is False for a segment with no part in
+    the image (its end points are then meaningless)."""
+    p = np.asarray(start, dtype=np.float64)
+    d = np.asarray(end, dtype=np.float64) - p
+    lo = np.zeros(2)
+    hi = np.stack(np.broadcast_arrays(np.asarray(width, np.float64) - 1.0, np.asarray(height, np.float64) - 1.0), -1)
+    t0 = np.zeros(p.shape[:-1])
+    t1 = np.ones(p.shape[:-1])
+    inside = np.isfinite(p).all(axis=-1) & np.isfinite(d).all(axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for axis in (0, 1):
+            for step, room in ((-d[..., axis], p[..., axis] - lo[axis]), (d[..., axis], hi[..., axis] - p[..., axis])):
+                inside &= (step != 0) | (room >= 0)
+                t = room / step
+                t0 = np.where(step < 0, np.maximum(t0, t), t0)
+                t1 = np.where(step > 0, np.minimum(t1, t), t1)
+    inside &= t0 <= t1
+    return p + t0[..., None] * d, p + t1[..., None] * d, inside
 
 
 def _line(img, p, q, color, thickness):
-    h, w = img.shape[:2]
-    # Clip in float first: a near-plane end point can be far outside the int range cv2 draws in.
-    big = 4.0 * max(h, w)
-    p, q = np.clip(p, -big, big), np.clip(q, -big, big)
-    ok, p2, q2 = cv2.clipLine((0, 0, w, h), (int(round(p[0])), int(round(p[1]))), (int(round(q[0])), int(round(q[1]))))
-    if ok:
-        cv2.line(img, p2, q2, color, thickness, cv2.LINE_AA)
+    a, b, inside = clip_segments(p, q, img.shape[1], img.shape[0])
+    if inside:
+        cv2.line(
+            img, tuple(int(v) for v in np.round(a)), tuple(int(v) for v in np.round(b)), color, thickness, cv2.LINE_AA
+        )
 
 
 def draw_cameras(

@@ -47,8 +47,9 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.apps import first_line, parse_size, positive_int
+from runtime.apps import UsageError, first_line, parse_size, positive_int
 from runtime.apps.frames import FramesError, InputFrame, load_rig, read_frames_dir, save_frame_images, write_frames_json
+from runtime.apps.viewers import add_viewer_arguments, open_viewers
 from runtime.backends import add_backend_arguments
 from runtime.default_model import default_model_dir, trained_caption, training_record
 from runtime.engine import Engine
@@ -56,6 +57,7 @@ from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_jso
 from runtime.rig import Rig, nuscenes_default_rig
 from runtime.session import Frame, Session
 from runtime.visualize import render_frame, with_caption_bar, write_video
+from runtime.viz import ViewFrame
 
 PROG = "sparse4d-demo"
 DEFAULT_OUT = "sparse4d_demo_out"
@@ -175,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also write the synthetic frames as OUT/inputs (the --images layout), to replay them",
     )
+    add_viewer_arguments(p)
     return p
 
 
@@ -358,7 +361,11 @@ def _check_args(args) -> None:
 
 def run(args) -> int:
     _check_args(args)
+    with open_viewers(args) as viewers:  # before any output: a missing viz extra writes nothing
+        return _run(args, viewers)
 
+
+def _run(args, viewers) -> int:
     t_start = time.perf_counter()
     manifest = None
     shipped = None if (args.model_dir or args.checkpoint or args.untrained) else default_model_dir()
@@ -470,6 +477,9 @@ def run(args) -> int:
         samples[fr.token] = Sample(results=result, lidar2ego=rig.lidar2ego, ego2global=fr.ego2global)
 
         keep = (result.track_ids >= 0) & (result.cls_scores >= args.draw_threshold)
+        if viewers:
+            scene = val_scene[2] if val_scene is not None else (args.images or "synthetic")
+            viewers.add(ViewFrame.from_result(result, rig, images, lidar2img=source_l2i, keep=keep, scene=scene))
         picture = render_frame(
             images,
             source_l2i,
@@ -568,7 +578,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
-    except (DemoError, FramesError) as exc:
+    except (DemoError, FramesError, UsageError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # noqa: BLE001 - one line for the user, non-zero exit

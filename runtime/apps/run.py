@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.apps import UsageError
+from runtime.apps.viewers import add_viewer_arguments, dataset_hook, open_viewers
 from runtime.backends import add_backend_arguments
 from runtime.nuscenes_io import (
     FrameDetections,
@@ -65,11 +66,12 @@ class SceneResult:
         return len(self.samples)
 
 
-def run_scene(engine, dataset, scene_name: str, tracking: str = "paper", on_frame=None) -> SceneResult:
+def run_scene(engine, dataset, scene_name: str, tracking: str = "paper", on_frame=None, on_result=None) -> SceneResult:
     """Run one scene with a fresh runtime.Session, keyframes in temporal order.
 
     engine: runtime.Engine; dataset: runtime.dataset.NuScenesDataset; on_frame: optional
-    callable(frame_index, seconds) after each frame (progress).
+    callable(frame_index, seconds) after each frame (progress); on_result: optional
+    callable(keyframe, frame, result, rig) after each step, outside the timings (the viewers).
     """
     import runtime
 
@@ -99,6 +101,8 @@ def run_scene(engine, dataset, scene_name: str, tracking: str = "paper", on_fram
         )
         result.load_s.append(t1 - t0)
         result.step_s.append(t2 - t1)
+        if on_result is not None:
+            on_result(kf, frame, r, rig)
         if on_frame is not None:
             on_frame(len(result.samples) - 1, t2 - t0)
     return result
@@ -229,6 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     ray.add_argument("--workers", type=int, default=None, help="Ray actors (default: CPUs // --threads-per-worker)")
     ray.add_argument("--threads-per-worker", type=int, default=1, help="onnxruntime threads per Ray actor")
     ray.add_argument("--max-retries", type=int, default=2, help="reruns of a scene whose Ray worker died")
+    add_viewer_arguments(p, live=False)
     return p
 
 
@@ -363,11 +368,13 @@ def _run_ray(args) -> int:
     )
 
 
-def _run(args) -> int:
+def _run(args, viewers=()) -> int:
     from runtime.dataset import NuScenesDataset
 
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads: expected a positive int, got {args.threads}")
+    if viewers and args.ray is not None:
+        raise UsageError("--mcap/--rerun: not with --ray (the viewers record the frames of this process)")
     model_dir, out_dir = Path(args.model), Path(args.out)
     _model_key(model_dir)  # a model folder, before the dataset is read
     dataset = NuScenesDataset(args.data, version=args.version, split=args.split)
@@ -422,7 +429,12 @@ def _run(args) -> int:
         for i, name in enumerate(todo, 1):
             progress.scene_started(i, name, frames_of[name])
             result = run_scene(
-                engine, dataset, name, tracking=args.tracking, on_frame=lambda _i, s: progress.frame_done(s)
+                engine,
+                dataset,
+                name,
+                tracking=args.tracking,
+                on_frame=lambda _i, s: progress.frame_done(s),
+                on_result=dataset_hook(viewers, dataset),
             )
             write_scene_result(out_dir, name, result)
             step_s += result.step_s
@@ -476,7 +488,11 @@ def main(argv=None) -> int:
     from runtime.dataset import DatasetError
 
     try:
-        return _run(args)
+        with open_viewers(args) as viewers:
+            rc = _run(args, viewers)
+            if rc:
+                viewers.abort()  # interrupted: no MCAP / .rrd of a part of the run
+            return rc
     except (UsageError, DatasetError, FileNotFoundError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
