@@ -128,7 +128,8 @@ def clip_segments(start, end, width, height) -> tuple[np.ndarray, np.ndarray, np
                 t0 = np.where(step < 0, np.maximum(t0, t), t0)
                 t1 = np.where(step > 0, np.minimum(t1, t), t1)
     inside &= t0 <= t1
-    return p + t0[..., None] * d, p + t1[..., None] * d, inside
+    # The clip keeps the end points on the border exactly (the products above may round a hair outside).
+    return np.clip(p + t0[..., None] * d, lo, hi), np.clip(p + t1[..., None] * d, lo, hi), inside
 
 
 def _line(img, p, q, color, thickness):

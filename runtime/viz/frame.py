@@ -12,9 +12,9 @@ lays them out; camera frames follow OpenCV (x right, y down, z forward), as the 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from decimal import ROUND_HALF_EVEN, Decimal
 
 import numpy as np
 
@@ -29,9 +29,10 @@ TF_PARTS = ("vehicle", "model", "cameras")  # fixed -> vehicle, vehicle -> model
 
 
 def stamp_ns_of(seconds: float) -> int:
-    """Integer nanoseconds of a float64 time in seconds (whole seconds exact, the fraction rounded)."""
-    whole = math.floor(seconds)
-    return int(whole) * 1_000_000_000 + int(round((seconds - whole) * 1e9))
+    """Integer nanoseconds of a float64 time in seconds, through its shortest decimal form (repr): a stamp
+    that came from integer microseconds or nanoseconds and fits the float's precision comes back exactly
+    (1533151603.54759 -> 1533151603547590000, not the float's ...547590017)."""
+    return int((Decimal(repr(float(seconds))) * 1_000_000_000).to_integral_value(ROUND_HALF_EVEN))
 
 
 @dataclass
