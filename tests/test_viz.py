@@ -639,3 +639,20 @@ def test_import_runtime_imports_no_viewer_package():
     code_core = "import sys, runtime\nassert 'runtime.viz' not in sys.modules\n"
     for c in (code, code_core):
         subprocess.run([sys.executable, "-c", c], cwd=REPO, check=True, timeout=120)
+
+
+def test_the_overhead_benchmark_reports_a_paired_ratio_per_contender(model_dir, tmp_path, capsys):
+    from benchmarks import viewers
+
+    out = tmp_path / "viewers.json"
+    argv = ["--frames", "2", "--repeats", "1", "--image-size", "225x400", "--contenders", "none,mcap,rerun", "--json"]
+    assert viewers.main([*argv, str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert set(report["contenders"]) == {"none", "mcap", "rerun"}
+    for name in ("mcap", "rerun"):
+        c = report["contenders"][name]
+        assert c["frame"]["n"] == 2 and c["ratio"]["n"] == 2 and c["ratio"]["paired_median"] > 0
+        assert c["bytes_per_frame"] > 6 * 1000  # six camera images a frame at least
+    assert [t["name"].split()[0] for t in report["targets"]] == ["mcap", "rerun"]
+    printed = capsys.readouterr().out
+    assert printed.count("overhead (t_") == 2  # each target's line, whatever its verdict (timings are not asserted)
