@@ -656,3 +656,15 @@ def test_the_overhead_benchmark_reports_a_paired_ratio_per_contender(model_dir, 
     assert [t["name"].split()[0] for t in report["targets"]] == ["mcap", "rerun"]
     printed = capsys.readouterr().out
     assert printed.count("overhead (t_") == 2  # each target's line, whatever its verdict (timings are not asserted)
+
+
+def test_names_can_be_given_after_opening_until_the_first_frame(tmp_path):
+    with open_recorders(mcap=tmp_path / "late.mcap", rerun=tmp_path / "late.rrd") as viewers:
+        viewers.use_names(ChannelNames(fixed_frame="world", scene_topic="/late/boxes"))
+        viewers.add(fake_frame([AHEAD]))
+        with pytest.raises(ValueError, match="names: the"):
+            viewers.use_names(ChannelNames())
+    by_topic, _, _ = read_mcap(tmp_path / "late.mcap")
+    assert "/late/boxes" in by_topic and "/sparse4d/detections" not in by_topic
+    assert ("world", "base_link") in {(x.parent_frame_id, x.child_frame_id) for x in by_topic["/tf"][0][1].transforms}
+    assert "/world/base_link/lidar/boxes" in rrd_rows(tmp_path / "late.rrd")

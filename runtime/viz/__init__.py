@@ -90,6 +90,12 @@ class Recorders(list):
         for r in self:
             r.abort()
 
+    def use_names(self, names: ChannelNames) -> None:
+        """Give every recorder these topics and frame ids (before the first frame: e.g. once a recording's own
+        names are known, after the recorders were opened to check the extras)."""
+        for r in self:
+            r.names = names
+
     def __enter__(self) -> Recorders:
         return self
 

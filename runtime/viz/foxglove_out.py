@@ -289,6 +289,17 @@ class McapRecorder:
         self.frames = 0
         self._open = True
 
+    @property
+    def names(self) -> ChannelNames:
+        """The topics and frame ids; may be replaced until the first frame (e.g. once a recording is open)."""
+        return self._log.names
+
+    @names.setter
+    def names(self, value: ChannelNames) -> None:
+        if self.frames:
+            raise ValueError("names: the channels are fixed once a frame is recorded")
+        self._log.names = value
+
     def add(self, frame: ViewFrame) -> None:
         if not self._open:
             raise ValueError(f"{self.path}: the MCAP recorder is closed")
@@ -343,6 +354,17 @@ class FoxgloveServer:
         self._log = FoxgloveLog(names, self.context)
         self.frames = 0
         self._open = True
+
+    @property
+    def names(self) -> ChannelNames:
+        """The topics and frame ids; may be replaced until the first frame (e.g. once a recording is open)."""
+        return self._log.names
+
+    @names.setter
+    def names(self, value: ChannelNames) -> None:
+        if self.frames:
+            raise ValueError("names: the channels are fixed once a frame is recorded")
+        self._log.names = value
 
     @property
     def port(self) -> int:

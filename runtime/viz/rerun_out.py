@@ -56,17 +56,13 @@ class RerunRecorder:
         import rerun as rr
 
         self.path = Path(path)
-        self.names = names or ChannelNames()
-        n = self.names
-        self.root = _part(n.fixed_frame)
-        self.vehicle = f"{self.root}/{_part(n.vehicle_frame)}"
-        self.model = f"{self.vehicle}/{_part(n.model_frame)}"
+        self.frames = 0
+        self._names = names or ChannelNames()
         self._stack = ExitStack()
         tmp = self._stack.enter_context(atomic_path(self.path, keep_suffix=True))
         try:
             self.rec = rr.RecordingStream(application_id)
             self.rec.save(tmp)
-            self.rec.log(self.root, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
             ego = np.array([[0.0, 2.0], [-0.9, -1.5], [0.9, -1.5], [0.0, 2.0]]) * np.array([1.0, -1.0])
             self.rec.log("bev/ego", rr.LineStrips2D([ego], colors=[[200, 200, 200]]), static=True)
         except BaseException:
@@ -87,6 +83,11 @@ class RerunRecorder:
             raise ValueError(f"{self.path}: the rerun recorder is closed")
         rec, r = self.rec, frame.result
         now = time.perf_counter()
+        if not self.frames:  # the entity paths come from the names, fixed from the first frame on
+            self.root = _part(self.names.fixed_frame)
+            self.vehicle = f"{self.root}/{_part(self.names.vehicle_frame)}"
+            self.model = f"{self.vehicle}/{_part(self.names.model_frame)}"
+            rec.log(self.root, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         rec.set_time("frame", sequence=self.frames)
         rec.set_time("stamp", timestamp=np.datetime64(frame.stamp_ns, "ns"))
         if self._classes != tuple(r.class_names):
@@ -141,6 +142,17 @@ class RerunRecorder:
             rec.log("metrics/stage_ms", rr.Scalars([1000.0 * r.timings[k] for k in stages]))
         rec.log("metrics/detections", rr.Scalars(float(len(index))))
         self.frames += 1
+
+    @property
+    def names(self) -> ChannelNames:
+        """The frame ids the entity paths are named after; may be replaced until the first frame."""
+        return self._names
+
+    @names.setter
+    def names(self, value: ChannelNames) -> None:
+        if self.frames:
+            raise ValueError("names: the entity paths are fixed once a frame is recorded")
+        self._names = value
 
     def _camera_path(self, camera: str) -> str:
         return f"{self.model}/{_part(self.names.camera_frame(camera))}"
