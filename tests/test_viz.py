@@ -668,3 +668,14 @@ def test_names_can_be_given_after_opening_until_the_first_frame(tmp_path):
     assert "/late/boxes" in by_topic and "/sparse4d/detections" not in by_topic
     assert ("world", "base_link") in {(x.parent_frame_id, x.child_frame_id) for x in by_topic["/tf"][0][1].transforms}
     assert "/world/base_link/lidar/boxes" in rrd_rows(tmp_path / "late.rrd")
+
+
+def test_images_without_their_jpeg_are_encoded_once_and_originals_pass_through():
+    frame = fake_frame([AHEAD])
+    frame.jpeg = [b"\xff\xd8original"] + [None] * 5
+    assert frame.jpeg_of(0) == b"\xff\xd8original"  # given bytes are never re-encoded
+    assert frame.jpeg_of(3) is None  # CAM_BACK has no image
+    data = frame.jpeg_of(1)
+    assert frame.jpeg_of(1) is data  # encoded once, shared by every viewer
+    decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert decoded.shape == (900, 1600, 3) and abs(float(decoded.mean()) - 80) < 2

@@ -129,25 +129,47 @@ class ViewFrame:
         return int(self.camera_stamps_ns[k])  # type: ignore[arg-type]
 
     def jpeg_of(self, k: int) -> bytes | None:
-        """Camera k's image as JPEG bytes: the original ones when given, else encoded once (JPEG_QUALITY)
-        and kept for the other viewers; None for a missing camera."""
+        """Camera k's image as JPEG bytes: the original ones when given, else encoded here (JPEG_QUALITY; all
+        the frame's missing ones at once, in parallel) and kept for the other viewers; None for a missing camera."""
         if self.jpeg is not None and self.jpeg[k] is not None:
             return self.jpeg[k]
-        image = self.images[k]
-        if image is None:
+        if self.images[k] is None:
             return None
         if k not in self._encoded:
-            import cv2
-
-            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-            if not ok:
-                raise ValueError(f"images[{k}]: OpenCV could not encode it as JPEG")
-            self._encoded[k] = buf.tobytes()
+            todo = [
+                i
+                for i, im in enumerate(self.images)
+                if im is not None and i not in self._encoded and (self.jpeg is None or self.jpeg[i] is None)
+            ]
+            for i, data in zip(todo, _encoder().map(_encode_jpeg, [self.images[i] for i in todo])):
+                if data is None:
+                    raise ValueError(f"images[{i}]: OpenCV could not encode it as JPEG")
+                self._encoded[i] = data
         return self._encoded[k]
 
     def cam2ego(self, k: int) -> np.ndarray:
         """[4, 4] float64, camera k -> vehicle frame."""
         return self.lidar2ego @ self.rig.cameras[k].cam2lidar
+
+
+_POOL: list = []  # the thread pool of the JPEG encoder, made on first use
+
+
+def _encoder():
+    """A thread pool for cv2.imencode (which releases the GIL): one worker per CPU, at most 8."""
+    if not _POOL:
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL.append(ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="jpeg"))
+    return _POOL[0]
+
+
+def _encode_jpeg(image: np.ndarray) -> bytes | None:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    return buf.tobytes() if ok else None
 
 
 @dataclass
