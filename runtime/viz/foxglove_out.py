@@ -279,7 +279,9 @@ class McapRecorder:
                 tmp,
                 allow_overwrite=True,
                 context=self.context,
-                writer_options=MCAPWriteOptions(compression=MCAPCompression.Lz4, profile=""),
+                writer_options=MCAPWriteOptions(
+                    compression=MCAPCompression.Lz4
+                ),  # JPEG does not shrink: the cheap codec
             )
         except BaseException:
             self._stack.__exit__(RuntimeError, RuntimeError("open_mcap failed"), None)
