@@ -279,9 +279,7 @@ class McapRecorder:
                 tmp,
                 allow_overwrite=True,
                 context=self.context,
-                writer_options=MCAPWriteOptions(
-                    compression=MCAPCompression.Lz4
-                ),  # JPEG does not shrink: the cheap codec
+                writer_options=MCAPWriteOptions(compression=MCAPCompression.Lz4),  # JPEG does not shrink
             )
         except BaseException:
             self._stack.__exit__(RuntimeError, RuntimeError("open_mcap failed"), None)
