@@ -361,6 +361,50 @@ class BagRun:
         }
 
 
+def viewer_names(reader):
+    """runtime.viz.ChannelNames that line up with the recording: its tf frame ids and, per camera, an
+    annotation topic beside its image topic. The images, their calibrations and the transforms the bag
+    already has are not written again (open the bag and the MCAP together in Foxglove); only the model
+    frame's transform is, when the bag rig gives lidar2ego instead of a tf frame."""
+    from runtime.viz import ChannelNames
+
+    rig = reader.bag_rig
+    return ChannelNames(
+        fixed_frame=rig.fixed_frame,
+        vehicle_frame=rig.vehicle_frame,
+        model_frame=rig.model_frame,
+        camera_frames={c.name: m.frame_id for c, m in zip(rig.cameras, reader.cameras)},
+        image_topics=dict.fromkeys(rig.names),
+        calibration_topics=dict.fromkeys(rig.names),
+        annotation_topics={c.name: f"{c.image_topic}/sparse4d_annotations" for c in rig.cameras},
+        tf_topic="/sparse4d/tf",
+        tf_parts=() if rig.lidar2ego is None else ("model",),
+    )
+
+
+def bag_view(bf, result, reader):
+    """The runtime.viz.ViewFrame of one frame of a recording: the anchor's stamp, each camera's own
+    stamp and projection, the original compressed bytes."""
+    from runtime.viz import ViewFrame
+
+    return ViewFrame(
+        stamp_ns=bf.stamp_ns,
+        result=result,
+        rig=reader.rig,
+        lidar2img=bf.frame.lidar2img,
+        ego2global=bf.frame.ego2global,
+        lidar2ego=reader.lidar2ego,
+        images=bf.frame.images,
+        # the original bytes where they are the image the network saw (not reduced, not undistorted)
+        jpeg=[
+            b if cam.encoding == "jpeg" and reader.reduce == 1 and model.maps is None else None
+            for b, cam, model in zip(bf.compressed, reader.bag_rig.cameras, reader.cameras)
+        ],
+        camera_stamps_ns=bf.camera_stamps_ns,
+        scene=reader.path.name,
+    )
+
+
 class BagSet:
     """The recordings of one `sparse4d-run --bag`: their names (file or folder name without the
     suffix, unique), paths, the bag rig, and where each one's output goes (OUT itself for a single
@@ -422,8 +466,9 @@ def run_bag(
     frame, see track_line) and OUT/summary.json; returns the BagRun.
 
     bag_rig: a runtime.bag.BagRig; on_frame(i, seconds) after each frame; on_open(reader) once the bag
-    opened and passed its checks, before anything is written (sparse4d-run writes OUT/run.json there); viewers: objects with
-    add(bag_frame, result, reader) and close() (the viewer extra's recorders). The tracks file
+    opened and passed its checks, before anything is written (sparse4d-run writes OUT/run.json there);
+    viewers: runtime.viz.Recorders (or empty), given the bag's own topics and frame ids (viewer_names) and
+    each frame (bag_view). The tracks file
     appears whole: it is written beside OUT and renamed at the end, also when the bag ends in
     damage (the frames read before it are kept; the summary names the file). A configuration error
     (a missing topic, a broken tf chain, ...) raises runtime.bag.BagError before anything is written.
@@ -442,6 +487,8 @@ def run_bag(
         session = runtime.Session(engine, rig=reader.rig, tracking=tracking)
         if on_open is not None:
             on_open(reader)
+        if viewers:
+            viewers.use_names(viewer_names(reader))
         out_dir.mkdir(parents=True, exist_ok=True)
         tmp = out_dir / f".{TRACKS_FILE}.tmp"
         last_stamp = None
@@ -469,8 +516,8 @@ def run_bag(
                         "resets": run.resets,
                     }
                     f.write(json.dumps(track_line(bf, result, reader.bag_rig.names, counts)) + "\n")
-                    for v in viewers:
-                        v.add(bf, result, reader)
+                    if viewers:
+                        viewers.add(bag_view(bf, result, reader))
                     run.frames += 1
                     run.boxes += len(result)
                     run.read_s.append(t1 - t0)
