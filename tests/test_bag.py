@@ -620,3 +620,37 @@ def test_the_ray_path_runs_each_bag_as_one_unit_and_matches_the_single_process_r
     # a rerun finds both finished and runs nothing
     rc, out, err = cli(capsys, *argv, "--ray", "--workers", "2")
     assert rc == 0 and json.loads((fleet / "fleet_summary.json").read_text())["scenes_skipped"] == 2
+
+
+# -- viewers on the bag path ---------------------------------------------------------------------------
+
+
+def test_the_bag_path_writes_an_mcap_and_rrd_that_equal_its_tracks(bags, tmp_path, capsys):
+    pytest.importorskip("foxglove", reason="--mcap needs the viz extra (pip install 'sparse4d-edge[viz]')")
+    pytest.importorskip("rerun", reason="--rerun needs the viz extra (pip install 'sparse4d-edge[viz]')")
+    from test_viz import entity_boxes, read_mcap, rrd_rows, stamp_of
+
+    bag, rig_path = bags["mcap"]
+    out = tmp_path / "out"
+    argv = ["--bag", bag, "--bag-rig", rig_path, "--model", runtime.default_model_dir(), "--out", out, "--no-bar"]
+    rc, _, err = cli(capsys, *argv, "--mcap", tmp_path / "v.mcap", "--rerun", tmp_path / "v.rrd")
+    assert rc == 0, err
+    lines = read_tracks(out / "tracks.jsonl")
+    by_topic, schemas, _ = read_mcap(tmp_path / "v.mcap")
+    updates = by_topic["/sparse4d/detections"]
+    assert len(updates) == len(lines) == FRAMES
+    for (log_time, update), line in zip(updates, lines):
+        assert log_time == line["stamp_ns"]
+        got = entity_boxes(update)
+        assert len(got) == len(line["boxes"])
+        for box, tid in zip(line["boxes"], line["track_ids"]):
+            pos, _size, _yaw, meta, _text, frame_id = got[f"track-{tid}"]
+            assert frame_id == "LIDAR_TOP" and meta["track_id"] == str(tid)
+            np.testing.assert_allclose(pos, box[:3], atol=1e-9)
+        assert all(stamp_of(e) == line["stamp_ns"] for e in update.entities)
+    # the bag's own images, calibrations and tf are not written again; the annotations sit beside its image topics
+    assert "/CAM_FRONT/image_rect_compressed" not in by_topic and "/tf" not in by_topic
+    assert schemas["/CAM_FRONT/image_rect_compressed/sparse4d_annotations"] == "foxglove.ImageAnnotations"
+    boxes = rrd_rows(tmp_path / "v.rrd")["/map/base_link/LIDAR_TOP/boxes"]
+    assert [len(r["Boxes3D:centers"]) for r in boxes] == [len(x["boxes"]) for x in lines]
+    assert [r["track_id"] for r in boxes] == [x["track_ids"] for x in lines]
