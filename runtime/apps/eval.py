@@ -32,6 +32,7 @@ import sys
 from pathlib import Path
 
 from runtime.apps import UsageError
+from runtime.atomic import write_text_atomic
 
 PROG = "sparse4d-eval"
 EVAL_SPLIT = "sparse4d_eval"
@@ -39,6 +40,8 @@ DETECTION_CONFIG = "detection_cvpr_2019"
 TRACKING_CONFIG = "tracking_nips_2019"
 TP_NAMES = {"trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel_err": "mAVE", "attr_err": "mAAE"}
 TRACKING_KEYS = ("amota", "amotp", "recall", "motar", "mota", "motp", "ids", "frag", "tp", "fp", "fn", "faf")
+PR_CURVES_FILE = "pr_curves.json"
+PR_CURVES_FORMAT = "sparse4d-edge/pr-curves"
 
 # Runs inside the devkit venv (INPUT in, OUTPUT out: runtime.apps.devkit.run_in_devkit).
 DEVKIT_EVAL = r"""
@@ -115,7 +118,8 @@ def evaluate(dataset, results_path, tracking_path=None, out_dir="metrics", plots
     """Run the devkit's detection (and tracking) evaluation on the dataset's split -> metrics dict.
 
     Writes the devkit's metrics_summary.json, metrics_details.json and plots/ under
-    out_dir/detection and out_dir/tracking, and out_dir/metrics.json (returned).
+    out_dir/detection and out_dir/tracking, out_dir/pr_curves.json (`pr_curves`, the detection
+    precision/recall arrays per class) and out_dir/metrics.json (returned).
     """
     from runtime.apps.devkit import DEVKIT_EXTRAS, DEVKIT_REQUIREMENT, run_in_devkit
 
@@ -173,8 +177,42 @@ def evaluate(dataset, results_path, tracking_path=None, out_dir="metrics", plots
             **{k.upper(): t.get(k) for k in TRACKING_KEYS},
             "per_class": t.get("label_metrics", {}),
         }
+    if "detection" in raw:
+        details = out_dir / "detection" / "metrics_details.json"
+        curves = pr_curves(json.loads(details.read_text()))
+        write_text_atomic(out_dir / PR_CURVES_FILE, json.dumps(curves, allow_nan=False))
+        metrics["detection"]["pr_curves"] = PR_CURVES_FILE
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=True))
     return metrics
+
+
+def pr_curves(metrics_details: dict) -> dict:
+    """The precision/recall curves of the devkit's detection/metrics_details.json, per class and distance threshold.
+
+    metrics_details: {"car:0.5": DetectionMetricData.serialize(), ...} as nuscenes-devkit writes it
+    (101 recall points, linspace(0, 1); precision interpolated onto them, 0 past the last recall
+    reached; confidence the score threshold at each point). Returns {"format", "version", "config",
+    "dist_ths": [m, ...], "classes": {name: {"0.5": {"recall": [101], "precision": [101],
+    "confidence": [101]}, ...}}}, the values rounded to 1e-6.
+    """
+    classes: dict[str, dict] = {}
+    dist_ths: set[float] = set()
+    for key, data in metrics_details.items():
+        name, sep, th = key.rpartition(":")
+        if not sep:
+            raise ValueError(f"metrics_details: expected keys 'class:threshold', got {key!r}")
+        dist_ths.add(float(th))
+        classes.setdefault(name, {})[str(float(th))] = {
+            part: [round(float(v), 6) for v in data[part]] for part in ("recall", "precision", "confidence")
+        }
+    return {
+        "format": PR_CURVES_FORMAT,
+        "version": 1,
+        "config": DETECTION_CONFIG,
+        "source": "detection/metrics_details.json (nuscenes-devkit DetectionMetricData)",
+        "dist_ths": sorted(dist_ths),
+        "classes": classes,
+    }
 
 
 def count_boxes(path) -> int:

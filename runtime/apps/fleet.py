@@ -44,7 +44,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
+from runtime.cpuinfo import cpu_info
 from runtime.engine import read_manifest, verify_files
+from runtime.environment import run_environment
 from runtime.errors import InputError
 from runtime.nuscenes_io import write_json_atomic
 
@@ -171,6 +173,8 @@ class SceneWorker:
         self.pid = os.getpid()
         self.node = ray.get_runtime_context().get_node_id()
         self.host = socket.gethostname()
+        cpu = cpu_info()
+        self.cpu = f"{cpu['model']} ({cpu['isa_class']}, {cpu['cores']} cores)"
         self.tracking = tracking
         self.error = None
         try:
@@ -206,8 +210,8 @@ class SceneWorker:
             )
 
     def ready(self) -> dict:
-        """{pid, node, host, error (None when the worker can run scenes)}."""
-        return {"pid": self.pid, "node": self.node, "host": self.host, "error": self.error}
+        """{pid, node, host, cpu, error (None when the worker can run scenes)}."""
+        return {"pid": self.pid, "node": self.node, "host": self.host, "cpu": self.cpu, "error": self.error}
 
     def run(self, scene_name: str) -> dict:
         """Run one whole scene -> {result (run.SceneResult), busy_s, pid, peak_rss_mb}."""
@@ -243,6 +247,7 @@ class WorkerStats:
     busy_s: float = 0.0
     restarts: int = 0
     peak_rss_mb: float | None = None  # the largest of its actors' peak resident memory
+    cpu: str = ""  # the CPU of its node: model (ISA class, cores)
 
 
 @dataclass
@@ -578,7 +583,10 @@ def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
     summary.failures = failures
     summary.wall_s = time.perf_counter() - t_start
     write_json_atomic(out_dir / FAILURES_FILE, failures)
-    write_json_atomic(out_dir / SUMMARY_FILE, summary.to_json())
+    environment = run_environment(
+        job.model_dir, job.threads, backend=job.backend, precision=job.precision, head_precision=job.head_precision
+    )  # the driver's CPU and versions; each worker's CPU is in its entry
+    write_json_atomic(out_dir / SUMMARY_FILE, {**summary.to_json(), "environment": environment})
     for line in summary.lines():
         log(line)
     return 1 if failures else 0
@@ -642,6 +650,7 @@ def _pool(ray, job: FleetJob, todo, frames_of, files, model_key, summary, failur
             if info["error"]:
                 raise UsageError(info["error"])
             stats[slot].host, stats[slot].node = info["host"], info["node"]
+            stats[slot].cpu = info.get("cpu", "")
             stats[slot].pids.append(info["pid"])
             idle.append(slot)
         if not idle:
@@ -715,6 +724,7 @@ def _pool(ray, job: FleetJob, todo, frames_of, files, model_key, summary, failur
                             log(f"[fleet] worker {slot} could not start: {info['error']}")
                             continue
                         stats[slot].host, stats[slot].node = info["host"], info["node"]
+                        stats[slot].cpu = info.get("cpu", "")
                         stats[slot].pids.append(info["pid"])
                         idle.append(slot)
                         continue

@@ -28,6 +28,7 @@ import numpy as np
 
 from runtime.apps import UsageError
 from runtime.backends import add_backend_arguments
+from runtime.environment import run_environment
 from runtime.nuscenes_io import (
     FrameDetections,
     Sample,
@@ -448,6 +449,7 @@ def _run(args) -> int:
         "fps_session_step": frames / sum(step_s) if frames else None,
         "step_ms_median": 1000 * float(np.median(step_s)) if frames else None,
         "threads": args.threads,
+        "environment": run_environment(model_dir, args.threads, engine=engine),  # CPU, versions, model (the report)
     }
     write_json_atomic(out_dir / "run_summary.json", summary)
     if frames:

@@ -1,0 +1,810 @@
+"""sparse4d-report: a static HTML report of a sparse4d-run folder (and its sparse4d-eval metrics).
+
+    sparse4d-report RUN_DIR [--metrics METRICS_DIR] [--data DIR] --out REPORT_DIR
+
+REPORT_DIR/index.html opens from file:// in any browser: no server, no script, no external
+resource; the style sheet and the pictures lie beside it. It holds:
+
+- the run's settings: model (preset, input size), tracking, backend and precision per graph,
+  threads, package versions and CPU (OUT/run.json and the environment record of
+  OUT/run_summary.json, or OUT/fleet_summary.json for a `--ray` run);
+- the metrics of METRICS_DIR/metrics.json: mAP, NDS, the TP errors, per-class AP as bars, the
+  per-class precision/recall curves (METRICS_DIR/pr_curves.json), AMOTA, AMOTP, IDS and the rest;
+- for a fleet run, the per-worker summary;
+- the worst scenes by the per-scene score below, linked to their pages, and every scene;
+- one page per scene (scenes/<scene>.html): its counts, a track timeline (ids by frames, identity
+  switches marked) and, for the chosen frames (the first, the worst, the last), the six cameras and a
+  bird's-eye view with the predictions, beside the same with the ground truth.
+
+The per-scene score is F1 = 2 TP / (2 TP + FP + FN) of the drawn predictions against the ground
+truth. Drawn predictions are those with a track id and cls_score >= 0.2 (the boxes of the tracking
+submission, runtime.nuscenes_io.TRACKING_THRESHOLD). The ground truth is what the nuScenes evaluation
+keeps: the 10 classes, at least one lidar or radar point, within the class range. A prediction matches
+the nearest unmatched ground-truth box of its class whose centre lies within 2 m in the ground plane,
+taking the predictions by score, highest first (the devkit's matching, at its 2 m threshold). An
+identity switch is a ground-truth object matched to another track id than at its previous match.
+The score is a ranking aid, not a nuScenes metric: the metrics section has those.
+
+Bad input (not a run folder, no metrics.json, a dataset that is not there, an --out that is
+not a report) is one line and exit code 2. The report is built in a temporary folder beside
+REPORT_DIR and renamed into place at the end, so REPORT_DIR never holds a half-built report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import quote
+
+import cv2
+import numpy as np
+
+from runtime.apps import UsageError, first_line, positive_int
+from runtime.apps import report_html as H
+from runtime.apps.run import DETECTION_FILE, RUN_FILE, read_scene_result
+from runtime.atomic import write_text_atomic
+from runtime.dataset import DatasetError
+from runtime.nuscenes_io import CLASS_NAMES, CLASS_RANGE, TRACKING_THRESHOLD
+from runtime.visualize import box_colors, draw_bev, draw_cameras, mosaic
+
+PROG = "sparse4d-report"
+REPORT_FORMAT = "sparse4d-edge/report"
+REPORT_FILE = "report.json"  # marks a folder as a report (a rebuild may replace it)
+MATCH_DISTANCE_M = 2.0
+DRAW_THRESHOLD = TRACKING_THRESHOLD
+TILE_WIDTH = 320  # pixels of one camera tile in the pictures
+GT_GREY = (120, 120, 120)  # ground-truth footprints under the predictions' bird's-eye view
+JPEG_QUALITY = 82
+BEV_RANGE_M = 50.0  # the bird's-eye views reach the largest class range of the evaluation
+FLEET_FILE = "fleet_summary.json"
+SUMMARY_FILE = "run_summary.json"
+
+
+# -- reading the inputs --------------------------------------------------------------------------
+
+
+@dataclass
+class RunFolder:
+    """What sparse4d-run left in OUT: run.json, the scene files, the summaries."""
+
+    path: Path
+    run: dict
+    scene_files: dict[str, Path]  # scene name -> OUT/scenes/<scene>.json
+    summary: dict | None = None  # run_summary.json
+    fleet: dict | None = None  # fleet_summary.json (a --ray run)
+
+    @property
+    def environment(self) -> dict | None:
+        for src in (self.summary, self.fleet):
+            if src and isinstance(src.get("environment"), dict):
+                return src["environment"]
+        return None
+
+
+def _read_json(path: Path, what: str):
+    try:
+        return json.loads(path.read_text())
+    except OSError as exc:
+        raise UsageError(f"{what}: cannot read {path} ({exc.strerror or exc})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{what}: {path} is not valid JSON ({first_line(exc)})") from None
+
+
+def read_run(run_dir) -> RunFolder:
+    """The run folder; UsageError naming what is missing when RUN_DIR is not one."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise UsageError(f"RUN_DIR: {run_dir} is not a folder (expected the --out of sparse4d-run)")
+    run_file = run_dir / RUN_FILE
+    if not run_file.is_file():
+        raise UsageError(f"RUN_DIR: {run_dir} is not a sparse4d-run folder (no {RUN_FILE})")
+    run = _read_json(run_file, "RUN_DIR")
+    if not isinstance(run, dict) or run.get("format") != "sparse4d-edge/run":
+        got = run.get("format") if isinstance(run, dict) else type(run).__name__
+        raise UsageError(f"RUN_DIR: {run_file}: expected format 'sparse4d-edge/run', got {got!r}")
+    scenes = {p.stem: p for p in sorted((run_dir / "scenes").glob("*.json")) if not p.name.startswith(".")}
+    if not scenes:
+        raise UsageError(f"RUN_DIR: {run_dir / 'scenes'} holds no finished scene (run sparse4d-run first)")
+    folder = RunFolder(run_dir, run, scenes)
+    for name, attr in ((SUMMARY_FILE, "summary"), (FLEET_FILE, "fleet")):
+        if (run_dir / name).is_file():
+            setattr(folder, attr, _read_json(run_dir / name, "RUN_DIR"))
+    return folder
+
+
+def read_metrics(metrics_dir) -> tuple[dict, dict | None]:
+    """(metrics.json, the PR curves or None) of a sparse4d-eval --out folder.
+
+    The curves are METRICS_DIR/pr_curves.json, or (a folder written before it existed) made from
+    the devkit's detection/metrics_details.json by the same function, runtime.apps.eval.pr_curves.
+    """
+    from runtime.apps.eval import PR_CURVES_FILE, PR_CURVES_FORMAT, pr_curves
+
+    metrics_dir = Path(metrics_dir)
+    path = metrics_dir / "metrics.json"
+    if not path.is_file():
+        raise UsageError(f"--metrics: no metrics.json in {metrics_dir} (expected the --out of sparse4d-eval)")
+    metrics = _read_json(path, "--metrics")
+    if not isinstance(metrics, dict) or not ({"detection", "tracking"} & set(metrics)):
+        raise UsageError(f"--metrics: {path}: expected sparse4d-eval's metrics (a 'detection' or 'tracking' part)")
+    curves = None
+    if (metrics_dir / PR_CURVES_FILE).is_file():
+        curves = _read_json(metrics_dir / PR_CURVES_FILE, "--metrics")
+        if not isinstance(curves, dict) or curves.get("format") != PR_CURVES_FORMAT:
+            raise UsageError(f"--metrics: {metrics_dir / PR_CURVES_FILE}: expected format {PR_CURVES_FORMAT!r}")
+    elif (metrics_dir / "detection" / "metrics_details.json").is_file():
+        curves = pr_curves(_read_json(metrics_dir / "detection" / "metrics_details.json", "--metrics"))
+    return metrics, curves
+
+
+def open_dataset(run: RunFolder, data: str | None):
+    """The run's dataset (run.json's data, or --data); UsageError when it is not there."""
+    from runtime.dataset import NuScenesDataset
+
+    root = data or run.run.get("data")
+    if not root:
+        raise UsageError(f"--data: {run.path / RUN_FILE} names no dataset; pass --data DIR")
+    where = "--data" if data else f"the run's dataset ({run.path / RUN_FILE})"
+    if not Path(root).is_dir():
+        raise UsageError(f"{where}: {root} is not a folder (the dataset the run read; pass --data DIR)")
+    try:
+        dataset = NuScenesDataset(root, version=run.run.get("version"))
+    except DatasetError as exc:
+        raise UsageError(f"{where}: {first_line(exc)}") from None
+    return dataset
+
+
+# -- the per-scene score ---------------------------------------------------------------------------
+
+
+def ego_xy(boxes: np.ndarray, lidar2ego) -> np.ndarray:
+    """Box centres [N, 10] (lidar frame) -> [N, 2] x, y in the ego frame."""
+    m = np.asarray(lidar2ego, np.float64)
+    return (boxes[:, :3] @ m[:3, :3].T + m[:3, 3])[:, :2]
+
+
+def in_class_range(boxes: np.ndarray, labels: np.ndarray, lidar2ego) -> np.ndarray:
+    """[N] bool: the ego-frame distance is below the class range of detection_cvpr_2019 (labels >= 0)."""
+    if len(boxes) == 0:
+        return np.zeros(0, bool)
+    dist = np.linalg.norm(ego_xy(boxes, lidar2ego), axis=1)
+    limit = np.array([CLASS_RANGE[CLASS_NAMES[k]] if k >= 0 else -1.0 for k in labels], np.float64)
+    return dist < limit
+
+
+def match_frame(
+    pred_xy: np.ndarray,
+    pred_labels: np.ndarray,
+    pred_scores: np.ndarray,
+    gt_xy: np.ndarray,
+    gt_labels: np.ndarray,
+    max_dist: float = MATCH_DISTANCE_M,
+) -> list[tuple[int, int]]:
+    """Greedy matching of one frame -> [(prediction index, ground-truth index)].
+
+    pred_xy [P, 2], gt_xy [G, 2] in one frame; predictions in order of score (highest first),
+    each to the nearest unmatched ground truth of its class closer than max_dist.
+    """
+    if len(pred_xy) == 0 or len(gt_xy) == 0:
+        return []
+    dist = np.linalg.norm(pred_xy[:, None, :] - gt_xy[None, :, :], axis=2)
+    dist[pred_labels[:, None] != gt_labels[None, :]] = np.inf
+    taken = np.zeros(len(gt_xy), bool)
+    pairs = []
+    for i in np.argsort(-pred_scores, kind="stable"):
+        row = np.where(taken, np.inf, dist[i])
+        j = int(np.argmin(row))
+        if row[j] < max_dist:
+            taken[j] = True
+            pairs.append((int(i), j))
+    return pairs
+
+
+@dataclass
+class SceneScore:
+    """The per-scene counts behind the score; per_frame: [(tp, fp, fn)] in frame order."""
+
+    name: str
+    frames: int
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    gt_boxes: int = 0
+    drawn_boxes: int = 0
+    per_frame: list = field(default_factory=list)
+    ids_per_frame: list = field(default_factory=list)  # the track ids drawn in each frame
+    switches: list = field(default_factory=list)  # [{"frame", "instance", "old", "new"}]
+
+    @property
+    def f1(self) -> float:
+        """2 TP / (2 TP + FP + FN); 1.0 for a scene with nothing to find and nothing drawn."""
+        denom = 2 * self.tp + self.fp + self.fn
+        return 2 * self.tp / denom if denom else 1.0
+
+    @property
+    def precision(self) -> float | None:
+        return self.tp / (self.tp + self.fp) if self.tp + self.fp else None
+
+    @property
+    def recall(self) -> float | None:
+        return self.tp / (self.tp + self.fn) if self.tp + self.fn else None
+
+    @property
+    def tracks(self) -> int:
+        return len({t for ids in self.ids_per_frame for t in ids})
+
+
+def drawn_mask(sample: dict) -> np.ndarray:
+    """[N] bool of a scene file's sample: a track id and cls_score >= DRAW_THRESHOLD, within the class range."""
+    boxes = np.asarray(sample["boxes"], np.float64).reshape(-1, 10)
+    labels = np.asarray(sample["labels"], np.int64)
+    keep = (np.asarray(sample["track_ids"], np.int64) >= 0) & (np.asarray(sample["cls_scores"]) >= DRAW_THRESHOLD)
+    return keep & in_class_range(boxes, labels, sample["lidar2ego"])
+
+
+def evaluated_gt_mask(gt, lidar2ego) -> np.ndarray:
+    """[N] bool of a runtime.dataset.GroundTruth: what the nuScenes evaluation scores."""
+    has_points = (gt.num_lidar_pts + gt.num_radar_pts) > 0
+    return (gt.labels >= 0) & has_points & in_class_range(gt.boxes, gt.labels, lidar2ego)
+
+
+def score_scene(name: str, samples: list[dict], gts: list) -> SceneScore:
+    """The per-scene score of a scene file's samples against the ground truth of its keyframes."""
+    score = SceneScore(name=name, frames=len(samples))
+    last_id: dict[str, int] = {}
+    for f, (s, gt) in enumerate(zip(samples, gts)):
+        keep = drawn_mask(s)
+        boxes = np.asarray(s["boxes"], np.float64).reshape(-1, 10)[keep]
+        labels = np.asarray(s["labels"], np.int64)[keep]
+        ids = np.asarray(s["track_ids"], np.int64)[keep]
+        scores = np.asarray(s["scores"], np.float64)[keep]
+        g = gt.subset(evaluated_gt_mask(gt, s["lidar2ego"]))
+        pairs = match_frame(ego_xy(boxes, s["lidar2ego"]), labels, scores, ego_xy(g.boxes, s["lidar2ego"]), g.labels)
+        tp = len(pairs)
+        fp, fn = len(boxes) - tp, len(g) - tp
+        for i, j in pairs:
+            inst, tid = str(g.instance_tokens[j]), int(ids[i])
+            if inst in last_id and last_id[inst] != tid:
+                score.switches.append({"frame": f, "instance": inst, "old": last_id[inst], "new": tid})
+            last_id[inst] = tid
+        score.tp, score.fp, score.fn = score.tp + tp, score.fp + fp, score.fn + fn
+        score.gt_boxes += len(g)
+        score.drawn_boxes += len(boxes)
+        score.per_frame.append((tp, fp, fn))
+        score.ids_per_frame.append(sorted(int(t) for t in ids))
+    return score
+
+
+def choose_frames(score: SceneScore, n: int) -> list[tuple[int, str]]:
+    """Up to n frames to draw, [(index, why)] in frame order: the worst (most FP + FN, earliest
+    on ties), then the first and the last, then the next worst."""
+    errors = [fp + fn for _tp, fp, fn in score.per_frame]
+    worst = sorted(range(len(errors)), key=lambda i: (-errors[i], i))
+    picks: dict[int, str] = {}
+    order = [(worst[0], "the worst frame (most FP + FN)")] if worst else []
+    order += [(0, "the first frame"), (len(errors) - 1, "the last frame")]
+    order += [(i, "a bad frame") for i in worst[1:]]
+    for i, why in order:
+        if len(picks) >= n:
+            break
+        picks.setdefault(i, why)
+    return sorted(picks.items())
+
+
+# -- pictures --------------------------------------------------------------------------------------
+
+
+def read_small(path: str, size_hw: tuple[int, int], width: int) -> np.ndarray:
+    """A JPEG decoded at 1/8, 1/4 or 1/2 of its size (the largest step that keeps `width` pixels), BGR."""
+    flag = cv2.IMREAD_COLOR
+    for factor, reduced in (
+        (8, cv2.IMREAD_REDUCED_COLOR_8),
+        (4, cv2.IMREAD_REDUCED_COLOR_4),
+        (2, cv2.IMREAD_REDUCED_COLOR_2),
+    ):
+        if size_hw[1] / factor >= width:
+            flag = reduced
+            break
+    img = cv2.imread(path, flag)
+    if img is None:
+        raise UsageError(f"dataset: cannot read the image {path}")
+    return img
+
+
+def frame_pictures(kf, sample: dict, rig, gt_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(predictions, ground truth) pictures of one keyframe: camera tiles and a bird's-eye view each.
+
+    Predictions are coloured by track id, the ground truth by class; the predictions' BEV shows
+    the ground-truth footprints in grey beneath them.
+    """
+    images = [read_small(p, cam.image_size, TILE_WIDTH) for p, cam in zip(kf.image_paths, rig.cameras)]
+    scale = np.tile(np.eye(4), (len(images), 1, 1))
+    for k, (img, cam) in enumerate(zip(images, rig.cameras)):
+        scale[k, 0, 0] = img.shape[1] / cam.image_size[1]
+        scale[k, 1, 1] = img.shape[0] / cam.image_size[0]
+    l2i = scale @ kf.lidar2img
+    keep = drawn_mask(sample)
+    boxes = np.asarray(sample["boxes"], np.float64).reshape(-1, 10)[keep]
+    ids = np.asarray(sample["track_ids"], np.int64)[keep]
+    gt = kf.gt.subset(gt_mask)
+    pred_colors = box_colors(len(boxes), track_ids=ids)
+    gt_colors = box_colors(len(gt), labels=gt.labels)
+    tile_h = max(int(round(im.shape[0] * TILE_WIDTH / im.shape[1])) for im in images)
+    rows = 2 if len(images) > 3 else 1
+    side = tile_h * rows
+    pred_bev = np.maximum(
+        draw_bev(boxes, pred_colors, size_px=side, range_m=BEV_RANGE_M, track_ids=ids),
+        draw_bev(gt.boxes, [GT_GREY] * len(gt), size_px=side, range_m=BEV_RANGE_M),
+    )
+    pred = mosaic(draw_cameras(images, l2i, boxes, pred_colors, 1), pred_bev, rig.names, TILE_WIDTH)
+    truth = mosaic(
+        draw_cameras(images, l2i, gt.boxes, gt_colors, 1),
+        draw_bev(gt.boxes, gt_colors, size_px=side, range_m=BEV_RANGE_M),
+        rig.names,
+        TILE_WIDTH,
+    )
+    return pred, truth
+
+
+def write_jpeg(path: Path, img: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), img, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+        raise OSError(f"cannot write {path}")
+
+
+# -- pages -----------------------------------------------------------------------------------------
+
+
+def _href(*parts: str) -> str:
+    return "/".join(quote(p) for p in parts)
+
+
+def _scene_link(name: str, prefix: str = "scenes/") -> str:
+    return f'<a href="{prefix}{_href(name)}.html">{H.esc(name)}</a>'
+
+
+def _pct(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:.3f}"
+
+
+def scene_row(s: SceneScore, prefix: str = "scenes/") -> list[str]:
+    return [
+        _scene_link(s.name, prefix),
+        str(s.frames),
+        str(s.gt_boxes),
+        str(s.drawn_boxes),
+        str(s.tp),
+        str(s.fp),
+        str(s.fn),
+        _pct(s.precision),
+        _pct(s.recall),
+        f"<b>{s.f1:.3f}</b>",
+        str(len(s.switches)),
+        str(s.tracks),
+    ]
+
+
+SCENE_HEADERS = [
+    "scene",
+    "frames",
+    "GT",
+    "drawn",
+    "TP",
+    "FP",
+    "FN",
+    "precision",
+    "recall",
+    "F1 (score)",
+    "ID switches",
+    "tracks",
+]
+SCORE_RULE = (
+    "Per-scene score: F1 = 2 TP / (2 TP + FP + FN) of the drawn predictions (a track id and cls_score &ge; "
+    f"{DRAW_THRESHOLD}) against the ground truth the nuScenes evaluation keeps (10 classes, &ge; 1 lidar or radar "
+    "point, within the class range); a prediction matches the nearest unmatched ground-truth box of its class "
+    f"within {MATCH_DISTANCE_M:g} m (centre distance in the ground plane), highest score first. An ID switch is a "
+    "ground-truth object matched to another track id than at its previous match. A ranking aid, not a nuScenes metric."
+)
+
+
+def settings_section(run: RunFolder, dataset_root: str, scene_count: int) -> str:
+    env = run.environment
+    r = run.run
+    pairs = [
+        ("run folder", H.esc(run.path.resolve())),
+        ("dataset", f"{H.esc(dataset_root)} ({H.esc(r.get('version'))})"),
+        ("scenes", f"{scene_count} finished"),
+        ("tracking", H.esc(r.get("tracking"))),
+        ("backend", H.esc(r.get("backend"))),
+        ("precision", f"encoder: {H.esc(r.get('precision'))}, heads: {H.esc(r.get('head_precision'))}"),
+        ("model manifest sha256", f"<code>{H.esc(str(r.get('model_manifest_sha256', ''))[:16])}</code>&hellip;"),
+    ]
+    if env is None:
+        pairs.append(
+            (
+                "environment",
+                "not recorded (this run's summary predates the environment record, or the run has not ended)",
+            )
+        )
+    else:
+        model, cpu, versions = env.get("model", {}), env.get("cpu", {}), env.get("versions", {})
+        eng = env.get("engine", {})
+        size = model.get("input_size") or ["?", "?"]
+        pairs += [
+            ("model", f"{H.esc(model.get('dir'))}"),
+            (
+                "preset / input size",
+                f"{H.esc(model.get('preset'))}, {H.esc(size[0])}x{H.esc(size[1])}, {H.esc(model.get('num_cams'))} cameras, "
+                f"{H.esc(model.get('deformable'))} deformable aggregation",
+            ),
+            ("weights", H.esc(model.get("trained"))),
+            (
+                "graphs",
+                H.esc(eng.get("describe") or ", ".join(f"{k} {v}" for k, v in eng.items())),
+            ),
+            ("threads", H.esc(env.get("threads") if env.get("threads") is not None else "onnxruntime's choice")),
+            (
+                "CPU",
+                f"{H.esc(cpu.get('model'))} &mdash; {H.esc(cpu.get('isa_class'))}, {H.esc(cpu.get('cores'))} cores",
+            ),
+            ("versions", ", ".join(f"{H.esc(k)} {H.esc(v)}" for k, v in versions.items())),
+        ]
+    s = run.summary
+    if s and s.get("frames_run"):
+        pairs.append(
+            (
+                "speed",
+                f"{s['fps_end_to_end']:.2f} FPS end to end (image reading + Session.step), "
+                f"{s['fps_session_step']:.2f} FPS in Session.step, median step {s['step_ms_median']:.0f} ms "
+                f"({s['frames_run']} frames)",
+            )
+        )
+    links = " &middot; ".join(
+        f'<a href="data/{n}">{n}</a>' for n in (RUN_FILE, SUMMARY_FILE, FLEET_FILE) if (run.path / n).is_file()
+    )
+    return (
+        f'<section id="settings"><h2>Run settings</h2>{H.kv_table(pairs)}<p class="note">Files: {links}</p></section>'
+    )
+
+
+def detection_html(det: dict, curves: dict | None) -> str:
+    if "skipped" in det:
+        return f'<h3>Detection</h3><p class="warn">not scored: {H.esc(det["skipped"])}</p>'
+    cards = [
+        H.card(k, H.num(det.get(k), f"detection/{k}")) for k in ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE")
+    ]
+    classes = list(det.get("per_class_AP", {}))
+    bars = H.bars_svg(
+        [(c, det["per_class_AP"][c], f"detection/per_class_AP/{c}") for c in classes],
+        "AP per class (mean over 0.5, 1, 2, 4 m)",
+    )
+    ths = sorted({th for c in classes for th in det.get("AP_by_distance", {}).get(c, {})}, key=float)
+    tp_names = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+    rows = []
+    for c in classes:
+        by = det.get("AP_by_distance", {}).get(c, {})
+        tp = det.get("per_class_tp_errors", {}).get(c, {})
+        rows.append(
+            [H.esc(c), H.num(det["per_class_AP"][c], f"detection/per_class_AP/{c}")]
+            + [H.num(by.get(th), f"detection/AP_by_distance/{c}/{th}") for th in ths]
+            + [H.num(tp.get(k), f"detection/per_class_tp_errors/{c}/{k}") for k in tp_names]
+        )
+    headers = ["class", "AP"] + [f"AP {float(t):g} m" for t in ths] + ["ATE m", "ASE", "AOE rad", "AVE m/s", "AAE"]
+    out = [
+        f"<h3>Detection ({H.esc(det.get('config'))})</h3>",
+        f'<div class="cards">{"".join(cards)}</div>',
+        f'<div class="charts">{bars}</div>',
+        H.table(headers, rows, numeric=range(1, len(headers))),
+    ]
+    if curves and curves.get("classes"):
+        plots = [
+            H.pr_svg(c, curves["classes"][c], det.get("AP_by_distance", {}).get(c, {}), f"detection/AP_by_distance/{c}")
+            for c in classes
+            if c in curves["classes"]
+        ]
+        out.append(
+            '<h3 id="pr">Precision / recall</h3><p class="note">The devkit\'s curves (metrics_details.json): precision at '
+            "101 recall points, one curve per centre-distance threshold; AP is the area above precision 0.1 past "
+            "recall 0.1, normalised.</p>"
+            f'<div class="charts">{"".join(plots)}</div>'
+        )
+    else:
+        out.append('<p class="note">No precision/recall curves in the metrics folder.</p>')
+    return "".join(out)
+
+
+def tracking_html(trk: dict) -> str:
+    if "skipped" in trk:
+        return f'<h3>Tracking</h3><p class="warn">not scored: {H.esc(trk["skipped"])}</p>'
+    keys = ("AMOTA", "AMOTP", "RECALL", "MOTA", "MOTP", "IDS", "FRAG", "TP", "FP", "FN")
+    cards = [H.card(k, H.num(trk.get(k), f"tracking/{k}")) for k in keys]
+    per = trk.get("per_class", {})
+    classes = sorted(per.get("amota", {}))
+    cols = [k for k in ("amota", "amotp", "recall", "mota", "ids", "frag", "gt") if k in per]
+    rows = [[H.esc(c)] + [H.num(per[k].get(c), f"tracking/per_class/{k}/{c}") for k in cols] for c in classes]
+    return f'<h3>Tracking ({H.esc(trk.get("config"))})</h3><div class="cards">{"".join(cards)}</div>' + (
+        H.table(["class"] + [k.upper() for k in cols], rows, numeric=range(1, len(cols) + 1)) if rows else ""
+    )
+
+
+def metrics_section(metrics: dict | None, curves: dict | None, run: RunFolder, scene_names: list[str]) -> str:
+    if metrics is None:
+        return (
+            '<section id="metrics"><h2>Metrics</h2><p class="note">No metrics: pass --metrics METRICS_DIR '
+            "(the --out of sparse4d-eval on this run's results_nusc.json and tracking_nusc.json).</p></section>"
+        )
+    notes = []
+    if sorted(metrics.get("scenes", [])) != sorted(scene_names):
+        notes.append(
+            f"The metrics are of {len(metrics.get('scenes', []))} scenes (split {H.esc(metrics.get('split'))}), "
+            f"the run has {len(scene_names)}."
+        )
+    det_file = (metrics.get("detection") or {}).get("results")
+    ours = str((run.path / DETECTION_FILE).resolve())
+    if det_file and str(Path(det_file).resolve()) != ours:
+        notes.append(f"The metrics score {H.esc(det_file)}, not this run's {H.esc(ours)}.")
+    head = (
+        f'<p class="note">nuScenes metrics by {H.esc(", ".join(metrics.get("devkit", [])))} on '
+        f"{H.esc(metrics.get('samples'))} samples of split {H.esc(metrics.get('split'))} "
+        f'(<a href="data/metrics.json">metrics.json</a>).</p>'
+    )
+    body = [head] + [f'<p class="warn">{n}</p>' for n in notes]
+    if "detection" in metrics:
+        body.append(detection_html(metrics["detection"], curves))
+    if "tracking" in metrics:
+        body.append(tracking_html(metrics["tracking"]))
+    return f'<section id="metrics"><h2>Metrics</h2>{"".join(body)}</section>'
+
+
+def fleet_section(fleet: dict | None) -> str:
+    if not fleet:
+        return ""
+    rows = []
+    for w in fleet.get("workers", []):
+        busy = w.get("busy_s") or 0.0
+        rss = w.get("peak_rss_mb")
+        rows.append(
+            [
+                str(w.get("slot")),
+                H.esc(w.get("host") or "?"),
+                H.esc(w.get("cpu") or "not recorded"),
+                str(w.get("scenes")),
+                str(w.get("frames")),
+                f"{busy:.1f}",
+                f"{(w.get('frames') or 0) / busy:.2f}" if busy > 0 else "n/a",
+                str(w.get("restarts")),
+                f"{rss:.0f}" if rss else "n/a",
+            ]
+        )
+    head = (
+        f"{fleet.get('scenes_done')} scenes ({fleet.get('scenes_skipped')} done before), {fleet.get('frames_done')} "
+        f"frames in {fleet.get('wall_s', 0):.1f} s: {fleet.get('startup_s', 0):.1f} s starting Ray and the workers, then "
+        f"{fleet.get('fps', 0):.2f} frames/s over {len(fleet.get('workers', []))} workers x "
+        f"{fleet.get('threads_per_worker')} threads; {fleet.get('retries')} retries, "
+        f"{len(fleet.get('failures', []))} failed."
+    )
+    fails = "".join(
+        f'<li class="bad">{H.esc(f.get("scene"))}: {H.esc(f.get("error"))} ({H.esc(f.get("attempts"))} attempts)</li>'
+        for f in fleet.get("failures", [])
+    )
+    table = H.table(
+        ["worker", "host", "CPU", "scenes", "frames", "busy s", "frames/s busy", "restarts", "peak RSS MiB"],
+        rows,
+        numeric=(0, 3, 4, 5, 6, 7, 8),
+    )
+    return (
+        f'<section id="fleet"><h2>Fleet (sparse4d-run --ray)</h2><p>{H.esc(head)}</p>{table}'
+        + (f"<ul>{fails}</ul>" if fails else "")
+        + "</section>"
+    )
+
+
+def scenes_sections(scores: list[SceneScore], worst: int) -> str:
+    ranked = sorted(scores, key=lambda s: (s.f1, -len(s.switches), s.name))[:worst]
+    worst_rows = [[str(i + 1), *scene_row(s)] for i, s in enumerate(ranked)]
+    return (
+        f'<section id="worst"><h2>The {len(ranked)} worst scenes</h2><p class="note">{SCORE_RULE}</p>'
+        + H.table(["rank", *SCENE_HEADERS], worst_rows, numeric=range(2, 13))
+        + '</section><section id="scenes"><h2>All scenes</h2>'
+        + H.table(SCENE_HEADERS, [scene_row(s) for s in scores], numeric=range(1, 12))
+        + "</section>"
+    )
+
+
+def scene_page(score: SceneScore, pictures: list[dict], timestamps: list[float]) -> str:
+    timeline, hidden = H.timeline_svg(score.frames, score.ids_per_frame, score.switches)
+    stats = H.table(SCENE_HEADERS, [scene_row(score, prefix="")], numeric=range(1, 12))
+    switches = "".join(
+        f"<li>frame {s['frame']}: object <code>{H.esc(s['instance'][:8])}</code> from id {s['old']} to id {s['new']}</li>"
+        for s in score.switches
+    )
+    figs = []
+    for p in pictures:
+        tp, fp, fn = score.per_frame[p["index"]]
+        t = timestamps[p["index"]] - timestamps[0]
+        figs.append(
+            f'<h3 id="frame-{p["index"]}">Frame {p["index"]} (t = +{t:.1f} s), {H.esc(p["why"])}: '
+            f"{tp} TP, {fp} FP, {fn} FN</h3>"
+            f'<figure><img src="{p["pred"]}" alt="frame {p["index"]} predictions" loading="eager">'
+            "<figcaption>Predictions, colour = track id (drawn: a track id and cls_score &ge; "
+            f"{DRAW_THRESHOLD}); in the bird's-eye view the ground truth is grey beneath them.</figcaption></figure>"
+            f'<figure><img src="{p["gt"]}" alt="frame {p["index"]} ground truth" loading="eager">'
+            "<figcaption>Ground truth the evaluation keeps, colour = class.</figcaption></figure>"
+        )
+    body = (
+        '<nav class="crumbs"><a href="../index.html">&larr; report</a> &middot; <a href="../index.html#worst">worst '
+        "scenes</a></nav>"
+        f'<section><h2>Counts</h2>{stats}<p class="note">{SCORE_RULE}</p></section>'
+        '<section><h2>Track timeline</h2><p class="note">One row per track id drawn, one column per frame; a red dot '
+        "is an identity switch (a ground-truth object taken over by this id from another).</p>"
+        f'<div class="timeline">{timeline}</div>'
+        + (f'<p class="note">{hidden} more tracks not shown.</p>' if hidden else "")
+        + (f"<ul>{switches}</ul>" if switches else '<p class="note">No identity switch.</p>')
+        + "</section>"
+        + f"<section><h2>Frames</h2>{''.join(figs)}</section>"
+    )
+    return H.page(f"Scene {score.name}", f"{score.frames} frames &middot; F1 {score.f1:.3f}", body, "../style.css")
+
+
+# -- building ----------------------------------------------------------------------------------------
+
+
+def _check_out(out: Path) -> None:
+    """UsageError unless --out is absent, empty, or a report this tool wrote (which a rebuild replaces)."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a folder")
+    if any(out.iterdir()) and not (out / REPORT_FILE).is_file():
+        raise UsageError(
+            f"--out: {out} is a non-empty folder that is not a report ({REPORT_FILE} missing); use another"
+        )
+
+
+def build_report(
+    run: RunFolder, dataset, metrics, curves, out_dir: Path, frames_per_scene: int = 3, worst: int = 10, log=print
+) -> dict:
+    """Write the whole report into out_dir (an empty folder) -> {"scenes", "images", "seconds"}."""
+    t0 = time.perf_counter()
+    names = [s.name for s in dataset.scenes if s.name in run.scene_files]
+    unknown = sorted(set(run.scene_files) - set(names))
+    if unknown:
+        raise UsageError(
+            f"dataset: {dataset.dataroot} has no scene {unknown[0]!r} of {run.path / 'scenes'} (another dataset? pass --data)"
+        )
+    (out_dir / "scenes").mkdir(parents=True)
+    (out_dir / "data").mkdir()
+    scores, images = [], 0
+    for k, name in enumerate(names, 1):
+        ts = time.perf_counter()
+        path = run.scene_files[name]
+        try:
+            data = read_scene_result(path)
+        except ValueError as exc:
+            raise UsageError(f"RUN_DIR: {first_line(exc)}") from None
+        samples = data["samples"]
+        rec = dataset.scene_named(name)
+        if [s["token"] for s in samples] != rec.sample_tokens:
+            raise UsageError(f"RUN_DIR: {path} does not hold the keyframes of scene {name!r} of {dataset.dataroot}")
+        kfs = list(dataset.keyframes(name))
+        score = score_scene(name, samples, [kf.gt for kf in kfs])
+        rig = dataset.rig(name)
+        pictures = []
+        for index, why in choose_frames(score, frames_per_scene):
+            kf = kfs[index]
+            pred, truth = frame_pictures(kf, samples[index], rig, evaluated_gt_mask(kf.gt, samples[index]["lidar2ego"]))
+            base = f"frame_{index:03d}"
+            write_jpeg(out_dir / "scenes" / name / f"{base}_pred.jpg", pred)
+            write_jpeg(out_dir / "scenes" / name / f"{base}_gt.jpg", truth)
+            images += 2
+            pictures.append(
+                {
+                    "index": index,
+                    "why": why,
+                    "pred": _href(name, f"{base}_pred.jpg"),
+                    "gt": _href(name, f"{base}_gt.jpg"),
+                }
+            )
+        (out_dir / "scenes" / f"{name}.html").write_text(scene_page(score, pictures, [kf.timestamp for kf in kfs]))
+        scores.append(score)
+        log(
+            f"[{PROG}] scene {k}/{len(names)} {name}: {score.frames} frames, F1 {score.f1:.3f}, "
+            f"{len(score.switches)} ID switches, {len(pictures)} frames drawn ({time.perf_counter() - ts:.2f} s)"
+        )
+    for n in (RUN_FILE, SUMMARY_FILE, FLEET_FILE):
+        if (run.path / n).is_file():
+            shutil.copyfile(run.path / n, out_dir / "data" / n)
+    if metrics is not None:
+        (out_dir / "data" / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=True))
+    subtitle = (
+        f"{H.esc(run.path.resolve())} &middot; {len(names)} scenes &middot; built "
+        f"{H.esc(time.strftime('%Y-%m-%d %H:%M:%S'))} by {PROG}"
+    )
+    toc = (
+        '<nav class="crumbs"><a href="#settings">settings</a> &middot; <a href="#metrics">metrics</a>'
+        + (' &middot; <a href="#fleet">fleet</a>' if run.fleet else "")
+        + ' &middot; <a href="#worst">worst scenes</a> &middot; <a href="#scenes">all scenes</a></nav>'
+    )
+    body = (
+        toc
+        + settings_section(run, str(dataset.dataroot), len(names))
+        + metrics_section(metrics, curves, run, names)
+        + fleet_section(run.fleet)
+        + scenes_sections(scores, worst)
+    )
+    (out_dir / "style.css").write_text(H.CSS.lstrip())
+    (out_dir / "index.html").write_text(H.page("Sparse4D-edge run report", subtitle, body, "style.css"))
+    seconds = time.perf_counter() - t0
+    record = {
+        "format": REPORT_FORMAT,
+        "version": 1,
+        "run": str(run.path.resolve()),
+        "scenes": len(names),
+        "images": images,
+        "seconds": round(seconds, 2),
+        "worst": [s.name for s in sorted(scores, key=lambda s: (s.f1, -len(s.switches), s.name))[:worst]],
+    }
+    write_text_atomic(out_dir / REPORT_FILE, json.dumps(record, indent=1))
+    return record
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="A static HTML report of a sparse4d-run folder: settings, metrics and PR curves, the fleet "
+        "workers, the worst scenes, one page per scene. Opens from file://, no server.",
+    )
+    p.add_argument("run_dir", metavar="RUN_DIR", help="the --out folder of sparse4d-run")
+    p.add_argument("--metrics", default=None, metavar="METRICS_DIR", help="the --out folder of sparse4d-eval")
+    p.add_argument("--data", default=None, help="the dataset (default: the one recorded in RUN_DIR/run.json)")
+    p.add_argument("--out", required=True, metavar="REPORT_DIR", help="the report folder (index.html)")
+    p.add_argument("--frames-per-scene", type=positive_int, default=3, help="frames drawn on each scene page")
+    p.add_argument("--worst", type=positive_int, default=10, help="how many worst scenes the index lists")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    out = Path(args.out)
+    log = (lambda _line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    tmp = None
+    try:
+        _check_out(out)
+        run = read_run(args.run_dir)
+        metrics, curves = read_metrics(args.metrics) if args.metrics else (None, None)
+        dataset = open_dataset(run, args.data)
+        log(f"[{PROG}] {run.path}: {len(run.scene_files)} scenes; dataset {dataset.dataroot}")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.parent / f".{out.name}.tmp{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        record = build_report(run, dataset, metrics, curves, tmp, args.frames_per_scene, args.worst, log)
+        old = None
+        if out.exists():
+            old = out.parent / f".{out.name}.old{os.getpid()}"
+            os.rename(out, old)
+        os.rename(tmp, out)
+        tmp = None
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except (UsageError, DatasetError) as exc:
+        print(f"{PROG}: error: {first_line(exc)}", file=sys.stderr)
+        return 2
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    print(
+        f"[{PROG}] wrote {out / 'index.html'} ({record['scenes']} scenes, {record['images']} pictures, "
+        f"{record['seconds']:.1f} s); open it in a browser (file://{(out / 'index.html').resolve()})"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,113 @@
+"""What a run ran on and with: the CPU, the package versions, the threads and the model, as one JSON-able record.
+
+    from runtime.environment import run_environment
+    summary["environment"] = run_environment(model_dir, threads=2, engine=engine)
+
+sparse4d-run writes it into OUT/run_summary.json (and its Ray path into OUT/fleet_summary.json);
+sparse4d-report shows it. Nothing here imports torch, and openvino is imported only when a graph runs on it.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from importlib import metadata
+from pathlib import Path
+
+from runtime.cpuinfo import cpu_info
+from runtime.default_model import trained_caption
+
+PACKAGE = "sparse4d-edge"
+
+
+def _module_version(module: str) -> str | None:
+    try:
+        mod = __import__(module)
+    except ImportError:
+        return None
+    version = getattr(mod, "__version__", None)
+    if version is None and module == "openvino":
+        version = getattr(getattr(mod, "runtime", None), "get_version", lambda: None)()
+    return None if version is None else str(version)
+
+
+def package_versions(openvino: bool = False) -> dict[str, str | None]:
+    """{sparse4d-edge, python, numpy, onnxruntime, opencv[, openvino]: version} (None where not installed).
+
+    sparse4d-edge is the installed distribution's version ("not installed" when run from a checkout
+    that pip never installed).
+    """
+    try:
+        ours: str | None = metadata.version(PACKAGE)
+    except metadata.PackageNotFoundError:
+        ours = "not installed"
+    out = {
+        PACKAGE: ours,
+        "python": platform.python_version(),
+        "numpy": _module_version("numpy"),
+        "onnxruntime": _module_version("onnxruntime"),
+        "opencv": _module_version("cv2"),
+    }
+    if openvino:
+        out["openvino"] = _module_version("openvino")
+    return out
+
+
+def model_record(model_dir) -> dict:
+    """What the report says of a model folder, from its manifest.json.
+
+    {"dir", "preset", "input_size" [H, W], "num_cams", "deformable", "trained" (a caption such as
+    "TRAINED (tiny, 4400 iterations)")}; {"dir", "error"} when the manifest cannot be read.
+    """
+    model_dir = Path(model_dir).resolve()
+    try:
+        manifest = json.loads((model_dir / "manifest.json").read_text())
+        config = manifest.get("config") or {}
+        return {
+            "dir": str(model_dir),
+            "preset": config.get("name", "custom"),
+            "input_size": list(manifest["image_size"]),
+            "num_cams": int(manifest["num_cams"]),
+            "deformable": manifest.get("deformable"),
+            "trained": trained_caption(manifest),
+        }
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        return {"dir": str(model_dir), "error": f"manifest.json: {exc}"}
+
+
+def run_environment(
+    model_dir,
+    threads: int | None,
+    engine=None,
+    backend: str | None = None,
+    precision: str | None = None,
+    head_precision: str | None = None,
+) -> dict:
+    """{"cpu": cpu_info(), "versions", "threads", "model": model_record(), "engine"}.
+
+    engine: the runtime.Engine that ran (its per-graph backends and precisions are recorded);
+    without one (the Ray driver) the requested backend / precision / head_precision are.
+    threads: the onnxruntime threads asked for (None: onnxruntime's choice).
+    """
+    if engine is not None:
+        backends = dict(engine.backends)
+        engine_record: dict = {
+            "describe": engine.describe(),
+            "backends": backends,
+            "precision": dict(engine.precision),
+        }
+        uses_openvino = "openvino" in backends.values()
+    else:
+        engine_record = {
+            "backend": backend or "onnxruntime",
+            "precision": precision or "the model's",
+            "head_precision": head_precision or "default",
+        }
+        uses_openvino = (backend or "onnxruntime") != "onnxruntime"
+    return {
+        "cpu": cpu_info(),
+        "versions": package_versions(openvino=uses_openvino),
+        "threads": threads,
+        "model": model_record(model_dir),
+        "engine": engine_record,
+    }
