@@ -48,6 +48,7 @@ PAGE_PROBE = """JSON.stringify({
          polylines: s.querySelectorAll('polyline').length, rects: s.querySelectorAll('rect').length,
          switches: s.querySelectorAll('circle.switch').length})),
   scripts: document.scripts.length,
+  text: document.body.innerText,
 })"""
 
 
