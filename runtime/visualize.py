@@ -102,10 +102,29 @@ def _line(img, p, q, color, thickness):
     h, w = img.shape[:2]
     # Clip in float first: a near-plane end point can be far outside the int range cv2 draws in.
     big = 4.0 * max(h, w)
-    p, q = np.clip(p, -big, big), np.clip(q, -big, big)
-    ok, p2, q2 = cv2.clipLine((0, 0, w, h), (int(round(p[0])), int(round(p[1]))), (int(round(q[0])), int(round(q[1]))))
+    px, py, qx, qy = (round(min(max(float(v), -big), big)) for v in (p[0], p[1], q[0], q[1]))
+    ok, p2, q2 = cv2.clipLine((0, 0, w, h), (px, py), (qx, qy))
     if ok:
         cv2.line(img, p2, q2, color, thickness, cv2.LINE_AA)
+
+
+def in_view(corners: np.ndarray, lidar2img: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+    """[N] bool: boxes (corners [N, 8, 3]) that may show in an image of size (H, W) through lidar2img [4, 4].
+
+    False only where nothing of the box can be drawn: every corner is closer than NEAR (behind the
+    camera), or every corner is in front and their projections lie wholly outside the image.
+    """
+    m = np.asarray(lidar2img, dtype=np.float64)
+    hom = corners @ m[:3, :3].T + m[:3, 3]
+    depth = hom[..., 2]
+    front = depth >= NEAR
+    all_front = front.all(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = hom[..., :2] / np.where(front, depth, 1.0)[..., None]
+    lo, hi = uv.min(axis=1), uv.max(axis=1)
+    h, w = image_hw
+    inside = (hi[:, 0] >= -1) & (lo[:, 0] <= w + 1) & (hi[:, 1] >= -1) & (lo[:, 1] <= h + 1)
+    return front.any(axis=1) & (~all_front | inside)
 
 
 def draw_cameras(
@@ -130,7 +149,8 @@ def draw_cameras(
     out = []
     for img, l2i in zip(images, lidar2img):
         canvas = np.full((900, 1600, 3), 64, np.uint8) if img is None else img.copy()
-        for corner, color in zip(corners, colors):
+        visible = in_view(corners, l2i, canvas.shape[:2]) if len(corners) else np.zeros(0, bool)
+        for corner, color in ((c, col) for c, col, v in zip(corners, colors, visible) if v):
             for edge in project_edges(corner, l2i):
                 if edge is not None:
                     _line(canvas, edge[0], edge[1], color, thickness)

@@ -14,6 +14,7 @@ from runtime.visualize import (
     box_corners,
     draw_bev,
     draw_cameras,
+    in_view,
     project_edges,
     render_frame,
     track_color,
@@ -236,3 +237,21 @@ def test_keyframe_render_as_the_network_sees_it(tmp_path, keyframe):
     fitted = [cv2.resize(im, (704, 396), interpolation=cv2.INTER_CUBIC)[140:] for im in images]
     mosaic = render_frame(fitted, rig.lidar2img(), boxes, np.arange(len(boxes)), None, tmp_path / "net.png", rig.names)
     assert mosaic.shape == (2 * round(256 * 640 / 704), 3 * 640 + 2 * round(256 * 640 / 704), 3)
+
+
+def test_boxes_that_cannot_show_in_an_image_are_not_drawn_and_the_others_are():
+    # The camera looks along lidar +y with a 640 x 480 image (fx 500): about +-33 degrees across.
+    l2i = _front_camera_rig().source_lidar2img()[0]
+    boxes = np.array(
+        [
+            [0, 10.0, 0, 4, 2, 1.5, 0, 0, 0, 0],  # in front, in the image
+            [0, -10.0, 0, 4, 2, 1.5, 0, 0, 0, 0],  # behind the camera
+            [30.0, 10.0, 0, 4, 2, 1.5, 0, 0, 0, 0],  # in front, far to the right: outside the image
+            [0, 0.5, 0, 4, 2, 1.0, 0, 0, 0, 0],  # straddles the camera plane: its clipped edges show
+        ]
+    )
+    np.testing.assert_array_equal(in_view(box_corners(boxes), l2i, (480, 640)), [True, False, False, True])
+    blank = np.zeros((480, 640, 3), np.uint8)
+    for i, drawn in enumerate([True, False, False, True]):
+        (img,) = draw_cameras([blank], l2i[None], boxes[i : i + 1], [(255, 255, 255)])
+        assert bool(img.any()) is drawn, f"box {i}"
