@@ -21,6 +21,10 @@ Before the devkit runs, the submission is checked here against the split: an ent
 sample outside the split, or a split sample without an entry, is one line naming the sample
 (exit 2). A submission without a single box (an untrained model under paper tracking may keep
 none) is reported as not scored: the devkit raises on it (filter_eval_boxes: "Invalid box type").
+
+Besides the devkit's own files, METRICS/pr_curves.json holds the detection precision/recall curves
+(per class and distance threshold, from the devkit's detection/metrics_details.json) that
+sparse4d-report plots.
 """
 
 from __future__ import annotations

@@ -38,7 +38,7 @@ th { background: #eef1f5; font-weight: 600; }
 td.n, th.n { text-align: right; font-variant-numeric: tabular-nums; }
 table.kv th { background: none; color: var(--muted); font-weight: 500; width: 190px; }
 .cards { display: flex; flex-wrap: wrap; gap: 10px; margin: 6px 0 10px; }
-.card { border: 1px solid var(--line); border-radius: 6px; padding: 6px 14px; min-width: 108px; background: #fbfcfd; }
+.card { border: 1px solid var(--line); border-radius: 6px; padding: 5px 12px; min-width: 92px; background: #fbfcfd; }
 .card .label { color: var(--muted); font-size: 12px; }
 .card .value { font-size: 22px; font-weight: 600; font-variant-numeric: tabular-nums; }
 .charts { display: flex; flex-wrap: wrap; gap: 8px; }
@@ -158,7 +158,7 @@ def pr_svg(name: str, curves: dict, aps: dict, ap_key_prefix: str) -> str:
     curves: {"0.5": {"recall": [101], "precision": [101]}, ...} (runtime.apps.eval.pr_curves);
     aps: {"0.5": AP, ...} (metrics.json AP_by_distance of the class), shown in the legend.
     """
-    w, h, left, bottom, top, right = 300, 190, 34, 26, 22, 96
+    w, h, left, bottom, top, right = 316, 190, 34, 26, 22, 112
     pw, ph = w - left - right, h - top - bottom
 
     def xy(r, p):
