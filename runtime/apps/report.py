@@ -445,8 +445,9 @@ def settings_section(run: RunFolder, dataset_root: str, scene_count: int) -> str
             ),
             ("weights", H.esc(model.get("trained"))),
             (
-                "graphs",
-                H.esc(eng.get("describe") or ", ".join(f"{k} {v}" for k, v in eng.items())),
+                ("graphs", H.esc(eng["describe"]))
+                if eng.get("describe")
+                else ("engine (as asked)", H.esc(", ".join(f"{k} {v}" for k, v in eng.items())))
             ),
             ("threads", H.esc(env.get("threads") if env.get("threads") is not None else "onnxruntime's choice")),
             (
