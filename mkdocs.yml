@@ -24,6 +24,8 @@ nav:
   - Backends and precision: precision.md
   - Fleet runs: fleet.md
   - Recordings (ROS bags, live input): recordings.md
+  - Viewers (Foxglove, rerun): viewers.md
+  - The run report: report.md
   - Performance: performance.md
   - Reliability: reliability.md
   - API reference:
