@@ -203,15 +203,16 @@ def max_rss_mb() -> float:
 
 
 def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo (platform.processor() elsewhere)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+    """The CPU's model name (runtime.cpuinfo; platform.processor() where it has none)."""
+    from runtime.cpuinfo import cpu_info
+
+    return cpu_info()["model"] or platform.processor() or "unknown"
+
+
+def cpu_line(env: dict) -> str:
+    """ "CPU: <model>, ISA class <class>, <n> thread(s)": the line every benchmark prints beside its figures
+    (figures of one ISA class are never quoted as another's)."""
+    return f"CPU: {env['cpu_model']}, ISA class {env['isa_class']}, {env['threads']} thread(s)"
 
 
 def _version(module: str) -> str | None:
@@ -224,8 +225,14 @@ def _version(module: str) -> str | None:
 
 def environment(threads: int) -> dict:
     """Where and with what a benchmark ran: CPU, thread count, interpreter and library versions."""
+    from runtime.cpuinfo import cpu_info
+
+    cpu = cpu_info()
     return {
-        "cpu_model": cpu_model(),
+        "cpu_model": cpu["model"] or platform.processor() or "unknown",
+        "isa_class": cpu["isa_class"],
+        "cpu_flags": sorted(f for f in cpu["flags"] if f.startswith(("avx", "amx", "fma", "f16c"))),
+        "date": time.strftime("%Y-%m-%d"),
         "logical_cpus": os.cpu_count(),
         "threads": threads,
         "platform": platform.platform(),

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks import CpuMeter, contention_note, environment, ms, table
+from benchmarks import CpuMeter, contention_note, cpu_line, environment, ms, table
 
 DISTORTION = (-0.12, 0.03, 0.0, 0.0, 0.0)
 
@@ -199,7 +199,7 @@ def main(argv=None) -> int:
         f"  [{'PASS' if bag_share <= 0.10 else 'MISS'}] bag input cost {100 * bag_share:.1f}% of the frame (target <= 10%)"
     )
     print(f"  {contention_note(load_meter, 'the run')}")
-    print(f"  CPU: {report['environment']['cpu_model']}, {args.threads} threads")
+    print(f"  {cpu_line(report['environment'])}")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
     return 0

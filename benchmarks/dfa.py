@@ -557,7 +557,8 @@ def report(res: dict) -> str:
         f"DeformableAggregation, {c['anchors']} anchors x {c['points']} pts x {c['cams']} cams x "
         f"{c['levels']} levels x {c['channels']} ch x {c['groups']} groups, maps "
         + " ".join(f"{h}x{w}" for h, w in c["feature_shapes"]),
-        f"{res['environment']['cpu_model']}, {res['environment']['threads']} thread(s)"
+        f"{res['environment']['cpu_model']} (ISA class {res['environment'].get('isa_class', '?')}), "
+        f"{res['environment']['threads']} thread(s)"
         f", onnxruntime spinning {'on' if c['ort_spinning'] else 'off'}; "
         f"{100 * res['inside_share']:.1f}% of samples inside (0,1)^2, "
         f"{res['cameras_per_point']:.2f} cameras per key point",

@@ -586,7 +586,8 @@ def report(res: dict) -> str:
         f"Sparse4Dv3 {cfg['model']['name']}, {cfg['num_cams']} x {h}x{w} from {SOURCE_SIZE[1]}x{SOURCE_SIZE[0]} "
         f"uint8 ({cfg['frames_source']}), "
         + (f"model {cfg['model_dir']}" if cfg.get("model_dir") else f"untrained weights seed {cfg['seed']}"),
-        f"{env['cpu_model']}, {env['logical_cpus']} logical CPUs, {cfg['threads']} thread(s); "
+        f"{env['cpu_model']} (ISA class {env.get('isa_class', '?')}), {env['logical_cpus']} logical CPUs, "
+        f"{cfg['threads']} thread(s); "
         f"{cfg['frames']} timed frames (+{cfg['warmup']} warm-up), reset every {cfg['reset_every']}",
         "",
     ]

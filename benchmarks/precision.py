@@ -54,6 +54,7 @@ if __package__ in (None, ""):  # `python benchmarks/precision.py` from a checkou
 
 import numpy as np
 
+from benchmarks import cpu_line, environment
 from runtime.backends import CANDIDATES, MODES, recorded_mode
 
 REFERENCE = "ort-fp32"
@@ -416,7 +417,13 @@ def main(argv=None) -> int:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     progress = lambda m: print(m, flush=True)  # noqa: E731
-    res = {"threads": args.threads, "modes": names, "command": " ".join(sys.argv)}
+    res = {
+        "threads": args.threads,
+        "modes": names,
+        "command": " ".join(sys.argv),
+        "environment": environment(args.threads),
+    }
+    progress(cpu_line(res["environment"]))
     if not args.no_accuracy:
         g = golden_export(work, progress)
         g8 = int8_folder(g, args.calibration, args.calibration_frames, progress, split=args.calibration_split)

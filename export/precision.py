@@ -237,6 +237,7 @@ def record_metrics(
     source: str = "",
     candidate: str | None = None,
     frame_speedup: float | None = None,
+    isa_class: str | None = None,
 ) -> dict:
     """Record the measured metric loss of a graph's reduced mode against fp32 (mAP and AMOTA by
     sparse4d-eval on the same split: fp32 minus this mode) in manifest.json's "precision" entry;
@@ -246,7 +247,9 @@ def record_metrics(
     candidate None: the folder's recorded reduced mode ("metrics"). candidate "ov-bf16",
     "ort-int8", "ov-int8", "ov-bf16+bf16heads" or "ov-int8+bf16heads" (runtime.backends.CANDIDATES, as
     benchmarks/precision.py names them): that measured frame mode, with its frame_speedup over fp32
-    ("measured"; "auto" runs the fastest candidate within the bounds)."""
+    ("measured"; "auto" runs the fastest candidate within the bounds), under the key "<candidate>@<ISA class>"
+    (isa_class: this machine's runtime.cpuinfo class by default): "auto" uses a candidate only on CPUs of
+    the class it was measured on."""
     path = Path(model_dir) / "manifest.json"
     manifest = json.loads(path.read_text())
     precision = manifest.setdefault("precision", {g: {"mode": "fp32"} for g in manifest["graphs"]})
@@ -274,7 +277,15 @@ def record_metrics(
             )
         if not isinstance(frame_speedup, (int, float)) or not np.isfinite(frame_speedup) or frame_speedup <= 0:
             raise ValueError(f"frame_speedup: expected a positive number (t_fp32 / t_mode), got {frame_speedup!r}")
-        record.update(backend=backend, precision=mode, heads=heads, frame_speedup=float(frame_speedup))
-        entry.setdefault("measured", {})[candidate] = record
+        from runtime.backends import candidate_key
+        from runtime.cpuinfo import cpu_info
+
+        cpu = cpu_info()
+        isa = isa_class or cpu["isa_class"]
+        record.update(backend=backend, precision=mode, heads=heads, frame_speedup=float(frame_speedup), isa_class=isa)
+        if isa_class is None:
+            record["cpu_model"] = cpu["model"]
+        # one record per mode and CPU class: measuring on another class adds to the others, never replaces them
+        entry.setdefault("measured", {})[candidate_key(candidate, isa)] = record
     path.write_text(json.dumps(manifest, indent=2))
     return entry

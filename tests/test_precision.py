@@ -15,7 +15,7 @@ import shutil
 import numpy as np
 import pytest
 
-from runtime.backends import ACCURACY_BOUNDS, openvino_available, plan_graphs
+from runtime.backends import ACCURACY_BOUNDS, candidate_key, openvino_available, plan_graphs, this_cpu_class
 
 needs_openvino = pytest.mark.skipif(
     not openvino_available(), reason='openvino is not installed (pip install "sparse4d-edge[openvino]")'
@@ -367,6 +367,55 @@ def test_recorded_metrics_decide_what_auto_runs(tmp_path):
         record_metrics(tmp_path, "encoder", float("nan"), 0.0)
 
 
+def K(mode: str) -> str:
+    """The manifest key of a candidate measured on this machine's CPU class."""
+    return candidate_key(mode, this_cpu_class())
+
+
+FAKE_FLAGS = {  # one /proc/cpuinfo flag set per ISA class (runtime.cpuinfo.isa_class)
+    "AVX2": {"sse2", "fma", "avx2"},
+    "AVX2+VNNI": {"sse2", "fma", "avx2", "avx_vnni"},
+    "AVX-512": {"sse2", "avx2", "avx512f"},
+    "AVX-512+BF16/VNNI": {"sse2", "avx2", "avx512f", "avx512_vnni", "avx512_bf16"},
+    "AMX": {"sse2", "avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8"},
+}
+
+
+@pytest.mark.parametrize("cls", list(FAKE_FLAGS))
+def test_auto_uses_only_the_candidates_measured_on_this_cpu_class(tmp_path, cls):
+    """An int8 folder with ort-int8 measured on AVX2 and ov-int8 on AMX, and a fp32 folder with ov-bf16
+    measured on AMX: each fake CPU gets only its own class's candidate; a class with none runs fp32 and
+    the plan's note says why."""
+    from export.precision import record_metrics
+    from runtime.cpuinfo import isa_class
+
+    cpu = isa_class(FAKE_FLAGS[cls])
+    assert cpu == cls
+    (tmp_path / "manifest.json").write_text(json.dumps(_manifest("int8")))
+    record_metrics(tmp_path, "encoder", 0.004, 0.0, candidate="ort-int8", frame_speedup=1.5, isa_class="AVX2")
+    record_metrics(tmp_path, "encoder", 0.003, 0.0, candidate="ov-int8", frame_speedup=3.0, isa_class="AMX")
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert set(m["precision"]["encoder"]["measured"]) == {"ort-int8@AVX2", "ov-int8@AMX"}  # both kept
+    plan = plan_graphs(m, backend="auto", cpu_class=cpu)["encoder"]
+    if cpu == "AVX2":
+        assert (plan.backend, plan.mode) == ("onnxruntime", "int8") and "ort-int8" in plan.note
+    elif cpu == "AMX" and openvino_available():
+        assert (plan.backend, plan.mode) == ("openvino", "int8") and "ov-int8" in plan.note
+    else:  # the recorded int8 has no metrics of its own: fp32
+        assert plan.mode == "fp32"
+    (tmp_path / "manifest.json").write_text(json.dumps(_manifest("fp32")))
+    record_metrics(tmp_path, "encoder", 0.001, 0.0, candidate="ov-bf16", frame_speedup=2.0, isa_class="AMX")
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    plan = plan_graphs(m, backend="auto", cpu_class=cpu)["encoder"]
+    if cpu == "AMX":
+        assert plan.mode == ("bf16" if _bf16_here() else "fp32")
+    else:
+        assert (plan.backend, plan.mode) == ("onnxruntime", "fp32")
+        assert f"no candidate was measured on this CPU class ({cpu})" in plan.note and "AMX: ov-bf16" in plan.note
+    # an explicit backend ignores the candidates and says nothing of them
+    assert plan_graphs(m, backend="onnxruntime", cpu_class=cpu)["encoder"].note == ""
+
+
 def _bf16_here() -> bool:
     if not openvino_available():
         return False
@@ -385,7 +434,7 @@ def test_auto_runs_the_fastest_measured_candidate_within_bounds(tmp_path):
     record_metrics(tmp_path, "encoder", 0.001, 0.005, candidate="ov-bf16", frame_speedup=2.2)
     record_metrics(tmp_path, "encoder", 0.004, 0.0, candidate="ort-int8", frame_speedup=1.9)
     m = json.loads((tmp_path / "manifest.json").read_text())
-    assert set(m["precision"]["encoder"]["measured"]) == {"ov-int8", "ov-bf16", "ort-int8"}
+    assert set(m["precision"]["encoder"]["measured"]) == {K("ov-int8"), K("ov-bf16"), K("ort-int8")}
     plan = plan_graphs(m, backend="auto")["encoder"]
     if _bf16_here():
         assert (plan.backend, plan.mode, plan.spec["file"]) == ("openvino", "bf16", "encoder.onnx")
@@ -397,7 +446,7 @@ def test_auto_runs_the_fastest_measured_candidate_within_bounds(tmp_path):
     assert plan_graphs(m, backend="onnxruntime")["encoder"].mode == "int8"  # the folder's recorded mode
     # Only the over-bound candidate left: auto falls back to the recorded mode's rule (no metrics: fp32).
     for name in ("ov-bf16", "ort-int8"):
-        del m["precision"]["encoder"]["measured"][name]
+        del m["precision"]["encoder"]["measured"][K(name)]
     assert plan_graphs(m, backend="auto")["encoder"].mode == "fp32"
 
 
@@ -410,8 +459,8 @@ def test_auto_takes_bf16_heads_only_from_a_measured_frame_mode(tmp_path):
     record_metrics(tmp_path, "encoder", 0.001, 0.002, candidate="ov-bf16", frame_speedup=1.8)
     record_metrics(tmp_path, "encoder", 0.003, 0.004, candidate="ov-bf16+bf16heads", frame_speedup=2.6)
     m = json.loads((tmp_path / "manifest.json").read_text())
-    assert m["precision"]["encoder"]["measured"]["ov-bf16+bf16heads"]["heads"] == "bf16"
-    assert m["precision"]["encoder"]["measured"]["ov-bf16"]["heads"] == "fp32"
+    assert m["precision"]["encoder"]["measured"][K("ov-bf16+bf16heads")]["heads"] == "bf16"
+    assert m["precision"]["encoder"]["measured"][K("ov-bf16")]["heads"] == "fp32"
     plan = plan_graphs(m, backend="auto")
     if _bf16_here():
         assert {g: (p.backend, p.mode) for g, p in plan.items()} == {
@@ -424,7 +473,7 @@ def test_auto_takes_bf16_heads_only_from_a_measured_frame_mode(tmp_path):
         assert (forced["head_first"].backend, forced["head_first"].mode) == ("onnxruntime", "fp32")
     else:  # no bf16 here: neither candidate runs, and the heads stay fp32
         assert all((p.backend, p.mode) == ("onnxruntime", "fp32") for p in plan.values())
-    m["precision"]["encoder"]["measured"]["ov-bf16+bf16heads"]["map_loss"] = 0.011  # now over the bound
+    m["precision"]["encoder"]["measured"][K("ov-bf16+bf16heads")]["map_loss"] = 0.011  # now over the bound
     plan = plan_graphs(m, backend="auto")
     assert (plan["head_first"].backend, plan["head_first"].mode) == ("onnxruntime", "fp32")
     assert plan["encoder"].mode == ("bf16" if _bf16_here() else "fp32")
@@ -441,7 +490,8 @@ def test_candidate_records_are_checked(tmp_path):
     with pytest.raises(ValueError, match=r"^frame_speedup: expected a positive number"):
         record_metrics(tmp_path, "encoder", 0.0, 0.0, candidate="ov-bf16", frame_speedup=0.0)
     entry = record_metrics(tmp_path, "encoder", 0.0, 0.001, candidate="ov-bf16", frame_speedup=2.0)
-    assert entry["mode"] == "fp32" and entry["measured"]["ov-bf16"]["precision"] == "bf16"
+    assert entry["mode"] == "fp32" and entry["measured"][K("ov-bf16")]["precision"] == "bf16"
+    assert entry["measured"][K("ov-bf16")]["isa_class"] == this_cpu_class()
 
 
 @needs_openvino
@@ -510,5 +560,5 @@ def test_metrics_per_mode_run_each_mode_and_record_the_candidates(exported_model
         assert r["amota_loss"] == pytest.approx(fake["ort-fp32"][1] - fake[mode][1])
     assert res["metrics"]["ort-int8"]["model_dir"] != str(model.resolve())
     measured = (json.loads((model / "manifest.json").read_text()).get("precision") or {}).get("encoder", {})
-    assert set(measured.get("measured", {})) == ({"ov-bf16"} if _bf16_here() else set())
-    assert res["recorded"] == sorted(measured.get("measured", {}))
+    assert set(measured.get("measured", {})) == ({K("ov-bf16")} if _bf16_here() else set())
+    assert res["recorded"] == sorted(k.split("@")[0] for k in measured.get("measured", {}))

@@ -14,11 +14,15 @@ attention, FFN) in bf16, the deformable aggregation in fp32 through the same C++
 The rule of "auto": a reduced mode is chosen only when the manifest records its measured
 metric loss within ACCURACY_BOUNDS (see export.precision.record_metrics):
 
-1. manifest["precision"]["encoder"]["measured"] = {"ov-bf16": {"backend", "precision", "heads",
-   "map_loss", "amota_loss", "frame_speedup"}, ...}: the frame modes measured on this model
-   (benchmarks/precision.py --metrics-model). Among those within the bounds that this machine
-   can run (the backend installed, bf16 on a bf16 CPU, int8 where the folder has the int8
-   file), the one with the largest measured frame speedup runs.
+1. manifest["precision"]["encoder"]["measured"] = {"ov-bf16@AMX": {"backend", "precision", "heads",
+   "isa_class", "map_loss", "amota_loss", "frame_speedup"}, ...}: the frame modes measured on this
+   model (benchmarks/precision.py --metrics-model --record), each on one CPU class
+   (runtime.cpuinfo.isa_class: AVX2, AVX2+VNNI, AVX-512, AVX-512+BF16/VNNI, AMX). Only the
+   candidates measured on this machine's class count: a speedup or an int8 error measured on an
+   AMX Xeon says nothing of an AVX2 EPYC. Among those within the bounds that this machine can run
+   (the backend installed, bf16 on a bf16 CPU, int8 where the folder has the int8 file), the one
+   with the largest measured frame speedup runs. With candidates for other classes only, every
+   graph runs fp32 and the plan's note (Engine.describe()) says so.
 2. Else manifest["precision"][graph]["metrics"] = {"map_loss", "amota_loss"}: the folder's
    recorded mode, run by OpenVINO where it is installed (faster for bf16 and int8), else int8
    by onnxruntime and bf16 not at all.
@@ -98,14 +102,40 @@ def _bf16_cpu() -> bool:
         return False
 
 
-def auto_candidate(entry: dict, rec_mode: str, standard: bool, have_ov: bool) -> tuple[str, dict] | None:
-    """(name, record) of the measured candidate mode "auto" runs (rule 1 of the module docstring;
-    entry: the encoder's precision entry), or None when no candidate is within ACCURACY_BOUNDS and
-    runnable here."""
-    best = None
+def candidate_key(mode: str, isa: str) -> str:
+    """The key of a measured candidate in manifest["precision"][graph]["measured"]: "ov-bf16@AMX"."""
+    return f"{mode}@{isa}"
+
+
+def measured_classes(entry: dict) -> dict[str, list[str]]:
+    """CPU class -> the candidate modes measured on it, of a graph's precision entry (a record without
+    an isa_class, written before classes were recorded, is under "unrecorded")."""
+    out: dict[str, list[str]] = {}
     for name, c in sorted((entry.get("measured") or {}).items()):
-        if not isinstance(c, dict):
+        if isinstance(c, dict):
+            out.setdefault(str(c.get("isa_class", "unrecorded")), []).append(name.split("@", 1)[0])
+    return out
+
+
+def this_cpu_class() -> str:
+    """runtime.cpuinfo.isa_class of this machine."""
+    from runtime.cpuinfo import cpu_info
+
+    return cpu_info()["isa_class"]
+
+
+def auto_candidate(
+    entry: dict, rec_mode: str, standard: bool, have_ov: bool, cpu_class: str | None = None
+) -> tuple[str, dict] | None:
+    """(name, record) of the measured candidate mode "auto" runs (rule 1 of the module docstring;
+    entry: the encoder's precision entry; cpu_class: this machine's ISA class by default), or None
+    when no candidate measured on that class is within ACCURACY_BOUNDS and runnable here."""
+    cpu_class = cpu_class or this_cpu_class()
+    best = None
+    for key, c in sorted((entry.get("measured") or {}).items()):
+        if not isinstance(c, dict) or c.get("isa_class") != cpu_class:
             continue
+        name = key.split("@", 1)[0]
         if CANDIDATES.get(name) != (c.get("backend"), c.get("precision"), c.get("heads", "fp32")):
             continue
         if not within_bounds({"metrics": c}):
@@ -126,15 +156,20 @@ def auto_candidate(entry: dict, rec_mode: str, standard: bool, have_ov: bool) ->
 
 
 def plan_graphs(
-    manifest: dict, backend: str = "onnxruntime", precision: str | None = None, head_precision: str | None = None
+    manifest: dict,
+    backend: str = "onnxruntime",
+    precision: str | None = None,
+    head_precision: str | None = None,
+    cpu_class: str | None = None,
 ) -> dict[str, GraphPlan]:
     """graph name -> GraphPlan for a validated manifest.
 
     precision (the encoder) None: its recorded mode (manifest["precision"], fp32 where absent);
     "fp32": fp32 (the fp32 file of an int8 export); "int8": the int8 file of an int8 export; "bf16":
     bf16 on OpenVINO. head_precision None: fp32 on onnxruntime, or what "auto" picks; "fp32": fp32 on
-    onnxruntime; "bf16": bf16 on OpenVINO. ValueError naming the argument when the folder or the
-    backend cannot give what is asked.
+    onnxruntime; "bf16": bf16 on OpenVINO. cpu_class: the ISA class "auto" picks candidates for
+    (default: this machine's). ValueError naming the argument when the folder or the backend cannot
+    give what is asked.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {list(BACKENDS)}, got {backend!r}")
@@ -148,6 +183,8 @@ def plan_graphs(
         raise ValueError("backend: 'openvino' needs the openvino package: pip install \"sparse4d-edge[openvino]\"")
     plans = {}
     heads, heads_note = head_precision or "fp32", ""
+    if backend == "auto":
+        cpu_class = cpu_class or this_cpu_class()
     for graph, spec in manifest["graphs"].items():
         if graph in HEAD_GRAPHS:
             continue  # below, once the encoder's plan (and what "auto" picked) is known
@@ -161,7 +198,7 @@ def plan_graphs(
         standard = not spec["uses_custom_op"]
         if precision is None:
             want = rec_mode
-            pick = auto_candidate(entry, rec_mode, standard, have_ov) if backend == "auto" else None
+            pick = auto_candidate(entry, rec_mode, standard, have_ov, cpu_class) if backend == "auto" else None
             if pick is not None:
                 name, c = pick
                 if head_precision is None and c.get("heads", "fp32") == "bf16":
@@ -195,7 +232,15 @@ def plan_graphs(
             want = "bf16" if standard else "fp32"
         if want == "fp32":
             be = "openvino" if backend == "openvino" and standard else "onnxruntime"
-            plans[graph] = GraphPlan(be, "fp32", fp32_spec)
+            classes = measured_classes(entry) if backend == "auto" and precision is None else {}
+            note = ""
+            if classes and cpu_class not in classes:
+                where = "; ".join(k + ": " + ", ".join(v) for k, v in classes.items())
+                note = (
+                    f"auto: fp32, no candidate was measured on this CPU class ({cpu_class}); the folder's candidates "
+                    f"were measured on {where} (benchmarks/precision.py --metrics-model DIR --record adds this class)"
+                )
+            plans[graph] = GraphPlan(be, "fp32", fp32_spec, note)
         elif want == "int8":
             be = "openvino" if backend in ("openvino", "auto") and have_ov else "onnxruntime"
             plans[graph] = GraphPlan(be, "int8", spec)
