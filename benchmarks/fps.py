@@ -196,6 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="OUT", help="write the results as JSON")
     p.add_argument("--plot", metavar="OUT.png", help="draw the stage breakdown (OpenCV)")
     p.add_argument("--dfa", action="store_true", help="also run the DeformableAggregation micro-benchmark")
+    p.add_argument(
+        "--roofline",
+        action="store_true",
+        help="also measure this CPU's attainable GEMM rate per precision (benchmarks.roofline) and report each "
+        "contender's encoder as a share of its precision's",
+    )
     dfa.add_arguments(p, prefix="dfa-")
     add_version_argument(p)
     return p
@@ -577,6 +583,33 @@ def make_targets(
 # ---------------------------------------------------------------------------- report
 
 
+def roofline_shares(res: dict, progress=print) -> dict:
+    """This CPU's GEMM roofline per precision (benchmarks.roofline.measure, after the contenders ran) and
+    each contender's encoder rate (its graph's GFLOP / its median encoder time) as a share of it."""
+    from benchmarks import roofline
+
+    threads = res["config"]["threads"]
+    progress(f"[roofline] GEMM 2048^3 per precision, {threads} thread(s)")
+    roof = roofline.measure(threads)
+    shares = {}
+    for name, r in res["contenders"].items():
+        export = res["exports"].get(EXPORT_OF.get(name, "custom")) or res["exports"].get("custom")
+        median = r["stages"]["encoder"]["median_ms"]
+        if not export or not median:
+            continue
+        precision = PRECISION_CONTENDERS[name].precision if name in PRECISION_CONTENDERS else "fp32"
+        gflop = roofline.encoder_gflop(Path(export["dir"]) / "encoder.onnx")
+        rate = gflop / (median / 1000)
+        limit = roof.get(precision)
+        shares[name] = {
+            "precision": precision,
+            "encoder_gflop": gflop,
+            "gflops": rate,
+            "share": rate / limit if limit else None,
+        }
+    return {"gflops": roof, "encoders": shares}
+
+
 def report(res: dict) -> str:
     """The human-readable tables of `run`'s results."""
     env, cfg = res["environment"], res["config"]
@@ -640,6 +673,25 @@ def report(res: dict) -> str:
         "targets:",
     ]
     lines += [Target(t["name"], t["value"], t["threshold"], t["op"], t["unit"]).line() for t in res["targets"]]
+    if "roofline" in res:
+        roof = res["roofline"]
+        lines += ["", "the encoder against this CPU's GEMM roofline (benchmarks.roofline):"]
+        lines.append(
+            table(
+                ["contender", "precision", "encoder GFLOP", "achieved GFLOP/s", "roofline GFLOP/s", "share"],
+                [
+                    [
+                        n,
+                        e["precision"],
+                        f"{e['encoder_gflop']:.2f}",
+                        f"{e['gflops']:.0f}",
+                        "-" if roof["gflops"].get(e["precision"]) is None else f"{roof['gflops'][e['precision']]:.0f}",
+                        "-" if e["share"] is None else f"{100 * e['share']:.0f}%",
+                    ]
+                    for n, e in roof["encoders"].items()
+                ],
+            )
+        )
     return "\n".join(lines)
 
 
@@ -779,6 +831,8 @@ def main(argv=None) -> int:
             model=args.model,
             progress=progress,
         )
+        if args.roofline:
+            res["roofline"] = roofline_shares(res, progress)
         if args.dfa:
             from benchmarks import dfa
 

@@ -446,3 +446,33 @@ def test_fps_targets_of_the_backend_precision_contenders():
     # --model (not the official R50 config): the frame target is not held, the head one is
     targets = fps.make_targets(names, {}, {}, model_fps=True, modes=modes)[4:]
     assert [t.name for t in targets] == ["temporal head, ov-int8+bf16heads vs torch"]
+
+
+def test_roofline_counts_conv_and_matmul_flops_of_a_graph(tmp_path):
+    """encoder_gflop: 2 x multiply-adds of every Conv and MatMul, from the shapes onnx infers."""
+    onnx = pytest.importorskip("onnx", reason="the roofline counts an ONNX graph (onnx: the test extra)")
+    from onnx import TensorProto, helper, numpy_helper
+
+    from benchmarks.roofline import encoder_gflop
+
+    w = numpy_helper.from_array(np.zeros((16, 3, 3, 3), np.float32), "w")  # Cout 16, Cin 3, 3x3
+    m = numpy_helper.from_array(np.zeros((20, 7), np.float32), "m")
+    nodes = [
+        helper.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1], strides=[2, 2]),  # [2, 16, 8, 10]
+        helper.make_node("Flatten", ["c"], ["f"], axis=2),  # [32, 80]
+        helper.make_node("Slice", ["f", "s", "e", "a"], ["g"]),  # [32, 20]
+        helper.make_node("MatMul", ["g", "m"], ["y"]),  # [32, 7]
+    ]
+    consts = [numpy_helper.from_array(np.array(v, np.int64), n) for n, v in (("s", [0]), ("e", [20]), ("a", [1]))]
+    graph = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [2, 3, 16, 20])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+        initializer=[w, m, *consts],
+    )
+    path = tmp_path / "g.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), str(path))
+    conv = 2 * (2 * 16 * 8 * 10) * (3 * 3 * 3)
+    matmul = 2 * (32 * 7) * 20
+    assert encoder_gflop(path) * 1e9 == pytest.approx(conv + matmul)
