@@ -447,7 +447,9 @@ def main(argv=None) -> int:
                 f"frame {sp['frame_speedup']:.2f}x"
             )
         if args.record:
-            source = f"benchmarks/precision.py --metrics-model: sparse4d-eval on {args.data} split {args.split}"
+            source = (
+                f"benchmarks/precision.py --metrics-model: sparse4d-eval on {Path(args.data).name} split {args.split}"
+            )
             res["recorded"] = record_candidates(mdir, res["metrics"], res["metrics_speed"], source, progress)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))

@@ -7,10 +7,14 @@ Exports the checkpoint with sparse4d-export (custom op, verified against torch) 
 folder next to --out (with --int8, its encoder's int8 twin too, calibrated on the training split
 of the run's data set), refuses a folder over --max-mb (all files together), adds the manifest's
 "training" record and only then replaces --out. The record (runtime/schemas/manifest.schema.json):
-preset, the training command, train seed, iterations (the checkpoint's), wall time up to them and
-the CPU (from RUN_DIR/run.json, written by sparse4d-train), the data set's sparse4d-synth seed, split and scene
-names (from the data folder that run.json names: sparse4d-demo renders the first val scene
+preset, the run name (RUN_DIR's folder name), the training command, train seed, iterations (the
+checkpoint's), wall time up to them and the CPU (from RUN_DIR/run.json, written by sparse4d-train),
+the data set's sparse4d-synth seed, split and scene names (from the data folder that run.json names: sparse4d-demo renders the first val scene
 from them), and the validation metrics of sparse4d-eval (per-class tables dropped, NaN -> null).
+
+No path of the training machine is shipped: the command names the run folder by the run name
+and the data set by its folder name (`portable_command`), the checkpoint is relative to the run
+folder, and data.path (and the int8 calibration's dataset) is the data set's folder name.
 Bad input: one line, exit 2.
 """
 
@@ -19,7 +23,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import re
+import shlex
 import shutil
 import sys
 import tempfile
@@ -90,7 +96,7 @@ def data_record(data_dir: str, split: str) -> dict:
     val = [str(s) for s in splits.get("val", [])]
     camera = next((r for r in _table(version, "sample_data") if r.get("fileformat") == "jpg"), None)
     return {
-        "path": str(root.resolve()),
+        "path": root.resolve().name,
         "seed": int(seeds.pop()) if len(seeds) == 1 else None,
         "split": split,
         "train_scenes": [str(s) for s in splits.get(split, [])],
@@ -129,6 +135,39 @@ def metrics_record(path: str | None) -> dict | None:
     return out
 
 
+PATH_OPTIONS = ("--data", "--out", "--init")  # the sparse4d-train options that take a path
+
+
+def relative_to_run(path: str, run_dir: str) -> str:
+    """`path` relative to the run folder when it lies inside it, else its file name alone."""
+    p, run = Path(path).resolve(), Path(run_dir).resolve()
+    return p.relative_to(run).as_posix() if p.is_relative_to(run) else p.name
+
+
+def portable_command(command: str, run_dir: str, data_dir: str) -> str:
+    """The sparse4d-train command with no machine path: --out is the run name (RUN_DIR's folder
+    name), --data the data set's folder name, --init relative to the run folder (or its name)."""
+    run_name, data_name = Path(run_dir).resolve().name, Path(data_dir).resolve().name
+    words = shlex.split(command)
+    out: list[str] = []
+    i = 0
+    while i < len(words):
+        w = words[i]
+        opt, eq, value = w.partition("=")
+        if opt in PATH_OPTIONS and (eq or i + 1 < len(words)):
+            if not eq:
+                i += 1
+                value = words[i]
+            new = {"--data": data_name, "--out": run_name}.get(opt) or relative_to_run(value, run_dir)
+            out += [f"{opt}={new}"] if eq else [opt, new]
+        elif os.path.isabs(w):
+            out.append(Path(w).name)
+        else:
+            out.append(w)
+        i += 1
+    return shlex.join(out)
+
+
 def training_record(checkpoint: str, run_dir: str, metrics: str | None) -> dict:
     """The manifest's "training" record from the checkpoint, RUN_DIR/run.json and metrics.json."""
     run = _json(Path(run_dir) / "run.json", "--run-dir")
@@ -147,13 +186,14 @@ def training_record(checkpoint: str, run_dir: str, metrics: str | None) -> dict:
         raise ShipError(f"--checkpoint: config {recorded!r} differs from run.json's {preset!r}")
     return {
         "preset": str(preset),
-        "command": str(run["command"]),
+        "run": Path(run_dir).resolve().name,
+        "command": portable_command(str(run["command"]), run_dir, str(run["data"])),
         "train_seed": run.get("seed"),
         "iterations": int(ckpt["iteration"]),
         "wall_s": wall_seconds(run, int(ckpt["iteration"])),
         "cpu": str(run["cpu"]),
         "threads": run.get("threads"),
-        "checkpoint": str(Path(checkpoint).resolve()),
+        "checkpoint": relative_to_run(checkpoint, run_dir),
         "data": data_record(run["data"], str(run["split"])),
         "metrics": metrics_record(metrics),
     }
@@ -185,6 +225,7 @@ def ship(checkpoint: str, run_dir: str, metrics: str | None, out: str, max_bytes
     from export import cli as export_cli
 
     record = training_record(checkpoint, run_dir, metrics)  # all input checks before the slow export
+    data_path = str(Path(_json(Path(run_dir) / "run.json", "--run-dir")["data"]))
     out_dir = Path(out)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix=".ship-", dir=out_dir.parent))
@@ -193,7 +234,7 @@ def ship(checkpoint: str, run_dir: str, metrics: str | None, out: str, max_bytes
         print(f"[ship] exporting {checkpoint} ({record['preset']}, {record['iterations']} iterations)", flush=True)
         argv = ["--checkpoint", checkpoint, "--out", str(staged), "--deformable", "custom"]
         if int8:
-            argv += ["--precision", "int8", "--calibration", record["data"]["path"]]
+            argv += ["--precision", "int8", "--calibration", data_path]
             argv += ["--calibration-split", record["data"]["split"]]
         rc = export_cli.main(argv)
         if rc != 0:
@@ -207,6 +248,11 @@ def ship(checkpoint: str, run_dir: str, metrics: str | None, out: str, max_bytes
         manifest_path = staged / "manifest.json"
         manifest = json.loads(manifest_path.read_text())
         manifest["training"] = record
+        if isinstance(manifest.get("checkpoint"), dict) and "path" in manifest["checkpoint"]:
+            manifest["checkpoint"]["path"] = f"{record['run']}/{record['checkpoint']}"
+        calibration = (manifest.get("precision") or {}).get("encoder", {}).get("calibration")
+        if isinstance(calibration, dict) and calibration.get("dataset") not in (None, "synthetic"):
+            calibration["dataset"] = record["data"]["path"]
         manifest_path.write_text(json.dumps(manifest, indent=1, allow_nan=False) + "\n")
         read_manifest(staged)  # the schema of the record, as the runtime reads it
         old = scratch / "old"

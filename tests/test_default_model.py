@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -210,7 +211,7 @@ def test_ship_writes_the_training_record_from_run_json_and_the_metrics(shipped, 
     m = read_manifest(shipped)
     rec = m["training"]
     assert rec["preset"] == "micro" and m["config"]["name"] == "micro"
-    assert rec["command"] == run_json["command"] and "--iters 2" in rec["command"]
+    assert "--iters 2" in rec["command"] and "--iters 2" in run_json["command"]
     assert rec["iterations"] == 2 and rec["cpu"] == run_json["cpu"] and rec["wall_s"] == run_json["wall_s_total"]
     assert rec["data"]["seed"] == DATA_SEED and rec["data"]["split"] == "train"
     assert rec["data"]["train_scenes"] == ["synth-0000", "synth-0001"] and rec["data"]["val_scenes"] == ["synth-0002"]
@@ -218,6 +219,14 @@ def test_ship_writes_the_training_record_from_run_json_and_the_metrics(shipped, 
     assert rec["metrics"]["detection"] == {"mAP": 0.25, "NDS": None, "mATE": 0.5}  # per-class dropped, NaN -> null
     assert rec["metrics"]["tracking"] == {"AMOTA": 0.125, "AMOTP": 1.5}
     assert m["deformable"] == "custom"
+    # no path of the training machine: the run by name, the data set by its folder name
+    assert rec["run"] == "run" and rec["checkpoint"] == "latest.pth" and rec["data"]["path"] == "syn"
+    assert rec["command"] == ("sparse4d-train --data syn --config micro --out run --iters 2 --seed 1 --quiet"), rec[
+        "command"
+    ]
+    assert m["checkpoint"]["path"] == "run/latest.pth"
+    text = (shipped / "manifest.json").read_text()
+    assert str(run.parent) not in text and str(data.parent) not in text
     assert not [p for p in shipped.parent.iterdir() if p.name.startswith(".ship-")]  # no scratch left
     runtime.Engine(shipped)  # hashes and graphs check out
 
@@ -258,6 +267,47 @@ def test_ship_int8_adds_the_encoder_twin_calibrated_on_the_training_split(traine
     assert (out / "encoder.int8.onnx").is_file() and (out / enc["fp32"]["file"]).is_file()
     assert runtime.Engine(out, precision="fp32").precision["encoder"] == "fp32"
     assert runtime.Engine(out).precision["encoder"] == "int8"
+
+
+def _strings(value):
+    if isinstance(value, dict):
+        for v in value.values():
+            yield from _strings(v)
+    elif isinstance(value, list):
+        for v in value:
+            yield from _strings(v)
+    elif isinstance(value, str):
+        yield value
+
+
+def test_the_shipped_default_manifest_names_no_path_of_the_training_machine():
+    folder = default_model.DEFAULT_MODEL_DIR
+    if not (folder / "manifest.json").is_file():
+        pytest.skip("this install ships no default model")
+    m = json.loads((folder / "manifest.json").read_text())
+    absolute = [s for s in _strings(m) if s.startswith(("/", "~")) or " /" in s or re.match(r"^[A-Za-z]:[\\/]", s)]
+    assert absolute == []
+    rec = m["training"]
+    assert rec["run"] and "/" not in rec["run"] and f"--out {rec['run']} " in rec["command"]
+    assert f"--data {rec['data']['path']} " in rec["command"] and "/" not in rec["data"]["path"]
+    read_manifest(folder)  # still the schema's layout
+
+
+def test_portable_command_keeps_every_flag_and_drops_the_machine_paths(tmp_path):
+    pytest.importorskip("torch", reason="the ship script is on the torch side")
+    from export.ship_default import portable_command
+
+    run, data = tmp_path / "runs" / "tiny9", tmp_path / "data" / "syn_a"
+    cmd = (
+        f"sparse4d-train --data {data} --config tiny --out={run} --init {run}/checkpoints/iter_000100.pth "
+        "--iters 40 --track-assignment"
+    )
+    assert portable_command(cmd, str(run), str(data)) == (
+        "sparse4d-train --data syn_a --config tiny --out=tiny9 --init checkpoints/iter_000100.pth "
+        "--iters 40 --track-assignment"
+    )
+    other = f"sparse4d-train --data ../syn_a --out runs/tiny9 --init {tmp_path}/elsewhere/base.pth"
+    assert portable_command(other, str(run), str(data)) == ("sparse4d-train --data syn_a --out tiny9 --init base.pth")
 
 
 def test_wall_time_counts_the_sessions_up_to_the_checkpoint():
@@ -303,10 +353,12 @@ def _demo_torch_free(default_dir: Path, out: Path, *argv) -> subprocess.Complete
 
 
 @pytest.mark.slow
-def test_demo_runs_the_shipped_default_torch_free_on_the_val_scene(shipped, tmp_path):
+def test_demo_runs_the_shipped_default_torch_free_on_the_val_scene(shipped, trained_run, tmp_path):
     done = _demo_torch_free(shipped, tmp_path / "out")
     assert done.returncode == 0, done.stderr
     assert "TRAINED (micro, 2 iterations)" in done.stdout
+    assert "(run run: sparse4d-train --data syn --config micro --out run " in done.stdout
+    assert str(trained_run[1]) not in done.stdout and str(trained_run[0]) not in done.stdout
     assert f"validation scene synth-0002 (data seed {DATA_SEED})" in done.stdout
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["default_model"] is True and summary["model_dir"] == str(shipped)

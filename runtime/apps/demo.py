@@ -376,7 +376,7 @@ def run(args) -> int:
         val_scene = validation_scene(record)
     if shipped:
         checkpoint = f"the embedded default model {shipped}" + (
-            f" (trained from {record['checkpoint']})" if record and "checkpoint" in record else ""
+            f" (run {record['run']}: {record['command']})" if record and "run" in record else ""
         )
 
     # 1. the rig
