@@ -1,12 +1,15 @@
 """sparse4d-train: train a Sparse4Dv3 preset on a nuScenes-layout dataset (training spec; CPU recipe §9).
 
     sparse4d-train --data DIR [--split train] --config tiny --out RUN_DIR [--iters N] [--seed S]
-                   [--resume] [--init CKPT]
+                   [--resume] [--init CKPT] [--workers N]
+    torchrun --nproc-per-node N -m export.train.cli --data DIR ...     (data parallel, any cluster)
 
 RUN_DIR gets: log.csv (one row per iteration), losses.png, run.json (command, configs, data,
 machine, wall time), checkpoints/iter_XXXXXX.pth (the last few) and latest.pth. Every
 checkpoint records its model config, so `sparse4d-export --checkpoint RUN_DIR/latest.pth` needs
 no other flag. --resume continues from latest.pth bit for bit (same data order, RNG, banks).
+Data parallel (docs/training-distributed.md): --workers N spawns N processes, or torchrun sets
+RANK/WORLD_SIZE/LOCAL_RANK; each rank trains its share of the slots, rank 0 writes the run folder.
 """
 
 from __future__ import annotations
@@ -76,6 +79,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="T",
         help="with --track-assignment: the confidence a matched instance needs for its match to carry to "
         "the next frame (default 0.25, the tracking threshold T of Algorithm 1)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="data parallel: spawn N processes on this machine (torch.distributed, gloo on CPU); N must "
+        "divide the slots. Under torchrun, leave it out (the world comes from RANK/WORLD_SIZE)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -190,8 +201,61 @@ def _cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _worker(rank: int, argv: list[str], size: int, port: int) -> None:
+    """One of the --workers processes: the torchrun environment, then main()."""
+    os.environ.update(
+        RANK=str(rank), WORLD_SIZE=str(size), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+    )
+    rc = main(argv)
+    if rc:
+        sys.exit(rc)
+
+
+def _spawn(argv: list[str], workers: int) -> int:
+    import torch.multiprocessing as mp
+
+    try:
+        mp.start_processes(_worker, args=(argv, workers, _free_port()), nprocs=workers, start_method="spawn")
+    except mp.ProcessExitedException as exc:
+        return int(exc.exit_code) if exc.exit_code and exc.exit_code > 0 else 1
+    except mp.ProcessRaisedException as exc:
+        print(f"sparse4d-train: error: a worker failed: {str(exc).strip().splitlines()[-1]}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    argv = list(argv) if argv is not None else sys.argv[1:]
+    try:
+        from .distributed import init as init_world
+        from .distributed import world_from_env
+
+        world = world_from_env()
+        if args.workers is not None:
+            if args.workers < 1:
+                raise ValueError(f"--workers: expected >= 1, got {args.workers}")
+            if world.size > 1 and args.workers != world.size:
+                raise ValueError(f"--workers: {args.workers} differs from WORLD_SIZE {world.size} (torchrun?)")
+            if world.size == 1 and args.workers > 1:
+                if not args.resume:  # a resumed run's slots are checked by the workers
+                    from .trainer import TRAIN_PRESETS
+
+                    slots = args.slots or TRAIN_PRESETS[args.config].num_slots
+                    if slots % args.workers:
+                        raise ValueError(f"--workers: {args.workers} does not divide the {slots} slots (--slots)")
+                return _spawn([str(a) for a in argv], args.workers)
+        init_world(world)
+    except ValueError as exc:
+        return _fail(str(exc))
     try:
         import torch
 
@@ -206,6 +270,9 @@ def main(argv=None) -> int:
         out = Path(args.out)
         _check_run_dir(out, args.resume)
         torch.set_num_threads(args.threads)
+        say = print if world.is_main else (lambda *a, **k: None)
+        if not world.is_main:
+            args.quiet = True
         cfg = preset(args.config)
         ckpt = read_checkpoint(out / "latest.pth") if args.resume else None
         if ckpt is not None:
@@ -249,7 +316,7 @@ def main(argv=None) -> int:
             depth_strides=cfg.strides[: min(tc.depth_levels, cfg.num_levels)],
             gt_range=tc.gt_range,
         )
-        print(
+        say(
             f"[data] {args.data} split {args.split}: {len(data.scene_lengths)} scenes, {len(data)} keyframes "
             f"({time.perf_counter() - t_load:.1f} s)",
             flush=True,
@@ -260,8 +327,11 @@ def main(argv=None) -> int:
             data,
             seed=seed,
             anchors=None if ckpt is None else ckpt["state_dict"]["head.instance_bank.anchor"].numpy(),
+            world=world,
         )
-        print(
+        if world.size > 1:
+            say(f"[world] {world.size} ranks, {len(trainer.slots)} of the {tc.num_slots} slots each", flush=True)
+        say(
             f"[model] {cfg.name}: {sum(p.numel() for p in trainer.model.parameters()) / 1e6:.2f} M parameters, "
             f"{tc.num_slots} slots, {tc.iters} iterations, dn {tc.num_dn_groups} groups, "
             f"fix_scale policy {tc.fix_scale_policy!r}",
@@ -269,20 +339,20 @@ def main(argv=None) -> int:
         )
         if ckpt is not None:
             trainer.load(ckpt)
-            print(f"[resume] {out / 'latest.pth'} at iteration {trainer.iteration}", flush=True)
+            say(f"[resume] {out / 'latest.pth'} at iteration {trainer.iteration}", flush=True)
         elif args.init:
             init = read_checkpoint(args.init)
             check_same_config(init, cfg)
             sd = init["state_dict"]
             trainer.model.load_state_dict({k: v for k, v in sd.items() if not k.startswith("depth_branch.")})
             trainer.depth.load_state_dict({k[13:]: v for k, v in sd.items() if k.startswith("depth_branch.")})
-            print(f"[init] weights from {args.init}", flush=True)
+            say(f"[init] weights from {args.init}", flush=True)
         run_json = out / "run.json"
         info = (
             json.loads(run_json.read_text())
             if (args.resume and run_json.is_file())
             else {
-                "command": " ".join(["sparse4d-train", *(argv if argv is not None else sys.argv[1:])]),
+                "command": " ".join(["sparse4d-train", *map(str, argv)]),
                 "data": os.path.abspath(args.data),
                 "split": args.split,
                 "seed": seed,
@@ -294,11 +364,18 @@ def main(argv=None) -> int:
             }
         )
         info["train_config"] = tc.to_dict()
-        session = {"start_iteration": trainer.iteration, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        session = {
+            "start_iteration": trainer.iteration,
+            "world_size": world.size,
+            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
         info["sessions"].append(session)
         rows = _read_log(out / "log.csv", trainer.iteration)
         (out / "checkpoints").mkdir(exist_ok=True)
-        return _loop(trainer, tc, out, rows, info, session, args.quiet, args.stop_after)
+        code = _loop(trainer, tc, out, rows, info, session, args.quiet, args.stop_after)
+        if world.size > 1:
+            torch.distributed.destroy_process_group()
+        return code
     except KeyboardInterrupt:
         print("sparse4d-train: interrupted (resume with --resume)", file=sys.stderr)
         return 130
@@ -321,11 +398,15 @@ def _loop(
         if tqdm is not None:
             bar = tqdm(total=tc.iters, initial=start, unit="it", dynamic_ncols=True, desc="train")
 
+    main_rank = trainer.world.is_main
+
     def save(final: bool = False) -> None:
         k = trainer.iteration
         path = out / "checkpoints" / f"iter_{k:06d}.pth"
-        trainer.save(path)
+        trainer.save(path)  # every rank gathers, rank 0 writes
         trainer.save(out / "latest.pth")
+        if not main_rank:
+            return
         kept = sorted((out / "checkpoints").glob("iter_*.pth"))
         for old in kept[: -tc.keep_checkpoints]:
             old.unlink()
@@ -343,23 +424,23 @@ def _loop(
         if bar is not None:
             bar.set_postfix_str(" ".join(f"{k} {fam[k]:.3f}" for k in ("total", *FAMILIES) if k in fam), refresh=False)
             bar.update(1)
-        else:
-            if trainer.iteration % 10 == 0:
-                print(
-                    f"[train] {trainer.iteration}/{tc.iters} total {fam['total']:.3f} ({fam['step_s']:.2f} s/it)",
-                    flush=True,
-                )
+        elif main_rank and trainer.iteration % 10 == 0:
+            print(
+                f"[train] {trainer.iteration}/{tc.iters} total {fam['total']:.3f} ({fam['step_s']:.2f} s/it)",
+                flush=True,
+            )
         if trainer.iteration % tc.checkpoint_every == 0 or trainer.iteration == end:
             save()
     if bar is not None:
         bar.close()
     if trainer.iteration == start:
         save()
-    print(
-        f"[done] {trainer.iteration} iterations; {out / 'latest.pth'}; "
-        f"{(trainer.iteration - start) / max(time.perf_counter() - t0, 1e-9):.3f} it/s",
-        flush=True,
-    )
+    if main_rank:
+        print(
+            f"[done] {trainer.iteration} iterations; {out / 'latest.pth'}; "
+            f"{(trainer.iteration - start) / max(time.perf_counter() - t0, 1e-9):.3f} it/s",
+            flush=True,
+        )
     return 0
 
 

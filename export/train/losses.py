@@ -18,8 +18,9 @@ label >= 0, both divided by num_dn = max(#valid, 1), without quality losses, con
 barrier flip or score gate. Dense depth (§5.6): 0.2 x the mean over levels of the per-level
 mean absolute error.
 
-Every loss divides by ``avg_factor + FLT_EPSILON``, as mmdet's ``weight_reduce_loss``. A single
-process computes num_pos over its own batch (the official code averages it over GPUs).
+Every loss divides by ``avg_factor + FLT_EPSILON``, as mmdet's ``weight_reduce_loss``. In data
+parallel training every normaliser is its mean over the ranks (`distributed.mean_over_world`,
+the official reduce_mean); a single process computes it over its own batch.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .distributed import mean_over_world
 from .targets import (
     CODE_DIM,
     COS_YAW,
@@ -162,7 +164,7 @@ def detection_losses(
             f"for [{B}, {N}], got {tuple(box_pred.shape)}, {tuple(quality.shape)}, "
             f"{tuple(targets.cls_target.shape)}"
         )
-    num_pos = max(float(targets.num_pos), 1.0)
+    num_pos = max(mean_over_world(float(targets.num_pos)), 1.0)
     loss_cls = focal_loss(cls_logits.reshape(B * N, C), targets.cls_target.reshape(-1), num_pos)
     with torch.no_grad():
         reg = targets.pos & (cls_logits.max(dim=-1).values.sigmoid() > CLS_THRESHOLD_TO_REG)
@@ -199,7 +201,7 @@ def dn_losses(
             f"box_target [{B}, {D}, {CODE_DIM}], got {tuple(box_pred.shape)}, {tuple(cls_target.shape)}, "
             f"{tuple(valid.shape)}, {tuple(box_target.shape)}"
         )
-    num_dn = max(float(valid.sum()), 1.0)
+    num_dn = max(mean_over_world(float(valid.sum())), 1.0)
     labels = cls_target[valid]
     loss_cls = focal_loss(cls_logits[valid], labels, num_dn)
     pos = valid & (cls_target >= 0)
@@ -282,5 +284,5 @@ def dense_depth_loss(
         p, g = p.reshape(-1), g.reshape(-1).to(p.dtype)
         valid = (g > 0) & ~torch.isnan(p)
         err = (p[valid].clamp(0.0, max_depth) - g[valid]).abs().sum()
-        total = total + loss_weight * err / max(1.0, float(valid.sum()) * len(preds))
+        total = total + loss_weight * err / max(1.0, mean_over_world(float(valid.sum())) * len(preds))
     return total

@@ -37,6 +37,7 @@ from ..head import DeformableFeatureAggregation, MultiheadAttention, Refinement,
 from ..model import Sparse4D
 from .anchors import kmeans_anchors
 from .data import AugmentConfig, TrainDataset, TrainSample
+from .distributed import SINGLE, World, average_gradients, convert_batchnorm, gather_objects
 from .sampler import SequentialSlotSampler, split_groups
 
 CHECKPOINT_FORMAT = "sparse4d-train"
@@ -290,17 +291,27 @@ class Trainer:
 
     cfg: the model preset (its config is recorded in every checkpoint); tc: the training
     hyper-parameters; data: the TrainDataset; seed drives the init, k-means, sampler and all
-    training randomness.
+    training randomness. world: this process's rank in data parallel training (export.train.
+    distributed): it runs the global sampler of tc.num_slots slots and trains its own slots.
     """
 
     def __init__(
-        self, cfg: Sparse4DConfig, tc: TrainConfig, data: TrainDataset, seed: int = 0, anchors: np.ndarray | None = None
+        self,
+        cfg: Sparse4DConfig,
+        tc: TrainConfig,
+        data: TrainDataset,
+        seed: int = 0,
+        anchors: np.ndarray | None = None,
+        world: World = SINGLE,
     ):
         from .targets import ClassRules
 
         if cfg.deformable_impl != "gridsample":
             cfg = replace(cfg, deformable_impl="gridsample")  # differentiable pure-torch path (§9)
         self.cfg, self.tc, self.data, self.seed = cfg, tc, data, seed
+        self.world = world
+        self.slots = world.slots(tc.num_slots)  # this rank's global slot indices
+        num_local = len(self.slots)
         torch.manual_seed(seed)
         self.model = Sparse4D(cfg)
         for m in self.model.modules():  # the strict-border grid_sample path, valid samples only
@@ -310,6 +321,8 @@ class Trainer:
         if anchors is None:
             anchors = kmeans_anchors(data.all_gt_boxes(), cfg.num_anchor, seed=seed, max_range=tc.gt_range)
         init_weights(self.model, self.depth, anchors, tc, seed)
+        if world.size > 1:  # BatchNorm statistics over every rank's images
+            convert_batchnorm(self.model)
         # Channels-last convolutions: oneDNN runs the backbone and FPN steps ~15% faster on CPU.
         self.model.img_backbone.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.model.img_neck.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -339,10 +352,10 @@ class Trainer:
             num_output=min(300, cfg.num_anchor),
             tracking="official",
         )
-        self.banks = [InstanceBank(bank_cfg) for _ in range(tc.num_slots)]
+        self.banks = [InstanceBank(bank_cfg) for _ in range(num_local)]
         # Track assignment: per slot, the GT instance id each cached instance was matched to
         # at the last layer of the previous frame (-1: none) [num_temp_instances].
-        self.track_ids = [np.full(cfg.num_temp_instances, -1, np.int64) for _ in range(tc.num_slots)]
+        self.track_ids = [np.full(cfg.num_temp_instances, -1, np.int64) for _ in range(num_local)]
         self.rules = ClassRules.from_class_names(cfg.class_names)
         self.dn = None
         if tc.num_dn_groups > 0:
@@ -351,11 +364,14 @@ class Trainer:
             self.dn = DenoisingSampler(
                 num_groups=tc.num_dn_groups, num_temp_groups=tc.num_temp_dn_groups, max_dn_gt=tc.max_dn_gt
             )
-        self.generator = torch.Generator().manual_seed(seed + 1)  # dn noise and group draws
+        # dn noise and group draws (each rank its own stream; rank 0 that of a single process)
+        self.generator = torch.Generator().manual_seed(seed + 1 + 7919 * world.rank)
         self.np_rng = np.random.default_rng(seed + 2)  # GridMask
         self.iteration = 0
         h, w = cfg.image_size
-        self.image_wh = torch.tensor([w, h], dtype=torch.float32).expand(tc.num_slots, cfg.num_cams, 2).contiguous()
+        self.image_wh = (
+            torch.tensor([w, h], dtype=torch.get_default_dtype()).expand(num_local, cfg.num_cams, 2).contiguous()
+        )
         self._set_lr()
 
     # -- one iteration ----------------------------------------------------------------------
@@ -407,23 +423,25 @@ class Trainer:
 
         cfg, tc = self.cfg, self.tc
         t0 = time.perf_counter()
-        picks = self.sampler.step()
+        picks = self.sampler.step()[self.slots.start : self.slots.stop]
         samples = [self.data.load(p.index, p.aug) for p in picks]
         t_data = time.perf_counter() - t0
         B = len(samples)
-        img = torch.from_numpy(np.stack([s.img for s in samples]))
+        dtype = self.image_wh.dtype  # float32; float64 under torch.set_default_dtype (the DDP test)
+        img = torch.from_numpy(np.stack([s.img for s in samples])).to(dtype)
         img = grid_mask(img, self.np_rng, tc.gridmask_prob)
-        proj = torch.from_numpy(np.stack([s.projection_mat for s in samples]))
-        gt_boxes = [torch.from_numpy(s.gt_boxes) for s in samples]
+        proj = torch.from_numpy(np.stack([s.projection_mat for s in samples])).to(dtype)
+        gt_boxes = [torch.from_numpy(s.gt_boxes).to(dtype) for s in samples]
         gt_labels = [torch.from_numpy(s.gt_labels) for s in samples]
         gt_ids = [torch.from_numpy(s.gt_ids) for s in samples]
         gt_code = [encode_box_target(b) for b in gt_boxes]
 
         temporal, raw, interval, mask = self._temporal(samples, [p.new_group for p in picks])
+        interval = interval.to(dtype)
         maps = self.model.feature_maps(img)  # L x [B, K, C, h, w]
         feat = flatten_feature_maps(maps)
         nd = len(self.depth.depth_layers)
-        focal = torch.from_numpy(np.stack([s.focal for s in samples])).reshape(-1)
+        focal = torch.from_numpy(np.stack([s.focal for s in samples])).reshape(-1).to(dtype)
         depth_pred = self.depth([m.flatten(0, 1) for m in maps[:nd]], focal)
 
         dn = self.dn_queries(gt_labels, gt_code, gt_ids, samples, raw, mask)
@@ -461,6 +479,8 @@ class Trainer:
         total = cast(Tensor, sum(losses.values()))  # losses is never empty
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
+        if self.world.size > 1:  # the gradient of the mean over the ranks (DDP's averaging)
+            average_gradients([p for g in self.optimizer.param_groups for p in g["params"]])
         params = [p for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, tc.grad_clip))
         if math.isfinite(grad_norm):
@@ -468,8 +488,8 @@ class Trainer:
         # caches for the next iteration (detached)
         n = cfg.num_anchor
         with torch.no_grad():
-            f_all, a_all = out["instance_feature"].detach(), out["anchor"].detach()
-            cls_last, q_last = out["classifications"][-1].detach(), out["qualities"][-1].detach()
+            f_all, a_all = out["instance_feature"].detach().float(), out["anchor"].detach().float()
+            cls_last, q_last = out["classifications"][-1].detach().float(), out["qualities"][-1].detach().float()
             last_gt = layer_targets[-1].gt_index  # [B, N], the last layer's matches
             for b, (bank, s) in enumerate(zip(self.banks, samples)):
                 committed = bank.commit(
@@ -493,6 +513,11 @@ class Trainer:
         self._set_lr()
         fam = loss_families(losses)
         fam["total"] = float(total.detach())
+        if self.world.size > 1:  # the log shows the mean over the ranks
+            keys = sorted(fam)
+            vals = torch.tensor([fam[k] for k in keys], dtype=torch.float64)
+            torch.distributed.all_reduce(vals)
+            fam = {k: float(v) / self.world.size for k, v in zip(keys, vals)}
         fam["lr"] = self.optimizer.param_groups[1]["lr"]
         fam["grad_norm"] = grad_norm
         fam["num_gt"] = float(sum(len(b) for b in gt_boxes))
@@ -512,7 +537,13 @@ class Trainer:
 
     def checkpoint(self) -> dict:
         """Everything --resume needs to continue bit for bit, plus what sparse4d-export reads
-        (`state_dict`, `config`)."""
+        (`state_dict`, `config`). In data parallel training every rank must call it (the banks,
+        track ids, dn caches and dn generators of all ranks are gathered); banks and track ids
+        are stored per global slot, so any world size that divides the slots can resume."""
+        banks = [b for part in gather_objects([_np_to_torch(b.state_dict()) for b in self.banks]) for b in part]
+        track = [t for part in gather_objects([torch.from_numpy(t.copy()) for t in self.track_ids]) for t in part]
+        dn_ranks = gather_objects(None if self.dn is None else _np_to_torch(self.dn.state_dict()))
+        gen_ranks = gather_objects(self.generator.get_state())
         return {
             "format": CHECKPOINT_FORMAT,
             "version": CHECKPOINT_VERSION,
@@ -524,19 +555,24 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "rng": {
                 "torch": torch.get_rng_state(),
-                "generator": self.generator.get_state(),
+                "generator": gen_ranks[0],
+                "generator_ranks": gen_ranks,
                 "numpy": _np_to_torch(self.np_rng.bit_generator.state),
             },
             "sampler": _np_to_torch(self.sampler.state_dict()),
-            "banks": [_np_to_torch(b.state_dict()) for b in self.banks],
-            "track_ids": [torch.from_numpy(t.copy()) for t in self.track_ids],
-            "dn": None if self.dn is None else _np_to_torch(self.dn.state_dict()),
+            "banks": banks,
+            "track_ids": track,
+            "dn": dn_ranks[0],
+            "dn_ranks": dn_ranks,
+            "world_size": self.world.size,
         }
 
     def save(self, path) -> None:
-        """Atomic write (runtime.atomic: tmp file + os.replace)."""
-        with atomic_path(path) as tmp:
-            torch.save(self.checkpoint(), tmp)
+        """Atomic write (runtime.atomic: tmp file + os.replace); every rank calls it, rank 0 writes."""
+        ckpt = self.checkpoint()
+        if self.world.is_main:
+            with atomic_path(path) as tmp:
+                torch.save(ckpt, tmp)
 
     def load(self, ckpt: dict) -> None:
         """Restore a `checkpoint()` of the same config (TrainError naming the field otherwise)."""
@@ -549,15 +585,24 @@ class Trainer:
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.iteration = int(ckpt["iteration"])
         torch.set_rng_state(ckpt["rng"]["torch"])
-        self.generator.set_state(ckpt["rng"]["generator"])
+        same_world = int(ckpt.get("world_size", 1)) == self.world.size
+        gens = ckpt["rng"].get("generator_ranks") or [ckpt["rng"]["generator"]]
+        if same_world or self.world.is_main:
+            self.generator.set_state(gens[self.world.rank] if same_world else gens[0])
         self.np_rng.bit_generator.state = _torch_to_np(ckpt["rng"]["numpy"])
         self.sampler.load_state_dict(_torch_to_np(ckpt["sampler"]))
-        for bank, st in zip(self.banks, ckpt["banks"]):
+        if len(ckpt["banks"]) != self.tc.num_slots:
+            raise TrainError(f"checkpoint: expected {self.tc.num_slots} slot banks, got {len(ckpt['banks'])}")
+        for bank, st in zip(self.banks, ckpt["banks"][self.slots.start : self.slots.stop]):
             bank.load_state_dict(_torch_to_np(st))
-        for b, t in enumerate(ckpt.get("track_ids", [])):  # absent in checkpoints of older runs
+        track = ckpt.get("track_ids", [])  # absent in checkpoints of older runs
+        for b, t in enumerate(track[self.slots.start : self.slots.stop]):
             self.track_ids[b] = t.numpy().astype(np.int64).copy()
-        if self.dn is not None and ckpt.get("dn") is not None:
-            self.dn.load_state_dict(_torch_to_np(ckpt["dn"]))
+        # the dn cache spans a rank's slots: kept at the same world size, else dropped (the
+        # temporal dn groups restart, as at a new group)
+        dn_state = (ckpt.get("dn_ranks") or [ckpt.get("dn")])[self.world.rank] if same_world else None
+        if self.dn is not None and dn_state is not None:
+            self.dn.load_state_dict(_torch_to_np(dn_state))
         self._set_lr()
 
     # -- denoising glue ----------------------------------------------------------------------
