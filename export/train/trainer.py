@@ -37,7 +37,7 @@ from ..head import DeformableFeatureAggregation, MultiheadAttention, Refinement,
 from ..model import Sparse4D
 from .anchors import kmeans_anchors
 from .data import AugmentConfig, TrainDataset, TrainSample
-from .distributed import SINGLE, World, average_gradients, convert_batchnorm, gather_objects
+from .distributed import SINGLE, World, average_gradients, convert_batchnorm, gather_objects, mean_over_world
 from .sampler import SequentialSlotSampler, split_groups
 
 CHECKPOINT_FORMAT = "sparse4d-train"
@@ -445,6 +445,8 @@ class Trainer:
         depth_pred = self.depth([m.flatten(0, 1) for m in maps[:nd]], focal)
 
         dn = self.dn_queries(gt_labels, gt_code, gt_ids, samples, raw, mask)
+        if self.world.size > 1 and mean_over_world(float(dn is None)) > 0:
+            dn = None  # a rank without GT has no dn groups: every rank skips them (same collectives)
         out = self.model.head(
             feat,
             proj,
