@@ -20,7 +20,10 @@ nav:
   - Exporting models: export.md
   - The runtime API: runtime.md
   - Datasets and metrics: datasets.md
-  - Training: training.md
+  - Training:
+      - Training: training.md
+      - Data parallel and clusters: training-distributed.md
+      - Where an iteration's time goes: training-profile.md
   - Backends and precision: precision.md
   - Fleet runs: fleet.md
   - Recordings (ROS bags, live input): recordings.md
