@@ -7,7 +7,9 @@ and --scene name another), each repeat runs, interleaved, with a fresh Session e
 - dataset: runtime.dataset keyframes, cv2.imread of each JPEG, then Session.step;
 - bag: the same scene as an MCAP (sparse4d-bag from-nuscenes), runtime.bag.BagReader (read,
   deserialise, synchronise, decode, poses), then Session.step;
-- bag-reduce-N: the same with JPEGs decoded at 1/N (IMREAD_REDUCED_COLOR_N), N the largest power
+- bag-prefetch: the same, the next frame read and decoded on a thread during Session.step (what
+  sparse4d-run --bag does; its input cost is the wait for the next frame);
+- bag-reduce-N (and -prefetch): JPEGs decoded at 1/N (IMREAD_REDUCED_COLOR_N), N the largest power
   of two that keeps the images at least as large as the network input;
 - bag-distorted: raw sensor_msgs/Image bgr8 with a plumb_bob distortion, undistorted by the reader.
 It reports per contender the median input cost (everything before Session.step) and Session.step
@@ -64,7 +66,7 @@ def _pass_dataset(engine, dataset, scene):
     return load, step, results, None
 
 
-def _pass_bag(engine, bag, bag_rig, reduce=1):
+def _pass_bag(engine, bag, bag_rig, reduce=1, prefetch=0):
     import runtime
     from runtime.bag import BagReader
 
@@ -73,7 +75,7 @@ def _pass_bag(engine, bag, bag_rig, reduce=1):
     with BagReader(bag, bag_rig, input_size=engine.image_size, decode_reduce=reduce) as reader:
         open_s = time.perf_counter() - t_open  # pass 1: CameraInfo, tf, the first images
         session = runtime.Session(engine, rig=reader.rig, tracking="official")
-        frames = reader.frames()
+        frames = reader.frames(prefetch=prefetch)
         while True:
             t0 = time.perf_counter()
             bf = next(frames, None)
@@ -144,9 +146,11 @@ def main(argv=None) -> int:
         contenders = {
             "dataset": lambda: _pass_dataset(engine, dataset, scene),
             "bag": lambda: _pass_bag(engine, bag, bag_rig),
+            "bag-prefetch": lambda: _pass_bag(engine, bag, bag_rig, prefetch=1),
         }
         if reduce > 1:
             contenders[f"bag-reduce-{reduce}"] = lambda: _pass_bag(engine, bag, bag_rig, reduce)
+            contenders[f"bag-reduce-{reduce}-prefetch"] = lambda: _pass_bag(engine, bag, bag_rig, reduce, prefetch=1)
         if not args.no_distorted:
             raw, raw_rig = from_nuscenes(data, scene, work / "raw.mcap", raw=True, distort=DISTORTION)
             raw_bag_rig = BagRig.from_json(raw_rig)
@@ -194,10 +198,11 @@ def main(argv=None) -> int:
             f"  decode at 1/{reduce}: {agree['matched']}/{agree['confident']} confident detections (score >= 0.3) "
             f"of the full decode matched within 0.5 m, median |score diff| {agree['median_score_diff']}"
         )
-    bag_share = report["contenders"]["bag"]["input_share_of_frame"]
-    print(
-        f"  [{'PASS' if bag_share <= 0.10 else 'MISS'}] bag input cost {100 * bag_share:.1f}% of the frame (target <= 10%)"
-    )
+    for name in ("bag", "bag-prefetch"):
+        share = report["contenders"][name]["input_share_of_frame"]
+        print(
+            f"  [{'PASS' if share <= 0.10 else 'MISS'}] {name} input cost {100 * share:.1f}% of the frame (target <= 10%)"
+        )
     print(f"  {contention_note(load_meter, 'the run')}")
     print(f"  {cpu_line(report['environment'])}")
     if args.json:

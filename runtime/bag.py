@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from time import perf_counter
@@ -652,8 +652,17 @@ class BagReader:
         stamps = [None if m is None else m.stamp_ns for m in synced.messages]
         return BagFrame(index, ta, frame, stamps, compressed)
 
-    def frames(self, max_frames: int | None = None, progress: bool = False) -> Iterator[BagFrame]:
-        """The frames of the bag in anchor order (pass 2). Stops early, keeping what was read, at damage."""
+    def frames(
+        self, max_frames: int | None = None, progress: bool = False, prefetch: int = 0
+    ) -> Generator[BagFrame, None, None]:
+        """The frames of the bag in anchor order (pass 2). Stops early, keeping what was read, at damage.
+
+        prefetch: read and decode up to this many frames ahead on a background thread, while the
+        caller runs the previous one (the same frames, in the same order; an error is raised here)."""
+        frames = self._frames(max_frames, progress)
+        return frames if prefetch <= 0 else _ahead(frames, prefetch)
+
+    def _frames(self, max_frames: int | None, progress: bool) -> Generator[BagFrame, None, None]:
         rig = self.bag_rig
         topics = [c.image_topic for c in rig.cameras]
         topic_camera = {c.image_topic: c.name for c in rig.cameras}
@@ -745,6 +754,45 @@ class McapSalvage:
 
     def close(self) -> None:
         pass
+
+
+def _ahead(items: Iterator, depth: int) -> Generator:
+    """`items`, produced up to `depth` ahead on a daemon thread; its exception is raised in the consumer."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done, stop = object(), threading.Event()
+
+    def produce() -> None:
+        try:
+            for item in items:
+                while not stop.is_set():
+                    try:
+                        q.put(("item", item), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put(("end", done))
+        except BaseException as exc:  # noqa: BLE001 - handed to the consumer
+            q.put(("error", exc))
+
+    worker = threading.Thread(target=produce, name="sparse4d-bag-prefetch", daemon=True)
+    worker.start()
+    try:
+        while True:
+            kind, value = q.get()
+            if kind == "item":
+                yield value
+            elif kind == "error":
+                raise value
+            else:
+                return
+    finally:
+        stop.set()
+        worker.join(timeout=5)
 
 
 def _bar(total: int, wanted: bool):

@@ -654,3 +654,27 @@ def test_the_bag_path_writes_an_mcap_and_rrd_that_equal_its_tracks(bags, tmp_pat
     boxes = rrd_rows(tmp_path / "v.rrd")["/map/base_link/LIDAR_TOP/boxes"]
     assert [len(r["Boxes3D:centers"]) for r in boxes] == [len(x["boxes"]) for x in lines]
     assert [r["track_id"] for r in boxes] == [x["track_ids"] for x in lines]
+
+
+def test_prefetched_frames_are_the_same_frames_and_errors_reach_the_caller(engine, bags):
+    bag, rig_path = bags["mcap"]
+    bag_rig = BagRig.from_json(rig_path)
+    with BagReader(bag, bag_rig, input_size=engine.image_size) as reader:
+        plain = list(reader.frames())
+    with BagReader(bag, bag_rig, input_size=engine.image_size) as reader:
+        ahead = list(reader.frames(prefetch=2))
+    assert [f.stamp_ns for f in ahead] == [f.stamp_ns for f in plain]
+    for a, b in zip(ahead, plain):
+        assert all(np.array_equal(x, y) for x, y in zip(a.frame.images, b.frame.images))
+        assert np.array_equal(a.frame.lidar2img, b.frame.lidar2img)
+    from runtime.bag import _ahead
+
+    def broken():
+        yield 1
+        raise BagError("x.mcap: boom")
+
+    got = []
+    with pytest.raises(BagError, match="boom"):
+        for v in _ahead(broken(), 1):
+            got.append(v)
+    assert got == [1]

@@ -24,6 +24,7 @@ import argparse
 import shutil
 import sys
 import tempfile
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -461,11 +462,13 @@ def run_bag(
     viewers=(),
     on_open=None,
     decode_reduce: int = 1,
+    prefetch: int = 0,
 ):
     """Run one recording through a fresh runtime.Session and write OUT/tracks.jsonl (one line per
     frame, see track_line) and OUT/summary.json; returns the BagRun.
 
-    bag_rig: a runtime.bag.BagRig; on_frame(i, seconds) after each frame; on_open(reader) once the bag
+    bag_rig: a runtime.bag.BagRig; prefetch: frames read and decoded ahead on a thread (0: none);
+    on_frame(i, seconds) after each frame; on_open(reader) once the bag
     opened and passed its checks, before anything is written (sparse4d-run writes OUT/run.json there);
     viewers: runtime.viz.Recorders (or empty), given the bag's own topics and frame ids (viewer_names) and
     each frame (bag_view). The tracks file
@@ -492,8 +495,8 @@ def run_bag(
         out_dir.mkdir(parents=True, exist_ok=True)
         tmp = out_dir / f".{TRACKS_FILE}.tmp"
         last_stamp = None
-        frames = reader.frames(progress=progress)
-        with open(tmp, "w") as f:
+        frames = reader.frames(progress=progress, prefetch=prefetch)
+        with closing(frames), open(tmp, "w") as f:
             try:
                 while True:
                     t0 = time.perf_counter()
