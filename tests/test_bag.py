@@ -24,7 +24,7 @@ pytest.importorskip("rosbags", reason="the bag path needs the bags extra (pip in
 import runtime  # noqa: E402
 from runtime.apps import bag as bag_app  # noqa: E402
 from runtime.apps import run as run_app  # noqa: E402
-from runtime.bag import BagReader, BagRig  # noqa: E402
+from runtime.bag import BagError, BagReader, BagRig  # noqa: E402
 from runtime.dataset import NuScenesDataset  # noqa: E402
 from runtime.sync import FrameAssembler  # noqa: E402
 
