@@ -258,6 +258,11 @@ def main(argv=None) -> int:
         init_world(world)
     except ValueError as exc:
         return _fail(str(exc))
+    except ModuleNotFoundError as exc:  # no torch: the distributed module imports it
+        line = missing_extra(exc, "train", "training")
+        if line is None:
+            raise
+        return _fail(line)
     try:
         import torch
 
