@@ -678,3 +678,84 @@ def test_prefetched_frames_are_the_same_frames_and_errors_reach_the_caller(engin
         for v in _ahead(broken(), 1):
             got.append(v)
     assert got == [1]
+
+
+def test_odometry_in_place_of_tf_gives_the_same_frames(engine, reference, bags, tmp_path):
+    """The vehicle poses as nav_msgs/Odometry on /odom (no /tf): the bag rig's odometry_topic gives the
+    same results as the /tf bag, bit for bit."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    src, dst = bags["mcap"][0], tmp_path / "odom"
+    with (
+        AnyReader([src], default_typestore=ts) as reader,
+        Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as w,
+    ):
+        conns = {
+            c.topic: w.add_connection(c.topic, c.msgtype, typestore=ts) for c in reader.connections if c.topic != "/tf"
+        }
+        odom = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts)
+        for c, t, raw in reader.messages():
+            msg = reader.deserialize(raw, c.msgtype)
+            if c.topic != "/tf":
+                w.write(conns[c.topic], t, ts.serialize_cdr(msg, c.msgtype))
+                continue
+            for tr in msg.transforms:
+                p, q = tr.transform.translation, tr.transform.rotation
+                pose = T["geometry_msgs/msg/PoseWithCovariance"](
+                    pose=T["geometry_msgs/msg/Pose"](
+                        position=T["geometry_msgs/msg/Point"](x=p.x, y=p.y, z=p.z), orientation=q
+                    ),
+                    covariance=np.zeros(36),
+                )
+                twist = T["geometry_msgs/msg/TwistWithCovariance"](
+                    twist=T["geometry_msgs/msg/Twist"](
+                        linear=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
+                        angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
+                    ),
+                    covariance=np.zeros(36),
+                )
+                o = T["nav_msgs/msg/Odometry"](
+                    header=tr.header, child_frame_id=tr.child_frame_id, pose=pose, twist=twist
+                )
+                w.write(odom, t, ts.serialize_cdr(o, "nav_msgs/msg/Odometry"))
+    doc = rig_doc(bags)
+    doc["odometry_topic"] = "/odom"
+    (tmp_path / "rig.json").write_text(json.dumps(doc))
+    results, _ = run_bag_frames(engine, dst, BagRig.from_json(tmp_path / "rig.json"))
+    ref = reference["official"].samples
+    assert len(results) == len(ref) == FRAMES
+    for r, s in zip(results, ref):
+        assert np.array_equal(np.asarray(r.boxes, np.float64), np.asarray(s["boxes"]).reshape(-1, 10))
+        assert r.track_ids.tolist() == s["track_ids"]
+    doc["odometry_topic"] = "/gps_odom"
+    (tmp_path / "rig.json").write_text(json.dumps(doc))
+    with pytest.raises(BagError, match="odometry_topic '/gps_odom' is not in the bag"):
+        BagReader(dst, BagRig.from_json(tmp_path / "rig.json"))
+
+
+def test_equidistant_cameras_get_fisheye_maps_and_a_bad_model_is_named(engine, bags, tmp_path):
+    def fisheye(n):
+        def edit(topic, msg, t):
+            if topic.endswith("camera_info"):
+                msg.distortion_model = "equidistant" if n else "kannala"
+                msg.d = np.array([0.02, 0.001, 0.0, 0.0, 0.0][: n or 4])
+            return [(msg, t)]
+
+        return edit
+
+    rig = BagRig.from_json(bags["mcap"][1])
+    bag = rewrite(bags["mcap"][0], tmp_path / "fisheye", fisheye(4))
+    with BagReader(bag, rig, input_size=engine.image_size) as reader:
+        assert all(m.distortion_model == "equidistant" and m.maps is not None for m in reader.cameras)
+        first = next(reader.frames())
+    assert all(im is not None and im.shape == (*IMAGE_SIZE, 3) for im in first.frame.images)
+    bag5 = rewrite(bags["mcap"][0], tmp_path / "fisheye5", fisheye(5))
+    with pytest.raises(BagError, match="equidistant distortion needs 4 coefficients, got 5"):
+        BagReader(bag5, rig)
+    other = rewrite(bags["mcap"][0], tmp_path / "kannala", fisheye(0))
+    with pytest.raises(BagError, match="unsupported distortion_model 'kannala'"):
+        BagReader(other, rig)
