@@ -622,35 +622,20 @@ def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
         precision=job.precision,
         head_precision=job.head_precision,
     )
-    todo = [n for n in names if n not in done_before]
-    summary = FleetSummary(
-        scenes_total=len(names),
-        scenes_skipped=len(names) - len(todo),
-        threads_per_worker=job.threads,
-        address=job.address,
+    return _pool_and_summary(
+        ray,
+        job,
+        names,
+        done_before,
+        frames_of,
+        files,
+        model_key,
+        progress,
+        monitor,
+        log,
+        t_start,
+        merge=lambda: run_app.merge_results(job.out_dir, dataset),
     )
-    failures: list[dict] = []
-
-    started = False
-    if todo:
-        started = connect(job.address)
-        try:
-            _pool(ray, job, todo, frames_of, files, model_key, summary, failures, progress, monitor, log, t_start)
-        finally:
-            if started:
-                ray.shutdown()
-    out_dir = job.out_dir
-    run_app.merge_results(out_dir, dataset)
-    summary.failures = failures
-    summary.wall_s = time.perf_counter() - t_start
-    write_json_atomic(out_dir / FAILURES_FILE, failures)
-    environment = run_environment(
-        job.model_dir, job.threads, backend=job.backend, precision=job.precision, head_precision=job.head_precision
-    )  # the driver's CPU and versions; each worker's CPU is in its entry
-    write_json_atomic(out_dir / SUMMARY_FILE, {**summary.to_json(), "environment": environment})
-    for line in summary.lines():
-        log(line)
-    return 1 if failures else 0
 
 
 def _run_bags(ray, job: FleetJob, files, model_key, *, only, progress, monitor, log, t_start) -> int:
@@ -669,6 +654,14 @@ def _run_bags(ray, job: FleetJob, files, model_key, *, only, progress, monitor, 
         head_precision=job.head_precision,
         finished=bags.finished,
     )
+    return _pool_and_summary(ray, job, names, done_before, frames_of, files, model_key, progress, monitor, log, t_start)
+
+
+def _pool_and_summary(
+    ray, job: FleetJob, names, done_before, frames_of, files, model_key, progress, monitor, log, t_start, merge=None
+) -> int:
+    """Run the units of `names` not in done_before over the pool, merge (the dataset's submissions), and
+    write OUT/failures.json and OUT/fleet_summary.json -> the exit code (1 when some unit failed)."""
     todo = [n for n in names if n not in done_before]
     summary = FleetSummary(
         scenes_total=len(names),
@@ -677,6 +670,7 @@ def _run_bags(ray, job: FleetJob, files, model_key, *, only, progress, monitor, 
         address=job.address,
     )
     failures: list[dict] = []
+    started = False
     if todo:
         started = connect(job.address)
         try:
@@ -684,10 +678,16 @@ def _run_bags(ray, job: FleetJob, files, model_key, *, only, progress, monitor, 
         finally:
             if started:
                 ray.shutdown()
+    if merge is not None:
+        merge()
+    out_dir = job.out_dir
     summary.failures = failures
     summary.wall_s = time.perf_counter() - t_start
-    write_json_atomic(job.out_dir / FAILURES_FILE, failures)
-    write_json_atomic(job.out_dir / SUMMARY_FILE, summary.to_json())
+    write_json_atomic(out_dir / FAILURES_FILE, failures)
+    environment = run_environment(
+        job.model_dir, job.threads, backend=job.backend, precision=job.precision, head_precision=job.head_precision
+    )  # the driver's CPU and versions; each worker's CPU is in its entry
+    write_json_atomic(out_dir / SUMMARY_FILE, {**summary.to_json(), "environment": environment})
     for line in summary.lines():
         log(line)
     return 1 if failures else 0

@@ -399,7 +399,6 @@ def _run_ray(args, bags=None) -> int:
 def _run_bags(args, viewers=()) -> int:
     """sparse4d-run --bag: each recording through a fresh Session (runtime.apps.bag.run_bag), here or
     on a Ray pool (one bag a unit of work). Bags already finished in OUT are skipped, as scenes are."""
-    import runtime
     from runtime.apps.bag import BAG_SUMMARY_FILE, BagSet, run_bag
 
     if args.bag_rig is None:
@@ -438,14 +437,7 @@ def _run_bags(args, viewers=()) -> int:
             prepare()
             prepared[0] = True
 
-    engine = runtime.Engine(
-        model_dir,
-        threads=args.threads,
-        backend=args.backend,
-        precision=args.precision,
-        head_precision=args.head_precision,
-    )
-    print(f"[{PROG}] engine: {engine.describe()}", flush=True)
+    engine = _engine(args, model_dir)
     if engine.num_cams != len(bags.bag_rig.cameras):
         raise UsageError(
             f"--bag-rig: the model takes {engine.num_cams} cameras, the bag rig names {len(bags.bag_rig.cameras)} "
@@ -477,6 +469,21 @@ def _run_bags(args, viewers=()) -> int:
     if not bags.single:
         write_json_atomic(out_dir / BAG_SUMMARY_FILE, {"bags": runs, "threads": args.threads})
     return 1 if damaged else 0
+
+
+def _engine(args, model_dir: Path):
+    """The runtime.Engine of the run's settings (--threads, --backend, --precision, --head-precision), described."""
+    import runtime
+
+    engine = runtime.Engine(
+        model_dir,
+        threads=args.threads,
+        backend=args.backend,
+        precision=args.precision,
+        head_precision=args.head_precision,
+    )
+    print(f"[{PROG}] engine: {engine.describe()}", flush=True)
+    return engine
 
 
 def bag_lines(info: dict, out: Path) -> list[str]:
@@ -533,16 +540,7 @@ def _run(args, viewers=()) -> int:
     if args.ray is not None:
         return _run_ray(args)
 
-    import runtime
-
-    engine = runtime.Engine(
-        model_dir,
-        threads=args.threads,
-        backend=args.backend,
-        precision=args.precision,
-        head_precision=args.head_precision,
-    )
-    print(f"[{PROG}] engine: {engine.describe()}", flush=True)
+    engine = _engine(args, model_dir)
     if engine.num_cams != len(dataset.camera_channels):
         raise UsageError(
             f"--model: the model takes {engine.num_cams} cameras, the dataset has "
