@@ -5,16 +5,17 @@
 On one scene (a synthetic one written here at the default's training size, 900x1600, unless --data
 and --scene name another), each repeat runs, interleaved, with a fresh Session each:
 - dataset: runtime.dataset keyframes, cv2.imread of each JPEG, then Session.step;
-- bag: the same scene as an MCAP (sparse4d-bag from-nuscenes), runtime.bag.BagReader (read,
-  deserialise, synchronise, decode, poses), then Session.step;
-- bag-prefetch: the same, the next frame read and decoded on a thread during Session.step (what
-  sparse4d-run --bag does; its input cost is the wait for the next frame);
+- bag: the same scene as an MCAP (sparse4d-bag from-nuscenes) through what sparse4d-run --bag runs
+  (runtime.apps.bag.run_bag: read, deserialise, synchronise, decode, poses, then Session.step);
+- bag-prefetch: the same with the next frame read and decoded on a thread during Session.step
+  (run_bag's prefetch=1, off in sparse4d-run; its input cost is the wait for the next frame);
 - bag-reduce-N (and -prefetch): JPEGs decoded at 1/N (IMREAD_REDUCED_COLOR_N), N the largest power
   of two that keeps the images at least as large as the network input;
 - bag-distorted: raw sensor_msgs/Image bgr8 with a plumb_bob distortion, undistorted by the reader.
 It reports per contender the median input cost (everything before Session.step) and Session.step
-per frame, the bag reader's own stages, the input cost as a share of the shipped default's frame
-(the target: decoding, synchronisation and undistortion <= 10% of it), and, for the reduced decode,
+per frame, the bag reader's own stages, what the bag path adds to the shipped default's frame (its
+whole frame less the dataset path's Session.step; the target: decoding, synchronisation and
+undistortion <= 10% of the frame), and, for the reduced decode,
 its agreement with the full decode (confident detections matched within 0.5 m, same class).
 """
 
@@ -66,45 +67,34 @@ def _pass_dataset(engine, dataset, scene):
     return load, step, results, None
 
 
-def _pass_bag(engine, bag, bag_rig, reduce=1, prefetch=0):
-    import runtime
-    from runtime.bag import BagReader
+def _pass_bag(engine, bag, bag_rig, out_dir, reduce=1, prefetch=0):
+    """One pass of sparse4d-run --bag (runtime.apps.bag.run_bag, official tracking) into out_dir ->
+    (input seconds, step seconds, the tracks.jsonl lines, the reader's stage ms per frame)."""
+    from runtime.apps.bag import TRACKS_FILE, run_bag
 
-    load, step, results = [], [], []
-    t_open = time.perf_counter()
-    with BagReader(bag, bag_rig, input_size=engine.image_size, decode_reduce=reduce) as reader:
-        open_s = time.perf_counter() - t_open  # pass 1: CameraInfo, tf, the first images
-        session = runtime.Session(engine, rig=reader.rig, tracking="official")
-        frames = reader.frames(prefetch=prefetch)
-        while True:
-            t0 = time.perf_counter()
-            bf = next(frames, None)
-            t1 = time.perf_counter()
-            if bf is None:
-                break
-            results.append(session.step(bf.frame))
-            load.append(t1 - t0)
-            step.append(time.perf_counter() - t1)
-    stages = {k: 1000 * v / max(len(load), 1) for k, v in reader.stats.seconds.items()}
-    stages["open (pass 1, per frame)"] = 1000 * open_s / max(len(load), 1)
-    return load, step, results, stages
+    run = run_bag(engine, bag, bag_rig, out_dir, tracking="official", decode_reduce=reduce, prefetch=prefetch)
+    stages = dict(run.stats["stage_ms_per_frame"])
+    stages["open (pass 1, per frame)"] = 1000 * run.open_s / max(run.frames, 1)
+    lines = [json.loads(x) for x in (Path(out_dir) / TRACKS_FILE).read_text().splitlines()]
+    return run.read_s, run.step_s, lines, stages
 
 
 def agreement(full, reduced, min_score=0.3, radius=0.5) -> dict:
     """Confident detections (score >= min_score) of `full` with a same-class detection of `reduced`
-    within `radius` m, and the median |score difference| of those pairs."""
+    within `radius` m, and the median |score difference| of those pairs (both: tracks.jsonl lines)."""
     matched, total, dscore = 0, 0, []
     for a, b in zip(full, reduced):
-        for box, label, score in zip(a.boxes, a.labels, a.scores):
+        b_boxes, b_labels, b_scores = (np.asarray(b[k], np.float64) for k in ("boxes", "label_ids", "scores"))
+        for box, label, score in zip(a["boxes"], a["label_ids"], a["scores"]):
             if score < min_score:
                 continue
             total += 1
-            same = np.flatnonzero(b.labels == label)
+            same = np.flatnonzero(b_labels == label)
             if same.size:
-                d = np.linalg.norm(b.boxes[same, :3] - box[:3], axis=1)
+                d = np.linalg.norm(b_boxes.reshape(-1, 10)[same, :3] - np.asarray(box[:3]), axis=1)
                 if d.min() < radius:
                     matched += 1
-                    dscore.append(abs(float(b.scores[same[d.argmin()]]) - float(score)))
+                    dscore.append(abs(float(b_scores[same[d.argmin()]]) - float(score)))
     return {
         "confident": total,
         "matched": matched,
@@ -145,16 +135,18 @@ def main(argv=None) -> int:
         )
         contenders = {
             "dataset": lambda: _pass_dataset(engine, dataset, scene),
-            "bag": lambda: _pass_bag(engine, bag, bag_rig),
-            "bag-prefetch": lambda: _pass_bag(engine, bag, bag_rig, prefetch=1),
+            "bag": lambda: _pass_bag(engine, bag, bag_rig, work / "bag"),
+            "bag-prefetch": lambda: _pass_bag(engine, bag, bag_rig, work / "prefetch", prefetch=1),
         }
         if reduce > 1:
-            contenders[f"bag-reduce-{reduce}"] = lambda: _pass_bag(engine, bag, bag_rig, reduce)
-            contenders[f"bag-reduce-{reduce}-prefetch"] = lambda: _pass_bag(engine, bag, bag_rig, reduce, prefetch=1)
+            contenders[f"bag-reduce-{reduce}"] = lambda: _pass_bag(engine, bag, bag_rig, work / "reduce", reduce)
+            contenders[f"bag-reduce-{reduce}-prefetch"] = lambda: _pass_bag(
+                engine, bag, bag_rig, work / "reduce-prefetch", reduce, prefetch=1
+            )
         if not args.no_distorted:
             raw, raw_rig = from_nuscenes(data, scene, work / "raw.mcap", raw=True, distort=DISTORTION)
             raw_bag_rig = BagRig.from_json(raw_rig)
-            contenders["bag-distorted"] = lambda: _pass_bag(engine, raw, raw_bag_rig)
+            contenders["bag-distorted"] = lambda: _pass_bag(engine, raw, raw_bag_rig, work / "distorted")
         samples: dict[str, dict[str, list]] = {k: {"load": [], "step": [], "stages": []} for k in contenders}
         last = {}
         meter = CpuMeter()
@@ -199,9 +191,14 @@ def main(argv=None) -> int:
             f"of the full decode matched within 0.5 m, median |score diff| {agree['median_score_diff']}"
         )
     for name in ("bag", "bag-prefetch"):
-        share = report["contenders"][name]["input_share_of_frame"]
+        # what the bag path adds to the default's frame: its whole frame less the dataset path's Session.step
+        # (a prefetching reader moves the decoding into the step, so its wait alone would say nothing)
+        c = report["contenders"][name]
+        added = (c["input_ms"] + c["step_ms"] - frame_ms) / frame_ms
+        c["added_share_of_frame"] = added
         print(
-            f"  [{'PASS' if share <= 0.10 else 'MISS'}] {name} input cost {100 * share:.1f}% of the frame (target <= 10%)"
+            f"  [{'PASS' if added <= 0.10 else 'MISS'}] {name} adds {100 * added:.1f}% to the default's frame "
+            "(reading, sync, decoding, undistortion; target <= 10%)"
         )
     print(f"  {contention_note(load_meter, 'the run')}")
     print(f"  {cpu_line(report['environment'])}")

@@ -45,7 +45,7 @@ import numpy as np
 
 from .errors import InputError
 from .preprocess import CropPolicy
-from .rig import Camera, Rig, check_rigid, rigid_inverse
+from .rig import Camera, Rig, check_rigid, moving_lidar2img
 from .schema import check, load_schema, read_json
 from .session import Frame
 from .sync import FrameAssembler, SyncedSet
@@ -128,6 +128,11 @@ class BagRig:
     @property
     def names(self) -> list[str]:
         return [c.name for c in self.cameras]
+
+    @property
+    def anchor_topic(self) -> str:
+        """The anchor camera's image topic: one frame per message on it."""
+        return self.cameras[self.names.index(self.anchor_camera)].image_topic
 
     def to_dict(self) -> dict:
         d: dict[str, Any] = {
@@ -287,6 +292,18 @@ def bag_paths(path) -> list[Path]:
     return [p]
 
 
+def anchor_count(path, bag_rig: BagRig) -> int:
+    """Messages on the bag rig's anchor topic, from the bag's metadata (the frames to expect); 0 when
+    the bag does not open (its run reports why). BagError for a path that is no bag."""
+    AnyReader, _, _ = _import_rosbags()
+    paths = bag_paths(path)
+    try:
+        with AnyReader(paths) as reader:
+            return sum(c.msgcount for c in reader.connections if c.topic == bag_rig.anchor_topic)
+    except Exception:  # noqa: BLE001 - a damaged bag: its run reports it
+        return 0
+
+
 def _field(msg, *names):
     """The first of the fields `names` the message has (ROS 2 'k' vs ROS 1 'K')."""
     for n in names:
@@ -411,9 +428,7 @@ class BagReader:
                 raise BagError(f"{self.path}: odometry_topic {rig.odometry_topic!r} is not in the bag")
             if by_topic[rig.odometry_topic][0].msgtype != ODOMETRY_TYPE:
                 raise BagError(f"{self.path}: topic {rig.odometry_topic!r} is not a {ODOMETRY_TYPE}")
-        self.stats.anchors = sum(
-            c.msgcount for c in by_topic[rig.cameras[rig.names.index(rig.anchor_camera)].image_topic]
-        )
+        self.stats.anchors = sum(c.msgcount for c in by_topic[rig.anchor_topic])
 
     def _first_pass(self) -> None:
         rig = self.bag_rig
@@ -617,13 +632,11 @@ class BagReader:
         except PoseOutOfRange:
             self.stats.skipped_no_pose.append(ta)
             return None
-        l2i = []
-        for i, (m, pose) in enumerate(zip(synced.messages, poses)):
-            k4 = np.eye(4)
-            k4[:3, :3] = self.rig.cameras[i].intrinsics
-            # a missing camera's projection is never used (its samples are masked): the anchor's pose
-            cam_pose = ego2global if m is None or pose is None else pose
-            l2i.append(k4 @ rigid_inverse(self._cam2ego[i]) @ rigid_inverse(cam_pose) @ lidar2global)
+        # a missing camera's projection is never used (its samples are masked): the anchor's pose
+        l2i = [
+            moving_lidar2img(cam.intrinsics, cam2ego, ego2global if pose is None else pose, lidar2global)
+            for cam, cam2ego, pose in zip(self.rig.cameras, self._cam2ego, poses)
+        ]
         pose_s = perf_counter() - clock
         clock = perf_counter()
         todo = [i for i, (m, pose) in enumerate(zip(synced.messages, poses)) if m is not None and pose is not None]

@@ -43,7 +43,7 @@ import numpy as np
 
 from runtime.boxes import Boxes3D
 from runtime.nuscenes_io import CLASS_NAMES
-from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, rigid_inverse
+from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, moving_lidar2img, rigid_inverse
 from runtime.session import Frame
 
 TABLES = (
@@ -500,10 +500,8 @@ class NuScenesDataset:
         for ch in self.camera_channels:
             sd = self._sample_data_of(sample_token, ch)
             calib = self._calib(sd)
-            k4 = np.eye(4)
-            k4[:3, :3] = np.asarray(calib["camera_intrinsic"], dtype=np.float64)
-            global2cam = rigid_inverse(pose_matrix(calib)) @ rigid_inverse(self._ego2global(sd))
-            l2i.append(k4 @ global2cam @ lidar2global)
+            intrinsics = np.asarray(calib["camera_intrinsic"], dtype=np.float64)
+            l2i.append(moving_lidar2img(intrinsics, pose_matrix(calib), self._ego2global(sd), lidar2global))
             path = self.dataroot / self._field("sample_data", sd, "filename")
             if not path.is_file():
                 raise DatasetError(

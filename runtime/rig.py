@@ -130,6 +130,21 @@ def rigid_inverse(m: np.ndarray) -> np.ndarray:
     return out
 
 
+def pinhole4(intrinsics: np.ndarray) -> np.ndarray:
+    """[4, 4] float64 K4 of a [3, 3] pinhole matrix: (x, y, z, 1) in the camera -> (u·z, v·z, z, 1)."""
+    k4 = np.eye(4)
+    k4[:3, :3] = intrinsics
+    return k4
+
+
+def moving_lidar2img(intrinsics, cam2ego, image_ego2global, lidar2global) -> np.ndarray:
+    """[4, 4] float64 lidar -> source-image pixels of a camera whose image was taken at another ego pose
+    than the lidar frame's (each nuScenes camera fires at its own time): K4 · cam2ego⁻¹ ·
+    image_ego2global⁻¹ · lidar2global, all [4, 4] but intrinsics [3, 3] (runtime.dataset and runtime.bag)."""
+    global2cam = rigid_inverse(cam2ego) @ rigid_inverse(image_ego2global)
+    return pinhole4(intrinsics) @ global2cam @ lidar2global
+
+
 @dataclass
 class Camera:
     """One camera. intrinsics [3, 3], cam2lidar [4, 4] (float64), image_size (H, W) of its images.
@@ -214,12 +229,7 @@ class Rig:
 
     def source_lidar2img(self) -> np.ndarray:
         """[K, 4, 4] float64: K4 · lidar2cam, lidar points to source-image pixels (u·d, v·d, d, 1)."""
-        out = []
-        for cam in self.cameras:
-            k4 = np.eye(4)
-            k4[:3, :3] = cam.intrinsics
-            out.append(k4 @ cam.lidar2cam)
-        return np.stack(out)
+        return np.stack([pinhole4(cam.intrinsics) @ cam.lidar2cam for cam in self.cameras])
 
     def lidar2img(self) -> np.ndarray:
         """[K, 4, 4] float64: A · K4 · lidar2cam, lidar points to network-input pixels (u·d, v·d, d, 1)."""

@@ -334,11 +334,13 @@ def track_line(bf, result, camera_names: list[str], counts: dict) -> dict:
 
 @dataclass
 class BagRun:
-    """What run_bag did: frames run, the reader's counts (BagStats.to_json), per-frame seconds
-    (read: reading, decoding, synchronisation, undistortion and poses; step: Session.step), the
-    bank resets from stamps that went backwards, and the boxes written."""
+    """What run_bag did: frames run, the reader's counts (BagStats.to_json), the seconds opening the
+    bag (pass 1: CameraInfo, tf, the first image of each camera), per-frame seconds (read: reading,
+    decoding, synchronisation, undistortion and poses; step: Session.step), the bank resets from
+    stamps that went backwards, and the boxes written."""
 
     bag: str
+    open_s: float = 0.0
     frames: int = 0
     stats: dict = field(default_factory=dict)
     read_s: list[float] = field(default_factory=list)
@@ -354,6 +356,7 @@ class BagRun:
             "frames": n,
             "boxes": self.boxes,
             "resets": self.resets,
+            "open_s": self.open_s,
             **self.stats,
             "fps_end_to_end": n / (read + step) if n and read + step > 0 else None,
             "fps_session_step": n / step if n and step > 0 else None,
@@ -438,17 +441,9 @@ class BagSet:
 
     def anchors(self, name: str) -> int:
         """Anchor-camera messages in the bag, from its metadata (the frames to expect)."""
-        from runtime.bag import BagError, _import_rosbags, bag_paths
+        from runtime.bag import anchor_count
 
-        AnyReader, _, _ = _import_rosbags()
-        topic = self.bag_rig.cameras[self.bag_rig.names.index(self.bag_rig.anchor_camera)].image_topic
-        try:
-            with AnyReader(bag_paths(self.paths[name])) as reader:
-                return sum(c.msgcount for c in reader.connections if c.topic == topic)
-        except Exception as exc:  # noqa: BLE001 - a damaged bag: its run reports it
-            if isinstance(exc, BagError):
-                raise
-            return 0
+        return anchor_count(self.paths[name], self.bag_rig)
 
 
 def run_bag(
@@ -486,7 +481,9 @@ def run_bag(
 
     out_dir = Path(out_dir)
     run = BagRun(bag=str(bag_path))
+    t_open = time.perf_counter()
     with BagReader(bag_path, bag_rig, input_size=engine.image_size, decode_reduce=decode_reduce) as reader:
+        run.open_s = time.perf_counter() - t_open
         session = runtime.Session(engine, rig=reader.rig, tracking=tracking)
         if on_open is not None:
             on_open(reader)
