@@ -18,15 +18,13 @@ foxglove-sdk is imported here, inside the functions (the viz extra).
 
 from __future__ import annotations
 
-from contextlib import ExitStack
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from runtime.atomic import atomic_path
 from runtime.viz.frame import (
     ChannelNames,
+    FileRecorder,
     ViewFrame,
     box_label,
     quaternion_xyzw,
@@ -257,37 +255,11 @@ def _calibration(fm, cam, frame_id: str, stamp):
     )
 
 
-class McapRecorder:
-    """The frames as an MCAP file of Foxglove channels (see the module docstring), written whole or not at all:
-    to a temporary beside `path`, renamed onto it by close(); abort() (or an exception inside a `with`)
-    leaves nothing at `path`.
+class _LoggedChannels:
+    """The names of a recorder that logs through a FoxgloveLog (McapRecorder, FoxgloveServer)."""
 
-    Each scene (ViewFrame.scene) gets a Metadata record "scene" (name, first_stamp_ns, last_stamp_ns,
-    frames), written at close.
-    """
-
-    def __init__(self, path, names: ChannelNames | None = None) -> None:
-        import foxglove
-        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
-
-        self.path = Path(path)
-        self._stack = ExitStack()
-        tmp = self._stack.enter_context(atomic_path(self.path, keep_suffix=True))
-        self.context = foxglove.Context()
-        try:
-            self._writer = foxglove.open_mcap(
-                tmp,
-                allow_overwrite=True,
-                context=self.context,
-                writer_options=MCAPWriteOptions(compression=MCAPCompression.Lz4),  # JPEG does not shrink
-            )
-        except BaseException:
-            self._stack.__exit__(RuntimeError, RuntimeError("open_mcap failed"), None)
-            raise
-        self._log = FoxgloveLog(names, self.context)
-        self._scenes: list[dict] = []
-        self.frames = 0
-        self._open = True
+    _log: FoxgloveLog
+    frames: int
 
     @property
     def names(self) -> ChannelNames:
@@ -300,6 +272,35 @@ class McapRecorder:
             raise ValueError("names: the channels are fixed once a frame is recorded")
         self._log.names = value
 
+
+class McapRecorder(_LoggedChannels, FileRecorder):
+    """The frames as an MCAP file of Foxglove channels (see the module docstring), written whole or not at all
+    (runtime.viz.frame.FileRecorder).
+
+    Each scene (ViewFrame.scene) gets a Metadata record "scene" (name, first_stamp_ns, last_stamp_ns,
+    frames), written at close.
+    """
+
+    def __init__(self, path, names: ChannelNames | None = None) -> None:
+        import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        tmp = self._temporary(path)
+        self.context = foxglove.Context()
+        try:
+            self._writer = foxglove.open_mcap(
+                tmp,
+                allow_overwrite=True,
+                context=self.context,
+                writer_options=MCAPWriteOptions(compression=MCAPCompression.Lz4),  # JPEG does not shrink
+            )
+        except BaseException:
+            self._discard()
+            raise
+        self._log = FoxgloveLog(names, self.context)
+        self._scenes: list[dict] = []
+        self.frames = 0
+
     def add(self, frame: ViewFrame) -> None:
         if not self._open:
             raise ValueError(f"{self.path}: the MCAP recorder is closed")
@@ -310,38 +311,16 @@ class McapRecorder:
         self._scenes[-1]["last_stamp_ns"] = frame.stamp_ns
         self._scenes[-1]["frames"] += 1
 
-    def close(self) -> None:
-        """Finish the file and rename it onto `path`."""
-        if not self._open:
-            return
-        self._open = False
-        try:
-            for scene in self._scenes:
-                self._writer.write_metadata("scene", {k: str(v) for k, v in scene.items()})
-            self._writer.close()
-        except BaseException as exc:
-            self._stack.__exit__(type(exc), exc, exc.__traceback__)
-            raise
-        self._stack.close()
+    def _finish(self) -> None:
+        for scene in self._scenes:
+            self._writer.write_metadata("scene", {k: str(v) for k, v in scene.items()})
+        self._writer.close()
 
-    def abort(self) -> None:
-        """Stop recording and remove the temporary: nothing is left at `path`."""
-        if not self._open:
-            return
-        self._open = False
-        try:
-            self._writer.close()
-        finally:
-            self._stack.__exit__(RuntimeError, RuntimeError("aborted"), None)
-
-    def __enter__(self) -> McapRecorder:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        self.abort() if exc_type is not None else self.close()
+    def _stop(self) -> None:
+        self._writer.close()
 
 
-class FoxgloveServer:
+class FoxgloveServer(_LoggedChannels):
     """The same channels, live, through foxglove-sdk's WebSocket server on host:port (port 0: any free
     one; `port` says which). Open it in Foxglove with "Open connection" -> ws://host:port."""
 
@@ -354,17 +333,6 @@ class FoxgloveServer:
         self._log = FoxgloveLog(names, self.context)
         self.frames = 0
         self._open = True
-
-    @property
-    def names(self) -> ChannelNames:
-        """The topics and frame ids; may be replaced until the first frame (e.g. once a recording is open)."""
-        return self._log.names
-
-    @names.setter
-    def names(self, value: ChannelNames) -> None:
-        if self.frames:
-            raise ValueError("names: the channels are fixed once a frame is recorded")
-        self._log.names = value
 
     @property
     def port(self) -> int:

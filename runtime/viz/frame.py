@@ -13,11 +13,14 @@ lays them out; camera frames follow OpenCV (x right, y down, z forward), as the 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from decimal import ROUND_HALF_EVEN, Decimal
+from pathlib import Path
 
 import numpy as np
 
+from runtime.atomic import atomic_path
 from runtime.boxes import Boxes3D
 from runtime.nuscenes_io import rotation_to_quaternion
 from runtime.rig import Rig, check_rigid, rigid_inverse
@@ -228,6 +231,62 @@ class ChannelNames:
 
 
 # --- what every viewer draws ---------------------------------------------------------------------
+
+
+class FileRecorder:
+    """What the file recorders (McapRecorder, RerunRecorder) share: the file is written to a temporary
+    beside `path` (_temporary), close() finishes it (the subclass's _finish) and renames it onto `path`,
+    abort() (or an exception inside a `with`) stops it (_stop) and removes it, so nothing half-written
+    is ever at `path`."""
+
+    path: Path
+    _stack: ExitStack
+    _open: bool = False
+
+    def _temporary(self, path) -> Path:
+        """Begin the file: the temporary path to write, renamed onto `path` by close()."""
+        self.path = Path(path)
+        self._stack = ExitStack()
+        self._open = True
+        return self._stack.enter_context(atomic_path(self.path, keep_suffix=True))
+
+    def _discard(self) -> None:
+        """Remove the temporary (atomic_path removes it when its block ends in an exception)."""
+        self._open = False
+        self._stack.__exit__(RuntimeError, RuntimeError("discarded"), None)
+
+    def _finish(self) -> None:
+        raise NotImplementedError
+
+    def _stop(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Finish the file and rename it onto `path`."""
+        if not self._open:
+            return
+        self._open = False
+        try:
+            self._finish()
+        except BaseException:
+            self._discard()
+            raise
+        self._stack.close()
+
+    def abort(self) -> None:
+        """Stop recording and remove the temporary: nothing is left at `path`."""
+        if not self._open:
+            return
+        try:
+            self._stop()
+        finally:
+            self._discard()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.abort() if exc_type is not None else self.close()
 
 
 def box_label(class_name: str, track_id: int, score: float) -> str:

@@ -22,14 +22,12 @@ Timelines: `frame` (a sequence over the whole recording) and `stamp` (the frame'
 from __future__ import annotations
 
 import time
-from contextlib import ExitStack
-from pathlib import Path
 
 import numpy as np
 
-from runtime.atomic import atomic_path
 from runtime.viz.frame import (
     ChannelNames,
+    FileRecorder,
     ViewFrame,
     box_label,
     footprints,
@@ -47,34 +45,29 @@ def _part(name: str) -> str:
     return rr.escape_entity_path_part(name)
 
 
-class RerunRecorder:
-    """The frames as a rerun .rrd file (see the module docstring), written whole or not at all: to a
-    temporary beside `path`, renamed onto it by close(); abort() (or an exception inside a `with`) leaves
-    nothing at `path`."""
+class RerunRecorder(FileRecorder):
+    """The frames as a rerun .rrd file (see the module docstring), written whole or not at all
+    (runtime.viz.frame.FileRecorder)."""
 
     def __init__(self, path, names: ChannelNames | None = None, application_id: str = APPLICATION_ID) -> None:
         import rerun as rr
 
-        self.path = Path(path)
         self.frames = 0
         self._names = names or ChannelNames()
-        self._stack = ExitStack()
-        tmp = self._stack.enter_context(atomic_path(self.path, keep_suffix=True))
+        tmp = self._temporary(path)
         try:
             self.rec = rr.RecordingStream(application_id)
             self.rec.save(tmp)
             ego = np.array([[0.0, 2.0], [-0.9, -1.5], [0.9, -1.5], [0.0, 2.0]]) * np.array([1.0, -1.0])
             self.rec.log("bev/ego", rr.LineStrips2D([ego], colors=[[200, 200, 200]]), static=True)
         except BaseException:
-            self._stack.__exit__(RuntimeError, RuntimeError("rerun save failed"), None)
+            self._discard()
             raise
         self._classes: tuple[str, ...] | None = None
         self._stages: tuple[str, ...] | None = None
         self._rig: tuple | None = None  # what _log_rig logged last
         self._scene: str | None = None
         self._last: float | None = None
-        self.frames = 0
-        self._open = True
 
     def add(self, frame: ViewFrame) -> None:
         import rerun as rr
@@ -181,34 +174,12 @@ class RerunRecorder:
                 rr.Pinhole(image_from_camera=cam.intrinsics, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF),
             )
 
-    def close(self) -> None:
-        """Flush the recording, finish the file and rename it onto `path`."""
-        if not self._open:
-            return
-        self._open = False
-        try:
-            self.rec.flush()
-            self.rec.disconnect()
-        except BaseException as exc:
-            self._stack.__exit__(type(exc), exc, exc.__traceback__)
-            raise
-        self._stack.close()
+    def _finish(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
 
-    def abort(self) -> None:
-        """Stop recording and remove the temporary: nothing is left at `path`."""
-        if not self._open:
-            return
-        self._open = False
-        try:
-            self.rec.disconnect()
-        finally:
-            self._stack.__exit__(RuntimeError, RuntimeError("aborted"), None)
-
-    def __enter__(self) -> RerunRecorder:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        self.abort() if exc_type is not None else self.close()
+    def _stop(self) -> None:
+        self.rec.disconnect()
 
 
 def _transform(rr, m: np.ndarray):
