@@ -428,14 +428,8 @@ def _run_bags(args, viewers=()) -> int:
         prepare()
         return _run_ray(args, bags=bags)
     done = bags.finished(out_dir)
-    prepared = [bool(done)]
     if done:
         prepare()  # refuses other settings over the finished bags
-
-    def on_open(_reader) -> None:  # OUT/run.json once the first bag has passed its checks
-        if not prepared[0]:
-            prepare()
-            prepared[0] = True
 
     engine = _engine(args, model_dir)
     if engine.num_cams != len(bags.bag_rig.cameras):
@@ -456,7 +450,7 @@ def _run_bags(args, viewers=()) -> int:
             out,
             tracking=args.tracking,
             progress=not args.no_bar,
-            on_open=on_open,
+            on_open=lambda _reader: prepare(),  # OUT/run.json once the bag has passed its checks (idempotent)
             decode_reduce=bags.decode_reduce,
             viewers=viewers,
         )
