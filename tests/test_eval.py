@@ -94,6 +94,33 @@ def test_unknown_split_exits_2_listing_the_splits(tiny, tmp_path, capsys):
 # --- the devkit's numbers ---
 
 
+def test_max_recall_is_the_last_point_with_precision_weighted_by_gt():
+    from runtime.apps.eval import max_recall
+
+    grid = [i / 100 for i in range(101)]
+
+    def curve(last):  # precision 1 up to recall `last`, 0 past it (the devkit's interpolation)
+        return {"recall": grid, "precision": [1.0 if r <= last + 1e-9 else 0.0 for r in grid], "confidence": grid}
+
+    curves = {
+        "dist_ths": [0.5, 2.0],
+        "classes": {
+            "car": {"0.5": curve(0.3), "2.0": curve(0.9)},
+            "bus": {"0.5": curve(0.0), "2.0": curve(0.6)},
+            "barrier": {"0.5": curve(0.5), "2.0": curve(0.5)},  # no GT: left out
+            "truck": {"0.5": {"recall": grid, "precision": [0.0] * 101, "confidence": grid}, "2.0": curve(-1)},
+        },
+    }
+    got = max_recall(curves, {"car": 30, "bus": 10, "barrier": 0, "truck": 10})
+    assert got["per_class"] == {
+        "car": {"0.5": 0.3, "2.0": 0.9},
+        "bus": {"0.5": 0.0, "2.0": 0.6},
+        "truck": {"0.5": 0.0, "2.0": 0.0},
+    }
+    assert got["gt"] == {"car": 30, "bus": 10, "truck": 10}
+    assert got["overall"] == {"0.5": pytest.approx(9 / 50), "2.0": pytest.approx((27 + 6) / 50)}
+
+
 @pytest.mark.network
 def test_ground_truth_as_submission_scores_full_marks_and_noise_scores_less(tiny, tmp_path, capsys):
     from runtime.apps.devkit import DevkitUnavailable, devkit_python
@@ -134,6 +161,10 @@ def test_ground_truth_as_submission_scores_full_marks_and_noise_scores_less(tiny
     }
     assert exact["detection"]["mATE"] < 1e-6
     assert exact["tracking"]["AMOTA"] > 0.99 and exact["tracking"]["IDS"] == 0
+    assert exact["detection"]["recall"]["overall"] == {"0.5": 1.0, "1.0": 1.0, "2.0": 1.0, "4.0": 1.0}
+    assert sum(exact["detection"]["recall"]["gt"].values()) > 0
+    log = (tmp_path / "exact" / "devkit.log").read_text()
+    assert "Loading NuScenes tables" in log and "[devkit]" not in err  # the devkit's lines go to the log only
     assert "mAP" in out and "NDS" in out and "AMOTA" in out
     assert (tmp_path / "exact" / "detection" / "plots" / "car_pr.pdf").is_file()
     assert (tmp_path / "exact" / "detection" / "metrics_summary.json").is_file()
@@ -147,6 +178,8 @@ def test_ground_truth_as_submission_scores_full_marks_and_noise_scores_less(tiny
     # 1 m off: a miss at the 0.5 m threshold, a hit at 2 and 4 m; the 1 m threshold is a coin toss.
     assert 0.4 < noisy["detection"]["mAP"] < 0.8
     assert abs(noisy["detection"]["mATE"] - 1.0) < 1e-3  # noise in the (slightly tilted) lidar x-y plane
+    recall = noisy["detection"]["recall"]["overall"]
+    assert recall["0.5"] == 0.0 and recall["2.0"] == 1.0 and recall["4.0"] == 1.0
     assert "tracking" not in noisy
 
 

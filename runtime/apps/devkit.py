@@ -14,6 +14,7 @@ interrupted install is never taken for a finished one (about 50 s cold, instant 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -21,6 +22,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -71,65 +73,86 @@ def devkit_python(progress=None) -> Path:
     shutil.rmtree(tmp, ignore_errors=True)
     if progress is not None:
         progress(f"installing {DEVKIT_REQUIREMENT} into {venv} (once, about a minute)")
+    t0 = time.perf_counter()
     try:
         subprocess.run([sys.executable, "-m", "venv", str(tmp)], check=True, capture_output=True, timeout=120)
-        pip = [str(_venv_python(tmp)), "-m", "pip", "install", "-q", "--disable-pip-version-check"]
-        done = subprocess.run(
+        pip = [str(_venv_python(tmp)), "-m", "pip", "install", "--progress-bar", "off", "--disable-pip-version-check"]
+        returncode, output = _stream(
             pip + ["--retries", "1", "--timeout", "20", DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS],
-            capture_output=True,
-            text=True,
             timeout=900,
-            check=False,
+            on_line=None if progress is None else (lambda line: _pip_progress(line, progress)),
         )
     except (subprocess.SubprocessError, OSError) as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         raise DevkitUnavailable(f"cannot make a venv for {DEVKIT_REQUIREMENT}: {exc}") from None
-    if done.returncode != 0:
+    if returncode != 0:
         shutil.rmtree(tmp, ignore_errors=True)
-        tail = done.stderr.strip()[-300:].replace("\n", " | ")
+        tail = output.strip()[-300:].replace("\n", " | ")
         raise DevkitUnavailable(f"cannot pip install {DEVKIT_REQUIREMENT} (no package index?): {tail}")
     (tmp / "READY").write_text("\n".join((DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS)) + "\n")
     try:
         os.replace(tmp, venv)
     except OSError:  # another process finished first: use its venv
         shutil.rmtree(tmp, ignore_errors=True)
+    if progress is not None:
+        progress(f"installed {DEVKIT_REQUIREMENT} in {time.perf_counter() - t0:.0f} s")
     return _venv_python(venv)
 
 
-def run_in_devkit(script: str, inputs: dict, timeout: float = 1800, echo=None) -> Any:
+def _pip_progress(line: str, progress) -> None:
+    """Pass pip's "Collecting X" and "Installing collected packages" lines on as progress."""
+    line = line.strip()
+    if line.startswith("Collecting "):
+        progress("  " + line.split(" (", 1)[0])
+    elif line.startswith("Installing collected packages"):
+        progress("  installing the collected packages")
+
+
+def _stream(cmd: list[str], timeout: float, on_line=None, log=None, **popen) -> tuple[int, str]:
+    """Run cmd with stdout and stderr merged, giving each line to on_line and to the open file log
+    as it comes -> (exit code, the whole output). Kills the process on timeout or interrupt."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen)
+    lines = []
+    deadline = time.monotonic() + timeout
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line)
+            if log is not None:
+                log.write(line)
+                log.flush()
+            if on_line is not None:
+                on_line(line.rstrip("\n"))
+            if time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(cmd, timeout)
+        proc.wait(timeout=max(deadline - time.monotonic(), 1.0))
+    except BaseException:
+        proc.kill()
+        proc.wait()
+        raise
+    return proc.returncode, "".join(lines)
+
+
+def run_in_devkit(script: str, inputs: dict, timeout: float = 1800, echo=None, log=None, progress=None) -> Any:
     """Run `script` in the devkit venv; it reads the dict INPUT and sets OUTPUT (JSON-able), returned here.
 
     echo: optional callable(str) given each line the script prints (the devkit prints progress);
-    without it the output is kept and shown only on failure. Raises DevkitUnavailable, DevkitError.
+    log: optional path of a file that gets the whole output (replaced); progress: optional
+    callable(str) told how a cold venv install goes (devkit_python). Without echo the output is
+    shown only on failure. Raises DevkitUnavailable, DevkitError.
     """
-    python = devkit_python(progress=echo)
+    python = devkit_python(progress=progress if progress is not None else echo)
     with tempfile.TemporaryDirectory(prefix="sparse4d-devkit-") as tmp:
         src, inp, out = Path(tmp, "job.py"), Path(tmp, "input.json"), Path(tmp, "output.json")
         src.write_text(_PRELUDE + script + _EPILOGUE)
         inp.write_text(json.dumps(inputs))
         env = dict(os.environ, MPLBACKEND="Agg", PYTHONUNBUFFERED="1")
         env.pop("PYTHONPATH", None)
-        proc = subprocess.Popen(
-            [str(python), str(src), str(inp), str(out)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=env,
-            cwd=tmp,
-        )
-        lines = []
-        try:
-            assert proc.stdout is not None
-            for line in proc.stdout:
-                lines.append(line)
-                if echo is not None:
-                    echo(line.rstrip("\n"))
-            proc.wait(timeout=timeout)
-        except BaseException:
-            proc.kill()
-            proc.wait()
-            raise
-        if proc.returncode != 0 or not out.is_file():
-            tail = "".join(lines)[-3000:]
-            raise DevkitError(f"nuscenes-devkit job failed (exit {proc.returncode}):\n{tail}")
+        with contextlib.ExitStack() as stack:
+            log_file = None if log is None else stack.enter_context(open(log, "w"))
+            returncode, output = _stream(
+                [str(python), str(src), str(inp), str(out)], timeout, on_line=echo, log=log_file, env=env, cwd=tmp
+            )
+        if returncode != 0 or not out.is_file():
+            raise DevkitError(f"nuscenes-devkit job failed (exit {returncode}):\n{output[-3000:]}")
         return json.loads(out.read_text())

@@ -24,7 +24,8 @@ none) is reported as not scored: the devkit raises on it (filter_eval_boxes: "In
 
 Besides the devkit's own files, METRICS/pr_curves.json holds the detection precision/recall curves
 (per class and distance threshold, from the devkit's detection/metrics_details.json) that
-sparse4d-report plots.
+sparse4d-report plots, and metrics.json's detection "recall" the highest recall per class and
+distance threshold. Everything the devkit prints goes to METRICS/devkit.log; --verbose echoes it.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ TP_NAMES = {"trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel
 TRACKING_KEYS = ("amota", "amotp", "recall", "motar", "mota", "motp", "ids", "frag", "tp", "fp", "fn", "faf")
 PR_CURVES_FILE = "pr_curves.json"
 PR_CURVES_FORMAT = "sparse4d-edge/pr-curves"
+DEVKIT_LOG = "devkit.log"
 
 # Runs inside the devkit venv (INPUT in, OUTPUT out: runtime.apps.devkit.run_in_devkit).
 DEVKIT_EVAL = r"""
@@ -68,6 +70,8 @@ if INPUT["results"]:
     det = DetectionEval(nusc, config_factory(INPUT["detection_config"]), INPUT["results"], INPUT["eval_set"],
                         output_dir=os.path.join(INPUT["out"], "detection"), verbose=True)
     OUTPUT["detection"] = det.main(plot_examples=0, render_curves=INPUT["plots"])
+    # GT boxes per class after the devkit's own filters (class range, boxes without points)
+    OUTPUT["detection_gt"] = {c: sum(1 for b in det.gt_boxes.all if b.detection_name == c) for c in det.cfg.class_names}
 if INPUT["tracking"]:
     from nuscenes.eval.tracking.evaluate import TrackingEval
     trk = TrackingEval(config_factory(INPUT["tracking_config"]), INPUT["tracking"], INPUT["eval_set"],
@@ -118,12 +122,15 @@ def _scene_of(dataset, token: str) -> str | None:
     return None if scene is None else scene.get("name")
 
 
-def evaluate(dataset, results_path, tracking_path=None, out_dir="metrics", plots: bool = True, echo=None) -> dict:
+def evaluate(
+    dataset, results_path, tracking_path=None, out_dir="metrics", plots: bool = True, echo=None, progress=None
+) -> dict:
     """Run the devkit's detection (and tracking) evaluation on the dataset's split -> metrics dict.
 
     Writes the devkit's metrics_summary.json, metrics_details.json and plots/ under
     out_dir/detection and out_dir/tracking, out_dir/pr_curves.json (`pr_curves`, the detection
-    precision/recall arrays per class) and out_dir/metrics.json (returned).
+    precision/recall arrays per class), out_dir/devkit.log (everything the devkit printed) and
+    out_dir/metrics.json (returned). echo gets each devkit line, progress the venv install's.
     """
     from runtime.apps.devkit import DEVKIT_EXTRAS, DEVKIT_REQUIREMENT, run_in_devkit
 
@@ -151,7 +158,11 @@ def evaluate(dataset, results_path, tracking_path=None, out_dir="metrics", plots
                 "results": inputs[key],
             }
             inputs[key] = None
-    raw = run_in_devkit(DEVKIT_EVAL, inputs, echo=echo) if inputs["results"] or inputs["tracking"] else {}
+    raw = (
+        run_in_devkit(DEVKIT_EVAL, inputs, echo=echo, log=out_dir / DEVKIT_LOG, progress=progress)
+        if inputs["results"] or inputs["tracking"]
+        else {}
+    )
     metrics = {
         "devkit": [DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS],
         "dataset": str(dataset.dataroot),
@@ -186,6 +197,7 @@ def evaluate(dataset, results_path, tracking_path=None, out_dir="metrics", plots
         curves = pr_curves(json.loads(details.read_text()))
         write_text_atomic(out_dir / PR_CURVES_FILE, json.dumps(curves, allow_nan=False))
         metrics["detection"]["pr_curves"] = PR_CURVES_FILE
+        metrics["detection"]["recall"] = max_recall(curves, raw["detection_gt"])
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=True))
     return metrics
 
@@ -219,6 +231,32 @@ def pr_curves(metrics_details: dict) -> dict:
     }
 
 
+def max_recall(curves: dict, gt_counts: dict[str, int]) -> dict:
+    """The highest recall each class reaches at each distance threshold (the last point of its
+    curve with a precision > 0, so on the devkit's 0.01 grid, rounded down), and over all classes
+    weighted by their GT boxes (those the devkit kept): {"gt": {class: n}, "overall": {"2.0": r},
+    "per_class": {class: {"2.0": r}}}; a class without GT has no entry in per_class.
+    """
+    per_class: dict[str, dict[str, float]] = {}
+    for name, by_th in curves["classes"].items():
+        if gt_counts.get(name, 0) == 0:
+            continue
+        per_class[name] = {}
+        for th, c in by_th.items():
+            reached = [r for r, p in zip(c["recall"], c["precision"]) if p > 0]
+            per_class[name][th] = round(max(reached), 6) if reached else 0.0
+    total = sum(gt_counts.get(name, 0) for name in per_class)
+    overall = (
+        {
+            str(float(th)): round(sum(per_class[n][str(float(th))] * gt_counts[n] for n in per_class) / total, 6)
+            for th in curves["dist_ths"]
+        }
+        if total
+        else {}
+    )
+    return {"gt": {n: int(gt_counts[n]) for n in per_class}, "overall": overall, "per_class": per_class}
+
+
 def count_boxes(path) -> int:
     """Number of boxes in a submission file."""
     return sum(len(v) for v in json.loads(Path(path).read_text())["results"].values())
@@ -244,6 +282,11 @@ def summary_lines(metrics: dict) -> list[str]:
         ]
         for name, ap in d["per_class_AP"].items():
             out.append(f"    {name:<22} {_f(ap)}")
+        overall = d.get("recall", {}).get("overall", {})
+        if overall:
+            out.append(
+                "  recall (all classes): " + "   ".join(f"{float(th):g} m {_f(r, 3)}" for th, r in overall.items())
+            )
     t = metrics.get("tracking")
     if t is not None and "skipped" in t:
         out.append(f"tracking: not scored: {t['skipped']} ({t['results']})")
@@ -268,7 +311,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracking", default=None, help="tracking submission (OUT/tracking_nusc.json); optional")
     p.add_argument("--out", required=True, help="folder for metrics.json, the devkit's summaries and the plots")
     p.add_argument("--no-plots", action="store_true", help="skip the PR/TP curve plots")
-    p.add_argument("--quiet", action="store_true", help="do not echo the devkit's own output")
+    p.add_argument(
+        "--verbose", action="store_true", help=f"echo the devkit's own output (it always goes to OUT/{DEVKIT_LOG})"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress lines (only the metrics and errors)")
     add_version_argument(p)
     return p
 
@@ -292,9 +338,17 @@ def main(argv=None) -> int:
         file=sys.stderr,
         flush=True,
     )
-    echo = None if args.quiet else (lambda line: print(f"  [devkit] {line}", file=sys.stderr, flush=True))
+
+    def say(line: str) -> None:
+        print(f"  [devkit] {line}", file=sys.stderr, flush=True)
+
+    echo = say if args.verbose else None
+    # a cold venv install takes about a minute: say so even under --quiet, and show its steps unless quiet
+    progress = (lambda line: None if line.startswith("  ") else say(line)) if args.quiet else say
     try:
-        metrics = evaluate(dataset, args.results, args.tracking, args.out, plots=not args.no_plots, echo=echo)
+        metrics = evaluate(
+            dataset, args.results, args.tracking, args.out, plots=not args.no_plots, echo=echo, progress=progress
+        )
     except DevkitUnavailable as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
@@ -307,7 +361,10 @@ def main(argv=None) -> int:
     plots = (
         "" if args.no_plots or not scored else ", plots under " + " and ".join(f"{args.out}/{p}/plots" for p in scored)
     )
-    print(f"[{PROG}] wrote {Path(args.out) / 'metrics.json'}{plots}", file=sys.stderr)
+    print(
+        f"[{PROG}] wrote {Path(args.out) / 'metrics.json'}{plots}; the devkit's output is in {Path(args.out) / DEVKIT_LOG}",
+        file=sys.stderr,
+    )
     return 0
 
 
