@@ -303,44 +303,45 @@ def test_checkpoint_exports_and_runs_in_the_engine(run_dir, tiny_dataset, export
     assert firsts == [True] + [False] * (len(firsts) - 1)
 
 
+def test_overfit_verdict_judges_each_term_against_its_own_peak():
+    # box rises first (the 0.05 score gate), peaks in window 2, then falls; cls falls from the start
+    rows = [{"iteration": k + 1, "cls": [4.0, 2.0, 0.8][k // 40], "box": [5.0, 10.0, 2.4][k // 40]} for k in range(120)]
+    v = train_cli.overfit_verdict(rows, window=40)
+    assert v["box"]["peak"] == 10.0 and v["box"]["peak_iterations"] == [41, 80] and v["box"]["last"] == 2.4
+    assert v["cls"]["peak_iterations"] == [1, 40]
+    assert v["cls"]["fraction_of_peak"] == pytest.approx(0.2) and v["box"]["fraction_of_peak"] == pytest.approx(0.24)
+    assert v["over_fitted"] is True
+    rows[-1]["box"] = 2.4 + 40 * 0.02  # the last window's mean becomes 2.42: 24.2%, still over-fitted
+    assert train_cli.overfit_verdict(rows, window=40)["over_fitted"] is True
+    rows[-1]["box"] = 2.4 + 40 * 0.2  # 2.6: 26% of the peak
+    v = train_cli.overfit_verdict(rows, window=40)
+    assert v["box"]["fraction_of_peak"] == pytest.approx(0.26) and v["over_fitted"] is False
+    assert any("not over-fitted yet" in line for line in train_cli.overfit_lines(v))
+
+
 @pytest.mark.slow
-def test_overfitting_one_scene_drives_the_losses_down(tiny_dataset, tmp_path):
-    """§9 sanity check: one scene, one slot, no augmentation: cls and box losses fall steadily."""
-    from dataclasses import replace
-
-    from export.config import preset
-    from export.train.data import AugmentConfig
-    from export.train.trainer import TRAIN_PRESETS, Trainer
-
-    split = tmp_path / "one.json"
-    split.write_text('["synth-0000"]')
-    cfg = preset("micro")
-    tc = replace(
-        TRAIN_PRESETS["micro"],
-        iters=200,
-        warmup_iters=10,
-        gridmask_prob=0.0,
-        skip_prob=0.0,
-        reverse_prob=0.0,
-        num_slots=1,
-        augment=AugmentConfig(resize_lim=(1, 1), flip=False, rot_lim_deg=(0, 0), bev_rot_lim=(0, 0)),
+def test_overfit_run_learns_one_scene_by_heart(tiny_dataset, tmp_path, capsys):
+    """The sanity check of the training spec (§9), as `sparse4d-train --overfit` runs it on micro:
+    one scene, constant LR, no augmentation; cls and box each end at most 25% of their peak."""
+    run = tmp_path / "of"
+    rc = _train(
+        "--data",
+        tiny_dataset,
+        "--config",
+        "micro",
+        "--out",
+        run,
+        "--overfit",
+        "--iters",
+        500,
+        "--checkpoint-every",
+        500,
     )
-    trainer = Trainer(cfg, tc, TrainDataset(tiny_dataset, str(split), cfg.image_size, depth_strides=(8, 16)), seed=0)
-    hist = []
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as sparse4d-train's default (2 threads are slower on a busy box)
-    try:
-        for _ in range(tc.iters):
-            trainer.step()
-            hist.append(trainer.last_losses)
-    finally:
-        torch.set_num_threads(threads)
-
-    def mean(key, part):
-        return float(np.mean([h[key] for h in part if key in h]))
-
-    # the box loss first grows while more matched queries pass the 0.05 score gate; compare after that
-    first, middle, last = hist[:20], hist[40:60], hist[-20:]
-    assert mean("loss_cls_2", last) < 0.5 * mean("loss_cls_2", first)
-    assert mean("loss_box_2", last) < 0.8 * mean("loss_box_2", middle)
-    assert mean("loss_box_dn_2", last) < mean("loss_box_dn_2", first)
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert json.loads((run / "overfit_split.json").read_text()) == ["synth-0000"]
+    v = json.loads((run / "run.json").read_text())["overfit"]
+    assert v["cls"]["fraction_of_peak"] <= 0.25 and v["box"]["fraction_of_peak"] <= 0.25, v
+    assert v["over_fitted"] is True and "[overfit] over-fitted" in out
+    tc = json.loads((run / "run.json").read_text())["train_config"]
+    assert tc["min_lr_ratio"] == 1.0 and tc["gridmask_prob"] == 0.0 and tc["augment"]["flip"] is False

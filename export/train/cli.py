@@ -89,9 +89,96 @@ def build_parser() -> argparse.ArgumentParser:
         help="data parallel: spawn N processes on this machine (torch.distributed, gloo on CPU); N must "
         "divide the slots. Under torchrun, leave it out (the world comes from RANK/WORLD_SIZE)",
     )
+    p.add_argument(
+        "--overfit",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="SCENE",
+        help="the sanity check: train on one scene of the split (SCENE, default its first) with a constant LR "
+        "after the warm-up, no augmentation and no GridMask; the run ends with a verdict on the cls and box "
+        f"losses (each at most {OVERFIT_RATIO:.0%} of its peak) and writes RUN_DIR/{OVERFIT_SPLIT} for "
+        "sparse4d-run and sparse4d-eval",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_version_argument(p)
     return p
+
+
+OVERFIT_SPLIT = "overfit_split.json"
+OVERFIT_RATIO = 0.25  # an over-fitted term ends at most at this fraction of its peak
+OVERFIT_WINDOW = 40  # iterations per mean
+
+
+def overfit_verdict(rows: list[dict], window: int = OVERFIT_WINDOW, ratio: float = OVERFIT_RATIO) -> dict:
+    """The over-fit check on log rows: per term (cls, box: each summed over the decoders) the means
+    of consecutive windows of `window` iterations, the peak window and the last one.
+
+    Judged by the terms, not the total: the box loss is gated on the class score (0.05), so it
+    first rises while more matched queries pass the gate. Over-fitted when the last window of each
+    term is at most `ratio` of its peak.
+    """
+    out: dict = {"window": window, "ratio": ratio}
+    for term in ("cls", "box"):
+        values = [float(r[term]) for r in rows]
+        means = [sum(values[i : i + window]) / len(values[i : i + window]) for i in range(0, len(values), window)]
+        if not means:
+            return {**out, "over_fitted": False}
+        k = max(range(len(means)), key=means.__getitem__)
+        out[term] = {
+            "peak": round(means[k], 4),
+            "peak_iterations": [
+                int(rows[k * window]["iteration"]),
+                int(rows[min(len(rows), (k + 1) * window) - 1]["iteration"]),
+            ],
+            "last": round(means[-1], 4),
+            "fraction_of_peak": round(means[-1] / means[k], 4) if means[k] > 0 else 0.0,
+        }
+    out["over_fitted"] = all(out[t]["fraction_of_peak"] <= ratio for t in ("cls", "box"))
+    return out
+
+
+def overfit_lines(verdict: dict) -> list[str]:
+    lines = []
+    for term in ("cls", "box"):
+        v = verdict.get(term)
+        if v is None:
+            continue
+        a, b = v["peak_iterations"]
+        lines.append(
+            f"[overfit] {term}: peak {v['peak']:.3f} (mean of iterations {a}-{b}), last {verdict['window']} "
+            f"iterations {v['last']:.3f}: {v['fraction_of_peak']:.0%} of its peak"
+        )
+    lines.append(
+        "[overfit] "
+        + (
+            f"over-fitted: cls and box each at most {verdict['ratio']:.0%} of their peak"
+            if verdict["over_fitted"]
+            else f"not over-fitted yet (a term above {verdict['ratio']:.0%} of its peak): train longer with --resume --iters N"
+        )
+    )
+    return lines
+
+
+def _overfit_split(args, out: Path) -> str:
+    """RUN_DIR/overfit_split.json: the one scene (--overfit SCENE, or the split's first scene) -> its path."""
+    from runtime.dataset import NuScenesDataset
+
+    from .trainer import TrainError
+
+    path = out / OVERFIT_SPLIT
+    if args.resume and path.is_file():
+        return str(path)
+    split = None if args.split == "all" else args.split
+    ds = NuScenesDataset(args.data, version=args.table_version, split=split)
+    names = [sc.name for sc in ds.scenes]
+    if not names:
+        raise TrainError(f"--overfit: split {args.split!r} of {args.data} has no scenes")
+    scene = args.overfit or names[0]
+    if scene not in names:
+        raise TrainError(f"--overfit: no scene {scene!r} in split {args.split!r} (scenes: {names[:5]}...)")
+    write_text_atomic(path, json.dumps([scene]) + "\n")
+    return str(path)
 
 
 def _fail(message: str) -> int:
@@ -314,6 +401,16 @@ def main(argv=None) -> int:
             tc = replace(tc, **overrides)
             seed = args.seed
         split = None if args.split == "all" else args.split
+        if args.overfit is None and args.resume and (out / OVERFIT_SPLIT).is_file():
+            args.overfit = ""  # a resumed over-fit run stays one
+        if args.overfit is not None:
+            if ckpt is None:
+                from .trainer import overfit_config
+
+                tc = overfit_config(tc)
+            split = _overfit_split(args, out) if world.is_main else str(out / OVERFIT_SPLIT)
+            if world.size > 1:
+                torch.distributed.barrier()  # rank 0 has written the split file
         t_load = time.perf_counter()
         data = TrainDataset(
             args.data,
@@ -379,7 +476,26 @@ def main(argv=None) -> int:
         info["sessions"].append(session)
         rows = _read_log(out / "log.csv", trainer.iteration)
         (out / "checkpoints").mkdir(exist_ok=True)
+        if args.overfit is not None:
+            say(
+                f"[overfit] scene {data.ds.scenes[0].name}: constant LR "
+                f"{tc.lr:g} after a {tc.warmup_iters}-iteration warm-up, no augmentation, no GridMask",
+                flush=True,
+            )
         code = _loop(trainer, tc, out, rows, info, session, args.quiet, args.stop_after)
+        if code == 0 and args.overfit is not None and world.is_main:
+            verdict = overfit_verdict(rows)
+            info["overfit"] = verdict
+            write_text_atomic(out / "run.json", json.dumps(info, indent=1))
+            for line in overfit_lines(verdict):
+                say(line, flush=True)
+            say(
+                f"[overfit] check its detections: sparse4d-export --checkpoint {out / 'latest.pth'} --out MODEL && "
+                f"sparse4d-run --data {args.data} --split {out / OVERFIT_SPLIT} --model MODEL --out RES && "
+                f"sparse4d-eval --data {args.data} --split {out / OVERFIT_SPLIT} --results RES/results_nusc.json "
+                "--out METRICS",
+                flush=True,
+            )
         if world.size > 1:
             torch.distributed.destroy_process_group()
         return code

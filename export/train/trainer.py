@@ -43,6 +43,7 @@ from .sampler import SequentialSlotSampler, split_groups
 CHECKPOINT_FORMAT = "sparse4d-train"
 CHECKPOINT_VERSION = 1
 FIX_SCALE_POLICIES = ("config", "xavier")
+BF16_SCOPES = ("off", "encoder", "all")
 
 
 @dataclass(frozen=True)
@@ -80,11 +81,14 @@ class TrainConfig:
     quality_losses: bool = True
     track_assignment: bool = False
     track_threshold: float = InstanceBankConfig.tracking_threshold  # T of Algorithm 1, the runtime's default
+    bf16: str = "off"  # CPU bf16 autocast: "off", "encoder" (backbone + FPN) or "all" (the head too)
     checkpoint_every: int = 500
     keep_checkpoints: int = 3
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def __post_init__(self):
+        if self.bf16 not in BF16_SCOPES:
+            raise ValueError(f"bf16: expected one of {BF16_SCOPES}, got {self.bf16!r}")
         if self.fix_scale_policy not in FIX_SCALE_POLICIES:
             raise ValueError(f"fix_scale_policy: expected one of {FIX_SCALE_POLICIES}, got {self.fix_scale_policy!r}")
 
@@ -127,6 +131,25 @@ TRAIN_PRESETS = {
         checkpoint_every=5,
     ),
 }
+
+
+def _to_dtype(v, dtype):
+    """A head output (a tensor, None, or a list of them) in dtype."""
+    if isinstance(v, list):
+        return [_to_dtype(t, dtype) for t in v]
+    return v.to(dtype) if isinstance(v, Tensor) and v.is_floating_point() else v
+
+
+def overfit_config(tc: TrainConfig) -> TrainConfig:
+    """The §9 sanity check's schedule (``sparse4d-train --overfit``): the preset's warm-up, then a
+    constant LR (no cosine), no image or BEV augmentation and no GridMask, so that one scene's
+    frames are seen as they are and the model can learn them by heart."""
+    return replace(
+        tc,
+        min_lr_ratio=1.0,
+        gridmask_prob=0.0,
+        augment=AugmentConfig(resize_lim=(1.0, 1.0), flip=False, rot_lim_deg=(0.0, 0.0), bev_rot_lim=(0.0, 0.0)),
+    )
 
 
 class DenseDepthNet(nn.Module):
@@ -438,7 +461,9 @@ class Trainer:
 
         temporal, raw, interval, mask = self._temporal(samples, [p.new_group for p in picks])
         interval = interval.to(dtype)
-        maps = self.model.feature_maps(img)  # L x [B, K, C, h, w]
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.bf16 != "off"):
+            maps = self.model.feature_maps(img)  # L x [B, K, C, h, w]
+        maps = [m.to(dtype) for m in maps]  # the depth branch and the head take fp32 maps (bf16: "all" re-casts)
         feat = flatten_feature_maps(maps)
         nd = len(self.depth.depth_layers)
         focal = torch.from_numpy(np.stack([s.focal for s in samples])).reshape(-1).to(dtype)
@@ -447,17 +472,20 @@ class Trainer:
         dn = self.dn_queries(gt_labels, gt_code, gt_ids, samples, raw, mask)
         if self.world.size > 1 and mean_over_world(float(dn is None)) > 0:
             dn = None  # a rank without GT has no dn groups: every rank skips them (same collectives)
-        out = self.model.head(
-            feat,
-            proj,
-            self.image_wh[:B],
-            interval,
-            temporal,
-            dn_anchor=None if dn is None else dn.anchor,
-            attn_mask=None if dn is None else dn.attn_mask,
-            after_first_refine=None if dn is None else dn.after_first_refine,
-            all_layers=True,
-        )
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.bf16 == "all"):
+            out = self.model.head(
+                feat,
+                proj,
+                self.image_wh[:B],
+                interval,
+                temporal,
+                dn_anchor=None if dn is None else dn.anchor,
+                attn_mask=None if dn is None else dn.attn_mask,
+                after_first_refine=None if dn is None else dn.after_first_refine,
+                all_layers=True,
+            )
+        if tc.bf16 == "all":  # the losses, the matching and the banks in fp32
+            out = {k: _to_dtype(v, dtype) for k, v in out.items()}
         layer_targets: list = []
         losses = sparse4d_losses(
             out["predictions"],
