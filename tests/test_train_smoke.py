@@ -345,3 +345,33 @@ def test_overfit_run_learns_one_scene_by_heart(tiny_dataset, tmp_path, capsys):
     assert v["over_fitted"] is True and "[overfit] over-fitted" in out
     tc = json.loads((run / "run.json").read_text())["train_config"]
     assert tc["min_lr_ratio"] == 1.0 and tc["gridmask_prob"] == 0.0 and tc["augment"]["flip"] is False
+
+
+def test_bf16_is_refused_on_a_cpu_without_bf16_hardware(tiny_dataset, tmp_path, capsys, monkeypatch):
+    import runtime.cpuinfo
+
+    monkeypatch.setattr(runtime.cpuinfo, "cpu_flags", lambda *a: {"avx2", "fma"})
+    rc = _train("--data", tiny_dataset, "--config", "micro", "--out", tmp_path / "r", "--iters", 1, "--bf16", "encoder")
+    err = capsys.readouterr().err
+    assert rc == 2 and "--bf16 encoder: this CPU has neither AVX-512 BF16 nor AMX" in err
+    assert not (tmp_path / "r" / "latest.pth").exists()
+
+
+@pytest.mark.parametrize("scope", ["encoder", "all"])
+def test_bf16_autocast_keeps_the_first_losses_near_fp32(tiny_dataset, scope):
+    """Same weights, batch and dn draws: iteration 1's losses differ only by the bf16 rounding."""
+    from dataclasses import replace
+
+    from export.config import preset
+    from export.train.trainer import TRAIN_PRESETS, Trainer
+
+    cfg = preset("micro")
+    tc = TRAIN_PRESETS["micro"]
+    data = TrainDataset(tiny_dataset, "train", cfg.image_size, depth_strides=(8, 16))
+    ref = Trainer(cfg, tc, data, seed=0).step()
+    got = Trainer(cfg, replace(tc, bf16=scope), data, seed=0).step()
+    assert got["total"] != ref["total"]  # bf16 did run
+    for term in ("total", "cls", "box", "depth"):
+        assert got[term] == pytest.approx(ref[term], rel=2e-2), term
+    with pytest.raises(ValueError, match="bf16: expected one of"):
+        replace(tc, bf16="fp16")

@@ -90,6 +90,13 @@ def build_parser() -> argparse.ArgumentParser:
         "divide the slots. Under torchrun, leave it out (the world comes from RANK/WORLD_SIZE)",
     )
     p.add_argument(
+        "--bf16",
+        choices=("off", "encoder", "all"),
+        default=None,
+        help="CPU bf16 autocast (fp32 master weights): 'encoder' (backbone + FPN) or 'all' (the head too; the "
+        "losses, matching and banks stay fp32); needs AVX-512 BF16 or AMX. Default off",
+    )
+    p.add_argument(
         "--overfit",
         nargs="?",
         const="",
@@ -362,6 +369,14 @@ def main(argv=None) -> int:
             if v is not None and v < 1:
                 raise TrainError(f"--{name.replace('_', '-')}: expected >= 1, got {v}")
         out = Path(args.out)
+        if args.bf16 not in (None, "off"):
+            from runtime.cpuinfo import cpu_flags
+
+            if not {"avx512_bf16", "amx_bf16"} & cpu_flags():
+                raise TrainError(
+                    f"--bf16 {args.bf16}: this CPU has neither AVX-512 BF16 nor AMX (bf16 would be emulated, "
+                    "and slower than fp32); leave --bf16 out"
+                )
         _check_run_dir(out, args.resume)
         torch.set_num_threads(args.threads)
         say = print if world.is_main else (lambda *a, **k: None)
@@ -394,6 +409,8 @@ def main(argv=None) -> int:
                 overrides["quality_losses"] = False
             if args.track_assignment:
                 overrides["track_assignment"] = True
+            if args.bf16 is not None:
+                overrides["bf16"] = args.bf16
             if args.track_threshold is not None:
                 if not 0.0 <= args.track_threshold <= 1.0:
                     return _fail(f"--track-threshold: expected a confidence in [0, 1], got {args.track_threshold}")
