@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SCENE",
         help="the sanity check: train on one scene of the split (SCENE, default its first) with a constant LR "
         "after the warm-up, no augmentation and no GridMask; the run ends with a verdict on the cls and box "
-        f"losses (each at most {OVERFIT_RATIO:.0%} of its peak) and writes RUN_DIR/{OVERFIT_SPLIT} for "
+        f"losses (each at most {OVERFIT_RATIO * 100:.0f}%% of its peak) and writes RUN_DIR/{OVERFIT_SPLIT} for "
         "sparse4d-run and sparse4d-eval",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
