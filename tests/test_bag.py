@@ -24,6 +24,7 @@ pytest.importorskip("rosbags", reason="the bag path needs the bags extra (pip in
 import runtime  # noqa: E402
 from runtime.apps import bag as bag_app  # noqa: E402
 from runtime.apps import run as run_app  # noqa: E402
+from runtime.apps import scenes  # noqa: E402
 from runtime.bag import BagError, BagReader, BagRig  # noqa: E402
 from runtime.dataset import NuScenesDataset  # noqa: E402
 from runtime.sync import FrameAssembler  # noqa: E402
@@ -59,7 +60,7 @@ def engine():
 @pytest.fixture(scope="module")
 def reference(engine, dataset, scene):
     """The dataset path's results, both tracking modes."""
-    return {t: run_app.run_scene(engine, dataset, scene, tracking=t) for t in ("paper", "official")}
+    return {t: scenes.run_scene(engine, dataset, scene, tracking=t) for t in ("paper", "official")}
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,8 @@
 """sparse4d-run over the tiny nuScenes-layout dataset of test_dataset (2 scenes x 3 keyframes).
 
-The model is the session's 64x192 untrained export (slow). The unit pieces that the Ray path
-reuses (run_scene, write_scene_result, finished_scenes, merge_results) are tested here too.
+The model is the session's 64x192 untrained export (slow). The scene pieces it shares
+with the Ray path (runtime.apps.scenes: run_scene, write_scene_result, finished_scenes,
+merge_results) are tested here too.
 """
 
 from __future__ import annotations
@@ -17,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.apps.run import (
+from runtime.apps.run import main
+from runtime.apps.scenes import (
     SceneResult,
     finished_scenes,
-    main,
     merge_results,
     read_scene_result,
     run_scene,

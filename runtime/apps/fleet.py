@@ -5,10 +5,10 @@
     sparse4d-run --data DIR --model MODEL --out OUT --ray ray://HEAD:10001 --workers 16 --threads-per-worker 2
 
 Sparse4D is temporal, so the unit of work is a scene. Each actor (`SceneWorker`) loads one
-`runtime.Engine` once and runs whole scenes with `run.run_scene` (a fresh Session per scene, in
-temporal order). The driver prepares OUT with `run.prepare_out` (which also lists the finished
-scenes, skipped), writes each returned scene with `run.write_scene_result` (atomic) and ends
-with `run.merge_results`: outputs and resumption are those of the single-process path, and so
+`runtime.Engine` once and runs whole scenes with `scenes.run_scene` (a fresh Session per scene, in
+temporal order). The driver prepares OUT with `scenes.prepare_out` (which also lists the finished
+scenes, skipped), writes each returned scene with `scenes.write_scene_result` (atomic) and ends
+with `scenes.merge_results` (runtime.apps.scenes): outputs and resumption are those of the single-process path, and so
 are the bytes.
 
 - The model folder travels through the object store (one object per file of the manifest), is
@@ -51,7 +51,7 @@ from runtime.errors import InputError
 from runtime.nuscenes_io import write_json_atomic
 
 from . import UsageError, first_line
-from . import run as run_app
+from . import scenes as scene_files
 
 PROG = "sparse4d-run"
 FAILURES_FILE = "failures.json"
@@ -227,7 +227,7 @@ class SceneWorker:
 
     def run(self, unit) -> dict:
         """Run one whole scene (unit: its name) or recording (unit: (name, bag path, decode_reduce)) ->
-        {result (run.SceneResult, or the bag's {tracks, summary}), busy_s, pid, peak_rss_mb}."""
+        {result (scenes.SceneResult, or the bag's {tracks, summary}), busy_s, pid, peak_rss_mb}."""
         if self.error is not None:
             raise RuntimeError(self.error)
         t0 = time.perf_counter()
@@ -256,7 +256,9 @@ class SceneWorker:
                     "summary": json.loads((Path(tmp) / BAG_SUMMARY_FILE).read_text()),
                 }
         else:
-            result = run_app.run_scene(self.engine, self.dataset, scene_name, tracking=self.tracking, on_frame=on_frame)
+            result = scene_files.run_scene(
+                self.engine, self.dataset, scene_name, tracking=self.tracking, on_frame=on_frame
+            )
         return {"result": result, "busy_s": time.perf_counter() - t0, "pid": self.pid, "peak_rss_mb": _peak_rss_mb()}
 
     def progress(self) -> tuple[str, int] | None:
@@ -489,8 +491,8 @@ def run_on_ray(
     (the model folder's precision when None); scenes: restrict to these names; progress: a
     tqdm bar (False: one line per scene). monitor(info)
     is called about every 0.2 s from the driver loop with {slot: {pid, host, scene}} of the busy
-    workers (the tests kill workers from it). Writes OUT/scenes/*.json (run.write_scene_result),
-    the merged submissions (run.merge_results), OUT/failures.json and OUT/fleet_summary.json.
+    workers (the tests kill workers from it). Writes OUT/scenes/*.json (scenes.write_scene_result),
+    the merged submissions (scenes.merge_results), OUT/failures.json and OUT/fleet_summary.json.
     bags: a runtime.apps.bag.BagSet in place of the dataset: each recording is one unit of work and
     writes OUT/<name>/tracks.jsonl and summary.json (a damaged bag counts as failed, its frames kept).
     """
@@ -568,7 +570,7 @@ class FleetJob:
     def write(self, name: str, result) -> str | None:
         """Write a finished unit into OUT (atomically); returns the damage of a bag, if any."""
         if self.bags is None:
-            run_app.write_scene_result(self.out_dir, name, result)
+            scene_files.write_scene_result(self.out_dir, name, result)
             return None
         from runtime.apps.bag import BAG_SUMMARY_FILE, TRACKS_FILE
         from runtime.atomic import write_text_atomic
@@ -612,7 +614,7 @@ def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
             raise UsageError(f"--scenes: not in the dataset: {', '.join(unknown)}")
         names = [n for n in names if n in set(only)]
     # as the single-process path
-    done_before = run_app.prepare_out(
+    done_before = scene_files.prepare_out(
         job.out_dir,
         job.model_dir,
         dataset,
@@ -634,7 +636,7 @@ def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
         monitor,
         log,
         t_start,
-        merge=lambda: run_app.merge_results(job.out_dir, dataset),
+        merge=lambda: scene_files.merge_results(job.out_dir, dataset),
     )
 
 
@@ -643,7 +645,7 @@ def _run_bags(ray, job: FleetJob, files, model_key, *, only, progress, monitor, 
     bags = job.bags
     names = [n for n in bags.names if only is None or n in set(only)]
     frames_of = {n: bags.anchors(n) for n in names}
-    done_before = run_app.prepare_out(
+    done_before = scene_files.prepare_out(
         job.out_dir,
         job.model_dir,
         bags,

@@ -47,7 +47,7 @@ import numpy as np
 
 from runtime.apps import UsageError, add_version_argument, first_line, positive_int
 from runtime.apps import report_html as H
-from runtime.apps.run import DETECTION_FILE, RUN_FILE, read_scene_result
+from runtime.apps.scenes import DETECTION_FILE, RUN_FILE, read_scene_result
 from runtime.atomic import write_text_atomic
 from runtime.dataset import DatasetError
 from runtime.nuscenes_io import CLASS_NAMES, CLASS_RANGE, TRACKING_THRESHOLD

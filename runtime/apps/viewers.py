@@ -109,7 +109,7 @@ def open_viewers(args: argparse.Namespace, names=None):
 
 
 def keyframe_view(dataset, kf, frame, result, rig):
-    """The runtime.viz.ViewFrame of one keyframe of a dataset run (runtime.apps.run.run_scene's on_result):
+    """The runtime.viz.ViewFrame of one keyframe of a dataset run (runtime.apps.scenes.run_scene's on_result):
     the sample's own integer stamp (nuScenes: microseconds), the keyframe's per-camera lidar2img and poses,
     and the bytes of its JPEG files (no re-encoding)."""
     from runtime.viz import ViewFrame
