@@ -23,11 +23,11 @@ from pathlib import Path
 import pytest
 
 from runtime.apps import fleet
-from runtime.apps import scenes as scene_files
+from runtime.apps.scenes import DETECTION_FILE, TRACKING_FILE, finished_scenes, read_scene_result
 from runtime.engine import sha256_of
 
 SCENES, FRAMES = 8, 2
-OUTPUTS = (scene_files.DETECTION_FILE, scene_files.TRACKING_FILE)
+OUTPUTS = (DETECTION_FILE, TRACKING_FILE)
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -311,25 +311,25 @@ def test_driver_kill_9_then_rerun_equals_an_uninterrupted_run(
     )
     try:
         deadline = time.monotonic() + 240
-        while len(scene_files.finished_scenes(out)) < 3 and proc.poll() is None and time.monotonic() < deadline:
+        while len(finished_scenes(out)) < 3 and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.05)
         assert proc.poll() is None, "the driver ended before it could be killed half-way"
         proc.send_signal(signal.SIGKILL)
     finally:
         proc.kill()
         proc.wait(timeout=30)
-    first = scene_files.finished_scenes(out)
+    first = finished_scenes(out)
     assert 3 <= len(first) < SCENES
     for p in (out / "scenes").glob("*.json"):
-        scene_files.read_scene_result(p)  # every scene file the kill left is complete
-    assert not (out / scene_files.DETECTION_FILE).exists()
+        read_scene_result(p)  # every scene file the kill left is complete
+    assert not (out / DETECTION_FILE).exists()
     rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=2, progress=False)
     assert rc == 0
     s = summary_of(out)
     assert s["scenes_skipped"] == len(first) and s["scenes_done"] == SCENES - len(first)
     assert not list((out / "scenes").glob(".*")), "a temporary file survived the rerun"
     assert_same_outputs(out, reference)
-    merged = json.loads((out / scene_files.TRACKING_FILE).read_text())["results"]
+    merged = json.loads((out / TRACKING_FILE).read_text())["results"]
     assert len(merged) == SCENES * FRAMES
 
 
@@ -357,7 +357,7 @@ def test_scene_with_a_corrupt_image_is_reported_and_the_rest_completes(
     assert Path(kf.image_paths[2]).name in failures[0]["error"]
     assert any(bad_scene in line and "FAILED" in line for line in logged)
     good = {s.name for s in ds.scenes} - {bad_scene}
-    assert scene_files.finished_scenes(out) == good
+    assert finished_scenes(out) == good
     assert_same_outputs(out, reference, scenes=good)
 
 
@@ -397,7 +397,7 @@ def test_model_that_does_not_load_on_the_workers_is_one_line_and_exit_2(
         ln for ln in capsys.readouterr().err.splitlines() if ln.strip() and not ln.startswith("(")
     ]  # "(pid=..)": Ray's worker logs
     assert len(err) == 1 and err[0].startswith(f"{fleet.PROG}: error: model_dir: does not load on node"), err
-    assert not scene_files.finished_scenes(tmp_path / "out")
+    assert not finished_scenes(tmp_path / "out")
     deadline = time.monotonic() + 30  # the pool's actors are gone: every CPU is free again
     while ray.available_resources().get("CPU", 0) < 3 and time.monotonic() < deadline:
         time.sleep(0.2)

@@ -676,7 +676,9 @@ def _pool_and_summary(
     if todo:
         started = connect(job.address)
         try:
-            _pool(ray, job, todo, frames_of, files, model_key, summary, failures, progress, monitor, log, t_start)
+            pool = _Pool(ray, job, files, model_key, summary, log)
+            failures = pool.failures
+            pool.run(todo, frames_of, progress, monitor, t_start)
         finally:
             if started:
                 ray.shutdown()
@@ -695,195 +697,226 @@ def _pool_and_summary(
     return 1 if failures else 0
 
 
-def _pool(ray, job: FleetJob, todo, frames_of, files, model_key, summary, failures, progress, monitor, log, t_start):
-    """Start the actors, feed them scenes until every scene is written or failed."""
-    address, workers, threads, max_retries = job.address, job.workers, job.threads, job.max_retries
-    cpus = int(ray.cluster_resources().get("CPU", 0))
-    n = workers if workers is not None else max(1, cpus // threads)
-    if address is None and n * threads > cpus:
-        raise UsageError(
-            f"--workers {n} x --threads-per-worker {threads}: needs {n * threads} CPUs, "
-            f"the local Ray instance has {cpus}"
+class _Pool:
+    """The driver's pool of SceneWorker actors, one per slot: `run` starts them, feeds them the units one
+    at a time until each is written or failed, and kills them at the end. A slot whose actor dies gets a
+    new one; `_start` is the one place an actor is started and `_started` the one place its ready()
+    answer is taken in. What happened is in `summary` (FleetSummary) and `failures` ([{scene, error,
+    attempts}])."""
+
+    def __init__(self, ray, job: FleetJob, files: dict[str, Path], model_key: str, summary: FleetSummary, log):
+        self.ray, self.job, self.summary, self.log = ray, job, summary, log
+        self.files, self.model_key = files, model_key
+        self.failures: list[dict] = []
+        self.cpus = int(ray.cluster_resources().get("CPU", 0))
+        self.actors: dict[int, Any] = {}  # slot -> Ray actor handle (its methods are resolved at run time)
+        self.starting: dict = {}  # ready ref -> slot
+        self.idle: list[int] = []  # the slots with a started actor and no unit
+        self.stats: list[WorkerStats] = []
+
+    def size(self, units: int) -> int:
+        """The pool's actors: --workers, else the cluster's CPUs // --threads-per-worker, at most `units`.
+        UsageError when a local instance has too few CPUs for what was asked."""
+        job, cpus = self.job, self.cpus
+        n = job.workers if job.workers is not None else max(1, cpus // job.threads)
+        if job.address is None and n * job.threads > cpus:
+            raise UsageError(
+                f"--workers {n} x --threads-per-worker {job.threads}: needs {n * job.threads} CPUs, "
+                f"the local Ray instance has {cpus}"
+            )
+        return min(n, units)
+
+    def run(self, todo: list[str], frames_of: dict[str, int], progress: bool, monitor, t_start: float) -> None:
+        """Start the actors, feed them the units of `todo` until every one is written or failed."""
+        job, ray, cpus = self.job, self.ray, self.cpus
+        n = self.size(len(todo))
+        self.log(
+            f"[fleet] {len(todo)} scenes ({sum(frames_of[s] for s in todo)} frames) over {n} workers x "
+            f"{job.threads} threads on {'a local Ray instance' if job.address is None else job.address} ({cpus} CPUs)"
         )
-    n = min(n, len(todo))
-    log(
-        f"[fleet] {len(todo)} scenes ({sum(frames_of[s] for s in todo)} frames) over {n} workers x {threads} threads "
-        f"on {'a local Ray instance' if address is None else address} ({cpus} CPUs)"
-    )
+        # One object per file, so a worker holds one file at a time; the list keeps Ray from resolving them.
+        self.refs = {name: ray.put(path.read_bytes()) for name, path in self.files.items()}
+        # max_concurrency 2: `progress` is answered while `run` works (the driver sends one scene at a time).
+        self.actor_class = ray.remote(SceneWorker).options(
+            num_cpus=job.threads, max_restarts=0, max_task_retries=0, max_concurrency=2, scheduling_strategy="SPREAD"
+        )
+        self.stats = [WorkerStats(slot=i) for i in range(n)]
+        self.frames_of = frames_of
+        try:
+            for i in range(n):
+                self._start(i)
+            self._wait_for_the_first(n)
+            t_pool = time.perf_counter()
+            self.summary.startup_s = t_pool - t_start
+            self.queue = deque(todo)
+            self.attempts = {s: 0 for s in todo}
+            self.inflight: dict = {}  # run ref -> (slot, scene, t_submit)
+            self.overheads: list[float] = []
+            self.bar = _Progress(sum(frames_of[s] for s in todo), len(todo), progress)
+            self.asked: dict = {}  # progress ref -> slot
+            self.last_ask = 0.0
+            try:
+                self._feed(monitor)
+            finally:
+                self.bar.close()
+                self.summary.pool_s = time.perf_counter() - t_pool
+                self.summary.workers = self.stats
+                self.summary.overhead_s_per_scene = (
+                    sum(self.overheads) / len(self.overheads) if self.overheads else None
+                )
+        finally:
+            for a in self.actors.values():
+                with suppress(Exception):
+                    ray.kill(a)
 
-    # One object per file, so a worker holds one file at a time; the list keeps Ray from resolving them.
-    refs = {name: ray.put(path.read_bytes()) for name, path in files.items()}
-    # max_concurrency 2: `progress` is answered while `run` works (the driver sends one scene at a time).
-    Actor = ray.remote(SceneWorker).options(
-        num_cpus=threads, max_restarts=0, max_task_retries=0, max_concurrency=2, scheduling_strategy="SPREAD"
-    )
+    def _start(self, slot: int) -> None:
+        """Start a SceneWorker for `slot`; its ready() answer is awaited in `starting`."""
+        actor = self.actor_class.remote(*self.job.worker_args(self.model_key, self.refs))
+        self.actors[slot] = actor
+        self.starting[actor.ready.remote()] = slot
 
-    def start_actor():
-        a = Actor.remote(*job.worker_args(model_key, refs))
-        return a, a.ready.remote()
+    def _started(self, ref) -> tuple[int, str | None, bool]:
+        """Take in the ready() answer `ref` -> (slot, why it cannot run scenes or None, whether its actor
+        raised). A worker that can run scenes is recorded (host, node, CPU, pid) and idle."""
+        slot = self.starting.pop(ref)
+        try:
+            info = self.ray.get(ref)
+        except self.ray.exceptions.RayError as e:
+            return slot, _error_line(e), True
+        if info["error"]:
+            return slot, info["error"], False
+        w = self.stats[slot]
+        w.host, w.node, w.cpu = info["host"], info["node"], info.get("cpu", "")
+        w.pids.append(info["pid"])
+        self.idle.append(slot)
+        return slot, None, False
 
-    stats = [WorkerStats(slot=i) for i in range(n)]
-    actors: dict[int, Any] = {}  # Ray actor handles (their methods are resolved at run time)
-    starting: dict = {}  # ready ref -> slot
-    try:
-        for i in range(n):
-            actors[i], ref = start_actor()
-            starting[ref] = i
-
-        # Up front: the workers the cluster can place now must start (or say why they cannot) before
-        # any scene is sent; the others (an autoscaling cluster) join the pool when they come up.
+    def _wait_for_the_first(self, n: int) -> None:
+        """Up front: the workers the cluster can place now must start (or say why they cannot) before any
+        scene is sent; the others (an autoscaling cluster) join the pool when they come up."""
+        ray, cpus, threads = self.ray, self.cpus, self.job.threads
         deadline = time.perf_counter() + READY_TIMEOUT_S
-        idle: list[int] = []
         placeable = max(1, min(n, cpus // threads))
-        while starting and len(idle) < placeable:
-            done, _ = ray.wait(list(starting), num_returns=1, timeout=max(0.0, deadline - time.perf_counter()))
+        while self.starting and len(self.idle) < placeable:
+            done, _ = ray.wait(list(self.starting), num_returns=1, timeout=max(0.0, deadline - time.perf_counter()))
             if not done:
                 break
-            slot = starting.pop(done[0])
-            try:
-                info = ray.get(done[0])
-            except ray.exceptions.RayError as e:
-                raise UsageError(f"worker {slot} did not start: {_error_line(e)}") from None
-            if info["error"]:
-                raise UsageError(info["error"])
-            stats[slot].host, stats[slot].node = info["host"], info["node"]
-            stats[slot].cpu = info.get("cpu", "")
-            stats[slot].pids.append(info["pid"])
-            idle.append(slot)
-        if not idle:
+            slot, why, raised = self._started(done[0])
+            if why is not None:
+                raise UsageError(f"worker {slot} did not start: {why}" if raised else why)
+        if not self.idle:
             raise UsageError(
                 f"no worker started within {READY_TIMEOUT_S:.0f} s (the cluster has {cpus} CPUs, "
                 f"each worker asks for {threads})"
             )
-        if starting:
-            log(
-                f"[fleet] {len(starting)} of {n} workers not started yet (the cluster has {cpus} CPUs); "
-                f"going on with {len(idle)}, the others join when they start"
+        if self.starting:
+            self.log(
+                f"[fleet] {len(self.starting)} of {n} workers not started yet (the cluster has {cpus} CPUs); "
+                f"going on with {len(self.idle)}, the others join when they start"
             )
 
-        t_pool = time.perf_counter()
-        summary.startup_s = t_pool - t_start
-        queue = deque(todo)
-        attempts = {s: 0 for s in todo}
-        inflight: dict = {}  # run ref -> (slot, scene, t_submit)
-        overheads: list[float] = []
-        bar = _Progress(sum(frames_of[s] for s in todo), len(todo), progress)
-        asked: dict = {}  # progress ref -> slot
-        last_ask = [0.0]
-
-        def poll_progress():
-            """Ask the busy workers, about once a second, how far their scenes are (never blocks)."""
-            if asked:
-                answered, _ = ray.wait(list(asked), num_returns=len(asked), timeout=0)
-                for ref in answered:
-                    asked.pop(ref)
-                    with suppress(ray.exceptions.RayError):
-                        got = ray.get(ref)
-                        if got is not None and got[0] in {sc for _s, sc, _t in inflight.values()}:
-                            bar.frames_seen(*got)
-            if time.perf_counter() - last_ask[0] >= 1.0 and not asked:
-                last_ask[0] = time.perf_counter()
-                for slot, _scene, _t in inflight.values():
-                    asked[actors[slot].progress.remote()] = slot
-
-        try:
-            while queue or inflight:
-                while queue and idle:
-                    slot, scene = idle.pop(0), queue.popleft()
-                    attempts[scene] += 1
-                    inflight[actors[slot].run.remote(job.unit(scene))] = (slot, scene, time.perf_counter())
-                if not inflight and not starting:
-                    for scene in queue:
-                        failures.append(
-                            {"scene": scene, "error": "no live worker left to run it", "attempts": attempts[scene]}
-                        )
-                        bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
-                    break
-                if monitor is not None:
-                    monitor(
-                        {
-                            slot: {"pid": stats[slot].pids[-1], "host": stats[slot].host, "scene": scene}
-                            for slot, scene, _ in inflight.values()
-                        }
+    def _feed(self, monitor) -> None:
+        """Send the queued units to the idle workers and take in what comes back, until none is left."""
+        ray = self.ray
+        while self.queue or self.inflight:
+            while self.queue and self.idle:
+                slot, scene = self.idle.pop(0), self.queue.popleft()
+                self.attempts[scene] += 1
+                self.inflight[self.actors[slot].run.remote(self.job.unit(scene))] = (slot, scene, time.perf_counter())
+            if not self.inflight and not self.starting:
+                for scene in self.queue:
+                    self._fail(
+                        {"scene": scene, "error": "no live worker left to run it", "attempts": self.attempts[scene]}
                     )
-                if bar.bar is not None:
-                    poll_progress()
-                done, _ = ray.wait(list(inflight) + list(starting), num_returns=1, timeout=0.2)
-                for ref in done:
-                    if ref in starting:  # a replacement actor came up (or did not)
-                        slot = starting.pop(ref)
-                        try:
-                            info = ray.get(ref)
-                        except ray.exceptions.RayError as e:
-                            log(f"[fleet] worker {slot} could not start: {_error_line(e)}")
-                            continue
-                        if info["error"]:
-                            log(f"[fleet] worker {slot} could not start: {info['error']}")
-                            continue
-                        stats[slot].host, stats[slot].node = info["host"], info["node"]
-                        stats[slot].cpu = info.get("cpu", "")
-                        stats[slot].pids.append(info["pid"])
-                        idle.append(slot)
-                        continue
-                    slot, scene, t_submit = inflight.pop(ref)
-                    try:
-                        payload = ray.get(ref)
-                    except ray.exceptions.RayError as e:
-                        if not _is_worker_loss(e):
-                            failures.append({"scene": scene, "error": _error_line(e), "attempts": attempts[scene]})
-                            idle.append(slot)
-                            bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
-                            continue
-                        # The worker is gone: retry the scene elsewhere, refill the slot with a new actor.
-                        why = _error_line(e)
-                        bar.scene_lost(scene)
-                        if attempts[scene] <= max_retries:
-                            summary.retries += 1
-                            queue.appendleft(scene)
-                            log(
-                                f"[fleet] worker {slot} (pid {stats[slot].pids[-1]}) lost during {scene}; "
-                                f"retrying it (attempt {attempts[scene] + 1} of {max_retries + 1})"
-                            )
-                        else:
-                            failures.append(
-                                {
-                                    "scene": scene,
-                                    "attempts": attempts[scene],
-                                    "error": f"its worker died on each of {attempts[scene]} attempts (last: {why})",
-                                }
-                            )
-                            bar.update(scene, frames_of[scene], summary.retries, len(failures), ok=False)
-                        with suppress(Exception):  # already dead
-                            ray.kill(actors[slot])
-                        stats[slot].restarts += 1
-                        actors[slot], ready_ref = start_actor()
-                        starting[ready_ref] = slot
-                        continue
-                    damage = job.write(scene, payload["result"])
-                    if damage is not None:
-                        failures.append(
-                            {
-                                "scene": scene,
-                                "error": f"damaged bag {damage}; the frames before it are kept",
-                                "attempts": 1,
-                            }
-                        )
-                    frames = frames_of[scene]
-                    w = stats[slot]
-                    w.scenes, w.frames, w.busy_s = w.scenes + 1, w.frames + frames, w.busy_s + payload["busy_s"]
-                    if payload["peak_rss_mb"] is not None:
-                        w.peak_rss_mb = max(w.peak_rss_mb or 0.0, payload["peak_rss_mb"])
-                    overheads.append(time.perf_counter() - t_submit - payload["busy_s"])
-                    summary.scenes_done += 1
-                    summary.frames_done += frames
-                    idle.append(slot)
-                    bar.update(scene, frames, summary.retries, len(failures))
-        finally:
-            bar.close()
-            summary.pool_s = time.perf_counter() - t_pool
-            summary.workers = stats
-            summary.overhead_s_per_scene = sum(overheads) / len(overheads) if overheads else None
-    finally:
-        for a in actors.values():
-            with suppress(Exception):
-                ray.kill(a)
+                break
+            if monitor is not None:
+                monitor(
+                    {
+                        slot: {"pid": self.stats[slot].pids[-1], "host": self.stats[slot].host, "scene": scene}
+                        for slot, scene, _ in self.inflight.values()
+                    }
+                )
+            if self.bar.bar is not None:
+                self._poll_progress()
+            done, _ = ray.wait(list(self.inflight) + list(self.starting), num_returns=1, timeout=0.2)
+            for ref in done:
+                if ref in self.starting:  # a replacement actor came up (or did not)
+                    slot, why, _raised = self._started(ref)
+                    if why is not None:
+                        self.log(f"[fleet] worker {slot} could not start: {why}")
+                else:
+                    self._finished(ref)
+
+    def _fail(self, failure: dict) -> None:
+        """Record the failure {scene, error, attempts} of a unit (its frames leave the bar's total)."""
+        self.failures.append(failure)
+        scene = failure["scene"]
+        self.bar.update(scene, self.frames_of[scene], self.summary.retries, len(self.failures), ok=False)
+
+    def _finished(self, ref) -> None:
+        """Take in the answer of a worker's run(): write the unit, or retry / fail it."""
+        slot, scene, t_submit = self.inflight.pop(ref)
+        try:
+            payload = self.ray.get(ref)
+        except self.ray.exceptions.RayError as e:
+            if _is_worker_loss(e):
+                self._lost(slot, scene, _error_line(e))
+            else:  # the scene's own code raised: deterministic, not retried
+                self._fail({"scene": scene, "error": _error_line(e), "attempts": self.attempts[scene]})
+                self.idle.append(slot)
+            return
+        damage = self.job.write(scene, payload["result"])
+        if damage is not None:
+            self.failures.append(
+                {"scene": scene, "error": f"damaged bag {damage}; the frames before it are kept", "attempts": 1}
+            )
+        frames = self.frames_of[scene]
+        w = self.stats[slot]
+        w.scenes, w.frames, w.busy_s = w.scenes + 1, w.frames + frames, w.busy_s + payload["busy_s"]
+        if payload["peak_rss_mb"] is not None:
+            w.peak_rss_mb = max(w.peak_rss_mb or 0.0, payload["peak_rss_mb"])
+        self.overheads.append(time.perf_counter() - t_submit - payload["busy_s"])
+        self.summary.scenes_done += 1
+        self.summary.frames_done += frames
+        self.idle.append(slot)
+        self.bar.update(scene, frames, self.summary.retries, len(self.failures))
+
+    def _lost(self, slot: int, scene: str, why: str) -> None:
+        """The worker of `slot` is gone: retry `scene` elsewhere (up to --max-retries), refill the slot."""
+        attempts, max_retries = self.attempts[scene], self.job.max_retries
+        self.bar.scene_lost(scene)
+        if attempts <= max_retries:
+            self.summary.retries += 1
+            self.queue.appendleft(scene)
+            self.log(
+                f"[fleet] worker {slot} (pid {self.stats[slot].pids[-1]}) lost during {scene}; "
+                f"retrying it (attempt {attempts + 1} of {max_retries + 1})"
+            )
+        else:
+            self._fail(
+                {
+                    "scene": scene,
+                    "attempts": attempts,
+                    "error": f"its worker died on each of {attempts} attempts (last: {why})",
+                }
+            )
+        with suppress(Exception):  # already dead
+            self.ray.kill(self.actors[slot])
+        self.stats[slot].restarts += 1
+        self._start(slot)
+
+    def _poll_progress(self) -> None:
+        """Ask the busy workers, about once a second, how far their scenes are (never blocks)."""
+        ray = self.ray
+        if self.asked:
+            answered, _ = ray.wait(list(self.asked), num_returns=len(self.asked), timeout=0)
+            for ref in answered:
+                self.asked.pop(ref)
+                with suppress(ray.exceptions.RayError):
+                    got = ray.get(ref)
+                    if got is not None and got[0] in {sc for _s, sc, _t in self.inflight.values()}:
+                        self.bar.frames_seen(*got)
+        if time.perf_counter() - self.last_ask >= 1.0 and not self.asked:
+            self.last_ask = time.perf_counter()
+            for slot, _scene, _t in self.inflight.values():
+                self.asked[self.actors[slot].progress.remote()] = slot
