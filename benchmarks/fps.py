@@ -318,13 +318,13 @@ def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
     from runtime.engine import Engine
 
     if name in PRECISION_CONTENDERS:
-        backend, precision, heads = PRECISION_CONTENDERS[name]
+        mode = PRECISION_CONTENDERS[name]
         model_dir = Path(exports["custom"]["dir"])
-        if precision == "int8" and recorded_mode(read_manifest(model_dir), "encoder") != "int8":
+        if mode.precision == "int8" and recorded_mode(read_manifest(model_dir), "encoder") != "int8":
             from benchmarks.precision import int8_folder
 
             model_dir = int8_folder(model_dir, None, 8)  # the cache's fp32 export: its int8 twin next to it
-        return Engine(model_dir, threads=threads, backend=backend, precision=precision, head_precision=heads)
+        return Engine(model_dir, threads=threads, mode=mode)
     return Engine(exports[EXPORT_OF[name]]["dir"], threads=threads)
 
 
@@ -597,7 +597,7 @@ def roofline_shares(res: dict, progress=print) -> dict:
         median = r["stages"]["encoder"]["median_ms"]
         if not export or not median:
             continue
-        precision = PRECISION_CONTENDERS[name].precision if name in PRECISION_CONTENDERS else "fp32"
+        precision = (PRECISION_CONTENDERS[name].precision if name in PRECISION_CONTENDERS else None) or "fp32"
         gflop = roofline.encoder_gflop(Path(export["dir"]) / "encoder.onnx")
         rate = gflop / (median / 1000)
         limit = roof.get(precision)

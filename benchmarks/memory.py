@@ -37,15 +37,7 @@ def measure(model_dir: str, arena: bool, threads: int, frames: int, mode: str = 
     from runtime.sim.world import synthetic_sequence
 
     before = max_rss_mb()
-    backend, precision, heads = MODES[mode]
-    engine = runtime.Engine(
-        model_dir,
-        threads=threads,
-        memory_arena=arena,
-        backend=backend,
-        precision=precision,
-        head_precision=heads,
-    )
+    engine = runtime.Engine(model_dir, threads=threads, memory_arena=arena, mode=MODES[mode])
     rig = nuscenes_default_rig(input_size=engine.image_size)
     if len(rig.cameras) != engine.num_cams:
         raise ValueError(f"--model: the benchmark's rig has {len(rig.cameras)} cameras, the model {engine.num_cams}")

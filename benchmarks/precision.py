@@ -74,6 +74,7 @@ def model_metrics(
 ) -> dict:
     """Per mode: mAP, NDS, AMOTA of sparse4d-run + sparse4d-eval on (data, split), the losses against
     ort-fp32 (fp32 metric minus the mode's), and the model folder each mode ran."""
+    from runtime.apps import backend_argv
     from runtime.apps import eval as eval_app
     from runtime.apps import run as run_app
     from runtime.dataset import NuScenesDataset
@@ -83,9 +84,8 @@ def model_metrics(
     dataset = NuScenesDataset(data, split=split)
     out: dict[str, dict] = {}
     for n in [REFERENCE] + [m for m in names if m != REFERENCE]:
-        backend, precision, heads = MODES[n]
         folder = model_dir
-        if precision == "int8":
+        if MODES[n].precision == "int8":
             int8_dir = int8_dir or int8_folder(
                 work / "metrics_fp32", calibration, 8, progress, source=model_dir, split=calibration_split
             )
@@ -93,7 +93,7 @@ def model_metrics(
         run_dir = work / "metrics" / n
         progress(f"[metrics] {n}: sparse4d-run over {data} split {split} -> {run_dir}")
         argv = ["--data", data, "--split", split, "--model", str(folder), "--out", str(run_dir), "--no-bar"]
-        argv += ["--threads", str(threads), "--backend", backend, "--precision", precision, "--head-precision", heads]
+        argv += ["--threads", str(threads), *backend_argv(MODES[n])]
         if run_app.main(argv) != 0:
             raise RuntimeError(f"sparse4d-run failed for mode {n}")
         m = eval_app.evaluate(
@@ -188,14 +188,7 @@ def load_modes(fp32_dir: Path, int8_dir: Path, names, threads: int) -> dict:
     from runtime import Engine
 
     return {
-        n: Engine(
-            int8_dir if MODES[n].precision == "int8" else fp32_dir,
-            threads=threads,
-            backend=MODES[n].backend,
-            precision=MODES[n].precision,
-            head_precision=MODES[n].heads,
-            verify=False,
-        )
+        n: Engine(int8_dir if MODES[n].precision == "int8" else fp32_dir, threads=threads, mode=MODES[n], verify=False)
         for n in names
     }
 

@@ -28,6 +28,7 @@ import numpy as np
 import onnxruntime as ort
 
 from ._custom_ops import custom_op_library
+from .backends import DEFAULT_MODE, Mode, plan_graphs
 from .errors import InputError
 from .schema import check, load_schema, read_json
 
@@ -235,7 +236,8 @@ class Engine:
     precision (the encoder): None (the manifest's mode) | "fp32" | "bf16" | "int8";
     head_precision (both heads): None (fp32, or what backend "auto" picks) | "fp32" (onnxruntime)
     | "bf16" (OpenVINO; the deformable aggregation stays fp32) - see runtime.backends; fp32 on
-    onnxruntime is the exact path. memory_arena=False: onnxruntime's
+    onnxruntime is the exact path. mode: the three as one runtime.backends.Mode (backend, precision,
+    heads), in place of those keywords. memory_arena=False: onnxruntime's
     CPU arena off - the same outputs bit for bit; measured at R50 6x256x704 (2 threads, one
     process, interleaved): peak RSS 1018 instead of 1296 MiB (int8 encoder: 700 instead of
     963 MiB) for frames about 4% slower.
@@ -251,7 +253,12 @@ class Engine:
         precision: str | None = None,
         memory_arena: bool = True,
         head_precision: str | None = None,
+        mode: Mode | None = None,
     ):
+        if mode is not None:
+            if (backend, precision, head_precision) != tuple(DEFAULT_MODE):
+                raise ValueError("mode: give either mode or backend / precision / head_precision, not both")
+            backend, precision, head_precision = mode
         self.model_dir = Path(model_dir)
         path = self.model_dir / "manifest.json"
         if not path.exists():
@@ -280,8 +287,6 @@ class Engine:
             so.register_custom_ops_library(custom_op_library())
         providers = providers or ["CPUExecutionProvider"]
         # backend / precision per graph (runtime.backends: "auto" picks a reduced mode only within the accuracy bounds)
-        from .backends import plan_graphs
-
         try:
             self.plan = plan_graphs(manifest, backend, precision, head_precision)
         except ValueError as exc:

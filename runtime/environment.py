@@ -14,6 +14,7 @@ import platform
 from importlib import metadata
 from pathlib import Path
 
+from runtime.backends import DEFAULT_MODE, Mode
 from runtime.cpuinfo import cpu_info
 from runtime.default_model import trained_caption
 
@@ -79,14 +80,12 @@ def run_environment(
     model_dir,
     threads: int | None,
     engine=None,
-    backend: str | None = None,
-    precision: str | None = None,
-    head_precision: str | None = None,
+    mode: Mode | None = None,
 ) -> dict:
     """{"cpu": cpu_info(), "versions", "threads", "model": model_record(), "engine"}.
 
     engine: the runtime.Engine that ran (its per-graph backends and precisions are recorded);
-    without one (the Ray driver) the requested backend / precision / head_precision are.
+    without one (the Ray driver) the requested mode is (runtime.backends.Mode; None: DEFAULT_MODE).
     threads: the onnxruntime threads asked for (None: onnxruntime's choice).
     """
     if engine is not None:
@@ -98,12 +97,13 @@ def run_environment(
         }
         uses_openvino = "openvino" in backends.values()
     else:
+        mode = mode or DEFAULT_MODE
         engine_record = {
-            "backend": backend or "onnxruntime",
-            "precision": precision or "the model's",
-            "head_precision": head_precision or "default",
+            "backend": mode.backend,
+            "precision": mode.precision or "the model's",
+            "head_precision": mode.heads or "default",
         }
-        uses_openvino = (backend or "onnxruntime") != "onnxruntime"
+        uses_openvino = mode.backend != "onnxruntime"
     return {
         "cpu": cpu_info(),
         "versions": package_versions(openvino=uses_openvino),

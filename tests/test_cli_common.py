@@ -211,3 +211,35 @@ def test_missing_extra_names_only_the_modules_of_the_extra():
     assert "scipy is not installed" in (missing_extra(ModuleNotFoundError(name="scipy"), "train", "training") or "")
     assert missing_extra(ModuleNotFoundError(name="scipy"), "export", "exporting") is None
     assert missing_extra(ModuleNotFoundError(name="runtime.nothing"), "export", "exporting") is None
+
+
+def test_backend_flags_ask_for_one_mode_and_back():
+    """--backend / --precision / --head-precision -> one runtime.backends.Mode, and backend_argv gives the flags
+    of a Mode back (what benchmarks/precision.py hands to sparse4d-run)."""
+    import argparse
+
+    from runtime.apps import add_backend_arguments, backend_argv, backend_mode
+    from runtime.backends import Mode
+
+    p = argparse.ArgumentParser()
+    add_backend_arguments(p)
+    assert backend_mode(p.parse_args([])) == Mode("onnxruntime", None, None)
+    args = p.parse_args(["--backend", "openvino", "--precision", "bf16", "--head-precision", "bf16"])
+    assert backend_mode(args) == Mode("openvino", "bf16", "bf16")
+    assert backend_argv(Mode("auto", None, None)) == ["--backend", "auto"]
+    for mode in (Mode("auto", None, None), Mode("openvino", "int8", None), Mode("onnxruntime", "fp32", "fp32")):
+        assert backend_mode(p.parse_args(backend_argv(mode))) == mode
+
+
+def test_engine_takes_a_mode_in_place_of_its_three_keywords():
+    from runtime.backends import MODES, Mode
+
+    model = runtime.default_model_dir()
+    if model is None:
+        pytest.skip("this install ships no default model (runtime/models/default)")
+    with pytest.raises(ValueError, match=r"^mode: give either mode or backend / precision / head_precision"):
+        runtime.Engine(model, mode=MODES["ort-fp32"], precision="fp32")
+    by_mode = runtime.Engine(model, threads=1, mode=Mode("onnxruntime", "fp32", None))
+    by_keywords = runtime.Engine(model, threads=1, precision="fp32")
+    assert by_mode.plan == by_keywords.plan
+    assert by_mode.precision["encoder"] == "fp32" and set(by_mode.backends.values()) == {"onnxruntime"}

@@ -24,6 +24,7 @@ import pytest
 
 from runtime.apps import fleet
 from runtime.apps.scenes import DETECTION_FILE, TRACKING_FILE, finished_scenes, read_scene_result
+from runtime.backends import Mode
 from runtime.engine import sha256_of
 
 SCENES, FRAMES = 8, 2
@@ -228,7 +229,13 @@ def test_workers_run_the_requested_backend_and_precision(cluster, small_model_di
     onnxruntime) stops the run up front with the Engine's own message, and OUT/run.json records them."""
     out = tmp_path / "out"
     rc = fleet.run_on_ray(
-        small_model_dir, dataset_dir, out, address=cluster.address, workers=1, precision="bf16", progress=False
+        small_model_dir,
+        dataset_dir,
+        out,
+        address=cluster.address,
+        workers=1,
+        mode=Mode("onnxruntime", "bf16", None),
+        progress=False,
     )
     err = capsys.readouterr().err
     assert rc == 2

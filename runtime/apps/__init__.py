@@ -2,13 +2,16 @@
 
 The small argument helpers every tool shares live here (one HxW parser, one positive-int
 parser, one way to shorten an exception to the line a user sees, one error type for bad input,
-`--version`, the `default` model folder, the line that names a missing extra).
+`--version`, the `default` model folder, the line that names a missing extra, the backend and
+precision flags and the runtime.backends.Mode they ask for).
 """
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+from runtime.backends import BACKENDS, DEFAULT_MODE, HEAD_PRECISIONS, PRECISIONS, Mode
 
 # The torch-side extras of pyproject.toml: the pip command that brings each (a CPU torch first: an unpinned
 # one is a multi-GB CUDA build) and the top-level modules it brings.
@@ -80,3 +83,45 @@ def missing_extra(exc: ModuleNotFoundError, extra: str, what: str) -> str | None
     if module not in modules:
         return None
     return f"{what} needs the {extra} extra ({module} is not installed: {command})"
+
+
+def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    """--backend, --precision and --head-precision of the CLIs that run a model (sparse4d-run, sparse4d-demo);
+    `backend_mode(args)` is the runtime.backends.Mode they ask for."""
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default=DEFAULT_MODE.backend,
+        help="onnxruntime (default), openvino (the encoder; pip install "
+        '"sparse4d-edge[openvino]"), auto (a reduced mode only where its measured metric '
+        "loss is within 0.01 mAP/AMOTA, else fp32)",
+    )
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=DEFAULT_MODE.precision,
+        help="the encoder's precision: fp32 | bf16 (openvino, AMX / AVX-512 BF16 CPUs) | int8 (a "
+        "--precision int8 export); default: what the model folder records",
+    )
+    parser.add_argument(
+        "--head-precision",
+        choices=HEAD_PRECISIONS,
+        default=DEFAULT_MODE.heads,
+        help="the heads' precision: fp32 (onnxruntime, exact) | bf16 (openvino, AMX / AVX-512 BF16 CPUs; "
+        "the deformable aggregation stays fp32); default fp32, or what --backend auto picks",
+    )
+
+
+def backend_mode(args: argparse.Namespace) -> Mode:
+    """The runtime.backends.Mode of the parsed --backend, --precision and --head-precision."""
+    return Mode(args.backend, args.precision, args.head_precision)
+
+
+def backend_argv(mode: Mode) -> list[str]:
+    """The flags of add_backend_arguments that ask for `mode` (a flag whose value is None is left out)."""
+    argv = ["--backend", mode.backend]
+    if mode.precision is not None:
+        argv += ["--precision", mode.precision]
+    if mode.heads is not None:
+        argv += ["--head-precision", mode.heads]
+    return argv

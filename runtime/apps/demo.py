@@ -49,7 +49,9 @@ import numpy as np
 
 from runtime.apps import (
     UsageError,
+    add_backend_arguments,
     add_version_argument,
+    backend_mode,
     first_line,
     missing_extra,
     model_folder,
@@ -58,7 +60,6 @@ from runtime.apps import (
 )
 from runtime.apps.frames import FramesError, InputFrame, load_rig, read_frames_dir, save_frame_images, write_frames_json
 from runtime.apps.viewers import add_viewer_arguments, open_viewers
-from runtime.backends import add_backend_arguments
 from runtime.default_model import default_model_dir, trained_caption, training_record
 from runtime.engine import Engine
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
@@ -463,13 +464,7 @@ def _run(args, viewers) -> int:
     # 3. the model
     model_dir = Path(given_dir) if given_dir else cached_model(args, len(rig.cameras), rig.input_size)
     try:
-        engine = Engine(
-            model_dir,
-            threads=args.threads,
-            backend=args.backend,
-            precision=args.precision,
-            head_precision=args.head_precision,
-        )
+        engine = Engine(model_dir, threads=args.threads, mode=backend_mode(args))
     except (FileNotFoundError, ValueError) as exc:
         raise DemoError(f"model {model_dir}: {first_line(exc)}") from None
     session = Session(engine, rig=rig, tracking=args.tracking)

@@ -44,6 +44,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
+from runtime.backends import DEFAULT_MODE, Mode
 from runtime.cpuinfo import cpu_info
 from runtime.engine import read_manifest, verify_files
 from runtime.environment import run_environment
@@ -164,9 +165,7 @@ class SceneWorker:
         split: str | None,
         threads: int,
         tracking: str,
-        backend: str = "onnxruntime",
-        precision: str | None = None,
-        head_precision: str | None = None,
+        mode: Mode = DEFAULT_MODE,
         bag_rig: dict | None = None,
     ):
         import ray
@@ -189,9 +188,7 @@ class SceneWorker:
                 pass
             import runtime
 
-            self.engine = runtime.Engine(
-                model_dir, threads=threads, backend=backend, precision=precision, head_precision=head_precision
-            )
+            self.engine = runtime.Engine(model_dir, threads=threads, mode=mode)
         except Exception as e:  # noqa: BLE001 - reported to the driver as one line
             self.error = f"model_dir: does not load on node {self.host}: {type(e).__name__}: {first_line(e)}"
             return
@@ -471,9 +468,7 @@ def run_on_ray(
     version: str | None = None,
     split: str | None = None,
     tracking: str = "paper",
-    backend: str = "onnxruntime",
-    precision: str | None = None,
-    head_precision: str | None = None,
+    mode: Mode = DEFAULT_MODE,
     address: str | None = None,
     workers: int | None = None,
     threads_per_worker: int = 1,
@@ -487,8 +482,8 @@ def run_on_ray(
     """Run the scenes of DATAROOT not yet in OUT over a pool of Ray actors -> exit code (0, 1 or 2).
 
     workers: pool size (default: the cluster's CPUs // threads_per_worker); max_retries: how many
-    times a scene whose worker died is run again; backend/precision/head_precision: each worker's runtime.Engine
-    (the model folder's precision when None); scenes: restrict to these names; progress: a
+    times a scene whose worker died is run again; mode: the runtime.backends.Mode of each worker's
+    runtime.Engine (DEFAULT_MODE: onnxruntime, the model folder's precision); scenes: restrict to these names; progress: a
     tqdm bar (False: one line per scene). monitor(info)
     is called about every 0.2 s from the driver loop with {slot: {pid, host, scene}} of the busy
     workers (the tests kill workers from it). Writes OUT/scenes/*.json (scenes.write_scene_result),
@@ -504,9 +499,7 @@ def run_on_ray(
             version=version,
             split=split,
             tracking=tracking,
-            backend=backend,
-            precision=precision,
-            head_precision=head_precision,
+            mode=mode,
             address=address,
             workers=workers,
             threads=threads_per_worker,
@@ -529,9 +522,7 @@ class FleetJob:
     version: str | None
     split: str | None  # a split name or a JSON file of scene names (made absolute by `_run`)
     tracking: str
-    backend: str
-    precision: str | None
-    head_precision: str | None
+    mode: Mode  # each worker's Engine
     address: str | None
     workers: int | None
     threads: int  # onnxruntime threads per worker
@@ -557,9 +548,7 @@ class FleetJob:
             self.split,
             self.threads,
             self.tracking,
-            self.backend,
-            self.precision,
-            self.head_precision,
+            self.mode,
             None if self.bags is None else self.bags.bag_rig.to_dict(),
         )
 
@@ -620,9 +609,7 @@ def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
         dataset,
         job.tracking,
         names,
-        backend=job.backend,
-        precision=job.precision,
-        head_precision=job.head_precision,
+        mode=job.mode,
     )
     return _pool_and_summary(
         ray,
@@ -651,9 +638,7 @@ def _run_bags(ray, job: FleetJob, files, model_key, *, only, progress, monitor, 
         bags,
         job.tracking,
         names,
-        backend=job.backend,
-        precision=job.precision,
-        head_precision=job.head_precision,
+        mode=job.mode,
         finished=bags.finished,
     )
     return _pool_and_summary(ray, job, names, done_before, frames_of, files, model_key, progress, monitor, log, t_start)
@@ -689,7 +674,7 @@ def _pool_and_summary(
     summary.wall_s = time.perf_counter() - t_start
     write_json_atomic(out_dir / FAILURES_FILE, failures)
     environment = run_environment(
-        job.model_dir, job.threads, backend=job.backend, precision=job.precision, head_precision=job.head_precision
+        job.model_dir, job.threads, mode=job.mode
     )  # the driver's CPU and versions; each worker's CPU is in its entry
     write_json_atomic(out_dir / SUMMARY_FILE, {**summary.to_json(), "environment": environment})
     for line in summary.lines():

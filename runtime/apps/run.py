@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.apps import UsageError, add_version_argument, first_line, model_folder
+from runtime.apps import UsageError, add_backend_arguments, add_version_argument, backend_mode, first_line, model_folder
 from runtime.apps.scenes import (
     DETECTION_FILE,
     TRACKING_FILE,
@@ -37,7 +37,6 @@ from runtime.apps.scenes import (
     write_scene_result,
 )
 from runtime.apps.viewers import add_viewer_arguments, dataset_hook, open_viewers
-from runtime.backends import add_backend_arguments
 from runtime.environment import run_environment
 from runtime.nuscenes_io import write_json_atomic
 
@@ -173,9 +172,7 @@ def _run_ray(args, bags=None) -> int:
         version=args.table_version,
         split=args.split,
         tracking=args.tracking,
-        backend=args.backend,
-        precision=args.precision,
-        head_precision=args.head_precision,
+        mode=backend_mode(args),
         address=None if args.ray == "local" else args.ray,
         workers=args.workers,
         threads_per_worker=args.threads_per_worker,
@@ -207,9 +204,7 @@ def _run_bags(args, viewers=()) -> int:
             bags,
             args.tracking,
             bags.names,
-            backend=args.backend,
-            precision=args.precision,
-            head_precision=args.head_precision,
+            mode=backend_mode(args),
             finished=bags.finished,
         )
 
@@ -258,13 +253,7 @@ def _engine(args, model_dir: Path):
     """The runtime.Engine of the run's settings (--threads, --backend, --precision, --head-precision), described."""
     import runtime
 
-    engine = runtime.Engine(
-        model_dir,
-        threads=args.threads,
-        backend=args.backend,
-        precision=args.precision,
-        head_precision=args.head_precision,
-    )
+    engine = runtime.Engine(model_dir, threads=args.threads, mode=backend_mode(args))
     print(f"[{PROG}] engine: {engine.describe()}", flush=True)
     return engine
 
@@ -316,9 +305,7 @@ def _run(args, viewers=()) -> int:
         dataset,
         args.tracking,
         names,
-        backend=args.backend,
-        precision=args.precision,
-        head_precision=args.head_precision,
+        mode=backend_mode(args),
     )
     if args.ray is not None:
         return _run_ray(args)

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.apps import UsageError
+from runtime.backends import DEFAULT_MODE, Mode
 from runtime.nuscenes_io import (
     FrameDetections,
     Sample,
@@ -196,29 +197,28 @@ def prepare_out(
     dataset,
     tracking: str,
     names,
-    backend: str = "onnxruntime",
-    precision: str | None = None,
-    head_precision: str | None = None,
+    mode: Mode = DEFAULT_MODE,
     finished=finished_scenes,
 ) -> set[str]:
     """Make OUT ready for a run of scenes `names` and return the scenes already finished there.
 
     dataset: the NuScenesDataset, or any source with `dataroot` and `version` (runtime.apps.bag.BagSet);
-    finished(out_dir) -> the names already done (default: finished_scenes).
+    mode: the runtime.backends.Mode asked of the Engine; finished(out_dir) -> the names already done
+    (default: finished_scenes).
 
     Removes the temporary files a killed run left (never trusted), and records what makes the
     scene files in OUT/run.json (model manifest sha256, tracking mode, backend, precision and head
-    precision, dataset, version). A
-    rerun with other settings over finished scenes raises UsageError instead of mixing them.
+    precision, dataset, version). A rerun with other settings over finished scenes raises UsageError
+    instead of mixing them.
     """
     out_dir = Path(out_dir)
     config = {
         "format": "sparse4d-edge/run",
         "model_manifest_sha256": model_key(Path(model_dir)),
         "tracking": tracking,
-        "backend": backend,
-        "precision": precision or "the model's",
-        "head_precision": head_precision or "default",
+        "backend": mode.backend,
+        "precision": mode.precision or "the model's",
+        "head_precision": mode.heads or "default",
         "data": str(Path(dataset.dataroot).resolve()),
         "version": dataset.version,
     }

@@ -45,11 +45,14 @@ ACCURACY_BOUNDS = {"map_loss": 0.01, "amota_loss": 0.01}  # largest metric loss 
 
 class Mode(NamedTuple):
     """A frame mode: the encoder's backend and precision, and the heads' precision (bf16 heads run
-    on OpenVINO, fp32 heads on onnxruntime)."""
+    on OpenVINO, fp32 heads on onnxruntime).
+
+    As asked of a runtime.Engine (Engine(model_dir, mode=...)), precision None is the model folder's
+    recorded mode and heads None is fp32, or what backend "auto" picks (DEFAULT_MODE asks both)."""
 
     backend: str
-    precision: str
-    heads: str = "fp32"
+    precision: str | None
+    heads: str | None = "fp32"
 
 
 # The named frame modes, as benchmarks/precision.py, sparse4d-fps and the manifest's measured
@@ -64,6 +67,7 @@ MODES = {
     "ov-int8+bf16heads": Mode("openvino", "int8", "bf16"),
 }
 CANDIDATES = {name: mode for name, mode in MODES.items() if mode != MODES["ort-fp32"] and mode != MODES["ov-fp32"]}
+DEFAULT_MODE = Mode("onnxruntime", None, None)  # runtime.Engine's default: onnxruntime, the folder's precision
 
 
 def openvino_available() -> bool:
@@ -278,29 +282,3 @@ def plan_graphs(
             )
         plans[graph] = GraphPlan("openvino", "bf16", spec, note)
     return plans
-
-
-def add_backend_arguments(parser) -> None:
-    """--backend, --precision and --head-precision of the CLIs that run a model (sparse4d-run, sparse4d-demo)."""
-    parser.add_argument(
-        "--backend",
-        choices=BACKENDS,
-        default="onnxruntime",
-        help="onnxruntime (default), openvino (the encoder; pip install "
-        '"sparse4d-edge[openvino]"), auto (a reduced mode only where its measured metric '
-        "loss is within 0.01 mAP/AMOTA, else fp32)",
-    )
-    parser.add_argument(
-        "--precision",
-        choices=PRECISIONS,
-        default=None,
-        help="the encoder's precision: fp32 | bf16 (openvino, AMX / AVX-512 BF16 CPUs) | int8 (a "
-        "--precision int8 export); default: what the model folder records",
-    )
-    parser.add_argument(
-        "--head-precision",
-        choices=HEAD_PRECISIONS,
-        default=None,
-        help="the heads' precision: fp32 (onnxruntime, exact) | bf16 (openvino, AMX / AVX-512 BF16 CPUs; "
-        "the deformable aggregation stays fp32); default fp32, or what --backend auto picks",
-    )
