@@ -280,6 +280,25 @@ def mosaic(
     return np.concatenate([grid, cv2.resize(bev, (side, side), interpolation=cv2.INTER_AREA)], axis=1)
 
 
+def render_views(
+    images: Sequence[np.ndarray | None],
+    lidar2img: np.ndarray,
+    boxes: np.ndarray,
+    track_ids=None,
+    labels=None,
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """One frame's views, each its own picture: the K camera images with box wireframes (lines
+    about W / 500 pixels thick), and the BEV [800, 800, 3].
+
+    images: K uint8 BGR; lidar2img: [K, 4, 4] to pixels of these images; boxes: [N, 10] lidar;
+    track_ids, labels: [N] or None (colours by ID, else by label). Returns (K camera pictures, BEV).
+    """
+    boxes = _check_boxes(boxes)
+    colors = box_colors(len(boxes), track_ids, labels)
+    thickness = max(2, int(round(max((im.shape[1] for im in images if im is not None), default=1600) / 500)))
+    return draw_cameras(images, lidar2img, boxes, colors, thickness), draw_bev(boxes, colors, track_ids=track_ids)
+
+
 def render_frame(
     images: Sequence[np.ndarray | None],
     lidar2img: np.ndarray,
@@ -289,17 +308,13 @@ def render_frame(
     out_png=None,
     names: Sequence[str] | None = None,
 ) -> np.ndarray:
-    """One frame's mosaic: K camera images with box wireframes, and the BEV.
+    """One frame's mosaic: K camera images with box wireframes, and the BEV (render_views, then mosaic).
 
     images: K uint8 BGR; lidar2img: [K, 4, 4] to pixels of these images; boxes: [N, 10] lidar;
     track_ids, labels: [N] or None (colours by ID, else by label). Writes out_png if given.
     Returns the mosaic, uint8 [H, W, 3].
     """
-    boxes = _check_boxes(boxes)
-    colors = box_colors(len(boxes), track_ids, labels)
-    thickness = max(2, int(round(max((im.shape[1] for im in images if im is not None), default=1600) / 500)))
-    cams = draw_cameras(images, lidar2img, boxes, colors, thickness)
-    bev = draw_bev(boxes, colors, track_ids=track_ids)
+    cams, bev = render_views(images, lidar2img, boxes, track_ids, labels)
     out = mosaic(cams, bev, names)
     if out_png is not None and not cv2.imwrite(str(out_png), out):
         raise ValueError(f"out_png: could not write {out_png}")

@@ -166,6 +166,51 @@ def test_gt_overlay_draws_the_lead_car_in_the_front_camera_tile(first):
     assert hits(gt) > 5 * hits(pred) + 10
 
 
+def test_untrained_pictures_show_each_camera_alone_with_the_warning_in_red(first):
+    out = first[0]
+    for i in range(2):
+        files = sorted(p.name for p in (out / f"frame_{i:03d}").iterdir())
+        assert files == sorted([f"{name}.png" for name in NUSCENES_CAMERAS] + ["bev.png"])
+    cam = cv2.imread(str(out / "frame_000" / "CAM_FRONT.png"))
+    bev = cv2.imread(str(out / "frame_000" / "bev.png"))
+    assert cam.shape == (900 + 2 * 40, 1600, 3)  # the 1600x900 camera and two 40-px caption bars, no ground truth
+    assert bev.shape == (800 + 2 * 40, 800, 3)
+    for picture in (cam, bev):
+        assert tuple(picture[-20, 2]) == (40, 40, 200)  # the weights note: red for untrained weights
+        assert tuple(picture[-60, 2]) == (40, 40, 40)
+
+
+def test_each_camera_and_the_bev_get_a_picture_a_viewer_shows_whole(tmp_path):
+    """The shipped default (torch-free, fast): per camera, its picture beside the ground truth, each at most
+    1600 px wide; the boxes are drawn on the camera's own image (OUT/inputs, --save-inputs)."""
+    import runtime
+
+    if runtime.default_model_dir() is None:
+        pytest.skip("this install ships no default model (runtime/models/default)")
+    rc, _, stderr = run_demo("--frames", 1, "--save-inputs", "--threads", 2, "--out", tmp_path)
+    assert rc == 0, stderr
+    rig = Rig.from_json(tmp_path / "rig.json")
+    folder = tmp_path / "frame_000"
+    assert sorted(p.name for p in folder.iterdir()) == sorted([f"{name}.png" for name in rig.names] + ["bev.png"])
+    assert cv2.imread(str(tmp_path / "frame_000.png")).shape[1] > 1600  # the mosaic is still there
+    for name in rig.names:
+        picture = cv2.imread(str(folder / f"{name}.png"))
+        assert 800 <= picture.shape[1] <= 1600, picture.shape
+        camera = cv2.imread(str(tmp_path / "inputs" / "000" / f"{name}.jpg"))
+        h, w = picture.shape[0] - 2 * 40, picture.shape[1] // 2  # predictions | ground truth, two caption bars
+        assert abs(h - camera.shape[0] * w / camera.shape[1]) <= 1
+        image = cv2.resize(camera, (w, h), interpolation=cv2.INTER_AREA).astype(int)
+        for half in (picture[:h, :w], picture[:h, w:]):
+            differs = np.abs(half.astype(int) - image).max(axis=-1)
+            assert np.median(differs) < 8, name  # the camera's own image...
+            if name == "CAM_FRONT":
+                assert (differs > 60).sum() > 500, name  # ...with the boxes drawn on it
+    bev = cv2.imread(str(folder / "bev.png")).astype(int)
+    assert bev.shape == (800 + 2 * 40, 1600, 3)
+    coloured = bev.max(axis=-1) - bev.min(axis=-1) > 80  # the background, rings and ego are grey
+    assert coloured[:800, :800].sum() > 500 and coloured[:800, 800:].sum() > 500
+
+
 def test_video_has_one_frame_per_png(first):
     cap = cv2.VideoCapture(str(first[0] / "demo.mp4"))
     n = 0

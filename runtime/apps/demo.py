@@ -8,9 +8,12 @@ writes, into --out (default ./sparse4d_demo_out):
 
     results_nusc_tracking.json    nuScenes tracking submission (sample tokens synthetic-000, ...)
     results_nusc_detection.json   nuScenes detection submission
-    frame_000.png ...             camera mosaic + bird's-eye view, predictions coloured by track id
+    frame_000/<camera>.png ...    each camera's picture, predictions coloured by track id (beside the
+                                  ground truth for a trained model), at most 1600 px wide
+    frame_000/bev.png             the bird's-eye view, the same way
+    frame_000.png ...             all of them in one mosaic (cameras + bird's-eye view)
     frame_000_gt.png              frame 0 with the renderer's ground-truth boxes (synthetic runs)
-    demo.mp4                      the frame PNGs as a video (with --video)
+    demo.mp4                      the mosaics as a video (with --video)
     rig.json                      the rig (runtime.rig schema, version 1)
     summary.json                  what ran, the model directory, the per-stage timings and the
                                   continuity of the drawn track ids
@@ -43,6 +46,7 @@ import os
 import statistics
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -65,13 +69,14 @@ from runtime.engine import Engine
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
 from runtime.rig import Rig, nuscenes_default_rig
 from runtime.session import Frame, Session
-from runtime.visualize import render_frame, with_caption_bar, write_video
+from runtime.visualize import mosaic, render_frame, render_views, with_caption_bar, write_video
 from runtime.viz import ViewFrame
 
 PROG = "sparse4d-demo"
 DEFAULT_OUT = "sparse4d_demo_out"
 DEFAULT_FRAMES = 6
 DT = 0.5  # s between synthetic frames
+PICTURE_WIDTH = 1600  # the widest per-camera or BEV picture (pixels): a viewer shows its captions as written
 
 
 class DemoError(Exception):
@@ -378,8 +383,38 @@ def run(args) -> int:
         return _run(args, viewers)
 
 
-def _run(args, viewers) -> int:
-    t_start = time.perf_counter()
+@dataclass
+class ModelOrigin:
+    """Where the demo's model comes from, and what the pictures and notices say of it.
+
+    given_dir: a folder run as it is (--model-dir, or the shipped default), None: from the export cache;
+    shipped: the embedded default's folder when it runs; manifest: given_dir's manifest.json;
+    record: its training record; trained: its caption ("TRAINED (tiny, 2000 iterations)");
+    val_scene: the training data's validation scene the frames come from (see validation_scene).
+    """
+
+    given_dir: str | None
+    shipped: Path | None
+    manifest: dict | None
+    untrained: bool
+    weights_seed: int | None
+    checkpoint: str | None
+    record: dict | None
+    trained: str | None
+    val_scene: tuple[int, int, str, int] | None
+
+    @property
+    def notice(self) -> str:
+        return untrained_notice(self.untrained, self.weights_seed, self.checkpoint, self.trained)
+
+    @property
+    def weights_caption(self) -> str:
+        """The pictures' note on the weights."""
+        return "UNTRAINED WEIGHTS: boxes are meaningless" if self.untrained else self.trained or "TRAINED (checkpoint)"
+
+
+def model_origin(args) -> ModelOrigin:
+    """Phase 1: which model runs (--model-dir, --checkpoint, --untrained, else the shipped default)."""
     manifest = None
     shipped = None if (args.model_dir or args.checkpoint or args.untrained) else default_model_dir()
     given_dir = args.model_dir or (str(shipped) if shipped else None)
@@ -398,8 +433,13 @@ def _run(args, viewers) -> int:
         checkpoint = f"the embedded default model {shipped}" + (
             f" (run {record['run']}: {record['command']})" if record and "run" in record else ""
         )
+    return ModelOrigin(given_dir, shipped, manifest, untrained, weights_seed, checkpoint, record, trained, val_scene)
 
-    # 1. the rig
+
+def demo_rig(args, origin: ModelOrigin) -> Rig:
+    """Phase 2: the rig (--rig, the training data's for its validation scene, else the nuScenes-like default),
+    checked against the model; prints what runs on what."""
+    manifest, val_scene = origin.manifest, origin.val_scene
     if args.rig:
         rig = load_rig(args.rig)
         if args.image_size and tuple(args.image_size) != tuple(rig.input_size):
@@ -408,8 +448,8 @@ def _run(args, viewers) -> int:
                 f"input_size {rig.input_size[0]}x{rig.input_size[1]}; edit the rig or drop --image-size"
             )
         rig_what = f"{args.rig}"
-    elif val_scene is not None and record is not None and manifest is not None:
-        rig = validation_rig(record, args.image_size or manifest["image_size"])
+    elif val_scene is not None and origin.record is not None and manifest is not None:
+        rig = validation_rig(origin.record, args.image_size or manifest["image_size"])
         rig_what = "the rig of its training data"
     else:
         size = args.image_size or (tuple(manifest["image_size"]) if manifest else (256, 704))
@@ -434,9 +474,14 @@ def _run(args, viewers) -> int:
         f"{PROG}: Sparse4Dv3 on {source}, {rig_what}: {len(rig.cameras)} cameras, "
         f"network input {rig.input_size[0]}x{rig.input_size[1]}, tracking {args.tracking}"
     )
-    say(untrained_notice(untrained, weights_seed, checkpoint, trained))
+    say(origin.notice)
+    return rig
 
-    # 2. the frames (validated before the slow export)
+
+def demo_frames(args, rig: Rig, origin: ModelOrigin) -> list[InputFrame]:
+    """Phase 3: the frames (--images, the validation scene, else the demo's synthetic street), validated
+    before the slow export."""
+    val_scene = origin.val_scene
     t0 = time.perf_counter()
     if args.images:
         frames = read_frames_dir(args.images, rig, args.frames)
@@ -455,115 +500,183 @@ def _run(args, viewers) -> int:
             f"[data] synthetic sequence: {_count(len(frames), 'frame')}, dt {DT} s, seed {seed}, "
             f"{len(frames[0].gt_boxes if frames[0].gt_boxes is not None else [])} objects, rendered in {time.perf_counter() - t0:.1f} s"
         )
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise DemoError(f"--out: cannot create {args.out!r} ({exc.strerror or exc})") from None
+    return frames
 
-    # 3. the model
-    model_dir = Path(given_dir) if given_dir else cached_model(args, len(rig.cameras), rig.input_size)
+
+def demo_session(args, rig: Rig, origin: ModelOrigin) -> tuple[Engine, Session, Path]:
+    """Phase 4: the model (its folder, else the export cache's) -> (its Engine, a Session on it, the model folder)."""
+    model_dir = Path(origin.given_dir) if origin.given_dir else cached_model(args, len(rig.cameras), rig.input_size)
     try:
         engine = Engine(model_dir, threads=args.threads, mode=backend_mode(args))
     except (FileNotFoundError, ValueError) as exc:
         raise DemoError(f"model {model_dir}: {first_line(exc)}") from None
     session = Session(engine, rig=rig, tracking=args.tracking)
     say(f"[engine] {engine.describe()} on {model_dir} (threads: {args.threads or 'default'})")
+    return engine, session, model_dir
 
-    # 4. the run
+
+@dataclass
+class DemoRun:
+    """What phase 5 gives the files: the nuScenes samples by token, the per-frame stage seconds, the
+    frame mosaics, the saved inputs' frames.json entries and the track ids drawn in each frame."""
+
+    samples: dict = field(default_factory=dict)
+    per_frame: list[dict] = field(default_factory=list)
+    pngs: list[Path] = field(default_factory=list)
+    saved: list[dict] = field(default_factory=list)
+    drawn_ids: list[set[int]] = field(default_factory=list)
+
+
+def run_frames(
+    args, session: Session, rig: Rig, frames: list[InputFrame], origin: ModelOrigin, out: Path, viewers
+) -> DemoRun:
+    """Phase 5: Session.step over the frames; each frame's pictures, viewer frame and saved inputs."""
     source_l2i = rig.source_lidar2img()
-    samples, per_frame, pngs, saved = {}, [], [], []
-    drawn_ids: list[set[int]] = []  # the track ids drawn in each frame
+    run = DemoRun()
     save_inputs = args.save_inputs and not args.images
     for i, fr in enumerate(frames):
         images = fr.load_images(rig)
         result = session.step(Frame(images=images, timestamp=fr.timestamp, lidar2global=fr.lidar2global))
         times = stage_times(result.timings)
         step = times["step"]
-        per_frame.append(times)
-        samples[fr.token] = Sample(results=result, lidar2ego=rig.lidar2ego, ego2global=fr.ego2global)
+        run.per_frame.append(times)
+        run.samples[fr.token] = Sample(results=result, lidar2ego=rig.lidar2ego, ego2global=fr.ego2global)
 
         keep = (result.track_ids >= 0) & (result.cls_scores >= args.draw_threshold)
         if viewers:
-            scene = val_scene[2] if val_scene is not None else (args.images or "synthetic")
+            scene = origin.val_scene[2] if origin.val_scene is not None else (args.images or "synthetic")
             viewers.add(ViewFrame.from_result(result, rig, images, lidar2img=source_l2i, keep=keep, scene=scene))
-        picture = render_frame(
-            images,
-            source_l2i,
-            result.boxes[keep],
-            track_ids=result.track_ids[keep],
-            labels=result.labels[keep],
-            names=rig.names,
-        )
-        caption = f"{fr.token}  predictions, colour = track id" + (
-            "  |  UNTRAINED WEIGHTS: boxes are meaningless"
-            if untrained
-            else f"  |  {trained or 'TRAINED (checkpoint)'}"
-        )
-        if not untrained and fr.gt_boxes is not None:  # a trained model: predictions beside the ground truth
-            truth = render_frame(images, source_l2i, fr.gt_boxes, labels=fr.gt_labels, names=rig.names)
-            picture = np.concatenate([picture, truth], axis=1)
-            caption += "  |  left: predictions, right: ground truth (colour = class)"
-        pngs.append(write_png(out / f"frame_{i:03d}.png", picture, caption, warn=untrained))
-        if i == 0 and fr.gt_boxes is not None:
-            picture = render_frame(
-                images, source_l2i, fr.gt_boxes, track_ids=np.arange(len(fr.gt_boxes)), names=rig.names
-            )
-            write_png(
-                out / "frame_000_gt.png",
-                picture,
-                f"{fr.token}  GROUND TRUTH of the synthetic renderer, colour = object index",
-                warn=False,
-            )
+        run.pngs.append(draw_frame(out, i, fr, images, result, keep, rig, origin))
         tracks = len(set(result.track_ids[result.track_ids >= 0].tolist()))
-        drawn_ids.append(set(result.track_ids[keep].tolist()))
-        kept = f" ({len(drawn_ids[-1] & drawn_ids[-2])} of them drawn in the previous frame too)" if i else ""
+        run.drawn_ids.append(set(result.track_ids[keep].tolist()))
+        kept = f" ({len(run.drawn_ids[-1] & run.drawn_ids[-2])} of them drawn in the previous frame too)" if i else ""
         say(
             f"[run] frame {i + 1}/{len(frames)} {fr.token}: {_count(len(result), 'detection')}, {tracks} with a track id, "
             f"{int(keep.sum())} drawn{kept}, step {1000 * step:.0f} ms"
         )
         if save_inputs:
-            saved.append(save_frame_images(out / "inputs", i, rig.names, images))
+            run.saved.append(save_frame_images(out / "inputs", i, rig.names, images))
         fr.images = None  # the pictures are written; free the frame's images
+    return run
 
-    # 5. the files
-    write_tracking_json(out / "results_nusc_tracking.json", samples)
-    write_detection_json(out / "results_nusc_detection.json", samples)
+
+def _fit(picture: np.ndarray, width: int) -> np.ndarray:
+    """picture scaled down (never up) to at most `width` pixels wide."""
+    import cv2
+
+    if picture.shape[1] <= width:
+        return picture
+    height = int(round(picture.shape[0] * width / picture.shape[1]))
+    return cv2.resize(picture, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def draw_frame(out: Path, i: int, fr: InputFrame, images, result, keep, rig: Rig, origin: ModelOrigin) -> Path:
+    """Frame i's pictures: OUT/frame_<i>.png (the mosaic of every camera and the BEV), OUT/frame_<i>/<camera>.png
+    and OUT/frame_<i>/bev.png (each view at most PICTURE_WIDTH wide, so that its captions can be read), and for
+    frame 0 of a synthetic run OUT/frame_000_gt.png. A trained model's predictions are drawn beside the ground
+    truth where the frame has it. Returns the mosaic's path."""
+    source_l2i = rig.source_lidar2img()
+    untrained = origin.untrained
+    cams, bev = render_views(images, source_l2i, result.boxes[keep], result.track_ids[keep], result.labels[keep])
+    picture = mosaic(cams, bev, rig.names)
+    caption = f"{fr.token}  predictions, colour = track id" + (
+        "  |  UNTRAINED WEIGHTS: boxes are meaningless"
+        if untrained
+        else f"  |  {origin.trained or 'TRAINED (checkpoint)'}"
+    )
+    legend = "predictions, colour = track id"
+    views = [*cams, bev]
+    if not untrained and fr.gt_boxes is not None:  # a trained model: predictions beside the ground truth
+        truth_cams, truth_bev = render_views(images, source_l2i, fr.gt_boxes, labels=fr.gt_labels)
+        picture = np.concatenate([picture, mosaic(truth_cams, truth_bev, rig.names)], axis=1)
+        caption += "  |  left: predictions, right: ground truth (colour = class)"
+        legend = "left: predictions (colour = track id), right: ground truth (colour = class)"
+        half = PICTURE_WIDTH // 2
+        views = [
+            np.concatenate([_fit(p, half), _fit(t, half)], axis=1) for p, t in zip(views, [*truth_cams, truth_bev])
+        ]
+    path = write_png(out / f"frame_{i:03d}.png", picture, caption, warn=untrained)
+    folder = out / f"frame_{i:03d}"
+    folder.mkdir(exist_ok=True)
+    for name, file, view in zip([*rig.names, "BEV"], [*rig.names, "bev"], views):
+        picture = with_caption_bar(_fit(view, PICTURE_WIDTH), f"{fr.token}  {name}  {legend}")
+        write_png(folder / f"{file}.png", picture, origin.weights_caption, warn=untrained)
+    if i == 0 and fr.gt_boxes is not None:
+        truth = render_frame(images, source_l2i, fr.gt_boxes, track_ids=np.arange(len(fr.gt_boxes)), names=rig.names)
+        write_png(
+            out / "frame_000_gt.png",
+            truth,
+            f"{fr.token}  GROUND TRUTH of the synthetic renderer, colour = object index",
+            warn=False,
+        )
+    return path
+
+
+def write_files(
+    args, out: Path, rig: Rig, frames: list[InputFrame], run: DemoRun, origin: ModelOrigin, model_dir: Path
+) -> str:
+    """Phase 6: the submissions, the rig, the video, the saved inputs' frames.json and summary.json;
+    prints what was written -> the timing table."""
+    write_tracking_json(out / "results_nusc_tracking.json", run.samples)
+    write_detection_json(out / "results_nusc_detection.json", run.samples)
     rig.to_json(out / "rig.json")
+    last = len(frames) - 1
     written = [
         "results_nusc_tracking.json",
         "results_nusc_detection.json",
         "rig.json",
-        f"frame_000.png .. frame_{len(frames) - 1:03d}.png",
+        f"frame_000.png .. frame_{last:03d}.png",
+        f"frame_000/ .. frame_{last:03d}/ (each camera and bev.png)",
     ]
     if frames[0].gt_boxes is not None:
         written.append("frame_000_gt.png (ground truth of frame 0)")
     if args.video:
         gaps = np.diff([fr.timestamp for fr in frames])
-        write_video(pngs, out / "demo.mp4", fps=float(np.clip(1.0 / np.median(gaps), 0.5, 30.0)) if len(gaps) else 2.0)
+        fps = float(np.clip(1.0 / np.median(gaps), 0.5, 30.0)) if len(gaps) else 2.0
+        write_video(run.pngs, out / "demo.mp4", fps=fps)
         written.append("demo.mp4")
-    if save_inputs:
-        write_frames_json(out / "inputs", frames, saved)
+    if run.saved:
+        write_frames_json(out / "inputs", frames, run.saved)
         written.append("inputs/frames.json (+ JPEGs; replay with --rig OUT/rig.json --images OUT/inputs)")
-    table, stats = timing_table(per_frame)
+    table, stats = timing_table(run.per_frame)
     summary = {
         "model_dir": str(model_dir),
-        "untrained": untrained,
-        "trained": trained,
-        "default_model": shipped is not None,
-        "scene": val_scene[2] if val_scene is not None else None,
+        "untrained": origin.untrained,
+        "trained": origin.trained,
+        "default_model": origin.shipped is not None,
+        "scene": origin.val_scene[2] if origin.val_scene is not None else None,
         "tracking": args.tracking,
         "frames": [fr.token for fr in frames],
         "input_size": list(rig.input_size),
         "threads": args.threads,
         "timing": stats,
-        "track_continuity": track_continuity(drawn_ids),
-        "per_frame_ms": [{k: 1000 * v for k, v in f.items()} for f in per_frame],
+        "track_continuity": track_continuity(run.drawn_ids),
+        "per_frame_ms": [{k: 1000 * v for k, v in f.items()} for f in run.per_frame],
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     written.append("summary.json")
     say(f"[write] {out}: " + ", ".join(written))
+    return table
 
+
+def _out_dir(args) -> Path:
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DemoError(f"--out: cannot create {args.out!r} ({exc.strerror or exc})") from None
+    return out
+
+
+def _run(args, viewers) -> int:
+    t_start = time.perf_counter()
+    origin = model_origin(args)
+    rig = demo_rig(args, origin)
+    frames = demo_frames(args, rig, origin)
+    out = _out_dir(args)
+    engine, session, model_dir = demo_session(args, rig, origin)
+    run = run_frames(args, session, rig, frames, origin, out, viewers)
+    table = write_files(args, out, rig, frames, run, origin, model_dir)
     say(
         f"\ntiming over {_count(len(frames), 'frame')} ({'/'.join(sorted(set(engine.backends.values())))} CPU, "
         f"threads {args.threads or 'default'}, "
@@ -572,7 +685,7 @@ def _run(args, viewers) -> int:
     say(table)
     say("For the full side-by-side benchmark (backends, deformable modes, threads) run: sparse4d-fps")
     say(f"[done] in {time.perf_counter() - t_start:.1f} s")
-    say(untrained_notice(untrained, weights_seed, checkpoint, trained))
+    say(origin.notice)
     return 0
 
 
