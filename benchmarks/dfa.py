@@ -71,6 +71,7 @@ from benchmarks import (
     times,
 )
 from runtime.apps import parse_size
+from runtime.apps.cli import run_cli
 
 CONTENDERS = ("ort-kernel", "ort-kernel-avx2", "ort-kernel-baseline", "torch-official", "torch-op", "ort-gridsample")
 # The kernel forced to one of its instruction-set variants (SPARSE4D_KERNEL_ISA while the
@@ -611,21 +612,21 @@ def report(res: dict) -> str:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        res = run(
-            iters=args.iters,
-            warmup=args.warmup,
-            anchors=args.anchors,
-            contenders=args.contenders,
-            threads=args.threads,
-            image_size=args.image_size,
-            seed=args.seed,
-            spinning=args.ort_spinning,
-            progress=lambda m: print(m, flush=True),
-        )
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"dfa: error: {exc}", file=sys.stderr)
-        return 2
+    return run_cli("dfa", lambda: _main(args), (ValueError, FileNotFoundError))
+
+
+def _main(args) -> int:
+    res = run(
+        iters=args.iters,
+        warmup=args.warmup,
+        anchors=args.anchors,
+        contenders=args.contenders,
+        threads=args.threads,
+        image_size=args.image_size,
+        seed=args.seed,
+        spinning=args.ort_spinning,
+        progress=lambda m: print(m, flush=True),
+    )
     print()
     print(report(res), flush=True)
     if args.json:

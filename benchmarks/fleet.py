@@ -51,6 +51,7 @@ def main(argv=None) -> int:
     import ray
 
     from runtime.apps import fleet
+    from runtime.apps.cli import error_exit
 
     cpus = args.cpus or os.cpu_count()
     ray.init(num_cpus=cpus, include_dashboard=False, configure_logging=False)
@@ -70,8 +71,7 @@ def main(argv=None) -> int:
                         log=lambda _line: None,
                     )
                     if rc != 0:
-                        print(f"benchmarks.fleet: error: the {workers}x{threads} run exited {rc}", file=sys.stderr)
-                        return rc
+                        return error_exit("benchmarks.fleet", f"the {workers}x{threads} run exited {rc}", rc)
                     s = json.loads((out / fleet.SUMMARY_FILE).read_text())
                     row = {
                         "round": r,

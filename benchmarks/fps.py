@@ -91,6 +91,7 @@ from benchmarks import (
     times,
 )
 from runtime.apps import add_version_argument, missing_extra, model_folder, parse_size
+from runtime.apps.cli import run_cli
 from runtime.backends import MODES, recorded_mode
 from runtime.engine import read_manifest
 
@@ -817,46 +818,45 @@ def _nice_step(raw: float) -> float:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    return run_cli(
+        "sparse4d-fps",
+        lambda: _main(args),
+        (ValueError, FileNotFoundError, RuntimeError),
+        extra=("export", "this benchmark"),  # --dfa's torch contenders
+    )
+
+
+def _main(args) -> int:
     progress = lambda m: print(m, flush=True)  # noqa: E731
-    try:
-        res = run(
-            frames=args.frames,
-            warmup=args.warmup,
-            reset_every=args.reset_every,
-            image_size=args.image_size,
-            contenders=args.contenders,
-            threads=args.threads,
+    res = run(
+        frames=args.frames,
+        warmup=args.warmup,
+        reset_every=args.reset_every,
+        image_size=args.image_size,
+        contenders=args.contenders,
+        threads=args.threads,
+        seed=args.seed,
+        cache_dir=args.cache_dir,
+        model=args.model,
+        progress=progress,
+    )
+    if args.roofline:
+        res["roofline"] = roofline_shares(res, progress)
+    if args.dfa:
+        from benchmarks import dfa
+
+        progress("")
+        res["dfa"] = dfa.run(
+            iters=args.dfa_iters,
+            warmup=args.dfa_warmup,
+            anchors=args.dfa_anchors,
+            contenders=args.dfa_contenders,
+            threads=res["config"]["threads"],
+            image_size=args.image_size or (256, 704),
             seed=args.seed,
-            cache_dir=args.cache_dir,
-            model=args.model,
+            spinning=args.dfa_ort_spinning,
             progress=progress,
         )
-        if args.roofline:
-            res["roofline"] = roofline_shares(res, progress)
-        if args.dfa:
-            from benchmarks import dfa
-
-            progress("")
-            res["dfa"] = dfa.run(
-                iters=args.dfa_iters,
-                warmup=args.dfa_warmup,
-                anchors=args.dfa_anchors,
-                contenders=args.dfa_contenders,
-                threads=res["config"]["threads"],
-                image_size=args.image_size or (256, 704),
-                seed=args.seed,
-                spinning=args.dfa_ort_spinning,
-                progress=progress,
-            )
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        print(f"sparse4d-fps: error: {exc}", file=sys.stderr)
-        return 2
-    except ModuleNotFoundError as exc:  # --dfa's torch contenders
-        line = missing_extra(exc, "export", "this benchmark")
-        if line is None:
-            raise
-        print(f"sparse4d-fps: error: {line}", file=sys.stderr)
-        return 2
     print()
     print(report(res), flush=True)
     if "dfa" in res:

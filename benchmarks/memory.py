@@ -25,6 +25,7 @@ if __package__ in (None, ""):  # `python benchmarks/memory.py` from a checkout: 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks import environment, max_rss_mb, table
+from runtime.apps.cli import run_cli
 
 
 def measure(model_dir: str, arena: bool, threads: int, frames: int, mode: str = "ort-fp32") -> dict:
@@ -112,28 +113,27 @@ def main(argv=None) -> int:
     p.add_argument("--json", metavar="OUT", help="write the results as JSON")
     p.add_argument("--child", nargs=2, metavar=("DIR", "ARENA"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    try:
-        if args.threads < 1 or args.frames < 1:
-            raise ValueError(f"--threads and --frames: expected >= 1, got {args.threads} and {args.frames}")
-        from runtime.backends import MODES
+    return run_cli("benchmarks.memory", lambda: _main(args), (Exception,))
 
-        modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-        bad = [m for m in modes if m not in MODES]
-        if bad or not modes:
-            raise ValueError(f"--modes: expected names from {list(MODES)}, got {args.modes!r}")
-        if args.child:
-            print(json.dumps(measure(args.child[0], args.child[1] == "1", args.threads, args.frames, modes[0])))
-            return 0
-        if not args.model:
-            raise ValueError("--model: give at least one exported model folder")
-        for m in args.model:
-            if not (Path(m) / "manifest.json").is_file():
-                raise FileNotFoundError(f"--model: no manifest.json in {m}")
-        res = run(args.model, args.threads, args.frames, progress=lambda m: print(m, flush=True), modes=modes)
-    except Exception as exc:  # noqa: BLE001 - one line for the user, non-zero exit
-        message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
-        print(f"benchmarks.memory: error: {message}", file=sys.stderr)
-        return 2
+
+def _main(args) -> int:
+    if args.threads < 1 or args.frames < 1:
+        raise ValueError(f"--threads and --frames: expected >= 1, got {args.threads} and {args.frames}")
+    from runtime.backends import MODES
+
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise ValueError(f"--modes: expected names from {list(MODES)}, got {args.modes!r}")
+    if args.child:
+        print(json.dumps(measure(args.child[0], args.child[1] == "1", args.threads, args.frames, modes[0])))
+        return 0
+    if not args.model:
+        raise ValueError("--model: give at least one exported model folder")
+    for m in args.model:
+        if not (Path(m) / "manifest.json").is_file():
+            raise FileNotFoundError(f"--model: no manifest.json in {m}")
+    res = run(args.model, args.threads, args.frames, progress=lambda m: print(m, flush=True), modes=modes)
     print(report(res))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))

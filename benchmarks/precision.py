@@ -55,6 +55,8 @@ if __package__ in (None, ""):  # `python benchmarks/precision.py` from a checkou
 import numpy as np
 
 from benchmarks import cpu_line, environment
+from runtime.apps import UsageError
+from runtime.apps.cli import run_cli
 from runtime.backends import CANDIDATES, MODES, recorded_mode
 
 REFERENCE = "ort-fp32"
@@ -390,18 +392,16 @@ def main(argv=None) -> int:
         help="write each mode's measured losses and speedup into --metrics-model's manifest (for backend auto)",
     )
     args = p.parse_args(argv)
+    return run_cli("benchmarks/precision.py", lambda: _main(args), (UsageError,))
+
+
+def _main(args) -> int:
     if args.metrics_model and not args.data:
-        print("benchmarks/precision.py: error: --metrics-model needs --data DATA_DIR", file=sys.stderr)
-        return 2
+        raise UsageError("--metrics-model needs --data DATA_DIR")
     names = [n.strip() for n in args.modes.split(",") if n.strip()]
     bad = [n for n in names if n not in MODES]
     if bad or REFERENCE not in names:
-        print(
-            f"benchmarks/precision.py: error: --modes: expected names from {list(MODES)} including {REFERENCE}, "
-            f"got {args.modes!r}",
-            file=sys.stderr,
-        )
-        return 2
+        raise UsageError(f"--modes: expected names from {list(MODES)} including {REFERENCE}, got {args.modes!r}")
     from runtime.backends import openvino_available
 
     if not openvino_available():

@@ -33,6 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks import rss_mb
+from runtime.apps import UsageError
+from runtime.apps.cli import run_cli
 
 RSS_EVERY = 50
 WARMUP_FRAMES = 100
@@ -181,24 +183,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    return run_cli("soak", lambda: _main(args), (FileNotFoundError, ValueError))  # runtime.InputError is a ValueError
+
+
+def _main(args) -> int:
     if args.frames < 1 or args.snapshot_every < 0 or args.drop_camera_every < 0:
-        print("soak: error: --frames must be >= 1 and --snapshot-every/--drop-camera-every >= 0", file=sys.stderr)
-        return 2
-    try:
-        res = soak(
-            args.model,
-            args.frames,
-            args.threads,
-            args.snapshot_every,
-            args.drop_camera_every,
-            args.seed,
-            args.tracking,
-            args.tracking_threshold,
-            progress=lambda m: print(m, flush=True),
-        )
-    except (FileNotFoundError, ValueError) as exc:  # runtime.InputError is a ValueError
-        print(f"soak: error: {str(exc).splitlines()[0]}", file=sys.stderr)
-        return 2
+        raise UsageError("--frames must be >= 1 and --snapshot-every/--drop-camera-every >= 0")
+    res = soak(
+        args.model,
+        args.frames,
+        args.threads,
+        args.snapshot_every,
+        args.drop_camera_every,
+        args.seed,
+        args.tracking,
+        args.tracking_threshold,
+        progress=lambda m: print(m, flush=True),
+    )
     r = res["rss_mib"]
     print(
         f"[soak] {res['frames']} frames in {res['seconds']:.0f} s; RSS {r['first']:.1f} MiB at frame 0, "

@@ -7,14 +7,17 @@ import os
 import sys
 import time
 
-from runtime.apps import add_version_argument, missing_extra, parse_size
+from runtime.apps import add_version_argument, parse_size
+from runtime.apps.cli import error_exit, run_cli
 
 from .config import ATTENTION_IMPLS, DEFORMABLE_IMPLS
+
+PROG = "sparse4d-export"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="sparse4d-export",
+        prog=PROG,
         description="Export a Sparse4Dv3 checkpoint to ONNX graphs for runtime.Engine, then verify "
         "each graph against torch eager.",
     )
@@ -115,92 +118,87 @@ def select_config(args, recorded: dict | None):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        import torch
+    return run_cli(PROG, lambda: _main(args), (Exception,), extra=("export", "exporting"), interrupted="interrupted")
 
-        from .checkpoint import load_checkpoint, read_checkpoint_config, read_state_dict
-        from .model import build_model
-        from .onnx_export import VERIFY_TOLERANCE, export_model, record_verification, sha256_of, verify_export
-        from .weights import deterministic_state_dict
 
-        if args.opset < 18:
-            raise ValueError(f"--opset: expected >= 18 (GridSample and the exporter need it), got {args.opset}")
-        tolerance = VERIFY_TOLERANCE if args.tolerance is None else args.tolerance
-        if not tolerance > 0:
-            raise ValueError(f"--tolerance: expected > 0, got {args.tolerance}")
-        if args.calibration_frames < 1:
-            raise ValueError(f"--calibration-frames: expected >= 1, got {args.calibration_frames}")
-        if args.calibration is not None and not os.path.isdir(args.calibration):
-            raise FileNotFoundError(f"--calibration: no such dataset folder {args.calibration!r}")
-        cfg = select_config(args, read_checkpoint_config(args.checkpoint) if args.checkpoint else None)
-        print(
-            f"[config] {cfg.name} {cfg.image_size[0]}x{cfg.image_size[1]}, {cfg.num_cams} cameras, "
-            f"{cfg.num_anchor} anchors",
-            flush=True,
-        )
-        model = build_model(cfg)
-        t0 = time.perf_counter()
-        if args.checkpoint:
-            print(f"[load] {args.checkpoint}", flush=True)
-            if not os.path.isfile(args.checkpoint):
-                raise FileNotFoundError(f"--checkpoint: no such file {args.checkpoint!r}")
-            report = load_checkpoint(model, read_state_dict(args.checkpoint), strict=not args.non_strict)
-            for problem in report.problems():
-                print(f"[load] warning: {problem}", flush=True)
-            origin = {
-                "path": os.path.abspath(args.checkpoint),
-                "sha256": sha256_of(args.checkpoint),
-                "ignored_keys": report.ignored,
-            }
-        else:
-            load_checkpoint(model, deterministic_state_dict(model, args.seed))
-            origin = {"random_init": True, "seed": args.seed}
-            print(f"[load] deterministic untrained weights, seed {args.seed}", flush=True)
-        torch.set_num_threads(max(1, os.cpu_count() or 1))
-        export_model(
-            model,
-            args.out,
-            deformable=args.deformable,
-            opset=args.opset,
-            checkpoint=origin,
-            attention=args.attention,
-            encoder_cameras=args.encoder_cameras,
-            progress=lambda m: print(m, flush=True),
-        )
-        if not args.no_verify:
-            diffs = verify_export(model, args.out, progress=lambda m: print(m, flush=True))
-            verification = record_verification(args.out, diffs, tolerance)
-            failures = verification.failures
-            if failures:
-                print(
-                    f"sparse4d-export: error: verify failed (onnxruntime vs torch eager): {failures[0]}"
-                    f"{f' (and {len(failures) - 1} more output(s))' if len(failures) > 1 else ''}. The export in "
-                    f"{args.out} is kept for inspection; its manifest records verify.passed = false",
-                    file=sys.stderr,
-                )
-                return 1
-            print(verification.verdict(), flush=True)
-        if args.precision != "fp32":
-            from .precision import apply_precision
+def _main(args) -> int:
+    import torch
 
-            apply_precision(
-                args.out,
-                args.precision,
-                args.calibration,
-                args.calibration_frames,
-                progress=lambda m: print(m, flush=True),
-                calibration_split=args.calibration_split,
+    from .checkpoint import load_checkpoint, read_checkpoint_config, read_state_dict
+    from .model import build_model
+    from .onnx_export import VERIFY_TOLERANCE, export_model, record_verification, sha256_of, verify_export
+    from .weights import deterministic_state_dict
+
+    if args.opset < 18:
+        raise ValueError(f"--opset: expected >= 18 (GridSample and the exporter need it), got {args.opset}")
+    tolerance = VERIFY_TOLERANCE if args.tolerance is None else args.tolerance
+    if not tolerance > 0:
+        raise ValueError(f"--tolerance: expected > 0, got {args.tolerance}")
+    if args.calibration_frames < 1:
+        raise ValueError(f"--calibration-frames: expected >= 1, got {args.calibration_frames}")
+    if args.calibration is not None and not os.path.isdir(args.calibration):
+        raise FileNotFoundError(f"--calibration: no such dataset folder {args.calibration!r}")
+    cfg = select_config(args, read_checkpoint_config(args.checkpoint) if args.checkpoint else None)
+    print(
+        f"[config] {cfg.name} {cfg.image_size[0]}x{cfg.image_size[1]}, {cfg.num_cams} cameras, "
+        f"{cfg.num_anchor} anchors",
+        flush=True,
+    )
+    model = build_model(cfg)
+    t0 = time.perf_counter()
+    if args.checkpoint:
+        print(f"[load] {args.checkpoint}", flush=True)
+        if not os.path.isfile(args.checkpoint):
+            raise FileNotFoundError(f"--checkpoint: no such file {args.checkpoint!r}")
+        report = load_checkpoint(model, read_state_dict(args.checkpoint), strict=not args.non_strict)
+        for problem in report.problems():
+            print(f"[load] warning: {problem}", flush=True)
+        origin = {
+            "path": os.path.abspath(args.checkpoint),
+            "sha256": sha256_of(args.checkpoint),
+            "ignored_keys": report.ignored,
+        }
+    else:
+        load_checkpoint(model, deterministic_state_dict(model, args.seed))
+        origin = {"random_init": True, "seed": args.seed}
+        print(f"[load] deterministic untrained weights, seed {args.seed}", flush=True)
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    export_model(
+        model,
+        args.out,
+        deformable=args.deformable,
+        opset=args.opset,
+        checkpoint=origin,
+        attention=args.attention,
+        encoder_cameras=args.encoder_cameras,
+        progress=lambda m: print(m, flush=True),
+    )
+    if not args.no_verify:
+        diffs = verify_export(model, args.out, progress=lambda m: print(m, flush=True))
+        verification = record_verification(args.out, diffs, tolerance)
+        failures = verification.failures
+        if failures:
+            return error_exit(
+                PROG,
+                f"verify failed (onnxruntime vs torch eager): {failures[0]}"
+                f"{f' (and {len(failures) - 1} more output(s))' if len(failures) > 1 else ''}. The export in "
+                f"{args.out} is kept for inspection; its manifest records verify.passed = false",
+                1,
             )
-        print(f"[done] {args.out} in {time.perf_counter() - t0:.0f} s", flush=True)
-        return 0
-    except KeyboardInterrupt:
-        print("sparse4d-export: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # noqa: BLE001 - one line for the user, non-zero exit
-        line = missing_extra(exc, "export", "exporting") if isinstance(exc, ModuleNotFoundError) else None
-        message = line or (str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__)
-        print(f"sparse4d-export: error: {message}", file=sys.stderr)
-        return 2
+        print(verification.verdict(), flush=True)
+    if args.precision != "fp32":
+        from .precision import apply_precision
+
+        apply_precision(
+            args.out,
+            args.precision,
+            args.calibration,
+            args.calibration_frames,
+            progress=lambda m: print(m, flush=True),
+            calibration_split=args.calibration_split,
+        )
+    print(f"[done] {args.out} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return 0
 
 
 if __name__ == "__main__":

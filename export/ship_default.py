@@ -31,6 +31,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from runtime.apps.cli import run_cli
 from runtime.default_model import DEFAULT_MODEL_DIR, MAX_SHIPPED_BYTES
 from runtime.engine import read_manifest
 
@@ -265,7 +266,7 @@ def ship(checkpoint: str, run_dir: str, metrics: str | None, out: str, max_bytes
         shutil.rmtree(scratch, ignore_errors=True)
 
 
-def main(argv=None) -> int:
+def _main(argv) -> int:
     try:
         args = build_parser().parse_args(argv)
         if not args.max_mb > 0:
@@ -274,9 +275,10 @@ def main(argv=None) -> int:
         return 0
     except SystemExit as exc:  # --help
         return exc.code if isinstance(exc.code, int) else 0
-    except ShipError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+
+
+def main(argv=None) -> int:
+    return run_cli(PROG, lambda: _main(argv), (ShipError,))
 
 
 if __name__ == "__main__":

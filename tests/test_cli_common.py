@@ -243,3 +243,49 @@ def test_engine_takes_a_mode_in_place_of_its_three_keywords():
     by_keywords = runtime.Engine(model, threads=1, precision="fp32")
     assert by_mode.plan == by_keywords.plan
     assert by_mode.precision["encoder"] == "fp32" and set(by_mode.backends.values()) == {"onnxruntime"}
+
+
+def test_the_entry_wrapper_turns_configuration_errors_into_one_line_and_exit_2(capsys):
+    from runtime.apps import UsageError
+    from runtime.apps.cli import error_exit, run_cli
+    from runtime.errors import InputError
+
+    def fails(exc):
+        def body():
+            raise exc
+
+        return body
+
+    assert run_cli("tool", lambda: 0) == 0 and run_cli("tool", lambda: 1) == 1
+    assert capsys.readouterr().err == ""
+    assert run_cli("tool", fails(UsageError("--x: expected 1, got 2\nsecond line"))) == 2
+    assert capsys.readouterr().err == "tool: error: --x: expected 1, got 2\n"
+    assert run_cli("tool", fails(InputError("cameras[0].fx", "expected > 0, got -1", "rig.json"))) == 2
+    assert capsys.readouterr().err == "tool: error: rig.json: cameras[0].fx: expected > 0, got -1\n"
+    with pytest.raises(KeyError):  # not a configuration error: a bug, with its traceback
+        run_cli("tool", fails(KeyError("k")))
+    assert run_cli("tool", fails(KeyError("k")), (KeyError,), message=lambda e: f"{type(e).__name__}!") == 2
+    assert capsys.readouterr().err == "tool: error: KeyError!\n"
+    torch_missing = ModuleNotFoundError("No module named 'torch'", name="torch")
+    assert run_cli("tool", fails(torch_missing), extra=("export", "exporting")) == 2
+    assert capsys.readouterr().err == f"tool: error: exporting {EXPORT_LINE}\n"
+    with pytest.raises(ModuleNotFoundError):  # a module the extra does not bring
+        run_cli("tool", fails(ModuleNotFoundError(name="runtime.nothing")), extra=("export", "exporting"))
+    with pytest.raises(KeyboardInterrupt):
+        run_cli("tool", fails(KeyboardInterrupt()))
+    assert run_cli("tool", fails(KeyboardInterrupt()), interrupted="interrupted") == 130
+    assert capsys.readouterr().err == "tool: interrupted\n"
+    assert error_exit("tool", "verify failed", 1) == 1
+    assert capsys.readouterr().err == "tool: error: verify failed\n"
+
+
+def test_no_tool_prints_its_own_error_line():
+    """runtime.apps.cli is the one home of the "PROG: error: ..." line (run_cli, error_exit)."""
+    pattern = re.compile(r"""(print\(|SystemExit\()\s*f?["'][^"']*: error: """)
+    offenders = [
+        str(path.relative_to(REPO))
+        for folder in ("runtime", "export", "benchmarks")
+        for path in sorted((REPO / folder).rglob("*.py"))
+        if path != REPO / "runtime" / "apps" / "cli.py" and pattern.search(path.read_text())
+    ]
+    assert offenders == ["benchmarks/viewers.py"]  # its SystemExit (exit code 1) is left as it was

@@ -24,10 +24,12 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from runtime.apps import add_version_argument, missing_extra
+from runtime.apps import add_version_argument
+from runtime.apps.cli import error_exit, run_cli
 from runtime.atomic import atomic_path, write_text_atomic
 
 FAMILIES = ("cls", "box", "cns", "yns", "cls_dn", "box_dn", "depth")
+PROG = "sparse4d-train"
 COLUMNS = ("iteration", "total", *FAMILIES, "lr", "grad_norm", "num_gt", "temporal", "data_s", "step_s")
 
 
@@ -35,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     from ..config import PRESETS
 
     p = argparse.ArgumentParser(
-        prog="sparse4d-train",
+        prog=PROG,
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -188,11 +190,6 @@ def _overfit_split(args, out: Path) -> str:
     return str(path)
 
 
-def _fail(message: str) -> int:
-    print(f"sparse4d-train: error: {message}", file=sys.stderr)
-    return 2
-
-
 def _check_run_dir(out: Path, resume: bool) -> None:
     from .trainer import TrainError
 
@@ -323,210 +320,202 @@ def _spawn(argv: list[str], workers: int) -> int:
     except mp.ProcessExitedException as exc:
         return int(exc.exit_code) if exc.exit_code and exc.exit_code > 0 else 1
     except mp.ProcessRaisedException as exc:
-        print(f"sparse4d-train: error: a worker failed: {str(exc).strip().splitlines()[-1]}", file=sys.stderr)
-        return 1
+        return error_exit(PROG, f"a worker failed: {str(exc).strip().splitlines()[-1]}", 1)
     return 0
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     argv = list(argv) if argv is not None else sys.argv[1:]
-    try:
-        from .distributed import init as init_world
-        from .distributed import world_from_env
+    return run_cli(
+        PROG,
+        lambda: _main(args, argv),
+        (ValueError, OSError),
+        extra=("train", "training"),
+        interrupted="interrupted (resume with --resume)",
+    )
 
-        world = world_from_env()
-        if args.workers is not None:
-            if args.workers < 1:
-                raise ValueError(f"--workers: expected >= 1, got {args.workers}")
-            if world.size > 1 and args.workers != world.size:
-                raise ValueError(f"--workers: {args.workers} differs from WORLD_SIZE {world.size} (torchrun?)")
-            if world.size == 1 and args.workers > 1:
-                if not args.resume:  # a resumed run's slots are checked by the workers
-                    from .trainer import TRAIN_PRESETS
 
-                    slots = args.slots or TRAIN_PRESETS[args.config].num_slots
-                    if slots % args.workers:
-                        raise ValueError(f"--workers: {args.workers} does not divide the {slots} slots (--slots)")
-                return _spawn([str(a) for a in argv], args.workers)
-        init_world(world)
-    except ValueError as exc:
-        return _fail(str(exc))
-    except ModuleNotFoundError as exc:  # no torch: the distributed module imports it
-        line = missing_extra(exc, "train", "training")
-        if line is None:
-            raise
-        return _fail(line)
-    try:
-        import torch
+def _main(args, argv: list[str]) -> int:
+    from .distributed import init as init_world
+    from .distributed import world_from_env
 
-        from ..config import preset
-        from .data import TrainDataset
-        from .trainer import TRAIN_PRESETS, Trainer, TrainError, check_same_config, read_checkpoint
+    world = world_from_env()
+    if args.workers is not None:
+        if args.workers < 1:
+            raise ValueError(f"--workers: expected >= 1, got {args.workers}")
+        if world.size > 1 and args.workers != world.size:
+            raise ValueError(f"--workers: {args.workers} differs from WORLD_SIZE {world.size} (torchrun?)")
+        if world.size == 1 and args.workers > 1:
+            if not args.resume:  # a resumed run's slots are checked by the workers
+                from .trainer import TRAIN_PRESETS
 
-        for name in ("iters", "slots", "checkpoint_every", "threads", "stop_after"):
-            v = getattr(args, name)
-            if v is not None and v < 1:
-                raise TrainError(f"--{name.replace('_', '-')}: expected >= 1, got {v}")
-        out = Path(args.out)
-        if args.bf16 not in (None, "off"):
-            from runtime.cpuinfo import cpu_flags
+                slots = args.slots or TRAIN_PRESETS[args.config].num_slots
+                if slots % args.workers:
+                    raise ValueError(f"--workers: {args.workers} does not divide the {slots} slots (--slots)")
+            return _spawn([str(a) for a in argv], args.workers)
+    init_world(world)
 
-            if not {"avx512_bf16", "amx_bf16"} & cpu_flags():
-                raise TrainError(
-                    f"--bf16 {args.bf16}: this CPU has neither AVX-512 BF16 nor AMX (bf16 would be emulated, "
-                    "and slower than fp32); leave --bf16 out"
-                )
-        _check_run_dir(out, args.resume)
-        torch.set_num_threads(args.threads)
-        say = print if world.is_main else (lambda *a, **k: None)
-        if not world.is_main:
-            args.quiet = True
-        cfg = preset(args.config)
-        ckpt = read_checkpoint(out / "latest.pth") if args.resume else None
-        if ckpt is not None:
-            check_same_config(ckpt, cfg)
-            from .trainer import TrainConfig
+    import torch
 
-            tc = TrainConfig.from_dict(ckpt["train_config"])
-            seed = int(ckpt["seed"])
-            if args.iters is not None and args.iters != tc.iters:
-                tc = replace(tc, iters=args.iters)  # extend/shorten: the cosine follows the new length
-        else:
-            tc = TRAIN_PRESETS[args.config]
-            overrides = {
-                k: v
-                for k, v in (
-                    ("iters", args.iters),
-                    ("num_slots", args.slots),
-                    ("checkpoint_every", args.checkpoint_every),
-                )
-                if v is not None
-            }
-            if args.no_dn:
-                overrides["num_dn_groups"] = 0
-            if args.no_quality:
-                overrides["quality_losses"] = False
-            if args.track_assignment:
-                overrides["track_assignment"] = True
-            if args.bf16 is not None:
-                overrides["bf16"] = args.bf16
-            if args.track_threshold is not None:
-                if not 0.0 <= args.track_threshold <= 1.0:
-                    return _fail(f"--track-threshold: expected a confidence in [0, 1], got {args.track_threshold}")
-                overrides["track_threshold"] = args.track_threshold
-            tc = replace(tc, **overrides)
-            seed = args.seed
-        split = None if args.split == "all" else args.split
-        if args.overfit is None and args.resume and (out / OVERFIT_SPLIT).is_file():
-            args.overfit = ""  # a resumed over-fit run stays one
-        if args.overfit is not None:
-            if ckpt is None:
-                from .trainer import overfit_config
+    from ..config import preset
+    from .data import TrainDataset
+    from .trainer import TRAIN_PRESETS, Trainer, TrainError, check_same_config, read_checkpoint
 
-                tc = overfit_config(tc)
-            split = _overfit_split(args, out) if world.is_main else str(out / OVERFIT_SPLIT)
-            if world.size > 1:
-                torch.distributed.barrier()  # rank 0 has written the split file
-        t_load = time.perf_counter()
-        data = TrainDataset(
-            args.data,
-            split=split,
-            input_size=cfg.image_size,
-            version=args.table_version,
-            depth_strides=cfg.strides[: min(tc.depth_levels, cfg.num_levels)],
-            gt_range=tc.gt_range,
-        )
-        say(
-            f"[data] {args.data} split {args.split}: {len(data.scene_lengths)} scenes, {len(data)} keyframes "
-            f"({time.perf_counter() - t_load:.1f} s)",
-            flush=True,
-        )
-        trainer = Trainer(
-            cfg,
-            tc,
-            data,
-            seed=seed,
-            anchors=None if ckpt is None else ckpt["state_dict"]["head.instance_bank.anchor"].numpy(),
-            world=world,
-        )
-        if world.size > 1:
-            say(f"[world] {world.size} ranks, {len(trainer.slots)} of the {tc.num_slots} slots each", flush=True)
-        say(
-            f"[model] {cfg.name}: {sum(p.numel() for p in trainer.model.parameters()) / 1e6:.2f} M parameters, "
-            f"{tc.num_slots} slots, {tc.iters} iterations, dn {tc.num_dn_groups} groups, "
-            f"fix_scale policy {tc.fix_scale_policy!r}",
-            flush=True,
-        )
-        if ckpt is not None:
-            trainer.load(ckpt)
-            say(f"[resume] {out / 'latest.pth'} at iteration {trainer.iteration}", flush=True)
-        elif args.init:
-            init = read_checkpoint(args.init)
-            check_same_config(init, cfg)
-            sd = init["state_dict"]
-            trainer.model.load_state_dict({k: v for k, v in sd.items() if not k.startswith("depth_branch.")})
-            trainer.depth.load_state_dict({k[13:]: v for k, v in sd.items() if k.startswith("depth_branch.")})
-            say(f"[init] weights from {args.init}", flush=True)
-        run_json = out / "run.json"
-        info = (
-            json.loads(run_json.read_text())
-            if (args.resume and run_json.is_file())
-            else {
-                "command": " ".join(["sparse4d-train", *map(str, argv)]),
-                "data": os.path.abspath(args.data),
-                "split": args.split,
-                "seed": seed,
-                "config": cfg.to_dict(),
-                "train_config": tc.to_dict(),
-                "cpu": _cpu_name(),
-                "threads": args.threads,
-                "sessions": [],
-            }
-        )
-        info["train_config"] = tc.to_dict()
-        session = {
-            "start_iteration": trainer.iteration,
-            "world_size": world.size,
-            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    for name in ("iters", "slots", "checkpoint_every", "threads", "stop_after"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise TrainError(f"--{name.replace('_', '-')}: expected >= 1, got {v}")
+    out = Path(args.out)
+    if args.bf16 not in (None, "off"):
+        from runtime.cpuinfo import cpu_flags
+
+        if not {"avx512_bf16", "amx_bf16"} & cpu_flags():
+            raise TrainError(
+                f"--bf16 {args.bf16}: this CPU has neither AVX-512 BF16 nor AMX (bf16 would be emulated, "
+                "and slower than fp32); leave --bf16 out"
+            )
+    _check_run_dir(out, args.resume)
+    torch.set_num_threads(args.threads)
+    say = print if world.is_main else (lambda *a, **k: None)
+    if not world.is_main:
+        args.quiet = True
+    cfg = preset(args.config)
+    ckpt = read_checkpoint(out / "latest.pth") if args.resume else None
+    if ckpt is not None:
+        check_same_config(ckpt, cfg)
+        from .trainer import TrainConfig
+
+        tc = TrainConfig.from_dict(ckpt["train_config"])
+        seed = int(ckpt["seed"])
+        if args.iters is not None and args.iters != tc.iters:
+            tc = replace(tc, iters=args.iters)  # extend/shorten: the cosine follows the new length
+    else:
+        tc = TRAIN_PRESETS[args.config]
+        overrides = {
+            k: v
+            for k, v in (
+                ("iters", args.iters),
+                ("num_slots", args.slots),
+                ("checkpoint_every", args.checkpoint_every),
+            )
+            if v is not None
         }
-        info["sessions"].append(session)
-        rows = _read_log(out / "log.csv", trainer.iteration)
-        (out / "checkpoints").mkdir(exist_ok=True)
-        if args.overfit is not None:
-            say(
-                f"[overfit] scene {data.ds.scenes[0].name}: constant LR "
-                f"{tc.lr:g} after a {tc.warmup_iters}-iteration warm-up, no augmentation, no GridMask",
-                flush=True,
-            )
-        code = _loop(trainer, tc, out, rows, info, session, args.quiet, args.stop_after)
-        if code == 0 and args.overfit is not None and world.is_main:
-            verdict = overfit_verdict(rows)
-            info["overfit"] = verdict
-            write_text_atomic(out / "run.json", json.dumps(info, indent=1))
-            for line in overfit_lines(verdict):
-                say(line, flush=True)
-            say(
-                f"[overfit] check its detections: sparse4d-export --checkpoint {out / 'latest.pth'} --out MODEL && "
-                f"sparse4d-run --data {args.data} --split {out / OVERFIT_SPLIT} --model MODEL --out RES && "
-                f"sparse4d-eval --data {args.data} --split {out / OVERFIT_SPLIT} --results RES/results_nusc.json "
-                "--out METRICS",
-                flush=True,
-            )
+        if args.no_dn:
+            overrides["num_dn_groups"] = 0
+        if args.no_quality:
+            overrides["quality_losses"] = False
+        if args.track_assignment:
+            overrides["track_assignment"] = True
+        if args.bf16 is not None:
+            overrides["bf16"] = args.bf16
+        if args.track_threshold is not None:
+            if not 0.0 <= args.track_threshold <= 1.0:
+                return error_exit(
+                    PROG, f"--track-threshold: expected a confidence in [0, 1], got {args.track_threshold}"
+                )
+            overrides["track_threshold"] = args.track_threshold
+        tc = replace(tc, **overrides)
+        seed = args.seed
+    split = None if args.split == "all" else args.split
+    if args.overfit is None and args.resume and (out / OVERFIT_SPLIT).is_file():
+        args.overfit = ""  # a resumed over-fit run stays one
+    if args.overfit is not None:
+        if ckpt is None:
+            from .trainer import overfit_config
+
+            tc = overfit_config(tc)
+        split = _overfit_split(args, out) if world.is_main else str(out / OVERFIT_SPLIT)
         if world.size > 1:
-            torch.distributed.destroy_process_group()
-        return code
-    except KeyboardInterrupt:
-        print("sparse4d-train: interrupted (resume with --resume)", file=sys.stderr)
-        return 130
-    except (ValueError, OSError) as exc:
-        message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
-        return _fail(message)
-    except ModuleNotFoundError as exc:
-        line = missing_extra(exc, "train", "training")
-        if line is None:
-            raise
-        return _fail(line)
+            torch.distributed.barrier()  # rank 0 has written the split file
+    t_load = time.perf_counter()
+    data = TrainDataset(
+        args.data,
+        split=split,
+        input_size=cfg.image_size,
+        version=args.table_version,
+        depth_strides=cfg.strides[: min(tc.depth_levels, cfg.num_levels)],
+        gt_range=tc.gt_range,
+    )
+    say(
+        f"[data] {args.data} split {args.split}: {len(data.scene_lengths)} scenes, {len(data)} keyframes "
+        f"({time.perf_counter() - t_load:.1f} s)",
+        flush=True,
+    )
+    trainer = Trainer(
+        cfg,
+        tc,
+        data,
+        seed=seed,
+        anchors=None if ckpt is None else ckpt["state_dict"]["head.instance_bank.anchor"].numpy(),
+        world=world,
+    )
+    if world.size > 1:
+        say(f"[world] {world.size} ranks, {len(trainer.slots)} of the {tc.num_slots} slots each", flush=True)
+    say(
+        f"[model] {cfg.name}: {sum(p.numel() for p in trainer.model.parameters()) / 1e6:.2f} M parameters, "
+        f"{tc.num_slots} slots, {tc.iters} iterations, dn {tc.num_dn_groups} groups, "
+        f"fix_scale policy {tc.fix_scale_policy!r}",
+        flush=True,
+    )
+    if ckpt is not None:
+        trainer.load(ckpt)
+        say(f"[resume] {out / 'latest.pth'} at iteration {trainer.iteration}", flush=True)
+    elif args.init:
+        init = read_checkpoint(args.init)
+        check_same_config(init, cfg)
+        sd = init["state_dict"]
+        trainer.model.load_state_dict({k: v for k, v in sd.items() if not k.startswith("depth_branch.")})
+        trainer.depth.load_state_dict({k[13:]: v for k, v in sd.items() if k.startswith("depth_branch.")})
+        say(f"[init] weights from {args.init}", flush=True)
+    run_json = out / "run.json"
+    info = (
+        json.loads(run_json.read_text())
+        if (args.resume and run_json.is_file())
+        else {
+            "command": " ".join(["sparse4d-train", *map(str, argv)]),
+            "data": os.path.abspath(args.data),
+            "split": args.split,
+            "seed": seed,
+            "config": cfg.to_dict(),
+            "train_config": tc.to_dict(),
+            "cpu": _cpu_name(),
+            "threads": args.threads,
+            "sessions": [],
+        }
+    )
+    info["train_config"] = tc.to_dict()
+    session = {
+        "start_iteration": trainer.iteration,
+        "world_size": world.size,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    info["sessions"].append(session)
+    rows = _read_log(out / "log.csv", trainer.iteration)
+    (out / "checkpoints").mkdir(exist_ok=True)
+    if args.overfit is not None:
+        say(
+            f"[overfit] scene {data.ds.scenes[0].name}: constant LR "
+            f"{tc.lr:g} after a {tc.warmup_iters}-iteration warm-up, no augmentation, no GridMask",
+            flush=True,
+        )
+    code = _loop(trainer, tc, out, rows, info, session, args.quiet, args.stop_after)
+    if code == 0 and args.overfit is not None and world.is_main:
+        verdict = overfit_verdict(rows)
+        info["overfit"] = verdict
+        write_text_atomic(out / "run.json", json.dumps(info, indent=1))
+        for line in overfit_lines(verdict):
+            say(line, flush=True)
+        say(
+            f"[overfit] check its detections: sparse4d-export --checkpoint {out / 'latest.pth'} --out MODEL && "
+            f"sparse4d-run --data {args.data} --split {out / OVERFIT_SPLIT} --model MODEL --out RES && "
+            f"sparse4d-eval --data {args.data} --split {out / OVERFIT_SPLIT} --results RES/results_nusc.json "
+            "--out METRICS",
+            flush=True,
+        )
+    if world.size > 1:
+        torch.distributed.destroy_process_group()
+    return code
 
 
 def _loop(

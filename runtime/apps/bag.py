@@ -30,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.apps import UsageError, add_version_argument, first_line
+from runtime.apps import UsageError, add_version_argument
+from runtime.apps.cli import CONFIG_ERRORS, run_cli
 
 PROG = "sparse4d-bag"
 FIXED_FRAME = "map"
@@ -573,30 +574,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _main(args) -> int:
+    bag, rig = from_nuscenes(
+        args.data,
+        args.scene,
+        args.out,
+        storage=args.storage,
+        ros1=args.ros1,
+        raw=args.raw,
+        distort=args.distort,
+        bag_rig_path=args.bag_rig,
+        max_stamp_diff=args.max_stamp_diff,
+        version=args.table_version,
+        progress=not args.no_bar,
+    )
+    print(f"[{PROG}] wrote {bag} and {rig}")
+    return 0
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from runtime.dataset import DatasetError
-    from runtime.errors import InputError
 
-    try:
-        bag, rig = from_nuscenes(
-            args.data,
-            args.scene,
-            args.out,
-            storage=args.storage,
-            ros1=args.ros1,
-            raw=args.raw,
-            distort=args.distort,
-            bag_rig_path=args.bag_rig,
-            max_stamp_diff=args.max_stamp_diff,
-            version=args.table_version,
-            progress=not args.no_bar,
-        )
-    except (UsageError, DatasetError, InputError, FileNotFoundError) as exc:
-        print(f"{PROG}: error: {first_line(exc)}", file=sys.stderr)
-        return 2
-    print(f"[{PROG}] wrote {bag} and {rig}")
-    return 0
+    return run_cli(PROG, lambda: _main(args), (*CONFIG_ERRORS, DatasetError, FileNotFoundError))
 
 
 if __name__ == "__main__":

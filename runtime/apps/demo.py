@@ -62,6 +62,7 @@ from runtime.apps import (
     parse_size,
     positive_int,
 )
+from runtime.apps.cli import run_cli
 from runtime.apps.frames import FramesError, InputFrame, load_rig, read_frames_dir, save_frame_images, write_frames_json
 from runtime.apps.viewers import add_viewer_arguments, open_viewers
 from runtime.default_model import default_model_dir, trained_caption, training_record
@@ -689,21 +690,23 @@ def _run(args, viewers) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def _message(exc: BaseException) -> str:
+    """The error line: what the user can fix as it is, anything else with its type (no traceback)."""
+    if isinstance(exc, (DemoError, FramesError, UsageError)):
+        return first_line(exc)
+    return f"{exc.__class__.__name__}: {first_line(exc)}"
+
+
+def _main(argv) -> int:
     try:
         args = build_parser().parse_args(argv)
-        return run(args)
-    except SystemExit as exc:  # --help
+    except SystemExit as exc:  # --help, --version
         return exc.code if isinstance(exc.code, int) else 0
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
-    except (DemoError, FramesError, UsageError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except Exception as exc:  # noqa: BLE001 - one line for the user, non-zero exit
-        print(f"{PROG}: error: {exc.__class__.__name__}: {first_line(exc)}", file=sys.stderr)
-        return 2
+    return run(args)
+
+
+def main(argv=None) -> int:
+    return run_cli(PROG, lambda: _main(argv), (Exception,), interrupted="interrupted", message=_message)
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ import sys
 from pathlib import Path
 
 from runtime.apps import UsageError, add_version_argument
+from runtime.apps.cli import error_exit, run_cli
 from runtime.atomic import write_text_atomic
 
 PROG = "sparse4d-eval"
@@ -321,17 +322,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from runtime.apps.devkit import DevkitError, DevkitUnavailable
-    from runtime.dataset import DatasetError, NuScenesDataset
+    from runtime.apps.devkit import DevkitUnavailable
+    from runtime.dataset import DatasetError
 
-    try:
-        dataset = NuScenesDataset(args.data, version=args.table_version, split=args.split)
-        check_submission(args.results, dataset, "results")
-        if args.tracking:
-            check_submission(args.tracking, dataset, "tracking")
-    except (UsageError, DatasetError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    return run_cli(PROG, lambda: _main(args), (UsageError, DatasetError, DevkitUnavailable))
+
+
+def _main(args) -> int:
+    from runtime.apps.devkit import DevkitError
+    from runtime.dataset import NuScenesDataset
+
+    dataset = NuScenesDataset(args.data, version=args.table_version, split=args.split)
+    check_submission(args.results, dataset, "results")
+    if args.tracking:
+        check_submission(args.tracking, dataset, "tracking")
     print(
         f"[{PROG}] {len(dataset.scenes)} scenes, {len(dataset.sample_tokens)} samples of split {args.split!r}; "
         f"running nuscenes-devkit",
@@ -349,12 +353,8 @@ def main(argv=None) -> int:
         metrics = evaluate(
             dataset, args.results, args.tracking, args.out, plots=not args.no_plots, echo=echo, progress=progress
         )
-    except DevkitUnavailable as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except DevkitError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 1
+    except DevkitError as exc:  # the devkit's own failure: its message ends with the tail of its stderr
+        return error_exit(PROG, str(exc), 1)
     for line in summary_lines(metrics):
         print(line)
     scored = [part for part in ("detection", "tracking") if part in metrics and "skipped" not in metrics[part]]

@@ -53,6 +53,7 @@ from runtime.nuscenes_io import write_json_atomic
 
 from . import UsageError, first_line
 from . import scenes as scene_files
+from .cli import run_cli
 
 PROG = "sparse4d-run"
 FAILURES_FILE = "failures.json"
@@ -491,25 +492,21 @@ def run_on_ray(
     bags: a runtime.apps.bag.BagSet in place of the dataset: each recording is one unit of work and
     writes OUT/<name>/tracks.jsonl and summary.json (a damaged bag counts as failed, its frames kept).
     """
-    try:
-        job = FleetJob(
-            model_dir=Path(model_dir),
-            dataroot=str(dataroot),
-            out_dir=Path(out_dir),
-            version=version,
-            split=split,
-            tracking=tracking,
-            mode=mode,
-            address=address,
-            workers=workers,
-            threads=threads_per_worker,
-            max_retries=max_retries,
-            bags=bags,
-        )
-        return _run(job, only=scenes, progress=progress, monitor=monitor, log=log)
-    except UsageError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
+    job = FleetJob(
+        model_dir=Path(model_dir),
+        dataroot=str(dataroot),
+        out_dir=Path(out_dir),
+        version=version,
+        split=split,
+        tracking=tracking,
+        mode=mode,
+        address=address,
+        workers=workers,
+        threads=threads_per_worker,
+        max_retries=max_retries,
+        bags=bags,
+    )
+    return run_cli(PROG, lambda: _run(job, only=scenes, progress=progress, monitor=monitor, log=log), (UsageError,))
 
 
 @dataclass

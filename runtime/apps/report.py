@@ -47,6 +47,7 @@ import numpy as np
 
 from runtime.apps import UsageError, add_version_argument, first_line, positive_int
 from runtime.apps import report_html as H
+from runtime.apps.cli import run_cli
 from runtime.apps.scenes import DETECTION_FILE, RUN_FILE, read_scene_result
 from runtime.atomic import write_text_atomic
 from runtime.dataset import DatasetError
@@ -774,6 +775,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    return run_cli(PROG, lambda: _main(args), (UsageError, DatasetError))
+
+
+def _main(args) -> int:
     out = Path(args.out)
     log = (lambda _line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     tmp = None
@@ -795,9 +800,6 @@ def main(argv=None) -> int:
         tmp = None
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
-    except (UsageError, DatasetError) as exc:
-        print(f"{PROG}: error: {first_line(exc)}", file=sys.stderr)
-        return 2
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)

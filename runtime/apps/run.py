@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.apps import UsageError, add_backend_arguments, add_version_argument, backend_mode, first_line, model_folder
+from runtime.apps import UsageError, add_backend_arguments, add_version_argument, backend_mode, model_folder
+from runtime.apps.cli import CONFIG_ERRORS, run_cli
 from runtime.apps.scenes import (
     DETECTION_FILE,
     TRACKING_FILE,
@@ -386,21 +387,20 @@ def _run(args, viewers=()) -> int:
     return 0
 
 
+def _main(args) -> int:
+    with open_viewers(args) as viewers:
+        rc = _run(args, viewers)
+        if rc == 130:
+            viewers.abort()  # interrupted: no MCAP / .rrd of a part of the run
+        return rc
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from runtime.bag import BagError
     from runtime.dataset import DatasetError
-    from runtime.errors import InputError
 
-    try:
-        with open_viewers(args) as viewers:
-            rc = _run(args, viewers)
-            if rc == 130:
-                viewers.abort()  # interrupted: no MCAP / .rrd of a part of the run
-            return rc
-    except (UsageError, DatasetError, FileNotFoundError, BagError, InputError, ImportError) as exc:
-        print(f"{PROG}: error: {first_line(exc)}", file=sys.stderr)
-        return 2
+    return run_cli(PROG, lambda: _main(args), (*CONFIG_ERRORS, DatasetError, FileNotFoundError, BagError, ImportError))
 
 
 if __name__ == "__main__":

@@ -12,8 +12,11 @@ import argparse
 import sys
 from pathlib import Path
 
-from runtime.apps import add_version_argument
+from runtime.apps import UsageError, add_version_argument
+from runtime.apps.cli import run_cli
 from runtime.sim.dataset import IMAGE_SIZE, JPEG_QUALITY, VERSION, write_dataset
+
+PROG = "sparse4d-synth"
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -28,7 +31,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="sparse4d-synth",
+        prog=PROG,
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -73,6 +76,10 @@ def _check_writable(out: Path) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    return run_cli(PROG, lambda: _main(args), (ValueError,))  # UsageError and the writer's checks
+
+
+def _main(args) -> int:
     for name, value, low in (
         ("--scenes", args.scenes, 1),
         ("--frames-per-scene", args.frames_per_scene, 1),
@@ -80,19 +87,12 @@ def main(argv: list[str] | None = None) -> int:
         ("--jobs", args.jobs, 1),
     ):
         if value < low:
-            print(f"sparse4d-synth: error: {name}: expected an int >= {low}, got {value}", file=sys.stderr)
-            return 2
+            raise UsageError(f"{name}: expected an int >= {low}, got {value}")
     if args.val_scenes is not None and not 0 <= args.val_scenes <= args.scenes:
-        print(
-            f"sparse4d-synth: error: --val-scenes: expected an int in [0, {args.scenes}] (--scenes), "
-            f"got {args.val_scenes}",
-            file=sys.stderr,
-        )
-        return 2
+        raise UsageError(f"--val-scenes: expected an int in [0, {args.scenes}] (--scenes), got {args.val_scenes}")
     reason = _check_writable(args.out)
     if reason is not None:
-        print(f"sparse4d-synth: error: {reason}", file=sys.stderr)
-        return 2
+        raise UsageError(reason)
     try:
         summary = write_dataset(
             args.out,
@@ -106,14 +106,8 @@ def main(argv: list[str] | None = None) -> int:
             progress=not args.quiet,
             jobs=args.jobs,
         )
-    except ValueError as e:
-        print(f"sparse4d-synth: error: {e}", file=sys.stderr)
-        return 2
     except OSError as e:
-        print(
-            f"sparse4d-synth: error: --out: cannot write {e.filename or args.out} ({e.strerror or e})", file=sys.stderr
-        )
-        return 2
+        raise UsageError(f"--out: cannot write {e.filename or args.out} ({e.strerror or e})") from None
     print(
         f"wrote {summary.version_dir}: {len(summary.train) + len(summary.val)} scenes "
         f"({len(summary.train)} train, {len(summary.val)} val), {summary.num_samples} samples, "

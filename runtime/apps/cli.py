@@ -1,0 +1,62 @@
+"""The entry wrapper of the command-line tools: a configuration error ends in one line on stderr,
+
+    PROG: error: <the error's first line>
+
+and exit code 2, never a traceback. Every tool's main() is
+
+    def main(argv=None) -> int:
+        args = build_parser().parse_args(argv)
+        return run_cli(PROG, lambda: _main(args), (*CONFIG_ERRORS, DatasetError))
+
+where _main returns the exit code (0, or 1 when some work failed) and raises UsageError
+(runtime.apps) or runtime.InputError, or another error of `errors`, for what the user can fix.
+A failure that is not a configuration error but still ends the tool with one line (a failed
+verify, the devkit's error) is `return error_exit(PROG, message, 1)`.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+from runtime.apps import UsageError, first_line, missing_extra
+from runtime.errors import InputError
+
+# The errors every tool reports as bad input: its own arguments (UsageError) and the files it reads (InputError).
+CONFIG_ERRORS: tuple[type[BaseException], ...] = (UsageError, InputError)
+
+
+def error_exit(prog: str, message: str, code: int = 2) -> int:
+    """Print "PROG: error: MESSAGE" on stderr -> code (the tool's exit code)."""
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return code
+
+
+def run_cli(
+    prog: str,
+    body: Callable[[], int],
+    errors: tuple[type[BaseException], ...] = CONFIG_ERRORS,
+    *,
+    extra: tuple[str, str] | None = None,
+    interrupted: str | None = None,
+    message: Callable[[BaseException], str] = first_line,
+) -> int:
+    """body() -> its exit code; an exception of `errors` -> "PROG: error: message(exc)" (its first line) and 2.
+
+    extra: (extra, what) of runtime.apps.EXTRAS: a ModuleNotFoundError of a module that extra brings is
+    the line naming the pip command (runtime.apps.missing_extra), e.g. ("export", "exporting"); another
+    missing module is handled as any other error. interrupted: the text of "PROG: <text>" for Ctrl-C,
+    exit code 130 (None: KeyboardInterrupt goes on up). message: the line of an error (default first_line).
+    """
+    try:
+        return body()
+    except KeyboardInterrupt:
+        if interrupted is None:
+            raise
+        print(f"{prog}: {interrupted}", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        line = missing_extra(exc, *extra) if extra is not None and isinstance(exc, ModuleNotFoundError) else None
+        if line is None and not isinstance(exc, errors):
+            raise
+        return error_exit(prog, line or message(exc))
