@@ -55,6 +55,8 @@ if __package__ in (None, ""):  # `python benchmarks/precision.py` from a checkou
 import numpy as np
 
 from benchmarks import cpu_line, environment
+from runtime.apps import UsageError
+from runtime.apps.cli import run_cli
 from runtime.backends import CANDIDATES, MODES, recorded_mode
 
 REFERENCE = "ort-fp32"
@@ -74,6 +76,7 @@ def model_metrics(
 ) -> dict:
     """Per mode: mAP, NDS, AMOTA of sparse4d-run + sparse4d-eval on (data, split), the losses against
     ort-fp32 (fp32 metric minus the mode's), and the model folder each mode ran."""
+    from runtime.apps import backend_argv
     from runtime.apps import eval as eval_app
     from runtime.apps import run as run_app
     from runtime.dataset import NuScenesDataset
@@ -83,9 +86,8 @@ def model_metrics(
     dataset = NuScenesDataset(data, split=split)
     out: dict[str, dict] = {}
     for n in [REFERENCE] + [m for m in names if m != REFERENCE]:
-        backend, precision, heads = MODES[n]
         folder = model_dir
-        if precision == "int8":
+        if MODES[n].precision == "int8":
             int8_dir = int8_dir or int8_folder(
                 work / "metrics_fp32", calibration, 8, progress, source=model_dir, split=calibration_split
             )
@@ -93,7 +95,7 @@ def model_metrics(
         run_dir = work / "metrics" / n
         progress(f"[metrics] {n}: sparse4d-run over {data} split {split} -> {run_dir}")
         argv = ["--data", data, "--split", split, "--model", str(folder), "--out", str(run_dir), "--no-bar"]
-        argv += ["--threads", str(threads), "--backend", backend, "--precision", precision, "--head-precision", heads]
+        argv += ["--threads", str(threads), *backend_argv(MODES[n])]
         if run_app.main(argv) != 0:
             raise RuntimeError(f"sparse4d-run failed for mode {n}")
         m = eval_app.evaluate(
@@ -188,14 +190,7 @@ def load_modes(fp32_dir: Path, int8_dir: Path, names, threads: int) -> dict:
     from runtime import Engine
 
     return {
-        n: Engine(
-            int8_dir if MODES[n].precision == "int8" else fp32_dir,
-            threads=threads,
-            backend=MODES[n].backend,
-            precision=MODES[n].precision,
-            head_precision=MODES[n].heads,
-            verify=False,
-        )
+        n: Engine(int8_dir if MODES[n].precision == "int8" else fp32_dir, threads=threads, mode=MODES[n], verify=False)
         for n in names
     }
 
@@ -397,18 +392,16 @@ def main(argv=None) -> int:
         help="write each mode's measured losses and speedup into --metrics-model's manifest (for backend auto)",
     )
     args = p.parse_args(argv)
+    return run_cli("benchmarks/precision.py", lambda: _main(args), (UsageError,))
+
+
+def _main(args) -> int:
     if args.metrics_model and not args.data:
-        print("benchmarks/precision.py: error: --metrics-model needs --data DATA_DIR", file=sys.stderr)
-        return 2
+        raise UsageError("--metrics-model needs --data DATA_DIR")
     names = [n.strip() for n in args.modes.split(",") if n.strip()]
     bad = [n for n in names if n not in MODES]
     if bad or REFERENCE not in names:
-        print(
-            f"benchmarks/precision.py: error: --modes: expected names from {list(MODES)} including {REFERENCE}, "
-            f"got {args.modes!r}",
-            file=sys.stderr,
-        )
-        return 2
+        raise UsageError(f"--modes: expected names from {list(MODES)} including {REFERENCE}, got {args.modes!r}")
     from runtime.backends import openvino_available
 
     if not openvino_available():

@@ -211,3 +211,81 @@ def test_missing_extra_names_only_the_modules_of_the_extra():
     assert "scipy is not installed" in (missing_extra(ModuleNotFoundError(name="scipy"), "train", "training") or "")
     assert missing_extra(ModuleNotFoundError(name="scipy"), "export", "exporting") is None
     assert missing_extra(ModuleNotFoundError(name="runtime.nothing"), "export", "exporting") is None
+
+
+def test_backend_flags_ask_for_one_mode_and_back():
+    """--backend / --precision / --head-precision -> one runtime.backends.Mode, and backend_argv gives the flags
+    of a Mode back (what benchmarks/precision.py hands to sparse4d-run)."""
+    import argparse
+
+    from runtime.apps import add_backend_arguments, backend_argv, backend_mode
+    from runtime.backends import Mode
+
+    p = argparse.ArgumentParser()
+    add_backend_arguments(p)
+    assert backend_mode(p.parse_args([])) == Mode("onnxruntime", None, None)
+    args = p.parse_args(["--backend", "openvino", "--precision", "bf16", "--head-precision", "bf16"])
+    assert backend_mode(args) == Mode("openvino", "bf16", "bf16")
+    assert backend_argv(Mode("auto", None, None)) == ["--backend", "auto"]
+    for mode in (Mode("auto", None, None), Mode("openvino", "int8", None), Mode("onnxruntime", "fp32", "fp32")):
+        assert backend_mode(p.parse_args(backend_argv(mode))) == mode
+
+
+def test_engine_takes_a_mode_in_place_of_its_three_keywords():
+    from runtime.backends import MODES, Mode
+
+    model = runtime.default_model_dir()
+    if model is None:
+        pytest.skip("this install ships no default model (runtime/models/default)")
+    with pytest.raises(ValueError, match=r"^mode: give either mode or backend / precision / head_precision"):
+        runtime.Engine(model, mode=MODES["ort-fp32"], precision="fp32")
+    by_mode = runtime.Engine(model, threads=1, mode=Mode("onnxruntime", "fp32", None))
+    by_keywords = runtime.Engine(model, threads=1, precision="fp32")
+    assert by_mode.plan == by_keywords.plan
+    assert by_mode.precision["encoder"] == "fp32" and set(by_mode.backends.values()) == {"onnxruntime"}
+
+
+def test_the_entry_wrapper_turns_configuration_errors_into_one_line_and_exit_2(capsys):
+    from runtime.apps import UsageError
+    from runtime.apps.cli import error_exit, run_cli
+    from runtime.errors import InputError
+
+    def fails(exc):
+        def body():
+            raise exc
+
+        return body
+
+    assert run_cli("tool", lambda: 0) == 0 and run_cli("tool", lambda: 1) == 1
+    assert capsys.readouterr().err == ""
+    assert run_cli("tool", fails(UsageError("--x: expected 1, got 2\nsecond line"))) == 2
+    assert capsys.readouterr().err == "tool: error: --x: expected 1, got 2\n"
+    assert run_cli("tool", fails(InputError("cameras[0].fx", "expected > 0, got -1", "rig.json"))) == 2
+    assert capsys.readouterr().err == "tool: error: rig.json: cameras[0].fx: expected > 0, got -1\n"
+    with pytest.raises(KeyError):  # not a configuration error: a bug, with its traceback
+        run_cli("tool", fails(KeyError("k")))
+    assert run_cli("tool", fails(KeyError("k")), (KeyError,), message=lambda e: f"{type(e).__name__}!") == 2
+    assert capsys.readouterr().err == "tool: error: KeyError!\n"
+    torch_missing = ModuleNotFoundError("No module named 'torch'", name="torch")
+    assert run_cli("tool", fails(torch_missing), extra=("export", "exporting")) == 2
+    assert capsys.readouterr().err == f"tool: error: exporting {EXPORT_LINE}\n"
+    with pytest.raises(ModuleNotFoundError):  # a module the extra does not bring
+        run_cli("tool", fails(ModuleNotFoundError(name="runtime.nothing")), extra=("export", "exporting"))
+    with pytest.raises(KeyboardInterrupt):
+        run_cli("tool", fails(KeyboardInterrupt()))
+    assert run_cli("tool", fails(KeyboardInterrupt()), interrupted="interrupted") == 130
+    assert capsys.readouterr().err == "tool: interrupted\n"
+    assert error_exit("tool", "verify failed", 1) == 1
+    assert capsys.readouterr().err == "tool: error: verify failed\n"
+
+
+def test_no_tool_prints_its_own_error_line():
+    """runtime.apps.cli is the one home of the "PROG: error: ..." line (run_cli, error_exit)."""
+    pattern = re.compile(r"""(print\(|SystemExit\()\s*f?["'][^"']*: error: """)
+    offenders = [
+        str(path.relative_to(REPO))
+        for folder in ("runtime", "export", "benchmarks")
+        for path in sorted((REPO / folder).rglob("*.py"))
+        if path != REPO / "runtime" / "apps" / "cli.py" and pattern.search(path.read_text())
+    ]
+    assert offenders == ["benchmarks/viewers.py"]  # its SystemExit (exit code 1) is left as it was
