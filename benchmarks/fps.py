@@ -92,7 +92,7 @@ from benchmarks import (
 )
 from runtime.apps import add_version_argument, missing_extra, model_folder, parse_size
 from runtime.backends import MODES, recorded_mode
-from runtime.engine import read_manifest
+from runtime.manifest import read_manifest
 
 CONTENDERS = ("torch", "ort-custom", "ort-gridsample")
 OURS = "ort-custom"

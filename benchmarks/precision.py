@@ -77,7 +77,7 @@ def model_metrics(
     from runtime.apps import eval as eval_app
     from runtime.apps import run as run_app
     from runtime.dataset import NuScenesDataset
-    from runtime.engine import read_manifest
+    from runtime.manifest import read_manifest
 
     int8_dir = model_dir if recorded_mode(read_manifest(model_dir), "encoder") == "int8" else None
     dataset = NuScenesDataset(data, split=split)

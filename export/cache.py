@@ -8,7 +8,7 @@ export code and exporter versions. Its `key` names the folder:
     model_dir, exported = ensure_model(spec, cache_root() / spec.key)
 
 `ensure_model` reuses a folder whose manifest matches the spec and whose files hash as the
-manifest says (runtime.engine's own checks), else exports into a sibling temp folder and
+manifest says (runtime.manifest's own checks), else exports into a sibling temp folder and
 renames it into place (atomic: an interrupted export leaves nothing behind). The folder is
 a plain `sparse4d-export` output, so `runtime.Engine(model_dir)` loads it.
 
@@ -31,8 +31,8 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from runtime.engine import MANIFEST_FORMAT, read_manifest, sha256_of, verify_files
 from runtime.errors import InputError
+from runtime.manifest import MANIFEST_FORMAT, read_manifest, sha256_of, verify_files
 
 OPSET = 18
 # export/*.py files that do not shape an exported model (the command line, this cache); training is in export/train/.

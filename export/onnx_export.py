@@ -10,7 +10,7 @@ the strict border mask, which needs no custom op). The custom op's schema is reg
 from __future__ import annotations
 
 import contextlib
-import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,11 +22,7 @@ import torch
 from onnx import TensorProto, TypeProto
 from onnx.defs import OpSchema
 
-from runtime.engine import (
-    MANIFEST_FORMAT,
-    MANIFEST_VERSIONS,
-    sha256_of,
-)
+from runtime.manifest import MANIFEST_FORMAT, MANIFEST_VERSIONS, sha256_of, update_manifest, write_manifest
 
 from .config import ATTENTION_IMPLS, DEFORMABLE_IMPLS, Sparse4DConfig
 from .head import DeformableFeatureAggregation, MultiheadAttention
@@ -35,7 +31,7 @@ from .model import HEAD_OUTPUTS, Encoder, HeadFirst, HeadTemporal, Sparse4D
 OP_DOMAIN, OP_TYPE, OP_VERSION = "sparse4d", "DeformableAggregation", 1
 # Version 2: "files" holds the SHA-256 of every file written (the .onnx and .data files);
 # runtime.Engine checks them at load and refuses version 1 (its .data files had no hash).
-MANIFEST_VERSION = MANIFEST_VERSIONS[-1]  # the format and versions live with their reader, runtime.engine
+MANIFEST_VERSION = MANIFEST_VERSIONS[-1]  # the format and versions live with their reader, runtime.manifest
 
 GRAPH_INPUTS = {
     "encoder": ("img",),
@@ -319,7 +315,7 @@ def export_model(
             f: sha256_of(out / f) for g in graphs.values() for f in (g["file"], g["external_data"]) if f is not None
         },
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    write_manifest(out, manifest)
     return manifest
 
 
@@ -429,18 +425,22 @@ def record_verification(out_dir, diffs: dict[str, np.ndarray], tolerance: float 
     when the export passed).
 
     diffs: verify_export's per-row differences. "verify" in the manifest: tolerance, max_abs_diff and
-    rows_over_tolerance per output, max_swapped_slots (head_temporal), passed.
+    rows_over_tolerance per output, max_swapped_slots (head_temporal), passed. A difference that is
+    not finite (NaN or Inf out of a graph) is recorded as null: the manifest is strict JSON.
     """
     result = Verification.of(diffs, tolerance)
-    path = Path(out_dir) / "manifest.json"
-    manifest = json.loads(path.read_text())
-    manifest["verify"] = {
+    record = {
         "tolerance": tolerance,
-        "max_abs_diff": dict(sorted(result.worst.items())),
+        "max_abs_diff": {k: _finite_or_none(v) for k, v in sorted(result.worst.items())},
         "rows_over_tolerance": dict(sorted(result.over.items())),
         "max_swapped_slots": result.allowed,
         "passed": result.passed,
         "inputs": "example_inputs(seed=1)",
     }
-    path.write_text(json.dumps(manifest, indent=2))
+    # The record is no part of what read_manifest checks (the Engine of verify_export just loaded the folder).
+    update_manifest(out_dir, lambda manifest: manifest.update(verify=record), validate=False)
     return result
+
+
+def _finite_or_none(value: float) -> float | None:
+    return value if math.isfinite(value) else None

@@ -19,14 +19,13 @@ runtime.Engine): per graph ``{"mode": ..., "fp32": <the fp32 graph entry> (int8 
 
 from __future__ import annotations
 
-import json
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from runtime.backends import CANDIDATES, PRECISIONS
-from runtime.engine import GRAPHS, sha256_of
+from runtime.manifest import GRAPHS, MANIFEST_NAME, read_manifest, sha256_of, update_manifest, write_manifest
 
 CALIBRATION_FRAMES = 8  # default number of keyframes the int8 calibration reads
 SYNTH_CALIBRATION = {"scenes": 2, "frames_per_scene": 4, "seed": 11}  # the default calibration data
@@ -141,8 +140,7 @@ def apply_precision(
     if precision not in PRECISIONS:
         raise ValueError(f"--precision: expected one of {list(PRECISIONS)}, got {precision!r}")
     out = Path(out_dir)
-    path = out / "manifest.json"
-    manifest = json.loads(path.read_text())
+    manifest = read_manifest(out)
     entry: dict[str, dict] = {g: {"mode": "fp32"} for g in GRAPHS}
     if precision != "fp32":
         if manifest["graphs"]["encoder"]["uses_custom_op"]:
@@ -199,7 +197,7 @@ def apply_precision(
             )
         entry["encoder"] = enc
     manifest["precision"] = entry
-    path.write_text(json.dumps(manifest, indent=2))
+    write_manifest(out, manifest)
     return entry
 
 
@@ -250,42 +248,47 @@ def record_metrics(
     ("measured"; "auto" runs the fastest candidate within the bounds), under the key "<candidate>@<ISA class>"
     (isa_class: this machine's runtime.cpuinfo class by default): "auto" uses a candidate only on CPUs of
     the class it was measured on."""
-    path = Path(model_dir) / "manifest.json"
-    manifest = json.loads(path.read_text())
-    precision = manifest.setdefault("precision", {g: {"mode": "fp32"} for g in manifest["graphs"]})
-    entry = precision.get(graph)
-    for name, value in (("map_loss", map_loss), ("amota_loss", amota_loss)):
-        if not isinstance(value, (int, float)) or not np.isfinite(value):
-            raise ValueError(f"{name}: expected a finite number (fp32 metric minus this mode's), got {value!r}")
-    record = {"map_loss": float(map_loss), "amota_loss": float(amota_loss), "source": source}
-    if candidate is None:
-        if entry is None or entry.get("mode", "fp32") == "fp32":
-            raise ValueError(
-                f"{path}: precision.{graph}: expected a reduced mode (export with --precision), got "
-                f"{'none' if entry is None else entry.get('mode')!r}"
-            )
-        entry["metrics"] = record
-    else:
-        if candidate not in CANDIDATES:
-            raise ValueError(f"candidate: expected one of {list(CANDIDATES)}, got {candidate!r}")
-        backend, mode, heads = CANDIDATES[candidate]
-        if entry is None:
-            raise ValueError(f"{path}: precision.{graph}: not a graph of this model")
-        if mode == "int8" and entry.get("mode") != "int8":
-            raise ValueError(
-                f"{path}: precision.{graph}: {candidate} needs an int8 export, this one is {entry.get('mode')!r}"
-            )
-        if not isinstance(frame_speedup, (int, float)) or not np.isfinite(frame_speedup) or frame_speedup <= 0:
-            raise ValueError(f"frame_speedup: expected a positive number (t_fp32 / t_mode), got {frame_speedup!r}")
-        from runtime.backends import candidate_key
-        from runtime.cpuinfo import cpu_info
+    path = Path(model_dir) / MANIFEST_NAME
 
-        cpu = cpu_info()
-        isa = isa_class or cpu["isa_class"]
-        record.update(backend=backend, precision=mode, heads=heads, frame_speedup=float(frame_speedup), isa_class=isa)
-        if isa_class is None:
-            record["cpu_model"] = cpu["model"]
-        # one record per mode and CPU class: measuring on another class adds to the others, never replaces them
-        entry.setdefault("measured", {})[candidate_key(candidate, isa)] = record
-    path.write_text(json.dumps(manifest, indent=2))
-    return entry
+    def record_in(manifest: dict) -> dict:
+        precision = manifest.setdefault("precision", {g: {"mode": "fp32"} for g in manifest["graphs"]})
+        entry = precision.get(graph)
+        for name, value in (("map_loss", map_loss), ("amota_loss", amota_loss)):
+            if not isinstance(value, (int, float)) or not np.isfinite(value):
+                raise ValueError(f"{name}: expected a finite number (fp32 metric minus this mode's), got {value!r}")
+        record = {"map_loss": float(map_loss), "amota_loss": float(amota_loss), "source": source}
+        if candidate is None:
+            if entry is None or entry.get("mode", "fp32") == "fp32":
+                raise ValueError(
+                    f"{path}: precision.{graph}: expected a reduced mode (export with --precision), got "
+                    f"{'none' if entry is None else entry.get('mode')!r}"
+                )
+            entry["metrics"] = record
+        else:
+            if candidate not in CANDIDATES:
+                raise ValueError(f"candidate: expected one of {list(CANDIDATES)}, got {candidate!r}")
+            backend, mode, heads = CANDIDATES[candidate]
+            if entry is None:
+                raise ValueError(f"{path}: precision.{graph}: not a graph of this model")
+            if mode == "int8" and entry.get("mode") != "int8":
+                raise ValueError(
+                    f"{path}: precision.{graph}: {candidate} needs an int8 export, this one is {entry.get('mode')!r}"
+                )
+            if not isinstance(frame_speedup, (int, float)) or not np.isfinite(frame_speedup) or frame_speedup <= 0:
+                raise ValueError(f"frame_speedup: expected a positive number (t_fp32 / t_mode), got {frame_speedup!r}")
+            from runtime.backends import candidate_key
+            from runtime.cpuinfo import cpu_info
+
+            cpu = cpu_info()
+            isa = isa_class or cpu["isa_class"]
+            record.update(
+                backend=backend, precision=mode, heads=heads, frame_speedup=float(frame_speedup), isa_class=isa
+            )
+            if isa_class is None:
+                record["cpu_model"] = cpu["model"]
+            # one record per mode and CPU class: measuring on another class adds to the others, never replaces them
+            entry.setdefault("measured", {})[candidate_key(candidate, isa)] = record
+        return entry
+
+    # The record is no part of what read_manifest checks: the manifest's format only (strict JSON, no NaN).
+    return update_manifest(model_dir, record_in, validate=False)

@@ -32,7 +32,7 @@ import tempfile
 from pathlib import Path
 
 from runtime.default_model import DEFAULT_MODEL_DIR, MAX_SHIPPED_BYTES
-from runtime.engine import read_manifest
+from runtime.manifest import update_manifest
 
 PROG = "python -m export.ship_default"
 SYNTH_LOG = re.compile(r"^synth-s(\d+)-\d+$")  # runtime.sim.dataset's log names: synth-s<seed>-<index>
@@ -245,16 +245,16 @@ def ship(checkpoint: str, run_dir: str, metrics: str | None, out: str, max_bytes
                 f"--max-mb: the exported model is {size / 1e6:.2f} MB, over the {max_bytes / 1e6:g} MB limit; "
                 "nothing was written"
             )
-        manifest_path = staged / "manifest.json"
-        manifest = json.loads(manifest_path.read_text())
-        manifest["training"] = record
-        if isinstance(manifest.get("checkpoint"), dict) and "path" in manifest["checkpoint"]:
-            manifest["checkpoint"]["path"] = f"{record['run']}/{record['checkpoint']}"
-        calibration = (manifest.get("precision") or {}).get("encoder", {}).get("calibration")
-        if isinstance(calibration, dict) and calibration.get("dataset") not in (None, "synthetic"):
-            calibration["dataset"] = record["data"]["path"]
-        manifest_path.write_text(json.dumps(manifest, indent=1, allow_nan=False) + "\n")
-        read_manifest(staged)  # the schema of the record, as the runtime reads it
+
+        def add_record(manifest: dict) -> None:
+            manifest["training"] = record
+            if isinstance(manifest.get("checkpoint"), dict) and "path" in manifest["checkpoint"]:
+                manifest["checkpoint"]["path"] = f"{record['run']}/{record['checkpoint']}"
+            calibration = (manifest.get("precision") or {}).get("encoder", {}).get("calibration")
+            if isinstance(calibration, dict) and calibration.get("dataset") not in (None, "synthetic"):
+                calibration["dataset"] = record["data"]["path"]
+
+        update_manifest(staged, add_record)  # the record checked against the schema, as the runtime reads it
         old = scratch / "old"
         if out_dir.exists():
             out_dir.rename(old)

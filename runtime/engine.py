@@ -5,22 +5,15 @@ and serves any number of `runtime.Session`s. `InferenceSession.run` is thread-sa
 Sessions on different threads may share one Engine.
 
 What is checked when a model folder loads (every failure is a runtime.InputError naming the
-file and the field; a missing manifest.json is FileNotFoundError):
-1. manifest.json as a whole, before any graph is opened: strict JSON, format, a known
-   version (2; version 1 folders, whose .data files had no hash, are refused with a request
-   to re-export), runtime/schemas/manifest.schema.json, and the graph inputs/outputs against
-   num_cams, image_size, num_anchor, num_temp_instances and class_names;
-2. every file it names is a plain name inside the folder (no absolute path, no "..", no
-   symlink that leads out) and a regular file, listed in "files";
-3. the SHA-256 of every file in "files" (.onnx and .data) - on by default; Engine(verify=False)
-   or SPARSE4D_VERIFY_MODEL=0 skips it (about 2 s per GB: 0.6 s for 280 MB on a shared 2-core Xeon);
+file and the field; a missing manifest.json is FileNotFoundError): steps 1 to 3 are
+runtime.manifest's (the manifest as a whole, the files it names, their SHA-256; Engine(verify=False)
+or SPARSE4D_VERIFY_MODEL=0 skips the hashes); then
 4. each graph loads in onnxruntime (its errors are wrapped, naming the file) and takes and
    gives exactly the inputs and outputs its manifest entry says, so a swapped graph fails here.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
@@ -29,14 +22,9 @@ import onnxruntime as ort
 
 from ._custom_ops import custom_op_library
 from .errors import InputError
-from .schema import check, load_schema, read_json
+from .manifest import GRAPHS, MANIFEST_NAME, VERIFY_ENV, encoder_cameras, read_manifest, verify_files
 
-MANIFEST_FORMAT = "sparse4d-edge-model"
-MANIFEST_VERSIONS = (2,)  # the manifest versions this runtime reads
-MAX_MANIFEST_BYTES = 16 << 20
-VERIFY_ENV = "SPARSE4D_VERIFY_MODEL"  # "0": skip the SHA-256 check (Engine(verify=None) reads it)
 HEAD_OUTPUTS = ("instance_feature", "anchor", "classification", "quality")
-GRAPHS = ("encoder", "head_first", "head_temporal")
 ORT_TYPES = {
     "tensor(float)": "float32",
     "tensor(float16)": "float16",
@@ -47,156 +35,6 @@ ORT_TYPES = {
     "tensor(uint8)": "uint8",
     "tensor(int8)": "int8",
 }
-
-
-def sha256_of(path) -> str:
-    """Hex SHA-256 of a file, read in 1 MiB chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def encoder_cameras(m: dict) -> int:
-    """Cameras per encoder run: the manifest's "encoder_cameras" (absent: all num_cams at once)."""
-    return int(m.get("encoder_cameras", m["num_cams"]))
-
-
-def expected_io(m: dict) -> dict[str, dict[str, dict[str, tuple[list, str]]]]:
-    """graph -> "inputs"/"outputs" -> name -> (shape, dtype) that the runtime feeds and reads,
-    from the manifest's sizes (C, the feature width, from the encoder's output)."""
-    K, (H, W), rows = m["num_cams"], m["image_size"], m["num_feature_rows"]
-    Ke = encoder_cameras(m)
-    N, Nt, classes = m["num_anchor"], m["num_temp_instances"], len(m["class_names"])
-    feature = m["graphs"]["encoder"]["outputs"].get("feature", {}).get("shape", [None] * 3)
-    C = feature[2] if len(feature) == 3 and isinstance(feature[2], int) and feature[2] > 0 else "C >= 1"
-    f32 = "float32"
-    head_in = {
-        "feature": ([1, rows, C], f32),
-        "projection_mat": ([1, K, 4, 4], f32),
-        "image_wh": ([1, K, 2], f32),
-        "camera_mask": ([1, K], f32),
-    }
-    head_out = {
-        "instance_feature": ([1, N, C], f32),
-        "anchor": ([1, N, 11], f32),
-        "classification": ([1, N, classes], f32),
-        "quality": ([1, N, 2], f32),
-    }
-    temporal_in = dict(list(head_in.items())[:3])
-    temporal_in.update(
-        {
-            "cached_feature": ([1, Nt, C], f32),
-            "cached_anchor": ([1, Nt, 11], f32),
-            "mask": ([1], "bool"),
-            "time_interval": ([1], f32),
-            "camera_mask": ([1, K], f32),
-        }
-    )
-    return {
-        "encoder": {"inputs": {"img": ([1, Ke, 3, H, W], f32)}, "outputs": {"feature": ([1, rows // K * Ke, C], f32)}},
-        "head_first": {"inputs": head_in, "outputs": head_out},
-        "head_temporal": {"inputs": temporal_in, "outputs": head_out},
-    }
-
-
-def _safe_file(model_dir: Path, field: str, name: str) -> Path:
-    """model_dir / name, refused unless it is a regular file inside model_dir (no symlink out)."""
-    p = Path(name)
-    if p.is_absolute() or p.name != name or name in (".", "..") or "\\" in name or "\0" in name:
-        raise InputError(field, f"expected a file name inside the model folder, got {name!r}")
-    root = model_dir.resolve()
-    path = model_dir / name
-    try:
-        real = path.resolve(strict=True)
-    except (OSError, RuntimeError):
-        raise InputError(field, f"expected the file {name!r} in the model folder, missing") from None
-    if real.parent != root and root not in real.parents:
-        raise InputError(field, f"expected a file inside the model folder, got {name!r} leading to {real}")
-    if not real.is_file():
-        raise InputError(field, f"expected {name!r} to be a regular file")
-    return path
-
-
-def read_manifest(model_dir) -> dict:
-    """model_dir/manifest.json, validated as a whole (see the module docstring, steps 1 and 2)."""
-    model_dir = Path(model_dir)
-    path = model_dir / "manifest.json"
-    m = read_json(path, MAX_MANIFEST_BYTES)
-    try:
-        if not isinstance(m, dict):
-            raise InputError(None, f"expected a JSON object, got {type(m).__name__}")
-        if m.get("format") != MANIFEST_FORMAT:
-            raise InputError("format", f"expected {MANIFEST_FORMAT!r}, got {m.get('format')!r}")
-        version = m.get("version")
-        if type(version) is int and version == 1:
-            raise InputError(
-                "version",
-                "expected 2, got 1: this folder was written by an older sparse4d-export "
-                "whose manifest has no SHA-256 of the .data files; re-export it "
-                "(sparse4d-export ... --out DIR)",
-            )
-        if type(version) is not int or version not in MANIFEST_VERSIONS:
-            raise InputError(
-                "version",
-                f"expected one of {list(MANIFEST_VERSIONS)} (the versions this runtime reads), got {version!r}",
-            )
-        check(m, load_schema("manifest"))
-        Ke = encoder_cameras(m)
-        if m["num_cams"] % Ke != 0 or m["num_feature_rows"] % m["num_cams"] != 0:
-            raise InputError(
-                "encoder_cameras",
-                f"expected a divisor of num_cams = {m['num_cams']} (and num_feature_rows = {m['num_feature_rows']} "
-                f"divisible by num_cams), got {Ke}",
-            )
-        if m["num_temp_instances"] > m["num_anchor"]:
-            raise InputError(
-                "num_temp_instances", f"expected <= num_anchor = {m['num_anchor']}, got {m['num_temp_instances']}"
-            )
-        for graph, io in expected_io(m).items():
-            for kind, want in io.items():
-                got = m["graphs"][graph][kind]
-                if list(got) != list(want):
-                    raise InputError(f"graphs.{graph}.{kind}", f"expected {list(want)}, got {list(got)}")
-                for name, (shape, dtype) in want.items():
-                    field = f"graphs.{graph}.{kind}.{name}"
-                    if got[name]["shape"] != shape or got[name]["dtype"] != dtype:
-                        raise InputError(
-                            field, f"expected shape {shape} {dtype}, got {got[name]['shape']} {got[name]['dtype']}"
-                        )
-            g = m["graphs"][graph]
-            if g["uses_custom_op"] and m["deformable"] != "custom":
-                raise InputError(
-                    f"graphs.{graph}.uses_custom_op", f"expected false with deformable = {m['deformable']!r}, got true"
-                )
-            for key in ("file", "external_data"):
-                if g[key] is not None:
-                    _safe_file(model_dir, f"graphs.{graph}.{key}", g[key])
-                if g[key] is not None and g[key] not in m["files"]:
-                    raise InputError(f"graphs.{graph}.{key}", f'expected a file listed in "files", got {g[key]!r}')
-            if m["files"][g["file"]] != g["sha256"]:
-                raise InputError(f"graphs.{graph}.sha256", f"expected the SHA-256 of files[{g['file']!r}], got another")
-        for name in m["files"]:
-            _safe_file(model_dir, f"files[{name!r}]", name)
-    except InputError as exc:
-        raise exc.within(file=path) from None
-    return m
-
-
-def verify_files(model_dir, manifest: dict) -> None:
-    """SHA-256 of every file in manifest["files"]; InputError naming the first that differs."""
-    model_dir = Path(model_dir)
-    for name, want in manifest["files"].items():
-        got = sha256_of(model_dir / name)
-        if got != want:
-            raise InputError(
-                f"files[{name!r}]",
-                f"SHA-256 {got[:16]}... differs from manifest.json's {want[:16]}... "
-                f"(the file changed after export: copy it again or re-export; "
-                f"Engine(verify=False) or {VERIFY_ENV}=0 skips this check)",
-                model_dir / name,
-            )
 
 
 def _open_graph(model_dir: Path, graph: str, spec: dict, so, providers) -> ort.InferenceSession:
@@ -253,7 +91,7 @@ class Engine:
         head_precision: str | None = None,
     ):
         self.model_dir = Path(model_dir)
-        path = self.model_dir / "manifest.json"
+        path = self.model_dir / MANIFEST_NAME
         if not path.exists():
             raise FileNotFoundError(f"model_dir: no manifest.json in {self.model_dir} (run sparse4d-export first)")
         manifest = read_manifest(self.model_dir)

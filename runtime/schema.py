@@ -150,7 +150,7 @@ def read_json(path, max_bytes: int) -> object:
         raise InputError(None, f"expected UTF-8 JSON, got {exc.__class__.__name__}: {str(exc)[:100]}", path) from None
 
 
-def _join(path: str, key) -> str:
+def join_field(path: str, key) -> str:
     """Dotted path: cameras[1].cam2lidar[1][0]; a key that is not an identifier in brackets: files['a.onnx']."""
     if isinstance(key, int):
         return f"{path}[{key}]"
@@ -223,17 +223,17 @@ def check(value, schema: dict, path: str = "", root: dict | None = None) -> None
             )
         if "items" in schema:
             for i, item in enumerate(value):
-                check(item, schema["items"], _join(path, i), root)
+                check(item, schema["items"], join_field(path, i), root)
     if isinstance(value, dict):
         missing = [k for k in schema.get("required", []) if k not in value]
         if missing:
-            raise InputError(_join(path, missing[0]), "expected this key, missing")
+            raise InputError(join_field(path, missing[0]), "expected this key, missing")
         props = schema.get("properties", {})
         extra = schema.get("additionalProperties", True)
         for key, item in value.items():
             if key in props:
-                check(item, props[key], _join(path, key), root)
+                check(item, props[key], join_field(path, key), root)
             elif extra is False:
-                raise InputError(_join(path, key), f"unknown key (expected only {sorted(props)})")
+                raise InputError(join_field(path, key), f"unknown key (expected only {sorted(props)})")
             elif isinstance(extra, dict):
-                check(item, extra, _join(path, key), root)
+                check(item, extra, join_field(path, key), root)

@@ -20,8 +20,8 @@ import runtime
 import runtime.default_model as default_model
 from runtime.apps import demo
 from runtime.default_model import default_model_dir, trained_caption
-from runtime.engine import read_manifest
 from runtime.errors import InputError
+from runtime.manifest import read_manifest
 
 DATA_SEED = 5
 

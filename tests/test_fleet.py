@@ -24,7 +24,7 @@ import pytest
 
 from runtime.apps import fleet
 from runtime.apps import run as run_app
-from runtime.engine import sha256_of
+from runtime.manifest import sha256_of
 
 SCENES, FRAMES = 8, 2
 OUTPUTS = (run_app.DETECTION_FILE, run_app.TRACKING_FILE)

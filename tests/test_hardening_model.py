@@ -23,7 +23,8 @@ onnx = pytest.importorskip("onnx", reason="building the test graphs needs onnx (
 from onnx import TensorProto, helper, numpy_helper
 
 import runtime
-from runtime.engine import HEAD_OUTPUTS, VERIFY_ENV, expected_io, sha256_of
+from runtime.engine import HEAD_OUTPUTS
+from runtime.manifest import VERIFY_ENV, expected_io, sha256_of
 
 TINY = {
     "format": "sparse4d-edge-model",

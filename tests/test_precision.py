@@ -186,7 +186,7 @@ def _rel(a, b):
 
 def test_int8_export_loads_runs_and_stays_within_its_bound(small_model_dir, tmp_path, calib_dataset, real_frame):
     from runtime import Engine
-    from runtime.engine import sha256_of
+    from runtime.manifest import sha256_of
 
     out, entry = _reduced(small_model_dir, tmp_path, "int8", calib_dataset)
     m = json.loads((out / "manifest.json").read_text())

@@ -45,9 +45,9 @@ from pathlib import Path
 from typing import Any, cast
 
 from runtime.cpuinfo import cpu_info
-from runtime.engine import read_manifest, verify_files
 from runtime.environment import run_environment
 from runtime.errors import InputError
+from runtime.manifest import read_manifest, verify_files
 from runtime.nuscenes_io import write_json_atomic
 
 from . import UsageError, first_line
