@@ -190,6 +190,19 @@ def test_cli_exits_1_naming_the_graph_when_verify_exceeds_the_tolerance(
         assert err == "" and message in stdout.splitlines()
 
 
+def test_a_verify_difference_that_is_not_finite_is_recorded_as_null_and_fails(tmp_path):
+    from export.onnx_export import record_verification
+
+    _fake_export(None, tmp_path)
+    diffs = _diffs()
+    diffs["head_first.anchor"][7] = np.nan
+    result = record_verification(tmp_path, diffs, 1e-3)
+    assert not result.passed and result.failures[0].startswith("head_first.anchor differs by nan")
+    verify = json.loads((tmp_path / "manifest.json").read_text())["verify"]  # strict JSON: no NaN in it
+    assert verify["max_abs_diff"]["head_first.anchor"] is None and verify["passed"] is False
+    assert verify["max_abs_diff"]["encoder.feature"] == 2e-5
+
+
 def test_cli_refuses_a_non_positive_tolerance(tmp_path, capsys):
     assert main(["--random-init", "--image-size", "64x192", "--out", str(tmp_path / "o"), "--tolerance", "0"]) == 2
     assert "--tolerance: expected > 0, got 0.0" in capsys.readouterr().err

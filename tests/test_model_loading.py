@@ -24,7 +24,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 import runtime
 from runtime.engine import HEAD_OUTPUTS
-from runtime.manifest import VERIFY_ENV, expected_io, sha256_of
+from runtime.manifest import VERIFY_ENV, expected_io, read_manifest, sha256_of, update_manifest
 
 TINY = {
     "format": "sparse4d-edge-model",
@@ -250,6 +250,68 @@ def test_a_folder_without_manifest_is_not_found_and_bad_json_is_refused(tmp_path
         runtime.Engine(tmp_path)
     (tmp_path / "manifest.json").write_bytes(b'{"format": "sparse4d-edge-model", "format": 1}')
     refused(tmp_path, "manifest.json", None, "unique keys")
+
+
+# ------------------------------------------------- writing: runtime.manifest.update_manifest
+
+
+def _listing(d: Path) -> dict[str, bytes]:
+    return {f.name: f.read_bytes() for f in sorted(d.iterdir())}
+
+
+def test_update_manifest_writes_the_one_format_and_keeps_every_other_key(tiny):
+    before = manifest(tiny)
+    note = update_manifest(tiny, lambda m: m.update(note={"by": "test"}) or "done")
+    assert note == "done"
+    text = (tiny / "manifest.json").read_text()
+    assert text == json.dumps({**before, "note": {"by": "test"}}, indent=2) + "\n"
+    assert text.startswith('{\n  "format": "sparse4d-edge-model",\n') and text.endswith("}\n")
+    assert read_manifest(tiny)["note"] == {"by": "test"}
+    runtime.Engine(tiny)
+
+
+def test_update_manifest_refuses_a_nan_naming_the_field_and_writes_nothing(tiny):
+    before = _listing(tiny)
+    with pytest.raises(runtime.InputError) as err:
+        update_manifest(tiny, lambda m: m.update(verify={"max_abs_diff": {"head_first.anchor": float("nan")}}))
+    assert (
+        err.value.file == str(tiny / "manifest.json") and err.value.field == "verify.max_abs_diff['head_first.anchor']"
+    )
+    assert "expected a finite number, got NaN or Infinity" in str(err.value)
+    with pytest.raises(runtime.InputError, match=r"precision\[1\]: expected a finite number"):
+        update_manifest(tiny, lambda m: m.update(precision=[0.5, float("inf")]), validate=False)
+    assert _listing(tiny) == before  # no temporary file left either
+
+
+def test_update_manifest_refuses_a_change_the_runtime_would_refuse_and_writes_nothing(tiny):
+    before = _listing(tiny)
+    with pytest.raises(runtime.InputError) as err:
+        update_manifest(tiny, lambda m: m["graphs"]["encoder"].update(file="../encoder.onnx"))
+    assert err.value.file == str(tiny / "manifest.json") and err.value.field == "graphs.encoder.file"
+    with pytest.raises(runtime.InputError, match="training: expected an object"):
+        update_manifest(tiny, lambda m: m.update(training="trained"))
+
+    def fails(m):
+        m["num_cams"] = 3
+        raise RuntimeError("changed my mind")
+
+    with pytest.raises(RuntimeError, match="changed my mind"):
+        update_manifest(tiny, fails)
+    assert _listing(tiny) == before
+
+
+def test_update_manifest_without_validation_reads_strict_json_only(tmp_path):
+    (tmp_path / "manifest.json").write_text('{"graphs": {}}')
+    update_manifest(tmp_path, lambda m: m.update(precision={}), validate=False)
+    assert json.loads((tmp_path / "manifest.json").read_text()) == {"graphs": {}, "precision": {}}
+    with pytest.raises(runtime.InputError, match="manifest.json: format: expected 'sparse4d-edge-model', got None"):
+        update_manifest(tmp_path, lambda m: None)  # validated by default: not a model folder's manifest
+    (tmp_path / "manifest.json").write_text('{"a": NaN}')
+    with pytest.raises(runtime.InputError) as err:
+        update_manifest(tmp_path, lambda m: None, validate=False)
+    assert err.value.file == str(tmp_path / "manifest.json")
+    with pytest.raises(FileNotFoundError):
+        update_manifest(tmp_path / "nowhere", lambda m: None, validate=False)
 
 
 # ----------------------------------------------------------------------------- fuzz
