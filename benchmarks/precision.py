@@ -56,6 +56,7 @@ import numpy as np
 
 from benchmarks import cpu_line, environment
 from runtime.backends import CANDIDATES, MODES, recorded_mode
+from runtime.boxes import BOX_YAW
 
 REFERENCE = "ort-fp32"
 GOLDEN = Path(__file__).resolve().parents[2] / "shared" / "golden"
@@ -244,8 +245,8 @@ def accuracy(engines: dict, progress=print) -> dict:
             r = session.step(frame)
             common, ia, ib = np.intersect1d(r.track_ids, cuda["res_instance_ids"], return_indices=True)
             d = np.abs(r.boxes[ia] - cuda["res_boxes_3d"][ib])
-            dyaw = d[:, 6]
-            d[:, 6] = np.minimum(dyaw, 2 * np.pi - dyaw)
+            dyaw = d[:, BOX_YAW]
+            d[:, BOX_YAW] = np.minimum(dyaw, 2 * np.pi - dyaw)
             parity.append(
                 {
                     "ids_in_common": int(len(common)),

@@ -16,7 +16,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from runtime.decode import COS_YAW, SIN_YAW, VX, VZ, H, W, X, Z  # the anchor layout (spec §4.0) lives with the decoder
+from runtime.decode import (  # the anchor layout (spec §4.0) lives with the decoder
+    ANCHOR_CENTER,
+    ANCHOR_COS_YAW,
+    ANCHOR_SIN_YAW,
+    ANCHOR_SIZE,
+    ANCHOR_VELOCITY,
+    ANCHOR_VX,
+    ANCHOR_YAW,
+)
 
 from .config import Sparse4DConfig
 from .ops import (
@@ -54,10 +62,10 @@ class AnchorEncoder(nn.Module):
     def forward(self, anchor: Tensor) -> Tensor:
         return torch.cat(
             [
-                self.pos_fc(anchor[..., X : Z + 1]),
-                self.size_fc(anchor[..., W : H + 1]),
-                self.yaw_fc(anchor[..., SIN_YAW : COS_YAW + 1]),
-                self.vel_fc(anchor[..., VX : VZ + 1]),
+                self.pos_fc(anchor[..., ANCHOR_CENTER]),
+                self.size_fc(anchor[..., ANCHOR_SIZE]),
+                self.yaw_fc(anchor[..., ANCHOR_YAW]),
+                self.vel_fc(anchor[..., ANCHOR_VELOCITY]),
             ],
             dim=-1,
         )
@@ -127,14 +135,14 @@ class KeyPointsGenerator(nn.Module):
     def forward(self, anchor: Tensor, instance_feature: Tensor) -> Tensor:
         """anchor [bs, N, 11], instance_feature [bs, N, 256] -> key points [bs, N, P, 3] (lidar)."""
         bs, n = anchor.shape[:2]
-        size = anchor[..., None, W : H + 1].exp()  # [bs, N, 1, 3]
+        size = anchor[..., None, ANCHOR_SIZE].exp()  # [bs, N, 1, 3]
         fixed = self.fix_scale * size
         learn = (self.learnable_fc(instance_feature).reshape(bs, n, self.num_learnable_pts, 3).sigmoid() - 0.5) * size
         kp = torch.cat([fixed, learn], dim=-2)  # [bs, N, P, 3]
-        s, c = anchor[..., None, SIN_YAW], anchor[..., None, COS_YAW]  # raw, not normalised
+        s, c = anchor[..., None, ANCHOR_SIN_YAW], anchor[..., None, ANCHOR_COS_YAW]  # raw, not normalised
         kx, ky, kz = kp[..., 0], kp[..., 1], kp[..., 2]
         rotated = torch.stack([c * kx - s * ky, s * kx + c * ky, kz], dim=-1)
-        return rotated + anchor[..., None, X : Z + 1]
+        return rotated + anchor[..., None, ANCHOR_CENTER]
 
 
 class DeformableFeatureAggregation(nn.Module):
@@ -234,8 +242,8 @@ class Refinement(nn.Module):
         """-> refined anchor [bs, N, 11], cls logits [bs, N, 10] | None, quality [bs, N, 2] | None."""
         h = f + e
         o = self.layers(h)
-        box = o[..., :VX] + anchor[..., :VX]
-        vel = o[..., VX:] / time_interval[:, None, None] + anchor[..., VX:]
+        box = o[..., :ANCHOR_VX] + anchor[..., :ANCHOR_VX]
+        vel = o[..., ANCHOR_VX:] / time_interval[:, None, None] + anchor[..., ANCHOR_VX:]
         refined = torch.cat([box, vel], dim=-1)
         if not return_cls:
             return refined, None, None

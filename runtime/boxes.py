@@ -20,10 +20,11 @@ from __future__ import annotations
 
 import numpy as np
 
-# Column indices (the official decoder's names; W is along the heading, see above).
-X, Y, Z, W, L, H, YAW, VX, VY, VZ = range(10)
+# Column indices of the box layout (the official decoder's names; W is along the heading, see above).
+# The anchor layout [N, 11] has names of its own (runtime.decode.ANCHOR_*).
+BOX_X, BOX_Y, BOX_Z, BOX_W, BOX_L, BOX_H, BOX_YAW, BOX_VX, BOX_VY, BOX_VZ = range(10)
 BOX_DIM = 10
-CENTER, SIZE, VELOCITY = slice(X, Z + 1), slice(W, H + 1), slice(VX, VZ + 1)
+BOX_CENTER, BOX_SIZE, BOX_VELOCITY = slice(BOX_X, BOX_Z + 1), slice(BOX_W, BOX_H + 1), slice(BOX_VX, BOX_VZ + 1)
 
 # Corners in units of the half sizes, in the box frame (x along the heading, z up):
 # 0-3 the bottom face, 4-7 the top face (corner i + 4 above corner i); 0, 1, 4, 5 are the front.
@@ -76,34 +77,34 @@ class Boxes3D:
     @property
     def center(self) -> np.ndarray:
         """[N, 3] gravity centres."""
-        return self.array[:, CENTER]
+        return self.array[:, BOX_CENTER]
 
     @property
     def size(self) -> np.ndarray:
         """[N, 3] (along the heading, across, height): the official (w, l, h)."""
-        return self.array[:, SIZE]
+        return self.array[:, BOX_SIZE]
 
     @property
     def nuscenes_wlh(self) -> np.ndarray:
         """[N, 3] nuScenes ``size`` (width across, length along the heading, height)."""
-        return self.array[:, [L, W, H]]
+        return self.array[:, [BOX_L, BOX_W, BOX_H]]
 
     @property
     def yaw(self) -> np.ndarray:
         """[N] heading in radians."""
-        return self.array[:, YAW]
+        return self.array[:, BOX_YAW]
 
     @property
     def velocity(self) -> np.ndarray:
         """[N, 3] (vx, vy, vz); zeros for a 7-column array."""
         if self.array.shape[1] < BOX_DIM:
             return np.zeros((len(self), 3), dtype=self.array.dtype)
-        return self.array[:, VELOCITY]
+        return self.array[:, BOX_VELOCITY]
 
     def corners(self) -> np.ndarray:
         """[N, 8, 3] float64 corners in the boxes' frame, in the UNIT_CORNERS order."""
         b = self.array.astype(np.float64, copy=False)
-        return self.local_to_frame(b[:, None, SIZE] / 2 * UNIT_CORNERS[None])
+        return self.local_to_frame(b[:, None, BOX_SIZE] / 2 * UNIT_CORNERS[None])
 
     def local_to_frame(self, local) -> np.ndarray:
         """Points given in each box's own frame (origin at its centre, x along the heading, y across,
@@ -112,10 +113,10 @@ class Boxes3D:
         local = np.asarray(local, dtype=np.float64)
         if local.ndim != 3 or local.shape[0] != len(b) or local.shape[2] != 3:
             raise ValueError(f"local: expected [{len(b)}, S, 3] (points per box), got {list(local.shape)}")
-        c, s = np.cos(b[:, YAW])[:, None], np.sin(b[:, YAW])[:, None]
+        c, s = np.cos(b[:, BOX_YAW])[:, None], np.sin(b[:, BOX_YAW])[:, None]
         x = c * local[..., 0] - s * local[..., 1]
         y = s * local[..., 0] + c * local[..., 1]
-        return np.stack([x, y, local[..., 2]], axis=-1) + b[:, None, CENTER]
+        return np.stack([x, y, local[..., 2]], axis=-1) + b[:, None, BOX_CENTER]
 
     def transform(self, matrix) -> Boxes3D:
         """The same boxes in another frame: `matrix` [4, 4] rigid maps this frame to the new one.
@@ -130,9 +131,9 @@ class Boxes3D:
         b = self.array.astype(np.float64)
         r = t[:3, :3]
         out = b.copy()
-        out[:, CENTER] = b[:, CENTER] @ r.T + t[:3, 3]
-        heading = np.stack([np.cos(b[:, YAW]), np.sin(b[:, YAW]), np.zeros(len(b))], axis=1) @ r.T
-        out[:, YAW] = np.arctan2(heading[:, 1], heading[:, 0])
+        out[:, BOX_CENTER] = b[:, BOX_CENTER] @ r.T + t[:3, 3]
+        heading = np.stack([np.cos(b[:, BOX_YAW]), np.sin(b[:, BOX_YAW]), np.zeros(len(b))], axis=1) @ r.T
+        out[:, BOX_YAW] = np.arctan2(heading[:, 1], heading[:, 0])
         if b.shape[1] == BOX_DIM:
-            out[:, VELOCITY] = b[:, VELOCITY] @ r.T
+            out[:, BOX_VELOCITY] = b[:, BOX_VELOCITY] @ r.T
         return Boxes3D(out, min_columns=b.shape[1])

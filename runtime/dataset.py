@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.boxes import Boxes3D
+from runtime.boxes import BOX_DIM, Boxes3D
 from runtime.nuscenes_io import CLASS_NAMES
 from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, moving_lidar2img, rigid_inverse
 from runtime.session import Frame
@@ -596,7 +596,7 @@ class NuScenesDataset:
             radar_pts.append(int(ann.get("num_radar_pts", 0)))
             vis.append(str(ann.get("visibility_token", "")))
             attrs.append(attr)
-        global_boxes = Boxes3D(np.asarray(rows, dtype=np.float64).reshape(-1, 10))
+        global_boxes = Boxes3D(np.asarray(rows, dtype=np.float64).reshape(-1, BOX_DIM))
         return GroundTruth(
             boxes=global_boxes.transform(global2lidar).array,
             labels=np.asarray(labels, dtype=np.int64),

@@ -23,9 +23,26 @@ from dataclasses import dataclass
 import numpy as np
 
 # Anchor index constants (spec §4.0). Index 3 is the extent along the heading (nuScenes
-# length) although the official code calls it W; the names follow the official code.
-X, Y, Z, W, L, H, SIN_YAW, COS_YAW, VX, VY, VZ = range(11)
+# length) although the official code calls it W; the names follow the official code. The box
+# layout [N, 10] has names of its own (runtime.boxes.BOX_*).
+(
+    ANCHOR_X,
+    ANCHOR_Y,
+    ANCHOR_Z,
+    ANCHOR_W,
+    ANCHOR_L,
+    ANCHOR_H,
+    ANCHOR_SIN_YAW,
+    ANCHOR_COS_YAW,
+    ANCHOR_VX,
+    ANCHOR_VY,
+    ANCHOR_VZ,
+) = range(11)
 ANCHOR_DIM = 11
+ANCHOR_CENTER = slice(ANCHOR_X, ANCHOR_Z + 1)
+ANCHOR_SIZE = slice(ANCHOR_W, ANCHOR_H + 1)  # log sizes
+ANCHOR_YAW = slice(ANCHOR_SIN_YAW, ANCHOR_COS_YAW + 1)  # (sin, cos)
+ANCHOR_VELOCITY = slice(ANCHOR_VX, ANCHOR_VZ + 1)
 # Quality channels (spec §9.10): centerness is used at inference, yawness is not.
 CNS, YNS = 0, 1
 
@@ -83,10 +100,9 @@ def decode_boxes(anchor: np.ndarray) -> np.ndarray:
     raw (unnormalised) values, in (-pi, pi].
     """
     a = check_array("anchor", anchor, (None, ANCHOR_DIM), np.float32)
-    yaw = np.arctan2(a[:, SIN_YAW], a[:, COS_YAW])
-    return np.concatenate([a[:, [X, Y, Z]], np.exp(a[:, [W, L, H]]), yaw[:, None], a[:, [VX, VY, VZ]]], axis=1).astype(
-        np.float32, copy=False
-    )
+    yaw = np.arctan2(a[:, ANCHOR_SIN_YAW], a[:, ANCHOR_COS_YAW])
+    boxes = [a[:, ANCHOR_CENTER], np.exp(a[:, ANCHOR_SIZE]), yaw[:, None], a[:, ANCHOR_VELOCITY]]
+    return np.concatenate(boxes, axis=1).astype(np.float32, copy=False)
 
 
 @dataclass(frozen=True)

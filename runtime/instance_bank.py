@@ -52,16 +52,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .decode import (
+    ANCHOR_CENTER,
+    ANCHOR_COS_YAW,
     ANCHOR_DIM,
-    COS_YAW,
-    SIN_YAW,
-    VX,
-    VZ,
+    ANCHOR_SIN_YAW,
+    ANCHOR_SIZE,
+    ANCHOR_VELOCITY,
     Detections,
-    H,
-    W,
-    X,
-    Z,
     check_array,
     decode,
     sigmoid,
@@ -232,18 +229,18 @@ def project_anchors(anchor: np.ndarray, prev2cur: np.ndarray, dt: np.float32) ->
     dt:       float32 seconds, t_cur - t_prev (the official code passes -dt and subtracts)
 
     returns [M, 11] float32: c' = R (c + vel dt) + t; sizes unchanged; vel' = R vel; and
-    T[:2, :2] @ (cos, sin) written into slots (6, 7), i.e. slot SIN_YAW receives cos' and
-    slot COS_YAW receives sin'. That swap is the official quirk of §9.1 ("TODO: Fix bug"): the
+    T[:2, :2] @ (cos, sin) written into slots (6, 7), i.e. slot ANCHOR_SIN_YAW receives cos' and
+    slot ANCHOR_COS_YAW receives sin'. That swap is the official quirk of §9.1 ("TODO: Fix bug"): the
     released checkpoint was trained with it, so it is kept.
     """
     a = check_array("anchor", anchor, (None, ANCHOR_DIM), np.float32)
     T = check_array("prev2cur", prev2cur, (4, 4), np.float32)
     dt = np.float32(dt)
     rot, trans = T[:3, :3], T[:3, 3]
-    vel = a[:, VX : VZ + 1]
-    center = (a[:, X : Z + 1] + vel * dt) @ rot.T + trans
-    heading = a[:, [COS_YAW, SIN_YAW]] @ T[:2, :2].T  # (cos', sin')
-    return np.concatenate([center, a[:, W : H + 1], heading, vel @ rot.T], axis=1)
+    vel = a[:, ANCHOR_VELOCITY]
+    center = (a[:, ANCHOR_CENTER] + vel * dt) @ rot.T + trans
+    heading = a[:, [ANCHOR_COS_YAW, ANCHOR_SIN_YAW]] @ T[:2, :2].T  # (cos', sin')
+    return np.concatenate([center, a[:, ANCHOR_SIZE], heading, vel @ rot.T], axis=1)
 
 
 def assign_instance_ids(

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import TypeVar
 
 from .atomic import write_text_atomic
+from .decode import ANCHOR_DIM
 from .errors import InputError
 from .schema import check, join_field, load_schema, read_json
 
@@ -76,7 +77,7 @@ def expected_io(m: dict) -> dict[str, dict[str, dict[str, tuple[list, str]]]]:
     }
     head_out = {
         "instance_feature": ([1, N, C], f32),
-        "anchor": ([1, N, 11], f32),
+        "anchor": ([1, N, ANCHOR_DIM], f32),
         "classification": ([1, N, classes], f32),
         "quality": ([1, N, 2], f32),
     }
@@ -84,7 +85,7 @@ def expected_io(m: dict) -> dict[str, dict[str, dict[str, tuple[list, str]]]]:
     temporal_in.update(
         {
             "cached_feature": ([1, Nt, C], f32),
-            "cached_anchor": ([1, Nt, 11], f32),
+            "cached_anchor": ([1, Nt, ANCHOR_DIM], f32),
             "mask": ([1], "bool"),
             "time_interval": ([1], f32),
             "camera_mask": ([1, K], f32),

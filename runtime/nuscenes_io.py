@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.atomic import write_json_atomic
-from runtime.boxes import Boxes3D
+from runtime.boxes import BOX_DIM, Boxes3D
 from runtime.rig import check_rigid
 
 # Sparse4Dv3 classifier order (spec §1).
@@ -155,7 +155,7 @@ def _field(results, name: str, where: str, dtype_kind: str, n: int | None, width
 
 def _global_boxes(results, lidar2ego, ego2global, where: str):
     """Per-box nuScenes fields of one frame, arrays of N; and the keep mask of the class range."""
-    boxes = _field(results, "boxes", where, "f", None, 10).astype(np.float64)
+    boxes = _field(results, "boxes", where, "f", None, BOX_DIM).astype(np.float64)
     n = len(boxes)
     scores = _field(results, "scores", where, "f", n).astype(np.float64)
     labels = _field(results, "labels", where, "iu", n).astype(np.int64)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import golden
-from runtime.decode import COS_YAW, SIN_YAW, decode, decode_boxes, sigmoid
+from runtime.decode import ANCHOR_COS_YAW, ANCHOR_SIN_YAW, decode, decode_boxes, sigmoid
 
 FRAMES = [("A", k) for k in range(4)] + [("B", k) for k in range(3)]
 NOT_YAW = [0, 1, 2, 3, 4, 5, 7, 8, 9]
@@ -61,7 +61,7 @@ def test_decode_boxes_exponentiates_sizes_and_takes_atan2_of_raw_sin_cos():
     np.testing.assert_allclose(box[0], [1, -2, 3, 1, 2, 4, 0.75 * np.pi, 0.5, -0.5, 0.1], rtol=1e-6)
     assert box.shape == (1, 10) and box.dtype == np.float32
     swapped = a.copy()
-    swapped[:, [SIN_YAW, COS_YAW]] = a[:, [COS_YAW, SIN_YAW]]
+    swapped[:, [ANCHOR_SIN_YAW, ANCHOR_COS_YAW]] = a[:, [ANCHOR_COS_YAW, ANCHOR_SIN_YAW]]
     assert abs(decode_boxes(swapped)[0, 6] - box[0, 6]) > 1.0
 
 

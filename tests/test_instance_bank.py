@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import golden
-from runtime.decode import COS_YAW, SIN_YAW
+from runtime.decode import ANCHOR_COS_YAW, ANCHOR_SIN_YAW
 from runtime.instance_bank import (
     InstanceBank,
     InstanceBankConfig,
@@ -69,10 +69,10 @@ def test_projected_anchors_swap_sin_cos_like_official(set_name, k):
     f = golden.frame(set_name, k)
     temporal = bank_after(set_name, k - 1).get(f["timestamp"], f["T_global"])
     unswapped = temporal.cached_anchor.copy()
-    unswapped[..., [SIN_YAW, COS_YAW]] = unswapped[..., [COS_YAW, SIN_YAW]]
-    gold = f["bank_get_temp_anchor"][..., [SIN_YAW, COS_YAW]]
-    assert np.abs(temporal.cached_anchor[..., [SIN_YAW, COS_YAW]] - gold).max() < 1e-4
-    assert np.abs(unswapped[..., [SIN_YAW, COS_YAW]] - gold).max() > 0.5  # a correct rotation fails
+    unswapped[..., [ANCHOR_SIN_YAW, ANCHOR_COS_YAW]] = unswapped[..., [ANCHOR_COS_YAW, ANCHOR_SIN_YAW]]
+    gold = f["bank_get_temp_anchor"][..., [ANCHOR_SIN_YAW, ANCHOR_COS_YAW]]
+    assert np.abs(temporal.cached_anchor[..., [ANCHOR_SIN_YAW, ANCHOR_COS_YAW]] - gold).max() < 1e-4
+    assert np.abs(unswapped[..., [ANCHOR_SIN_YAW, ANCHOR_COS_YAW]] - gold).max() > 0.5  # a correct rotation fails
 
 
 def test_project_anchors_moves_by_velocity_then_rotates_and_writes_cos_into_sin_slot():
@@ -88,8 +88,8 @@ def test_project_anchors_moves_by_velocity_then_rotates_and_writes_cos_into_sin_
     np.testing.assert_allclose(out[0, 3:6], [0.1, 0.2, 0.3], atol=0)
     np.testing.assert_allclose(out[0, 8:], [-2, 1, 0.5], atol=1e-6)
     rotated = theta + np.pi / 2  # heading in the current frame
-    np.testing.assert_allclose(out[0, SIN_YAW], np.cos(rotated), atol=1e-6)
-    np.testing.assert_allclose(out[0, COS_YAW], np.sin(rotated), atol=1e-6)
+    np.testing.assert_allclose(out[0, ANCHOR_SIN_YAW], np.cos(rotated), atol=1e-6)
+    np.testing.assert_allclose(out[0, ANCHOR_COS_YAW], np.sin(rotated), atol=1e-6)
 
 
 @pytest.mark.parametrize("set_name,k", TEMPORAL_FRAMES)

@@ -11,6 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from runtime.boxes import BOX_CENTER, BOX_SIZE
+from runtime.decode import ANCHOR_CENTER, ANCHOR_COS_YAW, ANCHOR_DIM, ANCHOR_SIZE
+
 
 def kmeans(points: np.ndarray, k: int, seed: int = 0, iters: int = 100) -> np.ndarray:
     """Lloyd's k-means with k-means++ seeding: points [M, D] float64 -> centres [k, D].
@@ -55,12 +58,12 @@ def kmeans_anchors(boxes: np.ndarray, num_anchor: int, seed: int = 0, max_range:
     b = np.asarray(boxes, dtype=np.float64)
     if b.ndim != 2 or b.shape[1] < 6:
         raise ValueError(f"boxes: expected [M, >=6] (x, y, z, l, w, h, ...), got shape {b.shape}")
-    b = b[np.linalg.norm(b[:, :3], axis=1) <= max_range]
+    b = b[np.linalg.norm(b[:, BOX_CENTER], axis=1) <= max_range]
     if len(b) == 0:
         raise ValueError(f"boxes: no GT box within {max_range} m to initialise the anchors from")
-    centres = kmeans(b[:, :3], num_anchor, seed=seed)
-    anchors = np.zeros((num_anchor, 11), dtype=np.float64)
-    anchors[:, :3] = centres
-    anchors[:, 3:6] = np.log(b[:, 3:6].mean(0))  # log of the mean (l, w, h)
-    anchors[:, 7] = 1.0  # cos yaw
+    centres = kmeans(b[:, BOX_CENTER], num_anchor, seed=seed)
+    anchors = np.zeros((num_anchor, ANCHOR_DIM), dtype=np.float64)
+    anchors[:, ANCHOR_CENTER] = centres
+    anchors[:, ANCHOR_SIZE] = np.log(b[:, BOX_SIZE].mean(0))  # log of the mean (l, w, h)
+    anchors[:, ANCHOR_COS_YAW] = 1.0  # yaw 0
     return anchors.astype(np.float32)

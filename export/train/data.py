@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from runtime.boxes import BOX_CENTER, BOX_VELOCITY, BOX_VX, BOX_VY, BOX_VZ, BOX_X, BOX_Y, BOX_YAW
 from runtime.dataset import DatasetError, NuScenesDataset
 from runtime.preprocess import MEAN, STDINV, Preprocessor, augmentation_matrix, resize_crop_params, resized_size
 
@@ -249,15 +250,15 @@ class TrainDataset:
         boxes = gt.boxes[keep].copy()
         labels = gt.labels[keep].astype(np.int64)
         ids = np.array([self.instance_ids[t] for t in gt.instance_tokens[keep]], dtype=np.int64)
-        boxes[:, 7:10] = np.nan_to_num(boxes[:, 7:10], nan=0.0)
+        boxes[:, BOX_VELOCITY] = np.nan_to_num(boxes[:, BOX_VELOCITY], nan=0.0)
         rot = rz4(aug["bev"])
         if aug["bev"]:
-            boxes[:, :3] = boxes[:, :3] @ rot[:3, :3].T
-            boxes[:, 6] += aug["bev"]
-            boxes[:, 7:9] = boxes[:, 7:9] @ rot[:2, :2].T
-            boxes[:, 9] = boxes[:, 9]
-        boxes[:, 6] = (boxes[:, 6] + np.pi) % (2 * np.pi) - np.pi
-        inside = np.hypot(boxes[:, 0], boxes[:, 1]) <= self.gt_range
+            boxes[:, BOX_CENTER] = boxes[:, BOX_CENTER] @ rot[:3, :3].T
+            boxes[:, BOX_YAW] += aug["bev"]
+            boxes[:, BOX_VX : BOX_VY + 1] = boxes[:, BOX_VX : BOX_VY + 1] @ rot[:2, :2].T
+            boxes[:, BOX_VZ] = boxes[:, BOX_VZ]
+        boxes[:, BOX_YAW] = (boxes[:, BOX_YAW] + np.pi) % (2 * np.pi) - np.pi
+        inside = np.hypot(boxes[:, BOX_X], boxes[:, BOX_Y]) <= self.gt_range
         inv = np.linalg.inv(rot)
         return TrainSample(
             img=img,

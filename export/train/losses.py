@@ -34,18 +34,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from runtime.decode import ANCHOR_CENTER, ANCHOR_COS_YAW, ANCHOR_SIN_YAW, CNS, YNS
+
 from .distributed import mean_over_world
-from .targets import (
-    CODE_DIM,
-    COS_YAW,
-    DEFAULT_RULES,
-    SIN_YAW,
-    ClassRules,
-    Targets,
-    X,
-    Z,
-    assign,
-)
+from .targets import CODE_DIM, DEFAULT_RULES, ClassRules, Targets, assign
 
 if TYPE_CHECKING:
     from .denoising import DnTargets
@@ -68,9 +60,7 @@ AVG_EPS = float(torch.finfo(torch.float32).eps)
 # The mmcv focal-loss kernel clamps inside its logs at FLT_MIN.
 _LOG_FLT_MIN = math.log(float(torch.finfo(torch.float32).tiny))
 # Heading reversal: heading + pi negates sin and cos.
-_FLIP_SIGN = tuple(-1.0 if d in (SIN_YAW, COS_YAW) else 1.0 for d in range(CODE_DIM))
-# Quality channels (inference spec §9.10).
-CNS, YNS = 0, 1
+_FLIP_SIGN = tuple(-1.0 if d in (ANCHOR_SIN_YAW, ANCHOR_COS_YAW) else 1.0 for d in range(CODE_DIM))
 
 
 def focal_loss(
@@ -110,7 +100,9 @@ def box_l1_loss(
 
 def heading_cos_sim(target: Tensor, pred: Tensor) -> Tensor:
     """torch cosine_similarity (eps 1e-8) of the (sin, cos) slots: [n, >= 8] x [n, >= 8] -> [n]."""
-    return F.cosine_similarity(target[:, [SIN_YAW, COS_YAW]], pred[:, [SIN_YAW, COS_YAW]], dim=-1)
+    return F.cosine_similarity(
+        target[:, [ANCHOR_SIN_YAW, ANCHOR_COS_YAW]], pred[:, [ANCHOR_SIN_YAW, ANCHOR_COS_YAW]], dim=-1
+    )
 
 
 def flip_symmetric_heading(
@@ -176,7 +168,7 @@ def detection_losses(
     return {
         "cls": loss_cls,
         "box": box_l1_loss(pred, target, weight, num_pos),
-        "cns": centerness_loss(q[:, CNS], pred[:, X : Z + 1], target[:, X : Z + 1], num_pos),
+        "cns": centerness_loss(q[:, CNS], pred[:, ANCHOR_CENTER], target[:, ANCHOR_CENTER], num_pos),
         "yns": yawness_loss(q[:, YNS], pred, target, num_pos),
     }
 

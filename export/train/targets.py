@@ -33,11 +33,13 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
+from runtime.boxes import BOX_CENTER, BOX_SIZE, BOX_VX, BOX_VY, BOX_YAW
+from runtime.decode import ANCHOR_VZ
+
 from ..config import CLASS_NAMES
 
-# Box code indices (inference spec §4.0; slot 3 is the extent along the heading).
-X, Y, Z, W, L, H, SIN_YAW, COS_YAW, VX, VY = range(10)
-CODE_DIM = 10
+# The box code is the first CODE_DIM anchor slots (runtime.decode's ANCHOR_X .. ANCHOR_VY; vz left out).
+CODE_DIM = ANCHOR_VZ
 
 # Matching cost of the official SparseBox3DTarget (training spec §4.2, §3 config).
 CLS_COST_WEIGHT = 2.0
@@ -108,12 +110,12 @@ def encode_box_target(gt_boxes: Tensor) -> Tensor:
         raise ValueError(f"gt_boxes: expected a tensor [Ng, 9] (x, y, z, l, w, h, yaw, vx, vy) or [Ng, 10], got {got}")
     if not gt_boxes.is_floating_point():
         raise ValueError(f"gt_boxes: expected a floating-point tensor, got {gt_boxes.dtype}")
-    size = gt_boxes[:, 3:6]
-    if not bool(torch.isfinite(gt_boxes[:, :7]).all()) or bool((size <= 0).any()):
+    size = gt_boxes[:, BOX_SIZE]
+    if not bool(torch.isfinite(gt_boxes[:, :BOX_VX]).all()) or bool((size <= 0).any()):
         raise ValueError("gt_boxes: expected finite x, y, z, yaw and sizes > 0 in columns 0..6")
-    yaw = gt_boxes[:, 6:7]
-    vel = torch.nan_to_num(gt_boxes[:, 7:9], nan=0.0)
-    return torch.cat([gt_boxes[:, :3], size.log(), yaw.sin(), yaw.cos(), vel], dim=1)
+    yaw = gt_boxes[:, BOX_YAW : BOX_YAW + 1]
+    vel = torch.nan_to_num(gt_boxes[:, BOX_VX : BOX_VY + 1], nan=0.0)
+    return torch.cat([gt_boxes[:, BOX_CENTER], size.log(), yaw.sin(), yaw.cos(), vel], dim=1)
 
 
 def instance_weights(gt_labels: Tensor, gt_code: Tensor, rules: ClassRules = DEFAULT_RULES) -> Tensor:

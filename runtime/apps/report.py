@@ -49,6 +49,7 @@ from runtime.apps import UsageError, add_version_argument, first_line, positive_
 from runtime.apps import report_html as H
 from runtime.apps.run import DETECTION_FILE, RUN_FILE, read_scene_result
 from runtime.atomic import write_text_atomic
+from runtime.boxes import BOX_DIM
 from runtime.dataset import DatasetError
 from runtime.nuscenes_io import CLASS_NAMES, CLASS_RANGE, TRACKING_THRESHOLD
 from runtime.visualize import box_colors, draw_bev, draw_cameras, mosaic
@@ -242,7 +243,7 @@ class SceneScore:
 
 def drawn_mask(sample: dict) -> np.ndarray:
     """[N] bool of a scene file's sample: a track id and cls_score >= DRAW_THRESHOLD, within the class range."""
-    boxes = np.asarray(sample["boxes"], np.float64).reshape(-1, 10)
+    boxes = np.asarray(sample["boxes"], np.float64).reshape(-1, BOX_DIM)
     labels = np.asarray(sample["labels"], np.int64)
     keep = (np.asarray(sample["track_ids"], np.int64) >= 0) & (np.asarray(sample["cls_scores"]) >= DRAW_THRESHOLD)
     return keep & in_class_range(boxes, labels, sample["lidar2ego"])
@@ -260,7 +261,7 @@ def score_scene(name: str, samples: list[dict], gts: list) -> SceneScore:
     last_id: dict[str, int] = {}
     for f, (s, gt) in enumerate(zip(samples, gts)):
         keep = drawn_mask(s)
-        boxes = np.asarray(s["boxes"], np.float64).reshape(-1, 10)[keep]
+        boxes = np.asarray(s["boxes"], np.float64).reshape(-1, BOX_DIM)[keep]
         labels = np.asarray(s["labels"], np.int64)[keep]
         ids = np.asarray(s["track_ids"], np.int64)[keep]
         scores = np.asarray(s["scores"], np.float64)[keep]
@@ -330,7 +331,7 @@ def frame_pictures(kf, sample: dict, rig, gt_mask: np.ndarray) -> tuple[np.ndarr
         scale[k, 1, 1] = img.shape[0] / cam.image_size[0]
     l2i = scale @ kf.lidar2img
     keep = drawn_mask(sample)
-    boxes = np.asarray(sample["boxes"], np.float64).reshape(-1, 10)[keep]
+    boxes = np.asarray(sample["boxes"], np.float64).reshape(-1, BOX_DIM)[keep]
     ids = np.asarray(sample["track_ids"], np.int64)[keep]
     gt = kf.gt.subset(gt_mask)
     pred_colors = box_colors(len(boxes), track_ids=ids)

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from runtime.boxes import BOX_CENTER, BOX_DIM, BOX_SIZE, BOX_W, BOX_X, BOX_Y, BOX_YAW
 from runtime.viz.frame import (
     ChannelNames,
     FileRecorder,
@@ -130,10 +131,11 @@ class FoxgloveLog:
         import foxglove.messages as fm
 
         r = frame.result
-        boxes = np.asarray(r.boxes, dtype=np.float64)[index].reshape(-1, 10)
-        quats = yaw_quaternions_xyzw(boxes[:, 6])[:, 2:].tolist()
-        yaw = boxes[:, 6]
-        fronts = (boxes[:, :2] + 0.5 * boxes[:, 3:4] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)).tolist()
+        boxes = np.asarray(r.boxes, dtype=np.float64)[index].reshape(-1, BOX_DIM)
+        yaw = boxes[:, BOX_YAW]
+        quats = yaw_quaternions_xyzw(yaw)[:, 2:].tolist()
+        along = boxes[:, BOX_W : BOX_W + 1]  # the extent along the heading
+        fronts = (boxes[:, BOX_X : BOX_Y + 1] + 0.5 * along * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)).tolist()
         track_ids = np.asarray(r.track_ids)[index].tolist()
         classes = [r.class_names[c] for c in np.asarray(r.labels)[index].tolist()]
         scores = np.asarray(r.scores)[index].tolist()
@@ -146,7 +148,7 @@ class FoxgloveLog:
             if entity_id in seen:
                 entity_id += f"-{int(index[j])}"
             seen.add(entity_id)
-            x, y, z, length, width, height = box[:6]
+            (x, y, z), (length, width, height) = box[BOX_CENTER], box[BOX_SIZE]
             fill = fm.Color(r=rgb[0], g=rgb[1], b=rgb[2], a=BOX_ALPHA)
             solid = fm.Color(r=rgb[0], g=rgb[1], b=rgb[2], a=1.0)
             entities.append(

@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from runtime.boxes import BOX_CENTER, BOX_DIM, BOX_SIZE, BOX_YAW
 from runtime.viz.frame import (
     ChannelNames,
     FileRecorder,
@@ -93,7 +94,7 @@ class RerunRecorder(FileRecorder):
         rec.log(self.vehicle, _transform(rr, frame.ego2global))
         self._log_rig(frame)
         index = frame.shown
-        boxes = np.asarray(r.boxes, dtype=np.float64)[index].reshape(-1, 10)
+        boxes = np.asarray(r.boxes, dtype=np.float64)[index].reshape(-1, BOX_DIM)
         track_ids = np.asarray(r.track_ids, dtype=np.int64)[index]
         labels_i = np.asarray(r.labels, dtype=np.int64)[index]
         scores = np.asarray(r.scores, dtype=np.float64)[index]
@@ -102,9 +103,9 @@ class RerunRecorder(FileRecorder):
         rec.log(
             f"{self.model}/boxes",
             rr.Boxes3D(
-                centers=boxes[:, :3],
-                half_sizes=boxes[:, 3:6] / 2,
-                quaternions=yaw_quaternions_xyzw(boxes[:, 6]),
+                centers=boxes[:, BOX_CENTER],
+                half_sizes=boxes[:, BOX_SIZE] / 2,
+                quaternions=yaw_quaternions_xyzw(boxes[:, BOX_YAW]),
                 colors=colors,
                 labels=labels,
                 class_ids=labels_i,
