@@ -45,11 +45,12 @@ import numpy as np
 
 from .errors import InputError
 from .preprocess import CropPolicy
-from .rig import Camera, Rig, check_rigid, moving_lidar2img
+from .rig import Camera, Rig, moving_lidar2img
 from .schema import check, load_schema, read_json
 from .session import Frame
 from .sync import FrameAssembler, SyncedSet
 from .tf import PoseOutOfRange, TfError, TransformBuffer
+from .validate import check_rigid
 
 BAG_RIG_FORMAT = "sparse4d-edge/bag-rig"
 BAG_RIG_VERSION = 1

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .validate import check_array
+
 # Anchor index constants (spec §4.0). Index 3 is the extent along the heading (nuScenes
 # length) although the official code calls it W; the names follow the official code. The box
 # layout [N, 10] has names of its own (runtime.boxes.BOX_*).
@@ -67,29 +69,6 @@ def descending_order(score: np.ndarray) -> np.ndarray:
 def topk_indices(score: np.ndarray, k: int) -> np.ndarray:
     """Indices of the ``k`` largest entries of ``score`` [N], sorted descending (stable ties)."""
     return descending_order(score)[:k]
-
-
-def _shape_str(shape: tuple) -> str:
-    parts = ["N" if d is None else str(d) for d in shape]
-    return "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
-
-
-def check_array(name: str, array, shape: tuple, dtype) -> np.ndarray:
-    """Validate ``array`` against ``shape`` (None = any size) and ``dtype``.
-
-    One leading batch axis of size 1 is accepted and dropped (the engine outputs are
-    [1, N, ...]). Raises ``ValueError`` naming the field, what was expected and what came, e.g.
-    ``quality: expected shape (900, 2) or (1, 900, 2) float32, got (900, 3) float32``.
-    """
-    a = np.asarray(array)
-    b = a[0] if a.ndim == len(shape) + 1 and a.shape[0] == 1 else a
-    fits = b.ndim == len(shape) and all(d is None or d == n for d, n in zip(shape, b.shape))
-    if not fits or b.dtype != np.dtype(dtype):
-        raise ValueError(
-            f"{name}: expected shape {_shape_str(shape)} or {_shape_str((1, *shape))} "
-            f"{np.dtype(dtype).name}, got {a.shape} {a.dtype}"
-        )
-    return b
 
 
 def decode_boxes(anchor: np.ndarray) -> np.ndarray:

@@ -59,13 +59,12 @@ from .decode import (
     ANCHOR_SIZE,
     ANCHOR_VELOCITY,
     Detections,
-    check_array,
     decode,
     sigmoid,
     topk_indices,
 )
 from .errors import InputError
-from .rig import check_rigid
+from .validate import as_array, check_array, check_finite, check_pose, check_timestamp
 
 TRACKING_POLICIES = ("paper", "official")
 # The largest id counter a loaded state may hold: far beyond any drive (900 new ids a frame at
@@ -180,35 +179,6 @@ class _BankState:
     temp_confidence: np.ndarray  # [N] float32
     instance_id: np.ndarray  # [N] int64, ids of the cached instances padded with -1
     next_id: int  # the next id to issue (official prev_id)
-
-
-def check_timestamp(timestamp) -> float:
-    """Validate a timestamp in seconds: a Python number or a float64 array of shape () or (1,).
-
-    float32 is refused: at 1.5e9 s it cannot resolve a 0.5 s step.
-    """
-    if isinstance(timestamp, (int, float)) and not isinstance(timestamp, bool):
-        t = float(timestamp)
-    else:
-        a = np.asarray(timestamp)
-        if a.dtype != np.float64 or a.size != 1 or a.ndim > 1:
-            raise ValueError(
-                f"timestamp: expected seconds as a float or a float64 array of shape () or (1,), "
-                f"got shape {a.shape} {a.dtype}"
-            )
-        t = float(a.reshape(()))
-    if not np.isfinite(t):
-        raise ValueError(f"timestamp: expected a finite number of seconds, got {t}")
-    return t
-
-
-def check_pose(name: str, pose) -> np.ndarray:
-    """Validate a rigid [4, 4] float64 transform (finite, orthonormal R, det +1, last row 0 0 0 1);
-    returns a float64 copy."""
-    a = np.asarray(pose)
-    if a.shape != (4, 4) or a.dtype != np.float64:
-        raise ValueError(f"{name}: expected shape (4, 4) float64, got {a.shape} {a.dtype}")
-    return check_rigid(name, a)
 
 
 def time_delta(timestamp_cur: float, timestamp_prev: float) -> np.float32:
@@ -489,7 +459,7 @@ class InstanceBank:
             )
         arrays = {}
         for key, (shape, dtype) in shapes.items():
-            a = _as_array(key, state[key])
+            a = as_array(key, state[key])
             if a.shape != shape or a.dtype != dtype:
                 raise InputError(key, f"expected shape {shape} {dtype.name}, got {a.shape} {a.dtype}")
             arrays[key] = a
@@ -501,7 +471,7 @@ class InstanceBank:
             self._state = None
             return
         for key in ("cached_feature", "cached_anchor", "confidence", "temp_confidence"):
-            _check_finite(key, arrays[key])
+            check_finite(key, arrays[key])
         for key in ("confidence", "temp_confidence"):
             a = arrays[key]
             if not ((a >= 0) & (a <= 1)).all():
@@ -547,22 +517,4 @@ class InstanceBank:
             temp_confidence=_read_only(arrays["temp_confidence"].copy()),
             instance_id=_read_only(ids.copy()),
             next_id=next_id,
-        )
-
-
-def _as_array(key: str, value) -> np.ndarray:
-    """np.asarray(value), refusing what numpy cannot make into a plain array."""
-    try:
-        a = np.asarray(value)
-    except Exception as exc:  # noqa: BLE001 (ragged lists, objects whose __array__ raises)
-        raise InputError(key, f"expected an array, got {type(value).__name__} ({exc.__class__.__name__})") from None
-    return a
-
-
-def _check_finite(key: str, a: np.ndarray) -> None:
-    bad = ~np.isfinite(a)
-    if bad.any():
-        where = [int(i) for i in np.argwhere(bad)[0]]
-        raise InputError(
-            key, f"expected finite values, got {a[tuple(where)]!r} at {where} ({int(bad.sum())} of {a.size} not finite)"
         )

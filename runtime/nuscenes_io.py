@@ -26,7 +26,7 @@ import numpy as np
 
 from runtime.atomic import write_json_atomic
 from runtime.boxes import BOX_DIM, Boxes3D
-from runtime.rig import check_rigid
+from runtime.validate import check_rigid
 
 # Sparse4Dv3 classifier order (spec §1).
 CLASS_NAMES = (

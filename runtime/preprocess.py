@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .validate import check_size
+
 # mmcv img_norm_cfg of the config (spec §1), RGB order.
 MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)
@@ -52,17 +54,6 @@ class CropPolicy:
         if len(lim) != 2 or not all(0.0 <= v < 1.0 for v in lim):
             raise ValueError(f"CropPolicy.bot_pct_lim: expected two fractions in [0, 1), got {self.bot_pct_lim!r}")
         object.__setattr__(self, "bot_pct_lim", lim)
-
-
-def check_size(field: str, size) -> tuple[int, int]:
-    """(H, W) as two positive ints; ValueError naming `field` otherwise."""
-    try:
-        h, w = size
-    except (TypeError, ValueError):
-        raise ValueError(f"{field}: expected (H, W), got {size!r}") from None
-    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in (h, w)):
-        raise ValueError(f"{field}: expected two positive ints (H, W), got {size!r}")
-    return int(h), int(w)
 
 
 def resize_crop_params(

@@ -56,18 +56,12 @@ from pathlib import Path
 import numpy as np
 
 from runtime.errors import InputError
-from runtime.preprocess import (
-    CropPolicy,
-    Preprocessor,
-    augmentation_matrix,
-    check_size,
-    resize_crop_params,
-)
+from runtime.preprocess import CropPolicy, Preprocessor, augmentation_matrix, resize_crop_params
 from runtime.schema import check, load_schema, read_json
+from runtime.validate import check_intrinsics, check_rigid, check_size_field
 
 RIG_FORMAT = "sparse4d-edge/rig"
 RIG_VERSION = 1
-ORTHONORMAL_TOL = 1e-6
 MAX_RIG_BYTES = 4 << 20  # a 64-camera rig is ~60 KB
 
 NUSCENES_CAMERAS = (
@@ -78,47 +72,6 @@ NUSCENES_CAMERAS = (
     "CAM_BACK_LEFT",
     "CAM_BACK_RIGHT",
 )
-
-
-def _matrix(field_name: str, value, shape: tuple[int, int]) -> np.ndarray:
-    """value as a float64 array of `shape`, finite; InputError naming the field otherwise."""
-    try:
-        m = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError, OverflowError):
-        raise InputError(field_name, f"expected a {shape[0]}x{shape[1]} array of numbers, got {value!r}") from None
-    if m.shape != shape:
-        raise InputError(field_name, f"expected shape {list(shape)}, got {list(m.shape)}")
-    if not np.isfinite(m).all():
-        raise InputError(field_name, f"expected finite values, got {m.tolist()}")
-    return m
-
-
-def check_rigid(field_name: str, value) -> np.ndarray:
-    """[4, 4] float64 rigid transform, validated: finite, R orthonormal, det R > 0, last row 0 0 0 1."""
-    m = _matrix(field_name, value, (4, 4))
-    if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
-        raise InputError(field_name, f"expected last row [0, 0, 0, 1], got {m[3].tolist()}")
-    r = m[:3, :3]
-    with np.errstate(all="ignore"):  # huge finite entries overflow RᵀR to inf: not orthonormal
-        err = float(np.abs(r.T @ r - np.eye(3)).max())
-    if not err <= ORTHONORMAL_TOL:
-        raise InputError(
-            field_name, f"rotation is not orthonormal (|RᵀR − I| = {err:.3g}, expected <= {ORTHONORMAL_TOL:g})"
-        )
-    det = float(np.linalg.det(r))
-    if det < 0:
-        raise InputError(field_name, f"rotation is a reflection (det R = {det:.6g}, expected +1)")
-    return m
-
-
-def check_intrinsics(field_name: str, value) -> np.ndarray:
-    """[3, 3] float64 pinhole matrix, validated: finite, fx > 0, fy > 0, last row 0 0 1."""
-    k = _matrix(field_name, value, (3, 3))
-    if k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise InputError(field_name, f"expected positive focal lengths, got fx = {k[0, 0]:g}, fy = {k[1, 1]:g}")
-    if not np.array_equal(k[2], [0.0, 0.0, 1.0]) or k[1, 0] != 0.0:
-        raise InputError(field_name, f"expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {k.tolist()}")
-    return k
 
 
 def rigid_inverse(m: np.ndarray) -> np.ndarray:
@@ -177,7 +130,7 @@ class Camera:
             raise InputError(f"{field_name}.name", f"expected a non-empty string, got {self.name!r}")
         self.intrinsics = check_intrinsics(f"{field_name}.intrinsics", self.intrinsics)
         self.cam2lidar = check_rigid(f"{field_name}.cam2lidar", self.cam2lidar)
-        self.image_size = _size(f"{field_name}.image_size", self.image_size)
+        self.image_size = check_size_field(f"{field_name}.image_size", self.image_size)
 
     @property
     def lidar2cam(self) -> np.ndarray:
@@ -210,7 +163,7 @@ class Rig:
             if cam.name in seen:
                 raise InputError(f"cameras[{i}].name", f"{cam.name!r} is already the name of cameras[{seen[cam.name]}]")
             seen[cam.name] = i
-        self.input_size = _size("input_size", self.input_size)
+        self.input_size = check_size_field("input_size", self.input_size)
         self.lidar2ego = check_rigid("lidar2ego", self.lidar2ego)
         if not isinstance(self.policy, CropPolicy):
             raise InputError("policy", f"expected a CropPolicy, got {type(self.policy).__name__}")
@@ -283,16 +236,6 @@ class Rig:
             return cls.from_dict(doc)
         except InputError as exc:
             raise exc.within(file=path) from None
-
-
-def _size(field_name: str, size) -> tuple[int, int]:
-    """preprocess.check_size, raising InputError."""
-    try:
-        return check_size(field_name, size)
-    except InputError:
-        raise
-    except ValueError as exc:
-        raise InputError(field_name, str(exc).split(": ", 1)[-1]) from None
 
 
 def rz(yaw_deg: float) -> np.ndarray:

@@ -33,11 +33,12 @@ import numpy as np
 from .atomic import atomic_path
 from .boxes import Boxes3D
 from .errors import InputError
-from .instance_bank import InstanceBank, InstanceBankConfig, _as_array, check_pose, check_timestamp
+from .instance_bank import InstanceBank, InstanceBankConfig
 from .nuscenes_io import FrameDetections
 from .preprocess import Preprocessor
 from .protocols import InferenceEngine
 from .rig import Rig, rigid_inverse
+from .validate import as_array, check_lidar2img, check_pose, check_timestamp
 
 STATE_FORMAT = "sparse4d-edge-session"
 STATE_VERSION = 1
@@ -159,18 +160,6 @@ def _read_npy(key: str, f, limit: int) -> np.ndarray:
     return np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C").copy()
 
 
-def _check_lidar2img(value, num_cams: int) -> np.ndarray:
-    a = np.asarray(value)
-    if a.shape != (num_cams, 4, 4):
-        raise ValueError(f"lidar2img: expected shape ({num_cams}, 4, 4) float64, got {a.shape}")
-    if a.dtype.kind != "f":
-        raise ValueError(f"lidar2img: expected float64 values, got dtype {a.dtype}")
-    if not np.isfinite(a).all():
-        bad = sorted({int(i) for i in np.argwhere(~np.isfinite(a))[:, 0]})
-        raise ValueError(f"lidar2img: expected finite values, got NaN/Inf for cameras {bad}")
-    return a.astype(np.float64)
-
-
 class Session:
     """Runs Sparse4Dv3 on one camera rig, keeping its temporal instance bank.
 
@@ -183,10 +172,10 @@ class Session:
         self,
         engine: InferenceEngine,
         rig: Rig | None = None,
-        tracking: str = "paper",
-        tracking_threshold: float = 0.25,
-        confidence_decay: float = 0.6,
-        max_time_interval: float = 2.0,
+        tracking: str = InstanceBankConfig.tracking,
+        tracking_threshold: float = InstanceBankConfig.tracking_threshold,
+        confidence_decay: float = InstanceBankConfig.confidence_decay,
+        max_time_interval: float = InstanceBankConfig.max_time_interval,
     ):
         self.engine = engine
         self.num_cams = int(engine.num_cams)
@@ -197,8 +186,8 @@ class Session:
             InstanceBankConfig(
                 num_anchor=int(engine.num_anchor),
                 num_temp_instances=int(engine.num_temp_instances),
-                embed_dims=int(getattr(engine, "embed_dims", 256)),
-                num_output=min(300, int(engine.num_anchor)),
+                embed_dims=int(getattr(engine, "embed_dims", InstanceBankConfig.embed_dims)),
+                num_output=min(InstanceBankConfig.num_output, int(engine.num_anchor)),
                 confidence_decay=confidence_decay,
                 max_time_interval=max_time_interval,
                 tracking=tracking,
@@ -263,7 +252,7 @@ class Session:
                 f"expected exactly the keys of Session.state_dict(), missing {missing}, unknown {unknown}",
             )
         for key, want in (("format", STATE_FORMAT), ("version", STATE_VERSION), ("tracking", self.tracking)):
-            a = _as_array(key, state[key])
+            a = as_array(key, state[key])
             kind = "U" if isinstance(want, str) else "i"
             if a.shape != () or a.dtype.kind != kind or a.item() != want:
                 got = repr(a.item()) if a.shape == () and a.dtype.kind in "UiufbS" else f"shape {a.shape} {a.dtype}"
@@ -323,7 +312,7 @@ class Session:
                     f"lidar2img: expected [{self.num_cams}, 4, 4] float64 (the Session has no rig), got None"
                 )
             return self.lidar2img.astype(np.float32)[None], pre
-        l2i = _check_lidar2img(frame.lidar2img, self.num_cams)
+        l2i = check_lidar2img(frame.lidar2img, self.num_cams)
         if self.rig is None:
             sizes = [
                 tuple(im.shape[:2]) if isinstance(im, np.ndarray) and im.ndim == 3 else pre.source_sizes[i]

@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 
-from runtime.instance_bank import check_pose, check_timestamp
 from runtime.nuscenes_io import CLASS_NAMES
 from runtime.rig import Camera, Rig, nuscenes_default_rig, rigid_inverse
 from runtime.session import Frame
@@ -26,6 +25,7 @@ from runtime.sim.world import (
     render_views,
     synthetic_sequence,
 )
+from runtime.validate import check_pose, check_timestamp
 
 DT = 0.5
 

@@ -94,7 +94,8 @@ def load_rig(path: str):
 
 def read_frames_dir(directory: str, rig, limit: int | None) -> list[InputFrame]:
     """Validate DIR/frames.json against the rig (layout in the module docstring); images not read yet."""
-    from runtime.rig import check_rigid, rigid_inverse
+    from runtime.rig import rigid_inverse
+    from runtime.validate import check_rigid
 
     root = Path(directory)
     if not root.is_dir():

@@ -23,8 +23,9 @@ import numpy as np
 from runtime.atomic import atomic_path
 from runtime.boxes import Boxes3D
 from runtime.nuscenes_io import rotation_to_quaternion
-from runtime.rig import Rig, check_rigid, rigid_inverse
+from runtime.rig import Rig, rigid_inverse
 from runtime.session import Result
+from runtime.validate import check_rigid
 from runtime.visualize import NEAR, box_colors, box_corners, clip_segments, project_box_edges
 
 JPEG_QUALITY = 90  # of the images encoded here (frames that come without their original JPEG bytes)
