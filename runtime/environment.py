@@ -9,13 +9,14 @@ sparse4d-report shows it. Nothing here imports torch, and openvino is imported o
 
 from __future__ import annotations
 
-import json
 import platform
 from importlib import metadata
 from pathlib import Path
 
 from runtime.cpuinfo import cpu_info
 from runtime.default_model import trained_caption
+from runtime.errors import InputError
+from runtime.manifest import read_manifest
 
 PACKAGE = "sparse4d-edge"
 
@@ -61,7 +62,7 @@ def model_record(model_dir) -> dict:
     """
     model_dir = Path(model_dir).resolve()
     try:
-        manifest = json.loads((model_dir / "manifest.json").read_text())
+        manifest = read_manifest(model_dir)
         config = manifest.get("config") or {}
         return {
             "dir": str(model_dir),
@@ -71,6 +72,8 @@ def model_record(model_dir) -> dict:
             "deformable": manifest.get("deformable"),
             "trained": trained_caption(manifest),
         }
+    except InputError as exc:  # it names the file and the field
+        return {"dir": str(model_dir), "error": str(exc)}
     except (OSError, ValueError, KeyError, TypeError) as exc:
         return {"dir": str(model_dir), "error": f"manifest.json: {exc}"}
 
