@@ -58,6 +58,7 @@ from benchmarks import cpu_line, environment
 from runtime.apps import UsageError
 from runtime.apps.cli import run_cli
 from runtime.backends import CANDIDATES, MODES, recorded_mode
+from runtime.boxes import BOX_YAW
 
 REFERENCE = "ort-fp32"
 GOLDEN = Path(__file__).resolve().parents[2] / "shared" / "golden"
@@ -80,7 +81,7 @@ def model_metrics(
     from runtime.apps import eval as eval_app
     from runtime.apps import run as run_app
     from runtime.dataset import NuScenesDataset
-    from runtime.engine import read_manifest
+    from runtime.manifest import read_manifest
 
     int8_dir = model_dir if recorded_mode(read_manifest(model_dir), "encoder") == "int8" else None
     dataset = NuScenesDataset(data, split=split)
@@ -239,8 +240,8 @@ def accuracy(engines: dict, progress=print) -> dict:
             r = session.step(frame)
             common, ia, ib = np.intersect1d(r.track_ids, cuda["res_instance_ids"], return_indices=True)
             d = np.abs(r.boxes[ia] - cuda["res_boxes_3d"][ib])
-            dyaw = d[:, 6]
-            d[:, 6] = np.minimum(dyaw, 2 * np.pi - dyaw)
+            dyaw = d[:, BOX_YAW]
+            d[:, BOX_YAW] = np.minimum(dyaw, 2 * np.pi - dyaw)
             parity.append(
                 {
                     "ids_in_common": int(len(common)),

@@ -22,10 +22,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .validate import check_array
+
 # Anchor index constants (spec §4.0). Index 3 is the extent along the heading (nuScenes
-# length) although the official code calls it W; the names follow the official code.
-X, Y, Z, W, L, H, SIN_YAW, COS_YAW, VX, VY, VZ = range(11)
+# length) although the official code calls it W; the names follow the official code. The box
+# layout [N, 10] has names of its own (runtime.boxes.BOX_*).
+(
+    ANCHOR_X,
+    ANCHOR_Y,
+    ANCHOR_Z,
+    ANCHOR_W,
+    ANCHOR_L,
+    ANCHOR_H,
+    ANCHOR_SIN_YAW,
+    ANCHOR_COS_YAW,
+    ANCHOR_VX,
+    ANCHOR_VY,
+    ANCHOR_VZ,
+) = range(11)
 ANCHOR_DIM = 11
+ANCHOR_CENTER = slice(ANCHOR_X, ANCHOR_Z + 1)
+ANCHOR_SIZE = slice(ANCHOR_W, ANCHOR_H + 1)  # log sizes
+ANCHOR_YAW = slice(ANCHOR_SIN_YAW, ANCHOR_COS_YAW + 1)  # (sin, cos)
+ANCHOR_VELOCITY = slice(ANCHOR_VX, ANCHOR_VZ + 1)
 # Quality channels (spec §9.10): centerness is used at inference, yawness is not.
 CNS, YNS = 0, 1
 
@@ -52,29 +71,6 @@ def topk_indices(score: np.ndarray, k: int) -> np.ndarray:
     return descending_order(score)[:k]
 
 
-def _shape_str(shape: tuple) -> str:
-    parts = ["N" if d is None else str(d) for d in shape]
-    return "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
-
-
-def check_array(name: str, array, shape: tuple, dtype) -> np.ndarray:
-    """Validate ``array`` against ``shape`` (None = any size) and ``dtype``.
-
-    One leading batch axis of size 1 is accepted and dropped (the engine outputs are
-    [1, N, ...]). Raises ``ValueError`` naming the field, what was expected and what came, e.g.
-    ``quality: expected shape (900, 2) or (1, 900, 2) float32, got (900, 3) float32``.
-    """
-    a = np.asarray(array)
-    b = a[0] if a.ndim == len(shape) + 1 and a.shape[0] == 1 else a
-    fits = b.ndim == len(shape) and all(d is None or d == n for d, n in zip(shape, b.shape))
-    if not fits or b.dtype != np.dtype(dtype):
-        raise ValueError(
-            f"{name}: expected shape {_shape_str(shape)} or {_shape_str((1, *shape))} "
-            f"{np.dtype(dtype).name}, got {a.shape} {a.dtype}"
-        )
-    return b
-
-
 def decode_boxes(anchor: np.ndarray) -> np.ndarray:
     """Decode anchors into boxes (spec §6 ``decode_box``).
 
@@ -83,10 +79,9 @@ def decode_boxes(anchor: np.ndarray) -> np.ndarray:
     raw (unnormalised) values, in (-pi, pi].
     """
     a = check_array("anchor", anchor, (None, ANCHOR_DIM), np.float32)
-    yaw = np.arctan2(a[:, SIN_YAW], a[:, COS_YAW])
-    return np.concatenate([a[:, [X, Y, Z]], np.exp(a[:, [W, L, H]]), yaw[:, None], a[:, [VX, VY, VZ]]], axis=1).astype(
-        np.float32, copy=False
-    )
+    yaw = np.arctan2(a[:, ANCHOR_SIN_YAW], a[:, ANCHOR_COS_YAW])
+    boxes = [a[:, ANCHOR_CENTER], np.exp(a[:, ANCHOR_SIZE]), yaw[:, None], a[:, ANCHOR_VELOCITY]]
+    return np.concatenate(boxes, axis=1).astype(np.float32, copy=False)
 
 
 @dataclass(frozen=True)

@@ -52,23 +52,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from .decode import (
+    ANCHOR_CENTER,
+    ANCHOR_COS_YAW,
     ANCHOR_DIM,
-    COS_YAW,
-    SIN_YAW,
-    VX,
-    VZ,
+    ANCHOR_SIN_YAW,
+    ANCHOR_SIZE,
+    ANCHOR_VELOCITY,
     Detections,
-    H,
-    W,
-    X,
-    Z,
-    check_array,
     decode,
     sigmoid,
     topk_indices,
 )
 from .errors import InputError
-from .rig import check_rigid
+from .validate import as_array, check_array, check_finite, check_pose, check_timestamp
 
 TRACKING_POLICIES = ("paper", "official")
 # The largest id counter a loaded state may hold: far beyond any drive (900 new ids a frame at
@@ -185,35 +181,6 @@ class _BankState:
     next_id: int  # the next id to issue (official prev_id)
 
 
-def check_timestamp(timestamp) -> float:
-    """Validate a timestamp in seconds: a Python number or a float64 array of shape () or (1,).
-
-    float32 is refused: at 1.5e9 s it cannot resolve a 0.5 s step.
-    """
-    if isinstance(timestamp, (int, float)) and not isinstance(timestamp, bool):
-        t = float(timestamp)
-    else:
-        a = np.asarray(timestamp)
-        if a.dtype != np.float64 or a.size != 1 or a.ndim > 1:
-            raise ValueError(
-                f"timestamp: expected seconds as a float or a float64 array of shape () or (1,), "
-                f"got shape {a.shape} {a.dtype}"
-            )
-        t = float(a.reshape(()))
-    if not np.isfinite(t):
-        raise ValueError(f"timestamp: expected a finite number of seconds, got {t}")
-    return t
-
-
-def check_pose(name: str, pose) -> np.ndarray:
-    """Validate a rigid [4, 4] float64 transform (finite, orthonormal R, det +1, last row 0 0 0 1);
-    returns a float64 copy."""
-    a = np.asarray(pose)
-    if a.shape != (4, 4) or a.dtype != np.float64:
-        raise ValueError(f"{name}: expected shape (4, 4) float64, got {a.shape} {a.dtype}")
-    return check_rigid(name, a)
-
-
 def time_delta(timestamp_cur: float, timestamp_prev: float) -> np.float32:
     """dt = t_cur - t_prev, subtracted in float64 and then rounded to float32 (§5.1.1)."""
     return np.float32(np.float64(timestamp_cur) - np.float64(timestamp_prev))
@@ -232,18 +199,18 @@ def project_anchors(anchor: np.ndarray, prev2cur: np.ndarray, dt: np.float32) ->
     dt:       float32 seconds, t_cur - t_prev (the official code passes -dt and subtracts)
 
     returns [M, 11] float32: c' = R (c + vel dt) + t; sizes unchanged; vel' = R vel; and
-    T[:2, :2] @ (cos, sin) written into slots (6, 7), i.e. slot SIN_YAW receives cos' and
-    slot COS_YAW receives sin'. That swap is the official quirk of §9.1 ("TODO: Fix bug"): the
+    T[:2, :2] @ (cos, sin) written into slots (6, 7), i.e. slot ANCHOR_SIN_YAW receives cos' and
+    slot ANCHOR_COS_YAW receives sin'. That swap is the official quirk of §9.1 ("TODO: Fix bug"): the
     released checkpoint was trained with it, so it is kept.
     """
     a = check_array("anchor", anchor, (None, ANCHOR_DIM), np.float32)
     T = check_array("prev2cur", prev2cur, (4, 4), np.float32)
     dt = np.float32(dt)
     rot, trans = T[:3, :3], T[:3, 3]
-    vel = a[:, VX : VZ + 1]
-    center = (a[:, X : Z + 1] + vel * dt) @ rot.T + trans
-    heading = a[:, [COS_YAW, SIN_YAW]] @ T[:2, :2].T  # (cos', sin')
-    return np.concatenate([center, a[:, W : H + 1], heading, vel @ rot.T], axis=1)
+    vel = a[:, ANCHOR_VELOCITY]
+    center = (a[:, ANCHOR_CENTER] + vel * dt) @ rot.T + trans
+    heading = a[:, [ANCHOR_COS_YAW, ANCHOR_SIN_YAW]] @ T[:2, :2].T  # (cos', sin')
+    return np.concatenate([center, a[:, ANCHOR_SIZE], heading, vel @ rot.T], axis=1)
 
 
 def assign_instance_ids(
@@ -492,7 +459,7 @@ class InstanceBank:
             )
         arrays = {}
         for key, (shape, dtype) in shapes.items():
-            a = _as_array(key, state[key])
+            a = as_array(key, state[key])
             if a.shape != shape or a.dtype != dtype:
                 raise InputError(key, f"expected shape {shape} {dtype.name}, got {a.shape} {a.dtype}")
             arrays[key] = a
@@ -504,7 +471,7 @@ class InstanceBank:
             self._state = None
             return
         for key in ("cached_feature", "cached_anchor", "confidence", "temp_confidence"):
-            _check_finite(key, arrays[key])
+            check_finite(key, arrays[key])
         for key in ("confidence", "temp_confidence"):
             a = arrays[key]
             if not ((a >= 0) & (a <= 1)).all():
@@ -550,22 +517,4 @@ class InstanceBank:
             temp_confidence=_read_only(arrays["temp_confidence"].copy()),
             instance_id=_read_only(ids.copy()),
             next_id=next_id,
-        )
-
-
-def _as_array(key: str, value) -> np.ndarray:
-    """np.asarray(value), refusing what numpy cannot make into a plain array."""
-    try:
-        a = np.asarray(value)
-    except Exception as exc:  # noqa: BLE001 (ragged lists, objects whose __array__ raises)
-        raise InputError(key, f"expected an array, got {type(value).__name__} ({exc.__class__.__name__})") from None
-    return a
-
-
-def _check_finite(key: str, a: np.ndarray) -> None:
-    bad = ~np.isfinite(a)
-    if bad.any():
-        where = [int(i) for i in np.argwhere(bad)[0]]
-        raise InputError(
-            key, f"expected finite values, got {a[tuple(where)]!r} at {where} ({int(bad.sum())} of {a.size} not finite)"
         )

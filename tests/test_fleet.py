@@ -25,7 +25,7 @@ import pytest
 from runtime.apps import fleet
 from runtime.apps.scenes import DETECTION_FILE, TRACKING_FILE, finished_scenes, read_scene_result
 from runtime.backends import Mode
-from runtime.engine import sha256_of
+from runtime.manifest import sha256_of
 
 SCENES, FRAMES = 8, 2
 OUTPUTS = (DETECTION_FILE, TRACKING_FILE)

@@ -46,9 +46,9 @@ from typing import Any, cast
 
 from runtime.backends import DEFAULT_MODE, Mode
 from runtime.cpuinfo import cpu_info
-from runtime.engine import read_manifest, verify_files
 from runtime.environment import run_environment
 from runtime.errors import InputError
+from runtime.manifest import read_manifest, verify_files
 from runtime.nuscenes_io import write_json_atomic
 
 from . import UsageError, first_line
