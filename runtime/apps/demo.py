@@ -67,6 +67,7 @@ from runtime.apps.frames import FramesError, InputFrame, load_rig, read_frames_d
 from runtime.apps.viewers import add_viewer_arguments, open_viewers
 from runtime.default_model import default_model_dir, trained_caption, training_record
 from runtime.engine import Engine
+from runtime.manifest import read_manifest
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
 from runtime.rig import Rig, nuscenes_default_rig
 from runtime.session import Frame, Session
@@ -420,7 +421,7 @@ def model_origin(args) -> ModelOrigin:
     shipped = None if (args.model_dir or args.checkpoint or args.untrained) else default_model_dir()
     given_dir = args.model_dir or (str(shipped) if shipped else None)
     if given_dir:
-        manifest = json.loads((Path(given_dir) / "manifest.json").read_text())
+        manifest = read_manifest(given_dir)  # validated as the Engine will read it
         origin = manifest.get("checkpoint") or {}
         untrained, weights_seed, checkpoint = bool(origin.get("random_init")), origin.get("seed"), origin.get("path")
     else:
