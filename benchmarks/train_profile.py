@@ -122,6 +122,32 @@ def cpu_line() -> str:
     return f"{name}; flags: {' '.join(have) or 'none of avx2/avx512/amx'}; {os.cpu_count()} cores"
 
 
+def training_data(data_dir, config: str, tmp, say=None):
+    """(model preset, train preset, TrainDataset of the train split) for a benchmark: data_dir, or a
+    small synthetic set drawn into tmp (4 scenes x 6 frames at 900x1600, 3 of them train)."""
+    from export.config import preset
+    from export.train.data import TrainDataset
+    from export.train.trainer import TRAIN_PRESETS
+
+    if data_dir is None:
+        from runtime.sim.dataset import write_dataset
+
+        data_dir = os.path.join(tmp, "syn")
+        t0 = time.perf_counter()
+        write_dataset(data_dir, scenes=4, frames_per_scene=6, seed=2, val_scenes=1, progress=False)
+        if say is not None:
+            say(f"[data] drew {data_dir} (3 train scenes x 6 frames) in {time.perf_counter() - t0:.0f} s")
+    cfg, tc = preset(config), TRAIN_PRESETS[config]
+    data = TrainDataset(
+        data_dir,
+        split="train",
+        input_size=cfg.image_size,
+        depth_strides=cfg.strides[: min(tc.depth_levels, cfg.num_levels)],
+        gt_range=tc.gt_range,
+    )
+    return cfg, tc, data
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="train_profile", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", help="a nuScenes-layout data set (default: a small synthetic one, drawn now)")
@@ -134,28 +160,11 @@ def main(argv=None) -> int:
 
     import torch
 
-    from export.config import preset
-    from export.train.data import TrainDataset
-    from export.train.trainer import TRAIN_PRESETS, Trainer
+    from export.train.trainer import Trainer
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory(prefix="train_profile-") as tmp:
-        data_dir = args.data
-        if data_dir is None:
-            from runtime.sim.dataset import write_dataset
-
-            data_dir = os.path.join(tmp, "syn")
-            t0 = time.perf_counter()
-            write_dataset(data_dir, scenes=4, frames_per_scene=6, seed=2, val_scenes=1, progress=False)
-            print(f"[data] drew {data_dir} (3 train scenes x 6 frames) in {time.perf_counter() - t0:.0f} s")
-        cfg, tc = preset(args.config), TRAIN_PRESETS[args.config]
-        data = TrainDataset(
-            data_dir,
-            split="train",
-            input_size=cfg.image_size,
-            depth_strides=cfg.strides[: min(tc.depth_levels, cfg.num_levels)],
-            gt_range=tc.gt_range,
-        )
+        cfg, tc, data = training_data(args.data, args.config, tmp, say=print)
         trainer = Trainer(cfg, tc, data, seed=args.seed)
         timers = Timers()
         instrument(trainer, timers)

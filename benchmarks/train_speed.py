@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 import time
@@ -30,6 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import contender_list, cpu_line, environment, speedup, summarize, table  # noqa: E402
+from benchmarks.train_profile import training_data  # noqa: E402
 
 CONTENDERS = {"fp32": "off", "bf16-encoder": "encoder", "bf16-all": "all"}
 TERMS = ("total", "cls", "box", "cns", "yns", "cls_dn", "box_dn", "depth")
@@ -55,27 +55,12 @@ def main(argv=None) -> int:
 
     import torch
 
-    from export.config import preset
-    from export.train.data import TrainDataset
-    from export.train.trainer import TRAIN_PRESETS, Trainer
+    from export.train.trainer import Trainer
 
     torch.set_num_threads(args.threads)
     env = environment(args.threads)
     with tempfile.TemporaryDirectory(prefix="train_speed-") as tmp:
-        data_dir = args.data
-        if data_dir is None:
-            from runtime.sim.dataset import write_dataset
-
-            data_dir = os.path.join(tmp, "syn")
-            write_dataset(data_dir, scenes=4, frames_per_scene=6, seed=2, val_scenes=1, progress=False)
-        cfg, tc = preset(args.config), TRAIN_PRESETS[args.config]
-        data = TrainDataset(
-            data_dir,
-            split="train",
-            input_size=cfg.image_size,
-            depth_strides=cfg.strides[: min(tc.depth_levels, cfg.num_levels)],
-            gt_range=tc.gt_range,
-        )
+        cfg, tc, data = training_data(args.data, args.config, tmp)
         trainers = {n: Trainer(cfg, replace(tc, bf16=CONTENDERS[n]), data, seed=args.seed) for n in names}
         step_s: dict[str, list[float]] = {n: [] for n in names}
         losses: dict[str, list[dict]] = {n: [] for n in names}

@@ -476,3 +476,25 @@ def test_roofline_counts_conv_and_matmul_flops_of_a_graph(tmp_path):
     conv = 2 * (2 * 16 * 8 * 10) * (3 * 3 * 3)
     matmul = 2 * (32 * 7) * 20
     assert encoder_gflop(path) * 1e9 == pytest.approx(conv + matmul)
+
+
+@pytest.mark.slow
+def test_train_speed_runs_the_precision_options_side_by_side(tmp_path, capsys):
+    pytest.importorskip("torch", reason="training needs the export extra (torch)")
+    pytest.importorskip("scipy", reason="training needs the train extra (scipy)")
+    from benchmarks import train_speed
+    from runtime.sim.dataset import write_dataset
+
+    data = tmp_path / "syn"
+    write_dataset(data, scenes=3, frames_per_scene=3, seed=1, val_scenes=1, image_size=(90, 160), progress=False)
+    out = tmp_path / "speed.json"
+    argv = ["--data", str(data), "--config", "micro", "--iters", "2", "--warmup", "0", "--json", str(out)]
+    assert train_speed.main([*argv, "--contenders", "fp32,bf16-encoder"]) == 0
+    got = json.loads(out.read_text())
+    assert set(got["contenders"]) == {"fp32", "bf16-encoder"} and got["environment"]["isa_class"]
+    fp32, bf16 = got["contenders"]["fp32"], got["contenders"]["bf16-encoder"]
+    assert fp32["vs_fp32"] == 1.0 and fp32["iteration_1_total_rel_diff"] == 0.0
+    assert len(bf16["step"]["samples_ms"]) == 2 and 0 < bf16["iteration_1_total_rel_diff"] < 0.02
+    assert "ISA class" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        train_speed.main([*argv, "--contenders", "bf16-all"])  # fp32 is the reference: required
