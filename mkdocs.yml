@@ -22,6 +22,7 @@ nav:
   - Datasets and metrics: datasets.md
   - Training:
       - Training: training.md
+      - The over-fit check: training-overfit.md
       - Data parallel and clusters: training-distributed.md
       - Where an iteration's time goes: training-profile.md
   - Backends and precision: precision.md
