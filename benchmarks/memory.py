@@ -26,6 +26,7 @@ if __package__ in (None, ""):  # `python benchmarks/memory.py` from a checkout: 
 
 from benchmarks import environment, max_rss_mb, table
 from runtime.apps.cli import run_cli
+from runtime.manifest import manifest_path
 
 
 def measure(model_dir: str, arena: bool, threads: int, frames: int, mode: str = "ort-fp32") -> dict:
@@ -131,8 +132,7 @@ def _main(args) -> int:
     if not args.model:
         raise ValueError("--model: give at least one exported model folder")
     for m in args.model:
-        if not (Path(m) / "manifest.json").is_file():
-            raise FileNotFoundError(f"--model: no manifest.json in {m}")
+        manifest_path(m, "--model")
     res = run(args.model, args.threads, args.frames, progress=lambda m: print(m, flush=True), modes=modes)
     print(report(res))
     if args.json:

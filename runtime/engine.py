@@ -23,7 +23,7 @@ import onnxruntime as ort
 from ._custom_ops import custom_op_library
 from .backends import DEFAULT_MODE, Mode, plan_graphs
 from .errors import InputError
-from .manifest import GRAPHS, MANIFEST_NAME, VERIFY_ENV, encoder_cameras, read_manifest, verify_files
+from .manifest import GRAPHS, VERIFY_ENV, encoder_cameras, manifest_path, read_manifest, verify_files
 
 HEAD_OUTPUTS = ("instance_feature", "anchor", "classification", "quality")
 ORT_TYPES = {
@@ -98,9 +98,7 @@ class Engine:
                 raise ValueError("mode: give either mode or backend / precision / head_precision, not both")
             backend, precision, head_precision = mode
         self.model_dir = Path(model_dir)
-        path = self.model_dir / MANIFEST_NAME
-        if not path.exists():
-            raise FileNotFoundError(f"model_dir: no manifest.json in {self.model_dir} (run sparse4d-export first)")
+        path = manifest_path(self.model_dir)
         manifest = read_manifest(self.model_dir)
         if verify is None:
             verify = os.environ.get(VERIFY_ENV, "1").strip() != "0"

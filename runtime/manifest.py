@@ -116,6 +116,15 @@ def _safe_file(model_dir: Path, field: str, name: str) -> Path:
     return path
 
 
+def manifest_path(model_dir, field: str = "model_dir", error: Callable[[str], Exception] = FileNotFoundError) -> Path:
+    """model_dir/manifest.json; `error` ("FIELD: no manifest.json in DIR (run sparse4d-export first)")
+    when it is not a file, naming the argument that gave the folder."""
+    path = Path(model_dir) / "manifest.json"
+    if not path.is_file():
+        raise error(f"{field}: no manifest.json in {model_dir} (run sparse4d-export first)")
+    return path
+
+
 def read_manifest(model_dir) -> dict:
     """model_dir/manifest.json, validated as a whole (see the module docstring, steps 1 and 2);
     FileNotFoundError when there is none."""

@@ -419,7 +419,7 @@ def test_memory_benchmark_bad_input_exits_2_with_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[:2] == [
         "benchmarks.memory: error: --model: give at least one exported model folder",
-        f"benchmarks.memory: error: --model: no manifest.json in {tmp_path}",
+        f"benchmarks.memory: error: --model: no manifest.json in {tmp_path} (run sparse4d-export first)",
     ]
     assert err[2].startswith("benchmarks.memory: error: --modes: expected names from ['ort-fp32', ") and len(err) == 3
 

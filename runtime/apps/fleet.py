@@ -48,7 +48,7 @@ from runtime.backends import DEFAULT_MODE, Mode
 from runtime.cpuinfo import cpu_info
 from runtime.environment import run_environment
 from runtime.errors import InputError
-from runtime.manifest import read_manifest, verify_files
+from runtime.manifest import manifest_path, read_manifest, verify_files
 from runtime.nuscenes_io import write_json_atomic
 
 from . import UsageError, first_line
@@ -76,17 +76,15 @@ def model_files(model_dir, check: bool = True) -> tuple[dict[str, Path], str]:
     file is refused before Ray starts (InputError naming the file).
     """
     model_dir = Path(model_dir)
-    manifest_path = model_dir / "manifest.json"
-    if not manifest_path.is_file():
-        raise UsageError(f"model_dir: no manifest.json in {model_dir} (run sparse4d-export first)")
+    manifest_file = manifest_path(model_dir, "model_dir", UsageError)
     try:
         manifest = read_manifest(model_dir)
         if check:
             verify_files(model_dir, manifest)
     except InputError as e:
         raise UsageError(f"model_dir: {e}") from None
-    files = {"manifest.json": manifest_path, **{name: model_dir / name for name in manifest["files"]}}
-    return files, hashlib.sha256(manifest_path.read_bytes()).hexdigest()
+    files = {"manifest.json": manifest_file, **{name: model_dir / name for name in manifest["files"]}}
+    return files, hashlib.sha256(manifest_file.read_bytes()).hexdigest()
 
 
 def _sha256_bytes(data) -> str:

@@ -24,6 +24,7 @@ import numpy as np
 
 from runtime.apps import UsageError
 from runtime.backends import DEFAULT_MODE, Mode
+from runtime.manifest import manifest_path
 from runtime.nuscenes_io import (
     FrameDetections,
     Sample,
@@ -185,9 +186,7 @@ def merge_results(out_dir, dataset) -> dict:
 
 
 def model_key(model_dir: Path) -> str:
-    path = model_dir / "manifest.json"
-    if not path.is_file():
-        raise UsageError(f"--model: no manifest.json in {model_dir} (run sparse4d-export first)")
+    path = manifest_path(model_dir, "--model", UsageError)
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
