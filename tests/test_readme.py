@@ -1,5 +1,5 @@
 """The README: its Python example runs as pasted on what `sparse4d-demo --save-inputs` writes, its
-install command is the one .ci/run runs, and it stays short, linking only files that ship."""
+two commands are the ones .ci/run runs, and it stays short, linking only files that ship."""
 
 from __future__ import annotations
 
@@ -47,12 +47,16 @@ def test_the_getting_started_page_shows_the_same_example():
     assert python_block(page, "tests/test_readme.py runs it") == python_block(README, MARKER)
 
 
-def test_the_install_command_is_the_one_ci_runs():
-    setup = README.split("## The two commands", 1)[1].split("```bash\n", 1)[1].split("\n```", 1)[0]
-    install = setup.split(" && sparse4d-demo", 1)[0]
-    assert install.startswith("pip install torch==")
+def test_the_two_commands_are_the_ones_ci_runs():
+    blocks = README.split("## The two commands", 1)[1].split("\n## ", 1)[0].split("```bash\n")[1:]
+    main, tests = (b.split("\n```", 1)[0] for b in blocks[:2])
+    assert main == "pip install . && sparse4d-demo"  # the main job is torch-free: the lightest install
+    install, run = tests.rsplit(" && ", 1)
+    assert install.startswith("pip install torch==") and run == "python -m pytest -q"
     ci = (REPO / ".ci" / "run").read_text()
-    assert re.search(rf"^{re.escape(install)}$", ci, re.M), f".ci/run does not run {install!r} on a line of its own"
+    for line in (main, install):
+        assert re.search(rf"^{re.escape(line)}$", ci, re.M), f".ci/run does not run {line!r} on a line of its own"
+    assert re.search(rf"^{re.escape(run)}\b", ci, re.M), f".ci/run does not run {run!r}"
 
 
 def test_the_readme_is_short_and_links_only_what_ships():
