@@ -498,3 +498,21 @@ def test_train_speed_runs_the_precision_options_side_by_side(tmp_path, capsys):
     assert "ISA class" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         train_speed.main([*argv, "--contenders", "bf16-all"])  # fp32 is the reference: required
+
+
+def test_models_ab_times_two_folders_interleaved_and_compares_their_outputs(exported_model, tmp_path, capsys):
+    from benchmarks import models_ab
+
+    args = ("--config", "micro", "--random-init", "--seed", "0")
+    whole, per_camera = exported_model(*args), exported_model(*args, "--encoder-cameras", "1")
+    other = exported_model("--config", "micro", "--random-init", "--seed", "1")
+    out = tmp_path / "ab.json"
+    argv = ["--threads", "1", "--frames", "3", "--warmup", "1", "--json", str(out)]
+    assert models_ab.main([str(whole), str(per_camera), *argv]) == 0
+    got = json.loads(out.read_text())
+    assert got["outputs_bitwise_equal"] is True and got["a_over_b"]["n"] == 3
+    assert [s["n"] for s in got["frame"]] == [3, 3] and "ISA class" in capsys.readouterr().out
+    assert models_ab.main([str(whole), str(other), *argv]) == 0  # other weights: the outputs differ
+    assert json.loads(out.read_text())["outputs_bitwise_equal"] is False
+    assert models_ab.main([str(whole), str(tmp_path), *argv]) == 2
+    assert "models: no manifest.json in" in capsys.readouterr().err
