@@ -375,3 +375,10 @@ def test_bf16_autocast_keeps_the_first_losses_near_fp32(tiny_dataset, scope):
         assert got[term] == pytest.approx(ref[term], rel=2e-2), term
     with pytest.raises(ValueError, match="bf16: expected one of"):
         replace(tc, bf16="fp16")
+
+
+def test_no_augment_draws_exactly_the_test_time_preprocessing():
+    from export.train.data import NO_AUGMENT
+
+    rng = np.random.default_rng(0)
+    assert all(NO_AUGMENT.draw(rng) == NO_AUG for _ in range(20))

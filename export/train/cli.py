@@ -169,8 +169,8 @@ def overfit_lines(verdict: dict) -> list[str]:
     return lines
 
 
-def _overfit_split(args, out: Path) -> str:
-    """RUN_DIR/overfit_split.json: the one scene (--overfit SCENE, or the split's first scene) -> its path."""
+def _overfit_split(args, out: Path, split: str | None) -> str:
+    """RUN_DIR/overfit_split.json: the one scene (--overfit SCENE, or the first scene of `split`) -> its path."""
     from runtime.dataset import NuScenesDataset
 
     from .trainer import TrainError
@@ -178,7 +178,6 @@ def _overfit_split(args, out: Path) -> str:
     path = out / OVERFIT_SPLIT
     if args.resume and path.is_file():
         return str(path)
-    split = None if args.split == "all" else args.split
     ds = NuScenesDataset(args.data, version=args.table_version, split=split)
     names = [sc.name for sc in ds.scenes]
     if not names:
@@ -425,7 +424,7 @@ def _main(args, argv: list[str]) -> int:
             from .trainer import overfit_config
 
             tc = overfit_config(tc)
-        split = _overfit_split(args, out) if world.is_main else str(out / OVERFIT_SPLIT)
+        split = _overfit_split(args, out, split) if world.is_main else str(out / OVERFIT_SPLIT)
         if world.size > 1:
             torch.distributed.barrier()  # rank 0 has written the split file
     t_load = time.perf_counter()

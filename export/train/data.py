@@ -39,11 +39,12 @@ class AugmentConfig:
     flip: bool = True
     rot_lim_deg: tuple[float, float] = (-5.4, 5.4)
     bev_rot_lim: tuple[float, float] = (-0.3925, 0.3925)
+    crop_lim: tuple[float, float] = (0.0, 1.0)  # horizontal crop position, as a fraction of the slack
 
     def draw(self, rng: np.random.Generator) -> dict:
         return {
             "resize": float(rng.uniform(*self.resize_lim)),
-            "crop_x": float(rng.uniform(0.0, 1.0)),
+            "crop_x": float(rng.uniform(*self.crop_lim)),
             "flip": bool(self.flip and rng.integers(2) == 1),
             "rot": float(rng.uniform(*self.rot_lim_deg)),
             "bev": float(rng.uniform(*self.bev_rot_lim)),
@@ -51,6 +52,10 @@ class AugmentConfig:
 
 
 NO_AUG = {"resize": 1.0, "crop_x": 0.5, "flip": False, "rot": 0.0, "bev": 0.0}
+# The ranges that always draw NO_AUG: test-time preprocessing (sparse4d-train --overfit).
+NO_AUGMENT = AugmentConfig(
+    resize_lim=(1.0, 1.0), flip=False, rot_lim_deg=(0.0, 0.0), bev_rot_lim=(0.0, 0.0), crop_lim=(0.5, 0.5)
+)
 
 
 @dataclass

@@ -36,7 +36,7 @@ from ..config import Sparse4DConfig
 from ..head import DeformableFeatureAggregation, MultiheadAttention, Refinement, Scale, TemporalInputs
 from ..model import Sparse4D
 from .anchors import kmeans_anchors
-from .data import AugmentConfig, TrainDataset, TrainSample
+from .data import NO_AUGMENT, AugmentConfig, TrainDataset, TrainSample
 from .distributed import SINGLE, World, average_gradients, convert_batchnorm, gather_objects, mean_over_world
 from .sampler import SequentialSlotSampler, split_groups
 
@@ -148,7 +148,7 @@ def overfit_config(tc: TrainConfig) -> TrainConfig:
         tc,
         min_lr_ratio=1.0,
         gridmask_prob=0.0,
-        augment=AugmentConfig(resize_lim=(1.0, 1.0), flip=False, rot_lim_deg=(0.0, 0.0), bev_rot_lim=(0.0, 0.0)),
+        augment=NO_AUGMENT,
     )
 
 
