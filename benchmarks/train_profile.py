@@ -165,7 +165,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory(prefix="train_profile-") as tmp:
         cfg, tc, data = training_data(args.data, args.config, tmp, say=print)
-        trainer = Trainer(cfg, tc, data, seed=args.seed)
+        trainer = Trainer(cfg, tc, data, seed=args.seed, prefetch=False)  # the loading timed in the step
         timers = Timers()
         instrument(trainer, timers)
         for _ in range(args.warmup):

@@ -11,9 +11,14 @@ come from the same weights and inputs, so their difference is the precision's ow
 ones drift apart as the weights do. Without --data a small synthetic set is drawn (as
 train_profile.py draws it).
 
-Contenders (TrainConfig.bf16): fp32; bf16-encoder, CPU bf16 autocast over the backbone and FPN;
-bf16-all, over the head too (the losses, matching and instance banks stay fp32). bf16 needs a CPU
-with AVX-512 BF16 or AMX to be fast; elsewhere oneDNN emulates it.
+Contenders: fp32, the reference, is the trainer as it was before these options: fp32, each
+iteration's frames loaded in the step. bf16-encoder (TrainConfig.bf16) is CPU bf16 autocast over
+the backbone and FPN; bf16-all, over the head too (the losses, matching and instance banks stay
+fp32). bf16 needs a CPU with AVX-512 BF16 or AMX to be fast; elsewhere oneDNN emulates it.
+prefetch (sparse4d-train's default; --no-prefetch turns it off) loads the next iteration's
+frames in a thread during the step; bf16-all+prefetch is both. A prefetching contender's
+iteration time includes the wait for its frames after its step (the time the next step would
+wait), so that its loading never runs during another contender's step.
 """
 
 from __future__ import annotations
@@ -31,7 +36,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks import contender_list, cpu_line, environment, speedup, summarize, table  # noqa: E402
 from benchmarks.train_profile import training_data  # noqa: E402
 
-CONTENDERS = {"fp32": "off", "bf16-encoder": "encoder", "bf16-all": "all"}
+# name -> (TrainConfig.bf16, prefetch)
+CONTENDERS = {
+    "fp32": ("off", False),
+    "bf16-encoder": ("encoder", False),
+    "bf16-all": ("all", False),
+    "prefetch": ("off", True),
+    "bf16-all+prefetch": ("all", True),
+}
 TERMS = ("total", "cls", "box", "cns", "yns", "cls_dn", "box_dn", "depth")
 
 
@@ -61,18 +73,25 @@ def main(argv=None) -> int:
     env = environment(args.threads)
     with tempfile.TemporaryDirectory(prefix="train_speed-") as tmp:
         cfg, tc, data = training_data(args.data, args.config, tmp)
-        trainers = {n: Trainer(cfg, replace(tc, bf16=CONTENDERS[n]), data, seed=args.seed) for n in names}
+        trainers = {
+            n: Trainer(cfg, replace(tc, bf16=CONTENDERS[n][0]), data, seed=args.seed, prefetch=CONTENDERS[n][1])
+            for n in names
+        }
         step_s: dict[str, list[float]] = {n: [] for n in names}
         losses: dict[str, list[dict]] = {n: [] for n in names}
         for k in range(args.warmup + args.iters):
             for n, trainer in trainers.items():
                 t0 = time.perf_counter()
                 fam = trainer.step()
+                if trainer.loader.pending is not None:  # the rest of its loading, before the next contender
+                    trainer.loader.pending[1].result()
                 dt = time.perf_counter() - t0
                 losses[n].append({t: fam[t] for t in TERMS if t in fam})
                 if k >= args.warmup:
                     step_s[n].append(dt)
             print(f"[train_speed] iteration {k + 1}/{args.warmup + args.iters}", file=sys.stderr, flush=True)
+        for trainer in trainers.values():
+            trainer.close()
     result = {"environment": env, "config": args.config, "slots": tc.num_slots, "iters": args.iters, "contenders": {}}
     rows = []
     for n in names:

@@ -489,12 +489,13 @@ def test_train_speed_runs_the_precision_options_side_by_side(tmp_path, capsys):
     write_dataset(data, scenes=3, frames_per_scene=3, seed=1, val_scenes=1, image_size=(90, 160), progress=False)
     out = tmp_path / "speed.json"
     argv = ["--data", str(data), "--config", "micro", "--iters", "2", "--warmup", "0", "--json", str(out)]
-    assert train_speed.main([*argv, "--contenders", "fp32,bf16-encoder"]) == 0
+    assert train_speed.main([*argv, "--contenders", "fp32,bf16-encoder,prefetch"]) == 0
     got = json.loads(out.read_text())
-    assert set(got["contenders"]) == {"fp32", "bf16-encoder"} and got["environment"]["isa_class"]
+    assert set(got["contenders"]) == {"fp32", "bf16-encoder", "prefetch"} and got["environment"]["isa_class"]
     fp32, bf16 = got["contenders"]["fp32"], got["contenders"]["bf16-encoder"]
     assert fp32["vs_fp32"] == 1.0 and fp32["iteration_1_total_rel_diff"] == 0.0
     assert len(bf16["step"]["samples_ms"]) == 2 and 0 < bf16["iteration_1_total_rel_diff"] < 0.02
+    assert got["contenders"]["prefetch"]["losses"] == fp32["losses"]  # the same samples, loaded ahead
     assert "ISA class" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         train_speed.main([*argv, "--contenders", "bf16-all"])  # fp32 is the reference: required

@@ -382,3 +382,65 @@ def test_no_augment_draws_exactly_the_test_time_preprocessing():
 
     rng = np.random.default_rng(0)
     assert all(NO_AUGMENT.draw(rng) == NO_AUG for _ in range(20))
+
+
+def _micro_trainer(data_root, prefetch):
+    from export.config import preset
+    from export.train.trainer import TRAIN_PRESETS, Trainer
+
+    cfg = preset("micro")
+    data = TrainDataset(data_root, "train", cfg.image_size, depth_strides=(8, 16))
+    return Trainer(cfg, TRAIN_PRESETS["micro"], data, seed=0, prefetch=prefetch)
+
+
+def test_prefetch_trains_bit_for_bit_as_loading_in_the_step(tiny_dataset):
+    """Frames loaded ahead in the thread give the same losses, weights and sampler state."""
+    ahead, inline = _micro_trainer(tiny_dataset, True), _micro_trainer(tiny_dataset, False)
+    try:
+        for _ in range(4):
+            a, b = ahead.step(), inline.step()
+            assert {k: v for k, v in a.items() if k not in ("data_s", "step_s")} == {
+                k: v for k, v in b.items() if k not in ("data_s", "step_s")
+            }
+        assert ahead.loader.pending is not None and inline.loader.pending is None
+        for k, v in ahead.model.state_dict().items():
+            assert torch.equal(v, inline.model.state_dict()[k]), k
+        assert ahead.sampler.state_dict() == inline.sampler.state_dict()  # the peek left no trace
+    finally:
+        ahead.close()
+
+
+def test_prefetch_loads_in_the_step_when_the_sampler_moved(tiny_dataset):
+    """A sampler moved between steps (as by --resume's load): the frames peeked are not used."""
+    trainer = _micro_trainer(tiny_dataset, True)
+    try:
+        picks = trainer.sampler.step()
+        trainer.loader.load(picks)
+        peeked = trainer.loader.pending[0]
+        trainer.sampler.step()  # skip the peeked iteration
+        picks = trainer.sampler.step()
+        keys = [(p.index, p.aug) for p in picks]
+        assert keys != peeked
+        got = trainer.loader.load(picks)
+        for s, (index, aug) in zip(got, keys):
+            ref = trainer.data.load(index, aug)
+            assert np.array_equal(s.img, ref.img) and np.array_equal(s.gt_boxes, ref.gt_boxes)
+    finally:
+        trainer.close()
+
+
+def test_prefetch_raises_a_loading_error_in_the_step(tiny_dataset, monkeypatch):
+    trainer = _micro_trainer(tiny_dataset, True)
+    try:
+        trainer.step()  # the next iteration's frames are now loading in the thread
+
+        def broken(index, aug=None):
+            raise OSError(f"frame {index}: cannot read image")
+
+        trainer.loader.pending[1].result()
+        monkeypatch.setattr(trainer.data, "load", broken)
+        trainer.loader.pending = (trainer.loader.pending[0], trainer.loader.pool.submit(broken, 0))
+        with pytest.raises(OSError, match="cannot read image"):
+            trainer.step()
+    finally:
+        trainer.close()

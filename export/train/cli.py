@@ -99,6 +99,12 @@ def build_parser() -> argparse.ArgumentParser:
         "losses, matching and banks stay fp32); needs AVX-512 BF16 or AMX. Default off",
     )
     p.add_argument(
+        "--no-prefetch",
+        dest="prefetch",
+        action="store_false",
+        help="load each iteration's frames in the step, not ahead in a thread (the same samples either way)",
+    )
+    p.add_argument(
         "--overfit",
         nargs="?",
         const="",
@@ -448,6 +454,7 @@ def _main(args, argv: list[str]) -> int:
         seed=seed,
         anchors=None if ckpt is None else ckpt["state_dict"]["head.instance_bank.anchor"].numpy(),
         world=world,
+        prefetch=args.prefetch,
     )
     if world.size > 1:
         say(f"[world] {world.size} ranks, {len(trainer.slots)} of the {tc.num_slots} slots each", flush=True)
@@ -564,6 +571,7 @@ def _loop(
             )
         if trainer.iteration % tc.checkpoint_every == 0 or trainer.iteration == end:
             save()
+    trainer.close()
     if bar is not None:
         bar.close()
     if trainer.iteration == start:

@@ -1,6 +1,7 @@
 """The training loop of Sparse4Dv3 (training spec §0, §2, §6): one iteration is
 
-  sampler.step() -> B augmented frames (one per sequence slot) -> GridMask -> backbone + FPN ->
+  sampler.step() -> B augmented frames (one per sequence slot; loaded ahead, see _SampleLoader)
+  -> GridMask -> backbone + FPN ->
   depth branch -> head (instance bank of each slot, denoising groups) -> losses (§5.7, summed) ->
   backward -> clip 25 -> AdamW -> LR for the next iteration (linear warm-up + cosine, per iteration)
   -> each slot's runtime InstanceBank caches the frame (detached), the dn groups are cached.
@@ -20,6 +21,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, cast
 
@@ -326,6 +328,7 @@ class Trainer:
         seed: int = 0,
         anchors: np.ndarray | None = None,
         world: World = SINGLE,
+        prefetch: bool = True,
     ):
         from .targets import ClassRules
 
@@ -388,6 +391,7 @@ class Trainer:
                 num_groups=tc.num_dn_groups, num_temp_groups=tc.num_temp_dn_groups, max_dn_gt=tc.max_dn_gt
             )
         # dn noise and group draws (each rank its own stream; rank 0 that of a single process)
+        self.loader = _SampleLoader(data, self.sampler, self.slots, prefetch)
         self.generator = torch.Generator().manual_seed(seed + 1 + 7919 * world.rank)
         self.np_rng = np.random.default_rng(seed + 2)  # GridMask
         self.iteration = 0
@@ -447,8 +451,8 @@ class Trainer:
         cfg, tc = self.cfg, self.tc
         t0 = time.perf_counter()
         picks = self.sampler.step()[self.slots.start : self.slots.stop]
-        samples = [self.data.load(p.index, p.aug) for p in picks]
-        t_data = time.perf_counter() - t0
+        samples = self.loader.load(picks)
+        t_data = time.perf_counter() - t0  # with prefetch: the wait for the frames loaded ahead
         B = len(samples)
         dtype = self.image_wh.dtype  # float32; float64 under torch.set_default_dtype (the DDP test)
         img = torch.from_numpy(np.stack([s.img for s in samples])).to(dtype)
@@ -557,6 +561,10 @@ class Trainer:
         self.last_losses = {k: float(v.detach()) for k, v in losses.items()}
         return fam
 
+    def close(self) -> None:
+        """Stop the loader's thread (a pending load finishes first)."""
+        self.loader.close()
+
     # -- checkpoints -------------------------------------------------------------------------
 
     def model_state_dict(self) -> dict[str, Tensor]:
@@ -661,6 +669,52 @@ class Trainer:
     def dn_cache(self, f_dn: Tensor, a_dn: Tensor, frame: _DnFrame, samples) -> None:
         assert self.dn is not None  # a _DnFrame exists only with a sampler
         self.dn.cache_dn(frame.batch, frame.temporal_targets, f_dn, a_dn, self.generator)
+
+
+class _SampleLoader:
+    """The frames of each iteration, the next iteration's loaded ahead in one thread.
+
+    With prefetch, load(picks) returns this iteration's samples and then starts loading the
+    next iteration's: it peeks at the sampler's next step (state saved and restored, so the
+    sampler, its checkpoints and --resume are unchanged) and loads those frames in a thread
+    while the model trains. JPEG decoding and OpenCV release the GIL, so on a spare core the
+    loading leaves the step. The step uses the loaded frames only when the sampler's picks
+    equal the ones peeked (always, unless someone else moved the sampler), else it loads them
+    itself; a loading error is raised in the step. The thread never loads while the step does
+    (load waits for it first), so TrainDataset needs no locks, and the samples are the same
+    with or without prefetch, bit for bit.
+    """
+
+    def __init__(self, data: TrainDataset, sampler: SequentialSlotSampler, slots: range, prefetch: bool):
+        self.data, self.sampler, self.slots = data, sampler, slots
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="sparse4d-data") if prefetch else None
+        self.pending: tuple[list, Future] | None = None
+
+    def _load_all(self, keys: list) -> list[TrainSample]:
+        return [self.data.load(index, aug) for index, aug in keys]
+
+    def load(self, picks: list) -> list[TrainSample]:
+        keys = [(p.index, p.aug) for p in picks]
+        pending, self.pending = self.pending, None
+        samples = None
+        if pending is not None:
+            ahead = pending[1].result()  # waited for even when unused: no two loads at once
+            if pending[0] == keys:
+                samples = ahead
+        if samples is None:
+            samples = self._load_all(keys)
+        if self.pool is not None:
+            state = self.sampler.state_dict()
+            following = self.sampler.step()[self.slots.start : self.slots.stop]
+            self.sampler.load_state_dict(state)
+            nxt = [(p.index, p.aug) for p in following]
+            self.pending = (nxt, self.pool.submit(self._load_all, nxt))
+        return samples
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool, self.pending = None, None
 
 
 class _DnFrame:
