@@ -15,7 +15,7 @@ Contenders: fp32, the reference, is the trainer as it was before these options: 
 iteration's frames loaded in the step. bf16-encoder (TrainConfig.bf16) is CPU bf16 autocast over
 the backbone and FPN; bf16-all, over the head too (the losses, matching and instance banks stay
 fp32). bf16 needs a CPU with AVX-512 BF16 or AMX to be fast; elsewhere oneDNN emulates it.
-prefetch (sparse4d-train's default; --no-prefetch turns it off) loads the next iteration's
+prefetch (sparse4d-train --prefetch on; its auto turns it on where a core is spare) loads the next iteration's
 frames in a thread during the step; bf16-all+prefetch is both. A prefetching contender's
 iteration time includes the wait for its frames after its step (the time the next step would
 wait), so that its loading never runs during another contender's step.

@@ -422,6 +422,7 @@ def test_prefetch_loads_in_the_step_when_the_sampler_moved(tiny_dataset):
         keys = [(p.index, p.aug) for p in picks]
         assert keys != peeked
         got = trainer.loader.load(picks)
+        trainer.loader.pending[1].result()  # TrainDataset is not thread-safe: never two loads at once
         for s, (index, aug) in zip(got, keys):
             ref = trainer.data.load(index, aug)
             assert np.array_equal(s.img, ref.img) and np.array_equal(s.gt_boxes, ref.gt_boxes)
@@ -444,3 +445,11 @@ def test_prefetch_raises_a_loading_error_in_the_step(tiny_dataset, monkeypatch):
             trainer.step()
     finally:
         trainer.close()
+
+
+def test_prefetch_auto_is_on_only_where_a_core_is_spare(monkeypatch):
+    import os
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    assert train_cli.use_prefetch("auto", 1) and not train_cli.use_prefetch("auto", 2)
+    assert train_cli.use_prefetch("on", 2) and not train_cli.use_prefetch("off", 1)

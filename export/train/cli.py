@@ -99,10 +99,11 @@ def build_parser() -> argparse.ArgumentParser:
         "losses, matching and banks stay fp32); needs AVX-512 BF16 or AMX. Default off",
     )
     p.add_argument(
-        "--no-prefetch",
-        dest="prefetch",
-        action="store_false",
-        help="load each iteration's frames in the step, not ahead in a thread (the same samples either way)",
+        "--prefetch",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="load the next iteration's frames in a thread during the step (the same samples either way); "
+        "auto: on where --threads leaves a core spare, where it pays. Default auto",
     )
     p.add_argument(
         "--overfit",
@@ -329,6 +330,14 @@ def _spawn(argv: list[str], workers: int) -> int:
     return 0
 
 
+def use_prefetch(choice: str, threads: int) -> bool:
+    """--prefetch: auto is on where the torch threads leave a core of this process's CPUs spare
+    (measured: 1.07x at 1 thread on 2 cores, 0.98x at 2)."""
+    if choice != "auto":
+        return choice == "on"
+    return threads < len(os.sched_getaffinity(0))
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     argv = list(argv) if argv is not None else sys.argv[1:]
@@ -454,7 +463,7 @@ def _main(args, argv: list[str]) -> int:
         seed=seed,
         anchors=None if ckpt is None else ckpt["state_dict"]["head.instance_bank.anchor"].numpy(),
         world=world,
-        prefetch=args.prefetch,
+        prefetch=use_prefetch(args.prefetch, args.threads),
     )
     if world.size > 1:
         say(f"[world] {world.size} ranks, {len(trainer.slots)} of the {tc.num_slots} slots each", flush=True)
