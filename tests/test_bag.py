@@ -187,12 +187,15 @@ def test_a_distorted_raw_image_bag_is_undistorted_close_to_the_pinhole_views(eng
     worst = []
     for r, s in zip(results, reference["official"].samples):
         ref_boxes, ref_labels = np.asarray(s["boxes"]).reshape(-1, 10), np.asarray(s["labels"])
-        confident = np.asarray(s["scores"]) >= 0.15
+        # 0.3: a detection near 0.15 may take a near-tied class (a construction vehicle at 0.156 came
+        # back as a truck at 0.161, 0.08 m away, with the default of 14000 iterations)
+        confident = np.asarray(s["scores"]) >= 0.3
         for box, label in zip(ref_boxes[confident], ref_labels[confident]):
             same = r.labels == label
             d = np.linalg.norm(r.boxes[same, :3] - box[:3], axis=1)
             assert same.any() and d.min() < 0.5, (label, d.min() if same.any() else None)
             worst.append(d.min())
+    assert len(worst) >= 10, len(worst)  # enough confident detections that the check means something
     print(f"distortion: {len(worst)} confident detections, worst centre distance {max(worst):.3f} m")
 
 
