@@ -83,8 +83,7 @@ def main(argv=None) -> int:
             for n, trainer in trainers.items():
                 t0 = time.perf_counter()
                 fam = trainer.step()
-                if trainer.loader.pending is not None:  # the rest of its loading, before the next contender
-                    trainer.loader.pending[1].result()
+                trainer.loader.wait()  # the rest of its loading, before the next contender steps
                 dt = time.perf_counter() - t0
                 losses[n].append({t: fam[t] for t in TERMS if t in fam})
                 if k >= args.warmup:

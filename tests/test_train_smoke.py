@@ -422,7 +422,7 @@ def test_prefetch_loads_in_the_step_when_the_sampler_moved(tiny_dataset):
         keys = [(p.index, p.aug) for p in picks]
         assert keys != peeked
         got = trainer.loader.load(picks)
-        trainer.loader.pending[1].result()  # TrainDataset is not thread-safe: never two loads at once
+        trainer.loader.wait()  # TrainDataset is not thread-safe: never two loads at once
         for s, (index, aug) in zip(got, keys):
             ref = trainer.data.load(index, aug)
             assert np.array_equal(s.img, ref.img) and np.array_equal(s.gt_boxes, ref.gt_boxes)
@@ -430,7 +430,7 @@ def test_prefetch_loads_in_the_step_when_the_sampler_moved(tiny_dataset):
         trainer.close()
 
 
-def test_prefetch_raises_a_loading_error_in_the_step(tiny_dataset, monkeypatch):
+def test_prefetch_raises_a_loading_error_in_the_step(tiny_dataset):
     trainer = _micro_trainer(tiny_dataset, True)
     try:
         trainer.step()  # the next iteration's frames are now loading in the thread
@@ -438,9 +438,9 @@ def test_prefetch_raises_a_loading_error_in_the_step(tiny_dataset, monkeypatch):
         def broken(index, aug=None):
             raise OSError(f"frame {index}: cannot read image")
 
-        trainer.loader.pending[1].result()
-        monkeypatch.setattr(trainer.data, "load", broken)
+        trainer.loader.wait()
         trainer.loader.pending = (trainer.loader.pending[0], trainer.loader.pool.submit(broken, 0))
+        trainer.loader.wait()  # the error waits for the step
         with pytest.raises(OSError, match="cannot read image"):
             trainer.step()
     finally:

@@ -390,8 +390,8 @@ class Trainer:
             self.dn = DenoisingSampler(
                 num_groups=tc.num_dn_groups, num_temp_groups=tc.num_temp_dn_groups, max_dn_gt=tc.max_dn_gt
             )
-        # dn noise and group draws (each rank its own stream; rank 0 that of a single process)
         self.loader = _SampleLoader(data, self.sampler, self.slots, prefetch)
+        # dn noise and group draws (each rank its own stream; rank 0 that of a single process)
         self.generator = torch.Generator().manual_seed(seed + 1 + 7919 * world.rank)
         self.np_rng = np.random.default_rng(seed + 2)  # GridMask
         self.iteration = 0
@@ -450,8 +450,7 @@ class Trainer:
 
         cfg, tc = self.cfg, self.tc
         t0 = time.perf_counter()
-        picks = self.sampler.step()[self.slots.start : self.slots.stop]
-        samples = self.loader.load(picks)
+        picks, samples = self.loader.step()
         t_data = time.perf_counter() - t0  # with prefetch: the wait for the frames loaded ahead
         B = len(samples)
         dtype = self.image_wh.dtype  # float32; float64 under torch.set_default_dtype (the DDP test)
@@ -690,8 +689,22 @@ class _SampleLoader:
         self.pool = ThreadPoolExecutor(1, thread_name_prefix="sparse4d-data") if prefetch else None
         self.pending: tuple[list, Future] | None = None
 
+    def _picks(self) -> list:
+        """The sampler's next step, this process's slots."""
+        return self.sampler.step()[self.slots.start : self.slots.stop]
+
     def _load_all(self, keys: list) -> list[TrainSample]:
         return [self.data.load(index, aug) for index, aug in keys]
+
+    def step(self) -> tuple[list, list[TrainSample]]:
+        """One iteration: the sampler's picks and their samples."""
+        picks = self._picks()
+        return picks, self.load(picks)
+
+    def wait(self) -> None:
+        """Finish the pending load (its frames stay for the next step; its error is raised there)."""
+        if self.pending is not None:
+            self.pending[1].exception()
 
     def load(self, picks: list) -> list[TrainSample]:
         keys = [(p.index, p.aug) for p in picks]
@@ -705,9 +718,8 @@ class _SampleLoader:
             samples = self._load_all(keys)
         if self.pool is not None:
             state = self.sampler.state_dict()
-            following = self.sampler.step()[self.slots.start : self.slots.stop]
+            nxt = [(p.index, p.aug) for p in self._picks()]
             self.sampler.load_state_dict(state)
-            nxt = [(p.index, p.aug) for p in following]
             self.pending = (nxt, self.pool.submit(self._load_all, nxt))
         return samples
 
