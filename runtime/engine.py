@@ -14,6 +14,7 @@ or SPARSE4D_VERIFY_MODEL=0 skips the hashes); then
 
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
 
@@ -65,6 +66,40 @@ def _open_graph(model_dir: Path, graph: str, spec: dict, so, providers) -> ort.I
     return sess
 
 
+def session_options(manifest: dict, threads: int | None, memory_arena: bool = True) -> ort.SessionOptions:
+    """The onnxruntime session options of every graph of a model (threads: intra-op threads, None:
+    onnxruntime's choice; the custom-op library registered where a graph uses it)."""
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.enable_cpu_mem_arena = bool(memory_arena)
+    # A graph's pool spins through its Run, but stops when the Run ends: otherwise the encoder's
+    # idle pool keeps spinning on a core while the head runs next. Measured in one process,
+    # interleaved, 2 threads: the tiny default's temporal head 39 -> 22 ms and its frame
+    # 87 -> 72 ms; R50 frames unchanged (1422 vs 1430 ms). Turning spinning off altogether made
+    # R50 frames 1.26x slower. Outputs are the same bit for bit.
+    so.add_session_config_entry("session.force_spinning_stop", "1")
+    if threads is not None:
+        if not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads: expected a positive int, got {threads!r}")
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+    if any(g.get("uses_custom_op") for g in manifest["graphs"].values()):
+        so.register_custom_ops_library(custom_op_library())
+    return so
+
+
+def open_graph(model_dir: Path, name: str, plan, so: ort.SessionOptions, providers, threads: int | None):
+    """The session of one graph as its runtime.backends.GraphPlan says: onnxruntime (checked against its
+    manifest entry) or OpenVINO; both have run(None, feeds) -> outputs."""
+    if plan.backend == "openvino":
+        from .backends.openvino import OpenVINOGraph
+
+        return OpenVINOGraph(
+            model_dir / plan.spec["file"], plan.mode, threads, plan.spec, custom_op=plan.spec["uses_custom_op"]
+        )
+    return _open_graph(model_dir, name, plan.spec, so, providers)
+
+
 class Engine:
     """The exported model in `model_dir` (written by `sparse4d-export`).
 
@@ -76,9 +111,14 @@ class Engine:
     | "bf16" (OpenVINO; the deformable aggregation stays fp32) - see runtime.backends; fp32 on
     onnxruntime is the exact path. mode: the three as one runtime.backends.Mode (backend, precision,
     heads), in place of those keywords. memory_arena=False: onnxruntime's
-    CPU arena off - the same outputs bit for bit; measured at R50 6x256x704 (2 threads, one
-    process, interleaved): peak RSS 1018 instead of 1296 MiB (int8 encoder: 700 instead of
-    963 MiB) for frames about 4% slower.
+    CPU arena off - the same outputs bit for bit, for less memory and slightly slower frames
+    (docs/performance.md).
+
+    backend "auto" with neither precision given is tuned on this machine (runtime.tune): the
+    result cached for this model, CPU and thread count decides, and on first use, when there is
+    none, the Engine tunes on synthetic frames before it opens its graphs (a one-line notice on
+    stderr). tune=False (or SPARSE4D_TUNE=0) never tunes: "auto" then follows the manifest's
+    records alone (runtime.backends). `tuning` is the runtime.tune.Tuning that chose the plan.
     """
 
     def __init__(
@@ -92,6 +132,7 @@ class Engine:
         memory_arena: bool = True,
         head_precision: str | None = None,
         mode: Mode | None = None,
+        tune: bool | None = None,
     ):
         if mode is not None:
             if (backend, precision, head_precision) != tuple(DEFAULT_MODE):
@@ -105,43 +146,29 @@ class Engine:
         if verify:
             verify_files(self.model_dir, manifest)
         self.manifest = manifest
-        so = ort.SessionOptions()
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        so.enable_cpu_mem_arena = bool(memory_arena)
-        # A graph's pool spins through its Run, but stops when the Run ends: otherwise the encoder's
-        # idle pool keeps spinning on a core while the head runs next. Measured in one process,
-        # interleaved, 2 threads: the tiny default's temporal head 39 -> 22 ms and its frame
-        # 87 -> 72 ms; R50 frames unchanged (1422 vs 1430 ms). Turning spinning off altogether made
-        # R50 frames 1.26x slower. Outputs are the same bit for bit.
-        so.add_session_config_entry("session.force_spinning_stop", "1")
-        if threads is not None:
-            if not isinstance(threads, int) or threads < 1:
-                raise ValueError(f"threads: expected a positive int, got {threads!r}")
-            so.intra_op_num_threads = threads
-            so.inter_op_num_threads = 1
-        if any(g.get("uses_custom_op") for g in manifest["graphs"].values()):
-            so.register_custom_ops_library(custom_op_library())
+        so = session_options(manifest, threads, memory_arena)
         providers = providers or ["CPUExecutionProvider"]
         # backend / precision per graph (runtime.backends: "auto" picks a reduced mode only within the accuracy bounds)
+        self.tuning = None
+        if backend == "auto" and precision is None and head_precision is None:
+            from .tune import tuning_for  # the one upward import of the core: "auto" tunes on first use
+
+            self.tuning = tuning_for(self.model_dir, manifest, threads, enabled=tune)
         try:
-            self.plan = plan_graphs(manifest, backend, precision, head_precision)
+            if self.tuning is not None:
+                self.plan = self.tuning.plan(manifest)
+            else:
+                self.plan = plan_graphs(manifest, backend, precision, head_precision)
         except ValueError as exc:
             raise InputError(None, str(exc), path) from None
-        self.sessions = {}
-        for name in GRAPHS:
-            plan = self.plan[name]
-            if plan.backend == "openvino":
-                from .backends.openvino import OpenVINOGraph
+        self.sessions = {n: open_graph(self.model_dir, n, self.plan[n], so, providers, threads) for n in GRAPHS}
 
-                self.sessions[name] = OpenVINOGraph(
-                    self.model_dir / plan.spec["file"],
-                    plan.mode,
-                    threads,
-                    plan.spec,
-                    custom_op=plan.spec["uses_custom_op"],
-                )
-            else:
-                self.sessions[name] = _open_graph(self.model_dir, name, plan.spec, so, providers)
+    def with_graphs(self, plan: dict, sessions: dict) -> Engine:
+        """A copy of this Engine that runs `sessions` (graph -> an open session, e.g. from open_graph)
+        as `plan` (graph -> runtime.backends.GraphPlan) says; the sessions are shared, not copied."""
+        other = copy.copy(self)
+        other.plan, other.sessions = dict(plan), dict(sessions)
+        return other
 
     @property
     def precision(self) -> dict[str, str]:

@@ -9,7 +9,9 @@ sparse4d-report shows it. Nothing here imports torch, and openvino is imported o
 
 from __future__ import annotations
 
+import os
 import platform
+import warnings
 from importlib import metadata
 from pathlib import Path
 
@@ -20,6 +22,21 @@ from runtime.errors import InputError
 from runtime.manifest import read_manifest
 
 PACKAGE = "sparse4d-edge"
+CACHE_ENV = "SPARSE4D_CACHE_DIR"  # the user's cache folder (cache_dir): the devkit venv, the tuning results
+DEPRECATED_CACHE_ENV = "SPARSE4D_TEST_CACHE"  # its old name, still read when CACHE_ENV is not set
+
+
+def cache_dir() -> Path:
+    """The user's cache folder (the devkit venv, the backend tuning results): $SPARSE4D_CACHE_DIR, default ~/.cache/sparse4d-edge. The old name
+    $SPARSE4D_TEST_CACHE still works, with a DeprecationWarning, when SPARSE4D_CACHE_DIR is not set."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV]).expanduser()
+    if os.environ.get(DEPRECATED_CACHE_ENV):
+        warnings.warn(
+            f"{DEPRECATED_CACHE_ENV} is deprecated: set {CACHE_ENV} instead", DeprecationWarning, stacklevel=2
+        )
+        return Path(os.environ[DEPRECATED_CACHE_ENV]).expanduser()
+    return Path.home() / ".cache" / "sparse4d-edge"
 
 
 def _module_version(module: str) -> str | None:

@@ -38,6 +38,20 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.network)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def tuning_cache(tmp_path_factory):
+    """Backend "auto" tunes into this session's own folder (and the tools the tests start inherit it),
+    never into the user's cache (runtime.tune)."""
+    path = tmp_path_factory.mktemp("tuning_cache")
+    old = os.environ.get("SPARSE4D_TUNE_CACHE")
+    os.environ["SPARSE4D_TUNE_CACHE"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("SPARSE4D_TUNE_CACHE", None)
+    else:
+        os.environ["SPARSE4D_TUNE_CACHE"] = old
+
+
 class ExportCache:
     """One `sparse4d-export` run per distinct argument list, kept under `root` for the test session."""
 

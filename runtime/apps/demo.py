@@ -87,6 +87,7 @@ from runtime.manifest import read_manifest
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
 from runtime.rig import Rig, nuscenes_default_rig
 from runtime.session import Frame, Session
+from runtime.sim.dataset import validation_rig, validation_scene, validation_sequence
 from runtime.visualize import fit_width, mosaic, render_frame, render_views, with_caption_bar, write_video
 from runtime.viz import ViewFrame
 
@@ -278,42 +279,9 @@ def synthetic_frames(rig, num_frames: int, seed: int) -> list[InputFrame]:
     return _input_frames(synthetic_sequence(rig, num_frames, dt=DT, seed=seed), "synthetic")
 
 
-VAL_SCENE_NAME = "synth-"  # runtime.sim.dataset scene names: synth-<index:04d>
-
-
-def validation_scene(record: dict) -> tuple[int, int, str, int] | None:
-    """(data seed, scene index, scene name, frames per scene) of the first val scene of a training
-    record, or None when the record names no synthetic val scene."""
-    data = record.get("data") or {}
-    val = data.get("val_scenes") or []
-    if data.get("seed") is None or not val or not str(val[0]).startswith(VAL_SCENE_NAME):
-        return None
-    try:
-        index = int(str(val[0])[len(VAL_SCENE_NAME) :])
-    except ValueError:
-        return None
-    return int(data["seed"]), index, str(val[0]), int(data.get("frames_per_scene") or DEFAULT_FRAMES)
-
-
-def validation_rig(record: dict, input_size) -> Rig:
-    """The rig of the training data (runtime.sim.dataset.synth_rig at its image size) at input_size."""
-    from runtime.sim.dataset import IMAGE_SIZE, synth_rig
-
-    size = (record.get("data") or {}).get("image_size") or IMAGE_SIZE
-    base = synth_rig((int(size[0]), int(size[1])))
-    return Rig(base.cameras, input_size=(int(input_size[0]), int(input_size[1])), lidar2ego=base.lidar2ego)
-
-
 def validation_frames(rig, num_frames: int, scene: tuple[int, int, str, int]) -> list[InputFrame]:
-    """The first num_frames keyframes of val scene `index` of data seed `seed`, as sparse4d-synth draws
-    its world (runtime.sim.dataset.scene_of), every camera at the keyframe time."""
-    from runtime.sim.dataset import KEYFRAME_DT, scene_of
-    from runtime.sim.world import scene_frames
-
-    seed, index, name, frames_per_scene = scene
-    world = scene_of(seed, index, frames_per_scene)
-    times = np.arange(min(num_frames, frames_per_scene)) * KEYFRAME_DT
-    return _input_frames(scene_frames(rig, world, times), name)
+    """The first num_frames keyframes of a training record's val scene (runtime.sim.dataset.validation_sequence)."""
+    return _input_frames(validation_sequence(rig, num_frames, scene), scene[2])
 
 
 def _input_frames(seq, prefix: str) -> list[InputFrame]:

@@ -23,13 +23,12 @@ import subprocess
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
+from runtime.environment import CACHE_ENV, DEPRECATED_CACHE_ENV, cache_dir  # noqa: F401 - re-exported: the venv lives there
+
 DEVKIT_REQUIREMENT = "nuscenes-devkit==1.2.0"
-CACHE_ENV = "SPARSE4D_CACHE_DIR"  # the folder of the venv (cache_dir)
-DEPRECATED_CACHE_ENV = "SPARSE4D_TEST_CACHE"  # its old name, still read when CACHE_ENV is not set
 # The devkit's tracking evaluation needs these too (not in its install requirements); 1.2.0's
 # nuscenes/eval/tracking/mot.py is written for motmetrics 1.4.0.
 DEVKIT_EXTRAS = ("motmetrics==1.4.0", "pandas<2.3")
@@ -45,19 +44,6 @@ class DevkitUnavailable(RuntimeError):
 
 class DevkitError(RuntimeError):
     """Code run inside the devkit venv failed; the message has the tail of its stderr."""
-
-
-def cache_dir() -> Path:
-    """Where the venv lives: $SPARSE4D_CACHE_DIR, default ~/.cache/sparse4d-edge. The old name
-    $SPARSE4D_TEST_CACHE still works, with a DeprecationWarning, when SPARSE4D_CACHE_DIR is not set."""
-    if os.environ.get(CACHE_ENV):
-        return Path(os.environ[CACHE_ENV]).expanduser()
-    if os.environ.get(DEPRECATED_CACHE_ENV):
-        warnings.warn(
-            f"{DEPRECATED_CACHE_ENV} is deprecated: set {CACHE_ENV} instead", DeprecationWarning, stacklevel=2
-        )
-        return Path(os.environ[DEPRECATED_CACHE_ENV]).expanduser()
-    return Path.home() / ".cache" / "sparse4d-edge"
 
 
 def _venv_python(venv: Path) -> Path:

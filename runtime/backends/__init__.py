@@ -97,7 +97,8 @@ def recorded_mode(manifest: dict, graph: str) -> str:
     return ((manifest.get("precision") or {}).get(graph) or {}).get("mode", "fp32")
 
 
-def _bf16_cpu() -> bool:
+def bf16_cpu() -> bool:
+    """True where OpenVINO runs bf16 natively on this CPU (AMX or AVX-512 BF16; runtime.backends.openvino)."""
     from runtime.backends.openvino import bf16_support
 
     try:
@@ -152,7 +153,7 @@ def auto_candidate(
             continue
         if mode == "int8" and rec_mode != "int8":
             continue
-        if "bf16" in (mode, c.get("heads", "fp32")) and not (have_ov and _bf16_cpu()):  # bf16 is OpenVINO's
+        if "bf16" in (mode, c.get("heads", "fp32")) and not (have_ov and bf16_cpu()):  # bf16 is OpenVINO's
             continue
         if best is None or speedup > best[1]["frame_speedup"]:
             best = (name, c)

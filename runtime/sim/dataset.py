@@ -199,6 +199,39 @@ def scene_of(seed: int, index: int, num_frames: int) -> world.SyntheticScene:
 # --- records -------------------------------------------------------------------------------
 
 
+VAL_SCENE_NAME = "synth-"  # the scene names write_dataset gives: synth-<index:04d>
+DEFAULT_FRAMES_PER_SCENE = 6  # a training record that does not say how long its scenes are
+
+
+def validation_scene(record: dict) -> tuple[int, int, str, int] | None:
+    """(data seed, scene index, scene name, frames per scene) of the first val scene of a training
+    record (a manifest's "training"), or None when the record names no synthetic val scene."""
+    data = record.get("data") or {}
+    val = data.get("val_scenes") or []
+    if data.get("seed") is None or not val or not str(val[0]).startswith(VAL_SCENE_NAME):
+        return None
+    try:
+        index = int(str(val[0])[len(VAL_SCENE_NAME) :])
+    except ValueError:
+        return None
+    return int(data["seed"]), index, str(val[0]), int(data.get("frames_per_scene") or DEFAULT_FRAMES_PER_SCENE)
+
+
+def validation_rig(record: dict, input_size) -> Rig:
+    """The rig of a training record's data (synth_rig at its image size) at input_size (H, W)."""
+    size = (record.get("data") or {}).get("image_size") or IMAGE_SIZE
+    base = synth_rig((int(size[0]), int(size[1])))
+    return Rig(base.cameras, input_size=(int(input_size[0]), int(input_size[1])), lidar2ego=base.lidar2ego)
+
+
+def validation_sequence(rig: Rig, num_frames: int, scene: tuple[int, int, str, int]) -> list[world.SyntheticFrame]:
+    """The first num_frames keyframes of val scene `scene` (validation_scene's tuple), as write_dataset
+    draws its world (scene_of), every camera at the keyframe time."""
+    seed, index, _, frames_per_scene = scene
+    times = np.arange(min(num_frames, frames_per_scene)) * KEYFRAME_DT
+    return list(world.scene_frames(rig, scene_of(seed, index, frames_per_scene), times))
+
+
 def _quaternion(r: np.ndarray) -> list[float]:
     return [float(x) for x in rotation_to_quaternion(np.asarray(r, dtype=np.float64))]
 
