@@ -1,0 +1,88 @@
+"""runtime.duplicates: the duplicate rate of hand-made frames, counted by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.duplicates import DUPLICATE_DISTANCE_M, duplicate_mask, duplicate_rate
+from runtime.nuscenes_io import CLASS_NAMES
+
+L = {name: i for i, name in enumerate(CLASS_NAMES)}
+
+# (name, class, x, y, score, confident, duplicate): the expected flags are written by hand
+FRAME = [
+    ("car A", "car", 0.0, 0.0, 0.9, True, False),
+    ("car B, 0.5 m from A", "car", 0.5, 0.0, 0.6, True, True),
+    ("car, 0.42 m from A, under the threshold", "car", 0.3, 0.3, 0.1, False, False),
+    ("car C", "car", 10.0, 0.0, 0.8, True, False),
+    ("car D, 2.5 m from C", "car", 12.5, 0.0, 0.7, True, False),
+    ("pedestrian 0.2 m from car A", "pedestrian", 0.2, 0.0, 0.7, True, False),
+    ("truck T1", "truck", 20.0, 0.0, 0.8, True, False),
+    ("truck T2, 3 m from T1", "truck", 20.0, 3.0, 0.5, True, True),
+    ("truck T3, 4 m from T4, less confident", "truck", 40.0, 0.0, 0.9, True, False),
+    ("truck T4", "truck", 44.0, 0.0, 0.95, True, False),
+    ("bus", "bus", -20.0, 0.0, 0.4, True, False),
+    ("bus, 3.9 m from the other", "bus", -20.0, 3.9, 0.3, True, True),
+    ("bicycle", "bicycle", 5.0, 5.0, 0.5, True, False),
+    ("bicycle, same place, same score, listed second", "bicycle", 5.0, 5.0, 0.5, True, True),
+    ("car F", "car", 60.0, 0.0, 0.9, True, False),
+    ("car G, 0.5 m from F", "car", 60.5, 0.0, 0.8, True, True),
+    ("car H, 0.5 m from G, 1 m from F", "car", 61.0, 0.0, 0.7, True, True),
+    ("car at the threshold, 1 m from car A", "car", 0.0, 1.0, 0.2, True, True),
+]
+
+
+def arrays(rows):
+    xy = np.array([(r[2], r[3]) for r in rows], np.float64)
+    return xy, np.array([L[r[1]] for r in rows]), np.array([r[4] for r in rows])
+
+
+def test_distances_cover_every_class_and_are_larger_for_the_long_ones():
+    assert set(DUPLICATE_DISTANCE_M) == set(CLASS_NAMES)
+    assert DUPLICATE_DISTANCE_M["car"] == DUPLICATE_DISTANCE_M["pedestrian"] == 2.0
+    assert all(DUPLICATE_DISTANCE_M[c] > 2.0 for c in ("truck", "bus", "trailer", "construction_vehicle"))
+
+
+def test_a_hand_made_frame_gives_the_hand_counted_duplicates():
+    confident, duplicate = duplicate_mask(*arrays(FRAME))
+    for r, c, d in zip(FRAME, confident, duplicate):
+        assert (bool(c), bool(d)) == (r[5], r[6]), r[0]
+
+
+def test_the_flags_follow_the_boxes_in_any_order():
+    rng = np.random.default_rng(0)
+    order = rng.permutation(len(FRAME))
+    # ties go to the box listed first: keep the two bicycles in their order
+    bikes = [i for i in range(len(order)) if FRAME[order[i]][1] == "bicycle"]
+    order[bikes] = sorted(order[bikes])
+    confident, duplicate = duplicate_mask(*arrays([FRAME[i] for i in order]))
+    assert [bool(d) for d in duplicate] == [FRAME[i][6] for i in order]
+    assert [bool(c) for c in confident] == [FRAME[i][5] for i in order]
+
+
+def test_the_rate_per_class_and_overall_sums_frames_but_never_pairs_across_them():
+    second = [("car", 0.1, 0.0, 0.95), ("truck", 100.0, 0.0, 0.3)]  # a car on frame 1's car A, a lone truck
+    xy2 = np.array([(x, y) for _, x, y, _ in second])
+    frame2 = (xy2, np.array([L[c] for c, *_ in second]), np.array([s for *_, s in second]))
+    got = duplicate_rate([arrays(FRAME), frame2, (np.zeros((0, 2)), [], [])])
+    assert got["threshold"] == 0.2 and got["distance_m"] == DUPLICATE_DISTANCE_M
+    per = got["per_class"]
+    assert list(per) == list(CLASS_NAMES)
+    assert per["car"] == {"confident": 9, "duplicates": 4, "rate": 4 / 9}
+    assert per["truck"] == {"confident": 5, "duplicates": 1, "rate": 1 / 5}
+    assert per["bus"] == {"confident": 2, "duplicates": 1, "rate": 0.5}
+    assert per["bicycle"] == {"confident": 2, "duplicates": 1, "rate": 0.5}
+    assert per["pedestrian"] == {"confident": 1, "duplicates": 0, "rate": 0.0}
+    assert per["trailer"] == {"confident": 0, "duplicates": 0, "rate": None}
+    assert (got["confident"], got["duplicates"]) == (19, 7)
+    assert got["rate"] == pytest.approx(7 / 19)
+
+
+def test_bad_input_names_the_field():
+    with pytest.raises(ValueError, match=r"^labels: expected shape \(2,\)"):
+        duplicate_mask(np.zeros((2, 2)), [0], [0.5, 0.5])
+    with pytest.raises(ValueError, match=r"^labels: expected values in \[0, 10\), got 0\.\.10"):
+        duplicate_mask(np.zeros((2, 2)), [0, 10], [0.5, 0.5])
+    with pytest.raises(ValueError, match=r"^xy: expected shape \(N, 2\)"):
+        duplicate_mask(np.zeros((2, 3)), [0, 0], [0.5, 0.5])
