@@ -92,6 +92,75 @@ def test_unknown_split_exits_2_listing_the_splits(tiny, tmp_path, capsys):
     assert rc == 2 and "available splits: ['train', 'val']" in err
 
 
+# --- the duplicate rate, computed here (no devkit) ---
+
+
+def box(name: str, x: float, y: float, score: float) -> dict:
+    entry = {"translation": [x, y, 1.0], "size": [2.0, 4.6, 1.7], "rotation": [1.0, 0.0, 0.0, 0.0]}
+    return entry | {"velocity": [0.0, 0.0], "detection_name": name, "detection_score": score, "attribute_name": ""}
+
+
+def hand_made_submission(path, **extra_boxes):
+    """The val split's 3 samples: two cars 0.5 m apart and two trucks 3 m apart in s0 (one duplicate
+    each), a car on s0's first car in s1 (another frame: none) and one under the threshold."""
+    results = {
+        "scene-b-s0": [
+            box("car", 100.0, 200.0, 0.9),
+            box("car", 100.5, 200.0, 0.6),
+            box("pedestrian", 100.2, 200.0, 0.7),
+            box("truck", 120.0, 200.0, 0.8),
+            box("truck", 120.0, 203.0, 0.5),
+        ],
+        "scene-b-s1": [box("car", 100.2, 200.0, 0.95), box("car", 100.0, 200.0, 0.1)],
+        "scene-b-s2": [],
+    }
+    for token, boxes in extra_boxes.items():
+        results[token.replace("_", "-")] += boxes
+    path.write_text(json.dumps({"meta": {"use_camera": True}, "results": results}))
+    return path
+
+
+def test_the_duplicate_rate_is_in_the_metrics_json_and_the_summary(tiny, tmp_path, capsys, monkeypatch):
+    import runtime.apps.devkit as devkit
+
+    calls = []
+    monkeypatch.setattr(devkit, "run_in_devkit", lambda script, inputs, **kw: calls.append(inputs) or {})
+    det = hand_made_submission(tmp_path / "det.json")
+    rc, out, err = run_eval(capsys, "--data", tiny, "--split", "val", "--results", det, "--out", tmp_path / "m")
+    assert rc == 0, err
+    assert len(calls) == 1 and calls[0]["results"] == str(det.resolve())
+    dup = json.loads((tmp_path / "m" / "metrics.json").read_text())["duplicate_rate"]
+    assert (dup["confident"], dup["duplicates"], dup["rate"]) == (6, 2, pytest.approx(1 / 3))
+    assert dup["per_class"]["car"] == {"confident": 3, "duplicates": 1, "rate": pytest.approx(1 / 3)}
+    assert dup["per_class"]["truck"] == {"confident": 2, "duplicates": 1, "rate": 0.5}
+    assert dup["per_class"]["pedestrian"] == {"confident": 1, "duplicates": 0, "rate": 0.0}
+    assert dup["per_class"]["bus"] == {"confident": 0, "duplicates": 0, "rate": None}
+    assert dup["results"] == str(det.resolve()) and dup["score"] == "detection_score" and dup["threshold"] == 0.2
+    assert dup["distance_m"]["car"] == 2.0 and dup["distance_m"]["truck"] == 3.5
+    lines = out.splitlines()
+    assert (
+        "duplicates (detection_score >= 0.2, within a class distance of a more confident box of the class): "
+        "0.3333 (2 of 6)" in lines
+    )
+    assert re.search(r"^ +car +2 m +0\.3333 \(1 of 3\)$", out, re.M), out
+    assert re.search(r"^ +truck +3\.5 m +0\.5000 \(1 of 2\)$", out, re.M), out
+    assert re.search(r"^ +bus +4 m +n/a \(0 of 0\)$", out, re.M), out
+
+
+def test_a_submission_box_of_an_unknown_class_is_named(tiny, tmp_path, capsys, monkeypatch):
+    import runtime.apps.devkit as devkit
+
+    monkeypatch.setattr(devkit, "run_in_devkit", lambda *a, **kw: pytest.fail("the devkit must not run"))
+    det = hand_made_submission(tmp_path / "det.json", scene_b_s2=[box("van", 0.0, 0.0, 0.5)])
+    rc, _, err = run_eval(capsys, "--data", tiny, "--split", "val", "--results", det, "--out", tmp_path / "m")
+    assert rc == 2
+    assert err.strip().splitlines()[-1] == (
+        f"sparse4d-eval: error: {det}: sample 'scene-b-s2', box 0: detection_name: expected one of car, truck, "
+        "construction_vehicle, bus, trailer, barrier, motorcycle, bicycle, pedestrian, traffic_cone, got 'van'"
+    )
+    assert not (tmp_path / "m").exists()
+
+
 # --- the devkit's numbers ---
 
 

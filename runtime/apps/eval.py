@@ -30,6 +30,10 @@ Besides the devkit's own files, METRICS/pr_curves.json holds the detection preci
 (per class and distance threshold, from the devkit's detection/metrics_details.json) that
 sparse4d-report plots, and metrics.json's detection "recall" the highest recall per class and
 distance threshold. Everything the devkit prints goes to METRICS/devkit.log; --verbose echoes it.
+
+metrics.json's "duplicate_rate" is not the devkit's: it is computed here, in numpy, from the
+detection submission alone (runtime.duplicates: the share of the boxes with detection_score >= 0.2
+that lie within a class distance of a more confident box of their class), per class and overall.
 """
 
 from __future__ import annotations
@@ -40,9 +44,13 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from runtime.apps import UsageError, add_version_argument, plural
 from runtime.apps.cli import error_exit, run_cli
 from runtime.atomic import write_text_atomic
+from runtime.duplicates import duplicate_rate
+from runtime.nuscenes_io import CLASS_NAMES
 
 PROG = "sparse4d-eval"
 EVAL_SPLIT = "sparse4d_eval"
@@ -192,11 +200,13 @@ def evaluate(
     Writes the devkit's metrics_summary.json, metrics_details.json and plots/ under
     out_dir/detection and out_dir/tracking, out_dir/pr_curves.json (`pr_curves`, the detection
     precision/recall arrays per class), out_dir/devkit.log (everything the devkit printed) and
-    out_dir/metrics.json (returned). echo gets each devkit line, progress the venv install's.
+    out_dir/metrics.json (returned), whose "duplicate_rate" (`submission_duplicates`) is computed
+    here from the detection submission. echo gets each devkit line, progress the venv install's.
     """
     from runtime.apps.devkit import DEVKIT_EXTRAS, DEVKIT_REQUIREMENT, run_in_devkit
 
     out_dir = Path(out_dir).resolve()
+    duplicates = submission_duplicates(results_path)  # before the devkit: a bad entry fails at once
     out_dir.mkdir(parents=True, exist_ok=True)
     inputs = {
         "dataroot": str(dataset.dataroot.resolve()),
@@ -260,6 +270,7 @@ def evaluate(
         write_text_atomic(out_dir / PR_CURVES_FILE, json.dumps(curves, allow_nan=False))
         metrics["detection"]["pr_curves"] = PR_CURVES_FILE
         metrics["detection"]["recall"] = max_recall(curves, raw["detection_gt"])
+    metrics["duplicate_rate"] = duplicates
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=True))
     return metrics
 
@@ -319,6 +330,37 @@ def max_recall(curves: dict, gt_counts: dict[str, int]) -> dict:
     return {"gt": {n: int(gt_counts[n]) for n in per_class}, "overall": overall, "per_class": per_class}
 
 
+def submission_duplicates(path) -> dict:
+    """The duplicate rate (runtime.duplicates.duplicate_rate) of a detection submission file.
+
+    Per sample, the boxes' ground-plane centres (translation x, y, global frame), detection_name and
+    detection_score. Returns duplicate_rate's dict with "results" (the file) and "score"
+    ("detection_score") added. UsageError naming the sample and box whose entry lacks these or
+    names a class outside the 10 of detection_cvpr_2019.
+    """
+    index = {name: i for i, name in enumerate(CLASS_NAMES)}
+    frames = []
+    for token, entries in json.loads(Path(path).read_text())["results"].items():
+        xy, labels, scores = [], [], []
+        for i, e in enumerate(entries):
+            where = f"{path}: sample {token!r}, box {i}"
+            try:
+                x, y = float(e["translation"][0]), float(e["translation"][1])
+                score = float(e["detection_score"])
+                name = e["detection_name"]
+            except (KeyError, IndexError, TypeError, ValueError):
+                raise UsageError(
+                    f"{where}: expected translation [x, y, z], detection_name and detection_score, got {e!r:.200}"
+                ) from None
+            if name not in index:
+                raise UsageError(f"{where}: detection_name: expected one of {', '.join(CLASS_NAMES)}, got {name!r}")
+            xy.append((x, y))
+            labels.append(index[name])
+            scores.append(score)
+        frames.append((np.array(xy, np.float64).reshape(-1, 2), labels, scores))
+    return {"results": str(Path(path).resolve()), "score": "detection_score", **duplicate_rate(frames)}
+
+
 def count_boxes(path) -> int:
     """Number of boxes in a submission file."""
     return sum(len(v) for v in json.loads(Path(path).read_text())["results"].values())
@@ -352,6 +394,7 @@ def summary_lines(metrics: dict) -> list[str]:
             out.append(
                 "  recall (all classes): " + "   ".join(f"{float(th):g} m {_f(r, 3)}" for th, r in overall.items())
             )
+    out += duplicate_lines(metrics.get("duplicate_rate"))
     t = metrics.get("tracking")
     if t is not None and "skipped" in t:
         out.append(f"tracking: not scored: {t['skipped']} ({t['results']})")
@@ -362,6 +405,24 @@ def summary_lines(metrics: dict) -> list[str]:
             "  " + "   ".join(f"{k} {_f(t.get(k))}" for k in ("MOTAR", "MOTP", "RECALL", "FAF")),
             "  " + "   ".join(f"{k} {_f(t.get(k), count=True)}" for k in COUNT_METRICS if k != "IDS"),
         ]
+    return out
+
+
+def duplicate_lines(dup: dict | None) -> list[str]:
+    """The summary of metrics.json's duplicate_rate: overall, then one line per class."""
+    if dup is None:
+        return []
+
+    def rate(part: dict) -> str:
+        value = "n/a" if part["rate"] is None else _f(part["rate"])
+        return f"{value} ({part['duplicates']} of {part['confident']})"
+
+    out = [
+        f"duplicates ({dup['score']} >= {dup['threshold']:g}, within a class distance of a more confident box of "
+        f"the class): {rate(dup)}",
+    ]
+    for name, part in dup["per_class"].items():
+        out.append(f"    {name:<22} {dup['distance_m'][name]:>3g} m   {rate(part)}")
     return out
 
 
