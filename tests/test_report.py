@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 from html.parser import HTMLParser
 from pathlib import Path
@@ -233,6 +234,7 @@ def test_metrics_shown_equal_metrics_json_and_the_pr_curves_are_the_devkits(run_
     required = ["detection/mAP", "detection/NDS", "detection/mATE", "detection/mASE", "detection/mAOE"]
     required += ["detection/mAVE", "detection/mAAE", "tracking/AMOTA", "tracking/AMOTP", "tracking/IDS"]
     required += [f"detection/per_class_AP/{c}" for c in CLASS_NAMES]
+    required += ["duplicate_rate/rate"] + [f"duplicate_rate/per_class/{c}/rate" for c in CLASS_NAMES]
     assert not [k for k in required if k not in shown], "metrics missing from the index"
     assert shown["tracking/IDS"] == str(int(metrics["tracking"]["IDS"]))
     pr = [v for v in index["svgs"] if v["label"].startswith("PR curves of ")]
@@ -313,6 +315,42 @@ def test_fleet_run_shows_one_row_per_worker(run_dir, tmp_path):
     assert rows[2][:8] == ["1", "node-b", "CPU B (AVX2, 8 cores)", "1", "4", "4.0", "1.00", "1"]
     assert rows[1][8] == "512" and rows[2][8] == "n/a"
     assert "8 frames in 9.0 s" in section and "1.60 frames/s over 2 workers" in section
+
+
+def test_the_duplicate_rate_of_metrics_json_is_shown_per_class(run_dir, tmp_path):
+    distance = {c: 2.0 for c in CLASS_NAMES} | {"truck": 3.5, "construction_vehicle": 3.0, "bus": 4.0, "trailer": 4.0}
+    per_class = {c: {"confident": 0, "duplicates": 0, "rate": None} for c in CLASS_NAMES}
+    per_class["car"] = {"confident": 8, "duplicates": 2, "rate": 0.25}
+    per_class["truck"] = {"confident": 4, "duplicates": 1, "rate": 0.25}
+    dup = {"results": str(run_dir / "results_nusc.json"), "score": "detection_score", "threshold": 0.2}
+    dup |= {"distance_m": distance, "confident": 12, "duplicates": 3, "rate": 0.25, "per_class": per_class}
+    metrics_dir = tmp_path / "metrics"
+    metrics_dir.mkdir()
+    skipped = {"skipped": "not scored in this test", "results": str(run_dir / "results_nusc.json")}
+    metrics = {"devkit": [], "split": "val", "scenes": [], "samples": 8, "detection": skipped, "duplicate_rate": dup}
+    (metrics_dir / "metrics.json").write_text(json.dumps(metrics))
+    out = tmp_path / "report"
+    assert build(run_dir, out, "--metrics", metrics_dir) == 0
+    text = (out / "index.html").read_text()
+    section = text[text.index('<h3 id="duplicates">') :]
+    section = section[: section.index("</table>") + len("</table>")]
+    assert "detection_score &ge; 0.2" in section
+    parser = _Tables()
+    parser.feed(section)
+    (rows,) = parser.tables
+    assert rows[0] == ["class", "distance m", "confident", "duplicates", "rate"]
+    by_class = {r[0]: r[1:] for r in rows[1:]}
+    assert list(by_class) == list(CLASS_NAMES)
+    assert by_class["car"] == ["2.0", "8", "2", "0.2500"]
+    assert by_class["truck"] == ["3.5", "4", "1", "0.2500"]
+    assert by_class["bus"] == ["4.0", "0", "0", "n/a"]
+    card = r'class="label">([^<]+)</div><div class="value"><span data-key="([^"]+)">([^<]+)<'
+    cards = {label: (key, value) for label, key, value in re.findall(card, section)}
+    assert cards == {
+        "duplicate rate": ("duplicate_rate/rate", "0.2500"),
+        "duplicates": ("duplicate_rate/duplicates", "3"),
+        "confident boxes": ("duplicate_rate/confident", "12"),
+    }
 
 
 # -- the per-scene score -----------------------------------------------------------------------

@@ -9,7 +9,8 @@ resource; the style sheet and the pictures lie beside it. It holds:
   threads, package versions and CPU (OUT/run.json and the environment record of
   OUT/run_summary.json, or OUT/fleet_summary.json for a `--ray` run);
 - the metrics of METRICS_DIR/metrics.json: mAP, NDS, the TP errors, per-class AP as bars, the
-  per-class precision/recall curves (METRICS_DIR/pr_curves.json), AMOTA, AMOTP, IDS and the rest;
+  per-class precision/recall curves (METRICS_DIR/pr_curves.json), the duplicate rate per class
+  (sparse4d-eval's, runtime.duplicates), AMOTA, AMOTP, IDS and the rest;
 - for a fleet run, the per-worker summary;
 - the worst scenes by the per-scene score below, linked to their pages, and every scene;
 - one page per scene (scenes/<scene>.html): its counts, a track timeline (ids by frames, sorted by
@@ -646,6 +647,33 @@ def tracking_html(trk: dict) -> str:
     )
 
 
+def duplicates_html(dup: dict) -> str:
+    """metrics.json's duplicate_rate (sparse4d-eval, runtime.duplicates): overall as a card, then per class."""
+    rows = [
+        [
+            H.esc(c),
+            H.num(dup["distance_m"][c], f"duplicate_rate/distance_m/{c}", 1),
+            H.num(part["confident"], f"duplicate_rate/per_class/{c}/confident"),
+            H.num(part["duplicates"], f"duplicate_rate/per_class/{c}/duplicates"),
+            H.num(part["rate"], f"duplicate_rate/per_class/{c}/rate"),
+        ]
+        for c, part in dup["per_class"].items()
+    ]
+    cards = [
+        H.card("duplicate rate", H.num(dup["rate"], "duplicate_rate/rate")),
+        H.card("duplicates", H.num(dup["duplicates"], "duplicate_rate/duplicates")),
+        H.card("confident boxes", H.num(dup["confident"], "duplicate_rate/confident")),
+    ]
+    return (
+        '<h3 id="duplicates">Duplicates</h3><p class="note">Not a devkit metric: the share of the confident boxes '
+        f"({H.esc(dup.get('score'))} &ge; {H.esc(dup.get('threshold'))}) of the detection submission whose centre "
+        "lies closer than the class distance to a more confident box of the same class, in the ground plane "
+        "(several boxes on one object); computed by sparse4d-eval.</p>"
+        f'<div class="cards">{"".join(cards)}</div>'
+        + H.table(["class", "distance m", "confident", "duplicates", "rate"], rows, numeric=range(1, 5))
+    )
+
+
 def _data_files(run: RunFolder) -> list[str]:
     """The run's JSON files the report copies into data/ (and links)."""
     names = (RUN_FILE, BAG_SUMMARY_FILE, FLEET_FILE) if run.is_bag_run else (RUN_FILE, SUMMARY_FILE, FLEET_FILE)
@@ -677,6 +705,8 @@ def metrics_section(metrics: dict | None, curves: dict | None, run: RunFolder, s
     body = [head] + [f'<p class="warn">{n}</p>' for n in notes]
     if "detection" in metrics:
         body.append(detection_html(metrics["detection"], curves))
+    if "duplicate_rate" in metrics:
+        body.append(duplicates_html(metrics["duplicate_rate"]))
     if "tracking" in metrics:
         body.append(tracking_html(metrics["tracking"]))
     return f'<section id="metrics"><h2>Metrics</h2>{"".join(body)}</section>'

@@ -15,6 +15,7 @@ from runtime.visualize import track_color
 
 LABEL_PX = 12  # the smallest text of the timeline (track ids, frame numbers)
 COUNT_KEYS = {"IDS", "FRAG", "TP", "FP", "FN", "ids", "frag", "tp", "fp", "fn", "gt", "mt", "ml"}
+COUNT_KEYS |= {"confident", "duplicates"}  # metrics.json's duplicate_rate (sparse4d-eval)
 # Colours of the distance thresholds in the PR plots (metres -> CSS colour).
 THRESHOLD_COLORS = {0.5: "#d62728", 1.0: "#ff7f0e", 2.0: "#2ca02c", 4.0: "#1f77b4"}
 
