@@ -19,7 +19,12 @@ onnxruntime intra-op pool):
 * ort-custom:     `runtime.Engine` on the export with the C++ custom op;
 * ort-gridsample: `runtime.Engine` on the pure-ONNX export (GridSample), no library;
 * ort-fused:      the custom-op export with onnxruntime's fused com.microsoft.MultiHeadAttention
-                  in its heads (`sparse4d-export --attention fused`; not in the default list).
+                  in its heads (`sparse4d-export --attention fused`; not in the default list);
+* auto:           `runtime.Engine(backend="auto")`, tuned on this machine (runtime.tune; not in the
+                  default list). On the untrained R50 export its int8 twin is tuned on the benchmark's
+                  frames and the fastest mix runs unjudged (untrained weights detect nothing to agree
+                  on); with --model, the Engine tunes and judges as it does for a user. Targets: R50
+                  15x torch on AVX-512 (BF16/VNNI), 20x on AMX, 8x on AVX2; --model, 1.3x ort-custom.
 
 Each contender runs in a `runtime.Session`, and `Session.step` itself is what is timed:
 the Session's engine, preprocessor and instance bank are wrapped in thin proxies that
@@ -111,7 +116,15 @@ PRECISION_CONTENDERS = {name: mode for name, mode in MODES.items() if name != "o
 EXPORT_OF.update({n: "custom" for n in PRECISION_CONTENDERS})
 # Contenders that need an export of their own (not the custom-op folder): not offered with --model.
 OWN_EXPORT = tuple(n for n, variant in EXPORT_OF.items() if variant != "custom")
-ALL_CONTENDERS = CONTENDERS + FUSED_CONTENDERS + tuple(PRECISION_CONTENDERS)
+# "auto": runtime.Engine(backend="auto") as a user runs it (tuned on this machine, runtime.tune). On the untrained
+# export (no --model) fp32 detects nothing to agree on, so the benchmark takes the fastest tuned mix of the int8 twin
+# without judging it; with --model, the Engine tunes (or reads its cache) and judges as it does for a user.
+AUTO = "auto"
+EXPORT_OF[AUTO] = "custom"
+ALL_CONTENDERS = CONTENDERS + FUSED_CONTENDERS + tuple(PRECISION_CONTENDERS) + (AUTO,)
+# What the mode auto picks for R50 must reach against the official code (torch), per CPU class (issue 31).
+AUTO_VS_TORCH_TARGET = {"AMX": 20.0, "AVX-512+BF16/VNNI": 15.0, "AVX-512": 15.0, "AVX2+VNNI": 8.0, "AVX2": 8.0}
+AUTO_VS_FP32_TARGET = 1.3  # --model default: auto's temporal frame against its fp32 one
 MODEL_CONTENDERS = ("torch", "ort-custom")  # the default list with --model
 # The per-frame stages (seconds), in report order; "frame" is Session.step end to end.
 STAGES = ("preprocess", "encoder", "head_first", "head_temporal", "host", "glue", "frame")
@@ -353,6 +366,30 @@ def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
     return Engine(exports[EXPORT_OF[name]]["dir"], threads=threads)
 
 
+def auto_contender(exports: dict, threads: int, frames, rig, trained: bool, progress=print):
+    """The engine of the auto contender (see AUTO): trained (--model) -> Engine(backend="auto"); untrained ->
+    the int8 twin of the export tuned here on the benchmark's frames, its fastest mix run unjudged."""
+    from runtime.engine import Engine
+    from runtime.tune import tune
+
+    model_dir = Path(exports["custom"]["dir"])
+    if trained:
+        engine = Engine(model_dir, threads=threads, backend="auto")
+        progress(f"[auto] {engine.describe()}")
+        return engine
+    if recorded_mode(read_manifest(model_dir), "encoder") != "int8":
+        from benchmarks.precision import int8_folder
+
+        model_dir = int8_folder(model_dir, None, 8)
+    t = tune(model_dir, frames, rig, f"{len(frames)} benchmark frames", threads=threads, judge=False, progress=progress)
+    progress(
+        f"[auto] untrained weights, nothing to agree on: the fastest tuned mix, {t.choice} "
+        f"({t.frame_ms['fp32'] / t.frame_ms['chosen']:.2f}x fp32's estimated frame), runs unjudged"
+    )
+    exports[AUTO] = {"dir": str(model_dir), "tuning": t.to_dict()}
+    return Engine(model_dir, threads=threads, mode=t.mode)
+
+
 def _stage_samples(per_frame: list[dict]) -> dict[str, list[float]]:
     """The per-frame records -> samples of every reported stage, in frame order."""
     s: dict[str, list[float]] = {k: [] for k in (*STAGES, "frame_first", "frame_temporal", "host_share")}
@@ -438,7 +475,10 @@ def run(
     for name in names:
         before, peak_before = rss_mb(), max_rss_mb()
         t0 = time.perf_counter()
-        engine = load_contender(name, cfg, seed, threads, exports)
+        if name == AUTO:
+            engine = auto_contender(exports, threads, sequence[: warmup + frames], rig, model is not None, progress)
+        else:
+            engine = load_contender(name, cfg, seed, threads, exports)
         sessions[name] = Session(engine, rig=rig)
         loaded = rss_mb()
         progress(f"[warm-up] {name}: loaded in {time.perf_counter() - t0:.1f} s (+{loaded - before:.0f} MiB)")
@@ -515,6 +555,16 @@ def run(
                         samples["torch"]["head_temporal"], theirs["head_temporal"]
                     )
     targets = make_targets(names, speedups, results, model_fps=model is not None, modes=modes)
+    if AUTO in names and OURS in names:
+        samples = {n: _stage_samples(per_frame[n]) for n in (AUTO, OURS, "torch") if n in names}
+        cpu_class = environment(threads).get("isa_class") or ""
+        if model is None and "torch" in samples and cpu_class in AUTO_VS_TORCH_TARGET:
+            value = speedup(samples["torch"]["frame_temporal"], samples[AUTO]["frame_temporal"])["paired_median"]
+            targets.append(Target(f"full frame (temporal), {AUTO} vs torch ({cpu_class})", value,
+                                  AUTO_VS_TORCH_TARGET[cpu_class], ">="))  # fmt: skip
+        if model is not None:
+            value = speedup(samples[OURS]["frame_temporal"], samples[AUTO]["frame_temporal"])["paired_median"]
+            targets.append(Target(f"full frame (temporal), {AUTO} vs {OURS} (fp32)", value, AUTO_VS_FP32_TARGET, ">="))
     return {
         "benchmark": "fps",
         "environment": environment(threads),

@@ -436,9 +436,14 @@ def tune(
     repeats: int = DEFAULT_REPEATS,
     progress: Callable[[str], None] | None = None,
     cpu: dict | None = None,
+    judge: bool = True,
 ) -> Tuning:
     """Tune a model folder on `frames` (runtime.Frames; rig: their runtime.Rig, or None when each frame
     carries lidar2img) with `threads` -> the Tuning (not cached: write_cached does that).
+
+    judge=False takes the fastest mix without judging its accuracy: for benchmarking exports with
+    untrained weights, on which fp32 detects nothing to agree on (sparse4d-fps's auto contender);
+    never for a model that is deployed.
 
     TuneError when no bf16 or int8 candidate runs here, or the frames give no temporal frame."""
     from runtime.engine import Engine, open_graph, session_options
@@ -516,7 +521,9 @@ def tune(
             checks.append({**check, "accepted": False, "by": "speed", "why": f"within {MIN_SPEEDUP:g}x of fp32"})
             continue
         label = labelled_record(manifest, mode, cpu_class)
-        if label is not None:
+        if not judge:
+            check.update(accepted=True, by="speed only", why="accuracy not judged (judge=False)")
+        elif label is not None:
             ok = within_bounds({"metrics": label})
             losses = ", ".join(
                 f"{what} loss {label[k]:.4f}" if isinstance(label.get(k), (int, float)) else f"no {what} loss"

@@ -517,3 +517,22 @@ def test_models_ab_times_two_folders_interleaved_and_compares_their_outputs(expo
     assert json.loads(out.read_text())["outputs_bitwise_equal"] is False
     assert models_ab.main([str(whole), str(tmp_path), *argv]) == 2
     assert "models: no manifest.json in" in capsys.readouterr().err
+
+
+def test_fps_auto_contender_runs_backend_auto_on_a_model_and_is_held_to_its_target(tmp_path):
+    """--contenders ort-custom,auto with --model default: the auto contender is runtime.Engine(backend="auto")
+    (tuned on first use, where this machine has a bf16 or int8 candidate), reported beside fp32, and held
+    to 1.3x fp32's temporal frame."""
+    from benchmarks import fps
+    from runtime.default_model import default_model_dir
+
+    if default_model_dir() is None:
+        pytest.skip("this install ships no default model")
+    out = tmp_path / "fps_auto.json"
+    args = ["--model", "default", "--contenders", "ort-custom,auto", "--frames", "3", "--warmup", "1"]
+    assert fps.main([*args, "--reset-every", "3", "--threads", "1", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["config"]["contenders"] == ["ort-custom", "auto"]
+    assert res["contenders"]["auto"]["stages"]["frame_temporal"]["n"] == 2
+    target = [t for t in res["targets"] if t["name"].startswith("full frame (temporal), auto vs")]
+    assert len(target) == 1 and target[0]["threshold"] == fps.AUTO_VS_FP32_TARGET and target[0]["value"] > 0
