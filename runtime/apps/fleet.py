@@ -594,6 +594,11 @@ def _run(job: FleetJob, *, only, progress, monitor, log) -> int:
     if job.address is not None and job.address != "auto" and not ray.is_initialized():
         _probe(job.address)  # a wrong address fails before anything is read
     files, model_key = model_files(job.model_dir)
+    if job.mode.backend == "auto":  # tuned once here, so the workers of this machine read the cache, not tune at once
+        from runtime.manifest import read_manifest
+        from runtime.tune import tuning_for
+
+        tuning_for(job.model_dir, read_manifest(job.model_dir), job.threads)
     if job.bags is not None:
         return _run_bags(
             ray, job, files, model_key, only=only, progress=progress, monitor=monitor, log=log, t_start=t_start
