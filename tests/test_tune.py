@@ -274,3 +274,21 @@ def test_a_copied_model_keeps_its_tuning_and_another_thread_count_tunes_anew(int
     assert Engine(copy, threads=1, backend="auto").tuning.measured_at == first.measured_at  # same manifest hash
     other = Engine(copy, threads=2, backend="auto").tuning
     assert other.key["threads"] == 2 and tune_mod.cache_file(other.key) != tune_mod.cache_file(first.key)
+
+
+def test_sparse4d_tune_on_a_dataset_scene_judges_on_its_frames(int8_default, fake_cpu, tmp_path, capsys):
+    """--dataset: the keyframes of a nuScenes-layout scene (each carries its own lidar2img) are the frames."""
+    from runtime.apps import tune as cli
+    from runtime.sim.dataset import write_dataset
+
+    fake_cpu("AVX2")
+    data = tmp_path / "data"
+    write_dataset(data, scenes=1, frames_per_scene=3, seed=5, val_scenes=0, image_size=(180, 320), progress=False)
+    out = tmp_path / "tuning.json"
+    argv = ["--model", str(int8_default), "--dataset", str(data), "--threads", "1", "--repeats", "1", "--json", str(out)]
+    assert cli.main(argv) == 0
+    doc = json.loads(out.read_text())
+    assert doc["frames"].startswith("3 keyframes of scene synth-0000")
+    assert doc["choice"] in ("ort-fp32", "ort-int8") and set(doc["encoder_ms"]) == {"ort-fp32", "ort-int8"}
+    assert cli.main(["--model", str(int8_default), "--scene", "synth-0000"]) == 2
+    assert "--scene: goes with --dataset" in capsys.readouterr().err
