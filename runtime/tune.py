@@ -591,5 +591,8 @@ def tuning_for(model_dir, manifest: dict, threads: int | None, enabled: bool | N
         file=sys.stderr,
     )
     tuning = tune(model_dir, frames, rig, what, threads=threads, cpu=cpu)
-    write_cached(tuning)
+    try:
+        write_cached(tuning)
+    except OSError as exc:  # a read-only home, a full disk: this Engine runs the result, the next one tunes again
+        warnings.warn(f"could not write the tuning cache {path} ({exc}); not cached", RuntimeWarning, stacklevel=3)
     return tuning

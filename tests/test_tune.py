@@ -292,3 +292,15 @@ def test_sparse4d_tune_on_a_dataset_scene_judges_on_its_frames(int8_default, fak
     assert doc["choice"] in ("ort-fp32", "ort-int8") and set(doc["encoder_ms"]) == {"ort-fp32", "ort-int8"}
     assert cli.main(["--model", str(int8_default), "--scene", "synth-0000"]) == 2
     assert "--scene: goes with --dataset" in capsys.readouterr().err
+
+
+def test_an_unwritable_cache_warns_and_the_engine_still_runs_its_tuning(int8_default, fake_cpu, monkeypatch, tmp_path):
+    from runtime import Engine
+
+    fake_cpu("AVX2")
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv(tune_mod.TUNE_CACHE_ENV, str(blocker / "tuning"))  # its parent is a file: cannot be made
+    with pytest.warns(RuntimeWarning, match="could not write the tuning cache"):
+        engine = Engine(int8_default, threads=1, backend="auto")
+    assert engine.tuning is not None and engine.precision["encoder"] in ("fp32", "int8")
