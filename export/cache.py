@@ -31,7 +31,7 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-from runtime.errors import InputError
+from runtime.errors import InputError, Sparse4DError
 from runtime.manifest import MANIFEST_FORMAT, read_manifest, sha256_of, verify_files
 
 OPSET = 18
@@ -49,7 +49,7 @@ MODEL_DIR_FILES = {
 }
 
 
-class CacheError(Exception):
+class CacheError(Sparse4DError):
     """A cache folder that cannot be used or replaced (the message names it)."""
 
 

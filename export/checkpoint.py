@@ -16,12 +16,14 @@ import numpy as np
 import torch
 from torch import nn
 
+from runtime.errors import MissingFile, Sparse4DError
+
 log = logging.getLogger(__name__)
 
 TRAINING_ONLY_PREFIXES = ("depth_branch.",)
 
 
-class CheckpointError(ValueError):
+class CheckpointError(Sparse4DError, ValueError):
     """A checkpoint that does not fit the model: the message names the key."""
 
 
@@ -50,10 +52,16 @@ def read_state_dict(source) -> dict[str, torch.Tensor]:
     if isinstance(source, (str, os.PathLike)):
         path = os.fspath(source)
         if not os.path.isfile(path):
-            raise FileNotFoundError(f"checkpoint: no such file {path!r}")
+            raise MissingFile(f"checkpoint: no such file {path!r}")
         if path.endswith(".npz"):
-            with np.load(path) as z:
-                source = {k: z[k] for k in z.files}
+            try:
+                with np.load(path) as z:
+                    source = {k: z[k] for k in z.files}
+            except Exception as exc:  # noqa: BLE001 - BadZipFile, OSError, pickled members...: re-raised with the path
+                raise CheckpointError(
+                    f"checkpoint: cannot read {path!r} as an .npz ({exc.__class__.__name__}: "
+                    f"{str(exc).splitlines()[0] if str(exc) else ''})"
+                ) from exc
         else:
             try:
                 source = torch.load(path, map_location="cpu", weights_only=True)

@@ -16,8 +16,9 @@ Presets:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
+from runtime.errors import InputError
 from runtime.nuscenes_io import CLASS_NAMES  # noqa: F401 - the classifier order lives in the runtime (spec §1)
 
 # The 7 fixed key points of SparseBox3DKeyPointsGenerator, as fractions of (w, l, h).
@@ -87,42 +88,42 @@ class Sparse4DConfig:
     def __post_init__(self):
         h, w = self.image_size
         if not (isinstance(h, int) and isinstance(w, int)) or h <= 0 or w <= 0:
-            raise ValueError(f"image_size: expected (H, W) positive ints, got {self.image_size!r}")
+            raise InputError("image_size", f"expected (H, W) positive ints, got {self.image_size!r}")
         s = max(self.strides)
         if h % s or w % s:
-            raise ValueError(f"image_size: H and W must be divisible by {s} (the coarsest stride), got {h}x{w}")
+            raise InputError("image_size", f"H and W must be divisible by {s} (the coarsest stride), got {h}x{w}")
         if self.num_cams < 1:
-            raise ValueError(f"num_cams: expected >= 1, got {self.num_cams}")
+            raise InputError("num_cams", f"expected >= 1, got {self.num_cams}")
         if len(self.class_names) != self.num_classes:
-            raise ValueError(f"class_names: expected {self.num_classes} names, got {len(self.class_names)}")
+            raise InputError("class_names", f"expected {self.num_classes} names, got {len(self.class_names)}")
         if not 0 < self.num_temp_instances < self.num_anchor:
-            raise ValueError(
-                f"num_temp_instances: expected in (0, num_anchor={self.num_anchor}), got {self.num_temp_instances}"
+            raise InputError(
+                "num_temp_instances", f"expected in (0, num_anchor={self.num_anchor}), got {self.num_temp_instances}"
             )
         if self.embed_dims % self.num_groups:
-            raise ValueError(f"embed_dims={self.embed_dims} must be divisible by num_groups={self.num_groups}")
+            raise InputError(None, f"embed_dims={self.embed_dims} must be divisible by num_groups={self.num_groups}")
         if self.deformable_impl not in DEFORMABLE_IMPLS:
-            raise ValueError(f"deformable_impl: expected one of {DEFORMABLE_IMPLS}, got {self.deformable_impl!r}")
+            raise InputError("deformable_impl", f"expected one of {DEFORMABLE_IMPLS}, got {self.deformable_impl!r}")
         if self.backbone_block not in BACKBONE_BLOCKS:
-            raise ValueError(f"backbone_block: expected one of {BACKBONE_BLOCKS}, got {self.backbone_block!r}")
+            raise InputError("backbone_block", f"expected one of {BACKBONE_BLOCKS}, got {self.backbone_block!r}")
         if len(self.backbone_layers) != 4 or len(self.backbone_widths) != 4:
-            raise ValueError(
-                f"backbone_layers/backbone_widths: expected 4 stages each, got "
-                f"{self.backbone_layers!r} / {self.backbone_widths!r}"
+            raise InputError(
+                "backbone_layers/backbone_widths",
+                f"expected 4 stages each, got {self.backbone_layers!r} / {self.backbone_widths!r}",
             )
         want = tuple(4 * 2**i for i in self.backbone_out_stages)
         if tuple(self.strides) != want:
-            raise ValueError(
-                f"strides: expected {want} for backbone_out_stages={self.backbone_out_stages}, got {self.strides}"
+            raise InputError(
+                "strides", f"expected {want} for backbone_out_stages={self.backbone_out_stages}, got {self.strides}"
             )
         if sum(self.anchor_encoder_dims) != self.embed_dims:
-            raise ValueError(
-                f"anchor_encoder_dims: expected a sum of embed_dims={self.embed_dims}, got {self.anchor_encoder_dims}"
+            raise InputError(
+                "anchor_encoder_dims", f"expected a sum of embed_dims={self.embed_dims}, got {self.anchor_encoder_dims}"
             )
         if not 1 <= self.num_single_frame_decoder < self.num_decoder:
-            raise ValueError(
-                f"num_single_frame_decoder: expected in 1..num_decoder-1={self.num_decoder - 1}, "
-                f"got {self.num_single_frame_decoder}"
+            raise InputError(
+                "num_single_frame_decoder",
+                f"expected in 1..num_decoder-1={self.num_decoder - 1}, got {self.num_single_frame_decoder}",
             )
 
     @property
@@ -169,6 +170,9 @@ class Sparse4DConfig:
                 d[k] = tuple(d[k])
         if "fix_scale" in d:
             d["fix_scale"] = tuple(tuple(r) for r in d["fix_scale"])
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise InputError("config", f"unknown field(s) {sorted(unknown)}")
         return cls(**d)
 
 
@@ -221,13 +225,13 @@ DEFAULT_PRESET = "r50-256x704"
 def preset(name: str, **overrides) -> Sparse4DConfig:
     """The named preset (`PRESETS`), with field overrides (e.g. image_size, num_cams)."""
     if name not in PRESETS:
-        raise ValueError(f"config: expected one of {tuple(PRESETS)}, got {name!r}")
+        raise InputError("config", f"expected one of {tuple(PRESETS)}, got {name!r}")
     cfg = PRESETS[name]()
     if overrides:
         d = cfg.to_dict()
         unknown = set(overrides) - set(d)
         if unknown:
-            raise ValueError(f"config overrides: unknown field(s) {sorted(unknown)}")
+            raise InputError("config overrides", f"unknown field(s) {sorted(unknown)}")
         d.update(overrides)
         cfg = Sparse4DConfig.from_dict(d)
     return cfg
@@ -242,7 +246,7 @@ def resolve_config(
     if recorded is not None:
         cfg = Sparse4DConfig.from_dict({**recorded, "deformable_impl": "custom"})
         if name is not None and name != cfg.name:
-            raise ValueError(f"--config: the checkpoint was trained with config {cfg.name!r}, got {name!r}")
+            raise InputError("--config", f"the checkpoint was trained with config {cfg.name!r}, got {name!r}")
     else:
         cfg = preset(name or DEFAULT_PRESET)
     overrides = {k: v for k, v in (("image_size", image_size), ("num_cams", num_cams)) if v is not None}

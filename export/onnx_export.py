@@ -22,6 +22,7 @@ import torch
 from onnx import TensorProto, TypeProto
 from onnx.defs import OpSchema
 
+from runtime.errors import InputError
 from runtime.manifest import MANIFEST_FORMAT, MANIFEST_VERSIONS, sha256_of, update_manifest, write_manifest
 
 from .config import ATTENTION_IMPLS, DEFORMABLE_IMPLS, Sparse4DConfig
@@ -237,13 +238,13 @@ def export_model(
     with the activations of fewer images alive at a time.
     """
     if deformable not in DEFORMABLE_IMPLS:
-        raise ValueError(f"deformable: expected one of {DEFORMABLE_IMPLS}, got {deformable!r}")
+        raise InputError("deformable", f"expected one of {DEFORMABLE_IMPLS}, got {deformable!r}")
     if attention not in ATTENTION_IMPLS:
-        raise ValueError(f"attention: expected one of {ATTENTION_IMPLS}, got {attention!r}")
+        raise InputError("attention", f"expected one of {ATTENTION_IMPLS}, got {attention!r}")
     cfg = model.cfg
     Ke = cfg.num_cams if encoder_cameras is None else encoder_cameras
     if not isinstance(Ke, int) or Ke < 1 or cfg.num_cams % Ke != 0:
-        raise ValueError(f"encoder_cameras: expected a divisor of num_cams = {cfg.num_cams}, got {encoder_cameras!r}")
+        raise InputError("encoder_cameras", f"expected a divisor of num_cams = {cfg.num_cams}, got {encoder_cameras!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     x = {k: torch.from_numpy(v) for k, v in example_inputs(cfg).items()}

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.backends import CANDIDATES, PRECISIONS
+from runtime.errors import InputError, MissingFile
 from runtime.manifest import GRAPHS, MANIFEST_NAME, read_manifest, sha256_of, update_manifest, write_manifest
 
 CALIBRATION_FRAMES = 8  # default number of keyframes the int8 calibration reads
@@ -69,16 +70,16 @@ def calibration_inputs(
             )
             return calibration_inputs(tmp, image_size, num_cams, max_frames, progress)
     if not Path(dataroot).is_dir():
-        raise FileNotFoundError(f"--calibration: no such dataset folder {str(dataroot)!r}")
+        raise MissingFile(f"--calibration: no such dataset folder {str(dataroot)!r}")
     ds = NuScenesDataset(dataroot, split=split)
     if not ds.scenes:
-        raise ValueError(f"--calibration: the dataset {dataroot} has no scenes (split {split or 'all'})")
+        raise InputError("--calibration", f"the dataset {dataroot} has no scenes (split {split or 'all'})")
     per_scene = max(1, -(-max_frames // len(ds.scenes)))
     out: list[np.ndarray] = []
     for scene in ds.scenes:
         rig = ds.rig(scene.name, input_size=tuple(image_size))
         if len(rig.cameras) != num_cams:
-            raise ValueError(f"--calibration: the dataset has {len(rig.cameras)} cameras, the model {num_cams}")
+            raise InputError("--calibration", f"the dataset has {len(rig.cameras)} cameras, the model {num_cams}")
         pre = rig.preprocessor()
         frames = list(ds.keyframes(scene.name))
         for kf in frames[:: max(1, len(frames) // per_scene)][:per_scene]:
@@ -147,13 +148,13 @@ def apply_precision(
     error of the feature maps on one calibration frame left out of the calibration) is measured
     with the backend that runs the mode and recorded."""
     if precision not in PRECISIONS:
-        raise ValueError(f"--precision: expected one of {list(PRECISIONS)}, got {precision!r}")
+        raise InputError("--precision", f"expected one of {list(PRECISIONS)}, got {precision!r}")
     out = Path(out_dir)
     manifest = read_manifest(out)
     entry: dict[str, dict] = {g: {"mode": "fp32"} for g in GRAPHS}
     if precision != "fp32":
         if manifest["graphs"]["encoder"]["uses_custom_op"]:
-            raise ValueError("--precision: the encoder graph uses the custom op; only standard-op graphs are reduced")
+            raise InputError("--precision", "the encoder graph uses the custom op; only standard-op graphs are reduced")
         K, (H, W) = manifest["num_cams"], manifest["image_size"]
         inputs = calibration_inputs(calibration, (H, W), K, max_frames + 1, progress, split=calibration_split)
         held_out, calib = inputs[-1], inputs[:-1] or inputs

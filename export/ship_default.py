@@ -33,6 +33,7 @@ from pathlib import Path
 
 from runtime.apps.cli import run_cli
 from runtime.default_model import DEFAULT_MODEL_DIR, MAX_SHIPPED_BYTES
+from runtime.errors import Sparse4DError
 from runtime.manifest import update_manifest
 
 PROG = "python -m export.ship_default"
@@ -43,7 +44,7 @@ METRIC_PARTS = {
 }
 
 
-class ShipError(Exception):
+class ShipError(Sparse4DError):
     """Bad input: printed as one line, exit code 2."""
 
 
@@ -278,7 +279,7 @@ def _main(argv) -> int:
 
 
 def main(argv=None) -> int:
-    return run_cli(PROG, lambda: _main(argv), (ShipError,))
+    return run_cli(PROG, lambda: _main(argv))
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@ from ._custom_ops import custom_op_library
 from ._version import __version__ as __version__
 from .default_model import default_model_dir
 from .engine import Engine
-from .errors import InputError
+from .errors import InputError, Sparse4DError
 from .instance_bank import InstanceBank, InstanceBankConfig
 from .protocols import InferenceEngine
 from .rig import Camera, Rig
@@ -21,6 +21,7 @@ __all__ = [
     "Result",
     "Rig",
     "Session",
+    "Sparse4DError",
     "custom_op_library",
     "default_model_dir",
 ]

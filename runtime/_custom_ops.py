@@ -17,6 +17,8 @@ import sys
 from importlib import metadata
 from pathlib import Path
 
+from .errors import MissingFile
+
 # Set to the path of a library built by hand (cmake -S custom_ops -B build/dev ...) to
 # use it instead of the installed one.
 ENV_OVERRIDE = "SPARSE4D_CUSTOM_OP_LIBRARY"
@@ -79,7 +81,7 @@ def _check_machine(path: Path) -> str:
 def custom_op_library() -> str:
     """Absolute path of the sparse4d custom-op shared library.
 
-    Raises FileNotFoundError, naming every path looked at, when it is not there, and OSError,
+    Raises runtime.errors.MissingFile (a FileNotFoundError), naming every path looked at, when it is not there, and OSError,
     naming both architectures, when it is built for another one than this machine's (an
     aarch64 library on x86-64, or the reverse).
     """
@@ -87,14 +89,14 @@ def custom_op_library() -> str:
     if override:
         path = Path(override).expanduser().resolve()
         if not path.is_file():
-            raise FileNotFoundError(f"{ENV_OVERRIDE}={override!r}: no sparse4d custom-op library at {path}")
+            raise MissingFile(f"{ENV_OVERRIDE}={override!r}: no sparse4d custom-op library at {path}")
         return _check_machine(path)
     paths = _candidates()
     for path in paths:
         if path.is_file():
             return _check_machine(path)
     looked = ", ".join(str(p) for p in paths)
-    raise FileNotFoundError(
+    raise MissingFile(
         f"sparse4d custom-op library {LIBRARY_NAME} not found (looked for {looked}); "
         f"build and install it with `pip install .` from the repository root, "
         f"or point {ENV_OVERRIDE} at a library built with CMake from custom_ops/"

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, MissingExtra, Sparse4DError
 from .preprocess import CropPolicy
 from .rig import Camera, Rig, moving_lidar2img
 from .schema import check, load_schema, read_json
@@ -65,7 +65,7 @@ ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 EXTRA_HINT = "pip install 'sparse4d-edge[bags]'"
 
 
-class BagError(ValueError):
+class BagError(Sparse4DError, ValueError):
     """A recording that cannot be read as the bag rig says; the message is one line naming the
     file, the topic or the frame."""
 
@@ -308,7 +308,7 @@ def _import_rosbags():
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
     except ImportError:
-        raise ImportError(f"reading ROS bags needs the bags extra: {EXTRA_HINT}") from None
+        raise MissingExtra(f"reading ROS bags needs the bags extra: {EXTRA_HINT}") from None
     return AnyReader, Stores, get_typestore
 
 
@@ -816,7 +816,7 @@ class McapSalvage:
         try:
             from mcap.reader import NonSeekingReader
         except ImportError:
-            raise ImportError(f"reading a damaged MCAP needs the mcap package: {EXTRA_HINT}") from None
+            raise MissingExtra(f"reading a damaged MCAP needs the mcap package: {EXTRA_HINT}") from None
         with open(self.path, "rb") as f:
             yield from NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False)
 

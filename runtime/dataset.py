@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.boxes import BOX_DIM, Boxes3D
+from runtime.errors import Sparse4DError
 from runtime.nuscenes_io import CLASS_NAMES
 from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, moving_lidar2img, rigid_inverse
 from runtime.session import Frame
@@ -85,7 +86,7 @@ DETECTION_NAME = {
 VELOCITY_MAX_TIME_DIFF = 1.5
 
 
-class DatasetError(ValueError):
+class DatasetError(Sparse4DError, ValueError):
     """Bad dataset on disk; the message is one line naming the file and the record."""
 
 

@@ -1,20 +1,31 @@
-"""runtime.InputError: the one error type for a damaged or invalid file (saved state, rig
-JSON, model folder) and for a value that fails validation.
+"""runtime.errors: the one family of errors a user can fix, all under runtime.Sparse4DError.
 
     try:
         rig = runtime.Rig.from_json("rig.json")
     except runtime.InputError as exc:
         print(exc.file, exc.field, exc)   # rig.json cameras[1].cam2lidar[1][0] rig.json: cameras[1]...: expected ...
 
-str(exc) is one line, "<file>: <field>: <what was expected, what came>", where the file and
-the field (a dotted path such as ``cameras[1].cam2lidar[1][0]`` or ``bank.cached_feature``)
-are left out when unknown. It is a ValueError, so code that catches ValueError keeps working.
+Every error of the project that names something the user can change (a file, a field, an argument, a
+recording, a dataset, a missing extra) subclasses Sparse4DError; its str() is the one line a tool
+prints. A tool catches Sparse4DError and nothing wider (runtime.apps.cli.run_cli), so any other
+exception is a bug and keeps its traceback. Each subclass keeps the builtin type it was before
+(InputError, DatasetError, BagError, ... are ValueErrors; MissingFile is a FileNotFoundError;
+MissingExtra an ImportError), so code that catches those keeps working.
+
+InputError is the error of a damaged or invalid file (saved state, rig JSON, model folder) and of
+a value that fails validation. str(exc) is one line, "<file>: <field>: <what was expected, what
+came>", where the file and the field (a dotted path such as ``cameras[1].cam2lidar[1][0]`` or
+``bank.cached_feature``) are left out when unknown.
 """
 
 from __future__ import annotations
 
 
-class InputError(ValueError):
+class Sparse4DError(Exception):
+    """The base of every error a user can fix; str(exc) is the line a tool prints (exit code 2)."""
+
+
+class InputError(Sparse4DError, ValueError):
     """A file or value the runtime refuses. Attributes: file (str | None), field (str | None), detail (str)."""
 
     def __init__(self, field: str | None, detail: str, file=None):
@@ -33,6 +44,19 @@ class InputError(ValueError):
         if prefix:
             field = prefix if not field else prefix + (field if field.startswith("[") else "." + field)
         return InputError(field, self.detail, self.file if file is None else file)
+
+
+class MissingFile(Sparse4DError, FileNotFoundError):
+    """A file or folder the user named is not there (a FileNotFoundError): MissingFile(message), or
+    MissingFile.of(exc) for the OSError of opening it (same errno, text and filename)."""
+
+    @classmethod
+    def of(cls, exc: OSError) -> MissingFile:
+        return cls(exc.errno, exc.strerror, exc.filename) if exc.errno is not None else cls(*exc.args)
+
+
+class MissingExtra(Sparse4DError, ImportError):
+    """A feature whose optional extra is not installed (an ImportError); the message names the pip command."""
 
 
 def describe(value, limit: int = 60) -> str:

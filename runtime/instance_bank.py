@@ -504,10 +504,7 @@ class InstanceBank:
                 "instance_id",
                 f"expected unique carried ids, got id {int(values[counts > 1][0])} {int(counts.max())} times",
             )
-        try:
-            timestamp = check_timestamp(arrays["timestamp"])
-        except ValueError as exc:
-            raise InputError("timestamp", str(exc).split(": ", 1)[-1]) from None
+        timestamp = check_timestamp(arrays["timestamp"])
         pose = check_pose("lidar2global", arrays["lidar2global"])
         self._state = _BankState(
             timestamp=timestamp,

@@ -34,7 +34,7 @@ from typing import TypeVar
 
 from .atomic import write_text_atomic
 from .decode import ANCHOR_DIM
-from .errors import InputError
+from .errors import InputError, MissingFile
 from .schema import check, join_field, load_schema, read_json
 
 MANIFEST_NAME = "manifest.json"  # its name in a model folder
@@ -116,7 +116,7 @@ def _safe_file(model_dir: Path, field: str, name: str) -> Path:
     return path
 
 
-def manifest_path(model_dir, field: str = "model_dir", error: Callable[[str], Exception] = FileNotFoundError) -> Path:
+def manifest_path(model_dir, field: str = "model_dir", error: Callable[[str], Exception] = MissingFile) -> Path:
     """model_dir/manifest.json; `error` ("FIELD: no manifest.json in DIR (run sparse4d-export first)")
     when it is not a file, naming the argument that gave the folder."""
     path = Path(model_dir) / "manifest.json"

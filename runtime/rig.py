@@ -55,10 +55,10 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import InputError, describe
+from runtime.errors import InputError, MissingFile, describe
 from runtime.preprocess import CropPolicy, Preprocessor, augmentation_matrix, resize_crop_params
 from runtime.schema import check, load_schema, read_json
-from runtime.validate import check_intrinsics, check_matrix, check_rigid, check_size_field
+from runtime.validate import check_intrinsics, check_matrix, check_rigid, check_size
 
 RIG_FORMAT = "sparse4d-edge/rig"
 RIG_VERSION = 1
@@ -133,7 +133,7 @@ class Camera:
             raise InputError(f"{field_name}.name", f"expected a non-empty string, got {self.name!r}")
         self.intrinsics = check_intrinsics(f"{field_name}.intrinsics", self.intrinsics)
         self.cam2lidar = check_rigid(f"{field_name}.cam2lidar", self.cam2lidar)
-        self.image_size = check_size_field(f"{field_name}.image_size", self.image_size)
+        self.image_size = check_size(f"{field_name}.image_size", self.image_size)
 
     @property
     def lidar2cam(self) -> np.ndarray:
@@ -170,7 +170,7 @@ class Rig:
                 raise InputError(f"cameras[{i}].name", f"{cam.name!r} is already the name of cameras[{seen[cam.name]}]")
             seen[cam.name] = i
         if self.input_size is not None:
-            self.input_size = check_size_field("input_size", self.input_size)
+            self.input_size = check_size("input_size", self.input_size)
         self.lidar2ego = check_rigid("lidar2ego", self.lidar2ego)
         if not isinstance(self.policy, CropPolicy):
             raise InputError("policy", f"expected a CropPolicy, got {type(self.policy).__name__}")
@@ -321,7 +321,7 @@ class Rig:
             size = image_size
             if "height" in entry or "width" in entry:
                 size = (entry.get("height"), entry.get("width"))
-            size = check_size_field(f"{at}.height/width", size)
+            size = check_size(f"{at}.height/width", size)
             k_key = "cam_intrinsic" if key == "cams" else "cam2img"
             intrinsics = check_intrinsics(f"{at}.{k_key}", _info_matrix(entry, at, k_key, (3, 3)))
             if key == "cams":
@@ -344,7 +344,7 @@ def read_nuscenes_info(path: Path) -> object:
     """The JSON document of an info file. mmdet3d writes NaN for unknown velocities, so this parse accepts
     it (the calibration's own values are checked finite); InputError naming the file for anything else."""
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file")
+        raise MissingFile(f"{path}: no such file")
     try:
         if not path.is_file() or path.stat().st_size > MAX_INFO_BYTES:
             raise InputError(None, f"expected a JSON file of at most {MAX_INFO_BYTES} bytes", path)

@@ -28,7 +28,7 @@ import math
 import re
 from pathlib import Path
 
-from .errors import InputError, describe
+from .errors import InputError, MissingFile, describe
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
 KEYWORDS = {
@@ -119,11 +119,11 @@ def _no_duplicates(pairs) -> dict:
 def read_json(path, max_bytes: int) -> object:
     """The JSON document in `path`, strictly parsed; InputError naming the file for anything else.
 
-    A missing file is FileNotFoundError (nothing was damaged); everything about its bytes is InputError.
+    A missing file is runtime.errors.MissingFile, a FileNotFoundError (nothing was damaged); everything about its bytes is InputError.
     """
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file")
+        raise MissingFile(f"{path}: no such file")
     try:
         if not path.is_file():
             raise InputError(None, "expected a regular file")

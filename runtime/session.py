@@ -33,7 +33,7 @@ import numpy as np
 
 from .atomic import atomic_path
 from .boxes import Boxes3D
-from .errors import InputError
+from .errors import InputError, MissingFile
 from .instance_bank import InstanceBank, InstanceBankConfig
 from .nuscenes_io import FrameDetections
 from .preprocess import Preprocessor
@@ -280,7 +280,7 @@ class Session:
         """
         path = Path(path)
         if not path.exists():
-            raise FileNotFoundError(f"{path}: no such file")
+            raise MissingFile(f"{path}: no such file")
         limits = {k: 4096 + int(np.prod(shape)) * 8 for k, (shape, _) in self._state_keys().items()}
         state = read_npz(path, limits)
         try:

@@ -28,10 +28,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .dataset import pose_matrix
+from .errors import Sparse4DError
 from .rig import rigid_inverse
 
 
-class TfError(ValueError):
+class TfError(Sparse4DError, ValueError):
     """No transform between two frames (the message names both)."""
 
 

@@ -1,10 +1,10 @@
 """The runtime's input validators, in one place: what Session, InstanceBank, Rig and the file
 readers accept as arrays, sizes, transforms and timestamps.
 
-Each returns the validated value (converted where it says so) or raises naming the field and
-saying what was expected and what came, in one line: ``runtime.InputError`` for values read
-from a file or given as a field of one (a rig, a saved state), ``ValueError`` for the arguments
-of a call (InputError is a ValueError too). The exception types live in runtime.errors.
+Each returns the validated value (converted where it says so) or raises ``runtime.InputError``
+(a ValueError) naming the field and saying what was expected and what came, in one line
+("<field>: expected ..., got ..."), whether the value was read from a file, is a field of one
+(a rig, a saved state) or is an argument of a call.
 """
 
 from __future__ import annotations
@@ -38,16 +38,16 @@ def check_array(name: str, array, shape: tuple, dtype) -> np.ndarray:
     """Validate ``array`` against ``shape`` (None = any size) and ``dtype``.
 
     One leading batch axis of size 1 is accepted and dropped (the engine outputs are
-    [1, N, ...]). Raises ``ValueError`` naming the field, what was expected and what came, e.g.
+    [1, N, ...]). Raises ``InputError`` naming the field, what was expected and what came, e.g.
     ``quality: expected shape (900, 2) or (1, 900, 2) float32, got (900, 3) float32``.
     """
     a = np.asarray(array)
     b = a[0] if a.ndim == len(shape) + 1 and a.shape[0] == 1 else a
     fits = b.ndim == len(shape) and all(d is None or d == n for d, n in zip(shape, b.shape))
     if not fits or b.dtype != np.dtype(dtype):
-        raise ValueError(
-            f"{name}: expected shape {_shape_str(shape)} or {_shape_str((1, *shape))} "
-            f"{np.dtype(dtype).name}, got {a.shape} {a.dtype}"
+        raise InputError(
+            name,
+            f"expected shape {_shape_str(shape)} or {_shape_str((1, *shape))} {np.dtype(dtype).name}, got {a.shape} {a.dtype}",
         )
     return b
 
@@ -66,22 +66,14 @@ def check_finite(key: str, a: np.ndarray) -> None:
 
 
 def check_size(field: str, size) -> tuple[int, int]:
-    """(H, W) as two positive ints; ValueError naming `field` otherwise."""
+    """(H, W) as two positive ints; InputError naming `field` otherwise."""
     try:
         h, w = size
     except (TypeError, ValueError):
-        raise ValueError(f"{field}: expected (H, W), got {size!r}") from None
+        raise InputError(field, f"expected (H, W), got {size!r}") from None
     if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in (h, w)):
-        raise ValueError(f"{field}: expected two positive ints (H, W), got {size!r}")
+        raise InputError(field, f"expected two positive ints (H, W), got {size!r}")
     return int(h), int(w)
-
-
-def check_size_field(field: str, size) -> tuple[int, int]:
-    """check_size, raising InputError (a size of a Rig or of its JSON file)."""
-    try:
-        return check_size(field, size)
-    except ValueError as exc:
-        raise InputError(field, str(exc).split(": ", 1)[-1]) from None
 
 
 # -- transforms --------------------------------------------------------------------------------
@@ -135,20 +127,20 @@ def check_pose(name: str, pose) -> np.ndarray:
     returns a float64 copy."""
     a = np.asarray(pose)
     if a.shape != (4, 4) or a.dtype != np.float64:
-        raise ValueError(f"{name}: expected shape (4, 4) float64, got {a.shape} {a.dtype}")
+        raise InputError(name, f"expected shape (4, 4) float64, got {a.shape} {a.dtype}")
     return check_rigid(name, a)
 
 
 def check_lidar2img(value, num_cams: int) -> np.ndarray:
-    """A frame's lidar2img [num_cams, 4, 4] (any float dtype, finite) -> float64; ValueError otherwise."""
+    """A frame's lidar2img [num_cams, 4, 4] (any float dtype, finite) -> float64; InputError otherwise."""
     a = np.asarray(value)
     if a.shape != (num_cams, 4, 4):
-        raise ValueError(f"lidar2img: expected shape ({num_cams}, 4, 4) float64, got {a.shape}")
+        raise InputError("lidar2img", f"expected shape ({num_cams}, 4, 4) float64, got {a.shape}")
     if a.dtype.kind != "f":
-        raise ValueError(f"lidar2img: expected float64 values, got dtype {a.dtype}")
+        raise InputError("lidar2img", f"expected float64 values, got dtype {a.dtype}")
     if not np.isfinite(a).all():
         bad = sorted({int(i) for i in np.argwhere(~np.isfinite(a))[:, 0]})
-        raise ValueError(f"lidar2img: expected finite values, got NaN/Inf for cameras {bad}")
+        raise InputError("lidar2img", f"expected finite values, got NaN/Inf for cameras {bad}")
     return a.astype(np.float64)
 
 
@@ -165,11 +157,11 @@ def check_timestamp(timestamp) -> float:
     else:
         a = np.asarray(timestamp)
         if a.dtype != np.float64 or a.size != 1 or a.ndim > 1:
-            raise ValueError(
-                f"timestamp: expected seconds as a float or a float64 array of shape () or (1,), "
-                f"got shape {a.shape} {a.dtype}"
+            raise InputError(
+                "timestamp",
+                f"expected seconds as a float or a float64 array of shape () or (1,), got shape {a.shape} {a.dtype}",
             )
         t = float(a.reshape(()))
     if not np.isfinite(t):
-        raise ValueError(f"timestamp: expected a finite number of seconds, got {t}")
+        raise InputError("timestamp", f"expected a finite number of seconds, got {t}")
     return t

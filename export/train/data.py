@@ -24,10 +24,11 @@ import numpy as np
 
 from runtime.boxes import BOX_CENTER, BOX_VELOCITY, BOX_VX, BOX_VY, BOX_VZ, BOX_X, BOX_Y, BOX_YAW
 from runtime.dataset import DatasetError, NuScenesDataset
+from runtime.errors import Sparse4DError
 from runtime.preprocess import MEAN, STDINV, Preprocessor, augmentation_matrix, resize_crop_params, resized_size
 
 
-class TrainDataError(ValueError):
+class TrainDataError(Sparse4DError, ValueError):
     """A dataset that cannot be trained on (no scenes, no annotations): one line naming it."""
 
 

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from runtime.atomic import atomic_path
+from runtime.errors import Sparse4DError
 from runtime.instance_bank import InstanceBank, InstanceBankConfig, relative_pose, time_delta
 from runtime.instance_bank import TemporalInputs as BankInputs
 
@@ -280,7 +281,7 @@ def loss_families(losses: dict[str, Tensor]) -> dict[str, float]:
     return out
 
 
-class TrainError(ValueError):
+class TrainError(Sparse4DError, ValueError):
     """Bad training input (a checkpoint of another config, an unusable run folder): one line."""
 
 

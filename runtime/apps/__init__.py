@@ -12,6 +12,7 @@ import argparse
 from pathlib import Path
 
 from runtime.backends import BACKENDS, DEFAULT_MODE, HEAD_PRECISIONS, PRECISIONS, Mode
+from runtime.errors import Sparse4DError
 
 # Extras of pyproject.toml a tool names when one is missing: the pip command that brings each (for the torch
 # side a CPU torch first: an unpinned one is a multi-GB CUDA build) and the top-level modules it brings.
@@ -23,7 +24,7 @@ EXTRAS = {
 DEFAULT_MODEL = "default"  # the model-folder argument that means runtime.default_model_dir()
 
 
-class UsageError(ValueError):
+class UsageError(Sparse4DError, ValueError):
     """Bad command-line input, or a file a tool refuses before any work: the tool prints it as one
     line and exits with code 2 (sparse4d-run, its Ray path, sparse4d-eval)."""
 

@@ -83,6 +83,7 @@ from runtime.apps.scenes import DETECTION_FILE, TRACKING_FILE
 from runtime.apps.viewers import add_viewer_arguments, open_viewers
 from runtime.default_model import default_model_dir, synthetic_warning, trained_caption, training_record
 from runtime.engine import Engine
+from runtime.errors import Sparse4DError
 from runtime.manifest import read_manifest
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
 from runtime.rig import Rig, nuscenes_default_rig
@@ -97,7 +98,7 @@ DT = 0.5  # s between synthetic frames
 PICTURE_WIDTH = 1600  # the widest per-camera or BEV picture (pixels): a viewer shows its captions as written
 
 
-class DemoError(Exception):
+class DemoError(Sparse4DError):
     """A failure the user can fix: printed as one line, exit code 2."""
 
 
@@ -780,7 +781,7 @@ def _run(args, viewers) -> int:
 
 
 def _message(exc: BaseException) -> str:
-    """The error line: what the user can fix as it is, anything else with its type (no traceback)."""
+    """The error line: a DemoError, FramesError or UsageError as it is, another runtime.Sparse4DError with its type."""
     if isinstance(exc, (DemoError, FramesError, UsageError)):
         return first_line(exc)
     return f"{exc.__class__.__name__}: {first_line(exc)}"
@@ -795,7 +796,7 @@ def _main(argv) -> int:
 
 
 def main(argv=None) -> int:
-    return run_cli(PROG, lambda: _main(argv), (Exception,), interrupted="interrupted", message=_message)
+    return run_cli(PROG, lambda: _main(argv), interrupted="interrupted", message=_message)
 
 
 if __name__ == "__main__":

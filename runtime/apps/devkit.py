@@ -27,6 +27,8 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from runtime.errors import Sparse4DError
+
 DEVKIT_REQUIREMENT = "nuscenes-devkit==1.2.0"
 CACHE_ENV = "SPARSE4D_CACHE_DIR"  # the folder of the venv (cache_dir)
 DEPRECATED_CACHE_ENV = "SPARSE4D_TEST_CACHE"  # its old name, still read when CACHE_ENV is not set
@@ -39,11 +41,11 @@ _PRELUDE = "import json as _json, sys as _sys\nINPUT = _json.load(open(_sys.argv
 _EPILOGUE = "\nwith open(_sys.argv[2], 'w') as _f:\n    _json.dump(OUTPUT, _f)\n"
 
 
-class DevkitUnavailable(RuntimeError):
+class DevkitUnavailable(Sparse4DError, RuntimeError):
     """The devkit venv cannot be made (no package index, no venv module...); the message has the pip error."""
 
 
-class DevkitError(RuntimeError):
+class DevkitError(Sparse4DError, RuntimeError):
     """Code run inside the devkit venv failed; the message has the tail of its stderr."""
 
 

@@ -40,11 +40,12 @@ from pathlib import Path
 import numpy as np
 
 from runtime.apps import first_line
+from runtime.errors import Sparse4DError
 
 FRAMES_FORMAT, FRAMES_VERSION = "sparse4d-edge/frames", 1
 
 
-class FramesError(ValueError):
+class FramesError(Sparse4DError, ValueError):
     """A frames folder, rig file or image that cannot be used (one line naming the file and field)."""
 
 

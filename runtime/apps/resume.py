@@ -40,6 +40,7 @@ from typing import Protocol
 
 from runtime.apps import UsageError, plural
 from runtime.backends import DEFAULT_MODE, Mode
+from runtime.errors import Sparse4DError
 from runtime.manifest import manifest_path
 from runtime.nuscenes_io import write_json_atomic
 
@@ -59,7 +60,7 @@ _LABELS = {
 }
 
 
-class Untrusted(Exception):
+class Untrusted(Sparse4DError):
     """A result in OUT that cannot be trusted; the message says why (read after "NAME: ")."""
 
 

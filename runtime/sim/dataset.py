@@ -48,6 +48,7 @@ import numpy as np
 from runtime.atomic import write_text_atomic
 from runtime.boxes import Boxes3D
 from runtime.dataset import LIDAR_CHANNEL, TABLES
+from runtime.errors import InputError
 from runtime.nuscenes_io import CLASS_NAMES, attribute_name, rotation_to_quaternion
 from runtime.rig import Camera, Rig, nuscenes_default_rig, rigid_inverse
 from runtime.sim import lidar as lidar_sim
@@ -505,22 +506,23 @@ def write_dataset(
     """
     for field_name, value, low in (("scenes", scenes, 1), ("frames_per_scene", frames_per_scene, 1), ("seed", seed, 0)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"{field_name}: expected an int >= {low}, got {value!r}")
+            raise InputError(field_name, f"expected an int >= {low}, got {value!r}")
     if frames_per_scene * KEYFRAME_DT * 1e6 >= SCENE_SPACING_US:
-        raise ValueError(
-            f"frames_per_scene: expected < {round(SCENE_SPACING_US / 1e6 / KEYFRAME_DT)} "
-            f"(scenes start {SCENE_SPACING_US / 3.6e9:g} h apart), got {frames_per_scene}"
+        raise InputError(
+            "frames_per_scene",
+            f"expected < {round(SCENE_SPACING_US / 1e6 / KEYFRAME_DT)} "
+            f"(scenes start {SCENE_SPACING_US / 3.6e9:g} h apart), got {frames_per_scene}",
         )
     if val_scenes is None:
         val_scenes = max(1, round(scenes / 5)) if scenes >= 2 else 0
     if isinstance(val_scenes, bool) or not isinstance(val_scenes, (int, np.integer)) or not 0 <= val_scenes <= scenes:
-        raise ValueError(f"val_scenes: expected an int in [0, {scenes}], got {val_scenes!r}")
+        raise InputError("val_scenes", f"expected an int in [0, {scenes}], got {val_scenes!r}")
     if not isinstance(version, str) or not version.startswith("v1.0-") or "/" in version or len(version) <= 5:
-        raise ValueError(f"version: expected a folder name 'v1.0-<name>', got {version!r}")
+        raise InputError("version", f"expected a folder name 'v1.0-<name>', got {version!r}")
     if isinstance(jobs, bool) or not isinstance(jobs, (int, np.integer)) or jobs < 1:
-        raise ValueError(f"jobs: expected an int >= 1, got {jobs!r}")
+        raise InputError("jobs", f"expected an int >= 1, got {jobs!r}")
     if not (isinstance(jpeg_quality, int) and 1 <= jpeg_quality <= 100):
-        raise ValueError(f"jpeg_quality: expected an int in [1, 100], got {jpeg_quality!r}")
+        raise InputError("jpeg_quality", f"expected an int in [1, 100], got {jpeg_quality!r}")
     rig = synth_rig(cast(tuple[int, int], tuple(image_size)))
     root = Path(out_dir)
     version_dir = root / version

@@ -21,6 +21,7 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
+from runtime.errors import MissingExtra as ExtraError
 from runtime.viz.foxglove_out import FoxgloveLog, FoxgloveServer, McapRecorder
 from runtime.viz.frame import ChannelNames, ViewFrame, stamp_ns_of
 from runtime.viz.rerun_out import RerunRecorder
@@ -49,8 +50,9 @@ __all__ = [
 ]
 
 
-class MissingExtra(ImportError):
-    """An output whose package (the viz extra) is not installed; `output` names it ("mcap", "rerun", ...)."""
+class MissingExtra(ExtraError):
+    """An output whose package (the viz extra) is not installed (a runtime.errors.MissingExtra, an ImportError);
+    `output` names it ("mcap", "rerun", ...)."""
 
     def __init__(self, output: str, distribution: str):
         super().__init__(f"needs the viz extra ({distribution} is not installed): {EXTRA}")
