@@ -70,7 +70,7 @@ from benchmarks import (
     table,
     times,
 )
-from runtime.apps import parse_size
+from runtime.apps import UsageError, parse_size
 from runtime.apps.cli import run_cli
 
 CONTENDERS = ("ort-kernel", "ort-kernel-avx2", "ort-kernel-baseline", "torch-official", "torch-op", "ort-gridsample")
@@ -159,7 +159,7 @@ def realistic_inputs(image_size=(256, 704), num_anchors: int = 900, seed: int = 
 
     cfg = export.Sparse4DConfig(image_size=tuple(image_size))
     if not 1 <= num_anchors <= cfg.num_anchor:
-        raise ValueError(f"--anchors: expected 1..{cfg.num_anchor}, got {num_anchors}")
+        raise UsageError(f"--anchors: expected 1..{cfg.num_anchor}, got {num_anchors}")
     model = export.build_model(cfg)
     export.load_checkpoint(model, deterministic_state_dict(model, seed))
     head = model.head
@@ -460,9 +460,9 @@ def run(
     import torch
 
     if iters < 1:
-        raise ValueError(f"--iters: expected >= 1, got {iters}")
+        raise UsageError(f"--iters: expected >= 1, got {iters}")
     if warmup < 0:
-        raise ValueError(f"--warmup: expected >= 0, got {warmup}")
+        raise UsageError(f"--warmup: expected >= 0, got {warmup}")
     threads = threads or os.cpu_count() or 1
     torch.set_num_threads(threads)
     t_start = time.perf_counter()
@@ -612,7 +612,7 @@ def report(res: dict) -> str:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return run_cli("dfa", lambda: _main(args), (ValueError, FileNotFoundError))
+    return run_cli("dfa", lambda: _main(args))
 
 
 def _main(args) -> int:

@@ -25,6 +25,7 @@ if __package__ in (None, ""):  # `python benchmarks/memory.py` from a checkout: 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks import environment, max_rss_mb, table
+from runtime.apps import UsageError
 from runtime.apps.cli import run_cli
 from runtime.manifest import manifest_path
 
@@ -42,7 +43,7 @@ def measure(model_dir: str, arena: bool, threads: int, frames: int, mode: str = 
     engine = runtime.Engine(model_dir, threads=threads, memory_arena=arena, mode=MODES[mode])
     rig = nuscenes_default_rig(input_size=engine.image_size)
     if len(rig.cameras) != engine.num_cams:
-        raise ValueError(f"--model: the benchmark's rig has {len(rig.cameras)} cameras, the model {engine.num_cams}")
+        raise UsageError(f"--model: the benchmark's rig has {len(rig.cameras)} cameras, the model {engine.num_cams}")
     session = runtime.Session(engine, rig=rig)
     loaded = max_rss_mb()
     seconds = []
@@ -114,23 +115,23 @@ def main(argv=None) -> int:
     p.add_argument("--json", metavar="OUT", help="write the results as JSON")
     p.add_argument("--child", nargs=2, metavar=("DIR", "ARENA"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    return run_cli("benchmarks.memory", lambda: _main(args), (Exception,))
+    return run_cli("benchmarks.memory", lambda: _main(args))
 
 
 def _main(args) -> int:
     if args.threads < 1 or args.frames < 1:
-        raise ValueError(f"--threads and --frames: expected >= 1, got {args.threads} and {args.frames}")
+        raise UsageError(f"--threads and --frames: expected >= 1, got {args.threads} and {args.frames}")
     from runtime.backends import MODES
 
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
-        raise ValueError(f"--modes: expected names from {list(MODES)}, got {args.modes!r}")
+        raise UsageError(f"--modes: expected names from {list(MODES)}, got {args.modes!r}")
     if args.child:
         print(json.dumps(measure(args.child[0], args.child[1] == "1", args.threads, args.frames, modes[0])))
         return 0
     if not args.model:
-        raise ValueError("--model: give at least one exported model folder")
+        raise UsageError("--model: give at least one exported model folder")
     for m in args.model:
         manifest_path(m, "--model")
     res = run(args.model, args.threads, args.frames, progress=lambda m: print(m, flush=True), modes=modes)

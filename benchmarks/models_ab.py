@@ -23,6 +23,7 @@ if __package__ in (None, ""):  # `python benchmarks/models_ab.py` from a checkou
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks import cpu_line, environment, speedup, summarize
+from runtime.apps import UsageError
 from runtime.apps.cli import run_cli
 from runtime.manifest import manifest_path
 
@@ -38,7 +39,7 @@ def measure(dirs: tuple[str, str], threads: int, frames: int, warmup: int) -> di
 
     engines = [runtime.Engine(d, threads=threads) for d in dirs]
     if engines[0].image_size != engines[1].image_size or engines[0].num_cams != engines[1].num_cams:
-        raise ValueError(
+        raise UsageError(
             f"models: expected the same input size and cameras, got {engines[0].image_size} x {engines[0].num_cams} "
             f"and {engines[1].image_size} x {engines[1].num_cams}"
         )
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
             manifest_path(d, "models")
         for name in ("threads", "frames"):
             if getattr(args, name) < 1:
-                raise ValueError(f"--{name}: expected >= 1, got {getattr(args, name)}")
+                raise UsageError(f"--{name}: expected >= 1, got {getattr(args, name)}")
         res = {
             "environment": environment(args.threads),
             **measure(tuple(args.models), args.threads, args.frames, args.warmup),
@@ -96,7 +97,7 @@ def main(argv=None) -> int:
             Path(args.json).write_text(json.dumps(res, indent=1))
         return 0
 
-    return run_cli(PROG, body, (ValueError, FileNotFoundError))
+    return run_cli(PROG, body)
 
 
 if __name__ == "__main__":

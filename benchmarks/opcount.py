@@ -216,7 +216,7 @@ def main(argv=None) -> int:
     )
     p.add_argument("--json", default=None, help="also write the counts here")
     args = p.parse_args(argv)
-    return run_cli("benchmarks.opcount", lambda: _main(args), (ValueError, FileNotFoundError))
+    return run_cli("benchmarks.opcount", lambda: _main(args))
 
 
 if __name__ == "__main__":

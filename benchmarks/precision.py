@@ -393,7 +393,7 @@ def main(argv=None) -> int:
         help="write each mode's measured losses and speedup into --metrics-model's manifest (for backend auto)",
     )
     args = p.parse_args(argv)
-    return run_cli("benchmarks/precision.py", lambda: _main(args), (UsageError,))
+    return run_cli("benchmarks/precision.py", lambda: _main(args))
 
 
 def _main(args) -> int:

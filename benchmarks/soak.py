@@ -183,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return run_cli("soak", lambda: _main(args), (FileNotFoundError, ValueError))  # runtime.InputError is a ValueError
+    return run_cli("soak", lambda: _main(args))
 
 
 def _main(args) -> int:

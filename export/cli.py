@@ -7,8 +7,9 @@ import os
 import sys
 import time
 
-from runtime.apps import add_version_argument, parse_size
+from runtime.apps import UsageError, add_version_argument, parse_size
 from runtime.apps.cli import error_exit, run_cli
+from runtime.errors import MissingFile
 
 from .config import ATTENTION_IMPLS, DEFORMABLE_IMPLS
 
@@ -118,7 +119,7 @@ def select_config(args, recorded: dict | None):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return run_cli(PROG, lambda: _main(args), (Exception,), extra=("export", "exporting"), interrupted="interrupted")
+    return run_cli(PROG, lambda: _main(args), extra=("export", "exporting"), interrupted="interrupted")
 
 
 def _main(args) -> int:
@@ -130,14 +131,14 @@ def _main(args) -> int:
     from .weights import deterministic_state_dict
 
     if args.opset < 18:
-        raise ValueError(f"--opset: expected >= 18 (GridSample and the exporter need it), got {args.opset}")
+        raise UsageError(f"--opset: expected >= 18 (GridSample and the exporter need it), got {args.opset}")
     tolerance = VERIFY_TOLERANCE if args.tolerance is None else args.tolerance
     if not tolerance > 0:
-        raise ValueError(f"--tolerance: expected > 0, got {args.tolerance}")
+        raise UsageError(f"--tolerance: expected > 0, got {args.tolerance}")
     if args.calibration_frames < 1:
-        raise ValueError(f"--calibration-frames: expected >= 1, got {args.calibration_frames}")
+        raise UsageError(f"--calibration-frames: expected >= 1, got {args.calibration_frames}")
     if args.calibration is not None and not os.path.isdir(args.calibration):
-        raise FileNotFoundError(f"--calibration: no such dataset folder {args.calibration!r}")
+        raise MissingFile(f"--calibration: no such dataset folder {args.calibration!r}")
     cfg = select_config(args, read_checkpoint_config(args.checkpoint) if args.checkpoint else None)
     print(
         f"[config] {cfg.name} {cfg.image_size[0]}x{cfg.image_size[1]}, {cfg.num_cams} cameras, "
@@ -149,7 +150,7 @@ def _main(args) -> int:
     if args.checkpoint:
         print(f"[load] {args.checkpoint}", flush=True)
         if not os.path.isfile(args.checkpoint):
-            raise FileNotFoundError(f"--checkpoint: no such file {args.checkpoint!r}")
+            raise MissingFile(f"--checkpoint: no such file {args.checkpoint!r}")
         report = load_checkpoint(model, read_state_dict(args.checkpoint), strict=not args.non_strict)
         for problem in report.problems():
             print(f"[load] warning: {problem}", flush=True)

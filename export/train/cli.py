@@ -24,7 +24,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from runtime.apps import add_version_argument
+from runtime.apps import UsageError, add_version_argument
 from runtime.apps.cli import error_exit, run_cli
 from runtime.atomic import atomic_path, write_text_atomic
 
@@ -344,7 +344,6 @@ def main(argv=None) -> int:
     return run_cli(
         PROG,
         lambda: _main(args, argv),
-        (ValueError, OSError),
         extra=("train", "training"),
         interrupted="interrupted (resume with --resume)",
     )
@@ -357,16 +356,16 @@ def _main(args, argv: list[str]) -> int:
     world = world_from_env()
     if args.workers is not None:
         if args.workers < 1:
-            raise ValueError(f"--workers: expected >= 1, got {args.workers}")
+            raise UsageError(f"--workers: expected >= 1, got {args.workers}")
         if world.size > 1 and args.workers != world.size:
-            raise ValueError(f"--workers: {args.workers} differs from WORLD_SIZE {world.size} (torchrun?)")
+            raise UsageError(f"--workers: {args.workers} differs from WORLD_SIZE {world.size} (torchrun?)")
         if world.size == 1 and args.workers > 1:
             if not args.resume:  # a resumed run's slots are checked by the workers
                 from .trainer import TRAIN_PRESETS
 
                 slots = args.slots or TRAIN_PRESETS[args.config].num_slots
                 if slots % args.workers:
-                    raise ValueError(f"--workers: {args.workers} does not divide the {slots} slots (--slots)")
+                    raise UsageError(f"--workers: {args.workers} does not divide the {slots} slots (--slots)")
             return _spawn([str(a) for a in argv], args.workers)
     init_world(world)
 

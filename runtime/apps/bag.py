@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.apps import UsageError, add_version_argument
-from runtime.apps.cli import CONFIG_ERRORS, HelpFormatter, run_cli
+from runtime.apps.cli import HelpFormatter, run_cli
 from runtime.apps.resume import RECORD_KEY, Untrusted, differences, file_identity, input_identity, sha256_json
 from runtime.apps.ros2 import add_bus_commands, bus_command
 from runtime.atomic import write_json_atomic
@@ -720,12 +720,7 @@ def _main(args) -> int:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from runtime.bag import BagError
-    from runtime.dataset import DatasetError
-
-    return run_cli(
-        PROG, lambda: _main(args), (*CONFIG_ERRORS, DatasetError, BagError, FileNotFoundError), extra=("ros2", PROG)
-    )
+    return run_cli(PROG, lambda: _main(args), extra=("ros2", PROG))
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""The entry wrapper of the command-line tools: a configuration error ends in one line on stderr,
+"""The entry wrapper of the command-line tools: an error the user can fix ends in one line on stderr,
 
     PROG: error: <the error's first line>
 
@@ -6,12 +6,13 @@ and exit code 2, never a traceback. Every tool's main() is
 
     def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
-        return run_cli(PROG, lambda: _main(args), (*CONFIG_ERRORS, DatasetError))
+        return run_cli(PROG, lambda: _main(args))
 
-where _main returns the exit code (0, or 1 when some work failed) and raises UsageError
-(runtime.apps) or runtime.InputError, or another error of `errors`, for what the user can fix.
-A failure that is not a configuration error but still ends the tool with one line (a failed
-verify, the devkit's error) is `return error_exit(PROG, message, 1)`.
+where _main returns the exit code (0, or 1 when some work failed) and raises an error of the
+runtime.errors family (runtime.Sparse4DError: UsageError, runtime.InputError, DatasetError,
+BagError, ...) for what the user can fix. Any other exception is a bug and goes on up with its
+traceback. A failure that is not a configuration error but still ends the tool with one line (a
+failed verify, the devkit's error) is `return error_exit(PROG, message, 1)`.
 """
 
 from __future__ import annotations
@@ -20,11 +21,8 @@ import argparse
 import sys
 from collections.abc import Callable
 
-from runtime.apps import UsageError, first_line, missing_extra
-from runtime.errors import InputError
-
-# The errors every tool reports as bad input: its own arguments (UsageError) and the files it reads (InputError).
-CONFIG_ERRORS: tuple[type[BaseException], ...] = (UsageError, InputError)
+from runtime.apps import first_line, missing_extra
+from runtime.errors import Sparse4DError
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -55,13 +53,17 @@ def error_exit(prog: str, message: str, code: int = 2) -> int:
 def run_cli(
     prog: str,
     body: Callable[[], int],
-    errors: tuple[type[BaseException], ...] = CONFIG_ERRORS,
+    errors: tuple[type[BaseException], ...] = (Sparse4DError,),
     *,
     extra: tuple[str, str] | None = None,
     interrupted: str | None = None,
     message: Callable[[BaseException], str] = first_line,
 ) -> int:
-    """body() -> its exit code; an exception of `errors` -> "PROG: error: message(exc)" (its first line) and 2.
+    """body() -> its exit code; a runtime.Sparse4DError -> "PROG: error: message(exc)" (its first line) and 2;
+    any other exception goes on up with its traceback (a bug).
+
+    errors: the classes caught (default Sparse4DError, what every tool of the project passes; a wider
+    tuple turns a bug into a one-line usage error, so none is given but by benchmarks/fps.py, still).
 
     extra: (extra, what) of runtime.apps.EXTRAS: a ModuleNotFoundError of a module that extra brings is
     the line naming the pip command (runtime.apps.missing_extra), e.g. ("export", "exporting"); another

@@ -390,10 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from runtime.apps.devkit import DevkitUnavailable
-    from runtime.dataset import DatasetError
 
-    return run_cli(PROG, lambda: _main(args), (UsageError, DatasetError, DevkitUnavailable))
+    return run_cli(PROG, lambda: _main(args))
 
 
 def _main(args) -> int:

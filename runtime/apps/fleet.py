@@ -20,8 +20,9 @@ path, and so are the bytes.
 - Faults: a worker that dies (killed, out of memory, node lost) costs the scene it was running;
   the scene goes back to the queue for another actor, up to `max_retries` retries, and the dead
   actor is replaced. An exception raised by the scene itself (a corrupt image) is deterministic:
-  it is not retried but reported by name in OUT/failures.json and the summary; the rest of the
-  run completes and the exit code is 1.
+  it is not retried but reported by name in OUT/failures.json and the summary (with the
+  worker's traceback where the exception is not of the runtime.errors family: a bug); the rest
+  of the run completes and the exit code is 1.
 - Exit codes: 0 all scenes done, 1 some scene failed, 2 bad input found before any work
   (the address, the model folder, the dataset path on a worker).
 
@@ -38,6 +39,7 @@ import socket
 import sys
 import tempfile
 import time
+import traceback
 from collections import deque
 from collections.abc import Callable
 from contextlib import suppress
@@ -48,7 +50,7 @@ from typing import Any, cast
 from runtime.backends import DEFAULT_MODE, Mode
 from runtime.cpuinfo import cpu_info
 from runtime.environment import run_environment
-from runtime.errors import InputError
+from runtime.errors import InputError, MissingFile, Sparse4DError
 from runtime.manifest import manifest_path, read_manifest, verify_files
 from runtime.nuscenes_io import write_json_atomic
 
@@ -147,6 +149,13 @@ def _peak_rss_mb() -> float | None:
     return kb / (1 << 20) if sys.platform == "darwin" else kb / 1024  # bytes on macOS, KiB on Linux
 
 
+def bug_traceback(exc: BaseException) -> str | None:
+    """The formatted traceback of an exception that is not of the runtime.errors family (a bug), else None."""
+    if isinstance(exc, Sparse4DError):
+        return None
+    return "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)).rstrip()
+
+
 # -- the actor -----------------------------------------------------------------------------------
 
 
@@ -154,7 +163,8 @@ class SceneWorker:
     """One Ray actor: one Engine, whole scenes. Wrapped with ray.remote by `run_on_ray`.
 
     Construction never raises: an error (model that does not load, dataset path missing on this
-    node) is kept and returned by `ready()`, so the driver can report it in one line.
+    node) is kept and returned by `ready()`, so the driver can report it in one line; one that is
+    not of the runtime.errors family (a bug) comes with its traceback, which the driver prints.
     """
 
     def __init__(
@@ -178,6 +188,7 @@ class SceneWorker:
         self.cpu = f"{cpu['model']} ({cpu['isa_class']}, {cpu['cores']} cores)"
         self.tracking = tracking
         self.error = None
+        self.traceback: str | None = None
         try:
             refs = dict(model_refs[0])  # wrapped in a list so Ray does not resolve them all at once
             model_dir = materialise_model(model_key, lambda name: cast(bytes, ray.get(refs[name])), list(refs))
@@ -190,8 +201,9 @@ class SceneWorker:
             import runtime
 
             self.engine = runtime.Engine(model_dir, threads=threads, mode=mode)
-        except Exception as e:  # noqa: BLE001 - reported to the driver as one line
+        except Exception as e:  # noqa: BLE001 - reported to the driver: one line, and a bug's traceback
             self.error = f"model_dir: does not load on node {self.host}: {type(e).__name__}: {first_line(e)}"
+            self.traceback = bug_traceback(e)
             return
         if bag_rig is not None:  # recordings: each unit of work names its bag
             from runtime.bag import BagRig
@@ -206,12 +218,13 @@ class SceneWorker:
         self.bag_rig = None
         try:
             if not Path(dataroot).is_dir():
-                raise FileNotFoundError(f"no such directory {dataroot!r}")
+                raise MissingFile(f"no such directory {dataroot!r}")
             from runtime.dataset import NuScenesDataset
 
             self.dataset = NuScenesDataset(dataroot, version=version, split=split)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - reported to the driver: one line, and a bug's traceback
             self.error = f"dataroot: cannot open {dataroot} on node {self.host}: {type(e).__name__}: {first_line(e)}"
+            self.traceback = bug_traceback(e)
             return
         if self.engine.num_cams != len(self.dataset.camera_channels):
             self.error = (
@@ -220,8 +233,16 @@ class SceneWorker:
             )
 
     def ready(self) -> dict:
-        """{pid, node, host, cpu, error (None when the worker can run scenes)}."""
-        return {"pid": self.pid, "node": self.node, "host": self.host, "cpu": self.cpu, "error": self.error}
+        """{pid, node, host, cpu, error (None when the worker can run scenes), traceback (of an error that
+        is a bug, else None)}."""
+        return {
+            "pid": self.pid,
+            "node": self.node,
+            "host": self.host,
+            "cpu": self.cpu,
+            "error": self.error,
+            "traceback": self.traceback,
+        }
 
     def run(self, unit) -> dict:
         """Run one whole scene (unit: its name) or recording (unit: (name, bag path, decode_reduce)) ->
@@ -512,7 +533,7 @@ def run_on_ray(
         max_retries=max_retries,
         bags=bags,
     )
-    return run_cli(PROG, lambda: _run(job, only=scenes, progress=progress, monitor=monitor, log=log), (UsageError,))
+    return run_cli(PROG, lambda: _run(job, only=scenes, progress=progress, monitor=monitor, log=log))
 
 
 @dataclass
@@ -787,6 +808,8 @@ class _Pool:
         except self.ray.exceptions.RayError as e:
             return slot, _error_line(e), True
         if info["error"]:
+            if info.get("traceback"):
+                print(f"[fleet] worker {slot}: {info['traceback']}", file=sys.stderr)
             return slot, info["error"], False
         w = self.stats[slot]
         w.host, w.node, w.cpu = info["host"], info["node"], info.get("cpu", "")
@@ -866,7 +889,10 @@ class _Pool:
             if _is_worker_loss(e):
                 self._lost(slot, scene, _error_line(e))
             else:  # the scene's own code raised: deterministic, not retried
-                self._fail({"scene": scene, "error": _error_line(e), "attempts": self.attempts[scene]})
+                failure = {"scene": scene, "error": _error_line(e), "attempts": self.attempts[scene]}
+                if not isinstance(getattr(e, "cause", None), Sparse4DError):
+                    failure["traceback"] = str(e).strip()  # a bug: Ray's text holds the worker's traceback
+                self._fail(failure)
                 self.idle.append(slot)
             return
         damage = self.job.write(scene, payload["result"])

@@ -1104,7 +1104,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return run_cli(PROG, lambda: _main(args), (UsageError, DatasetError))
+    return run_cli(PROG, lambda: _main(args))
 
 
 def _main(args) -> int:

@@ -20,7 +20,7 @@ import threading
 from pathlib import Path
 
 from runtime.apps import UsageError, add_backend_arguments, add_version_argument, backend_mode, model_folder
-from runtime.apps.cli import CONFIG_ERRORS, HelpFormatter, run_cli
+from runtime.apps.cli import HelpFormatter, run_cli
 
 NODE_PROG = "sparse4d-node"
 BAG_PROG = "sparse4d-bag"
@@ -178,9 +178,8 @@ def _node(args) -> int:
 
 def node_main(argv=None) -> int:
     args = build_node_parser().parse_args(argv)
-    from runtime.bag import BagError
 
-    return run_cli(NODE_PROG, lambda: _node(args), (*CONFIG_ERRORS, BagError), extra=("ros2", "sparse4d-node"))
+    return run_cli(NODE_PROG, lambda: _node(args), extra=("ros2", "sparse4d-node"))
 
 
 # -- sparse4d-bag play / record ----------------------------------------------------------------------

@@ -32,7 +32,7 @@ from runtime.apps import (
     model_folder,
     plural,
 )
-from runtime.apps.cli import CONFIG_ERRORS, run_cli
+from runtime.apps.cli import run_cli
 from runtime.apps.resume import model_key, plan_out, prepare_out, rerun_lines, write_run_file
 from runtime.apps.scenes import (
     DETECTION_FILE,
@@ -431,10 +431,7 @@ def _main(args) -> int:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from runtime.bag import BagError
-    from runtime.dataset import DatasetError
-
-    return run_cli(PROG, lambda: _main(args), (*CONFIG_ERRORS, DatasetError, FileNotFoundError, BagError, ImportError))
+    return run_cli(PROG, lambda: _main(args))
 
 
 if __name__ == "__main__":

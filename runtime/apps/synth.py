@@ -76,7 +76,7 @@ def _check_writable(out: Path) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    return run_cli(PROG, lambda: _main(args), (ValueError,))  # UsageError and the writer's checks
+    return run_cli(PROG, lambda: _main(args))
 
 
 def _main(args) -> int:
