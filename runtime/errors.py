@@ -47,12 +47,7 @@ class InputError(Sparse4DError, ValueError):
 
 
 class MissingFile(Sparse4DError, FileNotFoundError):
-    """A file or folder the user named is not there (a FileNotFoundError): MissingFile(message), or
-    MissingFile.of(exc) for the OSError of opening it (same errno, text and filename)."""
-
-    @classmethod
-    def of(cls, exc: OSError) -> MissingFile:
-        return cls(exc.errno, exc.strerror, exc.filename) if exc.errno is not None else cls(*exc.args)
+    """A file or folder the user named is not there (a FileNotFoundError); the message names it."""
 
 
 class MissingExtra(Sparse4DError, ImportError):

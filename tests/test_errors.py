@@ -91,12 +91,7 @@ def test_each_member_keeps_its_builtin_type_and_its_line():
     assert str(InputError("cameras[0].fx", "expected > 0, got -1", "rig.json")) == (
         "rig.json: cameras[0].fx: expected > 0, got -1"
     )
-    try:
-        open(REPO / "no such file")
-    except OSError as exc:
-        missing = MissingFile.of(exc)
-    assert str(missing) == f"[Errno 2] No such file or directory: '{REPO / 'no such file'}'"
-    assert missing.filename == str(REPO / "no such file") and missing.errno == 2
+    assert str(MissingFile("rig.json: no such file")) == "rig.json: no such file"
 
 
 def test_run_cli_reports_any_member_in_one_line_and_lets_a_bug_through(capsys):
