@@ -97,7 +97,7 @@ from benchmarks import (
     table,
     times,
 )
-from runtime.apps import add_version_argument, missing_extra, model_folder, parse_size
+from runtime.apps import UsageError, add_version_argument, missing_extra, model_folder, parse_size
 from runtime.apps.cli import run_cli
 from runtime.backends import MODES, recorded_mode
 from runtime.manifest import read_manifest
@@ -295,7 +295,7 @@ def make_frames(rig, num_frames: int, seed: int, progress=print):
 
 
 def model_config(model: str):
-    """(model folder, its manifest, its Sparse4DConfig) of --model DIR|default; ValueError when it is no
+    """(model folder, its manifest, its Sparse4DConfig) of --model DIR|default; UsageError when it is no
     model folder. Reads no torch."""
     from export.config import Sparse4DConfig
     from runtime.errors import InputError
@@ -304,9 +304,9 @@ def model_config(model: str):
     try:
         manifest = read_manifest(model_dir)
     except (InputError, OSError, ValueError) as exc:
-        raise ValueError(f"--model: {exc}") from None
+        raise UsageError(f"--model: {exc}") from None
     if "config" not in manifest:
-        raise ValueError(f"--model: {model_dir}/manifest.json records no model config")
+        raise UsageError(f"--model: {model_dir}/manifest.json records no model config")
     return model_dir, manifest, Sparse4DConfig.from_dict({**manifest["config"], "deformable_impl": "custom"})
 
 
@@ -333,14 +333,14 @@ def torch_free_defaults(model, contenders, progress=print):
 
 
 def import_torch(what: str):
-    """The torch module; without it, ValueError with the one line naming the export extra (exit 2)."""
+    """The torch module; without it, UsageError with the one line naming the export extra (exit 2)."""
     try:
         import torch
     except ModuleNotFoundError as exc:
         line = missing_extra(exc, "export", what)
         if line is None:
             raise
-        raise ValueError(f"{line}; without torch, --model DIR|default --contenders ort-custom runs") from None
+        raise UsageError(f"{line}; without torch, --model DIR|default --contenders ort-custom runs") from None
     return torch
 
 
@@ -425,9 +425,9 @@ def run(
 
     for name, value, low in (("--frames", frames, 1), ("--warmup", warmup, 0), ("--reset-every", reset_every, 1)):
         if value < low:
-            raise ValueError(f"{name}: expected >= {low}, got {value}")
+            raise UsageError(f"{name}: expected >= {low}, got {value}")
     if threads is not None and threads < 1:
-        raise ValueError(f"--threads: expected >= 1, got {threads}")
+        raise UsageError(f"--threads: expected >= 1, got {threads}")
     threads = threads or os.cpu_count() or 1
     t_start = time.perf_counter()
     from export.cache import cache_root
@@ -437,21 +437,21 @@ def run(
     if model is not None:
         model_dir, manifest, cfg = model_config(model)
         if image_size is not None and tuple(image_size) != cfg.image_size:
-            raise ValueError(
+            raise UsageError(
                 f"--image-size: the model takes {cfg.image_size[0]}x{cfg.image_size[1]}, got "
                 f"{image_size[0]}x{image_size[1]}"
             )
         contenders = MODEL_CONTENDERS if contenders is None else contenders
         own = [n for n in OWN_EXPORT if n in contenders]
         if own:
-            raise ValueError(
+            raise UsageError(
                 f"--contenders: {own[0]} needs its own export; with --model, choose from "
                 + ",".join(n for n in ALL_CONTENDERS if n not in OWN_EXPORT)
             )
         int8 = [n for n in contenders if n in PRECISION_CONTENDERS and PRECISION_CONTENDERS[n][1] == "int8"]
         encoder_mode = recorded_mode(manifest, "encoder")
         if int8 and encoder_mode != "int8":
-            raise ValueError(
+            raise UsageError(
                 f"--contenders: {int8[0]} needs an int8 export (sparse4d-export --precision int8); the encoder "
                 f"of --model {model_dir} is {encoder_mode}"
             )
@@ -877,7 +877,7 @@ def draw_plot(res: dict, path) -> None:
         (tw, _), _ = cv2.getTextSize(name, font, 0.5, 1)
         lx += tw + 60
     if not cv2.imwrite(str(path), img):
-        raise ValueError(f"--plot: OpenCV could not write {path!r} (expected a .png path in a writable folder)")
+        raise UsageError(f"--plot: OpenCV could not write {path!r} (expected a .png path in a writable folder)")
 
 
 def _nice_step(raw: float) -> float:
@@ -896,7 +896,6 @@ def main(argv=None) -> int:
     return run_cli(
         "sparse4d-fps",
         lambda: _main(args),
-        (ValueError, FileNotFoundError, RuntimeError),
         extra=("export", "this benchmark"),  # --dfa's torch contenders
     )
 

@@ -61,6 +61,7 @@ from runtime.backends import (
 )
 from runtime.cpuinfo import cpu_info
 from runtime.environment import cache_dir, package_versions
+from runtime.errors import Sparse4DError
 from runtime.manifest import manifest_path, read_manifest, sha256_of
 
 TUNE_FORMAT = "sparse4d-edge/tuning"
@@ -90,7 +91,7 @@ HEADS = ("fp32", "bf16")
 FP32 = Mode("onnxruntime", "fp32", "fp32")
 
 
-class TuneError(ValueError):
+class TuneError(Sparse4DError, ValueError):
     """Nothing to tune, or frames to tune on that cannot be used (one line saying why)."""
 
 

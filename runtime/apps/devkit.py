@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from runtime.environment import CACHE_ENV, DEPRECATED_CACHE_ENV, cache_dir  # noqa: F401 - re-exported: the venv lives there
+from runtime.errors import Sparse4DError
 
 DEVKIT_REQUIREMENT = "nuscenes-devkit==1.2.0"
 # The devkit's tracking evaluation needs these too (not in its install requirements); 1.2.0's
@@ -38,11 +39,11 @@ _PRELUDE = "import json as _json, sys as _sys\nINPUT = _json.load(open(_sys.argv
 _EPILOGUE = "\nwith open(_sys.argv[2], 'w') as _f:\n    _json.dump(OUTPUT, _f)\n"
 
 
-class DevkitUnavailable(RuntimeError):
+class DevkitUnavailable(Sparse4DError, RuntimeError):
     """The devkit venv cannot be made (no package index, no venv module...); the message has the pip error."""
 
 
-class DevkitError(RuntimeError):
+class DevkitError(Sparse4DError, RuntimeError):
     """Code run inside the devkit venv failed; the message has the tail of its stderr."""
 
 

@@ -21,8 +21,8 @@ import sys
 from pathlib import Path
 
 from runtime.apps import UsageError, add_version_argument, model_folder, plural, positive_int
-from runtime.apps.cli import CONFIG_ERRORS, HelpFormatter, run_cli
-from runtime.tune import DEFAULT_FRAMES, DEFAULT_REPEATS, TuneError, Tuning, synthetic_frames, tune, write_cached
+from runtime.apps.cli import HelpFormatter, run_cli
+from runtime.tune import DEFAULT_FRAMES, DEFAULT_REPEATS, Tuning, synthetic_frames, tune, write_cached
 
 PROG = "sparse4d-tune"
 
@@ -147,12 +147,8 @@ def _main(args) -> int:
 
 
 def main(argv=None) -> int:
-    from runtime.apps.frames import FramesError
-    from runtime.bag import BagError
-    from runtime.dataset import DatasetError
-
     args = build_parser().parse_args(argv)
-    return run_cli(PROG, lambda: _main(args), (*CONFIG_ERRORS, TuneError, FramesError, DatasetError, BagError))
+    return run_cli(PROG, lambda: _main(args))
 
 
 if __name__ == "__main__":
