@@ -265,7 +265,7 @@ def test_the_entry_wrapper_turns_configuration_errors_into_one_line_and_exit_2(c
     with pytest.raises(KeyError):  # not a configuration error: a bug, with its traceback
         run_cli("tool", fails(KeyError("k")))
     assert run_cli("tool", fails(InputError(None, "k")), message=lambda e: f"{type(e).__name__}!") == 2
-    assert capsys.readouterr().err == "tool: error: KeyError!\n"
+    assert capsys.readouterr().err == "tool: error: InputError!\n"
     torch_missing = ModuleNotFoundError("No module named 'torch'", name="torch")
     assert run_cli("tool", fails(torch_missing), extra=("export", "exporting")) == 2
     assert capsys.readouterr().err == f"tool: error: exporting {EXPORT_LINE}\n"
