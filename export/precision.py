@@ -23,6 +23,7 @@ runtime.Engine): per graph ``{"mode": ..., "fp32": <the fp32 graph entry> (int8 
 
 from __future__ import annotations
 
+import contextlib
 import tempfile
 from pathlib import Path
 
@@ -102,10 +103,17 @@ class _Reader:
         return None if x is None else {"img": x}
 
 
-def quantize_int8(fp32_path: Path, int8_path: Path, inputs: list[np.ndarray], reduce_range: bool = True) -> None:
+def quantize_int8(
+    fp32_path: Path, int8_path: Path, inputs: list[np.ndarray], reduce_range: bool = True, low_memory: bool = True
+) -> None:
     """Static QDQ int8 of one standard-op graph: uint8 activations, int8 per-channel weights
     (7-bit, in [-64, 64], unless reduce_range is False: the full 8 bits, which saturate on AVX2),
-    MinMax calibration on `inputs` (the graph's single input "img")."""
+    MinMax calibration on `inputs` (the graph's single input "img").
+
+    low_memory (default): the calibration frees each intermediate tensor once it is reduced to
+    its min and max (_calibration_in_graph_order); False: onnxruntime's own calibration session,
+    which holds every intermediate tensor of a frame at once (2.9 GB at R50, 6 x 256x704). Both
+    write the same file bit for bit (tests/test_precision.py)."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -114,18 +122,48 @@ def quantize_int8(fp32_path: Path, int8_path: Path, inputs: list[np.ndarray], re
         whole, pre = Path(tmp) / "fp32.onnx", Path(tmp) / "pre.onnx"
         onnx.save(onnx.load(str(fp32_path)), str(whole))  # external .data inlined (the tools want one file)
         quant_pre_process(str(whole), str(pre), skip_symbolic_shape=True)
-        quantize_static(
-            str(pre),
-            str(int8_path),
-            _Reader(inputs),
-            quant_format=QuantFormat.QDQ,
-            activation_type=QuantType.QUInt8,
-            weight_type=QuantType.QInt8,
-            per_channel=True,
-            reduce_range=reduce_range,
-            calibrate_method=CalibrationMethod.MinMax,
-            use_external_data_format=False,
+        with _calibration_in_graph_order() if low_memory else contextlib.nullcontext():
+            quantize_static(
+                str(pre),
+                str(int8_path),
+                _Reader(inputs),
+                quant_format=QuantFormat.QDQ,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                per_channel=True,
+                reduce_range=reduce_range,
+                calibrate_method=CalibrationMethod.MinMax,
+                use_external_data_format=False,
+            )
+
+
+@contextlib.contextmanager
+def _calibration_in_graph_order():
+    """While active, onnxruntime.quantization's calibrators open their session with
+    ExecutionOrder.PRIORITY_BASED. Their augmented model makes every calibrated tensor feed a
+    ReduceMin and a ReduceMax whose outputs are graph outputs; onnxruntime's default order (a
+    reverse depth-first walk from the graph outputs) then runs the whole network before the
+    first reduction, so every intermediate tensor of a frame is alive at once. In the
+    priority-based order (the graph's node order, which the calibrator writes with each
+    reduction next to its tensor) a tensor is freed once reduced. No value changes: each node
+    runs the same kernel on the same inputs."""
+    import onnxruntime as ort
+    from onnxruntime.quantization.calibrate import CalibraterBase
+
+    def create_inference_session(self) -> None:  # CalibraterBase's, with the execution order set
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        options.execution_order = ort.ExecutionOrder.PRIORITY_BASED
+        self.infer_session = ort.InferenceSession(
+            self.augmented_model_path, sess_options=options, providers=self.execution_providers
         )
+
+    original = CalibraterBase.create_inference_session
+    CalibraterBase.create_inference_session = create_inference_session  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        CalibraterBase.create_inference_session = original  # type: ignore[method-assign]
 
 
 def relative_error(got: np.ndarray, want: np.ndarray) -> float:
