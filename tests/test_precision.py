@@ -312,6 +312,103 @@ def test_custom_op_on_openvino_refuses_bad_inputs_with_the_kernel_message(tmp_pa
         g.run(None, dict(zip(names, x)))
 
 
+# ----------------------------------------------------------------------------- int8 calibration: memory
+
+
+def _encoder_like_graph(path, cams: int = 2, h: int = 16, w: int = 32, c: int = 8) -> None:
+    """A standard-op graph shaped like the encoder: img [1, cams, 3, h, w] -> feature
+    [1, cams * h * w, c] through convolutions, a residual Add, a MaxPool and a Resize (a few
+    dozen calibrated tensors)."""
+    onnx = pytest.importorskip("onnx", reason="the graph is built with onnx (the test extra)")
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(5)
+
+    def const(name, value):
+        return numpy_helper.from_array(np.asarray(value), name)
+
+    inits = [
+        const("w1", rng.normal(0, 0.5, (c, 3, 3, 3)).astype(np.float32)),
+        const("w2", rng.normal(0, 0.2, (c, c, 3, 3)).astype(np.float32)),
+        const("w3", rng.normal(0, 0.3, (c, c, 1, 1)).astype(np.float32)),
+        const("b1", rng.normal(0, 0.1, c).astype(np.float32)),
+        const("to_images", np.array([cams, 3, h, w], np.int64)),
+        const("to_rows", np.array([1, cams, c, h * w], np.int64)),
+        const("to_feature", np.array([1, cams * h * w, c], np.int64)),
+        const("scales", np.array([1, 1, 2, 2], np.float32)),
+    ]
+    N = helper.make_node
+    nodes = [
+        N("Reshape", ["img", "to_images"], ["x"]),
+        N("Conv", ["x", "w1", "b1"], ["c1"], pads=[1, 1, 1, 1]),
+        N("Relu", ["c1"], ["r1"]),
+        N("Conv", ["r1", "w2"], ["c2"], pads=[1, 1, 1, 1]),
+        N("Add", ["c2", "r1"], ["s2"]),
+        N("Relu", ["s2"], ["r2"]),
+        N("MaxPool", ["r2"], ["p"], kernel_shape=[2, 2], strides=[2, 2]),
+        N("Conv", ["p", "w3"], ["c3"]),
+        N("Relu", ["c3"], ["r3"]),
+        N("Resize", ["r3", "", "scales"], ["u"], mode="nearest"),
+        N("Add", ["u", "r2"], ["s3"]),
+        N("Reshape", ["s3", "to_rows"], ["rows"]),
+        N("Transpose", ["rows"], ["t"], perm=[0, 1, 3, 2]),
+        N("Reshape", ["t", "to_feature"], ["feature"]),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "encoder_like",
+        [helper.make_tensor_value_info("img", TensorProto.FLOAT, [1, cams, 3, h, w])],
+        [helper.make_tensor_value_info("feature", TensorProto.FLOAT, [1, cams * h * w, c])],
+        inits,
+    )
+    onnx.save(helper.make_model(graph, ir_version=8, opset_imports=[helper.make_opsetid("", 18)]), path)
+
+
+def test_low_memory_int8_calibration_writes_the_same_file_bit_for_bit(tmp_path):
+    """quantize_int8's default (the calibration session in graph order, each tensor freed once
+    reduced) writes the very file of onnxruntime's own calibration, and that file depends on
+    every frame (so a dropped or half-merged frame would show)."""
+    from export.precision import quantize_int8
+
+    fp32 = tmp_path / "encoder.onnx"
+    _encoder_like_graph(fp32)
+    rng = np.random.default_rng(0)
+    # the last frame has the widest ranges: calibrating without it gives another file
+    frames = [rng.normal(0, scale, (1, 2, 3, 16, 32)).astype(np.float32) for scale in (1.0, 0.5, 3.0)]
+    quantize_int8(fp32, tmp_path / "lean.onnx", frames)
+    quantize_int8(fp32, tmp_path / "onnxruntime.onnx", frames, low_memory=False)
+    quantize_int8(fp32, tmp_path / "two_frames.onnx", frames[:2])
+    lean = (tmp_path / "lean.onnx").read_bytes()
+    assert lean == (tmp_path / "onnxruntime.onnx").read_bytes()
+    assert lean != (tmp_path / "two_frames.onnx").read_bytes()
+    import onnx
+
+    ops = {n.op_type for n in onnx.load(tmp_path / "lean.onnx").graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops
+
+
+def test_int8_calibration_session_runs_in_graph_order_only_while_asked(tmp_path):
+    """The low-memory path sets the calibration session's execution order (the default order
+    keeps all of a frame's intermediate tensors alive) and restores onnxruntime's own after."""
+    import onnxruntime as ort
+    from onnxruntime.quantization import CalibrationMethod, create_calibrator
+
+    from export.precision import _calibration_in_graph_order
+
+    fp32 = tmp_path / "encoder.onnx"
+    _encoder_like_graph(fp32)
+
+    def order() -> ort.ExecutionOrder:
+        calibrator = create_calibrator(
+            fp32, augmented_model_path=str(tmp_path / "augmented.onnx"), calibrate_method=CalibrationMethod.MinMax
+        )
+        return calibrator.infer_session.get_session_options().execution_order
+
+    with _calibration_in_graph_order():
+        assert order() == ort.ExecutionOrder.PRIORITY_BASED
+    assert order() == ort.ExecutionOrder.DEFAULT
+
+
 def test_export_cli_refuses_bad_calibration_arguments(tmp_path, capsys):
     pytest.importorskip("torch", reason="the export CLI needs the export extra (torch)")
     from export.cli import main
