@@ -11,6 +11,7 @@ from runtime.apps import add_version_argument, parse_size
 from runtime.apps.cli import error_exit, run_cli
 
 from .config import ATTENTION_IMPLS, DEFORMABLE_IMPLS
+from .precision import CALIBRATION_FRAMES
 
 PROG = "sparse4d-export"
 
@@ -92,9 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--calibration-frames",
         type=int,
-        default=8,
+        default=CALIBRATION_FRAMES,
         metavar="N",
-        help="keyframes used for the int8 calibration (default 8)",
+        help=f"keyframes the int8 calibration runs on; one more is read and held out to measure the accuracy "
+        f"(default {CALIBRATION_FRAMES}; fewer when --calibration has fewer keyframes, and the log says so)",
     )
     p.add_argument(
         "--calibration-split",

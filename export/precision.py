@@ -32,8 +32,9 @@ import numpy as np
 from runtime.backends import CANDIDATES, PRECISIONS
 from runtime.manifest import GRAPHS, MANIFEST_NAME, read_manifest, sha256_of, update_manifest, write_manifest
 
-CALIBRATION_FRAMES = 8  # default number of keyframes the int8 calibration reads
-SYNTH_CALIBRATION = {"scenes": 2, "frames_per_scene": 4, "seed": 11}  # the default calibration data
+CALIBRATION_FRAMES = 8  # default number of keyframes the int8 calibration runs on (one more is held out)
+# The default calibration data: scenes of 4 keyframes, as many as the frames asked for need (at least 2).
+SYNTH_CALIBRATION = {"scenes": 2, "frames_per_scene": 4, "seed": 11}
 # How the int8 encoder is quantized (recorded in the manifest's precision entry): 7-bit weights
 # (onnxruntime.quantization's reduce_range) keep u8 x s8 free of int16 saturation on AVX2.
 INT8_SCHEME = {"activations": "uint8", "weights": "int8 per-channel", "weight_bits": 7, "calibration": "MinMax"}
@@ -49,8 +50,9 @@ def calibration_inputs(
 ) -> list[np.ndarray]:
     """Up to max_frames network inputs [1, K, 3, H, W] float32 from a nuScenes-layout dataset,
     each through the Session's preprocessing (the scene rig's Preprocessor); frames are taken
-    evenly across the scenes (of `split`, a split of the dataset's splits.json, or all). dataroot
-    None: a small synthetic dataset (runtime.sim) is drawn into a temporary folder first."""
+    evenly across the scenes (of `split`, a split of the dataset's splits.json, or all); fewer
+    when the dataset has fewer keyframes. dataroot None: a small synthetic dataset (runtime.sim)
+    with at least max_frames keyframes is drawn into a temporary folder first."""
     from runtime.dataset import NuScenesDataset
 
     if max_frames < 1:
@@ -58,12 +60,14 @@ def calibration_inputs(
     if dataroot is None:
         from runtime.sim.dataset import write_dataset
 
+        per_scene = SYNTH_CALIBRATION["frames_per_scene"]
+        synth = {**SYNTH_CALIBRATION, "scenes": max(SYNTH_CALIBRATION["scenes"], -(-max_frames // per_scene))}
         with tempfile.TemporaryDirectory(prefix="sparse4d-calib-") as tmp:
-            progress(f"[precision] no --calibration: drawing a synthetic dataset ({SYNTH_CALIBRATION})")
+            progress(f"[precision] no --calibration: drawing a synthetic dataset ({synth})")
             write_dataset(
                 tmp,
-                SYNTH_CALIBRATION["scenes"],
-                SYNTH_CALIBRATION["frames_per_scene"],
+                synth["scenes"],
+                synth["frames_per_scene"],
                 seed=SYNTH_CALIBRATION["seed"],
                 val_scenes=0,
                 progress=False,
@@ -90,6 +94,19 @@ def calibration_inputs(
             break
     progress(f"[precision] {len(out)} calibration frames from {dataroot}")
     return out
+
+
+def calibration_phrase(frames: int, asked: int, read: int, groups: int = 1) -> str:
+    """How many frames the int8 calibration runs on, for the log: `frames` of the `asked`
+    (--calibration-frames), from the `read` keyframes the dataset gave for asked + 1 (one held
+    out for the accuracy check); `groups` encoder runs per frame (encoder_cameras)."""
+    text = f"{frames} frame{'s' if frames != 1 else ''}"
+    if groups > 1:
+        text += f" ({frames * groups} encoder inputs: {groups} camera groups a frame)"
+    if frames < asked:
+        held = "also used for" if read == frames else "one of them held out for"
+        text += f" ({asked} asked, but the dataset gave {read} keyframe{'s' if read != 1 else ''}, {held} the accuracy check)"
+    return text
 
 
 class _Reader:
@@ -194,9 +211,9 @@ def apply_precision(
             raise ValueError("--precision: the encoder graph uses the custom op; only standard-op graphs are reduced")
         K, (H, W) = manifest["num_cams"], manifest["image_size"]
         inputs = calibration_inputs(calibration, (H, W), K, max_frames + 1, progress, split=calibration_split)
-        held_out, calib = inputs[-1], inputs[:-1] or inputs
+        held_out, frames = inputs[-1], inputs[:-1] or inputs  # one frame dataset: it calibrates and is checked
         Ke = int(manifest.get("encoder_cameras", K))  # an encoder exported per camera group sees the groups
-        calib = [x[:, k : k + Ke] for x in calib for k in range(0, K, Ke)]
+        calib = [x[:, k : k + Ke] for x in frames for k in range(0, K, Ke)]
         fp32 = manifest["graphs"]["encoder"]
         want = _encode(_run_onnxruntime, held_out, Ke, out / fp32["file"])
         enc: dict = {
@@ -204,11 +221,12 @@ def apply_precision(
             "calibration": {
                 "dataset": str(calibration) if calibration else "synthetic",
                 "split": calibration_split,
-                "frames": len(calib),
+                "frames": len(frames),
             },
         }
         if precision == "int8":
-            progress(f"[precision] int8: calibrating the encoder on {len(calib)} frames ...")
+            phrase = calibration_phrase(len(frames), max_frames, len(inputs), K // Ke)
+            progress(f"[precision] int8: calibrating the encoder on {phrase} ...")
             int8 = out / "encoder.int8.onnx"
             quantize_int8(out / fp32["file"], int8, calib)
             enc["fp32"] = dict(fp32)

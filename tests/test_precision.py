@@ -171,12 +171,12 @@ def real_frame(calib_dataset):
     return calibration_inputs(root, (64, 192), 6, 1, progress=lambda m: None)[0]
 
 
-def _reduced(small_model_dir, tmp_path, mode, calib_dataset):
+def _reduced(small_model_dir, tmp_path, mode, calib_dataset, log: list | None = None):
     from export.precision import apply_precision
 
     out = tmp_path / mode
     shutil.copytree(small_model_dir, out)
-    entry = apply_precision(out, mode, calib_dataset, 3, progress=lambda m: None)
+    entry = apply_precision(out, mode, calib_dataset, 3, progress=(log.append if log is not None else lambda m: None))
     return out, entry
 
 
@@ -188,11 +188,15 @@ def test_int8_export_loads_runs_and_stays_within_its_bound(small_model_dir, tmp_
     from runtime import Engine
     from runtime.manifest import sha256_of
 
-    out, entry = _reduced(small_model_dir, tmp_path, "int8", calib_dataset)
+    log: list[str] = []
+    out, entry = _reduced(small_model_dir, tmp_path, "int8", calib_dataset, log)
     m = json.loads((out / "manifest.json").read_text())
     assert m["graphs"]["encoder"]["file"] == "encoder.int8.onnx"
     assert m["files"]["encoder.int8.onnx"] == sha256_of(out / "encoder.int8.onnx")
     assert entry["encoder"]["calibration"]["frames"] == 3
+    # 3 asked of a 4-keyframe dataset: all 4 read, the last held out; the log says the number calibrated on
+    assert "[precision] 4 calibration frames from" in log[0]
+    assert "[precision] int8: calibrating the encoder on 3 frames ..." in log
     assert 0 < entry["encoder"]["accuracy"]["feature_rel_l2"]["onnxruntime"] < BOUNDS["int8"]
     assert entry["encoder"]["quantization"]["weight_bits"] == 7  # the same integers on every x86 class
     ref = Engine(small_model_dir, threads=1).encode(real_frame)
@@ -312,7 +316,38 @@ def test_custom_op_on_openvino_refuses_bad_inputs_with_the_kernel_message(tmp_pa
         g.run(None, dict(zip(names, x)))
 
 
-# ----------------------------------------------------------------------------- int8 calibration: memory
+# ----------------------------------------------------------------------------- int8 calibration: frames and memory
+
+
+def test_calibration_phrase_says_what_the_calibration_runs_on():
+    from export.precision import calibration_phrase
+
+    assert calibration_phrase(8, 8, 9) == "8 frames"
+    assert calibration_phrase(8, 8, 9, groups=6) == "8 frames (48 encoder inputs: 6 camera groups a frame)"
+    assert calibration_phrase(7, 8, 8) == (
+        "7 frames (8 asked, but the dataset gave 8 keyframes, one of them held out for the accuracy check)"
+    )
+    assert calibration_phrase(1, 8, 1) == (
+        "1 frame (8 asked, but the dataset gave 1 keyframe, also used for the accuracy check)"
+    )
+
+
+def test_default_calibration_data_holds_the_frames_asked_for_and_the_help_says_so():
+    """The default (synthetic) data gives --calibration-frames N plus the held-out frame: it
+    once held 8 keyframes, so the default 8 calibrated on 7 while the help said 8."""
+    pytest.importorskip("cv2", reason="the synthetic dataset is drawn with OpenCV")
+    from export.cli import build_parser
+    from export.precision import CALIBRATION_FRAMES, calibration_inputs
+
+    lines: list[str] = []
+    frames = calibration_inputs(None, (32, 96), 6, CALIBRATION_FRAMES + 1, progress=lines.append)
+    assert len(frames) == CALIBRATION_FRAMES + 1 == 9
+    assert all(x.shape == (1, 6, 3, 32, 96) and x.dtype == np.float32 for x in frames)
+    assert lines[-1].startswith("[precision] 9 calibration frames from ")
+    parser = build_parser()
+    assert parser.parse_args(["--random-init"]).calibration_frames == CALIBRATION_FRAMES
+    action = next(a for a in parser._actions if a.dest == "calibration_frames")
+    assert f"(default {CALIBRATION_FRAMES};" in action.help and "held out" in action.help
 
 
 def _encoder_like_graph(path, cams: int = 2, h: int = 16, w: int = 32, c: int = 8) -> None:
