@@ -176,11 +176,11 @@ def _calibration_in_graph_order():
         )
 
     original = CalibraterBase.create_inference_session
-    CalibraterBase.create_inference_session = create_inference_session  # type: ignore[method-assign]
+    CalibraterBase.create_inference_session = create_inference_session
     try:
         yield
     finally:
-        CalibraterBase.create_inference_session = original  # type: ignore[method-assign]
+        CalibraterBase.create_inference_session = original
 
 
 def relative_error(got: np.ndarray, want: np.ndarray) -> float:
