@@ -252,7 +252,11 @@ def test_per_camera_encoder_gives_the_same_features_bit_for_bit(exported_model):
     # int8 calibrates on camera pairs and records its accuracy against the fp32 pairs.
     pair = Engine(pair_dir, threads=1)
     assert pair.encoder_cameras == 2 and pair.precision["encoder"] == "int8"
-    err = json.loads((pair_dir / "manifest.json").read_text())["precision"]["encoder"]["accuracy"]["feature_rel_l2"]
+    enc = json.loads((pair_dir / "manifest.json").read_text())["precision"]["encoder"]
+    err = enc["accuracy"]["feature_rel_l2"]
     assert 0 < err["onnxruntime"] < 0.2
+    # the default 8 calibration frames (the synthetic data holds them and the held-out one), counted as frames,
+    # not as the 24 camera pairs the graph ran on
+    assert enc["calibration"] == {"dataset": "synthetic", "split": None, "frames": 8}
     got = pair.encode(img)
     assert got.shape == whole.shape and np.linalg.norm(got - whole) / np.linalg.norm(whole) < 0.2
