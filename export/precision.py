@@ -23,6 +23,7 @@ runtime.Engine): per graph ``{"mode": ..., "fp32": <the fp32 graph entry> (int8 
 
 from __future__ import annotations
 
+import contextlib
 import tempfile
 from pathlib import Path
 
@@ -32,8 +33,9 @@ from runtime.backends import CANDIDATES, PRECISIONS
 from runtime.errors import InputError, MissingFile
 from runtime.manifest import GRAPHS, MANIFEST_NAME, read_manifest, sha256_of, update_manifest, write_manifest
 
-CALIBRATION_FRAMES = 8  # default number of keyframes the int8 calibration reads
-SYNTH_CALIBRATION = {"scenes": 2, "frames_per_scene": 4, "seed": 11}  # the default calibration data
+CALIBRATION_FRAMES = 8  # default number of keyframes the int8 calibration runs on (one more is held out)
+# The default calibration data: scenes of 4 keyframes, as many as the frames asked for need (at least 2).
+SYNTH_CALIBRATION = {"scenes": 2, "frames_per_scene": 4, "seed": 11}
 # How the int8 encoder is quantized (recorded in the manifest's precision entry): 7-bit weights
 # (onnxruntime.quantization's reduce_range) keep u8 x s8 free of int16 saturation on AVX2.
 INT8_SCHEME = {"activations": "uint8", "weights": "int8 per-channel", "weight_bits": 7, "calibration": "MinMax"}
@@ -49,8 +51,9 @@ def calibration_inputs(
 ) -> list[np.ndarray]:
     """Up to max_frames network inputs [1, K, 3, H, W] float32 from a nuScenes-layout dataset,
     each through the Session's preprocessing (the scene rig's Preprocessor); frames are taken
-    evenly across the scenes (of `split`, a split of the dataset's splits.json, or all). dataroot
-    None: a small synthetic dataset (runtime.sim) is drawn into a temporary folder first."""
+    evenly across the scenes (of `split`, a split of the dataset's splits.json, or all); fewer
+    when the dataset has fewer keyframes. dataroot None: a small synthetic dataset (runtime.sim)
+    with at least max_frames keyframes is drawn into a temporary folder first."""
     from runtime.dataset import NuScenesDataset
 
     if max_frames < 1:
@@ -58,12 +61,14 @@ def calibration_inputs(
     if dataroot is None:
         from runtime.sim.dataset import write_dataset
 
+        per_scene = SYNTH_CALIBRATION["frames_per_scene"]
+        synth = {**SYNTH_CALIBRATION, "scenes": max(SYNTH_CALIBRATION["scenes"], -(-max_frames // per_scene))}
         with tempfile.TemporaryDirectory(prefix="sparse4d-calib-") as tmp:
-            progress(f"[precision] no --calibration: drawing a synthetic dataset ({SYNTH_CALIBRATION})")
+            progress(f"[precision] no --calibration: drawing a synthetic dataset ({synth})")
             write_dataset(
                 tmp,
-                SYNTH_CALIBRATION["scenes"],
-                SYNTH_CALIBRATION["frames_per_scene"],
+                synth["scenes"],
+                synth["frames_per_scene"],
                 seed=SYNTH_CALIBRATION["seed"],
                 val_scenes=0,
                 progress=False,
@@ -92,6 +97,19 @@ def calibration_inputs(
     return out
 
 
+def calibration_phrase(frames: int, asked: int, read: int, groups: int = 1) -> str:
+    """How many frames the int8 calibration runs on, for the log: `frames` of the `asked`
+    (--calibration-frames), from the `read` keyframes the dataset gave for asked + 1 (one held
+    out for the accuracy check); `groups` encoder runs per frame (encoder_cameras)."""
+    text = f"{frames} frame{'s' if frames != 1 else ''}"
+    if groups > 1:
+        text += f" ({frames * groups} encoder inputs: {groups} camera groups a frame)"
+    if frames < asked:
+        held = "also used for" if read == frames else "one of them held out for"
+        text += f" ({asked} asked, but the dataset gave {read} keyframe{'s' if read != 1 else ''}, {held} the accuracy check)"
+    return text
+
+
 class _Reader:
     """onnxruntime.quantization.CalibrationDataReader over a list of network inputs."""
 
@@ -103,10 +121,17 @@ class _Reader:
         return None if x is None else {"img": x}
 
 
-def quantize_int8(fp32_path: Path, int8_path: Path, inputs: list[np.ndarray], reduce_range: bool = True) -> None:
+def quantize_int8(
+    fp32_path: Path, int8_path: Path, inputs: list[np.ndarray], reduce_range: bool = True, low_memory: bool = True
+) -> None:
     """Static QDQ int8 of one standard-op graph: uint8 activations, int8 per-channel weights
     (7-bit, in [-64, 64], unless reduce_range is False: the full 8 bits, which saturate on AVX2),
-    MinMax calibration on `inputs` (the graph's single input "img")."""
+    MinMax calibration on `inputs` (the graph's single input "img").
+
+    low_memory (default): the calibration frees each intermediate tensor once it is reduced to
+    its min and max (_calibration_in_graph_order); False: onnxruntime's own calibration session,
+    which holds every intermediate tensor of a frame at once (2.9 GB at R50, 6 x 256x704). Both
+    write the same file bit for bit (tests/test_precision.py)."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -115,18 +140,48 @@ def quantize_int8(fp32_path: Path, int8_path: Path, inputs: list[np.ndarray], re
         whole, pre = Path(tmp) / "fp32.onnx", Path(tmp) / "pre.onnx"
         onnx.save(onnx.load(str(fp32_path)), str(whole))  # external .data inlined (the tools want one file)
         quant_pre_process(str(whole), str(pre), skip_symbolic_shape=True)
-        quantize_static(
-            str(pre),
-            str(int8_path),
-            _Reader(inputs),
-            quant_format=QuantFormat.QDQ,
-            activation_type=QuantType.QUInt8,
-            weight_type=QuantType.QInt8,
-            per_channel=True,
-            reduce_range=reduce_range,
-            calibrate_method=CalibrationMethod.MinMax,
-            use_external_data_format=False,
+        with _calibration_in_graph_order() if low_memory else contextlib.nullcontext():
+            quantize_static(
+                str(pre),
+                str(int8_path),
+                _Reader(inputs),
+                quant_format=QuantFormat.QDQ,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                per_channel=True,
+                reduce_range=reduce_range,
+                calibrate_method=CalibrationMethod.MinMax,
+                use_external_data_format=False,
+            )
+
+
+@contextlib.contextmanager
+def _calibration_in_graph_order():
+    """While active, onnxruntime.quantization's calibrators open their session with
+    ExecutionOrder.PRIORITY_BASED. Their augmented model makes every calibrated tensor feed a
+    ReduceMin and a ReduceMax whose outputs are graph outputs; onnxruntime's default order (a
+    reverse depth-first walk from the graph outputs) then runs the whole network before the
+    first reduction, so every intermediate tensor of a frame is alive at once. In the
+    priority-based order (the graph's node order, which the calibrator writes with each
+    reduction next to its tensor) a tensor is freed once reduced. No value changes: each node
+    runs the same kernel on the same inputs."""
+    import onnxruntime as ort
+    from onnxruntime.quantization.calibrate import CalibraterBase
+
+    def create_inference_session(self) -> None:  # CalibraterBase's, with the execution order set
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        options.execution_order = ort.ExecutionOrder.PRIORITY_BASED
+        self.infer_session = ort.InferenceSession(
+            self.augmented_model_path, sess_options=options, providers=self.execution_providers
         )
+
+    original = CalibraterBase.create_inference_session
+    CalibraterBase.create_inference_session = create_inference_session
+    try:
+        yield
+    finally:
+        CalibraterBase.create_inference_session = original
 
 
 def relative_error(got: np.ndarray, want: np.ndarray) -> float:
@@ -157,9 +212,9 @@ def apply_precision(
             raise InputError("--precision", "the encoder graph uses the custom op; only standard-op graphs are reduced")
         K, (H, W) = manifest["num_cams"], manifest["image_size"]
         inputs = calibration_inputs(calibration, (H, W), K, max_frames + 1, progress, split=calibration_split)
-        held_out, calib = inputs[-1], inputs[:-1] or inputs
+        held_out, frames = inputs[-1], inputs[:-1] or inputs  # one frame dataset: it calibrates and is checked
         Ke = int(manifest.get("encoder_cameras", K))  # an encoder exported per camera group sees the groups
-        calib = [x[:, k : k + Ke] for x in calib for k in range(0, K, Ke)]
+        calib = [x[:, k : k + Ke] for x in frames for k in range(0, K, Ke)]
         fp32 = manifest["graphs"]["encoder"]
         want = _encode(_run_onnxruntime, held_out, Ke, out / fp32["file"])
         enc: dict = {
@@ -167,11 +222,12 @@ def apply_precision(
             "calibration": {
                 "dataset": str(calibration) if calibration else "synthetic",
                 "split": calibration_split,
-                "frames": len(calib),
+                "frames": len(frames),
             },
         }
         if precision == "int8":
-            progress(f"[precision] int8: calibrating the encoder on {len(calib)} frames ...")
+            phrase = calibration_phrase(len(frames), max_frames, len(inputs), K // Ke)
+            progress(f"[precision] int8: calibrating the encoder on {phrase} ...")
             int8 = out / "encoder.int8.onnx"
             quantize_int8(out / fp32["file"], int8, calib)
             enc["fp32"] = dict(fp32)
