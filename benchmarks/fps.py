@@ -376,6 +376,8 @@ def auto_contender(exports: dict, threads: int, frames, rig, trained: bool, prog
     if trained:
         engine = Engine(model_dir, threads=threads, backend="auto")
         progress(f"[auto] {engine.describe()}")
+        p = engine.plan
+        exports[AUTO] = {"dir": str(model_dir), "mode": [p["encoder"].backend, p["encoder"].mode, p["head_first"].mode]}
         return engine
     if recorded_mode(read_manifest(model_dir), "encoder") != "int8":
         from benchmarks.precision import int8_folder
@@ -386,7 +388,7 @@ def auto_contender(exports: dict, threads: int, frames, rig, trained: bool, prog
         f"[auto] untrained weights, nothing to agree on: the fastest tuned mix, {t.choice} "
         f"({t.frame_ms['fp32'] / t.frame_ms['chosen']:.2f}x fp32's estimated frame), runs unjudged"
     )
-    exports[AUTO] = {"dir": str(model_dir), "tuning": t.to_dict()}
+    exports[AUTO] = {"dir": str(model_dir), "mode": list(t.mode), "tuning": t.to_dict()}
     return Engine(model_dir, threads=threads, mode=t.mode)
 
 
@@ -673,7 +675,10 @@ def roofline_shares(res: dict, progress=print) -> dict:
         median = r["stages"]["encoder"]["median_ms"]
         if not export or not median:
             continue
-        precision = (PRECISION_CONTENDERS[name].precision if name in PRECISION_CONTENDERS else None) or "fp32"
+        if name == AUTO:
+            precision = res["exports"].get(AUTO, {}).get("mode", [None, "fp32"])[1]
+        else:
+            precision = (PRECISION_CONTENDERS[name].precision if name in PRECISION_CONTENDERS else None) or "fp32"
         gflop = roofline.encoder_gflop(Path(export["dir"]) / "encoder.onnx")
         rate = gflop / (median / 1000)
         limit = roof.get(precision)

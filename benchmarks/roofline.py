@@ -4,8 +4,9 @@ how much of it the encoder reaches (a benchmark, never a test).
     python -m benchmarks.roofline --threads 2 [--size 2048] [--model DIR] [--json OUT.json]
 
 - fp32: one MatMul [n, n] x [n, n] on onnxruntime (MLAS);
-- int8: one MatMulInteger (uint8 x int8 -> int32) on onnxruntime, the kernel its QDQ int8 convolutions
-  reach (VNNI where the CPU has it, AMX on Sapphire Rapids);
+- int8: the better of one MatMulInteger (uint8 x int8 -> int32) and one QDQ 1x1 convolution (512 channels,
+  64x64, 7-bit weights, which onnxruntime fuses into QLinearConv, the kernel of the encoder's convolutions)
+  on onnxruntime (VNNI where the CPU has it, AMX on Sapphire Rapids);
 - bf16: the fp32 MatMul on OpenVINO with a bf16 inference hint (AMX or AVX-512 BF16 CPUs only).
 Each is the best of --repeats timed runs after a warm-up, in GFLOP/s (int8: GOP/s), with the given
 threads. With --model, the encoder's arithmetic (encoder_gflop: every Conv, MatMul and Gemm of its
@@ -47,6 +48,41 @@ def _matmul_model(n: int, integer: bool):
     return model
 
 
+def _qdq_conv_model(c: int, hw: int):
+    """A QDQ 1x1 convolution [1, c, hw, hw] -> [1, c, hw, hw], uint8 activations and per-channel int8 weights with
+    7-bit range, as export.precision writes the encoder's convolutions: onnxruntime fuses it into QLinearConv."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(1)
+    w = rng.integers(-63, 64, (c, c, 1, 1), dtype=np.int8)
+    inits = [
+        numpy_helper.from_array(np.array(0.05, np.float32), "s_x"),
+        numpy_helper.from_array(np.array(128, np.uint8), "z_x"),
+        numpy_helper.from_array(w, "w_q"),
+        numpy_helper.from_array(np.full(c, 0.01, np.float32), "s_w"),
+        numpy_helper.from_array(np.zeros(c, np.int8), "z_w"),
+        numpy_helper.from_array(np.array(0.5, np.float32), "s_y"),
+        numpy_helper.from_array(np.array(128, np.uint8), "z_y"),
+    ]
+    nodes = [
+        helper.make_node("QuantizeLinear", ["x", "s_x", "z_x"], ["xq"]),
+        helper.make_node("DequantizeLinear", ["xq", "s_x", "z_x"], ["xd"]),
+        helper.make_node("DequantizeLinear", ["w_q", "s_w", "z_w"], ["wd"], axis=0),
+        helper.make_node("Conv", ["xd", "wd"], ["yc"]),
+        helper.make_node("QuantizeLinear", ["yc", "s_y", "z_y"], ["yq"]),
+        helper.make_node("DequantizeLinear", ["yq", "s_y", "z_y"], ["y"]),
+    ]
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, c, hw, hw])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, c, hw, hw])
+    model = helper.make_model(
+        helper.make_graph(nodes, "qdq_conv", [x], [y], inits), opset_imports=[helper.make_opsetid("", 13)]
+    )
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    return model
+
+
 def _best(fn, repeats: int) -> float:
     fn()  # warm-up: first-run allocations and packing
     best = float("inf")
@@ -74,6 +110,13 @@ def measure(threads: int, n: int = 2048, repeats: int = 5) -> dict[str, float | 
     b8 = rng.integers(-128, 128, (n, n), dtype=np.int8)
     s8 = ort.InferenceSession(_matmul_model(n, True).SerializeToString(), so, providers=["CPUExecutionProvider"])
     out["int8"] = flop / _best(lambda: s8.run(None, {"a": a8, "b": b8}), repeats) / 1e9
+    # The encoder's int8 convolutions run as QLinearConv, whose kernel outpaces MatMulInteger's: the better of the two.
+    c, hw = 512, 64
+    xc = rng.standard_normal((1, c, hw, hw), dtype=np.float32)
+    sc = ort.InferenceSession(_qdq_conv_model(c, hw).SerializeToString(), so, providers=["CPUExecutionProvider"])
+    conv = 2.0 * c * c * hw * hw / _best(lambda: sc.run(None, {"x": xc}), repeats) / 1e9
+    out["int8_matmulinteger"], out["int8_qlinearconv"] = out["int8"], conv
+    out["int8"] = max(out["int8"], conv)
     out["bf16"] = None
     try:
         import openvino as ov
