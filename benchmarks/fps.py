@@ -20,7 +20,7 @@ onnxruntime intra-op pool):
 * ort-gridsample: `runtime.Engine` on the pure-ONNX export (GridSample), no library;
 * ort-fused:      the custom-op export with onnxruntime's fused com.microsoft.MultiHeadAttention
                   in its heads (`sparse4d-export --attention fused`; not in the default list);
-* auto:           `runtime.Engine(backend="auto")`, tuned on this machine (runtime.tune; not in the
+* auto:           `runtime.Engine(mode=AUTO)`, tuned on this machine (runtime.tune; not in the
                   default list). On the untrained R50 export its int8 twin is tuned on the benchmark's
                   frames and the fastest mix runs unjudged (untrained weights detect nothing to agree
                   on); with --model, the Engine tunes and judges as it does for a user. Targets: R50
@@ -99,6 +99,7 @@ from benchmarks import (
 )
 from runtime.apps import UsageError, add_version_argument, missing_extra, model_folder, parse_size
 from runtime.apps.cli import run_cli
+from runtime.backends import AUTO as AUTO_MODE
 from runtime.backends import MODES, recorded_mode
 from runtime.manifest import read_manifest
 
@@ -116,7 +117,7 @@ PRECISION_CONTENDERS = {name: mode for name, mode in MODES.items() if name != "o
 EXPORT_OF.update({n: "custom" for n in PRECISION_CONTENDERS})
 # Contenders that need an export of their own (not the custom-op folder): not offered with --model.
 OWN_EXPORT = tuple(n for n, variant in EXPORT_OF.items() if variant != "custom")
-# "auto": runtime.Engine(backend="auto") as a user runs it (tuned on this machine, runtime.tune). On the untrained
+# "auto": runtime.Engine(mode=AUTO) as a user runs it (tuned on this machine, runtime.tune). On the untrained
 # export (no --model) fp32 detects nothing to agree on, so the benchmark takes the fastest tuned mix of the int8 twin
 # without judging it; with --model, the Engine tunes (or reads its cache) and judges as it does for a user.
 AUTO = "auto"
@@ -367,14 +368,14 @@ def load_contender(name: str, cfg, seed: int, threads: int, exports: dict):
 
 
 def auto_contender(exports: dict, threads: int, frames, rig, trained: bool, progress=print):
-    """The engine of the auto contender (see AUTO): trained (--model) -> Engine(backend="auto"); untrained ->
+    """The engine of the auto contender (see AUTO): trained (--model) -> Engine(mode=AUTO); untrained ->
     the int8 twin of the export tuned here on the benchmark's frames, its fastest mix run unjudged."""
     from runtime.engine import Engine
     from runtime.tune import tune
 
     model_dir = Path(exports["custom"]["dir"])
     if trained:
-        engine = Engine(model_dir, threads=threads, backend="auto")
+        engine = Engine(model_dir, threads=threads, mode=AUTO_MODE)
         progress(f"[auto] {engine.describe()}")
         p = engine.plan
         exports[AUTO] = {"dir": str(model_dir), "mode": [p["encoder"].backend, p["encoder"].mode, p["head_first"].mode]}

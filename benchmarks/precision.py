@@ -32,7 +32,7 @@ onnxruntime with the custom op, except in the "+bf16heads" modes):
    split (paper tracking) and sparse4d-eval: mAP, NDS and AMOTA, and their losses against
    ort-fp32. The same model is timed as in 2 (--frames reps). With --record, each reduced
    mode's losses and frame speedup are written into the model's manifest
-   (export.precision.record_metrics, candidate=<mode>), where runtime.Engine(backend="auto")
+   (export.precision.record_metrics, candidate=<mode>), where runtime.Engine(mode=AUTO)
    reads them: the fastest mode within runtime.backends.ACCURACY_BOUNDS runs. An int8 mode
    needs an int8 folder: the model itself when its encoder is int8, else its int8 twin in
    --work (then nothing int8 is recorded into the model, which has no int8 file).
@@ -263,14 +263,14 @@ def accuracy(engines: dict, progress=print) -> dict:
 
 
 def head_accuracy(model_dir: Path, threads: int, progress=print) -> dict:
-    """The heads alone in bf16 on OpenVINO (Engine(head_precision="bf16"), the deformable aggregation
+    """The heads alone in bf16 on OpenVINO (Engine(mode=Mode("onnxruntime", None, "bf16")), the deformable aggregation
     fp32), against onnxruntime fp32, on golden frame 0 and (temporal head) frame 1, both fed with the
     fp32 features and the fp32 bank: relative errors, the share of fp32's top-100 instances (by score)
     kept in the mode's top 100, and for the temporal head the errors of its cached-instance rows alone."""
     import runtime
 
     ref = runtime.Engine(model_dir, threads=threads, verify=False)
-    engine = runtime.Engine(model_dir, threads=threads, verify=False, head_precision="bf16")
+    engine = runtime.Engine(model_dir, threads=threads, verify=False, mode=runtime.Mode("onnxruntime", None, "bf16"))
     res = {}
     session_ref = runtime.Session(ref, tracking="official")
     for k in range(2):

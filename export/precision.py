@@ -306,7 +306,7 @@ def record_metrics(
 ) -> dict:
     """Record the measured metric loss of a graph's reduced mode against fp32 (mAP and AMOTA by
     sparse4d-eval on the same split: fp32 minus this mode) in manifest.json's "precision" entry;
-    runtime.Engine(backend="auto") uses a mode only when both are within
+    runtime.Engine(mode=AUTO) uses a mode only when both are within
     runtime.backends.ACCURACY_BOUNDS. Returns the graph's precision entry.
 
     candidate None: the folder's recorded reduced mode ("metrics"). candidate "ov-bf16",

@@ -2,6 +2,7 @@
 
 from ._custom_ops import custom_op_library
 from ._version import __version__ as __version__
+from .backends import AUTO, MODES, Mode
 from .default_model import default_model_dir
 from .engine import Engine
 from .errors import InputError, Sparse4DError
@@ -11,6 +12,8 @@ from .rig import Camera, Rig
 from .session import Frame, Result, Session
 
 __all__ = [
+    "AUTO",
+    "MODES",
     "Camera",
     "Engine",
     "Frame",
@@ -18,6 +21,7 @@ __all__ = [
     "InputError",
     "InstanceBank",
     "InstanceBankConfig",
+    "Mode",
     "Result",
     "Rig",
     "Session",

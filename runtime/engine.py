@@ -105,16 +105,16 @@ class Engine:
 
     providers: onnxruntime execution providers (default: CPU). threads: intra-op threads
     per session (default: onnxruntime's choice). Outputs are bitwise identical for any
-    thread count on the CPU provider. backend: "onnxruntime" | "openvino" | "auto";
-    precision (the encoder): None (the manifest's mode) | "fp32" | "bf16" | "int8";
-    head_precision (both heads): None (fp32, or what backend "auto" picks) | "fp32" (onnxruntime)
-    | "bf16" (OpenVINO; the deformable aggregation stays fp32) - see runtime.backends; fp32 on
-    onnxruntime is the exact path. mode: the three as one runtime.backends.Mode (backend, precision,
-    heads), in place of those keywords. memory_arena=False: onnxruntime's
+    thread count on the CPU provider. mode: a runtime.backends.Mode (backend, precision, heads):
+    backend "onnxruntime" | "openvino" | "auto"; precision (the encoder) None (the manifest's
+    mode) | "fp32" | "bf16" | "int8"; heads None (fp32, or what backend "auto" picks) | "fp32"
+    (onnxruntime) | "bf16" (OpenVINO; the deformable aggregation stays fp32). The named ones are
+    runtime.backends.MODES, and AUTO is Mode("auto", None, None); the default, DEFAULT_MODE, is
+    onnxruntime with the folder's precision. fp32 on onnxruntime is the exact path. memory_arena=False: onnxruntime's
     CPU arena off - the same outputs bit for bit, for less memory and slightly slower frames
     (docs/performance.md).
 
-    backend "auto" with neither precision given is tuned on this machine (runtime.tune): the
+    backend "auto" with neither precision given (AUTO) is tuned on this machine (runtime.tune): the
     result cached for this model, CPU and thread count decides, and on first use, when there is
     none, the Engine tunes on synthetic frames before it opens its graphs (a one-line notice on
     stderr). tune=False (or SPARSE4D_TUNE=0) never tunes: "auto" then follows the manifest's
@@ -127,17 +127,15 @@ class Engine:
         providers=None,
         threads: int | None = None,
         verify: bool | None = None,
-        backend: str = "onnxruntime",
-        precision: str | None = None,
+        mode: Mode = DEFAULT_MODE,
         memory_arena: bool = True,
-        head_precision: str | None = None,
-        mode: Mode | None = None,
         tune: bool | None = None,
     ):
-        if mode is not None:
-            if (backend, precision, head_precision) != tuple(DEFAULT_MODE):
-                raise ValueError("mode: give either mode or backend / precision / head_precision, not both")
-            backend, precision, head_precision = mode
+        if not isinstance(mode, Mode):
+            raise TypeError(
+                f"mode: expected a runtime.backends.Mode (e.g. MODES['ort-int8'] or AUTO), got {type(mode).__name__}"
+            )
+        backend, precision, head_precision = mode
         self.model_dir = Path(model_dir)
         path = manifest_path(self.model_dir)
         manifest = read_manifest(self.model_dir)

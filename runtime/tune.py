@@ -3,7 +3,7 @@ shapes, and a reduced mode taken only where it agrees with fp32.
 
     from runtime.tune import tune, tuning_for
     t = tune(model_dir, frames, rig, "6 frames of DIR")   # -> Tuning: what was timed, checked and chosen
-    Engine(model_dir, backend="auto")                      # tunes on first use (tuning_for), then the cache
+    Engine(model_dir, mode=AUTO)                      # tunes on first use (tuning_for), then the cache
 
 How a model is tuned (`tune`):
 
@@ -66,7 +66,7 @@ from runtime.manifest import manifest_path, read_manifest, sha256_of
 
 TUNE_FORMAT = "sparse4d-edge/tuning"
 TUNE_VERSION = 1
-TUNE_ENV = "SPARSE4D_TUNE"  # "0": Engine(backend="auto") never tunes (the manifest's records alone decide)
+TUNE_ENV = "SPARSE4D_TUNE"  # "0": Engine(mode=AUTO) never tunes (the manifest's records alone decide)
 TUNE_CACHE_ENV = "SPARSE4D_TUNE_CACHE"  # the folder of the cached results
 # A reduced mode's detection mAP against fp32's confident detections (1.0: the same detections). On the
 # shipped default's 12-frame val scene, the modes whose labelled losses are within ACCURACY_BOUNDS agree

@@ -520,7 +520,7 @@ def test_models_ab_times_two_folders_interleaved_and_compares_their_outputs(expo
 
 
 def test_fps_auto_contender_runs_backend_auto_on_a_model_and_is_held_to_its_target(tmp_path):
-    """--contenders ort-custom,auto with --model default: the auto contender is runtime.Engine(backend="auto")
+    """--contenders ort-custom,auto with --model default: the auto contender is runtime.Engine(mode=AUTO)
     (tuned on first use, where this machine has a bf16 or int8 candidate), reported beside fp32, and held
     to 1.3x fp32's temporal frame."""
     from benchmarks import fps

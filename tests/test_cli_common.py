@@ -237,11 +237,12 @@ def test_engine_takes_a_mode_in_place_of_its_three_keywords():
     model = runtime.default_model_dir()
     if model is None:
         pytest.skip("this install ships no default model (runtime/models/default)")
-    with pytest.raises(ValueError, match=r"^mode: give either mode or backend / precision / head_precision"):
-        runtime.Engine(model, mode=MODES["ort-fp32"], precision="fp32")
+    with pytest.raises(TypeError, match=r"^mode: expected a runtime.backends.Mode"):
+        runtime.Engine(model, mode="ort-fp32")
+    with pytest.raises(TypeError):  # the old keywords are gone: one way to ask
+        runtime.Engine(model, precision="fp32")
     by_mode = runtime.Engine(model, threads=1, mode=Mode("onnxruntime", "fp32", None))
-    by_keywords = runtime.Engine(model, threads=1, precision="fp32")
-    assert by_mode.plan == by_keywords.plan
+    assert by_mode.plan == runtime.Engine(model, threads=1, mode=MODES["ort-fp32"]).plan
     assert by_mode.precision["encoder"] == "fp32" and set(by_mode.backends.values()) == {"onnxruntime"}
 
 

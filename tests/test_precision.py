@@ -15,7 +15,7 @@ import shutil
 import numpy as np
 import pytest
 
-from runtime.backends import ACCURACY_BOUNDS, candidate_key, openvino_available, plan_graphs, this_cpu_class
+from runtime.backends import ACCURACY_BOUNDS, AUTO, Mode, candidate_key, openvino_available, plan_graphs, this_cpu_class
 
 needs_openvino = pytest.mark.skipif(
     not openvino_available(), reason='openvino is not installed (pip install "sparse4d-edge[openvino]")'
@@ -206,8 +206,8 @@ def test_int8_export_loads_runs_and_stays_within_its_bound(small_model_dir, tmp_
     assert 0 < _rel(got, ref) < BOUNDS["int8"]
     # the quantized graph is smaller (int8 weights) and really holds QDQ nodes
     assert (out / "encoder.int8.onnx").stat().st_size < 0.5 * (small_model_dir / "encoder.onnx.data").stat().st_size
-    assert np.array_equal(Engine(out, threads=1, precision="fp32").encode(real_frame), ref)
-    assert "encoder fp32 (onnxruntime)" in Engine(out, threads=1, backend="auto").describe()
+    assert np.array_equal(Engine(out, threads=1, mode=Mode("onnxruntime", "fp32")).encode(real_frame), ref)
+    assert "encoder fp32 (onnxruntime)" in Engine(out, threads=1, mode=AUTO).describe()
     # the fp32 heads run on the int8 features
     from export.config import Sparse4DConfig
     from export.onnx_export import example_inputs
@@ -216,7 +216,7 @@ def test_int8_export_loads_runs_and_stays_within_its_bound(small_model_dir, tmp_
     heads = engine.head_first(got, x["projection_mat"], x["image_wh"])
     assert all(np.isfinite(v).all() for v in heads.values())
     if openvino_available():
-        ov = Engine(out, threads=1, backend="openvino")
+        ov = Engine(out, threads=1, mode=Mode("openvino", None, None))
         assert ov.backends["encoder"] == "openvino"
         assert 0 < _rel(ov.encode(real_frame), ref) < BOUNDS["int8"]
 
@@ -228,14 +228,15 @@ def test_bf16_and_openvino_fp32_within_their_bounds(small_model_dir, tmp_path, c
 
     ref = Engine(small_model_dir, threads=1).encode(real_frame)
     assert (
-        _rel(Engine(small_model_dir, threads=1, backend="openvino").encode(real_frame), ref) < BOUNDS["openvino-fp32"]
+        _rel(Engine(small_model_dir, threads=1, mode=Mode("openvino", None, None)).encode(real_frame), ref)
+        < BOUNDS["openvino-fp32"]
     )
     if not bf16_support()[0]:
         pytest.skip(f"bf16: {bf16_support()[1]}")
     out, entry = _reduced(small_model_dir, tmp_path, "bf16", calib_dataset)
     assert entry["encoder"]["mode"] == "bf16"
     assert 0 < entry["encoder"]["accuracy"]["feature_rel_l2"]["openvino"] < BOUNDS["bf16"]
-    engine = Engine(out, threads=1, backend="openvino")
+    engine = Engine(out, threads=1, mode=Mode("openvino", None, None))
     assert engine.precision["encoder"] == "bf16" and engine.backends["head_first"] == "onnxruntime"
     assert 0 < _rel(engine.encode(real_frame), ref) < BOUNDS["bf16"]
     # the same folder on onnxruntime is the exact fp32 path
@@ -244,7 +245,7 @@ def test_bf16_and_openvino_fp32_within_their_bounds(small_model_dir, tmp_path, c
 
 @needs_openvino
 def test_bf16_heads_within_their_bound_deterministic_and_torch_free_kernel(small_model_dir, real_frame):
-    """Engine(head_precision="bf16"): both heads on OpenVINO in bf16, their deformable aggregation in
+    """Engine(mode=Mode("onnxruntime", None, "bf16")): both heads on OpenVINO in bf16, their deformable aggregation in
     fp32 through the library's kernel (an OpenVINO custom op); the same fp32 inputs give outputs within
     HEAD_BOUNDS of onnxruntime fp32, bitwise the same for 1 and 2 threads."""
     from runtime import Engine
@@ -256,7 +257,7 @@ def test_bf16_heads_within_their_bound_deterministic_and_torch_free_kernel(small
     from export.onnx_export import example_inputs
 
     ref = Engine(small_model_dir, threads=1)
-    one, two = (Engine(small_model_dir, threads=t, head_precision="bf16") for t in (1, 2))
+    one, two = (Engine(small_model_dir, threads=t, mode=Mode("onnxruntime", None, "bf16")) for t in (1, 2))
     assert one.backends == {"encoder": "onnxruntime", "head_first": "openvino", "head_temporal": "openvino"}
     assert "head_first bf16 (openvino)" in one.describe()
     x = example_inputs(Sparse4DConfig(image_size=(64, 192)))

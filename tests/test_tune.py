@@ -1,5 +1,5 @@
 """Backend "auto" tuned on this machine (runtime.tune, sparse4d-tune): the agreement measure, the candidates
-of each CPU class, the labelled records, and the cache (cold, warm, corrupt, foreign) behind Engine(backend="auto").
+of each CPU class, the labelled records, and the cache (cold, warm, corrupt, foreign) behind Engine(mode=AUTO).
 
 The tuning tests run onnxruntime's candidates only (OpenVINO is hidden from runtime.tune), so they pass on
 any CPU; the CPU's model and class are faked per test, which gives each its own cold cache."""
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from runtime import tune as tune_mod
-from runtime.backends import Mode
+from runtime.backends import AUTO, Mode
 from runtime.cpuinfo import ISA_CLASSES
 from runtime.default_model import default_model_dir
 
@@ -147,7 +147,7 @@ def test_auto_tunes_on_first_use_then_reads_the_cache(int8_default, fake_cpu, mo
     from runtime import Engine
 
     fake_cpu(cpu_class)
-    engine = Engine(int8_default, threads=1, backend="auto")  # cold cache: tunes
+    engine = Engine(int8_default, threads=1, mode=AUTO)  # cold cache: tunes
     t = engine.tuning
     assert "backend auto: tuning" in capsys.readouterr().err
     assert t.key["isa_class"] == cpu_class and t.key["cpu_model"] == f"Fake {cpu_class} CPU" and t.key["threads"] == 1
@@ -166,7 +166,7 @@ def test_auto_tunes_on_first_use_then_reads_the_cache(int8_default, fake_cpu, mo
         raise AssertionError("tuned again with a warm cache")
 
     monkeypatch.setattr(tune_mod, "tune", no_tuning)
-    again = Engine(int8_default, threads=1, backend="auto")
+    again = Engine(int8_default, threads=1, mode=AUTO)
     assert again.tuning == t and again.precision == engine.precision
     assert "tuning" not in capsys.readouterr().err
 
@@ -179,7 +179,7 @@ def test_a_corrupt_or_foreign_cache_is_ignored_with_one_warning_and_rewritten(in
     from runtime import Engine
 
     fake_cpu("AVX2")
-    first = Engine(int8_default, threads=1, backend="auto").tuning
+    first = Engine(int8_default, threads=1, mode=AUTO).tuning
     path = tune_mod.cache_file(first.key)
     doc = json.loads(path.read_text())
     if damage == "foreign-model":
@@ -192,7 +192,7 @@ def test_a_corrupt_or_foreign_cache_is_ignored_with_one_warning_and_rewritten(in
         text = damage
     path.write_text(text)
     with pytest.warns(RuntimeWarning, match="ignoring the tuning cache") as caught:
-        engine = Engine(int8_default, threads=1, backend="auto")
+        engine = Engine(int8_default, threads=1, mode=AUTO)
     assert len([w for w in caught if "tuning cache" in str(w.message)]) == 1
     assert engine.tuning is not None and engine.tuning.key == first.key
     assert tune_mod.Tuning.from_dict(json.loads(path.read_text())).key == first.key  # rewritten, valid
@@ -204,10 +204,10 @@ def test_auto_without_tuning_follows_the_manifest(int8_default, fake_cpu, monkey
     from runtime import Engine
 
     fake_cpu("AVX2")
-    engine = Engine(int8_default, threads=1, backend="auto", tune=False)
+    engine = Engine(int8_default, threads=1, mode=AUTO, tune=False)
     assert engine.tuning is None and "tuned" not in engine.describe()
     monkeypatch.setenv(tune_mod.TUNE_ENV, "0")
-    assert Engine(int8_default, threads=1, backend="auto").tuning is None
+    assert Engine(int8_default, threads=1, mode=AUTO).tuning is None
     assert not Path(tune_mod.cache_root()).exists()
 
 
@@ -217,7 +217,7 @@ def test_nothing_to_tune_leaves_auto_to_the_manifest_and_the_cache_untouched(fak
     if default_model_dir() is None:
         pytest.skip("this install ships no default model")
     fake_cpu("AVX2")  # an fp32 folder, OpenVINO hidden: no bf16 or int8 candidate
-    assert Engine(default_model_dir(), threads=1, backend="auto").tuning is None
+    assert Engine(default_model_dir(), threads=1, mode=AUTO).tuning is None
     with pytest.raises(tune_mod.TuneError, match="no bf16 or int8 mode runs on this machine"):
         tune_mod.tune(default_model_dir(), [], None)
     assert not Path(tune_mod.cache_root()).exists()
@@ -268,11 +268,11 @@ def test_a_copied_model_keeps_its_tuning_and_another_thread_count_tunes_anew(int
     from runtime import Engine
 
     fake_cpu("AVX2")
-    first = Engine(int8_default, threads=1, backend="auto").tuning
+    first = Engine(int8_default, threads=1, mode=AUTO).tuning
     copy = tmp_path / "copy"
     shutil.copytree(int8_default, copy)
-    assert Engine(copy, threads=1, backend="auto").tuning.measured_at == first.measured_at  # same manifest hash
-    other = Engine(copy, threads=2, backend="auto").tuning
+    assert Engine(copy, threads=1, mode=AUTO).tuning.measured_at == first.measured_at  # same manifest hash
+    other = Engine(copy, threads=2, mode=AUTO).tuning
     assert other.key["threads"] == 2 and tune_mod.cache_file(other.key) != tune_mod.cache_file(first.key)
 
 
@@ -302,5 +302,5 @@ def test_an_unwritable_cache_warns_and_the_engine_still_runs_its_tuning(int8_def
     blocker.write_text("not a folder")
     monkeypatch.setenv(tune_mod.TUNE_CACHE_ENV, str(blocker / "tuning"))  # its parent is a file: cannot be made
     with pytest.warns(RuntimeWarning, match="could not write the tuning cache"):
-        engine = Engine(int8_default, threads=1, backend="auto")
+        engine = Engine(int8_default, threads=1, mode=AUTO)
     assert engine.tuning is not None and engine.precision["encoder"] in ("fp32", "int8")

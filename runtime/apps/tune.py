@@ -5,7 +5,7 @@
 
 Each graph's candidates that this CPU runs (onnxruntime or OpenVINO, fp32, bf16 or int8) are timed on the
 model's own shapes, and the fastest mix that agrees with fp32 (or whose labelled record is within the
-bounds) becomes what `Engine(model, backend="auto")` and every tool's `--backend auto` run here, with the
+bounds) becomes what `Engine(model, mode=AUTO)` and every tool's `--backend auto` run here, with the
 same thread count. The frames: your own (a frames folder as sparse4d-demo --images reads it, a nuScenes-
 layout dataset, or a recorded bag), or by default the synthetic world's. It always tunes anew and
 replaces the cached result.

@@ -68,6 +68,7 @@ MODES = {
 }
 CANDIDATES = {name: mode for name, mode in MODES.items() if mode != MODES["ort-fp32"] and mode != MODES["ov-fp32"]}
 DEFAULT_MODE = Mode("onnxruntime", None, None)  # runtime.Engine's default: onnxruntime, the folder's precision
+AUTO = Mode("auto", None, None)  # tuned on this machine (runtime.tune), or the manifest's records
 
 
 def openvino_available() -> bool:
