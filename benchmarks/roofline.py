@@ -116,7 +116,7 @@ def measure(threads: int, n: int = 2048, repeats: int = 5) -> dict[str, float | 
     sc = ort.InferenceSession(_qdq_conv_model(c, hw).SerializeToString(), so, providers=["CPUExecutionProvider"])
     conv = 2.0 * c * c * hw * hw / _best(lambda: sc.run(None, {"x": xc}), repeats) / 1e9
     out["int8_matmulinteger"], out["int8_qlinearconv"] = out["int8"], conv
-    out["int8"] = max(out["int8"], conv)
+    out["int8"] = max(float(out["int8"] or 0.0), conv)
     out["bf16"] = None
     try:
         import openvino as ov

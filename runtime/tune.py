@@ -45,6 +45,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -279,7 +280,7 @@ class Tuning:
         """ValueError naming the first field that is missing or wrong."""
         if not isinstance(d, dict) or d.get("format") != TUNE_FORMAT or d.get("version") != TUNE_VERSION:
             raise ValueError(f"format: expected {TUNE_FORMAT!r} version {TUNE_VERSION}")
-        kinds = {
+        kinds: dict[str, type | tuple[type, ...]] = {
             "key": dict, "measured_at": str, "frames": str, "encoder_ms": dict, "encoder_runs": (int, float),
             "heads_ms": dict, "skipped": dict, "checks": list, "choice": str, "mode": list, "frame_ms": dict,
         }  # fmt: skip
@@ -474,7 +475,7 @@ def tune(
 
     # every candidate graph, opened once: (graph, name) -> (plan, session)
     so = session_options(manifest, threads)
-    opened: dict[tuple[str, str], tuple[GraphPlan, object]] = {}
+    opened: dict[tuple[str, str], tuple[GraphPlan, Any]] = {}
     for name in encoders:
         backend, precision = ENCODERS[name]
         if name == "ort-fp32":
@@ -535,7 +536,7 @@ def tune(
         else:
             say(f"[tune] {name}: {len(frames)} frames against fp32's detections")
             enc = next(n for n, bp in ENCODERS.items() if bp == (mode.backend, mode.precision))
-            graphs = {"encoder": opened["encoder", enc], **{g: opened[g, mode.heads] for g in HEAD_GRAPHS}}
+            graphs = {"encoder": opened["encoder", enc], **{g: opened[g, str(mode.heads)] for g in HEAD_GRAPHS}}
             engine = base.with_graphs({g: p for g, (p, _) in graphs.items()}, {g: s for g, (_, s) in graphs.items()})
             score = agreement(reference, _run_frames(engine, rig, frames))
             ok = score is not None and score >= AGREEMENT_BOUND
