@@ -131,11 +131,7 @@ def _run_cli_calls() -> list[tuple[str, ast.Call]]:
 def test_no_tool_hands_run_cli_a_wider_set_of_errors():
     calls = _run_cli_calls()
     assert len(calls) >= 15, [p for p, _ in calls]  # every tool's main() (found by the walk)
-    wide = [
-        p
-        for p, call in calls
-        if len(call.args) > 2 or any(k.arg == "errors" for k in call.keywords)
-    ]
+    wide = [p for p, call in calls if len(call.args) > 2 or any(k.arg == "errors" for k in call.keywords)]
     assert wide == [], f"run_cli given its own errors (it catches runtime.Sparse4DError): {wide}"
     catch_all = [p for p, call in calls if "Exception" in ast.unparse(call)]
     assert catch_all == []

@@ -285,7 +285,18 @@ def test_sparse4d_tune_on_a_dataset_scene_judges_on_its_frames(int8_default, fak
     data = tmp_path / "data"
     write_dataset(data, scenes=1, frames_per_scene=3, seed=5, val_scenes=0, image_size=(180, 320), progress=False)
     out = tmp_path / "tuning.json"
-    argv = ["--model", str(int8_default), "--dataset", str(data), "--threads", "1", "--repeats", "1", "--json", str(out)]
+    argv = [
+        "--model",
+        str(int8_default),
+        "--dataset",
+        str(data),
+        "--threads",
+        "1",
+        "--repeats",
+        "1",
+        "--json",
+        str(out),
+    ]
     assert cli.main(argv) == 0
     doc = json.loads(out.read_text())
     assert doc["frames"].startswith("3 keyframes of scene synth-0000")
