@@ -161,6 +161,85 @@ def auto_candidate(
     return best
 
 
+def _encoder_plan(
+    graph: str,
+    spec: dict,
+    entry: dict,
+    manifest: dict,
+    backend: str,
+    precision: str | None,
+    have_ov: bool,
+    cpu_class: str | None,
+) -> tuple[GraphPlan, dict | None]:
+    """The plan of one graph that is not a head (the encoder), and the measured candidate "auto" picked for
+    it (its record: the heads follow it), or None."""
+    rec_mode = recorded_mode(manifest, graph)
+    if rec_mode not in PRECISIONS:
+        raise ValueError(f"manifest.json: precision.{graph}.mode: expected one of {list(PRECISIONS)}, got {rec_mode!r}")
+    fp32_spec = entry.get("fp32") or spec if rec_mode == "int8" else spec
+    standard = not spec["uses_custom_op"]
+    if precision is None:
+        want = rec_mode
+        pick = auto_candidate(entry, rec_mode, standard, have_ov, cpu_class) if backend == "auto" else None
+        if pick is not None:
+            name, c = pick
+            note = (
+                f"auto: {name}, measured {c['frame_speedup']:.2f}x the fp32 frame, mAP loss "
+                f"{c['map_loss']:.4f}, AMOTA loss {c['amota_loss']:.4f}"
+            )
+            plan = GraphPlan(c["backend"], c["precision"], spec if c["precision"] == "int8" else fp32_spec, note)
+            return plan, {"name": name, **c}
+        if backend == "auto" and want != "fp32" and not within_bounds(entry):
+            note = f"auto: {want} has no measured metric loss within {ACCURACY_BOUNDS}"
+            return GraphPlan("onnxruntime", "fp32", fp32_spec, note), None
+    elif precision == "fp32":
+        want = "fp32"
+    elif precision == "int8":
+        want = "int8" if rec_mode == "int8" else "fp32"
+        if graph == "encoder" and rec_mode != "int8":
+            raise ValueError(
+                "precision: 'int8' needs an int8 export (sparse4d-export --precision int8), "
+                f"this folder's encoder is {rec_mode}"
+            )
+    else:  # bf16
+        want = "bf16" if standard else "fp32"
+    if want == "fp32":
+        be = "openvino" if backend == "openvino" and standard else "onnxruntime"
+        classes = measured_classes(entry) if backend == "auto" and precision is None else {}
+        note = ""
+        if classes and cpu_class not in classes:
+            where = "; ".join(k + ": " + ", ".join(v) for k, v in classes.items())
+            note = (
+                f"auto: fp32, no candidate was measured on this CPU class ({cpu_class}); the folder's candidates "
+                f"were measured on {where} (benchmarks/precision.py --metrics-model DIR --record adds this class)"
+            )
+        return GraphPlan(be, "fp32", fp32_spec, note), None
+    if want == "int8":
+        be = "openvino" if backend in ("openvino", "auto") and have_ov else "onnxruntime"
+        return GraphPlan(be, "int8", spec), None
+    # bf16: OpenVINO only
+    if backend == "openvino" or (backend == "auto" and have_ov):
+        return GraphPlan("openvino", "bf16", fp32_spec), None
+    if precision == "bf16":
+        raise ValueError(
+            "precision: 'bf16' runs on backend 'openvino' (onnxruntime has no bf16 CPU "
+            f"kernels), got backend {backend!r}" + ("" if have_ov else " and openvino is not installed")
+        )
+    note = "bf16 recorded, but onnxruntime has no bf16 CPU kernels: running fp32"
+    return GraphPlan("onnxruntime", "fp32", fp32_spec, note), None
+
+
+def _head_plan(spec: dict, heads: str, note: str) -> GraphPlan:
+    """The plan of one head: fp32 on onnxruntime, or bf16 on OpenVINO (with `note`: why, when auto chose it)."""
+    if heads != "bf16":
+        return GraphPlan("onnxruntime", "fp32", spec)
+    if not spec["uses_custom_op"]:  # measured slower: docs/performance.md, "Precision modes"
+        note = "; ".join(
+            n for n in (note, "a gridsample export: OpenVINO runs its GridSample heads slower than onnxruntime") if n
+        )
+    return GraphPlan("openvino", "bf16", spec, note)
+
+
 def plan_graphs(
     manifest: dict,
     backend: str = "onnxruntime",
@@ -187,100 +266,22 @@ def plan_graphs(
     have_ov = openvino_available()
     if backend == "openvino" and not have_ov:
         raise ValueError("backend: 'openvino' needs the openvino package: pip install \"sparse4d-edge[openvino]\"")
-    plans = {}
-    heads, heads_note = head_precision or "fp32", ""
     if backend == "auto":
         cpu_class = cpu_class or this_cpu_class()
+    plans = {}
+    heads, heads_note = head_precision or "fp32", ""
     for graph, spec in manifest["graphs"].items():
         if graph in HEAD_GRAPHS:
             continue  # below, once the encoder's plan (and what "auto" picked) is known
         entry = recorded.get(graph) or {"mode": "fp32"}
-        rec_mode = recorded_mode(manifest, graph)
-        if rec_mode not in PRECISIONS:
-            raise ValueError(
-                f"manifest.json: precision.{graph}.mode: expected one of {list(PRECISIONS)}, got {rec_mode!r}"
-            )
-        fp32_spec = entry.get("fp32") or spec if rec_mode == "int8" else spec
-        standard = not spec["uses_custom_op"]
-        if precision is None:
-            want = rec_mode
-            pick = auto_candidate(entry, rec_mode, standard, have_ov, cpu_class) if backend == "auto" else None
-            if pick is not None:
-                name, c = pick
-                if head_precision is None and c.get("heads", "fp32") == "bf16":
-                    heads, heads_note = "bf16", f"auto: {name}"
-                plans[graph] = GraphPlan(
-                    c["backend"],
-                    c["precision"],
-                    spec if c["precision"] == "int8" else fp32_spec,
-                    f"auto: {name}, measured {c['frame_speedup']:.2f}x the fp32 frame, mAP loss "
-                    f"{c['map_loss']:.4f}, AMOTA loss {c['amota_loss']:.4f}",
-                )
-                continue
-            if backend == "auto" and want != "fp32" and not within_bounds(entry):
-                plans[graph] = GraphPlan(
-                    "onnxruntime",
-                    "fp32",
-                    fp32_spec,
-                    f"auto: {want} has no measured metric loss within {ACCURACY_BOUNDS}",
-                )
-                continue
-        elif precision == "fp32":
-            want = "fp32"
-        elif precision == "int8":
-            want = "int8" if rec_mode == "int8" else "fp32"
-            if graph == "encoder" and rec_mode != "int8":
-                raise ValueError(
-                    "precision: 'int8' needs an int8 export (sparse4d-export --precision int8), "
-                    f"this folder's encoder is {rec_mode}"
-                )
-        else:  # bf16
-            want = "bf16" if standard else "fp32"
-        if want == "fp32":
-            be = "openvino" if backend == "openvino" and standard else "onnxruntime"
-            classes = measured_classes(entry) if backend == "auto" and precision is None else {}
-            note = ""
-            if classes and cpu_class not in classes:
-                where = "; ".join(k + ": " + ", ".join(v) for k, v in classes.items())
-                note = (
-                    f"auto: fp32, no candidate was measured on this CPU class ({cpu_class}); the folder's candidates "
-                    f"were measured on {where} (benchmarks/precision.py --metrics-model DIR --record adds this class)"
-                )
-            plans[graph] = GraphPlan(be, "fp32", fp32_spec, note)
-        elif want == "int8":
-            be = "openvino" if backend in ("openvino", "auto") and have_ov else "onnxruntime"
-            plans[graph] = GraphPlan(be, "int8", spec)
-        else:  # bf16: OpenVINO only
-            if backend == "openvino" or (backend == "auto" and have_ov):
-                plans[graph] = GraphPlan("openvino", "bf16", fp32_spec)
-            elif precision == "bf16":
-                raise ValueError(
-                    "precision: 'bf16' runs on backend 'openvino' (onnxruntime has no bf16 CPU "
-                    f"kernels), got backend {backend!r}" + ("" if have_ov else " and openvino is not installed")
-                )
-            else:
-                plans[graph] = GraphPlan(
-                    "onnxruntime",
-                    "fp32",
-                    fp32_spec,
-                    "bf16 recorded, but onnxruntime has no bf16 CPU kernels: running fp32",
-                )
+        plans[graph], picked = _encoder_plan(graph, spec, entry, manifest, backend, precision, have_ov, cpu_class)
+        if picked is not None and head_precision is None and picked.get("heads", "fp32") == "bf16":
+            heads, heads_note = "bf16", f"auto: {picked['name']}"
     if heads == "bf16" and not have_ov:
         raise ValueError(
             "head_precision: 'bf16' runs the heads on OpenVINO, which is not installed: "
             'pip install "sparse4d-edge[openvino]"'
         )
     for graph in HEAD_GRAPHS:
-        spec = manifest["graphs"][graph]
-        if heads != "bf16":
-            plans[graph] = GraphPlan("onnxruntime", "fp32", spec)
-            continue
-        note = heads_note
-        if not spec["uses_custom_op"]:  # measured: R50 temporal head 1.79 s in OpenVINO bf16, 0.93 s onnxruntime fp32
-            note = "; ".join(
-                n
-                for n in (heads_note, "a gridsample export: OpenVINO runs its GridSample heads slower than onnxruntime")
-                if n
-            )
-        plans[graph] = GraphPlan("openvino", "bf16", spec, note)
+        plans[graph] = _head_plan(manifest["graphs"][graph], heads, heads_note)
     return plans
