@@ -407,35 +407,11 @@ def _stage_samples(per_frame: list[dict]) -> dict[str, list[float]]:
     return s
 
 
-def run(
-    frames: int = 8,
-    warmup: int = 2,
-    reset_every: int = 4,
-    image_size=None,
-    contenders=None,
-    threads: int | None = None,
-    seed: int = 0,
-    cache_dir=None,
-    model=None,
-    progress=print,
-) -> dict:
-    """The benchmark; returns the JSON-ready results. `model`: a model folder or "default" (see
-    the module docstring); None times the official config with untrained weights. Torch is imported
-    only for the torch contender and for exports (so `--model DIR --contenders ort-custom` needs none)."""
+def _configure(model, contenders, image_size, seed: int, cache: Path, progress):
+    """(model, contenders, cfg, exports) of the run: --model's folder and config, or the untrained
+    official config and the exports it needs (UsageError for contenders the model cannot give)."""
     from export.config import Sparse4DConfig
-    from runtime import Session
-    from runtime.rig import nuscenes_default_rig
 
-    for name, value, low in (("--frames", frames, 1), ("--warmup", warmup, 0), ("--reset-every", reset_every, 1)):
-        if value < low:
-            raise UsageError(f"{name}: expected >= {low}, got {value}")
-    if threads is not None and threads < 1:
-        raise UsageError(f"--threads: expected >= 1, got {threads}")
-    threads = threads or os.cpu_count() or 1
-    t_start = time.perf_counter()
-    from export.cache import cache_root
-
-    cache = Path(cache_dir).expanduser() if cache_dir else cache_root()
     model, contenders = torch_free_defaults(model, contenders, progress)
     if model is not None:
         model_dir, manifest, cfg = model_config(model)
@@ -467,19 +443,20 @@ def run(
         import_torch("exporting the benchmark's untrained models")
         variants = list(dict.fromkeys(EXPORT_OF[n] for n in ALL_CONTENDERS if n in contenders and n in EXPORT_OF))
         exports = ensure_exports(cfg, seed, variants, cache, progress) if variants else {}
-    names = [n for n in ALL_CONTENDERS if n in contenders]
-    if "torch" in names:
-        import_torch("the torch contender").set_num_threads(threads)
+    return model, contenders, cfg, exports
 
-    rig = nuscenes_default_rig(input_size=cfg.image_size)
-    sequence, source = make_frames(rig, warmup + frames, seed, progress)
+
+def _load_and_warm_up(names, cfg, seed: int, threads: int, exports: dict, sequence, rig, warmup: int, frames: int,
+                      trained: bool, progress):  # fmt: skip
+    """name -> a warmed-up runtime.Session per contender, and name -> its memory readings."""
+    from runtime import Session
 
     sessions, memory = {}, {}
     for name in names:
         before, peak_before = rss_mb(), max_rss_mb()
         t0 = time.perf_counter()
         if name == AUTO:
-            engine = auto_contender(exports, threads, sequence[: warmup + frames], rig, model is not None, progress)
+            engine = auto_contender(exports, threads, sequence[: warmup + frames], rig, trained, progress)
         else:
             engine = load_contender(name, cfg, seed, threads, exports)
         sessions[name] = Session(engine, rig=rig)
@@ -503,6 +480,12 @@ def run(
             "maxrss_delta_mb": max_rss_mb() - peak_before,
         }
 
+    return sessions, memory
+
+
+def _time_frames(names, sessions: dict, sequence, warmup: int, frames: int, reset_every: int, progress):
+    """The timed frames, interleaved (the contenders' order rotating frame by frame) -> (name -> per-frame stage
+    times, the CPU contention record)."""
     per_frame: dict[str, list[dict]] = {n: [] for n in names}
     progress(f"[timing] {frames} frames, contenders interleaved, reset every {reset_every}")
     meter = CpuMeter()
@@ -527,6 +510,12 @@ def run(
         progress(f"[timing] frame {j + 1}/{frames} ({'first' if first else 'temporal'}): " + ", ".join(line))
     contention = meter.stop()
 
+    return per_frame, contention
+
+
+def _summaries(names, per_frame: dict, memory: dict) -> tuple[dict, dict, dict]:
+    """(name -> stage summaries, FPS and memory; the speedups of ort-custom over each other contender; the
+    backend/precision contenders' speedups)."""
     results = {}
     for name in names:
         s = _stage_samples(per_frame[name])
@@ -557,17 +546,68 @@ def run(
                     modes[other]["head_temporal_vs_torch"] = speedup(
                         samples["torch"]["head_temporal"], theirs["head_temporal"]
                     )
-    targets = make_targets(names, speedups, results, model_fps=model is not None, modes=modes)
+    return results, speedups, modes
+
+
+def auto_targets(names, per_frame: dict, threads: int, trained: bool) -> list[Target]:
+    """The auto contender's targets: against torch on the untrained R50 export, per CPU class
+    (AUTO_VS_TORCH_TARGET), and against ort-custom with --model (AUTO_VS_FP32_TARGET)."""
+    targets: list[Target] = []
     if AUTO in names and OURS in names:
         samples = {n: _stage_samples(per_frame[n]) for n in (AUTO, OURS, "torch") if n in names}
         cpu_class = environment(threads).get("isa_class") or ""
-        if model is None and "torch" in samples and cpu_class in AUTO_VS_TORCH_TARGET:
+        if not trained and "torch" in samples and cpu_class in AUTO_VS_TORCH_TARGET:
             value = speedup(samples["torch"]["frame_temporal"], samples[AUTO]["frame_temporal"])["paired_median"]
             targets.append(Target(f"full frame (temporal), {AUTO} vs torch ({cpu_class})", value,
                                   AUTO_VS_TORCH_TARGET[cpu_class], ">="))  # fmt: skip
-        if model is not None:
+        if trained:
             value = speedup(samples[OURS]["frame_temporal"], samples[AUTO]["frame_temporal"])["paired_median"]
             targets.append(Target(f"full frame (temporal), {AUTO} vs {OURS} (fp32)", value, AUTO_VS_FP32_TARGET, ">="))
+    return targets
+
+
+def run(
+    frames: int = 8,
+    warmup: int = 2,
+    reset_every: int = 4,
+    image_size=None,
+    contenders=None,
+    threads: int | None = None,
+    seed: int = 0,
+    cache_dir=None,
+    model=None,
+    progress=print,
+) -> dict:
+    """The benchmark; returns the JSON-ready results. `model`: a model folder or "default" (see
+    the module docstring); None times the official config with untrained weights. Torch is imported
+    only for the torch contender and for exports (so `--model DIR --contenders ort-custom` needs none)."""
+    from runtime.rig import nuscenes_default_rig
+
+    for name, value, low in (("--frames", frames, 1), ("--warmup", warmup, 0), ("--reset-every", reset_every, 1)):
+        if value < low:
+            raise UsageError(f"{name}: expected >= {low}, got {value}")
+    if threads is not None and threads < 1:
+        raise UsageError(f"--threads: expected >= 1, got {threads}")
+    threads = threads or os.cpu_count() or 1
+    t_start = time.perf_counter()
+    from export.cache import cache_root
+
+    cache = Path(cache_dir).expanduser() if cache_dir else cache_root()
+    model, contenders, cfg, exports = _configure(model, contenders, image_size, seed, cache, progress)
+    names = [n for n in ALL_CONTENDERS if n in contenders]
+    if "torch" in names:
+        import_torch("the torch contender").set_num_threads(threads)
+
+    rig = nuscenes_default_rig(input_size=cfg.image_size)
+    sequence, source = make_frames(rig, warmup + frames, seed, progress)
+
+    sessions, memory = _load_and_warm_up(
+        names, cfg, seed, threads, exports, sequence, rig, warmup, frames, model is not None, progress
+    )
+    per_frame, contention = _time_frames(names, sessions, sequence, warmup, frames, reset_every, progress)
+    results, speedups, modes = _summaries(names, per_frame, memory)
+    targets = make_targets(names, speedups, results, model_fps=model is not None, modes=modes)
+    targets += auto_targets(names, per_frame, threads, trained=model is not None)
     return {
         "benchmark": "fps",
         "environment": environment(threads),
