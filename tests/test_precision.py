@@ -207,7 +207,8 @@ def test_int8_export_loads_runs_and_stays_within_its_bound(small_model_dir, tmp_
     # the quantized graph is smaller (int8 weights) and really holds QDQ nodes
     assert (out / "encoder.int8.onnx").stat().st_size < 0.5 * (small_model_dir / "encoder.onnx.data").stat().st_size
     assert np.array_equal(Engine(out, threads=1, mode=Mode("onnxruntime", "fp32")).encode(real_frame), ref)
-    assert "encoder fp32 (onnxruntime)" in Engine(out, threads=1, mode=AUTO).describe()
+    # with tuning off, "auto" follows the manifest: an int8 mode without a measured metric loss is not taken
+    assert "encoder fp32 (onnxruntime)" in Engine(out, threads=1, mode=AUTO, tune=False).describe()
     # the fp32 heads run on the int8 features
     from export.config import Sparse4DConfig
     from export.onnx_export import example_inputs
@@ -641,7 +642,7 @@ def test_openvino_fp32_encoder_meets_the_golden_parity_criteria(set_name, export
     from test_golden_parity import compare_by_instance_id, golden_frame_input
 
     engine = runtime.Engine(
-        exported_model_dir(exported_model, set_name, "custom"), threads=1, backend="openvino", precision="fp32"
+        exported_model_dir(exported_model, set_name, "custom"), threads=1, mode=Mode("openvino", "fp32")
     )
     assert engine.backends["encoder"] == "openvino" and engine.precision["encoder"] == "fp32"
     session = runtime.Session(engine, tracking="official")
