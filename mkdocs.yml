@@ -17,6 +17,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Concepts and architecture: architecture.md
+  - The model: model.md
   - Exporting models: export.md
   - The runtime API: runtime.md
   - Datasets and metrics: datasets.md
