@@ -1,4 +1,4 @@
-"""DeformableAggregation micro-benchmark (spec §7) at the real Sparse4Dv3 shapes.
+"""DeformableAggregation micro-benchmark (docs/model.md#deformable-aggregation) at the real Sparse4Dv3 shapes.
 
     python -m benchmarks.dfa [--threads N] [--iters N] [--warmup N] [--anchors N]
                              [--image-size HxW] [--contenders ...] [--ort-spinning] [--json OUT]
@@ -147,7 +147,7 @@ def add_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
 def realistic_inputs(image_size=(256, 704), num_anchors: int = 900, seed: int = 0) -> dict:
     """The first deformable layer's sampling locations and weights, and random features.
 
-    Returns numpy arrays (the op's layouts, spec §7.2): mc_ms_feat [1, F, C],
+    Returns numpy arrays (the op's layouts, docs/model.md#the-op-and-its-layouts): mc_ms_feat [1, F, C],
     spatial_shape [K, L, 2] int32, scale_start_index [K, L] int32, sampling_location
     [1, A, P, K, 2], weights [1, A, P, K, L, G]; and feature_shapes, the L (h, w).
     """
@@ -170,7 +170,8 @@ def realistic_inputs(image_size=(256, 704), num_anchors: int = 900, seed: int = 
     image_wh = torch.tensor([[[w, h]] * cfg.num_cams], dtype=torch.float32)
     with torch.inference_mode():
         anchor = head.instance_bank.anchor[None, :num_anchors]
-        f = head.instance_bank.instance_feature[None, :num_anchors]  # zeros at the first frame (spec §9.9)
+        # zeros at the first frame (docs/model.md#zero-initial-features)
+        f = head.instance_bank.instance_feature[None, :num_anchors]
         e = head.anchor_encoder(anchor)
         loc = layer.project(layer.kps_generator(anchor, f), proj, image_wh).contiguous().numpy()
         weights = layer.weights(f, e, proj).contiguous().numpy()
@@ -188,7 +189,7 @@ def realistic_inputs(image_size=(256, 704), num_anchors: int = 900, seed: int = 
 
 
 def inside_mask(loc: np.ndarray) -> np.ndarray:
-    """[bs, A, P, K] bool: the kernel's validity test 0 < u < 1 and 0 < v < 1 (spec §7.3)."""
+    """[bs, A, P, K] bool: the kernel's validity test 0 < u < 1 and 0 < v < 1 (docs/model.md#the-sampling-rule)."""
     u, v = loc[..., 0], loc[..., 1]
     return (u > 0) & (u < 1) & (v > 0) & (v < 1)
 

@@ -1,4 +1,5 @@
-"""Image encoder: mmdet ResNet (ResNet-50 Bottlenecks or ResNet-18-style BasicBlocks) and FPN (spec §2.1, §2.2).
+"""Image encoder: mmdet ResNet (ResNet-50 Bottlenecks or ResNet-18-style BasicBlocks) and FPN
+(docs/model.md#the-encoder-resnet-fpn).
 
 Module attribute names are the checkpoint keys (`img_backbone.layer1.0.downsample.0`,
 `img_neck.lateral_convs.0.conv`), so loading needs no renaming table.
@@ -120,7 +121,7 @@ class ConvModule(nn.Module):
 
 
 class FPN(nn.Module):
-    """mmdet FPN, num_outs == number of inputs, so no extra convs (spec §2.2)."""
+    """mmdet FPN, num_outs == number of inputs, so no extra convs (docs/model.md#the-encoder-resnet-fpn)."""
 
     def __init__(self, in_channels=(256, 512, 1024, 2048), out_channels: int = 256):
         super().__init__()
@@ -135,7 +136,8 @@ class FPN(nn.Module):
 
 
 def flatten_feature_maps(feature_maps: list[Tensor]) -> Tensor:
-    """`feature_maps_format` (spec §7.1): L maps [bs, K, C, h, w] -> mc_ms_feat [bs, K*sum(h*w), C]."""
+    """`feature_maps_format`: L maps [bs, K, C, h, w] -> mc_ms_feat [bs, K*sum(h*w), C]
+    (docs/model.md#the-feature-layout)."""
     bs, K, C = feature_maps[0].shape[:3]
     flat = torch.cat([fm.reshape(bs, K, C, -1) for fm in feature_maps], dim=-1)  # [bs, K, C, sum hw]
     return flat.permute(0, 1, 3, 2).reshape(bs, -1, C)

@@ -1,4 +1,5 @@
-"""Loading official Sparse4Dv3 checkpoints (spec §2, §9.2).
+"""Loading official Sparse4Dv3 checkpoints (docs/model.md#key-point-scales-from-the-checkpoint,
+docs/model.md#zero-initial-features).
 
 Accepted: an mmcv `.pth` (`{"meta", "state_dict", ...}`), a bare state dict, a `.npz`, or a
 dict of numpy arrays / tensors. Key names are the official ones. `depth_branch.*` is

@@ -2,7 +2,7 @@
 and named presets (`PRESETS`, `preset(name)`).
 
 Default values are those of the official config `sparse4dv3_temporal_r50_1x8_bs6_256x704.py`
-(spec §1). Image size, number of cameras, anchors, temporal instances and classes are
+(docs/model.md#sizes-and-notation). Image size, number of cameras, anchors, temporal instances and classes are
 parameters, not constants.
 
 Presets:
@@ -18,7 +18,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from runtime.nuscenes_io import CLASS_NAMES  # noqa: F401 - the classifier order lives in the runtime (spec §1)
+# The classifier order lives in the runtime (docs/model.md#sizes-and-notation).
+from runtime.nuscenes_io import CLASS_NAMES  # noqa: F401
 
 # The 7 fixed key points of SparseBox3DKeyPointsGenerator, as fractions of (w, l, h).
 FIX_SCALE = (
@@ -31,7 +32,7 @@ FIX_SCALE = (
     (0.0, 0.0, -0.45),
 )
 
-# The deformable-aggregation implementations the head can use (spec §4.5, §7); the same words
+# The deformable-aggregation implementations the head can use (docs/model.md#deformable-aggregation); the same words
 # name the export modes (`sparse4d-export --deformable`, the manifest's "deformable"):
 #   "custom":     the registered torch op `sparse4d::deformable_aggregation`
 #                 (CUDA-kernel semantics; exported as the custom ONNX node);

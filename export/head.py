@@ -1,10 +1,10 @@
-"""The Sparse4Dv3 head (spec §4): anchor encoder, decoupled attention, AsymmetricFFN,
+"""The Sparse4Dv3 head (docs/model.md#the-decoder-loop): anchor encoder, decoupled attention, AsymmetricFFN,
 deformable feature aggregation, refinement with quality estimation, and the 39-op loop.
 
 Anchors are `[bs, N, 11] (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz)` in the
 current lidar frame. The instance bank is host state and lives in `runtime/`; the head only
 receives what the bank hands it (cached features, projected anchors, mask, Δt) and does the
-in-graph top-k `update` of spec §5.2.
+in-graph top-k `update` of docs/model.md#the-update-after-the-first-layer.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from runtime.decode import (  # the anchor layout (spec §4.0) lives with the decoder
+from runtime.decode import (  # the anchor layout (docs/model.md#the-anchor-layout) lives with the decoder
     ANCHOR_CENTER,
     ANCHOR_COS_YAW,
     ANCHOR_SIN_YAW,
@@ -50,7 +50,7 @@ def linear_relu_ln(dims: int, in_loops: int, out_loops: int, input_dims: int | N
 
 
 class AnchorEncoder(nn.Module):
-    """SparseBox3DEncoder (spec §4.1): anchor [bs, N, 11] -> embedding [bs, N, 256]."""
+    """SparseBox3DEncoder (docs/model.md#the-anchor-encoder): anchor [bs, N, 11] -> embedding [bs, N, 256]."""
 
     def __init__(self, dims=(128, 32, 32, 64)):
         super().__init__()
@@ -105,7 +105,7 @@ class MultiheadAttention(nn.Module):
 
 
 class AsymmetricFFN(nn.Module):
-    """Spec §4.3: x [bs, N, 512] -> identity_fc(LN(x)) + MLP(LN(x)) [bs, N, 256]."""
+    """docs/model.md#the-feed-forward-block: x [bs, N, 512] -> identity_fc(LN(x)) + MLP(LN(x)) [bs, N, 256]."""
 
     def __init__(self, in_channels: int, embed_dims: int, ffn_dims: int):
         super().__init__()
@@ -123,11 +123,12 @@ class AsymmetricFFN(nn.Module):
 
 
 class KeyPointsGenerator(nn.Module):
-    """SparseBox3DKeyPointsGenerator (spec §4.5): 7 fixed + 6 learnable key points per anchor."""
+    """SparseBox3DKeyPointsGenerator (docs/model.md#key-points): 7 fixed + 6 learnable key points per anchor."""
 
     def __init__(self, embed_dims: int, fix_scale, num_learnable_pts: int):
         super().__init__()
-        # An nn.Parameter as in v3: the checkpoint's values are used (spec §9.2).
+        # An nn.Parameter as in v3: the checkpoint's values are used
+        # (docs/model.md#key-point-scales-from-the-checkpoint).
         self.fix_scale = nn.Parameter(torch.tensor(fix_scale, dtype=torch.float32), requires_grad=False)
         self.num_learnable_pts = num_learnable_pts
         self.learnable_fc = nn.Linear(embed_dims, num_learnable_pts * 3)
@@ -146,7 +147,7 @@ class KeyPointsGenerator(nn.Module):
 
 
 class DeformableFeatureAggregation(nn.Module):
-    """Spec §4.5: f [bs, N, 256] -> concat(output_proj(DFA), f) [bs, N, 512]."""
+    """docs/model.md#deformable-aggregation: f [bs, N, 256] -> concat(output_proj(DFA), f) [bs, N, 512]."""
 
     def __init__(self, cfg: Sparse4DConfig):
         super().__init__()
@@ -230,7 +231,8 @@ class Scale(nn.Module):
 
 
 class Refinement(nn.Module):
-    """SparseBox3DRefinementModule (spec §4.6) with quality estimation (centerness, yawness)."""
+    """SparseBox3DRefinementModule with quality estimation (centerness, yawness)
+    (docs/model.md#refinement-and-quality)."""
 
     def __init__(self, embed_dims: int, num_classes: int):
         super().__init__()
@@ -251,7 +253,7 @@ class Refinement(nn.Module):
 
 
 def operation_order(cfg: Sparse4DConfig) -> list[str]:
-    """The official 39-op order (spec §1): one single-frame layer, then temporal layers."""
+    """The official 39-op order (docs/model.md#sizes-and-notation): one single-frame layer, then temporal layers."""
     single = ["gnn", "norm", "deformable", "ffn", "norm", "refine"] * cfg.num_single_frame_decoder
     temporal = ["temp_gnn", "gnn", "norm", "deformable", "ffn", "norm", "refine"] * (
         cfg.num_decoder - cfg.num_single_frame_decoder
@@ -261,7 +263,7 @@ def operation_order(cfg: Sparse4DConfig) -> list[str]:
 
 @dataclass
 class TemporalInputs:
-    """What the instance bank hands the head on a temporal frame (spec §5.1).
+    """What the instance bank hands the head on a temporal frame (docs/model.md#temporal-propagation).
 
     cached_feature [bs, Nt, 256]; cached_anchor [bs, Nt, 11] already projected into the
     current frame; mask [bs] bool (|Δt| <= max_time_interval).
@@ -304,7 +306,7 @@ class Sparse4DHead(nn.Module):
         value: Tensor | None = None,
         attn_mask: Tensor | None = None,
     ) -> Tensor:
-        """Decoupled attention (spec §4.2): fc_after(q + MHA(q, k, v)) with q = cat(f, e)."""
+        """Decoupled attention (docs/model.md#decoupled-attention): fc_after(q + MHA(q, k, v)) with q = cat(f, e)."""
         q = torch.cat([f, e], dim=-1)
         k = q if f_k is None else torch.cat([f_k, cast(Tensor, e_k)], dim=-1)  # e_k comes with f_k
         v = k if value is None else self.fc_before(value)
@@ -330,7 +332,7 @@ class Sparse4DHead(nn.Module):
         [bs, 900, 11], `classification` [bs, 900, 10] and `quality` [bs, 900, 2], plus every
         layer's `prediction` [6, bs, 900, 11] and `classification_L0` [bs, 900, 10].
 
-        Training (spec §2.2; all None/False at inference, where the graphs are unchanged):
+        Training (docs/model.md#the-head-in-training; all None/False at inference, where the graphs are unchanged):
           dn_anchor [bs, D, 11]: denoising anchors appended after the N learnable ones (zero features);
           attn_mask [N+D, N+D] bool (True = may not attend): used by every `gnn`, and by `temp_gnn`
             when there is no temporal cache (then it is self-attention);
@@ -398,8 +400,9 @@ class Sparse4DHead(nn.Module):
         return out
 
     def update(self, f: Tensor, a: Tensor, cls: Tensor, temporal: TemporalInputs) -> tuple[Tensor, Tensor]:
-        """InstanceBank.update (spec §5.2): cached instances in slots 0..Nt-1, then the top
-        (N - Nt) fresh ones by layer-1 max logit; fresh instances unchanged where mask is False."""
+        """InstanceBank.update (docs/model.md#the-update-after-the-first-layer): cached instances in
+        slots 0..Nt-1, then the top (N - Nt) fresh ones by layer-1 max logit; fresh instances
+        unchanged where mask is False."""
         n_new = self.cfg.num_anchor - self.cfg.num_temp_instances
         conf = cls.max(dim=-1).values
         idx = torch.topk(conf, n_new, dim=1).indices

@@ -29,7 +29,7 @@ class Sparse4D(nn.Module):
         return [m.reshape(bs, K, *m.shape[1:]) for m in maps]
 
     def encode(self, img: Tensor) -> Tensor:
-        """img [bs, K, 3, H, W] -> mc_ms_feat [bs, F, 256] (spec §7.1 layout)."""
+        """img [bs, K, 3, H, W] -> mc_ms_feat [bs, F, 256] (docs/model.md#the-feature-layout)."""
         return flatten_feature_maps(self.feature_maps(img))
 
 

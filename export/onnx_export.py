@@ -74,7 +74,8 @@ def register_onnx_schema() -> None:
         OP_TYPE,
         OP_DOMAIN,
         OP_VERSION,
-        doc="Sparse4D deformable aggregation with the official CUDA kernel's semantics (spec §7).",
+        doc="Sparse4D deformable aggregation with the official CUDA kernel's semantics "
+        "(docs/model.md#the-sampling-rule).",
         inputs=[
             P("mc_ms_feat", "T"),
             P("spatial_shape", "I"),
@@ -352,9 +353,10 @@ def verify_export(model: Sparse4D, out_dir, threads: int | None = None, progress
 
 VERIFY_TOLERANCE = 1e-2  # default max |onnxruntime - torch| per output on the example inputs
 # The temporal graph picks the top (N - N_t) fresh instances by layer-1 confidence (InstanceBank.update,
-# spec §5.2): where two confidences are closer than float rounding the two engines may pick different
-# instances, and those few slots then differ entirely. Up to this share of its slots may be over the
-# tolerance (a swap at the top-k boundary); every other slot and every other graph must be within it.
+# docs/model.md#the-update-after-the-first-layer): where two confidences are closer than float
+# rounding the two engines may pick different instances, and those few slots then differ entirely.
+# Up to this share of its slots may be over the tolerance (a swap at the top-k boundary); every
+# other slot and every other graph must be within it.
 TOPK_SWAP_SHARE = 0.01
 
 

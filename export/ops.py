@@ -1,16 +1,16 @@
-"""Deformable aggregation (spec §7) and the attention core in torch.
+"""Deformable aggregation (docs/model.md#deformable-aggregation) and the attention core in torch.
 
 Two implementations with one signature family:
 
 * `deformable_aggregation`: the registered op `sparse4d::deformable_aggregation`, with the
-  official CUDA kernel's semantics (§7.3) written in vectorised torch. This is what the
+  official CUDA kernel's semantics (docs/model.md#the-sampling-rule) written in vectorised torch. This is what the
   ONNX export maps to the custom node `sparse4d::DeformableAggregation`.
 * `grid_sample_aggregation`: `F.grid_sample` per level with the cameras batched, like the
   official pure-torch path (`feature_sampling` + `multi_view_level_fusion`). With
   `strict_border=True` a sample outside the open interval (0, 1) is dropped, which gives the
   kernel's semantics with standard ONNX ops only; with False it is the official pure path.
 
-Layouts (§7.1, §7.2):
+Layouts (docs/model.md#the-op-and-its-layouts):
   mc_ms_feat:        [bs, F, C]  camera-major, then level, then row-major (h, w)
   spatial_shape:     [K, L, 2]   (H, W) per camera and level, integer
   scale_start_index: [K, L]      row offset of (camera, level) inside F

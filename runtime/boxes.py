@@ -5,7 +5,7 @@ A box is 10 numbers, in the order of the official decoder (``SparseBox3DDecoder`
     boxes: [N, 10] (x, y, z, w, l, h, yaw, vx, vy, vz)
 
 - (x, y, z): the gravity centre (the middle of the box, not its bottom);
-- w, l, h: the sizes. Naming quirk kept from the official code (spec §4.0): index 3, which it
+- w, l, h: the sizes. Naming quirk kept from the official code (docs/model.md#the-anchor-layout): index 3, which it
   calls ``w``, is the extent ALONG the heading (what nuScenes calls length) and index 4 (``l``)
   is the extent across it. nuScenes ``wlh`` is therefore ``(box[4], box[3], box[5])``;
 - yaw: the heading, radians about +z from +x towards +y;

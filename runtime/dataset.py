@@ -20,7 +20,7 @@ Frames and conventions (as the nuScenes devkit):
   · ego2global at the lidar's timestamp · lidar2ego (the cameras fire up to ~40 ms apart);
 - GT boxes are in the keyframe's lidar frame, in the runtime.boxes layout [N, 10]: centre = the
   annotation's translation (gravity centre), index 3 = nuScenes length (along the heading),
-  index 4 = nuScenes width (spec §4.0), yaw = the heading of the box's x axis; velocity = the
+  index 4 = nuScenes width (docs/model.md#the-anchor-layout), yaw = the heading of the box's x axis; velocity = the
   devkit's ``box_velocity`` (centred difference of the previous and next annotation in global
   coordinates, NaN where it has none or the gap is too long), rotated into the lidar frame;
   the global -> lidar step is ``Boxes3D.transform``;

@@ -1,6 +1,6 @@
-"""Box decoding of the Sparse4Dv3 head outputs (spec §6, the official ``SparseBox3DDecoder``).
+"""Box decoding of the Sparse4Dv3 head outputs (docs/model.md#decoding, the official ``SparseBox3DDecoder``).
 
-This module is the one home of the anchor layout (spec §4.0) and of box decoding.
+This module is the one home of the anchor layout (docs/model.md#the-anchor-layout) and of box decoding.
 
 Anchor layout, 11 values per instance, in the current frame's lidar coordinates::
 
@@ -24,7 +24,7 @@ import numpy as np
 
 from .validate import check_array
 
-# Anchor index constants (spec §4.0). Index 3 is the extent along the heading (nuScenes
+# Anchor index constants (docs/model.md#the-anchor-layout). Index 3 is the extent along the heading (nuScenes
 # length) although the official code calls it W; the names follow the official code. The box
 # layout [N, 10] has names of its own (runtime.boxes.BOX_*).
 (
@@ -45,7 +45,7 @@ ANCHOR_CENTER = slice(ANCHOR_X, ANCHOR_Z + 1)
 ANCHOR_SIZE = slice(ANCHOR_W, ANCHOR_H + 1)  # log sizes
 ANCHOR_YAW = slice(ANCHOR_SIN_YAW, ANCHOR_COS_YAW + 1)  # (sin, cos)
 ANCHOR_VELOCITY = slice(ANCHOR_VX, ANCHOR_VZ + 1)
-# Quality channels (spec §9.10): centerness is used at inference, yawness is not.
+# Quality channels (docs/model.md#refinement-and-quality): centerness is used at inference, yawness is not.
 CNS, YNS = 0, 1
 
 
@@ -72,7 +72,7 @@ def topk_indices(score: np.ndarray, k: int) -> np.ndarray:
 
 
 def decode_boxes(anchor: np.ndarray) -> np.ndarray:
-    """Decode anchors into boxes (spec §6 ``decode_box``).
+    """Decode anchors into boxes (the official ``decode_box``, docs/model.md#decoding).
 
     anchor: [M, 11] (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz) float32
     returns: [M, 10] (x, y, z, w, l, h, yaw, vx, vy, vz) float32, yaw = atan2(sin, cos) of the
@@ -92,7 +92,7 @@ class Detections:
     scores_3d:    [M] float32, sigmoid(max_c cls) * sigmoid(centerness)
     cls_scores:   [M] float32, sigmoid(max_c cls); in official order (``aligned=False``) the
                   i-th value belongs to the i-th best instance by class score, not to box i
-                  (the official misalignment, spec §9.5)
+                  (the official misalignment, docs/model.md#the-misaligned-class-scores)
     labels_3d:    [M] int64, argmax class
     instance_ids: [M] int64, track id per detection (-1 = none)
     slot_index:   [M] int64, which of the N head slots each detection came from
@@ -119,7 +119,7 @@ def decode(
     cls_threshold: float | None = None,
     aligned_cls_scores: bool = False,
 ) -> Detections:
-    """Official squeeze-mode decoding (spec §6), with two opt-in changes.
+    """Official squeeze-mode decoding (docs/model.md#decoding), with two opt-in changes.
 
     classification: [N, num_classes] float32 logits of the final layer ([1, N, ...] accepted)
     quality:        [N, 2] float32 logits (centerness, yawness) of the final layer

@@ -1,4 +1,5 @@
-"""Host-side instance bank and tracking of Sparse4Dv3 (spec §5, §9.1, §9.3-9.6).
+"""Host-side instance bank and tracking of Sparse4Dv3 (docs/model.md#the-instance-bank; its quirks:
+docs/model.md#the-official-quirks).
 
 The bank holds the state that links frames: the 600 cached instances of the previous frame
 (features, anchors, decayed confidences), the previous timestamp and pose, the ids carried by
@@ -24,20 +25,23 @@ the bank exactly as it was.
 Two tracking policies (``InstanceBankConfig.tracking``), which differ only in which slots
 receive a new id:
 
-* ``"official"``: the released code (§5.5). Every slot without an id gets one, in ascending
-  slot order, from the counter (``prev_id`` in the official code): 900 ids on the first frame,
-  about 300 per frame after. Decoding keeps all ``num_output`` detections and, by default,
-  the official misaligned ``cls_scores`` (§9.5).
-* ``"paper"`` (default): Algorithm 1 of the paper (§9.6). A slot gets a new id only when it has
-  none and its undecayed confidence is >= ``tracking_threshold`` (T = 0.25); ids are compact
-  (0, 1, 2, ... per issued track, from 0 after ``reset``). Cached slots keep their id, or stay
-  empty (-1). The result holds only the detections with confidence >= T, sorted by the fused
-  score, with aligned ``cls_scores``. Slots >= ``num_temp_instances`` never carry an id, so
-  "i > N_t or id empty" of Algorithm 1 is "id empty" here.
+* ``"official"``: the released code (docs/model.md#track-ids-and-algorithm-1). Every slot
+  without an id gets one, in ascending slot order, from the counter (``prev_id`` in the
+  official code): 900 ids on the first frame, about 300 per frame after. Decoding keeps all
+  ``num_output`` detections and, by default, the official misaligned ``cls_scores``
+  (docs/model.md#the-misaligned-class-scores).
+* ``"paper"`` (default): Algorithm 1 of the paper (Sparse4D v3, Sec. 3.4). A slot gets a new
+  id only when it has none and its undecayed confidence is >= ``tracking_threshold``
+  (T = 0.25); ids are compact (0, 1, 2, ... per issued track, from 0 after ``reset``). Cached
+  slots keep their id, or stay empty (-1). The result holds only the detections with
+  confidence >= T, sorted by the fused score, with aligned ``cls_scores``. Slots >=
+  ``num_temp_instances`` never carry an id, so "i > N_t or id empty" of Algorithm 1 is
+  "id empty" here.
 
 In both policies the confidence decay and the top-k propagation are those of the official
-``cache`` (§5.4, with S = ``confidence_decay``), and the carried ids are dropped when the mask
-is False (gap > ``max_time_interval``, §5.2.5). Because an id is attached to one propagation
+``cache`` (docs/model.md#caching-and-confidence-decay, with S = ``confidence_decay``), and the
+carried ids are dropped when the mask is False (gap > ``max_time_interval``,
+docs/model.md#the-update-after-the-first-layer). Because an id is attached to one propagation
 chain either way, both policies split the detections above T into the same tracks; only the
 numbers differ.
 
@@ -74,7 +78,7 @@ MAX_NEXT_ID = 2**62
 
 @dataclass(frozen=True)
 class InstanceBankConfig:
-    """Sizes and constants of the bank (official values from the v3 config, spec §1).
+    """Sizes and constants of the bank (official values from the v3 config, docs/model.md#sizes-and-notation).
 
     - num_anchor:            N, instance slots of the head (900)
     - num_temp_instances:    N_t, instances cached and propagated to the next frame (600)
@@ -141,8 +145,9 @@ class TemporalInputs:
     """What ``head_temporal`` needs from the bank (fresh arrays the caller owns).
 
     cached_feature: [1, N_t, C] float32, the previous frame's final features of the cached instances
-    cached_anchor:  [1, N_t, 11] float32, their anchors projected into the current frame (§5.1,
-                    with the official sin/cos swap of §9.1)
+    cached_anchor:  [1, N_t, 11] float32, their anchors projected into the current frame
+                    (docs/model.md#temporal-propagation, with the official swap of
+                    docs/model.md#the-sincos-swap)
     mask:           [1] bool, |dt| <= max_time_interval
     time_interval:  [1] float32, dt if dt != 0 and mask, else default_time_interval
     """
@@ -182,17 +187,19 @@ class _BankState:
 
 
 def time_delta(timestamp_cur: float, timestamp_prev: float) -> np.float32:
-    """dt = t_cur - t_prev, subtracted in float64 and then rounded to float32 (§5.1.1)."""
+    """dt = t_cur - t_prev, subtracted in float64 and then rounded to float32 (docs/model.md#temporal-propagation)."""
     return np.float32(np.float64(timestamp_cur) - np.float64(timestamp_prev))
 
 
 def relative_pose(lidar2global_cur: np.ndarray, lidar2global_prev: np.ndarray) -> np.ndarray:
-    """T_prev2cur = inv(T_global_cur) @ T_global_prev, in float64, then float32 [4, 4] (§5.1.3)."""
+    """T_prev2cur = inv(T_global_cur) @ T_global_prev, in float64, then float32 [4, 4]
+    (docs/model.md#temporal-propagation)."""
     return (np.linalg.inv(lidar2global_cur) @ lidar2global_prev).astype(np.float32)
 
 
 def project_anchors(anchor: np.ndarray, prev2cur: np.ndarray, dt: np.float32) -> np.ndarray:
-    """Move anchors of the previous frame into the current one, as the official code does (§5.1).
+    """Move anchors of the previous frame into the current one, as the official code does
+    (docs/model.md#temporal-propagation).
 
     anchor:   [M, 11] float32 (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz), previous frame
     prev2cur: [4, 4] float32, previous lidar frame -> current lidar frame (R = [:3, :3], t = [:3, 3])
@@ -200,7 +207,8 @@ def project_anchors(anchor: np.ndarray, prev2cur: np.ndarray, dt: np.float32) ->
 
     returns [M, 11] float32: c' = R (c + vel dt) + t; sizes unchanged; vel' = R vel; and
     T[:2, :2] @ (cos, sin) written into slots (6, 7), i.e. slot ANCHOR_SIN_YAW receives cos' and
-    slot ANCHOR_COS_YAW receives sin'. That swap is the official quirk of §9.1 ("TODO: Fix bug"): the
+    slot ANCHOR_COS_YAW receives sin'. That swap is the official quirk of docs/model.md#the-sincos-swap
+    ("TODO: Fix bug"): the
     released checkpoint was trained with it, so it is kept.
     """
     a = check_array("anchor", anchor, (None, ANCHOR_DIM), np.float32)
@@ -221,7 +229,7 @@ def assign_instance_ids(
     carried_id: [N] int64, ids carried into the slots (-1 = none)
     confidence: [N] float32, undecayed sigmoid(max_c cls) of the final layer
     next_id:    first id to issue
-    threshold:  None (official, §5.5) or T (Algorithm 1, §9.6)
+    threshold:  None (official) or T (Algorithm 1), docs/model.md#track-ids-and-algorithm-1
 
     New ids are issued in ascending slot order. Returns (ids [N] int64, next free id).
     """
@@ -276,14 +284,15 @@ class InstanceBank:
         return dt, mask, interval
 
     def get(self, timestamp, lidar2global) -> TemporalInputs | None:
-        """Temporal inputs of the frame at ``timestamp`` (§5.1), without changing the bank.
+        """Temporal inputs of the frame at ``timestamp`` (docs/model.md#temporal-propagation), without
+        changing the bank.
 
         - timestamp:    seconds, float (float64)
         - lidar2global: [4, 4] float64, this frame's lidar -> global transform
 
         Returns None when there is no cache (first frame, after ``reset``): run head_first,
         whose graph uses time_interval = default_time_interval. The projection is done
-        whatever the mask, as in the official code (§9.3).
+        whatever the mask, as in the official code (docs/model.md#stale-attention-after-a-gap).
         """
         t = check_timestamp(timestamp)
         pose = check_pose("lidar2global", lidar2global)
@@ -311,7 +320,8 @@ class InstanceBank:
         quality: np.ndarray,
         restart: bool = False,
     ) -> BankCommit:
-        """Cache the frame (§5.4), assign ids (§5.5 or Algorithm 1) and decode (§6).
+        """Cache the frame, assign ids (official or Algorithm 1) and decode (docs/model.md#caching-and-confidence-decay,
+        docs/model.md#track-ids-and-algorithm-1, docs/model.md#decoding).
 
         - timestamp, lidar2global: the same values that were given to ``get`` for this frame
         - temporal:         what ``get`` returned for this frame (None: the frame ran head_first)
@@ -342,7 +352,7 @@ class InstanceBank:
 
         confidence = sigmoid(cls.max(axis=1))  # [N], undecayed
         temp_confidence = confidence.copy()
-        if st is not None:  # decay by slot position, even when mask is False (§9.4)
+        if st is not None:  # decay by slot position, even when mask is False (docs/model.md#decay-by-slot-position)
             decayed = st.confidence * np.float32(cfg.confidence_decay)
             temp_confidence[:nt] = np.maximum(decayed, temp_confidence[:nt])
         cache_index = topk_indices(temp_confidence, nt)

@@ -1,8 +1,8 @@
-"""nuScenes detection and tracking submission files (spec §6.3).
+"""nuScenes detection and tracking submission files (docs/model.md#the-submission-files).
 
 The conversion follows the official result formatter of Sparse4Dv3:
 - the box centre is the gravity centre; nuScenes ``size`` = wlh = ``Boxes3D.nuscenes_wlh``
-  (box index 3 is the extent along the heading, nuScenes length, spec §4.0; runtime.boxes);
+  (box index 3 is the extent along the heading, nuScenes length, docs/model.md#the-anchor-layout; runtime.boxes);
 - ``rotation`` is the quaternion [w, x, y, z] of lidar->ego->global composed with a
   rotation about z by yaw (q and -q are the same rotation; the sign may differ from the
   official file, the nuScenes evaluator reads only the yaw);
@@ -10,7 +10,7 @@ The conversion follows the official result formatter of Sparse4Dv3:
 - boxes whose ego-frame centre is farther (in x, y) than the class range of the nuScenes
   ``detection_cvpr_2019`` config are dropped, in detection and tracking alike;
 - the attribute is a heuristic on the class and the global speed (> 0.2 m/s);
-- tracking keeps the slots whose ``cls_scores`` >= 0.2 (spec §9.5: in effect the top-M
+- tracking keeps the slots whose ``cls_scores`` >= 0.2 (docs/model.md#the-misaligned-class-scores: in effect the top-M
   by fused score), drops barrier, traffic_cone and construction_vehicle, and writes
   tracking_score = fused score and tracking_id = str(track id). Slots without a track
   (track id -1, which only the paper-mode tracker gives) are left out: one shared "-1"
@@ -28,7 +28,7 @@ from runtime.atomic import write_json_atomic
 from runtime.boxes import BOX_DIM, Boxes3D
 from runtime.validate import check_rigid
 
-# Sparse4Dv3 classifier order (spec §1).
+# Sparse4Dv3 classifier order (docs/model.md#sizes-and-notation).
 CLASS_NAMES = (
     "car",
     "truck",
@@ -89,7 +89,7 @@ class FrameDetections:
 
     - boxes:      [N, 10] (x, y, z, w, l, h, yaw, vx, vy, vz), the runtime.boxes layout
     - scores:     [N] fused score, sigmoid(max_c cls) * sigmoid(centerness)
-    - cls_scores: [N] sigmoid(max_c cls), as the decoder gives them (spec §9.5)
+    - cls_scores: [N] sigmoid(max_c cls), as the decoder gives them (docs/model.md#the-misaligned-class-scores)
     - labels:     [N] int64 into CLASS_NAMES
     - track_ids:  [N] int64 (-1: no track)
     """

@@ -1,4 +1,4 @@
-"""Camera rig: intrinsics, extrinsics and the lidar -> network-input projection (spec §3.2).
+"""Camera rig: intrinsics, extrinsics and the lidar -> network-input projection (docs/model.md#the-projection-matrix).
 
 Frames
 ------
@@ -78,7 +78,7 @@ NUSCENES_CAMERAS = (
 
 
 def rigid_inverse(m: np.ndarray) -> np.ndarray:
-    """[4, 4] inverse of a rigid transform: [[Rᵀ, −Rᵀ t], [0, 1]] (spec §3.2)."""
+    """[4, 4] inverse of a rigid transform: [[Rᵀ, −Rᵀ t], [0, 1]] (docs/model.md#the-projection-matrix)."""
     r, t = m[:3, :3], m[:3, 3]
     out = np.eye(4, dtype=np.float64)
     out[:3, :3] = r.T

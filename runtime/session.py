@@ -12,7 +12,7 @@ Faults, and what the Session does:
 - a missing camera (its image is None): the camera's samples are masked out of the
   deformable aggregation (its weights are zeroed), the frame still runs;
 - a gap beyond max_time_interval: "official" keeps the official behaviour (the cache is
-  not inserted, ids restart, temp_gnn still attends to the stale cache, spec §9.3);
+  not inserted, ids restart, temp_gnn still attends to the stale cache, docs/model.md#stale-attention-after-a-gap);
   "paper" resets the bank, so tracks restart cleanly from a first frame;
 - a timestamp that goes backwards or repeats: the bank is reset, with a RuntimeWarning;
 - NaN/Inf, wrong shapes or dtypes, a non-rigid pose: ValueError naming the field.
@@ -306,7 +306,7 @@ class Session:
         raise ValueError("lidar2global: expected [4, 4] float64 (or ego2global with a rig), got None")
 
     def _projection(self, frame: Frame, images: list) -> tuple[np.ndarray, Preprocessor]:
-        """projection_mat [1, K, 4, 4] float32 for the network input (spec §3.2), and the
+        """projection_mat [1, K, 4, 4] float32 for the network input (docs/model.md#the-projection-matrix), and the
         preprocessor for these images (a new one when images of a rig-less Session change size)."""
         pre = self.preprocess
         if frame.lidar2img is None:

@@ -1,4 +1,5 @@
-"""Anchor initialisation by k-means over the training GT (training spec §6.1, `get_kmeans_anchor`).
+"""Anchor initialisation by k-means over the training GT (docs/model.md#initialisation-and-schedule,
+the official `get_kmeans_anchor`).
 
 anchors: [N, 11] (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz): the k-means centres of
 the GT box centres within `max_range` (3-D norm), one common log mean size (slot 3 = the extent

@@ -1,14 +1,14 @@
-"""Training samples from a nuScenes-layout dataset (training spec §1), on the runtime's reader
+"""Training samples from a nuScenes-layout dataset (docs/model.md#data-and-augmentation), on the runtime's reader
 (`runtime.dataset.NuScenesDataset`) and the runtime's preprocessing (`runtime.preprocess`).
 
 Per keyframe: K camera images resized, cropped (bottom crop, the official policy), optionally
 flipped and rotated, normalised exactly as the Session does; `projection_mat` = A · lidar2img
-(A = R_theta · F · S of spec §1.4) then · Rz(phi)^-1 for the BEV rotation; lidar2global · Rz^-1;
+(A = R_theta · F · S) then · Rz(phi)^-1 for the BEV rotation; lidar2global · Rz^-1;
 GT with num_lidar_pts > 0, label in 0..9, inside `gt_range` (BEV radius after rotation), NaN
-velocities set to 0, yaw wrapped to [-pi, pi); depth targets of the lidar points (§1.5) under
+velocities set to 0, yaw wrapped to [-pi, pi); depth targets of the lidar points under
 the augmented projection before the BEV rotation.
 
-Augmentation (§1.4), one config per sequence group (drawn by the sampler's RNG):
+Augmentation (docs/model.md#data-and-augmentation), one config per sequence group (drawn by the sampler's RNG):
   resize: factor on the test-time scale (official U(0.40, 0.47) / 0.44 ~ U(0.91, 1.07)),
   crop_x: U(0, 1) fraction of the free width, flip: bool, rot: image rotation (degrees),
   bev: BEV z-rotation (radians). Photometric distortion is not implemented (optional, CPU cost).
@@ -33,7 +33,7 @@ class TrainDataError(ValueError):
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """Ranges of the train-time augmentation (spec §1.4; resize relative to the test scale)."""
+    """Ranges of the train-time augmentation (resize relative to the test scale)."""
 
     resize_lim: tuple[float, float] = (0.91, 1.07)
     flip: bool = True
@@ -92,7 +92,8 @@ def rz4(phi: float) -> np.ndarray:
 def image_aug_matrix(
     scale: float, crop_x: float, crop_y: float, flip: bool, rot_deg: float, size: tuple[int, int]
 ) -> np.ndarray:
-    """A = R_theta · F · S (spec §1.4) as [4, 4] float64; size = (H, W) of the network input."""
+    """A = R_theta · F · S (image rotation · flip · scale and crop) as [4, 4] float64;
+    size = (H, W) of the network input."""
     h, w = size
     a = augmentation_matrix(scale, crop_x, crop_y)
     if flip:
@@ -109,7 +110,7 @@ def image_aug_matrix(
 
 
 def depth_maps(points: np.ndarray, lidar2img: np.ndarray, size: tuple[int, int], strides, max_depth: float = 60.0):
-    """Depth targets (spec §1.5): points [P, 3] lidar, lidar2img [K, 4, 4] network pixels ->
+    """Depth targets (docs/model.md#data-and-augmentation): points [P, 3] lidar, lidar2img [K, 4, 4] network pixels ->
     one [K, H/s, W/s] float32 map per stride, -1 where no point; the nearest point wins a cell."""
     h, w = size
     out = [np.full((len(lidar2img), h // s, w // s), -1.0, dtype=np.float32) for s in strides]
@@ -249,7 +250,7 @@ class TrainDataset:
             if kf.lidar_path is not None:
                 pts = np.fromfile(kf.lidar_path, dtype=np.float32).reshape(-1, 5)[:, :3].astype(np.float64)
             depth = depth_maps(pts, lidar2img, self.input_size, self.depth_strides)
-        # GT selection (§1.2) then BEV rotation (§1.4) and the range filter (§1.3 #8).
+        # GT selection, then BEV rotation and the range filter (docs/model.md#data-and-augmentation).
         gt = kf.gt
         keep = (gt.num_lidar_pts > 0) & (gt.labels >= 0) & (gt.labels < 10)
         boxes = gt.boxes[keep].copy()

@@ -1,4 +1,4 @@
-"""Temporal instance denoising of Sparse4Dv3 (training spec §3, §3.7, §5.5).
+"""Temporal instance denoising of Sparse4Dv3 (docs/model.md#denoising; its losses: docs/model.md#losses).
 
 Per frame, with G = ``num_groups``, Gt = ``num_temp_groups``, M = the batch's padded GT count
 (at most ``max_dn_gt``) and R = 2M rows per group, D = G·R dn queries are appended after the N
@@ -18,11 +18,11 @@ Labels: 0..C-1 a class, -1 padding (or, after re-targeting, an object that vanis
 unmatched dn row (a negative). ``valid`` rows take part in the loss: label >= 0, or -3 with a
 real source GT. Row k and row M+k of a group have GT k as their source.
 
-Noise is added in the encoded box space (§3.2): positives gt + σ U(-1, 1), negatives
+Noise is added in the encoded box space: positives gt + σ U(-1, 1), negatives
 gt + σ s U(1, 2) with a random sign s per element, σ = (2, 2, 2, 0.5 x 7); sin and cos are
 noised separately and not renormalised; vz is 0. Which rows are positive is decided by a
 per-group Hungarian matching with the box-only cost 0.25 Σ w |anchor - gt|,
-w = (2, 2, 2, 0.5, 0.5, 0.5, 0, 0, 0, 0), padded GT columns included (§3.3).
+w = (2, 2, 2, 0.5, 0.5, 0.5, 0, 0, 0, 0), padded GT columns included (docs/model.md#denoising).
 
 All randomness comes from the ``torch.Generator`` passed in (CPU), so a run is reproducible.
 """
@@ -81,13 +81,14 @@ class DnBatch:
         return self.num_groups * self.rows_per_group
 
     def attn_mask(self, num_queries: int) -> Tensor:
-        """[N+D, N+D] bool, True = may NOT attend (§3.5): normal <-> normal allowed, normal <-> dn
+        """[N+D, N+D] bool, True = may NOT attend: normal <-> normal allowed, normal <-> dn
         forbidden both ways, dn -> dn only inside its own group (padding rows included)."""
         return attention_mask(num_queries, self.num_groups, self.rows_per_group, self.anchor.device)
 
 
 def attention_mask(num_queries: int, num_groups: int, rows_per_group: int, device=None) -> Tensor:
-    """The §3.5 mask for N = ``num_queries`` normal queries followed by G groups of R rows."""
+    """The attention mask (docs/model.md#denoising) for N = ``num_queries`` normal queries followed by
+    G groups of R rows."""
     group = torch.cat(
         [
             torch.full((num_queries,), -1, dtype=torch.int64, device=device),
@@ -99,7 +100,7 @@ def attention_mask(num_queries: int, num_groups: int, rows_per_group: int, devic
 
 @dataclass
 class DnCache:
-    """The Gt temporal groups carried to the next frame (§3.6), detached.
+    """The Gt temporal groups carried to the next frame, detached.
 
     feature [B, Gt, R', C]; anchor [B, Gt, R', 11] (projected into the current frame by
     ``project_cache``); cls_target, valid, ids [B, Gt, R'].
@@ -155,7 +156,7 @@ class DenoisingSampler:
         gt_ids: Sequence[Tensor] | None,
         generator: torch.Generator,
     ) -> DnBatch | None:
-        """Noisy GT groups and their targets (§3.1-3.4).
+        """Noisy GT groups and their targets (docs/model.md#denoising).
 
         gt_labels: B tensors [Ng_b] int64; gt_code: B tensors [Ng_b, 10] (``encode_box_target``);
         gt_ids: B tensors [Ng_b] int64 of stable instance ids, or None (then no temporal dn);
@@ -260,7 +261,7 @@ class DenoisingSampler:
     def update_dn(
         self, feature: Tensor, anchor: Tensor, dn: DnBatch, mask: Tensor | None
     ) -> tuple[Tensor, Tensor, DnTargets]:
-        """Substitute the cached groups for fresh groups 0..Gt-1 after layer 1 (§3.6).
+        """Substitute the cached groups for fresh groups 0..Gt-1 after layer 1 (docs/model.md#denoising).
 
         feature [B, N+D, C], anchor [B, N+D, 11] after the first refine (and the bank update);
         dn: this frame's ``get_dn_anchors``; mask [B] bool (the bank's |Δt| <= 2 s) or None
@@ -322,7 +323,7 @@ class DenoisingSampler:
         self, dn: DnBatch, targets: DnTargets, feature_dn: Tensor, anchor_dn: Tensor, generator: torch.Generator
     ) -> None:
         """Keep Gt random groups (ascending order) of this frame's final dn rows for the next
-        frame (§3.6): feature_dn [B, D, C] and anchor_dn [B, D, 11] after the last refine,
+        frame: feature_dn [B, D, C] and anchor_dn [B, D, 11] after the last refine,
         detached; ``targets`` the temporal targets (``update_dn``'s), whose class, valid and id
         are carried. A no-op when temporal dn is off or the GT had no ids."""
         Gt, G, R = self.num_temp_groups, dn.num_groups, dn.rows_per_group

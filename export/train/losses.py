@@ -1,6 +1,6 @@
-"""Training losses of Sparse4Dv3 (training spec §5).
+"""Training losses of Sparse4Dv3 (docs/model.md#losses).
 
-Per decoder layer, on the N learnable queries (§5.1-5.4):
+Per decoder layer, on the N learnable queries:
 
 - ``loss_cls``: sigmoid focal loss (alpha 0.25, gamma 2, weight 2.0) over all B x N queries;
   labels outside [0, C) (background C, and the dn labels -1 and -3) are all-negative rows;
@@ -13,9 +13,9 @@ Per decoder layer, on the N learnable queries (§5.1-5.4):
 
 all divided by num_pos = max(#matched, 1). The regression rows are the matched queries whose
 max class score exceeds 0.05 (``cls_threshold_to_reg``); matched rows below it still count in
-num_pos. On the dn queries (§5.5): focal loss on the valid rows and box L1 on the rows with a
+num_pos. On the dn queries: focal loss on the valid rows and box L1 on the rows with a
 label >= 0, both divided by num_dn = max(#valid, 1), without quality losses, cone weights,
-barrier flip or score gate. Dense depth (§5.6): 0.2 x the mean over levels of the per-level
+barrier flip or score gate. Dense depth: 0.2 x the mean over levels of the per-level
 mean absolute error.
 
 Every loss divides by ``avg_factor + FLT_EPSILON``, as mmdet's ``weight_reduce_loss``. In data
@@ -42,7 +42,7 @@ from .targets import CODE_DIM, DEFAULT_RULES, ClassRules, Targets, assign
 if TYPE_CHECKING:
     from .denoising import DnTargets
 
-# Official loss weights (training spec §5).
+# Official loss weights (docs/model.md#losses).
 CLS_LOSS_WEIGHT = 2.0
 FOCAL_ALPHA = 0.25
 FOCAL_GAMMA = 2.0
@@ -71,7 +71,7 @@ def focal_loss(
     alpha: float = FOCAL_ALPHA,
     gamma: float = FOCAL_GAMMA,
 ) -> Tensor:
-    """Sigmoid focal loss (§5.1): weight * sum_ic l_ic / (avg_factor + eps).
+    """Sigmoid focal loss: weight * sum_ic l_ic / (avg_factor + eps).
 
     logits [n, C]; labels [n] int, where any value outside [0, C) (background C, dn -1, -3)
     makes the whole row a negative. l_ic = -alpha t (1-p)^g ln p - (1-alpha) (1-t) p^g ln(1-p).
@@ -108,7 +108,7 @@ def heading_cos_sim(target: Tensor, pred: Tensor) -> Tensor:
 def flip_symmetric_heading(
     box_target: Tensor, box_pred: Tensor, labels: Tensor, allow_reverse: Sequence[int]
 ) -> Tensor:
-    """Barrier rule (§5.3.1): where the label is in ``allow_reverse`` and the target heading
+    """Barrier rule: where the label is in ``allow_reverse`` and the target heading
     opposes the prediction (cos_sim < 0), negate the target's sin and cos. [n, 10] -> [n, 10]."""
     if not allow_reverse:
         return box_target
@@ -120,7 +120,7 @@ def flip_symmetric_heading(
 def centerness_loss(
     cns_logit: Tensor, pred_xyz: Tensor, target_xyz: Tensor, avg_factor: float, loss_weight: float = CNS_LOSS_WEIGHT
 ) -> Tensor:
-    """Centerness (§5.3.3): sum BCE-with-logits(cns_logit [n], exp(-||pred_xyz - target_xyz||)) /
+    """Centerness: sum BCE-with-logits(cns_logit [n], exp(-||pred_xyz - target_xyz||)) /
     (avg_factor + eps). The soft target keeps its gradient (official behaviour)."""
     soft = torch.exp(-torch.linalg.vector_norm(target_xyz - pred_xyz, ord=2, dim=-1))
     loss = F.binary_cross_entropy_with_logits(cns_logit, soft, reduction="none")
@@ -130,7 +130,7 @@ def centerness_loss(
 def yawness_loss(
     yns_logit: Tensor, box_pred: Tensor, box_target: Tensor, avg_factor: float, loss_weight: float = YNS_LOSS_WEIGHT
 ) -> Tensor:
-    """Yawness (§5.3.4): Gaussian focal loss (alpha 2, binary target) of sigmoid(yns_logit [n])
+    """Yawness: Gaussian focal loss (alpha 2, binary target) of sigmoid(yns_logit [n])
     against Y = 1[cos_sim(target heading, pred heading) > 0] (no gradient through Y)."""
     with torch.no_grad():
         y = (heading_cos_sim(box_target, box_pred) > 0).to(yns_logit.dtype)
@@ -143,7 +143,7 @@ def yawness_loss(
 def detection_losses(
     cls_logits: Tensor, box_pred: Tensor, quality: Tensor, targets: Targets, rules: ClassRules = DEFAULT_RULES
 ) -> dict[str, Tensor]:
-    """The four losses of one layer on the N learnable queries (§5.2-5.3).
+    """The four losses of one layer on the N learnable queries.
 
     cls_logits [B, N, C]; box_pred [B, N, 11] (refined anchors); quality [B, N, 2] logits
     (centerness, yawness); targets from ``targets.assign`` on the same layer.
@@ -176,7 +176,7 @@ def detection_losses(
 def dn_losses(
     cls_logits: Tensor, box_pred: Tensor, cls_target: Tensor, box_target: Tensor, valid: Tensor
 ) -> dict[str, Tensor]:
-    """The two dn losses of one layer (§5.5).
+    """The two dn losses of one layer.
 
     cls_logits [B, D, C]; box_pred [B, D, 11]; cls_target [B, D] int64 (labels, -1, -3);
     box_target [B, D, 10]; valid [B, D] bool. Returns {"cls_dn", "box_dn"} scalars.
@@ -216,7 +216,7 @@ def sparse4d_losses(
     first_temporal_layer: int = 1,
     targets_out: list[Targets] | None = None,
 ) -> dict[str, Tensor]:
-    """All head losses of one frame (§5.4, §5.5, §3.7), keyed as the official dictionary.
+    """All head losses of one frame (docs/model.md#losses), keyed as the official dictionary.
 
     predictions, classifications, qualities: one entry per decoder layer (all of them), each
     [B, N + D, 11], [B, N + D, C], [B, N + D, 2], the first ``num_queries`` = N rows the
@@ -257,7 +257,7 @@ def sparse4d_losses(
 def dense_depth_loss(
     preds: Sequence[Tensor], gts: Sequence[Tensor], loss_weight: float = DEPTH_LOSS_WEIGHT, max_depth: float = MAX_DEPTH
 ) -> Tensor:
-    """Auxiliary dense depth L1 (§5.6).
+    """Auxiliary dense depth L1.
 
     preds: per level [B*K, 1, h, w] (or any shape with the same element order as the GT);
     gts: per level [B, K, h, w], -1 (any value <= 0) = no lidar.

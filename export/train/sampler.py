@@ -1,4 +1,4 @@
-"""Sequential sampling in slots (training spec §1.7, the official `GroupInBatchSampler`).
+"""Sequential sampling in slots (docs/model.md#sequence-sampling, the official `GroupInBatchSampler`).
 
 Each scene is cut into `split_num` contiguous sub-sequences ("groups"). One infinite stream of
 group ids is the concatenation of seeded permutations of all groups; slot g of S takes stream

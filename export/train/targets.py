@@ -1,13 +1,13 @@
-"""Target assignment for the learnable queries (training spec §4): the box target code and the
+"""Target assignment for the learnable queries (docs/model.md#matching): the box target code and the
 per-layer Hungarian matching with the official cost terms.
 
-Box code (spec §4.1), 10 values, the first 10 anchor slots (inference spec §4.0)::
+Box code, 10 values, the first 10 anchor slots (docs/model.md#the-anchor-layout)::
 
     [x, y, z, ln(extent along the heading), ln(extent across), ln(h), sin(yaw), cos(yaw), vx, vy]
 
 vz (anchor slot 10) is never supervised and never in a cost.
 
-Per sample, the cost between the N predictions of one layer and all Ng GT is (§4.2)::
+Per sample, the cost between the N predictions of one layer and all Ng GT is::
 
     cls_cost[i, j] = 2 * (a (1 - p)^g (-ln(p + 1e-12)) - (1 - a) p^g (-ln(1 - p + 1e-12))),  p = sigmoid(cls[i, label_j])
     box_cost[i, j] = 0.25 * sum_d u_jd w_d |pred_id - code_jd|,  w = (2, 2, 2, 0.5, 0.5, 0.5, 0, 0, 0, 0)
@@ -41,7 +41,8 @@ from ..config import CLASS_NAMES
 # The box code is the first CODE_DIM anchor slots (runtime.decode's ANCHOR_X .. ANCHOR_VY; vz left out).
 CODE_DIM = ANCHOR_VZ
 
-# Matching cost of the official SparseBox3DTarget (training spec §4.2, §3 config).
+# Matching cost of the official SparseBox3DTarget (docs/model.md#matching; the denoising config:
+# docs/model.md#denoising).
 CLS_COST_WEIGHT = 2.0
 FOCAL_ALPHA = 0.25
 FOCAL_GAMMA = 2.0
@@ -59,9 +60,9 @@ class ClassRules:
 
     num_classes: C; background is label C.
     cls_wise_reg_weights: (class, 10 weights) pairs; the weights replace the instance weight
-        vector u_j of that class in the matching cost and in the box loss (§4.2, §5.2).
+        vector u_j of that class in the matching cost and in the box loss (docs/model.md#losses).
     allow_reverse: classes whose heading is symmetric (barrier): the target heading is
-        flipped by pi where it opposes the prediction (§5.3.1).
+        flipped by pi where it opposes the prediction.
     """
 
     num_classes: int = len(CLASS_NAMES)
@@ -95,7 +96,7 @@ DEFAULT_RULES = ClassRules()
 
 
 def encode_box_target(gt_boxes: Tensor) -> Tensor:
-    """GT boxes -> the 10-dim box code (§4.1).
+    """GT boxes -> the 10-dim box code.
 
     gt_boxes: [Ng, 9] (x, y, z, l, w, h, yaw, vx, vy), or [Ng, 10] with a trailing vz that is
         dropped; column 3 is the extent ALONG the heading (nuScenes length), column 4 the extent
@@ -103,7 +104,7 @@ def encode_box_target(gt_boxes: Tensor) -> Tensor:
     returns: [Ng, 10] (x, y, z, ln l, ln w, ln h, sin yaw, cos yaw, vx, vy), same dtype.
 
     NaN velocities become 0, so those boxes are supervised to stand still at full weight, as in
-    the official data pipeline (§1.2.3).
+    the official data pipeline (docs/model.md#data-and-augmentation).
     """
     if not isinstance(gt_boxes, Tensor) or gt_boxes.ndim != 2 or gt_boxes.shape[1] not in (9, 10):
         got = tuple(gt_boxes.shape) if isinstance(gt_boxes, Tensor) else type(gt_boxes).__name__
@@ -144,8 +145,8 @@ def _check_gt(name: str, gt_labels: Tensor, gt_code: Tensor, num_classes: int) -
 
 @torch.no_grad()
 def box_cost(box_pred: Tensor, gt_code: Tensor, weight: Tensor) -> Tensor:
-    """0.25 * sum_d weight_jd |pred_id - code_jd| (§4.2, §3.3): box_pred [N, >= 10], gt_code
-    [Ng, 10], weight [Ng, 10] or [10] -> [N, Ng]. NaN codes count as 0."""
+    """0.25 * sum_d weight_jd |pred_id - code_jd| (the matching cost and the denoising pre-matching):
+    box_pred [N, >= 10], gt_code [Ng, 10], weight [Ng, 10] or [10] -> [N, Ng]. NaN codes count as 0."""
     diff = (box_pred[:, None, :CODE_DIM] - torch.nan_to_num(gt_code)[None]).abs()  # [N, Ng, 10]
     return BOX_COST_WEIGHT * (diff * weight).sum(-1)
 
@@ -154,7 +155,7 @@ def box_cost(box_pred: Tensor, gt_code: Tensor, weight: Tensor) -> Tensor:
 def match_cost(
     cls_logits: Tensor, box_pred: Tensor, gt_labels: Tensor, gt_code: Tensor, rules: ClassRules = DEFAULT_RULES
 ) -> Tensor:
-    """The matching cost C = cls_cost + box_cost (§4.2) of one sample, detached.
+    """The matching cost C = cls_cost + box_cost of one sample, detached.
 
     cls_logits [N, C]; box_pred [N, >= 10] (anchor layout, only the first 10 slots are read);
     gt_labels [Ng] in [0, C); gt_code [Ng, 10] -> [N, Ng] float32, non-finite entries = 1e8.
@@ -178,7 +179,7 @@ def match(
     rules: ClassRules = DEFAULT_RULES,
     fixed: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Hungarian matching of one sample (§4.2) -> (pred_idx, gt_idx), int64 [min(N, Ng)] each,
+    """Hungarian matching of one sample -> (pred_idx, gt_idx), int64 [min(N, Ng)] each,
     sorted by pred_idx.
 
     fixed: (pred_idx, gt_idx) pairs decided beforehand (track assignment), each index at most
@@ -213,7 +214,7 @@ def match(
 
 @dataclass
 class Targets:
-    """Targets of the N learnable queries of one layer (§4.3).
+    """Targets of the N learnable queries of one layer.
 
     cls_target [B, N] int64 (C = background, else the matched GT label);
     box_target [B, N, 10] (0 where unmatched); inst_weight [B, N, 10] (u_j, 0 where unmatched);
@@ -240,7 +241,7 @@ def assign(
     rules: ClassRules = DEFAULT_RULES,
     fixed: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None,
 ) -> Targets:
-    """Per-sample Hungarian assignment of one layer (TGT ``sample``, §4).
+    """Per-sample Hungarian assignment of one layer (the official ``SparseBox3DTarget.sample``).
 
     cls_logits [B, N, C]; box_pred [B, N, >= 10] (this layer's refined anchors);
     gt_labels: B tensors [Ng_b] int64 in [0, C); gt_code: B tensors [Ng_b, 10]

@@ -1,8 +1,8 @@
-"""The training loop of Sparse4Dv3 (training spec §0, §2, §6): one iteration is
+"""The training loop of Sparse4Dv3 (docs/model.md#training): one iteration is
 
   sampler.step() -> B augmented frames (one per sequence slot; loaded ahead, see _SampleLoader)
   -> GridMask -> backbone + FPN ->
-  depth branch -> head (instance bank of each slot, denoising groups) -> losses (§5.7, summed) ->
+  depth branch -> head (instance bank of each slot, denoising groups) -> losses (summed) ->
   backward -> clip 25 -> AdamW -> LR for the next iteration (linear warm-up + cosine, per iteration)
   -> each slot's runtime InstanceBank caches the frame (detached), the dn groups are cached.
 
@@ -11,9 +11,10 @@ projection, confidence decay and top-k); the head does the in-graph update. A sl
 new group runs with mask False (as the official code does through |dt| > 2 s; forced here
 because synthetic scenes may share timestamps), so its fresh instances are kept.
 
-Initialisation (§6.1): kaiming (torchvision) for the backbone convs (no ImageNet weights here),
-Xavier for the FPN, Xavier for every >1-dim head parameter except refine, DFA weights_fc = 0,
-cls bias -4.595, anchors by k-means over the training GT. fix_scale policy: see TrainConfig.
+Initialisation (docs/model.md#initialisation-and-schedule): kaiming (torchvision) for the
+backbone convs (no ImageNet weights here), Xavier for the FPN, Xavier for every >1-dim head
+parameter except refine, DFA weights_fc = 0, cls bias -4.595, anchors by k-means over the
+training GT. fix_scale policy: see TrainConfig.
 """
 
 from __future__ import annotations
@@ -50,10 +51,12 @@ BF16_SCOPES = ("off", "encoder", "all")
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Training hyper-parameters (official values of spec §6 unless the preset shrinks them).
+    """Training hyper-parameters (official values, docs/model.md#initialisation-and-schedule, unless the
+    preset shrinks them).
 
     fix_scale_policy: "config" keeps the 7 fixed key points of the config (the design intent,
-    inference spec §9.2); "xavier" reproduces the official init bug (random, frozen).
+    docs/model.md#key-point-scales-from-the-checkpoint); "xavier" reproduces the official init bug
+    (random, frozen).
     track_assignment: not in the official recipe (off by default). On a temporal frame, a
     propagated instance that the last layer matched to GT instance k at the previous frame, with
     a confidence >= track_threshold there (a detection that Algorithm 1 would give an id), is
@@ -109,7 +112,8 @@ class TrainConfig:
 
 TRAIN_PRESETS = {
     "r50-256x704": TrainConfig(),
-    # §9 CPU recipe: 2 slots, dn 3 groups / 2 temporal / 16 GT, depth on the first 2 levels (strides 8, 16).
+    # The CPU recipe (docs/training.md#what-a-run-does): 2 slots, dn 3 groups / 2 temporal / 16 GT,
+    # depth on the first 2 levels (strides 8, 16).
     "tiny": TrainConfig(
         preset="tiny",
         num_slots=2,
@@ -143,9 +147,9 @@ def _to_dtype(v, dtype):
 
 
 def overfit_config(tc: TrainConfig) -> TrainConfig:
-    """The §9 sanity check's schedule (``sparse4d-train --overfit``): the preset's warm-up, then a
-    constant LR (no cosine), no image or BEV augmentation and no GridMask, so that one scene's
-    frames are seen as they are and the model can learn them by heart."""
+    """The over-fit check's schedule (``sparse4d-train --overfit``, docs/training-overfit.md): the
+    preset's warm-up, then a constant LR (no cosine), no image or BEV augmentation and no GridMask,
+    so that one scene's frames are seen as they are and the model can learn them by heart."""
     return replace(
         tc,
         min_lr_ratio=1.0,
@@ -155,7 +159,8 @@ def overfit_config(tc: TrainConfig) -> TrainConfig:
 
 
 class DenseDepthNet(nn.Module):
-    """Depth branch (§2.3): per level a 1x1 conv to 1 channel; depth = exp(conv(x)) · focal / 100."""
+    """Depth branch (docs/model.md#the-head-in-training): per level a 1x1 conv to 1 channel;
+    depth = exp(conv(x)) · focal / 100."""
 
     def __init__(self, embed_dims: int, num_levels: int):
         super().__init__()
@@ -169,7 +174,7 @@ class DenseDepthNet(nn.Module):
 
 
 def lr_at(k: int, base: float, tc: TrainConfig) -> float:
-    """LR of iteration k (§6.3): cosine from base to base·min_lr_ratio over tc.iters, linear warm-up from 1/3."""
+    """LR of iteration k: cosine from base to base·min_lr_ratio over tc.iters, linear warm-up from 1/3."""
     floor = base * tc.min_lr_ratio
     lr = floor + 0.5 * (base - floor) * (1 + math.cos(math.pi * k / tc.iters))
     if k < tc.warmup_iters:
@@ -178,7 +183,8 @@ def lr_at(k: int, base: float, tc: TrainConfig) -> float:
 
 
 def grid_mask(img: Tensor, rng: np.random.Generator, prob: float) -> Tensor:
-    """GridMask (§1.4) on img [B, K, 3, H, W]: one mask for the batch, stripes kept, squares zeroed.
+    """GridMask (docs/model.md#data-and-augmentation) on img [B, K, 3, H, W]: one mask for the batch,
+    stripes kept, squares zeroed.
 
     d ~ randint[2, d_max) with d_max = 255 · H / 256 (the official range scaled to the input height).
     """
@@ -202,7 +208,7 @@ def grid_mask(img: Tensor, rng: np.random.Generator, prob: float) -> Tensor:
 
 
 def init_weights(model: Sparse4D, depth: DenseDepthNet, anchors: np.ndarray, tc: TrainConfig, seed: int) -> None:
-    """The init rules of §6.1 (deterministic for `seed`)."""
+    """The init rules of docs/model.md#initialisation-and-schedule (deterministic for `seed`)."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for m in model.img_backbone.modules():
@@ -259,7 +265,7 @@ def init_weights(model: Sparse4D, depth: DenseDepthNet, anchors: np.ndarray, tc:
 
 
 def param_groups(model: Sparse4D, depth: DenseDepthNet, tc: TrainConfig) -> list[dict]:
-    """AdamW groups (§6.2): `img_backbone` at lr x backbone_lr_mult, the rest at lr; wd on every parameter."""
+    """AdamW groups: `img_backbone` at lr x backbone_lr_mult, the rest at lr; wd on every parameter."""
     backbone = [p for p in model.img_backbone.parameters() if p.requires_grad]
     ids = {id(p) for p in backbone}
     rest = [p for p in list(model.parameters()) + list(depth.parameters()) if p.requires_grad and id(p) not in ids]
@@ -333,7 +339,8 @@ class Trainer:
         from .targets import ClassRules
 
         if cfg.deformable_impl != "gridsample":
-            cfg = replace(cfg, deformable_impl="gridsample")  # differentiable pure-torch path (§9)
+            # differentiable pure-torch path (docs/model.md#the-head-in-training)
+            cfg = replace(cfg, deformable_impl="gridsample")
         self.cfg, self.tc, self.data, self.seed = cfg, tc, data, seed
         self.world = world
         self.slots = world.slots(tc.num_slots)  # this rank's global slot indices
@@ -645,7 +652,7 @@ class Trainer:
     # -- denoising glue ----------------------------------------------------------------------
 
     def dn_queries(self, gt_labels, gt_code, gt_ids, samples, raw, mask) -> _DnFrame | None:
-        """This frame's dn groups (§3): the cache projected into each slot's frame first (the
+        """This frame's dn groups (docs/model.md#denoising): the cache projected into each slot's frame first (the
         runtime's relative_pose / time_delta / project_anchors), then fresh noisy groups."""
         if self.dn is None:
             return None
