@@ -1,30 +1,29 @@
-"""Camera image preprocessing for the network input (spec §1 "Data (test pipeline)", §3.1).
+"""Camera image preprocessing for the network input (docs/model.md#the-preprocessing).
 
 One implementation of the official test-time resize/crop and of mmcv ``imnormalize``:
 
 - ``resize_crop_params`` gives the scale and the crop box of the official
   ``ResizeCropFlipImage`` in test mode;
-- ``augmentation_matrix`` turns them into the 4x4 ``A`` of spec §3.2 (the Rig uses both);
+- ``augmentation_matrix`` turns them into the 4x4 ``A`` of docs/model.md#the-projection-matrix
+  (the Rig uses both);
 - ``Preprocessor`` fills one preallocated ``[1, K, 3, H, W]`` float32 buffer per rig.
 
 Resampling: the official pipeline resizes with PIL's default filter (BICUBIC,
 Pillow >= 7). PIL is not a dependency here; we resize with ``cv2.resize`` and
 ``INTER_CUBIC``. The two are not the same filter: PIL widens its cubic kernel by
 1/scale when it downsamples (an antialiasing filter), while OpenCV's INTER_CUBIC
-always samples a fixed 4x4 neighbourhood. Measured on the six 1600x900 demo
-keyframe images resized to 704x396 and cropped (Pillow 13, OpenCV 4.11): mean
-|cv2 - PIL| 0.9-1.2 grey levels, max 22-38, 1-4 % of values off by more than 4;
-on sharp edges mostly. (INTER_AREA would be closer: mean 0.35-0.5, max 7-10.)
+always samples a fixed 4x4 neighbourhood, so their outputs differ a little, most on sharp
+edges (measured: docs/performance.md#the-preprocessing-resize).
 That is the only place where this preprocessing departs from the official
 numerics. A source that already has the network size is only normalised, and
 that is bit-exact with mmcv.
 
 Across architectures: INTER_CUBIC's uint8 result is not bitwise the same on x86-64 and
-aarch64 (OpenCV's SIMD paths round differently: about 5 % of values off by one on the
-demo keyframe), while INTER_LINEAR_EXACT is bit-exact on both by design. It is not the
-default (it would change the official numerics that the golden parity tests check, and
-it is about 1.9x slower than INTER_CUBIC on one x86-64 core); ``SPARSE4D_RESIZE=linear_exact``
-opts in (read when a Preprocessor is made; see docs/arm.md).
+aarch64 (OpenCV's SIMD paths round differently), while INTER_LINEAR_EXACT is bit-exact on
+both by design. It is not the default (it would change the official numerics that the
+golden parity tests check, and it is slower); ``SPARSE4D_RESIZE=linear_exact`` opts in
+(read when a Preprocessor is made; docs/arm.md#bitwise-preprocessing-opt-in has the
+differences and the cost).
 """
 
 from __future__ import annotations
@@ -37,7 +36,7 @@ import numpy as np
 
 from .validate import check_size
 
-# mmcv img_norm_cfg of the config (spec §1), RGB order.
+# mmcv img_norm_cfg of the config (docs/model.md#the-preprocessing), RGB order.
 MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)
 # mmcv multiplies by the reciprocal, computed in float64 and applied in float32.
@@ -104,7 +103,7 @@ def resized_size(source_size: tuple[int, int], scale: float) -> tuple[int, int]:
 
 
 def augmentation_matrix(scale: float, crop_x: float, crop_y: float) -> np.ndarray:
-    """[4, 4] float64 image augmentation A (spec §3.2): scale, then shift by -crop."""
+    """[4, 4] float64 image augmentation A (docs/model.md#the-projection-matrix): scale, then shift by -crop."""
     return np.array(
         [
             [scale, 0.0, -crop_x, 0.0],
@@ -175,7 +174,7 @@ class Preprocessor:
         self._cropped = np.zeros((h, w, 3), dtype=np.uint8)
 
     def augmentation_matrices(self) -> np.ndarray:
-        """[K, 4, 4] float64: each camera's A (spec §3.2)."""
+        """[K, 4, 4] float64: each camera's A (docs/model.md#the-projection-matrix)."""
         return np.stack([augmentation_matrix(s, box[0], box[1]) for s, box in self.params])
 
     def _fit(self, i: int, img: np.ndarray) -> np.ndarray:

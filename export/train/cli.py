@@ -1,4 +1,5 @@
-"""sparse4d-train: train a Sparse4Dv3 preset on a nuScenes-layout dataset (training spec; CPU recipe §9).
+"""sparse4d-train: train a Sparse4Dv3 preset on a nuScenes-layout dataset (docs/training.md; the CPU
+recipe: docs/training.md#what-a-run-does).
 
     sparse4d-train --data DIR [--split train] --config tiny --out RUN_DIR [--iters N] [--seed S]
                    [--resume] [--init CKPT] [--workers N]
@@ -332,7 +333,7 @@ def _spawn(argv: list[str], workers: int) -> int:
 
 def use_prefetch(choice: str, threads: int) -> bool:
     """--prefetch: auto is on where the torch threads leave a core of this process's CPUs spare
-    (measured: 1.07x at 1 thread on 2 cores, 0.98x at 2)."""
+    (where it was measured faster: docs/training-profile.md#prefetch)."""
     if choice != "auto":
         return choice == "on"
     return threads < len(os.sched_getaffinity(0))

@@ -6,7 +6,7 @@ enters the runtime's environment. It is installed once into
     $SPARSE4D_CACHE_DIR (default ~/.cache/sparse4d-edge)/nuscenes-devkit-1.2.0-<hash>-py<major><minor>
 
 built in a temporary folder and moved into place with an atomic rename, so that an
-interrupted install is never taken for a finished one (about 50 s cold, instant after).
+interrupted install is never taken for a finished one (the first call installs it; later calls reuse it).
 
     python = devkit_python()                       # DevkitUnavailable (with the pip error) if it cannot be made
     out = run_in_devkit(SCRIPT, {"dataroot": ...})  # SCRIPT reads INPUT (a dict), sets OUTPUT (JSON-able)

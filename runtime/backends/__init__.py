@@ -26,8 +26,8 @@ metric loss within ACCURACY_BOUNDS (see export.precision.record_metrics):
 2. Else manifest["precision"][graph]["metrics"] = {"map_loss", "amota_loss"}: the folder's
    recorded mode, run by OpenVINO where it is installed (faster for bf16 and int8), else int8
    by onnxruntime and bf16 not at all.
-3. Else every graph runs fp32 on onnxruntime (OpenVINO fp32 was measured 0.8x onnxruntime's
-   speed on the encoder).
+3. Else every graph runs fp32 on onnxruntime (OpenVINO fp32 was measured slower than onnxruntime
+   on the encoder: docs/performance.md#precision-modes).
 """
 
 from __future__ import annotations
@@ -275,7 +275,9 @@ def plan_graphs(
             plans[graph] = GraphPlan("onnxruntime", "fp32", spec)
             continue
         note = heads_note
-        if not spec["uses_custom_op"]:  # measured: R50 temporal head 1.79 s in OpenVINO bf16, 0.93 s onnxruntime fp32
+        # A gridsample export's heads were measured slower in OpenVINO bf16 than in onnxruntime fp32
+        # (docs/performance.md#precision-modes).
+        if not spec["uses_custom_op"]:
             note = "; ".join(
                 n
                 for n in (heads_note, "a gridsample export: OpenVINO runs its GridSample heads slower than onnxruntime")
