@@ -5,8 +5,9 @@ verifies and writes it, in one format.
     verify_files(model_dir, m)                     # step 3
     update_manifest(model_dir, lambda m: m.update(training=record))  # read, change, validate, write atomically
 
-What is checked when a model folder loads (every failure is a runtime.InputError naming the
-file and the field; a missing manifest.json is FileNotFoundError):
+Steps 1 to 3 of what is checked when a model folder loads are this module's; runtime.engine's
+module docstring gives the whole sequence and its step 4. Each failure is a runtime.InputError
+naming the file and the field (a missing manifest.json is FileNotFoundError):
 1. manifest.json as a whole, before any graph is opened: strict JSON, format, a known
    version (2; version 1 folders, whose .data files had no hash, are refused with a request
    to re-export), runtime/schemas/manifest.schema.json, and the graph inputs/outputs against
@@ -14,9 +15,8 @@ file and the field; a missing manifest.json is FileNotFoundError):
 2. every file it names is a plain name inside the folder (no absolute path, no "..", no
    symlink that leads out) and a regular file, listed in "files";
 3. the SHA-256 of every file in "files" (.onnx and .data) - on by default; Engine(verify=False)
-   or SPARSE4D_VERIFY_MODEL=0 skips it (about 2 s per GB: 0.6 s for 280 MB on a shared 2-core Xeon);
-4. (runtime.Engine) each graph loads in onnxruntime and takes and gives exactly the inputs and
-   outputs its manifest entry says.
+   or SPARSE4D_VERIFY_MODEL=0 skips it (it reads every weight file once; its cost:
+   docs/reliability.md#what-the-runtime-checks-when-it-loads-a-file).
 
 The one format it writes (`manifest_text`): JSON with an indent of 2, no NaN or Infinity (a
 manifest with one is refused before anything is written), a trailing newline. The reader takes
