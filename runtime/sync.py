@@ -6,7 +6,7 @@ message, for recorded input (runtime.bag) and live input (a ROS 2 callback, a ca
     sync.push("CAM_FRONT", stamp_ns, jpeg_bytes)
     synced = sync.pop(timeout=1.0)                   # a SyncedSet, or None (timeout / closed and empty)
 
-The policy (as the camera 3D detection nodes of Autoware apply it):
+The policy:
 - every message of the anchor camera starts one set, stamped with the anchor's header stamp;
 - each other camera contributes its message nearest to that stamp within ``max_skew_s`` (ties go
   to the earlier one), or None (the Session masks a missing camera). A set is complete once each
@@ -21,6 +21,16 @@ The policy (as the camera 3D detection nodes of Autoware apply it):
 
 Payloads are opaque (undecoded bytes, say): decoding is the consumer's work, so a dropped set
 costs nothing. All methods are thread-safe.
+
+This is not message_filters' ApproximateTime policy, which Autoware's camera BEVDet node
+(autoware_tensorrt_bevdet) uses over its six image topics. ApproximateTime has no anchor: it
+hands out a set only when every topic has contributed a message (a silent camera stops the
+output), picks the sets whose stamps span the least time (with no bound on that span unless one
+is set) and uses each message in one set at most. The assembler instead makes one set per anchor
+message; takes for each other camera the message nearest the anchor within ``max_skew_s``, or
+none (the Session masks that camera, so a silent camera holds a set back by ``max_wait_s`` at
+most); may give the same message of another camera to two consecutive sets when it is the
+nearest to both anchors; and bounds the queue of complete sets by dropping the oldest.
 """
 
 from __future__ import annotations
