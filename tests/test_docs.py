@@ -1,10 +1,12 @@
 """The documentation stays true to the tree: the architecture page names every module and command
-that exists (and nothing that does not), the home page links every page of the site's nav, and no
-page dates a figure by an internal run number."""
+that exists (and nothing that does not), the home page links every page of the site's nav, no
+page dates a figure by an internal run number, and the code cites the model by sections of
+docs/ that exist (never by the section numbers of a spec outside the repository)."""
 
 from __future__ import annotations
 
 import re
+import unicodedata
 from pathlib import Path
 
 import pytest
@@ -17,6 +19,14 @@ LAYOUT_DIRS = ("runtime/", "runtime/apps/", "runtime/viz/", "runtime/sim/", "exp
 LAYOUT_NAME = re.compile(r"[\w.]+\.py|(?:[\w.]+/)+")
 # An internal run number ("stop 18", "Stop 26", "session 14"): a reader gets a date and a CPU class.
 RUN_NUMBER = re.compile(r"\b(?:stops?|sessions?) [0-9]+\b", re.IGNORECASE)
+# The code that cites the model: its comments and docstrings point into docs/.
+CODE_DIRS = ("runtime", "export", "benchmarks")
+# A citation of the re-implementation spec by section ("spec §9.2", "§5.1.1"): it is not in the repository.
+SPEC_SECTION = re.compile(r"spec\s*§|§\s*[0-9]")
+# A link into the docs from the code: "docs/model.md#the-instance-bank".
+DOCS_LINK = re.compile(r"\bdocs/([\w./-]+\.md)#([\w-]+)")
+HEADING = re.compile(r"^(#{1,6})\s+(.+?)\s*#*\s*$")
+EXPLICIT_ID = re.compile(r"\s*\{[^}]*#([\w-]+)[^}]*\}\s*$")  # attr_list: "## Title { #id }"
 
 
 def layout_block(page: str) -> str:
@@ -115,3 +125,106 @@ def test_no_page_dates_a_figure_by_an_internal_run_number():
     assert not hits, "internal run numbers mean nothing to a reader (give the date and the CPU class): " + "; ".join(
         hits
     )
+
+
+def code_files() -> list[Path]:
+    return sorted(p for d in CODE_DIRS for p in (REPO / d).rglob("*.py"))
+
+
+def slugify(heading: str) -> str:
+    """The anchor mkdocs' toc gives a heading (Python-Markdown's default slugify on its text):
+    code spans and links keep their text, accents are dropped, then lowercase, punctuation
+    dropped, runs of spaces and hyphens to one '-'."""
+    text = re.sub(r"`([^`]*)`", r"\1", heading)
+    text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", text)
+    text = unicodedata.normalize("NFKD", text).encode("ascii", "ignore").decode("ascii")
+    text = re.sub(r"[^\w\s-]", "", text).strip().lower()
+    return re.sub(r"[-\s]+", "-", text)
+
+
+def heading_anchors(page: str) -> list[str]:
+    """The anchors of a page's headings, in order (fenced code skipped; a repeated slug gets
+    _1, _2, ... as toc numbers it; an attr_list id wins)."""
+    anchors: list[str] = []
+    fence = None
+    for line in page.splitlines():
+        marker = re.match(r"^\s*(```|~~~)", line)
+        if marker:
+            fence = None if fence == marker.group(1) else (fence or marker.group(1))
+            continue
+        m = None if fence else HEADING.match(line)
+        if not m:
+            continue
+        text = m.group(2)
+        explicit = EXPLICIT_ID.search(text)
+        anchor = explicit.group(1) if explicit else slugify(text)
+        base, n = anchor, 0
+        while anchor in anchors:
+            n += 1
+            anchor = f"{base}_{n}"
+        anchors.append(anchor)
+    return anchors
+
+
+def test_the_slug_rule_gives_mkdocs_anchors():
+    assert slugify("The encoder (ResNet + FPN)") == "the-encoder-resnet-fpn"
+    assert slugify("The sin/cos swap") == "the-sincos-swap"
+    assert slugify("The kernel's strict border") == "the-kernels-strict-border"
+    assert slugify("The `fc_after` residual") == "the-fc_after-residual"
+    assert slugify("The ROS 2 node (AVX-512+BF16/VNNI, idle machine, 2026-12-24)") == (
+        "the-ros-2-node-avx-512bf16vnni-idle-machine-2026-12-24"
+    )
+    page = "# A\n\n## Twice\n\n```\n# not a heading\n```\n\n## Twice\n\n### Named { #own-id }\n"
+    assert heading_anchors(page) == ["a", "twice", "twice_1", "own-id"]
+
+
+def test_the_slug_rule_is_the_one_markdown_applies():
+    markdown = pytest.importorskip("markdown", reason="the docs extra (mkdocs) brings Python-Markdown")
+    for name in ("model.md", "performance.md", "reliability.md"):
+        page = (REPO / "docs" / name).read_text()
+        md = markdown.Markdown(extensions=["toc", "attr_list", "fenced_code", "tables"])
+        md.convert(page)
+        ids: list[str] = []
+        stack = list(md.toc_tokens)
+        while stack:
+            token = stack.pop(0)
+            ids.append(token["id"])
+            stack[0:0] = token["children"]
+        assert heading_anchors(page) == ids, f"docs/{name}: the test's slug rule differs from Python-Markdown's"
+
+
+def test_no_code_cites_the_spec_by_section_number():
+    files = code_files()
+    assert len(files) > 50, [str(p) for p in files[:5]]
+    hits = [
+        f"{path.relative_to(REPO)}:{number}: {line.strip()}"
+        for path in files
+        for number, line in enumerate(path.read_text().splitlines(), 1)
+        if SPEC_SECTION.search(line)
+    ]
+    assert not hits, (
+        "the spec is not in the repository: cite a section of docs/model.md (docs/model.md#anchor) or a "
+        "paper section instead of " + "; ".join(hits)
+    )
+
+
+def test_every_docs_anchor_the_code_cites_exists():
+    cited: dict[tuple[str, str], list[str]] = {}
+    for path in code_files():
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            for m in DOCS_LINK.finditer(line):
+                cited.setdefault((m.group(1), m.group(2)), []).append(f"{path.relative_to(REPO)}:{number}")
+    model_anchors = {anchor for page, anchor in cited if page == "model.md"}
+    assert len(model_anchors) >= 30, f"the code cites only {len(model_anchors)} sections of docs/model.md"
+    anchors: dict[str, set[str]] = {}
+    missing = []
+    for (page, anchor), where in sorted(cited.items()):
+        file = REPO / "docs" / page
+        if not file.is_file():
+            missing.append(f"docs/{page} (no such page, cited at {where[0]})")
+            continue
+        if page not in anchors:
+            anchors[page] = set(heading_anchors(file.read_text()))
+        if anchor not in anchors[page]:
+            missing.append(f"docs/{page}#{anchor} (cited at {', '.join(where)})")
+    assert not missing, "the code cites sections that docs/ lacks: " + "; ".join(missing)
