@@ -26,8 +26,8 @@ metric loss within ACCURACY_BOUNDS (see export.precision.record_metrics):
 2. Else manifest["precision"][graph]["metrics"] = {"map_loss", "amota_loss"}: the folder's
    recorded mode, run by OpenVINO where it is installed (faster for bf16 and int8), else int8
    by onnxruntime and bf16 not at all.
-3. Else every graph runs fp32 on onnxruntime (OpenVINO fp32 was measured 0.8x onnxruntime's
-   speed on the encoder).
+3. Else every graph runs fp32 on onnxruntime (OpenVINO fp32 was measured slower than onnxruntime
+   on the encoder: docs/performance.md#precision-modes).
 """
 
 from __future__ import annotations
@@ -233,7 +233,7 @@ def _head_plan(spec: dict, heads: str, note: str) -> GraphPlan:
     """The plan of one head: fp32 on onnxruntime, or bf16 on OpenVINO (with `note`: why, when auto chose it)."""
     if heads != "bf16":
         return GraphPlan("onnxruntime", "fp32", spec)
-    if not spec["uses_custom_op"]:  # measured slower: docs/performance.md, "Precision modes"
+    if not spec["uses_custom_op"]:  # measured slower in OpenVINO bf16 (docs/performance.md#precision-modes)
         note = "; ".join(
             n for n in (note, "a gridsample export: OpenVINO runs its GridSample heads slower than onnxruntime") if n
         )
