@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 
 from runtime.errors import InputError
+
 # The classifier order lives in the runtime (docs/model.md#sizes-and-notation).
 from runtime.nuscenes_io import CLASS_NAMES  # noqa: F401
 
