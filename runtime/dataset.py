@@ -43,8 +43,9 @@ import numpy as np
 
 from runtime.boxes import BOX_DIM, Boxes3D
 from runtime.errors import Sparse4DError
+from runtime.geometry import pose_matrix, quaternion_to_matrix, rigid_inverse
 from runtime.nuscenes_io import CLASS_NAMES
-from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, moving_lidar2img, rigid_inverse
+from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, moving_lidar2img
 from runtime.session import Frame
 
 TABLES = (
@@ -95,24 +96,9 @@ def category_to_detection_name(category_name: str) -> str | None:
     return DETECTION_NAME.get(category_name)
 
 
-def quaternion_to_matrix(q) -> np.ndarray:
-    """[3, 3] float64 rotation of a quaternion [w, x, y, z] (normalised first)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(np.asarray(q, dtype=np.float64))
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def pose_matrix(record: dict) -> np.ndarray:
+def _record_pose(record: dict) -> np.ndarray:
     """[4, 4] float64 of a calibrated_sensor / ego_pose record (rotation [w, x, y, z], translation)."""
-    m = np.eye(4)
-    m[:3, :3] = quaternion_to_matrix(record["rotation"])
-    m[:3, 3] = np.asarray(record["translation"], dtype=np.float64)
-    return m
+    return pose_matrix(record["rotation"], record["translation"])
 
 
 @dataclass
@@ -462,12 +448,12 @@ class NuScenesDataset:
         return self.calibrated_sensor[sd["calibrated_sensor_token"]]
 
     def _ego2global(self, sd: dict) -> np.ndarray:
-        return pose_matrix(self.ego_pose[sd["ego_pose_token"]])
+        return _record_pose(self.ego_pose[sd["ego_pose_token"]])
 
     def rig(self, scene, input_size=(256, 704)) -> Rig:
         """runtime.Rig of a scene from calibrated_sensor (of its first keyframe), cameras in network order."""
         first = self.scene_named(scene).sample_tokens[0]
-        lidar2ego = pose_matrix(self._calib(self._sample_data_of(first, LIDAR_CHANNEL)))
+        lidar2ego = _record_pose(self._calib(self._sample_data_of(first, LIDAR_CHANNEL)))
         cams = []
         for ch in self.camera_channels:
             sd = self._sample_data_of(first, ch)
@@ -479,7 +465,7 @@ class NuScenesDataset:
                     f"has no camera_intrinsic"
                 )
             size = (int(self._field("sample_data", sd, "height")), int(self._field("sample_data", sd, "width")))
-            cams.append(Camera.from_ego(ch, np.asarray(intr, dtype=np.float64), pose_matrix(calib), lidar2ego, size))
+            cams.append(Camera.from_ego(ch, np.asarray(intr, dtype=np.float64), _record_pose(calib), lidar2ego, size))
         return Rig(cams, input_size=tuple(input_size), lidar2ego=lidar2ego)
 
     def keyframes(self, scene) -> Iterator[KeyFrame]:
@@ -494,7 +480,7 @@ class NuScenesDataset:
         if sample is None:
             raise DatasetError(f"{self.table_dir / 'sample.json'}: no sample {sample_token!r}")
         lidar_sd = self._sample_data_of(sample_token, LIDAR_CHANNEL)
-        lidar2ego = pose_matrix(self._calib(lidar_sd))
+        lidar2ego = _record_pose(self._calib(lidar_sd))
         ego2global = self._ego2global(lidar_sd)
         lidar2global = ego2global @ lidar2ego
         l2i, paths, img_tokens = [], [], []
@@ -502,7 +488,7 @@ class NuScenesDataset:
             sd = self._sample_data_of(sample_token, ch)
             calib = self._calib(sd)
             intrinsics = np.asarray(calib["camera_intrinsic"], dtype=np.float64)
-            l2i.append(moving_lidar2img(intrinsics, pose_matrix(calib), self._ego2global(sd), lidar2global))
+            l2i.append(moving_lidar2img(intrinsics, _record_pose(calib), self._ego2global(sd), lidar2global))
             path = self.dataroot / self._field("sample_data", sd, "filename")
             if not path.is_file():
                 raise DatasetError(

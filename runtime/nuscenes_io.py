@@ -26,6 +26,7 @@ import numpy as np
 
 from runtime.atomic import write_json_atomic
 from runtime.boxes import BOX_DIM, Boxes3D
+from runtime.geometry import compose_yaw, rotation_to_quaternion
 from runtime.validate import check_rigid
 
 # Sparse4Dv3 classifier order (spec §1).
@@ -113,27 +114,6 @@ class Sample:
     ego2global: np.ndarray
 
 
-def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
-    """[4] unit quaternion (w, x, y, z), w >= 0, of a [3, 3] rotation."""
-    m = r
-    tr = np.trace(m)
-    if tr > 0:
-        s = 2.0 * np.sqrt(1.0 + tr)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] >= m[1, 1] and m[0, 0] >= m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] >= m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    quat = np.array(q, dtype=np.float64)
-    quat /= np.linalg.norm(quat)
-    return quat if quat[0] >= 0 else -quat
-
-
 def _field(results, name: str, where: str, dtype_kind: str, n: int | None, width: int | None = None):
     try:
         value = np.asarray(getattr(results, name))
@@ -174,10 +154,7 @@ def _global_boxes(results, lidar2ego, ego2global, where: str):
     r_pose = ego2global[:3, :3] @ lidar2ego[:3, :3]
     vel3 = np.concatenate([lidar_boxes.velocity[:, :2], np.zeros((n, 1))], axis=1)  # vz is not written
     velocity = (vel3 @ r_pose.T)[:, :2]
-    # q_pose ⊗ q_z(yaw), q_z = (cos(yaw/2), 0, 0, sin(yaw/2)): the full rotation, not only its yaw.
-    w0, x0, y0, z0 = rotation_to_quaternion(r_pose)
-    c, s = np.cos(lidar_boxes.yaw / 2), np.sin(lidar_boxes.yaw / 2)
-    rotation = np.stack([w0 * c - z0 * s, x0 * c + y0 * s, y0 * c - x0 * s, z0 * c + w0 * s], axis=1)
+    rotation = compose_yaw(rotation_to_quaternion(r_pose), lidar_boxes.yaw)  # the full rotation, not only its yaw
 
     names = [CLASS_NAMES[k] for k in labels]
     max_range = np.array([CLASS_RANGE[name] for name in names]).reshape(n)

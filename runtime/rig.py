@@ -56,6 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.errors import InputError, MissingFile, describe
+from runtime.geometry import pose_matrix, rigid_inverse, rz
 from runtime.preprocess import CropPolicy, Preprocessor, augmentation_matrix, resize_crop_params
 from runtime.schema import check, load_schema, read_json
 from runtime.validate import check_intrinsics, check_matrix, check_rigid, check_size
@@ -75,15 +76,6 @@ NUSCENES_CAMERAS = (
     "CAM_BACK_LEFT",
     "CAM_BACK_RIGHT",
 )
-
-
-def rigid_inverse(m: np.ndarray) -> np.ndarray:
-    """[4, 4] inverse of a rigid transform: [[Rᵀ, −Rᵀ t], [0, 1]] (spec §3.2)."""
-    r, t = m[:3, :3], m[:3, 3]
-    out = np.eye(4, dtype=np.float64)
-    out[:3, :3] = r.T
-    out[:3, 3] = -r.T @ t
-    return out
 
 
 def pinhole4(intrinsics: np.ndarray) -> np.ndarray:
@@ -372,33 +364,15 @@ def _info_lidar2ego(info: dict) -> np.ndarray:
     if isinstance(points, dict) and "lidar2ego" in points:
         return check_rigid("lidar_points.lidar2ego", _info_matrix(points, "lidar_points", "lidar2ego", (4, 4)))
     if "lidar2ego_rotation" in info or "lidar2ego_translation" in info:
-        from runtime.dataset import quaternion_to_matrix
-
         q = _info_matrix(info, None, "lidar2ego_rotation", (4,))
         if not np.linalg.norm(q) > 0:
             raise InputError("lidar2ego_rotation", f"expected a non-zero quaternion (w, x, y, z), got {q.tolist()}")
-        m = np.eye(4)
-        m[:3, :3] = quaternion_to_matrix(q)
-        m[:3, 3] = _info_matrix(info, None, "lidar2ego_translation", (3,))
-        return m
+        return pose_matrix(q, _info_matrix(info, None, "lidar2ego_translation", (3,)))
     raise InputError(
         "lidar2ego",
         "expected shape [4, 4] (v1.1: at the top level or in lidar_points; older infos: lidar2ego_rotation "
         "and lidar2ego_translation), missing",
     )
-
-
-def rz(yaw_deg: float) -> np.ndarray:
-    """[3, 3] rotation about +z by yaw_deg degrees."""
-    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _pose(r: np.ndarray, t) -> np.ndarray:
-    m = np.eye(4)
-    m[:3, :3] = r
-    m[:3, 3] = t
-    return m
 
 
 def nuscenes_default_rig(input_size: tuple[int, int] = (256, 704)) -> Rig:
@@ -418,11 +392,11 @@ def nuscenes_default_rig(input_size: tuple[int, int] = (256, 704)) -> Rig:
         "CAM_BACK_LEFT": (110.0, (1.05, 0.50, 1.55), 1266.0),
         "CAM_BACK_RIGHT": (-110.0, (1.05, -0.50, 1.55), 1266.0),
     }
-    lidar2ego = _pose(rz(-90.0), (0.985, 0.0, 1.84))
+    lidar2ego = pose_matrix(rz(-90.0), (0.985, 0.0, 1.84))
     cams = []
     for name in NUSCENES_CAMERAS:
         yaw, t, f = mounts[name]
         intr = np.array([[f, 0.0, 816.0], [0.0, f, 491.0], [0.0, 0.0, 1.0]])
-        cam2ego = _pose(rz(yaw) @ cam_forward, t)
+        cam2ego = pose_matrix(rz(yaw) @ cam_forward, t)
         cams.append(Camera.from_ego(name, intr, cam2ego, lidar2ego, (900, 1600)))
     return Rig(cams, input_size=input_size, lidar2ego=lidar2ego)

@@ -34,11 +34,12 @@ import numpy as np
 from .atomic import atomic_path
 from .boxes import Boxes3D
 from .errors import InputError, MissingFile
+from .geometry import rigid_inverse
 from .instance_bank import InstanceBank, InstanceBankConfig
 from .nuscenes_io import FrameDetections
 from .preprocess import Preprocessor
 from .protocols import InferenceEngine
-from .rig import Rig, rigid_inverse
+from .rig import Rig
 from .validate import as_array, check_lidar2img, check_pose, check_timestamp
 
 STATE_FORMAT = "sparse4d-edge-session"

@@ -12,7 +12,7 @@ TransformStamped with header.frame_id = parent, child_frame_id = child), so ``lo
 source)`` maps source coordinates into the target frame. Stamps are integer nanoseconds; a
 moving edge is interpolated between its two neighbouring samples (translation linearly,
 rotation by slerp) and a stamp equal to a sample gives that sample's matrix exactly, built by
-the same ``runtime.dataset.pose_matrix`` as the nuScenes reader, so a recording made from a
+the same ``runtime.geometry.pose_matrix`` as the nuScenes reader, so a recording made from a
 nuScenes-layout dataset gives that reader's poses bit for bit.
 
 Errors: ``TfError`` names both frames when no chain connects them; ``PoseOutOfRange`` (a
@@ -27,9 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .dataset import pose_matrix
 from .errors import Sparse4DError
-from .rig import rigid_inverse
+from .geometry import pose_matrix, rigid_inverse, slerp
 
 
 class TfError(Sparse4DError, ValueError):
@@ -38,20 +37,6 @@ class TfError(Sparse4DError, ValueError):
 
 class PoseOutOfRange(TfError):
     """The stamp lies outside the recorded range of a moving edge."""
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
-    """[4] unit quaternion (w, x, y, z) a of the way from q0 to q1 along the shorter arc."""
-    q0 = q0 / np.linalg.norm(q0)
-    q1 = q1 / np.linalg.norm(q1)
-    dot = float(np.dot(q0, q1))
-    if dot < 0.0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:  # nearly parallel: normalised lerp (slerp's sine ratio is 0/0 there)
-        q = q0 + a * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = np.arccos(dot)
-    return (np.sin((1.0 - a) * theta) * q0 + np.sin(a * theta) * q1) / np.sin(theta)
 
 
 @dataclass
@@ -79,12 +64,12 @@ class _Edge:
             )
         i = bisect.bisect_left(self.stamps, stamp_ns)
         if self.stamps[i] == stamp_ns:
-            return pose_matrix({"rotation": self.rotations[i], "translation": self.translations[i]})
+            return pose_matrix(self.rotations[i], self.translations[i])
         t0, t1 = self.stamps[i - 1], self.stamps[i]
         a = (stamp_ns - t0) / (t1 - t0)
         q = slerp(self.rotations[i - 1], self.rotations[i], a)
         t = self.translations[i - 1] + a * (self.translations[i] - self.translations[i - 1])
-        return pose_matrix({"rotation": q, "translation": t})
+        return pose_matrix(q, t)
 
 
 class TransformBuffer:
@@ -120,7 +105,7 @@ class TransformBuffer:
         if stamp_ns is None:
             if edge.stamps:
                 raise TfError(f"{parent} <- {child}: a static transform for an edge that /tf moves")
-            edge.static = pose_matrix({"rotation": q, "translation": t})
+            edge.static = pose_matrix(q, t)
             return
         if edge.static is not None:
             raise TfError(f"{parent} <- {child}: a /tf sample for an edge that /tf_static fixed")

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from runtime.geometry import rz
 from runtime.nuscenes_io import (
     CLASS_NAMES,
     CLASS_RANGE,
@@ -25,7 +26,6 @@ from runtime.nuscenes_io import (
     write_detection_json,
     write_tracking_json,
 )
-from runtime.rig import rz
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 FRAME = SHARED / "data" / "nuscenes_demo" / "frame.json"

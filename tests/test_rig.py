@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from runtime.errors import InputError
-from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, nuscenes_default_rig, rigid_inverse, rz
+from runtime.geometry import rigid_inverse, rz
+from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, nuscenes_default_rig
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 FRAME = SHARED / "data" / "nuscenes_demo" / "frame.json"
@@ -287,7 +288,7 @@ def _worst_center_2d_error(frame, source_lidar2img) -> float:
 
 def _older_info(frame) -> dict:
     """The keyframe in the older mmdet3d / Sparse4D info layout (cams, sensor2lidar_*, lidar2ego quaternion)."""
-    from runtime.nuscenes_io import rotation_to_quaternion
+    from runtime.geometry import rotation_to_quaternion
 
     lidar2ego = np.array(frame["lidar2ego"])
     cams = {}

@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from runtime.geometry import rigid_inverse
 from runtime.nuscenes_io import CLASS_NAMES
-from runtime.rig import Camera, Rig, nuscenes_default_rig, rigid_inverse
+from runtime.rig import Camera, Rig, nuscenes_default_rig
 from runtime.session import Frame
 from runtime.sim.world import (
     ASPHALT,

@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, nuscenes_default_rig, rigid_inverse
+from runtime.geometry import rigid_inverse
+from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, nuscenes_default_rig
 from runtime.visualize import (
     EDGES,
     MOSAIC_MAX_WIDTH,

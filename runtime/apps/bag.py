@@ -38,6 +38,7 @@ from runtime.apps.cli import HelpFormatter, run_cli
 from runtime.apps.resume import RECORD_KEY, Untrusted, differences, file_identity, input_identity, sha256_json
 from runtime.apps.ros2 import add_bus_commands, bus_command
 from runtime.atomic import write_json_atomic
+from runtime.geometry import wxyz_to_xyzw
 
 PROG = "sparse4d-bag"
 FIXED_FRAME = "map"
@@ -52,11 +53,6 @@ def image_topic(camera: str, raw: bool) -> str:
 
 def info_topic(camera: str) -> str:
     return f"/{camera}/camera_info"
-
-
-def _xyzw(q_wxyz) -> tuple[float, float, float, float]:
-    w, x, y, z = (float(v) for v in q_wxyz)
-    return x, y, z, w
 
 
 def distortion_maps(k: np.ndarray, d: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -130,7 +126,7 @@ class _Messages:
         t = self.types
         out = []
         for ns, parent, child, q, tr in items:
-            x, y, z, w = _xyzw(q)
+            x, y, z, w = (float(v) for v in wxyz_to_xyzw(q))
             out.append(
                 t["geometry_msgs/msg/TransformStamped"](
                     header=self.header(ns, parent),

@@ -97,7 +97,7 @@ def load_rig(path: str):
 
 def read_frames_dir(directory: str, rig, limit: int | None) -> list[InputFrame]:
     """Validate DIR/frames.json against the rig (layout in the module docstring); images not read yet."""
-    from runtime.rig import rigid_inverse
+    from runtime.geometry import rigid_inverse
     from runtime.validate import check_rigid
 
     root = Path(directory)
@@ -289,13 +289,12 @@ def read_nuscenes_frame(path: str, rig, images_dir: str | None = None) -> InputF
         if "ego2global" in info:
             ego2global = check_rigid("ego2global", info["ego2global"])
         else:
-            from runtime.dataset import quaternion_to_matrix
+            from runtime.geometry import pose_matrix
 
-            ego2global = np.eye(4)
-            ego2global[:3, :3] = quaternion_to_matrix(
-                check_matrix("ego2global_rotation", info.get("ego2global_rotation"), (4,))
+            ego2global = pose_matrix(
+                check_matrix("ego2global_rotation", info.get("ego2global_rotation"), (4,)),
+                check_matrix("ego2global_translation", info.get("ego2global_translation"), (3,)),
             )
-            ego2global[:3, 3] = check_matrix("ego2global_translation", info.get("ego2global_translation"), (3,))
             ego2global = check_rigid("ego2global_rotation", ego2global)
         token = info.get("sample_token", info.get("token", "nuscenes-000"))
         gt_boxes, gt_labels = None, None

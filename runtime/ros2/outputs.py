@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from runtime.boxes import BOX_H, BOX_L, BOX_VX, BOX_VY, BOX_VZ, BOX_W, BOX_YAW
+from runtime.geometry import yaw_quaternion
 from runtime.visualize import track_color
 
 from .messages import MessageTypes
@@ -51,13 +52,11 @@ def header(types: MessageTypes, stamp_ns: int, frame_id: str) -> Any:
 
 
 def _pose(types: MessageTypes, box: np.ndarray) -> Any:
-    yaw = float(box[BOX_YAW])
+    w, _, _, z = (float(v) for v in yaw_quaternion(float(box[BOX_YAW])))
     return types.make(
         "geometry_msgs/msg/Pose",
         position=types.make("geometry_msgs/msg/Point", x=float(box[0]), y=float(box[1]), z=float(box[2])),
-        orientation=types.make(
-            "geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=float(np.sin(yaw / 2)), w=float(np.cos(yaw / 2))
-        ),
+        orientation=types.make("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=z, w=w),
     )
 
 

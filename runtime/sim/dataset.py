@@ -49,8 +49,9 @@ from runtime.atomic import write_text_atomic
 from runtime.boxes import Boxes3D
 from runtime.dataset import LIDAR_CHANNEL, TABLES
 from runtime.errors import InputError
-from runtime.nuscenes_io import CLASS_NAMES, attribute_name, rotation_to_quaternion
-from runtime.rig import Camera, Rig, nuscenes_default_rig, rigid_inverse
+from runtime.geometry import rigid_inverse, rotation_to_quaternion, yaw_quaternion
+from runtime.nuscenes_io import CLASS_NAMES, attribute_name
+from runtime.rig import Camera, Rig, nuscenes_default_rig
 from runtime.sim import lidar as lidar_sim
 from runtime.sim import world
 
@@ -239,7 +240,7 @@ def _quaternion(r: np.ndarray) -> list[float]:
 
 def _yaw_quaternion(yaw: float) -> list[float]:
     """(w, x, y, z) of a rotation by yaw about +z."""
-    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+    return [float(x) for x in yaw_quaternion(yaw)]
 
 
 def _floats(v) -> list[float]:

@@ -71,8 +71,9 @@ import cv2
 import numpy as np
 
 from runtime.boxes import Boxes3D
+from runtime.geometry import rigid_inverse
 from runtime.nuscenes_io import CLASS_NAMES
-from runtime.rig import Rig, rigid_inverse
+from runtime.rig import Rig
 from runtime.session import Frame
 
 # --- constants of the world -------------------------------------------------------------

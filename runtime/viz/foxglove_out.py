@@ -23,15 +23,14 @@ from typing import Any
 import numpy as np
 
 from runtime.boxes import BOX_CENTER, BOX_DIM, BOX_SIZE, BOX_W, BOX_X, BOX_Y, BOX_YAW
+from runtime.geometry import rotation_to_quaternion, wxyz_to_xyzw, yaw_quaternion
 from runtime.viz.frame import (
     ChannelNames,
     FileRecorder,
     ViewFrame,
     box_label,
-    quaternion_xyzw,
     rgb_colors,
     wireframes,
-    yaw_quaternions_xyzw,
 )
 
 BOX_ALPHA = 0.35  # cube fill opacity
@@ -115,7 +114,7 @@ class FoxgloveLog:
             ]
         out = []
         for parent, child, m in links:
-            x, y, z, w = quaternion_xyzw(m[:3, :3])
+            x, y, z, w = wxyz_to_xyzw(rotation_to_quaternion(m[:3, :3]))
             out.append(
                 fm.FrameTransform(
                     timestamp=stamp,
@@ -133,7 +132,7 @@ class FoxgloveLog:
         r = frame.result
         boxes = np.asarray(r.boxes, dtype=np.float64)[index].reshape(-1, BOX_DIM)
         yaw = boxes[:, BOX_YAW]
-        quats = yaw_quaternions_xyzw(yaw)[:, 2:].tolist()
+        quats = wxyz_to_xyzw(yaw_quaternion(yaw))[:, 2:].tolist()
         along = boxes[:, BOX_W : BOX_W + 1]  # the extent along the heading
         fronts = (boxes[:, BOX_X : BOX_Y + 1] + 0.5 * along * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)).tolist()
         track_ids = np.asarray(r.track_ids)[index].tolist()

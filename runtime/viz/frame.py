@@ -1,5 +1,5 @@
 """What a viewer needs of one frame (ViewFrame), the names it publishes under (ChannelNames), and the
-geometry every viewer shares: box labels and colours, quaternions, and the projected wireframes.
+geometry every viewer shares: box labels and colours and the projected wireframes (quaternions: runtime.geometry).
 
 Frames (tf ids, all overridable in ChannelNames):
 
@@ -22,8 +22,8 @@ import numpy as np
 
 from runtime.atomic import atomic_path
 from runtime.boxes import Boxes3D
-from runtime.nuscenes_io import rotation_to_quaternion
-from runtime.rig import Rig, rigid_inverse
+from runtime.geometry import rigid_inverse
+from runtime.rig import Rig
 from runtime.session import Result
 from runtime.validate import check_rigid
 from runtime.visualize import NEAR, box_colors, box_corners, clip_segments, project_box_edges
@@ -304,19 +304,6 @@ def rgb_colors(frame: ViewFrame, index: np.ndarray) -> np.ndarray:
     by_class = box_colors(len(index), labels=np.asarray(r.labels)[index])
     bgr = np.array([t if i >= 0 else c for t, c, i in zip(by_track, by_class, ids)], dtype=np.float64).reshape(-1, 3)
     return bgr[:, ::-1] / 255.0
-
-
-def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
-    """[4] (x, y, z, w) unit quaternion of a [3, 3] rotation."""
-    w, x, y, z = rotation_to_quaternion(np.asarray(rotation, dtype=np.float64))
-    return np.array([x, y, z, w])
-
-
-def yaw_quaternions_xyzw(yaw: np.ndarray) -> np.ndarray:
-    """[N, 4] (x, y, z, w) quaternions of rotations by yaw [N] about +z."""
-    yaw = np.asarray(yaw, dtype=np.float64)
-    zeros = np.zeros_like(yaw)
-    return np.stack([zeros, zeros, np.sin(yaw / 2), np.cos(yaw / 2)], axis=1)
 
 
 @dataclass

@@ -26,15 +26,14 @@ import time
 import numpy as np
 
 from runtime.boxes import BOX_CENTER, BOX_DIM, BOX_SIZE, BOX_YAW
+from runtime.geometry import rotation_to_quaternion, wxyz_to_xyzw, yaw_quaternion
 from runtime.viz.frame import (
     ChannelNames,
     FileRecorder,
     ViewFrame,
     box_label,
     footprints,
-    quaternion_xyzw,
     rgb_colors,
-    yaw_quaternions_xyzw,
 )
 
 APPLICATION_ID = "sparse4d-edge"
@@ -105,7 +104,7 @@ class RerunRecorder(FileRecorder):
             rr.Boxes3D(
                 centers=boxes[:, BOX_CENTER],
                 half_sizes=boxes[:, BOX_SIZE] / 2,
-                quaternions=yaw_quaternions_xyzw(boxes[:, BOX_YAW]),
+                quaternions=wxyz_to_xyzw(yaw_quaternion(boxes[:, BOX_YAW])),
                 colors=colors,
                 labels=labels,
                 class_ids=labels_i,
@@ -185,4 +184,6 @@ class RerunRecorder(FileRecorder):
 
 def _transform(rr, m: np.ndarray):
     """rr.Transform3D of a rigid [4, 4] (child -> parent)."""
-    return rr.Transform3D(translation=m[:3, 3], quaternion=rr.Quaternion(xyzw=quaternion_xyzw(m[:3, :3])))
+    return rr.Transform3D(
+        translation=m[:3, 3], quaternion=rr.Quaternion(xyzw=wxyz_to_xyzw(rotation_to_quaternion(m[:3, :3])))
+    )
