@@ -24,14 +24,13 @@ import importlib.metadata
 import json
 import logging
 import os
-import shutil
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 from runtime.errors import InputError, Sparse4DError
+from runtime.jsonio import atomic_dir
 from runtime.manifest import MANIFEST_FORMAT, read_manifest, sha256_of, verify_files
 
 OPSET = 18
@@ -230,26 +229,16 @@ def export_into(
     if model is None:
         model = build_weights(spec, checkpoint, progress)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    model_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{model_dir.name}.tmp-", dir=model_dir.parent))
-    os.chmod(tmp, 0o755)  # mkdtemp's 0700 would follow the rename
-    try:
-        with quiet_exporter():
-            export_model(
-                model,
-                tmp,
-                deformable=spec.deformable,
-                opset=spec.opset,
-                attention=spec.attention,
-                checkpoint=spec.origin(exported_by),
-                progress=progress,
-            )
-        if model_dir.exists():
-            shutil.rmtree(model_dir)
-        os.replace(tmp, model_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+    with atomic_dir(model_dir) as tmp, quiet_exporter():
+        export_model(
+            model,
+            tmp,
+            deformable=spec.deformable,
+            opset=spec.opset,
+            attention=spec.attention,
+            checkpoint=spec.origin(exported_by),
+            progress=progress,
+        )
     return model_dir
 
 

@@ -10,7 +10,6 @@ when the block succeeds, and is removed when it fails.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -46,6 +45,8 @@ def write_text_atomic(path, text: str, fsync: bool = False) -> None:
         tmp.write_text(text)
 
 
-def write_json_atomic(path, obj, fsync: bool = True) -> None:
-    """Write obj as JSON (no NaN) to `path` atomically, fsync'ed."""
-    write_text_atomic(path, json.dumps(obj, allow_nan=False), fsync)
+def write_json_atomic(path, obj) -> None:
+    """runtime.jsonio.write_json(path, obj): kept for runtime.tune (JSON is written by runtime.jsonio)."""
+    from .jsonio import write_json
+
+    write_json(path, obj)

@@ -44,9 +44,10 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError, MissingExtra, Sparse4DError
+from .jsonio import read_json, write_json
 from .preprocess import CropPolicy
 from .rig import Camera, Rig, moving_lidar2img
-from .schema import check, load_schema, read_json
+from .schema import check, load_schema
 from .session import Frame
 from .sync import FrameAssembler, SyncedSet
 from .tf import PoseOutOfRange, TfError, TransformBuffer
@@ -195,12 +196,8 @@ class BagRig:
         return d
 
     def to_json(self, path) -> None:
-        """Write the bag rig JSON to `path` atomically."""
-        import json
-
-        from .atomic import write_text_atomic
-
-        write_text_atomic(path, json.dumps(self.to_dict(), indent=1) + "\n")
+        """Write the bag rig JSON to `path` atomically (runtime.jsonio.write_json)."""
+        write_json(path, self.to_dict())
 
     @classmethod
     def from_dict(cls, d) -> BagRig:
@@ -229,7 +226,7 @@ class BagRig:
     @classmethod
     def from_json(cls, path) -> BagRig:
         """Read and validate a bag rig JSON file; InputError naming the file and the field."""
-        doc = read_json(path, MAX_BAG_RIG_BYTES)
+        doc = read_json(path, max_bytes=MAX_BAG_RIG_BYTES)
         try:
             return cls.from_dict(doc)
         except InputError as exc:

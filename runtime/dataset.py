@@ -33,7 +33,6 @@ Lookups by token are dicts (O(1)); images are read only when asked for.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -42,8 +41,9 @@ from pathlib import Path
 import numpy as np
 
 from runtime.boxes import BOX_DIM, Boxes3D
-from runtime.errors import Sparse4DError
+from runtime.errors import InputError, MissingFile, Sparse4DError
 from runtime.geometry import pose_matrix, quaternion_to_matrix, rigid_inverse
+from runtime.jsonio import read_json
 from runtime.nuscenes_io import CLASS_NAMES
 from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, moving_lidar2img
 from runtime.session import Frame
@@ -94,6 +94,14 @@ class DatasetError(Sparse4DError, ValueError):
 def category_to_detection_name(category_name: str) -> str | None:
     """Detection class of a nuScenes category (devkit rules), None when it has none."""
     return DETECTION_NAME.get(category_name)
+
+
+def _read_json(path: Path) -> object:
+    """The JSON of a dataset file (json's own parse: the tables are large); DatasetError naming the file."""
+    try:
+        return read_json(path, strict=False)
+    except (InputError, MissingFile) as exc:
+        raise DatasetError(str(exc)) from None
 
 
 def _record_pose(record: dict) -> np.ndarray:
@@ -252,10 +260,7 @@ class NuScenesDataset:
 
     def _load_table(self, name: str) -> dict[str, dict]:
         path = self.table_dir / f"{name}.json"
-        try:
-            records = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise DatasetError(f"{path}: cannot read the table ({exc})") from None
+        records = _read_json(path)
         if not isinstance(records, list):
             raise DatasetError(f"{path}: expected a JSON list of records, got {type(records).__name__}")
         out = {}
@@ -375,10 +380,7 @@ class NuScenesDataset:
         path = self.table_dir / "splits.json"
         if not path.is_file():
             return {}
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise DatasetError(f"{path}: not valid JSON ({exc})") from None
+        data = _read_json(path)
         if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
             raise DatasetError(f"{path}: expected an object split name -> list of scene names")
         return data
@@ -391,10 +393,7 @@ class NuScenesDataset:
             names, where = available[split], self.table_dir / "splits.json"
         elif str(split).endswith(".json") and Path(split).is_file():
             where = Path(split)
-            try:
-                names = json.loads(where.read_text())
-            except json.JSONDecodeError as exc:
-                raise DatasetError(f"{where}: not valid JSON ({exc})") from None
+            names = _read_json(where)
             if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
                 raise DatasetError(f"{where}: expected a JSON list of scene names")
         else:

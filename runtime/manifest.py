@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
@@ -35,7 +34,8 @@ from typing import TypeVar
 from .atomic import write_text_atomic
 from .decode import ANCHOR_DIM
 from .errors import InputError, MissingFile
-from .schema import check, join_field, load_schema, read_json
+from .jsonio import json_text, read_json
+from .schema import check, load_schema
 
 MANIFEST_NAME = "manifest.json"  # its name in a model folder
 MANIFEST_FORMAT = "sparse4d-edge-model"
@@ -129,7 +129,7 @@ def read_manifest(model_dir) -> dict:
     """model_dir/manifest.json, validated as a whole (see the module docstring, steps 1 and 2);
     FileNotFoundError when there is none."""
     path = Path(model_dir) / MANIFEST_NAME
-    m = read_json(path, MAX_MANIFEST_BYTES)
+    m = read_json(path, max_bytes=MAX_MANIFEST_BYTES)
     try:
         return check_manifest(m, model_dir)
     except InputError as exc:
@@ -213,27 +213,9 @@ def verify_files(model_dir, manifest: dict) -> None:
 
 
 def manifest_text(manifest: dict) -> str:
-    """The one written form of a manifest: JSON, indent 2, a trailing newline; InputError naming
-    the field of a NaN or Infinity (strict JSON has neither)."""
-    try:
-        return json.dumps(manifest, indent=2, allow_nan=False) + "\n"
-    except ValueError:
-        field = _non_finite(manifest, "")
-        if field is None:
-            raise
-        raise InputError(field or None, "expected a finite number, got NaN or Infinity") from None
-
-
-def _non_finite(value, path: str) -> str | None:
-    """The field path of the first float in `value` that is NaN or infinite, else None."""
-    if isinstance(value, float):
-        return None if math.isfinite(value) else path
-    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, (list, tuple)) else ()
-    for key, item in items:
-        found = _non_finite(item, join_field(path, key))
-        if found is not None:
-            return found
-    return None
+    """The one written form of a manifest: runtime.jsonio.json_text (JSON, indent 2, a trailing newline);
+    InputError naming the field of a NaN or Infinity (strict JSON has neither)."""
+    return json_text(manifest)
 
 
 def write_manifest(model_dir, manifest: dict, validate: bool = True) -> None:
@@ -250,7 +232,7 @@ def write_manifest(model_dir, manifest: dict, validate: bool = True) -> None:
             check_manifest(json.loads(text), model_dir)  # what the reader will see (lists, not tuples)
     except InputError as exc:
         raise exc.within(file=path) from None
-    write_text_atomic(path, text, fsync=True)
+    write_text_atomic(path, text, fsync=True)  # the text checked above, as jsonio.write_json writes it
 
 
 def update_manifest(model_dir, change: Callable[[dict], T], validate: bool = True) -> T:
@@ -259,7 +241,7 @@ def update_manifest(model_dir, change: Callable[[dict], T], validate: bool = Tru
     the file as it was. validate: read it with read_manifest's checks and write it with
     write_manifest's (False: strict JSON only, for a record outside what read_manifest checks)."""
     path = Path(model_dir) / MANIFEST_NAME
-    manifest = read_manifest(model_dir) if validate else read_json(path, MAX_MANIFEST_BYTES)
+    manifest = read_manifest(model_dir) if validate else read_json(path, max_bytes=MAX_MANIFEST_BYTES)
     if not isinstance(manifest, dict):
         raise InputError(None, f"expected a JSON object, got {type(manifest).__name__}", path)
     out = change(manifest)

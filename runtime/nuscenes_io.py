@@ -24,9 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.atomic import write_json_atomic
 from runtime.boxes import BOX_DIM, Boxes3D
 from runtime.geometry import compose_yaw, rotation_to_quaternion
+from runtime.jsonio import write_json
 from runtime.validate import check_rigid
 
 # Sparse4Dv3 classifier order (spec §1).
@@ -228,7 +228,7 @@ def _write(path, results_by_token: Mapping[str, Sample], meta, to_entries) -> di
         "meta": dict(CAMERA_META if meta is None else meta),
         "results": {token: to_entries(token, sample) for token, sample in results_by_token.items()},
     }
-    write_json_atomic(path, submission)
+    write_json(path, submission, indent=None)  # thousands of samples: too large to indent
     return submission
 
 

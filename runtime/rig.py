@@ -49,16 +49,16 @@ last row 0 0 0 1); names are unique, 1..128 characters. Every error is a
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import InputError, MissingFile, describe
+from runtime.errors import InputError, describe
 from runtime.geometry import pose_matrix, rigid_inverse, rz
+from runtime.jsonio import read_json, write_json
 from runtime.preprocess import CropPolicy, Preprocessor, augmentation_matrix, resize_crop_params
-from runtime.schema import check, load_schema, read_json
+from runtime.schema import check, load_schema
 from runtime.validate import check_intrinsics, check_matrix, check_rigid, check_size
 
 RIG_FORMAT = "sparse4d-edge/rig"
@@ -229,7 +229,8 @@ class Rig:
         }
 
     def to_json(self, path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        """Write the rig JSON to `path` atomically (runtime.jsonio.write_json)."""
+        write_json(path, self.to_dict())
 
     @classmethod
     def from_dict(cls, d) -> Rig:
@@ -247,7 +248,7 @@ class Rig:
     def from_json(cls, path) -> Rig:
         """Read a rig JSON file; runtime.InputError naming the file and the field for any bad content
         (FileNotFoundError when there is no file)."""
-        doc = read_json(path, MAX_RIG_BYTES)
+        doc = read_json(path, max_bytes=MAX_RIG_BYTES)
         try:
             return cls.from_dict(doc)
         except InputError as exc:
@@ -335,16 +336,7 @@ class Rig:
 def read_nuscenes_info(path: Path) -> object:
     """The JSON document of an info file. mmdet3d writes NaN for unknown velocities, so this parse accepts
     it (the calibration's own values are checked finite); InputError naming the file for anything else."""
-    if not path.exists():
-        raise MissingFile(f"{path}: no such file")
-    try:
-        if not path.is_file() or path.stat().st_size > MAX_INFO_BYTES:
-            raise InputError(None, f"expected a JSON file of at most {MAX_INFO_BYTES} bytes", path)
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        if isinstance(exc, InputError):
-            raise
-        raise InputError(None, f"expected a JSON info file, got {exc.__class__.__name__}: {exc}", path) from None
+    return read_json(path, "a JSON info file", max_bytes=MAX_INFO_BYTES, strict=False)
 
 
 def _info_matrix(entry: dict, at: str | None, key: str, shape: tuple[int, ...]) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Strict JSON files checked against the JSON Schemas in runtime/schemas/ (numpy-free, no jsonschema).
 
     schema = load_schema("rig")                      # runtime/schemas/rig.schema.json
-    doc = read_json(path)                            # InputError naming the file on any bad byte
+    doc = runtime.jsonio.read_json(path)             # InputError naming the file on any bad byte
     check(doc, schema)                               # InputError naming the field, e.g. cameras[1].intrinsics[0][0]
 
 The schema files are the one written description of the fields; this module applies the part
@@ -16,7 +16,7 @@ nothing in a schema is silently ignored):
 
 Stricter than JSON Schema on purpose: a boolean is never a number or an integer, an integer
 is an int (1.0 is a number, not an integer), a number is finite (a 400-digit integer is not a
-number), const/enum compare types too (true is not 1). read_json refuses NaN/Infinity,
+number), const/enum compare types too (true is not 1). runtime.jsonio.read_json refuses NaN/Infinity,
 numbers that overflow a float, duplicate keys, invalid UTF-8 and files over a size limit.
 """
 
@@ -28,7 +28,7 @@ import math
 import re
 from pathlib import Path
 
-from .errors import InputError, MissingFile, describe
+from .errors import InputError, describe
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
 KEYWORDS = {
@@ -94,60 +94,6 @@ def _check_keywords(node, where: str) -> None:
         for key in ("items", "additionalProperties"):
             if isinstance(node.get(key), dict):
                 _check_keywords(node[key], f"{where}/{key}")
-
-
-def _reject_constant(name: str):
-    raise InputError(None, f"expected finite numbers, got {name}")
-
-
-def _finite_float(text: str) -> float:
-    value = float(text)
-    if not math.isfinite(value):
-        raise InputError(None, f"expected finite numbers, got {text[:40]} (overflows a float64)")
-    return value
-
-
-def _no_duplicates(pairs) -> dict:
-    out = {}
-    for key, value in pairs:
-        if key in out:
-            raise InputError(None, f"expected unique keys, got {key[:60]!r} twice in one object")
-        out[key] = value
-    return out
-
-
-def read_json(path, max_bytes: int) -> object:
-    """The JSON document in `path`, strictly parsed; InputError naming the file for anything else.
-
-    A missing file is runtime.errors.MissingFile, a FileNotFoundError (nothing was damaged); everything about its bytes is InputError.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise MissingFile(f"{path}: no such file")
-    try:
-        if not path.is_file():
-            raise InputError(None, "expected a regular file")
-        size = path.stat().st_size
-        if size > max_bytes:
-            raise InputError(None, f"expected at most {max_bytes} bytes, got {size}")
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InputError(None, f"unreadable ({exc.__class__.__name__}: {exc.strerror or exc})", path) from None
-    except InputError as exc:
-        raise exc.within(file=path) from None
-    try:
-        text = data.decode("utf-8")
-        return json.loads(
-            text, parse_constant=_reject_constant, parse_float=_finite_float, object_pairs_hook=_no_duplicates
-        )
-    except InputError as exc:
-        raise exc.within(file=path) from None
-    except json.JSONDecodeError as exc:
-        raise InputError(
-            None, f"expected JSON, got invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})", path
-        ) from None
-    except (ValueError, RecursionError) as exc:  # invalid UTF-8, integers past Python's digit limit, deep nesting
-        raise InputError(None, f"expected UTF-8 JSON, got {exc.__class__.__name__}: {str(exc)[:100]}", path) from None
 
 
 def join_field(path: str, key) -> str:

@@ -1,10 +1,8 @@
 """runtime.atomic: a file is replaced whole or not at all."""
 
-import json
-
 import pytest
 
-from runtime.atomic import atomic_path, write_json_atomic, write_text_atomic
+from runtime.atomic import atomic_path, write_text_atomic
 
 
 def test_block_that_succeeds_replaces_the_file_and_leaves_no_temporary(tmp_path):
@@ -34,11 +32,3 @@ def test_keep_suffix_ends_the_temporary_with_the_extension(tmp_path):
         assert tmp.suffix == ".png" and tmp.name.startswith(".plot.tmp")
         tmp.write_bytes(b"png")
     assert (tmp_path / "plot.png").read_bytes() == b"png"
-
-
-def test_json_refuses_nan_and_writes_nothing(tmp_path):
-    write_json_atomic(tmp_path / "a.json", {"x": 1.5})
-    assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1.5}
-    with pytest.raises(ValueError):
-        write_json_atomic(tmp_path / "b.json", {"x": float("nan")})
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]

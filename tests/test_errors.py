@@ -207,10 +207,10 @@ def test_a_saved_bank_with_an_infinite_timestamp_names_the_field():
 
 
 def test_a_missing_file_is_both_a_file_not_found_error_and_a_sparse4d_error(tmp_path):
-    from runtime.schema import read_json
+    from runtime.jsonio import read_json
 
     with pytest.raises(FileNotFoundError) as exc:
-        read_json(tmp_path / "rig.json", 1 << 20)
+        read_json(tmp_path / "rig.json", max_bytes=1 << 20)
     assert isinstance(exc.value, Sparse4DError) and str(exc.value) == f"{tmp_path / 'rig.json'}: no such file"
     with pytest.raises(MissingFile):
         runtime.Rig.from_json(tmp_path / "rig.json")

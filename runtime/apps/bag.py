@@ -37,8 +37,8 @@ from runtime.apps import UsageError, add_version_argument
 from runtime.apps.cli import HelpFormatter, run_cli
 from runtime.apps.resume import RECORD_KEY, Untrusted, differences, file_identity, input_identity, sha256_json
 from runtime.apps.ros2 import add_bus_commands, bus_command
-from runtime.atomic import write_json_atomic
 from runtime.geometry import wxyz_to_xyzw
+from runtime.jsonio import write_json
 
 PROG = "sparse4d-bag"
 FIXED_FRAME = "map"
@@ -538,7 +538,7 @@ class BagSet:
         tracks.jsonl, which must be in place): the last file of a bag's result."""
         out = self.out_of(out_dir, name)
         record = {**record, "tracks": file_identity(out / TRACKS_FILE, mtime=False)}
-        write_json_atomic(out / BAG_SUMMARY_FILE, {**summary, RECORD_KEY: record})
+        write_json(out / BAG_SUMMARY_FILE, {**summary, RECORD_KEY: record})
 
     def results(self, out_dir: Path, names: list[str]) -> list[Path]:
         """What to delete to start the bags `names` over: OUT/tracks.jsonl and OUT/summary.json of a single
@@ -650,7 +650,7 @@ def run_bag(
         tmp.replace(out_dir / TRACKS_FILE)
         run.stats = reader.stats.to_json()
     summary = run.to_json() if environment is None else {**run.to_json(), "environment": environment}
-    write_json_atomic(out_dir / BAG_SUMMARY_FILE, summary)
+    write_json(out_dir / BAG_SUMMARY_FILE, summary)
     return run
 
 

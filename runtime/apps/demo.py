@@ -47,7 +47,6 @@ sparse4d-fps); finding a cached model imports no torch either, exporting one doe
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -84,6 +83,7 @@ from runtime.apps.viewers import add_viewer_arguments, open_viewers
 from runtime.default_model import default_model_dir, synthetic_warning, trained_caption, training_record
 from runtime.engine import Engine
 from runtime.errors import Sparse4DError
+from runtime.jsonio import write_json
 from runtime.manifest import read_manifest
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
 from runtime.rig import Rig, nuscenes_default_rig
@@ -713,7 +713,7 @@ def write_files(
         "track_continuity": track_continuity(run.drawn_ids),
         "per_frame_ms": [{k: 1000 * v for k, v in f.items()} for f in run.per_frame],
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    write_json(out / "summary.json", summary, allow_nan=True)
     written.append("summary.json")
     say(f"[write] {out}: " + ", ".join(written))
     return table

@@ -18,7 +18,6 @@ import contextlib
 import hashlib
 import json
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -28,6 +27,7 @@ from typing import Any
 
 from runtime.environment import CACHE_ENV, DEPRECATED_CACHE_ENV, cache_dir  # noqa: F401 - re-exported: the venv lives there
 from runtime.errors import Sparse4DError
+from runtime.jsonio import atomic_dir
 
 DEVKIT_REQUIREMENT = "nuscenes-devkit==1.2.0"
 # The devkit's tracking evaluation needs these too (not in its install requirements); 1.2.0's
@@ -65,33 +65,32 @@ def devkit_python(progress=None) -> Path:
     venv = venv_dir()
     if (venv / "READY").is_file():
         return _venv_python(venv)
-    cache = venv.parent
-    cache.mkdir(parents=True, exist_ok=True)
-    tmp = cache / f"{venv.name}.tmp{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
     if progress is not None:
         progress(f"installing {DEVKIT_REQUIREMENT} into {venv} (once, about a minute)")
     t0 = time.perf_counter()
-    try:
-        subprocess.run([sys.executable, "-m", "venv", str(tmp)], check=True, capture_output=True, timeout=120)
-        pip = [str(_venv_python(tmp)), "-m", "pip", "install", "--progress-bar", "off", "--disable-pip-version-check"]
-        returncode, output = _stream(
-            pip + ["--retries", "1", "--timeout", "20", DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS],
-            timeout=900,
-            on_line=None if progress is None else (lambda line: _pip_progress(line, progress)),
-        )
-    except (subprocess.SubprocessError, OSError) as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise DevkitUnavailable(f"cannot make a venv for {DEVKIT_REQUIREMENT}: {exc}") from None
-    if returncode != 0:
-        shutil.rmtree(tmp, ignore_errors=True)
-        tail = output.strip()[-300:].replace("\n", " | ")
-        raise DevkitUnavailable(f"cannot pip install {DEVKIT_REQUIREMENT} (no package index?): {tail}")
-    (tmp / "READY").write_text("\n".join((DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS)) + "\n")
-    try:
-        os.replace(tmp, venv)
-    except OSError:  # another process finished first: use its venv
-        shutil.rmtree(tmp, ignore_errors=True)
+    with atomic_dir(venv, replace=False) as tmp:  # another process may finish first: its venv is used
+        try:
+            subprocess.run([sys.executable, "-m", "venv", str(tmp)], check=True, capture_output=True, timeout=120)
+            pip = [
+                str(_venv_python(tmp)),
+                "-m",
+                "pip",
+                "install",
+                "--progress-bar",
+                "off",
+                "--disable-pip-version-check",
+            ]
+            returncode, output = _stream(
+                pip + ["--retries", "1", "--timeout", "20", DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS],
+                timeout=900,
+                on_line=None if progress is None else (lambda line: _pip_progress(line, progress)),
+            )
+        except (subprocess.SubprocessError, OSError) as exc:
+            raise DevkitUnavailable(f"cannot make a venv for {DEVKIT_REQUIREMENT}: {exc}") from None
+        if returncode != 0:
+            tail = output.strip()[-300:].replace("\n", " | ")
+            raise DevkitUnavailable(f"cannot pip install {DEVKIT_REQUIREMENT} (no package index?): {tail}")
+        (tmp / "READY").write_text("\n".join((DEVKIT_REQUIREMENT, *DEVKIT_EXTRAS)) + "\n")
     if progress is not None:
         progress(f"installed {DEVKIT_REQUIREMENT} in {time.perf_counter() - t0:.0f} s")
     return _venv_python(venv)

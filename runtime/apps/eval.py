@@ -48,8 +48,8 @@ import numpy as np
 
 from runtime.apps import UsageError, add_version_argument, plural
 from runtime.apps.cli import error_exit, run_cli
-from runtime.atomic import write_text_atomic
 from runtime.duplicates import duplicate_rate
+from runtime.jsonio import write_json
 from runtime.nuscenes_io import CLASS_NAMES
 
 PROG = "sparse4d-eval"
@@ -267,11 +267,11 @@ def evaluate(
     if "detection" in raw:
         details = out_dir / "detection" / "metrics_details.json"
         curves = pr_curves(json.loads(details.read_text()))
-        write_text_atomic(out_dir / PR_CURVES_FILE, json.dumps(curves, allow_nan=False))
+        write_json(out_dir / PR_CURVES_FILE, curves)
         metrics["detection"]["pr_curves"] = PR_CURVES_FILE
         metrics["detection"]["recall"] = max_recall(curves, raw["detection_gt"])
     metrics["duplicate_rate"] = duplicates
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=True))
+    write_json(out_dir / "metrics.json", metrics, allow_nan=True)
     return metrics
 
 

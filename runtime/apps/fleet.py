@@ -34,7 +34,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import socket
 import sys
 import tempfile
@@ -51,8 +50,8 @@ from runtime.backends import DEFAULT_MODE, Mode
 from runtime.cpuinfo import cpu_info
 from runtime.environment import run_environment
 from runtime.errors import InputError, MissingFile, Sparse4DError
+from runtime.jsonio import atomic_dir, write_json
 from runtime.manifest import manifest_path, read_manifest, verify_files
-from runtime.nuscenes_io import write_json_atomic
 
 from . import UsageError, first_line, plural
 from . import scenes as scene_files
@@ -108,9 +107,7 @@ def materialise_model(key: str, fetch: Callable[[str], bytes], names: list[str],
     target = root / f"model-{key[:16]}"
     if (target / "manifest.json").is_file():
         return target
-    root.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".model-{key[:16]}-", dir=root))
-    try:
+    with atomic_dir(target, replace=False) as tmp:  # another actor of this node may finish first: its folder is kept
         manifest_bytes = fetch("manifest.json")
         if _sha256_bytes(manifest_bytes) != key:
             raise ValueError(
@@ -128,14 +125,6 @@ def materialise_model(key: str, fetch: Callable[[str], bytes], names: list[str],
             (tmp / name).write_bytes(data)
             del data
         (tmp / "manifest.json").write_bytes(manifest_bytes)  # last: its presence marks a complete folder
-        try:
-            os.rename(tmp, target)
-        except OSError:  # another actor of this node renamed first
-            if not (target / "manifest.json").is_file():
-                raise
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return target
 
 
@@ -715,11 +704,11 @@ def _pool_and_summary(
     out_dir = job.out_dir
     summary.failures = failures
     summary.wall_s = time.perf_counter() - t_start
-    write_json_atomic(out_dir / FAILURES_FILE, failures)
+    write_json(out_dir / FAILURES_FILE, failures)
     environment = run_environment(
         job.model_dir, job.threads, mode=job.mode
     )  # the driver's CPU and versions; each worker's CPU is in its entry
-    write_json_atomic(out_dir / SUMMARY_FILE, {**summary.to_json(), "environment": environment})
+    write_json(out_dir / SUMMARY_FILE, {**summary.to_json(), "environment": environment})
     for line in summary.lines():
         log(line)
     return 1 if failures else 0

@@ -32,7 +32,6 @@ validates it against the rig (every error is a FramesError naming the file and t
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from runtime.apps import first_line
-from runtime.errors import Sparse4DError
+from runtime.errors import InputError, MissingFile, Sparse4DError
+from runtime.jsonio import read_json, write_json
 
 FRAMES_FORMAT, FRAMES_VERSION = "sparse4d-edge/frames", 1
 
@@ -107,9 +107,9 @@ def read_frames_dir(directory: str, rig, limit: int | None) -> list[InputFrame]:
     if not index.is_file():
         raise FramesError(f"--images: {directory} has no frames.json (see sparse4d-demo --help for the layout)")
     try:
-        doc = json.loads(index.read_text())
-    except ValueError as exc:
-        raise FramesError(f"{index}: not valid JSON ({first_line(exc)})") from None
+        doc = read_json(index, strict=False)
+    except InputError as exc:
+        raise FramesError(str(exc)) from None
     where = str(index)
     if not isinstance(doc, dict):
         raise FramesError(f'{where}: expected an object with key "frames", got {type(doc).__name__}')
@@ -212,9 +212,7 @@ def write_frames_json(directory, frames: list[InputFrame], images: list[dict]) -
         for fr, im in zip(frames, images)
     ]
     path = Path(directory) / "frames.json"
-    path.write_text(
-        json.dumps({"format": FRAMES_FORMAT, "version": FRAMES_VERSION, "frames": entries}, indent=1) + "\n"
-    )
+    write_json(path, {"format": FRAMES_FORMAT, "version": FRAMES_VERSION, "frames": entries})
     return path
 
 
@@ -237,8 +235,8 @@ def is_nuscenes_info(path: str) -> bool:
     """Whether the JSON file at `path` is a nuScenes/mmdet3d frame info (the layouts runtime.Rig.from_nuscenes
     reads: v1.1 ``cameras.*.cam2img`` or the older ``cams.*.cam_intrinsic``) rather than a rig JSON."""
     try:
-        doc = json.loads(Path(path).read_text())  # such infos may hold NaN (json's default accepts it)
-    except (OSError, ValueError):
+        doc = read_json(path, strict=False)  # such infos may hold NaN (json's default accepts it)
+    except (InputError, MissingFile):
         return False
     if not isinstance(doc, dict):
         return False

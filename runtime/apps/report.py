@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import sys
 import time
@@ -60,9 +59,10 @@ from runtime.apps import report_html as H
 from runtime.apps.bag import BAG_SUMMARY_FILE, TRACKS_FILE
 from runtime.apps.cli import run_cli
 from runtime.apps.scenes import DETECTION_FILE, RUN_FILE, read_scene_result
-from runtime.atomic import write_text_atomic
 from runtime.boxes import BOX_DIM
 from runtime.dataset import DatasetError
+from runtime.errors import InputError, MissingFile
+from runtime.jsonio import atomic_dir, read_json, write_json
 from runtime.nuscenes_io import CLASS_NAMES, CLASS_RANGE, TRACKING_THRESHOLD
 from runtime.visualize import box_colors, draw_bev, draw_cameras, mosaic
 
@@ -108,12 +108,11 @@ class RunFolder:
 
 
 def _read_json(path: Path, what: str):
+    """The JSON of a run folder's file (json's own parse: metrics hold NaN); UsageError naming `what` and the file."""
     try:
-        return json.loads(path.read_text())
-    except OSError as exc:
-        raise UsageError(f"{what}: cannot read {path} ({exc.strerror or exc})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise UsageError(f"{what}: {path} is not valid JSON ({first_line(exc)})") from None
+        return read_json(path, strict=False)
+    except (InputError, MissingFile) as exc:
+        raise UsageError(f"{what}: {exc}") from None
 
 
 def _folder_kind(path: Path) -> str | None:
@@ -888,7 +887,7 @@ def _finish(run: RunFolder, metrics, out_dir: Path, what: str, body: str, toc, i
     for n in _data_files(run):
         shutil.copyfile(run.path / n, out_dir / "data" / n)
     if metrics is not None:
-        (out_dir / "data" / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=True))
+        write_json(out_dir / "data" / "metrics.json", metrics, allow_nan=True)
     subtitle = (
         f"{H.esc(run.path.resolve())} &middot; {H.esc(what)} &middot; built "
         f"{H.esc(time.strftime('%Y-%m-%d %H:%M:%S'))} by {PROG}"
@@ -905,7 +904,7 @@ def _finish(run: RunFolder, metrics, out_dir: Path, what: str, body: str, toc, i
         "seconds": round(time.perf_counter() - t0, 2),
         **extra,
     }
-    write_text_atomic(out_dir / REPORT_FILE, json.dumps(record, indent=1))
+    write_json(out_dir / REPORT_FILE, record)
     return record
 
 
@@ -1140,38 +1139,23 @@ def main(argv=None) -> int:
 def _main(args) -> int:
     out = Path(args.out)
     log = (lambda _line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
-    tmp = None
-    try:
-        _check_out(out)
-        run = read_run(args.run_dir)
-        metrics, curves = read_metrics(args.metrics) if args.metrics else (None, None)
-        if run.is_bag_run:
-            if args.data is not None:
-                raise UsageError(
-                    f"--data: {run.path} is a sparse4d-run --bag folder: its frames come from the bags, not a dataset"
-                )
-            log(f"[{PROG}] {run.path}: {len(run.bags)} bags; bag rig {run.run.get('data')}")
-        else:
-            dataset = open_dataset(run, args.data)
-            log(f"[{PROG}] {run.path}: {len(run.scene_files)} scenes; dataset {dataset.dataroot}")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.parent / f".{out.name}.tmp{os.getpid()}"
-        shutil.rmtree(tmp, ignore_errors=True)
+    _check_out(out)
+    run = read_run(args.run_dir)
+    metrics, curves = read_metrics(args.metrics) if args.metrics else (None, None)
+    if run.is_bag_run:
+        if args.data is not None:
+            raise UsageError(
+                f"--data: {run.path} is a sparse4d-run --bag folder: its frames come from the bags, not a dataset"
+            )
+        log(f"[{PROG}] {run.path}: {len(run.bags)} bags; bag rig {run.run.get('data')}")
+    else:
+        dataset = open_dataset(run, args.data)
+        log(f"[{PROG}] {run.path}: {len(run.scene_files)} scenes; dataset {dataset.dataroot}")
+    with atomic_dir(out) as tmp:
         if run.is_bag_run:
             record = build_bag_report(run, metrics, curves, tmp, args.frames_per_scene, log)
         else:
             record = build_report(run, dataset, metrics, curves, tmp, args.frames_per_scene, args.worst, log)
-        old = None
-        if out.exists():
-            old = out.parent / f".{out.name}.old{os.getpid()}"
-            os.rename(out, old)
-        os.rename(tmp, out)
-        tmp = None
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    finally:
-        if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
     what = f"{record['bags']} bags" if "bags" in record else f"{record['scenes']} scenes"
     print(
         f"[{PROG}] wrote {out / 'index.html'} ({what}, {record['images']} pictures, "

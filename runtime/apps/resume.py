@@ -41,8 +41,8 @@ from typing import Protocol
 from runtime.apps import UsageError, plural
 from runtime.backends import DEFAULT_MODE, Mode
 from runtime.errors import Sparse4DError
+from runtime.jsonio import write_json
 from runtime.manifest import manifest_path
-from runtime.nuscenes_io import write_json_atomic
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "sparse4d-edge/run"
@@ -268,7 +268,7 @@ def write_run_file(out_dir, plan: Plan, units: Units) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in units.temporaries(out_dir):
         stale.unlink(missing_ok=True)
-    write_json_atomic(out_dir / RUN_FILE, {"format": RUN_FORMAT, **plan.settings, **units.run_record(plan)})
+    write_json(out_dir / RUN_FILE, {"format": RUN_FORMAT, **plan.settings, **units.run_record(plan)})
 
 
 def prepare_out(out_dir, model_dir, units: Units, tracking: str, names, mode: Mode = DEFAULT_MODE) -> Plan:

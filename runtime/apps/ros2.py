@@ -61,9 +61,9 @@ def stop_on_signals() -> threading.Event:
 
 def _write_summary(path: str | None, summary: dict) -> None:
     if path:
-        from runtime.atomic import write_json_atomic
+        from runtime.jsonio import write_json
 
-        write_json_atomic(Path(path), summary)
+        write_json(Path(path), summary)
 
 
 # -- sparse4d-node -----------------------------------------------------------------------------------

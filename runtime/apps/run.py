@@ -47,7 +47,7 @@ from runtime.apps.scenes import (
 )
 from runtime.apps.viewers import add_viewer_arguments, dataset_hook, open_viewers
 from runtime.environment import run_environment
-from runtime.nuscenes_io import write_json_atomic
+from runtime.jsonio import write_json
 
 PROG = "sparse4d-run"
 
@@ -251,9 +251,7 @@ def _run_bags(args, viewers=()) -> int:
         if info["damaged"]:
             damaged.append(info["damaged"])
     if not bags.single:
-        write_json_atomic(
-            out_dir / BAG_SUMMARY_FILE, {"bags": runs, "threads": args.threads, "environment": environment}
-        )
+        write_json(out_dir / BAG_SUMMARY_FILE, {"bags": runs, "threads": args.threads, "environment": environment})
     return 1 if damaged else 0
 
 
@@ -398,7 +396,7 @@ def _run(args, viewers=()) -> int:
         "threads": args.threads,
         "environment": run_environment(model_dir, args.threads, engine=engine),  # CPU, versions, model (the report)
     }
-    write_json_atomic(out_dir / "run_summary.json", summary)
+    write_json(out_dir / "run_summary.json", summary)
     if frames:
         print(
             f"[{PROG}] {plural(frames, 'frame')}: {summary['fps_end_to_end']:.2f} FPS end to end (image reading + "

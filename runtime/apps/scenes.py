@@ -25,11 +25,11 @@ import numpy as np
 from runtime.apps.resume import RECORD_KEY, Untrusted, sha256_json, unit_state
 from runtime.apps.resume import RUN_FILE as RUN_FILE  # re-exported (sparse4d-report reads it from here)
 from runtime.apps.resume import model_key as model_key
+from runtime.jsonio import write_json
 from runtime.nuscenes_io import (
     FrameDetections,
     Sample,
     write_detection_json,
-    write_json_atomic,
     write_tracking_json,
 )
 
@@ -123,7 +123,7 @@ def write_scene_result(out_dir, scene_name: str, result: SceneResult, record: di
     }
     if record is not None:
         data[RECORD_KEY] = record
-    write_json_atomic(path, data)
+    write_json(path, data, indent=None)  # a scene's boxes: too many to indent
     return path
 
 

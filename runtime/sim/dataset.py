@@ -33,7 +33,6 @@ how many scenes it has. The last `val_scenes` scenes are the val split, the othe
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import sys
 import time
@@ -45,11 +44,11 @@ from typing import cast
 import cv2
 import numpy as np
 
-from runtime.atomic import write_text_atomic
 from runtime.boxes import Boxes3D
 from runtime.dataset import LIDAR_CHANNEL, TABLES
 from runtime.errors import InputError
 from runtime.geometry import rigid_inverse, rotation_to_quaternion, yaw_quaternion
+from runtime.jsonio import write_json
 from runtime.nuscenes_io import CLASS_NAMES, attribute_name
 from runtime.rig import Camera, Rig, nuscenes_default_rig
 from runtime.sim import lidar as lidar_sim
@@ -603,9 +602,9 @@ def write_dataset(
         },
     )
     for table, records in w.tables.items():
-        write_text_atomic(version_dir / f"{table}.json", json.dumps(records, indent=1) + "\n")
+        write_json(version_dir / f"{table}.json", records)
     split = {"train": names[: scenes - val_scenes], "val": names[scenes - val_scenes :]}
-    write_text_atomic(version_dir / "splits.json", json.dumps(split, indent=1) + "\n")
+    write_json(version_dir / "splits.json", split)
     return Summary(
         version_dir, split["train"], split["val"], len(w.tables["sample"]), num_annotations, time.perf_counter() - t0
     )
