@@ -17,8 +17,6 @@ import argparse
 import math
 import os
 import platform
-import resource
-import sys
 import time
 from dataclasses import dataclass
 
@@ -197,16 +195,10 @@ def rss_mb() -> float:
 
 
 def max_rss_mb() -> float:
-    """Peak resident set size of this process so far, MiB (resource.getrusage ru_maxrss)."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0  # bytes on macOS, KiB on Linux
+    """Peak resident set size of this process so far, MiB (runtime.environment.peak_rss_mb; 0 where the platform does not say)."""
+    from runtime.environment import peak_rss_mb
 
-
-def cpu_model() -> str:
-    """The CPU's model name (runtime.cpuinfo; platform.processor() where it has none)."""
-    from runtime.cpuinfo import cpu_info
-
-    return cpu_info()["model"] or platform.processor() or "unknown"
+    return peak_rss_mb() or 0.0
 
 
 def cpu_line(env: dict) -> str:
@@ -229,7 +221,7 @@ def environment(threads: int) -> dict:
 
     cpu = cpu_info()
     return {
-        "cpu_model": cpu["model"] or platform.processor() or "unknown",
+        "cpu_model": cpu["model"],
         "isa_class": cpu["isa_class"],
         "cpu_flags": sorted(f for f in cpu["flags"] if f.startswith(("avx", "amx", "fma", "f16c"))),
         "date": time.strftime("%Y-%m-%d"),

@@ -38,13 +38,15 @@ DISTORTION = (-0.12, 0.03, 0.0, 0.0, 0.0)
 
 
 def _parser() -> argparse.ArgumentParser:
+    from runtime.apps import positive_int
+
     p = argparse.ArgumentParser(prog="python -m benchmarks.bag", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default="default", help="model folder, or 'default' (the shipped model)")
     p.add_argument("--data", default=None, help="a nuScenes-layout dataset (default: a synthetic scene made here)")
     p.add_argument("--scene", default=None, help="scene of --data")
     p.add_argument("--frames", type=int, default=20, help="keyframes of the synthetic scene")
     p.add_argument("--image-size", default="900x1600", help="HxW of the synthetic scene's images")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    p.add_argument("--threads", type=positive_int, default=2, help="onnxruntime threads")
     p.add_argument("--repeats", type=int, default=3, help="passes over the scene per contender (interleaved)")
     p.add_argument("--no-distorted", action="store_true", help="leave out the raw-image undistortion contender")
     p.add_argument("--json", default=None, help="write the results here")

@@ -25,7 +25,7 @@ if __package__ in (None, ""):  # `python benchmarks/memory.py` from a checkout: 
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks import environment, max_rss_mb, table
-from runtime.apps import UsageError
+from runtime.apps import UsageError, positive_int
 from runtime.apps.cli import run_cli
 from runtime.manifest import manifest_path
 
@@ -110,7 +110,7 @@ def main(argv=None) -> int:
         metavar="LIST",
         help="comma list of frame modes (runtime.backends.MODES, e.g. ov-bf16+bf16heads; default ort-fp32)",
     )
-    p.add_argument("--threads", type=int, default=2, help="intra-op threads (default 2)")
+    p.add_argument("--threads", type=positive_int, default=2, help="intra-op threads (default 2)")
     p.add_argument("--frames", type=int, default=4, help="frames per run (default 4)")
     p.add_argument("--json", metavar="OUT", help="write the results as JSON")
     p.add_argument("--child", nargs=2, metavar=("DIR", "ARENA"), help=argparse.SUPPRESS)

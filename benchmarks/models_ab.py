@@ -23,7 +23,7 @@ if __package__ in (None, ""):  # `python benchmarks/models_ab.py` from a checkou
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks import cpu_line, environment, speedup, summarize
-from runtime.apps import UsageError
+from runtime.apps import UsageError, positive_int
 from runtime.apps.cli import run_cli
 from runtime.manifest import manifest_path
 
@@ -69,7 +69,7 @@ def measure(dirs: tuple[str, str], threads: int, frames: int, warmup: int) -> di
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("models", nargs=2, metavar="DIR", help="two sparse4d-export model folders (A, then B)")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default 2)")
+    p.add_argument("--threads", type=positive_int, default=2, help="onnxruntime intra-op threads (default 2)")
     p.add_argument("--frames", type=int, default=10, help="timed frames (default 10)")
     p.add_argument("--warmup", type=int, default=2, help="untimed frames first (default 2)")
     p.add_argument("--json", help="also write the figures here")

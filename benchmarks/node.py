@@ -34,11 +34,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _parser() -> argparse.ArgumentParser:
+    from runtime.apps import positive_int
+
     p = argparse.ArgumentParser(prog="python -m benchmarks.node", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default="default", help="model folder, or 'default' (the shipped model)")
     p.add_argument("--frames", type=int, default=20, help="keyframes of the synthetic scene (2 Hz)")
     p.add_argument("--image-size", default="900x1600", help="HxW of the synthetic scene's images")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    p.add_argument("--threads", type=positive_int, default=2, help="onnxruntime threads")
     p.add_argument("--rate", type=float, default=1.0, help="times the recorded pace")
     p.add_argument("--domain-id", type=int, default=None, help="DDS domain (default: one from this process id)")
     p.add_argument("--json", default=None, help="write the results here")

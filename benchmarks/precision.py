@@ -55,7 +55,7 @@ if __package__ in (None, ""):  # `python benchmarks/precision.py` from a checkou
 import numpy as np
 
 from benchmarks import cpu_line, environment
-from runtime.apps import UsageError
+from runtime.apps import UsageError, positive_int
 from runtime.apps.cli import run_cli
 from runtime.backends import CANDIDATES, MODES, recorded_mode
 from runtime.boxes import BOX_YAW
@@ -363,7 +363,9 @@ def main(argv=None) -> int:
     p.add_argument(
         "--work", default="precision_work", metavar="DIR", help="exports and int8 twins (default ./precision_work)"
     )
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="threads of every mode (default all cores)")
+    p.add_argument(
+        "--threads", type=positive_int, default=os.cpu_count() or 1, help="threads of every mode (default all cores)"
+    )
     p.add_argument("--modes", default=",".join(MODES), help=f"comma list from {','.join(MODES)} (default all)")
     p.add_argument(
         "--calibration",

@@ -100,8 +100,10 @@ def encoder_gflop(onnx_path) -> float:
 
 
 def main(argv=None) -> int:
+    from runtime.apps import positive_int
+
     p = argparse.ArgumentParser(prog="python -m benchmarks.roofline", description=__doc__.split("\n\n")[0])
-    p.add_argument("--threads", type=int, default=2, help="threads of every runtime")
+    p.add_argument("--threads", type=positive_int, default=2, help="threads of every runtime")
     p.add_argument("--size", type=int, default=2048, help="n of the n x n x n GEMM")
     p.add_argument("--repeats", type=int, default=5, help="timed runs (the best counts)")
     p.add_argument("--model", default=None, help="also print this model folder's encoder GFLOP")

@@ -33,8 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks import rss_mb
-from runtime.apps import UsageError
+from runtime.apps import UsageError, positive_int
 from runtime.apps.cli import run_cli
+from runtime.instance_bank import TRACKING_POLICIES
 
 RSS_EVERY = 50
 WARMUP_FRAMES = 100
@@ -161,14 +162,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--model", required=True, metavar="DIR", help="an export of sparse4d-export (e.g. --image-size 64x192)"
     )
     p.add_argument("--frames", type=int, default=3000, metavar="N", help="frames to run (default 3000)")
-    p.add_argument("--threads", type=int, default=None, metavar="N", help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=positive_int, default=None, metavar="N", help="onnxruntime intra-op threads")
     p.add_argument("--snapshot-every", type=int, default=500, metavar="N", help="save + load every N frames (0: never)")
     p.add_argument(
         "--drop-camera-every", type=int, default=97, metavar="N", help="one camera missing every N frames (0: never)"
     )
-    p.add_argument(
-        "--tracking", choices=("paper", "official"), default="paper", help="Session tracking (default paper)"
-    )
+    p.add_argument("--tracking", choices=TRACKING_POLICIES, default="paper", help="Session tracking (default paper)")
     p.add_argument(
         "--tracking-threshold",
         type=float,

@@ -146,12 +146,14 @@ def training_data(data_dir, config: str, tmp, say=None):
 
 
 def main(argv=None) -> int:
+    from runtime.apps import positive_int
+
     p = argparse.ArgumentParser(prog="train_profile", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", help="a nuScenes-layout data set (default: a small synthetic one, drawn now)")
     p.add_argument("--config", default="tiny")
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=positive_int, default=2)
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
 

@@ -48,6 +48,8 @@ TERMS = ("total", "cls", "box", "cns", "yns", "cls_dn", "box_dn", "depth")
 
 
 def main(argv=None) -> int:
+    from runtime.apps import positive_int
+
     p = argparse.ArgumentParser(prog="train_speed", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", help="a nuScenes-layout data set (default: a small synthetic one, drawn now)")
     p.add_argument("--config", default="tiny", help="model preset (default tiny)")
@@ -59,7 +61,7 @@ def main(argv=None) -> int:
     )
     p.add_argument("--iters", type=int, default=12, help="timed iterations per contender (default 12)")
     p.add_argument("--warmup", type=int, default=2, help="untimed iterations first (default 2)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1, sparse4d-train's)")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1, sparse4d-train's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args(argv)

@@ -34,7 +34,6 @@ the file.
 from __future__ import annotations
 
 import os
-import sys
 from collections.abc import Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,12 +45,13 @@ import numpy as np
 from .errors import InputError, MissingExtra, Sparse4DError
 from .jsonio import read_json, write_json
 from .preprocess import CropPolicy
+from .progress import progress_bar
 from .rig import Camera, Rig, moving_lidar2img
 from .schema import check, load_schema
 from .session import Frame
 from .sync import FrameAssembler, SyncedSet
 from .tf import PoseOutOfRange, TfError, TransformBuffer
-from .validate import check_rigid
+from .validate import check_intrinsics, check_rigid
 
 BAG_RIG_FORMAT = "sparse4d-edge/bag-rig"
 BAG_RIG_VERSION = 1
@@ -410,10 +410,11 @@ class CameraFrames:
     def _camera_model(self, i: int, info) -> CameraModel:
         cam = self.bag_rig.cameras[i]
         where = f"{self.source}: {cam.camera_info_topic} ({cam.name})"
-        k = np.asarray(_field(info, "k", "K"), dtype=np.float64).reshape(3, 3)
+        try:
+            k = check_intrinsics(None, np.asarray(_field(info, "k", "K"), dtype=np.float64).reshape(3, 3), "K")
+        except InputError as exc:
+            raise BagError(f"{where}: {exc}") from None
         h, w = int(info.height), int(info.width)
-        if not (np.isfinite(k).all() and k[0, 0] > 0 and k[1, 1] > 0):
-            raise BagError(f"{where}: expected positive focal lengths in K, got fx = {k[0, 0]:g}, fy = {k[1, 1]:g}")
         if not (0 < h <= 16384 and 0 < w <= 16384):
             raise BagError(f"{where}: expected an image size in 1..16384, got {h}x{w}")
         if not (0 <= k[0, 2] <= w and 0 <= k[1, 2] <= h):
@@ -870,10 +871,4 @@ def _ahead(items: Iterator, depth: int) -> Generator:
 
 
 def _bar(total: int, wanted: bool):
-    if not wanted:
-        return None
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        return None
-    return tqdm(total=total, unit="frame", desc="bag", file=sys.stderr)
+    return progress_bar(total, "bag", wanted=wanted)

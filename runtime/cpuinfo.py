@@ -51,6 +51,7 @@ from pathlib import Path
 
 CPUINFO = Path("/proc/cpuinfo")
 ISA_CLASSES = ("AMX", "AVX-512+BF16/VNNI", "AVX-512", "AVX2+VNNI", "AVX2", "x86-64")
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # the flags of the CPUs that run bf16 natively (AMX, AVX-512 BF16)
 X86_MACHINES = ("x86_64", "amd64", "x64")
 # Keys of /proc/cpuinfo that hold the CPU's name, in order of preference (x86, then ARM and others).
 _MODEL_KEYS = ("model name", "hardware", "processor", "cpu model", "cpu")
@@ -346,21 +347,26 @@ def cpu_flags() -> set[str]:
     return set(cpu_features()[1])
 
 
-def cpu_info(path=None, machine: str | None = None) -> dict:
-    """{"model": name (from `path`, CPUINFO by default), "isa_class": the class of the flags (isa_class on x86,
-    arm_class on aarch64), "flags": sorted flags, "flags_source": where the flags came from (cpu_features:
-    CPUID on x86, HWCAP on aarch64), "cores": CPUs this process may use}. machine: platform.machine() by default."""
+def cpu_model(path=None) -> str:
+    """The CPU's model name from `path` (CPUINFO by default); platform.processor() or machine() where it has none."""
     try:
         model = parse_cpuinfo(Path(path or CPUINFO).read_text())[0]
     except OSError:
         model = None
+    return model or platform.processor() or platform.machine() or "unknown"
+
+
+def cpu_info(path=None, machine: str | None = None) -> dict:
+    """{"model": name (from `path`, CPUINFO by default), "isa_class": the class of the flags (isa_class on x86,
+    arm_class on aarch64), "flags": sorted flags, "flags_source": where the flags came from (cpu_features:
+    CPUID on x86, HWCAP on aarch64), "cores": CPUs this process may use}. machine: platform.machine() by default."""
     source, flags = cpu_features(machine)
     try:
         cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         cores = os.cpu_count() or 1
     return {
-        "model": model or platform.processor() or platform.machine() or "unknown",
+        "model": cpu_model(path),
         "isa_class": arm_class(flags) if is_aarch64(machine) else isa_class(flags),
         "flags": sorted(flags),
         "flags_source": source,

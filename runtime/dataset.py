@@ -37,6 +37,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -96,7 +97,7 @@ def category_to_detection_name(category_name: str) -> str | None:
     return DETECTION_NAME.get(category_name)
 
 
-def _read_json(path: Path) -> object:
+def _read_json(path: Path) -> Any:
     """The JSON of a dataset file (json's own parse: the tables are large); DatasetError naming the file."""
     try:
         return read_json(path, strict=False)

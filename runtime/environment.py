@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import platform
+import sys
 import warnings
 from importlib import metadata
 from pathlib import Path
@@ -24,6 +25,17 @@ from runtime.manifest import read_manifest
 PACKAGE = "sparse4d-edge"
 CACHE_ENV = "SPARSE4D_CACHE_DIR"  # the user's cache folder (cache_dir): the devkit venv, the tuning results
 DEPRECATED_CACHE_ENV = "SPARSE4D_TEST_CACHE"  # its old name, still read when CACHE_ENV is not set
+
+
+def peak_rss_mb() -> float | None:
+    """Peak resident memory of this process so far in MiB (resource.getrusage ru_maxrss), None where the
+    platform does not say (no resource module)."""
+    try:
+        import resource
+    except ImportError:
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0  # bytes on macOS, KiB on Linux
 
 
 def cache_dir() -> Path:

@@ -112,13 +112,16 @@ def check_rigid(field_name: str, value) -> np.ndarray:
     return m
 
 
-def check_intrinsics(field_name: str, value) -> np.ndarray:
-    """[3, 3] float64 pinhole matrix, validated: finite, fx > 0, fy > 0, last row 0 0 1."""
-    k = check_matrix(field_name, value, (3, 3))
+def check_intrinsics(field_name: str | None, value, matrix: str | None = None) -> np.ndarray:
+    """[3, 3] float64 pinhole matrix, validated: finite, fx > 0, fy > 0, last row 0 0 1, K[1, 0] = 0
+    (the one intrinsics rule: rig JSON, nuScenes infos and calibration, a recording's CameraInfo).
+    matrix: its name in the message ("K": "expected positive focal lengths in K, ...")."""
+    k = check_matrix(field_name or "", value, (3, 3))  # "": no field in the message
+    of = f" in {matrix}" if matrix else ""
     if k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise InputError(field_name, f"expected positive focal lengths, got fx = {k[0, 0]:g}, fy = {k[1, 1]:g}")
+        raise InputError(field_name, f"expected positive focal lengths{of}, got fx = {k[0, 0]:g}, fy = {k[1, 1]:g}")
     if not np.array_equal(k[2], [0.0, 0.0, 1.0]) or k[1, 0] != 0.0:
-        raise InputError(field_name, f"expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {k.tolist()}")
+        raise InputError(field_name, f"expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]]{of}, got {k.tolist()}")
     return k
 
 

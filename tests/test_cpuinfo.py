@@ -15,6 +15,7 @@ from runtime.cpuinfo import (
     arm_class,
     cpu_flags,
     cpu_info,
+    cpu_model,
     flags_of_cpuid,
     hwcap_features,
     is_aarch64,
@@ -136,6 +137,13 @@ def test_cpu_info_of_this_machine():
 def test_missing_cpuinfo_file_still_answers(tmp_path):
     info = cpu_info(tmp_path / "absent")
     assert info["model"] and info["flags"] == sorted(cpu_flags())
+
+
+def test_cpu_model_reads_the_model_name_and_falls_back_to_the_platform(tmp_path):
+    path = tmp_path / "cpuinfo"
+    path.write_text(X86_TEXT)
+    assert cpu_model(path) == "Intel(R) Xeon(R) Platinum 8480+"
+    assert cpu_model(tmp_path / "absent") == (platform.processor() or platform.machine() or "unknown")
 
 
 # aarch64 HWCAP words of real cores (Linux's bits): a Cortex-A72 (Raspberry Pi 4), a Cortex-A76

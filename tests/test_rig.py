@@ -439,3 +439,17 @@ def test_rig_without_input_size_refuses_what_needs_one_naming_the_field():
     sized = rig.with_input_size((128, 352))
     assert sized.input_size == (128, 352) and rig.input_size is None
     assert sized.preprocessor().buffer.shape == (1, 1, 3, 128, 352)
+
+
+def test_one_intrinsics_rule_for_rigs_and_recordings():
+    """runtime.validate.check_intrinsics: the rule of the rig JSON is the one a bag's CameraInfo K meets too."""
+    from runtime.validate import check_intrinsics
+
+    good = [[1000.0, 0.0, 800.0], [0.0, 1000.0, 450.0], [0.0, 0.0, 1.0]]
+    np.testing.assert_array_equal(check_intrinsics("K", good, "K"), good)
+    with pytest.raises(InputError, match=r"^expected positive focal lengths in K, got fx = 0, fy = 1000$"):
+        check_intrinsics(None, [[0.0, 0.0, 800.0], [0.0, 1000.0, 450.0], [0.0, 0.0, 1.0]], "K")
+    with pytest.raises(InputError, match=r"^expected \[\[fx, s, cx\], \[0, fy, cy\], \[0, 0, 1\]\] in K, got"):
+        check_intrinsics(None, [[1000.0, 0.0, 800.0], [0.0, 1000.0, 450.0], [0.0, 0.0, 2.0]], "K")
+    with pytest.raises(InputError, match=r"^cameras\[0\]\.intrinsics: expected \[\[fx, s, cx\]"):
+        check_intrinsics("cameras[0].intrinsics", [[1000.0, 0.0, 800.0], [5.0, 1000.0, 450.0], [0.0, 0.0, 1.0]])

@@ -18,15 +18,16 @@ import argparse
 import csv
 import json
 import os
-import platform
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-from runtime.apps import UsageError, add_version_argument
+from runtime.apps import UsageError, add_version_argument, positive_int
 from runtime.apps.cli import error_exit, run_cli
 from runtime.atomic import atomic_path, write_text_atomic
+from runtime.cpuinfo import cpu_model
+from runtime.progress import progress_bar
 
 FAMILIES = ("cls", "box", "cns", "yns", "cls_dn", "box_dn", "depth")
 PROG = "sparse4d-train"
@@ -48,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--table-version", default=None, help="table folder (default: the single v1.0-* folder)")
     p.add_argument("--config", default="tiny", choices=sorted(PRESETS), help="model preset (default tiny)")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder (log, plot, checkpoints)")
-    p.add_argument("--iters", type=int, default=None, help="total iterations (default: the preset's)")
+    p.add_argument("--iters", type=positive_int, default=None, help="total iterations (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="seed of init, k-means, sampler and augmentation (default 0)")
     p.add_argument("--resume", action="store_true", help="continue RUN_DIR/latest.pth bit for bit")
     p.add_argument(
@@ -56,15 +57,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--stop-after",
-        type=int,
+        type=positive_int,
         default=None,
         metavar="N",
         help="run at most N iterations in this session, then checkpoint and exit (resume later)",
     )
-    p.add_argument("--slots", type=int, default=None, help="sequence slots = batch size (default: the preset's)")
-    p.add_argument("--checkpoint-every", type=int, default=None, metavar="K", help="iterations between checkpoints")
     p.add_argument(
-        "--threads", type=int, default=1, help="torch threads (default 1: faster than 2 on a busy 2-core machine)"
+        "--slots", type=positive_int, default=None, help="sequence slots = batch size (default: the preset's)"
+    )
+    p.add_argument(
+        "--checkpoint-every", type=positive_int, default=None, metavar="K", help="iterations between checkpoints"
+    )
+    p.add_argument(
+        "--threads",
+        type=positive_int,
+        default=1,
+        help="torch threads (default 1: faster than 2 on a busy 2-core machine)",
     )
     p.add_argument("--no-dn", action="store_true", help="ablation: no denoising groups")
     p.add_argument("--no-quality", action="store_true", help="ablation: no quality-estimation losses")
@@ -85,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--workers",
-        type=int,
+        type=positive_int,
         default=None,
         metavar="N",
         help="data parallel: spawn N processes on this machine (torch.distributed, gloo on CPU); N must "
@@ -290,16 +298,6 @@ def plot_losses(rows: list[dict], path: Path, width: int = 900, height: int = 50
         cv2.imwrite(str(tmp), img)
 
 
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _free_port() -> int:
     import socket
 
@@ -355,8 +353,6 @@ def _main(args, argv: list[str]) -> int:
 
     world = world_from_env()
     if args.workers is not None:
-        if args.workers < 1:
-            raise UsageError(f"--workers: expected >= 1, got {args.workers}")
         if world.size > 1 and args.workers != world.size:
             raise UsageError(f"--workers: {args.workers} differs from WORLD_SIZE {world.size} (torchrun?)")
         if world.size == 1 and args.workers > 1:
@@ -375,15 +371,11 @@ def _main(args, argv: list[str]) -> int:
     from .data import TrainDataset
     from .trainer import TRAIN_PRESETS, Trainer, TrainError, check_same_config, read_checkpoint
 
-    for name in ("iters", "slots", "checkpoint_every", "threads", "stop_after"):
-        v = getattr(args, name)
-        if v is not None and v < 1:
-            raise TrainError(f"--{name.replace('_', '-')}: expected >= 1, got {v}")
     out = Path(args.out)
     if args.bf16 not in (None, "off"):
-        from runtime.cpuinfo import cpu_flags
+        from runtime.cpuinfo import BF16_FLAGS, cpu_flags
 
-        if not {"avx512_bf16", "amx_bf16"} & cpu_flags():
+        if not set(BF16_FLAGS) & cpu_flags():
             raise TrainError(
                 f"--bf16 {args.bf16}: this CPU has neither AVX-512 BF16 nor AMX (bf16 would be emulated, "
                 "and slower than fp32); leave --bf16 out"
@@ -493,7 +485,7 @@ def _main(args, argv: list[str]) -> int:
             "seed": seed,
             "config": cfg.to_dict(),
             "train_config": tc.to_dict(),
-            "cpu": _cpu_name(),
+            "cpu": cpu_model(),
             "threads": args.threads,
             "sessions": [],
         }
@@ -537,14 +529,8 @@ def _loop(
 ) -> int:
     t0 = time.perf_counter()
     start = trainer.iteration
-    bar = None
-    if not quiet:
-        try:
-            from tqdm import tqdm
-        except ImportError:  # the train extra brings tqdm; without it, a line per 10 iterations
-            tqdm = None
-        if tqdm is not None:
-            bar = tqdm(total=tc.iters, initial=start, unit="it", dynamic_ncols=True, desc="train")
+    # the train extra brings tqdm; without it (or quiet), a line per 10 iterations
+    bar = progress_bar(tc.iters, "train", unit="it", wanted=not quiet, initial=start, dynamic_ncols=True)
 
     main_rank = trainer.world.is_main
 

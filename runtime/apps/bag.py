@@ -39,6 +39,7 @@ from runtime.apps.resume import RECORD_KEY, Untrusted, differences, file_identit
 from runtime.apps.ros2 import add_bus_commands, bus_command
 from runtime.geometry import wxyz_to_xyzw
 from runtime.jsonio import write_json
+from runtime.progress import progress_bar
 
 PROG = "sparse4d-bag"
 FIXED_FRAME = "map"
@@ -220,14 +221,7 @@ def from_nuscenes(
                 add(image_topic(ch, raw), image_type)
                 add(info_topic(ch), "sensor_msgs/msg/CameraInfo")
             maps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-            bar = None
-            if progress:
-                try:
-                    from tqdm import tqdm
-
-                    bar = tqdm(total=len(rec.sample_tokens), unit="frame", desc=f"{PROG} {rec.name}", file=sys.stderr)
-                except ImportError:
-                    bar = None
+            bar = progress_bar(len(rec.sample_tokens), f"{PROG} {rec.name}", wanted=bool(progress))
             anchor_stamps: list[tuple[str, int]] = []  # (sample token, anchor image stamp ns): the bag rig's nuscenes
             for f, token in enumerate(rec.sample_tokens):
                 lidar_sd, lidar_cal, lidar_pose = dataset.sensor_records(token, LIDAR_CHANNEL)

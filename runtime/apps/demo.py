@@ -83,6 +83,7 @@ from runtime.apps.viewers import add_viewer_arguments, open_viewers
 from runtime.default_model import default_model_dir, synthetic_warning, trained_caption, training_record
 from runtime.engine import Engine
 from runtime.errors import Sparse4DError
+from runtime.instance_bank import TRACKING_POLICIES
 from runtime.jsonio import write_json
 from runtime.manifest import read_manifest
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
@@ -214,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_backend_arguments(p)
     p.add_argument(
         "--tracking",
-        choices=("paper", "official"),
+        choices=TRACKING_POLICIES,
         default="paper",
         help="paper: Algorithm 1, compact ids (default); official: the released code's ids, 300 outputs",
     )

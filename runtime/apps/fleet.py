@@ -48,10 +48,11 @@ from typing import Any, cast
 
 from runtime.backends import DEFAULT_MODE, Mode
 from runtime.cpuinfo import cpu_info
-from runtime.environment import run_environment
+from runtime.environment import peak_rss_mb, run_environment
 from runtime.errors import InputError, MissingFile, Sparse4DError
 from runtime.jsonio import atomic_dir, write_json
-from runtime.manifest import manifest_path, read_manifest, verify_files
+from runtime.manifest import manifest_path, read_manifest, sha256_of, verify_files
+from runtime.progress import progress_bar
 
 from . import UsageError, first_line, plural
 from . import scenes as scene_files
@@ -87,7 +88,7 @@ def model_files(model_dir, check: bool = True) -> tuple[dict[str, Path], str]:
     except InputError as e:
         raise UsageError(f"model_dir: {e}") from None
     files = {"manifest.json": manifest_file, **{name: model_dir / name for name in manifest["files"]}}
-    return files, hashlib.sha256(manifest_file.read_bytes()).hexdigest()
+    return files, sha256_of(manifest_file)
 
 
 def _sha256_bytes(data) -> str:
@@ -126,16 +127,6 @@ def materialise_model(key: str, fetch: Callable[[str], bytes], names: list[str],
             del data
         (tmp / "manifest.json").write_bytes(manifest_bytes)  # last: its presence marks a complete folder
     return target
-
-
-def _peak_rss_mb() -> float | None:
-    """Peak resident memory of this process in MiB (None where the platform does not say)."""
-    try:
-        import resource
-    except ImportError:
-        return None
-    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return kb / (1 << 20) if sys.platform == "darwin" else kb / 1024  # bytes on macOS, KiB on Linux
 
 
 def bug_traceback(exc: BaseException) -> str | None:
@@ -267,7 +258,7 @@ class SceneWorker:
             result = scene_files.run_scene(
                 self.engine, self.dataset, scene_name, tracking=self.tracking, on_frame=on_frame
             )
-        return {"result": result, "busy_s": time.perf_counter() - t0, "pid": self.pid, "peak_rss_mb": _peak_rss_mb()}
+        return {"result": result, "busy_s": time.perf_counter() - t0, "pid": self.pid, "peak_rss_mb": peak_rss_mb()}
 
     def progress(self) -> tuple[str, int] | None:
         """(scene, frames done in it) of the scene being run; answered while `run` works (2 threads)."""
@@ -427,20 +418,7 @@ class _Progress:
         self.total_scenes, self.scenes, self.frames, self.t0 = total_scenes, 0, 0, time.perf_counter()
         self.unit = unit
         self.credited: dict[str, int] = {}  # scene -> frames of it on the bar so far
-        self.bar = None
-        if bar:
-            try:
-                from tqdm import tqdm
-
-                self.bar = tqdm(
-                    total=total_frames,
-                    unit="frame",
-                    desc=f"{unit}s 0/{total_scenes}",
-                    dynamic_ncols=True,
-                    file=sys.stderr,
-                )
-            except ImportError:
-                pass
+        self.bar = progress_bar(total_frames, f"{unit}s 0/{total_scenes}", wanted=bar, dynamic_ncols=True)
 
     def frames_seen(self, scene: str, n: int) -> None:
         delta = n - self.credited.get(scene, 0)

@@ -42,7 +42,7 @@ from runtime.apps import UsageError, plural
 from runtime.backends import DEFAULT_MODE, Mode
 from runtime.errors import Sparse4DError
 from runtime.jsonio import write_json
-from runtime.manifest import manifest_path
+from runtime.manifest import manifest_path, sha256_of
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "sparse4d-edge/run"
@@ -165,7 +165,7 @@ def differences(old, new, prefix: str = "") -> list[str]:
 def model_key(model_dir: Path) -> str:
     """The SHA-256 of a model folder's manifest.json (UsageError naming --model when there is none)."""
     path = manifest_path(model_dir, "--model", UsageError)
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    return sha256_of(path)
 
 
 def run_settings(model_dir, tracking: str, mode: Mode = DEFAULT_MODE) -> dict:

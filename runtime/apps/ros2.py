@@ -19,8 +19,16 @@ import sys
 import threading
 from pathlib import Path
 
-from runtime.apps import UsageError, add_backend_arguments, add_version_argument, backend_mode, model_folder
+from runtime.apps import (
+    UsageError,
+    add_backend_arguments,
+    add_version_argument,
+    backend_mode,
+    model_folder,
+    positive_int,
+)
 from runtime.apps.cli import HelpFormatter, run_cli
+from runtime.instance_bank import TRACKING_POLICIES
 
 NODE_PROG = "sparse4d-node"
 BAG_PROG = "sparse4d-bag"
@@ -92,9 +100,11 @@ def build_node_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--model", required=True, help="model folder written by sparse4d-export, or 'default'")
     p.add_argument(
-        "--tracking", choices=("paper", "official"), default="paper", help="paper: Algorithm 1; official: its ids"
+        "--tracking", choices=TRACKING_POLICIES, default="paper", help="paper: Algorithm 1; official: its ids"
     )
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: its choice)")
+    p.add_argument(
+        "--threads", type=positive_int, default=None, help="onnxruntime intra-op threads (default: its choice)"
+    )
     add_backend_arguments(p)
     add_dds_arguments(p)
     q = p.add_argument_group("input")

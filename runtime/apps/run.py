@@ -31,13 +31,13 @@ from runtime.apps import (
     backend_mode,
     model_folder,
     plural,
+    positive_int,
 )
 from runtime.apps.cli import run_cli
 from runtime.apps.resume import model_key, plan_out, prepare_out, rerun_lines, write_run_file
 from runtime.apps.scenes import (
     DETECTION_FILE,
     TRACKING_FILE,
-    TRACKING_MODES,
     DatasetScenes,
     SceneResult,
     finished_scenes,
@@ -47,7 +47,9 @@ from runtime.apps.scenes import (
 )
 from runtime.apps.viewers import add_viewer_arguments, dataset_hook, open_viewers
 from runtime.environment import run_environment
+from runtime.instance_bank import TRACKING_POLICIES
 from runtime.jsonio import write_json
+from runtime.progress import progress_bar
 
 PROG = "sparse4d-run"
 
@@ -95,11 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--tracking",
-        choices=TRACKING_MODES,
+        choices=TRACKING_POLICIES,
         default="paper",
         help="paper: Algorithm 1 as printed (default); official: the released code's ids",
     )
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: its choice)")
+    p.add_argument(
+        "--threads", type=positive_int, default=None, help="onnxruntime intra-op threads (default: its choice)"
+    )
     add_backend_arguments(p)
     p.add_argument("--scenes", nargs="+", default=None, metavar="NAME", help="only these scenes of the split")
     p.add_argument("--no-bar", action="store_true", help="plain progress lines even when tqdm is installed")
@@ -113,8 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the scenes on a Ray pool: no ADDRESS = a local instance, 'auto' = this node's "
         "cluster, or ray://HEAD:10001",
     )
-    ray.add_argument("--workers", type=int, default=None, help="Ray actors (default: CPUs // --threads-per-worker)")
-    ray.add_argument("--threads-per-worker", type=int, default=1, help="onnxruntime threads per Ray actor")
+    ray.add_argument(
+        "--workers", type=positive_int, default=None, help="Ray actors (default: CPUs // --threads-per-worker)"
+    )
+    ray.add_argument("--threads-per-worker", type=positive_int, default=1, help="onnxruntime threads per Ray actor")
     ray.add_argument("--max-retries", type=int, default=2, help="reruns of a scene whose Ray worker died")
     add_version_argument(p)
     add_viewer_arguments(p)
@@ -125,15 +131,9 @@ class _Progress:
     """tqdm over the frames when tqdm is installed (and wanted), else one line per scene."""
 
     def __init__(self, total_frames: int, total_scenes: int, bar: bool):
-        self.total_scenes, self.bar = total_scenes, None
+        self.total_scenes = total_scenes
         self.frames, self.seconds = 0, 0.0
-        if bar:
-            try:
-                from tqdm import tqdm
-            except ImportError:
-                tqdm = None
-            if tqdm is not None:
-                self.bar = tqdm(total=total_frames, unit="frame", desc=f"scene 0/{total_scenes}", file=sys.stderr)
+        self.bar = progress_bar(total_frames, f"scene 0/{total_scenes}", wanted=bar)
 
     def scene_started(self, index: int, name: str, frames: int) -> None:
         if self.bar is not None:
@@ -312,8 +312,6 @@ def _say_what_the_model_is(model_dir: Path) -> None:
 def _run(args, viewers=()) -> int:
     from runtime.dataset import NuScenesDataset
 
-    if args.threads is not None and args.threads < 1:
-        raise UsageError(f"--threads: expected a positive int, got {args.threads}")
     args.model = str(model_folder(args.model))  # `default`: the shipped model
     _say_what_the_model_is(Path(args.model))
     if viewers and args.ray is not None:

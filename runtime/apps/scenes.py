@@ -25,6 +25,7 @@ import numpy as np
 from runtime.apps.resume import RECORD_KEY, Untrusted, sha256_json, unit_state
 from runtime.apps.resume import RUN_FILE as RUN_FILE  # re-exported (sparse4d-report reads it from here)
 from runtime.apps.resume import model_key as model_key
+from runtime.instance_bank import TRACKING_POLICIES
 from runtime.jsonio import write_json
 from runtime.nuscenes_io import (
     FrameDetections,
@@ -37,7 +38,6 @@ SCENE_FORMAT = "sparse4d-edge/scene-result"
 SCENE_VERSION = 1
 DETECTION_FILE = "results_nusc.json"
 TRACKING_FILE = "tracking_nusc.json"
-TRACKING_MODES = ("paper", "official")
 
 
 @dataclass
@@ -69,8 +69,8 @@ def run_scene(engine, dataset, scene_name: str, tracking: str = "paper", on_fram
     """
     import runtime
 
-    if tracking not in TRACKING_MODES:
-        raise ValueError(f"tracking: expected one of {list(TRACKING_MODES)}, got {tracking!r}")
+    if tracking not in TRACKING_POLICIES:
+        raise ValueError(f"tracking: expected one of {list(TRACKING_POLICIES)}, got {tracking!r}")
     rig = dataset.rig(scene_name, input_size=tuple(engine.image_size))
     session = runtime.Session(engine, rig=rig, tracking=tracking)
     result = SceneResult(scene=dataset.scene_named(scene_name).name, tracking=tracking, samples=[])

@@ -21,9 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime._custom_ops import deformable_aggregation, output_shape
-from runtime.cpuinfo import cpu_flags  # the CPU's own answer (CPUID on x86), as every ISA choice reads it
-
-BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # flags (runtime.cpuinfo names) of the CPUs that run bf16 natively
+from runtime.cpuinfo import BF16_FLAGS, cpu_flags  # the CPU's own answer (CPUID on x86), as every ISA choice reads it
 
 
 def _core():

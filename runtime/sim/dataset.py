@@ -50,6 +50,7 @@ from runtime.errors import InputError
 from runtime.geometry import rigid_inverse, rotation_to_quaternion, yaw_quaternion
 from runtime.jsonio import write_json
 from runtime.nuscenes_io import CLASS_NAMES, attribute_name
+from runtime.progress import progress_bar
 from runtime.rig import Camera, Rig, nuscenes_default_rig
 from runtime.sim import lidar as lidar_sim
 from runtime.sim import world
@@ -499,12 +500,8 @@ def _scene_star(job: tuple) -> tuple[str, int, dict[str, list[dict]]]:
 
 def _progress(total: int):
     """A callable ticking one frame: tqdm's bar if tqdm is installed, else a line per 10 %."""
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        tqdm = None
-    if tqdm is not None:
-        bar = tqdm(total=total, unit="frame", desc="sparse4d-synth", file=sys.stderr)
+    bar = progress_bar(total, "sparse4d-synth")
+    if bar is not None:
         return bar.update, bar.close
     state = {"n": 0, "t0": time.perf_counter()}
 
