@@ -38,7 +38,7 @@ from runtime.apps.cli import HelpFormatter, run_cli
 from runtime.apps.resume import RECORD_KEY, Untrusted, differences, file_identity, input_identity, sha256_json
 from runtime.apps.ros2 import add_bus_commands, bus_command
 from runtime.geometry import wxyz_to_xyzw
-from runtime.jsonio import write_json
+from runtime.jsonio import read_json, write_json
 from runtime.progress import progress_bar
 
 PROG = "sparse4d-bag"
@@ -514,7 +514,7 @@ class BagSet:
         if not tracks.exists() and not summary_path.exists():
             return None
         try:
-            summary = json.loads(summary_path.read_text())
+            summary = read_json(summary_path, strict=False)
         except (OSError, ValueError) as e:
             raise Untrusted(f"its result is incomplete ({summary_path} is not readable: {e})") from None
         record = summary.get(RECORD_KEY) if isinstance(summary, dict) else None

@@ -27,7 +27,7 @@ from typing import Any
 
 from runtime.environment import CACHE_ENV, DEPRECATED_CACHE_ENV, cache_dir  # noqa: F401 - re-exported: the venv lives there
 from runtime.errors import Sparse4DError
-from runtime.jsonio import atomic_dir
+from runtime.jsonio import atomic_dir, read_json
 
 DEVKIT_REQUIREMENT = "nuscenes-devkit==1.2.0"
 # The devkit's tracking evaluation needs these too (not in its install requirements); 1.2.0's
@@ -152,4 +152,4 @@ def run_in_devkit(script: str, inputs: dict, timeout: float = 1800, echo=None, l
             )
         if returncode != 0 or not out.is_file():
             raise DevkitError(f"nuscenes-devkit job failed (exit {returncode}):\n{output[-3000:]}")
-        return json.loads(out.read_text())
+        return read_json(out, strict=False)

@@ -49,7 +49,7 @@ import numpy as np
 from runtime.apps import UsageError, add_version_argument, plural
 from runtime.apps.cli import error_exit, run_cli
 from runtime.duplicates import duplicate_rate
-from runtime.jsonio import write_json
+from runtime.jsonio import read_json, write_json
 from runtime.nuscenes_io import CLASS_NAMES
 
 PROG = "sparse4d-eval"
@@ -266,7 +266,7 @@ def evaluate(
         }
     if "detection" in raw:
         details = out_dir / "detection" / "metrics_details.json"
-        curves = pr_curves(json.loads(details.read_text()))
+        curves = pr_curves(read_json(details, strict=False))
         write_json(out_dir / PR_CURVES_FILE, curves)
         metrics["detection"]["pr_curves"] = PR_CURVES_FILE
         metrics["detection"]["recall"] = max_recall(curves, raw["detection_gt"])
@@ -340,7 +340,7 @@ def submission_duplicates(path) -> dict:
     """
     index = {name: i for i, name in enumerate(CLASS_NAMES)}
     frames = []
-    for token, entries in json.loads(Path(path).read_text())["results"].items():
+    for token, entries in read_json(path, strict=False)["results"].items():
         xy, labels, scores = [], [], []
         for i, e in enumerate(entries):
             where = f"{path}: sample {token!r}, box {i}"
@@ -363,7 +363,7 @@ def submission_duplicates(path) -> dict:
 
 def count_boxes(path) -> int:
     """Number of boxes in a submission file."""
-    return sum(len(v) for v in json.loads(Path(path).read_text())["results"].values())
+    return sum(len(v) for v in read_json(path, strict=False)["results"].values())
 
 
 def _f(value, digits=4, count: bool = False) -> str:

@@ -50,7 +50,7 @@ from runtime.backends import DEFAULT_MODE, Mode
 from runtime.cpuinfo import cpu_info
 from runtime.environment import peak_rss_mb, run_environment
 from runtime.errors import InputError, MissingFile, Sparse4DError
-from runtime.jsonio import atomic_dir, write_json
+from runtime.jsonio import atomic_dir, read_json, write_json
 from runtime.manifest import manifest_path, read_manifest, sha256_of, verify_files
 from runtime.progress import progress_bar
 
@@ -252,7 +252,7 @@ class SceneWorker:
                 )
                 result = {
                     "tracks": (Path(tmp) / TRACKS_FILE).read_text(),
-                    "summary": json.loads((Path(tmp) / BAG_SUMMARY_FILE).read_text()),
+                    "summary": read_json(Path(tmp) / BAG_SUMMARY_FILE, strict=False),
                 }
         else:
             result = scene_files.run_scene(

@@ -15,7 +15,6 @@ file names the same input and settings now; an interrupted run leaves only compl
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,8 +24,9 @@ import numpy as np
 from runtime.apps.resume import RECORD_KEY, Untrusted, sha256_json, unit_state
 from runtime.apps.resume import RUN_FILE as RUN_FILE  # re-exported (sparse4d-report reads it from here)
 from runtime.apps.resume import model_key as model_key
+from runtime.errors import InputError, MissingFile
 from runtime.instance_bank import TRACKING_POLICIES
-from runtime.jsonio import write_json
+from runtime.jsonio import read_json, write_json
 from runtime.nuscenes_io import (
     FrameDetections,
     Sample,
@@ -130,9 +130,9 @@ def write_scene_result(out_dir, scene_name: str, result: SceneResult, record: di
 def read_scene_result(path) -> dict:
     """The JSON of a scene file; ValueError naming the file if it is not one."""
     try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not a readable scene result ({exc})") from None
+        data = read_json(path, "a scene result", strict=False)
+    except MissingFile as exc:
+        raise InputError(None, "expected a scene result, no such file", path) from exc
     if not isinstance(data, dict) or data.get("format") != SCENE_FORMAT or data.get("version") != SCENE_VERSION:
         raise ValueError(f"{path}: expected format {SCENE_FORMAT!r} version {SCENE_VERSION}")
     return data
