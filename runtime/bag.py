@@ -226,11 +226,7 @@ class BagRig:
     @classmethod
     def from_json(cls, path) -> BagRig:
         """Read and validate a bag rig JSON file; InputError naming the file and the field."""
-        doc = read_json(path, max_bytes=MAX_BAG_RIG_BYTES)
-        try:
-            return cls.from_dict(doc)
-        except InputError as exc:
-            raise exc.within(file=path) from None
+        return read_json(path, max_bytes=MAX_BAG_RIG_BYTES, check=cls.from_dict)
 
 
 # -- the reader ----------------------------------------------------------------------------------

@@ -21,7 +21,7 @@ import math
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -50,7 +50,9 @@ def _no_duplicates(pairs) -> dict:
     return out
 
 
-def read_json(path, what: str | None = None, *, max_bytes: int | None = None, strict: bool = True):
+def read_json(
+    path, what: str | None = None, *, max_bytes: int | None = None, strict: bool = True, check: Callable | None = None
+):
     """The JSON document in `path`; runtime.errors.MissingFile (a FileNotFoundError) when there is
     no file, InputError "<path>: expected <what>, got ..." naming the file for anything else
     (what: the kind of file, default "JSON", e.g. "a JSON info file").
@@ -58,7 +60,8 @@ def read_json(path, what: str | None = None, *, max_bytes: int | None = None, st
     strict: refuse NaN/Infinity, numbers that overflow a float and duplicate keys (the files the
     runtime validates: rigs, bag rigs, manifests). False: json's own parse (NaN accepted, the last
     of duplicate keys wins), for files written that way (mmdet3d infos, metrics) and large tables.
-    max_bytes: refuse a larger file before reading it (None: no limit).
+    max_bytes: refuse a larger file before reading it (None: no limit). check: a function of the
+    document (a validator such as Rig.from_dict) whose result is returned, its InputError given the file.
     """
     path = Path(path)
     if not path.exists():
@@ -74,6 +77,16 @@ def read_json(path, what: str | None = None, *, max_bytes: int | None = None, st
         raise InputError(None, f"unreadable ({exc.__class__.__name__}: {exc.strerror or exc})", path) from None
     except InputError as exc:
         raise exc.within(file=path) from None
+    doc = _parse(data, path, what, strict)
+    if check is None:
+        return doc
+    try:
+        return check(doc)
+    except InputError as exc:
+        raise exc.within(file=path) from None
+
+
+def _parse(data: bytes, path: Path, what: str | None, strict: bool):
     try:
         text = data.decode("utf-8")
         if not strict:

@@ -129,11 +129,7 @@ def read_manifest(model_dir) -> dict:
     """model_dir/manifest.json, validated as a whole (see the module docstring, steps 1 and 2);
     FileNotFoundError when there is none."""
     path = Path(model_dir) / MANIFEST_NAME
-    m = read_json(path, max_bytes=MAX_MANIFEST_BYTES)
-    try:
-        return check_manifest(m, model_dir)
-    except InputError as exc:
-        raise exc.within(file=path) from None
+    return read_json(path, max_bytes=MAX_MANIFEST_BYTES, check=lambda m: check_manifest(m, model_dir))
 
 
 def check_manifest(m, model_dir) -> dict:

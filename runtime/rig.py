@@ -248,11 +248,7 @@ class Rig:
     def from_json(cls, path) -> Rig:
         """Read a rig JSON file; runtime.InputError naming the file and the field for any bad content
         (FileNotFoundError when there is no file)."""
-        doc = read_json(path, max_bytes=MAX_RIG_BYTES)
-        try:
-            return cls.from_dict(doc)
-        except InputError as exc:
-            raise exc.within(file=path) from None
+        return read_json(path, max_bytes=MAX_RIG_BYTES, check=cls.from_dict)
 
     # --- nuScenes / mmdet3d calibration ---
 
