@@ -130,9 +130,10 @@ def write_scene_result(out_dir, scene_name: str, result: SceneResult, record: di
 def read_scene_result(path) -> dict:
     """The JSON of a scene file; ValueError naming the file if it is not one."""
     try:
-        data = read_json(path, "a scene result", strict=False)
-    except MissingFile as exc:
-        raise InputError(None, "expected a scene result, no such file", path) from exc
+        data = read_json(path, strict=False)
+    except (InputError, MissingFile) as exc:
+        detail = exc.detail if isinstance(exc, InputError) else "no such file"
+        raise InputError(None, f"not a readable scene result ({detail})", path) from None
     if not isinstance(data, dict) or data.get("format") != SCENE_FORMAT or data.get("version") != SCENE_VERSION:
         raise ValueError(f"{path}: expected format {SCENE_FORMAT!r} version {SCENE_VERSION}")
     return data
