@@ -10,7 +10,6 @@ when the block succeeds, and is removed when it fails.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -44,8 +43,3 @@ def write_text_atomic(path, text: str, fsync: bool = False) -> None:
     """Write `text` to `path` atomically."""
     with atomic_path(path, fsync) as tmp:
         tmp.write_text(text)
-
-
-def write_json_atomic(path, obj, fsync: bool = True) -> None:
-    """Write obj as JSON (no NaN) to `path` atomically, fsync'ed."""
-    write_text_atomic(path, json.dumps(obj, allow_nan=False), fsync)

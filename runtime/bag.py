@@ -34,7 +34,6 @@ the file.
 from __future__ import annotations
 
 import os
-import sys
 from collections.abc import Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,13 +43,15 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError, MissingExtra, Sparse4DError
+from .jsonio import read_json, write_json
 from .preprocess import CropPolicy
+from .progress import progress_bar
 from .rig import Camera, Rig, moving_lidar2img
-from .schema import check, load_schema, read_json
+from .schema import check, load_schema
 from .session import Frame
 from .sync import FrameAssembler, SyncedSet
 from .tf import PoseOutOfRange, TfError, TransformBuffer
-from .validate import check_rigid
+from .validate import check_intrinsics, check_rigid
 
 BAG_RIG_FORMAT = "sparse4d-edge/bag-rig"
 BAG_RIG_VERSION = 1
@@ -195,12 +196,8 @@ class BagRig:
         return d
 
     def to_json(self, path) -> None:
-        """Write the bag rig JSON to `path` atomically."""
-        import json
-
-        from .atomic import write_text_atomic
-
-        write_text_atomic(path, json.dumps(self.to_dict(), indent=1) + "\n")
+        """Write the bag rig JSON to `path` atomically (runtime.jsonio.write_json)."""
+        write_json(path, self.to_dict())
 
     @classmethod
     def from_dict(cls, d) -> BagRig:
@@ -229,11 +226,7 @@ class BagRig:
     @classmethod
     def from_json(cls, path) -> BagRig:
         """Read and validate a bag rig JSON file; InputError naming the file and the field."""
-        doc = read_json(path, MAX_BAG_RIG_BYTES)
-        try:
-            return cls.from_dict(doc)
-        except InputError as exc:
-            raise exc.within(file=path) from None
+        return read_json(path, max_bytes=MAX_BAG_RIG_BYTES, check=cls.from_dict)
 
 
 # -- the reader ----------------------------------------------------------------------------------
@@ -413,10 +406,11 @@ class CameraFrames:
     def _camera_model(self, i: int, info) -> CameraModel:
         cam = self.bag_rig.cameras[i]
         where = f"{self.source}: {cam.camera_info_topic} ({cam.name})"
-        k = np.asarray(_field(info, "k", "K"), dtype=np.float64).reshape(3, 3)
+        try:
+            k = check_intrinsics(None, np.asarray(_field(info, "k", "K"), dtype=np.float64).reshape(3, 3), "K")
+        except InputError as exc:
+            raise BagError(f"{where}: {exc}") from None
         h, w = int(info.height), int(info.width)
-        if not (np.isfinite(k).all() and k[0, 0] > 0 and k[1, 1] > 0):
-            raise BagError(f"{where}: expected positive focal lengths in K, got fx = {k[0, 0]:g}, fy = {k[1, 1]:g}")
         if not (0 < h <= 16384 and 0 < w <= 16384):
             raise BagError(f"{where}: expected an image size in 1..16384, got {h}x{w}")
         if not (0 <= k[0, 2] <= w and 0 <= k[1, 2] <= h):
@@ -873,10 +867,4 @@ def _ahead(items: Iterator, depth: int) -> Generator:
 
 
 def _bar(total: int, wanted: bool):
-    if not wanted:
-        return None
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        return None
-    return tqdm(total=total, unit="frame", desc="bag", file=sys.stderr)
+    return progress_bar(total, "bag", wanted=wanted)

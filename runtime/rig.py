@@ -49,15 +49,16 @@ last row 0 0 0 1); names are unique, 1..128 characters. Every error is a
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import InputError, MissingFile, describe
+from runtime.errors import InputError, describe
+from runtime.geometry import pose_matrix, rigid_inverse, rz
+from runtime.jsonio import read_json, write_json
 from runtime.preprocess import CropPolicy, Preprocessor, augmentation_matrix, resize_crop_params
-from runtime.schema import check, load_schema, read_json
+from runtime.schema import check, load_schema
 from runtime.validate import check_intrinsics, check_matrix, check_rigid, check_size
 
 RIG_FORMAT = "sparse4d-edge/rig"
@@ -75,15 +76,6 @@ NUSCENES_CAMERAS = (
     "CAM_BACK_LEFT",
     "CAM_BACK_RIGHT",
 )
-
-
-def rigid_inverse(m: np.ndarray) -> np.ndarray:
-    """[4, 4] inverse of a rigid transform: [[Rᵀ, −Rᵀ t], [0, 1]] (docs/model.md#the-projection-matrix)."""
-    r, t = m[:3, :3], m[:3, 3]
-    out = np.eye(4, dtype=np.float64)
-    out[:3, :3] = r.T
-    out[:3, 3] = -r.T @ t
-    return out
 
 
 def pinhole4(intrinsics: np.ndarray) -> np.ndarray:
@@ -237,7 +229,8 @@ class Rig:
         }
 
     def to_json(self, path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        """Write the rig JSON to `path` atomically (runtime.jsonio.write_json)."""
+        write_json(path, self.to_dict())
 
     @classmethod
     def from_dict(cls, d) -> Rig:
@@ -255,11 +248,7 @@ class Rig:
     def from_json(cls, path) -> Rig:
         """Read a rig JSON file; runtime.InputError naming the file and the field for any bad content
         (FileNotFoundError when there is no file)."""
-        doc = read_json(path, MAX_RIG_BYTES)
-        try:
-            return cls.from_dict(doc)
-        except InputError as exc:
-            raise exc.within(file=path) from None
+        return read_json(path, max_bytes=MAX_RIG_BYTES, check=cls.from_dict)
 
     # --- nuScenes / mmdet3d calibration ---
 
@@ -343,16 +332,7 @@ class Rig:
 def read_nuscenes_info(path: Path) -> object:
     """The JSON document of an info file. mmdet3d writes NaN for unknown velocities, so this parse accepts
     it (the calibration's own values are checked finite); InputError naming the file for anything else."""
-    if not path.exists():
-        raise MissingFile(f"{path}: no such file")
-    try:
-        if not path.is_file() or path.stat().st_size > MAX_INFO_BYTES:
-            raise InputError(None, f"expected a JSON file of at most {MAX_INFO_BYTES} bytes", path)
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        if isinstance(exc, InputError):
-            raise
-        raise InputError(None, f"expected a JSON info file, got {exc.__class__.__name__}: {exc}", path) from None
+    return read_json(path, "a JSON info file", max_bytes=MAX_INFO_BYTES, strict=False)
 
 
 def _info_matrix(entry: dict, at: str | None, key: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -372,33 +352,15 @@ def _info_lidar2ego(info: dict) -> np.ndarray:
     if isinstance(points, dict) and "lidar2ego" in points:
         return check_rigid("lidar_points.lidar2ego", _info_matrix(points, "lidar_points", "lidar2ego", (4, 4)))
     if "lidar2ego_rotation" in info or "lidar2ego_translation" in info:
-        from runtime.dataset import quaternion_to_matrix
-
         q = _info_matrix(info, None, "lidar2ego_rotation", (4,))
         if not np.linalg.norm(q) > 0:
             raise InputError("lidar2ego_rotation", f"expected a non-zero quaternion (w, x, y, z), got {q.tolist()}")
-        m = np.eye(4)
-        m[:3, :3] = quaternion_to_matrix(q)
-        m[:3, 3] = _info_matrix(info, None, "lidar2ego_translation", (3,))
-        return m
+        return pose_matrix(q, _info_matrix(info, None, "lidar2ego_translation", (3,)))
     raise InputError(
         "lidar2ego",
         "expected shape [4, 4] (v1.1: at the top level or in lidar_points; older infos: lidar2ego_rotation "
         "and lidar2ego_translation), missing",
     )
-
-
-def rz(yaw_deg: float) -> np.ndarray:
-    """[3, 3] rotation about +z by yaw_deg degrees."""
-    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _pose(r: np.ndarray, t) -> np.ndarray:
-    m = np.eye(4)
-    m[:3, :3] = r
-    m[:3, 3] = t
-    return m
 
 
 def nuscenes_default_rig(input_size: tuple[int, int] = (256, 704)) -> Rig:
@@ -418,11 +380,11 @@ def nuscenes_default_rig(input_size: tuple[int, int] = (256, 704)) -> Rig:
         "CAM_BACK_LEFT": (110.0, (1.05, 0.50, 1.55), 1266.0),
         "CAM_BACK_RIGHT": (-110.0, (1.05, -0.50, 1.55), 1266.0),
     }
-    lidar2ego = _pose(rz(-90.0), (0.985, 0.0, 1.84))
+    lidar2ego = pose_matrix(rz(-90.0), (0.985, 0.0, 1.84))
     cams = []
     for name in NUSCENES_CAMERAS:
         yaw, t, f = mounts[name]
         intr = np.array([[f, 0.0, 816.0], [0.0, f, 491.0], [0.0, 0.0, 1.0]])
-        cam2ego = _pose(rz(yaw) @ cam_forward, t)
+        cam2ego = pose_matrix(rz(yaw) @ cam_forward, t)
         cams.append(Camera.from_ego(name, intr, cam2ego, lidar2ego, (900, 1600)))
     return Rig(cams, input_size=input_size, lidar2ego=lidar2ego)

@@ -49,7 +49,6 @@ from typing import Any
 
 import numpy as np
 
-from runtime.atomic import write_json_atomic
 from runtime.backends import (
     HEAD_GRAPHS,
     GraphPlan,
@@ -63,6 +62,7 @@ from runtime.backends import (
 from runtime.cpuinfo import cpu_info
 from runtime.environment import cache_dir, package_versions
 from runtime.errors import Sparse4DError
+from runtime.jsonio import write_json
 from runtime.manifest import manifest_path, read_manifest, sha256_of
 
 TUNE_FORMAT = "sparse4d-edge/tuning"
@@ -366,7 +366,7 @@ def write_cached(tuning: Tuning) -> Path:
     """Write a Tuning to its cache file (atomically) -> the path."""
     path = cache_file(tuning.key)
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path, tuning.to_dict())
+    write_json(path, tuning.to_dict())
     tuning.path = path
     return path
 

@@ -37,7 +37,9 @@ from runtime.apps import UsageError, add_version_argument
 from runtime.apps.cli import HelpFormatter, run_cli
 from runtime.apps.resume import RECORD_KEY, Untrusted, differences, file_identity, input_identity, sha256_json
 from runtime.apps.ros2 import add_bus_commands, bus_command
-from runtime.atomic import write_json_atomic
+from runtime.geometry import wxyz_to_xyzw
+from runtime.jsonio import read_json, write_json
+from runtime.progress import progress_bar
 
 PROG = "sparse4d-bag"
 FIXED_FRAME = "map"
@@ -52,11 +54,6 @@ def image_topic(camera: str, raw: bool) -> str:
 
 def info_topic(camera: str) -> str:
     return f"/{camera}/camera_info"
-
-
-def _xyzw(q_wxyz) -> tuple[float, float, float, float]:
-    w, x, y, z = (float(v) for v in q_wxyz)
-    return x, y, z, w
 
 
 def distortion_maps(k: np.ndarray, d: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -130,7 +127,7 @@ class _Messages:
         t = self.types
         out = []
         for ns, parent, child, q, tr in items:
-            x, y, z, w = _xyzw(q)
+            x, y, z, w = (float(v) for v in wxyz_to_xyzw(q))
             out.append(
                 t["geometry_msgs/msg/TransformStamped"](
                     header=self.header(ns, parent),
@@ -224,14 +221,7 @@ def from_nuscenes(
                 add(image_topic(ch, raw), image_type)
                 add(info_topic(ch), "sensor_msgs/msg/CameraInfo")
             maps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-            bar = None
-            if progress:
-                try:
-                    from tqdm import tqdm
-
-                    bar = tqdm(total=len(rec.sample_tokens), unit="frame", desc=f"{PROG} {rec.name}", file=sys.stderr)
-                except ImportError:
-                    bar = None
+            bar = progress_bar(len(rec.sample_tokens), f"{PROG} {rec.name}", wanted=bool(progress))
             anchor_stamps: list[tuple[str, int]] = []  # (sample token, anchor image stamp ns): the bag rig's nuscenes
             for f, token in enumerate(rec.sample_tokens):
                 lidar_sd, lidar_cal, lidar_pose = dataset.sensor_records(token, LIDAR_CHANNEL)
@@ -524,7 +514,7 @@ class BagSet:
         if not tracks.exists() and not summary_path.exists():
             return None
         try:
-            summary = json.loads(summary_path.read_text())
+            summary = read_json(summary_path, strict=False)
         except (OSError, ValueError) as e:
             raise Untrusted(f"its result is incomplete ({summary_path} is not readable: {e})") from None
         record = summary.get(RECORD_KEY) if isinstance(summary, dict) else None
@@ -542,7 +532,7 @@ class BagSet:
         tracks.jsonl, which must be in place): the last file of a bag's result."""
         out = self.out_of(out_dir, name)
         record = {**record, "tracks": file_identity(out / TRACKS_FILE, mtime=False)}
-        write_json_atomic(out / BAG_SUMMARY_FILE, {**summary, RECORD_KEY: record})
+        write_json(out / BAG_SUMMARY_FILE, {**summary, RECORD_KEY: record})
 
     def results(self, out_dir: Path, names: list[str]) -> list[Path]:
         """What to delete to start the bags `names` over: OUT/tracks.jsonl and OUT/summary.json of a single
@@ -654,7 +644,7 @@ def run_bag(
         tmp.replace(out_dir / TRACKS_FILE)
         run.stats = reader.stats.to_json()
     summary = run.to_json() if environment is None else {**run.to_json(), "environment": environment}
-    write_json_atomic(out_dir / BAG_SUMMARY_FILE, summary)
+    write_json(out_dir / BAG_SUMMARY_FILE, summary)
     return run
 
 

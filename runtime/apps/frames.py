@@ -32,7 +32,6 @@ validates it against the rig (every error is a FramesError naming the file and t
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from runtime.apps import first_line
-from runtime.errors import Sparse4DError
+from runtime.errors import InputError, MissingFile, Sparse4DError
+from runtime.jsonio import read_json, write_json
 
 FRAMES_FORMAT, FRAMES_VERSION = "sparse4d-edge/frames", 1
 
@@ -97,7 +97,7 @@ def load_rig(path: str):
 
 def read_frames_dir(directory: str, rig, limit: int | None) -> list[InputFrame]:
     """Validate DIR/frames.json against the rig (layout in the module docstring); images not read yet."""
-    from runtime.rig import rigid_inverse
+    from runtime.geometry import rigid_inverse
     from runtime.validate import check_rigid
 
     root = Path(directory)
@@ -107,9 +107,9 @@ def read_frames_dir(directory: str, rig, limit: int | None) -> list[InputFrame]:
     if not index.is_file():
         raise FramesError(f"--images: {directory} has no frames.json (see sparse4d-demo --help for the layout)")
     try:
-        doc = json.loads(index.read_text())
-    except ValueError as exc:
-        raise FramesError(f"{index}: not valid JSON ({first_line(exc)})") from None
+        doc = read_json(index, strict=False)
+    except InputError as exc:
+        raise FramesError(str(exc)) from None
     where = str(index)
     if not isinstance(doc, dict):
         raise FramesError(f'{where}: expected an object with key "frames", got {type(doc).__name__}')
@@ -212,9 +212,7 @@ def write_frames_json(directory, frames: list[InputFrame], images: list[dict]) -
         for fr, im in zip(frames, images)
     ]
     path = Path(directory) / "frames.json"
-    path.write_text(
-        json.dumps({"format": FRAMES_FORMAT, "version": FRAMES_VERSION, "frames": entries}, indent=1) + "\n"
-    )
+    write_json(path, {"format": FRAMES_FORMAT, "version": FRAMES_VERSION, "frames": entries})
     return path
 
 
@@ -237,8 +235,8 @@ def is_nuscenes_info(path: str) -> bool:
     """Whether the JSON file at `path` is a nuScenes/mmdet3d frame info (the layouts runtime.Rig.from_nuscenes
     reads: v1.1 ``cameras.*.cam2img`` or the older ``cams.*.cam_intrinsic``) rather than a rig JSON."""
     try:
-        doc = json.loads(Path(path).read_text())  # such infos may hold NaN (json's default accepts it)
-    except (OSError, ValueError):
+        doc = read_json(path, strict=False)  # such infos may hold NaN (json's default accepts it)
+    except (InputError, MissingFile):
         return False
     if not isinstance(doc, dict):
         return False
@@ -289,13 +287,12 @@ def read_nuscenes_frame(path: str, rig, images_dir: str | None = None) -> InputF
         if "ego2global" in info:
             ego2global = check_rigid("ego2global", info["ego2global"])
         else:
-            from runtime.dataset import quaternion_to_matrix
+            from runtime.geometry import pose_matrix
 
-            ego2global = np.eye(4)
-            ego2global[:3, :3] = quaternion_to_matrix(
-                check_matrix("ego2global_rotation", info.get("ego2global_rotation"), (4,))
+            ego2global = pose_matrix(
+                check_matrix("ego2global_rotation", info.get("ego2global_rotation"), (4,)),
+                check_matrix("ego2global_translation", info.get("ego2global_translation"), (3,)),
             )
-            ego2global[:3, 3] = check_matrix("ego2global_translation", info.get("ego2global_translation"), (3,))
             ego2global = check_rigid("ego2global_rotation", ego2global)
         token = info.get("sample_token", info.get("token", "nuscenes-000"))
         gt_boxes, gt_labels = None, None

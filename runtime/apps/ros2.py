@@ -19,8 +19,16 @@ import sys
 import threading
 from pathlib import Path
 
-from runtime.apps import UsageError, add_backend_arguments, add_version_argument, backend_mode, model_folder
+from runtime.apps import (
+    UsageError,
+    add_backend_arguments,
+    add_version_argument,
+    backend_mode,
+    model_folder,
+    positive_int,
+)
 from runtime.apps.cli import HelpFormatter, run_cli
+from runtime.instance_bank import TRACKING_POLICIES
 
 NODE_PROG = "sparse4d-node"
 BAG_PROG = "sparse4d-bag"
@@ -61,9 +69,9 @@ def stop_on_signals() -> threading.Event:
 
 def _write_summary(path: str | None, summary: dict) -> None:
     if path:
-        from runtime.atomic import write_json_atomic
+        from runtime.jsonio import write_json
 
-        write_json_atomic(Path(path), summary)
+        write_json(Path(path), summary)
 
 
 # -- sparse4d-node -----------------------------------------------------------------------------------
@@ -92,9 +100,11 @@ def build_node_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--model", required=True, help="model folder written by sparse4d-export, or 'default'")
     p.add_argument(
-        "--tracking", choices=("paper", "official"), default="paper", help="paper: Algorithm 1; official: its ids"
+        "--tracking", choices=TRACKING_POLICIES, default="paper", help="paper: Algorithm 1; official: its ids"
     )
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: its choice)")
+    p.add_argument(
+        "--threads", type=positive_int, default=None, help="onnxruntime intra-op threads (default: its choice)"
+    )
     add_backend_arguments(p)
     add_dds_arguments(p)
     q = p.add_argument_group("input")

@@ -15,7 +15,6 @@ file names the same input and settings now; an interrupted run leaves only compl
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,11 +24,13 @@ import numpy as np
 from runtime.apps.resume import RECORD_KEY, Untrusted, sha256_json, unit_state
 from runtime.apps.resume import RUN_FILE as RUN_FILE  # re-exported (sparse4d-report reads it from here)
 from runtime.apps.resume import model_key as model_key
+from runtime.errors import InputError, MissingFile
+from runtime.instance_bank import TRACKING_POLICIES
+from runtime.jsonio import read_json, write_json
 from runtime.nuscenes_io import (
     FrameDetections,
     Sample,
     write_detection_json,
-    write_json_atomic,
     write_tracking_json,
 )
 
@@ -37,7 +38,6 @@ SCENE_FORMAT = "sparse4d-edge/scene-result"
 SCENE_VERSION = 1
 DETECTION_FILE = "results_nusc.json"
 TRACKING_FILE = "tracking_nusc.json"
-TRACKING_MODES = ("paper", "official")
 
 
 @dataclass
@@ -69,8 +69,8 @@ def run_scene(engine, dataset, scene_name: str, tracking: str = "paper", on_fram
     """
     import runtime
 
-    if tracking not in TRACKING_MODES:
-        raise ValueError(f"tracking: expected one of {list(TRACKING_MODES)}, got {tracking!r}")
+    if tracking not in TRACKING_POLICIES:
+        raise ValueError(f"tracking: expected one of {list(TRACKING_POLICIES)}, got {tracking!r}")
     rig = dataset.rig(scene_name, input_size=tuple(engine.image_size))
     session = runtime.Session(engine, rig=rig, tracking=tracking)
     result = SceneResult(scene=dataset.scene_named(scene_name).name, tracking=tracking, samples=[])
@@ -123,16 +123,17 @@ def write_scene_result(out_dir, scene_name: str, result: SceneResult, record: di
     }
     if record is not None:
         data[RECORD_KEY] = record
-    write_json_atomic(path, data)
+    write_json(path, data, indent=None)  # a scene's boxes: too many to indent
     return path
 
 
 def read_scene_result(path) -> dict:
     """The JSON of a scene file; ValueError naming the file if it is not one."""
     try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: not a readable scene result ({exc})") from None
+        data = read_json(path, strict=False)
+    except (InputError, MissingFile) as exc:
+        detail = exc.detail if isinstance(exc, InputError) else "no such file"
+        raise InputError(None, f"not a readable scene result ({detail})", path) from None
     if not isinstance(data, dict) or data.get("format") != SCENE_FORMAT or data.get("version") != SCENE_VERSION:
         raise ValueError(f"{path}: expected format {SCENE_FORMAT!r} version {SCENE_VERSION}")
     return data

@@ -33,7 +33,6 @@ how many scenes it has. The last `val_scenes` scenes are the val split, the othe
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import sys
 import time
@@ -45,12 +44,14 @@ from typing import cast
 import cv2
 import numpy as np
 
-from runtime.atomic import write_text_atomic
 from runtime.boxes import Boxes3D
 from runtime.dataset import LIDAR_CHANNEL, TABLES
 from runtime.errors import InputError
-from runtime.nuscenes_io import CLASS_NAMES, attribute_name, rotation_to_quaternion
-from runtime.rig import Camera, Rig, nuscenes_default_rig, rigid_inverse
+from runtime.geometry import rigid_inverse, rotation_to_quaternion, yaw_quaternion
+from runtime.jsonio import write_json
+from runtime.nuscenes_io import CLASS_NAMES, attribute_name
+from runtime.progress import progress_bar
+from runtime.rig import Camera, Rig, nuscenes_default_rig
 from runtime.sim import lidar as lidar_sim
 from runtime.sim import world
 
@@ -239,7 +240,7 @@ def _quaternion(r: np.ndarray) -> list[float]:
 
 def _yaw_quaternion(yaw: float) -> list[float]:
     """(w, x, y, z) of a rotation by yaw about +z."""
-    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+    return [float(x) for x in yaw_quaternion(yaw)]
 
 
 def _floats(v) -> list[float]:
@@ -499,12 +500,8 @@ def _scene_star(job: tuple) -> tuple[str, int, dict[str, list[dict]]]:
 
 def _progress(total: int):
     """A callable ticking one frame: tqdm's bar if tqdm is installed, else a line per 10 %."""
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        tqdm = None
-    if tqdm is not None:
-        bar = tqdm(total=total, unit="frame", desc="sparse4d-synth", file=sys.stderr)
+    bar = progress_bar(total, "sparse4d-synth")
+    if bar is not None:
         return bar.update, bar.close
     state = {"n": 0, "t0": time.perf_counter()}
 
@@ -602,9 +599,9 @@ def write_dataset(
         },
     )
     for table, records in w.tables.items():
-        write_text_atomic(version_dir / f"{table}.json", json.dumps(records, indent=1) + "\n")
+        write_json(version_dir / f"{table}.json", records)
     split = {"train": names[: scenes - val_scenes], "val": names[scenes - val_scenes :]}
-    write_text_atomic(version_dir / "splits.json", json.dumps(split, indent=1) + "\n")
+    write_json(version_dir / "splits.json", split)
     return Summary(
         version_dir, split["train"], split["val"], len(w.tables["sample"]), num_annotations, time.perf_counter() - t0
     )
