@@ -133,6 +133,11 @@ def candidates(manifest: dict, cpu_class: str) -> tuple[list[str], list[str], di
     return encoders, heads, skipped
 
 
+def has_reduced(encoders: list[str], heads: list[str]) -> bool:
+    """True when candidates() left a bf16 or int8 candidate: something to tune."""
+    return any(ENCODERS[e][1] != "fp32" for e in encoders) or heads != ["fp32"]
+
+
 def labelled_record(manifest: dict, mode: Mode, cpu_class: str) -> dict | None:
     """The manifest's labelled accuracy record of `mode` ({"map_loss", "amota_loss", "source", ...}), or None.
 
@@ -457,7 +462,7 @@ def tune(
     cpu = cpu or cpu_info()
     cpu_class = str(cpu["isa_class"])
     encoders, heads, skipped = candidates(manifest, cpu_class)
-    if not any(ENCODERS[e][1] != "fp32" for e in encoders) and heads == ["fp32"]:
+    if not has_reduced(encoders, heads):
         why = "; ".join(f"{k}: {v}" for k, v in skipped.items())
         raise TuneError(f"no bf16 or int8 mode runs on this machine ({cpu_class}): {why}")
     if len(frames) < 2:
@@ -576,7 +581,7 @@ def tuning_for(model_dir, manifest: dict, threads: int | None, enabled: bool | N
         return None
     cpu = cpu_info()
     encoders, heads, _ = candidates(manifest, str(cpu["isa_class"]))
-    if not any(ENCODERS[e][1] != "fp32" for e in encoders) and heads == ["fp32"]:
+    if not has_reduced(encoders, heads):
         return None  # nothing to tune on this machine
     key = tuning_key(model_dir, threads, cpu)
     cached = read_cached(key)

@@ -88,7 +88,7 @@ from runtime.jsonio import write_json
 from runtime.manifest import read_manifest
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
 from runtime.rig import Rig, nuscenes_default_rig
-from runtime.session import Frame, Session
+from runtime.session import Session
 from runtime.sim.dataset import validation_rig, validation_scene, validation_sequence
 from runtime.visualize import fit_width, mosaic, render_frame, render_views, with_caption_bar, write_video
 from runtime.viz import ViewFrame
@@ -595,7 +595,7 @@ def run_frames(
     save_inputs = args.save_inputs and not args.images
     for i, fr in enumerate(frames):
         images = fr.load_images(rig)
-        result = session.step(Frame(images=images, timestamp=fr.timestamp, lidar2global=fr.lidar2global))
+        result = session.step(fr.to_frame(rig, images))
         times = stage_times(result.timings)
         step = times["step"]
         run.per_frame.append(times)

@@ -83,6 +83,13 @@ class InputFrame:
             out.append(img)
         return out
 
+    def to_frame(self, rig, images: list | None = None):
+        """The runtime.Frame a Session steps on: `images` (default: load_images(rig)), timestamp, lidar2global."""
+        from runtime.session import Frame
+
+        images = self.load_images(rig) if images is None else images
+        return Frame(images=images, timestamp=self.timestamp, lidar2global=self.lidar2global)
+
 
 def load_rig(path: str):
     from runtime.rig import Rig

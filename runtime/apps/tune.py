@@ -52,7 +52,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _frames_dir(args, image_size):
     from runtime.apps.frames import load_rig, read_frames_dir
-    from runtime.session import Frame
 
     if not args.rig:
         raise UsageError("--frames: give the frames' rig too (--rig RIG.json)")
@@ -60,7 +59,7 @@ def _frames_dir(args, image_size):
     if rig.input_size is None:
         rig = rig.with_input_size(image_size)
     inputs = read_frames_dir(args.frames, rig, args.num_frames)
-    frames = [Frame(images=f.load_images(rig), timestamp=f.timestamp, lidar2global=f.lidar2global) for f in inputs]
+    frames = [f.to_frame(rig) for f in inputs]
     return frames, rig, f"{plural(len(frames), 'frame')} of {args.frames}"
 
 
