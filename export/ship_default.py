@@ -6,7 +6,11 @@
 Exports the checkpoint with sparse4d-export (custom op, verified against torch) into a scratch
 folder next to --out (with --int8, its encoder's int8 twin too, calibrated on the training split
 of the run's data set), refuses a folder over --max-mb (all files together), adds the manifest's
-"training" record and only then replaces --out. The record (runtime/schemas/manifest.schema.json):
+"training" record and only then replaces --out. It then writes the checkpoint's weights (fp32, without
+the training state, at most 25 MB) to --weights-out, export/models/default.pth by default, which
+`sparse4d-train --init default` fine-tunes from. --weights-only writes just those weights, for the
+model already in --out, once its manifest's checkpoint SHA-256 matches (a run that reproduced it).
+The record (runtime/schemas/manifest.schema.json):
 preset, the run name (RUN_DIR's folder name), the training command, train seed, iterations (the
 checkpoint's), wall time up to them and the CPU (from RUN_DIR/run.json, written by sparse4d-train),
 the data set's sparse4d-synth seed, split and scene names (from the data folder that run.json names: sparse4d-demo renders the first val scene
@@ -31,10 +35,11 @@ import sys
 import tempfile
 from pathlib import Path
 
+from export.train.release import DEFAULT_WEIGHTS
 from runtime.apps.cli import run_cli
 from runtime.default_model import DEFAULT_MODEL_DIR, MAX_SHIPPED_BYTES
 from runtime.errors import Sparse4DError
-from runtime.manifest import update_manifest
+from runtime.manifest import read_manifest, sha256_of, update_manifest
 
 PROG = "python -m export.ship_default"
 SYNTH_LOG = re.compile(r"^synth-s(\d+)-\d+$")  # runtime.sim.dataset's log names: synth-s<seed>-<index>
@@ -64,6 +69,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="also ship the int8 encoder (sparse4d-export --precision int8, calibrated on the run's training split)",
     )
     p.add_argument("--out", default=str(DEFAULT_MODEL_DIR), metavar="DIR", help=f"default {DEFAULT_MODEL_DIR}")
+    p.add_argument(
+        "--weights-out",
+        default=str(DEFAULT_WEIGHTS),
+        metavar="PTH",
+        help=f"also write the checkpoint's weights (fp32, no training state) here, for sparse4d-train --init default "
+        f"(default {DEFAULT_WEIGHTS}; '' to skip)",
+    )
+    p.add_argument(
+        "--weights-only",
+        action="store_true",
+        help="export nothing: write --weights-out for the model already in --out, whose manifest must record "
+        "this checkpoint's SHA-256 (the weights of the shipped default, recovered from its training run)",
+    )
     p.add_argument(
         "--max-mb",
         type=float,
@@ -267,12 +285,46 @@ def ship(checkpoint: str, run_dir: str, metrics: str | None, out: str, max_bytes
         shutil.rmtree(scratch, ignore_errors=True)
 
 
+def ship_weights(checkpoint: str, weights_out: str, model_dir: str | None = None) -> int:
+    """Write the checkpoint's weights-only copy to weights_out -> its size in bytes.
+
+    model_dir: refuse unless that model's manifest records this checkpoint's SHA-256 (so the
+    weights are those the shipped graphs were exported from).
+    """
+    from export.train.release import write_weights
+    from export.train.trainer import TrainError, read_checkpoint
+
+    if not os.path.isfile(checkpoint):
+        raise ShipError(f"--checkpoint: no such file {checkpoint!r}")
+    if model_dir is not None:
+        recorded = (read_manifest(model_dir).get("checkpoint") or {}).get("sha256")
+        got = sha256_of(checkpoint)
+        if recorded != got:
+            raise ShipError(
+                f"--weights-only: {checkpoint} (SHA-256 {got[:12]}...) is not the checkpoint {model_dir} was "
+                f"exported from ({str(recorded)[:12]}...)"
+            )
+    try:
+        size = write_weights(read_checkpoint(checkpoint), weights_out)
+    except TrainError as exc:
+        raise ShipError(f"--weights-out: {exc}") from None
+    print(f"[ship] {weights_out}: {size / 1e6:.2f} MB of weights, for sparse4d-train --init default", flush=True)
+    return size
+
+
 def _main(argv) -> int:
     try:
         args = build_parser().parse_args(argv)
         if not args.max_mb > 0:
             raise ShipError(f"--max-mb: expected > 0, got {args.max_mb}")
+        if args.weights_only:
+            if not args.weights_out:
+                raise ShipError("--weights-only: needs --weights-out")
+            ship_weights(args.checkpoint, args.weights_out, model_dir=args.out)
+            return 0
         ship(args.checkpoint, args.run_dir, args.metrics, args.out, args.max_mb * 1e6, int8=args.int8)
+        if args.weights_out:
+            ship_weights(args.checkpoint, args.weights_out)
         return 0
     except SystemExit as exc:  # --help
         return exc.code if isinstance(exc.code, int) else 0

@@ -2,7 +2,7 @@
 recipe: docs/training.md#what-a-run-does).
 
     sparse4d-train --data DIR [--split train] --config tiny --out RUN_DIR [--iters N] [--seed S]
-                   [--resume] [--init CKPT] [--workers N]
+                   [--resume] [--init CKPT|default] [--workers N]
     torchrun --nproc-per-node N -m export.train.cli --data DIR ...     (data parallel, any cluster)
 
 RUN_DIR gets: log.csv (one row per iteration), losses.png, run.json (command, configs, data,
@@ -54,7 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of init, k-means, sampler and augmentation (default 0)")
     p.add_argument("--resume", action="store_true", help="continue RUN_DIR/latest.pth bit for bit")
     p.add_argument(
-        "--init", metavar="CKPT", help="start from these weights (a sparse4d-train checkpoint of the same config)"
+        "--init",
+        metavar="CKPT",
+        help="start from these weights: a sparse4d-train checkpoint of the same config, or 'default' "
+        "for the shipped default model's training weights (the tiny preset; docs/training.md#fine-tuning-from-the-default)",
     )
     p.add_argument(
         "--stop-after",
@@ -370,6 +373,7 @@ def _main(args, argv: list[str]) -> int:
 
     from ..config import preset
     from .data import TrainDataset
+    from .release import resolve_init
     from .trainer import TRAIN_PRESETS, Trainer, TrainError, check_same_config, read_checkpoint
 
     out = Path(args.out)
@@ -469,7 +473,7 @@ def _main(args, argv: list[str]) -> int:
         trainer.load(ckpt)
         say(f"[resume] {out / 'latest.pth'} at iteration {trainer.iteration}", flush=True)
     elif args.init:
-        init = read_checkpoint(args.init)
+        init = read_checkpoint(resolve_init(args.init))
         check_same_config(init, cfg)
         sd = init["state_dict"]
         trainer.model.load_state_dict({k: v for k, v in sd.items() if not k.startswith("depth_branch.")})

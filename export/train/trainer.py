@@ -621,6 +621,10 @@ class Trainer:
 
     def load(self, ckpt: dict) -> None:
         """Restore a `checkpoint()` of the same config (TrainError naming the field otherwise)."""
+        if ckpt.get("weights_only"):
+            raise TrainError(
+                "checkpoint: weights only (no optimizer or sampler state): start from it with --init, not --resume"
+            )
         check_same_config(ckpt, self.cfg)
         sd = ckpt["state_dict"]
         self.model.load_state_dict({k: v for k, v in sd.items() if not k.startswith("depth_branch.")})
