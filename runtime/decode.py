@@ -109,6 +109,30 @@ class Detections:
         return int(self.scores_3d.shape[0])
 
 
+def more_confident_near(xy: np.ndarray, labels: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """Boxes listed in descending confidence -> [N] bool: box i lies within limit[i] (ground plane,
+    the units of xy) of an earlier box j < i of the same label.
+
+    xy [N, 2] float64 centres, labels [N] int, limit [N] float64 (each box's own distance).
+    """
+    d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=2)
+    earlier = np.tri(len(xy), k=-1, dtype=bool)  # earlier[i, j]: j < i
+    return ((labels[:, None] == labels[None, :]) & earlier & (d < limit[:, None])).any(axis=1)
+
+
+def suppress_near(xy: np.ndarray, labels: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """Greedy suppression of boxes listed in descending confidence -> [N] bool, True = kept.
+
+    Box i is dropped when it lies within limit[i] (ground plane) of a more confident *kept* box
+    of its label, so a dropped box suppresses nothing. xy [N, 2], labels [N], limit [N].
+    """
+    kept = np.zeros(len(xy), bool)
+    for i in range(len(xy)):
+        others = kept & (labels == labels[i])
+        kept[i] = not bool((np.linalg.norm(xy[others] - xy[i], axis=1) < limit[i]).any())
+    return kept
+
+
 def decode(
     classification: np.ndarray,
     quality: np.ndarray,
@@ -118,6 +142,7 @@ def decode(
     num_output: int = 300,
     cls_threshold: float | None = None,
     aligned_cls_scores: bool = False,
+    duplicate_distance: np.ndarray | None = None,
 ) -> Detections:
     """Official squeeze-mode decoding (docs/model.md#decoding), with two opt-in changes.
 
@@ -129,6 +154,10 @@ def decode(
     cls_threshold:  if set, drop the kept instances whose sigmoid(max_c cls) < threshold
                     (official: None)
     aligned_cls_scores: reorder ``cls_scores`` together with the boxes (official: False)
+    duplicate_distance: [num_classes] float, metres; if set (with aligned_cls_scores only), drop
+                    every kept box whose centre lies, in the ground plane, within its class's
+                    distance of a more confident kept box of its class (``suppress_near``;
+                    not in the paper or the official code, see docs/model.md#duplicate-suppression)
 
     Steps: s, label = max / argmax of sigmoid(cls); keep the top ``num_output`` by s (sorted,
     stable ties); score = s * sigmoid(centerness); sort by score descending (stable); gather
@@ -152,6 +181,13 @@ def decode(
     score = s_keep * sigmoid(qual[keep, CNS])
     order = descending_order(score)
     slots = keep[order]
+    if duplicate_distance is not None:
+        if not aligned_cls_scores:
+            raise ValueError("duplicate_distance: needs aligned_cls_scores=True (official order is not per box)")
+        dist = check_array("duplicate_distance", duplicate_distance, (cls.shape[1],), np.float64)
+        boxes_xy = anc[slots, ANCHOR_CENTER][:, :2].astype(np.float64)
+        single = suppress_near(boxes_xy, label[slots], dist[label[slots]])
+        order, slots = order[single], slots[single]
     return Detections(
         boxes_3d=decode_boxes(anc[slots]),
         scores_3d=score[order],

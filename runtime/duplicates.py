@@ -16,6 +16,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from runtime.decode import more_confident_near
 from runtime.nuscenes_io import CLASS_NAMES, TRACKING_THRESHOLD
 from runtime.validate import check_array
 
@@ -41,6 +42,12 @@ DUPLICATE_DISTANCE_M = {
 }
 
 
+def class_distances(class_names) -> tuple[float, ...]:
+    """A model's class names -> InstanceBankConfig.duplicate_distance_m: DUPLICATE_DISTANCE_M of
+    each nuScenes class, 2 m (the devkit's centre-distance threshold) for any other name."""
+    return tuple(float(DUPLICATE_DISTANCE_M.get(str(name), 2.0)) for name in class_names)
+
+
 def duplicate_mask(
     xy, labels, scores, threshold: float = TRACKING_THRESHOLD, distance_m: dict[str, float] = DUPLICATE_DISTANCE_M
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -58,12 +65,10 @@ def duplicate_mask(
         raise ValueError(f"labels: expected values in [0, {len(CLASS_NAMES)}), got {labels.min()}..{labels.max()}")
     confident = scores >= threshold
     limit = np.array([distance_m[name] for name in CLASS_NAMES], np.float64)[labels]
-    rank = np.empty(n, np.int64)
-    rank[np.argsort(-scores, kind="stable")] = np.arange(n)
-    dist = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=2)
-    # near[i, j]: j is of i's class, ranks before i and lies within i's class distance
-    near = (labels[:, None] == labels[None, :]) & (rank[None, :] < rank[:, None]) & (dist < limit[:, None])
-    return confident, confident & near.any(axis=1)
+    order = np.argsort(-scores, kind="stable")  # equal scores: the one listed first is the more confident
+    near = np.empty(n, bool)
+    near[order] = more_confident_near(xy[order], labels[order], limit[order])
+    return confident, confident & near
 
 
 def duplicate_rate(

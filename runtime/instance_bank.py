@@ -91,6 +91,11 @@ class InstanceBankConfig:
     - tracking_threshold:    T of Algorithm 1 (0.25), used by the "paper" policy only
     - aligned_cls_scores:    reorder the decoder's cls_scores with its boxes; None means True
                              for "paper" and False (the official misalignment) for "official"
+    - duplicate_distance_m:  None (the model's output, as in the paper and the official code), or
+                             one distance (m) per class index: the decoder then drops every box
+                             within its class's distance of a more confident box of its class
+                             (an opt-in deviation, docs/model.md#duplicate-suppression; build it
+                             with runtime.duplicates.class_distances). Needs aligned cls_scores
     """
 
     num_anchor: int = 900
@@ -103,6 +108,7 @@ class InstanceBankConfig:
     tracking: str = "paper"
     tracking_threshold: float = 0.25
     aligned_cls_scores: bool | None = None
+    duplicate_distance_m: tuple[float, ...] | None = None
 
     def __post_init__(self):
         def fail(field, expected):
@@ -126,6 +132,12 @@ class InstanceBankConfig:
             fail("tracking", f"one of {TRACKING_POLICIES}")
         if not 0.0 <= self.tracking_threshold <= 1.0:
             fail("tracking_threshold", "a value in [0, 1]")
+        if self.duplicate_distance_m is not None:
+            d = self.duplicate_distance_m
+            if not (isinstance(d, tuple) and d and all(isinstance(v, (int, float)) and 0 < v < 1e3 for v in d)):
+                fail("duplicate_distance_m", "None or a non-empty tuple of distances in (0, 1000) m, one per class")
+            if not self.aligned:
+                fail("duplicate_distance_m", "None with the official misaligned cls_scores")
 
     @property
     def id_threshold(self) -> float | None:
@@ -367,6 +379,7 @@ class InstanceBank:
             num_output=cfg.num_output,
             cls_threshold=cfg.id_threshold,
             aligned_cls_scores=cfg.aligned,
+            duplicate_distance=None if cfg.duplicate_distance_m is None else np.array(cfg.duplicate_distance_m),
         )
         carried_next = np.full(n, -1, dtype=np.int64)
         carried_next[:nt] = ids[cache_index]

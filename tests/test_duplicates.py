@@ -86,3 +86,89 @@ def test_bad_input_names_the_field():
         duplicate_mask(np.zeros((2, 2)), [0, 10], [0.5, 0.5])
     with pytest.raises(ValueError, match=r"^xy: expected shape \(N, 2\)"):
         duplicate_mask(np.zeros((2, 3)), [0, 0], [0.5, 0.5])
+
+
+# -- duplicate suppression in the decoder (InstanceBankConfig.duplicate_distance_m) -------------
+
+from runtime.decode import ANCHOR_DIM, decode  # noqa: E402
+from runtime.duplicates import class_distances  # noqa: E402
+from runtime.instance_bank import InstanceBank, InstanceBankConfig  # noqa: E402
+
+# (class, x, y, score, kept): kept written by hand for the class distances of DUPLICATE_DISTANCE_M
+SUPPRESS = [
+    ("car", 0.0, 0.0, 0.9, True),
+    ("car", 1.5, 0.0, 0.6, False),  # 1.5 m from the better car
+    ("car", 0.0, 1.9, 0.1, False),  # low scores are suppressed too: the decoder keeps no threshold of its own
+    ("pedestrian", 0.5, 0.0, 0.8, True),  # another class
+    ("car", 3.0, 0.0, 0.5, True),  # 3 m from the best car; 1.5 m from a dropped one, which suppresses nothing
+    ("truck", 20.0, 0.0, 0.7, False),  # 3 m from a more confident truck (the truck distance is 3.5 m)
+    ("truck", 23.0, 0.0, 0.8, True),
+    ("bus", 40.0, 0.0, 0.4, True),
+    ("bus", 44.5, 0.0, 0.3, True),  # 4.5 m: beyond the bus distance (4 m)
+]
+
+
+def _head_outputs(rows):
+    n = len(rows)
+    cls = np.full((n, len(CLASS_NAMES)), -30.0, np.float32)
+    anchor = np.zeros((n, ANCHOR_DIM), np.float32)
+    for i, (name, x, y, score, _) in enumerate(rows):
+        cls[i, L[name]] = np.log(score / (1 - score))
+        anchor[i, :2] = (x, y)
+    anchor[:, 7] = 1.0  # cos yaw
+    quality = np.full((n, 2), 30.0, np.float32)  # sigmoid(centerness) == 1: score = class score
+    return cls, quality, anchor
+
+
+def test_decoder_drops_boxes_near_a_more_confident_box_of_their_class():
+    cls, quality, anchor = _head_outputs(SUPPRESS)
+    ids = np.arange(len(SUPPRESS), dtype=np.int64)
+    dist = np.array(class_distances(CLASS_NAMES))
+    det = decode(cls, quality, anchor, ids, num_output=len(SUPPRESS), aligned_cls_scores=True, duplicate_distance=dist)
+    assert sorted(det.instance_ids.tolist()) == [i for i, r in enumerate(SUPPRESS) if r[4]]
+    assert np.all(np.diff(det.scores_3d) <= 0) and np.array_equal(det.cls_scores, det.scores_3d)
+    plain = decode(cls, quality, anchor, ids, num_output=len(SUPPRESS), aligned_cls_scores=True)
+    assert len(plain) == len(SUPPRESS)
+    with pytest.raises(ValueError, match="aligned_cls_scores"):
+        decode(cls, quality, anchor, ids, num_output=len(SUPPRESS), duplicate_distance=dist)
+    with pytest.raises(ValueError, match="duplicate_distance"):
+        decode(
+            cls, quality, anchor, ids, num_output=len(SUPPRESS), aligned_cls_scores=True, duplicate_distance=dist[:3]
+        )
+
+
+def test_class_distances_follow_the_names_and_default_to_2_m():
+    assert class_distances(["bus", "forklift", "car"]) == (DUPLICATE_DISTANCE_M["bus"], 2.0, 2.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"duplicate_distance_m": ()}, "non-empty tuple"),
+        ({"duplicate_distance_m": (2.0, float("nan"))}, "duplicate_distance_m"),
+        ({"duplicate_distance_m": [2.0]}, "duplicate_distance_m"),
+        ({"duplicate_distance_m": (2.0,), "tracking": "official"}, "misaligned"),
+    ],
+)
+def test_bank_config_refuses_bad_duplicate_distances(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        InstanceBankConfig(**kwargs)
+
+
+def test_bank_commit_suppresses_duplicates_and_keeps_the_ids_of_the_kept_boxes():
+    cls, quality, anchor = _head_outputs(SUPPRESS)
+    n = len(SUPPRESS)
+    common = dict(num_anchor=n, num_temp_instances=4, embed_dims=8, num_output=n, tracking_threshold=0.05)
+    out = {}
+    for key, dist in (("plain", None), ("suppressed", class_distances(CLASS_NAMES))):
+        bank = InstanceBank(InstanceBankConfig(**common, duplicate_distance_m=dist))
+        commit = bank.commit(
+            0.0, np.eye(4), None, instance_feature=np.zeros((n, 8), np.float32), anchor=anchor,
+            classification=cls, quality=quality,
+        )  # fmt: skip
+        out[key] = commit.detections
+    plain, sup = out["plain"], out["suppressed"]
+    kept = {tuple(b[:2]) for i, b in enumerate(plain.boxes_3d) if SUPPRESS[int(plain.slot_index[i])][4]}
+    assert {tuple(b[:2]) for b in sup.boxes_3d} == kept
+    ids_plain = dict(zip(plain.slot_index.tolist(), plain.instance_ids.tolist()))
+    assert all(ids_plain[s] == i for s, i in zip(sup.slot_index.tolist(), sup.instance_ids.tolist()))
