@@ -6,7 +6,7 @@ On one scene (a synthetic one written here at the default's training size, 900x1
 and --scene name another), each repeat runs, interleaved, with a fresh Session each:
 - dataset: runtime.dataset keyframes, cv2.imread of each JPEG, then Session.step;
 - bag: the same scene as an MCAP (sparse4d-bag from-nuscenes) through what sparse4d-run --bag runs
-  (runtime.apps.bag.run_bag: read, deserialise, synchronise, decode, poses, then Session.step);
+  (runtime.apps.bag_runner.run_bag: read, deserialise, synchronise, decode, poses, then Session.step);
 - bag-prefetch: the same with the next frame read and decoded on a thread during Session.step
   (run_bag's prefetch=1, off in sparse4d-run; its input cost is the wait for the next frame);
 - bag-reduce-N (and -prefetch): JPEGs decoded at 1/N (IMREAD_REDUCED_COLOR_N), N the largest power
@@ -70,9 +70,9 @@ def _pass_dataset(engine, dataset, scene):
 
 
 def _pass_bag(engine, bag, bag_rig, out_dir, reduce=1, prefetch=0):
-    """One pass of sparse4d-run --bag (runtime.apps.bag.run_bag, official tracking) into out_dir ->
+    """One pass of sparse4d-run --bag (runtime.apps.bag_runner.run_bag, official tracking) into out_dir ->
     (input seconds, step seconds, the tracks.jsonl lines, the reader's stage ms per frame)."""
-    from runtime.apps.bag import TRACKS_FILE, run_bag
+    from runtime.apps.bag_runner import TRACKS_FILE, run_bag
 
     run = run_bag(engine, bag, bag_rig, out_dir, tracking="official", decode_reduce=reduce, prefetch=prefetch)
     stages = dict(run.stats["stage_ms_per_frame"])

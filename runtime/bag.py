@@ -251,7 +251,8 @@ class BagFrame:
     index: the anchor message's position (0, 1, ...; skipped frames keep their index);
     stamp_ns: the anchor image's header stamp; frame: the runtime.Frame (images decoded, undistorted,
     per-camera lidar2img, poses); camera_stamps_ns: each camera's image stamp (None: missing);
-    compressed: each camera's original bytes when its topic is a CompressedImage (else None).
+    compressed: each camera's original bytes when its topic is a CompressedImage and the caller asked to keep
+    them (BagReader.frames keep_compressed), else None.
     """
 
     index: int
@@ -366,6 +367,7 @@ class CameraFrames:
         self.bag_rig = bag_rig
         self.input_size = (int(input_size[0]), int(input_size[1]))
         self.stats = BagStats(undecodable=dict.fromkeys(bag_rig.names, 0))
+        self._keep_compressed = False  # set by frames()
         self.tf = TransformBuffer()
         self.cameras: list[CameraModel] = []
         self.rig: Rig
@@ -561,7 +563,7 @@ class CameraFrames:
             images[i], undistort_s = image, undistort_s + seconds
             if image is None:
                 self.stats.undecodable[rig.cameras[i].name] += 1
-            elif rig.cameras[i].encoding in COMPRESSED:
+            elif self._keep_compressed and rig.cameras[i].encoding in COMPRESSED:
                 compressed[i] = bytes(synced.messages[i].payload.data)  # type: ignore[union-attr]
         self.stats.seconds["pose"] += pose_s
         self.stats.seconds["decode"] += perf_counter() - clock  # wall time, cameras in parallel, undistortion included
@@ -724,12 +726,15 @@ class BagReader(CameraFrames):
     # -- pass 2: the images ----------------------------------------------------------------------
 
     def frames(
-        self, max_frames: int | None = None, progress: bool = False, prefetch: int = 0
+        self, max_frames: int | None = None, progress: bool = False, prefetch: int = 0, keep_compressed: bool = False
     ) -> Generator[BagFrame, None, None]:
         """The frames of the bag in anchor order (pass 2). Stops early, keeping what was read, at damage.
 
         prefetch: read and decode up to this many frames ahead on a background thread, while the
-        caller runs the previous one (the same frames, in the same order; an error is raised here)."""
+        caller runs the previous one (the same frames, in the same order; an error is raised here).
+        keep_compressed: keep each frame's original compressed bytes (BagFrame.compressed; for a
+        viewer), else those are None."""
+        self._keep_compressed = keep_compressed
         frames = self._frames(max_frames, progress)
         return frames if prefetch <= 0 else _ahead(frames, prefetch)
 

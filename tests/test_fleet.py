@@ -521,7 +521,7 @@ def test_ray_resume_of_bags_reruns_changed_or_damaged_ones_and_skips_unchanged_o
     with its reason; then all four are unchanged and skipped."""
     pytest.importorskip("rosbags", reason="the bag path needs the bags extra (pip install 'sparse4d-edge[bags]')")
     from resume_data import BAG_FRAMES, cut_mid_line, drop_record, resume_bags
-    from runtime.apps.bag import BagSet
+    from runtime.apps.bag_runner import BagSet
 
     made = resume_bags(tmp_path / "made")
     paths = {n: tmp_path / f"{n}.mcap" for n in ("drive", "other", "third", "fourth")}

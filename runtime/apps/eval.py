@@ -175,7 +175,7 @@ def check_submission(path, dataset, kind: str = "results") -> dict:
 
 def _is_tracks_file(text: str) -> bool:
     """Whether the text is a tracks.jsonl of sparse4d-run --bag (its first line a track-frame object)."""
-    from runtime.apps.bag import TRACK_FORMAT
+    from runtime.apps.bag_runner import TRACK_FORMAT
 
     try:
         first = json.loads(text.split("\n", 1)[0])

@@ -56,7 +56,7 @@ import numpy as np
 
 from runtime.apps import UsageError, add_version_argument, first_line, positive_int
 from runtime.apps import report_html as H
-from runtime.apps.bag import BAG_SUMMARY_FILE, TRACKS_FILE
+from runtime.apps.bag_runner import BAG_SUMMARY_FILE, TRACKS_FILE
 from runtime.apps.cli import run_cli
 from runtime.apps.scenes import DETECTION_FILE, RUN_FILE, read_scene_result
 from runtime.boxes import BOX_DIM
@@ -925,7 +925,7 @@ def line_sample(line: dict) -> dict:
 
 def read_tracks(path: Path) -> list[dict]:
     """The lines of a bag's tracks.jsonl; UsageError naming the file and the line when one is not a track frame."""
-    from runtime.apps.bag import TRACK_FORMAT
+    from runtime.apps.bag_runner import TRACK_FORMAT
 
     lines = []
     with open(path) as f:

@@ -15,20 +15,20 @@ file names the same input and settings now; an interrupted run leaves only compl
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from runtime.apps import UsageError, plural
 from runtime.apps.resume import RECORD_KEY, Untrusted, sha256_json, unit_state
 from runtime.apps.resume import RUN_FILE as RUN_FILE  # re-exported (sparse4d-report reads it from here)
 from runtime.apps.resume import model_key as model_key
+from runtime.apps.source import FrameClock, detections_of, floats, ints, select
 from runtime.errors import InputError, MissingFile
 from runtime.instance_bank import TRACKING_POLICIES
 from runtime.jsonio import read_json, write_json
 from runtime.nuscenes_io import (
-    FrameDetections,
     Sample,
     write_detection_json,
     write_tracking_json,
@@ -59,13 +59,20 @@ class SceneResult:
     def frames(self) -> int:
         return len(self.samples)
 
+    @property
+    def read_s(self) -> list[float]:
+        return self.load_s
 
-def run_scene(engine, dataset, scene_name: str, tracking: str = "paper", on_frame=None, on_result=None) -> SceneResult:
+
+def run_scene(
+    engine, dataset, scene_name: str, tracking: str = "paper", on_frame=None, on_result=None, on_open=None
+) -> SceneResult:
     """Run one scene with a fresh runtime.Session, keyframes in temporal order.
 
     engine: runtime.Engine; dataset: runtime.dataset.NuScenesDataset; on_frame: optional
     callable(frame_index, seconds) after each frame (progress); on_result: optional
-    callable(keyframe, frame, result, rig) after each step, outside the timings (the viewers).
+    callable(keyframe, frame, result, rig) after each step, outside the timings (the viewers);
+    on_open: optional callable() once the scene's rig is built, before its first frame.
     """
     import runtime
 
@@ -73,32 +80,28 @@ def run_scene(engine, dataset, scene_name: str, tracking: str = "paper", on_fram
         raise ValueError(f"tracking: expected one of {list(TRACKING_POLICIES)}, got {tracking!r}")
     rig = dataset.rig(scene_name, input_size=tuple(engine.image_size))
     session = runtime.Session(engine, rig=rig, tracking=tracking)
+    if on_open is not None:
+        on_open()
+    clock = FrameClock()
     result = SceneResult(scene=dataset.scene_named(scene_name).name, tracking=tracking, samples=[])
-    for kf in dataset.keyframes(scene_name):
-        t0 = time.perf_counter()
-        frame = kf.frame()
-        t1 = time.perf_counter()
-        r = session.step(frame)
-        t2 = time.perf_counter()
+    result.load_s, result.step_s = clock.read_s, clock.step_s
+    frames = ((kf, kf.frame()) for kf in dataset.keyframes(scene_name))
+    for (kf, frame), r in clock.run(frames, lambda item: session.step(item[1]), on_frame):
         result.samples.append(
             {
                 "token": kf.token,
                 "timestamp": kf.timestamp,
                 "lidar2ego": kf.lidar2ego.tolist(),
                 "ego2global": kf.ego2global.tolist(),
-                "boxes": np.asarray(r.boxes, np.float64).tolist(),
-                "scores": np.asarray(r.scores, np.float64).tolist(),
-                "cls_scores": np.asarray(r.cls_scores, np.float64).tolist(),
-                "labels": np.asarray(r.labels, np.int64).tolist(),
-                "track_ids": np.asarray(r.track_ids, np.int64).tolist(),
+                "boxes": floats(r.boxes),
+                "scores": floats(r.scores),
+                "cls_scores": floats(r.cls_scores),
+                "labels": ints(r.labels),
+                "track_ids": ints(r.track_ids),
             }
         )
-        result.load_s.append(t1 - t0)
-        result.step_s.append(t2 - t1)
         if on_result is not None:
             on_result(kf, frame, r, rig)
-        if on_frame is not None:
-            on_frame(len(result.samples) - 1, t2 - t0)
     return result
 
 
@@ -185,18 +188,100 @@ def scene_identity(dataset, scene_name: str) -> dict:
     }
 
 
+def open_scenes(data, version: str | None = None, split: str | None = None, only=None) -> DatasetScenes:
+    """The scenes of the dataset at `data` (its table version, split) that `only` (--scenes) keeps, in
+    dataset order; UsageError when none is left."""
+    from runtime.dataset import NuScenesDataset
+
+    dataset = NuScenesDataset(data, version=version, split=split)
+    names = select([s.name for s in dataset.scenes], only, "scene")
+    if not names:
+        raise UsageError(f"--split: no scenes in split {split!r} of {data}")
+    return DatasetScenes(dataset, names)
+
+
 class DatasetScenes:
-    """The scenes of a runtime.dataset.NuScenesDataset as units of work of runtime.apps.resume: each
-    one's result is OUT/scenes/<scene>.json, its completion record inside it."""
+    """The scenes of a runtime.dataset.NuScenesDataset as the units of a run (runtime.apps.source.WorkSource):
+    names (default: every scene of the dataset, in its order), each one's result OUT/scenes/<scene>.json
+    with its completion record inside it, and the merged submissions at the end."""
 
     noun = "scene"
     settings: dict = {}
+    camera_flag = "--model"
+    camera_owner = "the dataset has"
 
-    def __init__(self, dataset):
+    def __init__(self, dataset, names: list[str] | None = None):
         self.dataset = dataset
+        self.names = [s.name for s in dataset.scenes] if names is None else list(names)
+        self.cameras = list(dataset.camera_channels)
 
     def label(self, name: str) -> str:
         return name
+
+    def frames(self, name: str) -> int:
+        return len(self.dataset.scene_named(name).sample_tokens)
+
+    def describe(self) -> str:
+        return f"{self.dataset.dataroot} {self.dataset.version} split {self.dataset.split or 'all'}"
+
+    def run(self, engine, name: str, *, tracking: str, on_frame=None, on_open=None, viewers=()) -> SceneResult:
+        """The scene through a fresh Session (run_scene); viewers: runtime.viz.Recorders (or empty)."""
+        from runtime.apps.viewers import dataset_hook
+
+        hook = dataset_hook(viewers, self.dataset)
+        return run_scene(
+            engine, self.dataset, name, tracking=tracking, on_frame=on_frame, on_result=hook, on_open=on_open
+        )
+
+    def write(self, out_dir: Path, name: str, result: SceneResult, plan, environment: dict | None = None) -> None:
+        write_scene_result(out_dir, name, result, plan.record(name))
+
+    def result_path(self, out_dir: Path, name: str) -> None:
+        return None  # a scene done before is counted in the run's first line, not named
+
+    def lines(self, out_dir: Path, name: str, result: SceneResult) -> list[str]:
+        wall = sum(result.step_s) + sum(result.load_s)
+        return [
+            f"{name}: {plural(result.frames, 'frame')} in {wall:.1f} s ({result.frames / wall if wall else 0:.2f} FPS)"
+        ]
+
+    def worker_source(self) -> SceneSpec:
+        """Absolute paths: the dataset root and a scene-list file, which the workers open too."""
+        split = self.dataset.split
+        if split is not None and split.endswith(".json") and Path(split).is_file():
+            split = str(Path(split).resolve())
+        return SceneSpec(str(Path(self.dataset.dataroot).resolve()), self.dataset.version, split)
+
+    def merge(self, out_dir: Path, plan) -> list[str]:
+        """Merge the finished scenes into the submissions (merge_results) -> a line per scene left out."""
+        return _stale_lines(merge_results(out_dir, self.dataset, plan.settings))
+
+    def finish(self, out_dir: Path, plan, results: dict, totals: dict) -> tuple[list[str], list[str], int]:
+        """The end of a single-process run: the merged submissions and OUT/run_summary.json (`totals`:
+        the run's frames, rates, threads and environment) -> (notes for stderr, what was written for
+        stdout, exit code 0)."""
+        merged = merge_results(out_dir, self.dataset, plan.settings)
+        summary = {
+            "scenes_run": len(results),
+            "frames_run": totals["frames_run"],
+            "scenes_merged": len(merged["scenes"]),
+            "missing_scenes": merged["missing"],
+            **{k: v for k, v in totals.items() if k != "frames_run"},
+        }
+        write_json(Path(out_dir) / "run_summary.json", summary)
+        lines = _stale_lines(merged)
+        wrote = (
+            f"wrote {Path(out_dir) / DETECTION_FILE} and {Path(out_dir) / TRACKING_FILE} "
+            f"({plural(merged['samples'], 'sample')}, {plural(len(merged['scenes']), 'scene')}, "
+            f"{plural(merged['boxes'], 'box', 'boxes')})"
+        )
+        if merged["samples"] and not merged["boxes"] and plan.settings.get("tracking") == "paper":
+            lines.append(
+                "note: no box in any sample. With --tracking paper (Algorithm 1) a frame's result holds "
+                "only the instances whose confidence reaches T = 0.25; a weakly trained model may have none "
+                "(sparse4d-eval then scores nothing). --tracking official writes every decoded instance."
+            )
+        return lines, [wrote], 0
 
     def identity(self, name: str) -> dict:
         return scene_identity(self.dataset, name)
@@ -224,6 +309,33 @@ class DatasetScenes:
 
     def run_record(self, plan) -> dict:
         return {"data": str(Path(self.dataset.dataroot).resolve()), "version": self.dataset.version}
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """What a Ray worker opens to run the scenes of a dataset: DATAROOT (a path every node sees), the
+    table version and the split (a name, or a scene-list file every node sees)."""
+
+    dataroot: str
+    version: str | None
+    split: str | None
+
+    what = "dataroot"  # the setting an error in open() names
+
+    def open(self) -> DatasetScenes:
+        """The DatasetScenes on this node (MissingFile when DATAROOT is not a folder here)."""
+        from runtime.dataset import NuScenesDataset
+
+        if not Path(self.dataroot).is_dir():
+            raise MissingFile(f"no such directory {self.dataroot!r}")
+        return DatasetScenes(NuScenesDataset(self.dataroot, version=self.version, split=self.split))
+
+    def __str__(self) -> str:
+        return self.dataroot
+
+
+def _stale_lines(merged: dict) -> list[str]:
+    return [f"{n}: not merged: {why} (run it again with --scenes {n})" for n, why in merged["stale"].items()]
 
 
 def merge_results(out_dir, dataset, settings: dict) -> dict:
@@ -256,13 +368,7 @@ def merge_results(out_dir, dataset, settings: dict) -> dict:
                 "another dataset's run in the same --out?"
             )
         for s in data["samples"]:
-            res = FrameDetections(
-                boxes=np.asarray(s["boxes"], np.float64).reshape(-1, 10),
-                scores=np.asarray(s["scores"], np.float64),
-                cls_scores=np.asarray(s["cls_scores"], np.float64),
-                labels=np.asarray(s["labels"], np.int64),
-                track_ids=np.asarray(s["track_ids"], np.int64),
-            )
+            res = detections_of(s)
             samples[s["token"]] = Sample(res, np.asarray(s["lidar2ego"]), np.asarray(s["ego2global"]))
             boxes += len(res.scores)
         merged.append(scene.name)
