@@ -361,8 +361,8 @@ class BagSet:
 
         return anchor_count(self.paths[name], self.bag_rig)
 
-    def describe(self) -> str:
-        return f"bag rig {self.bag_rig_path}"
+    def describe(self) -> None:
+        return None  # each bag is named by its own lines (done before, rerun, its result)
 
     def run(self, engine, name: str, *, tracking: str, on_frame=None, on_open=None, viewers=()) -> BagResult:
         return read_bag(

@@ -236,13 +236,15 @@ def _run(args, viewers=()) -> int:
     environment = run_environment(model_dir, args.threads, engine=engine)  # CPU, versions, model (the report)
     frames_of = {n: source.frames(n) for n in source.names}
     todo = plan.todo
-    print(
-        f"[{PROG}] {source.describe()}: {plural(len(source.names), source.noun)}, "
-        f"{plural(sum(frames_of.values()), 'frame')}; {len(plan.done)} done before; model {model_dir} "
-        f"({engine.image_size[0]}x{engine.image_size[1]}, {args.tracking} tracking)",
-        file=sys.stderr,
-        flush=True,
-    )
+    what = source.describe()
+    if what is not None:
+        print(
+            f"[{PROG}] {what}: {plural(len(source.names), source.noun)}, "
+            f"{plural(sum(frames_of.values()), 'frame')}; {len(plan.done)} done before; model {model_dir} "
+            f"({engine.image_size[0]}x{engine.image_size[1]}, {args.tracking} tracking)",
+            file=sys.stderr,
+            flush=True,
+        )
     for line in plan_lines(source, out_dir, plan):
         print(f"[{PROG}] {line}", file=sys.stderr, flush=True)
     progress = _Progress(sum(frames_of[n] for n in todo), len(todo), source.noun, bar=not args.no_bar)

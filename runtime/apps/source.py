@@ -38,7 +38,7 @@ class WorkSource(Units, Protocol):
     -> its result (picklable: the Ray worker returns it); write: the result into OUT with its
     completion record (plan.record), returns where a damaged unit ended (None when clean);
     result_path: the file a "done before" line names (None: such units are only counted); lines: the console lines of a
-    finished unit; describe(): the input in a few words; worker_source(): what a Ray worker opens
+    finished unit; describe(): the input in a few words, for the run's first line (None: no such line); worker_source(): what a Ray worker opens
     (open() -> the WorkSource on that node); merge: what a run ends with once every unit is written
     (a dataset's submissions), -> its console lines; finish: the end of a single-process run (the
     merged submissions and run_summary.json, or several bags' summary.json) -> (notes for stderr,
@@ -71,7 +71,7 @@ class WorkSource(Units, Protocol):
 
     def lines(self, out_dir: Path, name: str, result: Any) -> list[str]: ...
 
-    def describe(self) -> str: ...
+    def describe(self) -> str | None: ...
 
     def worker_source(self) -> Any: ...
 
