@@ -394,12 +394,20 @@ def test_scene_with_a_corrupt_image_is_reported_and_the_rest_completes(
 def test_worker_that_cannot_see_the_dataset_says_so(cluster, small_model_dir, tmp_path):
     import ray
 
+    from runtime.apps.scenes import SceneSpec
+
     files, key = fleet.model_files(small_model_dir, check=False)
     refs = {name: ray.put(path.read_bytes()) for name, path in files.items()}
     worker = (
         ray.remote(fleet.SceneWorker)
         .options(num_cpus=1)
-        .remote(key, [refs], str(tmp_path / "nowhere"), None, None, 1, "paper")
+        .remote(
+            model_key=key,
+            model_refs=[refs],
+            source=SceneSpec(str(tmp_path / "nowhere"), None, None),
+            threads=1,
+            tracking="paper",
+        )
     )
     try:
         info = ray.get(worker.ready.remote(), timeout=120)
