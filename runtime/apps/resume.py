@@ -22,7 +22,7 @@ short, a changed input, another input under the same name, a damaged run) is rer
 printed ("drive.mcap: changed since its result (size 123 -> 456), rerun"). A result made with other
 settings is refused (UsageError naming the setting) rather than replaced or mixed.
 
-The kinds of units (runtime.apps.scenes.DatasetScenes, runtime.apps.bag.BagSet) give: noun, settings,
+The kinds of units (runtime.apps.scenes.DatasetScenes, runtime.apps.bag_runner.BagSet) give: noun, settings,
 label(name), identity(name), stored(out_dir, name) (the record, None when there is no result, Untrusted
 naming why a result cannot be trusted), results(out_dir, names) (the paths to delete to start over),
 temporaries(out_dir) and run_record(plan) (what OUT/run.json says of the input).
