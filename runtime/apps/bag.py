@@ -156,19 +156,40 @@ def from_nuscenes(
 ) -> tuple[Path, Path]:
     """Write scene `scene` of the nuScenes-layout dataset at `data` as a bag at `out` and its bag rig
     JSON (module docstring); returns (bag path, bag rig path). Both appear only when complete."""
-    import cv2
+    from runtime.dataset import NuScenesDataset
 
+    ros1 = ros1 or Path(out).suffix == ".bag"
+    typestore = _typestore(ros1)  # first: without the bags extra, nothing else is checked
+    out, ros1, storage = _check_out(Path(out), ros1, storage)
+    bag_rig_path = Path(bag_rig_path) if bag_rig_path is not None else out.with_name(out.stem + ".bag_rig.json")
+    if distort is not None and len(distort) != 5:
+        raise UsageError(f"--distort: expected 5 plumb_bob coefficients k1,k2,p1,p2,k3, got {len(distort)}")
+    dataset = NuScenesDataset(data, version=version)
+    rec = dataset.scene_named(scene)
+    cams = list(dataset.camera_channels)
+    images = _ImageSource(raw, distort)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
-        from rosbags.rosbag1 import Writer as Writer1
-        from rosbags.rosbag2 import StoragePlugin
-        from rosbags.rosbag2 import Writer as Writer2
-        from rosbags.typesys import Stores, get_typestore
-    except ImportError:
-        raise UsageError("writing bags needs the bags extra: pip install 'sparse4d-edge[bags]'") from None
-    from runtime.bag import BagCamera, BagRig, SceneSamples
-    from runtime.dataset import LIDAR_CHANNEL, NuScenesDataset
+        bag_path, anchor_stamps = _write_messages(work, typestore, dataset, rec, cams, images, ros1, storage, progress)
+        if not ros1 and out.suffix in (".mcap", ".db3"):
+            files = [p for p in bag_path.iterdir() if p.suffix == out.suffix]
+            if len(files) != 1:
+                raise RuntimeError(f"expected one storage file in {bag_path}, got {[p.name for p in files]}")
+            bag_path = files[0]
+        _bag_rig(cams, raw, max_stamp_diff, rec.name, anchor_stamps).to_json(bag_rig_path)
+        bag_path.rename(out)
+    except BaseException:
+        if bag_rig_path.exists() and not out.exists():
+            bag_rig_path.unlink()
+        raise
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return out, bag_rig_path
 
-    out = Path(out)
+
+def _check_out(out: Path, ros1: bool, storage: str) -> tuple[Path, bool, str]:
+    """--out's suffix decides the format: (out, ros1, storage); UsageError on a contradiction."""
     ros1 = ros1 or out.suffix == ".bag"
     if ros1 and out.suffix != ".bag":
         raise UsageError(f"--out: a ROS 1 bag is one .bag file, got {out}")
@@ -178,118 +199,142 @@ def from_nuscenes(
         raise UsageError(f"--out: {out} names an MCAP file, but --storage is {storage}")
     if out.exists():
         raise UsageError(f"--out: {out} exists already (a bag is never overwritten)")
-    bag_rig_path = Path(bag_rig_path) if bag_rig_path is not None else out.with_name(out.stem + ".bag_rig.json")
-    if distort is not None and len(distort) != 5:
-        raise UsageError(f"--distort: expected 5 plumb_bob coefficients k1,k2,p1,p2,k3, got {len(distort)}")
-    dataset = NuScenesDataset(data, version=version)
-    rec = dataset.scene_named(scene)
-    cams = list(dataset.camera_channels)
+    return out, ros1, storage
+
+
+class _ImageSource:
+    """The image message of one camera sample: the JPEG file as it is, or decoded, distorted
+    (--distort) and re-encoded (JPEG quality 95) or sent raw (--raw)."""
+
+    def __init__(self, raw: bool, distort: tuple[float, ...] | None):
+        self.raw = raw
+        self.distort = distort
+        self.d = np.zeros(5) if distort is None else np.asarray(distort, dtype=np.float64)
+        self.maps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def message(self, m: _Messages, ns: int, ch: str, path: Path, k: np.ndarray, size, token: str):
+        import cv2
+
+        if not (self.raw or self.distort is not None):
+            return m.compressed(ns, ch, path.read_bytes())
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise UsageError(f"{path}: cannot read the image of sample_data {token!r}")
+        if self.distort is not None:
+            if ch not in self.maps:
+                self.maps[ch] = distortion_maps(k, self.d, size)
+            image = cv2.remap(image, self.maps[ch][0], self.maps[ch][1], cv2.INTER_LINEAR)
+        if self.raw:
+            return m.image(ns, ch, image)
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        return m.compressed(ns, ch, buf.tobytes())
+
+
+def _typestore(ros1: bool):
+    """rosbags' type store of ROS 1 Noetic or ROS 2 Humble, with tf2_msgs/TFMessage registered."""
+    try:
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError:
+        raise UsageError("writing bags needs the bags extra: pip install 'sparse4d-edge[bags]'") from None
     typestore = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     if "tf2_msgs/msg/TFMessage" not in typestore.types:  # ROS 1's base store lacks geometry2's message
         from rosbags.typesys import get_types_from_msg
 
         typestore.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+    return typestore
+
+
+def _open_writer(work: Path, ros1: bool, storage: str):
+    """(writer, bag path) of a new bag in the scratch folder `work`."""
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+
+    if ros1:
+        return Writer1(work / "bag.bag"), work / "bag.bag"
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    return Writer2(work / "bag", version=9, storage_plugin=plugin), work / "bag"
+
+
+def _write_messages(work, typestore, dataset, rec, cams, images: _ImageSource, ros1, storage, progress):
+    """Every keyframe of the scene as messages, in log-time order -> (bag path, anchor stamps:
+    [(sample token, anchor image stamp ns)], the bag rig's nuScenes record)."""
     m = _Messages(typestore, ros1)
-    d = np.zeros(5) if distort is None else np.asarray(distort, dtype=np.float64)
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        writer: Writer1 | Writer2
-        if ros1:
-            bag_path = work / "bag.bag"
-            writer = Writer1(bag_path)
-        else:
-            bag_path = work / "bag"
-            plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-            writer = Writer2(bag_path, version=9, storage_plugin=plugin)
-        image_type = "sensor_msgs/msg/Image" if raw else "sensor_msgs/msg/CompressedImage"
-        with writer:
-            conn = {}
-
-            def add(topic, msgtype):
-                conn[topic] = writer.add_connection(topic, msgtype, typestore=typestore)
-
-            add("/tf_static", "tf2_msgs/msg/TFMessage")
-            add("/tf", "tf2_msgs/msg/TFMessage")
-            for ch in cams:
-                add(image_topic(ch, raw), image_type)
-                add(info_topic(ch), "sensor_msgs/msg/CameraInfo")
-            maps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-            bar = progress_bar(len(rec.sample_tokens), f"{PROG} {rec.name}", wanted=bool(progress))
-            anchor_stamps: list[tuple[str, int]] = []  # (sample token, anchor image stamp ns): the bag rig's nuscenes
-            for f, token in enumerate(rec.sample_tokens):
-                lidar_sd, lidar_cal, lidar_pose = dataset.sensor_records(token, LIDAR_CHANNEL)
-                lidar_ns = int(lidar_sd["timestamp"]) * 1000
-                batch = []  # (log time ns, topic, message, type)
-                if f == 0:
-                    static = [(lidar_ns, VEHICLE_FRAME, LIDAR_CHANNEL, lidar_cal["rotation"], lidar_cal["translation"])]
-                    for ch in cams:
-                        _, cal, _ = dataset.sensor_records(token, ch)
-                        static.append((lidar_ns, VEHICLE_FRAME, ch, cal["rotation"], cal["translation"]))
-                    batch.append((lidar_ns, "/tf_static", m.tf(static), "tf2_msgs/msg/TFMessage"))
-                poses = {lidar_ns: lidar_pose}
-                for ch in cams:
-                    sd, cal, pose = dataset.sensor_records(token, ch)
-                    ns = int(sd["timestamp"]) * 1000
-                    poses[ns] = pose
-                    if ch == cams[0]:
-                        anchor_stamps.append((token, ns))
-                    k = np.asarray(cal["camera_intrinsic"], dtype=np.float64)
-                    size = (int(sd["height"]), int(sd["width"]))
-                    path = dataset.dataroot / sd["filename"]
-                    if raw or distort is not None:
-                        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-                        if image is None:
-                            raise UsageError(f"{path}: cannot read the image of sample_data {sd['token']!r}")
-                        if distort is not None:
-                            if ch not in maps:
-                                maps[ch] = distortion_maps(k, d, size)
-                            image = cv2.remap(image, maps[ch][0], maps[ch][1], cv2.INTER_LINEAR)
-                        if raw:
-                            msg = m.image(ns, ch, image)
-                        else:
-                            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])
-                            msg = m.compressed(ns, ch, buf.tobytes())
-                    else:
-                        msg = m.compressed(ns, ch, path.read_bytes())
-                    batch.append((ns, image_topic(ch, raw), msg, image_type))
-                    batch.append((ns, info_topic(ch), m.camera_info(ns, ch, size, k, d), "sensor_msgs/msg/CameraInfo"))
-                for ns, pose in sorted(poses.items()):
-                    tf = m.tf([(ns, FIXED_FRAME, VEHICLE_FRAME, pose["rotation"], pose["translation"])])
-                    batch.append((ns, "/tf", tf, "tf2_msgs/msg/TFMessage"))
-                # log time order; at one stamp the pose and the CameraInfo come before the image
-                order = {"/tf_static": 0, "/tf": 1}
-                batch.sort(key=lambda b: (b[0], order.get(b[1], 3 if "image" in b[1] else 2)))
-                for ns, topic, msg, msgtype in batch:
-                    writer.write(conn[topic], ns, m.serialize(msg, msgtype))
-                if bar is not None:
-                    bar.update(1)
+    writer, bag_path = _open_writer(work, ros1, storage)
+    image_type = "sensor_msgs/msg/Image" if images.raw else "sensor_msgs/msg/CompressedImage"
+    anchor_stamps: list[tuple[str, int]] = []
+    with writer:
+        conn = {"/tf_static": writer.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=typestore)}
+        conn["/tf"] = writer.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=typestore)
+        for ch in cams:
+            conn[image_topic(ch, images.raw)] = writer.add_connection(
+                image_topic(ch, images.raw), image_type, typestore=typestore
+            )
+            conn[info_topic(ch)] = writer.add_connection(
+                info_topic(ch), "sensor_msgs/msg/CameraInfo", typestore=typestore
+            )
+        bar = progress_bar(len(rec.sample_tokens), f"{PROG} {rec.name}", wanted=bool(progress))
+        for f, token in enumerate(rec.sample_tokens):
+            batch, anchor_ns = _keyframe_messages(dataset, token, cams, m, images, image_type, first=f == 0)
+            anchor_stamps.append((token, anchor_ns))
+            for ns, topic, msg, msgtype in batch:
+                writer.write(conn[topic], ns, m.serialize(msg, msgtype))
             if bar is not None:
-                bar.close()
-        if not ros1 and out.suffix in (".mcap", ".db3"):
-            files = [p for p in bag_path.iterdir() if p.suffix == out.suffix]
-            if len(files) != 1:
-                raise RuntimeError(f"expected one storage file in {bag_path}, got {[p.name for p in files]}")
-            bag_path = files[0]
-        bag_rig = BagRig(
-            cameras=[BagCamera(ch, image_topic(ch, raw), "bgr8" if raw else "jpeg", info_topic(ch)) for ch in cams],
-            anchor_camera=cams[0],
-            max_stamp_diff_s=max_stamp_diff,
-            fixed_frame=FIXED_FRAME,
-            vehicle_frame=VEHICLE_FRAME,
-            model_frame=MODEL_FRAME,
-            nuscenes=SceneSamples(rec.name, anchor_stamps),
-        )
-        bag_rig.to_json(bag_rig_path)
-        bag_path.rename(out)
-    except BaseException:
-        if bag_rig_path.exists() and not out.exists():
-            bag_rig_path.unlink()
-        raise
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-    return out, bag_rig_path
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+    return bag_path, anchor_stamps
+
+
+def _keyframe_messages(dataset, token, cams, m: _Messages, images: _ImageSource, image_type, first: bool):
+    """One keyframe's messages [(log time ns, topic, message, type)] in log-time order (at one
+    stamp the pose and the CameraInfo come before the image), and its anchor camera's stamp (ns).
+    The first keyframe also carries /tf_static (the lidar and the cameras on the vehicle)."""
+    from runtime.dataset import LIDAR_CHANNEL
+
+    lidar_sd, lidar_cal, lidar_pose = dataset.sensor_records(token, LIDAR_CHANNEL)
+    lidar_ns = int(lidar_sd["timestamp"]) * 1000
+    batch = []
+    if first:
+        static = [(lidar_ns, VEHICLE_FRAME, LIDAR_CHANNEL, lidar_cal["rotation"], lidar_cal["translation"])]
+        for ch in cams:
+            _, cal, _ = dataset.sensor_records(token, ch)
+            static.append((lidar_ns, VEHICLE_FRAME, ch, cal["rotation"], cal["translation"]))
+        batch.append((lidar_ns, "/tf_static", m.tf(static), "tf2_msgs/msg/TFMessage"))
+    poses = {lidar_ns: lidar_pose}
+    anchor_ns = -1
+    for ch in cams:
+        sd, cal, pose = dataset.sensor_records(token, ch)
+        ns = int(sd["timestamp"]) * 1000
+        poses[ns] = pose
+        if ch == cams[0]:
+            anchor_ns = ns
+        k = np.asarray(cal["camera_intrinsic"], dtype=np.float64)
+        size = (int(sd["height"]), int(sd["width"]))
+        msg = images.message(m, ns, ch, dataset.dataroot / sd["filename"], k, size, sd["token"])
+        batch.append((ns, image_topic(ch, images.raw), msg, image_type))
+        batch.append((ns, info_topic(ch), m.camera_info(ns, ch, size, k, images.d), "sensor_msgs/msg/CameraInfo"))
+    for ns, pose in sorted(poses.items()):
+        tf = m.tf([(ns, FIXED_FRAME, VEHICLE_FRAME, pose["rotation"], pose["translation"])])
+        batch.append((ns, "/tf", tf, "tf2_msgs/msg/TFMessage"))
+    order = {"/tf_static": 0, "/tf": 1}
+    batch.sort(key=lambda b: (b[0], order.get(b[1], 3 if "image" in b[1] else 2)))
+    return batch, anchor_ns
+
+
+def _bag_rig(cams, raw: bool, max_stamp_diff: float, scene: str, anchor_stamps):
+    """The bag rig of a bag written by from_nuscenes."""
+    from runtime.bag import BagCamera, BagRig, SceneSamples
+
+    return BagRig(
+        cameras=[BagCamera(ch, image_topic(ch, raw), "bgr8" if raw else "jpeg", info_topic(ch)) for ch in cams],
+        anchor_camera=cams[0],
+        max_stamp_diff_s=max_stamp_diff,
+        fixed_frame=FIXED_FRAME,
+        vehicle_frame=VEHICLE_FRAME,
+        model_frame=MODEL_FRAME,
+        nuscenes=SceneSamples(scene, anchor_stamps),
+    )
 
 
 def _floats(text: str) -> tuple[float, ...]:
