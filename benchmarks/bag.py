@@ -109,7 +109,8 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     import runtime
     from runtime.apps.bag import from_nuscenes
-    from runtime.bag import REDUCED, BagRig
+    from runtime.bag import REDUCED
+    from runtime.bag_rig import BagRig
     from runtime.dataset import NuScenesDataset
 
     model = runtime.default_model_dir() if args.model == "default" else Path(args.model)

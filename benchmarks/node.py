@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     import runtime
     from runtime.apps.bag import from_nuscenes
-    from runtime.bag import BagRig
+    from runtime.bag_rig import BagRig
     from runtime.ros2.dds import Bus
     from runtime.ros2.messages import MessageTypes
     from runtime.ros2.node import Node, NodeOptions

@@ -109,6 +109,27 @@ class Detections:
         return int(self.scores_3d.shape[0])
 
 
+@dataclass
+class FrameDetections:
+    """The detections of one frame in the lidar frame: what a submission needs of a frame.
+
+    `runtime.Result` (the Session's output) is one, with the poses and timestamp added; the submission
+    writers (runtime.nuscenes_io) take one.
+
+    - boxes:      [N, 10] (x, y, z, w, l, h, yaw, vx, vy, vz), the runtime.boxes layout
+    - scores:     [N] fused score, sigmoid(max_c cls) * sigmoid(centerness)
+    - cls_scores: [N] sigmoid(max_c cls), as the decoder gives them (docs/model.md#the-misaligned-class-scores)
+    - labels:     [N] int64 into the model's class names (runtime.nuscenes_io.CLASS_NAMES)
+    - track_ids:  [N] int64 (-1: no track)
+    """
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    cls_scores: np.ndarray
+    labels: np.ndarray
+    track_ids: np.ndarray
+
+
 def decode(
     classification: np.ndarray,
     quality: np.ndarray,

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.boxes import BOX_DIM, Boxes3D
+from runtime.decode import FrameDetections
 from runtime.geometry import compose_yaw, rotation_to_quaternion
 from runtime.jsonio import write_json
 from runtime.validate import check_rigid
@@ -80,26 +81,6 @@ def attribute_name(class_name: str, speed: float) -> str:
     if class_name == "bus":
         return "vehicle.stopped"
     return "cycle.without_rider" if class_name in _CYCLES else "vehicle.parked"
-
-
-@dataclass
-class FrameDetections:
-    """The detections of one frame in the lidar frame: what a submission needs of a frame.
-
-    `runtime.Result` (the Session's output) is one, with the poses and timestamp added.
-
-    - boxes:      [N, 10] (x, y, z, w, l, h, yaw, vx, vy, vz), the runtime.boxes layout
-    - scores:     [N] fused score, sigmoid(max_c cls) * sigmoid(centerness)
-    - cls_scores: [N] sigmoid(max_c cls), as the decoder gives them (docs/model.md#the-misaligned-class-scores)
-    - labels:     [N] int64 into CLASS_NAMES
-    - track_ids:  [N] int64 (-1: no track)
-    """
-
-    boxes: np.ndarray
-    scores: np.ndarray
-    cls_scores: np.ndarray
-    labels: np.ndarray
-    track_ids: np.ndarray
 
 
 @dataclass

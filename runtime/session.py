@@ -32,11 +32,11 @@ import numpy as np
 
 from .atomic import atomic_path
 from .boxes import Boxes3D
+from .decode import FrameDetections
 from .errors import InputError, MissingFile
 from .geometry import rigid_inverse
 from .instance_bank import InstanceBank, InstanceBankConfig
 from .npzio import read_npz
-from .nuscenes_io import FrameDetections
 from .preprocess import Preprocessor
 from .protocols import InferenceEngine
 from .rig import Rig
@@ -72,7 +72,7 @@ class Result(FrameDetections):
     - scores:       [N] float32, sigmoid(max_c cls) * sigmoid(centerness)
     - cls_scores:   [N] float32, sigmoid(max_c cls) (official mode: the official misaligned order)
     - labels:       [N] int64, index into class_names
-    - track_ids:    [N] int64 (-1: no track); these five are runtime.nuscenes_io.FrameDetections,
+    - track_ids:    [N] int64 (-1: no track); these five are runtime.decode.FrameDetections,
                     what the submission writers take
     - timestamp:    float64 seconds; class_names: the model's classes; first_frame: ran the first-frame head
     - boxes_ego:    [N, 10] float64 in the ego frame (None when lidar2ego is unknown)

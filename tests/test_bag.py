@@ -29,7 +29,8 @@ from resume_data import BAG_FRAMES, cut_mid_line, drop_record, resume_bags  # no
 from runtime.apps import bag as bag_app  # noqa: E402
 from runtime.apps import run as run_app  # noqa: E402
 from runtime.apps import scenes  # noqa: E402
-from runtime.bag import BagError, BagReader, BagRig  # noqa: E402
+from runtime.bag import BagError, BagReader  # noqa: E402
+from runtime.bag_rig import BagRig  # noqa: E402
 from runtime.dataset import NuScenesDataset  # noqa: E402
 from runtime.sync import FrameAssembler  # noqa: E402
 

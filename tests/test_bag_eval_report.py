@@ -30,7 +30,7 @@ from runtime.apps import eval as eval_app  # noqa: E402
 from runtime.apps import report as report_app  # noqa: E402
 from runtime.apps import run as run_app  # noqa: E402
 from runtime.apps import synth  # noqa: E402
-from runtime.bag import BagRig  # noqa: E402
+from runtime.bag_rig import BagRig  # noqa: E402
 from runtime.errors import InputError  # noqa: E402
 from runtime.nuscenes_io import CLASS_NAMES, CLASS_RANGE  # noqa: E402
 

@@ -17,9 +17,9 @@ import pytest
 
 from runtime.apps.demo import STAGES, main
 from runtime.default_model import SYNTHETIC_ONLY
+from runtime.draw import track_color
 from runtime.rig import NUSCENES_CAMERAS, Rig, nuscenes_default_rig
 from runtime.sim.world import synthetic_sequence
-from runtime.visualize import track_color
 
 SIZE = "64x192"
 KEYFRAME = Path(__file__).resolve().parents[2] / "shared" / "data" / "nuscenes_demo" / "frame.json"

@@ -13,8 +13,8 @@ torch = pytest.importorskip("torch", reason="the 256x704 TorchEngine needs the e
 import export
 import runtime
 from export.weights import deterministic_state_dict
+from runtime.draw import render_frame
 from runtime.rig import NUSCENES_CAMERAS
-from runtime.visualize import render_frame
 from test_rig import FRAME, demo_rig, independent_lidar2img
 
 

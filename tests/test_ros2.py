@@ -28,7 +28,7 @@ pytest.importorskip("rosbags", reason="the ros2 extra is not installed (pip inst
 import runtime  # noqa: E402
 from runtime.apps import bag as bag_app  # noqa: E402
 from runtime.apps import ros2 as ros2_app  # noqa: E402
-from runtime.bag import BagRig  # noqa: E402
+from runtime.bag_rig import BagRig  # noqa: E402
 from runtime.ros2 import outputs  # noqa: E402
 from runtime.ros2.dds import LATCHED, RELIABLE, SENSOR, Bus, bus_config, dds_topic, resolve_domain_id  # noqa: E402
 from runtime.ros2.messages import MessageTypes  # noqa: E402

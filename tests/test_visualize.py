@@ -7,9 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from runtime.geometry import rigid_inverse
-from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, nuscenes_default_rig
-from runtime.visualize import (
+from runtime.draw import (
     EDGES,
     MOSAIC_MAX_WIDTH,
     NUSCENES_LAYOUT,
@@ -24,6 +22,8 @@ from runtime.visualize import (
     track_color,
     write_video,
 )
+from runtime.geometry import rigid_inverse
+from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, nuscenes_default_rig
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(__file__).resolve().parents[2] / "shared"
@@ -121,7 +121,7 @@ def test_video_rejects_frames_of_another_size(tmp_path):
 
 def test_cli_help_and_render_and_video(tmp_path):
     help_ = subprocess.run(
-        [sys.executable, "-m", "runtime.visualize", "--help"], cwd=REPO, capture_output=True, text=True
+        [sys.executable, "-m", "runtime.apps.visualize", "--help"], cwd=REPO, capture_output=True, text=True
     )
     assert help_.returncode == 0 and "render" in help_.stdout and "video" in help_.stdout
     rig = nuscenes_default_rig()
@@ -140,7 +140,7 @@ def test_cli_help_and_render_and_video(tmp_path):
     cmd = [
         sys.executable,
         "-m",
-        "runtime.visualize",
+        "runtime.apps.visualize",
         "render",
         "--rig",
         str(tmp_path / "rig.json"),
@@ -156,7 +156,7 @@ def test_cli_help_and_render_and_video(tmp_path):
     # 582 px tiles, the widest whose mosaic fits 2400 px: 3 * 582 + 2 * 327 (the BEV as tall as two rows)
     assert cv2.imread(str(out)).shape == (2 * 327, 3 * 582 + 2 * 327, 3)
     run = subprocess.run(
-        [sys.executable, "-m", "runtime.visualize", "video", "--out", str(tmp_path / "v.mp4"), str(out), str(out)],
+        [sys.executable, "-m", "runtime.apps.visualize", "video", "--out", str(tmp_path / "v.mp4"), str(out), str(out)],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -170,7 +170,7 @@ def from_nuscenes(
         from rosbags.typesys import Stores, get_typestore
     except ImportError:
         raise UsageError("writing bags needs the bags extra: pip install 'sparse4d-edge[bags]'") from None
-    from runtime.bag import BagCamera, BagRig, SceneSamples
+    from runtime.bag_rig import BagCamera, BagRig, SceneSamples
     from runtime.dataset import LIDAR_CHANNEL, NuScenesDataset
 
     out = Path(out)
@@ -477,7 +477,8 @@ class BagSet:
     noun = "bag"
 
     def __init__(self, bag_rig_path, paths, single: bool, decode_reduce: int = 1):
-        from runtime.bag import BagRig, bag_paths
+        from runtime.bag import bag_paths
+        from runtime.bag_rig import BagRig
 
         self.decode_reduce = decode_reduce
         self.bag_rig_path = Path(bag_rig_path).resolve()

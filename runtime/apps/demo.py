@@ -81,6 +81,7 @@ from runtime.apps.frames import (
 from runtime.apps.scenes import DETECTION_FILE, TRACKING_FILE
 from runtime.apps.viewers import add_viewer_arguments, open_viewers
 from runtime.default_model import default_model_dir, synthetic_warning, trained_caption, training_record
+from runtime.draw import fit_width, mosaic, render_frame, render_views, with_caption_bar, write_video
 from runtime.engine import Engine
 from runtime.errors import Sparse4DError
 from runtime.instance_bank import TRACKING_POLICIES
@@ -90,7 +91,6 @@ from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_jso
 from runtime.rig import Rig, nuscenes_default_rig
 from runtime.session import Session
 from runtime.sim.dataset import validation_rig, validation_scene, validation_sequence
-from runtime.visualize import fit_width, mosaic, render_frame, render_views, with_caption_bar, write_video
 from runtime.viz import ViewFrame
 
 PROG = "sparse4d-demo"

@@ -186,7 +186,7 @@ class SceneWorker:
             self.traceback = bug_traceback(e)
             return
         if bag_rig is not None:  # recordings: each unit of work names its bag
-            from runtime.bag import BagRig
+            from runtime.bag_rig import BagRig
 
             self.bag_rig: BagRig | None = BagRig.from_dict(bag_rig)
             if self.engine.num_cams != len(self.bag_rig.cameras):

@@ -61,10 +61,10 @@ from runtime.apps.cli import run_cli
 from runtime.apps.scenes import DETECTION_FILE, RUN_FILE, read_scene_result
 from runtime.boxes import BOX_DIM
 from runtime.dataset import DatasetError
+from runtime.draw import box_colors, draw_bev, draw_cameras, mosaic
 from runtime.errors import InputError, MissingFile
 from runtime.jsonio import atomic_dir, read_json, write_json
 from runtime.nuscenes_io import CLASS_NAMES, CLASS_RANGE, TRACKING_THRESHOLD
-from runtime.visualize import box_colors, draw_bev, draw_cameras, mosaic
 
 PROG = "sparse4d-report"
 REPORT_FORMAT = "sparse4d-edge/report"
@@ -975,7 +975,8 @@ def draw_bag_frames(bag, bag_rig_path, tracks: BagTracks, picks, folder: Path) -
 
     wanted = {tracks.lines[i]["frame"]: (i, why) for i, why in picks}
     try:
-        from runtime.bag import BagError, BagReader, BagRig
+        from runtime.bag import BagError, BagReader
+        from runtime.bag_rig import BagRig
     except ImportError:
         return [], "reading the bag needs the bags extra: pip install 'sparse4d-edge[bags]'"
     if bag is None or not Path(bag).exists():

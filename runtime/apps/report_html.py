@@ -11,7 +11,7 @@ import html
 import math
 from collections.abc import Iterable, Sequence
 
-from runtime.visualize import track_color
+from runtime.draw import track_color
 
 LABEL_PX = 12  # the smallest text of the timeline (track ids, frame numbers)
 COUNT_KEYS = {"IDS", "FRAG", "TP", "FP", "FN", "ids", "frag", "tp", "fp", "fn", "gt", "mt", "ml"}
@@ -210,7 +210,7 @@ def timeline_svg(
     frames: int, ids_per_frame: Sequence[Sequence[int]], switches: Sequence[dict], max_rows: int = 300
 ) -> tuple[str, int]:
     """Track timeline: one row per track id (sorted numerically), one column per frame, coloured as the
-    pictures (runtime.visualize.track_color); an ID change is a red dot on the new id's row. Every label
+    pictures (runtime.draw.track_color); an ID change is a red dot on the new id's row. Every label
     is at least LABEL_PX pixels.
 
     ids_per_frame: the ids drawn in each frame; switches: [{"frame", "instance", "old", "new"}].

@@ -130,7 +130,7 @@ def build_node_parser() -> argparse.ArgumentParser:
 
 def _node(args) -> int:
     import runtime
-    from runtime.bag import BagRig
+    from runtime.bag_rig import BagRig
     from runtime.ros2.node import Node, NodeOptions
 
     for flag, value, low in (("--wait", args.wait, 0.0), ("--camera-timeout", args.camera_timeout, 0.0)):

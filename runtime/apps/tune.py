@@ -77,7 +77,8 @@ def _dataset(args, image_size):
 
 
 def _bag(args, image_size):
-    from runtime.bag import BagReader, BagRig
+    from runtime.bag import BagReader
+    from runtime.bag_rig import BagRig
 
     if not args.bag_rig:
         raise UsageError("--bag: give the bag's rig too (--bag-rig RIG.json, written by sparse4d-bag rig)")

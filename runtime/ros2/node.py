@@ -47,10 +47,10 @@ from runtime.bag import (
     ODOMETRY_TYPE,
     TF_TYPE,
     BagError,
-    BagRig,
     CameraFrames,
     _ns,  # a builtin_interfaces/Time in integer ns: the bag path's one conversion
 )
+from runtime.bag_rig import BagRig
 from runtime.errors import InputError
 from runtime.sync import FrameAssembler
 from runtime.tf import TfError

@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from runtime.boxes import BOX_H, BOX_L, BOX_VX, BOX_VY, BOX_VZ, BOX_W, BOX_YAW
+from runtime.draw import track_color
 from runtime.geometry import yaw_quaternion
-from runtime.visualize import track_color
 
 from .messages import MessageTypes
 

@@ -22,11 +22,11 @@ import numpy as np
 
 from runtime.atomic import atomic_path
 from runtime.boxes import Boxes3D
+from runtime.draw import NEAR, box_colors, box_corners, clip_segments, project_box_edges
 from runtime.geometry import rigid_inverse
 from runtime.rig import Rig
 from runtime.session import Result
 from runtime.validate import check_rigid
-from runtime.visualize import NEAR, box_colors, box_corners, clip_segments, project_box_edges
 
 JPEG_QUALITY = 90  # of the images encoded here (frames that come without their original JPEG bytes)
 TF_PARTS = ("vehicle", "model", "cameras")  # fixed -> vehicle, vehicle -> model, vehicle -> each camera
@@ -296,7 +296,7 @@ def box_label(class_name: str, track_id: int, score: float) -> str:
 
 
 def rgb_colors(frame: ViewFrame, index: np.ndarray) -> np.ndarray:
-    """[M, 3] float64 RGB in [0, 1] of the shown boxes `index`: by track id (runtime.visualize colours;
+    """[M, 3] float64 RGB in [0, 1] of the shown boxes `index`: by track id (runtime.draw colours;
     by class for boxes without a track)."""
     r = frame.result
     ids = np.asarray(r.track_ids)[index]
@@ -315,7 +315,7 @@ class Wireframe:
 
 
 def wireframes(frame: ViewFrame, index: np.ndarray, corners: np.ndarray | None = None) -> list[list[Wireframe]]:
-    """Per camera, the projected wireframes (runtime.visualize edges, clipped at its near plane and to the
+    """Per camera, the projected wireframes (runtime.draw edges, clipped at its near plane and to the
     image) of the shown boxes `index`, through the frame's lidar2img; boxes with no edge in a camera's
     image are left out of its list. corners: [M, 8, 3] of those boxes when already computed (box_corners)."""
     k = len(frame.rig.cameras)

@@ -4,17 +4,12 @@ Boxes are [N, 10] in the lidar frame, as the decoder gives them:
 (x, y, z) gravity centre, size along the heading, size across, height, yaw, vx, vy, vz.
 Colours come from the track ID (a stable hash, the same in every run), or from the class.
 
-CLI::
-
-    python -m runtime.visualize render --rig RIG.json --images CAM0.jpg ... --boxes BOXES.npz --out FRAME.png
-    python -m runtime.visualize video --out OUT.mp4 [--fps 2] FRAME0.png FRAME1.png ...
-
-BOXES.npz holds ``boxes`` [N, 10] and optionally ``track_ids`` [N] and ``labels`` [N].
+Its command line is runtime.apps.visualize (``python -m runtime.apps.visualize render|video``). The live
+viewers (Foxglove, rerun) are runtime.viz.
 """
 
 from __future__ import annotations
 
-import argparse
 import colorsys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -412,42 +407,3 @@ def write_video(frames: Iterable, path, fps: float = 2.0) -> int:
     if count == 0:
         raise ValueError("frames: expected at least one frame, got none")
     return count
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m runtime.visualize", description=__doc__.split("\n\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("render", help="draw boxes on a rig's camera images and a BEV into one PNG")
-    r.add_argument("--rig", required=True, help="rig JSON (runtime.rig schema)")
-    r.add_argument("--images", nargs="+", required=True, help="one image per rig camera, in rig order")
-    r.add_argument("--boxes", required=True, help="npz with boxes [N, 10], optional track_ids [N], labels [N]")
-    r.add_argument("--out", required=True, help="output PNG")
-    v = sub.add_parser("video", help="join PNG frames into an mp4 (mp4v)")
-    v.add_argument("--out", required=True, help="output .mp4")
-    v.add_argument("--fps", type=float, default=2.0)
-    v.add_argument("frames", nargs="+", help="frame images, in order")
-    args = parser.parse_args(argv)
-
-    if args.command == "video":
-        n = write_video(args.frames, args.out, args.fps)
-        print(f"wrote {n} frames to {args.out}")
-        return 0
-    from runtime.rig import Rig
-
-    rig = Rig.from_json(args.rig)
-    if len(args.images) != len(rig.cameras):
-        parser.error(f"--images: expected {len(rig.cameras)} images (one per rig camera), got {len(args.images)}")
-    images = [cv2.imread(p, cv2.IMREAD_COLOR) for p in args.images]
-    for p, im in zip(args.images, images):
-        if im is None:
-            parser.error(f"--images: cannot read {p}")
-    data = np.load(args.boxes)
-    render_frame(
-        images, rig.source_lidar2img(), data["boxes"], data.get("track_ids"), data.get("labels"), args.out, rig.names
-    )
-    print(f"wrote {args.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
