@@ -349,38 +349,23 @@ def main(argv=None) -> int:
 
 
 def _main(args, argv: list[str]) -> int:
+    """sparse4d-train of the parsed `args` (`argv`, the command line, for run.json and the spawned workers)."""
     from .distributed import init as init_world
     from .distributed import world_from_env
 
     world = world_from_env()
-    if args.workers is not None:
-        if world.size > 1 and args.workers != world.size:
-            raise UsageError(f"--workers: {args.workers} differs from WORLD_SIZE {world.size} (torchrun?)")
-        if world.size == 1 and args.workers > 1:
-            if not args.resume:  # a resumed run's slots are checked by the workers
-                from .trainer import TRAIN_PRESETS
-
-                slots = args.slots or TRAIN_PRESETS[args.config].num_slots
-                if slots % args.workers:
-                    raise UsageError(f"--workers: {args.workers} does not divide the {slots} slots (--slots)")
-            return _spawn([str(a) for a in argv], args.workers)
+    spawned = _spawn_workers(args, argv, world)
+    if spawned is not None:
+        return spawned
     init_world(world)
 
     import torch
 
     from ..config import preset
-    from .data import TrainDataset
-    from .trainer import TRAIN_PRESETS, Trainer, TrainError, check_same_config, read_checkpoint
+    from .trainer import read_checkpoint
 
     out = Path(args.out)
-    if args.bf16 not in (None, "off"):
-        from runtime.cpuinfo import BF16_FLAGS, cpu_flags
-
-        if not set(BF16_FLAGS) & cpu_flags():
-            raise TrainError(
-                f"--bf16 {args.bf16}: this CPU has neither AVX-512 BF16 nor AMX (bf16 would be emulated, "
-                "and slower than fp32); leave --bf16 out"
-            )
+    _check_bf16(args.bf16)
     _check_run_dir(out, args.resume)
     torch.set_num_threads(args.threads)
     say = print if world.is_main else (lambda *a, **k: None)
@@ -388,52 +373,117 @@ def _main(args, argv: list[str]) -> int:
         args.quiet = True
     cfg = preset(args.config)
     ckpt = read_checkpoint(out / "latest.pth") if args.resume else None
+    tc, seed = _train_config(args, cfg, ckpt)
+    tc, split = _overfit_split_and_config(args, out, tc, ckpt, world)
+    data = _load_data(args, cfg, tc, split, say)
+    trainer = _build_trainer(args, cfg, tc, data, seed, ckpt, world, out, say)
+    info, session = _run_record(args, argv, out, cfg, tc, seed, trainer, world)
+    rows = _read_log(out / "log.csv", trainer.iteration)
+    (out / "checkpoints").mkdir(exist_ok=True)
+    if args.overfit is not None:
+        say(
+            f"[overfit] scene {data.ds.scenes[0].name}: constant LR "
+            f"{tc.lr:g} after a {tc.warmup_iters}-iteration warm-up, no augmentation, no GridMask",
+            flush=True,
+        )
+    code = _loop(trainer, tc, out, rows, info, session, args.quiet, args.stop_after)
+    if code == 0 and args.overfit is not None and world.is_main:
+        _report_overfit(args, out, info, rows, say)
+    if world.size > 1:
+        torch.distributed.destroy_process_group()
+    return code
+
+
+def _spawn_workers(args, argv: list[str], world) -> int | None:
+    """--workers N on a single process: spawn the N ranks and return their exit code; None: train here."""
+    if args.workers is None:
+        return None
+    if world.size > 1 and args.workers != world.size:
+        raise UsageError(f"--workers: {args.workers} differs from WORLD_SIZE {world.size} (torchrun?)")
+    if world.size == 1 and args.workers > 1:
+        if not args.resume:  # a resumed run's slots are checked by the workers
+            from .trainer import TRAIN_PRESETS
+
+            slots = args.slots or TRAIN_PRESETS[args.config].num_slots
+            if slots % args.workers:
+                raise UsageError(f"--workers: {args.workers} does not divide the {slots} slots (--slots)")
+        return _spawn([str(a) for a in argv], args.workers)
+    return None
+
+
+def _check_bf16(bf16: str | None) -> None:
+    """--bf16 on a CPU without native bf16 (AVX-512 BF16 or AMX) is a TrainError."""
+    if bf16 in (None, "off"):
+        return
+    from runtime.cpuinfo import BF16_FLAGS, cpu_flags
+
+    from .trainer import TrainError
+
+    if not set(BF16_FLAGS) & cpu_flags():
+        raise TrainError(
+            f"--bf16 {bf16}: this CPU has neither AVX-512 BF16 nor AMX (bf16 would be emulated, "
+            "and slower than fp32); leave --bf16 out"
+        )
+
+
+def _train_config(args, cfg, ckpt: dict | None) -> tuple:
+    """(TrainConfig, seed): a resumed run's (its --iters may change the length), else the preset's with the
+    flags' overrides. UsageError for a --track-threshold outside [0, 1]."""
+    from .trainer import TRAIN_PRESETS, TrainConfig, check_same_config
+
     if ckpt is not None:
         check_same_config(ckpt, cfg)
-        from .trainer import TrainConfig
-
         tc = TrainConfig.from_dict(ckpt["train_config"])
-        seed = int(ckpt["seed"])
         if args.iters is not None and args.iters != tc.iters:
             tc = replace(tc, iters=args.iters)  # extend/shorten: the cosine follows the new length
-    else:
-        tc = TRAIN_PRESETS[args.config]
-        overrides = {
-            k: v
-            for k, v in (
-                ("iters", args.iters),
-                ("num_slots", args.slots),
-                ("checkpoint_every", args.checkpoint_every),
-            )
-            if v is not None
-        }
-        if args.no_dn:
-            overrides["num_dn_groups"] = 0
-        if args.no_quality:
-            overrides["quality_losses"] = False
-        if args.track_assignment:
-            overrides["track_assignment"] = True
-        if args.bf16 is not None:
-            overrides["bf16"] = args.bf16
-        if args.track_threshold is not None:
-            if not 0.0 <= args.track_threshold <= 1.0:
-                return error_exit(
-                    PROG, f"--track-threshold: expected a confidence in [0, 1], got {args.track_threshold}"
-                )
-            overrides["track_threshold"] = args.track_threshold
-        tc = replace(tc, **overrides)
-        seed = args.seed
+        return tc, int(ckpt["seed"])
+    overrides = {
+        k: v
+        for k, v in (
+            ("iters", args.iters),
+            ("num_slots", args.slots),
+            ("checkpoint_every", args.checkpoint_every),
+        )
+        if v is not None
+    }
+    if args.no_dn:
+        overrides["num_dn_groups"] = 0
+    if args.no_quality:
+        overrides["quality_losses"] = False
+    if args.track_assignment:
+        overrides["track_assignment"] = True
+    if args.bf16 is not None:
+        overrides["bf16"] = args.bf16
+    if args.track_threshold is not None:
+        if not 0.0 <= args.track_threshold <= 1.0:
+            raise UsageError(f"--track-threshold: expected a confidence in [0, 1], got {args.track_threshold}")
+        overrides["track_threshold"] = args.track_threshold
+    return replace(TRAIN_PRESETS[args.config], **overrides), args.seed
+
+
+def _overfit_split_and_config(args, out: Path, tc, ckpt: dict | None, world) -> tuple:
+    """(TrainConfig, split): an over-fit run (--overfit, or a resumed one) trains on its one-scene split file
+    with overfit_config; otherwise the --split (None: all)."""
     split = None if args.split == "all" else args.split
     if args.overfit is None and args.resume and (out / OVERFIT_SPLIT).is_file():
         args.overfit = ""  # a resumed over-fit run stays one
-    if args.overfit is not None:
-        if ckpt is None:
-            from .trainer import overfit_config
+    if args.overfit is None:
+        return tc, split
+    if ckpt is None:
+        from .trainer import overfit_config
 
-            tc = overfit_config(tc)
-        split = _overfit_split(args, out, split) if world.is_main else str(out / OVERFIT_SPLIT)
-        if world.size > 1:
-            torch.distributed.barrier()  # rank 0 has written the split file
+        tc = overfit_config(tc)
+    split = _overfit_split(args, out, split) if world.is_main else str(out / OVERFIT_SPLIT)
+    if world.size > 1:
+        import torch
+
+        torch.distributed.barrier()  # rank 0 has written the split file
+    return tc, split
+
+
+def _load_data(args, cfg, tc, split: str | None, say):
+    from .data import TrainDataset
+
     t_load = time.perf_counter()
     data = TrainDataset(
         args.data,
@@ -448,6 +498,13 @@ def _main(args, argv: list[str]) -> int:
         f"({time.perf_counter() - t_load:.1f} s)",
         flush=True,
     )
+    return data
+
+
+def _build_trainer(args, cfg, tc, data, seed: int, ckpt: dict | None, world, out: Path, say):
+    """The Trainer, with the resumed checkpoint's state or the --init weights loaded."""
+    from .trainer import Trainer, check_same_config, read_checkpoint
+
     trainer = Trainer(
         cfg,
         tc,
@@ -475,6 +532,11 @@ def _main(args, argv: list[str]) -> int:
         trainer.model.load_state_dict({k: v for k, v in sd.items() if not k.startswith("depth_branch.")})
         trainer.depth.load_state_dict({k[13:]: v for k, v in sd.items() if k.startswith("depth_branch.")})
         say(f"[init] weights from {args.init}", flush=True)
+    return trainer
+
+
+def _run_record(args, argv: list[str], out: Path, cfg, tc, seed: int, trainer, world) -> tuple[dict, dict]:
+    """(run.json's content, this session's entry in it): a resumed run's record with a new session appended."""
     run_json = out / "run.json"
     info = (
         json.loads(run_json.read_text())
@@ -498,31 +560,23 @@ def _main(args, argv: list[str]) -> int:
         "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     info["sessions"].append(session)
-    rows = _read_log(out / "log.csv", trainer.iteration)
-    (out / "checkpoints").mkdir(exist_ok=True)
-    if args.overfit is not None:
-        say(
-            f"[overfit] scene {data.ds.scenes[0].name}: constant LR "
-            f"{tc.lr:g} after a {tc.warmup_iters}-iteration warm-up, no augmentation, no GridMask",
-            flush=True,
-        )
-    code = _loop(trainer, tc, out, rows, info, session, args.quiet, args.stop_after)
-    if code == 0 and args.overfit is not None and world.is_main:
-        verdict = overfit_verdict(rows)
-        info["overfit"] = verdict
-        write_text_atomic(out / "run.json", json.dumps(info, indent=1))
-        for line in overfit_lines(verdict):
-            say(line, flush=True)
-        say(
-            f"[overfit] check its detections: sparse4d-export --checkpoint {out / 'latest.pth'} --out MODEL && "
-            f"sparse4d-run --data {args.data} --split {out / OVERFIT_SPLIT} --model MODEL --out RES && "
-            f"sparse4d-eval --data {args.data} --split {out / OVERFIT_SPLIT} --results RES/results_nusc.json "
-            "--out METRICS",
-            flush=True,
-        )
-    if world.size > 1:
-        torch.distributed.destroy_process_group()
-    return code
+    return info, session
+
+
+def _report_overfit(args, out: Path, info: dict, rows: list[dict], say) -> None:
+    """The over-fit verdict of a finished over-fit run: into run.json and printed, with the command to check it."""
+    verdict = overfit_verdict(rows)
+    info["overfit"] = verdict
+    write_text_atomic(out / "run.json", json.dumps(info, indent=1))
+    for line in overfit_lines(verdict):
+        say(line, flush=True)
+    say(
+        f"[overfit] check its detections: sparse4d-export --checkpoint {out / 'latest.pth'} --out MODEL && "
+        f"sparse4d-run --data {args.data} --split {out / OVERFIT_SPLIT} --model MODEL --out RES && "
+        f"sparse4d-eval --data {args.data} --split {out / OVERFIT_SPLIT} --results RES/results_nusc.json "
+        "--out METRICS",
+        flush=True,
+    )
 
 
 def _loop(

@@ -37,7 +37,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import cast
 
@@ -309,26 +309,21 @@ def _static_tables(w: _Writer, rig: Rig) -> dict[str, str]:
     return sensors
 
 
-def _write_scene(
-    w: _Writer,
-    rig: Rig,
-    sensors: dict[str, str],
-    index: int,
-    num_frames: int,
-    jpeg_quality: int,
-    on_frame: Callable[[], None],
-) -> tuple[str, int]:
-    """Draw scene `index` and append its records; returns (scene name, number of annotations)."""
-    name = f"synth-{index:04d}"
-    log_name = f"synth-s{w.seed}-{index:04d}"
-    times_s = np.arange(num_frames) * KEYFRAME_DT
-    scene = scene_of(w.seed, index, num_frames)
-    num_objects = len(scene.objects)
-    start_us = round(world.T0 * 1e6) + index * SCENE_SPACING_US
-    offsets = camera_offsets_us(rig)
-    buildings = world.building_boxes(scene)
+@dataclass
+class _SceneTables:
+    """The records of the scene being written, filled frame by frame: the calibrated_sensor token of each
+    channel, each channel's sample_data, the instances and each instance's annotations, the samples."""
 
-    log = w.add(
+    index: int
+    calib: dict[str, str]
+    data: dict[str, list[dict]]
+    instances: list[dict]
+    annotations: list[list[dict]]
+    samples: list[dict] = field(default_factory=list)
+
+
+def _add_log(w: _Writer, index: int, log_name: str) -> dict:
+    return w.add(
         "log",
         {
             "token": w.token("log", index),
@@ -338,6 +333,10 @@ def _write_scene(
             "location": "synth-street",
         },
     )
+
+
+def _add_calibrations(w: _Writer, rig: Rig, sensors: dict[str, str], index: int) -> dict[str, str]:
+    """The calibrated_sensor records of the scene (the cameras, then the lidar) -> channel: token."""
     calib = {}
     for cam in rig.cameras:
         cam2ego = rig.lidar2ego @ cam.cam2lidar
@@ -361,101 +360,162 @@ def _write_scene(
             "camera_intrinsic": [],
         },
     )["token"]
+    return calib
+
+
+def _add_instances(w: _Writer, scene: world.SyntheticScene, index: int) -> list[dict]:
     categories = {c: w.token("category", CATEGORY_OF_CLASS[c]) for c in CLASS_NAMES}
-    instances = [
+    return [
         w.add("instance", {"token": w.token("instance", index, i), "category_token": categories[CLASS_NAMES[o.label]]})
         for i, o in enumerate(scene.objects)
     ]
-    scene_token = w.token("scene", index)
-    samples = []
-    data: dict[str, list[dict]] = {ch: [] for ch in [c.name for c in rig.cameras] + [LIDAR_CHANNEL]}
-    annotations: list[list[dict]] = [[] for _ in scene.objects]
-    for f in range(num_frames):
-        t_us = start_us + round(times_s[f] * 1e6)
-        t = (t_us - start_us) / 1e6
-        sample = w.add("sample", {"token": w.token("sample", index, f), "timestamp": t_us, "scene_token": scene_token})
-        samples.append(sample)
 
-        def sample_data(channel, ts_us, ego2global, filename, fileformat, size, f=f, sample=sample):
-            pose = w.add(
-                "ego_pose",
+
+def _add_sample_data(
+    w: _Writer,
+    tables: _SceneTables,
+    f: int,
+    sample: dict,
+    channel: str,
+    ts_us: int,
+    ego2global: np.ndarray,
+    filename: str,
+    fileformat: str,
+    size: tuple[int, int],
+) -> None:
+    """The ego_pose and sample_data records of one channel's file of keyframe `f`."""
+    pose = w.add(
+        "ego_pose",
+        {
+            "token": w.token("ego_pose", tables.index, f, channel),
+            "timestamp": ts_us,
+            "rotation": _quaternion(ego2global[:3, :3]),
+            "translation": _floats(ego2global[:3, 3]),
+        },
+    )
+    tables.data[channel].append(
+        w.add(
+            "sample_data",
+            {
+                "token": w.token("sample_data", tables.index, f, channel),
+                "sample_token": sample["token"],
+                "ego_pose_token": pose["token"],
+                "calibrated_sensor_token": tables.calib[channel],
+                "timestamp": ts_us,
+                "fileformat": fileformat,
+                "is_key_frame": True,
+                "height": size[0],
+                "width": size[1],
+                "filename": filename,
+            },
+        )
+    )
+
+
+def _write_cameras(
+    w: _Writer,
+    tables: _SceneTables,
+    rig: Rig,
+    scene: world.SyntheticScene,
+    f: int,
+    sample: dict,
+    t: float,
+    t_us: int,
+    log_name: str,
+    jpeg_quality: int,
+) -> list[tuple]:
+    """The camera images of keyframe `f`, each at its own firing time, and their records -> the views that
+    visible_fraction takes (projection [3, 4], camera centre in the global frame, image size)."""
+    offsets = camera_offsets_us(rig)
+    cam_times = [t + off / 1e6 for off in offsets]
+    cam_poses = [scene.ego2global(tk) for tk in cam_times]
+    images = world.render_views(rig, scene, np.stack([p @ rig.lidar2ego for p in cam_poses]), np.array(cam_times))
+    views = []
+    for cam, image, pose, off, l2i in zip(rig.cameras, images, cam_poses, offsets, rig.source_lidar2img()):
+        filename = f"samples/{cam.name}/{log_name}__{cam.name}__{t_us + off}.jpg"
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        if not ok:
+            raise RuntimeError(f"{filename}: JPEG encoding failed")
+        (w.root / filename).write_bytes(buf.tobytes())
+        _add_sample_data(w, tables, f, sample, cam.name, t_us + off, pose, filename, "jpg", cam.image_size)
+        l2g = pose @ rig.lidar2ego
+        views.append(((l2i @ rigid_inverse(l2g))[:3], (l2g @ cam.cam2lidar)[:3, 3], cam.image_size))
+    return views
+
+
+def _add_annotations(
+    w: _Writer,
+    tables: _SceneTables,
+    scene: world.SyntheticScene,
+    f: int,
+    sample: dict,
+    boxes: tuple,
+    counts: np.ndarray,
+    fraction: np.ndarray,
+) -> None:
+    """One sample_annotation per object at keyframe `f` (boxes: world.object_boxes at its time)."""
+    for i, obj in enumerate(scene.objects):
+        attr = attribute_name(CLASS_NAMES[obj.label], obj.speed)
+        tables.annotations[i].append(
+            w.add(
+                "sample_annotation",
                 {
-                    "token": w.token("ego_pose", index, f, channel),
-                    "timestamp": ts_us,
-                    "rotation": _quaternion(ego2global[:3, :3]),
-                    "translation": _floats(ego2global[:3, 3]),
+                    "token": w.token("sample_annotation", tables.index, f, i),
+                    "sample_token": sample["token"],
+                    "instance_token": tables.instances[i]["token"],
+                    "visibility_token": visibility_token(float(fraction[i])),
+                    "attribute_tokens": [w.token("attribute", attr)] if attr else [],
+                    "translation": _floats(boxes[0][i]),
+                    "size": [float(obj.size_lwh[1]), float(obj.size_lwh[0]), float(obj.size_lwh[2])],
+                    "rotation": _yaw_quaternion(obj.yaw),
+                    "num_lidar_pts": int(counts[i]),
+                    "num_radar_pts": 0,
                 },
             )
-            data[channel].append(
-                w.add(
-                    "sample_data",
-                    {
-                        "token": w.token("sample_data", index, f, channel),
-                        "sample_token": sample["token"],
-                        "ego_pose_token": pose["token"],
-                        "calibrated_sensor_token": calib[channel],
-                        "timestamp": ts_us,
-                        "fileformat": fileformat,
-                        "is_key_frame": True,
-                        "height": size[0],
-                        "width": size[1],
-                        "filename": filename,
-                    },
-                )
-            )
+        )
 
-        # Cameras, each at its own firing time.
-        cam_times = [t + off / 1e6 for off in offsets]
-        cam_poses = [scene.ego2global(tk) for tk in cam_times]
-        images = world.render_views(rig, scene, np.stack([p @ rig.lidar2ego for p in cam_poses]), np.array(cam_times))
-        views = []
-        for cam, image, pose, off, l2i in zip(rig.cameras, images, cam_poses, offsets, rig.source_lidar2img()):
-            filename = f"samples/{cam.name}/{log_name}__{cam.name}__{t_us + off}.jpg"
-            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-            if not ok:
-                raise RuntimeError(f"{filename}: JPEG encoding failed")
-            (w.root / filename).write_bytes(buf.tobytes())
-            sample_data(cam.name, t_us + off, pose, filename, "jpg", cam.image_size)
-            l2g = pose @ rig.lidar2ego
-            views.append(((l2i @ rigid_inverse(l2g))[:3], (l2g @ cam.cam2lidar)[:3, 3], cam.image_size))
 
-        # The lidar turn, at the sample's timestamp.
-        ego2global = scene.ego2global(t)
-        lidar2global = ego2global @ rig.lidar2ego
-        boxes = world.object_boxes(scene.objects, t)
-        turn = lidar_sim.sweep(lidar2global, boxes, buildings)
-        filename = f"samples/{LIDAR_CHANNEL}/{log_name}__{LIDAR_CHANNEL}__{t_us}.pcd.bin"
-        (w.root / filename).write_bytes(turn.points.tobytes())
-        sample_data(LIDAR_CHANNEL, t_us, ego2global, filename, "pcd", (0, 0))
+def _write_keyframe(
+    w: _Writer,
+    tables: _SceneTables,
+    rig: Rig,
+    scene: world.SyntheticScene,
+    f: int,
+    t_us: int,
+    t: float,
+    log_name: str,
+    jpeg_quality: int,
+    buildings: tuple,
+) -> None:
+    """Keyframe `f` of the scene: its sample, the camera images, the lidar turn at the sample's timestamp and
+    the annotations (lidar points and visibility per object)."""
+    sample = w.add(
+        "sample",
+        {"token": w.token("sample", tables.index, f), "timestamp": t_us, "scene_token": w.token("scene", tables.index)},
+    )
+    tables.samples.append(sample)
+    views = _write_cameras(w, tables, rig, scene, f, sample, t, t_us, log_name, jpeg_quality)
 
-        counts = turn.counts(len(scene.objects))
-        near = np.linalg.norm(buildings[0][:, :2] - lidar2global[:2, 3], axis=1) < 120.0
-        fraction = visible_fraction(boxes, tuple(b[near] for b in buildings), views)
-        for i, obj in enumerate(scene.objects):
-            attr = attribute_name(CLASS_NAMES[obj.label], obj.speed)
-            annotations[i].append(
-                w.add(
-                    "sample_annotation",
-                    {
-                        "token": w.token("sample_annotation", index, f, i),
-                        "sample_token": sample["token"],
-                        "instance_token": instances[i]["token"],
-                        "visibility_token": visibility_token(float(fraction[i])),
-                        "attribute_tokens": [w.token("attribute", attr)] if attr else [],
-                        "translation": _floats(boxes[0][i]),
-                        "size": [float(obj.size_lwh[1]), float(obj.size_lwh[0]), float(obj.size_lwh[2])],
-                        "rotation": _yaw_quaternion(obj.yaw),
-                        "num_lidar_pts": int(counts[i]),
-                        "num_radar_pts": 0,
-                    },
-                )
-            )
-        on_frame()
+    ego2global = scene.ego2global(t)
+    lidar2global = ego2global @ rig.lidar2ego
+    boxes = world.object_boxes(scene.objects, t)
+    turn = lidar_sim.sweep(lidar2global, boxes, buildings)
+    filename = f"samples/{LIDAR_CHANNEL}/{log_name}__{LIDAR_CHANNEL}__{t_us}.pcd.bin"
+    (w.root / filename).write_bytes(turn.points.tobytes())
+    _add_sample_data(w, tables, f, sample, LIDAR_CHANNEL, t_us, ego2global, filename, "pcd", (0, 0))
 
-    _link(samples)
-    for channel_records in data.values():
+    counts = turn.counts(len(scene.objects))
+    near = np.linalg.norm(buildings[0][:, :2] - lidar2global[:2, 3], axis=1) < 120.0
+    fraction = visible_fraction(boxes, tuple(b[near] for b in buildings), views)
+    _add_annotations(w, tables, scene, f, sample, boxes, counts, fraction)
+
+
+def _add_scene(w: _Writer, tables: _SceneTables, scene: world.SyntheticScene, name: str, log: dict) -> None:
+    """Link the scene's samples, sample_data and annotations (prev / next) and add its scene record."""
+    _link(tables.samples)
+    for channel_records in tables.data.values():
         _link(channel_records)
-    for inst, anns in zip(instances, annotations):
+    for inst, anns in zip(tables.instances, tables.annotations):
         _link(anns)
         inst.update(
             nbr_annotations=len(anns), first_annotation_token=anns[0]["token"], last_annotation_token=anns[-1]["token"]
@@ -464,18 +524,47 @@ def _write_scene(
     w.add(
         "scene",
         {
-            "token": scene_token,
+            "token": w.token("scene", tables.index),
             "log_token": log["token"],
-            "nbr_samples": len(samples),
-            "first_sample_token": samples[0]["token"],
-            "last_sample_token": samples[-1]["token"],
+            "nbr_samples": len(tables.samples),
+            "first_sample_token": tables.samples[0]["token"],
+            "last_sample_token": tables.samples[-1]["token"],
             "name": name,
-            "description": f"synthetic street, seed ({w.seed}, {index}), {num_objects} objects, "
+            "description": f"synthetic street, seed ({w.seed}, {tables.index}), {len(scene.objects)} objects, "
             f"ego at {scene.ego_speed:.1f} m/s, sun {sun:.0f} deg high, "
             f"exposure {scene.exposure:.2f}",
         },
     )
-    return name, sum(len(a) for a in annotations)
+
+
+def _write_scene(
+    w: _Writer,
+    rig: Rig,
+    sensors: dict[str, str],
+    index: int,
+    num_frames: int,
+    jpeg_quality: int,
+    on_frame: Callable[[], None],
+) -> tuple[str, int]:
+    """Draw scene `index` and append its records; returns (scene name, number of annotations)."""
+    name = f"synth-{index:04d}"
+    log_name = f"synth-s{w.seed}-{index:04d}"
+    times_s = np.arange(num_frames) * KEYFRAME_DT
+    scene = scene_of(w.seed, index, num_frames)
+    start_us = round(world.T0 * 1e6) + index * SCENE_SPACING_US
+    buildings = world.building_boxes(scene)
+
+    log = _add_log(w, index, log_name)
+    calib = _add_calibrations(w, rig, sensors, index)
+    instances = _add_instances(w, scene, index)
+    channels = [c.name for c in rig.cameras] + [LIDAR_CHANNEL]
+    tables = _SceneTables(index, calib, {ch: [] for ch in channels}, instances, [[] for _ in scene.objects])
+    for f in range(num_frames):
+        t_us = start_us + round(times_s[f] * 1e6)
+        _write_keyframe(w, tables, rig, scene, f, t_us, (t_us - start_us) / 1e6, log_name, jpeg_quality, buildings)
+        on_frame()
+    _add_scene(w, tables, scene, name, log)
+    return name, sum(len(a) for a in tables.annotations)
 
 
 def _scene_job(
