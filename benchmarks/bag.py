@@ -57,7 +57,7 @@ def _pass_dataset(engine, dataset, scene):
     import runtime
 
     rig = dataset.rig(scene, input_size=tuple(engine.image_size))
-    session = runtime.Session(engine, rig=rig, tracking="official")
+    session = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking="official"))
     load, step, results = [], [], []
     for kf in dataset.keyframes(scene):
         t0 = time.perf_counter()

@@ -687,7 +687,7 @@ def make_targets(
                     ">=",
                 )
             )
-        if "head_temporal_vs_torch" in m and PRECISION_CONTENDERS[name].heads != "fp32":
+        if "head_temporal_vs_torch" in m and PRECISION_CONTENDERS[name].head_precision != "fp32":
             targets.append(
                 Target(
                     f"temporal head, {name} vs torch",

@@ -229,7 +229,7 @@ def accuracy(engines: dict, progress=print) -> dict:
         fpn: list[float] = []
         head: dict[str, float] = {}
         parity: list[dict] = []
-        session = runtime.Session(engine, tracking="official")
+        session = runtime.Session(engine, bank=runtime.InstanceBankConfig(tracking="official"))
         for k, (f, img, frame, cuda) in enumerate(frames):
             feat, feat_ref = engine.encode(img), ref.encode(img)
             fpn.append(rel(feat, feat_ref))
@@ -272,7 +272,7 @@ def head_accuracy(model_dir: Path, threads: int, progress=print) -> dict:
     ref = runtime.Engine(model_dir, threads=threads, verify=False)
     engine = runtime.Engine(model_dir, threads=threads, verify=False, mode=runtime.Mode("onnxruntime", None, "bf16"))
     res = {}
-    session_ref = runtime.Session(ref, tracking="official")
+    session_ref = runtime.Session(ref, bank=runtime.InstanceBankConfig(tracking="official"))
     for k in range(2):
         f, img, frame = golden_frame(k)
         feat = ref.encode(img)
@@ -408,7 +408,7 @@ def _main(args) -> int:
     from runtime.backends import openvino_available
 
     if not openvino_available():
-        names = [n for n in names if MODES[n].backend != "openvino" and MODES[n].heads == "fp32"]
+        names = [n for n in names if MODES[n].backend != "openvino" and MODES[n].head_precision == "fp32"]
         print("[modes] openvino is not installed: OpenVINO modes left out", flush=True)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -424,7 +424,7 @@ def _main(args) -> int:
         g = golden_export(work, progress)
         g8 = int8_folder(g, args.calibration, args.calibration_frames, progress, split=args.calibration_split)
         res["accuracy"] = accuracy(load_modes(g, g8, names, args.threads), progress)
-        if any(MODES[n].heads == "bf16" for n in names):
+        if any(MODES[n].head_precision == "bf16" for n in names):
             res["heads_bf16"] = head_accuracy(g, args.threads, progress)
     if args.timing_model:
         t = Path(args.timing_model)

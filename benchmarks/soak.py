@@ -80,7 +80,9 @@ def soak(
 
     engine = runtime.Engine(model_dir, threads=threads)
     rig = small_rig(engine.image_size)
-    session = runtime.Session(engine, rig=rig, tracking=tracking, tracking_threshold=tracking_threshold)
+    session = runtime.Session(
+        engine, rig=rig, bank=runtime.InstanceBankConfig(tracking=tracking, tracking_threshold=tracking_threshold)
+    )
     rng = np.random.default_rng(seed)
     pool = [[rng.integers(0, 256, (*c.image_size, 3), dtype=np.uint8) for c in rig.cameras] for _ in range(4)]
     failures = {"nan": 0, "ids": 0, "snapshot": 0}

@@ -45,8 +45,10 @@ ANCHOR_CENTER = slice(ANCHOR_X, ANCHOR_Z + 1)
 ANCHOR_SIZE = slice(ANCHOR_W, ANCHOR_H + 1)  # log sizes
 ANCHOR_YAW = slice(ANCHOR_SIN_YAW, ANCHOR_COS_YAW + 1)  # (sin, cos)
 ANCHOR_VELOCITY = slice(ANCHOR_VX, ANCHOR_VZ + 1)
-# Quality channels (docs/model.md#refinement-and-quality): centerness is used at inference, yawness is not.
-CNS, YNS = 0, 1
+# The two quality channels of the head's `quality` output [N, 2] (docs/model.md#refinement-and-quality): centerness
+# (how close the box centre is to its object's, used in the score at inference) and yawness (whether the heading
+# points the right way, a training target only). The official code calls them CNS and YNS.
+QUALITY_CENTERNESS, QUALITY_YAWNESS = 0, 1
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
@@ -170,7 +172,7 @@ def decode(
     if cls_threshold is not None:
         keep = keep[s[keep] >= np.float32(cls_threshold)]
     s_keep = s[keep]
-    score = s_keep * sigmoid(qual[keep, CNS])
+    score = s_keep * sigmoid(qual[keep, QUALITY_CENTERNESS])
     order = descending_order(score)
     slots = keep[order]
     return Detections(

@@ -169,8 +169,8 @@ class Engine:
         return other
 
     @property
-    def precision(self) -> dict[str, str]:
-        """graph -> the precision it runs in ("fp32" | "bf16" | "int8")."""
+    def precisions(self) -> dict[str, str]:
+        """graph -> the precision it runs in ("fp32" | "bf16" | "int8"); Mode.precision asks the encoder's only."""
         return {g: p.mode for g, p in self.plan.items()}
 
     @property

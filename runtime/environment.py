@@ -128,7 +128,7 @@ def run_environment(
         engine_record: dict = {
             "describe": engine.describe(),
             "backends": backends,
-            "precision": dict(engine.precision),
+            "precision": dict(engine.precisions),
         }
         uses_openvino = "openvino" in backends.values()
     else:
@@ -136,7 +136,7 @@ def run_environment(
         engine_record = {
             "backend": mode.backend,
             "precision": mode.precision or "the model's",
-            "head_precision": mode.heads or "default",
+            "head_precision": mode.head_precision or "default",
         }
         uses_openvino = mode.backend != "onnxruntime"
     return {

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from time import perf_counter
 from typing import Any
@@ -99,39 +99,54 @@ class Result(FrameDetections):
         return [self.class_names[i] for i in self.labels]
 
 
+def _bank_config(engine: InferenceEngine, bank: InstanceBankConfig) -> InstanceBankConfig:
+    """`bank` with the engine's sizes; InputError naming ``bank.FIELD`` for a size set to another value."""
+    if not isinstance(bank, InstanceBankConfig):
+        raise TypeError(f"bank: expected a runtime.InstanceBankConfig, got {type(bank).__name__}")
+    sizes = {
+        "num_anchor": int(engine.num_anchor),
+        "num_temp_instances": int(engine.num_temp_instances),
+        "embed_dims": int(getattr(engine, "embed_dims", InstanceBankConfig.embed_dims)),
+    }
+    for name, value in sizes.items():
+        given = getattr(bank, name)
+        if given != value and given != getattr(InstanceBankConfig, name):
+            raise InputError(f"bank.{name}", f"expected the engine's {value} (or the default), got {given}")
+    return replace(bank, **sizes, num_output=min(bank.num_output, sizes["num_anchor"]))
+
+
 class Session:
     """Runs Sparse4Dv3 on one camera rig, keeping its temporal instance bank.
 
-    tracking: "paper" (Algorithm 1, the default) or "official" (the released code's ids and
-    its 300 outputs). A Session is not shared between threads; several Sessions may share
-    one engine and be stepped from different threads.
+    The bank's tracking policy is ``bank.tracking``: "paper" (Algorithm 1, the default) or "official" (the
+    released code's ids and its 300 outputs), e.g. ``Session(engine, rig, bank=InstanceBankConfig(tracking="official"))``.
+    A Session is not shared between threads; several Sessions may share one engine and be stepped from different
+    threads.
     """
 
     def __init__(
         self,
         engine: InferenceEngine,
         rig: Rig | None = None,
-        tracking: str = InstanceBankConfig.tracking,
-        tracking_threshold: float = InstanceBankConfig.tracking_threshold,
-        confidence_decay: float = InstanceBankConfig.confidence_decay,
-        max_time_interval: float = InstanceBankConfig.max_time_interval,
-    ):
+        bank: InstanceBankConfig | None = None,
+    ) -> None:
+        """Args:
+            engine: the graphs (runtime.Engine, export.TorchEngine or any runtime.InferenceEngine).
+            rig: the camera rig; None: every Frame carries its own lidar2img.
+            bank: the instance bank's policy and constants (tracking, tracking_threshold, confidence_decay,
+                max_time_interval, ...); None: InstanceBankConfig()'s. Its sizes are the engine's: num_anchor,
+                num_temp_instances and embed_dims left at their defaults take the engine's, and num_output is
+                capped at the engine's num_anchor.
+
+        Raises:
+            runtime.InputError: a size of `bank` set to another value than the engine's (``bank.num_anchor``, ...).
+            ValueError: a rig whose camera count or input size is not the engine's.
+        """
         self.engine = engine
         self.num_cams = int(engine.num_cams)
         self.input_size: tuple[int, int] = (int(engine.image_size[0]), int(engine.image_size[1]))
         self.class_names = tuple(engine.class_names)
-        self.bank = InstanceBank(
-            InstanceBankConfig(
-                num_anchor=int(engine.num_anchor),
-                num_temp_instances=int(engine.num_temp_instances),
-                embed_dims=int(getattr(engine, "embed_dims", InstanceBankConfig.embed_dims)),
-                num_output=min(InstanceBankConfig.num_output, int(engine.num_anchor)),
-                confidence_decay=confidence_decay,
-                max_time_interval=max_time_interval,
-                tracking=tracking,
-                tracking_threshold=tracking_threshold,
-            )
-        )
+        self.bank = InstanceBank(_bank_config(engine, InstanceBankConfig() if bank is None else bank))
         h, w = self.input_size
         self.image_wh = np.tile(np.array([[[w, h]]], dtype=np.float32), (1, self.num_cams, 1))
         if rig is not None:

@@ -99,7 +99,7 @@ class TuneError(Sparse4DError, ValueError):
 def mode_name(mode: Mode) -> str:
     """ "ort-int8+bf16heads" for Mode("onnxruntime", "int8", "bf16"); the MODES names where they exist."""
     enc = next(n for n, bp in ENCODERS.items() if bp == (mode.backend, mode.precision))
-    return enc if mode.heads == "fp32" else f"{enc}+{mode.heads}heads"
+    return enc if mode.head_precision == "fp32" else f"{enc}+{mode.head_precision}heads"
 
 
 # -------------------------------------------------------------------------------------------- candidates
@@ -155,7 +155,12 @@ def labelled_record(manifest: dict, mode: Mode, cpu_class: str) -> dict | None:
     if same:
         return same[0]
     metrics = entry.get("metrics")
-    if mode.precision == "int8" and mode.heads == "fp32" and entry.get("mode") == "int8" and isinstance(metrics, dict):
+    if (
+        mode.precision == "int8"
+        and mode.head_precision == "fp32"
+        and entry.get("mode") == "int8"
+        and isinstance(metrics, dict)
+    ):
         return {**metrics, "source": metrics.get("source", "the int8 export's recorded metrics")}
     return None
 
@@ -256,7 +261,7 @@ class Tuning:
 
     def plan(self, manifest: dict) -> dict[str, GraphPlan]:
         """graph -> GraphPlan of the chosen mode, the encoder's note saying what was measured."""
-        plans = plan_graphs(manifest, self.mode.backend, self.mode.precision, self.mode.heads)
+        plans = plan_graphs(manifest, self.mode.backend, self.mode.precision, self.mode.head_precision)
         return {
             g: replace(p, note="; ".join(n for n in (self.note(), p.note) if n)) if g == "encoder" else p
             for g, p in plans.items()
@@ -541,7 +546,10 @@ def tune(
         else:
             say(f"[tune] {name}: {len(frames)} frames against fp32's detections")
             enc = next(n for n, bp in ENCODERS.items() if bp == (mode.backend, mode.precision))
-            graphs = {"encoder": opened["encoder", enc], **{g: opened[g, str(mode.heads)] for g in HEAD_GRAPHS}}
+            graphs = {
+                "encoder": opened["encoder", enc],
+                **{g: opened[g, str(mode.head_precision)] for g in HEAD_GRAPHS},
+            }
             engine = base.with_graphs({g: p for g, (p, _) in graphs.items()}, {g: s for g, (_, s) in graphs.items()})
             score = agreement(reference, _run_frames(engine, rig, frames))
             ok = score is not None and score >= AGREEMENT_BOUND

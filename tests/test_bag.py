@@ -81,7 +81,7 @@ def bags(syn, scene, tmp_path_factory):
 
 def run_bag_frames(engine, bag, bag_rig, tracking="official"):
     with BagReader(bag, bag_rig, input_size=engine.image_size) as reader:
-        session = runtime.Session(engine, rig=reader.rig, tracking=tracking)
+        session = runtime.Session(engine, rig=reader.rig, bank=runtime.InstanceBankConfig(tracking=tracking))
         results = [session.step(bf.frame) for bf in reader.frames()]
     return results, reader
 
@@ -187,7 +187,7 @@ def test_a_distorted_raw_image_bag_is_undistorted_close_to_the_pinhole_views(eng
         raw0 = next(reader.frames()).frame.images[0]
     raw_diff = np.abs(raw0[crop].astype(np.float64) - kf.load_images()[0][crop].astype(np.float64)).mean()
     assert raw_diff > 2 * diff
-    session = runtime.Session(engine, rig=reader.rig, tracking="official")
+    session = runtime.Session(engine, rig=reader.rig, bank=runtime.InstanceBankConfig(tracking="official"))
     results = [session.step(bf.frame) for bf in frames]
     worst = []
     for r, s in zip(results, reference["official"].samples):
@@ -463,7 +463,7 @@ def test_sessions_on_threads_sharing_one_engine_equal_serial_runs(engine, bags):
 
     def run(fmt, out):
         rig, fs = frames[fmt]
-        session = runtime.Session(engine, rig=rig, tracking="official")
+        session = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking="official"))
         out.extend(session.step(f) for f in fs)
 
     serial = {fmt: [] for fmt in frames}
@@ -492,7 +492,7 @@ def test_a_12hz_live_stream_into_a_slow_engine_keeps_the_queue_bounded_and_count
         rig = reader.rig
         frames = [bf.frame for bf in reader.frames()]
     slow = SlowEngine(engine, delay=0.2)
-    session = runtime.Session(slow, rig=rig, tracking="official")
+    session = runtime.Session(slow, rig=rig, bank=runtime.InstanceBankConfig(tracking="official"))
     max_queue, period, repeats = 2, 1 / 12, 4
     sync = FrameAssembler(bag_rig.names, bag_rig.anchor_camera, bag_rig.max_stamp_diff_s, max_queue=max_queue)
     n = len(frames) * repeats

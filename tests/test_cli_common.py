@@ -243,7 +243,7 @@ def test_engine_takes_a_mode_in_place_of_its_three_keywords():
         runtime.Engine(model, precision="fp32")
     by_mode = runtime.Engine(model, threads=1, mode=Mode("onnxruntime", "fp32", None))
     assert by_mode.plan == runtime.Engine(model, threads=1, mode=MODES["ort-fp32"]).plan
-    assert by_mode.precision["encoder"] == "fp32" and set(by_mode.backends.values()) == {"onnxruntime"}
+    assert by_mode.precisions["encoder"] == "fp32" and set(by_mode.backends.values()) == {"onnxruntime"}
 
 
 def test_the_entry_wrapper_turns_configuration_errors_into_one_line_and_exit_2(capsys):

@@ -297,8 +297,8 @@ def test_ship_int8_adds_the_encoder_twin_calibrated_on_the_training_split(traine
     assert enc["mode"] == "int8" and enc["calibration"]["split"] == "train"
     assert enc["calibration"]["dataset"] == m["training"]["data"]["path"]
     assert (out / "encoder.int8.onnx").is_file() and (out / enc["fp32"]["file"]).is_file()
-    assert runtime.Engine(out, mode=runtime.Mode("onnxruntime", "fp32")).precision["encoder"] == "fp32"
-    assert runtime.Engine(out).precision["encoder"] == "int8"
+    assert runtime.Engine(out, mode=runtime.Mode("onnxruntime", "fp32")).precisions["encoder"] == "fp32"
+    assert runtime.Engine(out).precisions["encoder"] == "int8"
 
 
 def _strings(value):

@@ -251,7 +251,7 @@ def test_per_camera_encoder_gives_the_same_features_bit_for_bit(exported_model):
         Engine(per_dir).encode(img[:, :1])
     # int8 calibrates on camera pairs and records its accuracy against the fp32 pairs.
     pair = Engine(pair_dir, threads=1)
-    assert pair.encoder_cameras == 2 and pair.precision["encoder"] == "int8"
+    assert pair.encoder_cameras == 2 and pair.precisions["encoder"] == "int8"
     enc = json.loads((pair_dir / "manifest.json").read_text())["precision"]["encoder"]
     err = enc["accuracy"]["feature_rel_l2"]
     assert 0 < err["onnxruntime"] < 0.2

@@ -71,7 +71,9 @@ def make_engine(kind: str, set_name: str, request):
 @pytest.mark.parametrize("engine_kind", ENGINES)
 @pytest.mark.parametrize("set_name", ["A", "B"])
 def test_official_session_matches_cuda_semantics_golden_free_running(set_name, engine_kind, request):
-    session = runtime.Session(make_engine(engine_kind, set_name, request), tracking="official")
+    session = runtime.Session(
+        make_engine(engine_kind, set_name, request), bank=runtime.InstanceBankConfig(tracking="official")
+    )
     for k in range(NUM_FRAMES[set_name]):
         result = session.step(golden_frame_input(load_frame(set_name, k)))
         ref = load_frame(set_name, k, "_cudasem")
@@ -152,8 +154,8 @@ def test_paper_tracking_gives_the_official_track_partition_on_set_a(exported_mod
     """Algorithm 1 ("paper") and the released code ("official") split the detections with
     confidence >= T into the same tracks over golden set A; only the id numbers differ."""
     engine = make_engine("onnx-custom", "A", request)
-    official = runtime.Session(engine, tracking="official")
-    paper = runtime.Session(engine, tracking="paper", tracking_threshold=0.25)
+    official = runtime.Session(engine, bank=runtime.InstanceBankConfig(tracking="official"))
+    paper = runtime.Session(engine, bank=runtime.InstanceBankConfig(tracking="paper", tracking_threshold=0.25))
     pairs = set()
     for k in range(NUM_FRAMES["A"]):
         frame = golden_frame_input(load_frame("A", k))

@@ -201,7 +201,7 @@ def test_int8_export_loads_runs_and_stays_within_its_bound(small_model_dir, tmp_
     assert entry["encoder"]["quantization"]["weight_bits"] == 7  # the same integers on every x86 class
     ref = Engine(small_model_dir, threads=1).encode(real_frame)
     engine = Engine(out, threads=1)  # verify=True: the new file's SHA-256 is checked
-    assert engine.precision == {"encoder": "int8", "head_first": "fp32", "head_temporal": "fp32"}
+    assert engine.precisions == {"encoder": "int8", "head_first": "fp32", "head_temporal": "fp32"}
     got = engine.encode(real_frame)
     assert 0 < _rel(got, ref) < BOUNDS["int8"]
     # the quantized graph is smaller (int8 weights) and really holds QDQ nodes
@@ -238,7 +238,7 @@ def test_bf16_and_openvino_fp32_within_their_bounds(small_model_dir, tmp_path, c
     assert entry["encoder"]["mode"] == "bf16"
     assert 0 < entry["encoder"]["accuracy"]["feature_rel_l2"]["openvino"] < BOUNDS["bf16"]
     engine = Engine(out, threads=1, mode=Mode("openvino", None, None))
-    assert engine.precision["encoder"] == "bf16" and engine.backends["head_first"] == "onnxruntime"
+    assert engine.precisions["encoder"] == "bf16" and engine.backends["head_first"] == "onnxruntime"
     assert 0 < _rel(engine.encode(real_frame), ref) < BOUNDS["bf16"]
     # the same folder on onnxruntime is the exact fp32 path
     assert np.array_equal(Engine(out, threads=1).encode(real_frame), ref)
@@ -644,8 +644,8 @@ def test_openvino_fp32_encoder_meets_the_golden_parity_criteria(set_name, export
     engine = runtime.Engine(
         exported_model_dir(exported_model, set_name, "custom"), threads=1, mode=Mode("openvino", "fp32")
     )
-    assert engine.backends["encoder"] == "openvino" and engine.precision["encoder"] == "fp32"
-    session = runtime.Session(engine, tracking="official")
+    assert engine.backends["encoder"] == "openvino" and engine.precisions["encoder"] == "fp32"
+    session = runtime.Session(engine, bank=runtime.InstanceBankConfig(tracking="official"))
     for k in range(NUM_FRAMES[set_name]):
         result = session.step(golden_frame_input(load_frame(set_name, k)))
         gap = set_name == "B" and k == 2
@@ -689,7 +689,7 @@ def test_metrics_per_mode_run_each_mode_and_record_the_candidates(exported_model
     for mode in modes.split(","):
         run_json = json.loads((tmp_path / "w" / "metrics" / mode / "run.json").read_text())
         assert (run_json["backend"], run_json["precision"]) == bench.MODES[mode][:2]
-        assert run_json["head_precision"] == bench.MODES[mode].heads
+        assert run_json["head_precision"] == bench.MODES[mode].head_precision
         r = res["metrics"][mode]
         assert r["map_loss"] == pytest.approx(fake["ort-fp32"][0] - fake[mode][0])
         assert r["amota_loss"] == pytest.approx(fake["ort-fp32"][1] - fake[mode][1])

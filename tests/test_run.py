@@ -226,7 +226,11 @@ def test_run_scene_feeds_the_session_the_per_frame_projection(tiny, small_model_
     assert all(len(s["boxes"]) > 0 for s in result.samples)
 
     def fresh():
-        return runtime.Session(engine, rig=ds.rig("scene-b", input_size=engine.image_size), tracking="official")
+        return runtime.Session(
+            engine,
+            rig=ds.rig("scene-b", input_size=engine.image_size),
+            bank=runtime.InstanceBankConfig(tracking="official"),
+        )
 
     # The same Session driven by hand with the keyframes' own lidar2img gives the same boxes ...
     session = fresh()

@@ -39,7 +39,7 @@ def frames(rig):
 @pytest.fixture(scope="module")
 def stepped(engine, rig, frames):
     """A Session that has run one frame (so its bank holds a cache)."""
-    session = runtime.Session(engine, rig=rig, tracking="official")
+    session = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking="official"))
     session.step(frames[0].to_frame())
     return session
 
@@ -235,7 +235,7 @@ class RecordingEngine:
 
 def test_missing_camera_is_masked_out_and_the_frame_still_runs(engine, rig, frames):
     rec = RecordingEngine(engine)
-    session = runtime.Session(rec, rig=rig, tracking="official")
+    session = runtime.Session(rec, rig=rig, bank=runtime.InstanceBankConfig(tracking="official"))
     full = session.step(frames[0].to_frame())
     session.reset()
     images = list(frames[0].images)
@@ -269,7 +269,9 @@ def _shifted(frame: runtime.Frame, dt: float) -> runtime.Frame:
 
 
 def test_gap_over_max_time_interval_resets_tracks_in_paper_mode(engine, rig, frames):
-    session = runtime.Session(engine, rig=rig, tracking="paper", tracking_threshold=0.0)
+    session = runtime.Session(
+        engine, rig=rig, bank=runtime.InstanceBankConfig(tracking="paper", tracking_threshold=0.0)
+    )
     first = session.step(frames[0].to_frame())
     second = session.step(frames[1].to_frame())
     assert first.first_frame and not second.first_frame
@@ -280,7 +282,7 @@ def test_gap_over_max_time_interval_resets_tracks_in_paper_mode(engine, rig, fra
 
 
 def test_gap_over_max_time_interval_keeps_official_behaviour(engine, rig, frames):
-    session = runtime.Session(engine, rig=rig, tracking="official")
+    session = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking="official"))
     session.step(frames[0].to_frame())
     session.step(frames[1].to_frame())
     before_ids = session.bank.next_id
@@ -292,7 +294,7 @@ def test_gap_over_max_time_interval_keeps_official_behaviour(engine, rig, frames
 
 @pytest.mark.parametrize("dt", [-0.5, 0.0])
 def test_timestamp_backwards_or_repeated_resets_with_a_warning(engine, rig, frames, dt):
-    session = runtime.Session(engine, rig=rig, tracking="official")
+    session = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking="official"))
     session.step(frames[1].to_frame())
     with pytest.warns(RuntimeWarning, match="is not after the previous frame"):
         again = session.step(_shifted(frames[1].to_frame(), dt))
@@ -314,7 +316,7 @@ def test_two_threads_on_one_engine_match_serial_runs(engine, rig):
     seqs = [synthetic_sequence(rig, num_frames=3, seed=s) for s in (10, 11)]
 
     def run(seq, out):
-        session = runtime.Session(engine, rig=rig, tracking="official")
+        session = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking="official"))
         out.extend(session.step(f.to_frame()) for f in seq)
 
     serial = [[], []]
@@ -338,7 +340,7 @@ from runtime.engine import Engine
 sys.path.insert(0, sys.argv[4])
 from test_golden_parity import golden_frame_input
 from model_fixtures import load_frame
-session = runtime.Session(Engine(sys.argv[1], threads=1), tracking="official")
+session = runtime.Session(Engine(sys.argv[1], threads=1), bank=runtime.InstanceBankConfig(tracking="official"))
 session.load(sys.argv[2])
 out = {}
 for k in (2, 3):
@@ -354,7 +356,7 @@ def test_snapshot_restore_in_a_new_process_continues_bit_identically(exported_mo
     from test_golden_parity import golden_frame_input
 
     model_dir = exported_model_dir(exported_model, "A", "custom")
-    session = runtime.Session(Engine(model_dir, threads=1), tracking="official")
+    session = runtime.Session(Engine(model_dir, threads=1), bank=runtime.InstanceBankConfig(tracking="official"))
     for k in (0, 1):
         session.step(golden_frame_input(load_frame("A", k)))
     session.save(tmp_path / "state.npz")
@@ -380,7 +382,7 @@ def test_snapshot_restore_in_a_new_process_continues_bit_identically(exported_mo
 
 
 def test_state_dict_of_another_tracking_mode_is_refused(stepped, engine, rig):
-    other = runtime.Session(engine, rig=rig, tracking="paper")
+    other = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking="paper"))
     with pytest.raises(ValueError, match=r"^tracking: expected 'paper', got 'official'"):
         other.load_state_dict(stepped.state_dict())
 

@@ -395,3 +395,25 @@ def _duplicate_id(a):
 def test_every_reproducer_in_a_saved_file_names_the_file_and_the_key(tmp_path, good_state, key, fn, words):
     np.savez(tmp_path / "bad.npz", **_edit(good_state, key, fn))
     _refused_file(tmp_path / "bad.npz", key, words)
+
+
+class FewerAnchors(SizesOnly):
+    num_anchor, num_temp_instances = 100, 50
+
+
+def test_the_bank_argument_keeps_its_policy_and_takes_the_engines_sizes():
+    bank = runtime.InstanceBankConfig(tracking="official", confidence_decay=0.5, max_time_interval=1.5)
+    config = runtime.Session(FewerAnchors(), bank=bank).bank.config
+    assert (config.tracking, config.confidence_decay, config.max_time_interval) == ("official", 0.5, 1.5)
+    assert (config.num_anchor, config.num_temp_instances, config.num_output) == (100, 50, 100)
+    assert runtime.Session(FewerAnchors()).bank.config.tracking == "paper"
+
+
+def test_a_bank_size_other_than_the_engines_is_an_input_error():
+    bank = runtime.InstanceBankConfig(num_anchor=400, num_temp_instances=50)
+    with pytest.raises(
+        runtime.InputError, match=r"^bank\.num_anchor: expected the engine's 100 \(or the default\), got 400$"
+    ):
+        runtime.Session(FewerAnchors(), bank=bank)
+    with pytest.raises(TypeError, match="bank: expected a runtime.InstanceBankConfig, got dict"):
+        runtime.Session(FewerAnchors(), bank={"tracking": "official"})

@@ -156,7 +156,7 @@ def test_auto_tunes_on_first_use_then_reads_the_cache(int8_default, fake_cpu, mo
     if t.choice == "ort-int8":
         assert t.checks[-1]["by"] == "agreement" and t.checks[-1]["agreement"] >= tune_mod.AGREEMENT_BOUND
     want = {"ort-int8": "int8", "ort-fp32": "fp32"}[t.choice]
-    assert engine.precision["encoder"] == want and engine.backends["encoder"] == "onnxruntime"
+    assert engine.precisions["encoder"] == want and engine.backends["encoder"] == "onnxruntime"
     assert "auto: tuned" in engine.describe() and cpu_class in engine.describe()
     path = tune_mod.cache_file(t.key)
     assert path.is_file() and json.loads(path.read_text())["choice"] == t.choice
@@ -167,7 +167,7 @@ def test_auto_tunes_on_first_use_then_reads_the_cache(int8_default, fake_cpu, mo
 
     monkeypatch.setattr(tune_mod, "tune", no_tuning)
     again = Engine(int8_default, threads=1, mode=AUTO)
-    assert again.tuning == t and again.precision == engine.precision
+    assert again.tuning == t and again.precisions == engine.precisions
     assert "tuning" not in capsys.readouterr().err
 
 
@@ -314,4 +314,4 @@ def test_an_unwritable_cache_warns_and_the_engine_still_runs_its_tuning(int8_def
     monkeypatch.setenv(tune_mod.TUNE_CACHE_ENV, str(blocker / "tuning"))  # its parent is a file: cannot be made
     with pytest.warns(RuntimeWarning, match="could not write the tuning cache"):
         engine = Engine(int8_default, threads=1, mode=AUTO)
-    assert engine.tuning is not None and engine.precision["encoder"] in ("fp32", "int8")
+    assert engine.tuning is not None and engine.precisions["encoder"] in ("fp32", "int8")

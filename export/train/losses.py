@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from runtime.decode import ANCHOR_CENTER, ANCHOR_COS_YAW, ANCHOR_SIN_YAW, CNS, YNS
+from runtime.decode import ANCHOR_CENTER, ANCHOR_COS_YAW, ANCHOR_SIN_YAW, QUALITY_CENTERNESS, QUALITY_YAWNESS
 
 from .distributed import mean_over_world
 from .targets import CODE_DIM, DEFAULT_RULES, ClassRules, Targets, assign
@@ -168,8 +168,8 @@ def detection_losses(
     return {
         "cls": loss_cls,
         "box": box_l1_loss(pred, target, weight, num_pos),
-        "cns": centerness_loss(q[:, CNS], pred[:, ANCHOR_CENTER], target[:, ANCHOR_CENTER], num_pos),
-        "yns": yawness_loss(q[:, YNS], pred, target, num_pos),
+        "cns": centerness_loss(q[:, QUALITY_CENTERNESS], pred[:, ANCHOR_CENTER], target[:, ANCHOR_CENTER], num_pos),
+        "yns": yawness_loss(q[:, QUALITY_YAWNESS], pred, target, num_pos),
     }
 
 

@@ -114,7 +114,7 @@ def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--head-precision",
         choices=HEAD_PRECISIONS,
-        default=DEFAULT_MODE.heads,
+        default=DEFAULT_MODE.head_precision,
         help="the heads' precision: fp32 (onnxruntime, exact) | bf16 (openvino, AMX / AVX-512 BF16 CPUs; "
         "the deformable aggregation stays fp32); default fp32, or what --backend auto picks",
     )
@@ -130,6 +130,6 @@ def backend_argv(mode: Mode) -> list[str]:
     argv = ["--backend", mode.backend]
     if mode.precision is not None:
         argv += ["--precision", mode.precision]
-    if mode.heads is not None:
-        argv += ["--head-precision", mode.heads]
+    if mode.head_precision is not None:
+        argv += ["--head-precision", mode.head_precision]
     return argv

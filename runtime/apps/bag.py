@@ -597,7 +597,7 @@ def run_bag(
     t_open = time.perf_counter()
     with BagReader(bag_path, bag_rig, input_size=engine.image_size, decode_reduce=decode_reduce) as reader:
         run.open_s = time.perf_counter() - t_open
-        session = runtime.Session(engine, rig=reader.rig, tracking=tracking)
+        session = runtime.Session(engine, rig=reader.rig, bank=runtime.InstanceBankConfig(tracking=tracking))
         if on_open is not None:
             on_open(reader)
         if viewers:

@@ -49,7 +49,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,7 +83,7 @@ from runtime.default_model import default_model_dir, synthetic_warning, trained_
 from runtime.draw import fit_width, mosaic, render_frame, render_views, with_caption_bar, write_video
 from runtime.engine import Engine
 from runtime.errors import Sparse4DError
-from runtime.instance_bank import TRACKING_POLICIES
+from runtime.instance_bank import TRACKING_POLICIES, InstanceBankConfig
 from runtime.jsonio import write_json
 from runtime.manifest import read_manifest
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
@@ -395,12 +394,6 @@ def _check_args(args) -> None:
         raise DemoError(f"--draw-threshold: expected a score in [0, 1], got {args.draw_threshold}")
 
 
-def run(args) -> int:
-    _check_args(args)
-    with open_viewers(args) as viewers:  # before any output: a missing viz extra writes nothing
-        return _run(args, viewers)
-
-
 @dataclass
 class ModelOrigin:
     """Where the demo's model comes from, and what the pictures and notices say of it.
@@ -569,7 +562,7 @@ def demo_session(args, rig: Rig, origin: ModelOrigin) -> tuple[Engine, Session, 
         engine = Engine(model_dir, threads=args.threads, mode=backend_mode(args))
     except (FileNotFoundError, ValueError) as exc:
         raise DemoError(f"model {model_dir}: {first_line(exc)}") from None
-    session = Session(engine, rig=rig, tracking=args.tracking)
+    session = Session(engine, rig=rig, bank=InstanceBankConfig(tracking=args.tracking))
     say(f"[engine] {engine.describe()} on {model_dir} (threads: {args.threads or 'default'})")
     return engine, session, model_dir
 
@@ -729,24 +722,27 @@ def _out_dir(args) -> Path:
     return out
 
 
-def _run(args, viewers) -> int:
-    t_start = time.perf_counter()
-    origin = model_origin(args)
-    rig = demo_rig(args, origin)
-    frames = demo_frames(args, rig, origin)
-    out = _out_dir(args)
-    engine, session, model_dir = demo_session(args, rig, origin)
-    run = run_frames(args, session, rig, frames, origin, out, viewers)
-    table = write_files(args, out, rig, frames, run, origin, model_dir)
-    say(
-        f"\ntiming over {_count(len(frames), 'frame')} ({'/'.join(sorted(set(engine.backends.values())))} CPU, "
-        f"threads {args.threads or 'default'}, "
-        f"{rig.require_input_size()[0]}x{rig.require_input_size()[1]}, {len(rig.cameras)} cameras):"
-    )
-    say(table)
-    say("For the full side-by-side benchmark (backends, deformable modes, threads) run: sparse4d-fps")
-    say(f"[done] in {time.perf_counter() - t_start:.1f} s")
-    return 0
+def run(args: argparse.Namespace) -> int:
+    """The demo of the parsed `args` -> the exit code; a runtime.Sparse4DError for what the user can fix."""
+    _check_args(args)
+    with open_viewers(args) as viewers:  # before any output: a missing viz extra writes nothing
+        t_start = time.perf_counter()
+        origin = model_origin(args)
+        rig = demo_rig(args, origin)
+        frames = demo_frames(args, rig, origin)
+        out = _out_dir(args)
+        engine, session, model_dir = demo_session(args, rig, origin)
+        outcome = run_frames(args, session, rig, frames, origin, out, viewers)
+        table = write_files(args, out, rig, frames, outcome, origin, model_dir)
+        say(
+            f"\ntiming over {_count(len(frames), 'frame')} ({'/'.join(sorted(set(engine.backends.values())))} CPU, "
+            f"threads {args.threads or 'default'}, "
+            f"{rig.require_input_size()[0]}x{rig.require_input_size()[1]}, {len(rig.cameras)} cameras):"
+        )
+        say(table)
+        say("For the full side-by-side benchmark (backends, deformable modes, threads) run: sparse4d-fps")
+        say(f"[done] in {time.perf_counter() - t_start:.1f} s")
+        return 0
 
 
 def _message(exc: BaseException) -> str:
@@ -756,17 +752,16 @@ def _message(exc: BaseException) -> str:
     return f"{exc.__class__.__name__}: {first_line(exc)}"
 
 
-def _main(argv) -> int:
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:  # --help, --version
-        return exc.code if isinstance(exc.code, int) else 0
-    return run(args)
+def main(argv: list[str] | None = None) -> int:
+    """sparse4d-demo: parse `argv` (default: sys.argv[1:]) and run -> the exit code (argparse's for --help,
+    --version and a usage error, which it returns rather than exits with). Parsing is inside run_cli: a flag's
+    value check raises a DemoError."""
 
+    def parse_and_run() -> int:
+        try:
+            args = build_parser().parse_args(argv)
+        except SystemExit as exc:
+            return exc.code if isinstance(exc.code, int) else 0
+        return run(args)
 
-def main(argv=None) -> int:
-    return run_cli(PROG, lambda: _main(argv), interrupted="interrupted", message=_message)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return run_cli(PROG, parse_and_run, interrupted="interrupted", message=_message)

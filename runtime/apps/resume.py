@@ -176,7 +176,7 @@ def run_settings(model_dir, tracking: str, mode: Mode = DEFAULT_MODE) -> dict:
         "tracking": tracking,
         "backend": mode.backend,
         "precision": mode.precision or "the model's",
-        "head_precision": mode.heads or "default",
+        "head_precision": mode.head_precision or "default",
     }
 
 

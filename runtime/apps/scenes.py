@@ -72,7 +72,7 @@ def run_scene(engine, dataset, scene_name: str, tracking: str = "paper", on_fram
     if tracking not in TRACKING_POLICIES:
         raise ValueError(f"tracking: expected one of {list(TRACKING_POLICIES)}, got {tracking!r}")
     rig = dataset.rig(scene_name, input_size=tuple(engine.image_size))
-    session = runtime.Session(engine, rig=rig, tracking=tracking)
+    session = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking=tracking))
     result = SceneResult(scene=dataset.scene_named(scene_name).name, tracking=tracking, samples=[])
     for kf in dataset.keyframes(scene_name):
         t0 = time.perf_counter()

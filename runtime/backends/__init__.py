@@ -45,14 +45,14 @@ ACCURACY_BOUNDS = {"map_loss": 0.01, "amota_loss": 0.01}  # largest metric loss 
 
 class Mode(NamedTuple):
     """A frame mode: the encoder's backend and precision, and the heads' precision (bf16 heads run
-    on OpenVINO, fp32 heads on onnxruntime).
+    on OpenVINO, fp32 heads on onnxruntime). The manifest's measured records call head_precision "heads".
 
     As asked of a runtime.Engine (Engine(model_dir, mode=...)), precision None is the model folder's
-    recorded mode and heads None is fp32, or what backend "auto" picks (DEFAULT_MODE asks both)."""
+    recorded mode and head_precision None is fp32, or what backend "auto" picks (DEFAULT_MODE asks both)."""
 
     backend: str
     precision: str | None
-    heads: str | None = "fp32"
+    head_precision: str | None = "fp32"
 
 
 # The named frame modes, as benchmarks/precision.py, sparse4d-fps and the manifest's measured

@@ -278,7 +278,9 @@ class LiveRig(CameraFrames):
             return
         if self.node.stopping.is_set():
             return
-        self.session = runtime.Session(self.node.engine, rig=self.rig, tracking=self.node.options.tracking)
+        self.session = runtime.Session(
+            self.node.engine, rig=self.rig, bank=runtime.InstanceBankConfig(tracking=self.node.options.tracking)
+        )
         self.node.log(f"{self.label}: rig complete ({len(self.rig.cameras)} cameras); running")
         topics = [c.image_topic for c in self.bag_rig.cameras]
         index, last_stamp = 0, None
