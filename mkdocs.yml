@@ -68,7 +68,7 @@ plugins:
           paths: [.]
           options:
             allow_inspection: false # static analysis only: torch and onnxruntime are never imported
-            docstring_style: null # the docstrings are prose (Markdown paragraphs, no Args:/Returns: sections)
+            docstring_style: google # Args:/Returns:/Raises: sections where a docstring has them, prose elsewhere
             show_source: false
             members_order: source
             show_root_heading: true

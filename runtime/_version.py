@@ -6,12 +6,14 @@ import importlib.metadata
 import re
 from pathlib import Path
 
+from .protocols import StrPath
+
 DISTRIBUTION = "sparse4d-edge"
 PYPROJECT = Path(__file__).resolve().parent.parent / "pyproject.toml"
 UNKNOWN = "unknown"
 
 
-def pyproject_version(path=None) -> str:
+def pyproject_version(path: StrPath | None = None) -> str:
     """The `version` of the [project] table of a pyproject.toml (default: the checkout's, PYPROJECT);
     "unknown" when the file or the key is missing."""
     try:

@@ -15,9 +15,11 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from .protocols import StrPath
+
 
 @contextmanager
-def atomic_path(path, fsync: bool = False, keep_suffix: bool = False) -> Iterator[Path]:
+def atomic_path(path: StrPath, fsync: bool = False, keep_suffix: bool = False) -> Iterator[Path]:
     """A temporary path beside `path`, os.replace'd onto `path` when the block ends without an
     exception. fsync: flush the file to disk before the rename (for files that must survive a
     power cut). The temporary name is `.<name>.tmp<pid>`, which no `*.json`-style listing takes
@@ -39,7 +41,7 @@ def atomic_path(path, fsync: bool = False, keep_suffix: bool = False) -> Iterato
         tmp.unlink(missing_ok=True)
 
 
-def write_text_atomic(path, text: str, fsync: bool = False) -> None:
+def write_text_atomic(path: StrPath, text: str, fsync: bool = False) -> None:
     """Write `text` to `path` atomically."""
     with atomic_path(path, fsync) as tmp:
         tmp.write_text(text)

@@ -48,6 +48,9 @@ import os
 import platform
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
+
+from .protocols import StrPath
 
 CPUINFO = Path("/proc/cpuinfo")
 ISA_CLASSES = ("AMX", "AVX-512+BF16/VNNI", "AVX-512", "AVX2+VNNI", "AVX2", "x86-64")
@@ -188,7 +191,7 @@ def hwcap_features(hwcap: int, hwcap2: int = 0) -> set[str]:
     return names | {n for bit, n in ARM_HWCAP2.items() if hwcap2 >> bit & 1}
 
 
-def read_hwcaps(auxv=Path("/proc/self/auxv")) -> tuple[int, int]:
+def read_hwcaps(auxv: StrPath = Path("/proc/self/auxv")) -> tuple[int, int]:
     """(AT_HWCAP, AT_HWCAP2) of this process: getauxval from the C library, else the auxiliary
     vector file (pairs of native unsigned longs); (0, 0) where neither answers."""
     import ctypes
@@ -259,7 +262,7 @@ def flags_of_cpuid(cpuid: Callable[[int, int], tuple[int, int, int, int]], xcr0:
     return flags
 
 
-def _machine_code(code: bytes, restype, *argtypes):
+def _machine_code(code: bytes, restype: Any, *argtypes: Any) -> Any:
     """A ctypes function of x86-64 machine code in an executable anonymous mapping (kept alive by
     the function object)."""
     buf = mmap.mmap(-1, mmap.PAGESIZE, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
@@ -298,7 +301,7 @@ def numpy_flags() -> set[str] | None:
     return flags | {"fpu", "lm"} if flags else None  # every CPU numpy's x86-64 build runs on has both
 
 
-def proc_cpuinfo_flags(path=None) -> set[str]:
+def proc_cpuinfo_flags(path: StrPath | None = None) -> set[str]:
     """The flags (x86) or Features (ARM) line of /proc/cpuinfo (path: CPUINFO by default; empty where
     it does not exist)."""
     try:
@@ -347,7 +350,7 @@ def cpu_flags() -> set[str]:
     return set(cpu_features()[1])
 
 
-def cpu_model(path=None) -> str:
+def cpu_model(path: StrPath | None = None) -> str:
     """The CPU's model name from `path` (CPUINFO by default); platform.processor() or machine() where it has none."""
     try:
         model = parse_cpuinfo(Path(path or CPUINFO).read_text())[0]
@@ -356,7 +359,7 @@ def cpu_model(path=None) -> str:
     return model or platform.processor() or platform.machine() or "unknown"
 
 
-def cpu_info(path=None, machine: str | None = None) -> dict:
+def cpu_info(path: StrPath | None = None, machine: str | None = None) -> dict[str, Any]:
     """{"model": name (from `path`, CPUINFO by default), "isa_class": the class of the flags (isa_class on x86,
     arm_class on aarch64), "flags": sorted flags, "flags_source": where the flags came from (cpu_features:
     CPUID on x86, HWCAP on aarch64), "cores": CPUs this process may use}. machine: platform.machine() by default."""

@@ -144,18 +144,25 @@ def decode(
 ) -> Detections:
     """Official squeeze-mode decoding (docs/model.md#decoding), with two opt-in changes.
 
-    classification: [N, num_classes] float32 logits of the final layer ([1, N, ...] accepted)
-    quality:        [N, 2] float32 logits (centerness, yawness) of the final layer
-    anchor:         [N, 11] float32 final anchors (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz)
-    instance_id:    [N] int64 id per slot (-1 = none)
-    num_output:     how many instances to keep by class score (official 300)
-    cls_threshold:  if set, drop the kept instances whose sigmoid(max_c cls) < threshold
-                    (official: None)
-    aligned_cls_scores: reorder ``cls_scores`` together with the boxes (official: False)
-
     Steps: s, label = max / argmax of sigmoid(cls); keep the top ``num_output`` by s (sorted,
     stable ties); score = s * sigmoid(centerness); sort by score descending (stable); gather
     boxes, labels and ids in that order.
+
+    Args:
+        classification: [N, num_classes] float32 logits of the final layer ([1, N, ...] accepted).
+        quality: [N, 2] float32 logits (centerness, yawness) of the final layer.
+        anchor: [N, 11] float32 final anchors (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz).
+        instance_id: [N] int64 id per slot (-1 = none).
+        num_output: how many instances to keep by class score (official 300).
+        cls_threshold: if set, drop the kept instances whose sigmoid(max_c cls) < threshold (official: None).
+        aligned_cls_scores: reorder ``cls_scores`` together with the boxes (official: False).
+
+    Returns:
+        The kept detections, sorted by score descending.
+
+    Raises:
+        runtime.InputError: an array of another shape or dtype, naming it.
+        ValueError: num_output outside 1..N.
     """
     cls = check_array("classification", classification, (None, None), np.float32)
     n = cls.shape[0]

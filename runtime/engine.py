@@ -17,14 +17,16 @@ from __future__ import annotations
 import copy
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnxruntime as ort
 
 from ._custom_ops import custom_op_library
-from .backends import DEFAULT_MODE, Mode, plan_graphs
+from .backends import DEFAULT_MODE, GraphPlan, Mode, plan_graphs
 from .errors import InputError
 from .manifest import GRAPHS, VERIFY_ENV, encoder_cameras, manifest_path, read_manifest, verify_files
+from .protocols import StrPath
 
 HEAD_OUTPUTS = ("instance_feature", "anchor", "classification", "quality")
 ORT_TYPES = {
@@ -39,7 +41,9 @@ ORT_TYPES = {
 }
 
 
-def _open_graph(model_dir: Path, graph: str, spec: dict, so, providers) -> ort.InferenceSession:
+def _open_graph(
+    model_dir: Path, graph: str, spec: dict[str, Any], so: ort.SessionOptions, providers: list[str]
+) -> ort.InferenceSession:
     """The graph's onnxruntime session; InputError naming the file when it does not load or does not
     take and give what its manifest entry says."""
     file = model_dir / spec["file"]
@@ -66,7 +70,7 @@ def _open_graph(model_dir: Path, graph: str, spec: dict, so, providers) -> ort.I
     return sess
 
 
-def session_options(manifest: dict, threads: int | None, memory_arena: bool = True) -> ort.SessionOptions:
+def session_options(manifest: dict[str, Any], threads: int | None, memory_arena: bool = True) -> ort.SessionOptions:
     """The onnxruntime session options of every graph of a model (threads: intra-op threads, None:
     onnxruntime's choice; the custom-op library registered where a graph uses it)."""
     so = ort.SessionOptions()
@@ -88,7 +92,9 @@ def session_options(manifest: dict, threads: int | None, memory_arena: bool = Tr
     return so
 
 
-def open_graph(model_dir: Path, name: str, plan, so: ort.SessionOptions, providers, threads: int | None):
+def open_graph(
+    model_dir: Path, name: str, plan: GraphPlan, so: ort.SessionOptions, providers: list[str], threads: int | None
+) -> Any:
     """The session of one graph as its runtime.backends.GraphPlan says: onnxruntime (checked against its
     manifest entry) or OpenVINO; both have run(None, feeds) -> outputs."""
     if plan.backend == "openvino":
@@ -101,36 +107,44 @@ def open_graph(model_dir: Path, name: str, plan, so: ort.SessionOptions, provide
 
 
 class Engine:
-    """The exported model in `model_dir` (written by `sparse4d-export`).
+    """The exported model in `model_dir` (written by `sparse4d-export`), its three graphs opened.
 
-    providers: onnxruntime execution providers (default: CPU). threads: intra-op threads
-    per session (default: onnxruntime's choice). Outputs are bitwise identical for any
-    thread count on the CPU provider. mode: a runtime.backends.Mode (backend, precision, heads):
-    backend "onnxruntime" | "openvino" | "auto"; precision (the encoder) None (the manifest's
-    mode) | "fp32" | "bf16" | "int8"; heads None (fp32, or what backend "auto" picks) | "fp32"
-    (onnxruntime) | "bf16" (OpenVINO; the deformable aggregation stays fp32). The named ones are
-    runtime.backends.MODES, and AUTO is Mode("auto", None, None); the default, DEFAULT_MODE, is
-    onnxruntime with the folder's precision. fp32 on onnxruntime is the exact path. memory_arena=False: onnxruntime's
-    CPU arena off - the same outputs bit for bit, for less memory and slightly slower frames
-    (docs/performance.md).
+    Outputs are bitwise identical for any thread count on the CPU provider; fp32 on onnxruntime is the exact
+    path. Backend "auto" with neither precision given (AUTO) is tuned on this machine (runtime.tune): the result
+    cached for this model, CPU and thread count decides, and on first use, when there is none, the Engine tunes
+    on synthetic frames before it opens its graphs (a one-line notice on stderr). `tuning` is the
+    runtime.tune.Tuning that chose the plan (None when none did), `plan` each graph's runtime.backends.GraphPlan.
 
-    backend "auto" with neither precision given (AUTO) is tuned on this machine (runtime.tune): the
-    result cached for this model, CPU and thread count decides, and on first use, when there is
-    none, the Engine tunes on synthetic frames before it opens its graphs (a one-line notice on
-    stderr). tune=False (or SPARSE4D_TUNE=0) never tunes: "auto" then follows the manifest's
-    records alone (runtime.backends). `tuning` is the runtime.tune.Tuning that chose the plan.
+    Args:
+        model_dir: the model folder (manifest.json and the ONNX graphs it lists).
+        providers: onnxruntime execution providers (default: ["CPUExecutionProvider"]).
+        threads: intra-op threads per graph (default: onnxruntime's choice).
+        verify: check the files' SHA-256 against the manifest (default: on, unless SPARSE4D_VERIFY=0).
+        mode: a runtime.backends.Mode (backend, precision, head_precision): backend "onnxruntime" | "openvino" |
+            "auto"; precision (the encoder's) None (the manifest's mode) | "fp32" | "bf16" | "int8"; head_precision
+            None (fp32, or what "auto" picks) | "fp32" (onnxruntime) | "bf16" (OpenVINO; the deformable
+            aggregation stays fp32). The named ones are runtime.backends.MODES; the default, DEFAULT_MODE, is
+            onnxruntime with the folder's precision.
+        memory_arena: False turns onnxruntime's CPU arena off: the same outputs bit for bit, for less memory and
+            slightly slower frames (docs/performance.md).
+        tune: False (or SPARSE4D_TUNE=0) never tunes: "auto" then follows the manifest's records alone.
+
+    Raises:
+        TypeError: `mode` is not a runtime.backends.Mode.
+        runtime.errors.MissingFile: there is no manifest.json.
+        runtime.InputError: the manifest or a graph file is refused (named with the field), or no plan fits it.
     """
 
     def __init__(
         self,
-        model_dir,
-        providers=None,
+        model_dir: StrPath,
+        providers: list[str] | None = None,
         threads: int | None = None,
         verify: bool | None = None,
         mode: Mode = DEFAULT_MODE,
         memory_arena: bool = True,
         tune: bool | None = None,
-    ):
+    ) -> None:
         if not isinstance(mode, Mode):
             raise TypeError(
                 f"mode: expected a runtime.backends.Mode (e.g. MODES['ort-int8'] or AUTO), got {type(mode).__name__}"
@@ -161,7 +175,7 @@ class Engine:
             raise InputError(None, str(exc), path) from None
         self.sessions = {n: open_graph(self.model_dir, n, self.plan[n], so, providers, threads) for n in GRAPHS}
 
-    def with_graphs(self, plan: dict, sessions: dict) -> Engine:
+    def with_graphs(self, plan: dict[str, GraphPlan], sessions: dict[str, Any]) -> Engine:
         """A copy of this Engine that runs `sessions` (graph -> an open session, e.g. from open_graph)
         as `plan` (graph -> runtime.backends.GraphPlan) says; the sessions are shared, not copied."""
         other = copy.copy(self)
@@ -215,7 +229,7 @@ class Engine:
         """C of the instance features (the encoder's feature width, checked at load; 256 for the official model)."""
         return int(self.manifest["graphs"]["encoder"]["outputs"]["feature"]["shape"][2])
 
-    def _run(self, graph: str, feeds: dict) -> list[np.ndarray]:
+    def _run(self, graph: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         spec = self.manifest["graphs"][graph]["inputs"]
         for name, value in feeds.items():
             want = spec[name]
@@ -224,7 +238,8 @@ class Engine:
                     f"{graph}.{name}: expected shape {tuple(want['shape'])} {want['dtype']}, "
                     f"got {tuple(np.shape(value))} {np.asarray(value).dtype}"
                 )
-        return self.sessions[graph].run(None, feeds)
+        outputs: list[np.ndarray] = self.sessions[graph].run(None, feeds)
+        return outputs
 
     @property
     def encoder_cameras(self) -> int:
@@ -232,10 +247,19 @@ class Engine:
         return encoder_cameras(self.manifest)
 
     def encode(self, img: np.ndarray) -> np.ndarray:
-        """img [1, K, 3, H, W] float32 -> feature [1, F, 256] float32.
+        """Run the image encoder.
 
         An encoder exported for fewer cameras (``sparse4d-export --encoder-cameras``) runs once per
         group of them; the feature rows are camera-major, so the groups' rows follow each other.
+
+        Args:
+            img: [1, K, 3, H, W] float32, the preprocessed images (runtime.preprocess).
+
+        Returns:
+            feature [1, F, C] float32, the feature rows of every camera and level.
+
+        Raises:
+            ValueError: `img` is not of the manifest's shape or not float32 (naming ``encoder.img``).
         """
         K, Ke = self.num_cams, self.encoder_cameras
         if Ke == K:
@@ -252,13 +276,30 @@ class Engine:
             out[:, k // Ke * rows : (k // Ke + 1) * rows] = group
         return out
 
-    def _camera_mask(self, camera_mask) -> np.ndarray:
+    def _camera_mask(self, camera_mask: np.ndarray | None) -> np.ndarray:
         return np.ones((1, self.num_cams), np.float32) if camera_mask is None else camera_mask
 
-    def head_first(self, feature, projection_mat, image_wh, camera_mask=None) -> dict[str, np.ndarray]:
-        """-> instance_feature [1, 900, 256], anchor [1, 900, 11], classification [1, 900, 10], quality [1, 900, 2].
+    def head_first(
+        self,
+        feature: np.ndarray,
+        projection_mat: np.ndarray,
+        image_wh: np.ndarray,
+        camera_mask: np.ndarray | None = None,
+    ) -> dict[str, np.ndarray]:
+        """Run the first-frame head (no temporal cache).
 
-        camera_mask [1, K] float32 (None: every camera present).
+        Args:
+            feature: [1, F, C] float32, what `encode` returned.
+            projection_mat: [1, K, 4, 4] float32, lidar -> network-input pixels per camera.
+            image_wh: [1, K, 2] float32, the network input's (W, H) per camera.
+            camera_mask: [1, K] float32, 0 for a missing camera (None: every camera present).
+
+        Returns:
+            instance_feature [1, N, C], anchor [1, N, 11], classification [1, N, num_classes] and quality [1, N, 2]
+            (centerness, yawness) float32, N = num_anchor.
+
+        Raises:
+            ValueError: an input that is not of the manifest's shape and dtype (naming ``head_first.<input>``).
         """
         out = self._run(
             "head_first",
@@ -272,9 +313,34 @@ class Engine:
         return dict(zip(HEAD_OUTPUTS, out))
 
     def head_temporal(
-        self, feature, projection_mat, image_wh, cached_feature, cached_anchor, mask, time_interval, camera_mask=None
+        self,
+        feature: np.ndarray,
+        projection_mat: np.ndarray,
+        image_wh: np.ndarray,
+        cached_feature: np.ndarray,
+        cached_anchor: np.ndarray,
+        mask: np.ndarray,
+        time_interval: np.ndarray,
+        camera_mask: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
-        """As head_first, plus cached_feature [1, 600, 256], cached_anchor [1, 600, 11], mask [1] bool, time_interval [1]."""
+        """Run the temporal head on the instance bank's cache (runtime.InstanceBank.get).
+
+        Args:
+            feature: [1, F, C] float32, what `encode` returned.
+            projection_mat: [1, K, 4, 4] float32, lidar -> network-input pixels per camera.
+            image_wh: [1, K, 2] float32, the network input's (W, H) per camera.
+            cached_feature: [1, N_t, C] float32, the cached instances' features.
+            cached_anchor: [1, N_t, 11] float32, the cached anchors projected into this frame.
+            mask: [1] bool, False when the cache is too old (its gap is past max_time_interval).
+            time_interval: [1] float32 seconds since the cached frame.
+            camera_mask: [1, K] float32, 0 for a missing camera (None: every camera present).
+
+        Returns:
+            The outputs of `head_first`: instance_feature, anchor, classification and quality.
+
+        Raises:
+            ValueError: an input that is not of the manifest's shape and dtype (naming ``head_temporal.<input>``).
+        """
         out = self._run(
             "head_temporal",
             {

@@ -20,6 +20,8 @@ came>", where the file and the field (a dotted path such as ``cameras[1].cam2lid
 
 from __future__ import annotations
 
+from .protocols import StrPath
+
 
 class Sparse4DError(Exception):
     """The base of every error a user can fix; str(exc) is the line a tool prints (exit code 2)."""
@@ -28,16 +30,18 @@ class Sparse4DError(Exception):
 class InputError(Sparse4DError, ValueError):
     """A file or value the runtime refuses. Attributes: file (str | None), field (str | None), detail (str)."""
 
-    def __init__(self, field: str | None, detail: str, file=None):
+    def __init__(self, field: str | None, detail: str, file: StrPath | None = None) -> None:
         self.field = field or None
         self.detail = detail
         self.file = None if file is None else str(file)
         super().__init__(": ".join([p for p in (self.file, self.field) if p] + [detail]))
 
-    def __reduce__(self):  # pickles (Ray, multiprocessing) with its fields
+    def __reduce__(
+        self,
+    ) -> tuple[type[InputError], tuple[str | None, str, str | None]]:  # pickles (Ray, multiprocessing) with its fields
         return (InputError, (self.field, self.detail, self.file))
 
-    def within(self, prefix: str | None = None, file=None) -> InputError:
+    def within(self, prefix: str | None = None, file: StrPath | None = None) -> InputError:
         """The same error with `prefix` put before the field (``bank`` + ``next_id`` -> ``bank.next_id``)
         and `file` as the file (kept when None)."""
         field = self.field
@@ -54,7 +58,7 @@ class MissingExtra(Sparse4DError, ImportError):
     """A feature whose optional extra is not installed (an ImportError); the message names the pip command."""
 
 
-def describe(value, limit: int = 60) -> str:
+def describe(value: object, limit: int = 60) -> str:
     """A short, safe description of a value read from a file, for an error message."""
     if isinstance(value, bool) or value is None:
         return repr(value)

@@ -11,9 +11,10 @@ a pose read back from a recording, a dataset or a submission is the same bit for
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 
-def quaternion_to_matrix(q) -> np.ndarray:
+def quaternion_to_matrix(q: ArrayLike) -> np.ndarray:
     """[3, 3] float64 rotation of a quaternion [w, x, y, z] (normalised first)."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(np.asarray(q, dtype=np.float64))
     return np.array(
@@ -46,20 +47,20 @@ def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
     return quat if quat[0] >= 0 else -quat
 
 
-def wxyz_to_xyzw(q) -> np.ndarray:
+def wxyz_to_xyzw(q: ArrayLike) -> np.ndarray:
     """[..., 4] quaternions (w, x, y, z) reordered as (x, y, z, w), float64."""
-    q = np.asarray(q, dtype=np.float64)
-    return q[..., [1, 2, 3, 0]]
+    out: np.ndarray = np.asarray(q, dtype=np.float64)[..., [1, 2, 3, 0]]
+    return out
 
 
-def yaw_quaternion(yaw) -> np.ndarray:
+def yaw_quaternion(yaw: ArrayLike) -> np.ndarray:
     """[..., 4] quaternions (w, x, y, z) of rotations by `yaw` (radians, scalar or [N]) about +z."""
     yaw = np.asarray(yaw, dtype=np.float64)
     zeros = np.zeros_like(yaw)
     return np.stack([np.cos(yaw / 2), zeros, zeros, np.sin(yaw / 2)], axis=-1)
 
 
-def compose_yaw(q, yaw) -> np.ndarray:
+def compose_yaw(q: ArrayLike, yaw: ArrayLike) -> np.ndarray:
     """[N, 4] quaternions (w, x, y, z) q ⊗ q_z(yaw): the rotation q [4] after a rotation by each
     yaw [N] about +z (a box's heading carried into another frame: its full rotation, not only its yaw)."""
     w0, x0, y0, z0 = np.asarray(q, dtype=np.float64)
@@ -74,7 +75,7 @@ def rz(yaw_deg: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def pose_matrix(rotation, translation) -> np.ndarray:
+def pose_matrix(rotation: ArrayLike, translation: ArrayLike) -> np.ndarray:
     """[4, 4] float64 pose of a rotation (a [3, 3] matrix, or a quaternion [4] w, x, y, z) and a translation [3]."""
     r = np.asarray(rotation, dtype=np.float64)
     m = np.eye(4)
@@ -100,7 +101,9 @@ def slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
     if dot < 0.0:
         q1, dot = -q1, -dot
     if dot > 0.9995:  # nearly parallel: normalised lerp (slerp's sine ratio is 0/0 there)
-        q = q0 + a * (q1 - q0)
-        return q / np.linalg.norm(q)
+        q: np.ndarray = q0 + a * (q1 - q0)
+        q = q / np.linalg.norm(q)
+        return q
     theta = np.arccos(dot)
-    return (np.sin((1.0 - a) * theta) * q0 + np.sin(a * theta) * q1) / np.sin(theta)
+    out: np.ndarray = (np.sin((1.0 - a) * theta) * q0 + np.sin(a * theta) * q1) / np.sin(theta)
+    return out

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -104,8 +105,8 @@ class InstanceBankConfig:
     tracking_threshold: float = 0.25
     aligned_cls_scores: bool | None = None
 
-    def __post_init__(self):
-        def fail(field, expected):
+    def __post_init__(self) -> None:
+        def fail(field: str, expected: str) -> NoReturn:
             raise ValueError(f"InstanceBankConfig.{field}: expected {expected}, got {getattr(self, field)!r}")
 
         if not (isinstance(self.num_anchor, int) and self.num_anchor > 0):
@@ -188,13 +189,15 @@ class _BankState:
 
 def time_delta(timestamp_cur: float, timestamp_prev: float) -> np.float32:
     """dt = t_cur - t_prev, subtracted in float64 and then rounded to float32 (docs/model.md#temporal-propagation)."""
-    return np.float32(np.float64(timestamp_cur) - np.float64(timestamp_prev))
+    dt: np.float32 = np.float32(np.float64(timestamp_cur) - np.float64(timestamp_prev))
+    return dt
 
 
 def relative_pose(lidar2global_cur: np.ndarray, lidar2global_prev: np.ndarray) -> np.ndarray:
     """T_prev2cur = inv(T_global_cur) @ T_global_prev, in float64, then float32 [4, 4]
     (docs/model.md#temporal-propagation)."""
-    return (np.linalg.inv(lidar2global_cur) @ lidar2global_prev).astype(np.float32)
+    out: np.ndarray = (np.linalg.inv(lidar2global_cur) @ lidar2global_prev).astype(np.float32)
+    return out
 
 
 def project_anchors(anchor: np.ndarray, prev2cur: np.ndarray, dt: np.float32) -> np.ndarray:
@@ -283,16 +286,23 @@ class InstanceBank:
         interval = dt if (dt != 0 and mask) else np.float32(self._config.default_time_interval)
         return dt, mask, interval
 
-    def get(self, timestamp, lidar2global) -> TemporalInputs | None:
+    def get(self, timestamp: float, lidar2global: np.ndarray) -> TemporalInputs | None:
         """Temporal inputs of the frame at ``timestamp`` (docs/model.md#temporal-propagation), without
         changing the bank.
 
-        - timestamp:    seconds, float (float64)
-        - lidar2global: [4, 4] float64, this frame's lidar -> global transform
+        The projection is done whatever the mask, as in the official code
+        (docs/model.md#stale-attention-after-a-gap).
 
-        Returns None when there is no cache (first frame, after ``reset``): run head_first,
-        whose graph uses time_interval = default_time_interval. The projection is done
-        whatever the mask, as in the official code (docs/model.md#stale-attention-after-a-gap).
+        Args:
+            timestamp: seconds, a float (float64).
+            lidar2global: [4, 4] float64, this frame's lidar -> global transform.
+
+        Returns:
+            The cache projected into this frame, for Engine.head_temporal; None when there is no cache (the first
+            frame, after ``reset``): run head_first, whose graph uses time_interval = default_time_interval.
+
+        Raises:
+            runtime.InputError: a timestamp or pose that is refused (naming ``timestamp`` or ``lidar2global``).
         """
         t = check_timestamp(timestamp)
         pose = check_pose("lidar2global", lidar2global)
@@ -310,8 +320,8 @@ class InstanceBank:
 
     def commit(
         self,
-        timestamp,
-        lidar2global,
+        timestamp: float,
+        lidar2global: np.ndarray,
         temporal: TemporalInputs | None,
         *,
         instance_feature: np.ndarray,
@@ -323,18 +333,27 @@ class InstanceBank:
         """Cache the frame, assign ids (official or Algorithm 1) and decode (docs/model.md#caching-and-confidence-decay,
         docs/model.md#track-ids-and-algorithm-1, docs/model.md#decoding).
 
-        - timestamp, lidar2global: the same values that were given to ``get`` for this frame
-        - temporal:         what ``get`` returned for this frame (None: the frame ran head_first)
-        - instance_feature: [1, N, C] float32, final features ([N, C] accepted)
-        - anchor:           [1, N, 11] float32, final anchors
-        - classification:   [1, N, num_classes] float32, final class logits
-        - quality:          [1, N, 2] float32, final quality logits (centerness, yawness)
-        - restart:          True when the frame ran head_first although the bank had a cache
-                            (the caller chose to start afresh, e.g. after a gap): the commit then
-                            acts as ``reset()`` followed by a first frame, ids from 0. ``temporal``
-                            must be None.
-
         All inputs are validated before anything changes; on any error the bank is unchanged.
+
+        Args:
+            timestamp: the value that was given to ``get`` for this frame.
+            lidar2global: the value that was given to ``get`` for this frame.
+            temporal: what ``get`` returned for this frame (None: the frame ran head_first).
+            instance_feature: [1, N, C] float32, final features ([N, C] accepted).
+            anchor: [1, N, 11] float32, final anchors.
+            classification: [1, N, num_classes] float32, final class logits.
+            quality: [1, N, 2] float32, final quality logits (centerness, yawness).
+            restart: True when the frame ran head_first although the bank had a cache (the caller chose to start
+                afresh, e.g. after a gap): the commit then acts as ``reset()`` followed by a first frame, ids from
+                0. ``temporal`` must be None.
+
+        Returns:
+            The new state's decoded detections (``.detections``, a runtime.decode.Detections) and ids.
+
+        Raises:
+            runtime.InputError: an array, timestamp or pose that is refused (shape, dtype, finiteness), naming it.
+            ValueError: a ``temporal`` that does not fit the bank's state (None while it holds a cache, given
+                while it holds none or with restart=True, or got for another timestamp), naming ``temporal``.
         """
         cfg = self._config
         n, nt = cfg.num_anchor, cfg.num_temp_instances
@@ -409,7 +428,7 @@ class InstanceBank:
 
     # -- persistence ---------------------------------------------------------------------------
 
-    def _state_shapes(self) -> dict[str, tuple[tuple, np.dtype]]:
+    def _state_shapes(self) -> dict[str, tuple[tuple[int, ...], np.dtype[Any]]]:
         c = self._config
         return {
             "has_cache": ((), np.dtype(bool)),

@@ -24,13 +24,15 @@ import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, NoReturn
 
 from .atomic import write_text_atomic
 from .errors import InputError, MissingFile
+from .protocols import StrPath
 from .schema import join_field
 
 
-def _reject_constant(name: str):
+def _reject_constant(name: str) -> NoReturn:
     raise InputError(None, f"expected finite numbers, got {name}")
 
 
@@ -41,8 +43,8 @@ def _finite_float(text: str) -> float:
     return value
 
 
-def _no_duplicates(pairs) -> dict:
-    out = {}
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
     for key, value in pairs:
         if key in out:
             raise InputError(None, f"expected unique keys, got {key[:60]!r} twice in one object")
@@ -51,8 +53,13 @@ def _no_duplicates(pairs) -> dict:
 
 
 def read_json(
-    path, what: str | None = None, *, max_bytes: int | None = None, strict: bool = True, check: Callable | None = None
-):
+    path: StrPath,
+    what: str | None = None,
+    *,
+    max_bytes: int | None = None,
+    strict: bool = True,
+    check: Callable[[Any], Any] | None = None,
+) -> Any:
     """The JSON document in `path`; runtime.errors.MissingFile (a FileNotFoundError) when there is
     no file, InputError "<path>: expected <what>, got ..." naming the file for anything else
     (what: the kind of file, default "JSON", e.g. "a JSON info file").
@@ -86,7 +93,7 @@ def read_json(
         raise exc.within(file=path) from None
 
 
-def _parse(data: bytes, path: Path, what: str | None, strict: bool):
+def _parse(data: bytes, path: Path, what: str | None, strict: bool) -> Any:
     try:
         text = data.decode("utf-8")
         if not strict:
@@ -108,7 +115,7 @@ def _parse(data: bytes, path: Path, what: str | None, strict: bool):
         ) from None
 
 
-def json_text(obj, allow_nan: bool = False, indent: int | None = 2, sort_keys: bool = False) -> str:
+def json_text(obj: Any, allow_nan: bool = False, indent: int | None = 2, sort_keys: bool = False) -> str:
     """The one written form of a JSON file (see the module doc); InputError naming the field of a NaN
     or Infinity when allow_nan is False (strict JSON has neither)."""
     try:
@@ -120,7 +127,7 @@ def json_text(obj, allow_nan: bool = False, indent: int | None = 2, sort_keys: b
         raise InputError(field or None, "expected a finite number, got NaN or Infinity") from None
 
 
-def _non_finite(value, path: str) -> str | None:
+def _non_finite(value: Any, path: str) -> str | None:
     """The field path of the first float in `value` that is NaN or infinite, else None."""
     if isinstance(value, float):
         return None if math.isfinite(value) else path
@@ -133,7 +140,13 @@ def _non_finite(value, path: str) -> str | None:
 
 
 def write_json(
-    path, obj, atomic: bool = True, allow_nan: bool = False, *, indent: int | None = 2, sort_keys: bool = False
+    path: StrPath,
+    obj: Any,
+    atomic: bool = True,
+    allow_nan: bool = False,
+    *,
+    indent: int | None = 2,
+    sort_keys: bool = False,
 ) -> None:
     """Write obj to `path` in the one form (json_text); atomic: whole or not at all, flushed to disk
     before the rename. A NaN or Infinity with allow_nan False is an InputError naming the file and
@@ -150,7 +163,7 @@ def write_json(
 
 
 @contextmanager
-def atomic_dir(path, replace: bool = True) -> Iterator[Path]:
+def atomic_dir(path: StrPath, replace: bool = True) -> Iterator[Path]:
     """A fresh temporary folder beside `path` (hidden, `.<name>.tmp...`), renamed onto `path` when the
     block ends without an exception, removed when it fails: a reader sees no folder, the old one or
     the new one, whole.

@@ -4,13 +4,15 @@ before its data is read, no pickles; runtime.InputError naming the file and the 
 from __future__ import annotations
 
 import zipfile
+from typing import IO
 
 import numpy as np
 
 from .errors import InputError
+from .protocols import StrPath
 
 
-def read_npz(path, limits: dict[str, int]) -> dict[str, np.ndarray]:
+def read_npz(path: StrPath, limits: dict[str, int]) -> dict[str, np.ndarray]:
     """The arrays of the .npz archive `path`, whose members must be exactly the keys of `limits`
     (each at most limits[key] bytes uncompressed); runtime.InputError naming the file and the key
     for anything else: not a zip, a damaged member (CRC), an object array (no pickles), extra or
@@ -54,7 +56,7 @@ def read_npz(path, limits: dict[str, int]) -> dict[str, np.ndarray]:
         ) from None
 
 
-def _read_npy(key: str, f, limit: int) -> np.ndarray:
+def _read_npy(key: str, f: IO[bytes], limit: int) -> np.ndarray:
     """One .npy member: its header is checked (no object dtype, data size <= limit) before any data is read."""
     fmt = np.lib.format
     version = fmt.read_magic(f)
@@ -70,4 +72,5 @@ def _read_npy(key: str, f, limit: int) -> np.ndarray:
     data = f.read(nbytes + 1)
     if len(data) != nbytes:
         raise InputError(key, f"expected {nbytes} bytes of data for shape {shape} {dtype}, got {len(data)}")
-    return np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C").copy()
+    out: np.ndarray = np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C").copy()
+    return out

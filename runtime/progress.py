@@ -9,7 +9,7 @@ import sys
 from typing import Any
 
 
-def progress_bar(total: int, desc: str, unit: str = "frame", wanted: bool = True, **options) -> Any:
+def progress_bar(total: int, desc: str, unit: str = "frame", wanted: bool = True, **options: Any) -> Any:
     """A tqdm bar on stderr of `total` units (options: more tqdm keywords, e.g. initial, dynamic_ncols),
     or None when not wanted or tqdm is not installed (tqdm is optional: the train extra brings it)."""
     if not wanted:

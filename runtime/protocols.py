@@ -8,9 +8,13 @@ F = the feature rows of all cameras and levels, K = num_cams.
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+import os
+from typing import Protocol, TypeAlias, runtime_checkable
 
 import numpy as np
+
+# A file or folder path as the runtime's functions take one: a str or a pathlib.Path (any os.PathLike).
+StrPath: TypeAlias = "str | os.PathLike[str]"
 
 
 @runtime_checkable

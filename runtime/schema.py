@@ -25,8 +25,10 @@ from __future__ import annotations
 import functools
 import json
 import math
+import operator
 import re
 from pathlib import Path
+from typing import Any
 
 from .errors import InputError, describe
 
@@ -76,14 +78,14 @@ TYPE_WORDS = {
 
 
 @functools.cache
-def load_schema(name: str) -> dict:
+def load_schema(name: str) -> dict[str, Any]:
     """runtime/schemas/<name>.schema.json, with every keyword checked to be one this module applies."""
-    schema = json.loads((SCHEMA_DIR / f"{name}.schema.json").read_text())
+    schema: dict[str, Any] = json.loads((SCHEMA_DIR / f"{name}.schema.json").read_text())
     _check_keywords(schema, name)
     return schema
 
 
-def _check_keywords(node, where: str) -> None:
+def _check_keywords(node: Any, where: str) -> None:
     if isinstance(node, dict):
         unknown = set(node) - KEYWORDS
         if unknown:
@@ -96,7 +98,7 @@ def _check_keywords(node, where: str) -> None:
                 _check_keywords(node[key], f"{where}/{key}")
 
 
-def join_field(path: str, key) -> str:
+def join_field(path: str, key: str | int) -> str:
     """Dotted path: cameras[1].cam2lidar[1][0]; a key that is not an identifier in brackets: files['a.onnx']."""
     if isinstance(key, int):
         return f"{path}[{key}]"
@@ -105,11 +107,11 @@ def join_field(path: str, key) -> str:
     return f"{path}.{key}" if path else key
 
 
-def _fail(path: str, expected: str, value) -> InputError:
+def _fail(path: str, expected: str, value: object) -> InputError:
     return InputError(path or "(document)", f"expected {expected}, got {describe(value)}")
 
 
-def _same(a, b) -> bool:
+def _same(a: Any, b: Any) -> bool:
     """JSON equality that tells types apart (true != 1, 1 != 1.0)."""
     if type(a) is not type(b):
         return False
@@ -117,10 +119,10 @@ def _same(a, b) -> bool:
         return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
     if isinstance(a, dict):
         return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    return a == b
+    return bool(a == b)
 
 
-def check(value, schema: dict, path: str = "", root: dict | None = None) -> None:
+def check(value: Any, schema: dict[str, Any], path: str = "", root: dict[str, Any] | None = None) -> None:
     """Raise InputError naming the first field (dotted path) of `value` that `schema` refuses."""
     root = schema if root is None else root
     if "$ref" in schema:
@@ -144,10 +146,10 @@ def check(value, schema: dict, path: str = "", root: dict | None = None) -> None
         raise _fail(path, "one of " + ", ".join(json.dumps(e) for e in schema["enum"]), value)
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         for key, ok, word in (
-            ("minimum", lambda v, b: v >= b, ">="),
-            ("maximum", lambda v, b: v <= b, "<="),
-            ("exclusiveMinimum", lambda v, b: v > b, ">"),
-            ("exclusiveMaximum", lambda v, b: v < b, "<"),
+            ("minimum", operator.ge, ">="),
+            ("maximum", operator.le, "<="),
+            ("exclusiveMinimum", operator.gt, ">"),
+            ("exclusiveMaximum", operator.lt, "<"),
         ):
             if key in schema and not ok(value, schema[key]):
                 what = "an integer" if isinstance(value, int) and "integer" in str(schema.get("type")) else "a number"

@@ -38,7 +38,7 @@ from .geometry import rigid_inverse
 from .instance_bank import InstanceBank, InstanceBankConfig
 from .npzio import read_npz
 from .preprocess import Preprocessor
-from .protocols import InferenceEngine
+from .protocols import InferenceEngine, StrPath
 from .rig import Rig
 from .validate import as_array, check_lidar2img, check_pose, check_timestamp
 
@@ -112,7 +112,13 @@ def _bank_config(engine: InferenceEngine, bank: InstanceBankConfig) -> InstanceB
         given = getattr(bank, name)
         if given != value and given != getattr(InstanceBankConfig, name):
             raise InputError(f"bank.{name}", f"expected the engine's {value} (or the default), got {given}")
-    return replace(bank, **sizes, num_output=min(bank.num_output, sizes["num_anchor"]))
+    return replace(
+        bank,
+        num_anchor=sizes["num_anchor"],
+        num_temp_instances=sizes["num_temp_instances"],
+        embed_dims=sizes["embed_dims"],
+        num_output=min(bank.num_output, sizes["num_anchor"]),
+    )
 
 
 class Session:
@@ -122,6 +128,20 @@ class Session:
     released code's ids and its 300 outputs), e.g. ``Session(engine, rig, bank=InstanceBankConfig(tracking="official"))``.
     A Session is not shared between threads; several Sessions may share one engine and be stepped from different
     threads.
+
+    Args:
+        engine: the graphs (runtime.Engine, export.TorchEngine or any runtime.InferenceEngine).
+        rig: the camera rig (a rig without input_size takes the engine's); None: every Frame carries its own
+            lidar2img.
+        bank: the instance bank's policy and constants (tracking, tracking_threshold, confidence_decay,
+            max_time_interval, ...); None: InstanceBankConfig()'s. Its sizes are the engine's: num_anchor,
+            num_temp_instances and embed_dims left at their defaults take the engine's, and num_output is capped
+            at the engine's num_anchor.
+
+    Raises:
+        TypeError: `rig` is not a runtime.Rig or `bank` not a runtime.InstanceBankConfig.
+        runtime.InputError: a size of `bank` set to another value than the engine's (``bank.num_anchor``, ...).
+        ValueError: a rig whose camera count or input size is not the engine's.
     """
 
     def __init__(
@@ -130,18 +150,6 @@ class Session:
         rig: Rig | None = None,
         bank: InstanceBankConfig | None = None,
     ) -> None:
-        """Args:
-            engine: the graphs (runtime.Engine, export.TorchEngine or any runtime.InferenceEngine).
-            rig: the camera rig; None: every Frame carries its own lidar2img.
-            bank: the instance bank's policy and constants (tracking, tracking_threshold, confidence_decay,
-                max_time_interval, ...); None: InstanceBankConfig()'s. Its sizes are the engine's: num_anchor,
-                num_temp_instances and embed_dims left at their defaults take the engine's, and num_output is
-                capped at the engine's num_anchor.
-
-        Raises:
-            runtime.InputError: a size of `bank` set to another value than the engine's (``bank.num_anchor``, ...).
-            ValueError: a rig whose camera count or input size is not the engine's.
-        """
         self.engine = engine
         self.num_cams = int(engine.num_cams)
         self.input_size: tuple[int, int] = (int(engine.image_size[0]), int(engine.image_size[1]))
@@ -187,13 +195,17 @@ class Session:
         state["tracking"] = np.array(self.tracking)
         return state
 
-    def _state_keys(self) -> dict[str, tuple[tuple, str]]:
+    def _state_keys(self) -> dict[str, tuple[tuple[int, ...], str]]:
         """Every key of state_dict() -> (shape, dtype kind); the bank's keys are checked by the bank."""
-        keys = {"format": ((), "U"), "version": ((), "i"), "tracking": ((), "U")}
+        keys: dict[str, tuple[tuple[int, ...], str]] = {
+            "format": ((), "U"),
+            "version": ((), "i"),
+            "tracking": ((), "U"),
+        }
         keys.update({f"bank.{k}": (shape, dtype.kind) for k, (shape, dtype) in self.bank._state_shapes().items()})
         return keys
 
-    def load_state_dict(self, state) -> None:
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore `state_dict()`; runtime.InputError naming the key (e.g. ``bank.cached_feature``)
         for a missing or unknown key or any value that fails the checks (see InstanceBank.load_state_dict).
         A refused state leaves the Session as it was."""
@@ -218,13 +230,13 @@ class Session:
         except InputError as exc:
             raise exc.within("bank") from None
 
-    def save(self, path) -> None:
+    def save(self, path: StrPath) -> None:
         """Write `state_dict()` to the .npz file `path` (exactly that name), atomically (tmp + rename)."""
         state: dict[str, Any] = self.state_dict()
         with atomic_path(path) as tmp, open(tmp, "wb") as f:
             np.savez(f, **state)
 
-    def load(self, path) -> None:
+    def load(self, path: StrPath) -> None:
         """Restore the state written by `save(path)`.
 
         runtime.InputError naming the file and the key for any content that is not such a
@@ -258,7 +270,7 @@ class Session:
             return ego2global @ rig_l2e, rig_l2e
         raise ValueError("lidar2global: expected [4, 4] float64 (or ego2global with a rig), got None")
 
-    def _projection(self, frame: Frame, images: list) -> tuple[np.ndarray, Preprocessor]:
+    def _projection(self, frame: Frame, images: list[np.ndarray | None]) -> tuple[np.ndarray, Preprocessor]:
         """projection_mat [1, K, 4, 4] float32 for the network input (docs/model.md#the-projection-matrix), and the
         preprocessor for these images (a new one when images of a rig-less Session change size)."""
         pre = self.preprocess
@@ -279,7 +291,22 @@ class Session:
         return (pre.augmentation_matrices() @ l2i).astype(np.float32)[None], pre
 
     def step(self, frame: Frame) -> Result:
-        """Run one frame. Nothing in the Session changes unless the frame succeeds."""
+        """Run one frame: preprocess, encode, the first-frame or temporal head, the bank's commit and decoding.
+
+        Nothing in the Session changes unless the frame succeeds. A timestamp that does not follow the previous
+        frame's resets the bank (with a RuntimeWarning); in "paper" tracking so does a gap past max_time_interval.
+
+        Args:
+            frame: the rig's images, timestamp and pose (lidar2global, or ego2global with the rig's lidar2ego).
+
+        Returns:
+            The frame's detections sorted by score, their track ids and poses, and per-stage timings.
+
+        Raises:
+            TypeError: `frame` is not a runtime.Frame.
+            ValueError: a field of the frame is refused (wrong count, shape or dtype, NaN/Inf, a non-rigid pose),
+                naming the field.
+        """
         started = perf_counter()
         if not isinstance(frame, Frame):
             raise TypeError(f"frame: expected runtime.Frame, got {type(frame).__name__}")

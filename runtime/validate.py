@@ -9,7 +9,10 @@ Each returns the validated value (converted where it says so) or raises ``runtim
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+from numpy.typing import DTypeLike
 
 from .errors import InputError
 
@@ -19,7 +22,7 @@ ORTHONORMAL_TOL = 1e-6  # |RᵀR − I| allowed in a rigid transform
 # -- arrays ------------------------------------------------------------------------------------
 
 
-def as_array(key: str, value) -> np.ndarray:
+def as_array(key: str, value: Any) -> np.ndarray:
     """np.asarray(value), refusing what numpy cannot make into a plain array."""
     try:
         a = np.asarray(value)
@@ -28,13 +31,13 @@ def as_array(key: str, value) -> np.ndarray:
     return a
 
 
-def _shape_str(shape: tuple) -> str:
+def _shape_str(shape: tuple[int | None, ...]) -> str:
     """(900, 2) or (N, 2) for a shape with None entries."""
     parts = ["N" if d is None else str(d) for d in shape]
     return "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
 
 
-def check_array(name: str, array, shape: tuple, dtype) -> np.ndarray:
+def check_array(name: str, array: Any, shape: tuple[int | None, ...], dtype: DTypeLike) -> np.ndarray:
     """Validate ``array`` against ``shape`` (None = any size) and ``dtype``.
 
     One leading batch axis of size 1 is accepted and dropped (the engine outputs are
@@ -65,7 +68,7 @@ def check_finite(key: str, a: np.ndarray) -> None:
 # -- sizes -------------------------------------------------------------------------------------
 
 
-def check_size(field: str, size) -> tuple[int, int]:
+def check_size(field: str, size: Any) -> tuple[int, int]:
     """(H, W) as two positive ints; InputError naming `field` otherwise."""
     try:
         h, w = size
@@ -79,7 +82,7 @@ def check_size(field: str, size) -> tuple[int, int]:
 # -- transforms --------------------------------------------------------------------------------
 
 
-def check_matrix(field_name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+def check_matrix(field_name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
     """value as a float64 array of `shape`, finite; InputError naming the field otherwise."""
     try:
         m = np.array(value, dtype=np.float64)
@@ -94,7 +97,7 @@ def check_matrix(field_name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     return m
 
 
-def check_rigid(field_name: str, value) -> np.ndarray:
+def check_rigid(field_name: str, value: Any) -> np.ndarray:
     """[4, 4] float64 rigid transform, validated: finite, R orthonormal, det R > 0, last row 0 0 0 1."""
     m = check_matrix(field_name, value, (4, 4))
     if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
@@ -112,7 +115,7 @@ def check_rigid(field_name: str, value) -> np.ndarray:
     return m
 
 
-def check_intrinsics(field_name: str | None, value, matrix: str | None = None) -> np.ndarray:
+def check_intrinsics(field_name: str | None, value: Any, matrix: str | None = None) -> np.ndarray:
     """[3, 3] float64 pinhole matrix, validated: finite, fx > 0, fy > 0, last row 0 0 1, K[1, 0] = 0
     (the one intrinsics rule: rig JSON, nuScenes infos and calibration, a recording's CameraInfo).
     matrix: its name in the message ("K": "expected positive focal lengths in K, ...")."""
@@ -125,7 +128,7 @@ def check_intrinsics(field_name: str | None, value, matrix: str | None = None) -
     return k
 
 
-def check_pose(name: str, pose) -> np.ndarray:
+def check_pose(name: str, pose: Any) -> np.ndarray:
     """Validate a rigid [4, 4] float64 transform (finite, orthonormal R, det +1, last row 0 0 0 1);
     returns a float64 copy."""
     a = np.asarray(pose)
@@ -134,7 +137,7 @@ def check_pose(name: str, pose) -> np.ndarray:
     return check_rigid(name, a)
 
 
-def check_lidar2img(value, num_cams: int) -> np.ndarray:
+def check_lidar2img(value: Any, num_cams: int) -> np.ndarray:
     """A frame's lidar2img [num_cams, 4, 4] (any float dtype, finite) -> float64; InputError otherwise."""
     a = np.asarray(value)
     if a.shape != (num_cams, 4, 4):
@@ -150,7 +153,7 @@ def check_lidar2img(value, num_cams: int) -> np.ndarray:
 # -- time ------------------------------------------------------------------------------------
 
 
-def check_timestamp(timestamp) -> float:
+def check_timestamp(timestamp: Any) -> float:
     """Validate a timestamp in seconds: a Python number or a float64 array of shape () or (1,).
 
     float32 is refused: at 1.5e9 s it cannot resolve a 0.5 s step.
