@@ -108,12 +108,13 @@ def agreement(full, reduced, min_score=0.3, radius=0.5) -> dict:
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     import runtime
+    from runtime.apps import model_folder
     from runtime.apps.bag import from_nuscenes
     from runtime.bag import REDUCED
     from runtime.bag_rig import BagRig
     from runtime.dataset import NuScenesDataset
 
-    model = runtime.default_model_dir() if args.model == "default" else Path(args.model)
+    model = model_folder(args.model)
     engine = runtime.Engine(model, threads=args.threads)
     work = Path(tempfile.mkdtemp(prefix="sparse4d-bag-bench-"))
     try:

@@ -57,7 +57,9 @@ def main(argv=None) -> int:
     from runtime.ros2.node import Node, NodeOptions
 
     domain = args.domain_id if args.domain_id is not None else 100 + os.getpid() % 100
-    model = runtime.default_model_dir() if args.model == "default" else Path(args.model)
+    from runtime.apps import model_folder
+
+    model = model_folder(args.model)
     engine = runtime.Engine(model, threads=args.threads)
     work = Path(tempfile.mkdtemp(prefix="sparse4d-node-bench-"))
     try:

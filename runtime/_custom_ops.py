@@ -16,8 +16,14 @@ import os
 import sys
 from importlib import metadata
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from runtime.protocols import StrPath
 
 from .errors import MissingFile
+
+if TYPE_CHECKING:
+    import numpy as np
 
 # Set to the path of a library built by hand (cmake -S custom_ops -B build/dev ...) to
 # use it instead of the installed one.
@@ -52,7 +58,7 @@ ELF_MACHINES = {3: "i386", 8: "mips", 20: "ppc", 21: "ppc64", 22: "s390x", 40: "
 _MACHINE_ALIASES = {"amd64": "x86_64", "x64": "x86_64", "arm64": "aarch64", "i686": "i386", "i586": "i386"}
 
 
-def library_machine(path) -> str | None:
+def library_machine(path: StrPath) -> str | None:
     """The architecture an ELF shared library is built for (ELF_MACHINES' name, or "e_machine N"),
     or None when the file is not ELF (a macOS or Windows library)."""
     with open(path, "rb") as f:
@@ -122,7 +128,7 @@ _ONNX_TYPES = {
 _direct = None
 
 
-def _direct_function():
+def _direct_function() -> Any:
     """The library's C entry point sparse4d_deformable_aggregation (ctypes, loaded once)."""
     global _direct
     if _direct is None:
@@ -147,7 +153,7 @@ def _direct_function():
     return _direct
 
 
-def output_shape(mc_ms_feat, sampling_location) -> tuple[int, ...] | None:
+def output_shape(mc_ms_feat: np.ndarray, sampling_location: np.ndarray) -> tuple[int, ...] | None:
     """[bs, A, C] of the op's output from mc_ms_feat [bs, F, C] and sampling_location [bs, A, P, K, 2],
     or None when their ranks or batch sizes do not fit (the kernel then says what is wrong)."""
     feat, loc = mc_ms_feat.shape, sampling_location.shape
@@ -157,8 +163,14 @@ def output_shape(mc_ms_feat, sampling_location) -> tuple[int, ...] | None:
 
 
 def deformable_aggregation(
-    mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights, threads=1, out=None
-):
+    mc_ms_feat: np.ndarray,
+    spatial_shape: np.ndarray,
+    scale_start_index: np.ndarray,
+    sampling_location: np.ndarray,
+    weights: np.ndarray,
+    threads: int = 1,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
     """The custom op's kernel called directly, without onnxruntime (OpenVINO's custom op uses it).
 
     mc_ms_feat [bs, F, C] float32, spatial_shape [K, L, 2] and scale_start_index [K, L] int32 or

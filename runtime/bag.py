@@ -34,13 +34,15 @@ the file.
 from __future__ import annotations
 
 import os
-from collections.abc import Generator, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from time import perf_counter
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+
+from runtime.protocols import StrPath
 
 from .bag_rig import BagRig
 from .errors import InputError, MissingExtra, Sparse4DError
@@ -59,6 +61,7 @@ CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 EXTRA_HINT = "pip install 'sparse4d-edge[bags]'"
+T = TypeVar("T")
 
 
 class BagError(Sparse4DError, ValueError):
@@ -73,7 +76,7 @@ def stamp_seconds(stamp_ns: int) -> float:
     return (stamp_ns // 1000) * 1e-6 + (stamp_ns % 1000) * 1e-9
 
 
-def _ns(stamp) -> int:
+def _ns(stamp: Any) -> int:
     """Integer nanoseconds of a builtin_interfaces/Time (ROS 1 and 2 alike in rosbags)."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
@@ -127,7 +130,7 @@ class BagStats:
         default_factory=lambda: dict.fromkeys(("read", "decode", "undistort", "pose"), 0.0)
     )
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         s = self.sync
         n = max(self.frames, 1)
         return {
@@ -145,7 +148,7 @@ class BagStats:
         }
 
 
-def _import_rosbags():
+def _import_rosbags() -> tuple[Any, Any, Any]:
     try:
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
@@ -154,7 +157,7 @@ def _import_rosbags():
     return AnyReader, Stores, get_typestore
 
 
-def bag_paths(path) -> list[Path]:
+def bag_paths(path: StrPath) -> list[Path]:
     """The paths rosbags opens for `path`: a rosbag2 folder (metadata.yaml), a single .mcap or .db3
     file, or a ROS 1 .bag; BagError naming the path for anything else."""
     p = Path(path)
@@ -168,7 +171,7 @@ def bag_paths(path) -> list[Path]:
     return [p]
 
 
-def anchor_count(path, bag_rig: BagRig) -> int:
+def anchor_count(path: StrPath, bag_rig: BagRig) -> int:
     """Messages on the bag rig's anchor topic, from the bag's metadata (the frames to expect); 0 when
     the bag does not open (its run reports why). BagError for a path that is no bag."""
     AnyReader, _, _ = _import_rosbags()
@@ -180,7 +183,7 @@ def anchor_count(path, bag_rig: BagRig) -> int:
         return 0
 
 
-def _field(msg, *names):
+def _field(msg: Any, *names: str) -> Any:
     """The first of the fields `names` the message has (ROS 2 'k' vs ROS 1 'K')."""
     for n in names:
         if hasattr(msg, n):
@@ -198,11 +201,11 @@ class CameraFrames:
         self,
         source: str,
         bag_rig: BagRig,
-        input_size=(256, 704),
+        input_size: tuple[int, int] = (256, 704),
         undistort_interpolation: int | None = None,
         decode_reduce: int = 1,
         decode_threads: int | None = None,
-    ):
+    ) -> None:
         """decode_threads: the cameras of a frame are decoded (and undistorted) on this many threads
         (default: the CPUs, at most one per camera). decode_reduce: decode compressed images at 1/1, 1/2,
         1/4 or 1/8 of their size (OpenCV's IMREAD_REDUCED_*, JPEG's DCT scaling): the rig's intrinsics and
@@ -229,7 +232,7 @@ class CameraFrames:
             self._decoder.shutdown()
             self._decoder = None
 
-    def add_tf(self, msg, static: bool) -> None:
+    def add_tf(self, msg: Any, static: bool) -> None:
         """Add a tf2_msgs/TFMessage's transforms to the tf tree (static: from /tf_static). TfError."""
         for ts in msg.transforms:
             r, t = ts.transform.rotation, ts.transform.translation
@@ -241,7 +244,7 @@ class CameraFrames:
                 None if static else _ns(ts.header.stamp),
             )
 
-    def add_odometry(self, msg) -> None:
+    def add_odometry(self, msg: Any) -> None:
         """Add a nav_msgs/Odometry: the vehicle frame's pose in the fixed frame at its stamp. TfError."""
         p = msg.pose.pose
         self.tf.add(
@@ -252,7 +255,7 @@ class CameraFrames:
             _ns(msg.header.stamp),
         )
 
-    def _camera_model(self, i: int, info) -> CameraModel:
+    def _camera_model(self, i: int, info: Any) -> CameraModel:
         cam = self.bag_rig.cameras[i]
         where = f"{self.source}: {cam.camera_info_topic} ({cam.name})"
         try:
@@ -324,7 +327,7 @@ class CameraFrames:
         self.lidar2ego = lidar2ego
         self.rig = Rig(cams, input_size=self.input_size, lidar2ego=lidar2ego, policy=rig.policy)
 
-    def _decode(self, i: int, msg, topic: str) -> tuple[np.ndarray | None, float]:
+    def _decode(self, i: int, msg: Any, topic: str) -> tuple[np.ndarray | None, float]:
         """(BGR image [H, W, 3] or None when the bytes do not decode, seconds spent undistorting).
         Thread-safe: it changes nothing of the reader."""
         import cv2
@@ -371,7 +374,7 @@ class CameraFrames:
         image = cv2.remap(image, model.maps[0], model.maps[1], self._interp or cv2.INTER_LINEAR)
         return image, perf_counter() - clock
 
-    def _pool(self):
+    def _pool(self) -> Any:
         """The threads that decode a frame's cameras in parallel (cv2 releases the GIL)."""
         if self._decoder is None:
             from concurrent.futures import ThreadPoolExecutor
@@ -433,13 +436,13 @@ class BagReader(CameraFrames):
 
     def __init__(
         self,
-        path,
+        path: StrPath,
         bag_rig: BagRig,
-        input_size=(256, 704),
+        input_size: tuple[int, int] = (256, 704),
         undistort_interpolation: int | None = None,
         decode_reduce: int = 1,
         decode_threads: int | None = None,
-    ):
+    ) -> None:
         """The arguments after bag_rig are CameraFrames'."""
         self.path = Path(path)
         super().__init__(str(self.path), bag_rig, input_size, undistort_interpolation, decode_reduce, decode_threads)
@@ -481,13 +484,13 @@ class BagReader(CameraFrames):
     def __enter__(self) -> BagReader:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     # -- pass 1: topics, CameraInfo, tf --------------------------------------------------------
 
     def _connections(self) -> None:
-        by_topic: dict[str, list] = {}
+        by_topic: dict[str, list[Any]] = {}
         for c in self._reader.connections:
             by_topic.setdefault(c.topic, []).append(c)
         self._by_topic = by_topic
@@ -643,7 +646,7 @@ class McapSalvage:
     order with the `mcap` package, up to the damage; the few AnyReader members BagReader uses.
     Messages are CDR (rosbag2), deserialised with the ROS 2 typestore."""
 
-    def __init__(self, path: Path, typestore):
+    def __init__(self, path: Path, typestore: Any) -> None:
         self.path, self.typestore = path, typestore
         counts: dict[int, int] = {}
         channels: dict[int, tuple[str, str]] = {}
@@ -655,7 +658,7 @@ class McapSalvage:
             pass
         self.connections = [_Channel(i, t, m, counts.get(i, 0)) for i, (t, m) in channels.items()]
 
-    def _iter(self):
+    def _iter(self) -> Iterator[Any]:
         try:
             from mcap.reader import NonSeekingReader
         except ImportError:
@@ -663,25 +666,25 @@ class McapSalvage:
         with open(self.path, "rb") as f:
             yield from NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False)
 
-    def messages(self, connections=()):
+    def messages(self, connections: Iterable[Any] = ()) -> Iterator[tuple[Any, int, bytes]]:
         by_id = {c.id: c for c in connections}
         for _schema, channel, message in self._iter():
             if channel.id in by_id:
                 yield by_id[channel.id], message.log_time, message.data
 
-    def deserialize(self, raw, msgtype: str):
+    def deserialize(self, raw: bytes, msgtype: str) -> Any:
         return self.typestore.deserialize_cdr(raw, msgtype)
 
     def close(self) -> None:
         pass
 
 
-def _ahead(items: Iterator, depth: int) -> Generator:
+def _ahead(items: Iterator[T], depth: int) -> Generator[T, None, None]:
     """`items`, produced up to `depth` ahead on a daemon thread; its exception is raised in the consumer."""
     import queue
     import threading
 
-    q: queue.Queue = queue.Queue(maxsize=depth)
+    q: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=depth)
     done, stop = object(), threading.Event()
 
     def produce() -> None:
@@ -715,5 +718,5 @@ def _ahead(items: Iterator, depth: int) -> Generator:
         worker.join(timeout=5)
 
 
-def _bar(total: int, wanted: bool):
+def _bar(total: int, wanted: bool) -> Any:
     return progress_bar(total, "bag", wanted=wanted)

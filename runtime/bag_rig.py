@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from runtime.protocols import StrPath
+
 from .errors import InputError
 from .jsonio import read_json, write_json
 from .preprocess import CropPolicy
@@ -44,7 +46,7 @@ class SceneSamples:
     scene: str
     samples: list[tuple[str, int]]  # (sample token, anchor stamp ns), temporal order
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         tokens: dict[str, int] = {}
         stamps: dict[int, int] = {}
         for i, (token, stamp) in enumerate(self.samples):
@@ -58,7 +60,7 @@ class SceneSamples:
         """{anchor stamp ns: sample token}."""
         return {stamp: token for token, stamp in self.samples}
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"scene": self.scene, "samples": [{"token": t, "stamp_ns": int(s)} for t, s in self.samples]}
 
 
@@ -79,7 +81,7 @@ class BagRig:
     policy: CropPolicy = field(default_factory=CropPolicy)
     nuscenes: SceneSamples | None = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         names = [c.name for c in self.cameras]
         for i, name in enumerate(names):
             if name in names[:i]:
@@ -102,7 +104,7 @@ class BagRig:
         """The anchor camera's image topic: one frame per message on it."""
         return self.cameras[self.names.index(self.anchor_camera)].image_topic
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {
             "format": BAG_RIG_FORMAT,
             "version": BAG_RIG_VERSION,
@@ -133,12 +135,12 @@ class BagRig:
             d["nuscenes"] = self.nuscenes.to_dict()
         return d
 
-    def to_json(self, path) -> None:
+    def to_json(self, path: StrPath) -> None:
         """Write the bag rig JSON to `path` atomically (runtime.jsonio.write_json)."""
         write_json(path, self.to_dict())
 
     @classmethod
-    def from_dict(cls, d) -> BagRig:
+    def from_dict(cls, d: Any) -> BagRig:
         """The bag rig of a parsed JSON document; InputError naming the field."""
         check(d, load_schema("bag_rig"))
         return cls(
@@ -162,6 +164,7 @@ class BagRig:
         )
 
     @classmethod
-    def from_json(cls, path) -> BagRig:
+    def from_json(cls, path: StrPath) -> BagRig:
         """Read and validate a bag rig JSON file; InputError naming the file and the field."""
-        return read_json(path, max_bytes=MAX_BAG_RIG_BYTES, check=cls.from_dict)
+        bag_rig: BagRig = read_json(path, max_bytes=MAX_BAG_RIG_BYTES, check=cls.from_dict)
+        return bag_rig

@@ -18,7 +18,10 @@ columns or rebuilding corners itself.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 # Column indices of the box layout (the official decoder's names; W is along the heading, see above).
 # The anchor layout [N, 11] has names of its own (runtime.decode.ANCHOR_*).
@@ -43,7 +46,7 @@ class Boxes3D:
 
     __slots__ = ("array",)
 
-    def __init__(self, array, name: str = "boxes", min_columns: int = BOX_DIM):
+    def __init__(self, array: ArrayLike, name: str = "boxes", min_columns: int = BOX_DIM) -> None:
         a = np.asarray(array)
         if a.ndim == 1 and a.size == 0:
             a = a.reshape(0, BOX_DIM)
@@ -55,7 +58,9 @@ class Boxes3D:
         self.array = a
 
     @classmethod
-    def from_parts(cls, center, size, yaw, velocity=None) -> Boxes3D:
+    def from_parts(
+        cls, center: ArrayLike, size: ArrayLike, yaw: ArrayLike, velocity: ArrayLike | None = None
+    ) -> Boxes3D:
         """Boxes from center [N, 3], size [N, 3] (along the heading, across, height), yaw [N] and
         velocity [N, 3] (zeros when None). float64."""
         center = np.asarray(center, dtype=np.float64).reshape(-1, 3)
@@ -68,7 +73,7 @@ class Boxes3D:
     def __len__(self) -> int:
         return int(self.array.shape[0])
 
-    def __getitem__(self, index) -> Boxes3D:
+    def __getitem__(self, index: Any) -> Boxes3D:
         return Boxes3D(self.array[index].reshape(-1, self.array.shape[1]), min_columns=self.array.shape[1])
 
     def __repr__(self) -> str:
@@ -106,7 +111,7 @@ class Boxes3D:
         b = self.array.astype(np.float64, copy=False)
         return self.local_to_frame(b[:, None, BOX_SIZE] / 2 * UNIT_CORNERS[None])
 
-    def local_to_frame(self, local) -> np.ndarray:
+    def local_to_frame(self, local: ArrayLike) -> np.ndarray:
         """Points given in each box's own frame (origin at its centre, x along the heading, y across,
         z up) -> the boxes' frame. local: [N, S, 3] (S points per box) -> [N, S, 3] float64."""
         b = self.array.astype(np.float64, copy=False)
@@ -118,7 +123,7 @@ class Boxes3D:
         y = s * local[..., 0] + c * local[..., 1]
         return np.stack([x, y, local[..., 2]], axis=-1) + b[:, None, BOX_CENTER]
 
-    def transform(self, matrix) -> Boxes3D:
+    def transform(self, matrix: ArrayLike) -> Boxes3D:
         """The same boxes in another frame: `matrix` [4, 4] rigid maps this frame to the new one.
 
         Centres are transformed, velocities rotated; the yaw becomes the heading of the rotated

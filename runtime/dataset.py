@@ -34,10 +34,10 @@ Lookups by token are dicts (O(1)); images are read only when asked for.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -46,6 +46,7 @@ from runtime.errors import InputError, MissingFile, Sparse4DError
 from runtime.geometry import pose_matrix, quaternion_to_matrix, rigid_inverse
 from runtime.jsonio import read_json
 from runtime.nuscenes_io import CLASS_NAMES
+from runtime.protocols import StrPath
 from runtime.rig import NUSCENES_CAMERAS, Camera, Rig, moving_lidar2img
 from runtime.session import Frame
 
@@ -105,7 +106,7 @@ def _read_json(path: Path) -> Any:
         raise DatasetError(str(exc)) from None
 
 
-def _record_pose(record: dict) -> np.ndarray:
+def _record_pose(record: dict[str, Any]) -> np.ndarray:
     """[4, 4] float64 of a calibrated_sensor / ego_pose record (rotation [w, x, y, z], translation)."""
     return pose_matrix(record["rotation"], record["translation"])
 
@@ -149,7 +150,7 @@ class GroundTruth:
     def __len__(self) -> int:
         return int(self.labels.shape[0])
 
-    def subset(self, mask) -> GroundTruth:
+    def subset(self, mask: np.ndarray) -> GroundTruth:
         """The boxes where `mask` ([N] bool or an index array) selects."""
         return GroundTruth(**{k: getattr(self, k)[mask] for k in self.__dataclass_fields__})
 
@@ -210,7 +211,13 @@ class NuScenesDataset:
     Sparse4Dv3 order of the six nuScenes cameras when present, else every camera, sorted).
     """
 
-    def __init__(self, dataroot, version: str | None = None, split: str | None = None, cameras=None):
+    def __init__(
+        self,
+        dataroot: StrPath,
+        version: str | None = None,
+        split: str | None = None,
+        cameras: Sequence[str] | None = None,
+    ) -> None:
         self.dataroot = Path(dataroot)
         if not self.dataroot.is_dir():
             raise DatasetError(f"{self.dataroot}: not a folder (expected a dataset in the nuScenes layout)")
@@ -259,7 +266,7 @@ class NuScenesDataset:
             raise DatasetError(f"{self.dataroot / version}: no such version folder (found {found or 'none'})")
         return version
 
-    def _load_table(self, name: str) -> dict[str, dict]:
+    def _load_table(self, name: str) -> dict[str, dict[str, Any]]:
         path = self.table_dir / f"{name}.json"
         records = _read_json(path)
         if not isinstance(records, list):
@@ -271,14 +278,14 @@ class NuScenesDataset:
             out[rec["token"]] = rec
         return out
 
-    def _field(self, table: str, rec: dict, key: str):
+    def _field(self, table: str, rec: dict[str, Any], key: str) -> Any:
         if key not in rec:
             raise DatasetError(
                 f"{self.table_dir / (table + '.json')}: record {rec.get('token')!r} has no field {key!r}"
             )
         return rec[key]
 
-    def _get(self, table: str, token: str, from_table: str, from_token: str, key: str) -> dict:
+    def _get(self, table: str, token: str, from_table: str, from_token: str, key: str) -> dict[str, Any]:
         """The `table` record `token`, referenced by field `key` of `from_table` record `from_token`."""
         records = getattr(self, table) if table != "sample_data" else self._sample_data
         rec = records.get(token)
@@ -293,7 +300,7 @@ class NuScenesDataset:
         """Keep the keyframe sample_data only, by sample token and channel."""
         path = self.table_dir / "sample_data.json"
         raw = self._load_table("sample_data")
-        self._sample_data: dict[str, dict] = {}
+        self._sample_data: dict[str, dict[str, Any]] = {}
         self._sd_by_sample: dict[str, dict[str, str]] = {}
         self._channel_modality: dict[str, str] = {}
         for tok, sd in raw.items():
@@ -329,7 +336,7 @@ class NuScenesDataset:
             per[channel] = tok
             self._sample_data[tok] = sd
 
-    def _camera_order(self, cameras) -> list[str]:
+    def _camera_order(self, cameras: Sequence[str] | None) -> list[str]:
         present = sorted(c for c, m in self._channel_modality.items() if m == "camera")
         if cameras is not None:
             unknown = [c for c in cameras if c not in present]
@@ -344,7 +351,7 @@ class NuScenesDataset:
             raise DatasetError(f"{self.table_dir / 'sensor.json'}: no camera sensor with keyframe sample_data")
         return present
 
-    def _scene_record(self, token: str, rec: dict) -> SceneRecord:
+    def _scene_record(self, token: str, rec: dict[str, Any]) -> SceneRecord:
         name = self._field("scene", rec, "name")
         tok = self._field("scene", rec, "first_sample_token")
         last = self._field("scene", rec, "last_sample_token")
@@ -386,7 +393,7 @@ class NuScenesDataset:
             raise DatasetError(f"{path}: expected an object split name -> list of scene names")
         return data
 
-    def _select_split(self, split, all_scenes: list[SceneRecord]) -> list[SceneRecord]:
+    def _select_split(self, split: str | None, all_scenes: list[SceneRecord]) -> list[SceneRecord]:
         if split is None:
             return all_scenes
         available = self.splits()
@@ -413,7 +420,7 @@ class NuScenesDataset:
 
     # -- access --------------------------------------------------------------------------------
 
-    def scene_named(self, scene) -> SceneRecord:
+    def scene_named(self, scene: str | SceneRecord) -> SceneRecord:
         """The SceneRecord of a scene name (or the record itself)."""
         if isinstance(scene, SceneRecord):
             return scene
@@ -427,7 +434,7 @@ class NuScenesDataset:
         """Every keyframe token of the selected scenes, scene after scene, in temporal order."""
         return [t for s in self.scenes for t in s.sample_tokens]
 
-    def _sample_data_of(self, sample_token: str, channel: str) -> dict:
+    def _sample_data_of(self, sample_token: str, channel: str) -> dict[str, Any]:
         tok = self._sd_by_sample.get(sample_token, {}).get(channel)
         if tok is None:
             raise DatasetError(
@@ -435,7 +442,7 @@ class NuScenesDataset:
             )
         return self._sample_data[tok]
 
-    def sensor_records(self, sample_token: str, channel: str) -> tuple[dict, dict, dict]:
+    def sensor_records(self, sample_token: str, channel: str) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
         """The (sample_data, calibrated_sensor, ego_pose) records of one channel of a keyframe, as stored
         (timestamps in microseconds, rotations as (w, x, y, z) quaternions); DatasetError if absent."""
         sd = self._sample_data_of(sample_token, channel)
@@ -444,13 +451,13 @@ class NuScenesDataset:
             raise DatasetError(f"{self.table_dir / 'ego_pose.json'}: no ego_pose {sd['ego_pose_token']!r} ({channel})")
         return sd, self._calib(sd), pose
 
-    def _calib(self, sd: dict) -> dict:
+    def _calib(self, sd: dict[str, Any]) -> dict[str, Any]:
         return self.calibrated_sensor[sd["calibrated_sensor_token"]]
 
-    def _ego2global(self, sd: dict) -> np.ndarray:
+    def _ego2global(self, sd: dict[str, Any]) -> np.ndarray:
         return _record_pose(self.ego_pose[sd["ego_pose_token"]])
 
-    def rig(self, scene, input_size=(256, 704)) -> Rig:
+    def rig(self, scene: str | SceneRecord, input_size: Sequence[int] = (256, 704)) -> Rig:
         """runtime.Rig of a scene from calibrated_sensor (of its first keyframe), cameras in network order."""
         first = self.scene_named(scene).sample_tokens[0]
         lidar2ego = _record_pose(self._calib(self._sample_data_of(first, LIDAR_CHANNEL)))
@@ -466,9 +473,9 @@ class NuScenesDataset:
                 )
             size = (int(self._field("sample_data", sd, "height")), int(self._field("sample_data", sd, "width")))
             cams.append(Camera.from_ego(ch, np.asarray(intr, dtype=np.float64), _record_pose(calib), lidar2ego, size))
-        return Rig(cams, input_size=tuple(input_size), lidar2ego=lidar2ego)
+        return Rig(cams, input_size=cast(tuple[int, int], tuple(input_size)), lidar2ego=lidar2ego)
 
-    def keyframes(self, scene) -> Iterator[KeyFrame]:
+    def keyframes(self, scene: str | SceneRecord) -> Iterator[KeyFrame]:
         """The keyframes of a scene in temporal order (images not read; their files must exist)."""
         rec = self.scene_named(scene)
         for i, tok in enumerate(rec.sample_tokens):
@@ -538,7 +545,8 @@ class NuScenesDataset:
         max_dt = VELOCITY_MAX_TIME_DIFF * (2 if has_prev and has_next else 1)
         if dt > max_dt:
             return np.full(3, np.nan)
-        return diff / dt
+        velocity: np.ndarray = diff / dt
+        return velocity
 
     def ground_truth(self, sample_token: str, lidar2global: np.ndarray) -> GroundTruth:
         """The annotations of a sample in the lidar frame whose pose is lidar2global [4, 4]."""

@@ -13,6 +13,9 @@ them), installed with the package by `pip install .` and used in place by an edi
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
+
+from runtime.protocols import StrPath
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "models" / "default"
 MAX_SHIPPED_BYTES = 40 * 1000 * 1000  # all files of the shipped folder together
@@ -26,7 +29,7 @@ def default_model_dir() -> Path | None:
     return DEFAULT_MODEL_DIR if (DEFAULT_MODEL_DIR / "manifest.json").is_file() else None
 
 
-def training_record(manifest: dict) -> dict | None:
+def training_record(manifest: dict[str, Any]) -> dict[str, Any] | None:
     """manifest["training"] (written by export.ship_default), or None for a model without one."""
     record = manifest.get("training")
     return record if isinstance(record, dict) else None
@@ -42,19 +45,19 @@ REAL_MODEL_HINT = (
 )
 
 
-def synthetic_only(manifest: dict | None) -> bool:
+def synthetic_only(manifest: dict[str, Any] | None) -> bool:
     """True for a model whose training record names a synthetic data set (data.seed, the sparse4d-synth
     seed, is not null): it has seen only runtime.sim's rendered street, never a real image."""
     record = training_record(manifest) if isinstance(manifest, dict) else None
     return record is not None and (record.get("data") or {}).get("seed") is not None
 
 
-def is_default_model(model_dir) -> bool:
+def is_default_model(model_dir: StrPath | None) -> bool:
     """True when model_dir is the shipped default's folder (DEFAULT_MODEL_DIR)."""
     return model_dir is not None and Path(model_dir).resolve() == DEFAULT_MODEL_DIR.resolve()
 
 
-def trained_caption(manifest: dict | None, model_dir=None) -> str:
+def trained_caption(manifest: dict[str, Any] | None, model_dir: StrPath | None = None) -> str:
     """What the pictures and the report say of the weights: 'shipped default: trained on the synthetic street
     only (tiny, 14000 iterations)' (the prefix when model_dir is the shipped folder), 'TRAINED (tiny, 2000
     iterations)' for a record of real data, else 'UNTRAINED' or 'TRAINED (checkpoint)' from the manifest's
@@ -71,7 +74,7 @@ def trained_caption(manifest: dict | None, model_dir=None) -> str:
     return "UNTRAINED" if origin.get("random_init") else "TRAINED (checkpoint)"
 
 
-def synthetic_warning(manifest: dict | None, model_dir=None) -> str | None:
+def synthetic_warning(manifest: dict[str, Any] | None, model_dir: StrPath | None = None) -> str | None:
     """The one-line warning for a synthetic-only model (None for any other): it will not detect real
     objects, and how to run a real model instead."""
     if not synthetic_only(manifest):

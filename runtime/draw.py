@@ -16,6 +16,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from numpy.typing import ArrayLike
+
+from runtime.protocols import StrPath
 
 from .boxes import Boxes3D
 
@@ -48,7 +51,9 @@ def track_color(track_id: int) -> tuple[int, int, int]:
     return int(b * 255), int(g * 255), int(r * 255)
 
 
-def box_colors(n: int, track_ids=None, labels=None) -> list[tuple[int, int, int]]:
+def box_colors(
+    n: int, track_ids: ArrayLike | None = None, labels: ArrayLike | None = None
+) -> list[tuple[int, int, int]]:
     """N BGR colours: by track ID if given, else by label, else one colour."""
     if track_ids is not None:
         return [track_color(t) for t in np.asarray(track_ids).reshape(n)]
@@ -62,13 +67,13 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
     return Boxes3D(boxes, min_columns=7).corners()
 
 
-def _check_colors(colors, n: int) -> list[tuple[int, int, int]]:
+def _check_colors(colors: Sequence[Sequence[int]], n: int) -> list[tuple[int, int, int]]:
     if len(colors) != n:
         raise ValueError(f"colors: expected {n} BGR colours (one per box), got {len(colors)}")
     return [(int(color[0]), int(color[1]), int(color[2])) for color in colors]
 
 
-def _check_boxes(boxes) -> np.ndarray:
+def _check_boxes(boxes: ArrayLike) -> np.ndarray:
     return Boxes3D(boxes, min_columns=7).array.astype(np.float64, copy=False)
 
 
@@ -103,7 +108,9 @@ def project_edges(corners: np.ndarray, lidar2img: np.ndarray) -> list[tuple[np.n
     return [(p, q) if ok else None for p, q, ok in zip(start[0], end[0], visible[0])]
 
 
-def clip_segments(start, end, width, height) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def clip_segments(
+    start: ArrayLike, end: ArrayLike, width: ArrayLike, height: ArrayLike
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Segments start-end ([..., 2] float pixels) clipped to the pixels of a width x height image
     (Liang-Barsky; width and height may be arrays broadcasting against start[..., 0], one image size per
     camera): (start [..., 2], end [..., 2], inside [...]); inside is False for a segment with no part in
@@ -127,7 +134,7 @@ def clip_segments(start, end, width, height) -> tuple[np.ndarray, np.ndarray, np
     return np.clip(p + t0[..., None] * d, lo, hi), np.clip(p + t1[..., None] * d, lo, hi), inside
 
 
-def _line(img, p, q, color, thickness):
+def _line(img: np.ndarray, p: np.ndarray, q: np.ndarray, color: tuple[int, int, int], thickness: int) -> None:
     a, b, inside = clip_segments(p, q, img.shape[1], img.shape[0])
     if inside:
         cv2.line(
@@ -151,7 +158,8 @@ def in_view(corners: np.ndarray, lidar2img: np.ndarray, image_hw: tuple[int, int
     lo, hi = uv.min(axis=1), uv.max(axis=1)
     h, w = image_hw
     inside = (hi[:, 0] >= -1) & (lo[:, 0] <= w + 1) & (hi[:, 1] >= -1) & (lo[:, 1] <= h + 1)
-    return front.any(axis=1) & (~all_front | inside)
+    visible: np.ndarray = front.any(axis=1) & (~all_front | inside)
+    return visible
 
 
 def draw_cameras(
@@ -189,7 +197,9 @@ LABEL_FONT, LABEL_SCALE, LABEL_PAD = cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1  # the BEV
 LABEL_GAP = 5  # pixels between a box centre and its label
 
 
-def bev_label_boxes(centres_px, texts: Sequence[str], size_px: int) -> list[tuple[int, int, int, int] | None]:
+def bev_label_boxes(
+    centres_px: np.ndarray, texts: Sequence[str], size_px: int
+) -> list[tuple[int, int, int, int] | None]:
     """Where the BEV writes each label: [x0, y0, x1, y1] pixel rectangles (text plus LABEL_PAD) that overlap
     neither each other nor the picture's edge, or None for a label left out.
 
@@ -225,7 +235,7 @@ def draw_bev(
     colors: Sequence[tuple[int, int, int]],
     size_px: int = 800,
     range_m: float = 60.0,
-    track_ids=None,
+    track_ids: ArrayLike | None = None,
 ) -> np.ndarray:
     """Bird's-eye view [size_px, size_px, 3] uint8 of the lidar frame, lidar y (forward) up.
 
@@ -239,7 +249,7 @@ def draw_bev(
     ppm = size_px / (2.0 * range_m)
     centre = size_px / 2.0
 
-    def px(xy):
+    def px(xy: ArrayLike) -> np.ndarray:
         xy = np.asarray(xy, dtype=np.float64)
         return np.stack([centre + xy[..., 0] * ppm, centre - xy[..., 1] * ppm], axis=-1)
 
@@ -277,7 +287,7 @@ def draw_bev(
     return img
 
 
-def _caption(img, text):
+def _caption(img: np.ndarray, text: str) -> None:
     cv2.rectangle(img, (0, 0), (12 + 11 * len(text), 28), (255, 255, 255), -1)
     cv2.putText(img, text, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
 
@@ -333,8 +343,8 @@ def render_views(
     images: Sequence[np.ndarray | None],
     lidar2img: np.ndarray,
     boxes: np.ndarray,
-    track_ids=None,
-    labels=None,
+    track_ids: ArrayLike | None = None,
+    labels: ArrayLike | None = None,
 ) -> tuple[list[np.ndarray], np.ndarray]:
     """One frame's views, each its own picture: the K camera images with box wireframes (lines
     about W / 500 pixels thick), and the BEV [800, 800, 3].
@@ -352,9 +362,9 @@ def render_frame(
     images: Sequence[np.ndarray | None],
     lidar2img: np.ndarray,
     boxes: np.ndarray,
-    track_ids=None,
-    labels=None,
-    out_png=None,
+    track_ids: ArrayLike | None = None,
+    labels: ArrayLike | None = None,
+    out_png: StrPath | None = None,
     names: Sequence[str] | None = None,
 ) -> np.ndarray:
     """One frame's mosaic: K camera images with box wireframes, and the BEV (render_views, then mosaic).
@@ -377,7 +387,7 @@ def with_caption_bar(picture: np.ndarray, caption: str, warn: bool = False) -> n
     return np.concatenate([picture, bar], axis=0)
 
 
-def write_video(frames: Iterable, path, fps: float = 2.0) -> int:
+def write_video(frames: Iterable[np.ndarray | StrPath], path: StrPath, fps: float = 2.0) -> int:
     """Write frames (uint8 BGR arrays or image paths) as an mp4v video; returns the frame count.
 
     Every frame must have the size of the first.

@@ -13,8 +13,10 @@ are rarely this close, so a duplicate is, in all likelihood, a second box on one
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from runtime.nuscenes_io import CLASS_NAMES, TRACKING_THRESHOLD
 from runtime.validate import check_array
@@ -42,7 +44,11 @@ DUPLICATE_DISTANCE_M = {
 
 
 def duplicate_mask(
-    xy, labels, scores, threshold: float = TRACKING_THRESHOLD, distance_m: dict[str, float] = DUPLICATE_DISTANCE_M
+    xy: ArrayLike,
+    labels: ArrayLike,
+    scores: ArrayLike,
+    threshold: float = TRACKING_THRESHOLD,
+    distance_m: dict[str, float] = DUPLICATE_DISTANCE_M,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One frame's predictions -> (confident [N] bool, duplicate [N] bool).
 
@@ -67,8 +73,10 @@ def duplicate_mask(
 
 
 def duplicate_rate(
-    frames: Iterable[tuple], threshold: float = TRACKING_THRESHOLD, distance_m: dict[str, float] = DUPLICATE_DISTANCE_M
-) -> dict:
+    frames: Iterable[tuple[ArrayLike, ArrayLike, ArrayLike]],
+    threshold: float = TRACKING_THRESHOLD,
+    distance_m: dict[str, float] = DUPLICATE_DISTANCE_M,
+) -> dict[str, Any]:
     """The duplicate rate over frames of (xy, labels, scores) as duplicate_mask takes them.
 
     Returns {"threshold", "distance_m": {class: m}, "confident": n, "duplicates": k, "rate": k / n,
@@ -83,7 +91,7 @@ def duplicate_rate(
         confident += np.bincount(labels[conf], minlength=len(CLASS_NAMES))
         duplicates += np.bincount(labels[dup], minlength=len(CLASS_NAMES))
 
-    def part(n: int, k: int) -> dict:
+    def part(n: int, k: int) -> dict[str, Any]:
         return {"confident": int(n), "duplicates": int(k), "rate": k / n if n else None}
 
     return {

@@ -42,7 +42,7 @@ ORT_TYPES = {
 
 
 def _open_graph(
-    model_dir: Path, graph: str, spec: dict[str, Any], so: ort.SessionOptions, providers: list[str]
+    model_dir: Path, graph: str, spec: dict[str, Any], so: ort.SessionOptions, providers: list[str] | None
 ) -> ort.InferenceSession:
     """The graph's onnxruntime session; InputError naming the file when it does not load or does not
     take and give what its manifest entry says."""
@@ -93,7 +93,12 @@ def session_options(manifest: dict[str, Any], threads: int | None, memory_arena:
 
 
 def open_graph(
-    model_dir: Path, name: str, plan: GraphPlan, so: ort.SessionOptions, providers: list[str], threads: int | None
+    model_dir: Path,
+    name: str,
+    plan: GraphPlan,
+    so: ort.SessionOptions,
+    providers: list[str] | None,
+    threads: int | None,
 ) -> Any:
     """The session of one graph as its runtime.backends.GraphPlan says: onnxruntime (checked against its
     manifest entry) or OpenVINO; both have run(None, feeds) -> outputs."""

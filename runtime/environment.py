@@ -15,12 +15,14 @@ import sys
 import warnings
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 from runtime.backends import DEFAULT_MODE, Mode
 from runtime.cpuinfo import cpu_info
 from runtime.default_model import synthetic_warning, trained_caption
 from runtime.errors import InputError
 from runtime.manifest import read_manifest
+from runtime.protocols import StrPath
 
 PACKAGE = "sparse4d-edge"
 CACHE_ENV = "SPARSE4D_CACHE_DIR"  # the user's cache folder (cache_dir): the devkit venv, the tuning results
@@ -84,7 +86,7 @@ def package_versions(openvino: bool = False) -> dict[str, str | None]:
     return out
 
 
-def model_record(model_dir) -> dict:
+def model_record(model_dir: StrPath) -> dict[str, Any]:
     """What the report says of a model folder, from its manifest.json.
 
     {"dir", "preset", "input_size" [H, W], "num_cams", "deformable", "trained" (a caption such as
@@ -112,11 +114,11 @@ def model_record(model_dir) -> dict:
 
 
 def run_environment(
-    model_dir,
+    model_dir: StrPath,
     threads: int | None,
-    engine=None,
+    engine: Any = None,
     mode: Mode | None = None,
-) -> dict:
+) -> dict[str, Any]:
     """{"cpu": cpu_info(), "versions", "threads", "model": model_record(), "engine"}.
 
     engine: the runtime.Engine that ran (its per-graph backends and precisions are recorded);
@@ -125,7 +127,7 @@ def run_environment(
     """
     if engine is not None:
         backends = dict(engine.backends)
-        engine_record: dict = {
+        engine_record: dict[str, Any] = {
             "describe": engine.describe(),
             "backends": backends,
             "precision": dict(engine.precisions),

@@ -29,7 +29,9 @@ import hashlib
 import json
 from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
+
+from runtime.protocols import StrPath
 
 from .atomic import write_text_atomic
 from .decode import ANCHOR_DIM
@@ -46,7 +48,7 @@ GRAPHS = ("encoder", "head_first", "head_temporal")  # the graphs of a model fol
 T = TypeVar("T")
 
 
-def sha256_of(path) -> str:
+def sha256_of(path: StrPath) -> str:
     """Hex SHA-256 of a file, read in 1 MiB chunks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -55,12 +57,12 @@ def sha256_of(path) -> str:
     return h.hexdigest()
 
 
-def encoder_cameras(m: dict) -> int:
+def encoder_cameras(m: dict[str, Any]) -> int:
     """Cameras per encoder run: the manifest's "encoder_cameras" (absent: all num_cams at once)."""
     return int(m.get("encoder_cameras", m["num_cams"]))
 
 
-def expected_io(m: dict) -> dict[str, dict[str, dict[str, tuple[list, str]]]]:
+def expected_io(m: dict[str, Any]) -> dict[str, dict[str, dict[str, tuple[list[Any], str]]]]:
     """graph -> "inputs"/"outputs" -> name -> (shape, dtype) that the runtime feeds and reads,
     from the manifest's sizes (C, the feature width, from the encoder's output)."""
     K, (H, W), rows = m["num_cams"], m["image_size"], m["num_feature_rows"]
@@ -116,7 +118,9 @@ def _safe_file(model_dir: Path, field: str, name: str) -> Path:
     return path
 
 
-def manifest_path(model_dir, field: str = "model_dir", error: Callable[[str], Exception] = MissingFile) -> Path:
+def manifest_path(
+    model_dir: StrPath, field: str = "model_dir", error: Callable[[str], Exception] = MissingFile
+) -> Path:
     """model_dir/manifest.json; `error` ("FIELD: no manifest.json in DIR (run sparse4d-export first)")
     when it is not a file, naming the argument that gave the folder."""
     path = Path(model_dir) / "manifest.json"
@@ -125,14 +129,17 @@ def manifest_path(model_dir, field: str = "model_dir", error: Callable[[str], Ex
     return path
 
 
-def read_manifest(model_dir) -> dict:
+def read_manifest(model_dir: StrPath) -> dict[str, Any]:
     """model_dir/manifest.json, validated as a whole (see the module docstring, steps 1 and 2);
     FileNotFoundError when there is none."""
     path = Path(model_dir) / MANIFEST_NAME
-    return read_json(path, max_bytes=MAX_MANIFEST_BYTES, check=lambda m: check_manifest(m, model_dir))
+    manifest: dict[str, Any] = read_json(
+        path, max_bytes=MAX_MANIFEST_BYTES, check=lambda m: check_manifest(m, model_dir)
+    )
+    return manifest
 
 
-def check_manifest(m, model_dir) -> dict:
+def check_manifest(m: Any, model_dir: StrPath) -> dict[str, Any]:
     """m, a parsed manifest of the folder model_dir, validated (steps 1 and 2 of the module docstring,
     after the strict JSON); InputError naming the field (not the file: read_manifest adds it)."""
     model_dir = Path(model_dir)
@@ -193,7 +200,7 @@ def check_manifest(m, model_dir) -> dict:
     return m
 
 
-def verify_files(model_dir, manifest: dict) -> None:
+def verify_files(model_dir: StrPath, manifest: dict[str, Any]) -> None:
     """SHA-256 of every file in manifest["files"]; InputError naming the first that differs."""
     model_dir = Path(model_dir)
     for name, want in manifest["files"].items():
@@ -208,13 +215,13 @@ def verify_files(model_dir, manifest: dict) -> None:
             )
 
 
-def manifest_text(manifest: dict) -> str:
+def manifest_text(manifest: dict[str, Any]) -> str:
     """The one written form of a manifest: runtime.jsonio.json_text (JSON, indent 2, a trailing newline);
     InputError naming the field of a NaN or Infinity (strict JSON has neither)."""
     return json_text(manifest)
 
 
-def write_manifest(model_dir, manifest: dict, validate: bool = True) -> None:
+def write_manifest(model_dir: StrPath, manifest: dict[str, Any], validate: bool = True) -> None:
     """Write model_dir/manifest.json atomically (a reader sees the old file or the new one, whole).
 
     validate: check it first as read_manifest does (the files it names must be in the folder
@@ -231,7 +238,7 @@ def write_manifest(model_dir, manifest: dict, validate: bool = True) -> None:
     write_text_atomic(path, text, fsync=True)  # the text checked above, as jsonio.write_json writes it
 
 
-def update_manifest(model_dir, change: Callable[[dict], T], validate: bool = True) -> T:
+def update_manifest(model_dir: StrPath, change: Callable[[dict[str, Any]], T], validate: bool = True) -> T:
     """Read model_dir/manifest.json, apply change(manifest) (it edits the dict in place), validate
     and write it back atomically; returns what `change` returns. An exception in `change` leaves
     the file as it was. validate: read it with read_manifest's checks and write it with

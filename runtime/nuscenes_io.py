@@ -19,15 +19,17 @@ The conversion follows the official result formatter of Sparse4Dv3:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from runtime.boxes import BOX_DIM, Boxes3D
-from runtime.decode import FrameDetections
+from runtime.decode import FrameDetections as FrameDetections  # its home is runtime.decode; read from here too
 from runtime.geometry import compose_yaw, rotation_to_quaternion
 from runtime.jsonio import write_json
+from runtime.protocols import StrPath
 from runtime.validate import check_rigid
 
 # Sparse4Dv3 classifier order (docs/model.md#sizes-and-notation).
@@ -95,7 +97,9 @@ class Sample:
     ego2global: np.ndarray
 
 
-def _field(results, name: str, where: str, dtype_kind: str, n: int | None, width: int | None = None):
+def _field(
+    results: object, name: str, where: str, dtype_kind: str, n: int | None, width: int | None = None
+) -> np.ndarray:
     try:
         value = np.asarray(getattr(results, name))
     except AttributeError:
@@ -114,7 +118,9 @@ def _field(results, name: str, where: str, dtype_kind: str, n: int | None, width
     return value
 
 
-def _global_boxes(results, lidar2ego, ego2global, where: str):
+def _global_boxes(
+    results: object, lidar2ego: np.ndarray, ego2global: np.ndarray, where: str
+) -> tuple[list[str], np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
     """Per-box nuScenes fields of one frame, arrays of N; and the keep mask of the class range."""
     boxes = _field(results, "boxes", where, "f", None, BOX_DIM).astype(np.float64)
     n = len(boxes)
@@ -145,7 +151,9 @@ def _global_boxes(results, lidar2ego, ego2global, where: str):
     return names, scores, speed, fields, in_range
 
 
-def to_nuscenes_box(box10, label: int, score: float, lidar2ego, ego2global) -> dict:
+def to_nuscenes_box(
+    box10: np.ndarray, label: int, score: float, lidar2ego: np.ndarray, ego2global: np.ndarray
+) -> dict[str, Any]:
     """One lidar-frame box [10] as a nuScenes detection dict (no sample_token, no range filter).
 
     Keys: translation [3] (global), size [3] wlh, rotation [4] (w, x, y, z), velocity [2]
@@ -162,13 +170,13 @@ def to_nuscenes_box(box10, label: int, score: float, lidar2ego, ego2global) -> d
     return _entry(fields, 0, names[0], float(scores[0]), float(speed[0]))
 
 
-def _entry(fields: dict, i: int, name: str, score: float, speed: float) -> dict:
+def _entry(fields: dict[str, Any], i: int, name: str, score: float, speed: float) -> dict[str, Any]:
     out = {k: v[i].tolist() for k, v in fields.items()}
     out.update(detection_name=name, detection_score=score, attribute_name=attribute_name(name, speed))
     return out
 
 
-def detection_entries(sample_token: str, sample: Sample) -> list[dict]:
+def detection_entries(sample_token: str, sample: Sample) -> list[dict[str, Any]]:
     """nuScenes detection entries of one keyframe: every box inside its class range."""
     where = f"results_by_token[{sample_token!r}]"
     names, scores, speed, fields, in_range = _global_boxes(sample.results, sample.lidar2ego, sample.ego2global, where)
@@ -178,7 +186,7 @@ def detection_entries(sample_token: str, sample: Sample) -> list[dict]:
     ]
 
 
-def tracking_entries(sample_token: str, sample: Sample, threshold: float = TRACKING_THRESHOLD) -> list[dict]:
+def tracking_entries(sample_token: str, sample: Sample, threshold: float = TRACKING_THRESHOLD) -> list[dict[str, Any]]:
     """nuScenes tracking entries of one keyframe (see the module docstring for the filters)."""
     where = f"results_by_token[{sample_token!r}]"
     results = sample.results
@@ -200,7 +208,12 @@ def tracking_entries(sample_token: str, sample: Sample, threshold: float = TRACK
     return out
 
 
-def _write(path, results_by_token: Mapping[str, Sample], meta, to_entries) -> dict:
+def _write(
+    path: StrPath,
+    results_by_token: Mapping[str, Sample],
+    meta: dict[str, Any] | None,
+    to_entries: Callable[[str, Sample], list[dict[str, Any]]],
+) -> dict[str, Any]:
     if not isinstance(results_by_token, Mapping):
         raise ValueError(
             f"results_by_token: expected a mapping sample_token -> Sample, got {type(results_by_token).__name__}"
@@ -213,13 +226,18 @@ def _write(path, results_by_token: Mapping[str, Sample], meta, to_entries) -> di
     return submission
 
 
-def write_detection_json(path, results_by_token: Mapping[str, Sample], meta: dict | None = None) -> dict:
+def write_detection_json(
+    path: StrPath, results_by_token: Mapping[str, Sample], meta: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """Write a nuScenes detection submission; meta defaults to CAMERA_META. Returns what was written."""
     return _write(path, results_by_token, meta, detection_entries)
 
 
 def write_tracking_json(
-    path, results_by_token: Mapping[str, Sample], meta: dict | None = None, threshold: float = TRACKING_THRESHOLD
-) -> dict:
+    path: StrPath,
+    results_by_token: Mapping[str, Sample],
+    meta: dict[str, Any] | None = None,
+    threshold: float = TRACKING_THRESHOLD,
+) -> dict[str, Any]:
     """Write a nuScenes tracking submission; meta defaults to CAMERA_META. Returns what was written."""
     return _write(path, results_by_token, meta, lambda token, sample: tracking_entries(token, sample, threshold))

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -68,7 +69,7 @@ class CropPolicy:
 
     bot_pct_lim: tuple[float, float] = (0.0, 0.0)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         lim = tuple(float(v) for v in self.bot_pct_lim)
         if len(lim) != 2 or not all(0.0 <= v < 1.0 for v in lim):
             raise ValueError(f"CropPolicy.bot_pct_lim: expected two fractions in [0, 1), got {self.bot_pct_lim!r}")
@@ -202,7 +203,7 @@ class Preprocessor:
             out[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = resized[sy0:sy1, sx0:sx1]
         return out
 
-    def __call__(self, images: list) -> np.ndarray:
+    def __call__(self, images: list[Any]) -> np.ndarray:
         """images: K uint8 BGR [H_src, W_src, 3] arrays, or None for a missing camera.
 
         Returns the reused buffer [1, K, 3, H, W] float32; sets ``camera_valid`` [K].

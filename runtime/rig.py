@@ -51,6 +51,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -58,6 +59,7 @@ from runtime.errors import InputError, describe
 from runtime.geometry import pose_matrix, rigid_inverse, rz
 from runtime.jsonio import read_json, write_json
 from runtime.preprocess import CropPolicy, Preprocessor, augmentation_matrix, resize_crop_params
+from runtime.protocols import StrPath
 from runtime.schema import check, load_schema
 from runtime.validate import check_intrinsics, check_matrix, check_rigid, check_size
 
@@ -85,12 +87,15 @@ def pinhole4(intrinsics: np.ndarray) -> np.ndarray:
     return k4
 
 
-def moving_lidar2img(intrinsics, cam2ego, image_ego2global, lidar2global) -> np.ndarray:
+def moving_lidar2img(
+    intrinsics: np.ndarray, cam2ego: np.ndarray, image_ego2global: np.ndarray, lidar2global: np.ndarray
+) -> np.ndarray:
     """[4, 4] float64 lidar -> source-image pixels of a camera whose image was taken at another ego pose
     than the lidar frame's (each nuScenes camera fires at its own time): K4 · cam2ego⁻¹ ·
     image_ego2global⁻¹ · lidar2global, all [4, 4] but intrinsics [3, 3] (runtime.dataset and runtime.bag)."""
     global2cam = rigid_inverse(cam2ego) @ rigid_inverse(image_ego2global)
-    return pinhole4(intrinsics) @ global2cam @ lidar2global
+    out: np.ndarray = pinhole4(intrinsics) @ global2cam @ lidar2global
+    return out
 
 
 @dataclass
@@ -106,14 +111,14 @@ class Camera:
     cam2lidar: np.ndarray
     image_size: tuple[int, int]
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         self.intrinsics = np.asarray(self.intrinsics, dtype=np.float64)
         self.cam2lidar = np.asarray(self.cam2lidar, dtype=np.float64)
         if isinstance(self.image_size, list):
             self.image_size = tuple(self.image_size)
 
     @classmethod
-    def from_ego(cls, name, intrinsics, cam2ego, lidar2ego, image_size) -> Camera:
+    def from_ego(cls, name: str, intrinsics: Any, cam2ego: Any, lidar2ego: Any, image_size: tuple[int, int]) -> Camera:
         """Camera from ego-frame calibration: cam2lidar = inv(lidar2ego) · cam2ego, all [4, 4]."""
         cam2ego = check_rigid(f"{name}.cam2ego", cam2ego)
         lidar2ego = check_rigid(f"{name}.lidar2ego", lidar2ego)
@@ -149,7 +154,7 @@ class Rig:
     lidar2ego: np.ndarray = field(default_factory=lambda: np.eye(4))
     policy: CropPolicy = field(default_factory=CropPolicy)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not isinstance(self.cameras, (list, tuple)) or not self.cameras:
             raise InputError("cameras", f"expected a non-empty list of Camera, got {self.cameras!r}")
         self.cameras = list(self.cameras)
@@ -200,7 +205,8 @@ class Rig:
 
     def lidar2img(self) -> np.ndarray:
         """[K, 4, 4] float64: A · K4 · lidar2cam, lidar points to network-input pixels (u·d, v·d, d, 1)."""
-        return self.augmentation_matrices() @ self.source_lidar2img()
+        out: np.ndarray = self.augmentation_matrices() @ self.source_lidar2img()
+        return out
 
     def preprocessor(self) -> Preprocessor:
         """A Preprocessor for this rig's cameras, sizes and crop policy."""
@@ -210,7 +216,7 @@ class Rig:
 
     # --- JSON (schema in the module docstring) ---
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {
             "format": RIG_FORMAT,
             "version": RIG_VERSION,
@@ -228,12 +234,12 @@ class Rig:
             ],
         }
 
-    def to_json(self, path) -> None:
+    def to_json(self, path: StrPath) -> None:
         """Write the rig JSON to `path` atomically (runtime.jsonio.write_json)."""
         write_json(path, self.to_dict())
 
     @classmethod
-    def from_dict(cls, d) -> Rig:
+    def from_dict(cls, d: Any) -> Rig:
         """The rig of a parsed rig JSON document; InputError naming the field (see rig.schema.json)."""
         check(d, load_schema("rig"))
         cams = [Camera(c["name"], c["intrinsics"], c["cam2lidar"], c["image_size"]) for c in d["cameras"]]
@@ -245,20 +251,21 @@ class Rig:
         )
 
     @classmethod
-    def from_json(cls, path) -> Rig:
+    def from_json(cls, path: StrPath) -> Rig:
         """Read a rig JSON file; runtime.InputError naming the file and the field for any bad content
         (FileNotFoundError when there is no file)."""
-        return read_json(path, max_bytes=MAX_RIG_BYTES, check=cls.from_dict)
+        rig: Rig = read_json(path, max_bytes=MAX_RIG_BYTES, check=cls.from_dict)
+        return rig
 
     # --- nuScenes / mmdet3d calibration ---
 
     @classmethod
     def from_nuscenes(
         cls,
-        info,
+        info: dict[str, Any] | str | Path,
         input_size: tuple[int, int] | None = None,
         image_size: tuple[int, int] = NUSCENES_IMAGE_SIZE,
-        cameras=NUSCENES_CAMERAS,
+        cameras: tuple[str, ...] = NUSCENES_CAMERAS,
     ) -> Rig:
         """The rig of one nuScenes frame's mmdet3d/Sparse4D info: a dict, or the path of its JSON file.
 
@@ -276,15 +283,22 @@ class Rig:
         Bad input: runtime.InputError naming the field (and the file), the expected shape and what came.
         """
         file = None
+        doc: Any = info
         if isinstance(info, (str, Path)):
-            file, info = info, read_nuscenes_info(Path(info))
+            file, doc = info, read_nuscenes_info(Path(info))
         try:
-            return cls._from_nuscenes(info, input_size, image_size, tuple(cameras))
+            return cls._from_nuscenes(doc, input_size, image_size, tuple(cameras))
         except InputError as exc:
             raise exc.within(file=file) from None
 
     @classmethod
-    def _from_nuscenes(cls, info, input_size, image_size, names: tuple[str, ...]) -> Rig:
+    def _from_nuscenes(
+        cls,
+        info: dict[str, Any],
+        input_size: tuple[int, int] | None,
+        image_size: tuple[int, int],
+        names: tuple[str, ...],
+    ) -> Rig:
         if not isinstance(info, dict):
             raise InputError(None, f"expected a nuScenes info object, got {describe(info)}")
         if "data_list" in info or "infos" in info:
@@ -307,7 +321,7 @@ class Rig:
                 raise InputError(
                     at, f"expected this camera's calibration, got {describe(entry)} (cameras {sorted(info[key])})"
                 )
-            size = image_size
+            size: Any = image_size
             if "height" in entry or "width" in entry:
                 size = (entry.get("height"), entry.get("width"))
             size = check_size(f"{at}.height/width", size)
@@ -335,7 +349,7 @@ def read_nuscenes_info(path: Path) -> object:
     return read_json(path, "a JSON info file", max_bytes=MAX_INFO_BYTES, strict=False)
 
 
-def _info_matrix(entry: dict, at: str | None, key: str, shape: tuple[int, ...]) -> np.ndarray:
+def _info_matrix(entry: dict[str, Any], at: str | None, key: str, shape: tuple[int, ...]) -> np.ndarray:
     """entry[key] as a float64 array of `shape`; InputError naming `at.key` when missing or wrong."""
     name = f"{at}.{key}" if at else key
     if key not in entry:
@@ -343,7 +357,7 @@ def _info_matrix(entry: dict, at: str | None, key: str, shape: tuple[int, ...]) 
     return check_matrix(name, entry[key], shape)
 
 
-def _info_lidar2ego(info: dict) -> np.ndarray:
+def _info_lidar2ego(info: dict[str, Any]) -> np.ndarray:
     """[4, 4] lidar2ego of an info: v1.1 ``lidar2ego`` (top level or ``lidar_points``), or the older
     ``lidar2ego_rotation`` (w, x, y, z) and ``lidar2ego_translation``."""
     points = info.get("lidar_points")

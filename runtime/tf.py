@@ -26,6 +26,7 @@ import bisect
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import Sparse4DError
 from .geometry import pose_matrix, rigid_inverse, slerp
@@ -84,7 +85,9 @@ class TransformBuffer:
         names = set(self._edges) | {e.parent for e in self._edges.values()}
         return sorted(names)
 
-    def add(self, parent: str, child: str, rotation_wxyz, translation, stamp_ns: int | None = None) -> None:
+    def add(
+        self, parent: str, child: str, rotation_wxyz: ArrayLike, translation: ArrayLike, stamp_ns: int | None = None
+    ) -> None:
         """Add the pose of `child` in `parent`: a static edge when stamp_ns is None, else one sample.
 
         rotation_wxyz [4], translation [3] (float64). Samples may come in any order. ValueError for a

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import importlib.util
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 BACKENDS = ("onnxruntime", "openvino", "auto")
 PRECISIONS = ("fp32", "bf16", "int8")
@@ -83,19 +83,19 @@ class GraphPlan:
 
     backend: str
     mode: str
-    spec: dict
+    spec: dict[str, Any]
     note: str = ""
 
 
-def within_bounds(entry: dict) -> bool:
+def within_bounds(entry: dict[str, Any]) -> bool:
     """True when a manifest precision entry records metric losses within ACCURACY_BOUNDS."""
     metrics = entry.get("metrics") or {}
     return all(isinstance(metrics.get(k), (int, float)) and metrics[k] <= bound for k, bound in ACCURACY_BOUNDS.items())
 
 
-def recorded_mode(manifest: dict, graph: str) -> str:
+def recorded_mode(manifest: dict[str, Any], graph: str) -> str:
     """The precision a model folder records for one graph (manifest["precision"]; "fp32" where absent)."""
-    return ((manifest.get("precision") or {}).get(graph) or {}).get("mode", "fp32")
+    return str(((manifest.get("precision") or {}).get(graph) or {}).get("mode", "fp32"))
 
 
 def bf16_cpu() -> bool:
@@ -113,7 +113,7 @@ def candidate_key(mode: str, isa: str) -> str:
     return f"{mode}@{isa}"
 
 
-def measured_classes(entry: dict) -> dict[str, list[str]]:
+def measured_classes(entry: dict[str, Any]) -> dict[str, list[str]]:
     """CPU class -> the candidate modes measured on it, of a graph's precision entry (a record without
     an isa_class, written before classes were recorded, is under "unrecorded")."""
     out: dict[str, list[str]] = {}
@@ -127,12 +127,12 @@ def this_cpu_class() -> str:
     """runtime.cpuinfo.isa_class of this machine."""
     from runtime.cpuinfo import cpu_info
 
-    return cpu_info()["isa_class"]
+    return str(cpu_info()["isa_class"])
 
 
 def auto_candidate(
-    entry: dict, rec_mode: str, standard: bool, have_ov: bool, cpu_class: str | None = None
-) -> tuple[str, dict] | None:
+    entry: dict[str, Any], rec_mode: str, standard: bool, have_ov: bool, cpu_class: str | None = None
+) -> tuple[str, dict[str, Any]] | None:
     """(name, record) of the measured candidate mode "auto" runs (rule 1 of the module docstring;
     entry: the encoder's precision entry; cpu_class: this machine's ISA class by default), or None
     when no candidate measured on that class is within ACCURACY_BOUNDS and runnable here."""
@@ -163,14 +163,14 @@ def auto_candidate(
 
 def _encoder_plan(
     graph: str,
-    spec: dict,
-    entry: dict,
-    manifest: dict,
+    spec: dict[str, Any],
+    entry: dict[str, Any],
+    manifest: dict[str, Any],
     backend: str,
     precision: str | None,
     have_ov: bool,
     cpu_class: str | None,
-) -> tuple[GraphPlan, dict | None]:
+) -> tuple[GraphPlan, dict[str, Any] | None]:
     """The plan of one graph that is not a head (the encoder), and the measured candidate "auto" picked for
     it (its record: the heads follow it), or None."""
     rec_mode = recorded_mode(manifest, graph)
@@ -229,7 +229,7 @@ def _encoder_plan(
     return GraphPlan("onnxruntime", "fp32", fp32_spec, note), None
 
 
-def _head_plan(spec: dict, heads: str, note: str) -> GraphPlan:
+def _head_plan(spec: dict[str, Any], heads: str, note: str) -> GraphPlan:
     """The plan of one head: fp32 on onnxruntime, or bf16 on OpenVINO (with `note`: why, when auto chose it)."""
     if heads != "bf16":
         return GraphPlan("onnxruntime", "fp32", spec)
@@ -241,7 +241,7 @@ def _head_plan(spec: dict, heads: str, note: str) -> GraphPlan:
 
 
 def plan_graphs(
-    manifest: dict,
+    manifest: dict[str, Any],
     backend: str = "onnxruntime",
     precision: str | None = None,
     head_precision: str | None = None,

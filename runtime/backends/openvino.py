@@ -17,14 +17,16 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from runtime._custom_ops import deformable_aggregation, output_shape
 from runtime.cpuinfo import BF16_FLAGS, cpu_flags  # the CPU's own answer (CPUID on x86), as every ISA choice reads it
+from runtime.protocols import StrPath
 
 
-def _core():
+def _core() -> tuple[Any, Any]:
     try:
         import openvino as ov
     except ImportError as exc:
@@ -50,8 +52,8 @@ def bf16_support() -> tuple[bool, str]:
     )
 
 
-def _ov_dtype(t) -> str:
-    return {
+def _ov_dtype(t: Any) -> str:
+    names: dict[str, str] = {
         "f32": "float32",
         "f16": "float16",
         "f64": "float64",
@@ -60,24 +62,26 @@ def _ov_dtype(t) -> str:
         "boolean": "bool",
         "u8": "uint8",
         "i8": "int8",
-    }.get(t.get_type_name(), t.get_type_name())
+    }
+    name = str(t.get_type_name())
+    return names.get(name, name)
 
 
-def _custom_op_extension(ov, threads: int):
+def _custom_op_extension(ov: Any, threads: int) -> Any:
     """The ONNX frontend extension that maps sparse4d::DeformableAggregation to the custom op."""
     from openvino.frontend.onnx import ConversionExtension
 
-    class DeformableAggregation(ov.Op):
+    class DeformableAggregation(ov.Op):  # type: ignore[misc]  # openvino ships no stubs: ov.Op is Any
         """OpenVINO's view of sparse4d::DeformableAggregation: the five inputs of the onnxruntime op,
         output [bs, A, C] float32; evaluate() runs the C++ kernel on `threads` threads."""
 
-        def __init__(self, inputs=None):
+        def __init__(self, inputs: list[Any] | None = None) -> None:
             super().__init__(self)
             if inputs is not None:
                 self.set_arguments(inputs)
                 self.constructor_validate_and_infer_types()
 
-        def validate_and_infer_types(self):
+        def validate_and_infer_types(self) -> None:
             feat, loc = self.get_input_partial_shape(0), self.get_input_partial_shape(3)
             if feat.rank.is_static and loc.rank.is_static and len(feat) == 3 and len(loc) == 5:
                 shape = ov.PartialShape([feat[0], loc[1], feat[2]])
@@ -85,16 +89,16 @@ def _custom_op_extension(ov, threads: int):
                 shape = ov.PartialShape.dynamic()
             self.set_output_type(0, ov.Type.f32, shape)
 
-        def clone_with_new_inputs(self, new_inputs):
+        def clone_with_new_inputs(self, new_inputs: list[Any]) -> DeformableAggregation:
             return DeformableAggregation(new_inputs)
 
-        def visit_attributes(self, visitor):
+        def visit_attributes(self, visitor: Any) -> bool:
             return True
 
-        def has_evaluate(self):
+        def has_evaluate(self) -> bool:
             return True
 
-        def evaluate(self, outputs, inputs):
+        def evaluate(self, outputs: list[Any], inputs: list[Any]) -> bool:
             feat, shape, start, loc, weights = (np.asarray(t.data) for t in inputs)
             out_shape = output_shape(feat, loc)
             if out_shape is not None:
@@ -105,7 +109,7 @@ def _custom_op_extension(ov, threads: int):
             deformable_aggregation(feat, shape, start, loc, weights, threads=threads, out=out)
             return True
 
-    def convert(node):
+    def convert(node: Any) -> Any:
         return DeformableAggregation([node.get_input(i) for i in range(5)]).outputs()
 
     return ConversionExtension("DeformableAggregation", "sparse4d", convert)
@@ -124,12 +128,12 @@ class OpenVINOGraph:
 
     def __init__(
         self,
-        path,
+        path: StrPath,
         precision: str = "fp32",
         threads: int | None = None,
-        spec: dict | None = None,
+        spec: dict[str, Any] | None = None,
         custom_op: bool = False,
-    ):
+    ) -> None:
         if precision not in ("fp32", "bf16", "int8"):
             raise ValueError(f"precision: expected fp32, bf16 or int8, got {precision!r}")
         if precision == "bf16":
@@ -160,7 +164,7 @@ class OpenVINOGraph:
                 if got != want:
                     raise ValueError(f"{self.path}: expected the graph to have {kind} {want}, got {got}")
 
-    def run(self, output_names, feeds: dict) -> list[np.ndarray]:
+    def run(self, output_names: list[str] | None, feeds: dict[str, Any]) -> list[np.ndarray]:
         """As onnxruntime's InferenceSession.run: the outputs (all, in order) as new arrays."""
         try:
             # share_inputs / share_outputs: OpenVINO reads the arrays and hands its own buffers back without
