@@ -64,6 +64,9 @@ from runtime.environment import cache_dir, package_versions
 from runtime.errors import Sparse4DError
 from runtime.jsonio import write_json
 from runtime.manifest import manifest_path, read_manifest, sha256_of
+from runtime.protocols import StrPath
+from runtime.rig import Rig
+from runtime.session import Frame
 
 TUNE_FORMAT = "sparse4d-edge/tuning"
 TUNE_VERSION = 1
@@ -331,7 +334,7 @@ def cache_root() -> Path:
     return Path(env).expanduser() if env else cache_dir() / "tuning"
 
 
-def tuning_key(model_dir, threads: int | None, cpu: dict | None = None) -> dict:
+def tuning_key(model_dir: StrPath, threads: int | None, cpu: dict[str, Any] | None = None) -> dict[str, Any]:
     """What a tuning result holds for: this model, CPU, thread count and the runtimes' versions."""
     cpu = cpu or cpu_info()
     versions = package_versions(openvino=openvino_available())
@@ -384,7 +387,7 @@ def write_cached(tuning: Tuning) -> Path:
 # ------------------------------------------------------------------------------------------------ frames
 
 
-def synthetic_frames(manifest: dict, num_frames: int = DEFAULT_FRAMES):
+def synthetic_frames(manifest: dict[str, Any], num_frames: int = DEFAULT_FRAMES) -> tuple[list[Frame], Rig, str]:
     """(runtime.Frames, rig, what) to tune a model on without the user's data: the val scene of its
     synthetic training data when its manifest records one, else runtime.sim's street on the
     nuScenes-like rig. TuneError when the street cannot serve the model (it has 6 cameras)."""
@@ -418,10 +421,11 @@ def synthetic_frames(manifest: dict, num_frames: int = DEFAULT_FRAMES):
 class _Recording:
     """A graph session that keeps the inputs of its first run and counts its runs."""
 
-    def __init__(self, session):
-        self.session, self.feeds, self.runs = session, None, 0
+    def __init__(self, session: Any) -> None:
+        self.session, self.runs = session, 0
+        self.feeds: dict[str, np.ndarray] | None = None
 
-    def run(self, names, feeds: dict):
+    def run(self, names: list[str] | None, feeds: dict[str, np.ndarray]) -> Any:
         if self.feeds is None:
             self.feeds = {k: np.array(v, copy=True) for k, v in feeds.items()}
         self.runs += 1
@@ -440,14 +444,14 @@ def _median_ms(samples: list[float]) -> float:
 
 
 def tune(
-    model_dir,
-    frames: Sequence,
-    rig=None,
+    model_dir: StrPath,
+    frames: Sequence[Frame],
+    rig: Rig | None = None,
     what: str = "the given frames",
     threads: int | None = None,
     repeats: int = DEFAULT_REPEATS,
     progress: Callable[[str], None] | None = None,
-    cpu: dict | None = None,
+    cpu: dict[str, Any] | None = None,
     judge: bool = True,
 ) -> Tuning:
     """Tune a model folder on `frames` (runtime.Frames; rig: their runtime.Rig, or None when each frame
@@ -580,7 +584,9 @@ def tune(
     )
 
 
-def tuning_for(model_dir, manifest: dict, threads: int | None, enabled: bool | None = None) -> Tuning | None:
+def tuning_for(
+    model_dir: StrPath, manifest: dict[str, Any], threads: int | None, enabled: bool | None = None
+) -> Tuning | None:
     """The Tuning backend "auto" runs for this model, CPU and thread count: the cached one, or (first
     use) one tuned now on synthetic frames and cached, with one line on stderr. None where tuning is
     off (enabled=False, or None with SPARSE4D_TUNE=0), nothing can be tuned here, or the synthetic

@@ -36,6 +36,7 @@ import threading
 import time
 import warnings
 from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -52,6 +53,8 @@ from runtime.bag import (
 )
 from runtime.bag_rig import BagRig
 from runtime.errors import InputError
+from runtime.protocols import InferenceEngine
+from runtime.session import Result
 from runtime.sync import FrameAssembler
 from runtime.tf import TfError
 
@@ -85,7 +88,7 @@ class NodeOptions:
     log_period_s: float = 5.0
 
 
-def percentile(values, q: float) -> float | None:
+def percentile(values: Sequence[float], q: float) -> float | None:
     return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if len(values) else None
 
 
@@ -327,7 +330,7 @@ class LiveRig(CameraFrames):
                 live.stages["latency"].append((time.time_ns() - source_ns) * 1e-9)
                 live.stages["dds"].append((arrival_ns - source_ns) * 1e-9)
 
-    def publish(self, result, stamp_ns: int) -> None:
+    def publish(self, result: Result, stamp_ns: int) -> None:
         types, frame_id = self.node.bus.types, self.bag_rig.model_frame
         self.pub_detections.publish(outputs.detections(types, result, stamp_ns, frame_id))
         self.pub_markers.publish(outputs.markers(types, result, stamp_ns, frame_id))
@@ -372,7 +375,14 @@ class LiveRig(CameraFrames):
 class Node:
     """sparse4d-node's core: one Engine, one bus, one LiveRig (Session, thread) per bag rig."""
 
-    def __init__(self, engine, rigs: list[tuple[str, str, BagRig]], bus: Bus, options: NodeOptions, log=None):
+    def __init__(
+        self,
+        engine: InferenceEngine,
+        rigs: list[tuple[str, str, BagRig]],
+        bus: Bus,
+        options: NodeOptions,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
         """rigs: (namespace, label, bag rig) each; log(line) prints a progress line (default: stderr)."""
         if engine.num_cams is not None:
             for _, label, br in rigs:

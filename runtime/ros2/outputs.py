@@ -21,6 +21,7 @@ import numpy as np
 from runtime.boxes import BOX_H, BOX_L, BOX_VX, BOX_VY, BOX_VZ, BOX_W, BOX_YAW
 from runtime.draw import track_color
 from runtime.geometry import yaw_quaternion
+from runtime.session import Result
 
 from .messages import MessageTypes
 
@@ -64,7 +65,7 @@ def _size(types: MessageTypes, box: np.ndarray) -> Any:
     return types.make("geometry_msgs/msg/Vector3", x=float(box[BOX_W]), y=float(box[BOX_L]), z=float(box[BOX_H]))
 
 
-def detections(types: MessageTypes, result, stamp_ns: int, frame_id: str) -> Any:
+def detections(types: MessageTypes, result: Result, stamp_ns: int, frame_id: str) -> Any:
     """vision_msgs/Detection3DArray of a runtime Result (boxes in its lidar/model frame)."""
     h = header(types, stamp_ns, frame_id)
     out = []
@@ -89,7 +90,7 @@ def detections(types: MessageTypes, result, stamp_ns: int, frame_id: str) -> Any
     return types.make("vision_msgs/msg/Detection3DArray", header=h, detections=out)
 
 
-def markers(types: MessageTypes, result, stamp_ns: int, frame_id: str, lifetime_s: float = 0.5) -> Any:
+def markers(types: MessageTypes, result: Result, stamp_ns: int, frame_id: str, lifetime_s: float = 0.5) -> Any:
     """visualization_msgs/MarkerArray: DELETEALL, then a CUBE and a TEXT_VIEW_FACING per box."""
     h = header(types, stamp_ns, frame_id)
     life = types.make("builtin_interfaces/msg/Duration", sec=int(lifetime_s), nanosec=int(lifetime_s % 1 * 1e9))
@@ -146,7 +147,7 @@ def track_uuid(track_id: int) -> np.ndarray:
     return np.frombuffer(int(track_id).to_bytes(8, "little", signed=True) + bytes(8), np.uint8).copy()
 
 
-def tracked_objects(types: MessageTypes, result, stamp_ns: int, frame_id: str) -> Any:
+def tracked_objects(types: MessageTypes, result: Result, stamp_ns: int, frame_id: str) -> Any:
     """autoware_perception_msgs/TrackedObjects of a Result (detections without a track id are left out)."""
     objects = []
     for box, name, score, tid in zip(np.asarray(result.boxes), result.names, result.scores, result.track_ids):

@@ -29,6 +29,7 @@ from typing import Any
 
 from runtime.bag import CAMERA_INFO_TYPE, IMAGE_TYPES, bag_paths
 from runtime.errors import InputError
+from runtime.protocols import StrPath
 
 from . import missing_extra
 from .dds import LATCHED, RELIABLE, SENSOR, TF, Bus, QosProfile, Received
@@ -55,7 +56,7 @@ class PlayStats:
 
 
 def play(
-    bag,
+    bag: StrPath,
     bus: Bus,
     rate: float = 1.0,
     loop: bool = False,
@@ -165,7 +166,7 @@ class RecordStats:
 
 
 def record(
-    out,
+    out: StrPath,
     bus: Bus,
     topics: list[str],
     duration_s: float | None = None,

@@ -39,7 +39,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -51,6 +51,7 @@ from runtime.geometry import rigid_inverse, rotation_to_quaternion, yaw_quaterni
 from runtime.jsonio import write_json
 from runtime.nuscenes_io import CLASS_NAMES, attribute_name
 from runtime.progress import progress_bar
+from runtime.protocols import StrPath
 from runtime.rig import Camera, Rig, nuscenes_default_rig
 from runtime.sim import lidar as lidar_sim
 from runtime.sim import world
@@ -219,7 +220,7 @@ def validation_scene(record: dict) -> tuple[int, int, str, int] | None:
     return int(data["seed"]), index, str(val[0]), int(data.get("frames_per_scene") or DEFAULT_FRAMES_PER_SCENE)
 
 
-def validation_rig(record: dict, input_size) -> Rig:
+def validation_rig(record: dict[str, Any], input_size: tuple[int, int]) -> Rig:
     """The rig of a training record's data (synth_rig at its image size) at input_size (H, W)."""
     size = (record.get("data") or {}).get("image_size") or IMAGE_SIZE
     base = synth_rig((int(size[0]), int(size[1])))
@@ -270,7 +271,7 @@ class _Writer:
         self.root, self.seed = root, seed
         self.tables: dict[str, list[dict]] = {name: [] for name in TABLES}
 
-    def token(self, *parts) -> str:
+    def token(self, *parts: object) -> str:
         return hashlib.md5("|".join(str(p) for p in (self.seed, *parts)).encode()).hexdigest()
 
     def add(self, table: str, record: dict) -> dict:
@@ -594,7 +595,7 @@ def _progress(total: int):
         return bar.update, bar.close
     state = {"n": 0, "t0": time.perf_counter()}
 
-    def tick(_n: int = 1):
+    def tick(_n: int = 1) -> None:
         state["n"] += 1
         if state["n"] == total or state["n"] % max(1, total // 10) == 0:
             dt = time.perf_counter() - state["t0"]
@@ -604,7 +605,7 @@ def _progress(total: int):
 
 
 def write_dataset(
-    out_dir,
+    out_dir: StrPath,
     scenes: int,
     frames_per_scene: int,
     seed: int = 0,

@@ -63,12 +63,13 @@ Rendering
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import cast
+from typing import Any, cast
 
 import cv2
 import numpy as np
+from numpy.typing import ArrayLike
 
 from runtime.boxes import Boxes3D
 from runtime.geometry import rigid_inverse
@@ -302,7 +303,7 @@ def ego2global_at(road: Road, t: float, speed: float = EGO_SPEED) -> np.ndarray:
     return m
 
 
-def boxes_in_lidar(objects, t: float, lidar2global: np.ndarray) -> np.ndarray:
+def boxes_in_lidar(objects: Sequence[SyntheticObject], t: float, lidar2global: np.ndarray) -> np.ndarray:
     """[M, 10] float64 GT boxes of `objects` at time t in the lidar frame of lidar2global [4, 4]."""
     centres, sizes, yaws = object_boxes(objects, t)
     velocity = np.array([o.velocity for o in objects], dtype=np.float64).reshape(-1, 3)
@@ -475,7 +476,7 @@ class _View:
         """pts [..., 3] global -> [..., 3] homogeneous pixels."""
         return pts @ self.p[:, :3].T + self.p[:, 3]
 
-    def fill(self, polys: np.ndarray, colors) -> None:
+    def fill(self, polys: np.ndarray, colors: Any) -> None:
         """Fill convex global polygons polys [N, V, 3] in order, colours [N] BGR (or one for all)."""
         polys = np.asarray(polys, dtype=np.float64)
         if len(polys) == 0:
@@ -491,7 +492,7 @@ class _View:
                 color = colors if single else tuple(int(c) for c in colors[i])
                 cv2.fillConvexPoly(self.image, _fixed_point(poly), color, cv2.LINE_AA, SUBPIXEL_SHIFT)
 
-    def outline(self, polys: np.ndarray, colors, thickness: int = 1) -> None:
+    def outline(self, polys: np.ndarray, colors: Any, thickness: int = 1) -> None:
         """Closed outlines of convex global polygons polys [N, V, 3], colours [N] BGR."""
         h = self.project(np.asarray(polys, dtype=np.float64))
         for i in range(len(h)):
@@ -507,7 +508,7 @@ class _View:
                     SUBPIXEL_SHIFT,
                 )
 
-    def lines(self, a: np.ndarray, b: np.ndarray, color, thickness: int = 1) -> None:
+    def lines(self, a: np.ndarray, b: np.ndarray, color: Any, thickness: int = 1) -> None:
         """Segments from a [N, 3] to b [N, 3] (global), clipped to the frustum, in one colour."""
         ha, hb = self.project(a), self.project(b)
         keep = np.ones(len(ha), bool)
@@ -653,7 +654,7 @@ def _draw_windows(view: _View, faces: np.ndarray, normals: np.ndarray) -> None:
         view.fill(np.array(bands), WINDOW)
 
 
-def object_boxes(objects, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def object_boxes(objects: Sequence[SyntheticObject], t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(centres [M, 3], sizes [M, 3] (l, w, h), yaws [M]) of `objects` at time t, global, float64."""
     centres = np.array([o.center(t) for o in objects], dtype=np.float64).reshape(-1, 3)
     sizes = np.array([o.size_lwh for o in objects], dtype=np.float64).reshape(-1, 3)
@@ -669,7 +670,7 @@ def building_boxes(scene: SyntheticScene) -> tuple[np.ndarray, np.ndarray, np.nd
     return (scene.road.to_global(b_sl, b_size[:, 2] / 2), b_size, np.full(len(scene.buildings), scene.road.heading))
 
 
-def render_views(rig: Rig, scene: SyntheticScene, lidar2global: np.ndarray, t) -> list[np.ndarray]:
+def render_views(rig: Rig, scene: SyntheticScene, lidar2global: np.ndarray, t: ArrayLike) -> list[np.ndarray]:
     """Draw `scene` for every camera of `rig`.
 
     lidar2global: [4, 4] float64 pose of the rig, or [K, 4, 4], one per camera (a camera
@@ -750,7 +751,7 @@ def iter_synthetic_sequence(
     return _frames(rig, make_scene(seed, int(num_objects), times), times)
 
 
-def scene_frames(rig: Rig, scene: SyntheticScene, times) -> Iterator[SyntheticFrame]:
+def scene_frames(rig: Rig, scene: SyntheticScene, times: Sequence[float] | np.ndarray) -> Iterator[SyntheticFrame]:
     """The frames of an already made scene (e.g. runtime.sim.dataset.scene_of) at `times` (s after
     its start), every camera drawn at the frame's own time (a synchronised capture)."""
     return _frames(rig, scene, np.asarray(times, dtype=np.float64))

@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import importlib
 from pathlib import Path
+from types import TracebackType
 
 from runtime.errors import MissingExtra as ExtraError
+from runtime.protocols import StrPath
 from runtime.viz.foxglove_out import FoxgloveLog, FoxgloveServer, McapRecorder
 from runtime.viz.frame import ChannelNames, ViewFrame, stamp_ns_of
 from runtime.viz.rerun_out import RerunRecorder
@@ -101,13 +103,15 @@ class Recorders(list):
     def __enter__(self) -> Recorders:
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.abort() if exc_type is not None else self.close()
 
 
 def open_recorders(
-    mcap=None,
-    rerun=None,
+    mcap: StrPath | None = None,
+    rerun: StrPath | None = None,
     foxglove: tuple[str, int] | None = None,
     names: ChannelNames | None = None,
 ) -> Recorders:

@@ -18,12 +18,14 @@ foxglove-sdk is imported here, inside the functions (the viz extra).
 
 from __future__ import annotations
 
+from types import TracebackType
 from typing import Any
 
 import numpy as np
 
 from runtime.boxes import BOX_CENTER, BOX_DIM, BOX_SIZE, BOX_W, BOX_X, BOX_Y, BOX_YAW
 from runtime.geometry import rotation_to_quaternion, wxyz_to_xyzw, yaw_quaternion
+from runtime.protocols import StrPath
 from runtime.viz.frame import (
     ChannelNames,
     FileRecorder,
@@ -45,7 +47,7 @@ class FoxgloveLog:
     listens to (a WebSocket server without a subscriber) costs nothing: its messages are not built.
     """
 
-    def __init__(self, names: ChannelNames | None, context) -> None:
+    def __init__(self, names: ChannelNames | None, context: Any) -> None:
         self.names = names or ChannelNames()
         self.context = context
         self._channels: dict[str, Any] = {}
@@ -282,7 +284,7 @@ class McapRecorder(_LoggedChannels, FileRecorder):
     frames), written at close.
     """
 
-    def __init__(self, path, names: ChannelNames | None = None) -> None:
+    def __init__(self, path: StrPath, names: ChannelNames | None = None) -> None:
         import foxglove
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
@@ -360,5 +362,7 @@ class FoxgloveServer(_LoggedChannels):
     def __enter__(self) -> FoxgloveServer:
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.close()

@@ -17,6 +17,8 @@ from contextlib import ExitStack
 from dataclasses import dataclass, field
 from decimal import ROUND_HALF_EVEN, Decimal
 from pathlib import Path
+from types import TracebackType
+from typing import Any
 
 import numpy as np
 
@@ -103,7 +105,7 @@ class ViewFrame:
         images: Sequence[np.ndarray | None],
         stamp_ns: int | None = None,
         lidar2img: np.ndarray | None = None,
-        **fields,
+        **fields: Any,
     ) -> ViewFrame:
         """The ViewFrame of a Session step: poses from the result (lidar2ego: the result's, else the
         rig's), lidar2img the rig's source projection unless given, stamp_ns the result's timestamp
@@ -283,10 +285,12 @@ class FileRecorder:
         finally:
             self._discard()
 
-    def __enter__(self):
+    def __enter__(self) -> FileRecorder:
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.abort() if exc_type is not None else self.close()
 
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from runtime.boxes import BOX_CENTER, BOX_DIM, BOX_SIZE, BOX_YAW
 from runtime.geometry import rotation_to_quaternion, wxyz_to_xyzw, yaw_quaternion
+from runtime.protocols import StrPath
 from runtime.viz.frame import (
     ChannelNames,
     FileRecorder,
@@ -49,7 +50,7 @@ class RerunRecorder(FileRecorder):
     """The frames as a rerun .rrd file (see the module docstring), written whole or not at all
     (runtime.viz.frame.FileRecorder)."""
 
-    def __init__(self, path, names: ChannelNames | None = None, application_id: str = APPLICATION_ID) -> None:
+    def __init__(self, path: StrPath, names: ChannelNames | None = None, application_id: str = APPLICATION_ID) -> None:
         import rerun as rr
 
         self.frames = 0
