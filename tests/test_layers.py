@@ -94,3 +94,19 @@ def test_a_deliberate_violation_breaks_the_contract(tree, importer, imported, bo
     assert run.returncode == 1, run.stdout + run.stderr
     assert f"{name} BROKEN" in out, run.stdout
     assert f"runtime.{importer} -> runtime.{imported}" in out, run.stdout
+
+
+def test_every_module_of_the_core_is_in_the_mypy_strict_list():
+    """The core's four layers (the last four of the contract) are exactly the modules that pyproject's
+    [tool.mypy.overrides] checks with mypy --strict's flags, so a new core module cannot skip them."""
+    config = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]
+    layers = _layers_contract()["layers"]
+    core = {f"runtime.{name.strip('() ')}" for layer in layers[-4:] for name in layer.replace("|", ":").split(":")}
+    strict = [o for o in config["mypy"]["overrides"] if o.get("disallow_untyped_defs")]
+    assert len(strict) == 1, strict
+    listed = set(strict[0]["module"]) - {"runtime"}
+    # a package of the core lists its submodules too (runtime.backends.openvino)
+    listed_tops = {m for m in listed if m.count(".") == 1}
+    assert listed_tops == core, f"missing {sorted(core - listed_tops)}, not in the core {sorted(listed_tops - core)}"
+    flags = ("disallow_incomplete_defs", "disallow_any_generics", "warn_return_any", "disallow_untyped_calls")
+    assert all(strict[0].get(f) is True for f in flags), {f: strict[0].get(f) for f in flags}
