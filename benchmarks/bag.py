@@ -57,7 +57,7 @@ def _pass_dataset(engine, dataset, scene):
     import runtime
 
     rig = dataset.rig(scene, input_size=tuple(engine.image_size))
-    session = runtime.Session(engine, rig=rig, tracking="official")
+    session = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking="official"))
     load, step, results = [], [], []
     for kf in dataset.keyframes(scene):
         t0 = time.perf_counter()
@@ -108,11 +108,13 @@ def agreement(full, reduced, min_score=0.3, radius=0.5) -> dict:
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     import runtime
+    from runtime.apps import model_folder
     from runtime.apps.bag import from_nuscenes
-    from runtime.bag import REDUCED, BagRig
+    from runtime.bag import REDUCED
+    from runtime.bag_rig import BagRig
     from runtime.dataset import NuScenesDataset
 
-    model = runtime.default_model_dir() if args.model == "default" else Path(args.model)
+    model = model_folder(args.model)
     engine = runtime.Engine(model, threads=args.threads)
     work = Path(tempfile.mkdtemp(prefix="sparse4d-bag-bench-"))
     try:

@@ -8,7 +8,7 @@
     print(reader.stats)                                     # skipped frames, missing cameras, damage
 
 It needs the `bags` extra (rosbags, pure Python), imported when a reader opens. The *bag rig*
-JSON (``runtime/schemas/bag_rig.schema.json``) names, per network camera, its image topic and
+JSON (runtime.bag_rig, ``runtime/schemas/bag_rig.schema.json``) names, per network camera, its image topic and
 encoding (sensor_msgs/CompressedImage jpeg/png, sensor_msgs/Image bgr8/rgb8/mono8) and its
 CameraInfo topic; the tf frames (fixed, vehicle, model, or a given lidar2ego); the anchor camera
 and the largest stamp difference between cameras; optionally a nav_msgs/Odometry topic in place
@@ -34,28 +34,25 @@ the file.
 from __future__ import annotations
 
 import os
-from collections.abc import Generator, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from time import perf_counter
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
+from runtime.protocols import StrPath
+
+from .bag_rig import BagRig
 from .errors import InputError, MissingExtra, Sparse4DError
-from .jsonio import read_json, write_json
-from .preprocess import CropPolicy
 from .progress import progress_bar
 from .rig import Camera, Rig, moving_lidar2img
-from .schema import check, load_schema
 from .session import Frame
 from .sync import FrameAssembler, SyncedSet
 from .tf import PoseOutOfRange, TfError, TransformBuffer
-from .validate import check_intrinsics, check_rigid
+from .validate import check_intrinsics
 
-BAG_RIG_FORMAT = "sparse4d-edge/bag-rig"
-BAG_RIG_VERSION = 1
-MAX_BAG_RIG_BYTES = 4 << 20
 COMPRESSED = ("jpeg", "png")
 REDUCED = {1: "IMREAD_COLOR", 2: "IMREAD_REDUCED_COLOR_2", 4: "IMREAD_REDUCED_COLOR_4", 8: "IMREAD_REDUCED_COLOR_8"}
 RAW = ("bgr8", "rgb8", "mono8")
@@ -64,6 +61,7 @@ CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 EXTRA_HINT = "pip install 'sparse4d-edge[bags]'"
+T = TypeVar("T")
 
 
 class BagError(Sparse4DError, ValueError):
@@ -78,155 +76,9 @@ def stamp_seconds(stamp_ns: int) -> float:
     return (stamp_ns // 1000) * 1e-6 + (stamp_ns % 1000) * 1e-9
 
 
-def _ns(stamp) -> int:
+def _ns(stamp: Any) -> int:
     """Integer nanoseconds of a builtin_interfaces/Time (ROS 1 and 2 alike in rosbags)."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-# -- the bag rig ---------------------------------------------------------------------------------
-
-
-@dataclass
-class BagCamera:
-    """One network camera of a recording: its topics and image encoding."""
-
-    name: str
-    image_topic: str
-    encoding: str
-    camera_info_topic: str
-    frame_id: str | None = None  # its optical tf frame; None: CameraInfo's header.frame_id
-
-
-@dataclass
-class SceneSamples:
-    """The bag rig's optional `nuscenes` part: the nuScenes scene a bag holds and its keyframes, each
-    by sample token and the anchor camera's image stamp (integer ns, a frame's BagFrame.stamp_ns).
-    sparse4d-bag from-nuscenes writes it; with it sparse4d-run --bag writes the nuScenes submissions."""
-
-    scene: str
-    samples: list[tuple[str, int]]  # (sample token, anchor stamp ns), temporal order
-
-    def __post_init__(self):
-        tokens: dict[str, int] = {}
-        stamps: dict[int, int] = {}
-        for i, (token, stamp) in enumerate(self.samples):
-            if token in tokens:
-                raise InputError(f"nuscenes.samples[{i}].token", f"{token!r} is already samples[{tokens[token]}]")
-            if stamp in stamps:
-                raise InputError(f"nuscenes.samples[{i}].stamp_ns", f"{stamp} is already samples[{stamps[stamp]}]")
-            tokens[token], stamps[stamp] = i, i
-
-    def token_at(self) -> dict[int, str]:
-        """{anchor stamp ns: sample token}."""
-        return {stamp: token for token, stamp in self.samples}
-
-    def to_dict(self) -> dict:
-        return {"scene": self.scene, "samples": [{"token": t, "stamp_ns": int(s)} for t, s in self.samples]}
-
-
-@dataclass
-class BagRig:
-    """How a recording feeds the network (fields as in bag_rig.schema.json)."""
-
-    cameras: list[BagCamera]
-    anchor_camera: str
-    max_stamp_diff_s: float
-    fixed_frame: str
-    vehicle_frame: str
-    model_frame: str
-    lidar2ego: np.ndarray | None = None
-    tf_topic: str = "/tf"
-    tf_static_topic: str = "/tf_static"
-    odometry_topic: str | None = None
-    policy: CropPolicy = field(default_factory=CropPolicy)
-    nuscenes: SceneSamples | None = None
-
-    def __post_init__(self):
-        names = [c.name for c in self.cameras]
-        for i, name in enumerate(names):
-            if name in names[:i]:
-                raise InputError(f"cameras[{i}].name", f"{name!r} is already the name of cameras[{names.index(name)}]")
-        topics = [c.image_topic for c in self.cameras]
-        for i, topic in enumerate(topics):
-            if topic in topics[:i]:
-                raise InputError(f"cameras[{i}].image_topic", f"{topic!r} is already the topic of another camera")
-        if self.anchor_camera not in names:
-            raise InputError("anchor_camera", f"expected one of the cameras {names}, got {self.anchor_camera!r}")
-        if self.lidar2ego is not None:
-            self.lidar2ego = check_rigid("lidar2ego", self.lidar2ego)
-
-    @property
-    def names(self) -> list[str]:
-        return [c.name for c in self.cameras]
-
-    @property
-    def anchor_topic(self) -> str:
-        """The anchor camera's image topic: one frame per message on it."""
-        return self.cameras[self.names.index(self.anchor_camera)].image_topic
-
-    def to_dict(self) -> dict:
-        d: dict[str, Any] = {
-            "format": BAG_RIG_FORMAT,
-            "version": BAG_RIG_VERSION,
-            "cameras": [
-                {
-                    "name": c.name,
-                    "image_topic": c.image_topic,
-                    "encoding": c.encoding,
-                    "camera_info_topic": c.camera_info_topic,
-                    **({"frame_id": c.frame_id} if c.frame_id else {}),
-                }
-                for c in self.cameras
-            ],
-            "anchor_camera": self.anchor_camera,
-            "max_stamp_diff_s": self.max_stamp_diff_s,
-            "fixed_frame": self.fixed_frame,
-            "vehicle_frame": self.vehicle_frame,
-            "model_frame": self.model_frame,
-            "tf_topic": self.tf_topic,
-            "tf_static_topic": self.tf_static_topic,
-            "crop_policy": {"bot_pct_lim": list(self.policy.bot_pct_lim)},
-        }
-        if self.lidar2ego is not None:
-            d["lidar2ego"] = self.lidar2ego.tolist()
-        if self.odometry_topic:
-            d["odometry_topic"] = self.odometry_topic
-        if self.nuscenes is not None:
-            d["nuscenes"] = self.nuscenes.to_dict()
-        return d
-
-    def to_json(self, path) -> None:
-        """Write the bag rig JSON to `path` atomically (runtime.jsonio.write_json)."""
-        write_json(path, self.to_dict())
-
-    @classmethod
-    def from_dict(cls, d) -> BagRig:
-        """The bag rig of a parsed JSON document; InputError naming the field."""
-        check(d, load_schema("bag_rig"))
-        return cls(
-            cameras=[
-                BagCamera(c["name"], c["image_topic"], c["encoding"], c["camera_info_topic"], c.get("frame_id"))
-                for c in d["cameras"]
-            ],
-            anchor_camera=d["anchor_camera"],
-            max_stamp_diff_s=float(d["max_stamp_diff_s"]),
-            fixed_frame=d["fixed_frame"],
-            vehicle_frame=d["vehicle_frame"],
-            model_frame=d["model_frame"],
-            lidar2ego=None if "lidar2ego" not in d else np.asarray(d["lidar2ego"], dtype=np.float64),
-            tf_topic=d.get("tf_topic", "/tf"),
-            tf_static_topic=d.get("tf_static_topic", "/tf_static"),
-            odometry_topic=d.get("odometry_topic"),
-            policy=CropPolicy(tuple(d.get("crop_policy", {}).get("bot_pct_lim", (0.0, 0.0)))),
-            nuscenes=None
-            if "nuscenes" not in d
-            else SceneSamples(d["nuscenes"]["scene"], [(s["token"], s["stamp_ns"]) for s in d["nuscenes"]["samples"]]),
-        )
-
-    @classmethod
-    def from_json(cls, path) -> BagRig:
-        """Read and validate a bag rig JSON file; InputError naming the file and the field."""
-        return read_json(path, max_bytes=MAX_BAG_RIG_BYTES, check=cls.from_dict)
 
 
 # -- the reader ----------------------------------------------------------------------------------
@@ -279,7 +131,7 @@ class BagStats:
         default_factory=lambda: dict.fromkeys(("read", "decode", "undistort", "pose"), 0.0)
     )
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         s = self.sync
         n = max(self.frames, 1)
         return {
@@ -297,7 +149,7 @@ class BagStats:
         }
 
 
-def _import_rosbags():
+def _import_rosbags() -> tuple[Any, Any, Any]:
     try:
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
@@ -306,7 +158,7 @@ def _import_rosbags():
     return AnyReader, Stores, get_typestore
 
 
-def bag_paths(path) -> list[Path]:
+def bag_paths(path: StrPath) -> list[Path]:
     """The paths rosbags opens for `path`: a rosbag2 folder (metadata.yaml), a single .mcap or .db3
     file, or a ROS 1 .bag; BagError naming the path for anything else."""
     p = Path(path)
@@ -320,7 +172,7 @@ def bag_paths(path) -> list[Path]:
     return [p]
 
 
-def anchor_count(path, bag_rig: BagRig) -> int:
+def anchor_count(path: StrPath, bag_rig: BagRig) -> int:
     """Messages on the bag rig's anchor topic, from the bag's metadata (the frames to expect); 0 when
     the bag does not open (its run reports why). BagError for a path that is no bag."""
     AnyReader, _, _ = _import_rosbags()
@@ -332,7 +184,7 @@ def anchor_count(path, bag_rig: BagRig) -> int:
         return 0
 
 
-def _field(msg, *names):
+def _field(msg: Any, *names: str) -> Any:
     """The first of the fields `names` the message has (ROS 2 'k' vs ROS 1 'K')."""
     for n in names:
         if hasattr(msg, n):
@@ -350,11 +202,11 @@ class CameraFrames:
         self,
         source: str,
         bag_rig: BagRig,
-        input_size=(256, 704),
+        input_size: tuple[int, int] = (256, 704),
         undistort_interpolation: int | None = None,
         decode_reduce: int = 1,
         decode_threads: int | None = None,
-    ):
+    ) -> None:
         """decode_threads: the cameras of a frame are decoded (and undistorted) on this many threads
         (default: the CPUs, at most one per camera). decode_reduce: decode compressed images at 1/1, 1/2,
         1/4 or 1/8 of their size (OpenCV's IMREAD_REDUCED_*, JPEG's DCT scaling): the rig's intrinsics and
@@ -382,7 +234,7 @@ class CameraFrames:
             self._decoder.shutdown()
             self._decoder = None
 
-    def add_tf(self, msg, static: bool) -> None:
+    def add_tf(self, msg: Any, static: bool) -> None:
         """Add a tf2_msgs/TFMessage's transforms to the tf tree (static: from /tf_static). TfError."""
         for ts in msg.transforms:
             r, t = ts.transform.rotation, ts.transform.translation
@@ -394,7 +246,7 @@ class CameraFrames:
                 None if static else _ns(ts.header.stamp),
             )
 
-    def add_odometry(self, msg) -> None:
+    def add_odometry(self, msg: Any) -> None:
         """Add a nav_msgs/Odometry: the vehicle frame's pose in the fixed frame at its stamp. TfError."""
         p = msg.pose.pose
         self.tf.add(
@@ -405,7 +257,7 @@ class CameraFrames:
             _ns(msg.header.stamp),
         )
 
-    def _camera_model(self, i: int, info) -> CameraModel:
+    def _camera_model(self, i: int, info: Any) -> CameraModel:
         cam = self.bag_rig.cameras[i]
         where = f"{self.source}: {cam.camera_info_topic} ({cam.name})"
         try:
@@ -477,7 +329,7 @@ class CameraFrames:
         self.lidar2ego = lidar2ego
         self.rig = Rig(cams, input_size=self.input_size, lidar2ego=lidar2ego, policy=rig.policy)
 
-    def _decode(self, i: int, msg, topic: str) -> tuple[np.ndarray | None, float]:
+    def _decode(self, i: int, msg: Any, topic: str) -> tuple[np.ndarray | None, float]:
         """(BGR image [H, W, 3] or None when the bytes do not decode, seconds spent undistorting).
         Thread-safe: it changes nothing of the reader."""
         import cv2
@@ -524,7 +376,7 @@ class CameraFrames:
         image = cv2.remap(image, model.maps[0], model.maps[1], self._interp or cv2.INTER_LINEAR)
         return image, perf_counter() - clock
 
-    def _pool(self):
+    def _pool(self) -> Any:
         """The threads that decode a frame's cameras in parallel (cv2 releases the GIL)."""
         if self._decoder is None:
             from concurrent.futures import ThreadPoolExecutor
@@ -586,13 +438,13 @@ class BagReader(CameraFrames):
 
     def __init__(
         self,
-        path,
+        path: StrPath,
         bag_rig: BagRig,
-        input_size=(256, 704),
+        input_size: tuple[int, int] = (256, 704),
         undistort_interpolation: int | None = None,
         decode_reduce: int = 1,
         decode_threads: int | None = None,
-    ):
+    ) -> None:
         """The arguments after bag_rig are CameraFrames'."""
         self.path = Path(path)
         super().__init__(str(self.path), bag_rig, input_size, undistort_interpolation, decode_reduce, decode_threads)
@@ -634,13 +486,13 @@ class BagReader(CameraFrames):
     def __enter__(self) -> BagReader:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     # -- pass 1: topics, CameraInfo, tf --------------------------------------------------------
 
     def _connections(self) -> None:
-        by_topic: dict[str, list] = {}
+        by_topic: dict[str, list[Any]] = {}
         for c in self._reader.connections:
             by_topic.setdefault(c.topic, []).append(c)
         self._by_topic = by_topic
@@ -799,7 +651,7 @@ class McapSalvage:
     order with the `mcap` package, up to the damage; the few AnyReader members BagReader uses.
     Messages are CDR (rosbag2), deserialised with the ROS 2 typestore."""
 
-    def __init__(self, path: Path, typestore):
+    def __init__(self, path: Path, typestore: Any) -> None:
         self.path, self.typestore = path, typestore
         counts: dict[int, int] = {}
         channels: dict[int, tuple[str, str]] = {}
@@ -811,7 +663,7 @@ class McapSalvage:
             pass
         self.connections = [_Channel(i, t, m, counts.get(i, 0)) for i, (t, m) in channels.items()]
 
-    def _iter(self):
+    def _iter(self) -> Iterator[Any]:
         try:
             from mcap.reader import NonSeekingReader
         except ImportError:
@@ -819,25 +671,25 @@ class McapSalvage:
         with open(self.path, "rb") as f:
             yield from NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False)
 
-    def messages(self, connections=()):
+    def messages(self, connections: Iterable[Any] = ()) -> Iterator[tuple[Any, int, bytes]]:
         by_id = {c.id: c for c in connections}
         for _schema, channel, message in self._iter():
             if channel.id in by_id:
                 yield by_id[channel.id], message.log_time, message.data
 
-    def deserialize(self, raw, msgtype: str):
+    def deserialize(self, raw: bytes, msgtype: str) -> Any:
         return self.typestore.deserialize_cdr(raw, msgtype)
 
     def close(self) -> None:
         pass
 
 
-def _ahead(items: Iterator, depth: int) -> Generator:
+def _ahead(items: Iterator[T], depth: int) -> Generator[T, None, None]:
     """`items`, produced up to `depth` ahead on a daemon thread; its exception is raised in the consumer."""
     import queue
     import threading
 
-    q: queue.Queue = queue.Queue(maxsize=depth)
+    q: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=depth)
     done, stop = object(), threading.Event()
 
     def produce() -> None:
@@ -871,5 +723,5 @@ def _ahead(items: Iterator, depth: int) -> Generator:
         worker.join(timeout=5)
 
 
-def _bar(total: int, wanted: bool):
+def _bar(total: int, wanted: bool) -> Any:
     return progress_bar(total, "bag", wanted=wanted)

@@ -45,8 +45,10 @@ ANCHOR_CENTER = slice(ANCHOR_X, ANCHOR_Z + 1)
 ANCHOR_SIZE = slice(ANCHOR_W, ANCHOR_H + 1)  # log sizes
 ANCHOR_YAW = slice(ANCHOR_SIN_YAW, ANCHOR_COS_YAW + 1)  # (sin, cos)
 ANCHOR_VELOCITY = slice(ANCHOR_VX, ANCHOR_VZ + 1)
-# Quality channels (docs/model.md#refinement-and-quality): centerness is used at inference, yawness is not.
-CNS, YNS = 0, 1
+# The two quality channels of the head's `quality` output [N, 2] (docs/model.md#refinement-and-quality): centerness
+# (how close the box centre is to its object's, used in the score at inference) and yawness (whether the heading
+# points the right way, a training target only). The official code calls them CNS and YNS.
+QUALITY_CENTERNESS, QUALITY_YAWNESS = 0, 1
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
@@ -109,6 +111,27 @@ class Detections:
         return int(self.scores_3d.shape[0])
 
 
+@dataclass
+class FrameDetections:
+    """The detections of one frame in the lidar frame: what a submission needs of a frame.
+
+    `runtime.Result` (the Session's output) is one, with the poses and timestamp added; the submission
+    writers (runtime.nuscenes_io) take one.
+
+    - boxes:      [N, 10] (x, y, z, w, l, h, yaw, vx, vy, vz), the runtime.boxes layout
+    - scores:     [N] fused score, sigmoid(max_c cls) * sigmoid(centerness)
+    - cls_scores: [N] sigmoid(max_c cls), as the decoder gives them (docs/model.md#the-misaligned-class-scores)
+    - labels:     [N] int64 into the model's class names (runtime.nuscenes_io.CLASS_NAMES)
+    - track_ids:  [N] int64 (-1: no track)
+    """
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    cls_scores: np.ndarray
+    labels: np.ndarray
+    track_ids: np.ndarray
+
+
 def more_confident_near(xy: np.ndarray, labels: np.ndarray, limit: np.ndarray) -> np.ndarray:
     """Boxes listed in descending confidence -> [N] bool: box i lies within limit[i] (ground plane,
     the units of xy) of an earlier box j < i of the same label.
@@ -117,7 +140,8 @@ def more_confident_near(xy: np.ndarray, labels: np.ndarray, limit: np.ndarray) -
     """
     d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=2)
     earlier = np.tri(len(xy), k=-1, dtype=bool)  # earlier[i, j]: j < i
-    return ((labels[:, None] == labels[None, :]) & earlier & (d < limit[:, None])).any(axis=1)
+    near: np.ndarray = ((labels[:, None] == labels[None, :]) & earlier & (d < limit[:, None])).any(axis=1)
+    return near
 
 
 def suppress_near(xy: np.ndarray, labels: np.ndarray, limit: np.ndarray) -> np.ndarray:
@@ -146,22 +170,29 @@ def decode(
 ) -> Detections:
     """Official squeeze-mode decoding (docs/model.md#decoding), with two opt-in changes.
 
-    classification: [N, num_classes] float32 logits of the final layer ([1, N, ...] accepted)
-    quality:        [N, 2] float32 logits (centerness, yawness) of the final layer
-    anchor:         [N, 11] float32 final anchors (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz)
-    instance_id:    [N] int64 id per slot (-1 = none)
-    num_output:     how many instances to keep by class score (official 300)
-    cls_threshold:  if set, drop the kept instances whose sigmoid(max_c cls) < threshold
-                    (official: None)
-    aligned_cls_scores: reorder ``cls_scores`` together with the boxes (official: False)
-    duplicate_distance: [num_classes] float, metres; if set (with aligned_cls_scores only), drop
-                    every kept box whose centre lies, in the ground plane, within its class's
-                    distance of a more confident kept box of its class (``suppress_near``;
-                    not in the paper or the official code, see docs/model.md#duplicate-suppression)
-
     Steps: s, label = max / argmax of sigmoid(cls); keep the top ``num_output`` by s (sorted,
     stable ties); score = s * sigmoid(centerness); sort by score descending (stable); gather
     boxes, labels and ids in that order.
+
+    Args:
+        classification: [N, num_classes] float32 logits of the final layer ([1, N, ...] accepted).
+        quality: [N, 2] float32 logits (centerness, yawness) of the final layer.
+        anchor: [N, 11] float32 final anchors (x, y, z, log w, log l, log h, sin, cos, vx, vy, vz).
+        instance_id: [N] int64 id per slot (-1 = none).
+        num_output: how many instances to keep by class score (official 300).
+        cls_threshold: if set, drop the kept instances whose sigmoid(max_c cls) < threshold (official: None).
+        aligned_cls_scores: reorder ``cls_scores`` together with the boxes (official: False).
+        duplicate_distance: [num_classes] float metres; if set (with aligned_cls_scores only), drop
+            every kept box whose centre lies, in the ground plane, within its class's distance of a
+            more confident kept box of its class (``suppress_near``; not in the paper or the
+            official code, docs/model.md#duplicate-suppression).
+
+    Returns:
+        The kept detections, sorted by score descending.
+
+    Raises:
+        runtime.InputError: an array of another shape or dtype, naming it.
+        ValueError: num_output outside 1..N, or duplicate_distance without aligned_cls_scores.
     """
     cls = check_array("classification", classification, (None, None), np.float32)
     n = cls.shape[0]
@@ -178,7 +209,7 @@ def decode(
     if cls_threshold is not None:
         keep = keep[s[keep] >= np.float32(cls_threshold)]
     s_keep = s[keep]
-    score = s_keep * sigmoid(qual[keep, CNS])
+    score = s_keep * sigmoid(qual[keep, QUALITY_CENTERNESS])
     order = descending_order(score)
     slots = keep[order]
     if duplicate_distance is not None:

@@ -324,7 +324,7 @@ def _keyframe_messages(dataset, token, cams, m: _Messages, images: _ImageSource,
 
 def _bag_rig(cams, raw: bool, max_stamp_diff: float, scene: str, anchor_stamps):
     """The bag rig of a bag written by from_nuscenes."""
-    from runtime.bag import BagCamera, BagRig, SceneSamples
+    from runtime.bag_rig import BagCamera, BagRig, SceneSamples
 
     return BagRig(
         cameras=[BagCamera(ch, image_topic(ch, raw), "bgr8" if raw else "jpeg", info_topic(ch)) for ch in cams],

@@ -230,7 +230,7 @@ def read_bag(
     t_open = time.perf_counter()
     with BagReader(bag_path, bag_rig, input_size=engine.image_size, decode_reduce=decode_reduce) as reader:
         run.open_s = time.perf_counter() - t_open
-        session = runtime.Session(engine, rig=reader.rig, tracking=tracking)
+        session = runtime.Session(engine, rig=reader.rig, bank=runtime.InstanceBankConfig(tracking=tracking))
         if on_open is not None:
             on_open()
         if viewers:
@@ -323,7 +323,8 @@ class BagSet:
     camera_owner = "the bag rig names"
 
     def __init__(self, bag_rig_path, paths, single: bool, decode_reduce: int = 1):
-        from runtime.bag import BagRig, bag_paths
+        from runtime.bag import bag_paths
+        from runtime.bag_rig import BagRig
 
         self.decode_reduce = decode_reduce
         self.bag_rig_path = Path(bag_rig_path).resolve()

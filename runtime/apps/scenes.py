@@ -79,7 +79,7 @@ def run_scene(
     if tracking not in TRACKING_POLICIES:
         raise ValueError(f"tracking: expected one of {list(TRACKING_POLICIES)}, got {tracking!r}")
     rig = dataset.rig(scene_name, input_size=tuple(engine.image_size))
-    session = runtime.Session(engine, rig=rig, tracking=tracking)
+    session = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking=tracking))
     if on_open is not None:
         on_open()
     clock = FrameClock()

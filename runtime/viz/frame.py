@@ -17,16 +17,18 @@ from contextlib import ExitStack
 from dataclasses import dataclass, field
 from decimal import ROUND_HALF_EVEN, Decimal
 from pathlib import Path
+from types import TracebackType
+from typing import Any
 
 import numpy as np
 
 from runtime.atomic import atomic_path
 from runtime.boxes import Boxes3D
+from runtime.draw import NEAR, box_colors, box_corners, clip_segments, project_box_edges
 from runtime.geometry import rigid_inverse
 from runtime.rig import Rig
 from runtime.session import Result
 from runtime.validate import check_rigid
-from runtime.visualize import NEAR, box_colors, box_corners, clip_segments, project_box_edges
 
 JPEG_QUALITY = 90  # of the images encoded here (frames that come without their original JPEG bytes)
 TF_PARTS = ("vehicle", "model", "cameras")  # fixed -> vehicle, vehicle -> model, vehicle -> each camera
@@ -103,7 +105,7 @@ class ViewFrame:
         images: Sequence[np.ndarray | None],
         stamp_ns: int | None = None,
         lidar2img: np.ndarray | None = None,
-        **fields,
+        **fields: Any,
     ) -> ViewFrame:
         """The ViewFrame of a Session step: poses from the result (lidar2ego: the result's, else the
         rig's), lidar2img the rig's source projection unless given, stamp_ns the result's timestamp
@@ -283,10 +285,12 @@ class FileRecorder:
         finally:
             self._discard()
 
-    def __enter__(self):
+    def __enter__(self) -> FileRecorder:
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.abort() if exc_type is not None else self.close()
 
 
@@ -296,7 +300,7 @@ def box_label(class_name: str, track_id: int, score: float) -> str:
 
 
 def rgb_colors(frame: ViewFrame, index: np.ndarray) -> np.ndarray:
-    """[M, 3] float64 RGB in [0, 1] of the shown boxes `index`: by track id (runtime.visualize colours;
+    """[M, 3] float64 RGB in [0, 1] of the shown boxes `index`: by track id (runtime.draw colours;
     by class for boxes without a track)."""
     r = frame.result
     ids = np.asarray(r.track_ids)[index]
@@ -315,7 +319,7 @@ class Wireframe:
 
 
 def wireframes(frame: ViewFrame, index: np.ndarray, corners: np.ndarray | None = None) -> list[list[Wireframe]]:
-    """Per camera, the projected wireframes (runtime.visualize edges, clipped at its near plane and to the
+    """Per camera, the projected wireframes (runtime.draw edges, clipped at its near plane and to the
     image) of the shown boxes `index`, through the frame's lidar2img; boxes with no edge in a camera's
     image are left out of its list. corners: [M, 8, 3] of those boxes when already computed (box_corners)."""
     k = len(frame.rig.cameras)

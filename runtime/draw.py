@@ -4,23 +4,21 @@ Boxes are [N, 10] in the lidar frame, as the decoder gives them:
 (x, y, z) gravity centre, size along the heading, size across, height, yaw, vx, vy, vz.
 Colours come from the track ID (a stable hash, the same in every run), or from the class.
 
-CLI::
-
-    python -m runtime.visualize render --rig RIG.json --images CAM0.jpg ... --boxes BOXES.npz --out FRAME.png
-    python -m runtime.visualize video --out OUT.mp4 [--fps 2] FRAME0.png FRAME1.png ...
-
-BOXES.npz holds ``boxes`` [N, 10] and optionally ``track_ids`` [N] and ``labels`` [N].
+Its command line is runtime.apps.visualize (``python -m runtime.apps.visualize render|video``). The live
+viewers (Foxglove, rerun) are runtime.viz.
 """
 
 from __future__ import annotations
 
-import argparse
 import colorsys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
+from numpy.typing import ArrayLike
+
+from runtime.protocols import StrPath
 
 from .boxes import Boxes3D
 
@@ -53,7 +51,9 @@ def track_color(track_id: int) -> tuple[int, int, int]:
     return int(b * 255), int(g * 255), int(r * 255)
 
 
-def box_colors(n: int, track_ids=None, labels=None) -> list[tuple[int, int, int]]:
+def box_colors(
+    n: int, track_ids: ArrayLike | None = None, labels: ArrayLike | None = None
+) -> list[tuple[int, int, int]]:
     """N BGR colours: by track ID if given, else by label, else one colour."""
     if track_ids is not None:
         return [track_color(t) for t in np.asarray(track_ids).reshape(n)]
@@ -67,13 +67,13 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
     return Boxes3D(boxes, min_columns=7).corners()
 
 
-def _check_colors(colors, n: int) -> list[tuple[int, int, int]]:
+def _check_colors(colors: Sequence[Sequence[int]], n: int) -> list[tuple[int, int, int]]:
     if len(colors) != n:
         raise ValueError(f"colors: expected {n} BGR colours (one per box), got {len(colors)}")
     return [(int(color[0]), int(color[1]), int(color[2])) for color in colors]
 
 
-def _check_boxes(boxes) -> np.ndarray:
+def _check_boxes(boxes: ArrayLike) -> np.ndarray:
     return Boxes3D(boxes, min_columns=7).array.astype(np.float64, copy=False)
 
 
@@ -108,7 +108,9 @@ def project_edges(corners: np.ndarray, lidar2img: np.ndarray) -> list[tuple[np.n
     return [(p, q) if ok else None for p, q, ok in zip(start[0], end[0], visible[0])]
 
 
-def clip_segments(start, end, width, height) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def clip_segments(
+    start: ArrayLike, end: ArrayLike, width: ArrayLike, height: ArrayLike
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Segments start-end ([..., 2] float pixels) clipped to the pixels of a width x height image
     (Liang-Barsky; width and height may be arrays broadcasting against start[..., 0], one image size per
     camera): (start [..., 2], end [..., 2], inside [...]); inside is False for a segment with no part in
@@ -132,7 +134,7 @@ def clip_segments(start, end, width, height) -> tuple[np.ndarray, np.ndarray, np
     return np.clip(p + t0[..., None] * d, lo, hi), np.clip(p + t1[..., None] * d, lo, hi), inside
 
 
-def _line(img, p, q, color, thickness):
+def _line(img: np.ndarray, p: np.ndarray, q: np.ndarray, color: tuple[int, int, int], thickness: int) -> None:
     a, b, inside = clip_segments(p, q, img.shape[1], img.shape[0])
     if inside:
         cv2.line(
@@ -156,7 +158,8 @@ def in_view(corners: np.ndarray, lidar2img: np.ndarray, image_hw: tuple[int, int
     lo, hi = uv.min(axis=1), uv.max(axis=1)
     h, w = image_hw
     inside = (hi[:, 0] >= -1) & (lo[:, 0] <= w + 1) & (hi[:, 1] >= -1) & (lo[:, 1] <= h + 1)
-    return front.any(axis=1) & (~all_front | inside)
+    visible: np.ndarray = front.any(axis=1) & (~all_front | inside)
+    return visible
 
 
 def draw_cameras(
@@ -194,7 +197,9 @@ LABEL_FONT, LABEL_SCALE, LABEL_PAD = cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1  # the BEV
 LABEL_GAP = 5  # pixels between a box centre and its label
 
 
-def bev_label_boxes(centres_px, texts: Sequence[str], size_px: int) -> list[tuple[int, int, int, int] | None]:
+def bev_label_boxes(
+    centres_px: np.ndarray, texts: Sequence[str], size_px: int
+) -> list[tuple[int, int, int, int] | None]:
     """Where the BEV writes each label: [x0, y0, x1, y1] pixel rectangles (text plus LABEL_PAD) that overlap
     neither each other nor the picture's edge, or None for a label left out.
 
@@ -230,7 +235,7 @@ def draw_bev(
     colors: Sequence[tuple[int, int, int]],
     size_px: int = 800,
     range_m: float = 60.0,
-    track_ids=None,
+    track_ids: ArrayLike | None = None,
 ) -> np.ndarray:
     """Bird's-eye view [size_px, size_px, 3] uint8 of the lidar frame, lidar y (forward) up.
 
@@ -244,7 +249,7 @@ def draw_bev(
     ppm = size_px / (2.0 * range_m)
     centre = size_px / 2.0
 
-    def px(xy):
+    def px(xy: ArrayLike) -> np.ndarray:
         xy = np.asarray(xy, dtype=np.float64)
         return np.stack([centre + xy[..., 0] * ppm, centre - xy[..., 1] * ppm], axis=-1)
 
@@ -282,7 +287,7 @@ def draw_bev(
     return img
 
 
-def _caption(img, text):
+def _caption(img: np.ndarray, text: str) -> None:
     cv2.rectangle(img, (0, 0), (12 + 11 * len(text), 28), (255, 255, 255), -1)
     cv2.putText(img, text, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
 
@@ -338,8 +343,8 @@ def render_views(
     images: Sequence[np.ndarray | None],
     lidar2img: np.ndarray,
     boxes: np.ndarray,
-    track_ids=None,
-    labels=None,
+    track_ids: ArrayLike | None = None,
+    labels: ArrayLike | None = None,
 ) -> tuple[list[np.ndarray], np.ndarray]:
     """One frame's views, each its own picture: the K camera images with box wireframes (lines
     about W / 500 pixels thick), and the BEV [800, 800, 3].
@@ -357,9 +362,9 @@ def render_frame(
     images: Sequence[np.ndarray | None],
     lidar2img: np.ndarray,
     boxes: np.ndarray,
-    track_ids=None,
-    labels=None,
-    out_png=None,
+    track_ids: ArrayLike | None = None,
+    labels: ArrayLike | None = None,
+    out_png: StrPath | None = None,
     names: Sequence[str] | None = None,
 ) -> np.ndarray:
     """One frame's mosaic: K camera images with box wireframes, and the BEV (render_views, then mosaic).
@@ -382,7 +387,7 @@ def with_caption_bar(picture: np.ndarray, caption: str, warn: bool = False) -> n
     return np.concatenate([picture, bar], axis=0)
 
 
-def write_video(frames: Iterable, path, fps: float = 2.0) -> int:
+def write_video(frames: Iterable[np.ndarray | StrPath], path: StrPath, fps: float = 2.0) -> int:
     """Write frames (uint8 BGR arrays or image paths) as an mp4v video; returns the frame count.
 
     Every frame must have the size of the first.
@@ -412,42 +417,3 @@ def write_video(frames: Iterable, path, fps: float = 2.0) -> int:
     if count == 0:
         raise ValueError("frames: expected at least one frame, got none")
     return count
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m runtime.visualize", description=__doc__.split("\n\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("render", help="draw boxes on a rig's camera images and a BEV into one PNG")
-    r.add_argument("--rig", required=True, help="rig JSON (runtime.rig schema)")
-    r.add_argument("--images", nargs="+", required=True, help="one image per rig camera, in rig order")
-    r.add_argument("--boxes", required=True, help="npz with boxes [N, 10], optional track_ids [N], labels [N]")
-    r.add_argument("--out", required=True, help="output PNG")
-    v = sub.add_parser("video", help="join PNG frames into an mp4 (mp4v)")
-    v.add_argument("--out", required=True, help="output .mp4")
-    v.add_argument("--fps", type=float, default=2.0)
-    v.add_argument("frames", nargs="+", help="frame images, in order")
-    args = parser.parse_args(argv)
-
-    if args.command == "video":
-        n = write_video(args.frames, args.out, args.fps)
-        print(f"wrote {n} frames to {args.out}")
-        return 0
-    from runtime.rig import Rig
-
-    rig = Rig.from_json(args.rig)
-    if len(args.images) != len(rig.cameras):
-        parser.error(f"--images: expected {len(rig.cameras)} images (one per rig camera), got {len(args.images)}")
-    images = [cv2.imread(p, cv2.IMREAD_COLOR) for p in args.images]
-    for p, im in zip(args.images, images):
-        if im is None:
-            parser.error(f"--images: cannot read {p}")
-    data = np.load(args.boxes)
-    render_frame(
-        images, rig.source_lidar2img(), data["boxes"], data.get("track_ids"), data.get("labels"), args.out, rig.names
-    )
-    print(f"wrote {args.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
