@@ -9,11 +9,13 @@ from .errors import InputError, Sparse4DError
 from .instance_bank import InstanceBank, InstanceBankConfig
 from .protocols import InferenceEngine
 from .rig import Camera, Rig
-from .session import Frame, Result, Session
+from .session import RESET_BACKWARDS, RESET_GAP, Frame, Result, Session
 
 __all__ = [
     "AUTO",
     "MODES",
+    "RESET_BACKWARDS",
+    "RESET_GAP",
     "Camera",
     "Engine",
     "Frame",

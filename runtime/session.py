@@ -14,14 +14,14 @@ Faults, and what the Session does:
 - a gap beyond max_time_interval: "official" keeps the official behaviour (the cache is
   not inserted, ids restart, temp_gnn still attends to the stale cache, docs/model.md#stale-attention-after-a-gap);
   "paper" resets the bank, so tracks restart cleanly from a first frame;
-- a timestamp that goes backwards or repeats: the bank is reset, with a RuntimeWarning;
+- a timestamp that goes backwards or repeats: the bank is reset;
+  each reset is reported by the frame's Result.reset (RESET_BACKWARDS, RESET_GAP), not by a warning;
 - NaN/Inf, wrong shapes or dtypes, a non-rigid pose: ValueError naming the field.
 A rejected frame leaves the Session's state (`state_dict()`) exactly as it was.
 """
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -64,6 +64,10 @@ class Frame:
     ego2global: np.ndarray | None = None
 
 
+RESET_BACKWARDS = "backwards"  # Result.reset: the timestamp does not follow the previous frame's
+RESET_GAP = "gap"  # Result.reset: "paper" tracking, |dt| > max_time_interval
+
+
 @dataclass
 class Result(FrameDetections):
     """The Session's output for one frame: its detections, sorted by score (descending), and poses.
@@ -80,6 +84,9 @@ class Result(FrameDetections):
     - lidar2global, lidar2ego: [4, 4] float64 poses of this frame (lidar2ego may be None)
     - timings:      seconds spent in each stage of this step: "preprocess", "encoder", "head_first" or
                     "head_temporal", "host" (instance bank and decoding) and "step" (all of Session.step)
+    - reset:        why the bank was reset before this frame, although it held a cache: RESET_BACKWARDS
+                    (the timestamp does not follow the previous frame's) or RESET_GAP ("paper" tracking,
+                    |dt| > max_time_interval); None otherwise (the first frame of a Session is no reset)
     """
 
     timestamp: float
@@ -90,6 +97,7 @@ class Result(FrameDetections):
     boxes_global: np.ndarray
     first_frame: bool
     timings: dict[str, float] = field(default_factory=dict)
+    reset: str | None = None
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
@@ -261,7 +269,7 @@ class Session:
         ego2global = None if frame.ego2global is None else check_pose("ego2global", frame.ego2global)
         if frame.lidar2global is not None:
             lidar2global = check_pose("lidar2global", frame.lidar2global)
-            if ego2global is not None:
+            if ego2global is not None and rig_l2e is None:
                 return lidar2global, rigid_inverse(ego2global) @ lidar2global
             return lidar2global, rig_l2e
         if ego2global is not None:
@@ -294,7 +302,7 @@ class Session:
         """Run one frame: preprocess, encode, the first-frame or temporal head, the bank's commit and decoding.
 
         Nothing in the Session changes unless the frame succeeds. A timestamp that does not follow the previous
-        frame's resets the bank (with a RuntimeWarning); in "paper" tracking so does a gap past max_time_interval.
+        frame's resets the bank; in "paper" tracking so does a gap past max_time_interval (Result.reset says which).
 
         Args:
             frame: the rig's images, timestamp and pose (lidar2global, or ego2global with the rig's lidar2ego).
@@ -331,17 +339,12 @@ class Session:
         clock = perf_counter()
         temporal = bank.get(timestamp, lidar2global)
         host = perf_counter() - clock
+        reset = None
         if temporal is not None:
             if bank.timestamp is not None and timestamp <= bank.timestamp:
-                warnings.warn(
-                    f"timestamp {timestamp!r} is not after the previous frame's {bank.timestamp!r}: "
-                    "the instance bank is reset",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
-                temporal = None
+                reset, temporal = RESET_BACKWARDS, None
             elif self.tracking == "paper" and not bool(temporal.mask[0]):
-                temporal = None  # gap > max_time_interval: restart tracks
+                reset, temporal = RESET_GAP, None  # gap > max_time_interval: restart tracks
         clock = perf_counter()
         feature = self.engine.encode(img)
         timings["encoder"] = perf_counter() - clock
@@ -380,4 +383,5 @@ class Session:
             boxes_global=boxes.transform(lidar2global).array,
             first_frame=temporal is None,
             timings={**timings, "step": perf_counter() - started},
+            reset=reset,
         )

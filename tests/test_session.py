@@ -9,6 +9,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
+import warnings
 
 import numpy as np
 import pytest
@@ -293,12 +294,38 @@ def test_gap_over_max_time_interval_keeps_official_behaviour(engine, rig, frames
 
 
 @pytest.mark.parametrize("dt", [-0.5, 0.0])
-def test_timestamp_backwards_or_repeated_resets_with_a_warning(engine, rig, frames, dt):
+def test_timestamp_backwards_or_repeated_resets_and_says_so(engine, rig, frames, dt):
     session = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking="official"))
-    session.step(frames[1].to_frame())
-    with pytest.warns(RuntimeWarning, match="is not after the previous frame"):
+    first = session.step(frames[1].to_frame())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the reset is reported by the Result, not by a warning
         again = session.step(_shifted(frames[1].to_frame(), dt))
-    assert again.first_frame and session.bank.next_id == 900
+    assert first.reset is None
+    assert again.first_frame and again.reset == runtime.RESET_BACKWARDS and session.bank.next_id == 900
+
+
+def test_a_gap_resets_paper_tracking_and_says_so(engine, rig, frames):
+    session = runtime.Session(engine, rig=rig)
+    session.step(frames[0].to_frame())
+    on = session.step(frames[1].to_frame())
+    late = session.step(_shifted(frames[2].to_frame(), 3.0))
+    assert on.reset is None and not on.first_frame
+    assert late.reset == runtime.RESET_GAP and late.first_frame
+
+
+def test_the_rigs_lidar2ego_is_taken_when_a_frame_carries_ego2global(engine, rig, frames):
+    import dataclasses
+
+    l2e = np.eye(4)
+    l2e[:3, 3] = (0.9, 0.0, 1.8)
+    other = np.eye(4)
+    other[:3, 3] = (0.5, 0.1, 1.6)  # what dividing ego2global out of lidar2global would give
+    e2g = np.eye(4)
+    e2g[:3, 3] = (300.0, 900.0, 0.0)
+    session = runtime.Session(engine, rig=dataclasses.replace(rig, lidar2ego=l2e))
+    result = session.step(_replace(frames[0].to_frame(), ego2global=e2g, lidar2global=e2g @ other))
+    assert np.array_equal(result.lidar2ego, l2e)
+    assert np.array_equal(result.lidar2global, e2g @ other)
 
 
 def test_ego_and_global_boxes_follow_the_poses(engine, rig, frames):

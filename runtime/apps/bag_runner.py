@@ -240,7 +240,7 @@ def read_bag(
         with closing(frames):
             for bf, result in clock.run(frames, lambda bf: session.step(bf.frame), on_frame):
                 sync = reader.stats.sync
-                run.resets = sync.anchor_resets  # the Session resets its bank at each of them
+                run.resets += result.reset == runtime.RESET_BACKWARDS  # the Session says why it reset its bank
                 counts = {
                     "skipped_no_pose": len(reader.stats.skipped_no_pose),
                     "dropped": sync.dropped,

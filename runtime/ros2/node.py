@@ -34,7 +34,6 @@ import functools
 import sys
 import threading
 import time
-import warnings
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -54,7 +53,7 @@ from runtime.bag import (
 from runtime.bag_rig import BagRig
 from runtime.errors import InputError
 from runtime.protocols import InferenceEngine
-from runtime.session import Result
+from runtime.session import RESET_BACKWARDS, Result
 from runtime.sync import FrameAssembler
 from runtime.tf import TfError
 
@@ -286,7 +285,7 @@ class LiveRig(CameraFrames):
         )
         self.node.log(f"{self.label}: rig complete ({len(self.rig.cameras)} cameras); running")
         topics = [c.image_topic for c in self.bag_rig.cameras]
-        index, last_stamp = 0, None
+        index = 0
         o = self.node.options
         while not self.node.stopping.is_set():
             synced = self.sync.pop(timeout=0.05)
@@ -306,12 +305,8 @@ class LiveRig(CameraFrames):
             index += 1
             if bf is None:
                 continue
-            if last_stamp is not None and bf.stamp_ns <= last_stamp:
-                self.live.resets += 1  # the Session resets its bank (and would warn)
-            last_stamp = bf.stamp_ns
-            with warnings.catch_warnings():
-                warnings.filterwarnings("ignore", "timestamp .* is not after", RuntimeWarning)
-                result = self.session.step(bf.frame)
+            result = self.session.step(bf.frame)
+            self.live.resets += result.reset == RESET_BACKWARDS  # a stamp that does not follow the last one
             t1 = time.perf_counter()
             self.publish(result, bf.stamp_ns)
             t2 = time.perf_counter()
