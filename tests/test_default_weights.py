@@ -4,7 +4,6 @@ loss is the default's loss on that data, and a short fine-tune lowers the loss o
 
 from __future__ import annotations
 
-import csv
 import shutil
 
 import numpy as np
@@ -13,8 +12,8 @@ import pytest
 torch = pytest.importorskip("torch", reason="training needs the train extra (torch)")
 pytest.importorskip("scipy", reason="training needs the train extra (scipy)")
 
-from export.train import cli as train_cli  # noqa: E402
 from export.train import release  # noqa: E402
+from test_train_init import _first_total, _train  # noqa: E402  (one home for the two run helpers)
 
 pytestmark = [
     pytest.mark.slow,
@@ -24,15 +23,6 @@ pytestmark = [
 ]
 
 SEED = 4
-
-
-def _train(*args) -> int:
-    return train_cli.main([*map(str, args), "--quiet"])
-
-
-def _first_total(run) -> float:
-    with open(run / "log.csv") as f:
-        return float(next(csv.DictReader(f))["total"])
 
 
 @pytest.fixture(scope="module")
