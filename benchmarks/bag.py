@@ -73,8 +73,17 @@ def _pass_bag(engine, bag, bag_rig, out_dir, reduce=1, prefetch=0):
     """One pass of sparse4d-run --bag (runtime.apps.bag_runner.run_bag, official tracking) into out_dir ->
     (input seconds, step seconds, the tracks.jsonl lines, the reader's stage ms per frame)."""
     from runtime.apps.bag_runner import TRACKS_FILE, run_bag
+    from runtime.instance_bank import InstanceBankConfig
 
-    run = run_bag(engine, bag, bag_rig, out_dir, tracking="official", decode_reduce=reduce, prefetch=prefetch)
+    run = run_bag(
+        engine,
+        bag,
+        bag_rig,
+        out_dir,
+        bank=InstanceBankConfig(tracking="official"),
+        decode_reduce=reduce,
+        prefetch=prefetch,
+    )
     stages = dict(run.stats["stage_ms_per_frame"])
     stages["open (pass 1, per frame)"] = 1000 * run.open_s / max(run.frames, 1)
     lines = [json.loads(x) for x in (Path(out_dir) / TRACKS_FILE).read_text().splitlines()]

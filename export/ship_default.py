@@ -7,8 +7,9 @@ Exports the checkpoint with sparse4d-export (custom op, verified against torch) 
 folder next to --out (with --int8, its encoder's int8 twin too, calibrated on the training split
 of the run's data set), refuses a folder over --max-mb (all files together), adds the manifest's
 "training" record and only then replaces --out. It then writes the checkpoint's weights (fp32, without
-the training state, at most 25 MB) to --weights-out, export/models/default.pth by default, which
-`sparse4d-train --init default` fine-tunes from. --weights-only writes just those weights, for the
+the training state, at most 25 MB) to --weights-out. Its default is export/models/default.pth,
+which `sparse4d-train --init default` fine-tunes from, only while --out is the embedded default:
+shipping into another folder never replaces the installed default's weights. --weights-only writes just those weights, for the
 model already in --out, once its manifest's checkpoint SHA-256 matches (a run that reproduced it).
 The record (runtime/schemas/manifest.schema.json):
 preset, the run name (RUN_DIR's folder name), the training command, train seed, iterations (the
@@ -71,10 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=str(DEFAULT_MODEL_DIR), metavar="DIR", help=f"default {DEFAULT_MODEL_DIR}")
     p.add_argument(
         "--weights-out",
-        default=str(DEFAULT_WEIGHTS),
+        default=None,
         metavar="PTH",
-        help=f"also write the checkpoint's weights (fp32, no training state) here, for sparse4d-train --init default "
-        f"(default {DEFAULT_WEIGHTS}; '' to skip)",
+        help=f"also write the checkpoint's weights (fp32, no training state) here, for sparse4d-train --init "
+        f"(default {DEFAULT_WEIGHTS} when --out is the embedded default, else none; '' to skip)",
     )
     p.add_argument(
         "--weights-only",
@@ -308,13 +309,20 @@ def ship_weights(checkpoint: str, weights_out: str, model_dir: str | None = None
         size = write_weights(read_checkpoint(checkpoint), weights_out)
     except TrainError as exc:
         raise ShipError(f"--weights-out: {exc}") from None
-    print(f"[ship] {weights_out}: {size / 1e6:.2f} MB of weights, for sparse4d-train --init default", flush=True)
+    print(f"[ship] {weights_out}: {size / 1e6:.2f} MB of weights, for sparse4d-train --init", flush=True)
     return size
+
+
+def default_weights_out(out: str) -> str:
+    """--weights-out's default: the installed default's weights only for the installed default's folder."""
+    return str(DEFAULT_WEIGHTS) if Path(out).resolve() == DEFAULT_MODEL_DIR.resolve() else ""
 
 
 def _main(argv) -> int:
     try:
         args = build_parser().parse_args(argv)
+        if args.weights_out is None:
+            args.weights_out = default_weights_out(args.out)
         if not args.max_mb > 0:
             raise ShipError(f"--max-mb: expected > 0, got {args.max_mb}")
         if args.weights_only:
@@ -325,6 +333,8 @@ def _main(argv) -> int:
         ship(args.checkpoint, args.run_dir, args.metrics, args.out, args.max_mb * 1e6, int8=args.int8)
         if args.weights_out:
             ship_weights(args.checkpoint, args.weights_out)
+        else:
+            print("[ship] no weights written (--weights-out PTH writes them, for sparse4d-train --init PTH)")
         return 0
     except SystemExit as exc:  # --help
         return exc.code if isinstance(exc.code, int) else 0

@@ -65,7 +65,10 @@ def engine():
 @pytest.fixture(scope="module")
 def reference(engine, dataset, scene):
     """The dataset path's results, both tracking modes."""
-    return {t: scenes.run_scene(engine, dataset, scene, tracking=t) for t in ("paper", "official")}
+    return {
+        t: scenes.run_scene(engine, dataset, scene, bank=runtime.InstanceBankConfig(tracking=t))
+        for t in ("paper", "official")
+    }
 
 
 @pytest.fixture(scope="module")

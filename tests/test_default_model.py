@@ -226,14 +226,52 @@ def trained_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def shipped(trained_run, tmp_path_factory) -> Path:
     from export.ship_default import main
+    from export.train.release import DEFAULT_WEIGHTS
 
     data, run, metrics = trained_run
     out = tmp_path_factory.mktemp("shipped") / "default"
-    rc, _, stderr = _quiet(
+    before = _sha_or_none(DEFAULT_WEIGHTS)
+    rc, stdout, stderr = _quiet(
         main, "--checkpoint", run / "latest.pth", "--run-dir", run, "--metrics", metrics, "--out", out
     )
     assert rc == 0, stderr
+    # shipping into another folder leaves the installed default's weights alone (once, it replaced them)
+    assert _sha_or_none(DEFAULT_WEIGHTS) == before and "[ship] no weights written" in stdout
     return out
+
+
+def _sha_or_none(path: Path) -> str | None:
+    from runtime.manifest import sha256_of
+
+    return sha256_of(path) if path.is_file() else None
+
+
+def test_ship_writes_weights_by_default_only_for_the_embedded_default(tmp_path):
+    pytest.importorskip("torch", reason="the ship script is on the torch side")
+    from export.ship_default import default_weights_out
+    from export.train.release import DEFAULT_WEIGHTS
+
+    assert default_weights_out(str(default_model.DEFAULT_MODEL_DIR)) == str(DEFAULT_WEIGHTS)
+    assert default_weights_out(str(tmp_path / "default")) == ""
+    assert default_weights_out(str(default_model.DEFAULT_MODEL_DIR / ".." / "default")) == str(DEFAULT_WEIGHTS)
+
+
+@pytest.mark.slow
+def test_ship_writes_the_weights_where_weights_out_says(trained_run, tmp_path):
+    import torch
+
+    from export.ship_default import main
+
+    _, run, metrics = trained_run
+    pth = tmp_path / "w.pth"
+    rc, stdout, stderr = _quiet(
+        main, "--checkpoint", run / "latest.pth", "--run-dir", run, "--metrics", metrics,
+        "--out", tmp_path / "default", "--weights-out", pth,
+    )  # fmt: skip
+    assert rc == 0, stderr
+    weights = torch.load(pth, weights_only=True)
+    assert weights["weights_only"] is True and weights["config"]["name"] == "micro"
+    assert f"[ship] {pth}:" in stdout
 
 
 @pytest.mark.slow

@@ -42,9 +42,13 @@ def test_the_weights_are_the_shipped_default_models():
     from export.model import build_model
     from runtime.default_model import default_model_dir
     from runtime.engine import Engine
+    from runtime.manifest import read_manifest
 
     weights = torch.load(release.DEFAULT_WEIGHTS, weights_only=True)
     assert weights["weights_only"] is True and release.DEFAULT_WEIGHTS.stat().st_size <= release.MAX_WEIGHTS_BYTES
+    # the default's own config (a test that shipped into a scratch folder once replaced these with micro's)
+    manifest = read_manifest(default_model_dir())["config"]
+    assert Sparse4DConfig.from_dict(weights["config"]) == Sparse4DConfig.from_dict(manifest)
     model = build_model(Sparse4DConfig.from_dict(weights["config"]))
     load_checkpoint(model, weights)
     ref, onnx = TorchEngine(model.eval()), Engine(default_model_dir())

@@ -172,3 +172,108 @@ def test_bank_commit_suppresses_duplicates_and_keeps_the_ids_of_the_kept_boxes()
     assert {tuple(b[:2]) for b in sup.boxes_3d} == kept
     ids_plain = dict(zip(plain.slot_index.tolist(), plain.instance_ids.tolist()))
     assert all(ids_plain[s] == i for s, i in zip(sup.slot_index.tolist(), sup.instance_ids.tolist()))
+
+
+# -- the command-line flag: --suppress-duplicates -------------------------------------------------
+
+
+def _bank_args(*argv):
+    import argparse
+
+    from runtime.apps import add_bank_arguments
+
+    p = argparse.ArgumentParser()
+    add_bank_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def test_the_bank_flags_give_the_bank_config_and_refuse_official_tracking():
+    from runtime.apps import UsageError, bank_config
+
+    names = ["car", "bus", "forklift"]
+    assert bank_config(_bank_args(), names) == InstanceBankConfig()
+    assert bank_config(_bank_args("--tracking", "official"), names) == InstanceBankConfig(tracking="official")
+    on = bank_config(_bank_args("--suppress-duplicates"), names)
+    assert on == InstanceBankConfig(duplicate_distance_m=(2.0, DUPLICATE_DISTANCE_M["bus"], 2.0))
+    with pytest.raises(UsageError, match=r"^--suppress-duplicates: needs --tracking paper .* got --tracking official$"):
+        bank_config(_bank_args("--suppress-duplicates", "--tracking", "official"), names)
+
+
+@pytest.fixture(scope="module")
+def default_runs(tmp_path_factory):
+    """One synthetic scene through the shipped default with sparse4d-run, without and with
+    --suppress-duplicates -> (out without, out with, the dataset)."""
+    import runtime
+    from runtime.apps.run import main
+    from runtime.sim.dataset import write_dataset
+
+    if runtime.default_model_dir() is None:
+        pytest.skip("this install ships no default model (runtime/models/default)")
+    root = tmp_path_factory.mktemp("dup_run")
+    data = root / "syn"
+    write_dataset(data, scenes=1, frames_per_scene=DUP_FRAMES, seed=DUP_SEED, val_scenes=0, progress=False)
+    outs = []
+    for flags in ((), ("--suppress-duplicates",)):
+        out = root / ("with" if flags else "without")
+        argv = ["--data", data, "--model", "default", "--out", out, "--threads", "1", "--no-bar", *flags]
+        assert main([str(a) for a in argv]) == 0
+        outs.append(out)
+    return outs[0], outs[1], data
+
+
+DUP_SEED, DUP_FRAMES = 3, 6  # a scene on which the default puts a second box on some objects
+
+
+def _frames(out):
+    from runtime.apps.scenes import read_scene_result
+
+    (path,) = (out / "scenes").glob("*.json")
+    return read_scene_result(path)["samples"]
+
+
+def _rows(sample):
+    return [
+        (tuple(b), s, c, lab, t)
+        for b, s, c, lab, t in zip(
+            sample["boxes"], sample["scores"], sample["cls_scores"], sample["labels"], sample["track_ids"]
+        )
+    ]
+
+
+@pytest.mark.slow
+def test_sparse4d_run_suppress_duplicates_drops_the_duplicates_and_nothing_else(default_runs):
+    without, with_, _ = default_runs
+    duplicates_before = 0
+    for plain, sup in zip(_frames(without), _frames(with_), strict=True):
+        rows, kept = _rows(plain), _rows(sup)
+        assert set(kept) <= set(rows)  # the same boxes, scores and ids: the bank caches every instance
+        xy = np.array([r[0][:2] for r in rows]).reshape(-1, 2)
+        labels = np.array([r[3] for r in rows], np.int64)
+        _, dup = duplicate_mask(xy, labels, np.array([r[1] for r in rows]), threshold=0.0)
+        duplicates_before += int(dup.sum())
+        # every box near no more confident box of its class stays; what is left has no such pair at all
+        assert {r for r, d in zip(rows, dup) if not d} <= set(kept)
+        kxy = np.array([r[0][:2] for r in kept]).reshape(-1, 2)
+        _, kdup = duplicate_mask(kxy, [r[3] for r in kept], [r[1] for r in kept], threshold=0.0)
+        assert not kdup.any()
+    assert duplicates_before > 0, "the scene has no duplicate to suppress: pick another DUP_SEED"
+
+
+@pytest.mark.slow
+def test_a_resumed_run_refuses_to_mix_results_with_and_without_suppression(default_runs, capsys):
+    from runtime.apps.run import main
+
+    _, with_, data = default_runs
+    settings = __import__("json").loads((with_ / "run.json").read_text())
+    assert settings["duplicate_distance_m"] == list(class_distances(CLASS_NAMES))
+    capsys.readouterr()
+    assert main([str(a) for a in ("--data", data, "--model", "default", "--out", with_, "--no-bar")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "made with duplicate_distance_m = [2.0, 3.5" in err[0] and "not None" in err[0]
+    rc = main([str(a) for a in ("--data", data, "--model", "default", "--out", with_, "--no-bar",
+                                "--suppress-duplicates", "--tracking", "official")])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err == [
+        "sparse4d-run: error: --suppress-duplicates: needs --tracking paper (the official code's class scores "
+        "are not aligned with its boxes), got --tracking official"
+    ]

@@ -25,6 +25,7 @@ import pytest
 from runtime.apps import fleet
 from runtime.apps.scenes import DETECTION_FILE, TRACKING_FILE, finished_scenes, read_scene_result
 from runtime.backends import Mode
+from runtime.instance_bank import InstanceBankConfig
 from runtime.manifest import sha256_of
 
 SCENES, FRAMES = 8, 2
@@ -406,7 +407,7 @@ def test_worker_that_cannot_see_the_dataset_says_so(cluster, small_model_dir, tm
             model_refs=[refs],
             source=SceneSpec(str(tmp_path / "nowhere"), None, None),
             threads=1,
-            tracking="paper",
+            bank=InstanceBankConfig(),
         )
     )
     try:

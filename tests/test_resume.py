@@ -20,6 +20,7 @@ from runtime.apps.resume import (
     plan_out,
     unit_state,
 )
+from runtime.instance_bank import InstanceBankConfig
 
 
 def test_plural():
@@ -124,12 +125,12 @@ def test_the_plan_refuses_other_settings_naming_what_to_delete(tmp_path, monkeyp
     monkeypatch.setattr(resume, "run_settings", lambda *a, **k: {"tracking": "paper"})
     ok = {"input": {"path": "/b/a.mcap", "size": 10}, "settings": {"tracking": "paper"}, "clean": True}
     units = FakeUnits({"a": ok, "b": None, "c": {**ok, "input": {"path": "/b/c.mcap", "size": 9}}})
-    plan = plan_out(tmp_path, tmp_path, units, "paper", ["a", "b", "c"])
+    plan = plan_out(tmp_path, tmp_path, units, InstanceBankConfig(), ["a", "b", "c"])
     assert isinstance(plan, Plan) and plan.done == {"a"} and plan.todo == ["b", "c"]
     assert plan.rerun == {"c": "changed since its result (size 9 -> 10)"}  # b has no result: not a rerun
     other = {**ok, "settings": {"tracking": "official"}}
     with pytest.raises(UsageError) as e:
-        plan_out(tmp_path, tmp_path, FakeUnits({"a": other, "b": other}), "paper", ["a", "b"])
+        plan_out(tmp_path, tmp_path, FakeUnits({"a": other, "b": other}), InstanceBankConfig(), ["a", "b"])
     assert str(e.value) == (
         f"--out: {tmp_path} holds 2 bags made with tracking = 'official', not 'paper'; use another --out "
         f"(or delete {tmp_path / 'a'} and {tmp_path / 'b'})"

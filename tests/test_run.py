@@ -32,6 +32,7 @@ from runtime.apps.scenes import (
     write_scene_result,
 )
 from runtime.dataset import NuScenesDataset
+from runtime.instance_bank import InstanceBankConfig
 from runtime.nuscenes_io import Sample, write_detection_json
 from test_dataset import VERSION, write_tiny_dataset
 
@@ -221,7 +222,7 @@ def test_run_scene_feeds_the_session_the_per_frame_projection(tiny, small_model_
     # Official tracking: the untrained model's 300 outputs every frame (paper mode keeps none of them).
     engine = runtime.Engine(small_model_dir, threads=1)
     ds = NuScenesDataset(tiny, split="val")
-    result = run_scene(engine, ds, "scene-b", tracking="official")
+    result = run_scene(engine, ds, "scene-b", bank=runtime.InstanceBankConfig(tracking="official"))
     assert [s["token"] for s in result.samples] == ds.scenes[0].sample_tokens
     assert all(len(s["boxes"]) > 0 for s in result.samples)
 
@@ -246,7 +247,7 @@ def test_run_scene_feeds_the_session_the_per_frame_projection(tiny, small_model_
 
     # merge_results gives what the writer gives from the Session's results directly.
     write_scene_result(tmp_path, "scene-b", result)  # no completion record: never merged
-    plan = plan_out(tmp_path, small_model_dir, DatasetScenes(ds), "official", ["scene-b"])
+    plan = plan_out(tmp_path, small_model_dir, DatasetScenes(ds), InstanceBankConfig(tracking="official"), ["scene-b"])
     assert merge_results(tmp_path, ds, plan.settings)["scenes"] == []
     write_scene_result(tmp_path, "scene-b", result, plan.record("scene-b"))
     merged = merge_results(tmp_path, ds, plan.settings)

@@ -3,16 +3,19 @@
 The small argument helpers every tool shares live here (one HxW parser, one positive-int
 parser, one way to shorten an exception to the line a user sees, one error type for bad input,
 `--version`, the `default` model folder, the line that names a missing extra, the backend and
-precision flags and the runtime.backends.Mode they ask for, and `plural` for every printed count).
+precision flags and the runtime.backends.Mode they ask for, the instance bank's flags and the
+runtime.InstanceBankConfig they ask for, and `plural` for every printed count).
 """
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterable
 from pathlib import Path
 
 from runtime.backends import BACKENDS, DEFAULT_MODE, HEAD_PRECISIONS, PRECISIONS, Mode
 from runtime.errors import Sparse4DError
+from runtime.instance_bank import TRACKING_POLICIES, InstanceBankConfig
 
 # Extras of pyproject.toml a tool names when one is missing: the pip command that brings each (for the torch
 # side a CPU torch first: an unpinned one is a multi-GB CUDA build) and the top-level modules it brings.
@@ -123,6 +126,38 @@ def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
 def backend_mode(args: argparse.Namespace) -> Mode:
     """The runtime.backends.Mode of the parsed --backend, --precision and --head-precision."""
     return Mode(args.backend, args.precision, args.head_precision)
+
+
+def add_bank_arguments(parser: argparse.ArgumentParser) -> None:
+    """--tracking and --suppress-duplicates of the CLIs that run a Session (sparse4d-run, sparse4d-demo,
+    sparse4d-ros2); `bank_config(args, class_names)` is the runtime.InstanceBankConfig they ask for."""
+    parser.add_argument(
+        "--tracking",
+        choices=TRACKING_POLICIES,
+        default="paper",
+        help="paper: Algorithm 1 as printed (default); official: the released code's ids",
+    )
+    parser.add_argument(
+        "--suppress-duplicates",
+        action="store_true",
+        help="not in the paper nor the official code: drop every box within its class's duplicate distance "
+        "(2 m; truck 3.5, construction vehicle 3, bus and trailer 4) of a more confident box of its class "
+        "(docs/model.md#duplicate-suppression). Needs --tracking paper",
+    )
+
+
+def bank_config(args: argparse.Namespace, class_names: Iterable[str]) -> InstanceBankConfig:
+    """The runtime.InstanceBankConfig of the parsed --tracking and --suppress-duplicates, for a model
+    of these classes (the distances are per class); UsageError for a pair the bank refuses."""
+    from runtime.duplicates import class_distances
+
+    if args.suppress_duplicates and args.tracking != "paper":
+        raise UsageError(
+            f"--suppress-duplicates: needs --tracking paper (the official code's class scores are not aligned "
+            f"with its boxes), got --tracking {args.tracking}"
+        )
+    distances = class_distances(class_names) if args.suppress_duplicates else None
+    return InstanceBankConfig(tracking=args.tracking, duplicate_distance_m=distances)
 
 
 def backend_argv(mode: Mode) -> list[str]:

@@ -1,7 +1,7 @@
 """sparse4d-run --bag: recordings through runtime.Session, one bag a unit of work (runtime.apps.source).
 
     bags = BagSet(bag_rig_json, paths, single=True)         # the WorkSource of the recordings
-    result = bags.run(engine, name, tracking="paper")       # read_bag: the lines of tracks.jsonl, the BagRun
+    result = bags.run(engine, name, bank=InstanceBankConfig())  # read_bag: the lines of tracks.jsonl, the BagRun
     bags.write(OUT, name, result, plan)                     # tracks.jsonl, the submissions, summary.json
 
 A bag's result is OUT/tracks.jsonl (one line per frame, track_line) and OUT/summary.json (the BagRun
@@ -202,7 +202,7 @@ def read_bag(
     engine,
     bag_path,
     bag_rig,
-    tracking: str = "paper",
+    bank=None,
     on_frame=None,
     progress=False,
     viewers=(),
@@ -212,7 +212,8 @@ def read_bag(
 ) -> BagResult:
     """Run one recording through a fresh runtime.Session -> its BagResult (nothing is written).
 
-    bag_rig: a runtime.bag.BagRig; prefetch: frames read and decoded ahead on a thread (0: none);
+    bag_rig: a runtime.bag.BagRig; bank: the Session's runtime.InstanceBankConfig (None: the default,
+    paper tracking); prefetch: frames read and decoded ahead on a thread (0: none);
     on_frame(i, seconds) after each frame; on_open() once the bag opened and passed its checks
     (sparse4d-run writes OUT/run.json there); progress: the reader's own bar over the anchors;
     viewers: runtime.viz.Recorders (or empty), given the bag's own topics and frame ids (viewer_names)
@@ -230,7 +231,7 @@ def read_bag(
     t_open = time.perf_counter()
     with BagReader(bag_path, bag_rig, input_size=engine.image_size, decode_reduce=decode_reduce) as reader:
         run.open_s = time.perf_counter() - t_open
-        session = runtime.Session(engine, rig=reader.rig, bank=runtime.InstanceBankConfig(tracking=tracking))
+        session = runtime.Session(engine, rig=reader.rig, bank=bank)
         if on_open is not None:
             on_open()
         if viewers:
@@ -365,12 +366,12 @@ class BagSet:
     def describe(self) -> None:
         return None  # each bag is named by its own lines (done before, rerun, its result)
 
-    def run(self, engine, name: str, *, tracking: str, on_frame=None, on_open=None, viewers=()) -> BagResult:
+    def run(self, engine, name: str, *, bank, on_frame=None, on_open=None, viewers=()) -> BagResult:
         return read_bag(
             engine,
             self.paths[name],
             self.bag_rig,
-            tracking=tracking,
+            bank=bank,
             on_frame=on_frame,
             on_open=on_open,
             viewers=viewers,

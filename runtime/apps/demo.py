@@ -58,8 +58,10 @@ import numpy as np
 from runtime.apps import (
     UsageError,
     add_backend_arguments,
+    add_bank_arguments,
     add_version_argument,
     backend_mode,
+    bank_config,
     first_line,
     missing_extra,
     model_folder,
@@ -83,7 +85,6 @@ from runtime.default_model import default_model_dir, synthetic_warning, trained_
 from runtime.draw import fit_width, mosaic, render_frame, render_views, with_caption_bar, write_video
 from runtime.engine import Engine
 from runtime.errors import Sparse4DError
-from runtime.instance_bank import TRACKING_POLICIES, InstanceBankConfig
 from runtime.jsonio import write_json
 from runtime.manifest import read_manifest
 from runtime.nuscenes_io import Sample, write_detection_json, write_tracking_json
@@ -212,12 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads", type=positive_int, metavar="N", help="onnxruntime intra-op threads (default: its choice)"
     )
     add_backend_arguments(p)
-    p.add_argument(
-        "--tracking",
-        choices=TRACKING_POLICIES,
-        default="paper",
-        help="paper: Algorithm 1, compact ids (default); official: the released code's ids, 300 outputs",
-    )
+    add_bank_arguments(p)
     p.add_argument(
         "--draw-threshold",
         type=float,
@@ -562,7 +558,11 @@ def demo_session(args, rig: Rig, origin: ModelOrigin) -> tuple[Engine, Session, 
         engine = Engine(model_dir, threads=args.threads, mode=backend_mode(args))
     except (FileNotFoundError, ValueError) as exc:
         raise DemoError(f"model {model_dir}: {first_line(exc)}") from None
-    session = Session(engine, rig=rig, bank=InstanceBankConfig(tracking=args.tracking))
+    try:
+        bank = bank_config(args, engine.class_names)
+    except UsageError as exc:
+        raise DemoError(str(exc)) from None
+    session = Session(engine, rig=rig, bank=bank)
     say(f"[engine] {engine.describe()} on {model_dir} (threads: {args.threads or 'default'})")
     return engine, session, model_dir
 
@@ -700,6 +700,7 @@ def write_files(
         "synthetic_only_warning": origin.warning,
         "scene": origin.val_scene[2] if origin.val_scene is not None else args.nuscenes_frame,
         "tracking": args.tracking,
+        "suppress_duplicates": args.suppress_duplicates,
         "frames": [fr.token for fr in frames],
         "input_size": list(rig.require_input_size()),
         "threads": args.threads,

@@ -1,6 +1,6 @@
 """When a unit of work of sparse4d-run (a scene of a dataset, a recording) counts as done in OUT.
 
-    plan = prepare_out(OUT, model_dir, units, tracking, names, mode)   # OUT/run.json; done / rerun (why)
+    plan = prepare_out(OUT, model_dir, units, bank, names, mode)   # OUT/run.json; done / rerun (why)
     ... run plan.todo, store plan.record(name) with each unit's result ...
 
 Each result carries a completion record (the `completion` key of the scene file, or of a bag's
@@ -12,7 +12,8 @@ summary.json):
   file, size, modification time (ns) and the SHA-256 of its first and last MiB (`input_identity`). A
   scene: its keyframes (count, tokens), the SHA-256 of its table records (sample, sample_data,
   calibrated_sensor, ego_pose of every channel) and of its image files' sizes and modification times.
-- settings: `run_settings` (model manifest SHA-256, tracking, backend, precision, head precision) and
+- settings: `run_settings` (model manifest SHA-256, tracking, the duplicate distances where duplicate
+  suppression is on, backend, precision, head precision) and
   what the kind of unit adds (bags: the decode reduction and the bag rig's SHA-256).
 - clean: False when the unit ended early (a damaged bag; `damage` says where).
 
@@ -41,6 +42,7 @@ from typing import Protocol
 from runtime.apps import UsageError, plural
 from runtime.backends import DEFAULT_MODE, Mode
 from runtime.errors import Sparse4DError
+from runtime.instance_bank import InstanceBankConfig
 from runtime.jsonio import write_json
 from runtime.manifest import manifest_path, sha256_of
 
@@ -168,12 +170,15 @@ def model_key(model_dir: Path) -> str:
     return sha256_of(path)
 
 
-def run_settings(model_dir, tracking: str, mode: Mode = DEFAULT_MODE) -> dict:
-    """The settings that shape every unit's output: model manifest SHA-256, tracking, backend,
-    precision, head precision."""
+def run_settings(model_dir, bank: InstanceBankConfig, mode: Mode = DEFAULT_MODE) -> dict:
+    """The settings that shape every unit's output: model manifest SHA-256, the bank's tracking (and
+    its duplicate distances, only where suppression is on: a result of an older version matches),
+    backend, precision, head precision."""
+    settings: dict = {"model_manifest_sha256": model_key(Path(model_dir)), "tracking": bank.tracking}
+    if bank.duplicate_distance_m is not None:
+        settings["duplicate_distance_m"] = list(bank.duplicate_distance_m)
     return {
-        "model_manifest_sha256": model_key(Path(model_dir)),
-        "tracking": tracking,
+        **settings,
         "backend": mode.backend,
         "precision": mode.precision or "the model's",
         "head_precision": mode.head_precision or "default",
@@ -236,11 +241,11 @@ def _and(items) -> str:
     return items[0] if len(items) == 1 else f"{', '.join(items[:-1])} and {items[-1]}"
 
 
-def plan_out(out_dir, model_dir, units: Units, tracking: str, names, mode: Mode = DEFAULT_MODE) -> Plan:
+def plan_out(out_dir, model_dir, units: Units, bank: InstanceBankConfig, names, mode: Mode = DEFAULT_MODE) -> Plan:
     """The Plan of a run of units `names` into OUT; reads only. UsageError when OUT holds a result of
     these units made with other settings (named, with what to delete to start over)."""
     out_dir = Path(out_dir)
-    plan = Plan(units.noun, {**run_settings(model_dir, tracking, mode), **units.settings}, list(names))
+    plan = Plan(units.noun, {**run_settings(model_dir, bank, mode), **units.settings}, list(names))
     conflicts = []
     for name in plan.names:
         plan.inputs[name] = units.identity(name)
@@ -271,9 +276,9 @@ def write_run_file(out_dir, plan: Plan, units: Units) -> None:
     write_json(out_dir / RUN_FILE, {"format": RUN_FORMAT, **plan.settings, **units.run_record(plan)})
 
 
-def prepare_out(out_dir, model_dir, units: Units, tracking: str, names, mode: Mode = DEFAULT_MODE) -> Plan:
+def prepare_out(out_dir, model_dir, units: Units, bank: InstanceBankConfig, names, mode: Mode = DEFAULT_MODE) -> Plan:
     """plan_out, then write_run_file: OUT ready for the run -> its Plan."""
-    plan = plan_out(out_dir, model_dir, units, tracking, names, mode)
+    plan = plan_out(out_dir, model_dir, units, bank, names, mode)
     write_run_file(out_dir, plan, units)
     return plan
 

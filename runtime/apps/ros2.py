@@ -22,13 +22,14 @@ from pathlib import Path
 from runtime.apps import (
     UsageError,
     add_backend_arguments,
+    add_bank_arguments,
     add_version_argument,
     backend_mode,
+    bank_config,
     model_folder,
     positive_int,
 )
 from runtime.apps.cli import HelpFormatter, run_cli
-from runtime.instance_bank import TRACKING_POLICIES
 
 NODE_PROG = "sparse4d-node"
 BAG_PROG = "sparse4d-bag"
@@ -99,9 +100,7 @@ def build_node_parser() -> argparse.ArgumentParser:
         "/<file name>/sparse4d/...",
     )
     p.add_argument("--model", required=True, help="model folder written by sparse4d-export, or 'default'")
-    p.add_argument(
-        "--tracking", choices=TRACKING_POLICIES, default="paper", help="paper: Algorithm 1; official: its ids"
-    )
+    add_bank_arguments(p)
     p.add_argument(
         "--threads", type=positive_int, default=None, help="onnxruntime intra-op threads (default: its choice)"
     )
@@ -155,7 +154,7 @@ def _node(args) -> int:
     bus = open_bus(args)
     engine = runtime.Engine(model_folder(args.model), threads=args.threads, mode=backend_mode(args))
     options = NodeOptions(
-        tracking=args.tracking,
+        bank=bank_config(args, engine.class_names),
         reliable=args.reliable,
         image_depth=args.image_depth,
         max_queue=args.max_queue,

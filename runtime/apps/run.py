@@ -1,6 +1,7 @@
 """sparse4d-run: runtime.Session over the scenes of a nuScenes-layout dataset -> nuScenes submissions.
 
-    sparse4d-run --data DIR --split val --model MODEL_DIR --out OUT [--tracking paper|official] [--threads T]
+    sparse4d-run --data DIR --split val --model MODEL_DIR --out OUT [--tracking paper|official]
+        [--suppress-duplicates] [--threads T]
 
 One fresh Session per scene (rig from calibrated_sensor, per-keyframe lidar2img with each
 camera's own ego pose, as nuScenes needs), scenes and keyframes in temporal order. Each scene is
@@ -27,8 +28,10 @@ import numpy as np
 from runtime.apps import (
     UsageError,
     add_backend_arguments,
+    add_bank_arguments,
     add_version_argument,
     backend_mode,
+    bank_config,
     model_folder,
     plural,
     positive_int,
@@ -39,7 +42,6 @@ from runtime.apps.scenes import open_scenes
 from runtime.apps.source import check_cameras, plan_lines, rates, select
 from runtime.apps.viewers import add_viewer_arguments, open_viewers
 from runtime.environment import run_environment
-from runtime.instance_bank import TRACKING_POLICIES
 from runtime.progress import progress_bar
 
 PROG = "sparse4d-run"
@@ -86,12 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out", required=True, help="output folder: scenes/<scene>.json, results_nusc.json, tracking_nusc.json"
     )
-    p.add_argument(
-        "--tracking",
-        choices=TRACKING_POLICIES,
-        default="paper",
-        help="paper: Algorithm 1 as printed (default); official: the released code's ids",
-    )
+    add_bank_arguments(p)
     p.add_argument(
         "--threads", type=positive_int, default=None, help="onnxruntime intra-op threads (default: its choice)"
     )
@@ -166,7 +163,7 @@ def _run_ray(args, source) -> int:
     record = fleet.JobRecord(
         model_dir=Path(args.model),
         out_dir=Path(args.out),
-        tracking=args.tracking,
+        bank=args.bank,
         mode=backend_mode(args),
         address=None if args.ray == "local" else args.ray,
         workers=args.workers,
@@ -206,6 +203,13 @@ def _engine(args, model_dir: Path):
     return engine
 
 
+def _class_names(model_dir: Path) -> list[str]:
+    """The model's class names, from its manifest (the duplicate distances are per class)."""
+    from runtime.manifest import read_manifest
+
+    return list(read_manifest(model_dir)["class_names"])
+
+
 def _say_what_the_model_is(model_dir: Path) -> None:
     """The run's first line, for a model trained on the synthetic street only (runtime.default_model)."""
     from runtime.default_model import synthetic_warning
@@ -226,11 +230,12 @@ def _run(args, viewers=()) -> int:
     if viewers and args.ray is not None:
         raise UsageError("--mcap/--rerun/--foxglove: not with --ray (the viewers record the frames of this process)")
     source = _source(args)
+    args.bank = bank_config(args, _class_names(Path(args.model)))
     if args.ray is not None:
         return _run_ray(args, source)  # the fleet driver plans OUT itself
     model_dir, out_dir = Path(args.model), Path(args.out)
     # read only: refuses other settings over the units' results; OUT/run.json once a unit has passed its checks
-    plan = plan_out(out_dir, model_dir, source, args.tracking, source.names, mode=backend_mode(args))
+    plan = plan_out(out_dir, model_dir, source, args.bank, source.names, mode=backend_mode(args))
     engine = _engine(args, model_dir)
     check_cameras(engine, source)
     environment = run_environment(model_dir, args.threads, engine=engine)  # CPU, versions, model (the report)
@@ -241,7 +246,8 @@ def _run(args, viewers=()) -> int:
         print(
             f"[{PROG}] {what}: {plural(len(source.names), source.noun)}, "
             f"{plural(sum(frames_of.values()), 'frame')}; {len(plan.done)} done before; model {model_dir} "
-            f"({engine.image_size[0]}x{engine.image_size[1]}, {args.tracking} tracking)",
+            f"({engine.image_size[0]}x{engine.image_size[1]}, {args.tracking} tracking"
+            f"{', duplicates suppressed' if args.suppress_duplicates else ''})",
             file=sys.stderr,
             flush=True,
         )
@@ -257,7 +263,7 @@ def _run(args, viewers=()) -> int:
             result = source.run(
                 engine,
                 name,
-                tracking=args.tracking,
+                bank=args.bank,
                 on_frame=lambda _i, s: progress.frame_done(s),
                 on_open=lambda: write_run_file(out_dir, plan, source),  # once the unit passed its checks
                 viewers=viewers,

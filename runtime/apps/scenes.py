@@ -26,7 +26,6 @@ from runtime.apps.resume import RUN_FILE as RUN_FILE  # re-exported (sparse4d-re
 from runtime.apps.resume import model_key as model_key
 from runtime.apps.source import FrameClock, detections_of, floats, ints, select
 from runtime.errors import InputError, MissingFile
-from runtime.instance_bank import TRACKING_POLICIES
 from runtime.jsonio import read_json, write_json
 from runtime.nuscenes_io import (
     Sample,
@@ -64,26 +63,24 @@ class SceneResult:
         return self.load_s
 
 
-def run_scene(
-    engine, dataset, scene_name: str, tracking: str = "paper", on_frame=None, on_result=None, on_open=None
-) -> SceneResult:
+def run_scene(engine, dataset, scene_name: str, bank=None, on_frame=None, on_result=None, on_open=None) -> SceneResult:
     """Run one scene with a fresh runtime.Session, keyframes in temporal order.
 
-    engine: runtime.Engine; dataset: runtime.dataset.NuScenesDataset; on_frame: optional
+    engine: runtime.Engine; dataset: runtime.dataset.NuScenesDataset; bank: the Session's
+    runtime.InstanceBankConfig (None: the default, paper tracking); on_frame: optional
     callable(frame_index, seconds) after each frame (progress); on_result: optional
     callable(keyframe, frame, result, rig) after each step, outside the timings (the viewers);
     on_open: optional callable() once the scene's rig is built, before its first frame.
     """
     import runtime
 
-    if tracking not in TRACKING_POLICIES:
-        raise ValueError(f"tracking: expected one of {list(TRACKING_POLICIES)}, got {tracking!r}")
+    bank = runtime.InstanceBankConfig() if bank is None else bank
     rig = dataset.rig(scene_name, input_size=tuple(engine.image_size))
-    session = runtime.Session(engine, rig=rig, bank=runtime.InstanceBankConfig(tracking=tracking))
+    session = runtime.Session(engine, rig=rig, bank=bank)
     if on_open is not None:
         on_open()
     clock = FrameClock()
-    result = SceneResult(scene=dataset.scene_named(scene_name).name, tracking=tracking, samples=[])
+    result = SceneResult(scene=dataset.scene_named(scene_name).name, tracking=bank.tracking, samples=[])
     result.load_s, result.step_s = clock.read_s, clock.step_s
     frames = ((kf, kf.frame()) for kf in dataset.keyframes(scene_name))
     for (kf, frame), r in clock.run(frames, lambda item: session.step(item[1]), on_frame):
@@ -224,14 +221,12 @@ class DatasetScenes:
     def describe(self) -> str:
         return f"{self.dataset.dataroot} {self.dataset.version} split {self.dataset.split or 'all'}"
 
-    def run(self, engine, name: str, *, tracking: str, on_frame=None, on_open=None, viewers=()) -> SceneResult:
+    def run(self, engine, name: str, *, bank, on_frame=None, on_open=None, viewers=()) -> SceneResult:
         """The scene through a fresh Session (run_scene); viewers: runtime.viz.Recorders (or empty)."""
         from runtime.apps.viewers import dataset_hook
 
         hook = dataset_hook(viewers, self.dataset)
-        return run_scene(
-            engine, self.dataset, name, tracking=tracking, on_frame=on_frame, on_result=hook, on_open=on_open
-        )
+        return run_scene(engine, self.dataset, name, bank=bank, on_frame=on_frame, on_result=hook, on_open=on_open)
 
     def write(self, out_dir: Path, name: str, result: SceneResult, plan, environment: dict | None = None) -> None:
         write_scene_result(out_dir, name, result, plan.record(name))

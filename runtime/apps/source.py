@@ -3,7 +3,7 @@
     source = DatasetScenes(dataset, names)            # runtime.apps.scenes
     source = BagSet(bag_rig_json, paths, single=...)  # runtime.apps.bag_runner
     check_cameras(engine, source)                     # the model's cameras against the input's
-    result = source.run(engine, name, tracking=...)   # one fresh Session over one unit
+    result = source.run(engine, name, bank=...)       # one fresh Session (InstanceBankConfig) over one unit
     source.write(OUT, name, result, plan)             # its result, with its completion record
 
 The single-process loop (runtime.apps.run) and the Ray pool (runtime.apps.fleet) both loop over a
@@ -35,7 +35,7 @@ class WorkSource(Units, Protocol):
     names: the units of this run, in order; cameras, camera_flag, camera_owner: the input's camera
     names, the flag that names them and how a message says so ("the dataset has"); frames(name):
     the frames a unit is expected to have (progress); run: one unit through a fresh runtime.Session
-    -> its result (picklable: the Ray worker returns it); write: the result into OUT with its
+    of the bank settings `bank` (a runtime.InstanceBankConfig) -> its result (picklable: the Ray worker returns it); write: the result into OUT with its
     completion record (plan.record), returns where a damaged unit ended (None when clean);
     result_path: the file a "done before" line names (None: such units are only counted); lines: the console lines of a
     finished unit; describe(): the input in a few words, for the run's first line (None: no such line); worker_source(): what a Ray worker opens
@@ -57,7 +57,7 @@ class WorkSource(Units, Protocol):
         engine: Any,
         name: str,
         *,
-        tracking: str,
+        bank: Any,
         on_frame: Callable[[int, float], None] | None = None,
         on_open: Callable[[], None] | None = None,
         viewers: Any = (),

@@ -52,6 +52,7 @@ from runtime.bag import (
 )
 from runtime.bag_rig import BagRig
 from runtime.errors import InputError
+from runtime.instance_bank import InstanceBankConfig
 from runtime.protocols import InferenceEngine
 from runtime.session import RESET_BACKWARDS, Result
 from runtime.sync import FrameAssembler
@@ -74,7 +75,7 @@ LATENCY_WINDOW = 512  # frames the latency percentiles are taken over
 class NodeOptions:
     """The node's settings (sparse4d-node's flags)."""
 
-    tracking: str = "paper"
+    bank: InstanceBankConfig = field(default_factory=InstanceBankConfig)  # each rig's Session (tracking, ...)
     reliable: bool = False  # images and CameraInfo on reliable QoS (default: best effort, keep last 5)
     image_depth: int = 5
     max_queue: int = 2
@@ -280,9 +281,7 @@ class LiveRig(CameraFrames):
             return
         if self.node.stopping.is_set():
             return
-        self.session = runtime.Session(
-            self.node.engine, rig=self.rig, bank=runtime.InstanceBankConfig(tracking=self.node.options.tracking)
-        )
+        self.session = runtime.Session(self.node.engine, rig=self.rig, bank=self.node.options.bank)
         self.node.log(f"{self.label}: rig complete ({len(self.rig.cameras)} cameras); running")
         topics = [c.image_topic for c in self.bag_rig.cameras]
         index = 0

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from runtime.backends import DEFAULT_MODE, Mode
 from runtime.environment import run_environment
+from runtime.instance_bank import InstanceBankConfig
 from runtime.jsonio import write_json
 
 from .. import UsageError
@@ -28,11 +29,12 @@ SUMMARY_FILE = "fleet_summary.json"
 @dataclass(frozen=True)
 class JobRecord:
     """The settings of one fleet run besides its units: the model, OUT, what every worker's Session and
-    Engine are made with (tracking, mode, threads), and the pool (address, workers, max_retries)."""
+    Engine are made with (bank: a runtime.InstanceBankConfig; mode, threads), and the pool (address,
+    workers, max_retries)."""
 
     model_dir: Path
     out_dir: Path
-    tracking: str = "paper"
+    bank: InstanceBankConfig = field(default_factory=InstanceBankConfig)  # each worker's Session
     mode: Mode = DEFAULT_MODE  # each worker's Engine
     address: str | None = None  # None: a local Ray instance
     workers: int | None = None  # None: the cluster's CPUs // threads
@@ -69,7 +71,7 @@ class FleetJob:
             "model_refs": [model_refs],  # in a list, so Ray does not resolve every file at once
             "source": self.source.worker_source(),
             "threads": r.threads,
-            "tracking": r.tracking,
+            "bank": r.bank,
             "mode": r.mode,
         }
 
@@ -112,7 +114,7 @@ def run_job(
         tuning_for(record.model_dir, read_manifest(record.model_dir), record.threads)
     names = source.names
     frames_of = {n: source.frames(n) for n in names}
-    plan = prepare_out(record.out_dir, record.model_dir, source, record.tracking, names, mode=record.mode)
+    plan = prepare_out(record.out_dir, record.model_dir, source, record.bank, names, mode=record.mode)
     for line in plan_lines(source, record.out_dir, plan):
         log(f"[{PROG}] {line}")
     job = FleetJob(source, record, plan)
@@ -154,7 +156,7 @@ def run_on_ray(
     *,
     version: str | None = None,
     split: str | None = None,
-    tracking: str = "paper",
+    bank: InstanceBankConfig | None = None,
     mode: Mode = DEFAULT_MODE,
     address: str | None = None,
     workers: int | None = None,
@@ -180,7 +182,7 @@ def run_on_ray(
     record = JobRecord(
         model_dir=Path(model_dir),
         out_dir=Path(out_dir),
-        tracking=tracking,
+        bank=InstanceBankConfig() if bank is None else bank,
         mode=mode,
         address=address,
         workers=workers,

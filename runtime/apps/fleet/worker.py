@@ -12,6 +12,7 @@ from runtime.backends import DEFAULT_MODE, Mode
 from runtime.cpuinfo import cpu_info
 from runtime.environment import peak_rss_mb
 from runtime.errors import Sparse4DError
+from runtime.instance_bank import InstanceBankConfig
 
 from .. import UsageError, first_line
 from ..source import check_cameras
@@ -39,7 +40,14 @@ class SceneWorker:
     """
 
     def __init__(
-        self, *, model_key: str, model_refs: list, source: Any, threads: int, tracking: str, mode: Mode = DEFAULT_MODE
+        self,
+        *,
+        model_key: str,
+        model_refs: list,
+        source: Any,
+        threads: int,
+        bank: InstanceBankConfig,
+        mode: Mode = DEFAULT_MODE,
     ):
         import ray
 
@@ -48,7 +56,7 @@ class SceneWorker:
         self.host = socket.gethostname()
         cpu = cpu_info()
         self.cpu = f"{cpu['model']} ({cpu['isa_class']}, {cpu['cores']} cores)"
-        self.tracking = tracking
+        self.bank = bank
         self.error: str | None = None
         self.traceback: str | None = None
         try:
@@ -101,7 +109,7 @@ class SceneWorker:
         def on_frame(i, _seconds):
             self.current = (name, i + 1)
 
-        result = self.source.run(self.engine, name, tracking=self.tracking, on_frame=on_frame)
+        result = self.source.run(self.engine, name, bank=self.bank, on_frame=on_frame)
         return {"result": result, "busy_s": time.perf_counter() - t0, "pid": self.pid, "peak_rss_mb": peak_rss_mb()}
 
     def progress(self) -> tuple[str, int] | None:
