@@ -95,8 +95,8 @@ def agreement(full, reduced, min_score=0.3, radius=0.5) -> dict:
     within `radius` m, and the median |score difference| of those pairs (both: tracks.jsonl lines)."""
     matched, total, dscore = 0, 0, []
     for a, b in zip(full, reduced):
-        b_boxes, b_labels, b_scores = (np.asarray(b[k], np.float64) for k in ("boxes", "label_ids", "scores"))
-        for box, label, score in zip(a["boxes"], a["label_ids"], a["scores"]):
+        b_boxes, b_labels, b_scores = (np.asarray(b[k], np.float64) for k in ("boxes", "labels", "scores"))
+        for box, label, score in zip(a["boxes"], a["labels"], a["scores"]):
             if score < min_score:
                 continue
             total += 1

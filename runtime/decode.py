@@ -8,7 +8,7 @@ Anchor layout, 11 values per instance, in the current frame's lidar coordinates:
 
 Box layout of the decoded output, 10 values per detection (owned by ``runtime.boxes``)::
 
-    boxes_3d: [M, 10] (x, y, z, w, l, h, yaw, vx, vy, vz)   w, l, h = exp(log size), yaw = atan2(sin, cos)
+    boxes: [M, 10] (x, y, z, w, l, h, yaw, vx, vy, vz)   w, l, h = exp(log size), yaw = atan2(sin, cos)
 
 Top-k tie rule (used here and in ``runtime.instance_bank``): every selection sorts with
 ``np.argsort(-score, kind="stable")``, i.e. by descending score, and among equal scores the
@@ -88,41 +88,19 @@ def decode_boxes(anchor: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Detections:
-    """Decoded detections of one frame, sorted by ``scores_3d`` descending.
+    """The detections of one frame in the lidar frame, sorted by ``scores`` descending: what the
+    decoder gives, what `runtime.Result` holds (``Result.detections``) and what the submission
+    writers (runtime.nuscenes_io) take.
 
-    boxes_3d:     [M, 10] float32 (x, y, z, w, l, h, yaw, vx, vy, vz), lidar frame
-    scores_3d:    [M] float32, sigmoid(max_c cls) * sigmoid(centerness)
-    cls_scores:   [M] float32, sigmoid(max_c cls); in official order (``aligned=False``) the
-                  i-th value belongs to the i-th best instance by class score, not to box i
-                  (the official misalignment, docs/model.md#the-misaligned-class-scores)
-    labels_3d:    [M] int64, argmax class
-    instance_ids: [M] int64, track id per detection (-1 = none)
-    slot_index:   [M] int64, which of the N head slots each detection came from
-    """
-
-    boxes_3d: np.ndarray
-    scores_3d: np.ndarray
-    cls_scores: np.ndarray
-    labels_3d: np.ndarray
-    instance_ids: np.ndarray
-    slot_index: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.scores_3d.shape[0])
-
-
-@dataclass
-class FrameDetections:
-    """The detections of one frame in the lidar frame: what a submission needs of a frame.
-
-    `runtime.Result` (the Session's output) is one, with the poses and timestamp added; the submission
-    writers (runtime.nuscenes_io) take one.
-
-    - boxes:      [N, 10] (x, y, z, w, l, h, yaw, vx, vy, vz), the runtime.boxes layout
-    - scores:     [N] fused score, sigmoid(max_c cls) * sigmoid(centerness)
-    - cls_scores: [N] sigmoid(max_c cls), as the decoder gives them (docs/model.md#the-misaligned-class-scores)
-    - labels:     [N] int64 into the model's class names (runtime.nuscenes_io.CLASS_NAMES)
-    - track_ids:  [N] int64 (-1: no track)
+    - boxes:      [M, 10] float32 (x, y, z, w, l, h, yaw, vx, vy, vz), the runtime.boxes layout
+    - scores:     [M] float32, sigmoid(max_c cls) * sigmoid(centerness)
+    - cls_scores: [M] float32, sigmoid(max_c cls); in official order (``aligned=False``) the i-th
+                  value belongs to the i-th best instance by class score, not to box i (the official
+                  misalignment, docs/model.md#the-misaligned-class-scores)
+    - labels:     [M] int64, argmax class: an index into the model's class names
+    - track_ids:  [M] int64, track id per detection (-1 = none)
+    - slot_index: [M] int64, which of the N head slots each detection came from (None for
+                  detections read back from a result file)
     """
 
     boxes: np.ndarray
@@ -130,6 +108,10 @@ class FrameDetections:
     cls_scores: np.ndarray
     labels: np.ndarray
     track_ids: np.ndarray
+    slot_index: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(self.scores.shape[0])
 
 
 def more_confident_near(xy: np.ndarray, labels: np.ndarray, limit: np.ndarray) -> np.ndarray:
@@ -220,10 +202,10 @@ def decode(
         single = suppress_near(boxes_xy, label[slots], dist[label[slots]])
         order, slots = order[single], slots[single]
     return Detections(
-        boxes_3d=decode_boxes(anc[slots]),
-        scores_3d=score[order],
+        boxes=decode_boxes(anc[slots]),
+        scores=score[order],
         cls_scores=s_keep[order] if aligned_cls_scores else s_keep,
-        labels_3d=label[slots],
-        instance_ids=ids[slots],
+        labels=label[slots],
+        track_ids=ids[slots],
         slot_index=slots.astype(np.int64),
     )

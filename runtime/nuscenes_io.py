@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from runtime.boxes import BOX_DIM, Boxes3D
-from runtime.decode import FrameDetections as FrameDetections  # its home is runtime.decode; read from here too
+from runtime.decode import Detections
 from runtime.geometry import compose_yaw, rotation_to_quaternion
 from runtime.jsonio import write_json
 from runtime.protocols import StrPath
@@ -89,7 +89,8 @@ def attribute_name(class_name: str, speed: float) -> str:
 class Sample:
     """What a submission needs of one keyframe: the results and where the lidar was.
 
-    results: a FrameDetections (e.g. a runtime.Result) or any object with its fields. lidar2ego, ego2global: [4, 4] float64.
+    results: a runtime.decode.Detections (a runtime.Result's `detections`; a Result itself reads the same)
+    or any object with its fields. lidar2ego, ego2global: [4, 4] float64.
     """
 
     results: object
@@ -159,7 +160,7 @@ def to_nuscenes_box(
     Keys: translation [3] (global), size [3] wlh, rotation [4] (w, x, y, z), velocity [2]
     (global), detection_name, detection_score, attribute_name.
     """
-    one = FrameDetections(
+    one = Detections(
         boxes=np.asarray(box10, dtype=np.float64).reshape(1, -1),
         scores=np.array([score], dtype=np.float64),
         cls_scores=np.array([score], dtype=np.float64),

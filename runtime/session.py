@@ -32,7 +32,7 @@ import numpy as np
 
 from .atomic import atomic_path
 from .boxes import Boxes3D
-from .decode import FrameDetections
+from .decode import Detections
 from .errors import InputError, MissingFile
 from .geometry import rigid_inverse
 from .instance_bank import InstanceBank, InstanceBankConfig
@@ -69,15 +69,13 @@ RESET_GAP = "gap"  # Result.reset: "paper" tracking, |dt| > max_time_interval
 
 
 @dataclass
-class Result(FrameDetections):
+class Result:
     """The Session's output for one frame: its detections, sorted by score (descending), and poses.
 
-    - boxes:        [N, 10] float32 (x, y, z, w, l, h, yaw, vx, vy, vz), lidar frame (runtime.boxes layout)
-    - scores:       [N] float32, sigmoid(max_c cls) * sigmoid(centerness)
-    - cls_scores:   [N] float32, sigmoid(max_c cls) (official mode: the official misaligned order)
-    - labels:       [N] int64, index into class_names
-    - track_ids:    [N] int64 (-1: no track); these five are runtime.decode.FrameDetections,
-                    what the submission writers take
+    - detections:   the frame's runtime.decode.Detections (lidar frame), what the submission writers
+                    take; its boxes [N, 10], scores, cls_scores (official mode: the official
+                    misaligned order), labels (indices into class_names) and track_ids (-1: no
+                    track) are read through the Result too (``result.boxes``, ...)
     - timestamp:    float64 seconds; class_names: the model's classes; first_frame: ran the first-frame head
     - boxes_ego:    [N, 10] float64 in the ego frame (None when lidar2ego is unknown)
     - boxes_global: [N, 10] float64 in the global frame
@@ -89,6 +87,7 @@ class Result(FrameDetections):
                     |dt| > max_time_interval); None otherwise (the first frame of a Session is no reset)
     """
 
+    detections: Detections
     timestamp: float
     class_names: tuple[str, ...]
     lidar2global: np.ndarray
@@ -99,8 +98,33 @@ class Result(FrameDetections):
     timings: dict[str, float] = field(default_factory=dict)
     reset: str | None = None
 
+    @property
+    def boxes(self) -> np.ndarray:
+        """[N, 10] float32, lidar frame (runtime.boxes layout)."""
+        return self.detections.boxes
+
+    @property
+    def scores(self) -> np.ndarray:
+        """[N] float32, sigmoid(max_c cls) * sigmoid(centerness)."""
+        return self.detections.scores
+
+    @property
+    def cls_scores(self) -> np.ndarray:
+        """[N] float32, sigmoid(max_c cls)."""
+        return self.detections.cls_scores
+
+    @property
+    def labels(self) -> np.ndarray:
+        """[N] int64, indices into class_names."""
+        return self.detections.labels
+
+    @property
+    def track_ids(self) -> np.ndarray:
+        """[N] int64 (-1: no track)."""
+        return self.detections.track_ids
+
     def __len__(self) -> int:
-        return int(self.scores.shape[0])
+        return len(self.detections)
 
     @property
     def names(self) -> list[str]:
@@ -368,13 +392,9 @@ class Session:
         timings["host"] = host + perf_counter() - clock
         self.preprocess = pre
         det = committed.detections
-        boxes = Boxes3D(det.boxes_3d)
+        boxes = Boxes3D(det.boxes)
         return Result(
-            boxes=det.boxes_3d,
-            scores=det.scores_3d,
-            cls_scores=det.cls_scores,
-            labels=det.labels_3d,
-            track_ids=det.instance_ids,
+            detections=det,
             timestamp=timestamp,
             class_names=self.class_names,
             lidar2global=lidar2global,

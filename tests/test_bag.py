@@ -32,6 +32,7 @@ from runtime.apps import scenes  # noqa: E402
 from runtime.bag import BagError, BagReader  # noqa: E402
 from runtime.bag_rig import BagRig  # noqa: E402
 from runtime.dataset import NuScenesDataset  # noqa: E402
+from runtime.nuscenes_io import CLASS_NAMES  # noqa: E402
 from runtime.sync import FrameAssembler  # noqa: E402
 
 FRAMES = 6
@@ -149,6 +150,8 @@ def test_sparse4d_run_bag_writes_tracks_jsonl_and_a_summary(engine, reference, b
         assert np.array_equal(np.asarray(line["boxes"]).reshape(-1, 10), np.asarray(s["boxes"]).reshape(-1, 10))
         assert set(line["cameras"]) == set(BagRig.from_json(rig_path).names) and None not in line["cameras"].values()
         assert len(line["boxes_global"]) == len(line["boxes_ego"]) == len(line["labels"]) == len(line["scores"])
+        # labels are the class ids, as in a scene file; names are the class names
+        assert line["labels"] == s["labels"] and line["names"] == [CLASS_NAMES[i] for i in s["labels"]]
         assert line["drops"] == {"skipped_no_pose": 0, "dropped": 0, "missing_cameras": 0, "resets": 0}
     summary = json.loads((out / "summary.json").read_text())
     assert (
@@ -837,3 +840,10 @@ def test_equidistant_cameras_get_fisheye_maps_and_a_bad_model_is_named(engine, b
     other = rewrite(bags["mcap"][0], tmp_path / "kannala", fisheye(0))
     with pytest.raises(BagError, match="unsupported distortion_model 'kannala'"):
         BagReader(other, rig)
+
+
+def test_a_tracks_line_of_the_first_layout_still_reads_its_class_ids():
+    from runtime.apps.bag_runner import line_labels
+
+    assert line_labels({"labels": [3, 0], "names": ["bus", "car"]}) == [3, 0]
+    assert line_labels({"labels": ["bus", "car"], "label_ids": [3, 0]}) == [3, 0]  # before 2026-12-25

@@ -223,7 +223,7 @@ def drawn(line: dict) -> list[int]:
     """The indices of the boxes a report draws: a track id, cls_score >= 0.2, the ego distance within the class range."""
     m = np.asarray(line["lidar2ego"])
     out = []
-    for i, (box, tid, cls, label) in enumerate(zip(line["boxes"], line["track_ids"], line["cls_scores"], line["label_ids"])):  # fmt: skip
+    for i, (box, tid, cls, label) in enumerate(zip(line["boxes"], line["track_ids"], line["cls_scores"], line["labels"])):  # fmt: skip
         ego = m[:3, :3] @ np.asarray(box[:3]) + m[:3, 3]
         if tid >= 0 and cls >= 0.2 and np.hypot(ego[0], ego[1]) < CLASS_RANGE[CLASS_NAMES[label]]:
             out.append(i)

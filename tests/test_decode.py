@@ -26,13 +26,13 @@ def test_decode_reproduces_official_results(set_name, k):
     det = decode_golden(f)
     assert len(det) == 300
     # measured: boxes 1.9e-6, yaw 2.4e-7, scores and cls_scores 3e-8 (one float32 ulp of sigmoid)
-    np.testing.assert_allclose(det.boxes_3d[:, NOT_YAW], f["res_boxes_3d"][:, NOT_YAW], rtol=0, atol=1e-5)
-    assert np.abs(wrapped(det.boxes_3d[:, 6] - f["res_boxes_3d"][:, 6])).max() < 1e-5
-    np.testing.assert_allclose(det.scores_3d, f["res_scores_3d"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(det.boxes[:, NOT_YAW], f["res_boxes_3d"][:, NOT_YAW], rtol=0, atol=1e-5)
+    assert np.abs(wrapped(det.boxes[:, 6] - f["res_boxes_3d"][:, 6])).max() < 1e-5
+    np.testing.assert_allclose(det.scores, f["res_scores_3d"], rtol=0, atol=1e-6)
     np.testing.assert_allclose(det.cls_scores, f["res_cls_scores"], rtol=0, atol=1e-6)
-    np.testing.assert_array_equal(det.labels_3d, f["res_labels_3d"])
-    np.testing.assert_array_equal(det.instance_ids, f["res_instance_ids"])
-    assert det.boxes_3d.dtype == np.float32 and det.labels_3d.dtype == np.int64
+    np.testing.assert_array_equal(det.labels, f["res_labels_3d"])
+    np.testing.assert_array_equal(det.track_ids, f["res_instance_ids"])
+    assert det.boxes.dtype == np.float32 and det.labels.dtype == np.int64
 
 
 def test_official_cls_scores_are_not_reordered_with_the_boxes():
@@ -51,8 +51,8 @@ def test_scores_are_class_score_times_centerness_sorted_descending():
     f = golden.frame("B", 1)
     det = decode_golden(f, aligned_cls_scores=True)
     cns = sigmoid(f["quality_L5"][0, :, 0])[det.slot_index]
-    np.testing.assert_array_equal(det.scores_3d, det.cls_scores * cns)
-    assert np.all(np.diff(det.scores_3d) <= 0)
+    np.testing.assert_array_equal(det.scores, det.cls_scores * cns)
+    assert np.all(np.diff(det.scores) <= 0)
 
 
 def test_decode_boxes_exponentiates_sizes_and_takes_atan2_of_raw_sin_cos():
@@ -71,7 +71,7 @@ def test_cls_threshold_keeps_only_instances_at_or_above_it():
     det = decode_golden(f, cls_threshold=0.25, aligned_cls_scores=True)
     assert len(det) == int((s >= np.float32(0.25)).sum()) == 32  # README §9: 32 of A1's 300
     assert np.all(det.cls_scores >= np.float32(0.25))
-    assert np.all(np.diff(det.scores_3d) <= 0)
+    assert np.all(np.diff(det.scores) <= 0)
 
 
 def test_num_output_bounds_the_detections():
@@ -85,15 +85,15 @@ def test_batched_and_unbatched_inputs_decode_alike():
     f = golden.frame("A", 2)
     a = decode_golden(f)
     b = decode(f["classification_L5"][0], f["quality_L5"][0], f["prediction"][-1][0], f["instance_id"][0])
-    np.testing.assert_array_equal(a.boxes_3d, b.boxes_3d)
-    np.testing.assert_array_equal(a.instance_ids, b.instance_ids)
+    np.testing.assert_array_equal(a.boxes, b.boxes)
+    np.testing.assert_array_equal(a.track_ids, b.track_ids)
 
 
 def test_equal_scores_keep_the_lower_slot_first():
     cls = np.zeros((5, 1), np.float32)
     det = decode(cls, np.zeros((5, 2), np.float32), np.zeros((5, 11), np.float32), np.arange(5) + 10, num_output=3)
     np.testing.assert_array_equal(det.slot_index, [0, 1, 2])
-    np.testing.assert_array_equal(det.instance_ids, [10, 11, 12])
+    np.testing.assert_array_equal(det.track_ids, [10, 11, 12])
 
 
 def test_decode_errors_name_the_field_and_shapes():
@@ -120,4 +120,4 @@ def test_a_threshold_nobody_reaches_gives_empty_arrays_of_the_right_shape():
     f = golden.frame("A", 0)
     det = decode_golden(f, cls_threshold=0.99)
     assert len(det) == 0
-    assert det.boxes_3d.shape == (0, 10) and det.instance_ids.shape == (0,) and det.slot_index.dtype == np.int64
+    assert det.boxes.shape == (0, 10) and det.track_ids.shape == (0,) and det.slot_index.dtype == np.int64

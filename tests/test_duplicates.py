@@ -125,8 +125,8 @@ def test_decoder_drops_boxes_near_a_more_confident_box_of_their_class():
     ids = np.arange(len(SUPPRESS), dtype=np.int64)
     dist = np.array(class_distances(CLASS_NAMES))
     det = decode(cls, quality, anchor, ids, num_output=len(SUPPRESS), aligned_cls_scores=True, duplicate_distance=dist)
-    assert sorted(det.instance_ids.tolist()) == [i for i, r in enumerate(SUPPRESS) if r[4]]
-    assert np.all(np.diff(det.scores_3d) <= 0) and np.array_equal(det.cls_scores, det.scores_3d)
+    assert sorted(det.track_ids.tolist()) == [i for i, r in enumerate(SUPPRESS) if r[4]]
+    assert np.all(np.diff(det.scores) <= 0) and np.array_equal(det.cls_scores, det.scores)
     plain = decode(cls, quality, anchor, ids, num_output=len(SUPPRESS), aligned_cls_scores=True)
     assert len(plain) == len(SUPPRESS)
     with pytest.raises(ValueError, match="aligned_cls_scores"):
@@ -168,10 +168,10 @@ def test_bank_commit_suppresses_duplicates_and_keeps_the_ids_of_the_kept_boxes()
         )  # fmt: skip
         out[key] = commit.detections
     plain, sup = out["plain"], out["suppressed"]
-    kept = {tuple(b[:2]) for i, b in enumerate(plain.boxes_3d) if SUPPRESS[int(plain.slot_index[i])][4]}
-    assert {tuple(b[:2]) for b in sup.boxes_3d} == kept
-    ids_plain = dict(zip(plain.slot_index.tolist(), plain.instance_ids.tolist()))
-    assert all(ids_plain[s] == i for s, i in zip(sup.slot_index.tolist(), sup.instance_ids.tolist()))
+    kept = {tuple(b[:2]) for i, b in enumerate(plain.boxes) if SUPPRESS[int(plain.slot_index[i])][4]}
+    assert {tuple(b[:2]) for b in sup.boxes} == kept
+    ids_plain = dict(zip(plain.slot_index.tolist(), plain.track_ids.tolist()))
+    assert all(ids_plain[s] == i for s, i in zip(sup.slot_index.tolist(), sup.track_ids.tolist()))
 
 
 # -- the command-line flag: --suppress-duplicates -------------------------------------------------

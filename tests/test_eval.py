@@ -14,8 +14,8 @@ import pytest
 
 from runtime.apps.eval import main
 from runtime.dataset import NuScenesDataset
+from runtime.decode import Detections
 from runtime.nuscenes_io import (
-    FrameDetections,
     Sample,
     write_detection_json,
     write_tracking_json,
@@ -46,7 +46,7 @@ def gt_submission(root, split: str, out_dir, noise_m: float = 0.0, seed: int = 0
                 boxes[:, 1] += noise_m * np.sin(angle)
             n = len(boxes)
             track = np.array([ids.setdefault(t, len(ids)) for t in gt.instance_tokens], dtype=np.int64)
-            res = FrameDetections(boxes, np.linspace(0.9, 0.5, n), np.full(n, 0.9), gt.labels, track)
+            res = Detections(boxes, np.linspace(0.9, 0.5, n), np.full(n, 0.9), gt.labels, track)
             samples[kf.token] = Sample(res, kf.lidar2ego, kf.ego2global)
     det, trk = out_dir / "det.json", out_dir / "trk.json"
     write_detection_json(det, samples)

@@ -135,7 +135,7 @@ def test_teacher_forced_head_matches_official_pure_path(k):
         quality=out["quality"],
     )
     assert bank.next_id == int(f["bank_prev_id"])
-    common = np.intersect1d(result.detections.instance_ids, f["res_instance_ids"])
+    common = np.intersect1d(result.detections.track_ids, f["res_instance_ids"])
     assert len(common) >= 299  # README §7.2: float32 noise may swap one near-tie at the top-300 boundary
 
 

@@ -199,7 +199,7 @@ def test_free_running_official_bank_reproduces_the_golden_sequence(set_name):
             np.testing.assert_array_equal(temporal.time_interval, f["bank_get_time_interval"])
         np.testing.assert_array_equal(result.cache_index, f["topk_cache_index"][0])
         np.testing.assert_array_equal(result.instance_id, f["instance_id"][0])
-        np.testing.assert_array_equal(result.detections.instance_ids, f["res_instance_ids"])
+        np.testing.assert_array_equal(result.detections.track_ids, f["res_instance_ids"])
         assert bank.next_id == f["bank_prev_id"]
         prev_features, prev = features, f
 

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from runtime.decode import Detections
 from runtime.geometry import rz
 from runtime.nuscenes_io import (
     CLASS_NAMES,
     CLASS_RANGE,
-    FrameDetections,
     Sample,
     attribute_name,
     detection_entries,
@@ -42,7 +42,7 @@ def results(boxes, labels, scores=None, cls_scores=None, track_ids=None):
     boxes = np.asarray(boxes, dtype=np.float32)
     boxes = boxes.reshape(0, 10) if boxes.size == 0 else boxes
     n = len(boxes)
-    return FrameDetections(
+    return Detections(
         boxes=boxes,
         scores=np.full(n, 0.5, np.float32) if scores is None else np.asarray(scores, np.float32),
         cls_scores=np.full(n, 0.5, np.float32) if cls_scores is None else np.asarray(cls_scores, np.float32),
@@ -275,7 +275,7 @@ def keyframe_samples():
     boxes[np.isnan(boxes)] = 0.0  # GT velocity is NaN where it is unknown
     labels = np.array([CLASS_NAMES.index(mmdet_names[i["bbox_label_3d"]]) for i in insts])
     rng = np.random.default_rng(0)
-    res = FrameDetections(
+    res = Detections(
         boxes,
         rng.uniform(0.05, 1, len(insts)),
         rng.uniform(0.05, 1, len(insts)),

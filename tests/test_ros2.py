@@ -413,7 +413,7 @@ def test_play_into_the_node_recorded_equals_sparse4d_run_bag_bit_for_bit(scene_b
             assert np.array_equal(np.asarray(centre).reshape(-1, 3), boxes[:, :3])
             assert np.array_equal(np.asarray(size).reshape(-1, 3), boxes[:, 3:6])
             assert [d.results[0].hypothesis.score for d in det.detections] == line["scores"]
-            assert [d.results[0].hypothesis.class_id for d in det.detections] == line["labels"]
+            assert [d.results[0].hypothesis.class_id for d in det.detections] == line["names"]
             assert [int(d.id) if d.id else -1 for d in det.detections] == line["track_ids"]
 
 

@@ -11,7 +11,7 @@ FEATURES = np.zeros((1, 900, 256), np.float32)  # the final features are not sto
 
 
 def run(set_name, config, frames=None):
-    """Feed the golden head outputs of a set through a bank; returns the FrameDetections."""
+    """Feed the golden head outputs of a set through a bank; returns the Detections."""
     bank = InstanceBank(config)
     results = []
     for k in frames if frames is not None else range(golden.NUM_FRAMES[set_name]):
@@ -33,7 +33,7 @@ def test_paper_track_partition_equals_official_over_set_a(threshold):
     for k, result in enumerate(results):
         det = result.detections
         official = golden.frame("A", k)["instance_id"][0][det.slot_index]  # official ids, same detections
-        for p, o in zip(det.instance_ids.tolist(), official.tolist()):
+        for p, o in zip(det.track_ids.tolist(), official.tolist()):
             multi_frame += p in paper_to_official
             assert paper_to_official.setdefault(p, o) == o, f"frame {k}: paper track {p} joins two official tracks"
             assert official_to_paper.setdefault(o, p) == p, f"frame {k}: official track {o} split in two"
@@ -53,8 +53,8 @@ def test_paper_results_are_the_detections_at_or_above_threshold():
         det, conf = result.detections, confidence("A", k)
         np.testing.assert_array_equal(np.sort(det.slot_index), np.flatnonzero(conf >= np.float32(0.25)))
         np.testing.assert_array_equal(det.cls_scores, conf[det.slot_index])  # aligned
-        assert np.all(np.diff(det.scores_3d) <= 0)
-        assert np.all(det.instance_ids >= 0)
+        assert np.all(np.diff(det.scores) <= 0)
+        assert np.all(det.track_ids >= 0)
     assert [len(r.detections) for r in results] == [8, 32, 7, 22]  # README §9 counts >= 0.25
 
 
@@ -107,8 +107,8 @@ def test_gap_over_2s_drops_carried_ids_in_paper_mode():
     temporal = bank.get(f["timestamp"], f["T_global"])
     assert not bool(temporal.mask[0])
     b2 = bank.commit(f["timestamp"], f["T_global"], temporal, **golden.head_outputs(f, FEATURES))
-    assert np.all(b2.detections.instance_ids >= first_new)  # no track continues over the gap
-    assert set(b2.detections.instance_ids.tolist()).isdisjoint(b1.detections.instance_ids.tolist())
+    assert np.all(b2.detections.track_ids >= first_new)  # no track continues over the gap
+    assert set(b2.detections.track_ids.tolist()).isdisjoint(b1.detections.track_ids.tolist())
 
 
 def test_gap_reset_restarts_paper_ids_from_zero():
@@ -120,7 +120,7 @@ def test_gap_reset_restarts_paper_ids_from_zero():
     result = bank.commit(f["timestamp"], f["T_global"], None, **golden.head_outputs(f, FEATURES))
     n = len(result.detections)
     assert n == int((confidence("B", 2) >= np.float32(0.25)).sum()) > 0
-    np.testing.assert_array_equal(np.sort(result.detections.instance_ids), np.arange(n))
+    np.testing.assert_array_equal(np.sort(result.detections.track_ids), np.arange(n))
 
 
 def test_assign_instance_ids_without_threshold_numbers_every_empty_slot():

@@ -572,6 +572,7 @@ def test_a_loopback_client_receives_the_boxes_of_the_frame_just_run(syn, model_d
 
 def fake_frame(boxes, track_ids=None, stamp_ns=1_500_000_000_123_456_789) -> ViewFrame:
     """A ViewFrame of hand-made boxes on the nuScenes-like default rig (a few grey images)."""
+    from runtime.decode import Detections
     from runtime.rig import nuscenes_default_rig
     from runtime.session import Result
 
@@ -579,11 +580,13 @@ def fake_frame(boxes, track_ids=None, stamp_ns=1_500_000_000_123_456_789) -> Vie
     boxes = np.asarray(boxes, np.float32).reshape(-1, 10)
     n = len(boxes)
     result = Result(
-        boxes=boxes,
-        scores=np.full(n, 0.5, np.float32),
-        cls_scores=np.full(n, 0.5, np.float32),
-        labels=np.zeros(n, np.int64),
-        track_ids=np.arange(n, dtype=np.int64) if track_ids is None else np.asarray(track_ids, np.int64),
+        detections=Detections(
+            boxes=boxes,
+            scores=np.full(n, 0.5, np.float32),
+            cls_scores=np.full(n, 0.5, np.float32),
+            labels=np.zeros(n, np.int64),
+            track_ids=np.arange(n, dtype=np.int64) if track_ids is None else np.asarray(track_ids, np.int64),
+        ),
         timestamp=stamp_ns * 1e-9,
         class_names=CLASS_NAMES,
         lidar2global=rig.lidar2ego.copy(),

@@ -34,8 +34,9 @@ BAG_TF_TOPIC = "/sparse4d/tf"  # the model frame's transform beside the bag's ow
 
 def track_line(bf, result, camera_names: list[str], counts: dict) -> dict:
     """One line of tracks.jsonl: the frame's stamp, its boxes in the model, ego and global frames
-    ([N, 10] x, y, z, w, l, h, yaw, vx, vy, vz), labels, scores and track ids, which cameras were
-    present (their image stamps in ns, null when missing) and the running counts of what was dropped."""
+    ([N, 10] x, y, z, w, l, h, yaw, vx, vy, vz), labels (class ids, as in a scene file) and names,
+    scores and track ids, which cameras were present (their image stamps in ns, null when missing)
+    and the running counts of what was dropped."""
     return {
         "format": TRACK_FORMAT,
         "frame": bf.index,
@@ -46,8 +47,8 @@ def track_line(bf, result, camera_names: list[str], counts: dict) -> dict:
         "boxes": floats(result.boxes),
         "boxes_ego": None if result.boxes_ego is None else floats(result.boxes_ego),
         "boxes_global": floats(result.boxes_global),
-        "labels": result.names,
-        "label_ids": ints(result.labels),
+        "labels": ints(result.labels),
+        "names": result.names,
         "scores": floats(result.scores),
         "cls_scores": floats(result.cls_scores),
         "track_ids": ints(result.track_ids),
@@ -125,8 +126,15 @@ def bag_samples(lines: list[dict], scene) -> tuple[dict, int]:
         if token is None:
             other += 1
             continue
-        samples[token] = Sample(detections_of(t, "label_ids"), np.asarray(t["lidar2ego"]), np.asarray(t["ego2global"]))
+        det = detections_of({**t, "labels": line_labels(t)})
+        samples[token] = Sample(det, np.asarray(t["lidar2ego"]), np.asarray(t["ego2global"]))
     return samples, other
+
+
+def line_labels(line: dict) -> list[int]:
+    """The class ids of a tracks.jsonl line: `labels`; a line of version 0.x, whose `labels` held the
+    class names, has them under `label_ids`."""
+    return line["label_ids"] if "label_ids" in line else line["labels"]
 
 
 def write_submissions(out_dir, lines: list[dict], bag_rig) -> dict | None:

@@ -592,7 +592,7 @@ def run_frames(
         times = stage_times(result.timings)
         step = times["step"]
         run.per_frame.append(times)
-        run.samples[fr.token] = Sample(results=result, lidar2ego=rig.lidar2ego, ego2global=fr.ego2global)
+        run.samples[fr.token] = Sample(results=result.detections, lidar2ego=rig.lidar2ego, ego2global=fr.ego2global)
 
         keep = (result.track_ids >= 0) & (result.cls_scores >= args.draw_threshold)
         if viewers:

@@ -913,9 +913,11 @@ def _finish(run: RunFolder, metrics, out_dir: Path, what: str, body: str, toc, i
 
 def line_sample(line: dict) -> dict:
     """A tracks.jsonl line as the sample dict drawn_mask and bag_picture read (labels: the class indices)."""
+    from runtime.apps.bag_runner import line_labels
+
     return {
         "boxes": line["boxes"],
-        "labels": line["label_ids"],
+        "labels": line_labels(line),
         "track_ids": line["track_ids"],
         "cls_scores": line["cls_scores"],
         "scores": line["scores"],

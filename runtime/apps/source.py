@@ -160,15 +160,15 @@ def ints(a: Any) -> list:
     return np.asarray(a, dtype=np.int64).tolist()
 
 
-def detections_of(d: dict, labels: str = "labels") -> Any:
-    """The runtime.nuscenes_io.FrameDetections of a stored result (boxes [N, 10], scores, cls_scores,
-    class ids under `labels`, track_ids): the inverse of floats/ints."""
-    from runtime.nuscenes_io import FrameDetections
+def detections_of(d: dict) -> Any:
+    """The runtime.decode.Detections of a stored result (boxes [N, 10], scores, cls_scores,
+    labels: the class ids, track_ids): the inverse of floats/ints."""
+    from runtime.decode import Detections
 
-    return FrameDetections(
+    return Detections(
         boxes=np.asarray(d["boxes"], np.float64).reshape(-1, 10),
         scores=np.asarray(d["scores"], np.float64),
         cls_scores=np.asarray(d["cls_scores"], np.float64),
-        labels=np.asarray(d[labels], np.int64),
+        labels=np.asarray(d["labels"], np.int64),
         track_ids=np.asarray(d["track_ids"], np.int64),
     )
