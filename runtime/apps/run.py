@@ -230,7 +230,8 @@ def _run(args, viewers=()) -> int:
     if viewers and args.ray is not None:
         raise UsageError("--mcap/--rerun/--foxglove: not with --ray (the viewers record the frames of this process)")
     source = _source(args)
-    args.bank = bank_config(args, _class_names(Path(args.model)))
+    # the class names (the manifest) only where the distances need them: --ray checks its address first
+    args.bank = bank_config(args, _class_names(Path(args.model)) if args.suppress_duplicates else ())
     if args.ray is not None:
         return _run_ray(args, source)  # the fleet driver plans OUT itself
     model_dir, out_dir = Path(args.model), Path(args.out)
