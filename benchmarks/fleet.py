@@ -78,12 +78,12 @@ def main(argv=None) -> int:
                         "workers": workers,
                         "threads": threads,
                         "frames": s["frames_done"],
-                        "scenes": s["scenes_done"],
+                        "scenes": s["units_done"],
                         "pool_s": s["pool_s"],
                         "startup_s": s["startup_s"],
                         "pool_fps": s["frames_done"] / s["pool_s"],
                         "busy_s_per_frame": sum(w["busy_s"] for w in s["workers"]) / s["frames_done"],
-                        "overhead_ms_per_scene": 1000 * s["overhead_s_per_scene"],
+                        "overhead_ms_per_scene": 1000 * s["overhead_s_per_unit"],
                     }
                     rows.append(row)
                     print(

@@ -14,6 +14,11 @@ Per frame::
     result = bank.commit(timestamp, lidar2global, temporal, instance_feature=..., anchor=...,
                          classification=..., quality=...)   # the only state change
 
+A caller that steps frame after frame (runtime.Session) validates each frame's timestamp and pose
+once: ``at = bank.frame(timestamp, lidar2global)`` gives them, checked, with ``at.temporal`` (what
+``get`` returns), and ``bank.commit_frame(at, temporal, instance_feature=..., ...)`` commits
+without checking them again.
+
 A caller that runs head_first although the bank has a cache (to start afresh after a gap, say)
 passes ``temporal=None, restart=True``: the commit then acts as ``reset()`` plus a first
 frame, still atomically.
@@ -172,6 +177,16 @@ class TemporalInputs:
 
 
 @dataclass(frozen=True)
+class BankFrame:
+    """One frame at the bank, made by ``InstanceBank.frame``: its timestamp (float64 seconds) and
+    lidar2global ([4, 4] float64), validated once, and ``temporal``, what ``get`` returns for them."""
+
+    timestamp: float
+    lidar2global: np.ndarray
+    temporal: TemporalInputs | None
+
+
+@dataclass(frozen=True)
 class BankCommit:
     """Outcome of ``InstanceBank.commit``.
 
@@ -316,8 +331,21 @@ class InstanceBank:
         Raises:
             runtime.InputError: a timestamp or pose that is refused (naming ``timestamp`` or ``lidar2global``).
         """
+        return self.frame(timestamp, lidar2global).temporal
+
+    def frame(self, timestamp: Any, lidar2global: Any) -> BankFrame:
+        """The frame at ``timestamp`` (seconds: a float, or a float64 array of shape () or (1,)) and
+        ``lidar2global`` ([4, 4] float64), both validated, with what ``get`` returns
+        for it (``.temporal``); ``commit_frame`` takes it back. Never changes the bank.
+
+        Raises:
+            runtime.InputError: a timestamp or pose that is refused (naming ``timestamp`` or ``lidar2global``).
+        """
         t = check_timestamp(timestamp)
         pose = check_pose("lidar2global", lidar2global)
+        return BankFrame(timestamp=t, lidar2global=pose, temporal=self._temporal(t, pose))
+
+    def _temporal(self, t: float, pose: np.ndarray) -> TemporalInputs | None:
         st = self._state
         if st is None:
             return None
@@ -367,10 +395,33 @@ class InstanceBank:
             ValueError: a ``temporal`` that does not fit the bank's state (None while it holds a cache, given
                 while it holds none or with restart=True, or got for another timestamp), naming ``temporal``.
         """
+        at = BankFrame(check_timestamp(timestamp), check_pose("lidar2global", lidar2global), temporal)
+        return self.commit_frame(
+            at,
+            temporal,
+            instance_feature=instance_feature,
+            anchor=anchor,
+            classification=classification,
+            quality=quality,
+            restart=restart,
+        )
+
+    def commit_frame(
+        self,
+        at: BankFrame,
+        temporal: TemporalInputs | None,
+        *,
+        instance_feature: np.ndarray,
+        anchor: np.ndarray,
+        classification: np.ndarray,
+        quality: np.ndarray,
+        restart: bool = False,
+    ) -> BankCommit:
+        """``commit`` for the frame ``at`` that ``frame`` returned (its timestamp and pose are not
+        checked again); temporal: ``at.temporal``, or None when the frame ran head_first."""
         cfg = self._config
         n, nt = cfg.num_anchor, cfg.num_temp_instances
-        t = check_timestamp(timestamp)
-        pose = check_pose("lidar2global", lidar2global)
+        t, pose = at.timestamp, at.lidar2global
         feat = check_array("instance_feature", instance_feature, (n, cfg.embed_dims), np.float32)
         anc = check_array("anchor", anchor, (n, ANCHOR_DIM), np.float32)
         cls = check_array("classification", classification, (n, None), np.float32)

@@ -35,12 +35,12 @@ from .boxes import Boxes3D
 from .decode import Detections
 from .errors import InputError, MissingFile
 from .geometry import rigid_inverse
-from .instance_bank import InstanceBank, InstanceBankConfig
+from .instance_bank import BankFrame, InstanceBank, InstanceBankConfig
 from .npzio import read_npz
 from .preprocess import Preprocessor
 from .protocols import InferenceEngine, StrPath
 from .rig import Rig
-from .validate import as_array, check_lidar2img, check_pose, check_timestamp
+from .validate import as_array, check_lidar2img, check_pose
 
 STATE_FORMAT = "sparse4d-edge-session"
 STATE_VERSION = 1
@@ -287,19 +287,20 @@ class Session:
 
     # -- one frame ---------------------------------------------------------------------------
 
-    def _pose(self, frame: Frame) -> tuple[np.ndarray, np.ndarray | None]:
-        """lidar2global [4, 4] and lidar2ego [4, 4] (or None) of the frame, validated."""
+    def _at_bank(self, frame: Frame) -> tuple[BankFrame, np.ndarray | None]:
+        """The frame at the instance bank (InstanceBank.frame: the timestamp and lidar2global [4, 4]
+        validated there, once) and its lidar2ego [4, 4] (or None); ego2global is validated here."""
         rig_l2e = self.rig.lidar2ego if self.rig is not None else None
         ego2global = None if frame.ego2global is None else check_pose("ego2global", frame.ego2global)
         if frame.lidar2global is not None:
-            lidar2global = check_pose("lidar2global", frame.lidar2global)
+            at = self.bank.frame(frame.timestamp, frame.lidar2global)
             if ego2global is not None and rig_l2e is None:
-                return lidar2global, rigid_inverse(ego2global) @ lidar2global
-            return lidar2global, rig_l2e
+                return at, rigid_inverse(ego2global) @ at.lidar2global
+            return at, rig_l2e
         if ego2global is not None:
             if rig_l2e is None:
                 raise ValueError("ego2global: needs a rig (for lidar2ego); give lidar2global instead")
-            return ego2global @ rig_l2e, rig_l2e
+            return self.bank.frame(frame.timestamp, ego2global @ rig_l2e), rig_l2e
         raise ValueError("lidar2global: expected [4, 4] float64 (or ego2global with a rig), got None")
 
     def _projection(self, frame: Frame, images: list[np.ndarray | None]) -> tuple[np.ndarray, Preprocessor]:
@@ -351,18 +352,17 @@ class Session:
             raise ValueError(f"images: expected {self.num_cams} images (one per camera), got {len(images)}")
         if all(im is None for im in images):
             raise ValueError(f"images: every one of the {self.num_cams} cameras is missing (None)")
-        timestamp = check_timestamp(frame.timestamp)
-        lidar2global, lidar2ego = self._pose(frame)
+        bank = self.bank
+        clock = perf_counter()
+        at, lidar2ego = self._at_bank(frame)  # the timestamp and poses, validated once
+        host = perf_counter() - clock
+        timestamp, lidar2global, temporal = at.timestamp, at.lidar2global, at.temporal
         projection_mat, pre = self._projection(frame, images)
         clock = perf_counter()
         img = pre(images)  # validates every image first
         timings = {"preprocess": perf_counter() - clock}
         camera_mask = pre.camera_valid.astype(np.float32)[None]  # [1, K]
 
-        bank = self.bank
-        clock = perf_counter()
-        temporal = bank.get(timestamp, lidar2global)
-        host = perf_counter() - clock
         reset = None
         if temporal is not None:
             if bank.timestamp is not None and timestamp <= bank.timestamp:
@@ -388,7 +388,7 @@ class Session:
             )
         timings["head_first" if temporal is None else "head_temporal"] = perf_counter() - clock
         clock = perf_counter()
-        committed = bank.commit(timestamp, lidar2global, temporal, restart=temporal is None, **out)
+        committed = bank.commit_frame(at, temporal, restart=temporal is None, **out)
         timings["host"] = host + perf_counter() - clock
         self.preprocess = pre
         det = committed.detections

@@ -700,7 +700,7 @@ def test_the_ray_path_runs_each_bag_as_one_unit_and_matches_the_single_process_r
     assert json.loads((fleet / "failures.json").read_text()) == []
     # a rerun finds both finished and runs nothing
     rc, out, err = cli(capsys, *argv, "--ray", "--workers", "2")
-    assert rc == 0 and json.loads((fleet / "fleet_summary.json").read_text())["scenes_skipped"] == 2
+    assert rc == 0 and json.loads((fleet / "fleet_summary.json").read_text())["units_skipped"] == 2
 
 
 # -- viewers on the bag path ---------------------------------------------------------------------------

@@ -1,8 +1,8 @@
-"""The C++ onnxruntime op sparse4d::DeformableAggregation (custom_ops/, spec §7).
+"""The C++ onnxruntime op sparse4d::DeformableAggregation (custom_ops/, docs/model.md#deformable-aggregation).
 
 Each test builds a one-node ONNX model, runs it with onnxruntime and the library from
 `runtime._custom_ops.custom_op_library()`, and checks it against a float64 numpy loop
-written here from spec §7.3 (and, where it exists, the torch op in export/ops.py).
+written here from docs/model.md#the-sampling-rule (and, where it exists, the torch op in export/ops.py).
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def run_op(inputs, threads=1):
 
 
 def reference(feat, spatial_shape, start, loc, weights):
-    """Spec §7.3, one (b, a, p, cam, l) sample at a time, in float64."""
+    """docs/model.md#the-sampling-rule, one (b, a, p, cam, l) sample at a time, in float64."""
     feat = feat.astype(np.float64)
     bs, _, C = feat.shape
     _, A, P, K, _ = loc.shape
@@ -144,7 +144,8 @@ def make_inputs(
     feat = rng.standard_normal((bs, F, C)).astype(np.float32)
     loc = rng.uniform(lo, hi, (bs, A, P, K, 2)).astype(np.float32)
     logits = rng.standard_normal((bs, A, P, K, L, G))
-    weights = np.exp(logits) / np.exp(logits).sum(axis=(2, 3, 4), keepdims=True)  # softmax as in §4.5
+    # softmax over cameras, levels and points (docs/model.md#deformable-aggregation)
+    weights = np.exp(logits) / np.exp(logits).sum(axis=(2, 3, 4), keepdims=True)
     return [
         feat,
         spatial_shape.astype(index_dtype),

@@ -1,4 +1,4 @@
-"""Box decoding (spec §6) against the official golden results, and its conventions."""
+"""Box decoding (docs/model.md#decoding) against the official golden results, and its conventions."""
 
 import warnings
 
@@ -39,7 +39,8 @@ def test_official_cls_scores_are_not_reordered_with_the_boxes():
     f = golden.frame("A", 1)
     det = decode_golden(f)
     own = sigmoid(f["classification_L5"][0]).max(-1)[det.slot_index]  # each box's class score
-    assert np.all(np.diff(det.cls_scores) <= 0)  # still in class-score order (spec §9.5)
+    # still in class-score order (docs/model.md#the-misaligned-class-scores)
+    assert np.all(np.diff(det.cls_scores) <= 0)
     assert not np.allclose(det.cls_scores, own)
     aligned = decode_golden(f, aligned_cls_scores=True)
     np.testing.assert_array_equal(aligned.cls_scores, own)

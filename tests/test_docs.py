@@ -20,8 +20,9 @@ LAYOUT_NAME = re.compile(r"[\w.]+\.py|(?:[\w.]+/)+")
 # An internal run number ("stop 18", "Stop 26", "session 14"): a reader gets a date and a CPU class.
 RUN_NUMBER = re.compile(r"\b(?:stops?|sessions?) [0-9]+\b", re.IGNORECASE)
 # The code that cites the model: its comments and docstrings point into docs/.
-CODE_DIRS = ("runtime", "export", "benchmarks")
-# A citation of the re-implementation spec by section ("spec §9.2", "§5.1.1"): it is not in the repository.
+CODE_DIRS = ("runtime", "export", "benchmarks", "tests")
+# A citation of the re-implementation spec by section (the word spec, then a section sign and a number): the
+# spec is not in the repository.
 SPEC_SECTION = re.compile(r"spec\s*§|§\s*[0-9]")
 # A link into the docs from the code: "docs/model.md#the-instance-bank".
 DOCS_LINK = re.compile(r"\bdocs/([\w./-]+\.md)#([\w-]+)")
@@ -200,10 +201,10 @@ def test_no_code_cites_the_spec_by_section_number():
         f"{path.relative_to(REPO)}:{number}: {line.strip()}"
         for path in files
         for number, line in enumerate(path.read_text().splitlines(), 1)
-        if SPEC_SECTION.search(line)
-    ]
+        if SPEC_SECTION.search(line) and not (path.parts[-2] == "tests" and "README §" in line)
+    ]  # the tests may cite the golden data's own README (in the shared folder they read), by section
     assert not hits, (
-        "the spec is not in the repository: cite a section of docs/model.md (docs/model.md#anchor) or a "
+        "the spec is not in the repository: cite a section of docs/model.md (a link to one of its headings) or a "
         "paper section instead of " + "; ".join(hits)
     )
 

@@ -198,24 +198,24 @@ def test_shipped_model_is_checked_against_its_manifest_and_appears_whole(tmp_pat
 
 def test_the_summary_counts_in_the_units_of_the_run_and_pluralises_them():
     one = fleet.FleetSummary(
-        scenes_total=1,
-        scenes_skipped=0,
-        scenes_done=1,
+        units_total=1,
+        units_skipped=0,
+        units_done=1,
         frames_done=1,
         retries=1,
         unit="bag",
-        workers=[fleet.WorkerStats(slot=0, scenes=1, frames=1, busy_s=1.0)],
+        workers=[fleet.WorkerStats(slot=0, units=1, frames=1, busy_s=1.0)],
     )
     head, worker = one.lines()[:2]
     assert head.startswith("[fleet] 1 bag, 1 frame in ") and "over 1 worker x 1 thread); 0 skipped" in head
     assert "1 retry, 0 failed" in head and "worker 0 on ?: 1 bag, 1 frame, busy" in worker
-    assert fleet.FleetSummary(scenes_total=1, scenes_skipped=1, unit="bag").lines() == [
+    assert fleet.FleetSummary(units_total=1, units_skipped=1, unit="bag").lines() == [
         "[fleet] the bag was finished by an earlier run"
     ]
-    assert fleet.FleetSummary(scenes_total=2, scenes_skipped=2).lines() == [
+    assert fleet.FleetSummary(units_total=2, units_skipped=2).lines() == [
         "[fleet] all 2 scenes were finished by an earlier run; merged them"
     ]
-    assert fleet.FleetSummary(scenes_total=1, scenes_skipped=1).lines() == [
+    assert fleet.FleetSummary(units_total=1, units_skipped=1).lines() == [
         "[fleet] the scene was finished by an earlier run; merged it"
     ]
 
@@ -230,7 +230,7 @@ def test_ray_run_on_three_nodes_equals_single_process_run(cluster, small_model_d
     assert rc == 0
     assert_same_outputs(out, reference)
     s = summary_of(out)
-    assert s["scenes_done"] == SCENES and s["frames_done"] == SCENES * FRAMES and s["failures"] == []
+    assert s["units_done"] == SCENES and s["frames_done"] == SCENES * FRAMES and s["failures"] == []
     assert sum(w["frames"] for w in s["workers"]) == SCENES * FRAMES
     assert len({w["node"] for w in s["workers"]}) == 2, "SPREAD should put the two workers on two nodes"
     assert json.loads((out / fleet.FAILURES_FILE).read_text()) == []
@@ -242,7 +242,7 @@ def test_ray_run_on_three_nodes_equals_single_process_run(cluster, small_model_d
     before = {p: p.stat().st_mtime_ns for p in (out / "scenes").glob("*.json")}
     assert fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, progress=False) == 0
     assert {p: p.stat().st_mtime_ns for p in (out / "scenes").glob("*.json")} == before
-    assert summary_of(out)["scenes_skipped"] == SCENES and summary_of(out)["scenes_done"] == 0
+    assert summary_of(out)["units_skipped"] == SCENES and summary_of(out)["units_done"] == 0
     assert_same_outputs(out, reference)
 
 
@@ -283,7 +283,7 @@ class KillAtRandom:
             return
         slot = self.rng.choice(sorted(busy))
         os.kill(busy[slot]["pid"], signal.SIGKILL)
-        self.killed.append((busy[slot]["scene"], busy[slot]["pid"]))
+        self.killed.append((busy[slot]["unit"], busy[slot]["pid"]))
         self.left -= 1
         self.next_t = now + self.rng.uniform(*self.gap_s)
 
@@ -309,7 +309,7 @@ def test_workers_killed_at_random_moments_still_give_the_single_process_output(
     s = summary_of(out)
     assert 1 <= s["retries"] <= len(chaos.killed)
     assert sum(w["restarts"] for w in s["workers"]) == s["retries"]
-    assert s["failures"] == [] and s["scenes_done"] == SCENES
+    assert s["failures"] == [] and s["units_done"] == SCENES
     assert_same_outputs(out, reference)
 
 
@@ -356,7 +356,7 @@ def test_driver_kill_9_then_rerun_equals_an_uninterrupted_run(
     rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=2, progress=False)
     assert rc == 0
     s = summary_of(out)
-    assert s["scenes_skipped"] == len(first) and s["scenes_done"] == SCENES - len(first)
+    assert s["units_skipped"] == len(first) and s["units_done"] == SCENES - len(first)
     assert not list((out / "scenes").glob(".*")), "a temporary file survived the rerun"
     assert_same_outputs(out, reference)
     merged = json.loads((out / TRACKING_FILE).read_text())["results"]
@@ -382,7 +382,7 @@ def test_scene_with_a_corrupt_image_is_reported_and_the_rest_completes(
     )
     assert rc == 1
     failures = json.loads((out / fleet.FAILURES_FILE).read_text())
-    assert [f["scene"] for f in failures] == [bad_scene]
+    assert [f["unit"] for f in failures] == [bad_scene]
     assert failures[0]["attempts"] == 1, "a deterministic failure is not retried"
     assert Path(kf.image_paths[2]).name in failures[0]["error"]
     assert any(bad_scene in line and "FAILED" in line for line in logged)
@@ -400,7 +400,7 @@ def test_worker_that_cannot_see_the_dataset_says_so(cluster, small_model_dir, tm
     files, key = fleet.model_files(small_model_dir, check=False)
     refs = {name: ray.put(path.read_bytes()) for name, path in files.items()}
     worker = (
-        ray.remote(fleet.SceneWorker)
+        ray.remote(fleet.UnitWorker)
         .options(num_cpus=1)
         .remote(
             model_key=key,
@@ -465,7 +465,7 @@ def test_a_run_begun_in_one_process_is_finished_on_ray(cluster, small_model_dir,
     rc = fleet.run_on_ray(small_model_dir, dataset_dir, out, address=cluster.address, workers=2, progress=False)
     assert rc == 0
     s = summary_of(out)
-    assert s["scenes_skipped"] == 3 and s["scenes_done"] == SCENES - 3
+    assert s["units_skipped"] == 3 and s["units_done"] == SCENES - 3
     assert_same_outputs(out, reference)
 
 
@@ -506,7 +506,7 @@ def test_ray_resume_reruns_changed_or_damaged_scenes_and_skips_only_true_matches
     drop_record(out / "scenes" / f"{names[3]}.json")
     assert run() == 0
     s = summary_of(out)
-    assert s["scenes_skipped"] == SCENES - 4 and s["scenes_done"] == 4 and s["failures"] == []
+    assert s["units_skipped"] == SCENES - 4 and s["units_done"] == 4 and s["failures"] == []
     text = "\n".join(logged)
     assert f"{names[0]}: changed since its result (frames 1 -> 2, " in text
     assert f"{names[1]}: changed since its result (image files (sizes, modification times) differ), rerun" in text
@@ -518,7 +518,7 @@ def test_ray_resume_reruns_changed_or_damaged_scenes_and_skips_only_true_matches
 
     before = {p.name: p.stat().st_mtime_ns for p in (out / "scenes").glob("*.json")}
     assert run() == 0
-    assert summary_of(out)["scenes_skipped"] == SCENES and ", rerun" not in "\n".join(logged)
+    assert summary_of(out)["units_skipped"] == SCENES and ", rerun" not in "\n".join(logged)
     assert {p.name: p.stat().st_mtime_ns for p in (out / "scenes").glob("*.json")} == before
     assert f"[fleet] all {SCENES} scenes were finished by an earlier run; merged them" in logged
 
@@ -559,7 +559,7 @@ def test_ray_resume_of_bags_reruns_changed_or_damaged_ones_and_skips_unchanged_o
     drop_record(out / "fourth" / "summary.json")
     assert run() == 0
     s = summary_of(out)
-    assert s["scenes_done"] == 4 and s["scenes_skipped"] == 0 and s["failures"] == [] and s["unit"] == "bag"
+    assert s["units_done"] == 4 and s["units_skipped"] == 0 and s["failures"] == [] and s["unit"] == "bag"
     text = "\n".join(logged)
     assert f"{paths['drive']}: changed since its result (size {len(made['cut'])} -> " in text
     assert f"{paths['other']}: changed since its result (" in text
@@ -575,7 +575,7 @@ def test_ray_resume_of_bags_reruns_changed_or_damaged_ones_and_skips_unchanged_o
     before = {n: (out / n / "tracks.jsonl").stat().st_mtime_ns for n in paths}
     assert run() == 0
     text = "\n".join(logged)
-    assert summary_of(out)["scenes_skipped"] == 4 and text.count("), skipped") == 4 and ", rerun" not in text
+    assert summary_of(out)["units_skipped"] == 4 and text.count("), skipped") == 4 and ", rerun" not in text
     assert {n: (out / n / "tracks.jsonl").stat().st_mtime_ns for n in paths} == before
     assert "[fleet] all 4 bags were finished by an earlier run" in logged
     # the nuScenes submissions of a bag from sparse4d-bag from-nuscenes, as the single-process run writes them

@@ -1,7 +1,7 @@
 """Fuzz of the C++ op sparse4d::DeformableAggregation through onnxruntime: a few thousand seeded
 calls with random shapes (empty axes included), index values, locations (NaN, Inf, borders)
-and one kind of damage at a time. Every call must either give the float64 reference of spec
-§7.3 (tests/test_custom_op.py), or be refused with INVALID_ARGUMENT when the damage makes the
+and one kind of damage at a time. Every call must either give the float64 reference of
+docs/model.md#the-sampling-rule (tests/test_custom_op.py), or be refused with INVALID_ARGUMENT when the damage makes the
 inputs invalid; nothing else (no crash, no other error, no spin over an empty axis). Each call
 also goes through the library's C entry point (runtime._custom_ops.deformable_aggregation, what
 OpenVINO's custom op calls), which must give the same bits or refuse with the same message.

@@ -283,19 +283,19 @@ def test_fleet_run_shows_one_row_per_worker(run_dir, tmp_path):
         WorkerStats(
             slot=0,
             host="node-a",
-            scenes=1,
+            units=1,
             frames=4,
             busy_s=2.0,
             restarts=0,
             peak_rss_mb=512.0,
             cpu="CPU A (AMX, 2 cores)",
         ),
-        WorkerStats(slot=1, host="node-b", scenes=1, frames=4, busy_s=4.0, restarts=1, cpu="CPU B (AVX2, 8 cores)"),
+        WorkerStats(slot=1, host="node-b", units=1, frames=4, busy_s=4.0, restarts=1, cpu="CPU B (AVX2, 8 cores)"),
     ]
     summary = FleetSummary(
-        scenes_total=2,
-        scenes_skipped=0,
-        scenes_done=2,
+        units_total=2,
+        units_skipped=0,
+        units_done=2,
         frames_done=8,
         wall_s=9.0,
         startup_s=3.0,
@@ -581,3 +581,20 @@ def test_an_interrupted_rebuild_keeps_the_old_report_and_leaves_no_temporary(run
     after = json.loads((out / "report.json").read_text())
     assert after["images"] == 2 * after["scenes"] == 4 and before["images"] == 12
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report"]
+
+
+def test_the_fleet_section_reads_a_summary_written_before_units_had_their_name():
+    from runtime.apps.report import fleet_section
+
+    old = {"scenes_total": 3, "scenes_skipped": 1, "scenes_done": 2, "frames_done": 8, "failures": [
+        {"scene": "scene-c", "error": "a corrupt image", "attempts": 1}
+    ], "workers": [{"slot": 0, "host": "a", "scenes": 2, "frames": 8, "busy_s": 2.0, "restarts": 0}]}  # fmt: skip
+    new = {**old, "units_total": 3, "units_skipped": 1, "units_done": 2, "unit": "scene", "failures": [
+        {"unit": "scene-c", "error": "a corrupt image", "attempts": 1}
+    ], "workers": [{"slot": 0, "host": "a", "units": 2, "frames": 8, "busy_s": 2.0, "restarts": 0}]}  # fmt: skip
+    for k in ("scenes_total", "scenes_skipped", "scenes_done"):
+        del new[k]
+    assert fleet_section(old) == fleet_section(new)
+    assert "2 scenes (1 done before), 8 frames" in fleet_section(new) and "scene-c: a corrupt image" in fleet_section(
+        new
+    )

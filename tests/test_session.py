@@ -289,7 +289,7 @@ def test_gap_over_max_time_interval_keeps_official_behaviour(engine, rig, frames
     before_ids = session.bank.next_id
     late = session.step(_shifted(frames[2].to_frame(), 3.0))
     assert not late.first_frame  # the temporal graph ran, mask False
-    assert late.track_ids.min() >= before_ids  # every id is new (spec §5.2.5)
+    assert late.track_ids.min() >= before_ids  # every id is new (docs/model.md#gaps-and-resets)
     assert session.bank.next_id == before_ids + 900
 
 

@@ -1,4 +1,4 @@
-"""Paper tracking (Algorithm 1, spec §9.6) against the official id assignment on the golden frames."""
+"""Paper tracking (Algorithm 1, docs/model.md#track-ids-and-algorithm-1) against the official id assignment on the golden frames."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Temporal instance denoising (training spec §3) against hand-worked small cases."""
+"""Temporal instance denoising (docs/model.md#denoising) against hand-worked small cases."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""Training losses (training spec §5) against hand-worked small cases."""
+"""Training losses (docs/model.md#losses) against hand-worked small cases."""
 
 import math
 

@@ -321,7 +321,7 @@ def test_overfit_verdict_judges_each_term_against_its_own_peak():
 
 @pytest.mark.slow
 def test_overfit_run_learns_one_scene_by_heart(tiny_dataset, tmp_path, capsys):
-    """The sanity check of the training spec (§9), as `sparse4d-train --overfit` runs it on micro:
+    """The sanity check of a training recipe (over-fit one scene, docs/training-overfit.md), as `sparse4d-train --overfit` runs it on micro:
     one scene, constant LR, no augmentation; cls and box each end at most 25% of their peak."""
     run = tmp_path / "of"
     rc = _train(

@@ -1,4 +1,4 @@
-"""Box target code and Hungarian assignment of the learnable queries (training spec §4),
+"""Box target code and Hungarian assignment of the learnable queries (docs/model.md#matching),
 against hand-worked small cases."""
 
 import math
@@ -53,7 +53,7 @@ def test_encode_box_target_rejects_bad_boxes(bad, needle):
 
 
 def focal_cost(p, alpha=0.25, gamma=2.0, eps=1e-12):
-    """Independent float64 re-statement of the spec §4.2 cls cost."""
+    """Independent float64 re-statement of the matching's cls cost (docs/model.md#matching)."""
     return 2.0 * (alpha * (1 - p) ** gamma * -math.log(p + eps) - (1 - alpha) * p**gamma * -math.log(1 - p + eps))
 
 

@@ -711,6 +711,11 @@ def metrics_section(metrics: dict | None, curves: dict | None, run: RunFolder, s
     return f'<section id="metrics"><h2>Metrics</h2>{"".join(body)}</section>'
 
 
+def _fleet_count(fleet: dict, what: str):
+    """fleet_summary.json's count of units `what` ("done", "skipped"): units_*, scenes_* before 2026-12-25."""
+    return fleet.get(f"units_{what}", fleet.get(f"scenes_{what}"))
+
+
 def fleet_section(fleet: dict | None) -> str:
     if not fleet:
         return ""
@@ -723,7 +728,7 @@ def fleet_section(fleet: dict | None) -> str:
                 str(w.get("slot")),
                 H.esc(w.get("host") or "?"),
                 H.esc(w.get("cpu") or "not recorded"),
-                str(w.get("scenes")),
+                str(w.get("units", w.get("scenes"))),
                 str(w.get("frames")),
                 f"{busy:.1f}",
                 f"{(w.get('frames') or 0) / busy:.2f}" if busy > 0 else "n/a",
@@ -732,18 +737,29 @@ def fleet_section(fleet: dict | None) -> str:
             ]
         )
     head = (
-        f"{fleet.get('scenes_done')} scenes ({fleet.get('scenes_skipped')} done before), {fleet.get('frames_done')} "
+        f"{_fleet_count(fleet, 'done')} {fleet.get('unit', 'scene')}s ({_fleet_count(fleet, 'skipped')} done before), "
+        f"{fleet.get('frames_done')} "
         f"frames in {fleet.get('wall_s', 0):.1f} s: {fleet.get('startup_s', 0):.1f} s starting Ray and the workers, then "
         f"{fleet.get('fps', 0):.2f} frames/s over {len(fleet.get('workers', []))} workers x "
         f"{fleet.get('threads_per_worker')} threads; {fleet.get('retries')} retries, "
         f"{len(fleet.get('failures', []))} failed."
     )
     fails = "".join(
-        f'<li class="bad">{H.esc(f.get("scene"))}: {H.esc(f.get("error"))} ({H.esc(f.get("attempts"))} attempts)</li>'
+        f'<li class="bad">{H.esc(f.get("unit", f.get("scene")))}: {H.esc(f.get("error"))} ({H.esc(f.get("attempts"))} attempts)</li>'
         for f in fleet.get("failures", [])
     )
     table = H.table(
-        ["worker", "host", "CPU", "scenes", "frames", "busy s", "frames/s busy", "restarts", "peak RSS MiB"],
+        [
+            "worker",
+            "host",
+            "CPU",
+            f"{fleet.get('unit', 'scene')}s",
+            "frames",
+            "busy s",
+            "frames/s busy",
+            "restarts",
+            "peak RSS MiB",
+        ],
         rows,
         numeric=(0, 3, 4, 5, 6, 7, 8),
     )

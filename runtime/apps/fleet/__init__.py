@@ -6,7 +6,7 @@ or recordings) over a pool of Ray actors.
     sparse4d-run --data DIR --model MODEL --out OUT --ray ray://HEAD:10001 --workers 16 --threads-per-worker 2
 
 Sparse4D is temporal, so the unit of work is a scene (or a bag): one runtime.apps.source.WorkSource.
-Each actor (`worker.SceneWorker`) loads one `runtime.Engine` once, opens the source on its node and
+Each actor (`worker.UnitWorker`) loads one `runtime.Engine` once, opens the source on its node and
 runs whole units with its `run` (a fresh Session per unit, in temporal order), returning the result
 (a scene's samples, a bag's lines of tracks.jsonl). The driver prepares OUT with
 `resume.prepare_out` (which also finds the units finished before, skipped, and says why each other
@@ -37,7 +37,7 @@ Ray is imported only here, only when `--ray` is given (`pip install "sparse4d-ed
 from .driver import FAILURES_FILE, PROG, SUMMARY_FILE, FleetJob, JobRecord, run_job, run_on_ray
 from .pool import READY_TIMEOUT_S, FleetSummary, WorkerStats, connect
 from .ship import MODEL_CACHE, MODEL_CACHE_ENV, materialise_model, model_files
-from .worker import SceneWorker, bug_traceback
+from .worker import UnitWorker, bug_traceback
 
 __all__ = [
     "FAILURES_FILE",
@@ -49,7 +49,7 @@ __all__ = [
     "FleetJob",
     "FleetSummary",
     "JobRecord",
-    "SceneWorker",
+    "UnitWorker",
     "WorkerStats",
     "bug_traceback",
     "connect",

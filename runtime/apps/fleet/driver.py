@@ -64,7 +64,7 @@ class FleetJob:
         return self.source.noun
 
     def worker_arguments(self, model_key: str, model_refs: dict) -> dict:
-        """The keyword arguments of a worker.SceneWorker."""
+        """The keyword arguments of a worker.UnitWorker."""
         r = self.record
         return {
             "model_key": model_key,
@@ -120,8 +120,8 @@ def run_job(
     job = FleetJob(source, record, plan)
     todo = plan.todo
     summary = FleetSummary(
-        scenes_total=len(names),
-        scenes_skipped=len(names) - len(todo),
+        units_total=len(names),
+        units_skipped=len(names) - len(todo),
         threads_per_worker=record.threads,
         address=record.address,
         unit=source.noun,

@@ -1,4 +1,4 @@
-"""The fleet driver's pool: connecting to Ray, the pool of SceneWorker actors (fed one unit at a time,
+"""The fleet driver's pool: connecting to Ray, the pool of UnitWorker actors (fed one unit at a time,
 a dead actor replaced, its unit retried), the accounts (WorkerStats, FleetSummary) and the progress bar."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from runtime.errors import Sparse4DError
 from runtime.progress import progress_bar
 
 from .. import UsageError, plural
-from .worker import SceneWorker
+from .worker import UnitWorker
 
 if TYPE_CHECKING:
     from .driver import FleetJob
@@ -35,7 +35,7 @@ class WorkerStats:
     host: str = ""
     node: str = ""
     pids: list = field(default_factory=list)
-    scenes: int = 0
+    units: int = 0
     frames: int = 0
     busy_s: float = 0.0
     restarts: int = 0
@@ -47,17 +47,17 @@ class WorkerStats:
 class FleetSummary:
     """The run as the summary and OUT/fleet_summary.json report it."""
 
-    scenes_total: int
-    scenes_skipped: int  # finished by an earlier run
-    scenes_done: int = 0
+    units_total: int
+    units_skipped: int  # finished by an earlier run
+    units_done: int = 0
     frames_done: int = 0
     wall_s: float = 0.0
     startup_s: float = 0.0  # connecting to Ray and starting the actors (model shipped and loaded)
     pool_s: float = 0.0  # first scene sent -> last result in: the pool's working time
     retries: int = 0
     workers: list = field(default_factory=list)  # [WorkerStats]
-    failures: list = field(default_factory=list)  # [{scene, error, attempts}]
-    overhead_s_per_scene: float | None = None  # driver round trip minus the actor's busy time, mean
+    failures: list = field(default_factory=list)  # [{unit, error, attempts}]
+    overhead_s_per_unit: float | None = None  # driver round trip minus the actor's busy time, mean
     threads_per_worker: int = 1
     address: str | None = None
     unit: str = "scene"  # what a unit of work is: "scene" (a dataset) or "bag" (recordings)
@@ -75,32 +75,32 @@ class FleetSummary:
     def lines(self) -> list[str]:
         unit = self.unit
         head = (
-            f"[fleet] {plural(self.scenes_done, unit)}, {plural(self.frames_done, 'frame')} in {self.wall_s:.1f} s "
+            f"[fleet] {plural(self.units_done, unit)}, {plural(self.frames_done, 'frame')} in {self.wall_s:.1f} s "
             f"({self.startup_s:.1f} s starting Ray and the workers, then {self.fps:.2f} frames/s over "
             f"{plural(len(self.workers), 'worker')} x {plural(self.threads_per_worker, 'thread')}); "
-            f"{self.scenes_skipped} skipped (done before), {plural(self.retries, 'retry', 'retries')}, "
+            f"{self.units_skipped} skipped (done before), {plural(self.retries, 'retry', 'retries')}, "
             f"{len(self.failures)} failed"
         )
-        if self.scenes_done == 0 and not self.failures and self.scenes_skipped == self.scenes_total:
-            what = f"the {unit} was" if self.scenes_total == 1 else f"all {self.scenes_total} {unit}s were"
-            merged = {"scene": "; merged them" if self.scenes_total > 1 else "; merged it"}.get(unit, "")
+        if self.units_done == 0 and not self.failures and self.units_skipped == self.units_total:
+            what = f"the {unit} was" if self.units_total == 1 else f"all {self.units_total} {unit}s were"
+            merged = {"scene": "; merged them" if self.units_total > 1 else "; merged it"}.get(unit, "")
             head = f"[fleet] {what} finished by an earlier run{merged}"
         out = [head]
         for w in self.workers:
             w = w if isinstance(w, WorkerStats) else WorkerStats(**w)
             fps = w.frames / w.busy_s if w.busy_s > 0 else 0.0
             out.append(
-                f"[fleet]   worker {w.slot} on {w.host or '?'}: {plural(w.scenes, unit)}, {plural(w.frames, 'frame')}, "
+                f"[fleet]   worker {w.slot} on {w.host or '?'}: {plural(w.units, unit)}, {plural(w.frames, 'frame')}, "
                 f"busy {w.busy_s:.1f} s ({fps:.2f} frames/s busy), restarts {w.restarts}"
                 + (f", peak RSS {w.peak_rss_mb:.0f} MiB" if w.peak_rss_mb else "")
             )
-        if self.overhead_s_per_scene is not None:
+        if self.overhead_s_per_unit is not None:
             out.append(
                 f"[fleet] Ray overhead per {unit} (round trip minus busy time, mean): "
-                f"{1000 * self.overhead_s_per_scene:.1f} ms"
+                f"{1000 * self.overhead_s_per_unit:.1f} ms"
             )
         for f in self.failures:
-            out.append(f"[fleet] FAILED {f['scene']} after {plural(f['attempts'], 'attempt')}: {f['error']}")
+            out.append(f"[fleet] FAILED {f['unit']} after {plural(f['attempts'], 'attempt')}: {f['error']}")
         return out
 
 
@@ -215,7 +215,7 @@ class _Progress:
 
 
 class Pool:
-    """The driver's pool of SceneWorker actors, one per slot: `run` starts them, feeds them the units one
+    """The driver's pool of UnitWorker actors, one per slot: `run` starts them, feeds them the units one
     at a time until each is written or failed, and kills them at the end. A slot whose actor dies gets a
     new one; `_start` is the one place an actor is started and `_started` the one place its ready()
     answer is taken in. What happened is in `summary` (FleetSummary) and `failures` ([{scene (the unit), error,
@@ -255,7 +255,7 @@ class Pool:
         # One object per file, so a worker holds one file at a time; the list keeps Ray from resolving them.
         self.refs = {name: ray.put(path.read_bytes()) for name, path in self.files.items()}
         # max_concurrency 2: `progress` is answered while `run` works (the driver sends one unit at a time).
-        self.actor_class = ray.remote(SceneWorker).options(
+        self.actor_class = ray.remote(UnitWorker).options(
             num_cpus=job.record.threads,
             max_restarts=0,
             max_task_retries=0,
@@ -283,16 +283,14 @@ class Pool:
                 self.bar.close()
                 self.summary.pool_s = time.perf_counter() - t_pool
                 self.summary.workers = self.stats
-                self.summary.overhead_s_per_scene = (
-                    sum(self.overheads) / len(self.overheads) if self.overheads else None
-                )
+                self.summary.overhead_s_per_unit = sum(self.overheads) / len(self.overheads) if self.overheads else None
         finally:
             for a in self.actors.values():
                 with suppress(Exception):
                     ray.kill(a)
 
     def _start(self, slot: int) -> None:
-        """Start a SceneWorker for `slot`; its ready() answer is awaited in `starting`."""
+        """Start a UnitWorker for `slot`; its ready() answer is awaited in `starting`."""
         actor = self.actor_class.remote(**self.job.worker_arguments(self.model_key, self.refs))
         self.actors[slot] = actor
         self.starting[actor.ready.remote()] = slot
@@ -351,13 +349,13 @@ class Pool:
             if not self.inflight and not self.starting:
                 for unit in self.queue:
                     self._fail(
-                        {"scene": unit, "error": "no live worker left to run it", "attempts": self.attempts[unit]}
+                        {"unit": unit, "error": "no live worker left to run it", "attempts": self.attempts[unit]}
                     )
                 break
             if monitor is not None:
                 monitor(
                     {
-                        slot: {"pid": self.stats[slot].pids[-1], "host": self.stats[slot].host, "scene": unit}
+                        slot: {"pid": self.stats[slot].pids[-1], "host": self.stats[slot].host, "unit": unit}
                         for slot, unit, _ in self.inflight.values()
                     }
                 )
@@ -373,9 +371,9 @@ class Pool:
                     self._finished(ref)
 
     def _fail(self, failure: dict) -> None:
-        """Record the failure {scene (the unit), error, attempts} of a unit (its frames leave the bar's total)."""
+        """Record the failure {unit, error, attempts} of a unit (its frames leave the bar's total)."""
         self.failures.append(failure)
-        unit = failure["scene"]
+        unit = failure["unit"]
         self.bar.update(unit, self.frames_of[unit], self.summary.retries, len(self.failures), ok=False)
 
     def _finished(self, ref) -> None:
@@ -387,7 +385,7 @@ class Pool:
             if _is_worker_loss(e):
                 self._lost(slot, unit, _error_line(e))
             else:  # the unit's own code raised: deterministic, not retried
-                failure = {"scene": unit, "error": _error_line(e), "attempts": self.attempts[unit]}
+                failure = {"unit": unit, "error": _error_line(e), "attempts": self.attempts[unit]}
                 if not isinstance(getattr(e, "cause", None), Sparse4DError):
                     failure["traceback"] = str(e).strip()  # a bug: Ray's text holds the worker's traceback
                 self._fail(failure)
@@ -396,15 +394,15 @@ class Pool:
         damage = self.job.write(unit, payload["result"])
         if damage is not None:
             self.failures.append(
-                {"scene": unit, "error": f"damaged bag {damage}; the frames before it are kept", "attempts": 1}
+                {"unit": unit, "error": f"damaged bag {damage}; the frames before it are kept", "attempts": 1}
             )
         frames = self.frames_of[unit]
         w = self.stats[slot]
-        w.scenes, w.frames, w.busy_s = w.scenes + 1, w.frames + frames, w.busy_s + payload["busy_s"]
+        w.units, w.frames, w.busy_s = w.units + 1, w.frames + frames, w.busy_s + payload["busy_s"]
         if payload["peak_rss_mb"] is not None:
             w.peak_rss_mb = max(w.peak_rss_mb or 0.0, payload["peak_rss_mb"])
         self.overheads.append(time.perf_counter() - t_submit - payload["busy_s"])
-        self.summary.scenes_done += 1
+        self.summary.units_done += 1
         self.summary.frames_done += frames
         self.idle.append(slot)
         self.bar.update(unit, frames, self.summary.retries, len(self.failures))
@@ -423,7 +421,7 @@ class Pool:
         else:
             self._fail(
                 {
-                    "scene": unit,
+                    "unit": unit,
                     "attempts": attempts,
                     "error": f"its worker died on each of its {plural(attempts, 'attempt')} (last: {why})",
                 }

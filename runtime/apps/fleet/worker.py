@@ -26,7 +26,7 @@ def bug_traceback(exc: BaseException) -> str | None:
     return "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)).rstrip()
 
 
-class SceneWorker:
+class UnitWorker:
     """One Ray actor: one Engine, whole units of work. Wrapped with ray.remote by the pool.
 
     model_key, model_refs: the shipped model (runtime.apps.fleet.ship; the refs {name: object ref}
