@@ -77,10 +77,8 @@ def session_options(manifest: dict[str, Any], threads: int | None, memory_arena:
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.enable_cpu_mem_arena = bool(memory_arena)
     # A graph's pool spins through its Run, but stops when the Run ends: otherwise the encoder's
-    # idle pool keeps spinning on a core while the head runs next. Measured in one process,
-    # interleaved, 2 threads: the tiny default's temporal head 39 -> 22 ms and its frame
-    # 87 -> 72 ms; R50 frames unchanged (1422 vs 1430 ms). Turning spinning off altogether made
-    # R50 frames 1.26x slower. Outputs are the same bit for bit.
+    # idle pool keeps spinning on a core while the head runs next (docs/performance.md#thread-pool-spinning;
+    # outputs are the same bit for bit).
     so.add_session_config_entry("session.force_spinning_stop", "1")
     if threads is not None:
         if not isinstance(threads, int) or threads < 1:
