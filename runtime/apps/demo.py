@@ -558,11 +558,7 @@ def demo_session(args, rig: Rig, origin: ModelOrigin) -> tuple[Engine, Session, 
         engine = Engine(model_dir, threads=args.threads, mode=backend_mode(args))
     except (FileNotFoundError, ValueError) as exc:
         raise DemoError(f"model {model_dir}: {first_line(exc)}") from None
-    try:
-        bank = bank_config(args, engine.class_names)
-    except UsageError as exc:
-        raise DemoError(str(exc)) from None
-    session = Session(engine, rig=rig, bank=bank)
+    session = Session(engine, rig=rig, bank=bank_config(args, engine.class_names))  # UsageError: one line
     say(f"[engine] {engine.describe()} on {model_dir} (threads: {args.threads or 'default'})")
     return engine, session, model_dir
 

@@ -711,14 +711,19 @@ def metrics_section(metrics: dict | None, curves: dict | None, run: RunFolder, s
     return f'<section id="metrics"><h2>Metrics</h2>{"".join(body)}</section>'
 
 
-def _fleet_count(fleet: dict, what: str):
-    """fleet_summary.json's count of units `what` ("done", "skipped"): units_*, scenes_* before 2026-12-25."""
-    return fleet.get(f"units_{what}", fleet.get(f"scenes_{what}"))
+def _units_layout(fleet: dict) -> dict:
+    """A fleet_summary.json in the layout that counts units: one written before 2026-12-25 says scenes_*
+    for the counts, `scenes` for a worker's and `scene` for a failure's unit."""
+    fleet = {f"units{k[6:]}" if k.startswith("scenes_") else k: v for k, v in fleet.items()}
+    fleet["workers"] = [{"units": w.get("scenes"), **w} for w in fleet.get("workers", [])]
+    fleet["failures"] = [{"unit": f.get("scene"), **f} for f in fleet.get("failures", [])]
+    return fleet
 
 
 def fleet_section(fleet: dict | None) -> str:
     if not fleet:
         return ""
+    fleet = _units_layout(fleet)
     rows = []
     for w in fleet.get("workers", []):
         busy = w.get("busy_s") or 0.0
@@ -728,7 +733,7 @@ def fleet_section(fleet: dict | None) -> str:
                 str(w.get("slot")),
                 H.esc(w.get("host") or "?"),
                 H.esc(w.get("cpu") or "not recorded"),
-                str(w.get("units", w.get("scenes"))),
+                str(w.get("units")),
                 str(w.get("frames")),
                 f"{busy:.1f}",
                 f"{(w.get('frames') or 0) / busy:.2f}" if busy > 0 else "n/a",
@@ -737,7 +742,7 @@ def fleet_section(fleet: dict | None) -> str:
             ]
         )
     head = (
-        f"{_fleet_count(fleet, 'done')} {fleet.get('unit', 'scene')}s ({_fleet_count(fleet, 'skipped')} done before), "
+        f"{fleet.get('units_done')} {fleet.get('unit', 'scene')}s ({fleet.get('units_skipped')} done before), "
         f"{fleet.get('frames_done')} "
         f"frames in {fleet.get('wall_s', 0):.1f} s: {fleet.get('startup_s', 0):.1f} s starting Ray and the workers, then "
         f"{fleet.get('fps', 0):.2f} frames/s over {len(fleet.get('workers', []))} workers x "
@@ -745,7 +750,7 @@ def fleet_section(fleet: dict | None) -> str:
         f"{len(fleet.get('failures', []))} failed."
     )
     fails = "".join(
-        f'<li class="bad">{H.esc(f.get("unit", f.get("scene")))}: {H.esc(f.get("error"))} ({H.esc(f.get("attempts"))} attempts)</li>'
+        f'<li class="bad">{H.esc(f.get("unit"))}: {H.esc(f.get("error"))} ({H.esc(f.get("attempts"))} attempts)</li>'
         for f in fleet.get("failures", [])
     )
     table = H.table(
