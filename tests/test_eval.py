@@ -137,14 +137,45 @@ def test_the_duplicate_rate_is_in_the_metrics_json_and_the_summary(tiny, tmp_pat
     assert dup["per_class"]["bus"] == {"confident": 0, "duplicates": 0, "rate": None}
     assert dup["results"] == str(det.resolve()) and dup["score"] == "detection_score" and dup["threshold"] == 0.2
     assert dup["distance_m"]["car"] == 2.0 and dup["distance_m"]["truck"] == 3.5
+    # The ground truth's own rate: the val split's boxes of the 10 classes, none near another of its class.
+    ds = NuScenesDataset(tiny, split="val")
+    n_gt = sum(int((kf.gt.labels >= 0).sum()) for scene in ds.scenes for kf in ds.keyframes(scene))
+    assert n_gt > 0 and (dup["ground_truth"]["confident"], dup["ground_truth"]["duplicates"]) == (n_gt, 0)
     lines = out.splitlines()
     assert (
         "duplicates (detection_score >= 0.2, within a class distance of a more confident box of the class): "
-        "0.3333 (2 of 6)" in lines
+        f"0.3333 (2 of 6)   ground truth 0.0000 (0 of {n_gt})" in lines
     )
-    assert re.search(r"^ +car +2 m +0\.3333 \(1 of 3\)$", out, re.M), out
-    assert re.search(r"^ +truck +3\.5 m +0\.5000 \(1 of 2\)$", out, re.M), out
-    assert re.search(r"^ +bus +4 m +n/a \(0 of 0\)$", out, re.M), out
+    assert re.search(r"^ +car +2 m +0\.3333 \(1 of 3\)   ground truth 0\.0000 \(0 of \d+\)$", out, re.M), out
+    assert re.search(r"^ +truck +3\.5 m +0\.5000 \(1 of 2\)   ground truth", out, re.M), out
+    assert re.search(r"^ +bus +4 m +n/a \(0 of 0\)   ground truth", out, re.M), out
+
+
+def test_the_ground_truth_duplicate_rate_counts_real_objects_closer_than_their_class_distance():
+    from types import SimpleNamespace
+
+    from runtime.apps.eval import duplicate_lines, ground_truth_duplicates
+    from runtime.nuscenes_io import CLASS_NAMES
+
+    cone, car = CLASS_NAMES.index("traffic_cone"), CLASS_NAMES.index("car")
+
+    def frame(xy, labels):
+        return SimpleNamespace(gt=SimpleNamespace(boxes=np.array(xy, float), labels=np.array(labels)))
+
+    frames = {
+        "a": [frame([[0, 0], [1, 0], [10, 0], [0.5, 0.5]], [cone, cone, cone, -1])],  # a row of 2 cones, 1 m apart
+        "b": [frame([[0, 0], [3, 0]], [car, car]), frame([[0, 0], [1.5, 0]], [car, cone])],
+    }
+    dataset = SimpleNamespace(scenes=["a", "b"], keyframes=lambda scene: frames[scene])
+    gt = ground_truth_duplicates(dataset)
+    assert (gt["confident"], gt["duplicates"]) == (7, 1)  # the box outside the 10 classes is left out
+    assert gt["per_class"]["traffic_cone"] == {"confident": 4, "duplicates": 1, "rate": 0.25}
+    assert gt["per_class"]["car"] == {"confident": 3, "duplicates": 0, "rate": 0.0}
+    # a metrics.json written before the ground truth's rate was added still prints
+    old = {k: v for k, v in gt.items()} | {"score": "detection_score", "threshold": 0.2}
+    old["distance_m"] = dict.fromkeys(CLASS_NAMES, 2.0)
+    assert duplicate_lines(old)[0].endswith("0.1429 (1 of 7)")
+    assert duplicate_lines(old | {"ground_truth": gt})[0].endswith("0.1429 (1 of 7)   ground truth 0.1429 (1 of 7)")
 
 
 def test_a_submission_box_of_an_unknown_class_is_named(tiny, tmp_path, capsys, monkeypatch):

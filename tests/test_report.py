@@ -351,6 +351,26 @@ def test_the_duplicate_rate_of_metrics_json_is_shown_per_class(run_dir, tmp_path
         "duplicates": ("duplicate_rate/duplicates", "3"),
         "confident boxes": ("duplicate_rate/confident", "12"),
     }
+    # With the ground truth's own rate (sparse4d-eval writes it): one more card and column.
+    gt_part = {c: {"confident": 5, "duplicates": 0, "rate": 0.0} for c in CLASS_NAMES}
+    gt_part["traffic_cone"] = {"confident": 10, "duplicates": 1, "rate": 0.1}
+    metrics["duplicate_rate"] = dup | {
+        "ground_truth": {"confident": 55, "duplicates": 1, "rate": 1 / 55, "per_class": gt_part}
+    }
+    (metrics_dir / "metrics.json").write_text(json.dumps(metrics))
+    out2 = tmp_path / "report2"
+    assert build(run_dir, out2, "--metrics", metrics_dir) == 0
+    text = (out2 / "index.html").read_text()
+    section = text[text.index('<h3 id="duplicates">') :]
+    section = section[: section.index("</table>") + len("</table>")]
+    parser = _Tables()
+    parser.feed(section)
+    (rows,) = parser.tables
+    assert rows[0][-1] == "ground truth rate"
+    by_class = {r[0]: r[1:] for r in rows[1:]}
+    assert by_class["traffic_cone"][-1] == "0.1000" and by_class["car"] == ["2.0", "8", "2", "0.2500", "0.0000"]
+    cards = {label: (key, value) for label, key, value in re.findall(card, section)}
+    assert cards["ground truth rate"] == ("duplicate_rate/ground_truth/rate", "0.0182")
 
 
 # -- the per-scene score -----------------------------------------------------------------------

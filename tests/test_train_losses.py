@@ -13,7 +13,9 @@ from export.train.losses import (
     dense_depth_loss,
     detection_losses,
     dn_losses,
+    duplicate_negative_loss,
     focal_loss,
+    near_gt_negatives,
     sparse4d_losses,
     yawness_loss,
 )
@@ -209,6 +211,56 @@ def test_sparse4d_losses_names_every_layer_and_uses_temporal_dn_after_layer_0():
     assert out["loss_cls_dn_2"].item() == pytest.approx(2 * 3 * 0.75 * 0.25 * LN2 / (1 + EPS32), rel=1e-6)
     with pytest.raises(ValueError, match="every layer"):
         sparse4d_losses(pred, [None] * L, qual, gt_l, gt_c, N, rules=RULES3)
+
+
+def test_near_gt_negatives_marks_unmatched_queries_within_their_class_distance_of_a_gt():
+    # GT: class 0 at the origin (distance 2 m), class 2 at (10, 0) (distance 4 m)
+    gt_l = torch.tensor([0, 2])
+    gt_c = torch.zeros(2, 10)
+    gt_c[1, 0] = 10.0
+    distance = torch.tensor([2.0, 2.0, 4.0])
+    box = torch.zeros(5, 11)
+    box[:, :2] = torch.tensor([[0.0, 0.0], [1.9, 0.0], [0.0, 2.1], [7.0, 0.0], [10.0, 1.0]])
+    pos = torch.tensor([True, False, False, False, False])
+    near = near_gt_negatives(box, pos, gt_l, gt_c, distance)
+    expected = torch.zeros(5, 3, dtype=torch.bool)
+    expected[1, 0] = True  # 1.9 m from the class-0 GT
+    expected[3, 2] = expected[4, 2] = True  # 3 m and 1 m from the class-2 GT (4 m)
+    # query 0 is the matched one; query 2 is 2.1 m away (beyond 2 m); nothing in class 1 (no GT)
+    assert torch.equal(near, expected)
+    assert not near_gt_negatives(box, pos, torch.zeros(0, dtype=torch.int64), torch.zeros(0, 10), distance).any()
+
+
+def test_duplicate_negative_loss_is_the_focal_negative_term_without_damping():
+    logits = torch.tensor([[0.0, math.log(3.0)], [5.0, 5.0]])  # p = 0.5, 0.75 in row 0
+    near = torch.tensor([[True, True], [False, False]])
+    # weight 1.5 * 2.0 * 0.75 * (-ln 0.5 - ln 0.25) / 2
+    hand = 1.5 * 2.0 * 0.75 * (LN2 + math.log(4.0)) / (2.0 + EPS32)
+    assert duplicate_negative_loss(logits, near, 2.0, 1.5).item() == pytest.approx(hand, rel=1e-6)
+    # stronger than the focal loss's negative term on a confident duplicate: no p^gamma factor
+    one = torch.tensor([[0.0]])
+    focal_neg = focal_loss(one, torch.tensor([1]), 1.0)
+    assert duplicate_negative_loss(one, torch.tensor([[True]]), 1.0, 1.0).item() == pytest.approx(
+        focal_neg.item() / 0.25, rel=1e-6
+    )
+
+
+def test_sparse4d_losses_adds_loss_dup_per_layer_only_when_asked():
+    B, N, C, L = 1, 2, 3, 2
+    pred = [torch.zeros(B, N, 11) for _ in range(L)]
+    for p in pred:
+        p[0, 1, 0] = 1.0  # query 1 sits 1 m from the GT; query 0 on it
+    cls = [torch.zeros(B, N, C) for _ in range(L)]
+    qual = [torch.zeros(B, N, 2) for _ in range(L)]
+    gt_l, gt_c = [torch.tensor([1])], [torch.zeros(1, 10)]
+    official = sparse4d_losses(pred, cls, qual, gt_l, gt_c, N, rules=RULES3)
+    assert not any(k.startswith("loss_dup") for k in official)
+    out = sparse4d_losses(pred, cls, qual, gt_l, gt_c, N, rules=RULES3, duplicate_negatives=(1.0, torch.full((C,), 2.0)))
+    assert {k for k in out if k.startswith("loss_dup")} == {"loss_dup_0", "loss_dup_1"}
+    for k in official:
+        assert torch.equal(out[k], official[k])  # the official terms are unchanged
+    # one matched query, so one unmatched query near the class-1 GT: 2 * 0.75 * ln 2 / 1
+    assert out["loss_dup_1"].item() == pytest.approx(2.0 * 0.75 * LN2 / (1 + EPS32), rel=1e-6)
 
 
 def test_dense_depth_loss_masks_empty_cells_and_clamps_far_predictions():

@@ -255,6 +255,23 @@ def test_track_assignment_run_tracks_instances_and_resumes_bit_for_bit(tiny_data
     assert any(not torch.equal(full["state_dict"][k], plain["state_dict"][k]) for k in full["state_dict"])
 
 
+def test_duplicate_negatives_adds_its_loss_and_changes_the_training(run_dir, tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "dup"
+    assert _train(*_reference_args(tiny_dataset, out), "--duplicate-negatives", 2) == 0
+    ckpt = torch.load(out / "latest.pth", weights_only=True)
+    assert ckpt["train_config"]["duplicate_negatives"] == 2.0
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    dup = [float(r["dup"]) for r in rows]
+    assert all(math.isfinite(v) and v >= 0 for v in dup) and max(dup) > 0
+    plain = list(csv.DictReader(open(run_dir / "log.csv")))
+    assert all(r["dup"] == "" for r in plain)  # the official recipe has no such term
+    ref = torch.load(run_dir / "latest.pth", weights_only=True)
+    assert ref["train_config"]["duplicate_negatives"] == 0.0
+    assert any(not torch.equal(ckpt["state_dict"][k], ref["state_dict"][k]) for k in ref["state_dict"])
+    assert _train(*_reference_args(tiny_dataset, tmp_path / "bad"), "--duplicate-negatives", -1) == 2
+    assert "--duplicate-negatives: expected a weight in [0, 100], got -1.0" in capsys.readouterr().err
+
+
 def test_dataset_without_annotations_exits_2(tiny_dataset, tmp_path, capsys):
     bare = tmp_path / "bare"
     shutil.copytree(tiny_dataset, bare)

@@ -30,7 +30,7 @@ from runtime.atomic import atomic_path, write_text_atomic
 from runtime.cpuinfo import cpu_model
 from runtime.progress import progress_bar
 
-FAMILIES = ("cls", "box", "cns", "yns", "cls_dn", "box_dn", "depth")
+FAMILIES = ("cls", "box", "cns", "yns", "cls_dn", "box_dn", "dup", "depth")
 PROG = "sparse4d-train"
 COLUMNS = ("iteration", "total", *FAMILIES, "lr", "grad_norm", "num_gt", "temporal", "data_s", "step_s")
 
@@ -94,6 +94,15 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="T",
         help="with --track-assignment: the confidence a matched instance needs for its match to carry to "
         "the next frame (default 0.25, the tracking threshold T of Algorithm 1)",
+    )
+    p.add_argument(
+        "--duplicate-negatives",
+        type=float,
+        default=None,
+        metavar="W",
+        help="not in the official recipe: weight of a loss that pushes down an unmatched query lying within "
+        "the duplicate distance of a GT box of its class (a second box on one object) without the focal "
+        "loss's damping (docs/training.md#duplicates-in-training); default 0, off",
     )
     p.add_argument(
         "--workers",
@@ -431,7 +440,8 @@ def _check_bf16(bf16: str | None) -> None:
 
 def _train_config(args, cfg, ckpt: dict | None) -> tuple:
     """(TrainConfig, seed): a resumed run's (its --iters may change the length), else the preset's with the
-    flags' overrides. UsageError for a --track-threshold outside [0, 1]."""
+    flags' overrides. UsageError for a --track-threshold outside [0, 1] or a --duplicate-negatives outside
+    [0, 100]."""
     from .trainer import TRAIN_PRESETS, TrainConfig, check_same_config
 
     if ckpt is not None:
@@ -461,6 +471,10 @@ def _train_config(args, cfg, ckpt: dict | None) -> tuple:
         if not 0.0 <= args.track_threshold <= 1.0:
             raise UsageError(f"--track-threshold: expected a confidence in [0, 1], got {args.track_threshold}")
         overrides["track_threshold"] = args.track_threshold
+    if args.duplicate_negatives is not None:
+        if not 0.0 <= args.duplicate_negatives <= 100.0:
+            raise UsageError(f"--duplicate-negatives: expected a weight in [0, 100], got {args.duplicate_negatives}")
+        overrides["duplicate_negatives"] = args.duplicate_negatives
     return replace(TRAIN_PRESETS[args.config], **overrides), args.seed
 
 

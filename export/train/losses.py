@@ -11,7 +11,13 @@ Per decoder layer, on the N learnable queries:
 - ``loss_yns``: Gaussian focal loss (alpha 2, gamma 4) of sigmoid(yawness logit) against the
   binary 1[cos_sim(target heading, pred heading) > 0];
 
-all divided by num_pos = max(#matched, 1). The regression rows are the matched queries whose
+all divided by num_pos = max(#matched, 1).
+
+Not in the official recipe (``TrainConfig.duplicate_negatives``, off by default): ``loss_dup``, on the
+unmatched queries whose centre lies, in the ground plane, within the duplicate distance of
+``runtime.duplicates`` of a GT box of class c (a second box on an object that another query
+is matched to): weight * 2.0 * (1 - alpha) * -ln(1 - p_c), the negative term of the focal loss
+without its (p_c)^gamma damping, divided by num_pos. The regression rows are the matched queries whose
 max class score exceeds 0.05 (``cls_threshold_to_reg``); matched rows below it still count in
 num_pos. On the dn queries: focal loss on the valid rows and box L1 on the rows with a
 label >= 0, both divided by num_dn = max(#valid, 1), without quality losses, cone weights,
@@ -87,6 +93,32 @@ def focal_loss(
     log_1mp = F.logsigmoid(-logits).clamp(min=_LOG_FLT_MIN)
     loss = -alpha * t * (1 - p).pow(gamma) * log_p - (1 - alpha) * (1 - t) * p.pow(gamma) * log_1mp
     return weight * loss.sum() / (avg_factor + AVG_EPS)
+
+
+def near_gt_negatives(box_pred: Tensor, pos: Tensor, gt_labels: Tensor, gt_code: Tensor, distance: Tensor) -> Tensor:
+    """One sample's unmatched queries near a GT box of a class -> [N, C] bool (no gradient).
+
+    box_pred [N, >= 2] (centre first), pos [N] bool (matched), gt_labels [Ng], gt_code [Ng, 10],
+    distance [C] metres: entry (q, c) is True where query q is unmatched and its centre lies
+    within distance[c] (ground plane) of a GT box of class c.
+    """
+    N, C = box_pred.shape[0], distance.shape[0]
+    near = torch.zeros(N, C, dtype=torch.bool, device=box_pred.device)
+    if gt_labels.numel():
+        with torch.no_grad():
+            d = torch.cdist(box_pred[:, :2].double(), gt_code[:, :2].double())  # [N, Ng]
+            close = d < distance.double()[gt_labels][None]
+            for c in gt_labels.unique().tolist():
+                near[:, c] = close[:, gt_labels == c].any(dim=1)
+    return near & ~pos[:, None]
+
+
+def duplicate_negative_loss(logits: Tensor, near: Tensor, avg_factor: float, weight: float) -> Tensor:
+    """weight * 2.0 * (1 - alpha) * sum over the True entries of near [n, C] of -ln(1 - p) (logits
+    [n, C]) / (avg_factor + eps): the focal loss's negative term without its p^gamma damping."""
+    log_1mp = F.logsigmoid(-logits).clamp(min=_LOG_FLT_MIN)
+    loss = -(1 - FOCAL_ALPHA) * log_1mp * near.to(logits.dtype)
+    return weight * CLS_LOSS_WEIGHT * loss.sum() / (avg_factor + AVG_EPS)
 
 
 def box_l1_loss(
@@ -215,6 +247,7 @@ def sparse4d_losses(
     track_pairs: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None,
     first_temporal_layer: int = 1,
     targets_out: list[Targets] | None = None,
+    duplicate_negatives: tuple[float, Tensor] | None = None,
 ) -> dict[str, Tensor]:
     """All head losses of one frame (docs/model.md#losses), keyed as the official dictionary.
 
@@ -228,7 +261,9 @@ def sparse4d_losses(
     loss_box_dn_i for every layer i. Each layer is matched separately.
     track_pairs: per sample, (query, GT) pairs fixed before the Hungarian step of the layers
     from ``first_temporal_layer`` on (track assignment, ``targets.match``), or None;
-    targets_out: if given, each layer's Targets is appended to it.
+    targets_out: if given, each layer's Targets is appended to it;
+    duplicate_negatives: (weight, distance [C] metres) adds loss_dup_i (``duplicate_negative_loss``
+    on ``near_gt_negatives``), or None (the official losses).
     """
     if not (len(predictions) == len(classifications) == len(qualities)) or not predictions:
         raise ValueError(
@@ -245,6 +280,13 @@ def sparse4d_losses(
             targets_out.append(tgt)
         for k, v in detection_losses(c[:, :N], a[:, :N], q[:, :N], tgt, rules).items():
             out[f"loss_{k}_{i}"] = v
+        if duplicate_negatives is not None:
+            weight, distance = duplicate_negatives
+            near = torch.stack(
+                [near_gt_negatives(a[b, :N], tgt.pos[b], gt_labels[b], gt_code[b], distance) for b in range(a.shape[0])]
+            )
+            num_pos = max(mean_over_world(float(tgt.num_pos)), 1.0)
+            out[f"loss_dup_{i}"] = duplicate_negative_loss(c[:, :N].flatten(0, 1), near.flatten(0, 1), num_pos, weight)
         if dn is not None:
             t = dn if i == 0 or dn_temporal is None else dn_temporal
             if a.shape[1] != N + t.cls_target.shape[1]:

@@ -31,6 +31,7 @@ import torch
 from torch import Tensor, nn
 
 from runtime.atomic import atomic_path
+from runtime.duplicates import class_distances
 from runtime.errors import Sparse4DError
 from runtime.instance_bank import InstanceBank, InstanceBankConfig, relative_pose, time_delta
 from runtime.instance_bank import TemporalInputs as BankInputs
@@ -63,6 +64,10 @@ class TrainConfig:
     a confidence >= track_threshold there (a detection that Algorithm 1 would give an id), is
     matched to k again in the temporal layers while k is in the frame, before the Hungarian
     step (``targets.match``), so the instance that tracks an object stays its positive.
+    duplicate_negatives: not in the official recipe (0, off, by default). The weight of loss_dup
+    (``losses.duplicate_negative_loss``): an unmatched query whose centre lies within the
+    duplicate distance of a GT box of its class is pushed down without the focal loss's damping,
+    so that a second box on an object learns to be a negative.
     """
 
     preset: str = "r50-256x704"
@@ -87,6 +92,7 @@ class TrainConfig:
     quality_losses: bool = True
     track_assignment: bool = False
     track_threshold: float = InstanceBankConfig.tracking_threshold  # T of Algorithm 1, the runtime's default
+    duplicate_negatives: float = 0.0
     bf16: str = "off"  # CPU bf16 autocast: "off", "encoder" (backbone + FPN) or "all" (the head too)
     checkpoint_every: int = 500
     keep_checkpoints: int = 3
@@ -277,7 +283,7 @@ def param_groups(model: Sparse4D, depth: DenseDepthNet, tc: TrainConfig) -> list
 
 
 def loss_families(losses: dict[str, Tensor]) -> dict[str, float]:
-    """Sum of the per-layer terms by family: cls, box, cns, yns, cls_dn, box_dn, depth."""
+    """Sum of the per-layer terms by family: cls, box, cns, yns, cls_dn, box_dn, dup, depth."""
     out: dict[str, float] = {}
     for k, v in losses.items():
         fam = k[len("loss_") :]
@@ -391,6 +397,11 @@ class Trainer:
         # at the last layer of the previous frame (-1: none) [num_temp_instances].
         self.track_ids = [np.full(cfg.num_temp_instances, -1, np.int64) for _ in range(num_local)]
         self.rules = ClassRules.from_class_names(cfg.class_names)
+        self.duplicate_negatives = (
+            (tc.duplicate_negatives, torch.tensor(class_distances(cfg.class_names), dtype=torch.float64))
+            if tc.duplicate_negatives > 0
+            else None
+        )
         self.dn = None
         if tc.num_dn_groups > 0:
             from .denoising import DenoisingSampler  # H7's module
@@ -511,6 +522,7 @@ class Trainer:
             track_pairs=self.track_pairs(samples, mask) if tc.track_assignment else None,
             first_temporal_layer=cfg.num_single_frame_decoder,
             targets_out=layer_targets,
+            duplicate_negatives=self.duplicate_negatives,
         )
         if not tc.quality_losses:  # ablation: no centerness / yawness supervision
             losses = {k: v for k, v in losses.items() if not k.startswith(("loss_cns_", "loss_yns_"))}

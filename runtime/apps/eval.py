@@ -207,6 +207,7 @@ def evaluate(
 
     out_dir = Path(out_dir).resolve()
     duplicates = submission_duplicates(results_path)  # before the devkit: a bad entry fails at once
+    duplicates["ground_truth"] = ground_truth_duplicates(dataset)
     out_dir.mkdir(parents=True, exist_ok=True)
     inputs = {
         "dataroot": str(dataset.dataroot.resolve()),
@@ -361,6 +362,23 @@ def submission_duplicates(path) -> dict:
     return {"results": str(Path(path).resolve()), "score": "detection_score", **duplicate_rate(frames)}
 
 
+def ground_truth_duplicates(dataset) -> dict:
+    """The duplicate rate of the split's own ground truth, the floor of a perfect detector's: real
+    objects of a class closer than its duplicate distance (cones in a row, people side by side).
+
+    Every GT box of the 10 classes of every keyframe, all with the same score, so that of two
+    boxes closer than their class's distance one counts as a duplicate. Returns
+    {"confident", "duplicates", "rate", "per_class"} as `duplicate_rate` gives them.
+    """
+    frames = []
+    for scene in dataset.scenes:
+        for kf in dataset.keyframes(scene):
+            keep = kf.gt.labels >= 0
+            frames.append((kf.gt.boxes[keep, :2], kf.gt.labels[keep], np.ones(int(keep.sum()))))
+    rate = duplicate_rate(frames, threshold=0.0)
+    return {k: rate[k] for k in ("confident", "duplicates", "rate", "per_class")}
+
+
 def count_boxes(path) -> int:
     """Number of boxes in a submission file."""
     return sum(len(v) for v in read_json(path, strict=False)["results"].values())
@@ -417,12 +435,19 @@ def duplicate_lines(dup: dict | None) -> list[str]:
         value = "n/a" if part["rate"] is None else _f(part["rate"])
         return f"{value} ({part['duplicates']} of {part['confident']})"
 
+    gt = dup.get("ground_truth")  # absent in a metrics.json written before it was added
+
+    def floor(part: dict | None) -> str:
+        return "" if part is None else f"   ground truth {rate(part)}"
+
     out = [
         f"duplicates ({dup['score']} >= {dup['threshold']:g}, within a class distance of a more confident box of "
-        f"the class): {rate(dup)}",
+        f"the class): {rate(dup)}{floor(gt)}",
     ]
     for name, part in dup["per_class"].items():
-        out.append(f"    {name:<22} {dup['distance_m'][name]:>3g} m   {rate(part)}")
+        out.append(
+            f"    {name:<22} {dup['distance_m'][name]:>3g} m   {rate(part)}{floor(gt and gt['per_class'][name])}"
+        )
     return out
 
 

@@ -647,7 +647,9 @@ def tracking_html(trk: dict) -> str:
 
 
 def duplicates_html(dup: dict) -> str:
-    """metrics.json's duplicate_rate (sparse4d-eval, runtime.duplicates): overall as a card, then per class."""
+    """metrics.json's duplicate_rate (sparse4d-eval, runtime.duplicates): overall as a card, then per class,
+    with the ground truth's own rate where metrics.json has it (``ground_truth``; older files lack it)."""
+    gt = dup.get("ground_truth")
     rows = [
         [
             H.esc(c),
@@ -656,6 +658,7 @@ def duplicates_html(dup: dict) -> str:
             H.num(part["duplicates"], f"duplicate_rate/per_class/{c}/duplicates"),
             H.num(part["rate"], f"duplicate_rate/per_class/{c}/rate"),
         ]
+        + ([H.num(gt["per_class"][c]["rate"], f"duplicate_rate/ground_truth/per_class/{c}/rate")] if gt else [])
         for c, part in dup["per_class"].items()
     ]
     cards = [
@@ -663,13 +666,16 @@ def duplicates_html(dup: dict) -> str:
         H.card("duplicates", H.num(dup["duplicates"], "duplicate_rate/duplicates")),
         H.card("confident boxes", H.num(dup["confident"], "duplicate_rate/confident")),
     ]
+    if gt:
+        cards.append(H.card("ground truth rate", H.num(gt["rate"], "duplicate_rate/ground_truth/rate")))
+    headers = ["class", "distance m", "confident", "duplicates", "rate"] + (["ground truth rate"] if gt else [])
     return (
         '<h3 id="duplicates">Duplicates</h3><p class="note">Not a devkit metric: the share of the confident boxes '
         f"({H.esc(dup.get('score'))} &ge; {H.esc(dup.get('threshold'))}) of the detection submission whose centre "
         "lies closer than the class distance to a more confident box of the same class, in the ground plane "
-        "(several boxes on one object); computed by sparse4d-eval.</p>"
-        f'<div class="cards">{"".join(cards)}</div>'
-        + H.table(["class", "distance m", "confident", "duplicates", "rate"], rows, numeric=range(1, 5))
+        "(several boxes on one object); computed by sparse4d-eval. The ground truth's own rate counts the real "
+        "objects that close to another of their class (cones in a row): a perfect detector's rate.</p>"
+        f'<div class="cards">{"".join(cards)}</div>' + H.table(headers, rows, numeric=range(1, len(headers)))
     )
 
 
