@@ -255,7 +255,9 @@ def test_sparse4d_losses_adds_loss_dup_per_layer_only_when_asked():
     gt_l, gt_c = [torch.tensor([1])], [torch.zeros(1, 10)]
     official = sparse4d_losses(pred, cls, qual, gt_l, gt_c, N, rules=RULES3)
     assert not any(k.startswith("loss_dup") for k in official)
-    out = sparse4d_losses(pred, cls, qual, gt_l, gt_c, N, rules=RULES3, duplicate_negatives=(1.0, torch.full((C,), 2.0)))
+    out = sparse4d_losses(
+        pred, cls, qual, gt_l, gt_c, N, rules=RULES3, duplicate_negatives=(1.0, torch.full((C,), 2.0))
+    )
     assert {k for k in out if k.startswith("loss_dup")} == {"loss_dup_0", "loss_dup_1"}
     for k in official:
         assert torch.equal(out[k], official[k])  # the official terms are unchanged
