@@ -138,8 +138,10 @@ def test_the_duplicate_rate_is_in_the_metrics_json_and_the_summary(tiny, tmp_pat
     assert dup["results"] == str(det.resolve()) and dup["score"] == "detection_score" and dup["threshold"] == 0.2
     assert dup["distance_m"]["car"] == 2.0 and dup["distance_m"]["truck"] == 3.5
     # The ground truth's own rate: the val split's boxes of the 10 classes, none near another of its class.
+    from runtime.apps.report import evaluated_gt_mask
+
     ds = NuScenesDataset(tiny, split="val")
-    n_gt = sum(int((kf.gt.labels >= 0).sum()) for scene in ds.scenes for kf in ds.keyframes(scene))
+    n_gt = sum(int(evaluated_gt_mask(kf.gt, kf.lidar2ego).sum()) for scene in ds.scenes for kf in ds.keyframes(scene))
     assert n_gt > 0 and (dup["ground_truth"]["confident"], dup["ground_truth"]["duplicates"]) == (n_gt, 0)
     lines = out.splitlines()
     assert (
@@ -159,16 +161,28 @@ def test_the_ground_truth_duplicate_rate_counts_real_objects_closer_than_their_c
 
     cone, car = CLASS_NAMES.index("traffic_cone"), CLASS_NAMES.index("car")
 
-    def frame(xy, labels):
-        return SimpleNamespace(gt=SimpleNamespace(boxes=np.array(xy, float), labels=np.array(labels)))
+    def frame(xy, labels, points=None):
+        boxes = np.zeros((len(xy), 10))
+        boxes[:, :2] = xy
+        pts = np.ones(len(xy), np.int64) if points is None else np.array(points)
+        gt = SimpleNamespace(boxes=boxes, labels=np.array(labels), num_lidar_pts=pts, num_radar_pts=0 * pts)
+        return SimpleNamespace(gt=gt, lidar2ego=np.eye(4))
 
     frames = {
-        "a": [frame([[0, 0], [1, 0], [10, 0], [0.5, 0.5]], [cone, cone, cone, -1])],  # a row of 2 cones, 1 m apart
-        "b": [frame([[0, 0], [3, 0]], [car, car]), frame([[0, 0], [1.5, 0]], [car, cone])],
+        # a row of 2 cones 1 m apart; a box outside the 10 classes, a cone without points and one
+        # beyond the cone range (30 m) beside them are not scored by the devkit, so not counted
+        "a": [
+            frame(
+                [[5, 0], [6, 0], [15, 0], [5.5, 0.5], [6.5, 0.5], [40, 0], [40.5, 0]],
+                [cone, cone, cone, -1, cone, cone, cone],
+                [1, 1, 1, 1, 0, 1, 1],
+            )
+        ],
+        "b": [frame([[5, 0], [8, 0]], [car, car]), frame([[5, 0], [6.5, 0]], [car, cone])],
     }
     dataset = SimpleNamespace(scenes=["a", "b"], keyframes=lambda scene: frames[scene])
     gt = ground_truth_duplicates(dataset)
-    assert (gt["confident"], gt["duplicates"]) == (7, 1)  # the box outside the 10 classes is left out
+    assert (gt["confident"], gt["duplicates"]) == (7, 1)
     assert gt["per_class"]["traffic_cone"] == {"confident": 4, "duplicates": 1, "rate": 0.25}
     assert gt["per_class"]["car"] == {"confident": 3, "duplicates": 0, "rate": 0.0}
     # a metrics.json written before the ground truth's rate was added still prints

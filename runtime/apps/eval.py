@@ -366,14 +366,17 @@ def ground_truth_duplicates(dataset) -> dict:
     """The duplicate rate of the split's own ground truth, the floor of a perfect detector's: real
     objects of a class closer than its duplicate distance (cones in a row, people side by side).
 
-    Every GT box of the 10 classes of every keyframe, all with the same score, so that of two
-    boxes closer than their class's distance one counts as a duplicate. Returns
-    {"confident", "duplicates", "rate", "per_class"} as `duplicate_rate` gives them.
+    The GT boxes the nuScenes evaluation scores (runtime.apps.report.evaluated_gt_mask: the 10
+    classes, a lidar or radar point, within the class range) of every keyframe, all with the
+    same score, so that of two boxes closer than their class's distance one counts as a
+    duplicate. Returns {"confident", "duplicates", "rate", "per_class"} as `duplicate_rate` does.
     """
+    from runtime.apps.report import evaluated_gt_mask
+
     frames = []
     for scene in dataset.scenes:
         for kf in dataset.keyframes(scene):
-            keep = kf.gt.labels >= 0
+            keep = evaluated_gt_mask(kf.gt, kf.lidar2ego)
             frames.append((kf.gt.boxes[keep, :2], kf.gt.labels[keep], np.ones(int(keep.sum()))))
     rate = duplicate_rate(frames, threshold=0.0)
     return {k: rate[k] for k in ("confident", "duplicates", "rate", "per_class")}
