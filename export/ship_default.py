@@ -205,7 +205,7 @@ def training_record(checkpoint: str, run_dir: str, metrics: str | None) -> dict:
     recorded = (ckpt.get("config") or {}).get("name") if isinstance(ckpt.get("config"), dict) else None
     if recorded is not None and recorded != preset:
         raise ShipError(f"--checkpoint: config {recorded!r} differs from run.json's {preset!r}")
-    return {
+    record = {
         "preset": str(preset),
         "run": Path(run_dir).resolve().name,
         "command": portable_command(str(run["command"]), run_dir, str(run["data"])),
@@ -218,6 +218,41 @@ def training_record(checkpoint: str, run_dir: str, metrics: str | None) -> dict:
         "data": data_record(run["data"], str(run["split"])),
         "metrics": metrics_record(metrics),
     }
+    init = init_record(str(run["command"]))
+    if init is not None:
+        record["init"] = init
+    return record
+
+
+def init_record(command: str) -> dict | None:
+    """What a fine-tune started from (sparse4d-train --init): with --init default, the training
+    record of the default shipped now (its run, command, iterations, wall time and CPU, and its own
+    "init"), so the lineage survives the default's replacement; with another checkpoint, its file name
+    only; None without --init."""
+    words = shlex.split(command)
+    value = next(
+        (
+            w.partition("=")[2] or (words[i + 1] if i + 1 < len(words) else "")
+            for i, w in enumerate(words)
+            if w.partition("=")[0] == "--init"
+        ),
+        None,
+    )
+    if value is None:
+        return None
+    if value != "default":
+        return {"checkpoint": Path(value).name}
+    try:
+        prior = read_manifest(DEFAULT_MODEL_DIR).get("training") or {}
+    except (OSError, ValueError):
+        prior = {}
+    if not prior:
+        raise ShipError(
+            f"--run-dir: the run fine-tuned from the default (--init default), but {DEFAULT_MODEL_DIR} has no "
+            "readable training record to name as its start"
+        )
+    keys = ("run", "command", "iterations", "wall_s", "cpu", "init")
+    return {"checkpoint": "default"} | {k: prior[k] for k in keys if k in prior}
 
 
 def wall_seconds(run: dict, iteration: int) -> float:

@@ -35,6 +35,14 @@ def training_record(manifest: dict[str, Any]) -> dict[str, Any] | None:
     return record if isinstance(record, dict) else None
 
 
+def total_iterations(record: dict[str, Any]) -> int:
+    """The iterations behind a training record: its own plus those of the models it was fine-tuned
+    from (its "init" record, nested), where they are recorded."""
+    init = record.get("init")
+    own = int(record["iterations"])
+    return own + total_iterations(init) if isinstance(init, dict) and "iterations" in init else own
+
+
 # What a model trained only on runtime.sim's street can do, and how to run a real one: said by every tool
 # that shows such a model (sparse4d-demo, sparse4d-run, sparse4d-report), from here.
 SYNTHETIC_ONLY = "trained on the synthetic street only"
@@ -66,7 +74,9 @@ def trained_caption(manifest: dict[str, Any] | None, model_dir: StrPath | None =
         return "UNTRAINED"
     record = training_record(manifest)
     if record is not None:
-        what = f"({record['preset']}, {record['iterations']} iterations)"
+        total = total_iterations(record)
+        tuned = f", {record['iterations']} of them fine-tuning" if total != record["iterations"] else ""
+        what = f"({record['preset']}, {total} iterations{tuned})"
         if not synthetic_only(manifest):
             return f"TRAINED {what}"
         return ("shipped default: " if is_default_model(model_dir) else "") + f"{SYNTHETIC_ONLY} {what}"
