@@ -316,9 +316,25 @@ def ship(checkpoint: str, run_dir: str, metrics: str | None, out: str, max_bytes
             out_dir.rename(old)
         staged.rename(out_dir)
         print(f"[ship] {out_dir}: {size / 1e6:.2f} MB, training record written", flush=True)
+        if (scratch / "old").is_dir() and _measured_modes(scratch / "old"):
+            print(
+                "[ship] note: the replaced model's measured precision modes (what --backend auto picks from) "
+                "belonged to its weights and are not carried over; measure this one's with python "
+                "benchmarks/precision.py --metrics-model ... --record (docs/performance.md#precision-modes)",
+                flush=True,
+            )
         return out_dir
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _measured_modes(model_dir: Path) -> bool:
+    """True when model_dir's manifest records measured precision modes (benchmarks/precision.py --record)."""
+    try:
+        precision = read_manifest(model_dir).get("precision") or {}
+    except (OSError, ValueError):
+        return False
+    return any(isinstance(g, dict) and g.get("measured") for g in precision.values())
 
 
 def ship_weights(checkpoint: str, weights_out: str, model_dir: str | None = None) -> int:

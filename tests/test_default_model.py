@@ -164,6 +164,40 @@ def test_manifest_with_a_training_record_is_read(micro_model, tmp_path):
     assert m["training"]["data"]["seed"] == DATA_SEED
 
 
+def test_a_fine_tune_record_names_its_start_and_the_caption_counts_every_run(micro_model, tmp_path):
+    first = {"checkpoint": "default", "run": "base", "command": "sparse4d-train ...", "iterations": 100}
+    start = {"checkpoint": "default", "run": "tiny8", "iterations": 14000, "wall_s": 6392.3, "init": first}
+    record = _record(iterations=3000, init=start)
+    m = read_manifest(_with_record(micro_model, tmp_path / "m", record))  # nested init: the schema's layout
+    assert default_model.total_iterations(m["training"]) == 17100
+    assert (
+        trained_caption(m) == "trained on the synthetic street only (micro, 17100 iterations, 3000 of them fine-tuning)"
+    )
+    assert default_model.total_iterations(_record()) == 7 and "fine-tuning" not in trained_caption(
+        {"training": _record()}
+    )
+    with pytest.raises(InputError) as err:
+        read_manifest(_with_record(micro_model, tmp_path / "bad", _record(init={**start, "extra": 1})))
+    assert "training.init" in str(err.value)
+
+
+def test_ship_records_what_a_fine_tune_started_from():
+    pytest.importorskip("torch", reason="the ship script is on the torch side")
+    from export.ship_default import init_record
+
+    installed = read_manifest(default_model.DEFAULT_MODEL_DIR)["training"]
+    got = init_record("sparse4d-train --data d --config tiny --out r --init default --iters 10")
+    assert got["checkpoint"] == "default"
+    for key in ("run", "command", "iterations", "wall_s", "cpu"):
+        assert got[key] == installed[key], key  # the default installed now, before a ship replaces it
+    assert got.get("init") == installed.get("init")  # and its own start, nested
+    assert "data" not in got and "metrics" not in got
+    assert init_record("sparse4d-train --out r --init=/runs/a/checkpoints/iter_000500.pth") == {
+        "checkpoint": "iter_000500.pth"
+    }
+    assert init_record("sparse4d-train --data d --out r") is None
+
+
 @pytest.mark.parametrize(
     "record, field",
     [
