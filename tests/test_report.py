@@ -317,6 +317,22 @@ def test_fleet_run_shows_one_row_per_worker(run_dir, tmp_path):
     assert "8 frames in 9.0 s" in section and "1.60 frames/s over 2 workers" in section
 
 
+def _duplicates_section(run_dir, metrics: dict, out) -> tuple[str, list, dict]:
+    """Build a report with this metrics.json -> (its Duplicates section, the table's rows, {card: (key, value)})."""
+    metrics_dir = out.parent / f"{out.name}_metrics"
+    metrics_dir.mkdir()
+    (metrics_dir / "metrics.json").write_text(json.dumps(metrics))
+    assert build(run_dir, out, "--metrics", metrics_dir) == 0
+    text = (out / "index.html").read_text()
+    section = text[text.index('<h3 id="duplicates">') :]
+    section = section[: section.index("</table>") + len("</table>")]
+    parser = _Tables()
+    parser.feed(section)
+    (rows,) = parser.tables
+    card = r'class="label">([^<]+)</div><div class="value"><span data-key="([^"]+)">([^<]+)<'
+    return section, rows, {label: (key, value) for label, key, value in re.findall(card, section)}
+
+
 def test_the_duplicate_rate_of_metrics_json_is_shown_per_class(run_dir, tmp_path):
     distance = {c: 2.0 for c in CLASS_NAMES} | {"truck": 3.5, "construction_vehicle": 3.0, "bus": 4.0, "trailer": 4.0}
     per_class = {c: {"confident": 0, "duplicates": 0, "rate": None} for c in CLASS_NAMES}
@@ -324,28 +340,16 @@ def test_the_duplicate_rate_of_metrics_json_is_shown_per_class(run_dir, tmp_path
     per_class["truck"] = {"confident": 4, "duplicates": 1, "rate": 0.25}
     dup = {"results": str(run_dir / "results_nusc.json"), "score": "detection_score", "threshold": 0.2}
     dup |= {"distance_m": distance, "confident": 12, "duplicates": 3, "rate": 0.25, "per_class": per_class}
-    metrics_dir = tmp_path / "metrics"
-    metrics_dir.mkdir()
     skipped = {"skipped": "not scored in this test", "results": str(run_dir / "results_nusc.json")}
     metrics = {"devkit": [], "split": "val", "scenes": [], "samples": 8, "detection": skipped, "duplicate_rate": dup}
-    (metrics_dir / "metrics.json").write_text(json.dumps(metrics))
-    out = tmp_path / "report"
-    assert build(run_dir, out, "--metrics", metrics_dir) == 0
-    text = (out / "index.html").read_text()
-    section = text[text.index('<h3 id="duplicates">') :]
-    section = section[: section.index("</table>") + len("</table>")]
+    section, rows, cards = _duplicates_section(run_dir, metrics, tmp_path / "report")
     assert "detection_score &ge; 0.2" in section
-    parser = _Tables()
-    parser.feed(section)
-    (rows,) = parser.tables
     assert rows[0] == ["class", "distance m", "confident", "duplicates", "rate"]
     by_class = {r[0]: r[1:] for r in rows[1:]}
     assert list(by_class) == list(CLASS_NAMES)
     assert by_class["car"] == ["2.0", "8", "2", "0.2500"]
     assert by_class["truck"] == ["3.5", "4", "1", "0.2500"]
     assert by_class["bus"] == ["4.0", "0", "0", "n/a"]
-    card = r'class="label">([^<]+)</div><div class="value"><span data-key="([^"]+)">([^<]+)<'
-    cards = {label: (key, value) for label, key, value in re.findall(card, section)}
     assert cards == {
         "duplicate rate": ("duplicate_rate/rate", "0.2500"),
         "duplicates": ("duplicate_rate/duplicates", "3"),
@@ -354,22 +358,12 @@ def test_the_duplicate_rate_of_metrics_json_is_shown_per_class(run_dir, tmp_path
     # With the ground truth's own rate (sparse4d-eval writes it): one more card and column.
     gt_part = {c: {"confident": 5, "duplicates": 0, "rate": 0.0} for c in CLASS_NAMES}
     gt_part["traffic_cone"] = {"confident": 10, "duplicates": 1, "rate": 0.1}
-    metrics["duplicate_rate"] = dup | {
-        "ground_truth": {"confident": 55, "duplicates": 1, "rate": 1 / 55, "per_class": gt_part}
-    }
-    (metrics_dir / "metrics.json").write_text(json.dumps(metrics))
-    out2 = tmp_path / "report2"
-    assert build(run_dir, out2, "--metrics", metrics_dir) == 0
-    text = (out2 / "index.html").read_text()
-    section = text[text.index('<h3 id="duplicates">') :]
-    section = section[: section.index("</table>") + len("</table>")]
-    parser = _Tables()
-    parser.feed(section)
-    (rows,) = parser.tables
+    ground_truth = {"confident": 55, "duplicates": 1, "rate": 1 / 55, "per_class": gt_part}
+    metrics["duplicate_rate"] = dup | {"ground_truth": ground_truth}
+    _, rows, cards = _duplicates_section(run_dir, metrics, tmp_path / "report2")
     assert rows[0][-1] == "ground truth rate"
     by_class = {r[0]: r[1:] for r in rows[1:]}
     assert by_class["traffic_cone"][-1] == "0.1000" and by_class["car"] == ["2.0", "8", "2", "0.2500", "0.0000"]
-    cards = {label: (key, value) for label, key, value in re.findall(card, section)}
     assert cards["ground truth rate"] == ("duplicate_rate/ground_truth/rate", "0.0182")
 
 
