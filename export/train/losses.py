@@ -102,15 +102,11 @@ def near_gt_negatives(box_pred: Tensor, pos: Tensor, gt_labels: Tensor, gt_code:
     distance [C] metres: entry (q, c) is True where query q is unmatched and its centre lies
     within distance[c] (ground plane) of a GT box of class c.
     """
-    N, C = box_pred.shape[0], distance.shape[0]
-    near = torch.zeros(N, C, dtype=torch.bool, device=box_pred.device)
-    if gt_labels.numel():
-        with torch.no_grad():
-            d = torch.cdist(box_pred[:, :2].double(), gt_code[:, :2].double())  # [N, Ng]
-            close = d < distance.double()[gt_labels][None]
-            for c in gt_labels.unique().tolist():
-                near[:, c] = close[:, gt_labels == c].any(dim=1)
-    return near & ~pos[:, None]
+    with torch.no_grad():
+        d = torch.cdist(box_pred[:, :2].double(), gt_code[:, :2].double())  # [N, Ng]
+        close = d < distance.double()[gt_labels][None]
+        of_class = F.one_hot(gt_labels, distance.shape[0]).bool()  # [Ng, C]
+        return (close[:, :, None] & of_class[None]).any(dim=1) & ~pos[:, None]
 
 
 def duplicate_negative_loss(logits: Tensor, near: Tensor, avg_factor: float, weight: float) -> Tensor:
@@ -173,13 +169,19 @@ def yawness_loss(
 
 
 def detection_losses(
-    cls_logits: Tensor, box_pred: Tensor, quality: Tensor, targets: Targets, rules: ClassRules = DEFAULT_RULES
+    cls_logits: Tensor,
+    box_pred: Tensor,
+    quality: Tensor,
+    targets: Targets,
+    rules: ClassRules = DEFAULT_RULES,
+    duplicates: tuple[Tensor, float] | None = None,
 ) -> dict[str, Tensor]:
     """The four losses of one layer on the N learnable queries.
 
     cls_logits [B, N, C]; box_pred [B, N, 11] (refined anchors); quality [B, N, 2] logits
-    (centerness, yawness); targets from ``targets.assign`` on the same layer.
-    Returns {"cls", "box", "cns", "yns"} scalars.
+    (centerness, yawness); targets from ``targets.assign`` on the same layer; duplicates:
+    (near [B, N, C] bool from ``near_gt_negatives``, weight) adds "dup" (``duplicate_negative_loss``).
+    Returns {"cls", "box", "cns", "yns"} (and "dup") scalars.
     """
     B, N, C = cls_logits.shape
     if box_pred.shape[:2] != (B, N) or quality.shape != (B, N, 2) or targets.cls_target.shape != (B, N):
@@ -197,12 +199,16 @@ def detection_losses(
     target = flip_symmetric_heading(targets.box_target[reg], pred, labels, rules.allow_reverse)
     weight = targets.inst_weight[reg] * pred.new_tensor(REG_WEIGHTS)
     q = quality[reg]
-    return {
+    out = {
         "cls": loss_cls,
         "box": box_l1_loss(pred, target, weight, num_pos),
         "cns": centerness_loss(q[:, QUALITY_CENTERNESS], pred[:, ANCHOR_CENTER], target[:, ANCHOR_CENTER], num_pos),
         "yns": yawness_loss(q[:, QUALITY_YAWNESS], pred, target, num_pos),
     }
+    if duplicates is not None:
+        near, dup_weight = duplicates
+        out["dup"] = duplicate_negative_loss(cls_logits.reshape(B * N, C), near.reshape(B * N, C), num_pos, dup_weight)
+    return out
 
 
 def dn_losses(
@@ -278,15 +284,13 @@ def sparse4d_losses(
         tgt = assign(c[:, :N], a[:, :N], gt_labels, gt_code, rules, track_pairs if i >= first_temporal_layer else None)
         if targets_out is not None:
             targets_out.append(tgt)
-        for k, v in detection_losses(c[:, :N], a[:, :N], q[:, :N], tgt, rules).items():
-            out[f"loss_{k}_{i}"] = v
+        duplicates = None
         if duplicate_negatives is not None:
             weight, distance = duplicate_negatives
-            near = torch.stack(
-                [near_gt_negatives(a[b, :N], tgt.pos[b], gt_labels[b], gt_code[b], distance) for b in range(a.shape[0])]
-            )
-            num_pos = max(mean_over_world(float(tgt.num_pos)), 1.0)
-            out[f"loss_dup_{i}"] = duplicate_negative_loss(c[:, :N].flatten(0, 1), near.flatten(0, 1), num_pos, weight)
+            near = [near_gt_negatives(a[b, :N], tgt.pos[b], gt_labels[b], gt_code[b], distance) for b in range(len(a))]
+            duplicates = (torch.stack(near), weight)
+        for k, v in detection_losses(c[:, :N], a[:, :N], q[:, :N], tgt, rules, duplicates).items():
+            out[f"loss_{k}_{i}"] = v
         if dn is not None:
             t = dn if i == 0 or dn_temporal is None else dn_temporal
             if a.shape[1] != N + t.cls_target.shape[1]:
