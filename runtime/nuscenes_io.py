@@ -85,6 +85,29 @@ def attribute_name(class_name: str, speed: float) -> str:
     return "cycle.without_rider" if class_name in _CYCLES else "vehicle.parked"
 
 
+def ego_xy(boxes: np.ndarray, lidar2ego) -> np.ndarray:
+    """Box centres [N, 10] (lidar frame) -> [N, 2] x, y in the ego frame."""
+    m = np.asarray(lidar2ego, np.float64)
+    return (boxes[:, :3] @ m[:3, :3].T + m[:3, 3])[:, :2]
+
+
+def in_class_range(boxes: np.ndarray, labels: np.ndarray, lidar2ego) -> np.ndarray:
+    """[N] bool: the ego-frame distance is below CLASS_RANGE of the label (labels >= 0), as the
+    evaluation's filter (strictly below; the submission's formatter keeps up to the range itself)."""
+    if len(boxes) == 0:
+        return np.zeros(0, bool)
+    dist = np.linalg.norm(ego_xy(boxes, lidar2ego), axis=1)
+    limit = np.array([CLASS_RANGE[CLASS_NAMES[k]] if k >= 0 else -1.0 for k in labels], np.float64)
+    return dist < limit
+
+
+def evaluated_gt_mask(gt, lidar2ego) -> np.ndarray:
+    """[N] bool of a runtime.dataset.GroundTruth: the boxes the nuScenes evaluation scores (a known
+    class, at least one lidar or radar point, within the class range)."""
+    has_points = (gt.num_lidar_pts + gt.num_radar_pts) > 0
+    return (gt.labels >= 0) & has_points & in_class_range(gt.boxes, gt.labels, lidar2ego)
+
+
 @dataclass
 class Sample:
     """What a submission needs of one keyframe: the results and where the lidar was.

@@ -138,7 +138,7 @@ def test_the_duplicate_rate_is_in_the_metrics_json_and_the_summary(tiny, tmp_pat
     assert dup["results"] == str(det.resolve()) and dup["score"] == "detection_score" and dup["threshold"] == 0.2
     assert dup["distance_m"]["car"] == 2.0 and dup["distance_m"]["truck"] == 3.5
     # The ground truth's own rate: the val split's boxes of the 10 classes, none near another of its class.
-    from runtime.apps.report import evaluated_gt_mask
+    from runtime.nuscenes_io import evaluated_gt_mask
 
     ds = NuScenesDataset(tiny, split="val")
     n_gt = sum(int(evaluated_gt_mask(kf.gt, kf.lidar2ego).sum()) for scene in ds.scenes for kf in ds.keyframes(scene))

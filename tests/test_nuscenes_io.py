@@ -21,6 +21,8 @@ from runtime.nuscenes_io import (
     Sample,
     attribute_name,
     detection_entries,
+    evaluated_gt_mask,
+    in_class_range,
     to_nuscenes_box,
     tracking_entries,
     write_detection_json,
@@ -123,6 +125,28 @@ def test_class_range_is_measured_in_the_ego_frame():
     labels = [LABEL["car"], LABEL["car"], LABEL["barrier"], LABEL["traffic_cone"]]
     kept = detection_entries("tok", Sample(results(boxes, labels), lidar2ego, np.eye(4)))
     assert [(e["detection_name"], round(e["translation"][0], 1)) for e in kept] == [("car", 49.9), ("barrier", 29.9)]
+
+
+def test_the_evaluation_range_is_strict_where_the_formatter_keeps_the_range_itself():
+    lidar2ego = pose(90.0, (0.0, -5.0, 0.0))  # a box at lidar (x, 0) is at ego (0, x - 5)
+    boxes = np.array([car(54.9, 0.0), car(55.0, 0.0), car(34.99, 0.0), car(35.0, 0.0)])
+    labels = np.array([LABEL["car"], LABEL["car"], LABEL["barrier"], LABEL["barrier"]])
+    assert list(in_class_range(boxes, labels, lidar2ego)) == [True, False, True, False]
+    on_the_line = np.array([car(50.0, 0.0)]), np.array([LABEL["car"]])
+    assert not in_class_range(*on_the_line, np.eye(4))[0]
+    assert len(detection_entries("tok", Sample(results(*on_the_line), np.eye(4), np.eye(4)))) == 1
+    assert list(in_class_range(np.array([car(1.0, 0.0)]), np.array([-1]), np.eye(4))) == [False]
+    assert in_class_range(np.zeros((0, 10)), np.zeros(0, np.int64), np.eye(4)).shape == (0,)
+
+
+def test_the_evaluated_ground_truth_needs_a_class_a_point_and_the_range():
+    class GT:  # the fields of a runtime.dataset.GroundTruth that the mask reads
+        boxes = np.array([car(10.0, 0.0), car(10.0, 0.0), car(10.0, 0.0), car(10.0, 0.0), car(60.0, 0.0)])
+        labels = np.array([LABEL["car"], -1, LABEL["car"], LABEL["car"], LABEL["car"]])
+        num_lidar_pts = np.array([3, 3, 0, 0, 3])
+        num_radar_pts = np.array([0, 0, 0, 1, 0])
+
+    assert list(evaluated_gt_mask(GT, np.eye(4))) == [True, False, False, True, False]
 
 
 def test_tracking_keeps_cls_scores_above_threshold_and_drops_static_classes():

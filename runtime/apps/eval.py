@@ -50,7 +50,7 @@ from runtime.apps import UsageError, add_version_argument, plural
 from runtime.apps.cli import error_exit, run_cli
 from runtime.duplicates import duplicate_rate
 from runtime.jsonio import read_json, write_json
-from runtime.nuscenes_io import CLASS_NAMES
+from runtime.nuscenes_io import CLASS_NAMES, evaluated_gt_mask
 
 PROG = "sparse4d-eval"
 EVAL_SPLIT = "sparse4d_eval"
@@ -366,13 +366,11 @@ def ground_truth_duplicates(dataset) -> dict:
     """The duplicate rate of the split's own ground truth, the floor of a perfect detector's: real
     objects of a class closer than its duplicate distance (cones in a row, people side by side).
 
-    The GT boxes the nuScenes evaluation scores (runtime.apps.report.evaluated_gt_mask: the 10
+    The GT boxes the nuScenes evaluation scores (runtime.nuscenes_io.evaluated_gt_mask: the 10
     classes, a lidar or radar point, within the class range) of every keyframe, all with the
     same score, so that of two boxes closer than their class's distance one counts as a
     duplicate. Returns {"confident", "duplicates", "rate", "per_class"} as `duplicate_rate` does.
     """
-    from runtime.apps.report import evaluated_gt_mask
-
     frames = []
     for scene in dataset.scenes:
         for kf in dataset.keyframes(scene):

@@ -64,7 +64,7 @@ from runtime.dataset import DatasetError
 from runtime.draw import box_colors, draw_bev, draw_cameras, mosaic
 from runtime.errors import InputError, MissingFile
 from runtime.jsonio import atomic_dir, read_json, write_json
-from runtime.nuscenes_io import CLASS_NAMES, CLASS_RANGE, TRACKING_THRESHOLD
+from runtime.nuscenes_io import TRACKING_THRESHOLD, ego_xy, evaluated_gt_mask, in_class_range
 
 PROG = "sparse4d-report"
 REPORT_FORMAT = "sparse4d-edge/report"
@@ -230,21 +230,6 @@ def open_dataset(run: RunFolder, data: str | None):
 # -- the per-scene score ---------------------------------------------------------------------------
 
 
-def ego_xy(boxes: np.ndarray, lidar2ego) -> np.ndarray:
-    """Box centres [N, 10] (lidar frame) -> [N, 2] x, y in the ego frame."""
-    m = np.asarray(lidar2ego, np.float64)
-    return (boxes[:, :3] @ m[:3, :3].T + m[:3, 3])[:, :2]
-
-
-def in_class_range(boxes: np.ndarray, labels: np.ndarray, lidar2ego) -> np.ndarray:
-    """[N] bool: the ego-frame distance is below the class range of detection_cvpr_2019 (labels >= 0)."""
-    if len(boxes) == 0:
-        return np.zeros(0, bool)
-    dist = np.linalg.norm(ego_xy(boxes, lidar2ego), axis=1)
-    limit = np.array([CLASS_RANGE[CLASS_NAMES[k]] if k >= 0 else -1.0 for k in labels], np.float64)
-    return dist < limit
-
-
 def match_frame(
     pred_xy: np.ndarray,
     pred_labels: np.ndarray,
@@ -313,12 +298,6 @@ def drawn_mask(sample: dict) -> np.ndarray:
     labels = np.asarray(sample["labels"], np.int64)
     keep = (np.asarray(sample["track_ids"], np.int64) >= 0) & (np.asarray(sample["cls_scores"]) >= DRAW_THRESHOLD)
     return keep & in_class_range(boxes, labels, sample["lidar2ego"])
-
-
-def evaluated_gt_mask(gt, lidar2ego) -> np.ndarray:
-    """[N] bool of a runtime.dataset.GroundTruth: what the nuScenes evaluation scores."""
-    has_points = (gt.num_lidar_pts + gt.num_radar_pts) > 0
-    return (gt.labels >= 0) & has_points & in_class_range(gt.boxes, gt.labels, lidar2ego)
 
 
 def score_scene(name: str, samples: list[dict], gts: list) -> SceneScore:
