@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -31,6 +31,9 @@ from runtime.geometry import compose_yaw, rotation_to_quaternion
 from runtime.jsonio import write_json
 from runtime.protocols import StrPath
 from runtime.validate import check_rigid
+
+if TYPE_CHECKING:
+    from runtime.dataset import GroundTruth
 
 # Sparse4Dv3 classifier order (docs/model.md#sizes-and-notation).
 CLASS_NAMES = (
@@ -85,27 +88,30 @@ def attribute_name(class_name: str, speed: float) -> str:
     return "cycle.without_rider" if class_name in _CYCLES else "vehicle.parked"
 
 
-def ego_xy(boxes: np.ndarray, lidar2ego) -> np.ndarray:
+def ego_xy(boxes: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
     """Box centres [N, 10] (lidar frame) -> [N, 2] x, y in the ego frame."""
     m = np.asarray(lidar2ego, np.float64)
-    return (boxes[:, :3] @ m[:3, :3].T + m[:3, 3])[:, :2]
+    xy: np.ndarray = (boxes[:, :3] @ m[:3, :3].T + m[:3, 3])[:, :2]
+    return xy
 
 
-def in_class_range(boxes: np.ndarray, labels: np.ndarray, lidar2ego) -> np.ndarray:
+def in_class_range(boxes: np.ndarray, labels: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
     """[N] bool: the ego-frame distance is below CLASS_RANGE of the label (labels >= 0), as the
     evaluation's filter (strictly below; the submission's formatter keeps up to the range itself)."""
     if len(boxes) == 0:
         return np.zeros(0, bool)
     dist = np.linalg.norm(ego_xy(boxes, lidar2ego), axis=1)
     limit = np.array([CLASS_RANGE[CLASS_NAMES[k]] if k >= 0 else -1.0 for k in labels], np.float64)
-    return dist < limit
+    inside: np.ndarray = dist < limit
+    return inside
 
 
-def evaluated_gt_mask(gt, lidar2ego) -> np.ndarray:
+def evaluated_gt_mask(gt: GroundTruth, lidar2ego: np.ndarray) -> np.ndarray:
     """[N] bool of a runtime.dataset.GroundTruth: the boxes the nuScenes evaluation scores (a known
     class, at least one lidar or radar point, within the class range)."""
     has_points = (gt.num_lidar_pts + gt.num_radar_pts) > 0
-    return (gt.labels >= 0) & has_points & in_class_range(gt.boxes, gt.labels, lidar2ego)
+    mask: np.ndarray = (gt.labels >= 0) & has_points & in_class_range(gt.boxes, gt.labels, lidar2ego)
+    return mask
 
 
 @dataclass
