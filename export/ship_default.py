@@ -229,15 +229,12 @@ def init_record(command: str) -> dict | None:
     record of the default shipped now (its run, command, iterations, wall time and CPU, and its own
     "init"), so the lineage survives the default's replacement; with another checkpoint, its file name
     only; None without --init."""
-    words = shlex.split(command)
-    value = next(
-        (
-            w.partition("=")[2] or (words[i + 1] if i + 1 < len(words) else "")
-            for i, w in enumerate(words)
-            if w.partition("=")[0] == "--init"
-        ),
-        None,
-    )
+    init = argparse.ArgumentParser(add_help=False, exit_on_error=False)  # sparse4d-train's --init, as argparse reads it
+    init.add_argument("--init")
+    try:
+        value = init.parse_known_args(shlex.split(command)[1:])[0].init
+    except (argparse.ArgumentError, ValueError) as exc:
+        raise ShipError(f"--run-dir: run.json's command {command!r} does not parse: {exc}") from None
     if value is None:
         return None
     if value != "default":

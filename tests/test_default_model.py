@@ -195,6 +195,7 @@ def test_ship_records_what_a_fine_tune_started_from():
     assert init_record("sparse4d-train --out r --init=/runs/a/checkpoints/iter_000500.pth") == {
         "checkpoint": "iter_000500.pth"
     }
+    assert init_record("sparse4d-train --data d --out r --ini 'my runs/last.pth'") == {"checkpoint": "last.pth"}
     assert init_record("sparse4d-train --data d --out r") is None
 
 
