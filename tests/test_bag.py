@@ -198,8 +198,8 @@ def test_a_distorted_raw_image_bag_is_undistorted_close_to_the_pinhole_views(eng
     worst = []
     for r, s in zip(results, reference["official"].samples):
         ref_boxes, ref_labels = np.asarray(s["boxes"]).reshape(-1, 10), np.asarray(s["labels"])
-        # 0.3: a detection near 0.15 may take a near-tied class (a construction vehicle at 0.156 came
-        # back as a truck at 0.161, 0.08 m away, with the default of 14000 iterations)
+        # 0.3: a detection near 0.15 may take a near-tied class (once a construction vehicle at 0.156
+        # came back as a truck at 0.161, 0.08 m away)
         confident = np.asarray(s["scores"]) >= 0.3
         for box, label in zip(ref_boxes[confident], ref_labels[confident]):
             same = r.labels == label
