@@ -43,6 +43,12 @@ def total_iterations(record: dict[str, Any]) -> int:
     return own + total_iterations(init) if isinstance(init, dict) and "iterations" in init else own
 
 
+def _first_run_iterations(record: dict[str, Any]) -> int:
+    """The iterations of the run at the start of the lineage: the innermost recorded "init"."""
+    init = record.get("init")
+    return _first_run_iterations(init) if isinstance(init, dict) and "iterations" in init else int(record["iterations"])
+
+
 # What a model trained only on runtime.sim's street can do, and how to run a real one: said by every tool
 # that shows such a model (sparse4d-demo, sparse4d-run, sparse4d-report), from here.
 SYNTHETIC_ONLY = "trained on the synthetic street only"
@@ -76,7 +82,8 @@ def trained_caption(manifest: dict[str, Any] | None, model_dir: StrPath | None =
     record = training_record(manifest)
     if record is not None:
         total = total_iterations(record)
-        tuned = f", {record['iterations']} of them fine-tuning" if total != record["iterations"] else ""
+        tuned_iterations = total - _first_run_iterations(record)  # every fine-tune after the first run
+        tuned = f", {tuned_iterations} of them fine-tuning" if tuned_iterations else ""
         what = f"({record['preset']}, {total} iterations{tuned})"
         if not synthetic_only(manifest):
             return f"TRAINED {what}"

@@ -171,8 +171,11 @@ def test_a_fine_tune_record_names_its_start_and_the_caption_counts_every_run(mic
     m = read_manifest(_with_record(micro_model, tmp_path / "m", record))  # nested init: the schema's layout
     assert default_model.total_iterations(m["training"]) == 17100
     assert (
-        trained_caption(m) == "trained on the synthetic street only (micro, 17100 iterations, 3000 of them fine-tuning)"
-    )
+        trained_caption(m)
+        == "trained on the synthetic street only (micro, 17100 iterations, 17000 of them fine-tuning)"
+    )  # only the first run (100) was trained from its own start
+    once = read_manifest(_with_record(micro_model, tmp_path / "once", _record(iterations=3000, init=first)))
+    assert trained_caption(once).endswith("(micro, 3100 iterations, 3000 of them fine-tuning)")
     assert default_model.total_iterations(_record()) == 7 and "fine-tuning" not in trained_caption(
         {"training": _record()}
     )
