@@ -35,18 +35,17 @@ def training_record(manifest: dict[str, Any]) -> dict[str, Any] | None:
     return record if isinstance(record, dict) else None
 
 
-def total_iterations(record: dict[str, Any]) -> int:
-    """The iterations behind a training record: its own plus those of the models it was fine-tuned
-    from (its "init" record, nested), where they are recorded."""
+def lineage_iterations(record: dict[str, Any]) -> list[int]:
+    """The iterations of each run behind a training record, this one first: its own, then those of
+    the models it was fine-tuned from (its "init" record, nested), where they are recorded."""
     init = record.get("init")
     own = int(record["iterations"])
-    return own + total_iterations(init) if isinstance(init, dict) and "iterations" in init else own
+    return [own, *lineage_iterations(init)] if isinstance(init, dict) and "iterations" in init else [own]
 
 
-def _first_run_iterations(record: dict[str, Any]) -> int:
-    """The iterations of the run at the start of the lineage: the innermost recorded "init"."""
-    init = record.get("init")
-    return _first_run_iterations(init) if isinstance(init, dict) and "iterations" in init else int(record["iterations"])
+def total_iterations(record: dict[str, Any]) -> int:
+    """The iterations behind a training record, summed over its lineage (`lineage_iterations`)."""
+    return sum(lineage_iterations(record))
 
 
 # What a model trained only on runtime.sim's street can do, and how to run a real one: said by every tool
@@ -81,8 +80,9 @@ def trained_caption(manifest: dict[str, Any] | None, model_dir: StrPath | None =
         return "UNTRAINED"
     record = training_record(manifest)
     if record is not None:
-        total = total_iterations(record)
-        tuned_iterations = total - _first_run_iterations(record)  # every fine-tune after the first run
+        *fine_tunes, first = lineage_iterations(record)  # the first run started from its own weights
+        tuned_iterations = sum(fine_tunes)
+        total = first + tuned_iterations
         tuned = f", {tuned_iterations} of them fine-tuning" if tuned_iterations else ""
         what = f"({record['preset']}, {total} iterations{tuned})"
         if not synthetic_only(manifest):
